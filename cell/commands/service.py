@@ -1,0 +1,5 @@
+"""`cell` subcommands of the service area (filled in by that area's work)."""
+
+
+def add_parser(sub) -> None:
+    """Register this area's subcommands on the top-level subparsers."""

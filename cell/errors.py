@@ -1,0 +1,57 @@
+"""Named errors. Every failure the cell reports has a class here and a stable ``code``.
+
+The ``code`` strings are part of the MES/pendant interface: keep them stable.
+"""
+
+from __future__ import annotations
+
+
+class CellError(Exception):
+    """Base class of every named error of the cell."""
+
+    code = "cell_error"
+
+    def __init__(self, message: str = "", **detail):
+        super().__init__(message or self.code)
+        self.message = message or self.code
+        self.detail = detail
+
+    def to_dict(self) -> dict:
+        return {"error": self.code, "message": self.message, **({"detail": self.detail} if self.detail else {})}
+
+
+class ConfigError(CellError):
+    code = "config_error"
+
+
+# --- demonstration and skills -------------------------------------------------------------
+class InvalidDemonstration(CellError):
+    """Landmarks missing, NaN, wrong shape, or geometrically degenerate."""
+
+    code = "invalid_demonstration"
+
+
+class HandPlaneMissesObject(CellError):
+    """The hand plane does not pass through the object within the tolerances."""
+
+    code = "hand_plane_misses_object"
+
+
+class EmptyContactRegion(CellError):
+    code = "empty_contact_region"
+
+
+# --- models -------------------------------------------------------------------------------
+class DegenerateMesh(CellError):
+    """A mesh with no faces, no area, or non-finite vertices."""
+
+    code = "degenerate_mesh"
+
+
+class MeshLoadError(CellError):
+    code = "mesh_load_error"
+
+
+# --- planning -----------------------------------------------------------------------------
+class PlanningFailed(CellError):
+    code = "planning_failed"
