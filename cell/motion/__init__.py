@@ -1,0 +1,1 @@
+"""Robot motion: LR Mate 200iD kinematics and Ruckig trajectories."""

@@ -1,0 +1,1 @@
+"""Hardware backends: robot drivers, cameras, hand trackers."""

@@ -1,0 +1,1 @@
+"""Robot driver backends behind one RobotDriver interface."""
