@@ -1,0 +1,182 @@
+"""Parallel-jaw gripper model (paper §3.2.1, §4): pads sampled as points with normals, finger and
+palm boxes for collision checking.
+
+Gripper frame (REP-103, right-handed): origin midway between the two pad centres, ``z`` the
+approach direction (palm -> object), ``y`` the closing axis with finger 1 on ``+y``, ``x = y × z``.
+The opening ``d`` is the distance between the two pad faces [m].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+
+from ..config import load_dataclass
+from ..errors import ConfigError
+
+
+@dataclass(frozen=True)
+class PadConfig:
+    width: float
+    length: float
+    samples_x: int
+    samples_z: int
+
+
+@dataclass(frozen=True)
+class StrokeConfig:
+    d_min: float
+    d_max: float
+
+
+@dataclass(frozen=True)
+class FingerConfig:
+    length: float
+    thickness: float
+    width: float
+
+
+@dataclass(frozen=True)
+class PalmConfig:
+    size: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class FlangeConfig:
+    radius: float
+    length: float
+
+
+@dataclass(frozen=True)
+class GripperConfig:
+    name: str
+    pad: PadConfig
+    stroke: StrokeConfig
+    closing_axis: tuple[float, float, float]
+    finger: FingerConfig
+    palm: PalmConfig
+    flange: FlangeConfig
+    contact_scale_alpha: float
+
+
+@dataclass(frozen=True)
+class Box:
+    """An axis-aligned box in the gripper frame: ``center`` (3,) and full ``size`` (3,) [m]."""
+
+    name: str
+    center: np.ndarray
+    size: np.ndarray
+
+
+class ParallelGripper:
+    """Geometry of a two-finger parallel gripper.
+
+    Parameters
+    ----------
+    config : GripperConfig
+    """
+
+    def __init__(self, config: GripperConfig):
+        c = config
+        if not (0.0 <= c.stroke.d_min < c.stroke.d_max):
+            raise ConfigError("gripper stroke must satisfy 0 <= d_min < d_max")
+        if c.pad.samples_x < 2 or c.pad.samples_z < 2:
+            raise ConfigError("gripper pad needs at least 2x2 samples")
+        v = np.asarray(c.closing_axis, dtype=float)
+        if abs(np.linalg.norm(v) - 1.0) > 1e-9 or abs(v[1] - 1.0) > 1e-9:
+            # The frame definition above fixes the closing axis to +y; the field documents it.
+            raise ConfigError("closing_axis must be the gripper y axis [0, 1, 0]")
+        self.config = c
+        self.closing_axis = v
+
+    # --- contact-region tolerances (paper §4: d1 = α·2 cm, d2 = α·10 cm) ------------------
+    @property
+    def d1(self) -> float:
+        """Eq. 1 tolerance [m]: distance from the hand plane (α × finger width)."""
+        return self.config.contact_scale_alpha * self.config.finger.width
+
+    @property
+    def d2(self) -> float:
+        """Eq. 2 tolerance [m]: distance from the hand-plane origin (α × finger length)."""
+        return self.config.contact_scale_alpha * self.config.finger.length
+
+    @property
+    def d_min(self) -> float:
+        return self.config.stroke.d_min
+
+    @property
+    def d_max(self) -> float:
+        return self.config.stroke.d_max
+
+    # --- pad samples --------------------------------------------------------------------
+    @cached_property
+    def pad_grid(self) -> np.ndarray:
+        """Pad-face sample offsets (M, 3) in the gripper frame, y = 0 (the pad-face plane), [m]."""
+        p = self.config.pad
+        xs = np.linspace(-p.width / 2, p.width / 2, p.samples_x)
+        zs = np.linspace(-p.length / 2, p.length / 2, p.samples_z)
+        gx, gz = np.meshgrid(xs, zs, indexing="ij")
+        return np.stack([gx.ravel(), np.zeros(gx.size), gz.ravel()], axis=1)
+
+    def pad_points(self, opening: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Pad surface samples of both fingers at ``opening``.
+
+        Returns
+        -------
+        points : ndarray, shape (2M, 3)
+            Gripper frame [m]; finger 1 (+y) first, then finger 2.
+        normals : ndarray, shape (2M, 3)
+            Outward pad-face normals (finger 1: -y, finger 2: +y).
+        finger : ndarray, shape (2M,)
+            Finger index j in {1, 2}.
+        """
+        g = self.pad_grid
+        m = len(g)
+        pts = np.concatenate([g + [0, opening / 2, 0], g + [0, -opening / 2, 0]])
+        nrm = np.concatenate([np.tile([0.0, -1.0, 0.0], (m, 1)), np.tile([0.0, 1.0, 0.0], (m, 1))])
+        finger = np.concatenate([np.ones(m, int), np.full(m, 2)])
+        return pts, nrm, finger
+
+    def pad_centers(self, opening: float) -> np.ndarray:
+        """Centres of the two pad faces (2, 3) in the gripper frame [m]."""
+        return np.array([[0.0, opening / 2, 0.0], [0.0, -opening / 2, 0.0]])
+
+    # --- collision geometry -------------------------------------------------------------
+    def boxes(self, opening: float) -> list[Box]:
+        """Finger, palm boxes in the gripper frame at ``opening`` (flange is :meth:`flange_cylinder`)."""
+        c = self.config
+        pad_half = c.pad.length / 2
+        tip_z = pad_half
+        finger_len = c.finger.length
+        fz = tip_z - finger_len / 2
+        fy = opening / 2 + c.finger.thickness / 2
+        size_f = np.array([c.finger.width, c.finger.thickness, finger_len])
+        palm = np.asarray(c.palm.size, dtype=float)
+        palm_z = tip_z - finger_len - palm[2] / 2
+        return [
+            Box("finger1", np.array([0.0, fy, fz]), size_f),
+            Box("finger2", np.array([0.0, -fy, fz]), size_f),
+            Box("palm", np.array([0.0, 0.0, palm_z]), palm),
+        ]
+
+    def flange_cylinder(self) -> tuple[np.ndarray, float, float]:
+        """Flange disc: (centre (3,), radius, length along z) in the gripper frame [m]."""
+        c = self.config
+        palm_bottom = c.pad.length / 2 - c.finger.length - c.palm.size[2]
+        return np.array([0.0, 0.0, palm_bottom - c.flange.length / 2]), c.flange.radius, c.flange.length
+
+    @cached_property
+    def gripper2flange(self) -> np.ndarray:
+        """The TCP (gripper frame) in the robot flange frame (tool z = flange z), 4x4 [m]."""
+        c = self.config
+        t = np.eye(4)
+        t[2, 3] = c.flange.length + c.palm.size[2] + c.finger.length - c.pad.length / 2
+        return t
+
+
+def load_gripper(path: str | Path = "gripper.yaml") -> ParallelGripper:
+    """Load the gripper of ``config/gripper.yaml`` (or another YAML file)."""
+    return ParallelGripper(load_dataclass(GripperConfig, path))

@@ -1,0 +1,149 @@
+"""Object model from a mesh file: surface samples with outward normals, a KD-tree, extents."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..errors import DegenerateMesh, MeshLoadError
+
+
+@dataclass(frozen=True)
+class ObjectSamplingConfig:
+    spacing: float
+    max_points: int
+    seed: int
+
+
+class ObjectModel:
+    """A rigid object in its own frame (metres).
+
+    Attributes
+    ----------
+    name : str
+    points : ndarray, shape (N, 3)
+        Surface samples [m], object frame.
+    normals : ndarray, shape (N, 3)
+        Unit outward normals at ``points``.
+    watertight : bool
+        True when the mesh encloses a volume; then normals are verified outward. For open meshes
+        the winding of the file is kept and ``normals_verified`` is False.
+    """
+
+    def __init__(self, name: str, points: np.ndarray, normals: np.ndarray, mesh=None,
+                 watertight: bool = False, normals_verified: bool = False, source: str | None = None):
+        points = np.asarray(points, dtype=float)
+        normals = np.asarray(normals, dtype=float)
+        if points.ndim != 2 or points.shape[1] != 3 or len(points) < 4:
+            raise DegenerateMesh(f"object '{name}' has too few surface points ({len(points)})")
+        if points.shape != normals.shape or not np.all(np.isfinite(points)) or not np.all(np.isfinite(normals)):
+            raise DegenerateMesh(f"object '{name}' has non-finite points or normals")
+        n = np.linalg.norm(normals, axis=1)
+        if np.any(n < 1e-9):
+            raise DegenerateMesh(f"object '{name}' has zero-length normals")
+        self.name = name
+        self.points = points
+        self.normals = normals / n[:, None]
+        self.mesh = mesh
+        self.watertight = watertight
+        self.normals_verified = normals_verified
+        self.source = source
+        if float(np.ptp(points, axis=0).max()) < 1e-6:
+            raise DegenerateMesh(f"object '{name}' has no extent")
+
+    @cached_property
+    def kdtree(self) -> cKDTree:
+        return cKDTree(self.points)
+
+    @property
+    def extents(self) -> np.ndarray:
+        """Axis-aligned size (3,) of the surface samples [m]."""
+        return np.ptp(self.points, axis=0)
+
+    @property
+    def center(self) -> np.ndarray:
+        """Centre of the axis-aligned bounding box (3,) [m]."""
+        return (self.points.min(axis=0) + self.points.max(axis=0)) / 2
+
+    @classmethod
+    def from_trimesh(cls, mesh, name: str, sampling: ObjectSamplingConfig, source: str | None = None) -> "ObjectModel":
+        """Sample a trimesh.Trimesh into an object model (see :meth:`from_mesh`)."""
+        import trimesh
+
+        if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+            raise DegenerateMesh(f"mesh '{name}' has no triangles")
+        if not np.all(np.isfinite(mesh.vertices)):
+            raise DegenerateMesh(f"mesh '{name}' has non-finite vertices")
+        mesh = mesh.copy()
+        mesh.remove_unreferenced_vertices()
+        nondeg = mesh.area_faces > 1e-14
+        if not nondeg.any():
+            raise DegenerateMesh(f"mesh '{name}' has zero surface area")
+        mesh.update_faces(nondeg)
+        area = float(mesh.area)
+        watertight = bool(mesh.is_watertight)
+        verified = False
+        if watertight:
+            # A closed mesh wound inside-out has negative volume; flip it so normals point out.
+            if mesh.volume < 0:
+                mesh.invert()
+            verified = True
+        count = int(np.clip(area / sampling.spacing**2, 200, sampling.max_points))
+        rng = np.random.default_rng(sampling.seed)
+        pts, fidx, bary = _sample_surface(mesh, count, rng)
+        # Smooth vertex normals interpolated over the triangle: scanned meshes (YCB) have noisy
+        # per-face normals, which would bias the E_n term.
+        vn = mesh.vertex_normals[mesh.faces[fidx]]
+        nrm = np.einsum("nk,nkj->nj", bary, vn)
+        bad = np.linalg.norm(nrm, axis=1) < 1e-6
+        nrm[bad] = mesh.face_normals[fidx[bad]]
+        return cls(name, pts, nrm, mesh=mesh, watertight=watertight, normals_verified=verified, source=source)
+
+    @classmethod
+    def from_mesh(cls, path: str | Path, sampling: ObjectSamplingConfig, name: str | None = None) -> "ObjectModel":
+        """Load a PLY, STL or OBJ mesh (metres, object frame) and sample its surface.
+
+        Raises
+        ------
+        MeshLoadError
+            The file is missing or unreadable.
+        DegenerateMesh
+            No triangles, no area, or non-finite vertices.
+        """
+        import trimesh
+
+        p = Path(path)
+        if not p.is_file():
+            raise MeshLoadError(f"mesh file not found: {p}")
+        try:
+            mesh = trimesh.load(p, force="mesh", process=True)
+        except Exception as e:  # trimesh raises many types for malformed files
+            raise MeshLoadError(f"cannot read mesh {p}: {e}") from e
+        return cls.from_trimesh(mesh, name or p.stem, sampling, source=str(p))
+
+
+def _sample_surface(mesh, count: int, rng: np.random.Generator):
+    """Area-weighted uniform samples on a triangle mesh.
+
+    Returns points (count, 3), face indices (count,), barycentric weights (count, 3).
+    """
+    tri = mesh.triangles
+    w = mesh.area_faces / mesh.area_faces.sum()
+    fidx = rng.choice(len(tri), size=count, p=w)
+    u = rng.random((count, 2))
+    flip = u.sum(axis=1) > 1.0
+    u[flip] = 1.0 - u[flip]
+    bary = np.column_stack([1.0 - u[:, 0] - u[:, 1], u[:, 0], u[:, 1]])
+    pts = np.einsum("nk,nkj->nj", bary, tri[fidx])
+    return pts, fidx, bary
+
+
+def load_object(path: str | Path, planner_yaml: str | Path = "planner.yaml", name: str | None = None) -> ObjectModel:
+    """Load an object mesh with the sampling settings of ``config/planner.yaml``."""
+    from ..config import load_dataclass
+
+    return ObjectModel.from_mesh(path, load_dataclass(ObjectSamplingConfig, planner_yaml, "object_sampling"), name)

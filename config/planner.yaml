@@ -1,0 +1,22 @@
+# Grasp planning parameters (paper §3.2.1, Algorithm 1; details in docs/grasp.md).
+object_sampling:
+  spacing: 0.002          # mean distance between object surface samples [m]
+  max_points: 60000       # cap for very large objects
+  seed: 0
+metric:
+  lambda_mm: 10.0         # E_total = E_p + λ·E_n (Table 1), λ in mm
+lfd:
+  omega: 1.0              # approach-penalty weight ω of Eq. 5/8 (dimensionless, rows scaled per point)
+  normal_weight: 0.1      # weight of the E_n rows in the least squares (VISF alpha)
+  max_iterations: 60
+  delta_err: 1.0e-4       # stop when the error change is below this [mm]
+  match_radius: 0.04      # correspondences farther than this from a pad point are ignored [m]
+  opposing_cos: -0.3      # a match counts only if n_pad · n_obj < this (faces roughly oppose)
+isf:
+  clusters: 12            # k-means clusters of the object cloud for guided sampling
+  orientations: 6         # approach orientations tried per cluster
+  max_restarts: 72        # budget of initial poses
+  accept_E_total_mm: 4.0  # a converged run below this error is accepted at once
+  min_contact_share: 0.5  # share of each finger's pad points that must be in contact
+  contact_tol: 0.003      # pad point within this of the surface counts as in contact [m]
+  seed: 0
