@@ -1,0 +1,89 @@
+"""The ``sim`` backend: the J519 driver talking to an in-process :class:`ControllerModel`.
+
+The same client code as ``stream_motion`` runs against the same controller behaviour (limits,
+sequence rules, faults, e-stop), without sockets. With ``sim.realtime: false`` (default) the
+controller ticks whenever the driver waits for a status, so tests and planning previews run
+as fast as the CPU allows; with ``true`` it ticks on the wall clock.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+
+from .config import DriverConfig
+from .controller_model import ControllerModel
+from .stream_motion import J519Driver
+
+
+class InProcessTransport:
+    """A datagram-socket look-alike whose peer is a :class:`ControllerModel`."""
+
+    ADDR = ("in-process", 0)
+
+    def __init__(self, model: ControllerModel, realtime: bool = False):
+        self.model = model
+        self.realtime = realtime
+        self._inbox: deque[bytes] = deque()
+        self._lock = threading.Lock()
+        self._timeout: float | None = None
+        self._clock = 0.0
+        self._next_tick = time.perf_counter()
+        self.closed = False
+
+    def _now(self) -> float:
+        return time.perf_counter() if self.realtime else self._clock
+
+    def _deliver(self, packets) -> None:
+        for data, addr in packets:
+            if addr == self.ADDR:
+                self._inbox.append(data)
+
+    def send(self, data: bytes) -> int:
+        with self._lock:
+            self._deliver(self.model.receive(data, self.ADDR, self._now()))
+        return len(data)
+
+    def settimeout(self, t: float | None) -> None:
+        self._timeout = t
+
+    def recv(self, bufsize: int = 2048) -> bytes:
+        with self._lock:
+            if self._inbox:
+                return self._inbox.popleft()
+            if self._timeout == 0 or not self.model.session_active:
+                if self._timeout == 0:
+                    raise BlockingIOError
+                raise TimeoutError
+            if self.realtime:
+                wait = self._next_tick - time.perf_counter()
+                if self._timeout is not None and wait > self._timeout:
+                    time.sleep(max(self._timeout, 0.0))
+                    raise TimeoutError
+                if wait > 0:
+                    time.sleep(wait)
+                self._next_tick = max(self._next_tick + self.model.cycle_s,
+                                      time.perf_counter() - self.model.cycle_s)
+            else:
+                self._clock += self.model.cycle_s
+            self._deliver(self.model.tick(self._now()))
+            if self._inbox:
+                return self._inbox.popleft()
+            raise TimeoutError
+
+    def close(self) -> None:
+        self.closed = True
+
+
+class SimDriver(J519Driver):
+    """The ``sim`` backend. ``controller`` is the simulated controller (e-stop, alarms...)."""
+
+    backend = "sim"
+
+    def __init__(self, config: DriverConfig, controller: ControllerModel | None = None,
+                 joint_limits=None):
+        self.controller = controller or ControllerModel(config.j519_sim, cycle_s=config.cycle_s)
+        transport = InProcessTransport(self.controller, realtime=config.sim.realtime)
+        super().__init__(config, transport, j23_factor=config.sim.j23_factor,
+                         lost_cycles=config.sim.lost_cycles, joint_limits=joint_limits)
