@@ -1,0 +1,641 @@
+"""LR Mate 200iD forward and analytic inverse kinematics, URDF joint convention.
+
+Frames (all 4x4 transforms named ``a2b``, SI units):
+
+- ``base``: the URDF ``base`` frame = FANUC World, 0.330 m above ``base_link``, at J2 height.
+  All poses of this module are in ``base`` unless a name says ``base_link``.
+- ``flange``: the URDF ``flange`` frame (= ``link_6``). Its **x** axis is the J6 axis, pointing
+  out of the faceplate. At q = 0 it is aligned with ``base``.
+- ``tool0``: ``flange`` rotated by rpy (pi, -pi/2, 0); its **z** axis points out of the faceplate
+  (the FANUC faceplate/UTOOL 0 convention). :meth:`Kinematics.tool02flange` gives it, so a TCP
+  defined on the faceplate with z along the approach is ``tcp2flange = tool02flange @ tcp2tool0``.
+- TCP: ``tcp2flange`` is passed in (the gripper configuration supplies it).
+
+Joints are the URDF ``joint_1..joint_6`` angles [rad]. The FANUC pendant's J3 differs (FANUC
+J3 = URDF J3 - J2); that conversion lives in :mod:`cell.motion.fanuc_convention` and is applied
+only at the driver boundary.
+
+The inverse kinematics is the closed-form solution of an ortho-parallel arm with a spherical
+wrist (OPW, Brandstoetter et al. 2014), derived here directly in URDF joint convention: J1 from
+the wrist centre, J2/J3 from the planar two-link triangle, J4/J5/J6 as X-Y-X Euler angles of the
+wrist rotation. It is written in plain ``math`` floats because numpy on 3x3 arrays costs more
+than the arithmetic. The equivalent OPW parameters are exposed as :attr:`Kinematics.opw` and are
+checked against the URDF in ``tests/test_kinematics.py``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cell.config import load_dataclass
+from cell.errors import ConfigError
+
+from .errors import InvalidJoints, InvalidPose, UnreachablePose
+
+TWO_PI = 2.0 * math.pi
+# Joint values this far outside a limit (rounding in atan2/acos) are clamped onto the limit.
+LIMIT_EPS = 1e-9
+# |sin(q5)| below this is the wrist singularity: only q4 + q6 is defined, q4 is kept from q_ref.
+WRIST_SINGULAR_EPS = 1e-10
+# Wrist centre closer than this [m] to the J1 axis is the shoulder singularity: q1 from q_ref.
+SHOULDER_SINGULAR_EPS = 1e-9
+# Rigid-transform check of IK inputs (orthonormality of the rotation).
+POSE_TOL = 1e-6
+
+
+@dataclass(frozen=True)
+class JointSpec:
+    """One revolute joint as in the URDF: origin in the parent link, axis in the joint frame.
+
+    Attributes
+    ----------
+    origin_xyz, origin_rpy : tuple of 3 float
+        Joint origin in the parent link [m], [rad] (URDF ``<origin>``).
+    axis : tuple of 3 float
+        Rotation axis in the joint frame (unit vector).
+    lower, upper : float
+        Position limits [rad].
+    max_velocity : float
+        Velocity limit [rad/s].
+    """
+
+    name: str
+    origin_xyz: tuple[float, float, float]
+    origin_rpy: tuple[float, float, float]
+    axis: tuple[float, float, float]
+    lower: float
+    upper: float
+    max_velocity: float
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """``config/robot.yaml``: the arm's kinematic model, copied from the URDF."""
+
+    model: str
+    base_in_base_link_xyz: tuple[float, float, float]
+    tool0_in_flange_rpy: tuple[float, float, float]
+    joints: tuple[JointSpec, ...]
+
+
+@dataclass(frozen=True)
+class OPWParameters:
+    """OPW parameters (Brandstoetter et al.) equivalent to the URDF chain [m].
+
+    ``c1`` is the J2 height above ``base_link``. With ``offsets`` and ``signs`` the OPW angles
+    map to URDF joints as ``q_urdf = (theta_opw + offset) * sign``.
+    """
+
+    a1: float
+    a2: float
+    b: float
+    c1: float
+    c2: float
+    c3: float
+    c4: float
+    offsets: tuple[float, float, float, float, float, float]
+    signs: tuple[int, int, int, int, int, int]
+
+
+def load_robot_config(path: str | Path = "robot.yaml") -> RobotConfig:
+    """Load :class:`RobotConfig` from YAML (default ``config/robot.yaml``)."""
+    return load_dataclass(RobotConfig, path)
+
+
+def _rpy_matrix(rpy) -> np.ndarray:
+    """URDF rpy [rad] -> rotation (3, 3) = Rz(yaw) @ Ry(pitch) @ Rx(roll)."""
+    r, p, y = rpy
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
+
+
+def _as_joints(q, name: str = "q") -> np.ndarray:
+    a = np.asarray(q, dtype=float)
+    if a.shape[-1:] != (6,):
+        raise InvalidJoints(f"{name} must have shape (6,) or (N, 6), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise InvalidJoints(f"{name} contains NaN or inf: {a.tolist() if a.ndim == 1 else '...'}")
+    return a
+
+
+_EXPECTED_AXES = ((0, 0, 1), (0, 1, 0), (0, -1, 0), (-1, 0, 0), (0, -1, 0), (-1, 0, 0))
+
+
+class Kinematics:
+    """FK/IK of the LR Mate 200iD (any arm with the same URDF axis layout and an OPW geometry).
+
+    Parameters
+    ----------
+    robot : RobotConfig
+        Kinematic model; :meth:`from_config` loads ``config/robot.yaml``.
+
+    Raises
+    ------
+    ConfigError
+        If the joint layout is not the one the closed-form IK is derived for.
+    """
+
+    __slots__ = (
+        "robot", "lower", "upper", "max_velocity", "opw",
+        "_lo", "_hi", "_a1", "_zs", "_c2", "_lx", "_lz", "_k", "_gamma", "_d6", "_zb",
+        "_tool02flange",
+    )  # fmt: skip
+
+    def __init__(self, robot: RobotConfig):
+        j = robot.joints
+        if len(j) != 6:
+            raise ConfigError(f"robot.yaml: expected 6 joints, got {len(j)}")
+        for i, (spec, ax) in enumerate(zip(j, _EXPECTED_AXES)):
+            if tuple(float(v) for v in spec.axis) != tuple(float(v) for v in ax):
+                raise ConfigError(f"robot.yaml: joint {i + 1} axis {spec.axis} != {ax}; the analytic IK needs the LR Mate layout")
+            if any(abs(v) > 0 for v in spec.origin_rpy):
+                raise ConfigError(f"robot.yaml: joint {i + 1} origin_rpy must be zero for the analytic IK")
+            if not spec.lower < spec.upper or spec.max_velocity <= 0:
+                raise ConfigError(f"robot.yaml: joint {i + 1} has invalid limits")
+        # Which origin components may be non-zero for the OPW structure (x, y, z per joint).
+        allowed = ((0, 0, 1), (1, 0, 1), (0, 0, 1), (1, 0, 1), (1, 0, 0), (1, 0, 0))
+        for i, (spec, ok) in enumerate(zip(j, allowed)):
+            for v, allow in zip(spec.origin_xyz, ok):
+                if v != 0 and not allow:
+                    raise ConfigError(f"robot.yaml: joint {i + 1} origin {spec.origin_xyz} breaks the OPW structure")
+        bx, by, bz = robot.base_in_base_link_xyz
+        if bx != 0 or by != 0:
+            raise ConfigError("robot.yaml: base must lie on the J1 axis")
+        self.robot = robot
+        self.lower = np.array([s.lower for s in j])
+        self.upper = np.array([s.upper for s in j])
+        self.max_velocity = np.array([s.max_velocity for s in j])
+        for a in (self.lower, self.upper, self.max_velocity):
+            a.flags.writeable = False
+        self._lo = tuple(float(s.lower) for s in j)
+        self._hi = tuple(float(s.upper) for s in j)
+        self._zb = float(bz)
+        self._a1 = float(j[1].origin_xyz[0])
+        self._zs = float(j[0].origin_xyz[2] + j[1].origin_xyz[2] - bz)  # shoulder height in base
+        self._c2 = float(j[2].origin_xyz[2])
+        # Forearm J3 -> wrist centre, in link_3 at q4 = 0: (lx, 0, lz).
+        self._lx = float(j[3].origin_xyz[0] + j[4].origin_xyz[0])
+        self._lz = float(j[3].origin_xyz[2])
+        self._k = math.hypot(self._lx, self._lz)
+        self._gamma = math.atan2(self._lz, self._lx)
+        self._d6 = float(j[5].origin_xyz[0])
+        t = np.eye(4)
+        t[:3, :3] = _rpy_matrix(robot.tool0_in_flange_rpy)
+        t.flags.writeable = False
+        self._tool02flange = t
+        self.opw = OPWParameters(
+            a1=self._a1,
+            a2=-self._lz,
+            b=0.0,
+            c1=float(j[0].origin_xyz[2] + j[1].origin_xyz[2]),
+            c2=self._c2,
+            c3=self._lx,
+            c4=self._d6,
+            offsets=(0.0, 0.0, -math.pi / 2, 0.0, 0.0, math.pi),
+            signs=(1, 1, -1, -1, -1, -1),
+        )
+
+    @classmethod
+    def from_config(cls, path: str | Path = "robot.yaml") -> "Kinematics":
+        """Build from ``config/robot.yaml`` (or another YAML file)."""
+        return cls(load_robot_config(path))
+
+    # ------------------------------------------------------------------ frames
+    def tool02flange(self) -> np.ndarray:
+        """URDF ``tool0`` in ``flange``, shape (4, 4) (pure rotation rpy (pi, -pi/2, 0))."""
+        return self._tool02flange.copy()
+
+    def base2base_link(self) -> np.ndarray:
+        """``base`` (FANUC World) in ``base_link``, shape (4, 4): +0.330 m along z."""
+        t = np.eye(4)
+        t[2, 3] = self._zb
+        return t
+
+    # ------------------------------------------------------------------ FK
+    def flange2base_batch(self, q) -> np.ndarray:
+        """Flange poses for many joint vectors.
+
+        Parameters
+        ----------
+        q : array-like, shape (N, 6)
+            URDF joint angles [rad].
+
+        Returns
+        -------
+        ndarray, shape (N, 4, 4)
+            ``flange2base`` for each row.
+        """
+        q = _as_joints(q)
+        q = np.atleast_2d(q)
+        c1, s1 = np.cos(q[:, 0]), np.sin(q[:, 0])
+        phi = q[:, 1] - q[:, 2]
+        cp, sp = np.cos(phi), np.sin(phi)
+        # Wrist rotation Rx(a) Ry(b) Rx(c) with a, b, c = -q4, -q5, -q6 (axes -x, -y, -x).
+        ca, sa = np.cos(-q[:, 3]), np.sin(-q[:, 3])
+        cb, sb = np.cos(-q[:, 4]), np.sin(-q[:, 4])
+        cc, sc = np.cos(-q[:, 5]), np.sin(-q[:, 5])
+        w = np.empty((len(q), 3, 3))
+        w[:, 0, 0] = cb
+        w[:, 0, 1] = sb * sc
+        w[:, 0, 2] = sb * cc
+        w[:, 1, 0] = sa * sb
+        w[:, 1, 1] = ca * cc - sa * cb * sc
+        w[:, 1, 2] = -ca * sc - sa * cb * cc
+        w[:, 2, 0] = -ca * sb
+        w[:, 2, 1] = sa * cc + ca * cb * sc
+        w[:, 2, 2] = -sa * sc + ca * cb * cc
+        r03 = np.zeros((len(q), 3, 3))
+        r03[:, 0, 0] = c1 * cp
+        r03[:, 0, 1] = -s1
+        r03[:, 0, 2] = c1 * sp
+        r03[:, 1, 0] = s1 * cp
+        r03[:, 1, 1] = c1
+        r03[:, 1, 2] = s1 * sp
+        r03[:, 2, 0] = -sp
+        r03[:, 2, 2] = cp
+        rot = r03 @ w
+        r = self._a1 + self._c2 * np.sin(q[:, 1]) + self._lx * cp + self._lz * sp
+        z = self._zs + self._c2 * np.cos(q[:, 1]) - self._lx * sp + self._lz * cp
+        out = np.zeros((len(q), 4, 4))
+        out[:, :3, :3] = rot
+        out[:, 0, 3] = r * c1 + self._d6 * rot[:, 0, 0]
+        out[:, 1, 3] = r * s1 + self._d6 * rot[:, 1, 0]
+        out[:, 2, 3] = z + self._d6 * rot[:, 2, 0]
+        out[:, 3, 3] = 1.0
+        return out
+
+    def flange2base(self, q) -> np.ndarray:
+        """Flange pose, ``flange2base`` shape (4, 4), for joints ``q`` shape (6,) [rad]."""
+        q = _as_joints(q)
+        if q.ndim != 1:
+            raise InvalidJoints(f"q must have shape (6,), got {q.shape}; use flange2base_batch")
+        return self.flange2base_batch(q[None])[0]
+
+    def flange2base_link(self, q) -> np.ndarray:
+        """Flange pose in ``base_link`` (URDF root), shape (4, 4)."""
+        t = self.flange2base(q)
+        t[2, 3] += self._zb
+        return t
+
+    def tcp2base(self, q, tcp2flange: np.ndarray) -> np.ndarray:
+        """TCP pose ``tcp2base`` (4, 4) for joints ``q`` (6,) [rad] and tool ``tcp2flange`` (4, 4)."""
+        return self.flange2base(q) @ _check_pose(tcp2flange, "tcp2flange")
+
+    def tcp2base_batch(self, q, tcp2flange: np.ndarray) -> np.ndarray:
+        """TCP poses (N, 4, 4) for joints ``q`` (N, 6) [rad] and one ``tcp2flange`` (4, 4)."""
+        return self.flange2base_batch(q) @ _check_pose(tcp2flange, "tcp2flange")
+
+    # ------------------------------------------------------------------ IK
+    def branch(self, q) -> tuple[int, int, int]:
+        """Configuration branch of joints ``q`` (6,): (shoulder_back, elbow, wrist_flip).
+
+        shoulder_back = 1 when the wrist centre is behind the J1 axis (r < 0 in the arm plane);
+        elbow = 1 when cos(q3 + gamma) < 0 (the second root of the elbow triangle);
+        wrist_flip = 1 when q5 > 0. These flags are this module's, not FANUC's config string.
+        """
+        q1, q2, q3, q4, q5, q6 = (float(v) for v in q)
+        phi = q2 - q3
+        r = self._a1 + self._c2 * math.sin(q2) + self._lx * math.cos(phi) + self._lz * math.sin(phi)
+        return (int(r < 0.0), int(math.cos(q3 + self._gamma) < 0.0), int(q5 > 0.0))
+
+    def _solutions(self, m: list, ref: tuple | None, all_turns: bool = False, branch=None) -> list:
+        """Closed-form IK of ``flange2base`` (nested list ``m``, rows of the 4x4), wrapped into
+        the joint limits.
+
+        Derivation (URDF convention, ``base`` frame): the wrist centre ``w = p - d6 * x_flange``
+        fixes q1 = atan2(wy, wx) (or + pi, shoulder back). In the arm plane (radial u, height v
+        from J2) the upper arm c2 (sin q2, cos q2) plus the forearm k (cos psi, -sin psi) reach
+        (u, v); the law of cosines gives sin(q2 - psi) = (u^2 + v^2 - c2^2 - k^2) / (2 c2 k),
+        two elbow roots beta, and q3 = beta - gamma with gamma = atan2(lz, lx) the forearm's
+        offset angle. The wrist rotation Ry(q2 - q3)^T Rz(q1)^T R = Rx(-q4) Ry(-q5) Rx(-q6) is
+        an X-Y-X Euler decomposition with two roots (q5 sign).
+
+        Parameters
+        ----------
+        ref : tuple of 6 float or None
+            Reference joints: picks the 2*pi turns and the singular-case values.
+        all_turns : bool
+            True: every 2*pi turn of J1/J4/J6 inside the limits; False: the turn nearest ref.
+        branch : (shoulder_back, elbow) or None
+            Only this arm branch (skips the other roots' arithmetic).
+
+        Returns
+        -------
+        list of 6-tuples of float
+        """
+        r00, r01, r02, px = m[0]
+        r10, r11, r12, py = m[1]
+        r20, r21, r22, pz = m[2]
+        d6 = self._d6
+        wx, wy, wz = px - d6 * r00, py - d6 * r10, pz - d6 * r20
+        rho = math.hypot(wx, wy)
+        r0, _, _, r3, _, r5 = ref if ref is not None else (0.0,) * 6
+        if rho < SHOULDER_SINGULAR_EPS:
+            t1 = r0
+        else:
+            t1 = math.atan2(wy, wx)
+        t1b = t1 - math.pi if t1 > 0.0 else t1 + math.pi
+        a1, c2, k, gamma = self._a1, self._c2, self._k, self._gamma
+        v = wz - self._zs
+        denom = 2.0 * c2 * k
+        base = c2 * c2 + k * k
+        pi = math.pi
+        cos, sin, atan2, hypot = math.cos, math.sin, math.atan2, math.hypot
+        lo1, lo2, lo3, lo4, lo5, lo6 = self._lo
+        hi1, hi2, hi3, hi4, hi5, hi6 = self._hi
+        eps = LIMIT_EPS
+        out = []
+        shoulders = ((0, t1, rho), (1, t1b, -rho))
+        if branch is not None:
+            shoulders = (shoulders[branch[0]],)
+        for shoulder, q1, rr in shoulders:
+            u = rr - a1
+            s = (u * u + v * v - base) / denom
+            if s > 1.0:
+                if s > 1.0 + 1e-12:
+                    continue
+                s = 1.0
+            elif s < -1.0:
+                if s < -1.0 - 1e-12:
+                    continue
+                s = -1.0
+            q1s = _all_in(q1, lo1, hi1) if all_turns else _nearest_in(q1, lo1, hi1, r0)
+            if not q1s:
+                continue
+            c1, s1 = cos(q1), sin(q1)
+            # N = Rz(q1)^T R (rows 0 and 1; row 2 is R's)
+            n00, n01, n02 = c1 * r00 + s1 * r10, c1 * r01 + s1 * r11, c1 * r02 + s1 * r12
+            n10, n11, n12 = c1 * r10 - s1 * r00, c1 * r11 - s1 * r01, c1 * r12 - s1 * r02
+            b1 = math.asin(s)
+            atuv = atan2(u, v)
+            elbows = ((0, b1), (1, pi - b1))
+            if branch is not None:
+                elbows = (elbows[branch[1]],)
+            for elbow, beta in elbows:
+                q2 = atuv - atan2(k * cos(beta), c2 + k * sin(beta))
+                q3 = beta - gamma
+                phi = q2 - q3
+                # q2 lies in (-2 pi, 2 pi), q3 in [-pi/2 - gamma, 3 pi/2 - gamma]; both ranges
+                # are < 2 pi wide, so one shift at most
+                if q2 < lo2 - eps:
+                    q2 += TWO_PI
+                elif q2 > hi2 + eps:
+                    q2 -= TWO_PI
+                if q2 < lo2 - eps or q2 > hi2 + eps:
+                    continue
+                if q3 < lo3 - eps:
+                    q3 += TWO_PI
+                elif q3 > hi3 + eps:
+                    q3 -= TWO_PI
+                if q3 < lo3 - eps or q3 > hi3 + eps:
+                    continue
+                q2 = lo2 if q2 < lo2 else hi2 if q2 > hi2 else q2
+                q3 = lo3 if q3 < lo3 else hi3 if q3 > hi3 else q3
+                cp, sp = cos(phi), sin(phi)
+                # M = Ry(phi)^T N = Rx(a) Ry(b) Rx(c) with a, b, c = -q4, -q5, -q6
+                m00 = cp * n00 - sp * r20
+                m01 = cp * n01 - sp * r21
+                m02 = cp * n02 - sp * r22
+                m20 = sp * n00 + cp * r20
+                sb = hypot(m01, m02)
+                if sb < WRIST_SINGULAR_EPS:
+                    # Only a + c is defined: keep q4 from the reference, put the rest on q6.
+                    a = -r3
+                    ca, sa = cos(a), sin(a)
+                    m21 = sp * n01 + cp * r21
+                    m22 = sp * n02 + cp * r22
+                    # Rx(a)^T M = Ry(b) Rx(c): c = atan2(-[1,2], [1,1]), b = atan2(-[2,0], [0,0])
+                    c = atan2(-(ca * n12 + sa * m22), ca * n11 + sa * m21)
+                    b = atan2(-(ca * m20 - sa * n10), m00)
+                    wrists = ((-a, -b, -c),)
+                else:
+                    b = atan2(sb, m00)
+                    a = atan2(n10, -m20)
+                    c = atan2(m01, m02)
+                    wrists = (
+                        (-a, -b, -c),
+                        ((pi - a) if a > 0.0 else (-pi - a), b, (pi - c) if c > 0.0 else (-pi - c)),
+                    )  # fmt: skip
+                for q4, q5, q6 in wrists:
+                    if q5 < lo5 - eps or q5 > hi5 + eps:
+                        continue
+                    q5 = lo5 if q5 < lo5 else hi5 if q5 > hi5 else q5
+                    if all_turns:
+                        for x1 in q1s:
+                            for x4 in _all_in(q4, lo4, hi4):
+                                for x6 in _all_in(q6, lo6, hi6):
+                                    out.append((x1, q2, q3, x4, q5, x6))
+                        continue
+                    # the turn nearest the reference (inline _nearest_in: hot path)
+                    q4 += TWO_PI * round((r3 - q4) / TWO_PI)
+                    if q4 < lo4 - eps:
+                        q4 += TWO_PI
+                    elif q4 > hi4 + eps:
+                        q4 -= TWO_PI
+                    if q4 < lo4 - eps or q4 > hi4 + eps:
+                        continue
+                    q6 += TWO_PI * round((r5 - q6) / TWO_PI)
+                    if q6 < lo6 - eps:
+                        q6 += TWO_PI
+                    elif q6 > hi6 + eps:
+                        q6 -= TWO_PI
+                    if q6 < lo6 - eps or q6 > hi6 + eps:
+                        continue
+                    q4 = lo4 if q4 < lo4 else hi4 if q4 > hi4 else q4
+                    q6 = lo6 if q6 < lo6 else hi6 if q6 > hi6 else q6
+                    out.append((q1s[0], q2, q3, q4, q5, q6))
+        return out
+
+    def ik(self, flange2base: np.ndarray, q_ref=None, all_turns: bool = False) -> np.ndarray:
+        """All IK solutions of a flange pose inside the joint limits.
+
+        Parameters
+        ----------
+        flange2base : ndarray, shape (4, 4)
+            Flange pose in ``base`` [m].
+        q_ref : array-like, shape (6,), optional
+            Current joints [rad] (zero if omitted). Solutions are ordered by Euclidean joint
+            distance from it; it also picks the 2*pi turn of J1/J4/J6 and resolves the singular
+            cases (wrist centre on the J1 axis: q1 = q_ref[0]; q5 = 0: q4 = q_ref[3]).
+        all_turns : bool
+            False: one row per closed-form root (up to 8: shoulder front/back x elbow x wrist
+            flip), each joint on the 2*pi turn nearest ``q_ref`` inside the limits. True: every
+            2*pi turn of J1/J4/J6 inside the limits as its own row (typically 16 rows).
+
+        Returns
+        -------
+        ndarray, shape (M, 6)
+            Joints [rad], M >= 1, nearest to ``q_ref`` first.
+
+        Raises
+        ------
+        InvalidPose
+            ``flange2base`` is not a finite rigid transform.
+        InvalidJoints
+            ``q_ref`` has NaN or a wrong shape.
+        UnreachablePose
+            No solution lies inside the joint limits.
+        """
+        m = _pose_list(flange2base, "flange2base")
+        ref = _ref_tuple(q_ref)
+        r0, r1, r2, r3, r4, r5 = ref if ref is not None else (0.0,) * 6
+        keyed = []
+        for s in self._solutions(m, ref, all_turns):
+            d0, d1, d2, d3, d4, d5 = s[0] - r0, s[1] - r1, s[2] - r2, s[3] - r3, s[4] - r4, s[5] - r5
+            keyed.append((d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3 + d4 * d4 + d5 * d5, s))
+        if not keyed:
+            raise UnreachablePose(
+                f"no IK solution within the joint limits for flange position "
+                f"({m[0][3]:.4f}, {m[1][3]:.4f}, {m[2][3]:.4f}) m",
+                position=[m[0][3], m[1][3], m[2][3]],
+            )
+        keyed.sort(key=_first)
+        return np.array([v for _, s in keyed for v in s]).reshape(-1, 6)
+
+    def ik_tcp(self, tcp2base: np.ndarray, tcp2flange: np.ndarray, q_ref=None, all_turns: bool = False) -> np.ndarray:
+        """All IK solutions (M, 6) [rad] for a TCP pose ``tcp2base`` (4, 4) with tool ``tcp2flange``
+        (4, 4); see :meth:`ik`."""
+        return self.ik(self.flange_from_tcp(tcp2base, tcp2flange), q_ref, all_turns)
+
+    def flange_from_tcp(self, tcp2base: np.ndarray, tcp2flange: np.ndarray) -> np.ndarray:
+        """``flange2base = tcp2base @ inv(tcp2flange)``, shape (4, 4)."""
+        t = _check_pose(tcp2base, "tcp2base")
+        f = _check_pose(tcp2flange, "tcp2flange")
+        inv = np.eye(4)
+        inv[:3, :3] = f[:3, :3].T
+        inv[:3, 3] = -f[:3, :3].T @ f[:3, 3]
+        return t @ inv
+
+    def ik_nearest(self, flange2base: np.ndarray, q_ref, branch: tuple[int, int] | None = None) -> tuple:
+        """The IK solution nearest ``q_ref`` (fast path for Cartesian paths).
+
+        Parameters
+        ----------
+        flange2base : ndarray, shape (4, 4)
+            Flange pose in ``base`` [m].
+        q_ref : array-like, shape (6,)
+            Previous joints [rad].
+        branch : (shoulder_back, elbow), optional
+            Only solutions on this arm branch are considered (see :meth:`branch`); the wrist
+            flip is left free because a path may cross q5 = 0 continuously.
+
+        Returns
+        -------
+        tuple of 6 float
+            Joints [rad] inside the limits, each J1/J4/J6 on the 2*pi variant nearest ``q_ref``.
+
+        Raises
+        ------
+        UnreachablePose
+            No solution on the branch inside the limits.
+        """
+        m = _pose_list(flange2base, "flange2base")
+        ref = _ref_tuple(q_ref)
+        if ref is None:
+            raise InvalidJoints("ik_nearest needs q_ref")
+        r0, r1, r2, r3, r4, r5 = ref
+        best, best_d = None, math.inf
+        for s in self._solutions(m, ref, False, None if branch is None else (branch[0], branch[1])):
+            d0, d1, d2, d3, d4, d5 = s[0] - r0, s[1] - r1, s[2] - r2, s[3] - r3, s[4] - r4, s[5] - r5
+            d = d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3 + d4 * d4 + d5 * d5
+            if d < best_d:
+                best, best_d = s, d
+        if best is None:
+            raise UnreachablePose(
+                f"no IK solution on branch {branch} within the joint limits for flange position "
+                f"({m[0][3]:.4f}, {m[1][3]:.4f}, {m[2][3]:.4f}) m",
+                position=[m[0][3], m[1][3], m[2][3]],
+            )
+        return best
+
+    def within_limits(self, q, tol: float = LIMIT_EPS) -> bool:
+        """True if joints ``q`` (6,) or (N, 6) [rad] are inside the position limits."""
+        q = _as_joints(q)
+        return bool(np.all(q >= self.lower - tol) and np.all(q <= self.upper + tol))
+
+
+def _all_in(x: float, lo: float, hi: float) -> tuple:
+    """Every x + 2*pi*k inside [lo, hi] (clamped onto a limit within LIMIT_EPS)."""
+    y = lo - LIMIT_EPS + (x - lo + LIMIT_EPS) % TWO_PI
+    if y > hi + LIMIT_EPS:
+        return ()
+    y1 = y + TWO_PI
+    if y1 > hi + LIMIT_EPS:
+        return (lo if y < lo else hi if y > hi else y,)
+    out = [lo if y < lo else y]
+    while y1 <= hi + LIMIT_EPS:
+        out.append(hi if y1 > hi else y1)
+        y1 += TWO_PI
+    return tuple(out)
+
+
+def _nearest_in(x: float, lo: float, hi: float, ref: float) -> tuple:
+    """The x + 2*pi*k inside [lo, hi] nearest ``ref``, as a 1-tuple (or () if none)."""
+    y = x + TWO_PI * round((ref - x) / TWO_PI)
+    if y < lo - LIMIT_EPS:
+        y += TWO_PI
+    elif y > hi + LIMIT_EPS:
+        y -= TWO_PI
+    if y < lo - LIMIT_EPS or y > hi + LIMIT_EPS:
+        return ()
+    return (lo if y < lo else hi if y > hi else y,)
+
+
+def _first(item):
+    return item[0]
+
+
+def _ref_tuple(q_ref) -> tuple | None:
+    if q_ref is None:
+        return None
+    if isinstance(q_ref, np.ndarray) and q_ref.shape == (6,):
+        t = tuple(q_ref.tolist())
+    elif isinstance(q_ref, tuple) and len(q_ref) == 6:
+        t = tuple(float(v) for v in q_ref)
+    else:
+        t = tuple(float(v) for v in _as_joints(q_ref, "q_ref").reshape(6))
+    for v in t:
+        if not math.isfinite(v):
+            raise InvalidJoints(f"q_ref contains NaN or inf: {list(t)}")
+    return t
+
+
+def _pose_list(t, name: str) -> list:
+    """4x4 pose -> nested list, with a cheap finiteness and orthonormality check in floats."""
+    try:
+        m = t.tolist() if isinstance(t, np.ndarray) else [list(map(float, row)) for row in t]
+    except (TypeError, ValueError) as e:
+        raise InvalidPose(f"{name} must be a 4x4 matrix") from e
+    if len(m) != 4 or any(len(row) != 4 for row in m):
+        raise InvalidPose(f"{name} must be a 4x4 matrix")
+    # any NaN/inf makes the sum NaN/inf
+    if not math.isfinite(sum(m[0]) + sum(m[1]) + sum(m[2]) + sum(m[3])):
+        raise InvalidPose(f"{name} contains NaN or inf")
+    (a, b, c, _), (d, e, f, _), (g, h, i, _) = m[0], m[1], m[2]
+    err = max(
+        abs(a * a + d * d + g * g - 1.0),
+        abs(b * b + e * e + h * h - 1.0),
+        abs(c * c + f * f + i * i - 1.0),
+        abs(a * b + d * e + g * h),
+        abs(a * c + d * f + g * i),
+        abs(b * c + e * f + h * i),
+        abs(a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) - 1.0),
+    )
+    if err > POSE_TOL or abs(m[3][0]) + abs(m[3][1]) + abs(m[3][2]) + abs(m[3][3] - 1.0) > POSE_TOL:
+        raise InvalidPose(f"{name} is not a rigid transform (orthonormality error {err:.2e})")
+    return m
+
+
+def _check_pose(t, name: str) -> np.ndarray:
+    _pose_list(t, name)
+    return np.asarray(t, dtype=float)
