@@ -4,12 +4,12 @@
 name: smc_parallel
 pad:
   width: 0.020          # along x (paper: finger width 2 cm)
-  length: 0.030         # along z, the contact face at the fingertip
+  length: 0.020         # along z, the contact face at the fingertip
   samples_x: 5          # pad surface sampled as a samples_x × samples_z grid of points with normals
   samples_z: 5
 stroke:
   d_min: 0.004          # smallest distance between the pad faces [m]
-  d_max: 0.110          # largest distance between the pad faces [m]
+  d_max: 0.140          # largest distance between the pad faces [m] (wide-stroke model)
 closing_axis: [0.0, 1.0, 0.0]
 finger:
   length: 0.100         # palm face to fingertip along z (paper: finger length 10 cm)

@@ -7,14 +7,21 @@ metric:
   lambda_mm: 10.0         # E_total = E_p + λ·E_n (Table 1), λ in mm
 lfd:
   omega: 1.0              # approach-penalty weight ω of Eq. 5/8 (dimensionless, rows scaled per point)
-  normal_weight: 0.1      # weight of the E_n rows in the least squares (VISF alpha)
+  normal_weight: 0.01     # weight of the E_n rows in the least squares [m] (= λ)
+  damping: 0.05           # Levenberg damping relative to the pad rows (keeps free directions put)
+  max_step_m: 0.01        # trust region of one pose step: translation [m] ...
+  max_step_rad: 0.1       # ... and rotation [rad]; Eq. 6 holds for small steps only
   max_iterations: 60
-  delta_err: 1.0e-4       # stop when the error change is below this [mm]
+  delta_err: 0.01         # an iteration improves when the error drops by more than this [mm]
+  patience: 3             # stop after this many iterations without improvement
+  polish: true            # second phase matched like the metric (nearest point, no region)
   match_radius: 0.04      # correspondences farther than this from a pad point are ignored [m]
+  open_clearance: 0.008   # initial pad clearance on each side of the contact region [m]
+  anchor_weight: 0.05     # soft prior: pad midpoint near the demonstrated grasp point (0 = off)
+  match_neighbours: 4     # nearest candidates examined per pad sample
   opposing_cos: -0.3      # a match counts only if n_pad · n_obj < this (faces roughly oppose)
 isf:
   clusters: 12            # k-means clusters of the object cloud for guided sampling
-  orientations: 6         # approach orientations tried per cluster
   max_restarts: 72        # budget of initial poses
   accept_E_total_mm: 4.0  # a converged run below this error is accepted at once
   min_contact_share: 0.5  # share of each finger's pad points that must be in contact

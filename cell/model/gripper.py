@@ -121,8 +121,11 @@ class ParallelGripper:
         gx, gz = np.meshgrid(xs, zs, indexing="ij")
         return np.stack([gx.ravel(), np.zeros(gx.size), gz.ravel()], axis=1)
 
-    def pad_points(self, opening: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def pad_points(self, opening: float, internal: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Pad surface samples of both fingers at ``opening``.
+
+        For an external grasp the pad faces look at each other (finger 1: -y); for an internal
+        grasp (fingers inside a bore, opening against its wall) they look away (finger 1: +y).
 
         Returns
         -------
@@ -137,6 +140,8 @@ class ParallelGripper:
         m = len(g)
         pts = np.concatenate([g + [0, opening / 2, 0], g + [0, -opening / 2, 0]])
         nrm = np.concatenate([np.tile([0.0, -1.0, 0.0], (m, 1)), np.tile([0.0, 1.0, 0.0], (m, 1))])
+        if internal:
+            nrm = -nrm
         finger = np.concatenate([np.ones(m, int), np.full(m, 2)])
         return pts, nrm, finger
 
@@ -145,14 +150,17 @@ class ParallelGripper:
         return np.array([[0.0, opening / 2, 0.0], [0.0, -opening / 2, 0.0]])
 
     # --- collision geometry -------------------------------------------------------------
-    def boxes(self, opening: float) -> list[Box]:
-        """Finger, palm boxes in the gripper frame at ``opening`` (flange is :meth:`flange_cylinder`)."""
+    def boxes(self, opening: float, internal: bool = False) -> list[Box]:
+        """Finger, palm boxes in the gripper frame at ``opening`` (flange is :meth:`flange_cylinder`).
+
+        External grasp: each finger lies outside its pad face; internal grasp: inside it.
+        """
         c = self.config
         pad_half = c.pad.length / 2
         tip_z = pad_half
         finger_len = c.finger.length
         fz = tip_z - finger_len / 2
-        fy = opening / 2 + c.finger.thickness / 2
+        fy = opening / 2 + (-1.0 if internal else 1.0) * c.finger.thickness / 2
         size_f = np.array([c.finger.width, c.finger.thickness, finger_len])
         palm = np.asarray(c.palm.size, dtype=float)
         palm_z = tip_z - finger_len - palm[2] / 2

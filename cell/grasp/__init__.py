@@ -1,0 +1,1 @@
+"""Grasp planning: skills from a demonstration, ISF and LfD-ISF (paper §3)."""

@@ -1,0 +1,83 @@
+"""Demonstration files: real human grasps (DexYCB export) and operator-style region demos.
+
+* ``dexycb_grasp_demo/1`` (``../shared/data/demos/dexycb``): 21 MediaPipe-order joints at the
+  grasp moment in the object frame, metres, with handedness.
+* ``operator_demo/1`` (``tests/data/demos/tless``, made by ``tools/make_operator_demos.py``): the
+  paper's simulation form (Fig. 8) — surface points an operator painted with a brush of radius
+  ``brush_radius_m`` and an approach direction, in the object frame.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InvalidDemonstration
+from ..model.object import ObjectModel
+from .skill import Skill, skill_from_hand
+
+
+@dataclass(frozen=True)
+class Demonstration:
+    """One demonstration as read from disk.
+
+    Attributes
+    ----------
+    name : str
+    object : str
+        Object name (mesh file stem).
+    kind : str
+        "hand" or "region".
+    landmarks : ndarray, shape (21, 3) or None
+        Object frame [m] (hand demos).
+    handedness : str or None
+    strokes : ndarray, shape (S, 3) or None
+        Painted surface points, object frame [m] (region demos).
+    brush_radius : float or None [m]
+    approach : ndarray, shape (3,) or None
+    internal : bool
+    """
+
+    name: str
+    object: str
+    kind: str
+    landmarks: np.ndarray | None = None
+    handedness: str | None = None
+    strokes: np.ndarray | None = None
+    brush_radius: float | None = None
+    approach: np.ndarray | None = None
+    internal: bool = False
+
+    def skill(self, obj: ObjectModel, d1: float, d2: float) -> Skill:
+        """Extract the skill on ``obj`` (Eq. 1-2 for hand demos; the painted region otherwise)."""
+        if self.kind == "hand":
+            return skill_from_hand(obj, self.landmarks, self.handedness, d1, d2)
+        hits = obj.kdtree.query_ball_point(self.strokes, self.brush_radius)
+        idx = np.unique(np.concatenate([np.asarray(h, int) for h in hits])) if len(hits) else np.array([], int)
+        return Skill.from_region(obj, idx, self.approach, internal=self.internal)
+
+
+def load_demo(path: str | Path) -> Demonstration:
+    """Read one demonstration JSON (either schema)."""
+    p = Path(path)
+    try:
+        d = json.loads(p.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise InvalidDemonstration(f"cannot read demonstration {p}: {e}") from e
+    schema = d.get("schema", "")
+    if schema.startswith("dexycb_grasp_demo/"):
+        return Demonstration(name=p.stem, object=d["object"]["name"], kind="hand",
+                             landmarks=np.asarray(d["grasp_joints"], float), handedness=d["handedness"])
+    if schema.startswith("operator_demo/"):
+        return Demonstration(name=p.stem, object=d["object"], kind="region",
+                             strokes=np.asarray(d["strokes"], float), brush_radius=float(d["brush_radius_m"]),
+                             approach=np.asarray(d["approach"], float), internal=bool(d.get("internal", False)))
+    raise InvalidDemonstration(f"{p}: unknown demonstration schema {schema!r}")
+
+
+def load_demos(folder: str | Path) -> list[Demonstration]:
+    """All demonstration JSON files of a folder, sorted by name."""
+    return [load_demo(f) for f in sorted(Path(folder).glob("*.json"))]

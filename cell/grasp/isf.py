@@ -1,0 +1,602 @@
+"""Iterative surface fitting: the ISF baseline and LfD-ISF (paper §3.2.1, Eq. 3-9, Algorithm 1).
+
+The unknowns are the gripper pose ``gripper2object`` (R, t) and the pad opening ``d``. Each
+iteration re-matches the pad samples to the object (only to the contact region for LfD-ISF),
+solves the linearised pose step (Eq. 6-8) with the opening fixed, then the closed-form opening
+step (Eq. 9) with the pose fixed, and stops when the error change drops below Δerr.
+
+Units: metres and radians inside; errors are reported in mm as in Table 1.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.cluster.vq import kmeans2
+from scipy.spatial import cKDTree
+
+from ..config import load_dataclass
+from ..errors import InvalidDemonstration, PlanningFailed
+from ..model.gripper import ParallelGripper
+from ..model.object import ObjectModel, ObjectSamplingConfig
+from ..transforms import check_transform, rotation_from_rotvec, skew, angle_between
+from .skill import Skill
+
+# ----------------------------------------------------------------------------------------
+# configuration and result records
+# ----------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MetricConfig:
+    lambda_mm: float
+
+
+@dataclass(frozen=True)
+class LfdConfig:
+    omega: float
+    normal_weight: float
+    damping: float
+    max_step_m: float
+    max_step_rad: float
+    max_iterations: int
+    delta_err: float
+    patience: int
+    polish: bool
+    match_radius: float
+    open_clearance: float
+    anchor_weight: float
+    match_neighbours: int
+    opposing_cos: float
+
+
+@dataclass(frozen=True)
+class IsfConfig:
+    clusters: int
+    max_restarts: int
+    accept_E_total_mm: float
+    min_contact_share: float
+    contact_tol: float
+    seed: int
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    object_sampling: ObjectSamplingConfig
+    metric: MetricConfig
+    lfd: LfdConfig
+    isf: IsfConfig
+
+
+def load_planner_config(path: str | Path = "planner.yaml") -> PlannerConfig:
+    """Planner parameters of ``config/planner.yaml``."""
+    return load_dataclass(PlannerConfig, path)
+
+
+@dataclass
+class GraspResult:
+    """A planned grasp.
+
+    Attributes
+    ----------
+    gripper2object : ndarray, shape (4, 4)
+    opening : float
+        Distance between the pad faces [m].
+    E_p_mm, E_n, E_total_mm : float
+        Table 1 metric (:func:`surface_fitting_error`).
+    iterations : int
+        Algorithm 1 iterations (summed over restarts for ISF).
+    time_s : float
+        Wall time of the whole plan [s].
+    method : str
+        "lfd" or "isf".
+    internal : bool
+    restarts : int
+        Initial poses tried (ISF guided sampling; 1 for LfD).
+    converged : bool
+        Error change fell below Δerr within the iteration budget.
+    contact_share : tuple of float
+        Share of each finger's pad samples within ``contact_tol`` of the surface.
+    """
+
+    gripper2object: np.ndarray
+    opening: float
+    E_p_mm: float
+    E_n: float
+    E_total_mm: float
+    iterations: int
+    time_s: float
+    method: str
+    internal: bool = False
+    restarts: int = 1
+    converged: bool = True
+    contact_share: tuple[float, float] = (0.0, 0.0)
+    history: list = field(default_factory=list)
+
+    def pads(self, gripper: ParallelGripper) -> list[dict]:
+        """The two pad centres in the object frame with their face normals (m, unit)."""
+        r, t = self.gripper2object[:3, :3], self.gripper2object[:3, 3]
+        c = gripper.pad_centers(self.opening) @ r.T + t
+        n_local = np.array([[0.0, -1.0, 0.0], [0.0, 1.0, 0.0]]) * (-1.0 if self.internal else 1.0)
+        n = n_local @ r.T
+        return [{"center": c[i].tolist(), "normal": n[i].tolist()} for i in range(2)]
+
+    def to_dict(self, gripper: ParallelGripper) -> dict:
+        return {
+            "method": self.method,
+            "gripper2object": self.gripper2object.tolist(),
+            "opening_m": self.opening,
+            "E_p_mm": self.E_p_mm,
+            "E_n": self.E_n,
+            "E_total_mm": self.E_total_mm,
+            "iterations": self.iterations,
+            "time_s": self.time_s,
+            "restarts": self.restarts,
+            "converged": self.converged,
+            "internal": self.internal,
+            "pads": self.pads(gripper),
+        }
+
+
+# ----------------------------------------------------------------------------------------
+# the equations
+# ----------------------------------------------------------------------------------------
+
+
+def pad_samples_in_object(gripper: ParallelGripper, gripper2object: np.ndarray, opening: float,
+                          internal: bool = False):
+    """Pad samples of both fingers in the object frame.
+
+    Returns points (2M, 3) [m], normals (2M, 3), finger index (2M,) in {1, 2}.
+    """
+    p, n, j = gripper.pad_points(opening, internal)
+    r, t = gripper2object[:3, :3], gripper2object[:3, 3]
+    return p @ r.T + t, n @ r.T, j
+
+
+def surface_fitting_error(obj: ObjectModel, gripper: ParallelGripper, gripper2object: np.ndarray,
+                          opening: float, lambda_mm: float, internal: bool = False):
+    """Eq. 3 as the Table 1 metric, the same for every method.
+
+    Every pad sample ``p`` of both fingers is matched to its nearest object surface point ``q``
+    over the whole object with no distance cut-off; then
+    ``E_p = mean |(p - q) · n_q|`` [mm], ``E_n = mean (1 + n_p · n_q)``, ``E_total = E_p + λ E_n``.
+
+    Returns
+    -------
+    (E_p_mm, E_n, E_total_mm) : tuple of float
+    """
+    p, n_p, _ = pad_samples_in_object(gripper, gripper2object, opening, internal)
+    _, idx = obj.kdtree.query(p)
+    q, n_q = obj.points[idx], obj.normals[idx]
+    e_p = float(np.mean(np.abs(np.einsum("ij,ij->i", p - q, n_q)))) * 1e3
+    e_n = float(np.mean(1.0 + np.einsum("ij,ij->i", n_p, n_q)))
+    return e_p, e_n, e_p + lambda_mm * e_n
+
+
+def linearised_rotation(delta_r: np.ndarray) -> np.ndarray:
+    """Eq. 6: ``R ≈ I + [δr]x`` for a small rotation vector ``δr = (δφ, δθ, δψ)`` [rad]."""
+    return np.eye(3) + skew(delta_r)
+
+
+def approach_penalty_rows(n_z: np.ndarray, n_app: np.ndarray):
+    """Eq. 7: the approach term ``‖(R n_z) × n_app‖²`` linearised as ``‖E δr − f‖²``.
+
+    With ``R n_z ≈ n_z + δr × n_z``: ``E = [n_app]x [n_z]x`` and ``f = −[n_z]x n_app``.
+
+    Parameters
+    ----------
+    n_z : ndarray, shape (3,)
+        Current gripper z axis in the object frame.
+    n_app : ndarray, shape (3,)
+        Demonstrated approach direction.
+
+    Returns
+    -------
+    G : ndarray, shape (3, 6)
+        ``[E, 0]`` over the unknowns ``[δr, t]``.
+    F : ndarray, shape (3,)
+    """
+    e = skew(n_app) @ skew(n_z)
+    f = -skew(n_z) @ n_app
+    return np.hstack([e, np.zeros((3, 3))]), f
+
+
+def surface_rows(p: np.ndarray, n_p: np.ndarray, q: np.ndarray, n_q: np.ndarray, center: np.ndarray,
+                 normal_weight: float, normal_ok: np.ndarray | None = None):
+    """Rows ``A x = b`` of Eq. 3 linearised about the current pose (the ISF least squares of [32]).
+
+    Unknowns ``x = [δr, δt]``: a small rotation about ``center`` (the gripper origin) then a
+    translation. Point rows: ``((p − c) × n_q) · δr + n_q · δt = (q − p) · n_q``. Normal rows use
+    the vector residual ``n_p + n_q`` (``‖n_p + n_q‖² = 2 (1 + n_p · n_q)``, the E_n summand), so
+    they stay well conditioned near the optimum where the scalar form's gradient vanishes.
+
+    ``normal_ok`` (K,) selects the pairs that get normal rows (default: all).
+
+    Returns
+    -------
+    A : ndarray, shape (K + 3K', 6);  b : ndarray
+    """
+    if normal_ok is not None and not normal_ok.all():
+        a1, b1 = surface_rows(p[normal_ok], n_p[normal_ok], q[normal_ok], n_q[normal_ok], center, normal_weight)
+        bad = ~normal_ok
+        a_bad = np.hstack([np.cross(p[bad] - center, n_q[bad]), n_q[bad]])
+        b_bad = np.einsum("ij,ij->i", q[bad] - p[bad], n_q[bad])
+        return np.vstack([a1, a_bad]), np.concatenate([b1, b_bad])
+    k = len(p)
+    a_pt = np.hstack([np.cross(p - center, n_q), n_q])
+    b_pt = np.einsum("ij,ij->i", q - p, n_q)
+    # d(n_p)/d(δr) = -[n_p]x, so -[n_p]x δr = -(n_p + n_q) rows, weighted to metres.
+    a_n = np.zeros((3 * k, 6))
+    a_n[:, :3] = -_skew_stack(n_p).reshape(3 * k, 3)
+    b_n = -(n_p + n_q).reshape(3 * k)
+    return np.vstack([a_pt, normal_weight * a_n]), np.concatenate([b_pt, normal_weight * b_n])
+
+
+def _skew_stack(v: np.ndarray) -> np.ndarray:
+    """``[v_k]x`` for each row of v (K, 3) -> (K, 3, 3)."""
+    out = np.zeros((len(v), 3, 3))
+    out[:, 0, 1], out[:, 0, 2] = -v[:, 2], v[:, 1]
+    out[:, 1, 0], out[:, 1, 2] = v[:, 2], -v[:, 0]
+    out[:, 2, 0], out[:, 2, 1] = -v[:, 1], v[:, 0]
+    return out
+
+
+def solve_pose_step(a: np.ndarray, b: np.ndarray, g: np.ndarray | None, f: np.ndarray | None,
+                    omega: float, damping: np.ndarray) -> np.ndarray:
+    """Eq. 8: ``[δr, t] = (AᵀA + ω GᵀG)⁻¹ (Aᵀb + ω GᵀF)``.
+
+    A Levenberg damping ``diag(damping)`` (6,) keeps directions the surfaces leave free (sliding
+    along a flat face) at their current value instead of drifting on noise: the grasp stays
+    where it was demonstrated.
+
+    Returns
+    -------
+    ndarray, shape (6,)
+        ``[δr (rad), δt (m)]``.
+    """
+    h = a.T @ a + np.diag(damping)
+    rhs = a.T @ b
+    if g is not None:
+        h += omega * g.T @ g
+        rhs += omega * g.T @ f
+    return np.linalg.solve(h, rhs)
+
+
+def _append_anchor_rows(a, b, pose, anchor, weight):
+    """Soft prior keeping the pad midpoint near the demonstrated grasp point across the pad faces
+    (gripper x and z); along the closing axis the surfaces alone decide. Without it the pads
+    may slide anywhere over the (deliberately generous) contact region."""
+    rows = np.zeros((2, 6))
+    rhs = np.zeros(2)
+    for i, axis in enumerate((pose[:3, 0], pose[:3, 2])):
+        rows[i, 3:] = weight * axis
+        rhs[i] = weight * float((anchor - pose[:3, 3]) @ axis)
+    return np.vstack([a, rows]), np.concatenate([b, rhs])
+
+
+def _trust_region(v: np.ndarray, limit: float) -> np.ndarray:
+    """Scale ``v`` down to norm ``limit``: the linearisation (Eq. 6) only holds for small steps."""
+    n = float(np.linalg.norm(v))
+    return v if n <= limit else v * (limit / n)
+
+
+def finger_displacement(h: np.ndarray, k: np.ndarray, opening: float, d_min: float, d_max: float) -> float:
+    """Eq. 9: the optimal change of opening with the pose fixed, clamped to the stroke.
+
+    The residual of pad sample i of finger j after the fingers move by ``δd`` is ``H_ij + K_ij δd``
+    with ``H_ij = (R p_ij + t − q_ij) · n_q`` and ``K_ij = 0.5 (−1)^(j−1) (R v) · n_q``; its least
+    squares minimum is ``δd* = −Σ K H / Σ K²`` (the paper writes H with the opposite sign).
+
+    Returns
+    -------
+    float
+        ``δd`` [m] such that ``opening + δd`` lies in ``[d_min, d_max]``.
+    """
+    kk = float(k @ k)
+    dd = 0.0 if kk < 1e-12 else -float(k @ h) / kk
+    return float(np.clip(opening + dd, d_min, d_max) - opening)
+
+
+# ----------------------------------------------------------------------------------------
+# Algorithm 1
+# ----------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Matches:
+    p: np.ndarray
+    n_p: np.ndarray
+    q: np.ndarray
+    n_q: np.ndarray
+    finger: np.ndarray
+    normal_ok: np.ndarray
+
+
+def _match(obj: ObjectModel, mask: np.ndarray | None, p, n_p, finger, cfg: LfdConfig,
+           polish: bool = False) -> _Matches:
+    """Correspondences for the pad samples ``p`` (M, 3) with normals ``n_p``.
+
+    Normal mode: the nearest object point (among the ``match_neighbours`` nearest, within
+    ``match_radius``) that lies in ``mask`` (the contact region, or anywhere if None) and whose
+    normal opposes the pad normal. Polish mode: the nearest surface point, as in the metric;
+    pairs whose normals do not oppose keep their point row but get no normal row.
+    """
+    if polish:
+        dist, idx = obj.kdtree.query(p, k=1, distance_upper_bound=cfg.match_radius)
+        has = np.isfinite(dist)
+        sel = idx[has]
+        n_q = obj.normals[sel]
+        ok_n = np.einsum("ij,ij->i", n_q, n_p[has]) < cfg.opposing_cos
+        return _Matches(p[has], n_p[has], obj.points[sel], n_q, finger[has], ok_n)
+    k = cfg.match_neighbours
+    dist, idx = obj.kdtree.query(p, k=k, distance_upper_bound=cfg.match_radius)
+    if k == 1:
+        dist, idx = dist[:, None], idx[:, None]
+    valid = np.isfinite(dist)
+    idx_c = np.where(valid, idx, 0)
+    if mask is not None:
+        valid &= mask[idx_c]
+    dots = np.einsum("mkj,mj->mk", obj.normals[idx_c], n_p)
+    ok = valid & (dots < cfg.opposing_cos)
+    has = ok.any(axis=1)
+    first = np.argmax(ok, axis=1)
+    sel = idx_c[np.arange(len(p)), first][has]
+    return _Matches(p[has], n_p[has], obj.points[sel], obj.normals[sel], finger[has], np.ones(int(has.sum()), bool))
+
+
+def refine(obj: ObjectModel, gripper: ParallelGripper, gripper2object_init: np.ndarray,
+           opening_init: float, cfg: PlannerConfig, skill: Skill | None = None,
+           internal: bool = False, target_indices: np.ndarray | None = None,
+           use_approach: bool = True, method: str = "lfd") -> GraspResult:
+    """Algorithm 1 from one initial pose.
+
+    Parameters
+    ----------
+    gripper2object_init : ndarray, shape (4, 4)
+    opening_init : float [m]
+    skill : Skill, optional
+        Gives the approach penalty (Eq. 5) and, unless ``target_indices`` is given, the contact
+        region the pads are matched to. Without it (ISF) pads match the whole object.
+    internal : bool
+        Pads face outward and open against an inner wall.
+    target_indices : ndarray of int, optional
+        Restrict correspondences to these object points.
+    use_approach : bool
+        Apply the approach penalty (Table 3's method 1 turns it off).
+    """
+    t0 = time.perf_counter()
+    lcfg = cfg.lfd
+    pose = check_transform(gripper2object_init, "gripper2object_init").copy()
+    if not np.isfinite(opening_init):
+        raise InvalidDemonstration("initial opening is not finite")
+    d = float(np.clip(opening_init, gripper.d_min, gripper.d_max))
+    if target_indices is None and skill is not None:
+        target_indices = skill.contact_indices
+    mask = None
+    if target_indices is not None:
+        mask = np.zeros(len(obj.points), bool)
+        mask[target_indices] = True
+    n_app = skill.approach if (skill is not None and use_approach) else None
+    # ω scales a rotation residual against point residuals in metres: m pad samples with a
+    # lever arm of about one pad length give comparable weight at ω = 1.
+    m_pad = len(gripper.pad_grid) * 2
+    omega_eff = lcfg.omega * m_pad * gripper.config.pad.length ** 2
+    lever = gripper.config.pad.length
+    damping = lcfg.damping * m_pad * np.array([lever**2] * 3 + [1.0] * 3)
+    anchor = skill.grasp_point if (skill is not None and lcfg.anchor_weight > 0) else None
+    anchor_w = np.sqrt(lcfg.anchor_weight * m_pad)
+    v = gripper.closing_axis
+    lam = cfg.metric.lambda_mm
+    best_err = surface_fitting_error(obj, gripper, pose, d, lam, internal)[2]
+    best_pose, best_d = pose.copy(), d
+    total_it = 0
+    converged = False
+    history = [best_err]
+    # Phase 1 matches the pads to the contact region with opposing normals (the demonstration's
+    # correspondences). Phase 2 ("polish") matches every pad sample to its nearest surface point
+    # as the Table 1 metric does, so samples hanging over an edge pull the pad back onto the
+    # face; the approach penalty and the anchor keep it where it was demonstrated.
+    for phase_mask, polish in ((mask, False), (None, True)):
+        since_best = 0
+        for _ in range(lcfg.max_iterations):
+            total_it += 1
+            p, n_p, fing = pad_samples_in_object(gripper, pose, d, internal)
+            mt = _match(obj, phase_mask, p, n_p, fing, lcfg, polish)
+            if len(mt.p) < 3:
+                break
+            # -- pose step (Eq. 8) with the opening fixed
+            a, b = surface_rows(mt.p, mt.n_p, mt.q, mt.n_q, pose[:3, 3], lcfg.normal_weight, mt.normal_ok)
+            g = f = None
+            if n_app is not None:
+                g, f = approach_penalty_rows(pose[:3, 2], n_app)
+            if anchor is not None:
+                a, b = _append_anchor_rows(a, b, pose, anchor, anchor_w)
+            x = solve_pose_step(a, b, g, f, omega_eff, damping)
+            dr, dt = _trust_region(x[:3], lcfg.max_step_rad), _trust_region(x[3:], lcfg.max_step_m)
+            r_step = rotation_from_rotvec(dr)
+            c_old = pose[:3, 3].copy()
+            pose[:3, :3] = r_step @ pose[:3, :3]
+            pose[:3, 3] = c_old + dt
+            # -- opening step (Eq. 9) with the pose fixed, on the same correspondences
+            p_new = (mt.p - c_old) @ r_step.T + c_old + dt
+            sgn = np.where(mt.finger == 1, 0.5, -0.5)
+            h = np.einsum("ij,ij->i", p_new - mt.q, mt.n_q)
+            k = sgn * (mt.n_q @ (pose[:3, :3] @ v))
+            d += finger_displacement(h, k, d, gripper.d_min, gripper.d_max)
+            # -- Algorithm 1 line 7: err <- E(R*, t*, δd*) by Eq. 3 over all pad samples
+            err = surface_fitting_error(obj, gripper, pose, d, lam, internal)[2]
+            history.append(err)
+            # Algorithm 1 line 4: stop once the error no longer falls by Δerr. Re-matching makes
+            # it jitter, so a few iterations of patience are allowed and the best iterate kept.
+            if err < best_err - lcfg.delta_err:
+                best_err, best_pose, best_d, since_best = err, pose.copy(), d, 0
+            else:
+                since_best += 1
+                if since_best >= lcfg.patience:
+                    converged = True
+                    break
+        pose, d = best_pose.copy(), best_d
+        if not lcfg.polish:
+            break
+    it = total_it
+    e_p, e_n, e_tot = surface_fitting_error(obj, gripper, pose, d, cfg.metric.lambda_mm, internal)
+    share = contact_share(obj, gripper, pose, d, cfg.isf.contact_tol, internal)
+    return GraspResult(pose, d, e_p, e_n, e_tot, it, time.perf_counter() - t0, method,
+                       internal=internal, converged=converged, contact_share=share, history=history)
+
+
+def pair_error(h: np.ndarray, n_p: np.ndarray, n_q: np.ndarray, lambda_mm: float) -> float:
+    """Eq. 3 in the mean form of Table 1 over matched pairs: ``mean|h| + λ mean(1 + n_p·n_q)``.
+
+    ``h`` (K,) are point-to-plane residuals [m]; returns mm.
+    """
+    return float(np.abs(h).mean() * 1e3 + lambda_mm * (1.0 + np.einsum("ij,ij->i", n_p, n_q)).mean())
+
+
+def contact_share(obj: ObjectModel, gripper: ParallelGripper, gripper2object: np.ndarray, opening: float,
+                  tol: float, internal: bool = False) -> tuple[float, float]:
+    """Share of each finger's pad samples within ``tol`` [m] of the object surface."""
+    p, _, j = pad_samples_in_object(gripper, gripper2object, opening, internal)
+    dist, _ = obj.kdtree.query(p)
+    return float(np.mean(dist[j == 1] <= tol)), float(np.mean(dist[j == 2] <= tol))
+
+
+# ----------------------------------------------------------------------------------------
+# the two planners
+# ----------------------------------------------------------------------------------------
+
+
+def initial_pose_from_skill(obj: ObjectModel, skill: Skill) -> np.ndarray:
+    """Algorithm 1 line 3: start at the hand-plane pose.
+
+    The rotation is the hand plane's (X, Y, Z). The hand-plane origin sits at the thumb and index
+    roots, a few cm behind the fingertips, so it is slid along the approach Z to the depth of the
+    grasp point: the pads then start on the contact region rather than behind it.
+    For region demonstrations the frame is built from the approach and the region's own plane.
+    """
+    z = skill.approach
+    if skill.hand_plane is not None:
+        rot = skill.hand_plane.hand2object[:3, :3].copy()
+        o = skill.hand_plane.origin
+        t = o + z * float((skill.grasp_point - o) @ z)
+        # the closing line passes through the contact region's centre, across the object
+        c = skill.contact_points(obj).mean(axis=0)
+        y = rot[:, 1]
+        t = t + y * float((c - t) @ y)
+    else:
+        if skill.closing_axis is not None:
+            y = skill.closing_axis - (skill.closing_axis @ z) * z
+        else:
+            pts = skill.contact_points(obj)
+            pts = pts - pts.mean(axis=0)
+            pts = pts - np.outer(pts @ z, z)
+            _, _, vt = np.linalg.svd(pts, full_matrices=False) if len(pts) >= 2 else (None, None, np.eye(3))
+            y = vt[0] - (vt[0] @ z) * z
+        if np.linalg.norm(y) < 1e-9:
+            raise InvalidDemonstration("cannot infer a closing axis perpendicular to the approach")
+        y /= np.linalg.norm(y)
+        x = np.cross(y, z)
+        rot = np.column_stack([x, y, z])
+        t = skill.grasp_point.copy()
+    pose = np.eye(4)
+    pose[:3, :3], pose[:3, 3] = rot, t
+    return pose
+
+
+def initial_opening(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, gripper2object: np.ndarray,
+                    cfg: PlannerConfig) -> float:
+    """Start the pads just outside the contact region (inside it for an internal grasp): its
+    width along the closing axis plus a clearance on each side, within the stroke. Starting at
+    the full stroke would leave thin objects beyond the correspondence radius."""
+    y = gripper2object[:3, 1]
+    s = (skill.contact_points(obj) - gripper2object[:3, 3]) @ y
+    if skill.internal:
+        width = 2.0 * float(np.min(np.abs(s))) - 2.0 * cfg.lfd.open_clearance
+        return float(np.clip(width, gripper.d_min, gripper.d_max))
+    width = 2.0 * float(np.max(np.abs(s))) + 2.0 * cfg.lfd.open_clearance
+    return float(np.clip(width, gripper.d_min, gripper.d_max))
+
+
+def plan_lfd(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, cfg: PlannerConfig,
+             use_region: bool = True, use_approach: bool = True) -> GraspResult:
+    """LfD-ISF (Algorithm 1): one run from the hand-plane pose, matched to the contact region,
+    with the approach penalty. ``use_region`` / ``use_approach`` give Table 3's methods 2 / 1."""
+    t0 = time.perf_counter()
+    init = initial_pose_from_skill(obj, skill)
+    opening0 = initial_opening(obj, gripper, skill, init, cfg)
+    target = skill.contact_indices if use_region else np.arange(len(obj.points))
+    res = refine(obj, gripper, init, opening0, cfg, skill=skill, internal=skill.internal,
+                 target_indices=target, use_approach=use_approach, method="lfd")
+    res.time_s = time.perf_counter() - t0
+    return res
+
+
+def isf_initial_poses(obj: ObjectModel, gripper: ParallelGripper, cfg: PlannerConfig) -> list[np.ndarray]:
+    """Guided sampling of initial poses for ISF: k-means centres of the object cloud (C ← k-means)
+    with six orientations each (closing axis along each principal axis of the object, approach
+    along each of the other two, pointing inward)."""
+    icfg = cfg.isf
+    rng = np.random.default_rng(icfg.seed)
+    pts = obj.points
+    k = min(icfg.clusters, len(pts))
+    centres, _ = kmeans2(pts, k, seed=rng, minit="++")
+    mu = pts.mean(axis=0)
+    _, _, vt = np.linalg.svd(pts - mu, full_matrices=False)
+    poses = []
+    for c in centres:
+        for iy in range(3):
+            for iz in range(3):
+                if iz == iy:
+                    continue
+                y = vt[iy]
+                z = vt[iz] * (1.0 if vt[iz] @ (mu - c) >= 0 else -1.0)
+                x = np.cross(y, z)
+                pose = np.eye(4)
+                pose[:3, :3] = np.column_stack([x, y, z])
+                pose[:3, 3] = c
+                poses.append(pose)
+    order = rng.permutation(len(poses))
+    return [poses[i] for i in order]
+
+
+def plan_isf(obj: ObjectModel, gripper: ParallelGripper, cfg: PlannerConfig) -> GraspResult:
+    """The ISF baseline: no demonstration; guided sampling and resampling out of local optima.
+
+    Acceptance: a run is accepted at once when it converged, both fingers have at least
+    ``min_contact_share`` of their pad samples in contact, the opening is strictly inside the
+    stroke, and E_total ≤ ``accept_E_total_mm``. Otherwise it counts as a local optimum and the
+    next initial pose is tried, up to ``max_restarts``; the best run (lowest E_total among those
+    with both fingers in contact, else lowest overall) is returned.
+    """
+    t0 = time.perf_counter()
+    icfg = cfg.isf
+    best: GraspResult | None = None
+    best_key = None
+    total_iter = 0
+    tried = 0
+    for pose in isf_initial_poses(obj, gripper, cfg)[: icfg.max_restarts]:
+        tried += 1
+        r = refine(obj, gripper, pose, gripper.d_max, cfg, skill=None, method="isf")
+        total_iter += r.iterations
+        in_contact = min(r.contact_share) >= icfg.min_contact_share
+        in_stroke = gripper.d_min + 1e-6 < r.opening < gripper.d_max - 1e-6
+        key = (not in_contact, r.E_total_mm)
+        if best is None or key < best_key:
+            best, best_key = r, key
+        if r.converged and in_contact and in_stroke and r.E_total_mm <= icfg.accept_E_total_mm:
+            break
+    if best is None:
+        raise PlanningFailed("ISF had no initial pose to try")
+    best.iterations = total_iter
+    best.restarts = tried
+    best.time_s = time.perf_counter() - t0
+    return best
+
+
+def approach_error_deg(result: GraspResult, skill: Skill) -> float:
+    """Angle [deg] between the planned gripper z and the demonstrated approach."""
+    return float(np.degrees(angle_between(result.gripper2object[:3, 2], skill.approach)))

@@ -1,0 +1,302 @@
+"""Grasp skills from one demonstration (paper §3.1): hand plane, approach direction, contact region.
+
+Input landmarks are the 21 MediaPipe hand landmarks (0 wrist; 1-4 thumb CMC, MCP, IP, TIP;
+5-8 index MCP, PIP, DIP, TIP; 9-12 middle; 13-16 ring; 17-20 pinky), shape (21, 3), metres, in
+the object frame.
+
+Hand-plane convention (checked on the DexYCB demonstrations, see docs/grasp.md):
+
+* origin ``o`` = midpoint of the thumb root (THUMB_CMC, 1) and index root (INDEX_MCP, 5);
+* ``Y`` = unit vector thumb root -> index root;
+* ``X`` = unit normal of the least-squares plane through the thumb (1-4) and index (5-8) joints,
+  re-orthogonalised against ``Y``, signed so that ``Z`` points *distally*:
+  ``Z · (INDEX_MCP - WRIST) > 0``. A dot product with ``Z`` survives mirroring, so the same rule
+  serves left and right hands. The tempting alternative, signing ``X`` by the palmar normal
+  ``n_palm`` (``(PINKY_MCP - WRIST) × (INDEX_MCP - WRIST)`` for a left hand, its negative for a
+  right hand), is only right on 74 % of the 223 DexYCB grasps: in a pinch the thumb-index plane
+  stands nearly perpendicular to the palm. With the distal rule ``Z`` points at the object (at
+  the surface point nearest the fingertips and at the object centre) on 223/223 demos, and on
+  223/223 mirrored (right-hand) copies;
+* ``Z = X × Y`` is the approach direction.
+
+The hand pose ``hand2object`` has columns ``X, Y, Z`` and origin ``o``, so it maps straight onto
+the gripper frame (``y`` closing axis, ``z`` approach).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import EmptyContactRegion, HandPlaneMissesObject, InvalidDemonstration
+from ..model.object import ObjectModel
+
+WRIST = 0
+THUMB = (1, 2, 3, 4)
+INDEX = (5, 6, 7, 8)
+MIDDLE = (9, 10, 11, 12)
+PINKY_MCP = 17
+THUMB_TIP, INDEX_TIP, MIDDLE_TIP = 4, 8, 12
+FINGERS = {"index": INDEX, "middle": MIDDLE}
+
+# A plane cannot be fitted when thumb and finger roots coincide or the joints are collinear.
+_MIN_ROOT_GAP = 1e-3  # m
+_MIN_PLANE_SPREAD = 1e-4  # m, second singular value of the centred joints
+
+
+@dataclass(frozen=True)
+class HandPlane:
+    """A hand plane formed by the thumb and one other finger (paper Fig. 2-3).
+
+    Attributes
+    ----------
+    hand2object : ndarray, shape (4, 4)
+        Columns X (plane normal), Y (thumb root -> finger root), Z = X × Y (approach); origin the
+        midpoint of the two roots [m].
+    finger : str
+        "index" (all grippers; defines the approach) or "middle" (second plane, three-finger).
+    """
+
+    hand2object: np.ndarray
+    finger: str = "index"
+
+    @property
+    def origin(self) -> np.ndarray:
+        return self.hand2object[:3, 3]
+
+    @property
+    def normal(self) -> np.ndarray:
+        return self.hand2object[:3, 0]
+
+    @property
+    def approach(self) -> np.ndarray:
+        return self.hand2object[:3, 2]
+
+    @property
+    def coefficients(self) -> np.ndarray:
+        """Plane ``A x + B y + C z + D = 0`` as (A, B, C, D) with unit (A, B, C) (Eq. 1)."""
+        n = self.normal
+        return np.array([n[0], n[1], n[2], -float(n @ self.origin)])
+
+
+@dataclass(frozen=True)
+class Skill:
+    """What the robot learns from one demonstration.
+
+    Attributes
+    ----------
+    approach : ndarray, shape (3,)
+        Unit approach direction in the object frame (gripper z should align with it).
+    contact_indices : ndarray, shape (K,)
+        Indices into ``ObjectModel.points`` of the contact region.
+    grasp_point : ndarray, shape (3,)
+        Where the human grasped [m]: midpoint of thumb and index tips (hand demos) or the
+        contact-region centroid (region demos).
+    kind : str
+        "hand" (landmarks) or "region" (contact region + approach given directly, paper Fig. 8).
+    hand_plane : HandPlane or None
+        Thumb-index plane (hand demos).
+    extra_planes : dict
+        Further planes, e.g. ``{"thumb_middle": HandPlane}`` for three-finger grippers.
+    closing_axis : ndarray or None, shape (3,)
+        Demonstrated closing direction (hand plane Y), if known.
+    internal : bool
+        True when the demonstration marks a hole to grasp from inside.
+    """
+
+    approach: np.ndarray
+    contact_indices: np.ndarray
+    grasp_point: np.ndarray
+    kind: str
+    hand_plane: HandPlane | None = None
+    extra_planes: dict = field(default_factory=dict)
+    closing_axis: np.ndarray | None = None
+    internal: bool = False
+
+    def contact_points(self, obj: ObjectModel) -> np.ndarray:
+        """Contact-region points (K, 3) of ``obj`` [m]."""
+        return obj.points[self.contact_indices]
+
+    def contact_mask(self, obj: ObjectModel) -> np.ndarray:
+        """Boolean mask (N,) over ``obj.points``."""
+        m = np.zeros(len(obj.points), bool)
+        m[self.contact_indices] = True
+        return m
+
+    @classmethod
+    def from_region(cls, obj: ObjectModel, contact_indices, approach, internal: bool = False,
+                    closing_axis=None) -> "Skill":
+        """The paper's simulation form (Fig. 8): a contact region and an approach given directly,
+        as a teach pendant's mouse would.
+
+        Parameters
+        ----------
+        contact_indices : array-like of int, shape (K,)
+            Indices into ``obj.points``.
+        approach : array-like, shape (3,)
+            Approach direction in the object frame (normalised here).
+        """
+        idx = np.unique(np.asarray(contact_indices, dtype=int).ravel())
+        if idx.size == 0:
+            raise EmptyContactRegion("the contact region has no points")
+        if idx.min() < 0 or idx.max() >= len(obj.points):
+            raise InvalidDemonstration("contact indices out of range of the object's points")
+        a = _unit(np.asarray(approach, dtype=float), "approach direction")
+        ax = None if closing_axis is None else _unit(np.asarray(closing_axis, float), "closing axis")
+        return cls(approach=a, contact_indices=idx, grasp_point=obj.points[idx].mean(axis=0),
+                   kind="region", closing_axis=ax, internal=internal)
+
+
+def _unit(v: np.ndarray, what: str) -> np.ndarray:
+    if v.shape != (3,) or not np.all(np.isfinite(v)):
+        raise InvalidDemonstration(f"{what} must be a finite 3-vector")
+    n = float(np.linalg.norm(v))
+    if n < 1e-9:
+        raise InvalidDemonstration(f"{what} has zero length")
+    return v / n
+
+
+def validate_landmarks(landmarks) -> np.ndarray:
+    """Check 21 finite 3-D landmarks; returns them as an (21, 3) float array [m]."""
+    try:
+        lm = np.asarray(landmarks, dtype=float)
+    except (TypeError, ValueError) as e:
+        raise InvalidDemonstration(f"landmarks are not numeric: {e}") from e
+    if lm.shape != (21, 3):
+        raise InvalidDemonstration(f"expected 21 landmarks of 3 coordinates, got shape {lm.shape}")
+    bad = np.where(~np.all(np.isfinite(lm), axis=1))[0]
+    if bad.size:
+        raise InvalidDemonstration(f"landmarks {bad.tolist()} are NaN or infinite")
+    return lm
+
+
+def fit_hand_plane(landmarks, handedness: str, finger: str = "index") -> HandPlane:
+    """Hand plane of the thumb and ``finger`` (paper §3.1, Fig. 3).
+
+    Parameters
+    ----------
+    landmarks : array-like, shape (21, 3)
+        MediaPipe-order joints [m].
+    handedness : {"left", "right"}
+        Anatomical hand. Validated and recorded; the sign rule itself holds for both hands.
+    finger : {"index", "middle"}
+
+    Returns
+    -------
+    HandPlane
+    """
+    lm = validate_landmarks(landmarks)
+    side = str(handedness).lower()
+    if side not in ("left", "right"):
+        raise InvalidDemonstration(f"handedness must be 'left' or 'right', got {handedness!r}")
+    if finger not in FINGERS:
+        raise InvalidDemonstration(f"unknown finger {finger!r}")
+    chain = FINGERS[finger]
+    thumb_root, finger_root = lm[THUMB[0]], lm[chain[0]]
+    gap = finger_root - thumb_root
+    if np.linalg.norm(gap) < _MIN_ROOT_GAP:
+        raise InvalidDemonstration("thumb and finger roots coincide: no hand plane")
+    y = gap / np.linalg.norm(gap)
+    joints = lm[list(THUMB) + list(chain)]
+    centred = joints - joints.mean(axis=0)
+    _, s, vt = np.linalg.svd(centred, full_matrices=False)
+    if s[1] < _MIN_PLANE_SPREAD:
+        raise InvalidDemonstration("thumb and finger joints are collinear: no hand plane")
+    x = vt[2] - (vt[2] @ y) * y
+    if np.linalg.norm(x) < 1e-9:
+        raise InvalidDemonstration("plane normal parallel to the root line")
+    x /= np.linalg.norm(x)
+    distal = lm[INDEX[0]] - lm[WRIST]
+    if np.linalg.norm(distal) < _MIN_ROOT_GAP:
+        raise InvalidDemonstration("wrist and index root coincide: cannot orient the hand plane")
+    if np.cross(x, y) @ distal < 0:
+        x = -x
+    z = np.cross(x, y)
+    t = np.eye(4)
+    t[:3, 0], t[:3, 1], t[:3, 2] = x, y, z
+    t[:3, 3] = (thumb_root + finger_root) / 2
+    return HandPlane(hand2object=t, finger=finger)
+
+
+def plane_distance_mask(points: np.ndarray, coefficients: np.ndarray, d1: float) -> np.ndarray:
+    """Eq. 1: points within ``d1`` of the plane ``A x + B y + C z + D = 0``.
+
+    Parameters
+    ----------
+    points : ndarray, shape (N, 3) [m]
+    coefficients : ndarray, shape (4,)
+        (A, B, C, D); need not be normalised.
+    d1 : float
+        Tolerance [m] (gripper finger width × α).
+
+    Returns
+    -------
+    ndarray of bool, shape (N,)
+    """
+    a = np.asarray(coefficients, float)
+    dist = np.abs(points @ a[:3] + a[3]) / np.linalg.norm(a[:3])
+    return dist <= d1
+
+
+def origin_distance_mask(points: np.ndarray, origin: np.ndarray, d2: float) -> np.ndarray:
+    """Eq. 2: points within ``d2`` of the hand-plane origin ``(x0, y0, z0)``.
+
+    Parameters
+    ----------
+    points : ndarray, shape (N, 3) [m]
+    origin : ndarray, shape (3,) [m]
+    d2 : float
+        Tolerance [m] (gripper finger length × α).
+    """
+    d = points - origin
+    return np.einsum("ij,ij->i", d, d) <= d2 * d2
+
+
+def contact_region(obj: ObjectModel, plane: HandPlane, d1: float, d2: float) -> np.ndarray:
+    """Contact region of ``obj`` under ``plane``: Eq. 1 then Eq. 2 (paper Fig. 4).
+
+    Returns
+    -------
+    ndarray of int, shape (K,)
+        Indices into ``obj.points``.
+
+    Raises
+    ------
+    HandPlaneMissesObject
+        No object point lies within ``d1`` of the plane.
+    EmptyContactRegion
+        Points lie near the plane, but none within ``d2`` of its origin.
+    """
+    step1 = plane_distance_mask(obj.points, plane.coefficients, d1)
+    if not step1.any():
+        raise HandPlaneMissesObject(f"the hand plane passes more than {d1 * 1e3:.0f} mm from every point of '{obj.name}'")
+    cand = np.flatnonzero(step1)
+    keep = origin_distance_mask(obj.points[cand], plane.origin, d2)
+    if not keep.any():
+        raise EmptyContactRegion(f"no point of '{obj.name}' near the hand plane lies within {d2 * 1e3:.0f} mm of the hand")
+    return cand[keep]
+
+
+def skill_from_hand(obj: ObjectModel, landmarks, handedness: str, d1: float, d2: float,
+                    three_finger: bool = False) -> Skill:
+    """Extract the skill of one hand demonstration (paper §3.1).
+
+    Parameters
+    ----------
+    obj : ObjectModel
+    landmarks : array-like, shape (21, 3)
+        MediaPipe-order joints in the object frame [m].
+    handedness : {"left", "right"}
+    d1, d2 : float
+        Eq. 1 / Eq. 2 tolerances [m] (``ParallelGripper.d1``, ``.d2``).
+    three_finger : bool
+        Also fit the thumb-middle plane (paper Fig. 2), stored in ``extra_planes``.
+    """
+    lm = validate_landmarks(landmarks)
+    plane = fit_hand_plane(lm, handedness, "index")
+    idx = contact_region(obj, plane, d1, d2)
+    extra = {"thumb_middle": fit_hand_plane(lm, handedness, "middle")} if three_finger else {}
+    return Skill(approach=plane.approach.copy(), contact_indices=idx,
+                 grasp_point=(lm[THUMB_TIP] + lm[INDEX_TIP]) / 2, kind="hand", hand_plane=plane,
+                 extra_planes=extra, closing_axis=plane.hand2object[:3, 1].copy())
