@@ -212,6 +212,7 @@ class RmiNotReady(RmiError):
 RMI_ERRORS: dict[int, type[RmiError]] = {
     2556957: RmiInvalidSequenceId,
     7015: RmiInitializeRefused,
+    9000001: RmiNotReady,  # simulator code (drivers.robot.rmi_sim), not a FANUC number
 }
 
 

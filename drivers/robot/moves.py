@@ -71,3 +71,47 @@ def plan_wire_move(q_start_deg, q_goal_deg, limits: AxisLimits, dt: float, j23_f
                            velocities=wire_to_urdf(np.array(v), j23_factor),
                            accelerations=wire_to_urdf(np.array(a), j23_factor),
                            segments=[("move", 0, len(p))])
+
+
+def plan_move(driver, q_start_deg, q_goal_deg, speed: float = 1.0) -> JointTrajectory:
+    """Plan a joint move for ``driver`` between wire poses [deg] within its controller limits.
+
+    ``speed`` in (0, 1] time-scales the limits (vel x s, acc x s^2, jerk x s^3) on top of
+    ``config.plan_margin``.
+    """
+    if not 0.0 < speed <= 1.0:
+        raise ValueError(f"speed must be in (0, 1], got {speed}")
+    m = driver.config.plan_margin
+    lim = driver.limits
+    lim = AxisLimits(lim.vel * m * speed, lim.acc * m * speed ** 2, lim.jerk * m * speed ** 3,
+                     lim.pos_ulp)
+    return plan_wire_move(q_start_deg, q_goal_deg, lim, driver.cycle_s, driver.j23_factor)
+
+
+def move_to(driver, target_deg, speed: float = 1.0) -> dict:
+    """Move a connected J519-family driver to ``target_deg`` (6,) [deg] FANUC convention.
+
+    Raises the named error of whatever went wrong (target out of limits, controller alarm,
+    lost controller, ...). Returns a JSON-able summary once the controller reports the target
+    at standstill.
+    """
+    from .errors import MotionAborted, MotionTimeout, NotSupported
+    from .stream_motion import J519Driver
+    from .validation import check_joints, check_target
+
+    if not isinstance(driver, J519Driver):
+        raise NotSupported(f"backend {driver.backend} cannot stream trajectories")
+    target = check_joints(target_deg, "target")
+    check_target(wire_to_urdf(target, driver.j23_factor), "target")
+    start = driver.wire_joints()
+    traj = plan_move(driver, start, target, speed)
+    result = driver.execute(traj)
+    if result.outcome != "completed":
+        raise MotionAborted(f"motion {result.outcome} before the target")
+    final = driver.wire_joints()
+    err = float(np.max(np.abs(final - target)))
+    if err > driver.config.standstill_tolerance_deg:
+        raise MotionTimeout(f"controller reports {err:.4f} deg from the target")
+    return {"reached": True, "backend": driver.backend, "start_deg": np.round(start, 4).tolist(),
+            "final_deg": np.round(final, 4).tolist(), "duration_s": round(traj.duration, 4),
+            "commands": result.commands_sent, "late_statuses": result.late_statuses}
