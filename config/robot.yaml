@@ -8,13 +8,14 @@
 # Units: m, rad, rad/s. Joint convention: URDF (joint_3 is NOT the pendant J3; FANUC J3 =
 # URDF J3 - J2, applied only at the driver boundary, see cell/motion/fanuc_convention.py).
 # Frames: `base` = URDF `base` = FANUC World, 0.330 m above `base_link`, at J2 height.
-# `flange` = URDF `flange` (= link_6, x axis out of the faceplate along the J6 axis);
-# `tool0` = flange rotated by rpy (pi, -pi/2, 0) (z out of the faceplate, FANUC UTOOL 0 style).
+# `flange` (this project) = FANUC faceplate = URDF `tool0`: z axis out of the faceplate along the
+# J6 axis (what gripper.yaml's tcp2flange assumes). The URDF's own `flange` link (= link_6) has x
+# out of the faceplate; `flange` is it rotated by rpy (pi, -pi/2, 0) (URDF joint flange-tool0).
 model: lrmate200id
 # base frame expressed in base_link (fixed joint base_link-base)
 base_in_base_link_xyz: [0.0, 0.0, 0.330]
-# tool0 frame expressed in flange (fixed joint flange-tool0)
-tool0_in_flange_rpy: [3.141592653589793, -1.5707963267948966, 0.0]
+# project flange (= URDF tool0) expressed in the URDF flange link (fixed joint flange-tool0)
+flange_in_urdf_flange_rpy: [3.141592653589793, -1.5707963267948966, 0.0]
 joints:
   - name: joint_1
     origin_xyz: [0.0, 0.0, 0.330]   # in base_link

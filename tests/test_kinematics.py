@@ -120,28 +120,28 @@ def test_config_matches_urdf(urdf, kin):
 
 
 def test_fk_matches_independent_urdf_chain(urdf, kin):
-    """Flange, base_link and tool0 FK agree with the URDF chain to 1e-6 m on 10 000 configs."""
+    """Flange (= URDF tool0), URDF flange link and base_link FK agree with the URDF chain to
+    1e-6 m / 1e-6 rad on 10 000 random configs."""
     q = _random_q(kin, N, seed=0)
-    flange2base_link = urdf.pose("flange", q)
     base2base_link = urdf.pose("base", q[:, :0])
-    flange2base_ref = np.linalg.inv(base2base_link) @ flange2base_link
-    got = kin.flange2base_batch(q)
-    assert np.abs(got[:, :3, 3] - flange2base_ref[:, :3, 3]).max() < 1e-6
-    assert _rot_err(got[:, :3, :3], flange2base_ref[:, :3, :3]).max() < 1e-6
+    base_link2base = np.linalg.inv(base2base_link)
+    for link, got in (("tool0", kin.flange2base_batch(q)), ("flange", kin.urdf_flange2base_batch(q))):
+        ref = base_link2base @ urdf.pose(link, q)
+        assert np.abs(got[:, :3, 3] - ref[:, :3, 3]).max() < 1e-6, link
+        assert _rot_err(got[:, :3, :3], ref[:, :3, :3]).max() < 1e-6, link
     np.testing.assert_allclose(kin.base2base_link(), base2base_link[0], atol=1e-12)
-    np.testing.assert_allclose(kin.flange2base_link(q[7]), flange2base_link[7], atol=1e-9)
-    tool02base_link = urdf.pose("tool0", q[:100])
-    np.testing.assert_allclose(
-        kin.base2base_link() @ kin.flange2base_batch(q[:100]) @ kin.tool02flange(), tool02base_link, atol=1e-9
-    )
-    np.testing.assert_allclose(kin.flange2base(q[3]), got[3], atol=1e-12)
+    np.testing.assert_allclose(kin.flange2base_link(q[7]), urdf.pose("tool0", q[7:8])[0], atol=1e-9)
+    np.testing.assert_allclose(kin.flange2base(q[3]), kin.flange2base_batch(q[3:4])[0], atol=1e-12)
+    np.testing.assert_allclose(kin.urdf_flange2base_batch(q[:5]) @ kin.flange2urdf_flange(), kin.flange2base_batch(q[:5]), atol=1e-12)
 
 
 def test_fk_zero_pose(kin):
-    """At q = 0 the flange is at (0.465, 0, 0.365) in base (0.695 in base_link), aligned with base."""
-    np.testing.assert_allclose(kin.flange2base(np.zeros(6)), [[1, 0, 0, 0.465], [0, 1, 0, 0], [0, 0, 1, 0.365], [0, 0, 0, 1]], atol=1e-12)
+    """At q = 0 the flange is at (0.465, 0, 0.365) in base (0.695 in base_link), z along base +x."""
+    np.testing.assert_allclose(
+        kin.flange2base(np.zeros(6)), [[0, 0, 1, 0.465], [0, -1, 0, 0], [1, 0, 0, 0.365], [0, 0, 0, 1]], atol=1e-12
+    )
     np.testing.assert_allclose(kin.flange2base_link(np.zeros(6))[:3, 3], [0.465, 0, 0.695], atol=1e-12)
-    np.testing.assert_allclose(kin.tool02flange()[:3, :3] @ [0, 0, 1], [1, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(kin.urdf_flange2base_batch(np.zeros((1, 6)))[0], np.eye(4) + np.diag([0, 0, 0, 0]) + np.pad([[0.465], [0], [0.365]], ((0, 1), (3, 0))), atol=1e-12)
 
 
 def test_opw_parameters_verified_by_fk(kin):
@@ -171,21 +171,22 @@ def test_opw_parameters_verified_by_fk(kin):
     pos = wc + p.c4 * r0e[:, :, 2]
     f2b = kin.flange2base_batch(q)
     assert np.abs(pos - (f2b[:, :3, 3] + [0, 0, kin.base2base_link()[2, 3]])).max() < 1e-9
-    # OPW end frame = flange rotated by one constant rotation (OPW z = J6 axis = flange x)
+    # OPW end frame = flange rotated by one constant rotation about their common z (the J6 axis)
     x = f2b[0, :3, :3].T @ r0e[0]
     assert np.abs(f2b[:, :3, :3] @ x - r0e).max() < 1e-9
-    np.testing.assert_allclose(x[:, 2], [1, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(x[:, 2], [0, 0, 1], atol=1e-12)
 
 
 def test_tcp_fk_applies_tool_offset(kin):
-    """tcp2base = flange2base @ tcp2flange; a 0.15 m TCP along tool0 z lies along the J6 axis."""
-    tcp2flange = kin.tool02flange()
-    tcp2flange[:3, 3] = [0.15, 0, 0]
+    """tcp2base = flange2base @ tcp2flange; a 0.15 m TCP along flange z lies on the J6 axis."""
+    tcp2flange = np.eye(4)
+    tcp2flange[2, 3] = 0.15
     q = np.array([0.2, 0.3, -0.1, 0.4, -0.9, 1.2])
     f = kin.flange2base(q)
+    uf = kin.urdf_flange2base_batch(q[None])[0]
     t = kin.tcp2base(q, tcp2flange)
-    np.testing.assert_allclose(t[:3, 3], f[:3, 3] + 0.15 * f[:3, 0], atol=1e-12)
-    np.testing.assert_allclose(t[:3, 2], f[:3, 0], atol=1e-12)
+    np.testing.assert_allclose(t[:3, 3], f[:3, 3] + 0.15 * uf[:3, 0], atol=1e-12)
+    np.testing.assert_allclose(t[:3, 2], uf[:3, 0], atol=1e-12)
     np.testing.assert_allclose(kin.tcp2base_batch(q[None], tcp2flange)[0], t, atol=1e-12)
 
 
@@ -239,8 +240,9 @@ def test_ik_wrist_singularity_keeps_q4(kin):
 
 def test_ik_tcp_and_nearest(kin):
     """ik_tcp inverts tcp2base with the tool; ik_nearest picks q on the requested branch."""
-    tcp2flange = kin.tool02flange()
-    tcp2flange[:3, 3] = [0.12, 0.01, 0.02]
+    tcp2flange = np.eye(4)
+    tcp2flange[:3, :3] = _rpy((0.1, -0.2, 0.3))
+    tcp2flange[:3, 3] = [0.01, 0.02, 0.12]
     q = np.array([-0.5, 0.6, 0.4, -1.0, 0.8, 2.5])
     t = kin.tcp2base(q, tcp2flange)
     s = kin.ik_tcp(t, tcp2flange, q)
@@ -263,11 +265,11 @@ def test_unreachable_pose_raises_named_error(kin):
         kin.ik_nearest(t, np.zeros(6))
     # Wrist centre inside the workspace (reachable pointing down) but the flange pointing up
     # into the arm needs joints outside the limits.
-    def pose(x_axis):
-        r = {1: np.array([[0, 0, -1], [0, 1, 0], [1, 0, 0.0]]), -1: np.array([[0, 0, 1], [0, 1, 0], [-1, 0, 0.0]])}[x_axis]
+    def pose(z_up):
+        r = np.eye(3) if z_up > 0 else np.diag([1.0, -1.0, -1.0])  # flange z = J6 axis
         t = np.eye(4)
         t[:3, :3] = r
-        t[:3, 3] = np.array([-0.1, 0.0, -0.3]) + 0.08 * r[:, 0]
+        t[:3, 3] = np.array([-0.1, 0.0, -0.3]) + 0.08 * r[:, 2]
         return t
 
     assert len(kin.ik(pose(-1))) >= 1

@@ -4,11 +4,13 @@ Frames (all 4x4 transforms named ``a2b``, SI units):
 
 - ``base``: the URDF ``base`` frame = FANUC World, 0.330 m above ``base_link``, at J2 height.
   All poses of this module are in ``base`` unless a name says ``base_link``.
-- ``flange``: the URDF ``flange`` frame (= ``link_6``). Its **x** axis is the J6 axis, pointing
-  out of the faceplate. At q = 0 it is aligned with ``base``.
-- ``tool0``: ``flange`` rotated by rpy (pi, -pi/2, 0); its **z** axis points out of the faceplate
-  (the FANUC faceplate/UTOOL 0 convention). :meth:`Kinematics.tool02flange` gives it, so a TCP
-  defined on the faceplate with z along the approach is ``tcp2flange = tool02flange @ tcp2tool0``.
+- ``flange``: the FANUC faceplate frame = the URDF ``tool0`` frame. Its **z** axis is the J6 axis,
+  pointing out of the faceplate (a gripper mounted straight on the faceplate has
+  ``tcp2flange`` = a translation along z). At q = 0 it is rotated [[0,0,1],[0,-1,0],[1,0,0]]
+  from ``base``.
+- ``urdf_flange``: the URDF ``flange`` link (= ``link_6``), x out of the faceplate;
+  ``flange = urdf_flange`` rotated by rpy (pi, -pi/2, 0) (:meth:`Kinematics.flange2urdf_flange`).
+  The closed-form IK works on it internally.
 - TCP: ``tcp2flange`` is passed in (the gripper configuration supplies it).
 
 Joints are the URDF ``joint_1..joint_6`` angles [rad]. The FANUC pendant's J3 differs (FANUC
@@ -78,7 +80,7 @@ class RobotConfig:
 
     model: str
     base_in_base_link_xyz: tuple[float, float, float]
-    tool0_in_flange_rpy: tuple[float, float, float]
+    flange_in_urdf_flange_rpy: tuple[float, float, float]
     joints: tuple[JointSpec, ...]
 
 
@@ -148,7 +150,7 @@ class Kinematics:
     __slots__ = (
         "robot", "lower", "upper", "max_velocity", "opw",
         "_lo", "_hi", "_a1", "_zs", "_c2", "_lx", "_lz", "_k", "_gamma", "_d6", "_zb",
-        "_tool02flange",
+        "_flange2uf", "_uf_perm",
     )  # fmt: skip
 
     def __init__(self, robot: RobotConfig):
@@ -190,9 +192,20 @@ class Kinematics:
         self._gamma = math.atan2(self._lz, self._lx)
         self._d6 = float(j[5].origin_xyz[0])
         t = np.eye(4)
-        t[:3, :3] = _rpy_matrix(robot.tool0_in_flange_rpy)
+        t[:3, :3] = _rpy_matrix(robot.flange_in_urdf_flange_rpy)
+        t[:3, :3] = np.round(t[:3, :3], 15)  # cos(pi/2) = 6e-17 noise would break the exact permutation
         t.flags.writeable = False
-        self._tool02flange = t
+        self._flange2uf = t
+        # urdf_flange = flange @ inv(flange2urdf_flange): column j of R_uf is sign_j * column p_j
+        # of R_flange. The IK uses that signed permutation (it is one for every 90-degree rpy).
+        c = t[:3, :3].T
+        perm = []
+        for jcol in range(3):
+            nz = np.flatnonzero(np.abs(c[:, jcol]) > 0.5)
+            if len(nz) != 1 or abs(abs(c[nz[0], jcol]) - 1.0) > 1e-12:
+                raise ConfigError("robot.yaml: flange_in_urdf_flange_rpy must be a multiple of 90 degrees per axis")
+            perm.append((int(nz[0]), float(np.sign(c[nz[0], jcol]))))
+        self._uf_perm = tuple(perm)
         self.opw = OPWParameters(
             a1=self._a1,
             a2=-self._lz,
@@ -211,9 +224,10 @@ class Kinematics:
         return cls(load_robot_config(path))
 
     # ------------------------------------------------------------------ frames
-    def tool02flange(self) -> np.ndarray:
-        """URDF ``tool0`` in ``flange``, shape (4, 4) (pure rotation rpy (pi, -pi/2, 0))."""
-        return self._tool02flange.copy()
+    def flange2urdf_flange(self) -> np.ndarray:
+        """The project ``flange`` (= URDF ``tool0``) in the URDF ``flange`` link, shape (4, 4):
+        the pure rotation rpy (pi, -pi/2, 0)."""
+        return self._flange2uf.copy()
 
     def base2base_link(self) -> np.ndarray:
         """``base`` (FANUC World) in ``base_link``, shape (4, 4): +0.330 m along z."""
@@ -222,8 +236,8 @@ class Kinematics:
         return t
 
     # ------------------------------------------------------------------ FK
-    def flange2base_batch(self, q) -> np.ndarray:
-        """Flange poses for many joint vectors.
+    def urdf_flange2base_batch(self, q) -> np.ndarray:
+        """URDF ``flange`` link (= link_6, x out of the faceplate) poses in ``base``.
 
         Parameters
         ----------
@@ -233,10 +247,9 @@ class Kinematics:
         Returns
         -------
         ndarray, shape (N, 4, 4)
-            ``flange2base`` for each row.
+            ``urdf_flange2base`` for each row.
         """
-        q = _as_joints(q)
-        q = np.atleast_2d(q)
+        q = np.atleast_2d(_as_joints(q))
         c1, s1 = np.cos(q[:, 0]), np.sin(q[:, 0])
         phi = q[:, 1] - q[:, 2]
         cp, sp = np.cos(phi), np.sin(phi)
@@ -273,6 +286,21 @@ class Kinematics:
         out[:, 2, 3] = z + self._d6 * rot[:, 2, 0]
         out[:, 3, 3] = 1.0
         return out
+
+    def flange2base_batch(self, q) -> np.ndarray:
+        """Flange (FANUC faceplate = URDF tool0, z out) poses for many joint vectors.
+
+        Parameters
+        ----------
+        q : array-like, shape (N, 6)
+            URDF joint angles [rad].
+
+        Returns
+        -------
+        ndarray, shape (N, 4, 4)
+            ``flange2base`` for each row.
+        """
+        return self.urdf_flange2base_batch(q) @ self._flange2uf
 
     def flange2base(self, q) -> np.ndarray:
         """Flange pose, ``flange2base`` shape (4, 4), for joints ``q`` shape (6,) [rad]."""
@@ -312,7 +340,8 @@ class Kinematics:
         """Closed-form IK of ``flange2base`` (nested list ``m``, rows of the 4x4), wrapped into
         the joint limits.
 
-        Derivation (URDF convention, ``base`` frame): the wrist centre ``w = p - d6 * x_flange``
+        Derivation (URDF convention, ``base`` frame, R/p of the URDF flange link): the wrist
+        centre ``w = p - d6 * x_urdf_flange``
         fixes q1 = atan2(wy, wx) (or + pi, shoulder back). In the arm plane (radial u, height v
         from J2) the upper arm c2 (sin q2, cos q2) plus the forearm k (cos psi, -sin psi) reach
         (u, v); the law of cosines gives sin(q2 - psi) = (u^2 + v^2 - c2^2 - k^2) / (2 c2 k),
@@ -333,9 +362,12 @@ class Kinematics:
         -------
         list of 6-tuples of float
         """
-        r00, r01, r02, px = m[0]
-        r10, r11, r12, py = m[1]
-        r20, r21, r22, pz = m[2]
+        # urdf_flange = flange @ flange2urdf_flange^-1: a signed column permutation
+        (i0, g0), (i1, g1), (i2, g2) = self._uf_perm
+        m0, m1, m2 = m[0], m[1], m[2]
+        r00, r01, r02, px = g0 * m0[i0], g1 * m0[i1], g2 * m0[i2], m0[3]
+        r10, r11, r12, py = g0 * m1[i0], g1 * m1[i1], g2 * m1[i2], m1[3]
+        r20, r21, r22, pz = g0 * m2[i0], g1 * m2[i1], g2 * m2[i2], m2[3]
         d6 = self._d6
         wx, wy, wz = px - d6 * r00, py - d6 * r10, pz - d6 * r20
         rho = math.hypot(wx, wy)
