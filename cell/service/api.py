@@ -1,0 +1,183 @@
+"""The Zenoh API of the cell (eclipse-zenoh 1.x), everything under ``cell/<cell_id>/``.
+
+One queryable on ``cell/<id>/**`` dispatches by key, so every query gets exactly one reply (a
+wildcard queryable ``jobs/*`` would also match ``jobs/submit``; two queryables would both answer
+a wildcard query). Publications go through one ordered outbox thread, so no Zenoh call is made
+from inside a state-machine listener and subscribers see transitions in order.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import re
+import threading
+import traceback
+
+from cell.errors import CellError
+
+from .errors import InvalidKey, UnknownCommand
+from .executor import JobExecutor
+from .schemas import Schemas, default_schemas, parse_json
+from .statemachine import COMMANDS
+
+log = logging.getLogger("cell.service")
+
+_ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+
+
+class Outbox:
+    """Ordered, non-blocking publishing: ``publish`` enqueues, one thread puts."""
+
+    def __init__(self, session, prefix: str):
+        self._session = session
+        self._prefix = prefix
+        self._q: queue.Queue = queue.Queue()
+        self._thread = threading.Thread(target=self._run, name="cell-outbox", daemon=True)
+        self._thread.start()
+
+    def publish(self, suffix: str, payload: dict) -> None:
+        self._q.put((suffix, payload))
+
+    def _run(self) -> None:
+        import zenoh
+
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            suffix, payload = item
+            if suffix == "__flush__":
+                payload.set()
+                continue
+            try:
+                self._session.put(f"{self._prefix}/{suffix}", json.dumps(payload),
+                                  encoding=zenoh.Encoding.APPLICATION_JSON)
+            except Exception:  # a closed session at shutdown; nothing else to do with it
+                log.debug("publish %s failed: %s", suffix, traceback.format_exc(limit=1))
+
+    def flush(self, timeout: float = 2.0) -> None:
+        done = threading.Event()
+        self._q.put(("__flush__", done))
+        done.wait(timeout)
+
+    def close(self, timeout: float = 2.0) -> None:
+        self._q.put(None)
+        self._thread.join(timeout)
+
+
+class ApiHandler:
+    """Key -> handler dispatch, independent of Zenoh (the fuzz and unit tests call it directly too).
+
+    ``handle(suffix, payload_bytes)`` returns ``(ok, payload_dict)``; it never raises.
+    """
+
+    def __init__(self, executor: JobExecutor, max_payload: int, schemas: Schemas | None = None):
+        self.ex = executor
+        self.max_payload = max_payload
+        self.schemas = schemas or default_schemas()
+
+    def handle(self, suffix: str, payload: bytes | None) -> tuple[bool, object]:
+        try:
+            return True, self._route(suffix, payload)
+        except CellError as e:
+            return False, e.to_dict() if _jsonable(e.detail) else {"error": e.code, "message": e.message}
+        except Exception as e:  # a bug must become an error reply, not a dead callback thread
+            log.error("internal error on %s: %s", suffix, traceback.format_exc())
+            return False, {"error": "internal_error", "message": f"{type(e).__name__}: {str(e)[:200]}"}
+
+    def _body(self, payload: bytes | None, schema: str, empty=None):
+        obj = parse_json(payload, self.max_payload, empty)
+        return self.schemas.validate(schema, obj)
+
+    def _route(self, suffix: str, payload: bytes | None):
+        parts = suffix.split("/")
+        if any(("*" in p or "$" in p or p == "") for p in parts):
+            raise InvalidKey(f"'{suffix}': wildcard or empty chunks are not served; query a concrete key")
+        head = parts[0]
+        if suffix == "state":
+            self._body(payload, "command_request", {})
+            return self.ex.sm.snapshot()
+        if head == "cmd" and len(parts) == 2:
+            if parts[1] not in COMMANDS:
+                raise UnknownCommand(f"unknown command '{parts[1]}' (commands: {', '.join(COMMANDS)})")
+            self._body(payload, "command_request", {})
+            return self.ex.command(parts[1])
+        if suffix == "teach":
+            return self.ex.teach(self._body(payload, "teach_request"))
+        if suffix == "demos":
+            self._body(payload, "command_request", {})
+            return self.ex.store.list_demos()
+        if head == "demos" and len(parts) == 2 and _ID.match(parts[1]):
+            self._body(payload, "command_request", {})
+            return self.ex.store.get_demo(parts[1])
+        if head == "jobs" and len(parts) >= 2:
+            if suffix == "jobs/submit":
+                return self.ex.submit(self._body(payload, "job_submit"))
+            job = parts[1]
+            if _ID.match(job):
+                if len(parts) == 2:
+                    self._body(payload, "command_request", {})
+                    return self.ex.job_status(job)
+                if len(parts) == 3 and parts[2] == "cancel":
+                    self._body(payload, "job_cancel", {})
+                    return self.ex.cancel(job)
+                if len(parts) == 3 and parts[2] == "result":
+                    self._body(payload, "command_request", {})
+                    st = self.ex.job_status(job)
+                    if st["result"] is None:
+                        raise InvalidKey(f"job '{job}' has no result yet (status {st['status']})")
+                    return st["result"]
+        raise InvalidKey(f"no such key: cell/<id>/{suffix}")
+
+
+def _jsonable(obj) -> bool:
+    try:
+        json.dumps(obj)
+        return True
+    except (TypeError, ValueError):
+        return False
+
+
+class ZenohApi:
+    """Binds :class:`ApiHandler` to a Zenoh session: the dispatcher queryable, the liveliness
+    token ``cell/<id>/alive`` and the outbox for ``state``, ``events`` and job publications."""
+
+    def __init__(self, session, cell_id: str, handler: ApiHandler):
+        self.session = session
+        self.prefix = f"cell/{cell_id}"
+        self.handler = handler
+        self._queryable = None
+        self._token = None
+
+    def open(self) -> None:
+        import zenoh
+
+        self._queryable = self.session.declare_queryable(f"{self.prefix}/**", self._on_query,
+                                                         complete=True)
+        self._token = self.session.liveliness().declare_token(f"{self.prefix}/alive")
+        self._json = zenoh.Encoding.APPLICATION_JSON
+
+    def _on_query(self, query) -> None:
+        key = str(query.key_expr)
+        with query:  # always dropped, even if replying fails: the querier never waits it out
+            suffix = key[len(self.prefix) + 1:] if key.startswith(self.prefix + "/") else key
+            payload = query.payload
+            ok, body = self.handler.handle(suffix, None if payload is None else payload.to_bytes())
+            text = json.dumps(body)
+            try:
+                if ok:
+                    query.reply(query.key_expr, text, encoding=self._json)
+                else:
+                    query.reply_err(text, encoding=self._json)
+            except Exception:
+                log.warning("reply on %s failed: %s", key, traceback.format_exc(limit=1))
+
+    def close(self) -> None:
+        for ent in (self._token, self._queryable):
+            if ent is not None:
+                try:
+                    ent.undeclare()
+                except Exception:
+                    pass

@@ -1,0 +1,174 @@
+"""Assembly of the service (store + stages + executor + Zenoh API) and the two entry points:
+``cell serve`` (long-running) and ``cell run-sim`` (one job end to end on the simulated cell,
+submitted through the real Zenoh API as a MES would)."""
+
+from __future__ import annotations
+
+import dataclasses
+import signal
+import socket
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Callable
+
+from cell.errors import ConfigError
+
+from .api import ApiHandler, Outbox, ZenohApi
+from .config import CellConfig
+from .executor import JobExecutor
+from .stages import CellStages
+from .store import Store
+from .zconf import service_zenoh_config
+
+
+def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
+    """``tcp/<host>:<port>`` on a port free right now (tests, run-sim)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return f"tcp/{host}:{s.getsockname()[1]}"
+
+
+def build_stages(cfg: CellConfig, sim: bool) -> CellStages:
+    """The cell's stages. ``sim``: the built-in simulated cell, its robot from ``sim.robot``."""
+    if not sim:
+        raise ConfigError("the hardware cell (camera + robot stages) is not wired into the service "
+                          "in this build; run with --sim")
+    from .simcell import SimCell
+
+    robot = None
+    if cfg.sim.robot == "stream_motion":
+        from .robot_adapter import J519SimRobot
+
+        robot = J519SimRobot.start(cfg.sim)
+    elif cfg.sim.robot != "sim":
+        raise ConfigError(f"sim.robot must be sim or stream_motion, not {cfg.sim.robot!r}")
+    return SimCell(cfg.sim, robot=robot)
+
+
+class CellService:
+    """The running service. ``start()`` opens everything; ``close()`` releases it in order."""
+
+    def __init__(self, cfg: CellConfig, stages: CellStages, listen: str | None = None,
+                 db: str | Path | None = None):
+        self.cfg = cfg
+        self.stages = stages
+        self.listen = listen or cfg.bus.listen
+        self.db_path = Path(db or cfg.db)
+        self.session = None
+        self.outbox: Outbox | None = None
+        self.executor: JobExecutor | None = None
+        self.api: ZenohApi | None = None
+        self.store: Store | None = None
+
+    @property
+    def endpoint(self) -> str:
+        return self.listen
+
+    def start(self) -> "CellService":
+        import zenoh
+
+        self.store = Store(self.db_path)
+        self.session = zenoh.open(service_zenoh_config(self.cfg.cell_id, self.cfg.bus, self.cfg.auth,
+                                                       self.listen))
+        self.outbox = Outbox(self.session, f"cell/{self.cfg.cell_id}")
+        self.executor = JobExecutor(self.stages, self.store, self.outbox.publish, self.cfg.jobs)
+        for demo in getattr(self.stages, "builtin_demos", lambda: [])():
+            self.executor.ensure_demo(demo)
+        handler = ApiHandler(self.executor, self.cfg.jobs.max_payload_bytes)
+        self.api = ZenohApi(self.session, self.cfg.cell_id, handler)
+        self.api.open()
+        self.executor.start()
+        self.outbox.publish("state", self.executor.sm.snapshot())
+        return self
+
+    def close(self) -> None:
+        if self.executor is not None:
+            self.executor.close()
+        if self.api is not None:
+            self.api.close()
+        if self.outbox is not None:
+            self.outbox.flush(1.0)
+            self.outbox.close()
+        if self.session is not None:
+            self.session.close()
+        if self.store is not None:
+            self.store.close()
+        self.stages.close()
+
+    def __enter__(self) -> "CellService":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def serve(cfg: CellConfig, sim: bool, listen: str | None = None, db: str | None = None,
+          once: bool = False, out: Callable[[str], None] = print) -> int:
+    """Run until SIGINT/SIGTERM (``once``: until the first job ends)."""
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    with CellService(cfg, build_stages(cfg, sim), listen, db) as svc:
+        ex = svc.executor
+        out(f"cell {cfg.cell_id}: serving on {svc.endpoint} ({'simulated cell' if sim else 'hardware'}), "
+            f"db {svc.db_path}, state {ex.sm.state}")
+        while not stop.wait(0.2):
+            if once and ex.last_result is not None:
+                break
+        return 0 if not once or (ex.last_result or {}).get("status") == "succeeded" else 1
+
+
+def run_sim(cfg: CellConfig, listen: str | None = None, db: str | None = None, secure: bool = False,
+            obj: str | None = None, demo: str | None = None, options: dict | None = None,
+            out: Callable[[str], None] = print) -> int:
+    """Start the service in-process on the simulated cell, then act as a MES: connect over Zenoh,
+    submit one job, print progress lines and the result. Exit code 0 iff the job succeeded."""
+    from .client import CellClient
+    from .zconf import write_credentials
+
+    tmp = tempfile.TemporaryDirectory(prefix="cell-run-sim-")
+    listen = listen or free_tcp_endpoint()
+    db = db or str(Path(tmp.name) / "cell.db")
+    user = password = None
+    if secure:
+        pw = write_credentials(tmp.name, ["cell", "mes", "pendant", "viewer"])
+        cfg = dataclasses.replace(cfg, auth=dataclasses.replace(
+            cfg.auth, enabled=True, dictionary_file=str(Path(tmp.name) / "credentials.txt")))
+        user, password = "mes", pw["mes"]
+    stages = build_stages(cfg, sim=True)
+    obj = obj or cfg.sim.object
+    demo = demo or f"demo-{obj}"
+    t0 = time.perf_counter()
+    try:
+        with CellService(cfg, stages, listen, db) as svc:
+            out(f"[service] cell {cfg.cell_id} on {listen} (simulated cell, db {db}"
+                f"{', user/password auth + ACL' if secure else ''})")
+            with CellClient(listen, cfg.cell_id, user, password) as mes:
+                mes.wait_alive()
+                st = mes.state()
+                out(f"[mes] connected; cell state {st['state']}; demos: "
+                    + ", ".join(d["id"] for d in mes.demos()))
+                mes.subscribe("state", lambda s: out(
+                    f"[state] {s.get('previous', '?'):>11} -> {s['state']:<11}"
+                    + (f" job {s['job']}" if s.get("job") else "")))
+
+                def progress(p: dict) -> None:
+                    out(f"[progress] {p['percent']:5.1f}%  {p['stage']:<11} {p['message']}")
+
+                res = mes.run_job(obj, demo, options=options, on_progress=progress)
+                time.sleep(0.1)  # let the last state publication arrive before printing the result
+            g = res.get("grasp") or {}
+            tm = res.get("timings", {})
+            out(f"[result] job {res['job']}: {res['status']}"
+                + (f"; grasp width {1000 * g['width']:.1f} mm, score {g.get('score', 0):.2f}" if g else "")
+                + (f"; compute {tm.get('compute_ms', 0):.0f} ms (localise+plan+escape+trajectory),"
+                   f" job {tm.get('total_ms', 0) / 1000:.2f} s" if tm else "")
+                + (f"; {res.get('error')}: {res.get('message')}" if res["status"] != "succeeded" else ""))
+            out(f"[done] {time.perf_counter() - t0:.2f} s wall")
+            return 0 if res["status"] == "succeeded" else 1
+    finally:
+        tmp.cleanup()
+        sys.stdout.flush()

@@ -1,0 +1,166 @@
+"""A client of the cell's Zenoh API, as a MES or the pendant would write it (the CLI uses it)."""
+
+from __future__ import annotations
+
+import json
+import queue
+import threading
+import time
+from typing import Any, Callable
+
+from .errors import RemoteError, ServiceUnavailable
+from .zconf import client_zenoh_config
+
+
+class CellClient:
+    """Connects to the service (or its router) and speaks ``cell/<cell_id>/...``.
+
+    Parameters
+    ----------
+    connect : str
+        Zenoh endpoint, e.g. ``tcp/127.0.0.1:7447``.
+    cell_id : str
+    user, password : str, optional
+        Zenoh user/password principal (``mes``, ``pendant``, ...) when auth is on.
+    timeout : float
+        Per-query timeout [s].
+    """
+
+    def __init__(self, connect: str, cell_id: str = "cell1", user: str | None = None,
+                 password: str | None = None, timeout: float = 5.0, mode: str = "client"):
+        import zenoh
+
+        self.prefix = f"cell/{cell_id}"
+        self.timeout = timeout
+        try:
+            self.session = zenoh.open(client_zenoh_config(connect, user, password, mode))
+        except zenoh.ZError as e:
+            raise ServiceUnavailable(f"cannot open a Zenoh session to {connect}: {e}") from None
+        self._subs: list = []
+
+    def close(self) -> None:
+        for s in self._subs:
+            try:
+                s.undeclare()
+            except Exception:
+                pass
+        self._subs.clear()
+        self.session.close()
+
+    def __enter__(self) -> "CellClient":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # --- plumbing ----------------------------------------------------------------------------
+    def wait_alive(self, timeout: float = 5.0) -> None:
+        """Block until the service's liveliness token is visible (avoids the start-up race)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            replies = list(self.session.liveliness().get(f"{self.prefix}/alive", timeout=0.5))
+            if any(r.ok is not None for r in replies):
+                return
+            time.sleep(0.05)
+        raise ServiceUnavailable(f"no cell '{self.prefix}' alive within {timeout} s")
+
+    def query_raw(self, suffix: str, payload: bytes | str | None = None,
+                  timeout: float | None = None) -> list[tuple[bool, Any]]:
+        """All replies to one query as (ok, decoded JSON or text)."""
+        kw = {} if payload is None else {"payload": payload}
+        out = []
+        for r in self.session.get(f"{self.prefix}/{suffix}", timeout=timeout or self.timeout, **kw):
+            ok = r.ok is not None
+            raw = (r.ok if ok else r.err).payload.to_bytes()
+            try:
+                body = json.loads(raw)
+            except ValueError:
+                body = raw.decode("utf-8", "replace")
+            out.append((ok, body))
+        return out
+
+    def query(self, suffix: str, body: Any = None, timeout: float | None = None) -> Any:
+        """One query; the decoded reply, or :class:`RemoteError` carrying the service's code."""
+        replies = self.query_raw(suffix, None if body is None else json.dumps(body), timeout)
+        if not replies:
+            raise ServiceUnavailable(f"no reply on {self.prefix}/{suffix} (service down or access denied)")
+        ok, data = replies[0]
+        if not ok:
+            if isinstance(data, dict) and "error" in data:
+                raise RemoteError(data["error"], data.get("message", ""), **data.get("detail", {}))
+            raise RemoteError("error", str(data))
+        return data
+
+    def subscribe(self, suffix: str, callback: Callable[[dict], None]):
+        """Subscribe to ``cell/<id>/<suffix>``; ``callback`` gets the decoded JSON."""
+        def on_sample(sample):
+            try:
+                callback(json.loads(sample.payload.to_bytes()))
+            except ValueError:
+                pass
+        sub = self.session.declare_subscriber(f"{self.prefix}/{suffix}", on_sample)
+        self._subs.append(sub)
+        return sub
+
+    # --- the API -----------------------------------------------------------------------------
+    def state(self) -> dict:
+        return self.query("state")
+
+    def command(self, name: str, reason: str | None = None) -> dict:
+        return self.query(f"cmd/{name}", {"reason": reason} if reason else None)
+
+    def teach(self, demo: dict) -> dict:
+        return self.query("teach", demo, timeout=max(self.timeout, 30.0))
+
+    def demos(self) -> list[dict]:
+        return self.query("demos")
+
+    def demo(self, demo_id: str) -> dict:
+        return self.query(f"demos/{demo_id}")
+
+    def submit(self, obj: str, demo: str | dict, job: str | None = None, options: dict | None = None) -> dict:
+        body: dict = {"object": obj, "demo": demo}
+        if job:
+            body["job"] = job
+        if options:
+            body["options"] = options
+        return self.query("jobs/submit", body)
+
+    def job(self, job_id: str) -> dict:
+        return self.query(f"jobs/{job_id}")
+
+    def cancel(self, job_id: str) -> dict:
+        return self.query(f"jobs/{job_id}/cancel")
+
+    def run_job(self, obj: str, demo: str | dict, job: str | None = None, options: dict | None = None,
+                on_progress: Callable[[dict], None] | None = None, timeout: float = 120.0) -> dict:
+        """Submit and wait for the result, as a MES does: subscribe to progress and result
+        first, then submit; fall back to querying the status if the result was missed."""
+        import uuid
+
+        job = job or f"mes-{uuid.uuid4().hex[:12]}"
+        results: queue.Queue = queue.Queue()
+        subs = [self.subscribe(f"jobs/{job}/result", results.put)]
+        if on_progress is not None:
+            subs.append(self.subscribe(f"jobs/{job}/progress", on_progress))
+        try:
+            self.submit(obj, demo, job, options)
+            deadline = time.monotonic() + timeout
+            while time.monotonic() < deadline:
+                try:
+                    return results.get(timeout=0.5)
+                except queue.Empty:
+                    st = self.job(job)
+                    if st.get("result") is not None and st["status"] not in ("queued", "running"):
+                        return st["result"]
+            raise ServiceUnavailable(f"job {job} did not finish within {timeout} s")
+        finally:
+            for s in subs:
+                s.undeclare()
+                self._subs.remove(s)
+
+
+def watch(client: CellClient, suffix: str, stop: threading.Event, callback: Callable[[dict], None]) -> None:
+    """Subscribe until ``stop`` is set (CLI helper)."""
+    client.subscribe(suffix, callback)
+    stop.wait()

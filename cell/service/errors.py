@@ -1,0 +1,117 @@
+"""Named errors of the service area. Their ``code`` strings are part of the MES/pendant API."""
+
+from __future__ import annotations
+
+from cell.errors import CellError
+
+
+class ServiceError(CellError):
+    code = "service_error"
+
+
+class InvalidPayload(ServiceError):
+    """The payload is not UTF-8 JSON or does not match its JSON schema."""
+
+    code = "invalid_payload"
+
+
+class PayloadTooLarge(ServiceError):
+    code = "payload_too_large"
+
+
+class InvalidKey(ServiceError):
+    """A query on a key the service does not serve (or a wildcard it will not answer)."""
+
+    code = "invalid_key"
+
+
+class UnknownCommand(ServiceError):
+    code = "unknown_command"
+
+
+class CommandRefused(ServiceError):
+    """A command or event not allowed now; ``code`` names the reason (cf. OPC UA Bad_InvalidState)."""
+
+    code = "command_refused"
+
+
+class InvalidState(CommandRefused):
+    """The transition table does not allow this command in the current state."""
+
+    code = "invalid_state"
+
+
+class NoJobQueued(CommandRefused):
+    code = "no_job_queued"
+
+
+class CellHeld(CommandRefused):
+    code = "held"
+
+
+class NotHeld(CommandRefused):
+    code = "not_held"
+
+
+class AlreadyHeld(CommandRefused):
+    code = "already_held"
+
+
+class UnknownDemo(ServiceError):
+    code = "unknown_demo"
+
+
+class DemoExists(ServiceError):
+    """A demo id re-used for a different demonstration."""
+
+    code = "demo_exists"
+
+
+class UnknownJob(ServiceError):
+    code = "unknown_job"
+
+
+class UnknownObject(ServiceError):
+    code = "unknown_object"
+
+
+class JobConflict(ServiceError):
+    """A client job id re-used with a different request (submission is idempotent per id)."""
+
+    code = "job_conflict"
+
+
+class JobFinished(ServiceError):
+    """Cancel of a job that already ended."""
+
+    code = "job_finished"
+
+
+class QueueFull(ServiceError):
+    code = "queue_full"
+
+
+class ServiceUnavailable(ServiceError):
+    """Client side: no cell answered (not running, wrong endpoint, or refused by access control)."""
+
+    code = "service_unavailable"
+
+
+class RemoteError(ServiceError):
+    """Client side: the service answered with an error reply; ``code`` is the service's code."""
+
+    def __init__(self, code: str, message: str, **detail):
+        super().__init__(message, **detail)
+        self.code = code
+
+
+class JobCancelled(ServiceError):
+    """Raised inside a stage when its job is cancelled, stopped or aborted (internal)."""
+
+    code = "job_cancelled"
+
+
+class StageFault(ServiceError):
+    """Equipment failure during a stage (robot driver, camera): the cell goes to ``fault``."""
+
+    code = "stage_fault"

@@ -1,0 +1,71 @@
+"""JSON schemas of every payload (``docs/schemas/*.json``), checked at the edge of the service.
+
+Parsing is strict: UTF-8 only, no NaN/Infinity tokens (Python's json accepts them), a size cap,
+then the schema. Anything else is :class:`InvalidPayload` -> an error reply, never an exception
+escaping into Zenoh's callback thread.
+"""
+
+from __future__ import annotations
+
+import json
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+from .errors import InvalidPayload, PayloadTooLarge
+
+SCHEMA_DIR = Path(__file__).resolve().parents[2] / "docs" / "schemas"
+
+
+def _reject_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not valid JSON")
+
+
+class Schemas:
+    """Compiled validators of ``docs/schemas`` (one instance per service, no module state)."""
+
+    def __init__(self, directory: Path = SCHEMA_DIR):
+        import jsonschema
+        from referencing import Registry, Resource
+
+        self.raw = {p.name: json.loads(p.read_text()) for p in sorted(directory.glob("*.json"))}
+        registry = Registry().with_resources(
+            [(s["$id"], Resource.from_contents(s)) for s in self.raw.values()])
+        self._validators = {}
+        for name, s in self.raw.items():
+            cls = jsonschema.validators.validator_for(s)
+            cls.check_schema(s)
+            self._validators[name.removesuffix(".json")] = cls(s, registry=registry)
+
+    def validate(self, name: str, obj: Any) -> Any:
+        """Raise :class:`InvalidPayload` naming the first error if ``obj`` does not match."""
+        v = self._validators[name]
+        err = next(iter(sorted(v.iter_errors(obj), key=lambda e: list(e.absolute_path))), None)
+        if err is not None:
+            where = "/".join(str(p) for p in err.absolute_path) or "(root)"
+            raise InvalidPayload(f"{name}: {where}: {err.message[:300]}", schema=name, path=where)
+        return obj
+
+    def is_valid(self, name: str, obj: Any) -> bool:
+        return self._validators[name].is_valid(obj)
+
+
+def parse_json(payload: bytes | None, max_bytes: int, empty: Any = None) -> Any:
+    """Decode a query payload. ``None``/empty gives ``empty``; else strict UTF-8 JSON."""
+    if payload is None or len(payload) == 0:
+        if empty is None:
+            raise InvalidPayload("a JSON payload is required")
+        return empty
+    if len(payload) > max_bytes:
+        raise PayloadTooLarge(f"payload of {len(payload)} bytes exceeds {max_bytes}")
+    try:
+        text = payload.decode("utf-8")
+        return json.loads(text, parse_constant=_reject_constant)
+    except (UnicodeDecodeError, ValueError, RecursionError) as e:
+        raise InvalidPayload(f"payload is not valid UTF-8 JSON: {str(e)[:200]}") from None
+
+
+@lru_cache(maxsize=1)
+def default_schemas() -> Schemas:
+    """Schemas from the repository's ``docs/schemas`` (compiled once per process)."""
+    return Schemas()

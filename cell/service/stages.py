@@ -1,0 +1,136 @@
+"""The narrow interface between the job executor and the cell's stages.
+
+The executor knows only :class:`CellStages`: teach, localise, plan, escape, trajectory, execute,
+post_rotate, each given a :class:`StageContext` to report progress and to learn that its job was
+cancelled or aborted. The simulated cell (:mod:`cell.service.simcell`) implements it with honest
+computation; adapters over the real grasp core, collision escape, motion and drivers implement
+the same methods as those land, so the executor and the API never change.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+from typing import Any, Callable, Protocol
+
+import numpy as np
+
+from .errors import JobCancelled
+
+
+@dataclass
+class Localisation:
+    """Where the object is. ``object2base`` (4, 4) [m]; ``model`` is stage-private."""
+
+    object_id: str
+    object2base: np.ndarray
+    fit_rmse: float
+    n_points: int
+    model: Any = None
+    camera2base: np.ndarray | None = None
+
+
+@dataclass
+class Grasp:
+    """A planned grasp: gripper frame in the object frame (4, 4) [m] and the finger opening [m]."""
+
+    gripper2object: np.ndarray
+    width: float
+    score: float
+    escaped: bool = False
+    extra: dict = field(default_factory=dict)
+
+    def to_json(self, object2base: np.ndarray) -> dict:
+        return {"gripper2object": [float(x) for x in self.gripper2object.ravel()],
+                "gripper2base": [float(x) for x in (object2base @ self.gripper2object).ravel()],
+                "width": float(self.width), "score": float(self.score), "escaped": self.escaped,
+                **self.extra}
+
+
+@dataclass
+class JobControl:
+    """Cancellation state of one job, shared by the executor, the API threads and the stages.
+
+    ``cancel`` is a controlled end (cancel or stop: decelerate, then return); ``abort`` is the
+    rapid stop that a robot stage must honour within one or two controller cycles.
+    """
+
+    cancel: threading.Event = field(default_factory=threading.Event)
+    abort: threading.Event = field(default_factory=threading.Event)
+    how: str | None = None  # "cancel" | "stop" | "abort"
+    requested_at: float | None = None  # time.perf_counter() of the request
+
+    def request(self, how: str) -> None:
+        import time
+
+        if self.how is None or how == "abort":
+            self.how = how
+            self.requested_at = time.perf_counter()
+        (self.abort if how == "abort" else self.cancel).set()
+
+
+class StageContext:
+    """Handed to each stage: progress reporting and cooperative cancellation."""
+
+    def __init__(self, job: str, report: Callable[[float, str], None],
+                 control: JobControl | None = None, options: dict | None = None):
+        self.job = job
+        self._report = report
+        self.control = control or JobControl()
+        self.options = dict(options or {})
+
+    @property
+    def cancel_event(self) -> threading.Event:
+        return self.control.cancel
+
+    @property
+    def abort_event(self) -> threading.Event:
+        return self.control.abort
+
+    def progress(self, fraction: float, message: str = "") -> None:
+        """Report progress within the stage, ``fraction`` in [0, 1]."""
+        self._report(min(1.0, max(0.0, float(fraction))), message)
+
+    def sub(self, lo: float, hi: float) -> "StageContext":
+        """A context whose progress fractions map onto [lo, hi] of this one (same control)."""
+        return StageContext(self.job, lambda f, m: self._report(lo + (hi - lo) * f, m),
+                            self.control, self.options)
+
+    @property
+    def stopping(self) -> bool:
+        return self.control.cancel.is_set() or self.control.abort.is_set()
+
+    def check(self) -> None:
+        """Raise :class:`JobCancelled` if the job was cancelled, stopped or aborted."""
+        if self.control.abort.is_set():
+            raise JobCancelled("aborted", how="abort")
+        if self.control.cancel.is_set():
+            raise JobCancelled(self.control.how or "cancelled", how=self.control.how or "cancel")
+
+
+class CellStages(Protocol):
+    """What the executor needs from a cell (simulated or real)."""
+
+    name: str
+
+    def objects(self) -> list[str]:
+        """Object ids the cell can localise."""
+
+    def teach(self, demo: dict, ctx: StageContext) -> dict:
+        """Demonstration (schema ``teach_request``) -> skill (schema ``skill``)."""
+
+    def localise(self, object_id: str, ctx: StageContext) -> Localisation: ...
+
+    def plan(self, loc: Localisation, skill: dict, ctx: StageContext) -> Grasp: ...
+
+    def escape(self, loc: Localisation, grasp: Grasp, ctx: StageContext) -> Grasp: ...
+
+    def trajectory(self, loc: Localisation, grasp: Grasp, ctx: StageContext) -> Any:
+        """A :class:`cell.motion.types.JointTrajectory` for approach, grasp, lift."""
+
+    def execute(self, traj: Any, ctx: StageContext) -> dict:
+        """Stream ``traj`` to the robot; honour ``ctx.abort_event`` every cycle."""
+
+    def post_rotate(self, loc: Localisation, grasp: Grasp, ctx: StageContext) -> dict: ...
+
+    def close(self) -> None: ...
