@@ -20,7 +20,7 @@ jobs:
   auto_start: true              # idle + queued job -> the service issues `start` itself
   max_queue: 100                # queued jobs beyond this are refused (queue_full)
   max_payload_bytes: 1048576    # larger query payloads are refused (payload_too_large)
-  progress_min_interval_s: 0.02 # at most one progress message per job per interval (except stage changes)
+  progress_min_interval_s: 0.1  # at most one progress message per job per interval (except stage changes)
 sim:
   object: sim_soup_can          # YCB-like object on the table: sim_soup_can | sim_sugar_box
   seed: 0                       # object pose and camera noise

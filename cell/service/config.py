@@ -44,7 +44,7 @@ class JobsConfig:
     auto_start: bool = True
     max_queue: int = 100
     max_payload_bytes: int = 1_048_576
-    progress_min_interval_s: float = 0.02
+    progress_min_interval_s: float = 0.1
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
 """The built-in SIMULATED CELL: a sim camera looking at a YCB-like object on a table, a sim robot
 streaming at the controller cycle, and simple but honest stage implementations (RANSAC table
 removal + ICP localisation, antipodal grasp search around the demonstrated contact, box-collision
-escape, damped-least-squares IK + Ruckig trajectories).
+escape, Ruckig joint trajectories through the motion area's analytic IK).
 
 Nothing here is the product's grasp core, collision escape or motion planner: each stage is a
 stand-in behind the :class:`~cell.service.stages.CellStages` interface until the real one is
@@ -89,50 +89,9 @@ def _unit(v: np.ndarray, what: str) -> np.ndarray:
     return np.asarray(v, float) / n
 
 
-# --- sim kinematics (URDF joint origins of the LR Mate 200iD, shared/reference/fanuc.md) -----
-_ORIGINS = np.array([[0, 0, 0.0], [0.050, 0, 0], [0, 0, 0.330], [0, 0, 0.035], [0.335, 0, 0], [0.080, 0, 0]])
-_AXES = np.array([[0, 0, 1.0], [0, 1, 0], [0, -1, 0], [-1, 0, 0], [0, -1, 0], [-1, 0, 0]])
-_LOWER = np.radians([-170, -100, -70, -190, -125, -360])
-_UPPER = np.radians([170, 145, 205, 190, 125, 360])
+# joint speed limits [rad/s] (FANUC B-83494EN/03, shared/reference/fanuc.md) for sim trajectories
 _VMAX = np.radians([450, 380, 520, 550, 545, 1000])
-# tool0 in flange: rpy (pi, -pi/2, 0) -> z out of the faceplate
-_TOOL0_IN_FLANGE = np.array([[0, 0, 1.0, 0], [0, -1, 0, 0], [1, 0, 0, 0], [0, 0, 0, 1]])
-HOME = np.array([0.0, 0.0, 0.0, 0.0, -np.pi / 2, 0.0])
-
-
-def _chain(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """tool0 pose (4, 4), joint axes (6, 3) and joint origins (6, 3) in the base frame."""
-    t = np.eye(4)
-    axes, origins = np.zeros((6, 3)), np.zeros((6, 3))
-    for i in range(6):
-        t = t @ make_transform(np.eye(3), _ORIGINS[i])
-        axes[i], origins[i] = t[:3, :3] @ _AXES[i], t[:3, 3]
-        t = t @ make_transform(rotation_from_rotvec(_AXES[i] * q[i]), np.zeros(3))
-    return t @ _TOOL0_IN_FLANGE, axes, origins
-
-
-def sim_fk(q: np.ndarray) -> np.ndarray:
-    """tool0 in the robot base frame (4, 4) for URDF joint angles ``q`` (6,) [rad] (sim only)."""
-    return _chain(q)[0]
-
-
-def sim_ik(tool02base: np.ndarray, seed: np.ndarray, iters: int = 100, tol: float = 1e-7) -> np.ndarray:
-    """Damped-least-squares IK (geometric Jacobian) for the sim robot; raises
-    :class:`PlanningFailed` if the pose is out of reach."""
-    q = np.array(seed, dtype=float)
-    err = np.ones(6)
-    for _ in range(iters):
-        t, axes, origins = _chain(q)
-        r_err = tool02base[:3, :3] @ t[:3, :3].T
-        w = 0.5 * np.array([r_err[2, 1] - r_err[1, 2], r_err[0, 2] - r_err[2, 0], r_err[1, 0] - r_err[0, 1]])
-        err = np.concatenate([tool02base[:3, 3] - t[:3, 3], w])
-        if np.linalg.norm(err) < tol:
-            break
-        jac = np.vstack([np.cross(axes, t[:3, 3] - origins).T, axes.T])
-        q = np.clip(q + jac.T @ np.linalg.solve(jac @ jac.T + 1e-4 * np.eye(6), err), _LOWER, _UPPER)
-    if np.linalg.norm(err) > 1e-5:
-        raise PlanningFailed(f"sim IK did not converge (residual {np.linalg.norm(err):.2e})")
-    return q
+HOME = np.array([0.0, 0.0, 0.0, 0.0, -np.pi / 2, 0.0])  # URDF joints: flange z pointing down
 
 
 # --- sim robot --------------------------------------------------------------------------------
@@ -155,6 +114,10 @@ class SimRobot:
         with self._lock:
             return self.q.copy()
 
+    def run(self, traj, ctx: StageContext) -> dict:
+        """Execute a :class:`~cell.motion.types.JointTrajectory` (see :meth:`stream`)."""
+        return self.stream(traj.positions, ctx, traj.gripper_events)
+
     def stream(self, positions: np.ndarray, ctx: StageContext, gripper_events=(),
                stage_from: float = 0.0, stage_to: float = 1.0) -> dict:
         """Send ``positions`` (N, 6) one per cycle. Abort: hold the last setpoint at once (the arm
@@ -171,7 +134,9 @@ class SimRobot:
             if ctx.abort_event.is_set():
                 # hold: no further setpoint differs from the current one
                 self.log.append((time.perf_counter(), k, self.joints()))
-                raise JobCancelled("aborted during motion", how="abort", cycle=k)
+                t_req = ctx.control.requested_at
+                raise JobCancelled("aborted during motion", how="abort", cycle=k,
+                                   moving_cycles_after_abort=self.moving_cycles_after(t_req))
             if ctx.cancel_event.is_set():
                 self._decelerate(vel, ctx)
                 raise JobCancelled("stopped during motion", how="cancel", cycle=k)
@@ -187,6 +152,17 @@ class SimRobot:
             if delay > 0:
                 time.sleep(delay)
         return {"cycles": n, "gripper": self.gripper}
+
+    def moving_cycles_after(self, t: float | None) -> int:
+        """Cycles of the last stream, after perf_counter time ``t``, whose setpoint moved."""
+        if t is None:
+            return 0
+        moved, prev = 0, None
+        for tw, _, q in self.log:
+            if prev is not None and tw > t and np.abs(q - prev).max() > 1e-12:
+                moved += 1
+            prev = q
+        return moved
 
     def _decelerate(self, vel: np.ndarray, ctx: StageContext, a_max: float = 10.0) -> None:
         """Controlled stop: v -> 0 at ``a_max`` [rad/s^2] per joint, one setpoint per cycle."""
@@ -227,7 +203,10 @@ class SimCell:
         import ruckig  # noqa: F401  (imported here so the first job does not pay for it)
         import scipy.spatial  # noqa: F401
 
+        from cell.motion.kinematics import Kinematics
+
         self.cfg = config
+        self.kin = Kinematics.from_config()  # the motion area's analytic IK
         self.gripper = load_gripper()
         self.robot = robot if robot is not None else SimRobot(config.dt, config.time_scale)
         rng = np.random.default_rng(config.seed)
@@ -476,16 +455,16 @@ class SimCell:
 
         speed = float(ctx.options.get("speed", 1.0))
         g2b = loc.object2base @ grasp.gripper2object
-        tool = invert_transform(self.gripper.gripper2flange)
         approach = g2b[:3, 2]
         pre = g2b.copy()
         pre[:3, 3] -= approach * self.cfg.pregrasp_offset
         lift = g2b.copy()
         lift[2, 3] += self.cfg.lift_height
         q_start = self.robot.joints()
-        q_pre = sim_ik(pre @ tool, q_start)
-        q_grasp = sim_ik(g2b @ tool, q_pre)
-        q_lift = sim_ik(lift @ tool, q_grasp)
+        tcp2flange = self.gripper.gripper2flange
+        q_pre = self.kin.ik_tcp(pre, tcp2flange, q_start)[0]
+        q_grasp = self.kin.ik_tcp(g2b, tcp2flange, q_pre)[0]
+        q_lift = self.kin.ik_tcp(lift, tcp2flange, q_grasp)[0]
         ctx.progress(0.5, "IK solved")
         segs, names, parts = [], ["approach", "grasp", "lift"], []
         start = 0
@@ -503,7 +482,7 @@ class SimCell:
         return JointTrajectory(self.cfg.dt, pos, vel, acc, parts, [GripperEvent(close_at, "close")])
 
     def execute(self, traj, ctx: StageContext) -> dict:
-        return self.robot.stream(traj.positions, ctx, traj.gripper_events)
+        return self.robot.run(traj, ctx)
 
     def post_rotate(self, loc: Localisation, grasp: Grasp, ctx: StageContext) -> dict:
         """Turn the grasped object about the wrist (J6) and back, e.g. for a side inspection."""
@@ -511,10 +490,16 @@ class SimCell:
         q1 = q0.copy()
         q1[5] += self.cfg.post_rotate_angle
         speed = float(ctx.options.get("speed", 1.0))
-        there = self._segment(q0, q1, speed)
-        back = self._segment(q1, q0, speed)[1:]
-        rep = self.robot.stream(np.vstack([there, back]), ctx)
+        from cell.motion.types import JointTrajectory
+
+        pos = np.vstack([self._segment(q0, q1, speed), self._segment(q1, q0, speed)[1:]])
+        vel = np.gradient(pos, self.cfg.dt, axis=0)
+        traj = JointTrajectory(self.cfg.dt, pos, vel, np.gradient(vel, self.cfg.dt, axis=0),
+                               [("post_rotate", 0, len(pos))])
+        rep = self.robot.run(traj, ctx)
         return {**rep, "angle": self.cfg.post_rotate_angle}
 
     def close(self) -> None:
-        pass
+        close = getattr(self.robot, "close", None)
+        if close is not None:
+            close()

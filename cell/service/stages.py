@@ -60,6 +60,8 @@ class JobControl:
     how: str | None = None  # "cancel" | "stop" | "abort"
     requested_at: float | None = None  # time.perf_counter() of the request
 
+    hooks: list = field(default_factory=list)  # called on abort, in the requesting thread
+
     def request(self, how: str) -> None:
         import time
 
@@ -67,6 +69,18 @@ class JobControl:
             self.how = how
             self.requested_at = time.perf_counter()
         (self.abort if how == "abort" else self.cancel).set()
+        if how == "abort":
+            for fn in list(self.hooks):
+                fn()
+
+    def on_abort(self, fn) -> None:
+        """Run ``fn`` at once when the job is aborted (a robot stage hands in ``driver.abort``)."""
+        self.hooks.append(fn)
+        if self.abort.is_set():
+            fn()
+
+    def clear_abort_hooks(self) -> None:
+        self.hooks.clear()
 
 
 class StageContext:
