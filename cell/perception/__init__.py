@@ -1,0 +1,1 @@
+"""Perception: object localisation in RGB-D frames and teaching from the camera (paper §4.2)."""

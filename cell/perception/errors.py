@@ -1,0 +1,69 @@
+"""Named errors of the perception area: cameras, hand tracking, object localisation.
+
+The ``code`` strings are part of the MES/pendant interface: keep them stable.
+"""
+
+from __future__ import annotations
+
+from ..errors import CellError
+
+
+class PerceptionError(CellError):
+    """Base class of the perception area's errors."""
+
+    code = "perception_error"
+
+
+class InvalidPerceptionInput(PerceptionError):
+    """An image, depth map or intrinsics file that is missing, unreadable or inconsistent."""
+
+    code = "invalid_perception_input"
+
+
+# --- cameras ------------------------------------------------------------------------------
+class CameraError(PerceptionError):
+    """The camera backend could not be opened or stopped delivering frames."""
+
+    code = "camera_error"
+
+
+class CameraStreamEnded(CameraError):
+    """A recording (bag / file sequence) has no more frames."""
+
+    code = "camera_stream_ended"
+
+
+# --- hands --------------------------------------------------------------------------------
+class HandTrackerUnavailable(PerceptionError):
+    """The MediaPipe worker (``.venv-hands``) is missing, failed to start, or died."""
+
+    code = "hand_tracker_unavailable"
+
+
+class NoHandFound(PerceptionError):
+    code = "no_hand_found"
+
+
+class HandDepthMissing(PerceptionError):
+    """Too many of a hand's 21 landmarks have no usable depth to lift the hand to 3-D."""
+
+    code = "hand_depth_missing"
+
+
+class NoGraspMoment(PerceptionError):
+    """A demonstration sequence ended without the hand resting near the object."""
+
+    code = "no_grasp_moment"
+
+
+# --- objects ------------------------------------------------------------------------------
+class ObjectNotFound(PerceptionError):
+    """No cluster of the scene is compatible with the object (size, point count)."""
+
+    code = "object_not_found"
+
+
+class LocalisationFailed(PerceptionError):
+    """Registration ran but the fit is below the thresholds of ``config/perception.yaml``."""
+
+    code = "localisation_failed"

@@ -1,0 +1,73 @@
+# Perception (cell/perception, drivers/hands; docs/perception.md). Metres, seconds.
+localisation:
+  z_min_m: 0.20
+  z_max_m: 1.50
+  pixel_stride: 2            # deproject every 2nd pixel in u and v (object ~1-4k points at 0.6 m)
+  plane:                     # support-plane removal
+    voxel_m: 0.006
+    distance_m: 0.004        # RANSAC inlier band (D435 noise is ~1 mm at 0.6 m)
+    iterations: 300
+    keep_above_m: 0.005      # points within this of the table are table
+  cluster:                   # DBSCAN on the points above the plane
+    voxel_m: 0.004
+    eps_m: 0.010
+    min_points: 8
+    min_cluster_points: 40
+    max_extent_ratio: 1.40   # cluster diagonal <= 1.40 x model diagonal ...
+    min_extent_ratio: 0.30   # ... and >= 0.30 x (a partial view, or a lying part)
+    max_candidates: 3
+  global_registration:       # FPFH + RANSAC, cluster -> model; sizes scale with the object
+    voxel_per_diameter: 0.04   # voxel = 4 % of the model diagonal ...
+    voxel_min_m: 0.004         # ... clipped to 4-8 mm
+    voxel_max_m: 0.008
+    normal_radius_voxels: 2.5
+    fpfh_radius_voxels: 5.0
+    fpfh_max_nn: 60
+    max_correspondence_voxels: 2.5
+    ransac_n: 3
+    mutual_filter: false
+    iterations: 10000
+    confidence: 0.999
+    edge_length_ratio: 0.9
+    attempts: 3                # re-seeded RANSAC runs while a fit is below the acceptance
+    flip_hypotheses: true      # also try ICP from the 3 flipped twins of the pose
+    seed: 0
+  icp:                       # point-to-plane on the model's exact normals
+    coarse_voxel_m: 0.003
+    coarse_distance_m: 0.010
+    coarse_iterations: 30
+    fine_voxel_m: 0.0015
+    fine_distance_m: 0.003
+    fine_iterations: 40
+  accept:                    # below these: LocalisationFailed, never a silent wrong pose
+    min_fitness: 0.93
+    max_rmse_m: 0.0020
+    min_points: 100
+hands:
+  tracker:
+    python: .venv-hands/bin/python   # made by tools/setup.sh: mediapipe==0.10.21 + numpy<2
+    # The settings of the reference landmarks in ../shared/data/hands:
+    static_image_mode: true
+    max_num_hands: 2
+    model_complexity: 1
+    min_detection_confidence: 0.5
+    min_tracking_confidence: 0.5
+    start_timeout_s: 60.0
+    request_timeout_s: 30.0
+    image_is_mirrored: false         # the cell's D435 image is not mirrored: flip MediaPipe's label
+  lift:
+    window_half_px: 3                # 7x7 depth window
+    min_valid_px: 5
+    discontinuity_m: 0.015
+    surface_to_joint_m: 0.008        # about a finger's radius
+    palm_length_m: 0.090             # adult WRIST -> MIDDLE_MCP
+    outlier_m: 0.040
+    max_missing: 8                   # of 21
+    z_min_m: 0.20
+    z_max_m: 1.50
+  filter:
+    window: 5
+  grasp_moment:
+    steady_frames: 5
+    steady_motion_m: 0.004
+    near_object_m: 0.025
