@@ -30,3 +30,19 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] || [ tools/setup.sh -nt 
   touch "$stamp"
 fi
 test -x .venv/bin/cell
+
+# --- hand tracking: .venv-hands (perception area; docs/perception.md) ------------------------
+# MediaPipe Hands 0.10.21 is the last wheel that bundles its TFLite models (works offline) and it
+# needs numpy < 2, while the product needs numpy 2 (open3d 0.20). So it lives in its own venv and
+# drivers/hands/mediapipe_worker.py runs there, talking JSON lines with the main process.
+HANDS_REQ=("mediapipe==0.10.21" "numpy<2")
+if [ ! -x .venv-hands/bin/python ]; then
+  "$PY" -m venv .venv-hands
+fi
+hands_stamp=.venv-hands/.installed
+if [ ! -f "$hands_stamp" ] || [ tools/setup.sh -nt "$hands_stamp" ]; then
+  .venv-hands/bin/python -m pip install -q --upgrade pip
+  .venv-hands/bin/python -m pip install -q "${HANDS_REQ[@]}"
+  .venv-hands/bin/python -c "import mediapipe, numpy; assert mediapipe.__version__ == '0.10.21'; assert int(numpy.__version__.split('.')[0]) < 2"
+  touch "$hands_stamp"
+fi
