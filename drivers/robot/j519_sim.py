@@ -28,17 +28,21 @@ class J519Simulator:
     """UDP J519 controller simulator. ``port=0`` binds a free port (see :attr:`address`)."""
 
     def __init__(self, cfg: J519SimConfig | None = None, host: str | None = None,
-                 port: int | None = None, cycle_ms: float | None = None):
+                 port: int | None = None, cycle_ms: float | None = None, sock=None):
         cfg = cfg or J519SimConfig()
         changes = {k: v for k, v in (("host", host), ("port", port), ("cycle_ms", cycle_ms))
                    if v is not None}
         self.cfg = dataclasses.replace(cfg, **changes)
         self.model = ControllerModel(self.cfg)
         self.ticker = Ticker(self.cfg.cycle_ms / 1000.0, self.cfg.spin_s)
-        self._sock: socket.socket | None = None
+        # An injected socket (e.g. one end of a socketpair) is used as is.
+        self._sock: socket.socket | None = sock
+        if sock is not None:
+            sock.setblocking(False)
         self._thread: threading.Thread | None = None
         self._running = threading.Event()
         self.send_errors = 0
+        self.silent = False  # test API: keep running but send nothing (a hung controller)
 
     # ---- lifecycle -----------------------------------------------------------------------
     def bind(self) -> tuple[str, int]:
@@ -52,7 +56,7 @@ class J519Simulator:
     def address(self) -> tuple[str, int]:
         if self._sock is None:
             raise RuntimeError("simulator not bound")
-        return self._sock.getsockname()[:2]
+        return tuple(self._sock.getsockname()[:2])
 
     def start(self) -> "J519Simulator":
         """Bind (if needed) and run the cycle loop in a background thread."""
@@ -98,9 +102,14 @@ class J519Simulator:
 
     # ---- loop ----------------------------------------------------------------------------
     def _send(self, packets) -> None:
+        if self.silent:
+            return
         for data, addr in packets:
             try:
-                self._sock.sendto(data, addr)
+                if addr:
+                    self._sock.sendto(data, addr)
+                else:  # connected/socketpair peer without an address
+                    self._sock.send(data)
             except OSError:
                 self.send_errors += 1
 
