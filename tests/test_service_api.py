@@ -1,0 +1,166 @@
+"""The Zenoh API on loopback: state, commands, teach, demos, jobs, exactly one reply, schemas."""
+
+import json
+
+import numpy as np
+import pytest
+
+from cell.service.errors import RemoteError
+from cell.service.schemas import default_schemas
+from service_helpers import Recorder, connect, make_config, start_service
+
+
+@pytest.fixture
+def cell(tmp_path):
+    svc = start_service(make_config(tmp_path))
+    client = connect(svc)
+    yield svc, client
+    client.close()
+    svc.close()
+
+
+def test_state_query_and_refused_command(cell):
+    """state answers with the schema; a command not allowed is refused by name, nothing changes."""
+    svc, c = cell
+    schemas = default_schemas()
+    st = c.state()
+    schemas.validate("state", st)
+    assert st["state"] == "idle" and st["job"] is None
+    with pytest.raises(RemoteError, match="'reset' not allowed in state 'idle'") as e:
+        c.command("reset")
+    assert e.value.code == "invalid_state"
+    with pytest.raises(RemoteError, match="no job is queued") as e:
+        c.command("start")
+    assert e.value.code == "no_job_queued"
+    with pytest.raises(RemoteError) as e:
+        c.query("cmd/launch")
+    assert e.value.code == "unknown_command"
+    r = c.command("stop")
+    schemas.validate("command_reply", r)
+    assert r["state"] == "stopped"
+    assert c.command("reset")["state"] == "idle"
+
+
+def test_exactly_one_reply_per_query_including_wildcards(cell):
+    """jobs/submit, jobs/<id>, wildcard and unknown keys each get exactly one reply."""
+    svc, c = cell
+    for key, payload in [("jobs/submit", "{}"), ("jobs/nope", None), ("jobs/*", None), ("**", None),
+                         ("cmd/*", None), ("jobs/nope/cancel", None), ("state", None), ("events", None)]:
+        replies = c.query_raw(key, payload)
+        assert len(replies) == 1, (key, replies)
+    ok, body = c.query_raw("jobs/*")[0]
+    assert not ok and body["error"] == "invalid_key"
+    ok, body = c.query_raw("jobs/submit", "{}")[0]
+    assert not ok and body["error"] == "invalid_payload"
+
+
+def test_submit_progress_result_and_idempotency(cell):
+    """A MES submission: accept, non-decreasing progress 0..100, result with grasp and timings;
+    re-submitting the same client id is idempotent, a different request under it a conflict."""
+    svc, c = cell
+    schemas = default_schemas()
+    prog, res, states = Recorder(), Recorder(), Recorder()
+    c.subscribe("jobs/j-1/progress", prog)
+    c.subscribe("jobs/j-1/result", res)
+    c.subscribe("state", states)
+    acc = c.submit("sim_soup_can", "demo-sim_soup_can", job="j-1")
+    schemas.validate("job_accept", acc)
+    assert acc == {"ok": True, "job": "j-1", "status": "queued", "duplicate": False}
+    again = c.submit("sim_soup_can", "demo-sim_soup_can", job="j-1")
+    assert again["duplicate"] is True
+    with pytest.raises(RemoteError) as e:
+        c.submit("sim_soup_can", "demo-sim_soup_can", job="j-1", options={"speed": 0.5})
+    assert e.value.code == "job_conflict"
+    result = res.wait_for(lambda r: True)
+    schemas.validate("job_result", result)
+    assert result["status"] == "succeeded", result
+    assert result["grasp"]["width"] < 0.11 and len(result["grasp"]["gripper2base"]) == 16
+    for k in ("localise_ms", "plan_ms", "escape_ms", "trajectory_ms", "compute_ms", "total_ms"):
+        assert result["timings"][k] > 0
+    pct = [p["percent"] for p in prog.items]
+    for p in prog.items:
+        schemas.validate("job_progress", p)
+    assert pct == sorted(pct) and pct[-1] == 100.0
+    states.wait_for(lambda s: s["state"] == "idle" and s.get("previous") == "post_rotate")
+    seq = [s["state"] for s in states.items]
+    assert seq == ["localise", "plan", "escape", "execute", "post_rotate", "idle"]
+    for s in states.items:
+        schemas.validate("state", s)
+    st = c.job("j-1")
+    schemas.validate("job_status", st)
+    assert st["status"] == "succeeded"
+    with pytest.raises(RemoteError) as e:
+        c.cancel("j-1")
+    assert e.value.code == "job_finished"
+    # the grasp is on the object: its centre within 2 cm of the true object position
+    g2b = np.array(result["grasp"]["gripper2base"]).reshape(4, 4)
+    true_xy = svc.stages.scene.object2base[:2, 3]
+    assert np.linalg.norm(g2b[:2, 3] - true_xy) < 0.02
+
+
+def test_teach_demos_and_inline_demo_job(cell):
+    """teach (contact and hand landmarks) -> demo id and skill; list and fetch; a job with an
+    inline demonstration passes through the teach state first."""
+    svc, c = cell
+    schemas = default_schemas()
+    demo = {"kind": "contact", "object": "sim_soup_can", "id": "side-grasp",
+            "contact": {"center": [0.0, 0.0, 0.02], "radius": 0.02}, "approach": [0, 0, -1]}
+    r = c.teach(demo)
+    schemas.validate("teach_reply", r)
+    assert r["demo"] == "side-grasp" and r["skill"]["approach"] == [0.0, 0.0, -1.0]
+    assert c.teach(demo)["demo"] == "side-grasp"  # same demo again: idempotent
+    with pytest.raises(RemoteError) as e:
+        c.teach({**demo, "approach": [0, 0, 1]})
+    assert e.value.code == "demo_exists"
+    # hand landmarks in the camera frame: a pinch across the can top, from the true pose
+    sc = svc.stages.scene
+    obj2cam = np.linalg.inv(sc.camera2base) @ sc.object2base
+    lm_obj = np.zeros((21, 3)) + [0.0, 0.0, 0.12]
+    lm_obj[4] = [0.0, -0.036, 0.03]  # thumb tip
+    lm_obj[8] = [0.0, 0.036, 0.03]  # index tip
+    lm_obj[5], lm_obj[17] = [0.0, 0.03, 0.10], [0.0, -0.03, 0.10]
+    lm_cam = (obj2cam[:3, :3] @ lm_obj.T).T + obj2cam[:3, 3]
+    r = c.teach({"kind": "hand", "object": "sim_soup_can", "landmarks": lm_cam.tolist()})
+    assert r["skill"]["approach"][2] < -0.9  # from above, as demonstrated
+    assert abs(r["skill"]["aperture"] - 0.072) < 0.01
+    demos = c.demos()
+    schemas.validate("demo_list", demos)
+    assert {d["id"] for d in demos} >= {"demo-sim_soup_can", "side-grasp", r["demo"]}
+    one = c.demo("side-grasp")
+    schemas.validate("demo", one)
+    with pytest.raises(RemoteError) as e:
+        c.demo("missing")
+    assert e.value.code == "unknown_demo"
+    states = Recorder()
+    c.subscribe("state", states)
+    out = c.run_job("sim_soup_can", demo, timeout=30)
+    assert out["status"] == "succeeded", out
+    seq = [s["state"] for s in states.items]
+    assert seq[:2] == ["teach", "localise"] and seq[-1] == "idle"
+
+
+def test_unknown_object_and_demo_are_refused(cell):
+    svc, c = cell
+    with pytest.raises(RemoteError) as e:
+        c.submit("sim_banana", "demo-sim_soup_can")
+    assert e.value.code == "unknown_object"
+    with pytest.raises(RemoteError) as e:
+        c.submit("sim_soup_can", "nope")
+    assert e.value.code == "unknown_demo"
+    ok, body = c.query_raw("jobs/submit", json.dumps({"object": "sim_soup_can", "demo": "x", "extra": 1}))[0]
+    assert not ok and body["error"] == "invalid_payload" and "extra" in body["message"]
+
+
+def test_hold_keeps_jobs_queued_and_cancel_queued(cell):
+    """hold: submitted jobs stay queued; cancel of a queued job; unhold runs the rest."""
+    svc, c = cell
+    c.command("hold")
+    c.submit("sim_soup_can", "demo-sim_soup_can", job="q1")
+    c.submit("sim_soup_can", "demo-sim_soup_can", job="q2")
+    assert c.job("q1")["status"] == "queued"
+    assert c.cancel("q1")["status"] == "cancelled"
+    res = Recorder()
+    c.subscribe("jobs/q2/result", res)
+    c.command("unhold")
+    assert res.wait_for(lambda r: True)["status"] == "succeeded"
+    assert c.job("q1")["status"] == "cancelled"

@@ -1,0 +1,85 @@
+"""Hardware-in-the-loop simulation: a MES client on real Zenoh (loopback, no multicast) drives the
+service; the execute stage streams through the robot area's stream_motion driver to the J519 UDP
+controller simulator (or the in-process sim robot); abort stops the arm within 2 cycles."""
+
+import time
+
+import numpy as np
+import pytest
+
+from service_helpers import Recorder, connect, make_config, start_service
+
+SEQUENCE = ["localise", "plan", "escape", "execute", "post_rotate", "idle"]
+
+
+@pytest.fixture(params=["stream_motion", "sim"])
+def hil_cell(request, tmp_path):
+    svc = start_service(make_config(tmp_path, time_scale=1.0, robot=request.param))
+    mes = connect(svc, None, None)
+    yield request.param, svc, mes
+    mes.close()
+    svc.close()
+
+
+def _moving_commands_after(backend, svc, t: float) -> tuple[int, int]:
+    """(setpoints that still moved the arm after perf_counter time t, moving setpoints in the
+    0.1 s before t)."""
+    robot = svc.stages.robot
+    if backend == "stream_motion":
+        recs = [(c.t, np.array(c.positions[:6])) for c in robot.simulator.model.commands]
+    else:
+        recs = [(tw, q) for tw, _, q in robot.log]
+    moved = before = 0
+    for (t0, q0), (t1, q1) in zip(recs, recs[1:]):
+        step = int(np.abs(q1 - q0).max() > 1e-6)
+        if t1 > t:
+            moved += step
+        elif t1 > t - 0.1:
+            before += step
+    return moved, before
+
+
+def test_mes_job_state_sequence(hil_cell):
+    """submit -> localise, plan, escape, execute, post_rotate, idle observed on `state`."""
+    backend, svc, mes = hil_cell
+    states = Recorder()
+    mes.subscribe("state", states)
+    res = mes.run_job("sim_soup_can", "demo-sim_soup_can", job="hil-1", timeout=60)
+    assert res["status"] == "succeeded", res
+    states.wait_for(lambda s: s["state"] == "idle")
+    assert [s["state"] for s in states.items] == SEQUENCE
+    assert res["stages"]["execute"]["cycles"] > 100
+    if backend == "stream_motion":
+        model = svc.stages.robot.simulator.model
+        assert model.stats.commands > 200 and not model.stats.alarms
+        assert res["stages"]["execute"]["backend"] == "stream_motion"
+
+
+def test_abort_during_execute_stops_within_two_cycles(hil_cell):
+    backend, svc, mes = hil_cell
+    states = Recorder()
+    mes.subscribe("state", states)
+    res = Recorder()
+    mes.subscribe("jobs/hil-2/result", res)
+    mes.submit("sim_soup_can", "demo-sim_soup_can", job="hil-2")
+    states.wait_for(lambda s: s["state"] == "execute", timeout=30)
+    time.sleep(0.4)  # well into the approach motion
+    t_sent = time.perf_counter()
+    reply = mes.command("abort", reason="test")
+    assert reply["state"] == "aborted"
+    out = res.wait_for(lambda r: True, timeout=10)
+    assert out["status"] == "aborted"
+    time.sleep(0.1)
+    moved, before = _moving_commands_after(backend, svc, t_sent)
+    assert before >= 8, "the arm was not moving when the abort was sent"
+    assert moved <= 2, f"{backend}: the arm moved for {moved} cycles after the abort"
+    q1 = svc.stages.robot.joints()
+    time.sleep(0.1)
+    assert np.abs(svc.stages.robot.joints() - q1).max() < 1e-6  # at rest
+    assert mes.state()["state"] == "aborted"
+    assert mes.job("hil-2")["status"] == "aborted"
+    # PackML recovery: reset (clear) -> stopped, reset -> idle; the next job runs
+    assert mes.command("reset")["state"] == "stopped"
+    assert mes.command("reset")["state"] == "idle"
+    # the next job plans from wherever the abort left the arm
+    assert mes.run_job("sim_soup_can", "demo-sim_soup_can", timeout=60)["status"] == "succeeded"
