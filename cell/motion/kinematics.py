@@ -590,6 +590,64 @@ class Kinematics:
             )
         return best
 
+    def ik_path(self, flange2base_seq: np.ndarray, q_start, branch: tuple[int, int] | None = None) -> np.ndarray:
+        """IK along a densely sampled pose path, continuing on one arm branch.
+
+        Each sample takes the solution nearest the previous sample's joints (first: nearest
+        ``q_start``) on ``branch`` (default: ``branch(q_start)``), so the joints follow the path
+        continuously unless it crosses a singularity or a limit.
+
+        Parameters
+        ----------
+        flange2base_seq : ndarray, shape (K, 4, 4)
+            Flange poses in ``base`` [m], finite rigid transforms.
+        q_start : array-like, shape (6,)
+            Joints [rad] at (or next to) the first pose.
+        branch : (shoulder_back, elbow), optional
+
+        Returns
+        -------
+        ndarray, shape (K, 6)
+            Joints [rad].
+
+        Raises
+        ------
+        InvalidPose
+            A pose is not a finite rigid transform.
+        UnreachablePose
+            A sample has no solution on the branch inside the limits (``detail['index']``).
+        """
+        seq = np.asarray(flange2base_seq, dtype=float)
+        if seq.ndim != 3 or seq.shape[1:] != (4, 4) or not np.all(np.isfinite(seq)):
+            raise InvalidPose(f"flange2base_seq must be a finite (K, 4, 4) array, got shape {seq.shape}")
+        r = seq[:, :3, :3]
+        if np.abs(r @ r.transpose(0, 2, 1) - np.eye(3)).max(initial=0.0) > POSE_TOL:
+            raise InvalidPose("flange2base_seq holds a non-rigid transform")
+        ref = _ref_tuple(q_start)
+        if ref is None:
+            raise InvalidJoints("ik_path needs q_start")
+        if branch is None:
+            branch = self.branch(ref)[:2]
+        br = (branch[0], branch[1])
+        out = []
+        for i, m in enumerate(seq.tolist()):
+            best, best_d = None, math.inf
+            r0, r1, r2, r3, r4, r5 = ref
+            for s in self._solutions(m, ref, False, br):
+                d0, d1, d2, d3, d4, d5 = s[0] - r0, s[1] - r1, s[2] - r2, s[3] - r3, s[4] - r4, s[5] - r5
+                d = d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3 + d4 * d4 + d5 * d5
+                if d < best_d:
+                    best, best_d = s, d
+            if best is None:
+                raise UnreachablePose(
+                    f"path sample {i}/{len(seq)} has no IK solution on branch {br} within the joint "
+                    f"limits (flange at ({m[0][3]:.4f}, {m[1][3]:.4f}, {m[2][3]:.4f}) m)",
+                    index=i, position=[m[0][3], m[1][3], m[2][3]],
+                )
+            out.append(best)
+            ref = best
+        return np.array(out).reshape(-1, 6)
+
     def within_limits(self, q, tol: float = LIMIT_EPS) -> bool:
         """True if joints ``q`` (6,) or (N, 6) [rad] are inside the position limits."""
         q = _as_joints(q)

@@ -1,0 +1,692 @@
+"""Trajectories for the LR Mate 200iD, sampled at the controller cycle, and their limit check.
+
+Every trajectory is a chain of rest-to-rest segments (Ruckig's community build has no offline
+intermediate waypoints, so waypoints are points of zero velocity and acceleration):
+
+- joint-space segments: one 6-DOF time-synchronised Ruckig profile (per-joint velocity,
+  acceleration and jerk limits times the speed override);
+- straight-line Cartesian segments: a 1-DOF Ruckig profile of the normalised path parameter
+  u in [0, 1] (translation ``u * L`` along the line, rotation ``u * theta`` about one fixed
+  axis), with u's limits derived from the Cartesian linear/angular limits; every cycle's TCP pose
+  is inverted with :meth:`Kinematics.ik_path` (nearest solution, same arm branch). If the joints
+  would exceed a limit (near a singularity), the whole segment is time-scaled down and replanned.
+
+Ruckig has no position limits in the community build either; :func:`check_trajectory` checks
+positions, and velocity, acceleration and jerk by finite differences, on the samples that are
+actually streamed. The driver calls it before moving anything.
+
+Speed override s in (0, 1] is a pure time scaling: velocity limits x s, acceleration x s^2,
+jerk x s^3, so a move at s = 0.5 follows the same path in twice the time.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cell.config import load_dataclass
+from cell.errors import ConfigError
+
+from .errors import (
+    CartesianPathInfeasible,
+    InvalidJoints,
+    TrajectoryGenerationFailed,
+    TrajectoryLimitViolation,
+    UnreachablePose,
+)
+from .kinematics import Kinematics, RobotConfig, _as_joints, _check_pose, load_robot_config
+from .types import GripperEvent, JointTrajectory
+
+Vec6 = tuple[float, float, float, float, float, float]
+# Joint positions this far beyond a limit are accepted (IK clamps within 1e-9 rad).
+POSITION_SLACK = 1e-9
+# Below these a Cartesian segment has no translation [m] / rotation [rad] to parameterise.
+MIN_LENGTH = 1e-9
+MIN_ANGLE = 1e-9
+
+
+# ------------------------------------------------------------------------------ config
+@dataclass(frozen=True)
+class JointLimits:
+    """Per-joint limits J1..J6 in URDF convention: positions [rad], velocity [rad/s],
+    acceleration [rad/s^2], jerk [rad/s^3]."""
+
+    lower: Vec6
+    upper: Vec6
+    velocity: Vec6
+    acceleration: Vec6
+    jerk: Vec6
+
+    def __post_init__(self):
+        for name in ("lower", "upper", "velocity", "acceleration", "jerk"):
+            v = getattr(self, name)
+            if len(v) != 6 or not all(math.isfinite(x) for x in v):
+                raise ConfigError(f"JointLimits.{name} must hold 6 finite numbers")
+        if any(lo >= hi for lo, hi in zip(self.lower, self.upper)):
+            raise ConfigError("JointLimits: lower must be < upper")
+        if any(x <= 0 for x in (*self.velocity, *self.acceleration, *self.jerk)):
+            raise ConfigError("JointLimits: velocity, acceleration and jerk limits must be > 0")
+
+    def scaled(self, speed_override: float) -> "JointLimits":
+        """Limits for planning at ``speed_override`` s (v x s, a x s^2, jerk x s^3)."""
+        s = _check_override(speed_override)
+        return JointLimits(
+            self.lower,
+            self.upper,
+            tuple(v * s for v in self.velocity),
+            tuple(a * s * s for a in self.acceleration),
+            tuple(j * s**3 for j in self.jerk),
+        )
+
+
+@dataclass(frozen=True)
+class CartesianLimits:
+    """Straight-line segment limits at speed override 1 (m, rad, s)."""
+
+    max_speed: float
+    max_acceleration: float
+    max_jerk: float
+    max_angular_speed: float
+    max_angular_acceleration: float
+    max_angular_jerk: float
+    retries: int = 6
+    slowdown_margin: float = 0.9
+
+
+@dataclass(frozen=True)
+class GraspMotionConfig:
+    """``motion.yaml`` ``grasp``: the grasp sequence's distances, angles and gripper timing."""
+
+    pregrasp_distance: float = 0.10
+    lift_distance: float = 0.10
+    post_rotation_angle: float = math.pi / 2
+    post_rotation_candidates: tuple[str, ...] = ("+y", "-y", "+x", "-x")
+    gripper_close_dwell: float = 0.5
+    gripper_open_at_start: bool = True
+    return_to: str = "start"
+    place_joints: tuple[float, ...] | None = None
+    release_at_place: bool = False
+
+
+@dataclass(frozen=True)
+class MotionConfig:
+    """``config/motion.yaml``."""
+
+    dt: float
+    speed_override: float
+    home_joints: Vec6
+    max_acceleration: Vec6
+    max_jerk: Vec6
+    cartesian: CartesianLimits
+    grasp: GraspMotionConfig
+    check_tolerance: float = 1e-6
+
+    def __post_init__(self):
+        if not 0.0 < self.dt <= 0.1:
+            raise ConfigError(f"motion.yaml: dt must be in (0, 0.1] s, got {self.dt}")
+        if not 0.0 < self.speed_override <= 1.0:
+            raise ConfigError("motion.yaml: speed_override must be in (0, 1]")
+        g = self.grasp
+        if not g.post_rotation_candidates or any(c not in ("+x", "-x", "+y", "-y") for c in g.post_rotation_candidates):
+            raise ConfigError("motion.yaml: grasp.post_rotation_candidates must be a non-empty list of +x, -x, +y, -y")
+        if g.return_to not in ("start", "place"):
+            raise ConfigError("motion.yaml: grasp.return_to must be start or place")
+        if g.return_to == "place" and (g.place_joints is None or len(g.place_joints) != 6):
+            raise ConfigError("motion.yaml: grasp.place_joints (6 values) required for return_to: place")
+        if min(g.pregrasp_distance, g.lift_distance, g.gripper_close_dwell) < 0:
+            raise ConfigError("motion.yaml: grasp distances and dwell must be >= 0")
+
+
+def load_motion_config(path: str | Path = "motion.yaml") -> MotionConfig:
+    """Load :class:`MotionConfig` (default ``config/motion.yaml``)."""
+    return load_dataclass(MotionConfig, path)
+
+
+def joint_limits_from(robot: RobotConfig, motion: MotionConfig) -> JointLimits:
+    """Positions and velocities from ``robot.yaml``, accelerations and jerks from ``motion.yaml``."""
+    return JointLimits(
+        lower=tuple(float(j.lower) for j in robot.joints),
+        upper=tuple(float(j.upper) for j in robot.joints),
+        velocity=tuple(float(j.max_velocity) for j in robot.joints),
+        acceleration=tuple(motion.max_acceleration),
+        jerk=tuple(motion.max_jerk),
+    )
+
+
+def load_joint_limits(robot_path: str | Path = "robot.yaml", motion_path: str | Path = "motion.yaml") -> JointLimits:
+    """The hard joint limits :func:`check_trajectory` enforces, from ``config/``."""
+    return joint_limits_from(load_robot_config(robot_path), load_motion_config(motion_path))
+
+
+def _check_override(s: float) -> float:
+    s = float(s)
+    if not (0.0 < s <= 1.0):
+        raise ConfigError(f"speed_override must be in (0, 1], got {s}")
+    return s
+
+
+# ------------------------------------------------------------------------------ check
+_KINDS = (
+    # name, finite-difference order, unit, time offset of the difference (in cycles, see below)
+    ("velocity", 1, "rad/s", -2.5),
+    ("acceleration", 2, "rad/s^2", -2.0),
+    ("jerk", 3, "rad/s^3", -1.5),
+)
+_PAD = 3  # rest samples prepended/appended: the robot is at rest before and after
+
+
+def _differences(positions: np.ndarray, dt: float) -> list[np.ndarray]:
+    """Velocity, acceleration, jerk by finite differences of rest-padded samples.
+
+    With 3 copies of the first/last sample on each side, the k-th difference row i is centred
+    at sample ``i + offset`` of the unpadded trajectory (offsets in ``_KINDS``). Differences of a
+    jerk-limited profile are averages of the true derivative, so they never exceed its bound.
+    """
+    p = np.concatenate([np.repeat(positions[:1], _PAD, 0), positions, np.repeat(positions[-1:], _PAD, 0)])
+    v = np.diff(p, axis=0) / dt
+    a = np.diff(v, axis=0) / dt
+    j = np.diff(a, axis=0) / dt
+    return [v, a, j]
+
+
+def limit_ratios(positions: np.ndarray, dt: float, limits: JointLimits) -> dict[str, float]:
+    """Max |derivative| / limit over all joints and samples, per kind (velocity, acceleration,
+    jerk) by finite differences on rest-padded samples ``positions`` (N, 6) [rad]."""
+    out = {}
+    for (kind, _, _, _), d in zip(_KINDS, _differences(np.asarray(positions, float), dt)):
+        lim = np.asarray(getattr(limits, kind))
+        out[kind] = float((np.abs(d) / lim).max(initial=0.0))
+    return out
+
+
+def check_trajectory(traj: JointTrajectory, limits: JointLimits, tolerance: float = 1e-6) -> None:
+    """Raise unless every controller-cycle sample of ``traj`` respects ``limits``.
+
+    Checks, in order: shape and finiteness; positions inside [lower, upper]; velocity,
+    acceleration and jerk by finite differences of the positions (what is streamed), with the
+    robot at rest before the first and after the last sample; segment and gripper-event indices.
+    The first violation of the lowest failing order is reported (position, velocity, ...).
+
+    Parameters
+    ----------
+    traj : JointTrajectory
+        ``positions`` (N, 6) [rad], URDF convention, at ``traj.dt`` [s].
+    limits : JointLimits
+        Hard limits (not speed-scaled).
+    tolerance : float
+        Relative slack on each derivative limit (rounding only).
+
+    Raises
+    ------
+    InvalidJoints
+        Wrong shape, NaN/inf, or non-positive dt.
+    TrajectoryLimitViolation
+        ``detail`` has joint (1..6), limit, value, max, time [s], index, segment.
+    """
+    p = np.asarray(traj.positions, dtype=float)
+    if p.ndim != 2 or p.shape[1] != 6 or len(p) == 0:
+        raise InvalidJoints(f"trajectory positions must have shape (N, 6), got {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise InvalidJoints("trajectory positions contain NaN or inf")
+    dt = float(traj.dt)
+    if not (dt > 0.0 and math.isfinite(dt)):
+        raise InvalidJoints(f"trajectory dt must be > 0, got {traj.dt}")
+    n = len(p)
+
+    def fail(kind, k, j, value, lim, unit, t):
+        seg = _segment_at(traj, k)
+        raise TrajectoryLimitViolation(
+            f"joint_{j + 1} {kind} {value:.6g} {unit} exceeds the limit {lim:.6g} {unit} at t = {t:.3f} s "
+            f"(sample {k}{f', segment {seg!r}' if seg else ''})",
+            joint=j + 1, limit=kind, value=float(value), max=float(lim), time=float(t), index=int(k), segment=seg,
+        )  # fmt: skip
+
+    lo, hi = np.asarray(limits.lower), np.asarray(limits.upper)
+    bad = (p < lo - POSITION_SLACK) | (p > hi + POSITION_SLACK)
+    if bad.any():
+        k, j = np.argwhere(bad)[0]
+        lim = lo[j] if p[k, j] < lo[j] else hi[j]
+        fail("position", k, j, p[k, j], lim, "rad", k * dt)
+    # Lowest derivative first: a position spike shows as velocity, acceleration and jerk
+    # violations, and the velocity one names the cause.
+    for (kind, _, unit, offset), d in zip(_KINDS, _differences(p, dt)):
+        lim = np.asarray(getattr(limits, kind))
+        over = np.abs(d) > lim * (1.0 + tolerance)
+        if over.any():
+            i, j = np.argwhere(over)[0]
+            t = min(max((i + offset) * dt, 0.0), (n - 1) * dt)
+            fail(kind, int(round(t / dt)), j, d[i, j], lim[j], unit, t)
+    for name, a, b in traj.segments:
+        if not (0 <= a <= b <= n):
+            raise InvalidJoints(f"segment {name!r} [{a}, {b}) outside the {n} samples")
+    for ev in traj.gripper_events:
+        if not 0 <= ev.index < n:
+            raise InvalidJoints(f"gripper event {ev.action!r} at sample {ev.index} outside the {n} samples")
+
+
+def _segment_at(traj: JointTrajectory, k: int) -> str | None:
+    for name, a, b in traj.segments:
+        if a <= k < b:
+            return name
+    return traj.segments[-1][0] if traj.segments and k >= traj.segments[-1][2] - 1 else None
+
+
+# ------------------------------------------------------------------------------ planning
+def _ruckig_samples(p0, p1, vmax, amax, jmax, dt: float, what: str):
+    """Rest-to-rest Ruckig profile p0 -> p1 (n DOF) sampled at k * dt; the duration is rounded up
+    to a whole number of cycles by Ruckig itself (Discrete), so the last sample is the target."""
+    from ruckig import DurationDiscretization, InputParameter, Result, Ruckig, RuckigError, Trajectory
+
+    dofs = len(p0)
+    otg = Ruckig(dofs, dt)
+    inp = InputParameter(dofs)
+    inp.current_position = list(p0)
+    inp.current_velocity = [0.0] * dofs
+    inp.current_acceleration = [0.0] * dofs
+    inp.target_position = list(p1)
+    inp.target_velocity = [0.0] * dofs
+    inp.target_acceleration = [0.0] * dofs
+    inp.max_velocity = list(vmax)
+    inp.max_acceleration = list(amax)
+    inp.max_jerk = list(jmax)
+    inp.duration_discretization = DurationDiscretization.Discrete
+    traj = Trajectory(dofs)
+    try:
+        res = otg.calculate(inp, traj)
+    except RuckigError as e:
+        raise TrajectoryGenerationFailed(f"{what}: Ruckig rejected the input: {str(e).splitlines()[0]}") from e
+    if res not in (Result.Working, Result.Finished):
+        raise TrajectoryGenerationFailed(f"{what}: Ruckig returned {res}")
+    n = max(int(round(traj.duration / dt)), 0)
+    pos = np.empty((n + 1, dofs))
+    vel = np.empty((n + 1, dofs))
+    acc = np.empty((n + 1, dofs))
+    for k in range(n + 1):
+        pos[k], vel[k], acc[k] = traj.at_time(k * dt)
+    pos[-1] = p1
+    vel[-1] = 0.0
+    acc[-1] = 0.0
+    return pos, vel, acc
+
+
+def _check_in_limits(q: np.ndarray, limits: JointLimits, what: str) -> None:
+    lo, hi = np.asarray(limits.lower), np.asarray(limits.upper)
+    bad = np.flatnonzero((q < lo - POSITION_SLACK) | (q > hi + POSITION_SLACK))
+    if bad.size:
+        j = int(bad[0])
+        raise TrajectoryLimitViolation(
+            f"{what}: joint_{j + 1} = {q[j]:.6f} rad outside [{lo[j]:.6f}, {hi[j]:.6f}] rad",
+            joint=j + 1, limit="position", value=float(q[j]), time=0.0, index=0, segment=what,
+        )  # fmt: skip
+
+
+def plan_joint_move(q_start, q_goal, limits: JointLimits, dt: float = 0.008, speed_override: float = 1.0,
+                    name: str = "move") -> JointTrajectory:  # fmt: skip
+    """Time-synchronised, jerk-limited rest-to-rest joint move (Ruckig), checked.
+
+    Parameters
+    ----------
+    q_start, q_goal : array-like, shape (6,)
+        URDF joints [rad], inside the position limits.
+    limits : JointLimits
+        Hard limits; planned at ``limits.scaled(speed_override)``.
+    dt : float
+        Controller cycle [s].
+    speed_override : float
+        0 < s <= 1.
+    name : str
+        Segment name.
+
+    Returns
+    -------
+    JointTrajectory
+        Samples at k * dt from ``q_start`` to exactly ``q_goal``, one segment ``name``.
+
+    Raises
+    ------
+    InvalidJoints, TrajectoryLimitViolation, TrajectoryGenerationFailed
+    """
+    q0 = _as_joints(q_start, "q_start").reshape(6)
+    q1 = _as_joints(q_goal, "q_goal").reshape(6)
+    _check_in_limits(q0, limits, f"{name} start")
+    _check_in_limits(q1, limits, f"{name} goal")
+    lim = limits.scaled(speed_override)
+    pos, vel, acc = _ruckig_samples(q0, q1, lim.velocity, lim.acceleration, lim.jerk, dt, name)
+    traj = JointTrajectory(dt=dt, positions=pos, velocities=vel, accelerations=acc, segments=[(name, 0, len(pos))])
+    check_trajectory(traj, limits)
+    return traj
+
+
+def _rotvec_to_matrices(axis: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """Rodrigues for a unit ``axis`` (3,) and ``angles`` (K,) -> (K, 3, 3)."""
+    kx = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    s, c = np.sin(angles)[:, None, None], np.cos(angles)[:, None, None]
+    return np.eye(3) + s * kx + (1.0 - c) * (kx @ kx)
+
+
+def _rotation_log(r: np.ndarray) -> np.ndarray:
+    """Rotation vector (3,) [rad] of a rotation matrix (3, 3) (angle in [0, pi])."""
+    w = 0.5 * np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    sin_t = float(np.linalg.norm(w))
+    cos_t = max(-1.0, min(1.0, (float(np.trace(r)) - 1.0) / 2.0))
+    theta = math.atan2(sin_t, cos_t)
+    if theta < 1e-12:
+        return w
+    if math.pi - theta > 1e-6:
+        return w * (theta / sin_t)
+    # Near pi the skew part vanishes; (R + I) / 2 ~ a a^T gives the axis, w its sign.
+    b = 0.5 * (r + np.eye(3))
+    i = int(np.argmax(np.diag(b)))
+    a = b[:, i] / math.sqrt(max(b[i, i], 1e-300))
+    a /= np.linalg.norm(a)
+    if float(a @ w) < 0.0:
+        a = -a
+    return a * theta
+
+
+def _fd_derivatives(q: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Central-difference velocity/acceleration of samples that start and end at rest."""
+    v = np.zeros_like(q)
+    a = np.zeros_like(q)
+    if len(q) > 2:
+        v[1:-1] = (q[2:] - q[:-2]) / (2.0 * dt)
+        a[1:-1] = (q[2:] - 2.0 * q[1:-1] + q[:-2]) / (dt * dt)
+    return v, a
+
+
+def plan_cartesian_segment(kin: Kinematics, q_start, goal_tcp2base: np.ndarray, tcp2flange: np.ndarray,
+                           limits: JointLimits, cartesian: CartesianLimits, dt: float = 0.008,
+                           speed_override: float = 1.0, name: str = "line") -> JointTrajectory:  # fmt: skip
+    """Straight-line TCP motion from ``FK(q_start)`` to ``goal_tcp2base``, rest to rest.
+
+    The TCP position moves along the segment and the orientation turns about one fixed axis
+    (``R(u) = R0 @ exp(u * log(R0^T R1))``), both by the same path parameter u in [0, 1] whose
+    time law is a 1-DOF Ruckig profile with ``vmax_u = min(v / L, w / theta)`` (likewise for
+    acceleration and jerk, Cartesian limits x override^k). Each sample is inverted with IK on the
+    start configuration's arm branch. If the joints would exceed a velocity/acceleration/jerk
+    limit, u's limits are time-scaled down (up to ``cartesian.retries`` times).
+
+    Parameters
+    ----------
+    kin : Kinematics
+    q_start : array-like, shape (6,)
+        Joints [rad] at the segment start.
+    goal_tcp2base : ndarray, shape (4, 4)
+        TCP goal pose in ``base`` [m].
+    tcp2flange : ndarray, shape (4, 4)
+        Tool.
+    limits, cartesian, dt, speed_override, name
+        Joint limits (hard), Cartesian limits, cycle [s], override, segment name.
+
+    Returns
+    -------
+    JointTrajectory
+        One segment ``name``; velocities/accelerations by central differences.
+
+    Raises
+    ------
+    CartesianPathInfeasible
+        A sample has no IK solution on the branch within the limits, or the joints exceed their
+        limits even after the slow-downs.
+    """
+    q0 = _as_joints(q_start, "q_start").reshape(6)
+    _check_in_limits(q0, limits, f"{name} start")
+    goal = _check_pose(goal_tcp2base, "goal_tcp2base")
+    tool = _check_pose(tcp2flange, "tcp2flange")
+    flange2tcp = np.linalg.inv(tool)
+    start = kin.tcp2base(q0, tool)
+    p0, r0 = start[:3, 3], start[:3, :3]
+    dp = goal[:3, 3] - p0
+    length = float(np.linalg.norm(dp))
+    rv = _rotation_log(r0.T @ goal[:3, :3])
+    angle = float(np.linalg.norm(rv))
+    if length < MIN_LENGTH and angle < MIN_ANGLE:
+        z = np.zeros((1, 6))
+        return JointTrajectory(dt=dt, positions=q0[None].copy(), velocities=z, accelerations=z.copy(), segments=[(name, 0, 1)])
+    axis = rv / angle if angle >= MIN_ANGLE else np.zeros(3)
+    s = _check_override(speed_override)
+    c = cartesian
+
+    def u_limit(lin: float, ang: float) -> float:
+        cands = []
+        if length >= MIN_LENGTH:
+            cands.append(lin / length)
+        if angle >= MIN_ANGLE:
+            cands.append(ang / angle)
+        return min(cands)
+
+    base_v = u_limit(c.max_speed, c.max_angular_speed) * s
+    base_a = u_limit(c.max_acceleration, c.max_angular_acceleration) * s * s
+    base_j = u_limit(c.max_jerk, c.max_angular_jerk) * s**3
+    branch = kin.branch(q0)[:2]
+    scale = 1.0
+    ratios = {}
+    for _attempt in range(c.retries + 1):
+        u, _, _ = _ruckig_samples([0.0], [1.0], [base_v * scale], [base_a * scale**2], [base_j * scale**3], dt, name)
+        u = u[:, 0]
+        tcp = np.zeros((len(u), 4, 4))
+        tcp[:, :3, :3] = r0 @ _rotvec_to_matrices(axis, u * angle) if angle >= MIN_ANGLE else r0
+        tcp[:, :3, 3] = p0 + u[:, None] * dp
+        tcp[:, 3, 3] = 1.0
+        try:
+            q = kin.ik_path(tcp @ flange2tcp, q0, branch)
+        except UnreachablePose as e:
+            raise CartesianPathInfeasible(
+                f"segment {name!r}: {e.message}", segment=name, **{k: v for k, v in e.detail.items()}
+            ) from e
+        if np.abs(q[0] - q0).max() > 1e-6:
+            raise CartesianPathInfeasible(f"segment {name!r}: IK does not continue from q_start (singular start)", segment=name)
+        q[0] = q0
+        ratios = limit_ratios(q, dt, limits)
+        if all(r <= 1.0 for r in ratios.values()):
+            v, a = _fd_derivatives(q, dt)
+            return JointTrajectory(dt=dt, positions=q, velocities=v, accelerations=a, segments=[(name, 0, len(q))])
+        m = c.slowdown_margin
+        scale *= min(m / ratios["velocity"], math.sqrt(m / ratios["acceleration"]), (m / ratios["jerk"]) ** (1.0 / 3.0), 1.0)
+    worst = max(ratios, key=ratios.get)
+    raise CartesianPathInfeasible(
+        f"segment {name!r}: joint {worst} {ratios[worst]:.2f}x its limit even at {scale:.3g}x the Cartesian "
+        f"speed (singularity on the path?)",
+        segment=name, limit=worst, ratio=ratios[worst], scale=scale,
+    )  # fmt: skip
+
+
+def _hold(q: np.ndarray, dt: float, duration: float, name: str) -> JointTrajectory:
+    n = max(int(math.ceil(duration / dt - 1e-9)), 0) + 1
+    z = np.zeros((n, 6))
+    return JointTrajectory(dt=dt, positions=np.repeat(q[None], n, 0), velocities=z, accelerations=z.copy(), segments=[(name, 0, n)])
+
+
+def concatenate(parts: list[JointTrajectory], gripper_events: list[GripperEvent] | None = None) -> JointTrajectory:
+    """Chain rest-to-rest trajectories: each part's first sample is the previous part's last
+    (kept once). Segment indices are shifted; the shared sample starts the later segment.
+
+    Raises
+    ------
+    InvalidJoints
+        Parts do not join (> 1e-9 rad) or have different dt.
+    """
+    if not parts:
+        raise InvalidJoints("nothing to concatenate")
+    dt = parts[0].dt
+    pos, vel, acc, segs = [parts[0].positions], [parts[0].velocities], [parts[0].accelerations], []
+    offset = 0
+    for i, part in enumerate(parts):
+        if abs(part.dt - dt) > 1e-12:
+            raise InvalidJoints("parts have different dt")
+        if i > 0:
+            prev_last = pos[-1][-1]
+            if np.abs(part.positions[0] - prev_last).max() > 1e-9:
+                raise InvalidJoints(f"part {i} does not start where part {i - 1} ends")
+            pos.append(part.positions[1:])
+            vel.append(part.velocities[1:])
+            acc.append(part.accelerations[1:])
+        n = len(part.positions)
+        for name, _, _ in part.segments:
+            segs.append([name, offset, offset + n - 1])
+        offset += n - 1
+    segs[-1][2] = offset + 1
+    return JointTrajectory(dt=dt, positions=np.concatenate(pos), velocities=np.concatenate(vel),
+                           accelerations=np.concatenate(acc), segments=[tuple(s) for s in segs],
+                           gripper_events=list(gripper_events or []))  # fmt: skip
+
+
+def _horizontal_axis(tcp2base: np.ndarray, which: str) -> np.ndarray | None:
+    """Unit horizontal axis through the TCP: the base-xy projection of the TCP's ``which`` axis
+    ("x" or "y"), or None if that axis is too close to vertical to define one."""
+    a = tcp2base[:3, 0 if which == "x" else 1].copy()
+    a[2] = 0.0
+    n = float(np.linalg.norm(a))
+    return a / n if n > 0.3 else None
+
+
+def plan_grasp_motion(grasp_tcp2base: np.ndarray, q_start, tcp2flange: np.ndarray, *, kin: Kinematics | None = None,
+                      config: MotionConfig | None = None, limits: JointLimits | None = None,
+                      dt: float | None = None, speed_override: float | None = None,
+                      return_joints=None) -> JointTrajectory:  # fmt: skip
+    """Plan the whole grasp: start -> pre-grasp -> approach -> close -> lift -> 90 deg turn -> return.
+
+    Segments (named in ``JointTrajectory.segments``):
+
+    - ``to_pregrasp``: joint move to the pre-grasp pose, the grasp pose backed off by
+      ``grasp.pregrasp_distance`` along -approach (TCP -z);
+    - ``approach``: straight line to the grasp pose;
+    - ``grasp``: rest for ``grasp.gripper_close_dwell`` s, ``GripperEvent("close")`` at its start;
+    - ``lift``: straight line ``grasp.lift_distance`` up along base +z, orientation fixed;
+    - ``rotate``: ``grasp.post_rotation_angle`` about a horizontal axis through the TCP (paper
+      sec. 4.2), TCP position fixed. Candidates (``grasp.post_rotation_candidates``): the
+      horizontal projection of the TCP x or y axis, either sense; the fastest feasible one is
+      taken (one sense often drives the wrist through q5 = 0, the other does not);
+    - ``return``: joint move to ``return_joints`` (default: ``q_start``, or ``grasp.place_joints``
+      with ``return_to: place``).
+
+    The pre-grasp IK solutions are tried nearest ``q_start`` first; the first whose approach,
+    lift and rotation can all be followed on its arm branch wins.
+
+    Parameters
+    ----------
+    grasp_tcp2base : ndarray, shape (4, 4)
+        Grasp pose of the TCP in ``base`` [m]; TCP z = approach direction (palm -> object).
+    q_start : array-like, shape (6,)
+        Current (home) joints [rad], URDF convention.
+    tcp2flange : ndarray, shape (4, 4)
+        Tool (the gripper configuration's TCP in the flange frame).
+    kin, config, limits : optional
+        Defaults from ``config/robot.yaml`` and ``config/motion.yaml``.
+    dt, speed_override : float, optional
+        Override ``config.dt`` (0.008 / 0.004 s) and ``config.speed_override``.
+    return_joints : array-like, shape (6,), optional
+
+    Returns
+    -------
+    JointTrajectory
+        Checked with :func:`check_trajectory`; starts at ``q_start`` and ends at rest.
+
+    Raises
+    ------
+    InvalidPose, InvalidJoints
+        Malformed or NaN inputs.
+    UnreachablePose
+        The grasp or pre-grasp pose has no IK solution in the limits (raised before any
+        trajectory is planned).
+    CartesianPathInfeasible
+        No arm configuration can follow approach, lift and rotation.
+    """
+    kin = kin or Kinematics.from_config()
+    cfg = config or load_motion_config()
+    limits = limits or joint_limits_from(kin.robot, cfg)
+    dt = float(dt if dt is not None else cfg.dt)
+    s = _check_override(speed_override if speed_override is not None else cfg.speed_override)
+    g = cfg.grasp
+    q0 = _as_joints(q_start, "q_start").reshape(6)
+    _check_in_limits(q0, limits, "start")
+    grasp = _check_pose(grasp_tcp2base, "grasp_tcp2base")
+    tool = _check_pose(tcp2flange, "tcp2flange")
+    if return_joints is not None:
+        q_ret = _as_joints(return_joints, "return_joints").reshape(6)
+    elif g.return_to == "place":
+        q_ret = np.asarray(g.place_joints, dtype=float)
+    else:
+        q_ret = q0.copy()
+    _check_in_limits(q_ret, limits, "return")
+
+    # Reachability first: no trajectory is planned for a pose the arm cannot take.
+    try:
+        kin.ik_tcp(grasp, tool, q0)
+    except UnreachablePose as e:
+        raise UnreachablePose(f"grasp pose unreachable: {e.message}", waypoint="grasp", **e.detail) from e
+    pre = grasp.copy()
+    pre[:3, 3] -= g.pregrasp_distance * grasp[:3, 2]
+    try:
+        pre_solutions = kin.ik_tcp(pre, tool, q0)
+    except UnreachablePose as e:
+        raise UnreachablePose(f"pre-grasp pose unreachable: {e.message}", waypoint="pregrasp", **e.detail) from e
+    lift = grasp.copy()
+    lift[2, 3] += g.lift_distance
+    rotations = []
+    for cand in g.post_rotation_candidates:
+        axis = _horizontal_axis(lift, cand[1])
+        if axis is None:
+            continue
+        sign = 1.0 if cand[0] == "+" else -1.0
+        t = lift.copy()
+        t[:3, :3] = _rotvec_to_matrices(axis, np.array([sign * g.post_rotation_angle]))[0] @ lift[:3, :3]
+        rotations.append((cand, t))
+
+    cart = cfg.cartesian
+    reasons = []
+    for q_pre in pre_solutions:
+        try:
+            approach = plan_cartesian_segment(kin, q_pre, grasp, tool, limits, cart, dt, s, "approach")
+            lift_seg = plan_cartesian_segment(kin, approach.positions[-1], lift, tool, limits, cart, dt, s, "lift")
+            rot_seg, last = None, None
+            for cand, goal in rotations:
+                try:
+                    seg = plan_cartesian_segment(kin, lift_seg.positions[-1], goal, tool, limits, cart, dt, s, "rotate")
+                except CartesianPathInfeasible as e:
+                    last = CartesianPathInfeasible(f"rotation {cand}: {e.message}", **e.detail)
+                    continue
+                if rot_seg is None or len(seg.positions) < len(rot_seg.positions):
+                    rot_seg = seg
+            if rot_seg is None:
+                raise last or CartesianPathInfeasible("no horizontal rotation axis through the TCP")
+        except CartesianPathInfeasible as e:
+            reasons.append(f"branch {kin.branch(q_pre)}: {e.message}")
+            continue
+        to_pre = plan_joint_move(q0, q_pre, limits, dt, s, "to_pregrasp")
+        hold = _hold(approach.positions[-1], dt, g.gripper_close_dwell, "grasp")
+        back = plan_joint_move(rot_seg.positions[-1], q_ret, limits, dt, s, "return")
+        parts = [to_pre, approach, hold, lift_seg, rot_seg, back]
+        close_at = sum(len(p.positions) - 1 for p in parts[:2])
+        events = [GripperEvent(0, "open")] if g.gripper_open_at_start else []
+        events.append(GripperEvent(close_at, "close"))
+        traj = concatenate(parts)
+        if g.release_at_place and g.return_to == "place" and return_joints is None:
+            events.append(GripperEvent(len(traj.positions) - 1, "open"))
+        traj = JointTrajectory(dt=traj.dt, positions=traj.positions, velocities=traj.velocities,
+                               accelerations=traj.accelerations, segments=traj.segments, gripper_events=events)  # fmt: skip
+        check_trajectory(traj, limits, cfg.check_tolerance)
+        return traj
+    raise CartesianPathInfeasible(
+        "no arm configuration follows approach, lift and rotation: " + "; ".join(reasons), reasons=reasons
+    )
+
+
+__all__ = [
+    "CartesianLimits",
+    "GraspMotionConfig",
+    "JointLimits",
+    "MotionConfig",
+    "check_trajectory",
+    "concatenate",
+    "joint_limits_from",
+    "limit_ratios",
+    "load_joint_limits",
+    "load_motion_config",
+    "plan_cartesian_segment",
+    "plan_grasp_motion",
+    "plan_joint_move",
+]

@@ -1,0 +1,271 @@
+"""Trajectories: grasp motion (straight lines, 90-degree turn, rest-to-rest, limits), joint moves,
+and the sampled limit checker with named errors. Real Ruckig, real IK."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from cell.motion.errors import CartesianPathInfeasible, InvalidJoints, TrajectoryLimitViolation, UnreachablePose
+from cell.motion.kinematics import Kinematics
+from cell.motion.trajectory import (
+    check_trajectory,
+    joint_limits_from,
+    limit_ratios,
+    load_joint_limits,
+    load_motion_config,
+    plan_cartesian_segment,
+    plan_grasp_motion,
+    plan_joint_move,
+)
+from cell.motion.types import JointTrajectory
+
+
+@pytest.fixture(scope="module")
+def kin():
+    return Kinematics.from_config()
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_motion_config()
+
+
+@pytest.fixture(scope="module")
+def limits(kin, cfg):
+    return joint_limits_from(kin.robot, cfg)
+
+
+@pytest.fixture(scope="module")
+def tool():
+    """A gripper whose TCP is 0.15 m out along the flange z axis."""
+    t = np.eye(4)
+    t[2, 3] = 0.15
+    return t
+
+
+def _top_down(x, y, z, yaw=0.0):
+    """TCP pose with z (approach) pointing down, rotated by ``yaw`` about base z."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    t = np.eye(4)
+    t[:3, :3] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ np.diag([1.0, -1.0, -1.0])
+    t[:3, 3] = [x, y, z]
+    return t
+
+
+@pytest.fixture(scope="module")
+def grasp_traj(kin, cfg, tool):
+    return plan_grasp_motion(_top_down(0.45, 0.05, -0.20, 0.3), np.array(cfg.home_joints), tool, kin=kin, config=cfg)
+
+
+def _seg(traj, name):
+    for n, a, b in traj.segments:
+        if n == name:
+            return a, b
+    raise KeyError(name)
+
+
+def _line_deviation(points):
+    """Max distance [m] of points (K, 3) from the line through the first and last point."""
+    d = points[-1] - points[0]
+    d = d / np.linalg.norm(d)
+    rel = points - points[0]
+    return float(np.linalg.norm(rel - np.outer(rel @ d, d), axis=1).max())
+
+
+def test_grasp_motion_passes_checker_and_rests_at_ends(grasp_traj, limits, cfg):
+    """The grasp trajectory passes check_trajectory, starts at home and ends at rest at home."""
+    t = grasp_traj
+    check_trajectory(t, limits)
+    assert t.dt == cfg.dt
+    assert [s[0] for s in t.segments] == ["to_pregrasp", "approach", "grasp", "lift", "rotate", "return"]
+    assert t.segments[0][1] == 0 and t.segments[-1][2] == len(t.positions)
+    assert all(a <= b for _, a, b in t.segments)
+    np.testing.assert_allclose(t.positions[0], cfg.home_joints, atol=1e-12)
+    np.testing.assert_allclose(t.positions[-1], cfg.home_joints, atol=1e-12)
+    for k in (0, -1):
+        assert np.abs(t.velocities[k]).max() < 1e-9 and np.abs(t.accelerations[k]).max() < 1e-9
+    # the streamed samples come to rest: last-cycle speed is a jerk ramp's tail, << v_max
+    assert (np.abs(np.diff(t.positions[-2:], axis=0)) / t.dt).max() < 0.01
+    assert (np.abs(np.diff(t.positions[:2], axis=0)) / t.dt).max() < 0.01
+    assert t.positions.shape == t.velocities.shape == t.accelerations.shape
+
+
+def test_approach_and_lift_are_straight_lines(grasp_traj, kin, tool):
+    """Approach ends at the grasp pose along TCP z; lift goes straight up 0.10 m; both < 0.1 mm
+    off the line with constant orientation."""
+    t = grasp_traj
+    grasp = _top_down(0.45, 0.05, -0.20, 0.3)
+    for name in ("approach", "lift"):
+        a, b = _seg(t, name)
+        tcp = kin.tcp2base_batch(t.positions[a : b + 1], tool)
+        assert b - a > 10
+        assert _line_deviation(tcp[:, :3, 3]) < 1e-4, name
+        assert np.abs(tcp[:, :3, :3] - tcp[0, :3, :3]).max() < 1e-6, name
+    a, b = _seg(t, "approach")
+    tcp = kin.tcp2base_batch(t.positions[[a, b]], tool)
+    np.testing.assert_allclose(tcp[1], grasp, atol=1e-6)
+    np.testing.assert_allclose(tcp[1, :3, 3] - tcp[0, :3, 3], 0.10 * grasp[:3, 2], atol=1e-6)
+    a, b = _seg(t, "lift")
+    tcp = kin.tcp2base_batch(t.positions[[a, b]], tool)
+    np.testing.assert_allclose(tcp[1, :3, 3] - tcp[0, :3, 3], [0, 0, 0.10], atol=1e-6)
+
+
+def test_gripper_closes_at_rest_at_the_grasp_pose(grasp_traj):
+    """GripperEvent close at the start of the grasp dwell, where the robot rests."""
+    a, b = _seg(grasp_traj, "grasp")
+    actions = [(e.index, e.action) for e in grasp_traj.gripper_events]
+    assert actions == [(0, "open"), (a, "close")]
+    assert b - a >= int(0.5 / grasp_traj.dt)
+    assert np.abs(grasp_traj.positions[a:b] - grasp_traj.positions[a]).max() == 0.0
+
+
+def test_post_rotation_turns_tcp_90deg_about_horizontal_axis(grasp_traj, kin, tool):
+    """Rotate: TCP stays put and turns 90 deg about one fixed horizontal axis."""
+    a, b = _seg(grasp_traj, "rotate")
+    tcp = kin.tcp2base_batch(grasp_traj.positions[a : b + 1], tool)
+    assert np.abs(tcp[:, :3, 3] - tcp[0, :3, 3]).max() < 1e-4
+    rel = tcp[-1, :3, :3] @ tcp[0, :3, :3].T  # rotation in base
+    angle = math.acos(max(-1.0, min(1.0, (np.trace(rel) - 1) / 2)))
+    assert angle == pytest.approx(math.pi / 2, abs=1e-6)
+    axis = np.array([rel[2, 1] - rel[1, 2], rel[0, 2] - rel[2, 0], rel[1, 0] - rel[0, 1]])
+    axis /= np.linalg.norm(axis)
+    assert abs(axis[2]) < 1e-6
+    # every intermediate orientation lies on the same one-axis rotation
+    for k in range(1, len(tcp) - 1, 25):
+        r = tcp[k, :3, :3] @ tcp[0, :3, :3].T
+        w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+        if np.linalg.norm(w) > 1e-6:
+            assert abs(abs(w @ axis) / np.linalg.norm(w) - 1.0) < 1e-6
+    # the approach axis ends horizontal
+    assert abs(tcp[-1, 2, 2]) < 1e-6
+
+
+def test_grasp_motion_at_4ms_and_to_a_place_pose(kin, cfg, tool, limits):
+    """dt = 4 ms and a return to a separate place pose also pass the checker."""
+    place = np.array([-0.6, 0.2, -0.2, 0.0, -1.2, 0.0])
+    c = dataclasses.replace(cfg, grasp=dataclasses.replace(cfg.grasp, return_to="place", place_joints=tuple(place), release_at_place=True))
+    t = plan_grasp_motion(_top_down(0.40, -0.10, -0.15), np.array(cfg.home_joints), tool, kin=kin, config=c, dt=0.004, speed_override=1.0)
+    assert t.dt == 0.004
+    check_trajectory(t, limits)
+    np.testing.assert_allclose(t.positions[-1], place, atol=1e-12)
+    assert t.gripper_events[-1].action == "open" and t.gripper_events[-1].index == len(t.positions) - 1
+
+
+def test_velocity_spike_is_rejected_with_named_error(grasp_traj, limits):
+    """One sample moved by 0.1 rad on joint 2 -> trajectory_limit_violation naming joint_2 velocity."""
+    p = grasp_traj.positions.copy()
+    k = len(p) // 2
+    p[k, 1] += 0.1
+    bad = dataclasses.replace(grasp_traj, positions=p)
+    with pytest.raises(TrajectoryLimitViolation, match=r"joint_2 velocity .* exceeds the limit") as e:
+        check_trajectory(bad, limits)
+    assert e.value.code == "trajectory_limit_violation"
+    d = e.value.detail
+    assert d["joint"] == 2 and d["limit"] == "velocity"
+    assert abs(d["time"] - k * grasp_traj.dt) <= grasp_traj.dt
+    assert d["segment"] is not None
+
+
+def test_checker_catches_position_acceleration_and_jerk(limits):
+    """Out-of-range positions, an acceleration step and a start that is not at rest are rejected."""
+    dt = 0.008
+    n = 200
+    q = np.zeros((n, 6))
+    q[:, 4] = -1.0
+    z = np.zeros_like(q)
+    ok = JointTrajectory(dt=dt, positions=q, velocities=z, accelerations=z)
+    check_trajectory(ok, limits)
+    p = q.copy()
+    p[50:, 0] = limits.upper[0] + 0.01
+    with pytest.raises(TrajectoryLimitViolation, match="joint_1 position"):
+        check_trajectory(dataclasses.replace(ok, positions=p), limits)
+    # constant acceleration above the J3 limit from rest: acceleration is the first violation
+    t = np.arange(n) * dt
+    p = q.copy()
+    p[:, 2] = 0.5 * (limits.acceleration[2] * 1.5) * np.minimum(t, 0.1) ** 2
+    with pytest.raises(TrajectoryLimitViolation, match="joint_3 (acceleration|jerk)"):
+        check_trajectory(dataclasses.replace(ok, positions=p), limits)
+    # starts moving at full speed: the implied jump from rest is a velocity/accel/jerk violation
+    p = q.copy()
+    p[:, 5] = 0.5 * limits.velocity[5] * t
+    with pytest.raises(TrajectoryLimitViolation, match="joint_6"):
+        check_trajectory(dataclasses.replace(ok, positions=p), limits)
+    nan = q.copy()
+    nan[3, 3] = np.nan
+    with pytest.raises(InvalidJoints, match="NaN"):
+        check_trajectory(dataclasses.replace(ok, positions=nan), limits)
+
+
+def test_unreachable_grasp_raises_before_any_trajectory(kin, cfg, tool):
+    """A grasp 1.5 m away raises UnreachablePose; so does a NaN pose (InvalidPose) / NaN start."""
+    with pytest.raises(UnreachablePose, match="grasp pose unreachable") as e:
+        plan_grasp_motion(_top_down(1.5, 0.0, -0.2), np.array(cfg.home_joints), tool, kin=kin, config=cfg)
+    assert e.value.code == "unreachable_pose" and e.value.detail["waypoint"] == "grasp"
+    bad = _top_down(0.45, 0.0, -0.2)
+    bad[1, 3] = np.nan
+    with pytest.raises(Exception, match="NaN") as e:
+        plan_grasp_motion(bad, np.array(cfg.home_joints), tool, kin=kin, config=cfg)
+    assert e.value.code == "invalid_pose"
+    with pytest.raises(InvalidJoints, match="NaN"):
+        plan_grasp_motion(_top_down(0.45, 0.0, -0.2), [0, 0, np.nan, 0, -1, 0], tool, kin=kin, config=cfg)
+
+
+def test_joint_move_rest_to_rest_and_override(limits):
+    """plan_joint_move hits the goal exactly, passes the checker, and override 0.5 doubles the time."""
+    q0 = np.array([0.0, 0.0, 0.0, 0.0, -1.5, 0.0])
+    q1 = np.array([1.2, 0.4, -0.3, 2.0, -0.5, -3.0])
+    fast = plan_joint_move(q0, q1, limits, 0.008, 1.0)
+    slow = plan_joint_move(q0, q1, limits, 0.008, 0.5)
+    for t in (fast, slow):
+        check_trajectory(t, limits)
+        np.testing.assert_array_equal(t.positions[-1], q1)
+        np.testing.assert_array_equal(t.positions[0], q0)
+        assert t.segments == [("move", 0, len(t.positions))]
+    assert slow.duration == pytest.approx(2 * fast.duration, abs=2 * 0.008)
+    r = limit_ratios(fast.positions, fast.dt, limits)
+    assert max(r.values()) > 0.9  # time-optimal: some limit is (nearly) reached
+    with pytest.raises(TrajectoryLimitViolation, match="joint_5 = .* outside"):
+        plan_joint_move(q0, [0, 0, 0, 0, 3.0, 0], limits)
+    assert len(plan_joint_move(q0, q0, limits).positions) == 1
+
+
+def test_cartesian_segment_slows_down_near_singularity(kin, limits, cfg, tool):
+    """A 0.35 m line with fixed orientation passing the wrist singularity (q5 = -0.01) needs fast
+    J4/J6 motion: the segment is time-scaled until the joints fit and still passes the checker."""
+    def line(q5):
+        q0 = np.array([-0.25, 0.3, 0.2, 0.0, q5, 0.0])
+        goal = kin.tcp2base(q0, tool)
+        goal[1, 3] = -goal[1, 3]
+        return plan_cartesian_segment(kin, q0, goal, tool, limits, cfg.cartesian, 0.008, 1.0, "line")
+
+    easy, hard = line(-0.3), line(-0.01)
+    for t in (easy, hard):
+        check_trajectory(t, limits)
+        tcp = kin.tcp2base_batch(t.positions, tool)
+        assert _line_deviation(tcp[:, :3, 3]) < 1e-4
+    assert hard.duration > 2.5 * easy.duration  # slowed down, not clipped
+    assert max(limit_ratios(hard.positions, hard.dt, limits).values()) <= 1.0
+
+
+def test_cartesian_segment_off_branch_is_named_error(kin, limits, cfg, tool):
+    """A line leaving the reachable workspace is cartesian_path_infeasible, not a partial path."""
+    q0 = np.array([0.0, 0.3, 0.0, 0.0, -1.2, 0.0])
+    goal = kin.tcp2base(q0, tool)
+    goal[0, 3] += 0.6
+    with pytest.raises(CartesianPathInfeasible, match="no IK solution") as e:
+        plan_cartesian_segment(kin, q0, goal, tool, limits, cfg.cartesian, 0.008, 1.0, "reach")
+    assert e.value.code == "cartesian_path_infeasible" and e.value.detail["segment"] == "reach"
+
+
+def test_load_joint_limits_matches_config(kin, cfg):
+    """load_joint_limits combines robot.yaml positions/velocities with motion.yaml acc/jerk."""
+    lim = load_joint_limits()
+    np.testing.assert_array_equal(lim.lower, kin.lower)
+    np.testing.assert_array_equal(lim.velocity, kin.max_velocity)
+    assert lim.acceleration == cfg.max_acceleration and lim.jerk == cfg.max_jerk
+    half = lim.scaled(0.5)
+    assert half.velocity[0] == lim.velocity[0] / 2 and half.jerk[0] == lim.jerk[0] / 8
