@@ -397,6 +397,27 @@ def _fd_derivatives(q: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
     return v, a
 
 
+def _segment_geometry(start: np.ndarray, goal: np.ndarray):
+    """(p0, dp, length, r0, axis, angle) of the straight-line/one-axis-rotation segment."""
+    p0, r0 = start[:3, 3], start[:3, :3]
+    dp = goal[:3, 3] - p0
+    length = float(np.linalg.norm(dp))
+    rv = _rotation_log(r0.T @ goal[:3, :3])
+    angle = float(np.linalg.norm(rv))
+    axis = rv / angle if angle >= MIN_ANGLE else np.zeros(3)
+    return p0, dp, length, r0, axis, angle
+
+
+def _segment_poses(geom, u: np.ndarray) -> np.ndarray:
+    """TCP poses (K, 4, 4) at path parameters u (K,) in [0, 1]."""
+    p0, dp, _, r0, axis, angle = geom
+    tcp = np.zeros((len(u), 4, 4))
+    tcp[:, :3, :3] = r0 @ _rotvec_to_matrices(axis, u * angle) if angle >= MIN_ANGLE else r0
+    tcp[:, :3, 3] = p0 + u[:, None] * dp
+    tcp[:, 3, 3] = 1.0
+    return tcp
+
+
 def plan_cartesian_segment(kin: Kinematics, q_start, goal_tcp2base: np.ndarray, tcp2flange: np.ndarray,
                            limits: JointLimits, cartesian: CartesianLimits, dt: float = 0.008,
                            speed_override: float = 1.0, name: str = "line") -> JointTrajectory:  # fmt: skip
@@ -437,16 +458,11 @@ def plan_cartesian_segment(kin: Kinematics, q_start, goal_tcp2base: np.ndarray, 
     goal = _check_pose(goal_tcp2base, "goal_tcp2base")
     tool = _check_pose(tcp2flange, "tcp2flange")
     flange2tcp = np.linalg.inv(tool)
-    start = kin.tcp2base(q0, tool)
-    p0, r0 = start[:3, 3], start[:3, :3]
-    dp = goal[:3, 3] - p0
-    length = float(np.linalg.norm(dp))
-    rv = _rotation_log(r0.T @ goal[:3, :3])
-    angle = float(np.linalg.norm(rv))
+    geom = _segment_geometry(kin.tcp2base(q0, tool), goal)
+    _, _, length, _, _, angle = geom
     if length < MIN_LENGTH and angle < MIN_ANGLE:
         z = np.zeros((1, 6))
         return JointTrajectory(dt=dt, positions=q0[None].copy(), velocities=z, accelerations=z.copy(), segments=[(name, 0, 1)])
-    axis = rv / angle if angle >= MIN_ANGLE else np.zeros(3)
     s = _check_override(speed_override)
     c = cartesian
 
@@ -466,11 +482,7 @@ def plan_cartesian_segment(kin: Kinematics, q_start, goal_tcp2base: np.ndarray, 
     ratios = {}
     for _attempt in range(c.retries + 1):
         u, _, _ = _ruckig_samples([0.0], [1.0], [base_v * scale], [base_a * scale**2], [base_j * scale**3], dt, name)
-        u = u[:, 0]
-        tcp = np.zeros((len(u), 4, 4))
-        tcp[:, :3, :3] = r0 @ _rotvec_to_matrices(axis, u * angle) if angle >= MIN_ANGLE else r0
-        tcp[:, :3, 3] = p0 + u[:, None] * dp
-        tcp[:, 3, 3] = 1.0
+        tcp = _segment_poses(geom, u[:, 0])
         try:
             q = kin.ik_path(tcp @ flange2tcp, q0, branch)
         except UnreachablePose as e:
@@ -543,6 +555,31 @@ def _horizontal_axis(tcp2base: np.ndarray, which: str) -> np.ndarray | None:
     return a / n if n > 0.3 else None
 
 
+def _rank_rotations(kin: Kinematics, q_start: np.ndarray, rotations: list, tool: np.ndarray,
+                    limits: JointLimits, samples: int = 17) -> list:  # fmt: skip
+    """Order the candidate rotation goals by how fast the arm can follow them.
+
+    All candidates turn by the same angle under the same limits, so they differ only in the
+    joint motion they need: each is sampled coarsely with IK; unreachable ones are dropped and
+    the rest sorted by the peak joint speed per unit path parameter relative to v_max (the
+    slow-down a fine plan would need), then by total joint travel.
+    """
+    flange2tcp = np.linalg.inv(tool)
+    start = kin.tcp2base(q_start, tool)
+    u = np.linspace(0.0, 1.0, samples)
+    vmax = np.asarray(limits.velocity)
+    ranked = []
+    for order, (cand, goal) in enumerate(rotations):
+        try:
+            q = kin.ik_path(_segment_poses(_segment_geometry(start, goal), u) @ flange2tcp, q_start)
+        except UnreachablePose:
+            continue
+        dq = np.abs(np.diff(q, axis=0)) / vmax
+        ranked.append((round(float(dq.max()) * (samples - 1), 3), float(dq.sum()), order, cand, goal))
+    ranked.sort(key=lambda r: r[:3])
+    return [(r[3], r[4]) for r in ranked]
+
+
 def plan_grasp_motion(grasp_tcp2base: np.ndarray, q_start, tcp2flange: np.ndarray, *, kin: Kinematics | None = None,
                       config: MotionConfig | None = None, limits: JointLimits | None = None,
                       dt: float | None = None, speed_override: float | None = None,
@@ -558,8 +595,9 @@ def plan_grasp_motion(grasp_tcp2base: np.ndarray, q_start, tcp2flange: np.ndarra
     - ``lift``: straight line ``grasp.lift_distance`` up along base +z, orientation fixed;
     - ``rotate``: ``grasp.post_rotation_angle`` about a horizontal axis through the TCP (paper
       sec. 4.2), TCP position fixed. Candidates (``grasp.post_rotation_candidates``): the
-      horizontal projection of the TCP x or y axis, either sense; the fastest feasible one is
-      taken (one sense often drives the wrist through q5 = 0, the other does not);
+      horizontal projection of the TCP x or y axis, either sense, ranked by a coarse IK sampling
+      (peak joint speed, then joint travel) and planned best first (one sense often drives the
+      wrist through q5 = 0 or a joint limit, another does not);
     - ``return``: joint move to ``return_joints`` (default: ``q_start``, or ``grasp.place_joints``
       with ``return_to: place``).
 
@@ -643,14 +681,12 @@ def plan_grasp_motion(grasp_tcp2base: np.ndarray, q_start, tcp2flange: np.ndarra
             approach = plan_cartesian_segment(kin, q_pre, grasp, tool, limits, cart, dt, s, "approach")
             lift_seg = plan_cartesian_segment(kin, approach.positions[-1], lift, tool, limits, cart, dt, s, "lift")
             rot_seg, last = None, None
-            for cand, goal in rotations:
+            for cand, goal in _rank_rotations(kin, lift_seg.positions[-1], rotations, tool, limits):
                 try:
-                    seg = plan_cartesian_segment(kin, lift_seg.positions[-1], goal, tool, limits, cart, dt, s, "rotate")
+                    rot_seg = plan_cartesian_segment(kin, lift_seg.positions[-1], goal, tool, limits, cart, dt, s, "rotate")
+                    break
                 except CartesianPathInfeasible as e:
                     last = CartesianPathInfeasible(f"rotation {cand}: {e.message}", **e.detail)
-                    continue
-                if rot_seg is None or len(seg.positions) < len(rot_seg.positions):
-                    rot_seg = seg
             if rot_seg is None:
                 raise last or CartesianPathInfeasible("no horizontal rotation axis through the TCP")
         except CartesianPathInfeasible as e:
