@@ -6,18 +6,18 @@ object_sampling:
 metric:
   lambda_mm: 10.0         # E_total = E_p + λ·E_n (Table 1), λ in mm
 lfd:
-  omega: 1.0              # approach-penalty weight ω of Eq. 5/8 (dimensionless, rows scaled per point)
-  normal_weight: 0.01     # weight of the E_n rows in the least squares [m] (= λ)
+  omega: 1.5              # approach-penalty weight ω of Eq. 5/8 (×(pad samples · pad length²))
+  normal_weight: 0.02     # weight of the E_n rows in the least squares [m] (= λ)
   damping: 0.05           # Levenberg damping relative to the pad rows (keeps free directions put)
   max_step_m: 0.01        # trust region of one pose step: translation [m] ...
   max_step_rad: 0.1       # ... and rotation [rad]; Eq. 6 holds for small steps only
   max_iterations: 60
   delta_err: 0.01         # an iteration improves when the error drops by more than this [mm]
-  patience: 3             # stop after this many iterations without improvement
+  patience: 2             # stop after this many iterations without improvement
   polish: true            # second phase matched like the metric (nearest point, no region)
   match_radius: 0.04      # correspondences farther than this from a pad point are ignored [m]
   open_clearance: 0.008   # initial pad clearance on each side of the contact region [m]
-  anchor_weight: 0.05     # soft prior: pad midpoint near the demonstrated grasp point (0 = off)
+  anchor_weight: 0.01     # soft prior: pad midpoint near the demonstrated grasp point (0 = off)
   match_neighbours: 4     # nearest candidates examined per pad sample
   opposing_cos: -0.3      # a match counts only if n_pad · n_obj < this (faces roughly oppose)
 isf:

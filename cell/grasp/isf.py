@@ -146,6 +146,34 @@ class GraspResult:
 # ----------------------------------------------------------------------------------------
 
 
+class PadLayout:
+    """Pad samples of both fingers in the gripper frame, arranged so that their object-frame
+    positions at any pose and opening cost one small matrix product (the hot loop of refine).
+
+    Attributes
+    ----------
+    grid : ndarray, shape (2M, 3)
+        Pad-face samples at zero opening (finger 1 first) [m].
+    side : ndarray, shape (2M,)
+        +0.5 for finger 1, -0.5 for finger 2: a sample sits at ``grid + side * d * v``.
+    normals : ndarray, shape (2M, 3)
+        Pad-face normals in the gripper frame.
+    finger : ndarray of int, shape (2M,)
+    """
+
+    def __init__(self, gripper: ParallelGripper, internal: bool = False):
+        p, n, j = gripper.pad_points(0.0, internal)
+        self.grid, self.normals, self.finger = p, n, j
+        self.side = np.where(j == 1, 0.5, -0.5)
+        self.v = gripper.closing_axis
+
+    def in_object(self, gripper2object: np.ndarray, opening: float):
+        """Points (2M, 3) [m] and normals (2M, 3) in the object frame."""
+        r, t = gripper2object[:3, :3], gripper2object[:3, 3]
+        local = self.grid + np.outer(self.side * opening, self.v)
+        return local @ r.T + t, self.normals @ r.T
+
+
 def pad_samples_in_object(gripper: ParallelGripper, gripper2object: np.ndarray, opening: float,
                           internal: bool = False):
     """Pad samples of both fingers in the object frame.
@@ -157,24 +185,44 @@ def pad_samples_in_object(gripper: ParallelGripper, gripper2object: np.ndarray, 
     return p @ r.T + t, n @ r.T, j
 
 
+def fitting_error_at(obj: ObjectModel, p: np.ndarray, n_p: np.ndarray, lambda_mm: float):
+    """Eq. 3 as the Table 1 metric for pad samples ``p`` (M, 3) [m] with normals ``n_p``.
+
+    Each sample is matched to its nearest object surface point over the whole object with no
+    distance cut-off: ``E_p = mean |(p − q)·n_q|`` [mm], ``E_n = mean (1 + n_p·n_q)``,
+    ``E_total = E_p + λ E_n`` [mm].
+    """
+    _, idx = obj.query(p)
+    q, n_q = obj.points[idx], obj.normals[idx]
+    e_p = float(np.abs(_rowdot(p - q, n_q)).mean()) * 1e3
+    e_n = float((1.0 + _rowdot(n_p, n_q)).mean())
+    return e_p, e_n, e_p + lambda_mm * e_n
+
+
 def surface_fitting_error(obj: ObjectModel, gripper: ParallelGripper, gripper2object: np.ndarray,
                           opening: float, lambda_mm: float, internal: bool = False):
-    """Eq. 3 as the Table 1 metric, the same for every method.
-
-    Every pad sample ``p`` of both fingers is matched to its nearest object surface point ``q``
-    over the whole object with no distance cut-off; then
-    ``E_p = mean |(p - q) · n_q|`` [mm], ``E_n = mean (1 + n_p · n_q)``, ``E_total = E_p + λ E_n``.
+    """Eq. 3 as the Table 1 metric, the same for every method (see :func:`fitting_error_at`),
+    over all pad samples of both fingers of ``gripper`` at ``gripper2object`` and ``opening``.
 
     Returns
     -------
     (E_p_mm, E_n, E_total_mm) : tuple of float
     """
     p, n_p, _ = pad_samples_in_object(gripper, gripper2object, opening, internal)
-    _, idx = obj.kdtree.query(p)
-    q, n_q = obj.points[idx], obj.normals[idx]
-    e_p = float(np.mean(np.abs(np.einsum("ij,ij->i", p - q, n_q)))) * 1e3
-    e_n = float(np.mean(1.0 + np.einsum("ij,ij->i", n_p, n_q)))
-    return e_p, e_n, e_p + lambda_mm * e_n
+    return fitting_error_at(obj, p, n_p, lambda_mm)
+
+
+def _rowdot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.einsum("ij,ij->i", a, b)
+
+
+def _rowcross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    # np.cross validates and moves axes on every call; this is the hot loop.
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
 
 
 def linearised_rotation(delta_r: np.ndarray) -> np.ndarray:
@@ -185,7 +233,7 @@ def linearised_rotation(delta_r: np.ndarray) -> np.ndarray:
 def approach_penalty_rows(n_z: np.ndarray, n_app: np.ndarray):
     """Eq. 7: the approach term ``‖(R n_z) × n_app‖²`` linearised as ``‖E δr − f‖²``.
 
-    With ``R n_z ≈ n_z + δr × n_z``: ``E = [n_app]x [n_z]x`` and ``f = −[n_z]x n_app``.
+    With ``R n_z ≈ n_z + δr × n_z`` (Eq. 6): ``E = [n_app]x [n_z]x`` and ``f = −[n_z]x n_app``.
 
     Parameters
     ----------
@@ -205,49 +253,47 @@ def approach_penalty_rows(n_z: np.ndarray, n_app: np.ndarray):
     return np.hstack([e, np.zeros((3, 3))]), f
 
 
-def surface_rows(p: np.ndarray, n_p: np.ndarray, q: np.ndarray, n_q: np.ndarray, center: np.ndarray,
-                 normal_weight: float, normal_ok: np.ndarray | None = None):
-    """Rows ``A x = b`` of Eq. 3 linearised about the current pose (the ISF least squares of [32]).
+def surface_normal_equations(p: np.ndarray, n_p: np.ndarray, q: np.ndarray, n_q: np.ndarray,
+                             center: np.ndarray, normal_weight: float, normal_ok: np.ndarray | None = None):
+    """``AᵀA`` and ``Aᵀb`` of Eq. 3 linearised about the current pose (the ISF least squares [32]).
 
-    Unknowns ``x = [δr, δt]``: a small rotation about ``center`` (the gripper origin) then a
-    translation. Point rows: ``((p − c) × n_q) · δr + n_q · δt = (q − p) · n_q``. Normal rows use
-    the vector residual ``n_p + n_q`` (``‖n_p + n_q‖² = 2 (1 + n_p · n_q)``, the E_n summand), so
-    they stay well conditioned near the optimum where the scalar form's gradient vanishes.
+    Unknowns ``x = [δr, δt]``: a small rotation (Eq. 6) about ``center`` (the gripper origin),
+    then a translation. Point rows: ``((p − c) × n_q) · δr + n_q · δt = (q − p) · n_q``.
+    Normal rows use the vector residual ``n_p + n_q`` (``‖n_p + n_q‖² = 2 (1 + n_p · n_q)``, the
+    E_n summand): ``−[n_p]x δr = −(n_p + n_q)``, which stays well conditioned near the optimum
+    where the scalar form's gradient vanishes. Their normal-equation terms are closed form:
+    ``Σ (I − n_p n_pᵀ)`` and ``−Σ n_p × n_q``, weighted by ``normal_weight²`` [m²].
 
-    ``normal_ok`` (K,) selects the pairs that get normal rows (default: all).
+    Parameters
+    ----------
+    p, n_p, q, n_q : ndarray, shape (K, 3)
+        Matched pad samples and object points [m] with their unit normals.
+    center : ndarray, shape (3,)
+    normal_weight : float [m]
+    normal_ok : ndarray of bool, shape (K,), optional
+        Pairs that get normal rows (default all).
 
     Returns
     -------
-    A : ndarray, shape (K + 3K', 6);  b : ndarray
+    H : ndarray, shape (6, 6);  g : ndarray, shape (6,)
     """
-    if normal_ok is not None and not normal_ok.all():
-        a1, b1 = surface_rows(p[normal_ok], n_p[normal_ok], q[normal_ok], n_q[normal_ok], center, normal_weight)
-        bad = ~normal_ok
-        a_bad = np.hstack([np.cross(p[bad] - center, n_q[bad]), n_q[bad]])
-        b_bad = np.einsum("ij,ij->i", q[bad] - p[bad], n_q[bad])
-        return np.vstack([a1, a_bad]), np.concatenate([b1, b_bad])
-    k = len(p)
-    a_pt = np.hstack([np.cross(p - center, n_q), n_q])
-    b_pt = np.einsum("ij,ij->i", q - p, n_q)
-    # d(n_p)/d(δr) = -[n_p]x, so -[n_p]x δr = -(n_p + n_q) rows, weighted to metres.
-    a_n = np.zeros((3 * k, 6))
-    a_n[:, :3] = -_skew_stack(n_p).reshape(3 * k, 3)
-    b_n = -(n_p + n_q).reshape(3 * k)
-    return np.vstack([a_pt, normal_weight * a_n]), np.concatenate([b_pt, normal_weight * b_n])
+    a = np.empty((len(p), 6))
+    a[:, :3] = _rowcross(p - center, n_q)
+    a[:, 3:] = n_q
+    b = _rowdot(q - p, n_q)
+    h = a.T @ a
+    g = a.T @ b
+    npn = n_p if normal_ok is None else n_p[normal_ok]
+    nqn = n_q if normal_ok is None else n_q[normal_ok]
+    w2 = normal_weight**2
+    h[:3, :3] += w2 * (len(npn) * np.eye(3) - npn.T @ npn)
+    g[:3] -= w2 * _rowcross(npn, nqn).sum(axis=0)
+    return h, g
 
 
-def _skew_stack(v: np.ndarray) -> np.ndarray:
-    """``[v_k]x`` for each row of v (K, 3) -> (K, 3, 3)."""
-    out = np.zeros((len(v), 3, 3))
-    out[:, 0, 1], out[:, 0, 2] = -v[:, 2], v[:, 1]
-    out[:, 1, 0], out[:, 1, 2] = v[:, 2], -v[:, 0]
-    out[:, 2, 0], out[:, 2, 1] = -v[:, 1], v[:, 0]
-    return out
-
-
-def solve_pose_step(a: np.ndarray, b: np.ndarray, g: np.ndarray | None, f: np.ndarray | None,
+def solve_pose_step(h: np.ndarray, rhs: np.ndarray, g: np.ndarray | None, f: np.ndarray | None,
                     omega: float, damping: np.ndarray) -> np.ndarray:
-    """Eq. 8: ``[δr, t] = (AᵀA + ω GᵀG)⁻¹ (Aᵀb + ω GᵀF)``.
+    """Eq. 8: ``[δr, t] = (AᵀA + ω GᵀG)⁻¹ (Aᵀb + ω GᵀF)``, given ``h = AᵀA`` and ``rhs = Aᵀb``.
 
     A Levenberg damping ``diag(damping)`` (6,) keeps directions the surfaces leave free (sliding
     along a flat face) at their current value instead of drifting on noise: the grasp stays
@@ -258,24 +304,26 @@ def solve_pose_step(a: np.ndarray, b: np.ndarray, g: np.ndarray | None, f: np.nd
     ndarray, shape (6,)
         ``[δr (rad), δt (m)]``.
     """
-    h = a.T @ a + np.diag(damping)
-    rhs = a.T @ b
+    h = h + np.diag(damping)
     if g is not None:
-        h += omega * g.T @ g
-        rhs += omega * g.T @ f
+        h = h + omega * (g.T @ g)
+        rhs = rhs + omega * (g.T @ f)
     return np.linalg.solve(h, rhs)
 
 
-def _append_anchor_rows(a, b, pose, anchor, weight):
+def _anchor_terms(pose: np.ndarray, anchor: np.ndarray, weight2: float):
     """Soft prior keeping the pad midpoint near the demonstrated grasp point across the pad faces
-    (gripper x and z); along the closing axis the surfaces alone decide. Without it the pads
-    may slide anywhere over the (deliberately generous) contact region."""
-    rows = np.zeros((2, 6))
-    rhs = np.zeros(2)
-    for i, axis in enumerate((pose[:3, 0], pose[:3, 2])):
-        rows[i, 3:] = weight * axis
-        rhs[i] = weight * float((anchor - pose[:3, 3]) @ axis)
-    return np.vstack([a, rows]), np.concatenate([b, rhs])
+    (gripper x and z); along the closing axis the surfaces alone decide. Without it the pads may
+    slide anywhere over the (deliberately generous, α = 1.5) contact region.
+
+    Returns the (6, 6) and (6,) normal-equation terms.
+    """
+    axes = pose[:3, [0, 2]]  # (3, 2)
+    h = np.zeros((6, 6))
+    g = np.zeros(6)
+    h[3:, 3:] = weight2 * axes @ axes.T
+    g[3:] = weight2 * axes @ (axes.T @ (anchor - pose[:3, 3]))
+    return h, g
 
 
 def _trust_region(v: np.ndarray, limit: float) -> np.ndarray:
@@ -312,11 +360,11 @@ class _Matches:
     n_p: np.ndarray
     q: np.ndarray
     n_q: np.ndarray
-    finger: np.ndarray
-    normal_ok: np.ndarray
+    side: np.ndarray
+    normal_ok: np.ndarray | None
 
 
-def _match(obj: ObjectModel, mask: np.ndarray | None, p, n_p, finger, cfg: LfdConfig,
+def _match(obj: ObjectModel, mask: np.ndarray | None, p, n_p, side, cfg: LfdConfig,
            polish: bool = False) -> _Matches:
     """Correspondences for the pad samples ``p`` (M, 3) with normals ``n_p``.
 
@@ -326,14 +374,14 @@ def _match(obj: ObjectModel, mask: np.ndarray | None, p, n_p, finger, cfg: LfdCo
     pairs whose normals do not oppose keep their point row but get no normal row.
     """
     if polish:
-        dist, idx = obj.kdtree.query(p, k=1, distance_upper_bound=cfg.match_radius)
+        dist, idx = obj.query(p, k=1, distance_upper_bound=cfg.match_radius)
         has = np.isfinite(dist)
         sel = idx[has]
         n_q = obj.normals[sel]
-        ok_n = np.einsum("ij,ij->i", n_q, n_p[has]) < cfg.opposing_cos
-        return _Matches(p[has], n_p[has], obj.points[sel], n_q, finger[has], ok_n)
+        ok_n = _rowdot(n_q, n_p[has]) < cfg.opposing_cos
+        return _Matches(p[has], n_p[has], obj.points[sel], n_q, side[has], ok_n)
     k = cfg.match_neighbours
-    dist, idx = obj.kdtree.query(p, k=k, distance_upper_bound=cfg.match_radius)
+    dist, idx = obj.query(p, k=k, distance_upper_bound=cfg.match_radius)
     if k == 1:
         dist, idx = dist[:, None], idx[:, None]
     valid = np.isfinite(dist)
@@ -345,7 +393,7 @@ def _match(obj: ObjectModel, mask: np.ndarray | None, p, n_p, finger, cfg: LfdCo
     has = ok.any(axis=1)
     first = np.argmax(ok, axis=1)
     sel = idx_c[np.arange(len(p)), first][has]
-    return _Matches(p[has], n_p[has], obj.points[sel], obj.normals[sel], finger[has], np.ones(int(has.sum()), bool))
+    return _Matches(p[has], n_p[has], obj.points[sel], obj.normals[sel], side[has], None)
 
 
 def refine(obj: ObjectModel, gripper: ParallelGripper, gripper2object_init: np.ndarray,
@@ -359,17 +407,19 @@ def refine(obj: ObjectModel, gripper: ParallelGripper, gripper2object_init: np.n
     gripper2object_init : ndarray, shape (4, 4)
     opening_init : float [m]
     skill : Skill, optional
-        Gives the approach penalty (Eq. 5) and, unless ``target_indices`` is given, the contact
-        region the pads are matched to. Without it (ISF) pads match the whole object.
+        Gives the approach penalty (Eq. 5), the grasp-point anchor and, unless
+        ``target_indices`` is given, the contact region the pads are matched to. Without it (ISF)
+        pads match the whole object.
     internal : bool
         Pads face outward and open against an inner wall.
     target_indices : ndarray of int, optional
-        Restrict correspondences to these object points.
+        Restrict phase-1 correspondences to these object points.
     use_approach : bool
         Apply the approach penalty (Table 3's method 1 turns it off).
     """
     t0 = time.perf_counter()
     lcfg = cfg.lfd
+    lam = cfg.metric.lambda_mm
     pose = check_transform(gripper2object_init, "gripper2object_init").copy()
     if not np.isfinite(opening_init):
         raise InvalidDemonstration("initial opening is not finite")
@@ -381,57 +431,62 @@ def refine(obj: ObjectModel, gripper: ParallelGripper, gripper2object_init: np.n
         mask = np.zeros(len(obj.points), bool)
         mask[target_indices] = True
     n_app = skill.approach if (skill is not None and use_approach) else None
-    # ω scales a rotation residual against point residuals in metres: m pad samples with a
-    # lever arm of about one pad length give comparable weight at ω = 1.
-    m_pad = len(gripper.pad_grid) * 2
-    omega_eff = lcfg.omega * m_pad * gripper.config.pad.length ** 2
-    lever = gripper.config.pad.length
-    damping = lcfg.damping * m_pad * np.array([lever**2] * 3 + [1.0] * 3)
+    layout = PadLayout(gripper, internal)
+    # ω weighs a rotation residual against point residuals in metres: m pad samples with a
+    # lever arm of one pad length give the two comparable weight at ω = 1.
+    m_pad = len(layout.grid)
+    lever2 = gripper.config.pad.length ** 2
+    omega_eff = lcfg.omega * m_pad * lever2
+    damping = lcfg.damping * m_pad * np.array([lever2] * 3 + [1.0] * 3)
     anchor = skill.grasp_point if (skill is not None and lcfg.anchor_weight > 0) else None
-    anchor_w = np.sqrt(lcfg.anchor_weight * m_pad)
+    anchor_w2 = lcfg.anchor_weight * m_pad
     v = gripper.closing_axis
-    lam = cfg.metric.lambda_mm
-    best_err = surface_fitting_error(obj, gripper, pose, d, lam, internal)[2]
+
+    p, n_p = layout.in_object(pose, d)
+    best_err = fitting_error_at(obj, p, n_p, lam)[2]
     best_pose, best_d = pose.copy(), d
+    history = [best_err]
     total_it = 0
     converged = False
-    history = [best_err]
     # Phase 1 matches the pads to the contact region with opposing normals (the demonstration's
     # correspondences). Phase 2 ("polish") matches every pad sample to its nearest surface point
     # as the Table 1 metric does, so samples hanging over an edge pull the pad back onto the
     # face; the approach penalty and the anchor keep it where it was demonstrated.
-    for phase_mask, polish in ((mask, False), (None, True)):
+    phases = [(mask, False)] + ([(None, True)] if lcfg.polish else [])
+    for phase_mask, polish in phases:
         since_best = 0
         for _ in range(lcfg.max_iterations):
             total_it += 1
-            p, n_p, fing = pad_samples_in_object(gripper, pose, d, internal)
-            mt = _match(obj, phase_mask, p, n_p, fing, lcfg, polish)
+            p, n_p = layout.in_object(pose, d)
+            mt = _match(obj, phase_mask, p, n_p, layout.side, lcfg, polish)
             if len(mt.p) < 3:
                 break
-            # -- pose step (Eq. 8) with the opening fixed
-            a, b = surface_rows(mt.p, mt.n_p, mt.q, mt.n_q, pose[:3, 3], lcfg.normal_weight, mt.normal_ok)
+            # -- Algorithm 1 line 5: pose step (Eq. 8) with the opening fixed
+            hh, gg = surface_normal_equations(mt.p, mt.n_p, mt.q, mt.n_q, pose[:3, 3], lcfg.normal_weight,
+                                              mt.normal_ok)
+            if anchor is not None:
+                ha, ga = _anchor_terms(pose, anchor, anchor_w2)
+                hh, gg = hh + ha, gg + ga
             g = f = None
             if n_app is not None:
                 g, f = approach_penalty_rows(pose[:3, 2], n_app)
-            if anchor is not None:
-                a, b = _append_anchor_rows(a, b, pose, anchor, anchor_w)
-            x = solve_pose_step(a, b, g, f, omega_eff, damping)
+            x = solve_pose_step(hh, gg, g, f, omega_eff, damping)
             dr, dt = _trust_region(x[:3], lcfg.max_step_rad), _trust_region(x[3:], lcfg.max_step_m)
             r_step = rotation_from_rotvec(dr)
             c_old = pose[:3, 3].copy()
             pose[:3, :3] = r_step @ pose[:3, :3]
             pose[:3, 3] = c_old + dt
-            # -- opening step (Eq. 9) with the pose fixed, on the same correspondences
+            # -- line 6: opening step (Eq. 9) with the pose fixed, on the same correspondences
             p_new = (mt.p - c_old) @ r_step.T + c_old + dt
-            sgn = np.where(mt.finger == 1, 0.5, -0.5)
-            h = np.einsum("ij,ij->i", p_new - mt.q, mt.n_q)
-            k = sgn * (mt.n_q @ (pose[:3, :3] @ v))
+            h = _rowdot(p_new - mt.q, mt.n_q)
+            k = mt.side * (mt.n_q @ (pose[:3, :3] @ v))
             d += finger_displacement(h, k, d, gripper.d_min, gripper.d_max)
-            # -- Algorithm 1 line 7: err <- E(R*, t*, δd*) by Eq. 3 over all pad samples
-            err = surface_fitting_error(obj, gripper, pose, d, lam, internal)[2]
+            # -- line 7: err <- E(R*, t*, δd*) by Eq. 3 over all pad samples
+            p, n_p = layout.in_object(pose, d)
+            err = fitting_error_at(obj, p, n_p, lam)[2]
             history.append(err)
-            # Algorithm 1 line 4: stop once the error no longer falls by Δerr. Re-matching makes
-            # it jitter, so a few iterations of patience are allowed and the best iterate kept.
+            # line 4: stop once the error no longer falls by Δerr. Re-matching makes it jitter,
+            # so a few iterations of patience are allowed and the best iterate is kept.
             if err < best_err - lcfg.delta_err:
                 best_err, best_pose, best_d, since_best = err, pose.copy(), d, 0
             else:
@@ -440,28 +495,18 @@ def refine(obj: ObjectModel, gripper: ParallelGripper, gripper2object_init: np.n
                     converged = True
                     break
         pose, d = best_pose.copy(), best_d
-        if not lcfg.polish:
-            break
-    it = total_it
-    e_p, e_n, e_tot = surface_fitting_error(obj, gripper, pose, d, cfg.metric.lambda_mm, internal)
+    p, n_p = layout.in_object(pose, d)
+    e_p, e_n, e_tot = fitting_error_at(obj, p, n_p, lam)
     share = contact_share(obj, gripper, pose, d, cfg.isf.contact_tol, internal)
-    return GraspResult(pose, d, e_p, e_n, e_tot, it, time.perf_counter() - t0, method,
+    return GraspResult(pose, d, e_p, e_n, e_tot, total_it, time.perf_counter() - t0, method,
                        internal=internal, converged=converged, contact_share=share, history=history)
-
-
-def pair_error(h: np.ndarray, n_p: np.ndarray, n_q: np.ndarray, lambda_mm: float) -> float:
-    """Eq. 3 in the mean form of Table 1 over matched pairs: ``mean|h| + λ mean(1 + n_p·n_q)``.
-
-    ``h`` (K,) are point-to-plane residuals [m]; returns mm.
-    """
-    return float(np.abs(h).mean() * 1e3 + lambda_mm * (1.0 + np.einsum("ij,ij->i", n_p, n_q)).mean())
 
 
 def contact_share(obj: ObjectModel, gripper: ParallelGripper, gripper2object: np.ndarray, opening: float,
                   tol: float, internal: bool = False) -> tuple[float, float]:
     """Share of each finger's pad samples within ``tol`` [m] of the object surface."""
     p, _, j = pad_samples_in_object(gripper, gripper2object, opening, internal)
-    dist, _ = obj.kdtree.query(p)
+    dist, _ = obj.query(p)
     return float(np.mean(dist[j == 1] <= tol)), float(np.mean(dist[j == 2] <= tol))
 
 
@@ -474,28 +519,27 @@ def initial_pose_from_skill(obj: ObjectModel, skill: Skill) -> np.ndarray:
     """Algorithm 1 line 3: start at the hand-plane pose.
 
     The rotation is the hand plane's (X, Y, Z). The hand-plane origin sits at the thumb and index
-    roots, a few cm behind the fingertips, so it is slid along the approach Z to the depth of the
-    grasp point: the pads then start on the contact region rather than behind it.
+    roots, a few cm behind the fingertips, so it is slid within the plane to the grasp point
+    (between the fingertips): the pads then start where the human pinched, not behind it.
     For region demonstrations the frame is built from the approach and the region's own plane.
     """
     z = skill.approach
     if skill.hand_plane is not None:
         rot = skill.hand_plane.hand2object[:3, :3].copy()
-        o = skill.hand_plane.origin
-        t = o + z * float((skill.grasp_point - o) @ z)
-        # the closing line passes through the contact region's centre, across the object
-        c = skill.contact_points(obj).mean(axis=0)
-        y = rot[:, 1]
-        t = t + y * float((c - t) @ y)
+        # the grasp point (between the fingertips) projected onto the hand plane
+        x = rot[:, 0]
+        g = skill.grasp_point
+        t = g - x * float((g - skill.hand_plane.origin) @ x)
     else:
         if skill.closing_axis is not None:
             y = skill.closing_axis - (skill.closing_axis @ z) * z
         else:
-            pts = skill.contact_points(obj)
-            pts = pts - pts.mean(axis=0)
-            pts = pts - np.outer(pts @ z, z)
-            _, _, vt = np.linalg.svd(pts, full_matrices=False) if len(pts) >= 2 else (None, None, np.eye(3))
-            y = vt[0] - (vt[0] @ z) * z
+            # The fingers close along the direction the painted faces look: the dominant
+            # eigenvector of Σ n nᵀ of the region's normals, perpendicular to the approach.
+            n = obj.normals[skill.contact_indices]
+            n = n - np.outer(n @ z, z)
+            w, vec = np.linalg.eigh(n.T @ n)
+            y = vec[:, -1]
         if np.linalg.norm(y) < 1e-9:
             raise InvalidDemonstration("cannot infer a closing axis perpendicular to the approach")
         y /= np.linalg.norm(y)
@@ -509,15 +553,19 @@ def initial_pose_from_skill(obj: ObjectModel, skill: Skill) -> np.ndarray:
 
 def initial_opening(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, gripper2object: np.ndarray,
                     cfg: PlannerConfig) -> float:
-    """Start the pads just outside the contact region (inside it for an internal grasp): its
-    width along the closing axis plus a clearance on each side, within the stroke. Starting at
-    the full stroke would leave thin objects beyond the correspondence radius."""
+    """Initial opening: the demonstrated hand aperture (thumb tip to index tip) plus a clearance
+    on each side, so the pads start around what the human pinched (a bowl's rim, not the whole
+    bowl). Region demonstrations use the region's width along the closing axis instead; an
+    internal grasp starts inside the region. Clipped to the stroke."""
+    c = cfg.lfd.open_clearance
     y = gripper2object[:3, 1]
     s = (skill.contact_points(obj) - gripper2object[:3, 3]) @ y
     if skill.internal:
-        width = 2.0 * float(np.min(np.abs(s))) - 2.0 * cfg.lfd.open_clearance
-        return float(np.clip(width, gripper.d_min, gripper.d_max))
-    width = 2.0 * float(np.max(np.abs(s))) + 2.0 * cfg.lfd.open_clearance
+        width = 2.0 * float(np.min(np.abs(s))) - 2.0 * c
+    elif skill.aperture is not None:
+        width = skill.aperture + 2.0 * c
+    else:
+        width = 2.0 * float(np.max(np.abs(s))) + 2.0 * c
     return float(np.clip(width, gripper.d_min, gripper.d_max))
 
 

@@ -103,6 +103,8 @@ class Skill:
         Demonstrated closing direction (hand plane Y), if known.
     internal : bool
         True when the demonstration marks a hole to grasp from inside.
+    aperture : float or None
+        Thumb-tip to index-tip distance of the hand [m] (hand demos): how wide the human opened.
     """
 
     approach: np.ndarray
@@ -113,6 +115,7 @@ class Skill:
     extra_planes: dict = field(default_factory=dict)
     closing_axis: np.ndarray | None = None
     internal: bool = False
+    aperture: float | None = None
 
     def contact_points(self, obj: ObjectModel) -> np.ndarray:
         """Contact-region points (K, 3) of ``obj`` [m]."""
@@ -299,4 +302,5 @@ def skill_from_hand(obj: ObjectModel, landmarks, handedness: str, d1: float, d2:
     extra = {"thumb_middle": fit_hand_plane(lm, handedness, "middle")} if three_finger else {}
     return Skill(approach=plane.approach.copy(), contact_indices=idx,
                  grasp_point=(lm[THUMB_TIP] + lm[INDEX_TIP]) / 2, kind="hand", hand_plane=plane,
-                 extra_planes=extra, closing_axis=plane.hand2object[:3, 1].copy())
+                 extra_planes=extra, closing_axis=plane.hand2object[:3, 1].copy(),
+                 aperture=float(np.linalg.norm(lm[THUMB_TIP] - lm[INDEX_TIP])))
