@@ -9,10 +9,16 @@ from drivers.robot.moves import plan_move
 from drivers.robot.stream_motion import StreamMotionDriver
 
 
+# The simulator runs in the test process, so the GIL and a loaded 2-core CI box can delay its
+# ticks by tens of ms; tests that do not test loss detection allow 25 cycles (200 ms).
+TOLERANT_CYCLES = 25
+
+
 def udp_config(sim, **changes):
     """Driver config pointing the stream_motion backend at ``sim`` (a J519Simulator)."""
     host, port = sim.address
-    sm = {"host": host, "port": port, **changes.pop("stream_motion", {})}
+    sm = {"host": host, "port": port, "lost_cycles": TOLERANT_CYCLES,
+          **changes.pop("stream_motion", {})}
     return override(load_driver_config(), backend="stream_motion", stream_motion=sm, **changes)
 
 
@@ -24,3 +30,11 @@ def move_traj(driver, delta_deg, speed=1.0):
     """A Ruckig joint move of ``delta_deg`` (6,) [deg] from the driver's current wire joints."""
     q0 = driver.wire_joints()
     return plan_move(driver, q0, q0 + np.asarray(delta_deg, float), speed)
+
+
+def tolerant_sim_config(**changes):
+    """The simulator config with MOTN-603 after TOLERANT_CYCLES (see above)."""
+    import dataclasses
+
+    return dataclasses.replace(load_driver_config().j519_sim, late_cycles=TOLERANT_CYCLES,
+                               **changes)

@@ -24,6 +24,11 @@ def controller():
     p.wait(timeout=5)
 
 
+# Both processes share a 2-core CI box with the rest of the suite: moves that do not test loss
+# detection allow 25 cycles without status.
+TOLERANT = ("--lost-cycles", "25")
+
+
 def run(*args):
     return subprocess.run(CELL + list(args), cwd=REPO, capture_output=True, text=True,
                           timeout=30, env={**os.environ, "PYTHONPATH": str(REPO)})
@@ -32,11 +37,11 @@ def run(*args):
 def test_move_reaches_target_and_exits_0(controller):
     """Exit 0 once the controller reports the target at standstill."""
     r = run("robot", "move", "--backend", "stream_motion", "--host", "127.0.0.1", "--port",
-            str(controller), "--joints", "15", "-10", "20", "30", "-60", "90")
+            str(controller), "--joints", "15", "-10", "20", "30", "-60", "90", *TOLERANT)
     assert r.returncode == 0, r.stderr
     assert '"reached": true' in r.stdout and "[15.0, -10.0, 20.0, 30.0, -60.0, 90.0]" in r.stdout
     r = run("robot", "move", "--backend", "stream_motion", "--host", "127.0.0.1", "--port",
-            str(controller), "--joints", "0", "0", "0", "0", "-90", "0")
+            str(controller), "--joints", "0", "0", "0", "0", "-90", "0", *TOLERANT)
     assert r.returncode == 0, r.stderr
 
 

@@ -16,14 +16,14 @@ from drivers.robot.errors import (ControllerFault, ControllerLost, EStopped,
 from drivers.robot.j519_sim import J519Simulator
 from drivers.robot.moves import move_to
 
-from driver_helpers import move_traj, udp_driver
+from driver_helpers import move_traj, tolerant_sim_config, udp_driver
 
 CYCLE = 0.008
 
 
 @pytest.fixture
 def sim():
-    with J519Simulator(load_driver_config().j519_sim, host="127.0.0.1", port=0) as s:
+    with J519Simulator(tolerant_sim_config(), host="127.0.0.1", port=0) as s:
         yield s
 
 
@@ -57,7 +57,8 @@ def test_stream_motion_move_over_udp(sim):
 def test_lost_controller_detected_within_three_cycles(sim):
     """A controller that goes silent mid-stream ends the motion with ControllerLost after
     3 cycles without status (plus scheduling slack)."""
-    d = udp_driver(sim)
+    d = udp_driver(sim, stream_motion={"lost_cycles": 3})
+    assert d.lost_cycles == 3 == load_driver_config().stream_motion.lost_cycles
     d.connect()
     h = d.start(move_traj(d, [90, 0, 0, 0, 0, 0], speed=0.3))
     time.sleep(0.15)
@@ -85,8 +86,14 @@ def test_no_controller_is_a_named_error():
         StreamMotionDriver(cfg).connect()
 
 
-def test_late_commands_raise_motn_603(sim):
-    """A client that stops answering statuses mid-stream gets MOTN-603 as a named error."""
+def test_late_commands_raise_motn_603():
+    """A client that stops answering statuses mid-stream gets MOTN-603 (after the configured
+    late_cycles) as a named error."""
+    with J519Simulator(load_driver_config().j519_sim, host="127.0.0.1", port=0) as sim:
+        _late_client(sim)
+
+
+def _late_client(sim):
     c = raw_client(sim)
     c.send(j519.Start().pack())
     st = recv_until(c, j519.Status)
@@ -155,12 +162,13 @@ def test_simulator_limit_fault_reaches_caller_as_named_error():
     """A controller whose limit tables promise more than it enforces (payload mismatch):
     the driver plans to the promised limits, the simulator raises MOTN-721/722, and the caller
     gets the named error with the alarm number."""
-    cfg = dataclasses.replace(load_driver_config().j519_sim, full_payload_derate=1.6)
+    cfg = tolerant_sim_config(full_payload_derate=4.0, acc_deg_s2=(600.0,) * 6,
+                              jerk_deg_s3=(6000.0,) * 6)
     with J519Simulator(cfg, host="127.0.0.1", port=0) as s:
         d = udp_driver(s)
         d.connect()
         with pytest.raises(ControllerFault) as ei:
-            move_to(d, [60, 0, 0, 0, -90, 0])
+            move_to(d, [60, 0, 0, 0, -90, 0], speed=1.0)
         assert ei.value.alarm in ("MOTN-721", "MOTN-722")
         assert ei.value.code in ("controller_limit_violation", "controller_jerk_violation")
         assert s.model.stats.limit_violations == 1
@@ -210,8 +218,7 @@ def test_abort_stops_the_stream_within_two_cycles(sim):
 
 def test_4ms_cycle():
     """The 250 Hz configuration streams at 4 ms against a 4 ms simulator."""
-    cfg = load_driver_config()
-    with J519Simulator(cfg.j519_sim, host="127.0.0.1", port=0, cycle_ms=4.0) as s:
+    with J519Simulator(tolerant_sim_config(), host="127.0.0.1", port=0, cycle_ms=4.0) as s:
         d = udp_driver(s, cycle_ms=4.0)
         d.connect()
         r = d.execute(move_traj(d, [10, 5, 5, 0, 0, 0]))
@@ -219,3 +226,16 @@ def test_4ms_cycle():
         assert np.median(r.status_intervals_s) == pytest.approx(0.004, abs=1e-3)
         assert s.model.stats.alarms == []
         d.disconnect()
+
+
+def test_abort_right_after_start_sends_nothing(sim):
+    """An abort that lands before the first command (still validating) is not lost."""
+    d = udp_driver(sim)
+    d.connect()
+    n0 = len(sim.model.commands)
+    h = d.start(move_traj(d, [30, 0, 0, 0, 0, 0]))
+    d.abort(timeout=0)
+    r = h.wait(2.0)
+    assert r.outcome == "aborted" and r.commands_sent <= 2
+    assert len(sim.model.commands) - n0 <= 2
+    d.disconnect()

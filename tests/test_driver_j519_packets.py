@@ -104,10 +104,12 @@ def test_per_cycle_check_finds_the_first_violation():
 def test_driver_over_socketpair_follows_the_sequence_rules():
     """Hand the driver one end of a socketpair and the simulator the other: the first command
     carries the seq of a status received, each later one +1, the last has last_data set."""
+    from driver_helpers import TOLERANT_CYCLES, tolerant_sim_config
+
     cfg = load_driver_config()
     a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
-    with J519Simulator(cfg.j519_sim, sock=b) as sim:
-        d = J519Driver(cfg, transport=a)
+    with J519Simulator(tolerant_sim_config(), sock=b) as sim:
+        d = J519Driver(cfg, transport=a, lost_cycles=TOLERANT_CYCLES)
         d.connect()
         assert d.state.value == "ready"
         np.testing.assert_allclose(d.limits.vel, np.array(cfg.j519_sim.vel_deg_s) * 0.8)

@@ -80,15 +80,22 @@ def test_trajectory_outside_joint_limits_rejected(drv):
 
 
 def test_controller_limits_checked_on_the_wire(drv):
-    """Faster than the controller's limits (J2/J3 coupling included) -> named error first."""
+    """A plan inside the planner's URDF limits can still exceed the controller's FANUC-J3
+    limit through the J2/J3 coupling: refused with a named error before anything moves."""
+    from cell.motion.trajectory import load_joint_limits, plan_joint_move
+
     q0 = drv.read_joints()
-    n = 40
-    pos = np.tile(q0, (n, 1))
-    pos[:, 0] = q0[0] + np.radians(np.linspace(0.0, 40.0, n))  # 40 deg in 0.31 s, instant start
-    z = np.zeros_like(pos)
-    with pytest.raises(ControllerLimitsExceeded, match="J1 acceleration"):
-        drv.execute(JointTrajectory(dt=0.008, positions=pos, velocities=z, accelerations=z))
+    traj = plan_joint_move(q0, q0 + np.radians([0, 40, -40, 0, 0, 0]), load_joint_limits(),
+                           0.008, 1.0)
+    with pytest.raises(ControllerLimitsExceeded, match="J3 jerk"):
+        drv.execute(traj)
     assert drv.controller.stats.commands == 0
+
+
+def test_move_to_replans_slower_when_the_wire_check_fails(drv):
+    """move_to (the CLI path) slows the planner down until the wire side fits."""
+    r = move_to(drv, [0, 40, -40, 0, -90, 0], speed=1.0)
+    assert r["reached"] and drv.controller.stats.limit_violations == 0
 
 
 def test_target_out_of_limits_from_move_to(drv):

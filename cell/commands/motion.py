@@ -33,8 +33,8 @@ def add_parser(sub) -> None:
     m.add_argument("--joints", type=float, nargs=6, required=True,
                    metavar=("J1", "J2", "J3", "J4", "J5", "J6"),
                    help="target joints [deg], FANUC convention")
-    m.add_argument("--speed", type=float, default=1.0,
-                   help="fraction (0, 1] of the planning limits (default 1.0)")
+    m.add_argument("--speed", type=float, default=None,
+                   help="speed override in (0, 1] (default: motion.yaml speed_override)")
     m.set_defaults(func=_move)
     s = rsub.add_parser("status", help="print the robot status as JSON")
     _link_args(s)
@@ -48,6 +48,8 @@ def _link_args(p) -> None:
     p.add_argument("--port", type=int, default=None, help="controller port")
     p.add_argument("--cycle-ms", type=float, default=None, help="controller cycle, 8 or 4 ms")
     p.add_argument("--config", default="driver.yaml", help="driver config file")
+    p.add_argument("--lost-cycles", type=int, default=None,
+                   help="cycles without status before controller_lost (default: config, 3)")
 
 
 def _config(args):
@@ -61,6 +63,9 @@ def _config(args):
         changes["cycle_ms"] = args.cycle_ms
     cfg = override(cfg, **changes)
     link = {k: v for k, v in (("host", args.host), ("port", args.port)) if v is not None}
+    if args.lost_cycles is not None:
+        section = "sim" if cfg.backend == "sim" else "stream_motion"
+        cfg = override(cfg, **{section: {"lost_cycles": args.lost_cycles}})
     if link and cfg.backend in ("stream_motion", "rmi"):
         cfg = override(cfg, **{cfg.backend: link})
     return cfg

@@ -86,6 +86,8 @@ class MotionResult:
         Arrival intervals of the status packets while streaming [s].
     late_statuses : int
         Intervals longer than 1.5 cycles.
+    missing_statuses : int
+        Status sequence numbers skipped while streaming (lost packets).
     """
 
     outcome: str
@@ -94,6 +96,7 @@ class MotionResult:
     final_joints: np.ndarray
     status_intervals_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
     late_statuses: int = 0
+    missing_statuses: int = 0
 
 
 class MotionHandle:

@@ -73,22 +73,44 @@ def plan_wire_move(q_start_deg, q_goal_deg, limits: AxisLimits, dt: float, j23_f
                            segments=[("move", 0, len(p))])
 
 
-def plan_move(driver, q_start_deg, q_goal_deg, speed: float = 1.0) -> JointTrajectory:
-    """Plan a joint move for ``driver`` between wire poses [deg] within its controller limits.
+def plan_move(driver, q_start_deg, q_goal_deg, speed: float | None = None,
+              retries: int = 6, slowdown: float = 0.8) -> JointTrajectory:
+    """Plan a joint move for a J519-family ``driver`` between wire poses [deg].
 
-    ``speed`` in (0, 1] time-scales the limits (vel x s, acc x s^2, jerk x s^3) on top of
-    ``config.plan_margin``.
+    Uses the planner (``cell.motion.trajectory.plan_joint_move`` with the joint limits that
+    ``check_trajectory`` enforces, URDF convention) and then the driver's wire-side check
+    against the controller's limits; when the J2/J3 coupling pushes FANUC J3 over them, the
+    move is re-planned at ``slowdown`` x the speed override, up to ``retries`` times. Without
+    the planner module, :func:`plan_wire_move` plans on the wire side directly.
+
+    ``speed`` in (0, 1]: the speed override (default ``motion.yaml`` ``speed_override``).
     """
-    if not 0.0 < speed <= 1.0:
-        raise ValueError(f"speed must be in (0, 1], got {speed}")
-    m = driver.config.plan_margin
-    lim = driver.limits
-    lim = AxisLimits(lim.vel * m * speed, lim.acc * m * speed ** 2, lim.jerk * m * speed ** 3,
-                     lim.pos_ulp)
-    return plan_wire_move(q_start_deg, q_goal_deg, lim, driver.cycle_s, driver.j23_factor)
+    from .errors import ControllerLimitsExceeded
+
+    try:
+        from cell.motion.trajectory import load_motion_config, plan_joint_move
+    except ImportError:
+        s = 1.0 if speed is None else speed
+        m = driver.config.plan_margin
+        lim = driver.limits
+        lim = AxisLimits(lim.vel * m * s, lim.acc * m * s ** 2, lim.jerk * m * s ** 3,
+                         lim.pos_ulp)
+        return plan_wire_move(q_start_deg, q_goal_deg, lim, driver.cycle_s, driver.j23_factor)
+    s = load_motion_config().speed_override if speed is None else float(speed)
+    q0 = wire_to_urdf(np.asarray(q_start_deg, float), driver.j23_factor)
+    q1 = wire_to_urdf(np.asarray(q_goal_deg, float), driver.j23_factor)
+    limits = driver.planner_limits()
+    violation = None
+    for _ in range(retries + 1):
+        traj = plan_joint_move(q0, q1, limits, driver.cycle_s, s)
+        violation = driver.wire_violation(traj)
+        if violation is None:
+            return traj
+        s *= slowdown
+    raise ControllerLimitsExceeded(f"no plan within the controller limits: {violation.describe()}")
 
 
-def move_to(driver, target_deg, speed: float = 1.0) -> dict:
+def move_to(driver, target_deg, speed: float | None = None) -> dict:
     """Move a connected J519-family driver to ``target_deg`` (6,) [deg] FANUC convention.
 
     Raises the named error of whatever went wrong (target out of limits, controller alarm,

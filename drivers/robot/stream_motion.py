@@ -81,6 +81,8 @@ class J519Driver(RobotDriver):
         self._abort_evt = threading.Event()
         self._stream_done = threading.Event()
         self._stream_done.set()
+        self._motion_active = False  # from start()/execute() entry until execute() returns
+        self._pre_begun = False
         self._gripper_state: str | None = None
         self.final_status: j519.Status | None = None  # last status of the last stream
         g = config.gripper
@@ -297,22 +299,79 @@ class J519Driver(RobotDriver):
             raise ControllerFault("controller not ready for commands (TP program not at IBGN)")
         return st
 
-    def execute(self, traj: JointTrajectory) -> MotionResult:
-        self._require("execute", S.READY, S.STOPPED, S.CONNECTED)
-        q_now = self.read_joints()
-        validate_trajectory(traj, q_now, self.cycle_s, self.config.start_tolerance_rad,
-                            self.joint_limits)
+    def planner_limits(self):
+        """The joint limits ``check_trajectory`` enforces (``cell.motion.trajectory``)."""
+        if self.joint_limits is None:
+            from .validation import default_joint_limits
+
+            self.joint_limits = default_joint_limits()
+        return self.joint_limits
+
+    def wire_commands(self, traj: JointTrajectory) -> np.ndarray:
+        """The command positions (M, 6) [deg, float32-rounded] that stream ``traj``: samples
+        1..N-1 (sample 0 is the current state), or sample 0 alone for a 1-sample plan."""
         wire = to_float32(urdf_to_wire(traj.positions, self.j23_factor))
         if not np.all(np.isfinite(wire)):
             raise NonFiniteJoints("trajectory positions not finite on the wire")
-        cmds = wire[1:] if len(wire) > 1 else wire[:1]
+        return wire[1:] if len(wire) > 1 else wire[:1]
+
+    def wire_violation(self, traj: JointTrajectory):
+        """First per-cycle violation of the controller limits on the wire, or None.
+
+        The robot is taken at rest at the last reported position, exactly as the controller
+        checks it; the J2/J3 coupling can push FANUC J3 over its limit even when every URDF
+        joint is within the planner's limits."""
         history = np.tile(np.array(self._last_status.joints[:6], dtype=float), (3, 1))
-        v = first_violation(history, cmds, self.cycle_s, self.limits, self.config.limit_rel_tol)
+        return first_violation(history, self.wire_commands(traj), self.cycle_s, self.limits,
+                               self.config.limit_rel_tol)
+
+    def _begin_motion(self) -> None:
+        self._stop_evt.clear()
+        self._abort_evt.clear()
+        self._stream_done.clear()
+        self._motion_active = True
+
+    def _end_motion(self) -> None:
+        self._motion_active = False
+        self._pre_begun = False
+        self._stream_done.set()
+
+    def start(self, traj: JointTrajectory):
+        self._require("start", S.READY, S.STOPPED)
+        if self._motion_active:
+            raise InvalidState("start not allowed while a motion is running")
+        # Begin here, not in the thread: an abort() right after start() must not be lost.
+        self._begin_motion()
+        self._pre_begun = True
+        return super().start(traj)
+
+    def execute(self, traj: JointTrajectory) -> MotionResult:
+        if not self._pre_begun:
+            self._require("execute", S.READY, S.STOPPED, S.CONNECTED)
+            if self._motion_active:
+                raise InvalidState("execute not allowed while a motion is running")
+            self._begin_motion()
+        self._pre_begun = False
+        try:
+            return self._execute(traj)
+        finally:
+            self._end_motion()
+
+    def _execute(self, traj: JointTrajectory) -> MotionResult:
+        self._require("execute", S.READY, S.STOPPED, S.CONNECTED)
+        q_now = self.read_joints()
+        try:
+            limits = self.planner_limits()
+        except ImportError:
+            limits = None  # planner module absent: validation keeps its position check
+        validate_trajectory(traj, q_now, self.cycle_s, self.config.start_tolerance_rad, limits)
+        cmds = self.wire_commands(traj)
+        v = self.wire_violation(traj)
         if v is not None:
             raise ControllerLimitsExceeded(f"trajectory would exceed the controller limits: "
                                            f"{v.describe()}", alarm_expected=v.alarm,
                                            axis=v.axis + 1, kind=v.kind, index=v.index)
-        offset = 1 if len(wire) > 1 else 0
+        offset = 1 if len(traj.positions) > 1 else 0
         events = {max(e.index - offset, 0): e.action for e in traj.gripper_events}
         vel = urdf_to_wire(traj.velocities, self.j23_factor)
         acc = urdf_to_wire(traj.accelerations, self.j23_factor)
@@ -327,18 +386,23 @@ class J519Driver(RobotDriver):
     def _stream(self, cmds: np.ndarray, events: dict[int, str], vel=None, acc=None
                 ) -> MotionResult:
         """Stream wire positions ``cmds`` (M, 6) [deg], then settle and re-arm."""
+        if self._abort_evt.is_set() or self._stop_evt.is_set():  # cancelled before streaming
+            return MotionResult(outcome="aborted" if self._abort_evt.is_set() else "stopped",
+                                commands_sent=0, duration_s=0.0,
+                                final_joints=wire_to_urdf(np.array(self._last_status.joints[:6]),
+                                                          self.j23_factor))
         try:
             self._ensure_ready()
         except DriverError as e:
             raise self._fail(e)
-        self._stop_evt.clear()
-        self._abort_evt.clear()
-        self._stream_done.clear()
-        self._set_state(S.STREAMING)
+        with self._send_lock:
+            self._set_state(S.STREAMING)
         g = self.config.gripper
         rd = dict(rd_io_type=g.wr_io_type, rd_io_idx=self._io_idx, rd_io_mask=self._io_mask)
         self._drain()
         arrivals: list[float] = []
+        prev_seq = None
+        missing = 0
         seq = None
         k = 0
         n = len(cmds)
@@ -354,6 +418,9 @@ class J519Driver(RobotDriver):
                         break
                     raise
                 arrivals.append(self._last_status_t)
+                if prev_seq is not None and st.seq != (prev_seq + 1) & 0xFFFFFFFF:
+                    missing += (st.seq - prev_seq - 1) & 0xFFFFFFFF
+                prev_seq = st.seq
                 if self._abort_evt.is_set():
                     outcome = "aborted"
                     break
@@ -389,15 +456,14 @@ class J519Driver(RobotDriver):
             except DriverError:
                 pass
             raise self._fail(e)
-        finally:
-            self._stream_done.set()
         self._set_state(S.READY if outcome == "completed" else S.STOPPED)
         d = np.diff(np.asarray(arrivals))
         return MotionResult(
             outcome=outcome, commands_sent=k,
             duration_s=(time.perf_counter() - t_first) if t_first else 0.0,
             final_joints=wire_to_urdf(np.array(self._last_status.joints[:6]), self.j23_factor),
-            status_intervals_s=d, late_statuses=int(np.sum(d > 1.5 * self.cycle_s)))
+            status_intervals_s=d, late_statuses=int(np.sum(d > 1.5 * self.cycle_s)),
+            missing_statuses=missing)
 
     def _settle(self, target: np.ndarray, arrivals: list[float]) -> None:
         """Wait until the controller reports ``target`` [deg] and standstill."""
@@ -456,21 +522,22 @@ class J519Driver(RobotDriver):
 
     def stop(self, timeout: float | None = 5.0) -> None:
         """Controlled stop of a running stream; waits (up to ``timeout`` s) for standstill."""
-        if self._state != S.STREAMING:
+        if not self._motion_active:
             return
         self._stop_evt.set()
         self._stream_done.wait(timeout)
 
     def abort(self, timeout: float | None = 2.0) -> None:
         """Stop at once: no command after this call; Stop is sent now."""
-        if self._state != S.STREAMING:
+        if not self._motion_active:
             return
         with self._send_lock:
             self._abort_evt.set()
-            try:
-                self._send(j519.Stop(self.sm.version))
-            except DriverError:
-                pass
+            if self._state == S.STREAMING:  # else the motion ends before its first command
+                try:
+                    self._send(j519.Stop(self.sm.version))
+                except DriverError:
+                    pass
         self._stream_done.wait(timeout)
 
     def set_gripper(self, action: str) -> None:
@@ -479,9 +546,15 @@ class J519Driver(RobotDriver):
         self._require("set_gripper", S.READY, S.STOPPED, S.CONNECTED)
         if self._state == S.STREAMING:
             raise InvalidState("set_gripper not allowed in state streaming (use gripper_events)")
+        if self._motion_active:
+            raise InvalidState("set_gripper not allowed while a motion is running")
         here = np.array(self._fresh_status().joints[:6], dtype=float)
         cmds = np.tile(here, (max(self.config.gripper.hold_cycles, 1), 1))
-        self._stream(cmds, {0: action})
+        self._begin_motion()
+        try:
+            self._stream(cmds, {0: action})
+        finally:
+            self._end_motion()
         # Verify through the DO bits the controller echoes in the status (rd_io fields).
         st = self.final_status
         g = self.config.gripper
