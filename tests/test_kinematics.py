@@ -141,7 +141,9 @@ def test_fk_zero_pose(kin):
         kin.flange2base(np.zeros(6)), [[0, 0, 1, 0.465], [0, -1, 0, 0], [1, 0, 0, 0.365], [0, 0, 0, 1]], atol=1e-12
     )
     np.testing.assert_allclose(kin.flange2base_link(np.zeros(6))[:3, 3], [0.465, 0, 0.695], atol=1e-12)
-    np.testing.assert_allclose(kin.urdf_flange2base_batch(np.zeros((1, 6)))[0], np.eye(4) + np.diag([0, 0, 0, 0]) + np.pad([[0.465], [0], [0.365]], ((0, 1), (3, 0))), atol=1e-12)
+    urdf_flange_at_zero = np.eye(4)
+    urdf_flange_at_zero[:3, 3] = [0.465, 0, 0.365]  # URDF flange link: aligned with base at q = 0
+    np.testing.assert_allclose(kin.urdf_flange2base_batch(np.zeros((1, 6)))[0], urdf_flange_at_zero, atol=1e-12)
 
 
 def test_opw_parameters_verified_by_fk(kin):

@@ -9,7 +9,13 @@ import math
 import numpy as np
 import pytest
 
-from cell.motion.errors import CartesianPathInfeasible, InvalidJoints, TrajectoryLimitViolation, UnreachablePose
+from cell.motion.errors import (
+    CartesianPathInfeasible,
+    InvalidJoints,
+    InvalidPose,
+    TrajectoryLimitViolation,
+    UnreachablePose,
+)
 from cell.motion.kinematics import Kinematics
 from cell.motion.trajectory import (
     check_trajectory,
@@ -207,7 +213,7 @@ def test_unreachable_grasp_raises_before_any_trajectory(kin, cfg, tool):
     assert e.value.code == "unreachable_pose" and e.value.detail["waypoint"] == "grasp"
     bad = _top_down(0.45, 0.0, -0.2)
     bad[1, 3] = np.nan
-    with pytest.raises(Exception, match="NaN") as e:
+    with pytest.raises(InvalidPose, match="NaN") as e:
         plan_grasp_motion(bad, np.array(cfg.home_joints), tool, kin=kin, config=cfg)
     assert e.value.code == "invalid_pose"
     with pytest.raises(InvalidJoints, match="NaN"):

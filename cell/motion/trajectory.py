@@ -46,6 +46,8 @@ POSITION_SLACK = 1e-9
 # Below these a Cartesian segment has no translation [m] / rotation [rad] to parameterise.
 MIN_LENGTH = 1e-9
 MIN_ANGLE = 1e-9
+# A Cartesian segment slowed below this fraction of its nominal speed is reported infeasible.
+MIN_SLOWDOWN = 0.02
 
 
 # ------------------------------------------------------------------------------ config
@@ -298,6 +300,9 @@ def _ruckig_samples(p0, p1, vmax, amax, jmax, dt: float, what: str):
         res = otg.calculate(inp, traj)
     except RuckigError as e:
         raise TrajectoryGenerationFailed(f"{what}: Ruckig rejected the input: {str(e).splitlines()[0]}") from e
+    except ValueError as e:
+        # ruckig 0.19.4's Python enum lacks some codes (-101 ErrorTrajectoryDuration, -104)
+        raise TrajectoryGenerationFailed(f"{what}: Ruckig returned an unnamed error ({e})") from e
     if res not in (Result.Working, Result.Finished):
         raise TrajectoryGenerationFailed(f"{what}: Ruckig returned {res}")
     n = max(int(round(traj.duration / dt)), 0)
@@ -481,7 +486,10 @@ def plan_cartesian_segment(kin: Kinematics, q_start, goal_tcp2base: np.ndarray, 
     scale = 1.0
     ratios = {}
     for _attempt in range(c.retries + 1):
-        u, _, _ = _ruckig_samples([0.0], [1.0], [base_v * scale], [base_a * scale**2], [base_j * scale**3], dt, name)
+        try:
+            u, _, _ = _ruckig_samples([0.0], [1.0], [base_v * scale], [base_a * scale**2], [base_j * scale**3], dt, name)
+        except TrajectoryGenerationFailed as e:
+            raise CartesianPathInfeasible(f"segment {name!r}: {e.message}", segment=name) from e
         tcp = _segment_poses(geom, u[:, 0])
         try:
             q = kin.ik_path(tcp @ flange2tcp, q0, branch)
@@ -497,7 +505,10 @@ def plan_cartesian_segment(kin: Kinematics, q_start, goal_tcp2base: np.ndarray, 
             v, a = _fd_derivatives(q, dt)
             return JointTrajectory(dt=dt, positions=q, velocities=v, accelerations=a, segments=[(name, 0, len(q))])
         m = c.slowdown_margin
-        scale *= min(m / ratios["velocity"], math.sqrt(m / ratios["acceleration"]), (m / ratios["jerk"]) ** (1.0 / 3.0), 1.0)
+        rv, ra, rj = (max(ratios[k], 1e-12) for k in ("velocity", "acceleration", "jerk"))
+        scale *= min(m / rv, math.sqrt(m / ra), (m / rj) ** (1.0 / 3.0), 1.0)
+        if scale < MIN_SLOWDOWN:
+            break  # a (near-)singular crossing: no sensible speed follows this line
     worst = max(ratios, key=ratios.get)
     raise CartesianPathInfeasible(
         f"segment {name!r}: joint {worst} {ratios[worst]:.2f}x its limit even at {scale:.3g}x the Cartesian "
