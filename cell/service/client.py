@@ -24,18 +24,26 @@ class CellClient:
         Zenoh user/password principal (``mes``, ``pendant``, ...) when auth is on.
     timeout : float
         Per-query timeout [s].
+    retry_s : float
+        Keep trying to open the session for this long [s] (the service may still be starting).
     """
 
     def __init__(self, connect: str, cell_id: str = "cell1", user: str | None = None,
-                 password: str | None = None, timeout: float = 5.0, mode: str = "client"):
+                 password: str | None = None, timeout: float = 5.0, mode: str = "client",
+                 retry_s: float = 0.0):
         import zenoh
 
         self.prefix = f"cell/{cell_id}"
         self.timeout = timeout
-        try:
-            self.session = zenoh.open(client_zenoh_config(connect, user, password, mode))
-        except zenoh.ZError as e:
-            raise ServiceUnavailable(f"cannot open a Zenoh session to {connect}: {e}") from None
+        deadline = time.monotonic() + retry_s
+        while True:  # a client session fails at once if nothing listens yet: retry for retry_s
+            try:
+                self.session = zenoh.open(client_zenoh_config(connect, user, password, mode))
+                break
+            except zenoh.ZError as e:
+                if time.monotonic() >= deadline:
+                    raise ServiceUnavailable(f"cannot open a Zenoh session to {connect}: {e}") from None
+                time.sleep(0.2)
         self._subs: list = []
 
     def close(self) -> None:

@@ -40,7 +40,9 @@ class Schemas:
     def validate(self, name: str, obj: Any) -> Any:
         """Raise :class:`InvalidPayload` naming the first error if ``obj`` does not match."""
         v = self._validators[name]
-        err = next(iter(sorted(v.iter_errors(obj), key=lambda e: list(e.absolute_path))), None)
+        if v.is_valid(obj):  # the fast path; errors are only enumerated for refusals
+            return obj
+        err = next(v.iter_errors(obj), None)
         if err is not None:
             where = "/".join(str(p) for p in err.absolute_path) or "(root)"
             raise InvalidPayload(f"{name}: {where}: {err.message[:300]}", schema=name, path=where)
@@ -50,14 +52,21 @@ class Schemas:
         return self._validators[name].is_valid(obj)
 
 
+MAX_CONTAINERS = 256  # arrays + objects in one payload; a teach request has 23
+
+
 def parse_json(payload: bytes | None, max_bytes: int, empty: Any = None) -> Any:
-    """Decode a query payload. ``None``/empty gives ``empty``; else strict UTF-8 JSON."""
+    """Decode a query payload. ``None``/empty gives ``empty``; else strict UTF-8 JSON with at most
+    :data:`MAX_CONTAINERS` brackets (counted in C before parsing, so a deeply nested payload
+    costs nothing and cannot hit the parser's recursion limit)."""
     if payload is None or len(payload) == 0:
         if empty is None:
             raise InvalidPayload("a JSON payload is required")
         return empty
     if len(payload) > max_bytes:
         raise PayloadTooLarge(f"payload of {len(payload)} bytes exceeds {max_bytes}")
+    if payload.count(b"[") + payload.count(b"{") > MAX_CONTAINERS:
+        raise InvalidPayload(f"payload has more than {MAX_CONTAINERS} arrays/objects")
     try:
         text = payload.decode("utf-8")
         return json.loads(text, parse_constant=_reject_constant)

@@ -1,0 +1,93 @@
+"""Persistence: SQLite WAL store; after kill -9 of `cell serve` and a restart every demo is there,
+the job that was running is `interrupted`, and submission stays idempotent per client job id."""
+
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from cell.service.app import free_tcp_endpoint
+from cell.service.client import CellClient
+from cell.service.errors import JobConflict, UnknownJob
+from cell.service.store import Store
+from service_helpers import Recorder
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_store_wal_idempotent_submission(tmp_path):
+    db = tmp_path / "c.db"
+    s = Store(db)
+    assert sqlite3.connect(db).execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    req = {"object": "o", "demo": "d", "job": "j"}
+    rec, created = s.submit_job("j", "o", "d", req)
+    assert created and rec.status == "queued"
+    rec2, created2 = s.submit_job("j", "o", "d", dict(reversed(list(req.items()))))  # key order
+    assert not created2 and rec2.created == rec.created
+    with pytest.raises(JobConflict, match="already used for a different request"):
+        s.submit_job("j", "o", "d2", {**req, "demo": "d2"})
+    with pytest.raises(UnknownJob):
+        s.get_job("nope")
+    s.update_job("j", status="running", stage="plan")
+    s.close()
+    s = Store(db)
+    assert s.mark_interrupted() == ["j"]
+    assert s.get_job("j").status == "interrupted"
+
+
+def _serve(cfg_path: Path, listen: str, db: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "cell.cli", "serve", "--sim", "--config", str(cfg_path),
+                             "--listen", listen, "--db", str(db)], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+
+
+def test_kill_9_and_restart(tmp_path):
+    cfg = yaml.safe_load((REPO / "config" / "cell.yaml").read_text())
+    cfg["sim"]["time_scale"] = 1.0
+    cfg_path = tmp_path / "cell.yaml"
+    cfg_path.write_text(yaml.safe_dump(cfg))
+    db = tmp_path / "cell.db"
+    listen = free_tcp_endpoint()
+    proc = _serve(cfg_path, listen, db)
+    try:
+        with CellClient(listen, "cell1", retry_s=30) as mes:
+            mes.wait_alive(30)
+            taught = mes.teach({"kind": "contact", "object": "sim_soup_can", "id": "kept",
+                                "contact": {"center": [0, 0, 0.03], "radius": 0.02}, "approach": [0, 0, -1]})
+            states = Recorder()
+            mes.subscribe("state", states)
+            mes.submit("sim_soup_can", "kept", job="k1")
+            states.wait_for(lambda s: s["state"] == "execute", timeout=30)
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    proc = _serve(cfg_path, listen, db)
+    try:
+        with CellClient(listen, "cell1", retry_s=30) as mes:
+            mes.wait_alive(30)
+            ids = {d["id"] for d in mes.demos()}
+            assert {"kept", "demo-sim_soup_can"} <= ids
+            assert mes.demo("kept")["skill"] == taught["skill"]
+            st = mes.job("k1")
+            assert st["status"] == "interrupted" and st["stage"] == "execute"
+            state = mes.state()
+            assert state["state"] == "stopped" and state["detail"]["recovered_interrupted"] == ["k1"]
+            again = mes.submit("sim_soup_can", "kept", job="k1")  # idempotent: same job, not re-run
+            assert again["duplicate"] and again["status"] == "interrupted"
+            assert mes.command("reset")["state"] == "idle"
+            assert mes.run_job("sim_soup_can", "kept", job="k2", timeout=60)["status"] == "succeeded"
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    assert proc.returncode == 0
