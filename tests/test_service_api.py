@@ -164,3 +164,15 @@ def test_hold_keeps_jobs_queued_and_cancel_queued(cell):
     c.command("unhold")
     assert res.wait_for(lambda r: True)["status"] == "succeeded"
     assert c.job("q1")["status"] == "cancelled"
+
+
+def test_bench_service_smoke(tmp_path):
+    """`cell bench service` runs and writes its JSON (small N; the numbers are in docs/service.md)."""
+    from cell.cli import main
+
+    out = tmp_path / "b.json"
+    rc = main(["bench", "service", "--queries", "200", "--jobs", "2", "--json", str(out)])
+    data = json.loads(out.read_text())
+    assert data["compute_per_job_ms"]["succeeded"] == 2
+    assert data["state_query_ms"]["p50"] < 5.0
+    assert rc in (0, 1)

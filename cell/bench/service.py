@@ -1,0 +1,74 @@
+"""``cell bench service``: the service's latency and per-job compute on the simulated cell.
+
+- state query round trip over real Zenoh on loopback (client session -> service session),
+- compute per job (localise + plan + escape + trajectory) from the job results of N jobs
+  submitted through the API (the sim robot streams at ``--time-scale`` of real time).
+Targets: state query p50 <= 1 ms; compute median <= 150 ms.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--config", default="cell.yaml")
+    p.add_argument("--queries", type=int, default=2000, help="state queries to time")
+    p.add_argument("--jobs", type=int, default=20, help="jobs to run for the compute figure")
+    p.add_argument("--time-scale", type=float, default=0.05, help="sim robot clock (fraction of real time)")
+    p.add_argument("--json", help="write the numbers to this JSON file")
+
+
+def _pct(xs: list[float], q: float) -> float:
+    xs = sorted(xs)
+    return xs[min(len(xs) - 1, int(round(q * (len(xs) - 1))))]
+
+
+def run(args) -> int:
+    from cell.service.app import CellService, build_stages, free_tcp_endpoint
+    from cell.service.client import CellClient
+    from cell.service.config import load_cell_config
+
+    cfg = load_cell_config(args.config)
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = dataclasses.replace(cfg, db=str(Path(tmp) / "bench.db"),
+                                  sim=dataclasses.replace(cfg.sim, time_scale=args.time_scale))
+        with CellService(cfg, build_stages(cfg, sim=True), free_tcp_endpoint()) as svc, \
+                CellClient(svc.endpoint, cfg.cell_id) as c:
+            c.wait_alive()
+            for _ in range(100):  # warm-up
+                c.state()
+            rtt = []
+            for _ in range(args.queries):
+                t0 = time.perf_counter()
+                c.state()
+                rtt.append(1000 * (time.perf_counter() - t0))
+            results = [c.run_job(cfg.sim.object, f"demo-{cfg.sim.object}", timeout=120)
+                       for _ in range(args.jobs)]
+    ok = [r for r in results if r["status"] == "succeeded"]
+    stage = {k: statistics.median(r["timings"][k] for r in ok)
+             for k in ("localise_ms", "plan_ms", "escape_ms", "trajectory_ms", "compute_ms")} if ok else {}
+    out = {
+        "state_query_ms": {"p50": statistics.median(rtt), "p90": _pct(rtt, 0.9), "p99": _pct(rtt, 0.99),
+                           "n": len(rtt)},
+        "compute_per_job_ms": {"median": stage.get("compute_ms"), "stages_median": stage,
+                               "jobs": len(results), "succeeded": len(ok)},
+        "targets": {"state_query_p50_ms": 1.0, "compute_median_ms": 150.0},
+    }
+    out["pass"] = bool(ok) and out["state_query_ms"]["p50"] <= 1.0 and stage["compute_ms"] <= 150.0
+    q = out["state_query_ms"]
+    print(f"state query over Zenoh loopback: p50 {q['p50']:.3f} ms, p90 {q['p90']:.3f} ms, "
+          f"p99 {q['p99']:.3f} ms (n={q['n']}; target p50 <= 1 ms)")
+    if ok:
+        print(f"compute per job (localise+plan+escape+trajectory): median {stage['compute_ms']:.1f} ms "
+              f"[localise {stage['localise_ms']:.1f}, plan {stage['plan_ms']:.1f}, escape {stage['escape_ms']:.1f}, "
+              f"trajectory {stage['trajectory_ms']:.1f}] over {len(ok)}/{len(results)} jobs (target <= 150 ms)")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(out, indent=2))
+    return 0 if out["pass"] else 1
