@@ -79,7 +79,7 @@ def bench_trajectory(n: int = 20, seed: int = 0, dt: float | None = None, tcp2fl
     Returns
     -------
     dict
-        median_ms, p90_ms, max_ms over planned grasps; ``check_median_ms`` (check_trajectory
+        median_ms, p90_ms, p99_ms, max_ms over planned grasps; ``check_median_ms`` (check_trajectory
         alone), ``median_motion_s`` (trajectory duration), ``n_planned``, ``n_failed`` (named
         errors, by code in ``failures``), ``n``.
     """
@@ -118,6 +118,7 @@ def bench_trajectory(n: int = 20, seed: int = 0, dt: float | None = None, tcp2fl
         out.update(
             median_ms=float(np.median(ms)),
             p90_ms=float(np.percentile(ms, 90)),
+            p99_ms=float(np.percentile(ms, 99)),
             max_ms=float(np.max(ms)),
             check_median_ms=float(np.median(check_ms)),
             median_motion_s=float(np.median(motion_s)),
