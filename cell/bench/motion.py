@@ -9,6 +9,7 @@ this one. IK and trajectory timings come from ``cell.motion.bench_parts`` (``ben
 
 from __future__ import annotations
 
+import gc
 import json
 import multiprocessing as mp
 import time
@@ -25,12 +26,17 @@ def add_arguments(p) -> None:
     p.add_argument("--cycle-ms", type=float, default=8.0, help="controller cycle (8 or 4)")
     p.add_argument("--ik-samples", type=int, default=2000, help="IK calls to time")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--rt-priority", type=int, default=0,
+                   help="SCHED_FIFO priority for the simulator process and the streaming "
+                        "driver if permitted (0: normal scheduling)")
 
 
-def _sim_process(cycle_ms: float, port_q, stop_evt, stats_q) -> None:
+def _sim_process(cycle_ms: float, port_q, stop_evt, stats_q, rt_priority: int) -> None:
     from drivers.robot.config import load_driver_config
     from drivers.robot.j519_sim import J519Simulator
+    from drivers.robot.timing import set_realtime_priority
 
+    set_realtime_priority(rt_priority)
     sim = J519Simulator(load_driver_config().j519_sim, host="127.0.0.1", port=0,
                         cycle_ms=cycle_ms)
     port_q.put(sim.bind()[1])
@@ -52,8 +58,7 @@ def _bench_ik(n: int, seed: int) -> dict:
     except ImportError:
         bench_ik = None
     if bench_ik is not None:
-        res = bench_ik()
-        return dict(res) if isinstance(res, dict) else {"median_us": float(res)}
+        return {"source": "cell.motion.bench_parts.bench_ik", **bench_ik(seed=seed)}
     from cell.motion.kinematics import Kinematics
 
     kin = Kinematics.from_config()
@@ -82,8 +87,8 @@ def _bench_trajectory(seed: int, cycle_s: float) -> dict:
     except ImportError:
         bench_trajectory = None
     if bench_trajectory is not None:
-        res = bench_trajectory()
-        return dict(res) if isinstance(res, dict) else {"median_ms": float(res)}
+        return {"source": "cell.motion.bench_parts.bench_trajectory (plan_grasp_motion)",
+                **bench_trajectory(seed=seed, dt=cycle_s)}
     from drivers.robot.config import load_driver_config
     from drivers.robot.moves import plan_wire_move
     from drivers.robot.wire import AxisLimits
@@ -102,18 +107,23 @@ def _bench_trajectory(seed: int, cycle_s: float) -> dict:
             "median_ms": float(np.median(t)), "p99_ms": float(np.percentile(t, 99))}
 
 
-def _stream(duration: float, cycle_ms: float, seed: int) -> dict:
+def _stream(duration: float, cycle_ms: float, seed: int, rt_priority: int = 0) -> dict:
     from drivers.robot.config import load_driver_config, override
     from drivers.robot.moves import plan_move
     from drivers.robot.stream_motion import StreamMotionDriver
-    from drivers.robot.timing import interval_stats
+    from drivers.robot.timing import interval_stats, set_realtime_priority
 
     ctx = mp.get_context("spawn")
     port_q, stats_q, stop_evt = ctx.Queue(), ctx.Queue(), ctx.Event()
-    proc = ctx.Process(target=_sim_process, args=(cycle_ms, port_q, stop_evt, stats_q),
+    proc = ctx.Process(target=_sim_process, args=(cycle_ms, port_q, stop_evt, stats_q, rt_priority),
                        daemon=True)
     proc.start()
     port = port_q.get(timeout=30)
+    rt = set_realtime_priority(rt_priority)
+    # The IK/trajectory runs above leave many objects; a full collection in the middle of the
+    # stream would pause this process for tens of ms. Freeze them out of the collector.
+    gc.collect()
+    gc.freeze()
     cfg = override(load_driver_config(), backend="stream_motion", cycle_ms=cycle_ms,
                    stream_motion={"host": "127.0.0.1", "port": port})
     cycle = cfg.cycle_s
@@ -146,7 +156,12 @@ def _stream(duration: float, cycle_ms: float, seed: int) -> dict:
     iv = np.concatenate(intervals) if intervals else np.zeros(0)
     arr = interval_stats(np.concatenate([[0.0], np.cumsum(iv)]), cycle).to_ms()
     ticks = interval_stats(sim["tick_times"], cycle).to_ms()
-    return {"duration_s": duration, "cycle_ms": cycle_ms, "moves": moves, "commands": cmds,
+    if rt:
+        import os
+
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    return {"duration_s": duration, "cycle_ms": cycle_ms, "rt_priority": rt_priority if rt else 0,
+            "moves": moves, "commands": cmds,
             "status_arrival": arr, "sim_ticks": ticks, "late_packets": int(late),
             "missing_packets": int(missing), "sim_underrun_ticks": sim["underrun_ticks"],
             "sim_skipped_ticks": sim["skipped"], "limit_violations": sim["limit_violations"],
@@ -157,7 +172,7 @@ def run(args) -> int:
     cycle_s = args.cycle_ms / 1000.0
     ik = _bench_ik(args.ik_samples, args.seed)
     traj = _bench_trajectory(args.seed, cycle_s)
-    stream = _stream(args.duration, args.cycle_ms, args.seed)
+    stream = _stream(args.duration, args.cycle_ms, args.seed, args.rt_priority)
     p99_jitter = max(stream["status_arrival"]["p99_abs_jitter_ms"],
                      stream["sim_ticks"]["p99_abs_jitter_ms"])
     checks = {
@@ -172,7 +187,8 @@ def run(args) -> int:
     print(f"trajectory generation median {traj.get('median_ms', float('nan')):.3f} ms "
           f"({traj.get('source', 'bench_parts')})")
     sa, st = stream["status_arrival"], stream["sim_ticks"]
-    print(f"streaming {stream['duration_s']:.0f} s at {1000 / args.cycle_ms:.0f} Hz: "
+    print(f"streaming {stream['duration_s']:.0f} s at {1000 / args.cycle_ms:.0f} Hz "
+          f"(SCHED_FIFO {stream['rt_priority'] or 'off'}): "
           f"{stream['moves']} moves, {stream['commands']} commands")
     print(f"  status arrival interval p50 {sa['p50_ms']:.3f} ms p99 {sa['p99_ms']:.3f} ms "
           f"max {sa['max_ms']:.3f} ms, |jitter| p99 {sa['p99_abs_jitter_ms']:.3f} ms")

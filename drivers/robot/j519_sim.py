@@ -21,7 +21,7 @@ import time
 
 from .config import J519SimConfig
 from .controller_model import ControllerModel
-from .timing import Ticker, interval_stats
+from .timing import Ticker, interval_stats, set_realtime_priority
 
 
 class J519Simulator:
@@ -138,6 +138,8 @@ def add_arguments(p) -> None:
     p.add_argument("--late-cycles", type=int, default=None,
                    help="MOTN-603 after this many cycles without a command")
     p.add_argument("--config", default="driver.yaml", help="driver config file")
+    p.add_argument("--rt-priority", type=int, default=0,
+                   help="run under SCHED_FIFO at this priority if permitted (0: off)")
 
 
 def run(args) -> int:
@@ -148,6 +150,8 @@ def run(args) -> int:
         cfg = dataclasses.replace(cfg, late_cycles=args.late_cycles)
     sim = J519Simulator(cfg, host=args.host, port=args.port, cycle_ms=args.cycle_ms)
     host, port = sim.bind()
+    if args.rt_priority and not set_realtime_priority(args.rt_priority):
+        print("j519 simulator: SCHED_FIFO not permitted, running at normal priority", flush=True)
     print(f"j519 simulator listening on udp://{host}:{port} cycle {sim.cfg.cycle_ms} ms",
           flush=True)
     try:

@@ -90,3 +90,21 @@ def interval_stats(times, nominal: float) -> JitterStats:
     return JitterStats(len(d), float(d.mean()), float(np.percentile(d, 50)),
                        float(np.percentile(d, 99)), float(d.max()),
                        float(np.percentile(dev, 99)))
+
+
+def set_realtime_priority(priority: int) -> bool:
+    """Put the calling process under SCHED_FIFO at ``priority`` (1-99) if the OS allows it.
+
+    A cycle loop that shares its cores with other work misses deadlines by whole scheduler
+    slices (several ms); real-time scheduling is how controller-side loops avoid that.
+    Returns False (and changes nothing) without the privilege or with ``priority <= 0``.
+    """
+    import os
+
+    if priority <= 0 or not hasattr(os, "sched_setscheduler"):
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (PermissionError, OSError):
+        return False
+    return True
