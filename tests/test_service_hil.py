@@ -71,6 +71,7 @@ def test_abort_during_execute_stops_within_two_cycles(hil_cell):
     assert out["status"] == "aborted"
     time.sleep(0.1)
     moved, before = _moving_commands_after(backend, svc, t_sent)
+    print(f"{backend}: {moved} moving setpoints after the abort, {before} in the 0.1 s before")
     assert before >= 8, "the arm was not moving when the abort was sent"
     assert moved <= 2, f"{backend}: the arm moved for {moved} cycles after the abort"
     q1 = svc.stages.robot.joints()
