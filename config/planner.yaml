@@ -3,6 +3,7 @@ object_sampling:
   spacing: 0.002          # mean distance between object surface samples [m]
   max_points: 60000       # cap for very large objects
   seed: 0
+  crease_deg: 15.0        # smooth normals only where they stay this close to the face normal
 metric:
   lambda_mm: 10.0         # E_total = E_p + λ·E_n (Table 1), λ in mm
 lfd:

@@ -17,6 +17,7 @@ class ObjectSamplingConfig:
     spacing: float
     max_points: int
     seed: int
+    crease_deg: float = 15.0
 
 
 class ObjectModel:
@@ -116,11 +117,17 @@ class ObjectModel:
         rng = np.random.default_rng(sampling.seed)
         pts, fidx, bary = _sample_surface(mesh, count, rng)
         # Smooth vertex normals interpolated over the triangle: scanned meshes (YCB) have noisy
-        # per-face normals, which would bias the E_n term.
+        # per-face normals, which would bias the E_n term. On CAD meshes a vertex on a sharp edge
+        # averages faces at right angles, so where the smooth normal leaves the face normal by
+        # more than the crease angle the face normal is kept (auto-smooth).
         vn = mesh.vertex_normals[mesh.faces[fidx]]
         nrm = np.einsum("nk,nkj->nj", bary, vn)
-        bad = np.linalg.norm(nrm, axis=1) < 1e-6
-        nrm[bad] = mesh.face_normals[fidx[bad]]
+        fn = mesh.face_normals[fidx]
+        ln = np.linalg.norm(nrm, axis=1)
+        smooth_ok = ln > 1e-6
+        cos = np.einsum("ij,ij->i", nrm, fn) / np.where(smooth_ok, ln, 1.0)
+        sharp = ~smooth_ok | (cos < np.cos(np.radians(sampling.crease_deg)))
+        nrm[sharp] = fn[sharp]
         return cls(name, pts, nrm, mesh=mesh, watertight=watertight, normals_verified=verified, source=source)
 
     @classmethod

@@ -1,0 +1,186 @@
+"""``cell bench grasp``: Table 1's protocol — ISF and LfD-ISF on every demonstration whose object
+mesh is in the objects folder, both measured in the same run.
+
+Output: a table like Table 1 (per object: E_total and time of each method; averages; the
+ISF/LfD median-time ratio), the LfD approach error and, for hand demonstrations, how far the
+pads' midpoint lies from the demonstrator's thumb/index tips. ``--json`` gets one record per
+(demo, method); a ``<name>.summary.json`` beside it gets the aggregate numbers.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections import defaultdict
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import CellError
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--objects", required=True, help="folder of object meshes (.ply/.stl/.obj, metres)")
+    p.add_argument("--demos", required=True, help="folder of demonstration JSON files")
+    p.add_argument("--json", help="write one record per (demo, method) here")
+    p.add_argument("--png-dir", help="write a picture of every grasp here")
+    p.add_argument("--limit", type=int, default=0, help="use only the first N demonstrations (0 = all)")
+    p.add_argument("--methods", default="isf,lfd", help="comma-separated subset of isf,lfd")
+
+
+def _mesh_index(folder: Path) -> dict[str, Path]:
+    out = {}
+    for ext in ("*.ply", "*.stl", "*.obj"):
+        for f in sorted(folder.glob(ext)):
+            out.setdefault(f.stem, f)
+    return out
+
+
+def run(args) -> int:
+    from ..grasp.demos import load_demos
+    from ..grasp.isf import approach_error_deg, load_planner_config, plan_isf, plan_lfd
+    from ..grasp.render import render_grasp
+    from ..model import load_gripper
+    from ..model.object import load_object
+
+    cfg = load_planner_config()
+    gripper = load_gripper()
+    meshes = _mesh_index(Path(args.objects))
+    demos = [d for d in load_demos(args.demos) if d.object in meshes]
+    if args.limit:
+        demos = demos[: args.limit]
+    if not demos:
+        raise CellError(f"no demonstration in {args.demos} has its object mesh in {args.objects}")
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    objects = {}
+    records = []
+    failures = []
+    t_start = time.perf_counter()
+    for i, demo in enumerate(demos):
+        if demo.object not in objects:
+            obj = load_object(meshes[demo.object])
+            obj.kdtree, obj.query(obj.points[:1])  # build both trees outside the timed region
+            objects[demo.object] = obj
+        obj = objects[demo.object]
+        for method in methods:
+            try:
+                t0 = time.perf_counter()
+                if method == "lfd":
+                    skill = demo.skill(obj, gripper.d1, gripper.d2)
+                    res = plan_lfd(obj, gripper, skill, cfg)
+                else:
+                    skill = None
+                    # a fresh guided-sampling seed per run, as independent ISF trials
+                    res = plan_isf(obj, gripper, replace(cfg, isf=replace(cfg.isf, seed=cfg.isf.seed + i)))
+                elapsed = time.perf_counter() - t0
+            except CellError as e:
+                failures.append({"demo": demo.name, "method": method, "error": e.code, "message": e.message})
+                continue
+            rec = {
+                "demo": demo.name,
+                "object": demo.object,
+                "method": method,
+                "E_total_mm": res.E_total_mm,
+                "E_p_mm": res.E_p_mm,
+                "E_n": res.E_n,
+                "time_s": elapsed,
+                "iterations": res.iterations,
+                "opening_m": res.opening,
+                "gripper2object": res.gripper2object.tolist(),
+                "pads": res.pads(gripper),
+                "approach_error_deg": approach_error_deg(res, skill) if skill is not None else None,
+                "restarts": res.restarts,
+                "contact_share": list(res.contact_share),
+            }
+            if method == "lfd" and demo.kind == "hand":
+                tips = (demo.landmarks[4] + demo.landmarks[8]) / 2
+                mid = np.mean([p["center"] for p in rec["pads"]], axis=0)
+                rec["pad_mid_to_tips_mm"] = float(np.linalg.norm(mid - tips) * 1e3)
+            records.append(rec)
+            if args.png_dir:
+                render_grasp(Path(args.png_dir) / f"{demo.name}_{method}.png", obj, gripper, res.gripper2object,
+                             res.opening, skill, title=f"{demo.name} {method.upper()}  E_total {res.E_total_mm:.2f} mm")
+    summary = summarise(records, failures)
+    summary["wall_time_s"] = time.perf_counter() - t_start
+    summary["objects_dir"], summary["demos_dir"] = str(args.objects), str(args.demos)
+    print(format_table(records, summary))
+    if args.json:
+        out = Path(args.json)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        _atomic_write(out, records)
+        _atomic_write(out.with_name(out.stem + ".summary.json"), summary)
+        print(f"wrote {out} ({len(records)} records) and {out.with_name(out.stem + '.summary.json')}")
+    return 0 if not failures else 1
+
+
+def _atomic_write(path: Path, data) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1))
+    os.replace(tmp, path)
+
+
+def summarise(records: list[dict], failures: list[dict]) -> dict:
+    """Aggregate numbers of a grasp benchmark run (all from the records of that run)."""
+    by = defaultdict(list)
+    for r in records:
+        by[r["method"]].append(r)
+    s: dict = {"n_demos": len({r["demo"] for r in records}), "failures": failures}
+    for m, rs in by.items():
+        e = np.array([r["E_total_mm"] for r in rs])
+        t = np.array([r["time_s"] for r in rs])
+        s[m] = {"n": len(rs), "E_total_mean_mm": float(e.mean()), "E_total_median_mm": float(np.median(e)),
+                "time_median_s": float(np.median(t)), "time_mean_s": float(t.mean())}
+    if "lfd" in by:
+        ae = [r["approach_error_deg"] for r in by["lfd"]]
+        s["lfd"]["approach_error_median_deg"] = float(np.median(ae))
+        tips = [r["pad_mid_to_tips_mm"] for r in by["lfd"] if "pad_mid_to_tips_mm" in r]
+        if tips:
+            s["lfd"]["pad_mid_to_tips_median_mm"] = float(np.median(tips))
+            s["lfd"]["share_within_25mm"] = float(np.mean(np.array(tips) <= 25.0))
+    if "lfd" in by and "isf" in by:
+        s["isf_lfd_median_time_ratio"] = s["isf"]["time_median_s"] / s["lfd"]["time_median_s"]
+        s["lfd_isf_mean_E_ratio"] = s["lfd"]["E_total_mean_mm"] / s["isf"]["E_total_mean_mm"]
+    return s
+
+
+def format_table(records: list[dict], summary: dict) -> str:
+    """Table 1 layout: per object, E_total [mm] and t [s] of each method, then averages."""
+    per = defaultdict(lambda: defaultdict(list))
+    for r in records:
+        per[r["object"]][r["method"]].append(r)
+    lines = [f"{'object':28s} {'n':>3s} {'ISF E_total':>11s} {'ISF t':>8s} {'LfD E_total':>11s} {'LfD t':>8s}",
+             f"{'':28s} {'':>3s} {'(mm)':>11s} {'(s)':>8s} {'(mm)':>11s} {'(s)':>8s}"]
+
+    def cell(rs, key):
+        return f"{np.mean([r[key] for r in rs]):.3f}" if rs else "-"
+
+    for name in sorted(per):
+        d = per[name]
+        n = max(len(d.get("isf", [])), len(d.get("lfd", [])))
+        lines.append(f"{name:28s} {n:3d} {cell(d.get('isf'), 'E_total_mm'):>11s} {cell(d.get('isf'), 'time_s'):>8s} "
+                     f"{cell(d.get('lfd'), 'E_total_mm'):>11s} {cell(d.get('lfd'), 'time_s'):>8s}")
+    allm = defaultdict(list)
+    for r in records:
+        allm[r["method"]].append(r)
+    lines.append(f"{'Average (all demos)':28s} {summary['n_demos']:3d} {cell(allm.get('isf'), 'E_total_mm'):>11s} "
+                 f"{cell(allm.get('isf'), 'time_s'):>8s} {cell(allm.get('lfd'), 'E_total_mm'):>11s} {cell(allm.get('lfd'), 'time_s'):>8s}")
+    for m in ("isf", "lfd"):
+        if m in summary:
+            x = summary[m]
+            lines.append(f"{m.upper()}: median time {x['time_median_s'] * 1e3:.2f} ms, E_total mean {x['E_total_mean_mm']:.3f} mm, "
+                         f"median {x['E_total_median_mm']:.3f} mm (n={x['n']})")
+    if "lfd" in summary and "approach_error_median_deg" in summary["lfd"]:
+        x = summary["lfd"]
+        line = f"LfD approach error median {x['approach_error_median_deg']:.2f} deg"
+        if "share_within_25mm" in x:
+            line += (f"; pad midpoint to thumb/index-tip midpoint median {x['pad_mid_to_tips_median_mm']:.1f} mm, "
+                     f"within 25 mm on {100 * x['share_within_25mm']:.1f} % of demos")
+        lines.append(line)
+    if "isf_lfd_median_time_ratio" in summary:
+        lines.append(f"ISF/LfD median-time ratio {summary['isf_lfd_median_time_ratio']:.2f}; "
+                     f"LfD/ISF mean E_total ratio {summary['lfd_isf_mean_E_ratio']:.3f}")
+    if summary.get("failures"):
+        lines.append(f"failures: {len(summary['failures'])} (see the summary JSON)")
+    return "\n".join(lines)
