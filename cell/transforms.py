@@ -5,6 +5,8 @@ coordinates expressed in frame ``a`` into frame ``b`` (``camera2base @ object2ca
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -16,11 +18,19 @@ def skew(v: np.ndarray) -> np.ndarray:
 
 def rotation_from_rotvec(w: np.ndarray) -> np.ndarray:
     """Rodrigues' formula: rotation vector (3,) [rad] -> rotation matrix (3, 3)."""
-    theta = float(np.linalg.norm(w))
+    # Scalar math: this runs every planner iteration, where numpy's per-call cost dominates.
+    x, y, z = float(w[0]), float(w[1]), float(w[2])
+    theta = math.sqrt(x * x + y * y + z * z)
     if theta < 1e-12:
-        return np.eye(3) + skew(w)
-    k = skew(np.asarray(w) / theta)
-    return np.eye(3) + np.sin(theta) * k + (1.0 - np.cos(theta)) * (k @ k)
+        return np.array([[1.0, -z, y], [z, 1.0, -x], [-y, x, 1.0]])
+    kx, ky, kz = x / theta, y / theta, z / theta
+    s, c = math.sin(theta), math.cos(theta)
+    v = 1.0 - c
+    return np.array([
+        [c + kx * kx * v, kx * ky * v - kz * s, kx * kz * v + ky * s],
+        [ky * kx * v + kz * s, c + ky * ky * v, ky * kz * v - kx * s],
+        [kz * kx * v - ky * s, kz * ky * v + kx * s, c + kz * kz * v],
+    ])
 
 
 def make_transform(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:

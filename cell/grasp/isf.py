@@ -248,9 +248,11 @@ def approach_penalty_rows(n_z: np.ndarray, n_app: np.ndarray):
         ``[E, 0]`` over the unknowns ``[δr, t]``.
     F : ndarray, shape (3,)
     """
-    e = skew(n_app) @ skew(n_z)
-    f = -skew(n_z) @ n_app
-    return np.hstack([e, np.zeros((3, 3))]), f
+    g = np.zeros((3, 6))
+    # [a]x [b]x = b aᵀ − (a·b) I
+    g[:, :3] = np.outer(n_z, n_app) - float(n_app @ n_z) * np.eye(3)
+    f = -np.cross(n_z, n_app)
+    return g, f
 
 
 def surface_normal_equations(p: np.ndarray, n_p: np.ndarray, q: np.ndarray, n_q: np.ndarray,
@@ -364,35 +366,45 @@ class _Matches:
     normal_ok: np.ndarray | None
 
 
-def _match(obj: ObjectModel, mask: np.ndarray | None, p, n_p, side, cfg: LfdConfig,
-           polish: bool = False) -> _Matches:
-    """Correspondences for the pad samples ``p`` (M, 3) with normals ``n_p``.
+def _nearest(obj: ObjectModel, p: np.ndarray, cfg: LfdConfig):
+    """One KD query per iteration serves both the metric (column 0, no cut-off) and the next
+    iteration's correspondences (all columns, within the match radius)."""
+    dist, idx = obj.query(p, k=cfg.match_neighbours)
+    if cfg.match_neighbours == 1:
+        dist, idx = dist[:, None], idx[:, None]
+    return dist, idx
 
-    Normal mode: the nearest object point (among the ``match_neighbours`` nearest, within
-    ``match_radius``) that lies in ``mask`` (the contact region, or anywhere if None) and whose
-    normal opposes the pad normal. Polish mode: the nearest surface point, as in the metric;
-    pairs whose normals do not oppose keep their point row but get no normal row.
+
+def _metric_from(obj: ObjectModel, p, n_p, idx0, lambda_mm: float) -> float:
+    """E_total (Eq. 3, Table 1 form) from precomputed nearest neighbours ``idx0`` (M,)."""
+    q, n_q = obj.points[idx0], obj.normals[idx0]
+    return float(np.abs(_rowdot(p - q, n_q)).mean() * 1e3 + lambda_mm * (1.0 + _rowdot(n_p, n_q)).mean())
+
+
+def _match(obj: ObjectModel, dist, idx, mask: np.ndarray | None, p, n_p, side, cfg: LfdConfig,
+           polish: bool = False) -> _Matches:
+    """Correspondences for the pad samples ``p`` (M, 3) with normals ``n_p``, from their
+    ``match_neighbours`` nearest object points ``idx`` (M, k) at distances ``dist``.
+
+    Normal mode: the nearest candidate within ``match_radius`` that lies in ``mask`` (the
+    contact region, or anywhere if None) and whose normal opposes the pad normal. Polish mode:
+    the nearest surface point (within the radius), as in the metric; pairs whose normals do not
+    oppose keep their point row but get no normal row.
     """
     if polish:
-        dist, idx = obj.query(p, k=1, distance_upper_bound=cfg.match_radius)
-        has = np.isfinite(dist)
-        sel = idx[has]
+        has = dist[:, 0] <= cfg.match_radius
+        sel = idx[has, 0]
         n_q = obj.normals[sel]
         ok_n = _rowdot(n_q, n_p[has]) < cfg.opposing_cos
         return _Matches(p[has], n_p[has], obj.points[sel], n_q, side[has], ok_n)
-    k = cfg.match_neighbours
-    dist, idx = obj.query(p, k=k, distance_upper_bound=cfg.match_radius)
-    if k == 1:
-        dist, idx = dist[:, None], idx[:, None]
-    valid = np.isfinite(dist)
-    idx_c = np.where(valid, idx, 0)
+    valid = dist <= cfg.match_radius
     if mask is not None:
-        valid &= mask[idx_c]
-    dots = np.einsum("mkj,mj->mk", obj.normals[idx_c], n_p)
+        valid &= mask[idx]
+    dots = np.einsum("mkj,mj->mk", obj.normals[idx], n_p)
     ok = valid & (dots < cfg.opposing_cos)
     has = ok.any(axis=1)
     first = np.argmax(ok, axis=1)
-    sel = idx_c[np.arange(len(p)), first][has]
+    sel = idx[np.arange(len(p)), first][has]
     return _Matches(p[has], n_p[has], obj.points[sel], obj.normals[sel], side[has], None)
 
 
@@ -443,8 +455,9 @@ def refine(obj: ObjectModel, gripper: ParallelGripper, gripper2object_init: np.n
     v = gripper.closing_axis
 
     p, n_p = layout.in_object(pose, d)
-    best_err = fitting_error_at(obj, p, n_p, lam)[2]
-    best_pose, best_d = pose.copy(), d
+    dist, idx = _nearest(obj, p, lcfg)
+    best_err = _metric_from(obj, p, n_p, idx[:, 0], lam)
+    best = (pose.copy(), d, p, n_p, dist, idx)
     history = [best_err]
     total_it = 0
     converged = False
@@ -457,8 +470,7 @@ def refine(obj: ObjectModel, gripper: ParallelGripper, gripper2object_init: np.n
         since_best = 0
         for _ in range(lcfg.max_iterations):
             total_it += 1
-            p, n_p = layout.in_object(pose, d)
-            mt = _match(obj, phase_mask, p, n_p, layout.side, lcfg, polish)
+            mt = _match(obj, dist, idx, phase_mask, p, n_p, layout.side, lcfg, polish)
             if len(mt.p) < 3:
                 break
             # -- Algorithm 1 line 5: pose step (Eq. 8) with the opening fixed
@@ -483,18 +495,22 @@ def refine(obj: ObjectModel, gripper: ParallelGripper, gripper2object_init: np.n
             d += finger_displacement(h, k, d, gripper.d_min, gripper.d_max)
             # -- line 7: err <- E(R*, t*, δd*) by Eq. 3 over all pad samples
             p, n_p = layout.in_object(pose, d)
-            err = fitting_error_at(obj, p, n_p, lam)[2]
+            dist, idx = _nearest(obj, p, lcfg)
+            err = _metric_from(obj, p, n_p, idx[:, 0], lam)
             history.append(err)
             # line 4: stop once the error no longer falls by Δerr. Re-matching makes it jitter,
             # so a few iterations of patience are allowed and the best iterate is kept.
             if err < best_err - lcfg.delta_err:
-                best_err, best_pose, best_d, since_best = err, pose.copy(), d, 0
+                best_err, since_best = err, 0
+                best = (pose.copy(), d, p, n_p, dist, idx)
             else:
                 since_best += 1
                 if since_best >= lcfg.patience:
                     converged = True
                     break
-        pose, d = best_pose.copy(), best_d
+        pose, d, p, n_p, dist, idx = best
+        pose = pose.copy()
+    pose, d = best[0], best[1]
     p, n_p = layout.in_object(pose, d)
     e_p, e_n, e_tot = fitting_error_at(obj, p, n_p, lam)
     share = contact_share(obj, gripper, pose, d, cfg.isf.contact_tol, internal)
