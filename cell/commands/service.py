@@ -44,6 +44,7 @@ def add_parser(sub) -> None:
     p.add_argument("--sim", action="store_true", help="use the built-in simulated cell")
     p.add_argument("--db", help="SQLite file (overrides db)")
     p.add_argument("--once", action="store_true", help="exit after the first job ends (0 iff it succeeded)")
+    p.add_argument("--pendant-port", type=int, help="teach pendant HTTP port (overrides pendant.port; 0 = off)")
     p.set_defaults(func=_serve)
 
     p = sub.add_parser("run-sim", help="start the service on the simulated cell and run one job "
@@ -108,7 +109,7 @@ def _with(args, fn):
 def _serve(args) -> int:
     from cell.service.app import serve
 
-    return serve(_config(args), args.sim, args.listen, args.db, args.once)
+    return serve(_config(args), args.sim, args.listen, args.db, args.once, pendant_port=args.pendant_port)
 
 
 def _run_sim(args) -> int:

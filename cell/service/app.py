@@ -78,6 +78,9 @@ class CellService:
         for demo in getattr(self.stages, "builtin_demos", lambda: [])():
             self.executor.ensure_demo(demo)
         handler = ApiHandler(self.executor, self.cfg.jobs.max_payload_bytes)
+        from cell.pendant.routes import PendantRoutes  # + camera/*, objects/* for the pendant (docs/pendant.md)
+
+        handler = PendantRoutes(handler, self.stages)
         self.api = ZenohApi(self.session, self.cfg.cell_id, handler)
         self.api.open()
         self.executor.start()
@@ -106,7 +109,7 @@ class CellService:
 
 
 def serve(cfg: CellConfig, sim: bool, listen: str | None = None, db: str | None = None,
-          once: bool = False, out: Callable[[str], None] = print) -> int:
+          once: bool = False, out: Callable[[str], None] = print, pendant_port: int | None = None) -> int:
     """Run until SIGINT/SIGTERM (``once``: until the first job ends)."""
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -115,9 +118,16 @@ def serve(cfg: CellConfig, sim: bool, listen: str | None = None, db: str | None 
         ex = svc.executor
         out(f"cell {cfg.cell_id}: serving on {svc.endpoint} ({'simulated cell' if sim else 'hardware'}), "
             f"db {svc.db_path}, state {ex.sm.state}")
-        while not stop.wait(0.2):
-            if once and ex.last_result is not None:
-                break
+        from cell.pendant.server import start_for_service  # HTTP pendant, a Zenoh client (docs/pendant.md)
+
+        pendant = start_for_service(cfg, svc.endpoint, pendant_port, out)
+        try:
+            while not stop.wait(0.2):
+                if once and ex.last_result is not None:
+                    break
+        finally:
+            if pendant is not None:
+                pendant.close()
         return 0 if not once or (ex.last_result or {}).get("status") == "succeeded" else 1
 
 
