@@ -1,0 +1,192 @@
+"""``cell bench escape``: paper Table 2 — internal grasps from random initial poses near the hole,
+with and without collision avoidance; collision-free optimal grasps out of ``--samples`` and the
+median escape computation time.
+
+Objects: the parts of ``--objects`` (an ``industrial``-style folder with ``manifest.json`` giving
+the holes) whose hole the closed finger pair can enter, plus (``--parametric``, default on) the
+project's parametric gear, water valve, water pipe and jig (:mod:`cell.collision.parametric`).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--objects", default=None, help="folder with meshes + manifest.json (internal_grasp entries)")
+    p.add_argument("--samples", type=int, default=20)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", default=None, help="write the per-object records here")
+    p.add_argument("--no-parametric", action="store_true", help="skip the parametric parts")
+    p.add_argument("--only", default=None, help="comma-separated object names to run")
+
+
+def hole_frame(obj, hole: dict) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """(axis pointing out of the mouth (3,), mouth centre (3,), diameter [m], usable depth [m])."""
+    ax = np.asarray(hole.get("hole_axis_object_frame", [0, 0, 1]), float)
+    ax /= np.linalg.norm(ax)
+    side = hole.get("open_side", "+z")
+    a = -ax if side.startswith("-") else ax
+    c = np.asarray(hole.get("hole_centre_m", [0, 0, 0]), float)
+    mouth = hole.get("mouth_coord_along_axis_m")
+    if mouth is None:
+        s = obj.points @ a
+        mouth_pt = c - (c @ a) * a + a * float(s.max())
+    else:
+        mouth_pt = c - (c @ ax) * ax + ax * float(mouth)
+    d = float(hole["hole_diameter_mm"]) / 1e3
+    usable = float(hole.get("usable_length_mm") or 10.0) / 1e3
+    return a, mouth_pt, d, usable
+
+
+def hole_region(obj, a: np.ndarray, mouth: np.ndarray, diameter: float, usable: float) -> np.ndarray:
+    """Indices of the object's points on the inner wall of the hole (the demonstrated region)."""
+    rel = obj.points - mouth
+    depth = -(rel @ a)
+    radial = rel + np.outer(depth, a)
+    rr = np.linalg.norm(radial, axis=1)
+    inward = np.einsum("ij,ij->i", obj.normals, radial / np.maximum(rr[:, None], 1e-9)) < -0.5
+    sel = (depth >= 0) & (depth <= usable) & (rr <= diameter / 2 + 0.003) & inward
+    return np.flatnonzero(sel)
+
+
+def random_pose(rng, a, mouth, diameter, depth, max_tilt_rad, lateral):
+    """A gripper pose near the hole: approach -a tilted up to ``max_tilt_rad``, random spin, pad
+    centre ``U(0, 2·depth)`` inside the mouth and up to ``lateral`` off the axis."""
+    from ..transforms import rotation_from_rotvec
+
+    z = -a
+    tmp = np.array([1.0, 0, 0]) if abs(z[0]) < 0.9 else np.array([0, 1.0, 0])
+    x = np.cross(tmp, z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    base = np.column_stack([x, y, z])
+    spin = rotation_from_rotvec(z * rng.uniform(0, 2 * np.pi))
+    axis = rng.normal(size=3)
+    axis -= (axis @ z) * z
+    axis /= np.linalg.norm(axis)
+    tilt = rotation_from_rotvec(axis * rng.uniform(0, max_tilt_rad))
+    pose = np.eye(4)
+    pose[:3, :3] = tilt @ spin @ base
+    off = rng.normal(size=3)
+    off -= (off @ a) * a
+    off *= rng.uniform(0, lateral) / max(np.linalg.norm(off), 1e-12)
+    pose[:3, 3] = mouth - a * rng.uniform(0.0, 2 * depth) + off
+    return pose
+
+
+def internal_objects(objects_dir: str | None, parametric: bool):
+    """[(name, ObjectModel, hole dict, kind)] for the benchmark; kind "real" or "parametric"."""
+    from ..config import load_dataclass
+    from ..model.object import ObjectModel, ObjectSamplingConfig
+
+    sampling = load_dataclass(ObjectSamplingConfig, "planner.yaml", "object_sampling")
+    out = []
+    if objects_dir:
+        d = Path(objects_dir)
+        man = json.loads((d / "manifest.json").read_text())
+        for o in man["objects"]:
+            if "internal_grasp" not in o:
+                continue
+            obj = ObjectModel.from_mesh(d / o["file"], sampling, name=o["name"])
+            out.append((o["name"], obj, o["internal_grasp"], "real"))
+    if parametric:
+        from ..collision.parametric import PARTS
+
+        for name, (build, hole) in PARTS.items():
+            out.append((name, ObjectModel.from_trimesh(build(), name, sampling), hole, "parametric"))
+    return out
+
+
+def run_object(name, obj, hole, gripper, plan_cfg, ccfg, samples, seed, log=print) -> dict:
+    from ..collision.errors import CollisionError
+    from ..collision.planner import CollisionScene, floor_under, plan_collision_free
+    from ..grasp.skill import Skill
+
+    a, mouth, diam, usable = hole_frame(obj, hole)
+    t = gripper.config.finger
+    closed = float(np.hypot(gripper.d_min + 2 * t.thickness, t.width))
+    rec = {"object": name, "samples": samples, "hole_diameter_m": diam, "usable_depth_m": usable}
+    if closed >= diam:
+        rec.update(skipped=f"hole_too_small: closed finger pair diagonal {closed*1e3:.1f} mm >= hole {diam*1e3:.1f} mm")
+        log(f"{name}: skipped ({rec['skipped']})")
+        return rec
+    idx = hole_region(obj, a, mouth, diam, usable)
+    if len(idx) < 10:
+        rec.update(skipped="hole region not found on the surface samples")
+        return rec
+    skill = Skill.from_region(obj, idx, -a, internal=True)
+    floor = floor_under(obj, a, ccfg.floor.clearance) if ccfg.floor.enabled else None
+    t0 = time.perf_counter()
+    scene = CollisionScene(obj, gripper, ccfg, floor)
+    _ = scene.field
+    rec["decomposition"] = scene.report.to_dict()
+    rec["setup_s"] = time.perf_counter() - t0
+    rng = np.random.default_rng(seed)
+    depth = min(ccfg.internal.depth, usable)
+    o_min = gripper.d_min + 2 * t.thickness
+    inits = []
+    for _ in range(samples):
+        pose = random_pose(rng, a, mouth, diam, depth, np.radians(15), 0.25 * diam)
+        opening = rng.uniform(o_min, max(o_min, diam - 0.004))
+        inits.append((pose, opening))
+    for mode, avoid in (("without_avoidance", False), ("with_avoidance", True)):
+        grasps, times = [], []
+        for pose, opening in inits:
+            try:
+                sg = plan_collision_free(scene, plan_cfg, pose, opening, internal=True, avoid=avoid,
+                                         strict=False, skill=skill)
+                r = sg.record(gripper)
+                times += r["escape_times_s"]
+            except CollisionError as e:
+                r = {"gripper2object": pose.tolist(), "opening_m": opening, "pads": [], "collision_free": False,
+                     "force_closure": False, "reason": f"{e.code}: {e.message}"}
+            r["success"] = bool(r["collision_free"] and r["force_closure"])
+            grasps.append(r)
+        rec[mode] = {"success": int(sum(g["success"] for g in grasps)), "grasps": grasps,
+                     "collision_free": int(sum(g["collision_free"] for g in grasps)),
+                     "force_closure": int(sum(g["force_closure"] for g in grasps))}
+        if avoid:
+            rec["escape_calls"] = len(times)
+            rec["escape_time_median_s"] = float(np.median(times)) if times else None
+    log(f"{name}: with {rec['with_avoidance']['success']}/{samples}  without {rec['without_avoidance']['success']}/{samples}"
+        f"  escape median {rec['escape_time_median_s'] if rec['escape_time_median_s'] is None else round(rec['escape_time_median_s']*1e3, 1)} ms"
+        f" over {rec['escape_calls']} calls")
+    return rec
+
+
+def run(args) -> int:
+    from ..collision.config import load_collision_config
+    from ..grasp.isf import load_planner_config
+    from ..model.gripper import load_gripper
+
+    gripper = load_gripper()
+    plan_cfg = load_planner_config()
+    ccfg = load_collision_config()
+    objs = internal_objects(args.objects, not args.no_parametric)
+    if args.only:
+        keep = set(args.only.split(","))
+        objs = [o for o in objs if o[0] in keep]
+    records = []
+    for name, obj, hole, kind in objs:
+        rec = run_object(name, obj, hole, gripper, plan_cfg, ccfg, args.samples, args.seed)
+        rec["kind"] = kind
+        records.append(rec)
+    ran = [r for r in records if "skipped" not in r]
+    all_t = [t for r in ran for g in r["with_avoidance"]["grasps"] for t in g.get("escape_times_s", [])]
+    summary = {"objects": len(ran), "skipped": [r["object"] for r in records if "skipped" in r],
+               "escape_time_median_s": float(np.median(all_t)) if all_t else None,
+               "escape_calls": len(all_t)}
+    print(f"escape: {summary['objects']} internal-grasp objects; median escape time "
+          f"{summary['escape_time_median_s'] * 1e3 if all_t else float('nan'):.1f} ms over {len(all_t)} calls")
+    for r in ran:
+        print(f"  {r['object']:22s} with {r['with_avoidance']['success']:2d}/{r['samples']}  "
+              f"without {r['without_avoidance']['success']:2d}/{r['samples']}")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(records, indent=1))
+    return 0

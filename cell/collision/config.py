@@ -1,0 +1,80 @@
+"""Typed configuration of the collision area (``config/collision.yaml``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..config import load_dataclass
+
+
+@dataclass(frozen=True)
+class DecompositionConfig:
+    voxel: float
+    protrusion: float
+    max_candidates: int
+    occupancy_rays: int
+    coverage_samples: int
+    seed: int
+    cache_dir: str
+
+
+@dataclass(frozen=True)
+class EscapeConfig:
+    grid_step: float
+    grid_radius: float
+    max_radius: float
+    margin: float
+    chunk: int
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    max_iterations: int
+    contact_tolerance: float
+    pad_clearance: float
+
+
+@dataclass(frozen=True)
+class FloorConfig:
+    enabled: bool
+    clearance: float
+
+
+@dataclass(frozen=True)
+class ForceClosureConfig:
+    mu: float
+    contact_tol: float
+    min_contacts: int
+
+
+@dataclass(frozen=True)
+class InternalConfig:
+    depth: float
+    max_iterations: int
+    match_radius: float
+    opposing_cos: float
+
+
+@dataclass(frozen=True)
+class CollisionConfig:
+    decomposition: DecompositionConfig
+    escape: EscapeConfig
+    loop: LoopConfig
+    floor: FloorConfig
+    force_closure: ForceClosureConfig
+    internal: InternalConfig
+
+    @property
+    def cache_path(self) -> Path | None:
+        """Absolute sphere-cache directory, or None when caching is off."""
+        d = self.decomposition.cache_dir
+        if not d:
+            return None
+        p = Path(d)
+        return p if p.is_absolute() else Path(__file__).resolve().parents[2] / p
+
+
+def load_collision_config(path: str | Path = "collision.yaml") -> CollisionConfig:
+    """Load ``config/collision.yaml`` (or another file) into a :class:`CollisionConfig`."""
+    return load_dataclass(CollisionConfig, path)

@@ -1,0 +1,273 @@
+"""Collision-free grasp planning: the loop of paper Fig. 1.
+
+plan (ISF / LfD-ISF of ``cell.grasp.isf``) → check the whole gripper (fingers, palm, flange) as
+spheres against the object's spheres and the support plane → if it collides, translate the
+gripper by the escape vector (Eq. 10-12; the margin is built into the Minkowski radii) and
+re-plan from there → at most ``loop.max_iterations`` rounds. A plan that cannot be made
+collision-free raises :class:`CollisionUnresolved` with its reason; it is never returned as if
+it were fine. Every returned plan carries its force-closure result.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .config import CollisionConfig, load_collision_config
+from .errors import CollisionUnresolved, EscapeNotFound
+from .minkowski import EscapeResult, Floor, ObjectField, ObjectSphereIndex, check_pose, escape_vector, exact_clearance
+from .quality import ForceClosure, force_closure
+from .spheres import DecompositionReport, GripperSpheres, SphereSet, decompose_object
+
+
+@dataclass
+class CollisionCheck:
+    """Whole-gripper check at one pose.
+
+    ``object_clearance``: smallest sphere-pair gap to the object [m] (negative = penetration,
+    +inf = no pair within reach); ``floor_clearance``: lowest gripper sphere above the plane [m].
+    """
+
+    colliding: bool
+    object_clearance: float
+    floor_clearance: float
+
+
+class CollisionScene:
+    """An object (spheres, KD-trees, Eq. 12 field), the gripper's spheres and the floor.
+
+    Parameters
+    ----------
+    obj : ObjectModel
+    gripper : ParallelGripper
+    cfg : CollisionConfig
+    floor : Floor, optional
+        Support plane in the object frame.
+    """
+
+    def __init__(self, obj, gripper, cfg: CollisionConfig | None = None, floor: Floor | None = None):
+        self.cfg = cfg or load_collision_config()
+        self.obj = obj
+        self.gripper = gripper
+        dc = self.cfg.decomposition
+        self.object_spheres, self.report = decompose_object(obj, dc, cache_dir=self.cfg.cache_path)
+        self.index = ObjectSphereIndex(self.object_spheres)
+        setback = dc.protrusion + self.cfg.loop.pad_clearance
+        self.gripper_model = GripperSpheres(gripper, protrusion=dc.protrusion, voxel=max(dc.voxel, 0.002),
+                                            pad_setback=setback, body_protrusion=2.5 * dc.protrusion)
+        self.floor = floor
+        self._field: ObjectField | None = None
+
+    @property
+    def field(self) -> ObjectField:
+        if self._field is None:
+            pad = float(self.gripper_model.at(self.gripper.d_max).radii.max()) + self.cfg.escape.margin
+            self._field = ObjectField(self.index, self.cfg.escape.grid_step, pad=pad + self.cfg.escape.grid_step)
+        return self._field
+
+    def gripper_spheres(self, gripper2object: np.ndarray, opening: float, internal: bool) -> SphereSet:
+        """The whole gripper's spheres in the object frame."""
+        pose = check_pose(gripper2object, "gripper2object")
+        return self.gripper_model.at(opening, internal).transformed(pose)
+
+    def check(self, gripper2object: np.ndarray, opening: float, internal: bool = False) -> CollisionCheck:
+        g = self.gripper_spheres(gripper2object, opening, internal)
+        oc = exact_clearance(self.index, g, 0.0)
+        fc = np.inf
+        if self.floor is not None:
+            fc = float((g.centers @ self.floor.normal - g.radii).min() - self.floor.offset)
+        return CollisionCheck(bool(oc < 0 or fc < 0), oc, fc)
+
+    def escape(self, gripper2object: np.ndarray, opening: float, internal: bool = False) -> EscapeResult:
+        g = self.gripper_spheres(gripper2object, opening, internal)
+        return escape_vector(self.index, g, self.cfg.escape, floor=self.floor, field=self.field)
+
+
+@dataclass
+class SafeGrasp:
+    """A plan after the collision loop.
+
+    Attributes
+    ----------
+    grasp : cell.grasp.isf.GraspResult
+        The final plan (pose, opening, fitting error).
+    collision_free : bool
+    check : CollisionCheck
+    force_closure : ForceClosure
+    iterations : int
+        Loop rounds (1 = the first plan was already free).
+    escapes : list of EscapeResult
+    optimal : bool
+        The final pose is a converged re-plan (not only an escaped pose).
+    reason : str
+    """
+
+    grasp: object
+    collision_free: bool
+    check: CollisionCheck
+    force_closure: ForceClosure
+    iterations: int
+    escapes: list = field(default_factory=list)
+    optimal: bool = True
+    reason: str = "ok"
+    time_s: float = 0.0
+
+    def record(self, gripper) -> dict:
+        """JSON record: pose, opening, pads (centre + normal, object frame), flags."""
+        g = self.grasp
+        return {
+            "gripper2object": np.asarray(g.gripper2object).tolist(),
+            "opening_m": float(g.opening),
+            "pads": g.pads(gripper),
+            "collision_free": bool(self.collision_free),
+            "force_closure": bool(self.force_closure.force_closure),
+            "force_closure_detail": {"reason": self.force_closure.reason,
+                                     "angles_deg": [float(np.degrees(a)) for a in self.force_closure.angles],
+                                     "contacts": list(self.force_closure.contacts)},
+            "optimal": bool(self.optimal),
+            "E_total_mm": float(g.E_total_mm),
+            "iterations": int(self.iterations),
+            "escape_lengths_m": [e.length for e in self.escapes],
+            "escape_times_s": [e.time_s for e in self.escapes],
+            "object_clearance_m": None if not np.isfinite(self.check.object_clearance) else float(self.check.object_clearance),
+            "reason": self.reason,
+        }
+
+
+def contact_opening(scene: CollisionScene, gripper2object: np.ndarray, opening: float, internal: bool,
+                    search: float = 0.012, tol: float = 2.5e-4) -> float | None:
+    """The opening at which the fingers, moving along the closing axis from the free side, first
+    touch: the jaw stops at contact instead of at the least-squares opening (a flat pad in a
+    round bore touches with its edges while its centre line stays off the wall).
+
+    Returns the opening [m] (bisection to ``tol``), or None when even ``search`` of extra travel
+    towards the free side (closing for internal grasps, opening for external) does not free the
+    fingers, or the stroke ends first.
+    """
+    g = scene.gripper
+    lo_lim = g.d_min + (2 * g.config.finger.thickness if internal else 0.0)
+    hi_lim = g.d_max + (2 * g.config.finger.thickness if internal else 0.0)
+    sign = -1.0 if internal else 1.0   # direction that moves the pads away from the walls
+
+    def fingers_free(o: float) -> bool:
+        sp = scene.gripper_model.at(o, internal, parts=("finger1", "finger2")).transformed(gripper2object)
+        return exact_clearance(scene.index, sp, 0.0) == float("inf")
+
+    if fingers_free(opening):
+        return opening
+    far = float(np.clip(opening + sign * search, lo_lim, hi_lim))
+    if not fingers_free(far):
+        return None
+    a, b = far, opening            # a free, b colliding
+    while abs(b - a) > tol:
+        mid = 0.5 * (a + b)
+        if fingers_free(mid):
+            a = mid
+        else:
+            b = mid
+    return a
+
+
+def _as_result(grasp, pose: np.ndarray, opening: float, obj, gripper, plan_cfg, internal: bool,
+               converged: bool = False):
+    """The GraspResult of an escaped (not re-planned) pose, with its fitting error."""
+    from dataclasses import replace
+
+    from ..grasp.isf import surface_fitting_error
+
+    ep, en, et = surface_fitting_error(obj, gripper, pose, opening, plan_cfg.metric.lambda_mm, internal)
+    return replace(grasp, gripper2object=pose, opening=opening, E_p_mm=ep, E_n=en, E_total_mm=et, converged=converged)
+
+
+def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np.ndarray, opening_init: float,
+                        internal: bool = False, avoid: bool = True, strict: bool = True, **refine_kw) -> SafeGrasp:
+    """Fig. 1 loop around ``cell.grasp.isf.refine``.
+
+    Parameters
+    ----------
+    scene : CollisionScene
+    plan_cfg : cell.grasp.isf.PlannerConfig
+    gripper2object_init : ndarray, shape (4, 4)
+    opening_init : float [m]
+    internal : bool
+        Pads face outward and open against an inner wall.
+    avoid : bool
+        False: plan once and only report the collision (Table 2's "without").
+    strict : bool
+        Raise :class:`CollisionUnresolved` when no collision-free plan is found (else return it
+        flagged ``collision_free=False`` with the reason, for benchmarks).
+    **refine_kw
+        Passed to ``refine`` (``skill``, ``target_indices``, ``use_approach``).
+
+    Raises
+    ------
+    CollisionUnresolved
+        ``strict`` and the loop ended colliding (reason: iterations exhausted / no escape).
+    """
+    from ..grasp.isf import refine
+
+    t0 = time.perf_counter()
+    obj, gripper, cfg = scene.obj, scene.gripper, scene.cfg
+    check_pose(gripper2object_init, "gripper2object_init")
+    def replan(pose, opening):
+        r = refine(obj, gripper, pose, opening, plan_cfg, internal=internal, **refine_kw)
+        if avoid:
+            o = contact_opening(scene, r.gripper2object, r.opening, internal)
+            if o is not None and o != r.opening:
+                r = _as_result(r, r.gripper2object, o, obj, gripper, plan_cfg, internal, converged=r.converged)
+        return r
+
+    res = replan(gripper2object_init, opening_init)
+    escapes: list[EscapeResult] = []
+    chk = scene.check(res.gripper2object, res.opening, internal)
+    it = 1
+    optimal = True
+    reason = "ok"
+    last_free = None
+    while chk.colliding and avoid:
+        if it > cfg.loop.max_iterations:
+            reason = "iterations_exhausted"
+            break
+        # Escape with the jaw at its most retracted shape (closed for internal grasps, fully
+        # open for external): a translation alone cannot free two fingers pressed into
+        # opposite walls, the jaw motion can.
+        g = scene.gripper
+        o_esc = (g.d_min + 2 * g.config.finger.thickness) if internal else g.d_max
+        try:
+            e = scene.escape(res.gripper2object, o_esc, internal)
+        except EscapeNotFound as err:
+            reason = f"escape_not_found: {err.message}"
+            break
+        escapes.append(e)
+        pose = res.gripper2object.copy()
+        pose[:3, 3] += e.vector
+        last_free = _as_result(res, pose, o_esc, obj, gripper, plan_cfg, internal)
+        res = replan(pose, res.opening)
+        chk = scene.check(res.gripper2object, res.opening, internal)
+        it += 1
+    if chk.colliding and avoid and last_free is not None:
+        # The re-plan keeps pulling the gripper back into contact: fall back to the last escaped
+        # pose, which is collision-free by construction but not a converged fit.
+        c2 = scene.check(last_free.gripper2object, last_free.opening, internal)
+        if not c2.colliding:
+            res, chk, optimal = last_free, c2, False
+            reason = "escaped_pose_not_replanned"
+    fc = force_closure(obj, gripper, res.gripper2object, res.opening, internal, cfg.force_closure)
+    out = SafeGrasp(res, not chk.colliding, chk, fc, it, escapes, optimal, reason if chk.colliding or not optimal else "ok",
+                    time.perf_counter() - t0)
+    if chk.colliding and avoid and strict:
+        raise CollisionUnresolved(f"no collision-free grasp after {it} rounds ({reason})",
+                                  reason=reason, object_clearance=chk.object_clearance,
+                                  floor_clearance=chk.floor_clearance)
+    return out
+
+
+def floor_under(obj, up: np.ndarray, clearance: float) -> Floor:
+    """The support plane the object rests on: normal ``up`` (object frame, unit), through the
+    object's lowest surface point along ``up``."""
+    up = np.asarray(up, float)
+    up = up / np.linalg.norm(up)
+    return Floor(up, float((obj.points @ up).min()), clearance)

@@ -1,0 +1,546 @@
+"""Sphere decomposition of object meshes and of the gripper (paper §3.2.2, Fig. 6a and Fig. 7).
+
+Method (details and measured numbers in ``docs/collision.md``):
+
+1. A voxel grid of step ``h`` covers the mesh. Each cell centre gets its exact unsigned distance
+   ``u`` to the triangles (open3d ``RaycastingScene``) and an inside/outside label:
+
+   * watertight mesh: the sign of the signed distance (ray parity is exact for a closed mesh);
+   * open mesh: cells farther than ``h·√3/2`` from the surface are flood-filled from the grid
+     border; cells the fill cannot reach are *enclosed*. Cells that touch the surface next to an
+     enclosed cell are decided by a vote of ``occupancy_rays`` rays. The solid of an open mesh is
+     therefore "the region the surface closes at voxel resolution" plus a skin of half-thickness
+     ``protrusion`` around the whole surface, so open sheets and rims still have a volume. That
+     definition is reported as ``volume_kind`` = ``"filled"`` (something enclosed) or
+     ``"shell"`` (skin only).
+
+2. Every inside cell centre is a candidate sphere of radius ``depth + protrusion`` (``depth`` =
+   distance to the surface), so no sphere reaches more than ``protrusion`` past the surface.
+   Skin-only centres get ``protrusion - u``.
+
+3. A greedy cover keeps the largest candidates first and drops every candidate whose centre is
+   already well inside a kept sphere, giving few large interior spheres and small ones along the
+   surface (a simple medial-axis approximation).
+
+Coverage (share of the solid inside the union) is measured by Monte-Carlo samples of the solid;
+protrusion (how far the union reaches past the surface) by samples on every sphere's boundary.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from .config import DecompositionConfig
+from .errors import EmptySphereSet, InvalidSphereSet, NoVolume
+
+_CACHE_VERSION = 3  # bump when the decomposition algorithm changes, so old cache files are ignored
+
+
+@dataclass(frozen=True)
+class SphereSet:
+    """A union of spheres in one frame.
+
+    Attributes
+    ----------
+    centers : ndarray, shape (N, 3)
+        Sphere centres [m].
+    radii : ndarray, shape (N,)
+        Radii [m], > 0.
+    labels : ndarray or None, shape (N,)
+        Optional small-integer part label per sphere (gripper: see :data:`GRIPPER_PARTS`).
+    """
+
+    centers: np.ndarray
+    radii: np.ndarray
+    labels: np.ndarray | None = None
+
+    def __post_init__(self):
+        c = np.asarray(self.centers, dtype=float)
+        r = np.asarray(self.radii, dtype=float)
+        if c.ndim != 2 or c.shape[1] != 3 or r.shape != (len(c),):
+            raise InvalidSphereSet(f"sphere set needs centers (N, 3) and radii (N,), got {c.shape} and {r.shape}")
+        if len(c) == 0:
+            raise EmptySphereSet("sphere set has no spheres")
+        if not (np.all(np.isfinite(c)) and np.all(np.isfinite(r))):
+            raise InvalidSphereSet("sphere set has non-finite centres or radii")
+        if np.any(r <= 0):
+            raise InvalidSphereSet("sphere radii must be positive")
+        object.__setattr__(self, "centers", c)
+        object.__setattr__(self, "radii", r)
+
+    def __len__(self) -> int:
+        return len(self.radii)
+
+    def transformed(self, a2b: np.ndarray) -> "SphereSet":
+        """The same spheres expressed in frame b, given the 4x4 rigid transform ``a2b``."""
+        from .minkowski import check_pose
+
+        m = check_pose(a2b, "a2b")
+        return SphereSet(self.centers @ m[:3, :3].T + m[:3, 3], self.radii, self.labels)
+
+    def translated(self, t: np.ndarray) -> "SphereSet":
+        return SphereSet(self.centers + np.asarray(t, float), self.radii, self.labels)
+
+    @staticmethod
+    def concatenate(sets: list["SphereSet"]) -> "SphereSet":
+        labels = None
+        if all(s.labels is not None for s in sets):
+            labels = np.concatenate([s.labels for s in sets])
+        return SphereSet(np.concatenate([s.centers for s in sets]), np.concatenate([s.radii for s in sets]), labels)
+
+    def contains(self, points: np.ndarray) -> np.ndarray:
+        """Boolean (K,): points (K, 3) inside the union (power-distance KD-tree, exact)."""
+        return power_inside(self.centers, self.radii, np.asarray(points, float))
+
+
+@dataclass(frozen=True)
+class DecompositionReport:
+    """What a decomposition achieved (lengths in m, volume in m³)."""
+
+    name: str
+    n_spheres: int
+    volume_kind: str        # "watertight" | "filled" | "shell" | "analytic"
+    volume_m3: float        # volume of the solid as defined for this kind
+    coverage: float         # share of the solid inside the union of spheres
+    protrusion_max_m: float  # largest distance of the union past the surface
+    protrusion_p99_m: float
+    voxel_m: float
+    time_s: float
+    cached: bool = False
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+# --- power-distance membership ---------------------------------------------------------------
+def power_inside(centers: np.ndarray, radii: np.ndarray, points: np.ndarray, tree=None) -> np.ndarray:
+    """Exact union-of-balls membership by one nearest-neighbour query in 4-D.
+
+    ``|p - c|² - r² < 0`` ⇔ ``|p - c| - r < 0``, and with ``ĉ = (c, sqrt(R² - r²))``,
+    ``p̂ = (p, 0)`` one has ``|p̂ - ĉ|² = |p - c|² - r² + R²``: the nearest lifted centre gives the
+    smallest power distance, so a point is inside some ball iff that distance is below ``R``.
+
+    Parameters
+    ----------
+    centers : ndarray, shape (N, 3)
+    radii : ndarray, shape (N,)
+    points : ndarray, shape (K, 3)
+    tree : cKDTree, optional
+        Pre-built tree of :func:`lift_balls` (saves the build when querying repeatedly).
+    """
+    if tree is None:
+        tree, big = lift_balls(centers, radii)
+    else:
+        big = tree.big_r
+    p4 = np.concatenate([points, np.zeros((len(points), 1))], axis=1)
+    d, _ = tree.query(p4, k=1)
+    return d**2 < big**2
+
+
+class _LiftedTree(cKDTree):
+    big_r: float
+
+
+def lift_balls(centers: np.ndarray, radii: np.ndarray) -> tuple[cKDTree, float]:
+    """KD-tree of balls lifted to 4-D for :func:`power_inside`; returns (tree, R)."""
+    big = float(radii.max()) * 1.0001 + 1e-9
+    lifted = np.concatenate([centers, np.sqrt(big**2 - radii**2)[:, None]], axis=1)
+    tree = _LiftedTree(lifted)
+    tree.big_r = big
+    return tree, big
+
+
+# --- greedy cover -----------------------------------------------------------------------------
+def greedy_cover(centers: np.ndarray, radii: np.ndarray, shrink: float) -> np.ndarray:
+    """Indices of kept candidates: largest first, skip a candidate whose centre lies deeper than
+    ``shrink`` inside an already kept sphere.
+
+    Parameters
+    ----------
+    centers : ndarray, shape (N, 3)
+    radii : ndarray, shape (N,)
+    shrink : float
+        [m]; a candidate is covered when within ``r_kept - shrink`` of a kept centre.
+    """
+    order = np.argsort(-radii, kind="stable")
+    tree = cKDTree(centers)
+    covered = np.zeros(len(centers), bool)
+    keep = []
+    for i in order:
+        if covered[i]:
+            continue
+        keep.append(i)
+        covered[i] = True
+        r = radii[i] - shrink
+        if r > 0:
+            covered[tree.query_ball_point(centers[i], r)] = True
+    return np.asarray(keep, dtype=int)
+
+
+# --- meshes -----------------------------------------------------------------------------------
+def _scene(mesh):
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
+    return scene
+
+
+def _o3d(points: np.ndarray):
+    import open3d as o3d
+
+    return o3d.core.Tensor(np.ascontiguousarray(points, np.float32))
+
+
+class _Solid:
+    """Inside test and surface distance of a mesh's solid (see module docstring)."""
+
+    def __init__(self, mesh, h: float, skin: float, rays: int):
+        self.scene = _scene(mesh)
+        self.face_normals = np.asarray(mesh.face_normals, float)
+        self.watertight = bool(mesh.is_watertight)
+        self.h = h
+        self.skin = skin
+        self.rays = rays
+        lo = mesh.bounds[0] - 2 * h
+        hi = mesh.bounds[1] + 2 * h
+        self.origin = lo
+        self.shape = np.maximum(np.ceil((hi - lo) / h).astype(int), 1)
+        gx, gy, gz = (lo[k] + h * (np.arange(self.shape[k]) + 0.5) for k in range(3))
+        self.cells = np.stack(np.meshgrid(gx, gy, gz, indexing="ij"), axis=-1).reshape(-1, 3)
+        self.enclosed = None
+        if self.watertight:
+            sd = self.scene.compute_signed_distance(_o3d(self.cells)).numpy().astype(float)
+            self.cell_u = np.abs(sd)
+            self.cell_in = sd < 0
+        else:
+            self.cell_u = self.distance(self.cells)
+            shell = (self.cell_u < h * np.sqrt(3) / 2).reshape(self.shape)
+            lab, _ = ndimage.label(~shell)
+            border = np.unique(np.concatenate([lab[0].ravel(), lab[-1].ravel(), lab[:, 0].ravel(),
+                                               lab[:, -1].ravel(), lab[:, :, 0].ravel(), lab[:, :, -1].ravel()]))
+            enclosed = (~shell) & ~np.isin(lab, border)
+            self.enclosed = enclosed
+            # Cells touching the surface are decided by the ray vote; cells farther away are
+            # inside only when the fill from the border cannot reach them, so the inside of a
+            # cup with a missing lid stays free even where the vote is fooled by the opening.
+            near = shell
+            self.shell = shell.ravel()
+            cell_in = enclosed.copy()
+            if near.any():
+                cell_in[near] = self.vote(self.cells[near.ravel()])
+            self.cell_in = cell_in.ravel()
+        self.kind = "watertight" if self.watertight else ("filled" if self.cell_in.any() else "shell")
+
+    def distance(self, pts: np.ndarray) -> np.ndarray:
+        return self.scene.compute_distance(_o3d(pts)).numpy().astype(float)
+
+    def vote(self, pts: np.ndarray) -> np.ndarray:
+        """Inside test for points near the surface of an open mesh: a ray-parity majority vote
+        AND the side of the closest triangle (its normal); each alone is fooled by cracks,
+        overlapping bodies or non-manifold edges, both together rarely."""
+        par = self.scene.compute_occupancy(_o3d(pts), nsamples=self.rays).numpy() > 0.5
+        ans = self.scene.compute_closest_points(_o3d(pts))
+        q = ans["points"].numpy().astype(float)
+        fid = ans["primitive_ids"].numpy().astype(np.int64)
+        side = np.einsum("ij,ij->i", pts - q, self.face_normals[fid]) < 0
+        return par & side
+
+    def inside(self, pts: np.ndarray) -> np.ndarray:
+        """Boolean (K,): points in the solid."""
+        if self.watertight:
+            return self.scene.compute_signed_distance(_o3d(pts)).numpy() < 0
+        idx = np.floor((pts - self.origin) / self.h).astype(int)
+        ok = np.all((idx >= 0) & (idx < self.shape), axis=1)
+        out = np.zeros(len(pts), bool)
+        flat = np.ravel_multi_index(idx[ok].T, self.shape)
+        enc = self.enclosed.ravel()[flat]
+        res = enc.copy()
+        near = self.shell[flat]
+        if near.any():
+            sub = np.flatnonzero(ok)[near]
+            res[near] = self.vote(pts[sub])
+        out[ok] = res
+        if self.kind == "shell":
+            out |= self.distance(pts) <= self.skin / 2
+        return out
+
+    def outside_distance(self, pts: np.ndarray) -> np.ndarray:
+        """Distance (K,) past the surface for points outside the solid, 0 inside [m]."""
+        u = self.distance(pts)
+        ins = self.inside(pts)
+        return np.where(ins, 0.0, u)
+
+
+def _mesh_key(mesh, cfg: DecompositionConfig, extra: str = "") -> str:
+    h = hashlib.sha1()
+    h.update(np.ascontiguousarray(mesh.vertices, np.float64).tobytes())
+    h.update(np.ascontiguousarray(mesh.faces, np.int64).tobytes())
+    params = {k: v for k, v in asdict(cfg).items() if k != "cache_dir"}
+    h.update(json.dumps({"v": _CACHE_VERSION, "p": params, "x": extra}, sort_keys=True).encode())
+    return h.hexdigest()
+
+
+def _check_mesh_volume(mesh, name: str) -> None:
+    import trimesh
+
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise NoVolume(f"mesh '{name}' has no triangles")
+    v = np.asarray(mesh.vertices, float)
+    if not np.all(np.isfinite(v)):
+        raise NoVolume(f"mesh '{name}' has non-finite vertices")
+    if float(mesh.area) <= 1e-12:
+        raise NoVolume(f"mesh '{name}' has zero surface area")
+    sv = np.linalg.svd(v - v.mean(axis=0), compute_uv=False)
+    if sv[-1] / max(sv[0], 1e-12) < 1e-6:
+        raise NoVolume(f"mesh '{name}' is flat (all vertices on one plane): it encloses no volume")
+    if mesh.is_watertight and abs(float(mesh.volume)) < 1e-12:
+        raise NoVolume(f"mesh '{name}' is closed but encloses zero volume")
+
+
+def decompose_mesh(mesh, cfg: DecompositionConfig, name: str = "mesh",
+                   cache_dir: Path | None = None) -> tuple[SphereSet, DecompositionReport]:
+    """Sphere decomposition of a (possibly non-convex, possibly open) triangle mesh.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+        Vertices in metres, object frame. A watertight mesh wound inside-out is flipped.
+    cfg : DecompositionConfig
+    cache_dir : Path, optional
+        Results are stored as ``<cache_dir>/<sha1 of mesh bytes + params>.npz``.
+
+    Returns
+    -------
+    spheres : SphereSet
+        In the mesh frame.
+    report : DecompositionReport
+
+    Raises
+    ------
+    NoVolume
+        No triangles, zero area, non-finite or coplanar vertices.
+    """
+    _check_mesh_volume(mesh, name)
+    key = _mesh_key(mesh, cfg)
+    if cache_dir is not None:
+        f = Path(cache_dir) / f"{key}.npz"
+        if f.is_file():
+            try:
+                z = np.load(f, allow_pickle=False)
+                rep = json.loads(str(z["report"]))
+                rep.update(cached=True, name=name)
+                return SphereSet(z["centers"], z["radii"]), DecompositionReport(**rep)
+            except Exception:  # a truncated or foreign file: recompute and overwrite it
+                pass
+    t0 = time.perf_counter()
+    mesh = mesh.copy()
+    if mesh.is_watertight and mesh.volume < 0:
+        mesh.invert()
+    h = cfg.voxel
+    ext = mesh.extents + 4 * h
+    while np.prod(np.ceil(ext / h)) > cfg.max_candidates:
+        h *= 1.1
+    p = cfg.protrusion
+    solid = _Solid(mesh, h, p, cfg.occupancy_rays)
+    u, cin = solid.cell_u, solid.cell_in
+    centers = solid.cells[cin]
+    radii = u[cin] + p
+    if solid.kind == "shell" or len(centers) == 0:
+        # Nothing enclosed (an open sheet, or thinner than the grid): the solid is the skin of
+        # half-thickness p/2 and the spheres sit on the surface with radius p.
+        pts, _ = _surface_samples(mesh, p / 2, 400000, cfg.seed)
+        centers, radii = pts, np.full(len(pts), p)
+    # A cell whose centre lies inside a kept sphere is skipped (shrink 0): measured coverage
+    # stays >= 98 % while the count is about half that of the strict h·√3/2 rule.
+    keep = greedy_cover(centers, radii, shrink=0.0)
+    spheres = SphereSet(centers[keep], radii[keep])
+    cov, pmax, p99, vol = measure_decomposition(spheres, solid, mesh, cfg)
+    rep = DecompositionReport(name=name, n_spheres=len(spheres), volume_kind=solid.kind, volume_m3=vol,
+                              coverage=cov, protrusion_max_m=pmax, protrusion_p99_m=p99, voxel_m=h,
+                              time_s=time.perf_counter() - t0)
+    if cache_dir is not None:
+        d = Path(cache_dir)
+        d.mkdir(parents=True, exist_ok=True)
+        tmp = d / f"{key}.tmp.npz"
+        np.savez(tmp, centers=spheres.centers, radii=spheres.radii, report=json.dumps(rep.to_dict()))
+        tmp.replace(d / f"{key}.npz")
+    return spheres, rep
+
+
+def _surface_samples(mesh, spacing: float, cap: int, seed: int):
+    n = int(np.clip(mesh.area / spacing**2, 100, cap))
+    rng = np.random.default_rng(seed)
+    w = mesh.area_faces / mesh.area_faces.sum()
+    fi = rng.choice(len(mesh.faces), size=n, p=w)
+    uv = rng.random((n, 2))
+    flip = uv.sum(1) > 1
+    uv[flip] = 1 - uv[flip]
+    tri = mesh.triangles[fi]
+    pts = tri[:, 0] + uv[:, :1] * (tri[:, 1] - tri[:, 0]) + uv[:, 1:] * (tri[:, 2] - tri[:, 0])
+    return pts, fi
+
+
+def fibonacci_sphere(n: int) -> np.ndarray:
+    """``n`` nearly uniform unit vectors (n, 3)."""
+    i = np.arange(n) + 0.5
+    phi = np.arccos(1 - 2 * i / n)
+    th = np.pi * (1 + 5**0.5) * i
+    return np.stack([np.cos(th) * np.sin(phi), np.sin(th) * np.sin(phi), np.cos(phi)], axis=1)
+
+
+def measure_decomposition(spheres: SphereSet, solid: _Solid, mesh, cfg: DecompositionConfig):
+    """Coverage, protrusion (max, p99) and solid volume of a decomposition.
+
+    Coverage: uniform samples of the solid (rejection from the bounding box), share inside the
+    union. Protrusion: 32 boundary points per sphere that are not inside another sphere (so on
+    the union's boundary), their distance past the surface.
+    """
+    rng = np.random.default_rng(cfg.seed)
+    lo, hi = mesh.bounds[0] - cfg.protrusion, mesh.bounds[1] + cfg.protrusion
+    box_vol = float(np.prod(hi - lo))
+    inside_pts = []
+    n_in = n_tot = 0
+    while n_in < cfg.coverage_samples and n_tot < 200 * cfg.coverage_samples:
+        q = lo + rng.random((max(cfg.coverage_samples, 20000), 3)) * (hi - lo)
+        ins = solid.inside(q)
+        inside_pts.append(q[ins])
+        n_in += int(ins.sum())
+        n_tot += len(q)
+    pts = np.concatenate(inside_pts)[: cfg.coverage_samples]
+    vol = box_vol * n_in / max(n_tot, 1)
+    if len(pts) == 0:
+        raise NoVolume("solid has no measurable volume")
+    tree, _ = lift_balls(spheres.centers, spheres.radii)
+    cov = float(power_inside(spheres.centers, spheres.radii, pts, tree).mean())
+    dirs = fibonacci_sphere(32)
+    budget = max(1, 600000 // (32 * len(spheres)))
+    sel = np.arange(0, len(spheres), budget) if budget > 1 else np.arange(len(spheres))
+    sel = np.unique(np.concatenate([sel, np.argsort(-spheres.radii)[:2000]]))
+    bp = (spheres.centers[sel, None, :] + spheres.radii[sel, None, None] * dirs[None]).reshape(-1, 3)
+    # Shrink towards the centre by 1e-6 m so the point's own sphere does not hide it, then drop
+    # points inside any other sphere: they are not on the union's boundary.
+    on_bnd = ~power_inside(spheres.centers, spheres.radii * (1 - 1e-6) - 1e-7, bp)
+    od = solid.outside_distance(bp[on_bnd]) if on_bnd.any() else np.zeros(1)
+    return cov, float(od.max()), float(np.percentile(od, 99)), vol
+
+
+def decompose_object(obj, cfg: DecompositionConfig, cache_dir: Path | None = None):
+    """Decomposition of an :class:`cell.model.object.ObjectModel` (its ``mesh``); see
+    :func:`decompose_mesh`."""
+    if getattr(obj, "mesh", None) is None:
+        raise NoVolume(f"object '{obj.name}' has no mesh to decompose")
+    return decompose_mesh(obj.mesh, cfg, name=obj.name, cache_dir=cache_dir)
+
+
+# --- analytic shapes (gripper) -------------------------------------------------------------
+def _grid_in(lo: np.ndarray, hi: np.ndarray, h: float) -> np.ndarray:
+    """Cell centres of a grid of step <= h exactly tiling the box [lo, hi]."""
+    axes = []
+    for k in range(3):
+        n = max(1, int(np.ceil((hi[k] - lo[k]) / h)))
+        s = (hi[k] - lo[k]) / n
+        axes.append(lo[k] + s * (np.arange(n) + 0.5))
+    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+
+
+def decompose_box(size, protrusion: float, voxel: float, center=(0.0, 0.0, 0.0)) -> SphereSet:
+    """Spheres covering an axis-aligned box of full ``size`` (3,) [m] centred at ``center``;
+    radius = depth + protrusion, so no sphere reaches more than ``protrusion`` past a face."""
+    size = np.asarray(size, float)
+    half = size / 2
+    h = min(voxel, float(size.min()) / 2)
+    pts = _grid_in(-half, half, h)
+    depth = np.min(half - np.abs(pts), axis=1)
+    radii = depth + protrusion
+    keep = greedy_cover(pts, radii, shrink=0.0)
+    return SphereSet(pts[keep] + np.asarray(center, float), radii[keep])
+
+
+def decompose_cylinder(radius: float, length: float, protrusion: float, voxel: float,
+                       center=(0.0, 0.0, 0.0)) -> SphereSet:
+    """Spheres covering a z-axis cylinder (radius, full length) [m]; radius = depth + protrusion."""
+    h = min(voxel, length / 2, radius / 2)
+    pts = _grid_in(np.array([-radius, -radius, -length / 2]), np.array([radius, radius, length / 2]), h)
+    rho = np.linalg.norm(pts[:, :2], axis=1)
+    pts = pts[rho < radius]
+    rho = rho[rho < radius]
+    depth = np.minimum(radius - rho, length / 2 - np.abs(pts[:, 2]))
+    radii = depth + protrusion
+    keep = greedy_cover(pts, radii, shrink=0.0)
+    return SphereSet(pts[keep] + np.asarray(center, float), radii[keep])
+
+
+GRIPPER_PARTS = {"finger1": 0, "finger2": 1, "palm": 2, "flange": 3}
+
+
+class GripperSpheres:
+    """The whole gripper (two fingers, palm, flange) as spheres, at any opening.
+
+    The fingers are decomposed once in their own frame and shifted with the opening. On the pad
+    side the finger box is cut back by ``pad_setback`` (object-sphere protrusion + clearance), so a
+    pad lying on the true surface does not count as a collision with the object's spheres, which
+    stick out up to ``protrusion``; everywhere else (tip, back, sides) the spheres stick out up to
+    ``protrusion``.
+
+    Parameters
+    ----------
+    gripper : cell.model.gripper.ParallelGripper
+    protrusion, voxel : float
+        [m], as for objects.
+    pad_setback : float
+        [m] removed from each finger on its pad face before decomposing.
+    """
+
+    def __init__(self, gripper, protrusion: float, voxel: float, pad_setback: float,
+                 body_protrusion: float | None = None):
+        self.gripper = gripper
+        self.protrusion = protrusion
+        # Palm and flange rarely come near the object; a coarser cover (larger protrusion) only
+        # makes them more conservative and keeps the escape search small.
+        bp = protrusion if body_protrusion is None else body_protrusion
+        self.pad_setback = pad_setback
+        boxes = {b.name: b for b in gripper.boxes(0.05)}
+        f = boxes["finger1"]
+        fsize = f.size.copy()
+        fsize[1] -= pad_setback
+        if fsize[1] <= 0:
+            raise InvalidSphereSet("finger thickness is smaller than the pad set-back")
+        # Finger in a frame whose y = 0 is the pad face, finger body on +y.
+        self._finger = decompose_box(fsize, protrusion, voxel, center=(0.0, pad_setback + fsize[1] / 2, 0.0))
+        self._finger_z = f.center[2]
+        palm = boxes["palm"]
+        self._palm = decompose_box(palm.size, bp, 2 * voxel, center=palm.center)
+        c, r, length = gripper.flange_cylinder()
+        self._flange = decompose_cylinder(r, length, bp, 2 * voxel, center=c)
+
+    def at(self, opening: float, internal: bool = False, parts=("finger1", "finger2", "palm", "flange")) -> SphereSet:
+        """All spheres (gripper frame) at ``opening`` [m] (distance between the pad faces).
+
+        External grasp: finger 1's body lies on +y beyond its pad face at ``+opening/2``;
+        internal grasp: the pads face outward and the body lies on the inner side.
+        """
+        if not np.isfinite(opening):
+            raise InvalidSphereSet("opening must be finite")
+        fc, fr = self._finger.centers, self._finger.radii
+        out = []
+        for name in parts:
+            if name in ("finger1", "finger2"):
+                s = 1.0 if name == "finger1" else -1.0
+                body = -1.0 if internal else 1.0
+                c = np.column_stack([fc[:, 0], s * (opening / 2 + body * fc[:, 1]), fc[:, 2] + self._finger_z])
+                r = fr
+            else:
+                ss = self._palm if name == "palm" else self._flange
+                c, r = ss.centers, ss.radii
+            out.append(SphereSet(c, r, np.full(len(r), GRIPPER_PARTS[name])))
+        return SphereSet.concatenate(out)

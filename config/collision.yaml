@@ -1,0 +1,32 @@
+# Collision avoidance (paper §3.2.2, Eq. 10-12), internal grasps and force closure.
+# Lengths in metres, times in seconds. Details in docs/collision.md.
+decomposition:
+  voxel: 0.0015            # grid step of the sphere-centre candidates [m]
+  protrusion: 0.0015       # a sphere reaches at most this far past the surface [m] (radius = depth + protrusion)
+  max_candidates: 400000   # the voxel is enlarged until the candidate grid fits this count
+  occupancy_rays: 7        # odd number of rays voted for inside tests on open (non-watertight) meshes
+  coverage_samples: 40000  # Monte-Carlo samples for the coverage / protrusion report
+  seed: 0
+  cache_dir: .cache/spheres  # relative to the repository root unless absolute; "" disables the cache
+escape:
+  grid_step: 0.001         # Eq. 12 grid spacing [m]
+  grid_radius: 0.040       # lattice radius searched at grid_step; beyond it the step doubles [m]
+  max_radius: 0.200        # no escape farther than this: EscapeNotFound [m]
+  margin: 0.002            # clearance added to every Minkowski ball radius [m]
+  chunk: 4096              # grid points tested per KD-tree query
+loop:
+  max_iterations: 6        # plan -> check -> escape -> re-plan rounds (paper Fig. 1)
+  contact_tolerance: 0.001 # pad within this of the wall still counts as touching, not colliding [m]
+  pad_clearance: 0.0005    # the pad spheres are kept this far back from the pad face [m]
+floor:
+  enabled: true
+  clearance: 0.001         # the gripper must stay this far above the support plane [m]
+force_closure:
+  mu: 0.5                  # Coulomb friction coefficient pad/object
+  contact_tol: 0.003       # pad sample within this of the surface is a contact [m]
+  min_contacts: 3          # per finger
+internal:
+  depth: 0.010             # pad centre this far inside the mouth of the hole, along its axis [m]
+  max_iterations: 40
+  match_radius: 0.030      # wall samples farther than this from a pad sample are ignored [m]
+  opposing_cos: 0.5        # wall normal · pad normal must be below -this (faces oppose) to match

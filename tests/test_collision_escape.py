@@ -1,0 +1,177 @@
+"""Escape vectors (paper Eq. 10-12) on hand-computable cases, against coal's exact GJK/EPA on
+convex ones, the concave case where a convex-hull (EPA-style) answer is wrong, and bad inputs."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from cell.collision import (EmptySphereSet, InvalidPose, ObjectSphereIndex, SphereSet, decompose_box, escape_vector,
+                            exact_clearance, grid_signed_distance, load_collision_config, minkowski_difference,
+                            minkowski_sphere_pair)
+from cell.collision.minkowski import Floor, check_pose
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return replace(load_collision_config().escape, margin=0.0)
+
+
+def test_minkowski_pair_eq11():
+    """Eq. 11: centre difference, radius sum."""
+    c, r = minkowski_sphere_pair(np.array([1.0, 2, 3]), 0.5, np.array([0.5, 0, 1]), 0.25)
+    np.testing.assert_allclose(c, [0.5, 2, 2])
+    assert r == pytest.approx(0.75)
+
+
+def test_sphere_inside_sphere(cfg):
+    """A 10 mm ball 10 mm off the centre of a 50 mm ball escapes along +x by 50 mm."""
+    obj = SphereSet(np.zeros((1, 3)), np.array([0.05]))
+    grip = SphereSet(np.array([[0.01, 0, 0]]), np.array([0.01]))
+    e = escape_vector(obj, grip, cfg)
+    assert e.colliding
+    np.testing.assert_allclose(e.vector, [0.05, 0, 0], atol=cfg.grid_step * 1.01)
+    assert exact_clearance(ObjectSphereIndex(obj), grip.translated(e.vector)) == np.inf
+
+
+def test_free_gripper_has_zero_escape(cfg):
+    obj = SphereSet(np.zeros((1, 3)), np.array([0.01]))
+    grip = SphereSet(np.array([[0.05, 0, 0]]), np.array([0.01]))
+    e = escape_vector(obj, grip, cfg)
+    assert not e.colliding and e.length == 0.0
+
+
+def test_floor_blocks_the_downward_escape(cfg):
+    """A floor just below the gripper: the straight-down escape is no longer allowed."""
+    obj = SphereSet(np.zeros((1, 3)), np.array([0.02]))
+    grip = SphereSet(np.array([[0.0, 0, -0.005]]), np.array([0.005]))
+    free = escape_vector(obj, grip, cfg)
+    assert free.vector[2] < 0
+    floor = Floor(np.array([0, 0, 1.0]), -0.012, 0.0)
+    e = escape_vector(obj, grip, cfg, floor=floor)
+    assert (grip.centers[:, 2] + e.vector[2] - grip.radii).min() >= -0.012 - 1e-9
+    assert e.length > free.length
+    assert exact_clearance(ObjectSphereIndex(obj), grip.translated(e.vector)) == np.inf
+
+
+def _brute_force_escape(obj: SphereSet, grip: SphereSet, step: float, radius: float):
+    """Eq. 10-12 without pruning or hierarchy: every |A|·|B| ball, every grid point."""
+    cs, rs = minkowski_sphere_pair(obj.centers[:, None], obj.radii[:, None], grip.centers[None], grip.radii[None])
+    union = SphereSet(cs.reshape(-1, 3), rs.ravel())
+    n = int(radius / step)
+    ax = np.arange(-n, n + 1) * step
+    g = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), axis=-1).reshape(-1, 3)
+    d = grid_signed_distance(g, union)
+    free = g[d > 0]
+    return free[np.argmin(np.linalg.norm(free, axis=1))]
+
+
+def test_matches_brute_force_grid_on_random_clusters(cfg):
+    """Pruned, coarse-to-fine search = full Eq. 10-12 grid, within one grid step."""
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        obj = SphereSet(rng.normal(scale=0.006, size=(12, 3)), rng.uniform(0.003, 0.008, 12))
+        grip = SphereSet(rng.normal(scale=0.004, size=(5, 3)) + [0.004, 0, 0], rng.uniform(0.002, 0.005, 5))
+        e = escape_vector(obj, grip, cfg)
+        bf = _brute_force_escape(obj, grip, 0.001, 0.03)
+        assert e.length == pytest.approx(np.linalg.norm(bf), abs=cfg.grid_step * 1.01)
+        assert exact_clearance(ObjectSphereIndex(obj), grip.translated(e.vector)) == np.inf
+
+
+def test_zero_penetration_after_escape(cfg):
+    """After the escape step no sphere pair of the full (unpruned) union overlaps."""
+    rng = np.random.default_rng(1)
+    box = decompose_box([0.04, 0.03, 0.02], 0.0015, 0.0015)
+    for _ in range(5):
+        grip = decompose_box([0.01, 0.02, 0.03], 0.0015, 0.0015).translated(rng.uniform(-0.012, 0.012, 3))
+        e = escape_vector(box, grip, cfg)
+        moved = grip.translated(e.vector)
+        cs, rs = minkowski_sphere_pair(box.centers[:, None], box.radii[:, None], moved.centers[None], moved.radii[None])
+        assert (np.linalg.norm(cs, axis=2) - rs).min() >= 0.0
+
+
+def _coal_box_sphere_depth(size, center):
+    """coal's exact GJK/EPA signed distance between a box at the origin and a unit-free point
+    sphere; returns (penetration depth [m], separating normal)."""
+    coal = pytest.importorskip("coal") if False else __import__("coal")
+    b = coal.Box(*size)
+    s = coal.Sphere(1e-6)
+    t1, t2 = coal.Transform3s(), coal.Transform3s()
+    t2.setTranslation(np.asarray(center, float))
+    req, res = coal.DistanceRequest(), coal.DistanceResult()
+    d = coal.distance(b, t1, s, t2, req, res)
+    return -d, np.asarray(res.normal, float)
+
+
+def test_box_cross_check_with_coal(cfg):
+    """Convex case: a 10 mm ball inside a box. Exact answer from coal's EPA (box vs point, plus
+    the ball radius plus the decomposition's protrusion); the sphere method agrees within one
+    grid step, direction included."""
+    prot = 0.0003
+    size = (0.06, 0.04, 0.03)
+    box = decompose_box(size, prot, 0.002)
+    r = 0.005
+    rng = np.random.default_rng(2)
+    for _ in range(4):
+        c = rng.uniform(-0.5, 0.5, 3) * np.array(size) * 0.6
+        depth, normal = _coal_box_sphere_depth(size, c)
+        exact = (depth + r + prot) * (-normal if normal @ c < 0 else normal)
+        # coal's normal points from the box towards the sphere's exit side; orient it outward.
+        axis = np.argmin(np.array(size) / 2 - np.abs(c))
+        outward = np.zeros(3)
+        outward[axis] = np.sign(c[axis])
+        exact = (depth + r + prot) * outward
+        e = escape_vector(box, SphereSet(c[None], np.array([r])), cfg)
+        assert np.linalg.norm(e.vector - exact) <= cfg.grid_step * 1.5, (e.vector, exact)
+        assert abs(e.length - np.linalg.norm(exact)) <= cfg.grid_step * 1.01
+
+
+def test_deep_penetration_in_concave_cup_goes_into_the_cavity(cfg):
+    """A finger-tip ball pushed 4 mm into the bottom of a cup: the true shortest way out is up
+    into the cavity (≈ 4 mm + protrusion). EPA on the convex shape (coal, the cup's hull box)
+    sends it out through the bottom, 10 mm the wrong way."""
+    coal = __import__("coal")
+    p = 0.0005
+    wall = 0.006
+    parts = [decompose_box([0.06, 0.06, wall], p, 0.002, center=(0, 0, wall / 2))]
+    for sx, sy, cx, cy in [(wall, 0.06, 0.027, 0), (wall, 0.06, -0.027, 0), (0.06, wall, 0, 0.027), (0.06, wall, 0, -0.027)]:
+        parts.append(decompose_box([sx, sy, 0.04], p, 0.002, center=(cx, cy, 0.02)))
+    cup = SphereSet.concatenate(parts)
+    tip = SphereSet(np.array([[0.0, 0.0, wall]]), np.array([0.004]))
+    e = escape_vector(cup, tip, cfg)
+    assert e.vector[2] > 0, "must leave into the cavity"
+    assert e.length == pytest.approx(0.004 + p, abs=cfg.grid_step * 1.01)
+    hull = coal.Box(0.06, 0.06, 0.04)
+    th, ts = coal.Transform3s(), coal.Transform3s()
+    th.setTranslation(np.array([0, 0, 0.02]))
+    ts.setTranslation(np.array([0, 0, wall]))
+    res = coal.DistanceResult()
+    d = coal.distance(hull, th, coal.Sphere(0.004), ts, coal.DistanceRequest(), res)
+    assert -d == pytest.approx(0.010, abs=1e-6)          # hull penetration: 6 mm floor + 4 mm ball
+    assert abs(np.asarray(res.normal) @ [0, 0, 1]) > 0.99  # ... straight through the bottom
+    assert -d > 1.5 * e.length
+
+
+def test_pruning_keeps_few_pairs():
+    """Only pairs that can matter are built (a fraction of |A|·|B|)."""
+    a = decompose_box([0.1, 0.1, 0.1], 0.0015, 0.003)
+    b = decompose_box([0.01, 0.01, 0.05], 0.0015, 0.003).translated([0.05, 0, 0])
+    u = minkowski_difference(a, b, search_radius=0.0)
+    assert 0 < len(u) < 0.5 * len(a) * len(b)
+
+
+def test_empty_sphere_sets_raise():
+    with pytest.raises(EmptySphereSet, match="no spheres"):
+        SphereSet(np.zeros((0, 3)), np.zeros(0))
+
+
+def test_nan_pose_raises():
+    s = SphereSet(np.zeros((1, 3)), np.array([0.01]))
+    bad = np.eye(4)
+    bad[0, 3] = np.nan
+    with pytest.raises(InvalidPose, match="finite"):
+        s.transformed(bad)
+    with pytest.raises(InvalidPose, match="orthonormal"):
+        check_pose(np.diag([2.0, 1, 1, 1]))
