@@ -4,7 +4,7 @@ localisation:
   z_max_m: 1.50
   pixel_stride: 2            # deproject every 2nd pixel in u and v (object ~1-4k points at 0.6 m)
   plane:                     # support-plane removal
-    voxel_m: 0.006
+    max_points: 6000         # RANSAC on an even subsample of this many points
     distance_m: 0.004        # RANSAC inlier band (D435 noise is ~1 mm at 0.6 m)
     iterations: 300
     keep_above_m: 0.005      # points within this of the table are table
@@ -30,19 +30,25 @@ localisation:
     confidence: 0.999
     edge_length_ratio: 0.9
     attempts: 3                # re-seeded RANSAC runs while a fit is below the acceptance
-    flip_hypotheses: true      # also try ICP from the 3 flipped twins of the pose
+    flip_hypotheses: true      # also try ICP from the 6 flipped twins of the pose
     seed: 0
   icp:                       # point-to-plane on the model's exact normals
     coarse_voxel_m: 0.003
     coarse_distance_m: 0.010
     coarse_iterations: 30
+    flip_iterations: 8       # short ICP that scores each flipped twin
     fine_voxel_m: 0.0015
     fine_distance_m: 0.003
     fine_iterations: 40
+    fine_max_points: 5000    # random subset of the scene cluster beyond this
   accept:                    # below these: LocalisationFailed, never a silent wrong pose
     min_fitness: 0.93
     max_rmse_m: 0.0020
     min_points: 100
+    min_agreement: 0.90      # render-and-compare: share of expected-visible model points confirmed
+    agreement_tolerance_m: 0.006
+    agreement_bin_px: 8      # self-occlusion z-buffer bins
+    agreement_points: 1500   # model points checked
 hands:
   tracker:
     python: .venv-hands/bin/python   # made by tools/setup.sh: mediapipe==0.10.21 + numpy<2

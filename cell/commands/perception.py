@@ -1,5 +1,57 @@
-"""`cell` subcommands of the perception area (filled in by that area's work)."""
+"""`cell` subcommands of the perception area: ``cell localise`` and ``cell hands``."""
+
+from __future__ import annotations
+
+import json
 
 
 def add_parser(sub) -> None:
     """Register this area's subcommands on the top-level subparsers."""
+    p = sub.add_parser("localise", help="localise an object mesh in one RGB-D frame (FPFH+RANSAC, ICP)")
+    p.add_argument("--depth", required=True, help="depth: .npy (uint16 raw units or float metres) or 16-bit PNG")
+    p.add_argument("--color", required=True, help="colour image on the depth's pixel grid")
+    p.add_argument("--intrinsics", required=True, help="intrinsics JSON (width, height, fx, fy, cx, cy, depth_scale)")
+    p.add_argument("--object", required=True, help="object mesh (PLY/STL/OBJ), metres, object frame")
+    p.add_argument("--json", help="write the result here (atomically)")
+    p.add_argument("--config", default="perception.yaml", help="perception config (default config/perception.yaml)")
+    p.set_defaults(func=_localise)
+
+    h = sub.add_parser("hands", help="2-D hand landmarks (MediaPipe Hands) in an image")
+    h.add_argument("--image", required=True)
+    h.add_argument("--json", help="write the result here (atomically)")
+    h.add_argument("--config", default="perception.yaml")
+    h.set_defaults(func=_hands)
+
+
+def _localise(args) -> int:
+    from cell.model.object import load_object
+    from cell.perception.io import write_json_atomic
+    from cell.perception.localise import load_localisation_config, localise
+    from drivers.camera.base import load_frame
+
+    frame = load_frame(args.depth, args.color, args.intrinsics)
+    cfg = load_localisation_config(args.config)
+    res = localise(frame, load_object(args.object), cfg)
+    out = {"object": args.object, "object2camera": res.object2camera.tolist(), "fitness": res.fitness,
+           "rmse_m": res.rmse_m, "time_s": res.time_s, "n_points": res.n_points}
+    if args.json:
+        write_json_atomic(args.json, out)
+    print(json.dumps(out, indent=1))
+    return 0
+
+
+def _hands(args) -> int:
+    from cell.perception.io import write_json_atomic
+    from drivers.hands.config import load_hands_config
+    from drivers.hands.tracker import MediaPipeHands, best_hand
+
+    cfg = load_hands_config(args.config)
+    with MediaPipeHands(cfg.tracker) as tracker:
+        hands = tracker.detect_file(args.image)
+    best_hand(hands, f"image {args.image}")  # NoHandFound when empty
+    out = {"image": args.image, "width": hands[0].width, "height": hands[0].height,
+           "hands": [h.to_dict() for h in hands]}
+    if args.json:
+        write_json_atomic(args.json, out)
+    print(json.dumps(out))
+    return 0

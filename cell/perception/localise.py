@@ -29,7 +29,7 @@ from .errors import InvalidPerceptionInput, LocalisationFailed, ObjectNotFound
 
 @dataclass(frozen=True)
 class PlaneConfig:
-    voxel_m: float
+    max_points: int
     distance_m: float
     iterations: int
     keep_above_m: float
@@ -70,12 +70,14 @@ class GlobalRegistrationConfig:
 
 @dataclass(frozen=True)
 class IcpConfig:
-    coarse_voxel_m: float
+    coarse_voxel_m: float       # model cloud of the coarse stages (scene: the FPFH cloud)
     coarse_distance_m: float
     coarse_iterations: int
+    flip_iterations: int
     fine_voxel_m: float
     fine_distance_m: float
     fine_iterations: int
+    fine_max_points: int
 
 
 @dataclass(frozen=True)
@@ -83,6 +85,10 @@ class AcceptConfig:
     min_fitness: float
     max_rmse_m: float
     min_points: int
+    min_agreement: float
+    agreement_tolerance_m: float
+    agreement_bin_px: int
+    agreement_points: int
 
 
 @dataclass(frozen=True)
@@ -119,6 +125,11 @@ class Localisation:
         Wall time of :func:`localise` [s].
     n_points : int
         Scene points of the accepted cluster (at ``icp.fine_voxel_m``).
+    agreement : float
+        Render-and-compare check: of the model points the camera should see at this pose (facing
+        it, in front of the rest of the model) where the depth image has a measurement that is
+        not in front of them (an occluder), the share whose measured depth matches. A pose that
+        puts surface where the camera sees through scores low.
     stage_s : dict
         Wall time per stage [s].
     """
@@ -128,6 +139,7 @@ class Localisation:
     rmse_m: float
     time_s: float
     n_points: int
+    agreement: float
     stage_s: dict
 
     def to_dict(self) -> dict:
@@ -156,21 +168,27 @@ class ModelTemplate:
         self.fpfh = o3d.pipelines.registration.compute_fpfh_feature(
             self.coarse, o3d.geometry.KDTreeSearchParamHybrid(radius=g.fpfh_radius_voxels * self.voxel,
                                                               max_nn=g.fpfh_max_nn))
-        # 180° turns about the principal axes through the centre: the poses a near-symmetric part
-        # (a bottle, a clamp) is most often registered in by mistake; each is tried after ICP.
-        centre = pts.mean(axis=0)
-        _, _, axes = np.linalg.svd(pts - centre, full_matrices=False)
+        # 180° turns about the object frame's axes through the box centre and about the principal
+        # axes through the centroid: the poses a (near-)symmetric part is most often registered
+        # in by mistake; each is tried after the coarse ICP.
+        centroid = pts.mean(axis=0)
+        _, _, pca = np.linalg.svd(pts - centroid, full_matrices=False)
+        box_centre = (pts.min(axis=0) + pts.max(axis=0)) / 2
         self.flips = []
-        for a in axes:
+        for c, a in [(box_centre, e) for e in np.eye(3)] + [(centroid, e) for e in pca]:
             r = 2.0 * np.outer(a, a) - np.eye(3)
             f = np.eye(4)
             f[:3, :3] = r
-            f[:3, 3] = centre - r @ centre
+            f[:3, 3] = c - r @ c
             self.flips.append(f)
         self.icp_coarse = full.voxel_down_sample(cfg.icp.coarse_voxel_m)
         self.icp_coarse.normalize_normals()
         self.icp_fine = full.voxel_down_sample(cfg.icp.fine_voxel_m)
         self.icp_fine.normalize_normals()
+        # A fixed subset of the model for the depth-agreement check, evaluated many times.
+        cp, cn = np.asarray(self.icp_coarse.points), np.asarray(self.icp_coarse.normals)
+        pick = np.random.default_rng(0).permutation(len(cp))[:cfg.accept.agreement_points]
+        self.check_points, self.check_normals = cp[pick], cn[pick]
 
 
 def prepare_model(model, cfg: LocalisationConfig | None = None) -> ModelTemplate:
@@ -231,40 +249,86 @@ def localise(frame, model, cfg: LocalisationConfig | None = None,
 
     best = None
     for cluster in candidates:
-        res = _register(cluster, tpl, cfg, stage)
+        res = _register(cluster, tpl, cfg, stage, frame, exclude_mask)
         if best is None or _better(res, best):
             best = res
-        if res[1] >= cfg.accept.min_fitness and res[2] <= cfg.accept.max_rmse_m:
+        if _accepted(best, cfg.accept):
             break
-    camera2object, fitness, rmse, n = best
+    camera2object, fitness, rmse, n, agreement = best
+    object2camera = invert_transform(camera2object)
     elapsed = time.perf_counter() - t0
-    if fitness < cfg.accept.min_fitness or rmse > cfg.accept.max_rmse_m or n < cfg.accept.min_points:
+    a = cfg.accept
+    if not _accepted(best, a):
         raise LocalisationFailed(
-            f"'{tpl.name}': best fit has fitness {fitness:.2f} (min {cfg.accept.min_fitness}) and RMSE "
-            f"{rmse * 1000:.2f} mm (max {cfg.accept.max_rmse_m * 1000:.2f}) over {n} points",
-            fitness=fitness, rmse_m=rmse, n_points=n)
-    return Localisation(object2camera=invert_transform(camera2object), fitness=float(fitness),
-                        rmse_m=float(rmse), time_s=elapsed, n_points=int(n), stage_s=stage)
+            f"'{tpl.name}': best fit has fitness {fitness:.2f} (min {a.min_fitness}), RMSE "
+            f"{rmse * 1000:.2f} mm (max {a.max_rmse_m * 1000:.2f}), depth agreement {agreement:.2f} "
+            f"(min {a.min_agreement}) over {n} points",
+            fitness=fitness, rmse_m=rmse, n_points=n, agreement=agreement)
+    return Localisation(object2camera=object2camera, fitness=float(fitness), rmse_m=float(rmse), time_s=elapsed,
+                        n_points=int(n), agreement=float(agreement), stage_s=stage)
+
+
+def depth_agreement(depth: np.ndarray, intr, tpl: ModelTemplate, object2camera: np.ndarray,
+                    cfg: AcceptConfig, exclude_mask: np.ndarray | None = None) -> float:
+    """Share of the model's expected-visible points that the depth image confirms (see
+    :attr:`Localisation.agreement`). Returns 0 when no model point is checkable."""
+    pts = tpl.check_points @ object2camera[:3, :3].T + object2camera[:3, 3]
+    nrm = tpl.check_normals @ object2camera[:3, :3].T
+    front = np.einsum("ij,ij->i", nrm, -pts) > 0
+    pts = pts[front & (pts[:, 2] > 1e-3)]
+    if len(pts) == 0:
+        return 0.0
+    u = np.round(intr.fx * pts[:, 0] / pts[:, 2] + intr.cx).astype(np.int64)
+    v = np.round(intr.fy * pts[:, 1] / pts[:, 2] + intr.cy).astype(np.int64)
+    inside = (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)
+    u, v, z = u[inside], v[inside], pts[inside, 2]
+    # Self-occlusion: in bins of agreement_bin_px, only points near the nearest one are visible.
+    b = cfg.agreement_bin_px
+    key = (v // b) * (intr.width // b + 1) + u // b
+    order = np.lexsort((z, key))
+    ks = key[order]
+    first = np.r_[True, ks[1:] != ks[:-1]]
+    zmin_sorted = np.maximum.accumulate(np.where(first, np.arange(len(ks)), 0))  # index of group start
+    zmin = np.empty_like(z)
+    zmin[order] = z[order][zmin_sorted]
+    vis = z <= zmin + cfg.agreement_tolerance_m
+    u, v, z = u[vis], v[vis], z[vis]
+    d = depth[v, u].astype(float)
+    checkable = d > 0
+    if exclude_mask is not None:
+        checkable &= ~exclude_mask[v, u]
+    occluded = d < z - cfg.agreement_tolerance_m  # something in front of the object: no evidence
+    checkable &= ~occluded
+    if not checkable.any():
+        return 0.0
+    agree = np.abs(d - z) <= cfg.agreement_tolerance_m
+    return float((agree & checkable).sum() / checkable.sum())
 
 
 def _remove_support_plane(cloud, cfg: PlaneConfig):
-    """Points (open3d cloud) more than ``keep_above_m`` above the dominant plane, camera side."""
+    """Points (open3d cloud) more than ``keep_above_m`` above the dominant plane, camera side.
+
+    RANSAC runs on an even subsample of at most ``max_points`` points (the table dominates any
+    subsample), the plane is refitted by least squares on its inliers, and the distance test
+    then runs on every point.
+    """
     import open3d as o3d
 
-    down = cloud.voxel_down_sample(cfg.voxel_m)
-    if len(down.points) < 3:
+    p = np.asarray(cloud.points)
+    step = max(1, len(p) // cfg.max_points)
+    sample = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p[::step]))
+    if len(sample.points) < 3:
         raise ObjectNotFound("too few points to find a support plane")
     o3d.utility.random.seed(0)
-    _, inliers = down.segment_plane(cfg.distance_m, 3, cfg.iterations)
+    _, inliers = sample.segment_plane(cfg.distance_m, 3, cfg.iterations)
     # Least-squares refit on the inliers: the RANSAC plane through 3 samples tilts by a few mm
     # across a table-sized view, enough to leave table around the object's foot.
-    q = np.asarray(down.points)[inliers]
+    q = np.asarray(sample.points)[inliers]
     c = q.mean(axis=0)
     n = np.linalg.svd(q - c, full_matrices=False)[2][2]
     d = -float(n @ c)
     if d < 0:  # orient the normal towards the camera (origin): signed distance of origin is d
         n, d = -n, -d
-    p = np.asarray(cloud.points)
     dist = p @ n + d
     return cloud.select_by_index(np.flatnonzero(dist > cfg.keep_above_m))
 
@@ -293,10 +357,10 @@ def _object_clusters(cloud, diameter: float, cfg: ClusterConfig) -> list:
     return [c[2] for c in out[:cfg.max_candidates]]
 
 
-def _register(cluster, tpl: ModelTemplate, cfg: LocalisationConfig, stage: dict):
+def _register(cluster, tpl: ModelTemplate, cfg: LocalisationConfig, stage: dict, frame, exclude_mask):
     """Global + ICP registration of a scene cluster to the model.
 
-    Returns ``(camera2object (4, 4), fitness, rmse_m, n_points)``.
+    Returns ``(camera2object (4, 4), fitness, rmse_m, n_points, agreement)`` of the best fit.
     """
     import open3d as o3d
 
@@ -309,10 +373,23 @@ def _register(cluster, tpl: ModelTemplate, cfg: LocalisationConfig, stage: dict)
     src.orient_normals_towards_camera_location(np.zeros(3))
     fpfh = reg.compute_fpfh_feature(src, o3d.geometry.KDTreeSearchParamHybrid(radius=g.fpfh_radius_voxels * v,
                                                                               max_nn=g.fpfh_max_nn))
-    # Point-to-plane ICP uses the target's normals only (the model's, which are exact).
+    # Point-to-plane ICP uses the target's normals only (the model's, which are exact). The
+    # coarse stages run on the global-registration cloud: ICP time is per source point.
     fine = cluster.voxel_down_sample(icp.fine_voxel_m)
-    coarse = cluster.voxel_down_sample(icp.coarse_voxel_m)
+    if len(fine.points) > icp.fine_max_points:
+        keep = np.random.default_rng(0).choice(len(fine.points), icp.fine_max_points, replace=False)
+        fine = fine.select_by_index(np.sort(keep))
+    coarse = src
     stage["features"] = stage.get("features", 0.0) + time.perf_counter() - t
+
+    def agreement(camera2object) -> float:
+        return depth_agreement(frame.depth, frame.intrinsics, tpl, invert_transform(camera2object),
+                               cfg.accept, exclude_mask)
+
+    def icp_coarse(start, iterations):
+        return reg.registration_icp(coarse, tpl.icp_coarse, icp.coarse_distance_m, start,
+                                    reg.TransformationEstimationPointToPlane(),
+                                    reg.ICPConvergenceCriteria(max_iteration=iterations))
 
     max_corr = g.max_correspondence_voxels * v
     checkers = [reg.CorrespondenceCheckerBasedOnEdgeLength(g.edge_length_ratio),
@@ -327,35 +404,39 @@ def _register(cluster, tpl: ModelTemplate, cfg: LocalisationConfig, stage: dict)
             reg.RANSACConvergenceCriteria(g.iterations, g.confidence))
         stage["ransac"] = stage.get("ransac", 0.0) + time.perf_counter() - t
         t = time.perf_counter()
-        r1 = reg.registration_icp(coarse, tpl.icp_coarse, icp.coarse_distance_m, ransac.transformation,
-                                  reg.TransformationEstimationPointToPlane(),
-                                  reg.ICPConvergenceCriteria(max_iteration=icp.coarse_iterations))
-        start = r1.transformation
+        r1 = icp_coarse(ransac.transformation, icp.coarse_iterations)
+        start, score = r1.transformation, r1.fitness * agreement(r1.transformation)
         if g.flip_hypotheses:
-            # The flipped twins of this pose (camera2object composed with a model flip), scored
-            # by a coarse ICP each; the fine ICP refines the winner only.
+            # The flipped twins of this pose (a model flip composed with camera2object), each
+            # scored after a short ICP by fitness x depth agreement; only the winner is refined.
             for f in tpl.flips:
-                rf = reg.registration_icp(coarse, tpl.icp_coarse, icp.coarse_distance_m, f @ r1.transformation,
-                                          reg.TransformationEstimationPointToPlane(),
-                                          reg.ICPConvergenceCriteria(max_iteration=icp.coarse_iterations))
-                if _better((None, rf.fitness, rf.inlier_rmse), (None, r1.fitness, r1.inlier_rmse)):
-                    r1, start = rf, rf.transformation
+                rf = icp_coarse(f @ r1.transformation, icp.flip_iterations)
+                sf = rf.fitness * agreement(rf.transformation)
+                if sf > score + 1e-3:
+                    start, score = rf.transformation, sf
         r2 = reg.registration_icp(fine, tpl.icp_fine, icp.fine_distance_m, start,
                                   reg.TransformationEstimationPointToPlane(),
                                   reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7,
                                                              max_iteration=icp.fine_iterations))
-        res = (np.asarray(r2.transformation), float(r2.fitness), float(r2.inlier_rmse), len(fine.points))
+        res = (np.asarray(r2.transformation), float(r2.fitness), float(r2.inlier_rmse), len(fine.points),
+               agreement(r2.transformation))
+        stage["icp"] = stage.get("icp", 0.0) + time.perf_counter() - t
         if best is None or _better(res, best):
             best = res
-        stage["icp"] = stage.get("icp", 0.0) + time.perf_counter() - t
-        if best[1] >= cfg.accept.min_fitness and best[2] <= cfg.accept.max_rmse_m:
+        if _accepted(best, cfg.accept):
             break
     return best
 
 
+def _accepted(res, a: AcceptConfig) -> bool:
+    _, fitness, rmse, n, agreement = res
+    return fitness >= a.min_fitness and rmse <= a.max_rmse_m and n >= a.min_points and agreement >= a.min_agreement
+
+
 def _better(a, b) -> bool:
-    """Is fit ``a`` = (T, fitness, rmse, n) better than ``b``? Fitness first; fitnesses within
-    0.002 (a symmetric twin) are decided by the RMSE."""
-    if abs(a[1] - b[1]) > 0.002:
-        return a[1] > b[1]
+    """Is fit ``a`` = (T, fitness, rmse, n, agreement) better than ``b``? By fitness x agreement;
+    scores within 0.002 (a symmetric twin) are decided by the RMSE."""
+    sa, sb = a[1] * a[4], b[1] * b[4]
+    if abs(sa - sb) > 0.002:
+        return sa > sb
     return a[2] < b[2]

@@ -1,0 +1,60 @@
+"""Geometric symmetries of an object model, and pose errors measured modulo them.
+
+A localiser cannot tell apart two poses of a part that differ by a symmetry of its shape (a box
+turned 180°, a clamp flipped), so pose errors are taken as the smallest over the symmetric
+equivalents of the ground truth. Only *discrete* symmetries are searched: 2-, 3-, 4- and 6-fold
+rotations about the object frame's axes through the bounding-box centre (CAD parts are modelled
+on their symmetry axes) and about the principal axes through the centroid.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..transforms import rotation_from_rotvec
+
+
+def discrete_symmetries(model, tolerance_m: float = 0.0005, samples: int = 3000, seed: int = 0) -> list[np.ndarray]:
+    """Rotations (4, 4) of the object frame that map the model's surface onto itself, identity first.
+
+    A candidate counts when the mean distance of the rotated surface samples to the surface
+    exceeds that of an unrotated independent sample by less than ``tolerance_m``.
+    """
+    import trimesh
+
+    rng = np.random.default_rng(seed)
+    mesh = model.mesh
+    pts = np.asarray(trimesh.sample.sample_surface(mesh, samples, seed=int(rng.integers(1 << 31)))[0])
+    tree = model.kdtree
+    base = float(tree.query(pts)[0].mean())
+    centroid = pts.mean(axis=0)
+    _, _, pca = np.linalg.svd(pts - centroid, full_matrices=False)
+    bbox_centre = mesh.bounds.mean(axis=0)
+    out = [np.eye(4)]
+    for centre, a in [(bbox_centre, e) for e in np.eye(3)] + [(centroid, e) for e in pca]:
+        for n in (2, 3, 4, 6):
+            for k in range(1, n):
+                r = rotation_from_rotvec(a * 2 * np.pi * k / n)
+                q = (pts - centre) @ r.T + centre
+                if float(tree.query(q)[0].mean()) - base < tolerance_m:
+                    t = np.eye(4)
+                    t[:3, :3] = r
+                    t[:3, 3] = centre - r @ centre
+                    if not any(np.allclose(t, s, atol=1e-6) for s in out):
+                        out.append(t)
+    return out
+
+
+def pose_error(est_object2camera: np.ndarray, gt_object2camera: np.ndarray, symmetries: list[np.ndarray],
+               centre: np.ndarray) -> tuple[float, float]:
+    """(translation error [m] of the object's ``centre``, rotation error [rad]) modulo symmetries."""
+    best = None
+    for s in symmetries:
+        g = gt_object2camera @ s
+        d = est_object2camera[:3, :3].T @ g[:3, :3]
+        ang = float(np.arccos(np.clip((np.trace(d) - 1) / 2, -1.0, 1.0)))
+        te = float(np.linalg.norm((est_object2camera[:3, :3] @ centre + est_object2camera[:3, 3])
+                                  - (g[:3, :3] @ centre + g[:3, 3])))
+        if best is None or ang < best[1]:
+            best = (te, ang)
+    return best
