@@ -5,7 +5,7 @@ A preview runs the grasp core (``cell.grasp.skill``: ``skill_from_hand`` / ``Ski
 small JSON scene for the page's 3-D view:
 
 ``contact``  (K, 3) contact-region points, drawn red;
-``approach`` ``{"tail", "tip"}``: an arrow 8 cm long ending at the grasp point, drawn yellow;
+``approach`` ``{"tail", "tip"}``: an arrow 12 cm long ending at the grasp point, drawn yellow;
 ``hand_plane`` four corners of the thumb-index plane patch (hand demonstrations);
 ``hand``     bone segments of the demonstrating hand (``None`` rows separate segments);
 ``grasp``    ``{"segments", "opening", "label", ...}``: the gripper's finger and palm boxes as a
@@ -30,7 +30,7 @@ from .errors import ApproachAlongSurface, BadRequest, NothingSelected
 BONES = [(0, 1), (1, 2), (2, 3), (3, 4), (0, 5), (5, 6), (6, 7), (7, 8), (5, 9), (9, 10), (10, 11), (11, 12),
          (9, 13), (13, 14), (14, 15), (15, 16), (13, 17), (0, 17), (17, 18), (18, 19), (19, 20)]
 _EDGES = [(0, 1), (1, 3), (3, 2), (2, 0), (4, 5), (5, 7), (7, 6), (6, 4), (0, 4), (1, 5), (2, 6), (3, 7)]
-ARROW_LENGTH = 0.08  # m, drawing only
+ARROW_LENGTH = 0.12  # m, drawing only
 PLANE_HALF = 0.05  # m, half side of the drawn hand-plane patch
 
 

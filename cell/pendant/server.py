@@ -440,6 +440,8 @@ class _Handler(BaseHTTPRequestHandler):
                 self._json(404, {"error": "not_found", "message": "no such file"})
             else:
                 self._file(STATIC / name)
+        elif path == "/favicon.ico":
+            self._send(204, b"", "image/x-icon", cache=True)
         elif path == "/vendor/plotly.min.js":
             self._file(plotly_js_path(), cache=True)
         elif path == "/api/state":
@@ -622,6 +624,11 @@ def start_for_service(cfg, endpoint: str, port: int | None = None,
             return None
         user = os.environ.get("CELL_PENDANT_USER", "pendant")
         password = Path(pw_file).read_text(encoding="utf-8").strip()
-    srv = PendantServer(_client_endpoint(cfg, endpoint), cfg.cell_id, port, user=user, password=password).start()
+    try:
+        srv = PendantServer(_client_endpoint(cfg, endpoint), cfg.cell_id, port, user=user,
+                            password=password).start()
+    except (OSError, CellError) as e:  # a busy port must not take the service down with it
+        out(f"pendant: not started on port {port}: {e}")
+        return None
     out(f"pendant: {srv.url} (Zenoh client of {srv.connect})")
     return srv
