@@ -239,7 +239,7 @@ class _Solid:
             if near.any():
                 cell_in[near] = self.vote(self.cells[near.ravel()])
             self.cell_in = cell_in.ravel()
-        self.kind = "watertight" if self.watertight else ("filled" if self.cell_in.any() else "shell")
+        self.kind = "watertight" if self.watertight else ("filled" if self.enclosed.any() else "shell")
 
     def distance(self, pts: np.ndarray) -> np.ndarray:
         return self.scene.compute_distance(_o3d(pts)).numpy().astype(float)
@@ -362,7 +362,9 @@ def decompose_mesh(mesh, cfg: DecompositionConfig, name: str = "mesh",
         centers, radii = pts, np.full(len(pts), p)
     # A cell whose centre lies inside a kept sphere is skipped (shrink 0): measured coverage
     # stays >= 98 % while the count is about half that of the strict h·√3/2 rule.
-    keep = greedy_cover(centers, radii, shrink=0.0)
+    shell = solid.kind == "shell" or not cin.any()
+    # Surface spheres must overlap more (centres p/2 apart) to fill the p/2 skin.
+    keep = greedy_cover(centers, radii, shrink=0.5 * p if shell else 0.0)
     spheres = SphereSet(centers[keep], radii[keep])
     cov, pmax, p99, vol = measure_decomposition(spheres, solid, mesh, cfg)
     rep = DecompositionReport(name=name, n_spheres=len(spheres), volume_kind=solid.kind, volume_m3=vol,

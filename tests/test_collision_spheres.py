@@ -1,0 +1,117 @@
+"""Sphere decomposition: coverage/protrusion targets on a shared mesh, the cache, open meshes,
+bad meshes; force closure; the Fig. 1 loop on a parametric internal-grasp part."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import trimesh
+
+from cell.collision import NoVolume, decompose_mesh, force_closure, load_collision_config
+from cell.collision.spheres import GripperSpheres, decompose_box
+from cell.model.gripper import load_gripper
+from cell.model.object import ObjectModel, ObjectSamplingConfig
+
+SAMPLING = ObjectSamplingConfig(spacing=0.002, max_points=20000, seed=0)
+
+
+@pytest.fixture(scope="module")
+def dcfg():
+    return replace(load_collision_config().decomposition, coverage_samples=8000)
+
+
+def test_shared_mesh_meets_targets_and_is_cached(shared_data, dcfg, tmp_path):
+    """T-LESS obj_04: >= 95 % coverage, <= 2 mm protrusion; the second call reads the cache."""
+    m = trimesh.load(shared_data / "objects/tless/tless_obj_04.ply", force="mesh")
+    s, rep = decompose_mesh(m, dcfg, "tless_obj_04", cache_dir=tmp_path)
+    assert rep.coverage >= 0.95 and rep.protrusion_max_m <= 0.002
+    assert not rep.cached and len(list(tmp_path.glob("*.npz"))) == 1
+    s2, rep2 = decompose_mesh(m, dcfg, "tless_obj_04", cache_dir=tmp_path)
+    assert rep2.cached and np.array_equal(s2.radii, s.radii)
+
+
+def test_open_mesh_is_a_shell(dcfg):
+    """A box with its lid removed encloses nothing: it is decomposed as a surface skin."""
+    b = trimesh.creation.box((0.03, 0.03, 0.03))
+    top = b.face_normals[:, 2] > 0.9
+    m = trimesh.Trimesh(b.vertices, b.faces[~top])
+    s, rep = decompose_mesh(m, dcfg, "open_box")
+    assert rep.volume_kind == "shell" and rep.coverage >= 0.9 and rep.protrusion_max_m <= 0.002
+    # The inside of the cup stays free.
+    assert not s.contains(np.array([[0.0, 0.0, 0.0]]))[0]
+
+
+def test_flat_mesh_has_no_volume(dcfg):
+    m = trimesh.Trimesh([[0, 0, 0], [0.01, 0, 0], [0, 0.01, 0], [0.01, 0.01, 0]], [[0, 1, 2], [1, 3, 2]])
+    with pytest.raises(NoVolume, match="flat"):
+        decompose_mesh(m, dcfg, "sheet")
+
+
+def test_box_cover_protrusion_bound():
+    """Analytic box cover: every sphere stays within depth + protrusion of the faces."""
+    s = decompose_box([0.02, 0.01, 0.1], 0.002, 0.002)
+    half = np.array([0.01, 0.005, 0.05])
+    reach = np.abs(s.centers) + s.radii[:, None]
+    assert (reach - half).max() <= 0.002 + 1e-12
+    rng = np.random.default_rng(0)
+    pts = (rng.random((5000, 3)) - 0.5) * 2 * half
+    assert s.contains(pts).mean() >= 0.99
+
+
+def test_gripper_spheres_follow_the_opening():
+    g = GripperSpheres(load_gripper(), 0.0015, 0.002, 0.002)
+    a, b = g.at(0.02), g.at(0.06)
+    f1 = a.labels == 0
+    assert np.allclose(b.centers[f1, 1] - a.centers[f1, 1], 0.02)
+    # External: finger 1 body beyond its pad face (+y); internal: inside it.
+    assert a.centers[f1, 1].min() - a.radii[f1].max() > 0.0
+    c = g.at(0.04, internal=True)
+    assert c.centers[c.labels == 0, 1].max() < 0.02
+
+
+def _ball(radius=0.03):
+    return ObjectModel.from_trimesh(trimesh.creation.icosphere(4, radius), "ball", SAMPLING)
+
+
+def test_force_closure_on_a_ball():
+    """Pads across a ball's centre are antipodal; 20 mm off-centre the contact normals are ~40 deg
+    from the grasp line, outside the μ = 0.5 cone (26.6 deg)."""
+    obj, g = _ball(), load_gripper()
+    fc_cfg = load_collision_config().force_closure
+    pose = np.eye(4)
+    assert force_closure(obj, g, pose, 0.06, False, fc_cfg).force_closure
+    off = np.eye(4)
+    off[0, 3] = 0.02
+    r = force_closure(obj, g, off, 2 * np.sqrt(0.03**2 - 0.02**2), False, fc_cfg)
+    assert not r.force_closure and r.reason == "outside_friction_cone"
+    far = np.eye(4)
+    far[2, 3] = 0.2
+    assert force_closure(obj, g, far, 0.06, False, fc_cfg).reason == "too_few_contacts"
+
+
+def test_loop_gives_collision_free_internal_grasp():
+    """Fig. 1 loop on the parametric pipe: a random start near the mouth ends collision-free and
+    in force closure; without the loop the least-squares fit leaves the pad edges in the wall."""
+    from cell.bench.escape import hole_frame, hole_region, random_pose
+    from cell.collision.parametric import PARTS
+    from cell.collision.planner import CollisionScene, floor_under, plan_collision_free
+    from cell.grasp.isf import load_planner_config
+    from cell.grasp.skill import Skill
+
+    build, hole = PARTS["param_water_pipe"]
+    obj = ObjectModel.from_trimesh(build(), "pipe", SAMPLING)
+    g = load_gripper()
+    ccfg = load_collision_config()
+    ccfg = replace(ccfg, decomposition=replace(ccfg.decomposition, cache_dir=""))
+    a, mouth, diam, usable = hole_frame(obj, hole)
+    skill = Skill.from_region(obj, hole_region(obj, a, mouth, diam, usable), -a, internal=True)
+    scene = CollisionScene(obj, g, ccfg, floor_under(obj, a, 0.001))
+    pose = random_pose(np.random.default_rng(3), a, mouth, diam, 0.01, np.radians(10), 0.004)
+    pc = load_planner_config()
+    sg = plan_collision_free(scene, pc, pose, 0.030, internal=True, skill=skill)
+    assert sg.collision_free and sg.force_closure.force_closure
+    assert scene.check(sg.grasp.gripper2object, sg.grasp.opening, True).object_clearance == np.inf
+    raw = plan_collision_free(scene, pc, pose, 0.030, internal=True, avoid=False, skill=skill)
+    assert not raw.collision_free and raw.check.object_clearance < 0
