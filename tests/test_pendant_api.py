@@ -1,0 +1,230 @@
+"""Pendant server against a real service (simulated cell, real Zenoh on loopback, real SQLite):
+the page's HTTP API, its refusals of bad input, double-submission guards, the camera and model
+keys on the bus, and `cell serve --pendant-port`."""
+
+from __future__ import annotations
+
+import base64
+import json
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+
+import numpy as np
+import pytest
+
+from cell.service.client import CellClient
+from pendant_helpers import count_rows, http, start_cell
+
+
+@pytest.fixture()
+def cell(tmp_path):
+    svc, srv = start_cell(tmp_path)
+    yield svc, srv
+    srv.close()
+    svc.close()
+
+
+def test_page_assets_and_plotly_come_from_the_installed_package(cell):
+    """The page, our JS/CSS and plotly.min.js (from the plotly wheel) (read from the installed plotly wheel) are served."""
+    _, srv = cell
+    st, html = http(srv.url)
+    assert st == 200 and b'data-testid="view3d"' in html and b"/vendor/plotly.min.js" in html
+    for key in (b'"state"', b'"demo-select"', b'"run"', b'"stop"', b'"abort"', b'"reset"', b'"progress"', b'"message"'):
+        assert b"data-testid=" + key in html
+    st, js = http(srv.url + "vendor/plotly.min.js")
+    from cell.pendant.server import plotly_js_path
+
+    assert st == 200 and b"plotly.js v" in js[:200] and js == plotly_js_path().read_bytes()
+    assert "site-packages" in str(plotly_js_path())
+    st, own = http(srv.url + "static/pendant.js")
+    assert st == 200 and len(own) < 100_000
+    assert http(srv.url + "static/../server.py")[0] == 404
+
+
+def test_camera_and_model_keys_answer_once_on_the_bus(cell):
+    """camera/image (a decodable PNG), camera/hand (21 landmarks, localised), objects/<id>/model:
+    each query gets exactly one reply, like every other key of the API."""
+    import cv2
+
+    svc, srv = cell
+    with CellClient(svc.endpoint, svc.cfg.cell_id) as c:
+        c.wait_alive()
+        for key in ("camera/image", "camera/hand", "objects", "objects/sim_soup_can/model"):
+            assert len(c.query_raw(key)) == 1, key
+        img = c.query("camera/image")
+        pic = cv2.imdecode(np.frombuffer(base64.b64decode(img["png_base64"]), np.uint8), cv2.IMREAD_COLOR)
+        assert pic.shape == (img["height"], img["width"], 3)
+        # the object is in the picture: reddish pixels where the can stands
+        red = (pic[:, :, 2] > 150) & (pic[:, :, 1] < 110)
+        assert red.sum() > 2000
+        hand = c.query("camera/hand", {"grasp": "top"})
+        lm_obj = np.asarray(hand["landmarks_object"])
+        assert lm_obj.shape == (21, 3) and hand["fit_rmse"] < 0.005
+        # thumb and index tips on opposite sides of the can (radius 33.5 mm; its yaw is arbitrary
+        # to localisation), 2 cm below its top, as demonstrated
+        for tip in (4, 8):
+            assert abs(lm_obj[tip, 2] - (0.051 - 0.02)) < 0.006
+            assert abs(np.hypot(*lm_obj[tip, :2]) - 0.0335) < 0.006
+        assert abs(np.linalg.norm(lm_obj[4] - lm_obj[8]) - 0.067) < 0.006
+        ok, err = c.query_raw("camera/hand", json.dumps({"grasp": "sideways"}))[0]
+        assert not ok and err["error"] == "invalid_payload"
+        ok, err = c.query_raw("objects/sim_banana/model")[0]
+        assert not ok and err["error"] == "unknown_object"
+    st, png = http(srv.url + "api/camera.png")
+    assert st == 200 and png[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_bad_input_gets_a_plain_message_and_changes_nothing(cell):
+    """Empty selection, an approach along the surface, malformed bodies, an unknown draft, a
+    command not allowed now: a clear message, no demo stored, no job."""
+    svc, srv = cell
+    demos0, jobs0 = count_rows(svc, "demos"), count_rows(svc, "jobs")
+    st, r = http(srv.url + "api/run", {"demo": "", "job": "pendant-x1"})
+    assert st == 400 and r["error"] == "nothing_selected" and "No demonstration is selected" in r["message"]
+    # a point on the can's side, approached from above: parallel to the surface there
+    st, r = http(srv.url + "api/teach/contact", {"object": "sim_soup_can", "center": [0.0335, 0, 0.0],
+                                                 "radius": 0.02, "approach": "from_above"})
+    assert st == 400 and r["error"] == "approach_parallel_to_surface"
+    assert "runs along the surface" in r["message"]
+    # pointing away from the surface
+    st, r = http(srv.url + "api/teach/contact", {"object": "sim_soup_can", "center": [0, 0, 0.051],
+                                                 "radius": 0.02, "approach": [0, 0, 1]})
+    assert st == 400 and "points away from the surface" in r["message"]
+    st, r = http(srv.url + "api/teach/contact", {"object": "sim_soup_can", "center": None,
+                                                 "radius": 0.02, "approach": "against_surface"})
+    assert st == 400 and r["error"] == "nothing_selected" and "No contact point" in r["message"]
+    st, r = http(srv.url + "api/teach/contact", {"object": "sim_soup_can", "center": [0.2, 0, 0],
+                                                 "radius": 0.02, "approach": [-1, 0, 0]})
+    assert st == 400 and "off the object's surface" in r["message"]
+    st, r = http(srv.url + "api/teach/contact", {"object": "", "center": [0, 0, 0.051]})
+    assert st == 400 and r["error"] == "nothing_selected"
+    st, r = http(srv.url + "api/teach/accept", {"draft": "draft-nope"})
+    assert st == 400 and r["error"] == "unknown_draft"
+    st, r = http(srv.url + "api/run", "{not json")
+    assert st == 400 and r["error"] == "bad_request"
+    st, r = http(srv.url + "api/cmd/reset", {})
+    assert st == 409 and r["message"] == "Reset is not possible now: the cell is idle."
+    st, r = http(srv.url + "api/cmd/launch", {})
+    assert st == 400
+    assert (count_rows(svc, "demos"), count_rows(svc, "jobs")) == (demos0, jobs0)
+    assert http(srv.url + "api/state")[1]["state"] == "idle"
+
+
+def test_preview_stores_nothing_until_accept_then_one_demo(cell):
+    """Hand and contact previews run the grasp core (contact region, hand plane, LfD-ISF grasp);
+    redo drops a preview; accept stores exactly one demo under the chosen name."""
+    svc, srv = cell
+    demos0 = count_rows(svc, "demos")
+    st, hand = http(srv.url + "api/teach/hand", {"object": "sim_soup_can", "grasp": "top"})
+    assert st == 200, hand
+    sc = hand["scene"]
+    assert len(sc["contact"]) > 50 and len(sc["hand_plane"]) == 4 and sc["grasp"]["segments"]
+    assert sc["approach"]["direction"][2] < -0.7  # from above, as the hand came in
+    assert len(hand["hand_px"]) == 21
+    assert http(srv.url + "api/teach/redo", {"draft": hand["draft"]})[0] == 200
+    assert http(srv.url + "api/teach/accept", {"draft": hand["draft"]})[1]["error"] == "unknown_draft"
+    st, top = http(srv.url + "api/teach/contact", {"object": "sim_soup_can", "center": [0, 0, 0.051],
+                                                   "radius": 0.04, "approach": "against_surface"})
+    assert st == 200, top
+    assert top["request"]["approach"] == pytest.approx([0, 0, -1], abs=1e-3)
+    assert count_rows(svc, "demos") == demos0
+    st, bad = http(srv.url + "api/teach/accept", {"draft": top["draft"], "name": "no spaces allowed"})
+    assert st == 400 and count_rows(svc, "demos") == demos0
+    st, acc = http(srv.url + "api/teach/accept", {"draft": top["draft"], "name": "pendant-top"})
+    assert st == 200 and acc["demo"] == "pendant-top", acc
+    assert count_rows(svc, "demos") == demos0 + 1
+    assert any(d["id"] == "pendant-top" for d in http(srv.url + "api/demos")[1])
+    st, d = http(srv.url + "api/demos/pendant-top")
+    assert st == 200 and d["scene"]["contact"] and d["demo"]["skill"]["approach"][2] < -0.99
+
+
+def test_run_is_never_started_twice(cell):
+    """The same client job id twice (a double click that got through) -> one job, the second
+    answered as a duplicate; a new id while that job runs is refused; the result arrives."""
+    svc, srv = cell
+    body = {"demo": "demo-sim_soup_can", "object": "sim_soup_can", "job": "pendant-dbl1"}
+    st1, r1 = http(srv.url + "api/run", body)
+    st2, r2 = http(srv.url + "api/run", body)
+    assert st1 == 200 and r1["duplicate"] is False, r1
+    assert st2 == 200 and r2["duplicate"] is True and "not started again" in r2["notice"]
+    st3, r3 = http(srv.url + "api/run", {**body, "job": "pendant-dbl2"})
+    if st3 == 200:  # the first job may have finished already on a fast sim clock
+        assert http(srv.url + "api/jobs/pendant-dbl1")[1]["status"]["status"] in ("succeeded",)
+    else:
+        assert st3 == 409 and r3["error"] == "job_already_running"
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        st, j = http(srv.url + "api/jobs/pendant-dbl1")
+        if j["status"]["status"] not in ("queued", "running"):
+            break
+        time.sleep(0.1)
+    assert j["status"]["status"] == "succeeded" and j["grasp"]["segments"]
+    assert count_rows(svc, "jobs") == (2 if st3 == 200 else 1)
+
+
+def test_events_stream_state_progress_and_result(cell):
+    """/api/events: the current state at once, then progress and the result of a job."""
+    svc, srv = cell
+    resp = urllib.request.urlopen(srv.url + "api/events", timeout=30)
+    assert resp.headers["Content-Type"] == "text/event-stream"
+
+    def next_event():
+        name = data = None
+        while True:
+            line = resp.readline().decode().rstrip("\n")
+            if line.startswith("event: "):
+                name = line[7:]
+            elif line.startswith("data: "):
+                data = json.loads(line[6:])
+            elif line == "" and name:
+                return name, data
+
+    name, first = next_event()
+    assert name == "state" and first["state"] == "idle"
+    http(srv.url + "api/run", {"demo": "demo-sim_soup_can", "object": "sim_soup_can", "job": "pendant-sse"})
+    seen, pct = set(), []
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        name, data = next_event()
+        seen.add(name)
+        if name == "progress" and data["job"] == "pendant-sse":
+            pct.append(data["percent"])
+        if name == "result" and data["job"] == "pendant-sse":
+            assert data["status"] == "succeeded" and "succeeded" in data["plain"]
+            break
+    resp.close()
+    assert {"state", "progress", "result"} <= seen
+    assert pct and pct == sorted(pct)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_cell_serve_starts_the_pendant(tmp_path):
+    """`cell serve --sim --pendant-port P`: the page and the state arrive over HTTP, on loopback."""
+    zport, hport = _free_port(), _free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "cell.cli", "serve", "--sim", "--listen", f"tcp/127.0.0.1:{zport}",
+                             "--db", str(tmp_path / "cell.db"), "--pendant-port", str(hport)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 40
+        st = None
+        while time.monotonic() < deadline and proc.poll() is None:
+            try:
+                st, state = http(f"http://127.0.0.1:{hport}/api/state", timeout=2)
+                break
+            except OSError:
+                time.sleep(0.2)
+        assert st == 200 and state["state"] == "idle"
+        assert b"data-testid" in http(f"http://127.0.0.1:{hport}/")[1]
+    finally:
+        proc.terminate()
+        out = proc.communicate(timeout=20)[0]
+    assert f"pendant: http://127.0.0.1:{hport}/" in out, out
+    assert proc.returncode == 0, out
