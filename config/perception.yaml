@@ -15,11 +15,11 @@ localisation:
     min_cluster_points: 40
     max_extent_ratio: 1.40   # cluster diagonal <= 1.40 x model diagonal ...
     min_extent_ratio: 0.30   # ... and >= 0.30 x (a partial view, or a lying part)
-    max_candidates: 3
+    max_candidates: 2
   global_registration:       # FPFH + RANSAC, cluster -> model; sizes scale with the object
     voxel_per_diameter: 0.04   # voxel = 4 % of the model diagonal ...
-    voxel_min_m: 0.004         # ... clipped to 4-8 mm
-    voxel_max_m: 0.008
+    voxel_min_m: 0.004         # ... clipped to 4-10 mm
+    voxel_max_m: 0.010
     normal_radius_voxels: 2.5
     fpfh_radius_voxels: 5.0
     fpfh_max_nn: 60
@@ -46,6 +46,8 @@ localisation:
     max_rmse_m: 0.0020
     min_points: 100
     min_agreement: 0.90      # render-and-compare: share of expected-visible model points confirmed
+    early_fitness: 0.985     # a fit this good ends the search at once; below it the remaining
+    early_agreement: 0.975   # RANSAC attempts run and the best fit is kept
     agreement_tolerance_m: 0.006
     agreement_bin_px: 8      # self-occlusion z-buffer bins
     agreement_points: 1500   # model points checked

@@ -86,6 +86,8 @@ class AcceptConfig:
     max_rmse_m: float
     min_points: int
     min_agreement: float
+    early_fitness: float
+    early_agreement: float
     agreement_tolerance_m: float
     agreement_bin_px: int
     agreement_points: int
@@ -252,7 +254,7 @@ def localise(frame, model, cfg: LocalisationConfig | None = None,
         res = _register(cluster, tpl, cfg, stage, frame, exclude_mask)
         if best is None or _better(res, best):
             best = res
-        if _accepted(best, cfg.accept):
+        if _accepted(best, cfg.accept, early=True):
             break
     camera2object, fitness, rmse, n, agreement = best
     object2camera = invert_transform(camera2object)
@@ -423,14 +425,17 @@ def _register(cluster, tpl: ModelTemplate, cfg: LocalisationConfig, stage: dict,
         stage["icp"] = stage.get("icp", 0.0) + time.perf_counter() - t
         if best is None or _better(res, best):
             best = res
-        if _accepted(best, cfg.accept):
+        if _accepted(best, cfg.accept, early=True):
             break
     return best
 
 
-def _accepted(res, a: AcceptConfig) -> bool:
+def _accepted(res, a: AcceptConfig, early: bool = False) -> bool:
+    """Does fit ``res`` pass the acceptance thresholds? ``early``: the stricter ones that end the
+    search before all attempts are spent (a marginal fit may be a near-twin of the right pose)."""
     _, fitness, rmse, n, agreement = res
-    return fitness >= a.min_fitness and rmse <= a.max_rmse_m and n >= a.min_points and agreement >= a.min_agreement
+    f, g = (a.early_fitness, a.early_agreement) if early else (a.min_fitness, a.min_agreement)
+    return fitness >= f and rmse <= a.max_rmse_m and n >= a.min_points and agreement >= g
 
 
 def _better(a, b) -> bool:
