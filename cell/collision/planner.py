@@ -171,6 +171,30 @@ def contact_opening(scene: CollisionScene, gripper2object: np.ndarray, opening: 
     return a
 
 
+def open_to_contact(scene: CollisionScene, gripper2object: np.ndarray, free_opening: float, internal: bool,
+                    tol: float = 2.5e-4) -> float | None:
+    """From a free jaw shape, move the fingers towards the walls (open for internal grasps,
+    close for external) until they first touch; None when they reach the stroke end untouched."""
+    g = scene.gripper
+    extra = 2 * g.config.finger.thickness if internal else 0.0
+    end = (g.d_max + extra) if internal else g.d_min
+
+    def fingers_free(o: float) -> bool:
+        sp = scene.gripper_model.at(o, internal, parts=("finger1", "finger2")).transformed(gripper2object)
+        return exact_clearance(scene.index, sp, 0.0) == float("inf")
+
+    if not fingers_free(free_opening) or fingers_free(end):
+        return None
+    a, b = free_opening, end
+    while abs(b - a) > tol:
+        mid = 0.5 * (a + b)
+        if fingers_free(mid):
+            a = mid
+        else:
+            b = mid
+    return a
+
+
 def _as_result(grasp, pose: np.ndarray, opening: float, obj, gripper, plan_cfg, internal: bool,
                converged: bool = False):
     """The GraspResult of an escaped (not re-planned) pose, with its fitting error."""
@@ -251,6 +275,9 @@ def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np
     if chk.colliding and avoid and last_free is not None:
         # The re-plan keeps pulling the gripper back into contact: fall back to the last escaped
         # pose, which is collision-free by construction but not a converged fit.
+        o = open_to_contact(scene, last_free.gripper2object, last_free.opening, internal)
+        if o is not None:
+            last_free = _as_result(last_free, last_free.gripper2object, o, obj, gripper, plan_cfg, internal)
         c2 = scene.check(last_free.gripper2object, last_free.opening, internal)
         if not c2.colliding:
             res, chk, optimal = last_free, c2, False

@@ -41,7 +41,7 @@ from scipy.spatial import cKDTree
 from .config import DecompositionConfig
 from .errors import EmptySphereSet, InvalidSphereSet, NoVolume
 
-_CACHE_VERSION = 3  # bump when the decomposition algorithm changes, so old cache files are ignored
+_CACHE_VERSION = 4  # bump when the decomposition algorithm changes, so old cache files are ignored
 
 
 @dataclass(frozen=True)
