@@ -328,6 +328,16 @@ def _anchor_terms(pose: np.ndarray, anchor: np.ndarray, weight2: float):
     return h, g
 
 
+def _depth_lock_terms(pose: np.ndarray, origin: np.ndarray, weight2: float):
+    """Normal-equation terms holding the gripper origin at ``origin``'s depth along gripper z."""
+    z = pose[:3, 2]
+    h = np.zeros((6, 6))
+    g = np.zeros(6)
+    h[3:, 3:] = weight2 * np.outer(z, z)
+    g[3:] = weight2 * z * float(z @ (origin - pose[:3, 3]))
+    return h, g
+
+
 def _trust_region(v: np.ndarray, limit: float) -> np.ndarray:
     """Scale ``v`` down to norm ``limit``: the linearisation (Eq. 6) only holds for small steps."""
     n = float(np.linalg.norm(v))
@@ -411,7 +421,7 @@ def _match(obj: ObjectModel, dist, idx, mask: np.ndarray | None, p, n_p, side, c
 def refine(obj: ObjectModel, gripper: ParallelGripper, gripper2object_init: np.ndarray,
            opening_init: float, cfg: PlannerConfig, skill: Skill | None = None,
            internal: bool = False, target_indices: np.ndarray | None = None,
-           use_approach: bool = True, method: str = "lfd") -> GraspResult:
+           use_approach: bool = True, method: str = "lfd", lock_depth: bool = False) -> GraspResult:
     """Algorithm 1 from one initial pose.
 
     Parameters
@@ -428,6 +438,9 @@ def refine(obj: ObjectModel, gripper: ParallelGripper, gripper2object_init: np.n
         Restrict phase-1 correspondences to these object points.
     use_approach : bool
         Apply the approach penalty (Table 3's method 1 turns it off).
+    lock_depth : bool
+        Hold the gripper origin at its initial depth along the approach (e.g. after a collision
+        escape into a shallow hole, so the fit does not pull the pads back onto its floor).
     """
     t0 = time.perf_counter()
     lcfg = cfg.lfd
@@ -435,7 +448,9 @@ def refine(obj: ObjectModel, gripper: ParallelGripper, gripper2object_init: np.n
     pose = check_transform(gripper2object_init, "gripper2object_init").copy()
     if not np.isfinite(opening_init):
         raise InvalidDemonstration("initial opening is not finite")
-    d = float(np.clip(opening_init, gripper.d_min, gripper.d_max))
+    d_lo, d_hi = gripper.opening_range(internal)
+    d = float(np.clip(opening_init, d_lo, d_hi))
+    depth_origin = pose[:3, 3].copy() if lock_depth else None
     if target_indices is None and skill is not None:
         target_indices = skill.contact_indices
     mask = None
@@ -452,6 +467,7 @@ def refine(obj: ObjectModel, gripper: ParallelGripper, gripper2object_init: np.n
     damping = lcfg.damping * m_pad * np.array([lever2] * 3 + [1.0] * 3)
     anchor = skill.grasp_point if (skill is not None and lcfg.anchor_weight > 0) else None
     anchor_w2 = lcfg.anchor_weight * m_pad
+    lock_w2 = 1e3 * m_pad  # stiff: the depth is a constraint, not a preference
     v = gripper.closing_axis
 
     p, n_p = layout.in_object(pose, d)
@@ -479,6 +495,9 @@ def refine(obj: ObjectModel, gripper: ParallelGripper, gripper2object_init: np.n
             if anchor is not None:
                 ha, ga = _anchor_terms(pose, anchor, anchor_w2)
                 hh, gg = hh + ha, gg + ga
+            if depth_origin is not None:
+                hl, gl = _depth_lock_terms(pose, depth_origin, lock_w2)
+                hh, gg = hh + hl, gg + gl
             g = f = None
             if n_app is not None:
                 g, f = approach_penalty_rows(pose[:3, 2], n_app)
@@ -492,7 +511,7 @@ def refine(obj: ObjectModel, gripper: ParallelGripper, gripper2object_init: np.n
             p_new = (mt.p - c_old) @ r_step.T + c_old + dt
             h = _rowdot(p_new - mt.q, mt.n_q)
             k = mt.side * (mt.n_q @ (pose[:3, :3] @ v))
-            d += finger_displacement(h, k, d, gripper.d_min, gripper.d_max)
+            d += finger_displacement(h, k, d, d_lo, d_hi)
             # -- line 7: err <- E(R*, t*, δd*) by Eq. 3 over all pad samples
             p, n_p = layout.in_object(pose, d)
             dist, idx = _nearest(obj, p, lcfg)
@@ -582,7 +601,8 @@ def initial_opening(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, gr
         width = skill.aperture + 2.0 * c
     else:
         width = 2.0 * float(np.max(np.abs(s))) + 2.0 * c
-    return float(np.clip(width, gripper.d_min, gripper.d_max))
+    lo, hi = gripper.opening_range(skill.internal)
+    return float(np.clip(width, lo, hi))
 
 
 def plan_lfd(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, cfg: PlannerConfig,

@@ -111,6 +111,14 @@ class ParallelGripper:
     def d_max(self) -> float:
         return self.config.stroke.d_max
 
+    def opening_range(self, internal: bool = False) -> tuple[float, float]:
+        """Range [m] of the opening (distance between the pad faces). For an internal grasp the
+        pad faces are the fingers' outer faces, so the stroke shifts by two finger thicknesses."""
+        if internal:
+            t2 = 2.0 * self.config.finger.thickness
+            return self.d_min + t2, self.d_max + t2
+        return self.d_min, self.d_max
+
     # --- pad samples --------------------------------------------------------------------
     @cached_property
     def pad_grid(self) -> np.ndarray:
