@@ -15,7 +15,7 @@ localisation:
     min_cluster_points: 40
     max_extent_ratio: 1.40   # cluster diagonal <= 1.40 x model diagonal ...
     min_extent_ratio: 0.30   # ... and >= 0.30 x (a partial view, or a lying part)
-    max_candidates: 2
+    max_candidates: 3
   global_registration:       # FPFH + RANSAC, cluster -> model; sizes scale with the object
     voxel_per_diameter: 0.04   # voxel = 4 % of the model diagonal ...
     voxel_min_m: 0.004         # ... clipped to 4-10 mm
@@ -69,8 +69,9 @@ hands:
     discontinuity_m: 0.015
     surface_to_joint_m: 0.008        # about a finger's radius
     palm_length_m: 0.090             # adult WRIST -> MIDDLE_MCP
-    outlier_m: 0.040
+    outlier_m: 0.015
     max_missing: 8                   # of 21
+    mask_radius_m: 0.020             # finger radius + lifting error: points this near a bone are hand
     z_min_m: 0.20
     z_max_m: 1.50
   filter:

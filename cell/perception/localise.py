@@ -336,26 +336,53 @@ def _remove_support_plane(cloud, cfg: PlaneConfig):
 
 
 def _object_clusters(cloud, diameter: float, cfg: ClusterConfig) -> list:
-    """DBSCAN clusters whose extent fits an object of ``diameter``, best size match first."""
+    """DBSCAN clusters that could be the object of ``diameter``, best size match first.
+
+    Besides single clusters, each of the largest clusters is grown by its neighbours while the
+    union still fits the object: a hand reaching over the part (masked out) or a thin occluder
+    cuts one object into fragments.
+    """
     down = cloud.voxel_down_sample(cfg.voxel_m)
     if len(down.points) < cfg.min_cluster_points:
         return []
     labels = np.asarray(down.cluster_dbscan(cfg.eps_m, cfg.min_points, print_progress=False))
-    pts = np.asarray(cloud.points)
     dpts = np.asarray(down.points)
-    out = []
-    for k in range(labels.max() + 1 if labels.size else 0):
-        cp = dpts[labels == k]
-        if len(cp) < cfg.min_cluster_points:
+    clusters = [dpts[labels == k] for k in range(labels.max() + 1 if labels.size else 0)]
+    clusters = sorted((c for c in clusters if len(c) >= cfg.min_points), key=len, reverse=True)
+    lo_ok, hi_ok = cfg.min_extent_ratio * diameter, cfg.max_extent_ratio * diameter
+
+    def extent(lo, hi) -> float:
+        return float(np.linalg.norm(hi - lo))
+
+    groups = []
+    for i, seed in enumerate(clusters[:cfg.max_candidates]):
+        lo, hi, members = seed.min(axis=0), seed.max(axis=0), [i]
+        centre = seed.mean(axis=0)
+        for j in sorted(range(len(clusters)), key=lambda j: np.linalg.norm(clusters[j].mean(axis=0) - centre)):
+            if j in members:
+                continue
+            nlo, nhi = np.minimum(lo, clusters[j].min(axis=0)), np.maximum(hi, clusters[j].max(axis=0))
+            if extent(nlo, nhi) <= hi_ok:
+                lo, hi = nlo, nhi
+                members.append(j)
+        groups.append((tuple(sorted(members)), lo, hi))
+    groups += [((i,), c.min(axis=0), c.max(axis=0)) for i, c in enumerate(clusters)]
+    pts = np.asarray(cloud.points)
+    out, seen = [], set()
+    for members, lo, hi in groups:
+        n = sum(len(clusters[m]) for m in members)
+        ext = extent(lo, hi)
+        if members in seen or n < cfg.min_cluster_points or not lo_ok <= ext <= hi_ok:
             continue
-        ext = float(np.linalg.norm(np.ptp(cp, axis=0)))
-        if not (cfg.min_extent_ratio * diameter <= ext <= cfg.max_extent_ratio * diameter):
-            continue
-        # Take the full-resolution points inside the cluster's padded box, so ICP sees every point.
-        lo, hi = cp.min(axis=0) - cfg.eps_m / 2, cp.max(axis=0) + cfg.eps_m / 2
-        sel = np.flatnonzero(np.all((pts >= lo) & (pts <= hi), axis=1))
-        out.append((abs(np.log(ext / diameter)), len(cp), cloud.select_by_index(sel)))
-    out.sort(key=lambda c: (c[0], -c[1]))
+        seen.add(members)
+        # Take the full-resolution points of the members (inside their padded boxes), so ICP
+        # sees every point.
+        sel = np.zeros(len(pts), bool)
+        for m in members:
+            c = clusters[m]
+            sel |= np.all((pts >= c.min(axis=0) - cfg.eps_m / 2) & (pts <= c.max(axis=0) + cfg.eps_m / 2), axis=1)
+        out.append((abs(np.log(ext / diameter)), -n, cloud.select_by_index(np.flatnonzero(sel))))
+    out.sort(key=lambda c: (c[0], c[1]))
     return [c[2] for c in out[:cfg.max_candidates]]
 
 

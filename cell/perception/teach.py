@@ -53,20 +53,43 @@ class TaughtDemo:
                 "rmse_m": self.localisation.rmse_m, "frame_index": self.frame_index}
 
 
-def hand_mask(landmarks_px: np.ndarray, shape: tuple[int, int], margin_px: int = 12) -> np.ndarray:
-    """Pixels (H, W) bool covered by a hand: its bones drawn thick plus the palm's hull, grown by
-    ``margin_px``. Used to keep the hand out of the object's point cloud."""
-    import cv2
+def hand_mask(landmarks_camera: np.ndarray, depth: np.ndarray, intrinsics, radius_m: float = 0.02) -> np.ndarray:
+    """Pixels (H, W) bool whose depth point lies within ``radius_m`` of the hand's bones.
 
-    uv = np.round(np.asarray(landmarks_px, float)).astype(np.int32)
-    m = np.zeros(shape, np.uint8)
-    bones = [(0, 1), (1, 2), (2, 3), (3, 4), (0, 5), (5, 6), (6, 7), (7, 8), (9, 10), (10, 11), (11, 12),
-             (13, 14), (14, 15), (15, 16), (0, 17), (17, 18), (18, 19), (19, 20), (5, 9), (9, 13), (13, 17)]
-    for a, b in bones:
-        cv2.line(m, tuple(map(int, uv[a])), tuple(map(int, uv[b])), 1, thickness=2 * margin_px)
-    cv2.fillConvexPoly(m, cv2.convexHull(uv[[0, 1, 5, 9, 13, 17]]), 1)
-    m = cv2.dilate(m, np.ones((2 * margin_px + 1, 2 * margin_px + 1), np.uint8))
-    return m.astype(bool)
+    Done in 3-D rather than on the image, so the object seen between the fingers or behind the
+    open hand stays in the cloud; only the hand's own surface (and the object within
+    ``radius_m`` of it) is left out of localisation.
+
+    Parameters
+    ----------
+    landmarks_camera : ndarray, shape (21, 3)
+        Lifted hand joints in the camera frame [m].
+    depth : ndarray, shape (H, W)
+        Depth [m], 0 = none.
+    """
+    from drivers.camera.base import deproject_depth, project_points
+    from drivers.hands.synthetic import BONES
+
+    lm = np.asarray(landmarks_camera, float)
+    h, w = depth.shape
+    # Only pixels in the hand's image box (grown by the radius at the nearest joint) can be hand.
+    uv = project_points(lm, intrinsics)
+    pad = radius_m * intrinsics.fx / max(float(lm[:, 2].min()), 1e-3)
+    u0, v0 = np.clip(np.floor(uv.min(axis=0) - pad), 0, [w - 1, h - 1]).astype(int)
+    u1, v1 = np.clip(np.ceil(uv.max(axis=0) + pad), 0, [w - 1, h - 1]).astype(int)
+    mask = np.zeros((h, w), bool)
+    sub = np.zeros_like(depth)
+    sub[v0:v1 + 1, u0:u1 + 1] = depth[v0:v1 + 1, u0:u1 + 1]
+    pts, px = deproject_depth(sub, intrinsics)
+    if len(pts) == 0:
+        return mask
+    near = np.zeros(len(pts), bool)
+    for a, b in BONES:
+        ab = lm[b] - lm[a]
+        t = np.clip(((pts - lm[a]) @ ab) / max(float(ab @ ab), 1e-12), 0.0, 1.0)
+        near |= np.linalg.norm(pts - (lm[a] + t[:, None] * ab), axis=1) <= radius_m
+    mask[px[near, 1], px[near, 0]] = True
+    return mask
 
 
 def teach_from_camera(frame, model, *, hand=None, tracker=None, object_frame=None,
@@ -84,7 +107,7 @@ def teach_from_camera(frame, model, *, hand=None, tracker=None, object_frame=Non
     tracker : drivers.hands.tracker.MediaPipeHands, optional
     object_frame : RGBDFrame, optional
         Localise the object here (e.g. a frame before the hand came in) instead of in ``frame``.
-        In ``frame`` itself the hand's pixels are masked out first.
+        In ``frame`` itself the hand's points are left out first (:func:`hand_mask`).
     localisation : Localisation, optional
         An object pose found already (same camera pose); skips localisation.
 
@@ -110,7 +133,7 @@ def teach_from_camera(frame, model, *, hand=None, tracker=None, object_frame=Non
         if object_frame is not None:
             localisation = localise(object_frame, model, loc_cfg)
         else:
-            mask = hand_mask(hand.landmarks_px, frame.depth.shape)
+            mask = hand_mask(lifted.landmarks, frame.depth, frame.intrinsics, hcfg.lift.mask_radius_m)
             localisation = localise(frame, model, loc_cfg, exclude_mask=mask)
     o2c = localisation.object2camera
     lm_obj = transform_points(invert_transform(o2c), lifted.landmarks)
@@ -123,9 +146,10 @@ def teach_from_stream(camera, model, tracker, *, max_frames: int = 600,
                       loc_cfg: LocalisationConfig | None = None, hands_cfg=None) -> TaughtDemo:
     """Watch a demonstration until the grasp moment and teach from it.
 
-    The object is localised in the first frame (hand pixels masked out); every later frame's
-    hand is lifted to 3-D, median-filtered, and fed to the grasp-moment detector (steady near
-    the object for ``hands.grasp_moment.steady_frames`` frames). Frames without a hand reset it.
+    The object is localised in the first frame (the hand's points left out, if one is in view);
+    every frame's hand is lifted to 3-D, median-filtered, and fed to the grasp-moment detector
+    (steady near the object for ``hands.grasp_moment.steady_frames`` frames). Frames without a
+    hand, or with too little depth on it, reset the filter and the detector.
 
     Parameters
     ----------
@@ -157,17 +181,18 @@ def teach_from_stream(camera, model, tracker, *, max_frames: int = 600,
             raise NoGraspMoment(f"the demonstration ended before a grasp moment: {e.message}") from e
         hands = tracker.detect(frame.color_bgr)
         hand = max(hands, key=lambda h: h.score) if hands else None
+        lifted = None
+        if hand is not None:
+            try:
+                lifted = lift_hand(hand, frame.depth, frame.intrinsics, hcfg.lift)
+            except HandDepthMissing:
+                lifted = None
         if loc is None:
-            mask = hand_mask(hand.landmarks_px, frame.depth.shape) if hand is not None else None
+            mask = (hand_mask(lifted.landmarks, frame.depth, frame.intrinsics, hcfg.lift.mask_radius_m)
+                    if lifted is not None else None)
             loc = localise(frame, model, loc_cfg, exclude_mask=mask)
             tree = cKDTree(transform_points(loc.object2camera, points))
-        if hand is None:
-            filt.reset()
-            detector.reset()
-            continue
-        try:
-            lifted = lift_hand(hand, frame.depth, frame.intrinsics, hcfg.lift)
-        except HandDepthMissing:
+        if lifted is None:
             filt.reset()
             detector.reset()
             continue

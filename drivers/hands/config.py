@@ -31,6 +31,7 @@ class LiftConfig:
     palm_length_m: float        # WRIST -> MIDDLE_MCP prior, scales MediaPipe's relative z
     outlier_m: float            # a joint's depth this far off the hand's z model is rejected
     max_missing: int            # more joints without depth than this -> HandDepthMissing
+    mask_radius_m: float        # depth points this close to a bone are hand (kept out of localisation)
     z_min_m: float
     z_max_m: float
 
