@@ -46,3 +46,16 @@ if [ ! -f "$hands_stamp" ] || [ tools/setup.sh -nt "$hands_stamp" ]; then
   .venv-hands/bin/python -c "import mediapipe, numpy; assert mediapipe.__version__ == '0.10.21'; assert int(numpy.__version__.split('.')[0]) < 2"
   touch "$hands_stamp"
 fi
+
+# --- teach pendant browser test: Debian's Chromium + ChromeDriver (pendant area; docs/pendant.md)
+# tests/test_pendant_browser.py drives /usr/bin/chromium through /usr/bin/chromedriver (selenium,
+# from the test extra). Installed only when missing; needs root and apt-get.
+if [ ! -x /usr/bin/chromium ] || [ ! -x /usr/bin/chromedriver ]; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver >/dev/null
+  else
+    echo "setup: /usr/bin/chromium or /usr/bin/chromedriver missing; install chromium and chromium-driver as root" >&2
+    exit 1
+  fi
+fi
