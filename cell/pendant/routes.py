@@ -113,8 +113,11 @@ class PendantRoutes:
     def _model(self, oid: str):
         from cell.service.errors import UnknownObject
 
-        models = getattr(self.stages, "_models", None)  # SimCell keeps its models privately
-        if models is None or oid not in models:
+        one = getattr(self.stages, "model", None)  # a cell holding one part exposes its model
+        if one is not None and getattr(one, "name", None) == oid:
+            return one
+        models = getattr(self.stages, "_models", None)  # the first sim cell kept them privately
+        if not isinstance(models, dict) or oid not in models:
             raise UnknownObject(f"this cell has no model of object '{oid}'", object=oid)
         return models[oid]
 
@@ -142,19 +145,39 @@ class PendantRoutes:
         return {"width": c.width, "height": c.height, "fx": c.focal_px, "fy": c.focal_px,
                 "cx": (c.width - 1) / 2, "cy": (c.height - 1) / 2}
 
-    def camera_image(self) -> dict:
+    def _frame(self, hand_landmarks_camera=None):
+        """An RGB-D frame from a cell whose ``capture(ctx, hand)`` gives one (colour + intrinsics),
+        else ``None`` (the first sim cell's capture gave only a point cloud)."""
+        import inspect
+
+        from cell.service.stages import StageContext
+
+        cap = getattr(self.stages, "capture", None)
+        if cap is None or len(inspect.signature(cap).parameters) < 1:
+            return None
+        frame = cap(StageContext("pendant-camera", lambda f, msg: None), hand_landmarks_camera)
+        return frame if getattr(frame, "color", None) is not None else None
+
+    def camera_image(self, hand_landmarks_camera=None) -> dict:
         import cv2
 
         scene = self._scene()
-        img = render_sim_view(scene, self.stages.cfg.table_z, self.intrinsics(),
-                              self.settings.camera.object_points)
-        ok, png = cv2.imencode(".png", img[:, :, ::-1])
+        frame = self._frame(hand_landmarks_camera)
+        if frame is not None:  # the cell's own camera picture
+            img, k = np.asarray(frame.color), frame.intrinsics
+            k = {"width": k.width, "height": k.height, "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy}
+            source = "camera"
+        else:  # rendered from the object model at the scene's pose
+            img, k = render_sim_view(scene, self.stages.cfg.table_z, self.intrinsics(),
+                                     self.settings.camera.object_points), self.intrinsics()
+            source = "sim render"
+        ok, png = cv2.imencode(".png", np.ascontiguousarray(img[:, :, ::-1]))
         if not ok:
             raise NoCamera("could not encode the camera picture")
         return {"format": "png", "png_base64": base64.b64encode(png.tobytes()).decode("ascii"),
-                "width": img.shape[1], "height": img.shape[0], "intrinsics": self.intrinsics(),
+                "width": img.shape[1], "height": img.shape[0], "intrinsics": k,
                 "camera2base": scene.camera2base.ravel().tolist(), "object": scene.object_id,
-                "source": "sim", "t": time.time()}
+                "source": source, "t": time.time()}
 
     def demonstrator_hand(self, oid: str, grasp: str) -> dict:
         from cell.service.stages import StageContext
@@ -176,7 +199,7 @@ class PendantRoutes:
         loc = self.stages.localise(oid, StageContext("pendant-teach", lambda f, msg: None))
         object2camera = invert_transform(loc.camera2base) @ loc.object2base
         lm_obj = transform_points(invert_transform(object2camera), lm_cam)
-        k = self.intrinsics()
+        k = self.camera_image()["intrinsics"] if self._frame() is not None else self.intrinsics()
         uv = np.column_stack([k["fx"] * lm_cam[:, 0] / lm_cam[:, 2] + k["cx"],
                               k["fy"] * lm_cam[:, 1] / lm_cam[:, 2] + k["cy"]])
         return {"object": oid, "grasp": grasp, "handedness": "left", "source": "sim demonstrator",
