@@ -1,0 +1,38 @@
+"""``python -m cell.pendant``: the pendant on its own, as a Zenoh client of a running service."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import threading
+from pathlib import Path
+
+
+def main(argv: list[str] | None = None) -> int:
+    from cell.service.config import load_cell_config
+
+    from .server import PendantServer
+
+    p = argparse.ArgumentParser(prog="python -m cell.pendant", description=__doc__)
+    p.add_argument("--config", default="cell.yaml", help="service config (cell id, endpoint, pendant.port)")
+    p.add_argument("--connect", help="Zenoh endpoint of the service or router (default bus.listen)")
+    p.add_argument("--port", type=int, help="HTTP port (default pendant.port; 0 = a free one)")
+    p.add_argument("--host", help="bind address (default pendant.yaml host, loopback)")
+    p.add_argument("--user", help="Zenoh principal when auth is on (pendant)")
+    p.add_argument("--password-file")
+    a = p.parse_args(argv)
+    cfg = load_cell_config(a.config)
+    pw = Path(a.password_file).read_text(encoding="utf-8").strip() if a.password_file else None
+    srv = PendantServer(a.connect or cfg.bus.listen, cfg.cell_id, cfg.pendant.port if a.port is None else a.port,
+                        a.host, a.user, pw).start()
+    print(f"pendant: {srv.url} (Zenoh client of {srv.connect})", flush=True)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    stop.wait()
+    srv.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
