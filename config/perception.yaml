@@ -29,7 +29,7 @@ localisation:
     iterations: 10000
     confidence: 0.999
     edge_length_ratio: 0.9
-    attempts: 3                # re-seeded RANSAC runs while a fit is below the acceptance
+    attempts: 3                # re-seeded RANSAC runs while no fit passes the early acceptance
     flip_hypotheses: true      # also try ICP from the 6 flipped twins of the pose
     seed: 0
   icp:                       # point-to-plane on the model's exact normals

@@ -9,7 +9,9 @@ symmetries (:mod:`cell.perception.symmetry`): translation of the object's boundi
 rotation angle. A localisation that is accepted but more than 5 mm / 5° off counts as *wrong*
 (silent wrong pose); one that raises ``ObjectNotFound``/``LocalisationFailed`` counts as a
 *failure*. Time is the wall time of ``localise`` with a prepared model template (the template is
-built once per object, as the cell does when a part is loaded).
+built once per object, as the cell does when a part is loaded); the process CPU time (both
+open3d threads) is reported beside it, since wall time on a shared 2-core machine depends on
+what else runs.
 
 Objects with a continuous symmetry (cans, the bowl, the marker, T-LESS 02/04/13-16) are left
 out, since the error modulo a continuous symmetry is not implemented; so is the mug, whose
@@ -57,8 +59,9 @@ def run(args) -> int:
           f"(>{WRONG_MM:.0f} mm or >{WRONG_DEG:.0f} deg)")
     print(f"  error median {s['median_trans_mm']:.2f} mm / {s['median_rot_deg']:.2f} deg "
           f"(p90 {s['p90_trans_mm']:.2f} mm / {s['p90_rot_deg']:.2f} deg) over accepted")
-    print(f"  time median {s['median_time_ms']:.0f} ms, p90 {s['p90_time_ms']:.0f} ms per localisation "
-          f"(load average at start {s['load_average']:.1f} on {s['cpus']} cores)")
+    print(f"  time median {s['median_time_ms']:.0f} ms, p90 {s['p90_time_ms']:.0f} ms wall per localisation; "
+          f"median CPU {s['median_cpu_ms']:.0f} ms (all threads); load average at start "
+          f"{s['load_average']:.1f} on {s['cpus']} cores")
     ok = s["median_trans_mm"] <= 2.0 and s["median_rot_deg"] <= 1.0 and s["median_time_ms"] <= 300
     print(f"  targets (median <= 2 mm, <= 1 deg, <= 300 ms): {'met' if ok else 'NOT met'}")
     if "hands" in out:
@@ -107,18 +110,19 @@ def _bench_localisation(args) -> dict:
             frame = cam.render(cam.scene, rng).frame
             gt = cam.object2camera(cam.scene.objects[0])
             rec = {"object": name, "pose": k, "symmetries": len(syms), "template_s": t_tpl}
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             try:
                 res = localise(frame, tpl)
             except PerceptionError as e:
-                rec.update(status="failed", error=e.code, message=e.message, time_s=time.perf_counter() - t)
+                rec.update(status="failed", error=e.code, message=e.message, time_s=time.perf_counter() - t,
+                           cpu_s=time.process_time() - c)
                 records.append(rec)
                 print(f"  {name} pose {k}: {e.code}")
                 continue
             te, re = pose_error(res.object2camera, gt, syms, centre)
             wrong = te * 1000 > WRONG_MM or np.degrees(re) > WRONG_DEG
             rec.update(status="wrong" if wrong else "ok", trans_mm=te * 1000, rot_deg=float(np.degrees(re)),
-                       time_s=res.time_s, fitness=res.fitness, rmse_mm=res.rmse_m * 1000,
+                       time_s=res.time_s, cpu_s=time.process_time() - c, fitness=res.fitness, rmse_mm=res.rmse_m * 1000,
                        agreement=res.agreement, stage_ms={a: b * 1000 for a, b in res.stage_s.items()})
             records.append(rec)
             print(f"  {name} pose {k}: {te * 1000:.2f} mm {np.degrees(re):.2f} deg {res.time_s * 1000:.0f} ms"
@@ -127,11 +131,13 @@ def _bench_localisation(args) -> dict:
     tr = np.array([r["trans_mm"] for r in acc]) if acc else np.array([np.nan])
     ro = np.array([r["rot_deg"] for r in acc]) if acc else np.array([np.nan])
     tm = np.array([r["time_s"] for r in records]) * 1000
+    cpu = np.array([r["cpu_s"] for r in records]) * 1000
     summary = {"n": len(records), "accepted": len(acc), "failed": len(records) - len(acc),
                "wrong": sum(r["status"] == "wrong" for r in records),
                "median_trans_mm": float(np.median(tr)), "median_rot_deg": float(np.median(ro)),
                "p90_trans_mm": float(np.percentile(tr, 90)), "p90_rot_deg": float(np.percentile(ro, 90)),
                "median_time_ms": float(np.median(tm)), "p90_time_ms": float(np.percentile(tm, 90)),
+               "median_cpu_ms": float(np.median(cpu)),
                "load_average": load, "cpus": os.cpu_count(),
                "objects_with_symmetry": sorted({r["object"] for r in records if r["symmetries"] > 1})}
     return {"summary": summary, "records": records}

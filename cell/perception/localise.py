@@ -372,16 +372,20 @@ def _object_clusters(cloud, diameter: float, cfg: ClusterConfig) -> list:
     for members, lo, hi in groups:
         n = sum(len(clusters[m]) for m in members)
         ext = extent(lo, hi)
-        if members in seen or n < cfg.min_cluster_points or not lo_ok <= ext <= hi_ok:
+        if n < cfg.min_cluster_points or not lo_ok <= ext <= hi_ok:
             continue
-        seen.add(members)
         # Take the full-resolution points of the members (inside their padded boxes), so ICP
         # sees every point.
         sel = np.zeros(len(pts), bool)
         for m in members:
             c = clusters[m]
             sel |= np.all((pts >= c.min(axis=0) - cfg.eps_m / 2) & (pts <= c.max(axis=0) + cfg.eps_m / 2), axis=1)
-        out.append((abs(np.log(ext / diameter)), -n, cloud.select_by_index(np.flatnonzero(sel))))
+        idx = np.flatnonzero(sel)
+        key = (len(idx), int(idx.sum()))  # a group can select the same points as a single cluster
+        if key in seen:
+            continue
+        seen.add(key)
+        out.append((abs(np.log(ext / diameter)), -n, cloud.select_by_index(idx)))
     out.sort(key=lambda c: (c[0], c[1]))
     return [c[2] for c in out[:cfg.max_candidates]]
 
@@ -427,13 +431,13 @@ def _register(cluster, tpl: ModelTemplate, cfg: LocalisationConfig, stage: dict,
     for attempt in range(g.attempts):
         t = time.perf_counter()
         o3d.utility.random.seed(g.seed + attempt)
-        ransac = reg.registration_ransac_based_on_feature_matching(
+        hyp = reg.registration_ransac_based_on_feature_matching(
             src, tpl.coarse, fpfh, tpl.fpfh, g.mutual_filter, max_corr,
             reg.TransformationEstimationPointToPoint(False), g.ransac_n, checkers,
             reg.RANSACConvergenceCriteria(g.iterations, g.confidence))
         stage["ransac"] = stage.get("ransac", 0.0) + time.perf_counter() - t
         t = time.perf_counter()
-        r1 = icp_coarse(ransac.transformation, icp.coarse_iterations)
+        r1 = icp_coarse(hyp.transformation, icp.coarse_iterations)
         start, score = r1.transformation, r1.fitness * agreement(r1.transformation)
         if g.flip_hypotheses:
             # The flipped twins of this pose (a model flip composed with camera2object), each
