@@ -1,0 +1,10 @@
+"""RGB-D camera backends behind one :class:`~drivers.camera.camera.Camera` interface, chosen by
+``config/camera.yaml``: ``realsense`` (live D435 or a recording), ``files`` (depth + colour +
+intrinsics on disk) and ``sim`` (ray-cast renders with a D435-like depth noise model)."""
+
+from .base import Intrinsics, RGBDFrame, deproject_depth, deproject_pixels, load_frame, project_points
+from .camera import Camera, open_camera
+from .config import CameraConfig, load_camera_config
+
+__all__ = ["Camera", "CameraConfig", "Intrinsics", "RGBDFrame", "deproject_depth", "deproject_pixels",
+           "load_camera_config", "load_frame", "open_camera", "project_points"]
