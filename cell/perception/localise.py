@@ -5,12 +5,14 @@ Pipeline, every number from ``config/perception.yaml`` (section ``localisation``
 1. deproject the depth (every ``pixel_stride``-th pixel, ``z_min_m < z < z_max_m``), dropping
    pixels of ``exclude_mask`` (e.g. the demonstrator's hand);
 2. fit the support plane by RANSAC and keep what stands above it (camera side);
-3. cluster the rest with DBSCAN and keep clusters whose size fits the object;
-4. per candidate cluster: global registration of the cluster to the model, FPFH features +
-   RANSAC on feature matches, then point-to-plane ICP coarse and fine;
+3. cluster the rest with DBSCAN and keep clusters (or groups of neighbouring fragments) whose
+   size fits the object;
+4. per candidate: global registration of the cluster to the model, FPFH features + RANSAC on
+   feature matches, point-to-plane ICP coarse, the pose's flipped twins, ICP fine;
 5. accept only when the fine fit explains ``min_fitness`` of the cluster's points with an RMSE
-   below ``max_rmse_m``. Otherwise a named error: :class:`ObjectNotFound` when no cluster fits
-   the object's size, :class:`LocalisationFailed` when none registers well enough.
+   below ``max_rmse_m`` and the depth image agrees with the model at that pose
+   (:func:`depth_agreement`). Otherwise a named error: :class:`ObjectNotFound` when no cluster
+   fits the object's size, :class:`LocalisationFailed` when none registers well enough.
 
 Registration runs scene -> model (every visible point has a counterpart on the full model, the
 reverse is not true), and the result is inverted to ``object2camera``.

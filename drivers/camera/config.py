@@ -92,5 +92,5 @@ def load_camera_config(path: str = "camera.yaml") -> CameraConfig:
     cfg = load_dataclass(CameraConfig, path)
     if cfg.backend not in ("realsense", "files", "sim"):
         raise ConfigError(f"camera.backend must be realsense, files or sim, got {cfg.backend!r}")
-    cfg.camera2base_matrix  # validates the extrinsic now rather than at first use
+    _ = cfg.camera2base_matrix  # validates the extrinsic now rather than at first use
     return cfg
