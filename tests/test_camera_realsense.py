@@ -45,6 +45,13 @@ def test_software_device_recording_round_trip(tmp_path):
         assert f.depth.dtype == np.float32 and f.intrinsics == cam.intrinsics
 
 
+def test_mixed_frames_are_refused_and_leave_no_file(tmp_path):
+    frames = _frames(2) + _frames(1, w=48, h=32)
+    with pytest.raises(CameraError, match="one set of intrinsics"):
+        record_frames(tmp_path / "mixed.db3", frames)
+    assert not list(tmp_path.iterdir())
+
+
 def test_recording_is_repeatable(tmp_path):
     """Non-real-time playback: the same frames on every run (no start-up race)."""
     path = record_frames(tmp_path / "r.db3", _frames(4))

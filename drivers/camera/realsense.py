@@ -237,6 +237,8 @@ def record_frames(path: str | Path, frames: list[RGBDFrame], fps: int = 30) -> P
         raise CameraError("record_frames: no frames to record")
     path = Path(path)
     intr = frames[0].intrinsics
+    if any(f.intrinsics != intr for f in frames):
+        raise CameraError("record_frames: all frames must share one set of intrinsics")
     w, h = intr.width, intr.height
     ri = rs.intrinsics()
     ri.width, ri.height, ri.fx, ri.fy, ri.ppx, ri.ppy = w, h, intr.fx, intr.fy, intr.cx, intr.cy
@@ -259,26 +261,31 @@ def record_frames(path: str | Path, frames: list[RGBDFrame], fps: int = 30) -> P
     dev.create_matcher(rs.matchers.dlr_c)
     tmp = path.with_name(path.stem + ".part" + path.suffix)
     rec = rs.recorder(str(tmp), dev)
-    sync = rs.syncer()
-    dsens.open(dprof)
-    csens.open(cprof)
-    dsens.start(sync)
-    csens.start(sync)
-    for i, fr in enumerate(frames):
-        ts = 1000.0 * i / fps
-        depth = np.clip(np.round(fr.depth * 1000.0), 0, 65535).astype(np.uint16)
-        for sens, prof, data, bpp in ((dsens, dprof, depth, 2), (csens, cprof, np.ascontiguousarray(fr.color), 3)):
-            vf = rs.software_video_frame()
-            vf.pixels, vf.bpp, vf.stride = data, bpp, w * bpp
-            vf.timestamp, vf.domain, vf.frame_number = ts, rs.timestamp_domain.hardware_clock, i
-            vf.profile = prof.as_video_stream_profile()
-            if sens is dsens:
-                vf.depth_units = 0.001
-            sens.on_video_frame(vf)
-    for s in (dsens, csens):
-        s.stop()
-        s.close()
-    rec.pause()
-    del rec  # the recorder writes the file's index when it is destroyed
+    try:
+        sync = rs.syncer()
+        dsens.open(dprof)
+        csens.open(cprof)
+        dsens.start(sync)
+        csens.start(sync)
+        for i, fr in enumerate(frames):
+            ts = 1000.0 * i / fps
+            depth = np.clip(np.round(fr.depth * 1000.0), 0, 65535).astype(np.uint16)
+            for sens, prof, data, bpp in ((dsens, dprof, depth, 2), (csens, cprof, np.ascontiguousarray(fr.color), 3)):
+                vf = rs.software_video_frame()
+                vf.pixels, vf.bpp, vf.stride = data, bpp, w * bpp
+                vf.timestamp, vf.domain, vf.frame_number = ts, rs.timestamp_domain.hardware_clock, i
+                vf.profile = prof.as_video_stream_profile()
+                if sens is dsens:
+                    vf.depth_units = 0.001
+                sens.on_video_frame(vf)
+        for s in (dsens, csens):
+            s.stop()
+            s.close()
+        rec.pause()
+        rec = None  # the recorder writes the file's index when it is destroyed
+    except BaseException:
+        rec = None
+        tmp.unlink(missing_ok=True)
+        raise
     tmp.replace(path)
     return path
