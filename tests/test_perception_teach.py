@@ -15,6 +15,7 @@ from cell.perception.teach import teach_from_camera, teach_from_stream
 from cell.transforms import invert_transform, transform_points
 from drivers.camera.config import RealSenseConfig
 from drivers.camera.realsense import RealSenseCamera, record_frames
+from drivers.camera.sim import SimObject
 from drivers.hands.synthetic import hand2d_from_camera, hand_mesh, pinch_landmarks
 from perception_helpers import resting_pose, sim_camera
 
@@ -89,7 +90,7 @@ def _stream(model, pose, hand_path, tmp_path, name):
     cam = sim_camera([(model.mesh, pose)])
     rng = np.random.default_rng(5)
     for hb in hand_path:
-        cam.scene.objects[1:] = [] if hb is None else [cam.scene.objects[0].__class__(hand_mesh(hb), np.eye(4), SKIN)]
+        cam.scene.objects[1:] = [] if hb is None else [SimObject(hand_mesh(hb), np.eye(4), SKIN)]
         f = cam.render(cam.scene, rng).frame
         frames.append(f)
         hands.append(None if hb is None else
