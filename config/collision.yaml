@@ -12,7 +12,7 @@ escape:
   grid_step: 0.001         # Eq. 12 grid spacing [m]
   grid_radius: 0.040       # lattice radius searched at grid_step; beyond it the step doubles [m]
   max_radius: 0.200        # no escape farther than this: EscapeNotFound [m]
-  margin: 0.002            # clearance added to every Minkowski ball radius [m]
+  margin: 0.0005           # clearance added to every Minkowski ball radius [m]
   chunk: 4096              # grid points tested per KD-tree query
 loop:
   max_iterations: 6        # plan -> check -> escape -> re-plan rounds (paper Fig. 1)

@@ -123,7 +123,6 @@ def run_object(name, obj, hole, gripper, plan_cfg, ccfg, samples, seed, log=prin
     floor = floor_under(obj, a, ccfg.floor.clearance) if ccfg.floor.enabled else None
     t0 = time.perf_counter()
     scene = CollisionScene(obj, gripper, ccfg, floor)
-    _ = scene.field
     rec["decomposition"] = scene.report.to_dict()
     rec["setup_s"] = time.perf_counter() - t0
     rng = np.random.default_rng(seed)

@@ -4,7 +4,7 @@ the plan/check/escape loop of Fig. 1, internal grasps and force closure. See doc
 from .config import CollisionConfig, load_collision_config
 from .errors import (CollisionError, CollisionUnresolved, EmptySphereSet, EscapeNotFound, HoleTooSmall,
                      InvalidPose, InvalidSphereSet, NoVolume)
-from .minkowski import (EscapeResult, Floor, ObjectField, ObjectSphereIndex, escape_vector, exact_clearance,
+from .minkowski import (EscapeResult, Floor, ObjectSphereIndex, escape_vector, exact_clearance,
                         grid_signed_distance, minkowski_difference, minkowski_sphere_pair)
 from .quality import ForceClosure, force_closure
 from .spheres import (DecompositionReport, GripperSpheres, SphereSet, decompose_box, decompose_cylinder,
@@ -13,7 +13,7 @@ from .spheres import (DecompositionReport, GripperSpheres, SphereSet, decompose_
 __all__ = [
     "CollisionConfig", "load_collision_config", "CollisionError", "CollisionUnresolved", "EmptySphereSet",
     "EscapeNotFound", "HoleTooSmall", "InvalidPose", "InvalidSphereSet", "NoVolume", "EscapeResult", "Floor",
-    "ObjectField", "ObjectSphereIndex", "escape_vector", "exact_clearance", "grid_signed_distance",
+    "ObjectSphereIndex", "escape_vector", "exact_clearance", "grid_signed_distance",
     "minkowski_difference", "minkowski_sphere_pair", "ForceClosure", "force_closure", "DecompositionReport",
     "GripperSpheres", "SphereSet", "decompose_box", "decompose_cylinder", "decompose_mesh", "decompose_object",
 ]

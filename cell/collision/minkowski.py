@@ -57,7 +57,7 @@ def minkowski_sphere_pair(c_a: np.ndarray, r_a: np.ndarray, c_b: np.ndarray, r_b
 
 class ObjectSphereIndex:
     """KD-trees over an object's spheres, one per radius class, built once per object so the pair
-    pruning of :func:`minkowski_difference` costs one ball query per gripper sphere and class."""
+    pruning of :func:`minkowski_difference` is one tree-against-tree query per class."""
 
     def __init__(self, spheres: SphereSet, classes: int = 5):
         self.spheres = spheres
@@ -69,15 +69,46 @@ class ObjectSphereIndex:
             idx = np.flatnonzero(cls == k)
             if len(idx):
                 self.groups.append((idx, cKDTree(spheres.centers[idx]), float(r[idx].max())))
+        self.lo = (spheres.centers - r[:, None]).min(axis=0)
+        self.hi = (spheres.centers + r[:, None]).max(axis=0)
+
+
+def _close_pairs(index: ObjectSphereIndex, grip: SphereSet, slack: float) -> tuple[np.ndarray, np.ndarray]:
+    """(object index i, gripper index j) of every pair with ``|c_Ai - c_Bj| < r_Ai + r_Bj + slack``.
+
+    One sparse tree-against-tree query per object radius class (no Python lists), then the exact
+    per-pair test."""
+    oc, orad = index.spheres.centers, index.spheres.radii
+    # Gripper spheres farther than reach from the object's bounding box have no pair.
+    gap = np.linalg.norm(np.maximum(np.maximum(index.lo - grip.centers, grip.centers - index.hi), 0.0), axis=1)
+    near = np.flatnonzero(gap < grip.radii + slack)
+    if len(near) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    gc, gr = grip.centers[near], grip.radii[near]
+    gtree = cKDTree(gc)
+    rg = float(gr.max())
+    oi_all, gi_all = [], []
+    for idx, tree, rmax in index.groups:
+        sdm = tree.sparse_distance_matrix(gtree, rmax + rg + slack, output_type="ndarray")
+        if len(sdm) == 0:
+            continue
+        oi = idx[sdm["i"]]
+        gi = near[sdm["j"]]
+        ok = sdm["v"] < orad[oi] + grip.radii[gi] + slack
+        oi_all.append(oi[ok])
+        gi_all.append(gi[ok])
+    if not oi_all:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    return np.concatenate(oi_all), np.concatenate(gi_all)
 
 
 def minkowski_difference(obj: SphereSet | ObjectSphereIndex, grip: SphereSet, search_radius: float,
-                         margin: float = 0.0) -> SphereSet:
+                         margin: float = 0.0) -> SphereSet | None:
     """Paper Eq. (10): ``P ⊖ G = ∪ {A_i ⊖ B_j}``, restricted to the pairs that can matter.
 
     A pair's ball can contain a translation ``t`` with ``|t| <= search_radius`` only if
     ``|c_Ai - c_Bj| < r_Ai + r_Bj + margin + search_radius``; all other pairs are pruned by KD-tree
-    ball queries, so the |A|·|B| union is never built. Inside the search ball the pruned union is
+    queries, so the |A|·|B| union is never built. Inside the search ball the pruned union is
     exactly the full one.
 
     Parameters
@@ -93,38 +124,16 @@ def minkowski_difference(obj: SphereSet | ObjectSphereIndex, grip: SphereSet, se
 
     Returns
     -------
-    SphereSet
+    SphereSet or None
         Centres ``c_ij`` (K, 3), radii ``r_ij + margin`` (K,); ``labels`` = gripper sphere index j.
-
-    Raises
-    ------
-    EmptySphereSet
-        Either set is empty; or no pair is within reach (returned as a set with zero spheres is
-        impossible, so the caller gets ``None`` instead — see :func:`escape_vector`).
+        None when no pair is within reach (nothing to avoid inside the search ball).
     """
     index = obj if isinstance(obj, ObjectSphereIndex) else ObjectSphereIndex(obj)
-    oc, orad = index.spheres.centers, index.spheres.radii
-    gi_all, oi_all = [], []
-    for idx, tree, rmax in index.groups:
-        reach = grip.radii + rmax + margin + search_radius
-        lists = tree.query_ball_point(grip.centers, reach)
-        lens = np.fromiter((len(x) for x in lists), int, len(lists))
-        if lens.sum() == 0:
-            continue
-        gi = np.repeat(np.arange(len(grip)), lens)
-        oi = idx[np.concatenate([np.asarray(x, int) for x in lists if len(x)])]
-        gi_all.append(gi)
-        oi_all.append(oi)
-    if not gi_all:
+    oi, gi = _close_pairs(index, grip, margin + search_radius)
+    if len(oi) == 0:
         return None
-    gi = np.concatenate(gi_all)
-    oi = np.concatenate(oi_all)
-    c, r = minkowski_sphere_pair(oc[oi], orad[oi], grip.centers[gi], grip.radii[gi])
-    r = r + margin
-    keep = np.linalg.norm(c, axis=1) < r + search_radius
-    if not keep.any():
-        return None
-    return SphereSet(c[keep], r[keep], gi[keep])
+    c, r = minkowski_sphere_pair(index.spheres.centers[oi], index.spheres.radii[oi], grip.centers[gi], grip.radii[gi])
+    return SphereSet(c, r + margin, gi)
 
 
 # --- Eq. 12 ---------------------------------------------------------------------------------
@@ -236,85 +245,6 @@ def penetration_lower_bound(union: SphereSet) -> float:
     return float(max(d.max(), 0.0))
 
 
-class ObjectField:
-    """Eq. 12 factorised for speed: ``min_ij(|t - (c_Ai - c_Bj)| - r_ij) = min_j(φ(c_Bj + t) - r_Bj)``
-    with ``φ(x) = min_i(|x - c_Ai| - r_Ai)`` the signed distance of the object's sphere union.
-    ``φ`` is sampled once per object on a grid (a lower bound from the k nearest spheres of each
-    radius class) and read by trilinear interpolation; every escape candidate is then verified
-    exactly on the pruned pairs of Eq. 10-11, so the field only steers the search.
-
-    Parameters
-    ----------
-    index : ObjectSphereIndex
-    step : float
-        Field grid step [m].
-    pad : float
-        Margin around the object [m]; beyond it ``φ`` is taken as the distance to the padded box
-        plus ``pad``, a valid lower bound.
-    max_cells : int
-        The step is enlarged until the grid fits.
-    """
-
-    def __init__(self, index: ObjectSphereIndex, step: float, pad: float, max_cells: int = 3_000_000):
-        sp = index.spheres
-        lo = (sp.centers - sp.radii[:, None]).min(axis=0) - pad
-        hi = (sp.centers + sp.radii[:, None]).max(axis=0) + pad
-        while np.prod(np.ceil((hi - lo) / step) + 1) > max_cells:
-            step *= 1.25
-        shape = (np.ceil((hi - lo) / step) + 1).astype(int)
-        axes = [lo[k] + step * np.arange(shape[k]) for k in range(3)]
-        pts = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-        phi = np.full(len(pts), np.inf)
-        for idx, tree, rmax in index.groups:
-            kk = min(4, len(idx))
-            d, j = tree.query(pts, k=kk)
-            if kk == 1:
-                d, j = d[:, None], j[:, None]
-            r = sp.radii[idx][j]
-            # Min over the k nearest of each class: an upper bound of φ (a min over a subset),
-            # which is what the search needs to drop only cells that are surely occupied.
-            phi = np.minimum(phi, (d - r).min(axis=1))
-        self.index = index
-        self.origin = lo
-        self.step = step
-        self.shape = shape
-        self.pad = pad
-        self.phi = phi.reshape(shape).astype(np.float32)
-
-    def nearest(self, x: np.ndarray) -> np.ndarray:
-        """φ (K,) at the grid node nearest each point x (K, 3) [m]; off by at most step·√3/2."""
-        i = np.rint((x - self.origin) / self.step).astype(np.int64)
-        inside = np.all((i >= 0) & (i < self.shape), axis=1)
-        out = np.full(len(x), self.pad)
-        ii = i[inside]
-        out[inside] = self.phi[ii[:, 0], ii[:, 1], ii[:, 2]]
-        return out
-
-    def __call__(self, x: np.ndarray) -> np.ndarray:
-        """Lower bound of φ (K,) at points x (K, 3) [m] (trilinear inside the grid)."""
-        g = (x - self.origin) / self.step
-        i0 = np.floor(g).astype(np.int64)
-        inside = np.all((i0 >= 0) & (i0 < self.shape - 1), axis=1)
-        out = np.empty(len(x))
-        if inside.any():
-            gi, ii = g[inside], i0[inside]
-            f = gi - ii
-            acc = np.zeros(len(gi))
-            for dx in (0, 1):
-                wx = f[:, 0] if dx else 1 - f[:, 0]
-                for dy in (0, 1):
-                    wy = f[:, 1] if dy else 1 - f[:, 1]
-                    for dz in (0, 1):
-                        wz = f[:, 2] if dz else 1 - f[:, 2]
-                        acc += wx * wy * wz * self.phi[ii[:, 0] + dx, ii[:, 1] + dy, ii[:, 2] + dz]
-            out[inside] = acc
-        if (~inside).any():
-            lo, hi = self.origin, self.origin + self.step * (self.shape - 1)
-            q = x[~inside]
-            out[~inside] = np.linalg.norm(np.maximum(np.maximum(lo - q, q - hi), 0), axis=1) + self.pad
-        return out
-
-
 def exact_clearance(obj: ObjectSphereIndex, grip: SphereSet, margin: float = 0.0) -> float:
     """Eq. 12 at ``t = 0`` on the pruned pairs of Eq. 10-11: the smallest
     ``|c_Bj - c_Ai| - r_Ai - r_Bj - margin`` over pairs that overlap, or +inf when none does [m]."""
@@ -325,19 +255,132 @@ def exact_clearance(obj: ObjectSphereIndex, grip: SphereSet, margin: float = 0.0
     return d if d < 0 else float("inf")
 
 
+class _UnionIndex:
+    """Exact membership in a union of balls, cheap for the common case of a point deep inside.
+
+    A 3-D nearest-centre query gives a ball that contains the point for most occupied points
+    (``r_nn - |t - c_nn| > 0``, also a lower bound of the depth used to drop whole cells); only
+    the remaining points go through the exact 4-D power-distance query (see
+    :func:`cell.collision.spheres.power_inside`), which is slow where many balls overlap."""
+
+    def __init__(self, union: SphereSet):
+        self.union = union
+        self.tree3 = cKDTree(union.centers)
+        self._tree4 = None
+
+    def _power(self):
+        if self._tree4 is None:
+            u = self.union
+            big = float(u.radii.max()) * 1.0001 + 1e-9
+            self._tree4 = (cKDTree(np.column_stack([u.centers, np.sqrt(np.maximum(big**2 - u.radii**2, 0.0))])), big)
+        return self._tree4
+
+    def query(self, pts: np.ndarray, k: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """(inside (K,) bool, exact; depth (K,) [m]: a lower bound of how deep the point lies in
+        one ball, <= 0 when no ball was certified)."""
+        u = self.union
+        kk = min(k, len(u))
+        d, j = self.tree3.query(pts, k=kk)
+        if kk == 1:
+            d, j = d[:, None], j[:, None]
+        depth = (u.radii[j] - d).max(axis=1)
+        inside = depth > 0
+        rest = np.flatnonzero(~inside)
+        if len(rest):
+            tree, big = self._power()
+            d4, _ = tree.query(np.column_stack([pts[rest], np.zeros(len(rest))]), k=1)
+            inside[rest] = d4**2 < big**2
+        return inside, depth
+
+
+_OFF27 = np.stack(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij"), axis=-1).reshape(-1, 3)
+
+
+def _lattice_search(union: SphereSet | None, lb: float, radius: float, step: float, floor: Floor | None,
+                    lift: float, k_depth: int = 2) -> tuple[np.ndarray | None, int]:
+    """Nearest lattice point (step ``step``) with ``lb <= |t| <= radius`` outside every ball of
+    ``union`` and above the floor; coarse-to-fine.
+
+    A coarse lattice point ``c`` (spacing ``s``) stands for the cube of half-width ``s/2`` around
+    it. The cube is dropped when it lies wholly inside one ball (``r_k - |c - c_k| >= s·√3/2``,
+    tested on the ``k_depth`` balls of smallest power distance), wholly inside the lower-bound
+    sphere, wholly below the floor, or wholly farther than a free point already found; the others
+    are split into the 27 finer lattice points around ``2c``. Coarse points are fine points, so a
+    free one bounds the answer from above. At the finest level every surviving point is tested
+    exactly (the sign of Eq. 12, :class:`_UnionIndex`) and the nearest free one is returned.
+
+    Returns
+    -------
+    t : ndarray, shape (3,) or None
+        [m]; None when every lattice point in the shell is occupied or below the floor.
+    n_points : int
+        Lattice points evaluated.
+    """
+    levels = max(0, int(np.floor(np.log2(max(radius / step / 4.0, 1.0)))))
+    n = int(np.ceil(radius / (step * 2**levels)))
+    ax = np.arange(-n, n + 1)
+    ijk = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), axis=-1).reshape(-1, 3)
+    if union is not None:
+        uidx = _UnionIndex(union)
+    normal = None if floor is None else np.asarray(floor.normal, float)
+    best, best_t, n_points = np.inf, None, 0
+    for level in range(levels, -1, -1):
+        s_l = step * 2**level
+        hd = s_l * np.sqrt(3) / 2 if level else 0.0
+        ts = ijk * s_l
+        nt = np.sqrt(np.einsum("ij,ij->i", ts, ts))
+        keep = (nt - hd < best) & (nt - hd <= radius + 1e-12) & (nt + hd >= lb - 1e-12)
+        if normal is not None:
+            keep &= ts @ normal + hd >= lift
+        ijk, ts, nt = ijk[keep], ts[keep], nt[keep]
+        if len(ts) == 0:
+            break
+        n_points += len(ts)
+        if union is None:
+            inside = np.zeros(len(ts), bool)
+            depth = np.full(len(ts), -np.inf)
+        else:
+            inside, depth = uidx.query(ts, k=k_depth if level else 1)
+        free = ~inside & (nt <= radius + 1e-12) & (nt >= lb - 1e-12)
+        if normal is not None:
+            free &= ts @ normal >= lift
+        if free.any():
+            f = np.flatnonzero(free)
+            k = f[np.argmin(nt[f])]
+            if nt[k] < best:
+                best, best_t = float(nt[k]), ts[k].copy()
+        if level == 0:
+            break
+        surv = ijk[~(depth >= hd)]
+        if len(surv) == 0:
+            break
+        # Children on a dense mask (cheaper than np.unique over 27 copies).
+        ch = surv * 2
+        lo = ch.min(axis=0) - 1
+        shape = ch.max(axis=0) - lo + 2
+        mask = np.zeros(tuple(shape), bool)
+        base = ch - lo
+        for o in _OFF27:
+            q = base + o
+            mask[q[:, 0], q[:, 1], q[:, 2]] = True
+        ijk = np.argwhere(mask) + lo
+    return best_t, n_points
+
+
 def escape_vector(obj: SphereSet | ObjectSphereIndex, grip: SphereSet, cfg: EscapeConfig,
                   grid: EscapeGrid | None = None, floor: Floor | None = None,
-                  margin: float | None = None, field: ObjectField | None = None) -> EscapeResult:
+                  margin: float | None = None, field=None) -> EscapeResult:
     """Shortest translation of the gripper that clears the object (and the floor).
 
-    Coarse-to-fine search on the Eq. 12 grid (final step ``grid_step``, coarse step
-    ``grid_step · 2^levels``): a coarse cell is dropped when it is wholly occupied (Eq. 12 value at
-    its centre below minus its half-diagonal, the value being 1-Lipschitz), lies wholly nearer
-    than the penetration lower bound, wholly below the floor, or farther than a verified free
-    point. Surviving fine grid points are visited by distance from the origin; the first one
-    that is free under the exact pairwise test (Eq. 10-12 on pruned pairs) is the escape. If
-    nothing is free within ``grid_radius`` the search repeats with step and radius doubled, up
-    to ``max_radius``.
+    1. Eq. 10-11 on the pairs that overlap at ``t = 0``: collision test and the lower bound
+       ``lb = max(r_ij - |c_ij|)`` (no free ``t`` is nearer).
+    2. Search radius ``R = max(2·lb, lb + 8·grid_step)``; the pruned union (pairs whose ball can
+       reach ``|t| <= R``, minus balls wholly inside the lower-bound sphere).
+    3. Eq. 12 on a coarse-to-fine lattice over the shell ``lb <= |t| <= R`` only
+       (:func:`_lattice_search`); the nearest free lattice point is the escape, exact up to
+       ``grid_step``.
+    4. Nothing free: ``lb = R``, ``R`` doubled (past ``grid_radius`` the step doubles with it),
+       up to ``max_radius`` → :class:`EscapeNotFound`.
 
     Parameters
     ----------
@@ -346,13 +389,11 @@ def escape_vector(obj: SphereSet | ObjectSphereIndex, grip: SphereSet, cfg: Esca
     grip : SphereSet
         Gripper spheres in the object frame.
     cfg : EscapeConfig
-    grid : EscapeGrid, optional
-        Unused by the coarse-to-fine search; accepted for call compatibility.
+    grid, field :
+        Unused; accepted for call compatibility with earlier versions.
     floor : Floor, optional
     margin : float, optional
         Overrides ``cfg.margin``.
-    field : ObjectField, optional
-        Re-use the object's field between calls (built on first use otherwise).
 
     Raises
     ------
@@ -372,102 +413,51 @@ def escape_vector(obj: SphereSet | ObjectSphereIndex, grip: SphereSet, cfg: Esca
     m = cfg.margin if margin is None else margin
     lift = floor.required_lift(grip) if floor is not None else -np.inf
     full = len(osph) * len(grip)
-    union0 = minkowski_difference(obj, grip, search_radius=0.0, margin=m)
-    colliding_obj = union0 is not None and bool(np.any(np.linalg.norm(union0.centers, axis=1) < union0.radii))
+    step = cfg.grid_step
+    # One pair query serves the collision test, the lower bound and (usually) the first search
+    # radius: pairs within reach of |t| <= r_guess.
+    r_guess = 16 * step
+    big = minkowski_difference(obj, grip, search_radius=r_guess, margin=m)
+    if big is not None:
+        nb = np.linalg.norm(big.centers, axis=1)
+        hit = nb < big.radii
+        union0 = SphereSet(big.centers[hit], big.radii[hit], big.labels[hit]) if hit.any() else None
+    else:
+        union0 = None
+    colliding_obj = union0 is not None
     n0 = 0 if union0 is None else len(union0)
     if not colliding_obj and lift <= 0:
         return EscapeResult(np.zeros(3), False, cfg.grid_step, n0, 0, time.perf_counter() - t0, full_pairs=full)
-    if field is None:
-        field = ObjectField(obj, cfg.grid_step, pad=float(grip.radii.max()) + m + cfg.grid_step)
     lb = max(penetration_lower_bound(union0) if union0 is not None else 0.0, max(lift, 0.0))
-    slack = 0.5 * field.step * np.sqrt(3)   # error bound of the nearest-node field lookup
-    rad = grip.radii + m
-    step = cfg.grid_step
-    # Search radius: a few mm past the lower bound first, doubled while nothing is found; past
-    # grid_radius the step doubles with it, so the point count stays bounded.
     radius = max(2.0 * lb, lb + 8 * step)
-    n_points = n_verified = 0
-
-    def d_approx(ts: np.ndarray, sel: np.ndarray) -> np.ndarray:
-        out = np.full(len(ts), np.inf)
-        bj, rj = grip.centers[sel], rad[sel]
-        cs = max(1, 200000 // max(len(sel), 1))
-        for s in range(0, len(ts), cs):
-            x = (ts[s:s + cs, None, :] + bj[None]).reshape(-1, 3)
-            v = field.nearest(x).reshape(-1, len(sel)) - rj[None]
-            out[s:s + cs] = v.min(axis=1)
-        return out
-
-    def floor_ok(ts: np.ndarray, hd: float) -> np.ndarray:
-        if floor is None:
-            return np.ones(len(ts), bool)
-        return ts @ floor.normal + hd >= lift
-
+    n_points = 0
     while True:
         if lb > cfg.max_radius:
             raise EscapeNotFound(f"no collision-free translation within {cfg.max_radius:.3f} m", lower_bound=lb)
-        # Spheres that can touch the object for some |t| <= radius.
-        sel = np.flatnonzero(field.nearest(grip.centers) < rad + radius + slack)
-        if len(sel) == 0:
-            sel = np.arange(len(grip))
-        levels = max(0, int(np.floor(np.log2(max(radius / step / 6.0, 1.0)))))
-        s_c = step * 2**levels
-        n = int(np.ceil(radius / s_c))
-        ax = np.arange(-n, n + 1)
-        ijk = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), axis=-1).reshape(-1, 3)
-        best = np.inf
-        best_t = None
-        gsel = SphereSet(grip.centers[sel], grip.radii[sel])
-        union = minkowski_difference(obj, gsel, search_radius=radius, margin=m)
+        if radius <= r_guess:
+            union = None
+            if big is not None:
+                sel = nb - big.radii < radius
+                union = SphereSet(big.centers[sel], big.radii[sel], big.labels[sel]) if sel.any() else None
+        else:
+            union = minkowski_difference(obj, grip, search_radius=radius, margin=m)
         if union is not None:
-            far = np.linalg.norm(union.centers, axis=1) + union.radii >= lb - step
-            union = SphereSet(union.centers[far], union.radii[far])
-
-        def first_free(ts: np.ndarray, order: np.ndarray, limit: int | None):
-            """Exact Eq. 12 on the pruned union, in the given order; index of the first free."""
-            if union is None:
-                return order[0] if len(order) else None
-            todo = order if limit is None else order[:limit]
-            for s0 in range(0, len(todo), 64):
-                blk = todo[s0:s0 + 64]
-                free = grid_signed_distance(ts[blk], union) > 0
-                if free.any():
-                    return blk[int(np.argmax(free))]
-            return None
-
-        for level in range(levels, -1, -1):
-            s_l = step * 2**level
-            ts = ijk * s_l
-            nt = np.linalg.norm(ts, axis=1)
-            hd = 0.0 if level == 0 else s_l * np.sqrt(3) / 2
-            keep = (nt - hd <= min(best, radius)) & (nt + hd >= lb - 1e-12) & floor_ok(ts, hd)
-            ijk, ts, nt = ijk[keep], ts[keep], nt[keep]
-            if len(ts) == 0:
-                break
-            d = d_approx(ts, sel)   # upper bound of Eq. 12 (within slack)
-            n_points += len(ts)
-            maybe = np.flatnonzero((d + slack > 0) & floor_ok(ts, 0.0) & (nt < best))
-            order = maybe[np.argsort(nt[maybe], kind="stable")]
-            # Coarse lattice points are fine lattice points too: a verified free one bounds the
-            # answer from above; on the finest level every nearer candidate is checked.
-            k = first_free(ts, order, None if level == 0 else 64)
-            if k is not None:
-                best, best_t = nt[k], ts[k].copy()
-            if level == 0:
-                break
-            occupied = d + slack <= -hd
-            ijk = ijk[~occupied]
-            # Children: the 27 finer lattice points around each surviving cell centre.
-            off = np.stack(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij"), axis=-1).reshape(-1, 3)
-            ijk = np.unique((ijk[:, None, :] * 2 + off[None]).reshape(-1, 3), axis=0)
-        if best_t is not None:
-            sd = float(grid_signed_distance(best_t[None], union)[0]) if union is not None else float("inf")
-            return EscapeResult(best_t, True, step, 0 if union is None else len(union), n_points,
+            nc = np.linalg.norm(union.centers, axis=1)
+            # Balls wholly inside the lower-bound sphere cannot touch the searched shell.
+            keep = nc + union.radii >= lb - step
+            union = SphereSet(union.centers[keep], union.radii[keep], union.labels[keep]) if keep.any() else None
+        t, npts = _lattice_search(union, lb, radius, step, floor, lift)
+        n_points += npts
+        if t is not None:
+            sd = float(grid_signed_distance(t[None], union)[0]) if union is not None else float("inf")
+            return EscapeResult(t, True, step, 0 if union is None else len(union), n_points,
                                 time.perf_counter() - t0, signed_distance=sd, full_pairs=full,
-                                detail={"field_step": field.step, "overlapping_pairs": n0})
+                                detail={"overlapping_pairs": n0, "lower_bound_m": lb, "search_radius_m": radius})
         if radius * 2 > cfg.max_radius + 1e-12:
             raise EscapeNotFound(f"no collision-free translation within {cfg.max_radius:.3f} m",
                                  searched_radius=radius)
+        # Every lattice point nearer than R is occupied, and the next (same or coarser) lattice
+        # is a subset of this one.
         lb = max(lb, radius)
         if radius * 2 > cfg.grid_radius:
             step *= 2

@@ -18,7 +18,7 @@ import numpy as np
 
 from .config import CollisionConfig, load_collision_config
 from .errors import CollisionUnresolved, EscapeNotFound
-from .minkowski import EscapeResult, Floor, ObjectField, ObjectSphereIndex, check_pose, escape_vector, exact_clearance
+from .minkowski import EscapeResult, Floor, ObjectSphereIndex, check_pose, escape_vector, exact_clearance
 from .quality import ForceClosure, force_closure
 from .spheres import DecompositionReport, GripperSpheres, SphereSet, decompose_object
 
@@ -59,14 +59,6 @@ class CollisionScene:
         self.gripper_model = GripperSpheres(gripper, protrusion=dc.protrusion, voxel=max(dc.voxel, 0.002),
                                             pad_setback=setback, body_protrusion=2.5 * dc.protrusion)
         self.floor = floor
-        self._field: ObjectField | None = None
-
-    @property
-    def field(self) -> ObjectField:
-        if self._field is None:
-            pad = float(self.gripper_model.at(self.gripper.d_max).radii.max()) + self.cfg.escape.margin
-            self._field = ObjectField(self.index, self.cfg.escape.grid_step, pad=pad + self.cfg.escape.grid_step)
-        return self._field
 
     def gripper_spheres(self, gripper2object: np.ndarray, opening: float, internal: bool) -> SphereSet:
         """The whole gripper's spheres in the object frame."""
@@ -83,7 +75,7 @@ class CollisionScene:
 
     def escape(self, gripper2object: np.ndarray, opening: float, internal: bool = False) -> EscapeResult:
         g = self.gripper_spheres(gripper2object, opening, internal)
-        return escape_vector(self.index, g, self.cfg.escape, floor=self.floor, field=self.field)
+        return escape_vector(self.index, g, self.cfg.escape, floor=self.floor)
 
 
 @dataclass
@@ -236,8 +228,13 @@ def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np
     t0 = time.perf_counter()
     obj, gripper, cfg = scene.obj, scene.gripper, scene.cfg
     check_pose(gripper2object_init, "gripper2object_init")
-    def replan(pose, opening):
-        r = refine(obj, gripper, pose, opening, plan_cfg, internal=internal, **refine_kw)
+    def replan(pose, opening, after_escape=False):
+        kw = dict(refine_kw)
+        if after_escape:
+            # Hold the escaped depth along the approach: otherwise the fit pulls the pads back
+            # onto the floor of a shallow hole (or the support plane) and the loop oscillates.
+            kw["lock_depth"] = True
+        r = refine(obj, gripper, pose, opening, plan_cfg, internal=internal, **kw)
         if avoid:
             o = contact_opening(scene, r.gripper2object, r.opening, internal)
             if o is not None and o != r.opening:
@@ -269,7 +266,7 @@ def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np
         pose = res.gripper2object.copy()
         pose[:3, 3] += e.vector
         last_free = _as_result(res, pose, o_esc, obj, gripper, plan_cfg, internal)
-        res = replan(pose, res.opening)
+        res = replan(pose, res.opening, after_escape=True)
         chk = scene.check(res.gripper2object, res.opening, internal)
         it += 1
     if chk.colliding and avoid and last_free is not None:
