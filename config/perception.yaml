@@ -17,7 +17,7 @@ localisation:
     min_extent_ratio: 0.30   # ... and >= 0.30 x (a partial view, or a lying part)
     max_candidates: 3
   global_registration:       # FPFH + RANSAC, cluster -> model; sizes scale with the object
-    voxel_per_diameter: 0.04   # voxel = 4 % of the model diagonal ...
+    voxel_per_diameter: 0.035  # voxel = 3.5 % of the model diagonal ...
     voxel_min_m: 0.004         # ... clipped to 4-10 mm
     voxel_max_m: 0.010
     normal_radius_voxels: 2.5
@@ -28,7 +28,7 @@ localisation:
     mutual_filter: false
     iterations: 10000
     confidence: 0.999
-    edge_length_ratio: 0.9
+    edge_length_ratio: 0.8     # 0.9 rejected the right triplets on flat T-LESS faces (5 -> 2 failures of 45)
     attempts: 3                # re-seeded RANSAC runs while no fit passes the early acceptance
     flip_hypotheses: true      # also try ICP from the 6 flipped twins of the pose
     seed: 0
