@@ -1,43 +1,57 @@
 """``cell bench ablation``: paper Table 3 in simulation with a floor — Method 1 (contact region
-only), Method 2 (approach direction only), Method 3 (both), on external grasps (DexYCB hand
-demonstrations of ``--demos`` on the meshes of ``--objects``) and internal grasps (the holes of
-``cell bench escape``; Methods 1 and 3 only, as in the paper).
+only), Method 2 (approach direction only), Method 3 (both), on external grasps (hand or operator
+demonstrations of ``--demos`` on the meshes of ``--objects``) and internal grasps (the parametric
+internal-grasp parts, optionally the real parts of ``--internal-objects``; Methods 1 and 3 only,
+as in the paper: an internal grasp needs the marked hole).
 
-Success = reachable from above the floor (gripper approach pointing down, ``z · up <= -cos
-reach_deg``, whole gripper above the support plane), collision-free after the Fig. 1 loop, and
-force closure. Every method runs through the same collision loop; they differ only in the skill
-they use.
+What each method knows (the rest is taken away, not only switched off in the fit):
+
+* Method 3: the demonstration's start (hand-plane pose at the grasp point, demonstrated
+  aperture), pads matched to the contact region, approach penalty (Eq. 5).
+* Method 1: the contact region and the grasp point, no approach: the start is the demonstrated
+  closing axis through the grasp point with the approach turned by a random angle about it
+  (seeded, the same for every run of the sample), no approach penalty.
+* Method 2: the approach, no contact region: the start has the demonstrated orientation but sits
+  at the object's centre (bounding-box centre), opening the full stroke; pads are matched to the
+  whole object and the grasp-point anchor is the object centre.
+
+Every method runs through the same Fig. 1 collision loop (object + floor). Success = reachable
+from above the floor (gripper approach pointing down, ``z · up <= -cos reach_deg``),
+collision-free, force closure, and an optimal grasp (converged fit, both pads in contact).
 """
 
 from __future__ import annotations
 
 import json
+import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-METHODS = {1: dict(use_region=True, use_approach=False), 2: dict(use_region=False, use_approach=True),
-           3: dict(use_region=True, use_approach=True)}
+METHODS = (1, 2, 3)
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--objects", required=True, help="folder of YCB meshes (object name = file stem)")
-    p.add_argument("--demos", required=True, help="folder of DexYCB demonstration JSON files")
-    p.add_argument("--internal-objects", default=None, help="industrial folder for the internal part (optional)")
-    p.add_argument("--samples", type=int, default=20, help="demonstrations per object (cycled with jitter)")
-    p.add_argument("--max-objects", type=int, default=4)
+    p.add_argument("--objects", required=True, help="folder of meshes (object name = file stem)")
+    p.add_argument("--demos", required=True, help="folder of demonstration JSON files (DexYCB or operator demos)")
+    p.add_argument("--internal-objects", default=None,
+                   help="industrial folder whose real internal-grasp parts are added to the parametric ones")
+    p.add_argument("--no-internal", action="store_true", help="external grasps only")
+    p.add_argument("--samples", type=int, default=20, help="runs per object (demonstrations cycled with jitter)")
+    p.add_argument("--max-objects", type=int, default=4, help="external objects with the most demonstrations")
     p.add_argument("--reach-deg", type=float, default=80.0)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None)
 
 
-def _one(scene, plan_cfg, init, opening, internal, skill, method, up, reach_cos):
+def _one(scene, plan_cfg, init, opening, internal, skill, target, use_approach, up, reach_cos):
     from ..collision.errors import CollisionError
     from ..collision.planner import plan_collision_free
 
-    kw = dict(skill=skill, use_approach=METHODS[method]["use_approach"])
-    if not METHODS[method]["use_region"]:
-        kw["target_indices"] = np.arange(len(scene.obj.points))
+    kw = dict(skill=skill, use_approach=use_approach)
+    if target is not None:
+        kw["target_indices"] = target
     try:
         sg = plan_collision_free(scene, plan_cfg, init, opening, internal=internal, avoid=True, strict=False, **kw)
     except CollisionError as e:
@@ -45,44 +59,59 @@ def _one(scene, plan_cfg, init, opening, internal, skill, method, up, reach_cos)
     z = sg.grasp.gripper2object[:3, 2]
     reach = bool(z @ up <= -reach_cos)
     r = sg.record(scene.gripper)
-    r.update(reachable=reach, success=bool(reach and r["collision_free"] and r["force_closure"]))
+    r.update(reachable=reach,
+             success=bool(reach and r["collision_free"] and r["force_closure"] and r["optimal"]))
     return r
 
 
-def run(args) -> int:
-    from ..collision.config import load_collision_config
-    from ..collision.planner import CollisionScene, floor_under
-    from ..grasp.demos import load_demo
-    from ..grasp.isf import initial_opening, initial_pose_from_skill, load_planner_config
-    from ..model.object import load_object
-    from ..model.gripper import load_gripper
+def _spin_about_closing_axis(pose: np.ndarray, angle: float) -> np.ndarray:
+    """``pose`` turned by ``angle`` [rad] about its own closing axis (gripper y) through its origin."""
     from ..transforms import rotation_from_rotvec
 
-    gripper = load_gripper()
-    plan_cfg = load_planner_config()
-    ccfg = load_collision_config()
-    rng = np.random.default_rng(args.seed)
-    reach_cos = float(np.cos(np.radians(args.reach_deg)))
+    out = pose.copy()
+    out[:3, :3] = rotation_from_rotvec(pose[:3, 1] * angle) @ pose[:3, :3]
+    return out
+
+
+def _summary(rec: dict, methods) -> str:
+    return "  ".join(f"M{m} {rec[f'method{m}']['success']:2d}/{rec['samples']}" for m in methods)
+
+
+def external_records(args, gripper, plan_cfg, ccfg, rng, reach_cos, log=print) -> list[dict]:
+    from ..collision.planner import CollisionScene, floor_under
+    from ..grasp.demos import load_demo
+    from ..grasp.isf import initial_opening, initial_pose_from_skill
+    from ..model.object import load_object
+    from ..transforms import rotation_from_rotvec
+
     by_obj: dict[str, list] = {}
     for f in sorted(Path(args.demos).glob("*.json")):
         d = json.loads(f.read_text())
-        if not (Path(args.objects) / f"{d['object']['name']}.ply").is_file():
+        name = d["object"]["name"] if isinstance(d.get("object"), dict) else d.get("object")
+        if not name or not (Path(args.objects) / f"{name}.ply").is_file() or d.get("internal"):
             continue
-        by_obj.setdefault(d["object"]["name"], []).append((f, np.asarray(d["table_up_in_object"], float)))
+        up = d.get("table_up_in_object")
+        by_obj.setdefault(name, []).append((f, None if up is None else np.asarray(up, float)))
     records = []
-    for name in sorted(by_obj, key=lambda n: -len(by_obj[n]))[: args.max_objects]:
+    for name in sorted(by_obj, key=lambda n: (-len(by_obj[n]), n))[: args.max_objects]:
+        t0 = time.perf_counter()
         obj = load_object(Path(args.objects) / f"{name}.ply")
         demos = by_obj[name]
-        up = demos[0][1] / np.linalg.norm(demos[0][1])
+        up = demos[0][1]
+        if up is None:
+            # Operator demos carry no table: the object rests on its lowest face along -z.
+            up = np.array([0.0, 0.0, 1.0])
+        up = up / np.linalg.norm(up)
         scene = CollisionScene(obj, gripper, ccfg, floor_under(obj, up, ccfg.floor.clearance))
-        rec = {"object": name, "grasp": "external", "samples": args.samples}
+        centre = 0.5 * (obj.points.min(axis=0) + obj.points.max(axis=0))
+        every = np.arange(len(obj.points))
+        rec = {"object": name, "grasp": "external", "samples": args.samples, "demos": len(demos)}
         runs = {m: [] for m in METHODS}
         for k in range(args.samples):
-            f, up_k = demos[k % len(demos)]
-            demo = load_demo(f)
+            f, _ = demos[k % len(demos)]
             try:
-                skill = demo.skill(obj, gripper.d1, gripper.d2)
-            except Exception as e:  # a demo whose hand plane misses the object: counts as failure
+                skill = load_demo(f).skill(obj, gripper.d1, gripper.d2)
+            except Exception as e:  # a demo whose hand plane misses the object: a failure for all
                 for m in METHODS:
                     runs[m].append({"success": False, "reason": getattr(e, "code", type(e).__name__)})
                 continue
@@ -93,39 +122,80 @@ def run(args) -> int:
                 init[:3, :3] = rotation_from_rotvec(rng.normal(scale=np.radians(3), size=3)) @ init[:3, :3]
                 init[:3, 3] += rng.normal(scale=0.002, size=3)
             opening = initial_opening(obj, gripper, skill, init, plan_cfg)
-            for m in METHODS:
-                runs[m].append(_one(scene, plan_cfg, init, opening, False, skill, m, up, reach_cos))
+            spin = rng.uniform(0.0, 2 * np.pi)
+            # Method 3: the demonstration as it is.
+            runs[3].append(_one(scene, plan_cfg, init, opening, False, skill, None, True, up, reach_cos))
+            # Method 1: region and grasp point, approach unknown.
+            runs[1].append(_one(scene, plan_cfg, _spin_about_closing_axis(init, spin), opening, False, skill,
+                                None, False, up, reach_cos))
+            # Method 2: approach only; the object centre instead of the region.
+            init2 = init.copy()
+            init2[:3, 3] = centre
+            sk2 = replace(skill, contact_indices=every, grasp_point=centre)
+            runs[2].append(_one(scene, plan_cfg, init2, gripper.d_max, False, sk2, every, True, up, reach_cos))
         for m in METHODS:
             rec[f"method{m}"] = {"success": int(sum(r["success"] for r in runs[m])), "grasps": runs[m]}
+        rec["time_s"] = time.perf_counter() - t0
         records.append(rec)
-        print(f"{name:24s} external  M1 {rec['method1']['success']:2d}/{args.samples}  "
-              f"M2 {rec['method2']['success']:2d}/{args.samples}  M3 {rec['method3']['success']:2d}/{args.samples}", flush=True)
-    if args.internal_objects:
-        from ..grasp.skill import Skill
-        from .escape import hole_frame, hole_region, internal_objects, random_pose
+        log(f"{name:24s} external  {_summary(rec, METHODS)}  ({rec['time_s']:.0f} s)")
+    return records
 
-        for name, obj, hole, kind in internal_objects(args.internal_objects, True):
-            a, mouth, diam, usable = hole_frame(obj, hole)
-            t = gripper.config.finger
-            if np.hypot(gripper.d_min + 2 * t.thickness, t.width) >= diam:
-                continue
-            skill = Skill.from_region(obj, hole_region(obj, a, mouth, diam, usable), -a, internal=True)
-            scene = CollisionScene(obj, gripper, ccfg, floor_under(obj, a, ccfg.floor.clearance))
-            rec = {"object": name, "grasp": "internal", "kind": kind, "samples": args.samples}
-            runs = {1: [], 3: []}
-            o_min = gripper.d_min + 2 * t.thickness
-            for k in range(args.samples):
-                # The demonstration marks the hole; the initial pose is the operator's rough
-                # placement: near the mouth, random spin, up to 30 deg off the hole axis.
-                init = random_pose(rng, a, mouth, diam, min(ccfg.internal.depth, usable), np.radians(30), 0.2 * diam)
-                opening = rng.uniform(o_min, max(o_min, diam - 0.004))
-                for m in runs:
-                    runs[m].append(_one(scene, plan_cfg, init, opening, True, skill, m, a, reach_cos))
-            for m in runs:
-                rec[f"method{m}"] = {"success": int(sum(r["success"] for r in runs[m])), "grasps": runs[m]}
-            records.append(rec)
-            print(f"{name:24s} internal  M1 {rec['method1']['success']:2d}/{args.samples}  "
-                  f"M3 {rec['method3']['success']:2d}/{args.samples}", flush=True)
+
+def internal_records(args, gripper, plan_cfg, ccfg, rng, reach_cos, log=print) -> list[dict]:
+    from ..collision.planner import CollisionScene, floor_under
+    from ..grasp.skill import Skill
+    from .escape import hole_frame, hole_region, internal_objects, random_pose
+
+    records = []
+    t = gripper.config.finger
+    o_min = gripper.d_min + 2 * t.thickness
+    for name, obj, hole, kind in internal_objects(args.internal_objects, True):
+        t0 = time.perf_counter()
+        a, mouth, diam, usable = hole_frame(obj, hole)
+        if np.hypot(o_min, t.width) >= diam:
+            continue
+        skill = Skill.from_region(obj, hole_region(obj, a, mouth, diam, usable), -a, internal=True)
+        scene = CollisionScene(obj, gripper, ccfg, floor_under(obj, a, ccfg.floor.clearance))
+        rec = {"object": name, "grasp": "internal", "kind": kind, "samples": args.samples}
+        runs = {1: [], 3: []}
+        for k in range(args.samples):
+            # The demonstration marks the hole; the start is the operator's rough placement:
+            # near the mouth, random spin, up to 30 deg off the hole axis.
+            init = random_pose(rng, a, mouth, diam, min(ccfg.internal.depth, usable), np.radians(30), 0.2 * diam)
+            opening = rng.uniform(o_min, max(o_min, diam - 0.004))
+            runs[3].append(_one(scene, plan_cfg, init, opening, True, skill, None, True, a, reach_cos))
+            runs[1].append(_one(scene, plan_cfg, init, opening, True, skill, None, False, a, reach_cos))
+        for m in runs:
+            rec[f"method{m}"] = {"success": int(sum(r["success"] for r in runs[m])), "grasps": runs[m]}
+        rec["time_s"] = time.perf_counter() - t0
+        records.append(rec)
+        log(f"{name:24s} internal  {_summary(rec, (1, 3))}  ({rec['time_s']:.0f} s)")
+    return records
+
+
+def run(args) -> int:
+    from ..collision.config import load_collision_config
+    from ..grasp.isf import load_planner_config
+    from ..model.gripper import load_gripper
+
+    t0 = time.perf_counter()
+    gripper = load_gripper()
+    plan_cfg = load_planner_config()
+    ccfg = load_collision_config()
+    rng = np.random.default_rng(args.seed)
+    reach_cos = float(np.cos(np.radians(args.reach_deg)))
+    log = lambda s: print(s, flush=True)  # noqa: E731
+    records = external_records(args, gripper, plan_cfg, ccfg, rng, reach_cos, log)
+    if not args.no_internal:
+        records += internal_records(args, gripper, plan_cfg, ccfg, rng, reach_cos, log)
+    ok = []
+    for r in records:
+        s3 = r["method3"]["success"]
+        others = [r[f"method{m}"]["success"] for m in (1, 2) if f"method{m}" in r]
+        r["method3_at_least_others"] = bool(all(s3 >= o for o in others))
+        ok.append(r["method3_at_least_others"])
+    print(f"ablation: {len(records)} objects in {time.perf_counter() - t0:.0f} s; Method 3 >= Methods 1, 2 on "
+          f"{sum(ok)}/{len(ok)}")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(records, indent=1))

@@ -144,7 +144,9 @@ def run_object(name, obj, hole, gripper, plan_cfg, ccfg, samples, seed, log=prin
             except CollisionError as e:
                 r = {"gripper2object": pose.tolist(), "opening_m": opening, "pads": [], "collision_free": False,
                      "force_closure": False, "reason": f"{e.code}: {e.message}"}
-            r["success"] = bool(r["collision_free"] and r["force_closure"])
+            # Success: collision-free (object + floor), force closure, and an optimal grasp (a
+            # converged fit with both pads in contact, not only an escaped pose).
+            r["success"] = bool(r["collision_free"] and r["force_closure"] and r.get("optimal", False))
             grasps.append(r)
         rec[mode] = {"success": int(sum(g["success"] for g in grasps)), "grasps": grasps,
                      "collision_free": int(sum(g["collision_free"] for g in grasps)),

@@ -265,19 +265,21 @@ class _UnionIndex:
 
     def __init__(self, union: SphereSet):
         self.union = union
-        self.tree3 = cKDTree(union.centers)
+        self.tree3 = cKDTree(union.centers, balanced_tree=False, compact_nodes=False)
         self._tree4 = None
 
     def _power(self):
         if self._tree4 is None:
             u = self.union
             big = float(u.radii.max()) * 1.0001 + 1e-9
-            self._tree4 = (cKDTree(np.column_stack([u.centers, np.sqrt(np.maximum(big**2 - u.radii**2, 0.0))])), big)
+            lifted = np.column_stack([u.centers, np.sqrt(np.maximum(big**2 - u.radii**2, 0.0))])
+            self._tree4 = (cKDTree(lifted, balanced_tree=False, compact_nodes=False), big)
         return self._tree4
 
-    def query(self, pts: np.ndarray, k: int = 1) -> tuple[np.ndarray, np.ndarray]:
-        """(inside (K,) bool, exact; depth (K,) [m]: a lower bound of how deep the point lies in
-        one ball, <= 0 when no ball was certified)."""
+    def query(self, pts: np.ndarray, k: int = 1, exact: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """(inside (K,) bool; depth (K,) [m]: a lower bound of how deep the point lies in one
+        ball, <= 0 when no ball was certified). ``exact=False`` skips the power query: ``inside``
+        is then only the certified part (a point reported outside may be inside)."""
         u = self.union
         kk = min(k, len(u))
         d, j = self.tree3.query(pts, k=kk)
@@ -286,7 +288,7 @@ class _UnionIndex:
         depth = (u.radii[j] - d).max(axis=1)
         inside = depth > 0
         rest = np.flatnonzero(~inside)
-        if len(rest):
+        if exact and len(rest):
             tree, big = self._power()
             d4, _ = tree.query(np.column_stack([pts[rest], np.zeros(len(rest))]), k=1)
             inside[rest] = d4**2 < big**2
@@ -340,7 +342,15 @@ def _lattice_search(union: SphereSet | None, lb: float, radius: float, step: flo
             inside = np.zeros(len(ts), bool)
             depth = np.full(len(ts), -np.inf)
         else:
-            inside, depth = uidx.query(ts, k=k_depth if level else 1)
+            # Coarse levels: certified depth for pruning, and the exact test only on the nearest
+            # uncertified points (a free one bounds the answer); the finest level is all exact.
+            inside, depth = uidx.query(ts, k=k_depth if level else 1, exact=level == 0)
+            if level:
+                un = np.flatnonzero(~inside)
+                near = un[np.argsort(nt[un], kind="stable")[:64]]
+                inside[:] = True
+                if len(near):
+                    inside[near] = uidx.query(ts[near], k=1)[0]
         free = ~inside & (nt <= radius + 1e-12) & (nt >= lb - 1e-12)
         if normal is not None:
             free &= ts @ normal >= lift
@@ -374,7 +384,7 @@ def escape_vector(obj: SphereSet | ObjectSphereIndex, grip: SphereSet, cfg: Esca
 
     1. Eq. 10-11 on the pairs that overlap at ``t = 0``: collision test and the lower bound
        ``lb = max(r_ij - |c_ij|)`` (no free ``t`` is nearer).
-    2. Search radius ``R = max(2·lb, lb + 8·grid_step)``; the pruned union (pairs whose ball can
+    2. Search radius ``R = max(1.5·lb, lb + 8·grid_step)``; the pruned union (pairs whose ball can
        reach ``|t| <= R``, minus balls wholly inside the lower-bound sphere).
     3. Eq. 12 on a coarse-to-fine lattice over the shell ``lb <= |t| <= R`` only
        (:func:`_lattice_search`); the nearest free lattice point is the escape, exact up to
@@ -429,7 +439,7 @@ def escape_vector(obj: SphereSet | ObjectSphereIndex, grip: SphereSet, cfg: Esca
     if not colliding_obj and lift <= 0:
         return EscapeResult(np.zeros(3), False, cfg.grid_step, n0, 0, time.perf_counter() - t0, full_pairs=full)
     lb = max(penetration_lower_bound(union0) if union0 is not None else 0.0, max(lift, 0.0))
-    radius = max(2.0 * lb, lb + 8 * step)
+    radius = max(1.5 * lb, lb + 8 * step)
     n_points = 0
     while True:
         if lb > cfg.max_radius:

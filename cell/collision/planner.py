@@ -228,18 +228,35 @@ def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np
     t0 = time.perf_counter()
     obj, gripper, cfg = scene.obj, scene.gripper, scene.cfg
     check_pose(gripper2object_init, "gripper2object_init")
-    def replan(pose, opening, after_escape=False):
+    g = scene.gripper
+    # The jaw's most retracted shape (closed for internal grasps, fully open for external).
+    o_retract = (g.d_min + 2 * g.config.finger.thickness) if internal else g.d_max
+
+    def jaw_to_contact(r):
+        """The fit's pose with the jaw stopped where the fingers first touch."""
+        o = contact_opening(scene, r.gripper2object, r.opening, internal)
+        if o == r.opening:
+            # Not touching at the fitted opening: a parallel jaw keeps moving until it touches
+            # (a stroke end without contact leaves the fitted opening).
+            o = open_to_contact(scene, r.gripper2object, r.opening, internal) or r.opening
+        if o is None:
+            # Pressed in deeper than the search window: come from the retracted jaw instead.
+            o = open_to_contact(scene, r.gripper2object, o_retract, internal)
+        if o is not None and o != r.opening:
+            r = _as_result(r, r.gripper2object, o, obj, gripper, plan_cfg, internal, converged=r.converged)
+        return r
+
+    def replan(pose, opening, lock_depth=False):
         kw = dict(refine_kw)
-        if after_escape:
-            # Hold the escaped depth along the approach: otherwise the fit pulls the pads back
-            # onto the floor of a shallow hole (or the support plane) and the loop oscillates.
+        if lock_depth:
             kw["lock_depth"] = True
         r = refine(obj, gripper, pose, opening, plan_cfg, internal=internal, **kw)
-        if avoid:
-            o = contact_opening(scene, r.gripper2object, r.opening, internal)
-            if o is not None and o != r.opening:
-                r = _as_result(r, r.gripper2object, o, obj, gripper, plan_cfg, internal, converged=r.converged)
-        return r
+        return jaw_to_contact(r) if avoid else r
+
+    def good(r, c) -> bool:
+        if c.colliding:
+            return False
+        return force_closure(obj, gripper, r.gripper2object, r.opening, internal, cfg.force_closure).force_closure
 
     res = replan(gripper2object_init, opening_init)
     escapes: list[EscapeResult] = []
@@ -252,23 +269,60 @@ def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np
         if it > cfg.loop.max_iterations:
             reason = "iterations_exhausted"
             break
-        # Escape with the jaw at its most retracted shape (closed for internal grasps, fully
-        # open for external): a translation alone cannot free two fingers pressed into
-        # opposite walls, the jaw motion can.
-        g = scene.gripper
-        o_esc = (g.d_min + 2 * g.config.finger.thickness) if internal else g.d_max
+        # Escape with the jaw retracted: a translation alone cannot free two fingers pressed
+        # into opposite walls, the jaw motion can.
         try:
-            e = scene.escape(res.gripper2object, o_esc, internal)
+            e = scene.escape(res.gripper2object, o_retract, internal)
         except EscapeNotFound as err:
             reason = f"escape_not_found: {err.message}"
             break
         escapes.append(e)
         pose = res.gripper2object.copy()
         pose[:3, 3] += e.vector
-        last_free = _as_result(res, pose, o_esc, obj, gripper, plan_cfg, internal)
-        res = replan(pose, res.opening, after_escape=True)
-        chk = scene.check(res.gripper2object, res.opening, internal)
+        last_free = _as_result(res, pose, o_retract, obj, gripper, plan_cfg, internal)
+        if e.length == 0.0:
+            # The retracted gripper is already free here: only the jaw collided. Open it to
+            # contact at this pose (the fit's converged pose) instead of re-planning.
+            o = open_to_contact(scene, pose, o_retract, internal)
+            if o is not None:
+                cand = _as_result(res, pose, o, obj, gripper, plan_cfg, internal, converged=res.converged)
+                c = scene.check(pose, o, internal)
+                if not c.colliding:
+                    res, chk = cand, c
+                    it += 1
+                    break
+        # Re-plan from the escaped pose; if the fit pulls back into collision (or out of force
+        # closure), re-plan again with the escaped depth along the approach held (a shallow
+        # hole, or the support plane under a through hole).
+        nxt = replan(pose, res.opening)
+        c = scene.check(nxt.gripper2object, nxt.opening, internal)
+        if not good(nxt, c):
+            alt = replan(pose, res.opening, lock_depth=True)
+            ca = scene.check(alt.gripper2object, alt.opening, internal)
+            if good(alt, ca) or (c.colliding and not ca.colliding):
+                nxt, c = alt, ca
+        res, chk = nxt, c
         it += 1
+    if avoid and not chk.colliding and it <= cfg.loop.max_iterations and not good(res, chk):
+        # Free but not in force closure (the fit stopped with the pads on a chord, touching with
+        # their corners): one more re-plan from the same pose with the jaw retracted, so the
+        # opening step starts clear of the walls.
+        start = res.gripper2object.copy()
+        sk = refine_kw.get("skill")
+        if sk is not None:
+            # ... and with the pad midpoint moved across the approach onto the demonstrated grasp
+            # point (the depth along the approach is kept).
+            z = start[:3, 2]
+            off = sk.grasp_point - start[:3, 3]
+            start[:3, 3] += off - (off @ z) * z
+        tries = [(start, False), (start, True)] + ([(res.gripper2object, True)] if sk is not None else [])
+        for pose0, lock in tries:
+            alt = replan(pose0, o_retract, lock_depth=lock)
+            ca = scene.check(alt.gripper2object, alt.opening, internal)
+            if good(alt, ca):
+                res, chk = alt, ca
+                it += 1
+                break
     if chk.colliding and avoid and last_free is not None:
         # The re-plan keeps pulling the gripper back into contact: fall back to the last escaped
         # pose, which is collision-free by construction but not a converged fit.
@@ -280,6 +334,10 @@ def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np
             res, chk, optimal = last_free, c2, False
             reason = "escaped_pose_not_replanned"
     fc = force_closure(obj, gripper, res.gripper2object, res.opening, internal, cfg.force_closure)
+    # Optimal = a converged fit with both pads in contact (not only an escaped pose).
+    optimal = bool(optimal and res.converged and min(fc.contacts) >= cfg.force_closure.min_contacts)
+    if not optimal and reason == "ok":
+        reason = "fit_not_converged" if not res.converged else "pads_not_in_contact"
     out = SafeGrasp(res, not chk.colliding, chk, fc, it, escapes, optimal, reason if chk.colliding or not optimal else "ok",
                     time.perf_counter() - t0)
     if chk.colliding and avoid and strict:
