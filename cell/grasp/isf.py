@@ -170,8 +170,8 @@ class PadLayout:
     def in_object(self, gripper2object: np.ndarray, opening: float):
         """Points (2M, 3) [m] and normals (2M, 3) in the object frame."""
         r, t = gripper2object[:3, :3], gripper2object[:3, 3]
-        local = self.grid + np.outer(self.side * opening, self.v)
-        return local @ r.T + t, self.normals @ r.T
+        # local = grid + side·d·v, folded into the translation per finger: one product
+        return self.grid @ r.T + (t + (self.side * opening)[:, None] * (r @ self.v)), self.normals @ r.T
 
 
 def pad_samples_in_object(gripper: ParallelGripper, gripper2object: np.ndarray, opening: float,
@@ -248,10 +248,15 @@ def approach_penalty_rows(n_z: np.ndarray, n_app: np.ndarray):
         ``[E, 0]`` over the unknowns ``[δr, t]``.
     F : ndarray, shape (3,)
     """
-    g = np.zeros((3, 6))
-    # [a]x [b]x = b aᵀ − (a·b) I
-    g[:, :3] = np.outer(n_z, n_app) - float(n_app @ n_z) * np.eye(3)
-    f = -np.cross(n_z, n_app)
+    # [a]x [b]x = b aᵀ − (a·b) I; scalar arithmetic because np.cross/np.outer cost more than the
+    # maths on 3-vectors, and this runs every iteration
+    zx, zy, zz = float(n_z[0]), float(n_z[1]), float(n_z[2])
+    ax, ay, az = float(n_app[0]), float(n_app[1]), float(n_app[2])
+    dot = zx * ax + zy * ay + zz * az
+    g = np.array([[zx * ax - dot, zx * ay, zx * az, 0.0, 0.0, 0.0],
+                  [zy * ax, zy * ay - dot, zy * az, 0.0, 0.0, 0.0],
+                  [zz * ax, zz * ay, zz * az - dot, 0.0, 0.0, 0.0]])
+    f = np.array([-(zy * az - zz * ay), -(zz * ax - zx * az), -(zx * ay - zy * ax)])
     return g, f
 
 
@@ -288,8 +293,13 @@ def surface_normal_equations(p: np.ndarray, n_p: np.ndarray, q: np.ndarray, n_q:
     npn = n_p if normal_ok is None else n_p[normal_ok]
     nqn = n_q if normal_ok is None else n_q[normal_ok]
     w2 = normal_weight**2
-    h[:3, :3] += w2 * (len(npn) * np.eye(3) - npn.T @ npn)
-    g[:3] -= w2 * _rowcross(npn, nqn).sum(axis=0)
+    h[:3, :3] -= w2 * (npn.T @ npn)
+    h[0, 0] += w2 * len(npn)
+    h[1, 1] += w2 * len(npn)
+    h[2, 2] += w2 * len(npn)
+    # Σ n_p × n_q from the 3x3 moment Σ n_p n_qᵀ (one product instead of K cross products)
+    m = npn.T @ nqn
+    g[:3] -= w2 * np.array([m[1, 2] - m[2, 1], m[2, 0] - m[0, 2], m[0, 1] - m[1, 0]])
     return h, g
 
 
@@ -320,11 +330,13 @@ def _anchor_terms(pose: np.ndarray, anchor: np.ndarray, weight2: float):
 
     Returns the (6, 6) and (6,) normal-equation terms.
     """
-    axes = pose[:3, [0, 2]]  # (3, 2)
+    # projector onto span(x, z) = I − y yᵀ (the gripper axes are orthonormal)
+    y = pose[:3, 1]
+    proj = np.eye(3) - np.outer(y, y)
     h = np.zeros((6, 6))
     g = np.zeros(6)
-    h[3:, 3:] = weight2 * axes @ axes.T
-    g[3:] = weight2 * axes @ (axes.T @ (anchor - pose[:3, 3]))
+    h[3:, 3:] = weight2 * proj
+    g[3:] = weight2 * (proj @ (anchor - pose[:3, 3]))
     return h, g
 
 
