@@ -66,7 +66,7 @@ def run(args) -> int:
         obj = objects[demo.object]
         for method in methods:
             try:
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 if method == "lfd":
                     skill = demo.skill(obj, gripper.d1, gripper.d2)
                     res = plan_lfd(obj, gripper, skill, cfg)
@@ -74,7 +74,7 @@ def run(args) -> int:
                     skill = None
                     # a fresh guided-sampling seed per run, as independent ISF trials
                     res = plan_isf(obj, gripper, replace(cfg, isf=replace(cfg.isf, seed=cfg.isf.seed + i)))
-                elapsed = time.perf_counter() - t0
+                elapsed, cpu = time.perf_counter() - t0, time.process_time() - c0
             except CellError as e:
                 failures.append({"demo": demo.name, "method": method, "error": e.code, "message": e.message})
                 continue
@@ -86,6 +86,7 @@ def run(args) -> int:
                 "E_p_mm": res.E_p_mm,
                 "E_n": res.E_n,
                 "time_s": elapsed,
+                "cpu_time_s": cpu,
                 "iterations": res.iterations,
                 "opening_m": res.opening,
                 "gripper2object": res.gripper2object.tolist(),
@@ -130,8 +131,10 @@ def summarise(records: list[dict], failures: list[dict]) -> dict:
     for m, rs in by.items():
         e = np.array([r["E_total_mm"] for r in rs])
         t = np.array([r["time_s"] for r in rs])
+        c = np.array([r["cpu_time_s"] for r in rs])
         s[m] = {"n": len(rs), "E_total_mean_mm": float(e.mean()), "E_total_median_mm": float(np.median(e)),
-                "time_median_s": float(np.median(t)), "time_mean_s": float(t.mean())}
+                "time_median_s": float(np.median(t)), "time_mean_s": float(t.mean()),
+                "cpu_time_median_s": float(np.median(c))}
     if "lfd" in by:
         ae = [r["approach_error_deg"] for r in by["lfd"]]
         s["lfd"]["approach_error_median_deg"] = float(np.median(ae))
@@ -169,7 +172,7 @@ def format_table(records: list[dict], summary: dict) -> str:
     for m in ("isf", "lfd"):
         if m in summary:
             x = summary[m]
-            lines.append(f"{m.upper()}: median time {x['time_median_s'] * 1e3:.2f} ms, E_total mean {x['E_total_mean_mm']:.3f} mm, "
+            lines.append(f"{m.upper()}: median time {x['time_median_s'] * 1e3:.2f} ms (CPU {x['cpu_time_median_s'] * 1e3:.2f} ms), E_total mean {x['E_total_mean_mm']:.3f} mm, "
                          f"median {x['E_total_median_mm']:.3f} mm (n={x['n']})")
     if "lfd" in summary and "approach_error_median_deg" in summary["lfd"]:
         x = summary["lfd"]
