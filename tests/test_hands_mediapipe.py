@@ -99,3 +99,10 @@ def test_missing_hands_venv_is_named(tmp_path):
     cfg = dataclasses.replace(load_hands_config().tracker, python=str(tmp_path / "nope" / "python"))
     with pytest.raises(HandTrackerUnavailable, match="tools/setup.sh"):
         MediaPipeHands(cfg).start()
+
+
+def test_worker_that_dies_is_named():
+    """An interpreter that exits at once (a broken hands venv): HandTrackerUnavailable."""
+    cfg = dataclasses.replace(load_hands_config().tracker, python="/bin/false")
+    with pytest.raises(HandTrackerUnavailable, match="exited"):
+        MediaPipeHands(cfg).start()

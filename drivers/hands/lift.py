@@ -103,8 +103,9 @@ def lift_hand(hand: Hand2D, depth: np.ndarray, intrinsics, cfg: LiftConfig) -> H
     k = cfg.palm_length_m / palm_units
     rel = k * np.asarray(hand.relative_z, float)
     measured = np.isfinite(z_meas)
-    # Reject depths off the hand's shape (a joint whose window hit only the object or table
-    # behind it): residual against the relative-z model anchored on the median.
+    # Reject depths off the hand's shape (a joint hidden behind another finger or the object,
+    # or whose window saw only what lies behind it): residual against the relative-z model
+    # anchored on the median.
     for _ in range(2):
         if measured.sum() == 0:
             break

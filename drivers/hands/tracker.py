@@ -7,6 +7,7 @@ import base64
 import json
 import os
 import subprocess
+import tempfile
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -79,6 +80,7 @@ class MediaPipeHands:
         self.cfg = cfg
         self._proc: subprocess.Popen | None = None
         self._next_id = 0
+        self._log = None
         self.info: dict = {}
 
     @property
@@ -99,14 +101,22 @@ class MediaPipeHands:
         env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME", "VIRTUAL_ENV")}
         env.setdefault("GLOG_minloglevel", "2")
         env.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+        # The worker's log (TFLite, absl) goes to a temporary file, quoted when the worker fails.
+        self._log = tempfile.TemporaryFile()
         self._proc = subprocess.Popen([str(self.python), str(WORKER), "--settings", json.dumps(settings)],
-                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._log,
                                       text=True, bufsize=1, env=env)
         self.info = self._read_line(self.cfg.start_timeout_s)
         if not self.info.get("ready"):
             self.stop()
             raise HandTrackerUnavailable(f"hand worker did not start: {self.info}")
         return self
+
+    def _log_tail(self, n: int = 400) -> str:
+        if self._log is None:
+            return ""
+        self._log.seek(0)
+        return self._log.read().decode("utf-8", "replace")[-n:].strip()
 
     def stop(self) -> None:
         proc, self._proc = self._proc, None
@@ -179,9 +189,9 @@ class MediaPipeHands:
             raise HandTrackerUnavailable(f"hand worker did not answer within {timeout:.0f} s")
         line = box[0]
         if not line:
-            code = proc.poll()
+            code = proc.wait(timeout=5)
             self._proc = None
-            raise HandTrackerUnavailable(f"hand worker exited (code {code})")
+            raise HandTrackerUnavailable(f"hand worker exited (code {code}): {self._log_tail()}")
         try:
             return json.loads(line)
         except json.JSONDecodeError as e:
