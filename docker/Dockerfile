@@ -11,7 +11,9 @@ COPY drivers ./drivers
 COPY config ./config
 COPY docs/schemas ./docs/schemas
 COPY docker/cell.docker.yaml ./docker/cell.docker.yaml
-RUN pip install --no-cache-dir -e . && useradd --system --uid 1000 cell && mkdir -p /data && chown cell /data
+# /app/.cache: the collision area's sphere-decomposition cache (written at first start)
+RUN pip install --no-cache-dir -e . && useradd --system --uid 1000 cell && mkdir -p /data /app/.cache \
+        && chown cell /data /app/.cache
 USER cell
 VOLUME /data
 # Zenoh client of the router (docker/compose.yaml); DB on the volume.

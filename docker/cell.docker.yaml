@@ -22,19 +22,26 @@ jobs:
   max_queue: 100                # queued jobs beyond this are refused (queue_full)
   max_payload_bytes: 1048576    # larger query payloads are refused (payload_too_large)
   progress_min_interval_s: 0.1  # at most one progress message per job per interval (except stage changes)
-sim:
-  object: sim_soup_can          # YCB-like object on the table: sim_soup_can | sim_sugar_box
-  seed: 0                       # object pose and camera noise
+sim:                            # the built-in simulated cell (cell run-sim, cell serve --sim)
+  object: builtin_mug           # procedural part of cell/builtin.py on the table: builtin_mug | builtin_box
+  seed: 0                       # part placements and camera noise
   table_z: -0.33                # table top in the robot base frame [m] (base = J2 height, 0.330 above base_link)
-  camera_height: 0.7            # sim camera above the table, looking down [m]
-  camera_noise: 0.001           # depth noise, std [m]
-  camera_points: 6000           # points in one simulated depth frame
-  pose_x: [0.38, 0.46]          # object position range on the table [m]
-  pose_y: [-0.08, 0.08]
+  part_pose: [0.42, 0.0, 0.0]   # feeder's nominal part placement: x, y [m] (base frame), yaw [rad]
+  part_jitter: [0.01, 0.01, 0.1]  # each new part lands within +-x, +-y [m], +-yaw [rad] of it (uniform)
+  camera: camera.yaml           # sim RGB-D camera: its `sim` section and camera2base (= camera to table frame)
   dt: 0.008                     # controller cycle [s] (J519 at 125 Hz)
-  time_scale: 1.0               # 1 = stream in real time; <1 streams faster (tests)
-  pregrasp_offset: 0.10         # approach distance before the grasp [m]
-  lift_height: 0.10             # lift after closing [m]
-  post_rotate_angle: 1.5708     # wrist rotation after the lift [rad]
-  vel_scale: 0.5                # fraction of the joint speed limits used by the sim trajectory
-  robot: sim                    # execute-stage robot backend: sim | stream_motion (J519 simulator)
+  time_scale: 1.0               # 1 = the sim controller runs in real time; <1 = as fast as the CPU allows (tests)
+  robot: sim                    # execute-stage driver: sim (in-process J519 controller) | stream_motion (UDP J519 simulator)
+localise:                       # re-localising the known part: ICP from the expected pose, global registration fallback
+  enabled: true                 # false: always FPFH+RANSAC+ICP (config/perception.yaml)
+  crop_margin_m: 0.02           # crop = bounding sphere of the part at the guess + this [m]
+  keep_above_m: 0.005           # points within this of the (calibrated) table plane are table [m]
+  centre_passes: 2              # centroid pre-alignments of the guess within the table plane
+  voxel_m: 0.004                # scene voxel for the ICP [m]
+  distances_m: [0.02, 0.008, 0.004]  # max correspondence distance per coarse-to-fine pass [m]
+  iterations: 10                # ICP iterations per pass
+  min_fitness: 0.97             # accept the fast path only above this share of crop points fitted ...
+  max_rmse_m: 0.0018            # ... with an inlier RMSE below this [m] ...
+  min_points: 150               # ... over at least this many crop points; else global registration
+grasp:
+  require_force_closure: true   # a collision-free grasp without force closure fails the job

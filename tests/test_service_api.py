@@ -63,13 +63,13 @@ def test_submit_progress_result_and_idempotency(cell):
     c.subscribe("jobs/j-1/progress", prog)
     c.subscribe("jobs/j-1/result", res)
     c.subscribe("state", states)
-    acc = c.submit("sim_soup_can", "demo-sim_soup_can", job="j-1")
+    acc = c.submit("builtin_mug", "demo-builtin_mug", job="j-1")
     schemas.validate("job_accept", acc)
     assert acc == {"ok": True, "job": "j-1", "status": "queued", "duplicate": False}
-    again = c.submit("sim_soup_can", "demo-sim_soup_can", job="j-1")
+    again = c.submit("builtin_mug", "demo-builtin_mug", job="j-1")
     assert again["duplicate"] is True
     with pytest.raises(RemoteError) as e:
-        c.submit("sim_soup_can", "demo-sim_soup_can", job="j-1", options={"speed": 0.5})
+        c.submit("builtin_mug", "demo-builtin_mug", job="j-1", options={"speed": 0.5})
     assert e.value.code == "job_conflict"
     result = res.wait_for(lambda r: True)
     schemas.validate("job_result", result)
@@ -98,34 +98,59 @@ def test_submit_progress_result_and_idempotency(cell):
     assert np.linalg.norm(g2b[:2, 3] - true_xy) < 0.02
 
 
+def _rim_pinch_landmarks() -> np.ndarray:
+    """A synthetic left hand pinching the mug from above (mug frame): placed so that its hand
+    plane (the thumb-index plane the skill is built from) has the approach straight down and the
+    closing axis along mug y, the fingertips 15 mm below the rim on either side of the body."""
+    from cell.builtin import MUG, synthetic_hand
+    from cell.grasp.skill import fit_hand_plane
+    from cell.transforms import make_transform, transform_points
+
+    hand = synthetic_hand(2 * MUG["radius"] + 0.012)
+    plane2hand = fit_hand_plane(hand, "left").hand2object
+    z, y = np.array([0.0, 0.0, -1.0]), np.array([0.0, 1.0, 0.0])
+    plane2object = make_transform(np.column_stack([np.cross(y, z), y, z]), np.zeros(3))
+    hand2object = plane2object @ np.linalg.inv(plane2hand)
+    lm = transform_points(hand2object, hand)
+    tips = (lm[4] + lm[8]) / 2
+    return lm + (np.array([0.0, 0.0, MUG["height"] - 0.015]) - tips)
+
+
 def test_teach_demos_and_inline_demo_job(cell):
     """teach (contact and hand landmarks) -> demo id and skill; list and fetch; a job with an
     inline demonstration passes through the teach state first."""
+    from cell.grasp.skill import fit_hand_plane
+
     svc, c = cell
     schemas = default_schemas()
-    demo = {"kind": "contact", "object": "sim_soup_can", "id": "side-grasp",
-            "contact": {"center": [0.0, 0.0, 0.02], "radius": 0.02}, "approach": [0, 0, -1]}
+    # a contact region painted around the rim, approached from above
+    demo = {"kind": "contact", "object": "builtin_mug", "id": "side-grasp",
+            "contact": {"center": [0.0, 0.0, 0.08], "radius": 0.045}, "approach": [0, 0, -1],
+            "closing_axis": [0, 1, 0]}
     r = c.teach(demo)
     schemas.validate("teach_reply", r)
     assert r["demo"] == "side-grasp" and r["skill"]["approach"] == [0.0, 0.0, -1.0]
+    assert r["skill"]["n_contact"] > 100
     assert c.teach(demo)["demo"] == "side-grasp"  # same demo again: idempotent
     with pytest.raises(RemoteError) as e:
         c.teach({**demo, "approach": [0, 0, 1]})
     assert e.value.code == "demo_exists"
-    # hand landmarks in the camera frame: a pinch across the can top, from the true pose
+    # hand landmarks in the camera frame (from the true pose of the part): the service localises
+    # the part in a frame that shows the hand, and maps the landmarks back into the part frame
     sc = svc.stages.scene
     obj2cam = np.linalg.inv(sc.camera2base) @ sc.object2base
-    lm_obj = np.zeros((21, 3)) + [0.0, 0.0, 0.12]
-    lm_obj[4] = [0.0, -0.036, 0.03]  # thumb tip
-    lm_obj[8] = [0.0, 0.036, 0.03]  # index tip
-    lm_obj[5], lm_obj[17] = [0.0, 0.03, 0.10], [0.0, -0.03, 0.10]
+    lm_obj = _rim_pinch_landmarks()
     lm_cam = (obj2cam[:3, :3] @ lm_obj.T).T + obj2cam[:3, 3]
-    r = c.teach({"kind": "hand", "object": "sim_soup_can", "landmarks": lm_cam.tolist()})
-    assert r["skill"]["approach"][2] < -0.9  # from above, as demonstrated
-    assert abs(r["skill"]["aperture"] - 0.072) < 0.01
+    r = c.teach({"kind": "hand", "object": "builtin_mug", "landmarks": lm_cam.tolist(), "handedness": "left"})
+    demonstrated = fit_hand_plane(lm_obj, "left").approach
+    angle = np.degrees(np.arccos(np.clip(np.dot(r["skill"]["approach"], demonstrated), -1, 1)))
+    assert angle < 1.0, f"taught approach {angle:.2f} deg off the demonstrated one"
+    assert np.allclose(r["skill"]["landmarks_object"], lm_obj, atol=0.002)  # localisation error < 2 mm
+    assert abs(r["skill"]["aperture"] - np.linalg.norm(lm_obj[4] - lm_obj[8])) < 1e-6
+    assert r["skill"]["localisation"]["method"] == "fast"
     demos = c.demos()
     schemas.validate("demo_list", demos)
-    assert {d["id"] for d in demos} >= {"demo-sim_soup_can", "side-grasp", r["demo"]}
+    assert {d["id"] for d in demos} >= {"demo-builtin_mug", "side-grasp", r["demo"]}
     one = c.demo("side-grasp")
     schemas.validate("demo", one)
     with pytest.raises(RemoteError) as e:
@@ -133,21 +158,38 @@ def test_teach_demos_and_inline_demo_job(cell):
     assert e.value.code == "unknown_demo"
     states = Recorder()
     c.subscribe("state", states)
-    out = c.run_job("sim_soup_can", demo, timeout=30)
+    out = c.run_job("builtin_mug", demo, timeout=30)
     assert out["status"] == "succeeded", out
     seq = [s["state"] for s in states.items]
     assert seq[:2] == ["teach", "localise"] and seq[-1] == "idle"
+    # the taught hand skill runs too (a pinch across the body from above)
+    hand_job = c.run_job("builtin_mug", r["demo"], timeout=30)
+    assert hand_job["status"] == "succeeded", hand_job
+
+
+def test_teach_refuses_bad_demonstrations(cell):
+    """Named errors for a region off the part and for a degenerate hand; nothing is stored."""
+    svc, c = cell
+    with pytest.raises(RemoteError) as e:
+        c.teach({"kind": "contact", "object": "builtin_mug", "contact": {"center": [0.3, 0.0, 0.0], "radius": 0.01},
+                 "approach": [0, 0, -1]})
+    assert e.value.code == "empty_contact_region"
+    with pytest.raises(RemoteError) as e:
+        c.teach({"kind": "hand", "object": "builtin_mug", "landmarks": [[0.0, 0.0, 0.5]] * 21})
+    assert e.value.code == "invalid_demonstration"
+    assert {d["id"] for d in c.demos()} == {"demo-builtin_mug"}
+    assert c.state()["state"] == "idle"
 
 
 def test_unknown_object_and_demo_are_refused(cell):
     svc, c = cell
     with pytest.raises(RemoteError) as e:
-        c.submit("sim_banana", "demo-sim_soup_can")
+        c.submit("sim_banana", "demo-builtin_mug")
     assert e.value.code == "unknown_object"
     with pytest.raises(RemoteError) as e:
-        c.submit("sim_soup_can", "nope")
+        c.submit("builtin_mug", "nope")
     assert e.value.code == "unknown_demo"
-    ok, body = c.query_raw("jobs/submit", json.dumps({"object": "sim_soup_can", "demo": "x", "extra": 1}))[0]
+    ok, body = c.query_raw("jobs/submit", json.dumps({"object": "builtin_mug", "demo": "x", "extra": 1}))[0]
     assert not ok and body["error"] == "invalid_payload" and "extra" in body["message"]
 
 
@@ -155,8 +197,8 @@ def test_hold_keeps_jobs_queued_and_cancel_queued(cell):
     """hold: submitted jobs stay queued; cancel of a queued job; unhold runs the rest."""
     svc, c = cell
     c.command("hold")
-    c.submit("sim_soup_can", "demo-sim_soup_can", job="q1")
-    c.submit("sim_soup_can", "demo-sim_soup_can", job="q2")
+    c.submit("builtin_mug", "demo-builtin_mug", job="q1")
+    c.submit("builtin_mug", "demo-builtin_mug", job="q2")
     assert c.job("q1")["status"] == "queued"
     assert c.cancel("q1")["status"] == "cancelled"
     res = Recorder()

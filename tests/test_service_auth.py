@@ -24,17 +24,17 @@ def test_only_command_principals_start_jobs(secure_cell):
         assert viewer.state()["state"] == "idle"  # reading is allowed
         assert viewer.demos()
         for key in ("jobs/submit", "cmd/stop", "cmd/abort", "teach", "jobs/x/cancel"):
-            body = '{"object": "sim_soup_can", "demo": "demo-sim_soup_can"}' if key == "jobs/submit" else None
+            body = '{"object": "builtin_mug", "demo": "demo-builtin_mug"}' if key == "jobs/submit" else None
             assert viewer.query_raw(key, body) == [], key  # denied by the ACL: no reply at all
         with pytest.raises(ServiceUnavailable, match="access denied"):
-            viewer.submit("sim_soup_can", "demo-sim_soup_can", job="v1")
+            viewer.submit("builtin_mug", "demo-builtin_mug", job="v1")
     assert svc.store.queued_jobs() == [] and svc.executor.sm.state == "idle"
     with pytest.raises(ServiceUnavailable, match="cannot open"):
         CellClient(svc.endpoint, "cell1", "mes", "wrong-password")
     with pytest.raises(ServiceUnavailable, match="cannot open"):
         CellClient(svc.endpoint, "cell1")  # no credentials at all
     with connect(svc, "mes", pw["mes"]) as mes:
-        res = mes.run_job("sim_soup_can", "demo-sim_soup_can", job="m1", timeout=30)
+        res = mes.run_job("builtin_mug", "demo-builtin_mug", job="m1", timeout=30)
         assert res["status"] == "succeeded"
     with connect(svc, "pendant", pw["pendant"]) as pendant:
         assert pendant.command("stop")["state"] == "stopped"

@@ -24,10 +24,10 @@ TARGETS = {
     "cmd/reset": ("command_request", {"source": "s"}),
     "cmd/hold": ("command_request", {}),
     "cmd/unhold": ("command_request", {}),
-    "teach": ("teach_request", {"kind": "contact", "object": "sim_soup_can", "contact": {"center": [0, 0, 0.03], "radius": 0.02}, "approach": [0, 0, -1]}),
+    "teach": ("teach_request", {"kind": "contact", "object": "builtin_mug", "contact": {"center": [0, 0, 0.08], "radius": 0.045}, "approach": [0, 0, -1]}),
     "demos": ("command_request", {}),
-    "demos/demo-sim_soup_can": ("command_request", {}),
-    "jobs/submit": ("job_submit", {"object": "sim_soup_can", "demo": "demo-sim_soup_can", "job": "fz", "options": {"speed": 0.5}}),
+    "demos/demo-builtin_mug": ("command_request", {}),
+    "jobs/submit": ("job_submit", {"object": "builtin_mug", "demo": "demo-builtin_mug", "job": "fz", "options": {"speed": 0.5}}),
     "jobs/fz": ("command_request", {}),
     "jobs/fz/cancel": ("job_cancel", {"reason": "r"}),
     "jobs/fz/result": ("command_request", {}),
@@ -121,5 +121,5 @@ def test_fuzz_every_query_key(cell):
     st = c.state()
     assert st["state"] == "idle" and st["job"] is None
     assert svc.store.queued_jobs() == [] and svc.store.list_demos() == demos0
-    assert np.array_equal(svc.stages.robot.joints(), q0) and svc.stages.robot.log == []
+    assert np.array_equal(svc.stages.robot.joints(), q0) and svc.stages.robot.model.commands == []
     print(f"fuzz: {total} malformed queries in {elapsed:.1f} s ({total / elapsed:.0f}/s)")

@@ -24,11 +24,9 @@ def hil_cell(request, tmp_path):
 def _moving_commands_after(backend, svc, t: float) -> tuple[int, int]:
     """(setpoints that still moved the arm after perf_counter time t, moving setpoints in the
     0.1 s before t)."""
-    robot = svc.stages.robot
-    if backend == "stream_motion":
-        recs = [(c.t, np.array(c.positions[:6])) for c in robot.simulator.model.commands]
-    else:
-        recs = [(tw, q) for tw, _, q in robot.log]
+    # both backends run the robot area's controller model (in-process or behind UDP); its command
+    # log holds every setpoint the arm received, stamped with perf_counter in real-time mode
+    recs = [(c.t, np.array(c.positions[:6])) for c in svc.stages.robot.model.commands]
     moved = before = 0
     for (t0, q0), (t1, q1) in zip(recs, recs[1:]):
         step = int(np.abs(q1 - q0).max() > 1e-6)
@@ -44,15 +42,15 @@ def test_mes_job_state_sequence(hil_cell):
     backend, svc, mes = hil_cell
     states = Recorder()
     mes.subscribe("state", states)
-    res = mes.run_job("sim_soup_can", "demo-sim_soup_can", job="hil-1", timeout=60)
+    res = mes.run_job("builtin_mug", "demo-builtin_mug", job="hil-1", timeout=60)
     assert res["status"] == "succeeded", res
     states.wait_for(lambda s: s["state"] == "idle")
     assert [s["state"] for s in states.items] == SEQUENCE
     assert res["stages"]["execute"]["cycles"] > 100
-    if backend == "stream_motion":
-        model = svc.stages.robot.simulator.model
-        assert model.stats.commands > 200 and not model.stats.alarms
-        assert res["stages"]["execute"]["backend"] == "stream_motion"
+    assert res["stages"]["post_rotate"]["segments"] == ["rotate", "return"]
+    model = svc.stages.robot.model
+    assert model.stats.commands > 200 and not model.stats.alarms
+    assert res["stages"]["execute"]["backend"] == backend
 
 
 def test_abort_during_execute_stops_within_two_cycles(hil_cell):
@@ -61,7 +59,7 @@ def test_abort_during_execute_stops_within_two_cycles(hil_cell):
     mes.subscribe("state", states)
     res = Recorder()
     mes.subscribe("jobs/hil-2/result", res)
-    mes.submit("sim_soup_can", "demo-sim_soup_can", job="hil-2")
+    mes.submit("builtin_mug", "demo-builtin_mug", job="hil-2")
     states.wait_for(lambda s: s["state"] == "execute", timeout=30)
     time.sleep(0.4)  # well into the approach motion
     t_sent = time.perf_counter()
@@ -83,4 +81,4 @@ def test_abort_during_execute_stops_within_two_cycles(hil_cell):
     assert mes.command("reset")["state"] == "stopped"
     assert mes.command("reset")["state"] == "idle"
     # the next job plans from wherever the abort left the arm
-    assert mes.run_job("sim_soup_can", "demo-sim_soup_can", timeout=60)["status"] == "succeeded"
+    assert mes.run_job("builtin_mug", "demo-builtin_mug", timeout=60)["status"] == "succeeded"

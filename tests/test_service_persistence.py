@@ -58,11 +58,12 @@ def test_kill_9_and_restart(tmp_path):
     try:
         with CellClient(listen, "cell1", retry_s=30) as mes:
             mes.wait_alive(30)
-            taught = mes.teach({"kind": "contact", "object": "sim_soup_can", "id": "kept",
-                                "contact": {"center": [0, 0, 0.03], "radius": 0.02}, "approach": [0, 0, -1]})
+            taught = mes.teach({"kind": "contact", "object": "builtin_mug", "id": "kept",
+                                "contact": {"center": [0, 0, 0.08], "radius": 0.045}, "approach": [0, 0, -1],
+                                "closing_axis": [0, 1, 0]})
             states = Recorder()
             mes.subscribe("state", states)
-            mes.submit("sim_soup_can", "kept", job="k1")
+            mes.submit("builtin_mug", "kept", job="k1")
             states.wait_for(lambda s: s["state"] == "execute", timeout=30)
             os.kill(proc.pid, signal.SIGKILL)
             proc.wait(10)
@@ -74,16 +75,16 @@ def test_kill_9_and_restart(tmp_path):
         with CellClient(listen, "cell1", retry_s=30) as mes:
             mes.wait_alive(30)
             ids = {d["id"] for d in mes.demos()}
-            assert {"kept", "demo-sim_soup_can"} <= ids
+            assert {"kept", "demo-builtin_mug"} <= ids
             assert mes.demo("kept")["skill"] == taught["skill"]
             st = mes.job("k1")
             assert st["status"] == "interrupted" and st["stage"] == "execute"
             state = mes.state()
             assert state["state"] == "stopped" and state["detail"]["recovered_interrupted"] == ["k1"]
-            again = mes.submit("sim_soup_can", "kept", job="k1")  # idempotent: same job, not re-run
+            again = mes.submit("builtin_mug", "kept", job="k1")  # idempotent: same job, not re-run
             assert again["duplicate"] and again["status"] == "interrupted"
             assert mes.command("reset")["state"] == "idle"
-            assert mes.run_job("sim_soup_can", "kept", job="k2", timeout=60)["status"] == "succeeded"
+            assert mes.run_job("builtin_mug", "kept", job="k2", timeout=60)["status"] == "succeeded"
     finally:
         proc.send_signal(signal.SIGTERM)
         try:

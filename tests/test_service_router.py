@@ -33,10 +33,10 @@ def test_router_acl_from_docker_config(tmp_path):
     svc = CellService(cfg, build_stages(cfg, sim=True), endpoint).start()
     try:
         with connect(svc, "mes", pw["mes"]) as mes:
-            assert mes.run_job("sim_soup_can", "demo-sim_soup_can", job="r1", timeout=30)["status"] == "succeeded"
+            assert mes.run_job("builtin_mug", "demo-builtin_mug", job="r1", timeout=30)["status"] == "succeeded"
         with connect(svc, "viewer", pw["viewer"]) as viewer:
             assert viewer.job("r1")["status"] == "succeeded"
-            assert viewer.query_raw("jobs/submit", json.dumps({"object": "sim_soup_can", "demo": "demo-sim_soup_can"})) == []
+            assert viewer.query_raw("jobs/submit", json.dumps({"object": "builtin_mug", "demo": "demo-builtin_mug"})) == []
             assert viewer.query_raw("cmd/stop") == []
         assert svc.executor.sm.state == "idle" and svc.store.queued_jobs() == []
     finally:

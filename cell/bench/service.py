@@ -2,7 +2,9 @@
 
 - state query round trip over real Zenoh on loopback (client session -> service session),
 - compute per job (localise + plan + escape + trajectory) from the job results of N jobs
-  submitted through the API (the sim robot streams at ``--time-scale`` of real time).
+  submitted through the API on the simulated cell running the real pipeline (sim camera render
+  booked separately as ``capture_ms``; the sim controller runs as fast as the CPU allows with
+  ``--time-scale`` < 1). Each job is a new part from the feeder (``sim.part_jitter``).
 Targets: state query p50 <= 1 ms; compute median <= 150 ms.
 """
 
@@ -20,7 +22,8 @@ def add_arguments(p) -> None:
     p.add_argument("--config", default="cell.yaml")
     p.add_argument("--queries", type=int, default=2000, help="state queries to time")
     p.add_argument("--jobs", type=int, default=20, help="jobs to run for the compute figure")
-    p.add_argument("--time-scale", type=float, default=0.05, help="sim robot clock (fraction of real time)")
+    p.add_argument("--time-scale", type=float, default=0.05,
+                   help="sim controller clock: >= 1 real time, < 1 as fast as the CPU allows")
     p.add_argument("--json", help="write the numbers to this JSON file")
 
 
@@ -51,13 +54,25 @@ def run(args) -> int:
             results = [c.run_job(cfg.sim.object, f"demo-{cfg.sim.object}", timeout=120)
                        for _ in range(args.jobs)]
     ok = [r for r in results if r["status"] == "succeeded"]
-    stage = {k: statistics.median(r["timings"][k] for r in ok)
-             for k in ("localise_ms", "plan_ms", "escape_ms", "trajectory_ms", "compute_ms")} if ok else {}
+    keys = ("localise_ms", "plan_ms", "escape_ms", "trajectory_ms", "compute_ms", "capture_ms")
+    stage = {k: statistics.median(r["timings"].get(k, 0.0) for r in ok) for k in keys} if ok else {}
+    methods: dict[str, int] = {}
+    for r in ok:
+        m = r["stages"]["localise"].get("method", "?")
+        methods[m] = methods.get(m, 0) + 1
+    compute = sorted(r["timings"]["compute_ms"] for r in ok)
     out = {
         "state_query_ms": {"p50": statistics.median(rtt), "p90": _pct(rtt, 0.9), "p99": _pct(rtt, 0.99),
                            "n": len(rtt)},
         "compute_per_job_ms": {"median": stage.get("compute_ms"), "stages_median": stage,
-                               "jobs": len(results), "succeeded": len(ok)},
+                               "p90": _pct(compute, 0.9) if compute else None,
+                               "max": compute[-1] if compute else None,
+                               "jobs": len(results), "succeeded": len(ok),
+                               "localise_methods": methods,
+                               "failed": [{k: r.get(k) for k in ("job", "status", "error", "message")}
+                                          for r in results if r["status"] != "succeeded"]},
+        "pipeline": "real: PartLocaliser (ICP fast path, FPFH+RANSAC fallback), LfD-ISF, collision loop "
+                    "(Fig. 1), plan_grasp_motion + check_trajectory, J519 sim driver",
         "targets": {"state_query_p50_ms": 1.0, "compute_median_ms": 150.0},
     }
     out["pass"] = bool(ok) and out["state_query_ms"]["p50"] <= 1.0 and stage["compute_ms"] <= 150.0
@@ -65,9 +80,12 @@ def run(args) -> int:
     print(f"state query over Zenoh loopback: p50 {q['p50']:.3f} ms, p90 {q['p90']:.3f} ms, "
           f"p99 {q['p99']:.3f} ms (n={q['n']}; target p50 <= 1 ms)")
     if ok:
-        print(f"compute per job (localise+plan+escape+trajectory): median {stage['compute_ms']:.1f} ms "
-              f"[localise {stage['localise_ms']:.1f}, plan {stage['plan_ms']:.1f}, escape {stage['escape_ms']:.1f}, "
-              f"trajectory {stage['trajectory_ms']:.1f}] over {len(ok)}/{len(results)} jobs (target <= 150 ms)")
+        c = out["compute_per_job_ms"]
+        print(f"compute per job (localise+plan+escape+trajectory): median {stage['compute_ms']:.1f} ms, "
+              f"p90 {c['p90']:.1f}, max {c['max']:.1f} [medians: localise {stage['localise_ms']:.1f}, "
+              f"plan {stage['plan_ms']:.1f}, escape {stage['escape_ms']:.1f}, trajectory {stage['trajectory_ms']:.1f}] "
+              f"over {len(ok)}/{len(results)} jobs (target <= 150 ms)")
+        print(f"localisation: {methods}; camera capture (sim render, not compute) median {stage['capture_ms']:.0f} ms")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(out, indent=2))

@@ -36,16 +36,20 @@ def build_stages(cfg: CellConfig, sim: bool) -> CellStages:
     if not sim:
         raise ConfigError("the hardware cell (camera + robot stages) is not wired into the service "
                           "in this build; run with --sim")
+    from .robot_adapter import J519SimRobot, SimDriverRobot
     from .simcell import SimCell
 
-    robot = None
     if cfg.sim.robot == "stream_motion":
-        from .robot_adapter import J519SimRobot
-
         robot = J519SimRobot.start(cfg.sim)
-    elif cfg.sim.robot != "sim":
+    elif cfg.sim.robot == "sim":
+        robot = SimDriverRobot.start(cfg.sim)
+    else:
         raise ConfigError(f"sim.robot must be sim or stream_motion, not {cfg.sim.robot!r}")
-    return SimCell(cfg.sim, robot=robot)
+    try:
+        return SimCell(cfg.sim, robot=robot, localise=cfg.localise, grasp=cfg.grasp)
+    except BaseException:
+        robot.close()
+        raise
 
 
 class CellService:
@@ -148,6 +152,14 @@ def run_sim(cfg: CellConfig, listen: str | None = None, db: str | None = None, s
         cfg = dataclasses.replace(cfg, auth=dataclasses.replace(
             cfg.auth, enabled=True, dictionary_file=str(Path(tmp.name) / "credentials.txt")))
         user, password = "mes", pw["mes"]
+    lock = threading.Lock()
+    raw_out = out
+
+    def out(line: str) -> None:  # noqa: F811  (Zenoh callback threads print concurrently)
+        with lock:
+            raw_out(line)
+
+    out(f"[cell] building the simulated cell: part {cfg.sim.object}, robot driver {cfg.sim.robot} ...")
     stages = build_stages(cfg, sim=True)
     obj = obj or cfg.sim.object
     demo = demo or f"demo-{obj}"
@@ -172,11 +184,23 @@ def run_sim(cfg: CellConfig, listen: str | None = None, db: str | None = None, s
                 time.sleep(0.1)  # let the last state publication arrive before printing the result
             g = res.get("grasp") or {}
             tm = res.get("timings", {})
+            loc = (res.get("stages") or {}).get("localise") or {}
             out(f"[result] job {res['job']}: {res['status']}"
-                + (f"; grasp width {1000 * g['width']:.1f} mm, score {g.get('score', 0):.2f}" if g else "")
-                + (f"; compute {tm.get('compute_ms', 0):.0f} ms (localise+plan+escape+trajectory),"
-                   f" job {tm.get('total_ms', 0) / 1000:.2f} s" if tm else "")
                 + (f"; {res.get('error')}: {res.get('message')}" if res["status"] != "succeeded" else ""))
+            if loc:
+                out(f"[result] localise: {loc.get('method', '?')} registration, fitness {loc.get('fitness', 0):.3f}, "
+                    f"RMSE {1000 * loc.get('fit_rmse', 0):.2f} mm over {loc.get('n_points', 0)} points")
+            if g:
+                pads = "; ".join("(" + ", ".join(f"{1000 * v:.1f}" for v in p["center"]) + ")" for p in g.get("pads", []))
+                out(f"[result] grasp: {g.get('method', '?')}, opening {1000 * g['width']:.1f} mm, "
+                    f"E_total {g.get('E_total_mm', float('nan')):.2f} mm, score {g.get('score', 0):.2f}, "
+                    f"collision-free {g.get('collision_free')}, force closure {g.get('force_closure')}"
+                    + (f"; pads at {pads} mm (object frame)" if pads else ""))
+            if tm:
+                out(f"[result] compute {tm.get('compute_ms', 0):.1f} ms = localise {tm.get('localise_ms', 0):.1f}"
+                    f" + plan {tm.get('plan_ms', 0):.1f} + escape {tm.get('escape_ms', 0):.1f}"
+                    f" + trajectory {tm.get('trajectory_ms', 0):.1f}; camera capture (sim render)"
+                    f" {tm.get('capture_ms', 0):.0f} ms; job {tm.get('total_ms', 0) / 1000:.2f} s")
             out(f"[done] {time.perf_counter() - t0:.2f} s wall")
             return 0 if res["status"] == "succeeded" else 1
     finally:

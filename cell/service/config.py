@@ -7,6 +7,8 @@ from pathlib import Path
 
 from cell.config import load_dataclass
 
+from .localiser import FastPathConfig
+
 
 @dataclass(frozen=True)
 class BusConfig:
@@ -49,23 +51,31 @@ class JobsConfig:
 
 @dataclass(frozen=True)
 class SimConfig:
-    """The built-in simulated cell: sim robot, sim camera, one object on a table, one demo."""
+    """The built-in simulated cell: a procedural part presented on a table by a (simulated)
+    feeder, the perception area's sim RGB-D camera, and a simulated robot controller.
 
-    object: str = "sim_soup_can"
+    ``part_pose`` is the feeder's nominal placement (x, y [m] in the robot base frame, yaw about
+    the table normal [rad]); each new part lands within ``part_jitter`` (±x, ±y [m], ±yaw [rad],
+    uniform) of it. The table frame of the sim camera (``config/camera.yaml`` ``camera2base``)
+    has its origin at the nominal position on the table top, ``table_z`` in the base frame.
+    """
+
+    object: str = "builtin_mug"
     seed: int = 0
     table_z: float = -0.33
-    camera_height: float = 0.7
-    camera_noise: float = 0.001
-    camera_points: int = 6000
-    pose_x: tuple[float, float] = (0.38, 0.46)
-    pose_y: tuple[float, float] = (-0.08, 0.08)
+    part_pose: tuple[float, float, float] = (0.42, 0.0, 0.0)
+    part_jitter: tuple[float, float, float] = (0.01, 0.01, 0.1)
+    camera: str = "camera.yaml"  # sim camera intrinsics, noise and pose (its ``sim`` section)
     dt: float = 0.008
-    time_scale: float = 1.0  # 1 = real time; 0.1 = streaming 10x faster than real time
-    pregrasp_offset: float = 0.10
-    lift_height: float = 0.10
-    post_rotate_angle: float = 1.5708
-    vel_scale: float = 0.5
+    time_scale: float = 1.0  # 1 = the controller runs in real time; < 1: as fast as the CPU allows
     robot: str = "sim"  # robot backend for the execute stage: "sim" or "stream_motion"
+
+
+@dataclass(frozen=True)
+class GraspStageConfig:
+    """Acceptance of a planned grasp by the service."""
+
+    require_force_closure: bool = True  # a collision-free grasp without force closure fails the job
 
 
 @dataclass(frozen=True)
@@ -77,6 +87,8 @@ class CellConfig:
     auth: AuthConfig = field(default_factory=AuthConfig)
     jobs: JobsConfig = field(default_factory=JobsConfig)
     sim: SimConfig = field(default_factory=SimConfig)
+    localise: FastPathConfig = field(default_factory=FastPathConfig)
+    grasp: GraspStageConfig = field(default_factory=GraspStageConfig)
 
 
 def load_cell_config(path: str | Path = "cell.yaml") -> CellConfig:

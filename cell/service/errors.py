@@ -115,3 +115,23 @@ class StageFault(ServiceError):
     """Equipment failure during a stage (robot driver, camera): the cell goes to ``fault``."""
 
     code = "stage_fault"
+
+
+class GraspNotForceClosure(CellError):
+    """The planned, collision-free grasp fails the collision area's force-closure test
+    (``grasp.require_force_closure``): the job fails, the cell stays idle."""
+
+    code = "grasp_not_force_closure"
+
+
+def _localisation_failed():
+    from cell.perception.errors import LocalisationFailed
+
+    return LocalisationFailed
+
+
+class PoseNotConfirmed(_localisation_failed()):
+    """The global registration's pose does not pass the service's ICP confirmation
+    (``localise`` thresholds and the depth-agreement check): no pose rather than a wrong one."""
+
+    code = "pose_not_confirmed"

@@ -52,18 +52,28 @@ class _Progress:
         self.span = {s: 100.0 * STAGE_WEIGHTS[s] / total for s in stages}
         self.percent = 0.0
         self.stage = stages[0]
+        self.last_message = ""
         self._publish = publish
         self._min_interval = min_interval
         self._last_t = 0.0
 
     def enter(self, stage: str, message: str) -> None:
         self.stage = stage
+        self.last_message = ""
         self.report(0.0, message, force=True)
+
+    def leave(self, stage: str) -> None:
+        """End of a stage: its last message (the stage's own summary, which the rate limit may
+        have held back) is always published, at the stage's final percentage."""
+        msg = self.last_message if self.last_message and self.last_message != f"{stage} started" else ""
+        self.report(1.0, msg or f"{stage} done", force=True)
 
     def report(self, fraction: float, message: str, force: bool = False) -> None:
         pct = min(100.0, self.base[self.stage] + self.span[self.stage] * fraction)
         pct = max(self.percent, round(pct, 2))
         now = time.monotonic()
+        if message:
+            self.last_message = message
         if not force and (pct == self.percent or now - self._last_t < self._min_interval):
             return
         self.percent, self._last_t = pct, now
@@ -122,11 +132,12 @@ class JobExecutor:
     def _on_transition(self, tr: Transition) -> None:
         snap = {"state": tr.target, "job": tr.job, "since": tr.since, "detail": tr.detail,
                 "held": self.sm.held, "trigger": tr.trigger, "previous": tr.source}
-        self._publish("state", snap)
         ev = {"kind": "transition", "t": tr.since, "job": tr.job, "trigger": tr.trigger,
               "from": tr.source, "to": tr.target, "detail": tr.detail}
-        self._publish("events", ev)
+        # persist before publishing: whatever a client saw must survive a crash
         self.store.add_event("transition", ev, tr.job)
+        self._publish("state", snap)
+        self._publish("events", ev)
 
     def event(self, kind: str, message: str, job: str | None = None, **extra) -> None:
         """Publish and persist a warning, fault or job event."""
@@ -299,16 +310,18 @@ class JobExecutor:
         loc = grasp = traj = None
         try:
             for i, stage in enumerate(stages):
+                # The job row names the stage before the transition is published, so a client that
+                # saw the state finds it in the store after a crash (kill -9 right after `execute`).
+                self.store.update_job(job, stage=stage, percent=prog.percent)
                 if i > 0:
                     try:
                         self.sm.fire("next", to=stage, job=job, expect=current)
                     except InvalidState:
                         raise JobCancelled("the cell left the job's stage", how=run.control.how or "stop")
                 current = stage
-                self.store.update_job(job, stage=stage, percent=prog.percent)
                 prog.enter(stage, f"{stage} started")
                 ctx.check()
-                t0 = time.perf_counter()
+                t0, d0 = time.perf_counter(), ctx.device_s
                 if stage == "teach":
                     skill = self.stages.teach(req["demo"], ctx)
                     demo_id = req["demo"].get("id") or f"job-{job}"
@@ -319,7 +332,7 @@ class JobExecutor:
                     if not inline:
                         skill = self.store.get_demo(req["demo"])["skill"]
                     loc = self.stages.localise(req["object"], ctx)
-                    info["localise"] = {"fit_rmse": loc.fit_rmse, "n_points": loc.n_points}
+                    info["localise"] = loc.info()
                 elif stage == "plan":
                     grasp = self.stages.plan(loc, skill, ctx)
                 elif stage == "escape":
@@ -336,8 +349,13 @@ class JobExecutor:
                         info["post_rotate"] = self.stages.post_rotate(loc, grasp, ctx)
                     else:
                         info["post_rotate"] = {"skipped": True}
-                timings[f"{stage}_ms"] = 1000 * (time.perf_counter() - t0)
-                ctx.progress(1.0, f"{stage} done")
+                # Time spent waiting for the camera (the sim camera's render) is hardware time,
+                # not the stage's compute: booked as capture_ms.
+                device = ctx.device_s - d0
+                timings[f"{stage}_ms"] = 1000 * (time.perf_counter() - t0 - device)
+                if device > 0:
+                    timings["capture_ms"] = timings.get("capture_ms", 0.0) + 1000 * device
+                prog.leave(stage)
             self.sm.fire("next", to="idle", job=None, expect="post_rotate", detail={"last_job": job})
         except JobCancelled as e:
             how = run.control.how or e.detail.get("how", "cancel")

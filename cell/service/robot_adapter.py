@@ -1,9 +1,17 @@
 """The execute-stage robot over the robot area's :class:`drivers.robot.RobotDriver`.
 
-``J519SimRobot.start(sim_cfg)`` runs the J519 UDP controller simulator on a free loopback port
-and connects the ``stream_motion`` backend to it, so the simulated cell streams over the real
-wire protocol. An abort calls ``driver.abort()`` from the thread that received the command (no
-polling delay); a cancel or stop calls the driver's controlled ``stop()``.
+Both simulated robots run the robot area's J519 client against its controller model, so every
+trajectory passes the driver's checks (``check_trajectory``, start tolerance, the wire-side
+per-cycle limits) and the controller's own:
+
+- ``SimDriverRobot.start(sim_cfg)``: the ``sim`` backend (in-process ``ControllerModel``, no
+  sockets); real time with ``sim.time_scale >= 1``, as fast as the CPU allows below;
+- ``J519SimRobot.start(sim_cfg)``: the J519 UDP controller simulator on a free loopback port and
+  the ``stream_motion`` backend talking to it over the real wire protocol.
+
+``robot.model`` is the controller model either way (its ``commands`` log is what the arm was
+sent). An abort calls ``driver.abort()`` from the thread that received the command (no polling
+delay); a cancel or stop calls the driver's controlled ``stop()``.
 """
 
 from __future__ import annotations
@@ -19,12 +27,18 @@ from .stages import StageContext
 class DriverRobot:
     """Adapts a connected ``RobotDriver`` to the simulated cell's robot port (``joints``, ``run``)."""
 
-    def __init__(self, driver, owned=()):
+    def __init__(self, driver, owned=(), model=None):
         self.driver = driver
+        self.model = model  # the controller model behind the driver (simulated robots)
         self._owned = list(owned)  # closed with the robot (e.g. the controller simulator)
 
     def joints(self) -> np.ndarray:
         return np.asarray(self.driver.read_joints(), dtype=float)
+
+    def wire_violation(self, traj):
+        """First controller-limit violation of ``traj`` on the wire (J2/J3 coupling), or None."""
+        check = getattr(self.driver, "wire_violation", None)
+        return None if check is None else check(traj)
 
     def run(self, traj, ctx: StageContext) -> dict:
         drv = self.driver
@@ -41,8 +55,9 @@ class DriverRobot:
                 if ctx.cancel_event.is_set() and not stop_sent:
                     drv.stop(timeout=0)
                     stop_sent = True
-                ctx.progress(min(1.0, (time.perf_counter() - t0) / max(traj.duration, 1e-3)),
-                             f"streaming, {traj.duration:.2f} s motion")
+                el = time.perf_counter() - t0
+                ctx.progress(min(1.0, el / max(traj.duration, 1e-3)),
+                             f"streaming {_segment_at(traj, el)}, {min(el, traj.duration):.1f}/{traj.duration:.1f} s")
                 handle._thread.join(0.02)
             res = handle.wait()
         finally:
@@ -51,6 +66,8 @@ class DriverRobot:
             raise JobCancelled("aborted during motion", how="abort", commands_sent=res.commands_sent)
         if res.outcome == "stopped":
             raise JobCancelled("stopped during motion", how="cancel", commands_sent=res.commands_sent)
+        ctx.progress(1.0, f"{res.commands_sent} setpoints streamed ({drv.backend}): "
+                          + ", ".join(s[0] for s in traj.segments))
         return {"cycles": res.commands_sent, "duration_s": res.duration_s,
                 "late_statuses": res.late_statuses, "backend": drv.backend}
 
@@ -60,6 +77,15 @@ class DriverRobot:
         finally:
             for o in self._owned:
                 o.close()
+
+
+def _segment_at(traj, t: float) -> str:
+    """Name of the trajectory segment at time ``t`` [s] (by the sample index)."""
+    k = min(int(t / traj.dt), len(traj.positions) - 1)
+    for name, a, b in traj.segments:
+        if a <= k < b:
+            return name
+    return traj.segments[-1][0] if traj.segments else "motion"
 
 
 class J519SimRobot(DriverRobot):
@@ -85,6 +111,26 @@ class J519SimRobot(DriverRobot):
         except BaseException:
             sim.close()
             raise
-        robot = cls(driver, owned=[sim])
+        robot = cls(driver, owned=[sim], model=sim.model)
         robot.simulator = sim
         return robot
+
+
+class SimDriverRobot(DriverRobot):
+    """The ``sim`` backend: the J519 driver talking to an in-process controller model."""
+
+    @classmethod
+    def start(cls, sim_cfg) -> "SimDriverRobot":
+        import dataclasses
+
+        from drivers.robot import load_driver_config, make_driver
+
+        dcfg = load_driver_config()
+        cycle_ms = sim_cfg.dt * 1000.0
+        dcfg = dataclasses.replace(
+            dcfg, backend="sim", cycle_ms=cycle_ms,
+            sim=dataclasses.replace(dcfg.sim, realtime=sim_cfg.time_scale >= 1.0),
+            j519_sim=dataclasses.replace(dcfg.j519_sim, cycle_ms=cycle_ms))
+        driver = make_driver(dcfg)
+        driver.connect()
+        return cls(driver, model=driver.controller)

@@ -1,505 +1,453 @@
-"""The built-in SIMULATED CELL: a sim camera looking at a YCB-like object on a table, a sim robot
-streaming at the controller cycle, and simple but honest stage implementations (RANSAC table
-removal + ICP localisation, antipodal grasp search around the demonstrated contact, box-collision
-escape, Ruckig joint trajectories through the motion area's analytic IK).
+"""The built-in SIMULATED CELL: the real pipeline on simulated hardware.
 
-Nothing here is the product's grasp core, collision escape or motion planner: each stage is a
-stand-in behind the :class:`~cell.service.stages.CellStages` interface until the real one is
-wired in (see :func:`cell.service.app.build_stages`). Objects are procedural (no dataset files),
-so the simulated cell runs anywhere.
+Only the hardware is simulated: a feeder presents one of the project's procedural parts
+(``cell/builtin.py``: the mug or the box part) on a table, the perception area's sim RGB-D camera
+(``drivers/camera/sim.py``) ray-casts it with a D435-like depth noise, and the robot area's J519
+controller model (in-process, or the UDP simulator) plays the arm. Every stage is the product's
+own code:
+
+- teach: hand landmarks in the camera frame -> object frame through the localised pose
+  (the demonstrator's hand is rendered into the depth image and masked out, as in
+  ``cell.perception.teach``) -> ``cell.grasp.skill.skill_from_hand``; or a contact region on the
+  model -> ``Skill.from_region``;
+- localise: :class:`cell.service.localiser.PartLocaliser` (ICP from the expected pose, the
+  perception area's FPFH + RANSAC + ICP as fallback);
+- plan: LfD-ISF, ``cell.grasp.isf.plan_lfd``;
+- escape: the collision area's Fig. 1 loop, ``cell.collision.planner.plan_collision_free``,
+  against the part and the table plane, with its force-closure test;
+- trajectory: ``cell.motion.trajectory.plan_grasp_motion`` + ``check_trajectory`` (and the
+  driver's wire-side limit check, re-planned slower if the J2/J3 coupling exceeds it);
+- execute / post_rotate: the trajectory's ``to_pregrasp .. lift`` and ``rotate, return`` parts
+  streamed by the driver (``sim`` or ``stream_motion``).
+
+Time the camera needs to deliver a frame (here: the render) is booked as device time
+(:class:`~cell.service.stages.DeviceTime`), not as localisation compute.
 """
 
 from __future__ import annotations
 
-import threading
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
-from cell.errors import EmptyContactRegion, HandPlaneMissesObject, InvalidDemonstration, PlanningFailed
+from cell.errors import EmptyContactRegion, InvalidDemonstration, PlanningFailed
 from cell.transforms import invert_transform, make_transform, rotation_from_rotvec, transform_points
 
-from .config import SimConfig
-from .errors import JobCancelled, StageFault, UnknownObject
+from .config import GraspStageConfig, SimConfig
+from .errors import GraspNotForceClosure, StageFault, UnknownObject
+from .localiser import FastPathConfig, PartLocaliser
 from .stages import Grasp, Localisation, StageContext
 
-# --- procedural YCB-like objects (object frame at the centre, z up) -------------------------
-SIM_OBJECTS = {
-    # 005_tomato_soup_can-like cylinder: radius, height [m]
-    "sim_soup_can": ("cylinder", (0.0335, 0.102)),
-    # 004_sugar_box-like box: x, y, z size [m]
-    "sim_sugar_box": ("box", (0.092, 0.045, 0.176)),
-}
+
+def _mug():
+    from cell.builtin import make_mug_mesh
+
+    return make_mug_mesh()
 
 
-def sample_object(object_id: str, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Area-uniform surface samples of a sim object.
+def _box():
+    from cell.builtin import make_box_part_mesh
+
+    return make_box_part_mesh()
+
+
+# procedural parts of cell/builtin.py (object frame: standing on z = 0, z up)
+PARTS = {"builtin_mug": _mug, "builtin_box": _box}
+
+EXECUTE_SEGMENTS = ("to_pregrasp", "approach", "grasp", "lift")
+POST_SEGMENTS = ("rotate", "return")
+
+
+def part_mesh(object_id: str):
+    """The trimesh of a built-in part, or :class:`UnknownObject`."""
+    if object_id not in PARTS:
+        raise UnknownObject(f"the simulated cell has no part '{object_id}' (known: {sorted(PARTS)})",
+                            object=object_id)
+    return PARTS[object_id]()
+
+
+def demo_hand_landmarks(object_id: str) -> tuple[np.ndarray, str]:
+    """The built-in hand demonstration on the mug, in the mug frame: a left-hand pinch across the
+    body at 60 % of its height, the hand coming from the side opposite the handle (mug -x).
 
     Returns
     -------
-    points, normals : ndarray, shape (n, 3)
-        Object frame [m], unit outward normals.
+    landmarks : ndarray, shape (21, 3)
+        MediaPipe-order joints, object frame [m].
+    handedness : str
     """
-    if object_id not in SIM_OBJECTS:
-        raise UnknownObject(f"the simulated cell has no object '{object_id}'", object=object_id)
-    kind, dims = SIM_OBJECTS[object_id]
-    if kind == "cylinder":
-        r, h = dims
-        a_side, a_cap = 2 * np.pi * r * h, np.pi * r * r
-        k = rng.choice(3, size=n, p=np.array([a_side, a_cap, a_cap]) / (a_side + 2 * a_cap))
-        th = rng.uniform(0, 2 * np.pi, n)
-        z = rng.uniform(-h / 2, h / 2, n)
-        rr = r * np.sqrt(rng.uniform(0, 1, n))
-        side = np.stack([r * np.cos(th), r * np.sin(th), z], 1)
-        cap = np.stack([rr * np.cos(th), rr * np.sin(th), np.where(k == 1, h / 2, -h / 2)], 1)
-        pts = np.where((k == 0)[:, None], side, cap)
-        nrm = np.where((k == 0)[:, None], np.stack([np.cos(th), np.sin(th), 0 * th], 1),
-                       np.stack([0 * th, 0 * th, np.where(k == 1, 1.0, -1.0)], 1))
-        return pts, nrm
-    size = np.asarray(dims)
-    areas = np.array([size[1] * size[2], size[0] * size[2], size[0] * size[1]])
-    face = rng.choice(6, size=n, p=np.repeat(areas, 2) / (2 * areas.sum()))
-    axis, sign = face // 2, np.where(face % 2 == 0, 1.0, -1.0)
-    pts = rng.uniform(-0.5, 0.5, (n, 3)) * size
-    pts[np.arange(n), axis] = sign * size[axis] / 2
-    nrm = np.zeros((n, 3))
-    nrm[np.arange(n), axis] = sign
-    return pts, nrm
+    from cell.builtin import MUG, synthetic_hand
+
+    if object_id != "builtin_mug":
+        raise UnknownObject(f"no built-in hand demonstration for '{object_id}'", object=object_id)
+    hand = synthetic_hand(2 * MUG["radius"] + 0.012)
+    # synthetic_hand's frame: z distal, y thumb -> index, x toward the palm; fingertips at z = 0.16
+    z, y = np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])
+    rot = np.column_stack([np.cross(y, z), y, z])
+    tips = np.array([0.004, 0.0, 0.16])
+    hand2object = make_transform(rot, np.array([0.0, 0.0, 0.6 * MUG["height"]]) - rot @ tips)
+    return transform_points(hand2object, hand), "left"
 
 
-def object_height(object_id: str) -> float:
-    kind, dims = SIM_OBJECTS[object_id]
-    return dims[1] if kind == "cylinder" else dims[2]
+def builtin_demo(object_id: str, object2camera: np.ndarray) -> dict:
+    """The stored demonstration of a built-in part (schema ``teach_request``).
 
-
-def builtin_demo(object_id: str) -> dict:
-    """The stored demonstration of the simulated cell: a top-down grasp across the object, the
-    finger pads 2 cm below the top face (a contact-region demo on the object model)."""
-    h = object_height(object_id)
-    return {"kind": "contact", "object": object_id, "id": f"demo-{object_id}",
-            "contact": {"center": [0.0, 0.0, h / 2 - 0.02], "radius": 0.02},
-            "approach": [0.0, 0.0, -1.0], "closing_axis": [0.0, 1.0, 0.0]}
-
-
-def _unit(v: np.ndarray, what: str) -> np.ndarray:
-    n = float(np.linalg.norm(v))
-    if not np.isfinite(n) or n < 1e-9:
-        raise InvalidDemonstration(f"{what} has zero length")
-    return np.asarray(v, float) / n
-
-
-# joint speed limits [rad/s] (FANUC B-83494EN/03, shared/reference/fanuc.md) for sim trajectories
-_VMAX = np.radians([450, 380, 520, 550, 545, 1000])
-HOME = np.array([0.0, 0.0, 0.0, 0.0, -np.pi / 2, 0.0])  # URDF joints: flange z pointing down
-
-
-# --- sim robot --------------------------------------------------------------------------------
-class SimRobot:
-    """An ideal position-controlled arm: commanded = measured, one setpoint per cycle.
-
-    ``log`` keeps (t_wall, cycle, q) of every cycle of the last stream, so tests can count how many
-    cycles the arm kept moving after an abort.
+    The mug's is a hand demonstration as the camera saw it (landmarks in the camera frame, the
+    part at ``object2camera``); the box part's a contact region painted across its two 45 mm
+    faces near the top, approached from above.
     """
-
-    def __init__(self, dt: float, time_scale: float):
-        self.dt = dt
-        self.time_scale = time_scale
-        self.q = HOME.copy()
-        self.gripper = "open"
-        self.log: list[tuple[float, int, np.ndarray]] = []
-        self._lock = threading.Lock()
-
-    def joints(self) -> np.ndarray:
-        with self._lock:
-            return self.q.copy()
-
-    def run(self, traj, ctx: StageContext) -> dict:
-        """Execute a :class:`~cell.motion.types.JointTrajectory` (see :meth:`stream`)."""
-        return self.stream(traj.positions, ctx, traj.gripper_events)
-
-    def stream(self, positions: np.ndarray, ctx: StageContext, gripper_events=(),
-               stage_from: float = 0.0, stage_to: float = 1.0) -> dict:
-        """Send ``positions`` (N, 6) one per cycle. Abort: hold the last setpoint at once (the arm
-        stops within one cycle). Cancel/stop: decelerate to rest with bounded acceleration."""
-        if not np.all(np.isfinite(positions)) or np.abs(positions[0] - self.joints()).max() > 1e-3:
-            raise StageFault("trajectory does not start at the robot's position")
-        events = {e.index: e.action for e in gripper_events}
-        wall_dt = self.dt * self.time_scale
-        t0 = time.perf_counter()
-        n = len(positions)
-        self.log = []
-        vel = np.zeros(6)
-        for k in range(n):
-            if ctx.abort_event.is_set():
-                # hold: no further setpoint differs from the current one
-                self.log.append((time.perf_counter(), k, self.joints()))
-                t_req = ctx.control.requested_at
-                raise JobCancelled("aborted during motion", how="abort", cycle=k,
-                                   moving_cycles_after_abort=self.moving_cycles_after(t_req))
-            if ctx.cancel_event.is_set():
-                self._decelerate(vel, ctx)
-                raise JobCancelled("stopped during motion", how="cancel", cycle=k)
-            with self._lock:
-                vel = (positions[k] - self.q) / self.dt
-                self.q = positions[k].copy()
-            self.log.append((time.perf_counter(), k, self.q.copy()))
-            if k in events:
-                self.gripper = events[k]
-            if k % 25 == 0:
-                ctx.progress(stage_from + (stage_to - stage_from) * k / max(1, n - 1), f"cycle {k}/{n}")
-            delay = t0 + (k + 1) * wall_dt - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
-        return {"cycles": n, "gripper": self.gripper}
-
-    def moving_cycles_after(self, t: float | None) -> int:
-        """Cycles of the last stream, after perf_counter time ``t``, whose setpoint moved."""
-        if t is None:
-            return 0
-        moved, prev = 0, None
-        for tw, _, q in self.log:
-            if prev is not None and tw > t and np.abs(q - prev).max() > 1e-12:
-                moved += 1
-            prev = q
-        return moved
-
-    def _decelerate(self, vel: np.ndarray, ctx: StageContext, a_max: float = 10.0) -> None:
-        """Controlled stop: v -> 0 at ``a_max`` [rad/s^2] per joint, one setpoint per cycle."""
-        v = vel.copy()
-        while np.abs(v).max() > 1e-9 and not ctx.abort_event.is_set():
-            dv = np.clip(-v, -a_max * self.dt, a_max * self.dt)
-            v = v + dv
-            with self._lock:
-                self.q = self.q + v * self.dt
-            self.log.append((time.perf_counter(), -1, self.q.copy()))
-            time.sleep(self.dt * self.time_scale)
+    if object_id == "builtin_mug":
+        lm, hand = demo_hand_landmarks(object_id)
+        return {"kind": "hand", "object": object_id, "id": f"demo-{object_id}", "handedness": hand,
+                "landmarks": transform_points(object2camera, lm).tolist()}
+    if object_id == "builtin_box":
+        return {"kind": "contact", "object": object_id, "id": f"demo-{object_id}",
+                "contact": {"center": [0.0, 0.0, 0.06], "radius": 0.03},
+                "approach": [0.0, 0.0, -1.0], "closing_axis": [0.0, 1.0, 0.0]}
+    raise UnknownObject(f"no built-in demonstration for '{object_id}'", object=object_id)
 
 
-# --- the simulated cell's stages -----------------------------------------------------------------
 @dataclass(frozen=True)
-class SimScene:
+class CellScene:
+    """Ground truth of the simulated cell (base frame): the part on the table and the camera."""
+
     object_id: str
     object2base: np.ndarray
     camera2base: np.ndarray
 
 
 class SimCell:
-    """SIMULATED CELL implementing :class:`~cell.service.stages.CellStages`.
+    """SIMULATED CELL implementing :class:`~cell.service.stages.CellStages` with the real pipeline.
 
     Parameters
     ----------
     config : SimConfig
     robot : optional
-        The execute-stage robot; default a :class:`SimRobot` (a J519-driver adapter plugs in here).
+        The execute-stage robot (``joints()``, ``run(traj, ctx)``, optional ``wire_violation``);
+        default the ``sim`` driver backend (:class:`~cell.service.robot_adapter.SimDriverRobot`).
+    localise : FastPathConfig, optional
+    grasp : GraspStageConfig, optional
     """
 
     name = "sim"
 
-    def __init__(self, config: SimConfig, robot=None):
+    def __init__(self, config: SimConfig, robot=None, localise: FastPathConfig | None = None,
+                 grasp: GraspStageConfig | None = None):
+        from cell.collision import load_collision_config
+        from cell.collision.planner import CollisionScene
+        from cell.config import load_dataclass
+        from cell.grasp.isf import load_planner_config
         from cell.model.gripper import load_gripper
-        from cell.model.object import ObjectModel
-
-        import ruckig  # noqa: F401  (imported here so the first job does not pay for it)
-        import scipy.spatial  # noqa: F401
-
+        from cell.model.object import ObjectModel, ObjectSamplingConfig
         from cell.motion.kinematics import Kinematics
+        from cell.motion.trajectory import joint_limits_from, load_motion_config
+        from drivers.camera.config import load_camera_config
+        from drivers.camera.sim import SimCamera, SimObject
+        from drivers.camera.sim import SimScene as CameraScene
 
         self.cfg = config
-        self.kin = Kinematics.from_config()  # the motion area's analytic IK
+        self.grasp_cfg = grasp or GraspStageConfig()
         self.gripper = load_gripper()
-        self.robot = robot if robot is not None else SimRobot(config.dt, config.time_scale)
-        rng = np.random.default_rng(config.seed)
-        self._models = {}
-        for oid in SIM_OBJECTS:
-            pts, nrm = sample_object(oid, 3000, rng)
-            self._models[oid] = ObjectModel(oid, pts, nrm, watertight=True, normals_verified=True,
-                                            source="sim")
-        self._frame = 0
-        self.scene = self._make_scene(config.object, rng)
+        self.planner_cfg = load_planner_config()
+        self.kin = Kinematics.from_config()
+        self.motion_cfg = load_motion_config()
+        self.limits = joint_limits_from(self.kin.robot, self.motion_cfg)
+        object_id = config.object
+        self._mesh = part_mesh(object_id)
+        sampling = load_dataclass(ObjectSamplingConfig, "planner.yaml", "object_sampling")
+        self.model = ObjectModel.from_trimesh(self._mesh, object_id, sampling, source="cell.builtin")
+        self.localiser = PartLocaliser(self.model, localise or FastPathConfig())
+        # Sphere decomposition of the part (cached on disk by the collision area) and the gripper.
+        self.collision = CollisionScene(self.model, self.gripper, load_collision_config())
 
-    # --- scene and camera ----------------------------------------------------------------
-    def _make_scene(self, object_id: str, rng: np.random.Generator) -> SimScene:
-        c = self.cfg
-        yaw = rng.uniform(-np.pi / 4, np.pi / 4)
-        xy = [rng.uniform(*c.pose_x), rng.uniform(*c.pose_y)]
-        object2base = make_transform(rotation_from_rotvec([0, 0, yaw]),
-                                     [xy[0], xy[1], c.table_z + object_height(object_id) / 2])
-        # camera above the workspace looking straight down (z_cam = -z_base)
-        cam_r = np.array([[0, -1.0, 0], [-1.0, 0, 0], [0, 0, -1.0]])
-        camera2base = make_transform(cam_r, [np.mean(c.pose_x), 0.0, c.table_z + c.camera_height])
-        return SimScene(object_id, object2base, camera2base)
+        cam_cfg = load_camera_config(config.camera)
+        px, py, _ = config.part_pose
+        self.table2base = make_transform(np.eye(3), [px, py, config.table_z])
+        self.camera2table = cam_cfg.camera2base_matrix
+        self.camera2base = self.table2base @ self.camera2table
+        self._camera = SimCamera(cam_cfg.sim, self.camera2table,
+                                 CameraScene([SimObject(self._mesh, np.eye(4), name=object_id)])).start()
+        self._rng = np.random.default_rng(config.seed)
+        self._noise_rng = np.random.default_rng((config.seed, 1))
+        self.scene: CellScene | None = None
+        self._present_part()
+        self._part_taken = False
+        self._last_object2camera: np.ndarray | None = None
+        self._post = None  # the rotate/return part of the trajectory being executed
+        self.last_trajectory = None  # the last planned JointTrajectory (checked)
+        self._traj_info: dict = {}
+        if robot is None:
+            from .robot_adapter import SimDriverRobot
 
+            robot = SimDriverRobot.start(config)
+        self.robot = robot
+
+    # --- the simulated feeder and camera ---------------------------------------------------
+    def _present_part(self) -> None:
+        """A new part lands near the feeder's nominal pose."""
+        jx, jy, jyaw = self.cfg.part_jitter
+        d = self._rng.uniform(-1.0, 1.0, 3) * np.array([jx, jy, jyaw])
+        object2table = make_transform(rotation_from_rotvec([0.0, 0.0, self.cfg.part_pose[2] + d[2]]),
+                                      [d[0], d[1], 0.0])
+        self._camera.scene.objects[0].object2base = object2table
+        self.scene = CellScene(self.model.name, self.table2base @ object2table, self.camera2base)
+
+    def _present_if_taken(self) -> None:
+        if self._part_taken:
+            self._present_part()
+            self._part_taken = False
+
+    def capture(self, ctx: StageContext, hand_landmarks_camera: np.ndarray | None = None):
+        """One RGB-D frame of the sim camera (with the demonstrator's hand if given); the render
+        is booked as device time."""
+        from drivers.camera.sim import SimObject
+        from drivers.camera.sim import SimScene as CameraScene
+
+        t0 = time.perf_counter()
+        scene = self._camera.scene
+        if hand_landmarks_camera is not None:
+            from drivers.hands.synthetic import hand_mesh
+
+            lm_table = transform_points(self.camera2table, hand_landmarks_camera)
+            scene = CameraScene(list(scene.objects) + [SimObject(hand_mesh(lm_table), np.eye(4), name="hand")])
+        frame = self._camera.render(scene, self._noise_rng).frame
+        ctx.add_device_time(time.perf_counter() - t0)
+        return frame
+
+    def _table_in_camera(self) -> tuple[np.ndarray, float]:
+        """The table top ``n · x + d = 0`` in the camera frame, ``n`` towards the camera."""
+        table2camera = invert_transform(self.camera2table)
+        n = table2camera[:3, 2]
+        return n, -float(n @ table2camera[:3, 3])
+
+    def _expected_object2camera(self) -> np.ndarray:
+        nominal = make_transform(rotation_from_rotvec([0.0, 0.0, self.cfg.part_pose[2]]), np.zeros(3))
+        return invert_transform(self.camera2table) @ nominal
+
+    def _find(self, frame, ctx: StageContext, exclude_mask=None):
+        pose = self.localiser.localise(frame, [self._last_object2camera, self._expected_object2camera()],
+                                       self._table_in_camera(), exclude_mask)
+        self._last_object2camera = pose.object2camera
+        ctx.progress(1.0, f"{pose.method} registration: fitness {pose.fitness:.3f}, "
+                          f"RMSE {pose.rmse_m * 1000:.2f} mm")
+        return pose
+
+    # --- CellStages ------------------------------------------------------------------------
     def objects(self) -> list[str]:
-        return [self.scene.object_id]
+        return [self.model.name]
 
     def builtin_demos(self) -> list[dict]:
-        """The stored demo of the simulated cell (inserted at start-up if missing)."""
-        return [builtin_demo(self.scene.object_id)]
+        """The stored demo of the part in the cell (inserted at start-up if missing)."""
+        object2camera = invert_transform(self.camera2base) @ self.scene.object2base
+        return [builtin_demo(self.model.name, object2camera)]
 
-    def capture(self) -> np.ndarray:
-        """One simulated depth frame as a point cloud (N, 3) in the camera frame [m]."""
-        c = self.cfg
-        self._frame += 1
-        rng = np.random.default_rng((c.seed, self._frame))
-        s = self.scene
-        n_obj = c.camera_points // 2
-        pts, nrm = sample_object(s.object_id, n_obj * 2, rng)
-        pb = transform_points(s.object2base, pts)
-        nb = nrm @ s.object2base[:3, :3].T
-        cam = s.camera2base[:3, 3]
-        pb = pb[np.einsum("ij,ij->i", nb, cam - pb) > 0][:n_obj]  # faces the camera (convex object)
-        table = np.column_stack([rng.uniform(-0.25, 0.25, c.camera_points) + cam[0],
-                                 rng.uniform(-0.25, 0.25, c.camera_points), np.full(c.camera_points, c.table_z)])
-        local = transform_points(invert_transform(s.object2base), table)
-        half = np.asarray(self._models[s.object_id].extents) / 2 + 0.002
-        hidden = np.all(np.abs(local[:, :2]) < half[:2], axis=1)  # the object's footprint is occluded
-        table = table[~hidden][: c.camera_points - len(pb)]
-        cloud_b = np.vstack([pb, table])
-        cloud_c = transform_points(invert_transform(s.camera2base), cloud_b)
-        cloud_c[:, 2] += rng.normal(0, c.camera_noise, len(cloud_c))
-        return cloud_c
-
-    # --- stages ---------------------------------------------------------------------------
-    def localise(self, object_id: str, ctx: StageContext) -> Localisation:
-        """RANSAC table plane, cluster above it, ICP of the object model (sim perception)."""
-        from scipy.spatial import cKDTree
-
-        if object_id != self.scene.object_id:
+    def _check_object(self, object_id: str) -> None:
+        if object_id != self.model.name:
             raise UnknownObject(f"object '{object_id}' is not in the simulated cell "
-                                f"(it holds '{self.scene.object_id}')", object=object_id)
-        cloud = transform_points(self.scene.camera2base, self.capture())
-        ctx.progress(0.2, f"captured {len(cloud)} points")
-        rng = np.random.default_rng(0)
-        best, best_n = None, -1
-        for _ in range(40):
-            p = cloud[rng.choice(len(cloud), 3, replace=False)]
-            nrm = np.cross(p[1] - p[0], p[2] - p[0])
-            if np.linalg.norm(nrm) < 1e-9:
-                continue
-            nrm /= np.linalg.norm(nrm)
-            d = np.abs((cloud - p[0]) @ nrm)
-            k = int((d < 0.004).sum())
-            if k > best_n:
-                best, best_n = (p[0], nrm if nrm[2] > 0 else -nrm), k
-        p0, n_t = best
-        height = (cloud - p0) @ n_t
-        obj = cloud[height > 0.006]
-        ctx.progress(0.5, f"table plane: {best_n} inliers, {len(obj)} object points")
-        if len(obj) < 50:
-            raise PlanningFailed("no object above the table")
+                                f"(it holds '{self.model.name}')", object=object_id)
+
+    def localise(self, object_id: str, ctx: StageContext) -> Localisation:
+        """A frame of the sim camera; ICP from the expected pose, global registration fallback."""
+        self._check_object(object_id)
+        self._present_if_taken()
+        frame = self.capture(ctx)
+        ctx.progress(0.2, "frame captured")
         ctx.check()
-        model = self._models[object_id]
-        # initial guess: footprint centre, resting on the table, yaw from the top-face points
-        h = object_height(object_id)
-        top = obj[height[height > 0.006] > h - 0.006]
-        xy = top[:, :2].mean(0) if len(top) > 10 else obj[:, :2].mean(0)
-        yaw = 0.0
-        if len(top) > 10:
-            ev = np.linalg.eigh(np.cov((top[:, :2] - xy).T))[1][:, -1]
-            yaw = float(np.arctan2(ev[1], ev[0]))
-            kind, dims = SIM_OBJECTS[object_id]
-            if kind == "box" and dims[1] > dims[0]:
-                yaw += np.pi / 2
-        object2base = make_transform(rotation_from_rotvec([0, 0, yaw]),
-                                     [xy[0], xy[1], float(p0 @ n_t) / n_t[2] + h / 2])
-        tree = cKDTree(obj)
-        rmse = np.inf
-        for _ in range(15):  # point-to-point ICP (Kabsch), model -> cloud, visible side only
-            mp = transform_points(object2base, model.points)
-            mn = model.normals @ object2base[:3, :3].T
-            vis = np.einsum("ij,ij->i", mn, self.scene.camera2base[:3, 3] - mp) > 0
-            d, idx = tree.query(mp[vis])
-            keep = d < 0.02
-            a, b = mp[vis][keep], obj[idx[keep]]
-            ca, cb = a.mean(0), b.mean(0)
-            u, _, vt = np.linalg.svd((a - ca).T @ (b - cb))
-            r = vt.T @ np.diag([1, 1, np.sign(np.linalg.det(vt.T @ u.T))]) @ u.T
-            object2base = make_transform(r, cb - r @ ca) @ object2base
-            rmse = float(np.sqrt(np.mean(d[keep] ** 2)))
-        ctx.progress(1.0, f"ICP rmse {rmse * 1000:.2f} mm")
-        return Localisation(object_id, object2base, rmse, len(obj), model, self.scene.camera2base)
+        pose = self._find(frame, ctx)
+        detail = {"stage_ms": {k: round(v, 2) for k, v in pose.stage_ms.items()}}
+        if pose.fast is not None:
+            detail["fast_attempts"] = pose.fast["attempts"]
+            detail["fast_rejected"] = pose.fast["rejected"]
+        return Localisation(object_id, self.camera2base @ pose.object2camera, pose.rmse_m, pose.n_points,
+                            self.model, self.camera2base, fitness=pose.fitness, method=pose.method,
+                            detail=detail)
 
     def teach(self, demo: dict, ctx: StageContext) -> dict:
         """Skill from a demonstration: hand landmarks (camera frame) or a contact region."""
-        oid = demo["object"]
-        if oid not in self._models:
-            raise UnknownObject(f"the simulated cell has no object model '{oid}'", object=oid)
-        model = self._models[oid]
+        from cell.grasp.skill import Skill, fit_hand_plane, skill_from_hand, validate_landmarks
+
+        self._check_object(demo["object"])
+        model, g = self.model, self.gripper
         if demo["kind"] == "hand":
-            lm = np.asarray(demo["landmarks"], dtype=float)
-            if not np.all(np.isfinite(lm)):
-                raise InvalidDemonstration("landmarks must be finite")
-            loc = self.localise(oid, ctx) if oid == self.scene.object_id else None
-            if loc is None:
-                raise UnknownObject(f"object '{oid}' is not in view of the sim camera", object=oid)
-            camera2object = invert_transform(loc.object2base) @ loc.camera2base
-            p = transform_points(camera2object, lm)
-            thumb, index, wrist = p[4], p[8], p[0]  # MediaPipe landmark order
-            aperture = float(np.linalg.norm(index - thumb))
-            if aperture < 0.005:
-                raise InvalidDemonstration("thumb and index tips coincide")
-            closing = _unit(index - thumb, "closing axis")
-            centre = (thumb + index) / 2
-            approach = centre - (wrist + p[5] + p[17]) / 3  # palm centre -> fingertips
-            approach = _unit(approach - (approach @ closing) * closing, "approach")
-            radius = 0.02
-        else:
-            centre = np.asarray(demo["contact"]["center"], float)
-            radius = float(demo["contact"]["radius"])
-            approach = _unit(np.asarray(demo["approach"], float), "approach")
-            closing = demo.get("closing_axis")
-            closing = None if closing is None else _unit(np.asarray(closing, float), "closing axis")
-            aperture = None
-        dist, _ = model.kdtree.query(centre)
-        if demo["kind"] == "hand" and dist > 0.05:
-            raise HandPlaneMissesObject(f"the demonstrated grasp is {dist * 1000:.0f} mm from the object")
-        if (np.linalg.norm(model.points - centre, axis=1) < max(radius, dist + 0.005)).sum() < 5:
-            raise EmptyContactRegion("no object surface within the contact region")
-        ctx.progress(1.0, "skill extracted")
-        return {"object": oid, "kind": demo["kind"], "contact_center": centre.tolist(),
-                "contact_radius": radius, "approach": approach.tolist(),
-                "closing_axis": None if closing is None else closing.tolist(),
-                "aperture": aperture, "source": "sim"}
+            from cell.perception.teach import hand_mask
+
+            lm_cam = validate_landmarks(demo["landmarks"])
+            handedness = demo.get("handedness", "left")
+            fit_hand_plane(lm_cam, handedness)  # a degenerate hand fails before any capture
+            if np.any(lm_cam[:, 2] <= 0.05):
+                raise InvalidDemonstration("hand landmarks must lie in front of the camera (z > 0.05 m)")
+            self._present_if_taken()
+            frame = self.capture(ctx, lm_cam)
+            mask = hand_mask(lm_cam, frame.depth, frame.intrinsics)  # the hand's own depth points
+            pose = self._find(frame, ctx, exclude_mask=mask)
+            lm_obj = transform_points(invert_transform(pose.object2camera), lm_cam)
+            skill = skill_from_hand(model, lm_obj, handedness, g.d1, g.d2)
+            ctx.progress(1.0, f"skill: {len(skill.contact_indices)} contact points")
+            return {"object": model.name, "kind": "hand", "method": "lfd_isf", "source": "camera",
+                    "handedness": handedness, "landmarks_object": lm_obj.tolist(),
+                    "approach": skill.approach.tolist(), "closing_axis": skill.closing_axis.tolist(),
+                    "aperture": skill.aperture, "contact_center": skill.grasp_point.tolist(),
+                    "grasp_point": skill.grasp_point.tolist(), "n_contact": int(len(skill.contact_indices)),
+                    "hand2object": [float(x) for x in skill.hand_plane.hand2object.ravel()],
+                    "localisation": {"method": pose.method, "fitness": pose.fitness, "rmse_m": pose.rmse_m}}
+        centre = np.asarray(demo["contact"]["center"], float)
+        radius = float(demo["contact"]["radius"])
+        closing = demo.get("closing_axis")
+        idx = self._region(centre, radius)
+        skill = Skill.from_region(model, idx, demo["approach"], closing_axis=closing)
+        ctx.progress(1.0, f"skill: {len(idx)} contact points")
+        return {"object": model.name, "kind": "contact", "method": "lfd_isf", "source": "region",
+                "contact_center": centre.tolist(), "contact_radius": radius,
+                "approach": skill.approach.tolist(),
+                "closing_axis": None if skill.closing_axis is None else skill.closing_axis.tolist(),
+                "aperture": None, "grasp_point": skill.grasp_point.tolist(), "n_contact": int(len(idx))}
+
+    def _region(self, centre: np.ndarray, radius: float) -> np.ndarray:
+        idx = np.flatnonzero(np.linalg.norm(self.model.points - centre, axis=1) <= radius)
+        if idx.size == 0:
+            raise EmptyContactRegion(f"no surface of '{self.model.name}' within {radius * 1000:.0f} mm "
+                                     f"of the demonstrated contact")
+        return idx
+
+    def skill(self, skill: dict):
+        """The grasp core's :class:`~cell.grasp.skill.Skill` of a stored skill record."""
+        from cell.grasp.skill import Skill, skill_from_hand
+
+        if skill.get("object") != self.model.name:
+            raise UnknownObject(f"the skill is of '{skill.get('object')}', the cell holds '{self.model.name}'")
+        if skill["kind"] == "hand":
+            if "landmarks_object" not in skill:
+                raise InvalidDemonstration("the stored hand skill has no object-frame landmarks (taught by "
+                                           "an older build?): teach it again")
+            return skill_from_hand(self.model, skill["landmarks_object"], skill.get("handedness", "left"),
+                                   self.gripper.d1, self.gripper.d2)
+        idx = self._region(np.asarray(skill["contact_center"], float), float(skill["contact_radius"]))
+        return Skill.from_region(self.model, idx, skill["approach"], closing_axis=skill.get("closing_axis"))
 
     def plan(self, loc: Localisation, skill: dict, ctx: StageContext) -> Grasp:
-        """Antipodal search about the demonstrated approach: rotate the closing axis about it,
-        slide along it, score pad-normal alignment and closeness to the demonstration."""
-        model = loc.model
-        z = _unit(np.asarray(skill["approach"], float), "approach")
-        c = np.asarray(skill["contact_center"], float)
-        demo_y = skill.get("closing_axis")
-        ref = np.asarray(demo_y, float) if demo_y is not None else np.array([0, 1.0, 0])
-        ref = ref - (ref @ z) * z
-        if np.linalg.norm(ref) < 1e-6:
-            ref = np.cross(z, [1.0, 0, 0]) if abs(z[0]) < 0.9 else np.cross(z, [0, 1.0, 0])
-        ref /= np.linalg.norm(ref)
-        pad = self.gripper.config.pad
-        best = None
-        angles = np.radians(np.arange(-90, 90, 7.5))
-        for i, phi in enumerate(angles):
-            y = rotation_from_rotvec(z * phi) @ ref
-            x = np.cross(y, z)
-            rot = np.column_stack([x, y, z])
-            for dz in (-0.01, 0.0, 0.01):
-                centre = c + dz * z
-                local = (model.points - centre) @ rot  # model in the candidate gripper frame
-                slab = (np.abs(local[:, 0]) < pad.width / 2) & (np.abs(local[:, 2]) < pad.length / 2)
-                if slab.sum() < 10:
-                    continue
-                ys = local[slab, 1]
-                width = float(ys.max() - ys.min())
-                if not (self.gripper.d_min < width < self.gripper.d_max - 0.01):
-                    continue
-                ny = (model.normals[slab] @ rot)[:, 1]
-                outer = (ys > ys.max() - 0.003) | (ys < ys.min() + 0.003)
-                antipodal = float(np.mean(np.abs(ny[outer])))
-                score = antipodal + 0.3 * abs(float(y @ ref)) - 2.0 * abs(dz)
-                if best is None or score > best[0]:
-                    mid = centre + rot[:, 1] * (ys.max() + ys.min()) / 2
-                    best = (score, make_transform(rot, mid), width)
-            if i % 6 == 0:
-                ctx.progress(i / len(angles), f"{i}/{len(angles)} closing directions")
-                ctx.check()
-        if best is None:
-            raise PlanningFailed("no antipodal grasp within the gripper stroke at the demonstrated contact")
-        ctx.progress(1.0, f"grasp width {best[2] * 1000:.1f} mm, score {best[0]:.2f}")
-        return Grasp(best[1], best[2], best[0])
+        """LfD-ISF (Algorithm 1) from the demonstrated hand plane / contact region."""
+        from cell.grasp.isf import approach_error_deg, plan_lfd
 
-    def _collides(self, loc: Localisation, g2o: np.ndarray, opening: float) -> bool:
-        model_g = transform_points(invert_transform(g2o), loc.model.points)
-        for box in self.gripper.boxes(opening):
-            if np.any(np.all(np.abs(model_g - box.center) < box.size / 2, axis=1)):
-                return True
-            corners = box.center + box.size / 2 * np.array(
-                [[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
-            if transform_points(loc.object2base @ g2o, corners)[:, 2].min() < self.cfg.table_z + 0.002:
-                return True
-        return False
+        sk = self.skill(skill)
+        ctx.progress(0.1, f"skill: {len(sk.contact_indices)} contact points")
+        res = plan_lfd(self.model, self.gripper, sk, self.planner_cfg)
+        if not np.isfinite(res.E_total_mm):
+            raise PlanningFailed("LfD-ISF did not produce a finite fit")
+        ctx.progress(1.0, f"LfD-ISF: opening {res.opening * 1000:.1f} mm, E_total {res.E_total_mm:.2f} mm, "
+                          f"{res.iterations} iterations")
+        extra = {"method": "lfd_isf", "E_total_mm": res.E_total_mm, "E_p_mm": res.E_p_mm, "E_n": res.E_n,
+                 "iterations": res.iterations, "converged": res.converged,
+                 "approach_error_deg": approach_error_deg(res, sk)}
+        return Grasp(res.gripper2object, res.opening, _score(res.E_total_mm), extra=extra, core=(res, sk))
 
     def escape(self, loc: Localisation, grasp: Grasp, ctx: StageContext) -> Grasp:
-        """Finger/palm boxes at the pre-close opening against the object and the table; if they
-        collide, back off along the approach and turn about it until free."""
-        opening = min(grasp.width + 0.02, self.gripper.d_max)
-        g2o = grasp.gripper2object
-        tries = [(0.0, 0.0)] + [(dz, da) for dz in (0.0, -0.005, -0.01, -0.015)
-                                for da in (0.0, 0.17, -0.17, 0.35, -0.35)][1:]
-        for i, (dz, da) in enumerate(tries):
-            cand = g2o @ make_transform(rotation_from_rotvec([0, 0, da]), [0, 0, dz])
-            if not self._collides(loc, cand, opening):
-                ctx.progress(1.0, "collision-free" if i == 0 else f"escaped: dz {dz * 1000:.0f} mm, turn {np.degrees(da):.0f} deg")
-                return Grasp(cand, grasp.width, grasp.score - abs(dz) - 0.1 * abs(da), escaped=i > 0,
-                             extra=grasp.extra)
-            ctx.check()
-        raise PlanningFailed("no collision-free grasp near the planned one")
+        """The collision area's plan -> check -> escape -> re-plan loop (paper Fig. 1) against the
+        part and the table plane, then its force-closure test."""
+        from cell.collision.minkowski import Floor
+        from cell.collision.planner import plan_collision_free
+        from cell.grasp.isf import approach_error_deg
 
-    def _segment(self, q0: np.ndarray, q1: np.ndarray, speed: float) -> np.ndarray:
-        """Time-optimal jerk-limited joint motion q0 -> q1 sampled at dt (Ruckig, offline)."""
-        from ruckig import InputParameter, Result, Ruckig, Trajectory
-
-        inp = InputParameter(6)
-        inp.current_position, inp.target_position = list(q0), list(q1)
-        inp.current_velocity = inp.current_acceleration = [0.0] * 6
-        inp.target_velocity = inp.target_acceleration = [0.0] * 6
-        v = _VMAX * self.cfg.vel_scale * speed
-        inp.max_velocity, inp.max_acceleration, inp.max_jerk = list(v), list(4 * v), list(40 * v)
-        traj = Trajectory(6)
-        if Ruckig(6).calculate(inp, traj) not in (Result.Working, Result.Finished):
-            raise PlanningFailed("Ruckig could not plan a segment")
-        n = max(2, int(np.ceil(traj.duration / self.cfg.dt)) + 1)
-        return np.array([traj.at_time(min(k * self.cfg.dt, traj.duration))[0] for k in range(n)])
+        res, sk = grasp.core
+        o2b = loc.object2base
+        # table top (base z = table_z) in the object frame: n · x = offset, n = base +z
+        self.collision.floor = Floor(o2b[:3, :3].T @ np.array([0.0, 0.0, 1.0]), self.cfg.table_z - float(o2b[2, 3]),
+                                     self.collision.cfg.floor.clearance)
+        safe = plan_collision_free(self.collision, self.planner_cfg, res.gripper2object, res.opening,
+                                   internal=sk.internal, skill=sk, target_indices=sk.contact_indices,
+                                   use_approach=True, method="lfd")
+        rec = safe.record(self.gripper)
+        fc = safe.force_closure
+        if self.grasp_cfg.require_force_closure and not fc.force_closure:
+            raise GraspNotForceClosure(f"the collision-free grasp is not in force closure ({fc.reason})",
+                                       reason=fc.reason, contacts=list(fc.contacts))
+        r = safe.grasp
+        extra = {**grasp.extra, "E_total_mm": r.E_total_mm, "E_p_mm": r.E_p_mm, "E_n": r.E_n,
+                 "approach_error_deg": approach_error_deg(r, sk), "pads": rec["pads"],
+                 "collision_free": rec["collision_free"], "force_closure": rec["force_closure"],
+                 "force_closure_detail": rec["force_closure_detail"],
+                 "collision": {"rounds": rec["iterations"], "escape_lengths_m": rec["escape_lengths_m"],
+                               "optimal": rec["optimal"], "reason": rec["reason"],
+                               "object_clearance_m": rec["object_clearance_m"]},
+                 "planned_E_total_mm": grasp.extra.get("E_total_mm")}
+        ctx.progress(1.0, ("collision-free" if not safe.escapes else f"escaped {len(safe.escapes)}x")
+                     + f", force closure {fc.force_closure}")
+        return Grasp(r.gripper2object, r.opening, _score(r.E_total_mm), escaped=bool(safe.escapes),
+                     extra=extra, core=(r, sk))
 
     def trajectory(self, loc: Localisation, grasp: Grasp, ctx: StageContext):
-        """Home/current -> pre-grasp -> grasp (close) -> lift, IK per waypoint, Ruckig between."""
-        from cell.motion.types import GripperEvent, JointTrajectory
+        """``plan_grasp_motion`` from the arm's joints to the grasp (TCP = gripper frame), checked
+        with ``check_trajectory``; re-planned at 0.8x speed while the driver's wire-side check
+        (the controller's limit table, J2/J3 coupling) reports a violation."""
+        from cell.motion.trajectory import check_trajectory, plan_grasp_motion
 
-        speed = float(ctx.options.get("speed", 1.0))
-        g2b = loc.object2base @ grasp.gripper2object
-        approach = g2b[:3, 2]
-        pre = g2b.copy()
-        pre[:3, 3] -= approach * self.cfg.pregrasp_offset
-        lift = g2b.copy()
-        lift[2, 3] += self.cfg.lift_height
-        q_start = self.robot.joints()
-        tcp2flange = self.gripper.gripper2flange
-        q_pre = self.kin.ik_tcp(pre, tcp2flange, q_start)[0]
-        q_grasp = self.kin.ik_tcp(g2b, tcp2flange, q_pre)[0]
-        q_lift = self.kin.ik_tcp(lift, tcp2flange, q_grasp)[0]
-        ctx.progress(0.5, "IK solved")
-        segs, names, parts = [], ["approach", "grasp", "lift"], []
-        start = 0
-        for name, (a, b) in zip(names, [(q_start, q_pre), (q_pre, q_grasp), (q_grasp, q_lift)]):
-            s = self._segment(a, b, speed)
-            s = s if not segs else s[1:]
-            segs.append(s)
-            parts.append((name, start, start + len(s)))
-            start += len(s)
-        pos = np.vstack(segs)
-        vel = np.gradient(pos, self.cfg.dt, axis=0)
-        acc = np.gradient(vel, self.cfg.dt, axis=0)
-        close_at = parts[1][2] - 1
-        ctx.progress(1.0, f"{len(pos)} samples, {(len(pos) - 1) * self.cfg.dt:.2f} s")
-        return JointTrajectory(self.cfg.dt, pos, vel, acc, parts, [GripperEvent(close_at, "close")])
+        speed = float(np.clip(self.motion_cfg.speed_override * float(ctx.options.get("speed", 1.0)), 1e-3, 1.0))
+        q0 = self.robot.joints()
+        tcp2base = loc.object2base @ grasp.gripper2object
+        wire = getattr(self.robot, "wire_violation", None)
+        for attempt in range(6):
+            traj = plan_grasp_motion(tcp2base, q0, self.gripper.gripper2flange, kin=self.kin,
+                                     config=self.motion_cfg, limits=self.limits, dt=self.cfg.dt,
+                                     speed_override=speed)
+            check_trajectory(traj, self.limits, self.motion_cfg.check_tolerance)
+            # the whole chain from the arm's current joints, as the controller will see it
+            violation = None if wire is None else wire(traj)
+            if violation is None:
+                break
+            speed *= 0.8
+            ctx.progress(0.5, f"controller limits exceeded on the wire ({violation}); re-planning at speed {speed:.2f}")
+        else:
+            raise PlanningFailed("no trajectory within the controller's limit table", speed=speed)
+        self.last_trajectory = traj
+        self._traj_info = {"samples": len(traj.positions), "duration_s": traj.duration, "dt": traj.dt,
+                           "speed_override": speed, "segments": [s[0] for s in traj.segments],
+                           "check_trajectory": "passed", "wire_check": "passed" if wire is not None else "n/a"}
+        ctx.progress(1.0, f"{len(traj.positions)} samples, {traj.duration:.2f} s, checked")
+        return traj
 
     def execute(self, traj, ctx: StageContext) -> dict:
-        return self.robot.run(traj, ctx)
+        """Stream approach, grasp and lift; rotate and return wait for ``post_rotate``."""
+        self._post = None
+        rep = self.robot.run(_part(traj, EXECUTE_SEGMENTS), ctx)
+        self._part_taken = True  # lifted off the table: the feeder will present the next one
+        self._post = _part(traj, POST_SEGMENTS)
+        return {**rep, "trajectory": dict(self._traj_info)}
 
     def post_rotate(self, loc: Localisation, grasp: Grasp, ctx: StageContext) -> dict:
-        """Turn the grasped object about the wrist (J6) and back, e.g. for a side inspection."""
-        q0 = self.robot.joints()
-        q1 = q0.copy()
-        q1[5] += self.cfg.post_rotate_angle
-        speed = float(ctx.options.get("speed", 1.0))
-        from cell.motion.types import JointTrajectory
-
-        pos = np.vstack([self._segment(q0, q1, speed), self._segment(q1, q0, speed)[1:]])
-        vel = np.gradient(pos, self.cfg.dt, axis=0)
-        traj = JointTrajectory(self.cfg.dt, pos, vel, np.gradient(vel, self.cfg.dt, axis=0),
-                               [("post_rotate", 0, len(pos))])
-        rep = self.robot.run(traj, ctx)
-        return {**rep, "angle": self.cfg.post_rotate_angle}
+        """The trajectory's 90 deg turn about a horizontal axis through the TCP, then the return."""
+        if self._post is None:
+            raise StageFault("post_rotate without an executed grasp trajectory")
+        post, self._post = self._post, None
+        rep = self.robot.run(post, ctx)
+        return {**rep, "angle": self.motion_cfg.grasp.post_rotation_angle,
+                "segments": [s[0] for s in post.segments]}
 
     def close(self) -> None:
+        self._camera.stop()
         close = getattr(self.robot, "close", None)
         if close is not None:
             close()
+
+
+def _score(e_total_mm: float) -> float:
+    """Grasp score in (0, 1]: 1 / (1 + E_total [mm]); 1 = pads fit the surface exactly."""
+    return float(1.0 / (1.0 + max(e_total_mm, 0.0)))
+
+
+def _part(traj, names: tuple[str, ...]):
+    """The consecutive segments ``names`` of ``traj`` as their own trajectory, gripper events
+    re-indexed. Segments are rest-to-rest and a segment's last (rest) sample is the next one's
+    first (``cell.motion.trajectory.concatenate``), so each part starts and ends at rest."""
+    from cell.motion.types import GripperEvent, JointTrajectory
+
+    segs = [s for s in traj.segments if s[0] in names]
+    if [s[0] for s in segs] != list(names):
+        raise StageFault(f"trajectory has segments {[s[0] for s in traj.segments]}, expected {list(names)}")
+    n = len(traj.positions)
+    a = segs[0][1]
+    b = min(segs[-1][2] + 1, n)  # + the shared rest sample that starts the following segment
+    events = [GripperEvent(e.index - a, e.action) for e in traj.gripper_events if a <= e.index < b]
+    parts = [(name, s - a, e - a) for name, s, e in segs]
+    parts[-1] = (parts[-1][0], parts[-1][1], b - a)
+    return JointTrajectory(traj.dt, traj.positions[a:b], traj.velocities[a:b], traj.accelerations[a:b],
+                           parts, events)

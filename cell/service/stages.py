@@ -2,9 +2,9 @@
 
 The executor knows only :class:`CellStages`: teach, localise, plan, escape, trajectory, execute,
 post_rotate, each given a :class:`StageContext` to report progress and to learn that its job was
-cancelled or aborted. The simulated cell (:mod:`cell.service.simcell`) implements it with honest
-computation; adapters over the real grasp core, collision escape, motion and drivers implement
-the same methods as those land, so the executor and the API never change.
+cancelled or aborted. The simulated cell (:mod:`cell.service.simcell`) implements it with the
+real pipeline (perception, grasp core, collision loop, motion, drivers) on simulated hardware;
+a hardware cell implements the same methods, so the executor and the API never change.
 """
 
 from __future__ import annotations
@@ -20,7 +20,11 @@ from .errors import JobCancelled
 
 @dataclass
 class Localisation:
-    """Where the object is. ``object2base`` (4, 4) [m]; ``model`` is stage-private."""
+    """Where the object is. ``object2base`` (4, 4) [m]; ``model`` is stage-private.
+
+    ``fitness`` / ``fit_rmse`` [m] / ``n_points`` describe the accepted registration, ``method``
+    how it was found (e.g. "fast" ICP from the expected pose or "global" registration).
+    """
 
     object_id: str
     object2base: np.ndarray
@@ -28,17 +32,32 @@ class Localisation:
     n_points: int
     model: Any = None
     camera2base: np.ndarray | None = None
+    fitness: float = float("nan")
+    method: str = ""
+    detail: dict = field(default_factory=dict)
+
+    def info(self) -> dict:
+        """The job result's ``stages.localise`` record."""
+        out = {"fit_rmse": self.fit_rmse, "n_points": self.n_points}
+        if self.method:
+            out.update(method=self.method, fitness=self.fitness, **self.detail)
+        return out
 
 
 @dataclass
 class Grasp:
-    """A planned grasp: gripper frame in the object frame (4, 4) [m] and the finger opening [m]."""
+    """A planned grasp: gripper frame in the object frame (4, 4) [m] and the finger opening [m].
+
+    ``extra`` is published with the grasp (JSON-ready); ``core`` is stage-private (e.g. the grasp
+    core's result and skill handed from plan to escape) and never serialised.
+    """
 
     gripper2object: np.ndarray
     width: float
     score: float
     escaped: bool = False
     extra: dict = field(default_factory=dict)
+    core: Any = field(default=None, repr=False)
 
     def to_json(self, object2base: np.ndarray) -> dict:
         return {"gripper2object": [float(x) for x in self.gripper2object.ravel()],
@@ -83,15 +102,34 @@ class JobControl:
         self.hooks.clear()
 
 
+@dataclass
+class DeviceTime:
+    """Wall time a stage spent waiting for (simulated) hardware rather than computing [s]:
+    a camera exposure/readout, or the sim camera's ray-cast render standing in for it."""
+
+    seconds: float = 0.0
+
+
 class StageContext:
-    """Handed to each stage: progress reporting and cooperative cancellation."""
+    """Handed to each stage: progress reporting, cooperative cancellation and device time."""
 
     def __init__(self, job: str, report: Callable[[float, str], None],
-                 control: JobControl | None = None, options: dict | None = None):
+                 control: JobControl | None = None, options: dict | None = None,
+                 device: DeviceTime | None = None):
         self.job = job
         self._report = report
         self.control = control or JobControl()
         self.options = dict(options or {})
+        self.device = device or DeviceTime()
+
+    @property
+    def device_s(self) -> float:
+        """Device time accumulated so far in this job [s] (see :class:`DeviceTime`)."""
+        return self.device.seconds
+
+    def add_device_time(self, seconds: float) -> None:
+        """Book ``seconds`` of the current stage as hardware time (not compute)."""
+        self.device.seconds += float(seconds)
 
     @property
     def cancel_event(self) -> threading.Event:
@@ -108,7 +146,7 @@ class StageContext:
     def sub(self, lo: float, hi: float) -> "StageContext":
         """A context whose progress fractions map onto [lo, hi] of this one (same control)."""
         return StageContext(self.job, lambda f, m: self._report(lo + (hi - lo) * f, m),
-                            self.control, self.options)
+                            self.control, self.options, self.device)
 
     @property
     def stopping(self) -> bool:

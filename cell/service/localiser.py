@@ -1,0 +1,339 @@
+"""Re-localising a known part: a fast ICP path from the expected pose, with the perception
+area's global registration as the fallback.
+
+A cell that picks the same part again and again knows roughly where it is: where the last one
+was found, or where the feeder puts it. :class:`PartLocaliser` therefore first refines that guess
+with point-to-plane ICP on a voxel-down-sampled crop of the depth image around it (tens of ms),
+and accepts the result only when the fit passes the fitness / RMSE / point-count thresholds of
+``config/cell.yaml`` (``localise``) and the perception area's depth-agreement check. Anything
+below them (no guess, the part moved far, another part) falls back to
+:func:`cell.perception.localise.localise` (support plane, clusters, FPFH + RANSAC, ICP) with the
+perception area's own acceptance rules; its pose is then confirmed and polished by the same ICP
+and acceptance, or the localisation fails by name (:class:`~cell.service.errors.PoseNotConfirmed`).
+
+The fast path uses only the perception area's public pieces: :class:`ModelTemplate` (its
+``icp_coarse`` model cloud with exact normals), ``deproject_depth`` and ``depth_agreement``; the support plane comes from the calibrated camera pose
+(``table_in_camera``), as it does on a calibrated cell.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class FastPathConfig:
+    """``config/cell.yaml`` ``localise``: the ICP fast path and its acceptance thresholds.
+
+    Attributes
+    ----------
+    enabled : bool
+        False: always run the global registration.
+    crop_margin_m : float
+        Crop radius = the model's bounding radius + this [m], around the guessed centre.
+    keep_above_m : float
+        Points closer than this to the support plane are table [m].
+    voxel_m : float
+        Scene voxel for the ICP [m]; the model side is the perception area's ``icp_coarse``
+        cloud (``icp.coarse_voxel_m``).
+    distances_m : tuple of float
+        Max correspondence distance of each coarse-to-fine ICP pass [m]; after the first pass
+        the crop is re-centred on the refined pose.
+    centre_passes : int
+        Centroid pre-alignments of the guess before ICP (0: none).
+    iterations : int
+        ICP iterations per pass.
+    min_fitness : float
+        Share of the crop's points within the last distance of the model.
+    max_rmse_m : float
+        RMS distance of those inliers [m].
+    min_points : int
+        Crop points needed to trust a fit at all.
+    """
+
+    enabled: bool = True
+    crop_margin_m: float = 0.02
+    keep_above_m: float = 0.005
+    voxel_m: float = 0.004
+    distances_m: tuple[float, ...] = (0.02, 0.008, 0.004)
+    centre_passes: int = 2
+    iterations: int = 10
+    min_fitness: float = 0.97
+    max_rmse_m: float = 0.0018
+    min_points: int = 150
+
+
+@dataclass
+class PartPose:
+    """A localised part.
+
+    Attributes
+    ----------
+    object2camera : ndarray, shape (4, 4)
+    fitness, rmse_m : float
+        Of the accepted fit (fast path: crop points within the last ICP distance; global: the
+        perception area's definition).
+    n_points : int
+    method : str
+        "fast" (ICP from the guess) or "global" (FPFH + RANSAC + ICP fallback, confirmed and
+        polished by the fast path's ICP).
+    fast : dict or None
+        Fast-path attempts and the fits it rejected (why the fallback ran), None if not tried.
+    stage_ms : dict
+        Wall time per step [ms].
+    agreement : float
+        The perception area's depth agreement (render-and-compare) of the pose; NaN when the
+        fast path's fit was already below its thresholds.
+    """
+
+    object2camera: np.ndarray
+    fitness: float
+    rmse_m: float
+    n_points: int
+    method: str
+    fast: dict | None = None
+    stage_ms: dict = field(default_factory=dict)
+    agreement: float = float("nan")
+
+
+class PartLocaliser:
+    """Localiser of one known part (model prepared once, reused for every frame).
+
+    Parameters
+    ----------
+    model : cell.model.object.ObjectModel
+    cfg : FastPathConfig
+    loc_cfg : cell.perception.localise.LocalisationConfig, optional
+        The perception area's settings (``config/perception.yaml``) for the fallback and for the
+        depth range and pixel stride.
+    """
+
+    def __init__(self, model, cfg: FastPathConfig, loc_cfg=None):
+        from cell.perception.localise import load_localisation_config, prepare_model
+
+        self.cfg = cfg
+        self.loc_cfg = loc_cfg or load_localisation_config()
+        self.template = prepare_model(model, self.loc_cfg)
+        pts = np.asarray(model.points, float)
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        self.centre = (lo + hi) / 2  # object frame
+        self.radius = float(np.linalg.norm(hi - lo) / 2)
+        self._model_points = np.asarray(self.template.icp_coarse.points)
+        self._model_normals = np.asarray(self.template.icp_coarse.normals)
+
+    # --- the two paths -------------------------------------------------------------------
+    def localise(self, frame, guesses, table_in_camera: tuple[np.ndarray, float] | None,
+                 exclude_mask: np.ndarray | None = None) -> PartPose:
+        """Pose of the part in ``frame``.
+
+        Parameters
+        ----------
+        frame : drivers.camera.base.RGBDFrame
+        guesses : sequence of ndarray (4, 4) or None
+            Expected ``object2camera`` poses, tried in order (the last pose found, the feeder's
+            nominal pose); ``None`` entries are skipped.
+        table_in_camera : (normal (3,), offset) or None
+            Support plane ``normal · x + offset = 0`` in the camera frame, normal towards the
+            camera side; points within ``keep_above_m`` of it are dropped from the crop.
+        exclude_mask : ndarray, shape (H, W), bool, optional
+            Pixels to ignore (the demonstrator's hand).
+
+        Raises
+        ------
+        cell.perception.errors.ObjectNotFound, LocalisationFailed
+            From the global fallback, when every fast attempt was rejected and the global
+            registration does not fit either.
+        PoseNotConfirmed
+            The global registration's pose fails the fast path's ICP check.
+        """
+        t0 = time.perf_counter()
+        rejected = []
+        tried: list[np.ndarray] = []
+        for guess in guesses if self.cfg.enabled else ():
+            if guess is None or any(_close(guess, g) for g in tried):
+                continue
+            tried.append(np.asarray(guess, float))
+            try:
+                res = self.refine(frame, guess, table_in_camera, exclude_mask)
+            except _NoPoints as e:
+                rejected.append({"reason": str(e)})
+                continue
+            if self._accept(res, frame, exclude_mask):
+                res.fast = {"attempts": len(tried), "rejected": rejected}
+                res.stage_ms["total"] = 1000 * (time.perf_counter() - t0)
+                return res
+            rejected.append({"fitness": res.fitness, "rmse_m": res.rmse_m, "n_points": res.n_points,
+                             "agreement": res.agreement, "reason": "fit below the fast-path thresholds"})
+        from cell.errors import CellError
+        from cell.perception.localise import localise
+
+        t1 = time.perf_counter()
+        try:
+            g = localise(frame, self.template, self.loc_cfg, exclude_mask=exclude_mask)
+        except CellError as e:
+            # the perception area's named error, with what the fast path saw before it
+            e.detail.update(fast_attempts=len(tried), fast_rejected=rejected)
+            raise
+        stage = {"fast": 1000 * (t1 - t0), "global": 1000 * (time.perf_counter() - t1)}
+        out = PartPose(g.object2camera, g.fitness, g.rmse_m, g.n_points, "global",
+                       {"attempts": len(tried), "rejected": rejected}, stage, float(g.agreement))
+        if self.cfg.enabled:
+            # Confirm (and polish) the global pose with the fast path's camera-facing ICP and its
+            # acceptance. On the mug the global registration is sometimes accepted turned 13-56
+            # deg about the axis; a correct pose passes this check with fitness ~1.
+            t2 = time.perf_counter()
+            try:
+                pol = self.refine(frame, g.object2camera, table_in_camera, exclude_mask)
+                ok = self._accept(pol, frame, exclude_mask)
+            except _NoPoints as e:
+                pol, ok = None, False
+                rejected.append({"reason": f"global pose: {e}"})
+            stage["confirm"] = 1000 * (time.perf_counter() - t2)
+            if not ok:
+                from .errors import PoseNotConfirmed
+
+                seen = {} if pol is None else {"fitness": pol.fitness, "rmse_m": pol.rmse_m,
+                                               "agreement": pol.agreement}
+                raise PoseNotConfirmed(
+                    f"the global registration's pose of '{self.template.name}' (fitness {g.fitness:.3f}, RMSE "
+                    f"{g.rmse_m * 1000:.2f} mm) does not pass the ICP check "
+                    + (f"(fitness {pol.fitness:.3f}, RMSE {pol.rmse_m * 1000:.2f} mm, agreement {pol.agreement:.2f})"
+                       if pol is not None else "(no points near it)"),
+                    fast_attempts=len(tried), fast_rejected=rejected, confirm=seen,
+                    global_fit={"fitness": g.fitness, "rmse_m": g.rmse_m, "agreement": float(g.agreement)})
+            out = PartPose(pol.object2camera, pol.fitness, pol.rmse_m, pol.n_points, "global", out.fast, stage,
+                           pol.agreement)
+            out.fast["global_fit"] = {"fitness": g.fitness, "rmse_m": g.rmse_m, "agreement": float(g.agreement)}
+        stage["total"] = 1000 * (time.perf_counter() - t0)
+        return out
+
+    def _accept(self, r: PartPose, frame, exclude_mask=None) -> bool:
+        """Fast-path thresholds (``localise``), then the perception area's render-and-compare
+        check (``accept.min_agreement``): the model must not put surface where the camera
+        sees through it."""
+        from cell.perception.localise import depth_agreement
+
+        c = self.cfg
+        if not (r.n_points >= c.min_points and r.fitness >= c.min_fitness and r.rmse_m <= c.max_rmse_m):
+            return False
+        t = time.perf_counter()
+        r.agreement = depth_agreement(frame.depth, frame.intrinsics, self.template, r.object2camera,
+                                      self.loc_cfg.accept, exclude_mask)
+        r.stage_ms["agreement"] = 1000 * (time.perf_counter() - t)
+        return r.agreement >= self.loc_cfg.accept.min_agreement
+
+    def refine(self, frame, guess: np.ndarray, table_in_camera=None, exclude_mask=None) -> PartPose:
+        """The fast path: crop around the guess, coarse-to-fine point-to-plane ICP against the
+        model's camera-facing side, re-cropped around the refined pose before the last pass;
+        returns the fit (not yet accepted).
+
+        Only model points whose normal faces the camera at the current pose are matched: a
+        thin-walled part (a mug) otherwise has a second ICP minimum about one wall thickness
+        away, where the visible outer wall matches the hidden inner one (seen on the built-in
+        mug: 6 mm / 6-8 deg off with fitness 0.99 from a guess 1-2 cm away).
+        """
+        import open3d as o3d
+
+        reg = o3d.pipelines.registration
+        c = self.cfg
+        stage = {}
+        t = time.perf_counter()
+        object2camera = np.asarray(guess, float)
+        pts = self._crop(frame, object2camera, table_in_camera, exclude_mask)
+        for _ in range(self.cfg.centre_passes):
+            # Centroid pre-alignment: shift the guess (within the support plane) so the centroid
+            # of the model's camera-facing points meets the crop's. From 1-2 cm off, ICP alone
+            # can settle with a round part turned about its axis; from a few mm it does not.
+            facing = self._facing_points(np.linalg.inv(object2camera))
+            shift = pts.mean(axis=0) - (facing @ object2camera[:3, :3].T + object2camera[:3, 3]).mean(axis=0)
+            if table_in_camera is not None:
+                shift -= (shift @ table_in_camera[0]) * table_in_camera[0]
+            object2camera = object2camera.copy()
+            object2camera[:3, 3] += shift
+            pts = self._crop(frame, object2camera, table_in_camera, exclude_mask)
+        stage["crop"] = 1000 * (time.perf_counter() - t)
+        camera2object = np.linalg.inv(object2camera)
+        fit, src = None, None
+        t = time.perf_counter()
+        for i, dist in enumerate(c.distances_m):
+            if i == len(c.distances_m) - 1 and i > 0:
+                # Re-centre the crop on the refined pose: if the part had moved, the first crop
+                # held only part of it.
+                pts = self._crop(frame, np.linalg.inv(camera2object), table_in_camera, exclude_mask)
+                src = None
+            if src is None:
+                src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(c.voxel_m)
+                if len(src.points) < c.min_points:
+                    raise _NoPoints(f"{len(src.points)} scene points near the expected pose")
+            fit = reg.registration_icp(src, self._facing(camera2object), dist, camera2object,
+                                       reg.TransformationEstimationPointToPlane(),
+                                       reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6,
+                                                                  max_iteration=c.iterations))
+            camera2object = np.asarray(fit.transformation)
+        stage["icp"] = 1000 * (time.perf_counter() - t)
+        return PartPose(np.linalg.inv(camera2object), float(fit.fitness), float(fit.inlier_rmse),
+                        len(src.points), "fast", None, stage)
+
+    def _facing_mask(self, camera2object: np.ndarray) -> np.ndarray:
+        cam = camera2object[:3, 3]  # camera centre in the object frame
+        return np.einsum("ij,ij->i", self._model_normals, cam - self._model_points) > 0
+
+    def _facing_points(self, camera2object: np.ndarray) -> np.ndarray:
+        """Camera-facing model points (K, 3), object frame."""
+        return self._model_points[self._facing_mask(camera2object)]
+
+    def _facing(self, camera2object: np.ndarray):
+        """The model's coarse ICP cloud restricted to points facing the camera (object frame)."""
+        import open3d as o3d
+
+        keep = self._facing_mask(camera2object)
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self._model_points[keep]))
+        cloud.normals = o3d.utility.Vector3dVector(self._model_normals[keep])
+        return cloud
+
+    def _crop(self, frame, object2camera: np.ndarray, table_in_camera, exclude_mask) -> np.ndarray:
+        """Depth points (N, 3) [m] within the bounding sphere (+ margin) of the part at
+        ``object2camera``, above the support plane; only the sphere's pixel box is deprojected."""
+        from drivers.camera.base import deproject_depth
+
+        intr = frame.intrinsics
+        ctr = object2camera[:3, :3] @ self.centre + object2camera[:3, 3]
+        r = self.radius + self.cfg.crop_margin_m
+        if ctr[2] <= r:
+            raise _NoPoints("the expected pose is not in front of the camera")
+        # pixel box of the sphere (conservative: its silhouette at the nearest depth)
+        half_u = intr.fx * r / (ctr[2] - r)
+        half_v = intr.fy * r / (ctr[2] - r)
+        uc, vc = intr.fx * ctr[0] / ctr[2] + intr.cx, intr.fy * ctr[1] / ctr[2] + intr.cy
+        s = self.loc_cfg.pixel_stride
+        u0, u1 = int(max(0, np.floor(uc - half_u))), int(min(intr.width, np.ceil(uc + half_u) + 1))
+        v0, v1 = int(max(0, np.floor(vc - half_v))), int(min(intr.height, np.ceil(vc + half_v) + 1))
+        if u1 - u0 < 2 or v1 - v0 < 2:
+            raise _NoPoints("the expected pose is outside the image")
+        roi = dataclasses.replace(intr, cx=intr.cx - u0, cy=intr.cy - v0, width=u1 - u0, height=v1 - v0)
+        keep = None if exclude_mask is None else ~exclude_mask[v0:v1, u0:u1]
+        pts, _ = deproject_depth(frame.depth[v0:v1, u0:u1], roi, stride=s, z_min=self.loc_cfg.z_min_m,
+                                 z_max=self.loc_cfg.z_max_m, mask=keep)
+        d = pts - ctr
+        sel = np.einsum("ij,ij->i", d, d) <= r * r
+        if table_in_camera is not None:
+            n, off = table_in_camera
+            sel &= pts @ n + off > self.cfg.keep_above_m
+        pts = pts[sel]
+        if len(pts) < self.cfg.min_points:
+            raise _NoPoints(f"{len(pts)} depth points near the expected pose")
+        return pts
+
+
+def _close(a: np.ndarray, b: np.ndarray, tol_m: float = 1e-3, tol_rad: float = 1e-2) -> bool:
+    """Two poses within ``tol_m`` / about ``tol_rad`` of each other (the same guess twice)."""
+    d = np.linalg.inv(a) @ b
+    return float(np.linalg.norm(d[:3, 3])) < tol_m and float(np.abs(d[:3, :3] - np.eye(3)).max()) < tol_rad
+
+
+class _NoPoints(Exception):
+    """Internal: the fast path has nothing to fit (the global registration decides)."""
