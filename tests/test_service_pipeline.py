@@ -159,3 +159,35 @@ def test_box_part_with_a_contact_demo(tmp_path):
             assert svc.stages.objects() == ["builtin_box"]
     finally:
         svc.close()
+
+
+def test_colliding_demo_goes_through_the_collision_loop(cell):
+    """The grasp core's own built-in mug demo (cell.builtin) pinches across the body where finger
+    1 sweeps through the handle: the collision loop must run, and the job either executes a
+    collision-free grasp in force closure or fails by name with the cell back in idle. A
+    colliding grasp is never executed."""
+    from cell.builtin import builtin_demo_landmarks
+
+    svc, c = cell
+    st = svc.stages
+    lm, hand, _ = builtin_demo_landmarks()
+    o2c = np.linalg.inv(st.scene.camera2base) @ st.scene.object2base
+    demo = {"kind": "hand", "object": "builtin_mug", "handedness": hand,
+            "landmarks": (lm @ o2c[:3, :3].T + o2c[:3, 3]).tolist()}
+    # the LfD-ISF plan of this demo collides with the handle (checked independently here)
+    sk = st.skill(c.teach({**demo, "id": "handle-side"})["skill"])
+    from cell.grasp.isf import plan_lfd
+
+    plan = plan_lfd(st.model, st.gripper, sk, st.planner_cfg)
+    assert st.collision.check(plan.gripper2object, plan.opening).colliding
+    commands0 = len(st.robot.model.commands)
+    res = c.run_job("builtin_mug", "handle-side", timeout=120)
+    assert c.state()["state"] == "idle"
+    if res["status"] == "succeeded":
+        g = res["grasp"]
+        assert g["escaped"] and g["collision_free"] and g["force_closure"], g
+        assert st.collision.check(np.array(g["gripper2object"]).reshape(4, 4), g["width"]).colliding is False
+    else:
+        assert res["status"] == "failed" and res["error"] in ("grasp_not_force_closure", "collision_unresolved"), res
+        assert res["grasp"] is None and "execute" not in res["stages"]
+        assert len(st.robot.model.commands) == commands0  # nothing moved
