@@ -175,3 +175,29 @@ def test_nan_pose_raises():
         s.transformed(bad)
     with pytest.raises(InvalidPose, match="orthonormal"):
         check_pose(np.diag([2.0, 1, 1, 1]))
+
+
+def test_union_membership_is_exact():
+    """The lattice search's membership test (NN certificate + power fallback) equals brute force
+    Eq. 12 signs, including points right at ball boundaries."""
+    from cell.collision.minkowski import _UnionIndex
+
+    rng = np.random.default_rng(4)
+    u = SphereSet(rng.normal(scale=0.01, size=(300, 3)), rng.uniform(0.001, 0.012, 300))
+    pts = rng.normal(scale=0.015, size=(3000, 3))
+    inside, depth = _UnionIndex(u).query(pts, k=2)
+    bf = grid_signed_distance(pts, u)
+    assert np.array_equal(inside, bf < 0)
+    # the depth is a certified lower bound: never deeper than the true depth
+    assert np.all(depth[inside] <= -bf[inside] + 1e-12)
+
+
+def test_floor_only_collision_escapes_straight_up(cfg):
+    """No object contact, gripper 3 mm below the floor: the escape is the 3 mm lift (+ one step)."""
+    obj = SphereSet(np.array([[0.1, 0.0, 0.0]]), np.array([0.005]))
+    grip = SphereSet(np.array([[0.0, 0.0, 0.002]]), np.array([0.005]))
+    floor = Floor(np.array([0, 0, 1.0]), 0.0, 0.0)
+    e = escape_vector(obj, grip, cfg, floor=floor)
+    assert e.colliding
+    assert e.vector[2] == pytest.approx(0.003, abs=cfg.grid_step * 1.01)
+    assert np.hypot(e.vector[0], e.vector[1]) <= cfg.grid_step * 1.01

@@ -115,3 +115,34 @@ def test_loop_gives_collision_free_internal_grasp():
     assert scene.check(sg.grasp.gripper2object, sg.grasp.opening, True).object_clearance == np.inf
     raw = plan_collision_free(scene, pc, pose, 0.030, internal=True, avoid=False, skill=skill)
     assert not raw.collision_free and raw.check.object_clearance < 0
+
+
+def test_loop_on_jig_keeps_tip_above_floor():
+    """Parametric jig (20 mm plate on the floor, 45 mm through hole): the fit wants the pad
+    centred in the 20 mm wall, which puts the finger tips into the support plane; the loop
+    escapes upward and re-plans with the depth held. Result: free of object and floor, force
+    closure, a converged fit with both pads in contact (``optimal``)."""
+    from cell.bench.escape import hole_frame, hole_region, random_pose
+    from cell.collision.parametric import PARTS
+    from cell.collision.planner import CollisionScene, floor_under, plan_collision_free
+    from cell.grasp.isf import load_planner_config
+    from cell.grasp.skill import Skill
+
+    build, hole = PARTS["param_jig"]
+    obj = ObjectModel.from_trimesh(build(), "jig", SAMPLING)
+    g = load_gripper()
+    ccfg = load_collision_config()
+    ccfg = replace(ccfg, decomposition=replace(ccfg.decomposition, cache_dir=""))
+    a, mouth, diam, usable = hole_frame(obj, hole)
+    skill = Skill.from_region(obj, hole_region(obj, a, mouth, diam, usable), -a, internal=True)
+    scene = CollisionScene(obj, g, ccfg, floor_under(obj, a, 0.001))
+    pc = load_planner_config()
+    rng = np.random.default_rng(7)
+    escaped = 0
+    for _ in range(3):
+        pose = random_pose(rng, a, mouth, diam, 0.01, np.radians(15), 0.1 * diam)
+        sg = plan_collision_free(scene, pc, pose, 0.030, internal=True, skill=skill)
+        escaped += bool(sg.escapes)
+        assert sg.collision_free and sg.force_closure.force_closure and sg.optimal
+        assert sg.check.floor_clearance >= 0.0
+    assert escaped >= 1, "at least one start must have needed the escape"

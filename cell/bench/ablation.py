@@ -15,7 +15,9 @@ What each method knows (the rest is taken away, not only switched off in the fit
   at the object's centre (bounding-box centre), opening the full stroke; pads are matched to the
   whole object and the grasp-point anchor is the object centre.
 
-Every method runs through the same Fig. 1 collision loop (object + floor). Success = reachable
+Every method runs through the same Fig. 1 collision loop (object + floor). The floor is the
+demonstration's table (DexYCB ``table_up_in_object``) or, for operator demonstrations, which
+carry none, the plane under the object normal to the demonstrated approach. Success = reachable
 from above the floor (gripper approach pointing down, ``z · up <= -cos reach_deg``),
 collision-free, force closure, and an optimal grasp (converged fit, both pads in contact).
 """
@@ -97,24 +99,25 @@ def external_records(args, gripper, plan_cfg, ccfg, rng, reach_cos, log=print) -
         t0 = time.perf_counter()
         obj = load_object(Path(args.objects) / f"{name}.ply")
         demos = by_obj[name]
-        up = demos[0][1]
-        if up is None:
-            # Operator demos carry no table: the object rests on its lowest face along -z.
-            up = np.array([0.0, 0.0, 1.0])
-        up = up / np.linalg.norm(up)
-        scene = CollisionScene(obj, gripper, ccfg, floor_under(obj, up, ccfg.floor.clearance))
+        scene = CollisionScene(obj, gripper, ccfg, None)
         centre = 0.5 * (obj.points.min(axis=0) + obj.points.max(axis=0))
         every = np.arange(len(obj.points))
         rec = {"object": name, "grasp": "external", "samples": args.samples, "demos": len(demos)}
         runs = {m: [] for m in METHODS}
         for k in range(args.samples):
-            f, _ = demos[k % len(demos)]
+            f, up = demos[k % len(demos)]
             try:
                 skill = load_demo(f).skill(obj, gripper.d1, gripper.d2)
             except Exception as e:  # a demo whose hand plane misses the object: a failure for all
                 for m in METHODS:
                     runs[m].append({"success": False, "reason": getattr(e, "code", type(e).__name__)})
                 continue
+            if up is None:
+                # An operator demonstration carries no table: the operator approaches from
+                # straight above, so the support plane is normal to the demonstrated approach.
+                up = -skill.approach
+            up = up / np.linalg.norm(up)
+            scene.floor = floor_under(obj, up, ccfg.floor.clearance)
             init = initial_pose_from_skill(obj, skill)
             if k >= len(demos):
                 # Reused demonstrations get a small jitter (2 mm, 3 deg) so samples differ.
