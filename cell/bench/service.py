@@ -24,6 +24,8 @@ def add_arguments(p) -> None:
     p.add_argument("--jobs", type=int, default=20, help="jobs to run for the compute figure")
     p.add_argument("--time-scale", type=float, default=0.05,
                    help="sim controller clock: >= 1 real time, < 1 as fast as the CPU allows")
+    p.add_argument("--global-frames", type=int, default=5,
+                   help="frames localised by the global registration alone (the fallback's cost)")
     p.add_argument("--json", help="write the numbers to this JSON file")
 
 
@@ -53,6 +55,7 @@ def run(args) -> int:
                 rtt.append(1000 * (time.perf_counter() - t0))
             results = [c.run_job(cfg.sim.object, f"demo-{cfg.sim.object}", timeout=120)
                        for _ in range(args.jobs)]
+            fallback = _global_only(svc.stages, args.global_frames)
     ok = [r for r in results if r["status"] == "succeeded"]
     keys = ("localise_ms", "plan_ms", "escape_ms", "trajectory_ms", "compute_ms", "capture_ms")
     stage = {k: statistics.median(r["timings"].get(k, 0.0) for r in ok) for k in keys} if ok else {}
@@ -71,6 +74,7 @@ def run(args) -> int:
                                "localise_methods": methods,
                                "failed": [{k: r.get(k) for k in ("job", "status", "error", "message")}
                                           for r in results if r["status"] != "succeeded"]},
+        "global_fallback_ms": fallback,
         "pipeline": "real: PartLocaliser (ICP fast path, FPFH+RANSAC fallback), LfD-ISF, collision loop "
                     "(Fig. 1), plan_grasp_motion + check_trajectory, J519 sim driver",
         "targets": {"state_query_p50_ms": 1.0, "compute_median_ms": 150.0},
@@ -86,7 +90,29 @@ def run(args) -> int:
               f"plan {stage['plan_ms']:.1f}, escape {stage['escape_ms']:.1f}, trajectory {stage['trajectory_ms']:.1f}] "
               f"over {len(ok)}/{len(results)} jobs (target <= 150 ms)")
         print(f"localisation: {methods}; camera capture (sim render, not compute) median {stage['capture_ms']:.0f} ms")
+    if fallback["n"]:
+        print(f"global registration fallback alone (FPFH+RANSAC+ICP + ICP confirmation): median "
+              f"{fallback['median']:.0f} ms over {fallback['n']} frames, {fallback['failed']} failed by name")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(out, indent=2))
     return 0 if out["pass"] else 1
+
+
+def _global_only(stages, n: int) -> dict:
+    """The fallback's cost: ``n`` sim-camera frames of the part in the cell localised with no
+    guess (global registration, then the ICP confirmation), timed without the render."""
+    from cell.errors import CellError
+    from cell.service.stages import StageContext
+
+    ms, failed = [], 0
+    for i in range(n):
+        frame = stages.capture(StageContext(f"bench-global-{i}", lambda f, m: None))
+        t0 = time.perf_counter()
+        try:
+            stages.localiser.localise(frame, [], stages._table_in_camera())
+        except CellError:
+            failed += 1
+        ms.append(1000 * (time.perf_counter() - t0))
+    return {"median": statistics.median(ms) if ms else None, "max": max(ms) if ms else None, "n": n,
+            "failed": failed}
