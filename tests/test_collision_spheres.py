@@ -146,3 +146,30 @@ def test_loop_on_jig_keeps_tip_above_floor():
         assert sg.collision_free and sg.force_closure.force_closure and sg.optimal
         assert sg.check.floor_clearance >= 0.0
     assert escaped >= 1, "at least one start must have needed the escape"
+
+
+@pytest.mark.parametrize("name", ["tless/tless_obj_10", "industrial/itodd_obj_16"])
+def test_grazing_rays_and_cracks_stay_within_protrusion(shared_data, dcfg, tmp_path, name):
+    """T-LESS obj_10 (watertight: one grazing ray once put a 21 mm sphere outside the part, 37.9 mm
+    protrusion) and ITODD obj_16 (open, cracked: 4.29 mm) meet >= 95 % / <= 2 mm."""
+    m = trimesh.load(shared_data / f"objects/{name}.ply", force="mesh")
+    _, rep = decompose_mesh(m, dcfg, name, cache_dir=tmp_path)
+    assert rep.coverage >= 0.95 and rep.protrusion_max_m <= 0.002, rep
+
+
+def test_clamp_to_exterior_cuts_only_unseparated_spheres():
+    """A centre 1 mm outside a plane that was labelled inside is cut to protrusion - u; a centre
+    really inside (the exterior beyond the surface) keeps depth + protrusion."""
+    from cell.collision.spheres import clamp_to_exterior
+
+    p, h = 0.0015, 0.001
+    ext = np.array([[0.0, 0.0, z] for z in np.arange(0.002, 0.02, h)])  # exterior above z = 0
+    ext_u = ext[:, 2]
+    # really inside: centre at z = -1 mm, depth 1 mm
+    r_in = clamp_to_exterior(np.array([[0.0, 0.0, -0.001]]), np.array([0.001 + p]), np.array([0.001]),
+                             ext, ext_u, p, h)
+    assert r_in[0] == pytest.approx(0.001 + p)
+    # mislabelled: centre at z = +1 mm (outside, u = 1 mm) but given radius u + p
+    r_out = clamp_to_exterior(np.array([[0.0, 0.0, 0.001]]), np.array([0.001 + p]), np.array([0.001]),
+                              ext, ext_u, p, h)
+    assert r_out[0] == pytest.approx(p - 0.001, abs=1e-9)

@@ -41,7 +41,7 @@ from scipy.spatial import cKDTree
 from .config import DecompositionConfig
 from .errors import EmptySphereSet, InvalidSphereSet, NoVolume
 
-_CACHE_VERSION = 4  # bump when the decomposition algorithm changes, so old cache files are ignored
+_CACHE_VERSION = 6  # bump when the decomposition algorithm changes, so old cache files are ignored
 
 
 @dataclass(frozen=True)
@@ -217,38 +217,56 @@ class _Solid:
         self.shape = np.maximum(np.ceil((hi - lo) / h).astype(int), 1)
         gx, gy, gz = (lo[k] + h * (np.arange(self.shape[k]) + 0.5) for k in range(3))
         self.cells = np.stack(np.meshgrid(gx, gy, gz, indexing="ij"), axis=-1).reshape(-1, 3)
-        self.enclosed = None
+        # Cells farther than h·√3/2 from the surface cannot be on both sides of it within one
+        # cell, so they are labelled per connected component of such cells: the components
+        # reached from the grid border are outside; for a watertight mesh each other component is
+        # inside iff the majority of its cells' ray-parity tests say so (open3d's signed distance
+        # takes its sign from one ray, wrong where it grazes an edge: T-LESS obj_10 got a 21 mm
+        # sphere outside the bounding box, 37.9 mm protrusion); for an open mesh every component
+        # the border fill cannot reach is inside (*enclosed*), so the cavity of a lidless cup
+        # stays free even where a vote is fooled by the opening. Cells touching the surface are
+        # decided by the ray vote AND the side of the closest triangle.
+        self.cell_u = self.distance(self.cells)
+        shell = (self.cell_u < h * np.sqrt(3) / 2).reshape(self.shape)
+        lab, n_lab = ndimage.label(~shell)
+        border = np.unique(np.concatenate([lab[0].ravel(), lab[-1].ravel(), lab[:, 0].ravel(),
+                                           lab[:, -1].ravel(), lab[:, :, 0].ravel(), lab[:, :, -1].ravel()]))
         if self.watertight:
-            sd = self.scene.compute_signed_distance(_o3d(self.cells)).numpy().astype(float)
-            self.cell_u = np.abs(sd)
-            self.cell_in = sd < 0
+            far = ~shell.ravel()
+            lab_far = lab.ravel()[far]
+            par = self.parity(self.cells[far]).astype(float)
+            cnt = np.bincount(lab_far, minlength=n_lab + 1)
+            frac = np.bincount(lab_far, weights=par, minlength=n_lab + 1) / np.maximum(cnt, 1)
+            comp_in = frac > 0.5
+            comp_in[border] = False
+            comp_in[0] = False
+            enclosed = comp_in[lab] & ~shell
         else:
-            self.cell_u = self.distance(self.cells)
-            shell = (self.cell_u < h * np.sqrt(3) / 2).reshape(self.shape)
-            lab, _ = ndimage.label(~shell)
-            border = np.unique(np.concatenate([lab[0].ravel(), lab[-1].ravel(), lab[:, 0].ravel(),
-                                               lab[:, -1].ravel(), lab[:, :, 0].ravel(), lab[:, :, -1].ravel()]))
             enclosed = (~shell) & ~np.isin(lab, border)
-            self.enclosed = enclosed
-            # Cells touching the surface are decided by the ray vote; cells farther away are
-            # inside only when the fill from the border cannot reach them, so the inside of a
-            # cup with a missing lid stays free even where the vote is fooled by the opening.
-            near = shell
-            self.shell = shell.ravel()
-            cell_in = enclosed.copy()
-            if near.any():
-                cell_in[near] = self.vote(self.cells[near.ravel()])
-            self.cell_in = cell_in.ravel()
+        self.enclosed = enclosed
+        self.shell = shell.ravel()
+        cell_in = enclosed.copy()
+        if shell.any():
+            cell_in[shell] = self.vote(self.cells[self.shell])
+        self.cell_in = cell_in.ravel()
         self.kind = "watertight" if self.watertight else ("filled" if self.enclosed.any() else "shell")
 
     def distance(self, pts: np.ndarray) -> np.ndarray:
         return self.scene.compute_distance(_o3d(pts)).numpy().astype(float)
 
+    def parity(self, pts: np.ndarray) -> np.ndarray:
+        """Majority of ``rays`` ray-parity tests (exact for a closed mesh up to grazing rays)."""
+        return self.scene.compute_occupancy(_o3d(pts), nsamples=self.rays).numpy() > 0.5
+
     def vote(self, pts: np.ndarray) -> np.ndarray:
         """Inside test for points near the surface of an open mesh: a ray-parity majority vote
         AND the side of the closest triangle (its normal); each alone is fooled by cracks,
-        overlapping bodies or non-manifold edges, both together rarely."""
-        par = self.scene.compute_occupancy(_o3d(pts), nsamples=self.rays).numpy() > 0.5
+        overlapping bodies or non-manifold edges, both together rarely. A watertight mesh uses
+        the parity majority alone (exact for a closed surface; the closest-triangle side is
+        ambiguous at edges)."""
+        par = self.parity(pts)
+        if self.watertight:
+            return par
         ans = self.scene.compute_closest_points(_o3d(pts))
         q = ans["points"].numpy().astype(float)
         fid = ans["primitive_ids"].numpy().astype(np.int64)
@@ -257,8 +275,6 @@ class _Solid:
 
     def inside(self, pts: np.ndarray) -> np.ndarray:
         """Boolean (K,): points in the solid."""
-        if self.watertight:
-            return self.scene.compute_signed_distance(_o3d(pts)).numpy() < 0
         idx = np.floor((pts - self.origin) / self.h).astype(int)
         ok = np.all((idx >= 0) & (idx < self.shape), axis=1)
         out = np.zeros(len(pts), bool)
@@ -354,7 +370,9 @@ def decompose_mesh(mesh, cfg: DecompositionConfig, name: str = "mesh",
     solid = _Solid(mesh, h, p, cfg.occupancy_rays)
     u, cin = solid.cell_u, solid.cell_in
     centers = solid.cells[cin]
-    radii = u[cin] + p
+    radii = clamp_to_exterior(centers, u[cin] + p, u[cin], solid.cells[~cin], u[~cin], p, h)
+    ok = radii > 0
+    centers, radii = centers[ok], radii[ok]
     if solid.kind == "shell" or len(centers) == 0:
         # Nothing enclosed (an open sheet, or thinner than the grid): the solid is the skin of
         # half-thickness p/2 and the spheres sit on the surface with radius p.
@@ -377,6 +395,42 @@ def decompose_mesh(mesh, cfg: DecompositionConfig, name: str = "mesh",
         np.savez(tmp, centers=spheres.centers, radii=spheres.radii, report=json.dumps(rep.to_dict()))
         tmp.replace(d / f"{key}.npz")
     return spheres, rep
+
+
+def clamp_to_exterior(centers: np.ndarray, radii: np.ndarray, u: np.ndarray, ext: np.ndarray,
+                      ext_u: np.ndarray, protrusion: float, h: float, k: int = 27) -> np.ndarray:
+    """Radii clamped so a sphere that an inconsistent label put on the wrong side of the surface
+    cannot reach more than ``protrusion`` into the exterior.
+
+    For an exterior point ``e`` at distance ``u_e`` from the triangles every point within
+    ``u_e - protrusion`` of it lies more than ``protrusion`` outside (1-Lipschitz distance), so a
+    sphere must keep ``r <= |c - e| - u_e + protrusion``. When the surface really separates ``c``
+    from ``e`` the segment crosses it and ``|c - e| >= u_c + u_e``, so a correctly labelled sphere
+    (``r = u_c + protrusion``) is never cut; only a centre that a crack or a grazing ray labelled
+    inside, while nothing separates it from the exterior, is shrunk (to ``protrusion - u_c`` at
+    worst, which is safe on either side). Only centres within ``2 h`` of the surface are tested
+    against their ``k`` nearest exterior cells: deeper centres are labelled by the fill/parity,
+    which cannot be fooled by a crack narrower than the grid.
+
+    Parameters
+    ----------
+    centers : ndarray, shape (N, 3)
+    radii, u : ndarray, shape (N,)
+        Radii and surface distances of the centres [m].
+    ext : ndarray, shape (M, 3)
+        Exterior cell centres [m]; ``ext_u`` (M,) their surface distances.
+    """
+    out = radii.copy()
+    near = np.flatnonzero(u < 2 * h)
+    if len(ext) == 0 or len(near) == 0:
+        return out
+    tree = cKDTree(ext)
+    kk = min(k, len(ext))
+    d, j = tree.query(centers[near], k=kk)
+    d, j = d.reshape(len(near), kk), j.reshape(len(near), kk)
+    bound = np.min(d - ext_u[j], axis=1) + protrusion
+    out[near] = np.minimum(out[near], bound)
+    return out
 
 
 def _surface_samples(mesh, spacing: float, cap: int, seed: int):
