@@ -62,7 +62,7 @@ def test_teach_on_pose_a_reuse_on_pose_b(drill):
     err_b = np.linalg.norm(mapped - truth_b, axis=1)
     assert np.median(err_b) < 0.003 and err_b[[4, 8]].max() < 0.008  # thumb and index tips
 
-    skill = pytest.importorskip("cell.grasp.skill")
+    from cell.grasp import skill
     from cell.model import load_gripper
 
     g = load_gripper()
