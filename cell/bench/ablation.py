@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +43,7 @@ def add_arguments(p) -> None:
     p.add_argument("--max-objects", type=int, default=4, help="external objects with the most demonstrations")
     p.add_argument("--reach-deg", type=float, default=80.0)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--only", default=None, help="comma-separated object names (external and internal)")
     p.add_argument("--json", default=None)
 
 
@@ -95,12 +95,14 @@ def external_records(args, gripper, plan_cfg, ccfg, rng, reach_cos, log=print) -
         up = d.get("table_up_in_object")
         by_obj.setdefault(name, []).append((f, None if up is None else np.asarray(up, float)))
     records = []
-    for name in sorted(by_obj, key=lambda n: (-len(by_obj[n]), n))[: args.max_objects]:
+    names = sorted(by_obj, key=lambda n: (-len(by_obj[n]), n))
+    if args.only:
+        names = [n for n in names if n in args.only.split(",")]
+    for name in names[: args.max_objects]:
         t0 = time.perf_counter()
         obj = load_object(Path(args.objects) / f"{name}.ply")
         demos = by_obj[name]
         scene = CollisionScene(obj, gripper, ccfg, None)
-        centre = 0.5 * (obj.points.min(axis=0) + obj.points.max(axis=0))
         every = np.arange(len(obj.points))
         rec = {"object": name, "grasp": "external", "samples": args.samples, "demos": len(demos)}
         runs = {m: [] for m in METHODS}
@@ -131,11 +133,9 @@ def external_records(args, gripper, plan_cfg, ccfg, rng, reach_cos, log=print) -
             # Method 1: region and grasp point, approach unknown.
             runs[1].append(_one(scene, plan_cfg, _spin_about_closing_axis(init, spin), opening, False, skill,
                                 None, False, up, reach_cos))
-            # Method 2: approach only; the object centre instead of the region.
-            init2 = init.copy()
-            init2[:3, 3] = centre
-            sk2 = replace(skill, contact_indices=every, grasp_point=centre)
-            runs[2].append(_one(scene, plan_cfg, init2, gripper.d_max, False, sk2, every, True, up, reach_cos))
+            # Method 2: approach only (``plan_lfd(use_region=False)``): the same start as
+            # Method 3, the pads matched to the whole object instead of the region.
+            runs[2].append(_one(scene, plan_cfg, init, opening, False, skill, every, True, up, reach_cos))
         for m in METHODS:
             rec[f"method{m}"] = {"success": int(sum(r["success"] for r in runs[m])), "grasps": runs[m]}
         rec["time_s"] = time.perf_counter() - t0
@@ -153,6 +153,8 @@ def internal_records(args, gripper, plan_cfg, ccfg, rng, reach_cos, log=print) -
     t = gripper.config.finger
     o_min = gripper.d_min + 2 * t.thickness
     for name, obj, hole, kind in internal_objects(args.internal_objects, True):
+        if args.only and name not in args.only.split(","):
+            continue
         t0 = time.perf_counter()
         a, mouth, diam, usable = hole_frame(obj, hole)
         if np.hypot(o_min, t.width) >= diam:

@@ -33,6 +33,7 @@ class LoopConfig:
     max_iterations: int
     contact_tolerance: float
     pad_clearance: float
+    backoff_steps: tuple[float, ...]
 
 
 @dataclass(frozen=True)

@@ -316,13 +316,33 @@ def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np
             off = sk.grasp_point - start[:3, 3]
             start[:3, 3] += off - (off @ z) * z
         tries = [(start, False), (start, True)] + ([(res.gripper2object, True)] if sk is not None else [])
+        found = False
         for pose0, lock in tries:
             alt = replan(pose0, o_retract, lock_depth=lock)
             ca = scene.check(alt.gripper2object, alt.opening, internal)
             if good(alt, ca):
                 res, chk = alt, ca
                 it += 1
+                found = True
                 break
+        if not found and not internal:
+            # Still no force closure: the jaw stopped on a wider section of the part along the
+            # finger length (the 100 mm fingers touch with their bodies, the pads hang clear).
+            # Back the gripper off along its approach, so the pads come level with that section,
+            # and re-plan there with the depth held; the first collision-free, force-closed
+            # result wins. The same search runs for every method.
+            base = res.gripper2object.copy()
+            for back in cfg.loop.backoff_steps:
+                pose0 = base.copy()
+                pose0[:3, 3] -= back * base[:3, 2]
+                if scene.check(pose0, o_retract, internal).colliding:
+                    continue
+                alt = replan(pose0, o_retract, lock_depth=True)
+                ca = scene.check(alt.gripper2object, alt.opening, internal)
+                if good(alt, ca):
+                    res, chk = alt, ca
+                    it += 1
+                    break
     if chk.colliding and avoid and last_free is not None:
         # The re-plan keeps pulling the gripper back into contact: fall back to the last escaped
         # pose, which is collision-free by construction but not a converged fit.
