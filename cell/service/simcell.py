@@ -26,6 +26,7 @@ Time the camera needs to deliver a frame (here: the render) is booked as device 
 
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass
 
@@ -168,6 +169,9 @@ class SimCell:
         self.camera2base = self.table2base @ self.camera2table
         self._camera = SimCamera(cam_cfg.sim, self.camera2table,
                                  CameraScene([SimObject(self._mesh, np.eye(4), name=object_id)])).start()
+        # The camera, the feeder and the localiser's last pose are shared by the executor thread
+        # and other callers (the pendant's camera picture and teach preview): one at a time.
+        self._lock = threading.RLock()
         self._rng = np.random.default_rng(config.seed)
         self._noise_rng = np.random.default_rng((config.seed, 1))
         self.scene: CellScene | None = None
@@ -194,9 +198,10 @@ class SimCell:
         self.scene = CellScene(self.model.name, self.table2base @ object2table, self.camera2base)
 
     def _present_if_taken(self) -> None:
-        if self._part_taken:
-            self._present_part()
-            self._part_taken = False
+        with self._lock:
+            if self._part_taken:
+                self._present_part()
+                self._part_taken = False
 
     def capture(self, ctx: StageContext, hand_landmarks_camera: np.ndarray | None = None):
         """One RGB-D frame of the sim camera (with the demonstrator's hand if given); the render
@@ -205,13 +210,14 @@ class SimCell:
         from drivers.camera.sim import SimScene as CameraScene
 
         t0 = time.perf_counter()
-        scene = self._camera.scene
-        if hand_landmarks_camera is not None:
-            from drivers.hands.synthetic import hand_mesh
+        with self._lock:
+            scene = self._camera.scene
+            if hand_landmarks_camera is not None:
+                from drivers.hands.synthetic import hand_mesh
 
-            lm_table = transform_points(self.camera2table, hand_landmarks_camera)
-            scene = CameraScene(list(scene.objects) + [SimObject(hand_mesh(lm_table), np.eye(4), name="hand")])
-        frame = self._camera.render(scene, self._noise_rng).frame
+                lm_table = transform_points(self.camera2table, np.asarray(hand_landmarks_camera, float))
+                scene = CameraScene(list(scene.objects) + [SimObject(hand_mesh(lm_table), np.eye(4), name="hand")])
+            frame = self._camera.render(scene, self._noise_rng).frame
         ctx.add_device_time(time.perf_counter() - t0)
         return frame
 
@@ -226,9 +232,10 @@ class SimCell:
         return invert_transform(self.camera2table) @ nominal
 
     def _find(self, frame, ctx: StageContext, exclude_mask=None):
-        pose = self.localiser.localise(frame, [self._last_object2camera, self._expected_object2camera()],
-                                       self._table_in_camera(), exclude_mask)
-        self._last_object2camera = pose.object2camera
+        with self._lock:
+            pose = self.localiser.localise(frame, [self._last_object2camera, self._expected_object2camera()],
+                                           self._table_in_camera(), exclude_mask)
+            self._last_object2camera = pose.object2camera
         ctx.progress(1.0, f"{pose.method} registration: fitness {pose.fitness:.3f}, "
                           f"RMSE {pose.rmse_m * 1000:.2f} mm")
         return pose
