@@ -11,10 +11,5 @@ teach:
   min_approach_angle: 0.2618  # approach must be at least this far from the surface tangent plane [rad] (15 deg)
   default_radius: 0.02        # contact-region radius offered on the page [m]
   max_radius: 0.08
-camera:                       # the sim camera picture served on cell/<id>/camera/image
-  width: 640
-  height: 480
-  focal_px: 700.0             # pinhole focal length [px]
-  object_points: 40000        # surface samples splatted into the picture
 view:
   model_points: 3000          # object samples sent to the 3-D view

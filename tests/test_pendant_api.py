@@ -15,6 +15,13 @@ import urllib.request
 import numpy as np
 import pytest
 
+from cell.builtin import MUG
+
+# a point on the mug's outer wall a quarter turn from the handle (+x), at 60 % of its height (where
+# the built-in hand demonstration pinches it); its surface normal there is +y. (Straight from the
+# robot's side, -x, the pre-grasp pose is out of the arm's reach.)
+SIDE = [0.0, MUG["radius"], 0.6 * MUG["height"]]
+
 from cell.service.client import CellClient
 from pendant_helpers import count_rows, http, start_cell
 
@@ -25,6 +32,14 @@ def cell(tmp_path):
     yield svc, srv
     srv.close()
     svc.close()
+
+
+def _builtin_demo(srv, oid: str) -> str:
+    """The stored demonstration the cell inserted for its part at start-up."""
+    st, demos = http(srv.url + "api/demos")
+    ids = [d["id"] for d in demos if d["object"] == oid]
+    assert st == 200 and len(ids) == 1, demos
+    return ids[0]
 
 
 def test_page_assets_and_plotly_come_from_the_installed_package(cell):
@@ -49,29 +64,56 @@ def test_camera_and_model_keys_answer_once_on_the_bus(cell):
     each query gets exactly one reply, like every other key of the API."""
     import cv2
 
+    from cell.transforms import invert_transform, transform_points
+
     svc, srv = cell
+    oid = svc.cfg.sim.object  # the part the simulated cell presents (config/cell.yaml)
+    assert oid == "builtin_mug"  # the geometry checks below are the mug's (cell/builtin.py MUG)
     with CellClient(svc.endpoint, svc.cfg.cell_id) as c:
         c.wait_alive()
-        for key in ("camera/image", "camera/hand", "objects", "objects/sim_soup_can/model"):
+        for key in ("camera/image", "camera/hand", "objects", f"objects/{oid}/model"):
             assert len(c.query_raw(key)) == 1, key
+        assert c.query("objects") == [{"id": oid, "in_view": True}]
+        model = c.query(f"objects/{oid}/model")
+        # the cell's own model: the mug's outer wall, height, and the handle on +x
+        lo, hi = np.asarray(model["bounds"])
+        assert hi[2] == pytest.approx(MUG["height"], abs=1e-4) and lo[2] == pytest.approx(0, abs=1e-4)
+        assert -lo[0] == pytest.approx(MUG["radius"], abs=1e-3)
+        assert hi[0] == pytest.approx(MUG["radius"] + MUG["handle"][0] - 0.002, abs=1e-3)
+        assert lo[1] == pytest.approx(-MUG["radius"], abs=1e-3) and hi[1] == pytest.approx(MUG["radius"], abs=1e-3)
         img = c.query("camera/image")
+        assert img["source"] == "camera" and img["object"] == oid
         pic = cv2.imdecode(np.frombuffer(base64.b64decode(img["png_base64"]), np.uint8), cv2.IMREAD_COLOR)
         assert pic.shape == (img["height"], img["width"], 3)
-        # the object is in the picture: reddish pixels where the can stands
-        red = (pic[:, :, 2] > 150) & (pic[:, :, 1] < 110)
+        # the sim camera's picture: the part (reddish albedo) where the mug model, at the cell's
+        # true pose, projects through the reply's intrinsics and camera2base
+        k = img["intrinsics"]
+        assert (k["width"], k["height"]) == (img["width"], img["height"])
+        o2c = invert_transform(np.asarray(img["camera2base"]).reshape(4, 4)) @ svc.stages.scene.object2base
+        pc = transform_points(o2c, np.asarray(model["points"]))
+        uv = np.column_stack([k["fx"] * pc[:, 0] / pc[:, 2] + k["cx"], k["fy"] * pc[:, 1] / pc[:, 2] + k["cy"]])
+        red = (pic[:, :, 2] > 2 * pic[:, :, 1].astype(int)) & (pic[:, :, 2] > 60)
         assert red.sum() > 2000
+        vv, uu = np.nonzero(red)
+        assert uu.min() >= uv[:, 0].min() - 4 and uu.max() <= uv[:, 0].max() + 4
+        assert vv.min() >= uv[:, 1].min() - 4 and vv.max() <= uv[:, 1].max() + 4
+        assert np.hypot(uu.mean() - uv[:, 0].mean(), vv.mean() - uv[:, 1].mean()) < 15
         hand = c.query("camera/hand", {"grasp": "top"})
         lm_obj = np.asarray(hand["landmarks_object"])
         assert lm_obj.shape == (21, 3) and hand["fit_rmse"] < 0.005
-        # thumb and index tips on opposite sides of the can (radius 33.5 mm; its yaw is arbitrary
-        # to localisation), 2 cm below its top, as demonstrated
-        for tip in (4, 8):
-            assert abs(lm_obj[tip, 2] - (0.051 - 0.02)) < 0.006
-            assert abs(np.hypot(*lm_obj[tip, :2]) - 0.0335) < 0.006
-        assert abs(np.linalg.norm(lm_obj[4] - lm_obj[8]) - 0.067) < 0.006
+        # thumb and index tips on the mug's outer wall at either side (-y, +y) of its axis, 2 cm
+        # below its rim, as demonstrated (the handle fixes the yaw for localisation)
+        top = MUG["height"] - 0.02
+        assert lm_obj[4] == pytest.approx([0, -MUG["radius"], top], abs=0.006)
+        assert lm_obj[8] == pytest.approx([0, MUG["radius"], top], abs=0.006)
+        assert abs(np.linalg.norm(lm_obj[4] - lm_obj[8]) - 2 * MUG["radius"]) < 0.006
+        assert lm_obj[0, 2] > MUG["height"]  # the wrist above the rim
+        px = np.asarray(hand["landmarks_px"])
+        assert px.shape == (21, 2) and hand["image_size"] == [img["width"], img["height"]]
+        assert ((px >= 0) & (px < [img["width"], img["height"]])).all()  # the hand is in the picture
         ok, err = c.query_raw("camera/hand", json.dumps({"grasp": "sideways"}))[0]
         assert not ok and err["error"] == "invalid_payload"
-        ok, err = c.query_raw("objects/sim_banana/model")[0]
+        ok, err = c.query_raw("objects/sim_soup_can/model")[0]  # the old stand-in's part is gone
         assert not ok and err["error"] == "unknown_object"
     st, png = http(srv.url + "api/camera.png")
     assert st == 200 and png[:8] == b"\x89PNG\r\n\x1a\n"
@@ -84,22 +126,27 @@ def test_bad_input_gets_a_plain_message_and_changes_nothing(cell):
     demos0, jobs0 = count_rows(svc, "demos"), count_rows(svc, "jobs")
     st, r = http(srv.url + "api/run", {"demo": "", "job": "pendant-x1"})
     assert st == 400 and r["error"] == "nothing_selected" and "No demonstration is selected" in r["message"]
-    # a point on the can's side, approached from above: parallel to the surface there
-    st, r = http(srv.url + "api/teach/contact", {"object": "sim_soup_can", "center": [0.0335, 0, 0.0],
-                                                 "radius": 0.02, "approach": "from_above"})
+    oid = svc.cfg.sim.object
+    # a point on the mug's side, approached from above: parallel to the surface there
+    st, r = http(srv.url + "api/teach/contact", {"object": oid, "center": SIDE, "radius": 0.02,
+                                                 "approach": "from_above"})
     assert st == 400 and r["error"] == "approach_parallel_to_surface"
     assert "runs along the surface" in r["message"]
-    # pointing away from the surface
-    st, r = http(srv.url + "api/teach/contact", {"object": "sim_soup_can", "center": [0, 0, 0.051],
-                                                 "radius": 0.02, "approach": [0, 0, 1]})
+    # pointing away from the surface (outwards, along the wall's normal)
+    st, r = http(srv.url + "api/teach/contact", {"object": oid, "center": SIDE, "radius": 0.02,
+                                                 "approach": [0, 1, 0]})
     assert st == 400 and "points away from the surface" in r["message"]
-    st, r = http(srv.url + "api/teach/contact", {"object": "sim_soup_can", "center": None,
+    st, r = http(srv.url + "api/teach/contact", {"object": oid, "center": None,
                                                  "radius": 0.02, "approach": "against_surface"})
     assert st == 400 and r["error"] == "nothing_selected" and "No contact point" in r["message"]
-    st, r = http(srv.url + "api/teach/contact", {"object": "sim_soup_can", "center": [0.2, 0, 0],
+    st, r = http(srv.url + "api/teach/contact", {"object": oid, "center": [0.2, 0, 0],
                                                  "radius": 0.02, "approach": [-1, 0, 0]})
     assert st == 400 and "off the object's surface" in r["message"]
-    st, r = http(srv.url + "api/teach/contact", {"object": "", "center": [0, 0, 0.051]})
+    # the mug is open: its axis at the rim's height is 35 mm from any surface
+    st, r = http(srv.url + "api/teach/contact", {"object": oid, "center": [0, 0, MUG["height"]],
+                                                 "radius": 0.02, "approach": "from_above"})
+    assert st == 400 and "off the object's surface" in r["message"]
+    st, r = http(srv.url + "api/teach/contact", {"object": "", "center": SIDE})
     assert st == 400 and r["error"] == "nothing_selected"
     st, r = http(srv.url + "api/teach/accept", {"draft": "draft-nope"})
     assert st == 400 and r["error"] == "unknown_draft"
@@ -118,34 +165,43 @@ def test_preview_stores_nothing_until_accept_then_one_demo(cell):
     redo drops a preview; accept stores exactly one demo under the chosen name."""
     svc, srv = cell
     demos0 = count_rows(svc, "demos")
-    st, hand = http(srv.url + "api/teach/hand", {"object": "sim_soup_can", "grasp": "top"})
+    oid = svc.cfg.sim.object
+    st, hand = http(srv.url + "api/teach/hand", {"object": oid, "grasp": "top"})
     assert st == 200, hand
     sc = hand["scene"]
     assert len(sc["contact"]) > 50 and len(sc["hand_plane"]) == 4 and sc["grasp"]["segments"]
     assert sc["approach"]["direction"][2] < -0.7  # from above, as the hand came in
+    # the hand opened across the mug's outer diameter
+    assert sc["summary"]["aperture_mm"] == pytest.approx(2e3 * MUG["radius"], abs=6)
     assert len(hand["hand_px"]) == 21
     assert http(srv.url + "api/teach/redo", {"draft": hand["draft"]})[0] == 200
     assert http(srv.url + "api/teach/accept", {"draft": hand["draft"]})[1]["error"] == "unknown_draft"
-    st, top = http(srv.url + "api/teach/contact", {"object": "sim_soup_can", "center": [0, 0, 0.051],
-                                                   "radius": 0.04, "approach": "against_surface"})
-    assert st == 200, top
-    assert top["request"]["approach"] == pytest.approx([0, 0, -1], abs=1e-3)
+    st, side = http(srv.url + "api/teach/contact", {"object": oid, "center": SIDE,
+                                                    "radius": 0.02, "approach": "against_surface"})
+    assert st == 200, side
+    # against the wall at the point: -y (the wall's outward normal there is +y), within the
+    # error of the cell model's estimated normals (14 deg here, tilted in z)
+    assert np.dot(side["request"]["approach"], [0, -1, 0]) > np.cos(np.radians(20))
+    # snapped to the nearest of the served model samples (3000 over the mug: ~5 mm apart)
+    assert side["request"]["contact"]["center"] == pytest.approx(SIDE, abs=0.005)
+    assert side["scene"]["grasp"]["segments"], side["scene"]["grasp"]
     assert count_rows(svc, "demos") == demos0
-    st, bad = http(srv.url + "api/teach/accept", {"draft": top["draft"], "name": "no spaces allowed"})
+    st, bad = http(srv.url + "api/teach/accept", {"draft": side["draft"], "name": "no spaces allowed"})
     assert st == 400 and count_rows(svc, "demos") == demos0
-    st, acc = http(srv.url + "api/teach/accept", {"draft": top["draft"], "name": "pendant-top"})
-    assert st == 200 and acc["demo"] == "pendant-top", acc
+    st, acc = http(srv.url + "api/teach/accept", {"draft": side["draft"], "name": "pendant-side"})
+    assert st == 200 and acc["demo"] == "pendant-side", acc
     assert count_rows(svc, "demos") == demos0 + 1
-    assert any(d["id"] == "pendant-top" for d in http(srv.url + "api/demos")[1])
-    st, d = http(srv.url + "api/demos/pendant-top")
-    assert st == 200 and d["scene"]["contact"] and d["demo"]["skill"]["approach"][2] < -0.99
+    assert any(d["id"] == "pendant-side" for d in http(srv.url + "api/demos")[1])
+    st, d = http(srv.url + "api/demos/pendant-side")
+    assert st == 200 and d["scene"]["contact"] and np.dot(d["demo"]["skill"]["approach"], [0, -1, 0]) > np.cos(np.radians(20))
 
 
 def test_run_is_never_started_twice(cell):
     """The same client job id twice (a double click that got through) -> one job, the second
     answered as a duplicate; a new id while that job runs is refused; the result arrives."""
     svc, srv = cell
-    body = {"demo": "demo-sim_soup_can", "object": "sim_soup_can", "job": "pendant-dbl1"}
+    oid = svc.cfg.sim.object
+    body = {"demo": _builtin_demo(srv, oid), "object": oid, "job": "pendant-dbl1"}
     st1, r1 = http(srv.url + "api/run", body)
     st2, r2 = http(srv.url + "api/run", body)
     assert st1 == 200 and r1["duplicate"] is False, r1
@@ -184,7 +240,8 @@ def test_events_stream_state_progress_and_result(cell):
 
     name, first = next_event()
     assert name == "state" and first["state"] == "idle"
-    http(srv.url + "api/run", {"demo": "demo-sim_soup_can", "object": "sim_soup_can", "job": "pendant-sse"})
+    oid = svc.cfg.sim.object
+    http(srv.url + "api/run", {"demo": _builtin_demo(srv, oid), "object": oid, "job": "pendant-sse"})
     seen, pct = set(), []
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from cell.builtin import MUG
 from pendant_helpers import count_rows, http, start_cell
 
 REPO = Path(__file__).resolve().parents[1]
@@ -68,6 +69,10 @@ def test_teach_review_run_in_chromium(browser, cell):
     from selenium.webdriver.support.ui import Select, WebDriverWait
 
     svc, srv = cell
+    oid = svc.cfg.sim.object
+    assert oid == "builtin_mug"  # the points below are on the mug (cell/builtin.py MUG)
+    # on the outer wall a quarter turn from the handle (+x), at 60 % height [mm]: outward normal +y
+    side_mm = ", ".join(f"{1000 * v:g}" for v in (0.0, MUG["radius"], 0.6 * MUG["height"]))
     SHOTS.mkdir(parents=True, exist_ok=True)
     d = browser
     wait = WebDriverWait(d, 20, poll_frequency=0.05)
@@ -91,6 +96,15 @@ def test_teach_review_run_in_chromium(browser, cell):
     wait.until(lambda _: d.execute_script(
         "const i = document.getElementById('camera'); return i.complete && i.naturalWidth > 0"))
     assert d.execute_script("return document.querySelectorAll('#view3d .gl-container canvas, #view3d canvas').length") > 0
+    # the object list is the cell's own part, in view; the camera picture is its camera's
+    assert Select(tid("object-select")).first_selected_option.get_attribute("value") == oid
+    import cv2
+    import numpy as np
+
+    png = http(srv.url + "api/camera.png")[1]
+    h, w = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR).shape[:2]
+    assert d.execute_script("const i = document.getElementById('camera'); return [i.naturalWidth, i.naturalHeight]") == [w, h]
+    assert d.execute_script("return document.getElementById('camera-overlay').getAttribute('viewBox')") == f"0 0 {w} {h}"
     always_visible()
     shot("01_ready")
     demos0, jobs0 = count_rows(svc, "demos"), count_rows(svc, "jobs")
@@ -101,7 +115,7 @@ def test_teach_review_run_in_chromium(browser, cell):
     wait.until(lambda _: "No demonstration is selected" in text_of("message"))
     assert "error" in tid("message").get_attribute("class")
     tid("contact-point").clear()
-    tid("contact-point").send_keys("33.5, 0, 0")  # on the can's side
+    tid("contact-point").send_keys(side_mm)  # on the mug's side
     Select(tid("approach")).select_by_value("from_above")
     tid("preview-contact").click()
     wait.until(lambda _: "runs along the surface" in text_of("message"))
@@ -133,21 +147,24 @@ def test_teach_review_run_in_chromium(browser, cell):
     shown = [float(v) for v in tid("contact-point").get_attribute("value").split(",")]
     assert shown == pytest.approx([1000 * v for v in picked], abs=0.06)
     wait.until(lambda _: "Contact point marked" in text_of("message"))
-    # then the grasp we want: the top face, 40 mm region, straight against the surface
+    # then the grasp we want: on the mug's wall beside the handle, 20 mm region, straight
+    # against the wall (-y)
     tid("contact-point").clear()
-    tid("contact-point").send_keys("0, 0, 51")
+    tid("contact-point").send_keys(side_mm)
     tid("radius").clear()
-    tid("radius").send_keys("40")
+    tid("radius").send_keys("20")
     Select(tid("approach")).select_by_value("against_surface")
     tid("preview-contact").click()
     wait.until(lambda _: tid("accept").is_enabled())
     traces = d.execute_script("return document.getElementById('view3d').data.map(t => t.name)")
     assert {"contact region", "approach", "grasp"} <= set(traces)
     shot("04_contact_review")
-    tid("demo-name").send_keys("pendant-top")
+    approach = d.execute_script("return ui.scene.approach.direction")
+    assert -approach[1] > np.cos(np.radians(20)), approach  # model normals: ~14 deg off here
+    tid("demo-name").send_keys("pendant-side")
     tid("accept").click()
     wait.until(lambda _: "stored" in text_of("message"))
-    assert Select(tid("demo-select")).first_selected_option.get_attribute("value") == "pendant-top"
+    assert Select(tid("demo-select")).first_selected_option.get_attribute("value") == "pendant-side"
     assert count_rows(svc, "demos") == demos0 + 1
     shot("05_accepted")
 
@@ -157,20 +174,25 @@ def test_teach_review_run_in_chromium(browser, cell):
     t0 = time.monotonic()
     running_shot = False
     while time.monotonic() - t0 < 40:
-        st = text_of("state")
+        # state and the run button read at one instant: a sim job's stages can be short
+        st, run_disabled = d.execute_script(
+            "return [document.querySelector('[data-testid=state]').textContent.trim(),"
+            " document.querySelector('[data-testid=run]').disabled]")
         seen_states.add(st)
-        if st == "execute" and not running_shot:
+        if st in ("teach", "localise", "plan", "escape", "execute", "post_rotate"):
+            assert run_disabled, st
+            if not running_shot or st == "execute" and running_shot != "execute":
+                shot("06_running")  # the first job state seen, replaced by execute if caught
+                running_shot = st
             always_visible()
-            assert not tid("run").is_enabled()
-            shot("06_running")
-            running_shot = True
         if "succeeded" in text_of("message"):
             break
         time.sleep(0.05)
     assert "succeeded" in text_of("message"), text_of("message")
     wait.until(lambda _: tid("progress").get_attribute("value") == "100")
     wait.until(lambda _: text_of("state") == "idle")
-    assert {"localise", "execute"} & seen_states, seen_states
+    assert running_shot and {"localise", "execute"} & seen_states, seen_states
+    print("job states seen by the page:", sorted(seen_states))
     assert count_rows(svc, "jobs") == jobs0 + 1
     job = d.execute_script("return ui.job")
     st, status = http(srv.url + f"api/jobs/{job}")
@@ -181,8 +203,8 @@ def test_teach_review_run_in_chromium(browser, cell):
     # --- the same click's job id again from the page (the guard bypassed): not started twice
     again = d.execute_script(
         "return fetch('/api/run', {method: 'POST', headers: {'Content-Type': 'application/json'},"
-        " body: JSON.stringify({demo: 'pendant-top', object: 'sim_soup_can', job: arguments[0]})})"
-        ".then(r => r.json())", job)
+        " body: JSON.stringify({demo: 'pendant-side', object: arguments[1], job: arguments[0]})})"
+        ".then(r => r.json())", job, oid)
     assert again["duplicate"] is True
     assert count_rows(svc, "jobs") == jobs0 + 1
 

@@ -16,14 +16,6 @@ class TeachSettings:
 
 
 @dataclass(frozen=True)
-class CameraSettings:
-    width: int = 640
-    height: int = 480
-    focal_px: float = 700.0
-    object_points: int = 40000
-
-
-@dataclass(frozen=True)
 class ViewSettings:
     model_points: int = 3000
 
@@ -37,7 +29,6 @@ class PendantSettings:
     max_body_bytes: int = 65536
     max_drafts: int = 16
     teach: TeachSettings = field(default_factory=TeachSettings)
-    camera: CameraSettings = field(default_factory=CameraSettings)
     view: ViewSettings = field(default_factory=ViewSettings)
 
 

@@ -133,6 +133,23 @@ def hand_preview(obj: ObjectModel, capture: dict, gripper, planner_cfg) -> Previ
     return Preview(obj.name, request, scene)
 
 
+def surface_normal(obj: ObjectModel, point, reach: float = 0.005) -> np.ndarray:
+    """Outward surface normal of ``obj`` at the model point nearest ``point`` (3,) [m]: the mean of
+    the normals within ``reach`` [m] on the same side of the surface. Only that side counts: across
+    a thin wall (the mug's is 5 mm) the other face's normals point the opposite way and would
+    cancel the sum.
+
+    Returns
+    -------
+    ndarray, shape (3,)
+        Unit vector, object frame.
+    """
+    _, i = obj.kdtree.query(np.asarray(point, float))
+    n0 = obj.normals[i]
+    near = (np.linalg.norm(obj.points - obj.points[i], axis=1) <= reach) & (obj.normals @ n0 > 0.5)
+    return _unit(obj.normals[near].sum(axis=0), "surface normal")
+
+
 def contact_preview(obj: ObjectModel, center, radius, approach, settings: TeachSettings, gripper,
                     planner_cfg) -> Preview:
     """Review of a contact region and approach marked on the model (paper Fig. 8).
@@ -163,8 +180,7 @@ def contact_preview(obj: ObjectModel, center, radius, approach, settings: TeachS
     idx = np.flatnonzero(np.linalg.norm(obj.points - p, axis=1) <= r)
     if idx.size == 0:
         raise NothingSelected("The contact region is empty. Make the radius larger.")
-    near = np.linalg.norm(obj.points - p, axis=1) <= max(0.005, 1e-6)
-    n = _unit(obj.normals[near].sum(axis=0), "surface normal")
+    n = surface_normal(obj, c)
     into = float(-a @ n)  # sin of the approach's elevation over the tangent plane
     elev = float(np.degrees(np.arcsin(np.clip(into, -1, 1))))
     lim = float(np.degrees(settings.min_approach_angle))

@@ -247,9 +247,7 @@ class PendantApp:
 
     def preview_contact(self, body: dict) -> dict:
         """Review a contact region + approach marked on the model (nothing stored)."""
-        import numpy as np
-
-        from .review import contact_preview
+        from .review import contact_preview, surface_normal
 
         oid = body.get("object")
         if not oid:
@@ -266,8 +264,7 @@ class PendantApp:
             if approach == "from_above":
                 approach = [0.0, 0.0, -1.0]
             else:
-                _, i = obj.kdtree.query(np.asarray(center, float))
-                approach = (-obj.normals[i]).tolist()
+                approach = (-surface_normal(obj, center)).tolist()
         elif approach is None:
             raise NothingSelected("No approach is chosen.")
         p = contact_preview(obj, center, body.get("radius", self.settings.teach.default_radius), approach,

@@ -116,6 +116,14 @@ function refreshCamera() {
   $("camera").src = "/api/camera.png?t=" + Date.now();
 }
 
+function fitCameraOverlay() {
+  // the hand's pixel coordinates are the camera's own: the overlay takes the picture's size
+  const img = $("camera");
+  if (!img.naturalWidth) return;
+  $("camera-overlay").setAttribute("viewBox", "0 0 " + img.naturalWidth + " " + img.naturalHeight);
+  img.parentElement.style.aspectRatio = img.naturalWidth + " / " + img.naturalHeight;
+}
+
 function drawHandOnCamera(px) {
   const svg = $("camera-overlay");
   svg.innerHTML = "";
@@ -268,7 +276,12 @@ async function teachHand() {
 async function previewContact() {
   const txt = $("contact-point").value.trim();
   const center = txt ? parsePoint(txt) : null;
-  if (txt && !center) throw new Error("The contact point must be three numbers in mm, e.g. 0, 0, 51.");
+  if (txt && !center) {
+    // the example is a point of the object's own model, so it is valid to paste
+    const m = await model($("object").value);
+    const ex = m.points[0].map((v) => (1000 * v).toFixed(1)).join(", ");
+    throw new Error("The contact point must be three numbers in mm, e.g. " + ex + ".");
+  }
   const mode = $("approach").value;
   const approach = mode === "from_view" ? viewApproach() : mode;
   const radius = Number($("radius").value) / 1000;
@@ -350,6 +363,7 @@ window.addEventListener("DOMContentLoaded", async () => {
   $("accept").addEventListener("click", () => guarded($("accept"), accept));
   $("redo").addEventListener("click", () => guarded($("redo"), redo));
   $("demo-select").addEventListener("change", () => selectDemo().catch((e) => say(e.message, "error")));
+  $("camera").addEventListener("load", fitCameraOverlay);
   $("object").addEventListener("change", () => { ui.scene = null; ui.grasp = null; ui.contact = null; draw(); });
   connectEvents();
   try {
