@@ -18,9 +18,11 @@ loop:
   max_iterations: 6        # plan -> check -> escape -> re-plan rounds (paper Fig. 1)
   contact_tolerance: 0.001 # pad within this of the wall still counts as touching, not colliding [m]
   pad_clearance: 0.0005    # the pad spheres are kept this far back from the pad face [m]
-  # external grasp free but not force-closed: back off along the approach by these distances
-  # and re-plan there with the depth held (first success wins) [m]
-  backoff_steps: [0.003, 0.006, 0.010, 0.015, 0.020, 0.030, 0.040]
+  # external grasp free but not force-closed: move along the approach by these distances
+  # (positive = back off, negative = advance) and re-plan there with the depth held; the first
+  # collision-free, force-closed result wins [m]
+  backoff_steps: [0.003, -0.003, 0.006, -0.006, 0.010, -0.010, 0.015, -0.015, 0.020, -0.020, 0.030, -0.030, 0.040]
+  centre_jaw: true         # external jaw not force-closed at first contact: each finger closes to its own contact, gripper centred between
 floor:
   enabled: true
   clearance: 0.001         # the gripper must stay this far above the support plane [m]

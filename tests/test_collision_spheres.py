@@ -173,3 +173,32 @@ def test_clamp_to_exterior_cuts_only_unseparated_spheres():
     r_out = clamp_to_exterior(np.array([[0.0, 0.0, 0.001]]), np.array([0.001 + p]), np.array([0.001]),
                               ext, ext_u, p, h)
     assert r_out[0] == pytest.approx(p - 0.001, abs=1e-9)
+
+
+def test_centre_jaw_puts_both_pads_on_the_part():
+    """A 40 mm box grasped across y with the gripper 8 mm off centre: the symmetric jaw stops
+    when finger 1 touches (finger 2 clear); closing each finger to its own contact centres the
+    gripper (y -> 0) at a 40 mm opening, both pads in contact, force closure."""
+    from cell.collision.planner import CollisionScene, centre_jaw, contact_opening, open_to_contact
+    from cell.collision.quality import force_closure
+
+    obj = ObjectModel.from_trimesh(trimesh.creation.box((0.03, 0.04, 0.03)), "box40", SAMPLING)
+    g = load_gripper()
+    ccfg = load_collision_config()
+    ccfg = replace(ccfg, decomposition=replace(ccfg.decomposition, cache_dir="", coverage_samples=4000))
+    scene = CollisionScene(obj, g, ccfg, None)
+    pose = np.eye(4)
+    pose[:3, :3] = np.column_stack([[-1.0, 0, 0], [0, 1.0, 0], [0, 0, -1.0]])  # approach from above
+    pose[:3, 3] = [0.0, 0.008, 0.0]
+    o_sym = open_to_contact(scene, pose, g.d_max, False)
+    assert o_sym is not None
+    fc_sym = force_closure(obj, g, pose, o_sym, False, ccfg.force_closure)
+    assert not fc_sym.force_closure and min(fc_sym.contacts) == 0
+    assert contact_opening(scene, pose, o_sym, False) == o_sym
+    out = centre_jaw(scene, pose, o_sym)
+    assert out is not None
+    p2, o2 = out
+    assert abs(p2[1, 3]) < 0.001 and abs(o2 - 0.040) < 0.003
+    fc = force_closure(obj, g, p2, o2, False, ccfg.force_closure)
+    assert fc.force_closure and min(fc.contacts) >= ccfg.force_closure.min_contacts
+    assert not scene.check(p2, o2).colliding

@@ -61,8 +61,10 @@ def _one(scene, plan_cfg, init, opening, internal, skill, target, use_approach, 
     z = sg.grasp.gripper2object[:3, 2]
     reach = bool(z @ up <= -reach_cos)
     r = sg.record(scene.gripper)
-    r.update(reachable=reach,
-             success=bool(reach and r["collision_free"] and r["force_closure"] and r["optimal"]))
+    # Success = the issue's rule, identical for every method: reachable from above the floor,
+    # collision-free (object + floor), force closure. ``optimal`` (a converged fit) is recorded
+    # and counted separately (``success_optimal``), it is not part of success.
+    r.update(reachable=reach, success=bool(reach and r["collision_free"] and r["force_closure"]))
     return r
 
 
@@ -76,7 +78,8 @@ def _spin_about_closing_axis(pose: np.ndarray, angle: float) -> np.ndarray:
 
 
 def _summary(rec: dict, methods) -> str:
-    return "  ".join(f"M{m} {rec[f'method{m}']['success']:2d}/{rec['samples']}" for m in methods)
+    return "  ".join(f"M{m} {rec[f'method{m}']['success']:2d}/{rec['samples']} ({rec[f'method{m}']['success_optimal']:2d} opt)"
+                     for m in methods)
 
 
 def external_records(args, gripper, plan_cfg, ccfg, rng, reach_cos, log=print) -> list[dict]:
@@ -137,7 +140,9 @@ def external_records(args, gripper, plan_cfg, ccfg, rng, reach_cos, log=print) -
             # Method 3, the pads matched to the whole object instead of the region.
             runs[2].append(_one(scene, plan_cfg, init, opening, False, skill, every, True, up, reach_cos))
         for m in METHODS:
-            rec[f"method{m}"] = {"success": int(sum(r["success"] for r in runs[m])), "grasps": runs[m]}
+            rec[f"method{m}"] = {"success": int(sum(r["success"] for r in runs[m])),
+                                 "success_optimal": int(sum(r["success"] and r.get("optimal", False) for r in runs[m])),
+                                 "grasps": runs[m]}
         rec["time_s"] = time.perf_counter() - t0
         records.append(rec)
         log(f"{name:24s} external  {_summary(rec, METHODS)}  ({rec['time_s']:.0f} s)")
@@ -171,7 +176,9 @@ def internal_records(args, gripper, plan_cfg, ccfg, rng, reach_cos, log=print) -
             runs[3].append(_one(scene, plan_cfg, init, opening, True, skill, None, True, a, reach_cos))
             runs[1].append(_one(scene, plan_cfg, init, opening, True, skill, None, False, a, reach_cos))
         for m in runs:
-            rec[f"method{m}"] = {"success": int(sum(r["success"] for r in runs[m])), "grasps": runs[m]}
+            rec[f"method{m}"] = {"success": int(sum(r["success"] for r in runs[m])),
+                                 "success_optimal": int(sum(r["success"] and r.get("optimal", False) for r in runs[m])),
+                                 "grasps": runs[m]}
         rec["time_s"] = time.perf_counter() - t0
         records.append(rec)
         log(f"{name:24s} internal  {_summary(rec, (1, 3))}  ({rec['time_s']:.0f} s)")

@@ -34,6 +34,7 @@ class LoopConfig:
     contact_tolerance: float
     pad_clearance: float
     backoff_steps: tuple[float, ...]
+    centre_jaw: bool
 
 
 @dataclass(frozen=True)

@@ -187,6 +187,52 @@ def open_to_contact(scene: CollisionScene, gripper2object: np.ndarray, free_open
     return a
 
 
+def centre_jaw(scene: CollisionScene, gripper2object: np.ndarray, opening: float, step: float = 0.004,
+               tol: float = 2.5e-4) -> tuple[np.ndarray, float] | None:
+    """External grasp: close each finger on its own from its free side until it first touches and
+    centre the gripper between the two contacts (shift along the closing axis).
+
+    A parallel jaw closing on a part resting on a table pushes it with the first finger until the
+    second one touches; relative to the part the gripper then sits centred between the two
+    contacts, with both pads on the surface. The symmetric jaw of :func:`contact_opening` instead
+    stops when the first finger touches and leaves the other pad off the surface.
+
+    Returns (pose, opening) or None when a finger is not free fully retracted or never touches.
+    """
+    g = scene.gripper
+    lo, hi = g.d_min, g.d_max
+    half = []
+    for name in ("finger1", "finger2"):
+        def free(o: float, name=name) -> bool:
+            sp = scene.gripper_model.at(o, False, parts=(name,)).transformed(gripper2object)
+            return exact_clearance(scene.index, sp, 0.0) == float("inf")
+
+        if not free(hi):
+            return None
+        a = hi
+        b = None
+        o = hi - step
+        while o > lo - 1e-12:
+            if not free(max(o, lo)):
+                b = max(o, lo)
+                break
+            a = max(o, lo)
+            o -= step
+        if b is None:
+            return None
+        while abs(a - b) > tol:
+            mid = 0.5 * (a + b)
+            if free(mid):
+                a = mid
+            else:
+                b = mid
+        half.append(a / 2)          # this finger's pad face at +-a/2 along the closing axis
+    h1, h2 = half
+    pose = gripper2object.copy()
+    pose[:3, 3] += 0.5 * (h1 - h2) * gripper2object[:3, 1]
+    return pose, float(h1 + h2)
+
+
 def _as_result(grasp, pose: np.ndarray, opening: float, obj, gripper, plan_cfg, internal: bool,
                converged: bool = False):
     """The GraspResult of an escaped (not re-planned) pose, with its fitting error."""
@@ -244,6 +290,13 @@ def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np
             o = open_to_contact(scene, r.gripper2object, o_retract, internal)
         if o is not None and o != r.opening:
             r = _as_result(r, r.gripper2object, o, obj, gripper, plan_cfg, internal, converged=r.converged)
+        if not internal and cfg.loop.centre_jaw and not force_closure(
+                obj, gripper, r.gripper2object, r.opening, False, cfg.force_closure).force_closure:
+            cj = centre_jaw(scene, r.gripper2object, r.opening)
+            if cj is not None:
+                c = _as_result(r, cj[0], cj[1], obj, gripper, plan_cfg, False, converged=r.converged)
+                if force_closure(obj, gripper, c.gripper2object, c.opening, False, cfg.force_closure).force_closure:
+                    r = c
         return r
 
     def replan(pose, opening, lock_depth=False):
@@ -327,10 +380,11 @@ def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np
                 break
         if not found and not internal:
             # Still no force closure: the jaw stopped on a wider section of the part along the
-            # finger length (the 100 mm fingers touch with their bodies, the pads hang clear).
-            # Back the gripper off along its approach, so the pads come level with that section,
-            # and re-plan there with the depth held; the first collision-free, force-closed
-            # result wins. The same search runs for every method.
+            # finger length (the 100 mm fingers touch with their bodies, the pads hang clear), or
+            # the pads hang past an edge. Move the gripper along its approach (back off first,
+            # then advance, alternating, ``loop.backoff_steps``) so the pads come level with a
+            # graspable section, and re-plan there with the depth held; the first
+            # collision-free, force-closed result wins. The same search runs for every method.
             base = res.gripper2object.copy()
             for back in cfg.loop.backoff_steps:
                 pose0 = base.copy()
