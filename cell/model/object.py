@@ -116,18 +116,15 @@ class ObjectModel:
         count = int(np.clip(area / sampling.spacing**2, 200, sampling.max_points))
         rng = np.random.default_rng(sampling.seed)
         pts, fidx, bary = _sample_surface(mesh, count, rng)
-        # Smooth vertex normals interpolated over the triangle: scanned meshes (YCB) have noisy
-        # per-face normals, which would bias the E_n term. On CAD meshes a vertex on a sharp edge
-        # averages faces at right angles, so where the smooth normal leaves the face normal by
-        # more than the crease angle the face normal is kept (auto-smooth).
-        vn = mesh.vertex_normals[mesh.faces[fidx]]
-        nrm = np.einsum("nk,nkj->nj", bary, vn)
+        # Smooth normals interpolated over the triangle: scanned meshes (YCB) have noisy per-face
+        # normals, which would bias the E_n term. Each corner's normal averages only the faces
+        # around its vertex within the crease angle of this face (auto-smooth), so CAD edges and
+        # a mug's rim stay sharp while curved surfaces stay smooth.
+        corner = _corner_normals(mesh, np.cos(np.radians(sampling.crease_deg)))
+        nrm = np.einsum("nk,nkj->nj", bary, corner[fidx])
         fn = mesh.face_normals[fidx]
-        ln = np.linalg.norm(nrm, axis=1)
-        smooth_ok = ln > 1e-6
-        cos = np.einsum("ij,ij->i", nrm, fn) / np.where(smooth_ok, ln, 1.0)
-        sharp = ~smooth_ok | (cos < np.cos(np.radians(sampling.crease_deg)))
-        nrm[sharp] = fn[sharp]
+        bad = np.linalg.norm(nrm, axis=1) < 1e-6
+        nrm[bad] = fn[bad]
         return cls(name, pts, nrm, mesh=mesh, watertight=watertight, normals_verified=verified, source=source)
 
     @classmethod
@@ -151,6 +148,23 @@ class ObjectModel:
         except Exception as e:  # trimesh raises many types for malformed files
             raise MeshLoadError(f"cannot read mesh {p}: {e}") from e
         return cls.from_trimesh(mesh, name or p.stem, sampling, source=str(p))
+
+
+def _corner_normals(mesh, cos_crease: float) -> np.ndarray:
+    """Per-corner normals (F, 3, 3): area-weighted normals of the faces around each corner's
+    vertex whose normal is within the crease angle of the corner's own face."""
+    fn = mesh.face_normals
+    w = mesh.area_faces[:, None] * fn  # area-weighted
+    vf = mesh.vertex_faces  # (V, maxdeg), -1 padded
+    out = np.empty((len(mesh.faces), 3, 3))
+    for k in range(3):
+        nb = vf[mesh.faces[:, k]]  # (F, maxdeg)
+        valid = nb >= 0
+        nbc = np.where(valid, nb, 0)
+        close = valid & (np.einsum("fdj,fj->fd", fn[nbc], fn) >= cos_crease)
+        acc = np.einsum("fd,fdj->fj", close.astype(float), w[nbc])
+        out[:, k] = acc / np.maximum(np.linalg.norm(acc, axis=1, keepdims=True), 1e-300)
+    return out
 
 
 def _pykdtree(points: np.ndarray):
