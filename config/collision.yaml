@@ -6,6 +6,7 @@ decomposition:
   max_candidates: 400000   # the voxel is enlarged until the candidate grid fits this count
   occupancy_rays: 7        # odd number of rays voted for inside tests on open (non-watertight) meshes
   coverage_samples: 40000  # Monte-Carlo samples for the coverage / protrusion report
+  min_coverage: 0.95       # below this, surface-centred spheres (radius = protrusion) fill walls thinner than the grid
   seed: 0
   cache_dir: .cache/spheres  # relative to the repository root unless absolute; "" disables the cache
 escape:

@@ -202,3 +202,15 @@ def test_centre_jaw_puts_both_pads_on_the_part():
     fc = force_closure(obj, g, p2, o2, False, ccfg.force_closure)
     assert fc.force_closure and min(fc.contacts) >= ccfg.force_closure.min_contacts
     assert not scene.check(p2, o2).colliding
+
+
+def test_wall_thinner_than_the_grid_is_covered(dcfg):
+    """A closed 0.8 mm plate (thinner than the 1.5 mm grid, like the YCB bowl's wall) holds few
+    cell centres; the surface-centred spheres bring it to >= 95 % within the protrusion bound."""
+    m = trimesh.creation.box((0.03, 0.03, 0.0008))
+    m.apply_transform(trimesh.transformations.rotation_matrix(np.radians(30), [1.0, 0.3, 0.0]))
+    _, grid_only = decompose_mesh(m, replace(dcfg, min_coverage=0.0), "plate")
+    assert grid_only.coverage < 0.9          # the grid alone misses most of the wall
+    _, rep = decompose_mesh(m, dcfg, "plate")
+    assert rep.volume_kind == "watertight" and rep.n_spheres > grid_only.n_spheres
+    assert rep.coverage >= 0.95 and rep.protrusion_max_m <= dcfg.protrusion + 1e-6, rep

@@ -15,6 +15,7 @@ class DecompositionConfig:
     max_candidates: int
     occupancy_rays: int
     coverage_samples: int
+    min_coverage: float
     seed: int
     cache_dir: str
 

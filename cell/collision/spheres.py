@@ -41,7 +41,7 @@ from scipy.spatial import cKDTree
 from .config import DecompositionConfig
 from .errors import EmptySphereSet, InvalidSphereSet, NoVolume
 
-_CACHE_VERSION = 6  # bump when the decomposition algorithm changes, so old cache files are ignored
+_CACHE_VERSION = 7  # bump when the decomposition algorithm changes, so old cache files are ignored
 
 
 @dataclass(frozen=True)
@@ -385,6 +385,11 @@ def decompose_mesh(mesh, cfg: DecompositionConfig, name: str = "mesh",
     keep = greedy_cover(centers, radii, shrink=0.5 * p if shell else 0.0)
     spheres = SphereSet(centers[keep], radii[keep])
     cov, pmax, p99, vol = measure_decomposition(spheres, solid, mesh, cfg)
+    if not shell and cov < cfg.min_coverage:
+        # Walls thinner than the grid (the bowl): add surface-centred spheres where the surface
+        # is uncovered. Only then, since they triple the count of a thick part for < 2 % coverage.
+        spheres = _cover_thin_walls(spheres, mesh, p, cfg.seed)
+        cov, pmax, p99, vol = measure_decomposition(spheres, solid, mesh, cfg)
     rep = DecompositionReport(name=name, n_spheres=len(spheres), volume_kind=solid.kind, volume_m3=vol,
                               coverage=cov, protrusion_max_m=pmax, protrusion_p99_m=p99, voxel_m=h,
                               time_s=time.perf_counter() - t0)
@@ -431,6 +436,25 @@ def clamp_to_exterior(centers: np.ndarray, radii: np.ndarray, u: np.ndarray, ext
     bound = np.min(d - ext_u[j], axis=1) + protrusion
     out[near] = np.minimum(out[near], bound)
     return out
+
+
+def _cover_thin_walls(spheres: SphereSet, mesh, p: float, seed: int) -> SphereSet:
+    """Add spheres of radius ``p`` centred on the surface where the surface is not yet covered.
+
+    A wall thinner than the voxel (YCB bowl: ~1 mm against a 1.65 mm grid) holds almost no cell
+    centre, so the grid spheres miss it (81 % coverage). A sphere centred on the surface with
+    radius ``p`` reaches at most ``p`` past it on either side (1-Lipschitz distance), so these
+    spheres keep the protrusion bound; they are spaced ``p/2`` (greedy cover with shrink
+    ``p/2``, as for a skin) and only placed where surface samples lie outside the union.
+    """
+    pts, _ = _surface_samples(mesh, p / 2, 400000, seed + 1)
+    miss = ~power_inside(spheres.centers, spheres.radii, pts)
+    if not miss.any():
+        return spheres
+    c = pts[miss]
+    r = np.full(len(c), p)
+    keep = greedy_cover(c, r, shrink=0.5 * p)
+    return SphereSet(np.concatenate([spheres.centers, c[keep]]), np.concatenate([spheres.radii, r[keep]]))
 
 
 def _surface_samples(mesh, spacing: float, cap: int, seed: int):
