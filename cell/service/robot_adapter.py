@@ -16,6 +16,7 @@ delay); a cancel or stop calls the driver's controlled ``stop()``.
 
 from __future__ import annotations
 
+import gc
 import time
 
 import numpy as np
@@ -45,7 +46,14 @@ class DriverRobot:
         if drv.state.value in ("stopped", "faulted"):
             drv.reset()
         ctx.control.on_abort(lambda: drv.abort(timeout=0))
+        gc_was_enabled = gc.isenabled()
         try:
+            # A full collection of the pipeline's heap (open3d, trimesh, the models) takes 20-40 ms
+            # here, longer than the 3 cycles (24 ms) the driver waits for a status: it showed as
+            # controller_lost in `cell run-sim --robot stream_motion`. Collect now, then keep the
+            # collector off while the arm streams (a few seconds; cyclic garbage only waits).
+            gc.collect()
+            gc.disable()
             handle = drv.start(traj)
             if ctx.abort_event.is_set():
                 drv.abort(timeout=0)
@@ -61,6 +69,8 @@ class DriverRobot:
                 handle._thread.join(0.02)
             res = handle.wait()
         finally:
+            if gc_was_enabled:
+                gc.enable()
             ctx.control.clear_abort_hooks()
         if res.outcome == "aborted":
             raise JobCancelled("aborted during motion", how="abort", commands_sent=res.commands_sent)
