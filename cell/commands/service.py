@@ -54,7 +54,9 @@ def add_parser(sub) -> None:
     p.add_argument("--db", help="SQLite file (default: a temporary one)")
     p.add_argument("--secure", action="store_true",
                    help="generate throw-away credentials and run with user/password auth + ACL")
-    p.add_argument("--object", help="object id (default sim.object)")
+    from cell.service.simcell import PARTS
+
+    p.add_argument("--object", choices=sorted(PARTS), help="built-in part on the sim table (default sim.object)")
     p.add_argument("--demo", help="stored demo id (default the built-in demo)")
     p.add_argument("--robot", choices=["sim", "stream_motion"], help="override sim.robot")
     p.set_defaults(func=_run_sim)
@@ -120,6 +122,8 @@ def _run_sim(args) -> int:
     cfg = _config(args)
     if args.robot:
         cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, robot=args.robot))
+    if args.object:  # the simulated cell holds one part: put that one on the table
+        cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, object=args.object))
     return run_sim(cfg, args.listen, args.db, args.secure, args.object, args.demo,
                    out=lambda s: print(s, flush=True))
 
