@@ -28,6 +28,9 @@ def add_arguments(p) -> None:
     p.add_argument("--png-dir", help="write a picture of every grasp here")
     p.add_argument("--limit", type=int, default=0, help="use only the first N demonstrations (0 = all)")
     p.add_argument("--methods", default="isf,lfd", help="comma-separated subset of isf,lfd")
+    p.add_argument("--oracle-every", type=int, default=0,
+                   help="for every N-th hand demo, also search all ISF initial poses for the best grasp "
+                        "that stays where the human grasped (0 = off); see docs/grasp.md")
 
 
 def _mesh_index(folder: Path) -> dict[str, Path]:
@@ -104,6 +107,8 @@ def run(args) -> int:
                 render_grasp(Path(args.png_dir) / f"{demo.name}_{method}.png", obj, gripper, res.gripper2object,
                              res.opening, skill, title=f"{demo.name} {method.upper()}  E_total {res.E_total_mm:.2f} mm")
     summary = summarise(records, failures)
+    if args.oracle_every:
+        summary["constrained_oracle"] = constrained_oracle(demos[:: args.oracle_every], objects, meshes, gripper, cfg)
     summary["wall_time_s"] = time.perf_counter() - t_start
     summary["objects_dir"], summary["demos_dir"] = str(args.objects), str(args.demos)
     print(format_table(records, summary))
@@ -114,6 +119,47 @@ def run(args) -> int:
         _atomic_write(out.with_name(out.stem + ".summary.json"), summary)
         print(f"wrote {out} ({len(records)} records) and {out.with_name(out.stem + '.summary.json')}")
     return 0 if not failures else 1
+
+
+def constrained_oracle(demos, objects, meshes, gripper, cfg, max_tip_mm: float = 25.0,
+                       max_approach_deg: float = 5.0) -> dict:
+    """How good can a grasp *at the demonstrated place* be? For each hand demo, every ISF initial
+    pose is refined (plus the LfD-ISF result); among the results whose pad midpoint lies within
+    ``max_tip_mm`` of the thumb/index-tip midpoint and whose approach is within
+    ``max_approach_deg`` of the demonstration, the lowest E_total is kept. Compared with LfD-ISF
+    on the demos where such a grasp exists."""
+    from ..grasp.isf import approach_error_deg, isf_initial_poses, plan_lfd, refine
+    from ..model.object import load_object
+
+    rows = []
+    for demo in demos:
+        if demo.kind != "hand":
+            continue
+        obj = objects.get(demo.object) or load_object(meshes[demo.object])
+        skill = demo.skill(obj, gripper.d1, gripper.d2)
+        tips = (demo.landmarks[4] + demo.landmarks[8]) / 2
+        lfd = plan_lfd(obj, gripper, skill, cfg)
+        best = np.inf
+        for r in [lfd] + [refine(obj, gripper, p, gripper.d_max, cfg, method="isf")
+                          for p in isf_initial_poses(obj, gripper, cfg)]:
+            mid = np.mean([c["center"] for c in r.pads(gripper)], axis=0)
+            if np.linalg.norm(mid - tips) * 1e3 <= max_tip_mm and approach_error_deg(r, skill) <= max_approach_deg:
+                best = min(best, r.E_total_mm)
+        rows.append((lfd.E_total_mm, best))
+    if not rows:
+        return {}
+    r = np.array(rows)
+    ok = np.isfinite(r[:, 1])
+    out = {"demos": len(r), "feasible_share": float(ok.mean()),
+           "constrained_best_E_total_mean_mm": float(r[ok, 1].mean()) if ok.any() else None,
+           "lfd_E_total_mean_on_feasible_mm": float(r[ok, 0].mean()) if ok.any() else None}
+    line = (f"constrained oracle over {len(r)} demos: a grasp within {max_tip_mm:.0f} mm / {max_approach_deg:.0f} deg "
+            f"of the demonstration exists on {100 * ok.mean():.0f} %")
+    if ok.any():
+        line += (f"; there the best of all ISF starts averages {out['constrained_best_E_total_mean_mm']:.2f} mm "
+                 f"and LfD-ISF {out['lfd_E_total_mean_on_feasible_mm']:.2f} mm")
+    print(line)
+    return out
 
 
 def _atomic_write(path: Path, data) -> None:
