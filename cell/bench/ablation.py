@@ -11,15 +11,18 @@ What each method knows (the rest is taken away, not only switched off in the fit
 * Method 1: the contact region and the grasp point, no approach: the start is the demonstrated
   closing axis through the grasp point with the approach turned by a random angle about it
   (seeded, the same for every run of the sample), no approach penalty.
-* Method 2: the approach, no contact region: the start has the demonstrated orientation but sits
-  at the object's centre (bounding-box centre), opening the full stroke; pads are matched to the
-  whole object and the grasp-point anchor is the object centre.
+* Method 2: the approach, no contact region (``plan_lfd(use_region=False)``): the same start and
+  opening as Method 3 (the demonstrated hand pose), pads matched to the whole object.
 
-Every method runs through the same Fig. 1 collision loop (object + floor). The floor is the
-demonstration's table (DexYCB ``table_up_in_object``) or, for operator demonstrations, which
-carry none, the plane under the object normal to the demonstrated approach. Success = reachable
-from above the floor (gripper approach pointing down, ``z · up <= -cos reach_deg``),
-collision-free, force closure, and an optimal grasp (converged fit, both pads in contact).
+All three get the same samples: sample ``k`` uses demonstration ``k mod n`` with the same jitter
+(2 mm, 3 deg, for reused demonstrations); Method 1 additionally gets its random spin. Every
+method runs through the same Fig. 1 collision loop (object + floor). The floor is the
+demonstration's table (DexYCB ``table_up_in_object``, the object resting on its support plane)
+or, for operator demonstrations, which carry none, the plane under the object normal to the
+demonstrated approach. Success (the same rule for every method) = reachable from above the
+floor (gripper approach pointing down, ``z · up <= -cos reach_deg``), collision-free (object and
+floor), force closure. ``success_optimal`` additionally needs a converged fit with both pads in
+contact.
 """
 
 from __future__ import annotations
