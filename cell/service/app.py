@@ -32,10 +32,12 @@ def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
 
 
 def build_stages(cfg: CellConfig, sim: bool) -> CellStages:
-    """The cell's stages. ``sim``: the built-in simulated cell, its robot from ``sim.robot``."""
+    """The cell's stages. ``sim``: the built-in simulated cell, its robot from ``sim.robot``;
+    otherwise the hardware cell of ``cfg.hardware`` (camera, robot driver, object meshes)."""
     if not sim:
-        raise ConfigError("the hardware cell (camera + robot stages) is not wired into the service "
-                          "in this build; run with --sim")
+        from .pipeline import build_hardware_cell
+
+        return build_hardware_cell(cfg.hardware, localise=cfg.localise, grasp=cfg.grasp)
     from .robot_adapter import J519SimRobot, SimDriverRobot
     from .simcell import SimCell
 

@@ -72,6 +72,26 @@ class SimConfig:
 
 
 @dataclass(frozen=True)
+class HardwareConfig:
+    """The hardware cell (``cell serve`` without ``--sim``): the camera backend of ``camera``
+    (``config/camera.yaml``: backend, its settings, ``camera2base`` = camera -> robot base), the
+    robot driver of ``driver`` (``config/driver.yaml``), and the parts: the meshes [m] of
+    ``objects_dir`` (object id = file stem; ``objects`` selects some, empty = all), each standing
+    on z = 0 of its frame.
+
+    ``table_z`` is the table top in the robot base frame [m]; ``part_pose`` the nominal placement
+    of a part on it (x, y [m] base frame, yaw [rad]), from which ICP re-localises first.
+    """
+
+    camera: str = "camera.yaml"
+    driver: str = "driver.yaml"
+    objects_dir: str = "data/objects"
+    objects: tuple[str, ...] = ()
+    table_z: float = -0.33
+    part_pose: tuple[float, float, float] = (0.42, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
 class GraspStageConfig:
     """Acceptance of a planned grasp by the service."""
 
@@ -87,6 +107,7 @@ class CellConfig:
     auth: AuthConfig = field(default_factory=AuthConfig)
     jobs: JobsConfig = field(default_factory=JobsConfig)
     sim: SimConfig = field(default_factory=SimConfig)
+    hardware: HardwareConfig = field(default_factory=HardwareConfig)
     localise: FastPathConfig = field(default_factory=FastPathConfig)
     grasp: GraspStageConfig = field(default_factory=GraspStageConfig)
 

@@ -1,0 +1,455 @@
+"""The cell's pipeline on any camera and robot: :class:`PipelineCell` implements
+:class:`~cell.service.stages.CellStages` with the product's own code, given
+
+- a started camera (``read() -> RGBDFrame``; ``drivers.camera.open_camera``) and its
+  ``camera2base`` extrinsic,
+- an execute-stage robot (``joints()``, ``run(traj, ctx)``, optional ``wire_violation``, ``close``;
+  :class:`cell.service.robot_adapter.DriverRobot` over a ``drivers.robot`` driver),
+- the object models it may handle (meshes in metres, object frame standing on z = 0),
+- the table plane (base ``z = table_z``) and each part's nominal placement on it (the guess of the
+  ICP fast path).
+
+Stages (the same for the simulated and the hardware cell):
+
+- teach: hand landmarks in the camera frame -> object frame through the localised pose (the
+  demonstrator's hand masked out of the depth, ``cell.perception.teach.hand_mask``) ->
+  ``cell.grasp.skill.skill_from_hand``; or a contact region on the model -> ``Skill.from_region``;
+- localise: :class:`cell.service.localiser.PartLocaliser` (ICP from the last / expected pose,
+  the perception area's FPFH + RANSAC + ICP as fallback);
+- plan: LfD-ISF, ``cell.grasp.isf.plan_lfd``;
+- escape: the collision area's Fig. 1 loop, ``cell.collision.planner.plan_collision_free``,
+  against the part and the table plane, with its force-closure test;
+- trajectory: ``cell.motion.trajectory.plan_grasp_motion`` + ``check_trajectory`` (and the
+  driver's wire-side limit check, re-planned slower if the J2/J3 coupling exceeds it);
+- execute / post_rotate: the trajectory's ``to_pregrasp .. lift`` and ``rotate, return`` parts
+  streamed by the driver.
+
+The time the camera needs to deliver a frame is booked as device time
+(:class:`~cell.service.stages.DeviceTime`), not as localisation compute.
+:class:`cell.service.simcell.SimCell` specialises it with the sim camera, a simulated feeder and
+a simulated robot; :func:`build_hardware_cell` with ``config/camera.yaml``,
+``config/driver.yaml`` and a folder of meshes (``config/cell.yaml`` ``hardware``).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from cell.errors import ConfigError, EmptyContactRegion, InvalidDemonstration, PlanningFailed
+from cell.transforms import invert_transform, make_transform, rotation_from_rotvec, transform_points
+
+from .config import GraspStageConfig
+from .errors import GraspNotForceClosure, StageFault, UnknownObject
+from .localiser import FastPathConfig, PartLocaliser
+from .stages import Grasp, Localisation, StageContext
+
+EXECUTE_SEGMENTS = ("to_pregrasp", "approach", "grasp", "lift")
+POST_SEGMENTS = ("rotate", "return")
+MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off", ".glb")
+
+
+@dataclass
+class CellPart:
+    """One part the cell handles: its model, its localiser, its collision scene, and the
+    expected placement (object2base) the fast path starts from."""
+
+    model: object  # cell.model.object.ObjectModel
+    localiser: PartLocaliser
+    collision: object  # cell.collision.planner.CollisionScene
+    nominal_object2base: np.ndarray
+    last_object2camera: np.ndarray | None = field(default=None)
+
+
+class PipelineCell:
+    """The real pipeline on a camera and a robot (:class:`~cell.service.stages.CellStages`).
+
+    Parameters
+    ----------
+    camera : drivers.camera.Camera
+        Started; ``read()`` gives the next aligned RGB-D frame.
+    robot
+        Execute-stage robot (``joints()``, ``run(traj, ctx)``; optional ``wire_violation``).
+    models : list of ObjectModel
+        Parts the cell may handle (object frame standing on z = 0) [m].
+    camera2base : ndarray, shape (4, 4)
+        Camera optical frame -> robot base [m].
+    table_z : float
+        Table top height in the base frame [m] (its normal = base +z).
+    nominal_object2base : dict of str to ndarray (4, 4)
+        Expected placement of each part (guess of the ICP fast path).
+    dt : float
+        Controller cycle = trajectory sample time [s].
+    localise : FastPathConfig, optional
+    grasp : GraspStageConfig, optional
+    """
+
+    name = "pipeline"
+
+    def __init__(self, camera, robot, models, camera2base: np.ndarray, table_z: float,
+                 nominal_object2base: dict, dt: float, localise: FastPathConfig | None = None,
+                 grasp: GraspStageConfig | None = None):
+        from cell.collision import load_collision_config
+        from cell.collision.planner import CollisionScene
+        from cell.grasp.isf import load_planner_config
+        from cell.model.gripper import load_gripper
+        from cell.motion.kinematics import Kinematics
+        from cell.motion.trajectory import joint_limits_from, load_motion_config
+
+        if not models:
+            raise ConfigError("the cell has no object models")
+        self.grasp_cfg = grasp or GraspStageConfig()
+        self.gripper = load_gripper()
+        self.planner_cfg = load_planner_config()
+        self.kin = Kinematics.from_config()
+        self.motion_cfg = load_motion_config()
+        self.limits = joint_limits_from(self.kin.robot, self.motion_cfg)
+        self.dt = float(dt)
+        self.table_z = float(table_z)
+        self.camera2base = np.asarray(camera2base, float)
+        fast = localise or FastPathConfig()
+        coll_cfg = load_collision_config()
+        self.parts: dict[str, CellPart] = {}
+        for m in models:
+            # sphere decomposition of the part (cached on disk by the collision area) + the gripper
+            self.parts[m.name] = CellPart(m, PartLocaliser(m, fast), CollisionScene(m, self.gripper, coll_cfg),
+                                          np.asarray(nominal_object2base[m.name], float))
+        first = self.parts[models[0].name]
+        # the part the pendant shows (stages.model); the only one on the simulated cell
+        self.model, self.localiser, self.collision = first.model, first.localiser, first.collision
+        self._camera = camera
+        # The camera, the part state and the last poses are shared by the executor thread and
+        # other callers (the pendant's camera picture and teach preview): one at a time.
+        self._lock = threading.RLock()
+        self._post = None  # the rotate/return part of the trajectory being executed
+        self.last_trajectory = None  # the last planned JointTrajectory (checked)
+        self._traj_info: dict = {}
+        self.robot = robot
+
+    # --- hardware hooks (the simulated cell overrides them) --------------------------------
+    def _before_capture(self) -> None:
+        """Called before a frame is taken for localisation or teaching."""
+
+    def _after_lift(self) -> None:
+        """Called once the part was lifted off the table."""
+
+    def _grab(self, hand_landmarks_camera: np.ndarray | None):
+        """One frame of the camera (the demonstrator's hand is really in front of it)."""
+        return self._camera.read()
+
+    def capture(self, ctx: StageContext, hand_landmarks_camera: np.ndarray | None = None):
+        """One RGB-D frame of the camera; the wait for it is booked as device time."""
+        t0 = time.perf_counter()
+        with self._lock:
+            frame = self._grab(hand_landmarks_camera)
+        ctx.add_device_time(time.perf_counter() - t0)
+        return frame
+
+    def _table_in_camera(self) -> tuple[np.ndarray, float]:
+        """The table top ``n · x + d = 0`` in the camera frame, ``n`` towards the camera."""
+        r, t = self.camera2base[:3, :3], self.camera2base[:3, 3]
+        n = r.T @ np.array([0.0, 0.0, 1.0])
+        return n, float(t[2] - self.table_z)
+
+    def _expected_object2camera(self, part: CellPart) -> np.ndarray:
+        return invert_transform(self.camera2base) @ part.nominal_object2base
+
+    def _find(self, frame, ctx: StageContext, part: CellPart | None = None, exclude_mask=None):
+        part = part or self.parts[self.model.name]
+        with self._lock:
+            pose = part.localiser.localise(frame, [part.last_object2camera, self._expected_object2camera(part)],
+                                           self._table_in_camera(), exclude_mask)
+            part.last_object2camera = pose.object2camera
+        ctx.progress(1.0, f"{pose.method} registration: fitness {pose.fitness:.3f}, "
+                          f"RMSE {pose.rmse_m * 1000:.2f} mm")
+        return pose
+
+    # --- CellStages ------------------------------------------------------------------------
+    def objects(self) -> list[str]:
+        return list(self.parts)
+
+    def builtin_demos(self) -> list[dict]:
+        return []
+
+    def _part_of(self, object_id: str) -> CellPart:
+        if object_id not in self.parts:
+            raise UnknownObject(f"object '{object_id}' is not in the cell (it holds {sorted(self.parts)})",
+                                object=object_id)
+        return self.parts[object_id]
+
+    def localise(self, object_id: str, ctx: StageContext) -> Localisation:
+        """A camera frame; ICP from the last / expected pose, global registration fallback."""
+        part = self._part_of(object_id)
+        self._before_capture()
+        frame = self.capture(ctx)
+        ctx.progress(0.2, "frame captured")
+        ctx.check()
+        pose = self._find(frame, ctx, part)
+        detail = {"stage_ms": {k: round(v, 2) for k, v in pose.stage_ms.items()}}
+        if pose.fast is not None:
+            detail["fast_attempts"] = pose.fast["attempts"]
+            detail["fast_rejected"] = pose.fast["rejected"]
+        return Localisation(object_id, self.camera2base @ pose.object2camera, pose.rmse_m, pose.n_points,
+                            part.model, self.camera2base, fitness=pose.fitness, method=pose.method,
+                            detail=detail)
+
+    def teach(self, demo: dict, ctx: StageContext) -> dict:
+        """Skill from a demonstration: hand landmarks (camera frame) or a contact region."""
+        from cell.grasp.skill import Skill, fit_hand_plane, skill_from_hand, validate_landmarks
+
+        part = self._part_of(demo["object"])
+        model, g = part.model, self.gripper
+        if demo["kind"] == "hand":
+            from cell.perception.teach import hand_mask
+
+            lm_cam = validate_landmarks(demo["landmarks"])
+            handedness = demo.get("handedness", "left")
+            fit_hand_plane(lm_cam, handedness)  # a degenerate hand fails before any capture
+            if np.any(lm_cam[:, 2] <= 0.05):
+                raise InvalidDemonstration("hand landmarks must lie in front of the camera (z > 0.05 m)")
+            self._before_capture()
+            frame = self.capture(ctx, lm_cam)
+            mask = hand_mask(lm_cam, frame.depth, frame.intrinsics)  # the hand's own depth points
+            pose = self._find(frame, ctx, part, exclude_mask=mask)
+            lm_obj = transform_points(invert_transform(pose.object2camera), lm_cam)
+            skill = skill_from_hand(model, lm_obj, handedness, g.d1, g.d2)
+            ctx.progress(1.0, f"skill: {len(skill.contact_indices)} contact points")
+            return {"object": model.name, "kind": "hand", "method": "lfd_isf", "source": "camera",
+                    "handedness": handedness, "landmarks_object": lm_obj.tolist(),
+                    "approach": skill.approach.tolist(), "closing_axis": skill.closing_axis.tolist(),
+                    "aperture": skill.aperture, "contact_center": skill.grasp_point.tolist(),
+                    "grasp_point": skill.grasp_point.tolist(), "n_contact": int(len(skill.contact_indices)),
+                    "hand2object": [float(x) for x in skill.hand_plane.hand2object.ravel()],
+                    "localisation": {"method": pose.method, "fitness": pose.fitness, "rmse_m": pose.rmse_m}}
+        centre = np.asarray(demo["contact"]["center"], float)
+        radius = float(demo["contact"]["radius"])
+        closing = demo.get("closing_axis")
+        idx = self._region(model, centre, radius)
+        skill = Skill.from_region(model, idx, demo["approach"], closing_axis=closing)
+        ctx.progress(1.0, f"skill: {len(idx)} contact points")
+        return {"object": model.name, "kind": "contact", "method": "lfd_isf", "source": "region",
+                "contact_center": centre.tolist(), "contact_radius": radius,
+                "approach": skill.approach.tolist(),
+                "closing_axis": None if skill.closing_axis is None else skill.closing_axis.tolist(),
+                "aperture": None, "grasp_point": skill.grasp_point.tolist(), "n_contact": int(len(idx))}
+
+    @staticmethod
+    def _region(model, centre: np.ndarray, radius: float) -> np.ndarray:
+        idx = np.flatnonzero(np.linalg.norm(model.points - centre, axis=1) <= radius)
+        if idx.size == 0:
+            raise EmptyContactRegion(f"no surface of '{model.name}' within {radius * 1000:.0f} mm "
+                                     f"of the demonstrated contact")
+        return idx
+
+    def skill(self, skill: dict):
+        """The grasp core's :class:`~cell.grasp.skill.Skill` of a stored skill record."""
+        from cell.grasp.skill import Skill, skill_from_hand
+
+        if skill.get("object") not in self.parts:
+            raise UnknownObject(f"the skill is of '{skill.get('object')}', the cell holds {sorted(self.parts)}")
+        model = self.parts[skill["object"]].model
+        if skill["kind"] == "hand":
+            if "landmarks_object" not in skill:
+                raise InvalidDemonstration("the stored hand skill has no object-frame landmarks (taught by "
+                                           "an older build?): teach it again")
+            return skill_from_hand(model, skill["landmarks_object"], skill.get("handedness", "left"),
+                                   self.gripper.d1, self.gripper.d2)
+        idx = self._region(model, np.asarray(skill["contact_center"], float), float(skill["contact_radius"]))
+        return Skill.from_region(model, idx, skill["approach"], closing_axis=skill.get("closing_axis"))
+
+    def plan(self, loc: Localisation, skill: dict, ctx: StageContext) -> Grasp:
+        """LfD-ISF (Algorithm 1) from the demonstrated hand plane / contact region."""
+        from cell.grasp.isf import approach_error_deg, plan_lfd
+
+        sk = self.skill(skill)
+        model = self._part_of(loc.object_id).model
+        ctx.progress(0.1, f"skill: {len(sk.contact_indices)} contact points")
+        res = plan_lfd(model, self.gripper, sk, self.planner_cfg)
+        if not np.isfinite(res.E_total_mm):
+            raise PlanningFailed("LfD-ISF did not produce a finite fit")
+        ctx.progress(1.0, f"LfD-ISF: opening {res.opening * 1000:.1f} mm, E_total {res.E_total_mm:.2f} mm, "
+                          f"{res.iterations} iterations")
+        extra = {"method": "lfd_isf", "E_total_mm": res.E_total_mm, "E_p_mm": res.E_p_mm, "E_n": res.E_n,
+                 "iterations": res.iterations, "converged": res.converged,
+                 "approach_error_deg": approach_error_deg(res, sk)}
+        return Grasp(res.gripper2object, res.opening, _score(res.E_total_mm), extra=extra, core=(res, sk))
+
+    def escape(self, loc: Localisation, grasp: Grasp, ctx: StageContext) -> Grasp:
+        """The collision area's plan -> check -> escape -> re-plan loop (paper Fig. 1) against the
+        part and the table plane, then its force-closure test."""
+        from cell.collision.minkowski import Floor
+        from cell.collision.planner import plan_collision_free
+        from cell.grasp.isf import approach_error_deg
+
+        res, sk = grasp.core
+        scene = self._part_of(loc.object_id).collision
+        o2b = loc.object2base
+        # table top (base z = table_z) in the object frame: n · x = offset, n = base +z
+        scene.floor = Floor(o2b[:3, :3].T @ np.array([0.0, 0.0, 1.0]), self.table_z - float(o2b[2, 3]),
+                            scene.cfg.floor.clearance)
+        safe = plan_collision_free(scene, self.planner_cfg, res.gripper2object, res.opening,
+                                   internal=sk.internal, skill=sk, target_indices=sk.contact_indices,
+                                   use_approach=True, method="lfd")
+        rec = safe.record(self.gripper)
+        fc = safe.force_closure
+        if self.grasp_cfg.require_force_closure and not fc.force_closure:
+            raise GraspNotForceClosure(f"the collision-free grasp is not in force closure ({fc.reason})",
+                                       reason=fc.reason, contacts=list(fc.contacts))
+        r = safe.grasp
+        extra = {**grasp.extra, "E_total_mm": r.E_total_mm, "E_p_mm": r.E_p_mm, "E_n": r.E_n,
+                 "approach_error_deg": approach_error_deg(r, sk), "pads": rec["pads"],
+                 "collision_free": rec["collision_free"], "force_closure": rec["force_closure"],
+                 "force_closure_detail": rec["force_closure_detail"],
+                 "collision": {"rounds": rec["iterations"], "escape_lengths_m": rec["escape_lengths_m"],
+                               "optimal": rec["optimal"], "reason": rec["reason"],
+                               "object_clearance_m": rec["object_clearance_m"]},
+                 "planned_E_total_mm": grasp.extra.get("E_total_mm")}
+        ctx.progress(1.0, ("collision-free" if not safe.escapes else f"escaped {len(safe.escapes)}x")
+                     + f", force closure {fc.force_closure}")
+        return Grasp(r.gripper2object, r.opening, _score(r.E_total_mm), escaped=bool(safe.escapes),
+                     extra=extra, core=(r, sk))
+
+    def trajectory(self, loc: Localisation, grasp: Grasp, ctx: StageContext):
+        """``plan_grasp_motion`` from the arm's joints to the grasp (TCP = gripper frame), checked
+        with ``check_trajectory``; re-planned at 0.8x speed while the driver's wire-side check
+        (the controller's limit table, J2/J3 coupling) reports a violation."""
+        from cell.motion.trajectory import check_trajectory, plan_grasp_motion
+
+        speed = float(np.clip(self.motion_cfg.speed_override * float(ctx.options.get("speed", 1.0)), 1e-3, 1.0))
+        q0 = self.robot.joints()
+        tcp2base = loc.object2base @ grasp.gripper2object
+        wire = getattr(self.robot, "wire_violation", None)
+        for attempt in range(6):
+            traj = plan_grasp_motion(tcp2base, q0, self.gripper.gripper2flange, kin=self.kin,
+                                     config=self.motion_cfg, limits=self.limits, dt=self.dt,
+                                     speed_override=speed)
+            check_trajectory(traj, self.limits, self.motion_cfg.check_tolerance)
+            # the whole chain from the arm's current joints, as the controller will see it
+            violation = None if wire is None else wire(traj)
+            if violation is None:
+                break
+            speed *= 0.8
+            ctx.progress(0.5, f"controller limits exceeded on the wire ({violation}); re-planning at speed {speed:.2f}")
+        else:
+            raise PlanningFailed("no trajectory within the controller's limit table", speed=speed)
+        self.last_trajectory = traj
+        self._traj_info = {"samples": len(traj.positions), "duration_s": traj.duration, "dt": traj.dt,
+                           "speed_override": speed, "segments": [s[0] for s in traj.segments],
+                           "check_trajectory": "passed", "wire_check": "passed" if wire is not None else "n/a"}
+        ctx.progress(1.0, f"{len(traj.positions)} samples, {traj.duration:.2f} s, checked")
+        return traj
+
+    def execute(self, traj, ctx: StageContext) -> dict:
+        """Stream approach, grasp and lift; rotate and return wait for ``post_rotate``."""
+        self._post = None
+        rep = self.robot.run(_part(traj, EXECUTE_SEGMENTS), ctx)
+        self._after_lift()
+        self._post = _part(traj, POST_SEGMENTS)
+        return {**rep, "trajectory": dict(self._traj_info)}
+
+    def post_rotate(self, loc: Localisation, grasp: Grasp, ctx: StageContext) -> dict:
+        """The trajectory's 90 deg turn about a horizontal axis through the TCP, then the return."""
+        if self._post is None:
+            raise StageFault("post_rotate without an executed grasp trajectory")
+        post, self._post = self._post, None
+        rep = self.robot.run(post, ctx)
+        return {**rep, "angle": self.motion_cfg.grasp.post_rotation_angle,
+                "segments": [s[0] for s in post.segments]}
+
+    def close(self) -> None:
+        try:
+            self._camera.stop()
+        finally:
+            close = getattr(self.robot, "close", None)
+            if close is not None:
+                close()
+
+
+def load_object_models(objects_dir: str | Path, names=()) -> list:
+    """The object models of a folder of meshes [m] (object id = file stem).
+
+    Parameters
+    ----------
+    objects_dir : str or Path
+        Relative paths are relative to the repository root.
+    names : sequence of str
+        Stems to load; empty: every mesh (``MESH_SUFFIXES``) in the folder, in name order.
+    """
+    from cell.model.object import load_object
+    from drivers.camera.camera import resolve_path
+
+    d = resolve_path(str(objects_dir))
+    if not d.is_dir():
+        raise ConfigError(f"hardware.objects_dir: folder not found: {d}")
+    meshes = {p.stem: p for p in sorted(d.iterdir()) if p.suffix.lower() in MESH_SUFFIXES}
+    wanted = list(names) or list(meshes)
+    missing = [n for n in wanted if n not in meshes]
+    if missing or not wanted:
+        raise ConfigError(f"hardware.objects: no mesh for {missing or 'any object'} in {d} "
+                          f"(found {sorted(meshes)})")
+    return [load_object(meshes[n], name=n) for n in wanted]
+
+
+def build_hardware_cell(hw, localise: FastPathConfig | None = None,
+                        grasp: GraspStageConfig | None = None) -> PipelineCell:
+    """The hardware cell of ``config/cell.yaml`` ``hardware``: the camera backend of
+    ``hw.camera`` (``config/camera.yaml``), the robot driver of ``hw.driver``
+    (``config/driver.yaml``) and the meshes of ``hw.objects_dir``.
+
+    The camera is opened and started first: an unavailable camera fails by name
+    (``camera_error``) before the robot is connected. Parts the cell cannot load fail before
+    either is opened.
+    """
+    from drivers.camera import load_camera_config, open_camera
+    from drivers.robot import load_driver_config, make_driver
+
+    from .robot_adapter import DriverRobot
+
+    models = load_object_models(hw.objects_dir, hw.objects)
+    px, py, yaw = hw.part_pose
+    nominal = make_transform(rotation_from_rotvec([0.0, 0.0, yaw]), [px, py, hw.table_z])
+    cam_cfg = load_camera_config(hw.camera)
+    if cam_cfg.backend == "sim":
+        raise ConfigError("camera backend 'sim' renders the simulated cell: run `cell serve --sim`")
+    dcfg = load_driver_config(hw.driver)
+    camera = open_camera(cam_cfg).start()
+    robot = None
+    try:
+        driver = make_driver(dcfg)
+        driver.connect()
+        robot = DriverRobot(driver)
+        return PipelineCell(camera, robot, models, cam_cfg.camera2base_matrix, hw.table_z,
+                            {m.name: nominal for m in models}, dcfg.cycle_ms / 1000.0, localise, grasp)
+    except BaseException:
+        camera.stop()
+        if robot is not None:
+            robot.close()
+        raise
+
+
+def _score(e_total_mm: float) -> float:
+    """Grasp score in (0, 1]: 1 / (1 + E_total [mm]); 1 = pads fit the surface exactly."""
+    return float(1.0 / (1.0 + max(e_total_mm, 0.0)))
+
+
+def _part(traj, names: tuple[str, ...]):
+    """The consecutive segments ``names`` of ``traj`` as their own trajectory, gripper events
+    re-indexed. Segments are rest-to-rest and a segment's last (rest) sample is the next one's
+    first (``cell.motion.trajectory.concatenate``), so each part starts and ends at rest."""
+    from cell.motion.types import GripperEvent, JointTrajectory
+
+    segs = [s for s in traj.segments if s[0] in names]
+    if [s[0] for s in segs] != list(names):
+        raise StageFault(f"trajectory has segments {[s[0] for s in traj.segments]}, expected {list(names)}")
+    n = len(traj.positions)
+    a = segs[0][1]
+    b = min(segs[-1][2] + 1, n)  # + the shared rest sample that starts the following segment
+    events = [GripperEvent(e.index - a, e.action) for e in traj.gripper_events if a <= e.index < b]
+    parts = [(name, s - a, e - a) for name, s, e in segs]
+    parts[-1] = (parts[-1][0], parts[-1][1], b - a)
+    return JointTrajectory(traj.dt, traj.positions[a:b], traj.velocities[a:b], traj.accelerations[a:b],
+                           parts, events)
