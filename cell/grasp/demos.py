@@ -55,9 +55,33 @@ class Demonstration:
         """Extract the skill on ``obj`` (Eq. 1-2 for hand demos; the painted region otherwise)."""
         if self.kind == "hand":
             return skill_from_hand(obj, self.landmarks, self.handedness, d1, d2)
-        hits = obj.kdtree.query_ball_point(self.strokes, self.brush_radius)
-        idx = np.unique(np.concatenate([np.asarray(h, int) for h in hits])) if len(hits) else np.array([], int)
-        return Skill.from_region(obj, idx, self.approach, internal=self.internal)
+        return Skill.from_region(obj, paint_region(obj, self.strokes, self.brush_radius), self.approach,
+                                 internal=self.internal)
+
+
+BRUSH_MAX_TILT_DEG = 45.0  # a brush stroke paints the face it lands on, not the faces round an edge
+
+
+def paint_region(obj: ObjectModel, strokes: np.ndarray, radius: float) -> np.ndarray:
+    """Object points painted by brush strokes: within ``radius`` [m] of a stroke point (S, 3)
+    and on the same face as it (normal within ``BRUSH_MAX_TILT_DEG`` of the surface normal under
+    the stroke), as a pendant's paint tool does.
+
+    Returns
+    -------
+    ndarray of int
+        Sorted indices into ``obj.points``.
+    """
+    strokes = np.asarray(strokes, float).reshape(-1, 3)
+    if len(strokes) == 0:
+        return np.array([], int)
+    _, under = obj.kdtree.query(strokes)
+    cos_max = np.cos(np.radians(BRUSH_MAX_TILT_DEG))
+    picked = []
+    for s_idx, hit in zip(under, obj.kdtree.query_ball_point(strokes, radius)):
+        hit = np.asarray(hit, int)
+        picked.append(hit[obj.normals[hit] @ obj.normals[s_idx] >= cos_max])
+    return np.unique(np.concatenate(picked))
 
 
 def load_demo(path: str | Path) -> Demonstration:
