@@ -48,11 +48,11 @@ class DriverRobot:
         ctx.control.on_abort(lambda: drv.abort(timeout=0))
         gc_was_enabled = gc.isenabled()
         try:
-            # A full collection of the pipeline's heap (open3d, trimesh, the models) takes 20-40 ms
+            # A full collection of the pipeline's heap (open3d, trimesh, the models) takes 20-250 ms
             # here, longer than the 3 cycles (24 ms) the driver waits for a status: it showed as
-            # controller_lost in `cell run-sim --robot stream_motion`. Collect now, then keep the
-            # collector off while the arm streams (a few seconds; cyclic garbage only waits).
-            gc.collect()
+            # controller_lost in `cell run-sim --robot stream_motion`. The collector stays off
+            # while the arm streams (a few seconds; cyclic garbage only waits). No collection
+            # before the stream either: it would delay the motion by as much.
             gc.disable()
             handle = drv.start(traj)
             if ctx.abort_event.is_set():
