@@ -31,6 +31,7 @@ sim:                            # the built-in simulated cell (cell run-sim, cel
   dt: 0.008                     # controller cycle [s] (J519 at 125 Hz)
   time_scale: 1.0               # 1 = the sim controller runs in real time; <1 = as fast as the CPU allows (tests)
   robot: sim                    # execute-stage driver: sim (in-process J519 controller) | stream_motion (UDP J519 simulator)
+  lost_cycles: 25               # in-process sim controller shares the GIL: cycles without status before "lost" (hardware: driver.yaml)
 hardware:                       # the hardware cell (cell serve without --sim)
   camera: camera.yaml           # camera backend (realsense | files), its settings, camera2base = camera -> robot base
   driver: driver.yaml           # robot driver: backend (stream_motion | rmi | sim), host/port, cycle

@@ -69,6 +69,10 @@ class SimConfig:
     dt: float = 0.008
     time_scale: float = 1.0  # 1 = the controller runs in real time; < 1: as fast as the CPU allows
     robot: str = "sim"  # robot backend for the execute stage: "sim" or "stream_motion"
+    # The simulated controller runs in this process and shares the GIL with the pipeline, so a
+    # few cycles without a status mean a busy interpreter, not a lost controller; a real
+    # controller keeps driver.yaml's threshold.
+    lost_cycles: int = 25
 
 
 @dataclass(frozen=True)

@@ -114,7 +114,8 @@ class J519SimRobot(DriverRobot):
         host, port = sim.address
         dcfg = dataclasses.replace(
             dcfg, backend="stream_motion", cycle_ms=cycle_ms,
-            stream_motion=dataclasses.replace(dcfg.stream_motion, host=host, port=port))
+            stream_motion=dataclasses.replace(dcfg.stream_motion, host=host, port=port,
+                                              lost_cycles=sim_cfg.lost_cycles))
         driver = make_driver(dcfg)
         try:
             driver.connect()
@@ -139,7 +140,8 @@ class SimDriverRobot(DriverRobot):
         cycle_ms = sim_cfg.dt * 1000.0
         dcfg = dataclasses.replace(
             dcfg, backend="sim", cycle_ms=cycle_ms,
-            sim=dataclasses.replace(dcfg.sim, realtime=sim_cfg.time_scale >= 1.0),
+            sim=dataclasses.replace(dcfg.sim, realtime=sim_cfg.time_scale >= 1.0,
+                                    lost_cycles=sim_cfg.lost_cycles),
             j519_sim=dataclasses.replace(dcfg.j519_sim, cycle_ms=cycle_ms))
         driver = make_driver(dcfg)
         driver.connect()
