@@ -17,7 +17,8 @@ bench: setup
 	.venv/bin/cell bench grasp --objects ../shared/data/objects/ycb --demos ../shared/data/demos/dexycb --json out/bench_grasp_ycb.json
 	.venv/bin/cell bench grasp --objects ../shared/data/objects/tless --demos tests/data/demos/tless --json out/bench_grasp_tless.json
 	.venv/bin/cell bench escape --objects ../shared/data/objects/industrial --samples 20 --seed 0 --json out/bench_escape.json
-	.venv/bin/cell bench ablation --objects ../shared/data/objects/industrial --demos tests/data/demos/tless --json out/bench_ablation.json
-	.venv/bin/cell bench motion --json out/bench_motion.json
+	.venv/bin/cell bench ablation --objects ../shared/data/objects/tless --demos tests/data/demos/tless --max-objects 15 --samples 20 --json out/ablation_tless.json
+	.venv/bin/cell bench ablation --objects ../shared/data/objects/ycb --demos ../shared/data/demos/dexycb --max-objects 4 --samples 20 --no-internal --json out/ablation_ycb.json
+	.venv/bin/cell bench motion --json out/bench_motion.json --rt-priority 20
 	.venv/bin/cell bench perception --json out/bench_perception.json
 	.venv/bin/cell bench service --json out/bench_service.json
