@@ -1,8 +1,8 @@
 """``cell bench <name>``: benchmarks that print medians and ratios measured in one run.
 
 Each area registers its benchmark in ``BENCHES`` (name -> module path exposing
-``add_arguments(parser)`` and ``run(args) -> int``), imported lazily so a benchmark's heavy
-dependencies load only when it runs.
+``add_arguments(parser)`` and ``run(args) -> int``); the modules import their heavy
+dependencies inside ``run``.
 """
 
 from __future__ import annotations
@@ -24,17 +24,6 @@ def add_parser(sub) -> None:
     bsub = p.add_subparsers(dest="bench", required=True)
     for name, module in BENCHES.items():
         bp = bsub.add_parser(name, help=f"{name} benchmark")
-        try:
-            mod = importlib.import_module(module)
-        except ModuleNotFoundError as e:
-            if e.name != module:
-                raise
-            bp.set_defaults(func=lambda a, n=name: _missing(n))
-            continue
+        mod = importlib.import_module(module)
         mod.add_arguments(bp)
         bp.set_defaults(func=mod.run)
-
-
-def _missing(name: str) -> int:
-    print(f"bench {name}: not available in this build")
-    return 2
