@@ -139,45 +139,40 @@ def contact_opening(scene: CollisionScene, gripper2object: np.ndarray, opening: 
     towards the free side (closing for internal grasps, opening for external) does not free the
     fingers, or the stroke ends first.
     """
-    g = scene.gripper
-    lo_lim = g.d_min + (2 * g.config.finger.thickness if internal else 0.0)
-    hi_lim = g.d_max + (2 * g.config.finger.thickness if internal else 0.0)
+    lo_lim, hi_lim = scene.gripper.opening_range(internal)
     sign = -1.0 if internal else 1.0   # direction that moves the pads away from the walls
-
-    def fingers_free(o: float) -> bool:
-        sp = scene.gripper_model.at(o, internal, parts=("finger1", "finger2")).transformed(gripper2object)
-        return exact_clearance(scene.index, sp, 0.0) == float("inf")
-
+    fingers_free = _fingers_free(scene, gripper2object, internal)
     if fingers_free(opening):
         return opening
     far = float(np.clip(opening + sign * search, lo_lim, hi_lim))
     if not fingers_free(far):
         return None
-    a, b = far, opening            # a free, b colliding
-    while abs(b - a) > tol:
-        mid = 0.5 * (a + b)
-        if fingers_free(mid):
-            a = mid
-        else:
-            b = mid
-    return a
+    return _bisect_first_contact(fingers_free, far, opening, tol)
 
 
 def open_to_contact(scene: CollisionScene, gripper2object: np.ndarray, free_opening: float, internal: bool,
                     tol: float = 2.5e-4) -> float | None:
     """From a free jaw shape, move the fingers towards the walls (open for internal grasps,
     close for external) until they first touch; None when they reach the stroke end untouched."""
-    g = scene.gripper
-    extra = 2 * g.config.finger.thickness if internal else 0.0
-    end = (g.d_max + extra) if internal else g.d_min
-
-    def fingers_free(o: float) -> bool:
-        sp = scene.gripper_model.at(o, internal, parts=("finger1", "finger2")).transformed(gripper2object)
-        return exact_clearance(scene.index, sp, 0.0) == float("inf")
-
+    lo, hi = scene.gripper.opening_range(internal)
+    end = hi if internal else lo
+    fingers_free = _fingers_free(scene, gripper2object, internal)
     if not fingers_free(free_opening) or fingers_free(end):
         return None
-    a, b = free_opening, end
+    return _bisect_first_contact(fingers_free, free_opening, end, tol)
+
+
+def _fingers_free(scene: CollisionScene, gripper2object: np.ndarray, internal: bool):
+    """Predicate: at this opening the two fingers clear the object's spheres."""
+    def free(o: float) -> bool:
+        sp = scene.gripper_model.at(o, internal, parts=("finger1", "finger2")).transformed(gripper2object)
+        return exact_clearance(scene.index, sp, 0.0) == float("inf")
+    return free
+
+
+def _bisect_first_contact(fingers_free, free: float, colliding: float, tol: float) -> float:
+    """The last free opening between a free and a colliding one, to ``tol`` [m]."""
+    a, b = free, colliding
     while abs(b - a) > tol:
         mid = 0.5 * (a + b)
         if fingers_free(mid):
@@ -276,7 +271,7 @@ def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np
     check_pose(gripper2object_init, "gripper2object_init")
     g = scene.gripper
     # The jaw's most retracted shape (closed for internal grasps, fully open for external).
-    o_retract = (g.d_min + 2 * g.config.finger.thickness) if internal else g.d_max
+    o_retract = g.opening_range(internal)[0] if internal else g.d_max
 
     def jaw_to_contact(r):
         """The fit's pose with the jaw stopped where the fingers first touch."""
