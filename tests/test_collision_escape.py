@@ -95,7 +95,7 @@ def test_zero_penetration_after_escape(cfg):
 def _coal_box_sphere_depth(size, center):
     """coal's exact GJK/EPA signed distance between a box at the origin and a unit-free point
     sphere; returns (penetration depth [m], separating normal)."""
-    import coal  # test dependency (pyproject test extra): must be present, never skipped
+    import coal  # a project dependency (pyproject): must be present, never skipped
     b = coal.Box(*size)
     s = coal.Sphere(1e-6)
     t1, t2 = coal.Transform3s(), coal.Transform3s()
