@@ -21,6 +21,11 @@ lfd:
   anchor_weight: 0.01     # soft prior: pad midpoint near the demonstrated grasp point (0 = off)
   match_neighbours: 4     # nearest candidates examined per pad sample
   opposing_cos: -0.3      # a match counts only if n_pad · n_obj < this (faces roughly oppose)
+lfd_resample:             # LfD-ISF out of a local optimum (cell.grasp.isf.plan_lfd)
+  accept_E_total_mm: 4.0  # the first run is kept when converged, both pads in contact and below this
+  spins_deg: [90.0, 45.0, 135.0, 30.0, 60.0, 120.0, 150.0]  # restarts: start turned about the approach
+  max_approach_deg: 5.0   # a restart may not turn the approach farther from the demonstration ...
+  max_offset_m: 0.025     # ... nor move the pad midpoint farther from the grasp point (or than run 1)
 isf:
   clusters: 12            # k-means clusters of the object cloud for guided sampling
   max_restarts: 72        # budget of initial poses

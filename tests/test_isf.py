@@ -24,7 +24,7 @@ BOX = (0.06, 0.045, 0.08)
 
 @pytest.fixture(scope="module")
 def box():
-    return ObjectModel.from_trimesh(make_box_part_mesh(BOX), "box", ObjectSamplingConfig(0.0015, 80000, 0))
+    return ObjectModel.from_trimesh(make_box_part_mesh(BOX), "box", ObjectSamplingConfig(0.0015, 80000, 0, CFG.object_sampling.crease_deg))
 
 
 def box_side_skill(box, approach=(0.0, 0.0, -1.0)):
@@ -163,3 +163,32 @@ def test_lfd_on_real_dexycb_demos(shared_data):
         assert errs[-1] < 20.0, d.name
         assert np.linalg.norm(mid - tips) < 0.04, d.name
     assert np.median(errs) < 6.0
+
+
+@pytest.mark.parametrize("corner_deg", [30.0, np.degrees(np.arctan2(BOX[1], BOX[0]))])
+def test_lfd_resampling_leaves_a_corner_pinch_for_flush_faces(box, corner_deg):
+    """A demonstration pinching the box across two vertical edges (closing axis 30° and
+    corner-to-corner from x): the first fit stays on the edges (a local optimum); the restarts
+    turned about the demonstrated approach find a face pair, flush, with the approach and the
+    grasp point kept."""
+    c = np.radians(corner_deg)
+    y = np.array([np.cos(c), np.sin(c), 0.0])
+    x = np.cross(y, [0.0, 0.0, -1.0])
+    p = box.points
+    idx = np.flatnonzero((np.abs(p @ x) < 0.015) & (p[:, 2] > 0.05) & (p[:, 2] < BOX[2] / 2 + 0.0399))
+    skill = Skill.from_region(box, idx, [0.0, 0.0, -1.0], closing_axis=y)
+    single = replace(CFG, lfd_resample=replace(CFG.lfd_resample, spins_deg=()))
+    first = plan_lfd(box, GRIPPER, skill, single)
+    res = plan_lfd(box, GRIPPER, skill, CFG)
+    assert first.E_total_mm > CFG.lfd_resample.accept_E_total_mm  # the edge pinch is a local optimum
+    assert res.restarts > 1
+    assert res.E_p_mm < 0.5 and res.E_total_mm < 1.0
+    assert abs(res.gripper2object[:3, 1] @ [1.0, 0, 0]) > 0.999 or abs(res.gripper2object[:3, 1] @ [0, 1.0, 0]) > 0.999
+    assert approach_error_deg(res, skill) < 1.0
+    assert np.linalg.norm(res.gripper2object[:3, 3] - skill.grasp_point) <= CFG.lfd_resample.max_offset_m
+
+
+def test_lfd_keeps_an_accepted_first_run(box):
+    """A good first fit is returned without restarts (the resampling costs nothing there)."""
+    res = plan_lfd(box, GRIPPER, box_side_skill(box), CFG)
+    assert res.restarts == 1

@@ -29,8 +29,8 @@ def add_arguments(p) -> None:
     p.add_argument("--limit", type=int, default=0, help="use only the first N demonstrations (0 = all)")
     p.add_argument("--methods", default="isf,lfd", help="comma-separated subset of isf,lfd")
     p.add_argument("--oracle-every", type=int, default=0,
-                   help="for every N-th hand demo, also search all ISF initial poses for the best grasp "
-                        "that stays where the human grasped (0 = off); see docs/grasp.md")
+                   help="for every N-th demo, also search ISF's and dense local starts for the best grasp "
+                        "that stays where the human grasped, with an LP lower bound (0 = off); see docs/grasp.md")
 
 
 def _mesh_index(folder: Path) -> dict[str, Path]:
@@ -121,44 +121,127 @@ def run(args) -> int:
     return 0 if not failures else 1
 
 
-def constrained_oracle(demos, objects, meshes, gripper, cfg, max_tip_mm: float = 25.0,
-                       max_approach_deg: float = 5.0) -> dict:
-    """How good can a grasp *at the demonstrated place* be? For each hand demo, every ISF initial
-    pose is refined (plus the LfD-ISF result); among the results whose pad midpoint lies within
-    ``max_tip_mm`` of the thumb/index-tip midpoint and whose approach is within
-    ``max_approach_deg`` of the demonstration, the lowest E_total is kept. Compared with LfD-ISF
-    on the demos where such a grasp exists."""
-    from ..grasp.isf import approach_error_deg, isf_initial_poses, plan_lfd, refine
+def _oracle_starts(init: np.ndarray, spins_deg, tilt_deg: float) -> list[np.ndarray]:
+    """Starts around the demonstrated pose: turned about its approach by each spin, and each of
+    those tilted by ``tilt_deg`` about gripper x and y both ways."""
+    from ..transforms import rotation_from_rotvec
+
+    out = []
+    for spin in np.radians(spins_deg):
+        s = init.copy()
+        s[:3, :3] = rotation_from_rotvec(init[:3, 2] * spin) @ init[:3, :3]
+        out.append(s)
+        for axis in (0, 1):
+            for sign in (1.0, -1.0):
+                t = s.copy()
+                t[:3, :3] = rotation_from_rotvec(s[:3, axis] * sign * np.radians(tilt_deg)) @ s[:3, :3]
+                out.append(t)
+    return out
+
+
+def lower_bound_mean(e: np.ndarray, need_approach: float, need_place: float) -> float:
+    """LP lower bound on the mean E_total of any choice of one grasp per demo that meets the
+    aggregate targets: a share ``need_approach`` of the demos with the approach within its bound
+    (the median target) and a share ``need_place`` with the pads at the demonstrated place.
+
+    Parameters
+    ----------
+    e : ndarray, shape (N, 4)
+        Per demo, the lowest E_total [mm] among candidates that are: 0 both near the approach and
+        at the place, 1 at the place only, 2 near the approach only, 3 neither (inf = none).
+    """
+    from scipy.optimize import linprog
+
+    n = len(e)
+    ok = np.isfinite(e)
+    cost = np.where(ok, e, 0.0).ravel() / n
+    bounds = [(0.0, 1.0 if f else 0.0) for f in ok.ravel()]
+    a_eq = np.kron(np.eye(n), np.ones(4))
+    app = np.tile([1.0, 0.0, 1.0, 0.0], n)
+    place = np.tile([1.0, 1.0, 0.0, 0.0], n)
+    res = linprog(cost, A_ub=-np.vstack([app, place]), b_ub=-np.array([need_approach * n, need_place * n]),
+                  A_eq=a_eq, b_eq=np.ones(n), bounds=bounds, method="highs")
+    return float(res.fun) if res.status == 0 else float("inf")
+
+
+def constrained_oracle(demos, objects, meshes, gripper, cfg, max_place_mm: float = 25.0,
+                       max_approach_deg: float = 5.0, spins_deg=(0, 30, 60, 90, 120, 150),
+                       tilt_deg: float = 5.0) -> dict:
+    """How good can a grasp *at the demonstrated place* be (docs/grasp.md)?
+
+    For each demonstration the candidates are the LfD-ISF result, every ISF start refined, and
+    a dense set of local restarts around the demonstrated pose (turned about the approach,
+    tilted, matched to the region or the whole object, with the configured and a 5x weaker
+    approach penalty). A candidate is "at the place" when its pad midpoint is within
+    ``max_place_mm`` of the demonstrated grasp point (hand demos: the thumb/index-tip midpoint)
+    and "near the approach" within ``max_approach_deg``. Reported: the mean of the best
+    candidate per demo under both, under each alone, and unconstrained, and the LP lower bound
+    (:func:`lower_bound_mean`) for meeting the issue's aggregate targets (approach median and
+    90 % at the place) at once.
+    """
+    from ..grasp.isf import (approach_error_deg, initial_opening, initial_pose_from_skill, isf_initial_poses,
+                             plan_lfd, refine)
     from ..model.object import load_object
 
-    rows = []
+    weak = replace(cfg, lfd=replace(cfg.lfd, omega=cfg.lfd.omega / 5.0))
+    rows, lfd_e = [], []
     for demo in demos:
-        if demo.kind != "hand":
-            continue
         obj = objects.get(demo.object) or load_object(meshes[demo.object])
         skill = demo.skill(obj, gripper.d1, gripper.d2)
-        tips = (demo.landmarks[4] + demo.landmarks[8]) / 2
         lfd = plan_lfd(obj, gripper, skill, cfg)
-        best = np.inf
-        for r in [lfd] + [refine(obj, gripper, p, gripper.d_max, cfg, method="isf")
-                          for p in isf_initial_poses(obj, gripper, cfg)]:
-            mid = np.mean([c["center"] for c in r.pads(gripper)], axis=0)
-            if np.linalg.norm(mid - tips) * 1e3 <= max_tip_mm and approach_error_deg(r, skill) <= max_approach_deg:
-                best = min(best, r.E_total_mm)
-        rows.append((lfd.E_total_mm, best))
+        init = initial_pose_from_skill(obj, skill)
+        cands = [lfd] + [refine(obj, gripper, p, gripper.d_max, cfg, method="isf")
+                         for p in isf_initial_poses(obj, gripper, cfg)]
+        every = np.arange(len(obj.points))
+        for c in (cfg, weak):
+            for start in _oracle_starts(init, spins_deg, tilt_deg):
+                op = initial_opening(obj, gripper, replace(skill, aperture=None), start, c)
+                for target in (None, every):
+                    cands.append(refine(obj, gripper, start, op, c, skill=skill, target_indices=target))
+        best = np.full(4, np.inf)
+        for r in cands:
+            if min(r.contact_share) < cfg.isf.min_contact_share:
+                continue
+            mid = np.mean([q["center"] for q in r.pads(gripper)], axis=0)
+            place = np.linalg.norm(mid - skill.grasp_point) * 1e3 <= max_place_mm
+            near = approach_error_deg(r, skill) <= max_approach_deg
+            k = {(True, True): 0, (True, False): 1, (False, True): 2, (False, False): 3}[(place, near)]
+            best[k] = min(best[k], r.E_total_mm)
+        rows.append(best)
+        lfd_e.append(lfd.E_total_mm)
     if not rows:
         return {}
-    r = np.array(rows)
-    ok = np.isfinite(r[:, 1])
-    out = {"demos": len(r), "feasible_share": float(ok.mean()),
-           "constrained_best_E_total_mean_mm": float(r[ok, 1].mean()) if ok.any() else None,
-           "lfd_E_total_mean_on_feasible_mm": float(r[ok, 0].mean()) if ok.any() else None}
-    line = (f"constrained oracle over {len(r)} demos: a grasp within {max_tip_mm:.0f} mm / {max_approach_deg:.0f} deg "
-            f"of the demonstration exists on {100 * ok.mean():.0f} %")
-    if ok.any():
-        line += (f"; there the best of all ISF starts averages {out['constrained_best_E_total_mean_mm']:.2f} mm "
-                 f"and LfD-ISF {out['lfd_E_total_mean_on_feasible_mm']:.2f} mm")
-    print(line)
+    e = np.array(rows)
+    # "at most this constrained": a candidate meeting more constraints also meets fewer
+    both = e[:, 0]
+    place = np.fmin(e[:, 0], e[:, 1])
+    near = np.fmin(e[:, 0], e[:, 2])
+    free = e.min(axis=1)
+    need_place = 0.9 if all(d.kind == "hand" for d in demos) else 0.0
+
+    def mean(v):
+        ok = np.isfinite(v)
+        return (float(v[ok].mean()) if ok.any() else None), float(ok.mean())
+
+    out = {"demos": len(e), "candidates_per_demo": len(cands), "max_place_mm": max_place_mm,
+           "max_approach_deg": max_approach_deg, "lfd_E_total_mean_mm": float(np.mean(lfd_e))}
+    for key, v in (("both", both), ("place_only", place), ("approach_only", near), ("unconstrained", free)):
+        m, share = mean(v)
+        out[f"best_{key}_E_total_mean_mm"], out[f"best_{key}_feasible_share"] = m, share
+    lb = lower_bound_mean(e, 0.5, need_place)
+    out["lower_bound_mean_mm"] = lb if np.isfinite(lb) else None
+    print(f"constrained oracle over {len(e)} demos, {len(cands)} candidates each (pads within {max_place_mm:.0f} mm "
+          f"of the grasp point / approach within {max_approach_deg:.0f} deg):")
+    for key, label in (("both", "both"), ("place_only", "place only"), ("approach_only", "approach only"),
+                       ("unconstrained", "neither")):
+        m, share = out[f"best_{key}_E_total_mean_mm"], out[f"best_{key}_feasible_share"]
+        print(f"  best with {label:13s}: mean {m:.2f} mm (a candidate exists on {100 * share:.0f} %)" if m is not None
+              else f"  best with {label:13s}: none")
+    print(f"  LP lower bound for approach median <= {max_approach_deg:.0f} deg"
+          + (f" and {100 * need_place:.0f} % at the place" if need_place else "")
+          + (f": mean E_total >= {lb:.2f} mm" if np.isfinite(lb)
+             else ": no choice of these candidates meets them")
+          + f" (LfD-ISF here {out['lfd_E_total_mean_mm']:.2f} mm)")
     return out
 
 

@@ -11,11 +11,12 @@ Units: metres and radians inside; errors are reported in mm as in Table 1.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 from scipy.cluster.vq import kmeans2
+from scipy.linalg.lapack import dposv as _dposv
 from scipy.spatial import cKDTree
 
 from ..config import load_dataclass
@@ -64,10 +65,21 @@ class IsfConfig:
 
 
 @dataclass(frozen=True)
+class LfdResampleConfig:
+    """LfD-ISF's way out of a local optimum (see :func:`plan_lfd`)."""
+
+    accept_E_total_mm: float
+    spins_deg: tuple[float, ...]
+    max_approach_deg: float
+    max_offset_m: float
+
+
+@dataclass(frozen=True)
 class PlannerConfig:
     object_sampling: ObjectSamplingConfig
     metric: MetricConfig
     lfd: LfdConfig
+    lfd_resample: LfdResampleConfig
     isf: IsfConfig
 
 
@@ -316,11 +328,21 @@ def solve_pose_step(h: np.ndarray, rhs: np.ndarray, g: np.ndarray | None, f: np.
     ndarray, shape (6,)
         ``[δr (rad), δt (m)]``.
     """
-    h = h + np.diag(damping)
+    h = h.copy()
+    h[_DIAG6] += damping
+    rhs = rhs.copy()
     if g is not None:
-        h = h + omega * (g.T @ g)
-        rhs = rhs + omega * (g.T @ f)
-    return np.linalg.solve(h, rhs)
+        # G = [E, 0]: only the rotation block of the normal equations changes
+        e = g[:, :3]
+        h[:3, :3] += omega * (e.T @ e)
+        rhs[:3] += omega * (e.T @ f)
+    # H is symmetric positive definite (normal equations plus a positive damping): Cholesky via
+    # LAPACK's posv, an order of magnitude cheaper than np.linalg.solve's overhead at 6x6
+    _, x, info = _dposv(h, rhs)
+    return x if info == 0 else np.linalg.solve(h, rhs)
+
+
+_DIAG6 = np.diag_indices(6)
 
 
 def _anchor_terms(pose: np.ndarray, anchor: np.ndarray, weight2: float):
@@ -332,12 +354,15 @@ def _anchor_terms(pose: np.ndarray, anchor: np.ndarray, weight2: float):
     """
     # projector onto span(x, z) = I − y yᵀ (the gripper axes are orthonormal)
     y = pose[:3, 1]
-    proj = np.eye(3) - np.outer(y, y)
+    proj = _EYE3 - y[:, None] * y[None, :]
     h = np.zeros((6, 6))
     g = np.zeros(6)
     h[3:, 3:] = weight2 * proj
     g[3:] = weight2 * (proj @ (anchor - pose[:3, 3]))
     return h, g
+
+
+_EYE3 = np.eye(3)
 
 
 def _depth_lock_terms(pose: np.ndarray, origin: np.ndarray, weight2: float):
@@ -397,10 +422,20 @@ def _nearest(obj: ObjectModel, p: np.ndarray, cfg: LfdConfig):
     return dist, idx
 
 
+def _metric_parts(obj: ObjectModel, p, n_p, idx0, lambda_mm: float):
+    """(E_p [mm], E_n, E_total [mm]) of Eq. 3 in its Table 1 form (:func:`fitting_error_at`)
+    from precomputed nearest neighbours ``idx0`` (M,) of the pad samples ``p``."""
+    q, n_q = obj.points[idx0], obj.normals[idx0]
+    m = len(p)
+    e_p = float(np.abs(_rowdot(p - q, n_q)).sum()) * 1e3 / m
+    # Σ n_p·n_q is the trace of the 3x3 moment, one small product instead of an einsum
+    e_n = float(np.einsum("ij,ij->", n_p, n_q)) / m + 1.0
+    return e_p, e_n, e_p + lambda_mm * e_n
+
+
 def _metric_from(obj: ObjectModel, p, n_p, idx0, lambda_mm: float) -> float:
     """E_total (Eq. 3, Table 1 form) from precomputed nearest neighbours ``idx0`` (M,)."""
-    q, n_q = obj.points[idx0], obj.normals[idx0]
-    return float(np.abs(_rowdot(p - q, n_q)).mean() * 1e3 + lambda_mm * (1.0 + _rowdot(n_p, n_q)).mean())
+    return _metric_parts(obj, p, n_p, idx0, lambda_mm)[2]
 
 
 def _match(obj: ObjectModel, dist, idx, mask: np.ndarray | None, p, n_p, side, cfg: LfdConfig,
@@ -541,10 +576,11 @@ def refine(obj: ObjectModel, gripper: ParallelGripper, gripper2object_init: np.n
                     break
         pose, d, p, n_p, dist, idx = best
         pose = pose.copy()
-    pose, d = best[0], best[1]
-    p, n_p = layout.in_object(pose, d)
-    e_p, e_n, e_tot = fitting_error_at(obj, p, n_p, lam)
-    share = contact_share(obj, gripper, pose, d, cfg.isf.contact_tol, internal)
+    pose, d, p, n_p, dist, idx = best
+    # the best iterate's own nearest neighbours give the metric and the contact share
+    e_p, e_n, e_tot = _metric_parts(obj, p, n_p, idx[:, 0], lam)
+    near = dist[:, 0] <= cfg.isf.contact_tol
+    share = (float(near[layout.finger == 1].mean()), float(near[layout.finger == 2].mean()))
     return GraspResult(pose, d, e_p, e_n, e_tot, total_it, time.perf_counter() - t0, method,
                        internal=internal, converged=converged, contact_share=share, history=history)
 
@@ -619,16 +655,57 @@ def initial_opening(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, gr
 
 def plan_lfd(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, cfg: PlannerConfig,
              use_region: bool = True, use_approach: bool = True) -> GraspResult:
-    """LfD-ISF (Algorithm 1): one run from the hand-plane pose, matched to the contact region,
-    with the approach penalty. ``use_region`` / ``use_approach`` give Table 3's methods 2 / 1."""
+    """LfD-ISF (Algorithm 1) from the hand-plane pose, matched to the contact region, with the
+    approach penalty. ``use_region`` / ``use_approach`` give Table 3's methods 2 / 1.
+
+    Resampling (``cfg.lfd_resample``): when the first run ends in a local optimum (a pad out of
+    contact, or E_total above ``accept_E_total_mm``) the fit is restarted with the start turned
+    about the demonstrated approach by each of ``spins_deg`` — the approach and the grasp point
+    are what the human showed; the turn of the fingers about the approach is what a pinch across
+    a box edge gets wrong. A restart counts only if both pads are in contact, its approach stays
+    within ``max_approach_deg`` of the demonstration (or no farther than the first run's) and its
+    pad midpoint within ``max_offset_m`` of the demonstrated grasp point (likewise); the lowest
+    E_total wins, and the first accepted restart ends the search.
+    """
     t0 = time.perf_counter()
+    rcfg = cfg.lfd_resample
     init = initial_pose_from_skill(obj, skill)
     opening0 = initial_opening(obj, gripper, skill, init, cfg)
     target = skill.contact_indices if use_region else np.arange(len(obj.points))
-    res = refine(obj, gripper, init, opening0, cfg, skill=skill, internal=skill.internal,
-                 target_indices=target, use_approach=use_approach, method="lfd")
-    res.time_s = time.perf_counter() - t0
-    return res
+
+    def run(pose, opening):
+        return refine(obj, gripper, pose, opening, cfg, skill=skill, internal=skill.internal,
+                      target_indices=target, use_approach=use_approach, method="lfd")
+
+    def in_contact(r):
+        return min(r.contact_share) >= cfg.isf.min_contact_share
+
+    def accepted(r):
+        return r.converged and in_contact(r) and r.E_total_mm <= rcfg.accept_E_total_mm
+
+    def offset(r):
+        return float(np.linalg.norm(r.gripper2object[:3, 3] - skill.grasp_point))
+
+    best = run(init, opening0)
+    first = best
+    tried, total_it = 1, best.iterations
+    if not accepted(best) and not skill.internal:
+        max_app = max(rcfg.max_approach_deg, approach_error_deg(first, skill))
+        max_off = max(rcfg.max_offset_m, offset(first))
+        for spin in np.radians(rcfg.spins_deg):
+            start = init.copy()
+            start[:3, :3] = rotation_from_rotvec(init[:3, 2] * spin) @ init[:3, :3]
+            r = run(start, initial_opening(obj, gripper, replace(skill, aperture=None), start, cfg))
+            tried, total_it = tried + 1, total_it + r.iterations
+            if not (in_contact(r) and approach_error_deg(r, skill) <= max_app and offset(r) <= max_off):
+                continue
+            if not in_contact(best) or r.E_total_mm < best.E_total_mm:
+                best = r
+            if accepted(r):
+                break
+    best.iterations, best.restarts = total_it, tried
+    best.time_s = time.perf_counter() - t0
+    return best
 
 
 def isf_initial_poses(obj: ObjectModel, gripper: ParallelGripper, cfg: PlannerConfig) -> list[np.ndarray]:
