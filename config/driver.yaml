@@ -63,6 +63,7 @@ j519_sim:
   lower_deg: [-170.0, -100.0, -215.0, -190.0, -125.0, -360.0]
   upper_deg: [170.0, 145.0, 305.0, 190.0, 125.0, 360.0]
   initial_deg: [0.0, 0.0, 0.0, 0.0, -90.0, 0.0]
+  limit_rel_tol: 1.0e-3   # relative slack of the simulated controller's own vel/acc/jerk check (MOTN-721/722)
 
 rmi_sim:
   host: 127.0.0.1

@@ -10,6 +10,6 @@ max_drafts: 16                # unaccepted teach previews kept per server (oldes
 teach:
   min_approach_angle: 0.2618  # approach must be at least this far from the surface tangent plane [rad] (15 deg)
   default_radius: 0.02        # contact-region radius offered on the page [m]
-  max_radius: 0.08
+  max_radius: 0.08            # largest contact-region radius accepted [m]
 view:
   model_points: 3000          # object samples sent to the 3-D view

@@ -32,6 +32,14 @@ sim:                            # the built-in simulated cell (cell run-sim, cel
   dt: 0.008                     # controller cycle [s] (J519 at 125 Hz)
   time_scale: 1.0               # 1 = the sim controller runs in real time; <1 = as fast as the CPU allows (tests)
   robot: sim                    # execute-stage driver: sim (in-process J519 controller) | stream_motion (UDP J519 simulator)
+  lost_cycles: 25               # in-process sim controller shares the GIL: cycles without status before "lost" (hardware: driver.yaml)
+hardware:                       # the hardware cell (cell serve without --sim)
+  camera: camera.yaml           # camera backend (realsense | files), its settings, camera2base = camera -> robot base
+  driver: driver.yaml           # robot driver: backend (stream_motion | rmi | sim), host/port, cycle
+  objects_dir: data/objects     # folder of part meshes (.ply/.obj/.stl, metres, standing on z = 0); relative to the repo root
+  objects: []                   # object ids (= mesh file stems) to load; empty = every mesh in the folder
+  table_z: -0.33                # table top in the robot base frame [m]
+  part_pose: [0.42, 0.0, 0.0]   # nominal part placement: x, y [m] (base frame), yaw [rad]; ICP starts here
 localise:                       # re-localising the known part: ICP from the expected pose, global registration fallback
   enabled: true                 # false: always FPFH+RANSAC+ICP (config/perception.yaml)
   crop_margin_m: 0.02           # crop = bounding sphere of the part at the guess + this [m]

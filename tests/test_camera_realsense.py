@@ -10,7 +10,7 @@ import pytest
 
 from cell.perception.errors import CameraError, CameraStreamEnded
 from drivers.camera.base import Intrinsics, RGBDFrame
-from drivers.camera.config import RealSenseConfig
+from drivers.camera.config import load_camera_config
 from drivers.camera.realsense import RealSenseCamera, align_depth_to_color, record_frames
 
 
@@ -23,7 +23,8 @@ def _frames(n=6, w=96, h=64, seed=0):
 
 
 def _play(path):
-    return RealSenseCamera(RealSenseConfig(playback=str(path), timeout_s=2.0), np.eye(4))
+    rs = dataclasses.replace(load_camera_config().realsense, playback=str(path), timeout_s=2.0)
+    return RealSenseCamera(rs, np.eye(4))
 
 
 def test_software_device_recording_round_trip(tmp_path):

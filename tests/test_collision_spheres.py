@@ -11,10 +11,12 @@ import trimesh
 
 from cell.collision import NoVolume, decompose_mesh, force_closure, load_collision_config
 from cell.collision.spheres import GripperSpheres, decompose_box
+from cell.config import load_dataclass
 from cell.model.gripper import load_gripper
 from cell.model.object import ObjectModel, ObjectSamplingConfig
 
-SAMPLING = ObjectSamplingConfig(spacing=0.002, max_points=20000, seed=0)
+SAMPLING = replace(load_dataclass(ObjectSamplingConfig, "planner.yaml", "object_sampling"),
+                   spacing=0.002, max_points=20000, seed=0)
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,7 @@ from cell.perception.errors import NoGraspMoment
 from cell.perception.localise import localise, prepare_model
 from cell.perception.teach import teach_from_camera, teach_from_stream
 from cell.transforms import invert_transform, transform_points
-from drivers.camera.config import RealSenseConfig
+from drivers.camera.config import load_camera_config
 from drivers.camera.realsense import RealSenseCamera, record_frames
 from drivers.camera.sim import SimObject
 from drivers.hands.synthetic import hand2d_from_camera, hand_mesh, pinch_landmarks
@@ -96,7 +96,8 @@ def _stream(model, pose, hand_path, tmp_path, name):
         hands.append(None if hb is None else
                      hand2d_from_camera(transform_points(invert_transform(cam.camera2base), hb), f.intrinsics))
     path = record_frames(tmp_path / name, frames)
-    return RealSenseCamera(RealSenseConfig(playback=str(path), timeout_s=2.0), cam.camera2base), hands
+    rs = dataclasses.replace(load_camera_config().realsense, playback=str(path), timeout_s=2.0)
+    return RealSenseCamera(rs, cam.camera2base), hands
 
 
 def test_teach_from_recorded_stream(drill, tmp_path):

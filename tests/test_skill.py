@@ -1,9 +1,12 @@
 """Skills from one demonstration: hand plane, Eq. 1-2 contact region, bad inputs."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from cell.builtin import make_box_part_mesh, synthetic_hand
+from cell.config import load_dataclass
 from cell.errors import (DegenerateMesh, EmptyContactRegion, HandPlaneMissesObject, InvalidDemonstration,
                          MeshLoadError)
 from cell.grasp.demos import load_demos
@@ -12,7 +15,8 @@ from cell.grasp.skill import (Skill, contact_region, fit_hand_plane, origin_dist
 from cell.model.object import ObjectModel, ObjectSamplingConfig
 from cell.transforms import make_transform, rotation_from_rotvec, transform_points
 
-SAMPLING = ObjectSamplingConfig(spacing=0.002, max_points=60000, seed=0)
+SAMPLING = replace(load_dataclass(ObjectSamplingConfig, "planner.yaml", "object_sampling"),
+                   spacing=0.002, max_points=60000, seed=0)
 
 
 def planar_hand() -> np.ndarray:

@@ -14,10 +14,12 @@ from ..errors import DegenerateMesh, MeshLoadError
 
 @dataclass(frozen=True)
 class ObjectSamplingConfig:
+    """``config/planner.yaml`` ``object_sampling``: surface samples of an object model."""
+
     spacing: float
     max_points: int
     seed: int
-    crease_deg: float = 15.0
+    crease_deg: float
 
 
 class ObjectModel:

@@ -94,23 +94,23 @@ class CartesianLimits:
     max_angular_speed: float
     max_angular_acceleration: float
     max_angular_jerk: float
-    retries: int = 6
-    slowdown_margin: float = 0.9
+    retries: int
+    slowdown_margin: float
 
 
 @dataclass(frozen=True)
 class GraspMotionConfig:
     """``motion.yaml`` ``grasp``: the grasp sequence's distances, angles and gripper timing."""
 
-    pregrasp_distance: float = 0.10
-    lift_distance: float = 0.10
-    post_rotation_angle: float = math.pi / 2
-    post_rotation_candidates: tuple[str, ...] = ("+y", "-y", "+x", "-x")
-    gripper_close_dwell: float = 0.5
-    gripper_open_at_start: bool = True
-    return_to: str = "start"
-    place_joints: tuple[float, ...] | None = None
-    release_at_place: bool = False
+    pregrasp_distance: float
+    lift_distance: float
+    post_rotation_angle: float
+    post_rotation_candidates: tuple[str, ...]
+    gripper_close_dwell: float
+    gripper_open_at_start: bool
+    return_to: str
+    place_joints: tuple[float, ...] | None  # null in the YAML unless return_to = place
+    release_at_place: bool
 
 
 @dataclass(frozen=True)
@@ -124,7 +124,7 @@ class MotionConfig:
     max_jerk: Vec6
     cartesian: CartesianLimits
     grasp: GraspMotionConfig
-    check_tolerance: float = 1e-6
+    check_tolerance: float
 
     def __post_init__(self):
         if not 0.0 < self.dt <= 0.1:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from cell.config import load_dataclass
@@ -10,26 +10,28 @@ from cell.config import load_dataclass
 
 @dataclass(frozen=True)
 class TeachSettings:
-    min_approach_angle: float = 0.2618  # rad from the tangent plane
-    default_radius: float = 0.02  # m
-    max_radius: float = 0.08  # m
+    min_approach_angle: float  # rad from the tangent plane
+    default_radius: float  # m
+    max_radius: float  # m
 
 
 @dataclass(frozen=True)
 class ViewSettings:
-    model_points: int = 3000
+    model_points: int
 
 
 @dataclass(frozen=True)
 class PendantSettings:
-    host: str = "127.0.0.1"
-    zenoh_timeout_s: float = 5.0
-    teach_timeout_s: float = 30.0
-    sse_keepalive_s: float = 10.0
-    max_body_bytes: int = 65536
-    max_drafts: int = 16
-    teach: TeachSettings = field(default_factory=TeachSettings)
-    view: ViewSettings = field(default_factory=ViewSettings)
+    """``config/pendant.yaml``: every key is required (the values live in the YAML)."""
+
+    host: str
+    zenoh_timeout_s: float
+    teach_timeout_s: float
+    sse_keepalive_s: float
+    max_body_bytes: int
+    max_drafts: int
+    teach: TeachSettings
+    view: ViewSettings
 
 
 def load_pendant_config(path: str | Path = "pendant.yaml") -> PendantSettings:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from cell.config import load_dataclass
@@ -14,10 +14,10 @@ from .localiser import FastPathConfig
 class BusConfig:
     """Zenoh session of the service."""
 
-    mode: str = "peer"  # "peer" listens itself; "client" connects to a zenohd router
-    listen: str = "tcp/127.0.0.1:7447"
-    connect: tuple[str, ...] = ()
-    multicast_scouting: bool = False
+    mode: str  # "peer" listens itself; "client" connects to a zenohd router
+    listen: str
+    connect: tuple[str, ...]
+    multicast_scouting: bool
 
 
 @dataclass(frozen=True)
@@ -28,25 +28,25 @@ class AuthConfig:
     ``user``/``password_file`` is the service's own principal when it connects to a router.
     """
 
-    enabled: bool = False
-    dictionary_file: str = ""
-    user: str = "cell"
-    password_file: str = ""
-    command_principals: tuple[str, ...] = ("pendant", "mes")
-    read_principals: tuple[str, ...] = ("viewer",)
+    enabled: bool
+    dictionary_file: str
+    user: str
+    password_file: str
+    command_principals: tuple[str, ...]
+    read_principals: tuple[str, ...]
 
 
 @dataclass(frozen=True)
 class PendantConfig:
-    port: int = 8080
+    port: int
 
 
 @dataclass(frozen=True)
 class JobsConfig:
-    auto_start: bool = True
-    max_queue: int = 100
-    max_payload_bytes: int = 1_048_576
-    progress_min_interval_s: float = 0.1
+    auto_start: bool
+    max_queue: int
+    max_payload_bytes: int
+    progress_min_interval_s: float
 
 
 @dataclass(frozen=True)
@@ -60,19 +60,19 @@ class SimConfig:
     has its origin at the nominal position on the table top, ``table_z`` in the base frame.
     """
 
-    object: str = "builtin_mug"
-    seed: int = 0
-    table_z: float = -0.33
-    part_pose: tuple[float, float, float] = (0.42, 0.0, 0.0)
-    part_jitter: tuple[float, float, float] = (0.01, 0.01, 0.1)
-    camera: str = "camera.yaml"  # sim camera intrinsics, noise and pose (its ``sim`` section)
-    dt: float = 0.008
-    time_scale: float = 1.0  # 1 = the controller runs in real time; < 1: as fast as the CPU allows
-    robot: str = "sim"  # robot backend for the execute stage: "sim" or "stream_motion"
+    object: str
+    seed: int
+    table_z: float
+    part_pose: tuple[float, float, float]
+    part_jitter: tuple[float, float, float]
+    camera: str  # sim camera intrinsics, noise and pose (its ``sim`` section)
+    dt: float
+    time_scale: float  # 1 = the controller runs in real time; < 1: as fast as the CPU allows
+    robot: str  # robot backend for the execute stage: "sim" or "stream_motion"
     # The simulated controller runs in this process and shares the GIL with the pipeline, so a
     # few cycles without a status mean a busy interpreter, not a lost controller; a real
     # controller keeps driver.yaml's threshold.
-    lost_cycles: int = 25
+    lost_cycles: int
 
 
 @dataclass(frozen=True)
@@ -87,33 +87,35 @@ class HardwareConfig:
     of a part on it (x, y [m] base frame, yaw [rad]), from which ICP re-localises first.
     """
 
-    camera: str = "camera.yaml"
-    driver: str = "driver.yaml"
-    objects_dir: str = "data/objects"
-    objects: tuple[str, ...] = ()
-    table_z: float = -0.33
-    part_pose: tuple[float, float, float] = (0.42, 0.0, 0.0)
+    camera: str
+    driver: str
+    objects_dir: str
+    objects: tuple[str, ...]
+    table_z: float
+    part_pose: tuple[float, float, float]
 
 
 @dataclass(frozen=True)
 class GraspStageConfig:
     """Acceptance of a planned grasp by the service."""
 
-    require_force_closure: bool = True  # a collision-free grasp without force closure fails the job
+    require_force_closure: bool  # a collision-free grasp without force closure fails the job
 
 
 @dataclass(frozen=True)
 class CellConfig:
-    cell_id: str = "cell1"
-    bus: BusConfig = field(default_factory=BusConfig)
-    db: str = "out/cell.db"
-    pendant: PendantConfig = field(default_factory=PendantConfig)
-    auth: AuthConfig = field(default_factory=AuthConfig)
-    jobs: JobsConfig = field(default_factory=JobsConfig)
-    sim: SimConfig = field(default_factory=SimConfig)
-    hardware: HardwareConfig = field(default_factory=HardwareConfig)
-    localise: FastPathConfig = field(default_factory=FastPathConfig)
-    grasp: GraspStageConfig = field(default_factory=GraspStageConfig)
+    """``config/cell.yaml``: every section and key is required (the values live in the YAML)."""
+
+    cell_id: str
+    bus: BusConfig
+    db: str
+    pendant: PendantConfig
+    auth: AuthConfig
+    jobs: JobsConfig
+    sim: SimConfig
+    hardware: HardwareConfig
+    localise: FastPathConfig
+    grasp: GraspStageConfig
 
 
 def load_cell_config(path: str | Path = "cell.yaml") -> CellConfig:

@@ -55,16 +55,16 @@ class FastPathConfig:
         Crop points needed to trust a fit at all.
     """
 
-    enabled: bool = True
-    crop_margin_m: float = 0.02
-    keep_above_m: float = 0.005
-    voxel_m: float = 0.004
-    distances_m: tuple[float, ...] = (0.02, 0.008, 0.004)
-    centre_passes: int = 2
-    iterations: int = 10
-    min_fitness: float = 0.97
-    max_rmse_m: float = 0.0018
-    min_points: int = 150
+    enabled: bool
+    crop_margin_m: float
+    keep_above_m: float
+    voxel_m: float
+    distances_m: tuple[float, ...]
+    centre_passes: int
+    iterations: int
+    min_fitness: float
+    max_rmse_m: float
+    min_points: int
 
 
 @dataclass

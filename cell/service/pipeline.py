@@ -84,15 +84,17 @@ class PipelineCell:
         Expected placement of each part (guess of the ICP fast path).
     dt : float
         Controller cycle = trajectory sample time [s].
-    localise : FastPathConfig, optional
-    grasp : GraspStageConfig, optional
+    localise : FastPathConfig
+        ``config/cell.yaml`` ``localise``.
+    grasp : GraspStageConfig
+        ``config/cell.yaml`` ``grasp``.
     """
 
     name = "pipeline"
 
     def __init__(self, camera, robot, models, camera2base: np.ndarray, table_z: float,
-                 nominal_object2base: dict, dt: float, localise: FastPathConfig | None = None,
-                 grasp: GraspStageConfig | None = None):
+                 nominal_object2base: dict, dt: float, localise: FastPathConfig,
+                 grasp: GraspStageConfig):
         from cell.collision import load_collision_config
         from cell.collision.planner import CollisionScene
         from cell.grasp.isf import load_planner_config
@@ -102,7 +104,7 @@ class PipelineCell:
 
         if not models:
             raise ConfigError("the cell has no object models")
-        self.grasp_cfg = grasp or GraspStageConfig()
+        self.grasp_cfg = grasp
         self.gripper = load_gripper()
         self.planner_cfg = load_planner_config()
         self.kin = Kinematics.from_config()
@@ -111,12 +113,11 @@ class PipelineCell:
         self.dt = float(dt)
         self.table_z = float(table_z)
         self.camera2base = np.asarray(camera2base, float)
-        fast = localise or FastPathConfig()
         coll_cfg = load_collision_config()
         self.parts: dict[str, CellPart] = {}
         for m in models:
             # sphere decomposition of the part (cached on disk by the collision area) + the gripper
-            self.parts[m.name] = CellPart(m, PartLocaliser(m, fast), CollisionScene(m, self.gripper, coll_cfg),
+            self.parts[m.name] = CellPart(m, PartLocaliser(m, localise), CollisionScene(m, self.gripper, coll_cfg),
                                           np.asarray(nominal_object2base[m.name], float))
         first = self.parts[models[0].name]
         # the part the pendant shows (stages.model); the only one on the simulated cell
@@ -394,8 +395,7 @@ def load_object_models(objects_dir: str | Path, names=()) -> list:
     return [load_object(meshes[n], name=n) for n in wanted]
 
 
-def build_hardware_cell(hw, localise: FastPathConfig | None = None,
-                        grasp: GraspStageConfig | None = None) -> PipelineCell:
+def build_hardware_cell(hw, localise: FastPathConfig, grasp: GraspStageConfig) -> PipelineCell:
     """The hardware cell of ``config/cell.yaml`` ``hardware``: the camera backend of
     ``hw.camera`` (``config/camera.yaml``), the robot driver of ``hw.driver``
     (``config/driver.yaml``) and the meshes of ``hw.objects_dir``.

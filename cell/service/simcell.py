@@ -110,14 +110,16 @@ class SimCell(PipelineCell):
     robot : optional
         The execute-stage robot (``joints()``, ``run(traj, ctx)``, optional ``wire_violation``);
         default the ``sim`` driver backend (:class:`~cell.service.robot_adapter.SimDriverRobot`).
-    localise : FastPathConfig, optional
-    grasp : GraspStageConfig, optional
+    localise : FastPathConfig
+        ``config/cell.yaml`` ``localise``.
+    grasp : GraspStageConfig
+        ``config/cell.yaml`` ``grasp``.
     """
 
     name = "sim"
 
-    def __init__(self, config: SimConfig, robot=None, localise: FastPathConfig | None = None,
-                 grasp: GraspStageConfig | None = None):
+    def __init__(self, config: SimConfig, robot=None, *, localise: FastPathConfig,
+                 grasp: GraspStageConfig):
         from cell.config import load_dataclass
         from cell.model.object import ObjectModel, ObjectSamplingConfig
         from drivers.camera.config import load_camera_config

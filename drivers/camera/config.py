@@ -11,25 +11,25 @@ import numpy as np
 class RealSenseConfig:
     """pyrealsense2 backend: a live device, or playback of a recording when ``playback`` is set."""
 
-    serial: str = ""            # empty: first device found
-    playback: str = ""          # recording to play instead of a live device (.bag / .db3)
-    width: int = 1280
-    height: int = 720
-    fps: int = 30
-    real_time: bool = False     # playback: False delivers every recorded frame, however slow we read
-    timeout_s: float = 5.0      # no frame within this -> CameraError (live) / end of recording
-    sync_tolerance_s: float = 0.010  # depth and colour stamps closer than this form one frame
+    serial: str  # empty: first device found
+    playback: str  # recording to play instead of a live device (.bag / .db3)
+    width: int
+    height: int
+    fps: int
+    real_time: bool  # playback: False delivers every recorded frame, however slow we read
+    timeout_s: float  # no frame within this -> CameraError (live) / end of recording
+    sync_tolerance_s: float  # depth and colour stamps closer than this form one frame
 
 
 @dataclass(frozen=True)
 class FilesConfig:
     """A folder of aligned depth + colour files and one intrinsics JSON."""
 
-    directory: str = "../shared/data/depth/d435"
-    depth_pattern: str = "depth_*.npy"
-    color_pattern: str = "color_*.png"
-    intrinsics: str = "intrinsics.json"
-    loop: bool = False
+    directory: str
+    depth_pattern: str
+    color_pattern: str
+    intrinsics: str
+    loop: bool
 
 
 @dataclass(frozen=True)
@@ -41,30 +41,30 @@ class DepthNoiseConfig:
     discontinuities drop out with ``edge_dropout_prob``, others at random with ``random_dropout``.
     """
 
-    baseline_m: float = 0.050
-    depth_focal_px: float = 640.0
-    subpixel_rms_px: float = 0.08
-    edge_jump_m: float = 0.010
-    edge_dropout_prob: float = 0.6
-    random_dropout: float = 0.002
-    min_z_m: float = 0.28
-    max_z_m: float = 3.0
+    baseline_m: float
+    depth_focal_px: float
+    subpixel_rms_px: float
+    edge_jump_m: float
+    edge_dropout_prob: float
+    random_dropout: float
+    min_z_m: float
+    max_z_m: float
 
 
 @dataclass(frozen=True)
 class SimCameraConfig:
     """Ray-cast RGB-D renders of meshes on a table (the base frame's z = 0 plane)."""
 
-    width: int = 1280
-    height: int = 720
-    fx: float = 927.17
-    fy: float = 927.37
-    cx: float = 651.32
-    cy: float = 349.62
-    depth_scale: float = 1000.0
-    table_size_m: float = 1.2
-    noise: DepthNoiseConfig = DepthNoiseConfig()
-    seed: int = 0
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    depth_scale: float
+    table_size_m: float
+    noise: DepthNoiseConfig
+    seed: int
 
 
 @dataclass(frozen=True)
@@ -73,9 +73,9 @@ class CameraConfig:
 
     backend: str
     camera2base: list[list[float]]
-    realsense: RealSenseConfig = RealSenseConfig()
-    files: FilesConfig = FilesConfig()
-    sim: SimCameraConfig = SimCameraConfig()
+    realsense: RealSenseConfig
+    files: FilesConfig
+    sim: SimCameraConfig
 
     @property
     def camera2base_matrix(self) -> np.ndarray:

@@ -13,90 +13,92 @@ BACKENDS = ("sim", "stream_motion", "rmi")
 
 @dataclass(frozen=True)
 class GripperIoConfig:
-    wr_io_type: int = 2
-    do_open: int = 1
-    do_close: int = 2
-    hold_cycles: int = 3
+    wr_io_type: int
+    do_open: int
+    do_close: int
+    hold_cycles: int
 
 
 @dataclass(frozen=True)
 class StreamMotionConfig:
-    host: str = "127.0.0.1"
-    port: int = 60015
-    version: int = 1
-    j23_factor: float = 1.0
-    lost_cycles: int = 3
-    connect_timeout_s: float = 1.0
-    limit_timeout_s: float = 0.2
-    limit_retries: int = 3
-    stop_before_start: bool = True
-    limit_column: str = "full_payload"
-    axes: int = 6
+    host: str
+    port: int
+    version: int
+    j23_factor: float
+    lost_cycles: int
+    connect_timeout_s: float
+    limit_timeout_s: float
+    limit_retries: int
+    stop_before_start: bool
+    limit_column: str
+    axes: int
 
 
 @dataclass(frozen=True)
 class SimBackendConfig:
-    j23_factor: float = 1.0
-    realtime: bool = False
-    lost_cycles: int = 3
+    j23_factor: float
+    realtime: bool
+    lost_cycles: int
 
 
 @dataclass(frozen=True)
 class RmiConfig:
-    host: str = "127.0.0.1"
-    port: int = 16001
-    j23_factor: float = 1.0
-    timeout_s: float = 2.0
-    group_mask: int = 1
+    host: str
+    port: int
+    j23_factor: float
+    timeout_s: float
+    group_mask: int
 
 
 @dataclass(frozen=True)
 class J519SimConfig:
-    host: str = "127.0.0.1"
-    port: int = 60015
-    cycle_ms: float = 8.0
-    late_cycles: int = 5
-    seq_window: int = 10
-    first_position_tol_deg: float = 1.0
-    spin_s: float = 0.0005
-    alarm_repeat_cycles: int = 25
-    max_cartesian_speed: int = 2000
-    full_payload_derate: float = 0.8
-    vel_deg_s: tuple[float, ...] = (450.0, 380.0, 520.0, 550.0, 545.0, 1000.0)
-    acc_deg_s2: tuple[float, ...] = (2000.0, 1800.0, 2400.0, 2800.0, 2800.0, 4500.0)
-    jerk_deg_s3: tuple[float, ...] = (20000.0, 18000.0, 24000.0, 28000.0, 28000.0, 45000.0)
-    lower_deg: tuple[float, ...] = (-170.0, -100.0, -215.0, -190.0, -125.0, -360.0)
-    upper_deg: tuple[float, ...] = (170.0, 145.0, 305.0, 190.0, 125.0, 360.0)
-    initial_deg: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, -90.0, 0.0)
-    limit_rel_tol: float = 1.0e-3
+    host: str
+    port: int
+    cycle_ms: float
+    late_cycles: int
+    seq_window: int
+    first_position_tol_deg: float
+    spin_s: float
+    alarm_repeat_cycles: int
+    max_cartesian_speed: int
+    full_payload_derate: float
+    vel_deg_s: tuple[float, ...]
+    acc_deg_s2: tuple[float, ...]
+    jerk_deg_s3: tuple[float, ...]
+    lower_deg: tuple[float, ...]
+    upper_deg: tuple[float, ...]
+    initial_deg: tuple[float, ...]
+    limit_rel_tol: float
 
 
 @dataclass(frozen=True)
 class RmiSimConfig:
-    host: str = "127.0.0.1"
-    port: int = 16001
-    data_port: int = 0
-    major_version: int = 5
-    minor_version: int = 0
+    host: str
+    port: int
+    data_port: int
+    major_version: int
+    minor_version: int
 
 
 @dataclass(frozen=True)
 class DriverConfig:
-    backend: str = "sim"
-    cycle_ms: float = 8.0
-    start_tolerance_rad: float = 1.0e-3
-    standstill_tolerance_deg: float = 0.01
-    standstill_cycles: int = 3
-    settle_timeout_s: float = 2.0
-    ready_timeout_s: float = 1.0
-    limit_rel_tol: float = 1.0e-3
-    plan_margin: float = 0.9
-    gripper: GripperIoConfig = GripperIoConfig()
-    stream_motion: StreamMotionConfig = StreamMotionConfig()
-    sim: SimBackendConfig = SimBackendConfig()
-    rmi: RmiConfig = RmiConfig()
-    j519_sim: J519SimConfig = J519SimConfig()
-    rmi_sim: RmiSimConfig = RmiSimConfig()
+    """``config/driver.yaml``: every section and key is required (the values live in the YAML)."""
+
+    backend: str
+    cycle_ms: float
+    start_tolerance_rad: float
+    standstill_tolerance_deg: float
+    standstill_cycles: int
+    settle_timeout_s: float
+    ready_timeout_s: float
+    limit_rel_tol: float
+    plan_margin: float
+    gripper: GripperIoConfig
+    stream_motion: StreamMotionConfig
+    sim: SimBackendConfig
+    rmi: RmiConfig
+    j519_sim: J519SimConfig
+    rmi_sim: RmiSimConfig
 
     @property
     def cycle_s(self) -> float:

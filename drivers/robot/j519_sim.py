@@ -27,9 +27,8 @@ from .timing import Ticker, interval_stats, set_realtime_priority
 class J519Simulator:
     """UDP J519 controller simulator. ``port=0`` binds a free port (see :attr:`address`)."""
 
-    def __init__(self, cfg: J519SimConfig | None = None, host: str | None = None,
+    def __init__(self, cfg: J519SimConfig, host: str | None = None,
                  port: int | None = None, cycle_ms: float | None = None, sock=None):
-        cfg = cfg or J519SimConfig()
         changes = {k: v for k, v in (("host", host), ("port", port), ("cycle_ms", cycle_ms))
                    if v is not None}
         self.cfg = dataclasses.replace(cfg, **changes)

@@ -28,11 +28,15 @@ ERR_RMI_MOVE_SELECTED = 7015
 
 
 class RmiSimulator:
-    """TCP RMI simulator; ``port=0`` picks a free port (see :attr:`address`)."""
+    """TCP RMI simulator; ``port=0`` picks a free port (see :attr:`address`).
 
-    def __init__(self, cfg: RmiSimConfig | None = None, host: str | None = None,
-                 port: int | None = None, initial_deg=(0.0, 0.0, 0.0, 0.0, -90.0, 0.0)):
-        self.cfg = cfg or RmiSimConfig()
+    ``initial_deg`` (6,) are the joints [deg] it starts at (``cell sim-rmi``: ``driver.yaml``
+    ``j519_sim.initial_deg``).
+    """
+
+    def __init__(self, cfg: RmiSimConfig, host: str | None = None,
+                 port: int | None = None, *, initial_deg):
+        self.cfg = cfg
         self.host = host or self.cfg.host
         self.port = self.cfg.port if port is None else port
         self.joints_deg = np.zeros(9)
