@@ -167,15 +167,14 @@ def test_lfd_on_real_dexycb_demos(shared_data):
 
 @pytest.mark.parametrize("corner_deg", [30.0, np.degrees(np.arctan2(BOX[1], BOX[0]))])
 def test_lfd_resampling_leaves_a_corner_pinch_for_flush_faces(box, corner_deg):
-    """A demonstration pinching the box across two vertical edges (closing axis 30° and
-    corner-to-corner from x): the first fit stays on the edges (a local optimum); the restarts
-    turned about the demonstrated approach find a face pair, flush, with the approach and the
-    grasp point kept."""
+    """The operator paints the top band of the box's side faces and closes the fingers across two
+    vertical edges (closing axis 30° and corner-to-corner from x): the first fit stays on the
+    edges (a local optimum); the restarts turned about the demonstrated approach find a face
+    pair of the region, flush, with the approach and the grasp point kept."""
     c = np.radians(corner_deg)
     y = np.array([np.cos(c), np.sin(c), 0.0])
-    x = np.cross(y, [0.0, 0.0, -1.0])
     p = box.points
-    idx = np.flatnonzero((np.abs(p @ x) < 0.015) & (p[:, 2] > 0.05) & (p[:, 2] < BOX[2] / 2 + 0.0399))
+    idx = np.flatnonzero((p[:, 2] > 0.05) & (p[:, 2] < p[:, 2].max() - 1e-4))
     skill = Skill.from_region(box, idx, [0.0, 0.0, -1.0], closing_axis=y)
     single = replace(CFG, lfd_resample=replace(CFG.lfd_resample, spins_deg=()))
     first = plan_lfd(box, GRIPPER, skill, single)

@@ -585,6 +585,38 @@ def refine(obj: ObjectModel, gripper: ParallelGripper, gripper2object_init: np.n
                        internal=internal, converged=converged, contact_share=share, history=history)
 
 
+def _region_straddles(region_pts: np.ndarray, region_normals: np.ndarray, gripper2object: np.ndarray,
+                      gripper: ParallelGripper, opposing_cos: float, min_share: float) -> bool:
+    """Whether the contact region (points and outward normals, (N, 3)) offers both pads of a jaw
+    at ``gripper2object`` surface that faces them (the match rule ``n_pad · n_obj <
+    opposing_cos``) under at least ``min_share`` of their sample cells: a cheap test that a fit
+    started there can end with both pads on the region."""
+    r = gripper2object[:3, :3]
+    local = (region_pts - gripper2object[:3, 3]) @ r
+    pad = gripper.config.pad
+    # the pad face as its samples_x × samples_z cells, in the jaw's x and z
+    cx = np.floor((local[:, 0] / pad.width + 0.5) * pad.samples_x).astype(int)
+    cz = np.floor((local[:, 2] / pad.length + 0.5) * pad.samples_z).astype(int)
+    foot = (cx >= 0) & (cx < pad.samples_x) & (cz >= 0) & (cz < pad.samples_z)
+    ny = region_normals @ r[:, 1]
+    cells = pad.samples_x * pad.samples_z
+    # finger 1 sits on +y and looks along -y: it needs surface on +y whose normal has +y
+    for side in (foot & (local[:, 1] > 0.0) & (ny > -opposing_cos), foot & (local[:, 1] < 0.0) & (ny < opposing_cos)):
+        if np.unique(cx[side] * pad.samples_z + cz[side]).size < min_share * cells:
+            return False
+    return True
+
+
+def region_share(obj: ObjectModel, gripper: ParallelGripper, gripper2object: np.ndarray, opening: float,
+                 region: np.ndarray, tol: float, internal: bool = False) -> tuple[float, float]:
+    """Share of each finger's pad samples within ``tol`` [m] of the surface whose nearest surface
+    sample lies in ``region`` (boolean mask over the object's samples)."""
+    p, _, j = pad_samples_in_object(gripper, gripper2object, opening, internal)
+    dist, idx = obj.query(p)
+    hit = (dist <= tol) & region[np.minimum(idx, len(region) - 1)]
+    return float(np.mean(hit[j == 1])), float(np.mean(hit[j == 2]))
+
+
 def contact_share(obj: ObjectModel, gripper: ParallelGripper, gripper2object: np.ndarray, opening: float,
                   tol: float, internal: bool = False) -> tuple[float, float]:
     """Share of each finger's pad samples within ``tol`` [m] of the object surface."""
@@ -662,16 +694,19 @@ def plan_lfd(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, cfg: Plan
     contact, or E_total above ``accept_E_total_mm``) the fit is restarted with the start turned
     about the demonstrated approach by each of ``spins_deg`` — the approach and the grasp point
     are what the human showed; the turn of the fingers about the approach is what a pinch across
-    a box edge gets wrong. A restart counts only if both pads are in contact, its approach stays
-    within ``max_approach_deg`` of the demonstration (or no farther than the first run's) and its
-    pad midpoint within ``max_offset_m`` of the demonstrated grasp point (likewise); the lowest
-    E_total wins, and the first accepted restart ends the search.
+    a box edge gets wrong. A restart counts only if both pads touch the contact region (a share
+    ``isf.min_contact_share`` of each pad's samples on it: the region is what the human showed
+    too), its approach stays within ``max_approach_deg`` of the demonstration (or no farther than
+    the first run's) and its pad midpoint within ``max_offset_m`` of the demonstrated grasp point
+    (likewise); the lowest E_total wins, and the first accepted restart ends the search.
     """
     t0 = time.perf_counter()
     rcfg = cfg.lfd_resample
     init = initial_pose_from_skill(obj, skill)
     opening0 = initial_opening(obj, gripper, skill, init, cfg)
     target = skill.contact_indices if use_region else np.arange(len(obj.points))
+    mask = np.zeros(len(obj.points), bool)
+    mask[skill.contact_indices] = True
 
     def run(pose, opening):
         return refine(obj, gripper, pose, opening, cfg, skill=skill, internal=skill.internal,
@@ -686,18 +721,28 @@ def plan_lfd(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, cfg: Plan
     def offset(r):
         return float(np.linalg.norm(r.gripper2object[:3, 3] - skill.grasp_point))
 
+    def on_region(r):
+        # each pad touches the demonstrated contact region, not only some other face nearby
+        return min(region_share(obj, gripper, r.gripper2object, r.opening, mask, cfg.isf.contact_tol,
+                                skill.internal)) >= cfg.isf.min_contact_share
+
     best = run(init, opening0)
     first = best
     tried, total_it = 1, best.iterations
     if not accepted(best) and not skill.internal:
         max_app = max(rcfg.max_approach_deg, approach_error_deg(first, skill))
         max_off = max(rcfg.max_offset_m, offset(first))
+        region_pts, region_nrm = obj.points[skill.contact_indices], obj.normals[skill.contact_indices]
         for spin in np.radians(rcfg.spins_deg):
             start = init.copy()
             start[:3, :3] = rotation_from_rotvec(init[:3, 2] * spin) @ init[:3, :3]
+            if not _region_straddles(region_pts, region_nrm, start, gripper, cfg.lfd.opposing_cos,
+                                     cfg.isf.min_contact_share):
+                continue  # no region on one side of this jaw: its fit cannot count, skip it
             r = run(start, initial_opening(obj, gripper, replace(skill, aperture=None), start, cfg))
             tried, total_it = tried + 1, total_it + r.iterations
-            if not (in_contact(r) and approach_error_deg(r, skill) <= max_app and offset(r) <= max_off):
+            if not (in_contact(r) and approach_error_deg(r, skill) <= max_app and offset(r) <= max_off
+                    and on_region(r)):
                 continue
             if not in_contact(best) or r.E_total_mm < best.E_total_mm:
                 best = r
