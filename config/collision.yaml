@@ -23,7 +23,16 @@ loop:
   # (positive = back off, negative = advance) and re-plan there with the depth held; the first
   # collision-free, force-closed result wins [m]
   backoff_steps: [0.003, -0.003, 0.006, -0.006, 0.010, -0.010, 0.015, -0.015, 0.020, -0.020, 0.030, -0.030, 0.040]
+  backoff_close_jaw: true  # ... and when that re-plan fails, also close the jaw at the moved pose itself (not optimal)
   centre_jaw: true         # external jaw not force-closed at first contact: each finger closes to its own contact, gripper centred between
+  # External grasp still not collision-free and force-closed after the first pass: restart the
+  # loop (jaw retracted, no along-approach search) from the start turned about the approach by
+  # these angles, keeping only turns whose pads stay over the contact region the pads are
+  # matched to (the whole object for a method without a region); the first good result wins.
+  resample:
+    spins_deg: [0.0, 30.0, -30.0, 60.0, -60.0, 90.0, 15.0, -15.0, 45.0, -45.0]  # 0 = the given start, jaw retracted
+    max_starts: 8            # budget of restarts (counted after the region filter)
+    min_region_points: 3     # region points under each pad's footprint (swept along the closing axis)
 floor:
   enabled: true
   clearance: 0.001         # the gripper must stay this far above the support plane [m]

@@ -16,10 +16,12 @@ What each method knows (the rest is taken away, not only switched off in the fit
 
 All three get the same samples: sample ``k`` uses demonstration ``k mod n`` with the same jitter
 (2 mm, 3 deg, for reused demonstrations); Method 1 additionally gets its random spin. Every
-method runs through the same Fig. 1 collision loop (object + floor). The floor is the
-demonstration's table (DexYCB ``table_up_in_object``, the object resting on its support plane)
-or, for operator demonstrations, which carry none, the plane under the object normal to the
-demonstrated approach. Success (the same rule for every method) = reachable from above the
+method runs through the same Fig. 1 collision loop (object + floor), with the same restart
+budget; its restarts stay over the region the pads are matched to, i.e. the contact region for
+Methods 1 and 3 and the whole object for Method 2 (``cell.collision.planner.resample_starts``).
+The floor is the demonstration's table (DexYCB ``table_up_in_object``, the object resting on its
+support plane) or, for operator demonstrations, which carry none, the plane under the object
+normal to the demonstrated approach. Success (the same rule for every method) = reachable from above the
 floor (gripper approach pointing down, ``z · up <= -cos reach_deg``), collision-free (object and
 floor), force closure. ``success_optimal`` additionally needs a converged fit with both pads in
 contact.

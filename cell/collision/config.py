@@ -30,12 +30,24 @@ class EscapeConfig:
 
 
 @dataclass(frozen=True)
+class ResampleConfig:
+    """Restarts within the contact region after a pass without a force-closed grasp
+    (:func:`cell.collision.planner.resample_starts`)."""
+
+    spins_deg: tuple[float, ...]
+    max_starts: int
+    min_region_points: int
+
+
+@dataclass(frozen=True)
 class LoopConfig:
     max_iterations: int
     contact_tolerance: float
     pad_clearance: float
     backoff_steps: tuple[float, ...]
+    backoff_close_jaw: bool
     centre_jaw: bool
+    resample: ResampleConfig
 
 
 @dataclass(frozen=True)

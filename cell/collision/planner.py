@@ -3,9 +3,11 @@
 plan (ISF / LfD-ISF of ``cell.grasp.isf``) → check the whole gripper (fingers, palm, flange) as
 spheres against the object's spheres and the support plane → if it collides, translate the
 gripper by the escape vector (Eq. 10-12; the margin is built into the Minkowski radii) and
-re-plan from there → at most ``loop.max_iterations`` rounds. A plan that cannot be made
-collision-free raises :class:`CollisionUnresolved` with its reason; it is never returned as if
-it were fine. Every returned plan carries its force-closure result.
+re-plan from there → at most ``loop.max_iterations`` rounds. An external grasp that ends that
+pass without a collision-free, force-closed plan is restarted from starts resampled within the
+contact region (:func:`resample_starts`). A plan that cannot be made collision-free raises
+:class:`CollisionUnresolved` with its reason; it is never returned as if it were fine. Every
+returned plan carries its force-closure result.
 """
 
 from __future__ import annotations
@@ -90,11 +92,17 @@ class SafeGrasp:
     check : CollisionCheck
     force_closure : ForceClosure
     iterations : int
-        Loop rounds (1 = the first plan was already free).
+        Loop rounds over all passes (1 = the first plan was already free).
     escapes : list of EscapeResult
     optimal : bool
         The final pose is a converged re-plan (not only an escaped pose).
     reason : str
+    time_s : float
+        Wall time of the whole loop [s].
+    resampled : int
+        Resampled starts tried after the first pass (:func:`resample_starts`; 0 = none needed).
+    resample_spin_deg : float
+        Turn of the accepted resampled start about the approach [deg].
     """
 
     grasp: object
@@ -106,6 +114,8 @@ class SafeGrasp:
     optimal: bool = True
     reason: str = "ok"
     time_s: float = 0.0
+    resampled: int = 0
+    resample_spin_deg: float = 0.0
 
     def record(self, gripper) -> dict:
         """JSON record: pose, opening, pads (centre + normal, object frame), flags."""
@@ -125,6 +135,8 @@ class SafeGrasp:
             "escape_lengths_m": [e.length for e in self.escapes],
             "escape_times_s": [e.time_s for e in self.escapes],
             "object_clearance_m": None if not np.isfinite(self.check.object_clearance) else float(self.check.object_clearance),
+            "resampled_starts": int(self.resampled),
+            "resample_spin_deg": float(self.resample_spin_deg),
             "reason": self.reason,
         }
 
@@ -228,6 +240,50 @@ def centre_jaw(scene: CollisionScene, gripper2object: np.ndarray, opening: float
     return pose, float(h1 + h2)
 
 
+def resample_starts(obj, gripper, start: np.ndarray, region: np.ndarray | None, rcfg) -> list[tuple[np.ndarray, float]]:
+    """Resampled start poses within the contact region, for a pass of the loop that ended
+    without a collision-free, force-closed grasp (paper: resampling out of a local optimum).
+
+    ``start`` turned about its own approach (gripper z) through its origin by each of
+    ``rcfg.spins_deg``: the approach and the grasp point are what the demonstration showed, the
+    turn of the fingers about the approach is what a pinch across an edge gets wrong. A turned
+    start is kept only while it stays within the region: under each pad — the pad's footprint
+    (pad width along x by pad length along z) swept along the closing axis, on its own side of
+    the origin — lie at least ``rcfg.min_region_points`` region points. For a method without a
+    region the region is the whole object. At most ``rcfg.max_starts`` starts, in the order of
+    ``spins_deg``.
+
+    Parameters
+    ----------
+    obj : ObjectModel
+    gripper : ParallelGripper
+    start : ndarray, shape (4, 4)
+        gripper2object of the first pass's start.
+    region : ndarray of int, shape (K,), optional
+        Object point indices the pads are matched to (None: the whole object).
+    rcfg : ResampleConfig
+
+    Returns
+    -------
+    list of (gripper2object (4, 4), spin [deg])
+    """
+    from ..transforms import rotation_from_rotvec
+
+    pts = obj.points if region is None else obj.points[np.asarray(region)]
+    half_w, half_l = gripper.config.pad.width / 2, gripper.config.pad.length / 2
+    out = []
+    for spin in rcfg.spins_deg:
+        if len(out) >= rcfg.max_starts:
+            break
+        pose = start.copy()
+        pose[:3, :3] = rotation_from_rotvec(start[:3, 2] * np.radians(spin)) @ start[:3, :3]
+        q = (pts - pose[:3, 3]) @ pose[:3, :3]       # region in the turned start's frame
+        under = (np.abs(q[:, 0]) <= half_w) & (np.abs(q[:, 2]) <= half_l)
+        if min(int((under & (q[:, 1] > 0)).sum()), int((under & (q[:, 1] < 0)).sum())) >= rcfg.min_region_points:
+            out.append((pose, float(spin)))
+    return out
+
+
 def _as_result(grasp, pose: np.ndarray, opening: float, obj, gripper, plan_cfg, internal: bool,
                converged: bool = False):
     """The GraspResult of an escaped (not re-planned) pose, with its fitting error."""
@@ -257,7 +313,9 @@ def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np
         Raise :class:`CollisionUnresolved` when no collision-free plan is found (else return it
         flagged ``collision_free=False`` with the reason, for benchmarks).
     **refine_kw
-        Passed to ``refine`` (``skill``, ``target_indices``, ``use_approach``).
+        Passed to ``refine`` (``skill``, ``target_indices``, ``use_approach``). The pads' match
+        set (``target_indices``, else ``skill.contact_indices``, else the whole object) is also
+        the region the resampled starts must stay over.
 
     Raises
     ------
@@ -306,92 +364,114 @@ def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np
             return False
         return force_closure(obj, gripper, r.gripper2object, r.opening, internal, cfg.force_closure).force_closure
 
-    res = replan(gripper2object_init, opening_init)
-    escapes: list[EscapeResult] = []
-    chk = scene.check(res.gripper2object, res.opening, internal)
-    it = 1
-    optimal = True
-    reason = "ok"
-    last_free = None
-    while chk.colliding and avoid:
-        if it > cfg.loop.max_iterations:
-            reason = "iterations_exhausted"
-            break
-        # Escape with the jaw retracted: a translation alone cannot free two fingers pressed
-        # into opposite walls, the jaw motion can.
-        try:
-            e = scene.escape(res.gripper2object, o_retract, internal)
-        except EscapeNotFound as err:
-            reason = f"escape_not_found: {err.message}"
-            break
-        escapes.append(e)
-        pose = res.gripper2object.copy()
-        pose[:3, 3] += e.vector
-        last_free = _as_result(res, pose, o_retract, obj, gripper, plan_cfg, internal)
-        if e.length == 0.0:
-            # The retracted gripper is already free here: only the jaw collided. Open it to
-            # contact at this pose (the fit's converged pose) instead of re-planning.
-            o = open_to_contact(scene, pose, o_retract, internal)
-            if o is not None:
-                cand = _as_result(res, pose, o, obj, gripper, plan_cfg, internal, converged=res.converged)
-                c = scene.check(pose, o, internal)
-                if not c.colliding:
-                    res, chk = cand, c
-                    it += 1
-                    break
-        # Re-plan from the escaped pose; if the fit pulls back into collision (or out of force
-        # closure), re-plan again with the escaped depth along the approach held (a shallow
-        # hole, or the support plane under a through hole).
-        nxt = replan(pose, res.opening)
-        c = scene.check(nxt.gripper2object, nxt.opening, internal)
-        if not good(nxt, c):
-            alt = replan(pose, res.opening, lock_depth=True)
-            ca = scene.check(alt.gripper2object, alt.opening, internal)
-            if good(alt, ca) or (c.colliding and not ca.colliding):
-                nxt, c = alt, ca
-        res, chk = nxt, c
-        it += 1
-    if avoid and not chk.colliding and it <= cfg.loop.max_iterations and not good(res, chk):
-        # Free but not in force closure (the fit stopped with the pads on a chord, touching with
-        # their corners): one more re-plan from the same pose with the jaw retracted, so the
-        # opening step starts clear of the walls.
-        start = res.gripper2object.copy()
-        sk = refine_kw.get("skill")
-        if sk is not None:
-            # ... and with the pad midpoint moved across the approach onto the demonstrated grasp
-            # point (the depth along the approach is kept).
-            z = start[:3, 2]
-            off = sk.grasp_point - start[:3, 3]
-            start[:3, 3] += off - (off @ z) * z
-        tries = [(start, False), (start, True)] + ([(res.gripper2object, True)] if sk is not None else [])
-        found = False
-        for pose0, lock in tries:
-            alt = replan(pose0, o_retract, lock_depth=lock)
-            ca = scene.check(alt.gripper2object, alt.opening, internal)
-            if good(alt, ca):
-                res, chk = alt, ca
-                it += 1
-                found = True
+    def fig1(pose_init, opening0, first: bool):
+        """One pass of the loop from ``pose_init``: (result, check, rounds, escapes, last escaped
+        pose, reason). ``first``: the pass from the given start, which runs the along-approach
+        search when the free plan is not in force closure; a resampled start gets the rest of
+        the loop only (the search costs up to 13 re-plans; the next restart is the cheaper try).
+        """
+        res = replan(pose_init, opening0)
+        escapes: list[EscapeResult] = []
+        chk = scene.check(res.gripper2object, res.opening, internal)
+        it = 1
+        reason = "ok"
+        last_free = None
+        while chk.colliding and avoid:
+            if it > cfg.loop.max_iterations:
+                reason = "iterations_exhausted"
                 break
-        if not found and not internal:
-            # Still no force closure: the jaw stopped on a wider section of the part along the
-            # finger length (the 100 mm fingers touch with their bodies, the pads hang clear), or
-            # the pads hang past an edge. Move the gripper along its approach (back off first,
-            # then advance, alternating, ``loop.backoff_steps``) so the pads come level with a
-            # graspable section, and re-plan there with the depth held; the first
-            # collision-free, force-closed result wins. The same search runs for every method.
-            base = res.gripper2object.copy()
-            for back in cfg.loop.backoff_steps:
-                pose0 = base.copy()
-                pose0[:3, 3] -= back * base[:3, 2]
-                if scene.check(pose0, o_retract, internal).colliding:
-                    continue
-                alt = replan(pose0, o_retract, lock_depth=True)
+            # Escape with the jaw retracted: a translation alone cannot free two fingers pressed
+            # into opposite walls, the jaw motion can.
+            try:
+                e = scene.escape(res.gripper2object, o_retract, internal)
+            except EscapeNotFound as err:
+                reason = f"escape_not_found: {err.message}"
+                break
+            escapes.append(e)
+            pose = res.gripper2object.copy()
+            pose[:3, 3] += e.vector
+            last_free = _as_result(res, pose, o_retract, obj, gripper, plan_cfg, internal)
+            if e.length == 0.0:
+                # The retracted gripper is already free here: only the jaw collided. Open it to
+                # contact at this pose (the fit's converged pose) instead of re-planning.
+                o = open_to_contact(scene, pose, o_retract, internal)
+                if o is not None:
+                    cand = _as_result(res, pose, o, obj, gripper, plan_cfg, internal, converged=res.converged)
+                    c = scene.check(pose, o, internal)
+                    if not c.colliding:
+                        res, chk = cand, c
+                        it += 1
+                        break
+            # Re-plan from the escaped pose; if the fit pulls back into collision (or out of force
+            # closure), re-plan again with the escaped depth along the approach held (a shallow
+            # hole, or the support plane under a through hole).
+            nxt = replan(pose, res.opening)
+            c = scene.check(nxt.gripper2object, nxt.opening, internal)
+            if not good(nxt, c):
+                alt = replan(pose, res.opening, lock_depth=True)
+                ca = scene.check(alt.gripper2object, alt.opening, internal)
+                if good(alt, ca) or (c.colliding and not ca.colliding):
+                    nxt, c = alt, ca
+            res, chk = nxt, c
+            it += 1
+        if avoid and not chk.colliding and it <= cfg.loop.max_iterations and not good(res, chk):
+            # Free but not in force closure (the fit stopped with the pads on a chord, touching
+            # with their corners): one more re-plan from the same pose with the jaw retracted, so
+            # the opening step starts clear of the walls.
+            start = res.gripper2object.copy()
+            sk = refine_kw.get("skill")
+            if sk is not None:
+                # ... and with the pad midpoint moved across the approach onto the demonstrated
+                # grasp point (the depth along the approach is kept).
+                z = start[:3, 2]
+                off = sk.grasp_point - start[:3, 3]
+                start[:3, 3] += off - (off @ z) * z
+            tries = [(start, False), (start, True)] + ([(res.gripper2object, True)] if sk is not None else [])
+            found = False
+            for pose0, lock in tries:
+                alt = replan(pose0, o_retract, lock_depth=lock)
                 ca = scene.check(alt.gripper2object, alt.opening, internal)
                 if good(alt, ca):
                     res, chk = alt, ca
                     it += 1
+                    found = True
                     break
+            if not found and not internal and first:
+                # Still no force closure: the jaw stopped on a wider section of the part along
+                # the finger length (the 100 mm fingers touch with their bodies, the pads hang
+                # clear), or the pads hang past an edge. Move the gripper along its approach
+                # (back off first, then advance, alternating, ``loop.backoff_steps``) so the pads
+                # come level with a graspable section, and re-plan there with the depth held;
+                # the first collision-free, force-closed result wins. The same search runs for
+                # every method.
+                base = res.gripper2object.copy()
+                base_res = res
+                for back in cfg.loop.backoff_steps:
+                    pose0 = base.copy()
+                    pose0[:3, 3] -= back * base[:3, 2]
+                    if scene.check(pose0, o_retract, internal).colliding:
+                        continue
+                    alt = replan(pose0, o_retract, lock_depth=True)
+                    ca = scene.check(alt.gripper2object, alt.opening, internal)
+                    if good(alt, ca):
+                        res, chk = alt, ca
+                        it += 1
+                        break
+                    if cfg.loop.backoff_close_jaw:
+                        # The re-plan at the held depth slides the pads back onto the section the
+                        # fit preferred (often the narrow one the finger bodies overhang), undoing
+                        # the shift. The jaw closed at the shifted pose itself is a grasp in its
+                        # own right (not a converged fit: counted as not optimal).
+                        sh = jaw_to_contact(_as_result(base_res, pose0, o_retract, obj, gripper, plan_cfg, internal))
+                        cs = scene.check(sh.gripper2object, sh.opening, internal)
+                        if good(sh, cs):
+                            res, chk = sh, cs
+                            it += 1
+                            break
+        return res, chk, it, escapes, last_free, reason
+
+    res, chk, it, escapes, last_free, reason = fig1(gripper2object_init, opening_init, True)
+    optimal = True
     if chk.colliding and avoid and last_free is not None:
         # The re-plan keeps pulling the gripper back into contact: fall back to the last escaped
         # pose, which is collision-free by construction but not a converged fit.
@@ -402,13 +482,35 @@ def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np
         if not c2.colliding:
             res, chk, optimal = last_free, c2, False
             reason = "escaped_pose_not_replanned"
+    resampled, spin = 0, 0.0
+    if avoid and not internal and not good(res, chk):
+        # Still not collision-free and force-closed: the fit from the given start ended in a
+        # local optimum the loop cannot leave (a pad out of contact, the jaw stopped by a finger
+        # body). Restart the loop, jaw retracted, from start poses within the contact region the
+        # pads are matched to (the demonstrated region; the whole object for a method without
+        # one), turned about the approach (:func:`resample_starts`); the first collision-free,
+        # force-closed result wins. The same rule and budget for every method. Internal grasps
+        # are not resampled: in a bore the turn about the axis is the same grasp again.
+        sk = refine_kw.get("skill")
+        region = refine_kw.get("target_indices")
+        if region is None and sk is not None:
+            region = sk.contact_indices
+        for start, s_deg in resample_starts(obj, gripper, gripper2object_init, region, cfg.loop.resample):
+            resampled += 1
+            r2, c2, it2, e2, _, _ = fig1(start, o_retract, False)
+            it += it2
+            escapes += e2
+            if good(r2, c2):
+                res, chk, optimal, reason = r2, c2, True, "ok"
+                spin = s_deg
+                break
     fc = force_closure(obj, gripper, res.gripper2object, res.opening, internal, cfg.force_closure)
     # Optimal = a converged fit with both pads in contact (not only an escaped pose).
     optimal = bool(optimal and res.converged and min(fc.contacts) >= cfg.force_closure.min_contacts)
     if not optimal and reason == "ok":
         reason = "fit_not_converged" if not res.converged else "pads_not_in_contact"
     out = SafeGrasp(res, not chk.colliding, chk, fc, it, escapes, optimal, reason if chk.colliding or not optimal else "ok",
-                    time.perf_counter() - t0)
+                    time.perf_counter() - t0, resampled, spin)
     if chk.colliding and avoid and strict:
         raise CollisionUnresolved(f"no collision-free grasp after {it} rounds ({reason})",
                                   reason=reason, object_clearance=chk.object_clearance,
