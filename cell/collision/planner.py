@@ -174,10 +174,11 @@ def open_to_contact(scene: CollisionScene, gripper2object: np.ndarray, free_open
     return _bisect_first_contact(fingers_free, free_opening, end, tol)
 
 
-def _fingers_free(scene: CollisionScene, gripper2object: np.ndarray, internal: bool):
-    """Predicate: at this opening the two fingers clear the object's spheres."""
+def _fingers_free(scene: CollisionScene, gripper2object: np.ndarray, internal: bool,
+                  parts: tuple[str, ...] = ("finger1", "finger2")):
+    """Predicate: at this opening the fingers ``parts`` clear the object's spheres."""
     def free(o: float) -> bool:
-        sp = scene.gripper_model.at(o, internal, parts=("finger1", "finger2")).transformed(gripper2object)
+        sp = scene.gripper_model.at(o, internal, parts=parts).transformed(gripper2object)
         return exact_clearance(scene.index, sp, 0.0) == float("inf")
     return free
 
@@ -210,10 +211,7 @@ def centre_jaw(scene: CollisionScene, gripper2object: np.ndarray, opening: float
     lo, hi = g.d_min, g.d_max
     half = []
     for name in ("finger1", "finger2"):
-        def free(o: float, name=name) -> bool:
-            sp = scene.gripper_model.at(o, False, parts=(name,)).transformed(gripper2object)
-            return exact_clearance(scene.index, sp, 0.0) == float("inf")
-
+        free = _fingers_free(scene, gripper2object, False, parts=(name,))
         if not free(hi):
             return None
         a = hi
@@ -227,12 +225,7 @@ def centre_jaw(scene: CollisionScene, gripper2object: np.ndarray, opening: float
             o -= step
         if b is None:
             return None
-        while abs(a - b) > tol:
-            mid = 0.5 * (a + b)
-            if free(mid):
-                a = mid
-            else:
-                b = mid
+        a = _bisect_first_contact(free, a, b, tol)
         half.append(a / 2)          # this finger's pad face at +-a/2 along the closing axis
     h1, h2 = half
     pose = gripper2object.copy()

@@ -205,10 +205,7 @@ def fitting_error_at(obj: ObjectModel, p: np.ndarray, n_p: np.ndarray, lambda_mm
     ``E_total = E_p + λ E_n`` [mm].
     """
     _, idx = obj.query(p)
-    q, n_q = obj.points[idx], obj.normals[idx]
-    e_p = float(np.abs(_rowdot(p - q, n_q)).mean()) * 1e3
-    e_n = float((1.0 + _rowdot(n_p, n_q)).mean())
-    return e_p, e_n, e_p + lambda_mm * e_n
+    return _metric_parts(obj, p, n_p, idx, lambda_mm)
 
 
 def surface_fitting_error(obj: ObjectModel, gripper: ParallelGripper, gripper2object: np.ndarray,
@@ -615,14 +612,6 @@ def region_share(obj: ObjectModel, gripper: ParallelGripper, gripper2object: np.
     dist, idx = obj.query(p)
     hit = (dist <= tol) & region[np.minimum(idx, len(region) - 1)]
     return float(np.mean(hit[j == 1])), float(np.mean(hit[j == 2]))
-
-
-def contact_share(obj: ObjectModel, gripper: ParallelGripper, gripper2object: np.ndarray, opening: float,
-                  tol: float, internal: bool = False) -> tuple[float, float]:
-    """Share of each finger's pad samples within ``tol`` [m] of the object surface."""
-    p, _, j = pad_samples_in_object(gripper, gripper2object, opening, internal)
-    dist, _ = obj.query(p)
-    return float(np.mean(dist[j == 1] <= tol)), float(np.mean(dist[j == 2] <= tol))
 
 
 # ----------------------------------------------------------------------------------------
