@@ -33,6 +33,13 @@ loop:
     spins_deg: [0.0, 30.0, -30.0, 60.0, -60.0, 90.0, 15.0, -15.0, 45.0, -45.0]  # 0 = the given start, jaw retracted
     max_starts: 8            # budget of restarts (counted after the region filter)
     min_region_points: 3     # region points under each pad's footprint (swept along the closing axis)
+  # Still nothing collision-free and force-closed on the demonstrated contact region (its faces
+  # blocked by the table, or every fit there ends with a pad off the part): plan once more along
+  # the demonstrated approach with the pads matched to the whole part, and keep that grasp only if
+  # both pad centres lie within max_off_region_m of the region. Flagged region_fallback.
+  region_fallback:
+    enabled: true
+    max_off_region_m: 0.030  # = d1 of Eq. 1 (contact_scale_alpha x finger width): the paper's own slack across the hand plane
 floor:
   enabled: true
   clearance: 0.001         # the gripper must stay this far above the support plane [m]

@@ -4,6 +4,7 @@ Fig. 1 loop's restart from those starts when its first pass ends without force c
 from __future__ import annotations
 
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -79,7 +80,8 @@ def test_loop_restarts_within_the_region_when_the_first_pass_has_no_force_closur
     pc = load_planner_config()
     start = _start(z=0.0)
 
-    off = replace(ccfg, loop=replace(ccfg.loop, resample=replace(ccfg.loop.resample, max_starts=0)))
+    off = replace(ccfg, loop=replace(ccfg.loop, resample=replace(ccfg.loop.resample, max_starts=0),
+                                     region_fallback=replace(ccfg.loop.region_fallback, enabled=False)))
     scene.cfg = off
     first = plan_collision_free(scene, pc, start, g.d_max, skill=skill, strict=False)
     assert first.resampled == 0
@@ -94,3 +96,79 @@ def test_loop_restarts_within_the_region_when_the_first_pass_has_no_force_closur
     assert pose[:3, 2] @ [0.0, 0.0, -1.0] > np.cos(np.radians(10))       # still from above
     rec = sg.record(g)
     assert rec["resampled_starts"] == sg.resampled and rec["resample_spin_deg"] == sg.resample_spin_deg
+    assert not sg.region_fallback and rec["region_fallback"] is False      # found on the region itself
+    assert sg.off_region_m is not None and sg.off_region_m < 0.005
+
+
+def _end_faces(obj: ObjectModel) -> np.ndarray:
+    """A region no parallel jaw can close on: the bar's two y end faces, 160 mm apart (stroke 140)."""
+    return np.flatnonzero(np.abs(obj.normals[:, 1]) > 0.9)
+
+
+def test_region_fallback_is_bounded_and_flagged(bar):
+    """Region = the bar's end faces, wider apart than the stroke: nothing on the region is a
+    force-closed grasp. The fallback (pads matched to the whole bar, same approach) finds the
+    grasp across the x faces at the middle, about 80 mm from the end faces: rejected under the
+    30 mm default bound (the plan keeps its failure), accepted and flagged under a 0.2 m bound."""
+    from cell.collision.planner import CollisionScene, floor_under, plan_collision_free
+    from cell.grasp.isf import load_planner_config
+    from cell.grasp.skill import Skill
+
+    g = load_gripper()
+    ccfg = load_collision_config()
+    ccfg = replace(ccfg, decomposition=replace(ccfg.decomposition, cache_dir="", coverage_samples=4000))
+    region = _end_faces(bar)
+    skill = Skill.from_region(bar, region, [0.0, 0.0, -1.0], closing_axis=[0.0, 1.0, 0.0])
+    scene = CollisionScene(bar, g, ccfg, floor_under(bar, np.array([0.0, 0.0, 1.0]), ccfg.floor.clearance))
+    pc = load_planner_config()
+    start = _start(z=0.0)
+
+    assert ccfg.loop.region_fallback.enabled and ccfg.loop.region_fallback.max_off_region_m == pytest.approx(0.03)
+    strict = plan_collision_free(scene, pc, start, g.d_max, skill=skill, strict=False)
+    assert not (strict.collision_free and strict.force_closure.force_closure)
+    assert not strict.region_fallback and strict.reason != "ok"
+
+    wide = replace(ccfg, loop=replace(ccfg.loop, region_fallback=replace(ccfg.loop.region_fallback,
+                                                                         max_off_region_m=0.2)))
+    scene.cfg = wide
+    sg = plan_collision_free(scene, pc, start, g.d_max, skill=skill, strict=False)
+    assert sg.collision_free and sg.force_closure.force_closure and sg.region_fallback
+    pose = sg.grasp.gripper2object
+    assert abs(pose[:3, 1] @ [1.0, 0.0, 0.0]) > np.cos(np.radians(15))   # across the x faces
+    assert pose[:3, 2] @ [0.0, 0.0, -1.0] > np.cos(np.radians(10))       # the demonstrated approach
+    assert 0.06 < sg.off_region_m < 0.1                                    # ~80 mm off the end faces
+    rec = sg.record(g)
+    assert rec["region_fallback"] is True and rec["off_region_m"] == pytest.approx(sg.off_region_m)
+
+
+def test_region_fallback_on_a_real_tless_demonstration(shared_data):
+    """T-LESS obj_10 with operator demonstration 1 (the support plane under the part, normal to
+    the demonstrated approach, as in ``cell bench ablation``): every fit on the painted strokes
+    ends with a pad off the part, so without the fallback there is no force-closed grasp; with
+    it the grasp is collision-free, force-closed, flagged, within 30 mm of the strokes and still
+    along the demonstrated approach."""
+    from cell.collision.planner import CollisionScene, floor_under, plan_collision_free
+    from cell.grasp.demos import load_demo
+    from cell.grasp.isf import initial_opening, initial_pose_from_skill, load_planner_config
+    from cell.model.object import load_object
+
+    obj = load_object(shared_data / "objects" / "tless" / "tless_obj_10.ply")
+    g = load_gripper()
+    pc = load_planner_config()
+    ccfg = load_collision_config()
+    demo = Path(__file__).parent / "data" / "demos" / "tless" / "tless_obj_10_op1.json"
+    skill = load_demo(demo).skill(obj, g.d1, g.d2)
+    init = initial_pose_from_skill(obj, skill)
+    opening = initial_opening(obj, g, skill, init, pc)
+    scene = CollisionScene(obj, g, ccfg, floor_under(obj, -skill.approach, ccfg.floor.clearance))
+
+    off = replace(ccfg, loop=replace(ccfg.loop, region_fallback=replace(ccfg.loop.region_fallback, enabled=False)))
+    scene.cfg = off
+    strict = plan_collision_free(scene, pc, init, opening, skill=skill, strict=False)
+    assert not (strict.collision_free and strict.force_closure.force_closure)
+
+    scene.cfg = ccfg
+    sg = plan_collision_free(scene, pc, init, opening, skill=skill, strict=False)
+    assert sg.collision_free and sg.force_closure.force_closure and sg.region_fallback
+    assert sg.off_region_m <= ccfg.loop.region_fallback.max_off_region_m
+    assert sg.grasp.gripper2object[:3, 2] @ skill.approach > np.cos(np.radians(10))

@@ -25,6 +25,11 @@ normal to the demonstrated approach. Success (the same rule for every method) = 
 floor (gripper approach pointing down, ``z · up <= -cos reach_deg``), collision-free (object and
 floor), force closure. ``success_optimal`` additionally needs a converged fit with both pads in
 contact.
+
+A method with a contact region (1 and 3) that finds no good grasp on it gets the loop's region
+fallback (``loop.region_fallback``: the pads matched to the whole part, kept only within
+``max_off_region_m`` of the region), as the product's planner does; ``success_on_region`` counts
+the successes without it, and the summary compares Method 3 both ways.
 """
 
 from __future__ import annotations
@@ -82,9 +87,25 @@ def _spin_about_closing_axis(pose: np.ndarray, angle: float) -> np.ndarray:
     return out
 
 
+def _method_summary(runs: list[dict]) -> dict:
+    """Counts over one method's samples: ``success``; ``success_optimal`` (also a converged fit
+    with both pads in contact); ``success_on_region`` (also not a ``region_fallback`` grasp, i.e.
+    planned with the pads matched to the region alone); ``region_fallback`` (successes that
+    needed the fallback)."""
+    ok = [r for r in runs if r["success"]]
+    return {"success": len(ok),
+            "success_optimal": sum(bool(r.get("optimal", False)) for r in ok),
+            "success_on_region": sum(not r.get("region_fallback", False) for r in ok),
+            "region_fallback": sum(bool(r.get("region_fallback", False)) for r in ok),
+            "grasps": runs}
+
+
 def _summary(rec: dict, methods) -> str:
-    return "  ".join(f"M{m} {rec[f'method{m}']['success']:2d}/{rec['samples']} ({rec[f'method{m}']['success_optimal']:2d} opt)"
-                     for m in methods)
+    def one(m):
+        s = rec[f"method{m}"]
+        fb = f", {s['region_fallback']} off-region" if s["region_fallback"] else ""
+        return f"M{m} {s['success']:2d}/{rec['samples']} ({s['success_optimal']:2d} opt{fb})"
+    return "  ".join(one(m) for m in methods)
 
 
 def external_records(args, gripper, plan_cfg, ccfg, rng, reach_cos, log=print) -> list[dict]:
@@ -145,9 +166,7 @@ def external_records(args, gripper, plan_cfg, ccfg, rng, reach_cos, log=print) -
             # Method 3, the pads matched to the whole object instead of the region.
             runs[2].append(_one(scene, plan_cfg, init, opening, False, skill, every, True, up, reach_cos))
         for m in METHODS:
-            rec[f"method{m}"] = {"success": int(sum(r["success"] for r in runs[m])),
-                                 "success_optimal": int(sum(r["success"] and r.get("optimal", False) for r in runs[m])),
-                                 "grasps": runs[m]}
+            rec[f"method{m}"] = _method_summary(runs[m])
         rec["time_s"] = time.perf_counter() - t0
         records.append(rec)
         log(f"{name:24s} external  {_summary(rec, METHODS)}  ({rec['time_s']:.0f} s)")
@@ -181,9 +200,7 @@ def internal_records(args, gripper, plan_cfg, ccfg, rng, reach_cos, log=print) -
             runs[3].append(_one(scene, plan_cfg, init, opening, True, skill, None, True, a, reach_cos))
             runs[1].append(_one(scene, plan_cfg, init, opening, True, skill, None, False, a, reach_cos))
         for m in runs:
-            rec[f"method{m}"] = {"success": int(sum(r["success"] for r in runs[m])),
-                                 "success_optimal": int(sum(r["success"] and r.get("optimal", False) for r in runs[m])),
-                                 "grasps": runs[m]}
+            rec[f"method{m}"] = _method_summary(runs[m])
         rec["time_s"] = time.perf_counter() - t0
         records.append(rec)
         log(f"{name:24s} internal  {_summary(rec, (1, 3))}  ({rec['time_s']:.0f} s)")
@@ -205,14 +222,16 @@ def run(args) -> int:
     records = external_records(args, gripper, plan_cfg, ccfg, rng, reach_cos, log)
     if not args.no_internal:
         records += internal_records(args, gripper, plan_cfg, ccfg, rng, reach_cos, log)
-    ok = []
+    ok, strict = [], []
     for r in records:
-        s3 = r["method3"]["success"]
         others = [r[f"method{m}"]["success"] for m in (1, 2) if f"method{m}" in r]
-        r["method3_at_least_others"] = bool(all(s3 >= o for o in others))
+        r["method3_at_least_others"] = bool(all(r["method3"]["success"] >= o for o in others))
+        # the same comparison without the grasps the region fallback supplied
+        r["method3_on_region_at_least_others"] = bool(all(r["method3"]["success_on_region"] >= o for o in others))
         ok.append(r["method3_at_least_others"])
+        strict.append(r["method3_on_region_at_least_others"])
     print(f"ablation: {len(records)} objects in {time.perf_counter() - t0:.0f} s; Method 3 >= Methods 1, 2 on "
-          f"{sum(ok)}/{len(ok)}")
+          f"{sum(ok)}/{len(ok)} (on the region alone, without the fallback's grasps: {sum(strict)}/{len(strict)})")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(records, indent=1))

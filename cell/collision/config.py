@@ -40,6 +40,16 @@ class ResampleConfig:
 
 
 @dataclass(frozen=True)
+class RegionFallbackConfig:
+    """A method with a contact region that finds no collision-free, force-closed grasp on it
+    plans once more with the pads matched to the whole part along the same approach
+    (:func:`cell.collision.planner.plan_collision_free`)."""
+
+    enabled: bool
+    max_off_region_m: float
+
+
+@dataclass(frozen=True)
 class LoopConfig:
     max_iterations: int
     contact_tolerance: float
@@ -48,6 +58,7 @@ class LoopConfig:
     backoff_close_jaw: bool
     centre_jaw: bool
     resample: ResampleConfig
+    region_fallback: RegionFallbackConfig
 
 
 @dataclass(frozen=True)

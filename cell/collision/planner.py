@@ -103,6 +103,11 @@ class SafeGrasp:
         Resampled starts tried after the first pass (:func:`resample_starts`; 0 = none needed).
     resample_spin_deg : float
         Turn of the accepted resampled start about the approach [deg].
+    region_fallback : bool
+        No good grasp on the demonstrated contact region: this one was planned with the pads
+        matched to the whole part near it (``loop.region_fallback``).
+    off_region_m : float or None
+        Farther pad centre's distance to the nearest contact-region point [m] (None: no region).
     """
 
     grasp: object
@@ -116,6 +121,8 @@ class SafeGrasp:
     time_s: float = 0.0
     resampled: int = 0
     resample_spin_deg: float = 0.0
+    region_fallback: bool = False
+    off_region_m: float | None = None
 
     def record(self, gripper) -> dict:
         """JSON record: pose, opening, pads (centre + normal, object frame), flags."""
@@ -137,6 +144,8 @@ class SafeGrasp:
             "object_clearance_m": None if not np.isfinite(self.check.object_clearance) else float(self.check.object_clearance),
             "resampled_starts": int(self.resampled),
             "resample_spin_deg": float(self.resample_spin_deg),
+            "region_fallback": bool(self.region_fallback),
+            "off_region_m": None if self.off_region_m is None else float(self.off_region_m),
             "reason": self.reason,
         }
 
@@ -277,6 +286,36 @@ def resample_starts(obj, gripper, start: np.ndarray, region: np.ndarray | None, 
     return out
 
 
+def _match_set(refine_kw: dict) -> np.ndarray | None:
+    """The object point indices ``refine`` matches the pads to with these keywords (None: the
+    whole object)."""
+    region = refine_kw.get("target_indices")
+    sk = refine_kw.get("skill")
+    if region is None and sk is not None:
+        region = sk.contact_indices
+    return None if region is None else np.asarray(region)
+
+
+def off_region_distance(obj, gripper, grasp, region: np.ndarray) -> float:
+    """How far a grasp's pads are from the contact region: the larger of the two pad centres'
+    distances to the nearest region point [m] (0 when both pad centres lie on the region's
+    samples).
+
+    Parameters
+    ----------
+    obj : ObjectModel
+    gripper : ParallelGripper
+    grasp : cell.grasp.isf.GraspResult
+    region : ndarray of int, shape (K,)
+        Object point indices of the contact region.
+    """
+    from scipy.spatial import cKDTree
+
+    pts = obj.points[np.asarray(region)]
+    centres = np.array([pd["center"] for pd in grasp.pads(gripper)], float)
+    return float(cKDTree(pts).query(centres)[0].max())
+
+
 def _as_result(grasp, pose: np.ndarray, opening: float, obj, gripper, plan_cfg, internal: bool,
                converged: bool = False):
     """The GraspResult of an escaped (not re-planned) pose, with its fitting error."""
@@ -345,8 +384,8 @@ def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np
                     r = c
         return r
 
-    def replan(pose, opening, lock_depth=False):
-        kw = dict(refine_kw)
+    def replan(pose, opening, kw, lock_depth=False):
+        kw = dict(kw)
         if lock_depth:
             kw["lock_depth"] = True
         r = refine(obj, gripper, pose, opening, plan_cfg, internal=internal, **kw)
@@ -357,13 +396,14 @@ def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np
             return False
         return force_closure(obj, gripper, r.gripper2object, r.opening, internal, cfg.force_closure).force_closure
 
-    def fig1(pose_init, opening0, first: bool):
+    def fig1(pose_init, opening0, first: bool, kw: dict):
         """One pass of the loop from ``pose_init``: (result, check, rounds, escapes, last escaped
         pose, reason). ``first``: the pass from the given start, which runs the along-approach
         search when the free plan is not in force closure; a resampled start gets the rest of
         the loop only (the search costs up to 13 re-plans; the next restart is the cheaper try).
+        ``kw``: passed to ``refine`` (what the pads are matched to).
         """
-        res = replan(pose_init, opening0)
+        res = replan(pose_init, opening0, kw)
         escapes: list[EscapeResult] = []
         chk = scene.check(res.gripper2object, res.opening, internal)
         it = 1
@@ -398,10 +438,10 @@ def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np
             # Re-plan from the escaped pose; if the fit pulls back into collision (or out of force
             # closure), re-plan again with the escaped depth along the approach held (a shallow
             # hole, or the support plane under a through hole).
-            nxt = replan(pose, res.opening)
+            nxt = replan(pose, res.opening, kw)
             c = scene.check(nxt.gripper2object, nxt.opening, internal)
             if not good(nxt, c):
-                alt = replan(pose, res.opening, lock_depth=True)
+                alt = replan(pose, res.opening, kw, lock_depth=True)
                 ca = scene.check(alt.gripper2object, alt.opening, internal)
                 if good(alt, ca) or (c.colliding and not ca.colliding):
                     nxt, c = alt, ca
@@ -412,7 +452,7 @@ def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np
             # with their corners): one more re-plan from the same pose with the jaw retracted, so
             # the opening step starts clear of the walls.
             start = res.gripper2object.copy()
-            sk = refine_kw.get("skill")
+            sk = kw.get("skill")
             if sk is not None:
                 # ... and with the pad midpoint moved across the approach onto the demonstrated
                 # grasp point (the depth along the approach is kept).
@@ -422,7 +462,7 @@ def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np
             tries = [(start, False), (start, True)] + ([(res.gripper2object, True)] if sk is not None else [])
             found = False
             for pose0, lock in tries:
-                alt = replan(pose0, o_retract, lock_depth=lock)
+                alt = replan(pose0, o_retract, kw, lock_depth=lock)
                 ca = scene.check(alt.gripper2object, alt.opening, internal)
                 if good(alt, ca):
                     res, chk = alt, ca
@@ -444,7 +484,7 @@ def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np
                     pose0[:3, 3] -= back * base[:3, 2]
                     if scene.check(pose0, o_retract, internal).colliding:
                         continue
-                    alt = replan(pose0, o_retract, lock_depth=True)
+                    alt = replan(pose0, o_retract, kw, lock_depth=True)
                     ca = scene.check(alt.gripper2object, alt.opening, internal)
                     if good(alt, ca):
                         res, chk = alt, ca
@@ -463,47 +503,74 @@ def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np
                             break
         return res, chk, it, escapes, last_free, reason
 
-    res, chk, it, escapes, last_free, reason = fig1(gripper2object_init, opening_init, True)
-    optimal = True
-    if chk.colliding and avoid and last_free is not None:
-        # The re-plan keeps pulling the gripper back into contact: fall back to the last escaped
-        # pose, which is collision-free by construction but not a converged fit.
-        o = open_to_contact(scene, last_free.gripper2object, last_free.opening, internal)
-        if o is not None:
-            last_free = _as_result(last_free, last_free.gripper2object, o, obj, gripper, plan_cfg, internal)
-        c2 = scene.check(last_free.gripper2object, last_free.opening, internal)
-        if not c2.colliding:
-            res, chk, optimal = last_free, c2, False
-            reason = "escaped_pose_not_replanned"
-    resampled, spin = 0, 0.0
-    if avoid and not internal and not good(res, chk):
-        # Still not collision-free and force-closed: the fit from the given start ended in a
-        # local optimum the loop cannot leave (a pad out of contact, the jaw stopped by a finger
-        # body). Restart the loop, jaw retracted, from start poses within the contact region the
-        # pads are matched to (the demonstrated region; the whole object for a method without
-        # one), turned about the approach (:func:`resample_starts`); the first collision-free,
-        # force-closed result wins. The same rule and budget for every method. Internal grasps
-        # are not resampled: in a bore the turn about the axis is the same grasp again.
-        sk = refine_kw.get("skill")
-        region = refine_kw.get("target_indices")
-        if region is None and sk is not None:
-            region = sk.contact_indices
-        for start, s_deg in resample_starts(obj, gripper, gripper2object_init, region, cfg.loop.resample):
-            resampled += 1
-            r2, c2, it2, e2, _, _ = fig1(start, o_retract, False)
-            it += it2
-            escapes += e2
-            if good(r2, c2):
-                res, chk, optimal, reason = r2, c2, True, "ok"
-                spin = s_deg
-                break
+    def attempt(kw):
+        """The first pass from the given start, its escaped-pose fallback and the resampled
+        restarts, with the pads matched as ``kw`` says."""
+        res, chk, it, escapes, last_free, reason = fig1(gripper2object_init, opening_init, True, kw)
+        optimal = True
+        if chk.colliding and avoid and last_free is not None:
+            # The re-plan keeps pulling the gripper back into contact: fall back to the last escaped
+            # pose, which is collision-free by construction but not a converged fit.
+            o = open_to_contact(scene, last_free.gripper2object, last_free.opening, internal)
+            if o is not None:
+                last_free = _as_result(last_free, last_free.gripper2object, o, obj, gripper, plan_cfg, internal)
+            c2 = scene.check(last_free.gripper2object, last_free.opening, internal)
+            if not c2.colliding:
+                res, chk, optimal = last_free, c2, False
+                reason = "escaped_pose_not_replanned"
+        resampled, spin = 0, 0.0
+        if avoid and not internal and not good(res, chk):
+            # Still not collision-free and force-closed: the fit from the given start ended in a
+            # local optimum the loop cannot leave (a pad out of contact, the jaw stopped by a finger
+            # body). Restart the loop, jaw retracted, from start poses within the contact region the
+            # pads are matched to (the demonstrated region; the whole object for a method without
+            # one), turned about the approach (:func:`resample_starts`); the first collision-free,
+            # force-closed result wins. The same rule and budget for every method. Internal grasps
+            # are not resampled: in a bore the turn about the axis is the same grasp again.
+            for start, s_deg in resample_starts(obj, gripper, gripper2object_init, _match_set(kw), cfg.loop.resample):
+                resampled += 1
+                r2, c2, it2, e2, _, _ = fig1(start, o_retract, False, kw)
+                it += it2
+                escapes += e2
+                if good(r2, c2):
+                    res, chk, optimal, reason = r2, c2, True, "ok"
+                    spin = s_deg
+                    break
+        return res, chk, optimal, reason, it, escapes, resampled, spin
+
+    given_kw = dict(refine_kw)
+    res, chk, optimal, reason, it, escapes, resampled, spin = attempt(given_kw)
+    region = _match_set(given_kw)
+    if region is not None and len(region) >= len(obj.points):
+        region = None   # matched to the whole part: there is no region to be off
+    fb = cfg.loop.region_fallback
+    fallback, off_region = False, None
+    if region is not None:
+        off_region = off_region_distance(obj, gripper, res, region)
+    if fb.enabled and avoid and not internal and region is not None and not good(res, chk):
+        # No collision-free, force-closed grasp on the demonstrated region (the region's faces are
+        # blocked by the table, or the fit there keeps ending with a pad off the part). Plan once
+        # more along the demonstrated approach with the pads matched to the whole part near it, as
+        # a planner without the region would, and accept it only within
+        # ``loop.region_fallback.max_off_region_m`` of the region. The grasp is flagged
+        # ``region_fallback`` so the operator and the MES see it is not where it was taught.
+        kw2 = {**given_kw, "target_indices": np.arange(len(obj.points))}
+        alt = attempt(kw2)
+        ra, ca = alt[0], alt[1]
+        d_off = off_region_distance(obj, gripper, ra, region)
+        it += alt[4]
+        escapes += alt[5]
+        resampled += alt[6]
+        if good(ra, ca) and d_off <= fb.max_off_region_m:
+            res, chk, optimal, reason, _, _, _, spin = alt
+            fallback, off_region = True, d_off
     fc = force_closure(obj, gripper, res.gripper2object, res.opening, internal, cfg.force_closure)
     # Optimal = a converged fit with both pads in contact (not only an escaped pose).
     optimal = bool(optimal and res.converged and min(fc.contacts) >= cfg.force_closure.min_contacts)
     if not optimal and reason == "ok":
         reason = "fit_not_converged" if not res.converged else "pads_not_in_contact"
     out = SafeGrasp(res, not chk.colliding, chk, fc, it, escapes, optimal, reason if chk.colliding or not optimal else "ok",
-                    time.perf_counter() - t0, resampled, spin)
+                    time.perf_counter() - t0, resampled, spin, fallback, off_region)
     if chk.colliding and avoid and strict:
         raise CollisionUnresolved(f"no collision-free grasp after {it} rounds ({reason})",
                                   reason=reason, object_clearance=chk.object_clearance,

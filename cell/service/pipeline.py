@@ -308,9 +308,12 @@ class PipelineCell:
                  "collision": {"rounds": rec["iterations"], "escape_lengths_m": rec["escape_lengths_m"],
                                "optimal": rec["optimal"], "reason": rec["reason"],
                                "object_clearance_m": rec["object_clearance_m"]},
+                 "region_fallback": rec["region_fallback"], "off_region_m": rec["off_region_m"],
                  "planned_E_total_mm": grasp.extra.get("E_total_mm")}
         ctx.progress(1.0, ("collision-free" if not safe.escapes else f"escaped {len(safe.escapes)}x")
-                     + f", force closure {fc.force_closure}")
+                     + f", force closure {fc.force_closure}"
+                     + (f"; off the taught region by {1000 * safe.off_region_m:.0f} mm (region fallback)"
+                        if safe.region_fallback else ""))
         return Grasp(r.gripper2object, r.opening, _score(r.E_total_mm), escaped=bool(safe.escapes),
                      extra=extra, core=(r, sk))
 
