@@ -54,6 +54,8 @@ def test_job_grasp_comes_from_lfd_isf_and_trajectory_is_checked(cell):
     # the collision loop ran against the part and the table and found the grasp free, in force closure
     assert g["collision_free"] is True and g["force_closure"] is True
     assert g["collision"]["rounds"] >= 1
+    # grasped on the taught contact region itself: no region fallback
+    assert g["region_fallback"] is False and g["off_region_m"] < 0.005
     # pads in the base frame agree with gripper2base: same pose, published consistently
     g2o = np.array(g["gripper2object"]).reshape(4, 4)
     g2b = np.array(g["gripper2base"]).reshape(4, 4)
