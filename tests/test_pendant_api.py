@@ -285,3 +285,18 @@ def test_cell_serve_starts_the_pendant(tmp_path):
         out = proc.communicate(timeout=20)[0]
     assert f"pendant: http://127.0.0.1:{hport}/" in out, out
     assert proc.returncode == 0, out
+
+
+def test_plain_result_says_when_the_grasp_left_the_taught_region():
+    """The operator's result line: width, and the region fallback with its distance (the job
+    result's ``grasp.region_fallback`` / ``off_region_m``); failures keep their error."""
+    from cell.pendant.server import plain_result
+
+    on = plain_result({"job": "j1", "status": "succeeded",
+                       "grasp": {"width": 0.0523, "region_fallback": False, "off_region_m": 0.001}})
+    assert on == "Job j1 succeeded: grasp executed, width 52.3 mm."
+    off = plain_result({"job": "j2", "status": "succeeded",
+                        "grasp": {"width": 0.0523, "region_fallback": True, "off_region_m": 0.0251}})
+    assert "picked 25 mm off the taught contact region" in off and "Re-teach" in off
+    failed = plain_result({"job": "j3", "status": "failed", "error": "collision_unresolved", "message": "x"})
+    assert failed.startswith("Job j3 failed: ") and "off the taught" not in failed

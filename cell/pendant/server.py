@@ -59,6 +59,24 @@ _NICE = {"teach": "teaching", "localise": "localising the object", "plan": "plan
          "idle": "idle", "stopped": "stopped", "aborted": "aborted", "fault": "in fault"}
 
 
+def plain_result(r: dict) -> str:
+    """A job result in plain words for the operator: the error, or what was grasped, and whether
+    the grasp had to leave the taught contact region (``region_fallback``)."""
+    if r.get("status") != "succeeded":
+        return (f"Job {r.get('job')} {r.get('status')}: "
+                + (plain_message(r["error"], r.get("message", "")) if r.get("error") else str(r.get("message", ""))))
+    g = r.get("grasp") or {}
+    out = f"Job {r.get('job')} succeeded: grasp executed"
+    if g.get("width"):
+        out += f", width {1e3 * g['width']:.1f} mm"
+    if g.get("region_fallback") and g.get("off_region_m") is not None:
+        out += (f"; picked {1e3 * g['off_region_m']:.0f} mm off the taught contact region (nothing "
+                "collision-free there). Re-teach if it must be picked there.")
+    else:
+        out += "."
+    return out
+
+
 def plain_message(code: str, message: str = "", detail: dict | None = None) -> str:
     """A worker-facing sentence for an error code of the service or the pendant."""
     detail = detail or {}
@@ -136,14 +154,7 @@ class PendantApp:
         if r.get("job") == self._active:  # no lock here: run() holds its lock across queries
             self._active = None
         r = dict(r)
-        if r.get("status") != "succeeded":
-            r["plain"] = (f"Job {r.get('job')} {r.get('status')}: "
-                          + (plain_message(r["error"], r.get("message", "")) if r.get("error")
-                             else str(r.get("message", ""))))
-        else:
-            g = r.get("grasp") or {}
-            r["plain"] = (f"Job {r.get('job')} succeeded: grasp executed"
-                          + (f", width {1e3 * g['width']:.1f} mm." if g.get("width") else "."))
+        r["plain"] = plain_result(r)
         self._emit("result", r)
 
     def _emit(self, name: str, data: dict) -> None:
