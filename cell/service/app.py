@@ -197,6 +197,8 @@ def run_sim(cfg: CellConfig, listen: str | None = None, db: str | None = None, s
                 out(f"[result] grasp: {g.get('method', '?')}, opening {1000 * g['width']:.1f} mm, "
                     f"E_total {g.get('E_total_mm', float('nan')):.2f} mm, score {g.get('score', 0):.2f}, "
                     f"collision-free {g.get('collision_free')}, force closure {g.get('force_closure')}"
+                    + (f", OFF the taught region by {1000 * g['off_region_m']:.0f} mm (region fallback)"
+                       if g.get("region_fallback") and g.get("off_region_m") is not None else "")
                     + (f"; pads at {pads} mm (object frame)" if pads else ""))
             if tm:
                 out(f"[result] compute {tm.get('compute_ms', 0):.1f} ms = localise {tm.get('localise_ms', 0):.1f}"
