@@ -1,5 +1,6 @@
-"""Resampling within the contact region (``cell.collision.planner.resample_starts``) and the
-Fig. 1 loop's restart from those starts when its first pass ends without force closure."""
+"""Resampling within the contact region (``cell.collision.planner.resample_starts``), the
+Fig. 1 loop's restart from those starts when its first pass ends without force closure, and
+the bounded, flagged region fallback (``loop.region_fallback``) when nothing on the region works."""
 
 from __future__ import annotations
 
@@ -41,6 +42,21 @@ def _start(z: float = 0.0) -> np.ndarray:
     return pose
 
 
+def _bar_setup(bar: ObjectModel, region: np.ndarray):
+    """Gripper, collision config (no cache), planner config, a skill demonstrating ``region``
+    from straight above with the closing axis along the bar, and the scene on the floor under it."""
+    from cell.collision.planner import CollisionScene, floor_under
+    from cell.grasp.isf import load_planner_config
+    from cell.grasp.skill import Skill
+
+    g = load_gripper()
+    ccfg = load_collision_config()
+    ccfg = replace(ccfg, decomposition=replace(ccfg.decomposition, cache_dir="", coverage_samples=4000))
+    skill = Skill.from_region(bar, region, [0.0, 0.0, -1.0], closing_axis=[0.0, 1.0, 0.0])
+    scene = CollisionScene(bar, g, ccfg, floor_under(bar, np.array([0.0, 0.0, 1.0]), ccfg.floor.clearance))
+    return g, ccfg, load_planner_config(), skill, scene
+
+
 def test_resample_starts_stay_within_the_region(bar):
     """Turns about the approach are kept only while both pads' footprints cover region points:
     with the x faces painted, the start closing along y (pads over the bar's ends, far from the
@@ -67,17 +83,9 @@ def test_loop_restarts_within_the_region_when_the_first_pass_has_no_force_closur
     the stroke): the first pass cannot close on it. Without resampling the loop ends without
     force closure; with it, the restart turned onto the painted faces ends collision-free, in
     force closure, pads on the x faces, approach unchanged."""
-    from cell.collision.planner import CollisionScene, floor_under, plan_collision_free
-    from cell.grasp.isf import load_planner_config
-    from cell.grasp.skill import Skill
+    from cell.collision.planner import plan_collision_free
 
-    g = load_gripper()
-    ccfg = load_collision_config()
-    ccfg = replace(ccfg, decomposition=replace(ccfg.decomposition, cache_dir="", coverage_samples=4000))
-    region = _side_patch(bar)
-    skill = Skill.from_region(bar, region, [0.0, 0.0, -1.0], closing_axis=[0.0, 1.0, 0.0])
-    scene = CollisionScene(bar, g, ccfg, floor_under(bar, np.array([0.0, 0.0, 1.0]), ccfg.floor.clearance))
-    pc = load_planner_config()
+    g, ccfg, pc, skill, scene = _bar_setup(bar, _side_patch(bar))
     start = _start(z=0.0)
 
     off = replace(ccfg, loop=replace(ccfg.loop, resample=replace(ccfg.loop.resample, max_starts=0),
@@ -110,17 +118,9 @@ def test_region_fallback_is_bounded_and_flagged(bar):
     force-closed grasp. The fallback (pads matched to the whole bar, same approach) finds the
     grasp across the x faces at the middle, about 80 mm from the end faces: rejected under the
     30 mm default bound (the plan keeps its failure), accepted and flagged under a 0.2 m bound."""
-    from cell.collision.planner import CollisionScene, floor_under, plan_collision_free
-    from cell.grasp.isf import load_planner_config
-    from cell.grasp.skill import Skill
+    from cell.collision.planner import plan_collision_free
 
-    g = load_gripper()
-    ccfg = load_collision_config()
-    ccfg = replace(ccfg, decomposition=replace(ccfg.decomposition, cache_dir="", coverage_samples=4000))
-    region = _end_faces(bar)
-    skill = Skill.from_region(bar, region, [0.0, 0.0, -1.0], closing_axis=[0.0, 1.0, 0.0])
-    scene = CollisionScene(bar, g, ccfg, floor_under(bar, np.array([0.0, 0.0, 1.0]), ccfg.floor.clearance))
-    pc = load_planner_config()
+    g, ccfg, pc, skill, scene = _bar_setup(bar, _end_faces(bar))
     start = _start(z=0.0)
 
     assert ccfg.loop.region_fallback.enabled and ccfg.loop.region_fallback.max_off_region_m == pytest.approx(0.03)
