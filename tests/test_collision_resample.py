@@ -172,3 +172,29 @@ def test_region_fallback_on_a_real_tless_demonstration(shared_data):
     assert sg.collision_free and sg.force_closure.force_closure and sg.region_fallback
     assert sg.off_region_m <= ccfg.loop.region_fallback.max_off_region_m
     assert sg.grasp.gripper2object[:3, 2] @ skill.approach > np.cos(np.radians(10))
+
+
+def test_loop_stops_within_one_round_when_check_raises(bar):
+    """The ``check`` callback (the service's cancel/abort test) runs before every re-plan: the
+    bar's end-face region needs dozens of re-plans before it fails, and a check that raises on
+    its third call stops the loop there, with the caller's exception."""
+    from cell.collision.planner import plan_collision_free
+
+    g, ccfg, pc, skill, scene = _bar_setup(bar, _end_faces(bar))
+    calls = []
+
+    class Stop(Exception):
+        pass
+
+    def check():
+        calls.append(1)
+        if len(calls) == 3:
+            raise Stop()
+
+    with pytest.raises(Stop):
+        plan_collision_free(scene, pc, _start(z=0.0), g.d_max, skill=skill, strict=False, check=check)
+    assert len(calls) == 3
+    counted = []
+    plan_collision_free(scene, pc, _start(z=0.0), g.d_max, skill=skill, strict=False,
+                        check=lambda: counted.append(1))
+    assert len(counted) > 10        # without a stop the same plan runs many more rounds

@@ -328,7 +328,8 @@ def _as_result(grasp, pose: np.ndarray, opening: float, obj, gripper, plan_cfg, 
 
 
 def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np.ndarray, opening_init: float,
-                        internal: bool = False, avoid: bool = True, strict: bool = True, **refine_kw) -> SafeGrasp:
+                        internal: bool = False, avoid: bool = True, strict: bool = True, check=None,
+                        **refine_kw) -> SafeGrasp:
     """Fig. 1 loop around ``cell.grasp.isf.refine``.
 
     Parameters
@@ -344,6 +345,10 @@ def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np
     strict : bool
         Raise :class:`CollisionUnresolved` when no collision-free plan is found (else return it
         flagged ``collision_free=False`` with the reason, for benchmarks).
+    check : callable, optional
+        Called with no arguments before every re-plan round; it raises to stop the loop (the
+        service passes its job's cancel/abort check, so a stop is honoured within one round
+        instead of at the end of the stage).
     **refine_kw
         Passed to ``refine`` (``skill``, ``target_indices``, ``use_approach``). The pads' match
         set (``target_indices``, else ``skill.contact_indices``, else the whole object) is also
@@ -385,6 +390,8 @@ def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np
         return r
 
     def replan(pose, opening, kw, lock_depth=False):
+        if check is not None:
+            check()
         kw = dict(kw)
         if lock_depth:
             kw["lock_depth"] = True

@@ -294,7 +294,7 @@ class PipelineCell:
                             scene.cfg.floor.clearance)
         safe = plan_collision_free(scene, self.planner_cfg, res.gripper2object, res.opening,
                                    internal=sk.internal, skill=sk, target_indices=sk.contact_indices,
-                                   use_approach=True, method="lfd")
+                                   use_approach=True, method="lfd", check=ctx.check)
         rec = safe.record(self.gripper)
         fc = safe.force_closure
         if self.grasp_cfg.require_force_closure and not fc.force_closure:
