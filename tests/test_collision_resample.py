@@ -139,6 +139,7 @@ def test_region_fallback_is_bounded_and_flagged(bar):
     assert 0.06 < sg.off_region_m < 0.1                                    # ~80 mm off the end faces
     rec = sg.record(g)
     assert rec["region_fallback"] is True and rec["off_region_m"] == pytest.approx(sg.off_region_m)
+    assert rec["time_s"] == sg.time_s and sg.time_s > 0.0
 
 
 def test_region_fallback_on_a_real_tless_demonstration(shared_data):

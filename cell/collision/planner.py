@@ -144,6 +144,7 @@ class SafeGrasp:
             "object_clearance_m": None if not np.isfinite(self.check.object_clearance) else float(self.check.object_clearance),
             "resampled_starts": int(self.resampled),
             "resample_spin_deg": float(self.resample_spin_deg),
+            "time_s": float(self.time_s),
             "region_fallback": bool(self.region_fallback),
             "off_region_m": None if self.off_region_m is None else float(self.off_region_m),
             "reason": self.reason,
