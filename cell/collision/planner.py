@@ -243,6 +243,22 @@ def centre_jaw(scene: CollisionScene, gripper2object: np.ndarray, opening: float
     return pose, float(h1 + h2)
 
 
+@dataclass
+class _Attempt:
+    """One run of the loop with one match set: the first pass, its escaped-pose fallback and the
+    resampled restarts. ``ok`` = collision-free and force-closed."""
+
+    res: object
+    chk: CollisionCheck
+    ok: bool
+    optimal: bool
+    reason: str
+    rounds: int
+    escapes: list
+    resampled: int
+    spin: float
+
+
 def resample_starts(obj, gripper, start: np.ndarray, region: np.ndarray | None, rcfg) -> list[tuple[np.ndarray, float]]:
     """Resampled start poses within the contact region, for a pass of the loop that ended
     without a collision-free, force-closed grasp (paper: resampling out of a local optimum).
@@ -511,7 +527,7 @@ def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np
                             break
         return res, chk, it, escapes, last_free, reason
 
-    def attempt(kw):
+    def attempt(kw) -> _Attempt:
         """The first pass from the given start, its escaped-pose fallback and the resampled
         restarts, with the pads matched as ``kw`` says."""
         res, chk, it, escapes, last_free, reason = fig1(gripper2object_init, opening_init, True, kw)
@@ -527,7 +543,8 @@ def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np
                 res, chk, optimal = last_free, c2, False
                 reason = "escaped_pose_not_replanned"
         resampled, spin = 0, 0.0
-        if avoid and not internal and not good(res, chk):
+        ok = good(res, chk)
+        if avoid and not internal and not ok:
             # Still not collision-free and force-closed: the fit from the given start ended in a
             # local optimum the loop cannot leave (a pad out of contact, the jaw stopped by a finger
             # body). Restart the loop, jaw retracted, from start poses within the contact region the
@@ -541,37 +558,34 @@ def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np
                 it += it2
                 escapes += e2
                 if good(r2, c2):
-                    res, chk, optimal, reason = r2, c2, True, "ok"
+                    res, chk, optimal, reason, ok = r2, c2, True, "ok", True
                     spin = s_deg
                     break
-        return res, chk, optimal, reason, it, escapes, resampled, spin
+        return _Attempt(res, chk, ok, optimal, reason, it, escapes, resampled, spin)
 
-    given_kw = dict(refine_kw)
-    res, chk, optimal, reason, it, escapes, resampled, spin = attempt(given_kw)
-    region = _match_set(given_kw)
+    given = attempt(refine_kw)
+    region = _match_set(refine_kw)
     if region is not None and len(region) >= len(obj.points):
         region = None   # matched to the whole part: there is no region to be off
     fb = cfg.loop.region_fallback
-    fallback, off_region = False, None
+    best, fallback, off_region = given, False, None
+    # rounds, escapes and restarts count over every attempt made
+    it, escapes, resampled = given.rounds, list(given.escapes), given.resampled
     if region is not None:
-        off_region = off_region_distance(obj, gripper, res, region)
-    if fb.enabled and avoid and not internal and region is not None and not good(res, chk):
+        off_region = off_region_distance(obj, gripper, given.res, region)
+    if fb.enabled and avoid and not internal and region is not None and not given.ok:
         # No collision-free, force-closed grasp on the demonstrated region (the region's faces are
         # blocked by the table, or the fit there keeps ending with a pad off the part). Plan once
         # more along the demonstrated approach with the pads matched to the whole part near it, as
         # a planner without the region would, and accept it only within
         # ``loop.region_fallback.max_off_region_m`` of the region. The grasp is flagged
         # ``region_fallback`` so the operator and the MES see it is not where it was taught.
-        kw2 = {**given_kw, "target_indices": np.arange(len(obj.points))}
-        alt = attempt(kw2)
-        ra, ca = alt[0], alt[1]
-        d_off = off_region_distance(obj, gripper, ra, region)
-        it += alt[4]
-        escapes += alt[5]
-        resampled += alt[6]
-        if good(ra, ca) and d_off <= fb.max_off_region_m:
-            res, chk, optimal, reason, _, _, _, spin = alt
-            fallback, off_region = True, d_off
+        alt = attempt({**refine_kw, "target_indices": np.arange(len(obj.points))})
+        it, escapes, resampled = it + alt.rounds, escapes + alt.escapes, resampled + alt.resampled
+        d_off = off_region_distance(obj, gripper, alt.res, region)
+        if alt.ok and d_off <= fb.max_off_region_m:
+            best, fallback, off_region = alt, True, d_off
+    res, chk, optimal, reason, spin = best.res, best.chk, best.optimal, best.reason, best.spin
     fc = force_closure(obj, gripper, res.gripper2object, res.opening, internal, cfg.force_closure)
     # Optimal = a converged fit with both pads in contact (not only an escaped pose).
     optimal = bool(optimal and res.converged and min(fc.contacts) >= cfg.force_closure.min_contacts)
