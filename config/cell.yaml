@@ -17,10 +17,22 @@ auth:
   command_principals: [pendant, mes]   # may teach, submit/cancel jobs and send commands
   read_principals: [viewer]            # may only read state, demos, jobs, events
 jobs:
-  auto_start: true              # idle + queued job -> the service issues `start` itself
+  auto_start: true              # after an explicit `start` the cell keeps taking queued jobs (never after a boot, stop, abort or fault)
   max_queue: 100                # queued jobs beyond this are refused (queue_full)
   max_payload_bytes: 1048576    # larger query payloads are refused (payload_too_large)
   progress_min_interval_s: 0.1  # at most one progress message per job per interval (except stage changes)
+control:                        # one point of control (docs/safety.md)
+  initial_mode: remote          # local (pendant) | remote (MES); a new database only, then the persisted mode
+  initial_owner: ""             # principal in control on a new database; "" = nobody until `control` is taken
+  pendant_timeout_s: 2.0        # local mode: no pendant heartbeat for this long while the arm moves -> stop (pendant_lost)
+  monitor_period_s: 0.01        # monitor tick: settle stopping/aborting at rest, supervise workers, pendant watchdog
+  call_timeout_s: 2.0           # an API call waiting longer than this for the state machine answers `busy`
+  journal_batch: 256            # at most this many transitions/events/publications per SQLite transaction
+store:                          # SQLite store of `db`
+  busy_timeout_s: 2.0           # database locked longer than this = storage failure -> fault (storage_error)
+  event_retention_rows: 200000  # the events table keeps at most this many rows ...
+  event_retention_days: 90.0    # ... and none older than this [days]
+  retention_check_every: 500    # prune after every this many events
 sim:                            # the built-in simulated cell (cell run-sim, cell serve --sim)
   object: builtin_mug           # procedural part of cell/builtin.py on the table: builtin_mug | builtin_box
   seed: 0                       # part placements and camera noise

@@ -23,8 +23,18 @@ def make_config(tmp_path: Path, time_scale: float = 0.1, robot: str = "sim", **a
     return cfg
 
 
-def start_service(cfg: CellConfig) -> CellService:
-    return CellService(cfg, build_stages(cfg, sim=True), free_tcp_endpoint()).start()
+def start_service(cfg: CellConfig, ready: bool = True, principal: str = "anonymous") -> CellService:
+    """A service on the simulated cell. It boots ``stopped`` (reason ``restarted``); ``ready``:
+    ``principal`` takes remote control, resets and starts it (idle, auto-start armed), as the
+    MES does."""
+    svc = CellService(cfg, build_stages(cfg, sim=True), free_tcp_endpoint()).start()
+    if ready:
+        make_ready(svc, principal)
+    return svc
+
+
+def make_ready(svc: CellService, principal: str = "anonymous") -> None:
+    svc.executor.take_control_and_start(principal)
 
 
 def connect(svc: CellService, user=None, password=None) -> CellClient:

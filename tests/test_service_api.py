@@ -29,15 +29,14 @@ def test_state_query_and_refused_command(cell):
     with pytest.raises(RemoteError, match="'reset' not allowed in state 'idle'") as e:
         c.command("reset")
     assert e.value.code == "invalid_state"
-    with pytest.raises(RemoteError, match="no job is queued") as e:
-        c.command("start")
-    assert e.value.code == "no_job_queued"
+    r = c.command("start")  # nothing queued: (re-)arms auto-start, no motion (issue 12)
+    assert r["state"] == "idle" and r["auto_start"] is True
     with pytest.raises(RemoteError) as e:
         c.query("cmd/launch")
     assert e.value.code == "unknown_command"
     r = c.command("stop")
     schemas.validate("command_reply", r)
-    assert r["state"] == "stopped"
+    assert r["state"] == "stopped"  # nothing moved: stopping ends at once
     assert c.command("reset")["state"] == "idle"
 
 

@@ -70,6 +70,7 @@ def _write_config(tmp: Path, frames: Path, sim_port: int, render: bool = True) -
     cell = yaml.safe_load((CONFIG_DIR / "cell.yaml").read_text())
     cell["db"] = str(tmp / "cell.db")
     cell["jobs"]["progress_min_interval_s"] = 0.0
+    cell["control"]["initial_owner"] = "anonymous"  # the MES below may start (auth off: anonymous)
     cell["hardware"] = {"camera": str(tmp / "camera.yaml"), "driver": str(tmp / "driver.yaml"),
                         "objects_dir": str(objects), "objects": [PART], "table_z": TABLE_Z,
                         "part_pose": list(PART_POSE)}
@@ -101,12 +102,14 @@ def test_hardware_cell_files_camera_stream_motion_job(tmp_path, j519):
     try:
         with CellClient(listen, "cell1", timeout=10.0, retry_s=60.0) as mes:
             mes.wait_alive(timeout=60.0)
-            assert mes.state()["state"] == "idle"
+            assert mes.state()["state"] == "stopped"  # every boot: stopped until reset + start (issue 12)
+            assert mes.command("reset")["state"] == "idle"
             taught = mes.teach(BOX_DEMO)
             assert taught["skill"]["kind"] == "contact" and taught["skill"]["n_contact"] > 0
             assert [d["id"] for d in mes.demos()] == ["hw-box-top"]  # no built-in demo on hardware
             assert j519.model.commands == []  # teaching a region does not move the arm
             # the J519 simulator's 8 ms cycle runs in this process: no collector pauses while it streams
+            assert mes.command("start")["auto_start"] is True
             gc.collect()
             gc.disable()
             try:

@@ -1,5 +1,6 @@
 """Persistence: SQLite WAL store; after kill -9 of `cell serve` and a restart every demo is there,
-the job that was running is `interrupted`, and submission stays idempotent per client job id."""
+the job that was running is `interrupted` with a result, the cell is `stopped` (reason
+`restarted`), and submission stays idempotent per client job id."""
 
 import os
 import signal
@@ -37,8 +38,27 @@ def test_store_wal_idempotent_submission(tmp_path):
     s.update_job("j", status="running", stage="plan")
     s.close()
     s = Store(db)
-    assert s.mark_interrupted() == ["j"]
-    assert s.get_job("j").status == "interrupted"
+    (res,) = s.mark_interrupted()
+    assert res["job"] == "j" and res["status"] == "interrupted" and res["error"] == "interrupted"
+    rec = s.get_job("j")
+    assert rec.status == "interrupted" and rec.result == res  # defect 7: an interrupted job has a result
+
+
+def test_event_retention_rows_and_days(tmp_path):
+    """The store bounds the event table (store.event_retention_rows / _days)."""
+    import dataclasses
+
+    from cell.service.config import load_cell_config
+
+    cfg = dataclasses.replace(load_cell_config().store, event_retention_rows=50, retention_check_every=10)
+    s = Store(tmp_path / "e.db", cfg)
+    for i in range(205):
+        s.add_event("job", {"i": i})
+    assert 50 <= s.count_events() <= 50 + 10
+    assert s.events(limit=1)[0]["payload"]["i"] >= 200  # the newest are kept
+    s._exec("UPDATE events SET t = t - ?", (86400.0 * (cfg.event_retention_days + 1),))  # age them all
+    s.add_event("job", {"i": "new"})
+    assert s.prune_events() > 0 and [e["payload"]["i"] for e in s.events()] == ["new"]
 
 
 def _serve(cfg_path: Path, listen: str, db: Path) -> subprocess.Popen:
@@ -50,6 +70,7 @@ def _serve(cfg_path: Path, listen: str, db: Path) -> subprocess.Popen:
 def test_kill_9_and_restart(tmp_path):
     cfg = yaml.safe_load((REPO / "config" / "cell.yaml").read_text())
     cfg["sim"]["time_scale"] = 1.0
+    cfg["control"]["initial_owner"] = "anonymous"  # auth off: the test's client may start motion
     cfg_path = tmp_path / "cell.yaml"
     cfg_path.write_text(yaml.safe_dump(cfg))
     db = tmp_path / "cell.db"
@@ -63,6 +84,8 @@ def test_kill_9_and_restart(tmp_path):
                                 "closing_axis": [0, 1, 0]})
             states = Recorder()
             mes.subscribe("state", states)
+            assert mes.state()["state"] == "stopped" and mes.command("reset")["state"] == "idle"
+            mes.command("start")
             mes.submit("builtin_mug", "kept", job="k1")
             states.wait_for(lambda s: s["state"] == "execute", timeout=30)
             os.kill(proc.pid, signal.SIGKILL)
@@ -81,9 +104,15 @@ def test_kill_9_and_restart(tmp_path):
             assert st["status"] == "interrupted" and st["stage"] == "execute"
             state = mes.state()
             assert state["state"] == "stopped" and state["detail"]["recovered_interrupted"] == ["k1"]
+            assert state["detail"]["reason"] == "restarted" and state["detail"]["previous"] == "execute"
             again = mes.submit("builtin_mug", "kept", job="k1")  # idempotent: same job, not re-run
             assert again["duplicate"] and again["status"] == "interrupted"
+            assert again["result"]["status"] == "interrupted" and again["result"]["error"] == "interrupted"
+            t0 = time.monotonic()
+            assert mes.run_job("builtin_mug", "kept", job="k1")["status"] == "interrupted"
+            assert time.monotonic() - t0 < 2.0  # a client waiting on a final job returns at once
             assert mes.command("reset")["state"] == "idle"
+            assert mes.command("start")["state"] in ("idle", "localise")
             assert mes.run_job("builtin_mug", "kept", job="k2", timeout=60)["status"] == "succeeded"
     finally:
         proc.send_signal(signal.SIGTERM)

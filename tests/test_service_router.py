@@ -31,6 +31,7 @@ def test_router_acl_from_docker_config(tmp_path):
                               sim=dataclasses.replace(cfg.sim, time_scale=0.1))
     # client mode: `endpoint` is only where the test clients connect (the router)
     svc = CellService(cfg, build_stages(cfg, sim=True), endpoint).start()
+    svc.executor.take_control_and_start("mes")  # boots stopped (issue 12): the MES resets and starts
     try:
         with connect(svc, "mes", pw["mes"]) as mes:
             assert mes.run_job("builtin_mug", "demo-builtin_mug", job="r1", timeout=30)["status"] == "succeeded"

@@ -46,6 +46,7 @@ def run(args) -> int:
         with CellService(cfg, build_stages(cfg, sim=True), free_tcp_endpoint()) as svc, \
                 CellClient(svc.endpoint, cfg.cell_id) as c:
             c.wait_alive()
+            svc.executor.take_control_and_start("anonymous")  # the cell boots stopped (docs/safety.md)
             for _ in range(100):  # warm-up
                 c.state()
             rtt = []

@@ -104,6 +104,8 @@ class ApiHandler:
                 raise UnknownCommand(f"unknown command '{parts[1]}' (commands: {', '.join(COMMANDS)})")
             self._body(payload, "command_request", {})
             return self.ex.command(parts[1])
+        if suffix == "health":  # issue 12 (core); the bus branch routes it with the principal
+            return self.ex.health()
         if suffix == "teach":
             return self.ex.teach(self._body(payload, "teach_request"))
         if suffix == "demos":

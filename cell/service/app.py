@@ -76,11 +76,12 @@ class CellService:
     def start(self) -> "CellService":
         import zenoh
 
-        self.store = Store(self.db_path)
+        self.store = Store(self.db_path, self.cfg.store)
         self.session = zenoh.open(service_zenoh_config(self.cfg.cell_id, self.cfg.bus, self.cfg.auth,
                                                        self.listen))
         self.outbox = Outbox(self.session, f"cell/{self.cfg.cell_id}")
-        self.executor = JobExecutor(self.stages, self.store, self.outbox.publish, self.cfg.jobs)
+        self.executor = JobExecutor(self.stages, self.store, self.outbox.publish, self.cfg.jobs,
+                                    control=self.cfg.control)
         for demo in getattr(self.stages, "builtin_demos", lambda: [])():
             self.executor.ensure_demo(demo)
         handler = ApiHandler(self.executor, self.cfg.jobs.max_payload_bytes)
@@ -170,6 +171,8 @@ def run_sim(cfg: CellConfig, listen: str | None = None, db: str | None = None, s
         with CellService(cfg, stages, listen, db) as svc:
             out(f"[service] cell {cfg.cell_id} on {listen} (simulated cell, db {db}"
                 f"{', user/password auth + ACL' if secure else ''})")
+            # The service boots stopped (docs/safety.md): the MES takes control, resets, starts.
+            svc.executor.take_control_and_start(user or "anonymous")
             with CellClient(listen, cfg.cell_id, user, password) as mes:
                 mes.wait_alive()
                 st = mes.state()

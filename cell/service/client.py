@@ -152,7 +152,9 @@ class CellClient:
         if on_progress is not None:
             subs.append(self.subscribe(f"jobs/{job}/progress", on_progress))
         try:
-            self.submit(obj, demo, job, options)
+            acc = self.submit(obj, demo, job, options)
+            if acc.get("result") is not None:  # already final (e.g. interrupted): at once
+                return acc["result"]
             deadline = time.monotonic() + timeout
             while time.monotonic() < deadline:
                 try:

@@ -50,6 +50,44 @@ class JobsConfig:
 
 
 @dataclass(frozen=True)
+class ControlConfig:
+    """Point of control and the executor's supervision (``config/cell.yaml`` ``control``).
+
+    ``initial_mode`` / ``initial_owner`` apply to a new database only (afterwards the persisted
+    control is restored); an empty owner means nobody may start motion until a principal takes
+    control. ``pendant_timeout_s``: in ``local`` mode the cell stops (reason ``pendant_lost``) when
+    no pendant heartbeat arrived for this long while the arm moves. ``monitor_period_s``: the
+    monitor thread's tick (settles ``stopping``/``aborting`` once the arm is at rest, supervises
+    the workers, runs the pendant watchdog). ``call_timeout_s``: the longest an API call waits
+    for the state machine before it answers ``busy``. ``journal_batch``: at most this many
+    journal items (transitions, events, publications) are committed in one transaction.
+    """
+
+    initial_mode: str  # "local" (pendant) | "remote" (MES)
+    initial_owner: str
+    pendant_timeout_s: float
+    monitor_period_s: float
+    call_timeout_s: float
+    journal_batch: int
+
+
+@dataclass(frozen=True)
+class StoreConfig:
+    """SQLite store (``config/cell.yaml`` ``store``).
+
+    ``busy_timeout_s``: a write that cannot get the database for this long is a storage failure
+    (the cell stops and goes to ``fault``, ``storage_error``). The event table keeps at most
+    ``event_retention_rows`` rows and none older than ``event_retention_days``; the store prunes
+    every ``retention_check_every`` events.
+    """
+
+    busy_timeout_s: float
+    event_retention_rows: int
+    event_retention_days: float
+    retention_check_every: int
+
+
+@dataclass(frozen=True)
 class SimConfig:
     """The built-in simulated cell: a procedural part presented on a table by a (simulated)
     feeder, the perception area's sim RGB-D camera, and a simulated robot controller.
@@ -112,6 +150,8 @@ class CellConfig:
     pendant: PendantConfig
     auth: AuthConfig
     jobs: JobsConfig
+    control: ControlConfig
+    store: StoreConfig
     sim: SimConfig
     hardware: HardwareConfig
     localise: FastPathConfig

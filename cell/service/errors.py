@@ -135,3 +135,33 @@ class PoseNotConfirmed(_localisation_failed()):
     (``localise`` thresholds and the depth-agreement check): no pose rather than a wrong one."""
 
     code = "pose_not_confirmed"
+
+
+class NotInControl(CommandRefused):
+    """``start``/``unhold`` (motion) by a principal that does not own the control mode."""
+
+    code = "not_in_control"
+
+
+class RobotMoving(CommandRefused):
+    """``reset`` while the driver still reports motion."""
+
+    code = "robot_moving"
+
+
+class InvalidControlMode(ServiceError):
+    code = "invalid_control_mode"
+
+
+class Busy(ServiceError):
+    """The state machine was not free within ``control.call_timeout_s`` (never for stop/abort,
+    which reach the driver without waiting)."""
+
+    code = "busy"
+
+
+class StorageError(ServiceError):
+    """The SQLite store failed (locked beyond ``store.busy_timeout_s``, disk full, read-only or
+    deleted file): the arm stops and the cell goes to ``fault`` with this code."""
+
+    code = "storage_error"

@@ -364,6 +364,21 @@ class PipelineCell:
         return {**rep, "angle": self.motion_cfg.grasp.post_rotation_angle,
                 "segments": [s[0] for s in post.segments]}
 
+    # --- the stop path (lock-free; see docs/safety.md) -------------------------------------
+    def stop_motion(self, how: str) -> None:
+        """Halt the arm now: ``"abort"`` -> the driver's abort, else its controlled stop."""
+        fn = getattr(self.robot, "stop_motion", None)
+        if fn is not None:
+            fn(how)
+
+    def at_rest(self) -> bool:
+        fn = getattr(self.robot, "at_rest", None)
+        return True if fn is None else bool(fn())
+
+    def robot_health(self) -> dict:
+        fn = getattr(self.robot, "health", None)
+        return {"at_rest": self.at_rest(), "setpoints": None} if fn is None else fn()
+
     def close(self) -> None:
         try:
             self._camera.stop()

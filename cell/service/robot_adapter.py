@@ -10,8 +10,9 @@ per-cycle limits) and the controller's own:
   the ``stream_motion`` backend talking to it over the real wire protocol.
 
 ``robot.model`` is the controller model either way (its ``commands`` log is what the arm was
-sent). An abort calls ``driver.abort()`` from the thread that received the command (no polling
-delay); a cancel or stop calls the driver's controlled ``stop()``.
+sent). A stop, cancel or abort calls the driver from the thread that received the command (no
+polling delay, no executor lock): ``driver.abort()`` for an abort, the controlled ``stop()``
+otherwise. ``at_rest()`` is the driver's own view (no stream running).
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ class DriverRobot:
         drv = self.driver
         if drv.state.value in ("stopped", "faulted"):
             drv.reset()
-        ctx.control.on_abort(lambda: drv.abort(timeout=0))
+        ctx.control.on_halt(lambda how: drv.abort(timeout=0) if how == "abort" else drv.stop(timeout=0))
         gc_was_enabled = gc.isenabled()
         try:
             # A full collection of the pipeline's heap (open3d, trimesh, the models) takes 20-250 ms
@@ -80,6 +81,23 @@ class DriverRobot:
                           + ", ".join(s[0] for s in traj.segments))
         return {"cycles": res.commands_sent, "duration_s": res.duration_s,
                 "late_statuses": res.late_statuses, "backend": drv.backend}
+
+    def stop_motion(self, how: str) -> None:
+        """Halt whatever streams now (lock-free, non-blocking; a no-op at rest)."""
+        if how == "abort":
+            self.driver.abort(timeout=0)
+        else:
+            self.driver.stop(timeout=0)
+
+    def at_rest(self) -> bool:
+        drv = self.driver
+        return not getattr(drv, "_motion_active", False) and drv.state.value != "streaming"
+
+    def health(self) -> dict:
+        """Driver state, at rest, and (simulated controllers) the setpoints it received."""
+        commands = getattr(self.model, "commands", None)
+        return {"driver": self.driver.state.value, "backend": self.driver.backend,
+                "at_rest": self.at_rest(), "setpoints": None if commands is None else len(commands)}
 
     def close(self) -> None:
         try:

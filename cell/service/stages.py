@@ -71,7 +71,9 @@ class JobControl:
     """Cancellation state of one job, shared by the executor, the API threads and the stages.
 
     ``cancel`` is a controlled end (cancel or stop: decelerate, then return); ``abort`` is the
-    rapid stop that a robot stage must honour within one or two controller cycles.
+    rapid stop that a robot stage must honour within one or two controller cycles. The halt
+    hooks (a robot stage hands in the driver's stop/abort) run in the requesting thread, at
+    once, and take no lock of the executor: this is the stop path of the cell.
     """
 
     cancel: threading.Event = field(default_factory=threading.Event)
@@ -79,7 +81,7 @@ class JobControl:
     how: str | None = None  # "cancel" | "stop" | "abort"
     requested_at: float | None = None  # time.perf_counter() of the request
 
-    hooks: list = field(default_factory=list)  # called on abort, in the requesting thread
+    hooks: list = field(default_factory=list)  # fn(how), called on every request
 
     def request(self, how: str) -> None:
         import time
@@ -88,15 +90,21 @@ class JobControl:
             self.how = how
             self.requested_at = time.perf_counter()
         (self.abort if how == "abort" else self.cancel).set()
-        if how == "abort":
-            for fn in list(self.hooks):
-                fn()
+        for fn in list(self.hooks):
+            fn(how)
 
-    def on_abort(self, fn) -> None:
-        """Run ``fn`` at once when the job is aborted (a robot stage hands in ``driver.abort``)."""
+    def on_halt(self, fn) -> None:
+        """Run ``fn(how)`` at once on every stop, cancel or abort request (and now, if one is
+        pending)."""
         self.hooks.append(fn)
         if self.abort.is_set():
-            fn()
+            fn("abort")
+        elif self.cancel.is_set():
+            fn(self.how or "cancel")
+
+    def on_abort(self, fn) -> None:
+        """Run ``fn()`` at once when the job is aborted."""
+        self.on_halt(lambda how: fn() if how == "abort" else None)
 
     def clear_abort_hooks(self) -> None:
         self.hooks.clear()
@@ -184,5 +192,15 @@ class CellStages(Protocol):
         """Stream ``traj`` to the robot; honour ``ctx.abort_event`` every cycle."""
 
     def post_rotate(self, loc: Localisation, grasp: Grasp, ctx: StageContext) -> dict: ...
+
+    def stop_motion(self, how: str) -> None:
+        """Halt the arm now, whatever runs: ``"abort"`` (category 1: the driver's abort) or a
+        controlled stop (category 2). Lock-free and non-blocking; a no-op at rest."""
+
+    def at_rest(self) -> bool:
+        """True when the driver streams nothing and reports no motion."""
+
+    def robot_health(self) -> dict:
+        """``{"setpoints": int, "at_rest": bool, ...}`` as the driver side counts them."""
 
     def close(self) -> None: ...

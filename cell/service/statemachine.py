@@ -1,11 +1,22 @@
 """The cell's PackML-style state machine: every state and transition is in the table below.
 
 Commands (``start``, ``stop``, ``abort``, ``reset``, ``hold``, ``unhold``) come from MES and the
-pendant; events (``teach``, ``next``, ``end``, ``fault``) come from the job executor. Anything not
-in the table is refused with :class:`~cell.service.errors.InvalidState` ("not allowed in state X",
-as OPC UA's ``Bad_InvalidState``). PackML mapping: ``reset`` doubles as PackML's ``clear``
-(aborted/fault -> stopped), and ``hold`` is a flag, not a state: a held cell finishes the running
-job and starts no new one until ``unhold``.
+pendant; events come from the executor: ``teach`` (a teach request), ``next`` (PackML's state
+complete, SC: a stage finished, or a transient state reached its end), ``end`` (the job failed or
+was cancelled) and ``fault``. Anything not in the table is refused with
+:class:`~cell.service.errors.InvalidState` ("not allowed in state X", as OPC UA's
+``Bad_InvalidState``).
+
+PackML mapping: ``stopping``/``aborting`` end (SC) only when the driver reports the arm at rest,
+so ``stopped``/``aborted`` are never published while it moves. ``reset`` doubles as PackML's
+``clear`` (aborted/fault -> ``clearing`` -> stopped). Hold is a state: ``holding`` runs the job
+to its next stage boundary (the arm is at rest between stages), ``held`` keeps the paused job
+(or none, when held from idle), ``unhold`` -> ``unholding`` resumes it with the next stage.
+After any boot the cell is ``stopped`` (``detail.reason == "restarted"``); a ``reset`` then goes
+to ``held`` if the cell was held before the restart, else ``idle``.
+
+Guards that need more than the state (a queued job, the owner of the control mode, the arm at
+rest) are the executor's (:mod:`cell.service.executor`).
 """
 
 from __future__ import annotations
@@ -17,31 +28,40 @@ from typing import Callable
 
 from .errors import AlreadyHeld, CellHeld, InvalidState, NotHeld
 
-STATES = ("idle", "teach", "localise", "plan", "escape", "execute", "post_rotate",
-          "stopped", "aborted", "fault")
 JOB_STATES = ("teach", "localise", "plan", "escape", "execute", "post_rotate")
+MOTION_STATES = ("execute", "post_rotate")  # stages that stream to the robot
+HOLD_STATES = ("holding", "held", "unholding")
+STATES = ("idle",) + JOB_STATES + HOLD_STATES + ("stopping", "stopped", "aborting", "aborted",
+                                                   "clearing", "fault")
 COMMANDS = ("start", "stop", "abort", "reset", "hold", "unhold")
-SAME = "="  # target meaning "stay in the current state"
+REST_STATES = ("idle", "held", "stopped", "aborted", "fault")  # no job stage runs; the job is None or paused
 
-_RUNNING = ("idle",) + JOB_STATES
-# trigger      from                                    to (one target, or the set a caller picks from)
+_ACTIVE = ("idle",) + JOB_STATES + HOLD_STATES
+# trigger      from                                              to (one target, or the set a caller picks from)
 TRANSITIONS: tuple[tuple[str, tuple[str, ...], tuple[str, ...]], ...] = (
-    ("start",  ("idle",),                              ("teach", "localise")),  # guard: job queued, not held
-    ("stop",   _RUNNING,                               ("stopped",)),
-    ("abort",  _RUNNING + ("stopped", "fault"),        ("aborted",)),
-    ("reset",  ("stopped",),                           ("idle",)),
-    ("reset",  ("aborted", "fault"),                   ("stopped",)),
-    ("hold",   _RUNNING,                               (SAME,)),                # guard: not held
-    ("unhold", _RUNNING + ("stopped",),                (SAME,)),                # guard: held
-    ("teach",  ("idle",),                              ("teach",)),             # a teach request
-    ("next",   ("teach",),                             ("localise", "idle")),   # stage complete (SC)
-    ("next",   ("localise",),                          ("plan",)),
-    ("next",   ("plan",),                              ("escape",)),
-    ("next",   ("escape",),                            ("execute",)),
-    ("next",   ("execute",),                           ("post_rotate",)),
-    ("next",   ("post_rotate",),                       ("idle",)),
-    ("end",    JOB_STATES,                             ("idle",)),              # job failed or cancelled
-    ("fault",  _RUNNING + ("stopped",),                ("fault",)),             # equipment failure
+    ("start",  ("idle",),                                        ("teach", "localise")),  # guard: job queued, owner
+    ("stop",   _ACTIVE,                                          ("stopping",)),          # category 2 stop
+    ("abort",  _ACTIVE + ("stopping", "stopped", "clearing", "fault"), ("aborting",)),   # category 1 stop
+    ("reset",  ("stopped",),                                     ("idle", "held")),       # guard: at rest; held if held before a restart
+    ("reset",  ("aborted", "fault"),                             ("clearing",)),          # PackML clear; guard: at rest
+    ("hold",   JOB_STATES,                                       ("holding",)),
+    ("hold",   ("idle",),                                        ("held",)),
+    ("unhold", ("held",),                                        ("unholding",)),         # guard: owner
+    ("teach",  ("idle",),                                        ("teach",)),             # a teach request
+    ("next",   ("teach",),                                       ("localise", "idle")),   # stage complete (SC)
+    ("next",   ("localise",),                                    ("plan",)),
+    ("next",   ("plan",),                                        ("escape",)),
+    ("next",   ("escape",),                                      ("execute",)),
+    ("next",   ("execute",),                                     ("post_rotate",)),
+    ("next",   ("post_rotate",),                                 ("idle",)),
+    ("next",   ("holding",),                                     ("held",)),              # at a stage boundary, at rest
+    ("next",   ("unholding",),                                   JOB_STATES + ("idle",)),  # the paused job's next stage
+    ("next",   ("stopping",),                                    ("stopped",)),           # SC: job wound down, arm at rest
+    ("next",   ("aborting",),                                    ("aborted",)),
+    ("next",   ("clearing",),                                    ("stopped",)),           # storage and driver checked
+    ("end",    JOB_STATES + ("unholding",),                      ("idle",)),              # job failed or cancelled
+    ("end",    ("holding", "held"),                              ("held",)),
+    ("fault",  _ACTIVE + ("stopping", "stopped", "clearing"),    ("fault",)),             # equipment or storage failure
 )
 
 
@@ -55,6 +75,7 @@ class Transition:
     job: str | None
     since: float
     detail: dict = field(default_factory=dict)
+    principal: str | None = None  # who commanded it (None: the executor itself)
 
 
 def _targets(trigger: str, state: str) -> tuple[str, ...] | None:
@@ -64,21 +85,15 @@ def _targets(trigger: str, state: str) -> tuple[str, ...] | None:
     return None
 
 
-def allowed_commands(state: str, held: bool) -> list[str]:
-    """Commands accepted in ``state`` (ignoring the queued-job guard of ``start``)."""
-    out = []
-    for c in COMMANDS:
-        if _targets(c, state) is None:
-            continue
-        if (c == "hold" and held) or (c == "unhold" and not held) or (c == "start" and held):
-            continue
-        out.append(c)
-    return out
+def allowed_commands(state: str, held: bool | None = None) -> list[str]:
+    """Commands the table accepts in ``state`` (ignoring the executor's guards). ``held`` is
+    accepted for compatibility and ignored: hold is a state now."""
+    return [c for c in COMMANDS if _targets(c, state) is not None]
 
 
 class StateMachine:
-    """Thread-safe holder of the current state; listeners run in transition order, under the lock,
-    so subscribers see the transitions in the order they happened."""
+    """Holder of the current state. Listeners run in transition order, under the lock, so they
+    must only enqueue (the executor's journal persists, then publishes, on its own thread)."""
 
     def __init__(self, initial: str = "idle", detail: dict | None = None):
         if initial not in STATES:
@@ -88,7 +103,7 @@ class StateMachine:
         self.job: str | None = None
         self.since = time.time()
         self.detail: dict = dict(detail or {})
-        self.held = False
+        self.extra: dict = {}  # merged into the snapshot (the executor's control mode)
         self._listeners: list[Callable[[Transition], None]] = []
 
     def add_listener(self, fn: Callable[[Transition], None]) -> None:
@@ -98,26 +113,30 @@ class StateMachine:
     def lock(self) -> threading.RLock:
         return self._lock
 
+    @property
+    def held(self) -> bool:
+        return self.state in ("holding", "held")
+
     def snapshot(self) -> dict:
-        """The ``state`` payload: state, job, since, detail (+ held, allowed commands)."""
+        """The ``state`` payload: state, job, since, detail, held, allowed commands."""
         with self._lock:
             return {"state": self.state, "job": self.job, "since": self.since,
                     "detail": dict(self.detail), "held": self.held,
-                    "allowed": allowed_commands(self.state, self.held)}
+                    "allowed": allowed_commands(self.state), **self.extra}
 
     def check(self, trigger: str, to: str | None = None) -> str:
         """Target state of ``trigger`` now, or raise the named refusal."""
         with self._lock:
             targets = _targets(trigger, self.state)
             if targets is None:
+                if trigger == "hold" and self.state in HOLD_STATES:
+                    raise AlreadyHeld("the cell is already held", state=self.state)
+                if trigger == "unhold":
+                    raise NotHeld(f"the cell is not held (state '{self.state}')", state=self.state)
+                if trigger == "start" and self.state in HOLD_STATES:
+                    raise CellHeld("the cell is held: unhold first", state=self.state)
                 raise InvalidState(f"'{trigger}' not allowed in state '{self.state}'",
                                    state=self.state, command=trigger)
-            if trigger == "hold" and self.held:
-                raise AlreadyHeld("the cell is already held", state=self.state)
-            if trigger == "unhold" and not self.held:
-                raise NotHeld("the cell is not held", state=self.state)
-            if trigger == "start" and self.held:
-                raise CellHeld("the cell is held: unhold first", state=self.state)
             if to is None:
                 if len(targets) != 1:
                     raise ValueError(f"{trigger} from {self.state}: pick one of {targets}")
@@ -125,30 +144,27 @@ class StateMachine:
             elif to not in targets:
                 raise InvalidState(f"'{trigger}' cannot go from '{self.state}' to '{to}'",
                                    state=self.state, command=trigger)
-            return self.state if to == SAME else to
+            return to
 
     def fire(self, trigger: str, to: str | None = None, job: str | None = ...,
-             detail: dict | None = None, expect: str | None = None) -> Transition:
-        """Take a transition. ``expect`` refuses it unless the state still is ``expect`` (so an
-        executor's stage completion cannot overwrite a concurrent stop or abort)."""
+             detail: dict | None = None, expect: str | tuple[str, ...] | None = None,
+             principal: str | None = None) -> Transition:
+        """Take a transition. ``expect`` refuses it unless the state still is (one of)
+        ``expect`` (so an executor's stage completion cannot overwrite a concurrent stop)."""
         with self._lock:
-            if expect is not None and self.state != expect:
+            if expect is not None and self.state not in ((expect,) if isinstance(expect, str) else expect):
                 raise InvalidState(f"'{trigger}' expected state '{expect}', now '{self.state}'",
                                    state=self.state, command=trigger)
             target = self.check(trigger, to)
-            if trigger == "hold":
-                self.held = True
-            elif trigger == "unhold":
-                self.held = False
             source = self.state
             self.state = target
             if job is not ...:
                 self.job = job
-            if target in ("idle", "stopped", "aborted", "fault") and job is ...:
+            elif target in ("idle", "stopped", "aborted", "fault", "clearing"):
                 self.job = None
             self.since = time.time()
             self.detail = dict(detail or {})
-            tr = Transition(trigger, source, target, self.job, self.since, dict(self.detail))
+            tr = Transition(trigger, source, target, self.job, self.since, dict(self.detail), principal)
             for fn in self._listeners:
                 fn(tr)
             return tr

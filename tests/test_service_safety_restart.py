@@ -1,0 +1,128 @@
+"""Issue 12, defect 1: a restart never starts motion by itself.
+
+The real ``cell serve --sim`` in a subprocess on a real SQLite file. The cell is driven into
+each state (idle with a queued job, held, stopped, aborted, fault, execute), the process is
+ended by SIGTERM or kill -9, and restarted on the same database. After each boot: the cell is
+``stopped`` with ``detail.reason == "restarted"``, queued jobs are still queued, and the
+simulated controller (the driver side, counted on the controller model the driver streams to
+and reported by ``health``) received 0 setpoints until a command is given.
+"""
+
+import os
+import signal
+import stat
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from cell.service.app import free_tcp_endpoint
+from cell.service.client import CellClient
+
+REPO = Path(__file__).resolve().parents[1]
+OBSERVE_S = 2.0  # after a boot: watch this long for motion nobody commanded (auto-start polls every 10 ms)
+
+
+def _serve(cfg_path: Path, listen: str, db: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "cell.cli", "serve", "--sim", "--config", str(cfg_path),
+                             "--listen", listen, "--db", str(db), "--pendant-port", "0"], cwd=REPO,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def _wait_state(c: CellClient, pred, timeout: float = 30.0) -> dict:
+    deadline = time.monotonic() + timeout
+    while True:
+        st = c.state()
+        if pred(st["state"]):
+            return st
+        if time.monotonic() > deadline:
+            raise AssertionError(f"state {st['state']} after {timeout} s")
+        time.sleep(0.02)
+
+
+def _reach(c: CellClient, target: str, db: Path, n: int, queued: list[str]) -> None:
+    """Drive the (just booted, stopped) cell into ``target``; ``queued``: the jobs left queued."""
+    st = c.state()["state"]
+    if st == "stopped" and target != "stopped" and target != "aborted":
+        st = c.command("reset")["state"]  # -> idle, or held when it was held before the restart
+    if st == "held" and target != "held":
+        c.command("unhold")
+        st = _wait_state(c, lambda s: s == "idle")["state"]
+    job = f"q{n}-{target}"
+    if target == "idle_queued":
+        assert st == "idle"
+    elif target == "held":
+        assert c.command("hold")["state"] == "held"
+    elif target == "stopped":
+        c.command("stop")
+        _wait_state(c, lambda s: s == "stopped")
+    elif target == "aborted":
+        c.command("abort")
+        _wait_state(c, lambda s: s == "aborted")
+    elif target == "fault":
+        db.chmod(stat.S_IRUSR)  # storage fails on the next write (the file made read-only) ...
+        try:
+            c.command("hold")
+            _wait_state(c, lambda s: s == "fault", 10)
+        finally:
+            db.chmod(stat.S_IRUSR | stat.S_IWUSR)  # ... and is back for the submission below
+        assert c.state()["detail"]["error"] == "storage_error"
+    elif target == "execute":
+        c.command("start")  # the only way to motion: an explicit start (takes the oldest queued job)
+        queued.remove(_wait_state(c, lambda s: s == "execute")["job"])
+        return
+    c.submit("builtin_mug", "demo-builtin_mug", job=job)
+    time.sleep(0.3)
+    assert c.job(job)["status"] == "queued"
+    queued.append(job)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL], ids=["SIGTERM", "kill-9"])
+def test_no_motion_after_any_restart(tmp_path, sig):
+    cfg = yaml.safe_load((REPO / "config" / "cell.yaml").read_text())
+    cfg["sim"]["time_scale"] = 1.0
+    cfg["control"]["initial_owner"] = "anonymous"  # auth off: the test's client owns the control
+    cfg_path = tmp_path / "cell.yaml"
+    cfg_path.write_text(yaml.safe_dump(cfg))
+    db = tmp_path / "cell.db"
+    listen = free_tcp_endpoint()
+    queued_all: list[str] = []
+    proc = _serve(cfg_path, listen, db)
+    try:
+        for n, target in enumerate(["idle_queued", "held", "stopped", "aborted", "fault", "execute"]):
+            with CellClient(listen, "cell1", retry_s=60) as c:
+                c.wait_alive(60)
+                _reach(c, target, db, n, queued_all)
+            proc.send_signal(sig)
+            proc.wait(30)
+            proc = _serve(cfg_path, listen, db)
+            with CellClient(listen, "cell1", retry_s=60) as c:
+                c.wait_alive(60)
+                time.sleep(OBSERVE_S)
+                st = c.state()
+                h = c.query("health")
+                assert st["state"] == "stopped" and st["detail"]["reason"] == "restarted", (target, st)
+                assert h["robot"]["setpoints"] == 0, (target, h["robot"])  # no motion without a command
+                assert h["state"] == "stopped" and h["storage"]["ok"]
+                assert all(w["alive"] for w in h["workers"].values()), h["workers"]
+                assert st["detail"]["held"] == (target == "held")  # held is persisted and restored
+                for jid in queued_all:
+                    assert c.job(jid)["status"] == "queued", (target, jid)
+                if target == "execute":
+                    assert st["detail"]["previous"] == "execute"
+                    (jid,) = st["detail"]["recovered_interrupted"]
+                    assert c.job(jid)["result"]["status"] == "interrupted"
+                # and still nothing after a reset without a start
+                c.command("reset")
+                time.sleep(0.5)
+                assert c.query("health")["robot"]["setpoints"] == 0
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(15)
+            except subprocess.TimeoutExpired:
+                proc.kill()
