@@ -278,7 +278,8 @@ def test_cell_serve_starts_the_pendant(tmp_path):
                 break
             except OSError:
                 time.sleep(0.2)
-        assert st == 200 and state["state"] == "idle"
+        assert st == 200 and state["state"] == "stopped"  # every boot: stopped (issue 12)
+        assert state["detail"]["reason"] == "restarted"
         assert b"data-testid" in http(f"http://127.0.0.1:{hport}/")[1]
     finally:
         proc.terminate()
