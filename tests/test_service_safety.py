@@ -86,13 +86,11 @@ def test_abort_reaches_the_driver_while_the_database_is_locked(cell, tmp_path):
         assert len(model.commands) - n0 <= 2, f"{len(model.commands) - n0} setpoints after the abort"
         _wait(lambda: ex.sm.state == "aborted", 2, "aborted")
         _wait(lambda: not ex.health()["storage"]["ok"], 5, "storage failure seen")
-        assert c.command("reset")["state"] == "clearing"  # storage still locked: clearing fails ...
-        _wait(lambda: ex.sm.state == "fault", 5, "fault")
+        assert c.command("reset")["state"] == "fault"  # storage still locked: clearing fails ...
         assert ex.sm.detail["error"] == "storage_error"  # ... back to fault, named
     finally:
         released.wait(15)
-    assert c.command("reset")["state"] in ("clearing", "stopped")
-    _wait(lambda: ex.sm.state == "stopped", 10, "stopped after clearing")
+    assert c.command("reset")["state"] == "stopped"
     assert ex.health()["storage"] == {"ok": True, "error": None}
     assert c.command("reset")["state"] == "idle"
     assert c.job("j1")["result"]["status"] == "aborted"
@@ -212,12 +210,20 @@ def test_stopped_only_at_rest_and_reset_refused_while_moving(cell):
     seen = []
     ex.sm.add_listener(lambda tr: seen.append((tr.target, svc.stages.at_rest(), len(model.commands))))
     _to_execute(svc, c)
-    r = c.command("stop")
-    assert r["state"] in ("stopping", "stopped")
-    with pytest.raises(RemoteError) as e:
-        c.command("reset")  # stopping: not allowed; the arm still decelerates
-    assert e.value.code in ("invalid_state", "robot_moving")
-    _wait(lambda: ex.sm.state == "stopped", 5, "stopped")
+    refusals = []
+
+    def reset_while_stopping():
+        _wait(lambda: ex.sm.state == "stopping", 5)
+        try:
+            ex.command("reset", "mes")
+        except Exception as e:
+            refusals.append(e)
+    t = threading.Thread(target=reset_while_stopping)
+    t.start()
+    r = c.command("stop")  # the reply waits for the arm at rest
+    t.join(5)
+    assert r["state"] == "stopped" and ex.sm.state == "stopped"
+    assert refusals and refusals[0].code in ("invalid_state", "robot_moving")  # refused while it decelerated
     stopped = [s for s in seen if s[0] == "stopped"]
     assert stopped and stopped[0][1] is True  # at rest when stopped was taken
     time.sleep(0.2)

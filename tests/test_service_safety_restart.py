@@ -111,10 +111,12 @@ def test_no_motion_after_any_restart(tmp_path, sig):
                 assert st["detail"]["held"] == (target == "held")  # held is persisted and restored
                 for jid in queued_all:
                     assert c.job(jid)["status"] == "queued", (target, jid)
-                if target == "execute":
+                if target == "execute" and sig == signal.SIGKILL:  # cut off: interrupted, with a result
                     assert st["detail"]["previous"] == "execute"
                     (jid,) = st["detail"]["recovered_interrupted"]
                     assert c.job(jid)["result"]["status"] == "interrupted"
+                elif target == "execute":  # SIGTERM: a controlled stop ended the job before the exit
+                    assert st["detail"]["recovered_interrupted"] == []
                 # and still nothing after a reset without a start
                 c.command("reset")
                 time.sleep(0.5)

@@ -11,7 +11,9 @@ Threads
 transition, event and result, then publishes it), ``cell-monitor`` (settles ``stopping`` /
 ``aborting`` once the arm is at rest, supervises the other two, runs the pendant watchdog; the
 worker supervises the monitor). A lost thread stops the arm and puts the cell in ``fault``
-(``worker_lost``); ``reset`` (clearing) restarts it. API calls run in the caller's thread.
+(``worker_lost``); ``reset`` (clearing, run in the caller's thread) restarts it. API calls run
+in the caller's thread; a ``stop``/``abort`` reply waits (at most ``control.call_timeout_s``)
+for the arm at rest, after the driver got the stop.
 
 Lock hierarchy (a thread holding a lock only ever takes locks further down)
 -------------------------------------------------------------------------------
@@ -164,7 +166,10 @@ class _Journal:
                     pass  # the store's on_error faulted the cell; the clients must still see it
             for _, publishes, done in items:
                 for suffix, payload in publishes:
-                    self._publish(suffix, payload)
+                    try:
+                        self._publish(suffix, payload)
+                    except Exception:  # a publisher failing must not end the journal
+                        log.error("publish %s failed: %s", suffix, traceback.format_exc(limit=2))
                 if done is not None:
                     done()
             if stop:
@@ -209,7 +214,6 @@ class JobExecutor:
         self._publish = publish
         self._journal = _Journal(store, publish, control.journal_batch)
         self._storage_error: str | None = None
-        store.on_error = self._storage_failed
         # --- boot: whatever the cell did before, it comes up stopped (docs/safety.md) --------
         prev = store.load_cell_state()
         interrupted = store.mark_interrupted()
@@ -222,6 +226,7 @@ class JobExecutor:
         self.sm.extra["control"] = dict(self.control)
         self.sm.add_listener(self._on_transition)
         self._cond = threading.Condition(self.sm.lock)
+        store.on_error = self._storage_failed
         self._running: _Running | None = None
         self._starting = False
         self._armed = False  # auto-start: armed by an explicit start, never by a boot
@@ -233,7 +238,7 @@ class JobExecutor:
         self._lost_reported: set[str] = set()
         self._beats = {"executor": time.monotonic(), "monitor": time.monotonic()}
         self._threads: dict[str, threading.Thread] = {}
-        self.halts: list[tuple[float, str]] = []  # (perf_counter, how) of every driver halt issued
+        self.last_halt: tuple[float, str] | None = None  # (perf_counter, how) of the last driver halt
         self.last_result: dict | None = None
         self._save_state()
         self.event("restart", "service started: stopped until an explicit reset and start",
@@ -260,10 +265,8 @@ class JobExecutor:
     def close(self, timeout: float = 5.0) -> None:
         with self._cond:
             self._closed = True
-            run = self._running
             self._cond.notify_all()
-        if run is not None:
-            run.control.request("stop")
+        self._halt("stop")  # a controlled stop of whatever moves; the job ends cancelled
         for t in self._threads.values():
             if t.is_alive() and t is not threading.current_thread():
                 t.join(timeout)
@@ -322,7 +325,7 @@ class JobExecutor:
         """Reach the driver first (lock hierarchy level 0): the job's halt hooks and the
         stages' ``stop_motion``. ``how``: "abort" (category 1) or "stop" (category 2)."""
         run = self._running  # one attribute read: no lock
-        self.halts.append((time.perf_counter(), how))
+        self.last_halt = (time.perf_counter(), how)
         if run is not None:
             try:
                 run.control.request(how)
@@ -436,7 +439,6 @@ class JobExecutor:
                     self._queue_dirty = True
                 else:
                     self.sm.fire("reset", principal=principal, detail={"cleared": self.sm.detail})
-                    threading.Thread(target=self._clear, name="cell-clear", daemon=True).start()
             elif name == "hold":
                 self.sm.fire("hold", principal=principal,
                              detail={"job": self.sm.job} if self.sm.job else {})
@@ -451,10 +453,23 @@ class JobExecutor:
             self._cond.notify_all()
             reply = self._reply(name, previous)
         if name in ("stop", "abort"):
-            self._settle()  # at rest already (nothing was moving): stopped/aborted now
-            reply["state"] = self.sm.state
+            # The driver has its stop already; the reply waits (bounded) for the arm at rest.
+            self._settle()
+            self._wait_while(("stopping", "aborting"), self.ccfg.call_timeout_s)
+        elif name == "reset" and reply["state"] == "clearing":
+            self._clear()  # in the caller's thread, no lock held: probes the storage
+        reply["state"] = self.sm.state
         self.flush()
         return reply
+
+    def _wait_while(self, states: tuple[str, ...], timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while self.sm.state in states:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return
+                self._cond.wait(min(left, self.ccfg.monitor_period_s))
 
     def _start_command(self, principal: str) -> dict:
         with self._locked():
@@ -618,19 +633,22 @@ class JobExecutor:
             skill = self.stages.teach(demo, ctx)
             row = self.store.add_demo(demo_id, demo["object"], demo["kind"], demo, skill)
         except BaseException as e:
-            with self._cond:
-                if self.sm.state == "teach":
-                    self.sm.fire("end", detail={"demo": demo_id, "error": getattr(e, "code", "error")},
-                                 principal=principal)
+            self._end_teach_request("end", {"demo": demo_id, "error": getattr(e, "code", "error")}, principal)
             raise
+        self._end_teach_request("next", {"demo": demo_id}, principal)
+        return {"ok": True, "demo": demo_id, "object": row["object"], "kind": row["kind"],
+                "created": row["created"], "skill": skill}
+
+    def _end_teach_request(self, trigger: str, detail: dict, principal: str) -> None:
+        """teach -> idle; a hold that came in meanwhile -> held; a stop/abort settles itself."""
         with self._cond:
-            if self.sm.state == "teach":
-                self.sm.fire("next", to="idle", detail={"demo": demo_id}, principal=principal)
+            if self.sm.state == "teach" and self._running is None:
+                self.sm.fire(trigger, to="idle", detail=detail, principal=principal)
+            elif self.sm.state == "holding" and self._running is None:
+                self.sm.fire("end", detail=detail, principal=principal)
             self._queue_dirty = True
             self._cond.notify_all()
         self.flush()
-        return {"ok": True, "demo": demo_id, "object": row["object"], "kind": row["kind"],
-                "created": row["created"], "skill": skill}
 
     def ensure_demo(self, demo: dict) -> None:
         """Store a built-in demo at start-up (no state change) if it is not there yet."""

@@ -356,12 +356,12 @@ class Store:
                 if rec[0] == "event":
                     _, kind, payload, job = rec
                     db.execute("INSERT INTO events (t, kind, job, payload) VALUES (?,?,?,?)",
-                               (now, kind, job, json.dumps(payload)))
+                               (now, kind, job, json.dumps(payload, default=str)))
                     n_events += 1
                 elif rec[0] == "cell_state":
                     _, state, job, held, detail, control = rec
                     db.execute("INSERT OR REPLACE INTO cell_state (id, state, job, held, detail, control, updated)"
-                               " VALUES (1,?,?,?,?,?,?)", (state, job, int(held), json.dumps(detail),
+                               " VALUES (1,?,?,?,?,?,?)", (state, job, int(held), json.dumps(detail, default=str),
                                                           json.dumps(control), now))
                 else:
                     raise ValueError(f"unknown journal record {rec[0]!r}")
