@@ -24,7 +24,7 @@ jobs:
   progress_min_interval_s: 0.1  # at most one progress message per job per interval (except stage changes)
 control:                        # one point of control (docs/safety.md)
   initial_mode: remote          # local (pendant) | remote (MES); a new database only, then the persisted mode
-  initial_owner: ""             # principal in control on a new database; "" = nobody until `control` is taken
+  initial_owner: anonymous      # in control on a new database ("" = nobody); anonymous = any client while auth is off, nobody with auth on
   pendant_timeout_s: 2.0        # local mode: no pendant heartbeat for this long while the arm moves -> stop (pendant_lost)
   monitor_period_s: 0.01        # monitor tick: settle stopping/aborting at rest, supervise workers, pendant watchdog
   call_timeout_s: 2.0           # an API call waiting longer than this for the state machine answers `busy`

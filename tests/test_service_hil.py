@@ -80,5 +80,6 @@ def test_abort_during_execute_stops_within_two_cycles(hil_cell):
     # PackML recovery: reset (clear) -> stopped, reset -> idle; the next job runs
     assert mes.command("reset")["state"] == "stopped"
     assert mes.command("reset")["state"] == "idle"
+    assert mes.command("start")["auto_start"] is True  # an abort disarms auto-start (issue 12)
     # the next job plans from wherever the abort left the arm
     assert mes.run_job("builtin_mug", "demo-builtin_mug", timeout=60)["status"] == "succeeded"

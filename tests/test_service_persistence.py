@@ -79,12 +79,12 @@ def test_kill_9_and_restart(tmp_path):
     try:
         with CellClient(listen, "cell1", retry_s=30) as mes:
             mes.wait_alive(30)
+            assert mes.state()["state"] == "stopped" and mes.command("reset")["state"] == "idle"
             taught = mes.teach({"kind": "contact", "object": "builtin_mug", "id": "kept",
                                 "contact": {"center": [0, 0, 0.08], "radius": 0.045}, "approach": [0, 0, -1],
                                 "closing_axis": [0, 1, 0]})
             states = Recorder()
             mes.subscribe("state", states)
-            assert mes.state()["state"] == "stopped" and mes.command("reset")["state"] == "idle"
             mes.command("start")
             mes.submit("builtin_mug", "kept", job="k1")
             states.wait_for(lambda s: s["state"] == "execute", timeout=30)

@@ -133,6 +133,7 @@ def test_storage_failure_stops_the_arm_and_faults(cell, kind):
     c.teach({"kind": "contact", "object": "builtin_mug", "id": "kept", "contact": {"center": [0, 0, 0.08],
              "radius": 0.045}, "approach": [0, 0, -1], "closing_axis": [0, 1, 0]})
     _to_execute(svc, c)
+    time.sleep(0.4)  # well into the approach motion
     events_before = svc.store.count_events()
     undo = _break(kind, svc, svc.db_path)
     try:
@@ -173,7 +174,7 @@ def test_storage_failure_stops_the_arm_and_faults(cell, kind):
             assert e.code in ("unknown_job", "job_finished")
     ex.command("start", "mes")  # the owner re-arms auto-start
     out = c.run_job("builtin_mug", "kept", job="after", timeout=60)
-    assert out["status"] == "succeeded", (out["error"], out["message"])
+    assert out["status"] == "succeeded", (out["error"], out["message"], out["timings"], list(out["stages"]))
 
 
 def test_a_lost_worker_faults_and_stops_and_reset_restarts_it(cell):

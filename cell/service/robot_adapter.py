@@ -18,6 +18,7 @@ otherwise. ``at_rest()`` is the driver's own view (no stream running).
 from __future__ import annotations
 
 import gc
+import threading
 import time
 
 import numpy as np
@@ -33,6 +34,10 @@ class DriverRobot:
         self.driver = driver
         self.model = model  # the controller model behind the driver (simulated robots)
         self._owned = list(owned)  # closed with the robot (e.g. the controller simulator)
+        # One abort per motion: a second J519 Stop packet during the same stream leaves the
+        # controller silent (ControllerLost on the next read), so repeats are dropped here.
+        self._halt_lock = threading.Lock()  # a leaf: held for a flag test-and-set only
+        self._aborted = False
 
     def joints(self) -> np.ndarray:
         return np.asarray(self.driver.read_joints(), dtype=float)
@@ -46,7 +51,9 @@ class DriverRobot:
         drv = self.driver
         if drv.state.value in ("stopped", "faulted"):
             drv.reset()
-        ctx.control.on_halt(lambda how: drv.abort(timeout=0) if how == "abort" else drv.stop(timeout=0))
+        with self._halt_lock:
+            self._aborted = False
+        ctx.control.on_halt(self.stop_motion)
         gc_was_enabled = gc.isenabled()
         try:
             # A full collection of the pipeline's heap (open3d, trimesh, the models) takes 20-250 ms
@@ -56,8 +63,8 @@ class DriverRobot:
             # before the stream either: it would delay the motion by as much.
             gc.disable()
             handle = drv.start(traj)
-            if ctx.abort_event.is_set():
-                drv.abort(timeout=0)
+            if ctx.abort_event.is_set():  # an abort before the start: the driver's was a no-op
+                self.stop_motion("abort")
             stop_sent = False
             t0 = time.perf_counter()
             while not handle.done:
@@ -83,11 +90,17 @@ class DriverRobot:
                 "late_statuses": res.late_statuses, "backend": drv.backend}
 
     def stop_motion(self, how: str) -> None:
-        """Halt whatever streams now (lock-free, non-blocking; a no-op at rest)."""
+        """Halt whatever streams now (non-blocking; a no-op at rest; one abort per motion)."""
+        drv = self.driver
         if how == "abort":
-            self.driver.abort(timeout=0)
-        else:
-            self.driver.stop(timeout=0)
+            with self._halt_lock:
+                if self._aborted:
+                    return
+                # counted only once a motion is active (before, the driver's abort is a no-op)
+                self._aborted = bool(getattr(drv, "_motion_active", True))
+            drv.abort(timeout=0)
+        elif not self._aborted:
+            drv.stop(timeout=0)
 
     def at_rest(self) -> bool:
         drv = self.driver
