@@ -177,6 +177,7 @@ def test_storage_failure_stops_the_arm_and_faults(cell, kind):
     assert out["status"] == "succeeded", (out["error"], out["message"], out["timings"], list(out["stages"]))
 
 
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # the thread is killed on purpose
 def test_a_lost_worker_faults_and_stops_and_reset_restarts_it(cell):
     """Supervision: the worker thread dies (an exception no handler catches) -> fault
     worker_lost, arm halted; health shows it; reset (clearing) restarts the worker."""
