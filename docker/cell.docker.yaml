@@ -12,11 +12,13 @@ pendant:
   port: 8080                    # reserved for the pendant web UI (later)
 auth:
   enabled: true                 # true: Zenoh user/password authentication + access control
-  dictionary_file: ""           # user:password lines accepted by the service session
+  dictionary_file: /run/secrets/zenoh_credentials  # the router's dictionary: the service verifies request proofs with it
   user: cell                    # the service's own principal when it connects to a router
   password_file: /run/secrets/cell_password  # the service's principal on the router
   command_principals: [pendant, mes]   # may teach, submit/cancel jobs and send commands
-  read_principals: [viewer]            # may only read state, demos, jobs, events
+  read_principals: [viewer]            # may only read state, health, demos, jobs, events
+  pendant_principal: pendant    # the only user that may name an operator (-> pendant:<operator>) and send pendant/heartbeat
+  request_max_age_s: 30.0       # signed request proofs further than this from the service clock are refused [s]
 jobs:
   auto_start: true              # idle + queued job -> the service issues `start` itself
   max_queue: 100                # queued jobs beyond this are refused (queue_full)

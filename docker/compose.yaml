@@ -17,7 +17,9 @@ services:
     depends_on: [zenohd]
     volumes:
       - cell-data:/data
-    secrets: [cell_password]
+    # cell_password: the service's principal on the router; zenoh_credentials: the keys it
+    # verifies each request's signed proof with (cell/service/auth.py)
+    secrets: [cell_password, zenoh_credentials]
     restart: unless-stopped
     stop_signal: SIGTERM
 volumes:

@@ -27,7 +27,8 @@ def test_router_acl_from_docker_config(tmp_path):
     cfg = load_cell_config(REPO / "docker" / "cell.docker.yaml")
     cfg = dataclasses.replace(cfg, db=str(tmp_path / "cell.db"),
                               bus=dataclasses.replace(cfg.bus, connect=(endpoint,)),
-                              auth=dataclasses.replace(cfg.auth, password_file=str(tmp_path / "cell.password")),
+                              auth=dataclasses.replace(cfg.auth, password_file=str(tmp_path / "cell.password"),
+                                                       dictionary_file=str(tmp_path / "credentials.txt")),
                               sim=dataclasses.replace(cfg.sim, time_scale=0.1))
     # client mode: `endpoint` is only where the test clients connect (the router)
     svc = CellService(cfg, build_stages(cfg, sim=True), endpoint).start()

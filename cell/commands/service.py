@@ -45,6 +45,9 @@ def add_parser(sub) -> None:
     p.add_argument("--db", help="SQLite file (overrides db)")
     p.add_argument("--once", action="store_true", help="exit after the first job ends (0 iff it succeeded)")
     p.add_argument("--pendant-port", type=int, help="teach pendant HTTP port (overrides pendant.port; 0 = off)")
+    p.add_argument("--insecure", action="store_true",
+                   help="allow listening (bus or pendant) beyond loopback with auth.enabled false; "
+                        "logs a warning at every start (default: refused, insecure_endpoint)")
     p.set_defaults(func=_serve)
 
     p = sub.add_parser("run-sim", help="start the service on the simulated cell and run one job "
@@ -59,6 +62,8 @@ def add_parser(sub) -> None:
     p.add_argument("--object", choices=sorted(PARTS), help="built-in part on the sim table (default sim.object)")
     p.add_argument("--demo", help="stored demo id (default the built-in demo)")
     p.add_argument("--robot", choices=["sim", "stream_motion"], help="override sim.robot")
+    p.add_argument("--insecure", action="store_true",
+                   help="allow a --listen beyond loopback without --secure (warning at start)")
     p.set_defaults(func=_run_sim)
 
     p = sub.add_parser("state", help="query the cell state")
@@ -111,7 +116,8 @@ def _with(args, fn):
 def _serve(args) -> int:
     from cell.service.app import serve
 
-    return serve(_config(args), args.sim, args.listen, args.db, args.once, pendant_port=args.pendant_port)
+    return serve(_config(args), args.sim, args.listen, args.db, args.once, pendant_port=args.pendant_port,
+                 insecure=args.insecure)
 
 
 def _run_sim(args) -> int:
@@ -125,7 +131,7 @@ def _run_sim(args) -> int:
     if args.object:  # the simulated cell holds one part: put that one on the table
         cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, object=args.object))
     return run_sim(cfg, args.listen, args.db, args.secure, args.object, args.demo,
-                   out=lambda s: print(s, flush=True))
+                   out=lambda s: print(s, flush=True), insecure=args.insecure)
 
 
 def _state(args) -> int:

@@ -72,11 +72,11 @@ class PendantRoutes:
     def __getattr__(self, name):  # the wrapped handler's other attributes (ex, schemas, ...)
         return getattr(self.base, name)
 
-    def handle(self, suffix: str, payload: bytes | None) -> tuple[bool, object]:
+    def handle(self, suffix: str, payload: bytes | None, principal: str = "anonymous") -> tuple[bool, object]:
         parts = suffix.split("/")
         mine = suffix in KEYS or (len(parts) == 3 and parts[0] == "objects" and parts[2] == "model")
         if not mine:
-            return self.base.handle(suffix, payload)
+            return self.base.handle(suffix, payload, principal)  # the verified caller (cell.service.auth)
         try:
             return True, self._route(parts, payload)
         except CellError as e:

@@ -1,5 +1,9 @@
 """The Zenoh API of the cell (eclipse-zenoh 1.x), everything under ``cell/<cell_id>/``.
 
+Every query is first checked by a :class:`~cell.service.auth.RequestGuard` (with auth on: the
+signed request proof in its attachment and the principal's right to the key); the verified
+principal is what the executor records in its events, never a client-supplied ``source``.
+
 One queryable on ``cell/<id>/**`` dispatches by key, so every query gets exactly one reply (a
 wildcard queryable ``jobs/*`` would also match ``jobs/submit``; two queryables would both answer
 a wildcard query). Publications go through one ordered outbox thread, so no Zenoh call is made
@@ -17,6 +21,7 @@ import traceback
 
 from cell.errors import CellError
 
+from .auth import ANONYMOUS, RequestGuard
 from .errors import InvalidKey, UnknownCommand
 from .executor import JobExecutor
 from .schemas import Schemas, default_schemas, parse_json
@@ -70,7 +75,8 @@ class Outbox:
 class ApiHandler:
     """Key -> handler dispatch, independent of Zenoh (the fuzz and unit tests call it directly too).
 
-    ``handle(suffix, payload_bytes)`` returns ``(ok, payload_dict)``; it never raises.
+    ``handle(suffix, payload_bytes, principal)`` returns ``(ok, payload_dict)``; it never raises.
+    ``principal`` is the already verified caller (``"anonymous"`` with auth off).
     """
 
     def __init__(self, executor: JobExecutor, max_payload: int, schemas: Schemas | None = None):
@@ -78,9 +84,10 @@ class ApiHandler:
         self.max_payload = max_payload
         self.schemas = schemas or default_schemas()
 
-    def handle(self, suffix: str, payload: bytes | None) -> tuple[bool, object]:
+    def handle(self, suffix: str, payload: bytes | None,
+               principal: str = ANONYMOUS.principal) -> tuple[bool, object]:
         try:
-            return True, self._route(suffix, payload)
+            return True, self._route(suffix, payload, principal)
         except CellError as e:
             return False, e.to_dict() if _jsonable(e.detail) else {"error": e.code, "message": e.message}
         except Exception as e:  # a bug must become an error reply, not a dead callback thread
@@ -91,7 +98,7 @@ class ApiHandler:
         obj = parse_json(payload, self.max_payload, empty)
         return self.schemas.validate(schema, obj)
 
-    def _route(self, suffix: str, payload: bytes | None):
+    def _route(self, suffix: str, payload: bytes | None, principal: str):
         parts = suffix.split("/")
         if any(("*" in p or "$" in p or p == "") for p in parts):
             raise InvalidKey(f"'{suffix}': wildcard or empty chunks are not served; query a concrete key")
@@ -99,13 +106,22 @@ class ApiHandler:
         if suffix == "state":
             self._body(payload, "command_request", {})
             return self.ex.sm.snapshot()
+        if suffix == "health":
+            self._body(payload, "command_request", {})
+            return self.ex.health()
         if head == "cmd" and len(parts) == 2:
             if parts[1] not in COMMANDS:
                 raise UnknownCommand(f"unknown command '{parts[1]}' (commands: {', '.join(COMMANDS)})")
+            # the request's optional "source" is accepted for compatibility and never recorded
             self._body(payload, "command_request", {})
-            return self.ex.command(parts[1])
+            return self.ex.command(parts[1], principal=principal)
+        if suffix == "control":
+            return self.ex.set_control(self._body(payload, "control_request")["mode"], principal)
+        if suffix == "pendant/heartbeat":
+            self._body(payload, "command_request", {})
+            return self.ex.pendant_heartbeat(principal)
         if suffix == "teach":
-            return self.ex.teach(self._body(payload, "teach_request"))
+            return self.ex.teach(self._body(payload, "teach_request"), principal=principal)
         if suffix == "demos":
             self._body(payload, "command_request", {})
             return self.ex.store.list_demos()
@@ -114,7 +130,7 @@ class ApiHandler:
             return self.ex.store.get_demo(parts[1])
         if head == "jobs" and len(parts) >= 2:
             if suffix == "jobs/submit":
-                return self.ex.submit(self._body(payload, "job_submit"))
+                return self.ex.submit(self._body(payload, "job_submit"), principal=principal)
             job = parts[1]
             if _ID.match(job):
                 if len(parts) == 2:
@@ -122,7 +138,7 @@ class ApiHandler:
                     return self.ex.job_status(job)
                 if len(parts) == 3 and parts[2] == "cancel":
                     self._body(payload, "job_cancel", {})
-                    return self.ex.cancel(job)
+                    return self.ex.cancel(job, principal=principal)
                 if len(parts) == 3 and parts[2] == "result":
                     self._body(payload, "command_request", {})
                     st = self.ex.job_status(job)
@@ -142,12 +158,16 @@ def _jsonable(obj) -> bool:
 
 class ZenohApi:
     """Binds :class:`ApiHandler` to a Zenoh session: the dispatcher queryable, the liveliness
-    token ``cell/<id>/alive`` and the outbox for ``state``, ``events`` and job publications."""
+    token ``cell/<id>/alive`` and the outbox for ``state``, ``events`` and job publications.
 
-    def __init__(self, session, cell_id: str, handler: ApiHandler):
+    ``guard`` verifies each query's request proof and the principal's right to its key before
+    the handler sees it (a refusal is one error reply; the handler is not called)."""
+
+    def __init__(self, session, cell_id: str, handler: ApiHandler, guard: RequestGuard):
         self.session = session
         self.prefix = f"cell/{cell_id}"
         self.handler = handler
+        self.guard = guard
         self._queryable = None
         self._token = None
 
@@ -163,8 +183,18 @@ class ZenohApi:
         key = str(query.key_expr)
         with query:  # always dropped, even if replying fails: the querier never waits it out
             suffix = key[len(self.prefix) + 1:] if key.startswith(self.prefix + "/") else key
-            payload = query.payload
-            ok, body = self.handler.handle(suffix, None if payload is None else payload.to_bytes())
+            payload = None if query.payload is None else query.payload.to_bytes()
+            att = query.attachment
+            try:
+                caller = self.guard.check(key, suffix, payload, None if att is None else att.to_bytes())
+            except CellError as e:
+                log.warning("refused %s: %s: %s", key, e.code, e.message)
+                ok, body = False, e.to_dict()
+            except Exception as e:  # a bug in the check is a refusal, never an admitted request
+                log.error("request check on %s failed: %s", key, traceback.format_exc())
+                ok, body = False, {"error": "internal_error", "message": f"{type(e).__name__}: {str(e)[:200]}"}
+            else:
+                ok, body = self.handler.handle(suffix, payload, caller.principal)
             text = json.dumps(body)
             try:
                 if ok:

@@ -5,6 +5,7 @@ submitted through the real Zenoh API as a MES would)."""
 from __future__ import annotations
 
 import dataclasses
+import logging
 import signal
 import socket
 import sys
@@ -17,11 +18,14 @@ from typing import Callable
 from cell.errors import ConfigError
 
 from .api import ApiHandler, Outbox, ZenohApi
+from .auth import InsecureEndpoint, RequestGuard, endpoint_host, is_loopback_host
 from .config import CellConfig
 from .executor import JobExecutor
 from .stages import CellStages
 from .store import Store
 from .zconf import service_zenoh_config
+
+log = logging.getLogger("cell.service")
 
 
 def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
@@ -54,28 +58,83 @@ def build_stages(cfg: CellConfig, sim: bool) -> CellStages:
         raise
 
 
+def exposed_endpoints(cfg: CellConfig, listen: str | None, pendant_host: str | None = None) -> list[str]:
+    """The service's network doors that reach beyond loopback: the bus endpoint it listens on
+    (peer mode) or the routers it connects to (client mode), and the pendant's bind host
+    (``None``: no pendant)."""
+    out = []
+    if cfg.bus.mode == "peer":
+        endpoints = [listen or cfg.bus.listen, *cfg.bus.connect]
+    else:
+        endpoints = list(cfg.bus.connect)
+    for ep in endpoints:
+        if not is_loopback_host(endpoint_host(ep)):
+            out.append(f"bus {ep}")
+    if pendant_host is not None and not is_loopback_host(pendant_host):
+        out.append(f"pendant http://{pendant_host}")
+    return out
+
+
+def check_exposure(cfg: CellConfig, listen: str | None, pendant_host: str | None = None,
+                   insecure: bool = False, warn: bool = True) -> list[str]:
+    """No open doors by default: with ``auth.enabled`` false, refuse any door beyond loopback
+    (:class:`InsecureEndpoint`) unless ``insecure``; then log a warning (every start)."""
+    if cfg.auth.enabled:
+        return []
+    doors = exposed_endpoints(cfg, listen, pendant_host)
+    if doors and not insecure:
+        raise InsecureEndpoint(
+            f"authentication is off (auth.enabled: false) and the service would be reachable beyond "
+            f"loopback: {', '.join(doors)}. Turn auth on, listen on loopback, or pass --insecure",
+            doors=doors)
+    if doors and warn:
+        log.warning("INSECURE: authentication is off and the cell is reachable beyond loopback (%s): "
+                    "anyone on that network can command the robot", ", ".join(doors))
+    return doors
+
+
 class CellService:
-    """The running service. ``start()`` opens everything; ``close()`` releases it in order."""
+    """The running service. ``start()`` opens everything; ``close()`` releases it in order.
+
+    ``insecure``: allow listening beyond loopback with auth off (:func:`check_exposure`, a
+    warning at every start); ``pendant_host``: the pendant's bind host, checked the same way.
+    """
 
     def __init__(self, cfg: CellConfig, stages: CellStages, listen: str | None = None,
-                 db: str | Path | None = None):
+                 db: str | Path | None = None, insecure: bool = False,
+                 pendant_host: str | None = None):
         self.cfg = cfg
         self.stages = stages
         self.listen = listen or cfg.bus.listen
+        self.insecure = insecure
+        self.pendant_host = pendant_host
+        self.exposed: list[str] = []
         self.db_path = Path(db or cfg.db)
         self.session = None
         self.outbox: Outbox | None = None
         self.executor: JobExecutor | None = None
         self.api: ZenohApi | None = None
         self.store: Store | None = None
+        self._closed = False
 
     @property
     def endpoint(self) -> str:
         return self.listen
 
     def start(self) -> "CellService":
+        """Open everything; on any failure release what was opened (and the stages), then raise."""
+        try:
+            return self._start()
+        except BaseException:
+            self.close()
+            raise
+
+    def _start(self) -> "CellService":
         import zenoh
 
+        # before anything opens: a refused start leaves nothing listening
+        self.exposed = check_exposure(self.cfg, self.listen, self.pendant_host, self.insecure)
+        guard = RequestGuard(self.cfg.auth)
         self.store = Store(self.db_path)
         self.session = zenoh.open(service_zenoh_config(self.cfg.cell_id, self.cfg.bus, self.cfg.auth,
                                                        self.listen))
@@ -87,13 +146,17 @@ class CellService:
         from cell.pendant.routes import PendantRoutes  # + camera/*, objects/* for the pendant (docs/pendant.md)
 
         handler = PendantRoutes(handler, self.stages)
-        self.api = ZenohApi(self.session, self.cfg.cell_id, handler)
+        self.api = ZenohApi(self.session, self.cfg.cell_id, handler, guard)
         self.api.open()
         self.executor.start()
         self.outbox.publish("state", self.executor.sm.snapshot())
         return self
 
     def close(self) -> None:
+        """Release in order; idempotent (a failed ``start`` has already closed)."""
+        if self._closed:
+            return
+        self._closed = True
         if self.executor is not None:
             self.executor.close()
         if self.api is not None:
@@ -114,14 +177,36 @@ class CellService:
         self.close()
 
 
+def pendant_bind_host(cfg: CellConfig, pendant_port: int | None) -> str | None:
+    """The host the pendant will bind (``config/pendant.yaml`` ``host``), ``None`` if it is off."""
+    port = cfg.pendant.port if pendant_port is None else int(pendant_port)
+    if port == 0:
+        return None
+    from cell.pendant.config import load_pendant_config
+
+    return load_pendant_config().host
+
+
 def serve(cfg: CellConfig, sim: bool, listen: str | None = None, db: str | None = None,
-          once: bool = False, out: Callable[[str], None] = print, pendant_port: int | None = None) -> int:
-    """Run until SIGINT/SIGTERM (``once``: until the first job ends)."""
+          once: bool = False, out: Callable[[str], None] = print, pendant_port: int | None = None,
+          insecure: bool = False) -> int:
+    """Run until SIGINT/SIGTERM (``once``: until the first job ends).
+
+    Refuses (:class:`InsecureEndpoint`) to listen or to bind the pendant beyond loopback while
+    auth is off, unless ``insecure`` (then a warning is logged and printed at every start).
+    """
+    pendant_host = pendant_bind_host(cfg, pendant_port)
+    # refuse before any stage (camera, robot driver) is opened; CellService.start logs the warning
+    check_exposure(cfg, listen, pendant_host, insecure, warn=False)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    with CellService(cfg, build_stages(cfg, sim), listen, db) as svc:
+    with CellService(cfg, build_stages(cfg, sim), listen, db, insecure=insecure,
+                     pendant_host=pendant_host) as svc:
         ex = svc.executor
+        if svc.exposed:
+            out(f"WARNING: --insecure: authentication is off and the cell is reachable beyond loopback "
+                f"({', '.join(svc.exposed)})")
         out(f"cell {cfg.cell_id}: serving on {svc.endpoint} ({'simulated cell' if sim else 'hardware'}), "
             f"db {svc.db_path}, state {ex.sm.state}")
         from cell.pendant.server import start_for_service  # HTTP pendant, a Zenoh client (docs/pendant.md)
@@ -139,7 +224,7 @@ def serve(cfg: CellConfig, sim: bool, listen: str | None = None, db: str | None 
 
 def run_sim(cfg: CellConfig, listen: str | None = None, db: str | None = None, secure: bool = False,
             obj: str | None = None, demo: str | None = None, options: dict | None = None,
-            out: Callable[[str], None] = print) -> int:
+            out: Callable[[str], None] = print, insecure: bool = False) -> int:
     """Start the service in-process on the simulated cell, then act as a MES: connect over Zenoh,
     submit one job, print progress lines and the result. Exit code 0 iff the job succeeded."""
     from .client import CellClient
@@ -167,7 +252,7 @@ def run_sim(cfg: CellConfig, listen: str | None = None, db: str | None = None, s
     demo = demo or f"demo-{obj}"
     t0 = time.perf_counter()
     try:
-        with CellService(cfg, stages, listen, db) as svc:
+        with CellService(cfg, stages, listen, db, insecure=insecure) as svc:
             out(f"[service] cell {cfg.cell_id} on {listen} (simulated cell, db {db}"
                 f"{', user/password auth + ACL' if secure else ''})")
             with CellClient(listen, cfg.cell_id, user, password) as mes:

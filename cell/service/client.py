@@ -8,6 +8,7 @@ import threading
 import time
 from typing import Any, Callable
 
+from .auth import RequestSigner
 from .errors import RemoteError, ServiceUnavailable
 from .zconf import client_zenoh_config
 
@@ -21,7 +22,9 @@ class CellClient:
         Zenoh endpoint, e.g. ``tcp/127.0.0.1:7447``.
     cell_id : str
     user, password : str, optional
-        Zenoh user/password principal (``mes``, ``pendant``, ...) when auth is on.
+        Zenoh user/password principal (``mes``, ``pendant``, ...) when auth is on. With both
+        given, every query also carries the signed request proof of ``cell.service.auth`` (the
+        service records this user, or ``pendant:<operator>``, as the principal in its events).
     timeout : float
         Per-query timeout [s].
     retry_s : float
@@ -35,6 +38,7 @@ class CellClient:
 
         self.prefix = f"cell/{cell_id}"
         self.timeout = timeout
+        self._signer = RequestSigner(user, password) if user and password is not None else None
         deadline = time.monotonic() + retry_s
         while True:  # a client session fails at once if nothing listens yet: retry for retry_s
             try:
@@ -73,11 +77,19 @@ class CellClient:
         raise ServiceUnavailable(f"no cell '{self.prefix}' alive within {timeout} s")
 
     def query_raw(self, suffix: str, payload: bytes | str | None = None,
-                  timeout: float | None = None) -> list[tuple[bool, Any]]:
-        """All replies to one query as (ok, decoded JSON or text)."""
-        kw = {} if payload is None else {"payload": payload}
+                  timeout: float | None = None, operator: str | None = None) -> list[tuple[bool, Any]]:
+        """All replies to one query as (ok, decoded JSON or text).
+
+        ``operator`` (the pendant's logged-in operator) goes into the signed request proof; it
+        is only sent when this client has a user and password (auth on).
+        """
+        key = f"{self.prefix}/{suffix}"
+        data = payload.encode("utf-8") if isinstance(payload, str) else payload
+        kw: dict[str, Any] = {} if data is None else {"payload": data}
+        if self._signer is not None:
+            kw["attachment"] = self._signer.attachment(key, data, operator)
         out = []
-        for r in self.session.get(f"{self.prefix}/{suffix}", timeout=timeout or self.timeout, **kw):
+        for r in self.session.get(key, timeout=timeout or self.timeout, **kw):
             ok = r.ok is not None
             raw = (r.ok if ok else r.err).payload.to_bytes()
             try:
@@ -87,9 +99,10 @@ class CellClient:
             out.append((ok, body))
         return out
 
-    def query(self, suffix: str, body: Any = None, timeout: float | None = None) -> Any:
+    def query(self, suffix: str, body: Any = None, timeout: float | None = None,
+              operator: str | None = None) -> Any:
         """One query; the decoded reply, or :class:`RemoteError` carrying the service's code."""
-        replies = self.query_raw(suffix, None if body is None else json.dumps(body), timeout)
+        replies = self.query_raw(suffix, None if body is None else json.dumps(body), timeout, operator)
         if not replies:
             raise ServiceUnavailable(f"no reply on {self.prefix}/{suffix} (service down or access denied)")
         ok, data = replies[0]
@@ -111,14 +124,28 @@ class CellClient:
         return sub
 
     # --- the API -----------------------------------------------------------------------------
+    # ``operator``: the pendant's logged-in operator, recorded as ``pendant:<operator>`` (the
+    # service refuses it from any other principal); ignored with auth off.
     def state(self) -> dict:
         return self.query("state")
 
-    def command(self, name: str, reason: str | None = None) -> dict:
-        return self.query(f"cmd/{name}", {"reason": reason} if reason else None)
+    def health(self) -> dict:
+        """Workers and storage of the service (``cell/<id>/health``, any authorised reader)."""
+        return self.query("health")
 
-    def teach(self, demo: dict) -> dict:
-        return self.query("teach", demo, timeout=max(self.timeout, 30.0))
+    def command(self, name: str, reason: str | None = None, operator: str | None = None) -> dict:
+        return self.query(f"cmd/{name}", {"reason": reason} if reason else None, operator=operator)
+
+    def control(self, mode: str, operator: str | None = None) -> dict:
+        """Take the point of control: ``"local"`` (pendant) or ``"remote"`` (MES)."""
+        return self.query("control", {"mode": mode}, operator=operator)
+
+    def pendant_heartbeat(self, operator: str | None = None) -> dict:
+        """The pendant's liveness signal (about every 0.5 s while a browser event stream is open)."""
+        return self.query("pendant/heartbeat", operator=operator)
+
+    def teach(self, demo: dict, operator: str | None = None) -> dict:
+        return self.query("teach", demo, timeout=max(self.timeout, 30.0), operator=operator)
 
     def demos(self) -> list[dict]:
         return self.query("demos")
@@ -126,22 +153,24 @@ class CellClient:
     def demo(self, demo_id: str) -> dict:
         return self.query(f"demos/{demo_id}")
 
-    def submit(self, obj: str, demo: str | dict, job: str | None = None, options: dict | None = None) -> dict:
+    def submit(self, obj: str, demo: str | dict, job: str | None = None, options: dict | None = None,
+               operator: str | None = None) -> dict:
         body: dict = {"object": obj, "demo": demo}
         if job:
             body["job"] = job
         if options:
             body["options"] = options
-        return self.query("jobs/submit", body)
+        return self.query("jobs/submit", body, operator=operator)
 
     def job(self, job_id: str) -> dict:
         return self.query(f"jobs/{job_id}")
 
-    def cancel(self, job_id: str) -> dict:
-        return self.query(f"jobs/{job_id}/cancel")
+    def cancel(self, job_id: str, operator: str | None = None) -> dict:
+        return self.query(f"jobs/{job_id}/cancel", operator=operator)
 
     def run_job(self, obj: str, demo: str | dict, job: str | None = None, options: dict | None = None,
-                on_progress: Callable[[dict], None] | None = None, timeout: float = 120.0) -> dict:
+                on_progress: Callable[[dict], None] | None = None, timeout: float = 120.0,
+                operator: str | None = None) -> dict:
         """Submit and wait for the result, as a MES does: subscribe to progress and result
         first, then submit; fall back to querying the status if the result was missed."""
         import uuid
@@ -152,7 +181,7 @@ class CellClient:
         if on_progress is not None:
             subs.append(self.subscribe(f"jobs/{job}/progress", on_progress))
         try:
-            self.submit(obj, demo, job, options)
+            self.submit(obj, demo, job, options, operator=operator)
             deadline = time.monotonic() + timeout
             while time.monotonic() < deadline:
                 try:

@@ -22,10 +22,14 @@ class BusConfig:
 
 @dataclass(frozen=True)
 class AuthConfig:
-    """Zenoh user/password authentication and the access-control principals.
+    """Zenoh user/password authentication, the access-control principals and request proofs.
 
-    ``dictionary_file`` lists ``user:password`` lines accepted by the service's session;
-    ``user``/``password_file`` is the service's own principal when it connects to a router.
+    ``dictionary_file`` lists ``user:password`` lines: accepted by the service's session (peer
+    mode) and, in both modes, the keys the service verifies request proofs with
+    (``cell.service.auth``); ``user``/``password_file`` is the service's own principal when it
+    connects to a router. ``pendant_principal`` is the one user that may name an ``operator``
+    (recorded as ``pendant:<operator>``) and send ``pendant/heartbeat``. A request proof older
+    or newer than ``request_max_age_s`` [s] on the service's clock is refused (``auth_stale``).
     """
 
     enabled: bool
@@ -34,6 +38,8 @@ class AuthConfig:
     password_file: str
     command_principals: tuple[str, ...]
     read_principals: tuple[str, ...]
+    pendant_principal: str
+    request_max_age_s: float
 
 
 @dataclass(frozen=True)

@@ -109,6 +109,13 @@ class JobExecutor:
         self._closed = False
         self._thread = threading.Thread(target=self._loop, name="cell-executor", daemon=True)
         self.last_result: dict | None = None
+        # The authenticated principal of the request whose transition is being fired (set and
+        # read under the state-machine lock); None for the service's own transitions.
+        self._actor: str | None = None
+        # BUS-BRANCH PLACEHOLDER (issue 12): control mode and pendant heartbeat state for
+        # set_control/pendant_heartbeat below; the lead replaces them with core's implementation.
+        self._control = {"mode": "remote", "owner": None, "since": time.time()}
+        self._pendant_seen: dict[str, float] = {}
 
     # --- lifecycle ------------------------------------------------------------------------
     def start(self) -> None:
@@ -134,6 +141,8 @@ class JobExecutor:
                 "held": self.sm.held, "trigger": tr.trigger, "previous": tr.source}
         ev = {"kind": "transition", "t": tr.since, "job": tr.job, "trigger": tr.trigger,
               "from": tr.source, "to": tr.target, "detail": tr.detail}
+        if self._actor is not None:
+            ev["principal"] = self._actor
         # persist before publishing: whatever a client saw must survive a crash
         self.store.add_event("transition", ev, tr.job)
         self._publish("state", snap)
@@ -146,28 +155,43 @@ class JobExecutor:
         self.store.add_event(kind, ev, job)
 
     # --- API entry points -------------------------------------------------------------------
-    def command(self, name: str) -> dict:
-        """Run a PackML command; returns the command reply or raises the named refusal."""
+    def _fire_as(self, principal: str, *args, **kw) -> Transition:
+        """``sm.fire`` on behalf of a request: its transition event records ``principal``."""
         with self.sm.lock:
-            previous = self.sm.state
-            run = self._running
-            if name == "start":
-                self._begin_next_job()
-            elif name in ("stop", "abort"):
-                self.sm.check(name)
-                if run is not None:
-                    # flag first: the robot loop sees the abort before the transition is published
-                    run.control.request(name)
-                self.sm.fire(name, detail={"job": run.job} if run else {})
-            else:
-                self.sm.fire(name)
-            snap = self.sm.snapshot()
+            self._actor = principal
+            try:
+                return self.sm.fire(*args, **kw)
+            finally:
+                self._actor = None
+
+    def command(self, name: str, principal: str = "anonymous") -> dict:
+        """Run a PackML command; returns the command reply or raises the named refusal.
+
+        ``principal``: the authenticated caller, recorded in the transition event."""
+        with self.sm.lock:
+            self._actor = principal
+            try:
+                previous = self.sm.state
+                run = self._running
+                if name == "start":
+                    self._begin_next_job()
+                elif name in ("stop", "abort"):
+                    self.sm.check(name)
+                    if run is not None:
+                        # flag first: the robot loop sees the abort before the transition is published
+                        run.control.request(name)
+                    self.sm.fire(name, detail={"job": run.job} if run else {})
+                else:
+                    self.sm.fire(name)
+                snap = self.sm.snapshot()
+            finally:
+                self._actor = None
         if name in ("reset", "unhold"):
             self._wake()
         return {"ok": True, "state": snap["state"], "previous": previous, "command": name,
                 "held": snap["held"]}
 
-    def submit(self, request: dict) -> dict:
+    def submit(self, request: dict, principal: str = "anonymous") -> dict:
         """Accept a validated ``job_submit`` request; returns the ``job_accept`` reply."""
         obj = request["object"]
         if obj not in self.stages.objects():
@@ -194,11 +218,11 @@ class JobExecutor:
                 raise QueueFull(f"{self.cfg.max_queue} jobs already queued")
         rec, created = self.store.submit_job(job_id, obj, demo_ref, canonical)
         if created:
-            self.event("job", "accepted", job_id, status="queued")
+            self.event("job", "accepted", job_id, status="queued", principal=principal)
             self._wake()
         return {"ok": True, "job": job_id, "status": rec.status, "duplicate": not created}
 
-    def cancel(self, job_id: str) -> dict:
+    def cancel(self, job_id: str, principal: str = "anonymous") -> dict:
         with self.sm.lock:
             rec = self.store.get_job(job_id)
             if rec.status in FINAL_STATUSES:
@@ -209,18 +233,19 @@ class JobExecutor:
                           "error": None, "message": "cancelled before it started"}
                 self.store.update_job(job_id, result=result)
                 self._publish(f"jobs/{job_id}/result", result)
-                self.event("job", "cancelled", job_id, status="cancelled")
+                self.event("job", "cancelled", job_id, status="cancelled", principal=principal)
                 return {"ok": True, "job": job_id, "status": "cancelled"}
             run = self._running
             if run is not None and run.job == job_id:
                 run.control.request("cancel")
+                self.event("job", "cancel requested", job_id, status="running", principal=principal)
             return {"ok": True, "job": job_id, "status": "running"}
 
     def job_status(self, job_id: str) -> dict:
         rec = self.store.get_job(job_id)
         return {**rec.status_dict(), "result": rec.result}
 
-    def teach(self, demo: dict) -> dict:
+    def teach(self, demo: dict, principal: str = "anonymous") -> dict:
         """Teach request (validated ``teach_request``): idle -> teach -> idle; returns the reply."""
         demo_id = demo.get("id") or f"demo-{uuid.uuid4().hex[:10]}"
         if self.store.has_demo(demo_id):
@@ -229,18 +254,45 @@ class JobExecutor:
                 return {"ok": True, "demo": demo_id, "object": old["object"], "kind": old["kind"],
                         "created": old["created"], "skill": old["skill"]}
             raise DemoExists(f"demo id '{demo_id}' is taken by a different demonstration", demo=demo_id)
-        self.sm.fire("teach", job=None, detail={"demo": demo_id})
+        self._fire_as(principal, "teach", job=None, detail={"demo": demo_id})
         ctx = StageContext(demo_id, lambda f, m: None)
         try:
             skill = self.stages.teach(demo, ctx)
         except BaseException as e:
-            self.sm.fire("end", expect="teach", detail={"demo": demo_id, "error": getattr(e, "code", "error")})
+            self._fire_as(principal, "end", expect="teach",
+                          detail={"demo": demo_id, "error": getattr(e, "code", "error")})
             raise
         row = self.store.add_demo(demo_id, demo["object"], demo["kind"], demo, skill)
-        self.sm.fire("next", to="idle", expect="teach", detail={"demo": demo_id})
+        self._fire_as(principal, "next", to="idle", expect="teach", detail={"demo": demo_id})
         self._wake()
         return {"ok": True, "demo": demo_id, "object": row["object"], "kind": row["kind"],
                 "created": row["created"], "skill": skill}
+
+    # --- BUS-BRANCH PLACEHOLDERS (issue 12) ------------------------------------------------------
+    # Thin stand-ins so the bus routing of ``control``, ``pendant/heartbeat`` and ``health`` is
+    # testable on the bus branch. The lead replaces all three with the core helper's versions
+    # (control ownership rules, pendant-loss watchdog, worker/storage supervision).
+    def set_control(self, mode: str, principal: str) -> dict:
+        """PLACEHOLDER: record the control mode and its owner; no ownership rules enforced."""
+        with self.sm.lock:
+            self._control = {"mode": mode, "owner": principal, "since": time.time()}
+            return {"ok": True, "control": dict(self._control)}
+
+    def pendant_heartbeat(self, principal: str) -> dict:
+        """PLACEHOLDER: remember when ``principal`` last sent a heartbeat; no watchdog."""
+        now = time.time()
+        self._pendant_seen[principal] = now
+        return {"ok": True, "principal": principal, "t": now}
+
+    def health(self) -> dict:
+        """PLACEHOLDER: executor thread liveness and a trivial storage probe."""
+        try:
+            self.store.count_queued()
+            storage = {"ok": True, "error": None}
+        except Exception as e:  # the probe's failure is the answer, not an error reply
+            storage = {"ok": False, "error": f"{type(e).__name__}: {e}"}
+        return {"workers": {"executor": {"alive": self._thread.is_alive()}}, "storage": storage,
+                "state": self.sm.snapshot()["state"]}
 
     def ensure_demo(self, demo: dict) -> None:
         """Store a built-in demo at start-up (no state change) if it is not there yet."""

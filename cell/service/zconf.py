@@ -1,6 +1,13 @@
 """Zenoh session configurations: the service's (listen or connect, auth, access control) and a
 client's. Key expressions the access-control rules name are built from the cell id here, in one
-place, so the ACL and the API cannot drift apart.
+place, so the ACL, the service's own authorisation check and the API cannot drift apart.
+
+Key classes (suffixes under ``cell/<id>/``; ``*`` is one chunk):
+
+- :data:`COMMAND_SUFFIXES`: queries that command the cell or the robot (command principals).
+- :data:`READ_SUFFIXES`: queries that only read (read and command principals).
+- Publications (``state``, ``events``, ``jobs/*/progress``, ``jobs/*/result``) and the
+  liveliness token ``alive``: put/declared by the service only; anyone authorised subscribes.
 """
 
 from __future__ import annotations
@@ -13,46 +20,95 @@ from cell.errors import ConfigError
 
 from .config import AuthConfig, BusConfig
 
+COMMAND_SUFFIXES = ("cmd/*", "jobs/submit", "jobs/*/cancel", "teach", "control", "pendant/heartbeat")
+READ_SUFFIXES = ("state", "health", "demos", "demos/*", "jobs/*", "jobs/*/result",
+                 # the pendant's read keys (cell/pendant/routes.py)
+                 "objects", "objects/*/model", "camera/image", "camera/hand")
+
+# Every message type of eclipse-zenoh 1.x's access control (zenoh-config AclMessage).
+ALL_MESSAGES = ("put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
+                "liveliness_token", "liveliness_query", "declare_liveliness_subscriber")
+
 
 def command_keys(cell_id: str) -> list[str]:
     """Keys whose queries command the cell or the robot (pendant and MES only)."""
-    p = f"cell/{cell_id}"
-    return [f"{p}/cmd/*", f"{p}/jobs/submit", f"{p}/jobs/*/cancel", f"{p}/teach"]
+    return [f"cell/{cell_id}/{s}" for s in COMMAND_SUFFIXES]
 
 
-def acl_config(cell_id: str, auth: AuthConfig) -> dict:
-    """Zenoh 1.x ``access_control`` section.
+def read_keys(cell_id: str) -> list[str]:
+    """Keys any authorised principal may query."""
+    return [f"cell/{cell_id}/{s}" for s in READ_SUFFIXES]
 
-    Default deny. Command principals may do everything under ``cell/<id>/**``; read principals
-    may query and subscribe there, but an explicit deny on :func:`command_keys` wins (Zenoh gives
-    deny rules precedence), because ``jobs/*`` also matches ``jobs/submit``.
+
+def _matches(pattern: str, suffix: str) -> bool:
+    p, s = pattern.split("/"), suffix.split("/")
+    return len(p) == len(s) and all(a == "*" or a == b for a, b in zip(p, s))
+
+
+def key_class(suffix: str) -> str | None:
+    """``"command"``, ``"read"`` or ``None`` (not served) for a concrete key suffix.
+
+    ``jobs/submit`` also matches ``jobs/*``: command patterns are tried first.
+    """
+    if any(_matches(p, suffix) for p in COMMAND_SUFFIXES):
+        return "command"
+    if any(_matches(p, suffix) for p in READ_SUFFIXES):
+        return "read"
+    return None
+
+
+def _rule(rid: str, flow: str, messages, keys) -> dict:
+    return {"id": rid, "permission": "allow", "flows": [flow], "messages": list(messages),
+            "key_exprs": list(keys)}
+
+
+def acl_config(cell_id: str, auth: AuthConfig, service_principal: str | None = None) -> dict:
+    """Zenoh 1.x ``access_control`` section, least privilege, default deny.
+
+    Flows are those of the instance applying the ACL (the service's peer session, or the
+    zenohd router): ``ingress`` = from the remote principal, ``egress`` = to it.
+
+    - Readers may declare subscribers and liveliness subscribers, send liveliness queries and
+      queries on :func:`read_keys`; they receive puts, the liveliness token, and replies on the
+      read keys. Nothing they put, declare as queryable or as liveliness token, and no reply
+      they send, enters.
+    - Commanders additionally query and get replies on :func:`command_keys`.
+    - ``service_principal`` (router only; in peer mode the service is the local session, which
+      the ACL does not filter): every message type under ``cell/<id>/**``.
+
+    Default deny, so a key no rule names, or a wildcard query broader than a rule's key (Zenoh
+    applies a rule only to message keys its key expression includes), is denied. One explicit
+    deny for readers (deny wins over allow): the read key ``jobs/*`` includes ``jobs/submit``.
     """
     p = f"cell/{cell_id}"
-    every = ["put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
-             "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"]
-    return {
-        "enabled": True,
-        "default_permission": "deny",
-        "rules": [
-            {"id": "cell-all", "permission": "allow", "flows": ["ingress", "egress"],
-             "messages": every, "key_exprs": [f"{p}/**"]},
-            {"id": "cell-read", "permission": "allow", "flows": ["ingress", "egress"],
-             "messages": ["query", "reply", "declare_subscriber", "put", "delete", "declare_queryable",
-                          "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"],
-             "key_exprs": [f"{p}/**"]},
-            {"id": "cell-no-command", "permission": "deny", "flows": ["ingress", "egress"],
-             "messages": ["query", "reply"], "key_exprs": command_keys(cell_id)},
-        ],
-        "subjects": [
-            {"id": "commanders", "usernames": list(auth.command_principals)},
-            *([{"id": "readers", "usernames": list(auth.read_principals)}] if auth.read_principals else []),
-        ],
-        "policies": [
-            {"rules": ["cell-all"], "subjects": ["commanders"]},
-            *([{"rules": ["cell-read", "cell-no-command"], "subjects": ["readers"]}]
-              if auth.read_principals else []),
-        ],
-    }
+    everything = [f"{p}/**"]
+    listen_in = ["declare_subscriber", "liveliness_query", "declare_liveliness_subscriber"]
+    rules = [
+        _rule("listen-in", "ingress", listen_in, everything),
+        _rule("listen-out", "egress", ["put", "delete", "liveliness_token"], everything),
+        _rule("read-in", "ingress", ["query"], read_keys(cell_id)),
+        _rule("read-out", "egress", ["reply"], read_keys(cell_id)),
+        _rule("command-in", "ingress", ["query"], command_keys(cell_id)),
+        _rule("command-out", "egress", ["reply"], command_keys(cell_id)),
+        {"id": "no-command", "permission": "deny", "flows": ["ingress", "egress"],
+         "messages": ["query", "reply"], "key_exprs": command_keys(cell_id)},
+    ]
+    subjects = [{"id": "commanders", "usernames": list(auth.command_principals)}]
+    policies = [{"id": "commanders", "rules": ["listen-in", "listen-out", "read-in", "read-out",
+                                               "command-in", "command-out"],
+                 "subjects": ["commanders"]}]
+    if auth.read_principals:
+        subjects.append({"id": "readers", "usernames": list(auth.read_principals)})
+        policies.append({"id": "readers", "rules": ["listen-in", "listen-out", "read-in", "read-out",
+                                                    "no-command"],
+                         "subjects": ["readers"]})
+    if service_principal:
+        rules.append({"id": "service-all", "permission": "allow", "flows": ["ingress", "egress"],
+                      "messages": list(ALL_MESSAGES), "key_exprs": everything})
+        subjects.append({"id": "service", "usernames": [service_principal]})
+        policies.append({"id": "service", "rules": ["service-all"], "subjects": ["service"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
 
 
 def _base(mode: str, multicast: bool):
