@@ -260,3 +260,22 @@ def test_docker_router_acl_is_the_generated_one():
     assert subjects["service"] == ["cell"]
     deny = [r for r in router["rules"] if r["permission"] == "deny"]
     assert len(deny) == 1 and set(deny[0]["key_exprs"]) == set(command_keys("cell1"))
+
+
+def test_queriers_keep_getting_replies(cell):
+    """A client that declares a querier registers an interest in queryables; the ACL lets the
+    service's queryable declaration out, otherwise the client learns of no queryable and drops
+    every query after the first locally (seen with egress declare_queryable denied)."""
+    key = f"{P}/state"
+    for user in ("mes", "viewer"):
+        with connect(cell.svc, user, cell.pw[user]) as c:
+            querier = c.session.declare_querier(key, timeout=5.0)
+            try:
+                _settle()
+                for _ in range(5):
+                    got = list(querier.get(attachment=c._signer.attachment(key, None)))
+                    assert len(got) == 1 and got[0].ok is not None, (user, got)
+                    got = list(c.session.get(key, timeout=5.0, attachment=c._signer.attachment(key, None)))
+                    assert len(got) == 1 and got[0].ok is not None, (user, got)
+            finally:
+                querier.undeclare()

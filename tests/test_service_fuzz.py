@@ -31,6 +31,9 @@ TARGETS = {
     "jobs/fz": ("command_request", {}),
     "jobs/fz/cancel": ("job_cancel", {"reason": "r"}),
     "jobs/fz/result": ("command_request", {}),
+    "health": ("command_request", {}),
+    "control": ("control_request", {"mode": "local", "reason": "r"}),
+    "pendant/heartbeat": ("command_request", {}),
 }
 
 JUNK_VALUES = [None, True, -1, 0, 1e308, -1e308, 10**30, 0.5, "", "x" * 600, "a/b", "*", [], [1, 2],
@@ -123,3 +126,58 @@ def test_fuzz_every_query_key(cell):
     assert svc.store.queued_jobs() == [] and svc.store.list_demos() == demos0
     assert np.array_equal(svc.stages.robot.joints(), q0) and svc.stages.robot.model.commands == []
     print(f"fuzz: {total} malformed queries in {elapsed:.1f} s ({total / elapsed:.0f}/s)")
+
+
+def test_fuzz_request_proofs(tmp_path):
+    """With auth on: malformed, truncated, mutated and re-signed-wrong request proofs on a
+    command key each get exactly one auth_* error reply; nothing changes."""
+    from cell.service.auth import RequestSigner
+    from cell.service.zconf import write_credentials
+
+    pw = write_credentials(tmp_path / "creds", ["mes", "pendant", "viewer"])
+    svc = start_service(make_config(tmp_path, enabled=True,
+                                    dictionary_file=str(tmp_path / "creds" / "credentials.txt")))
+    try:
+        c = connect(svc, "mes", pw["mes"])
+        rng = random.Random(1)
+        key = "cell/cell1/cmd/hold"
+        good = json.loads(RequestSigner("mes", pw["mes"]).attachment(key, None))
+        proofs: list[bytes] = []
+        n = max(200, PER_KEY // 10)
+        while len(proofs) < n:
+            kind = rng.randrange(5)
+            if kind == 0:
+                p = rng.randbytes(rng.randrange(0, 300))
+            elif kind == 1:
+                t = json.dumps(good).encode()
+                p = t[: rng.randrange(0, len(t))]
+            elif kind == 2:
+                p = json.dumps(_mutate(good, rng)).encode()
+            elif kind == 3:  # a well-formed proof by the wrong key, user or field type
+                f = dict(good, nonce=f"{rng.getrandbits(128):032x}")
+                f[rng.choice(["sig", "user", "ts_ms", "operator"])] = rng.choice(
+                    ["0" * 64, "viewer", str(f["ts_ms"]), 1.5, "pendant", None])
+                p = json.dumps(f).encode()
+            else:
+                p = b"x" * rng.randrange(1025, 5000)
+            proofs.append(p)
+        codes: dict[str, int] = {}
+        not_one = 0
+        querier = c.session.declare_querier(key, timeout=10.0)
+        for i in range(0, len(proofs), 32):
+            pending = [querier.get(attachment=p) if p else querier.get() for p in proofs[i:i + 32]]
+            for h in pending:
+                got = list(h)
+                not_one += len(got) != 1
+                for r in got:
+                    assert r.ok is None, "a malformed proof was accepted"
+                    code = json.loads(r.err.payload.to_bytes())["error"]
+                    codes[code] = codes.get(code, 0) + 1
+        querier.undeclare()
+        assert not_one == 0
+        assert set(codes) <= {"auth_required", "auth_invalid", "auth_stale", "auth_replayed"}, codes
+        assert sum(codes.values()) == n
+        assert c.state()["state"] == "idle" and svc.executor.sm.held is False
+        c.close()
+    finally:
+        svc.close()

@@ -85,7 +85,10 @@ def acl_config(cell_id: str, auth: AuthConfig, service_principal: str | None = N
     listen_in = ["declare_subscriber", "liveliness_query", "declare_liveliness_subscriber"]
     rules = [
         _rule("listen-in", "ingress", listen_in, everything),
-        _rule("listen-out", "egress", ["put", "delete", "liveliness_token"], everything),
+        # the service's queryable declaration goes out too: a client that declared a querier
+        # (an interest in queryables) otherwise learns of none and drops its queries locally
+        _rule("listen-out", "egress", ["put", "delete", "liveliness_token", "declare_queryable"],
+              everything),
         _rule("read-in", "ingress", ["query"], read_keys(cell_id)),
         _rule("read-out", "egress", ["reply"], read_keys(cell_id)),
         _rule("command-in", "ingress", ["query"], command_keys(cell_id)),
