@@ -218,3 +218,27 @@ def test_bench_service_smoke(tmp_path):
     assert data["compute_per_job_ms"]["succeeded"] == 2
     assert data["state_query_ms"]["p50"] < 5.0
     assert rc in (0, 1)
+
+
+def test_health_control_and_heartbeat_keys(cell):
+    """The keys added by issue 12 are routed: health (schema health.json), control (payload
+    schema control_request.json, bad modes refused by name) and pendant/heartbeat; with auth
+    off every caller is recorded as ``anonymous``."""
+    svc, c = cell
+    schemas = default_schemas()
+    h = c.health()
+    schemas.validate("health", h)
+    assert h["workers"]["executor"]["alive"] is True and h["storage"] == {"ok": True, "error": None}
+    for body in ({}, {"mode": "manual"}, {"mode": "local", "extra": 1}):
+        with pytest.raises(RemoteError) as e:
+            c.query("control", body)
+        assert e.value.code == "invalid_payload", body
+    r = c.control("local")
+    assert r["control"]["mode"] == "local" and r["control"]["owner"] == "anonymous"
+    assert c.pendant_heartbeat()["principal"] == "anonymous"
+    for key in ("health", "control", "pendant/heartbeat"):
+        assert len(c.query_raw(key, "{}")) == 1, key
+    c.command("stop")
+    c.command("reset")
+    ev = [e["payload"] for e in svc.store.events() if e["kind"] == "transition"][-2:]
+    assert [(e["trigger"], e["principal"]) for e in ev] == [("stop", "anonymous"), ("reset", "anonymous")]

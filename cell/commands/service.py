@@ -1,5 +1,5 @@
 """`cell` subcommands of the service area: the service itself (`serve`, `run-sim`) and the
-clients that speak its Zenoh API (`state`, `cmd`, `teach`, `demos`, `job ...`)."""
+clients that speak its Zenoh API (`state`, `health`, `cmd`, `control`, `teach`, `demos`, `job ...`)."""
 
 from __future__ import annotations
 
@@ -76,6 +76,15 @@ def add_parser(sub) -> None:
     p.add_argument("command", choices=["start", "stop", "abort", "reset", "hold", "unhold"])
     p.add_argument("--reason")
     p.set_defaults(func=lambda a: (_print(_with(a, lambda c: c.command(a.command, a.reason))), 0)[1])
+
+    p = sub.add_parser("health", help="query the service's workers and storage")
+    _client_args(p)
+    p.set_defaults(func=lambda a: (_print(_with(a, lambda c: c.health())), 0)[1])
+
+    p = sub.add_parser("control", help="take the point of control: local (pendant) or remote (MES)")
+    _client_args(p)
+    p.add_argument("mode", choices=["local", "remote"])
+    p.set_defaults(func=lambda a: (_print(_with(a, lambda c: c.control(a.mode))), 0)[1])
 
     p = sub.add_parser("teach", help="teach a demonstration (JSON file, schema docs/schemas/teach_request.json)")
     _client_args(p)
