@@ -279,3 +279,13 @@ def test_queriers_keep_getting_replies(cell):
                     assert len(got) == 1 and got[0].ok is not None, (user, got)
             finally:
                 querier.undeclare()
+
+
+def test_empty_principal_lists_get_no_wildcard_subject(tmp_path):
+    """Zenoh reads a subject without usernames as 'every instance': an empty principal list
+    must leave no subject behind, not one that matches everybody."""
+    cfg = make_config(tmp_path, enabled=True, command_principals=(), read_principals=())
+    acl = acl_config(cfg.cell_id, cfg.auth)
+    assert acl["subjects"] == [] and acl["policies"] == []
+    acl = acl_config(cfg.cell_id, dataclasses.replace(cfg.auth, read_principals=("viewer",)))
+    assert [s["usernames"] for s in acl["subjects"]] == [["viewer"]]

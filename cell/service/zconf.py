@@ -96,10 +96,15 @@ def acl_config(cell_id: str, auth: AuthConfig, service_principal: str | None = N
         {"id": "no-command", "permission": "deny", "flows": ["ingress", "egress"],
          "messages": ["query", "reply"], "key_exprs": command_keys(cell_id)},
     ]
-    subjects = [{"id": "commanders", "usernames": list(auth.command_principals)}]
-    policies = [{"id": "commanders", "rules": ["listen-in", "listen-out", "read-in", "read-out",
-                                               "command-in", "command-out"],
-                 "subjects": ["commanders"]}]
+    # A subject without usernames would match every instance (Zenoh reads an omitted list as a
+    # wildcard): an empty principal list gets no subject at all.
+    subjects: list[dict] = []
+    policies: list[dict] = []
+    if auth.command_principals:
+        subjects.append({"id": "commanders", "usernames": list(auth.command_principals)})
+        policies.append({"id": "commanders", "rules": ["listen-in", "listen-out", "read-in", "read-out",
+                                                       "command-in", "command-out"],
+                         "subjects": ["commanders"]})
     if auth.read_principals:
         subjects.append({"id": "readers", "usernames": list(auth.read_principals)})
         policies.append({"id": "readers", "rules": ["listen-in", "listen-out", "read-in", "read-out",
