@@ -281,11 +281,17 @@ def test_queriers_keep_getting_replies(cell):
                 querier.undeclare()
 
 
-def test_empty_principal_lists_get_no_wildcard_subject(tmp_path):
-    """Zenoh reads a subject without usernames as 'every instance': an empty principal list
-    must leave no subject behind, not one that matches everybody."""
+def test_empty_principal_lists_get_no_subject(tmp_path):
+    """An empty principal list leaves no subject behind: Zenoh refuses an empty ``usernames``
+    list (and would read an omitted one as 'every instance'); the generated config loads."""
+    import zenoh
+
     cfg = make_config(tmp_path, enabled=True, command_principals=(), read_principals=())
     acl = acl_config(cfg.cell_id, cfg.auth)
     assert acl["subjects"] == [] and acl["policies"] == []
+    zenoh.Config().insert_json5("access_control", json.dumps(acl))  # accepted
+    with pytest.raises(zenoh.ZError, match="empty"):
+        zenoh.Config().insert_json5("access_control", json.dumps(
+            {**acl, "subjects": [{"id": "s", "usernames": []}]}))
     acl = acl_config(cfg.cell_id, dataclasses.replace(cfg.auth, read_principals=("viewer",)))
     assert [s["usernames"] for s in acl["subjects"]] == [["viewer"]]

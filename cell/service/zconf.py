@@ -96,8 +96,8 @@ def acl_config(cell_id: str, auth: AuthConfig, service_principal: str | None = N
         {"id": "no-command", "permission": "deny", "flows": ["ingress", "egress"],
          "messages": ["query", "reply"], "key_exprs": command_keys(cell_id)},
     ]
-    # A subject without usernames would match every instance (Zenoh reads an omitted list as a
-    # wildcard): an empty principal list gets no subject at all.
+    # An empty principal list gets no subject at all: eclipse-zenoh 1.10 refuses an empty
+    # ``usernames`` list ("Given collection was empty"), and an omitted one is a wildcard.
     subjects: list[dict] = []
     policies: list[dict] = []
     if auth.command_principals:
