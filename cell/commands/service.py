@@ -1,5 +1,5 @@
 """`cell` subcommands of the service area: the service itself (`serve`, `run-sim`) and the
-clients that speak its Zenoh API (`state`, `cmd`, `teach`, `demos`, `job ...`)."""
+clients that speak its Zenoh API (`state`, `health`, `cmd`, `control`, `teach`, `demos`, `job ...`)."""
 
 from __future__ import annotations
 
@@ -45,6 +45,9 @@ def add_parser(sub) -> None:
     p.add_argument("--db", help="SQLite file (overrides db)")
     p.add_argument("--once", action="store_true", help="exit after the first job ends (0 iff it succeeded)")
     p.add_argument("--pendant-port", type=int, help="teach pendant HTTP port (overrides pendant.port; 0 = off)")
+    p.add_argument("--insecure", action="store_true",
+                   help="allow listening (bus or pendant) beyond loopback with auth.enabled false; "
+                        "logs a warning at every start (default: refused, insecure_endpoint)")
     p.set_defaults(func=_serve)
 
     p = sub.add_parser("run-sim", help="start the service on the simulated cell and run one job "
@@ -59,6 +62,8 @@ def add_parser(sub) -> None:
     p.add_argument("--object", choices=sorted(PARTS), help="built-in part on the sim table (default sim.object)")
     p.add_argument("--demo", help="stored demo id (default the built-in demo)")
     p.add_argument("--robot", choices=["sim", "stream_motion"], help="override sim.robot")
+    p.add_argument("--insecure", action="store_true",
+                   help="allow a --listen beyond loopback without --secure (warning at start)")
     p.set_defaults(func=_run_sim)
 
     p = sub.add_parser("state", help="query the cell state")
@@ -71,6 +76,15 @@ def add_parser(sub) -> None:
     p.add_argument("command", choices=["start", "stop", "abort", "reset", "hold", "unhold"])
     p.add_argument("--reason")
     p.set_defaults(func=lambda a: (_print(_with(a, lambda c: c.command(a.command, a.reason))), 0)[1])
+
+    p = sub.add_parser("health", help="query the service's workers and storage")
+    _client_args(p)
+    p.set_defaults(func=lambda a: (_print(_with(a, lambda c: c.health())), 0)[1])
+
+    p = sub.add_parser("control", help="take the point of control: local (pendant) or remote (MES)")
+    _client_args(p)
+    p.add_argument("mode", choices=["local", "remote"])
+    p.set_defaults(func=lambda a: (_print(_with(a, lambda c: c.control(a.mode))), 0)[1])
 
     p = sub.add_parser("teach", help="teach a demonstration (JSON file, schema docs/schemas/teach_request.json)")
     _client_args(p)
@@ -111,7 +125,8 @@ def _with(args, fn):
 def _serve(args) -> int:
     from cell.service.app import serve
 
-    return serve(_config(args), args.sim, args.listen, args.db, args.once, pendant_port=args.pendant_port)
+    return serve(_config(args), args.sim, args.listen, args.db, args.once, pendant_port=args.pendant_port,
+                 insecure=args.insecure)
 
 
 def _run_sim(args) -> int:
@@ -125,7 +140,7 @@ def _run_sim(args) -> int:
     if args.object:  # the simulated cell holds one part: put that one on the table
         cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, object=args.object))
     return run_sim(cfg, args.listen, args.db, args.secure, args.object, args.demo,
-                   out=lambda s: print(s, flush=True))
+                   out=lambda s: print(s, flush=True), insecure=args.insecure)
 
 
 def _state(args) -> int:
