@@ -17,6 +17,7 @@ COMMAND_MODULES = [
     "cell.commands.motion",
     "cell.commands.perception",
     "cell.commands.service",
+    "cell.commands.pendant",
 ]
 
 

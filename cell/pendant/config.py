@@ -21,15 +21,34 @@ class ViewSettings:
 
 
 @dataclass(frozen=True)
+class LoginSettings:
+    """Operator login of the pendant (``login`` in ``config/pendant.yaml``)."""
+
+    enabled: bool
+    users_file: str  # password file (one ``name:scrypt$n$r$p$salt$hash`` line per user); relative to the cwd
+    session_max_age_s: int
+    cookie_name: str
+    min_password_length: int
+    scrypt_n: int  # hashlib.scrypt cost parameters for new entries (each entry stores its own)
+    scrypt_r: int
+    scrypt_p: int
+
+
+@dataclass(frozen=True)
 class PendantSettings:
     """``config/pendant.yaml``: every key is required (the values live in the YAML)."""
 
     host: str
+    allowed_hosts: tuple[str, ...]  # Host header names (without port) the server answers
     zenoh_timeout_s: float
     teach_timeout_s: float
     sse_keepalive_s: float
+    stream_user_timeout_s: float
     max_body_bytes: int
+    max_connections: int
     max_drafts: int
+    heartbeat_interval_s: float
+    login: LoginSettings
     teach: TeachSettings
     view: ViewSettings
 

@@ -39,3 +39,77 @@ class NoCamera(PendantError):
 
 class JobAlreadyRunning(PendantError):
     code = "job_already_running"
+
+
+# --- HTTP security (docs/pendant.md "Security"); the HTTP status is part of the class --------
+class LoginRequired(PendantError):
+    """No valid session: log in first (``/login``)."""
+
+    code = "login_required"
+    status = 401
+
+
+class LoginFailed(PendantError):
+    """Unknown user or wrong password (the two are not told apart)."""
+
+    code = "login_failed"
+    status = 401
+
+
+class CsrfRejected(PendantError):
+    """A state-changing request without this session's CSRF token (header ``X-CSRF-Token``)."""
+
+    code = "csrf_rejected"
+    status = 403
+
+
+class ForeignOrigin(PendantError):
+    """The request's ``Origin`` is not the page's own origin (or a state-changing request has none)."""
+
+    code = "foreign_origin"
+    status = 403
+
+
+class ForeignHost(PendantError):
+    """The ``Host`` header is not in ``allowed_hosts`` (DNS rebinding)."""
+
+    code = "foreign_host"
+    status = 403
+
+
+class BadContentLength(PendantError):
+    """A body request with a missing, negative or malformed ``Content-Length`` (or chunked)."""
+
+    code = "bad_content_length"
+    status = 400
+
+
+class BodyTooLarge(PendantError):
+    """A request body over ``max_body_bytes``, by its header or while it is read."""
+
+    code = "body_too_large"
+    status = 413
+
+
+class UnsupportedMediaType(PendantError):
+    """A request body that is not ``application/json``."""
+
+    code = "unsupported_media_type"
+    status = 415
+
+
+class MethodNotAllowed(PendantError):
+    code = "method_not_allowed"
+    status = 405
+
+
+class InsecureBind(PendantError):
+    """The pendant would listen beyond loopback with its login turned off (needs ``insecure``)."""
+
+    code = "insecure_bind"
+
+
+class UserFileError(PendantError):
+    """The pendant's password file is unreadable or malformed, or an entry is refused."""
+
+    code = "pendant_user_file"

@@ -1,33 +1,33 @@
-"""The pendant's HTTP server: static page + a small JSON/SSE API, every handler a Zenoh client of
+"""The pendant's server: static page + a small JSON/SSE API, every handler a Zenoh client of
 the cell service (``cell/<id>/...``), exactly as the MES is. The page never reaches the state
 machine; the service stays the one source of truth for commands and state.
 
-Standard library only (``http.server.ThreadingHTTPServer``). The page's JavaScript is our own
-(``static/``) plus plotly.js served from the installed ``plotly`` package at run time.
-API: ``docs/pendant.md``.
+HTTP is Starlette on uvicorn (``web.py``: routes, login, CSRF, Origin/Host and body checks,
+server-sent events); this module holds the pendant's logic (:class:`PendantApp`) and runs the
+server on its own thread (:class:`PendantServer`). The page's JavaScript is our own (``static/``)
+plus plotly.js served from the installed ``plotly`` package at run time. API: ``docs/pendant.md``.
 """
 
 from __future__ import annotations
 
 import base64
+import ipaddress
 import json
 import logging
-import queue
 import re
+import socket
 import threading
 import time
 import uuid
 from collections import OrderedDict
 from http import HTTPStatus
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any, Callable
-from urllib.parse import unquote, urlsplit
 
 from cell.errors import CellError
 
 from .config import PendantSettings, load_pendant_config
-from .errors import BadRequest, JobAlreadyRunning, NothingSelected, UnknownDraft
+from .errors import BadRequest, InsecureBind, JobAlreadyRunning, NothingSelected, UnknownDraft
 
 log = logging.getLogger("cell.pendant")
 
@@ -36,8 +36,6 @@ _ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 COMMANDS = ("start", "stop", "abort", "reset", "hold", "unhold")
 JOB_STATES = ("teach", "localise", "plan", "escape", "execute", "post_rotate")
 FINAL = ("succeeded", "failed", "aborted", "cancelled", "interrupted")
-_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
-          ".css": "text/css; charset=utf-8", ".png": "image/png", ".svg": "image/svg+xml"}
 
 
 def plotly_js_path() -> Path:
@@ -98,6 +96,10 @@ def plain_message(code: str, message: str = "", detail: dict | None = None) -> s
         "job_finished": "That job has already finished.",
         "service_unavailable": "The cell service does not answer. Check that it is running and connected.",
         "no_camera": "This cell has no camera picture for the pendant.",
+        "not_in_control": "Another station has control of the cell. Take control first (or ask the MES to release it).",
+        "login_required": "You are not logged in (or your login expired). Log in again.",
+        "login_failed": "Unknown user or wrong password.",
+        "csrf_rejected": "The request was refused (its security token is missing or stale). Reload the page.",
     }
     if code in fixed:
         return fixed[code]
@@ -114,9 +116,44 @@ def plain_message(code: str, message: str = "", detail: dict | None = None) -> s
     return message or code.replace("_", " ")
 
 
+class Listener:
+    """One open browser event stream: an asyncio queue on the HTTP server's event loop, fed from
+    Zenoh's callback threads through ``call_soon_threadsafe``."""
+
+    def __init__(self, loop, operator: str | None, maxsize: int = 1000):
+        import asyncio
+
+        self.loop = loop
+        self.operator = operator
+        self.queue: asyncio.Queue = asyncio.Queue(maxsize=maxsize)
+
+    def offer(self, item: tuple[str, Any]) -> None:
+        """Thread-safe; a stalled tab drops publications rather than hold up the others."""
+        def put():
+            import asyncio
+
+            if item[0] == "bye":  # the end always gets through
+                while not self.queue.empty():
+                    self.queue.get_nowait()
+            try:
+                self.queue.put_nowait(item)
+            except asyncio.QueueFull:
+                pass
+
+        try:
+            self.loop.call_soon_threadsafe(put)
+        except RuntimeError:  # the server's loop is gone: nobody listens any more
+            pass
+
+
 class PendantApp:
     """The pendant's logic, between HTTP and Zenoh. One Zenoh client session (``CellClient``);
-    publications fan out to every open event stream.
+    publications fan out to every open event stream. Every commanding call names the logged-in
+    operator (``operator=``: the service records ``pendant:<operator>`` as the principal).
+
+    While at least one event stream of a logged-in operator is open, a heartbeat thread calls
+    ``client.pendant_heartbeat(operator)`` every ``heartbeat_interval_s`` for each such operator;
+    with no stream open it sends nothing, so the service sees the pendant as lost.
 
     Parameters
     ----------
@@ -135,12 +172,15 @@ class PendantApp:
         self.planner = load_planner_config()
         self._lock = threading.Lock()  # listeners and drafts; never held across a Zenoh call
         self._run_lock = threading.Lock()  # one submission at a time; never taken in callbacks
-        self._listeners: set[queue.Queue] = set()
+        self._listeners: set[Listener] = set()
         self._drafts: OrderedDict[str, Any] = OrderedDict()
         self._models: dict[str, tuple[dict, Any]] = {}
         self._active: str | None = None  # the job this pendant started and has not seen end
         self._submitted: set[str] = set()
         self.closed = threading.Event()
+        self.heartbeats_sent = 0  # counted for the health of the loop (and the tests)
+        self._heartbeat = threading.Thread(target=self._heartbeat_loop, name="cell-pendant-heartbeat",
+                                           daemon=True)
 
     # --- bus -> page ---------------------------------------------------------------------------
     def subscribe(self) -> None:
@@ -149,6 +189,7 @@ class PendantApp:
         c.subscribe("events", lambda e: self._emit("event", e))
         c.subscribe("jobs/*/progress", lambda p: self._emit("progress", p))
         c.subscribe("jobs/*/result", self._on_result)
+        self._heartbeat.start()
 
     def _on_result(self, r: dict) -> None:
         if r.get("job") == self._active:  # no lock here: run() holds its lock across queries
@@ -160,21 +201,42 @@ class PendantApp:
     def _emit(self, name: str, data: dict) -> None:
         with self._lock:
             listeners = list(self._listeners)
-        for q in listeners:
-            try:
-                q.put_nowait((name, data))
-            except queue.Full:  # a stalled browser tab must not hold up the others
-                pass
+        for lst in listeners:
+            lst.offer((name, data))
 
-    def listen(self) -> queue.Queue:
-        q: queue.Queue = queue.Queue(maxsize=1000)
+    def listen(self, loop, operator: str | None) -> Listener:
+        """Register an event stream of ``operator`` (``None`` with the login off)."""
+        lst = Listener(loop, operator)
         with self._lock:
-            self._listeners.add(q)
-        return q
+            self._listeners.add(lst)
+        return lst
 
-    def unlisten(self, q: queue.Queue) -> None:
+    def unlisten(self, lst: Listener) -> None:
         with self._lock:
-            self._listeners.discard(q)
+            self._listeners.discard(lst)
+
+    def stream_operators(self) -> list[str | None]:
+        """The operators with at least one open event stream."""
+        with self._lock:
+            return sorted({lst.operator for lst in self._listeners}, key=lambda o: o or "")
+
+    def _heartbeat_loop(self) -> None:
+        """Never dies: a failed heartbeat is logged (once per kind of failure in a row) and the
+        next one is tried on time; a missing heartbeat is what the service acts on."""
+        last_error = None
+        while not self.closed.wait(self.settings.heartbeat_interval_s):
+            for op in self.stream_operators():
+                if self.closed.is_set():
+                    return
+                try:
+                    self.client.pendant_heartbeat(op)
+                    self.heartbeats_sent += 1
+                    last_error = None
+                except Exception as e:  # noqa: BLE001 - logged; the loop must go on
+                    err = getattr(e, "code", type(e).__name__)
+                    if err != last_error:
+                        log.warning("pendant heartbeat for %s failed: %s: %s", op, err, e)
+                    last_error = err
 
     # --- queries ---------------------------------------------------------------------------------
     def state(self) -> dict:
@@ -282,7 +344,7 @@ class PendantApp:
                             self.settings.teach, self.gripper, self.planner)
         return self._reply(self._keep_draft(p), p)
 
-    def accept(self, body: dict) -> dict:
+    def accept(self, body: dict, operator: str | None = None) -> dict:
         """Store the reviewed demonstration in the cell (``cell/<id>/teach``)."""
         draft = body.get("draft") or ""
         with self._lock:
@@ -296,7 +358,7 @@ class PendantApp:
             if not _ID.match(name):
                 raise BadRequest("A demonstration name may use letters, digits, '-', '_' and '.' (at most 64).")
             req["id"] = name
-        reply = self.client.query("teach", req, timeout=self.settings.teach_timeout_s)
+        reply = self.client.teach(req, operator=operator)
         with self._lock:
             self._drafts.pop(draft, None)
         out = self.demo(reply["demo"])
@@ -309,7 +371,7 @@ class PendantApp:
         return {"notice": "Preview discarded. Show or mark the grasp again."}
 
     # --- run and commands ------------------------------------------------------------------------
-    def run(self, body: dict) -> dict:
+    def run(self, body: dict, operator: str | None = None) -> dict:
         """Submit a job with the page's client job id. The same id again (a double click that got
         through, a retried request) is answered from the service's idempotent submission and
         never starts a second run; a new id while this pendant's job still runs is refused."""
@@ -341,23 +403,40 @@ class PendantApp:
                 what = "on hold" if state.get("held") else _NICE.get(state["state"], state["state"])
                 hint = " Reset it first." if state["state"] in ("stopped", "aborted", "fault") else ""
                 raise JobAlreadyRunning(f"The cell is {what}; a job can start only when it is idle.{hint}")
-            acc = self.client.submit(oid, demo, job)
+            acc = self.client.submit(oid, demo, job, operator=operator)
             self._submitted.add(job)
             self._active = job
         acc["notice"] = (f"Job {job} was already started; it was not started again." if acc.get("duplicate")
                          else f"Job {job} started with demonstration '{demo}'.")
         return acc
 
-    def command(self, name: str) -> dict:
+    def command(self, name: str, operator: str | None = None) -> dict:
         if name not in COMMANDS:
             raise BadRequest(f"unknown command '{name}'")
-        r = self.client.command(name, reason="pendant")
+        r = self.client.command(name, reason="pendant", operator=operator)
         r["notice"] = f"{name.capitalize()} sent: the cell is {_NICE.get(r['state'], r['state'])}."
         return r
 
-    def close(self) -> None:
+    def control(self, body: dict, operator: str | None = None) -> dict:
+        """Take the cell's control mode for this pendant (``local``); the MES takes ``remote``
+        itself. Only the owner of the mode may start motion; anyone may stop or abort."""
+        mode = body.get("mode", "local")
+        if mode != "local":
+            raise BadRequest("the pendant can only take local control; the MES takes remote control itself")
+        r = self.client.control("local", operator=operator)
+        ctl = r.get("control") or {}
+        r["notice"] = f"Control taken: the cell is in {ctl.get('mode', 'local')} mode, owner {ctl.get('owner', operator)}."
+        return r
+
+    def stop_streams(self) -> None:
+        """End every event stream and the heartbeat (before the HTTP server shuts down)."""
         self.closed.set()
         self._emit("bye", {})
+
+    def close(self) -> None:
+        self.stop_streams()
+        if self._heartbeat.is_alive():
+            self._heartbeat.join(self.settings.zenoh_timeout_s + 1.0)
         self.client.close()
 
 
@@ -367,9 +446,10 @@ def _error_body(e: Exception) -> tuple[int, dict]:
     if isinstance(e, CellError):
         code = e.code
         detail = e.detail if isinstance(e.detail, dict) else {}
-        status = HTTPStatus.SERVICE_UNAVAILABLE if isinstance(e, ServiceUnavailable) else (
+        status = getattr(e, "status", None) or (HTTPStatus.SERVICE_UNAVAILABLE if isinstance(e, ServiceUnavailable) else (
             HTTPStatus.CONFLICT if code in ("invalid_state", "job_already_running", "held", "no_job_queued",
-                                            "demo_exists", "job_conflict") else HTTPStatus.BAD_REQUEST)
+                                            "demo_exists", "job_conflict", "not_in_control")
+            else HTTPStatus.BAD_REQUEST))
         if isinstance(e, RemoteError) and code in ("internal_error",):
             status = HTTPStatus.BAD_GATEWAY
         try:
@@ -383,156 +463,58 @@ def _error_body(e: Exception) -> tuple[int, dict]:
                                               "message": f"The pendant hit an internal error ({type(e).__name__})."}
 
 
-class _Handler(BaseHTTPRequestHandler):
-    server_version = "cell-pendant/1"
-    protocol_version = "HTTP/1.1"
 
-    @property
-    def app(self) -> PendantApp:
-        return self.server.app  # type: ignore[attr-defined]
 
-    def log_message(self, fmt, *args) -> None:  # keep test output quiet; errors are logged
-        log.debug("%s " + fmt, self.address_string(), *args)
+def is_loopback(host: str) -> bool:
+    """Whether a bind address is loopback only (``localhost``, 127/8, ``::1``)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
 
-    # --- responses ---------------------------------------------------------------------------
-    def _send(self, status: int, body: bytes, ctype: str, cache: bool = False) -> None:
-        self.send_response(status)
-        self.send_header("Content-Type", ctype)
-        self.send_header("Content-Length", str(len(body)))
-        self.send_header("Cache-Control", "max-age=3600" if cache else "no-store")
-        self.send_header("X-Content-Type-Options", "nosniff")
-        self.end_headers()
-        if self.command != "HEAD":
-            self.wfile.write(body)
 
-    def _json(self, status: int, obj) -> None:
-        self._send(status, json.dumps(obj).encode(), "application/json")
+def check_bind(host: str, settings: PendantSettings, insecure: bool) -> None:
+    """Refuse to listen beyond loopback with the login turned off, unless ``insecure``.
 
-    def _call(self, fn: Callable[[], Any]) -> None:
-        try:
-            out = fn()
-        except Exception as e:
-            status, body = _error_body(e)
-            self._json(status, body)
-            return
-        if isinstance(out, tuple):  # (bytes, content type)
-            self._send(200, out[0], out[1])
-        else:
-            self._json(200, out)
+    Raises
+    ------
+    InsecureBind
+    """
+    if settings.login.enabled or is_loopback(host):
+        return
+    if not insecure:
+        raise InsecureBind(f"the pendant's login is off (pendant.yaml login.enabled: false): it may listen "
+                           f"on loopback only, not on {host!r}, unless started with --insecure")
+    log.warning("INSECURE: the pendant listens on %s with its login turned off: anyone who reaches "
+                "this address can move the robot", host)
 
-    def _body(self) -> dict:
-        n = int(self.headers.get("Content-Length") or 0)
-        if n > self.server.app.settings.max_body_bytes:  # type: ignore[attr-defined]
-            raise BadRequest("the request is too large")
-        raw = self.rfile.read(n) if n else b"{}"
-        try:
-            obj = json.loads(raw or b"{}")
-        except ValueError:
-            raise BadRequest("the request is not JSON") from None
-        if not isinstance(obj, dict):
-            raise BadRequest("the request must be a JSON object")
-        return obj
 
-    # --- routes ------------------------------------------------------------------------------
-    def do_HEAD(self) -> None:
-        self.do_GET()
-
-    def do_GET(self) -> None:
-        path = unquote(urlsplit(self.path).path)
-        app = self.app
-        if path in ("/", "/index.html"):
-            self._file(STATIC / "index.html")
-        elif path.startswith("/static/"):
-            name = path[len("/static/"):]
-            if "/" in name or name.startswith(".") or not (STATIC / name).is_file():
-                self._json(404, {"error": "not_found", "message": "no such file"})
-            else:
-                self._file(STATIC / name)
-        elif path == "/favicon.ico":
-            self._send(204, b"", "image/x-icon", cache=True)
-        elif path == "/vendor/plotly.min.js":
-            self._file(plotly_js_path(), cache=True)
-        elif path == "/api/state":
-            self._call(app.state)
-        elif path == "/api/events":
-            self._events()
-        elif path == "/api/demos":
-            self._call(app.demos)
-        elif path.startswith("/api/demos/"):
-            self._call(lambda: app.demo(path[len("/api/demos/"):]))
-        elif path == "/api/objects":
-            self._call(app.objects)
-        elif path.startswith("/api/objects/"):
-            self._call(lambda: app.model(path[len("/api/objects/"):])[0])
-        elif path == "/api/camera.png":
-            self._call(lambda: (app.camera_png(), "image/png"))
-        elif path.startswith("/api/jobs/"):
-            self._call(lambda: app.job(path[len("/api/jobs/"):]))
-        elif path == "/api/config":
-            t = app.settings.teach
-            self._json(200, {"default_radius": t.default_radius, "max_radius": t.max_radius,
-                             "min_approach_angle": t.min_approach_angle})
-        else:
-            self._json(404, {"error": "not_found", "message": f"no page {path}"})
-
-    def do_POST(self) -> None:
-        path = urlsplit(self.path).path
-        app = self.app
-        routes = {"/api/teach/hand": app.preview_hand, "/api/teach/contact": app.preview_contact,
-                  "/api/teach/accept": app.accept, "/api/teach/redo": app.redo, "/api/run": app.run}
-        if path in routes:
-            self._call(lambda: routes[path](self._body()))
-        elif path.startswith("/api/cmd/"):
-            name = path[len("/api/cmd/"):]
-            self._call(lambda: (self._body(), app.command(name))[1])
-        else:
-            self._json(404, {"error": "not_found", "message": f"no action {path}"})
-
-    def _file(self, p: Path, cache: bool = False) -> None:
-        self._send(200, p.read_bytes(), _TYPES.get(p.suffix, "application/octet-stream"), cache)
-
-    def _events(self) -> None:
-        """Server-sent events: the current state first, then every publication."""
-        app = self.app
-        q = app.listen()
-        self.send_response(200)
-        self.send_header("Content-Type", "text/event-stream")
-        self.send_header("Cache-Control", "no-store")
-        self.send_header("Connection", "close")
-        self.end_headers()
-        self.close_connection = True
-        try:
-            try:
-                self._sse("state", app.state())
-            except CellError as e:
-                self._sse("notice", {"message": plain_message(e.code, e.message)})
-            keep = app.settings.sse_keepalive_s
-            last = time.monotonic()
-            while not app.closed.is_set():
-                try:
-                    name, data = q.get(timeout=0.5)
-                except queue.Empty:
-                    if time.monotonic() - last > keep:
-                        self.wfile.write(b": keep-alive\n\n")
-                        self.wfile.flush()
-                        last = time.monotonic()
-                    continue
-                if name == "bye":
-                    break
-                self._sse(name, data)
-                last = time.monotonic()
-        except (BrokenPipeError, ConnectionResetError, OSError):
-            pass  # the tab went away
-        finally:
-            app.unlisten(q)
-
-    def _sse(self, name: str, data) -> None:
-        self.wfile.write(f"event: {name}\ndata: {json.dumps(data)}\n\n".encode())
-        self.wfile.flush()
+def _listen_socket(host: str, port: int, settings: PendantSettings) -> socket.socket:
+    """The server's listening socket, bound here so a busy port fails in ``start``. Accepted
+    connections inherit TCP_USER_TIMEOUT: an event stream whose peer stops acknowledging (a
+    cable pulled, a tablet out of reach) is closed within ``stream_user_timeout_s`` of the next
+    keep-alive write, so the heartbeat stops, instead of after TCP's own ~15 min."""
+    fam, kind, proto, _, addr = socket.getaddrinfo(host.strip("[]"), port, type=socket.SOCK_STREAM,
+                                                   flags=socket.AI_PASSIVE)[0]
+    sock = socket.socket(fam, kind, proto)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        if hasattr(socket, "TCP_USER_TIMEOUT"):
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_USER_TIMEOUT,
+                            int(1000 * settings.stream_user_timeout_s))
+        sock.bind(addr)
+        sock.listen(128)
+        sock.setblocking(False)
+    except BaseException:
+        sock.close()
+        raise
+    return sock
 
 
 class PendantServer:
-    """HTTP server + :class:`PendantApp`, on its own thread.
+    """Starlette app (``web.py``) on uvicorn + :class:`PendantApp`, on its own thread.
 
     Parameters
     ----------
@@ -545,56 +527,93 @@ class PendantServer:
         Bind address (default ``pendant.yaml`` ``host``, loopback).
     user, password : str, optional
         Zenoh principal (``pendant``) when the service runs with auth.
+    settings : PendantSettings, optional
+        Default ``config/pendant.yaml``.
+    insecure : bool
+        Allow a non-loopback ``host`` with the login off (``cell serve --insecure``).
+
+    Raises
+    ------
+    InsecureBind
+        A non-loopback ``host`` with ``login.enabled`` false and not ``insecure``.
     """
 
     def __init__(self, connect: str, cell_id: str = "cell1", port: int = 8080, host: str | None = None,
                  user: str | None = None, password: str | None = None,
-                 settings: PendantSettings | None = None):
+                 settings: PendantSettings | None = None, insecure: bool = False):
         self.settings = settings or load_pendant_config()
         self.connect = connect
         self.cell_id = cell_id
         self.host = host or self.settings.host
+        check_bind(self.host, self.settings, insecure)
         self.port = port
         self.user, self.password = user, password
         self.app: PendantApp | None = None
-        self.httpd: ThreadingHTTPServer | None = None
+        self.web = None
+        self._uv = None
+        self._sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
 
     @property
     def url(self) -> str:
-        host, port = self.httpd.server_address[:2] if self.httpd else (self.host, self.port)
-        return f"http://{host}:{port}/"
+        host, port = self._sock.getsockname()[:2] if self._sock else (self.host, self.port)
+        return f"http://{f'[{host}]' if ':' in host else host}:{port}/"
 
     def start(self, wait_alive_s: float = 5.0) -> "PendantServer":
+        import uvicorn
+
         from cell.service.client import CellClient
+
+        from .web import build_web
 
         client = CellClient(self.connect, self.cell_id, self.user, self.password,
                             timeout=self.settings.zenoh_timeout_s, retry_s=wait_alive_s)
         try:
             client.wait_alive(wait_alive_s)
             self.app = PendantApp(client, self.settings)
+            self._sock = _listen_socket(self.host, self.port, self.settings)
+            self.web = build_web(self.app, self.settings)
+            cfg = uvicorn.Config(self.web.asgi, lifespan="off", loop="asyncio", http="h11", ws="none",
+                                 log_config=None, log_level="warning", access_log=False,
+                                 proxy_headers=False, server_header=False,
+                                 limit_concurrency=self.settings.max_connections,
+                                 timeout_graceful_shutdown=1)
+            self._uv = uvicorn.Server(cfg)
+            self._thread = threading.Thread(target=self._uv.run, kwargs={"sockets": [self._sock]},
+                                            name="cell-pendant-http", daemon=True)
+            self._thread.start()
+            deadline = time.monotonic() + wait_alive_s
+            while not self._uv.started:
+                if not self._thread.is_alive() or time.monotonic() > deadline:
+                    raise OSError("the pendant's HTTP server did not start")
+                time.sleep(0.01)
             self.app.subscribe()
-            httpd = ThreadingHTTPServer((self.host, self.port), _Handler)
         except BaseException:
-            client.close()
+            self._stop_http()
+            if self.app is not None:
+                self.app.close()
+            else:
+                client.close()
             raise
-        httpd.daemon_threads = True
-        httpd.block_on_close = False
-        httpd.app = self.app  # type: ignore[attr-defined]
-        self.httpd = httpd
-        self._thread = threading.Thread(target=httpd.serve_forever, kwargs={"poll_interval": 0.2},
-                                        name="cell-pendant-http", daemon=True)
-        self._thread.start()
         return self
 
+    def _stop_http(self) -> None:
+        if self._uv is not None:
+            self._uv.should_exit = True
+        if self._thread is not None:
+            self._thread.join(3.0)
+            if self._thread.is_alive() and self._uv is not None:
+                self._uv.force_exit = True
+                self._thread.join(2.0)
+        if self._sock is not None:
+            self._sock.close()
+
     def close(self) -> None:
-        if self.httpd is not None:
-            self.httpd.shutdown()
-            self.httpd.server_close()
+        if self.app is not None:
+            self.app.stop_streams()  # the event streams end, so uvicorn's shutdown need not wait
+        self._stop_http()
         if self.app is not None:
             self.app.close()
-        if self._thread is not None:
-            self._thread.join(2.0)
 
     def __enter__(self) -> "PendantServer":
         return self.start()
@@ -612,18 +631,26 @@ def _client_endpoint(cfg, endpoint: str) -> str:
 
 
 def start_for_service(cfg, endpoint: str, port: int | None = None,
-                      out: Callable[[str], None] = print) -> PendantServer | None:
+                      out: Callable[[str], None] = print, insecure: bool = False) -> PendantServer | None:
     """Start the pendant next to a running service (``cell serve``); ``None`` if disabled.
 
     ``port`` overrides ``cfg.pendant.port``; 0 disables the pendant. With ``auth.enabled`` the
     pendant needs its own principal: ``CELL_PENDANT_USER`` (default ``pendant``) and the file
-    named by ``CELL_PENDANT_PASSWORD_FILE``.
+    named by ``CELL_PENDANT_PASSWORD_FILE``. Operators log in with the entries of
+    ``pendant.yaml`` ``login.users_file`` (``cell pendant-user add NAME``).
+
+    Raises
+    ------
+    InsecureBind
+        The pendant's host is not loopback, its login is off and ``insecure`` is not given.
     """
     import os
 
     port = cfg.pendant.port if port is None else int(port)
     if port == 0:
         return None
+    settings = load_pendant_config()
+    check_bind(settings.host, settings, insecure)  # a named error, before anything is opened
     user = password = None
     if cfg.auth.enabled:
         pw_file = os.environ.get("CELL_PENDANT_PASSWORD_FILE")
@@ -634,9 +661,22 @@ def start_for_service(cfg, endpoint: str, port: int | None = None,
         password = Path(pw_file).read_text(encoding="utf-8").strip()
     try:
         srv = PendantServer(_client_endpoint(cfg, endpoint), cfg.cell_id, port, user=user,
-                            password=password).start()
+                            password=password, settings=settings, insecure=insecure).start()
     except (OSError, CellError) as e:  # a busy port must not take the service down with it
         out(f"pendant: not started on port {port}: {e}")
         return None
     out(f"pendant: {srv.url} (Zenoh client of {srv.connect})")
+    if settings.login.enabled:
+        from .users import read_users
+
+        try:
+            n = len(read_users(settings.login.users_file))
+        except CellError as e:
+            out(f"pendant: {e.message}")
+            n = 0
+        if n == 0:
+            out(f"pendant: no operator can log in yet: add one with `cell pendant-user add NAME` "
+                f"(file {settings.login.users_file})")
+    else:
+        out("pendant: login is OFF (pendant.yaml login.enabled: false)")
     return srv

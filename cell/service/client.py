@@ -73,9 +73,11 @@ class CellClient:
         raise ServiceUnavailable(f"no cell '{self.prefix}' alive within {timeout} s")
 
     def query_raw(self, suffix: str, payload: bytes | str | None = None,
-                  timeout: float | None = None) -> list[tuple[bool, Any]]:
+                  timeout: float | None = None, attachment: bytes | str | None = None) -> list[tuple[bool, Any]]:
         """All replies to one query as (ok, decoded JSON or text)."""
         kw = {} if payload is None else {"payload": payload}
+        if attachment is not None:
+            kw["attachment"] = attachment
         out = []
         for r in self.session.get(f"{self.prefix}/{suffix}", timeout=timeout or self.timeout, **kw):
             ok = r.ok is not None
@@ -87,9 +89,12 @@ class CellClient:
             out.append((ok, body))
         return out
 
-    def query(self, suffix: str, body: Any = None, timeout: float | None = None) -> Any:
-        """One query; the decoded reply, or :class:`RemoteError` carrying the service's code."""
-        replies = self.query_raw(suffix, None if body is None else json.dumps(body), timeout)
+    def query(self, suffix: str, body: Any = None, timeout: float | None = None,
+              operator: str | None = None) -> Any:
+        """One query; the decoded reply, or :class:`RemoteError` carrying the service's code.
+        ``operator``: the pendant's logged-in operator, in the attachment ``{"operator": name}``."""
+        att = None if operator is None else json.dumps({"operator": operator})
+        replies = self.query_raw(suffix, None if body is None else json.dumps(body), timeout, att)
         if not replies:
             raise ServiceUnavailable(f"no reply on {self.prefix}/{suffix} (service down or access denied)")
         ok, data = replies[0]
@@ -114,11 +119,19 @@ class CellClient:
     def state(self) -> dict:
         return self.query("state")
 
-    def command(self, name: str, reason: str | None = None) -> dict:
-        return self.query(f"cmd/{name}", {"reason": reason} if reason else None)
+    def command(self, name: str, reason: str | None = None, operator: str | None = None) -> dict:
+        return self.query(f"cmd/{name}", {"reason": reason} if reason else None, operator=operator)
 
-    def teach(self, demo: dict) -> dict:
-        return self.query("teach", demo, timeout=max(self.timeout, 30.0))
+    def teach(self, demo: dict, operator: str | None = None) -> dict:
+        return self.query("teach", demo, timeout=max(self.timeout, 30.0), operator=operator)
+
+    def control(self, mode: str, operator: str | None = None) -> dict:
+        """Take the cell's control mode: ``"local"`` (pendant) or ``"remote"`` (MES)."""
+        return self.query("control", {"mode": mode}, operator=operator)
+
+    def pendant_heartbeat(self, operator: str | None) -> dict:
+        """The pendant is connected (sent while a browser's event stream is open)."""
+        return self.query("pendant/heartbeat", operator=operator)
 
     def demos(self) -> list[dict]:
         return self.query("demos")
@@ -126,22 +139,24 @@ class CellClient:
     def demo(self, demo_id: str) -> dict:
         return self.query(f"demos/{demo_id}")
 
-    def submit(self, obj: str, demo: str | dict, job: str | None = None, options: dict | None = None) -> dict:
+    def submit(self, obj: str, demo: str | dict, job: str | None = None, options: dict | None = None,
+               operator: str | None = None) -> dict:
         body: dict = {"object": obj, "demo": demo}
         if job:
             body["job"] = job
         if options:
             body["options"] = options
-        return self.query("jobs/submit", body)
+        return self.query("jobs/submit", body, operator=operator)
 
     def job(self, job_id: str) -> dict:
         return self.query(f"jobs/{job_id}")
 
-    def cancel(self, job_id: str) -> dict:
-        return self.query(f"jobs/{job_id}/cancel")
+    def cancel(self, job_id: str, operator: str | None = None) -> dict:
+        return self.query(f"jobs/{job_id}/cancel", operator=operator)
 
     def run_job(self, obj: str, demo: str | dict, job: str | None = None, options: dict | None = None,
-                on_progress: Callable[[dict], None] | None = None, timeout: float = 120.0) -> dict:
+                on_progress: Callable[[dict], None] | None = None, timeout: float = 120.0,
+                operator: str | None = None) -> dict:
         """Submit and wait for the result, as a MES does: subscribe to progress and result
         first, then submit; fall back to querying the status if the result was missed."""
         import uuid
@@ -152,7 +167,7 @@ class CellClient:
         if on_progress is not None:
             subs.append(self.subscribe(f"jobs/{job}/progress", on_progress))
         try:
-            self.submit(obj, demo, job, options)
+            self.submit(obj, demo, job, options, operator=operator)
             deadline = time.monotonic() + timeout
             while time.monotonic() < deadline:
                 try:

@@ -1,5 +1,7 @@
 // Teach pendant page. Talks only to the pendant server (/api/...), which is a Zenoh client of the
 // cell service; state, progress and results arrive as server-sent events (/api/events).
+// Every POST carries the session's CSRF token (X-CSRF-Token, from /api/session); a 401 goes
+// back to the login page.
 "use strict";
 
 const JOB_STATES = ["teach", "localise", "plan", "escape", "execute", "post_rotate"];
@@ -7,6 +9,7 @@ const $ = (id) => document.getElementById(id);
 const ui = {
   state: null, held: false, objects: [], demos: [], models: {}, draft: null,
   scene: null, grasp: null, contact: null, job: null, runBusy: false, nextJob: null,
+  user: null, csrf: null, control: null,
 };
 
 function newJobId() {
@@ -21,8 +24,9 @@ function say(text, kind) {
 }
 
 async function api(path, body) {
-  const opt = body === undefined ? {} : {method: "POST", headers: {"Content-Type": "application/json"},
-                                         body: JSON.stringify(body)};
+  const opt = body === undefined ? {credentials: "same-origin"} : {
+    method: "POST", credentials: "same-origin", body: JSON.stringify(body),
+    headers: {"Content-Type": "application/json", "X-CSRF-Token": ui.csrf || ""}};
   let r;
   try {
     r = await fetch(path, opt);
@@ -32,6 +36,12 @@ async function api(path, body) {
     throw err;
   }
   const data = await r.json().catch(() => ({}));
+  if (r.status === 401 && path !== "/api/login") {
+    window.location.assign("/login");
+    const err = new Error(data.message || "Log in first.");
+    err.code = "login_required";
+    throw err;
+  }
   if (!r.ok) {
     const err = new Error(data.message || ("request failed (" + r.status + ")"));
     err.code = data.error;
@@ -55,6 +65,23 @@ function showState(s) {
     say("The cell is in fault: " + s.detail.message + ". Abort, then reset.", "error");
   }
   if (s.previous === "teach" && s.state === "idle") loadDemos();
+  if ("control" in s) showControl(s.control);
+}
+
+function showControl(c) {
+  // the state payload's control: {mode, owner, since}; owner "pendant:<operator>" for a pendant login
+  ui.control = c || null;
+  const el = $("control");
+  if (!c || !c.mode) {
+    el.textContent = "not set";
+    el.className = "control";
+    return;
+  }
+  const mine = ui.user && (c.owner === "pendant:" + ui.user || c.owner === ui.user);
+  const since = c.since ? " since " + new Date(1000 * c.since).toLocaleTimeString() : "";
+  el.textContent = c.mode + " · " + (c.owner || "nobody") + since;
+  el.className = "control " + (mine ? "mine" : "other");
+  el.title = mine ? "This pendant (you) has control" : "Another station has control: only it may start motion";
 }
 
 function showProgress(p) {
@@ -88,8 +115,17 @@ function connectEvents() {
   es.addEventListener("state", (e) => showState(JSON.parse(e.data)));
   es.addEventListener("progress", (e) => showProgress(JSON.parse(e.data)));
   es.addEventListener("result", (e) => showResult(JSON.parse(e.data)));
-  es.addEventListener("notice", (e) => say(JSON.parse(e.data).message, "error"));
-  es.onerror = () => { $("state").textContent = "disconnected"; $("state").className = "state fault"; };
+  es.addEventListener("notice", (e) => {
+    const n = JSON.parse(e.data);
+    say(n.message, "error");
+    if (n.logout) { es.close(); window.location.assign("/login"); }
+  });
+  es.onerror = () => {
+    $("state").textContent = "disconnected"; $("state").className = "state fault";
+    if (es.readyState === EventSource.CLOSED) {  // refused (e.g. the login expired): check, then retry
+      api("/api/session").then(() => setTimeout(connectEvents, 2000)).catch(() => {});
+    }
+  };
 }
 
 // --- lists and camera --------------------------------------------------------------------
@@ -344,6 +380,21 @@ async function run() {
   }
 }
 
+async function takeControl() {
+  try {
+    const rep = await api("/api/control", {mode: "local"});
+    if (rep.control) showControl(rep.control);
+    say(rep.notice, "notice");
+  } catch (e) {
+    say(e.message, "error");
+  }
+}
+
+async function logout() {
+  try { await api("/api/logout", {}); } catch (e) { /* going to the login page either way */ }
+  window.location.assign("/login");
+}
+
 async function command(name) {
   try {
     const rep = await api("/api/cmd/" + name, {});
@@ -356,6 +407,17 @@ async function command(name) {
 // --- start ------------------------------------------------------------------------------------
 window.addEventListener("DOMContentLoaded", async () => {
   ui.nextJob = newJobId();
+  try {
+    const sess = await api("/api/session");
+    ui.user = sess.user; ui.csrf = sess.csrf;
+    $("operator").textContent = sess.user ? "Operator " + sess.user : "no login (loopback only)";
+    $("logout").hidden = !sess.login;
+  } catch (e) {
+    say(e.message, "error");
+    return;
+  }
+  $("take-control").addEventListener("click", takeControl);
+  $("logout").addEventListener("click", logout);
   for (const c of ["stop", "abort", "reset"]) $(c).addEventListener("click", () => command(c));
   $("run").addEventListener("click", run);
   $("teach-hand").addEventListener("click", () => guarded($("teach-hand"), teachHand));
