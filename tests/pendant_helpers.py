@@ -110,6 +110,10 @@ class Operator:
         h.update(headers or {})
         return http(self.url + path, {} if body is None else body, timeout=timeout, headers=h, opener=self.opener)
 
+    def req(self, path: str, body: dict | str | None = None, timeout: float = 30.0) -> tuple[int, object]:
+        """GET ``path`` (``body`` None) or POST ``body`` in this session."""
+        return self.get(path, timeout) if body is None else self.post(path, body, timeout=timeout)
+
     def open(self, path: str, timeout: float = 30.0):
         """A streaming GET (``api/events``) in this session."""
         return self.opener.open(urllib.request.Request(self.url + path), timeout=timeout)

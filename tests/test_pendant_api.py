@@ -10,7 +10,7 @@ import socket
 import subprocess
 import sys
 import time
-import urllib.request
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,7 +23,7 @@ from cell.builtin import MUG
 SIDE = [0.0, MUG["radius"], 0.6 * MUG["height"]]
 
 from cell.service.client import CellClient
-from pendant_helpers import count_rows, http, start_cell
+from pendant_helpers import OPERATORS, Operator, count_rows, http, start_cell
 
 
 @pytest.fixture()
@@ -34,32 +34,38 @@ def cell(tmp_path):
     svc.close()
 
 
-def _builtin_demo(srv, oid: str) -> str:
+@pytest.fixture()
+def op(cell):
+    """Operator alice, logged in (cookie, Origin and CSRF token as the page sends them)."""
+    return Operator(cell[1].url, "alice", OPERATORS["alice"])
+
+
+def _builtin_demo(op, oid: str) -> str:
     """The stored demonstration the cell inserted for its part at start-up."""
-    st, demos = http(srv.url + "api/demos")
+    st, demos = op.req("api/demos")
     ids = [d["id"] for d in demos if d["object"] == oid]
     assert st == 200 and len(ids) == 1, demos
     return ids[0]
 
 
-def test_page_assets_and_plotly_come_from_the_installed_package(cell):
+def test_page_assets_and_plotly_come_from_the_installed_package(cell, op):
     """The page, our JS/CSS and plotly.min.js (from the plotly wheel) (read from the installed plotly wheel) are served."""
     _, srv = cell
-    st, html = http(srv.url)
+    st, html = op.req("")
     assert st == 200 and b'data-testid="view3d"' in html and b"/vendor/plotly.min.js" in html
     for key in (b'"state"', b'"demo-select"', b'"run"', b'"stop"', b'"abort"', b'"reset"', b'"progress"', b'"message"'):
         assert b"data-testid=" + key in html
-    st, js = http(srv.url + "vendor/plotly.min.js")
+    st, js = op.req("vendor/plotly.min.js")
     from cell.pendant.server import plotly_js_path
 
     assert st == 200 and b"plotly.js v" in js[:200] and js == plotly_js_path().read_bytes()
     assert "site-packages" in str(plotly_js_path())
-    st, own = http(srv.url + "static/pendant.js")
+    st, own = op.req("static/pendant.js")
     assert st == 200 and len(own) < 100_000
-    assert http(srv.url + "static/../server.py")[0] == 404
+    assert op.req("static/../server.py")[0] == 404
 
 
-def test_camera_and_model_keys_answer_once_on_the_bus(cell):
+def test_camera_and_model_keys_answer_once_on_the_bus(cell, op):
     """camera/image (a decodable PNG), camera/hand (21 landmarks, localised), objects/<id>/model:
     each query gets exactly one reply, like every other key of the API."""
     import cv2
@@ -115,58 +121,58 @@ def test_camera_and_model_keys_answer_once_on_the_bus(cell):
         assert not ok and err["error"] == "invalid_payload"
         ok, err = c.query_raw("objects/sim_soup_can/model")[0]  # the old stand-in's part is gone
         assert not ok and err["error"] == "unknown_object"
-    st, png = http(srv.url + "api/camera.png")
+    st, png = op.req("api/camera.png")
     assert st == 200 and png[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_bad_input_gets_a_plain_message_and_changes_nothing(cell):
+def test_bad_input_gets_a_plain_message_and_changes_nothing(cell, op):
     """Empty selection, an approach along the surface, malformed bodies, an unknown draft, a
     command not allowed now: a clear message, no demo stored, no job."""
     svc, srv = cell
     demos0, jobs0 = count_rows(svc, "demos"), count_rows(svc, "jobs")
-    st, r = http(srv.url + "api/run", {"demo": "", "job": "pendant-x1"})
+    st, r = op.req("api/run", {"demo": "", "job": "pendant-x1"})
     assert st == 400 and r["error"] == "nothing_selected" and "No demonstration is selected" in r["message"]
     oid = svc.cfg.sim.object
     # a point on the mug's side, approached from above: parallel to the surface there
-    st, r = http(srv.url + "api/teach/contact", {"object": oid, "center": SIDE, "radius": 0.02,
+    st, r = op.req("api/teach/contact", {"object": oid, "center": SIDE, "radius": 0.02,
                                                  "approach": "from_above"})
     assert st == 400 and r["error"] == "approach_parallel_to_surface"
     assert "runs along the surface" in r["message"]
     # pointing away from the surface (outwards, along the wall's normal)
-    st, r = http(srv.url + "api/teach/contact", {"object": oid, "center": SIDE, "radius": 0.02,
+    st, r = op.req("api/teach/contact", {"object": oid, "center": SIDE, "radius": 0.02,
                                                  "approach": [0, 1, 0]})
     assert st == 400 and "points away from the surface" in r["message"]
-    st, r = http(srv.url + "api/teach/contact", {"object": oid, "center": None,
+    st, r = op.req("api/teach/contact", {"object": oid, "center": None,
                                                  "radius": 0.02, "approach": "against_surface"})
     assert st == 400 and r["error"] == "nothing_selected" and "No contact point" in r["message"]
-    st, r = http(srv.url + "api/teach/contact", {"object": oid, "center": [0.2, 0, 0],
+    st, r = op.req("api/teach/contact", {"object": oid, "center": [0.2, 0, 0],
                                                  "radius": 0.02, "approach": [-1, 0, 0]})
     assert st == 400 and "off the object's surface" in r["message"]
     # the mug is open: its axis at the rim's height is 35 mm from any surface
-    st, r = http(srv.url + "api/teach/contact", {"object": oid, "center": [0, 0, MUG["height"]],
+    st, r = op.req("api/teach/contact", {"object": oid, "center": [0, 0, MUG["height"]],
                                                  "radius": 0.02, "approach": "from_above"})
     assert st == 400 and "off the object's surface" in r["message"]
-    st, r = http(srv.url + "api/teach/contact", {"object": "", "center": SIDE})
+    st, r = op.req("api/teach/contact", {"object": "", "center": SIDE})
     assert st == 400 and r["error"] == "nothing_selected"
-    st, r = http(srv.url + "api/teach/accept", {"draft": "draft-nope"})
+    st, r = op.req("api/teach/accept", {"draft": "draft-nope"})
     assert st == 400 and r["error"] == "unknown_draft"
-    st, r = http(srv.url + "api/run", "{not json")
+    st, r = op.req("api/run", "{not json")
     assert st == 400 and r["error"] == "bad_request"
-    st, r = http(srv.url + "api/cmd/reset", {})
+    st, r = op.req("api/cmd/reset", {})
     assert st == 409 and r["message"] == "Reset is not possible now: the cell is idle."
-    st, r = http(srv.url + "api/cmd/launch", {})
+    st, r = op.req("api/cmd/launch", {})
     assert st == 400
     assert (count_rows(svc, "demos"), count_rows(svc, "jobs")) == (demos0, jobs0)
-    assert http(srv.url + "api/state")[1]["state"] == "idle"
+    assert op.req("api/state")[1]["state"] == "idle"
 
 
-def test_preview_stores_nothing_until_accept_then_one_demo(cell):
+def test_preview_stores_nothing_until_accept_then_one_demo(cell, op):
     """Hand and contact previews run the grasp core (contact region, hand plane, LfD-ISF grasp);
     redo drops a preview; accept stores exactly one demo under the chosen name."""
     svc, srv = cell
     demos0 = count_rows(svc, "demos")
     oid = svc.cfg.sim.object
-    st, hand = http(srv.url + "api/teach/hand", {"object": oid, "grasp": "top"})
+    st, hand = op.req("api/teach/hand", {"object": oid, "grasp": "top"})
     assert st == 200, hand
     sc = hand["scene"]
     assert len(sc["contact"]) > 50 and len(sc["hand_plane"]) == 4 and sc["grasp"]["segments"]
@@ -174,9 +180,9 @@ def test_preview_stores_nothing_until_accept_then_one_demo(cell):
     # the hand opened across the mug's outer diameter
     assert sc["summary"]["aperture_mm"] == pytest.approx(2e3 * MUG["radius"], abs=6)
     assert len(hand["hand_px"]) == 21
-    assert http(srv.url + "api/teach/redo", {"draft": hand["draft"]})[0] == 200
-    assert http(srv.url + "api/teach/accept", {"draft": hand["draft"]})[1]["error"] == "unknown_draft"
-    st, side = http(srv.url + "api/teach/contact", {"object": oid, "center": SIDE,
+    assert op.req("api/teach/redo", {"draft": hand["draft"]})[0] == 200
+    assert op.req("api/teach/accept", {"draft": hand["draft"]})[1]["error"] == "unknown_draft"
+    st, side = op.req("api/teach/contact", {"object": oid, "center": SIDE,
                                                     "radius": 0.02, "approach": "against_surface"})
     assert st == 200, side
     # against the wall at the point: -y (the wall's outward normal there is +y), within the
@@ -186,34 +192,34 @@ def test_preview_stores_nothing_until_accept_then_one_demo(cell):
     assert side["request"]["contact"]["center"] == pytest.approx(SIDE, abs=0.005)
     assert side["scene"]["grasp"]["segments"], side["scene"]["grasp"]
     assert count_rows(svc, "demos") == demos0
-    st, bad = http(srv.url + "api/teach/accept", {"draft": side["draft"], "name": "no spaces allowed"})
+    st, bad = op.req("api/teach/accept", {"draft": side["draft"], "name": "no spaces allowed"})
     assert st == 400 and count_rows(svc, "demos") == demos0
-    st, acc = http(srv.url + "api/teach/accept", {"draft": side["draft"], "name": "pendant-side"})
+    st, acc = op.req("api/teach/accept", {"draft": side["draft"], "name": "pendant-side"})
     assert st == 200 and acc["demo"] == "pendant-side", acc
     assert count_rows(svc, "demos") == demos0 + 1
-    assert any(d["id"] == "pendant-side" for d in http(srv.url + "api/demos")[1])
-    st, d = http(srv.url + "api/demos/pendant-side")
+    assert any(d["id"] == "pendant-side" for d in op.req("api/demos")[1])
+    st, d = op.req("api/demos/pendant-side")
     assert st == 200 and d["scene"]["contact"] and np.dot(d["demo"]["skill"]["approach"], [0, -1, 0]) > np.cos(np.radians(20))
 
 
-def test_run_is_never_started_twice(cell):
+def test_run_is_never_started_twice(cell, op):
     """The same client job id twice (a double click that got through) -> one job, the second
     answered as a duplicate; a new id while that job runs is refused; the result arrives."""
     svc, srv = cell
     oid = svc.cfg.sim.object
-    body = {"demo": _builtin_demo(srv, oid), "object": oid, "job": "pendant-dbl1"}
-    st1, r1 = http(srv.url + "api/run", body)
-    st2, r2 = http(srv.url + "api/run", body)
+    body = {"demo": _builtin_demo(op, oid), "object": oid, "job": "pendant-dbl1"}
+    st1, r1 = op.req("api/run", body)
+    st2, r2 = op.req("api/run", body)
     assert st1 == 200 and r1["duplicate"] is False, r1
     assert st2 == 200 and r2["duplicate"] is True and "not started again" in r2["notice"]
-    st3, r3 = http(srv.url + "api/run", {**body, "job": "pendant-dbl2"})
+    st3, r3 = op.req("api/run", {**body, "job": "pendant-dbl2"})
     if st3 == 200:  # the first job may have finished already on a fast sim clock
-        assert http(srv.url + "api/jobs/pendant-dbl1")[1]["status"]["status"] in ("succeeded",)
+        assert op.req("api/jobs/pendant-dbl1")[1]["status"]["status"] in ("succeeded",)
     else:
         assert st3 == 409 and r3["error"] == "job_already_running"
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:
-        st, j = http(srv.url + "api/jobs/pendant-dbl1")
+        st, j = op.req("api/jobs/pendant-dbl1")
         if j["status"]["status"] not in ("queued", "running"):
             break
         time.sleep(0.1)
@@ -221,11 +227,11 @@ def test_run_is_never_started_twice(cell):
     assert count_rows(svc, "jobs") == (2 if st3 == 200 else 1)
 
 
-def test_events_stream_state_progress_and_result(cell):
+def test_events_stream_state_progress_and_result(cell, op):
     """/api/events: the current state at once, then progress and the result of a job."""
     svc, srv = cell
-    resp = urllib.request.urlopen(srv.url + "api/events", timeout=30)
-    assert resp.headers["Content-Type"] == "text/event-stream"
+    resp = op.open("api/events")
+    assert resp.headers["Content-Type"].split(";")[0] == "text/event-stream"
 
     def next_event():
         name = data = None
@@ -241,7 +247,7 @@ def test_events_stream_state_progress_and_result(cell):
     name, first = next_event()
     assert name == "state" and first["state"] == "idle"
     oid = svc.cfg.sim.object
-    http(srv.url + "api/run", {"demo": _builtin_demo(srv, oid), "object": oid, "job": "pendant-sse"})
+    op.req("api/run", {"demo": _builtin_demo(op, oid), "object": oid, "job": "pendant-sse"})
     seen, pct = set(), []
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:
@@ -264,26 +270,45 @@ def _free_port() -> int:
 
 
 def test_cell_serve_starts_the_pendant(tmp_path):
-    """`cell serve --sim --pendant-port P`: the page and the state arrive over HTTP, on loopback."""
+    """`cell pendant-user add` then `cell serve --sim --pendant-port P`, run in a fresh directory
+    (the password file is pendant.yaml's relative `login.users_file` there): the page needs a
+    login, the operator added by the CLI logs in and reads the state, on loopback."""
+    import os
+
+    from cell.pendant.config import load_pendant_config
+
+    repo = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": str(repo)}
+    add = subprocess.run([sys.executable, "-m", "cell.cli", "pendant-user", "add", "carol", "--password-stdin"],
+                         input="carol-pass-3\n", capture_output=True, text=True, cwd=tmp_path, env=env, timeout=60)
+    assert add.returncode == 0, add.stderr
+    users_file = tmp_path / load_pendant_config().login.users_file
+    assert users_file.is_file() and f"'carol' added in" in add.stdout
     zport, hport = _free_port(), _free_port()
     proc = subprocess.Popen([sys.executable, "-m", "cell.cli", "serve", "--sim", "--listen", f"tcp/127.0.0.1:{zport}",
                              "--db", str(tmp_path / "cell.db"), "--pendant-port", str(hport)],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path, env=env)
+    url = f"http://127.0.0.1:{hport}/"
     try:
-        deadline = time.monotonic() + 40
+        deadline = time.monotonic() + 60
         st = None
         while time.monotonic() < deadline and proc.poll() is None:
             try:
-                st, state = http(f"http://127.0.0.1:{hport}/api/state", timeout=2)
+                st, refused = http(url + "api/state", timeout=2)
                 break
             except OSError:
                 time.sleep(0.2)
+        assert st == 401 and refused["error"] == "login_required"
+        carol = Operator(url)
+        assert carol.login("carol", "wrong-password")[0] == 401
+        assert carol.login("carol", "carol-pass-3")[0] == 200
+        st, state = carol.req("api/state")
         assert st == 200 and state["state"] == "idle"
-        assert b"data-testid" in http(f"http://127.0.0.1:{hport}/")[1]
+        assert b"data-testid" in carol.req("")[1]
     finally:
         proc.terminate()
         out = proc.communicate(timeout=20)[0]
-    assert f"pendant: http://127.0.0.1:{hport}/" in out, out
+    assert f"pendant: {url}" in out, out
     assert proc.returncode == 0, out
 
 
