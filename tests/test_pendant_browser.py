@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from cell.builtin import MUG
-from pendant_helpers import count_rows, http, start_cell
+from pendant_helpers import OPERATORS, Operator, count_rows, start_cell
 
 REPO = Path(__file__).resolve().parents[1]
 SHOTS = REPO / "out" / "pendant"
@@ -69,6 +69,7 @@ def test_teach_review_run_in_chromium(browser, cell):
     from selenium.webdriver.support.ui import Select, WebDriverWait
 
     svc, srv = cell
+    op = Operator(srv.url, "bob", OPERATORS["bob"])  # the test's own reads, beside the browser
     oid = svc.cfg.sim.object
     assert oid == "builtin_mug"  # the points below are on the mug (cell/builtin.py MUG)
     # on the outer wall a quarter turn from the handle (+x), at 60 % height [mm]: outward normal +y
@@ -90,8 +91,44 @@ def test_teach_review_run_in_chromium(browser, cell):
         for b in ("stop", "abort", "reset", "state", "message"):
             assert tid(b).is_displayed(), b
 
+    # --- log in: the page sends a stranger to the login form; a wrong password is refused ----
     d.get(srv.url)
+    wait.until(lambda _: d.current_url.endswith("/login"))
+    tid("login-user").send_keys("alice")
+    tid("login-password").send_keys("not-her-password")
+    tid("login-submit").click()
+    wait.until(lambda _: "wrong password" in text_of("login-message"))
+    assert d.current_url.endswith("/login")
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    d.save_screenshot(str(SHOTS / "00_login_refused.png"))
+    tid("login-password").send_keys(OPERATORS["alice"])
+    tid("login-submit").click()
+    wait.until(lambda _: d.current_url.rstrip("/") == srv.url.rstrip("/"))
     wait.until(lambda _: d.execute_script("return document.body.dataset.ready") == "1")
+    assert text_of("operator") == "Operator alice"
+    # the session cookie is HttpOnly (invisible to the page's script) and SameSite=Strict
+    assert "pendant_session" not in d.execute_script("return document.cookie")
+    ck = d.get_cookie("pendant_session")
+    assert ck and ck["httpOnly"] is True and ck["sameSite"] == "Strict"
+    # a POST from the page without the session's CSRF token is refused
+    forged = d.execute_script(
+        "return fetch('/api/cmd/hold', {method: 'POST', headers: {'Content-Type': 'application/json'},"
+        " body: '{}'}).then(r => r.status)")
+    assert forged == 403
+    # the control mode from the state payload (not set before anyone takes it); take control
+    wait.until(lambda _: text_of("control") != "unknown")
+    shown_control = text_of("control")
+    tid("take-control").click()
+    wait.until(lambda _: text_of("message") != "" and "Ready" not in text_of("message")
+               or "Control taken" in text_of("message"))
+    print("control shown:", shown_control, "| after take control:", text_of("message"))
+    # how the page shows a control field of the state payload: this operator's, or another's
+    d.execute_script("showState({state: 'idle', held: false, control: {mode: 'local', owner: 'pendant:alice',"
+                     " since: 1700000000}})")
+    assert text_of("control").startswith("local · pendant:alice since ")
+    assert "mine" in tid("control").get_attribute("class")
+    d.execute_script("showState({state: 'idle', held: false, control: {mode: 'remote', owner: 'mes', since: 1700000000}})")
+    assert text_of("control").startswith("remote · mes") and "other" in tid("control").get_attribute("class")
     wait.until(lambda _: text_of("state") == "idle")
     wait.until(lambda _: d.execute_script(
         "const i = document.getElementById('camera'); return i.complete && i.naturalWidth > 0"))
@@ -101,7 +138,7 @@ def test_teach_review_run_in_chromium(browser, cell):
     import cv2
     import numpy as np
 
-    png = http(srv.url + "api/camera.png")[1]
+    png = op.req("api/camera.png")[1]
     h, w = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR).shape[:2]
     assert d.execute_script("const i = document.getElementById('camera'); return [i.naturalWidth, i.naturalHeight]") == [w, h]
     assert d.execute_script("return document.getElementById('camera-overlay').getAttribute('viewBox')") == f"0 0 {w} {h}"
@@ -195,14 +232,14 @@ def test_teach_review_run_in_chromium(browser, cell):
     print("job states seen by the page:", sorted(seen_states))
     assert count_rows(svc, "jobs") == jobs0 + 1
     job = d.execute_script("return ui.job")
-    st, status = http(srv.url + f"api/jobs/{job}")
+    st, status = op.req(f"api/jobs/{job}")
     assert status["status"]["status"] == "succeeded"
     wait.until(lambda _: "executed grasp" in d.find_element(By.ID, "view-caption").text)
     shot("07_done")
 
     # --- the same click's job id again from the page (the guard bypassed): not started twice
     again = d.execute_script(
-        "return fetch('/api/run', {method: 'POST', headers: {'Content-Type': 'application/json'},"
+        "return fetch('/api/run', {method: 'POST', headers: {'Content-Type': 'application/json', 'X-CSRF-Token': ui.csrf},"
         " body: JSON.stringify({demo: 'pendant-side', object: arguments[1], job: arguments[0]})})"
         ".then(r => r.json())", job, oid)
     assert again["duplicate"] is True
@@ -219,3 +256,8 @@ def test_teach_review_run_in_chromium(browser, cell):
     tid("reset").click()
     wait.until(lambda _: text_of("message") == "Reset is not possible now: the cell is idle.")
     always_visible()
+
+    # --- log out: back to the login form; the stream and the API refuse the old session ------
+    tid("logout").click()
+    wait.until(lambda _: d.current_url.endswith("/login"))
+    assert d.execute_script("return fetch('/api/state').then(r => r.status)") == 401

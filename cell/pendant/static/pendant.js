@@ -65,7 +65,7 @@ function showState(s) {
     say("The cell is in fault: " + s.detail.message + ". Abort, then reset.", "error");
   }
   if (s.previous === "teach" && s.state === "idle") loadDemos();
-  if ("control" in s) showControl(s.control);
+  showControl(s.control);
 }
 
 function showControl(c) {
@@ -107,7 +107,7 @@ async function showResult(r) {
     const j = await api("/api/jobs/" + encodeURIComponent(r.job));
     if (j.grasp) { ui.grasp = j.grasp; draw(); }
   } catch (e) { /* the result is shown already */ }
-  if (ui.state) showState({state: ui.state, held: ui.held});
+  if (ui.state) showState({state: ui.state, held: ui.held, control: ui.control});
 }
 
 function connectEvents() {
@@ -295,7 +295,7 @@ async function guarded(button, fn) {
   try { await fn(); } catch (e) { say(e.message, "error"); } finally {
     delete button.dataset.busy;
     button.disabled = was;
-    if (ui.state) showState({state: ui.state, held: ui.held});
+    if (ui.state) showState({state: ui.state, held: ui.held, control: ui.control});
     if (!ui.draft) { $("accept").disabled = true; $("redo").disabled = true; }
   }
 }
@@ -376,7 +376,7 @@ async function run() {
     if (e.code !== "job_already_running") ui.nextJob = newJobId();
     say(e.message, "error");
   } finally {
-    if (ui.state) showState({state: ui.state, held: ui.held});
+    if (ui.state) showState({state: ui.state, held: ui.held, control: ui.control});
   }
 }
 
