@@ -20,7 +20,7 @@ import pytest
 
 from cell.pendant.config import load_pendant_config
 from cell.pendant.errors import InsecureBind
-from cell.pendant.server import PendantServer, check_bind, is_loopback
+from cell.pendant.server import PendantServer, check_bind, is_loopback, start_for_service
 from cell.service.api import ZenohApi
 from cell.service.client import CellClient
 from pendant_helpers import OPERATORS, Operator, http, pendant_settings
@@ -506,3 +506,30 @@ def test_pendant_user_add_writes_a_salted_scrypt_entry(tmp_path):
     assert verify_password("dana-pass-new", read_users(f)["dana"])
     assert cli("list").stdout.split() == ["dana", "erin"]
     assert cli("remove", "erin").returncode == 0 and set(read_users(f)) == {"dana"}
+
+
+def test_cell_serve_entry_refuses_a_non_loopback_pendant_with_the_login_off(tmp_path, monkeypatch):
+    """``start_for_service`` (what ``cell serve`` calls) with a pendant.yaml of login off and
+    host 0.0.0.0 in the working directory: the named error before anything is opened; with
+    ``insecure`` it goes on (and here fails only to reach a service, printed, not raised)."""
+    import yaml
+
+    from cell.config import CONFIG_DIR
+    from cell.service.config import load_cell_config
+
+    data = yaml.safe_load((CONFIG_DIR / "pendant.yaml").read_text())
+    data["host"], data["login"]["enabled"] = "0.0.0.0", False
+    (tmp_path / "pendant.yaml").write_text(yaml.safe_dump(data))
+    monkeypatch.chdir(tmp_path)
+    cfg = load_cell_config()
+    with pytest.raises(InsecureBind):
+        start_for_service(cfg, "tcp/127.0.0.1:1", port=_free_port(), out=lambda s: None)
+    lines: list[str] = []
+    assert start_for_service(cfg, "tcp/127.0.0.1:1", port=_free_port(), out=lines.append, insecure=True) is None
+    assert lines and lines[0].startswith("pendant: not started")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
