@@ -178,7 +178,7 @@ class PendantApp:
         self._active: str | None = None  # the job this pendant started and has not seen end
         self._submitted: set[str] = set()
         self.closed = threading.Event()
-        self.heartbeats_sent = 0  # counted for the health of the loop (and the tests)
+        self.heartbeats_sent = 0  # answered heartbeats (a health figure of the loop)
         self._heartbeat = threading.Thread(target=self._heartbeat_loop, name="cell-pendant-heartbeat",
                                            daemon=True)
 

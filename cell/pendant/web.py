@@ -112,10 +112,6 @@ class Sessions:
         with self._lock:
             self._by_sid.pop(sid, None)
 
-    def users(self) -> list[str | None]:
-        with self._lock:
-            return [s.user for s in self._by_sid.values()]
-
 
 # --- the guard ---------------------------------------------------------------------------------
 def host_name(host: str) -> str:
