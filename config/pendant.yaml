@@ -17,6 +17,8 @@ login:
   session_max_age_s: 43200    # a login lasts at most this long (12 h); the server forgets all on restart
   cookie_name: pendant_session
   min_password_length: 8
+  max_failures: 5             # failed logins of one name from one client address within failure_window_s ...
+  failure_window_s: 60.0      # ... lock that pair out (429) for the rest of the window, without running scrypt
   scrypt_n: 131072            # hashlib.scrypt cost for new entries (2^17, r 8, p 1: 128 MiB, OWASP's minimum)
   scrypt_r: 8
   scrypt_p: 1

@@ -533,3 +533,23 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def test_repeated_failed_logins_lock_that_name_out_for_a_while(cell):
+    """After login.max_failures wrong passwords for one name from one address, even the right
+    one is refused (429) until the window passes; another name is not affected."""
+    _, srv, _ = cell
+    lim = srv.settings.login
+    name = "erin-locked"  # not an operator: the lock-out does not depend on the name existing
+    for _ in range(lim.max_failures):
+        assert Operator(srv.url).login(name, "guess-guess")[0] == 401
+    auth, checks = srv.web.auth, []
+    real_check = auth.check
+    auth.check = lambda *a: checks.append(a) or real_check(*a)
+    try:
+        st, r = Operator(srv.url).login(name, "guess-guess")
+    finally:
+        auth.check = real_check
+    assert st == 429 and r["error"] == "login_locked" and "try again in" in r["message"]
+    assert checks == []  # refused before any password check (no scrypt run)
+    assert Operator(srv.url).login("bob", OPERATORS["bob"])[0] == 200

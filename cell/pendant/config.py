@@ -29,6 +29,8 @@ class LoginSettings:
     session_max_age_s: int
     cookie_name: str
     min_password_length: int
+    max_failures: int  # failed logins of one (client address, name) within failure_window_s before a lock-out
+    failure_window_s: float
     scrypt_n: int  # hashlib.scrypt cost parameters for new entries (each entry stores its own)
     scrypt_r: int
     scrypt_p: int

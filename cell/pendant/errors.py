@@ -56,6 +56,13 @@ class LoginFailed(PendantError):
     status = 401
 
 
+class LoginLocked(PendantError):
+    """Too many failed logins of this name from this client address: wait, then try again."""
+
+    code = "login_locked"
+    status = 429
+
+
 class CsrfRejected(PendantError):
     """A state-changing request without this session's CSRF token (header ``X-CSRF-Token``)."""
 

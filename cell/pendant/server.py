@@ -99,6 +99,7 @@ def plain_message(code: str, message: str = "", detail: dict | None = None) -> s
         "not_in_control": "Another station has control of the cell. Take control first (or ask the MES to release it).",
         "login_required": "You are not logged in (or your login expired). Log in again.",
         "login_failed": "Unknown user or wrong password.",
+        "login_locked": message or "Too many failed logins: wait a minute, then try again.",
         "csrf_rejected": "The request was refused (its security token is missing or stale). Reload the page.",
     }
     if code in fixed:

@@ -51,7 +51,7 @@ from cell.errors import CellError
 
 from .config import PendantSettings
 from .errors import (BadContentLength, BadRequest, BodyTooLarge, CsrfRejected, ForeignHost, ForeignOrigin,
-                     LoginFailed, LoginRequired, MethodNotAllowed, PendantError, UnsupportedMediaType)
+                     LoginFailed, LoginLocked, LoginRequired, MethodNotAllowed, PendantError, UnsupportedMediaType)
 from .server import STATIC, PendantApp, _error_body, plain_message, plotly_js_path
 from .users import Authenticator
 
@@ -222,6 +222,8 @@ class Web:
         self.settings = settings
         self.sessions = Sessions(settings.login.session_max_age_s)
         self.auth = Authenticator(settings.login) if settings.login.enabled else None
+        self._failures: dict[tuple[str, str], list[float]] = {}  # (client address, name) -> failure times
+        self._failures_lock = threading.Lock()
         self._plotly = plotly_js_path()
         e = self._endpoint
         a = app
@@ -350,9 +352,25 @@ class Web:
         if self.auth is None:
             raise BadRequest("the pendant's login is turned off")
         user, password = body.get("user"), body.get("password")
+        who = (request.client.host if request.client else "?", str(user)[:64])
+        lim = self.settings.login
+        with self._failures_lock:
+            now = time.monotonic()
+            if len(self._failures) > 1024:  # many names tried: forget the stale ones
+                self._failures = {k: v for k, v in self._failures.items() if v and now - v[-1] < lim.failure_window_s}
+            recent = [t for t in self._failures.pop(who, []) if now - t < lim.failure_window_s]
+            if recent:
+                self._failures[who] = recent
+            if len(recent) >= lim.max_failures:  # refused before scrypt: no guessing, no CPU burnt
+                wait = lim.failure_window_s - (now - recent[0])
+                raise LoginLocked(f"Too many failed logins for {who[1]!r}: try again in {wait:.0f} s.")
         if not await run_in_threadpool(self.auth.check, user, password):
-            log.warning("pendant: failed login for %r from %s", user, request.client.host if request.client else "?")
+            with self._failures_lock:
+                self._failures.setdefault(who, []).append(time.monotonic())
+            log.warning("pendant: failed login for %r from %s", who[1], who[0])
             raise LoginFailed("Unknown user or wrong password.")
+        with self._failures_lock:
+            self._failures.pop(who, None)
         old = request.session.get("sid")
         if isinstance(old, str):
             self.sessions.drop(old)
