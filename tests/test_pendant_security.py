@@ -184,7 +184,6 @@ def test_logout_ends_the_session_on_the_server(cell):
     stolen = [(c.name, c.value) for c in op.jar]
     assert op.post("api/logout", {})[0] == 200
     replay = Operator(srv.url)
-    host, port = _addr(srv)
     st, _ = http(srv.url + "api/state", headers={"Cookie": "; ".join(f"{n}={v}" for n, v in stolen)})
     assert st == 401  # the old cookie (still validly signed) names a session that is gone
     assert replay.get("api/state")[0] == 401
