@@ -48,9 +48,15 @@ class RecordingApi(ZenohApi):
             self.seen.append((time.monotonic(), str(query.key_expr)[len(self.prefix) + 1:], att))
         super()._on_query(query)
 
-    def queries(self, key: str) -> list[tuple[float, dict | None]]:
+    def queries(self, key: str) -> list[tuple[float, str | None]]:
+        """(arrival time, operator named in the attachment) of each query on ``key``."""
         with self._seen_lock:
-            return [(t, a) for t, k, a in self.seen if k == key]
+            return [(t, _operator(a)) for t, k, a in self.seen if k == key]
+
+
+def _operator(att: dict | None) -> str | None:
+    """The ``operator`` field of a query's attachment (other fields, e.g. a signature, aside)."""
+    return att.get("operator") if isinstance(att, dict) else None
 
 
 @pytest.fixture(scope="module")
@@ -372,13 +378,14 @@ def test_two_operators_reach_the_service_as_two_principals(cell):
     new = rec.seen[n0:]
     by_key = {}
     for _, key, att in new:
-        by_key.setdefault(key, []).append(att)
-    assert by_key["cmd/hold"] == [{"operator": "alice"}]
-    assert by_key["cmd/unhold"] == [{"operator": "bob"}]
-    assert by_key["control"] == [{"operator": "alice"}, {"operator": "bob"}]
-    assert by_key["jobs/submit"] == [{"operator": "bob"}]
+        by_key.setdefault(key, []).append(_operator(att))
+    assert by_key["cmd/hold"] == ["alice"]
+    assert by_key["cmd/unhold"] == ["bob"]
+    assert by_key["control"] == ["alice", "bob"]
+    assert by_key["jobs/submit"] == ["bob"]
     # reads carry no operator: only commanding calls act as a principal
-    assert all(att is None for key, atts in by_key.items() if key in ("state", "demos/no-such-demo") for att in atts)
+    reads = [op for key, ops in by_key.items() if key in ("state", "demos/no-such-demo") for op in ops]
+    assert reads and all(op is None for op in reads), by_key
 
 
 def _events(op: Operator):
@@ -396,7 +403,7 @@ def test_heartbeat_while_a_stream_is_open_per_operator_and_none_after(cell):
     dt = srv.settings.heartbeat_interval_s
 
     def beats(name, since):
-        return [t for t, a in rec.queries("pendant/heartbeat") if t >= since and a == {"operator": name}]
+        return [t for t, op in rec.queries("pendant/heartbeat") if t >= since and op == name]
 
     time.sleep(3 * dt)
     quiet = time.monotonic()
@@ -438,7 +445,7 @@ def test_logout_ends_the_event_stream_and_its_heartbeat(cell):
         tail += line
     assert b'"logout": true' in tail and time.monotonic() - t0 < 5
     time.sleep(4 * dt)
-    assert [t for t, a in rec.queries("pendant/heartbeat") if t > t0 + 2 * dt and a == {"operator": "bob"}] == []
+    assert [t for t, op in rec.queries("pendant/heartbeat") if t > t0 + 2 * dt and op == "bob"] == []
 
 
 # --- binding ------------------------------------------------------------------------------------
