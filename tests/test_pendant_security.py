@@ -421,7 +421,10 @@ def test_heartbeat_while_a_stream_is_open_per_operator_and_none_after(cell):
     ra.close()
     t_closed = time.monotonic()
     time.sleep(8 * dt)
-    late = [t for t in beats("alice", t_closed) if t > t_closed + 2 * dt]
+    after = beats("alice", t_closed)
+    print(f"heartbeat: median interval {sorted(gaps)[len(gaps) // 2]:.3f} s; alice's after her stream "
+          f"closed: {[round(t - t_closed, 3) for t in after]} s")
+    late = [t for t in after if t > t_closed + 2 * dt]
     assert late == [], f"heartbeats for alice {[round(t - t_closed, 2) for t in late]} s after her stream closed"
     assert len(beats("bob", t_closed + 2 * dt)) >= 3  # bob's stream is still open
     rb.close()
