@@ -113,6 +113,21 @@ class Caller:
 ANONYMOUS = Caller(None, "anonymous")
 
 
+def _unverified(attachment: bytes | None) -> Caller:
+    """Auth off (the service then listens on loopback only, or was started ``--insecure``): a
+    pendant's logged-in operator is recorded as ``pendant:<operator>``, everyone else is
+    ``anonymous``. Nothing is proven, so nothing is authorised by it."""
+    if not attachment or len(attachment) > MAX_ATTACHMENT_BYTES:
+        return ANONYMOUS
+    try:
+        op = json.loads(attachment.decode("utf-8")).get("operator")
+    except (UnicodeDecodeError, ValueError, AttributeError):
+        return ANONYMOUS
+    if isinstance(op, str) and _OPERATOR.match(op):
+        return Caller(None, f"pendant:{op}")
+    return ANONYMOUS
+
+
 def signing_bytes(key: str, user: str, ts_ms: int, nonce: str, operator: str | None,
                   payload: bytes | None) -> bytes:
     """The bytes the request HMAC covers (module docstring); one function for both ends."""
@@ -195,7 +210,7 @@ class RequestGuard:
     def check(self, key: str, suffix: str, payload: bytes | None, attachment: bytes | None) -> Caller:
         """The caller of one query, or the named refusal (``AuthError`` subclasses)."""
         if not self.enabled:
-            return ANONYMOUS
+            return _unverified(attachment)
         caller = self.verify(key, payload, attachment)
         self.authorise(caller, suffix)
         return caller

@@ -88,6 +88,9 @@ class CellClient:
         kw: dict[str, Any] = {} if data is None else {"payload": data}
         if self._signer is not None:
             kw["attachment"] = self._signer.attachment(key, data, operator)
+        elif operator is not None:
+            # auth off (loopback only): the operator is named but cannot be proven
+            kw["attachment"] = json.dumps({"operator": operator})
         out = []
         for r in self.session.get(key, timeout=timeout or self.timeout, **kw):
             ok = r.ok is not None
