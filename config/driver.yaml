@@ -28,11 +28,14 @@ stream_motion:
   stop_before_start: true # clears a stale session (avoids MOTN-607 after a crash)
   limit_column: full_payload  # full_payload | no_payload: which limit table column is used
   axes: 6
+  clock_scale: 1.0        # controller s per wall s: 1 for hardware; != 1 only towards a loopback
+                          # J519 simulator run with the same j519_sim.clock_scale (soak runs)
 
 sim:
   j23_factor: 1.0
   realtime: false         # true: in-process controller ticks on the wall clock
   lost_cycles: 3
+  clock_scale: 1.0        # with realtime: controller s per wall s (e.g. 8: an 8 ms cycle takes 1 ms)
 
 rmi:
   host: 127.0.0.1
@@ -64,6 +67,7 @@ j519_sim:
   upper_deg: [170.0, 145.0, 305.0, 190.0, 125.0, 360.0]
   initial_deg: [0.0, 0.0, 0.0, 0.0, -90.0, 0.0]
   limit_rel_tol: 1.0e-3   # relative slack of the simulated controller's own vel/acc/jerk check (MOTN-721/722)
+  clock_scale: 1.0        # UDP simulator: controller s per wall s (the driver's stream_motion.clock_scale must match)
 
 rmi_sim:
   host: 127.0.0.1

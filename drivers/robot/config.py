@@ -32,6 +32,7 @@ class StreamMotionConfig:
     stop_before_start: bool
     limit_column: str
     axes: int
+    clock_scale: float  # controller s per wall s: 1 on hardware (only a loopback simulator may differ)
 
 
 @dataclass(frozen=True)
@@ -39,6 +40,7 @@ class SimBackendConfig:
     j23_factor: float
     realtime: bool
     lost_cycles: int
+    clock_scale: float  # with realtime: controller s per wall s (> 1: faster than real time)
 
 
 @dataclass(frozen=True)
@@ -69,6 +71,7 @@ class J519SimConfig:
     upper_deg: tuple[float, ...]
     initial_deg: tuple[float, ...]
     limit_rel_tol: float
+    clock_scale: float  # simulated controller s per wall s (> 1: faster than real time)
 
 
 @dataclass(frozen=True)
@@ -113,11 +116,30 @@ class DriverConfig:
             raise ConfigError("gripper.do_open and do_close must lie within one 16-bit I/O word")
         if self.stream_motion.limit_column not in ("full_payload", "no_payload"):
             raise ConfigError("stream_motion.limit_column must be full_payload or no_payload")
+        for where, scale in (("stream_motion", self.stream_motion.clock_scale),
+                             ("sim", self.sim.clock_scale), ("j519_sim", self.j519_sim.clock_scale)):
+            if not scale > 0:
+                raise ConfigError(f"{where}.clock_scale must be > 0, got {scale}")
+        if self.stream_motion.clock_scale != 1.0 and not _is_loopback(self.stream_motion.host):
+            # A real controller runs in real time: a scaled clock would rescale every timeout.
+            raise ConfigError("stream_motion.clock_scale != 1 is only allowed towards a loopback "
+                              f"simulator, not {self.stream_motion.host}")
         s = self.j519_sim
         for name in ("vel_deg_s", "acc_deg_s2", "jerk_deg_s3", "lower_deg", "upper_deg",
                      "initial_deg"):
             if len(getattr(s, name)) != 6:
                 raise ConfigError(f"j519_sim.{name} needs 6 values")
+
+
+def _is_loopback(host: str) -> bool:
+    import ipaddress
+
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 def load_driver_config(path: str = "driver.yaml", **overrides) -> DriverConfig:

@@ -83,6 +83,7 @@ class ModelStats:
     commands: int = 0
     underrun_ticks: int = 0  # ticks that found the command buffer empty while streaming
     limit_violations: int = 0
+    stops: int = 0  # Stop packets received (from any client)
     alarms: list[str] = field(default_factory=list)
 
 
@@ -107,6 +108,7 @@ class ControllerModel:
         self._now = 0.0
         self._alarm_countdown = 0
         self.commands: list[CommandRecord] = []
+        self.stop_times: list[float] = []  # receive time of every Stop packet [s], model clock
         self.stats = ModelStats()
 
     # ---- test API ------------------------------------------------------------------------
@@ -157,6 +159,8 @@ class ControllerModel:
                 self._history = np.tile(self.joints, (3, 1))
                 self._in_motion = False
             elif isinstance(pkt, j519.Stop):
+                self.stats.stops += 1
+                self.stop_times.append(now)
                 self._end_session()
             elif isinstance(pkt, j519.Command):
                 self.stats.commands += 1

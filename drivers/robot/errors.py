@@ -104,6 +104,13 @@ class MotionTimeout(DriverError):
 
 
 # --- controller alarms ---------------------------------------------------------------------
+class StreamInternalError(DriverError):
+    """The stream loop failed on something that is not a controller or link error (a bug, a
+    sampler that raised): Stop was sent and the driver is ``faulted``."""
+
+    code = "stream_internal_error"
+
+
 class ControllerFault(DriverError):
     """The controller raised an alarm; ``alarm`` holds its number (e.g. ``MOTN-603``)."""
 

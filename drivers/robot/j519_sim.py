@@ -28,12 +28,17 @@ class J519Simulator:
     """UDP J519 controller simulator. ``port=0`` binds a free port (see :attr:`address`)."""
 
     def __init__(self, cfg: J519SimConfig, host: str | None = None,
-                 port: int | None = None, cycle_ms: float | None = None, sock=None):
-        changes = {k: v for k, v in (("host", host), ("port", port), ("cycle_ms", cycle_ms))
-                   if v is not None}
+                 port: int | None = None, cycle_ms: float | None = None, sock=None,
+                 clock_scale: float | None = None):
+        changes = {k: v for k, v in (("host", host), ("port", port), ("cycle_ms", cycle_ms),
+                                     ("clock_scale", clock_scale)) if v is not None}
         self.cfg = dataclasses.replace(cfg, **changes)
+        if not self.cfg.clock_scale > 0:
+            raise ValueError(f"clock_scale must be > 0, got {self.cfg.clock_scale}")
         self.model = ControllerModel(self.cfg)
-        self.ticker = Ticker(self.cfg.cycle_ms / 1000.0, self.cfg.spin_s)
+        # The controller's cycle on its own clock stays cycle_ms; in wall time it is shorter
+        # by clock_scale (faster-than-real-time soak runs); the model sees controller time.
+        self.ticker = Ticker(self.cfg.cycle_ms / 1000.0 / self.cfg.clock_scale, self.cfg.spin_s)
         # An injected socket (e.g. one end of a socketpair) is used as is.
         self._sock: socket.socket | None = sock
         if sock is not None:
@@ -99,6 +104,10 @@ class J519Simulator:
         """:class:`~drivers.robot.timing.JitterStats` of the tick intervals so far."""
         return interval_stats(self.ticker.tick_times, self.ticker.period)
 
+    def now(self) -> float:
+        """The simulated controller's clock [s]: wall clock times ``clock_scale``."""
+        return time.perf_counter() * self.cfg.clock_scale
+
     # ---- loop ----------------------------------------------------------------------------
     def _send(self, packets) -> None:
         if self.silent:
@@ -120,14 +129,14 @@ class J519Simulator:
                 return
             except OSError:
                 return
-            self._send(self.model.receive(data, addr, time.perf_counter()))
+            self._send(self.model.receive(data, addr, self.now()))
 
     def _loop(self) -> None:
         sock = self._sock
         while self._running.is_set():
-            now = self.ticker.wait(sock, self._drain)
+            self.ticker.wait(sock, self._drain)
             self._drain()
-            self._send(self.model.tick(now))
+            self._send(self.model.tick(self.now()))
 
 
 def add_arguments(p) -> None:
@@ -137,6 +146,8 @@ def add_arguments(p) -> None:
     p.add_argument("--late-cycles", type=int, default=None,
                    help="MOTN-603 after this many cycles without a command")
     p.add_argument("--config", default="driver.yaml", help="driver config file")
+    p.add_argument("--clock-scale", type=float, default=None,
+                   help="controller s per wall s (default: config j519_sim.clock_scale)")
     p.add_argument("--rt-priority", type=int, default=0,
                    help="run under SCHED_FIFO at this priority if permitted (0: off)")
 
@@ -147,7 +158,8 @@ def run(args) -> int:
     cfg = load_driver_config(args.config).j519_sim
     if args.late_cycles is not None:
         cfg = dataclasses.replace(cfg, late_cycles=args.late_cycles)
-    sim = J519Simulator(cfg, host=args.host, port=args.port, cycle_ms=args.cycle_ms)
+    sim = J519Simulator(cfg, host=args.host, port=args.port, cycle_ms=args.cycle_ms,
+                        clock_scale=args.clock_scale)
     host, port = sim.bind()
     if args.rt_priority and not set_realtime_priority(args.rt_priority):
         print("j519 simulator: SCHED_FIFO not permitted, running at normal priority", flush=True)

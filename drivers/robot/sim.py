@@ -3,7 +3,8 @@
 The same client code as ``stream_motion`` runs against the same controller behaviour (limits,
 sequence rules, faults, e-stop), without sockets. With ``sim.realtime: false`` (default) the
 controller ticks whenever the driver waits for a status, so tests and planning previews run
-as fast as the CPU allows; with ``true`` it ticks on the wall clock.
+as fast as the CPU allows; with ``true`` it ticks on the wall clock, ``sim.clock_scale`` times
+faster than real time (the driver's timeouts, counted in cycles, scale with it).
 """
 
 from __future__ import annotations
@@ -22,9 +23,10 @@ class InProcessTransport:
 
     ADDR = ("in-process", 0)
 
-    def __init__(self, model: ControllerModel, realtime: bool = False):
+    def __init__(self, model: ControllerModel, realtime: bool, clock_scale: float):
         self.model = model
         self.realtime = realtime
+        self.clock_scale = clock_scale  # controller s per wall s when realtime
         self._inbox: deque[bytes] = deque()
         self._lock = threading.Lock()
         self._timeout: float | None = None
@@ -33,7 +35,7 @@ class InProcessTransport:
         self.closed = False
 
     def _now(self) -> float:
-        return time.perf_counter() if self.realtime else self._clock
+        return time.perf_counter() * self.clock_scale if self.realtime else self._clock
 
     def _deliver(self, packets) -> None:
         for data, addr in packets:
@@ -63,8 +65,8 @@ class InProcessTransport:
                     raise TimeoutError
                 if wait > 0:
                     time.sleep(wait)
-                self._next_tick = max(self._next_tick + self.model.cycle_s,
-                                      time.perf_counter() - self.model.cycle_s)
+                period = self.model.cycle_s / self.clock_scale  # wall seconds per tick
+                self._next_tick = max(self._next_tick + period, time.perf_counter() - period)
             else:
                 self._clock += self.model.cycle_s
             self._deliver(self.model.tick(self._now()))
@@ -84,6 +86,9 @@ class SimDriver(J519Driver):
     def __init__(self, config: DriverConfig, controller: ControllerModel | None = None,
                  joint_limits=None):
         self.controller = controller or ControllerModel(config.j519_sim, cycle_s=config.cycle_s)
-        transport = InProcessTransport(self.controller, realtime=config.sim.realtime)
+        scale = config.sim.clock_scale if config.sim.realtime else 1.0
+        transport = InProcessTransport(self.controller, realtime=config.sim.realtime,
+                                       clock_scale=scale)
         super().__init__(config, transport, j23_factor=config.sim.j23_factor,
-                         lost_cycles=config.sim.lost_cycles, joint_limits=joint_limits)
+                         lost_cycles=config.sim.lost_cycles, clock_scale=scale,
+                         joint_limits=joint_limits)

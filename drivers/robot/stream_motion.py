@@ -33,7 +33,7 @@ from .base import DriverState, MotionResult, RobotDriver, RobotStatus
 from .config import DriverConfig
 from .errors import (ControllerFault, ControllerLimitsExceeded, ControllerLost, DriverError,
                      EStopped, InvalidState, MotionTimeout, NonFiniteJoints, ProtocolError,
-                     alarm_error)
+                     StreamInternalError, alarm_error)
 from .validation import validate_trajectory
 from .wire import AxisLimits, first_violation, to_float32, urdf_to_wire, wire_to_urdf
 
@@ -57,15 +57,24 @@ class J519Driver(RobotDriver):
         Connected datagram transport; ``None``: :meth:`_open_transport` opens one at connect.
     j23_factor, lost_cycles : float, int
         Backend-specific coupling factor and lost-controller threshold.
+    clock_scale : float
+        Controller seconds per wall-clock second (``stream_motion.clock_scale``, 1 on hardware).
     """
 
     backend = "stream_motion"
 
     def __init__(self, config: DriverConfig, transport=None, *, j23_factor: float | None = None,
-                 lost_cycles: int | None = None, joint_limits=None):
+                 lost_cycles: int | None = None, clock_scale: float | None = None,
+                 joint_limits=None):
         super().__init__(config, joint_limits)
         sm = config.stream_motion
         self.sm = sm
+        # Controller seconds per wall second: 1 on hardware; a simulated controller may run
+        # faster. Every time the driver reasons about (timeouts, intervals, durations) is on the
+        # controller's clock, so its logic in cycles is the same at any scale.
+        self.clock_scale = sm.clock_scale if clock_scale is None else clock_scale
+        if not self.clock_scale > 0:
+            raise ValueError(f"clock_scale must be > 0, got {self.clock_scale}")
         self.j23_factor = sm.j23_factor if j23_factor is None else j23_factor
         self.lost_cycles = sm.lost_cycles if lost_cycles is None else lost_cycles
         self.cycle_s = config.cycle_s
@@ -90,6 +99,10 @@ class J519Driver(RobotDriver):
         self._io_mask = (1 << (g.do_open - self._io_idx)) | (1 << (g.do_close - self._io_idx))
 
     # ---- transport -----------------------------------------------------------------------
+    def _now(self) -> float:
+        """The controller's clock [s]: the wall clock times :attr:`clock_scale`."""
+        return time.perf_counter() * self.clock_scale
+
     def _open_transport(self):
         return open_udp(self.sm.host, self.sm.port)
 
@@ -101,7 +114,7 @@ class J519Driver(RobotDriver):
 
     def _recv_raw(self, timeout: float) -> bytes | None:
         try:
-            self._transport.settimeout(max(timeout, 0.0))
+            self._transport.settimeout(max(timeout, 0.0) / self.clock_scale)
             return self._transport.recv(2048)
         except (TimeoutError, socket.timeout, BlockingIOError, InterruptedError):
             return None
@@ -115,7 +128,7 @@ class J519Driver(RobotDriver):
             raise ProtocolError(str(e)) from e
         if isinstance(pkt, j519.Status):
             self._last_status = pkt
-            self._last_status_t = time.perf_counter()
+            self._last_status_t = self._now()
         elif isinstance(pkt, j519.LimitReply):
             self._limit_replies[(pkt.axis, pkt.kind)] = pkt
         elif isinstance(pkt, j519.AlarmNotice):
@@ -124,9 +137,9 @@ class J519Driver(RobotDriver):
 
     def _wait_status(self, timeout: float) -> j519.Status:
         """The next status packet; alarms and limit replies on the way are recorded."""
-        deadline = time.perf_counter() + timeout
+        deadline = self._now() + timeout
         while True:
-            data = self._recv_raw(deadline - time.perf_counter())
+            data = self._recv_raw(deadline - self._now())
             if data is None:
                 raise ControllerLost(
                     f"no status from the controller for {timeout * 1e3:.0f} ms "
@@ -174,9 +187,9 @@ class J519Driver(RobotDriver):
                 reply = None
                 for _ in range(self.sm.limit_retries):
                     self._send(j519.LimitRequest(axis, kind, self.sm.version))
-                    deadline = time.perf_counter() + self.sm.limit_timeout_s
+                    deadline = self._now() + self.sm.limit_timeout_s
                     while (axis, kind) not in self._limit_replies:
-                        data = self._recv_raw(deadline - time.perf_counter())
+                        data = self._recv_raw(deadline - self._now())
                         if data is None:
                             break
                         pkt = self._handle(data)
@@ -199,8 +212,8 @@ class J519Driver(RobotDriver):
         self._alarm = None
         self._send(j519.Start(self.sm.version))
         st = self._wait_status(max(self.sm.connect_timeout_s, self._lost_timeout))
-        deadline = time.perf_counter() + self.config.ready_timeout_s
-        while not st.ready and st.sysrdy and time.perf_counter() < deadline:
+        deadline = self._now() + self.config.ready_timeout_s
+        while not st.ready and st.sysrdy and self._now() < deadline:
             st = self._wait_status(self._lost_timeout)
 
     def _rearm(self) -> None:
@@ -244,7 +257,7 @@ class J519Driver(RobotDriver):
         if self._state == S.STREAMING:
             return self._last_status
         self._drain()
-        if time.perf_counter() - self._last_status_t > self._lost_timeout:
+        if self._now() - self._last_status_t > self._lost_timeout:
             try:
                 self._wait_status(self._lost_timeout)
             except ControllerLost as e:
@@ -397,9 +410,6 @@ class J519Driver(RobotDriver):
             raise self._fail(e)
         with self._send_lock:
             self._set_state(S.STREAMING)
-        g = self.config.gripper
-        rd = dict(rd_io_type=g.wr_io_type, rd_io_idx=self._io_idx, rd_io_mask=self._io_mask)
-        self._drain()
         arrivals: list[float] = []
         prev_seq = None
         missing = 0
@@ -408,7 +418,13 @@ class J519Driver(RobotDriver):
         n = len(cmds)
         outcome = "completed"
         t_first = None
+        # Everything from here to the re-arm runs in `streaming`: whatever goes wrong (a driver
+        # error, or a bug such as an index error in a sampler) sends Stop and ends in `faulted`
+        # with a named error; the controller never keeps a session the driver has left.
         try:
+            g = self.config.gripper
+            rd = dict(rd_io_type=g.wr_io_type, rd_io_idx=self._io_idx, rd_io_mask=self._io_mask)
+            self._drain()
             while True:
                 try:
                     st = self._wait_status(self._lost_timeout)
@@ -427,8 +443,13 @@ class J519Driver(RobotDriver):
                 self._check_status(st, started=seq is not None)
                 if self._stop_evt.is_set() and outcome != "stopped":
                     outcome = "stopped"
+                    if k == 0:
+                        # Nothing sent yet: the arm is at rest where it was, nothing to brake.
+                        break
                     cmds = np.vstack([cmds[:k], self._decel(cmds[:k], k, vel, acc)])
                     n = len(cmds)
+                    if k == n:  # already at rest on the last command sent
+                        break
                 seq = st.seq if seq is None else (seq + 1) & 0xFFFFFFFF
                 io = self._io_fields(events[k]) if k in events else {}
                 pkt = j519.Command(seq=seq, positions=tuple(cmds[k]), last_data=k == n - 1,
@@ -439,40 +460,53 @@ class J519Driver(RobotDriver):
                         break
                     self._send(pkt)
                 if t_first is None:
-                    t_first = time.perf_counter()
+                    t_first = self._now()
                 if k in events:
                     self._gripper_state = "open" if events[k] == "open" else "closed"
                 k += 1
                 if k == n:
                     break
-            if outcome != "aborted":
-                self._settle(cmds[-1], arrivals)
+            if outcome != "aborted" and k > 0:
+                self._settle(cmds[k - 1], arrivals)
             self.final_status = self._last_status
             self._rearm()
-        except DriverError as e:
-            try:
-                with self._send_lock:
-                    self._send(j519.Stop(self.sm.version))
-            except DriverError:
-                pass
-            raise self._fail(e)
+        except BaseException as e:
+            self._send_stop_quietly()
+            if isinstance(e, DriverError):
+                raise self._fail(e)
+            if isinstance(e, Exception):
+                raise self._fail(StreamInternalError(
+                    f"stream loop failed at command {k}: {type(e).__name__}: {e}",
+                    exception=type(e).__name__, index=k)) from e
+            # KeyboardInterrupt / SystemExit: Stop is sent, the driver faults, the signal goes on.
+            self._fail(StreamInternalError(f"stream interrupted by {type(e).__name__}",
+                                           exception=type(e).__name__, index=k))
+            raise
         self._set_state(S.READY if outcome == "completed" else S.STOPPED)
         d = np.diff(np.asarray(arrivals))
         return MotionResult(
             outcome=outcome, commands_sent=k,
-            duration_s=(time.perf_counter() - t_first) if t_first else 0.0,
+            duration_s=(self._now() - t_first) if t_first else 0.0,
             final_joints=wire_to_urdf(np.array(self._last_status.joints[:6]), self.j23_factor),
             status_intervals_s=d, late_statuses=int(np.sum(d > 1.5 * self.cycle_s)),
             missing_statuses=missing)
+
+    def _send_stop_quietly(self) -> None:
+        """Send Stop; a failing link is already the fault being reported."""
+        try:
+            with self._send_lock:
+                self._send(j519.Stop(self.sm.version))
+        except Exception:
+            pass
 
     def _settle(self, target: np.ndarray, arrivals: list[float]) -> None:
         """Wait until the controller reports ``target`` [deg] and standstill."""
         tol = self.config.standstill_tolerance_deg
         need = self.config.standstill_cycles
-        deadline = time.perf_counter() + self.config.settle_timeout_s
+        deadline = self._now() + self.config.settle_timeout_s
         still = 0
         while still < need:
-            if time.perf_counter() > deadline:
+            if self._now() > deadline:
                 raise MotionTimeout("controller did not report the target at standstill in "
                                     f"{self.config.settle_timeout_s} s")
             st = self._wait_status(self._lost_timeout)
