@@ -31,6 +31,26 @@ class InvalidDemonstration(CellError):
     code = "invalid_demonstration"
 
 
+class DirectionNotFinite(InvalidDemonstration):
+    """A demonstrated direction (approach, closing axis) whose length is not a finite number,
+    e.g. ``[1e308, 1e308, 1e308]``: its norm overflows, so it has no unit vector."""
+
+    code = "direction_not_finite"
+
+
+class ClosingAxisParallel(InvalidDemonstration):
+    """The demonstrated closing axis is (nearly) parallel to the approach: the fingers would
+    close along the approach, there is no gripper frame."""
+
+    code = "closing_axis_parallel"
+
+
+class LandmarksOutOfRange(InvalidDemonstration):
+    """Finite hand landmarks whose spread overflows (e.g. +-1e308): no geometry can use them."""
+
+    code = "landmarks_out_of_range"
+
+
 class HandPlaneMissesObject(CellError):
     """The hand plane does not pass through the object within the tolerances."""
 

@@ -29,7 +29,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import EmptyContactRegion, HandPlaneMissesObject, InvalidDemonstration
+from ..errors import (ClosingAxisParallel, DirectionNotFinite, EmptyContactRegion,
+                      HandPlaneMissesObject, InvalidDemonstration, LandmarksOutOfRange)
 from ..model.object import ObjectModel
 
 WRIST = 0
@@ -43,6 +44,10 @@ FINGERS = {"index": INDEX, "middle": MIDDLE}
 # A plane cannot be fitted when thumb and finger roots coincide or the joints are collinear.
 _MIN_ROOT_GAP = 1e-3  # m
 _MIN_PLANE_SPREAD = 1e-4  # m, second singular value of the centred joints
+# A closing axis within this angle of the approach leaves a perpendicular part of at most
+# sin(1 deg) = 0.017 of its length: dominated by how the vector was rounded (3 decimals ->
+# 1e-3), so the gripper frame built from it (cell.grasp.isf.initial_gripper_pose) would be noise.
+_MIN_CLOSING_ANGLE = np.deg2rad(1.0)  # rad
 
 
 @dataclass(frozen=True)
@@ -145,19 +150,54 @@ class Skill:
             raise EmptyContactRegion("the contact region has no points")
         if idx.min() < 0 or idx.max() >= len(obj.points):
             raise InvalidDemonstration("contact indices out of range of the object's points")
-        a = _unit(np.asarray(approach, dtype=float), "approach direction")
-        ax = None if closing_axis is None else _unit(np.asarray(closing_axis, float), "closing axis")
+        a = _unit(approach, "approach direction")
+        ax = None if closing_axis is None else _unit(closing_axis, "closing axis")
+        if ax is not None:
+            check_closing_axis(a, ax)
         return cls(approach=a, contact_indices=idx, grasp_point=obj.points[idx].mean(axis=0),
                    kind="region", closing_axis=ax, internal=internal)
 
 
-def _unit(v: np.ndarray, what: str) -> np.ndarray:
+def _unit(v, what: str) -> np.ndarray:
+    """``v`` (3,) as a unit vector; refuses non-numeric, NaN/inf, zero and overflowing vectors.
+
+    ``np.linalg.norm([1e308] * 3)`` is ``inf`` (the sum of squares overflows past ~1e154 per
+    component) and ``v / inf`` is ``[0, 0, 0]``: such a vector is refused by name
+    (``direction_not_finite``) rather than stored as a zero direction."""
+    try:
+        v = np.asarray(v, dtype=float)
+    except (TypeError, ValueError) as e:
+        raise InvalidDemonstration(f"{what} is not numeric: {e}") from e
     if v.shape != (3,) or not np.all(np.isfinite(v)):
         raise InvalidDemonstration(f"{what} must be a finite 3-vector")
-    n = float(np.linalg.norm(v))
+    with np.errstate(over="ignore"):
+        n = float(np.linalg.norm(v))
+    if not np.isfinite(n):
+        raise DirectionNotFinite(f"{what} {v.tolist()} has no finite length (its squared norm overflows)",
+                                 what=what)
     if n < 1e-9:
         raise InvalidDemonstration(f"{what} has zero length")
-    return v / n
+    u = v / n
+    if not np.isclose(float(np.linalg.norm(u)), 1.0):  # subnormal components lose precision
+        raise DirectionNotFinite(f"{what} {v.tolist()} cannot be normalised", what=what)
+    return u
+
+
+def check_closing_axis(approach: np.ndarray, closing_axis: np.ndarray) -> None:
+    """Refuse a closing axis within ``_MIN_CLOSING_ANGLE`` of the approach (either sign).
+
+    Parameters
+    ----------
+    approach, closing_axis : ndarray, shape (3,)
+        Unit vectors, object frame.
+    """
+    sin = float(np.linalg.norm(np.cross(approach, closing_axis)))
+    if sin < np.sin(_MIN_CLOSING_ANGLE):
+        angle = np.degrees(np.arcsin(min(sin, 1.0)))
+        raise ClosingAxisParallel(
+            f"closing axis {closing_axis.round(6).tolist()} is {angle:.3g} deg from the approach "
+            f"{approach.round(6).tolist()} (needs >= {np.degrees(_MIN_CLOSING_ANGLE):.0f} deg)",
+            angle_deg=angle)
 
 
 def validate_landmarks(landmarks) -> np.ndarray:
@@ -171,6 +211,10 @@ def validate_landmarks(landmarks) -> np.ndarray:
     bad = np.where(~np.all(np.isfinite(lm), axis=1))[0]
     if bad.size:
         raise InvalidDemonstration(f"landmarks {bad.tolist()} are NaN or infinite")
+    with np.errstate(over="ignore", invalid="ignore"):
+        spread = float(np.linalg.norm(lm.max(axis=0) - lm.min(axis=0)))
+    if not np.isfinite(spread):
+        raise LandmarksOutOfRange("hand landmarks span more than a float can hold (norm overflow)")
     return lm
 
 

@@ -8,6 +8,7 @@ escaping into Zenoh's callback thread.
 from __future__ import annotations
 
 import json
+import re
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
@@ -54,18 +55,42 @@ class Schemas:
 
 MAX_CONTAINERS = 256  # arrays + objects in one payload; a teach request has 23
 
+# A JSON string token: a quote, then runs of ordinary bytes or backslash escapes, then a quote
+# (the unrolled form: linear time, no backtracking between the two alternatives).
+_STRING_TOKEN = re.compile(rb'"[^"\\]*(?:\\.[^"\\]*)*"', re.DOTALL)
+
+
+def count_containers(payload: bytes) -> int:
+    """Arrays + objects opened in ``payload`` (``[`` and ``{`` outside JSON string tokens), for
+    the :data:`MAX_CONTAINERS` cap: exact above the cap; within it, the raw bracket count (an
+    upper bound) is returned as is.
+
+    Brackets inside strings (a ``reason`` quoting ``[[[``) are text, not structure. The raw
+    byte count is an upper bound and costs microseconds; only when it exceeds
+    :data:`MAX_CONTAINERS` are the string tokens cut out (a C-level regex, linear time: about
+    25-100 ms for a 1 MB payload here), so a deeply nested payload is still refused before
+    the recursive parser sees it. An unterminated string leaves its tail counted; such a
+    payload is not JSON anyway.
+    """
+    raw = payload.count(b"[") + payload.count(b"{")
+    if raw <= MAX_CONTAINERS or b'"' not in payload:
+        return raw
+    structure = _STRING_TOKEN.sub(b"", payload)
+    return structure.count(b"[") + structure.count(b"{")
+
 
 def parse_json(payload: bytes | None, max_bytes: int, empty: Any = None) -> Any:
     """Decode a query payload. ``None``/empty gives ``empty``; else strict UTF-8 JSON with at most
-    :data:`MAX_CONTAINERS` brackets (counted in C before parsing, so a deeply nested payload
-    costs nothing and cannot hit the parser's recursion limit)."""
+    :data:`MAX_CONTAINERS` arrays/objects outside strings (:func:`count_containers`, before
+    parsing, so a deeply nested payload costs nothing and cannot hit the parser's recursion
+    limit, while brackets inside a string are accepted)."""
     if payload is None or len(payload) == 0:
         if empty is None:
             raise InvalidPayload("a JSON payload is required")
         return empty
     if len(payload) > max_bytes:
         raise PayloadTooLarge(f"payload of {len(payload)} bytes exceeds {max_bytes}")
-    if payload.count(b"[") + payload.count(b"{") > MAX_CONTAINERS:
+    if count_containers(bytes(payload)) > MAX_CONTAINERS:
         raise InvalidPayload(f"payload has more than {MAX_CONTAINERS} arrays/objects")
     try:
         text = payload.decode("utf-8")
