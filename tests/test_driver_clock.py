@@ -1,0 +1,80 @@
+"""The simulated controllers' faster-than-real-time clock (``clock_scale`` in driver.yaml): the
+wall time shrinks, the driver's cycle logic (intervals, lateness, timeouts in cycles) does not."""
+
+import time
+
+import numpy as np
+import pytest
+
+from cell.errors import ConfigError
+from drivers.robot import DriverState, load_driver_config
+from drivers.robot.config import override
+from drivers.robot.errors import ControllerLost
+from drivers.robot.j519_sim import J519Simulator
+from drivers.robot.sim import SimDriver
+
+from driver_helpers import TOLERANT_CYCLES, move_traj, tolerant_sim_config, udp_driver
+
+
+def realtime_sim(scale: float) -> SimDriver:
+    cfg = override(load_driver_config(), sim={"realtime": True, "clock_scale": scale,
+                                              "lost_cycles": TOLERANT_CYCLES})
+    d = SimDriver(cfg)
+    d.connect()
+    return d
+
+
+def test_yaml_has_the_keys_and_real_time_is_the_configured_value():
+    cfg = load_driver_config()
+    assert cfg.stream_motion.clock_scale == 1.0  # hardware: real time
+    assert cfg.sim.clock_scale > 0 and cfg.j519_sim.clock_scale > 0
+
+
+def test_scaled_clock_towards_a_real_controller_is_refused():
+    with pytest.raises(ConfigError, match="loopback"):
+        override(load_driver_config(), stream_motion={"host": "192.168.1.10", "clock_scale": 4.0})
+    with pytest.raises(ConfigError, match="clock_scale"):
+        override(load_driver_config(), sim={"clock_scale": 0.0})
+    override(load_driver_config(), stream_motion={"host": "127.0.0.1", "clock_scale": 4.0})
+
+
+def test_sim_backend_at_4x_runs_the_same_cycles_in_a_quarter_of_the_time():
+    """The same move on the in-process controller at scale 1 and 4: the same commands, status
+    intervals averaging 8 ms on the controller clock either way, and ~4x less wall time."""
+    walls, cmds = {}, {}
+    for scale in (1.0, 4.0):
+        d = realtime_sim(scale)
+        traj = move_traj(d, [20, 0, 0, 0, 0, 0])
+        t0 = time.perf_counter()
+        r = d.execute(traj)
+        walls[scale] = time.perf_counter() - t0
+        assert r.outcome == "completed"  # (late statuses: wall jitter is magnified by the scale)
+        # Intervals are on the controller clock; at 4x every wall hiccup (a late sleep on this
+        # shared box) is 4x longer there, so only their sum is pinned: one cycle per command.
+        assert np.sum(r.status_intervals_s) == pytest.approx(0.008 * len(r.status_intervals_s),
+                                                            rel=0.35)
+        cmds[scale] = np.array([c.positions[:6] for c in d.controller.commands])
+        assert d.controller.stats.alarms == []
+        d.disconnect()
+    np.testing.assert_array_equal(cmds[1.0], cmds[4.0])
+    assert walls[4.0] < walls[1.0] / 2  # 4x nominal; generous for a shared 2-core box
+
+
+def test_lost_controller_timeout_counts_cycles_on_the_scaled_clock():
+    """A silent UDP simulator at scale 4: ControllerLost after lost_cycles cycles of the
+    controller's clock, i.e. about a quarter of the real-time wall timeout."""
+    with J519Simulator(tolerant_sim_config(), host="127.0.0.1", port=0, clock_scale=4.0) as sim:
+        d = udp_driver(sim, stream_motion={"clock_scale": 4.0, "lost_cycles": 50})
+        d.connect()
+        h = d.start(move_traj(d, [60, 0, 0, 0, 0, 0], speed=0.3))
+        time.sleep(0.05)
+        sim.silent = True
+        t0 = time.perf_counter()
+        with pytest.raises(ControllerLost, match="50 cycles"):
+            h.wait(5.0)
+        wall = time.perf_counter() - t0
+        assert d.state == DriverState.FAULTED
+        # 50 cycles = 400 ms at real time; at 4x: 100 ms (+ scheduling slack)
+        assert 0.08 < wall < 0.3
+        sim.silent = False
+        d.disconnect()
