@@ -16,6 +16,8 @@ BENCHES = {
     "motion": "cell.bench.motion",
     "perception": "cell.bench.perception",
     "service": "cell.bench.service",
+    "faults": "cell.bench.faults",
+    "soak": "cell.bench.soak",
 }
 
 

@@ -19,6 +19,7 @@ import socket
 import threading
 import time
 
+from . import j519
 from .config import J519SimConfig
 from .controller_model import ControllerModel
 from .timing import Ticker, interval_stats, set_realtime_priority
@@ -47,6 +48,10 @@ class J519Simulator:
         self._running = threading.Event()
         self.send_errors = 0
         self.silent = False  # test API: keep running but send nothing (a hung controller)
+        # test API: drop this fraction of status packets (seeded, see lose_statuses)
+        self.status_loss = 0.0
+        self.statuses_dropped = 0
+        self._loss_rng = None
 
     # ---- lifecycle -----------------------------------------------------------------------
     def bind(self) -> tuple[str, int]:
@@ -100,6 +105,13 @@ class J519Simulator:
     def release_estop(self) -> None:
         self.model.release_estop()
 
+    def lose_statuses(self, fraction: float, seed: int) -> None:
+        """Drop ``fraction`` of the status packets from now on (a lossy link), seeded."""
+        import random
+
+        self._loss_rng = random.Random(seed)
+        self.status_loss = fraction
+
     def tick_jitter(self):
         """:class:`~drivers.robot.timing.JitterStats` of the tick intervals so far."""
         return interval_stats(self.ticker.tick_times, self.ticker.period)
@@ -113,6 +125,10 @@ class J519Simulator:
         if self.silent:
             return
         for data, addr in packets:
+            if (self.status_loss and len(data) == j519.STATUS_FMT.size
+                    and self._loss_rng.random() < self.status_loss):
+                self.statuses_dropped += 1
+                continue
             try:
                 if addr:
                     self._sock.sendto(data, addr)
