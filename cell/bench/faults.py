@@ -418,6 +418,12 @@ def scenario_restart(state: str, how: str):
         t_restart = rig.now()
         rig.spawn()
         time.sleep(rig.args.observe_s)  # no command given: nothing may move
+        st = rig.state()
+        if st.get("state") not in REST_STATES:
+            # the service started a job by itself: follow it, so its setpoints are counted
+            o.note = f"started a job on its own ({st.get('state')})"
+            rig.settle_state(rig.args.job_timeout_s)
+            rig.quiesce(timeout=rig.args.job_timeout_s)
         n_after = sum(1 for r in rig.model.commands if r.t > t_restart)
         o.setpoints_after = o.unexpected = n_after
         st = rig.state()
@@ -431,7 +437,7 @@ def scenario_restart(state: str, how: str):
         reason = (st.get("detail") or {}).get("reason")
         if reason != "restarted":
             o.ok = False
-            o.note = f"detail.reason {reason!r} (expected 'restarted')"
+            o.note = (o.note + "; " if o.note else "") + f"detail.reason {reason!r} (expected 'restarted')"
         return o
     run.__doc__ = (f"Service in {state}, {how}, restart: 0 setpoints for --observe-s with no "
                    f"command; comes up stopped (reason restarted), queued jobs kept.")
@@ -1038,6 +1044,12 @@ def run(args) -> int:
         return 0
     names = select(args.only)
     outcomes: list[Outcome] = []
+    # SIGTERM ends the bench through its finally blocks (no orphaned service children)
+    def _terminate(*_):
+        raise KeyboardInterrupt
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _terminate)
     header = (f"{'scenario':<34} {'after':>6} {'unexp':>6} {'stop_ms':>8} {'lost':>5}  "
               f"{'':4}  final state (error)")
     print(header, flush=True)

@@ -1,0 +1,294 @@
+"""``cell bench soak --jobs N``: N jobs on the simulated cell with random stop, abort, hold and
+reset commands in between, on the sim controller's faster-than-real-time clock.
+
+The service is the real one (:class:`~cell.service.app.CellService`: SQLite file, Zenoh API on
+loopback, the real pipeline on the simulated cell); the robot is the ``sim`` driver backend
+whose in-process J519 controller model runs ``--clock-scale`` times faster than real time
+(``sim.realtime: true`` + ``sim.clock_scale``, driver.yaml); the driver's logic, counted in
+cycles, is the same as at real time. Every part comes from the simulated feeder at a random
+pose (``sim.part_jitter`` around ``sim.part_pose``, seeded by ``--seed``). The bench acts as a
+MES over Zenoh: submit, sometimes interrupt (a random command at a random time), wait for the
+result, bring the cell back to ``idle``.
+
+Reported (targets in brackets):
+
+- ``crashes`` (0): the executor thread died, a fault with ``executor_error``/``internal_error``,
+  or the service stopped answering;
+- ``limit_violations`` (0): vel/acc/jerk/stroke alarms of the controller model;
+- ``lost_rows`` (0): accepted jobs missing from the SQLite file or never final, or events lost;
+- ``deadlocks`` (0): a query over its deadline, or a job not final within ``--job-timeout-s``;
+- ``memory_growth_mb`` (<= 20): RSS of the process holding the service, after the warm-up jobs
+  to the end (the bench's client shares the process; its own state is a few counters).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import queue
+import random
+import sqlite3
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+COMMANDS = ("stop", "abort", "hold", "reset")
+REST = ("idle", "stopped", "aborted", "fault", "held")
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--config", default="cell.yaml", help="service config")
+    p.add_argument("--jobs", type=int, default=500, help="jobs to run")
+    p.add_argument("--clock-scale", type=float, default=8.0,
+                   help="sim controller s per wall s (the fast clock; 1 = real time)")
+    p.add_argument("--interrupt", type=float, default=0.3,
+                   help="fraction of jobs that get a random stop/abort/hold/reset")
+    p.add_argument("--seed", type=int, default=12)
+    p.add_argument("--camera-downscale", type=int, default=2,
+                   help="render the sim camera at 1/k of its configured size, intrinsics scaled "
+                        "alike (the 1280x720 ray-cast dominates a job's wall time; 1: as configured)")
+    p.add_argument("--warmup", type=int, default=20, help="jobs before the memory baseline")
+    p.add_argument("--job-timeout-s", type=float, default=60.0)
+    p.add_argument("--query-timeout", type=float, default=10.0)
+    p.add_argument("--json", help="write the numbers to this JSON file")
+
+
+def rss_mb() -> float:
+    """Resident set size of this process [MB] (``/proc/self/status`` VmRSS)."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def downscaled_camera(camera_yaml: str, k: int, directory: Path) -> str:
+    """A copy of the camera config whose ``sim`` camera renders at 1/``k`` of the size, with
+    the intrinsics (and the noise model's focal length) scaled alike; returns its path."""
+    import yaml
+
+    from cell.config import read_yaml
+
+    d = read_yaml(camera_yaml)
+    s = d["sim"]
+    s["width"], s["height"] = int(s["width"]) // k, int(s["height"]) // k
+    for key in ("fx", "fy", "cx", "cy"):
+        s[key] = float(s[key]) / k
+    s["noise"]["depth_focal_px"] = float(s["noise"]["depth_focal_px"]) / k
+    out = directory / f"camera_1_{k}.yaml"
+    out.write_text(yaml.safe_dump(d))
+    return str(out)
+
+
+def build(cfg, clock_scale: float, listen: str):
+    """The service on the simulated cell, robot = the ``sim`` backend on the fast clock."""
+    from drivers.robot import load_driver_config
+    from drivers.robot.config import override
+    from drivers.robot.sim import SimDriver
+
+    from cell.service.app import CellService
+    from cell.service.robot_adapter import DriverRobot
+    from cell.service.simcell import SimCell
+
+    cycle_ms = cfg.sim.dt * 1000.0
+    dcfg = override(load_driver_config(), backend="sim", cycle_ms=cycle_ms,
+                    sim={"realtime": True, "clock_scale": clock_scale,
+                         "lost_cycles": cfg.sim.lost_cycles},
+                    j519_sim={"cycle_ms": cycle_ms})
+    driver = SimDriver(dcfg)
+    driver.connect()
+    robot = DriverRobot(driver, model=driver.controller)
+    try:
+        stages = SimCell(cfg.sim, robot=robot, localise=cfg.localise, grasp=cfg.grasp)
+    except BaseException:
+        robot.close()
+        raise
+    return CellService(cfg, stages, listen).start()
+
+
+class Soak:
+    def __init__(self, args, svc, client):
+        self.args = args
+        self.svc = svc
+        self.c = client
+        self.rng = random.Random(args.seed)
+        self.accepted: list[str] = []
+        self.status: dict[str, int] = {}
+        self.commands: dict[str, int] = {}
+        self.refused: dict[str, int] = {}
+        self.deadlocks: list[str] = []
+        self.no_answer = 0
+        self.results: queue.Queue = queue.Queue()
+        obj = svc.cfg.sim.object
+        self.obj, self.demo = obj, f"demo-{obj}"
+        client.subscribe("jobs/*/result", self.results.put)
+
+    def query(self, what: str, fn, *a, **k):
+        """One API call with a deadline; a call over it is a deadlock, a missing answer a crash."""
+        t0 = time.monotonic()
+        try:
+            return fn(*a, **k)
+        except Exception as e:
+            from cell.service.errors import RemoteError
+
+            code = e.code if isinstance(e, RemoteError) else None
+            if code is None:  # not a named refusal: the service did not answer
+                self.no_answer += 1
+                if time.monotonic() - t0 >= self.args.query_timeout * 0.9:
+                    self.deadlocks.append(f"{what}: no answer in {self.args.query_timeout} s")
+            else:
+                self.refused[code] = self.refused.get(code, 0) + 1
+            return None
+
+    def state(self) -> dict:
+        return self.query("state", self.c.state) or {}
+
+    def to_idle(self, timeout: float = 30.0) -> bool:
+        """Bring the cell to idle (not held): reset a stop/abort/fault, unhold a hold."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            st = self.state()
+            s, held = st.get("state"), st.get("held")
+            if s == "idle" and not held:
+                return True
+            if s in ("stopped", "aborted", "fault"):
+                self.query("reset", self.c.command, "reset")
+            elif s == "held" or (held and s == "idle"):
+                self.query("unhold", self.c.command, "unhold")
+            time.sleep(0.02)
+        self.deadlocks.append(f"cell not back to idle in {timeout} s: {self.state()}")
+        return False
+
+    def one(self, i: int) -> None:
+        if not self.to_idle():
+            return
+        job = f"soak-{self.args.seed}-{i:05d}"
+        if self.query("submit", self.c.submit, self.obj, self.demo, job) is None:
+            return
+        self.accepted.append(job)
+        if self.rng.random() < self.args.interrupt:
+            cmd = self.rng.choice(COMMANDS)
+            time.sleep(self.rng.uniform(0.0, self.args.expected_job_s))
+            self.commands[cmd] = self.commands.get(cmd, 0) + 1
+            self.query(cmd, self.c.command, cmd)
+        deadline = time.monotonic() + self.args.job_timeout_s
+        while time.monotonic() < deadline:
+            try:
+                r = self.results.get(timeout=0.25)
+            except queue.Empty:
+                st = self.query("job", self.c.job, job) or {}
+                if st.get("status") not in (None, "queued", "running"):
+                    self.status[st["status"]] = self.status.get(st["status"], 0) + 1
+                    return
+                cell = self.state()
+                if st.get("status") == "queued" and (cell.get("held") or cell.get("state") in
+                                                     ("stopped", "aborted", "fault", "held")):
+                    self.to_idle()  # a stop/hold before the job started leaves it queued
+                continue
+            if r.get("job") == job:
+                self.status[r["status"]] = self.status.get(r["status"], 0) + 1
+                return
+        self.deadlocks.append(f"job {job} not final in {self.args.job_timeout_s} s")
+        self.query("abort", self.c.command, "abort")
+
+
+def _db_check(db: Path, accepted: list[str]) -> dict:
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=10.0)
+    try:
+        rows = dict(con.execute("SELECT id, status FROM jobs").fetchall())
+        events = con.execute("SELECT COUNT(*) FROM events").fetchone()[0]
+        faults = [json.loads(p) for (p,) in con.execute(
+            "SELECT payload FROM events WHERE kind = 'fault'")]
+    finally:
+        con.close()
+    missing = [j for j in accepted if j not in rows]
+    not_final = [j for j in accepted if rows.get(j) in ("queued", "running")]
+    return {"missing": missing, "not_final": not_final, "events": events, "faults": faults}
+
+
+def run(args) -> int:
+    from cell.service.app import free_tcp_endpoint
+    from cell.service.client import CellClient
+    from cell.service.config import load_cell_config
+
+    cfg = load_cell_config(args.config)
+    t_start = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="cell-soak-") as tmp:
+        db = Path(tmp) / "soak.db"
+        camera = cfg.sim.camera
+        if args.camera_downscale > 1:
+            camera = downscaled_camera(camera, args.camera_downscale, Path(tmp))
+        cfg = dataclasses.replace(cfg, db=str(db), sim=dataclasses.replace(cfg.sim, seed=args.seed,
+                                                                            camera=camera))
+        svc = build(cfg, args.clock_scale, free_tcp_endpoint())
+        model = svc.stages.robot.model
+        try:
+            with CellClient(svc.endpoint, cfg.cell_id, None, None, timeout=args.query_timeout) as c:
+                c.wait_alive(30.0)
+                # one uninterrupted job sets the expected job time (the window for commands)
+                t0 = time.perf_counter()
+                c.run_job(cfg.sim.object, f"demo-{cfg.sim.object}", job=f"soak-{args.seed}-probe",
+                          timeout=args.job_timeout_s)
+                args.expected_job_s = time.perf_counter() - t0
+                soak = Soak(args, svc, c)
+                soak.accepted.append(f"soak-{args.seed}-probe")
+                rss0 = None
+                thread_dead = 0
+                for i in range(args.jobs):
+                    if i == min(args.warmup, args.jobs - 1):
+                        import gc
+
+                        gc.collect()
+                        rss0 = rss_mb()
+                    soak.one(i)
+                    if not svc.executor._thread.is_alive():
+                        thread_dead += 1
+                        break
+                    if (i + 1) % 50 == 0:
+                        st = soak.state()
+                        print(f"  {i + 1}/{args.jobs} jobs, {time.perf_counter() - t_start:.0f} s, "
+                              f"RSS {rss_mb():.0f} MB, state {st.get('state')}, {soak.status}",
+                              flush=True)
+                soak.to_idle()
+                import gc
+
+                gc.collect()
+                rss1 = rss_mb()
+        finally:
+            svc.close()
+        check = _db_check(db, soak.accepted)
+    wall = time.perf_counter() - t_start
+    crash_faults = [f for f in check["faults"] if f.get("code") in ("executor_error", "internal_error")]
+    alarms = [a for a in model.stats.alarms if a in ("MOTN-721", "MOTN-722", "MOTN-017")]
+    out = {
+        "jobs": args.jobs, "clock_scale": args.clock_scale, "seed": args.seed,
+        "camera_downscale": args.camera_downscale,
+        "wall_s": round(wall, 1), "expected_job_s": round(args.expected_job_s, 3),
+        "statuses": soak.status, "commands": soak.commands, "refused": soak.refused,
+        "crashes": thread_dead + len(crash_faults),
+        "crash_faults": [f.get("message", "")[:200] for f in crash_faults][:5],
+        "limit_violations": model.stats.limit_violations + len(alarms),
+        "controller_alarms": sorted(set(model.stats.alarms)),
+        "lost_rows": len(check["missing"]) + len(check["not_final"]),
+        "lost_detail": {"missing": check["missing"][:10], "not_final": check["not_final"][:10]},
+        "deadlocks": len(soak.deadlocks), "deadlock_detail": soak.deadlocks[:10],
+        "unanswered_queries": soak.no_answer,
+        "memory_growth_mb": None if rss0 is None else round(rss1 - rss0, 1),
+        "rss_mb": {"after_warmup": rss0, "end": rss1},
+        "setpoints": model.stats.commands,
+    }
+    out["pass"] = (out["crashes"] == 0 and out["limit_violations"] == 0 and out["lost_rows"] == 0
+                   and out["deadlocks"] == 0 and (out["memory_growth_mb"] or 0.0) <= 20.0)
+    print(f"soak: {args.jobs} jobs in {wall:.0f} s (clock x{args.clock_scale}, sim camera 1/"
+          f"{args.camera_downscale} size): {soak.status}; "
+          f"commands {soak.commands}")
+    print(f"crashes {out['crashes']} (0), limit violations {out['limit_violations']} (0), lost rows "
+          f"{out['lost_rows']} (0), deadlocks {out['deadlocks']} (0), memory growth "
+          f"{out['memory_growth_mb']} MB (<= 20) -> {'PASS' if out['pass'] else 'FAIL'}")
+    if soak.deadlocks:
+        print("deadlocks: " + "; ".join(soak.deadlocks[:3]))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(out, indent=2, default=str))
+    return 0 if out["pass"] else 1
