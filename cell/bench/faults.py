@@ -92,6 +92,20 @@ def moving_after(model, t: float, grace_s: float) -> tuple[int, int, float | Non
     return len(after), late, None if last is None else last - t
 
 
+def new_motion_after(model, t: float, gap_s: float) -> int:
+    """Setpoints of streams that STARTED after ``t``: a stream is a run of commands without a
+    gap longer than ``gap_s`` (the motion under way at ``t`` is not counted)."""
+    recs = list(model.commands)
+    n = 0
+    started_after = False
+    for r0, r1 in zip([None] + recs, recs):
+        if r0 is None or r1.t - r0.t > gap_s:
+            started_after = r1.t > t
+        if started_after:
+            n += 1
+    return n
+
+
 def braking_bound_s(dcfg) -> float:
     """Longest Ruckig brake from full speed within the controller limits [s]: v/a + a/j."""
     s = dcfg.j519_sim
@@ -507,7 +521,10 @@ def _abort_under(rig: Rig, name: str, hold: Callable[[], contextlib.AbstractCont
                "reply": reply}
     st = rig.settle_state()
     o.records_lost = records_lost(before, db_rows(rig.db))
-    return _finish(o, st, expect_states)
+    o = _finish(o, st, expect_states)
+    if reply is None:
+        o.ok = False  # the abort happened, but the client was told it failed
+    return o
 
 
 @contextlib.contextmanager
@@ -592,8 +609,12 @@ def scenario_storage(kind: str):
         # wait for the job to end by itself (the motion is a few seconds)
         w.wait_for(lambda s: s.get("state") in REST_STATES, rig.args.job_timeout_s)
         rig.quiesce()
+        # The service can only see the failure at its next write; the stream under way may
+        # end, but no new motion may start after a failed write.
         n, late, last = moving_after(rig.model, t_fault, ALLOWANCE_CYCLES * rig.cycle)
-        o.setpoints_after, o.unexpected = n, late
+        o.setpoints_after = n
+        o.unexpected = new_motion_after(rig.model, t_fault, 10 * rig.cycle)
+        o.extra["moving_after_fault"] = late
         o.time_to_stop_ms = None if last is None else 1000 * last
         st = rig.state()
         restore()
@@ -608,8 +629,8 @@ def scenario_storage(kind: str):
         except Exception as e:
             o.extra["reset_after_recovery"] = f"{type(e).__name__}: {str(e)[:80]}"
         return _finish(o, st, ("fault",), expect_error="storage_error")
-    run.__doc__ = (f"Storage {kind} during execute, no command: arm stops within 2 cycles of the "
-                   f"failure, fault/storage_error, records kept, reset recovers.")
+    run.__doc__ = (f"Storage {kind} during execute, no command: no new motion after the failure, "
+                   f"fault/storage_error, records kept, reset recovers.")
     return run
 
 
