@@ -49,10 +49,9 @@ def test_sim_backend_at_4x_runs_the_same_cycles_in_a_quarter_of_the_time():
         r = d.execute(traj)
         walls[scale] = time.perf_counter() - t0
         assert r.outcome == "completed"  # (late statuses: wall jitter is magnified by the scale)
-        # Intervals are on the controller clock; at 4x every wall hiccup (a late sleep on this
-        # shared box) is 4x longer there, so only their sum is pinned: one cycle per command.
-        assert np.sum(r.status_intervals_s) == pytest.approx(0.008 * len(r.status_intervals_s),
-                                                            rel=0.35)
+        # Intervals are on the controller clock: never shorter in sum than one cycle per status
+        # (in wall seconds they would be 4x shorter). A loaded CPU can only make them longer.
+        assert np.sum(r.status_intervals_s) >= 0.65 * 0.008 * len(r.status_intervals_s)
         cmds[scale] = np.array([c.positions[:6] for c in d.controller.commands])
         assert d.controller.stats.alarms == []
         d.disconnect()
@@ -78,3 +77,18 @@ def test_lost_controller_timeout_counts_cycles_on_the_scaled_clock():
         assert 0.08 < wall < 0.3
         sim.silent = False
         d.disconnect()
+
+
+def test_a_due_status_reaches_a_reader_that_was_descheduled():
+    """A non-blocking read after the reader thread missed its deadline still gets the status
+    the in-process controller owes it (as a UDP socket buffer would hold it): a stall of the
+    driver's thread longer than lost_cycles/scale is not a lost controller."""
+    d = realtime_sim(8.0)
+    t = d._transport
+    d._drain()
+    time.sleep(5 * d.cycle_s / 8.0)  # five ticks due, nobody read them
+    t.settimeout(0)
+    assert t.recv() is not None  # due: delivered without blocking
+    st = d._wait_status(0.0)  # even a zero timeout finds the tick that is due (or the next one)
+    assert st.ready
+    d.disconnect()

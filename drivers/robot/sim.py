@@ -54,20 +54,28 @@ class InProcessTransport:
         with self._lock:
             if self._inbox:
                 return self._inbox.popleft()
-            if self._timeout == 0 or not self.model.session_active:
+            if not self.model.session_active:
                 if self._timeout == 0:
                     raise BlockingIOError
                 raise TimeoutError
             if self.realtime:
                 wait = self._next_tick - time.perf_counter()
-                if self._timeout is not None and wait > self._timeout:
-                    time.sleep(max(self._timeout, 0.0))
-                    raise TimeoutError
+                # A tick that is already due is delivered even to a non-blocking read: a real
+                # socket would hold that status in its buffer. (Otherwise a reader thread that
+                # was descheduled past its deadline would see "no status" from a controller
+                # that kept ticking; on a scaled clock that window is only lost_cycles/scale.)
                 if wait > 0:
+                    if self._timeout == 0:
+                        raise BlockingIOError
+                    if self._timeout is not None and wait > self._timeout:
+                        time.sleep(max(self._timeout, 0.0))
+                        raise TimeoutError
                     time.sleep(wait)
                 period = self.model.cycle_s / self.clock_scale  # wall seconds per tick
                 self._next_tick = max(self._next_tick + period, time.perf_counter() - period)
             else:
+                if self._timeout == 0:
+                    raise BlockingIOError
                 self._clock += self.model.cycle_s
             self._deliver(self.model.tick(self._now()))
             if self._inbox:
