@@ -18,7 +18,8 @@ Reported (targets in brackets):
 - ``lost_rows`` (0): accepted jobs missing from the SQLite file or never final, or events lost;
 - ``deadlocks`` (0): a query over its deadline, or a job not final within ``--job-timeout-s``;
 - ``memory_growth_mb`` (<= 20): RSS of the process holding the service, after the warm-up jobs
-  to the end (the bench's client shares the process; its own state is a few counters).
+  to the end (the bench's client shares the process; its own state is a few counters; the
+  simulated controller's command log, a test instrument, is emptied after every job).
 """
 
 from __future__ import annotations
@@ -235,6 +236,7 @@ def run(args) -> int:
                 soak.accepted.append(f"soak-{args.seed}-probe")
                 rss0 = None
                 thread_dead = 0
+                setpoints = 0
                 for i in range(args.jobs):
                     if i == min(args.warmup, args.jobs - 1):
                         import gc
@@ -242,6 +244,13 @@ def run(args) -> int:
                         gc.collect()
                         rss0 = rss_mb()
                     soak.one(i)
+                    # The simulated controller's command log is a test instrument (~0.6 MB per
+                    # job here), not part of the service: the setpoints are counted, then it is
+                    # emptied so the RSS figure is the service's.
+                    with model._lock:
+                        setpoints += len(model.commands)
+                        model.commands.clear()
+                        model.stop_times.clear()
                     if not svc.executor._thread.is_alive():
                         thread_dead += 1
                         break
@@ -276,7 +285,7 @@ def run(args) -> int:
         "unanswered_queries": soak.no_answer,
         "memory_growth_mb": None if rss0 is None else round(rss1 - rss0, 1),
         "rss_mb": {"after_warmup": rss0, "end": rss1},
-        "setpoints": model.stats.commands,
+        "setpoints": model.stats.commands, "setpoints_logged": setpoints,
     }
     out["pass"] = (out["crashes"] == 0 and out["limit_violations"] == 0 and out["lost_rows"] == 0
                    and out["deadlocks"] == 0 and (out["memory_growth_mb"] or 0.0) <= 20.0)
