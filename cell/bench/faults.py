@@ -92,18 +92,14 @@ def moving_after(model, t: float, grace_s: float) -> tuple[int, int, float | Non
     return len(after), late, None if last is None else last - t
 
 
-def new_motion_after(model, t: float, gap_s: float) -> int:
-    """Setpoints of streams that STARTED after ``t``: a stream is a run of commands without a
-    gap longer than ``gap_s`` (the motion under way at ``t`` is not counted)."""
-    recs = list(model.commands)
-    n = 0
-    started_after = False
-    for r0, r1 in zip([None] + recs, recs):
-        if r0 is None or r1.t - r0.t > gap_s:
-            started_after = r1.t > t
-        if started_after:
-            n += 1
-    return n
+def new_motion_after(model, t: float) -> int:
+    """Setpoints of motions that STARTED after ``t``: every motion ends with the driver's Stop
+    (re-arm or abort), so these are the commands received after the first Stop packet later
+    than ``t`` (the motion under way at ``t`` is not counted)."""
+    stop = next((ts for ts in list(model.stop_times) if ts > t), None)
+    if stop is None:
+        return 0
+    return sum(1 for r in list(model.commands) if r.t > stop)
 
 
 def braking_bound_s(dcfg) -> float:
@@ -613,7 +609,7 @@ def scenario_storage(kind: str):
         # end, but no new motion may start after a failed write.
         n, late, last = moving_after(rig.model, t_fault, ALLOWANCE_CYCLES * rig.cycle)
         o.setpoints_after = n
-        o.unexpected = new_motion_after(rig.model, t_fault, 10 * rig.cycle)
+        o.unexpected = new_motion_after(rig.model, t_fault)
         o.extra["moving_after_fault"] = late
         o.time_to_stop_ms = None if last is None else 1000 * last
         st = rig.state()
