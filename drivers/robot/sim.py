@@ -51,36 +51,44 @@ class InProcessTransport:
         self._timeout = t
 
     def recv(self, bufsize: int = 2048) -> bytes:
-        with self._lock:
-            if self._inbox:
-                return self._inbox.popleft()
-            if not self.model.session_active:
-                if self._timeout == 0:
-                    raise BlockingIOError
-                raise TimeoutError
-            if self.realtime:
-                wait = self._next_tick - time.perf_counter()
-                # A tick that is already due is delivered even to a non-blocking read: a real
-                # socket would hold that status in its buffer. (Otherwise a reader thread that
-                # was descheduled past its deadline would see "no status" from a controller
-                # that kept ticking; on a scaled clock that window is only lost_cycles/scale.)
-                if wait > 0:
+        while True:
+            with self._lock:
+                if self._inbox:
+                    return self._inbox.popleft()
+                if not self.model.session_active:
                     if self._timeout == 0:
                         raise BlockingIOError
-                    if self._timeout is not None and wait > self._timeout:
-                        time.sleep(max(self._timeout, 0.0))
-                        raise TimeoutError
-                    time.sleep(wait)
-                period = self.model.cycle_s / self.clock_scale  # wall seconds per tick
-                self._next_tick = max(self._next_tick + period, time.perf_counter() - period)
-            else:
-                if self._timeout == 0:
-                    raise BlockingIOError
-                self._clock += self.model.cycle_s
-            self._deliver(self.model.tick(self._now()))
-            if self._inbox:
-                return self._inbox.popleft()
-            raise TimeoutError
+                    raise TimeoutError
+                nap, then_timeout = 0.0, False
+                if self.realtime:
+                    wait = self._next_tick - time.perf_counter()
+                    # A tick that is already due is delivered even to a non-blocking read: a
+                    # real socket would hold that status in its buffer. (Otherwise a reader
+                    # that was descheduled past its deadline would see "no status" from a
+                    # controller that kept ticking; on a scaled clock that window is only
+                    # lost_cycles / clock_scale of wall time.)
+                    if wait > 0:
+                        if self._timeout == 0:
+                            raise BlockingIOError
+                        then_timeout = self._timeout is not None and wait > self._timeout
+                        nap = max(self._timeout, 0.0) if then_timeout else wait
+                    else:
+                        period = self.model.cycle_s / self.clock_scale  # wall s per tick
+                        self._next_tick = max(self._next_tick + period,
+                                              time.perf_counter() - period)
+                else:
+                    if self._timeout == 0:
+                        raise BlockingIOError
+                    self._clock += self.model.cycle_s
+                if nap == 0.0:
+                    self._deliver(self.model.tick(self._now()))
+                    if self._inbox:
+                        return self._inbox.popleft()
+                    raise TimeoutError
+            # Sleep without the lock: a Stop from another thread (abort) goes out at once.
+            time.sleep(nap)
+            if then_timeout:
+                raise TimeoutError
 
     def close(self) -> None:
         self.closed = True
