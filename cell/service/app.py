@@ -212,7 +212,7 @@ def serve(cfg: CellConfig, sim: bool, listen: str | None = None, db: str | None 
             f"db {svc.db_path}, state {ex.sm.state}")
         from cell.pendant.server import start_for_service  # HTTP pendant, a Zenoh client (docs/pendant.md)
 
-        pendant = start_for_service(cfg, svc.endpoint, pendant_port, out)
+        pendant = start_for_service(cfg, svc.endpoint, pendant_port, out, insecure=insecure)
         try:
             while not stop.wait(0.2):
                 if once and ex.last_result is not None:
