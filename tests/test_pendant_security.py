@@ -63,8 +63,10 @@ def _operator(att: dict | None) -> str | None:
 def cell(tmp_path_factory):
     """One service (its queryable recording) and one pendant for the whole module."""
     tmp = tmp_path_factory.mktemp("pendant-sec")
-    svc = start_service(make_config(tmp))
-    rec = RecordingApi(svc.session, svc.cfg.cell_id, svc.api.handler)
+    # boots stopped; alice's pendant session (auth off: recorded unverified as pendant:alice)
+    # holds the point of control, so her unhold is allowed
+    svc = start_service(make_config(tmp), principal="pendant:alice")
+    rec = RecordingApi(svc.session, svc.cfg.cell_id, svc.api.handler, svc.api.guard)
     svc.api.close()
     svc.api = rec
     rec.open()
@@ -371,9 +373,9 @@ def test_two_operators_reach_the_service_as_two_principals(cell):
     bob = Operator(srv.url, "bob", OPERATORS["bob"])
     n0 = len(rec.seen)
     assert alice.post("api/cmd/hold", {})[0] == 200
+    assert alice.post("api/control", {"mode": "local"})[0] == 200
+    assert bob.post("api/control", {"mode": "local"})[0] == 200  # only the point of control may unhold
     assert bob.post("api/cmd/unhold", {})[0] == 200
-    alice.post("api/control", {"mode": "local"})  # this branch's service may not route it yet
-    bob.post("api/control", {"mode": "local"})
     st, r = bob.post("api/run", {"demo": "no-such-demo", "object": svc.cfg.sim.object, "job": "pendant-bob-1"})
     new = rec.seen[n0:]
     by_key = {}

@@ -22,7 +22,7 @@ from cell.service.app import CellService, build_stages, free_tcp_endpoint
 from cell.service.config import load_cell_config
 from cell.service.errors import ServiceUnavailable
 from cell.service.zconf import acl_config, client_zenoh_config, command_keys, write_credentials
-from service_helpers import Recorder, connect, make_config, start_service
+from service_helpers import Recorder, connect, make_config, make_ready, start_service
 
 REPO = Path(__file__).resolve().parents[1]
 P = "cell/cell1"
@@ -61,7 +61,7 @@ def cell(request, tmp_path_factory):
     dict_file = tmp / "creds" / "credentials.txt"
     router = None
     if request.param == "peer":
-        svc = start_service(make_config(tmp, enabled=True, dictionary_file=str(dict_file)))
+        svc = start_service(make_config(tmp, enabled=True, dictionary_file=str(dict_file)), principal="pendant")
         endpoint = svc.endpoint
     else:
         router, endpoint = _router(tmp, dict_file)
@@ -72,6 +72,7 @@ def cell(request, tmp_path_factory):
                                      dictionary_file=str(dict_file)),
             sim=dataclasses.replace(cfg.sim, time_scale=0.1))
         svc = CellService(cfg, build_stages(cfg, sim=True), endpoint).start()
+        make_ready(svc, "pendant")  # boots stopped; the pendant takes control, resets and starts
     yield Cell(svc, pw, endpoint, request.param)
     svc.close()
     if router is not None:
@@ -105,7 +106,8 @@ def test_fake_state_and_job_result_are_not_delivered(cell, forger):
             listener.cancel(f"real-{forger}-{cell.topology}")
             listener.command("unhold")
             results.wait_for(lambda r: r["job"] == f"real-{forger}-{cell.topology}")
-            states.wait_for(lambda s: s["state"] == "idle" and s.get("trigger") == "unhold")
+            # unhold with no job passes through unholding to idle (PackML transient state)
+            states.wait_for(lambda s: s["state"] == "idle" and s.get("previous") == "unholding")
         finally:
             fake.close()
     assert not [s for s in states.items if s.get("forged")], states.items

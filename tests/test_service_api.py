@@ -239,5 +239,6 @@ def test_health_control_and_heartbeat_keys(cell):
         assert len(c.query_raw(key, "{}")) == 1, key
     c.command("stop")
     c.command("reset")
-    ev = [e["payload"] for e in svc.store.events() if e["kind"] == "transition"][-2:]
+    ev = [e["payload"] for e in svc.store.events()
+          if e["kind"] == "transition" and e["payload"]["trigger"] in ("stop", "reset")][-2:]
     assert [(e["trigger"], e["principal"]) for e in ev] == [("stop", "anonymous"), ("reset", "anonymous")]

@@ -21,7 +21,7 @@ from service_helpers import connect, make_config, start_service
 def secure_cell(tmp_path):
     pw = write_credentials(tmp_path / "creds", ["mes", "pendant", "viewer"])
     cfg = make_config(tmp_path, enabled=True, dictionary_file=str(tmp_path / "creds" / "credentials.txt"))
-    svc = start_service(cfg)
+    svc = start_service(cfg, principal="mes")  # boots stopped; the MES takes remote control and starts
     yield svc, pw
     svc.close()
 
@@ -72,6 +72,7 @@ def test_events_record_the_authenticated_principal_not_the_source(secure_cell):
         mes.cancel("p-1")
         cancelled = [e["payload"] for e in svc.store.events(job="p-1") if e["payload"].get("status") == "cancelled"]
         assert [e["principal"] for e in cancelled] == ["mes"]
+        pendant.control("local", operator="bob")  # only the point of control may unhold
         pendant.command("unhold", operator="bob")
         assert _transitions(svc, "unhold")[-1]["principal"] == "pendant:bob"
         with pytest.raises(RemoteError) as e:
@@ -89,7 +90,8 @@ def test_events_record_the_authenticated_principal_not_the_source(secure_cell):
             mes.pendant_heartbeat()  # only the pendant principal keeps the pendant alive
         assert e.value.code == "not_authorised"
     for ev in svc.store.events():
-        assert ev["payload"].get("principal") in (None, "mes", "pendant:alice", "pendant:bob")
+        # "service": the executor's own transitions (the boot event), never a client's claim
+        assert ev["payload"].get("principal") in (None, "service", "mes", "pendant:alice", "pendant:bob")
 
 
 def _raw_query(client, suffix, payload=None, attachment=None):

@@ -527,7 +527,7 @@ class JobExecutor:
         """The pendant's sign of life while a browser event stream is connected (no lock)."""
         self._last_heartbeat = time.monotonic()
         self._heartbeat_principal = principal
-        return {"ok": True, "t": time.time(), "mode": self.control["mode"],
+        return {"ok": True, "t": time.time(), "mode": self.control["mode"], "principal": principal,
                 "timeout_s": self.ccfg.pendant_timeout_s}
 
     def health(self) -> dict:
