@@ -257,7 +257,18 @@ class Rig:
         self.endpoint = free_tcp_endpoint()
         self.svc = build_service(self.cfg, self.sim.address, self.scale, self.endpoint)
         self.client = self._connect()
+        self.make_ready()
         return self.svc
+
+    def make_ready(self, start: bool = True) -> None:
+        """Act as the operator after a boot (the service comes up ``stopped``, nobody in
+        control): take remote control over the bus, ``reset`` to idle and, with ``start``,
+        ``start`` (arms auto-start, so submitted jobs run)."""
+        self.client.control("remote")
+        if self.client.state().get("state") == "stopped":
+            self.client.command("reset")
+        if start:
+            self.client.command("start")
 
     def _connect(self, timeout: float = 30.0):
         from cell.service.client import CellClient
@@ -393,6 +404,9 @@ def _finish(o: Outcome, st: dict, expect_states=REST_STATES, expect_error: str |
 def _drive_to(rig: Rig, state: str) -> None:
     """Put the child service into ``state`` (issue 12 defect 1's list), a job left queued."""
     c = rig.client
+    # the fresh service is stopped: the operator resets it; only the states that need a job
+    # moving are started (idle_queued keeps its job queued because nothing armed auto-start)
+    rig.make_ready(start=state in ("execute", "fault"))
     if state == "idle_queued":
         rig.submit()  # killed right after the accept: idle with the job queued
         return
@@ -459,6 +473,7 @@ def scenario_interrupted_result(rig: Rig) -> Outcome:
     client re-submitting its id returns at once."""
     o = Outcome("interrupted_job_result")
     rig.spawn()
+    rig.make_ready()
     w = rig.watch_state()
     job = rig.submit()
     rig.wait_execute(w)
