@@ -706,6 +706,8 @@ def scenario_stop_first_cycles(rig: Rig) -> Outcome:
         with contextlib.suppress(Exception):
             rig.client.command("reset")
         rig.settle_state(5.0)
+        with contextlib.suppress(Exception):  # a stop disarms auto-start: the operator starts again
+            rig.client.command("start")
     o.extra = {"runs": runs}
     stops = [r["stop_ms"] for r in runs if r["stop_ms"] is not None]
     o.time_to_stop_ms = max(stops) if stops else 0.0

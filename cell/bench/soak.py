@@ -120,6 +120,7 @@ class Soak:
         self.refused: dict[str, int] = {}
         self.deadlocks: list[str] = []
         self.no_answer = 0
+        self.need_start = False  # set by a reset: auto-start is armed again only by a start
         self.results: queue.Queue = queue.Queue()
         obj = svc.cfg.sim.object
         self.obj, self.demo = obj, f"demo-{obj}"
@@ -152,9 +153,15 @@ class Soak:
             st = self.state()
             s, held = st.get("state"), st.get("held")
             if s == "idle" and not held:
+                if self.need_start:  # stop/abort/fault disarm auto-start: the operator starts again
+                    if self.query("start", self.c.command, "start") is None:
+                        time.sleep(0.02)
+                        continue
+                    self.need_start = False
                 return True
             if s in ("stopped", "aborted", "fault"):
-                self.query("reset", self.c.command, "reset")
+                if self.query("reset", self.c.command, "reset") is not None:
+                    self.need_start = True
             elif s == "held" or (held and s == "idle"):
                 self.query("unhold", self.c.command, "unhold")
             time.sleep(0.02)
@@ -227,6 +234,10 @@ def run(args) -> int:
         try:
             with CellClient(svc.endpoint, cfg.cell_id, None, None, timeout=args.query_timeout) as c:
                 c.wait_alive(30.0)
+                # the service boots stopped with nobody in control: act as the MES
+                c.control("remote")
+                c.command("reset")
+                c.command("start")
                 # one uninterrupted job sets the expected job time (the window for commands)
                 t0 = time.perf_counter()
                 c.run_job(cfg.sim.object, f"demo-{cfg.sim.object}", job=f"soak-{args.seed}-probe",
