@@ -262,7 +262,8 @@ def run(args) -> int:
                         setpoints += len(model.commands)
                         model.commands.clear()
                         model.stop_times.clear()
-                    if not svc.executor._thread.is_alive():
+                    workers = svc.executor.health()["workers"]  # executor, monitor, journal
+                    if not all(w["alive"] for w in workers.values()):
                         thread_dead += 1
                         break
                     if (i + 1) % 50 == 0:
