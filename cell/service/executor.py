@@ -321,6 +321,13 @@ class JobExecutor:
         self._journal.put([], [(suffix, payload)])
 
     # --- the stop path: no lock ---------------------------------------------------------------
+    def halt(self, how: str) -> None:
+        """The level-0 stop path, for the API's stop lane: the driver stop of ``how`` ("stop" or
+        "abort"), with no lock taken. :meth:`command` follows with the transition."""
+        if how not in ("stop", "abort"):
+            raise ValueError(f"halt is 'stop' or 'abort', not {how!r}")
+        self._halt(how)
+
     def _halt(self, how: str) -> None:
         """Reach the driver first (lock hierarchy level 0): the job's halt hooks and the
         stages' ``stop_motion``. ``how``: "abort" (category 1) or "stop" (category 2)."""
