@@ -16,14 +16,16 @@ from pathlib import Path
 
 import numpy as np
 from scipy.cluster.vq import kmeans2
-from scipy.linalg.lapack import dposv as _dposv
-from scipy.spatial import cKDTree
 
 from ..config import load_dataclass
 from ..errors import InvalidDemonstration, PlanningFailed
 from ..model.gripper import ParallelGripper
 from ..model.object import ObjectModel, ObjectSamplingConfig
-from ..transforms import check_transform, rotation_from_rotvec, skew, angle_between
+from ..transforms import check_transform, rotation_from_rotvec, angle_between
+from . import kernel
+from .equations import (approach_penalty_rows, finger_displacement, fitting_error_terms,  # noqa: F401 (re-exported)
+                        linearised_rotation, solve_pose_step, surface_normal_equations)
+from .kernel import object_tree
 from .skill import Skill
 
 # ----------------------------------------------------------------------------------------
@@ -202,10 +204,12 @@ def fitting_error_at(obj: ObjectModel, p: np.ndarray, n_p: np.ndarray, lambda_mm
 
     Each sample is matched to its nearest object surface point over the whole object with no
     distance cut-off: ``E_p = mean |(p − q)·n_q|`` [mm], ``E_n = mean (1 + n_p·n_q)``,
-    ``E_total = E_p + λ E_n`` [mm].
+    ``E_total = E_p + λ E_n`` [mm] (:func:`cell.grasp.equations.fitting_error_terms`).
     """
     _, idx = obj.query(p)
-    return _metric_parts(obj, p, n_p, idx, lambda_mm)
+    p = np.ascontiguousarray(p, dtype=np.float64)
+    return fitting_error_terms(p, np.ascontiguousarray(n_p, dtype=np.float64), obj.points[idx], obj.normals[idx],
+                               float(lambda_mm))
 
 
 def surface_fitting_error(obj: ObjectModel, gripper: ParallelGripper, gripper2object: np.ndarray,
@@ -221,245 +225,20 @@ def surface_fitting_error(obj: ObjectModel, gripper: ParallelGripper, gripper2ob
     return fitting_error_at(obj, p, n_p, lambda_mm)
 
 
-def _rowdot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.einsum("ij,ij->i", a, b)
-
-
-def _rowcross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    # np.cross validates and moves axes on every call; this is the hot loop.
-    out = np.empty_like(a)
-    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    return out
-
-
-def linearised_rotation(delta_r: np.ndarray) -> np.ndarray:
-    """Eq. 6: ``R ≈ I + [δr]x`` for a small rotation vector ``δr = (δφ, δθ, δψ)`` [rad]."""
-    return np.eye(3) + skew(delta_r)
-
-
-def approach_penalty_rows(n_z: np.ndarray, n_app: np.ndarray):
-    """Eq. 7: the approach term ``‖(R n_z) × n_app‖²`` linearised as ``‖E δr − f‖²``.
-
-    With ``R n_z ≈ n_z + δr × n_z`` (Eq. 6): ``E = [n_app]x [n_z]x`` and ``f = −[n_z]x n_app``.
-
-    Parameters
-    ----------
-    n_z : ndarray, shape (3,)
-        Current gripper z axis in the object frame.
-    n_app : ndarray, shape (3,)
-        Demonstrated approach direction.
-
-    Returns
-    -------
-    G : ndarray, shape (3, 6)
-        ``[E, 0]`` over the unknowns ``[δr, t]``.
-    F : ndarray, shape (3,)
-    """
-    # [a]x [b]x = b aᵀ − (a·b) I; scalar arithmetic because np.cross/np.outer cost more than the
-    # maths on 3-vectors, and this runs every iteration
-    zx, zy, zz = float(n_z[0]), float(n_z[1]), float(n_z[2])
-    ax, ay, az = float(n_app[0]), float(n_app[1]), float(n_app[2])
-    dot = zx * ax + zy * ay + zz * az
-    g = np.array([[zx * ax - dot, zx * ay, zx * az, 0.0, 0.0, 0.0],
-                  [zy * ax, zy * ay - dot, zy * az, 0.0, 0.0, 0.0],
-                  [zz * ax, zz * ay, zz * az - dot, 0.0, 0.0, 0.0]])
-    f = np.array([-(zy * az - zz * ay), -(zz * ax - zx * az), -(zx * ay - zy * ax)])
-    return g, f
-
-
-def surface_normal_equations(p: np.ndarray, n_p: np.ndarray, q: np.ndarray, n_q: np.ndarray,
-                             center: np.ndarray, normal_weight: float, normal_ok: np.ndarray | None = None):
-    """``AᵀA`` and ``Aᵀb`` of Eq. 3 linearised about the current pose (the ISF least squares [32]).
-
-    Unknowns ``x = [δr, δt]``: a small rotation (Eq. 6) about ``center`` (the gripper origin),
-    then a translation. Point rows: ``((p − c) × n_q) · δr + n_q · δt = (q − p) · n_q``.
-    Normal rows use the vector residual ``n_p + n_q`` (``‖n_p + n_q‖² = 2 (1 + n_p · n_q)``, the
-    E_n summand): ``−[n_p]x δr = −(n_p + n_q)``, which stays well conditioned near the optimum
-    where the scalar form's gradient vanishes. Their normal-equation terms are closed form:
-    ``Σ (I − n_p n_pᵀ)`` and ``−Σ n_p × n_q``, weighted by ``normal_weight²`` [m²].
-
-    Parameters
-    ----------
-    p, n_p, q, n_q : ndarray, shape (K, 3)
-        Matched pad samples and object points [m] with their unit normals.
-    center : ndarray, shape (3,)
-    normal_weight : float [m]
-    normal_ok : ndarray of bool, shape (K,), optional
-        Pairs that get normal rows (default all).
-
-    Returns
-    -------
-    H : ndarray, shape (6, 6);  g : ndarray, shape (6,)
-    """
-    a = np.empty((len(p), 6))
-    a[:, :3] = _rowcross(p - center, n_q)
-    a[:, 3:] = n_q
-    b = _rowdot(q - p, n_q)
-    h = a.T @ a
-    g = a.T @ b
-    npn = n_p if normal_ok is None else n_p[normal_ok]
-    nqn = n_q if normal_ok is None else n_q[normal_ok]
-    w2 = normal_weight**2
-    h[:3, :3] -= w2 * (npn.T @ npn)
-    h[0, 0] += w2 * len(npn)
-    h[1, 1] += w2 * len(npn)
-    h[2, 2] += w2 * len(npn)
-    # Σ n_p × n_q from the 3x3 moment Σ n_p n_qᵀ (one product instead of K cross products)
-    m = npn.T @ nqn
-    g[:3] -= w2 * np.array([m[1, 2] - m[2, 1], m[2, 0] - m[0, 2], m[0, 1] - m[1, 0]])
-    return h, g
-
-
-def solve_pose_step(h: np.ndarray, rhs: np.ndarray, g: np.ndarray | None, f: np.ndarray | None,
-                    omega: float, damping: np.ndarray) -> np.ndarray:
-    """Eq. 8: ``[δr, t] = (AᵀA + ω GᵀG)⁻¹ (Aᵀb + ω GᵀF)``, given ``h = AᵀA`` and ``rhs = Aᵀb``.
-
-    A Levenberg damping ``diag(damping)`` (6,) keeps directions the surfaces leave free (sliding
-    along a flat face) at their current value instead of drifting on noise: the grasp stays
-    where it was demonstrated.
-
-    Returns
-    -------
-    ndarray, shape (6,)
-        ``[δr (rad), δt (m)]``.
-    """
-    h = h.copy()
-    h[_DIAG6] += damping
-    rhs = rhs.copy()
-    if g is not None:
-        # G = [E, 0]: only the rotation block of the normal equations changes
-        e = g[:, :3]
-        h[:3, :3] += omega * (e.T @ e)
-        rhs[:3] += omega * (e.T @ f)
-    # H is symmetric positive definite (normal equations plus a positive damping): Cholesky via
-    # LAPACK's posv, an order of magnitude cheaper than np.linalg.solve's overhead at 6x6
-    _, x, info = _dposv(h, rhs)
-    return x if info == 0 else np.linalg.solve(h, rhs)
-
-
-_DIAG6 = np.diag_indices(6)
-
-
-def _anchor_terms(pose: np.ndarray, anchor: np.ndarray, weight2: float):
-    """Soft prior keeping the pad midpoint near the demonstrated grasp point across the pad faces
-    (gripper x and z); along the closing axis the surfaces alone decide. Without it the pads may
-    slide anywhere over the (deliberately generous, α = 1.5) contact region.
-
-    Returns the (6, 6) and (6,) normal-equation terms.
-    """
-    # projector onto span(x, z) = I − y yᵀ (the gripper axes are orthonormal)
-    y = pose[:3, 1]
-    proj = _EYE3 - y[:, None] * y[None, :]
-    h = np.zeros((6, 6))
-    g = np.zeros(6)
-    h[3:, 3:] = weight2 * proj
-    g[3:] = weight2 * (proj @ (anchor - pose[:3, 3]))
-    return h, g
-
-
-_EYE3 = np.eye(3)
-
-
-def _depth_lock_terms(pose: np.ndarray, origin: np.ndarray, weight2: float):
-    """Normal-equation terms holding the gripper origin at ``origin``'s depth along gripper z."""
-    z = pose[:3, 2]
-    h = np.zeros((6, 6))
-    g = np.zeros(6)
-    h[3:, 3:] = weight2 * np.outer(z, z)
-    g[3:] = weight2 * z * float(z @ (origin - pose[:3, 3]))
-    return h, g
-
-
-def _trust_region(v: np.ndarray, limit: float) -> np.ndarray:
-    """Scale ``v`` down to norm ``limit``: the linearisation (Eq. 6) only holds for small steps."""
-    n = float(np.linalg.norm(v))
-    return v if n <= limit else v * (limit / n)
-
-
-def finger_displacement(h: np.ndarray, k: np.ndarray, opening: float, d_min: float, d_max: float) -> float:
-    """Eq. 9: the optimal change of opening with the pose fixed, clamped to the stroke.
-
-    The residual of pad sample i of finger j after the fingers move by ``δd`` is ``H_ij + K_ij δd``
-    with ``H_ij = (R p_ij + t − q_ij) · n_q`` and ``K_ij = 0.5 (−1)^(j−1) (R v) · n_q``; its least
-    squares minimum is ``δd* = −Σ K H / Σ K²`` (the paper writes H with the opposite sign).
-
-    Returns
-    -------
-    float
-        ``δd`` [m] such that ``opening + δd`` lies in ``[d_min, d_max]``.
-    """
-    kk = float(k @ k)
-    dd = 0.0 if kk < 1e-12 else -float(k @ h) / kk
-    return float(np.clip(opening + dd, d_min, d_max) - opening)
-
-
 # ----------------------------------------------------------------------------------------
 # Algorithm 1
 # ----------------------------------------------------------------------------------------
 
 
-@dataclass
-class _Matches:
-    p: np.ndarray
-    n_p: np.ndarray
-    q: np.ndarray
-    n_q: np.ndarray
-    side: np.ndarray
-    normal_ok: np.ndarray | None
-
-
-def _nearest(obj: ObjectModel, p: np.ndarray, cfg: LfdConfig):
-    """One KD query per iteration serves both the metric (column 0, no cut-off) and the next
-    iteration's correspondences (all columns, within the match radius)."""
-    dist, idx = obj.query(p, k=cfg.match_neighbours)
-    if cfg.match_neighbours == 1:
-        dist, idx = dist[:, None], idx[:, None]
-    return dist, idx
-
-
-def _metric_parts(obj: ObjectModel, p, n_p, idx0, lambda_mm: float):
-    """(E_p [mm], E_n, E_total [mm]) of Eq. 3 in its Table 1 form (:func:`fitting_error_at`)
-    from precomputed nearest neighbours ``idx0`` (M,) of the pad samples ``p``."""
-    q, n_q = obj.points[idx0], obj.normals[idx0]
-    m = len(p)
-    e_p = float(np.abs(_rowdot(p - q, n_q)).sum()) * 1e3 / m
-    # Σ n_p·n_q is the trace of the 3x3 moment, one small product instead of an einsum
-    e_n = float(np.einsum("ij,ij->", n_p, n_q)) / m + 1.0
-    return e_p, e_n, e_p + lambda_mm * e_n
-
-
-def _metric_from(obj: ObjectModel, p, n_p, idx0, lambda_mm: float) -> float:
-    """E_total (Eq. 3, Table 1 form) from precomputed nearest neighbours ``idx0`` (M,)."""
-    return _metric_parts(obj, p, n_p, idx0, lambda_mm)[2]
-
-
-def _match(obj: ObjectModel, dist, idx, mask: np.ndarray | None, p, n_p, side, cfg: LfdConfig,
-           polish: bool = False) -> _Matches:
-    """Correspondences for the pad samples ``p`` (M, 3) with normals ``n_p``, from their
-    ``match_neighbours`` nearest object points ``idx`` (M, k) at distances ``dist``.
-
-    Normal mode: the nearest candidate within ``match_radius`` that lies in ``mask`` (the
-    contact region, or anywhere if None) and whose normal opposes the pad normal. Polish mode:
-    the nearest surface point (within the radius), as in the metric; pairs whose normals do not
-    oppose keep their point row but get no normal row.
-    """
-    if polish:
-        has = dist[:, 0] <= cfg.match_radius
-        sel = idx[has, 0]
-        n_q = obj.normals[sel]
-        ok_n = _rowdot(n_q, n_p[has]) < cfg.opposing_cos
-        return _Matches(p[has], n_p[has], obj.points[sel], n_q, side[has], ok_n)
-    valid = dist <= cfg.match_radius
-    if mask is not None:
-        valid &= mask[idx]
-    dots = np.einsum("mkj,mj->mk", obj.normals[idx], n_p)
-    ok = valid & (dots < cfg.opposing_cos)
-    has = ok.any(axis=1)
-    first = np.argmax(ok, axis=1)
-    sel = idx[np.arange(len(p)), first][has]
-    return _Matches(p[has], n_p[has], obj.points[sel], obj.normals[sel], side[has], None)
+def prepare_object(obj: ObjectModel, cfg: PlannerConfig) -> None:
+    """Per-object work of every planner, done once per object and outside any timed region:
+    the nearest-sample index of the fused loop (:func:`cell.grasp.kernel.object_tree`), the
+    object's KD-trees (:meth:`ObjectModel.query`: metric, region share, painting) and ISF's
+    guided-sampling clusters (:func:`isf_clusters`)."""
+    object_tree(obj)
+    isf_clusters(obj, cfg)
+    obj.kdtree
+    obj.query(obj.points[:1])
 
 
 def refine(obj: ObjectModel, gripper: ParallelGripper, gripper2object_init: np.ndarray,
@@ -467,6 +246,17 @@ def refine(obj: ObjectModel, gripper: ParallelGripper, gripper2object_init: np.n
            internal: bool = False, target_indices: np.ndarray | None = None,
            use_approach: bool = True, method: str = "lfd", lock_depth: bool = False) -> GraspResult:
     """Algorithm 1 from one initial pose.
+
+    Each iteration re-matches the pad samples (phase 1: the nearest of ``match_neighbours``
+    candidates within ``match_radius`` that lies in the target region and whose normal opposes
+    the pad's, ``n_pad · n_obj < opposing_cos``), takes the pose step of Eq. 8 (the point and
+    normal rows of Eq. 3, the approach rows of Eq. 7, the anchor and a Levenberg damping) inside a
+    trust region, the opening step of Eq. 9 on the same correspondences, and evaluates Eq. 3
+    over all pad samples; it stops when the error has not fallen by ``delta_err`` for
+    ``patience`` iterations and keeps the best iterate. Phase 2 ("polish") matches every pad
+    sample to its nearest surface point as the Table 1 metric does, so samples hanging over an
+    edge pull the pad back onto the face; pairs whose normals do not oppose keep their point
+    row but get no normal row. The loop runs compiled (:func:`cell.grasp.kernel.refine_loop`).
 
     Parameters
     ----------
@@ -488,98 +278,60 @@ def refine(obj: ObjectModel, gripper: ParallelGripper, gripper2object_init: np.n
     """
     t0 = time.perf_counter()
     lcfg = cfg.lfd
-    lam = cfg.metric.lambda_mm
     pose = check_transform(gripper2object_init, "gripper2object_init").copy()
     if not np.isfinite(opening_init):
         raise InvalidDemonstration("initial opening is not finite")
     d_lo, d_hi = gripper.opening_range(internal)
-    d = float(np.clip(opening_init, d_lo, d_hi))
-    depth_origin = pose[:3, 3].copy() if lock_depth else None
+    tree = object_tree(obj)
     if target_indices is None and skill is not None:
         target_indices = skill.contact_indices
-    mask = None
+    mask = np.zeros(len(tree.points), np.bool_)
     if target_indices is not None:
-        mask = np.zeros(len(obj.points), bool)
-        mask[target_indices] = True
-    n_app = skill.approach if (skill is not None and use_approach) else None
-    layout = PadLayout(gripper, internal)
+        mask[tree.inv[np.asarray(target_indices, dtype=np.int64)]] = True
+    layout = _layout(gripper, internal)
     # ω weighs a rotation residual against point residuals in metres: m pad samples with a
     # lever arm of one pad length give the two comparable weight at ω = 1.
     m_pad = len(layout.grid)
     lever2 = gripper.config.pad.length ** 2
-    omega_eff = lcfg.omega * m_pad * lever2
     damping = lcfg.damping * m_pad * np.array([lever2] * 3 + [1.0] * 3)
-    anchor = skill.grasp_point if (skill is not None and lcfg.anchor_weight > 0) else None
-    anchor_w2 = lcfg.anchor_weight * m_pad
-    lock_w2 = 1e3 * m_pad  # stiff: the depth is a constraint, not a preference
-    v = gripper.closing_axis
+    use_app = skill is not None and use_approach
+    use_anchor = skill is not None and lcfg.anchor_weight > 0
+    fp = np.empty(kernel.N_FLOAT)
+    fp[kernel.F_NORMAL_WEIGHT] = lcfg.normal_weight
+    fp[kernel.F_MAX_STEP_M], fp[kernel.F_MAX_STEP_RAD] = lcfg.max_step_m, lcfg.max_step_rad
+    fp[kernel.F_DELTA_ERR] = lcfg.delta_err
+    fp[kernel.F_MATCH_RADIUS], fp[kernel.F_OPPOSING_COS] = lcfg.match_radius, lcfg.opposing_cos
+    fp[kernel.F_OMEGA] = lcfg.omega * m_pad * lever2
+    fp[kernel.F_LAMBDA] = cfg.metric.lambda_mm
+    fp[kernel.F_ANCHOR_W2] = lcfg.anchor_weight * m_pad
+    fp[kernel.F_LOCK_W2] = 1e3 * m_pad  # stiff: the depth is a constraint, not a preference
+    fp[kernel.F_CONTACT_TOL] = cfg.isf.contact_tol
+    fp[kernel.F_D_LO], fp[kernel.F_D_HI] = d_lo, d_hi
+    fp[kernel.F_D0] = float(np.clip(opening_init, d_lo, d_hi))
+    ip = np.empty(kernel.N_INT, np.int64)
+    ip[kernel.I_MAX_ITER], ip[kernel.I_PATIENCE] = lcfg.max_iterations, lcfg.patience
+    ip[kernel.I_POLISH], ip[kernel.I_NEIGHBOURS] = lcfg.polish, lcfg.match_neighbours
+    ip[kernel.I_HAS_MASK] = target_indices is not None
+    ip[kernel.I_USE_APPROACH], ip[kernel.I_USE_ANCHOR], ip[kernel.I_USE_LOCK] = use_app, use_anchor, lock_depth
+    n_app = np.asarray(skill.approach, np.float64) if use_app else _ZERO3
+    anchor = np.asarray(skill.grasp_point, np.float64) if use_anchor else _ZERO3
+    origin = pose[:3, 3].copy()
+    pose, d, (e_p, e_n, e_tot), share, history, total_it, converged = kernel.refine_loop(*tree.arrays(), mask,
+        layout.grid, layout.normals, layout.side, layout.finger, layout.v, pose, damping, n_app, anchor, origin, fp, ip)
+    return GraspResult(pose, float(d), float(e_p), float(e_n), float(e_tot), int(total_it), time.perf_counter() - t0,
+                       method, internal=internal, converged=bool(converged), contact_share=(float(share[0]), float(share[1])),
+                       history=history.tolist())
 
-    p, n_p = layout.in_object(pose, d)
-    dist, idx = _nearest(obj, p, lcfg)
-    best_err = _metric_from(obj, p, n_p, idx[:, 0], lam)
-    best = (pose.copy(), d, p, n_p, dist, idx)
-    history = [best_err]
-    total_it = 0
-    converged = False
-    # Phase 1 matches the pads to the contact region with opposing normals (the demonstration's
-    # correspondences). Phase 2 ("polish") matches every pad sample to its nearest surface point
-    # as the Table 1 metric does, so samples hanging over an edge pull the pad back onto the
-    # face; the approach penalty and the anchor keep it where it was demonstrated.
-    phases = [(mask, False)] + ([(None, True)] if lcfg.polish else [])
-    for phase_mask, polish in phases:
-        since_best = 0
-        for _ in range(lcfg.max_iterations):
-            total_it += 1
-            mt = _match(obj, dist, idx, phase_mask, p, n_p, layout.side, lcfg, polish)
-            if len(mt.p) < 3:
-                break
-            # -- Algorithm 1 line 5: pose step (Eq. 8) with the opening fixed
-            hh, gg = surface_normal_equations(mt.p, mt.n_p, mt.q, mt.n_q, pose[:3, 3], lcfg.normal_weight,
-                                              mt.normal_ok)
-            if anchor is not None:
-                ha, ga = _anchor_terms(pose, anchor, anchor_w2)
-                hh, gg = hh + ha, gg + ga
-            if depth_origin is not None:
-                hl, gl = _depth_lock_terms(pose, depth_origin, lock_w2)
-                hh, gg = hh + hl, gg + gl
-            g = f = None
-            if n_app is not None:
-                g, f = approach_penalty_rows(pose[:3, 2], n_app)
-            x = solve_pose_step(hh, gg, g, f, omega_eff, damping)
-            dr, dt = _trust_region(x[:3], lcfg.max_step_rad), _trust_region(x[3:], lcfg.max_step_m)
-            r_step = rotation_from_rotvec(dr)
-            c_old = pose[:3, 3].copy()
-            pose[:3, :3] = r_step @ pose[:3, :3]
-            pose[:3, 3] = c_old + dt
-            # -- line 6: opening step (Eq. 9) with the pose fixed, on the same correspondences
-            p_new = (mt.p - c_old) @ r_step.T + c_old + dt
-            h = _rowdot(p_new - mt.q, mt.n_q)
-            k = mt.side * (mt.n_q @ (pose[:3, :3] @ v))
-            d += finger_displacement(h, k, d, d_lo, d_hi)
-            # -- line 7: err <- E(R*, t*, δd*) by Eq. 3 over all pad samples
-            p, n_p = layout.in_object(pose, d)
-            dist, idx = _nearest(obj, p, lcfg)
-            err = _metric_from(obj, p, n_p, idx[:, 0], lam)
-            history.append(err)
-            # line 4: stop once the error no longer falls by Δerr. Re-matching makes it jitter,
-            # so a few iterations of patience are allowed and the best iterate is kept.
-            if err < best_err - lcfg.delta_err:
-                best_err, since_best = err, 0
-                best = (pose.copy(), d, p, n_p, dist, idx)
-            else:
-                since_best += 1
-                if since_best >= lcfg.patience:
-                    converged = True
-                    break
-        pose, d, p, n_p, dist, idx = best
-        pose = pose.copy()
-    pose, d, p, n_p, dist, idx = best
-    # the best iterate's own nearest neighbours give the metric and the contact share
-    e_p, e_n, e_tot = _metric_parts(obj, p, n_p, idx[:, 0], lam)
-    near = dist[:, 0] <= cfg.isf.contact_tol
-    share = (float(near[layout.finger == 1].mean()), float(near[layout.finger == 2].mean()))
-    return GraspResult(pose, d, e_p, e_n, e_tot, total_it, time.perf_counter() - t0, method,
-                       internal=internal, converged=converged, contact_share=share, history=history)
+
+_ZERO3 = np.zeros(3)
+
+
+def _layout(gripper: ParallelGripper, internal: bool) -> PadLayout:
+    """The gripper's :class:`PadLayout` (kept on the gripper: it depends only on its geometry)."""
+    cache = gripper.__dict__.setdefault("_pad_layouts", {})
+    if internal not in cache:
+        cache[internal] = PadLayout(gripper, internal)
+    return cache[internal]
 
 
 def _region_straddles(region_pts: np.ndarray, region_normals: np.ndarray, gripper2object: np.ndarray,
@@ -742,11 +494,19 @@ def plan_lfd(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, cfg: Plan
     return best
 
 
-def isf_initial_poses(obj: ObjectModel, gripper: ParallelGripper, cfg: PlannerConfig) -> list[np.ndarray]:
-    """Guided sampling of initial poses for ISF: k-means centres of the object cloud (C ← k-means)
-    with six orientations each (closing axis along each principal axis of the object, approach
-    along each of the other two, pointing inward)."""
+def isf_clusters(obj: ObjectModel, cfg: PlannerConfig) -> list[np.ndarray]:
+    """ISF's guided-sampling starts of ``obj`` before ordering: k-means centres of the object cloud
+    (C ← k-means, seeded by ``isf.seed``) with six orientations each (closing axis along each
+    principal axis of the object, approach along each of the other two, pointing inward).
+
+    Per-object work (k-means and an SVD of the cloud): computed once per object and parameter
+    set and kept on the object, like its KD-trees, so it stays outside a timed plan.
+    """
     icfg = cfg.isf
+    key = (icfg.clusters, icfg.seed)
+    cache = obj.__dict__.setdefault("_isf_clusters", {})
+    if key in cache:
+        return cache[key]
     rng = np.random.default_rng(icfg.seed)
     pts = obj.points
     k = min(icfg.clusters, len(pts))
@@ -766,18 +526,30 @@ def isf_initial_poses(obj: ObjectModel, gripper: ParallelGripper, cfg: PlannerCo
                 pose[:3, :3] = np.column_stack([x, y, z])
                 pose[:3, 3] = c
                 poses.append(pose)
+    cache[key] = poses
+    return poses
+
+
+def isf_initial_poses(obj: ObjectModel, gripper: ParallelGripper, cfg: PlannerConfig,
+                      order_seed: int | None = None) -> list[np.ndarray]:
+    """Guided sampling of initial poses for ISF: the starts of :func:`isf_clusters` in a random
+    order (seeded by ``order_seed``, default ``isf.seed``): the per-call part of the sampling."""
+    poses = isf_clusters(obj, cfg)
+    rng = np.random.default_rng(cfg.isf.seed if order_seed is None else order_seed)
     order = rng.permutation(len(poses))
     return [poses[i] for i in order]
 
 
-def plan_isf(obj: ObjectModel, gripper: ParallelGripper, cfg: PlannerConfig) -> GraspResult:
+def plan_isf(obj: ObjectModel, gripper: ParallelGripper, cfg: PlannerConfig,
+             order_seed: int | None = None) -> GraspResult:
     """The ISF baseline: no demonstration; guided sampling and resampling out of local optima.
 
     Acceptance: a run is accepted at once when it converged, both fingers have at least
     ``min_contact_share`` of their pad samples in contact, the opening is strictly inside the
     stroke, and E_total ≤ ``accept_E_total_mm``. Otherwise it counts as a local optimum and the
     next initial pose is tried, up to ``max_restarts``; the best run (lowest E_total among those
-    with both fingers in contact, else lowest overall) is returned.
+    with both fingers in contact, else lowest overall) is returned. ``order_seed`` orders the
+    starts (independent trials on one object share its clusters, :func:`isf_clusters`).
     """
     t0 = time.perf_counter()
     icfg = cfg.isf
@@ -785,7 +557,7 @@ def plan_isf(obj: ObjectModel, gripper: ParallelGripper, cfg: PlannerConfig) -> 
     best_key = None
     total_iter = 0
     tried = 0
-    for pose in isf_initial_poses(obj, gripper, cfg)[: icfg.max_restarts]:
+    for pose in isf_initial_poses(obj, gripper, cfg, order_seed)[: icfg.max_restarts]:
         tried += 1
         r = refine(obj, gripper, pose, gripper.d_max, cfg, skill=None, method="isf")
         total_iter += r.iterations
@@ -807,3 +579,8 @@ def plan_isf(obj: ObjectModel, gripper: ParallelGripper, cfg: PlannerConfig) -> 
 def approach_error_deg(result: GraspResult, skill: Skill) -> float:
     """Angle [deg] between the planned gripper z and the demonstrated approach."""
     return float(np.degrees(angle_between(result.gripper2object[:3, 2], skill.approach)))
+
+
+# Compile (or load from numba's on-disk cache) the fused loop now, at import / service start,
+# so that no planning job pays for it.
+kernel.warm_up()
