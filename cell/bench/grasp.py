@@ -13,8 +13,9 @@ import json
 import os
 import time
 from collections import defaultdict
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -28,6 +29,8 @@ def add_arguments(p) -> None:
     p.add_argument("--png-dir", help="write a picture of every grasp here")
     p.add_argument("--limit", type=int, default=0, help="use only the first N demonstrations (0 = all)")
     p.add_argument("--methods", default="isf,lfd", help="comma-separated subset of isf,lfd")
+    p.add_argument("--split", default="all", choices=("tune", "test", "all"),
+                   help="demonstrations of this split (config/splits.yaml); every split present is reported")
     p.add_argument("--oracle-every", type=int, default=0,
                    help="for every N-th demo, also search ISF's and dense local starts for the best grasp "
                         "that stays where the human grasped, with an LP lower bound (0 = off); see docs/grasp.md")
@@ -41,76 +44,160 @@ def _mesh_index(folder: Path) -> dict[str, Path]:
     return out
 
 
+@dataclass(frozen=True)
+class BenchMethod:
+    """One planner as the benchmark times it.
+
+    ``plan(obj, demo, index) -> (GraspResult, Skill | None)`` is the per-call work and runs
+    inside the timed region in full (LfD: the skill extraction, Eq. 1-2, and the plan). Per-object
+    work is not here: the benchmark's ``setup`` does it once per object for every method, outside
+    the timing (:func:`run_timed`).
+    """
+
+    name: str
+    plan: Callable
+
+
+def lfd_method(gripper, cfg) -> BenchMethod:
+    from ..grasp.isf import plan_lfd
+
+    def plan(obj, demo, index):
+        skill = demo.skill(obj, gripper.d1, gripper.d2)  # Eq. 1-2: per call, timed
+        return plan_lfd(obj, gripper, skill, cfg), skill
+
+    return BenchMethod("lfd", plan)
+
+
+def isf_method(gripper, cfg) -> BenchMethod:
+    from ..grasp.isf import plan_isf
+
+    def plan(obj, demo, index):
+        # the object's clusters are shared (setup); each run orders the starts with its own
+        # seed, as independent ISF trials
+        return plan_isf(obj, gripper, cfg, order_seed=cfg.isf.seed + index), None
+
+    return BenchMethod("isf", plan)
+
+
+def run_timed(demos, load, setup, methods, split_cfg, gripper, on_result=None):
+    """Time every method on every demonstration.
+
+    Parameters
+    ----------
+    demos : list of Demonstration
+    load : callable(name) -> ObjectModel
+        Reads an object (not timed, not setup).
+    setup : callable(ObjectModel)
+        Per-object work shared by every method (trees, clusters): run once per object before any
+        method plans on it, timed apart as ``setup_s``, never inside a method's ``time_s``.
+    methods : list of BenchMethod
+    split_cfg : cell.grasp.demos.SplitConfig
+    gripper : ParallelGripper
+        For the records' pad centres.
+    on_result : callable(demo, obj, method, result, skill), optional
+
+    Returns
+    -------
+    records : list of dict
+        One per (demo, method): ``time_s`` (wall) and ``cpu_time_s`` of ``method.plan`` alone.
+    failures : list of dict
+    setup_s : dict
+        Object name -> seconds of its setup.
+    """
+    from ..grasp.demos import split_of
+
+    objects, setup_s, records, failures = {}, {}, [], []
+    for i, demo in enumerate(demos):
+        if demo.object not in objects:
+            obj = load(demo.object)
+            t0 = time.perf_counter()
+            setup(obj)
+            setup_s[demo.object] = time.perf_counter() - t0
+            objects[demo.object] = obj
+        obj = objects[demo.object]
+        split = split_of(demo.name, split_cfg)
+        for m in methods:
+            try:
+                t0, c0 = time.perf_counter(), time.process_time()
+                res, skill = m.plan(obj, demo, i)
+                elapsed, cpu = time.perf_counter() - t0, time.process_time() - c0
+            except CellError as e:
+                failures.append({"demo": demo.name, "method": m.name, "split": split, "error": e.code,
+                                 "message": e.message})
+                continue
+            records.append(_record(demo, m.name, split, res, skill, elapsed, cpu, gripper))
+            if on_result is not None:
+                on_result(demo, obj, m.name, res, skill)
+    return records, failures, setup_s
+
+
+def _record(demo, method, split, res, skill, elapsed, cpu, gripper) -> dict:
+    from ..grasp.isf import approach_error_deg
+
+    rec = {
+        "demo": demo.name,
+        "object": demo.object,
+        "split": split,
+        "method": method,
+        "E_total_mm": res.E_total_mm,
+        "E_p_mm": res.E_p_mm,
+        "E_n": res.E_n,
+        "time_s": elapsed,
+        "cpu_time_s": cpu,
+        "iterations": res.iterations,
+        "opening_m": res.opening,
+        "gripper2object": res.gripper2object.tolist(),
+        "pads": res.pads(gripper),
+        "approach_error_deg": approach_error_deg(res, skill) if skill is not None else None,
+        "restarts": res.restarts,
+        "contact_share": list(res.contact_share),
+    }
+    if demo.kind == "hand" and demo.landmarks is not None and skill is not None:
+        tips = (demo.landmarks[4] + demo.landmarks[8]) / 2
+        mid = np.mean([p["center"] for p in rec["pads"]], axis=0)
+        rec["pad_mid_to_tips_mm"] = float(np.linalg.norm(mid - tips) * 1e3)
+    return rec
+
+
 def run(args) -> int:
-    from ..grasp.demos import load_demos
-    from ..grasp.isf import approach_error_deg, load_planner_config, plan_isf, plan_lfd
+    from ..grasp.demos import load_demos, load_split_config, select_split
+    from ..grasp.isf import load_planner_config, prepare_object
     from ..grasp.render import render_grasp
     from ..model import load_gripper
     from ..model.object import load_object
 
+    load_before = os.getloadavg()
     cfg = load_planner_config()
+    split_cfg = load_split_config()
     gripper = load_gripper()
     meshes = _mesh_index(Path(args.objects))
-    demos = [d for d in load_demos(args.demos) if d.object in meshes]
+    demos = select_split([d for d in load_demos(args.demos) if d.object in meshes], args.split, split_cfg)
     if args.limit:
         demos = demos[: args.limit]
     if not demos:
-        raise CellError(f"no demonstration in {args.demos} has its object mesh in {args.objects}")
-    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    objects = {}
-    records = []
-    failures = []
+        raise CellError(f"no demonstration of split {args.split!r} in {args.demos} has its object mesh in {args.objects}")
+    makers = {"lfd": lfd_method, "isf": isf_method}
+    names = [m.strip() for m in args.methods.split(",") if m.strip()]
+    unknown = [m for m in names if m not in makers]
+    if unknown:
+        raise CellError(f"unknown method(s) {unknown} (isf, lfd)")
+    methods = [makers[m](gripper, cfg) for m in names]
+
+    def picture(demo, obj, method, res, skill):
+        render_grasp(Path(args.png_dir) / f"{demo.name}_{method}.png", obj, gripper, res.gripper2object, res.opening,
+                     skill, title=f"{demo.name} {method.upper()}  E_total {res.E_total_mm:.2f} mm")
+
     t_start = time.perf_counter()
-    for i, demo in enumerate(demos):
-        if demo.object not in objects:
-            obj = load_object(meshes[demo.object])
-            obj.kdtree, obj.query(obj.points[:1])  # build both trees outside the timed region
-            objects[demo.object] = obj
-        obj = objects[demo.object]
-        for method in methods:
-            try:
-                t0, c0 = time.perf_counter(), time.process_time()
-                if method == "lfd":
-                    skill = demo.skill(obj, gripper.d1, gripper.d2)
-                    res = plan_lfd(obj, gripper, skill, cfg)
-                else:
-                    skill = None
-                    # a fresh guided-sampling seed per run, as independent ISF trials
-                    res = plan_isf(obj, gripper, replace(cfg, isf=replace(cfg.isf, seed=cfg.isf.seed + i)))
-                elapsed, cpu = time.perf_counter() - t0, time.process_time() - c0
-            except CellError as e:
-                failures.append({"demo": demo.name, "method": method, "error": e.code, "message": e.message})
-                continue
-            rec = {
-                "demo": demo.name,
-                "object": demo.object,
-                "method": method,
-                "E_total_mm": res.E_total_mm,
-                "E_p_mm": res.E_p_mm,
-                "E_n": res.E_n,
-                "time_s": elapsed,
-                "cpu_time_s": cpu,
-                "iterations": res.iterations,
-                "opening_m": res.opening,
-                "gripper2object": res.gripper2object.tolist(),
-                "pads": res.pads(gripper),
-                "approach_error_deg": approach_error_deg(res, skill) if skill is not None else None,
-                "restarts": res.restarts,
-                "contact_share": list(res.contact_share),
-            }
-            if method == "lfd" and demo.kind == "hand":
-                tips = (demo.landmarks[4] + demo.landmarks[8]) / 2
-                mid = np.mean([p["center"] for p in rec["pads"]], axis=0)
-                rec["pad_mid_to_tips_mm"] = float(np.linalg.norm(mid - tips) * 1e3)
-            records.append(rec)
-            if args.png_dir:
-                render_grasp(Path(args.png_dir) / f"{demo.name}_{method}.png", obj, gripper, res.gripper2object,
-                             res.opening, skill, title=f"{demo.name} {method.upper()}  E_total {res.E_total_mm:.2f} mm")
+    records, failures, setup_s = run_timed(demos, lambda name: load_object(meshes[name]),
+                                           lambda obj: prepare_object(obj, cfg), methods, split_cfg,
+                                           gripper, picture if args.png_dir else None)
     summary = summarise(records, failures)
+    summary["setup_s"] = {"total": float(sum(setup_s.values())), "per_object": setup_s}
     if args.oracle_every:
-        summary["constrained_oracle"] = constrained_oracle(demos[:: args.oracle_every], objects, meshes, gripper, cfg)
+        summary["constrained_oracle"] = constrained_oracle(demos[:: args.oracle_every], {}, meshes, gripper, cfg)
     summary["wall_time_s"] = time.perf_counter() - t_start
-    summary["objects_dir"], summary["demos_dir"] = str(args.objects), str(args.demos)
+    summary["objects_dir"], summary["demos_dir"], summary["split"] = str(args.objects), str(args.demos), args.split
+    summary["load_average_before"], summary["load_average_after"] = list(load_before), list(os.getloadavg())
     print(format_table(records, summary))
     if args.json:
         out = Path(args.json)
@@ -251,19 +338,21 @@ def _atomic_write(path: Path, data) -> None:
     os.replace(tmp, path)
 
 
-def summarise(records: list[dict], failures: list[dict]) -> dict:
-    """Aggregate numbers of a grasp benchmark run (all from the records of that run)."""
+def summarise_methods(records: list[dict]) -> dict:
+    """Aggregate numbers of one set of records (all from one run): per method E_total, time
+    median / p99 / mean (wall) and CPU median; LfD's approach error and place share; the
+    ISF/LfD median-time ratio."""
     by = defaultdict(list)
     for r in records:
         by[r["method"]].append(r)
-    s: dict = {"n_demos": len({r["demo"] for r in records}), "failures": failures}
+    s: dict = {"n_demos": len({r["demo"] for r in records})}
     for m, rs in by.items():
         e = np.array([r["E_total_mm"] for r in rs])
         t = np.array([r["time_s"] for r in rs])
         c = np.array([r["cpu_time_s"] for r in rs])
         s[m] = {"n": len(rs), "E_total_mean_mm": float(e.mean()), "E_total_median_mm": float(np.median(e)),
-                "time_median_s": float(np.median(t)), "time_mean_s": float(t.mean()),
-                "cpu_time_median_s": float(np.median(c))}
+                "time_median_s": float(np.median(t)), "time_p99_s": float(np.percentile(t, 99)),
+                "time_mean_s": float(t.mean()), "cpu_time_median_s": float(np.median(c))}
     if "lfd" in by:
         ae = [r["approach_error_deg"] for r in by["lfd"]]
         s["lfd"]["approach_error_median_deg"] = float(np.median(ae))
@@ -275,6 +364,40 @@ def summarise(records: list[dict], failures: list[dict]) -> dict:
         s["isf_lfd_median_time_ratio"] = s["isf"]["time_median_s"] / s["lfd"]["time_median_s"]
         s["lfd_isf_mean_E_ratio"] = s["lfd"]["E_total_mean_mm"] / s["isf"]["E_total_mean_mm"]
     return s
+
+
+def summarise(records: list[dict], failures: list[dict]) -> dict:
+    """Aggregate numbers of a grasp benchmark run: over all records (top level, as before) and
+    per split (``splits``: tune, test, and unsplit when present), all from this one run."""
+    s = summarise_methods(records)
+    s["failures"] = failures
+    s["splits"] = {}
+    for split in ("tune", "test", "unsplit"):
+        rs = [r for r in records if r.get("split") == split]
+        if rs:
+            s["splits"][split] = summarise_methods(rs)
+    return s
+
+
+def _summary_lines(label: str, summary: dict) -> list[str]:
+    lines = []
+    for m in ("isf", "lfd"):
+        if m in summary:
+            x = summary[m]
+            lines.append(f"{label}{m.upper()}: median time {x['time_median_s'] * 1e3:.2f} ms, p99 {x['time_p99_s'] * 1e3:.2f} ms "
+                         f"(CPU median {x['cpu_time_median_s'] * 1e3:.2f} ms), E_total mean {x['E_total_mean_mm']:.3f} mm, "
+                         f"median {x['E_total_median_mm']:.3f} mm (n={x['n']})")
+    if "lfd" in summary and "approach_error_median_deg" in summary["lfd"]:
+        x = summary["lfd"]
+        line = f"{label}LfD approach error median {x['approach_error_median_deg']:.2f} deg"
+        if "share_within_25mm" in x:
+            line += (f"; pad midpoint to thumb/index-tip midpoint median {x['pad_mid_to_tips_median_mm']:.1f} mm, "
+                     f"within 25 mm on {100 * x['share_within_25mm']:.1f} % of demos")
+        lines.append(line)
+    if "isf_lfd_median_time_ratio" in summary:
+        lines.append(f"{label}ISF/LfD median-time ratio {summary['isf_lfd_median_time_ratio']:.2f}; "
+                     f"LfD/ISF mean E_total ratio {summary['lfd_isf_mean_E_ratio']:.3f}")
+    return lines
 
 
 def format_table(records: list[dict], summary: dict) -> str:
@@ -298,21 +421,18 @@ def format_table(records: list[dict], summary: dict) -> str:
         allm[r["method"]].append(r)
     lines.append(f"{'Average (all demos)':28s} {summary['n_demos']:3d} {cell(allm.get('isf'), 'E_total_mm'):>11s} "
                  f"{cell(allm.get('isf'), 'time_s'):>8s} {cell(allm.get('lfd'), 'E_total_mm'):>11s} {cell(allm.get('lfd'), 'time_s'):>8s}")
-    for m in ("isf", "lfd"):
-        if m in summary:
-            x = summary[m]
-            lines.append(f"{m.upper()}: median time {x['time_median_s'] * 1e3:.2f} ms (CPU {x['cpu_time_median_s'] * 1e3:.2f} ms), E_total mean {x['E_total_mean_mm']:.3f} mm, "
-                         f"median {x['E_total_median_mm']:.3f} mm (n={x['n']})")
-    if "lfd" in summary and "approach_error_median_deg" in summary["lfd"]:
-        x = summary["lfd"]
-        line = f"LfD approach error median {x['approach_error_median_deg']:.2f} deg"
-        if "share_within_25mm" in x:
-            line += (f"; pad midpoint to thumb/index-tip midpoint median {x['pad_mid_to_tips_median_mm']:.1f} mm, "
-                     f"within 25 mm on {100 * x['share_within_25mm']:.1f} % of demos")
-        lines.append(line)
-    if "isf_lfd_median_time_ratio" in summary:
-        lines.append(f"ISF/LfD median-time ratio {summary['isf_lfd_median_time_ratio']:.2f}; "
-                     f"LfD/ISF mean E_total ratio {summary['lfd_isf_mean_E_ratio']:.3f}")
+    lines += _summary_lines("", summary)
+    for split in ("tune", "test", "unsplit"):
+        sub = summary.get("splits", {}).get(split)
+        lines.append(f"-- split {split}: " + (f"{sub['n_demos']} demos" if sub else "no demonstrations in this run"))
+        if sub:
+            lines += _summary_lines(f"[{split}] ", sub)
+    if "setup_s" in summary:
+        lines.append(f"per-object setup (trees, ISF clusters; outside every timed plan): "
+                     f"{summary['setup_s']['total']:.2f} s over {len(summary['setup_s']['per_object'])} objects")
+    if "load_average_before" in summary:
+        lines.append("load average (1/5/15 min) before " + "/".join(f"{x:.2f}" for x in summary["load_average_before"])
+                     + ", after " + "/".join(f"{x:.2f}" for x in summary["load_average_after"]))
     if summary.get("failures"):
         lines.append(f"failures: {len(summary['failures'])} (see the summary JSON)")
     return "\n".join(lines)

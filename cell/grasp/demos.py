@@ -105,3 +105,49 @@ def load_demo(path: str | Path) -> Demonstration:
 def load_demos(folder: str | Path) -> list[Demonstration]:
     """All demonstration JSON files of a folder, sorted by name."""
     return [load_demo(f) for f in sorted(Path(folder).glob("*.json"))]
+
+
+SPLITS = ("tune", "test")
+
+
+@dataclass(frozen=True)
+class SplitConfig:
+    """``config/splits.yaml``: the subjects of the tune and the test split."""
+
+    tune: tuple[str, ...]
+    test: tuple[str, ...]
+
+    def __post_init__(self):
+        both = set(self.tune) & set(self.test)
+        if both:
+            raise InvalidDemonstration(f"subjects in both splits: {sorted(both)}")
+
+
+def load_split_config(path: str | Path = "splits.yaml") -> SplitConfig:
+    from ..config import load_dataclass
+
+    return load_dataclass(SplitConfig, path)
+
+
+def demo_subject(name: str) -> str:
+    """The subject of a demonstration file stem: the part before the first ``_``."""
+    return name.split("_", 1)[0]
+
+
+def split_of(name: str, cfg: SplitConfig) -> str:
+    """"tune", "test" or "unsplit" for the demonstration named ``name``."""
+    subject = demo_subject(name)
+    if subject in cfg.tune:
+        return "tune"
+    if subject in cfg.test:
+        return "test"
+    return "unsplit"
+
+
+def select_split(demos: list[Demonstration], split: str, cfg: SplitConfig) -> list[Demonstration]:
+    """The demonstrations of ``split`` ("tune", "test", or "all" for every one)."""
+    if split == "all":
+        return list(demos)
+    if split not in SPLITS:
+        raise InvalidDemonstration(f"unknown split {split!r} (tune, test or all)")
+    return [d for d in demos if split_of(d.name, cfg) == split]

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 from scipy.cluster.vq import kmeans2
 
 from ..config import load_dataclass
@@ -414,16 +415,27 @@ def initial_opening(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, gr
     bowl). Region demonstrations use the region's width along the closing axis instead; an
     internal grasp starts inside the region. Clipped to the stroke."""
     c = cfg.lfd.open_clearance
-    y = gripper2object[:3, 1]
-    s = (skill.contact_points(obj) - gripper2object[:3, 3]) @ y
     if skill.internal:
-        width = 2.0 * float(np.min(np.abs(s))) - 2.0 * c
+        lo, _ = _offset_range(obj.points, skill.contact_indices, gripper2object[:3, 3].copy(), gripper2object[:3, 1].copy())
+        width = 2.0 * lo - 2.0 * c
     elif skill.aperture is not None:
         width = skill.aperture + 2.0 * c
     else:
-        width = 2.0 * float(np.max(np.abs(s))) + 2.0 * c
+        _, hi = _offset_range(obj.points, skill.contact_indices, gripper2object[:3, 3].copy(), gripper2object[:3, 1].copy())
+        width = 2.0 * hi + 2.0 * c
     lo, hi = gripper.opening_range(skill.internal)
     return float(np.clip(width, lo, hi))
+
+
+@njit(cache=True)
+def _offset_range(points, idx, origin, axis):
+    """Smallest and largest ``|(p − origin) · axis|`` [m] over ``points[idx]``."""
+    lo, hi = np.inf, 0.0
+    for i in idx:
+        s = abs((points[i, 0] - origin[0]) * axis[0] + (points[i, 1] - origin[1]) * axis[1]
+                + (points[i, 2] - origin[2]) * axis[2])
+        lo, hi = min(lo, s), max(hi, s)
+    return lo, hi
 
 
 def plan_lfd(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, cfg: PlannerConfig,
@@ -584,3 +596,4 @@ def approach_error_deg(result: GraspResult, skill: Skill) -> float:
 # Compile (or load from numba's on-disk cache) the fused loop now, at import / service start,
 # so that no planning job pays for it.
 kernel.warm_up()
+_offset_range(np.zeros((1, 3)), np.zeros(1, np.int64), np.zeros(3), np.ones(3))

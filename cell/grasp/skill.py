@@ -28,6 +28,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from ..errors import EmptyContactRegion, HandPlaneMissesObject, InvalidDemonstration
 from ..model.object import ObjectModel
@@ -222,6 +223,7 @@ def fit_hand_plane(landmarks, handedness: str, finger: str = "index") -> HandPla
     return HandPlane(hand2object=t, finger=finger)
 
 
+@njit(cache=True)
 def plane_distance_mask(points: np.ndarray, coefficients: np.ndarray, d1: float) -> np.ndarray:
     """Eq. 1: points within ``d1`` of the plane ``A x + B y + C z + D = 0``.
 
@@ -237,11 +239,17 @@ def plane_distance_mask(points: np.ndarray, coefficients: np.ndarray, d1: float)
     -------
     ndarray of bool, shape (N,)
     """
-    a = np.asarray(coefficients, float)
-    dist = np.abs(points @ a[:3] + a[3]) / np.linalg.norm(a[:3])
-    return dist <= d1
+    a, b, c, e = coefficients[0], coefficients[1], coefficients[2], coefficients[3]
+    # |n·p + D| / |n| <= d1, compared without the division (one pass, compiled: this runs on
+    # every object sample for every demonstration)
+    lim = d1 * np.sqrt(a * a + b * b + c * c)
+    out = np.empty(points.shape[0], np.bool_)
+    for i in range(points.shape[0]):
+        out[i] = abs(a * points[i, 0] + b * points[i, 1] + c * points[i, 2] + e) <= lim
+    return out
 
 
+@njit(cache=True)
 def origin_distance_mask(points: np.ndarray, origin: np.ndarray, d2: float) -> np.ndarray:
     """Eq. 2: points within ``d2`` of the hand-plane origin ``(x0, y0, z0)``.
 
@@ -251,9 +259,17 @@ def origin_distance_mask(points: np.ndarray, origin: np.ndarray, d2: float) -> n
     origin : ndarray, shape (3,) [m]
     d2 : float
         Tolerance [m] (gripper finger length × α).
+
+    Returns
+    -------
+    ndarray of bool, shape (N,)
     """
-    d = points - origin
-    return np.einsum("ij,ij->i", d, d) <= d2 * d2
+    out = np.empty(points.shape[0], np.bool_)
+    lim = d2 * d2
+    for i in range(points.shape[0]):
+        dx, dy, dz = points[i, 0] - origin[0], points[i, 1] - origin[1], points[i, 2] - origin[2]
+        out[i] = dx * dx + dy * dy + dz * dz <= lim
+    return out
 
 
 def contact_region(obj: ObjectModel, plane: HandPlane, d1: float, d2: float) -> np.ndarray:
@@ -271,14 +287,15 @@ def contact_region(obj: ObjectModel, plane: HandPlane, d1: float, d2: float) -> 
     EmptyContactRegion
         Points lie near the plane, but none within ``d2`` of its origin.
     """
-    step1 = plane_distance_mask(obj.points, plane.coefficients, d1)
+    step1 = plane_distance_mask(obj.points, plane.coefficients, float(d1))
     if not step1.any():
         raise HandPlaneMissesObject(f"the hand plane passes more than {d1 * 1e3:.0f} mm from every point of '{obj.name}'")
-    cand = np.flatnonzero(step1)
-    keep = origin_distance_mask(obj.points[cand], plane.origin, d2)
-    if not keep.any():
+    # Eq. 2 over every sample and the two masks combined: the same set as Eq. 2 on Eq. 1's
+    # candidates, without gathering them (one compiled pass is cheaper than the copy)
+    both = step1 & origin_distance_mask(obj.points, np.ascontiguousarray(plane.origin), float(d2))
+    if not both.any():
         raise EmptyContactRegion(f"no point of '{obj.name}' near the hand plane lies within {d2 * 1e3:.0f} mm of the hand")
-    return cand[keep]
+    return np.flatnonzero(both)
 
 
 def skill_from_hand(obj: ObjectModel, landmarks, handedness: str, d1: float, d2: float,
@@ -304,3 +321,14 @@ def skill_from_hand(obj: ObjectModel, landmarks, handedness: str, d1: float, d2:
                  grasp_point=(lm[THUMB_TIP] + lm[INDEX_TIP]) / 2, kind="hand", hand_plane=plane,
                  extra_planes=extra, closing_axis=plane.hand2object[:3, 1].copy(),
                  aperture=float(np.linalg.norm(lm[THUMB_TIP] - lm[INDEX_TIP])))
+
+
+def _warm_up() -> None:
+    """Compile (or load from numba's cache) Eq. 1-2 with the planner's argument types at import,
+    so that no demonstration pays for it."""
+    pts = np.zeros((2, 3))
+    plane_distance_mask(pts, np.array([0.0, 0.0, 1.0, 0.0]), 0.01)
+    origin_distance_mask(pts, np.zeros(3), 0.01)
+
+
+_warm_up()
