@@ -17,7 +17,6 @@ escape:
   chunk: 4096              # grid points tested per KD-tree query
 loop:
   max_iterations: 6        # plan -> check -> escape -> re-plan rounds (paper Fig. 1)
-  contact_tolerance: 0.001 # pad within this of the wall still counts as touching, not colliding [m]
   pad_clearance: 0.0005    # the pad spheres are kept this far back from the pad face [m]
   # external grasp free but not force-closed: move along the approach by these distances
   # (positive = back off, negative = advance) and re-plan there with the depth held; the first
@@ -49,6 +48,3 @@ force_closure:
   min_contacts: 3          # per finger
 internal:
   depth: 0.010             # pad centre this far inside the mouth of the hole, along its axis [m]
-  max_iterations: 40
-  match_radius: 0.030      # wall samples farther than this from a pad sample are ignored [m]
-  opposing_cos: 0.5        # wall normal · pad normal must be below -this (faces oppose) to match

@@ -10,6 +10,7 @@ project's parametric gear, water valve, water pipe and jig (:mod:`cell.collision
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 
@@ -105,6 +106,7 @@ def internal_objects(objects_dir: str | None, parametric: bool):
 def run_object(name, obj, hole, gripper, plan_cfg, ccfg, samples, seed, log=print) -> dict:
     from ..collision.errors import CollisionError
     from ..collision.planner import CollisionScene, floor_under, plan_collision_free
+    from ..grasp.isf import prepare_object
     from ..grasp.skill import Skill
 
     a, mouth, diam, usable = hole_frame(obj, hole)
@@ -122,6 +124,7 @@ def run_object(name, obj, hole, gripper, plan_cfg, ccfg, samples, seed, log=prin
     skill = Skill.from_region(obj, idx, -a, internal=True)
     floor = floor_under(obj, a, ccfg.floor.clearance) if ccfg.floor.enabled else None
     t0 = time.perf_counter()
+    prepare_object(obj, plan_cfg)  # the planner's per-object work, as in cell bench grasp
     scene = CollisionScene(obj, gripper, ccfg, floor)
     rec["decomposition"] = scene.report.to_dict()
     rec["setup_s"] = time.perf_counter() - t0
@@ -134,59 +137,76 @@ def run_object(name, obj, hole, gripper, plan_cfg, ccfg, samples, seed, log=prin
         opening = rng.uniform(o_min, max(o_min, diam - 0.004))
         inits.append((pose, opening))
     for mode, avoid in (("without_avoidance", False), ("with_avoidance", True)):
-        grasps, times = [], []
+        grasps = []
         for pose, opening in inits:
             try:
                 sg = plan_collision_free(scene, plan_cfg, pose, opening, internal=True, avoid=avoid,
                                          strict=False, skill=skill)
                 r = sg.record(gripper)
-                times += r["escape_times_s"]
             except CollisionError as e:
                 r = {"gripper2object": pose.tolist(), "opening_m": opening, "pads": [], "collision_free": False,
                      "force_closure": False, "reason": f"{e.code}: {e.message}"}
-            # Success: collision-free (object + floor), force closure, and an optimal grasp (a
-            # converged fit with both pads in contact, not only an escaped pose).
-            r["success"] = bool(r["collision_free"] and r["force_closure"] and r.get("optimal", False))
             grasps.append(r)
-        rec[mode] = {"success": int(sum(g["success"] for g in grasps)), "grasps": grasps,
-                     "collision_free": int(sum(g["collision_free"] for g in grasps)),
-                     "force_closure": int(sum(g["force_closure"] for g in grasps))}
+        rec[mode] = count_outcomes(grasps)
         if avoid:
-            rec["escape_calls"] = len(times)
-            rec["escape_time_median_s"] = float(np.median(times)) if times else None
+            rec.update(escape_time_stats(grasps))
     log(f"{name}: with {rec['with_avoidance']['success']}/{samples}  without {rec['without_avoidance']['success']}/{samples}"
-        f"  escape median {rec['escape_time_median_s'] if rec['escape_time_median_s'] is None else round(rec['escape_time_median_s']*1e3, 1)} ms"
-        f" over {rec['escape_calls']} calls")
+        f"  escape median {_ms(rec['escape_time_median_s'])} ms over {rec['escape_calls']} calls, "
+        f"{_ms(rec['escape_nonzero_time_median_s'])} ms over the {rec['escape_nonzero_calls']} non-zero escapes")
     return rec
 
 
-def run(args) -> int:
-    from ..collision.config import load_collision_config
-    from ..grasp.isf import load_planner_config
-    from ..model.gripper import load_gripper
+def _ms(t) -> str:
+    return "-" if t is None else f"{t * 1e3:.1f}"
 
-    gripper = load_gripper()
-    plan_cfg = load_planner_config()
-    ccfg = load_collision_config()
-    objs = internal_objects(args.objects, not args.no_parametric)
-    if args.only:
-        keep = set(args.only.split(","))
-        objs = [o for o in objs if o[0] in keep]
-    records = []
-    for name, obj, hole, kind in objs:
-        rec = run_object(name, obj, hole, gripper, plan_cfg, ccfg, args.samples, args.seed)
-        rec["kind"] = kind
-        records.append(rec)
-    ran = [r for r in records if "skipped" not in r]
-    all_t = [t for r in ran for g in r["with_avoidance"]["grasps"] for t in g.get("escape_times_s", [])]
-    summary = {"objects": len(ran), "skipped": [r["object"] for r in records if "skipped" in r],
-               "escape_time_median_s": float(np.median(all_t)) if all_t else None,
-               "escape_calls": len(all_t)}
+
+def count_outcomes(grasps: list[dict]) -> dict:
+    """Success accounting of one mode over its grasp records (each given its ``success``).
+
+    Success = collision-free (object + floor), force closure, and an optimal grasp (a converged
+    fit with both pads in contact, not only an escaped pose); a record without ``optimal`` (a
+    failed plan) is not optimal.
+    """
+    for g in grasps:
+        g["success"] = bool(g["collision_free"] and g["force_closure"] and g.get("optimal", False))
+    return {"success": int(sum(g["success"] for g in grasps)), "grasps": grasps,
+            "collision_free": int(sum(bool(g["collision_free"]) for g in grasps)),
+            "force_closure": int(sum(bool(g["force_closure"]) for g in grasps))}
+
+
+def escape_time_stats(grasps: list[dict]) -> dict:
+    """Escape timing over the grasp records of one mode: the median over all escape calls and,
+    separately, over the non-zero escapes (the gripper overlapped and had to move; a call that
+    finds the pose already free is cheap and would dilute the median)."""
+    times, nonzero = [], []
+    for g in grasps:
+        for t, length in zip(g.get("escape_times_s", []), g.get("escape_lengths_m", [])):
+            times.append(t)
+            if length > 0.0:
+                nonzero.append(t)
+    return {"escape_calls": len(times), "escape_time_median_s": float(np.median(times)) if times else None,
+            "escape_nonzero_calls": len(nonzero),
+            "escape_nonzero_time_median_s": float(np.median(nonzero)) if nonzero else None,
+            "escape_times_s": times, "escape_nonzero_times_s": nonzero}
+
+
+def summarise(records: list[dict]) -> dict:
+    """Aggregate escape numbers over the objects that ran (one run)."""
+    summary = summarise(records)
     print(f"escape: {summary['objects']} internal-grasp objects; median escape time "
-          f"{summary['escape_time_median_s'] * 1e3 if all_t else float('nan'):.1f} ms over {len(all_t)} calls")
-    for r in ran:
-        print(f"  {r['object']:22s} with {r['with_avoidance']['success']:2d}/{r['samples']}  "
-              f"without {r['without_avoidance']['success']:2d}/{r['samples']}")
+          f"{_ms(summary['escape_time_median_s'])} ms over {summary['escape_calls']} calls; over the "
+          f"{summary['escape_nonzero_calls']} non-zero escapes {_ms(summary['escape_nonzero_time_median_s'])} ms "
+          f"(real parts {_ms(summary['real_escape_nonzero_time_median_s'])} ms over {summary['real_escape_nonzero_calls']}, "
+          f"parametric {_ms(summary['parametric_escape_nonzero_time_median_s'])} ms over "
+          f"{summary['parametric_escape_nonzero_calls']})")
+    print(f"per-object setup (sphere decomposition, trees; outside the escape timing): {summary['setup_s']:.2f} s; "
+          "splits: none (random starts around each hole, no demonstrations)")
+    for r in records:
+        if "skipped" not in r:
+            print(f"  {r['object']:22s} with {r['with_avoidance']['success']:2d}/{r['samples']}  "
+                  f"without {r['without_avoidance']['success']:2d}/{r['samples']}")
+    print("load average (1/5/15 min) before " + "/".join(f"{x:.2f}" for x in load_before)
+          + ", after " + "/".join(f"{x:.2f}" for x in os.getloadavg()))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(records, indent=1))

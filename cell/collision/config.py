@@ -52,7 +52,6 @@ class RegionFallbackConfig:
 @dataclass(frozen=True)
 class LoopConfig:
     max_iterations: int
-    contact_tolerance: float
     pad_clearance: float
     backoff_steps: tuple[float, ...]
     backoff_close_jaw: bool
@@ -76,10 +75,10 @@ class ForceClosureConfig:
 
 @dataclass(frozen=True)
 class InternalConfig:
+    """Internal grasps fit with the planner's own parameters (``config/planner.yaml`` ``lfd``);
+    only the start depth is theirs."""
+
     depth: float
-    max_iterations: int
-    match_radius: float
-    opposing_cos: float
 
 
 @dataclass(frozen=True)

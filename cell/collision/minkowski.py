@@ -137,7 +137,7 @@ def minkowski_difference(obj: SphereSet | ObjectSphereIndex, grip: SphereSet, se
 
 
 # --- Eq. 12 ---------------------------------------------------------------------------------
-def grid_signed_distance(points: np.ndarray, union: SphereSet, chunk: int = 2048) -> np.ndarray:
+def grid_signed_distance(points: np.ndarray, union: SphereSet, chunk: int) -> np.ndarray:
     """Paper Eq. (12): ``d_ij = |p_k - c_ij| - r_ij``, minimised over the union's balls.
 
     ``d < 0``: grid point inside a ball; ``d = 0``: on a ball surface; ``d > 0``: not occupied.
@@ -150,6 +150,8 @@ def grid_signed_distance(points: np.ndarray, union: SphereSet, chunk: int = 2048
         Grid points p_k [m].
     union : SphereSet
         Balls (c_ij, r_ij) of :func:`minkowski_difference`.
+    chunk : int
+        Grid points per block (``escape.chunk``): bounds the (chunk, |union|) distance matrix.
 
     Returns
     -------
@@ -459,7 +461,7 @@ def escape_vector(obj: SphereSet | ObjectSphereIndex, grip: SphereSet, cfg: Esca
         t, npts = _lattice_search(union, lb, radius, step, floor, lift)
         n_points += npts
         if t is not None:
-            sd = float(grid_signed_distance(t[None], union)[0]) if union is not None else float("inf")
+            sd = float(grid_signed_distance(t[None], union, cfg.chunk)[0]) if union is not None else float("inf")
             return EscapeResult(t, True, step, 0 if union is None else len(union), n_points,
                                 time.perf_counter() - t0, signed_distance=sd, full_pairs=full,
                                 detail={"overlapping_pairs": n0, "lower_bound_m": lb, "search_radius_m": radius})
