@@ -1,15 +1,29 @@
-"""``cell bench grasp``: the record fields MES and test rigs read, and the oracle's LP bound."""
+"""``cell bench grasp``: its timing and counting rules (issue 14, "Fair benchmarks"), the split
+handling, the record fields MES and test rigs read, and the oracle's LP bound.
+
+Each accounting test is built so that a wrong implementation fails it: a setup that sleeps must
+not show in the timed figure, a skill extraction that sleeps must, per-split numbers must be
+computed from that split's records only.
+"""
 
 import json
 import subprocess
 import sys
+import time
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
 
-from cell.bench.grasp import lower_bound_mean
+from cell.bench.grasp import BenchMethod, lfd_method, lower_bound_mean, run_timed, summarise
+from cell.grasp.demos import SplitConfig, load_demos, load_split_config, select_split, split_of
+from cell.grasp.isf import GraspResult, load_planner_config, prepare_object, surface_fitting_error
+from cell.model import load_gripper
+from cell.model.object import load_object
 
 INF = np.inf
+SPLITS = SplitConfig(tune=("subject-01", "subject-02", "subject-03"), test=("subject-04", "subject-05"))
+GRIPPER = load_gripper()
 
 
 def test_lower_bound_is_the_cheapest_mix_that_meets_both_shares():
@@ -30,15 +44,177 @@ def test_lower_bound_is_the_cheapest_mix_that_meets_both_shares():
     assert lower_bound_mean(e, 1.0, 1.0) == INF
 
 
+# ---- splits -------------------------------------------------------------------------------
+
+
+def test_split_of_uses_the_subject_prefix():
+    assert split_of("subject-02_20200709_141931", SPLITS) == "tune"
+    assert split_of("subject-05_20200820_143304", SPLITS) == "test"
+    assert split_of("obj_01_demo_03", SPLITS) == "unsplit"
+    # the subject is the whole prefix: subject-1 or subject-010 are not subject-01
+    assert split_of("subject-010_x", SPLITS) == "unsplit"
+
+
+def test_a_subject_in_both_splits_is_refused():
+    with pytest.raises(Exception, match="both splits"):
+        SplitConfig(tune=("subject-01",), test=("subject-01", "subject-04"))
+
+
+def test_select_split_on_the_real_dexycb_files(shared_data):
+    demos = load_demos(shared_data / "demos" / "dexycb")
+    cfg = load_split_config()
+    tune, test = select_split(demos, "tune", cfg), select_split(demos, "test", cfg)
+    assert tune and test
+    assert {d.name[:10] for d in tune} == {"subject-01", "subject-02", "subject-03"}
+    assert {d.name[:10] for d in test} == {"subject-04", "subject-05"}
+    assert len(tune) + len(test) == len(select_split(demos, "all", cfg)) == len(demos)
+
+
+# ---- timing: setup outside, per-call work inside -------------------------------------------
+
+
+@dataclass(frozen=True)
+class FakeDemo:
+    name: str
+    object: str
+    kind: str = "region"
+    landmarks: None = None
+
+
+def _result(e_total: float, t: float = 0.0) -> GraspResult:
+    return GraspResult(np.eye(4), 0.05, e_total, 0.0, e_total, 3, t, "x")
+
+
+def test_setup_is_timed_apart_and_never_inside_a_method():
+    setup_sleep, plan_sleep = 0.15, 0.01
+    calls = []
+
+    def setup(obj):
+        calls.append(obj)
+        time.sleep(setup_sleep)
+
+    def plan(obj, demo, index):
+        time.sleep(plan_sleep)
+        return _result(1.0), None
+
+    demos = [FakeDemo("subject-01_a", "cup"), FakeDemo("subject-04_b", "cup"), FakeDemo("subject-04_c", "box")]
+    recs, fails, setup_s = run_timed(demos, lambda name: f"obj:{name}", setup, [BenchMethod("m", plan)], SPLITS, GRIPPER)
+    assert not fails and len(recs) == 3
+    # once per object, before its first plan
+    assert calls == ["obj:cup", "obj:box"]
+    assert set(setup_s) == {"cup", "box"} and all(s >= setup_sleep for s in setup_s.values())
+    for r in recs:
+        assert plan_sleep <= r["time_s"] < plan_sleep + 0.1, "setup leaked into the timed region"
+    assert [r["split"] for r in recs] == ["tune", "test", "test"]
+
+
+def test_lfd_timing_includes_skill_extraction(shared_data):
+    """LfD's timed call must contain Eq. 1-2: a demonstration whose skill extraction sleeps shows
+    it in time_s."""
+    cfg = load_planner_config()
+    real = [d for d in load_demos(shared_data / "demos" / "dexycb") if d.object == "025_mug"][0]
+    obj = load_object(shared_data / "objects" / "ycb" / "025_mug.ply")
+    prepare_object(obj, cfg)
+    slow = 0.08
+
+    class SlowSkillDemo:
+        name, object, kind, landmarks = real.name, real.object, real.kind, real.landmarks
+
+        def skill(self, o, d1, d2):
+            time.sleep(slow)
+            return real.skill(o, d1, d2)
+
+    recs, fails, _ = run_timed([SlowSkillDemo()], lambda n: obj, lambda o: None, [lfd_method(GRIPPER, cfg)],
+                               SPLITS, GRIPPER)
+    assert not fails
+    assert recs[0]["time_s"] >= slow
+    assert recs[0]["approach_error_deg"] is not None and "pad_mid_to_tips_mm" in recs[0]
+
+
+# ---- counting ------------------------------------------------------------------------------
+
+
+def _rec(demo, method, split, e, t, app=None, tips=None):
+    r = {"demo": demo, "object": "o", "method": method, "split": split, "E_total_mm": e, "time_s": t,
+         "cpu_time_s": t, "approach_error_deg": app}
+    if tips is not None:
+        r["pad_mid_to_tips_mm"] = tips
+    return r
+
+
+def test_summary_counts_each_split_from_its_own_records():
+    recs = [
+        _rec("a", "lfd", "tune", 1.0, 0.001, 1.0, 10.0), _rec("a", "isf", "tune", 0.5, 0.004),
+        _rec("b", "lfd", "tune", 3.0, 0.003, 2.0, 30.0), _rec("b", "isf", "tune", 0.7, 0.012),
+        _rec("c", "lfd", "test", 5.0, 0.010, 9.0, 20.0), _rec("c", "isf", "test", 2.0, 0.020),
+    ]
+    s = summarise(recs, [])
+    assert s["n_demos"] == 3
+    tune, test = s["splits"]["tune"], s["splits"]["test"]
+    assert "unsplit" not in s["splits"]
+    assert tune["lfd"]["n"] == 2 and test["lfd"]["n"] == 1
+    assert tune["lfd"]["E_total_mean_mm"] == pytest.approx(2.0)
+    assert test["lfd"]["E_total_mean_mm"] == pytest.approx(5.0)
+    assert s["lfd"]["E_total_mean_mm"] == pytest.approx(3.0)
+    # the ratio of medians within one split, not a mix of splits
+    assert tune["isf_lfd_median_time_ratio"] == pytest.approx(0.008 / 0.002)
+    assert test["isf_lfd_median_time_ratio"] == pytest.approx(2.0)
+    # place: within 25 mm (10 and 20 yes, 30 no)
+    assert tune["lfd"]["share_within_25mm"] == pytest.approx(0.5)
+    assert s["lfd"]["share_within_25mm"] == pytest.approx(2 / 3)
+    assert tune["lfd"]["approach_error_median_deg"] == pytest.approx(1.5)
+    assert s["lfd"]["time_p99_s"] == pytest.approx(np.percentile([0.001, 0.003, 0.010], 99))
+
+
+def test_failures_are_recorded_not_counted():
+    from cell.errors import PlanningFailed
+
+    def plan(obj, demo, index):
+        if demo.name.endswith("bad"):
+            raise PlanningFailed("no start")
+        return _result(2.0), None
+
+    demos = [FakeDemo("subject-04_ok", "o"), FakeDemo("subject-04_bad", "o")]
+    recs, fails, _ = run_timed(demos, lambda n: n, lambda o: None, [BenchMethod("isf", plan)], SPLITS, GRIPPER)
+    assert [r["demo"] for r in recs] == ["subject-04_ok"]
+    assert [(f["demo"], f["method"], f["split"], f["error"]) for f in fails] == [
+        ("subject-04_bad", "isf", "test", PlanningFailed.code)]
+    assert summarise(recs, fails)["isf"]["n"] == 1
+
+
+# ---- the metric ----------------------------------------------------------------------------
+
+
+def test_metric_has_no_distance_cut_off():
+    """Pads far from every surface still count, at their true distance: E_p grows linearly with
+    the offset (a cut-off would clip it or drop the far samples)."""
+    from cell.builtin import make_box_part_mesh
+    from cell.model.object import ObjectModel, ObjectSamplingConfig
+    from cell.transforms import make_transform
+
+    cfg = load_planner_config()
+    box = ObjectModel.from_trimesh(make_box_part_mesh((0.06, 0.045, 0.08)), "box",
+                                   ObjectSamplingConfig(0.0015, 80000, 0, cfg.object_sampling.crease_deg))
+    pose = make_transform(np.column_stack([[0, 1.0, 0], [1.0, 0, 0], [0, 0, -1.0]]), [0, 0, 0.065])
+    for extra in (0.0, 0.05, 0.10):  # up to 50 mm off each face: past match_radius (40 mm)
+        e_p, e_n, _ = surface_fitting_error(box, GRIPPER, pose, 0.06 + 2 * extra, cfg.metric.lambda_mm)
+        assert e_p == pytest.approx(extra * 1e3, abs=0.1)
+        assert e_n < 1e-9
+
+
 def test_bench_grasp_records_on_real_demos(shared_data, tmp_path):
     out = tmp_path / "g.json"
     r = subprocess.run([sys.executable, "-m", "cell.cli", "bench", "grasp", "--objects", str(shared_data / "objects" / "ycb"),
-                        "--demos", str(shared_data / "demos" / "dexycb"), "--limit", "3", "--json", str(out)],
-                       capture_output=True, text=True, timeout=300)
+                        "--demos", str(shared_data / "demos" / "dexycb"), "--split", "test", "--limit", "3",
+                        "--json", str(out)], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
-    assert "ISF/LfD median-time ratio" in r.stdout
+    assert "ISF/LfD median-time ratio" in r.stdout and "load average" in r.stdout
+    assert "-- split test: 3 demos" in r.stdout and "-- split tune: no demonstrations" in r.stdout
     recs = json.loads(out.read_text())
     assert {x["method"] for x in recs} == {"isf", "lfd"} and len(recs) == 6
+    assert {x["split"] for x in recs} == {"test"}
+    cfg = load_planner_config()
+    objs = {}
     for x in recs:
         for key in ("demo", "object", "method", "E_total_mm", "E_p_mm", "E_n", "time_s", "iterations",
                     "opening_m", "gripper2object", "pads", "approach_error_deg"):
@@ -46,7 +222,16 @@ def test_bench_grasp_records_on_real_demos(shared_data, tmp_path):
         t = np.array(x["gripper2object"])
         assert t.shape == (4, 4) and np.allclose(t[:3, :3] @ t[:3, :3].T, np.eye(3), atol=1e-9)
         assert len(x["pads"]) == 2 and all(len(p["center"]) == 3 and len(p["normal"]) == 3 for p in x["pads"])
-        assert x["E_total_mm"] == pytest.approx(x["E_p_mm"] + 10.0 * x["E_n"], rel=1e-9)
+        # the reported error is the Table 1 metric of the reported pose, recomputed independently
+        obj = objs.setdefault(x["object"], load_object(shared_data / "objects" / "ycb" / f"{x['object']}.ply"))
+        e_p, e_n, e_t = surface_fitting_error(obj, GRIPPER, t, x["opening_m"], cfg.metric.lambda_mm)
+        assert (x["E_p_mm"], x["E_n"], x["E_total_mm"]) == pytest.approx((e_p, e_n, e_t), rel=1e-6, abs=1e-9)
         assert (x["approach_error_deg"] is None) == (x["method"] == "isf")
     summary = json.loads((tmp_path / "g.summary.json").read_text())
-    assert summary["isf_lfd_median_time_ratio"] > 0
+    lfd_t = sorted(x["time_s"] for x in recs if x["method"] == "lfd")
+    isf_t = sorted(x["time_s"] for x in recs if x["method"] == "isf")
+    # the ratio is the ratio of this run's medians
+    assert summary["isf_lfd_median_time_ratio"] == pytest.approx(isf_t[1] / lfd_t[1])
+    assert summary["splits"]["test"]["isf_lfd_median_time_ratio"] == pytest.approx(isf_t[1] / lfd_t[1])
+    assert set(summary["setup_s"]["per_object"]) == {x["object"] for x in recs}
+    assert len(summary["load_average_before"]) == 3 and len(summary["load_average_after"]) == 3

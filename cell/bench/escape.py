@@ -192,7 +192,40 @@ def escape_time_stats(grasps: list[dict]) -> dict:
 
 def summarise(records: list[dict]) -> dict:
     """Aggregate escape numbers over the objects that ran (one run)."""
+    ran = [r for r in records if "skipped" not in r]
+    all_t = [t for r in ran for t in r["escape_times_s"]]
+    nz = [t for r in ran for t in r["escape_nonzero_times_s"]]
+    out = {"objects": len(ran), "skipped": [r["object"] for r in records if "skipped" in r],
+           "escape_calls": len(all_t), "escape_time_median_s": float(np.median(all_t)) if all_t else None,
+           "escape_nonzero_calls": len(nz), "escape_nonzero_time_median_s": float(np.median(nz)) if nz else None,
+           "setup_s": float(sum(r.get("setup_s", 0.0) for r in ran))}
+    for kind in ("real", "parametric"):
+        k_nz = [t for r in ran if r.get("kind") == kind for t in r["escape_nonzero_times_s"]]
+        out[f"{kind}_escape_nonzero_time_median_s"] = float(np.median(k_nz)) if k_nz else None
+        out[f"{kind}_escape_nonzero_calls"] = len(k_nz)
+    return out
+
+
+def run(args) -> int:
+    from ..collision.config import load_collision_config
+    from ..grasp.isf import load_planner_config
+    from ..model.gripper import load_gripper
+
+    load_before = os.getloadavg()
+    gripper = load_gripper()
+    plan_cfg = load_planner_config()
+    ccfg = load_collision_config()
+    objs = internal_objects(args.objects, not args.no_parametric)
+    if args.only:
+        keep = set(args.only.split(","))
+        objs = [o for o in objs if o[0] in keep]
+    records = []
+    for name, obj, hole, kind in objs:
+        rec = run_object(name, obj, hole, gripper, plan_cfg, ccfg, args.samples, args.seed)
+        rec["kind"] = kind
+        records.append(rec)
     summary = summarise(records)
+    summary["load_average_before"], summary["load_average_after"] = list(load_before), list(os.getloadavg())
     print(f"escape: {summary['objects']} internal-grasp objects; median escape time "
           f"{_ms(summary['escape_time_median_s'])} ms over {summary['escape_calls']} calls; over the "
           f"{summary['escape_nonzero_calls']} non-zero escapes {_ms(summary['escape_nonzero_time_median_s'])} ms "
@@ -205,9 +238,11 @@ def summarise(records: list[dict]) -> dict:
         if "skipped" not in r:
             print(f"  {r['object']:22s} with {r['with_avoidance']['success']:2d}/{r['samples']}  "
                   f"without {r['without_avoidance']['success']:2d}/{r['samples']}")
-    print("load average (1/5/15 min) before " + "/".join(f"{x:.2f}" for x in load_before)
-          + ", after " + "/".join(f"{x:.2f}" for x in os.getloadavg()))
+    print("load average (1/5/15 min) before " + "/".join(f"{x:.2f}" for x in summary["load_average_before"])
+          + ", after " + "/".join(f"{x:.2f}" for x in summary["load_average_after"]))
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(records, indent=1))
+        out = Path(args.json)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(records, indent=1))
+        out.with_name(out.stem + ".summary.json").write_text(json.dumps(summary, indent=1))
     return 0

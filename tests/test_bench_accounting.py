@@ -1,0 +1,117 @@
+"""Success counting and timing accounting of ``cell bench escape`` and ``cell bench ablation``
+(issue 14): known outcomes go in, the counts that come out are checked one by one, so a rule
+that counts a grasp it should not (or a median over the wrong calls) fails."""
+
+import numpy as np
+import pytest
+
+from cell.bench import ablation, escape
+
+
+def _g(cf, fc, opt=None, times=(), lengths=()):
+    g = {"collision_free": cf, "force_closure": fc, "escape_times_s": list(times), "escape_lengths_m": list(lengths)}
+    if opt is not None:
+        g["optimal"] = opt
+    return g
+
+
+def test_escape_success_needs_collision_free_force_closure_and_an_optimal_fit():
+    grasps = [_g(True, True, True),     # success
+              _g(True, True, False),    # escaped, closed, but the fit did not converge: no
+              _g(True, False, True),    # no force closure: no
+              _g(False, True, True),    # colliding: no
+              _g(True, True)]           # a failed plan carries no "optimal": no
+    out = escape.count_outcomes(grasps)
+    assert out["success"] == 1
+    assert [g["success"] for g in out["grasps"]] == [True, False, False, False, False]
+    assert out["collision_free"] == 4 and out["force_closure"] == 4
+
+
+def test_escape_median_over_non_zero_escapes_is_reported_apart():
+    grasps = [_g(True, True, True, times=[0.001, 0.030], lengths=[0.0, 0.004]),
+              _g(True, True, True, times=[0.002], lengths=[0.0]),
+              _g(False, False, False, times=[0.010, 0.020], lengths=[0.002, 0.003])]
+    s = escape.escape_time_stats(grasps)
+    assert s["escape_calls"] == 5
+    assert s["escape_time_median_s"] == pytest.approx(0.010)
+    # the zero-length calls (already free) do not dilute this one
+    assert s["escape_nonzero_calls"] == 3
+    assert s["escape_nonzero_time_median_s"] == pytest.approx(0.020)
+    assert escape.escape_time_stats([_g(True, True, True)])["escape_nonzero_time_median_s"] is None
+
+
+def test_escape_summary_pools_objects_and_splits_by_kind():
+    def rec(kind, times, lengths, setup):
+        r = {"object": kind + "x", "kind": kind, "setup_s": setup}
+        r.update(escape.escape_time_stats([_g(True, True, True, times, lengths)]))
+        return r
+
+    records = [rec("real", [0.004, 0.050, 0.060], [0.0, 0.01, 0.01], 2.0),
+               rec("parametric", [0.001, 0.008], [0.0, 0.002], 1.0),
+               {"object": "tiny", "skipped": "hole_too_small"}]
+    s = escape.summarise(records)
+    assert s["objects"] == 2 and s["skipped"] == ["tiny"]
+    assert s["escape_calls"] == 5 and s["escape_nonzero_calls"] == 3
+    assert s["escape_nonzero_time_median_s"] == pytest.approx(0.050)
+    assert s["real_escape_nonzero_time_median_s"] == pytest.approx(0.055)
+    assert s["parametric_escape_nonzero_time_median_s"] == pytest.approx(0.008)
+    # the scene set-up is reported, and only as set-up: it is in no escape time
+    assert s["setup_s"] == pytest.approx(3.0)
+    assert max(t for r in records if "skipped" not in r for t in r["escape_times_s"]) < 1.0
+
+
+def test_escape_run_keeps_setup_out_of_the_escape_times(monkeypatch):
+    """A scene whose construction (sphere decomposition) is slow shows in setup_s, never in the
+    escape times, on a real parametric part."""
+    import time
+
+    from cell.collision import planner
+    from cell.collision.config import load_collision_config
+    from cell.collision.parametric import PARTS
+    from cell.config import load_dataclass
+    from cell.grasp.isf import load_planner_config
+    from cell.model.gripper import load_gripper
+    from cell.model.object import ObjectModel, ObjectSamplingConfig
+
+    real_init = planner.CollisionScene.__init__
+    slow = 0.3
+
+    def slow_init(self, *a, **k):
+        time.sleep(slow)
+        real_init(self, *a, **k)
+
+    monkeypatch.setattr(planner.CollisionScene, "__init__", slow_init)
+    sampling = load_dataclass(ObjectSamplingConfig, "planner.yaml", "object_sampling")
+    name = "param_jig"
+    build, hole = PARTS[name]
+    obj = ObjectModel.from_trimesh(build(), name, sampling)
+    rec = escape.run_object(name, obj, hole, load_gripper(), load_planner_config(), load_collision_config(),
+                            samples=3, seed=0, log=lambda s: None)
+    assert rec["setup_s"] >= slow
+    assert rec["escape_calls"] >= 1
+    assert all(t < slow for t in rec["escape_times_s"])
+    assert rec["with_avoidance"]["success"] == sum(g["success"] for g in rec["with_avoidance"]["grasps"])
+
+
+def test_ablation_counts_successes_optimal_and_region_fallbacks():
+    runs = [{"success": True, "optimal": True},
+            {"success": True, "optimal": False, "region_fallback": True},
+            {"success": True, "optimal": True, "region_fallback": False},
+            {"success": False, "optimal": True},            # optimal but not a success: not counted
+            {"success": False, "region_fallback": True},    # a failed fallback is not counted either
+            {"success": False, "reason": "hand_plane_misses_object"}]
+    s = ablation._method_summary(runs)
+    assert s["success"] == 3
+    assert s["success_optimal"] == 2
+    assert s["success_on_region"] == 2
+    assert s["region_fallback"] == 1
+    assert s["grasps"] is runs
+    assert ablation._method_summary([]) == {"success": 0, "success_optimal": 0, "success_on_region": 0,
+                                            "region_fallback": 0, "grasps": []}
+
+
+def test_ablation_summary_line_reports_the_counts():
+    rec = {"samples": 20, "method1": ablation._method_summary([{"success": True, "optimal": True}] * 3),
+           "method3": ablation._method_summary([{"success": True, "optimal": False, "region_fallback": True}] * 2)}
+    line = ablation._summary(rec, (1, 3))
+    assert "M1  3/20 ( 3 opt)" in line and "M3  2/20 ( 0 opt, 2 off-region)" in line
