@@ -335,24 +335,39 @@ def _layout(gripper: ParallelGripper, internal: bool) -> PadLayout:
     return cache[internal]
 
 
-def _region_straddles(region_pts: np.ndarray, region_normals: np.ndarray, gripper2object: np.ndarray,
+def _region_straddles(points: np.ndarray, normals: np.ndarray, idx: np.ndarray, gripper2object: np.ndarray,
                       gripper: ParallelGripper, opposing_cos: float, min_share: float) -> bool:
-    """Whether the contact region (points and outward normals, (N, 3)) offers both pads of a jaw
-    at ``gripper2object`` surface that faces them (the match rule ``n_pad · n_obj <
-    opposing_cos``) under at least ``min_share`` of their sample cells: a cheap test that a fit
+    """Whether the contact region (``points[idx]`` with outward ``normals[idx]``) offers both
+    pads of a jaw at ``gripper2object`` surface that faces them (the match rule ``n_pad · n_obj
+    < opposing_cos``) under at least ``min_share`` of their sample cells: a cheap test that a fit
     started there can end with both pads on the region."""
-    r = gripper2object[:3, :3]
-    local = (region_pts - gripper2object[:3, 3]) @ r
     pad = gripper.config.pad
-    # the pad face as its samples_x × samples_z cells, in the jaw's x and z
-    cx = np.floor((local[:, 0] / pad.width + 0.5) * pad.samples_x).astype(int)
-    cz = np.floor((local[:, 2] / pad.length + 0.5) * pad.samples_z).astype(int)
-    foot = (cx >= 0) & (cx < pad.samples_x) & (cz >= 0) & (cz < pad.samples_z)
-    ny = region_normals @ r[:, 1]
-    cells = pad.samples_x * pad.samples_z
-    # finger 1 sits on +y and looks along -y: it needs surface on +y whose normal has +y
-    for side in (foot & (local[:, 1] > 0.0) & (ny > -opposing_cos), foot & (local[:, 1] < 0.0) & (ny < opposing_cos)):
-        if np.unique(cx[side] * pad.samples_z + cz[side]).size < min_share * cells:
+    return bool(_straddles(points, normals, idx, np.ascontiguousarray(gripper2object, dtype=np.float64),
+                           float(pad.width), float(pad.length), int(pad.samples_x), int(pad.samples_z),
+                           float(opposing_cos), float(min_share)))
+
+
+@njit(cache=True)
+def _straddles(points, normals, idx, pose, width, length, sx, sz, opposing_cos, min_share):
+    # the pad face as its sx × sz cells, in the jaw's x and z; finger 1 sits on +y and looks
+    # along -y: it needs surface on +y whose normal has +y
+    hit = np.zeros((2, sx * sz), np.bool_)
+    for i in idx:
+        dx, dy, dz = points[i, 0] - pose[0, 3], points[i, 1] - pose[1, 3], points[i, 2] - pose[2, 3]
+        lx = dx * pose[0, 0] + dy * pose[1, 0] + dz * pose[2, 0]
+        ly = dx * pose[0, 1] + dy * pose[1, 1] + dz * pose[2, 1]
+        lz = dx * pose[0, 2] + dy * pose[1, 2] + dz * pose[2, 2]
+        cx = int(np.floor((lx / width + 0.5) * sx))
+        cz = int(np.floor((lz / length + 0.5) * sz))
+        if cx < 0 or cx >= sx or cz < 0 or cz >= sz:
+            continue
+        ny = normals[i, 0] * pose[0, 1] + normals[i, 1] * pose[1, 1] + normals[i, 2] * pose[2, 1]
+        if ly > 0.0 and ny > -opposing_cos:
+            hit[0, cx * sz + cz] = True
+        elif ly < 0.0 and ny < opposing_cos:
+            hit[1, cx * sz + cz] = True
+    for side in range(2):
+        if hit[side].sum() < min_share * sx * sz:
             return False
     return True
 
@@ -485,12 +500,11 @@ def plan_lfd(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, cfg: Plan
     if not accepted(best) and not skill.internal:
         max_app = max(rcfg.max_approach_deg, approach_error_deg(first, skill))
         max_off = max(rcfg.max_offset_m, offset(first))
-        region_pts, region_nrm = obj.points[skill.contact_indices], obj.normals[skill.contact_indices]
         for spin in np.radians(rcfg.spins_deg):
             start = init.copy()
             start[:3, :3] = rotation_from_rotvec(init[:3, 2] * spin) @ init[:3, :3]
-            if not _region_straddles(region_pts, region_nrm, start, gripper, cfg.lfd.opposing_cos,
-                                     cfg.isf.min_contact_share):
+            if not _region_straddles(obj.points, obj.normals, skill.contact_indices, start, gripper,
+                                     cfg.lfd.opposing_cos, cfg.isf.min_contact_share):
                 continue  # no region on one side of this jaw: its fit cannot count, skip it
             r = run(start, initial_opening(obj, gripper, replace(skill, aperture=None), start, cfg))
             tried, total_it = tried + 1, total_it + r.iterations
@@ -597,3 +611,4 @@ def approach_error_deg(result: GraspResult, skill: Skill) -> float:
 # so that no planning job pays for it.
 kernel.warm_up()
 _offset_range(np.zeros((1, 3)), np.zeros(1, np.int64), np.zeros(3), np.ones(3))
+_straddles(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1, np.int64), np.eye(4), 0.02, 0.02, 2, 2, 0.0, 0.5)

@@ -214,13 +214,19 @@ def fit_hand_plane(landmarks, handedness: str, finger: str = "index") -> HandPla
     distal = lm[INDEX[0]] - lm[WRIST]
     if np.linalg.norm(distal) < _MIN_ROOT_GAP:
         raise InvalidDemonstration("wrist and index root coincide: cannot orient the hand plane")
-    if np.cross(x, y) @ distal < 0:
-        x = -x
-    z = np.cross(x, y)
+    z = _cross3(x, y)
+    if z @ distal < 0:
+        x, z = -x, -z  # (-x) × y = -(x × y)
     t = np.eye(4)
     t[:3, 0], t[:3, 1], t[:3, 2] = x, y, z
     t[:3, 3] = (thumb_root + finger_root) / 2
     return HandPlane(hand2object=t, finger=finger)
+
+
+def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a × b`` of two 3-vectors (np.cross validates and moves axes: ~40 µs a call, here on
+    every demonstration)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 @njit(cache=True)
