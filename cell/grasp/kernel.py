@@ -335,9 +335,13 @@ def refine_loop(tp, tn, lo, hi, start, end, left, right, mask, grid, pnorm, side
     zeros_g = np.zeros((3, 6))
     zeros_f = np.zeros(3)
     history = np.empty(1 + 2 * max_it)
+    d2k = np.empty(k)
+    ik = np.empty(k, np.int64)
+    stack = np.empty(128, np.int64)
+    sd = np.empty(128)
 
     _pads(grid, pnorm, side, v, pose, d, p, n_p)
-    knn(tp, lo, hi, start, end, left, right, p, k, dist, idx)
+    knn(tp, lo, hi, start, end, left, right, p, 1, dist, idx)
     best_err = _metric(tp, tn, p, n_p, idx, lam, q, n_q)[2]
     best_pose, best_d, best_dist, best_idx, best_p, best_np = pose.copy(), d, dist.copy(), idx.copy(), p.copy(), n_p.copy()
     history[0] = best_err
@@ -359,14 +363,23 @@ def refine_loop(tp, tn, lo, hi, start, end, left, right, mask, grid, pnorm, side
                     if dist[i, 0] <= radius:
                         sel = idx[i, 0]
                         ok_n = (tn[sel, 0] * n_p[i, 0] + tn[sel, 1] * n_p[i, 1] + tn[sel, 2] * n_p[i, 2]) < opp
-                else:
-                    for j in range(k):
-                        c = idx[i, j]
-                        if dist[i, j] > radius or (ip[I_HAS_MASK] and not mask[c]):
-                            continue
-                        if tn[c, 0] * n_p[i, 0] + tn[c, 1] * n_p[i, 1] + tn[c, 2] * n_p[i, 2] < opp:
-                            sel = c
-                            break
+                elif dist[i, 0] <= radius:
+                    # the nearest sample usually qualifies; only otherwise are the k nearest
+                    # fetched (the same rule as scanning all k: the first that qualifies wins)
+                    c = idx[i, 0]
+                    if (not ip[I_HAS_MASK] or mask[c]) and \
+                            tn[c, 0] * n_p[i, 0] + tn[c, 1] * n_p[i, 1] + tn[c, 2] * n_p[i, 2] < opp:
+                        sel = c
+                    elif k > 1:
+                        _tree_one(tp, lo, hi, start, end, left, right, p[i, 0], p[i, 1], p[i, 2], k, d2k, ik,
+                                  stack, sd)
+                        for j in range(1, k):
+                            c = ik[j]
+                            if d2k[j] > radius * radius or (ip[I_HAS_MASK] and not mask[c]):
+                                continue
+                            if tn[c, 0] * n_p[i, 0] + tn[c, 1] * n_p[i, 1] + tn[c, 2] * n_p[i, 2] < opp:
+                                sel = c
+                                break
                 if sel < 0:
                     continue
                 for c3 in range(3):
@@ -416,7 +429,8 @@ def refine_loop(tp, tn, lo, hi, start, end, left, right, mask, grid, pnorm, side
             # -- line 7: err <- E(R*, t*, δd*) by Eq. 3 over all pad samples
             _pads(grid, pnorm, side, v, pose, d, p, n_p)
             # polish matches and the metric use the nearest sample only (column 0)
-            knn(tp, lo, hi, start, end, left, right, p, 1 if polish else k, dist, idx)
+            # the metric and the next match need the nearest sample only (see the match)
+            knn(tp, lo, hi, start, end, left, right, p, 1, dist, idx)
             err = _metric(tp, tn, p, n_p, idx, lam, q, n_q)[2]
             history[nh] = err
             nh += 1
