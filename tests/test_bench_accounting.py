@@ -2,7 +2,6 @@
 (issue 14): known outcomes go in, the counts that come out are checked one by one, so a rule
 that counts a grasp it should not (or a median over the wrong calls) fails."""
 
-import numpy as np
 import pytest
 
 from cell.bench import ablation, escape
