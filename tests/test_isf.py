@@ -191,3 +191,35 @@ def test_lfd_keeps_an_accepted_first_run(box):
     """A good first fit is returned without restarts (the resampling costs nothing there)."""
     res = plan_lfd(box, GRIPPER, box_side_skill(box), CFG)
     assert res.restarts == 1
+
+
+def test_kernel_knn_is_exact_and_has_no_cut_off(box):
+    """The fused loop's k-d tree returns exactly scipy's k nearest samples, also for points far
+    outside the object (no distance cut-off)."""
+    from scipy.spatial import cKDTree
+
+    from cell.grasp.kernel import object_tree, query
+
+    rng = np.random.default_rng(7)
+    near = box.points[rng.integers(0, len(box.points), 200)] + rng.normal(scale=0.004, size=(200, 3))
+    far = rng.normal(scale=0.3, size=(50, 3))
+    q = np.concatenate([near, far])
+    ref_d, ref_i = cKDTree(box.points).query(q, k=4)
+    d, i = query(object_tree(box), q, 4)
+    np.testing.assert_allclose(d, ref_d, rtol=0, atol=1e-12)
+    # same samples (ties aside: compare the points, not the indices)
+    np.testing.assert_allclose(box.points[i], box.points[ref_i], atol=1e-12)
+    assert d[200:].min() > 0.05
+
+
+def test_compiled_loop_pulls_offset_pads_back_flush(box):
+    """The compiled loop (Eq. 8 pose steps, Eq. 9 opening steps): a jaw 2 mm off-centre and 2 mm
+    too wide on the box's x faces ends centred and flush."""
+    skill = box_side_skill(box)
+    pose = make_transform(np.column_stack([[0, 1.0, 0], [1.0, 0, 0], [0, 0, -1.0]]), [0.0, 0.0, 0.065])
+    shifted = pose.copy()
+    shifted[:3, 3] += [0.002, 0.0, 0.0]
+    res = refine(box, GRIPPER, shifted, BOX[0] + 0.002, CFG, skill=skill, target_indices=skill.contact_indices)
+    assert abs(res.gripper2object[0, 3]) < 2e-4
+    assert res.opening == pytest.approx(BOX[0], abs=2e-4)
+    assert res.E_total_mm < 0.1 and res.history[0] > res.E_total_mm
