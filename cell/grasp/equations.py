@@ -13,7 +13,7 @@ import numpy as np
 from numba import njit
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def fitting_error_terms(p, n_p, q, n_q, lambda_mm):
     """Eq. 3 in its Table 1 form for pad samples ``p`` (M, 3) [m] with normals ``n_p`` matched to
     object points ``q`` (M, 3) with normals ``n_q`` (each sample's nearest surface point over the
@@ -36,7 +36,7 @@ def fitting_error_terms(p, n_p, q, n_q, lambda_mm):
     return e_p, e_n, e_p + lambda_mm * e_n
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def linearised_rotation(delta_r):
     """Eq. 6: ``R ≈ I + [δr]x`` for a small rotation vector ``δr = (δφ, δθ, δψ)`` [rad]."""
     x, y, z = delta_r[0], delta_r[1], delta_r[2]
@@ -47,7 +47,7 @@ def linearised_rotation(delta_r):
     return r
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def approach_penalty_rows(n_z, n_app):
     """Eq. 7: the approach term ``‖(R n_z) × n_app‖²`` linearised as ``‖E δr − f‖²``.
 
@@ -81,7 +81,7 @@ def approach_penalty_rows(n_z, n_app):
     return g, f
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def surface_normal_equations(p, n_p, q, n_q, center, normal_weight, normal_ok=None):
     """``AᵀA`` and ``Aᵀb`` of Eq. 3 linearised about the current pose (the ISF least squares [32]).
 
@@ -140,7 +140,7 @@ def surface_normal_equations(p, n_p, q, n_q, center, normal_weight, normal_ok=No
     return h, g
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def solve_pose_step(h, rhs, g, f, omega, damping):
     """Eq. 8: ``[δr, t] = (AᵀA + ω GᵀG)⁻¹ (Aᵀb + ω GᵀF)``, given ``h = AᵀA`` and ``rhs = Aᵀb``.
 
@@ -198,7 +198,7 @@ def solve_pose_step(h, rhs, g, f, omega, damping):
     return x
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def finger_displacement(h, k, opening, d_min, d_max):
     """Eq. 9: the optimal change of opening with the pose fixed, clamped to the stroke.
 
@@ -225,7 +225,7 @@ def finger_displacement(h, k, opening, d_min, d_max):
     return min(max(opening + dd, d_min), d_max) - opening
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def rotation_from_rotvec(w):
     """Rodrigues' formula: rotation vector (3,) [rad] -> rotation matrix (3, 3) (the exact
     rotation applied after the linearised step, as :func:`cell.transforms.rotation_from_rotvec`)."""

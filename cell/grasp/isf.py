@@ -347,7 +347,7 @@ def _region_straddles(points: np.ndarray, normals: np.ndarray, idx: np.ndarray, 
                            float(opposing_cos), float(min_share)))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _straddles(points, normals, idx, pose, width, length, sx, sz, opposing_cos, min_share):
     # the pad face as its sx × sz cells, in the jaw's x and z; finger 1 sits on +y and looks
     # along -y: it needs surface on +y whose normal has +y
@@ -442,7 +442,7 @@ def initial_opening(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, gr
     return float(np.clip(width, lo, hi))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _offset_range(points, idx, origin, axis):
     """Smallest and largest ``|(p − origin) · axis|`` [m] over ``points[idx]``."""
     lo, hi = np.inf, 0.0

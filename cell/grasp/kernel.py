@@ -8,7 +8,9 @@ metric (Eq. 3) run in one compiled loop; the equation functions themselves live 
 :mod:`cell.grasp.isf` (numba-compiled, callable from Python too).
 
 The tree is per-object work: built once (:func:`object_tree`, cached on the object) outside any
-timed region. Compilation is cached on disk (``cache=True``) and triggered by :func:`warm_up`,
+timed region. The kernels release the GIL (``nogil=True``): a plan running beside the service's
+motion streaming must not hold it for a whole compiled call. Compilation is cached on disk
+(``cache=True``) and triggered by :func:`warm_up`,
 which :mod:`cell.grasp.isf` calls at import, so a planning job never compiles.
 """
 
@@ -61,7 +63,7 @@ class KnnTree(NamedTuple):
         return (self.points, self.normals, self.lo, self.hi, self.start, self.end, self.left, self.right)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _build(points, leaf):
     n = points.shape[0]
     perm = np.arange(n)
@@ -147,7 +149,7 @@ def _box_d2(lo, hi, node, x, y, z):
     return d2
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _tree_one(pts, lo, hi, start, end, left, right, x, y, z, k, d2b, oi, stack, sd):
     """Exact k-NN of one point by the tree, into ``d2b`` (k,) [m²] ascending and ``oi`` (k,)."""
     for j in range(k):
@@ -184,7 +186,7 @@ def _tree_one(pts, lo, hi, start, end, left, right, x, y, z, k, d2b, oi, stack, 
             sp += 2
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def knn(pts, lo, hi, start, end, left, right, queries, k, out_d, out_i):
     """Exact ``k`` nearest samples of each query point (M, 3): distances ``out_d`` (M, k) [m],
     ascending, and tree-order indices ``out_i`` (M, k). No distance cut-off."""
@@ -224,7 +226,7 @@ I_MAX_ITER, I_PATIENCE, I_POLISH, I_NEIGHBOURS, I_HAS_MASK, I_USE_APPROACH, I_US
 N_INT = 8
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _pads(grid, pnorm, side, v, pose, d, p, n_p):
     """Pad samples (M, 3) and normals in the object frame at ``pose`` and opening ``d``."""
     rv0 = pose[0, 0] * v[0] + pose[0, 1] * v[1] + pose[0, 2] * v[2]
@@ -238,7 +240,7 @@ def _pads(grid, pnorm, side, v, pose, d, p, n_p):
             n_p[i, r] = pose[r, 0] * pnorm[i, 0] + pose[r, 1] * pnorm[i, 1] + pose[r, 2] * pnorm[i, 2]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _metric(tp, tn, p, n_p, idx, lam, q, n_q):
     for i in range(p.shape[0]):
         j = idx[i, 0]
@@ -248,7 +250,7 @@ def _metric(tp, tn, p, n_p, idx, lam, q, n_q):
     return fitting_error_terms(p, n_p, q, n_q, lam)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _anchor_terms(pose, anchor, w2, h, g):
     """Soft prior keeping the pad midpoint near the demonstrated grasp point across the pad faces
     (gripper x and z); along the closing axis the surfaces alone decide. Adds ``w2 (I − y yᵀ)``
@@ -265,7 +267,7 @@ def _anchor_terms(pose, anchor, w2, h, g):
         g[3 + r] += w2 * acc
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _depth_lock_terms(pose, origin, w2, h, g):
     """Terms holding the gripper origin at ``origin``'s depth along gripper z."""
     z = (pose[0, 2], pose[1, 2], pose[2, 2])
@@ -276,7 +278,7 @@ def _depth_lock_terms(pose, origin, w2, h, g):
         g[3 + r] += w2 * z[r] * dz
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _clip_norm(x, a, limit):
     """Slice ``x[a:a+3]`` scaled down to norm ``limit``: Eq. 6 only holds for small steps."""
     n = math.sqrt(x[a] ** 2 + x[a + 1] ** 2 + x[a + 2] ** 2)
@@ -287,7 +289,7 @@ def _clip_norm(x, a, limit):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def refine_loop(tp, tn, lo, hi, start, end, left, right, mask, grid, pnorm, side, finger, v, pose0,
                 damping, n_app, anchor, origin, fp, ip):
     """Algorithm 1 from one start, both phases, in one compiled call (see

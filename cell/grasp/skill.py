@@ -229,7 +229,7 @@ def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def plane_distance_mask(points: np.ndarray, coefficients: np.ndarray, d1: float) -> np.ndarray:
     """Eq. 1: points within ``d1`` of the plane ``A x + B y + C z + D = 0``.
 
@@ -255,7 +255,7 @@ def plane_distance_mask(points: np.ndarray, coefficients: np.ndarray, d1: float)
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def origin_distance_mask(points: np.ndarray, origin: np.ndarray, d2: float) -> np.ndarray:
     """Eq. 2: points within ``d2`` of the hand-plane origin ``(x0, y0, z0)``.
 
