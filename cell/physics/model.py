@@ -1,0 +1,319 @@
+"""The physics cell as a MuJoCo model (MJCF built in code from the project's own descriptions).
+
+- the LR Mate 200iD from its URDF (``physics.robot.urdf``): the joint chain, origins, axes and
+  limits as written there; each link's collision mesh (MuJoCo collides it as its convex hull);
+  stated link masses (the URDF has none); a position + velocity servo per joint;
+- the parallel gripper of ``config/gripper.yaml`` on the URDF's ``tool0`` (= the project's
+  ``flange``) at ``gripper2flange``: flange disc, palm box, two fingers on prismatic joints (the
+  fingers mirrored by an equality constraint, as the SMC gripper's rack-and-pinion does), a pad on
+  both faces of each finger, each finger pushed by a force-limited actuator;
+- the table slab, its top at the cell's ``table_z``;
+- the part as its convex pieces (:mod:`cell.physics.hulls`) on a free joint, with its published
+  mass or the stated density.
+
+World frame = the robot ``base`` frame (REP-103, z up; ``base`` = ``base_link`` + 0.330 m).
+Contacts: robot geoms touch the table and the part, never each other; the part touches the table
+and the robot.
+"""
+
+from __future__ import annotations
+
+import math
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from cell.errors import ConfigError
+from cell.transforms import invert_transform, make_transform
+
+from .config import PhysicsConfig, resolve
+
+# contype / conaffinity bits: a pair collides when one's type meets the other's affinity
+ENV, PART, ROBOT = 1, 2, 4
+ARM_JOINTS = ("joint_1", "joint_2", "joint_3", "joint_4", "joint_5", "joint_6")
+FINGERS = ("finger1", "finger2")
+
+
+def rpy_matrix(rpy) -> np.ndarray:
+    """URDF roll-pitch-yaw [rad] -> rotation matrix, R = Rz(yaw) Ry(pitch) Rx(roll)."""
+    r, p, y = (float(v) for v in rpy)
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                     [-sp, cp * sr, cp * cr]])
+
+
+def _quat(r: np.ndarray) -> np.ndarray:
+    """Rotation matrix (3, 3) -> MuJoCo quaternion (w, x, y, z)."""
+    import mujoco
+
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(r, float).ravel())
+    return q
+
+
+def _f(v) -> str:
+    return " ".join(f"{float(x):.9g}" for x in np.ravel(v))
+
+
+@dataclass
+class UrdfJoint:
+    name: str
+    kind: str
+    parent: str
+    child: str
+    origin: np.ndarray  # child2parent (4, 4)
+    axis: np.ndarray
+    lower: float
+    upper: float
+
+
+@dataclass
+class Urdf:
+    """The parts of a URDF the physics model needs."""
+
+    path: Path
+    joints: list[UrdfJoint]
+    collision_mesh: dict[str, Path]  # link -> collision mesh file
+
+    def child_joint(self, link: str) -> list[UrdfJoint]:
+        return [j for j in self.joints if j.parent == link]
+
+
+def read_urdf(path: str | Path) -> Urdf:
+    """Joints (origins, axes, limits) and per-link collision meshes of a URDF (mesh paths
+    relative to the URDF file)."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"physics.robot.urdf: not found: {p}")
+    root = ET.parse(p).getroot()
+    meshes = {}
+    for link in root.findall("link"):
+        m = link.find("collision/geometry/mesh")
+        if m is not None:
+            meshes[link.get("name")] = (p.parent / m.get("filename")).resolve()
+    joints = []
+    for j in root.findall("joint"):
+        o = j.find("origin")
+        xyz = [float(v) for v in (o.get("xyz", "0 0 0") if o is not None else "0 0 0").split()]
+        rpy = [float(v) for v in (o.get("rpy", "0 0 0") if o is not None else "0 0 0").split()]
+        ax = j.find("axis")
+        axis = np.array([float(v) for v in ax.get("xyz").split()]) if ax is not None else np.zeros(3)
+        lim = j.find("limit")
+        lo = float(lim.get("lower", "nan")) if lim is not None else float("nan")
+        hi = float(lim.get("upper", "nan")) if lim is not None else float("nan")
+        joints.append(UrdfJoint(j.get("name"), j.get("type"), j.find("parent").get("link"),
+                                j.find("child").get("link"), make_transform(rpy_matrix(rpy), xyz), axis, lo, hi))
+    return Urdf(p, joints, meshes)
+
+
+@dataclass
+class PartSpec:
+    """The part in the model: name, convex pieces (object frame [m]) and mass [kg]."""
+
+    name: str
+    hulls: list  # list of (vertices (V, 3), faces (F, 3))
+    mass: float
+    volume: float
+    mass_source: str  # "published" | "density"
+
+
+@dataclass
+class CellModel:
+    """A compiled physics cell and the geom / joint / actuator indices the simulator reads."""
+
+    model: object  # mujoco.MjModel
+    xml: str
+    table_z: float
+    arm_qpos: np.ndarray        # qpos addresses of J1..J6
+    arm_dof: np.ndarray         # dof addresses of J1..J6
+    finger_qpos: np.ndarray     # qpos addresses of finger1, finger2
+    part_qpos: int | None       # first qpos address of the part's free joint
+    part_dof: int | None
+    arm_pos_act: np.ndarray     # actuator ids: position servo per joint
+    arm_vel_act: np.ndarray     # actuator ids: velocity servo per joint
+    finger_act: np.ndarray      # actuator ids of the two fingers
+    geoms: dict = field(default_factory=dict)  # role -> set of geom ids
+    tcp_site: int = -1
+    part_body: int = -1
+    joint_lower: np.ndarray = None
+    joint_upper: np.ndarray = None
+    part: PartSpec | None = None
+
+
+def part_spec(name: str, mesh, cfg: PhysicsConfig) -> PartSpec:
+    """The part's convex pieces (CoACD, cached) and its mass: published if known, else
+    ``part.density`` x the pieces' volume."""
+    from .hulls import decompose
+
+    h = decompose(mesh, cfg.decomposition)
+    m = cfg.mass_of(name)
+    if m is not None:
+        return PartSpec(name, h.hulls, float(m), h.volume, "published")
+    vol = h.mesh_volume if np.isfinite(h.mesh_volume) else h.volume
+    return PartSpec(name, h.hulls, float(cfg.part.density * vol), h.volume, "density")
+
+
+def build_xml(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None = None) -> str:
+    """The MJCF text of the cell.
+
+    Parameters
+    ----------
+    cfg : PhysicsConfig
+    gripper : cell.model.gripper.ParallelGripper
+    table_z : float
+        Table top in the robot base frame [m].
+    part : PartSpec, optional
+        The part on a free joint (placed later through its qpos); None: no part.
+    """
+    urdf = read_urdf(resolve(cfg.robot.urdf))
+    s, g, rc = cfg.solver, cfg.gripper, cfg.robot
+    gc = gripper.config
+    robot_col = f'contype="{ROBOT}" conaffinity="{ENV | PART}"'
+    out = ['<mujoco model="physics_cell">',
+           '<compiler angle="radian" autolimits="true" inertiafromgeom="true"/>',
+           f'<option timestep="{s.timestep}" integrator="{s.integrator}" cone="{s.cone}" '
+           f'iterations="{s.iterations}" tolerance="{s.tolerance}" noslip_iterations="{s.noslip_iterations}" '
+           f'impratio="{s.impratio}" gravity="{_f(s.gravity)}">']
+    if s.disable:
+        out.append("<flag " + " ".join(f'{name}="disable"' for name in s.disable) + "/>")
+    out += ["</option>",
+            f'<default><geom solref="{_f(s.solref)}" solimp="{_f(s.solimp)}" condim="3"/></default>',
+            "<asset>"]
+    for link, mesh in urdf.collision_mesh.items():
+        out.append(f'<mesh name="m_{link}" file="{mesh}" inertia="convex" maxhullvert="{s.max_hull_vertices}"/>')
+    if part is not None:
+        for i, (v, _) in enumerate(part.hulls):
+            out.append(f'<mesh name="part_{i}" vertex="{_f(v)}" inertia="convex" maxhullvert="{s.max_hull_vertices}"/>')
+    out.append("</asset>")
+    out.append("<worldbody>")
+    tx, ty, tz = cfg.table.size
+    cx, cy = cfg.table.center_xy
+    out.append(f'<geom name="table" type="box" size="{tx / 2} {ty / 2} {tz / 2}" '
+               f'pos="{cx} {cy} {table_z - tz / 2}" friction="{_f(cfg.table.friction)}" '
+               f'contype="{ENV}" conaffinity="{PART | ROBOT}"/>')
+
+    # world = base: base_link sits at base2base_link^-1
+    to_base = [j for j in urdf.joints if j.kind == "fixed" and j.parent == "base_link" and j.child == "base"]
+    base_link2world = invert_transform(to_base[0].origin) if to_base else np.eye(4)
+    grav = ' gravcomp="1"' if rc.gravity_compensation else ""
+    arm_index = {n: i for i, n in enumerate(ARM_JOINTS)}
+
+    def body(link: str, link2parent: np.ndarray, depth: int) -> None:
+        out.append(f'<body name="{link}" pos="{_f(link2parent[:3, 3])}" quat="{_f(_quat(link2parent[:3, :3]))}"{grav if depth else ""}>')
+        if link in urdf.collision_mesh:
+            mass = rc.link_masses.get(link)
+            mass_attr = f' mass="{mass}"' if mass is not None else ' mass="0"' if depth == 0 else ""
+            if depth and mass is None:
+                raise ConfigError(f"physics.robot.link_masses has no mass for '{link}'")
+            out.append(f'<geom name="robot/{link}" type="mesh" mesh="m_{link}"{mass_attr} {robot_col}/>')
+        if link == "tool0":
+            gripper_body()
+        for j in urdf.child_joint(link):
+            out_j = len(out)
+            body(j.child, j.origin, depth + 1)
+            if j.kind in ("revolute", "continuous"):
+                k = arm_index[j.name]
+                rng = f' range="{j.lower} {j.upper}"' if j.kind == "revolute" else ""
+                out.insert(out_j + 1, f'<joint name="{j.name}" type="hinge" axis="{_f(j.axis)}"{rng} '
+                                      f'armature="{rc.armature[k]}" limited="false"/>')
+            elif j.kind != "fixed":
+                raise ConfigError(f"URDF joint {j.name}: type {j.kind} not supported")
+        out.append("</body>")
+
+    def gripper_body() -> None:
+        t = gripper.gripper2flange
+        out.append(f'<body name="gripper" pos="{_f(t[:3, 3])}" quat="{_f(_quat(t[:3, :3]))}"{grav}>')
+        fc, fr, fl = gripper.flange_cylinder()
+        palm = next(b for b in gripper.boxes(gripper.d_max) if b.name == "palm")
+        out.append(f'<geom name="robot/flange" type="cylinder" size="{fr} {fl / 2}" pos="{_f(fc)}" mass="{g.palm_mass / 2}" {robot_col}/>')
+        out.append(f'<geom name="robot/palm" type="box" size="{_f(palm.size / 2)}" pos="{_f(palm.center)}" mass="{g.palm_mass / 2}" {robot_col}/>')
+        out.append('<site name="tcp" pos="0 0 0" size="0.003"/>')
+        tip = gc.pad.length / 2
+        fz = tip - gc.finger.length / 2
+        for k, name in enumerate(FINGERS):
+            sgn = 1.0 if k == 0 else -1.0
+            pt = g.pad_thickness
+            th = gc.finger.thickness
+            # body frame: the joint value q is the inner (external-grasp) pad face's distance from
+            # the gripper's centre plane; the finger lies outside it, its outer face at
+            # q + thickness. Each face carries a pad slab of pad_thickness over the pad area; the
+            # finger body is recessed behind both slabs (a thin slab fully inside a part would
+            # give ill-defined contact normals).
+            out.append(f'<body name="{name}"{grav}>')
+            out.append(f'<joint name="{name}" type="slide" axis="0 {sgn} 0" range="{gripper.d_min / 2} {gripper.d_max / 2}" '
+                       f'damping="{g.finger_damping}"/>')
+            body_t = th - 2 * pt
+            if body_t <= 0:
+                raise ConfigError("physics.gripper.pad_thickness must be below half the finger thickness")
+            out.append(f'<geom name="robot/{name}" type="box" size="{gc.finger.width / 2} {body_t / 2} {gc.finger.length / 2}" '
+                       f'pos="0 {sgn * (pt + body_t / 2)} {fz}" mass="{g.finger_mass * 0.8}" '
+                       f'friction="{_f(g.finger_friction)}" {robot_col}/>')
+            for side, y in (("in", pt / 2), ("out", th - pt / 2)):
+                out.append(f'<geom name="robot/{name}_pad_{side}" type="box" size="{gc.pad.width / 2} {pt / 2} {gc.pad.length / 2}" '
+                           f'pos="0 {sgn * y} 0" mass="{g.finger_mass * 0.1}" friction="{_f(g.pad_friction)}" '
+                           f'condim="{g.contact_dim}" {robot_col}/>')
+            out.append("</body>")
+        out.append("</body>")
+
+    body("base_link", base_link2world, 0)
+    if part is not None:
+        rho = part.mass / part.volume
+        out.append(f'<body name="part" pos="0 0 {table_z + 0.5}"><freejoint name="part"/>')
+        for i in range(len(part.hulls)):
+            out.append(f'<geom name="part/{i}" type="mesh" mesh="part_{i}" density="{rho:.9g}" '
+                       f'friction="{_f(cfg.part.friction)}" contype="{PART}" conaffinity="{ENV | ROBOT}"/>')
+        out.append("</body>")
+    out.append("</worldbody>")
+    out.append('<equality><joint joint1="finger1" joint2="finger2" polycoef="0 1 0 0 0"/></equality>')
+    out.append("<actuator>")
+    for k, j in enumerate(ARM_JOINTS):
+        out.append(f'<position name="p_{j}" joint="{j}" kp="{rc.kp[k]}"/>')
+        out.append(f'<velocity name="v_{j}" joint="{j}" kv="{rc.kv[k]}"/>')
+    for name in FINGERS:
+        out.append(f'<position name="{name}" joint="{name}" kp="{g.finger_kp}" forcerange="{-g.grip_force} {g.grip_force}"/>')
+    out.append("</actuator>")
+    out.append("</mujoco>")
+    return "\n".join(out)
+
+
+def build_cell_model(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None = None) -> CellModel:
+    """Compile the cell (see :func:`build_xml`) and index its joints, actuators and geoms."""
+    import mujoco
+
+    xml = build_xml(cfg, gripper, table_z, part)
+    m = mujoco.MjModel.from_xml_string(xml)
+    jid = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n) for n in ARM_JOINTS]
+    fid = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n) for n in FINGERS]
+    act = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, n)  # noqa: E731
+    roles: dict[str, set] = {"table": set(), "part": set(), "finger1": set(), "finger2": set(),
+                             "gripper": set(), "arm": set()}
+    for i in range(m.ngeom):
+        n = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, i) or ""
+        if n == "table":
+            roles["table"].add(i)
+        elif n.startswith("part/"):
+            roles["part"].add(i)
+        elif n.startswith("robot/finger1"):
+            roles["finger1"].add(i)
+        elif n.startswith("robot/finger2"):
+            roles["finger2"].add(i)
+        elif n in ("robot/palm", "robot/flange"):
+            roles["gripper"].add(i)
+        elif n.startswith("robot/"):
+            roles["arm"].add(i)
+    pj = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "part") if part is not None else -1
+    return CellModel(
+        model=m, xml=xml, table_z=float(table_z),
+        arm_qpos=np.array([m.jnt_qposadr[j] for j in jid]), arm_dof=np.array([m.jnt_dofadr[j] for j in jid]),
+        finger_qpos=np.array([m.jnt_qposadr[j] for j in fid]),
+        part_qpos=int(m.jnt_qposadr[pj]) if pj >= 0 else None, part_dof=int(m.jnt_dofadr[pj]) if pj >= 0 else None,
+        arm_pos_act=np.array([act(f"p_{j}") for j in ARM_JOINTS]),
+        arm_vel_act=np.array([act(f"v_{j}") for j in ARM_JOINTS]),
+        finger_act=np.array([act(n) for n in FINGERS]),
+        geoms=roles, tcp_site=mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tcp"),
+        part_body=mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "part") if part is not None else -1,
+        joint_lower=np.array([m.jnt_range[j][0] for j in jid]), joint_upper=np.array([m.jnt_range[j][1] for j in jid]),
+        part=part)

@@ -1,0 +1,403 @@
+"""Running a pick in the physics cell: the part settles on the table, the arm tracks the planned
+joint setpoints at the controller cycle, the gripper closes with its force limit, and the
+``held`` evaluation after the lift, the 90 deg rotation and the hold.
+
+The arm is position-controlled: every controller cycle (``traj.dt``, 8 ms) gives a setpoint
+(positions and velocities), linearly interpolated over the physics steps of the cycle, tracked by
+the joint servos of :mod:`cell.physics.model`. Gripper events of the trajectory switch the finger
+actuators' target: ``open`` = the planned opening + ``gripper.open_margin``, ``close`` = past the
+stroke end, so the finger force saturates at ``gripper.grip_force``.
+
+Failure reasons (first one in time wins; see :func:`PickSimulator.run_pick`):
+``arm_collision`` (a robot geom pressed on the table), ``knocked_before_close`` (the part moved
+before the close), ``dropped_on_lift``, ``dropped_on_rotate``, ``joint_limit`` (the measured joints
+left the URDF limits), ``slipped`` (held but moved in the gripper beyond the slip limits).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cell.errors import CellError
+from cell.transforms import invert_transform, make_transform
+
+from .config import PhysicsConfig
+from .model import CellModel
+
+POST_SEGMENTS_RUN = ("to_pregrasp", "approach", "grasp", "lift", "rotate")
+
+
+class PhysicsError(CellError):
+    """The physics cell could not run the request."""
+
+    code = "physics_error"
+
+
+class PartNotAtRest(PhysicsError):
+    """The part never came to rest on the table from any of the tried orientations."""
+
+    code = "part_not_at_rest"
+
+
+def _rot_angle_deg(r: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """A uniformly random rotation (3, 3) (unit quaternion from a 4-D Gaussian)."""
+    q = rng.normal(size=4)
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+@dataclass
+class HeldResult:
+    """The ``held`` block of one pick in physics.
+
+    Attributes
+    ----------
+    success : bool
+        Held after the rotation and the hold, slip within limits, no hit, no knock, no joint limit.
+    reason : str or None
+        Failure reason code (module docstring); None on success.
+    held : bool
+        Part in contact with both fingers and off the table at the end.
+    held_after_lift : bool
+    slip_m, slip_deg : float
+        Part motion relative to the gripper from the end of the close to the end of the hold
+        [m], [deg] (nan when it was never gripped).
+    knock_m, knock_deg : float
+        Part motion before the close [m], [deg].
+    contacts : dict
+        Flags: ``robot_table`` (a robot geom pressed on the table), ``arm_part_before_close``
+        (an arm link or the palm touched the part before the close), ``fingers_on_part``
+        (finger 1, finger 2 touching the part at the end).
+    penetration_m : float
+        Deepest contact penetration seen [m]; ``penetration`` flags it above the limit.
+    joint_limit_exceeded : bool
+    tracking_error_rad : float
+        Largest joint tracking error seen [rad].
+    sim_time_s, wall_time_s : float
+    events : list of (time [s], text)
+    """
+
+    success: bool
+    reason: str | None
+    held: bool
+    held_after_lift: bool
+    slip_m: float
+    slip_deg: float
+    knock_m: float
+    knock_deg: float
+    contacts: dict
+    penetration_m: float
+    penetration: bool
+    joint_limit_exceeded: bool
+    tracking_error_rad: float
+    sim_time_s: float
+    wall_time_s: float
+    events: list = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        """JSON-ready (mm and deg for slip, as in reports)."""
+        def num(x):
+            return None if x is None or not np.isfinite(x) else float(x)
+        return {"success": self.success, "reason": self.reason, "held": self.held,
+                "held_after_lift": self.held_after_lift,
+                "slip_mm": num(self.slip_m * 1000.0), "slip_deg": num(self.slip_deg),
+                "knock_mm": num(self.knock_m * 1000.0), "knock_deg": num(self.knock_deg),
+                "contacts": dict(self.contacts), "penetration": self.penetration,
+                "penetration_mm": num(self.penetration_m * 1000.0),
+                "joint_limit_exceeded": self.joint_limit_exceeded,
+                "tracking_error_deg": num(np.degrees(self.tracking_error_rad)),
+                "sim_time_s": self.sim_time_s, "wall_time_s": self.wall_time_s,
+                "events": [[round(t, 3), e] for t, e in self.events]}
+
+
+class PickSimulator:
+    """One physics cell (one part) that runs picks.
+
+    Parameters
+    ----------
+    cell : CellModel
+        From :func:`cell.physics.model.build_cell_model` (with a part for picks).
+    cfg : PhysicsConfig
+    gripper : cell.model.gripper.ParallelGripper
+    """
+
+    def __init__(self, cell: CellModel, cfg: PhysicsConfig, gripper):
+        import mujoco
+
+        self.mj = mujoco
+        self.cell = cell
+        self.cfg = cfg
+        self.gripper = gripper
+        self.model = cell.model
+        self.data = mujoco.MjData(self.model)
+        self._tables = np.array(sorted(cell.geoms["table"]), int)
+        g = cell.geoms
+        self._part = g["part"]
+        self._f1, self._f2 = g["finger1"], g["finger2"]
+        self._robot = g["finger1"] | g["finger2"] | g["gripper"] | g["arm"]
+        self._arm_or_palm = g["gripper"] | g["arm"]
+        self._table = g["table"]
+        self.rest_object2base: np.ndarray | None = None
+
+    # --- state ------------------------------------------------------------------------------
+    def reset(self, q_arm: np.ndarray, half_opening: float) -> None:
+        """Arm at ``q_arm`` [rad] at rest, fingers at ``half_opening`` [m], servos holding there."""
+        m, d, c = self.model, self.data, self.cell
+        self.mj.mj_resetData(m, d)
+        d.qpos[c.arm_qpos] = q_arm
+        d.qpos[c.finger_qpos] = half_opening
+        d.ctrl[c.arm_pos_act] = q_arm
+        d.ctrl[c.arm_vel_act] = 0.0
+        d.ctrl[c.finger_act] = half_opening
+        self.mj.mj_forward(m, d)
+
+    def object2base(self) -> np.ndarray:
+        """The part's pose now (4, 4) [m]."""
+        d, b = self.data, self.cell.part_body
+        return make_transform(d.xmat[b].reshape(3, 3).copy(), d.xpos[b].copy())
+
+    def tcp2base(self) -> np.ndarray:
+        d, s = self.data, self.cell.tcp_site
+        return make_transform(d.site_xmat[s].reshape(3, 3).copy(), d.site_xpos[s].copy())
+
+    def set_part(self, object2base: np.ndarray) -> None:
+        """Put the part at ``object2base`` at rest."""
+        d, a = self.data, self.cell.part_qpos
+        q = np.zeros(4)
+        self.mj.mju_mat2Quat(q, np.ascontiguousarray(object2base[:3, :3]).ravel())
+        d.qpos[a:a + 3] = object2base[:3, 3]
+        d.qpos[a + 3:a + 7] = q
+        d.qvel[self.cell.part_dof:self.cell.part_dof + 6] = 0.0
+        self.mj.mj_forward(self.model, d)
+
+    def _part_speed(self) -> tuple[float, float]:
+        v = self.data.qvel[self.cell.part_dof:self.cell.part_dof + 6]
+        return float(np.linalg.norm(v[:3])), float(np.linalg.norm(v[3:]))
+
+    def _steps(self, seconds: float) -> int:
+        return max(1, int(round(seconds / self.model.opt.timestep)))
+
+    # --- settling ---------------------------------------------------------------------------
+    def settle(self, rng: np.random.Generator, xy, q_arm: np.ndarray) -> np.ndarray:
+        """Drop the part from a random orientation above ``xy`` (base frame [m]) with the arm
+        parked at ``q_arm`` and let it come to rest. Returns the rest pose object2base (4, 4).
+
+        Raises
+        ------
+        PartNotAtRest
+            No rest within ``settle.max_time`` from ``settle.attempts`` orientations.
+        """
+        s = self.cfg.settle
+        for _ in range(s.attempts):
+            self.reset(q_arm, self.gripper.d_max / 2)
+            r = random_rotation(rng)
+            verts = np.concatenate([v for v, _ in self.cell.part.hulls])
+            low = float(np.min((verts @ r.T)[:, 2]))
+            self.set_part(make_transform(r, [xy[0], xy[1], self.cell.table_z - low + s.drop_height]))
+            still, n_rest = 0, self._steps(s.rest_time)
+            for _ in range(self._steps(s.max_time)):
+                self.mj.mj_step(self.model, self.data)
+                lin, ang = self._part_speed()
+                still = still + 1 if (lin < s.rest_speed and ang < s.rest_speed) else 0
+                if still >= n_rest:
+                    pose = self.object2base()
+                    if pose[2, 3] > self.cell.table_z - 0.05:  # on the table, not fallen off it
+                        self.rest_object2base = pose
+                        return pose
+                    break
+        raise PartNotAtRest(f"part '{self.cell.part.name}' did not come to rest on the table within "
+                            f"{s.max_time} s from {s.attempts} random orientations")
+
+    def place(self, object2base: np.ndarray, q_arm: np.ndarray, half_opening: float,
+              settle_s: float = 0.1) -> np.ndarray:
+        """Arm at ``q_arm``, the part at a rest pose ``object2base``, a short settle so the
+        contacts with the table are established. Returns the part's pose after it."""
+        self.reset(q_arm, half_opening)
+        self.set_part(object2base)
+        for _ in range(self._steps(settle_s)):
+            self.mj.mj_step(self.model, self.data)
+        self.rest_object2base = self.object2base()
+        return self.rest_object2base
+
+    # --- contacts ---------------------------------------------------------------------------
+    def _contacts(self) -> dict:
+        """Flags of the current contacts: part-finger1/2, part-table, robot-table force [N],
+        arm/palm-part, deepest penetration [m]."""
+        d = self.data
+        out = {"f1": False, "f2": False, "part_table": False, "robot_table_n": 0.0, "arm_part": False,
+               "depth": 0.0}
+        n = d.ncon
+        if n == 0:
+            return out
+        con = d.contact
+        g1, g2, dist = con.geom1[:n], con.geom2[:n], con.dist[:n]
+        out["depth"] = float(max(0.0, -float(np.min(dist))))
+        f6 = np.zeros(6)
+        for i in range(n):
+            a, b = int(g1[i]), int(g2[i])
+            pa, pb = a in self._part, b in self._part
+            if pa or pb:
+                o = b if pa else a
+                if o in self._f1:
+                    out["f1"] = True
+                elif o in self._f2:
+                    out["f2"] = True
+                elif o in self._table:
+                    out["part_table"] = True
+                elif o in self._arm_or_palm:
+                    out["arm_part"] = True
+            elif (a in self._table and b in self._robot) or (b in self._table and a in self._robot):
+                self.mj.mj_contactForce(self.model, d, i, f6)
+                out["robot_table_n"] = max(out["robot_table_n"], abs(float(f6[0])))
+        return out
+
+    # --- a pick -----------------------------------------------------------------------------
+    def run_pick(self, traj, opening: float, internal: bool = False) -> HeldResult:
+        """Execute ``traj`` (a planned grasp motion, :func:`cell.motion.trajectory.plan_grasp_motion`)
+        up to the end of its ``rotate`` segment, then hold ``evaluate.hold_time``; the part must be
+        at rest where :meth:`place` or :meth:`settle` left it, the arm at ``traj.positions[0]``.
+
+        Parameters
+        ----------
+        traj : JointTrajectory
+        opening : float
+            Planned opening (pad-face distance) [m].
+        internal : bool
+            Internal grasp: the fingers open against the part's bore instead of closing on it.
+        """
+        t_wall = time.perf_counter()
+        m, d, c, ev, gc = self.model, self.data, self.cell, self.cfg.evaluate, self.cfg.gripper
+        seg = {name: (a, b) for name, a, b in traj.segments}
+        missing = [s for s in POST_SEGMENTS_RUN if s not in seg]
+        if missing:
+            raise PhysicsError(f"trajectory lacks segments {missing} (has {list(seg)})")
+        end_k = seg["rotate"][1] - 1
+        lift_end = seg["lift"][1] - 1
+        grasp_end = seg["grasp"][1] - 1
+        events = {e.index: e.action for e in traj.gripper_events}
+        close_k = min((i for i, a in events.items() if a == "close"), default=None)
+        if close_k is None:
+            raise PhysicsError("trajectory has no close event")
+        thick = self.gripper.config.finger.thickness
+        lo, hi = self.gripper.d_min / 2, self.gripper.d_max / 2
+        if internal:
+            # the pad is the finger's outer face: joint value = opening / 2 - thickness
+            open_half = float(np.clip(opening / 2 - thick - gc.open_margin / 2, lo, hi))
+            close_target = hi + gc.close_overtravel
+        else:
+            open_half = float(np.clip(opening / 2 + gc.open_margin / 2, lo, hi))
+            close_target = lo - gc.close_overtravel
+        pos, vel = np.asarray(traj.positions), np.asarray(traj.velocities)
+        nsub = max(1, int(round(traj.dt / m.opt.timestep)))
+        h = m.opt.timestep
+        log: list = []
+        rest = self.rest_object2base if self.rest_object2base is not None else self.object2base()
+        d.ctrl[c.finger_act] = open_half
+        d.qpos[c.finger_qpos] = open_half
+        self.mj.mj_forward(m, d)
+        flags = {"robot_table": False, "robot_table_after_close": False, "arm_part_before_close": False}
+        depth, track, jl = 0.0, 0.0, False
+        knock_m = knock_deg = 0.0
+        grip2tcp = None
+        held_lift = None
+        slack = ev.joint_limit_slack
+
+        def held_now(cf):
+            return cf["f1"] and cf["f2"] and not cf["part_table"]
+
+        def step_cycle(k_from, k_to):
+            nonlocal depth, track, jl
+            q0, q1 = pos[k_from], pos[k_to]
+            v0, v1 = vel[k_from], vel[k_to]
+            for j in range(nsub):
+                # the setpoint at the start of each physics step: the implicit servo reaches it
+                # at the step's end, so the arm is where the trajectory is at every cycle
+                a = j / nsub
+                d.ctrl[c.arm_pos_act] = q0 + a * (q1 - q0)
+                d.ctrl[c.arm_vel_act] = v0 + a * (v1 - v0)
+                self.mj.mj_step(m, d)
+            q = d.qpos[c.arm_qpos]
+            track = max(track, float(np.max(np.abs(q - q1))))
+            if np.any(q < c.joint_lower - slack) or np.any(q > c.joint_upper + slack):
+                jl = True
+            cf = self._contacts()
+            depth = max(depth, cf["depth"])
+            return cf
+
+        def slip_now():
+            if grip2tcp is None:
+                return float("nan"), float("nan")
+            now = invert_transform(self.tcp2base()) @ self.object2base()
+            delta = invert_transform(grip2tcp) @ now
+            return float(np.linalg.norm(now[:3, 3] - grip2tcp[:3, 3])), _rot_angle_deg(delta[:3, :3])
+
+        cf = self._contacts()
+        for k in range(0, end_k):
+            act = events.get(k)
+            if act == "open":
+                d.ctrl[c.finger_act] = open_half
+            elif act == "close":
+                d.ctrl[c.finger_act] = close_target
+                p = invert_transform(rest) @ self.object2base()
+                knock_m, knock_deg = float(np.linalg.norm(p[:3, 3])), _rot_angle_deg(p[:3, :3])
+                log.append((k * traj.dt, "close"))
+            cf = step_cycle(k, k + 1)
+            before_close = k + 1 <= close_k
+            if cf["robot_table_n"] > ev.table_contact_force:
+                if not flags["robot_table"]:
+                    log.append(((k + 1) * traj.dt, f"robot on the table ({cf['robot_table_n']:.1f} N)"))
+                flags["robot_table"] = True
+                if not before_close:
+                    flags["robot_table_after_close"] = True
+            if before_close and cf["arm_part"]:
+                flags["arm_part_before_close"] = True
+            if k + 1 == grasp_end:
+                grip2tcp = invert_transform(self.tcp2base()) @ self.object2base()
+            if k + 1 == lift_end:
+                held_lift = held_now(cf)
+                log.append(((k + 1) * traj.dt, f"lifted: held {held_lift}, slip {1000 * slip_now()[0]:.1f} mm"))
+        log.append((end_k * traj.dt, "rotated: slip {:.1f} mm {:.1f} deg".format(1000 * slip_now()[0], slip_now()[1])))
+        # hold at the last rotate setpoint
+        n_hold = int(round(ev.hold_time / traj.dt))
+        for _ in range(n_hold):
+            cf = step_cycle(end_k, end_k)
+            if cf["robot_table_n"] > ev.table_contact_force:
+                flags["robot_table"] = flags["robot_table_after_close"] = True
+        held = held_now(cf)
+        slip_m, slip_deg = slip_now()
+        log.append((end_k * traj.dt + ev.hold_time, f"after rotate + hold: held {held}, slip {1000 * slip_m:.1f} mm "
+                                                    f"{slip_deg:.1f} deg"))
+        # precedence follows time: before the close, then lift, rotation, whole-run checks
+        pre_table = flags["robot_table"] and not flags["robot_table_after_close"]
+        if pre_table:
+            reason = "arm_collision"
+        elif knock_m > ev.knock_m or knock_deg > ev.knock_deg:
+            reason = "knocked_before_close"
+        elif not held_lift:
+            reason = "dropped_on_lift"
+        elif not held:
+            reason = "dropped_on_rotate"
+        elif flags["robot_table_after_close"]:
+            reason = "arm_collision"
+        elif jl:
+            reason = "joint_limit"
+        elif not (slip_m <= ev.slip_max_m and slip_deg <= ev.slip_max_deg):
+            reason = "slipped"
+        else:
+            reason = None
+        contacts = {"robot_table": flags["robot_table"], "arm_part_before_close": flags["arm_part_before_close"],
+                    "fingers_on_part": [bool(cf["f1"]), bool(cf["f2"])], "part_on_table": bool(cf["part_table"])}
+        return HeldResult(success=reason is None, reason=reason, held=bool(held), held_after_lift=bool(held_lift),
+                          slip_m=slip_m, slip_deg=slip_deg, knock_m=knock_m, knock_deg=knock_deg,
+                          contacts=contacts, penetration_m=depth, penetration=bool(depth > ev.penetration_m),
+                          joint_limit_exceeded=bool(jl), tracking_error_rad=track, sim_time_s=float(d.time),
+                          wall_time_s=time.perf_counter() - t_wall, events=log)

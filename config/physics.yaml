@@ -1,0 +1,104 @@
+# The physics cell (area: physics; loaded by cell.physics.config.load_physics_config).
+# MuJoCo model of the LR Mate 200iD + the parallel gripper of gripper.yaml + the table + the part.
+# Units: m, kg, s, N, rad. Every physical parameter of the simulation lives here; see docs/physics.md.
+robot:
+  urdf: ../shared/data/robots/lrmate200id/lrmate200id.urdf   # relative to the repository root unless absolute
+  # The URDF has no inertial data: stated link masses [kg] (the arm is ~25 kg per the FANUC data
+  # sheet; the split over the links is an estimate). Inertia from the convex hull of each collision
+  # mesh at that mass. With gravity compensation and stiff servos the exact split barely matters.
+  link_masses: {link_1: 7.0, link_2: 5.5, link_3: 4.0, link_4: 3.0, link_5: 1.2, link_6: 0.3}
+  # Position servo per joint (URDF order J1..J6): torque = kp (q_set - q) + kv (qd_set - qd).
+  # kv is integrated implicitly (implicitfast); kp chosen for a servo bandwidth of ~100-150 rad/s
+  # with the armature below (reflected motor + gearbox inertia, an estimate) at the 2 ms step.
+  kp: [80000.0, 80000.0, 40000.0, 8000.0, 8000.0, 4000.0]      # [N m / rad]
+  kv: [1000.0, 1000.0, 500.0, 60.0, 60.0, 30.0]                # [N m s / rad], ~critical with the armature
+  armature: [1.0, 1.0, 0.5, 0.1, 0.1, 0.05]                    # [kg m^2]
+  gravity_compensation: true   # the FANUC servo holds the arm against gravity (the part is not compensated)
+gripper:
+  # SMC pneumatic parallel gripper, ~20 mm bore at 0.5 MPa: SMC's catalogue gives an effective
+  # gripping force of the order of 40 N per finger for this size (MHZ2-20D: 42 N external). The
+  # paper names no model; 40 N per finger is the stated choice (docs/physics.md).
+  grip_force: 40.0             # [N] per finger, the force limit of the finger actuators
+  finger_kp: 2000.0            # [N/m] finger position servo; the grip target lies past the stroke end so the force saturates
+  close_overtravel: 0.05       # [m] grip target beyond the closed stroke end (external) / open end (internal)
+  finger_damping: 250.0        # [N s/m] slide-joint damping: closing speed ~ grip_force / damping = 0.16 m/s
+  finger_mass: 0.08            # [kg] each finger with its pad
+  palm_mass: 0.5               # [kg] gripper body + flange adapter
+  open_margin: 0.02            # [m] the open command sets the pad faces this much wider than the planned opening (clipped to the stroke)
+  pad_thickness: 0.003         # [m] pad slab on each finger face; the finger body behind it is recessed by this (the contact face is the pad)
+  pad_friction: [1.0, 0.0005, 0.0001]    # sliding, torsional [m], rolling [m]: urethane pad on plastic/cardboard/metal;
+                                         # torsional = a point contact's own patch (a pad patch resists turning through its several contact points)
+  finger_friction: [0.3, 0.0005, 0.0001]  # aluminium finger body
+  contact_dim: 4               # 4 = sliding + torsional friction (a pinch resists turning about the closing axis)
+table:
+  size: [1.4, 1.4, 0.05]       # [m] full x, y, z of the table slab
+  center_xy: [0.4, 0.0]        # [m] in the robot base frame; its top is the cell's table_z
+  friction: [0.5, 0.0005, 0.0001]
+part:
+  friction: [0.6, 0.0005, 0.0001] # the part's own surface (MuJoCo uses the max of each coefficient over a contact pair)
+  density: 500.0               # [kg/m^3] stated density for parts with no known mass (plastic/wood-like, hollow parts included)
+  # Published masses [kg] (YCB object set, Calli et al. 2015, Table 1 / ycb-benchmarks.org).
+  masses:
+    002_master_chef_can: 0.414
+    003_cracker_box: 0.411
+    004_sugar_box: 0.514
+    005_tomato_soup_can: 0.349
+    006_mustard_bottle: 0.603
+    007_tuna_fish_can: 0.171
+    008_pudding_box: 0.187
+    009_gelatin_box: 0.097
+    010_potted_meat_can: 0.370
+    011_banana: 0.066
+    019_pitcher_base: 0.178
+    021_bleach_cleanser: 1.131
+    024_bowl: 0.147
+    025_mug: 0.118
+    035_power_drill: 0.895
+    036_wood_block: 0.729
+    037_scissors: 0.082
+    040_large_marker: 0.0158
+    052_extra_large_clamp: 0.202
+    061_foam_brick: 0.028
+decomposition:
+  cache_dir: .cache/coacd      # relative to the repository root unless absolute
+  convex_ratio: 0.95           # mesh volume / hull volume above this: one hull, no CoACD
+  # Settings measured on 025_mug (16k faces): CoACD's defaults with a 16-hull merge took 480 s
+  # and overfilled the cup (hull volume 2.1x the mesh's); these take ~60 s, 47 hulls, 1.4x.
+  threshold: 0.1               # CoACD concavity threshold (smaller = more, tighter hulls)
+  max_convex_hull: -1          # hull budget per part; -1 = no budget and no merge pass (the slow part)
+  preprocess_mode: "off"       # the project's meshes are watertight: no manifold re-meshing
+  preprocess_resolution: 40    # CoACD manifold pre-processing voxel resolution (if preprocess_mode is on/auto)
+  resolution: 500              # CoACD sampling resolution
+  mcts_nodes: 10               # CoACD tree search: nodes, iterations, depth (cost vs cut quality)
+  mcts_iterations: 40
+  mcts_max_depth: 2
+  max_faces: 2000              # meshes are decimated (open3d quadric) to at most this many faces before CoACD
+  seed: 0
+solver:
+  timestep: 0.002              # [s] physics step (4 per 8 ms controller cycle); 0.001 halves penetration and slip, at twice the cost
+  integrator: implicitfast
+  cone: elliptic
+  iterations: 50
+  tolerance: 1.0e-8
+  noslip_iterations: 0
+  impratio: 10.0               # stiffer friction cone: less creep of a held part
+  solref: [0.004, 1.0]         # contact time constant [s] (>= 2 timesteps) and damping ratio
+  solimp: [0.99, 0.995, 0.001, 0.5, 2.0]  # impedance: high dmax keeps grip penetration sub-mm
+  gravity: [0.0, 0.0, -9.81]
+  max_hull_vertices: 64        # MuJoCo collides each mesh as its convex hull, capped at this many vertices (speed)
+  disable: []                  # MuJoCo disable flags by name, e.g. [contact] (tests prove the outcome needs the contact dynamics)
+settle:
+  drop_height: 0.02            # [m] lowest point of the randomly turned part above the table at release
+  max_time: 4.0                # [s] simulated time allowed to come to rest
+  rest_speed: 0.002            # [m/s] and [rad/s]: at rest below this ...
+  rest_time: 0.3               # [s] ... for this long
+  attempts: 4                  # random orientations tried before the part counts as never at rest
+evaluate:
+  hold_time: 2.0               # [s] hold after the 90 deg rotation
+  slip_max_m: 0.010            # success: slip relative to the gripper at most this ...
+  slip_max_deg: 10.0           # ... and at most this [deg]
+  knock_m: 0.003               # the part moved more than this before the close: knocked [m]
+  knock_deg: 3.0               # ... or turned more than this [deg]
+  penetration_m: 0.003         # a contact deeper than this is flagged as penetration [m]
+  joint_limit_slack: 0.01      # [rad] measured joints beyond the URDF limits by more than this fail the sample
+  table_contact_force: 1.0     # [N] a robot-table contact above this is a hit (arm_collision)
