@@ -1,0 +1,159 @@
+"""The physics cell judges picks by the simulated contact dynamics (issue 13).
+
+Three tiny scenes on the LR Mate 200iD model with the SMC gripper, each a few seconds of
+simulated time: a box pinched flat by the planner's grasp is held; the same grasp turned so one
+pad misses the box drops it on the lift; a pinch that only grazes a mug's rim lets the mug turn
+in the gripper (slipped). Each outcome is also run with MuJoCo's contacts disabled, and must then
+come out differently: the verdicts come from the contact dynamics, not from the geometry alone.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco")
+
+from cell.builtin import MUG  # noqa: E402
+from cell.transforms import make_transform, rotation_from_rotvec  # noqa: E402
+
+TABLE_Z = -0.33
+BOX_AT = make_transform(rotation_from_rotvec([0.0, 0.0, 0.3]), [0.42, 0.02, TABLE_Z])  # upright: a rest pose
+MUG_MASS = 0.30  # [kg] a ceramic mug of the built-in mug's size (test scene)
+
+
+@pytest.fixture(scope="module")
+def box_picker():
+    from cell.builtin import make_box_part_mesh
+    from cell.config import load_dataclass
+    from cell.model.object import ObjectModel, ObjectSamplingConfig
+    from cell.physics.pick import PhysicsPicker
+
+    mesh = make_box_part_mesh()
+    model = ObjectModel.from_trimesh(mesh, "builtin_box",
+                                     load_dataclass(ObjectSamplingConfig, "planner.yaml", "object_sampling"))
+    return PhysicsPicker("builtin_box", mesh, model, TABLE_Z)
+
+
+@pytest.fixture(scope="module")
+def box_plan(box_picker):
+    """The planner's grasp of the box demo (contact region across the 45 mm faces, from above)."""
+    from cell.physics.pick import _ctx
+    from cell.service.simcell import builtin_demo
+
+    rec = box_picker.planner.cell.teach(builtin_demo("builtin_box", np.eye(4)), _ctx())
+    grasp, traj = box_picker.planner.plan(BOX_AT, rec)
+    return grasp, traj
+
+
+def _no_contact(picker):
+    """The same cell with MuJoCo's contact dynamics switched off."""
+    from cell.physics.model import build_cell_model
+    from cell.physics.sim import PickSimulator
+
+    cfg = picker.cfg
+    off = dataclasses.replace(cfg, solver=dataclasses.replace(cfg.solver, disable=("contact",)))
+    return PickSimulator(build_cell_model(off, picker.gripper, TABLE_Z, picker.spec), off, picker.gripper)
+
+
+def _run(sim, object2base, traj, opening):
+    sim.place(object2base, traj.positions[0], sim.gripper.d_max / 2)
+    return sim.run_pick(traj, opening)
+
+
+def test_settled_part_is_at_rest_on_the_table(box_picker):
+    rng = np.random.default_rng(3)
+    pose = box_picker.stable_pose(rng, [0.42, 0.0])
+    # a box at rest lies on one of its faces: one box axis vertical, its lowest corner on the table
+    assert np.max(np.abs(pose[:3, :3][2])) > 0.999
+    verts = np.concatenate([v for v, _ in box_picker.spec.hulls]) @ pose[:3, :3].T + pose[:3, 3]
+    assert abs(verts[:, 2].min() - TABLE_Z) < 0.002
+
+
+def test_planned_box_pinch_is_held(box_picker, box_plan):
+    grasp, traj = box_plan
+    assert grasp.extra["force_closure"] and grasp.extra["collision_free"]
+    r = _run(box_picker.sim, BOX_AT, traj, grasp.width)
+    assert r.success, r.to_dict()
+    assert r.held and r.held_after_lift and r.contacts["fingers_on_part"] == [True, True]
+    assert r.slip_m <= 0.010 and r.slip_deg <= 10.0
+    assert not r.contacts["robot_table"] and not r.penetration
+    # the part really went up with the gripper: 10 cm lift, then the turn about the TCP
+    assert box_picker.sim.object2base()[2, 3] > BOX_AT[2, 3] + 0.08
+    off = _run(_no_contact(box_picker), BOX_AT, traj, grasp.width)
+    assert not off.success and not off.held
+
+
+def test_one_pad_off_the_part_drops_it(box_picker, box_plan):
+    from cell.motion.trajectory import plan_grasp_motion
+
+    grasp, _ = box_plan
+    g = box_picker.gripper
+    g2b = BOX_AT @ grasp.gripper2object
+    # turn the gripper by 30 deg about the approach through finger 2's pad centre and slide it
+    # 20 mm along the box's long side: pad 2 stays on its face, pad 1 hangs past the box end
+    # (box 60 mm along its x, pads 20 mm wide); the open fingers still clear the box
+    pivot = g2b[:3, :3] @ np.array([0.0, -grasp.width / 2, 0.0]) + g2b[:3, 3]
+    turn = rotation_from_rotvec(g2b[:3, 2] * np.radians(30.0))
+    bad = g2b.copy()
+    bad[:3, :3] = turn @ g2b[:3, :3]
+    bad[:3, 3] = turn @ (g2b[:3, 3] - pivot) + pivot + 0.020 * BOX_AT[:3, 0]
+    pad1 = bad[:3, :3] @ np.array([0.0, grasp.width / 2, 0.0]) + bad[:3, 3]
+    in_box = np.linalg.inv(BOX_AT) @ np.append(pad1, 1.0)
+    assert abs(in_box[0]) - g.config.pad.width / 2 > 0.030
+    traj = plan_grasp_motion(bad, box_picker.q_home, g.gripper2flange)
+    r = _run(box_picker.sim, BOX_AT, traj, grasp.width)
+    assert r.reason == "dropped_on_lift", r.to_dict()
+    assert not r.held
+    off = _run(_no_contact(box_picker), BOX_AT, traj, grasp.width)
+    assert off.reason != "dropped_on_lift"
+
+
+def _mug_spec(cfg, sectors=24):
+    """The built-in mug as convex pieces: wall sectors and the bottom disc (no handle)."""
+    import trimesh
+
+    from cell.physics.model import PartSpec
+
+    ro, ri, h, b = MUG["radius"], MUG["radius"] - MUG["wall"], MUG["height"], MUG["bottom"]
+    hulls = []
+    for k in range(sectors):
+        a0, a1 = 2 * np.pi * k / sectors, 2 * np.pi * (k + 1) / sectors
+        pts = [[r * np.cos(a), r * np.sin(a), z] for r in (ri, ro) for a in (a0, a1) for z in (0.0, h)]
+        c = trimesh.convex.convex_hull(np.array(pts))
+        hulls.append((np.asarray(c.vertices), np.asarray(c.faces)))
+    c = trimesh.creation.cylinder(radius=ri, height=b, sections=24)
+    c.apply_translation([0.0, 0.0, b / 2])
+    hulls.append((np.asarray(c.vertices), np.asarray(c.faces)))
+    vol = float(sum(trimesh.Trimesh(v, f).volume for v, f in hulls))
+    return PartSpec("mug", hulls, MUG_MASS, vol, "test scene")
+
+
+def test_pinch_grazing_a_mug_rim_slips():
+    from cell.model.gripper import load_gripper
+    from cell.motion.trajectory import load_motion_config, plan_grasp_motion
+    from cell.physics.config import load_physics_config
+    from cell.physics.model import build_cell_model
+    from cell.physics.sim import PickSimulator
+
+    cfg, g = load_physics_config(), load_gripper()
+    q0 = np.asarray(load_motion_config().home_joints, float)
+    spec = _mug_spec(cfg)
+    at = make_transform(np.eye(3), [0.45, 0.0, TABLE_Z])
+    # closing axis radial across the wall at the rim, the pads overlapping the wall by 10 mm of
+    # their 20 mm length: a force-closed two-contact pinch in the planner's terms
+    rw = MUG["radius"] - MUG["wall"] / 2
+    tcp = make_transform(np.column_stack([[0, 1, 0], [1, 0, 0], [0, 0, -1.0]]),
+                         [at[0, 3] - rw, 0.0, TABLE_Z + MUG["height"] + g.config.pad.length / 2 - 0.010])
+    traj = plan_grasp_motion(tcp, q0, g.gripper2flange)
+    sims = {}
+    for name, c in (("on", cfg), ("off", dataclasses.replace(cfg, solver=dataclasses.replace(cfg.solver, disable=("contact",))))):
+        sim = PickSimulator(build_cell_model(c, g, TABLE_Z, spec), c, g)
+        sim.place(at, traj.positions[0], g.d_max / 2)
+        sims[name] = sim.run_pick(traj, MUG["wall"])
+    r = sims["on"]
+    assert r.reason == "slipped", r.to_dict()
+    assert r.held and r.slip_deg > 10.0
+    assert sims["off"].reason != "slipped"
