@@ -24,7 +24,11 @@ gripper:
   finger_damping: 250.0        # [N s/m] slide-joint damping: closing speed ~ grip_force / damping = 0.16 m/s
   finger_mass: 0.08            # [kg] each finger with its pad
   palm_mass: 0.5               # [kg] gripper body + flange adapter
-  open_margin: 0.02            # [m] the open command sets the pad faces this much wider than the planned opening (clipped to the stroke)
+  # [m] the open command sets the pad faces this much wider than the planned opening (clipped to
+  # the stroke; an SMC gripper with stroke-adjusting stops). The planner checks the fingers at the
+  # planned opening only: 0.02 made tilted grasps (approach 25 deg off vertical) press a finger
+  # tip on the table; this keeps 3 mm per side against the 2 mm localisation error.
+  open_margin: 0.006
   pad_thickness: 0.003         # [m] pad slab on each finger face; the finger body behind it is recessed by this (the contact face is the pad)
   pad_friction: [1.0, 0.0005, 0.0001]    # sliding, torsional [m], rolling [m]: urethane pad on plastic/cardboard/metal;
                                          # torsional = a point contact's own patch (a pad patch resists turning through its several contact points)
@@ -99,6 +103,11 @@ evaluate:
   slip_max_deg: 10.0           # ... and at most this [deg]
   knock_m: 0.003               # the part moved more than this before the close: knocked [m]
   knock_deg: 3.0               # ... or turned more than this [deg]
+  held_window: 0.05            # [s] a finger touched the part within this long ago counts as on it (mesh contacts flicker)
   penetration_m: 0.003         # a contact deeper than this is flagged as penetration [m]
   joint_limit_slack: 0.01      # [rad] measured joints beyond the URDF limits by more than this fail the sample
   table_contact_force: 1.0     # [N] a robot-table contact above this is a hit (arm_collision)
+bench:                         # cell bench pick
+  region_x: [0.36, 0.52]       # [m] placements: uniform x in the base frame ...
+  region_y: [-0.12, 0.12]      # [m] ... and y
+  max_approach_deg: 75.0       # a demo approach mapped farther than this from straight down is skipped (top-mounted gripper)

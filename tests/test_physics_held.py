@@ -92,14 +92,14 @@ def test_one_pad_off_the_part_drops_it(box_picker, box_plan):
     grasp, _ = box_plan
     g = box_picker.gripper
     g2b = BOX_AT @ grasp.gripper2object
-    # turn the gripper by 30 deg about the approach through finger 2's pad centre and slide it
-    # 20 mm along the box's long side: pad 2 stays on its face, pad 1 hangs past the box end
-    # (box 60 mm along its x, pads 20 mm wide); the open fingers still clear the box
+    # turn the gripper by 15 deg about the approach through finger 2's pad centre and slide it
+    # 30 mm along the box's long side: half of pad 2 stays on its face, pad 1 hangs past the box
+    # end (box 60 mm along its x, pads 20 mm wide); the open fingers still clear the box
     pivot = g2b[:3, :3] @ np.array([0.0, -grasp.width / 2, 0.0]) + g2b[:3, 3]
-    turn = rotation_from_rotvec(g2b[:3, 2] * np.radians(30.0))
+    turn = rotation_from_rotvec(g2b[:3, 2] * np.radians(15.0))
     bad = g2b.copy()
     bad[:3, :3] = turn @ g2b[:3, :3]
-    bad[:3, 3] = turn @ (g2b[:3, 3] - pivot) + pivot + 0.020 * BOX_AT[:3, 0]
+    bad[:3, 3] = turn @ (g2b[:3, 3] - pivot) + pivot + 0.030 * BOX_AT[:3, 0]
     pad1 = bad[:3, :3] @ np.array([0.0, grasp.width / 2, 0.0]) + bad[:3, 3]
     in_box = np.linalg.inv(BOX_AT) @ np.append(pad1, 1.0)
     assert abs(in_box[0]) - g.config.pad.width / 2 > 0.030

@@ -13,6 +13,7 @@ BENCHES = {
     "grasp": "cell.bench.grasp",
     "escape": "cell.bench.escape",
     "ablation": "cell.bench.ablation",
+    "pick": "cell.bench.pick",
     "motion": "cell.bench.motion",
     "perception": "cell.bench.perception",
     "service": "cell.bench.service",

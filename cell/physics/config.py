@@ -104,9 +104,19 @@ class EvaluateConfig:
     slip_max_deg: float
     knock_m: float
     knock_deg: float
+    held_window: float
     penetration_m: float
     joint_limit_slack: float
     table_contact_force: float
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """``cell bench pick``: where the parts are placed and which demos are reachable."""
+
+    region_x: tuple[float, float]
+    region_y: tuple[float, float]
+    max_approach_deg: float
 
 
 @dataclass(frozen=True)
@@ -121,6 +131,7 @@ class PhysicsConfig:
     solver: SolverConfig
     settle: SettleConfig
     evaluate: EvaluateConfig
+    bench: BenchConfig
 
     def __post_init__(self):
         s = self.solver

@@ -304,15 +304,23 @@ class PickSimulator:
         d.ctrl[c.finger_act] = open_half
         d.qpos[c.finger_qpos] = open_half
         self.mj.mj_forward(m, d)
-        flags = {"robot_table": False, "robot_table_after_close": False, "arm_part_before_close": False}
+        flags = {"robot_table": False, "robot_table_before_close": False, "robot_table_after_close": False,
+                 "arm_part_before_close": False}
         depth, track, jl = 0.0, 0.0, False
         knock_m = knock_deg = 0.0
         grip2tcp = None
         held_lift = None
         slack = ev.joint_limit_slack
 
+        # contact detection between meshes flickers from step to step: a finger counts as on the
+        # part if it touched it within the last ``evaluate.held_window`` seconds
+        window = max(1, int(round(ev.held_window / traj.dt)))
+        last_touch = {"f1": -10**9, "f2": -10**9}
+        cycle = [0]
+
         def held_now(cf):
-            return cf["f1"] and cf["f2"] and not cf["part_table"]
+            return (cycle[0] - last_touch["f1"] < window and cycle[0] - last_touch["f2"] < window
+                    and not cf["part_table"])
 
         def step_cycle(k_from, k_to):
             nonlocal depth, track, jl
@@ -331,6 +339,10 @@ class PickSimulator:
                 jl = True
             cf = self._contacts()
             depth = max(depth, cf["depth"])
+            cycle[0] += 1
+            for f in ("f1", "f2"):
+                if cf[f]:
+                    last_touch[f] = cycle[0]
             return cf
 
         def slip_now():
@@ -356,8 +368,7 @@ class PickSimulator:
                 if not flags["robot_table"]:
                     log.append(((k + 1) * traj.dt, f"robot on the table ({cf['robot_table_n']:.1f} N)"))
                 flags["robot_table"] = True
-                if not before_close:
-                    flags["robot_table_after_close"] = True
+                flags["robot_table_before_close" if before_close else "robot_table_after_close"] = True
             if before_close and cf["arm_part"]:
                 flags["arm_part_before_close"] = True
             if k + 1 == grasp_end:
@@ -377,8 +388,7 @@ class PickSimulator:
         log.append((end_k * traj.dt + ev.hold_time, f"after rotate + hold: held {held}, slip {1000 * slip_m:.1f} mm "
                                                     f"{slip_deg:.1f} deg"))
         # precedence follows time: before the close, then lift, rotation, whole-run checks
-        pre_table = flags["robot_table"] and not flags["robot_table_after_close"]
-        if pre_table:
+        if flags["robot_table_before_close"]:
             reason = "arm_collision"
         elif knock_m > ev.knock_m or knock_deg > ev.knock_deg:
             reason = "knocked_before_close"
@@ -394,8 +404,9 @@ class PickSimulator:
             reason = "slipped"
         else:
             reason = None
-        contacts = {"robot_table": flags["robot_table"], "arm_part_before_close": flags["arm_part_before_close"],
-                    "fingers_on_part": [bool(cf["f1"]), bool(cf["f2"])], "part_on_table": bool(cf["part_table"])}
+        contacts = {"robot_table": flags["robot_table"], "robot_table_before_close": flags["robot_table_before_close"],
+                    "arm_part_before_close": flags["arm_part_before_close"],
+                    "fingers_on_part": [bool(cycle[0] - last_touch[f] < window) for f in ("f1", "f2")], "part_on_table": bool(cf["part_table"])}
         return HeldResult(success=reason is None, reason=reason, held=bool(held), held_after_lift=bool(held_lift),
                           slip_m=slip_m, slip_deg=slip_deg, knock_m=knock_m, knock_deg=knock_deg,
                           contacts=contacts, penetration_m=depth, penetration=bool(depth > ev.penetration_m),

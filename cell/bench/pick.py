@@ -1,0 +1,227 @@
+"""``cell bench pick``: picks proven in physics (issue 13).
+
+For every demonstration of a part (``--demos``; DexYCB hand demos or operator region demos, its
+mesh in ``--objects``), ``--placements`` K random placements: a rest pose from physics (the part
+dropped from a random orientation settles on the table) turned by a random yaw and moved to a
+random position of ``bench.region_x/y`` (``config/physics.yaml``). Per placement:
+
+1. the demo, stored in the object frame, is mapped to the placement; a pair whose mapped
+   approach points more than ``bench.max_approach_deg`` from straight down is skipped and
+   counted by name (a top-mounted gripper cannot take it);
+2. the service's planning (:class:`cell.physics.pick.ServicePlanner` = the pipeline's plan,
+   escape, trajectory stages) runs on the localised pose: the true pose with
+   ``--pose-noise-mm`` / ``--pose-noise-deg`` of error (a random direction / axis, that magnitude);
+3. the whole job runs in physics: approach, close, 10 cm lift, the 90 deg turn, a 2 s hold;
+4. success = held, slip <= 10 mm and <= 10 deg, no robot-table hit, no knock before the close,
+   no joint limit; failures carry a reason code (``cell.physics.sim``, plus ``unreachable`` and
+   ``plan_refused:<code>`` from planning).
+
+Methods (``--methods``): ``lfd`` = the product as it runs (LfD-ISF, the collision loop with its
+region fallback); ``m3`` = the same plans counted on the region only (a region-fallback grasp is
+a failure, reason ``off_region``); ``isf`` = the no-demonstration baseline through the same
+collision loop and trajectory stage. ``m1`` / ``m2`` (region only / approach only) are not
+implemented in this bench yet and are refused by name.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import Counter, defaultdict
+from pathlib import Path
+
+import numpy as np
+
+IMPLEMENTED = ("lfd", "m3", "isf")
+KNOWN = ("lfd", "isf", "m1", "m2", "m3")
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--objects", required=True, help="folder of part meshes (object name = file stem)")
+    p.add_argument("--demos", required=True, help="folder of demonstration JSON files (DexYCB or operator demos)")
+    p.add_argument("--json", required=True, help="per-sample records and the summary are written here")
+    p.add_argument("--methods", default="lfd,m3,isf", help=f"comma-separated, of {','.join(KNOWN)}")
+    p.add_argument("--placements", type=int, default=20, help="placements per demonstration")
+    p.add_argument("--samples", type=int, default=0,
+                   help="instead: this many executed (demo, placement) samples per object, demos cycled, "
+                        "skipped pairs drawn again (at most 10x as many draws)")
+    p.add_argument("--pose-noise-mm", type=float, default=2.0, help="localisation error: translation [mm]")
+    p.add_argument("--pose-noise-deg", type=float, default=2.0, help="localisation error: rotation [deg]")
+    p.add_argument("--perception", action="store_true", help="plan on a rendered RGB-D frame through the localiser")
+    p.add_argument("--only", default=None, help="comma-separated object names")
+    p.add_argument("--max-objects", type=int, default=0, help="at most this many objects (0 = all)")
+    p.add_argument("--max-demos", type=int, default=0, help="at most this many demos per object (0 = all)")
+    p.add_argument("--seed", type=int, default=0)
+
+
+def _demos_by_object(objects: Path, demos: Path) -> dict[str, list]:
+    from cell.grasp.demos import load_demo
+
+    out: dict[str, list] = defaultdict(list)
+    for f in sorted(demos.glob("*.json")):
+        try:
+            d = load_demo(f)
+        except Exception:  # not a demonstration file (a manifest, a README as JSON)
+            continue
+        if (objects / f"{d.object}.ply").is_file():
+            out[d.object].append(d)
+    return dict(out)
+
+
+def _noisy(pose: np.ndarray, rng, noise_m: float, noise_rad: float) -> np.ndarray:
+    """``pose`` with a translation error of ``noise_m`` [m] in a random direction and a rotation
+    error of ``noise_rad`` [rad] about a random axis through its origin."""
+    from cell.transforms import rotation_from_rotvec
+
+    out = pose.copy()
+    u = rng.normal(size=3)
+    a = rng.normal(size=3)
+    out[:3, 3] += noise_m * u / np.linalg.norm(u)
+    out[:3, :3] = rotation_from_rotvec(noise_rad * a / np.linalg.norm(a)) @ pose[:3, :3]
+    return out
+
+
+def _skill_record(demo, skill) -> dict:
+    if demo.kind == "hand":
+        return {"object": demo.object, "kind": "hand", "landmarks_object": np.asarray(demo.landmarks).tolist(),
+                "handedness": demo.handedness}
+    return {"object": demo.object, "kind": "contact", "_skill": skill}
+
+
+def _table(rows: list[dict], methods: list[str], key: str) -> list[str]:
+    lines = [f"{key:24s} " + "  ".join(f"{m:>18s}" for m in methods)]
+    groups = sorted({r[key] for r in rows})
+    for gname in groups + ["ALL"]:
+        cells = []
+        for m in methods:
+            rs = [r for r in rows if r["method"] == m and (gname == "ALL" or r[key] == gname)]
+            ok = sum(r["success"] for r in rs)
+            cells.append(f"{ok:3d}/{len(rs):3d} {100.0 * ok / max(len(rs), 1):5.1f}%   " if rs else f"{'-':>18s}")
+        lines.append(f"{gname:24s} " + "  ".join(f"{c:>18s}" for c in cells))
+    return lines
+
+
+def run(args) -> int:
+    import trimesh
+
+    from cell.errors import CellError
+    from cell.model.object import load_object
+    from cell.physics.config import load_physics_config
+    from cell.physics.pick import PhysicsPicker
+
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    bad = [m for m in methods if m not in KNOWN]
+    if bad:
+        print(f"unknown methods {bad} (known: {', '.join(KNOWN)})")
+        return 2
+    todo = [m for m in methods if m not in IMPLEMENTED]
+    if todo:
+        print(f"methods {todo} are not implemented in `cell bench pick` yet (implemented: {', '.join(IMPLEMENTED)})")
+        return 2
+    if args.perception:
+        print("--perception (rendered RGB-D frames through the localiser) is not implemented yet")
+        return 2
+    cfg = load_physics_config()
+    b = cfg.bench
+    objects, demos = Path(args.objects), Path(args.demos)
+    by_obj = _demos_by_object(objects, demos)
+    names = sorted(by_obj)
+    if args.only:
+        names = [n for n in names if n in args.only.split(",")]
+    if args.max_objects:
+        names = names[: args.max_objects]
+    if not names:
+        print(f"no demonstrations in {demos} for meshes in {objects}")
+        return 2
+    table_z = -0.33
+    rng = np.random.default_rng(args.seed)
+    noise_m, noise_rad = args.pose_noise_mm / 1000.0, np.radians(args.pose_noise_deg)
+    samples, skipped, errors = [], [], []
+    t_all = time.perf_counter()
+    for name in names:
+        t0 = time.perf_counter()
+        mesh = trimesh.load(objects / f"{name}.ply", force="mesh")
+        model = load_object(objects / f"{name}.ply", name=name)
+        picker = PhysicsPicker(name, mesh, model, table_z, cfg)
+        g = picker.gripper
+        ds = by_obj[name][: args.max_demos] if args.max_demos else by_obj[name]
+        skills = {}
+        for demo in ds:
+            try:
+                skills[demo.name] = demo.skill(model, g.d1, g.d2)
+            except CellError as e:
+                errors.append({"object": name, "demo": demo.name, "reason": f"demo_refused:{e.code}"})
+        ds = [d for d in ds if d.name in skills]
+        if args.samples:
+            draws = [(ds[i % len(ds)], i // len(ds)) for i in range(10 * args.samples)] if ds else []
+        else:
+            draws = [(d, k) for d in ds for k in range(args.placements)]
+        executed = 0
+        for demo, k in draws:
+            if args.samples and executed >= args.samples:
+                break
+            skill = skills[demo.name]
+            rec = _skill_record(demo, skill)
+            if True:
+                xy = [rng.uniform(*b.region_x), rng.uniform(*b.region_y)]
+                rest = picker.stable_pose(rng, xy)
+                true = picker.placed(rest, rng.uniform(-np.pi, np.pi), xy)
+                approach_base = true[:3, :3] @ skill.approach
+                off_down = float(np.degrees(np.arccos(np.clip(-approach_base[2], -1.0, 1.0))))
+                if off_down > b.max_approach_deg:
+                    skipped.append({"object": name, "demo": demo.name, "placement": k,
+                                    "approach_off_down_deg": round(off_down, 1)})
+                    continue
+                executed += 1
+                planned = _noisy(true, rng, noise_m, noise_rad)
+                base = {"object": name, "demo": demo.name, "placement": k, "approach_off_down_deg": round(off_down, 1),
+                        "object2base_true": true.tolist(), "object2base_planned": planned.tolist()}
+                lfd = None
+                for m in methods:
+                    if m in ("lfd", "m3"):
+                        if lfd is None:
+                            lfd = picker.pick(true, planned, rec)
+                        reason, held, grasp, plan_s, phys_s = lfd
+                    else:
+                        reason, held, grasp, plan_s, phys_s = picker.pick(true, planned, None)
+                    fb = bool(grasp.extra.get("region_fallback", False)) if grasp is not None else False
+                    if m == "m3" and reason is None and fb:
+                        reason = "off_region"
+                    samples.append({**base, "method": m, "success": reason is None, "reason": reason,
+                                    "region_fallback": fb, "held": None if held is None else held.to_dict(),
+                                    "grasp": None if grasp is None else
+                                    {"gripper2object": np.asarray(grasp.gripper2object).tolist(), "width": grasp.width},
+                                    "plan_s": round(plan_s, 3), "physics_s": round(phys_s, 3)})
+                done = [s for s in samples if s["object"] == name and s["demo"] == demo.name and s["placement"] == k]
+                print(f"{name:24s} {demo.name:34s} #{k:<2d} " + "  ".join(
+                    f"{s['method']}:{'ok' if s['success'] else s['reason']}" for s in done), flush=True)
+        print(f"{name}: {time.perf_counter() - t0:.0f} s", flush=True)
+    print()
+    for line in _table(samples, methods, "object"):
+        print(line)
+    print()
+    print("failure reasons per method:")
+    for m in methods:
+        c = Counter(s["reason"] for s in samples if s["method"] == m and not s["success"])
+        print(f"  {m:6s} " + (", ".join(f"{k} {v}" for k, v in c.most_common()) or "none"))
+    print(f"skipped (mapped approach > {b.max_approach_deg:.0f} deg from straight down): {len(skipped)}: "
+          + ", ".join(f"{s['object']}/{s['demo']}#{s['placement']}" for s in skipped[:50])
+          + (" ..." if len(skipped) > 50 else ""))
+    if errors:
+        print(f"demos refused: {len(errors)}: " + ", ".join(f"{e['object']}/{e['demo']} ({e['reason']})" for e in errors))
+    phys = [s["physics_s"] for s in samples if s["physics_s"] > 0]
+    plan = [s["plan_s"] for s in samples]
+    simt = [s["held"]["sim_time_s"] for s in samples if s["held"]]
+    if phys:
+        print(f"physics wall time per executed sample: median {np.median(phys):.2f} s, max {np.max(phys):.2f} s "
+              f"(simulated {np.median(simt):.1f} s: {np.median(simt) / np.median(phys):.1f}x real time); "
+              f"planning median {np.median(plan):.2f} s; total {time.perf_counter() - t_all:.0f} s")
+    summary = {m: {"samples": sum(s["method"] == m for s in samples),
+                   "success": sum(s["success"] for s in samples if s["method"] == m),
+                   "reasons": dict(Counter(s["reason"] for s in samples if s["method"] == m and not s["success"]))}
+               for m in methods}
+    out = {"args": {k: v for k, v in vars(args).items() if k != "func"}, "summary": summary,
+           "skipped": skipped, "demos_refused": errors, "samples": samples}
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(out, indent=1))
+    return 0
