@@ -16,11 +16,25 @@ random position of ``bench.region_x/y`` (``config/physics.yaml``). Per placement
    no joint limit; failures carry a reason code (``cell.physics.sim``, plus ``unreachable`` and
    ``plan_refused:<code>`` from planning).
 
-Methods (``--methods``): ``lfd`` = the product as it runs (LfD-ISF, the collision loop with its
-region fallback); ``m3`` = the same plans counted on the region only (a region-fallback grasp is
-a failure, reason ``off_region``); ``isf`` = the no-demonstration baseline through the same
-collision loop and trajectory stage. ``m1`` / ``m2`` (region only / approach only) are not
-implemented in this bench yet and are refused by name.
+Methods (``--methods``), Table 3 made honest; every method gets the same placements, the same
+noisy pose, the same table knowledge (starts and grasps must approach within
+``bench.max_approach_deg`` of straight down), the same collision loop (part + table, force
+closure required) and the same trajectory stage, and is judged by the same physics:
+
+- ``lfd``: the product as it runs (``PipelineCell.plan`` + ``escape``: LfD-ISF from the
+  demonstration, the collision loop with its region fallback) = "Method 3 + fallback";
+- ``m3``: the same plans, counted on the region only: a region-fallback grasp is a failure
+  (``off_region``). The headline Method 3;
+- ``m1``: region only: ISF-style guided starts (k-means centres x principal-axis orientations,
+  plus straight down) over the contact region's points, pads matched to the region, no approach
+  penalty; the approach comes from the sampling;
+- ``m2``: approach only: starts at the whole part's k-means centres with the demonstrated
+  approach and the closing axis along each principal direction across it; pads matched to the
+  whole part, approach penalty on, no grasp-point anchor, no region-derived axis or width;
+- ``isf``: no demonstration: guided starts over the whole part, pads matched to it.
+
+``m1``, ``m2`` and ``isf`` refine from their starts with ``plan_isf``'s acceptance rule and budget
+(``planner.yaml`` ``isf``).
 """
 
 from __future__ import annotations
@@ -32,15 +46,14 @@ from pathlib import Path
 
 import numpy as np
 
-IMPLEMENTED = ("lfd", "m3", "isf")
-KNOWN = ("lfd", "isf", "m1", "m2", "m3")
+KNOWN = ("lfd", "m3", "m1", "m2", "isf")
 
 
 def add_arguments(p) -> None:
     p.add_argument("--objects", required=True, help="folder of part meshes (object name = file stem)")
     p.add_argument("--demos", required=True, help="folder of demonstration JSON files (DexYCB or operator demos)")
     p.add_argument("--json", required=True, help="per-sample records and the summary are written here")
-    p.add_argument("--methods", default="lfd,m3,isf", help=f"comma-separated, of {','.join(KNOWN)}")
+    p.add_argument("--methods", default="lfd,m3,m1,m2,isf", help=f"comma-separated, of {','.join(KNOWN)}")
     p.add_argument("--placements", type=int, default=20, help="placements per demonstration")
     p.add_argument("--samples", type=int, default=0,
                    help="instead: this many executed (demo, placement) samples per object, demos cycled, "
@@ -114,10 +127,6 @@ def run(args) -> int:
     if bad:
         print(f"unknown methods {bad} (known: {', '.join(KNOWN)})")
         return 2
-    todo = [m for m in methods if m not in IMPLEMENTED]
-    if todo:
-        print(f"methods {todo} are not implemented in `cell bench pick` yet (implemented: {', '.join(IMPLEMENTED)})")
-        return 2
     if args.perception:
         print("--perception (rendered RGB-D frames through the localiser) is not implemented yet")
         return 2
@@ -183,7 +192,7 @@ def run(args) -> int:
                             lfd = picker.pick(true, planned, rec)
                         reason, held, grasp, plan_s, phys_s = lfd
                     else:
-                        reason, held, grasp, plan_s, phys_s = picker.pick(true, planned, None)
+                        reason, held, grasp, plan_s, phys_s = picker.pick_method(m, true, planned, skill)
                     fb = bool(grasp.extra.get("region_fallback", False)) if grasp is not None else False
                     if m == "m3" and reason is None and fb:
                         reason = "off_region"

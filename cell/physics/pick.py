@@ -87,6 +87,145 @@ class ServicePlanner:
         traj = self.cell.trajectory(loc, grasp, ctx)
         return grasp, traj
 
+    # --- Table 3's methods (cell bench pick --methods isf,m1,m2) ------------------------------
+    def _down_in_object(self, object2base: np.ndarray) -> np.ndarray:
+        """Straight down (base -z) in the object frame of the localised pose."""
+        return object2base[:3, :3].T @ np.array([0.0, 0.0, -1.0])
+
+    def guided_starts(self, points: np.ndarray, object2base: np.ndarray, max_approach_deg: float) -> list:
+        """ISF guided sampling (``cell.grasp.isf.isf_initial_poses``' scheme) over ``points``
+        (N, 3), knowing the table: k-means centres of the points, each with the six
+        principal-axis orientations plus straight down with the closing axis along each principal
+        axis; only the starts whose approach is within ``max_approach_deg`` of straight down are
+        kept (every method knows the table normal equally)."""
+        from scipy.cluster.vq import kmeans2
+
+        icfg = self.cell.planner_cfg.isf
+        rng = np.random.default_rng(icfg.seed)
+        k = min(icfg.clusters, len(points))
+        centres, _ = kmeans2(points, k, seed=rng, minit="++")
+        mu = points.mean(axis=0)
+        _, _, vt = np.linalg.svd(points - mu, full_matrices=False)
+        down = self._down_in_object(object2base)
+        cos_max = np.cos(np.radians(max_approach_deg))
+        poses = []
+        for c in centres:
+            frames = []
+            for iy in range(3):
+                for iz in range(3):
+                    if iz != iy:
+                        frames.append((vt[iy], vt[iz] * (1.0 if vt[iz] @ (mu - c) >= 0 else -1.0)))
+                y = vt[iy] - (vt[iy] @ down) * down
+                if np.linalg.norm(y) > 1e-6:
+                    frames.append((y / np.linalg.norm(y), down))
+            for y, z in frames:
+                if z @ down < cos_max:
+                    continue
+                pose = np.eye(4)
+                pose[:3, :3] = np.column_stack([np.cross(y, z), y, z])
+                pose[:3, 3] = c
+                poses.append(pose)
+        return [poses[i] for i in rng.permutation(len(poses))]
+
+    def _best_of(self, starts: list, skill, target, use_approach: bool, cfg, method: str):
+        """Refine from each start (``plan_isf``'s acceptance: converged, both pads in contact, in
+        the stroke, E_total <= accept) and return the first accepted or the best run."""
+        from cell.errors import PlanningFailed
+        from cell.grasp.isf import refine
+
+        g, icfg = self.gripper, cfg.isf
+        best, best_key = None, None
+        for pose in starts[: icfg.max_restarts]:
+            r = refine(self.model, g, pose, g.d_max, cfg, skill=skill, target_indices=target,
+                       use_approach=use_approach, method=method)
+            in_contact = min(r.contact_share) >= icfg.min_contact_share
+            key = (not in_contact, r.E_total_mm)
+            if best is None or key < best_key:
+                best, best_key = r, key
+            if r.converged and in_contact and g.d_min + 1e-6 < r.opening < g.d_max - 1e-6 \
+                    and r.E_total_mm <= icfg.accept_E_total_mm:
+                break
+        if best is None:
+            raise PlanningFailed(f"{method}: no start within reach of a top-mounted gripper")
+        return best
+
+    def _escape_and_move(self, object2base: np.ndarray, res, skill, target, use_approach: bool, cfg,
+                         method: str):
+        """The service's collision loop (part + table, force closure required) and trajectory
+        stage for a grasp planned outside ``PipelineCell.plan``."""
+        from cell.collision.minkowski import Floor
+        from cell.collision.planner import plan_collision_free
+        from cell.service.errors import GraspNotForceClosure
+        from cell.service.stages import Grasp
+
+        c = self.cell
+        loc = self.localisation(object2base)
+        scene = c.parts[self.model.name].collision
+        scene.floor = Floor(object2base[:3, :3].T @ np.array([0.0, 0.0, 1.0]), c.table_z - float(object2base[2, 3]),
+                            scene.cfg.floor.clearance)
+        kw = {} if target is None else {"target_indices": target}
+        safe = plan_collision_free(scene, cfg, res.gripper2object, res.opening, internal=False, skill=skill,
+                                   use_approach=use_approach, method=method, **kw)
+        fc = safe.force_closure
+        if c.grasp_cfg.require_force_closure and not fc.force_closure:
+            raise GraspNotForceClosure(f"the collision-free grasp is not in force closure ({fc.reason})",
+                                       reason=fc.reason)
+        r = safe.grasp
+        grasp = Grasp(r.gripper2object, r.opening, 1.0,
+                      extra={"method": method, "region_fallback": bool(safe.region_fallback)}, core=(r, skill))
+        return grasp, c.trajectory(loc, grasp, _ctx())
+
+    def plan_method(self, method: str, object2base: np.ndarray, skill, max_approach_deg: float):
+        """Table 3's honest methods on the localised pose (module docstring of cell.bench.pick):
+
+        - ``isf``: no demonstration; guided starts over the whole part, pads matched to it;
+        - ``m1``: region only; guided starts over the contact region, pads matched to it, no
+          approach penalty (the approach comes from the sampling);
+        - ``m2``: approach only; starts at the part's k-means centres with the demonstrated
+          approach, the closing axis along each principal direction across it; pads matched to
+          the whole part, approach penalty on, no grasp-point anchor, no region axis or width.
+        """
+        import dataclasses
+
+        from cell.grasp.skill import Skill
+
+        cfg = self.cell.planner_cfg
+        pts = self.model.points
+        every = np.arange(len(pts))
+        if method == "isf":
+            res = self._best_of(self.guided_starts(pts, object2base, max_approach_deg), None, None, False, cfg, "isf")
+            return self._escape_and_move(object2base, res, None, None, False, cfg, "isf")
+        if method == "m1":
+            region = pts[skill.contact_indices]
+            res = self._best_of(self.guided_starts(region, object2base, max_approach_deg), skill,
+                                skill.contact_indices, False, cfg, "lfd")
+            return self._escape_and_move(object2base, res, skill, None, False, cfg, "lfd")
+        if method == "m2":
+            from scipy.cluster.vq import kmeans2
+
+            cfg2 = dataclasses.replace(cfg, lfd=dataclasses.replace(cfg.lfd, anchor_weight=0.0))
+            only = Skill(approach=skill.approach, contact_indices=every, grasp_point=pts.mean(axis=0),
+                         kind="approach")
+            z = skill.approach
+            rng = np.random.default_rng(cfg.isf.seed)
+            centres, _ = kmeans2(pts, min(cfg.isf.clusters, len(pts)), seed=rng, minit="++")
+            _, _, vt = np.linalg.svd(pts - pts.mean(axis=0), full_matrices=False)
+            starts = []
+            for c in centres:
+                for v in vt:
+                    y = v - (v @ z) * z
+                    if np.linalg.norm(y) < 1e-6:
+                        continue
+                    y /= np.linalg.norm(y)
+                    pose = np.eye(4)
+                    pose[:3, :3] = np.column_stack([np.cross(y, z), y, z])
+                    pose[:3, 3] = c
+                    starts.append(pose)
+            starts = [starts[i] for i in rng.permutation(len(starts))]
+            res = self._best_of(starts, only, every, True, cfg2, "lfd")
+            return self._escape_and_move(object2base, res, only, every, True, cfg2, "lfd")
+        raise ValueError(f"unknown method {method!r}")
+
     def plan_isf(self, object2base: np.ndarray):
         """The ISF baseline (no demonstration) through the same collision loop (against the part
         and the table, force closure required) and the same trajectory stage."""
@@ -190,6 +329,17 @@ class PhysicsPicker:
         self.sim.place(object2base_true, traj.positions[0], self.gripper.d_max / 2)
         internal = bool(grasp.core[1].internal) if grasp.core and grasp.core[1] is not None else False
         return self.sim.run_pick(traj, grasp.width, internal=internal)
+
+    def pick_method(self, method: str, object2base_true: np.ndarray, object2base_planned: np.ndarray, skill):
+        """:meth:`ServicePlanner.plan_method` on the planned pose, executed on the truth."""
+        t0 = time.perf_counter()
+        try:
+            grasp, traj = self.planner.plan_method(method, object2base_planned, skill, self.cfg.bench.max_approach_deg)
+        except CellError as e:
+            return failure_code(e), None, None, time.perf_counter() - t0, 0.0
+        t1 = time.perf_counter()
+        held = self.execute(object2base_true, grasp, traj)
+        return held.reason, held, grasp, t1 - t0, time.perf_counter() - t1
 
     def pick(self, object2base_true: np.ndarray, object2base_planned: np.ndarray, skill_record: dict | None):
         """Plan on ``object2base_planned`` (``skill_record`` None = ISF), execute on the truth.
