@@ -157,3 +157,27 @@ def test_pinch_grazing_a_mug_rim_slips():
     assert r.reason == "slipped", r.to_dict()
     assert r.held and r.slip_deg > 10.0
     assert sims["off"].reason != "slipped"
+
+
+def test_physics_robot_runs_a_job_in_two_parts_and_reports_held(box_picker, box_plan):
+    """The execute-stage robot port on physics: the pipeline's two stream parts, state kept
+    between them, the ``held`` block after the rotation; without contacts the part is not held."""
+    from cell.physics.robot import PhysicsRobot
+    from cell.physics.sim import PickSimulator
+    from cell.service.pipeline import EXECUTE_SEGMENTS, POST_SEGMENTS, _part
+    from cell.service.stages import StageContext
+
+    grasp, traj = box_plan
+    reports = {}
+    for name, sim in (("on", PickSimulator(box_picker.sim.cell, box_picker.cfg, box_picker.gripper)),
+                      ("off", _no_contact(box_picker))):
+        robot = PhysicsRobot(sim, traj.positions[0])
+        robot.present(BOX_AT)
+        ctx = StageContext("t", lambda f, m: None)
+        first = robot.run(_part(traj, EXECUTE_SEGMENTS), ctx)
+        assert "held" not in first and first["backend"] == "physics"
+        reports[name] = robot.run(_part(traj, POST_SEGMENTS), ctx)
+        assert np.allclose(robot.joints(), traj.positions[-1], atol=2e-3)
+    held = reports["on"]["held"]
+    assert held["held"] and held["within_slip_limits"], held
+    assert not reports["off"]["held"]["held"]
