@@ -14,10 +14,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-pytest.importorskip("mujoco")
-
-from cell.builtin import MUG  # noqa: E402
-from cell.transforms import make_transform, rotation_from_rotvec  # noqa: E402
+from cell.builtin import MUG
+from cell.transforms import make_transform, rotation_from_rotvec
 
 TABLE_Z = -0.33
 BOX_AT = make_transform(rotation_from_rotvec([0.0, 0.0, 0.3]), [0.42, 0.02, TABLE_Z])  # upright: a rest pose

@@ -1,4 +1,15 @@
-"""``cell bench ablation``: paper Table 3 in simulation with a floor — Method 1 (contact region
+"""``cell bench ablation``: paper Table 3 in simulation with a floor, judged by the planner's own
+checks. Superseded as Table 3 by ``cell bench pick --methods m3,lfd,m1,m2,isf`` (issue 13), which
+judges every method by physics (held through the lift, the 90 deg turn and a 2 s hold) and
+removes what this bench decides by construction: its Method 3 contains Method 2 through the
+region fallback (reported here as ``success_on_region``; in ``bench pick`` the fallback is its own
+row, ``lfd``), its Method 2 keeps the grasp-point anchor, the region-derived closing axis and the
+region width (``bench pick`` ``m2`` has none of them), its Method 1 is spun about a closing axis
+taken from the region normals (``bench pick`` ``m1`` samples its approach ISF-style over the
+region), and its samples reuse 3 demonstrations with a 2 mm / 3 deg jitter (``bench pick`` draws
+independent (demo, placement) pairs). Kept for its planner-side diagnostics.
+
+Original description: paper Table 3 — Method 1 (contact region
 only), Method 2 (approach direction only), Method 3 (both), on external grasps (hand or operator
 demonstrations of ``--demos`` on the meshes of ``--objects``) and internal grasps (the parametric
 internal-grasp parts, optionally the real parts of ``--internal-objects``; Methods 1 and 3 only,
@@ -230,6 +241,7 @@ def run(args) -> int:
         r["method3_on_region_at_least_others"] = bool(all(r["method3"]["success_on_region"] >= o for o in others))
         ok.append(r["method3_at_least_others"])
         strict.append(r["method3_on_region_at_least_others"])
+    print("note: planner-judged figures; Table 3 proper is `cell bench pick --methods m3,lfd,m1,m2,isf` (physics-judged)")
     print(f"ablation: {len(records)} objects in {time.perf_counter() - t0:.0f} s; Method 3 >= Methods 1, 2 on "
           f"{sum(ok)}/{len(ok)} (on the region alone, without the fallback's grasps: {sum(strict)}/{len(strict)})")
     if args.json:

@@ -257,7 +257,10 @@ class PickSimulator:
                     out["arm_part"] = True
             elif (a in self._table and b in self._robot) or (b in self._table and a in self._robot):
                 self.mj.mj_contactForce(self.model, d, i, f6)
-                out["robot_table_n"] = max(out["robot_table_n"], abs(float(f6[0])))
+                if abs(float(f6[0])) > out["robot_table_n"]:
+                    out["robot_table_n"] = abs(float(f6[0]))
+                    out["robot_table_geom"] = self.mj.mj_id2name(self.model, self.mj.mjtObj.mjOBJ_GEOM,
+                                                                 b if a in self._table else a)
         return out
 
     # --- a pick -----------------------------------------------------------------------------
@@ -366,7 +369,7 @@ class PickSimulator:
             before_close = k + 1 <= close_k
             if cf["robot_table_n"] > ev.table_contact_force:
                 if not flags["robot_table"]:
-                    log.append(((k + 1) * traj.dt, f"robot on the table ({cf['robot_table_n']:.1f} N)"))
+                    log.append(((k + 1) * traj.dt, f"{cf.get('robot_table_geom')} on the table ({cf['robot_table_n']:.1f} N)"))
                 flags["robot_table"] = True
                 flags["robot_table_before_close" if before_close else "robot_table_after_close"] = True
             if before_close and cf["arm_part"]:
