@@ -107,6 +107,9 @@ evaluate:
   penetration_m: 0.003         # a contact deeper than this is flagged as penetration [m]
   joint_limit_slack: 0.01      # [rad] measured joints beyond the URDF limits by more than this fail the sample
   table_contact_force: 1.0     # [N] a robot-table contact above this is a hit (arm_collision)
+path_check:                    # arm-path collision check of a planned trajectory (cell.physics.pathcheck)
+  stride: 3                    # check every this many controller samples (24 ms at 8 ms)
+  part_table_tolerance: 0.005  # [m] a held part this far into the table is a collision (it starts resting on it, the localised pose is off by the pose noise)
 bench:                         # cell bench pick
   region_x: [0.36, 0.52]       # [m] placements: uniform x in the base frame ...
   region_y: [-0.12, 0.12]      # [m] ... and y

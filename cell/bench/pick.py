@@ -64,6 +64,10 @@ def add_arguments(p) -> None:
     p.add_argument("--only", default=None, help="comma-separated object names")
     p.add_argument("--max-objects", type=int, default=0, help="at most this many objects (0 = all)")
     p.add_argument("--max-demos", type=int, default=0, help="at most this many demos per object (0 = all)")
+    p.add_argument("--arm-check", action="store_true",
+                   help="plan the trajectory with the arm-path collision check (cell.physics.pathcheck): "
+                        "rotation senses that sweep the arm or the held part through the table are dropped, "
+                        "all colliding = plan_refused:arm_path_collision")
     p.add_argument("--seed", type=int, default=0)
 
 
@@ -151,7 +155,7 @@ def run(args) -> int:
         t0 = time.perf_counter()
         mesh = trimesh.load(objects / f"{name}.ply", force="mesh")
         model = load_object(objects / f"{name}.ply", name=name)
-        picker = PhysicsPicker(name, mesh, model, table_z, cfg)
+        picker = PhysicsPicker(name, mesh, model, table_z, cfg, arm_check=args.arm_check)
         g = picker.gripper
         ds = by_obj[name][: args.max_demos] if args.max_demos else by_obj[name]
         skills = {}

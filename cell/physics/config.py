@@ -111,6 +111,12 @@ class EvaluateConfig:
 
 
 @dataclass(frozen=True)
+class PathCheckConfig:
+    stride: int
+    part_table_tolerance: float
+
+
+@dataclass(frozen=True)
 class BenchConfig:
     """``cell bench pick``: where the parts are placed and which demos are reachable."""
 
@@ -131,6 +137,7 @@ class PhysicsConfig:
     solver: SolverConfig
     settle: SettleConfig
     evaluate: EvaluateConfig
+    path_check: PathCheckConfig
     bench: BenchConfig
 
     def __post_init__(self):

@@ -72,6 +72,18 @@ class ServicePlanner:
                           ccfg.sim.dt, ccfg.localise, ccfg.grasp)
         self.model = model
         self.gripper = self.cell.gripper
+        # (PickSimulator, PathCheckConfig): plan the trajectory with the arm-path check
+        # (cell.physics.pathcheck); None: the service's trajectory stage as it is
+        self.path_check = None
+
+    def _trajectory(self, loc, grasp):
+        if self.path_check is None:
+            return self.cell.trajectory(loc, grasp, _ctx())
+        from .pathcheck import checked_grasp_motion
+
+        sim, pc = self.path_check
+        traj, _ = checked_grasp_motion(self, sim, loc, grasp, pc.stride, pc.part_table_tolerance)
+        return traj
 
     def localisation(self, object2base: np.ndarray):
         from cell.service.stages import Localisation
@@ -84,8 +96,7 @@ class ServicePlanner:
         loc = self.localisation(object2base)
         grasp = self.cell.plan(loc, skill_record, ctx)
         grasp = self.cell.escape(loc, grasp, ctx)
-        traj = self.cell.trajectory(loc, grasp, ctx)
-        return grasp, traj
+        return grasp, self._trajectory(loc, grasp)
 
     # --- Table 3's methods (cell bench pick --methods isf,m1,m2) ------------------------------
     def _down_in_object(self, object2base: np.ndarray) -> np.ndarray:
@@ -173,7 +184,7 @@ class ServicePlanner:
         r = safe.grasp
         grasp = Grasp(r.gripper2object, r.opening, 1.0,
                       extra={"method": method, "region_fallback": bool(safe.region_fallback)}, core=(r, skill))
-        return grasp, c.trajectory(loc, grasp, _ctx())
+        return grasp, self._trajectory(loc, grasp)
 
     def plan_method(self, method: str, object2base: np.ndarray, skill, max_approach_deg: float):
         """Table 3's honest methods on the localised pose (module docstring of cell.bench.pick):
@@ -252,7 +263,7 @@ class ServicePlanner:
         r = safe.grasp
         grasp = Grasp(r.gripper2object, r.opening, 1.0, extra={"method": "isf", "region_fallback": False},
                       core=(r, None))
-        return grasp, c.trajectory(loc, grasp, ctx)
+        return grasp, self._trajectory(loc, grasp)
 
 
 def failure_code(e: Exception) -> str:
@@ -300,7 +311,8 @@ class PhysicsPicker:
     cfg : PhysicsConfig, optional
     """
 
-    def __init__(self, name: str, mesh, model, table_z: float, cfg: PhysicsConfig | None = None):
+    def __init__(self, name: str, mesh, model, table_z: float, cfg: PhysicsConfig | None = None,
+                 arm_check: bool = False):
         from cell.motion.trajectory import load_motion_config
 
         self.cfg = cfg or load_physics_config()
@@ -310,6 +322,8 @@ class PhysicsPicker:
         self.spec = part_spec(name, mesh, self.cfg)
         self.sim = PickSimulator(build_cell_model(self.cfg, self.gripper, table_z, self.spec), self.cfg, self.gripper)
         self.table_z = float(table_z)
+        if arm_check:
+            self.planner.path_check = (self.sim, self.cfg.path_check)
 
     def stable_pose(self, rng: np.random.Generator, xy) -> np.ndarray:
         """A rest pose of the part from a random orientation (settled in physics)."""

@@ -1,0 +1,79 @@
+"""Arm-path collision check (issue 13): a held part that the post-grasp rotation would sweep
+through the table is re-planned with another rotation, or the job is refused by name before any
+motion."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from cell.transforms import make_transform
+
+TABLE_Z = -0.33
+BAR = (0.300, 0.030, 0.030)  # [m] a bar lying along its x
+
+
+@pytest.fixture(scope="module")
+def bar():
+    import trimesh
+
+    from cell.config import load_dataclass
+    from cell.model.object import ObjectModel, ObjectSamplingConfig
+    from cell.physics.pick import PhysicsPicker
+
+    mesh = trimesh.creation.box(BAR)
+    mesh.apply_translation([0.0, 0.0, BAR[2] / 2])
+    model = ObjectModel.from_trimesh(mesh, "bar", load_dataclass(ObjectSamplingConfig, "planner.yaml", "object_sampling"))
+    picker = PhysicsPicker("bar", mesh, model, TABLE_Z)
+    at = make_transform(np.eye(3), [0.45, 0.0, TABLE_Z])
+    # pinch across the bar's middle from above, the bar along the gripper x
+    g2o = make_transform(np.column_stack([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]]), [0.0, 0.0, 0.020])
+    return picker, at, g2o
+
+
+def _grasp(g2o):
+    from cell.service.stages import Grasp
+
+    return Grasp(g2o, BAR[1], 1.0)
+
+
+def test_rotation_through_the_table_is_refused_before_motion(bar):
+    from cell.physics.pathcheck import ArmPathCollision, checked_grasp_motion, first_collision
+
+    picker, at, g2o = bar
+    planner, pc = picker.planner, picker.cfg.path_check
+    loc = planner.localisation(at)
+    mc = planner.cell.motion_cfg
+    # only rotations about the closing axis: either sense swings a bar end 150 mm down from 115 mm up
+    planner.cell.motion_cfg = dataclasses.replace(mc, grasp=dataclasses.replace(mc.grasp, post_rotation_candidates=("+y", "-y")))
+    try:
+        unchecked = planner.cell.trajectory(loc, _grasp(g2o), __import__("cell.physics.pick", fromlist=["_ctx"])._ctx())
+        hit = first_collision(picker.sim, unchecked, at, g2o, BAR[1], pc.stride, pc.part_table_tolerance)
+        assert hit is not None and hit["segment"] == "rotate" and "table" in hit["pair"]
+        with pytest.raises(ArmPathCollision) as e:
+            checked_grasp_motion(planner, picker.sim, loc, _grasp(g2o), pc.stride, pc.part_table_tolerance)
+        assert e.value.code == "arm_path_collision"
+        assert len(e.value.detail["candidates"]) == 2
+    finally:
+        planner.cell.motion_cfg = mc
+    # and the sweep is real: executed in physics, the bar hits the table and turns in the gripper
+    picker.sim.place(at, unchecked.positions[0], picker.gripper.d_max / 2)
+    r = picker.sim.run_pick(unchecked, BAR[1])
+    assert not r.success
+
+
+def test_rotation_about_the_bar_axis_is_chosen_and_holds(bar):
+    from cell.physics.pathcheck import checked_grasp_motion, first_collision
+
+    picker, at, g2o = bar
+    planner, pc = picker.planner, picker.cfg.path_check
+    loc = planner.localisation(at)
+    traj, hits = checked_grasp_motion(planner, picker.sim, loc, _grasp(g2o), pc.stride, pc.part_table_tolerance)
+    assert first_collision(picker.sim, traj, at, g2o, BAR[1], pc.stride, pc.part_table_tolerance) is None
+    # every rejected candidate was a collision or unplannable, and it reported where
+    assert all("pair" in h or "error" in h for h in hits)
+    picker.sim.place(at, traj.positions[0], picker.gripper.d_max / 2)
+    r = picker.sim.run_pick(traj, BAR[1])
+    assert r.success, r.to_dict()
