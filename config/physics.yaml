@@ -39,7 +39,10 @@ table:
   center_xy: [0.4, 0.0]        # [m] in the robot base frame; its top is the cell's table_z
   friction: [0.5, 0.0005, 0.0001]
 part:
-  friction: [0.6, 0.0005, 0.0001] # the part's own surface (MuJoCo uses the max of each coefficient over a contact pair)
+  # the part's own surface (MuJoCo uses the max of each coefficient over a contact pair); rolling
+  # 1 mm: with 0.1 mm a can dropped on its side was still rolling after 4 s
+  friction: [0.6, 0.0005, 0.001]
+  contact_dim: 6               # sliding + torsional + rolling friction (a can on its side must stop rolling)
   density: 500.0               # [kg/m^3] stated density for parts with no known mass (plastic/wood-like, hollow parts included)
   # Published masses [kg] (YCB object set, Calli et al. 2015, Table 1 / ycb-benchmarks.org).
   masses:

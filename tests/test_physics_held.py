@@ -2,8 +2,8 @@
 
 Three tiny scenes on the LR Mate 200iD model with the SMC gripper, each a few seconds of
 simulated time: a box pinched flat by the planner's grasp is held; the same grasp turned so one
-pad misses the box drops it on the lift; a pinch that only grazes a mug's rim lets the mug turn
-in the gripper (slipped). Each outcome is also run with MuJoCo's contacts disabled, and must then
+pad misses the box drops it on the lift; a pinch that only catches the top of a mug's rim lets
+the mug turn and slide in the gripper during the rotation (slipped). Each outcome is also run with MuJoCo's contacts disabled, and must then
 come out differently: the verdicts come from the contact dynamics, not from the geometry alone.
 """
 
@@ -137,23 +137,28 @@ def test_pinch_grazing_a_mug_rim_slips():
     from cell.physics.sim import PickSimulator
 
     cfg, g = load_physics_config(), load_gripper()
-    q0 = np.asarray(load_motion_config().home_joints, float)
+    mc = load_motion_config()
+    # the paper's 90 deg turn about the closing axis: the mug's weight twists it about the line
+    # through the two rim contacts
+    mc = dataclasses.replace(mc, grasp=dataclasses.replace(mc.grasp, post_rotation_candidates=("+y", "-y")))
+    q0 = np.asarray(mc.home_joints, float)
     spec = _mug_spec(cfg)
     at = make_transform(np.eye(3), [0.45, 0.0, TABLE_Z])
-    # closing axis radial across the wall at the rim, the pads overlapping the wall by 10 mm of
-    # their 20 mm length: a force-closed two-contact pinch in the planner's terms
-    rw = MUG["radius"] - MUG["wall"] / 2
-    tcp = make_transform(np.column_stack([[0, 1, 0], [1, 0, 0], [0, 0, -1.0]]),
-                         [at[0, 3] - rw, 0.0, TABLE_Z + MUG["height"] + g.config.pad.length / 2 - 0.010])
-    traj = plan_grasp_motion(tcp, q0, g.gripper2flange)
+    # closing across the mug's diameter from above, the pads catching only the top 12 mm of the
+    # wall (of their 20 mm): force-closed in the planner's two-contact terms. Measured over the
+    # overlap (300 g mug): 4-8 mm the mug drops, 10-16 mm it turns and slides in the pads
+    # (slipped, 13-50 mm).
+    tcp = make_transform(np.column_stack([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]]),
+                         [at[0, 3], 0.0, TABLE_Z + MUG["height"] + g.config.pad.length / 2 - 0.012])
+    traj = plan_grasp_motion(tcp, q0, g.gripper2flange, config=mc)
     sims = {}
     for name, c in (("on", cfg), ("off", dataclasses.replace(cfg, solver=dataclasses.replace(cfg.solver, disable=("contact",))))):
         sim = PickSimulator(build_cell_model(c, g, TABLE_Z, spec), c, g)
         sim.place(at, traj.positions[0], g.d_max / 2)
-        sims[name] = sim.run_pick(traj, MUG["wall"])
+        sims[name] = sim.run_pick(traj, 2 * MUG["radius"])
     r = sims["on"]
     assert r.reason == "slipped", r.to_dict()
-    assert r.held and r.slip_deg > 10.0
+    assert r.held and r.held_after_lift and (r.slip_m > 0.010 or r.slip_deg > 10.0)
     assert sims["off"].reason != "slipped"
 
 

@@ -125,6 +125,7 @@ def run(args) -> int:
     from cell.model.object import load_object
     from cell.physics.config import load_physics_config
     from cell.physics.pick import PhysicsPicker
+    from cell.physics.sim import PartNotAtRest
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     bad = [m for m in methods if m not in KNOWN]
@@ -177,7 +178,11 @@ def run(args) -> int:
             rec = _skill_record(demo, skill)
             if True:
                 xy = [rng.uniform(*b.region_x), rng.uniform(*b.region_y)]
-                rest = picker.stable_pose(rng, xy)
+                try:
+                    rest = picker.stable_pose(rng, xy)
+                except PartNotAtRest as e:
+                    skipped.append({"object": name, "demo": demo.name, "placement": k, "reason": e.code})
+                    continue
                 true = picker.placed(rest, rng.uniform(-np.pi, np.pi), xy)
                 approach_base = true[:3, :3] @ skill.approach
                 off_down = float(np.degrees(np.arccos(np.clip(-approach_base[2], -1.0, 1.0))))
@@ -217,9 +222,14 @@ def run(args) -> int:
     for m in methods:
         c = Counter(s["reason"] for s in samples if s["method"] == m and not s["success"])
         print(f"  {m:6s} " + (", ".join(f"{k} {v}" for k, v in c.most_common()) or "none"))
-    print(f"skipped (mapped approach > {b.max_approach_deg:.0f} deg from straight down): {len(skipped)}: "
-          + ", ".join(f"{s['object']}/{s['demo']}#{s['placement']}" for s in skipped[:50])
-          + (" ..." if len(skipped) > 50 else ""))
+    far = [s for s in skipped if "reason" not in s]
+    print(f"skipped (mapped approach > {b.max_approach_deg:.0f} deg from straight down): {len(far)}: "
+          + ", ".join(f"{s['object']}/{s['demo']}#{s['placement']}" for s in far[:50])
+          + (" ..." if len(far) > 50 else ""))
+    restless = [s for s in skipped if "reason" in s]
+    if restless:
+        print(f"skipped (part never came to rest): {len(restless)}: "
+              + ", ".join(f"{s['object']}/{s['demo']}#{s['placement']}" for s in restless))
     if errors:
         print(f"demos refused: {len(errors)}: " + ", ".join(f"{e['object']}/{e['demo']} ({e['reason']})" for e in errors))
     phys = [s["physics_s"] for s in samples if s["physics_s"] > 0]

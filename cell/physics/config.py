@@ -50,6 +50,7 @@ class TablePhysicsConfig:
 @dataclass(frozen=True)
 class PartPhysicsConfig:
     friction: tuple[float, float, float]
+    contact_dim: int
     density: float
     masses: dict[str, float]
 

@@ -250,11 +250,11 @@ def build_xml(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None
                 raise ConfigError("physics.gripper.pad_thickness must be below half the finger thickness")
             out.append(f'<geom name="robot/{name}" type="box" size="{gc.finger.width / 2} {body_t / 2} {gc.finger.length / 2}" '
                        f'pos="0 {sgn * (pt + body_t / 2)} {fz}" mass="{g.finger_mass * 0.8}" '
-                       f'friction="{_f(g.finger_friction)}" {robot_col}/>')
+                       f'friction="{_f(g.finger_friction)}" condim="{g.contact_dim}" priority="1" {robot_col}/>')
             for side, y in (("in", pt / 2), ("out", th - pt / 2)):
                 out.append(f'<geom name="robot/{name}_pad_{side}" type="box" size="{gc.pad.width / 2} {pt / 2} {gc.pad.length / 2}" '
                            f'pos="0 {sgn * y} 0" mass="{g.finger_mass * 0.1}" friction="{_f(g.pad_friction)}" '
-                           f'condim="{g.contact_dim}" {robot_col}/>')
+                           f'condim="{g.contact_dim}" priority="1" {robot_col}/>')
             out.append("</body>")
         out.append("</body>")
 
@@ -264,7 +264,7 @@ def build_xml(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None
         out.append(f'<body name="part" pos="0 0 {table_z + 0.5}"><freejoint name="part"/>')
         for i in range(len(part.hulls)):
             out.append(f'<geom name="part/{i}" type="mesh" mesh="part_{i}" density="{rho:.9g}" '
-                       f'friction="{_f(cfg.part.friction)}" contype="{PART}" conaffinity="{ENV | ROBOT}"/>')
+                       f'friction="{_f(cfg.part.friction)}" condim="{cfg.part.contact_dim}" contype="{PART}" conaffinity="{ENV | ROBOT}"/>')
         out.append("</body>")
     out.append("</worldbody>")
     out.append('<equality><joint joint1="finger1" joint2="finger2" polycoef="0 1 0 0 0"/></equality>')
