@@ -14,8 +14,6 @@ trajectory in physics (:class:`cell.physics.sim.PickSimulator`) on the true pose
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
-
 import numpy as np
 
 from cell.errors import CellError
@@ -270,31 +268,6 @@ def failure_code(e: Exception) -> str:
     """A planning error as a bench reason: ``unreachable`` or ``plan_refused:<code>``."""
     code = getattr(e, "code", type(e).__name__)
     return "unreachable" if code in UNREACHABLE_CODES else f"plan_refused:{code}"
-
-
-@dataclass
-class PickSample:
-    """One (demo, placement) sample: where the part lay, what was planned, what physics said."""
-
-    object: str
-    demo: str
-    method: str
-    placement: int
-    object2base_true: list
-    object2base_planned: list
-    success: bool
-    reason: str | None
-    held: dict | None = None
-    grasp: dict | None = None
-    plan_s: float = 0.0
-    physics_s: float = 0.0
-    extra: dict = field(default_factory=dict)
-
-    def to_dict(self) -> dict:
-        return {"object": self.object, "demo": self.demo, "method": self.method, "placement": self.placement,
-                "success": self.success, "reason": self.reason, "held": self.held, "grasp": self.grasp,
-                "object2base_true": self.object2base_true, "object2base_planned": self.object2base_planned,
-                "plan_s": round(self.plan_s, 3), "physics_s": round(self.physics_s, 3), **self.extra}
 
 
 class PhysicsPicker:
