@@ -100,6 +100,7 @@ settle:
   rest_speed: 0.002            # [m/s] and [rad/s]: at rest below this ...
   rest_time: 0.3               # [s] ... for this long
   attempts: 4                  # random orientations tried before the part counts as never at rest
+  place_time: 0.1              # [s] settling after a rest pose is put at a placement (contacts established)
 evaluate:
   hold_time: 2.0               # [s] hold after the 90 deg rotation
   slip_max_m: 0.010            # success: slip relative to the gripper at most this ...

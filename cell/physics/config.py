@@ -96,6 +96,7 @@ class SettleConfig:
     rest_speed: float
     rest_time: float
     attempts: int
+    place_time: float
 
 
 @dataclass(frozen=True)

@@ -210,20 +210,24 @@ class PickSimulator:
                 still = still + 1 if (lin < s.rest_speed and ang < s.rest_speed) else 0
                 if still >= n_rest:
                     pose = self.object2base()
-                    if pose[2, 3] > self.cell.table_z - 0.05:  # on the table, not fallen off it
+                    if self._on_table():  # at rest on the table, not on the floor beside it
                         self.rest_object2base = pose
                         return pose
                     break
         raise PartNotAtRest(f"part '{self.cell.part.name}' did not come to rest on the table within "
                             f"{s.max_time} s from {s.attempts} random orientations")
 
-    def place(self, object2base: np.ndarray, q_arm: np.ndarray, half_opening: float,
-              settle_s: float = 0.1) -> np.ndarray:
-        """Arm at ``q_arm``, the part at a rest pose ``object2base``, a short settle so the
-        contacts with the table are established. Returns the part's pose after it."""
+    def _on_table(self) -> bool:
+        """The part touches the table (not fallen past its edge)."""
+        self.mj.mj_forward(self.model, self.data)
+        return bool(self._contacts()["part_table"])
+
+    def place(self, object2base: np.ndarray, q_arm: np.ndarray, half_opening: float) -> np.ndarray:
+        """Arm at ``q_arm``, the part at a rest pose ``object2base``, ``settle.place_time`` of
+        settling so the contacts with the table are established. Returns the part's pose after it."""
         self.reset(q_arm, half_opening)
         self.set_part(object2base)
-        for _ in range(self._steps(settle_s)):
+        for _ in range(self._steps(self.cfg.settle.place_time)):
             self.mj.mj_step(self.model, self.data)
         self.rest_object2base = self.object2base()
         return self.rest_object2base
