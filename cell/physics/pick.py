@@ -1,0 +1,348 @@
+"""A pick planned by the service's own code and executed in the physics cell.
+
+:class:`ServicePlanner` is :class:`cell.service.pipeline.PipelineCell` (the stages the cell
+runs for a job: ``plan`` = LfD-ISF, ``escape`` = the Fig. 1 collision loop with force closure,
+``trajectory`` = ``plan_grasp_motion`` + ``check_trajectory``) without a camera: the localised
+pose is handed in (the true placement with noise, or a localiser's answer). It only adds a way
+to hand in a :class:`~cell.grasp.skill.Skill` that the service's skill records cannot express (an
+operator's painted region) and the ISF baseline (no demonstration).
+
+:class:`PhysicsPicker` settles a part, places it, plans on the (noisy) pose and runs the planned
+trajectory in physics (:class:`cell.physics.sim.PickSimulator`) on the true pose.
+"""
+
+from __future__ import annotations
+
+import time
+import numpy as np
+
+from cell.errors import CellError
+from cell.transforms import make_transform, rotation_from_rotvec
+
+from .config import PhysicsConfig, load_physics_config
+from .model import build_cell_model, part_spec
+from .sim import HeldResult, PickSimulator
+
+UNREACHABLE_CODES = ("unreachable_pose", "cartesian_path_infeasible")
+
+
+class _Home:
+    """The execute-stage robot port as far as planning needs it: the arm's current joints."""
+
+    def __init__(self, q):
+        self._q = np.asarray(q, float)
+
+    def joints(self) -> np.ndarray:
+        return self._q.copy()
+
+
+def _ctx():
+    from cell.service.stages import StageContext
+
+    return StageContext("bench", lambda f, m: None)
+
+
+class ServicePlanner:
+    """The service's plan / escape / trajectory stages for one part (no camera, no robot).
+
+    Parameters
+    ----------
+    model : cell.model.object.ObjectModel
+    table_z : float
+        Table top in the base frame [m].
+    q_home : array-like, shape (6,)
+        The arm's joints at the start of every job [rad].
+    """
+
+    def __init__(self, model, table_z: float, q_home):
+        from cell.service.config import load_cell_config
+        from cell.service.pipeline import PipelineCell
+
+        ccfg = load_cell_config()
+
+        class _Cell(PipelineCell):
+            def skill(self, rec):
+                # a prebuilt Skill (painted region of an operator demo) passes through
+                return rec["_skill"] if "_skill" in rec else super().skill(rec)
+
+        nominal = make_transform(np.eye(3), [0.0, 0.0, table_z])
+        self.cell = _Cell(None, _Home(q_home), [model], np.eye(4), table_z, {model.name: nominal},
+                          ccfg.sim.dt, ccfg.localise, ccfg.grasp)
+        self.model = model
+        self.gripper = self.cell.gripper
+        # (PickSimulator, PathCheckConfig): plan the trajectory with the arm-path check
+        # (cell.physics.pathcheck); None: the service's trajectory stage as it is
+        self.path_check = None
+
+    def _trajectory(self, loc, grasp):
+        if self.path_check is None:
+            return self.cell.trajectory(loc, grasp, _ctx())
+        from .pathcheck import checked_grasp_motion
+
+        sim, pc = self.path_check
+        traj, _ = checked_grasp_motion(self, sim, loc, grasp, pc.stride, pc.part_table_tolerance)
+        return traj
+
+    def localisation(self, object2base: np.ndarray):
+        from cell.service.stages import Localisation
+
+        return Localisation(self.model.name, np.asarray(object2base, float), 0.0, 0, self.model)
+
+    def plan(self, object2base: np.ndarray, skill_record: dict):
+        """plan -> escape -> trajectory as the service runs them. Returns (Grasp, trajectory)."""
+        ctx = _ctx()
+        loc = self.localisation(object2base)
+        grasp = self.cell.plan(loc, skill_record, ctx)
+        grasp = self.cell.escape(loc, grasp, ctx)
+        return grasp, self._trajectory(loc, grasp)
+
+    # --- Table 3's methods (cell bench pick --methods isf,m1,m2) ------------------------------
+    def _down_in_object(self, object2base: np.ndarray) -> np.ndarray:
+        """Straight down (base -z) in the object frame of the localised pose."""
+        return object2base[:3, :3].T @ np.array([0.0, 0.0, -1.0])
+
+    def guided_starts(self, points: np.ndarray, object2base: np.ndarray, max_approach_deg: float) -> list:
+        """ISF guided sampling (``cell.grasp.isf.isf_initial_poses``' scheme) over ``points``
+        (N, 3), knowing the table: k-means centres of the points, each with the six
+        principal-axis orientations plus straight down with the closing axis along each principal
+        axis; only the starts whose approach is within ``max_approach_deg`` of straight down are
+        kept (every method knows the table normal equally)."""
+        from scipy.cluster.vq import kmeans2
+
+        icfg = self.cell.planner_cfg.isf
+        rng = np.random.default_rng(icfg.seed)
+        k = min(icfg.clusters, len(points))
+        centres, _ = kmeans2(points, k, seed=rng, minit="++")
+        mu = points.mean(axis=0)
+        _, _, vt = np.linalg.svd(points - mu, full_matrices=False)
+        down = self._down_in_object(object2base)
+        cos_max = np.cos(np.radians(max_approach_deg))
+        poses = []
+        for c in centres:
+            frames = []
+            for iy in range(3):
+                for iz in range(3):
+                    if iz != iy:
+                        frames.append((vt[iy], vt[iz] * (1.0 if vt[iz] @ (mu - c) >= 0 else -1.0)))
+                y = vt[iy] - (vt[iy] @ down) * down
+                if np.linalg.norm(y) > 1e-6:
+                    frames.append((y / np.linalg.norm(y), down))
+            for y, z in frames:
+                if z @ down < cos_max:
+                    continue
+                pose = np.eye(4)
+                pose[:3, :3] = np.column_stack([np.cross(y, z), y, z])
+                pose[:3, 3] = c
+                poses.append(pose)
+        return [poses[i] for i in rng.permutation(len(poses))]
+
+    def _best_of(self, starts: list, skill, target, use_approach: bool, cfg, method: str):
+        """Refine from each start (``plan_isf``'s acceptance: converged, both pads in contact, in
+        the stroke, E_total <= accept) and return the first accepted or the best run."""
+        from cell.errors import PlanningFailed
+        from cell.grasp.isf import refine
+
+        g, icfg = self.gripper, cfg.isf
+        best, best_key = None, None
+        for pose in starts[: icfg.max_restarts]:
+            r = refine(self.model, g, pose, g.d_max, cfg, skill=skill, target_indices=target,
+                       use_approach=use_approach, method=method)
+            in_contact = min(r.contact_share) >= icfg.min_contact_share
+            key = (not in_contact, r.E_total_mm)
+            if best is None or key < best_key:
+                best, best_key = r, key
+            if r.converged and in_contact and g.d_min + 1e-6 < r.opening < g.d_max - 1e-6 \
+                    and r.E_total_mm <= icfg.accept_E_total_mm:
+                break
+        if best is None:
+            raise PlanningFailed(f"{method}: no start within reach of a top-mounted gripper")
+        return best
+
+    def _escape_and_move(self, object2base: np.ndarray, res, skill, target, use_approach: bool, cfg,
+                         method: str):
+        """The service's collision loop (part + table, force closure required) and trajectory
+        stage for a grasp planned outside ``PipelineCell.plan``."""
+        from cell.collision.minkowski import Floor
+        from cell.collision.planner import plan_collision_free
+        from cell.service.errors import GraspNotForceClosure
+        from cell.service.stages import Grasp
+
+        c = self.cell
+        loc = self.localisation(object2base)
+        scene = c.parts[self.model.name].collision
+        scene.floor = Floor(object2base[:3, :3].T @ np.array([0.0, 0.0, 1.0]), c.table_z - float(object2base[2, 3]),
+                            scene.cfg.floor.clearance)
+        kw = {} if target is None else {"target_indices": target}
+        safe = plan_collision_free(scene, cfg, res.gripper2object, res.opening, internal=False, skill=skill,
+                                   use_approach=use_approach, method=method, **kw)
+        fc = safe.force_closure
+        if c.grasp_cfg.require_force_closure and not fc.force_closure:
+            raise GraspNotForceClosure(f"the collision-free grasp is not in force closure ({fc.reason})",
+                                       reason=fc.reason)
+        r = safe.grasp
+        grasp = Grasp(r.gripper2object, r.opening, 1.0,
+                      extra={"method": method, "region_fallback": bool(safe.region_fallback)}, core=(r, skill))
+        return grasp, self._trajectory(loc, grasp)
+
+    def plan_method(self, method: str, object2base: np.ndarray, skill, max_approach_deg: float):
+        """Table 3's honest methods on the localised pose (module docstring of cell.bench.pick):
+
+        - ``isf``: no demonstration; guided starts over the whole part, pads matched to it;
+        - ``m1``: region only; guided starts over the contact region, pads matched to it, no
+          approach penalty (the approach comes from the sampling);
+        - ``m2``: approach only; starts at the part's k-means centres with the demonstrated
+          approach, the closing axis along each principal direction across it; pads matched to
+          the whole part, approach penalty on, no grasp-point anchor, no region axis or width.
+        """
+        import dataclasses
+
+        from cell.grasp.skill import Skill
+
+        cfg = self.cell.planner_cfg
+        pts = self.model.points
+        every = np.arange(len(pts))
+        if method == "isf":
+            res = self._best_of(self.guided_starts(pts, object2base, max_approach_deg), None, None, False, cfg, "isf")
+            return self._escape_and_move(object2base, res, None, None, False, cfg, "isf")
+        if method == "m1":
+            region = pts[skill.contact_indices]
+            res = self._best_of(self.guided_starts(region, object2base, max_approach_deg), skill,
+                                skill.contact_indices, False, cfg, "lfd")
+            return self._escape_and_move(object2base, res, skill, None, False, cfg, "lfd")
+        if method == "m2":
+            from scipy.cluster.vq import kmeans2
+
+            cfg2 = dataclasses.replace(cfg, lfd=dataclasses.replace(cfg.lfd, anchor_weight=0.0))
+            only = Skill(approach=skill.approach, contact_indices=every, grasp_point=pts.mean(axis=0),
+                         kind="approach")
+            z = skill.approach
+            rng = np.random.default_rng(cfg.isf.seed)
+            centres, _ = kmeans2(pts, min(cfg.isf.clusters, len(pts)), seed=rng, minit="++")
+            _, _, vt = np.linalg.svd(pts - pts.mean(axis=0), full_matrices=False)
+            starts = []
+            for c in centres:
+                for v in vt:
+                    y = v - (v @ z) * z
+                    if np.linalg.norm(y) < 1e-6:
+                        continue
+                    y /= np.linalg.norm(y)
+                    pose = np.eye(4)
+                    pose[:3, :3] = np.column_stack([np.cross(y, z), y, z])
+                    pose[:3, 3] = c
+                    starts.append(pose)
+            starts = [starts[i] for i in rng.permutation(len(starts))]
+            res = self._best_of(starts, only, every, True, cfg2, "lfd")
+            return self._escape_and_move(object2base, res, only, every, True, cfg2, "lfd")
+        raise ValueError(f"unknown method {method!r}")
+
+    def plan_isf(self, object2base: np.ndarray):
+        """The ISF baseline (no demonstration) through the same collision loop (against the part
+        and the table, force closure required) and the same trajectory stage."""
+        from cell.collision.minkowski import Floor
+        from cell.collision.planner import plan_collision_free
+        from cell.grasp.isf import plan_isf
+        from cell.service.errors import GraspNotForceClosure
+        from cell.service.stages import Grasp
+
+        ctx = _ctx()
+        loc = self.localisation(object2base)
+        c = self.cell
+        scene = c.parts[self.model.name].collision
+        o2b = loc.object2base
+        scene.floor = Floor(o2b[:3, :3].T @ np.array([0.0, 0.0, 1.0]), c.table_z - float(o2b[2, 3]),
+                            scene.cfg.floor.clearance)
+        res = plan_isf(self.model, self.gripper, c.planner_cfg)
+        safe = plan_collision_free(scene, c.planner_cfg, res.gripper2object, res.opening, internal=False,
+                                   skill=None, use_approach=False, method="isf")
+        fc = safe.force_closure
+        if c.grasp_cfg.require_force_closure and not fc.force_closure:
+            raise GraspNotForceClosure(f"the collision-free grasp is not in force closure ({fc.reason})",
+                                       reason=fc.reason)
+        r = safe.grasp
+        grasp = Grasp(r.gripper2object, r.opening, 1.0, extra={"method": "isf", "region_fallback": False},
+                      core=(r, None))
+        return grasp, self._trajectory(loc, grasp)
+
+
+def failure_code(e: Exception) -> str:
+    """A planning error as a bench reason: ``unreachable`` or ``plan_refused:<code>``."""
+    code = getattr(e, "code", type(e).__name__)
+    return "unreachable" if code in UNREACHABLE_CODES else f"plan_refused:{code}"
+
+
+class PhysicsPicker:
+    """Physics cell + service planner for one part.
+
+    Parameters
+    ----------
+    name : str
+    mesh : trimesh.Trimesh
+        The part, object frame [m].
+    model : cell.model.object.ObjectModel
+        The planner's model of the same mesh.
+    table_z : float
+    cfg : PhysicsConfig, optional
+    """
+
+    def __init__(self, name: str, mesh, model, table_z: float, cfg: PhysicsConfig | None = None,
+                 arm_check: bool = False):
+        from cell.motion.trajectory import load_motion_config
+
+        self.cfg = cfg or load_physics_config()
+        self.q_home = np.asarray(load_motion_config().home_joints, float)
+        self.planner = ServicePlanner(model, table_z, self.q_home)
+        self.gripper = self.planner.gripper
+        self.spec = part_spec(name, mesh, self.cfg)
+        self.sim = PickSimulator(build_cell_model(self.cfg, self.gripper, table_z, self.spec), self.cfg, self.gripper)
+        self.table_z = float(table_z)
+        if arm_check:
+            self.planner.path_check = (self.sim, self.cfg.path_check)
+
+    def stable_pose(self, rng: np.random.Generator, xy) -> np.ndarray:
+        """A rest pose of the part from a random orientation (settled in physics)."""
+        return self.sim.settle(rng, xy, self.q_home)
+
+    @staticmethod
+    def placed(rest_object2base: np.ndarray, yaw: float, xy) -> np.ndarray:
+        """A rest pose turned by ``yaw`` [rad] about the vertical through its origin and moved to
+        ``xy`` (base frame [m]): still at rest on the flat table."""
+        out = rest_object2base.copy()
+        out[:3, :3] = rotation_from_rotvec([0.0, 0.0, yaw]) @ rest_object2base[:3, :3]
+        out[0, 3], out[1, 3] = xy
+        return out
+
+    def execute(self, object2base_true: np.ndarray, grasp, traj) -> HeldResult:
+        """Place the part at its true rest pose and run the trajectory in physics."""
+        self.sim.place(object2base_true, traj.positions[0], self.gripper.d_max / 2)
+        internal = bool(grasp.core[1].internal) if grasp.core and grasp.core[1] is not None else False
+        return self.sim.run_pick(traj, grasp.width, internal=internal)
+
+    def pick_method(self, method: str, object2base_true: np.ndarray, object2base_planned: np.ndarray, skill):
+        """:meth:`ServicePlanner.plan_method` on the planned pose, executed on the truth."""
+        t0 = time.perf_counter()
+        try:
+            grasp, traj = self.planner.plan_method(method, object2base_planned, skill, self.cfg.bench.max_approach_deg)
+        except CellError as e:
+            return failure_code(e), None, None, time.perf_counter() - t0, 0.0
+        t1 = time.perf_counter()
+        held = self.execute(object2base_true, grasp, traj)
+        return held.reason, held, grasp, t1 - t0, time.perf_counter() - t1
+
+    def pick(self, object2base_true: np.ndarray, object2base_planned: np.ndarray, skill_record: dict | None):
+        """Plan on ``object2base_planned`` (``skill_record`` None = ISF), execute on the truth.
+
+        Returns
+        -------
+        (reason or None, HeldResult or None, grasp or None, plan_s, physics_s)
+        """
+        t0 = time.perf_counter()
+        try:
+            if skill_record is None:
+                grasp, traj = self.planner.plan_isf(object2base_planned)
+            else:
+                grasp, traj = self.planner.plan(object2base_planned, skill_record)
+        except CellError as e:
+            return failure_code(e), None, None, time.perf_counter() - t0, 0.0
+        t1 = time.perf_counter()
+        held = self.execute(object2base_true, grasp, traj)
+        return held.reason, held, grasp, t1 - t0, time.perf_counter() - t1
