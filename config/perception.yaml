@@ -80,3 +80,53 @@ hands:
     steady_frames: 5
     steady_motion_m: 0.004
     near_object_m: 0.025
+clutter:                     # localisation among other objects (cell/perception/scene_match.py, docs/perception.md)
+  features:
+    pixel_stride: 2
+    z_min_m: 0.20
+    z_max_m: 2.50
+    plane_max_points: 6000
+    plane_distance_m: 0.006
+    plane_iterations: 300
+    plane_min_share: 0.25      # a plane with fewer of the points is not a table (then nothing is removed)
+    keep_above_m: 0.006
+    normal_radius_steps: 2.0   # scene normals over this many sampling steps
+  candidates:                # point-pair-feature voting (cell/perception/ppf.py)
+    step_diameters: 0.065      # model and scene sampled every 6.5 % of the part's diameter ...
+    step_min_m: 0.006          # ... clipped to 6-12 mm (below 6 mm the sensor noise dominates the normals)
+    step_max_m: 0.012
+    distance_step_ratio: 1.0
+    angle_bins: 30             # 6 deg
+    alpha_bins: 30
+    reference_stride: 5
+    peaks_per_reference: 3
+    min_scene_points: 30
+    cluster_centre_diameters: 0.08
+    cluster_angle_rad: 0.35
+    max_hypotheses: 30
+    seed: 0
+  verify:
+    prescore_points: 200
+    max_rays: 800
+    tau_m: 0.006
+    tau_per_z2: 0.010          # tau(0.8 m) = 12.4 mm: the z^2 stereo noise plus a few mm bias
+    ring_px: 4
+    ring_weight: 0.5
+    min_model_pixels: 150
+  refine:
+    refine_top: 3
+    duplicate_centre_diameters: 0.10
+    select_tau_m: 0.015
+    distances_m: [0.015, 0.006, 0.003]
+    iterations: 10
+    voxel_m: 0.004
+    min_points: 30
+  decision:
+    min_score: 0.70
+    min_visible_fraction: 0.15
+    ambiguous_margin: 0.03
+    distinct_diameters: 0.10
+    instance_centre_diameters: 0.30
+    min_confidence: 0.5
+    confidence_weights: [-10.0, 6.0, 4.0, -1.0, -3.0, -1.0, 4.0]   # fitted by --calibrate on the tuning seeds
+    add_points: 500

@@ -48,9 +48,16 @@ def add_arguments(p) -> None:
     p.add_argument("--hands", default=None, help="folder of hand images with *.landmarks.json "
                    "(default ../shared/data/hands); 'none' skips the hand part")
     p.add_argument("--json", help="write per-case records and the summary here")
+    from .clutter import add_clutter_arguments
+
+    add_clutter_arguments(p)
 
 
 def run(args) -> int:
+    if getattr(args, "clutter", False):
+        from .clutter import run_clutter
+
+        return run_clutter(args)
     out = {"localisation": _bench_localisation(args)}
     if args.hands != "none":
         out["hands"] = _bench_hands(Path(args.hands) if args.hands else _shared() / "data" / "hands")

@@ -14,6 +14,10 @@ def add_parser(sub) -> None:
     p.add_argument("--object", required=True, help="object mesh (PLY/STL/OBJ), metres, object frame")
     p.add_argument("--json", help="write the result here (atomically)")
     p.add_argument("--config", default="perception.yaml", help="perception config (default config/perception.yaml)")
+    p.add_argument("--scale", type=float, default=1.0, help="mesh units to metres (0.001 for a mesh in mm)")
+    p.add_argument("--all", action="store_true", help="every instance of the part above the score threshold")
+    p.add_argument("--single", action="store_true",
+                   help="the single-part method (support plane, clusters, FPFH+RANSAC, ICP) instead of the clutter one")
     p.set_defaults(func=_localise)
 
     h = sub.add_parser("hands", help="2-D hand landmarks (MediaPipe Hands) in an image")
@@ -26,18 +30,51 @@ def add_parser(sub) -> None:
 def _localise(args) -> int:
     from cell.model.object import load_object
     from cell.perception.io import write_json_atomic
-    from cell.perception.localise import load_localisation_config, localise
     from drivers.camera.base import load_frame
 
     frame = load_frame(args.depth, args.color, args.intrinsics)
-    cfg = load_localisation_config(args.config)
-    res = localise(frame, load_object(args.object), cfg)
-    out = {"object": args.object, "object2camera": res.object2camera.tolist(), "fitness": res.fitness,
-           "rmse_m": res.rmse_m, "time_s": res.time_s, "n_points": res.n_points}
+    model = load_object(args.object) if args.scale == 1.0 else _load_scaled(args.object, args.scale)
+    if args.single:
+        from cell.perception.localise import load_localisation_config, localise
+
+        res = localise(frame, model, load_localisation_config(args.config))
+        out = {"object": args.object, "object2camera": res.object2camera.tolist(), "fitness": res.fitness,
+               "rmse_m": res.rmse_m, "time_s": res.time_s, "n_points": res.n_points}
+    else:
+        from cell.perception.scene_match import load_clutter_localisation_config, localise_in_clutter
+
+        res = localise_in_clutter(frame, model, load_clutter_localisation_config(args.config), all_instances=args.all)
+        out = {"object": args.object, "object2camera": res.object2camera.tolist(), "fitness": res.fitness,
+               "rmse_m": res.rmse_m, "time_s": res.time_s, "n_points": res.n_points,
+               "score": res.score, "visible_fraction": res.visible_fraction, "confidence": res.best.confidence,
+               "candidates": res.candidates, "margin": res.margin}
+        if args.all:
+            out["instances"] = [{"object2camera": d.object2camera.tolist(), "score": d.score,
+                                 "visible_fraction": d.visible_fraction, "confidence": d.confidence,
+                                 "fitness": d.fitness, "rmse_m": d.rmse_m, "n_points": d.n_points}
+                                for d in res.instances]
     if args.json:
         write_json_atomic(args.json, out)
     print(json.dumps(out, indent=1))
     return 0
+
+
+def _load_scaled(path: str, scale: float):
+    """An object model from a mesh in other units (e.g. a BOP model in mm)."""
+    import trimesh
+
+    from cell.config import load_dataclass
+    from cell.errors import MeshLoadError
+    from cell.model.object import ObjectModel, ObjectSamplingConfig
+    from pathlib import Path
+
+    p = Path(path)
+    if not p.is_file():
+        raise MeshLoadError(f"mesh file not found: {p}")
+    mesh = trimesh.load(p, force="mesh", process=True)
+    mesh.apply_scale(scale)
+    return ObjectModel.from_trimesh(mesh, p.stem, load_dataclass(ObjectSamplingConfig, "planner.yaml", "object_sampling"),
+                                    source=str(p))
 
 
 def _hands(args) -> int:

@@ -67,3 +67,17 @@ class LocalisationFailed(PerceptionError):
     """Registration ran but the fit is below the thresholds of ``config/perception.yaml``."""
 
     code = "localisation_failed"
+
+
+class PartNotFound(ObjectNotFound):
+    """Clutter localisation: no pose of the part reaches the visible-surface score threshold
+    (``config/perception.yaml`` ``clutter.decision``). Detail: ``candidates``, best ``score``."""
+
+    code = "not_found"
+
+
+class PoseAmbiguous(LocalisationFailed):
+    """Clutter localisation: a different pose scores within the margin of the best; the top-2
+    margin is in the detail (``margin``)."""
+
+    code = "ambiguous"

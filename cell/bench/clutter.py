@@ -1,0 +1,215 @@
+"""``cell bench perception --clutter``: localisation of known parts among others, on seeded
+cluttered scenes (:mod:`cell.perception.clutter`) with the sensor model, and on request the
+calibration of the confidence on the *tuning* seeds (``--calibrate``).
+
+Per scene, every object at least ``bench.min_visible_fraction`` visible is asked for (up to
+``max_targets_per_scene``, the most visible first); the others stay as clutter. An answer is
+*correct* when its ADD(-S) error is below ``add_threshold`` x the part's diameter (BOP): ADD
+modulo the part's discrete symmetries (:mod:`cell.perception.symmetry`), ADD-S for parts with a
+continuous symmetry (6-fold or more found). *Wrong* = a pose returned with a larger error;
+refusals (``not_found``, ``ambiguous``) are neither. Recall = correct / asked, per occlusion bin.
+Time: wall and process CPU of :func:`localise_in_clutter` with a prepared template.
+
+Parameters are tuned on ``bench.tune_seeds`` and reported on ``bench.report_seeds`` (disjoint).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+
+
+def add_clutter_arguments(p) -> None:
+    p.add_argument("--clutter", action="store_true", help="cluttered-scene benchmark instead of single parts")
+    p.add_argument("--seeds", default=None, help="FIRST:LAST scene seeds (default bench.report_seeds of config/clutter.yaml)")
+    p.add_argument("--calibrate", action="store_true",
+                   help="fit the confidence weights on bench.tune_seeds and print them (for config/perception.yaml)")
+
+
+class _Part:
+    """A part's template, symmetries and error function (built once per mesh)."""
+
+    def __init__(self, name: str, cfg):
+        from ..model.object import load_object
+        from ..perception.clutter import objects_root
+        from ..perception.scene_match import prepare_clutter_model
+        from ..perception.symmetry import discrete_symmetries
+
+        model = load_object(objects_root() / f"{name}.ply")
+        self.tpl = prepare_clutter_model(model, cfg)
+        self.syms = discrete_symmetries(model)
+        self.continuous = len(self.syms) >= 6
+        self.points = self.tpl.add_points
+
+    def error(self, est: np.ndarray, gt: np.ndarray) -> float:
+        """ADD(-S) [m] of ``est`` against ``gt`` (object2camera (4, 4))."""
+        from ..perception.scene_match import _add_s
+
+        if self.continuous:
+            return _add_s(self.tpl, est, gt)
+        pe = self.points @ est[:3, :3].T + est[:3, 3]
+        best = np.inf
+        for s in self.syms:
+            g = gt @ s
+            pg = self.points @ g[:3, :3].T + g[:3, 3]
+            best = min(best, float(np.linalg.norm(pe - pg, axis=1).mean()))
+        return best
+
+
+def _targets(scene, bench):
+    objs = [o for o in scene.objects if o.visible_fraction >= bench.min_visible_fraction]
+    objs.sort(key=lambda o: -o.visible_fraction)
+    return objs[:bench.max_targets_per_scene]
+
+
+def run_clutter(args) -> int:
+    import open3d as o3d
+
+    from ..perception.clutter import generate_scene, load_clutter_config
+    from ..perception.errors import PerceptionError
+    from ..perception.scene_match import load_clutter_localisation_config, localise_in_clutter
+
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    ccfg = load_clutter_config()
+    lcfg = load_clutter_localisation_config()
+    bench = ccfg.bench
+    if args.calibrate:
+        return _calibrate(ccfg, lcfg)
+    first, last = (int(x) for x in args.seeds.split(":")) if args.seeds else bench.report_seeds
+    if not (last <= bench.tune_seeds[0] or first >= bench.tune_seeds[1]):
+        print(f"warning: seeds {first}:{last} overlap the tuning seeds {bench.tune_seeds[0]}:{bench.tune_seeds[1]}")
+    parts: dict[str, _Part] = {}
+    records = []
+    load = os.getloadavg()[0]
+    for seed in range(first, last):
+        scene = generate_scene(seed, ccfg)
+        for o in _targets(scene, bench):
+            part = parts.get(o.name) or parts.setdefault(o.name, _Part(o.name, lcfg))
+            rec = {"seed": seed, "object": o.name, "occlusion": o.occlusion, "objects_in_scene": len(scene.objects)}
+            t, c = time.perf_counter(), time.process_time()
+            try:
+                res = localise_in_clutter(scene.frame, part.tpl, lcfg)
+                err = part.error(res.object2camera, o.object2camera)
+                ok = err < bench.add_threshold * part.tpl.diameter
+                r_err = np.degrees(np.arccos(np.clip((np.trace(res.object2camera[:3, :3].T @ o.object2camera[:3, :3]) - 1) / 2, -1, 1)))
+                from ..perception.symmetry import pose_error
+
+                te, re = pose_error(res.object2camera, o.object2camera, part.syms, part.tpl.centre)
+                rec.update(status="correct" if ok else "wrong", add_m=err, add_d=err / part.tpl.diameter,
+                           trans_mm=te * 1000, rot_deg=float(np.degrees(re)) if not part.continuous else float("nan"),
+                           score=res.score, visible_fraction=res.visible_fraction, confidence=res.best.confidence,
+                           candidates=res.candidates, margin=res.margin)
+                del r_err
+            except PerceptionError as e:
+                rec.update(status=e.code, message=e.message)
+            rec.update(time_s=time.perf_counter() - t, cpu_s=time.process_time() - c)
+            records.append(rec)
+            print(f"  seed {seed} {o.name:28s} occ {o.occlusion:4.2f}: {rec['status']}"
+                  + (f" ADD {rec['add_d']:.3f} d, conf {rec['confidence']:.2f}" if "add_d" in rec else "")
+                  + f"  {rec['time_s'] * 1000:.0f} ms", flush=True)
+    summary = summarise(records, bench)
+    print(f"clutter: seeds {first}:{last} ({last - first} scenes, {len(records)} localisations), "
+          f"load average at start {load:.1f} on {os.cpu_count()} cores")
+    print(f"  {'occlusion':>10s} {'n':>4s} {'recall':>7s} {'wrong':>5s} {'refused':>7s} {'med mm':>7s} {'med deg':>7s} "
+          f"{'med ms':>7s} {'cpu ms':>7s}")
+    for b in summary["bins"]:
+        print(f"  {b['bin']:>10s} {b['n']:4d} {b['recall']:7.1%} {b['wrong']:5d} {b['refused']:7d} "
+              f"{b['median_trans_mm']:7.2f} {b['median_rot_deg']:7.2f} {b['median_time_ms']:7.0f} {b['median_cpu_ms']:7.0f}")
+    t = summary["total"]
+    print(f"  all: recall {t['recall']:.1%}, wrong {t['wrong']} of {t['answers']} answers ({t['wrong_share']:.1%}), "
+          f"median {t['median_time_ms']:.0f} ms wall / {t['median_cpu_ms']:.0f} ms CPU per localisation")
+    tg = summary["targets"]
+    print(f"  targets: recall < 50 % occl. {tg['recall_lt50']:.1%} (>= 85 %), 50-70 % {tg['recall_50_70']:.1%} "
+          f"(>= 60 %), wrong {t['wrong_share']:.1%} of answers (<= 1 %), median {t['median_time_ms']:.0f} ms (<= 500)")
+    if getattr(args, "json", None):
+        from ..perception.io import write_json_atomic
+
+        write_json_atomic(args.json, {"clutter": {"summary": summary, "records": records}})
+    return 0
+
+
+def summarise(records: list[dict], bench) -> dict:
+    edges = list(bench.occlusion_bins)
+    bins = []
+
+    def stats(rs, label):
+        ok = [r for r in rs if r["status"] == "correct"]
+        wrong = [r for r in rs if r["status"] == "wrong"]
+
+        def med(key, sel):
+            v = [r[key] for r in sel if key in r and np.isfinite(r[key])]
+            return float(np.median(v)) if v else float("nan")
+
+        return {"bin": label, "n": len(rs), "correct": len(ok), "wrong": len(wrong),
+                "refused": len(rs) - len(ok) - len(wrong), "recall": len(ok) / len(rs) if rs else float("nan"),
+                "median_trans_mm": med("trans_mm", ok), "median_rot_deg": med("rot_deg", ok),
+                "median_time_ms": 1000 * med("time_s", rs), "median_cpu_ms": 1000 * med("cpu_s", rs)}
+
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        rs = [r for r in records if lo <= r["occlusion"] < hi or (hi == edges[-1] and r["occlusion"] == hi)]
+        bins.append(stats(rs, f"{lo * 100:.0f}-{hi * 100:.0f}%"))
+    total = stats(records, "all")
+    answers = total["correct"] + total["wrong"]
+    total.update(answers=answers, wrong_share=total["wrong"] / answers if answers else 0.0)
+    lt50 = [r for r in records if r["occlusion"] < 0.5]
+    mid = [r for r in records if 0.5 <= r["occlusion"] < 0.7]
+
+    def rec(rs):
+        return sum(r["status"] == "correct" for r in rs) / len(rs) if rs else float("nan")
+
+    return {"bins": bins, "total": total, "targets": {"recall_lt50": rec(lt50), "recall_50_70": rec(mid)}}
+
+
+def _calibrate(ccfg, lcfg) -> int:
+    """Fit the logistic confidence on the refined candidates of the tuning scenes (plus a
+    refinement started at the true pose, so that every part has positives), label = ADD(-S) <
+    add_threshold x d; prints the weights for ``clutter.decision.confidence_weights``."""
+    from ..perception.clutter import generate_scene
+    from ..perception.errors import PerceptionError
+    from ..perception.scene_match import confidence_features, localise_in_clutter
+
+    bench = ccfg.bench
+    parts: dict[str, _Part] = {}
+    x, y = [], []
+    for seed in range(*bench.tune_seeds):
+        scene = generate_scene(seed, ccfg)
+        for o in _targets(scene, bench):
+            part = parts.get(o.name) or parts.setdefault(o.name, _Part(o.name, lcfg))
+            dbg: dict = {}
+            try:
+                localise_in_clutter(scene.frame, part.tpl, lcfg, extra_starts=[o.object2camera], debug=dbg)
+            except PerceptionError:
+                pass
+            for d in dbg.get("detections", []):
+                sc = {"fit": d.fit, "violate": d.violate, "occluded": d.occluded, "unknown": d.unknown,
+                      "continuation": d.continuation, "visible_fraction": d.visible_fraction}
+                x.append(confidence_features(sc, d.fitness))
+                y.append(part.error(d.object2camera, o.object2camera) < bench.add_threshold * part.tpl.diameter)
+        print(f"  seed {seed}: {len(y)} samples, {int(np.sum(y))} positive", flush=True)
+    w = fit_logistic(np.array(x), np.array(y, float))
+    p = 1 / (1 + np.exp(-np.array(x) @ w))
+    print("confidence_weights:", "[" + ", ".join(f"{v:.3f}" for v in w) + "]")
+    for lo, hi in [(0, .2), (.2, .5), (.5, .8), (.8, .95), (.95, 1.01)]:
+        sel = (p >= lo) & (p < hi)
+        if sel.any():
+            print(f"  predicted {lo:.2f}-{hi:.2f}: {sel.sum():4d} samples, {np.mean(np.array(y)[sel]):.1%} right")
+    return 0
+
+
+def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1e-2, iterations: int = 50) -> np.ndarray:
+    """Weights (F,) of ``P(y=1 | x) = 1 / (1 + exp(-x @ w))`` by Newton's method with an L2 penalty
+    (the first column is the bias, not penalised)."""
+    w = np.zeros(x.shape[1])
+    reg = np.full(x.shape[1], l2)
+    reg[0] = 0.0
+    for _ in range(iterations):
+        p = 1 / (1 + np.exp(-x @ w))
+        g = x.T @ (p - y) + reg * w
+        h = (x * (p * (1 - p))[:, None]).T @ x + np.diag(reg) + 1e-9 * np.eye(x.shape[1])
+        step = np.linalg.solve(h, g)
+        w -= step
+        if np.abs(step).max() < 1e-8:
+            break
+    return w

@@ -1,0 +1,639 @@
+"""Localising a known part in a cluttered scene: candidates from the whole scene, verified by
+rendering, refined by ICP, and an answer only when it is clearly the best.
+
+Pipeline (every number from ``config/perception.yaml``, section ``clutter``; docs/perception.md):
+
+1. Deproject the depth (``pixel_stride``), drop the support plane when there is one (it is
+   background, not evidence), down-sample at a voxel that scales with the part, normals towards
+   the camera, FPFH.
+2. **Candidates from local patches**: every model FPFH is matched to its nearest scene features
+   once; the scene is covered by seed points ``seed_spacing`` part diameters apart, and each
+   patch (scene points within ``patch_radius`` diameters of a seed) runs its own RANSAC over the
+   correspondences inside it. A patch holds one part and its neighbours' edges, so the
+   consensus is not swamped by the other objects, which is what a whole-scene or a
+   table-removed-cluster registration suffers from.
+3. **Verification by rendering** (:func:`render_depth`, :func:`visible_surface_score`): the model
+   is ray-cast at the candidate pose over its image box and compared with the observed depth,
+   as BOP's VSD compares visible surfaces: a model pixel whose observed depth is within
+   ``tau(z)`` *fits*, one observed farther *violates free space* (the camera sees through where
+   the part would be), one observed nearer is *occluded* and counts neither way, one without
+   depth is unknown. Pixels just outside the rendered silhouette where the same surface goes on
+   (not the table) count against the pose: a small part placed inside a larger one's face fits
+   everywhere but its outline.
+4. The best ``refine_top`` candidates (after suppressing near-duplicates) are refined by
+   point-to-plane ICP on the scene pixels that the render says belong to the part, against the
+   model's camera-facing side, and scored again.
+5. Decision: the best refined pose is returned with a calibrated confidence (a logistic of its
+   score and visibility fitted on tuning scenes), or refused: :class:`PartNotFound`
+   (``not_found``) when nothing reaches ``min_score``, :class:`PoseAmbiguous` (``ambiguous``)
+   when a *different* pose (ADD-S apart by more than ``distinct_diameters``; symmetric twins are
+   not different) scores within ``ambiguous_margin``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from .errors import InvalidPerceptionInput, PartNotFound, PoseAmbiguous
+
+
+# --- configuration ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class SceneFeatureConfig:
+    """Scene cloud: deprojection, support plane, normals."""
+
+    pixel_stride: int
+    z_min_m: float
+    z_max_m: float
+    plane_max_points: int
+    plane_distance_m: float
+    plane_iterations: int
+    plane_min_share: float
+    keep_above_m: float
+    normal_radius_steps: float
+
+
+@dataclass(frozen=True)
+class CandidateConfig:
+    """Point-pair-feature voting (:mod:`cell.perception.ppf`) and pose clustering. The sampling
+    step is ``clip(step_diameters * d, step_min_m, step_max_m)`` for model and scene alike."""
+
+    step_diameters: float
+    step_min_m: float
+    step_max_m: float
+    distance_step_ratio: float   # PPF distance quantum = this x the sampling step
+    angle_bins: int              # PPF angle quanta over [0, pi]
+    alpha_bins: int              # rotation-about-the-normal bins over 2 pi
+    reference_stride: int        # one scene point in this many is a reference point
+    peaks_per_reference: int
+    min_scene_points: int
+    cluster_centre_diameters: float
+    cluster_angle_rad: float
+    max_hypotheses: int          # best-voted pose clusters that go to verification
+    seed: int
+
+
+@dataclass(frozen=True)
+class VerifyConfig:
+    """Render-and-compare."""
+
+    prescore_points: int         # model points of the quick check of every hypothesis
+    max_rays: int                # stride of the render grid chosen to cast at most this many rays
+    tau_m: float                 # fit tolerance tau(z) = tau_m + tau_per_z2 * z**2 [m]
+    tau_per_z2: float            # [1/m]
+    ring_px: int                 # outline ring width [px at full resolution]
+    ring_weight: float           # score = fit / (fit + violate) - ring_weight * continuation
+    min_model_pixels: int        # a render this small (px at full res) is no evidence
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    refine_top: int
+    duplicate_centre_diameters: float  # candidates whose centres are this close are one
+    select_tau_m: float                # scene pixels within this of the render feed ICP
+    distances_m: tuple[float, ...]
+    iterations: int
+    voxel_m: float
+    min_points: int
+
+
+@dataclass(frozen=True)
+class DecisionConfig:
+    min_score: float
+    min_visible_fraction: float
+    ambiguous_margin: float
+    distinct_diameters: float    # poses whose ADD-S differs by more than this x d are different
+    instance_centre_diameters: float  # --all: instances' centres at least this x d apart
+    min_confidence: float
+    confidence_weights: tuple[float, ...]  # logistic on (1, fit ratio, visible, occluded, outline, unknown, ICP fitness)
+    add_points: int              # model points used for ADD-S between candidates
+
+
+@dataclass(frozen=True)
+class ClutterLocalisationConfig:
+    features: SceneFeatureConfig
+    candidates: CandidateConfig
+    verify: VerifyConfig
+    refine: RefineConfig
+    decision: DecisionConfig
+
+
+def load_clutter_localisation_config(path: str = "perception.yaml") -> ClutterLocalisationConfig:
+    from ..config import load_dataclass
+
+    return load_dataclass(ClutterLocalisationConfig, path, "clutter")
+
+
+# --- results ---------------------------------------------------------------------------------
+@dataclass
+class Detection:
+    """One localised instance.
+
+    Attributes
+    ----------
+    object2camera : ndarray, shape (4, 4)
+    score : float
+        Visible-surface score: fit / (fit + free-space violations) of the rendered model pixels,
+        less ``ring_weight`` x the share of its outline where the observed surface goes on.
+    visible_fraction : float
+        Rendered model pixels confirmed by the depth (fit) / all rendered model pixels: 1 for an
+        unoccluded part with full depth, lower when hidden or without depth.
+    confidence : float
+        Calibrated probability that the pose is right (ADD(-S) < 0.1 d), from score and visibility.
+    fit, violate, occluded, unknown : int
+        Rendered pixel counts (at the render stride).
+    continuation : float
+        Share of outline pixels where the same surface continues.
+    fitness, rmse_m : float
+        Of the last ICP pass (share of selected scene points within its distance; their RMSE).
+    n_points : int
+        Scene points fed to ICP.
+    """
+
+    object2camera: np.ndarray
+    score: float
+    visible_fraction: float
+    confidence: float = 0.0
+    fit: int = 0
+    violate: int = 0
+    occluded: int = 0
+    unknown: int = 0
+    continuation: float = 0.0
+    fitness: float = 0.0
+    rmse_m: float = 0.0
+    n_points: int = 0
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["object2camera"] = self.object2camera.tolist()
+        return d
+
+
+@dataclass
+class SceneLocalisation:
+    """The answer of :func:`localise_in_clutter`.
+
+    Attributes
+    ----------
+    best : Detection
+    instances : list of Detection
+        Every distinct instance above ``min_score``, best first (``best`` is the first).
+    candidates : int
+        Pose hypotheses generated (before verification).
+    margin : float
+        Score of ``best`` minus that of the best different pose (1.0 when there is none).
+    time_s : float
+    stage_s : dict
+    """
+
+    best: Detection
+    instances: list
+    candidates: int
+    margin: float
+    time_s: float
+    stage_s: dict = field(default_factory=dict)
+
+    # the single-part Localisation's fields, so callers of either read the same names
+    @property
+    def object2camera(self) -> np.ndarray:
+        return self.best.object2camera
+
+    @property
+    def fitness(self) -> float:
+        return self.best.fitness
+
+    @property
+    def rmse_m(self) -> float:
+        return self.best.rmse_m
+
+    @property
+    def n_points(self) -> int:
+        return self.best.n_points
+
+    @property
+    def score(self) -> float:
+        return self.best.score
+
+    @property
+    def visible_fraction(self) -> float:
+        return self.best.visible_fraction
+
+
+# --- the model ------------------------------------------------------------------------------
+class ClutterTemplate:
+    """A part prepared for :func:`localise_in_clutter`: its mesh in a ray-casting scene, FPFH at
+    the part's voxel, the ICP cloud; built once per part."""
+
+    def __init__(self, model, cfg: ClutterLocalisationConfig):
+        import open3d as o3d
+
+        if model.mesh is None:
+            raise InvalidPerceptionInput(f"'{model.name}': clutter localisation renders the model and needs its mesh")
+        self.name = model.name
+        self.cfg = cfg
+        f = cfg.features
+        mesh = model.mesh
+        v = np.asarray(mesh.vertices, float)
+        self.centre = (v.min(axis=0) + v.max(axis=0)) / 2
+        self.diameter = float(np.linalg.norm(np.ptp(v, axis=0)))
+        self.radius = float(np.linalg.norm(v - self.centre, axis=1).max())
+        self.rc = o3d.t.geometry.RaycastingScene()
+        self.rc.add_triangles(o3d.core.Tensor(v.astype(np.float32)),
+                              o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
+        pts = np.asarray(model.points, float)
+        full = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+        full.normals = o3d.utility.Vector3dVector(np.asarray(model.normals, float))
+        c = cfg.candidates
+        self.step = float(np.clip(c.step_diameters * self.diameter, c.step_min_m, c.step_max_m))
+        ds = full.voxel_down_sample(self.step)
+        ds.normalize_normals()
+        from scipy.spatial import cKDTree
+
+        from .ppf import PPFModel
+
+        self.ppf = PPFModel(np.asarray(ds.points), np.asarray(ds.normals), self.step * c.distance_step_ratio,
+                            c.angle_bins, self.diameter)
+        icp = full.voxel_down_sample(cfg.refine.voxel_m)
+        icp.normalize_normals()
+        self.icp_points, self.icp_normals = np.asarray(icp.points), np.asarray(icp.normals)
+        pick = np.random.default_rng(1).permutation(len(self.icp_points))[:cfg.verify.prescore_points]
+        self.pre_points, self.pre_normals = self.icp_points[pick], self.icp_normals[pick]
+        pick = np.random.default_rng(0).permutation(len(pts))[:cfg.decision.add_points]
+        self.add_points = pts[pick]
+        self.add_tree = cKDTree(self.add_points)
+
+
+def prepare_clutter_model(model, cfg: ClutterLocalisationConfig | None = None) -> ClutterTemplate:
+    return ClutterTemplate(model, cfg or load_clutter_localisation_config())
+
+
+# --- rendering and the visible-surface score ------------------------------------------------
+def render_depth(tpl: ClutterTemplate, object2camera: np.ndarray, intr, max_rays: int):
+    """Ray-cast the model at ``object2camera`` over its image box.
+
+    Returns
+    -------
+    (u0, v0, stride) : tuple of int
+        Top-left pixel of the box and the grid step [px].
+    depth : ndarray, shape (h, w)
+        Model depth [m] on that grid (``depth[i, j]`` is pixel ``(u0 + j*stride, v0 + i*stride)``),
+        0 where the model is not hit. ``None`` when the part is behind the camera or outside.
+    """
+    import open3d as o3d
+
+    c = object2camera[:3, :3] @ tpl.centre + object2camera[:3, 3]
+    r = tpl.radius
+    if c[2] <= r + 1e-3:
+        return (0, 0, 1), None
+    hu, hv = intr.fx * r / (c[2] - r), intr.fy * r / (c[2] - r)
+    uc, vc = intr.fx * c[0] / c[2] + intr.cx, intr.fy * c[1] / c[2] + intr.cy
+    u0, u1 = int(max(0, np.floor(uc - hu))), int(min(intr.width, np.ceil(uc + hu) + 1))
+    v0, v1 = int(max(0, np.floor(vc - hv))), int(min(intr.height, np.ceil(vc + hv) + 1))
+    if u1 - u0 < 2 or v1 - v0 < 2:
+        return (0, 0, 1), None
+    s = max(1, int(np.ceil(np.sqrt((u1 - u0) * (v1 - v0) / max_rays))))
+    vv, uu = np.mgrid[v0:v1:s, u0:u1:s].astype(np.float32)
+    d = np.stack([(uu - intr.cx) / intr.fx, (vv - intr.cy) / intr.fy, np.ones_like(uu)], axis=-1)
+    rot, t = object2camera[:3, :3], object2camera[:3, 3]
+    d_obj = d @ rot  # R^T d for each ray: directions in the object frame (length kept)
+    o_obj = np.broadcast_to(-(rot.T @ t), d_obj.shape)
+    rays = np.concatenate([o_obj, d_obj], axis=-1).astype(np.float32)
+    th = tpl.rc.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    return (u0, v0, s), np.where(np.isfinite(th), th, 0.0)
+
+
+def visible_surface_score(depth: np.ndarray, box, rendered: np.ndarray, cfg: VerifyConfig,
+                          plane=None, exclude_mask: np.ndarray | None = None) -> dict:
+    """Compare a render (:func:`render_depth`) with the observed ``depth`` (H, W) [m].
+
+    Returns a dict: ``fit``, ``violate``, ``occluded``, ``unknown`` (pixel counts at the render
+    stride), ``model_px`` (full-resolution model pixels), ``continuation`` (share of the outline
+    ring where the observed surface continues at the model's depth, table excluded), ``score``
+    and ``visible_fraction`` (see :class:`Detection`).
+    """
+    from scipy import ndimage
+
+    u0, v0, s = box
+    h, w = rendered.shape
+    obs = depth[v0:v0 + h * s:s, u0:u0 + w * s:s].astype(float)
+    obs = obs[:h, :w]
+    rendered = rendered[:obs.shape[0], :obs.shape[1]]
+    m = rendered > 0
+    if exclude_mask is not None:
+        m &= ~exclude_mask[v0:v0 + h * s:s, u0:u0 + w * s:s][:obs.shape[0], :obs.shape[1]]
+    z = rendered[m]
+    d = obs[m]
+    tau = cfg.tau_m + cfg.tau_per_z2 * z * z
+    known = d > 0
+    e = d - z
+    fit = int((known & (np.abs(e) <= tau)).sum())
+    violate = int((known & (e > tau)).sum())
+    occluded = int((known & (e < -tau)).sum())
+    unknown = int((~known).sum())
+    # outline ring: pixels next to the silhouette, with the model depth of their nearest
+    # silhouette pixel (grey dilation of the render), where the observed depth is not table.
+    k = max(1, int(round(cfg.ring_px / s)))
+    grown = ndimage.grey_dilation(rendered, size=(2 * k + 1, 2 * k + 1))
+    ring = (grown > 0) & ~m & (rendered == 0)
+    ro, rz = obs[ring], grown[ring]
+    ok = ro > 0
+    if plane is not None and ok.any():
+        vv, uu = np.nonzero(ring)
+        off_table = np.ones(len(ro), bool)
+        off_table[ok] = _plane_distance(plane, ro[ok], u0 + uu[ok] * s, v0 + vv[ok] * s) > plane[2]
+        ok &= off_table
+    tau_r = cfg.tau_m + cfg.tau_per_z2 * rz * rz
+    n_ring = int(ring.sum())
+    cont = float((ok & (np.abs(ro - rz) <= tau_r)).sum() / n_ring) if n_ring else 0.0
+    n_model = int(m.sum())
+    score = fit / (fit + violate) - cfg.ring_weight * cont if fit + violate else 0.0
+    return {"fit": fit, "violate": violate, "occluded": occluded, "unknown": unknown,
+            "model_px": n_model * s * s, "continuation": cont, "score": float(score),
+            "visible_fraction": fit / n_model if n_model else 0.0}
+
+
+def _plane_distance(plane, z, u, v) -> np.ndarray:
+    """Signed distance [m] of the observed points at pixels (u, v) with depth z from the support
+    plane ``plane = (normal, offset, keep_above, intrinsics)``."""
+    n, off, _, intr = plane
+    p = np.column_stack([(u - intr.cx) * z / intr.fx, (v - intr.cy) * z / intr.fy, z])
+    return p @ n + off
+
+
+# --- the pipeline ----------------------------------------------------------------------------
+def localise_in_clutter(frame, model, cfg: ClutterLocalisationConfig | None = None,
+                        exclude_mask: np.ndarray | None = None,
+                        table_in_camera: tuple[np.ndarray, float] | None = None,
+                        all_instances: bool = False, extra_starts=(), debug: dict | None = None) -> SceneLocalisation:
+    """Find the part ``model`` among others in ``frame``.
+
+    Parameters
+    ----------
+    frame : drivers.camera.base.RGBDFrame
+    model : ObjectModel or ClutterTemplate
+    exclude_mask : ndarray, shape (H, W), bool, optional
+        Pixels to ignore (a hand, the gripper).
+    table_in_camera : (normal (3,), offset), optional
+        The support plane when calibrated (normal towards the camera); else it is fitted.
+    all_instances : bool
+        Return every distinct instance above ``min_score`` (a bin of identical parts); then the
+        ambiguity refusal does not apply between instances.
+
+    Raises
+    ------
+    PartNotFound
+        No candidate reaches ``decision.min_score`` with ``min_visible_fraction``.
+    PoseAmbiguous
+        A different pose scores within ``ambiguous_margin`` of the best (not with ``all_instances``).
+    """
+    import open3d as o3d
+
+    t0 = time.perf_counter()
+    cfg = cfg or (model.cfg if isinstance(model, ClutterTemplate) else load_clutter_localisation_config())
+    tpl = model if isinstance(model, ClutterTemplate) and model.cfg == cfg else ClutterTemplate(model, cfg)
+    f, cc, vc, rf, dc = cfg.features, cfg.candidates, cfg.verify, cfg.refine, cfg.decision
+    intr = frame.intrinsics
+    depth = np.asarray(frame.depth, float)
+    if exclude_mask is not None and exclude_mask.shape != depth.shape:
+        raise InvalidPerceptionInput("exclude_mask must have the depth image's shape")
+    stage: dict[str, float] = {}
+
+    from drivers.camera.base import deproject_depth
+
+    keep = None if exclude_mask is None else ~exclude_mask
+    pts, _ = deproject_depth(depth, intr, stride=f.pixel_stride, z_min=f.z_min_m, z_max=f.z_max_m, mask=keep)
+    if len(pts) < cc.min_scene_points:
+        raise PartNotFound(f"only {len(pts)} valid depth points in the frame", candidates=0)
+    plane = _support_plane(pts, f) if table_in_camera is None else tuple(table_in_camera)
+    if plane is not None:
+        pts = pts[pts @ plane[0] + plane[1] > f.keep_above_m]
+        plane = (plane[0], plane[1], f.keep_above_m, intr)
+    stage["deproject"] = time.perf_counter() - t0
+
+    # --- scene cloud at the PPF step, normals towards the camera ------------------------------
+    t = time.perf_counter()
+    scene = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(tpl.step)
+    if len(scene.points) < cc.min_scene_points:
+        raise PartNotFound(f"only {len(scene.points)} scene points above the support plane", candidates=0)
+    scene.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=f.normal_radius_steps * tpl.step, max_nn=30))
+    scene.orient_normals_towards_camera_location(np.zeros(3))
+    spts, snrm = np.asarray(scene.points), np.asarray(scene.normals)
+    stage["features"] = time.perf_counter() - t
+
+    # --- candidates: point-pair-feature votes over the whole scene ----------------------------
+    t = time.perf_counter()
+    from .ppf import vote
+
+    rng = np.random.default_rng(cc.seed)
+    refs = rng.permutation(len(spts))[:max(1, len(spts) // cc.reference_stride)]
+    votes = vote(tpl.ppf, spts, snrm, np.sort(refs), cc.alpha_bins, cc.peaks_per_reference)
+    n_cand = len(votes)
+    if not votes:
+        raise PartNotFound(f"'{tpl.name}': no point-pair votes in the scene", candidates=0)
+    poses = np.stack([v[1] for v in votes])
+    # quick check of every hypothesis at once (sparse model points against the depth image),
+    # then pose clustering of the best: the votes rank a big flat neighbour's face too high
+    pre = _prescore(tpl, poses, depth, intr, vc, dc)
+    hyps = []
+    for i in np.argsort(-pre):
+        o2c = poses[i]
+        c = o2c[:3, :3] @ tpl.centre + o2c[:3, 3]
+        if any(np.linalg.norm(c - hc) < cc.cluster_centre_diameters * tpl.diameter
+               and _angle(o2c[:3, :3], h[:3, :3]) < cc.cluster_angle_rad for hc, h in hyps):
+            continue
+        hyps.append((c, o2c))
+        if len(hyps) >= cc.max_hypotheses:
+            break
+    hyps = [h for _, h in hyps]
+    stage["candidates"] = time.perf_counter() - t
+
+    # --- verification by rendering ------------------------------------------------------------
+    t = time.perf_counter()
+    scored = []
+    for o2c in hyps:
+        sc = _score(tpl, o2c, depth, intr, vc, plane, exclude_mask)
+        if sc is not None:
+            scored.append((_confidence(sc, dc), o2c, sc))
+    scored.sort(key=lambda x: -x[0])
+    stage["verify"] = time.perf_counter() - t
+
+    # --- ICP refinement of the best distinct candidates ----------------------------------------
+    t = time.perf_counter()
+    chosen = []
+    for _, o2c, _ in scored:
+        c = o2c[:3, :3] @ tpl.centre + o2c[:3, 3]
+        if all(np.linalg.norm(c - q) > rf.duplicate_centre_diameters * tpl.diameter for q, _ in chosen):
+            chosen.append((c, o2c))
+        if len(chosen) >= rf.refine_top * (3 if all_instances else 1):
+            break
+    dets = []
+    for o2c in [c[1] for c in chosen] + list(extra_starts):
+        det = _refine(tpl, o2c, depth, intr, cfg, plane, exclude_mask)
+        if det is not None:
+            dets.append(det)
+    dets.sort(key=lambda d: -d.confidence)
+    if debug is not None:
+        debug["detections"] = dets
+    stage["refine"] = time.perf_counter() - t
+
+    good = [d for d in dets if d.confidence >= dc.min_confidence and d.score >= dc.min_score
+            and d.visible_fraction >= dc.min_visible_fraction]
+    elapsed = time.perf_counter() - t0
+    if not good:
+        b = dets[0] if dets else None
+        raise PartNotFound(
+            f"'{tpl.name}' not found: best of {n_cand} candidates scores "
+            + (f"{b.score:.2f} (min {dc.min_score}), {b.visible_fraction:.2f} visible "
+               f"(min {dc.min_visible_fraction}), confidence {b.confidence:.2f} (min {dc.min_confidence})"
+               if b else "nothing"),
+            candidates=n_cand, score=b.score if b else 0.0, visible_fraction=b.visible_fraction if b else 0.0)
+    best = good[0]
+    others = [d for d in dets[1:] if d is not best and _add_s(tpl, best.object2camera, d.object2camera)
+              > dc.distinct_diameters * tpl.diameter]
+    margin = best.confidence - others[0].confidence if others else 1.0
+    instances = [best]
+    if all_instances:
+        for d in good[1:]:
+            c = d.object2camera[:3, :3] @ tpl.centre + d.object2camera[:3, 3]
+            if all(np.linalg.norm(c - (e.object2camera[:3, :3] @ tpl.centre + e.object2camera[:3, 3]))
+                   > dc.instance_centre_diameters * tpl.diameter for e in instances):
+                instances.append(d)
+    elif margin < dc.ambiguous_margin:
+        raise PoseAmbiguous(
+            f"'{tpl.name}': two different poses have confidence {best.confidence:.3f} and "
+            f"{others[0].confidence:.3f} "
+            f"(margin {margin:.3f} < {dc.ambiguous_margin})", margin=float(margin), candidates=n_cand,
+            score=best.score, confidence=best.confidence, second_confidence=others[0].confidence)
+    return SceneLocalisation(best, instances, n_cand, float(margin), elapsed, stage)
+
+
+def _score(tpl, o2c, depth, intr, vc: VerifyConfig, plane, exclude_mask) -> dict | None:
+    box, rendered = render_depth(tpl, o2c, intr, vc.max_rays)
+    if rendered is None:
+        return None
+    sc = visible_surface_score(depth, box, rendered, vc, plane, exclude_mask)
+    if sc["model_px"] < vc.min_model_pixels:
+        return None
+    sc["box"], sc["rendered"] = box, rendered
+    return sc
+
+
+def _prescore(tpl, poses: np.ndarray, depth: np.ndarray, intr, vc: VerifyConfig, dc: DecisionConfig) -> np.ndarray:
+    """Visible-surface score (H,) of every hypothesis ``poses`` (H, 4, 4) from the template's
+    sparse camera-facing points (no render): fit / (fit + violate), scaled down when fewer than
+    ``min_visible_fraction`` of the facing points fit."""
+    r, t = poses[:, :3, :3], poses[:, :3, 3]
+    x = np.einsum("hij,kj->hki", r, tpl.pre_points) + t[:, None, :]
+    n = np.einsum("hij,kj->hki", r, tpl.pre_normals)
+    z = x[..., 2]
+    facing = (np.einsum("hki,hki->hk", n, -x) > 0) & (z > 1e-3)
+    zs = np.where(z > 1e-3, z, 1.0)
+    u = np.round(intr.fx * x[..., 0] / zs + intr.cx).astype(np.int64)
+    v = np.round(intr.fy * x[..., 1] / zs + intr.cy).astype(np.int64)
+    inside = facing & (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)
+    d = np.where(inside, depth[np.clip(v, 0, intr.height - 1), np.clip(u, 0, intr.width - 1)], 0.0)
+    tau = vc.tau_m + vc.tau_per_z2 * z * z
+    known = inside & (d > 0)
+    fit = (known & (np.abs(d - z) <= tau)).sum(axis=1)
+    violate = (known & (d - z > tau)).sum(axis=1)
+    nf = np.maximum(facing.sum(axis=1), 1)
+    ratio = fit / np.maximum(fit + violate, 1)
+    return ratio * np.minimum(1.0, fit / nf / dc.min_visible_fraction)
+
+
+def _refine(tpl, o2c, depth, intr, cfg: ClutterLocalisationConfig, plane, exclude_mask) -> Detection | None:
+    """Point-to-plane ICP of the scene pixels the render attributes to the part (observed depth
+    within ``select_tau_m`` of the model's) against its camera-facing side, re-selected after
+    each pass; then the final score."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    rf = cfg.refine
+    fit = None
+    n_src = 0
+    for dist in rf.distances_m:
+        box, rendered = render_depth(tpl, o2c, intr, cfg.verify.max_rays * 4)
+        if rendered is None:
+            return None
+        u0, v0, s = box
+        h, w = rendered.shape
+        obs = depth[v0:v0 + h * s:s, u0:u0 + w * s:s][:h, :w].astype(float)
+        rendered = rendered[:obs.shape[0], :obs.shape[1]]
+        sel = (rendered > 0) & (obs > 0) & (np.abs(obs - rendered) <= max(rf.select_tau_m, dist))
+        if exclude_mask is not None:
+            sel &= ~exclude_mask[v0:v0 + h * s:s, u0:u0 + w * s:s][:obs.shape[0], :obs.shape[1]]
+        vv, uu = np.nonzero(sel)
+        z = obs[sel]
+        if len(z) < rf.min_points:
+            return None
+        p = np.column_stack([(u0 + uu * s - intr.cx) * z / intr.fx, (v0 + vv * s - intr.cy) * z / intr.fy, z])
+        src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p)).voxel_down_sample(rf.voxel_m)
+        n_src = len(src.points)
+        c2o = np.linalg.inv(o2c)
+        cam = c2o[:3, 3]
+        facing = np.einsum("ij,ij->i", tpl.icp_normals, cam - tpl.icp_points) > 0
+        tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tpl.icp_points[facing]))
+        tgt.normals = o3d.utility.Vector3dVector(tpl.icp_normals[facing])
+        fit = reg.registration_icp(src, tgt, dist, c2o, reg.TransformationEstimationPointToPlane(),
+                                   reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6,
+                                                              max_iteration=rf.iterations))
+        o2c = np.linalg.inv(np.asarray(fit.transformation))
+    sc = _score(tpl, o2c, depth, intr, cfg.verify, plane, exclude_mask)
+    if sc is None:
+        return None
+    return Detection(o2c, sc["score"], sc["visible_fraction"], _confidence(sc, cfg.decision, float(fit.fitness)), sc["fit"], sc["violate"], sc["occluded"],
+                     sc["unknown"], sc["continuation"], float(fit.fitness), float(fit.inlier_rmse), n_src)
+
+
+def _angle(a: np.ndarray, b: np.ndarray) -> float:
+    """Rotation angle [rad] between rotation matrices a and b (3, 3)."""
+    return float(np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1.0, 1.0)))
+
+
+def confidence_features(sc: dict, icp_fitness: float = 0.0) -> np.ndarray:
+    """The calibration's inputs (7,) from a :func:`visible_surface_score` result: 1, fit /
+    (fit + violate), visible fraction, occluded / model pixels, outline continuation,
+    unknown / model pixels, and the fine ICP's fitness (0 before refinement: a constant shift,
+    so the ranking of unrefined candidates does not depend on it)."""
+    n = max(1, sc["fit"] + sc["violate"] + sc["occluded"] + sc["unknown"])
+    return np.array([1.0, sc["fit"] / max(1, sc["fit"] + sc["violate"]), sc["visible_fraction"],
+                     sc["occluded"] / n, sc["continuation"], sc["unknown"] / n, icp_fitness])
+
+
+def _confidence(sc: dict, dc: DecisionConfig, icp_fitness: float = 0.0) -> float:
+    """P(pose right) as a logistic of :func:`confidence_features`, weights fitted on tuning scenes
+    (``cell bench perception --clutter --calibrate``)."""
+    x = float(np.dot(dc.confidence_weights, confidence_features(sc, icp_fitness)))
+    return float(1.0 / (1.0 + np.exp(-x)))
+
+
+def _add_s(tpl, a: np.ndarray, b: np.ndarray) -> float:
+    """ADD-S [m] between two poses of the part: mean distance of its points at ``a`` to the
+    nearest of its points at ``b`` (0 for symmetric twins)."""
+    pa = tpl.add_points @ a[:3, :3].T + a[:3, 3]
+    # into b's object frame, then nearest model point
+    q = (pa - b[:3, 3]) @ b[:3, :3]
+    return float(tpl.add_tree.query(q)[0].mean())
+
+
+def _support_plane(pts: np.ndarray, f: SceneFeatureConfig):
+    """The dominant plane (normal (3,) towards the camera, offset) when it holds at least
+    ``plane_min_share`` of the points, else None (no table in view)."""
+    import open3d as o3d
+
+    step = max(1, len(pts) // f.plane_max_points)
+    sample = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[::step]))
+    o3d.utility.random.seed(0)
+    _, inl = sample.segment_plane(f.plane_distance_m, 3, f.plane_iterations)
+    if len(inl) < f.plane_min_share * len(sample.points):
+        return None
+    q = np.asarray(sample.points)[inl]
+    c = q.mean(axis=0)
+    n = np.linalg.svd(q - c, full_matrices=False)[2][2]
+    d = -float(n @ c)
+    if d < 0:
+        n, d = -n, -d
+    return n, d
