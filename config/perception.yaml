@@ -84,7 +84,7 @@ clutter:                     # localisation among other objects (cell/perception
   features:
     pixel_stride: 2
     z_min_m: 0.20
-    z_max_m: 2.50
+    z_max_m: 1.60             # a cell's workspace; the room behind it only costs votes
     plane_max_points: 6000
     plane_distance_m: 0.006
     plane_iterations: 300

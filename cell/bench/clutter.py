@@ -166,6 +166,21 @@ def _calibrate(ccfg, lcfg) -> int:
     """Fit the logistic confidence on the refined candidates of the tuning scenes (plus a
     refinement started at the true pose, so that every part has positives), label = ADD(-S) <
     add_threshold x d; prints the weights for ``clutter.decision.confidence_weights``."""
+    x, y = harvest(ccfg, lcfg, range(*ccfg.bench.tune_seeds))
+    w = fit_logistic(x, y)
+    p = 1 / (1 + np.exp(-x @ w))
+    print("confidence_weights:", "[" + ", ".join(f"{v:.3f}" for v in w) + "]")
+    for lo, hi in [(0, .2), (.2, .5), (.5, .8), (.8, .95), (.95, 1.01)]:
+        sel = (p >= lo) & (p < hi)
+        if sel.any():
+            print(f"  predicted {lo:.2f}-{hi:.2f}: {sel.sum():4d} samples, {np.mean(y[sel]):.1%} right")
+    return 0
+
+
+def harvest(ccfg, lcfg, seeds) -> tuple[np.ndarray, np.ndarray]:
+    """Calibration samples of the scenes ``seeds``: features (N, 7) and labels (N,) of every
+    refined candidate of every visible part (one refinement starting at the true pose), and of
+    one part that is not in the scene (all negatives)."""
     from ..perception.clutter import generate_scene
     from ..perception.errors import PerceptionError
     from ..perception.scene_match import confidence_features, localise_in_clutter
@@ -173,29 +188,26 @@ def _calibrate(ccfg, lcfg) -> int:
     bench = ccfg.bench
     parts: dict[str, _Part] = {}
     x, y = [], []
-    for seed in range(*bench.tune_seeds):
+    for seed in seeds:
         scene = generate_scene(seed, ccfg)
-        for o in _targets(scene, bench):
-            part = parts.get(o.name) or parts.setdefault(o.name, _Part(o.name, lcfg))
+        present = {o.name for o in scene.objects}
+        absent = [n for n in ccfg.scene.objects if n not in present]
+        asks = [(o.name, o.object2camera) for o in _targets(scene, bench)]
+        asks.append((absent[seed % len(absent)], None))
+        for name, gt in asks:
+            part = parts.get(name) or parts.setdefault(name, _Part(name, lcfg))
             dbg: dict = {}
             try:
-                localise_in_clutter(scene.frame, part.tpl, lcfg, extra_starts=[o.object2camera], debug=dbg)
+                localise_in_clutter(scene.frame, part.tpl, lcfg, extra_starts=[] if gt is None else [gt], debug=dbg)
             except PerceptionError:
                 pass
             for d in dbg.get("detections", []):
                 sc = {"fit": d.fit, "violate": d.violate, "occluded": d.occluded, "unknown": d.unknown,
                       "continuation": d.continuation, "visible_fraction": d.visible_fraction}
                 x.append(confidence_features(sc, d.fitness))
-                y.append(part.error(d.object2camera, o.object2camera) < bench.add_threshold * part.tpl.diameter)
+                y.append(gt is not None and part.error(d.object2camera, gt) < bench.add_threshold * part.tpl.diameter)
         print(f"  seed {seed}: {len(y)} samples, {int(np.sum(y))} positive", flush=True)
-    w = fit_logistic(np.array(x), np.array(y, float))
-    p = 1 / (1 + np.exp(-np.array(x) @ w))
-    print("confidence_weights:", "[" + ", ".join(f"{v:.3f}" for v in w) + "]")
-    for lo, hi in [(0, .2), (.2, .5), (.5, .8), (.8, .95), (.95, 1.01)]:
-        sel = (p >= lo) & (p < hi)
-        if sel.any():
-            print(f"  predicted {lo:.2f}-{hi:.2f}: {sel.sum():4d} samples, {np.mean(np.array(y)[sel]):.1%} right")
-    return 0
+    return np.array(x), np.array(y, float)
 
 
 def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1e-2, iterations: int = 50) -> np.ndarray:

@@ -6,10 +6,12 @@ was found, or where the feeder puts it. :class:`PartLocaliser` therefore first r
 with point-to-plane ICP on a voxel-down-sampled crop of the depth image around it (tens of ms),
 and accepts the result only when the fit passes the fitness / RMSE / point-count thresholds of
 ``config/cell.yaml`` (``localise``) and the perception area's depth-agreement check. Anything
-below them (no guess, the part moved far, another part) falls back to
-:func:`cell.perception.localise.localise` (support plane, clusters, FPFH + RANSAC, ICP) with the
-perception area's own acceptance rules; its pose is then confirmed and polished by the same ICP
-and acceptance, or the localisation fails by name (:class:`~cell.service.errors.PoseNotConfirmed`).
+below them (no guess, the part moved far, other parts next to it) falls back to the perception
+area's clutter localisation, :func:`cell.perception.scene_match.localise_in_clutter` (point-pair
+votes over the whole scene, each candidate verified by rendering, ICP, calibrated confidence),
+which finds the part among other objects or refuses by name (``not_found``, ``ambiguous``).
+With several instances of the part in view, the most visible one that the caller's
+``reachable`` test accepts is taken.
 
 The fast path uses only the perception area's public pieces: :class:`ModelTemplate` (its
 ``icp_coarse`` model cloud with exact normals), ``deproject_depth`` and ``depth_agreement``; the support plane comes from the calibrated camera pose
@@ -98,6 +100,10 @@ class PartPose:
     fast: dict | None = None
     stage_ms: dict = field(default_factory=dict)
     agreement: float = float("nan")
+    score: float = float("nan")
+    visible_fraction: float = float("nan")
+    confidence: float = float("nan")
+    instances: int = 1
 
 
 class PartLocaliser:
@@ -112,12 +118,14 @@ class PartLocaliser:
         depth range and pixel stride.
     """
 
-    def __init__(self, model, cfg: FastPathConfig, loc_cfg=None):
+    def __init__(self, model, cfg: FastPathConfig, loc_cfg=None, clutter_cfg=None):
         from cell.perception.localise import load_localisation_config, prepare_model
+        from cell.perception.scene_match import load_clutter_localisation_config, prepare_clutter_model
 
         self.cfg = cfg
         self.loc_cfg = loc_cfg or load_localisation_config()
         self.template = prepare_model(model, self.loc_cfg)
+        self.clutter_template = prepare_clutter_model(model, clutter_cfg or load_clutter_localisation_config())
         pts = np.asarray(model.points, float)
         lo, hi = pts.min(axis=0), pts.max(axis=0)
         self.centre = (lo + hi) / 2  # object frame
@@ -127,7 +135,7 @@ class PartLocaliser:
 
     # --- the two paths -------------------------------------------------------------------
     def localise(self, frame, guesses, table_in_camera: tuple[np.ndarray, float] | None,
-                 exclude_mask: np.ndarray | None = None) -> PartPose:
+                 exclude_mask: np.ndarray | None = None, reachable=None) -> PartPose:
         """Pose of the part in ``frame``.
 
         Parameters
@@ -141,14 +149,15 @@ class PartLocaliser:
             camera side; points within ``keep_above_m`` of it are dropped from the crop.
         exclude_mask : ndarray, shape (H, W), bool, optional
             Pixels to ignore (the demonstrator's hand).
+        reachable : callable, optional
+            ``reachable(object2camera) -> bool``: among several instances of the part, the most
+            visible one for which it holds is taken (default: every instance is reachable).
 
         Raises
         ------
-        cell.perception.errors.ObjectNotFound, LocalisationFailed
-            From the global fallback, when every fast attempt was rejected and the global
-            registration does not fit either.
-        PoseNotConfirmed
-            The global registration's pose fails the fast path's ICP check.
+        cell.perception.errors.PartNotFound, PoseAmbiguous
+            From the clutter fallback, when every fast attempt was rejected and the part is not
+            found (or no found instance is reachable), or two different poses are equally good.
         """
         t0 = time.perf_counter()
         rejected = []
@@ -169,45 +178,48 @@ class PartLocaliser:
             rejected.append({"fitness": res.fitness, "rmse_m": res.rmse_m, "n_points": res.n_points,
                              "agreement": res.agreement, "reason": "fit below the fast-path thresholds"})
         from cell.errors import CellError
-        from cell.perception.localise import localise
+        from cell.perception.scene_match import localise_in_clutter
 
         t1 = time.perf_counter()
         try:
-            g = localise(frame, self.template, self.loc_cfg, exclude_mask=exclude_mask)
+            g = localise_in_clutter(frame, self.clutter_template, exclude_mask=exclude_mask,
+                                    table_in_camera=table_in_camera, all_instances=True)
         except CellError as e:
             # the perception area's named error, with what the fast path saw before it
             e.detail.update(fast_attempts=len(tried), fast_rejected=rejected)
             raise
+        # several instances: the most visible one the caller can reach
+        pick = sorted(g.instances, key=lambda d: -d.visible_fraction)
+        ok = [d for d in pick if reachable is None or reachable(d.object2camera)]
+        if not ok:
+            from cell.perception.errors import PartNotFound
+
+            raise PartNotFound(f"'{self.template.name}': {len(pick)} instance(s) found, none reachable",
+                               candidates=g.candidates, instances=len(pick), fast_attempts=len(tried),
+                               fast_rejected=rejected)
+        d = ok[0]
         stage = {"fast": 1000 * (t1 - t0), "global": 1000 * (time.perf_counter() - t1)}
-        out = PartPose(g.object2camera, g.fitness, g.rmse_m, g.n_points, "global",
-                       {"attempts": len(tried), "rejected": rejected}, stage, float(g.agreement))
+        stage.update({f"global_{k}": 1000 * v for k, v in g.stage_s.items()})
+        out = PartPose(d.object2camera, d.fitness, d.rmse_m, d.n_points, "global",
+                       {"attempts": len(tried), "rejected": rejected,
+                        "global_fit": {"score": d.score, "visible_fraction": d.visible_fraction,
+                                       "confidence": d.confidence, "candidates": g.candidates}},
+                       stage, float("nan"), d.score, d.visible_fraction, d.confidence, len(g.instances))
         if self.cfg.enabled:
-            # Confirm (and polish) the global pose with the fast path's camera-facing ICP and its
-            # acceptance. On the mug the global registration is sometimes accepted turned 13-56
-            # deg about the axis; a correct pose passes this check with fitness ~1.
+            # Polish with the fast path's camera-facing ICP where its strict acceptance holds (the
+            # part alone in its crop): it is finer than the clutter stage's ICP. With other parts
+            # in the crop it does not pass, and the verified clutter pose stands.
             t2 = time.perf_counter()
             try:
-                pol = self.refine(frame, g.object2camera, table_in_camera, exclude_mask)
-                ok = self._accept(pol, frame, exclude_mask)
-            except _NoPoints as e:
-                pol, ok = None, False
-                rejected.append({"reason": f"global pose: {e}"})
-            stage["confirm"] = 1000 * (time.perf_counter() - t2)
-            if not ok:
-                from .errors import PoseNotConfirmed
-
-                seen = {} if pol is None else {"fitness": pol.fitness, "rmse_m": pol.rmse_m,
-                                               "agreement": pol.agreement}
-                raise PoseNotConfirmed(
-                    f"the global registration's pose of '{self.template.name}' (fitness {g.fitness:.3f}, RMSE "
-                    f"{g.rmse_m * 1000:.2f} mm) does not pass the ICP check "
-                    + (f"(fitness {pol.fitness:.3f}, RMSE {pol.rmse_m * 1000:.2f} mm, agreement {pol.agreement:.2f})"
-                       if pol is not None else "(no points near it)"),
-                    fast_attempts=len(tried), fast_rejected=rejected, confirm=seen,
-                    global_fit={"fitness": g.fitness, "rmse_m": g.rmse_m, "agreement": float(g.agreement)})
-            out = PartPose(pol.object2camera, pol.fitness, pol.rmse_m, pol.n_points, "global", out.fast, stage,
-                           pol.agreement)
-            out.fast["global_fit"] = {"fitness": g.fitness, "rmse_m": g.rmse_m, "agreement": float(g.agreement)}
+                pol = self.refine(frame, d.object2camera, table_in_camera, exclude_mask)
+                if self._accept(pol, frame, exclude_mask):
+                    out.object2camera, out.fitness, out.rmse_m, out.n_points = (
+                        pol.object2camera, pol.fitness, pol.rmse_m, pol.n_points)
+                    out.agreement = pol.agreement
+                    out.fast["polished"] = True
+            except _NoPoints:
+                pass
+            stage["polish"] = 1000 * (time.perf_counter() - t2)
         stage["total"] = 1000 * (time.perf_counter() - t0)
         return out
 

@@ -114,12 +114,15 @@ class SimCell(PipelineCell):
         ``config/cell.yaml`` ``localise``.
     grasp : GraspStageConfig
         ``config/cell.yaml`` ``grasp``.
+    distractors : sequence of (trimesh.Trimesh, ndarray (4, 4))
+        Other objects on the table (mesh, ``object2table``) that stay in view: the localise stage
+        must find the part among them.
     """
 
     name = "sim"
 
     def __init__(self, config: SimConfig, robot=None, *, localise: FastPathConfig,
-                 grasp: GraspStageConfig):
+                 grasp: GraspStageConfig, distractors=()):
         from cell.config import load_dataclass
         from cell.model.object import ObjectModel, ObjectSamplingConfig
         from drivers.camera.config import load_camera_config
@@ -139,7 +142,9 @@ class SimCell(PipelineCell):
         camera2base = self.table2base @ self.camera2table
         nominal2table = make_transform(rotation_from_rotvec([0.0, 0.0, config.part_pose[2]]), np.zeros(3))
         camera = SimCamera(cam_cfg.sim, self.camera2table,
-                           CameraScene([SimObject(self._mesh, np.eye(4), name=object_id)])).start()
+                           CameraScene([SimObject(self._mesh, np.eye(4), name=object_id)]
+                                       + [SimObject(m, np.asarray(t, float), (90, 110, 160), name=f"distractor{i}")
+                                          for i, (m, t) in enumerate(distractors)])).start()
         super().__init__(camera, None, [model], camera2base, config.table_z,
                          {object_id: self.table2base @ nominal2table}, config.dt, localise, grasp)
         self._rng = np.random.default_rng(config.seed)

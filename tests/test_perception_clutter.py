@@ -1,0 +1,126 @@
+"""Clutter: the seeded scene generator and the localisation of a known part among others
+(cell/perception/clutter.py, scene_match.py, ppf.py), on 1-3 small generated scenes."""
+
+import json
+
+import numpy as np
+import pytest
+
+from cell.cli import main
+
+
+@pytest.fixture(scope="module")
+def cfgs(shared_data):
+    from cell.perception.clutter import load_clutter_config
+    from cell.perception.scene_match import load_clutter_localisation_config
+
+    return load_clutter_config(), load_clutter_localisation_config()
+
+
+def _part(name, cfg):
+    from cell.model.object import load_object
+    from cell.perception.clutter import objects_root
+    from cell.perception.scene_match import prepare_clutter_model
+
+    return prepare_clutter_model(load_object(objects_root() / f"{name}.ply"), cfg)
+
+
+def test_generator_is_seeded_and_has_the_sensor_model(cfgs):
+    from cell.perception.clutter import generate_scene
+
+    ccfg, _ = cfgs
+    objs = ["ycb/004_sugar_box", "tless/tless_obj_05", "ycb/011_banana", "industrial/itodd_obj_16"]
+    a = generate_scene(7, ccfg, objs)
+    b = generate_scene(7, ccfg, objs)
+    c = generate_scene(8, ccfg, objs)
+    assert np.array_equal(a.frame.depth, b.frame.depth) and np.array_equal(a.frame.color, b.frame.color)
+    assert not np.array_equal(a.frame.depth, c.frame.depth)
+    assert a.frame.depth.shape == (480, 640) and a.frame.color.shape == (480, 640, 3)
+    assert len(a.objects) == 4 and all(0.0 <= o.visible_fraction <= 1.0 for o in a.objects)
+    hit = a.depth_true > 0
+    valid = a.frame.depth > 0
+    # holes: edges, dark / grazing surfaces; some depth is missing where the truth has a surface
+    assert 0.01 < (hit & ~valid).sum() / hit.sum() < 0.5
+    # noise and bias: the measured depth differs from the truth, by mm not cm
+    err = (a.frame.depth - a.depth_true)[valid & hit]
+    assert 0.0005 < np.std(err) < 0.01 and abs(np.median(err) - a.bias_m) < 0.002
+    assert abs(a.bias_m) <= ccfg.sensor.bias_m
+    # the ground-truth pose projects onto the object's own pixels
+    o = a.objects[int(np.argmax([x.pixels for x in a.objects]))]
+    k = a.objects.index(o) + 1
+    ctr = o.object2camera[:3, 3]
+    intr = a.frame.intrinsics
+    vv, uu = np.nonzero(a.labels == k)
+    u = intr.fx * ctr[0] / ctr[2] + intr.cx
+    v = intr.fy * ctr[1] / ctr[2] + intr.cy
+    assert uu.min() - 30 < u < uu.max() + 30 and vv.min() - 30 < v < vv.max() + 30
+
+
+def test_finds_each_part_among_the_others(cfgs):
+    """Three parts on the table: each is found within 0.1 x its diameter (ADD-S), or refused
+    by name; never a wrong pose. At least two of the three are found."""
+    from cell.perception.clutter import generate_scene
+    from cell.perception.errors import PerceptionError
+    from cell.perception.scene_match import _add_s, localise_in_clutter
+
+    ccfg, lcfg = cfgs
+    scene = generate_scene(3, ccfg, ["ycb/004_sugar_box", "tless/tless_obj_05", "ycb/035_power_drill"])
+    found = 0
+    for o in scene.objects:
+        tpl = _part(o.name, lcfg)
+        try:
+            r = localise_in_clutter(scene.frame, tpl)
+        except PerceptionError as e:
+            assert e.code in ("not_found", "ambiguous")
+            continue
+        assert _add_s(tpl, r.object2camera, o.object2camera) < 0.1 * tpl.diameter, o.name
+        assert 0 < r.best.confidence <= 1 and r.candidates > 0 and 0 < r.visible_fraction <= 1
+        found += 1
+    assert found >= 2
+
+
+def test_absent_part_is_not_found(cfgs):
+    from cell.perception.clutter import generate_scene
+    from cell.perception.errors import PerceptionError
+    from cell.perception.scene_match import localise_in_clutter
+
+    ccfg, lcfg = cfgs
+    scene = generate_scene(4, ccfg, ["ycb/004_sugar_box", "ycb/011_banana", "tless/tless_obj_05"])
+    with pytest.raises(PerceptionError) as e:
+        localise_in_clutter(scene.frame, _part("industrial/itodd_obj_08", lcfg))
+    assert e.value.code in ("not_found", "ambiguous")
+    assert "candidates" in e.value.detail
+
+
+def test_cli_all_instances_of_a_bin(cfgs, tmp_path, shared_data):
+    """Three identical parts and a distractor: ``cell localise --all`` returns several distinct
+    instances, each on one of the parts; ``--json`` keeps the old fields and adds the new."""
+    import cv2
+
+    from cell.perception.clutter import generate_scene
+
+    ccfg, lcfg = cfgs
+    name = "tless/tless_obj_05"
+    scene = generate_scene(5, ccfg, [name, name, name, "ycb/011_banana"])
+    f = scene.frame
+    cv2.imwrite(str(tmp_path / "depth.png"), np.round(f.depth * 1000).astype(np.uint16))
+    cv2.imwrite(str(tmp_path / "color.png"), f.color[..., ::-1])
+    (tmp_path / "intr.json").write_text(json.dumps(f.intrinsics.to_dict()))
+    out = tmp_path / "loc.json"
+    rc = main(["localise", "--depth", str(tmp_path / "depth.png"), "--color", str(tmp_path / "color.png"),
+               "--intrinsics", str(tmp_path / "intr.json"), "--all",
+               "--object", str(shared_data / "objects" / f"{name}.ply"), "--json", str(out)])
+    assert rc == 0
+    data = json.loads(out.read_text())
+    assert {"object2camera", "fitness", "rmse_m", "time_s", "n_points", "score", "visible_fraction",
+            "candidates"} <= set(data)
+    tpl = _part(name, lcfg)
+    from cell.perception.scene_match import _add_s
+
+    gts = [o.object2camera for o in scene.objects if o.name == name and o.visible_fraction > 0.3]
+    hits = set()
+    for inst in data["instances"]:
+        e = [_add_s(tpl, np.array(inst["object2camera"]), g) for g in gts]
+        assert min(e) < 0.1 * tpl.diameter
+        hits.add(int(np.argmin(e)))
+    assert len(data["instances"]) == len(hits) >= 2

@@ -1,0 +1,59 @@
+"""The real YCB-Video frame (../shared/data/real/ycbv_scene50_frame629, Asus Xtion, BOP layout):
+the cracker box and the mustard bottle found among the other objects of the frame."""
+
+import json
+
+import numpy as np
+import pytest
+
+
+def _pose(o) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    t = np.eye(4)
+    t[:3, :3] = Rotation.from_quat(o["q_xyzw"]).as_matrix()
+    t[:3, 3] = o["t_m"]
+    return t
+
+
+@pytest.fixture(scope="module")
+def ycbv(shared_data):
+    from drivers.camera.base import load_frame
+
+    d = shared_data / "real" / "ycbv_scene50_frame629"
+    frame = load_frame(d / "test/000050/depth/000629.png", d / "test/000050/rgb/000629.png", d / "intrinsics.json")
+    gt = {o["name"]: _pose(o) for o in json.loads((d / "ground_truth.json").read_text())["objects"]}
+    return d, frame, gt
+
+
+def test_cracker_box_within_a_tenth_of_its_diameter(ycbv):
+    from cell.commands.perception import _load_scaled
+    from cell.perception.scene_match import _add_s, localise_in_clutter, prepare_clutter_model
+
+    d, frame, gt = ycbv
+    tpl = prepare_clutter_model(_load_scaled(str(d / "models" / "obj_000002.ply"), 0.001))
+    assert abs(tpl.diameter - 0.2696) < 0.003  # models_info.json: 269.6 mm
+    r = localise_in_clutter(frame, tpl)
+    err = _add_s(tpl, r.object2camera, gt["003_cracker_box"])
+    assert err < 0.1 * tpl.diameter, err
+
+
+def test_mustard_within_a_tenth_of_its_diameter_against_its_point_set(ycbv, shared_data):
+    """The mustard's reference is a 2620-point YCB-Video point set in its own frame; our mesh
+    (../shared/data/objects/ycb) may sit in another frame, so ADD-S is taken surface to
+    surface: each reference point at the true pose to the nearest model point at ours."""
+    from scipy.spatial import cKDTree
+
+    from cell.model.object import load_object
+    from cell.perception.scene_match import localise_in_clutter, prepare_clutter_model
+
+    d, frame, gt = ycbv
+    model = load_object(shared_data / "objects" / "ycb" / "006_mustard_bottle.ply")
+    tpl = prepare_clutter_model(model)
+    r = localise_in_clutter(frame, tpl)
+    ref = np.loadtxt(d / "models_points_posecnn" / "006_mustard_bottle.points.xyz")
+    g = gt["006_mustard_bottle"]
+    ref_cam = ref @ g[:3, :3].T + g[:3, 3]
+    est = np.asarray(model.points) @ r.object2camera[:3, :3].T + r.object2camera[:3, 3]
+    err = float(cKDTree(est).query(ref_cam)[0].mean())
+    assert err < 0.1 * tpl.diameter, err
