@@ -114,6 +114,7 @@ clutter:                     # localisation among other objects (cell/perception
     ring_weight: 0.5
     min_model_pixels: 150
   refine:
+    coarse_top: 10
     refine_top: 3
     duplicate_centre_diameters: 0.10
     select_tau_m: 0.015
@@ -121,12 +122,17 @@ clutter:                     # localisation among other objects (cell/perception
     iterations: 10
     voxel_m: 0.004
     min_points: 30
+    fitness_tau_m: 0.002       # fitness at 2 mm + 0.008 z^2 (6.6 mm at 0.76 m: ~2 sigma of the z^2 noise)
+    fitness_tau_per_z2: 0.008
   decision:
     min_score: 0.70
     min_visible_fraction: 0.15
     ambiguous_margin: 0.03
     distinct_diameters: 0.10
     instance_centre_diameters: 0.30
-    min_confidence: 0.5
-    confidence_weights: [-10.0, 6.0, 4.0, -1.0, -3.0, -1.0, 4.0]   # fitted by --calibrate on the tuning seeds
+    min_confidence: 0.70       # tuning scenes: 89 % of the refined candidates above it are right
+    # fitted by `cell bench perception --clutter --calibrate` on seeds 1000-1011 (251 refined candidates, 69 right);
+    # the occluded and unknown shares are held at 0 (with visible + occluded + unknown + violated = 1 they made
+    # a pose over a depth hole look good)
+    confidence_weights: [-19.290, 2.786, 3.884, 0.0, -9.437, 0.0, 14.635]
     add_points: 500

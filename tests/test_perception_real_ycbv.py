@@ -32,7 +32,9 @@ def test_cracker_box_within_a_tenth_of_its_diameter(ycbv):
 
     d, frame, gt = ycbv
     tpl = prepare_clutter_model(_load_scaled(str(d / "models" / "obj_000002.ply"), 0.001))
-    assert abs(tpl.diameter - 0.2696) < 0.003  # models_info.json: 269.6 mm
+    # models_info.json: 71.7 x 164.0 x 213.5 mm; d here is the box diagonal (278.6 mm, BOP's
+    # diameter is the largest point distance, 269.6 mm)
+    assert abs(tpl.diameter - 0.2786) < 0.002
     r = localise_in_clutter(frame, tpl)
     err = _add_s(tpl, r.object2camera, gt["003_cracker_box"])
     assert err < 0.1 * tpl.diameter, err

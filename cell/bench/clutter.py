@@ -167,6 +167,8 @@ def _calibrate(ccfg, lcfg) -> int:
     refinement started at the true pose, so that every part has positives), label = ADD(-S) <
     add_threshold x d; prints the weights for ``clutter.decision.confidence_weights``."""
     x, y = harvest(ccfg, lcfg, range(*ccfg.bench.tune_seeds))
+    x[:, [3, 5]] = 0.0  # occluded and unknown shares held out: with visible + occluded + unknown +
+    # violated = 1 they let a pose over a depth hole look good
     w = fit_logistic(x, y)
     p = 1 / (1 + np.exp(-x @ w))
     print("confidence_weights:", "[" + ", ".join(f"{v:.3f}" for v in w) + "]")

@@ -91,13 +91,16 @@ class VerifyConfig:
 
 @dataclass(frozen=True)
 class RefineConfig:
-    refine_top: int
+    coarse_top: int                    # candidates given one ICP pass (the first distance) ...
+    refine_top: int                    # ... of which this many get the other passes
     duplicate_centre_diameters: float  # candidates whose centres are this close are one
     select_tau_m: float                # scene pixels within this of the render feed ICP
     distances_m: tuple[float, ...]
     iterations: int
     voxel_m: float
     min_points: int
+    fitness_tau_m: float               # reported ICP fitness: share of points within
+    fitness_tau_per_z2: float          # fitness_tau_m + fitness_tau_per_z2 * z**2 of the model
 
 
 @dataclass(frozen=True)
@@ -467,11 +470,20 @@ def localise_in_clutter(frame, model, cfg: ClutterLocalisationConfig | None = No
         c = o2c[:3, :3] @ tpl.centre + o2c[:3, 3]
         if all(np.linalg.norm(c - q) > rf.duplicate_centre_diameters * tpl.diameter for q, _ in chosen):
             chosen.append((c, o2c))
-        if len(chosen) >= rf.refine_top * (3 if all_instances else 1):
+        if len(chosen) >= rf.coarse_top * (2 if all_instances else 1):
             break
+    # one coarse ICP pass on the best few, ranked again, then the fine passes on the best: the
+    # unrefined poses are off by the vote quantisation, which hides the truth in the ranking
+    coarse = []
+    for o2c in [c[1] for c in chosen]:
+        det = _refine(tpl, o2c, depth, intr, cfg, plane, exclude_mask, rf.distances_m[:1])
+        if det is not None:
+            coarse.append(det)
+    coarse.sort(key=lambda d: -d.confidence)
+    starts = [d.object2camera for d in coarse[:rf.refine_top * (3 if all_instances else 1)]] + list(extra_starts)
     dets = []
-    for o2c in [c[1] for c in chosen] + list(extra_starts):
-        det = _refine(tpl, o2c, depth, intr, cfg, plane, exclude_mask)
+    for o2c in starts:
+        det = _refine(tpl, o2c, depth, intr, cfg, plane, exclude_mask, rf.distances_m[1:] or rf.distances_m)
         if det is not None:
             dets.append(det)
     dets.sort(key=lambda d: -d.confidence)
@@ -544,7 +556,8 @@ def _prescore(tpl, poses: np.ndarray, depth: np.ndarray, intr, vc: VerifyConfig,
     return ratio * np.minimum(1.0, fit / nf / dc.min_visible_fraction)
 
 
-def _refine(tpl, o2c, depth, intr, cfg: ClutterLocalisationConfig, plane, exclude_mask) -> Detection | None:
+def _refine(tpl, o2c, depth, intr, cfg: ClutterLocalisationConfig, plane, exclude_mask,
+            distances) -> Detection | None:
     """Point-to-plane ICP of the scene pixels the render attributes to the part (observed depth
     within ``select_tau_m`` of the model's) against its camera-facing side, re-selected after
     each pass; then the final score."""
@@ -554,7 +567,7 @@ def _refine(tpl, o2c, depth, intr, cfg: ClutterLocalisationConfig, plane, exclud
     rf = cfg.refine
     fit = None
     n_src = 0
-    for dist in rf.distances_m:
+    for dist in distances:
         box, rendered = render_depth(tpl, o2c, intr, cfg.verify.max_rays * 4)
         if rendered is None:
             return None
@@ -581,6 +594,11 @@ def _refine(tpl, o2c, depth, intr, cfg: ClutterLocalisationConfig, plane, exclud
                                    reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6,
                                                               max_iteration=rf.iterations))
         o2c = np.linalg.inv(np.asarray(fit.transformation))
+    # the fitness reported and calibrated on is taken at a tolerance that grows with z² like the
+    # sensor noise, so a right pose far away is not penalised for the noise of its depth
+    zc = float((o2c[:3, :3] @ tpl.centre + o2c[:3, 3])[2])
+    fit = reg.evaluate_registration(src, tgt, rf.fitness_tau_m + rf.fitness_tau_per_z2 * zc * zc,
+                                    np.linalg.inv(o2c))
     sc = _score(tpl, o2c, depth, intr, cfg.verify, plane, exclude_mask)
     if sc is None:
         return None
