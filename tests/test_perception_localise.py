@@ -102,8 +102,9 @@ def test_cli_localise_real_d435_without_the_part(tmp_path, shared_data, capsys):
                "--object", str(shared_data / "objects" / "ycb" / "006_mustard_bottle.ply"), "--json", str(out)])
     assert rc == 2
     # the clutter localisation (the CLI's default since issue 16) refuses by its own names
-    assert any(c in capsys.readouterr().err for c in ("error: localisation_failed", "error: object_not_found",
-                                                      "error: not_found", "error: ambiguous"))
+    err = capsys.readouterr().err
+    assert any(c in err for c in ("error: localisation_failed", "error: object_not_found",
+                                  "error: not_found", "error: ambiguous")), err
     assert not out.exists() and not list(tmp_path.iterdir())
 
 
