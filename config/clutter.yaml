@@ -46,7 +46,7 @@ sensor:
   grazing_dropout: 0.8            # ... have missing depth with this probability
   dark_share: 0.15                # share of objects given a dark colour (meshes without colour)
 bench:
-  report_seeds: [0, 10]           # scenes [first, last) reported by `cell bench perception --clutter`
+  report_seeds: [0, 10]             # scenes [first, last) reported by `cell bench perception --clutter`
   tune_seeds: [1000, 1012]       # scenes the parameters were tuned and the confidence calibrated on (not reported)
   occlusion_bins: [0.0, 0.1, 0.3, 0.5, 0.7, 1.0]
   max_targets_per_scene: 8        # objects of each scene asked for (the most visible first)

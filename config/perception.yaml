@@ -130,7 +130,7 @@ clutter:                     # localisation among other objects (cell/perception
     ambiguous_margin: 0.03
     distinct_diameters: 0.10
     instance_centre_diameters: 0.30
-    min_confidence: 0.60       # tuning scenes: 85 % of the refined candidates above it are right
+    min_confidence: 0.60       # tuning scenes: 85 % of the refined candidates above it are right (0.8: 94 %)
     # fitted by `cell bench perception --clutter --calibrate` on seeds 1000-1011 (251 refined candidates, 69 right);
     # the occluded and unknown shares are held at 0 (with visible + occluded + unknown + violated = 1 they made
     # a pose over a depth hole look good)

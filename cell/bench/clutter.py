@@ -93,7 +93,6 @@ def run_clutter(args) -> int:
                 res = localise_in_clutter(scene.frame, part.tpl, lcfg)
                 err = part.error(res.object2camera, o.object2camera)
                 ok = err < bench.add_threshold * part.tpl.diameter
-                r_err = np.degrees(np.arccos(np.clip((np.trace(res.object2camera[:3, :3].T @ o.object2camera[:3, :3]) - 1) / 2, -1, 1)))
                 from ..perception.symmetry import pose_error
 
                 te, re = pose_error(res.object2camera, o.object2camera, part.syms, part.tpl.centre)
@@ -101,7 +100,6 @@ def run_clutter(args) -> int:
                            trans_mm=te * 1000, rot_deg=float(np.degrees(re)) if not part.continuous else float("nan"),
                            score=res.score, visible_fraction=res.visible_fraction, confidence=res.best.confidence,
                            candidates=res.candidates, margin=res.margin)
-                del r_err
             except PerceptionError as e:
                 rec.update(status=e.code, message=e.message)
             rec.update(time_s=time.perf_counter() - t, cpu_s=time.process_time() - c)

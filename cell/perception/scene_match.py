@@ -4,14 +4,12 @@ rendering, refined by ICP, and an answer only when it is clearly the best.
 Pipeline (every number from ``config/perception.yaml``, section ``clutter``; docs/perception.md):
 
 1. Deproject the depth (``pixel_stride``), drop the support plane when there is one (it is
-   background, not evidence), down-sample at a voxel that scales with the part, normals towards
-   the camera, FPFH.
-2. **Candidates from local patches**: every model FPFH is matched to its nearest scene features
-   once; the scene is covered by seed points ``seed_spacing`` part diameters apart, and each
-   patch (scene points within ``patch_radius`` diameters of a seed) runs its own RANSAC over the
-   correspondences inside it. A patch holds one part and its neighbours' edges, so the
-   consensus is not swamped by the other objects, which is what a whole-scene or a
-   table-removed-cluster registration suffers from.
+   background, not evidence), voxel-sample at a step that scales with the part, normals towards
+   the camera.
+2. **Candidates from point-pair-feature votes** over the whole scene (:mod:`cell.perception.ppf`),
+   every hypothesis checked at once against the depth image with sparse model points
+   (:func:`_prescore`), clustered, the best ``max_hypotheses`` kept. (FPFH + RANSAC on local
+   patches was measured first: 1-10 % of the FPFH matches of a T-LESS part were right in clutter.)
 3. **Verification by rendering** (:func:`render_depth`, :func:`visible_surface_score`): the model
    is ray-cast at the candidate pose over its image box and compared with the observed depth,
    as BOP's VSD compares visible surfaces: a model pixel whose observed depth is within
@@ -20,14 +18,15 @@ Pipeline (every number from ``config/perception.yaml``, section ``clutter``; doc
    depth is unknown. Pixels just outside the rendered silhouette where the same surface goes on
    (not the table) count against the pose: a small part placed inside a larger one's face fits
    everywhere but its outline.
-4. The best ``refine_top`` candidates (after suppressing near-duplicates) are refined by
+4. The best ``coarse_top`` candidates get one ICP pass and are ranked again, the best
+   ``refine_top`` of them (near-duplicates suppressed) are refined by
    point-to-plane ICP on the scene pixels that the render says belong to the part, against the
    model's camera-facing side, and scored again.
-5. Decision: the best refined pose is returned with a calibrated confidence (a logistic of its
-   score and visibility fitted on tuning scenes), or refused: :class:`PartNotFound`
-   (``not_found``) when nothing reaches ``min_score``, :class:`PoseAmbiguous` (``ambiguous``)
+5. Decision: the best refined pose is returned with a calibrated confidence (a logistic of the
+   verification's numbers, fitted on tuning scenes), or refused: :class:`PartNotFound`
+   (``not_found``) when nothing reaches ``min_confidence`` / ``min_score``, :class:`PoseAmbiguous` (``ambiguous``)
    when a *different* pose (ADD-S apart by more than ``distinct_diameters``; symmetric twins are
-   not different) scores within ``ambiguous_margin``.
+   not different) is within ``ambiguous_margin`` in confidence.
 """
 
 from __future__ import annotations
@@ -227,8 +226,8 @@ class SceneLocalisation:
 
 # --- the model ------------------------------------------------------------------------------
 class ClutterTemplate:
-    """A part prepared for :func:`localise_in_clutter`: its mesh in a ray-casting scene, FPFH at
-    the part's voxel, the ICP cloud; built once per part."""
+    """A part prepared for :func:`localise_in_clutter`: its mesh in a ray-casting scene, the
+    hashed point-pair table at the part's step, the ICP and check clouds; built once per part."""
 
     def __init__(self, model, cfg: ClutterLocalisationConfig):
         import open3d as o3d
