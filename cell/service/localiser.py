@@ -55,6 +55,10 @@ class FastPathConfig:
         RMS distance of those inliers [m].
     min_points : int
         Crop points needed to trust a fit at all.
+    alone_share : float
+        A clutter pose whose crop has at least this share of its points within
+        ``alone_distance_m`` of the model is "alone" and must pass the fast path's check.
+    alone_distance_m : float
     """
 
     enabled: bool
@@ -67,6 +71,8 @@ class FastPathConfig:
     min_fitness: float
     max_rmse_m: float
     min_points: int
+    alone_share: float
+    alone_distance_m: float
 
 
 @dataclass
@@ -209,19 +215,45 @@ class PartLocaliser:
             # Polish with the fast path's camera-facing ICP where its strict acceptance holds (the
             # part alone in its crop): it is finer than the clutter stage's ICP. With other parts
             # in the crop it does not pass, and the verified clutter pose stands.
+            # When the crop holds the part alone, the strict check is required as before (on the
+            # mug a pose turned about its axis was seen to pass a global registration):
+            # PoseNotConfirmed rather than a pose it does not confirm.
             t2 = time.perf_counter()
             try:
                 pol = self.refine(frame, d.object2camera, table_in_camera, exclude_mask)
-                if self._accept(pol, frame, exclude_mask):
-                    out.object2camera, out.fitness, out.rmse_m, out.n_points = (
-                        pol.object2camera, pol.fitness, pol.rmse_m, pol.n_points)
-                    out.agreement = pol.agreement
-                    out.fast["polished"] = True
+                passed = self._accept(pol, frame, exclude_mask)
+                alone = self._crop_share(frame, d.object2camera, table_in_camera, exclude_mask) >= self.cfg.alone_share
             except _NoPoints:
-                pass
+                pol, passed, alone = None, False, False
             stage["polish"] = 1000 * (time.perf_counter() - t2)
+            out.fast["polished"] = passed
+            if passed:
+                out.object2camera, out.fitness, out.rmse_m, out.n_points = (
+                    pol.object2camera, pol.fitness, pol.rmse_m, pol.n_points)
+                out.agreement = pol.agreement
+            elif alone:
+                from .errors import PoseNotConfirmed
+
+                raise PoseNotConfirmed(
+                    f"the clutter localisation's pose of '{self.template.name}' (confidence {d.confidence:.2f}) "
+                    f"does not pass the ICP check (fitness {pol.fitness:.3f}, RMSE {pol.rmse_m * 1000:.2f} mm, "
+                    f"agreement {pol.agreement:.2f}) although the part is alone in its crop",
+                    fast_attempts=len(tried), fast_rejected=rejected,
+                    confirm={"fitness": pol.fitness, "rmse_m": pol.rmse_m, "agreement": pol.agreement},
+                    global_fit=out.fast["global_fit"])
         stage["total"] = 1000 * (time.perf_counter() - t0)
         return out
+
+    def _crop_share(self, frame, object2camera, table_in_camera, exclude_mask) -> float:
+        """Share of the crop's points (around ``object2camera``) within ``alone_distance_m`` of
+        the model at that pose: ~1 when the part is alone in its crop, lower with neighbours."""
+        from scipy.spatial import cKDTree
+
+        pts = self._crop(frame, object2camera, table_in_camera, exclude_mask)
+        q = (pts - object2camera[:3, 3]) @ object2camera[:3, :3]
+        if not hasattr(self, "_model_tree"):
+            self._model_tree = cKDTree(self._model_points)
+        return float((self._model_tree.query(q)[0] <= self.cfg.alone_distance_m).mean())
 
     def _accept(self, r: PartPose, frame, exclude_mask=None) -> bool:
         """Fast-path thresholds (``localise``), then the perception area's render-and-compare
