@@ -20,7 +20,11 @@ def cluttered_cell(tmp_path, shared_data):
     from cell.transforms import make_transform, rotation_from_rotvec
     from drivers.camera.sim import resting_pose
 
+    import dataclasses
+
     cfg = make_config(tmp_path)
+    # the clutter fallback is opt-in (config/cell.yaml localise.fallback; docs/perception.md)
+    cfg = dataclasses.replace(cfg, localise=dataclasses.replace(cfg.localise, fallback="clutter"))
     drill = trimesh.load(shared_data / "objects" / "ycb" / "035_power_drill.ply", force="mesh")
     tless = trimesh.load(shared_data / "objects" / "tless" / "tless_obj_05.ply", force="mesh")
     distractors = [

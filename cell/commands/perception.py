@@ -15,9 +15,11 @@ def add_parser(sub) -> None:
     p.add_argument("--json", help="write the result here (atomically)")
     p.add_argument("--config", default="perception.yaml", help="perception config (default config/perception.yaml)")
     p.add_argument("--scale", type=float, default=1.0, help="mesh units to metres (0.001 for a mesh in mm)")
-    p.add_argument("--all", action="store_true", help="every instance of the part above the score threshold")
-    p.add_argument("--single", action="store_true",
-                   help="the single-part method (support plane, clusters, FPFH+RANSAC, ICP) instead of the clutter one")
+    p.add_argument("--all", action="store_true",
+                   help="every instance of the part above the score threshold (implies --clutter)")
+    p.add_argument("--clutter", action="store_true",
+                   help="the clutter localisation (issue 16; experimental, docs/perception.md) instead of the "
+                        "single-part method (support plane, clusters, FPFH+RANSAC, ICP)")
     p.set_defaults(func=_localise)
 
     h = sub.add_parser("hands", help="2-D hand landmarks (MediaPipe Hands) in an image")
@@ -34,7 +36,7 @@ def _localise(args) -> int:
 
     frame = load_frame(args.depth, args.color, args.intrinsics)
     model = load_object(args.object) if args.scale == 1.0 else _load_scaled(args.object, args.scale)
-    if args.single:
+    if not (args.clutter or args.all):
         from cell.perception.localise import load_localisation_config, localise
 
         res = localise(frame, model, load_localisation_config(args.config))

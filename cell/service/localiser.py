@@ -59,6 +59,10 @@ class FastPathConfig:
         A clutter pose whose crop has at least this share of its points within
         ``alone_distance_m`` of the model is "alone" and must pass the fast path's check.
     alone_distance_m : float
+    fallback : str
+        When every fast attempt fails: ``"global"`` (the single-part FPFH + RANSAC + ICP,
+        confirmed by the fast path's check; the default) or ``"clutter"`` (issue 16's clutter
+        localisation; opt-in until its wrong-pose rate meets the target).
     """
 
     enabled: bool
@@ -73,6 +77,7 @@ class FastPathConfig:
     min_points: int
     alone_share: float
     alone_distance_m: float
+    fallback: str
 
 
 @dataclass
@@ -183,6 +188,61 @@ class PartLocaliser:
                 return res
             rejected.append({"fitness": res.fitness, "rmse_m": res.rmse_m, "n_points": res.n_points,
                              "agreement": res.agreement, "reason": "fit below the fast-path thresholds"})
+        if self.cfg.fallback == "clutter":
+            return self._clutter_fallback(frame, table_in_camera, exclude_mask, reachable, t0, tried, rejected)
+        return self._global_fallback(frame, table_in_camera, exclude_mask, t0, tried, rejected)
+
+    def _global_fallback(self, frame, table_in_camera, exclude_mask, t0, tried, rejected) -> PartPose:
+        """The single-part global registration (FPFH + RANSAC + ICP), confirmed by the fast path's
+        check: the default (``localise.fallback: global``)."""
+        from cell.errors import CellError
+        from cell.perception.localise import localise
+
+        t1 = time.perf_counter()
+        try:
+            g = localise(frame, self.template, self.loc_cfg, exclude_mask=exclude_mask)
+        except CellError as e:
+            # the perception area's named error, with what the fast path saw before it
+            e.detail.update(fast_attempts=len(tried), fast_rejected=rejected)
+            raise
+        stage = {"fast": 1000 * (t1 - t0), "global": 1000 * (time.perf_counter() - t1)}
+        out = PartPose(g.object2camera, g.fitness, g.rmse_m, g.n_points, "global",
+                       {"attempts": len(tried), "rejected": rejected}, stage, float(g.agreement))
+        if self.cfg.enabled:
+            # Confirm (and polish) the global pose with the fast path's camera-facing ICP and its
+            # acceptance. On the mug the global registration is sometimes accepted turned 13-56
+            # deg about the axis; a correct pose passes this check with fitness ~1.
+            t2 = time.perf_counter()
+            try:
+                pol = self.refine(frame, g.object2camera, table_in_camera, exclude_mask)
+                ok = self._accept(pol, frame, exclude_mask)
+            except _NoPoints as e:
+                pol, ok = None, False
+                rejected.append({"reason": f"global pose: {e}"})
+            stage["confirm"] = 1000 * (time.perf_counter() - t2)
+            if not ok:
+                from .errors import PoseNotConfirmed
+
+                seen = {} if pol is None else {"fitness": pol.fitness, "rmse_m": pol.rmse_m,
+                                               "agreement": pol.agreement}
+                raise PoseNotConfirmed(
+                    f"the global registration's pose of '{self.template.name}' (fitness {g.fitness:.3f}, RMSE "
+                    f"{g.rmse_m * 1000:.2f} mm) does not pass the ICP check "
+                    + (f"(fitness {pol.fitness:.3f}, RMSE {pol.rmse_m * 1000:.2f} mm, agreement {pol.agreement:.2f})"
+                       if pol is not None else "(no points near it)"),
+                    fast_attempts=len(tried), fast_rejected=rejected, confirm=seen,
+                    global_fit={"fitness": g.fitness, "rmse_m": g.rmse_m, "agreement": float(g.agreement)})
+            out = PartPose(pol.object2camera, pol.fitness, pol.rmse_m, pol.n_points, "global", out.fast, stage,
+                           pol.agreement)
+            out.fast["global_fit"] = {"fitness": g.fitness, "rmse_m": g.rmse_m, "agreement": float(g.agreement)}
+        stage["total"] = 1000 * (time.perf_counter() - t0)
+        return out
+
+    def _clutter_fallback(self, frame, table_in_camera, exclude_mask, reachable, t0, tried,
+                          rejected) -> PartPose:
+        """The clutter localisation (issue 16, ``localise.fallback: clutter``): not the default,
+        because at its shipped confidence it still returns wrong poses in generated clutter
+        (docs/perception.md)."""
         from cell.errors import CellError
         from cell.perception.scene_match import localise_in_clutter
 
