@@ -6,10 +6,12 @@ was found, or where the feeder puts it. :class:`PartLocaliser` therefore first r
 with point-to-plane ICP on a voxel-down-sampled crop of the depth image around it (tens of ms),
 and accepts the result only when the fit passes the fitness / RMSE / point-count thresholds of
 ``config/cell.yaml`` (``localise``) and the perception area's depth-agreement check. Anything
-below them (no guess, the part moved far, another part) falls back to
-:func:`cell.perception.localise.localise` (support plane, clusters, FPFH + RANSAC, ICP) with the
-perception area's own acceptance rules; its pose is then confirmed and polished by the same ICP
-and acceptance, or the localisation fails by name (:class:`~cell.service.errors.PoseNotConfirmed`).
+below them (no guess, the part moved far, other parts next to it) falls back to the perception
+area's clutter localisation, :func:`cell.perception.scene_match.localise_in_clutter` (point-pair
+votes over the whole scene, each candidate verified by rendering, ICP, calibrated confidence),
+which finds the part among other objects or refuses by name (``not_found``, ``ambiguous``).
+With several instances of the part in view, the most visible one that the caller's
+``reachable`` test accepts is taken.
 
 The fast path uses only the perception area's public pieces: :class:`ModelTemplate` (its
 ``icp_coarse`` model cloud with exact normals), ``deproject_depth`` and ``depth_agreement``; the support plane comes from the calibrated camera pose
@@ -53,6 +55,14 @@ class FastPathConfig:
         RMS distance of those inliers [m].
     min_points : int
         Crop points needed to trust a fit at all.
+    alone_share : float
+        A clutter pose whose crop has at least this share of its points within
+        ``alone_distance_m`` of the model is "alone" and must pass the fast path's check.
+    alone_distance_m : float
+    fallback : str
+        When every fast attempt fails: ``"global"`` (the single-part FPFH + RANSAC + ICP,
+        confirmed by the fast path's check; the default) or ``"clutter"`` (issue 16's clutter
+        localisation; opt-in until its wrong-pose rate meets the target).
     """
 
     enabled: bool
@@ -65,6 +75,9 @@ class FastPathConfig:
     min_fitness: float
     max_rmse_m: float
     min_points: int
+    alone_share: float
+    alone_distance_m: float
+    fallback: str
 
 
 @dataclass
@@ -98,6 +111,10 @@ class PartPose:
     fast: dict | None = None
     stage_ms: dict = field(default_factory=dict)
     agreement: float = float("nan")
+    score: float = float("nan")
+    visible_fraction: float = float("nan")
+    confidence: float = float("nan")
+    instances: int = 1
 
 
 class PartLocaliser:
@@ -112,12 +129,14 @@ class PartLocaliser:
         depth range and pixel stride.
     """
 
-    def __init__(self, model, cfg: FastPathConfig, loc_cfg=None):
+    def __init__(self, model, cfg: FastPathConfig, loc_cfg=None, clutter_cfg=None):
         from cell.perception.localise import load_localisation_config, prepare_model
+        from cell.perception.scene_match import load_clutter_localisation_config, prepare_clutter_model
 
         self.cfg = cfg
         self.loc_cfg = loc_cfg or load_localisation_config()
         self.template = prepare_model(model, self.loc_cfg)
+        self.clutter_template = prepare_clutter_model(model, clutter_cfg or load_clutter_localisation_config())
         pts = np.asarray(model.points, float)
         lo, hi = pts.min(axis=0), pts.max(axis=0)
         self.centre = (lo + hi) / 2  # object frame
@@ -127,7 +146,7 @@ class PartLocaliser:
 
     # --- the two paths -------------------------------------------------------------------
     def localise(self, frame, guesses, table_in_camera: tuple[np.ndarray, float] | None,
-                 exclude_mask: np.ndarray | None = None) -> PartPose:
+                 exclude_mask: np.ndarray | None = None, reachable=None) -> PartPose:
         """Pose of the part in ``frame``.
 
         Parameters
@@ -141,14 +160,15 @@ class PartLocaliser:
             camera side; points within ``keep_above_m`` of it are dropped from the crop.
         exclude_mask : ndarray, shape (H, W), bool, optional
             Pixels to ignore (the demonstrator's hand).
+        reachable : callable, optional
+            ``reachable(object2camera) -> bool``: among several instances of the part, the most
+            visible one for which it holds is taken (default: every instance is reachable).
 
         Raises
         ------
-        cell.perception.errors.ObjectNotFound, LocalisationFailed
-            From the global fallback, when every fast attempt was rejected and the global
-            registration does not fit either.
-        PoseNotConfirmed
-            The global registration's pose fails the fast path's ICP check.
+        cell.perception.errors.PartNotFound, PoseAmbiguous
+            From the clutter fallback, when every fast attempt was rejected and the part is not
+            found (or no found instance is reachable), or two different poses are equally good.
         """
         t0 = time.perf_counter()
         rejected = []
@@ -168,6 +188,13 @@ class PartLocaliser:
                 return res
             rejected.append({"fitness": res.fitness, "rmse_m": res.rmse_m, "n_points": res.n_points,
                              "agreement": res.agreement, "reason": "fit below the fast-path thresholds"})
+        if self.cfg.fallback == "clutter":
+            return self._clutter_fallback(frame, table_in_camera, exclude_mask, reachable, t0, tried, rejected)
+        return self._global_fallback(frame, table_in_camera, exclude_mask, t0, tried, rejected)
+
+    def _global_fallback(self, frame, table_in_camera, exclude_mask, t0, tried, rejected) -> PartPose:
+        """The single-part global registration (FPFH + RANSAC + ICP), confirmed by the fast path's
+        check: the default (``localise.fallback: global``)."""
         from cell.errors import CellError
         from cell.perception.localise import localise
 
@@ -210,6 +237,83 @@ class PartLocaliser:
             out.fast["global_fit"] = {"fitness": g.fitness, "rmse_m": g.rmse_m, "agreement": float(g.agreement)}
         stage["total"] = 1000 * (time.perf_counter() - t0)
         return out
+
+    def _clutter_fallback(self, frame, table_in_camera, exclude_mask, reachable, t0, tried,
+                          rejected) -> PartPose:
+        """The clutter localisation (issue 16, ``localise.fallback: clutter``): not the default,
+        because at its shipped confidence it still returns wrong poses in generated clutter
+        (docs/perception.md)."""
+        from cell.errors import CellError
+        from cell.perception.scene_match import localise_in_clutter
+
+        t1 = time.perf_counter()
+        try:
+            g = localise_in_clutter(frame, self.clutter_template, exclude_mask=exclude_mask,
+                                    table_in_camera=table_in_camera, all_instances=True)
+        except CellError as e:
+            # the perception area's named error, with what the fast path saw before it
+            e.detail.update(fast_attempts=len(tried), fast_rejected=rejected)
+            raise
+        # several instances: the most visible one the caller can reach
+        pick = sorted(g.instances, key=lambda d: -d.visible_fraction)
+        ok = [d for d in pick if reachable is None or reachable(d.object2camera)]
+        if not ok:
+            from cell.perception.errors import PartNotFound
+
+            raise PartNotFound(f"'{self.template.name}': {len(pick)} instance(s) found, none reachable",
+                               candidates=g.candidates, instances=len(pick), fast_attempts=len(tried),
+                               fast_rejected=rejected)
+        d = ok[0]
+        stage = {"fast": 1000 * (t1 - t0), "global": 1000 * (time.perf_counter() - t1)}
+        stage.update({f"global_{k}": 1000 * v for k, v in g.stage_s.items()})
+        out = PartPose(d.object2camera, d.fitness, d.rmse_m, d.n_points, "global",
+                       {"attempts": len(tried), "rejected": rejected,
+                        "global_fit": {"score": d.score, "visible_fraction": d.visible_fraction,
+                                       "confidence": d.confidence, "candidates": g.candidates}},
+                       stage, float("nan"), d.score, d.visible_fraction, d.confidence, len(g.instances))
+        if self.cfg.enabled:
+            # Polish with the fast path's camera-facing ICP where its strict acceptance holds (the
+            # part alone in its crop): it is finer than the clutter stage's ICP. With other parts
+            # in the crop it does not pass, and the verified clutter pose stands.
+            # When the crop holds the part alone, the strict check is required as before (on the
+            # mug a pose turned about its axis was seen to pass a global registration):
+            # PoseNotConfirmed rather than a pose it does not confirm.
+            t2 = time.perf_counter()
+            try:
+                pol = self.refine(frame, d.object2camera, table_in_camera, exclude_mask)
+                passed = self._accept(pol, frame, exclude_mask)
+                alone = self._crop_share(frame, d.object2camera, table_in_camera, exclude_mask) >= self.cfg.alone_share
+            except _NoPoints:
+                pol, passed, alone = None, False, False
+            stage["polish"] = 1000 * (time.perf_counter() - t2)
+            out.fast["polished"] = passed
+            if passed:
+                out.object2camera, out.fitness, out.rmse_m, out.n_points = (
+                    pol.object2camera, pol.fitness, pol.rmse_m, pol.n_points)
+                out.agreement = pol.agreement
+            elif alone:
+                from .errors import PoseNotConfirmed
+
+                raise PoseNotConfirmed(
+                    f"the clutter localisation's pose of '{self.template.name}' (confidence {d.confidence:.2f}) "
+                    f"does not pass the ICP check (fitness {pol.fitness:.3f}, RMSE {pol.rmse_m * 1000:.2f} mm, "
+                    f"agreement {pol.agreement:.2f}) although the part is alone in its crop",
+                    fast_attempts=len(tried), fast_rejected=rejected,
+                    confirm={"fitness": pol.fitness, "rmse_m": pol.rmse_m, "agreement": pol.agreement},
+                    global_fit=out.fast["global_fit"])
+        stage["total"] = 1000 * (time.perf_counter() - t0)
+        return out
+
+    def _crop_share(self, frame, object2camera, table_in_camera, exclude_mask) -> float:
+        """Share of the crop's points (around ``object2camera``) within ``alone_distance_m`` of
+        the model at that pose: ~1 when the part is alone in its crop, lower with neighbours."""
+        from scipy.spatial import cKDTree
+
+        pts = self._crop(frame, object2camera, table_in_camera, exclude_mask)
+        q = (pts - object2camera[:3, 3]) @ object2camera[:3, :3]
+        if not hasattr(self, "_model_tree"):
+            self._model_tree = cKDTree(self._model_points)
+        return float((self._model_tree.query(q)[0] <= self.cfg.alone_distance_m).mean())
 
     def _accept(self, r: PartPose, frame, exclude_mask=None) -> bool:
         """Fast-path thresholds (``localise``), then the perception area's render-and-compare
