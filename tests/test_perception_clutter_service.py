@@ -6,7 +6,7 @@ job succeeds end to end."""
 import numpy as np
 import pytest
 
-from service_helpers import connect, make_config
+from service_helpers import connect, make_config, make_ready
 
 
 @pytest.fixture
@@ -35,6 +35,7 @@ def cluttered_cell(tmp_path, shared_data):
     robot = SimDriverRobot.start(cfg.sim)
     stages = SimCell(cfg.sim, robot=robot, localise=cfg.localise, grasp=cfg.grasp, distractors=distractors)
     svc = CellService(cfg, stages, free_tcp_endpoint()).start()
+    make_ready(svc)  # it boots stopped (issue 12): take control, reset, start
     client = connect(svc)
     yield svc, client
     client.close()
