@@ -168,6 +168,7 @@ class Soak:
         if self.query("submit", self.c.submit, self.obj, self.demo, job) is None:
             return
         self.accepted.append(job)
+        t_job = time.monotonic()
         if self.rng.random() < self.args.interrupt:
             cmd = self.rng.choice(COMMANDS)
             time.sleep(self.rng.uniform(0.0, self.args.expected_job_s))
@@ -189,6 +190,9 @@ class Soak:
                 continue
             if r.get("job") == job:
                 self.status[r["status"]] = self.status.get(r["status"], 0) + 1
+                if r["status"] == "succeeded":  # the command window follows the job time
+                    self.args.expected_job_s += 0.2 * (time.monotonic() - t_job
+                                                       - self.args.expected_job_s)
                 return
         self.deadlocks.append(f"job {job} not final in {self.args.job_timeout_s} s")
         self.query("abort", self.c.command, "abort")
@@ -273,7 +277,7 @@ def run(args) -> int:
     out = {
         "jobs": args.jobs, "clock_scale": args.clock_scale, "seed": args.seed,
         "camera_downscale": args.camera_downscale,
-        "wall_s": round(wall, 1), "expected_job_s": round(args.expected_job_s, 3),
+        "wall_s": round(wall, 1), "job_s_ema": round(args.expected_job_s, 3),
         "statuses": soak.status, "commands": soak.commands, "refused": soak.refused,
         "crashes": thread_dead + len(crash_faults),
         "crash_faults": [f.get("message", "")[:200] for f in crash_faults][:5],
