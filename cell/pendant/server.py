@@ -407,9 +407,31 @@ class PendantApp:
             acc = self.client.submit(oid, demo, job, operator=operator)
             self._submitted.add(job)
             self._active = job
+            if not acc.get("duplicate"):
+                self._start(job, operator)
         acc["notice"] = (f"Job {job} was already started; it was not started again." if acc.get("duplicate")
                          else f"Job {job} started with demonstration '{demo}'.")
         return acc
+
+    def _start(self, job: str, operator: str | None) -> None:
+        """Run is the operator's explicit start: the service starts motion only on its point of
+        control's ``start`` (taking control disarms auto-start); with auto-start armed nothing
+        is sent. A job already started answers ``invalid_state``; any other refusal (``not_in_control``) cancels the
+        submitted job so it is not left queued, and is shown to the operator."""
+        from cell.service.errors import RemoteError
+
+        if self.client.health().get("auto_start_armed"):
+            return  # the point of control armed auto-start: the queued job runs by itself
+        try:
+            self.client.command("start", reason="pendant", operator=operator)
+        except RemoteError as e:
+            if e.code == "invalid_state":
+                return
+            try:
+                self.client.cancel(job, operator=operator)
+            finally:
+                self._active = None
+            raise
 
     def command(self, name: str, operator: str | None = None) -> dict:
         if name not in COMMANDS:
