@@ -91,7 +91,8 @@ def test_insecure_start_warns_every_time(tmp_path, caplog):
             assert svc.exposed == [f"bus tcp/0.0.0.0:{port}"]
             svc.listen = f"tcp/127.0.0.1:{port}"  # connect the test client over loopback
             with connect(svc) as c:
-                assert c.state()["state"] == "idle"
+                st = c.state()  # it serves; every start comes up stopped (core: boot to stopped)
+                assert st["state"] == "stopped" and st["detail"]["reason"] == "restarted", st
         finally:
             svc.close()
 
