@@ -323,3 +323,38 @@ def test_pendant_loss_stops_the_moving_arm(cell):
     n = len(model.commands)
     time.sleep(0.2)
     assert len(model.commands) == n
+
+
+def test_database_deleted_for_good_keeps_its_records(cell):
+    """Defect 3, the file deleted for good (db, -wal and -shm unlinked) during execute: the arm
+    stops, the cell faults with storage_error, and every record written before is back on disk
+    at the same path (rescued from the still-open connection); reset then recovers."""
+    svc, c = cell
+    ex = svc.executor
+    c.teach({"kind": "contact", "object": "builtin_mug", "id": "kept", "contact": {"center": [0, 0, 0.08],
+             "radius": 0.045}, "approach": [0, 0, -1], "closing_axis": [0, 1, 0]})
+    _to_execute(svc, c)
+    time.sleep(0.4)
+    events_before = svc.store.count_events()
+    db = svc.db_path
+    for suffix in ("", "-wal", "-shm"):
+        try:
+            os.unlink(str(db) + suffix)
+        except FileNotFoundError:
+            pass
+    with pytest.raises(RemoteError) as e:
+        c.submit("builtin_mug", "demo-builtin_mug", job="after-delete")
+    assert e.value.code == "storage_error"
+    _wait(lambda: ex.sm.state == "fault", 10, "fault")
+    assert db.exists()
+    other = sqlite3.connect(db)
+    try:
+        assert other.execute("SELECT COUNT(*) FROM demos WHERE id='kept'").fetchone()[0] == 1
+        assert other.execute("SELECT COUNT(*) FROM events").fetchone()[0] >= events_before
+        assert other.execute("SELECT COUNT(*) FROM jobs WHERE id='j1'").fetchone()[0] == 1
+    finally:
+        other.close()
+    c.command("reset")
+    _wait(lambda: ex.sm.state == "stopped", 10, "stopped after clearing")
+    assert ex.health()["storage"]["ok"]
+    assert "kept" in {d["id"] for d in c.demos()}

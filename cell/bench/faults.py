@@ -595,12 +595,18 @@ def scenario_storage(kind: str):
             restore = lambda: time.sleep(max(0.0, rig.args.lock_s - (rig.now() - t_fault) / rig.scale) + 0.2)  # noqa: E731
         elif kind == "full":
             with lock:
+                # cap the file at its size, then use up its free pages: the next write is full
+                db.execute("CREATE TABLE IF NOT EXISTS fault_fill (b BLOB)")
                 pages = db.execute("PRAGMA page_count").fetchone()[0]
                 db.execute(f"PRAGMA max_page_count = {pages}")
+                with contextlib.suppress(sqlite3.OperationalError):
+                    for _ in range(100_000):
+                        db.execute("INSERT INTO fault_fill VALUES (zeroblob(512))")
 
             def restore():
                 with lock:
                     db.execute("PRAGMA max_page_count = 1073741823")
+                    db.execute("DROP TABLE IF EXISTS fault_fill")
         elif kind == "readonly":
             with lock:
                 db.execute("PRAGMA query_only = ON")

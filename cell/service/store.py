@@ -138,11 +138,22 @@ class Store:
         try:
             st = os.stat(self.path)
         except OSError:
-            raise StorageError(f"the database file {self.path} is gone", path=str(self.path)) from None
+            raise StorageError(f"the database file {self.path} is gone; {self._rescue()}",
+                               path=str(self.path)) from None
         if (st.st_dev, st.st_ino) != self._ident:
             raise StorageError(f"the database file {self.path} was replaced", path=str(self.path))
         if not st.st_mode & (stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH):
             raise StorageError(f"the database file {self.path} is read-only", path=str(self.path))
+
+    def _rescue(self) -> str:
+        """The file was deleted under the running service, but the open connection still reads
+        every committed record (SQLite holds the unlinked file and its WAL open): write them back
+        to the path, so nothing stored is lost. :meth:`probe` (on ``reset``) re-opens it."""
+        try:
+            self._db.execute("VACUUM INTO ?", (str(self.path),))
+        except sqlite3.Error as e:
+            return f"its records could not be rescued ({e})"
+        return "its records were rescued from the open connection to the same path"
 
     def _before_write(self) -> None:
         """Hook run before every write, under the store's lock (tests inject delays here)."""
