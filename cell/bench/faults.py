@@ -602,6 +602,13 @@ def scenario_storage(kind: str):
                 with contextlib.suppress(sqlite3.OperationalError):
                     for _ in range(100_000):
                         db.execute("INSERT INTO fault_fill VALUES (zeroblob(512))")
+            # Small rows still fit in the tables' last pages, as on a real full disk: the cell's
+            # own writes (a MES submitting) run into the limit within a few rows.
+            for i in range(200):
+                try:
+                    rig.submit(f"fill-{i}")
+                except Exception:
+                    break
 
             def restore():
                 with lock:
