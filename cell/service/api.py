@@ -18,8 +18,6 @@ import queue
 import re
 import threading
 import traceback
-from concurrent.futures import ThreadPoolExecutor
-from typing import Callable
 
 from cell.errors import CellError
 
@@ -158,20 +156,6 @@ def _jsonable(obj) -> bool:
         return False
 
 
-_STOP_KEYS = {"cmd/stop": "stop", "cmd/abort": "abort"}
-def _plain_object(payload: bytes | None, max_bytes: int) -> bool:
-    """A stop/abort payload that the handler can accept: empty, or a small JSON object. Checked
-    before the halt so that a malformed request moves nothing and stops nothing."""
-    if not payload:
-        return True
-    if len(payload) > max_bytes:
-        return False
-    try:
-        return isinstance(json.loads(payload), dict)
-    except (UnicodeDecodeError, ValueError):
-        return False
-
-
 class ZenohApi:
     """Binds :class:`ApiHandler` to a Zenoh session: the dispatcher queryable, the liveliness
     token ``cell/<id>/alive`` and the outbox for ``state``, ``events`` and job publications.
@@ -179,23 +163,13 @@ class ZenohApi:
     ``guard`` verifies each query's request proof and the principal's right to its key before
     the handler sees it (a refusal is one error reply; the handler is not called)."""
 
-    def __init__(self, session, cell_id: str, handler: ApiHandler, guard: RequestGuard, *,
-                 workers: int, halt: Callable[[str], None], max_payload: int):
+    def __init__(self, session, cell_id: str, handler: ApiHandler, guard: RequestGuard):
         self.session = session
         self.prefix = f"cell/{cell_id}"
         self.handler = handler
         self.guard = guard
-        self._halt = halt
-        self._max_payload = max_payload
         self._queryable = None
         self._token = None
-        # Two lanes. Zenoh runs one queryable's callbacks on one thread, so a query that waits
-        # (a submit behind a locked database, a teach planning) would hold every later query,
-        # a stop included. The callback thread therefore only verifies and routes: cmd/stop and
-        # cmd/abort reach the driver right there (level 0 of the lock order, docs/service.md),
-        # and everything else is answered by a small pool.
-        self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="cell-api")
-        self._stop_lane = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cell-api-stop")
 
     def open(self) -> None:
         import zenoh
@@ -206,44 +180,21 @@ class ZenohApi:
         self._json = zenoh.Encoding.APPLICATION_JSON
 
     def _on_query(self, query) -> None:
-        """Zenoh's callback thread: verify, then route to a lane; never blocks on the cell."""
         key = str(query.key_expr)
-        suffix = key[len(self.prefix) + 1:] if key.startswith(self.prefix + "/") else key
-        payload = None if query.payload is None else query.payload.to_bytes()
-        att = query.attachment
-        try:
-            caller = self.guard.check(key, suffix, payload, None if att is None else att.to_bytes())
-        except CellError as e:
-            log.warning("refused %s: %s: %s", key, e.code, e.message)
-            self._answer(query, key, False, e.to_dict())
-            return
-        except Exception as e:  # a bug in the check is a refusal, never an admitted request
-            log.error("request check on %s failed: %s", key, traceback.format_exc())
-            self._answer(query, key, False,
-                         {"error": "internal_error", "message": f"{type(e).__name__}: {str(e)[:200]}"})
-            return
-        how = _STOP_KEYS.get(suffix)
-        if how is not None and _plain_object(payload, self._max_payload):
-            try:
-                self._halt(how)  # the driver stops now; the transition and the reply follow
-            except Exception:
-                log.error("halt on %s failed: %s", key, traceback.format_exc(limit=3))
-            lane = self._stop_lane
-        elif how is not None:
-            lane = self._stop_lane  # malformed: no halt; the handler answers with the named error
-        else:
-            lane = self._pool
-        try:
-            lane.submit(self._serve, query, key, suffix, payload, caller.principal)
-        except RuntimeError:  # shutting down: answer here rather than leave the querier waiting
-            self._answer(query, key, False, {"error": "service_unavailable", "message": "the service is closing"})
-
-    def _serve(self, query, key: str, suffix: str, payload: bytes | None, principal: str) -> None:
-        ok, body = self.handler.handle(suffix, payload, principal)
-        self._answer(query, key, ok, body)
-
-    def _answer(self, query, key: str, ok: bool, body) -> None:
         with query:  # always dropped, even if replying fails: the querier never waits it out
+            suffix = key[len(self.prefix) + 1:] if key.startswith(self.prefix + "/") else key
+            payload = None if query.payload is None else query.payload.to_bytes()
+            att = query.attachment
+            try:
+                caller = self.guard.check(key, suffix, payload, None if att is None else att.to_bytes())
+            except CellError as e:
+                log.warning("refused %s: %s: %s", key, e.code, e.message)
+                ok, body = False, e.to_dict()
+            except Exception as e:  # a bug in the check is a refusal, never an admitted request
+                log.error("request check on %s failed: %s", key, traceback.format_exc())
+                ok, body = False, {"error": "internal_error", "message": f"{type(e).__name__}: {str(e)[:200]}"}
+            else:
+                ok, body = self.handler.handle(suffix, payload, caller.principal)
             text = json.dumps(body)
             try:
                 if ok:
@@ -254,8 +205,6 @@ class ZenohApi:
                 log.warning("reply on %s failed: %s", key, traceback.format_exc(limit=1))
 
     def close(self) -> None:
-        self._pool.shutdown(wait=True, cancel_futures=False)
-        self._stop_lane.shutdown(wait=True)
         for ent in (self._token, self._queryable):
             if ent is not None:
                 try:
