@@ -346,6 +346,7 @@ def test_database_deleted_for_good_keeps_its_records(cell):
         c.submit("builtin_mug", "demo-builtin_mug", job="after-delete")
     assert e.value.code == "storage_error"
     _wait(lambda: ex.sm.state == "fault", 10, "fault")
+    _wait(lambda: svc.stages.at_rest(), 5, "arm at rest")
     assert db.exists()
     other = sqlite3.connect(db)
     try:
