@@ -19,13 +19,14 @@ scene:
   stack_share: 0.25               # share of parts dropped on top of others (resting on the highest point below)
   max_face_down: 2                # rest on one of the 3 largest hull facets
 camera:
-  width: 640
-  height: 480
-  fx: 615.0                       # D435 colour stream at 640x480
-  fy: 615.0
-  cx: 320.0
-  cy: 240.0
-  depth_scale: 1000.0             # 1 mm units
+  intrinsics:
+    width: 640
+    height: 480
+    fx: 615.0                       # D435 colour stream at 640x480
+    fy: 615.0
+    cx: 320.0
+    cy: 240.0
+    depth_scale: 1000.0             # 1 mm units
   distance_m: [0.55, 0.85]        # camera centre to the table origin
   tilt_rad: [0.60, 1.20]          # optical axis from the table's downward normal (34-69 deg)
   look_jitter_m: 0.03             # the camera looks at a point this near the origin

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from drivers.camera.base import Intrinsics
 from drivers.camera.config import DepthNoiseConfig
 
 
@@ -45,13 +46,7 @@ class SceneLayoutConfig:
 
 @dataclass(frozen=True)
 class ClutterCameraConfig:
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    depth_scale: float
+    intrinsics: Intrinsics
     distance_m: tuple[float, float]
     tilt_rad: tuple[float, float]
     look_jitter_m: float
@@ -218,7 +213,7 @@ def generate_scene(seed: int, cfg: ClutterConfig | None = None, objects: list[st
     """
     import open3d as o3d
 
-    from drivers.camera.base import Intrinsics, RGBDFrame
+    from drivers.camera.base import RGBDFrame
     from drivers.camera.sim import apply_depth_noise, resting_pose
 
     cfg = cfg or load_clutter_config()
@@ -280,12 +275,12 @@ def generate_scene(seed: int, cfg: ClutterConfig | None = None, objects: list[st
     eye = target + dist * np.array([np.sin(tilt) * np.cos(azim), np.sin(tilt) * np.sin(azim), np.cos(tilt)])
     camera2base = _look_at(eye, target)
     base2camera = np.linalg.inv(camera2base)
-    intr = Intrinsics(cc.width, cc.height, cc.fx, cc.fy, cc.cx, cc.cy, cc.depth_scale)
+    intr = cc.intrinsics
 
     # --- ray casting ------------------------------------------------------------------------------
-    h, w = cc.height, cc.width
+    h, w = intr.height, intr.width
     vv, uu = np.mgrid[0:h, 0:w].astype(np.float32)
-    dirs = np.stack([(uu - cc.cx) / cc.fx, (vv - cc.cy) / cc.fy, np.ones_like(uu)], axis=-1)
+    dirs = np.stack([(uu - intr.cx) / intr.fx, (vv - intr.cy) / intr.fy, np.ones_like(uu)], axis=-1)
     rays = o3d.core.Tensor(np.concatenate([np.zeros_like(dirs), dirs], axis=-1).astype(np.float32))
 
     def to_cam(vertices, o2b):
@@ -333,7 +328,7 @@ def generate_scene(seed: int, cfg: ClutterConfig | None = None, objects: list[st
     color = np.clip(albedo * (0.35 + 0.65 * cos_view[..., None]), 0, 255).astype(np.uint8)
 
     # --- sensor model -----------------------------------------------------------------------------
-    depth = apply_depth_noise(depth_true, sn.noise, cc.depth_scale, rng)
+    depth = apply_depth_noise(depth_true, sn.noise, intr.depth_scale, rng)
     dark = albedo.max(axis=-1) < sn.dark_value
     grazing = np.arccos(np.clip(cos_view, 0, 1)) > sn.grazing_rad
     drop = (dark & (rng.random((h, w)) < sn.dark_dropout)) | (grazing & (rng.random((h, w)) < sn.grazing_dropout))
