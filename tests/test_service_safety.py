@@ -20,11 +20,11 @@ from service_helpers import Recorder, connect, make_config, start_service
 CYCLE_S = 0.008
 
 
-def _wait(pred, timeout=30.0, what="condition"):
+def _wait(pred, timeout=30.0, what="condition", why=None):
     deadline = time.monotonic() + timeout
     while not pred():
         if time.monotonic() > deadline:
-            raise AssertionError(f"{what} not reached within {timeout} s")
+            raise AssertionError(f"{what} not reached within {timeout} s" + (f": {why()}" if why else ""))
         time.sleep(0.002)
 
 
@@ -162,7 +162,8 @@ def test_storage_failure_stops_the_arm_and_faults(cell, kind):
     assert svc.store.count_events() >= events_before  # nothing written before was lost
     assert "kept" in {d["id"] for d in c.demos()}
     c.command("reset")
-    _wait(lambda: ex.sm.state == "stopped", 10, "stopped after clearing")
+    _wait(lambda: ex.sm.state == "stopped", 10, "stopped after clearing",
+          lambda: f"state {ex.sm.state}, detail {ex.sm.detail}, health {ex.health()}")
     assert ex.health()["storage"]["ok"]
     assert c.command("reset")["state"] == "idle"
     res = c.job("j1")
@@ -346,7 +347,7 @@ def test_database_deleted_for_good_keeps_its_records(cell):
         c.submit("builtin_mug", "demo-builtin_mug", job="after-delete")
     assert e.value.code == "storage_error"
     _wait(lambda: ex.sm.state == "fault", 10, "fault")
-    _wait(lambda: svc.stages.at_rest(), 5, "arm at rest")
+    _wait(lambda: svc.stages.at_rest() and ex.health()["running"] is None, 5, "arm at rest, job wound down")
     assert db.exists()
     other = sqlite3.connect(db)
     try:
@@ -356,6 +357,7 @@ def test_database_deleted_for_good_keeps_its_records(cell):
     finally:
         other.close()
     c.command("reset")
-    _wait(lambda: ex.sm.state == "stopped", 10, "stopped after clearing")
+    _wait(lambda: ex.sm.state == "stopped", 10, "stopped after clearing",
+          lambda: f"state {ex.sm.state}, detail {ex.sm.detail}, health {ex.health()}")
     assert ex.health()["storage"]["ok"]
     assert "kept" in {d["id"] for d in c.demos()}

@@ -10,6 +10,7 @@ and reported by ``health``) received 0 setpoints until a command is given.
 
 import os
 import signal
+import sqlite3
 import stat
 import subprocess
 import sys
@@ -43,6 +44,23 @@ def _wait_state(c: CellClient, pred, timeout: float = 30.0) -> dict:
         time.sleep(0.02)
 
 
+def _wait_persisted(db: Path, state: str, timeout: float = 10.0) -> None:
+    """Until the journal has written ``state`` to the ``cell_state`` row (read from a second
+    connection, as a restart would)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        con = sqlite3.connect(db, timeout=1.0)
+        try:
+            row = con.execute("SELECT state FROM cell_state WHERE id=1").fetchone()
+        finally:
+            con.close()
+        if row is not None and row[0] == state:
+            return
+        if time.monotonic() > deadline:
+            raise AssertionError(f"cell_state row is {row} after {timeout} s, not {state}")
+        time.sleep(0.01)
+
+
 def _reach(c: CellClient, target: str, db: Path, n: int, queued: list[str]) -> None:
     """Drive the (just booted, stopped) cell into ``target``; ``queued``: the jobs left queued."""
     st = c.state()["state"]
@@ -73,6 +91,7 @@ def _reach(c: CellClient, target: str, db: Path, n: int, queued: list[str]) -> N
     elif target == "execute":
         c.command("start")  # the only way to motion: an explicit start (takes the oldest queued job)
         queued.remove(_wait_state(c, lambda s: s == "execute")["job"])
+        _wait_persisted(db, "execute")  # the journal writes behind the publish: kill after it landed
         return
     c.submit("builtin_mug", "demo-builtin_mug", job=job)
     time.sleep(0.3)

@@ -554,6 +554,8 @@ class JobExecutor:
                 "storage": {"ok": self._storage_error is None, "error": self._storage_error},
                 "state": self.sm.state, "job": self.sm.job, "control": dict(self.control),
                 "auto_start_armed": self._armed,
+                # the job the executor thread still winds down (reset is refused until it is None)
+                "running": getattr(self._running, "job", None),
                 "pendant": {"last_heartbeat_s": round(now - self._last_heartbeat, 3),
                             "principal": self._heartbeat_principal},
                 "robot": robot() if robot is not None else None}

@@ -151,9 +151,22 @@ class Store:
         to the path, so nothing stored is lost. :meth:`probe` (on ``reset``) re-opens it."""
         try:
             self._db.execute("VACUUM INTO ?", (str(self.path),))
+            # Switch to the rescued file at once (we hold the lock): later writes land in it
+            # instead of failing one by one as "replaced" behind a reset.
+            self._reopen()
         except sqlite3.Error as e:
             return f"its records could not be rescued ({e})"
         return "its records were rescued from the open connection to the same path"
+
+    def _reopen(self) -> None:
+        """Close the connection and open the file now at :attr:`path` (caller holds the lock)."""
+        self._db.close()
+        self._db = sqlite3.connect(str(self.path), check_same_thread=False, isolation_level=None,
+                                   timeout=self.cfg.busy_timeout_s)
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute("PRAGMA synchronous=NORMAL")
+        self._db.execute(f"PRAGMA busy_timeout={int(1000 * self.cfg.busy_timeout_s)}")
+        self._ident = self._file_ident()
 
     def _before_write(self) -> None:
         """Hook run before every write, under the store's lock (tests inject delays here)."""
@@ -203,11 +216,7 @@ class Store:
         database file put back in place (restored) is re-opened first."""
         if not self._memory and self._file_ident() not in (None, self._ident):
             with self._lock:
-                self._db.close()
-                self._db = sqlite3.connect(str(self.path), check_same_thread=False, isolation_level=None,
-                                           timeout=self.cfg.busy_timeout_s)
-                self._db.execute(f"PRAGMA busy_timeout={int(1000 * self.cfg.busy_timeout_s)}")
-                self._ident = self._file_ident()
+                self._reopen()
         self._txn(lambda db: db.execute("UPDATE cell_state SET updated=updated WHERE id=1"))
         self.last_error = None
 
