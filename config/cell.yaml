@@ -6,6 +6,7 @@ bus:
   listen: tcp/127.0.0.1:7447    # `cell serve --listen ENDPOINT` overrides
   connect: []                   # routers to connect to (client mode), e.g. [tcp/zenohd:7447]
   multicast_scouting: false     # no multicast on a cell network: endpoints are configured
+  api_workers: 4                # query workers; stop/abort are answered on Zenoh's own callback thread, never queued behind them
 db: out/cell.db                 # SQLite (WAL) for demos, jobs and events; relative to the cwd
 pendant:
   port: 8080                    # reserved for the pendant web UI (later)

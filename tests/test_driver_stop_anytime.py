@@ -273,3 +273,42 @@ def test_clock_scale_keeps_cycle_logic(fast_sim):
         assert np.median(np.diff(cmds)) == pytest.approx(0.008, abs=1.5e-3)
     finally:
         d.disconnect()
+
+
+def test_repeated_abort_sends_one_stop_and_the_driver_stays_usable(sim):
+    """abort() three times in one motion (an operator and the MES both hit it): the controller
+    sees exactly one Stop packet (a second one would silence it), the motion ends `aborted`, and
+    the next motion runs to completion."""
+    d = udp_driver(sim)
+    d.connect()
+    try:
+        traj = move_traj(d, [25, 0, 0, 0, 0, 0])
+        stops0 = sim.model.stats.stops
+        n = {"status": 0}
+        orig_wait = d._wait_status
+
+        def wait_status(timeout):
+            st = orig_wait(timeout)
+            n["status"] += 1
+            if d.state == DriverState.STREAMING and n["status"] == 10:
+                ts = [threading.Thread(target=d.abort, kwargs={"timeout": 0}) for _ in range(3)]
+                for t in ts:
+                    t.start()
+                for t in ts:
+                    t.join()
+            return st
+
+        d._wait_status = wait_status
+        r = d.execute(traj)
+        d.__dict__.pop("_wait_status")
+        assert r.outcome == "aborted"
+        assert saw_stop(sim, stops0)
+        time.sleep(0.1)
+        # the three aborts' one Stop, and the re-arm Stop (+ Start) the driver sends after every motion
+        assert sim.model.stats.stops == stops0 + 2
+        d.abort(timeout=0)  # after the motion: a no-op, nothing on the wire
+        time.sleep(0.05)
+        assert sim.model.stats.stops == stops0 + 2
+        assert d.execute(move_traj(d, [-2, 0, 0, 0, 0, 0])).outcome == "completed"
+    finally:
+        d.disconnect()

@@ -66,7 +66,9 @@ def cell(tmp_path_factory):
     # boots stopped; alice's pendant session (auth off: recorded unverified as pendant:alice)
     # holds the point of control, so her unhold is allowed
     svc = start_service(make_config(tmp), principal="pendant:alice")
-    rec = RecordingApi(svc.session, svc.cfg.cell_id, svc.api.handler, svc.api.guard)
+    rec = RecordingApi(svc.session, svc.cfg.cell_id, svc.api.handler, svc.api.guard,
+                       workers=svc.cfg.bus.api_workers, halt=svc.executor.halt,
+                       max_payload=svc.cfg.jobs.max_payload_bytes)
     svc.api.close()
     svc.api = rec
     rec.open()

@@ -86,8 +86,10 @@ def test_abort_reaches_the_driver_while_the_database_is_locked(cell, tmp_path):
         assert len(model.commands) - n0 <= 2, f"{len(model.commands) - n0} setpoints after the abort"
         _wait(lambda: ex.sm.state == "aborted", 2, "aborted")
         _wait(lambda: not ex.health()["storage"]["ok"], 5, "storage failure seen")
-        assert c.command("reset")["state"] == "fault"  # storage still locked: clearing fails ...
-        assert ex.sm.detail["error"] == "storage_error"  # ... back to fault, named
+        with pytest.raises(RemoteError) as e:  # storage still locked: reset refused by name ...
+            c.command("reset")
+        assert e.value.code == "storage_error"
+        assert ex.sm.state == "aborted"  # ... and the cell stays where it was, arm at rest
     finally:
         released.wait(15)
     assert c.command("reset")["state"] == "stopped"

@@ -18,6 +18,8 @@ import queue
 import re
 import threading
 import traceback
+from concurrent.futures import ThreadPoolExecutor
+from typing import Callable
 
 from cell.errors import CellError
 
@@ -94,6 +96,19 @@ class ApiHandler:
             log.error("internal error on %s: %s", suffix, traceback.format_exc())
             return False, {"error": "internal_error", "message": f"{type(e).__name__}: {str(e)[:200]}"}
 
+    def halt_kind(self, suffix: str, payload: bytes | None) -> str | None:
+        """``"stop"`` or ``"abort"`` when the query is a well-formed ``cmd/stop`` or ``cmd/abort``
+        (the same parsing and schema as :meth:`handle`), else None; never raises. Checked
+        before the halt, so that a malformed request stops nothing and is refused by name."""
+        how = {"cmd/stop": "stop", "cmd/abort": "abort"}.get(suffix)
+        if how is None:
+            return None
+        try:
+            self._body(payload, "command_request", {})
+        except Exception:  # CellError for bad input; anything else (a bug) is no halt either
+            return None
+        return how
+
     def _body(self, payload: bytes | None, schema: str, empty=None):
         obj = parse_json(payload, self.max_payload, empty)
         return self.schemas.validate(schema, obj)
@@ -163,13 +178,23 @@ class ZenohApi:
     ``guard`` verifies each query's request proof and the principal's right to its key before
     the handler sees it (a refusal is one error reply; the handler is not called)."""
 
-    def __init__(self, session, cell_id: str, handler: ApiHandler, guard: RequestGuard):
+    def __init__(self, session, cell_id: str, handler: ApiHandler, guard: RequestGuard, *,
+                 workers: int, halt: Callable[[str], None], max_payload: int):
         self.session = session
         self.prefix = f"cell/{cell_id}"
         self.handler = handler
         self.guard = guard
+        self._halt = halt
+        self._max_payload = max_payload
         self._queryable = None
         self._token = None
+        # Two lanes. Zenoh runs one queryable's callbacks on one thread, so a query that waits
+        # (a submit behind a locked database, a teach planning) would hold every later query,
+        # a stop included. The callback thread therefore only verifies and routes: cmd/stop and
+        # cmd/abort reach the driver right there (level 0 of the lock order, docs/service.md),
+        # and everything else is answered by a small pool.
+        self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="cell-api")
+        self._stop_lane = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cell-api-stop")
 
     def open(self) -> None:
         import zenoh
@@ -180,21 +205,53 @@ class ZenohApi:
         self._json = zenoh.Encoding.APPLICATION_JSON
 
     def _on_query(self, query) -> None:
+        """Zenoh's callback thread: verify, then route to a lane; never blocks on the cell, and
+        every query is answered (an exception here would leave the querier waiting it out)."""
         key = str(query.key_expr)
-        with query:  # always dropped, even if replying fails: the querier never waits it out
-            suffix = key[len(self.prefix) + 1:] if key.startswith(self.prefix + "/") else key
-            payload = None if query.payload is None else query.payload.to_bytes()
-            att = query.attachment
+        try:
+            self._route(query, key)
+        except Exception as e:
+            log.error("routing %s failed: %s", key, traceback.format_exc())
             try:
-                caller = self.guard.check(key, suffix, payload, None if att is None else att.to_bytes())
-            except CellError as e:
-                log.warning("refused %s: %s: %s", key, e.code, e.message)
-                ok, body = False, e.to_dict()
-            except Exception as e:  # a bug in the check is a refusal, never an admitted request
-                log.error("request check on %s failed: %s", key, traceback.format_exc())
-                ok, body = False, {"error": "internal_error", "message": f"{type(e).__name__}: {str(e)[:200]}"}
-            else:
-                ok, body = self.handler.handle(suffix, payload, caller.principal)
+                self._answer(query, key, False,
+                             {"error": "internal_error", "message": f"{type(e).__name__}: {str(e)[:200]}"})
+            except Exception:  # already answered and dropped before the failure
+                pass
+
+    def _route(self, query, key: str) -> None:
+        suffix = key[len(self.prefix) + 1:] if key.startswith(self.prefix + "/") else key
+        payload = None if query.payload is None else query.payload.to_bytes()
+        att = query.attachment
+        try:
+            caller = self.guard.check(key, suffix, payload, None if att is None else att.to_bytes())
+        except CellError as e:
+            log.warning("refused %s: %s: %s", key, e.code, e.message)
+            self._answer(query, key, False, e.to_dict())
+            return
+        except Exception as e:  # a bug in the check is a refusal, never an admitted request
+            log.error("request check on %s failed: %s", key, traceback.format_exc())
+            self._answer(query, key, False,
+                         {"error": "internal_error", "message": f"{type(e).__name__}: {str(e)[:200]}"})
+            return
+        how = self.handler.halt_kind(suffix, payload)
+        if how is not None:
+            try:
+                self._halt(how)  # the driver stops now; the transition and the reply follow
+            except Exception:
+                log.error("halt on %s failed: %s", key, traceback.format_exc(limit=3))
+        # stop and abort (malformed ones too: answered by name) never queue behind other queries
+        lane = self._stop_lane if suffix in ("cmd/stop", "cmd/abort") else self._pool
+        try:
+            lane.submit(self._serve, query, key, suffix, payload, caller.principal)
+        except RuntimeError:  # shutting down: answer here rather than leave the querier waiting
+            self._answer(query, key, False, {"error": "service_unavailable", "message": "the service is closing"})
+
+    def _serve(self, query, key: str, suffix: str, payload: bytes | None, principal: str) -> None:
+        ok, body = self.handler.handle(suffix, payload, principal)
+        self._answer(query, key, ok, body)
+
+    def _answer(self, query, key: str, ok: bool, body) -> None:
+        with query:  # always dropped, even if replying fails: the querier never waits it out
             text = json.dumps(body)
             try:
                 if ok:
@@ -205,6 +262,8 @@ class ZenohApi:
                 log.warning("reply on %s failed: %s", key, traceback.format_exc(limit=1))
 
     def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=False)
+        self._stop_lane.shutdown(wait=True)
         for ent in (self._token, self._queryable):
             if ent is not None:
                 try:

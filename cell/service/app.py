@@ -147,7 +147,9 @@ class CellService:
         from cell.pendant.routes import PendantRoutes  # + camera/*, objects/* for the pendant (docs/pendant.md)
 
         handler = PendantRoutes(handler, self.stages)
-        self.api = ZenohApi(self.session, self.cfg.cell_id, handler, guard)
+        self.api = ZenohApi(self.session, self.cfg.cell_id, handler, guard,
+                            workers=self.cfg.bus.api_workers, halt=self.executor.halt,
+                            max_payload=self.cfg.jobs.max_payload_bytes)
         self.api.open()
         self.executor.start()
         self.outbox.publish("state", self.executor.sm.snapshot())

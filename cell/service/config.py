@@ -18,6 +18,7 @@ class BusConfig:
     listen: str
     connect: tuple[str, ...]
     multicast_scouting: bool
+    api_workers: int  # threads answering queries other than cmd/stop and cmd/abort
 
 
 @dataclass(frozen=True)

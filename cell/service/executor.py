@@ -360,7 +360,13 @@ class JobExecutor:
 
     # --- failures -------------------------------------------------------------------------------
     def _storage_failed(self, err: StorageError) -> None:
-        """The store's ``on_error`` (any thread, no level-1 lock held): stop the arm, fault."""
+        """The store's ``on_error`` (any thread, no level-1 lock held): stop the arm, fault.
+        An error of a write that ran before the last recovery (``reset`` probed the storage
+        good since) reaches here late, from another thread: it does not fault the cell again."""
+        gen = getattr(err, "generation", None)
+        if gen is not None and gen < getattr(self.store, "generation", 0):
+            log.warning("stale storage error from before the last recovery: %s", err.message)
+            return
         first = self._storage_error is None
         self._storage_error = err.message
         if first:
@@ -428,6 +434,11 @@ class JobExecutor:
             self._halt(name)
         if name == "start":
             return self._start_command(principal)
+        if name == "reset" and self._storage_error is not None:
+            # Storage first, before the transition to clearing is journaled: a write still
+            # failing on the old file would fault the cell again in the middle of clearing.
+            # Refused (storage_error) while the storage is still bad; no lock held.
+            self.store.probe()
         with self._locked():
             previous = self.sm.state
             if name in ("stop", "abort"):

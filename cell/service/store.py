@@ -105,6 +105,7 @@ class Store:
         self._lock = threading.Lock()
         self._events_since_prune = 0
         self.last_error: StorageError | None = None
+        self.generation = 0  # +1 at every successful probe (recovery); stamped on each StorageError
         try:
             self._db = sqlite3.connect(str(path), check_same_thread=False, isolation_level=None,
                                        timeout=config.busy_timeout_s)
@@ -151,9 +152,6 @@ class Store:
         to the path, so nothing stored is lost. :meth:`probe` (on ``reset``) re-opens it."""
         try:
             self._db.execute("VACUUM INTO ?", (str(self.path),))
-            # Switch to the rescued file at once (we hold the lock): later writes land in it
-            # instead of failing one by one as "replaced" behind a reset.
-            self._reopen()
         except sqlite3.Error as e:
             return f"its records could not be rescued ({e})"
         return "its records were rescued from the open connection to the same path"
@@ -171,9 +169,12 @@ class Store:
     def _before_write(self) -> None:
         """Hook run before every write, under the store's lock (tests inject delays here)."""
 
-    def _failed(self, err: Exception) -> StorageError:
+    def _failed(self, err: Exception, generation: int) -> StorageError:
+        """``err`` as a :class:`StorageError` stamped with the :attr:`generation` its write ran
+        in (read under the lock), then reported to ``on_error``."""
         e = err if isinstance(err, StorageError) else StorageError(
             f"database error: {type(err).__name__}: {err}", path=str(self.path))
+        e.generation = generation
         self.last_error = e
         if self.on_error is not None:
             self.on_error(e)
@@ -182,19 +183,23 @@ class Store:
     def _exec(self, sql: str, args: tuple = ()) -> list[tuple]:
         """One statement; a write (anything but SELECT/PRAGMA) is checked and rolled back on error."""
         write = not sql.lstrip().upper().startswith(("SELECT", "PRAGMA"))
+        gen = self.generation
         try:
             with self._lock:
+                gen = self.generation
                 if write:
                     self._check_file()
                     self._before_write()
                 return self._db.execute(sql, args).fetchall()
         except (sqlite3.Error, StorageError) as e:
-            raise self._failed(e) from None
+            raise self._failed(e, gen) from None
 
     def _txn(self, fn):
         """``fn(db)`` inside BEGIN IMMEDIATE ... COMMIT (rolled back on any error)."""
+        gen = self.generation
         try:
             with self._lock:
+                gen = self.generation
                 self._check_file()
                 self._before_write()
                 self._db.execute("BEGIN IMMEDIATE")
@@ -209,7 +214,7 @@ class Store:
                         pass
                     raise
         except (sqlite3.Error, StorageError) as e:
-            raise self._failed(e) from None
+            raise self._failed(e, gen) from None
 
     def probe(self) -> None:
         """A write that changes nothing (raises :class:`StorageError` while storage is bad). A
@@ -218,6 +223,10 @@ class Store:
             with self._lock:
                 self._reopen()
         self._txn(lambda db: db.execute("UPDATE cell_state SET updated=updated WHERE id=1"))
+        with self._lock:
+            # storage is good again: an error of an earlier write (still on its way to on_error
+            # from another thread) is stale from here on
+            self.generation += 1
         self.last_error = None
 
     # --- demos ---------------------------------------------------------------------------

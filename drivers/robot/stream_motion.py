@@ -566,8 +566,11 @@ class J519Driver(RobotDriver):
         if not self._motion_active:
             return
         with self._send_lock:
+            # One Stop packet per motion: a second Stop during the same stream makes the
+            # controller stop answering, so a repeated abort only waits for the end.
+            first = not self._abort_evt.is_set()
             self._abort_evt.set()
-            if self._state == S.STREAMING:  # else the motion ends before its first command
+            if first and self._state == S.STREAMING:  # else the motion ends before its first command
                 try:
                     self._send(j519.Stop(self.sm.version))
                 except DriverError:
