@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from drivers.camera.camera import open_camera
+from drivers.camera.factory import open_camera
 from drivers.camera.config import load_camera_config
 from drivers.camera.sim import SimObject, SimScene, apply_depth_noise, resting_pose
 

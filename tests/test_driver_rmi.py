@@ -82,7 +82,7 @@ def test_error_ids_become_named_errors_and_reset_recovers(sim):
 
 def test_reconnect_after_disconnect_and_streaming_not_supported(sim):
     """Only one session at a time, but a clean disconnect frees it; RMI does not stream."""
-    from cell.motion.types import JointTrajectory
+    from drivers.robot.types import JointTrajectory
 
     for _ in range(2):
         d = rmi_driver(sim)

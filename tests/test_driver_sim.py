@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from cell.motion.errors import TrajectoryLimitViolation
-from cell.motion.types import GripperEvent, JointTrajectory
+from drivers.robot.types import GripperEvent, JointTrajectory
 from drivers.robot import DriverState, load_driver_config, make_driver
 from drivers.robot.errors import (ControllerLimitsExceeded, CycleMismatch, EStopped,
                                   InvalidState, NonFiniteJoints, NotConnected, StartMismatch,

@@ -194,7 +194,7 @@ def test_any_exception_in_the_stream_loop_sends_stop_and_faults(sim, where):
         else:
             import dataclasses
 
-            from cell.motion.types import GripperEvent
+            from drivers.robot.types import GripperEvent
 
             traj = dataclasses.replace(traj, gripper_events=[GripperEvent(6, "close")])
 

@@ -12,7 +12,7 @@ import pytest
 
 from cell.errors import ConfigError
 from cell.motion.errors import InvalidJoints, InvalidPose, UnreachablePose
-from cell.motion.fanuc_convention import fanuc_deg_to_urdf_rad, fanuc_to_urdf, urdf_rad_to_fanuc_deg, urdf_to_fanuc
+from drivers.robot.fanuc_convention import fanuc_deg_to_urdf_rad, fanuc_to_urdf, urdf_rad_to_fanuc_deg, urdf_to_fanuc
 from cell.motion.kinematics import Kinematics, load_robot_config
 
 N = 10_000

@@ -27,7 +27,7 @@ from cell.motion.trajectory import (
     plan_grasp_motion,
     plan_joint_move,
 )
-from cell.motion.types import JointTrajectory
+from drivers.robot.types import JointTrajectory
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ Frames (all 4x4 transforms named ``a2b``, SI units):
 - TCP: ``tcp2flange`` is passed in (the gripper configuration supplies it).
 
 Joints are the URDF ``joint_1..joint_6`` angles [rad]. The FANUC pendant's J3 differs (FANUC
-J3 = URDF J3 - J2); that conversion lives in :mod:`cell.motion.fanuc_convention` and is applied
+J3 = URDF J3 - J2); that conversion lives in :mod:`drivers.robot.fanuc_convention` and is applied
 only at the driver boundary.
 
 The inverse kinematics is the closed-form solution of an ortho-parallel arm with a spherical

@@ -38,7 +38,7 @@ from .errors import (
     UnreachablePose,
 )
 from .kinematics import Kinematics, RobotConfig, _as_joints, _check_pose, load_robot_config
-from .types import GripperEvent, JointTrajectory
+from drivers.robot.types import GripperEvent, JointTrajectory
 
 Vec6 = tuple[float, float, float, float, float, float]
 # Joint positions this far beyond a limit are accepted (IK clamps within 1e-9 rad).

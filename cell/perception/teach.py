@@ -120,7 +120,7 @@ def teach_from_camera(frame, model, *, hand=None, tracker=None, object_frame=Non
     NoHandFound, HandDepthMissing, ObjectNotFound, LocalisationFailed
     """
     from drivers.hands.config import load_hands_config
-    from drivers.hands.lift import lift_hand
+    from cell.perception.hand_lift import lift_hand
     from drivers.hands.tracker import best_hand
 
     hcfg = hands_cfg or load_hands_config()
@@ -153,7 +153,7 @@ def teach_from_stream(camera, model, tracker, *, max_frames: int = 600,
 
     Parameters
     ----------
-    camera : drivers.camera.camera.Camera
+    camera : drivers.camera.factory.Camera
         Started.
     model : ObjectModel or ModelTemplate
     tracker : drivers.hands.tracker.MediaPipeHands
@@ -164,7 +164,7 @@ def teach_from_stream(camera, model, tracker, *, max_frames: int = 600,
         The stream ended (or ``max_frames`` passed) before a grasp moment.
     """
     from drivers.hands.config import load_hands_config
-    from drivers.hands.lift import GraspMomentDetector, LandmarkFilter, lift_hand
+    from cell.perception.hand_lift import GraspMomentDetector, LandmarkFilter, lift_hand
     from scipy.spatial import cKDTree
 
     from .errors import CameraStreamEnded, HandDepthMissing

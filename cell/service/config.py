@@ -7,7 +7,7 @@ from pathlib import Path
 
 from cell.config import load_dataclass
 
-from .localiser import FastPathConfig
+from cell.perception.part_localiser import FastPathConfig
 
 
 @dataclass(frozen=True)

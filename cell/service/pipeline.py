@@ -14,7 +14,7 @@ Stages (the same for the simulated and the hardware cell):
 - teach: hand landmarks in the camera frame -> object frame through the localised pose (the
   demonstrator's hand masked out of the depth, ``cell.perception.teach.hand_mask``) ->
   ``cell.grasp.skill.skill_from_hand``; or a contact region on the model -> ``Skill.from_region``;
-- localise: :class:`cell.service.localiser.PartLocaliser` (ICP from the last / expected pose,
+- localise: :class:`cell.perception.part_localiser.PartLocaliser` (ICP from the last / expected pose,
   the perception area's FPFH + RANSAC + ICP as fallback);
 - plan: LfD-ISF, ``cell.grasp.isf.plan_lfd``;
 - escape: the collision area's Fig. 1 loop, ``cell.collision.planner.plan_collision_free``,
@@ -45,7 +45,7 @@ from cell.transforms import invert_transform, make_transform, rotation_from_rotv
 
 from .config import GraspStageConfig
 from .errors import GraspNotForceClosure, StageFault, UnknownObject
-from .localiser import FastPathConfig, PartLocaliser
+from cell.perception.part_localiser import FastPathConfig, PartLocaliser
 from .stages import Grasp, Localisation, StageContext
 
 EXECUTE_SEGMENTS = ("to_pregrasp", "approach", "grasp", "lift")
@@ -399,7 +399,7 @@ def load_object_models(objects_dir: str | Path, names=()) -> list:
         Stems to load; empty: every mesh (``MESH_SUFFIXES``) in the folder, in name order.
     """
     from cell.model.object import load_object
-    from drivers.camera.camera import resolve_path
+    from drivers.camera.factory import resolve_path
 
     d = resolve_path(str(objects_dir))
     if not d.is_dir():
@@ -458,7 +458,7 @@ def _part(traj, names: tuple[str, ...]):
     """The consecutive segments ``names`` of ``traj`` as their own trajectory, gripper events
     re-indexed. Segments are rest-to-rest and a segment's last (rest) sample is the next one's
     first (``cell.motion.trajectory.concatenate``), so each part starts and ends at rest."""
-    from cell.motion.types import GripperEvent, JointTrajectory
+    from drivers.robot.types import GripperEvent, JointTrajectory
 
     segs = [s for s in traj.segments if s[0] in names]
     if [s[0] for s in segs] != list(names):

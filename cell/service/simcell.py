@@ -22,7 +22,7 @@ from cell.transforms import invert_transform, make_transform, rotation_from_rotv
 
 from .config import GraspStageConfig, SimConfig
 from .errors import UnknownObject
-from .localiser import FastPathConfig
+from cell.perception.part_localiser import FastPathConfig
 from .pipeline import EXECUTE_SEGMENTS, POST_SEGMENTS, PipelineCell, _part, _score  # noqa: F401  (re-exported)
 
 

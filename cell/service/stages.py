@@ -186,7 +186,7 @@ class CellStages(Protocol):
     def escape(self, loc: Localisation, grasp: Grasp, ctx: StageContext) -> Grasp: ...
 
     def trajectory(self, loc: Localisation, grasp: Grasp, ctx: StageContext) -> Any:
-        """A :class:`cell.motion.types.JointTrajectory` for approach, grasp, lift."""
+        """A :class:`drivers.robot.types.JointTrajectory` for approach, grasp, lift."""
 
     def execute(self, traj: Any, ctx: StageContext) -> dict:
         """Stream ``traj`` to the robot; honour ``ctx.abort_event`` every cycle."""

@@ -8,7 +8,7 @@ import numpy as np
 from cell.perception.errors import CameraError, CameraStreamEnded
 
 from .base import Intrinsics, RGBDFrame, load_color, load_depth, load_intrinsics
-from .camera import Camera, resolve_path
+from .factory import Camera, resolve_path
 from .config import FilesConfig
 
 

@@ -19,7 +19,7 @@ import numpy as np
 from cell.perception.errors import CameraError, CameraStreamEnded
 
 from .base import Intrinsics, RGBDFrame
-from .camera import Camera, resolve_path
+from .factory import Camera, resolve_path
 from .config import RealSenseConfig
 
 

@@ -15,7 +15,7 @@ import numpy as np
 from cell.transforms import invert_transform
 
 from .base import Intrinsics, RGBDFrame
-from .camera import Camera
+from .factory import Camera
 from .config import DepthNoiseConfig, SimCameraConfig
 
 TABLE_ID = 0

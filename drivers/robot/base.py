@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cell.motion.types import JointTrajectory
+from drivers.robot.types import JointTrajectory
 
 from .config import DriverConfig
 from .errors import DriverError, InvalidState, NotConnected

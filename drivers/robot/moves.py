@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cell.motion.types import JointTrajectory
+from drivers.robot.types import JointTrajectory
 
 from .errors import DriverError
 from .wire import AxisLimits, wire_to_urdf

@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from cell.motion.types import JointTrajectory
+from drivers.robot.types import JointTrajectory
 
 from .base import DriverState, MotionResult, RobotDriver, RobotStatus
 from .config import DriverConfig

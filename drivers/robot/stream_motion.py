@@ -26,7 +26,7 @@ import time
 
 import numpy as np
 
-from cell.motion.types import JointTrajectory
+from drivers.robot.types import JointTrajectory
 
 from . import j519
 from .base import DriverState, MotionResult, RobotDriver, RobotStatus

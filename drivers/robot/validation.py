@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cell.motion.types import JointTrajectory
+from drivers.robot.types import JointTrajectory
 
 from .errors import CycleMismatch, NonFiniteJoints, StartMismatch, TargetOutOfLimits
 

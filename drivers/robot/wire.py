@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cell.motion.fanuc_convention import fanuc_deg_to_urdf_rad, urdf_rad_to_fanuc_deg
+from drivers.robot.fanuc_convention import fanuc_deg_to_urdf_rad, urdf_rad_to_fanuc_deg
 
 
 def urdf_to_wire(q_rad: np.ndarray, j23_factor: float) -> np.ndarray:

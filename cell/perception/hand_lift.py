@@ -19,8 +19,8 @@ import numpy as np
 
 from cell.perception.errors import HandDepthMissing, InvalidPerceptionInput
 
-from .config import FilterConfig, GraspMomentConfig, LiftConfig
-from .tracker import Hand2D
+from drivers.hands.config import FilterConfig, GraspMomentConfig, LiftConfig
+from drivers.hands.tracker import Hand2D
 
 WRIST, MIDDLE_MCP, THUMB_TIP, INDEX_TIP = 0, 9, 4, 8
 
