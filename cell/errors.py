@@ -5,23 +5,9 @@ The ``code`` strings are part of the MES/pendant interface: keep them stable.
 
 from __future__ import annotations
 
-
-class CellError(Exception):
-    """Base class of every named error of the cell."""
-
-    code = "cell_error"
-
-    def __init__(self, message: str = "", **detail):
-        super().__init__(message or self.code)
-        self.message = message or self.code
-        self.detail = detail
-
-    def to_dict(self) -> dict:
-        return {"error": self.code, "message": self.message, **({"detail": self.detail} if self.detail else {})}
-
-
-class ConfigError(CellError):
-    code = "config_error"
+# The root class and ConfigError live at the bottom layer (drivers raise them too); these are
+# the very same classes, so ``except CellError`` catches every named error of cell and drivers.
+from drivers.errors import CellError, ConfigError  # noqa: F401 (re-export)
 
 
 # --- demonstration and skills -------------------------------------------------------------

@@ -5,45 +5,15 @@ The ``code`` strings are part of the MES/pendant interface: keep them stable.
 
 from __future__ import annotations
 
-from ..errors import CellError
+# The sensors' errors are defined beside the sensors (drivers/), re-exported here unchanged so
+# that the perception area's errors are all importable from one module.
+from drivers.camera.errors import CameraError, CameraStreamEnded  # noqa: F401 (re-export)
+from drivers.errors import InvalidPerceptionInput, PerceptionError
+from drivers.hands.errors import HandTrackerUnavailable, NoHandFound  # noqa: F401 (re-export)
 
-
-class PerceptionError(CellError):
-    """Base class of the perception area's errors."""
-
-    code = "perception_error"
-
-
-class InvalidPerceptionInput(PerceptionError):
-    """An image, depth map or intrinsics file that is missing, unreadable or inconsistent."""
-
-    code = "invalid_perception_input"
-
-
-# --- cameras ------------------------------------------------------------------------------
-class CameraError(PerceptionError):
-    """The camera backend could not be opened or stopped delivering frames."""
-
-    code = "camera_error"
-
-
-class CameraStreamEnded(CameraError):
-    """A recording (bag / file sequence) has no more frames."""
-
-    code = "camera_stream_ended"
 
 
 # --- hands --------------------------------------------------------------------------------
-class HandTrackerUnavailable(PerceptionError):
-    """The MediaPipe worker (``.venv-hands``) is missing, failed to start, or died."""
-
-    code = "hand_tracker_unavailable"
-
-
-class NoHandFound(PerceptionError):
-    code = "no_hand_found"
-
-
 class HandDepthMissing(PerceptionError):
     """Too many of a hand's 21 landmarks have no usable depth to lift the hand to 3-D."""
 

@@ -153,7 +153,7 @@ def teach_from_stream(camera, model, tracker, *, max_frames: int = 600,
 
     Parameters
     ----------
-    camera : drivers.camera.factory.Camera
+    camera : drivers.camera.base.Camera
         Started.
     model : ObjectModel or ModelTemplate
     tracker : drivers.hands.tracker.MediaPipeHands

@@ -399,7 +399,7 @@ def load_object_models(objects_dir: str | Path, names=()) -> list:
         Stems to load; empty: every mesh (``MESH_SUFFIXES``) in the folder, in name order.
     """
     from cell.model.object import load_object
-    from drivers.camera.factory import resolve_path
+    from drivers.camera.base import resolve_path
 
     d = resolve_path(str(objects_dir))
     if not d.is_dir():

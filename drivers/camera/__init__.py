@@ -1,9 +1,9 @@
-"""RGB-D camera backends behind one :class:`~drivers.camera.factory.Camera` interface, chosen by
+"""RGB-D camera backends behind one :class:`~drivers.camera.base.Camera` interface, chosen by
 ``config/camera.yaml``: ``realsense`` (live D435 or a recording), ``files`` (depth + colour +
 intrinsics on disk) and ``sim`` (ray-cast renders with a D435-like depth noise model)."""
 
-from .base import Intrinsics, RGBDFrame, deproject_depth, deproject_pixels, load_frame, project_points
-from .factory import Camera, open_camera
+from .base import Camera, Intrinsics, RGBDFrame, deproject_depth, deproject_pixels, load_frame, project_points
+from .factory import open_camera
 from .config import CameraConfig, load_camera_config
 
 __all__ = ["Camera", "CameraConfig", "Intrinsics", "RGBDFrame", "deproject_depth", "deproject_pixels",

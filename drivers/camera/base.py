@@ -1,4 +1,5 @@
-"""Camera records shared by every backend: pinhole intrinsics, RGB-D frames, deprojection.
+"""The :class:`Camera` interface every backend implements, and the records they share: pinhole
+intrinsics, RGB-D frames, deprojection.
 
 Pixel convention (librealsense and the D435 data in ``../shared``): ``u`` is the column, ``v`` the
 row, pixel centres at integer coordinates; ``X = (u - cx) Z / fx``, ``Y = (v - cy) Z / fy``.
@@ -13,7 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
-from cell.perception.errors import InvalidPerceptionInput
+from drivers.errors import InvalidPerceptionInput
+
+from .errors import CameraError
+
+REPO = Path(__file__).resolve().parents[2]
 
 
 @dataclass(frozen=True)
@@ -187,3 +192,54 @@ def load_frame(depth_path, color_path, intrinsics_path, index: int = 0) -> RGBDF
     intr = load_intrinsics(intrinsics_path)
     return RGBDFrame(color=load_color(color_path), depth=load_depth(depth_path, intr.depth_scale),
                      intrinsics=intr, index=index)
+
+
+class Camera:
+    """An RGB-D camera: ``start()``, then ``read()`` aligned frames, then ``stop()``.
+
+    Reading before ``start()`` is an error, not ``None``. Usable as a context manager.
+    """
+
+    def __init__(self, camera2base: np.ndarray):
+        self.camera2base = np.asarray(camera2base, dtype=float)
+        self._started = False
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        raise NotImplementedError
+
+    def start(self) -> "Camera":
+        self._started = True
+        return self
+
+    def read(self) -> RGBDFrame:
+        """The next frame, depth aligned to colour.
+
+        Raises
+        ------
+        CameraStreamEnded
+            A recording has no more frames.
+        CameraError
+            Not started, or the device stopped delivering.
+        """
+        if not self._started:
+            raise CameraError(f"{type(self).__name__}.read() before start()")
+        return self._read()
+
+    def _read(self) -> RGBDFrame:
+        raise NotImplementedError
+
+    def stop(self) -> None:
+        self._started = False
+
+    def __enter__(self) -> "Camera":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def resolve_path(p: str) -> Path:
+    """Config paths are relative to the repository root."""
+    q = Path(p)
+    return q if q.is_absolute() else REPO / q

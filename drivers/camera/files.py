@@ -5,11 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from cell.perception.errors import CameraError, CameraStreamEnded
-
-from .base import Intrinsics, RGBDFrame, load_color, load_depth, load_intrinsics
-from .factory import Camera, resolve_path
+from .base import Camera, Intrinsics, RGBDFrame, load_color, load_depth, load_intrinsics, resolve_path
 from .config import FilesConfig
+from .errors import CameraError, CameraStreamEnded
 
 
 class FilesCamera(Camera):

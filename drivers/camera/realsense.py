@@ -16,11 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from cell.perception.errors import CameraError, CameraStreamEnded
-
-from .base import Intrinsics, RGBDFrame
-from .factory import Camera, resolve_path
+from .base import Camera, Intrinsics, RGBDFrame, resolve_path
 from .config import RealSenseConfig
+from .errors import CameraError, CameraStreamEnded
 
 
 class RealSenseCamera(Camera):

@@ -14,8 +14,7 @@ import numpy as np
 
 from cell.transforms import invert_transform
 
-from .base import Intrinsics, RGBDFrame
-from .factory import Camera
+from .base import Camera, Intrinsics, RGBDFrame
 from .config import DepthNoiseConfig, SimCameraConfig
 
 TABLE_ID = 0

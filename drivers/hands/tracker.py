@@ -14,7 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cell.perception.errors import HandTrackerUnavailable, InvalidPerceptionInput, NoHandFound
+from drivers.errors import InvalidPerceptionInput
+from drivers.hands.errors import HandTrackerUnavailable, NoHandFound
 
 from .config import TrackerConfig
 

@@ -6,7 +6,7 @@ import dataclasses
 from dataclasses import dataclass
 
 from cell.config import load_dataclass
-from cell.errors import ConfigError
+from drivers.errors import ConfigError
 
 BACKENDS = ("sim", "stream_motion", "rmi")
 

@@ -1,14 +1,14 @@
 """Named errors of the robot drivers.
 
 Every failure a driver reports is one of these classes (all derive from
-:class:`cell.errors.CellError`) with a stable ``code``. Controller alarms (``MOTN-603`` ...) are
-mapped to classes by :func:`alarm_error`; the alarm number itself is kept in ``alarm`` and in
-``detail["alarm"]``.
+:class:`drivers.errors.CellError`, which ``cell.errors`` re-exports) with a stable ``code``.
+Controller alarms (``MOTN-603`` ...) are mapped to classes by :func:`alarm_error`; the alarm
+number itself is kept in ``alarm`` and in ``detail["alarm"]``.
 """
 
 from __future__ import annotations
 
-from cell.errors import CellError
+from drivers.errors import CellError
 
 
 class DriverError(CellError):
