@@ -6,6 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drivers.transforms import check_transform
+
 
 @dataclass(frozen=True)
 class RealSenseConfig:
@@ -79,8 +81,6 @@ class CameraConfig:
 
     @property
     def camera2base_matrix(self) -> np.ndarray:
-        from cell.transforms import check_transform
-
         return check_transform(np.array(self.camera2base, dtype=float), "camera2base")
 
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cell.transforms import invert_transform
+from drivers.transforms import invert_transform, make_transform, rotation_from_rotvec
 
 from .base import Camera, Intrinsics, RGBDFrame
 from .config import DepthNoiseConfig, SimCameraConfig
@@ -175,8 +175,6 @@ def resting_pose(mesh, yaw: float, xy=(0.0, 0.0), face_down: int = 0) -> np.ndar
     yaw : float
         Rotation about the table normal [rad].
     """
-    from cell.transforms import make_transform, rotation_from_rotvec
-
     t = np.eye(4)
     t[:3, :3] = _rotation_taking(_support_normals(mesh)[face_down % 6], np.array([0.0, 0.0, -1.0]))
     lowest = float((mesh.vertices @ t[:3, :3].T + t[:3, 3])[:, 2].min())
@@ -204,8 +202,6 @@ def _support_normals(mesh) -> np.ndarray:
 
 def _rotation_taking(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Smallest rotation (3, 3) taking unit vector ``a`` onto unit vector ``b``."""
-    from cell.transforms import rotation_from_rotvec
-
     axis = np.cross(a, b)
     s, c = np.linalg.norm(axis), float(np.dot(a, b))
     if s < 1e-9:
