@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from drivers.robot.config import load_driver_config, override
+from cell.hardware import load_driver_config, robot_limits
+from drivers.robot.config import override
 from drivers.robot.moves import plan_move
-from drivers.robot.stream_motion import StreamMotionDriver
+from drivers.robot.stream_motion import J519Driver
 
 
 # The simulator runs in the test process, so the GIL and a loaded 2-core CI box can delay its
@@ -22,8 +23,8 @@ def udp_config(sim, **changes):
     return override(load_driver_config(), backend="stream_motion", stream_motion=sm, **changes)
 
 
-def udp_driver(sim, **changes) -> StreamMotionDriver:
-    return StreamMotionDriver(udp_config(sim, **changes))
+def udp_driver(sim, **changes) -> J519Driver:
+    return J519Driver(udp_config(sim, **changes), robot_limits=robot_limits())
 
 
 def move_traj(driver, delta_deg, speed=1.0):

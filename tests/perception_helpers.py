@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from drivers.camera.config import load_camera_config
+from cell.hardware import load_camera_config
 from drivers.camera.sim import SimCamera, SimObject, SimScene, resting_pose
 
 

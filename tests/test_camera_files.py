@@ -11,7 +11,7 @@ import pytest
 from cell.perception.errors import CameraError, CameraStreamEnded, InvalidPerceptionInput
 from drivers.camera.base import deproject_depth, deproject_pixels, load_depth, load_intrinsics, project_points
 from drivers.camera.factory import open_camera
-from drivers.camera.config import load_camera_config
+from cell.hardware import load_camera_config
 
 
 def test_files_camera_on_real_d435_frames(shared_data):

@@ -10,7 +10,7 @@ import pytest
 
 from cell.perception.errors import CameraError, CameraStreamEnded
 from drivers.camera.base import Intrinsics, RGBDFrame
-from drivers.camera.config import load_camera_config
+from cell.hardware import load_camera_config
 from drivers.camera.realsense import RealSenseCamera, align_depth_to_color, record_frames
 
 

@@ -9,7 +9,7 @@ import pytest
 import trimesh
 
 from drivers.camera.factory import open_camera
-from drivers.camera.config import load_camera_config
+from cell.hardware import load_camera_config
 from drivers.camera.sim import SimObject, SimScene, apply_depth_noise, resting_pose
 
 

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from cell.errors import ConfigError
-from drivers.robot import DriverState, load_driver_config
+from cell.hardware import load_driver_config, robot_limits
+from drivers.robot import DriverState
 from drivers.robot.config import override
 from drivers.robot.errors import ControllerLost
 from drivers.robot.j519_sim import J519Simulator
@@ -19,7 +20,7 @@ from driver_helpers import TOLERANT_CYCLES, move_traj, tolerant_sim_config, udp_
 def realtime_sim(scale: float) -> SimDriver:
     cfg = override(load_driver_config(), sim={"realtime": True, "clock_scale": scale,
                                               "lost_cycles": TOLERANT_CYCLES})
-    d = SimDriver(cfg)
+    d = SimDriver(cfg, robot_limits=robot_limits())
     d.connect()
     return d
 

@@ -9,7 +9,9 @@ import time
 import numpy as np
 import pytest
 
-from drivers.robot import DriverState, j519, load_driver_config
+from cell.hardware import load_driver_config
+
+from drivers.robot import DriverState, j519
 from drivers.robot.errors import (ControllerFault, ControllerLost, EStopped,
                                   ReceivingIntervalOver, SessionAlreadyRunning,
                                   UnknownPacketType)
@@ -77,13 +79,15 @@ def test_no_controller_is_a_named_error():
     probe.bind(("127.0.0.1", 0))
     port = probe.getsockname()[1]
     probe.close()
-    from drivers.robot.config import load_driver_config as ldc, override
-    from drivers.robot.stream_motion import StreamMotionDriver
+    from cell.hardware import load_driver_config as ldc
+    from cell.hardware import robot_limits
+    from drivers.robot.config import override
+    from drivers.robot.stream_motion import J519Driver
 
     cfg = override(ldc(), backend="stream_motion",
                    stream_motion={"host": "127.0.0.1", "port": port, "limit_timeout_s": 0.05})
     with pytest.raises(ControllerLost):
-        StreamMotionDriver(cfg).connect()
+        J519Driver(cfg, robot_limits=robot_limits()).connect()
 
 
 def test_late_commands_raise_motn_603():

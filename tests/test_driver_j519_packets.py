@@ -6,8 +6,8 @@ import struct
 import numpy as np
 import pytest
 
+from cell.hardware import load_driver_config, robot_limits
 from drivers.robot import j519
-from drivers.robot.config import load_driver_config
 from drivers.robot.j519_sim import J519Simulator
 from drivers.robot.stream_motion import J519Driver
 from drivers.robot.wire import AxisLimits, first_violation, to_float32, urdf_to_wire, wire_to_urdf
@@ -109,7 +109,7 @@ def test_driver_over_socketpair_follows_the_sequence_rules():
     cfg = load_driver_config()
     a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
     with J519Simulator(tolerant_sim_config(), sock=b) as sim:
-        d = J519Driver(cfg, transport=a, lost_cycles=TOLERANT_CYCLES)
+        d = J519Driver(cfg, transport=a, robot_limits=robot_limits(), lost_cycles=TOLERANT_CYCLES)
         d.connect()
         assert d.state.value == "ready"
         np.testing.assert_allclose(d.limits.vel, np.array(cfg.j519_sim.vel_deg_s) * 0.8)

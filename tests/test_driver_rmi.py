@@ -3,7 +3,9 @@
 import numpy as np
 import pytest
 
-from drivers.robot import DriverState, load_driver_config, make_driver
+from cell.hardware import build_driver, load_driver_config
+
+from drivers.robot import DriverState
 from drivers.robot.config import override
 from drivers.robot.errors import (NotConnected, NotSupported, RmiInitializeRefused,
                                   RmiNotReady)
@@ -20,7 +22,7 @@ def sim():
 
 def rmi_driver(sim):
     host, port = sim.address
-    return make_driver(override(load_driver_config(), backend="rmi",
+    return build_driver(override(load_driver_config(), backend="rmi",
                                 rmi={"host": host, "port": port, "timeout_s": 1.0}))
 
 

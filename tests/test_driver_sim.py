@@ -7,7 +7,8 @@ import pytest
 
 from cell.motion.errors import TrajectoryLimitViolation
 from drivers.robot.types import GripperEvent, JointTrajectory
-from drivers.robot import DriverState, load_driver_config, make_driver
+from cell.hardware import build_driver, load_driver_config
+from drivers.robot import DriverState
 from drivers.robot.errors import (ControllerLimitsExceeded, CycleMismatch, EStopped,
                                   InvalidState, NonFiniteJoints, NotConnected, StartMismatch,
                                   TargetOutOfLimits)
@@ -18,7 +19,7 @@ from driver_helpers import move_traj
 
 @pytest.fixture
 def drv():
-    d = make_driver(load_driver_config())  # backend: sim in config/driver.yaml
+    d = build_driver(load_driver_config())  # backend: sim in config/driver.yaml
     d.connect()
     yield d
     d.disconnect()
@@ -26,7 +27,7 @@ def drv():
 
 def test_reading_before_connect_is_an_error():
     """read_joints before connect raises NotConnected instead of returning None."""
-    d = make_driver(load_driver_config())
+    d = build_driver(load_driver_config())
     assert d.state == DriverState.DISCONNECTED
     with pytest.raises(NotConnected, match="connect"):
         d.read_joints()

@@ -11,7 +11,7 @@ from scipy.spatial import cKDTree
 
 from cell.perception.errors import HandDepthMissing
 from cell.transforms import invert_transform, transform_points
-from drivers.hands.config import load_hands_config
+from cell.hardware import load_hands_config
 from cell.perception.hand_lift import GraspMomentDetector, LandmarkFilter, lift_hand, surface_depth
 from drivers.hands.synthetic import hand2d_from_camera, hand_mesh, pinch_landmarks
 from perception_helpers import sim_camera

@@ -11,7 +11,7 @@ import pytest
 
 from cell.cli import main
 from cell.perception.errors import HandTrackerUnavailable, NoHandFound
-from drivers.hands.config import load_hands_config
+from cell.hardware import load_hands_config
 from drivers.hands.tracker import MediaPipeHands, best_hand
 
 

@@ -13,7 +13,7 @@ from cell.perception.errors import NoGraspMoment
 from cell.perception.localise import localise, prepare_model
 from cell.perception.teach import teach_from_camera, teach_from_stream
 from cell.transforms import invert_transform, transform_points
-from drivers.camera.config import load_camera_config
+from cell.hardware import load_camera_config
 from drivers.camera.realsense import RealSenseCamera, record_frames
 from drivers.camera.sim import SimObject
 from drivers.hands.synthetic import hand2d_from_camera, hand_mesh, pinch_landmarks
@@ -107,7 +107,7 @@ def test_teach_from_recorded_stream(drill, tmp_path):
     grasp = _grasp_around(model.mesh, pose)
     path = [None] + [grasp + [0, 0, 0.06 - 0.02 * k] for k in range(3)] + [grasp] * 4
     cam, hands = _stream(model, pose, path, tmp_path, "demo.db3")
-    from drivers.hands.config import load_hands_config
+    from cell.hardware import load_hands_config
 
     hcfg = load_hands_config()
     hcfg = dataclasses.replace(hcfg, grasp_moment=dataclasses.replace(hcfg.grasp_moment, steady_frames=3),

@@ -37,7 +37,7 @@ def _write_frame(folder: Path, camera2table: np.ndarray) -> None:
     import cv2
 
     from cell.builtin import make_box_part_mesh
-    from drivers.camera.config import load_camera_config
+    from cell.hardware import load_camera_config
     from drivers.camera.sim import SimCamera, SimObject, SimScene
 
     cam = SimCamera(load_camera_config().sim, camera2table, SimScene([SimObject(make_box_part_mesh(), np.eye(4))]))
@@ -82,7 +82,7 @@ def _write_config(tmp: Path, frames: Path, sim_port: int, render: bool = True) -
 
 @pytest.fixture
 def j519():
-    from drivers.robot import load_driver_config
+    from cell.hardware import load_driver_config
     from drivers.robot.j519_sim import J519Simulator
 
     sim = J519Simulator(load_driver_config().j519_sim, host="127.0.0.1", port=0, cycle_ms=8.0).start()

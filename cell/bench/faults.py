@@ -170,7 +170,7 @@ def _cell_config(cfg_name: str, db: Path):
 
 
 def _driver_config(cfg, host: str, port: int, clock_scale: float):
-    from drivers.robot import load_driver_config
+    from cell.hardware import load_driver_config
     from drivers.robot.config import override
 
     return override(load_driver_config(), backend="stream_motion", cycle_ms=cfg.sim.dt * 1000.0,
@@ -181,14 +181,14 @@ def _driver_config(cfg, host: str, port: int, clock_scale: float):
 def build_service(cfg, sim_address, clock_scale: float, listen: str):
     """The service on the simulated cell whose robot is the stream_motion driver to the J519
     simulator at ``sim_address`` (UDP)."""
-    from drivers.robot import make_driver
+    from cell.hardware import build_driver
 
     from cell.service.app import CellService
     from cell.service.robot_adapter import DriverRobot
     from cell.service.simcell import SimCell
 
     dcfg = _driver_config(cfg, *sim_address, clock_scale)
-    driver = make_driver(dcfg)
+    driver = build_driver(dcfg)
     driver.connect()
     robot = DriverRobot(driver)
     try:
@@ -228,7 +228,7 @@ class Rig:
     """One scenario's world: a fresh J519 simulator, a tmp directory with the SQLite file."""
 
     def __init__(self, args):
-        from drivers.robot import load_driver_config
+        from cell.hardware import load_driver_config
         from drivers.robot.j519_sim import J519Simulator
 
         self.args = args

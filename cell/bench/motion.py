@@ -32,7 +32,7 @@ def add_arguments(p) -> None:
 
 
 def _sim_process(cycle_ms: float, port_q, stop_evt, stats_q, rt_priority: int) -> None:
-    from drivers.robot.config import load_driver_config
+    from cell.hardware import load_driver_config
     from drivers.robot.j519_sim import J519Simulator
     from drivers.robot.timing import set_realtime_priority
 
@@ -89,7 +89,7 @@ def _bench_trajectory(seed: int, cycle_s: float) -> dict:
     if bench_trajectory is not None:
         return {"source": "cell.motion.bench_parts.bench_trajectory (plan_grasp_motion)",
                 **bench_trajectory(seed=seed, dt=cycle_s)}
-    from drivers.robot.config import load_driver_config
+    from cell.hardware import load_driver_config
     from drivers.robot.moves import plan_wire_move
     from drivers.robot.wire import AxisLimits
 
@@ -108,9 +108,10 @@ def _bench_trajectory(seed: int, cycle_s: float) -> dict:
 
 
 def _stream(duration: float, cycle_ms: float, seed: int, rt_priority: int = 0) -> dict:
-    from drivers.robot.config import load_driver_config, override
+    from cell.hardware import load_driver_config, robot_limits
+    from drivers.robot.config import override
     from drivers.robot.moves import plan_move
-    from drivers.robot.stream_motion import StreamMotionDriver
+    from drivers.robot.stream_motion import J519Driver
     from drivers.robot.timing import interval_stats, set_realtime_priority
 
     ctx = mp.get_context("spawn")
@@ -127,7 +128,7 @@ def _stream(duration: float, cycle_ms: float, seed: int, rt_priority: int = 0) -
     cfg = override(load_driver_config(), backend="stream_motion", cycle_ms=cycle_ms,
                    stream_motion={"host": "127.0.0.1", "port": port})
     cycle = cfg.cycle_s
-    d = StreamMotionDriver(cfg)
+    d = J519Driver(cfg, robot_limits=robot_limits())
     rng = np.random.default_rng(seed)
     intervals, late, missing, moves, cmds, errors = [], 0, 0, 0, 0, []
     t_end = time.perf_counter() + duration

@@ -90,7 +90,7 @@ def _bench_localisation(args) -> dict:
 
     import open3d as o3d
 
-    from drivers.camera.config import load_camera_config
+    from cell.hardware import load_camera_config
     from drivers.camera.sim import SimCamera, SimObject, SimScene, resting_pose
 
     from ..model.object import load_object
@@ -153,7 +153,7 @@ def _bench_localisation(args) -> dict:
 def _bench_hands(folder: Path) -> dict:
     import json
 
-    from drivers.hands.config import load_hands_config
+    from cell.hardware import load_hands_config
     from drivers.hands.tracker import MediaPipeHands
 
     refs = sorted(folder.rglob("*.landmarks.json"))

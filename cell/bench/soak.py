@@ -84,7 +84,7 @@ def downscaled_camera(camera_yaml: str, k: int, directory: Path) -> str:
 
 def build(cfg, clock_scale: float, listen: str):
     """The service on the simulated cell, robot = the ``sim`` backend on the fast clock."""
-    from drivers.robot import load_driver_config
+    from cell.hardware import load_driver_config, robot_limits
     from drivers.robot.config import override
     from drivers.robot.sim import SimDriver
 
@@ -97,7 +97,7 @@ def build(cfg, clock_scale: float, listen: str):
                     sim={"realtime": True, "clock_scale": clock_scale,
                          "lost_cycles": cfg.sim.lost_cycles},
                     j519_sim={"cycle_ms": cycle_ms})
-    driver = SimDriver(dcfg)
+    driver = SimDriver(dcfg, robot_limits=robot_limits())
     driver.connect()
     robot = DriverRobot(driver, model=driver.controller)
     try:

@@ -20,11 +20,11 @@ def add_parser(sub) -> None:
 
     p = sub.add_parser("sim-controller", help="run the J519 Stream Motion controller simulator")
     j519_sim.add_arguments(p)
-    p.set_defaults(func=j519_sim.run)
+    p.set_defaults(func=lambda args: j519_sim.run(args, _load(args)))
 
     p = sub.add_parser("sim-rmi", help="run the RMI (R912) controller simulator")
     rmi_sim.add_arguments(p)
-    p.set_defaults(func=rmi_sim.run)
+    p.set_defaults(func=lambda args: rmi_sim.run(args, _load(args)))
 
     p = sub.add_parser("robot", help="command the robot through a driver backend")
     rsub = p.add_subparsers(dest="robot_command", required=True)
@@ -52,10 +52,16 @@ def _link_args(p) -> None:
                    help="cycles without status before controller_lost (default: config, 3)")
 
 
-def _config(args):
-    from drivers.robot.config import load_driver_config, override
+def _load(args):
+    from cell.hardware import load_driver_config
 
-    cfg = load_driver_config(args.config)
+    return load_driver_config(args.config)
+
+
+def _config(args):
+    from drivers.robot.config import override
+
+    cfg = _load(args)
     changes: dict = {}
     if args.backend:
         changes["backend"] = args.backend
@@ -72,11 +78,11 @@ def _config(args):
 
 
 def _move(args) -> int:
-    from drivers.robot.factory import make_driver
+    from cell.hardware import build_driver
     from drivers.robot.moves import move_to
 
     cfg = _config(args)
-    driver = make_driver(cfg)
+    driver = build_driver(cfg)
     driver.connect()
     try:
         result = move_to(driver, args.joints, speed=args.speed)
@@ -92,9 +98,9 @@ def _move(args) -> int:
 def _status(args) -> int:
     import numpy as np
 
-    from drivers.robot.factory import make_driver
+    from cell.hardware import build_driver
 
-    driver = make_driver(_config(args))
+    driver = build_driver(_config(args))
     driver.connect()
     try:
         st = driver.status()

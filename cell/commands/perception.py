@@ -81,7 +81,7 @@ def _load_scaled(path: str, scale: float):
 
 def _hands(args) -> int:
     from cell.perception.io import write_json_atomic
-    from drivers.hands.config import load_hands_config
+    from cell.hardware import load_hands_config
     from drivers.hands.tracker import MediaPipeHands, best_hand
 
     cfg = load_hands_config(args.config)

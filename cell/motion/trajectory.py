@@ -29,6 +29,8 @@ import numpy as np
 
 from cell.config import load_dataclass
 from cell.errors import ConfigError
+from drivers.robot.limits import JointLimits, check_speed_override
+from drivers.robot.types import GripperEvent, JointTrajectory
 
 from .errors import (
     CartesianPathInfeasible,
@@ -38,7 +40,6 @@ from .errors import (
     UnreachablePose,
 )
 from .kinematics import Kinematics, RobotConfig, _as_joints, _check_pose, load_robot_config
-from drivers.robot.types import GripperEvent, JointTrajectory
 
 Vec6 = tuple[float, float, float, float, float, float]
 # Joint positions this far beyond a limit are accepted (IK clamps within 1e-9 rad).
@@ -51,39 +52,6 @@ MIN_SLOWDOWN = 0.02
 
 
 # ------------------------------------------------------------------------------ config
-@dataclass(frozen=True)
-class JointLimits:
-    """Per-joint limits J1..J6 in URDF convention: positions [rad], velocity [rad/s],
-    acceleration [rad/s^2], jerk [rad/s^3]."""
-
-    lower: Vec6
-    upper: Vec6
-    velocity: Vec6
-    acceleration: Vec6
-    jerk: Vec6
-
-    def __post_init__(self):
-        for name in ("lower", "upper", "velocity", "acceleration", "jerk"):
-            v = getattr(self, name)
-            if len(v) != 6 or not all(math.isfinite(x) for x in v):
-                raise ConfigError(f"JointLimits.{name} must hold 6 finite numbers")
-        if any(lo >= hi for lo, hi in zip(self.lower, self.upper)):
-            raise ConfigError("JointLimits: lower must be < upper")
-        if any(x <= 0 for x in (*self.velocity, *self.acceleration, *self.jerk)):
-            raise ConfigError("JointLimits: velocity, acceleration and jerk limits must be > 0")
-
-    def scaled(self, speed_override: float) -> "JointLimits":
-        """Limits for planning at ``speed_override`` s (v x s, a x s^2, jerk x s^3)."""
-        s = _check_override(speed_override)
-        return JointLimits(
-            self.lower,
-            self.upper,
-            tuple(v * s for v in self.velocity),
-            tuple(a * s * s for a in self.acceleration),
-            tuple(j * s**3 for j in self.jerk),
-        )
-
-
 @dataclass(frozen=True)
 class CartesianLimits:
     """Straight-line segment limits at speed override 1 (m, rad, s)."""
@@ -161,13 +129,6 @@ def joint_limits_from(robot: RobotConfig, motion: MotionConfig) -> JointLimits:
 def load_joint_limits(robot_path: str | Path = "robot.yaml", motion_path: str | Path = "motion.yaml") -> JointLimits:
     """The hard joint limits :func:`check_trajectory` enforces, from ``config/``."""
     return joint_limits_from(load_robot_config(robot_path), load_motion_config(motion_path))
-
-
-def _check_override(s: float) -> float:
-    s = float(s)
-    if not (0.0 < s <= 1.0):
-        raise ConfigError(f"speed_override must be in (0, 1], got {s}")
-    return s
 
 
 # ------------------------------------------------------------------------------ check
@@ -468,7 +429,7 @@ def plan_cartesian_segment(kin: Kinematics, q_start, goal_tcp2base: np.ndarray, 
     if length < MIN_LENGTH and angle < MIN_ANGLE:
         z = np.zeros((1, 6))
         return JointTrajectory(dt=dt, positions=q0[None].copy(), velocities=z, accelerations=z.copy(), segments=[(name, 0, 1)])
-    s = _check_override(speed_override)
+    s = check_speed_override(speed_override)
     c = cartesian
 
     def u_limit(lin: float, ang: float) -> float:
@@ -648,7 +609,7 @@ def plan_grasp_motion(grasp_tcp2base: np.ndarray, q_start, tcp2flange: np.ndarra
     cfg = config or load_motion_config()
     limits = limits or joint_limits_from(kin.robot, cfg)
     dt = float(dt if dt is not None else cfg.dt)
-    s = _check_override(speed_override if speed_override is not None else cfg.speed_override)
+    s = check_speed_override(speed_override if speed_override is not None else cfg.speed_override)
     g = cfg.grasp
     q0 = _as_joints(q_start, "q_start").reshape(6)
     _check_in_limits(q0, limits, "start")

@@ -119,7 +119,7 @@ def teach_from_camera(frame, model, *, hand=None, tracker=None, object_frame=Non
     ------
     NoHandFound, HandDepthMissing, ObjectNotFound, LocalisationFailed
     """
-    from drivers.hands.config import load_hands_config
+    from cell.hardware import load_hands_config
     from cell.perception.hand_lift import lift_hand
     from drivers.hands.tracker import best_hand
 
@@ -163,7 +163,7 @@ def teach_from_stream(camera, model, tracker, *, max_frames: int = 600,
     NoGraspMoment
         The stream ended (or ``max_frames`` passed) before a grasp moment.
     """
-    from drivers.hands.config import load_hands_config
+    from cell.hardware import load_hands_config
     from cell.perception.hand_lift import GraspMomentDetector, LandmarkFilter, lift_hand
     from scipy.spatial import cKDTree
 

@@ -422,8 +422,8 @@ def build_hardware_cell(hw, localise: FastPathConfig, grasp: GraspStageConfig) -
     (``camera_error``) before the robot is connected. Parts the cell cannot load fail before
     either is opened.
     """
-    from drivers.camera import load_camera_config, open_camera
-    from drivers.robot import load_driver_config, make_driver
+    from cell.hardware import build_driver, load_camera_config, load_driver_config
+    from drivers.camera import open_camera
 
     from .robot_adapter import DriverRobot
 
@@ -437,7 +437,7 @@ def build_hardware_cell(hw, localise: FastPathConfig, grasp: GraspStageConfig) -
     camera = open_camera(cam_cfg).start()
     robot = None
     try:
-        driver = make_driver(dcfg)
+        driver = build_driver(dcfg)
         driver.connect()
         robot = DriverRobot(driver)
         return PipelineCell(camera, robot, models, cam_cfg.camera2base_matrix, hw.table_z,

@@ -136,7 +136,7 @@ class J519SimRobot(DriverRobot):
     def start(cls, sim_cfg) -> "J519SimRobot":
         import dataclasses
 
-        from drivers.robot import load_driver_config, make_driver
+        from cell.hardware import build_driver, load_driver_config
         from drivers.robot.j519_sim import J519Simulator
 
         dcfg = load_driver_config()
@@ -147,7 +147,7 @@ class J519SimRobot(DriverRobot):
             dcfg, backend="stream_motion", cycle_ms=cycle_ms,
             stream_motion=dataclasses.replace(dcfg.stream_motion, host=host, port=port,
                                               lost_cycles=sim_cfg.lost_cycles))
-        driver = make_driver(dcfg)
+        driver = build_driver(dcfg)
         try:
             driver.connect()
         except BaseException:
@@ -165,7 +165,7 @@ class SimDriverRobot(DriverRobot):
     def start(cls, sim_cfg) -> "SimDriverRobot":
         import dataclasses
 
-        from drivers.robot import load_driver_config, make_driver
+        from cell.hardware import build_driver, load_driver_config
 
         dcfg = load_driver_config()
         cycle_ms = sim_cfg.dt * 1000.0
@@ -174,6 +174,6 @@ class SimDriverRobot(DriverRobot):
             sim=dataclasses.replace(dcfg.sim, realtime=sim_cfg.time_scale >= 1.0,
                                     lost_cycles=sim_cfg.lost_cycles),
             j519_sim=dataclasses.replace(dcfg.j519_sim, cycle_ms=cycle_ms))
-        driver = make_driver(dcfg)
+        driver = build_driver(dcfg)
         driver.connect()
         return cls(driver, model=driver.controller)

@@ -125,7 +125,7 @@ class SimCell(PipelineCell):
                  grasp: GraspStageConfig, distractors=()):
         from cell.config import load_dataclass
         from cell.model.object import ObjectModel, ObjectSamplingConfig
-        from drivers.camera.config import load_camera_config
+        from cell.hardware import load_camera_config
         from drivers.camera.sim import SimCamera, SimObject
         from drivers.camera.sim import SimScene as CameraScene
 

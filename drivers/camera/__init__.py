@@ -3,8 +3,8 @@
 intrinsics on disk) and ``sim`` (ray-cast renders with a D435-like depth noise model)."""
 
 from .base import Camera, Intrinsics, RGBDFrame, deproject_depth, deproject_pixels, load_frame, project_points
+from .config import CameraConfig
 from .factory import open_camera
-from .config import CameraConfig, load_camera_config
 
 __all__ = ["Camera", "CameraConfig", "Intrinsics", "RGBDFrame", "deproject_depth", "deproject_pixels",
-           "load_camera_config", "load_frame", "open_camera", "project_points"]
+           "load_frame", "open_camera", "project_points"]

@@ -1,4 +1,5 @@
-"""Typed camera configuration (``config/camera.yaml``)."""
+"""Typed camera configuration (``config/camera.yaml``): the dataclasses and their checks; the
+cell loads the YAML into them (``cell.hardware.load_camera_config``)."""
 
 from __future__ import annotations
 
@@ -6,7 +7,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drivers.errors import ConfigError
 from drivers.transforms import check_transform
+
+BACKENDS = ("realsense", "files", "sim")
 
 
 @dataclass(frozen=True)
@@ -79,18 +83,11 @@ class CameraConfig:
     files: FilesConfig
     sim: SimCameraConfig
 
+    def __post_init__(self) -> None:
+        if self.backend not in BACKENDS:
+            raise ConfigError(f"camera.backend must be realsense, files or sim, got {self.backend!r}")
+        _ = self.camera2base_matrix  # validates the extrinsic now rather than at first use
+
     @property
     def camera2base_matrix(self) -> np.ndarray:
         return check_transform(np.array(self.camera2base, dtype=float), "camera2base")
-
-
-def load_camera_config(path: str = "camera.yaml") -> CameraConfig:
-    """Load and check ``config/camera.yaml`` (or another file of that form)."""
-    from cell.config import load_dataclass
-    from cell.errors import ConfigError
-
-    cfg = load_dataclass(CameraConfig, path)
-    if cfg.backend not in ("realsense", "files", "sim"):
-        raise ConfigError(f"camera.backend must be realsense, files or sim, got {cfg.backend!r}")
-    _ = cfg.camera2base_matrix  # validates the extrinsic now rather than at first use
-    return cfg

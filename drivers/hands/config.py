@@ -1,4 +1,5 @@
-"""Typed hand-tracking configuration (``config/perception.yaml``, section ``hands``)."""
+"""Typed hand-tracking configuration (``config/perception.yaml``, section ``hands``): the
+dataclasses only; the cell loads the YAML into them (``cell.hardware.load_hands_config``)."""
 
 from __future__ import annotations
 
@@ -54,9 +55,3 @@ class HandsConfig:
     lift: LiftConfig
     filter: FilterConfig
     grasp_moment: GraspMomentConfig
-
-
-def load_hands_config(path: str = "perception.yaml") -> HandsConfig:
-    from cell.config import load_dataclass
-
-    return load_dataclass(HandsConfig, path, "hands")

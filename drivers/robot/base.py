@@ -27,6 +27,7 @@ from drivers.robot.types import JointTrajectory
 
 from .config import DriverConfig
 from .errors import DriverError, InvalidState, NotConnected
+from .limits import RobotLimits
 
 
 class DriverState(str, enum.Enum):
@@ -135,16 +136,16 @@ class RobotDriver(abc.ABC):
     Parameters
     ----------
     config : DriverConfig
-    joint_limits : optional
-        Passed to ``cell.motion.trajectory.check_trajectory``; default: the robot's limits
-        from ``config/robot.yaml`` (see :func:`drivers.robot.validation.default_joint_limits`).
+    robot_limits : RobotLimits
+        The robot's joint limits and the motion area's trajectory check and joint-move planner,
+        handed in by whoever builds the driver (``cell.hardware.robot_limits()``).
     """
 
     backend = "abstract"
 
-    def __init__(self, config: DriverConfig, joint_limits=None):
+    def __init__(self, config: DriverConfig, robot_limits: RobotLimits):
         self.config = config
-        self.joint_limits = joint_limits
+        self.robot_limits = robot_limits
         self._state = DriverState.DISCONNECTED
         self._state_lock = threading.RLock()
         self.last_error: DriverError | None = None

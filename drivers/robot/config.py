@@ -1,11 +1,14 @@
-"""Typed driver configuration (``config/driver.yaml``) as frozen dataclasses."""
+"""Typed driver configuration (``config/driver.yaml``) as frozen dataclasses.
+
+Only the dataclasses and their checks live here; the cell loads the YAML into them
+(``cell.hardware.load_driver_config``), so the drivers depend on nothing in ``cell``.
+"""
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
 
-from cell.config import load_dataclass
 from drivers.errors import ConfigError
 
 BACKENDS = ("sim", "stream_motion", "rmi")
@@ -140,15 +143,6 @@ def _is_loopback(host: str) -> bool:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
         return False
-
-
-def load_driver_config(path: str = "driver.yaml", **overrides) -> DriverConfig:
-    """Load ``config/driver.yaml`` (or ``path``); keyword overrides replace top-level fields.
-
-    Nested sections can be overridden with ``section={"key": value}``.
-    """
-    cfg = load_dataclass(DriverConfig, path)
-    return override(cfg, **overrides)
 
 
 def override(cfg: DriverConfig, **overrides) -> DriverConfig:

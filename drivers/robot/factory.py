@@ -1,28 +1,28 @@
-"""``make_driver(config)``: the backend named in ``config/driver.yaml``."""
+"""``make_driver(config, robot_limits)``: the backend named in ``config/driver.yaml``."""
 
 from __future__ import annotations
 
 from .base import RobotDriver
-from .config import DriverConfig, load_driver_config
+from .config import DriverConfig
+from .limits import RobotLimits
+from .rmi import RmiDriver
+from .sim import SimDriver
+from .stream_motion import J519Driver
 
 
-def make_driver(config: DriverConfig | None = None, transport=None, **kwargs) -> RobotDriver:
+def make_driver(config: DriverConfig, robot_limits: RobotLimits, transport=None, **kwargs
+                ) -> RobotDriver:
     """Build the driver for ``config.backend`` (``sim`` | ``stream_motion`` | ``rmi``).
 
-    ``transport`` is handed to the backend (a datagram socket for ``stream_motion``, a
-    connected TCP socket for ``rmi``); ``None`` opens one from ``host``/``port`` at connect.
+    ``robot_limits`` are the robot's joint limits and the motion area's trajectory check and
+    planner (the cell builds them: ``cell.hardware.robot_limits()``). ``transport`` is handed to
+    the backend (a datagram socket for ``stream_motion``, a connected TCP socket for ``rmi``);
+    ``None`` opens one from ``host``/``port`` at connect.
     """
-    config = config or load_driver_config()
     if config.backend == "sim":
-        from .sim import SimDriver
-
-        return SimDriver(config, **kwargs)
+        return SimDriver(config, robot_limits=robot_limits, **kwargs)
     if config.backend == "stream_motion":
-        from .stream_motion import StreamMotionDriver
-
-        return StreamMotionDriver(config, transport, **kwargs)
+        return J519Driver(config, transport, robot_limits=robot_limits, **kwargs)
     if config.backend == "rmi":
-        from .rmi import RmiDriver
-
-        return RmiDriver(config, transport, **kwargs)
+        return RmiDriver(config, transport, robot_limits=robot_limits, **kwargs)
     raise ValueError(f"unknown backend {config.backend!r}")

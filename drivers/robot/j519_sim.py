@@ -20,7 +20,7 @@ import threading
 import time
 
 from . import j519
-from .config import J519SimConfig
+from .config import DriverConfig, J519SimConfig
 from .controller_model import ControllerModel
 from .timing import Ticker, interval_stats, set_realtime_priority
 
@@ -168,10 +168,9 @@ def add_arguments(p) -> None:
                    help="run under SCHED_FIFO at this priority if permitted (0: off)")
 
 
-def run(args) -> int:
-    from .config import load_driver_config
-
-    cfg = load_driver_config(args.config).j519_sim
+def run(args, config: DriverConfig) -> int:
+    """``cell sim-controller``: serve ``config.j519_sim`` (``config`` is ``args.config`` loaded)."""
+    cfg = config.j519_sim
     if args.late_cycles is not None:
         cfg = dataclasses.replace(cfg, late_cycles=args.late_cycles)
     sim = J519Simulator(cfg, host=args.host, port=args.port, cycle_ms=args.cycle_ms,

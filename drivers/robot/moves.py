@@ -1,7 +1,9 @@
 """Point-to-point joint moves for the CLI and the benchmark.
 
-:func:`plan_wire_move` plans with Ruckig directly in the FANUC wire space (deg), against the
-limits the controller reported, and returns a URDF :class:`JointTrajectory`. Because the J2/J3
+:func:`plan_move` plans with the planner the driver was handed (:class:`RobotLimits`) and
+re-plans slower until the controller's wire-side limits hold. :func:`plan_wire_move` plans with
+Ruckig directly in the FANUC wire space (deg), against the limits the controller reported, and
+returns a URDF :class:`JointTrajectory`. Because the J2/J3
 coupling is linear, a joint-space move is the same path in either convention, and planning on
 the wire side means the controller's per-axis limits hold by construction.
 """
@@ -12,7 +14,9 @@ import numpy as np
 
 from drivers.robot.types import JointTrajectory
 
-from .errors import DriverError
+from .errors import ControllerLimitsExceeded, DriverError, MotionAborted, MotionTimeout, NotSupported
+from .stream_motion import J519Driver
+from .validation import check_joints, check_target
 from .wire import AxisLimits, wire_to_urdf
 
 
@@ -77,32 +81,22 @@ def plan_move(driver, q_start_deg, q_goal_deg, speed: float | None = None,
               retries: int = 6, slowdown: float = 0.8) -> JointTrajectory:
     """Plan a joint move for a J519-family ``driver`` between wire poses [deg].
 
-    Uses the planner (``cell.motion.trajectory.plan_joint_move`` with the joint limits that
-    ``check_trajectory`` enforces, URDF convention) and then the driver's wire-side check
-    against the controller's limits; when the J2/J3 coupling pushes FANUC J3 over them, the
-    move is re-planned at ``slowdown`` x the speed override, up to ``retries`` times. Without
-    the planner module, :func:`plan_wire_move` plans on the wire side directly.
+    Uses the planner the driver was built with (``driver.robot_limits.plan_joint_move``, i.e.
+    ``cell.motion.trajectory.plan_joint_move``, with the joint limits its trajectory check
+    enforces, URDF convention) and then the driver's wire-side check against the controller's
+    limits; when the J2/J3 coupling pushes FANUC J3 over them, the move is re-planned at
+    ``slowdown`` x the speed override, up to ``retries`` times.
 
-    ``speed`` in (0, 1]: the speed override (default ``motion.yaml`` ``speed_override``).
+    ``speed`` in (0, 1]: the speed override (default ``driver.robot_limits.speed_override``,
+    i.e. ``motion.yaml`` ``speed_override``).
     """
-    from .errors import ControllerLimitsExceeded
-
-    try:
-        from cell.motion.trajectory import load_motion_config, plan_joint_move
-    except ImportError:
-        s = 1.0 if speed is None else speed
-        m = driver.config.plan_margin
-        lim = driver.limits
-        lim = AxisLimits(lim.vel * m * s, lim.acc * m * s ** 2, lim.jerk * m * s ** 3,
-                         lim.pos_ulp)
-        return plan_wire_move(q_start_deg, q_goal_deg, lim, driver.cycle_s, driver.j23_factor)
-    s = load_motion_config().speed_override if speed is None else float(speed)
+    robot = driver.robot_limits
+    s = robot.speed_override if speed is None else float(speed)
     q0 = wire_to_urdf(np.asarray(q_start_deg, float), driver.j23_factor)
     q1 = wire_to_urdf(np.asarray(q_goal_deg, float), driver.j23_factor)
-    limits = driver.planner_limits()
     violation = None
     for _ in range(retries + 1):
-        traj = plan_joint_move(q0, q1, limits, driver.cycle_s, s)
+        traj = robot.plan_joint_move(q0, q1, robot.joints, driver.cycle_s, s)
         violation = driver.wire_violation(traj)
         if violation is None:
             return traj
@@ -117,14 +111,10 @@ def move_to(driver, target_deg, speed: float | None = None) -> dict:
     lost controller, ...). Returns a JSON-able summary once the controller reports the target
     at standstill.
     """
-    from .errors import MotionAborted, MotionTimeout, NotSupported
-    from .stream_motion import J519Driver
-    from .validation import check_joints, check_target
-
     if not isinstance(driver, J519Driver):
         raise NotSupported(f"backend {driver.backend} cannot stream trajectories")
     target = check_joints(target_deg, "target")
-    check_target(wire_to_urdf(target, driver.j23_factor), "target")
+    check_target(wire_to_urdf(target, driver.j23_factor), driver.robot_limits, "target")
     start = driver.wire_joints()
     traj = plan_move(driver, start, target, speed)
     result = driver.execute(traj)

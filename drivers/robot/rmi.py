@@ -29,6 +29,7 @@ from .base import DriverState, MotionResult, RobotDriver, RobotStatus
 from .config import DriverConfig
 from .errors import (ControllerLost, DriverError, NotSupported, ProtocolError, RmiError,
                      rmi_error)
+from .limits import RobotLimits
 from .wire import wire_to_urdf
 
 S = DriverState
@@ -117,12 +118,14 @@ class RmiDriver(RobotDriver):
     transport : callable, optional
         ``dial(host, port) -> connected socket``; default ``socket.create_connection``. Tests
         can hand their own (both connections go through it).
+    robot_limits : RobotLimits
+        The robot's joint limits (see :class:`~drivers.robot.base.RobotDriver`).
     """
 
     backend = "rmi"
 
-    def __init__(self, config: DriverConfig, transport=None, joint_limits=None):
-        super().__init__(config, joint_limits)
+    def __init__(self, config: DriverConfig, transport=None, *, robot_limits: RobotLimits):
+        super().__init__(config, robot_limits)
         self.rc = config.rmi
         self.j23_factor = self.rc.j23_factor
         self._dial = transport or (lambda h, p: _dial(h, p, self.rc.timeout_s))

@@ -19,7 +19,7 @@ import threading
 
 import numpy as np
 
-from .config import RmiSimConfig
+from .config import DriverConfig, RmiSimConfig
 
 ERR_NOT_READY = 9000001
 ERR_UNKNOWN = 9000002
@@ -230,10 +230,9 @@ def add_arguments(p) -> None:
     p.add_argument("--config", default="driver.yaml", help="driver config file")
 
 
-def run(args) -> int:
-    from .config import load_driver_config
-
-    cfg = load_driver_config(args.config)
+def run(args, config: DriverConfig) -> int:
+    """``cell sim-rmi``: serve ``config.rmi_sim`` (``config`` is ``args.config`` loaded)."""
+    cfg = config
     sim = RmiSimulator(cfg.rmi_sim, host=args.host, port=args.port,
                        initial_deg=cfg.j519_sim.initial_deg)
     host, port = sim.bind()

@@ -15,6 +15,7 @@ from collections import deque
 
 from .config import DriverConfig
 from .controller_model import ControllerModel
+from .limits import RobotLimits
 from .stream_motion import J519Driver
 
 
@@ -99,12 +100,12 @@ class SimDriver(J519Driver):
 
     backend = "sim"
 
-    def __init__(self, config: DriverConfig, controller: ControllerModel | None = None,
-                 joint_limits=None):
+    def __init__(self, config: DriverConfig, controller: ControllerModel | None = None, *,
+                 robot_limits: RobotLimits):
         self.controller = controller or ControllerModel(config.j519_sim, cycle_s=config.cycle_s)
         scale = config.sim.clock_scale if config.sim.realtime else 1.0
         transport = InProcessTransport(self.controller, realtime=config.sim.realtime,
                                        clock_scale=scale)
         super().__init__(config, transport, j23_factor=config.sim.j23_factor,
                          lost_cycles=config.sim.lost_cycles, clock_scale=scale,
-                         joint_limits=joint_limits)
+                         robot_limits=robot_limits)

@@ -34,6 +34,7 @@ from .config import DriverConfig
 from .errors import (ControllerFault, ControllerLimitsExceeded, ControllerLost, DriverError,
                      EStopped, InvalidState, MotionTimeout, NonFiniteJoints, ProtocolError,
                      StreamInternalError, alarm_error)
+from .limits import JointLimits, RobotLimits
 from .validation import validate_trajectory
 from .wire import AxisLimits, first_violation, to_float32, urdf_to_wire, wire_to_urdf
 
@@ -55,6 +56,8 @@ class J519Driver(RobotDriver):
     config : DriverConfig
     transport : socket-like, optional
         Connected datagram transport; ``None``: :meth:`_open_transport` opens one at connect.
+    robot_limits : RobotLimits
+        Joint limits and the trajectory check every trajectory passes before it streams.
     j23_factor, lost_cycles : float, int
         Backend-specific coupling factor and lost-controller threshold.
     clock_scale : float
@@ -63,10 +66,10 @@ class J519Driver(RobotDriver):
 
     backend = "stream_motion"
 
-    def __init__(self, config: DriverConfig, transport=None, *, j23_factor: float | None = None,
-                 lost_cycles: int | None = None, clock_scale: float | None = None,
-                 joint_limits=None):
-        super().__init__(config, joint_limits)
+    def __init__(self, config: DriverConfig, transport=None, *, robot_limits: RobotLimits,
+                 j23_factor: float | None = None, lost_cycles: int | None = None,
+                 clock_scale: float | None = None):
+        super().__init__(config, robot_limits)
         sm = config.stream_motion
         self.sm = sm
         # Controller seconds per wall second: 1 on hardware; a simulated controller may run
@@ -312,13 +315,9 @@ class J519Driver(RobotDriver):
             raise ControllerFault("controller not ready for commands (TP program not at IBGN)")
         return st
 
-    def planner_limits(self):
-        """The joint limits ``check_trajectory`` enforces (``cell.motion.trajectory``)."""
-        if self.joint_limits is None:
-            from .validation import default_joint_limits
-
-            self.joint_limits = default_joint_limits()
-        return self.joint_limits
+    def planner_limits(self) -> JointLimits:
+        """The joint limits the trajectory check enforces (URDF, not speed-scaled)."""
+        return self.robot_limits.joints
 
     def wire_commands(self, traj: JointTrajectory) -> np.ndarray:
         """The command positions (M, 6) [deg, float32-rounded] that stream ``traj``: samples
@@ -373,11 +372,8 @@ class J519Driver(RobotDriver):
     def _execute(self, traj: JointTrajectory) -> MotionResult:
         self._require("execute", S.READY, S.STOPPED, S.CONNECTED)
         q_now = self.read_joints()
-        try:
-            limits = self.planner_limits()
-        except ImportError:
-            limits = None  # planner module absent: validation keeps its position check
-        validate_trajectory(traj, q_now, self.cycle_s, self.config.start_tolerance_rad, limits)
+        validate_trajectory(traj, q_now, self.cycle_s, self.config.start_tolerance_rad,
+                            self.robot_limits)
         cmds = self.wire_commands(traj)
         v = self.wire_violation(traj)
         if v is not None:
@@ -596,8 +592,3 @@ class J519Driver(RobotDriver):
         if st.rd_io_mask and not (st.rd_io_val >> (on - self._io_idx)) & 1:
             raise ProtocolError(f"DO[{on}] not set after gripper {action}")
 
-
-class StreamMotionDriver(J519Driver):
-    """The ``stream_motion`` backend: J519 over UDP to ``stream_motion.host:port``."""
-
-    backend = "stream_motion"

@@ -1,8 +1,9 @@
 """Checks every trajectory passes before a driver moves the robot.
 
 Order: shape and finiteness (NaN -> :class:`NonFiniteJoints`), the cycle, the planner's own
-limit check (``cell.motion.trajectory.check_trajectory`` with the joint limits; its named error
-propagates), then the start state against the current joints (:class:`StartMismatch`). The
+limit check (``RobotLimits.check_trajectory``, i.e. ``cell.motion.trajectory.check_trajectory``
+with the joint limits, handed in by whoever built the driver; its named error propagates), then
+the start state against the current joints (:class:`StartMismatch`). The
 wire-side per-cycle check against the controller's limits runs in the backend, after the
 J2/J3 coupling (:func:`drivers.robot.wire.first_violation`).
 """
@@ -14,17 +15,7 @@ import numpy as np
 from drivers.robot.types import JointTrajectory
 
 from .errors import CycleMismatch, NonFiniteJoints, StartMismatch, TargetOutOfLimits
-
-
-def default_joint_limits():
-    """The planner's joint limits object for ``check_trajectory`` (from ``config/``)."""
-    from cell.motion import trajectory as tr
-
-    for name in ("load_joint_limits", "default_limits", "load_limits"):
-        fn = getattr(tr, name, None)
-        if callable(fn):
-            return fn()
-    raise ImportError("cell.motion.trajectory exposes no joint-limits loader")
+from .limits import RobotLimits
 
 
 def check_joints(q, what: str = "joints") -> np.ndarray:
@@ -37,18 +28,10 @@ def check_joints(q, what: str = "joints") -> np.ndarray:
     return a
 
 
-def position_limits() -> tuple[np.ndarray, np.ndarray]:
-    """URDF joint position limits (lower, upper), shape (6,) each [rad], from robot.yaml."""
-    from cell.motion.kinematics import load_robot_config
-
-    joints = load_robot_config().joints
-    return (np.array([j.lower for j in joints]), np.array([j.upper for j in joints]))
-
-
-def check_target(q_goal, what: str = "target") -> np.ndarray:
+def check_target(q_goal, limits: RobotLimits, what: str = "target") -> np.ndarray:
     """A joint target, shape (6,) [rad] URDF: finite and inside the position limits."""
     q = check_joints(q_goal, what)
-    lo, hi = position_limits()
+    lo, hi = limits.lower, limits.upper
     bad = np.flatnonzero((q < lo - 1e-9) | (q > hi + 1e-9))
     if bad.size:
         i = int(bad[0])
@@ -60,7 +43,7 @@ def check_target(q_goal, what: str = "target") -> np.ndarray:
 
 
 def validate_trajectory(traj: JointTrajectory, q_now: np.ndarray, cycle_s: float,
-                        start_tolerance: float, joint_limits=None) -> None:
+                        start_tolerance: float, limits: RobotLimits) -> None:
     """Raise a named error unless ``traj`` may be streamed from joints ``q_now`` [rad].
 
     Parameters
@@ -73,8 +56,8 @@ def validate_trajectory(traj: JointTrajectory, q_now: np.ndarray, cycle_s: float
         The controller cycle [s]; ``traj.dt`` must equal it.
     start_tolerance : float
         Max |positions[0] - q_now| per joint [rad].
-    joint_limits : optional
-        Limits for ``check_trajectory``; default :func:`default_joint_limits`.
+    limits : RobotLimits
+        The robot's joint limits and the planner's check of a sampled trajectory.
     """
     for name in ("positions", "velocities", "accelerations"):
         a = np.asarray(getattr(traj, name), dtype=float)
@@ -87,7 +70,7 @@ def validate_trajectory(traj: JointTrajectory, q_now: np.ndarray, cycle_s: float
     if abs(traj.dt - cycle_s) > 1e-9:
         raise CycleMismatch(f"trajectory dt {traj.dt * 1e3:.3f} ms != controller cycle "
                             f"{cycle_s * 1e3:.3f} ms", dt=traj.dt, cycle=cycle_s)
-    _planner_check(traj, joint_limits)
+    limits.check_trajectory(traj, limits.joints)
     q_now = check_joints(q_now, "current joints")
     err = np.abs(np.asarray(traj.positions[0]) - q_now)
     if np.any(err > start_tolerance):
@@ -97,17 +80,3 @@ def validate_trajectory(traj: JointTrajectory, q_now: np.ndarray, cycle_s: float
             f"(tolerance {np.degrees(start_tolerance):.4f} deg)", joint=i + 1,
             error_rad=float(err[i]))
 
-
-def _planner_check(traj: JointTrajectory, joint_limits) -> None:
-    try:
-        from cell.motion.trajectory import check_trajectory
-    except ImportError:
-        # The planner's module is not in this build: keep the position-limit part of the check.
-        lo, hi = position_limits()
-        p = np.asarray(traj.positions)
-        if np.any(p < lo - 1e-9) or np.any(p > hi + 1e-9):
-            raise TargetOutOfLimits("trajectory leaves the joint position limits")
-        return
-    if joint_limits is None:
-        joint_limits = default_joint_limits()
-    check_trajectory(traj, joint_limits)
