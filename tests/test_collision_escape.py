@@ -11,7 +11,8 @@ import pytest
 from cell.collision import (EmptySphereSet, InvalidPose, ObjectSphereIndex, SphereSet, decompose_box, escape_vector,
                             exact_clearance, grid_signed_distance, load_collision_config, minkowski_difference,
                             minkowski_sphere_pair)
-from cell.collision.minkowski import Floor, check_pose
+from cell.collision.minkowski import Floor
+from cell.collision.spheres import check_pose
 
 
 @pytest.fixture(scope="module")

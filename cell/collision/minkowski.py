@@ -19,21 +19,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .config import EscapeConfig
-from .errors import EmptySphereSet, EscapeNotFound, InvalidPose
+from .errors import EmptySphereSet, EscapeNotFound
 from .spheres import SphereSet, lift_balls
-
-
-def check_pose(a2b, name: str = "pose") -> np.ndarray:
-    """A finite rigid 4x4 transform as float array, else :class:`InvalidPose`."""
-    m = np.asarray(a2b, dtype=float)
-    if m.shape != (4, 4) or not np.all(np.isfinite(m)):
-        raise InvalidPose(f"{name} must be a finite 4x4 matrix")
-    r = m[:3, :3]
-    if np.abs(r @ r.T - np.eye(3)).max() > 1e-6 or abs(np.linalg.det(r) - 1.0) > 1e-6:
-        raise InvalidPose(f"{name} has a non-orthonormal rotation")
-    if np.abs(m[3] - [0, 0, 0, 1]).max() > 1e-9:
-        raise InvalidPose(f"{name} bottom row must be [0, 0, 0, 1]")
-    return m
 
 
 # --- Eq. 11 / Eq. 10 -------------------------------------------------------------------------

@@ -20,9 +20,9 @@ import numpy as np
 
 from .config import CollisionConfig, load_collision_config
 from .errors import CollisionUnresolved, EscapeNotFound
-from .minkowski import EscapeResult, Floor, ObjectSphereIndex, check_pose, escape_vector, exact_clearance
+from .minkowski import EscapeResult, Floor, ObjectSphereIndex, escape_vector, exact_clearance
 from .quality import ForceClosure, force_closure
-from .spheres import DecompositionReport, GripperSpheres, SphereSet, decompose_object
+from .spheres import DecompositionReport, GripperSpheres, SphereSet, check_pose, decompose_object
 
 
 @dataclass

@@ -39,9 +39,22 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from .config import DecompositionConfig
-from .errors import EmptySphereSet, InvalidSphereSet, NoVolume
+from .errors import EmptySphereSet, InvalidPose, InvalidSphereSet, NoVolume
 
 _CACHE_VERSION = 7  # bump when the decomposition algorithm changes, so old cache files are ignored
+
+
+def check_pose(a2b, name: str = "pose") -> np.ndarray:
+    """A finite rigid 4x4 transform as float array, else :class:`InvalidPose`."""
+    m = np.asarray(a2b, dtype=float)
+    if m.shape != (4, 4) or not np.all(np.isfinite(m)):
+        raise InvalidPose(f"{name} must be a finite 4x4 matrix")
+    r = m[:3, :3]
+    if np.abs(r @ r.T - np.eye(3)).max() > 1e-6 or abs(np.linalg.det(r) - 1.0) > 1e-6:
+        raise InvalidPose(f"{name} has a non-orthonormal rotation")
+    if np.abs(m[3] - [0, 0, 0, 1]).max() > 1e-9:
+        raise InvalidPose(f"{name} bottom row must be [0, 0, 0, 1]")
+    return m
 
 
 @dataclass(frozen=True)
@@ -81,8 +94,6 @@ class SphereSet:
 
     def transformed(self, a2b: np.ndarray) -> "SphereSet":
         """The same spheres expressed in frame b, given the 4x4 rigid transform ``a2b``."""
-        from .minkowski import check_pose
-
         m = check_pose(a2b, "a2b")
         return SphereSet(self.centers @ m[:3, :3].T + m[:3, 3], self.radii, self.labels)
 
