@@ -126,8 +126,6 @@ def checked_grasp_motion(planner, sim, loc, grasp, stride: int, part_table_toler
     ArmPathCollision
         Every candidate collides (the job is refused before any motion).
     """
-    from .pick import _ctx
-
     cell = planner.cell
     base_cfg = cell.motion_cfg
     hits = []
@@ -136,7 +134,7 @@ def checked_grasp_motion(planner, sim, loc, grasp, stride: int, part_table_toler
             cell.motion_cfg = dataclasses.replace(
                 base_cfg, grasp=dataclasses.replace(base_cfg.grasp, post_rotation_candidates=(cand,)))
             try:
-                traj = cell.trajectory(loc, grasp, _ctx())
+                traj = cell.trajectory(loc, grasp, planner.context())
             except Exception as e:  # this rotation sense cannot be planned: try the next one
                 hits.append({"rotation": cand, "error": getattr(e, "code", type(e).__name__)})
                 continue
@@ -149,7 +147,7 @@ def checked_grasp_motion(planner, sim, loc, grasp, stride: int, part_table_toler
         cell.motion_cfg = base_cfg
     if all("error" in h for h in hits):
         # nothing plannable at all: the motion stage's own refusal
-        return cell.trajectory(loc, grasp, _ctx()), hits
+        return cell.trajectory(loc, grasp, planner.context()), hits
     raise ArmPathCollision("every post-rotation candidate collides: "
                            + "; ".join(f"{h['rotation']}: {h.get('pair', h.get('error'))} in {h.get('segment', '-')}"
                                        for h in hits), candidates=hits)

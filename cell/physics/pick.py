@@ -74,6 +74,12 @@ class ServicePlanner:
         # (cell.physics.pathcheck); None: the service's trajectory stage as it is
         self.path_check = None
 
+    @staticmethod
+    def context():
+        """The stage context the bench runs the stages in (no progress reporting); also what
+        :func:`cell.physics.pathcheck.checked_grasp_motion` hands the trajectory stage."""
+        return _ctx()
+
     def _trajectory(self, loc, grasp):
         if self.path_check is None:
             return self.cell.trajectory(loc, grasp, _ctx())
