@@ -51,3 +51,10 @@ class PoseAmbiguous(LocalisationFailed):
     margin is in the detail (``margin``)."""
 
     code = "ambiguous"
+
+
+class PoseNotConfirmed(LocalisationFailed):
+    """The global registration's pose does not pass the part localiser's ICP confirmation
+    (``localise`` thresholds and the depth-agreement check): no pose rather than a wrong one."""
+
+    code = "pose_not_confirmed"

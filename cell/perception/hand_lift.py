@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cell.perception.errors import HandDepthMissing, InvalidPerceptionInput
+from drivers.camera.base import deproject_pixels
 
 from drivers.hands.config import FilterConfig, GraspMomentConfig, LiftConfig
 from drivers.hands.tracker import Hand2D
@@ -84,8 +85,6 @@ def lift_hand(hand: Hand2D, depth: np.ndarray, intrinsics, cfg: LiftConfig) -> H
     HandDepthMissing
         More than ``cfg.max_missing`` joints have no usable depth.
     """
-    from drivers.camera.base import deproject_pixels
-
     if depth.shape != (intrinsics.height, intrinsics.width):
         raise InvalidPerceptionInput("depth image and intrinsics disagree on the image size")
     if (hand.width, hand.height) != (intrinsics.width, intrinsics.height):

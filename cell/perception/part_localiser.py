@@ -26,6 +26,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from cell.errors import CellError
+from cell.perception.errors import PartNotFound, PoseNotConfirmed
+from cell.perception.localise import depth_agreement, load_localisation_config, localise, prepare_model
+from cell.perception.scene_match import (load_clutter_localisation_config, localise_in_clutter,
+                                         prepare_clutter_model)
+from drivers.camera.base import deproject_depth
+
 
 @dataclass(frozen=True)
 class FastPathConfig:
@@ -130,9 +137,6 @@ class PartLocaliser:
     """
 
     def __init__(self, model, cfg: FastPathConfig, loc_cfg=None, clutter_cfg=None):
-        from cell.perception.localise import load_localisation_config, prepare_model
-        from cell.perception.scene_match import load_clutter_localisation_config, prepare_clutter_model
-
         self.cfg = cfg
         self.loc_cfg = loc_cfg or load_localisation_config()
         self.template = prepare_model(model, self.loc_cfg)
@@ -195,9 +199,6 @@ class PartLocaliser:
     def _global_fallback(self, frame, table_in_camera, exclude_mask, t0, tried, rejected) -> PartPose:
         """The single-part global registration (FPFH + RANSAC + ICP), confirmed by the fast path's
         check: the default (``localise.fallback: global``)."""
-        from cell.errors import CellError
-        from cell.perception.localise import localise
-
         t1 = time.perf_counter()
         try:
             g = localise(frame, self.template, self.loc_cfg, exclude_mask=exclude_mask)
@@ -221,8 +222,6 @@ class PartLocaliser:
                 rejected.append({"reason": f"global pose: {e}"})
             stage["confirm"] = 1000 * (time.perf_counter() - t2)
             if not ok:
-                from .errors import PoseNotConfirmed
-
                 seen = {} if pol is None else {"fitness": pol.fitness, "rmse_m": pol.rmse_m,
                                                "agreement": pol.agreement}
                 raise PoseNotConfirmed(
@@ -243,9 +242,6 @@ class PartLocaliser:
         """The clutter localisation (issue 16, ``localise.fallback: clutter``): not the default,
         because at its shipped confidence it still returns wrong poses in generated clutter
         (docs/perception.md)."""
-        from cell.errors import CellError
-        from cell.perception.scene_match import localise_in_clutter
-
         t1 = time.perf_counter()
         try:
             g = localise_in_clutter(frame, self.clutter_template, exclude_mask=exclude_mask,
@@ -258,8 +254,6 @@ class PartLocaliser:
         pick = sorted(g.instances, key=lambda d: -d.visible_fraction)
         ok = [d for d in pick if reachable is None or reachable(d.object2camera)]
         if not ok:
-            from cell.perception.errors import PartNotFound
-
             raise PartNotFound(f"'{self.template.name}': {len(pick)} instance(s) found, none reachable",
                                candidates=g.candidates, instances=len(pick), fast_attempts=len(tried),
                                fast_rejected=rejected)
@@ -292,8 +286,6 @@ class PartLocaliser:
                     pol.object2camera, pol.fitness, pol.rmse_m, pol.n_points)
                 out.agreement = pol.agreement
             elif alone:
-                from .errors import PoseNotConfirmed
-
                 raise PoseNotConfirmed(
                     f"the clutter localisation's pose of '{self.template.name}' (confidence {d.confidence:.2f}) "
                     f"does not pass the ICP check (fitness {pol.fitness:.3f}, RMSE {pol.rmse_m * 1000:.2f} mm, "
@@ -319,8 +311,6 @@ class PartLocaliser:
         """Fast-path thresholds (``localise``), then the perception area's render-and-compare
         check (``accept.min_agreement``): the model must not put surface where the camera
         sees through it."""
-        from cell.perception.localise import depth_agreement
-
         c = self.cfg
         if not (r.n_points >= c.min_points and r.fitness >= c.min_fitness and r.rmse_m <= c.max_rmse_m):
             return False
@@ -402,8 +392,6 @@ class PartLocaliser:
     def _crop(self, frame, object2camera: np.ndarray, table_in_camera, exclude_mask) -> np.ndarray:
         """Depth points (N, 3) [m] within the bounding sphere (+ margin) of the part at
         ``object2camera``, above the support plane; only the sphere's pixel box is deprojected."""
-        from drivers.camera.base import deproject_depth
-
         intr = frame.intrinsics
         ctr = object2camera[:3, :3] @ self.centre + object2camera[:3, 3]
         r = self.radius + self.cfg.crop_margin_m

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from cell.errors import CellError
+from cell.perception.errors import PoseNotConfirmed  # noqa: F401 (re-export: the localiser's error)
 
 
 class ServiceError(CellError):
@@ -122,19 +123,6 @@ class GraspNotForceClosure(CellError):
     (``grasp.require_force_closure``): the job fails, the cell stays idle."""
 
     code = "grasp_not_force_closure"
-
-
-def _localisation_failed():
-    from cell.perception.errors import LocalisationFailed
-
-    return LocalisationFailed
-
-
-class PoseNotConfirmed(_localisation_failed()):
-    """The global registration's pose does not pass the service's ICP confirmation
-    (``localise`` thresholds and the depth-agreement check): no pose rather than a wrong one."""
-
-    code = "pose_not_confirmed"
 
 
 class NotInControl(CommandRefused):

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .base import Camera, Intrinsics, RGBDFrame, resolve_path
+from .base import Camera, Intrinsics, RGBDFrame, deproject_depth, project_points, resolve_path
 from .config import RealSenseConfig
 from .errors import CameraError, CameraStreamEnded
 
@@ -208,8 +208,6 @@ def align_depth_to_color(depth: np.ndarray, depth_intr: Intrinsics, color_intr: 
 
     ``rotation`` (3, 3) and ``translation`` (3,) [m] map depth-camera points to the colour camera.
     """
-    from .base import deproject_depth, project_points
-
     pts, _ = deproject_depth(depth, depth_intr, z_min=0.0)
     pc = pts @ np.asarray(rotation).T + np.asarray(translation)
     pc = pc[pc[:, 2] > 0]

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from drivers.camera.base import project_points
+
 from .tracker import Hand2D
 
 BONES = [(0, 1), (1, 2), (2, 3), (3, 4), (0, 5), (5, 6), (6, 7), (7, 8), (5, 9), (9, 10), (10, 11), (11, 12),
@@ -69,8 +71,6 @@ def hand2d_from_camera(landmarks_camera: np.ndarray, intrinsics, handedness: str
                        score: float = 0.99) -> Hand2D:
     """What MediaPipe would report for joints (21, 3) in the camera frame [m]: pixels, and the
     relative z in image-width units (wrist = 0)."""
-    from drivers.camera.base import project_points
-
     p = np.asarray(landmarks_camera, float)
     uv = project_points(p, intrinsics)
     rel = (p[:, 2] - p[0, 2]) * intrinsics.fx / (intrinsics.width * p[0, 2])

@@ -27,8 +27,8 @@ from drivers.robot.types import JointTrajectory
 
 from .base import DriverState, MotionResult, RobotDriver, RobotStatus
 from .config import DriverConfig
-from .errors import (ControllerLost, DriverError, NotSupported, ProtocolError, RmiError,
-                     rmi_error)
+from .errors import (ControllerLost, DriverError, NotConnected, NotSupported, ProtocolError,
+                     RmiError, rmi_error)
 from .limits import RobotLimits
 from .wire import wire_to_urdf
 
@@ -179,8 +179,6 @@ class RmiDriver(RobotDriver):
             raise self._fail(e)
 
     def _not_connected(self, msg):
-        from .errors import NotConnected
-
         what = msg.get("Command") or msg.get("Communication")
         return NotConnected(f"{what}: not connected (call connect() first)")
 
