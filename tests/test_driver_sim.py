@@ -5,14 +5,14 @@ import dataclasses
 import numpy as np
 import pytest
 
-from cell.motion.errors import TrajectoryLimitViolation
-from drivers.robot.types import GripperEvent, JointTrajectory
 from cell.hardware import build_driver, load_driver_config
+from cell.motion.errors import TrajectoryLimitViolation
 from drivers.robot import DriverState
 from drivers.robot.errors import (ControllerLimitsExceeded, CycleMismatch, EStopped,
                                   InvalidState, NonFiniteJoints, NotConnected, StartMismatch,
                                   TargetOutOfLimits)
 from drivers.robot.moves import move_to
+from drivers.robot.types import GripperEvent, JointTrajectory
 
 from driver_helpers import move_traj
 

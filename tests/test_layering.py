@@ -154,3 +154,31 @@ def test_drivers_import_nothing_from_cell():
             if name == "cell" or name.startswith("cell."):
                 bad[f"{mods[m].relative_to(REPO)}:{line}"] = name
     assert not bad, "drivers/ imports cell:\n" + "\n".join(f"  {w} imports {n}" for w, n in bad.items())
+
+
+def test_errors_moved_to_drivers_are_the_same_classes_with_the_same_codes():
+    """cell.errors / cell.perception.errors re-export the classes defined at the bottom layer:
+    an ``except CellError`` (or ``PerceptionError``) in the cell still catches driver errors."""
+    import cell.errors
+    import cell.perception.errors as pe
+    import cell.service.errors as se
+    import drivers.camera.errors
+    import drivers.errors
+    import drivers.hands.errors
+    from drivers.robot.errors import DriverError
+
+    assert cell.errors.CellError is drivers.errors.CellError
+    assert cell.errors.ConfigError is drivers.errors.ConfigError
+    assert pe.CameraError is drivers.camera.errors.CameraError
+    assert pe.NoHandFound is drivers.hands.errors.NoHandFound
+    assert se.PoseNotConfirmed is pe.PoseNotConfirmed
+    assert issubclass(DriverError, cell.errors.CellError)
+    for cls, code in ((pe.PerceptionError, "perception_error"), (pe.CameraError, "camera_error"),
+                      (pe.CameraStreamEnded, "camera_stream_ended"),
+                      (pe.InvalidPerceptionInput, "invalid_perception_input"),
+                      (pe.HandTrackerUnavailable, "hand_tracker_unavailable"),
+                      (pe.NoHandFound, "no_hand_found"), (pe.PoseNotConfirmed, "pose_not_confirmed"),
+                      (cell.errors.ConfigError, "config_error")):
+        assert issubclass(cls, pe.PerceptionError) or cls is cell.errors.ConfigError
+        assert cls.code == code
+    assert issubclass(pe.PoseNotConfirmed, pe.LocalisationFailed)
