@@ -18,7 +18,7 @@ import numpy as np
 
 from cell.service.config import load_cell_config
 from cell.service.errors import JobCancelled, UnknownObject
-from cell.service.stages import Grasp, Localisation, StageContext
+from cell.pipeline.stages import Grasp, Localisation, StageContext
 from cell.service.store import Store
 
 

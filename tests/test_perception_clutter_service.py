@@ -15,8 +15,8 @@ def cluttered_cell(tmp_path, shared_data):
 
     from cell.builtin import make_box_part_mesh
     from cell.service.app import CellService, free_tcp_endpoint
-    from cell.service.robot_adapter import SimDriverRobot
-    from cell.service.simcell import SimCell
+    from cell.pipeline.robot import SimDriverRobot
+    from cell.pipeline.sim import SimCell
     from cell.transforms import make_transform, rotation_from_rotvec
     from drivers.camera.sim import resting_pose
 
@@ -43,7 +43,7 @@ def cluttered_cell(tmp_path, shared_data):
 
 
 def test_job_succeeds_with_other_parts_in_view(cluttered_cell):
-    from cell.service.stages import StageContext
+    from cell.pipeline.stages import StageContext
 
     svc, c = cluttered_cell
     st = svc.stages

@@ -39,7 +39,7 @@ def box_picker():
 def box_plan(box_picker):
     """The planner's grasp of the box demo (contact region across the 45 mm faces, from above)."""
     from cell.physics.pick import _ctx
-    from cell.service.simcell import builtin_demo
+    from cell.pipeline.sim import builtin_demo
 
     rec = box_picker.planner.cell.teach(builtin_demo("builtin_box", np.eye(4)), _ctx())
     grasp, traj = box_picker.planner.plan(BOX_AT, rec)
@@ -167,8 +167,8 @@ def test_physics_robot_runs_a_job_in_two_parts_and_reports_held(box_picker, box_
     between them, the ``held`` block after the rotation; without contacts the part is not held."""
     from cell.physics.robot import PhysicsRobot
     from cell.physics.sim import PickSimulator
-    from cell.service.pipeline import EXECUTE_SEGMENTS, POST_SEGMENTS, _part
-    from cell.service.stages import StageContext
+    from cell.pipeline.pipeline import EXECUTE_SEGMENTS, POST_SEGMENTS, _part
+    from cell.pipeline.stages import StageContext
 
     grasp, traj = box_plan
     reports = {}

@@ -34,7 +34,7 @@ def bar():
 
 
 def _grasp(g2o):
-    from cell.service.stages import Grasp
+    from cell.pipeline.stages import Grasp
 
     return Grasp(g2o, BAR[1], 1.0)
 

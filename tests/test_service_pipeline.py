@@ -106,7 +106,7 @@ def test_fast_path_rejects_a_moved_part_and_falls_back(cell):
     """A part turned half a turn from both the last pose and the feeder's nominal one: both
     fast-path fits are rejected by the thresholds and the global registration (FPFH + RANSAC +
     ICP) localises it; the next part near it is found by the fast path from that last pose."""
-    from cell.service.stages import StageContext
+    from cell.pipeline.stages import StageContext
 
     svc, c = cell
     st = svc.stages

@@ -184,8 +184,8 @@ def build_service(cfg, sim_address, clock_scale: float, listen: str):
     from drivers.robot import make_driver
 
     from cell.service.app import CellService
-    from cell.service.robot_adapter import DriverRobot
-    from cell.service.simcell import SimCell
+    from cell.pipeline.robot import DriverRobot
+    from cell.pipeline.sim import SimCell
 
     dcfg = _driver_config(cfg, *sim_address, clock_scale)
     driver = make_driver(dcfg)

@@ -104,7 +104,7 @@ def _global_only(stages, n: int) -> dict:
     """The fallback's cost: ``n`` sim-camera frames of the part in the cell localised with no
     guess (global registration, then the ICP confirmation), timed without the render."""
     from cell.errors import CellError
-    from cell.service.stages import StageContext
+    from cell.pipeline.stages import StageContext
 
     ms, failed = [], 0
     for i in range(n):

@@ -89,8 +89,8 @@ def build(cfg, clock_scale: float, listen: str):
     from drivers.robot.sim import SimDriver
 
     from cell.service.app import CellService
-    from cell.service.robot_adapter import DriverRobot
-    from cell.service.simcell import SimCell
+    from cell.pipeline.robot import DriverRobot
+    from cell.pipeline.sim import SimCell
 
     cycle_ms = cfg.sim.dt * 1000.0
     dcfg = override(load_driver_config(), backend="sim", cycle_ms=cycle_ms,

@@ -57,7 +57,7 @@ def add_parser(sub) -> None:
     p.add_argument("--db", help="SQLite file (default: a temporary one)")
     p.add_argument("--secure", action="store_true",
                    help="generate throw-away credentials and run with user/password auth + ACL")
-    from cell.service.simcell import PARTS
+    from cell.pipeline.sim import PARTS
 
     p.add_argument("--object", choices=sorted(PARTS), help="built-in part on the sim table (default sim.object)")
     p.add_argument("--demo", help="stored demo id (default the built-in demo)")

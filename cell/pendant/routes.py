@@ -46,7 +46,7 @@ KEYS = ("objects", "camera/image", "camera/hand")
 
 
 def _ctx(job: str):
-    from cell.service.stages import StageContext
+    from cell.pipeline.stages import StageContext
 
     return StageContext(job, lambda f, msg: None)
 

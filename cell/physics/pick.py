@@ -1,6 +1,6 @@
 """A pick planned by the service's own code and executed in the physics cell.
 
-:class:`ServicePlanner` is :class:`cell.service.pipeline.PipelineCell` (the stages the cell
+:class:`ServicePlanner` is :class:`cell.pipeline.pipeline.PipelineCell` (the stages the cell
 runs for a job: ``plan`` = LfD-ISF, ``escape`` = the Fig. 1 collision loop with force closure,
 ``trajectory`` = ``plan_grasp_motion`` + ``check_trajectory``) without a camera: the localised
 pose is handed in (the true placement with noise, or a localiser's answer). It only adds a way
@@ -37,7 +37,7 @@ class _Home:
 
 
 def _ctx():
-    from cell.service.stages import StageContext
+    from cell.pipeline.stages import StageContext
 
     return StageContext("bench", lambda f, m: None)
 
@@ -56,7 +56,7 @@ class ServicePlanner:
 
     def __init__(self, model, table_z: float, q_home):
         from cell.service.config import load_cell_config
-        from cell.service.pipeline import PipelineCell
+        from cell.pipeline.pipeline import PipelineCell
 
         ccfg = load_cell_config()
 
@@ -84,7 +84,7 @@ class ServicePlanner:
         return traj
 
     def localisation(self, object2base: np.ndarray):
-        from cell.service.stages import Localisation
+        from cell.pipeline.stages import Localisation
 
         return Localisation(self.model.name, np.asarray(object2base, float), 0.0, 0, self.model)
 
@@ -165,7 +165,7 @@ class ServicePlanner:
         from cell.collision.minkowski import Floor
         from cell.collision.planner import plan_collision_free
         from cell.service.errors import GraspNotForceClosure
-        from cell.service.stages import Grasp
+        from cell.pipeline.stages import Grasp
 
         c = self.cell
         loc = self.localisation(object2base)
@@ -242,7 +242,7 @@ class ServicePlanner:
         from cell.collision.planner import plan_collision_free
         from cell.grasp.isf import plan_isf
         from cell.service.errors import GraspNotForceClosure
-        from cell.service.stages import Grasp
+        from cell.pipeline.stages import Grasp
 
         ctx = _ctx()
         loc = self.localisation(object2base)

@@ -1,10 +1,10 @@
 """The simulated cell's robot backend in physics: :class:`PhysicsRobot` has the execute-stage
-robot port of :class:`cell.service.robot_adapter.SimDriverRobot` (``joints()``,
+robot port of :class:`cell.pipeline.robot.SimDriverRobot` (``joints()``,
 ``run(traj, ctx)``, ``close()``, ``model``) but executes the streamed setpoints on the MuJoCo cell
 (:mod:`cell.physics.model`): position-controlled at the trajectory's cycle, gripper open/close
 events acting on the force-limited physics gripper, the part on the table as its convex pieces.
 
-The pipeline streams a job in two parts (``cell.service.pipeline``: ``to_pregrasp .. lift`` in
+The pipeline streams a job in two parts (``cell.pipeline.pipeline``: ``to_pregrasp .. lift`` in
 ``execute``, ``rotate, return`` in ``post_rotate``); the physics state carries over between them.
 The part of a job that contains ``rotate`` reports the ``held`` block at the end of the rotation
 (``HeldResult.to_dict()`` keys, slip measured from the end of the close dwell).

@@ -21,7 +21,7 @@ from .api import ApiHandler, Outbox, ZenohApi
 from .auth import InsecureEndpoint, RequestGuard, endpoint_host, is_loopback_host
 from .config import CellConfig
 from .executor import JobExecutor
-from .stages import CellStages
+from cell.pipeline.stages import CellStages
 from .store import Store
 from .zconf import service_zenoh_config
 
@@ -39,11 +39,11 @@ def build_stages(cfg: CellConfig, sim: bool) -> CellStages:
     """The cell's stages. ``sim``: the built-in simulated cell, its robot from ``sim.robot``;
     otherwise the hardware cell of ``cfg.hardware`` (camera, robot driver, object meshes)."""
     if not sim:
-        from .pipeline import build_hardware_cell
+        from cell.pipeline.pipeline import build_hardware_cell
 
         return build_hardware_cell(cfg.hardware, localise=cfg.localise, grasp=cfg.grasp)
-    from .robot_adapter import J519SimRobot, SimDriverRobot
-    from .simcell import SimCell
+    from cell.pipeline.robot import J519SimRobot, SimDriverRobot
+    from cell.pipeline.sim import SimCell
 
     if cfg.sim.robot == "stream_motion":
         robot = J519SimRobot.start(cfg.sim)

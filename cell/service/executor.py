@@ -51,7 +51,7 @@ from .config import ControlConfig, JobsConfig
 from .errors import (Busy, DemoExists, InvalidControlMode, InvalidState, JobCancelled, JobFinished,
                      NoJobQueued, NotInControl, QueueFull, RobotMoving, StageFault, StorageError,
                      UnknownCommand, UnknownObject)
-from .stages import CellStages, JobControl, StageContext
+from cell.pipeline.stages import CellStages, JobControl, StageContext
 from .statemachine import COMMANDS, HOLD_STATES, JOB_STATES, MOTION_STATES, StateMachine, Transition
 from .store import FINAL_STATUSES, Store
 

@@ -1,10 +1,10 @@
 """The cell's pipeline on any camera and robot: :class:`PipelineCell` implements
-:class:`~cell.service.stages.CellStages` with the product's own code, given
+:class:`~cell.pipeline.stages.CellStages` with the product's own code, given
 
 - a started camera (``read() -> RGBDFrame``; ``drivers.camera.open_camera``) and its
   ``camera2base`` extrinsic,
 - an execute-stage robot (``joints()``, ``run(traj, ctx)``, optional ``wire_violation``, ``close``;
-  :class:`cell.service.robot_adapter.DriverRobot` over a ``drivers.robot`` driver),
+  :class:`cell.pipeline.robot.DriverRobot` over a ``drivers.robot`` driver),
 - the object models it may handle (meshes in metres, object frame standing on z = 0),
 - the table plane (base ``z = table_z``) and each part's nominal placement on it (the guess of the
   ICP fast path).
@@ -25,8 +25,8 @@ Stages (the same for the simulated and the hardware cell):
   streamed by the driver.
 
 The time the camera needs to deliver a frame is booked as device time
-(:class:`~cell.service.stages.DeviceTime`), not as localisation compute.
-:class:`cell.service.simcell.SimCell` specialises it with the sim camera, a simulated feeder and
+(:class:`~cell.pipeline.stages.DeviceTime`), not as localisation compute.
+:class:`cell.pipeline.sim.SimCell` specialises it with the sim camera, a simulated feeder and
 a simulated robot; :func:`build_hardware_cell` with ``config/camera.yaml``,
 ``config/driver.yaml`` and a folder of meshes (``config/cell.yaml`` ``hardware``).
 """
@@ -43,9 +43,9 @@ import numpy as np
 from cell.errors import ConfigError, EmptyContactRegion, InvalidDemonstration, PlanningFailed
 from cell.transforms import invert_transform, make_transform, rotation_from_rotvec, transform_points
 
-from .config import GraspStageConfig
-from .errors import GraspNotForceClosure, StageFault, UnknownObject
-from .localiser import FastPathConfig, PartLocaliser
+from cell.service.config import GraspStageConfig
+from cell.service.errors import GraspNotForceClosure, StageFault, UnknownObject
+from cell.service.localiser import FastPathConfig, PartLocaliser
 from .stages import Grasp, Localisation, StageContext
 
 EXECUTE_SEGMENTS = ("to_pregrasp", "approach", "grasp", "lift")
@@ -66,7 +66,7 @@ class CellPart:
 
 
 class PipelineCell:
-    """The real pipeline on a camera and a robot (:class:`~cell.service.stages.CellStages`).
+    """The real pipeline on a camera and a robot (:class:`~cell.pipeline.stages.CellStages`).
 
     Parameters
     ----------
@@ -425,7 +425,7 @@ def build_hardware_cell(hw, localise: FastPathConfig, grasp: GraspStageConfig) -
     from drivers.camera import load_camera_config, open_camera
     from drivers.robot import load_driver_config, make_driver
 
-    from .robot_adapter import DriverRobot
+    from .robot import DriverRobot
 
     models = load_object_models(hw.objects_dir, hw.objects)
     px, py, yaw = hw.part_pose

@@ -1,4 +1,4 @@
-"""The built-in SIMULATED CELL: the real pipeline (:class:`cell.service.pipeline.PipelineCell`)
+"""The built-in SIMULATED CELL: the real pipeline (:class:`cell.pipeline.pipeline.PipelineCell`)
 on simulated hardware.
 
 Only the hardware is simulated: a feeder presents one of the project's procedural parts
@@ -6,9 +6,9 @@ Only the hardware is simulated: a feeder presents one of the project's procedura
 (``drivers/camera/sim.py``) ray-casts it with a D435-like depth noise (and the demonstrator's hand
 while teaching), and the robot area's J519 controller model (in-process, or the UDP simulator)
 plays the arm. Every stage is the pipeline's, shared with the hardware cell
-(``cell.service.pipeline.build_hardware_cell``); see that module for what each stage runs.
+(``cell.pipeline.pipeline.build_hardware_cell``); see that module for what each stage runs.
 
-The camera render is booked as device time (:class:`~cell.service.stages.DeviceTime`), not as
+The camera render is booked as device time (:class:`~cell.pipeline.stages.DeviceTime`), not as
 localisation compute.
 """
 
@@ -20,9 +20,9 @@ import numpy as np
 
 from cell.transforms import invert_transform, make_transform, rotation_from_rotvec, transform_points
 
-from .config import GraspStageConfig, SimConfig
-from .errors import UnknownObject
-from .localiser import FastPathConfig
+from cell.service.config import GraspStageConfig, SimConfig
+from cell.service.errors import UnknownObject
+from cell.service.localiser import FastPathConfig
 from .pipeline import EXECUTE_SEGMENTS, POST_SEGMENTS, PipelineCell, _part, _score  # noqa: F401  (re-exported)
 
 
@@ -101,7 +101,7 @@ class CellScene:
 
 
 class SimCell(PipelineCell):
-    """SIMULATED CELL: :class:`~cell.service.pipeline.PipelineCell` with the sim camera, the
+    """SIMULATED CELL: :class:`~cell.pipeline.pipeline.PipelineCell` with the sim camera, the
     feeder's scene and a simulated robot.
 
     Parameters
@@ -109,7 +109,7 @@ class SimCell(PipelineCell):
     config : SimConfig
     robot : optional
         The execute-stage robot (``joints()``, ``run(traj, ctx)``, optional ``wire_violation``);
-        default the ``sim`` driver backend (:class:`~cell.service.robot_adapter.SimDriverRobot`).
+        default the ``sim`` driver backend (:class:`~cell.pipeline.robot.SimDriverRobot`).
     localise : FastPathConfig
         ``config/cell.yaml`` ``localise``.
     grasp : GraspStageConfig
@@ -153,7 +153,7 @@ class SimCell(PipelineCell):
         self._present_part()
         self._part_taken = False
         if robot is None:
-            from .robot_adapter import SimDriverRobot
+            from .robot import SimDriverRobot
 
             robot = SimDriverRobot.start(config)
         self.robot = robot

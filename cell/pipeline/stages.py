@@ -2,7 +2,7 @@
 
 The executor knows only :class:`CellStages`: teach, localise, plan, escape, trajectory, execute,
 post_rotate, each given a :class:`StageContext` to report progress and to learn that its job was
-cancelled or aborted. The simulated cell (:mod:`cell.service.simcell`) implements it with the
+cancelled or aborted. The simulated cell (:mod:`cell.pipeline.sim`) implements it with the
 real pipeline (perception, grasp core, collision loop, motion, drivers) on simulated hardware;
 a hardware cell implements the same methods, so the executor and the API never change.
 """
@@ -15,7 +15,7 @@ from typing import Any, Callable, Protocol
 
 import numpy as np
 
-from .errors import JobCancelled
+from cell.service.errors import JobCancelled
 
 
 @dataclass
