@@ -17,7 +17,7 @@ import time
 import numpy as np
 
 from cell.service.config import load_cell_config
-from cell.service.errors import JobCancelled, UnknownObject
+from cell.pipeline.errors import JobCancelled, UnknownObject
 from cell.pipeline.stages import Grasp, Localisation, StageContext
 from cell.service.store import Store
 

@@ -164,7 +164,7 @@ class ServicePlanner:
         stage for a grasp planned outside ``PipelineCell.plan``."""
         from cell.collision.minkowski import Floor
         from cell.collision.planner import plan_collision_free
-        from cell.service.errors import GraspNotForceClosure
+        from cell.pipeline.errors import GraspNotForceClosure
         from cell.pipeline.stages import Grasp
 
         c = self.cell
@@ -241,7 +241,7 @@ class ServicePlanner:
         from cell.collision.minkowski import Floor
         from cell.collision.planner import plan_collision_free
         from cell.grasp.isf import plan_isf
-        from cell.service.errors import GraspNotForceClosure
+        from cell.pipeline.errors import GraspNotForceClosure
         from cell.pipeline.stages import Grasp
 
         ctx = _ctx()

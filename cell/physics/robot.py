@@ -82,7 +82,7 @@ class PhysicsRobot:
     def run(self, traj, ctx) -> dict:
         """Track ``traj`` (starts at the arm's joints); gripper events act on the fingers;
         ``ctx`` cancel/abort end the motion at the current cycle (the arm holds there)."""
-        from cell.service.errors import JobCancelled
+        from cell.pipeline.errors import JobCancelled
 
         from .sim import PhysicsError
 

@@ -43,9 +43,10 @@ import numpy as np
 from cell.errors import ConfigError, EmptyContactRegion, InvalidDemonstration, PlanningFailed
 from cell.transforms import invert_transform, make_transform, rotation_from_rotvec, transform_points
 
-from cell.service.config import GraspStageConfig
-from cell.service.errors import GraspNotForceClosure, StageFault, UnknownObject
 from cell.service.localiser import FastPathConfig, PartLocaliser
+
+from .config import GraspStageConfig
+from .errors import GraspNotForceClosure, StageFault, UnknownObject
 from .stages import Grasp, Localisation, StageContext
 
 EXECUTE_SEGMENTS = ("to_pregrasp", "approach", "grasp", "lift")

@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from cell.service.errors import JobCancelled
+from .errors import JobCancelled
 from .stages import StageContext
 
 

@@ -18,11 +18,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cell.service.localiser import FastPathConfig
 from cell.transforms import invert_transform, make_transform, rotation_from_rotvec, transform_points
 
-from cell.service.config import GraspStageConfig, SimConfig
-from cell.service.errors import UnknownObject
-from cell.service.localiser import FastPathConfig
+from .config import GraspStageConfig, SimConfig
+from .errors import UnknownObject
 from .pipeline import EXECUTE_SEGMENTS, POST_SEGMENTS, PipelineCell, _part, _score  # noqa: F401  (re-exported)
 
 

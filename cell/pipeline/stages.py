@@ -15,7 +15,7 @@ from typing import Any, Callable, Protocol
 
 import numpy as np
 
-from cell.service.errors import JobCancelled
+from .errors import JobCancelled
 
 
 @dataclass

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 from cell.errors import CellError
+# the stage errors the shell reports (cell/pipeline/errors.py), importable from here too
+from cell.pipeline.errors import GraspNotForceClosure, JobCancelled, StageFault, UnknownObject  # noqa: F401
 
 
 class ServiceError(CellError):
@@ -71,9 +73,6 @@ class UnknownJob(ServiceError):
     code = "unknown_job"
 
 
-class UnknownObject(ServiceError):
-    code = "unknown_object"
-
 
 class JobConflict(ServiceError):
     """A client job id re-used with a different request (submission is idempotent per id)."""
@@ -105,23 +104,7 @@ class RemoteError(ServiceError):
         self.code = code
 
 
-class JobCancelled(ServiceError):
-    """Raised inside a stage when its job is cancelled, stopped or aborted (internal)."""
 
-    code = "job_cancelled"
-
-
-class StageFault(ServiceError):
-    """Equipment failure during a stage (robot driver, camera): the cell goes to ``fault``."""
-
-    code = "stage_fault"
-
-
-class GraspNotForceClosure(CellError):
-    """The planned, collision-free grasp fails the collision area's force-closure test
-    (``grasp.require_force_closure``): the job fails, the cell stays idle."""
-
-    code = "grasp_not_force_closure"
 
 
 def _localisation_failed():
