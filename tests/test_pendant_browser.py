@@ -216,7 +216,7 @@ def test_teach_review_run_in_chromium(browser, cell):
             "return [document.querySelector('[data-testid=state]').textContent.trim(),"
             " document.querySelector('[data-testid=run]').disabled]")
         seen_states.add(st)
-        if st in ("teach", "localise", "plan", "escape", "execute", "post_rotate"):
+        if st in ("teach", "localise", "plan", "escape", "trajectory", "execute", "post_rotate"):
             assert run_disabled, st
             if not running_shot or st == "execute" and running_shot != "execute":
                 shot("06_running")  # the first job state seen, replaced by execute if caught

@@ -82,7 +82,7 @@ def test_submit_progress_result_and_idempotency(cell):
     assert pct == sorted(pct) and pct[-1] == 100.0
     states.wait_for(lambda s: s["state"] == "idle" and s.get("previous") == "post_rotate")
     seq = [s["state"] for s in states.items]
-    assert seq == ["localise", "plan", "escape", "execute", "post_rotate", "idle"]
+    assert seq == ["localise", "plan", "escape", "trajectory", "execute", "post_rotate", "idle"]
     for s in states.items:
         schemas.validate("state", s)
     st = c.job("j-1")

@@ -9,7 +9,7 @@ import pytest
 
 from service_helpers import Recorder, connect, make_config, start_service
 
-SEQUENCE = ["localise", "plan", "escape", "execute", "post_rotate", "idle"]
+SEQUENCE = ["localise", "plan", "escape", "trajectory", "execute", "post_rotate", "idle"]
 
 
 @pytest.fixture(params=["stream_motion", "sim"])

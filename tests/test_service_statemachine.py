@@ -12,7 +12,7 @@ from cell.service.statemachine import COMMANDS, STATES, TRANSITIONS, StateMachin
 _RUN = {"stop": "stopping", "abort": "aborting", "hold": "holding"}
 EXPECTED = {  # state -> {command: target}
     "idle": {"start": "localise", "stop": "stopping", "abort": "aborting", "hold": "held"},
-    "teach": _RUN, "localise": _RUN, "plan": _RUN, "escape": _RUN, "execute": _RUN, "post_rotate": _RUN,
+    "teach": _RUN, "localise": _RUN, "plan": _RUN, "escape": _RUN, "trajectory": _RUN, "execute": _RUN, "post_rotate": _RUN,
     "holding": {"stop": "stopping", "abort": "aborting"},
     "held": {"stop": "stopping", "abort": "aborting", "unhold": "unholding"},
     "unholding": {"stop": "stopping", "abort": "aborting"},
@@ -26,7 +26,7 @@ EXPECTED = {  # state -> {command: target}
 
 
 def test_every_state_and_command_is_in_the_table_or_refused():
-    """All 16 states x 6 commands: the expected target, or a named refusal; nothing changes."""
+    """All 17 states x 6 commands: the expected target, or a named refusal; nothing changes."""
     assert set(STATES) == set(EXPECTED)
     for state in STATES:
         for cmd in COMMANDS:
@@ -49,9 +49,9 @@ def test_job_stage_sequence_hold_and_transients():
     seen = []
     sm.add_listener(lambda tr: seen.append(tr.target))
     sm.fire("start", to="localise", job="j1")
-    for nxt in ("plan", "escape", "execute", "post_rotate", "idle"):
+    for nxt in ("plan", "escape", "trajectory", "execute", "post_rotate", "idle"):
         sm.fire("next", to=nxt)
-    assert seen == ["localise", "plan", "escape", "execute", "post_rotate", "idle"]
+    assert seen == ["localise", "plan", "escape", "trajectory", "execute", "post_rotate", "idle"]
     assert sm.job is None
     sm.fire("hold")
     assert sm.state == "held" and sm.held

@@ -44,7 +44,7 @@ from pathlib import Path
 from typing import Callable
 
 NAMED_STATES = ("idle", "stopped", "aborted", "fault", "held", "stopping", "aborting", "clearing",
-                "holding", "unholding", "localise", "plan", "escape", "execute", "post_rotate",
+                "holding", "unholding", "localise", "plan", "escape", "trajectory", "execute", "post_rotate",
                 "teach")
 REST_STATES = ("idle", "stopped", "aborted", "fault", "held")
 ALLOWANCE_CYCLES = 2  # commands already in flight when a stop/abort arrives (issue 12: <= 16 ms)

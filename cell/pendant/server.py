@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from cell.errors import CellError
+from cell.pipeline.stages import STAGE_NAMES, STAGES
 
 from .config import PendantSettings, load_pendant_config
 from .errors import BadRequest, InsecureBind, JobAlreadyRunning, NothingSelected, UnknownDraft
@@ -34,7 +35,7 @@ log = logging.getLogger("cell.pendant")
 STATIC = Path(__file__).resolve().parent / "static"
 _ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 COMMANDS = ("start", "stop", "abort", "reset", "hold", "unhold")
-JOB_STATES = ("teach", "localise", "plan", "escape", "execute", "post_rotate")
+JOB_STATES = STAGE_NAMES  # the pipeline (cell/pipeline/stages.py STAGES); the page gets it via /api/config
 FINAL = ("succeeded", "failed", "aborted", "cancelled", "interrupted")
 
 
@@ -52,8 +53,7 @@ def plotly_js_path() -> Path:
 
 
 # --- plain words -------------------------------------------------------------------------------
-_NICE = {"teach": "teaching", "localise": "localising the object", "plan": "planning",
-         "escape": "checking collisions", "execute": "moving the robot", "post_rotate": "turning the part",
+_NICE = {**{st.name: st.label for st in STAGES},
          "idle": "idle", "stopped": "stopped", "aborted": "aborted", "fault": "in fault"}
 
 

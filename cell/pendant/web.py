@@ -48,6 +48,7 @@ from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
 
 from cell.errors import CellError
+from cell.pipeline.stages import stages_json
 
 from .config import PendantSettings
 from .errors import (BadContentLength, BadRequest, BodyTooLarge, CsrfRejected, ForeignHost, ForeignOrigin,
@@ -395,7 +396,7 @@ class Web:
     async def config(self, request: Request, s, _b) -> dict:
         t = self.settings.teach
         return {"default_radius": t.default_radius, "max_radius": t.max_radius,
-                "min_approach_angle": t.min_approach_angle}
+                "min_approach_angle": t.min_approach_angle, "stages": stages_json()}
 
     # --- server-sent events --------------------------------------------------------------------
     async def events(self, request: Request) -> Response:

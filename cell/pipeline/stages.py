@@ -1,7 +1,9 @@
-"""The narrow interface between the job executor and the cell's stages.
+"""The narrow interface between the job executor and the cell's stages, and the one list of them.
 
-The executor knows only :class:`CellStages`: teach, localise, plan, escape, trajectory, execute,
-post_rotate, each given a :class:`StageContext` to report progress and to learn that its job was
+:data:`STAGES` is the pipeline, in order; the state machine's job states and transitions, the
+executor's stage dispatch and progress shares, the store, the payload schemas and the pendant
+(its page gets the list from the pendant server) all read it. The executor knows only
+:class:`CellStages`: teach, localise, plan, escape, trajectory, execute, post_rotate, each given a :class:`StageContext` to report progress and to learn that its job was
 cancelled or aborted. The simulated cell (:mod:`cell.pipeline.sim`) implements it with the
 real pipeline (perception, grasp core, collision loop, motion, drivers) on simulated hardware;
 a hardware cell implements the same methods, so the executor and the API never change.
@@ -10,12 +12,50 @@ a hardware cell implements the same methods, so the executor and the API never c
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol
 
 import numpy as np
 
 from .errors import JobCancelled
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One stage of the pipeline.
+
+    ``weight`` is its share of a job's 0-100 % progress (renormalised over the stages a job
+    runs); ``moves``: the stage streams to the robot; ``label``: what the operator reads while it
+    runs.
+    """
+
+    name: str
+    weight: float
+    moves: bool
+    label: str
+
+
+# The pipeline, in order. A job that names a stored demo starts at localise; a job with an inline
+# demonstration, or a teach request, starts at teach.
+STAGES: tuple[Stage, ...] = (
+    Stage("teach", 5.0, False, "teaching"),
+    Stage("localise", 15.0, False, "localising the object"),
+    Stage("plan", 15.0, False, "planning"),
+    Stage("escape", 10.0, False, "checking collisions"),
+    Stage("trajectory", 4.5, False, "planning the robot's motion"),
+    Stage("execute", 40.5, True, "moving the robot"),
+    Stage("post_rotate", 10.0, True, "turning the part"),
+)
+STAGE_NAMES: tuple[str, ...] = tuple(s.name for s in STAGES)
+JOB_PIPELINE: tuple[str, ...] = STAGE_NAMES[1:]  # a job's stages after an (inline) teach
+MOTION_STAGES: tuple[str, ...] = tuple(s.name for s in STAGES if s.moves)
+STAGE_BY_NAME: dict[str, Stage] = {s.name: s for s in STAGES}
+
+
+def stages_json() -> list[dict]:
+    """The stage list as the pendant's page receives it (``/api/config`` ``stages``)."""
+    return [{"name": s.name, "label": s.label, "moves": s.moves} for s in STAGES]
 
 
 @dataclass
@@ -84,8 +124,6 @@ class JobControl:
     hooks: list = field(default_factory=list)  # fn(how), called on every request
 
     def request(self, how: str) -> None:
-        import time
-
         if self.how is None or how == "abort":
             self.how = how
             self.requested_at = time.perf_counter()

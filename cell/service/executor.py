@@ -51,16 +51,16 @@ from .config import ControlConfig, JobsConfig
 from .errors import (Busy, DemoExists, InvalidControlMode, InvalidState, JobCancelled, JobFinished,
                      NoJobQueued, NotInControl, QueueFull, RobotMoving, StageFault, StorageError,
                      UnknownCommand, UnknownObject)
-from cell.pipeline.stages import CellStages, JobControl, StageContext
+from cell.pipeline.stages import JOB_PIPELINE, MOTION_STAGES, STAGE_NAMES, STAGES, CellStages, JobControl, StageContext
 from .statemachine import COMMANDS, HOLD_STATES, JOB_STATES, MOTION_STATES, StateMachine, Transition
 from .store import FINAL_STATUSES, Store
 
 log = logging.getLogger("cell.service")
 
 # Share of the job's 0-100 % taken by each stage (renormalised when a job has no teach stage).
-STAGE_WEIGHTS = {"teach": 5.0, "localise": 15.0, "plan": 15.0, "escape": 10.0,
-                 "execute": 45.0, "post_rotate": 10.0}
-PIPELINE = ("localise", "plan", "escape", "execute", "post_rotate")
+STAGE_WEIGHTS = {s.name: s.weight for s in STAGES}
+PIPELINE = JOB_PIPELINE
+COMPUTE_STAGES = tuple(n for n in JOB_PIPELINE if n not in MOTION_STAGES)  # their sum: the job's compute_ms
 CONTROL_MODES = ("local", "remote")
 SERVICE = "service"  # the principal of transitions the executor takes itself
 
@@ -71,6 +71,21 @@ Publish = Callable[[str, dict], None]
 class _Running:
     job: str
     control: JobControl = field(default_factory=JobControl)
+
+
+@dataclass
+class _JobStages:
+    """What one job's stages hand each other (request, skill, localisation, grasp, trajectory)."""
+
+    req: dict
+    inline: bool
+    options: dict
+    info: dict
+    skill: dict | None = None
+    loc: Any = None
+    grasp: Any = None
+    traj: Any = None
+    grasp_json: dict | None = None
 
 
 class _Progress:
@@ -481,7 +496,7 @@ class JobExecutor:
     def _start_command(self, principal: str) -> dict:
         with self._locked():
             previous = self.sm.state
-            self.sm.check("start", "localise")
+            self.sm.check("start", PIPELINE[0])
             self._require_owner("start", principal)
             if self._running is not None or self._starting:
                 raise InvalidState("a job is already running", state=self.sm.state, command="start")
@@ -683,7 +698,7 @@ class JobExecutor:
             if job is None:
                 return None
             rec = self.store.get_job(job)
-            first = "teach" if isinstance(rec.request["demo"], dict) else "localise"
+            first = STAGE_NAMES[0] if isinstance(rec.request["demo"], dict) else PIPELINE[0]
             self.store.update_job(job, stage=first)
             with self._cond:
                 if self.sm.state == "idle" and (explicit or self._armed) and not self._closed:
@@ -838,12 +853,12 @@ class JobExecutor:
             req = rec.request
             options = req.get("options", {})
             inline = isinstance(req["demo"], dict)
-            stages = (("teach",) if inline else ()) + PIPELINE
+            stages = (STAGE_NAMES[:1] if inline else ()) + PIPELINE
             prog = _Progress(job, stages, self._publish_ordered, self.cfg.progress_min_interval_s)
             ctx = StageContext(job, prog.report, run.control, options)
             status, error, message = "succeeded", None, "grasp executed"
             current = stages[0]
-            loc = grasp = traj = None
+            job_state = _JobStages(req, inline, options, info)
             for i, stage in enumerate(stages):
                 # The job row names the stage before the transition is published, so a client that
                 # saw the state finds it in the store after a crash (kill -9 right after `execute`).
@@ -854,34 +869,9 @@ class JobExecutor:
                 prog.enter(stage, f"{stage} started")
                 ctx.check()
                 t0, d0 = time.perf_counter(), ctx.device_s
-                if stage == "teach":
-                    skill = self.stages.teach(req["demo"], ctx)
-                    demo_id = req["demo"].get("id") or f"job-{job}"
-                    if not self.store.has_demo(demo_id):
-                        self.store.add_demo(demo_id, req["demo"]["object"], req["demo"]["kind"], req["demo"], skill)
-                    info["teach"] = {"demo": demo_id}
-                elif stage == "localise":
-                    if not inline:
-                        skill = self.store.get_demo(req["demo"])["skill"]
-                    loc = self.stages.localise(req["object"], ctx)
-                    info["localise"] = loc.info()
-                elif stage == "plan":
-                    grasp = self.stages.plan(loc, skill, ctx)
-                elif stage == "escape":
-                    grasp = self.stages.escape(loc, grasp, ctx)
-                    grasp_json = grasp.to_json(loc.object2base)
-                elif stage == "execute":
-                    traj = self.stages.trajectory(loc, grasp, ctx.sub(0.0, 0.1))
-                    timings["trajectory_ms"] = 1000 * (time.perf_counter() - t0)
-                    ctx.progress(0.1, f"trajectory {traj.duration:.2f} s")
-                    t0 = time.perf_counter()
-                    ctx.check()
-                    info["execute"] = self.stages.execute(traj, ctx.sub(0.1, 1.0))
-                elif stage == "post_rotate":
-                    if options.get("post_rotate", True):
-                        info["post_rotate"] = self.stages.post_rotate(loc, grasp, ctx)
-                    else:
-                        info["post_rotate"] = {"skipped": True}
+                self._stage_runners[stage](job, job_state, ctx)
+                if job_state.grasp_json is not None:
+                    grasp_json = job_state.grasp_json
                 # Time spent waiting for the camera (the sim camera's render) is hardware time,
                 # not the stage's compute: booked as capture_ms.
                 device = ctx.device_s - d0
@@ -916,8 +906,7 @@ class JobExecutor:
             log.error("job %s: %s", job, traceback.format_exc())
             self._fault(job, error, message)
         timings["total_ms"] = 1000 * (time.perf_counter() - t_job)
-        timings["compute_ms"] = sum(timings.get(k, 0.0) for k in
-                                    ("localise_ms", "plan_ms", "escape_ms", "trajectory_ms"))
+        timings["compute_ms"] = sum(timings.get(f"{k}_ms", 0.0) for k in COMPUTE_STAGES)
         result = {"job": job, "status": status, "grasp": grasp_json,
                   "timings": {k: round(v, 3) for k, v in timings.items()},
                   "error": error, "message": message, "stages": info}
@@ -932,6 +921,44 @@ class JobExecutor:
         self._publish_ordered(f"jobs/{job}/result", result)
         self.event("job", message, job, status=status, **({"error": error} if error else {}))
         self.last_result = result
+
+    # --- the stages of a job, one runner per entry of STAGES ---------------------------------
+    def _run_teach(self, job: str, js: "_JobStages", ctx: StageContext) -> None:
+        demo = js.req["demo"]
+        js.skill = self.stages.teach(demo, ctx)
+        demo_id = demo.get("id") or f"job-{job}"
+        if not self.store.has_demo(demo_id):
+            self.store.add_demo(demo_id, demo["object"], demo["kind"], demo, js.skill)
+        js.info["teach"] = {"demo": demo_id}
+
+    def _run_localise(self, job: str, js: "_JobStages", ctx: StageContext) -> None:
+        if not js.inline:
+            js.skill = self.store.get_demo(js.req["demo"])["skill"]
+        js.loc = self.stages.localise(js.req["object"], ctx)
+        js.info["localise"] = js.loc.info()
+
+    def _run_plan(self, job: str, js: "_JobStages", ctx: StageContext) -> None:
+        js.grasp = self.stages.plan(js.loc, js.skill, ctx)
+
+    def _run_escape(self, job: str, js: "_JobStages", ctx: StageContext) -> None:
+        js.grasp = self.stages.escape(js.loc, js.grasp, ctx)
+        js.grasp_json = js.grasp.to_json(js.loc.object2base)
+
+    def _run_trajectory(self, job: str, js: "_JobStages", ctx: StageContext) -> None:
+        js.traj = self.stages.trajectory(js.loc, js.grasp, ctx)
+
+    def _run_execute(self, job: str, js: "_JobStages", ctx: StageContext) -> None:
+        js.info["execute"] = self.stages.execute(js.traj, ctx)
+
+    def _run_post_rotate(self, job: str, js: "_JobStages", ctx: StageContext) -> None:
+        if js.options.get("post_rotate", True):
+            js.info["post_rotate"] = self.stages.post_rotate(js.loc, js.grasp, ctx)
+        else:
+            js.info["post_rotate"] = {"skipped": True}
+
+    @property
+    def _stage_runners(self) -> dict[str, Callable[[str, "_JobStages", StageContext], None]]:
+        return {name: getattr(self, f"_run_{name}") for name in STAGE_NAMES}
 
     def _end_if_running(self, job: str, detail: dict) -> None:
         with self._cond:

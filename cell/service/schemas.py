@@ -13,7 +13,13 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
+import jsonschema
+from referencing import Registry, Resource
+
+from cell.errors import ConfigError
+
 from .errors import InvalidPayload, PayloadTooLarge
+from .statemachine import STATES
 
 SCHEMA_DIR = Path(__file__).resolve().parents[2] / "docs" / "schemas"
 
@@ -26,10 +32,8 @@ class Schemas:
     """Compiled validators of ``docs/schemas`` (one instance per service, no module state)."""
 
     def __init__(self, directory: Path = SCHEMA_DIR):
-        import jsonschema
-        from referencing import Registry, Resource
-
         self.raw = {p.name: json.loads(p.read_text()) for p in sorted(directory.glob("*.json"))}
+        check_state_enums(self.raw)
         registry = Registry().with_resources(
             [(s["$id"], Resource.from_contents(s)) for s in self.raw.values()])
         self._validators = {}
@@ -51,6 +55,41 @@ class Schemas:
 
     def is_valid(self, name: str, obj: Any) -> bool:
         return self._validators[name].is_valid(obj)
+
+
+def state_enums(raw: dict[str, dict]) -> list[tuple[str, str, list]]:
+    """Every enum of cell states in the schemas ``raw`` (file name -> schema): an enum that holds
+    ``idle`` and ``fault``. Returns ``(file, JSON path, enum)`` triples."""
+    out = []
+
+    def walk(node, file, path):
+        if isinstance(node, dict):
+            enum = node.get("enum")
+            if isinstance(enum, list) and "idle" in enum and "fault" in enum:
+                out.append((file, path, enum))
+            for k, v in node.items():
+                walk(v, file, f"{path}/{k}")
+        elif isinstance(node, list):
+            for i, v in enumerate(node):
+                walk(v, file, f"{path}/{i}")
+
+    for file, schema in raw.items():
+        walk(schema, file, "")
+    return out
+
+
+def check_state_enums(raw: dict[str, dict]) -> None:
+    """The schemas' state enums are the state machine's :data:`STATES` (the pipeline's
+    ``STAGES`` among them), in order: a stale ``docs/schemas`` file fails the service's start.
+
+    Raises
+    ------
+    ConfigError
+    """
+    for file, path, enum in state_enums(raw):
+        if tuple(enum) != STATES:
+            raise ConfigError(f"docs/schemas/{file} {path}: the state enum {enum} is not the state machine's "
+                              f"{list(STATES)} (cell/pipeline/stages.py STAGES)")
 
 
 MAX_CONTAINERS = 256  # arrays + objects in one payload; a teach request has 23

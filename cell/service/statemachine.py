@@ -26,10 +26,12 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
+from cell.pipeline.stages import JOB_PIPELINE, MOTION_STAGES, STAGE_NAMES
+
 from .errors import AlreadyHeld, CellHeld, InvalidState, NotHeld
 
-JOB_STATES = ("teach", "localise", "plan", "escape", "execute", "post_rotate")
-MOTION_STATES = ("execute", "post_rotate")  # stages that stream to the robot
+JOB_STATES = STAGE_NAMES  # one state per pipeline stage (cell/pipeline/stages.py STAGES)
+MOTION_STATES = MOTION_STAGES  # stages that stream to the robot
 HOLD_STATES = ("holding", "held", "unholding")
 STATES = ("idle",) + JOB_STATES + HOLD_STATES + ("stopping", "stopped", "aborting", "aborted",
                                                    "clearing", "fault")
@@ -39,7 +41,7 @@ REST_STATES = ("idle", "held", "stopped", "aborted", "fault")  # no job stage ru
 _ACTIVE = ("idle",) + JOB_STATES + HOLD_STATES
 # trigger      from                                              to (one target, or the set a caller picks from)
 TRANSITIONS: tuple[tuple[str, tuple[str, ...], tuple[str, ...]], ...] = (
-    ("start",  ("idle",),                                        ("teach", "localise")),  # guard: job queued, owner
+    ("start",  ("idle",),                                        (STAGE_NAMES[0], JOB_PIPELINE[0])),  # guard: job queued, owner
     ("stop",   _ACTIVE,                                          ("stopping",)),          # category 2 stop
     ("abort",  _ACTIVE + ("stopping", "stopped", "clearing", "fault"), ("aborting",)),   # category 1 stop
     ("reset",  ("stopped",),                                     ("idle", "held")),       # guard: at rest; held if held before a restart
@@ -48,12 +50,9 @@ TRANSITIONS: tuple[tuple[str, tuple[str, ...], tuple[str, ...]], ...] = (
     ("hold",   ("idle",),                                        ("held",)),
     ("unhold", ("held",),                                        ("unholding",)),         # guard: owner
     ("teach",  ("idle",),                                        ("teach",)),             # a teach request
-    ("next",   ("teach",),                                       ("localise", "idle")),   # stage complete (SC)
-    ("next",   ("localise",),                                    ("plan",)),
-    ("next",   ("plan",),                                        ("escape",)),
-    ("next",   ("escape",),                                      ("execute",)),
-    ("next",   ("execute",),                                     ("post_rotate",)),
-    ("next",   ("post_rotate",),                                 ("idle",)),
+    ("next",   (STAGE_NAMES[0],),                                (JOB_PIPELINE[0], "idle")),  # teach done (SC): the job, or a teach request's end
+    *(("next", (a,), (b,)) for a, b in zip(JOB_PIPELINE, JOB_PIPELINE[1:])),  # stage complete (SC), in STAGES order
+    ("next",   (JOB_PIPELINE[-1],),                              ("idle",)),
     ("next",   ("holding",),                                     ("held",)),              # at a stage boundary, at rest
     ("next",   ("unholding",),                                   JOB_STATES + ("idle",)),  # the paused job's next stage
     ("next",   ("stopping",),                                    ("stopped",)),           # SC: job wound down, arm at rest

@@ -24,6 +24,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from cell.pipeline.stages import STAGE_NAMES
+
 from .config import StoreConfig
 from .errors import JobConflict, StorageError, UnknownDemo, UnknownJob
 
@@ -300,6 +302,9 @@ class Store:
     def update_job(self, job_id: str, *, status: str | None = None, stage: str | None = None,
                    percent: float | None = None, message: str | None = None,
                    result: dict | None = None) -> None:
+        """Update a job row; ``stage`` is one of the pipeline's ``STAGES`` (a job's current stage)."""
+        if stage is not None and stage not in STAGE_NAMES:
+            raise ValueError(f"job {job_id}: {stage!r} is not a pipeline stage {list(STAGE_NAMES)}")
         sets, args = ["updated=?"], [time.time()]
         for col, val in (("status", status), ("stage", stage), ("percent", percent), ("message", message)):
             if val is not None:

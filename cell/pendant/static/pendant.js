@@ -4,7 +4,8 @@
 // back to the login page.
 "use strict";
 
-const JOB_STATES = ["teach", "localise", "plan", "escape", "execute", "post_rotate"];
+// The pipeline stages, from the server (/api/config "stages": cell/pipeline/stages.py STAGES).
+let JOB_STATES = [];
 const $ = (id) => document.getElementById(id);
 const ui = {
   state: null, held: false, objects: [], demos: [], models: {}, draft: null,
@@ -427,9 +428,10 @@ window.addEventListener("DOMContentLoaded", async () => {
   $("demo-select").addEventListener("change", () => selectDemo().catch((e) => say(e.message, "error")));
   $("camera").addEventListener("load", fitCameraOverlay);
   $("object").addEventListener("change", () => { ui.scene = null; ui.grasp = null; ui.contact = null; draw(); });
-  connectEvents();
   try {
     const cfg = await api("/api/config");
+    JOB_STATES = cfg.stages.map((st) => st.name);
+    connectEvents();  // after the stage list is known: the first state event needs it
     $("radius").value = Math.round(cfg.default_radius * 1000);
     await loadObjects();
     await loadDemos();
