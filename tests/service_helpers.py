@@ -7,6 +7,7 @@ import threading
 import time
 from pathlib import Path
 
+from cell.commands.serve import pendant_routes
 from cell.service.app import CellService, build_stages, free_tcp_endpoint
 from cell.service.client import CellClient
 from cell.service.config import CellConfig, load_cell_config
@@ -27,7 +28,8 @@ def start_service(cfg: CellConfig, ready: bool = True, principal: str = "anonymo
     """A service on the simulated cell. It boots ``stopped`` (reason ``restarted``); ``ready``:
     ``principal`` takes remote control, resets and starts it (idle, auto-start armed), as the
     MES does."""
-    svc = CellService(cfg, build_stages(cfg, sim=True), free_tcp_endpoint()).start()
+    # the pendant's camera and model keys too, as `cell serve` runs it
+    svc = CellService(cfg, build_stages(cfg, sim=True), free_tcp_endpoint(), routes=pendant_routes).start()
     if ready:
         make_ready(svc, principal)
     return svc

@@ -14,9 +14,7 @@ def cluttered_cell(tmp_path, shared_data):
     import trimesh
 
     from cell.builtin import make_box_part_mesh
-    from cell.service.app import CellService, free_tcp_endpoint
-    from cell.pipeline.robot import SimDriverRobot
-    from cell.pipeline.sim import SimCell
+    from cell.service.app import CellService, build_stages, free_tcp_endpoint
     from cell.transforms import make_transform, rotation_from_rotvec
     from drivers.camera.sim import resting_pose
 
@@ -32,8 +30,7 @@ def cluttered_cell(tmp_path, shared_data):
         (drill, resting_pose(drill, 1.2, (0.02, -0.13))),
         (tless, resting_pose(tless, -0.5, (-0.09, 0.02))),
     ]
-    robot = SimDriverRobot.start(cfg.sim)
-    stages = SimCell(cfg.sim, robot=robot, localise=cfg.localise, grasp=cfg.grasp, distractors=distractors)
+    stages = build_stages(cfg, sim=True, distractors=distractors)
     svc = CellService(cfg, stages, free_tcp_endpoint()).start()
     make_ready(svc)  # it boots stopped (issue 12): take control, reset, start
     client = connect(svc)

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pytest
 
+from cell.commands.serve import pendant_routes
 from cell.service.app import CellService, build_stages, free_tcp_endpoint
 from cell.service.config import load_cell_config
 from cell.service.errors import ServiceUnavailable
@@ -27,7 +28,7 @@ from service_helpers import Recorder, connect, make_config, make_ready, start_se
 REPO = Path(__file__).resolve().parents[1]
 P = "cell/cell1"
 COMMAND_SUFFIXES = ["cmd/start", "cmd/stop", "cmd/abort", "cmd/reset", "cmd/hold", "cmd/unhold",
-                    "jobs/submit", "jobs/q-1/cancel", "teach", "control", "pendant/heartbeat"]
+                    "jobs/submit", "jobs/q-1/cancel", "teach", "preview", "control", "pendant/heartbeat"]
 
 
 @dataclass
@@ -71,7 +72,7 @@ def cell(request, tmp_path_factory):
             auth=dataclasses.replace(cfg.auth, password_file=str(tmp / "creds" / "cell.password"),
                                      dictionary_file=str(dict_file)),
             sim=dataclasses.replace(cfg.sim, time_scale=0.1))
-        svc = CellService(cfg, build_stages(cfg, sim=True), endpoint).start()
+        svc = CellService(cfg, build_stages(cfg, sim=True), endpoint, routes=pendant_routes).start()
         make_ready(svc, "pendant")  # boots stopped; the pendant takes control, resets and starts
     yield Cell(svc, pw, endpoint, request.param)
     svc.close()

@@ -183,19 +183,16 @@ def build_service(cfg, sim_address, clock_scale: float, listen: str):
     simulator at ``sim_address`` (UDP)."""
     from drivers.robot import make_driver
 
-    from cell.service.app import CellService
+    from cell.config import CONFIG_DIR
+    from cell.pipeline.pipeline import load_stage_parts
     from cell.pipeline.robot import DriverRobot
-    from cell.pipeline.sim import SimCell
+    from cell.service.app import CellService, build_sim_cell
 
     dcfg = _driver_config(cfg, *sim_address, clock_scale)
     driver = make_driver(dcfg)
     driver.connect()
     robot = DriverRobot(driver)
-    try:
-        stages = SimCell(cfg.sim, robot=robot, localise=cfg.localise, grasp=cfg.grasp)
-    except BaseException:
-        robot.close()
-        raise
+    stages = build_sim_cell(cfg, load_stage_parts(CONFIG_DIR), robot)
     return CellService(cfg, stages, listen).start()
 
 

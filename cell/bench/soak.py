@@ -88,9 +88,10 @@ def build(cfg, clock_scale: float, listen: str):
     from drivers.robot.config import override
     from drivers.robot.sim import SimDriver
 
-    from cell.service.app import CellService
+    from cell.config import CONFIG_DIR
+    from cell.pipeline.pipeline import load_stage_parts
     from cell.pipeline.robot import DriverRobot
-    from cell.pipeline.sim import SimCell
+    from cell.service.app import CellService, build_sim_cell
 
     cycle_ms = cfg.sim.dt * 1000.0
     dcfg = override(load_driver_config(), backend="sim", cycle_ms=cycle_ms,
@@ -100,11 +101,7 @@ def build(cfg, clock_scale: float, listen: str):
     driver = SimDriver(dcfg)
     driver.connect()
     robot = DriverRobot(driver, model=driver.controller)
-    try:
-        stages = SimCell(cfg.sim, robot=robot, localise=cfg.localise, grasp=cfg.grasp)
-    except BaseException:
-        robot.close()
-        raise
+    stages = build_sim_cell(cfg, load_stage_parts(CONFIG_DIR), robot)
     return CellService(cfg, stages, listen).start()
 
 

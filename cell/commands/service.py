@@ -123,7 +123,7 @@ def _with(args, fn):
 
 
 def _serve(args) -> int:
-    from cell.service.app import serve
+    from cell.commands.serve import serve
 
     return serve(_config(args), args.sim, args.listen, args.db, args.once, pendant_port=args.pendant_port,
                  insecure=args.insecure)

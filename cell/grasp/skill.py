@@ -25,6 +25,7 @@ the gripper frame (``y`` closing axis, ``z`` approach).
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -371,6 +372,101 @@ def skill_from_hand(obj: ObjectModel, landmarks, handedness: str, d1: float, d2:
                  grasp_point=(lm[THUMB_TIP] + lm[INDEX_TIP]) / 2, kind="hand", hand_plane=plane,
                  extra_planes=extra, closing_axis=plane.hand2object[:3, 1].copy(),
                  aperture=float(np.linalg.norm(lm[THUMB_TIP] - lm[INDEX_TIP])))
+
+
+# --- the stored skill record (schema ``skill``): written once when a demo is taught ---------------
+def region_indices(obj: ObjectModel, centre, radius: float) -> np.ndarray:
+    """Indices of ``obj.points`` within ``radius`` [m] of ``centre`` (3,) [m, object frame]: the
+    contact region of a region demonstration.
+
+    Raises
+    ------
+    EmptyContactRegion
+    """
+    idx = np.flatnonzero(np.linalg.norm(obj.points - np.asarray(centre, float), axis=1) <= float(radius))
+    if idx.size == 0:
+        raise EmptyContactRegion(f"no surface of '{obj.name}' within {float(radius) * 1000:.0f} mm "
+                                 f"of the demonstrated contact")
+    return idx
+
+
+def hand_skill_record(obj: ObjectModel, skill: Skill, landmarks_object, handedness: str,
+                      localisation: dict) -> dict:
+    """The stored record (schema ``skill``) of a hand demonstration whose landmarks (21, 3) [m]
+    are in the object frame; ``localisation`` describes the pose they were moved with."""
+    return {"object": obj.name, "kind": "hand", "method": "lfd_isf", "source": "camera",
+            "handedness": handedness, "landmarks_object": np.asarray(landmarks_object, float).tolist(),
+            "approach": skill.approach.tolist(), "closing_axis": skill.closing_axis.tolist(),
+            "aperture": skill.aperture, "contact_center": skill.grasp_point.tolist(),
+            "grasp_point": skill.grasp_point.tolist(), "n_contact": int(len(skill.contact_indices)),
+            "hand2object": [float(x) for x in skill.hand_plane.hand2object.ravel()],
+            "localisation": dict(localisation)}
+
+
+def region_skill_record(obj: ObjectModel, skill: Skill, centre, radius: float) -> dict:
+    """The stored record (schema ``skill``) of a contact-region demonstration."""
+    return {"object": obj.name, "kind": "contact", "method": "lfd_isf", "source": "region",
+            "contact_center": np.asarray(centre, float).tolist(), "contact_radius": float(radius),
+            "approach": skill.approach.tolist(),
+            "closing_axis": None if skill.closing_axis is None else skill.closing_axis.tolist(),
+            "aperture": None, "grasp_point": skill.grasp_point.tolist(),
+            "n_contact": int(len(skill.contact_indices))}
+
+
+def skill_from_record(obj: ObjectModel, record: dict, d1: float, d2: float) -> Skill:
+    """The :class:`Skill` of a stored record (the inverse of :func:`hand_skill_record` /
+    :func:`region_skill_record`; ``d1``, ``d2`` as for :func:`skill_from_hand`)."""
+    if record["kind"] == "hand":
+        if "landmarks_object" not in record:
+            raise InvalidDemonstration("the stored hand skill has no object-frame landmarks (taught by "
+                                       "an older build?): teach it again")
+        return skill_from_hand(obj, record["landmarks_object"], record.get("handedness", "left"), d1, d2)
+    idx = region_indices(obj, record["contact_center"], record["contact_radius"])
+    return Skill.from_region(obj, idx, record["approach"], closing_axis=record.get("closing_axis"))
+
+
+class SkillLibrary:
+    """The skills a cell taught or was handed, each built once: the skill of a record taught
+    here is kept (:meth:`remember`), one first met after a restart is built once, so a job plans
+    with the skill as taught instead of rebuilding it. ``teach_*`` build without keeping (a
+    preview keeps nothing).
+
+    Parameters
+    ----------
+    d1, d2 : float
+        Eq. 1 / Eq. 2 tolerances [m] of the gripper (``ParallelGripper.d1``, ``.d2``).
+    """
+
+    def __init__(self, d1: float, d2: float):
+        self.d1, self.d2 = float(d1), float(d2)
+        self._skills: dict[str, Skill] = {}
+
+    @staticmethod
+    def _key(record: dict) -> str:
+        return json.dumps(record, sort_keys=True)
+
+    def teach_hand(self, obj: ObjectModel, landmarks_object, handedness: str,
+                   localisation: dict) -> tuple[Skill, dict]:
+        """Skill and stored record of a hand demonstration (landmarks in the object frame)."""
+        skill = skill_from_hand(obj, landmarks_object, handedness, self.d1, self.d2)
+        return skill, hand_skill_record(obj, skill, landmarks_object, handedness, localisation)
+
+    def teach_region(self, obj: ObjectModel, centre, radius: float, approach,
+                     closing_axis=None) -> tuple[Skill, dict]:
+        """Skill and stored record of a contact region + approach marked on the model."""
+        skill = Skill.from_region(obj, region_indices(obj, centre, radius), approach, closing_axis=closing_axis)
+        return skill, region_skill_record(obj, skill, centre, radius)
+
+    def remember(self, record: dict, skill: Skill) -> None:
+        """Keep the skill built when ``record`` was taught (a job with that record plans with it)."""
+        self._skills[self._key(record)] = skill
+
+    def skill(self, obj: ObjectModel, record: dict) -> Skill:
+        """The :class:`Skill` of a stored record (built once per record)."""
+        key = self._key(record)
+        if key not in self._skills:
+            self._skills[key] = skill_from_record(obj, record, self.d1, self.d2)
+        return self._skills[key]
 
 
 def _warm_up() -> None:

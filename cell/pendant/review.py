@@ -1,8 +1,11 @@
-"""What the worker reviews before accepting a demonstration: the grasp core's reading of it.
+"""What the worker reviews before accepting a demonstration: the grasp core's reading of it and
+the cell's own plan.
 
-A preview runs the grasp core (``cell.grasp.skill``: ``skill_from_hand`` / ``Skill.from_region``,
-``cell.grasp.isf.plan_lfd``) on the object model the cell serves, and turns the result into a
-small JSON scene for the page's 3-D view:
+A preview reads the demonstration with the grasp core (``cell.grasp.skill``: ``skill_from_hand``
+/ ``Skill.from_region``) on the object model the cell serves, and turns it into a small JSON
+scene for the page's 3-D view. The planned grasp is not computed here: the pendant asks the cell
+(``cell/<id>/preview``, its own plan and escape stages) and draws the answer with
+:func:`grasp_scene`.
 
 ``contact``  (K, 3) contact-region points, drawn red;
 ``approach`` ``{"tail", "tip"}``: an arrow 12 cm long ending at the grasp point, drawn yellow;
@@ -21,7 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cell.grasp.skill import Skill
+from cell.grasp.skill import Skill, skill_from_hand
+from cell.model.gripper import ParallelGripper
 from cell.model.object import ObjectModel
 
 from .config import TeachSettings
@@ -95,25 +99,9 @@ def _plane(origin: np.ndarray, y: np.ndarray, z: np.ndarray) -> list:
             for sy, sz in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
 
 
-def _plan(obj: ObjectModel, gripper, planner_cfg, skill: Skill) -> dict | None:
-    """LfD-ISF on the preview skill; ``None`` plus a reason when the grasp core finds none."""
-    from cell.errors import CellError
-    from cell.grasp.isf import plan_lfd
-
-    try:
-        res = plan_lfd(obj, gripper, skill, planner_cfg)
-    except CellError as e:
-        return {"segments": [], "label": "no grasp planned", "error": e.code, "message": e.message}
-    return grasp_scene(gripper, res.gripper2object, res.opening,
-                       f"planned grasp (LfD-ISF): opening {res.opening * 1e3:.0f} mm, "
-                       f"fit error {res.E_total_mm:.1f} mm",
-                       E_total_mm=float(res.E_total_mm))
-
-
-def hand_preview(obj: ObjectModel, capture: dict, gripper, planner_cfg) -> Preview:
-    """Review of a hand demonstration captured from the camera (``camera/hand`` reply)."""
-    from cell.grasp.skill import skill_from_hand
-
+def hand_preview(obj: ObjectModel, capture: dict, gripper: ParallelGripper) -> Preview:
+    """Review of a hand demonstration captured from the camera (``camera/hand`` reply); the
+    scene's ``grasp`` is left to the cell's plan."""
     lm = np.asarray(capture["landmarks_object"], float)
     skill = skill_from_hand(obj, lm, capture.get("handedness", "left"), gripper.d1, gripper.d2)
     plane = skill.hand_plane
@@ -123,7 +111,7 @@ def hand_preview(obj: ObjectModel, capture: dict, gripper, planner_cfg) -> Previ
     scene = {"object": obj.name, "kind": "hand", "contact": np.round(obj.points[skill.contact_indices], 5).tolist(),
              "approach": _arrow(skill.grasp_point, skill.approach),
              "hand_plane": _plane(plane.origin, plane.hand2object[:3, 1], plane.approach),
-             "hand": hand, "grasp": _plan(obj, gripper, planner_cfg, skill),
+             "hand": hand, "grasp": None,
              "summary": {"contact_points": int(len(skill.contact_indices)),
                          "aperture_mm": round(1e3 * float(skill.aperture), 1),
                          "approach": np.round(skill.approach, 3).tolist(),
@@ -150,9 +138,9 @@ def surface_normal(obj: ObjectModel, point, reach: float = 0.005) -> np.ndarray:
     return _unit(obj.normals[near].sum(axis=0), "surface normal")
 
 
-def contact_preview(obj: ObjectModel, center, radius, approach, settings: TeachSettings, gripper,
-                    planner_cfg) -> Preview:
-    """Review of a contact region and approach marked on the model (paper Fig. 8).
+def contact_preview(obj: ObjectModel, center, radius, approach, settings: TeachSettings) -> Preview:
+    """Review of a contact region and approach marked on the model (paper Fig. 8); the scene's
+    ``grasp`` is left to the cell's plan.
 
     Raises
     ------
@@ -200,7 +188,7 @@ def contact_preview(obj: ObjectModel, center, radius, approach, settings: TeachS
     skill = Skill.from_region(obj, idx, a, closing_axis=y)
     scene = {"object": obj.name, "kind": "contact", "contact": np.round(obj.points[idx], 5).tolist(),
              "approach": _arrow(p, a), "hand_plane": None, "hand": None,
-             "grasp": _plan(obj, gripper, planner_cfg, skill),
+             "grasp": None,
              "summary": {"contact_points": int(idx.size), "radius_mm": round(r * 1e3, 1),
                          "approach": np.round(a, 3).tolist(), "elevation_deg": round(elev, 1)}}
     request = {"kind": "contact", "object": obj.name,

@@ -18,9 +18,9 @@ falls under the same access-control rules (they are all reads):
 =========================  =======================================================================
 
 Everything comes from the cell's own stages: the picture is a colour frame of its camera
-(``stages.capture(ctx)``, on the simulated cell the sim RGB-D camera of ``drivers/camera/sim.py``),
+(``stages.snapshot()``, on the simulated cell the sim RGB-D camera of ``drivers/camera/sim.py``),
 the model is the one it localises and plans on (``stages.model``), and the object frame of the
-demonstrator's landmarks comes from its own localisation (``stages.localise``). On the simulated
+demonstrator's landmarks comes from its own localisation (``stages.locate``). On the simulated
 cell the demonstrator's hand is a synthetic pinch (``drivers.hands.synthetic``) placed on the part
 at its true pose, its fingertips on the model's surface. A cell without a camera (the hardware
 build, until its camera is wired) answers ``no_camera``.
@@ -33,22 +33,22 @@ import logging
 import time
 import traceback
 
+import cv2
 import numpy as np
 
-from cell.errors import CellError
+from cell.errors import CellError, InvalidDemonstration
+from cell.pipeline.errors import UnknownObject
+from cell.service.errors import InvalidPayload
+from cell.service.schemas import parse_json
+from cell.transforms import invert_transform, transform_points
+from drivers.hands.synthetic import pinch_landmarks
 
-from .config import PendantSettings, load_pendant_config
+from .config import PendantSettings
 from .errors import NoCamera
 
 log = logging.getLogger("cell.pendant")
 
 KEYS = ("objects", "camera/image", "camera/hand")
-
-
-def _ctx(job: str):
-    from cell.pipeline.stages import StageContext
-
-    return StageContext(job, lambda f, msg: None)
 
 
 class PendantRoutes:
@@ -58,14 +58,15 @@ class PendantRoutes:
     ----------
     base : cell.service.api.ApiHandler
     stages : CellStages
-        The cell; the simulated one offers ``scene``, ``capture``, ``localise`` and ``model``.
-    settings : PendantSettings, optional
+        The cell; the simulated one offers ``scene``, ``snapshot``, ``locate`` and ``model``.
+    settings : PendantSettings
+        ``config/pendant.yaml``.
     """
 
-    def __init__(self, base, stages, settings: PendantSettings | None = None):
+    def __init__(self, base, stages, settings: PendantSettings):
         self.base = base
         self.stages = stages
-        self.settings = settings or load_pendant_config()
+        self.settings = settings
         self._model_cache: dict[str, dict] = {}
         self._intrinsics: dict | None = None  # of the cell's camera, from its first frame
 
@@ -87,17 +88,12 @@ class PendantRoutes:
 
     # --- dispatch -----------------------------------------------------------------------------
     def _body(self, payload: bytes | None) -> dict:
-        from cell.service.errors import InvalidPayload
-        from cell.service.schemas import parse_json
-
         obj = parse_json(payload, getattr(self.base, "max_payload", 1 << 20), {})
         if not isinstance(obj, dict):
             raise InvalidPayload("expected a JSON object")
         return obj
 
     def _route(self, parts: list[str], payload: bytes | None):
-        from cell.service.errors import InvalidPayload, UnknownObject
-
         body = self._body(payload)
         if parts == ["objects"]:
             scene = getattr(self.stages, "scene", None)
@@ -123,8 +119,6 @@ class PendantRoutes:
     # --- models ------------------------------------------------------------------------------
     def _model(self, oid: str):
         """The cell's own model of ``oid`` (the one its localisation and planning use)."""
-        from cell.service.errors import UnknownObject
-
         m = getattr(self.stages, "model", None)
         if m is None or getattr(m, "name", None) != oid or oid not in self.stages.objects():
             raise UnknownObject(f"this cell has no model of object '{oid}'", object=oid)
@@ -152,11 +146,11 @@ class PendantRoutes:
         return scene
 
     def _frame(self, hand_landmarks_camera=None):
-        """An RGB-D frame of the cell's own camera (``capture(ctx, hand)``), or :class:`NoCamera`."""
-        cap = getattr(self.stages, "capture", None)
-        if cap is None:
+        """An RGB-D frame of the cell's own camera (``snapshot(hand)``), or :class:`NoCamera`."""
+        snap = getattr(self.stages, "snapshot", None)
+        if snap is None:
             raise NoCamera("this cell offers no camera picture to the pendant")
-        frame = cap(_ctx("pendant-camera"), hand_landmarks_camera)
+        frame = snap(hand_landmarks_camera)
         if getattr(frame, "color", None) is None:
             raise NoCamera("the cell's camera delivers no colour picture")
         k = frame.intrinsics
@@ -164,8 +158,6 @@ class PendantRoutes:
         return frame
 
     def camera_image(self) -> dict:
-        import cv2
-
         scene = self._scene()
         frame = self._frame()
         img = np.asarray(frame.color)
@@ -178,9 +170,6 @@ class PendantRoutes:
                 "source": "camera", "t": time.time()}
 
     def demonstrator_hand(self, oid: str, grasp: str) -> dict:
-        from cell.transforms import invert_transform, transform_points
-        from drivers.hands.synthetic import pinch_landmarks
-
         scene = self._scene()
         m = self._model(oid)
         thumb, index, up = pinch_contacts(m.points, grasp)
@@ -188,7 +177,7 @@ class PendantRoutes:
         object2camera_true = invert_transform(scene.camera2base) @ scene.object2base
         lm_cam = transform_points(object2camera_true, lm_obj_true)
         # what the cell's perception makes of it: the object localised in a fresh frame
-        loc = self.stages.localise(oid, _ctx("pendant-teach"))
+        loc = self.stages.locate(oid)
         object2camera = invert_transform(loc.camera2base) @ loc.object2base
         lm_obj = transform_points(invert_transform(object2camera), lm_cam)
         k = self._intrinsics
@@ -227,8 +216,6 @@ def pinch_contacts(points: np.ndarray, grasp: str, below_top: float = 0.02, band
     z = hi[2] - below_top if grasp == "top" else 0.5 * (lo[2] + hi[2])
     near = points[(np.abs(points[:, 0]) < band) & (np.abs(points[:, 2] - z) < band)]
     if len(near) < 2:
-        from cell.errors import InvalidDemonstration
-
         raise InvalidDemonstration(f"the simulated demonstrator finds no surface across the part at "
                                    f"z = {z * 1e3:.0f} mm")
     y0, y1 = float(near[:, 1].min()), float(near[:, 1].max())

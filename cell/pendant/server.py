@@ -11,9 +11,11 @@ plus plotly.js served from the installed ``plotly`` package at run time. API: ``
 from __future__ import annotations
 
 import base64
+import importlib.util
 import ipaddress
 import json
 import logging
+import os
 import re
 import socket
 import threading
@@ -24,11 +26,19 @@ from http import HTTPStatus
 from pathlib import Path
 from typing import Any, Callable
 
+import numpy as np
+
+from cell.config import CONFIG_DIR
 from cell.errors import CellError
+from cell.model.gripper import ParallelGripper, load_gripper
 from cell.pipeline.stages import STAGE_NAMES, STAGES
+from cell.service.client import CellClient
+from cell.service.errors import RemoteError, ServiceUnavailable
 
 from .config import PendantSettings, load_pendant_config
 from .errors import BadRequest, InsecureBind, JobAlreadyRunning, NothingSelected, UnknownDraft
+from .review import contact_preview, grasp_scene, hand_preview, model_from_json, stored_scene, surface_normal
+from .users import read_users
 
 log = logging.getLogger("cell.pendant")
 
@@ -41,8 +51,6 @@ FINAL = ("succeeded", "failed", "aborted", "cancelled", "interrupted")
 
 def plotly_js_path() -> Path:
     """plotly.min.js inside the installed ``plotly`` wheel (a dependency of open3d)."""
-    import importlib.util
-
     spec = importlib.util.find_spec("plotly")
     if spec is None or spec.origin is None:
         raise FileNotFoundError("the plotly package is not installed (pip install plotly)")
@@ -161,16 +169,15 @@ class PendantApp:
     client : cell.service.client.CellClient
         Connected to the service (or its router); the app closes it.
     settings : PendantSettings
+    gripper : ParallelGripper
+        The cell's gripper, to draw planned and executed grasps (the pendant plans nothing: a
+        preview is the cell's own plan, ``cell/<id>/preview``).
     """
 
-    def __init__(self, client, settings: PendantSettings):
-        from cell.grasp.isf import load_planner_config
-        from cell.model.gripper import load_gripper
-
+    def __init__(self, client, settings: PendantSettings, gripper: ParallelGripper):
         self.client = client
         self.settings = settings
-        self.gripper = load_gripper()
-        self.planner = load_planner_config()
+        self.gripper = gripper
         self._lock = threading.Lock()  # listeners and drafts; never held across a Zenoh call
         self._run_lock = threading.Lock()  # one submission at a time; never taken in callbacks
         self._listeners: set[Listener] = set()
@@ -250,8 +257,6 @@ class PendantApp:
         return self.client.query("objects")
 
     def model(self, oid: str):
-        from .review import model_from_json
-
         if not _ID.match(oid or ""):
             raise NothingSelected("No object is chosen.")
         if oid not in self._models:
@@ -260,8 +265,6 @@ class PendantApp:
         return self._models[oid]
 
     def demo(self, demo_id: str) -> dict:
-        from .review import stored_scene
-
         if not demo_id:
             raise NothingSelected("No demonstration is selected. Choose one in the list first.")
         if not _ID.match(demo_id):
@@ -275,8 +278,6 @@ class PendantApp:
         return base64.b64decode(r["png_base64"])
 
     def job(self, job_id: str) -> dict:
-        from .review import grasp_scene
-
         if not _ID.match(job_id or ""):
             raise BadRequest("that is not a job id")
         st = self.client.query(f"jobs/{job_id}")
@@ -284,8 +285,6 @@ class PendantApp:
         res = st.get("result") or {}
         g = res.get("grasp")
         if g:
-            import numpy as np
-
             g2o = np.asarray(g["gripper2object"], float).reshape(4, 4)
             out["grasp"] = grasp_scene(self.gripper, g2o, float(g["width"]),
                                        f"executed grasp: width {1e3 * g['width']:.1f} mm, "
@@ -305,10 +304,24 @@ class PendantApp:
         return {"draft": draft, "object": preview.object, "scene": preview.scene,
                 "request": preview.request, **extra}
 
-    def preview_hand(self, body: dict) -> dict:
-        """Capture the demonstrating hand from the camera and review the grasp core's reading."""
-        from .review import hand_preview
+    def _planned(self, request: dict) -> dict:
+        """The cell's own plan of a demonstration (``cell/<id>/preview``: its plan and escape
+        stages where it finds the part now) as the 3-D view's grasp; the refusal's reason when
+        it plans none."""
+        try:
+            r = self.client.preview(request, timeout=self.settings.teach_timeout_s)
+        except RemoteError as e:
+            return {"segments": [], "label": "no grasp planned", "error": e.code, "message": e.message}
+        g = r["grasp"]
+        g2o = np.asarray(g["gripper2object"], float).reshape(4, 4)
+        return grasp_scene(self.gripper, g2o, float(g["width"]),
+                           f"planned grasp (LfD-ISF, collision-free {g.get('collision_free')}): opening "
+                           f"{g['width'] * 1e3:.0f} mm, fit error {g.get('E_total_mm', float('nan')):.1f} mm",
+                           E_total_mm=float(g.get("E_total_mm", float("nan"))), object2base=r["object2base"])
 
+    def preview_hand(self, body: dict) -> dict:
+        """Capture the demonstrating hand from the camera, review the grasp core's reading and
+        the cell's own plan of it."""
         oid = body.get("object")
         if not oid:
             raise NothingSelected("No object is chosen.")
@@ -316,13 +329,13 @@ class PendantApp:
         cap = self.client.query("camera/hand", {"object": oid, "grasp": grasp},
                                 timeout=self.settings.teach_timeout_s)
         _, obj = self.model(oid)
-        p = hand_preview(obj, cap, self.gripper, self.planner)
+        p = hand_preview(obj, cap, self.gripper)
+        p.scene["grasp"] = self._planned(p.request)
         return self._reply(self._keep_draft(p), p, hand_px=cap["landmarks_px"])
 
     def preview_contact(self, body: dict) -> dict:
-        """Review a contact region + approach marked on the model (nothing stored)."""
-        from .review import contact_preview, surface_normal
-
+        """Review a contact region + approach marked on the model and the cell's own plan of it
+        (nothing stored)."""
         oid = body.get("object")
         if not oid:
             raise NothingSelected("No object is chosen.")
@@ -342,7 +355,8 @@ class PendantApp:
         elif approach is None:
             raise NothingSelected("No approach is chosen.")
         p = contact_preview(obj, center, body.get("radius", self.settings.teach.default_radius), approach,
-                            self.settings.teach, self.gripper, self.planner)
+                            self.settings.teach)
+        p.scene["grasp"] = self._planned(p.request)
         return self._reply(self._keep_draft(p), p)
 
     def accept(self, body: dict, operator: str | None = None) -> dict:
@@ -418,8 +432,6 @@ class PendantApp:
         control's ``start`` (taking control disarms auto-start); with auto-start armed nothing
         is sent. A job already started answers ``invalid_state``; any other refusal (``not_in_control``) cancels the
         submitted job so it is not left queued, and is shown to the operator."""
-        from cell.service.errors import RemoteError
-
         if self.client.health().get("auto_start_armed"):
             return  # the point of control armed auto-start: the queued job runs by itself
         try:
@@ -464,8 +476,6 @@ class PendantApp:
 
 
 def _error_body(e: Exception) -> tuple[int, dict]:
-    from cell.service.errors import RemoteError, ServiceUnavailable
-
     if isinstance(e, CellError):
         code = e.code
         detail = e.detail if isinstance(e.detail, dict) else {}
@@ -554,6 +564,8 @@ class PendantServer:
         Default ``config/pendant.yaml``.
     insecure : bool
         Allow a non-loopback ``host`` with the login off (``cell serve --insecure``).
+    gripper : ParallelGripper, optional
+        The cell's gripper, for drawing grasps; default ``config/gripper.yaml``.
 
     Raises
     ------
@@ -563,8 +575,10 @@ class PendantServer:
 
     def __init__(self, connect: str, cell_id: str = "cell1", port: int = 8080, host: str | None = None,
                  user: str | None = None, password: str | None = None,
-                 settings: PendantSettings | None = None, insecure: bool = False):
-        self.settings = settings or load_pendant_config()
+                 settings: PendantSettings | None = None, insecure: bool = False,
+                 gripper: ParallelGripper | None = None):
+        self.settings = settings or load_pendant_config(CONFIG_DIR / "pendant.yaml")
+        self.gripper = gripper or load_gripper(CONFIG_DIR / "gripper.yaml")
         self.connect = connect
         self.cell_id = cell_id
         self.host = host or self.settings.host
@@ -583,9 +597,9 @@ class PendantServer:
         return f"http://{f'[{host}]' if ':' in host else host}:{port}/"
 
     def start(self, wait_alive_s: float = 5.0) -> "PendantServer":
+        # uvicorn and the Starlette app (web.py, which imports this module) are loaded by the
+        # HTTP server only: the pendant's logic is usable and testable without them
         import uvicorn
-
-        from cell.service.client import CellClient
 
         from .web import build_web
 
@@ -593,7 +607,7 @@ class PendantServer:
                             timeout=self.settings.zenoh_timeout_s, retry_s=wait_alive_s)
         try:
             client.wait_alive(wait_alive_s)
-            self.app = PendantApp(client, self.settings)
+            self.app = PendantApp(client, self.settings, self.gripper)
             self._sock = _listen_socket(self.host, self.port, self.settings)
             self.web = build_web(self.app, self.settings)
             cfg = uvicorn.Config(self.web.asgi, lifespan="off", loop="asyncio", http="h11", ws="none",
@@ -667,12 +681,10 @@ def start_for_service(cfg, endpoint: str, port: int | None = None,
     InsecureBind
         The pendant's host is not loopback, its login is off and ``insecure`` is not given.
     """
-    import os
-
     port = cfg.pendant.port if port is None else int(port)
     if port == 0:
         return None
-    settings = load_pendant_config()
+    settings = load_pendant_config(CONFIG_DIR / "pendant.yaml")
     check_bind(settings.host, settings, insecure)  # a named error, before anything is opened
     user = password = None
     if cfg.auth.enabled:
@@ -690,8 +702,6 @@ def start_for_service(cfg, endpoint: str, port: int | None = None,
         return None
     out(f"pendant: {srv.url} (Zenoh client of {srv.connect})")
     if settings.login.enabled:
-        from .users import read_users
-
         try:
             n = len(read_users(settings.login.users_file))
         except CellError as e:

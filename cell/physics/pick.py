@@ -55,8 +55,9 @@ class ServicePlanner:
     """
 
     def __init__(self, model, table_z: float, q_home):
+        from cell.config import CONFIG_DIR
+        from cell.pipeline.pipeline import PipelineCell, load_stage_parts
         from cell.service.config import load_cell_config
-        from cell.pipeline.pipeline import PipelineCell
 
         ccfg = load_cell_config()
 
@@ -67,7 +68,7 @@ class ServicePlanner:
 
         nominal = make_transform(np.eye(3), [0.0, 0.0, table_z])
         self.cell = _Cell(None, _Home(q_home), [model], np.eye(4), table_z, {model.name: nominal},
-                          ccfg.sim.dt, ccfg.localise, ccfg.grasp)
+                          ccfg.sim.dt, ccfg.localise, ccfg.grasp, load_stage_parts(CONFIG_DIR))
         self.model = model
         self.gripper = self.cell.gripper
         # (PickSimulator, PathCheckConfig): plan the trajectory with the arm-path check

@@ -29,6 +29,10 @@ The time the camera needs to deliver a frame is booked as device time
 :class:`cell.pipeline.sim.SimCell` specialises it with the sim camera, a simulated feeder and
 a simulated robot; :func:`build_hardware_cell` with ``config/camera.yaml``,
 ``config/driver.yaml`` and a folder of meshes (``config/cell.yaml`` ``hardware``).
+
+Nothing here reads a configuration file by a default name: the composition root
+(:func:`cell.service.app.build_stages`) loads :class:`StageParts` once (:func:`load_stage_parts`,
+explicit paths) and hands it, with the camera and the robot, to the cell.
 """
 
 from __future__ import annotations
@@ -40,18 +44,61 @@ from pathlib import Path
 
 import numpy as np
 
-from cell.errors import ConfigError, EmptyContactRegion, InvalidDemonstration, PlanningFailed
-from cell.transforms import invert_transform, make_transform, rotation_from_rotvec, transform_points
-
+from cell.collision.config import CollisionConfig, load_collision_config
+from cell.collision.minkowski import Floor
+from cell.collision.planner import CollisionScene, plan_collision_free
+from cell.config import load_dataclass
+from cell.errors import ConfigError, InvalidDemonstration, PlanningFailed
+from cell.grasp.isf import PlannerConfig, approach_error_deg, load_planner_config, plan_lfd
+from cell.grasp.skill import Skill, SkillLibrary, fit_hand_plane, validate_landmarks
+from cell.model.gripper import ParallelGripper, load_gripper
+from cell.model.object import ObjectModel, ObjectSamplingConfig
+from cell.motion.kinematics import Kinematics
+from cell.motion.trajectory import (MotionConfig, check_trajectory, joint_limits_from, load_motion_config,
+                                    plan_grasp_motion)
+from cell.motion.types import GripperEvent, JointTrajectory
+from cell.perception.teach import hand_mask
 from cell.service.localiser import FastPathConfig, PartLocaliser
+from cell.transforms import invert_transform, make_transform, rotation_from_rotvec, transform_points
+from drivers.camera import load_camera_config, open_camera
+from drivers.robot import load_driver_config, make_driver
 
 from .config import GraspStageConfig
 from .errors import GraspNotForceClosure, StageFault, UnknownObject
-from .stages import Grasp, Localisation, StageContext
+from .robot import DriverRobot
+from .stages import Grasp, GraspCore, Localisation, StageContext
 
 EXECUTE_SEGMENTS = ("to_pregrasp", "approach", "grasp", "lift")
 POST_SEGMENTS = ("rotate", "return")
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off", ".glb")
+REPO = Path(__file__).resolve().parents[2]  # hardware.objects_dir is relative to the repository root
+
+
+@dataclass(frozen=True)
+class StageParts:
+    """What the stages compute with, loaded once by the composition root and handed to the cell.
+
+    ``planner`` is LfD-ISF's configuration, ``kin`` the arm's kinematics, ``motion`` the
+    trajectory planner's, ``collision`` the collision loop's, ``sampling`` how object meshes are
+    sampled into models.
+    """
+
+    gripper: ParallelGripper
+    planner: PlannerConfig
+    kin: Kinematics
+    motion: MotionConfig
+    collision: CollisionConfig
+    sampling: ObjectSamplingConfig
+
+
+def load_stage_parts(config_dir: str | Path) -> StageParts:
+    """:class:`StageParts` from the files of ``config_dir``: ``gripper.yaml``, ``planner.yaml``
+    (with its ``object_sampling``), ``robot.yaml``, ``motion.yaml`` and ``collision.yaml``."""
+    d = Path(config_dir)
+    return StageParts(gripper=load_gripper(d / "gripper.yaml"), planner=load_planner_config(d / "planner.yaml"),
+                      kin=Kinematics.from_config(d / "robot.yaml"), motion=load_motion_config(d / "motion.yaml"),
+                      collision=load_collision_config(d / "collision.yaml"),
+                      sampling=load_dataclass(ObjectSamplingConfig, d / "planner.yaml", "object_sampling"))
 
 
 @dataclass
@@ -59,9 +106,9 @@ class CellPart:
     """One part the cell handles: its model, its localiser, its collision scene, and the
     expected placement (object2base) the fast path starts from."""
 
-    model: object  # cell.model.object.ObjectModel
+    model: ObjectModel
     localiser: PartLocaliser
-    collision: object  # cell.collision.planner.CollisionScene
+    collision: CollisionScene
     nominal_object2base: np.ndarray
     last_object2camera: np.ndarray | None = field(default=None)
 
@@ -89,36 +136,32 @@ class PipelineCell:
         ``config/cell.yaml`` ``localise``.
     grasp : GraspStageConfig
         ``config/cell.yaml`` ``grasp``.
+    parts : StageParts
+        Gripper, planner, kinematics, motion and collision configuration (:func:`load_stage_parts`).
     """
 
     name = "pipeline"
 
     def __init__(self, camera, robot, models, camera2base: np.ndarray, table_z: float,
                  nominal_object2base: dict, dt: float, localise: FastPathConfig,
-                 grasp: GraspStageConfig):
-        from cell.collision import load_collision_config
-        from cell.collision.planner import CollisionScene
-        from cell.grasp.isf import load_planner_config
-        from cell.model.gripper import load_gripper
-        from cell.motion.kinematics import Kinematics
-        from cell.motion.trajectory import joint_limits_from, load_motion_config
-
+                 grasp: GraspStageConfig, parts: StageParts):
         if not models:
             raise ConfigError("the cell has no object models")
         self.grasp_cfg = grasp
-        self.gripper = load_gripper()
-        self.planner_cfg = load_planner_config()
-        self.kin = Kinematics.from_config()
-        self.motion_cfg = load_motion_config()
+        self.gripper = parts.gripper
+        self.planner_cfg = parts.planner
+        self.kin = parts.kin
+        self.motion_cfg = parts.motion
         self.limits = joint_limits_from(self.kin.robot, self.motion_cfg)
         self.dt = float(dt)
         self.table_z = float(table_z)
         self.camera2base = np.asarray(camera2base, float)
-        coll_cfg = load_collision_config()
+        self.skills = SkillLibrary(self.gripper.d1, self.gripper.d2)
         self.parts: dict[str, CellPart] = {}
         for m in models:
             # sphere decomposition of the part (cached on disk by the collision area) + the gripper
-            self.parts[m.name] = CellPart(m, PartLocaliser(m, localise), CollisionScene(m, self.gripper, coll_cfg),
+            self.parts[m.name] = CellPart(m, PartLocaliser(m, localise),
+                                          CollisionScene(m, self.gripper, parts.collision),
                                           np.asarray(nominal_object2base[m.name], float))
         first = self.parts[models[0].name]
         # the part the pendant shows (stages.model); the only one on the simulated cell
@@ -127,6 +170,9 @@ class PipelineCell:
         # The camera, the part state and the last poses are shared by the executor thread and
         # other callers (the pendant's camera picture and teach preview): one at a time.
         self._lock = threading.RLock()
+        # The collision scenes' table plane is set per plan: a job and a pendant preview plan one
+        # at a time (never taken on the stop path).
+        self._plan_lock = threading.Lock()
         self._post = None  # the rotate/return part of the trajectory being executed
         self.last_trajectory = None  # the last planned JointTrajectory (checked)
         self._traj_info: dict = {}
@@ -200,14 +246,16 @@ class PipelineCell:
                             detail=detail)
 
     def teach(self, demo: dict, ctx: StageContext) -> dict:
-        """Skill from a demonstration: hand landmarks (camera frame) or a contact region."""
-        from cell.grasp.skill import Skill, fit_hand_plane, skill_from_hand, validate_landmarks
+        """Skill from a demonstration: hand landmarks (camera frame) or a contact region. The
+        grasp area builds the skill and its stored record once (:class:`SkillLibrary`)."""
+        skill, record = self._teach(demo, ctx)
+        self.skills.remember(record, skill)  # the job plans with this skill, not a rebuild
+        return record
 
+    def _teach(self, demo: dict, ctx: StageContext) -> tuple[Skill, dict]:
         part = self._part_of(demo["object"])
-        model, g = part.model, self.gripper
+        model = part.model
         if demo["kind"] == "hand":
-            from cell.perception.teach import hand_mask
-
             lm_cam = validate_landmarks(demo["landmarks"])
             handedness = demo.get("handedness", "left")
             fit_hand_plane(lm_cam, handedness)  # a degenerate hand fails before any capture
@@ -218,56 +266,27 @@ class PipelineCell:
             mask = hand_mask(lm_cam, frame.depth, frame.intrinsics)  # the hand's own depth points
             pose = self._find(frame, ctx, part, exclude_mask=mask)
             lm_obj = transform_points(invert_transform(pose.object2camera), lm_cam)
-            skill = skill_from_hand(model, lm_obj, handedness, g.d1, g.d2)
-            ctx.progress(1.0, f"skill: {len(skill.contact_indices)} contact points")
-            return {"object": model.name, "kind": "hand", "method": "lfd_isf", "source": "camera",
-                    "handedness": handedness, "landmarks_object": lm_obj.tolist(),
-                    "approach": skill.approach.tolist(), "closing_axis": skill.closing_axis.tolist(),
-                    "aperture": skill.aperture, "contact_center": skill.grasp_point.tolist(),
-                    "grasp_point": skill.grasp_point.tolist(), "n_contact": int(len(skill.contact_indices)),
-                    "hand2object": [float(x) for x in skill.hand_plane.hand2object.ravel()],
-                    "localisation": {"method": pose.method, "fitness": pose.fitness, "rmse_m": pose.rmse_m}}
-        centre = np.asarray(demo["contact"]["center"], float)
-        radius = float(demo["contact"]["radius"])
-        closing = demo.get("closing_axis")
-        idx = self._region(model, centre, radius)
-        skill = Skill.from_region(model, idx, demo["approach"], closing_axis=closing)
-        ctx.progress(1.0, f"skill: {len(idx)} contact points")
-        return {"object": model.name, "kind": "contact", "method": "lfd_isf", "source": "region",
-                "contact_center": centre.tolist(), "contact_radius": radius,
-                "approach": skill.approach.tolist(),
-                "closing_axis": None if skill.closing_axis is None else skill.closing_axis.tolist(),
-                "aperture": None, "grasp_point": skill.grasp_point.tolist(), "n_contact": int(len(idx))}
+            skill, record = self.skills.teach_hand(model, lm_obj, handedness,
+                                                   {"method": pose.method, "fitness": pose.fitness,
+                                                    "rmse_m": pose.rmse_m})
+        else:
+            skill, record = self.skills.teach_region(model, demo["contact"]["center"], demo["contact"]["radius"],
+                                                     demo["approach"], closing_axis=demo.get("closing_axis"))
+        ctx.progress(1.0, f"skill: {len(skill.contact_indices)} contact points")
+        return skill, record
 
-    @staticmethod
-    def _region(model, centre: np.ndarray, radius: float) -> np.ndarray:
-        idx = np.flatnonzero(np.linalg.norm(model.points - centre, axis=1) <= radius)
-        if idx.size == 0:
-            raise EmptyContactRegion(f"no surface of '{model.name}' within {radius * 1000:.0f} mm "
-                                     f"of the demonstrated contact")
-        return idx
-
-    def skill(self, skill: dict):
-        """The grasp core's :class:`~cell.grasp.skill.Skill` of a stored skill record."""
-        from cell.grasp.skill import Skill, skill_from_hand
-
+    def skill(self, skill: dict) -> Skill:
+        """The grasp core's :class:`~cell.grasp.skill.Skill` of a stored skill record (built once
+        per record by the grasp area's :class:`~cell.grasp.skill.SkillLibrary`)."""
         if skill.get("object") not in self.parts:
             raise UnknownObject(f"the skill is of '{skill.get('object')}', the cell holds {sorted(self.parts)}")
-        model = self.parts[skill["object"]].model
-        if skill["kind"] == "hand":
-            if "landmarks_object" not in skill:
-                raise InvalidDemonstration("the stored hand skill has no object-frame landmarks (taught by "
-                                           "an older build?): teach it again")
-            return skill_from_hand(model, skill["landmarks_object"], skill.get("handedness", "left"),
-                                   self.gripper.d1, self.gripper.d2)
-        idx = self._region(model, np.asarray(skill["contact_center"], float), float(skill["contact_radius"]))
-        return Skill.from_region(model, idx, skill["approach"], closing_axis=skill.get("closing_axis"))
+        return self.skills.skill(self.parts[skill["object"]].model, skill)
 
     def plan(self, loc: Localisation, skill: dict, ctx: StageContext) -> Grasp:
         """LfD-ISF (Algorithm 1) from the demonstrated hand plane / contact region."""
-        from cell.grasp.isf import approach_error_deg, plan_lfd
+        return self._plan(loc, self.skill(skill), ctx)
 
-        sk = self.skill(skill)
+    def _plan(self, loc: Localisation, sk: Skill, ctx: StageContext) -> Grasp:
         model = self._part_of(loc.object_id).model
         ctx.progress(0.1, f"skill: {len(sk.contact_indices)} contact points")
         res = plan_lfd(model, self.gripper, sk, self.planner_cfg)
@@ -278,24 +297,21 @@ class PipelineCell:
         extra = {"method": "lfd_isf", "E_total_mm": res.E_total_mm, "E_p_mm": res.E_p_mm, "E_n": res.E_n,
                  "iterations": res.iterations, "converged": res.converged,
                  "approach_error_deg": approach_error_deg(res, sk)}
-        return Grasp(res.gripper2object, res.opening, _score(res.E_total_mm), extra=extra, core=(res, sk))
+        return Grasp(res.gripper2object, res.opening, _score(res.E_total_mm), extra=extra, core=GraspCore(res, sk))
 
     def escape(self, loc: Localisation, grasp: Grasp, ctx: StageContext) -> Grasp:
         """The collision area's plan -> check -> escape -> re-plan loop (paper Fig. 1) against the
         part and the table plane, then its force-closure test."""
-        from cell.collision.minkowski import Floor
-        from cell.collision.planner import plan_collision_free
-        from cell.grasp.isf import approach_error_deg
-
-        res, sk = grasp.core
+        res, sk = grasp.core.result, grasp.core.skill
         scene = self._part_of(loc.object_id).collision
         o2b = loc.object2base
-        # table top (base z = table_z) in the object frame: n · x = offset, n = base +z
-        scene.floor = Floor(o2b[:3, :3].T @ np.array([0.0, 0.0, 1.0]), self.table_z - float(o2b[2, 3]),
-                            scene.cfg.floor.clearance)
-        safe = plan_collision_free(scene, self.planner_cfg, res.gripper2object, res.opening,
-                                   internal=sk.internal, skill=sk, target_indices=sk.contact_indices,
-                                   use_approach=True, method="lfd", check=ctx.check)
+        with self._plan_lock:
+            # table top (base z = table_z) in the object frame: n · x = offset, n = base +z
+            scene.floor = Floor(o2b[:3, :3].T @ np.array([0.0, 0.0, 1.0]), self.table_z - float(o2b[2, 3]),
+                                scene.cfg.floor.clearance)
+            safe = plan_collision_free(scene, self.planner_cfg, res.gripper2object, res.opening,
+                                       internal=sk.internal, skill=sk, target_indices=sk.contact_indices,
+                                       use_approach=True, method="lfd", check=ctx.check)
         rec = safe.record(self.gripper)
         fc = safe.force_closure
         if self.grasp_cfg.require_force_closure and not fc.force_closure:
@@ -316,14 +332,12 @@ class PipelineCell:
                      + (f"; off the taught region by {1000 * safe.off_region_m:.0f} mm (region fallback)"
                         if safe.region_fallback else ""))
         return Grasp(r.gripper2object, r.opening, _score(r.E_total_mm), escaped=bool(safe.escapes),
-                     extra=extra, core=(r, sk))
+                     extra=extra, core=GraspCore(r, sk))
 
     def trajectory(self, loc: Localisation, grasp: Grasp, ctx: StageContext):
         """``plan_grasp_motion`` from the arm's joints to the grasp (TCP = gripper frame), checked
         with ``check_trajectory``; re-planned at 0.8x speed while the driver's wire-side check
         (the controller's limit table, J2/J3 coupling) reports a violation."""
-        from cell.motion.trajectory import check_trajectory, plan_grasp_motion
-
         speed = float(np.clip(self.motion_cfg.speed_override * float(ctx.options.get("speed", 1.0)), 1e-3, 1.0))
         q0 = self.robot.joints()
         tcp2base = loc.object2base @ grasp.gripper2object
@@ -365,6 +379,47 @@ class PipelineCell:
         return {**rep, "angle": self.motion_cfg.grasp.post_rotation_angle,
                 "segments": [s[0] for s in post.segments]}
 
+    # --- outside a job: the pendant's picture, its localisation and its preview -------------
+    def snapshot(self, hand_landmarks_camera: np.ndarray | None = None):
+        """One camera frame outside any job (the pendant's picture), with the demonstrator's
+        hand in front of the camera on the simulated cell."""
+        return self.capture(_quiet_context("snapshot"), hand_landmarks_camera)
+
+    def locate(self, object_id: str) -> Localisation:
+        """The localise stage outside any job (the pendant's demonstrator view)."""
+        return self.localise(object_id, _quiet_context("locate"))
+
+    def preview(self, ctx: StageContext, *, demo: dict | None = None, skill: dict | None = None,
+                object2base: np.ndarray | None = None) -> dict:
+        """What a job would plan, without moving anything: the skill of ``demo`` (schema
+        ``teach_request``; not stored) or the stored ``skill`` record, LfD-ISF and the collision
+        loop (the plan and escape stages, as a job runs them) at ``object2base`` (4, 4) [m], or
+        where the localise stage finds the part now.
+
+        Returns
+        -------
+        dict
+            ``object``, ``skill`` (the record), ``grasp`` (as in the job result),
+            ``object2base`` (16 floats, row-major) and ``localise`` (how the pose was found).
+        """
+        if (demo is None) == (skill is None):
+            raise InvalidDemonstration("a preview needs a demonstration or a stored skill (one of them)")
+        if demo is not None:
+            sk, record = self._teach(demo, ctx.sub(0.0, 0.3))
+        else:
+            record, sk = skill, self.skill(skill)
+        object_id = record["object"]
+        part = self._part_of(object_id)
+        if object2base is None:
+            loc = self.localise(object_id, ctx.sub(0.3, 0.5))
+        else:
+            loc = Localisation(object_id, np.asarray(object2base, float), float("nan"), 0, part.model,
+                               self.camera2base, method="given")
+        grasp = self.escape(loc, self._plan(loc, sk, ctx.sub(0.5, 0.7)), ctx.sub(0.7, 1.0))
+        return {"object": object_id, "skill": record, "grasp": grasp.to_json(loc.object2base),
+                "object2base": [float(x) for x in loc.object2base.ravel()],
+                "localise": {"method": loc.method, "fit_rmse": loc.fit_rmse, "n_points": loc.n_points}}
+
     # --- the stop path (lock-free; see docs/safety.md) -------------------------------------
     def stop_motion(self, how: str) -> None:
         """Halt the arm now: ``"abort"`` -> the driver's abort, else its controlled stop."""
@@ -389,7 +444,7 @@ class PipelineCell:
                 close()
 
 
-def load_object_models(objects_dir: str | Path, names=()) -> list:
+def load_object_models(objects_dir: str | Path, names, sampling: ObjectSamplingConfig) -> list[ObjectModel]:
     """The object models of a folder of meshes [m] (object id = file stem).
 
     Parameters
@@ -398,11 +453,11 @@ def load_object_models(objects_dir: str | Path, names=()) -> list:
         Relative paths are relative to the repository root.
     names : sequence of str
         Stems to load; empty: every mesh (``MESH_SUFFIXES``) in the folder, in name order.
+    sampling : ObjectSamplingConfig
+        How the meshes are sampled (``config/planner.yaml`` ``object_sampling``).
     """
-    from cell.model.object import load_object
-    from drivers.camera.camera import resolve_path
-
-    d = resolve_path(str(objects_dir))
+    d = Path(objects_dir)
+    d = d if d.is_absolute() else REPO / d
     if not d.is_dir():
         raise ConfigError(f"hardware.objects_dir: folder not found: {d}")
     meshes = {p.stem: p for p in sorted(d.iterdir()) if p.suffix.lower() in MESH_SUFFIXES}
@@ -411,10 +466,10 @@ def load_object_models(objects_dir: str | Path, names=()) -> list:
     if missing or not wanted:
         raise ConfigError(f"hardware.objects: no mesh for {missing or 'any object'} in {d} "
                           f"(found {sorted(meshes)})")
-    return [load_object(meshes[n], name=n) for n in wanted]
+    return [ObjectModel.from_mesh(meshes[n], sampling, n) for n in wanted]
 
 
-def build_hardware_cell(hw, localise: FastPathConfig, grasp: GraspStageConfig) -> PipelineCell:
+def build_hardware_cell(hw, localise: FastPathConfig, grasp: GraspStageConfig, parts: StageParts) -> PipelineCell:
     """The hardware cell of ``config/cell.yaml`` ``hardware``: the camera backend of
     ``hw.camera`` (``config/camera.yaml``), the robot driver of ``hw.driver``
     (``config/driver.yaml``) and the meshes of ``hw.objects_dir``.
@@ -423,12 +478,7 @@ def build_hardware_cell(hw, localise: FastPathConfig, grasp: GraspStageConfig) -
     (``camera_error``) before the robot is connected. Parts the cell cannot load fail before
     either is opened.
     """
-    from drivers.camera import load_camera_config, open_camera
-    from drivers.robot import load_driver_config, make_driver
-
-    from .robot import DriverRobot
-
-    models = load_object_models(hw.objects_dir, hw.objects)
+    models = load_object_models(hw.objects_dir, hw.objects, parts.sampling)
     px, py, yaw = hw.part_pose
     nominal = make_transform(rotation_from_rotvec([0.0, 0.0, yaw]), [px, py, hw.table_z])
     cam_cfg = load_camera_config(hw.camera)
@@ -442,12 +492,17 @@ def build_hardware_cell(hw, localise: FastPathConfig, grasp: GraspStageConfig) -
         driver.connect()
         robot = DriverRobot(driver)
         return PipelineCell(camera, robot, models, cam_cfg.camera2base_matrix, hw.table_z,
-                            {m.name: nominal for m in models}, dcfg.cycle_ms / 1000.0, localise, grasp)
+                            {m.name: nominal for m in models}, dcfg.cycle_ms / 1000.0, localise, grasp, parts)
     except BaseException:
         camera.stop()
         if robot is not None:
             robot.close()
         raise
+
+
+def _quiet_context(job: str) -> StageContext:
+    """A stage context whose progress goes nowhere (calls outside a job)."""
+    return StageContext(job, lambda fraction, message: None)
 
 
 def _score(e_total_mm: float) -> float:
@@ -459,8 +514,6 @@ def _part(traj, names: tuple[str, ...]):
     """The consecutive segments ``names`` of ``traj`` as their own trajectory, gripper events
     re-indexed. Segments are rest-to-rest and a segment's last (rest) sample is the next one's
     first (``cell.motion.trajectory.concatenate``), so each part starts and ends at rest."""
-    from cell.motion.types import GripperEvent, JointTrajectory
-
     segs = [s for s in traj.segments if s[0] in names]
     if [s[0] for s in segs] != list(names):
         raise StageFault(f"trajectory has segments {[s[0] for s in traj.segments]}, expected {list(names)}")

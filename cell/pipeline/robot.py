@@ -4,9 +4,9 @@ Both simulated robots run the robot area's J519 client against its controller mo
 trajectory passes the driver's checks (``check_trajectory``, start tolerance, the wire-side
 per-cycle limits) and the controller's own:
 
-- ``SimDriverRobot.start(sim_cfg)``: the ``sim`` backend (in-process ``ControllerModel``, no
+- ``SimDriverRobot.start(sim_cfg, driver_cfg)``: the ``sim`` backend (in-process ``ControllerModel``, no
   sockets); real time with ``sim.time_scale >= 1``, as fast as the CPU allows below;
-- ``J519SimRobot.start(sim_cfg)``: the J519 UDP controller simulator on a free loopback port and
+- ``J519SimRobot.start(sim_cfg, driver_cfg)``: the J519 UDP controller simulator on a free loopback port and
   the ``stream_motion`` backend talking to it over the real wire protocol.
 
 ``robot.model`` is the controller model either way (its ``commands`` log is what the arm was
@@ -17,11 +17,15 @@ otherwise. ``at_rest()`` is the driver's own view (no stream running).
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import threading
 import time
 
 import numpy as np
+
+from drivers.robot import DriverConfig, make_driver
+from drivers.robot.j519_sim import J519Simulator
 
 from .errors import JobCancelled
 from .stages import StageContext
@@ -133,13 +137,9 @@ class J519SimRobot(DriverRobot):
     """``stream_motion`` driver talking UDP to an in-process J519 controller simulator."""
 
     @classmethod
-    def start(cls, sim_cfg) -> "J519SimRobot":
-        import dataclasses
-
-        from drivers.robot import load_driver_config, make_driver
-        from drivers.robot.j519_sim import J519Simulator
-
-        dcfg = load_driver_config()
+    def start(cls, sim_cfg, dcfg: DriverConfig) -> "J519SimRobot":
+        """On ``dcfg`` (``config/driver.yaml``) with the cycle, port and lost-status threshold
+        of the simulated cell ``sim_cfg``."""
         cycle_ms = sim_cfg.dt * 1000.0
         sim = J519Simulator(dcfg.j519_sim, host="127.0.0.1", port=0, cycle_ms=cycle_ms).start()
         host, port = sim.address
@@ -162,12 +162,9 @@ class SimDriverRobot(DriverRobot):
     """The ``sim`` backend: the J519 driver talking to an in-process controller model."""
 
     @classmethod
-    def start(cls, sim_cfg) -> "SimDriverRobot":
-        import dataclasses
-
-        from drivers.robot import load_driver_config, make_driver
-
-        dcfg = load_driver_config()
+    def start(cls, sim_cfg, dcfg: DriverConfig) -> "SimDriverRobot":
+        """On ``dcfg`` (``config/driver.yaml``) with the cycle, time scale and lost-status
+        threshold of the simulated cell ``sim_cfg``."""
         cycle_ms = sim_cfg.dt * 1000.0
         dcfg = dataclasses.replace(
             dcfg, backend="sim", cycle_ms=cycle_ms,

@@ -18,28 +18,21 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cell.builtin import MUG, make_box_part_mesh, make_mug_mesh, synthetic_hand
+from cell.model.object import ObjectModel
 from cell.service.localiser import FastPathConfig
 from cell.transforms import invert_transform, make_transform, rotation_from_rotvec, transform_points
+from drivers.camera.config import CameraConfig
+from drivers.camera.sim import SimCamera, SimObject
+from drivers.camera.sim import SimScene as CameraScene
+from drivers.hands.synthetic import hand_mesh
 
 from .config import GraspStageConfig, SimConfig
 from .errors import UnknownObject
-from .pipeline import EXECUTE_SEGMENTS, POST_SEGMENTS, PipelineCell, _part, _score  # noqa: F401  (re-exported)
-
-
-def _mug():
-    from cell.builtin import make_mug_mesh
-
-    return make_mug_mesh()
-
-
-def _box():
-    from cell.builtin import make_box_part_mesh
-
-    return make_box_part_mesh()
-
+from .pipeline import EXECUTE_SEGMENTS, POST_SEGMENTS, PipelineCell, StageParts, _part, _score  # noqa: F401  (re-exported)
 
 # procedural parts of cell/builtin.py (object frame: standing on z = 0, z up)
-PARTS = {"builtin_mug": _mug, "builtin_box": _box}
+PARTS = {"builtin_mug": make_mug_mesh, "builtin_box": make_box_part_mesh}
 
 
 def part_mesh(object_id: str):
@@ -60,8 +53,6 @@ def demo_hand_landmarks(object_id: str) -> tuple[np.ndarray, str]:
         MediaPipe-order joints, object frame [m].
     handedness : str
     """
-    from cell.builtin import MUG, synthetic_hand
-
     if object_id != "builtin_mug":
         raise UnknownObject(f"no built-in hand demonstration for '{object_id}'", object=object_id)
     hand = synthetic_hand(2 * MUG["radius"] + 0.012)
@@ -107,13 +98,18 @@ class SimCell(PipelineCell):
     Parameters
     ----------
     config : SimConfig
-    robot : optional
-        The execute-stage robot (``joints()``, ``run(traj, ctx)``, optional ``wire_violation``);
-        default the ``sim`` driver backend (:class:`~cell.pipeline.robot.SimDriverRobot`).
+    robot
+        The execute-stage robot (``joints()``, ``run(traj, ctx)``, optional ``wire_violation``),
+        e.g. the ``sim`` driver backend (:class:`~cell.pipeline.robot.SimDriverRobot`).
     localise : FastPathConfig
         ``config/cell.yaml`` ``localise``.
     grasp : GraspStageConfig
         ``config/cell.yaml`` ``grasp``.
+    parts : StageParts
+        Gripper, planner, kinematics, motion, collision and sampling configuration.
+    camera : CameraConfig
+        The sim camera (``config/camera.yaml`` as named by ``sim.camera``: its ``sim`` section
+        and ``camera2base``, here camera -> table).
     distractors : sequence of (trimesh.Trimesh, ndarray (4, 4))
         Other objects on the table (mesh, ``object2table``) that stay in view: the localise stage
         must find the part among them.
@@ -121,42 +117,30 @@ class SimCell(PipelineCell):
 
     name = "sim"
 
-    def __init__(self, config: SimConfig, robot=None, *, localise: FastPathConfig,
-                 grasp: GraspStageConfig, distractors=()):
-        from cell.config import load_dataclass
-        from cell.model.object import ObjectModel, ObjectSamplingConfig
-        from drivers.camera.config import load_camera_config
-        from drivers.camera.sim import SimCamera, SimObject
-        from drivers.camera.sim import SimScene as CameraScene
-
+    def __init__(self, config: SimConfig, robot, *, localise: FastPathConfig, grasp: GraspStageConfig,
+                 parts: StageParts, camera: CameraConfig, distractors=()):
         self.cfg = config
         object_id = config.object
         self._mesh = part_mesh(object_id)
-        sampling = load_dataclass(ObjectSamplingConfig, "planner.yaml", "object_sampling")
-        model = ObjectModel.from_trimesh(self._mesh, object_id, sampling, source="cell.builtin")
+        model = ObjectModel.from_trimesh(self._mesh, object_id, parts.sampling, source="cell.builtin")
 
-        cam_cfg = load_camera_config(config.camera)
+        cam_cfg = camera
         px, py, _ = config.part_pose
         self.table2base = make_transform(np.eye(3), [px, py, config.table_z])
         self.camera2table = cam_cfg.camera2base_matrix
         camera2base = self.table2base @ self.camera2table
         nominal2table = make_transform(rotation_from_rotvec([0.0, 0.0, config.part_pose[2]]), np.zeros(3))
-        camera = SimCamera(cam_cfg.sim, self.camera2table,
+        sim_camera = SimCamera(cam_cfg.sim, self.camera2table,
                            CameraScene([SimObject(self._mesh, np.eye(4), name=object_id)]
                                        + [SimObject(m, np.asarray(t, float), (90, 110, 160), name=f"distractor{i}")
                                           for i, (m, t) in enumerate(distractors)])).start()
-        super().__init__(camera, None, [model], camera2base, config.table_z,
-                         {object_id: self.table2base @ nominal2table}, config.dt, localise, grasp)
+        super().__init__(sim_camera, robot, [model], camera2base, config.table_z,
+                         {object_id: self.table2base @ nominal2table}, config.dt, localise, grasp, parts)
         self._rng = np.random.default_rng(config.seed)
         self._noise_rng = np.random.default_rng((config.seed, 1))
         self.scene: CellScene | None = None
         self._present_part()
         self._part_taken = False
-        if robot is None:
-            from .robot import SimDriverRobot
-
-            robot = SimDriverRobot.start(config)
-        self.robot = robot
 
     # --- the simulated feeder and camera ---------------------------------------------------
     def _present_part(self) -> None:
@@ -182,13 +166,8 @@ class SimCell(PipelineCell):
 
     def _grab(self, hand_landmarks_camera: np.ndarray | None):
         """A render of the sim camera, with the demonstrator's hand if given (caller holds the lock)."""
-        from drivers.camera.sim import SimObject
-        from drivers.camera.sim import SimScene as CameraScene
-
         scene = self._camera.scene
         if hand_landmarks_camera is not None:
-            from drivers.hands.synthetic import hand_mesh
-
             lm_table = transform_points(self.camera2table, np.asarray(hand_landmarks_camera, float))
             scene = CameraScene(list(scene.objects) + [SimObject(hand_mesh(lm_table), np.eye(4), name="hand")])
         return self._camera.render(scene, self._noise_rng).frame

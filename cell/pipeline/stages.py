@@ -14,9 +14,14 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Protocol
+from typing import Callable, NamedTuple, Protocol
 
 import numpy as np
+
+from cell.grasp.isf import GraspResult
+from cell.grasp.skill import Skill
+from cell.model.object import ObjectModel
+from cell.motion.types import JointTrajectory
 
 from .errors import JobCancelled
 
@@ -60,7 +65,7 @@ def stages_json() -> list[dict]:
 
 @dataclass
 class Localisation:
-    """Where the object is. ``object2base`` (4, 4) [m]; ``model`` is stage-private.
+    """Where the object is. ``object2base`` (4, 4) [m]; ``model`` is the part's model (stage-private).
 
     ``fitness`` / ``fit_rmse`` [m] / ``n_points`` describe the accepted registration, ``method``
     how it was found (e.g. "fast" ICP from the expected pose or "global" registration).
@@ -70,18 +75,27 @@ class Localisation:
     object2base: np.ndarray
     fit_rmse: float
     n_points: int
-    model: Any = None
+    model: ObjectModel | None = None
     camera2base: np.ndarray | None = None
     fitness: float = float("nan")
     method: str = ""
     detail: dict = field(default_factory=dict)
 
     def info(self) -> dict:
-        """The job result's ``stages.localise`` record."""
-        out = {"fit_rmse": self.fit_rmse, "n_points": self.n_points}
+        """The job result's ``stages.localise`` record (``object2base`` row-major, 16 floats [m])."""
+        out = {"fit_rmse": self.fit_rmse, "n_points": self.n_points,
+               "object2base": [float(x) for x in np.asarray(self.object2base, float).ravel()]}
         if self.method:
             out.update(method=self.method, fitness=self.fitness, **self.detail)
         return out
+
+
+class GraspCore(NamedTuple):
+    """What plan hands escape with a grasp: the grasp core's result and the skill it fitted
+    (``skill`` None for a grasp not planned from a demonstration)."""
+
+    result: GraspResult
+    skill: Skill | None
 
 
 @dataclass
@@ -97,7 +111,7 @@ class Grasp:
     score: float
     escaped: bool = False
     extra: dict = field(default_factory=dict)
-    core: Any = field(default=None, repr=False)
+    core: GraspCore | None = field(default=None, repr=False)
 
     def to_json(self, object2base: np.ndarray) -> dict:
         return {"gripper2object": [float(x) for x in self.gripper2object.ravel()],
@@ -223,13 +237,18 @@ class CellStages(Protocol):
 
     def escape(self, loc: Localisation, grasp: Grasp, ctx: StageContext) -> Grasp: ...
 
-    def trajectory(self, loc: Localisation, grasp: Grasp, ctx: StageContext) -> Any:
-        """A :class:`cell.motion.types.JointTrajectory` for approach, grasp, lift."""
+    def trajectory(self, loc: Localisation, grasp: Grasp, ctx: StageContext) -> JointTrajectory:
+        """Approach, grasp, lift (and the post-rotation), checked, not yet streamed."""
 
-    def execute(self, traj: Any, ctx: StageContext) -> dict:
+    def execute(self, traj: JointTrajectory, ctx: StageContext) -> dict:
         """Stream ``traj`` to the robot; honour ``ctx.abort_event`` every cycle."""
 
     def post_rotate(self, loc: Localisation, grasp: Grasp, ctx: StageContext) -> dict: ...
+
+    def preview(self, ctx: StageContext, *, demo: dict | None = None, skill: dict | None = None,
+                object2base: np.ndarray | None = None) -> dict:
+        """What a job would plan (plan and escape) for ``demo`` or a stored ``skill`` record at
+        ``object2base`` (or where the part is found now), nothing moved or stored."""
 
     def stop_motion(self, how: str) -> None:
         """Halt the arm now, whatever runs: ``"abort"`` (category 1: the driver's abort) or a

@@ -19,10 +19,12 @@ import re
 import threading
 import traceback
 
+import zenoh
+
 from cell.errors import CellError
 
 from .auth import ANONYMOUS, RequestGuard
-from .errors import InvalidKey, UnknownCommand
+from .errors import Busy, InvalidKey, UnknownCommand
 from .executor import JobExecutor
 from .schemas import Schemas, default_schemas, parse_json
 from .statemachine import COMMANDS
@@ -30,6 +32,9 @@ from .statemachine import COMMANDS
 log = logging.getLogger("cell.service")
 
 _ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+# Keys whose answer takes seconds (the planner runs): answered from the API's planning thread,
+# one at a time, so that no Zenoh callback thread (the one a stop or abort arrives on) waits.
+SLOW_KEYS = ("preview",)
 
 
 class Outbox:
@@ -46,8 +51,6 @@ class Outbox:
         self._q.put((suffix, payload))
 
     def _run(self) -> None:
-        import zenoh
-
         while True:
             item = self._q.get()
             if item is None:
@@ -122,6 +125,8 @@ class ApiHandler:
             return self.ex.pendant_heartbeat(principal)
         if suffix == "teach":
             return self.ex.teach(self._body(payload, "teach_request"), principal=principal)
+        if suffix == "preview":
+            return self.ex.preview(self._body(payload, "preview_request"))
         if suffix == "demos":
             self._body(payload, "command_request", {})
             return self.ex.store.list_demos()
@@ -170,10 +175,12 @@ class ZenohApi:
         self.guard = guard
         self._queryable = None
         self._token = None
+        self._slow: queue.Queue = queue.Queue(maxsize=1)  # one query waits while one is answered
+        self._slow_thread: threading.Thread | None = None
 
     def open(self) -> None:
-        import zenoh
-
+        self._slow_thread = threading.Thread(target=self._slow_loop, name="cell-api-planning", daemon=True)
+        self._slow_thread.start()
         self._queryable = self.session.declare_queryable(f"{self.prefix}/**", self._on_query,
                                                          complete=True)
         self._token = self.session.liveliness().declare_token(f"{self.prefix}/alive")
@@ -181,8 +188,9 @@ class ZenohApi:
 
     def _on_query(self, query) -> None:
         key = str(query.key_expr)
-        with query:  # always dropped, even if replying fails: the querier never waits it out
-            suffix = key[len(self.prefix) + 1:] if key.startswith(self.prefix + "/") else key
+        suffix = key[len(self.prefix) + 1:] if key.startswith(self.prefix + "/") else key
+        slow = False
+        try:
             payload = None if query.payload is None else query.payload.to_bytes()
             att = query.attachment
             try:
@@ -194,17 +202,49 @@ class ZenohApi:
                 log.error("request check on %s failed: %s", key, traceback.format_exc())
                 ok, body = False, {"error": "internal_error", "message": f"{type(e).__name__}: {str(e)[:200]}"}
             else:
-                ok, body = self.handler.handle(suffix, payload, caller.principal)
-            text = json.dumps(body)
-            try:
-                if ok:
-                    query.reply(query.key_expr, text, encoding=self._json)
+                if suffix in SLOW_KEYS:
+                    try:
+                        self._slow.put_nowait((query, key, suffix, payload, caller.principal))
+                        slow = True  # the planning thread replies and drops it
+                        return
+                    except queue.Full:
+                        ok, body = False, Busy("a preview is already being planned: retry when it has been "
+                                               "answered").to_dict()
                 else:
-                    query.reply_err(text, encoding=self._json)
-            except Exception:
-                log.warning("reply on %s failed: %s", key, traceback.format_exc(limit=1))
+                    ok, body = self.handler.handle(suffix, payload, caller.principal)
+            self._reply(query, key, ok, body)
+        finally:
+            if not slow:  # always dropped, even if replying fails: the querier never waits it out
+                query.drop()
+
+    def _slow_loop(self) -> None:
+        while True:
+            item = self._slow.get()
+            if item is None:
+                return
+            query, key, suffix, payload, principal = item
+            try:
+                ok, body = self.handler.handle(suffix, payload, principal)
+                self._reply(query, key, ok, body)
+            except Exception:  # the thread must outlive any one query
+                log.error("slow query %s: %s", key, traceback.format_exc())
+            finally:
+                query.drop()
+
+    def _reply(self, query, key: str, ok: bool, body) -> None:
+        text = json.dumps(body)
+        try:
+            if ok:
+                query.reply(query.key_expr, text, encoding=self._json)
+            else:
+                query.reply_err(text, encoding=self._json)
+        except Exception:
+            log.warning("reply on %s failed: %s", key, traceback.format_exc(limit=1))
 
     def close(self) -> None:
+        if self._slow_thread is not None:
+            self._slow.put(None)
+            self._slow_thread.join(5.0)
         for ent in (self._token, self._queryable):
             if ent is not None:
                 try:

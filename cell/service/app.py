@@ -1,12 +1,13 @@
-"""Assembly of the service (store + stages + executor + Zenoh API) and the two entry points:
-``cell serve`` (long-running) and ``cell run-sim`` (one job end to end on the simulated cell,
-submitted through the real Zenoh API as a MES would)."""
+"""Assembly of the service (store + stages + executor + Zenoh API), the composition root of the
+stages (:func:`build_stages`) and ``cell run-sim`` (one job end to end on the simulated cell,
+submitted through the real Zenoh API as a MES would). ``cell serve`` (the service with the
+pendant next to it) is composed in :mod:`cell.commands.serve`: the shell does not import the
+pendant."""
 
 from __future__ import annotations
 
 import dataclasses
 import logging
-import signal
 import socket
 import sys
 import tempfile
@@ -15,15 +16,24 @@ import time
 from pathlib import Path
 from typing import Callable
 
+import zenoh
+
+from cell.config import CONFIG_DIR
 from cell.errors import ConfigError
+from cell.pipeline.pipeline import StageParts, build_hardware_cell, load_stage_parts
+from cell.pipeline.robot import J519SimRobot, SimDriverRobot
+from cell.pipeline.sim import SimCell
+from cell.pipeline.stages import CellStages
+from drivers.camera import load_camera_config
+from drivers.robot import load_driver_config
 
 from .api import ApiHandler, Outbox, ZenohApi
 from .auth import InsecureEndpoint, RequestGuard, endpoint_host, is_loopback_host
+from .client import CellClient
 from .config import CellConfig
 from .executor import JobExecutor
-from cell.pipeline.stages import CellStages
 from .store import Store
-from .zconf import service_zenoh_config
+from .zconf import service_zenoh_config, write_credentials
 
 log = logging.getLogger("cell.service")
 
@@ -35,24 +45,34 @@ def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
         return f"tcp/{host}:{s.getsockname()[1]}"
 
 
-def build_stages(cfg: CellConfig, sim: bool) -> CellStages:
-    """The cell's stages. ``sim``: the built-in simulated cell, its robot from ``sim.robot``;
-    otherwise the hardware cell of ``cfg.hardware`` (camera, robot driver, object meshes)."""
+def build_stages(cfg: CellConfig, sim: bool, config_dir: str | Path = CONFIG_DIR,
+                 distractors=()) -> CellStages:
+    """The composition root of the cell's stages: the configuration is loaded here, once, with
+    explicit paths (``config_dir`` / file name, and the files ``cfg`` names), and handed to the
+    cell. ``sim``: the built-in simulated cell, its robot from ``sim.robot`` (``distractors``:
+    other objects on its table, see :class:`~cell.pipeline.sim.SimCell`); otherwise the
+    hardware cell of ``cfg.hardware`` (camera, robot driver, object meshes)."""
+    parts = load_stage_parts(config_dir)
     if not sim:
-        from cell.pipeline.pipeline import build_hardware_cell
+        return build_hardware_cell(cfg.hardware, localise=cfg.localise, grasp=cfg.grasp, parts=parts)
+    return build_sim_cell(cfg, parts, sim_robot(cfg, Path(config_dir) / "driver.yaml"), distractors)
 
-        return build_hardware_cell(cfg.hardware, localise=cfg.localise, grasp=cfg.grasp)
-    from cell.pipeline.robot import J519SimRobot, SimDriverRobot
-    from cell.pipeline.sim import SimCell
 
+def sim_robot(cfg: CellConfig, driver_yaml: str | Path):
+    """The simulated cell's robot of ``sim.robot`` on the driver configuration ``driver_yaml``."""
+    dcfg = load_driver_config(str(driver_yaml))
     if cfg.sim.robot == "stream_motion":
-        robot = J519SimRobot.start(cfg.sim)
-    elif cfg.sim.robot == "sim":
-        robot = SimDriverRobot.start(cfg.sim)
-    else:
-        raise ConfigError(f"sim.robot must be sim or stream_motion, not {cfg.sim.robot!r}")
+        return J519SimRobot.start(cfg.sim, dcfg)
+    if cfg.sim.robot == "sim":
+        return SimDriverRobot.start(cfg.sim, dcfg)
+    raise ConfigError(f"sim.robot must be sim or stream_motion, not {cfg.sim.robot!r}")
+
+
+def build_sim_cell(cfg: CellConfig, parts: StageParts, robot, distractors=()) -> SimCell:
+    """The simulated cell of ``cfg.sim`` on ``robot`` (closed if the cell cannot be built)."""
     try:
-        return SimCell(cfg.sim, robot=robot, localise=cfg.localise, grasp=cfg.grasp)
+        return SimCell(cfg.sim, robot, localise=cfg.localise, grasp=cfg.grasp, parts=parts,
+                       camera=load_camera_config(cfg.sim.camera), distractors=distractors)
     except BaseException:
         robot.close()
         raise
@@ -98,12 +118,15 @@ class CellService:
 
     ``insecure``: allow listening beyond loopback with auth off (:func:`check_exposure`, a
     warning at every start); ``pendant_host``: the pendant's bind host, checked the same way.
+    ``routes``: ``routes(handler, stages)`` wraps the API handler with further keys (the
+    pendant's camera and model keys, :class:`cell.pendant.routes.PendantRoutes`).
     """
 
     def __init__(self, cfg: CellConfig, stages: CellStages, listen: str | None = None,
                  db: str | Path | None = None, insecure: bool = False,
-                 pendant_host: str | None = None):
+                 pendant_host: str | None = None, routes: Callable | None = None):
         self.cfg = cfg
+        self.routes = routes
         self.stages = stages
         self.listen = listen or cfg.bus.listen
         self.insecure = insecure
@@ -130,8 +153,6 @@ class CellService:
             raise
 
     def _start(self) -> "CellService":
-        import zenoh
-
         # before anything opens: a refused start leaves nothing listening
         self.exposed = check_exposure(self.cfg, self.listen, self.pendant_host, self.insecure)
         guard = RequestGuard(self.cfg.auth)
@@ -144,9 +165,8 @@ class CellService:
         for demo in getattr(self.stages, "builtin_demos", lambda: [])():
             self.executor.ensure_demo(demo)
         handler = ApiHandler(self.executor, self.cfg.jobs.max_payload_bytes)
-        from cell.pendant.routes import PendantRoutes  # + camera/*, objects/* for the pendant (docs/pendant.md)
-
-        handler = PendantRoutes(handler, self.stages)
+        if self.routes is not None:
+            handler = self.routes(handler, self.stages)
         self.api = ZenohApi(self.session, self.cfg.cell_id, handler, guard)
         self.api.open()
         self.executor.start()
@@ -178,59 +198,11 @@ class CellService:
         self.close()
 
 
-def pendant_bind_host(cfg: CellConfig, pendant_port: int | None) -> str | None:
-    """The host the pendant will bind (``config/pendant.yaml`` ``host``), ``None`` if it is off."""
-    port = cfg.pendant.port if pendant_port is None else int(pendant_port)
-    if port == 0:
-        return None
-    from cell.pendant.config import load_pendant_config
-
-    return load_pendant_config().host
-
-
-def serve(cfg: CellConfig, sim: bool, listen: str | None = None, db: str | None = None,
-          once: bool = False, out: Callable[[str], None] = print, pendant_port: int | None = None,
-          insecure: bool = False) -> int:
-    """Run until SIGINT/SIGTERM (``once``: until the first job ends).
-
-    Refuses (:class:`InsecureEndpoint`) to listen or to bind the pendant beyond loopback while
-    auth is off, unless ``insecure`` (then a warning is logged and printed at every start).
-    """
-    pendant_host = pendant_bind_host(cfg, pendant_port)
-    # refuse before any stage (camera, robot driver) is opened; CellService.start logs the warning
-    check_exposure(cfg, listen, pendant_host, insecure, warn=False)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    with CellService(cfg, build_stages(cfg, sim), listen, db, insecure=insecure,
-                     pendant_host=pendant_host) as svc:
-        ex = svc.executor
-        if svc.exposed:
-            out(f"WARNING: --insecure: authentication is off and the cell is reachable beyond loopback "
-                f"({', '.join(svc.exposed)})")
-        out(f"cell {cfg.cell_id}: serving on {svc.endpoint} ({'simulated cell' if sim else 'hardware'}), "
-            f"db {svc.db_path}, state {ex.sm.state}")
-        from cell.pendant.server import start_for_service  # HTTP pendant, a Zenoh client (docs/pendant.md)
-
-        pendant = start_for_service(cfg, svc.endpoint, pendant_port, out, insecure=insecure)
-        try:
-            while not stop.wait(0.2):
-                if once and ex.last_result is not None:
-                    break
-        finally:
-            if pendant is not None:
-                pendant.close()
-        return 0 if not once or (ex.last_result or {}).get("status") == "succeeded" else 1
-
-
 def run_sim(cfg: CellConfig, listen: str | None = None, db: str | None = None, secure: bool = False,
             obj: str | None = None, demo: str | None = None, options: dict | None = None,
             out: Callable[[str], None] = print, insecure: bool = False) -> int:
     """Start the service in-process on the simulated cell, then act as a MES: connect over Zenoh,
     submit one job, print progress lines and the result. Exit code 0 iff the job succeeded."""
-    from .client import CellClient
-    from .zconf import write_credentials
-
     tmp = tempfile.TemporaryDirectory(prefix="cell-run-sim-")
     listen = listen or free_tcp_endpoint()
     db = db or str(Path(tmp.name) / "cell.db")

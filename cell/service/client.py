@@ -150,6 +150,15 @@ class CellClient:
     def teach(self, demo: dict, operator: str | None = None) -> dict:
         return self.query("teach", demo, timeout=max(self.timeout, 30.0), operator=operator)
 
+    def preview(self, demo: str | dict, object2base=None, timeout: float | None = None,
+                operator: str | None = None) -> dict:
+        """``cell/<id>/preview``: the cell's plan of a stored demo id or a demonstration at
+        ``object2base`` (16 floats, row-major, [m]; None: where it finds the part now)."""
+        body: dict = {"demo": demo}
+        if object2base is not None:
+            body["object2base"] = [float(x) for x in object2base]
+        return self.query("preview", body, timeout=timeout or max(self.timeout, 60.0), operator=operator)
+
     def demos(self) -> list[dict]:
         return self.query("demos")
 

@@ -45,13 +45,16 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
+import numpy as np
+
 from cell.errors import CellError
+from cell.pipeline.stages import (JOB_PIPELINE, MOTION_STAGES, STAGE_NAMES, STAGES, CellStages, JobControl,
+                                  StageContext)
 
 from .config import ControlConfig, JobsConfig
-from .errors import (Busy, DemoExists, InvalidControlMode, InvalidState, JobCancelled, JobFinished,
-                     NoJobQueued, NotInControl, QueueFull, RobotMoving, StageFault, StorageError,
+from .errors import (Busy, DemoExists, InvalidControlMode, InvalidPayload, InvalidState, JobCancelled,
+                     JobFinished, NoJobQueued, NotInControl, QueueFull, RobotMoving, StageFault, StorageError,
                      UnknownCommand, UnknownObject)
-from cell.pipeline.stages import JOB_PIPELINE, MOTION_STAGES, STAGE_NAMES, STAGES, CellStages, JobControl, StageContext
 from .statemachine import COMMANDS, HOLD_STATES, JOB_STATES, MOTION_STATES, StateMachine, Transition
 from .store import FINAL_STATUSES, Store
 
@@ -62,6 +65,7 @@ STAGE_WEIGHTS = {s.name: s.weight for s in STAGES}
 PIPELINE = JOB_PIPELINE
 COMPUTE_STAGES = tuple(n for n in JOB_PIPELINE if n not in MOTION_STAGES)  # their sum: the job's compute_ms
 CONTROL_MODES = ("local", "remote")
+RIGID_TOLERANCE = 1e-6  # |R^T R - I| of a pose a client sends (a 16-digit JSON matrix is exact to ~1e-15)
 SERVICE = "service"  # the principal of transitions the executor takes itself
 
 Publish = Callable[[str, dict], None]
@@ -638,6 +642,32 @@ class JobExecutor:
     def job_status(self, job_id: str) -> dict:
         rec = self.store.get_job(job_id)
         return {**rec.status_dict(), "result": rec.result}
+
+    def preview(self, request: dict) -> dict:
+        """``cell/<id>/preview`` (validated ``preview_request``): the plan and escape stages of the
+        cell's own planner for a stored demo (its stored skill) or a demonstration (read as the
+        teach stage would, not stored), at ``object2base`` or where the part is found now.
+        Nothing moves and nothing is stored; the state does not change.
+
+        Raises
+        ------
+        InvalidPayload
+            ``object2base`` is not a rigid transform.
+        """
+        o2b = request.get("object2base")
+        if o2b is not None:
+            o2b = np.asarray(o2b, float).reshape(4, 4)
+            if (not np.allclose(o2b[3], [0.0, 0.0, 0.0, 1.0])
+                    or not np.allclose(o2b[:3, :3].T @ o2b[:3, :3], np.eye(3), atol=RIGID_TOLERANCE)
+                    or np.linalg.det(o2b[:3, :3]) <= 0):
+                raise InvalidPayload("object2base is not a rigid transform (rotation + translation, last row 0 0 0 1)")
+        demo = request["demo"]
+        ctx = StageContext(f"preview-{uuid.uuid4().hex[:10]}", lambda f, m: None)
+        if isinstance(demo, str):
+            out = self.stages.preview(ctx, skill=self.store.get_demo(demo)["skill"], object2base=o2b)
+        else:
+            out = self.stages.preview(ctx, demo=demo, object2base=o2b)
+        return {"demo": demo if isinstance(demo, str) else demo.get("id"), **out}
 
     def teach(self, demo: dict, principal: str = "anonymous") -> dict:
         """Teach request (validated ``teach_request``): idle -> teach -> idle; returns the reply."""

@@ -20,7 +20,7 @@ from cell.errors import ConfigError
 
 from .config import AuthConfig, BusConfig
 
-COMMAND_SUFFIXES = ("cmd/*", "jobs/submit", "jobs/*/cancel", "teach", "control", "pendant/heartbeat")
+COMMAND_SUFFIXES = ("cmd/*", "jobs/submit", "jobs/*/cancel", "teach", "preview", "control", "pendant/heartbeat")
 READ_SUFFIXES = ("state", "health", "demos", "demos/*", "jobs/*", "jobs/*/result",
                  # the pendant's read keys (cell/pendant/routes.py)
                  "objects", "objects/*/model", "camera/image", "camera/hand")
