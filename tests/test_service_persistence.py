@@ -15,6 +15,7 @@ import yaml
 
 from cell.service.app import free_tcp_endpoint
 from cell.service.client import CellClient
+from cell.service.config import load_cell_config
 from cell.service.errors import JobConflict, UnknownJob
 from cell.service.store import Store
 from service_helpers import Recorder
@@ -24,7 +25,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 def test_store_wal_idempotent_submission(tmp_path):
     db = tmp_path / "c.db"
-    s = Store(db)
+    s = Store(db, load_cell_config().store)
     assert sqlite3.connect(db).execute("PRAGMA journal_mode").fetchone()[0] == "wal"
     req = {"object": "o", "demo": "d", "job": "j"}
     rec, created = s.submit_job("j", "o", "d", req)
@@ -37,7 +38,7 @@ def test_store_wal_idempotent_submission(tmp_path):
         s.get_job("nope")
     s.update_job("j", status="running", stage="plan")
     s.close()
-    s = Store(db)
+    s = Store(db, load_cell_config().store)
     (res,) = s.mark_interrupted()
     assert res["job"] == "j" and res["status"] == "interrupted" and res["error"] == "interrupted"
     rec = s.get_job("j")

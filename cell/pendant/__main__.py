@@ -7,13 +7,13 @@ import signal
 import threading
 from pathlib import Path
 
+from cell.service.config import load_cell_config
+
+from .config import load_pendant_config
+from .server import PendantServer
+
 
 def main(argv: list[str] | None = None) -> int:
-    from cell.service.config import load_cell_config
-
-    from .config import load_pendant_config
-    from .server import PendantServer
-
     p = argparse.ArgumentParser(prog="python -m cell.pendant", description=__doc__)
     p.add_argument("--config", default="cell.yaml", help="service config (cell id, endpoint, pendant.port)")
     p.add_argument("--pendant-config", default="pendant.yaml", help="pendant settings (login, hosts, limits)")

@@ -10,6 +10,7 @@ plus plotly.js served from the installed ``plotly`` package at run time. API: ``
 
 from __future__ import annotations
 
+import asyncio
 import base64
 import importlib.util
 import ipaddress
@@ -130,8 +131,6 @@ class Listener:
     Zenoh's callback threads through ``call_soon_threadsafe``."""
 
     def __init__(self, loop, operator: str | None, maxsize: int = 1000):
-        import asyncio
-
         self.loop = loop
         self.operator = operator
         self.queue: asyncio.Queue = asyncio.Queue(maxsize=maxsize)
@@ -139,8 +138,6 @@ class Listener:
     def offer(self, item: tuple[str, Any]) -> None:
         """Thread-safe; a stalled tab drops publications rather than hold up the others."""
         def put():
-            import asyncio
-
             if item[0] == "bye":  # the end always gets through
                 while not self.queue.empty():
                     self.queue.get_nowait()

@@ -6,7 +6,10 @@ import json
 import queue
 import threading
 import time
+import uuid
 from typing import Any, Callable
+
+import zenoh
 
 from .auth import RequestSigner
 from .errors import RemoteError, ServiceUnavailable
@@ -34,8 +37,6 @@ class CellClient:
     def __init__(self, connect: str, cell_id: str = "cell1", user: str | None = None,
                  password: str | None = None, timeout: float = 5.0, mode: str = "client",
                  retry_s: float = 0.0):
-        import zenoh
-
         self.prefix = f"cell/{cell_id}"
         self.timeout = timeout
         self._signer = RequestSigner(user, password) if user and password is not None else None
@@ -185,8 +186,6 @@ class CellClient:
                 operator: str | None = None) -> dict:
         """Submit and wait for the result, as a MES does: subscribe to progress and result
         first, then submit; fall back to querying the status if the result was missed."""
-        import uuid
-
         job = job or f"mes-{uuid.uuid4().hex[:12]}"
         results: queue.Queue = queue.Queue()
         subs = [self.subscribe(f"jobs/{job}/result", results.put)]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from cell.errors import CellError
+from cell.perception.errors import LocalisationFailed
 # the stage errors the shell reports (cell/pipeline/errors.py), importable from here too
 from cell.pipeline.errors import GraspNotForceClosure, JobCancelled, StageFault, UnknownObject  # noqa: F401
 
@@ -107,13 +108,7 @@ class RemoteError(ServiceError):
 
 
 
-def _localisation_failed():
-    from cell.perception.errors import LocalisationFailed
-
-    return LocalisationFailed
-
-
-class PoseNotConfirmed(_localisation_failed()):
+class PoseNotConfirmed(LocalisationFailed):
     """The global registration's pose does not pass the service's ICP confirmation
     (``localise`` thresholds and the depth-agreement check): no pose rather than a wrong one."""
 

@@ -50,6 +50,7 @@ import numpy as np
 from cell.errors import CellError
 from cell.pipeline.stages import (JOB_PIPELINE, MOTION_STAGES, STAGE_NAMES, STAGES, CellStages, JobControl,
                                   StageContext)
+from drivers.robot.errors import DriverError
 
 from .config import ControlConfig, JobsConfig
 from .errors import (Busy, DemoExists, InvalidControlMode, InvalidPayload, InvalidState, JobCancelled,
@@ -217,15 +218,11 @@ class JobExecutor:
     config : JobsConfig
         ``config/cell.yaml`` ``jobs``.
     control : ControlConfig
-        ``config/cell.yaml`` ``control`` (default: loaded from ``config/cell.yaml``).
+        ``config/cell.yaml`` ``control``.
     """
 
     def __init__(self, stages: CellStages, store: Store, publish: Publish, config: JobsConfig,
-                 sm: StateMachine | None = None, control: ControlConfig | None = None):
-        if control is None:
-            from .config import load_cell_config
-
-            control = load_cell_config().control
+                 sm: StateMachine | None = None, *, control: ControlConfig):
         self.stages = stages
         self.store = store
         self.cfg = config
@@ -997,9 +994,5 @@ class JobExecutor:
 
 
 def _driver_errors() -> tuple[type, ...]:
-    """Robot-driver failures are equipment faults (drivers.robot.errors, once present)."""
-    try:
-        from drivers.robot.errors import DriverError
-    except ImportError:  # the driver area has not landed in this build
-        return (StageFault,)
+    """Robot-driver failures are equipment faults."""
     return (DriverError,)

@@ -16,6 +16,8 @@ import json
 import secrets
 from pathlib import Path
 
+import zenoh
+
 from cell.errors import ConfigError
 
 from .config import AuthConfig, BusConfig
@@ -120,8 +122,6 @@ def acl_config(cell_id: str, auth: AuthConfig, service_principal: str | None = N
 
 
 def _base(mode: str, multicast: bool):
-    import zenoh
-
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast))
