@@ -95,7 +95,7 @@ class QuickStages:
 
     def localise(self, object_id: str, ctx: StageContext) -> Localisation:
         self._compute(ctx)
-        return Localisation(object_id, np.eye(4), 0.001, 100)
+        return Localisation.in_base(object_id, np.eye(4), 0.001, 100)
 
     def plan(self, loc, skill, ctx) -> Grasp:
         self._compute(ctx)

@@ -130,7 +130,7 @@ def _bench_localisation(args) -> dict:
             wrong = te * 1000 > WRONG_MM or np.degrees(re) > WRONG_DEG
             rec.update(status="wrong" if wrong else "ok", trans_mm=te * 1000, rot_deg=float(np.degrees(re)),
                        time_s=res.time_s, cpu_s=time.process_time() - c, fitness=res.fitness, rmse_mm=res.rmse_m * 1000,
-                       agreement=res.agreement, stage_ms={a: b * 1000 for a, b in res.stage_s.items()})
+                       agreement=res.agreement, stage_ms=dict(res.stage_ms))
             records.append(rec)
             print(f"  {name} pose {k}: {te * 1000:.2f} mm {np.degrees(re):.2f} deg {res.time_s * 1000:.0f} ms"
                   f"{'  WRONG' if wrong else ''}")

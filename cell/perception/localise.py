@@ -21,10 +21,11 @@ reverse is not true), and the result is inverted to ``object2camera``.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..model.object import ObjectModel
 from ..transforms import invert_transform
 from .errors import InvalidPerceptionInput, LocalisationFailed, ObjectNotFound
 
@@ -113,9 +114,11 @@ def load_localisation_config(path: str = "perception.yaml") -> LocalisationConfi
     return load_dataclass(LocalisationConfig, path, "localisation")
 
 
-@dataclass(frozen=True)
+@dataclass
 class Localisation:
-    """A localised object.
+    """A localised object: the one pose result of the cell, from :func:`localise`, the part
+    localiser (``method``, ``fast``, the clutter fields) and the pipeline's localise stage (the
+    part's ``object_id``, ``model`` and the ``camera2base`` it was seen with).
 
     Attributes
     ----------
@@ -125,31 +128,88 @@ class Localisation:
         Share of the cluster's points within ``icp.fine_distance_m`` of the model after ICP.
     rmse_m : float
         RMS distance of those inlier correspondences [m].
-    time_s : float
-        Wall time of :func:`localise` [s].
     n_points : int
         Scene points of the accepted cluster (at ``icp.fine_voxel_m``).
     agreement : float
         Render-and-compare check: of the model points the camera should see at this pose (facing
         it, in front of the rest of the model) where the depth image has a measurement that is
         not in front of them (an occluder), the share whose measured depth matches. A pose that
-        puts surface where the camera sees through scores low.
-    stage_s : dict
-        Wall time per stage [s].
+        puts surface where the camera sees through scores low. NaN when not checked.
+    stage_ms : dict
+        Wall time per stage [ms].
+    time_s : float
+        Wall time of the whole localisation [s] (NaN when not measured).
+    method : str
+        How it was found: "fast" (ICP from a guess), "global" (registration), "given" (a pose
+        handed in, not measured), "" for :func:`localise` itself.
+    fast : dict or None
+        The part localiser's fast-path attempts and the fits it rejected.
+    score, visible_fraction, confidence : float
+        The clutter fallback's match quality (NaN otherwise).
+    instances : int
+        Instances of the part the clutter fallback saw (1 otherwise).
+    object_id : str
+        The part (the pipeline's stage result).
+    camera2base : ndarray, shape (4, 4), or None
+        Camera optical frame -> robot base [m] the pose was seen with.
+    model : ObjectModel or None
+        The part's model (stage-private).
+    detail : dict
+        Further JSON-ready facts for the job result.
     """
 
     object2camera: np.ndarray
     fitness: float
     rmse_m: float
-    time_s: float
     n_points: int
-    agreement: float
-    stage_s: dict
+    agreement: float = float("nan")
+    stage_ms: dict = field(default_factory=dict)
+    time_s: float = float("nan")
+    method: str = ""
+    fast: dict | None = None
+    score: float = float("nan")
+    visible_fraction: float = float("nan")
+    confidence: float = float("nan")
+    instances: int = 1
+    object_id: str = ""
+    camera2base: np.ndarray | None = None
+    model: ObjectModel | None = field(default=None, repr=False)
+    detail: dict = field(default_factory=dict)
+
+    @classmethod
+    def in_base(cls, object_id: str, object2base: np.ndarray, rmse_m: float, n_points: int,
+                model: ObjectModel | None = None, camera2base: np.ndarray | None = None,
+                fitness: float = float("nan"), method: str = "given") -> "Localisation":
+        """A pose given in the robot base frame (``camera2base`` default identity) [m]."""
+        c2b = np.eye(4) if camera2base is None else np.asarray(camera2base, float)
+        return cls(invert_transform(c2b) @ np.asarray(object2base, float), fitness, rmse_m, n_points,
+                   method=method, object_id=object_id, camera2base=c2b, model=model)
+
+    @property
+    def object2base(self) -> np.ndarray:
+        """Object frame -> robot base (4, 4) [m]; needs ``camera2base``."""
+        if self.camera2base is None:
+            raise ValueError("this localisation carries no camera2base")
+        return self.camera2base @ self.object2camera
+
+    @property
+    def fit_rmse(self) -> float:
+        """``rmse_m`` under the job result's name [m]."""
+        return self.rmse_m
+
+    def info(self) -> dict:
+        """The job result's ``stages.localise`` record (``object2base`` row-major, 16 floats [m])."""
+        out = {"fit_rmse": self.rmse_m, "n_points": self.n_points,
+               "object2base": [float(x) for x in self.object2base.ravel()]}
+        if self.method:
+            out.update(method=self.method, fitness=self.fitness, **self.detail)
+        return out
 
     def to_dict(self) -> dict:
-        d = asdict(self)
-        d["object2camera"] = self.object2camera.tolist()
-        return d
+        """The measured fields, JSON-ready (no model, no camera extrinsic)."""
+        return {"object2camera": self.object2camera.tolist(), "fitness": self.fitness, "rmse_m": self.rmse_m,
+                "n_points": self.n_points, "agreement": self.agreement, "stage_ms": dict(self.stage_ms),
+                "time_s": self.time_s, "method": self.method}
 
 
 class ModelTemplate:
@@ -269,7 +329,8 @@ def localise(frame, model, cfg: LocalisationConfig | None = None,
             f"(min {a.min_agreement}) over {n} points",
             fitness=fitness, rmse_m=rmse, n_points=n, agreement=agreement)
     return Localisation(object2camera=object2camera, fitness=float(fitness), rmse_m=float(rmse), time_s=elapsed,
-                        n_points=int(n), agreement=float(agreement), stage_s=stage)
+                        n_points=int(n), agreement=float(agreement),
+                        stage_ms={k: 1000.0 * v for k, v in stage.items()})
 
 
 def depth_agreement(depth: np.ndarray, intr, tpl: ModelTemplate, object2camera: np.ndarray,

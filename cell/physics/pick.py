@@ -87,7 +87,7 @@ class ServicePlanner:
     def localisation(self, object2base: np.ndarray):
         from cell.pipeline.stages import Localisation
 
-        return Localisation(self.model.name, np.asarray(object2base, float), 0.0, 0, self.model)
+        return Localisation.in_base(self.model.name, np.asarray(object2base, float), 0.0, 0, self.model)
 
     def plan(self, object2base: np.ndarray, skill_record: dict):
         """plan -> escape -> trajectory as the service runs them. Returns (Grasp, trajectory)."""

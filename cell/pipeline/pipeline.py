@@ -37,6 +37,7 @@ explicit paths) and hands it, with the camera and the robot, to the cell.
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from dataclasses import dataclass, field
@@ -241,9 +242,9 @@ class PipelineCell:
         if pose.fast is not None:
             detail["fast_attempts"] = pose.fast["attempts"]
             detail["fast_rejected"] = pose.fast["rejected"]
-        return Localisation(object_id, self.camera2base @ pose.object2camera, pose.rmse_m, pose.n_points,
-                            part.model, self.camera2base, fitness=pose.fitness, method=pose.method,
-                            detail=detail)
+        # the localiser's own result, placed: which part, its model, the camera it was seen with
+        return dataclasses.replace(pose, object_id=object_id, camera2base=self.camera2base, model=part.model,
+                                   detail=detail)
 
     def teach(self, demo: dict, ctx: StageContext) -> dict:
         """Skill from a demonstration: hand landmarks (camera frame) or a contact region. The
@@ -413,8 +414,7 @@ class PipelineCell:
         if object2base is None:
             loc = self.localise(object_id, ctx.sub(0.3, 0.5))
         else:
-            loc = Localisation(object_id, np.asarray(object2base, float), float("nan"), 0, part.model,
-                               self.camera2base, method="given")
+            loc = Localisation.in_base(object_id, object2base, float("nan"), 0, part.model, self.camera2base)
         grasp = self.escape(loc, self._plan(loc, sk, ctx.sub(0.5, 0.7)), ctx.sub(0.7, 1.0))
         return {"object": object_id, "skill": record, "grasp": grasp.to_json(loc.object2base),
                 "object2base": [float(x) for x in loc.object2base.ravel()],

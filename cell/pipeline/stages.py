@@ -20,8 +20,8 @@ import numpy as np
 
 from cell.grasp.isf import GraspResult
 from cell.grasp.skill import Skill
-from cell.model.object import ObjectModel
 from cell.motion.types import JointTrajectory
+from cell.perception.localise import Localisation  # the one pose result (re-exported here)
 
 from .errors import JobCancelled
 
@@ -61,33 +61,6 @@ STAGE_BY_NAME: dict[str, Stage] = {s.name: s for s in STAGES}
 def stages_json() -> list[dict]:
     """The stage list as the pendant's page receives it (``/api/config`` ``stages``)."""
     return [{"name": s.name, "label": s.label, "moves": s.moves} for s in STAGES]
-
-
-@dataclass
-class Localisation:
-    """Where the object is. ``object2base`` (4, 4) [m]; ``model`` is the part's model (stage-private).
-
-    ``fitness`` / ``fit_rmse`` [m] / ``n_points`` describe the accepted registration, ``method``
-    how it was found (e.g. "fast" ICP from the expected pose or "global" registration).
-    """
-
-    object_id: str
-    object2base: np.ndarray
-    fit_rmse: float
-    n_points: int
-    model: ObjectModel | None = None
-    camera2base: np.ndarray | None = None
-    fitness: float = float("nan")
-    method: str = ""
-    detail: dict = field(default_factory=dict)
-
-    def info(self) -> dict:
-        """The job result's ``stages.localise`` record (``object2base`` row-major, 16 floats [m])."""
-        out = {"fit_rmse": self.fit_rmse, "n_points": self.n_points,
-               "object2base": [float(x) for x in np.asarray(self.object2base, float).ravel()]}
-        if self.method:
-            out.update(method=self.method, fitness=self.fitness, **self.detail)
-        return out
 
 
 class GraspCore(NamedTuple):

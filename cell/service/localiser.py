@@ -26,6 +26,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from cell.perception.localise import Localisation
+
 
 @dataclass(frozen=True)
 class FastPathConfig:
@@ -80,41 +82,18 @@ class FastPathConfig:
     fallback: str
 
 
-@dataclass
-class PartPose:
-    """A localised part.
-
-    Attributes
-    ----------
-    object2camera : ndarray, shape (4, 4)
-    fitness, rmse_m : float
-        Of the accepted fit (fast path: crop points within the last ICP distance; global: the
-        perception area's definition).
-    n_points : int
-    method : str
-        "fast" (ICP from the guess) or "global" (FPFH + RANSAC + ICP fallback, confirmed and
-        polished by the fast path's ICP).
-    fast : dict or None
-        Fast-path attempts and the fits it rejected (why the fallback ran), None if not tried.
-    stage_ms : dict
-        Wall time per step [ms].
-    agreement : float
-        The perception area's depth agreement (render-and-compare) of the pose; NaN when the
-        fast path's fit was already below its thresholds.
-    """
-
-    object2camera: np.ndarray
-    fitness: float
-    rmse_m: float
-    n_points: int
-    method: str
-    fast: dict | None = None
-    stage_ms: dict = field(default_factory=dict)
-    agreement: float = float("nan")
-    score: float = float("nan")
-    visible_fraction: float = float("nan")
-    confidence: float = float("nan")
-    instances: int = 1
+def PartPose(object2camera: np.ndarray, fitness: float, rmse_m: float, n_points: int, method: str,
+             fast: dict | None = None, stage_ms: dict | None = None, agreement: float = float("nan"),
+             score: float = float("nan"), visible_fraction: float = float("nan"),
+             confidence: float = float("nan"), instances: int = 1) -> Localisation:
+    """A localised part as the cell's one pose result, :class:`cell.perception.localise.Localisation`
+    (``method`` "fast": ICP from the guess, "global": FPFH + RANSAC + ICP fallback, confirmed
+    and polished by the fast path's ICP; ``fast``: the fast path's attempts and the fits it
+    rejected; ``stage_ms`` [ms]; ``agreement`` NaN when the fast path's fit was already below
+    its thresholds)."""
+    return Localisation(object2camera, fitness, rmse_m, n_points, agreement=agreement,
+                        stage_ms={} if stage_ms is None else stage_ms, method=method, fast=fast, score=score,
+                        visible_fraction=visible_fraction, confidence=confidence, instances=instances)
 
 
 class PartLocaliser:
@@ -146,7 +125,7 @@ class PartLocaliser:
 
     # --- the two paths -------------------------------------------------------------------
     def localise(self, frame, guesses, table_in_camera: tuple[np.ndarray, float] | None,
-                 exclude_mask: np.ndarray | None = None, reachable=None) -> PartPose:
+                 exclude_mask: np.ndarray | None = None, reachable=None) -> Localisation:
         """Pose of the part in ``frame``.
 
         Parameters
@@ -192,7 +171,7 @@ class PartLocaliser:
             return self._clutter_fallback(frame, table_in_camera, exclude_mask, reachable, t0, tried, rejected)
         return self._global_fallback(frame, table_in_camera, exclude_mask, t0, tried, rejected)
 
-    def _global_fallback(self, frame, table_in_camera, exclude_mask, t0, tried, rejected) -> PartPose:
+    def _global_fallback(self, frame, table_in_camera, exclude_mask, t0, tried, rejected) -> Localisation:
         """The single-part global registration (FPFH + RANSAC + ICP), confirmed by the fast path's
         check: the default (``localise.fallback: global``)."""
         from cell.errors import CellError
@@ -239,7 +218,7 @@ class PartLocaliser:
         return out
 
     def _clutter_fallback(self, frame, table_in_camera, exclude_mask, reachable, t0, tried,
-                          rejected) -> PartPose:
+                          rejected) -> Localisation:
         """The clutter localisation (issue 16, ``localise.fallback: clutter``): not the default,
         because at its shipped confidence it still returns wrong poses in generated clutter
         (docs/perception.md)."""
@@ -315,7 +294,7 @@ class PartLocaliser:
             self._model_tree = cKDTree(self._model_points)
         return float((self._model_tree.query(q)[0] <= self.cfg.alone_distance_m).mean())
 
-    def _accept(self, r: PartPose, frame, exclude_mask=None) -> bool:
+    def _accept(self, r: Localisation, frame, exclude_mask=None) -> bool:
         """Fast-path thresholds (``localise``), then the perception area's render-and-compare
         check (``accept.min_agreement``): the model must not put surface where the camera
         sees through it."""
@@ -330,7 +309,7 @@ class PartLocaliser:
         r.stage_ms["agreement"] = 1000 * (time.perf_counter() - t)
         return r.agreement >= self.loc_cfg.accept.min_agreement
 
-    def refine(self, frame, guess: np.ndarray, table_in_camera=None, exclude_mask=None) -> PartPose:
+    def refine(self, frame, guess: np.ndarray, table_in_camera=None, exclude_mask=None) -> Localisation:
         """The fast path: crop around the guess, coarse-to-fine point-to-plane ICP against the
         model's camera-facing side, re-cropped around the refined pose before the last pass;
         returns the fit (not yet accepted).
