@@ -55,13 +55,16 @@ def test_pendant_preview_is_the_executed_plan(cell):
         assert res["status"] == "succeeded", res
         executed = _g2o(res["grasp"])
         np.testing.assert_allclose(preview, executed, rtol=0, atol=1e-9)
+        # the pendant's preview is the bus preview of the stored demo at the pose it was made at
+        at_preview = mes.preview("side-pinch", grasp["object2base"])
+        np.testing.assert_allclose(_g2o(at_preview["grasp"]), preview, rtol=0, atol=1e-12)
         # the bus preview of the stored demo at the pose the job localised: the same grasp
         o2b = res["stages"]["localise"]["object2base"]
         again = mes.preview("side-pinch", o2b)
         assert again["object"] == "builtin_mug" and again["localise"]["method"] == "given"
         np.testing.assert_allclose(_g2o(again["grasp"]), executed, rtol=0, atol=1e-12)
         assert again["grasp"]["collision_free"] == res["grasp"]["collision_free"]
-        np.testing.assert_allclose(again["object2base"], o2b, rtol=0, atol=0)
+        np.testing.assert_allclose(again["object2base"], o2b, rtol=0, atol=1e-12)
 
 
 def test_preview_refuses_bad_input_by_name(tmp_path):

@@ -574,7 +574,7 @@ class PendantServer:
                  user: str | None = None, password: str | None = None,
                  settings: PendantSettings | None = None, insecure: bool = False,
                  gripper: ParallelGripper | None = None):
-        self.settings = settings or load_pendant_config(CONFIG_DIR / "pendant.yaml")
+        self.settings = settings or load_pendant_config("pendant.yaml")
         self.gripper = gripper or load_gripper(CONFIG_DIR / "gripper.yaml")
         self.connect = connect
         self.cell_id = cell_id
@@ -681,7 +681,7 @@ def start_for_service(cfg, endpoint: str, port: int | None = None,
     port = cfg.pendant.port if port is None else int(port)
     if port == 0:
         return None
-    settings = load_pendant_config(CONFIG_DIR / "pendant.yaml")
+    settings = load_pendant_config("pendant.yaml")  # config/, or a pendant.yaml in the working directory
     check_bind(settings.host, settings, insecure)  # a named error, before anything is opened
     user = password = None
     if cfg.auth.enabled:

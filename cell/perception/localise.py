@@ -182,7 +182,9 @@ class Localisation:
                 fitness: float = float("nan"), method: str = "given") -> "Localisation":
         """A pose given in the robot base frame (``camera2base`` default identity) [m]."""
         c2b = np.eye(4) if camera2base is None else np.asarray(camera2base, float)
-        return cls(invert_transform(c2b) @ np.asarray(object2base, float), fitness, rmse_m, n_points,
+        # solve, not the rigid inverse: a camera2base rounded in YAML is not exactly orthonormal,
+        # and object2base must come back as given
+        return cls(np.linalg.solve(c2b, np.asarray(object2base, float)), fitness, rmse_m, n_points,
                    method=method, object_id=object_id, camera2base=c2b, model=model)
 
     @property
