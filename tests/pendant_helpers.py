@@ -14,7 +14,7 @@ import urllib.request
 from urllib.parse import urlsplit
 
 from cell.pendant.config import load_pendant_config
-from cell.pendant.server import PendantServer
+from cell.pendant.runner import PendantServer
 from cell.pendant.users import add_user
 from service_helpers import make_config, start_service
 

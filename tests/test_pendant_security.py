@@ -20,7 +20,8 @@ import pytest
 
 from cell.pendant.config import load_pendant_config
 from cell.pendant.errors import InsecureBind
-from cell.pendant.server import PendantServer, check_bind, is_loopback, start_for_service
+from cell.pendant.runner import PendantServer, start_for_service
+from cell.pendant.server import check_bind, is_loopback
 from cell.service.api import ZenohApi
 from cell.service.client import CellClient
 from pendant_helpers import OPERATORS, Operator, http, pendant_settings

@@ -44,7 +44,7 @@ from pathlib import Path
 from typing import Callable
 
 NAMED_STATES = ("idle", "stopped", "aborted", "fault", "held", "stopping", "aborting", "clearing",
-                "holding", "unholding", "localise", "plan", "escape", "execute", "post_rotate",
+                "holding", "unholding", "localise", "plan", "escape", "trajectory", "execute", "post_rotate",
                 "teach")
 REST_STATES = ("idle", "stopped", "aborted", "fault", "held")
 ALLOWANCE_CYCLES = 2  # commands already in flight when a stop/abort arrives (issue 12: <= 16 ms)
@@ -183,19 +183,16 @@ def build_service(cfg, sim_address, clock_scale: float, listen: str):
     simulator at ``sim_address`` (UDP)."""
     from cell.hardware import build_driver
 
-    from cell.service.app import CellService
-    from cell.service.robot_adapter import DriverRobot
-    from cell.service.simcell import SimCell
+    from cell.config import CONFIG_DIR
+    from cell.pipeline.pipeline import load_stage_parts
+    from cell.pipeline.robot import DriverRobot
+    from cell.service.app import CellService, build_sim_cell
 
     dcfg = _driver_config(cfg, *sim_address, clock_scale)
     driver = build_driver(dcfg)
     driver.connect()
     robot = DriverRobot(driver)
-    try:
-        stages = SimCell(cfg.sim, robot=robot, localise=cfg.localise, grasp=cfg.grasp)
-    except BaseException:
-        robot.close()
-        raise
+    stages = build_sim_cell(cfg, load_stage_parts(CONFIG_DIR), robot)
     return CellService(cfg, stages, listen).start()
 
 

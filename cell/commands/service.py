@@ -57,7 +57,7 @@ def add_parser(sub) -> None:
     p.add_argument("--db", help="SQLite file (default: a temporary one)")
     p.add_argument("--secure", action="store_true",
                    help="generate throw-away credentials and run with user/password auth + ACL")
-    from cell.service.simcell import PARTS
+    from cell.pipeline.sim import PARTS
 
     p.add_argument("--object", choices=sorted(PARTS), help="built-in part on the sim table (default sim.object)")
     p.add_argument("--demo", help="stored demo id (default the built-in demo)")
@@ -123,7 +123,7 @@ def _with(args, fn):
 
 
 def _serve(args) -> int:
-    from cell.service.app import serve
+    from cell.commands.serve import serve
 
     return serve(_config(args), args.sim, args.listen, args.db, args.once, pendant_port=args.pendant_port,
                  insecure=args.insecure)

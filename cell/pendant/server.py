@@ -3,45 +3,51 @@ the cell service (``cell/<id>/...``), exactly as the MES is. The page never reac
 machine; the service stays the one source of truth for commands and state.
 
 HTTP is Starlette on uvicorn (``web.py``: routes, login, CSRF, Origin/Host and body checks,
-server-sent events); this module holds the pendant's logic (:class:`PendantApp`) and runs the
-server on its own thread (:class:`PendantServer`). The page's JavaScript is our own (``static/``)
+server-sent events); this module holds the pendant's logic (:class:`PendantApp`);
+``runner.py`` runs the server on its own thread (:class:`~cell.pendant.runner.PendantServer`). The page's JavaScript is our own (``static/``)
 plus plotly.js served from the installed ``plotly`` package at run time. API: ``docs/pendant.md``.
 """
 
 from __future__ import annotations
 
+import asyncio
 import base64
+import importlib.util
 import ipaddress
 import json
 import logging
 import re
-import socket
 import threading
 import time
 import uuid
 from collections import OrderedDict
 from http import HTTPStatus
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
+
+import numpy as np
 
 from cell.errors import CellError
+from cell.model.gripper import ParallelGripper
+from cell.pipeline.stages import STAGE_NAMES, STAGES
+from cell.service.client import CellClient
+from cell.service.errors import RemoteError, ServiceUnavailable
 
-from .config import PendantSettings, load_pendant_config
+from .config import PendantSettings
 from .errors import BadRequest, InsecureBind, JobAlreadyRunning, NothingSelected, UnknownDraft
+from .review import contact_preview, grasp_scene, hand_preview, model_from_json, stored_scene, surface_normal
 
 log = logging.getLogger("cell.pendant")
 
 STATIC = Path(__file__).resolve().parent / "static"
 _ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 COMMANDS = ("start", "stop", "abort", "reset", "hold", "unhold")
-JOB_STATES = ("teach", "localise", "plan", "escape", "execute", "post_rotate")
+JOB_STATES = STAGE_NAMES  # the pipeline (cell/pipeline/stages.py STAGES); the page gets it via /api/config
 FINAL = ("succeeded", "failed", "aborted", "cancelled", "interrupted")
 
 
 def plotly_js_path() -> Path:
     """plotly.min.js inside the installed ``plotly`` wheel (a dependency of open3d)."""
-    import importlib.util
-
     spec = importlib.util.find_spec("plotly")
     if spec is None or spec.origin is None:
         raise FileNotFoundError("the plotly package is not installed (pip install plotly)")
@@ -52,8 +58,7 @@ def plotly_js_path() -> Path:
 
 
 # --- plain words -------------------------------------------------------------------------------
-_NICE = {"teach": "teaching", "localise": "localising the object", "plan": "planning",
-         "escape": "checking collisions", "execute": "moving the robot", "post_rotate": "turning the part",
+_NICE = {**{st.name: st.label for st in STAGES},
          "idle": "idle", "stopped": "stopped", "aborted": "aborted", "fault": "in fault"}
 
 
@@ -122,8 +127,6 @@ class Listener:
     Zenoh's callback threads through ``call_soon_threadsafe``."""
 
     def __init__(self, loop, operator: str | None, maxsize: int = 1000):
-        import asyncio
-
         self.loop = loop
         self.operator = operator
         self.queue: asyncio.Queue = asyncio.Queue(maxsize=maxsize)
@@ -131,8 +134,6 @@ class Listener:
     def offer(self, item: tuple[str, Any]) -> None:
         """Thread-safe; a stalled tab drops publications rather than hold up the others."""
         def put():
-            import asyncio
-
             if item[0] == "bye":  # the end always gets through
                 while not self.queue.empty():
                     self.queue.get_nowait()
@@ -161,16 +162,15 @@ class PendantApp:
     client : cell.service.client.CellClient
         Connected to the service (or its router); the app closes it.
     settings : PendantSettings
+    gripper : ParallelGripper
+        The cell's gripper, to draw planned and executed grasps (the pendant plans nothing: a
+        preview is the cell's own plan, ``cell/<id>/preview``).
     """
 
-    def __init__(self, client, settings: PendantSettings):
-        from cell.grasp.isf import load_planner_config
-        from cell.model.gripper import load_gripper
-
+    def __init__(self, client, settings: PendantSettings, gripper: ParallelGripper):
         self.client = client
         self.settings = settings
-        self.gripper = load_gripper()
-        self.planner = load_planner_config()
+        self.gripper = gripper
         self._lock = threading.Lock()  # listeners and drafts; never held across a Zenoh call
         self._run_lock = threading.Lock()  # one submission at a time; never taken in callbacks
         self._listeners: set[Listener] = set()
@@ -250,8 +250,6 @@ class PendantApp:
         return self.client.query("objects")
 
     def model(self, oid: str):
-        from .review import model_from_json
-
         if not _ID.match(oid or ""):
             raise NothingSelected("No object is chosen.")
         if oid not in self._models:
@@ -260,8 +258,6 @@ class PendantApp:
         return self._models[oid]
 
     def demo(self, demo_id: str) -> dict:
-        from .review import stored_scene
-
         if not demo_id:
             raise NothingSelected("No demonstration is selected. Choose one in the list first.")
         if not _ID.match(demo_id):
@@ -275,8 +271,6 @@ class PendantApp:
         return base64.b64decode(r["png_base64"])
 
     def job(self, job_id: str) -> dict:
-        from .review import grasp_scene
-
         if not _ID.match(job_id or ""):
             raise BadRequest("that is not a job id")
         st = self.client.query(f"jobs/{job_id}")
@@ -284,8 +278,6 @@ class PendantApp:
         res = st.get("result") or {}
         g = res.get("grasp")
         if g:
-            import numpy as np
-
             g2o = np.asarray(g["gripper2object"], float).reshape(4, 4)
             out["grasp"] = grasp_scene(self.gripper, g2o, float(g["width"]),
                                        f"executed grasp: width {1e3 * g['width']:.1f} mm, "
@@ -305,10 +297,24 @@ class PendantApp:
         return {"draft": draft, "object": preview.object, "scene": preview.scene,
                 "request": preview.request, **extra}
 
-    def preview_hand(self, body: dict) -> dict:
-        """Capture the demonstrating hand from the camera and review the grasp core's reading."""
-        from .review import hand_preview
+    def _planned(self, request: dict) -> dict:
+        """The cell's own plan of a demonstration (``cell/<id>/preview``: its plan and escape
+        stages where it finds the part now) as the 3-D view's grasp; the refusal's reason when
+        it plans none."""
+        try:
+            r = self.client.preview(request, timeout=self.settings.teach_timeout_s)
+        except RemoteError as e:
+            return {"segments": [], "label": "no grasp planned", "error": e.code, "message": e.message}
+        g = r["grasp"]
+        g2o = np.asarray(g["gripper2object"], float).reshape(4, 4)
+        return grasp_scene(self.gripper, g2o, float(g["width"]),
+                           f"planned grasp (LfD-ISF, collision-free {g.get('collision_free')}): opening "
+                           f"{g['width'] * 1e3:.0f} mm, fit error {g.get('E_total_mm', float('nan')):.1f} mm",
+                           E_total_mm=float(g.get("E_total_mm", float("nan"))), object2base=r["object2base"])
 
+    def preview_hand(self, body: dict) -> dict:
+        """Capture the demonstrating hand from the camera, review the grasp core's reading and
+        the cell's own plan of it."""
         oid = body.get("object")
         if not oid:
             raise NothingSelected("No object is chosen.")
@@ -316,13 +322,13 @@ class PendantApp:
         cap = self.client.query("camera/hand", {"object": oid, "grasp": grasp},
                                 timeout=self.settings.teach_timeout_s)
         _, obj = self.model(oid)
-        p = hand_preview(obj, cap, self.gripper, self.planner)
+        p = hand_preview(obj, cap, self.gripper)
+        p.scene["grasp"] = self._planned(p.request)
         return self._reply(self._keep_draft(p), p, hand_px=cap["landmarks_px"])
 
     def preview_contact(self, body: dict) -> dict:
-        """Review a contact region + approach marked on the model (nothing stored)."""
-        from .review import contact_preview, surface_normal
-
+        """Review a contact region + approach marked on the model and the cell's own plan of it
+        (nothing stored)."""
         oid = body.get("object")
         if not oid:
             raise NothingSelected("No object is chosen.")
@@ -342,7 +348,8 @@ class PendantApp:
         elif approach is None:
             raise NothingSelected("No approach is chosen.")
         p = contact_preview(obj, center, body.get("radius", self.settings.teach.default_radius), approach,
-                            self.settings.teach, self.gripper, self.planner)
+                            self.settings.teach)
+        p.scene["grasp"] = self._planned(p.request)
         return self._reply(self._keep_draft(p), p)
 
     def accept(self, body: dict, operator: str | None = None) -> dict:
@@ -418,8 +425,6 @@ class PendantApp:
         control's ``start`` (taking control disarms auto-start); with auto-start armed nothing
         is sent. A job already started answers ``invalid_state``; any other refusal (``not_in_control``) cancels the
         submitted job so it is not left queued, and is shown to the operator."""
-        from cell.service.errors import RemoteError
-
         if self.client.health().get("auto_start_armed"):
             return  # the point of control armed auto-start: the queued job runs by itself
         try:
@@ -464,8 +469,6 @@ class PendantApp:
 
 
 def _error_body(e: Exception) -> tuple[int, dict]:
-    from cell.service.errors import RemoteError, ServiceUnavailable
-
     if isinstance(e, CellError):
         code = e.code
         detail = e.detail if isinstance(e.detail, dict) else {}
@@ -512,194 +515,3 @@ def check_bind(host: str, settings: PendantSettings, insecure: bool) -> None:
                            f"on loopback only, not on {host!r}, unless started with --insecure")
     log.warning("INSECURE: the pendant listens on %s with its login turned off: anyone who reaches "
                 "this address can move the robot", host)
-
-
-def _listen_socket(host: str, port: int, settings: PendantSettings) -> socket.socket:
-    """The server's listening socket, bound here so a busy port fails in ``start``. Accepted
-    connections inherit TCP_USER_TIMEOUT: an event stream whose peer stops acknowledging (a
-    cable pulled, a tablet out of reach) is closed within ``stream_user_timeout_s`` of the next
-    keep-alive write, so the heartbeat stops, instead of after TCP's own ~15 min."""
-    fam, kind, proto, _, addr = socket.getaddrinfo(host.strip("[]"), port, type=socket.SOCK_STREAM,
-                                                   flags=socket.AI_PASSIVE)[0]
-    sock = socket.socket(fam, kind, proto)
-    try:
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        if hasattr(socket, "TCP_USER_TIMEOUT"):
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_USER_TIMEOUT,
-                            int(1000 * settings.stream_user_timeout_s))
-        sock.bind(addr)
-        sock.listen(128)
-        sock.setblocking(False)
-    except BaseException:
-        sock.close()
-        raise
-    return sock
-
-
-class PendantServer:
-    """Starlette app (``web.py``) on uvicorn + :class:`PendantApp`, on its own thread.
-
-    Parameters
-    ----------
-    connect : str
-        Zenoh endpoint of the service or its router.
-    cell_id : str
-    port : int
-        TCP port; 0 picks a free one (see :attr:`url`).
-    host : str, optional
-        Bind address (default ``pendant.yaml`` ``host``, loopback).
-    user, password : str, optional
-        Zenoh principal (``pendant``) when the service runs with auth.
-    settings : PendantSettings, optional
-        Default ``config/pendant.yaml``.
-    insecure : bool
-        Allow a non-loopback ``host`` with the login off (``cell serve --insecure``).
-
-    Raises
-    ------
-    InsecureBind
-        A non-loopback ``host`` with ``login.enabled`` false and not ``insecure``.
-    """
-
-    def __init__(self, connect: str, cell_id: str = "cell1", port: int = 8080, host: str | None = None,
-                 user: str | None = None, password: str | None = None,
-                 settings: PendantSettings | None = None, insecure: bool = False):
-        self.settings = settings or load_pendant_config()
-        self.connect = connect
-        self.cell_id = cell_id
-        self.host = host or self.settings.host
-        check_bind(self.host, self.settings, insecure)
-        self.port = port
-        self.user, self.password = user, password
-        self.app: PendantApp | None = None
-        self.web = None
-        self._uv = None
-        self._sock: socket.socket | None = None
-        self._thread: threading.Thread | None = None
-
-    @property
-    def url(self) -> str:
-        host, port = self._sock.getsockname()[:2] if self._sock else (self.host, self.port)
-        return f"http://{f'[{host}]' if ':' in host else host}:{port}/"
-
-    def start(self, wait_alive_s: float = 5.0) -> "PendantServer":
-        import uvicorn
-
-        from cell.service.client import CellClient
-
-        from .web import build_web
-
-        client = CellClient(self.connect, self.cell_id, self.user, self.password,
-                            timeout=self.settings.zenoh_timeout_s, retry_s=wait_alive_s)
-        try:
-            client.wait_alive(wait_alive_s)
-            self.app = PendantApp(client, self.settings)
-            self._sock = _listen_socket(self.host, self.port, self.settings)
-            self.web = build_web(self.app, self.settings)
-            cfg = uvicorn.Config(self.web.asgi, lifespan="off", loop="asyncio", http="h11", ws="none",
-                                 log_config=None, log_level="warning", access_log=False,
-                                 proxy_headers=False, server_header=False,
-                                 limit_concurrency=self.settings.max_connections,
-                                 timeout_graceful_shutdown=1)
-            self._uv = uvicorn.Server(cfg)
-            self._thread = threading.Thread(target=self._uv.run, kwargs={"sockets": [self._sock]},
-                                            name="cell-pendant-http", daemon=True)
-            self._thread.start()
-            deadline = time.monotonic() + wait_alive_s
-            while not self._uv.started:
-                if not self._thread.is_alive() or time.monotonic() > deadline:
-                    raise OSError("the pendant's HTTP server did not start")
-                time.sleep(0.01)
-            self.app.subscribe()
-        except BaseException:
-            self._stop_http()
-            if self.app is not None:
-                self.app.close()
-            else:
-                client.close()
-            raise
-        return self
-
-    def _stop_http(self) -> None:
-        if self._uv is not None:
-            self._uv.should_exit = True
-        if self._thread is not None:
-            self._thread.join(3.0)
-            if self._thread.is_alive() and self._uv is not None:
-                self._uv.force_exit = True
-                self._thread.join(2.0)
-        if self._sock is not None:
-            self._sock.close()
-
-    def close(self) -> None:
-        if self.app is not None:
-            self.app.stop_streams()  # the event streams end, so uvicorn's shutdown need not wait
-        self._stop_http()
-        if self.app is not None:
-            self.app.close()
-
-    def __enter__(self) -> "PendantServer":
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-
-def _client_endpoint(cfg, endpoint: str) -> str:
-    """Where the pendant's session connects: the service's own listener (peer mode, a wildcard
-    address turned into loopback) or the first router (client mode)."""
-    if cfg.bus.mode == "client" and cfg.bus.connect:
-        return cfg.bus.connect[0]
-    return re.sub(r"/(0\.0\.0\.0|\[::\]):", "/127.0.0.1:", endpoint)
-
-
-def start_for_service(cfg, endpoint: str, port: int | None = None,
-                      out: Callable[[str], None] = print, insecure: bool = False) -> PendantServer | None:
-    """Start the pendant next to a running service (``cell serve``); ``None`` if disabled.
-
-    ``port`` overrides ``cfg.pendant.port``; 0 disables the pendant. With ``auth.enabled`` the
-    pendant needs its own principal: ``CELL_PENDANT_USER`` (default ``pendant``) and the file
-    named by ``CELL_PENDANT_PASSWORD_FILE``. Operators log in with the entries of
-    ``pendant.yaml`` ``login.users_file`` (``cell pendant-user add NAME``).
-
-    Raises
-    ------
-    InsecureBind
-        The pendant's host is not loopback, its login is off and ``insecure`` is not given.
-    """
-    import os
-
-    port = cfg.pendant.port if port is None else int(port)
-    if port == 0:
-        return None
-    settings = load_pendant_config()
-    check_bind(settings.host, settings, insecure)  # a named error, before anything is opened
-    user = password = None
-    if cfg.auth.enabled:
-        pw_file = os.environ.get("CELL_PENDANT_PASSWORD_FILE")
-        if not pw_file:
-            out("pendant: not started: auth is on and CELL_PENDANT_PASSWORD_FILE is not set")
-            return None
-        user = os.environ.get("CELL_PENDANT_USER", "pendant")
-        password = Path(pw_file).read_text(encoding="utf-8").strip()
-    try:
-        srv = PendantServer(_client_endpoint(cfg, endpoint), cfg.cell_id, port, user=user,
-                            password=password, settings=settings, insecure=insecure).start()
-    except (OSError, CellError) as e:  # a busy port must not take the service down with it
-        out(f"pendant: not started on port {port}: {e}")
-        return None
-    out(f"pendant: {srv.url} (Zenoh client of {srv.connect})")
-    if settings.login.enabled:
-        from .users import read_users
-
-        try:
-            n = len(read_users(settings.login.users_file))
-        except CellError as e:
-            out(f"pendant: {e.message}")
-            n = 0
-        if n == 0:
-            out(f"pendant: no operator can log in yet: add one with `cell pendant-user add NAME` "
-                f"(file {settings.login.users_file})")
-    else:
-        out("pendant: login is OFF (pendant.yaml login.enabled: false)")
-    return srv

@@ -1,6 +1,6 @@
 """A pick planned by the service's own code and executed in the physics cell.
 
-:class:`ServicePlanner` is :class:`cell.service.pipeline.PipelineCell` (the stages the cell
+:class:`ServicePlanner` is :class:`cell.pipeline.pipeline.PipelineCell` (the stages the cell
 runs for a job: ``plan`` = LfD-ISF, ``escape`` = the Fig. 1 collision loop with force closure,
 ``trajectory`` = ``plan_grasp_motion`` + ``check_trajectory``) without a camera: the localised
 pose is handed in (the true placement with noise, or a localiser's answer). It only adds a way
@@ -37,7 +37,7 @@ class _Home:
 
 
 def _ctx():
-    from cell.service.stages import StageContext
+    from cell.pipeline.stages import StageContext
 
     return StageContext("bench", lambda f, m: None)
 
@@ -55,8 +55,9 @@ class ServicePlanner:
     """
 
     def __init__(self, model, table_z: float, q_home):
+        from cell.config import CONFIG_DIR
+        from cell.pipeline.pipeline import PipelineCell, load_stage_parts
         from cell.service.config import load_cell_config
-        from cell.service.pipeline import PipelineCell
 
         ccfg = load_cell_config()
 
@@ -67,7 +68,7 @@ class ServicePlanner:
 
         nominal = make_transform(np.eye(3), [0.0, 0.0, table_z])
         self.cell = _Cell(None, _Home(q_home), [model], np.eye(4), table_z, {model.name: nominal},
-                          ccfg.sim.dt, ccfg.localise, ccfg.grasp)
+                          ccfg.sim.dt, ccfg.localise, ccfg.grasp, load_stage_parts(CONFIG_DIR))
         self.model = model
         self.gripper = self.cell.gripper
         # (PickSimulator, PathCheckConfig): plan the trajectory with the arm-path check
@@ -90,9 +91,9 @@ class ServicePlanner:
         return traj
 
     def localisation(self, object2base: np.ndarray):
-        from cell.service.stages import Localisation
+        from cell.pipeline.stages import Localisation
 
-        return Localisation(self.model.name, np.asarray(object2base, float), 0.0, 0, self.model)
+        return Localisation.in_base(self.model.name, np.asarray(object2base, float), 0.0, 0, self.model)
 
     def plan(self, object2base: np.ndarray, skill_record: dict):
         """plan -> escape -> trajectory as the service runs them. Returns (Grasp, trajectory)."""
@@ -170,8 +171,8 @@ class ServicePlanner:
         stage for a grasp planned outside ``PipelineCell.plan``."""
         from cell.collision.minkowski import Floor
         from cell.collision.planner import plan_collision_free
-        from cell.service.errors import GraspNotForceClosure
-        from cell.service.stages import Grasp
+        from cell.pipeline.errors import GraspNotForceClosure
+        from cell.pipeline.stages import Grasp
 
         c = self.cell
         loc = self.localisation(object2base)
@@ -247,8 +248,8 @@ class ServicePlanner:
         from cell.collision.minkowski import Floor
         from cell.collision.planner import plan_collision_free
         from cell.grasp.isf import plan_isf
-        from cell.service.errors import GraspNotForceClosure
-        from cell.service.stages import Grasp
+        from cell.pipeline.errors import GraspNotForceClosure
+        from cell.pipeline.stages import Grasp
 
         ctx = _ctx()
         loc = self.localisation(object2base)

@@ -21,10 +21,12 @@ import traceback
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable
 
+import zenoh
+
 from cell.errors import CellError
 
 from .auth import ANONYMOUS, RequestGuard
-from .errors import InvalidKey, UnknownCommand
+from .errors import Busy, InvalidKey, UnknownCommand
 from .executor import JobExecutor
 from .schemas import Schemas, default_schemas, parse_json
 from .statemachine import COMMANDS
@@ -32,6 +34,9 @@ from .statemachine import COMMANDS
 log = logging.getLogger("cell.service")
 
 _ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+# Keys whose answer takes seconds (the planner runs): answered on the API's planning lane, one
+# at a time with at most one waiting (else ``busy``), so they never take the pool's threads.
+SLOW_KEYS = ("preview",)
 
 
 class Outbox:
@@ -48,8 +53,6 @@ class Outbox:
         self._q.put((suffix, payload))
 
     def _run(self) -> None:
-        import zenoh
-
         while True:
             item = self._q.get()
             if item is None:
@@ -137,6 +140,8 @@ class ApiHandler:
             return self.ex.pendant_heartbeat(principal)
         if suffix == "teach":
             return self.ex.teach(self._body(payload, "teach_request"), principal=principal)
+        if suffix == "preview":
+            return self.ex.preview(self._body(payload, "preview_request"))
         if suffix == "demos":
             self._body(payload, "command_request", {})
             return self.ex.store.list_demos()
@@ -195,10 +200,10 @@ class ZenohApi:
         # and everything else is answered by a small pool.
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="cell-api")
         self._stop_lane = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cell-api-stop")
+        self._planning_lane = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cell-api-planning")
+        self._planning_slots = threading.BoundedSemaphore(2)  # one answered, one waiting
 
     def open(self) -> None:
-        import zenoh
-
         self._queryable = self.session.declare_queryable(f"{self.prefix}/**", self._on_query,
                                                          complete=True)
         self._token = self.session.liveliness().declare_token(f"{self.prefix}/alive")
@@ -240,15 +245,31 @@ class ZenohApi:
             except Exception:
                 log.error("halt on %s failed: %s", key, traceback.format_exc(limit=3))
         # stop and abort (malformed ones too: answered by name) never queue behind other queries
-        lane = self._stop_lane if suffix in ("cmd/stop", "cmd/abort") else self._pool
+        serve = self._serve
+        if suffix in ("cmd/stop", "cmd/abort"):
+            lane = self._stop_lane
+        elif suffix in SLOW_KEYS:
+            if not self._planning_slots.acquire(blocking=False):
+                self._answer(query, key, False, Busy("a preview is already being planned: retry when it "
+                                                     "has been answered").to_dict())
+                return
+            lane, serve = self._planning_lane, self._serve_slow
+        else:
+            lane = self._pool
         try:
-            lane.submit(self._serve, query, key, suffix, payload, caller.principal)
+            lane.submit(serve, query, key, suffix, payload, caller.principal)
         except RuntimeError:  # shutting down: answer here rather than leave the querier waiting
             self._answer(query, key, False, {"error": "service_unavailable", "message": "the service is closing"})
 
     def _serve(self, query, key: str, suffix: str, payload: bytes | None, principal: str) -> None:
         ok, body = self.handler.handle(suffix, payload, principal)
         self._answer(query, key, ok, body)
+
+    def _serve_slow(self, query, key: str, suffix: str, payload: bytes | None, principal: str) -> None:
+        try:
+            self._serve(query, key, suffix, payload, principal)
+        finally:
+            self._planning_slots.release()
 
     def _answer(self, query, key: str, ok: bool, body) -> None:
         with query:  # always dropped, even if replying fails: the querier never waits it out
@@ -264,6 +285,7 @@ class ZenohApi:
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=False)
         self._stop_lane.shutdown(wait=True)
+        self._planning_lane.shutdown(wait=True)
         for ent in (self._token, self._queryable):
             if ent is not None:
                 try:

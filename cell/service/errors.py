@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from cell.errors import CellError
 from cell.perception.errors import PoseNotConfirmed  # noqa: F401 (re-export: the localiser's error)
+# the stage errors the shell reports (cell/pipeline/errors.py), importable from here too
+from cell.pipeline.errors import GraspNotForceClosure, JobCancelled, StageFault, UnknownObject  # noqa: F401
 
 
 class ServiceError(CellError):
@@ -72,9 +74,6 @@ class UnknownJob(ServiceError):
     code = "unknown_job"
 
 
-class UnknownObject(ServiceError):
-    code = "unknown_object"
-
 
 class JobConflict(ServiceError):
     """A client job id re-used with a different request (submission is idempotent per id)."""
@@ -104,25 +103,6 @@ class RemoteError(ServiceError):
     def __init__(self, code: str, message: str, **detail):
         super().__init__(message, **detail)
         self.code = code
-
-
-class JobCancelled(ServiceError):
-    """Raised inside a stage when its job is cancelled, stopped or aborted (internal)."""
-
-    code = "job_cancelled"
-
-
-class StageFault(ServiceError):
-    """Equipment failure during a stage (robot driver, camera): the cell goes to ``fault``."""
-
-    code = "stage_fault"
-
-
-class GraspNotForceClosure(CellError):
-    """The planned, collision-free grasp fails the collision area's force-closure test
-    (``grasp.require_force_closure``): the job fails, the cell stays idle."""
-
-    code = "grasp_not_force_closure"
 
 
 class NotInControl(CommandRefused):

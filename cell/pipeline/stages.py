@@ -1,8 +1,10 @@
-"""The narrow interface between the job executor and the cell's stages.
+"""The narrow interface between the job executor and the cell's stages, and the one list of them.
 
-The executor knows only :class:`CellStages`: teach, localise, plan, escape, trajectory, execute,
-post_rotate, each given a :class:`StageContext` to report progress and to learn that its job was
-cancelled or aborted. The simulated cell (:mod:`cell.service.simcell`) implements it with the
+:data:`STAGES` is the pipeline, in order; the state machine's job states and transitions, the
+executor's stage dispatch and progress shares, the store, the payload schemas and the pendant
+(its page gets the list from the pendant server) all read it. The executor knows only
+:class:`CellStages`: teach, localise, plan, escape, trajectory, execute, post_rotate, each given a :class:`StageContext` to report progress and to learn that its job was
+cancelled or aborted. The simulated cell (:mod:`cell.pipeline.sim`) implements it with the
 real pipeline (perception, grasp core, collision loop, motion, drivers) on simulated hardware;
 a hardware cell implements the same methods, so the executor and the API never change.
 """
@@ -10,38 +12,63 @@ a hardware cell implements the same methods, so the executor and the API never c
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Protocol
+from typing import Callable, NamedTuple, Protocol
 
 import numpy as np
+
+from cell.grasp.isf import GraspResult
+from cell.grasp.skill import Skill
+from drivers.robot.types import JointTrajectory
+from cell.perception.localise import Localisation  # the one pose result (re-exported here)
 
 from .errors import JobCancelled
 
 
-@dataclass
-class Localisation:
-    """Where the object is. ``object2base`` (4, 4) [m]; ``model`` is stage-private.
+@dataclass(frozen=True)
+class Stage:
+    """One stage of the pipeline.
 
-    ``fitness`` / ``fit_rmse`` [m] / ``n_points`` describe the accepted registration, ``method``
-    how it was found (e.g. "fast" ICP from the expected pose or "global" registration).
+    ``weight`` is its share of a job's 0-100 % progress (renormalised over the stages a job
+    runs); ``moves``: the stage streams to the robot; ``label``: what the operator reads while it
+    runs.
     """
 
-    object_id: str
-    object2base: np.ndarray
-    fit_rmse: float
-    n_points: int
-    model: Any = None
-    camera2base: np.ndarray | None = None
-    fitness: float = float("nan")
-    method: str = ""
-    detail: dict = field(default_factory=dict)
+    name: str
+    weight: float
+    moves: bool
+    label: str
 
-    def info(self) -> dict:
-        """The job result's ``stages.localise`` record."""
-        out = {"fit_rmse": self.fit_rmse, "n_points": self.n_points}
-        if self.method:
-            out.update(method=self.method, fitness=self.fitness, **self.detail)
-        return out
+
+# The pipeline, in order. A job that names a stored demo starts at localise; a job with an inline
+# demonstration, or a teach request, starts at teach.
+STAGES: tuple[Stage, ...] = (
+    Stage("teach", 5.0, False, "teaching"),
+    Stage("localise", 15.0, False, "localising the object"),
+    Stage("plan", 15.0, False, "planning"),
+    Stage("escape", 10.0, False, "checking collisions"),
+    Stage("trajectory", 4.5, False, "planning the robot's motion"),
+    Stage("execute", 40.5, True, "moving the robot"),
+    Stage("post_rotate", 10.0, True, "turning the part"),
+)
+STAGE_NAMES: tuple[str, ...] = tuple(s.name for s in STAGES)
+JOB_PIPELINE: tuple[str, ...] = STAGE_NAMES[1:]  # a job's stages after an (inline) teach
+MOTION_STAGES: tuple[str, ...] = tuple(s.name for s in STAGES if s.moves)
+STAGE_BY_NAME: dict[str, Stage] = {s.name: s for s in STAGES}
+
+
+def stages_json() -> list[dict]:
+    """The stage list as the pendant's page receives it (``/api/config`` ``stages``)."""
+    return [{"name": s.name, "label": s.label, "moves": s.moves} for s in STAGES]
+
+
+class GraspCore(NamedTuple):
+    """What plan hands escape with a grasp: the grasp core's result and the skill it fitted
+    (``skill`` None for a grasp not planned from a demonstration)."""
+
+    result: GraspResult
+    skill: Skill | None
 
 
 @dataclass
@@ -57,7 +84,7 @@ class Grasp:
     score: float
     escaped: bool = False
     extra: dict = field(default_factory=dict)
-    core: Any = field(default=None, repr=False)
+    core: GraspCore | None = field(default=None, repr=False)
 
     def to_json(self, object2base: np.ndarray) -> dict:
         return {"gripper2object": [float(x) for x in self.gripper2object.ravel()],
@@ -84,8 +111,6 @@ class JobControl:
     hooks: list = field(default_factory=list)  # fn(how), called on every request
 
     def request(self, how: str) -> None:
-        import time
-
         if self.how is None or how == "abort":
             self.how = how
             self.requested_at = time.perf_counter()
@@ -185,13 +210,18 @@ class CellStages(Protocol):
 
     def escape(self, loc: Localisation, grasp: Grasp, ctx: StageContext) -> Grasp: ...
 
-    def trajectory(self, loc: Localisation, grasp: Grasp, ctx: StageContext) -> Any:
-        """A :class:`drivers.robot.types.JointTrajectory` for approach, grasp, lift."""
+    def trajectory(self, loc: Localisation, grasp: Grasp, ctx: StageContext) -> JointTrajectory:
+        """Approach, grasp, lift (and the post-rotation), checked, not yet streamed."""
 
-    def execute(self, traj: Any, ctx: StageContext) -> dict:
+    def execute(self, traj: JointTrajectory, ctx: StageContext) -> dict:
         """Stream ``traj`` to the robot; honour ``ctx.abort_event`` every cycle."""
 
     def post_rotate(self, loc: Localisation, grasp: Grasp, ctx: StageContext) -> dict: ...
+
+    def preview(self, ctx: StageContext, *, demo: dict | None = None, skill: dict | None = None,
+                object2base: np.ndarray | None = None) -> dict:
+        """What a job would plan (plan and escape) for ``demo`` or a stored ``skill`` record at
+        ``object2base`` (or where the part is found now), nothing moved or stored."""
 
     def stop_motion(self, how: str) -> None:
         """Halt the arm now, whatever runs: ``"abort"`` (category 1: the driver's abort) or a
