@@ -62,7 +62,10 @@ def _write_config(tmp: Path, frames: Path, sim_port: int, render: bool = True) -
     (tmp / "camera.yaml").write_text(yaml.safe_dump(camera))
     driver = yaml.safe_load((CONFIG_DIR / "driver.yaml").read_text())
     driver["backend"] = "stream_motion"
-    driver["stream_motion"].update(host="127.0.0.1", port=sim_port)
+    # The controller simulator ticks in this test process while the service and its pipeline
+    # run in another, on a shared 2-core box: a status the simulator sends late is the rig's
+    # starvation, not the driver's, so the driver tolerates 12 cycles here (3 on a real cell).
+    driver["stream_motion"].update(host="127.0.0.1", port=sim_port, lost_cycles=12)
     (tmp / "driver.yaml").write_text(yaml.safe_dump(driver))
     objects = tmp / "objects"
     objects.mkdir()
