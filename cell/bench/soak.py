@@ -42,7 +42,7 @@ REST = ("idle", "stopped", "aborted", "fault", "held")
 def add_arguments(p) -> None:
     p.add_argument("--config", default="cell.yaml", help="service config")
     p.add_argument("--jobs", type=int, default=500, help="jobs to run")
-    p.add_argument("--clock-scale", type=float, default=8.0,
+    p.add_argument("--clock-scale", type=float, default=16.0,
                    help="sim controller s per wall s (the fast clock; 1 = real time)")
     p.add_argument("--interrupt", type=float, default=0.3,
                    help="fraction of jobs that get a random stop/abort/hold/reset")
@@ -191,6 +191,9 @@ class Soak:
                 if st.get("status") == "queued" and (cell.get("held") or cell.get("state") in
                                                      ("stopped", "aborted", "fault", "held")):
                     self.to_idle()  # a stop/hold before the job started leaves it queued
+                elif st.get("status") == "running" and cell.get("state") == "held":
+                    # a hold paused the job at a stage boundary: the operator resumes it
+                    self.query("unhold", self.c.command, "unhold")
                 continue
             if r.get("job") == job:
                 self.status[r["status"]] = self.status.get(r["status"], 0) + 1
@@ -270,8 +273,9 @@ def run(args) -> int:
                     if (i + 1) % 50 == 0:
                         st = soak.state()
                         print(f"  {i + 1}/{args.jobs} jobs, {time.perf_counter() - t_start:.0f} s, "
-                              f"RSS {rss_mb():.0f} MB, state {st.get('state')}, {soak.status}",
-                              flush=True)
+                              f"RSS {rss_mb():.0f} MB, state {st.get('state')}, {soak.status}"
+                              + (f", detail {st.get('detail')}, refused {soak.refused}"
+                                 if st.get("state") == "fault" else ""), flush=True)
                 soak.to_idle()
                 import gc
 
