@@ -7,20 +7,20 @@ import json
 import time
 
 import numpy as np
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 def run_demo(png: str) -> int:
     from .builtin import builtin_demo_landmarks, make_mug_mesh
-    from .config import load_dataclass
-    from .grasp.isf import approach_error_deg, load_planner_config, plan_lfd
+    from .grasp.isf import approach_error_deg, plan_lfd
     from .grasp.render import render_grasp
     from .grasp.skill import skill_from_hand
-    from .model import load_gripper
-    from .model.object import ObjectModel, ObjectSamplingConfig
+    from .model.object import ObjectModel
 
-    cfg = load_planner_config()
-    gripper = load_gripper()
-    obj = ObjectModel.from_trimesh(make_mug_mesh(), "builtin_mug", load_dataclass(ObjectSamplingConfig, "planner.yaml", "object_sampling"))
+    cfg = load_all(CELL_YAML).planner
+    gripper = load_all(CELL_YAML).gripper
+    obj = ObjectModel.from_trimesh(make_mug_mesh(), "builtin_mug", load_all(CELL_YAML).planner.object_sampling)
     landmarks, hand, _ = builtin_demo_landmarks()
     t0 = time.perf_counter()
     skill = skill_from_hand(obj, landmarks, hand, gripper.d1, gripper.d2)

@@ -17,20 +17,21 @@ realsense:
   timeout_s: 5.0        # no frame within this -> camera_error (live) / end of recording [s]
   sync_tolerance_s: 0.010  # depth and colour stamps closer than this form one frame [s]
 files:
-  directory: ../shared/data/depth/d435   # relative to the repository root
+  directory: ../../shared/data/depth/d435   # relative to this file, like every config path
   depth_pattern: "depth_*.npy"
   color_pattern: "color_*.png"
   intrinsics: intrinsics.json
   loop: false           # true: start over after the last frame
 sim:
   # The D435 colour intrinsics of ../shared/data/depth/d435 (depth aligned to colour).
-  width: 1280
-  height: 720
-  fx: 927.17
-  fy: 927.37
-  cx: 651.32
-  cy: 349.62
-  depth_scale: 1000.0   # 1 mm quantisation, the D435 default depth unit
+  intrinsics:
+    width: 1280
+    height: 720
+    fx: 927.17
+    fy: 927.37
+    cx: 651.32
+    cy: 349.62
+    depth_scale: 1000.0   # 1 mm quantisation, the D435 default depth unit
   table_size_m: 1.2     # side of the rendered square table [m]
   noise:
     baseline_m: 0.050       # D435 stereo baseline

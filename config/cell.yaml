@@ -1,12 +1,31 @@
-# The cell service (area: service; loaded by cell.service.config.load_cell_config).
+# The cell service and the list of its other config files (loaded by cell.configs.load_all).
 # Keys are checked: an unknown key is an error. Units: m, rad, s.
+# Relative paths in any config file resolve against the directory of the file that names them.
+# Each fact has one key in one file; where a subsystem needs another file's fact, the loader
+# (cell.configs.load_all) passes it in: the control cycle is driver.yaml's cycle_s.
 cell_id: cell1                  # every key of the API lives under cell/<cell_id>/
+files:                          # the other files of this cell's configuration (cell.configs.load_all)
+  gripper: gripper.yaml
+  planner: planner.yaml
+  robot: robot.yaml
+  motion: motion.yaml
+  collision: collision.yaml
+  driver: driver.yaml           # robot driver: backend (stream_motion | rmi | sim), host/port, the control cycle
+  camera: camera.yaml           # camera backend, its settings, camera2base (sim: its `sim` section, camera to table frame)
+  perception: perception.yaml
+  physics: physics.yaml
+  pendant: pendant.yaml
+  clutter: clutter.yaml
+  splits: splits.yaml
+workspace:                      # the table and the part on it, for the sim and the hardware cell alike
+  table_z: -0.33                # table top in the robot base frame [m] (base = J2 height, 0.330 above base_link)
+  part_pose: [0.42, 0.0, 0.0]   # nominal part placement: x, y [m] (base frame), yaw [rad]; the sim feeder's, and where ICP starts
 bus:
   mode: peer                    # peer: the service listens itself; client: connect to a zenohd router
   listen: tcp/127.0.0.1:7447    # `cell serve --listen ENDPOINT` overrides
   connect: []                   # routers to connect to (client mode), e.g. [tcp/zenohd:7447]
   multicast_scouting: false     # no multicast on a cell network: endpoints are configured
-db: out/cell.db                 # SQLite (WAL) for demos, jobs and events; relative to the cwd
+db: ../out/cell.db              # SQLite (WAL) for demos, jobs and events
 pendant:
   port: 8080                    # reserved for the pendant web UI (later)
 auth:
@@ -38,21 +57,13 @@ store:                          # SQLite store of `db`
 sim:                            # the built-in simulated cell (cell run-sim, cell serve --sim)
   object: builtin_mug           # procedural part of cell/builtin.py on the table: builtin_mug | builtin_box
   seed: 0                       # part placements and camera noise
-  table_z: -0.33                # table top in the robot base frame [m] (base = J2 height, 0.330 above base_link)
-  part_pose: [0.42, 0.0, 0.0]   # feeder's nominal part placement: x, y [m] (base frame), yaw [rad]
-  part_jitter: [0.01, 0.01, 0.1]  # each new part lands within +-x, +-y [m], +-yaw [rad] of it (uniform)
-  camera: camera.yaml           # sim RGB-D camera: its `sim` section and camera2base (= camera to table frame)
-  dt: 0.008                     # controller cycle [s] (J519 at 125 Hz)
+  part_jitter: [0.01, 0.01, 0.1]  # each new part lands within +-x, +-y [m], +-yaw [rad] of workspace.part_pose (uniform)
   time_scale: 1.0               # 1 = the sim controller runs in real time; <1 = as fast as the CPU allows (tests)
   robot: sim                    # execute-stage driver: sim (in-process J519 controller) | stream_motion (UDP J519 simulator)
   lost_cycles: 25               # in-process sim controller shares the GIL: cycles without status before "lost" (hardware: driver.yaml)
 hardware:                       # the hardware cell (cell serve without --sim)
-  camera: camera.yaml           # camera backend (realsense | files), its settings, camera2base = camera -> robot base
-  driver: driver.yaml           # robot driver: backend (stream_motion | rmi | sim), host/port, cycle
-  objects_dir: data/objects     # folder of part meshes (.ply/.obj/.stl, metres, standing on z = 0); relative to the repo root
+  objects_dir: ../data/objects  # folder of part meshes (.ply/.obj/.stl, metres, standing on z = 0)
   objects: []                   # object ids (= mesh file stems) to load; empty = every mesh in the folder
-  table_z: -0.33                # table top in the robot base frame [m]
-  part_pose: [0.42, 0.0, 0.0]   # nominal part placement: x, y [m] (base frame), yaw [rad]; ICP starts here
 localise:                       # re-localising the known part: ICP from the expected pose, global registration fallback
   enabled: true                 # false: always FPFH+RANSAC+ICP (config/perception.yaml)
   crop_margin_m: 0.02           # crop = bounding sphere of the part at the guess + this [m]

@@ -8,7 +8,7 @@ decomposition:
   coverage_samples: 40000  # Monte-Carlo samples for the coverage / protrusion report
   min_coverage: 0.95       # below this, surface-centred spheres (radius = protrusion) fill walls thinner than the grid
   seed: 0
-  cache_dir: .cache/spheres  # relative to the repository root unless absolute; "" disables the cache
+  cache_dir: ../.cache/spheres  # "" disables the cache
 escape:
   grid_step: 0.001         # Eq. 12 grid spacing [m]
   grid_radius: 0.040       # lattice radius searched at grid_step; beyond it the step doubles [m]

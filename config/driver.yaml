@@ -1,7 +1,9 @@
 # Robot driver (area: robot motion; loaded by drivers.robot.config.load_driver_config).
 # Units: deg / deg/s / deg/s^2 / deg/s^3 on the FANUC side (wire), rad inside the cell.
 backend: sim              # sim | stream_motion | rmi
-cycle_ms: 8.0             # controller cycle: 8 (125 Hz) or 4 (250 Hz)
+cycle_s: 0.008            # THE control cycle [s]: 0.008 (125 Hz) or 0.004 (250 Hz); the loader passes it to
+                          # motion planning (motion.dt), the sim cell (cell.yaml sim.dt) and the J519 simulator
+j23_factor: 1.0           # FANUC J3 = URDF J3 - factor * J2 on the wire (stream, sim and RMI: RMI adds J2 to J3 on read)
 start_tolerance_rad: 1.0e-3   # trajectory sample 0 vs current joints
 standstill_tolerance_deg: 0.01  # "target reached" on the wire
 standstill_cycles: 3      # consecutive not-in-motion statuses at the target
@@ -20,7 +22,6 @@ stream_motion:
   host: 127.0.0.1
   port: 60015
   version: 1
-  j23_factor: 1.0         # FANUC J3 = URDF J3 - factor * J2 on the wire
   lost_cycles: 3          # no status for this many cycles -> controller_lost
   connect_timeout_s: 1.0
   limit_timeout_s: 0.2    # per limit request
@@ -32,7 +33,6 @@ stream_motion:
                           # J519 simulator run with the same j519_sim.clock_scale (soak runs)
 
 sim:
-  j23_factor: 1.0
   realtime: false         # true: in-process controller ticks on the wall clock
   lost_cycles: 3
   clock_scale: 1.0        # with realtime: controller s per wall s (e.g. 8: an 8 ms cycle takes 1 ms)
@@ -40,7 +40,6 @@ sim:
 rmi:
   host: 127.0.0.1
   port: 16001
-  j23_factor: 1.0         # RMI joints: J3 += J2 on read (FD), same formula as the stream
   timeout_s: 2.0
   group_mask: 1
 
@@ -48,7 +47,6 @@ rmi:
 j519_sim:
   host: 127.0.0.1
   port: 60015
-  cycle_ms: 8.0
   late_cycles: 5          # MOTN-603 after this many consecutive cycles without a command
   seq_window: 10          # first command may answer any of the last N statuses ($PKT_STACK)
   first_position_tol_deg: 1.0   # MOTN-625 threshold

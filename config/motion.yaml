@@ -7,7 +7,6 @@
 # They are the hard limits check_trajectory enforces. Keep them at or below the Stream Motion
 # limit table the controller reports (J519 packet type 3, per axis, vel/acc/jerk); the driver
 # checks the wire side against that table separately.
-dt: 0.008                 # controller cycle [s]; 0.004 on 4 ms controllers
 speed_override: 0.5       # 0..1, time scaling: v x s, a x s^2, jerk x s^3 (same path, 1/s duration)
 home_joints: [0.0, 0.0, 0.0, 0.0, -1.5707963267948966, 0.0]  # flange z pointing down [rad]
 max_acceleration: [19.6, 16.6, 22.7, 24.0, 23.8, 43.6]    # [rad/s^2] J1..J6

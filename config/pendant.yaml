@@ -13,7 +13,7 @@ max_drafts: 16                # unaccepted teach previews kept per server (oldes
 heartbeat_interval_s: 0.5     # pendant/heartbeat to the service while a logged-in event stream is open
 login:
   enabled: true               # false: no login (loopback only, unless `cell serve --insecure`)
-  users_file: out/pendant-users   # `cell pendant-user add NAME` writes it; relative to the cwd
+  users_file: ../out/pendant-users   # `cell pendant-user add NAME` writes it
   session_max_age_s: 43200    # a login lasts at most this long (12 h); the server forgets all on restart
   cookie_name: pendant_session
   min_password_length: 8

@@ -53,7 +53,7 @@ localisation:
     agreement_points: 1500   # model points checked
 hands:
   tracker:
-    python: .venv-hands/bin/python   # made by tools/setup.sh: mediapipe==0.10.21 + numpy<2
+    python: ../.venv-hands/bin/python   # made by tools/setup.sh: mediapipe==0.10.21 + numpy<2
     # The settings of the reference landmarks in ../shared/data/hands:
     static_image_mode: true
     max_num_hands: 2

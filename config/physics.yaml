@@ -2,7 +2,7 @@
 # MuJoCo model of the LR Mate 200iD + the parallel gripper of gripper.yaml + the table + the part.
 # Units: m, kg, s, N, rad. Every physical parameter of the simulation lives here; see docs/physics.md.
 robot:
-  urdf: ../shared/data/robots/lrmate200id/lrmate200id.urdf   # relative to the repository root unless absolute
+  urdf: ../../shared/data/robots/lrmate200id/lrmate200id.urdf   # relative to this file, like every config path
   # The URDF has no inertial data: stated link masses [kg] (the arm is ~25 kg per the FANUC data
   # sheet; the split over the links is an estimate). Inertia from the convex hull of each collision
   # mesh at that mass. With gravity compensation and stiff servos the exact split barely matters.
@@ -67,7 +67,7 @@ part:
     052_extra_large_clamp: 0.202
     061_foam_brick: 0.028
 decomposition:
-  cache_dir: .cache/coacd      # relative to the repository root unless absolute
+  cache_dir: ../.cache/coacd
   convex_ratio: 0.95           # mesh volume / hull volume above this: one hull, no CoACD
   # Settings measured on 025_mug (16k faces): CoACD's defaults with a 16-hull merge took 480 s
   # and overfilled the cup (hull volume 2.1x the mesh's); these take ~60 s, 47 hulls, 1.4x.

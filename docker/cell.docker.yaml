@@ -1,72 +1,11 @@
-# cell.yaml for the container (docker/compose.yaml): same keys as config/cell.yaml.
-# The cell service (area: service; loaded by cell.service.config.load_cell_config).
-# Keys are checked: an unknown key is an error. Units: m, rad, s.
-cell_id: cell1                  # every key of the API lives under cell/<cell_id>/
+# cell.yaml for the container (docker/compose.yaml): config/cell.yaml with these keys replaced
+# (cell.config: `extends` merges mappings key by key). Paths resolve against the file naming them.
+extends: ../config/cell.yaml
 bus:
   mode: client                  # a client of the zenohd router (docker/compose.yaml)
-  listen: tcp/127.0.0.1:7447    # `cell serve --listen ENDPOINT` overrides
   connect: [tcp/zenohd:7447]
-  multicast_scouting: false     # no multicast on a cell network: endpoints are configured
-db: /data/cell.db                # SQLite (WAL) for demos, jobs and events; relative to the cwd
-pendant:
-  port: 8080                    # reserved for the pendant web UI (later)
+db: /data/cell.db               # the container's data volume
 auth:
-  enabled: true                 # true: Zenoh user/password authentication + access control
+  enabled: true                 # Zenoh user/password authentication + access control
   dictionary_file: /run/secrets/zenoh_credentials  # the router's dictionary: the service verifies request proofs with it
-  user: cell                    # the service's own principal when it connects to a router
   password_file: /run/secrets/cell_password  # the service's principal on the router
-  command_principals: [pendant, mes]   # may teach, submit/cancel jobs and send commands
-  read_principals: [viewer]            # may only read state, health, demos, jobs, events
-  pendant_principal: pendant    # the only user that may name an operator (-> pendant:<operator>) and send pendant/heartbeat
-  request_max_age_s: 30.0       # signed request proofs further than this from the service clock are refused [s]
-jobs:
-  auto_start: true              # after an explicit `start` the cell keeps taking queued jobs (never after a boot, stop, abort or fault)
-  max_queue: 100                # queued jobs beyond this are refused (queue_full)
-  max_payload_bytes: 1048576    # larger query payloads are refused (payload_too_large)
-  progress_min_interval_s: 0.1  # at most one progress message per job per interval (except stage changes)
-control:                        # one point of control (docs/safety.md)
-  initial_mode: remote          # local (pendant) | remote (MES); a new database only, then the persisted mode
-  initial_owner: anonymous      # in control on a new database ("" = nobody); anonymous = any client while auth is off, nobody with auth on
-  pendant_timeout_s: 2.0        # local mode: no pendant heartbeat for this long while the arm moves -> stop (pendant_lost)
-  monitor_period_s: 0.01        # monitor tick: settle stopping/aborting at rest, supervise workers, pendant watchdog
-  call_timeout_s: 2.0           # an API call waiting longer than this for the state machine answers `busy`
-  journal_batch: 256            # at most this many transitions/events/publications per SQLite transaction
-store:                          # SQLite store of `db`
-  busy_timeout_s: 2.0           # database locked longer than this = storage failure -> fault (storage_error)
-  event_retention_rows: 200000  # the events table keeps at most this many rows ...
-  event_retention_days: 90.0    # ... and none older than this [days]
-  retention_check_every: 500    # prune after every this many events
-sim:                            # the built-in simulated cell (cell run-sim, cell serve --sim)
-  object: builtin_mug           # procedural part of cell/builtin.py on the table: builtin_mug | builtin_box
-  seed: 0                       # part placements and camera noise
-  table_z: -0.33                # table top in the robot base frame [m] (base = J2 height, 0.330 above base_link)
-  part_pose: [0.42, 0.0, 0.0]   # feeder's nominal part placement: x, y [m] (base frame), yaw [rad]
-  part_jitter: [0.01, 0.01, 0.1]  # each new part lands within +-x, +-y [m], +-yaw [rad] of it (uniform)
-  camera: camera.yaml           # sim RGB-D camera: its `sim` section and camera2base (= camera to table frame)
-  dt: 0.008                     # controller cycle [s] (J519 at 125 Hz)
-  time_scale: 1.0               # 1 = the sim controller runs in real time; <1 = as fast as the CPU allows (tests)
-  robot: sim                    # execute-stage driver: sim (in-process J519 controller) | stream_motion (UDP J519 simulator)
-  lost_cycles: 25               # in-process sim controller shares the GIL: cycles without status before "lost" (hardware: driver.yaml)
-hardware:                       # the hardware cell (cell serve without --sim)
-  camera: camera.yaml           # camera backend (realsense | files), its settings, camera2base = camera -> robot base
-  driver: driver.yaml           # robot driver: backend (stream_motion | rmi | sim), host/port, cycle
-  objects_dir: data/objects     # folder of part meshes (.ply/.obj/.stl, metres, standing on z = 0); relative to the repo root
-  objects: []                   # object ids (= mesh file stems) to load; empty = every mesh in the folder
-  table_z: -0.33                # table top in the robot base frame [m]
-  part_pose: [0.42, 0.0, 0.0]   # nominal part placement: x, y [m] (base frame), yaw [rad]; ICP starts here
-localise:                       # re-localising the known part: ICP from the expected pose, global registration fallback
-  enabled: true                 # false: always FPFH+RANSAC+ICP (config/perception.yaml)
-  crop_margin_m: 0.02           # crop = bounding sphere of the part at the guess + this [m]
-  keep_above_m: 0.005           # points within this of the (calibrated) table plane are table [m]
-  centre_passes: 2              # centroid pre-alignments of the guess within the table plane
-  voxel_m: 0.004                # scene voxel for the ICP [m]
-  distances_m: [0.02, 0.008, 0.004]  # max correspondence distance per coarse-to-fine pass [m]
-  iterations: 10                # ICP iterations per pass
-  min_fitness: 0.97             # accept the fast path only above this share of crop points fitted ...
-  max_rmse_m: 0.0018            # ... with an inlier RMSE below this [m] ...
-  min_points: 150               # ... over at least this many crop points; else global registration
-  alone_share: 0.90             # clutter fallback: a crop this much the part's own (within alone_distance_m) ...
-  alone_distance_m: 0.006       # ... must pass the checks above, else pose_not_confirmed
-  fallback: global              # when the fast path fails: global (single-part FPFH+RANSAC+ICP) or clutter (issue 16, not yet safe: docs/perception.md)
-grasp:
-  require_force_closure: true   # a collision-free grasp without force closure fails the job

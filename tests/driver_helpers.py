@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from drivers.robot.config import load_driver_config, override
+from drivers.robot.config import override
 from drivers.robot.moves import plan_move
 from drivers.robot.stream_motion import StreamMotionDriver
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 # The simulator runs in the test process, so the GIL and a loaded 2-core CI box can delay its
@@ -19,7 +21,7 @@ def udp_config(sim, **changes):
     host, port = sim.address
     sm = {"host": host, "port": port, "lost_cycles": TOLERANT_CYCLES,
           **changes.pop("stream_motion", {})}
-    return override(load_driver_config(), backend="stream_motion", stream_motion=sm, **changes)
+    return override(load_all(CELL_YAML).driver, backend="stream_motion", stream_motion=sm, **changes)
 
 
 def udp_driver(sim, **changes) -> StreamMotionDriver:
@@ -36,5 +38,5 @@ def tolerant_sim_config(**changes):
     """The simulator config with MOTN-603 after TOLERANT_CYCLES (see above)."""
     import dataclasses
 
-    return dataclasses.replace(load_driver_config().j519_sim, late_cycles=TOLERANT_CYCLES,
+    return dataclasses.replace(load_all(CELL_YAML).driver.j519_sim, late_cycles=TOLERANT_CYCLES,
                                **changes)

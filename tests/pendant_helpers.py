@@ -12,11 +12,11 @@ import json
 import urllib.error
 import urllib.request
 from urllib.parse import urlsplit
-
-from cell.pendant.config import load_pendant_config
 from cell.pendant.server import PendantServer
 from cell.pendant.users import add_user
 from service_helpers import make_config, start_service
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 # the operators of the tests; their entries use a cheaper scrypt cost than config/pendant.yaml's
 # (each entry stores its own), so the many logins of the suite stay fast
@@ -26,7 +26,7 @@ TEST_SCRYPT_N = 1 << 14
 
 def pendant_settings(tmp_path, **over):
     """config/pendant.yaml with the password file in ``tmp_path`` (alice and bob in it)."""
-    s = load_pendant_config()
+    s = load_all(CELL_YAML).pendant
     login = dataclasses.replace(s.login, users_file=str(tmp_path / "pendant-users"), scrypt_n=TEST_SCRYPT_N,
                                 **{k[6:]: v for k, v in over.items() if k.startswith("login_")})
     for name, pw in OPERATORS.items():

@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 import numpy as np
-
-from drivers.camera.config import load_camera_config
 from drivers.camera.sim import SimCamera, SimObject, SimScene, resting_pose
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 def sim_camera(objects):
     """A sim camera (config/camera.yaml) rendering ``objects``: list of (mesh, object2base[, rgb])."""
-    cfg = load_camera_config()
+    cfg = load_all(CELL_YAML).camera
     scene = SimScene([SimObject(o[0], o[1], *(o[2:] or ())) for o in objects])
     return SimCamera(cfg.sim, cfg.camera2base_matrix, scene)
 

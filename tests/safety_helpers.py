@@ -15,11 +15,11 @@ import threading
 import time
 
 import numpy as np
-
-from cell.service.config import load_cell_config
 from cell.service.errors import JobCancelled, UnknownObject
 from cell.service.stages import Grasp, Localisation, StageContext
 from cell.service.store import Store
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 class QuickArm:
@@ -154,6 +154,6 @@ class DelayStore(Store):
 
 def cell_sections(**control):
     """``config/cell.yaml`` jobs/control/store with ``control`` overrides."""
-    cfg = load_cell_config()
+    cfg = load_all(CELL_YAML).cell
     jobs = dataclasses.replace(cfg.jobs, progress_min_interval_s=0.0)
     return jobs, dataclasses.replace(cfg.control, **control), cfg.store

@@ -9,12 +9,14 @@ from pathlib import Path
 
 from cell.service.app import CellService, build_stages, free_tcp_endpoint
 from cell.service.client import CellClient
-from cell.service.config import CellConfig, load_cell_config
+from cell.service.config import CellConfig
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 def make_config(tmp_path: Path, time_scale: float = 0.1, robot: str = "sim", **auth) -> CellConfig:
     """config/cell.yaml with a tmp db, a fast sim clock and optional auth overrides."""
-    cfg = load_cell_config()
+    cfg = load_all(CELL_YAML).cell
     cfg = dataclasses.replace(cfg, db=str(tmp_path / "cell.db"),
                               sim=dataclasses.replace(cfg.sim, time_scale=time_scale, robot=robot),
                               jobs=dataclasses.replace(cfg.jobs, progress_min_interval_s=0.0))

@@ -5,6 +5,8 @@ that counts a grasp it should not (or a median over the wrong calls) fails."""
 import pytest
 
 from cell.bench import ablation, escape
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 def _g(cf, fc, opt=None, times=(), lengths=()):
@@ -65,12 +67,8 @@ def test_escape_run_keeps_setup_out_of_the_escape_times(monkeypatch):
     import time
 
     from cell.collision import planner
-    from cell.collision.config import load_collision_config
     from cell.collision.parametric import PARTS
-    from cell.config import load_dataclass
-    from cell.grasp.isf import load_planner_config
-    from cell.model.gripper import load_gripper
-    from cell.model.object import ObjectModel, ObjectSamplingConfig
+    from cell.model.object import ObjectModel
 
     real_init = planner.CollisionScene.__init__
     slow = 0.3
@@ -80,11 +78,11 @@ def test_escape_run_keeps_setup_out_of_the_escape_times(monkeypatch):
         real_init(self, *a, **k)
 
     monkeypatch.setattr(planner.CollisionScene, "__init__", slow_init)
-    sampling = load_dataclass(ObjectSamplingConfig, "planner.yaml", "object_sampling")
+    sampling = load_all(CELL_YAML).planner.object_sampling
     name = "param_jig"
     build, hole = PARTS[name]
     obj = ObjectModel.from_trimesh(build(), name, sampling)
-    rec = escape.run_object(name, obj, hole, load_gripper(), load_planner_config(), load_collision_config(),
+    rec = escape.run_object(name, obj, hole, load_all(CELL_YAML).gripper, load_all(CELL_YAML).planner, load_all(CELL_YAML).collision,
                             samples=3, seed=0, log=lambda s: None)
     assert rec["setup_s"] >= slow
     assert rec["escape_calls"] >= 1

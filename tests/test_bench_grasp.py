@@ -16,14 +16,15 @@ import numpy as np
 import pytest
 
 from cell.bench.grasp import BenchMethod, lfd_method, lower_bound_mean, run_timed, summarise
-from cell.grasp.demos import SplitConfig, load_demos, load_split_config, select_split, split_of
-from cell.grasp.isf import GraspResult, load_planner_config, prepare_object, surface_fitting_error
-from cell.model import load_gripper
+from cell.grasp.demos import SplitConfig, load_demos, select_split, split_of
+from cell.grasp.isf import GraspResult, prepare_object, surface_fitting_error
 from cell.model.object import load_object
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 INF = np.inf
 SPLITS = SplitConfig(tune=("subject-01", "subject-02", "subject-03"), test=("subject-04", "subject-05"))
-GRIPPER = load_gripper()
+GRIPPER = load_all(CELL_YAML).gripper
 
 
 def test_lower_bound_is_the_cheapest_mix_that_meets_both_shares():
@@ -62,7 +63,7 @@ def test_a_subject_in_both_splits_is_refused():
 
 def test_select_split_on_the_real_dexycb_files(shared_data):
     demos = load_demos(shared_data / "demos" / "dexycb")
-    cfg = load_split_config()
+    cfg = load_all(CELL_YAML).splits
     tune, test = select_split(demos, "tune", cfg), select_split(demos, "test", cfg)
     assert tune and test
     assert {d.name[:10] for d in tune} == {"subject-01", "subject-02", "subject-03"}
@@ -111,9 +112,9 @@ def test_setup_is_timed_apart_and_never_inside_a_method():
 def test_lfd_timing_includes_skill_extraction(shared_data):
     """LfD's timed call must contain Eq. 1-2: a demonstration whose skill extraction sleeps shows
     it in time_s."""
-    cfg = load_planner_config()
+    cfg = load_all(CELL_YAML).planner
     real = [d for d in load_demos(shared_data / "demos" / "dexycb") if d.object == "025_mug"][0]
-    obj = load_object(shared_data / "objects" / "ycb" / "025_mug.ply")
+    obj = load_object(shared_data / "objects" / "ycb" / "025_mug.ply", load_all(CELL_YAML).planner.object_sampling)
     prepare_object(obj, cfg)
     slow = 0.08
 
@@ -192,7 +193,7 @@ def test_metric_has_no_distance_cut_off():
     from cell.model.object import ObjectModel, ObjectSamplingConfig
     from cell.transforms import make_transform
 
-    cfg = load_planner_config()
+    cfg = load_all(CELL_YAML).planner
     box = ObjectModel.from_trimesh(make_box_part_mesh((0.06, 0.045, 0.08)), "box",
                                    ObjectSamplingConfig(0.0015, 80000, 0, cfg.object_sampling.crease_deg))
     pose = make_transform(np.column_stack([[0, 1.0, 0], [1.0, 0, 0], [0, 0, -1.0]]), [0, 0, 0.065])
@@ -213,7 +214,7 @@ def test_bench_grasp_records_on_real_demos(shared_data, tmp_path):
     recs = json.loads(out.read_text())
     assert {x["method"] for x in recs} == {"isf", "lfd"} and len(recs) == 6
     assert {x["split"] for x in recs} == {"test"}
-    cfg = load_planner_config()
+    cfg = load_all(CELL_YAML).planner
     objs = {}
     for x in recs:
         for key in ("demo", "object", "method", "E_total_mm", "E_p_mm", "E_n", "time_s", "iterations",
@@ -223,7 +224,7 @@ def test_bench_grasp_records_on_real_demos(shared_data, tmp_path):
         assert t.shape == (4, 4) and np.allclose(t[:3, :3] @ t[:3, :3].T, np.eye(3), atol=1e-9)
         assert len(x["pads"]) == 2 and all(len(p["center"]) == 3 and len(p["normal"]) == 3 for p in x["pads"])
         # the reported error is the Table 1 metric of the reported pose, recomputed independently
-        obj = objs.setdefault(x["object"], load_object(shared_data / "objects" / "ycb" / f"{x['object']}.ply"))
+        obj = objs.setdefault(x["object"], load_object(shared_data / "objects" / "ycb" / f"{x['object']}.ply", load_all(CELL_YAML).planner.object_sampling))
         e_p, e_n, e_t = surface_fitting_error(obj, GRIPPER, t, x["opening_m"], cfg.metric.lambda_mm)
         assert (x["E_p_mm"], x["E_n"], x["E_total_mm"]) == pytest.approx((e_p, e_n, e_t), rel=1e-6, abs=1e-9)
         assert (x["approach_error_deg"] is None) == (x["method"] == "isf")

@@ -12,11 +12,13 @@ from cell.perception.errors import CameraError, CameraStreamEnded, InvalidPercep
 from drivers.camera.base import deproject_depth, deproject_pixels, load_depth, load_intrinsics, project_points
 from drivers.camera.camera import open_camera
 from drivers.camera.config import load_camera_config
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 def test_files_camera_on_real_d435_frames(shared_data):
     """Three aligned 1280x720 frames in metres, then CameraStreamEnded."""
-    cfg = load_camera_config()
+    cfg = load_all(CELL_YAML).camera
     cfg = dataclasses.replace(cfg, backend="files",
                               files=dataclasses.replace(cfg.files, directory=str(shared_data / "depth" / "d435")))
     cam = open_camera(cfg)
@@ -71,7 +73,7 @@ def test_depth_formats(tmp_path):
 
 
 def test_files_camera_empty_folder(tmp_path):
-    cfg = load_camera_config()
+    cfg = load_all(CELL_YAML).camera
     cfg = dataclasses.replace(cfg, backend="files", files=dataclasses.replace(cfg.files, directory=str(tmp_path)))
     with pytest.raises(CameraError, match="need the same non-zero number"):
         open_camera(cfg).start()

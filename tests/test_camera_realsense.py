@@ -10,8 +10,9 @@ import pytest
 
 from cell.perception.errors import CameraError, CameraStreamEnded
 from drivers.camera.base import Intrinsics, RGBDFrame
-from drivers.camera.config import load_camera_config
 from drivers.camera.realsense import RealSenseCamera, align_depth_to_color, record_frames
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 def _frames(n=6, w=96, h=64, seed=0):
@@ -23,7 +24,7 @@ def _frames(n=6, w=96, h=64, seed=0):
 
 
 def _play(path):
-    rs = dataclasses.replace(load_camera_config().realsense, playback=str(path), timeout_s=2.0)
+    rs = dataclasses.replace(load_all(CELL_YAML).camera.realsense, playback=str(path), timeout_s=2.0)
     return RealSenseCamera(rs, np.eye(4))
 
 

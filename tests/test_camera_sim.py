@@ -9,15 +9,15 @@ import pytest
 import trimesh
 
 from drivers.camera.camera import open_camera
-from drivers.camera.config import load_camera_config
 from drivers.camera.sim import SimObject, SimScene, apply_depth_noise, resting_pose
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 def _small_cfg():
-    cfg = load_camera_config()
+    cfg = load_all(CELL_YAML).camera
     s = cfg.sim
-    half = dataclasses.replace(s, width=640, height=360, fx=s.fx / 2, fy=s.fy / 2, cx=(s.cx + 0.5) / 2 - 0.5,
-                               cy=(s.cy + 0.5) / 2 - 0.5)
+    half = dataclasses.replace(s, intrinsics=s.intrinsics.scaled(0.5))  # 640 x 360
     return dataclasses.replace(cfg, backend="sim", sim=half)
 
 
@@ -31,7 +31,7 @@ def test_render_geometry_and_noise():
     assert set(np.unique(r.labels)) <= {-1, 0, 1} and (r.labels == 1).sum() > 500
     # The table's origin lies on the optical axis of the default camera at ~0.57 m.
     z_origin = np.linalg.norm(cfg.camera2base_matrix[:3, 3])
-    v, u = int(round(cfg.sim.cy)), int(round(cfg.sim.cx))
+    v, u = int(round(cfg.sim.intrinsics.cy)), int(round(cfg.sim.intrinsics.cx))
     assert r.depth_true[v + 60, u] > 0
     top = r.depth_true[r.labels == 1].min()
     assert z_origin - 0.09 < top < z_origin

@@ -9,14 +9,16 @@ import numpy as np
 import pytest
 
 from cell.collision import (EmptySphereSet, InvalidPose, ObjectSphereIndex, SphereSet, decompose_box, escape_vector,
-                            exact_clearance, grid_signed_distance, load_collision_config, minkowski_difference,
+                            exact_clearance, grid_signed_distance, minkowski_difference,
                             minkowski_sphere_pair)
 from cell.collision.minkowski import Floor, check_pose
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 @pytest.fixture(scope="module")
 def cfg():
-    return replace(load_collision_config().escape, margin=0.0)
+    return replace(load_all(CELL_YAML).collision.escape, margin=0.0)
 
 
 def test_minkowski_pair_eq11():
@@ -63,7 +65,7 @@ def _brute_force_escape(obj: SphereSet, grip: SphereSet, step: float, radius: fl
     n = int(radius / step)
     ax = np.arange(-n, n + 1) * step
     g = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), axis=-1).reshape(-1, 3)
-    d = grid_signed_distance(g, union, load_collision_config().escape.chunk)
+    d = grid_signed_distance(g, union, load_all(CELL_YAML).collision.escape.chunk)
     free = g[d > 0]
     return free[np.argmin(np.linalg.norm(free, axis=1))]
 
@@ -186,7 +188,7 @@ def test_union_membership_is_exact():
     u = SphereSet(rng.normal(scale=0.01, size=(300, 3)), rng.uniform(0.001, 0.012, 300))
     pts = rng.normal(scale=0.015, size=(3000, 3))
     inside, depth = _UnionIndex(u).query(pts, k=2)
-    bf = grid_signed_distance(pts, u, load_collision_config().escape.chunk)
+    bf = grid_signed_distance(pts, u, load_all(CELL_YAML).collision.escape.chunk)
     assert np.array_equal(inside, bf < 0)
     # the depth is a certified lower bound: never deeper than the true depth
     assert np.all(depth[inside] <= -bf[inside] + 1e-12)

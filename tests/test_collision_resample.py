@@ -10,13 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
+from cell.model.object import ObjectModel
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
-from cell.collision import load_collision_config
-from cell.config import load_dataclass
-from cell.model.gripper import load_gripper
-from cell.model.object import ObjectModel, ObjectSamplingConfig
-
-SAMPLING = replace(load_dataclass(ObjectSamplingConfig, "planner.yaml", "object_sampling"),
+SAMPLING = replace(load_all(CELL_YAML).planner.object_sampling,
                    spacing=0.002, max_points=20000, seed=0)
 
 # Gripper frame of a top grasp: approach straight down (object -z), closing axis along object y.
@@ -46,15 +44,14 @@ def _bar_setup(bar: ObjectModel, region: np.ndarray):
     """Gripper, collision config (no cache), planner config, a skill demonstrating ``region``
     from straight above with the closing axis along the bar, and the scene on the floor under it."""
     from cell.collision.planner import CollisionScene, floor_under
-    from cell.grasp.isf import load_planner_config
     from cell.grasp.skill import Skill
 
-    g = load_gripper()
-    ccfg = load_collision_config()
+    g = load_all(CELL_YAML).gripper
+    ccfg = load_all(CELL_YAML).collision
     ccfg = replace(ccfg, decomposition=replace(ccfg.decomposition, cache_dir="", coverage_samples=4000))
     skill = Skill.from_region(bar, region, [0.0, 0.0, -1.0], closing_axis=[0.0, 1.0, 0.0])
     scene = CollisionScene(bar, g, ccfg, floor_under(bar, np.array([0.0, 0.0, 1.0]), ccfg.floor.clearance))
-    return g, ccfg, load_planner_config(), skill, scene
+    return g, ccfg, load_all(CELL_YAML).planner, skill, scene
 
 
 def test_resample_starts_stay_within_the_region(bar):
@@ -64,8 +61,8 @@ def test_resample_starts_stay_within_the_region(bar):
     a method without a region (the whole object) keeps every turn, up to the budget."""
     from cell.collision.planner import resample_starts
 
-    g = load_gripper()
-    rcfg = replace(load_collision_config().loop.resample, spins_deg=(0.0, 10.0, 90.0), max_starts=8)
+    g = load_all(CELL_YAML).gripper
+    rcfg = replace(load_all(CELL_YAML).collision.loop.resample, spins_deg=(0.0, 10.0, 90.0), max_starts=8)
     region = _side_patch(bar)
     kept = resample_starts(bar, g, _start(), region, rcfg)
     assert [s for _, s in kept] == [90.0]
@@ -150,13 +147,13 @@ def test_region_fallback_on_a_real_tless_demonstration(shared_data):
     along the demonstrated approach."""
     from cell.collision.planner import CollisionScene, floor_under, plan_collision_free
     from cell.grasp.demos import load_demo
-    from cell.grasp.isf import initial_opening, initial_pose_from_skill, load_planner_config
+    from cell.grasp.isf import initial_opening, initial_pose_from_skill
     from cell.model.object import load_object
 
-    obj = load_object(shared_data / "objects" / "tless" / "tless_obj_10.ply")
-    g = load_gripper()
-    pc = load_planner_config()
-    ccfg = load_collision_config()
+    obj = load_object(shared_data / "objects" / "tless" / "tless_obj_10.ply", load_all(CELL_YAML).planner.object_sampling)
+    g = load_all(CELL_YAML).gripper
+    pc = load_all(CELL_YAML).planner
+    ccfg = load_all(CELL_YAML).collision
     demo = Path(__file__).parent / "data" / "demos" / "tless" / "tless_obj_10_op1.json"
     skill = load_demo(demo).skill(obj, g.d1, g.d2)
     init = initial_pose_from_skill(obj, skill)

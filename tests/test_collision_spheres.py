@@ -9,19 +9,19 @@ import numpy as np
 import pytest
 import trimesh
 
-from cell.collision import NoVolume, decompose_mesh, force_closure, load_collision_config
+from cell.collision import NoVolume, decompose_mesh, force_closure
 from cell.collision.spheres import GripperSpheres, decompose_box
-from cell.config import load_dataclass
-from cell.model.gripper import load_gripper
-from cell.model.object import ObjectModel, ObjectSamplingConfig
+from cell.model.object import ObjectModel
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
-SAMPLING = replace(load_dataclass(ObjectSamplingConfig, "planner.yaml", "object_sampling"),
+SAMPLING = replace(load_all(CELL_YAML).planner.object_sampling,
                    spacing=0.002, max_points=20000, seed=0)
 
 
 @pytest.fixture(scope="module")
 def dcfg():
-    return replace(load_collision_config().decomposition, coverage_samples=8000)
+    return replace(load_all(CELL_YAML).collision.decomposition, coverage_samples=8000)
 
 
 def test_shared_mesh_meets_targets_and_is_cached(shared_data, dcfg, tmp_path):
@@ -63,7 +63,7 @@ def test_box_cover_protrusion_bound():
 
 
 def test_gripper_spheres_follow_the_opening():
-    g = GripperSpheres(load_gripper(), 0.0015, 0.002, 0.002)
+    g = GripperSpheres(load_all(CELL_YAML).gripper, 0.0015, 0.002, 0.002)
     a, b = g.at(0.02), g.at(0.06)
     f1 = a.labels == 0
     assert np.allclose(b.centers[f1, 1] - a.centers[f1, 1], 0.02)
@@ -80,8 +80,8 @@ def _ball(radius=0.03):
 def test_force_closure_on_a_ball():
     """Pads across a ball's centre are antipodal; 20 mm off-centre the contact normals are ~40 deg
     from the grasp line, outside the μ = 0.5 cone (26.6 deg)."""
-    obj, g = _ball(), load_gripper()
-    fc_cfg = load_collision_config().force_closure
+    obj, g = _ball(), load_all(CELL_YAML).gripper
+    fc_cfg = load_all(CELL_YAML).collision.force_closure
     pose = np.eye(4)
     assert force_closure(obj, g, pose, 0.06, False, fc_cfg).force_closure
     off = np.eye(4)
@@ -99,19 +99,18 @@ def test_loop_gives_collision_free_internal_grasp():
     from cell.bench.escape import hole_frame, hole_region, random_pose
     from cell.collision.parametric import PARTS
     from cell.collision.planner import CollisionScene, floor_under, plan_collision_free
-    from cell.grasp.isf import load_planner_config
     from cell.grasp.skill import Skill
 
     build, hole = PARTS["param_water_pipe"]
     obj = ObjectModel.from_trimesh(build(), "pipe", SAMPLING)
-    g = load_gripper()
-    ccfg = load_collision_config()
+    g = load_all(CELL_YAML).gripper
+    ccfg = load_all(CELL_YAML).collision
     ccfg = replace(ccfg, decomposition=replace(ccfg.decomposition, cache_dir=""))
     a, mouth, diam, usable = hole_frame(obj, hole)
     skill = Skill.from_region(obj, hole_region(obj, a, mouth, diam, usable), -a, internal=True)
     scene = CollisionScene(obj, g, ccfg, floor_under(obj, a, 0.001))
     pose = random_pose(np.random.default_rng(3), a, mouth, diam, 0.01, np.radians(10), 0.004)
-    pc = load_planner_config()
+    pc = load_all(CELL_YAML).planner
     sg = plan_collision_free(scene, pc, pose, 0.030, internal=True, skill=skill)
     assert sg.collision_free and sg.force_closure.force_closure
     assert scene.check(sg.grasp.gripper2object, sg.grasp.opening, True).object_clearance == np.inf
@@ -127,18 +126,17 @@ def test_loop_on_jig_keeps_tip_above_floor():
     from cell.bench.escape import hole_frame, hole_region, random_pose
     from cell.collision.parametric import PARTS
     from cell.collision.planner import CollisionScene, floor_under, plan_collision_free
-    from cell.grasp.isf import load_planner_config
     from cell.grasp.skill import Skill
 
     build, hole = PARTS["param_jig"]
     obj = ObjectModel.from_trimesh(build(), "jig", SAMPLING)
-    g = load_gripper()
-    ccfg = load_collision_config()
+    g = load_all(CELL_YAML).gripper
+    ccfg = load_all(CELL_YAML).collision
     ccfg = replace(ccfg, decomposition=replace(ccfg.decomposition, cache_dir=""))
     a, mouth, diam, usable = hole_frame(obj, hole)
     skill = Skill.from_region(obj, hole_region(obj, a, mouth, diam, usable), -a, internal=True)
     scene = CollisionScene(obj, g, ccfg, floor_under(obj, a, 0.001))
-    pc = load_planner_config()
+    pc = load_all(CELL_YAML).planner
     rng = np.random.default_rng(7)
     escaped = 0
     for _ in range(3):
@@ -185,8 +183,8 @@ def test_centre_jaw_puts_both_pads_on_the_part():
     from cell.collision.quality import force_closure
 
     obj = ObjectModel.from_trimesh(trimesh.creation.box((0.03, 0.04, 0.03)), "box40", SAMPLING)
-    g = load_gripper()
-    ccfg = load_collision_config()
+    g = load_all(CELL_YAML).gripper
+    ccfg = load_all(CELL_YAML).collision
     ccfg = replace(ccfg, decomposition=replace(ccfg.decomposition, cache_dir="", coverage_samples=4000))
     scene = CollisionScene(obj, g, ccfg, None)
     pose = np.eye(4)

@@ -7,17 +7,19 @@ import numpy as np
 import pytest
 
 from cell.errors import ConfigError
-from drivers.robot import DriverState, load_driver_config
+from drivers.robot import DriverState
 from drivers.robot.config import override
 from drivers.robot.errors import ControllerLost
 from drivers.robot.j519_sim import J519Simulator
 from drivers.robot.sim import SimDriver
 
 from driver_helpers import TOLERANT_CYCLES, move_traj, tolerant_sim_config, udp_driver
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 def realtime_sim(scale: float) -> SimDriver:
-    cfg = override(load_driver_config(), sim={"realtime": True, "clock_scale": scale,
+    cfg = override(load_all(CELL_YAML).driver, sim={"realtime": True, "clock_scale": scale,
                                               "lost_cycles": TOLERANT_CYCLES})
     d = SimDriver(cfg)
     d.connect()
@@ -25,17 +27,17 @@ def realtime_sim(scale: float) -> SimDriver:
 
 
 def test_yaml_has_the_keys_and_real_time_is_the_configured_value():
-    cfg = load_driver_config()
+    cfg = load_all(CELL_YAML).driver
     assert cfg.stream_motion.clock_scale == 1.0  # hardware: real time
     assert cfg.sim.clock_scale > 0 and cfg.j519_sim.clock_scale > 0
 
 
 def test_scaled_clock_towards_a_real_controller_is_refused():
     with pytest.raises(ConfigError, match="loopback"):
-        override(load_driver_config(), stream_motion={"host": "192.168.1.10", "clock_scale": 4.0})
+        override(load_all(CELL_YAML).driver, stream_motion={"host": "192.168.1.10", "clock_scale": 4.0})
     with pytest.raises(ConfigError, match="clock_scale"):
-        override(load_driver_config(), sim={"clock_scale": 0.0})
-    override(load_driver_config(), stream_motion={"host": "127.0.0.1", "clock_scale": 4.0})
+        override(load_all(CELL_YAML).driver, sim={"clock_scale": 0.0})
+    override(load_all(CELL_YAML).driver, stream_motion={"host": "127.0.0.1", "clock_scale": 4.0})
 
 
 def test_sim_backend_at_4x_runs_the_same_cycles_in_a_quarter_of_the_time():

@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from drivers.robot import DriverState, j519, load_driver_config
+from drivers.robot import DriverState, j519
 from drivers.robot.errors import (ControllerFault, ControllerLost, EStopped,
                                   ReceivingIntervalOver, SessionAlreadyRunning,
                                   UnknownPacketType)
@@ -17,6 +17,8 @@ from drivers.robot.j519_sim import J519Simulator
 from drivers.robot.moves import move_to
 
 from driver_helpers import move_traj, tolerant_sim_config, udp_driver
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 CYCLE = 0.008
 
@@ -58,7 +60,7 @@ def test_lost_controller_detected_within_three_cycles(sim):
     """A controller that goes silent mid-stream ends the motion with ControllerLost after
     3 cycles without status (plus scheduling slack)."""
     d = udp_driver(sim, stream_motion={"lost_cycles": 3})
-    assert d.lost_cycles == 3 == load_driver_config().stream_motion.lost_cycles
+    assert d.lost_cycles == 3 == load_all(CELL_YAML).driver.stream_motion.lost_cycles
     d.connect()
     h = d.start(move_traj(d, [90, 0, 0, 0, 0, 0], speed=0.3))
     time.sleep(0.15)
@@ -77,10 +79,10 @@ def test_no_controller_is_a_named_error():
     probe.bind(("127.0.0.1", 0))
     port = probe.getsockname()[1]
     probe.close()
-    from drivers.robot.config import load_driver_config as ldc, override
+    from drivers.robot.config import override
     from drivers.robot.stream_motion import StreamMotionDriver
 
-    cfg = override(ldc(), backend="stream_motion",
+    cfg = override(load_all(CELL_YAML).driver, backend="stream_motion",
                    stream_motion={"host": "127.0.0.1", "port": port, "limit_timeout_s": 0.05})
     with pytest.raises(ControllerLost):
         StreamMotionDriver(cfg).connect()
@@ -89,7 +91,7 @@ def test_no_controller_is_a_named_error():
 def test_late_commands_raise_motn_603():
     """A client that stops answering statuses mid-stream gets MOTN-603 (after the configured
     late_cycles) as a named error."""
-    with J519Simulator(load_driver_config().j519_sim, host="127.0.0.1", port=0) as sim:
+    with J519Simulator(load_all(CELL_YAML).driver.j519_sim, host="127.0.0.1", port=0) as sim:
         _late_client(sim)
 
 
@@ -219,7 +221,7 @@ def test_abort_stops_the_stream_within_two_cycles(sim):
 def test_4ms_cycle():
     """The 250 Hz configuration streams at 4 ms against a 4 ms simulator."""
     with J519Simulator(tolerant_sim_config(), host="127.0.0.1", port=0, cycle_ms=4.0) as s:
-        d = udp_driver(s, cycle_ms=4.0)
+        d = udp_driver(s, cycle_s=0.004)
         d.connect()
         r = d.execute(move_traj(d, [10, 5, 5, 0, 0, 0]))
         assert r.outcome == "completed"

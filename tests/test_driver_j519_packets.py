@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 
 from drivers.robot import j519
-from drivers.robot.config import load_driver_config
 from drivers.robot.j519_sim import J519Simulator
 from drivers.robot.stream_motion import J519Driver
 from drivers.robot.wire import AxisLimits, first_violation, to_float32, urdf_to_wire, wire_to_urdf
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 def be32(x):
@@ -106,7 +107,7 @@ def test_driver_over_socketpair_follows_the_sequence_rules():
     carries the seq of a status received, each later one +1, the last has last_data set."""
     from driver_helpers import TOLERANT_CYCLES, tolerant_sim_config
 
-    cfg = load_driver_config()
+    cfg = load_all(CELL_YAML).driver
     a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
     with J519Simulator(tolerant_sim_config(), sock=b) as sim:
         d = J519Driver(cfg, transport=a, lost_cycles=TOLERANT_CYCLES)

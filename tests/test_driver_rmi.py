@@ -3,16 +3,18 @@
 import numpy as np
 import pytest
 
-from drivers.robot import DriverState, load_driver_config, make_driver
+from drivers.robot import DriverState, make_driver
 from drivers.robot.config import override
 from drivers.robot.errors import (NotConnected, NotSupported, RmiInitializeRefused,
                                   RmiNotReady)
 from drivers.robot.rmi_sim import RmiSimulator
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 @pytest.fixture
 def sim():
-    cfg = load_driver_config()
+    cfg = load_all(CELL_YAML).driver
     with RmiSimulator(cfg.rmi_sim, host="127.0.0.1", port=0,
                       initial_deg=(10.0, 20.0, 5.0, 0.0, -90.0, 30.0)) as s:
         yield s
@@ -20,7 +22,7 @@ def sim():
 
 def rmi_driver(sim):
     host, port = sim.address
-    return make_driver(override(load_driver_config(), backend="rmi",
+    return make_driver(override(load_all(CELL_YAML).driver, backend="rmi",
                                 rmi={"host": host, "port": port, "timeout_s": 1.0}))
 
 
@@ -49,7 +51,7 @@ def test_joint_angles_with_j23_coupling(sim):
 
 def test_gripper_writes_digital_outputs(sim):
     """close/open set the configured DOs with FRC_WriteDOUT."""
-    g = load_driver_config().gripper
+    g = load_all(CELL_YAML).driver.gripper
     d = rmi_driver(sim)
     d.connect()
     d.close_gripper()

@@ -7,18 +7,20 @@ import pytest
 
 from cell.motion.errors import TrajectoryLimitViolation
 from cell.motion.types import GripperEvent, JointTrajectory
-from drivers.robot import DriverState, load_driver_config, make_driver
+from drivers.robot import DriverState, make_driver
 from drivers.robot.errors import (ControllerLimitsExceeded, CycleMismatch, EStopped,
                                   InvalidState, NonFiniteJoints, NotConnected, StartMismatch,
                                   TargetOutOfLimits)
 from drivers.robot.moves import move_to
 
 from driver_helpers import move_traj
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 @pytest.fixture
 def drv():
-    d = make_driver(load_driver_config())  # backend: sim in config/driver.yaml
+    d = make_driver(load_all(CELL_YAML).driver)  # backend: sim in config/driver.yaml
     d.connect()
     yield d
     d.disconnect()
@@ -26,7 +28,7 @@ def drv():
 
 def test_reading_before_connect_is_an_error():
     """read_joints before connect raises NotConnected instead of returning None."""
-    d = make_driver(load_driver_config())
+    d = make_driver(load_all(CELL_YAML).driver)
     assert d.state == DriverState.DISCONNECTED
     with pytest.raises(NotConnected, match="connect"):
         d.read_joints()
@@ -82,10 +84,10 @@ def test_trajectory_outside_joint_limits_rejected(drv):
 def test_controller_limits_checked_on_the_wire(drv):
     """A plan inside the planner's URDF limits can still exceed the controller's FANUC-J3
     limit through the J2/J3 coupling: refused with a named error before anything moves."""
-    from cell.motion.trajectory import load_joint_limits, plan_joint_move
+    from cell.motion.trajectory import plan_joint_move
 
     q0 = drv.read_joints()
-    traj = plan_joint_move(q0, q0 + np.radians([0, 40, -40, 0, 0, 0]), load_joint_limits(),
+    traj = plan_joint_move(q0, q0 + np.radians([0, 40, -40, 0, 0, 0]), load_all(CELL_YAML).joint_limits,
                            0.008, 1.0)
     with pytest.raises(ControllerLimitsExceeded, match="J3 jerk"):
         drv.execute(traj)

@@ -11,12 +11,13 @@ from scipy.spatial import cKDTree
 
 from cell.perception.errors import HandDepthMissing
 from cell.transforms import invert_transform, transform_points
-from drivers.hands.config import load_hands_config
 from drivers.hands.lift import GraspMomentDetector, LandmarkFilter, lift_hand, surface_depth
 from drivers.hands.synthetic import hand2d_from_camera, hand_mesh, pinch_landmarks
 from perception_helpers import sim_camera
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
-CFG = load_hands_config()
+CFG = load_all(CELL_YAML).hands
 
 
 @pytest.fixture(scope="module")

@@ -11,13 +11,14 @@ import pytest
 
 from cell.cli import main
 from cell.perception.errors import HandTrackerUnavailable, NoHandFound
-from drivers.hands.config import load_hands_config
 from drivers.hands.tracker import MediaPipeHands, best_hand
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 @pytest.fixture(scope="module")
 def tracker():
-    with MediaPipeHands(load_hands_config().tracker) as t:
+    with MediaPipeHands(load_all(CELL_YAML).hands.tracker) as t:
         yield t
 
 
@@ -96,13 +97,13 @@ def test_cli_hands_no_hand_exits_2_and_writes_nothing(shared_data, tmp_path, cap
 
 
 def test_missing_hands_venv_is_named(tmp_path):
-    cfg = dataclasses.replace(load_hands_config().tracker, python=str(tmp_path / "nope" / "python"))
+    cfg = dataclasses.replace(load_all(CELL_YAML).hands.tracker, python=str(tmp_path / "nope" / "python"))
     with pytest.raises(HandTrackerUnavailable, match="tools/setup.sh"):
         MediaPipeHands(cfg).start()
 
 
 def test_worker_that_dies_is_named():
     """An interpreter that exits at once (a broken hands venv): HandTrackerUnavailable."""
-    cfg = dataclasses.replace(load_hands_config().tracker, python="/bin/false")
+    cfg = dataclasses.replace(load_all(CELL_YAML).hands.tracker, python="/bin/false")
     with pytest.raises(HandTrackerUnavailable, match="exited"):
         MediaPipeHands(cfg).start()

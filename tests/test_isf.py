@@ -10,15 +10,16 @@ from cell.builtin import make_box_part_mesh
 from cell.errors import CellError
 from cell.grasp.demos import load_demos
 from cell.grasp.isf import (approach_error_deg, approach_penalty_rows, finger_displacement, linearised_rotation,
-                            load_planner_config, plan_isf, plan_lfd, refine, solve_pose_step,
+                            plan_isf, plan_lfd, refine, solve_pose_step,
                             surface_fitting_error, surface_normal_equations)
 from cell.grasp.skill import Skill
-from cell.model import load_gripper
 from cell.model.object import ObjectModel, ObjectSamplingConfig
 from cell.transforms import make_transform, rotation_from_rotvec, skew
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
-CFG = load_planner_config()
-GRIPPER = load_gripper()
+CFG = load_all(CELL_YAML).planner
+GRIPPER = load_all(CELL_YAML).gripper
 BOX = (0.06, 0.045, 0.08)
 
 
@@ -116,7 +117,7 @@ def test_approach_penalty_holds_z_at_large_omega(box):
 
 def test_opening_stays_in_the_stroke(box):
     """Pads started wider than the stroke allows on a part wider than d_max: clamped."""
-    narrow = load_gripper()
+    narrow = load_all(CELL_YAML).gripper
     cfg_g = replace(narrow.config, stroke=replace(narrow.config.stroke, d_max=0.05))
     g = type(narrow)(cfg_g)
     skill = box_side_skill(box)
@@ -153,7 +154,7 @@ def test_lfd_on_real_dexycb_demos(shared_data):
     assert len(picks) == 6
     errs = []
     for d in picks:
-        obj = load_object(shared_data / "objects" / "ycb" / f"{d.object}.ply")
+        obj = load_object(shared_data / "objects" / "ycb" / f"{d.object}.ply", load_all(CELL_YAML).planner.object_sampling)
         skill = d.skill(obj, GRIPPER.d1, GRIPPER.d2)
         res = plan_lfd(obj, GRIPPER, skill, CFG)
         tips = (d.landmarks[4] + d.landmarks[8]) / 2

@@ -13,7 +13,9 @@ import pytest
 from cell.errors import ConfigError
 from cell.motion.errors import InvalidJoints, InvalidPose, UnreachablePose
 from cell.motion.fanuc_convention import fanuc_deg_to_urdf_rad, fanuc_to_urdf, urdf_rad_to_fanuc_deg, urdf_to_fanuc
-from cell.motion.kinematics import Kinematics, load_robot_config
+from cell.motion.kinematics import Kinematics
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 N = 10_000
 
@@ -88,7 +90,7 @@ def urdf(shared_data):
 
 @pytest.fixture(scope="module")
 def kin():
-    return Kinematics.from_config()
+    return Kinematics(load_all(CELL_YAML).robot)
 
 
 def _random_q(kin, n, seed):
@@ -304,7 +306,7 @@ def test_nan_and_malformed_inputs_raise_named_errors(kin):
 
 def test_structure_mismatch_is_config_error():
     """The analytic IK refuses a model whose joint axes differ from the LR Mate layout."""
-    robot = load_robot_config()
+    robot = load_all(CELL_YAML).robot
     joints = list(robot.joints)
     joints[3] = dataclasses.replace(joints[3], axis=(1.0, 0.0, 0.0))
     with pytest.raises(ConfigError, match="axis"):

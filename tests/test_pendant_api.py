@@ -24,6 +24,8 @@ SIDE = [0.0, MUG["radius"], 0.6 * MUG["height"]]
 
 from cell.service.client import CellClient
 from pendant_helpers import OPERATORS, Operator, count_rows, http, start_cell
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 @pytest.fixture()
@@ -275,14 +277,12 @@ def test_cell_serve_starts_the_pendant(tmp_path):
     login, the operator added by the CLI logs in and reads the state, on loopback."""
     import os
 
-    from cell.pendant.config import load_pendant_config
-
     repo = Path(__file__).resolve().parents[1]
     env = {**os.environ, "PYTHONPATH": str(repo)}
     add = subprocess.run([sys.executable, "-m", "cell.cli", "pendant-user", "add", "carol", "--password-stdin"],
                          input="carol-pass-3\n", capture_output=True, text=True, cwd=tmp_path, env=env, timeout=60)
     assert add.returncode == 0, add.stderr
-    users_file = tmp_path / load_pendant_config().login.users_file
+    users_file = tmp_path / load_all(CELL_YAML).pendant.login.users_file
     assert users_file.is_file() and f"'carol' added in" in add.stdout
     zport, hport = _free_port(), _free_port()
     proc = subprocess.Popen([sys.executable, "-m", "cell.cli", "serve", "--sim", "--listen", f"tcp/127.0.0.1:{zport}",

@@ -17,14 +17,14 @@ import time
 from pathlib import Path
 
 import pytest
-
-from cell.pendant.config import load_pendant_config
 from cell.pendant.errors import InsecureBind
 from cell.pendant.server import PendantServer, check_bind, is_loopback, start_for_service
 from cell.service.api import ZenohApi
 from cell.service.client import CellClient
 from pendant_helpers import OPERATORS, Operator, http, pendant_settings
 from service_helpers import make_config, start_service
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -325,7 +325,7 @@ def test_body_is_counted_while_it_is_read_not_only_from_the_header():
 
     from cell.pendant.web import Guard
 
-    settings = load_pendant_config()
+    settings = load_all(CELL_YAML).pendant
     got = {}
 
     async def echo(request):
@@ -455,7 +455,7 @@ def test_logout_ends_the_event_stream_and_its_heartbeat(cell):
 
 # --- binding ------------------------------------------------------------------------------------
 def test_no_non_loopback_bind_with_the_login_off_unless_insecure(tmp_path, caplog):
-    off = dataclasses.replace(load_pendant_config(), login=dataclasses.replace(load_pendant_config().login,
+    off = dataclasses.replace(load_all(CELL_YAML).pendant, login=dataclasses.replace(load_all(CELL_YAML).pendant.login,
                                                                                enabled=False))
     assert is_loopback("127.0.0.1") and is_loopback("::1") and is_loopback("localhost")
     assert not is_loopback("0.0.0.0") and not is_loopback("192.168.1.20")
@@ -464,7 +464,7 @@ def test_no_non_loopback_bind_with_the_login_off_unless_insecure(tmp_path, caplo
             PendantServer("tcp/127.0.0.1:1", host=host, settings=off)
         assert e.value.code == "insecure_bind" and "--insecure" in e.value.message
     check_bind("127.0.0.1", off, insecure=False)  # loopback: allowed
-    check_bind("0.0.0.0", load_pendant_config(), insecure=False)  # login on: allowed
+    check_bind("0.0.0.0", load_all(CELL_YAML).pendant, insecure=False)  # login on: allowed
     with caplog.at_level("WARNING", logger="cell.pendant"):
         PendantServer("tcp/127.0.0.1:1", host="0.0.0.0", settings=off, insecure=True)
     assert "INSECURE" in caplog.text
@@ -505,7 +505,7 @@ def test_pendant_user_add_writes_a_salted_scrypt_entry(tmp_path):
     assert set(users) == {"dana", "erin"} and "dana-pass-4" not in f.read_text()
     assert users["dana"] != users["erin"]  # same password, own salt
     kind, n, r, p, salt, h = users["dana"].split("$")
-    assert kind == "scrypt" and int(n) == load_pendant_config().login.scrypt_n
+    assert kind == "scrypt" and int(n) == load_all(CELL_YAML).pendant.login.scrypt_n
     assert verify_password("dana-pass-4", users["dana"]) and not verify_password("dana-pass-5", users["dana"])
     assert (f.stat().st_mode & 0o777) == 0o600
     short = cli("add", "fay", "--password-stdin", stdin="short\n")
@@ -521,18 +521,19 @@ def test_pendant_user_add_writes_a_salted_scrypt_entry(tmp_path):
 
 def test_cell_serve_entry_refuses_a_non_loopback_pendant_with_the_login_off(tmp_path, monkeypatch):
     """``start_for_service`` (what ``cell serve`` calls) with a pendant.yaml of login off and
-    host 0.0.0.0 in the working directory: the named error before anything is opened; with
+    host 0.0.0.0, named by the cell config's files.pendant (no file is looked up in the working
+    directory): the named error before anything is opened; with
     ``insecure`` it goes on (and here fails only to reach a service, printed, not raised)."""
     import yaml
 
     from cell.config import CONFIG_DIR
-    from cell.service.config import load_cell_config
 
-    data = yaml.safe_load((CONFIG_DIR / "pendant.yaml").read_text())
-    data["host"], data["login"]["enabled"] = "0.0.0.0", False
+    data = {"extends": str(CONFIG_DIR / "pendant.yaml"), "host": "0.0.0.0", "login": {"enabled": False}}
     (tmp_path / "pendant.yaml").write_text(yaml.safe_dump(data))
+    cell = {"extends": str(CELL_YAML), "files": {"pendant": "pendant.yaml"}}  # relative to this cell.yaml
+    (tmp_path / "cell.yaml").write_text(yaml.safe_dump(cell))
     monkeypatch.chdir(tmp_path)
-    cfg = load_cell_config()
+    cfg = load_all(tmp_path / "cell.yaml").cell
     with pytest.raises(InsecureBind):
         start_for_service(cfg, "tcp/127.0.0.1:1", port=_free_port(), out=lambda s: None)
     lines: list[str] = []

@@ -7,14 +7,14 @@ import numpy as np
 import pytest
 
 from cell.cli import main
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 @pytest.fixture(scope="module")
 def cfgs(shared_data):
-    from cell.perception.clutter import load_clutter_config
-    from cell.perception.scene_match import load_clutter_localisation_config
 
-    return load_clutter_config(), load_clutter_localisation_config()
+    return load_all(CELL_YAML).clutter, load_all(CELL_YAML).clutter_localisation
 
 
 def _part(name, cfg):
@@ -22,7 +22,7 @@ def _part(name, cfg):
     from cell.perception.clutter import objects_root
     from cell.perception.scene_match import prepare_clutter_model
 
-    return prepare_clutter_model(load_object(objects_root() / f"{name}.ply"), cfg)
+    return prepare_clutter_model(load_object(objects_root() / f"{name}.ply", load_all(CELL_YAML).planner.object_sampling), cfg)
 
 
 def test_generator_is_seeded_and_has_the_sensor_model(cfgs):

@@ -60,4 +60,4 @@ def test_job_succeeds_with_other_parts_in_view(cluttered_cell):
     e = np.linalg.inv(got.object2base) @ st.scene.object2base
     assert np.linalg.norm(e[:3, 3]) < 0.003
     assert np.degrees(np.arccos(np.clip((np.trace(e[:3, :3]) - 1) / 2, -1, 1))) < 3.0
-    assert frame.depth.shape == (st._camera.cfg.height, st._camera.cfg.width)
+    assert frame.depth.shape == (st._camera.cfg.intrinsics.height, st._camera.cfg.intrinsics.width)

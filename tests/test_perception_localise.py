@@ -12,18 +12,20 @@ from cell.model.object import load_object
 from cell.perception.errors import LocalisationFailed, ObjectNotFound
 from cell.perception.localise import localise, prepare_model
 from perception_helpers import resting_pose, rot_err_deg, sim_camera
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 @pytest.fixture(scope="module")
 def drill(shared_data):
-    m = load_object(shared_data / "objects" / "ycb" / "035_power_drill.ply")
-    return m, prepare_model(m)
+    m = load_object(shared_data / "objects" / "ycb" / "035_power_drill.ply", load_all(CELL_YAML).planner.object_sampling)
+    return m, prepare_model(m, load_all(CELL_YAML).localisation)
 
 
 @pytest.fixture(scope="module")
 def tless05(shared_data):
-    m = load_object(shared_data / "objects" / "tless" / "tless_obj_05.ply")
-    return m, prepare_model(m)
+    m = load_object(shared_data / "objects" / "tless" / "tless_obj_05.ply", load_all(CELL_YAML).planner.object_sampling)
+    return m, prepare_model(m, load_all(CELL_YAML).localisation)
 
 
 @pytest.mark.parametrize("which,yaw,xy,face", [("drill", 0.4, (0.02, -0.03), 0), ("drill", -2.0, (-0.05, 0.04), 1),
@@ -55,7 +57,7 @@ def test_empty_table_is_object_not_found(drill):
 
 def test_wrong_object_is_never_a_silent_pose(drill, tless05, shared_data):
     """A different part of similar size in view: a named failure, not a pose."""
-    other = load_object(shared_data / "objects" / "tless" / "tless_obj_06.ply")
+    other = load_object(shared_data / "objects" / "tless" / "tless_obj_06.ply", load_all(CELL_YAML).planner.object_sampling)
     cam = sim_camera([(other.mesh, resting_pose(other.mesh, 0.7, (0.0, 0.0), 0))])
     frame = cam.render(cam.scene, np.random.default_rng(1)).frame
     with pytest.raises((LocalisationFailed, ObjectNotFound)):

@@ -5,6 +5,8 @@ import json
 
 import numpy as np
 import pytest
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 def _pose(o) -> np.ndarray:
@@ -31,7 +33,7 @@ def test_cracker_box_within_a_tenth_of_its_diameter(ycbv):
     from cell.perception.scene_match import _add_s, localise_in_clutter, prepare_clutter_model
 
     d, frame, gt = ycbv
-    tpl = prepare_clutter_model(_load_scaled(str(d / "models" / "obj_000002.ply"), 0.001))
+    tpl = prepare_clutter_model(_load_scaled(str(d / "models" / "obj_000002.ply"), 0.001), load_all(CELL_YAML).clutter_localisation)
     # models_info.json: 71.7 x 164.0 x 213.5 mm; d here is the box diagonal (278.6 mm, BOP's
     # diameter is the largest point distance, 269.6 mm)
     assert abs(tpl.diameter - 0.2786) < 0.002
@@ -63,8 +65,8 @@ def test_mustard_within_a_tenth_of_its_diameter_against_its_point_set(ycbv, shar
     from cell.perception.scene_match import localise_in_clutter, prepare_clutter_model
 
     d, frame, gt = ycbv
-    model = load_object(shared_data / "objects" / "ycb" / "006_mustard_bottle.ply")
-    tpl = prepare_clutter_model(model)
+    model = load_object(shared_data / "objects" / "ycb" / "006_mustard_bottle.ply", load_all(CELL_YAML).planner.object_sampling)
+    tpl = prepare_clutter_model(model, load_all(CELL_YAML).clutter_localisation)
     r = localise_in_clutter(frame, tpl)  # today: PartNotFound
     ref = np.loadtxt(d / "models_points_posecnn" / "006_mustard_bottle.points.xyz")
     g = gt["006_mustard_bottle"]

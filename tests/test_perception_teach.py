@@ -13,19 +13,20 @@ from cell.perception.errors import NoGraspMoment
 from cell.perception.localise import localise, prepare_model
 from cell.perception.teach import teach_from_camera, teach_from_stream
 from cell.transforms import invert_transform, transform_points
-from drivers.camera.config import load_camera_config
 from drivers.camera.realsense import RealSenseCamera, record_frames
 from drivers.camera.sim import SimObject
 from drivers.hands.synthetic import hand2d_from_camera, hand_mesh, pinch_landmarks
 from perception_helpers import resting_pose, sim_camera
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 SKIN = (230, 180, 150)
 
 
 @pytest.fixture(scope="module")
 def drill(shared_data):
-    m = load_object(shared_data / "objects" / "ycb" / "035_power_drill.ply")
-    return m, prepare_model(m)
+    m = load_object(shared_data / "objects" / "ycb" / "035_power_drill.ply", load_all(CELL_YAML).planner.object_sampling)
+    return m, prepare_model(m, load_all(CELL_YAML).localisation)
 
 
 def _grasp_around(mesh, object2base):
@@ -49,7 +50,7 @@ def test_teach_on_pose_a_reuse_on_pose_b(drill):
     cam_a = sim_camera([(model.mesh, pose_a), (hand_mesh(hand_base), np.eye(4), SKIN)])
     frame_a = cam_a.render(cam_a.scene, np.random.default_rng(0)).frame
     hand = hand2d_from_camera(transform_points(invert_transform(cam_a.camera2base), hand_base), frame_a.intrinsics)
-    demo = teach_from_camera(frame_a, tpl, hand=hand)  # the hand's points are left out of localisation
+    demo = teach_from_camera(frame_a, tpl, hand=hand, hands_cfg=load_all(CELL_YAML).hands)  # the hand's points are left out of localisation
     assert demo.handedness == "right"  # MediaPipe's "Left" on an un-mirrored image
     err_a = np.linalg.norm(demo.landmarks_object - truth_object, axis=1)
     assert np.median(err_a) < 0.003
@@ -63,9 +64,8 @@ def test_teach_on_pose_a_reuse_on_pose_b(drill):
     assert np.median(err_b) < 0.003 and err_b[[4, 8]].max() < 0.008  # thumb and index tips
 
     from cell.grasp import skill
-    from cell.model import load_gripper
 
-    g = load_gripper()
+    g = load_all(CELL_YAML).gripper
     taught = skill.skill_from_hand(model, demo.landmarks_object, demo.handedness, g.d1, g.d2)
     true = skill.skill_from_hand(model, truth_object, "right", g.d1, g.d2)
     assert np.degrees(np.arccos(np.clip(taught.approach @ true.approach, -1, 1))) < 5.0
@@ -96,7 +96,7 @@ def _stream(model, pose, hand_path, tmp_path, name):
         hands.append(None if hb is None else
                      hand2d_from_camera(transform_points(invert_transform(cam.camera2base), hb), f.intrinsics))
     path = record_frames(tmp_path / name, frames)
-    rs = dataclasses.replace(load_camera_config().realsense, playback=str(path), timeout_s=2.0)
+    rs = dataclasses.replace(load_all(CELL_YAML).camera.realsense, playback=str(path), timeout_s=2.0)
     return RealSenseCamera(rs, cam.camera2base), hands
 
 
@@ -107,9 +107,8 @@ def test_teach_from_recorded_stream(drill, tmp_path):
     grasp = _grasp_around(model.mesh, pose)
     path = [None] + [grasp + [0, 0, 0.06 - 0.02 * k] for k in range(3)] + [grasp] * 4
     cam, hands = _stream(model, pose, path, tmp_path, "demo.db3")
-    from drivers.hands.config import load_hands_config
 
-    hcfg = load_hands_config()
+    hcfg = load_all(CELL_YAML).hands
     hcfg = dataclasses.replace(hcfg, grasp_moment=dataclasses.replace(hcfg.grasp_moment, steady_frames=3),
                                filter=dataclasses.replace(hcfg.filter, window=3))
     with cam:
@@ -127,4 +126,4 @@ def test_recording_ending_before_the_grasp(drill, tmp_path):
     grasp = _grasp_around(model.mesh, pose)
     cam, hands = _stream(model, pose, [None, grasp + [0, 0, 0.08], grasp + [0, 0, 0.04]], tmp_path, "short.db3")
     with cam, pytest.raises(NoGraspMoment, match="ended before a grasp moment"):
-        teach_from_stream(cam, tpl, _KnownHands(hands))
+        teach_from_stream(cam, tpl, _KnownHands(hands), hands_cfg=load_all(CELL_YAML).hands)

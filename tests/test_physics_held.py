@@ -16,6 +16,9 @@ import pytest
 
 from cell.builtin import MUG
 from cell.transforms import make_transform, rotation_from_rotvec
+from cell.config import CELL_YAML
+from cell.configs import load_all
+from cell.motion.kinematics import Kinematics
 
 TABLE_Z = -0.33
 BOX_AT = make_transform(rotation_from_rotvec([0.0, 0.0, 0.3]), [0.42, 0.02, TABLE_Z])  # upright: a rest pose
@@ -25,13 +28,12 @@ MUG_MASS = 0.30  # [kg] a ceramic mug of the built-in mug's size (test scene)
 @pytest.fixture(scope="module")
 def box_picker():
     from cell.builtin import make_box_part_mesh
-    from cell.config import load_dataclass
-    from cell.model.object import ObjectModel, ObjectSamplingConfig
+    from cell.model.object import ObjectModel
     from cell.physics.pick import PhysicsPicker
 
     mesh = make_box_part_mesh()
     model = ObjectModel.from_trimesh(mesh, "builtin_box",
-                                     load_dataclass(ObjectSamplingConfig, "planner.yaml", "object_sampling"))
+                                     load_all(CELL_YAML).planner.object_sampling)
     return PhysicsPicker("builtin_box", mesh, model, TABLE_Z)
 
 
@@ -101,7 +103,8 @@ def test_one_pad_off_the_part_drops_it(box_picker, box_plan):
     pad1 = bad[:3, :3] @ np.array([0.0, grasp.width / 2, 0.0]) + bad[:3, 3]
     in_box = np.linalg.inv(BOX_AT) @ np.append(pad1, 1.0)
     assert abs(in_box[0]) - g.config.pad.width / 2 > 0.030
-    traj = plan_grasp_motion(bad, box_picker.q_home, g.gripper2flange)
+    traj = plan_grasp_motion(bad, box_picker.q_home, g.gripper2flange, kin=Kinematics(load_all(CELL_YAML).robot),
+                             config=load_all(CELL_YAML).motion)
     r = _run(box_picker.sim, BOX_AT, traj, grasp.width)
     assert r.reason == "dropped_on_lift", r.to_dict()
     assert not r.held
@@ -130,14 +133,12 @@ def _mug_spec(cfg, sectors=24):
 
 
 def test_pinch_grazing_a_mug_rim_slips():
-    from cell.model.gripper import load_gripper
-    from cell.motion.trajectory import load_motion_config, plan_grasp_motion
-    from cell.physics.config import load_physics_config
+    from cell.motion.trajectory import plan_grasp_motion
     from cell.physics.model import build_cell_model
     from cell.physics.sim import PickSimulator
 
-    cfg, g = load_physics_config(), load_gripper()
-    mc = load_motion_config()
+    cfg, g = load_all(CELL_YAML).physics, load_all(CELL_YAML).gripper
+    mc = load_all(CELL_YAML).motion
     # the paper's 90 deg turn about the closing axis: the mug's weight twists it about the line
     # through the two rim contacts
     mc = dataclasses.replace(mc, grasp=dataclasses.replace(mc.grasp, post_rotation_candidates=("+y", "-y")))
@@ -150,7 +151,7 @@ def test_pinch_grazing_a_mug_rim_slips():
     # (slipped, 13-50 mm).
     tcp = make_transform(np.column_stack([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]]),
                          [at[0, 3], 0.0, TABLE_Z + MUG["height"] + g.config.pad.length / 2 - 0.012])
-    traj = plan_grasp_motion(tcp, q0, g.gripper2flange, config=mc)
+    traj = plan_grasp_motion(tcp, q0, g.gripper2flange, kin=Kinematics(load_all(CELL_YAML).robot), config=mc)
     sims = {}
     for name, c in (("on", cfg), ("off", dataclasses.replace(cfg, solver=dataclasses.replace(cfg.solver, disable=("contact",))))):
         sim = PickSimulator(build_cell_model(c, g, TABLE_Z, spec), c, g)

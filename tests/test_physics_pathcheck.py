@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 
 from cell.transforms import make_transform
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 TABLE_Z = -0.33
 BAR = (0.300, 0.030, 0.030)  # [m] a bar lying along its x
@@ -19,13 +21,12 @@ BAR = (0.300, 0.030, 0.030)  # [m] a bar lying along its x
 def bar():
     import trimesh
 
-    from cell.config import load_dataclass
-    from cell.model.object import ObjectModel, ObjectSamplingConfig
+    from cell.model.object import ObjectModel
     from cell.physics.pick import PhysicsPicker
 
     mesh = trimesh.creation.box(BAR)
     mesh.apply_translation([0.0, 0.0, BAR[2] / 2])
-    model = ObjectModel.from_trimesh(mesh, "bar", load_dataclass(ObjectSamplingConfig, "planner.yaml", "object_sampling"))
+    model = ObjectModel.from_trimesh(mesh, "bar", load_all(CELL_YAML).planner.object_sampling)
     picker = PhysicsPicker("bar", mesh, model, TABLE_Z)
     at = make_transform(np.eye(3), [0.45, 0.0, TABLE_Z])
     # pinch across the bar's middle from above, the bar along the gripper x

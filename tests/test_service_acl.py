@@ -19,10 +19,10 @@ from pathlib import Path
 import pytest
 
 from cell.service.app import CellService, build_stages, free_tcp_endpoint
-from cell.service.config import load_cell_config
 from cell.service.errors import ServiceUnavailable
 from cell.service.zconf import acl_config, client_zenoh_config, command_keys, write_credentials
 from service_helpers import Recorder, connect, make_config, make_ready, start_service
+from cell.configs import load_all
 
 REPO = Path(__file__).resolve().parents[1]
 P = "cell/cell1"
@@ -65,7 +65,7 @@ def cell(request, tmp_path_factory):
         endpoint = svc.endpoint
     else:
         router, endpoint = _router(tmp, dict_file)
-        cfg = load_cell_config(REPO / "docker" / "cell.docker.yaml")
+        cfg = load_all(REPO / "docker" / "cell.docker.yaml").cell
         cfg = dataclasses.replace(
             cfg, db=str(tmp / "cell.db"), bus=dataclasses.replace(cfg.bus, connect=(endpoint,)),
             auth=dataclasses.replace(cfg.auth, password_file=str(tmp / "creds" / "cell.password"),
@@ -247,7 +247,7 @@ def test_docker_router_acl_is_the_generated_one():
     and router ACLs cannot drift apart), as Zenoh itself parses both."""
     import zenoh
 
-    cfg = load_cell_config(REPO / "docker" / "cell.docker.yaml")
+    cfg = load_all(REPO / "docker" / "cell.docker.yaml").cell
     router = json.loads(zenoh.Config.from_file(str(REPO / "docker" / "zenohd.json5")).get_json("access_control"))
     gen = zenoh.Config()
     gen.insert_json5("access_control", json.dumps(acl_config(cfg.cell_id, cfg.auth, cfg.auth.user)))

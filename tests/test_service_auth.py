@@ -15,6 +15,8 @@ from cell.service.errors import RemoteError, ServiceUnavailable
 from cell.service.client import CellClient
 from cell.service.zconf import write_credentials
 from service_helpers import connect, make_config, start_service
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 @pytest.fixture
@@ -146,9 +148,8 @@ def test_request_proofs_missing_forged_stale_and_replayed_are_refused(secure_cel
 
 # --- RequestGuard without Zenoh (fake clock) ---------------------------------------------------
 def _guard(clock):
-    from cell.service.config import load_cell_config
 
-    auth = dataclasses.replace(load_cell_config().auth, enabled=True)
+    auth = dataclasses.replace(load_all(CELL_YAML).cell.auth, enabled=True)
     pw = {"mes": "m-pw", "pendant": "p-pw", "viewer": "v-pw"}
     return RequestGuard(auth, pw, clock=clock), pw, auth.request_max_age_s
 

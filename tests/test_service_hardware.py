@@ -23,6 +23,8 @@ import yaml
 from cell.config import CONFIG_DIR
 from cell.service.app import free_tcp_endpoint
 from cell.service.client import CellClient
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 CELL = str(Path(sys.executable).parent / "cell")
 PART = "box_part"
@@ -37,10 +39,9 @@ def _write_frame(folder: Path, camera2table: np.ndarray) -> None:
     import cv2
 
     from cell.builtin import make_box_part_mesh
-    from drivers.camera.config import load_camera_config
     from drivers.camera.sim import SimCamera, SimObject, SimScene
 
-    cam = SimCamera(load_camera_config().sim, camera2table, SimScene([SimObject(make_box_part_mesh(), np.eye(4))]))
+    cam = SimCamera(load_all(CELL_YAML).camera.sim, camera2table, SimScene([SimObject(make_box_part_mesh(), np.eye(4))]))
     frame = cam.start().render(cam.scene, np.random.default_rng(7)).frame
     cam.stop()
     folder.mkdir()
@@ -54,26 +55,25 @@ def _write_config(tmp: Path, frames: Path, sim_port: int, render: bool = True) -
     from cell.builtin import make_box_part_mesh
     from cell.transforms import make_transform
 
-    camera = yaml.safe_load((CONFIG_DIR / "camera.yaml").read_text())
-    camera2table = np.array(camera["camera2base"], float)
+    # each file: the repository's with the keys of this cell replaced (cell.config: extends)
+    camera2table = np.array(yaml.safe_load((CONFIG_DIR / "camera.yaml").read_text())["camera2base"], float)
     table2base = make_transform(np.eye(3), [PART_POSE[0], PART_POSE[1], TABLE_Z])
-    camera.update(backend="files", camera2base=(table2base @ camera2table).tolist())
-    camera["files"].update(directory=str(frames), depth_pattern="depth_*.npy", loop=True)
+    camera = {"extends": str(CONFIG_DIR / "camera.yaml"), "backend": "files",
+              "camera2base": (table2base @ camera2table).tolist(),
+              "files": {"directory": str(frames), "depth_pattern": "depth_*.npy", "loop": True}}
     (tmp / "camera.yaml").write_text(yaml.safe_dump(camera))
-    driver = yaml.safe_load((CONFIG_DIR / "driver.yaml").read_text())
-    driver["backend"] = "stream_motion"
-    driver["stream_motion"].update(host="127.0.0.1", port=sim_port)
+    driver = {"extends": str(CONFIG_DIR / "driver.yaml"), "backend": "stream_motion",
+              "stream_motion": {"host": "127.0.0.1", "port": sim_port}}
     (tmp / "driver.yaml").write_text(yaml.safe_dump(driver))
     objects = tmp / "objects"
     objects.mkdir()
     make_box_part_mesh().export(objects / f"{PART}.ply")
-    cell = yaml.safe_load((CONFIG_DIR / "cell.yaml").read_text())
-    cell["db"] = str(tmp / "cell.db")
-    cell["jobs"]["progress_min_interval_s"] = 0.0
-    cell["control"]["initial_owner"] = "anonymous"  # the MES below may start (auth off: anonymous)
-    cell["hardware"] = {"camera": str(tmp / "camera.yaml"), "driver": str(tmp / "driver.yaml"),
-                        "objects_dir": str(objects), "objects": [PART], "table_z": TABLE_Z,
-                        "part_pose": list(PART_POSE)}
+    cell = {"extends": str(CONFIG_DIR / "cell.yaml"), "db": "cell.db",  # relative to this cell.yaml
+            "jobs": {"progress_min_interval_s": 0.0},
+            "control": {"initial_owner": "anonymous"},  # the MES below may start (auth off: anonymous)
+            "files": {"camera": "camera.yaml", "driver": "driver.yaml"},
+            "workspace": {"table_z": TABLE_Z, "part_pose": list(PART_POSE)},
+            "hardware": {"objects_dir": "objects", "objects": [PART]}}
     (tmp / "cell.yaml").write_text(yaml.safe_dump(cell))
     if render:
         _write_frame(frames, camera2table)
@@ -82,10 +82,9 @@ def _write_config(tmp: Path, frames: Path, sim_port: int, render: bool = True) -
 
 @pytest.fixture
 def j519():
-    from drivers.robot import load_driver_config
     from drivers.robot.j519_sim import J519Simulator
 
-    sim = J519Simulator(load_driver_config().j519_sim, host="127.0.0.1", port=0, cycle_ms=8.0).start()
+    sim = J519Simulator(load_all(CELL_YAML).driver.j519_sim, host="127.0.0.1", port=0, cycle_ms=8.0).start()
     yield sim
     sim.close()
 

@@ -18,13 +18,15 @@ from cell.service.client import CellClient
 from cell.service.errors import JobConflict, UnknownJob
 from cell.service.store import Store
 from service_helpers import Recorder
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def test_store_wal_idempotent_submission(tmp_path):
     db = tmp_path / "c.db"
-    s = Store(db)
+    s = Store(db, load_all(CELL_YAML).cell.store)
     assert sqlite3.connect(db).execute("PRAGMA journal_mode").fetchone()[0] == "wal"
     req = {"object": "o", "demo": "d", "job": "j"}
     rec, created = s.submit_job("j", "o", "d", req)
@@ -37,7 +39,7 @@ def test_store_wal_idempotent_submission(tmp_path):
         s.get_job("nope")
     s.update_job("j", status="running", stage="plan")
     s.close()
-    s = Store(db)
+    s = Store(db, load_all(CELL_YAML).cell.store)
     (res,) = s.mark_interrupted()
     assert res["job"] == "j" and res["status"] == "interrupted" and res["error"] == "interrupted"
     rec = s.get_job("j")
@@ -48,9 +50,7 @@ def test_event_retention_rows_and_days(tmp_path):
     """The store bounds the event table (store.event_retention_rows / _days)."""
     import dataclasses
 
-    from cell.service.config import load_cell_config
-
-    cfg = dataclasses.replace(load_cell_config().store, event_retention_rows=50, retention_check_every=10)
+    cfg = dataclasses.replace(load_all(CELL_YAML).cell.store, event_retention_rows=50, retention_check_every=10)
     s = Store(tmp_path / "e.db", cfg)
     for i in range(205):
         s.add_event("job", {"i": i})
@@ -68,8 +68,8 @@ def _serve(cfg_path: Path, listen: str, db: Path) -> subprocess.Popen:
 
 
 def test_kill_9_and_restart(tmp_path):
-    cfg = yaml.safe_load((REPO / "config" / "cell.yaml").read_text())
-    cfg["sim"]["time_scale"] = 1.0
+    # the repository's cell.yaml with two keys replaced (cell.config: extends)
+    cfg = {"extends": str(REPO / "config" / "cell.yaml"), "sim": {"time_scale": 1.0}, "control": {}}
     cfg["control"]["initial_owner"] = "anonymous"  # auth off: the test's client may start motion
     cfg_path = tmp_path / "cell.yaml"
     cfg_path.write_text(yaml.safe_dump(cfg))

@@ -7,6 +7,8 @@ import numpy as np
 import pytest
 
 from service_helpers import connect, make_config, start_service
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 @pytest.fixture
@@ -30,7 +32,7 @@ def _mesh_distance(mesh, points: np.ndarray) -> np.ndarray:
 
 def test_job_grasp_comes_from_lfd_isf_and_trajectory_is_checked(cell):
     from cell.builtin import make_mug_mesh
-    from cell.motion.trajectory import check_trajectory, load_joint_limits
+    from cell.motion.trajectory import check_trajectory
 
     svc, c = cell
     res = c.run_job("builtin_mug", "demo-builtin_mug", job="lfd-1", timeout=60)
@@ -67,7 +69,7 @@ def test_job_grasp_comes_from_lfd_isf_and_trajectory_is_checked(cell):
     assert tr["check_trajectory"] == "passed"
     assert tr["segments"] == ["to_pregrasp", "approach", "grasp", "lift", "rotate", "return"]
     traj = svc.stages.last_trajectory
-    check_trajectory(traj, load_joint_limits())
+    check_trajectory(traj, load_all(CELL_YAML).joint_limits)
     assert len(traj.positions) == tr["samples"]
     # its grasp sample puts the TCP at the published grasp pose
     close = [e.index for e in traj.gripper_events if e.action == "close"][0]

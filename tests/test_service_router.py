@@ -8,9 +8,9 @@ from pathlib import Path
 import pytest
 
 from cell.service.app import CellService, build_stages, free_tcp_endpoint
-from cell.service.config import load_cell_config
 from cell.service.zconf import write_credentials
 from service_helpers import connect
+from cell.configs import load_all
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -24,7 +24,7 @@ def test_router_acl_from_docker_config(tmp_path):
     conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
     conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(tmp_path / "credentials.txt")))
     router = zenoh.open(conf)
-    cfg = load_cell_config(REPO / "docker" / "cell.docker.yaml")
+    cfg = load_all(REPO / "docker" / "cell.docker.yaml").cell
     cfg = dataclasses.replace(cfg, db=str(tmp_path / "cell.db"),
                               bus=dataclasses.replace(cfg.bus, connect=(endpoint,)),
                               auth=dataclasses.replace(cfg.auth, password_file=str(tmp_path / "cell.password"),

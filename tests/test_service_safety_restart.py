@@ -101,8 +101,8 @@ def _reach(c: CellClient, target: str, db: Path, n: int, queued: list[str]) -> N
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL], ids=["SIGTERM", "kill-9"])
 def test_no_motion_after_any_restart(tmp_path, sig):
-    cfg = yaml.safe_load((REPO / "config" / "cell.yaml").read_text())
-    cfg["sim"]["time_scale"] = 1.0
+    # the repository's cell.yaml with two keys replaced (cell.config: extends)
+    cfg = {"extends": str(REPO / "config" / "cell.yaml"), "sim": {"time_scale": 1.0}, "control": {}}
     cfg["control"]["initial_owner"] = "anonymous"  # auth off: the test's client owns the control
     cfg_path = tmp_path / "cell.yaml"
     cfg_path.write_text(yaml.safe_dump(cfg))

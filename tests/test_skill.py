@@ -6,16 +6,17 @@ import numpy as np
 import pytest
 
 from cell.builtin import make_box_part_mesh, synthetic_hand
-from cell.config import load_dataclass
 from cell.errors import (DegenerateMesh, EmptyContactRegion, HandPlaneMissesObject, InvalidDemonstration,
                          MeshLoadError)
 from cell.grasp.demos import load_demos
 from cell.grasp.skill import (Skill, contact_region, fit_hand_plane, origin_distance_mask, plane_distance_mask,
                               skill_from_hand)
-from cell.model.object import ObjectModel, ObjectSamplingConfig
+from cell.model.object import ObjectModel
 from cell.transforms import make_transform, rotation_from_rotvec, transform_points
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
-SAMPLING = replace(load_dataclass(ObjectSamplingConfig, "planner.yaml", "object_sampling"),
+SAMPLING = replace(load_all(CELL_YAML).planner.object_sampling,
                    spacing=0.002, max_points=60000, seed=0)
 
 
@@ -184,7 +185,7 @@ def test_sign_convention_on_real_dexycb_demos(shared_data):
     mirror = np.diag([-1.0, 1.0, 1.0])
     for d in demos:
         if d.object not in objs:
-            objs[d.object] = load_object(shared_data / "objects" / "ycb" / f"{d.object}.ply")
+            objs[d.object] = load_object(shared_data / "objects" / "ycb" / f"{d.object}.ply", load_all(CELL_YAML).planner.object_sampling)
         o = objs[d.object]
         tips = (d.landmarks[4] + d.landmarks[8]) / 2
         _, i = o.query(tips[None])

@@ -21,23 +21,23 @@ from cell.motion.trajectory import (
     check_trajectory,
     joint_limits_from,
     limit_ratios,
-    load_joint_limits,
-    load_motion_config,
     plan_cartesian_segment,
     plan_grasp_motion,
     plan_joint_move,
 )
 from cell.motion.types import JointTrajectory
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 @pytest.fixture(scope="module")
 def kin():
-    return Kinematics.from_config()
+    return Kinematics(load_all(CELL_YAML).robot)
 
 
 @pytest.fixture(scope="module")
 def cfg():
-    return load_motion_config()
+    return load_all(CELL_YAML).motion
 
 
 @pytest.fixture(scope="module")
@@ -235,8 +235,8 @@ def test_joint_move_rest_to_rest_and_override(limits):
     r = limit_ratios(fast.positions, fast.dt, limits)
     assert max(r.values()) > 0.9  # time-optimal: some limit is (nearly) reached
     with pytest.raises(TrajectoryLimitViolation, match="joint_5 = .* outside"):
-        plan_joint_move(q0, [0, 0, 0, 0, 3.0, 0], limits)
-    assert len(plan_joint_move(q0, q0, limits).positions) == 1
+        plan_joint_move(q0, [0, 0, 0, 0, 3.0, 0], limits, 0.008)
+    assert len(plan_joint_move(q0, q0, limits, 0.008).positions) == 1
 
 
 def test_cartesian_segment_slows_down_near_singularity(kin, limits, cfg, tool):
@@ -267,9 +267,9 @@ def test_cartesian_segment_off_branch_is_named_error(kin, limits, cfg, tool):
     assert e.value.code == "cartesian_path_infeasible" and e.value.detail["segment"] == "reach"
 
 
-def test_load_joint_limits_matches_config(kin, cfg):
-    """load_joint_limits combines robot.yaml positions/velocities with motion.yaml acc/jerk."""
-    lim = load_joint_limits()
+def test_joint_limits_match_config(kin, cfg):
+    """Configs.joint_limits combines robot.yaml positions/velocities with motion.yaml acc/jerk."""
+    lim = load_all(CELL_YAML).joint_limits
     np.testing.assert_array_equal(lim.lower, kin.lower)
     np.testing.assert_array_equal(lim.velocity, kin.max_velocity)
     assert lim.acceleration == cfg.max_acceleration and lim.jerk == cfg.max_jerk

@@ -21,9 +21,9 @@ import json
 from pathlib import Path
 
 import numpy as np
-
-from cell.model import load_gripper
 from cell.model.object import load_object
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 BRUSH_RADIUS = 0.006  # m
 STROKES_PER_FACE = 12
@@ -91,11 +91,11 @@ def main() -> int:
     ap.add_argument("--per-object", type=int, default=3)
     ap.add_argument("--seed", type=int, default=7)
     args = ap.parse_args()
-    gripper = load_gripper()
+    gripper = load_all(CELL_YAML).gripper
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for mesh in sorted(Path(args.objects).glob("*.ply")):
-        obj = load_object(mesh)
+        obj = load_object(mesh, load_all(CELL_YAML).planner.object_sampling)
         # one generator per object so that adding an object does not change the others
         rng = np.random.default_rng([args.seed, int.from_bytes(mesh.stem.encode()[-4:], "big")])
         for k in range(args.per_object):

@@ -50,6 +50,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 METHODS = (1, 2, 3)
 
@@ -140,7 +142,7 @@ def external_records(args, gripper, plan_cfg, ccfg, rng, reach_cos, log=print) -
         names = [n for n in names if n in args.only.split(",")]
     for name in names[: args.max_objects]:
         t0 = time.perf_counter()
-        obj = load_object(Path(args.objects) / f"{name}.ply")
+        obj = load_object(Path(args.objects) / f"{name}.ply", load_all(CELL_YAML).planner.object_sampling)
         demos = by_obj[name]
         scene = CollisionScene(obj, gripper, ccfg, None)
         every = np.arange(len(obj.points))
@@ -219,14 +221,11 @@ def internal_records(args, gripper, plan_cfg, ccfg, rng, reach_cos, log=print) -
 
 
 def run(args) -> int:
-    from ..collision.config import load_collision_config
-    from ..grasp.isf import load_planner_config
-    from ..model.gripper import load_gripper
 
     t0 = time.perf_counter()
-    gripper = load_gripper()
-    plan_cfg = load_planner_config()
-    ccfg = load_collision_config()
+    gripper = load_all(CELL_YAML).gripper
+    plan_cfg = load_all(CELL_YAML).planner
+    ccfg = load_all(CELL_YAML).collision
     rng = np.random.default_rng(args.seed)
     reach_cos = float(np.cos(np.radians(args.reach_deg)))
     log = lambda s: print(s, flush=True)  # noqa: E731

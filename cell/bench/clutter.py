@@ -19,6 +19,8 @@ import os
 import time
 
 import numpy as np
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 def add_clutter_arguments(p) -> None:
@@ -37,7 +39,7 @@ class _Part:
         from ..perception.scene_match import prepare_clutter_model
         from ..perception.symmetry import discrete_symmetries
 
-        model = load_object(objects_root() / f"{name}.ply")
+        model = load_object(objects_root() / f"{name}.ply", load_all(CELL_YAML).planner.object_sampling)
         self.tpl = prepare_clutter_model(model, cfg)
         self.syms = discrete_symmetries(model)
         self.continuous = len(self.syms) >= 6
@@ -67,13 +69,13 @@ def _targets(scene, bench):
 def run_clutter(args) -> int:
     import open3d as o3d
 
-    from ..perception.clutter import generate_scene, load_clutter_config
+    from ..perception.clutter import generate_scene
     from ..perception.errors import PerceptionError
-    from ..perception.scene_match import load_clutter_localisation_config, localise_in_clutter
+    from ..perception.scene_match import localise_in_clutter
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
-    ccfg = load_clutter_config()
-    lcfg = load_clutter_localisation_config()
+    ccfg = load_all(CELL_YAML).clutter
+    lcfg = load_all(CELL_YAML).clutter_localisation
     bench = ccfg.bench
     if args.calibrate:
         return _calibrate(ccfg, lcfg)

@@ -15,6 +15,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 def add_arguments(p) -> None:
@@ -82,10 +84,9 @@ def random_pose(rng, a, mouth, diameter, depth, max_tilt_rad, lateral):
 
 def internal_objects(objects_dir: str | None, parametric: bool):
     """[(name, ObjectModel, hole dict, kind)] for the benchmark; kind "real" or "parametric"."""
-    from ..config import load_dataclass
-    from ..model.object import ObjectModel, ObjectSamplingConfig
+    from ..model.object import ObjectModel
 
-    sampling = load_dataclass(ObjectSamplingConfig, "planner.yaml", "object_sampling")
+    sampling = load_all(CELL_YAML).planner.object_sampling
     out = []
     if objects_dir:
         d = Path(objects_dir)
@@ -207,14 +208,11 @@ def summarise(records: list[dict]) -> dict:
 
 
 def run(args) -> int:
-    from ..collision.config import load_collision_config
-    from ..grasp.isf import load_planner_config
-    from ..model.gripper import load_gripper
 
     load_before = os.getloadavg()
-    gripper = load_gripper()
-    plan_cfg = load_planner_config()
-    ccfg = load_collision_config()
+    gripper = load_all(CELL_YAML).gripper
+    plan_cfg = load_all(CELL_YAML).planner
+    ccfg = load_all(CELL_YAML).collision
     objs = internal_objects(args.objects, not args.no_parametric)
     if args.only:
         keep = set(args.only.split(","))

@@ -42,6 +42,8 @@ import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 NAMED_STATES = ("idle", "stopped", "aborted", "fault", "held", "stopping", "aborting", "clearing",
                 "holding", "unholding", "localise", "plan", "escape", "execute", "post_rotate",
@@ -162,9 +164,8 @@ class Watch:
 # --- the rig: a J519 simulator here, the service in-process or in a child ------------------
 
 def _cell_config(cfg_name: str, db: Path):
-    from cell.service.config import load_cell_config
 
-    cfg = load_cell_config(cfg_name)
+    cfg = load_all(cfg_name).cell
     return dataclasses.replace(cfg, db=str(db), jobs=dataclasses.replace(
         cfg.jobs, progress_min_interval_s=0.0))
 
@@ -173,7 +174,7 @@ def _driver_config(cfg, host: str, port: int, clock_scale: float):
     from drivers.robot import load_driver_config
     from drivers.robot.config import override
 
-    return override(load_driver_config(), backend="stream_motion", cycle_ms=cfg.sim.dt * 1000.0,
+    return override(load_driver_config(cfg.sim.driver), backend="stream_motion", cycle_s=cfg.sim.dt,
                     stream_motion={"host": host, "port": port, "lost_cycles": cfg.sim.lost_cycles,
                                    "clock_scale": clock_scale})
 
@@ -235,7 +236,7 @@ class Rig:
         self.tmp = tempfile.TemporaryDirectory(prefix="cell-faults-")
         self.db = Path(self.tmp.name) / "cell.db"
         self.cfg = _cell_config(args.config, self.db)
-        self.dcfg = load_driver_config()
+        self.dcfg = load_driver_config(self.cfg.sim.driver)
         self.scale = args.clock_scale
         self.sim = J519Simulator(self.dcfg.j519_sim, host="127.0.0.1", port=0,
                                  cycle_ms=self.cfg.sim.dt * 1000.0, clock_scale=self.scale).start()
@@ -1055,7 +1056,7 @@ SCENARIOS = _registry()
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--config", default="cell.yaml", help="service config")
+    p.add_argument("--config", default=str(CELL_YAML), help="service config")
     p.add_argument("--json", help="write every scenario's numbers to this JSON file")
     p.add_argument("--only", help="comma-separated scenario names (or prefixes); default all")
     p.add_argument("--list", action="store_true", help="list the scenarios and exit")

@@ -20,6 +20,8 @@ from typing import Callable
 import numpy as np
 
 from ..errors import CellError
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 def add_arguments(p) -> None:
@@ -160,16 +162,15 @@ def _record(demo, method, split, res, skill, elapsed, cpu, gripper) -> dict:
 
 
 def run(args) -> int:
-    from ..grasp.demos import load_demos, load_split_config, select_split
-    from ..grasp.isf import load_planner_config, prepare_object
+    from ..grasp.demos import load_demos, select_split
+    from ..grasp.isf import prepare_object
     from ..grasp.render import render_grasp
-    from ..model import load_gripper
     from ..model.object import load_object
 
     load_before = os.getloadavg()
-    cfg = load_planner_config()
-    split_cfg = load_split_config()
-    gripper = load_gripper()
+    cfg = load_all(CELL_YAML).planner
+    split_cfg = load_all(CELL_YAML).splits
+    gripper = load_all(CELL_YAML).gripper
     meshes = _mesh_index(Path(args.objects))
     demos = select_split([d for d in load_demos(args.demos) if d.object in meshes], args.split, split_cfg)
     if args.limit:
@@ -188,7 +189,7 @@ def run(args) -> int:
                      skill, title=f"{demo.name} {method.upper()}  E_total {res.E_total_mm:.2f} mm")
 
     t_start = time.perf_counter()
-    records, failures, setup_s = run_timed(demos, lambda name: load_object(meshes[name]),
+    records, failures, setup_s = run_timed(demos, lambda name: load_object(meshes[name], load_all(CELL_YAML).planner.object_sampling),
                                            lambda obj: prepare_object(obj, cfg), methods, split_cfg,
                                            gripper, picture if args.png_dir else None)
     summary = summarise(records, failures)
@@ -273,7 +274,7 @@ def constrained_oracle(demos, objects, meshes, gripper, cfg, max_place_mm: float
     weak = replace(cfg, lfd=replace(cfg.lfd, omega=cfg.lfd.omega / 5.0))
     rows, lfd_e = [], []
     for demo in demos:
-        obj = objects.get(demo.object) or load_object(meshes[demo.object])
+        obj = objects.get(demo.object) or load_object(meshes[demo.object], load_all(CELL_YAML).planner.object_sampling)
         skill = demo.skill(obj, gripper.d1, gripper.d2)
         lfd = plan_lfd(obj, gripper, skill, cfg)
         init = initial_pose_from_skill(obj, skill)

@@ -16,6 +16,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 TARGETS = {"ik_median_us": 50.0, "limit_violations": 0, "late_packets": 0, "p99_jitter_ms": 1.0}
 
@@ -32,12 +34,11 @@ def add_arguments(p) -> None:
 
 
 def _sim_process(cycle_ms: float, port_q, stop_evt, stats_q, rt_priority: int) -> None:
-    from drivers.robot.config import load_driver_config
     from drivers.robot.j519_sim import J519Simulator
     from drivers.robot.timing import set_realtime_priority
 
     set_realtime_priority(rt_priority)
-    sim = J519Simulator(load_driver_config().j519_sim, host="127.0.0.1", port=0,
+    sim = J519Simulator(load_all(CELL_YAML).driver.j519_sim, host="127.0.0.1", port=0,
                         cycle_ms=cycle_ms)
     port_q.put(sim.bind()[1])
     sock = sim._sock
@@ -61,7 +62,7 @@ def _bench_ik(n: int, seed: int) -> dict:
         return {"source": "cell.motion.bench_parts.bench_ik", **bench_ik(seed=seed)}
     from cell.motion.kinematics import Kinematics
 
-    kin = Kinematics.from_config()
+    kin = Kinematics(load_all(CELL_YAML).robot)
     rng = np.random.default_rng(seed)
     lo = np.radians([-150, -60, -40, -170, -110, -300])
     hi = np.radians([150, 120, 150, 170, 110, 300])
@@ -89,11 +90,10 @@ def _bench_trajectory(seed: int, cycle_s: float) -> dict:
     if bench_trajectory is not None:
         return {"source": "cell.motion.bench_parts.bench_trajectory (plan_grasp_motion)",
                 **bench_trajectory(seed=seed, dt=cycle_s)}
-    from drivers.robot.config import load_driver_config
     from drivers.robot.moves import plan_wire_move
     from drivers.robot.wire import AxisLimits
 
-    s = load_driver_config().j519_sim
+    s = load_all(CELL_YAML).driver.j519_sim
     lim = AxisLimits.make(s.vel_deg_s, s.acc_deg_s2, s.jerk_deg_s3).scaled(0.72)
     rng = np.random.default_rng(seed)
     times = []
@@ -108,7 +108,7 @@ def _bench_trajectory(seed: int, cycle_s: float) -> dict:
 
 
 def _stream(duration: float, cycle_ms: float, seed: int, rt_priority: int = 0) -> dict:
-    from drivers.robot.config import load_driver_config, override
+    from drivers.robot.config import override
     from drivers.robot.moves import plan_move
     from drivers.robot.stream_motion import StreamMotionDriver
     from drivers.robot.timing import interval_stats, set_realtime_priority
@@ -124,7 +124,7 @@ def _stream(duration: float, cycle_ms: float, seed: int, rt_priority: int = 0) -
     # stream would pause this process for tens of ms. Freeze them out of the collector.
     gc.collect()
     gc.freeze()
-    cfg = override(load_driver_config(), backend="stream_motion", cycle_ms=cycle_ms,
+    cfg = override(load_all(CELL_YAML).driver, backend="stream_motion", cycle_s=cycle_ms / 1000.0,
                    stream_motion={"host": "127.0.0.1", "port": port})
     cycle = cfg.cycle_s
     d = StreamMotionDriver(cfg)

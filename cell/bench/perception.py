@@ -24,6 +24,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 DEFAULT_OBJECTS = [
     "ycb/003_cracker_box", "ycb/004_sugar_box", "ycb/006_mustard_bottle", "ycb/011_banana",
@@ -89,23 +91,21 @@ def _bench_localisation(args) -> dict:
     import os
 
     import open3d as o3d
-
-    from drivers.camera.config import load_camera_config
     from drivers.camera.sim import SimCamera, SimObject, SimScene, resting_pose
 
     from ..model.object import load_object
     from ..perception.errors import PerceptionError
-    from ..perception.localise import load_localisation_config, localise, prepare_model
+    from ..perception.localise import localise, prepare_model
     from ..perception.symmetry import discrete_symmetries, pose_error
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
-    cam_cfg = load_camera_config()
-    loc_cfg = load_localisation_config()
+    cam_cfg = load_all(CELL_YAML).camera
+    loc_cfg = load_all(CELL_YAML).localisation
     rng = np.random.default_rng(args.seed)
     records = []
     load = os.getloadavg()[0]
     for name in [n.strip() for n in args.objects.split(",") if n.strip()]:
-        model = load_object(_shared() / "data" / "objects" / f"{name}.ply")
+        model = load_object(_shared() / "data" / "objects" / f"{name}.ply", load_all(CELL_YAML).planner.object_sampling)
         t = time.perf_counter()
         tpl = prepare_model(model, loc_cfg)
         t_tpl = time.perf_counter() - t
@@ -152,12 +152,10 @@ def _bench_localisation(args) -> dict:
 
 def _bench_hands(folder: Path) -> dict:
     import json
-
-    from drivers.hands.config import load_hands_config
     from drivers.hands.tracker import MediaPipeHands
 
     refs = sorted(folder.rglob("*.landmarks.json"))
-    cfg = load_hands_config()
+    cfg = load_all(CELL_YAML).hands
     errs, records, times = [], [], []
     matched = total = agree = 0
     with MediaPipeHands(cfg.tracker) as tracker:

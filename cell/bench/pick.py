@@ -45,6 +45,8 @@ from collections import Counter, defaultdict
 from pathlib import Path
 
 import numpy as np
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 KNOWN = ("lfd", "m3", "m1", "m2", "isf")
 
@@ -123,7 +125,6 @@ def run(args) -> int:
 
     from cell.errors import CellError
     from cell.model.object import load_object
-    from cell.physics.config import load_physics_config
     from cell.physics.pick import PhysicsPicker
     from cell.physics.sim import PartNotAtRest
 
@@ -135,7 +136,7 @@ def run(args) -> int:
     if args.perception:
         print("--perception (rendered RGB-D frames through the localiser) is not implemented yet")
         return 2
-    cfg = load_physics_config()
+    cfg = load_all(CELL_YAML).physics
     b = cfg.bench
     objects, demos = Path(args.objects), Path(args.demos)
     by_obj = _demos_by_object(objects, demos)
@@ -147,7 +148,7 @@ def run(args) -> int:
     if not names:
         print(f"no demonstrations in {demos} for meshes in {objects}")
         return 2
-    table_z = -0.33
+    table_z = load_all(CELL_YAML).cell.workspace.table_z  # the cell's table (was a repeated -0.33)
     rng = np.random.default_rng(args.seed)
     noise_m, noise_rad = args.pose_noise_mm / 1000.0, np.radians(args.pose_noise_deg)
     samples, skipped, errors = [], [], []
@@ -155,7 +156,7 @@ def run(args) -> int:
     for name in names:
         t0 = time.perf_counter()
         mesh = trimesh.load(objects / f"{name}.ply", force="mesh")
-        model = load_object(objects / f"{name}.ply", name=name)
+        model = load_object(objects / f"{name}.ply", load_all(CELL_YAML).planner.object_sampling, name=name)
         picker = PhysicsPicker(name, mesh, model, table_z, cfg, arm_check=args.arm_check)
         g = picker.gripper
         ds = by_obj[name][: args.max_demos] if args.max_demos else by_obj[name]

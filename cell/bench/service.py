@@ -16,10 +16,12 @@ import statistics
 import tempfile
 import time
 from pathlib import Path
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--config", default="cell.yaml")
+    p.add_argument("--config", default=str(CELL_YAML))
     p.add_argument("--queries", type=int, default=2000, help="state queries to time")
     p.add_argument("--jobs", type=int, default=20, help="jobs to run for the compute figure")
     p.add_argument("--time-scale", type=float, default=0.05,
@@ -37,9 +39,8 @@ def _pct(xs: list[float], q: float) -> float:
 def run(args) -> int:
     from cell.service.app import CellService, build_stages, free_tcp_endpoint
     from cell.service.client import CellClient
-    from cell.service.config import load_cell_config
 
-    cfg = load_cell_config(args.config)
+    cfg = load_all(args.config).cell
     with tempfile.TemporaryDirectory() as tmp:
         cfg = dataclasses.replace(cfg, db=str(Path(tmp) / "bench.db"),
                                   sim=dataclasses.replace(cfg.sim, time_scale=args.time_scale))

@@ -34,13 +34,15 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 COMMANDS = ("stop", "abort", "hold", "reset")
 REST = ("idle", "stopped", "aborted", "fault", "held")
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--config", default="cell.yaml", help="service config")
+    p.add_argument("--config", default=str(CELL_YAML), help="service config")
     p.add_argument("--jobs", type=int, default=500, help="jobs to run")
     p.add_argument("--clock-scale", type=float, default=8.0,
                    help="sim controller s per wall s (the fast clock; 1 = real time)")
@@ -69,14 +71,15 @@ def downscaled_camera(camera_yaml: str, k: int, directory: Path) -> str:
     the intrinsics (and the noise model's focal length) scaled alike; returns its path."""
     import yaml
 
-    from cell.config import read_yaml
+    from cell.config import read_config
 
-    d = read_yaml(camera_yaml)
-    s = d["sim"]
-    s["width"], s["height"] = int(s["width"]) // k, int(s["height"]) // k
-    for key in ("fx", "fy", "cx", "cy"):
-        s[key] = float(s[key]) / k
-    s["noise"]["depth_focal_px"] = float(s["noise"]["depth_focal_px"]) / k
+    s = read_config(camera_yaml)[0]["sim"]
+    i = s["intrinsics"]
+    intr = {"width": int(i["width"]) // k, "height": int(i["height"]) // k,
+            **{key: float(i[key]) / k for key in ("fx", "fy", "cx", "cy")}}
+    # extends: the copy holds only what differs, the rest (and its relative paths) stays the original's
+    d = {"extends": str(Path(camera_yaml).absolute()),
+         "sim": {"intrinsics": intr, "noise": {"depth_focal_px": float(s["noise"]["depth_focal_px"]) / k}}}
     out = directory / f"camera_1_{k}.yaml"
     out.write_text(yaml.safe_dump(d))
     return str(out)
@@ -93,7 +96,7 @@ def build(cfg, clock_scale: float, listen: str):
     from cell.service.simcell import SimCell
 
     cycle_ms = cfg.sim.dt * 1000.0
-    dcfg = override(load_driver_config(), backend="sim", cycle_ms=cycle_ms,
+    dcfg = override(load_driver_config(cfg.sim.driver), backend="sim", cycle_s=cfg.sim.dt,
                     sim={"realtime": True, "clock_scale": clock_scale,
                          "lost_cycles": cfg.sim.lost_cycles},
                     j519_sim={"cycle_ms": cycle_ms})
@@ -222,9 +225,8 @@ def _db_check(db: Path, accepted: list[str]) -> dict:
 def run(args) -> int:
     from cell.service.app import free_tcp_endpoint
     from cell.service.client import CellClient
-    from cell.service.config import load_cell_config
 
-    cfg = load_cell_config(args.config)
+    cfg = load_all(args.config).cell
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="cell-soak-") as tmp:
         db = Path(tmp) / "soak.db"

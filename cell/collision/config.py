@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..config import load_dataclass
+from ..config import ConfigPath, load_dataclass
 
 
 @dataclass(frozen=True)
@@ -17,7 +17,7 @@ class DecompositionConfig:
     coverage_samples: int
     min_coverage: float
     seed: int
-    cache_dir: str
+    cache_dir: ConfigPath  # "" disables the cache
 
 
 @dataclass(frozen=True)
@@ -96,10 +96,9 @@ class CollisionConfig:
         d = self.decomposition.cache_dir
         if not d:
             return None
-        p = Path(d)
-        return p if p.is_absolute() else Path(__file__).resolve().parents[2] / p
+        return Path(d)
 
 
-def load_collision_config(path: str | Path = "collision.yaml") -> CollisionConfig:
-    """Load ``config/collision.yaml`` (or another file) into a :class:`CollisionConfig`."""
+def load_collision_config(path: str | Path) -> CollisionConfig:
+    """Load a collision file (``config/collision.yaml``) into a :class:`CollisionConfig`."""
     return load_dataclass(CollisionConfig, path)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import CollisionConfig, load_collision_config
+from .config import CollisionConfig
 from .errors import CollisionUnresolved, EscapeNotFound
 from .minkowski import EscapeResult, Floor, ObjectSphereIndex, check_pose, escape_vector, exact_clearance
 from .quality import ForceClosure, force_closure
@@ -50,8 +50,8 @@ class CollisionScene:
         Support plane in the object frame.
     """
 
-    def __init__(self, obj, gripper, cfg: CollisionConfig | None = None, floor: Floor | None = None):
-        self.cfg = cfg or load_collision_config()
+    def __init__(self, obj, gripper, cfg: CollisionConfig, floor: Floor | None = None):
+        self.cfg = cfg
         self.obj = obj
         self.gripper = gripper
         dc = self.cfg.decomposition

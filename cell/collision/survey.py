@@ -13,12 +13,12 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 def main(argv: list[str] | None = None) -> int:
     import trimesh
-
-    from .config import load_collision_config
     from .spheres import decompose_mesh
 
     ap = argparse.ArgumentParser(prog="python -m cell.collision.survey")
@@ -28,7 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--only-open", action="store_true")
     g.add_argument("--only-watertight", action="store_true")
     args = ap.parse_args(argv)
-    cfg = load_collision_config()
+    cfg = load_all(CELL_YAML).collision
     rows = []
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -12,6 +12,8 @@
 from __future__ import annotations
 
 import json
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 def add_parser(sub) -> None:
@@ -47,7 +49,7 @@ def _link_args(p) -> None:
     p.add_argument("--host", default=None, help="controller address")
     p.add_argument("--port", type=int, default=None, help="controller port")
     p.add_argument("--cycle-ms", type=float, default=None, help="controller cycle, 8 or 4 ms")
-    p.add_argument("--config", default="driver.yaml", help="driver config file")
+    p.add_argument("--config", help="driver config file (default: files.driver of config/cell.yaml)")
     p.add_argument("--lost-cycles", type=int, default=None,
                    help="cycles without status before controller_lost (default: config, 3)")
 
@@ -55,12 +57,12 @@ def _link_args(p) -> None:
 def _config(args):
     from drivers.robot.config import load_driver_config, override
 
-    cfg = load_driver_config(args.config)
+    cfg = load_driver_config(args.config or load_all(CELL_YAML).cell.files.driver)
     changes: dict = {}
     if args.backend:
         changes["backend"] = args.backend
     if args.cycle_ms is not None:
-        changes["cycle_ms"] = args.cycle_ms
+        changes["cycle_s"] = args.cycle_ms / 1000.0
     cfg = override(cfg, **changes)
     link = {k: v for k, v in (("host", args.host), ("port", args.port)) if v is not None}
     if args.lost_cycles is not None:

@@ -4,12 +4,14 @@
 from __future__ import annotations
 
 import sys
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 def _settings(args):
     from cell.pendant.config import load_pendant_config
 
-    return load_pendant_config(args.config)
+    return load_pendant_config(args.config or load_all(CELL_YAML).cell.files.pendant)
 
 
 def _file(args) -> str:
@@ -71,6 +73,6 @@ def add_parser(sub) -> None:
         if name == "add":
             q.add_argument("--password-stdin", action="store_true",
                            help="read the password from the first line of stdin (scripts)")
-        q.add_argument("--config", default="pendant.yaml", help="pendant settings (default config/pendant.yaml)")
+        q.add_argument("--config", help="pendant settings (default: files.pendant of config/cell.yaml)")
         q.add_argument("--file", help="password file (default: login.users_file of the settings)")
         q.set_defaults(func=fn)

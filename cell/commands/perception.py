@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 def add_parser(sub) -> None:
@@ -13,7 +15,7 @@ def add_parser(sub) -> None:
     p.add_argument("--intrinsics", required=True, help="intrinsics JSON (width, height, fx, fy, cx, cy, depth_scale)")
     p.add_argument("--object", required=True, help="object mesh (PLY/STL/OBJ), metres, object frame")
     p.add_argument("--json", help="write the result here (atomically)")
-    p.add_argument("--config", default="perception.yaml", help="perception config (default config/perception.yaml)")
+    p.add_argument("--config", help="perception config (default: files.perception of config/cell.yaml)")
     p.add_argument("--scale", type=float, default=1.0, help="mesh units to metres (0.001 for a mesh in mm)")
     p.add_argument("--all", action="store_true",
                    help="every instance of the part above the score threshold (implies --clutter)")
@@ -25,8 +27,12 @@ def add_parser(sub) -> None:
     h = sub.add_parser("hands", help="2-D hand landmarks (MediaPipe Hands) in an image")
     h.add_argument("--image", required=True)
     h.add_argument("--json", help="write the result here (atomically)")
-    h.add_argument("--config", default="perception.yaml")
+    h.add_argument("--config", help="perception config (default: files.perception of config/cell.yaml)")
     h.set_defaults(func=_hands)
+
+
+def _perception_yaml(args) -> str:
+    return args.config or load_all(CELL_YAML).cell.files.perception
 
 
 def _localise(args) -> int:
@@ -35,17 +41,17 @@ def _localise(args) -> int:
     from drivers.camera.base import load_frame
 
     frame = load_frame(args.depth, args.color, args.intrinsics)
-    model = load_object(args.object) if args.scale == 1.0 else _load_scaled(args.object, args.scale)
+    model = load_object(args.object, load_all(CELL_YAML).planner.object_sampling) if args.scale == 1.0 else _load_scaled(args.object, args.scale)
     if not (args.clutter or args.all):
         from cell.perception.localise import load_localisation_config, localise
 
-        res = localise(frame, model, load_localisation_config(args.config))
+        res = localise(frame, model, load_localisation_config(_perception_yaml(args)))
         out = {"object": args.object, "object2camera": res.object2camera.tolist(), "fitness": res.fitness,
                "rmse_m": res.rmse_m, "time_s": res.time_s, "n_points": res.n_points}
     else:
         from cell.perception.scene_match import load_clutter_localisation_config, localise_in_clutter
 
-        res = localise_in_clutter(frame, model, load_clutter_localisation_config(args.config), all_instances=args.all)
+        res = localise_in_clutter(frame, model, load_clutter_localisation_config(_perception_yaml(args)), all_instances=args.all)
         out = {"object": args.object, "object2camera": res.object2camera.tolist(), "fitness": res.fitness,
                "rmse_m": res.rmse_m, "time_s": res.time_s, "n_points": res.n_points,
                "score": res.score, "visible_fraction": res.visible_fraction, "confidence": res.best.confidence,
@@ -65,9 +71,8 @@ def _load_scaled(path: str, scale: float):
     """An object model from a mesh in other units (e.g. a BOP model in mm)."""
     import trimesh
 
-    from cell.config import load_dataclass
     from cell.errors import MeshLoadError
-    from cell.model.object import ObjectModel, ObjectSamplingConfig
+    from cell.model.object import ObjectModel
     from pathlib import Path
 
     p = Path(path)
@@ -75,7 +80,7 @@ def _load_scaled(path: str, scale: float):
         raise MeshLoadError(f"mesh file not found: {p}")
     mesh = trimesh.load(p, force="mesh", process=True)
     mesh.apply_scale(scale)
-    return ObjectModel.from_trimesh(mesh, p.stem, load_dataclass(ObjectSamplingConfig, "planner.yaml", "object_sampling"),
+    return ObjectModel.from_trimesh(mesh, p.stem, load_all(CELL_YAML).planner.object_sampling,
                                     source=str(p))
 
 
@@ -84,7 +89,7 @@ def _hands(args) -> int:
     from drivers.hands.config import load_hands_config
     from drivers.hands.tracker import MediaPipeHands, best_hand
 
-    cfg = load_hands_config(args.config)
+    cfg = load_hands_config(_perception_yaml(args))
     with MediaPipeHands(cfg.tracker) as tracker:
         hands = tracker.detect_file(args.image)
     best_hand(hands, f"image {args.image}")  # NoHandFound when empty

@@ -5,16 +5,16 @@ from __future__ import annotations
 
 import json
 import sys
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 def _config(args):
-    from cell.service.config import load_cell_config
-
-    return load_cell_config(args.config)
+    return load_all(args.config).cell
 
 
 def _client_args(p) -> None:
-    p.add_argument("--config", default="cell.yaml", help="service config (cell id, endpoint)")
+    p.add_argument("--config", default=str(CELL_YAML), help="service config (cell id, endpoint)")
     p.add_argument("--connect", help="Zenoh endpoint of the service or router (default: bus.listen)")
     p.add_argument("--user", help="Zenoh user principal (mes, pendant, viewer) when auth is on")
     p.add_argument("--password-file", help="file holding that user's password")
@@ -39,7 +39,7 @@ def _print(obj) -> None:
 def add_parser(sub) -> None:
     """Register this area's subcommands on the top-level subparsers."""
     p = sub.add_parser("serve", help="run the cell service (Zenoh API for MES and pendant)")
-    p.add_argument("--config", default="cell.yaml", help="service config (default config/cell.yaml)")
+    p.add_argument("--config", default=str(CELL_YAML), help="service config (default config/cell.yaml)")
     p.add_argument("--listen", help="Zenoh endpoint to listen on (overrides bus.listen)")
     p.add_argument("--sim", action="store_true", help="use the built-in simulated cell")
     p.add_argument("--db", help="SQLite file (overrides db)")
@@ -52,7 +52,7 @@ def add_parser(sub) -> None:
 
     p = sub.add_parser("run-sim", help="start the service on the simulated cell and run one job "
                                        "end to end through the Zenoh API, printing progress")
-    p.add_argument("--config", default="cell.yaml")
+    p.add_argument("--config", default=str(CELL_YAML))
     p.add_argument("--listen", help="endpoint for the in-process service (default: a free loopback port)")
     p.add_argument("--db", help="SQLite file (default: a temporary one)")
     p.add_argument("--secure", action="store_true",

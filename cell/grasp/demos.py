@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..config import load_dataclass
 from ..errors import InvalidDemonstration
 from ..model.object import ObjectModel
 from .skill import Skill, skill_from_hand
@@ -123,8 +124,8 @@ class SplitConfig:
             raise InvalidDemonstration(f"subjects in both splits: {sorted(both)}")
 
 
-def load_split_config(path: str | Path = "splits.yaml") -> SplitConfig:
-    from ..config import load_dataclass
+def load_split_config(path: str | Path) -> SplitConfig:
+    """Load a splits file (``config/splits.yaml``)."""
 
     return load_dataclass(SplitConfig, path)
 

@@ -86,8 +86,8 @@ class PlannerConfig:
     isf: IsfConfig
 
 
-def load_planner_config(path: str | Path = "planner.yaml") -> PlannerConfig:
-    """Planner parameters of ``config/planner.yaml``."""
+def load_planner_config(path: str | Path) -> PlannerConfig:
+    """Planner parameters of a planner file (``config/planner.yaml``)."""
     return load_dataclass(PlannerConfig, path)
 
 

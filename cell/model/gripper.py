@@ -193,6 +193,6 @@ class ParallelGripper:
         return t
 
 
-def load_gripper(path: str | Path = "gripper.yaml") -> ParallelGripper:
-    """Load the gripper of ``config/gripper.yaml`` (or another YAML file)."""
+def load_gripper(path: str | Path) -> ParallelGripper:
+    """Load the gripper of a gripper file (``config/gripper.yaml``)."""
     return ParallelGripper(load_dataclass(GripperConfig, path))

@@ -199,8 +199,6 @@ def _sample_surface(mesh, count: int, rng: np.random.Generator):
     return pts, fidx, bary
 
 
-def load_object(path: str | Path, planner_yaml: str | Path = "planner.yaml", name: str | None = None) -> ObjectModel:
-    """Load an object mesh with the sampling settings of ``config/planner.yaml``."""
-    from ..config import load_dataclass
-
-    return ObjectModel.from_mesh(path, load_dataclass(ObjectSamplingConfig, planner_yaml, "object_sampling"), name)
+def load_object(path: str | Path, sampling: ObjectSamplingConfig, name: str | None = None) -> ObjectModel:
+    """Load an object mesh, sampled with ``sampling`` (``planner.yaml`` ``object_sampling``)."""
+    return ObjectModel.from_mesh(path, sampling, name)

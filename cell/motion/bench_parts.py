@@ -7,6 +7,8 @@ import math
 import time
 
 import numpy as np
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 def _stats_us(ns: list[int]) -> dict:
@@ -26,7 +28,7 @@ def bench_ik(n: int = 10_000, seed: int = 0) -> dict:
     """
     from .kinematics import Kinematics
 
-    kin = Kinematics.from_config()
+    kin = Kinematics(load_all(CELL_YAML).robot)
     rng = np.random.default_rng(seed)
     q = rng.uniform(kin.lower, kin.upper, size=(n, 6))
     poses = kin.flange2base_batch(q)
@@ -86,10 +88,10 @@ def bench_trajectory(n: int = 20, seed: int = 0, dt: float | None = None, tcp2fl
     from cell.errors import CellError
 
     from .kinematics import Kinematics
-    from .trajectory import check_trajectory, joint_limits_from, load_motion_config, plan_grasp_motion
+    from .trajectory import check_trajectory, joint_limits_from, plan_grasp_motion
 
-    kin = Kinematics.from_config()
-    cfg = load_motion_config()
+    kin = Kinematics(load_all(CELL_YAML).robot)
+    cfg = load_all(CELL_YAML).motion
     limits = joint_limits_from(kin.robot, cfg)
     tool = np.eye(4) if tcp2flange is None else np.asarray(tcp2flange, float)
     if tcp2flange is None:

@@ -103,8 +103,8 @@ class OPWParameters:
     signs: tuple[int, int, int, int, int, int]
 
 
-def load_robot_config(path: str | Path = "robot.yaml") -> RobotConfig:
-    """Load :class:`RobotConfig` from YAML (default ``config/robot.yaml``)."""
+def load_robot_config(path: str | Path) -> RobotConfig:
+    """Load :class:`RobotConfig` from a robot file (``config/robot.yaml``)."""
     return load_dataclass(RobotConfig, path)
 
 
@@ -219,8 +219,8 @@ class Kinematics:
         )
 
     @classmethod
-    def from_config(cls, path: str | Path = "robot.yaml") -> "Kinematics":
-        """Build from ``config/robot.yaml`` (or another YAML file)."""
+    def from_config(cls, path: str | Path) -> "Kinematics":
+        """Build from a robot file (``config/robot.yaml``)."""
         return cls(load_robot_config(path))
 
     # ------------------------------------------------------------------ frames

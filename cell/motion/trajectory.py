@@ -37,7 +37,7 @@ from .errors import (
     TrajectoryLimitViolation,
     UnreachablePose,
 )
-from .kinematics import Kinematics, RobotConfig, _as_joints, _check_pose, load_robot_config
+from .kinematics import Kinematics, RobotConfig, _as_joints, _check_pose
 from .types import GripperEvent, JointTrajectory
 
 Vec6 = tuple[float, float, float, float, float, float]
@@ -142,9 +142,10 @@ class MotionConfig:
             raise ConfigError("motion.yaml: grasp distances and dwell must be >= 0")
 
 
-def load_motion_config(path: str | Path = "motion.yaml") -> MotionConfig:
-    """Load :class:`MotionConfig` (default ``config/motion.yaml``)."""
-    return load_dataclass(MotionConfig, path)
+def load_motion_config(path: str | Path, cycle_s: float) -> MotionConfig:
+    """Load a motion file (``config/motion.yaml``); ``dt`` is the control cycle ``cycle_s`` [s]
+    of ``driver.yaml``, passed in (not a key of the motion file)."""
+    return load_dataclass(MotionConfig, path, given={"dt": cycle_s})
 
 
 def joint_limits_from(robot: RobotConfig, motion: MotionConfig) -> JointLimits:
@@ -156,11 +157,6 @@ def joint_limits_from(robot: RobotConfig, motion: MotionConfig) -> JointLimits:
         acceleration=tuple(motion.max_acceleration),
         jerk=tuple(motion.max_jerk),
     )
-
-
-def load_joint_limits(robot_path: str | Path = "robot.yaml", motion_path: str | Path = "motion.yaml") -> JointLimits:
-    """The hard joint limits :func:`check_trajectory` enforces, from ``config/``."""
-    return joint_limits_from(load_robot_config(robot_path), load_motion_config(motion_path))
 
 
 def _check_override(s: float) -> float:
@@ -328,7 +324,7 @@ def _check_in_limits(q: np.ndarray, limits: JointLimits, what: str) -> None:
         )  # fmt: skip
 
 
-def plan_joint_move(q_start, q_goal, limits: JointLimits, dt: float = 0.008, speed_override: float = 1.0,
+def plan_joint_move(q_start, q_goal, limits: JointLimits, dt: float, speed_override: float = 1.0,
                     name: str = "move") -> JointTrajectory:  # fmt: skip
     """Time-synchronised, jerk-limited rest-to-rest joint move (Ruckig), checked.
 
@@ -424,7 +420,7 @@ def _segment_poses(geom, u: np.ndarray) -> np.ndarray:
 
 
 def plan_cartesian_segment(kin: Kinematics, q_start, goal_tcp2base: np.ndarray, tcp2flange: np.ndarray,
-                           limits: JointLimits, cartesian: CartesianLimits, dt: float = 0.008,
+                           limits: JointLimits, cartesian: CartesianLimits, dt: float,
                            speed_override: float = 1.0, name: str = "line") -> JointTrajectory:  # fmt: skip
     """Straight-line TCP motion from ``FK(q_start)`` to ``goal_tcp2base``, rest to rest.
 
@@ -591,8 +587,8 @@ def _rank_rotations(kin: Kinematics, q_start: np.ndarray, rotations: list, tool:
     return [(r[3], r[4]) for r in ranked]
 
 
-def plan_grasp_motion(grasp_tcp2base: np.ndarray, q_start, tcp2flange: np.ndarray, *, kin: Kinematics | None = None,
-                      config: MotionConfig | None = None, limits: JointLimits | None = None,
+def plan_grasp_motion(grasp_tcp2base: np.ndarray, q_start, tcp2flange: np.ndarray, *, kin: Kinematics,
+                      config: MotionConfig, limits: JointLimits | None = None,
                       dt: float | None = None, speed_override: float | None = None,
                       return_joints=None) -> JointTrajectory:  # fmt: skip
     """Plan the whole grasp: start -> pre-grasp -> approach -> close -> lift -> 90 deg turn -> return.
@@ -644,8 +640,7 @@ def plan_grasp_motion(grasp_tcp2base: np.ndarray, q_start, tcp2flange: np.ndarra
     CartesianPathInfeasible
         No arm configuration can follow approach, lift and rotation.
     """
-    kin = kin or Kinematics.from_config()
-    cfg = config or load_motion_config()
+    cfg = config
     limits = limits or joint_limits_from(kin.robot, cfg)
     dt = float(dt if dt is not None else cfg.dt)
     s = _check_override(speed_override if speed_override is not None else cfg.speed_override)
@@ -731,7 +726,6 @@ __all__ = [
     "concatenate",
     "joint_limits_from",
     "limit_ratios",
-    "load_joint_limits",
     "load_motion_config",
     "plan_cartesian_segment",
     "plan_grasp_motion",

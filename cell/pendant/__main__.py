@@ -6,17 +6,18 @@ import argparse
 import signal
 import threading
 from pathlib import Path
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 def main(argv: list[str] | None = None) -> int:
-    from cell.service.config import load_cell_config
 
     from .config import load_pendant_config
     from .server import PendantServer
 
     p = argparse.ArgumentParser(prog="python -m cell.pendant", description=__doc__)
-    p.add_argument("--config", default="cell.yaml", help="service config (cell id, endpoint, pendant.port)")
-    p.add_argument("--pendant-config", default="pendant.yaml", help="pendant settings (login, hosts, limits)")
+    p.add_argument("--config", default=str(CELL_YAML), help="cell config (cell id, endpoint, pendant.port, its files)")
+    p.add_argument("--pendant-config", help="pendant settings (login, hosts, limits); default: files.pendant of --config")
     p.add_argument("--connect", help="Zenoh endpoint of the service or router (default bus.listen)")
     p.add_argument("--port", type=int, help="HTTP port (default pendant.port; 0 = a free one)")
     p.add_argument("--host", help="bind address (default pendant.yaml host, loopback)")
@@ -25,10 +26,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--insecure", action="store_true",
                    help="allow a non-loopback --host with the pendant's login turned off (logged as a warning)")
     a = p.parse_args(argv)
-    cfg = load_cell_config(a.config)
+    cfg = load_all(a.config).cell
     pw = Path(a.password_file).read_text(encoding="utf-8").strip() if a.password_file else None
     srv = PendantServer(a.connect or cfg.bus.listen, cfg.cell_id, cfg.pendant.port if a.port is None else a.port,
-                        a.host, a.user, pw, settings=load_pendant_config(a.pendant_config),
+                        a.host, a.user, pw, settings=load_pendant_config(a.pendant_config or cfg.files.pendant),
                         insecure=a.insecure).start()
     print(f"pendant: {srv.url} (Zenoh client of {srv.connect})", flush=True)
     stop = threading.Event()

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from cell.config import load_dataclass
+from cell.config import ConfigPath, load_dataclass
 
 
 @dataclass(frozen=True)
@@ -25,7 +25,7 @@ class LoginSettings:
     """Operator login of the pendant (``login`` in ``config/pendant.yaml``)."""
 
     enabled: bool
-    users_file: str  # password file (one ``name:scrypt$n$r$p$salt$hash`` line per user); relative to the cwd
+    users_file: ConfigPath  # password file (one ``name:scrypt$n$r$p$salt$hash`` line per user)
     session_max_age_s: int
     cookie_name: str
     min_password_length: int
@@ -55,6 +55,6 @@ class PendantSettings:
     view: ViewSettings
 
 
-def load_pendant_config(path: str | Path = "pendant.yaml") -> PendantSettings:
-    """Load ``config/pendant.yaml`` (or another file) into :class:`PendantSettings`."""
+def load_pendant_config(path: str | Path) -> PendantSettings:
+    """Load a pendant file (``config/pendant.yaml``) into :class:`PendantSettings`."""
     return load_dataclass(PendantSettings, path)

@@ -37,8 +37,10 @@ import numpy as np
 
 from cell.errors import CellError
 
-from .config import PendantSettings, load_pendant_config
+from .config import PendantSettings
 from .errors import NoCamera
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 log = logging.getLogger("cell.pendant")
 
@@ -65,7 +67,7 @@ class PendantRoutes:
     def __init__(self, base, stages, settings: PendantSettings | None = None):
         self.base = base
         self.stages = stages
-        self.settings = settings or load_pendant_config()
+        self.settings = settings or load_all(CELL_YAML).pendant
         self._model_cache: dict[str, dict] = {}
         self._intrinsics: dict | None = None  # of the cell's camera, from its first frame
 

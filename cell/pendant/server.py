@@ -28,6 +28,8 @@ from cell.errors import CellError
 
 from .config import PendantSettings, load_pendant_config
 from .errors import BadRequest, InsecureBind, JobAlreadyRunning, NothingSelected, UnknownDraft
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 log = logging.getLogger("cell.pendant")
 
@@ -164,13 +166,11 @@ class PendantApp:
     """
 
     def __init__(self, client, settings: PendantSettings):
-        from cell.grasp.isf import load_planner_config
-        from cell.model.gripper import load_gripper
 
         self.client = client
         self.settings = settings
-        self.gripper = load_gripper()
-        self.planner = load_planner_config()
+        self.gripper = load_all(CELL_YAML).gripper
+        self.planner = load_all(CELL_YAML).planner
         self._lock = threading.Lock()  # listeners and drafts; never held across a Zenoh call
         self._run_lock = threading.Lock()  # one submission at a time; never taken in callbacks
         self._listeners: set[Listener] = set()
@@ -564,7 +564,7 @@ class PendantServer:
     def __init__(self, connect: str, cell_id: str = "cell1", port: int = 8080, host: str | None = None,
                  user: str | None = None, password: str | None = None,
                  settings: PendantSettings | None = None, insecure: bool = False):
-        self.settings = settings or load_pendant_config()
+        self.settings = settings or load_all(CELL_YAML).pendant
         self.connect = connect
         self.cell_id = cell_id
         self.host = host or self.settings.host
@@ -672,7 +672,7 @@ def start_for_service(cfg, endpoint: str, port: int | None = None,
     port = cfg.pendant.port if port is None else int(port)
     if port == 0:
         return None
-    settings = load_pendant_config()
+    settings = load_pendant_config(cfg.files.pendant)  # the pendant file the cell's config names
     check_bind(settings.host, settings, insecure)  # a named error, before anything is opened
     user = password = None
     if cfg.auth.enabled:

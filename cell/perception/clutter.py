@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cell.config import load_dataclass
 from drivers.camera.base import Intrinsics
 from drivers.camera.config import DepthNoiseConfig
 
@@ -83,8 +84,8 @@ class ClutterConfig:
     bench: ClutterBenchConfig
 
 
-def load_clutter_config(path: str = "clutter.yaml") -> ClutterConfig:
-    from ..config import load_dataclass
+def load_clutter_config(path: str | Path) -> ClutterConfig:
+    """Load a clutter file (``config/clutter.yaml``)."""
 
     return load_dataclass(ClutterConfig, path)
 
@@ -202,7 +203,7 @@ def _footprint(mesh, object2base: np.ndarray, cell: float) -> tuple[np.ndarray, 
     return ndimage.binary_dilation(grid), (int(lo[0]), int(lo[1]))
 
 
-def generate_scene(seed: int, cfg: ClutterConfig | None = None, objects: list[str] | None = None) -> ClutterScene:
+def generate_scene(seed: int, cfg: ClutterConfig, objects: list[str] | None = None) -> ClutterScene:
     """Generate the scene of ``seed`` (same seed and config: same scene, bit for bit).
 
     Parameters
@@ -216,7 +217,6 @@ def generate_scene(seed: int, cfg: ClutterConfig | None = None, objects: list[st
     from drivers.camera.base import RGBDFrame
     from drivers.camera.sim import apply_depth_noise, resting_pose
 
-    cfg = cfg or load_clutter_config()
     sc, cc, sn = cfg.scene, cfg.camera, cfg.sensor
     rng = np.random.default_rng(seed)
     if objects is None:

@@ -22,9 +22,11 @@ from __future__ import annotations
 
 import time
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 
+from ..config import load_dataclass
 from ..transforms import invert_transform
 from .errors import InvalidPerceptionInput, LocalisationFailed, ObjectNotFound
 
@@ -107,8 +109,8 @@ class LocalisationConfig:
     accept: AcceptConfig
 
 
-def load_localisation_config(path: str = "perception.yaml") -> LocalisationConfig:
-    from ..config import load_dataclass
+def load_localisation_config(path: str | Path) -> LocalisationConfig:
+    """Section ``localisation`` of a perception file (``config/perception.yaml``)."""
 
     return load_dataclass(LocalisationConfig, path, "localisation")
 
@@ -195,9 +197,9 @@ class ModelTemplate:
         self.check_points, self.check_normals = cp[pick], cn[pick]
 
 
-def prepare_model(model, cfg: LocalisationConfig | None = None) -> ModelTemplate:
+def prepare_model(model, cfg: LocalisationConfig) -> ModelTemplate:
     """Build the :class:`ModelTemplate` of an :class:`~cell.model.object.ObjectModel`."""
-    return ModelTemplate(model, cfg or load_localisation_config())
+    return ModelTemplate(model, cfg)
 
 
 def localise(frame, model, cfg: LocalisationConfig | None = None,
@@ -224,7 +226,9 @@ def localise(frame, model, cfg: LocalisationConfig | None = None,
     import open3d as o3d
 
     t0 = time.perf_counter()
-    cfg = cfg or (model.cfg if isinstance(model, ModelTemplate) else load_localisation_config())
+    cfg = cfg or (model.cfg if isinstance(model, ModelTemplate) else None)
+    if cfg is None:
+        raise TypeError("localise: pass cfg (perception.yaml localisation) or a prepared ModelTemplate")
     tpl = model if isinstance(model, ModelTemplate) and model.cfg == cfg else ModelTemplate(model, cfg)
     stage: dict[str, float] = {}
 

@@ -33,9 +33,11 @@ from __future__ import annotations
 
 import time
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import numpy as np
 
+from ..config import load_dataclass
 from .errors import InvalidPerceptionInput, PartNotFound, PoseAmbiguous
 
 
@@ -123,8 +125,8 @@ class ClutterLocalisationConfig:
     decision: DecisionConfig
 
 
-def load_clutter_localisation_config(path: str = "perception.yaml") -> ClutterLocalisationConfig:
-    from ..config import load_dataclass
+def load_clutter_localisation_config(path: str | Path) -> ClutterLocalisationConfig:
+    """Section ``clutter`` of a perception file (``config/perception.yaml``)."""
 
     return load_dataclass(ClutterLocalisationConfig, path, "clutter")
 
@@ -268,8 +270,8 @@ class ClutterTemplate:
         self.add_tree = cKDTree(self.add_points)
 
 
-def prepare_clutter_model(model, cfg: ClutterLocalisationConfig | None = None) -> ClutterTemplate:
-    return ClutterTemplate(model, cfg or load_clutter_localisation_config())
+def prepare_clutter_model(model, cfg: ClutterLocalisationConfig) -> ClutterTemplate:
+    return ClutterTemplate(model, cfg)
 
 
 # --- rendering and the visible-surface score ------------------------------------------------
@@ -394,7 +396,9 @@ def localise_in_clutter(frame, model, cfg: ClutterLocalisationConfig | None = No
     import open3d as o3d
 
     t0 = time.perf_counter()
-    cfg = cfg or (model.cfg if isinstance(model, ClutterTemplate) else load_clutter_localisation_config())
+    cfg = cfg or (model.cfg if isinstance(model, ClutterTemplate) else None)
+    if cfg is None:
+        raise TypeError("localise_in_clutter: pass cfg (perception.yaml clutter) or a prepared ClutterTemplate")
     tpl = model if isinstance(model, ClutterTemplate) and model.cfg == cfg else ClutterTemplate(model, cfg)
     f, cc, vc, rf, dc = cfg.features, cfg.candidates, cfg.verify, cfg.refine, cfg.decision
     intr = frame.intrinsics

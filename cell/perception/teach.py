@@ -94,7 +94,7 @@ def hand_mask(landmarks_camera: np.ndarray, depth: np.ndarray, intrinsics, radiu
 
 def teach_from_camera(frame, model, *, hand=None, tracker=None, object_frame=None,
                       localisation: Localisation | None = None, loc_cfg: LocalisationConfig | None = None,
-                      hands_cfg=None) -> TaughtDemo:
+                      hands_cfg) -> TaughtDemo:
     """Landmarks of the demonstrating hand in the object frame, from one RGB-D frame.
 
     Parameters
@@ -119,11 +119,10 @@ def teach_from_camera(frame, model, *, hand=None, tracker=None, object_frame=Non
     ------
     NoHandFound, HandDepthMissing, ObjectNotFound, LocalisationFailed
     """
-    from drivers.hands.config import load_hands_config
     from drivers.hands.lift import lift_hand
     from drivers.hands.tracker import best_hand
 
-    hcfg = hands_cfg or load_hands_config()
+    hcfg = hands_cfg
     if hand is None:
         if tracker is None:
             raise NoHandFound("teach_from_camera needs a detected hand or a tracker")
@@ -143,7 +142,7 @@ def teach_from_camera(frame, model, *, hand=None, tracker=None, object_frame=Non
 
 
 def teach_from_stream(camera, model, tracker, *, max_frames: int = 600,
-                      loc_cfg: LocalisationConfig | None = None, hands_cfg=None) -> TaughtDemo:
+                      loc_cfg: LocalisationConfig | None = None, hands_cfg) -> TaughtDemo:
     """Watch a demonstration until the grasp moment and teach from it.
 
     The object is localised in the first frame (the hand's points left out, if one is in view);
@@ -163,13 +162,12 @@ def teach_from_stream(camera, model, tracker, *, max_frames: int = 600,
     NoGraspMoment
         The stream ended (or ``max_frames`` passed) before a grasp moment.
     """
-    from drivers.hands.config import load_hands_config
     from drivers.hands.lift import GraspMomentDetector, LandmarkFilter, lift_hand
     from scipy.spatial import cKDTree
 
     from .errors import CameraStreamEnded, HandDepthMissing
 
-    hcfg = hands_cfg or load_hands_config()
+    hcfg = hands_cfg
     tpl = model if isinstance(model, ModelTemplate) else None
     points = np.asarray(model.points if tpl is None else model.icp_fine.points)
     filt, detector = LandmarkFilter(hcfg.filter), GraspMomentDetector(hcfg.grasp_moment)

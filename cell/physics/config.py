@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from cell.config import load_dataclass
+from cell.config import ConfigPath, load_dataclass
 from cell.errors import ConfigError
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -15,7 +15,7 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 class RobotPhysicsConfig:
     """The arm: URDF, stated link masses [kg], joint servo gains and armature (J1..J6)."""
 
-    urdf: str
+    urdf: ConfigPath
     link_masses: dict[str, float]
     kp: tuple[float, float, float, float, float, float]
     kv: tuple[float, float, float, float, float, float]
@@ -59,7 +59,7 @@ class PartPhysicsConfig:
 class DecompositionConfig:
     """CoACD convex decomposition of non-convex parts, cached per mesh."""
 
-    cache_dir: str
+    cache_dir: ConfigPath  # "" disables the cache
     convex_ratio: float
     threshold: float
     max_convex_hull: int
@@ -159,11 +159,10 @@ class PhysicsConfig:
 
 
 def resolve(path: str) -> Path:
-    """A configured path: relative paths are relative to the repository root."""
-    p = Path(path)
-    return p if p.is_absolute() else (REPO_ROOT / p).resolve()
+    """A configured path as a :class:`~pathlib.Path` (the loader made it absolute, see :mod:`cell.config`)."""
+    return Path(path)
 
 
-def load_physics_config(path: str | Path = "physics.yaml") -> PhysicsConfig:
-    """Load ``config/physics.yaml`` (or another file)."""
+def load_physics_config(path: str | Path) -> PhysicsConfig:
+    """Load a physics file (``config/physics.yaml``)."""
     return load_dataclass(PhysicsConfig, path)

@@ -19,9 +19,11 @@ import numpy as np
 from cell.errors import CellError
 from cell.transforms import make_transform, rotation_from_rotvec
 
-from .config import PhysicsConfig, load_physics_config
+from .config import PhysicsConfig
 from .model import build_cell_model, part_spec
 from .sim import HeldResult, PickSimulator
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 UNREACHABLE_CODES = ("unreachable_pose", "cartesian_path_infeasible")
 
@@ -55,10 +57,9 @@ class ServicePlanner:
     """
 
     def __init__(self, model, table_z: float, q_home):
-        from cell.service.config import load_cell_config
         from cell.service.pipeline import PipelineCell
 
-        ccfg = load_cell_config()
+        ccfg = load_all(CELL_YAML).cell
 
         class _Cell(PipelineCell):
             def skill(self, rec):
@@ -286,10 +287,9 @@ class PhysicsPicker:
 
     def __init__(self, name: str, mesh, model, table_z: float, cfg: PhysicsConfig | None = None,
                  arm_check: bool = False):
-        from cell.motion.trajectory import load_motion_config
 
-        self.cfg = cfg or load_physics_config()
-        self.q_home = np.asarray(load_motion_config().home_joints, float)
+        self.cfg = cfg or load_all(CELL_YAML).physics
+        self.q_home = np.asarray(load_all(CELL_YAML).motion.home_joints, float)
         self.planner = ServicePlanner(model, table_z, self.q_home)
         self.gripper = self.planner.gripper
         self.spec = part_spec(name, mesh, self.cfg)

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Callable
 
 from cell.errors import ConfigError
+from cell.pendant.config import load_pendant_config
 
 from .api import ApiHandler, Outbox, ZenohApi
 from .auth import InsecureEndpoint, RequestGuard, endpoint_host, is_loopback_host
@@ -183,9 +184,8 @@ def pendant_bind_host(cfg: CellConfig, pendant_port: int | None) -> str | None:
     port = cfg.pendant.port if pendant_port is None else int(pendant_port)
     if port == 0:
         return None
-    from cell.pendant.config import load_pendant_config
 
-    return load_pendant_config().host
+    return load_pendant_config(cfg.files.pendant).host
 
 
 def serve(cfg: CellConfig, sim: bool, listen: str | None = None, db: str | None = None,

@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from pathlib import Path
 
-from cell.config import load_dataclass
+from cell.config import ConfigPath
 
 from .localiser import FastPathConfig
 
@@ -33,9 +32,9 @@ class AuthConfig:
     """
 
     enabled: bool
-    dictionary_file: str
+    dictionary_file: ConfigPath
     user: str
-    password_file: str
+    password_file: ConfigPath
     command_principals: tuple[str, ...]
     read_principals: tuple[str, ...]
     pendant_principal: str
@@ -102,6 +101,10 @@ class SimConfig:
     the table normal [rad]); each new part lands within ``part_jitter`` (±x, ±y [m], ±yaw [rad],
     uniform) of it. The table frame of the sim camera (``config/camera.yaml`` ``camera2base``)
     has its origin at the nominal position on the table top, ``table_z`` in the base frame.
+
+    ``table_z`` and ``part_pose`` (``workspace``), ``camera`` and ``driver`` (``files``) and ``dt``
+    (``driver.yaml`` ``cycle_s``) are not keys of ``sim``: :func:`cell.configs.load_all` passes
+    them in from their owners.
     """
 
     object: str
@@ -109,8 +112,9 @@ class SimConfig:
     table_z: float
     part_pose: tuple[float, float, float]
     part_jitter: tuple[float, float, float]
-    camera: str  # sim camera intrinsics, noise and pose (its ``sim`` section)
-    dt: float
+    camera: ConfigPath  # sim camera intrinsics, noise and pose (its ``sim`` section)
+    driver: ConfigPath  # driver.yaml: the driver settings of the execute stage
+    dt: float  # the control cycle [s]
     time_scale: float  # 1 = the controller runs in real time; < 1: as fast as the CPU allows
     robot: str  # robot backend for the execute stage: "sim" or "stream_motion"
     # The simulated controller runs in this process and shares the GIL with the pipeline, so a
@@ -128,12 +132,13 @@ class HardwareConfig:
     on z = 0 of its frame.
 
     ``table_z`` is the table top in the robot base frame [m]; ``part_pose`` the nominal placement
-    of a part on it (x, y [m] base frame, yaw [rad]), from which ICP re-localises first.
+    of a part on it (x, y [m] base frame, yaw [rad]), from which ICP re-localises first. Those
+    two (``workspace``) and ``camera``, ``driver`` (``files``) are passed in by the loader.
     """
 
-    camera: str
-    driver: str
-    objects_dir: str
+    camera: ConfigPath
+    driver: ConfigPath
+    objects_dir: ConfigPath
     objects: tuple[str, ...]
     table_z: float
     part_pose: tuple[float, float, float]
@@ -147,12 +152,43 @@ class GraspStageConfig:
 
 
 @dataclass(frozen=True)
+class FilesConfig:
+    """``cell.yaml`` ``files``: the other config files of the cell (relative to ``cell.yaml``)."""
+
+    gripper: ConfigPath
+    planner: ConfigPath
+    robot: ConfigPath
+    motion: ConfigPath
+    collision: ConfigPath
+    driver: ConfigPath
+    camera: ConfigPath
+    perception: ConfigPath
+    physics: ConfigPath
+    pendant: ConfigPath
+    clutter: ConfigPath
+    splits: ConfigPath
+
+
+@dataclass(frozen=True)
+class WorkspaceConfig:
+    """The table top in the robot base frame and the nominal part placement on it."""
+
+    table_z: float  # [m]
+    part_pose: tuple[float, float, float]  # x, y [m] (base frame), yaw [rad]
+
+
+@dataclass(frozen=True)
 class CellConfig:
-    """``config/cell.yaml``: every section and key is required (the values live in the YAML)."""
+    """``config/cell.yaml``: every section and key is required (the values live in the YAML).
+
+    Load it with :func:`cell.configs.load_all` (which passes in the facts other files own).
+    """
 
     cell_id: str
+    files: FilesConfig
+    workspace: WorkspaceConfig
     bus: BusConfig
-    db: str
+    db: ConfigPath
     pendant: PendantConfig
     auth: AuthConfig
     jobs: JobsConfig
@@ -162,11 +198,6 @@ class CellConfig:
     hardware: HardwareConfig
     localise: FastPathConfig
     grasp: GraspStageConfig
-
-
-def load_cell_config(path: str | Path = "cell.yaml") -> CellConfig:
-    """Load ``config/cell.yaml`` (or another file) into :class:`CellConfig`."""
-    return load_dataclass(CellConfig, path)
 
 
 def with_overrides(cfg: CellConfig, **kw) -> CellConfig:

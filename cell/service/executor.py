@@ -198,15 +198,11 @@ class JobExecutor:
     config : JobsConfig
         ``config/cell.yaml`` ``jobs``.
     control : ControlConfig
-        ``config/cell.yaml`` ``control`` (default: loaded from ``config/cell.yaml``).
+        ``config/cell.yaml`` ``control``.
     """
 
     def __init__(self, stages: CellStages, store: Store, publish: Publish, config: JobsConfig,
-                 sm: StateMachine | None = None, control: ControlConfig | None = None):
-        if control is None:
-            from .config import load_cell_config
-
-            control = load_cell_config().control
+                 sm: StateMachine | None = None, *, control: ControlConfig):
         self.stages = stages
         self.store = store
         self.cfg = config

@@ -124,19 +124,21 @@ class PartLocaliser:
     ----------
     model : cell.model.object.ObjectModel
     cfg : FastPathConfig
-    loc_cfg : cell.perception.localise.LocalisationConfig, optional
-        The perception area's settings (``config/perception.yaml``) for the fallback and for the
-        depth range and pixel stride.
+    loc_cfg : cell.perception.localise.LocalisationConfig
+        The perception area's settings (``config/perception.yaml`` ``localisation``) for the
+        fallback and for the depth range and pixel stride.
+    clutter_cfg : cell.perception.scene_match.ClutterLocalisationConfig
+        ``config/perception.yaml`` ``clutter``: the clutter fallback.
     """
 
-    def __init__(self, model, cfg: FastPathConfig, loc_cfg=None, clutter_cfg=None):
-        from cell.perception.localise import load_localisation_config, prepare_model
-        from cell.perception.scene_match import load_clutter_localisation_config, prepare_clutter_model
+    def __init__(self, model, cfg: FastPathConfig, loc_cfg, clutter_cfg):
+        from cell.perception.localise import prepare_model
+        from cell.perception.scene_match import prepare_clutter_model
 
         self.cfg = cfg
-        self.loc_cfg = loc_cfg or load_localisation_config()
+        self.loc_cfg = loc_cfg
         self.template = prepare_model(model, self.loc_cfg)
-        self.clutter_template = prepare_clutter_model(model, clutter_cfg or load_clutter_localisation_config())
+        self.clutter_template = prepare_clutter_model(model, clutter_cfg)
         pts = np.asarray(model.points, float)
         lo, hi = pts.min(axis=0), pts.max(axis=0)
         self.centre = (lo + hi) / 2  # object frame

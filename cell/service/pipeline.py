@@ -47,6 +47,8 @@ from .config import GraspStageConfig
 from .errors import GraspNotForceClosure, StageFault, UnknownObject
 from .localiser import FastPathConfig, PartLocaliser
 from .stages import Grasp, Localisation, StageContext
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 EXECUTE_SEGMENTS = ("to_pregrasp", "approach", "grasp", "lift")
 POST_SEGMENTS = ("rotate", "return")
@@ -95,29 +97,29 @@ class PipelineCell:
     def __init__(self, camera, robot, models, camera2base: np.ndarray, table_z: float,
                  nominal_object2base: dict, dt: float, localise: FastPathConfig,
                  grasp: GraspStageConfig):
-        from cell.collision import load_collision_config
         from cell.collision.planner import CollisionScene
-        from cell.grasp.isf import load_planner_config
-        from cell.model.gripper import load_gripper
         from cell.motion.kinematics import Kinematics
-        from cell.motion.trajectory import joint_limits_from, load_motion_config
+        from cell.motion.trajectory import joint_limits_from
 
         if not models:
             raise ConfigError("the cell has no object models")
         self.grasp_cfg = grasp
-        self.gripper = load_gripper()
-        self.planner_cfg = load_planner_config()
-        self.kin = Kinematics.from_config()
-        self.motion_cfg = load_motion_config()
+        # The repository's configuration until the composition root passes these in (issue 15).
+        repo = load_all(CELL_YAML)
+        self.gripper = repo.gripper
+        self.planner_cfg = repo.planner
+        self.kin = Kinematics(repo.robot)
+        self.motion_cfg = repo.motion
         self.limits = joint_limits_from(self.kin.robot, self.motion_cfg)
         self.dt = float(dt)
         self.table_z = float(table_z)
         self.camera2base = np.asarray(camera2base, float)
-        coll_cfg = load_collision_config()
+        coll_cfg = repo.collision
         self.parts: dict[str, CellPart] = {}
         for m in models:
             # sphere decomposition of the part (cached on disk by the collision area) + the gripper
-            self.parts[m.name] = CellPart(m, PartLocaliser(m, localise), CollisionScene(m, self.gripper, coll_cfg),
+            self.parts[m.name] = CellPart(m, PartLocaliser(m, localise, repo.localisation, repo.clutter_localisation),
+                                          CollisionScene(m, self.gripper, coll_cfg),
                                           np.asarray(nominal_object2base[m.name], float))
         first = self.parts[models[0].name]
         # the part the pendant shows (stages.model); the only one on the simulated cell
@@ -410,7 +412,7 @@ def load_object_models(objects_dir: str | Path, names=()) -> list:
     if missing or not wanted:
         raise ConfigError(f"hardware.objects: no mesh for {missing or 'any object'} in {d} "
                           f"(found {sorted(meshes)})")
-    return [load_object(meshes[n], name=n) for n in wanted]
+    return [load_object(meshes[n], load_all(CELL_YAML).planner.object_sampling, name=n) for n in wanted]
 
 
 def build_hardware_cell(hw, localise: FastPathConfig, grasp: GraspStageConfig) -> PipelineCell:

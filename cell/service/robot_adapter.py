@@ -139,12 +139,12 @@ class J519SimRobot(DriverRobot):
         from drivers.robot import load_driver_config, make_driver
         from drivers.robot.j519_sim import J519Simulator
 
-        dcfg = load_driver_config()
+        dcfg = load_driver_config(sim_cfg.driver)
         cycle_ms = sim_cfg.dt * 1000.0
         sim = J519Simulator(dcfg.j519_sim, host="127.0.0.1", port=0, cycle_ms=cycle_ms).start()
         host, port = sim.address
         dcfg = dataclasses.replace(
-            dcfg, backend="stream_motion", cycle_ms=cycle_ms,
+            dcfg, backend="stream_motion", cycle_s=sim_cfg.dt,
             stream_motion=dataclasses.replace(dcfg.stream_motion, host=host, port=port,
                                               lost_cycles=sim_cfg.lost_cycles))
         driver = make_driver(dcfg)
@@ -167,10 +167,10 @@ class SimDriverRobot(DriverRobot):
 
         from drivers.robot import load_driver_config, make_driver
 
-        dcfg = load_driver_config()
+        dcfg = load_driver_config(sim_cfg.driver)
         cycle_ms = sim_cfg.dt * 1000.0
         dcfg = dataclasses.replace(
-            dcfg, backend="sim", cycle_ms=cycle_ms,
+            dcfg, backend="sim", cycle_s=sim_cfg.dt,
             sim=dataclasses.replace(dcfg.sim, realtime=sim_cfg.time_scale >= 1.0,
                                     lost_cycles=sim_cfg.lost_cycles),
             j519_sim=dataclasses.replace(dcfg.j519_sim, cycle_ms=cycle_ms))

@@ -24,6 +24,8 @@ from .config import GraspStageConfig, SimConfig
 from .errors import UnknownObject
 from .localiser import FastPathConfig
 from .pipeline import EXECUTE_SEGMENTS, POST_SEGMENTS, PipelineCell, _part, _score  # noqa: F401  (re-exported)
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 def _mug():
@@ -123,8 +125,7 @@ class SimCell(PipelineCell):
 
     def __init__(self, config: SimConfig, robot=None, *, localise: FastPathConfig,
                  grasp: GraspStageConfig, distractors=()):
-        from cell.config import load_dataclass
-        from cell.model.object import ObjectModel, ObjectSamplingConfig
+        from cell.model.object import ObjectModel
         from drivers.camera.config import load_camera_config
         from drivers.camera.sim import SimCamera, SimObject
         from drivers.camera.sim import SimScene as CameraScene
@@ -132,7 +133,7 @@ class SimCell(PipelineCell):
         self.cfg = config
         object_id = config.object
         self._mesh = part_mesh(object_id)
-        sampling = load_dataclass(ObjectSamplingConfig, "planner.yaml", "object_sampling")
+        sampling = load_all(CELL_YAML).planner.object_sampling
         model = ObjectModel.from_trimesh(self._mesh, object_id, sampling, source="cell.builtin")
 
         cam_cfg = load_camera_config(config.camera)

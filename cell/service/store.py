@@ -90,12 +90,8 @@ class Store:
         ``on_error(StorageError)``, called (without the store's lock) on every storage failure.
     """
 
-    def __init__(self, path: str | Path, config: StoreConfig | None = None,
+    def __init__(self, path: str | Path, config: StoreConfig,
                  on_error: Callable[[StorageError], None] | None = None):
-        if config is None:
-            from .config import load_cell_config
-
-            config = load_cell_config().store
         self.cfg = config
         self.path = Path(path)
         self.on_error = on_error

@@ -3,8 +3,15 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
 
 import numpy as np
+
+from .base import Intrinsics
+
+#: A path field: the loader resolves a relative name against the YAML file that names it
+#: (``cell.config.ConfigPath``; drivers/ depends on nothing in cell, so the marker is repeated).
+Path_ = Annotated[str, "path"]
 
 
 @dataclass(frozen=True)
@@ -12,7 +19,7 @@ class RealSenseConfig:
     """pyrealsense2 backend: a live device, or playback of a recording when ``playback`` is set."""
 
     serial: str  # empty: first device found
-    playback: str  # recording to play instead of a live device (.bag / .db3)
+    playback: Path_  # recording to play instead of a live device (.bag / .db3)
     width: int
     height: int
     fps: int
@@ -25,10 +32,10 @@ class RealSenseConfig:
 class FilesConfig:
     """A folder of aligned depth + colour files and one intrinsics JSON."""
 
-    directory: str
+    directory: Path_
     depth_pattern: str
     color_pattern: str
-    intrinsics: str
+    intrinsics: str  # file name inside ``directory``
     loop: bool
 
 
@@ -55,13 +62,7 @@ class DepthNoiseConfig:
 class SimCameraConfig:
     """Ray-cast RGB-D renders of meshes on a table (the base frame's z = 0 plane)."""
 
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    depth_scale: float
+    intrinsics: Intrinsics
     table_size_m: float
     noise: DepthNoiseConfig
     seed: int

@@ -79,8 +79,7 @@ class SimCamera(Camera):
 
     @property
     def intrinsics(self) -> Intrinsics:
-        c = self.cfg
-        return Intrinsics(c.width, c.height, c.fx, c.fy, c.cx, c.cy, c.depth_scale)
+        return self.cfg.intrinsics
 
     def _read(self) -> RGBDFrame:
         r = self.render(self.scene, self._rng)
@@ -121,7 +120,7 @@ class SimCamera(Camera):
         palette = np.stack(colors)
         albedo = np.where(hit[..., None], palette[np.clip(labels, 0, None)], 0.0)
         color = np.clip(albedo * (0.35 + 0.65 * shade[..., None]), 0, 255).astype(np.uint8)
-        depth = apply_depth_noise(depth_true, self.cfg.noise, self.cfg.depth_scale,
+        depth = apply_depth_noise(depth_true, self.cfg.noise, self.cfg.intrinsics.depth_scale,
                                   rng if rng is not None else self._rng) if noise else depth_true.copy()
         frame = RGBDFrame(color=color, depth=depth, intrinsics=intr, timestamp_s=self._index / 30.0,
                           index=self._index)

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
 
 
 @dataclass(frozen=True)
 class TrackerConfig:
     """The MediaPipe worker and its settings (those of the reference landmarks)."""
 
-    python: str                 # interpreter of the hands venv, relative to the repository root
+    python: Annotated[str, "path"]  # interpreter of the hands venv (the loader resolves it against the YAML file)
     static_image_mode: bool
     max_num_hands: int
     model_complexity: int

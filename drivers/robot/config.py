@@ -24,7 +24,6 @@ class StreamMotionConfig:
     host: str
     port: int
     version: int
-    j23_factor: float
     lost_cycles: int
     connect_timeout_s: float
     limit_timeout_s: float
@@ -37,7 +36,6 @@ class StreamMotionConfig:
 
 @dataclass(frozen=True)
 class SimBackendConfig:
-    j23_factor: float
     realtime: bool
     lost_cycles: int
     clock_scale: float  # with realtime: controller s per wall s (> 1: faster than real time)
@@ -47,7 +45,6 @@ class SimBackendConfig:
 class RmiConfig:
     host: str
     port: int
-    j23_factor: float
     timeout_s: float
     group_mask: int
 
@@ -56,7 +53,7 @@ class RmiConfig:
 class J519SimConfig:
     host: str
     port: int
-    cycle_ms: float
+    cycle_ms: float  # the driver's cycle_s (passed in by the loader, not a key of j519_sim)
     late_cycles: int
     seq_window: int
     first_position_tol_deg: float
@@ -88,7 +85,8 @@ class DriverConfig:
     """``config/driver.yaml``: every section and key is required (the values live in the YAML)."""
 
     backend: str
-    cycle_ms: float
+    cycle_s: float  # the control cycle, the one key of this fact in the cell's configuration
+    j23_factor: float  # FANUC J3 = URDF J3 - j23_factor * J2, for every backend
     start_tolerance_rad: float
     standstill_tolerance_deg: float
     standstill_cycles: int
@@ -104,14 +102,14 @@ class DriverConfig:
     rmi_sim: RmiSimConfig
 
     @property
-    def cycle_s(self) -> float:
-        return self.cycle_ms / 1000.0
+    def cycle_ms(self) -> float:
+        return self.cycle_s * 1000.0
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:
             raise ConfigError(f"driver.backend must be one of {BACKENDS}, got {self.backend!r}")
-        if self.cycle_ms not in (4.0, 8.0):
-            raise ConfigError(f"driver.cycle_ms must be 4 or 8, got {self.cycle_ms}")
+        if self.cycle_s not in (0.004, 0.008):
+            raise ConfigError(f"driver.cycle_s must be 0.004 or 0.008, got {self.cycle_s}")
         if abs(self.gripper.do_open - self.gripper.do_close) >= 16:
             raise ConfigError("gripper.do_open and do_close must lie within one 16-bit I/O word")
         if self.stream_motion.limit_column not in ("full_payload", "no_payload"):
@@ -147,8 +145,18 @@ def load_driver_config(path: str = "driver.yaml", **overrides) -> DriverConfig:
 
     Nested sections can be overridden with ``section={"key": value}``.
     """
-    cfg = load_dataclass(DriverConfig, path)
+    cfg = load_dataclass(DriverConfig, path, given={"j519_sim.cycle_ms": _cycle_s_of(path) * 1000.0})
     return override(cfg, **overrides)
+
+
+def _cycle_s_of(path) -> float:
+    """``cycle_s`` of driver file ``path``: the simulator's cycle is the driver's (one key)."""
+    from cell.config import read_config
+
+    value = read_config(path)[0].get("cycle_s")
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{path}: cycle_s must be a number, got {value!r}")
+    return float(value)
 
 
 def override(cfg: DriverConfig, **overrides) -> DriverConfig:

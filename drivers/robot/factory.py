@@ -3,16 +3,15 @@
 from __future__ import annotations
 
 from .base import RobotDriver
-from .config import DriverConfig, load_driver_config
+from .config import DriverConfig
 
 
-def make_driver(config: DriverConfig | None = None, transport=None, **kwargs) -> RobotDriver:
+def make_driver(config: DriverConfig, transport=None, **kwargs) -> RobotDriver:
     """Build the driver for ``config.backend`` (``sim`` | ``stream_motion`` | ``rmi``).
 
     ``transport`` is handed to the backend (a datagram socket for ``stream_motion``, a
     connected TCP socket for ``rmi``); ``None`` opens one from ``host``/``port`` at connect.
     """
-    config = config or load_driver_config()
     if config.backend == "sim":
         from .sim import SimDriver
 

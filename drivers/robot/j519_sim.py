@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import socket
+from pathlib import Path
 import threading
 import time
 
@@ -161,7 +162,8 @@ def add_arguments(p) -> None:
     p.add_argument("--cycle-ms", type=float, default=None, help="controller cycle, 8 or 4 ms")
     p.add_argument("--late-cycles", type=int, default=None,
                    help="MOTN-603 after this many cycles without a command")
-    p.add_argument("--config", default="driver.yaml", help="driver config file")
+    p.add_argument("--config", default=str(Path(__file__).resolve().parents[2] / "config" / "driver.yaml"),
+                   help="driver config file")
     p.add_argument("--clock-scale", type=float, default=None,
                    help="controller s per wall s (default: config j519_sim.clock_scale)")
     p.add_argument("--rt-priority", type=int, default=0,

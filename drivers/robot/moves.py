@@ -88,7 +88,9 @@ def plan_move(driver, q_start_deg, q_goal_deg, speed: float | None = None,
     from .errors import ControllerLimitsExceeded
 
     try:
-        from cell.motion.trajectory import load_motion_config, plan_joint_move
+        from cell.config import CELL_YAML
+        from cell.configs import load_all
+        from cell.motion.trajectory import plan_joint_move
     except ImportError:
         s = 1.0 if speed is None else speed
         m = driver.config.plan_margin
@@ -96,7 +98,7 @@ def plan_move(driver, q_start_deg, q_goal_deg, speed: float | None = None,
         lim = AxisLimits(lim.vel * m * s, lim.acc * m * s ** 2, lim.jerk * m * s ** 3,
                          lim.pos_ulp)
         return plan_wire_move(q_start_deg, q_goal_deg, lim, driver.cycle_s, driver.j23_factor)
-    s = load_motion_config().speed_override if speed is None else float(speed)
+    s = load_all(CELL_YAML).motion.speed_override if speed is None else float(speed)
     q0 = wire_to_urdf(np.asarray(q_start_deg, float), driver.j23_factor)
     q1 = wire_to_urdf(np.asarray(q_goal_deg, float), driver.j23_factor)
     limits = driver.planner_limits()

@@ -124,7 +124,7 @@ class RmiDriver(RobotDriver):
     def __init__(self, config: DriverConfig, transport=None, joint_limits=None):
         super().__init__(config, joint_limits)
         self.rc = config.rmi
-        self.j23_factor = self.rc.j23_factor
+        self.j23_factor = config.j23_factor
         self._dial = transport or (lambda h, p: _dial(h, p, self.rc.timeout_s))
         self.conn: RmiConnection | None = None
         self.version: tuple[int, int] | None = None

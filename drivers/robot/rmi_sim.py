@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import socket
+from pathlib import Path
 import threading
 
 import numpy as np
@@ -227,7 +228,8 @@ class RmiSimulator:
 def add_arguments(p) -> None:
     p.add_argument("--host", default=None, help="bind address (default: config rmi_sim.host)")
     p.add_argument("--port", type=int, default=None, help="TCP port (default: config, 16001)")
-    p.add_argument("--config", default="driver.yaml", help="driver config file")
+    p.add_argument("--config", default=str(Path(__file__).resolve().parents[2] / "config" / "driver.yaml"),
+                   help="driver config file")
 
 
 def run(args) -> int:

@@ -105,6 +105,6 @@ class SimDriver(J519Driver):
         scale = config.sim.clock_scale if config.sim.realtime else 1.0
         transport = InProcessTransport(self.controller, realtime=config.sim.realtime,
                                        clock_scale=scale)
-        super().__init__(config, transport, j23_factor=config.sim.j23_factor,
+        super().__init__(config, transport, j23_factor=config.j23_factor,
                          lost_cycles=config.sim.lost_cycles, clock_scale=scale,
                          joint_limits=joint_limits)

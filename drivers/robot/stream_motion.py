@@ -75,7 +75,7 @@ class J519Driver(RobotDriver):
         self.clock_scale = sm.clock_scale if clock_scale is None else clock_scale
         if not self.clock_scale > 0:
             raise ValueError(f"clock_scale must be > 0, got {self.clock_scale}")
-        self.j23_factor = sm.j23_factor if j23_factor is None else j23_factor
+        self.j23_factor = config.j23_factor if j23_factor is None else j23_factor
         self.lost_cycles = sm.lost_cycles if lost_cycles is None else lost_cycles
         self.cycle_s = config.cycle_s
         self._transport = transport

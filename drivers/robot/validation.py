@@ -18,13 +18,11 @@ from .errors import CycleMismatch, NonFiniteJoints, StartMismatch, TargetOutOfLi
 
 def default_joint_limits():
     """The planner's joint limits object for ``check_trajectory`` (from ``config/``)."""
-    from cell.motion import trajectory as tr
+    # issue 15: until the limits are passed in as data (helper drv), the repository's cell config
+    from cell.config import CELL_YAML
+    from cell.configs import load_all
 
-    for name in ("load_joint_limits", "default_limits", "load_limits"):
-        fn = getattr(tr, name, None)
-        if callable(fn):
-            return fn()
-    raise ImportError("cell.motion.trajectory exposes no joint-limits loader")
+    return load_all(CELL_YAML).joint_limits
 
 
 def check_joints(q, what: str = "joints") -> np.ndarray:
@@ -39,9 +37,10 @@ def check_joints(q, what: str = "joints") -> np.ndarray:
 
 def position_limits() -> tuple[np.ndarray, np.ndarray]:
     """URDF joint position limits (lower, upper), shape (6,) each [rad], from robot.yaml."""
-    from cell.motion.kinematics import load_robot_config
+    from cell.config import CELL_YAML
+    from cell.configs import load_all
 
-    joints = load_robot_config().joints
+    joints = load_all(CELL_YAML).robot.joints
     return (np.array([j.lower for j in joints]), np.array([j.upper for j in joints]))
 
 
