@@ -34,7 +34,7 @@ def box_picker():
     mesh = make_box_part_mesh()
     model = ObjectModel.from_trimesh(mesh, "builtin_box",
                                      load_all(CELL_YAML).planner.object_sampling)
-    return PhysicsPicker("builtin_box", mesh, model, TABLE_Z)
+    return PhysicsPicker("builtin_box", mesh, model, TABLE_Z, load_all(CELL_YAML))
 
 
 @pytest.fixture(scope="module")

@@ -27,7 +27,7 @@ def bar():
     mesh = trimesh.creation.box(BAR)
     mesh.apply_translation([0.0, 0.0, BAR[2] / 2])
     model = ObjectModel.from_trimesh(mesh, "bar", load_all(CELL_YAML).planner.object_sampling)
-    picker = PhysicsPicker("bar", mesh, model, TABLE_Z)
+    picker = PhysicsPicker("bar", mesh, model, TABLE_Z, load_all(CELL_YAML))
     at = make_transform(np.eye(3), [0.45, 0.0, TABLE_Z])
     # pinch across the bar's middle from above, the bar along the gripper x
     g2o = make_transform(np.column_stack([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]]), [0.0, 0.0, 0.020])

@@ -157,7 +157,7 @@ def run(args) -> int:
         t0 = time.perf_counter()
         mesh = trimesh.load(objects / f"{name}.ply", force="mesh")
         model = load_object(objects / f"{name}.ply", load_all(CELL_YAML).planner.object_sampling, name=name)
-        picker = PhysicsPicker(name, mesh, model, table_z, cfg, arm_check=args.arm_check)
+        picker = PhysicsPicker(name, mesh, model, table_z, load_all(CELL_YAML), arm_check=args.arm_check)
         g = picker.gripper
         ds = by_obj[name][: args.max_demos] if args.max_demos else by_obj[name]
         skills = {}

@@ -14,16 +14,15 @@ trajectory in physics (:class:`cell.physics.sim.PickSimulator`) on the true pose
 from __future__ import annotations
 
 import time
+
 import numpy as np
 
+from cell.configs import Configs
 from cell.errors import CellError
 from cell.transforms import make_transform, rotation_from_rotvec
 
-from .config import PhysicsConfig
 from .model import build_cell_model, part_spec
 from .sim import HeldResult, PickSimulator
-from cell.config import CELL_YAML
-from cell.configs import load_all
 
 UNREACHABLE_CODES = ("unreachable_pose", "cartesian_path_infeasible")
 
@@ -54,12 +53,12 @@ class ServicePlanner:
         Table top in the base frame [m].
     q_home : array-like, shape (6,)
         The arm's joints at the start of every job [rad].
+    ccfg : cell.service.config.CellConfig
+        The cell's config: the control cycle, the localiser and grasp-stage settings.
     """
 
-    def __init__(self, model, table_z: float, q_home):
+    def __init__(self, model, table_z: float, q_home, ccfg):
         from cell.service.pipeline import PipelineCell
-
-        ccfg = load_all(CELL_YAML).cell
 
         class _Cell(PipelineCell):
             def skill(self, rec):
@@ -282,15 +281,14 @@ class PhysicsPicker:
     model : cell.model.object.ObjectModel
         The planner's model of the same mesh.
     table_z : float
-    cfg : PhysicsConfig, optional
+    configs : cell.configs.Configs
+        The cell's configuration (physics, motion home joints, the cell's stage settings).
     """
 
-    def __init__(self, name: str, mesh, model, table_z: float, cfg: PhysicsConfig | None = None,
-                 arm_check: bool = False):
-
-        self.cfg = cfg or load_all(CELL_YAML).physics
-        self.q_home = np.asarray(load_all(CELL_YAML).motion.home_joints, float)
-        self.planner = ServicePlanner(model, table_z, self.q_home)
+    def __init__(self, name: str, mesh, model, table_z: float, configs: Configs, arm_check: bool = False):
+        self.cfg = configs.physics
+        self.q_home = np.asarray(configs.motion.home_joints, float)
+        self.planner = ServicePlanner(model, table_z, self.q_home, configs.cell)
         self.gripper = self.planner.gripper
         self.spec = part_spec(name, mesh, self.cfg)
         self.sim = PickSimulator(build_cell_model(self.cfg, self.gripper, table_z, self.spec), self.cfg, self.gripper)

@@ -24,8 +24,6 @@ from cell.transforms import invert_transform
 from .config import PhysicsConfig
 from .model import build_cell_model, part_spec
 from .sim import PickSimulator, _rot_angle_deg
-from cell.config import CELL_YAML
-from cell.configs import load_all
 
 
 class PhysicsRobot:
@@ -52,11 +50,11 @@ class PhysicsRobot:
         sim.reset(np.asarray(q_start, float), self._half)
 
     @classmethod
-    def start(cls, sim_cfg, mesh, name: str, table_z: float, q_start, cfg: PhysicsConfig | None = None):
-        """The physics robot for the simulated cell's part (``mesh`` in the object frame)."""
-
-        cfg = cfg or load_all(CELL_YAML).physics
-        g = load_all(CELL_YAML).gripper
+    def start(cls, sim_cfg, mesh, name: str, table_z: float, q_start, cfg: PhysicsConfig, gripper):
+        """The physics robot for the simulated cell's part (``mesh`` in the object frame), with
+        the physics settings ``cfg`` and the gripper model ``gripper`` (``Configs.physics``,
+        ``Configs.gripper``)."""
+        g = gripper
         sim = PickSimulator(build_cell_model(cfg, g, table_z, part_spec(name, mesh, cfg)), cfg, g)
         return cls(sim, q_start, realtime=sim_cfg.time_scale >= 1.0)
 
