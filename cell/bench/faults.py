@@ -189,7 +189,7 @@ def build_service(cfg, sim_address, clock_scale: float, listen: str):
     from cell.service.simcell import SimCell
 
     dcfg = _driver_config(cfg, *sim_address, clock_scale)
-    driver = make_driver(dcfg)
+    driver = make_driver(dcfg, joint_limits=load_all(CELL_YAML).joint_limits)  # limits as data, read before streaming
     driver.connect()
     robot = DriverRobot(driver)
     try:

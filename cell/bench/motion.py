@@ -127,7 +127,7 @@ def _stream(duration: float, cycle_ms: float, seed: int, rt_priority: int = 0) -
     cfg = override(load_all(CELL_YAML).driver, backend="stream_motion", cycle_s=cycle_ms / 1000.0,
                    stream_motion={"host": "127.0.0.1", "port": port})
     cycle = cfg.cycle_s
-    d = StreamMotionDriver(cfg)
+    d = StreamMotionDriver(cfg, joint_limits=load_all(CELL_YAML).joint_limits)  # limits as data, read before streaming
     rng = np.random.default_rng(seed)
     intervals, late, missing, moves, cmds, errors = [], 0, 0, 0, 0, []
     t_end = time.perf_counter() + duration

@@ -100,7 +100,7 @@ def build(cfg, clock_scale: float, listen: str):
                     sim={"realtime": True, "clock_scale": clock_scale,
                          "lost_cycles": cfg.sim.lost_cycles},
                     j519_sim={"cycle_ms": cycle_ms})
-    driver = SimDriver(dcfg)
+    driver = SimDriver(dcfg, joint_limits=load_all(CELL_YAML).joint_limits)  # limits as data, read before streaming
     driver.connect()
     robot = DriverRobot(driver, model=driver.controller)
     try:

@@ -439,7 +439,8 @@ def build_hardware_cell(hw, localise: FastPathConfig, grasp: GraspStageConfig) -
     camera = open_camera(cam_cfg).start()
     robot = None
     try:
-        driver = make_driver(dcfg)
+        # the planner's limits passed in as data: the driver reads no config while it streams
+        driver = make_driver(dcfg, joint_limits=load_all(CELL_YAML).joint_limits)
         driver.connect()
         robot = DriverRobot(driver)
         return PipelineCell(camera, robot, models, cam_cfg.camera2base_matrix, hw.table_z,

@@ -23,6 +23,9 @@ import time
 
 import numpy as np
 
+from cell.config import CELL_YAML
+from cell.configs import load_all
+
 from .errors import JobCancelled
 from .stages import StageContext
 
@@ -147,7 +150,8 @@ class J519SimRobot(DriverRobot):
             dcfg, backend="stream_motion", cycle_s=sim_cfg.dt,
             stream_motion=dataclasses.replace(dcfg.stream_motion, host=host, port=port,
                                               lost_cycles=sim_cfg.lost_cycles))
-        driver = make_driver(dcfg)
+        # the planner's limits passed in as data: the driver reads no config while it streams
+        driver = make_driver(dcfg, joint_limits=load_all(CELL_YAML).joint_limits)
         try:
             driver.connect()
         except BaseException:
@@ -174,6 +178,7 @@ class SimDriverRobot(DriverRobot):
             sim=dataclasses.replace(dcfg.sim, realtime=sim_cfg.time_scale >= 1.0,
                                     lost_cycles=sim_cfg.lost_cycles),
             j519_sim=dataclasses.replace(dcfg.j519_sim, cycle_ms=cycle_ms))
-        driver = make_driver(dcfg)
+        # the planner's limits passed in as data: the driver reads no config while it streams
+        driver = make_driver(dcfg, joint_limits=load_all(CELL_YAML).joint_limits)
         driver.connect()
         return cls(driver, model=driver.controller)
