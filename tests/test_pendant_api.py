@@ -272,20 +272,30 @@ def _free_port() -> int:
 
 
 def test_cell_serve_starts_the_pendant(tmp_path):
-    """`cell pendant-user add` then `cell serve --sim --pendant-port P`, run in a fresh directory
-    (the password file is pendant.yaml's relative `login.users_file` there): the page needs a
-    login, the operator added by the CLI logs in and reads the state, on loopback."""
+    """`cell pendant-user add` then `cell serve --sim --pendant-port P`, with a cell.yaml in a fresh
+    directory naming its own pendant.yaml, whose relative `login.users_file` resolves there (paths
+    are relative to the file naming them): the page needs a login, the operator added by the CLI
+    logs in and reads the state, on loopback."""
     import os
+
+    import yaml
 
     repo = Path(__file__).resolve().parents[1]
     env = {**os.environ, "PYTHONPATH": str(repo)}
-    add = subprocess.run([sys.executable, "-m", "cell.cli", "pendant-user", "add", "carol", "--password-stdin"],
+    pendant_yaml, cell_yaml = tmp_path / "pendant.yaml", tmp_path / "cell.yaml"
+    pendant_yaml.write_text(yaml.safe_dump({"extends": str(CELL_YAML.parent / "pendant.yaml"),
+                                            "login": {"users_file": "pendant-users"}}))
+    cell_yaml.write_text(yaml.safe_dump({"extends": str(CELL_YAML), "files": {"pendant": "pendant.yaml"}}))
+    add = subprocess.run([sys.executable, "-m", "cell.cli", "pendant-user", "add", "carol", "--password-stdin",
+                          "--config", str(pendant_yaml)],
                          input="carol-pass-3\n", capture_output=True, text=True, cwd=tmp_path, env=env, timeout=60)
     assert add.returncode == 0, add.stderr
-    users_file = tmp_path / load_all(CELL_YAML).pendant.login.users_file
+    users_file = Path(load_all(cell_yaml).pendant.login.users_file)
+    assert users_file == tmp_path / "pendant-users"
     assert users_file.is_file() and f"'carol' added in" in add.stdout
     zport, hport = _free_port(), _free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "cell.cli", "serve", "--sim", "--listen", f"tcp/127.0.0.1:{zport}",
+    proc = subprocess.Popen([sys.executable, "-m", "cell.cli", "serve", "--sim", "--config", str(cell_yaml),
+                             "--listen", f"tcp/127.0.0.1:{zport}",
                              "--db", str(tmp_path / "cell.db"), "--pendant-port", str(hport)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path, env=env)
     url = f"http://127.0.0.1:{hport}/"
