@@ -3,16 +3,18 @@ drivers with the data they need.
 
 ``drivers/`` depends on nothing in ``cell/``: its ``config.py`` files hold only the dataclasses
 (and their checks), and a driver receives the robot's limits as data. This module is where the
-cell does the loading (through the one typed loader, :func:`cell.config.load_dataclass`) and
-hands the motion area's limits, trajectory check and joint-move planner to the robot driver.
+cell does the loading (through the one typed loader, :func:`cell.config.load_dataclass`, with
+explicit paths: no default file names) and hands the motion area's limits, trajectory check and
+joint-move planner to the robot driver.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from cell.config import load_dataclass
-from cell.motion.trajectory import check_trajectory, load_joint_limits, load_motion_config, plan_joint_move
+from cell.config import load_dataclass, read_config
+from cell.errors import ConfigError
+from cell.motion.trajectory import check_trajectory, plan_joint_move
 from drivers.camera.config import CameraConfig
 from drivers.hands.config import HandsConfig
 from drivers.robot.base import RobotDriver
@@ -21,36 +23,46 @@ from drivers.robot.factory import make_driver
 from drivers.robot.limits import RobotLimits
 
 
-def load_driver_config(path: str | Path = "driver.yaml", **overrides) -> DriverConfig:
-    """Load ``config/driver.yaml`` (or ``path``); keyword overrides replace top-level fields.
+def load_driver_config(path: str | Path, **overrides) -> DriverConfig:
+    """Load a ``driver.yaml``; keyword overrides replace top-level fields.
 
-    Nested sections can be overridden with ``section={"key": value}``
+    The J519 simulator's cycle is the driver's (``cycle_s``, one key): it is passed in as
+    ``j519_sim.cycle_ms``. Nested sections can be overridden with ``section={"key": value}``
     (:func:`drivers.robot.config.override`).
     """
-    return override(load_dataclass(DriverConfig, path), **overrides)
+    cfg = load_dataclass(DriverConfig, path, given={"j519_sim.cycle_ms": 1000.0 * _cycle_s_of(path)})
+    return override(cfg, **overrides)
 
 
-def load_camera_config(path: str | Path = "camera.yaml") -> CameraConfig:
-    """Load and check ``config/camera.yaml`` (or another file of that form)."""
+def _cycle_s_of(path: str | Path) -> float:
+    """``cycle_s`` of driver file ``path`` (``extends`` followed)."""
+    value = read_config(path)[0].get("cycle_s")
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{path}: cycle_s must be a number, got {value!r}")
+    return float(value)
+
+
+def load_camera_config(path: str | Path) -> CameraConfig:
+    """Load and check a ``camera.yaml`` (the checks are ``CameraConfig.__post_init__``)."""
     return load_dataclass(CameraConfig, path)
 
 
-def load_hands_config(path: str | Path = "perception.yaml") -> HandsConfig:
-    """Load the ``hands`` section of ``config/perception.yaml`` (or ``path``)."""
+def load_hands_config(path: str | Path) -> HandsConfig:
+    """Load the ``hands`` section of a ``perception.yaml``."""
     return load_dataclass(HandsConfig, path, "hands")
 
 
-def robot_limits(robot_path: str | Path = "robot.yaml", motion_path: str | Path = "motion.yaml"
-                 ) -> RobotLimits:
-    """What a robot driver is handed: the hard joint limits (``robot.yaml`` positions and
-    velocities, ``motion.yaml`` accelerations and jerks), the default speed override
-    (``motion.yaml``), the planner's trajectory check and its joint-move planner."""
-    return RobotLimits(joints=load_joint_limits(robot_path, motion_path),
-                       speed_override=load_motion_config(motion_path).speed_override,
+def robot_limits(configs) -> RobotLimits:
+    """What a robot driver is handed: the hard joint limits of ``configs`` (a
+    :class:`cell.configs.Configs`, not imported here since ``cell.configs`` loads through this
+    module: ``robot.yaml`` positions and velocities, ``motion.yaml`` accelerations and jerks),
+    the default speed override (``motion.yaml``), the planner's trajectory check and its
+    joint-move planner."""
+    return RobotLimits(joints=configs.joint_limits, speed_override=configs.motion.speed_override,
                        check_trajectory=check_trajectory, plan_joint_move=plan_joint_move)
 
 
-def build_driver(config: DriverConfig, limits: RobotLimits | None = None, **kwargs) -> RobotDriver:
+def build_driver(config: DriverConfig, limits: RobotLimits, **kwargs) -> RobotDriver:
     """:func:`drivers.robot.make_driver` for ``config.backend`` with the robot's limits
-    (``limits``, default :func:`robot_limits` from ``config/``); ``kwargs`` go to the backend."""
-    return make_driver(config, limits if limits is not None else robot_limits(), **kwargs)
+    (:func:`robot_limits`); ``kwargs`` go to the backend."""
+    return make_driver(config, limits, **kwargs)

@@ -42,6 +42,8 @@ import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 NAMED_STATES = ("idle", "stopped", "aborted", "fault", "held", "stopping", "aborting", "clearing",
                 "holding", "unholding", "localise", "plan", "escape", "trajectory", "execute", "post_rotate",
@@ -162,9 +164,8 @@ class Watch:
 # --- the rig: a J519 simulator here, the service in-process or in a child ------------------
 
 def _cell_config(cfg_name: str, db: Path):
-    from cell.service.config import load_cell_config
 
-    cfg = load_cell_config(cfg_name)
+    cfg = load_all(cfg_name).cell
     return dataclasses.replace(cfg, db=str(db), jobs=dataclasses.replace(
         cfg.jobs, progress_min_interval_s=0.0))
 
@@ -173,7 +174,7 @@ def _driver_config(cfg, host: str, port: int, clock_scale: float):
     from cell.hardware import load_driver_config
     from drivers.robot.config import override
 
-    return override(load_driver_config(), backend="stream_motion", cycle_ms=cfg.sim.dt * 1000.0,
+    return override(load_driver_config(cfg.sim.driver), backend="stream_motion", cycle_s=cfg.sim.dt,
                     stream_motion={"host": host, "port": port, "lost_cycles": cfg.sim.lost_cycles,
                                    "clock_scale": clock_scale})
 
@@ -183,16 +184,17 @@ def build_service(cfg, sim_address, clock_scale: float, listen: str):
     simulator at ``sim_address`` (UDP)."""
     from cell.hardware import build_driver
 
-    from cell.config import CONFIG_DIR
-    from cell.pipeline.pipeline import load_stage_parts
+    from cell.configs import load_files
+    from cell.pipeline.pipeline import stage_parts
     from cell.pipeline.robot import DriverRobot
     from cell.service.app import CellService, build_sim_cell
 
+    parts = stage_parts(load_files(cfg))
     dcfg = _driver_config(cfg, *sim_address, clock_scale)
-    driver = build_driver(dcfg)
+    driver = build_driver(dcfg, parts.robot_limits)
     driver.connect()
     robot = DriverRobot(driver)
-    stages = build_sim_cell(cfg, load_stage_parts(CONFIG_DIR), robot)
+    stages = build_sim_cell(cfg, parts, robot)
     return CellService(cfg, stages, listen).start()
 
 
@@ -232,7 +234,7 @@ class Rig:
         self.tmp = tempfile.TemporaryDirectory(prefix="cell-faults-")
         self.db = Path(self.tmp.name) / "cell.db"
         self.cfg = _cell_config(args.config, self.db)
-        self.dcfg = load_driver_config()
+        self.dcfg = load_driver_config(self.cfg.sim.driver)
         self.scale = args.clock_scale
         self.sim = J519Simulator(self.dcfg.j519_sim, host="127.0.0.1", port=0,
                                  cycle_ms=self.cfg.sim.dt * 1000.0, clock_scale=self.scale).start()
@@ -1052,7 +1054,7 @@ SCENARIOS = _registry()
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--config", default="cell.yaml", help="service config")
+    p.add_argument("--config", default=str(CELL_YAML), help="service config")
     p.add_argument("--json", help="write every scenario's numbers to this JSON file")
     p.add_argument("--only", help="comma-separated scenario names (or prefixes); default all")
     p.add_argument("--list", action="store_true", help="list the scenarios and exit")

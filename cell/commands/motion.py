@@ -12,6 +12,8 @@
 from __future__ import annotations
 
 import json
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 def add_parser(sub) -> None:
@@ -47,7 +49,7 @@ def _link_args(p) -> None:
     p.add_argument("--host", default=None, help="controller address")
     p.add_argument("--port", type=int, default=None, help="controller port")
     p.add_argument("--cycle-ms", type=float, default=None, help="controller cycle, 8 or 4 ms")
-    p.add_argument("--config", default="driver.yaml", help="driver config file")
+    p.add_argument("--config", help="driver config file (default: files.driver of config/cell.yaml)")
     p.add_argument("--lost-cycles", type=int, default=None,
                    help="cycles without status before controller_lost (default: config, 3)")
 
@@ -55,7 +57,7 @@ def _link_args(p) -> None:
 def _load(args):
     from cell.hardware import load_driver_config
 
-    return load_driver_config(args.config)
+    return load_driver_config(args.config or load_all(CELL_YAML).cell.files.driver)
 
 
 def _config(args):
@@ -66,7 +68,7 @@ def _config(args):
     if args.backend:
         changes["backend"] = args.backend
     if args.cycle_ms is not None:
-        changes["cycle_ms"] = args.cycle_ms
+        changes["cycle_s"] = args.cycle_ms / 1000.0
     cfg = override(cfg, **changes)
     link = {k: v for k, v in (("host", args.host), ("port", args.port)) if v is not None}
     if args.lost_cycles is not None:
@@ -78,11 +80,11 @@ def _config(args):
 
 
 def _move(args) -> int:
-    from cell.hardware import build_driver
+    from cell.hardware import build_driver, robot_limits
     from drivers.robot.moves import move_to
 
     cfg = _config(args)
-    driver = build_driver(cfg)
+    driver = build_driver(cfg, robot_limits(load_all(CELL_YAML)))
     driver.connect()
     try:
         result = move_to(driver, args.joints, speed=args.speed)
@@ -98,9 +100,9 @@ def _move(args) -> int:
 def _status(args) -> int:
     import numpy as np
 
-    from cell.hardware import build_driver
+    from cell.hardware import build_driver, robot_limits
 
-    driver = build_driver(_config(args))
+    driver = build_driver(_config(args), robot_limits(load_all(CELL_YAML)))
     driver.connect()
     try:
         st = driver.status()

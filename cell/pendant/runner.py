@@ -17,7 +17,8 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from cell.config import CONFIG_DIR
+from cell.config import CELL_YAML
+from cell.configs import load_all
 from cell.errors import CellError
 from cell.model.gripper import ParallelGripper, load_gripper
 from cell.service.client import CellClient
@@ -67,11 +68,11 @@ class PendantServer:
     user, password : str, optional
         Zenoh principal (``pendant``) when the service runs with auth.
     settings : PendantSettings, optional
-        Default ``config/pendant.yaml``.
+        Default: the pendant file of ``config/cell.yaml`` (``files.pendant``).
     insecure : bool
         Allow a non-loopback ``host`` with the login off (``cell serve --insecure``).
     gripper : ParallelGripper, optional
-        The cell's gripper, for drawing grasps; default ``config/gripper.yaml``.
+        The cell's gripper, for drawing grasps; default: ``files.gripper`` of ``config/cell.yaml``.
 
     Raises
     ------
@@ -83,8 +84,8 @@ class PendantServer:
                  user: str | None = None, password: str | None = None,
                  settings: PendantSettings | None = None, insecure: bool = False,
                  gripper: ParallelGripper | None = None):
-        self.settings = settings or load_pendant_config("pendant.yaml")
-        self.gripper = gripper or load_gripper(CONFIG_DIR / "gripper.yaml")
+        self.settings = settings or load_all(CELL_YAML).pendant
+        self.gripper = gripper or load_all(CELL_YAML).gripper
         self.connect = connect
         self.cell_id = cell_id
         self.host = host or self.settings.host
@@ -186,7 +187,7 @@ def start_for_service(cfg, endpoint: str, port: int | None = None,
     port = cfg.pendant.port if port is None else int(port)
     if port == 0:
         return None
-    settings = load_pendant_config("pendant.yaml")  # config/, or a pendant.yaml in the working directory
+    settings = load_pendant_config(cfg.files.pendant)  # the pendant file the cell's config names
     check_bind(settings.host, settings, insecure)  # a named error, before anything is opened
     user = password = None
     if cfg.auth.enabled:
@@ -198,7 +199,8 @@ def start_for_service(cfg, endpoint: str, port: int | None = None,
         password = Path(pw_file).read_text(encoding="utf-8").strip()
     try:
         srv = PendantServer(_client_endpoint(cfg, endpoint), cfg.cell_id, port, user=user,
-                            password=password, settings=settings, insecure=insecure).start()
+                            password=password, settings=settings, insecure=insecure,
+                            gripper=load_gripper(cfg.files.gripper)).start()
     except (OSError, CellError) as e:  # a busy port must not take the service down with it
         out(f"pendant: not started on port {port}: {e}")
         return None

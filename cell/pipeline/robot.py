@@ -4,9 +4,9 @@ Both simulated robots run the robot area's J519 client against its controller mo
 trajectory passes the driver's checks (``check_trajectory``, start tolerance, the wire-side
 per-cycle limits) and the controller's own:
 
-- ``SimDriverRobot.start(sim_cfg, driver_cfg)``: the ``sim`` backend (in-process ``ControllerModel``, no
+- ``SimDriverRobot.start(sim_cfg, driver_cfg, limits)``: the ``sim`` backend (in-process ``ControllerModel``, no
   sockets); real time with ``sim.time_scale >= 1``, as fast as the CPU allows below;
-- ``J519SimRobot.start(sim_cfg, driver_cfg)``: the J519 UDP controller simulator on a free loopback port and
+- ``J519SimRobot.start(sim_cfg, driver_cfg, limits)``: the J519 UDP controller simulator on a free loopback port and
   the ``stream_motion`` backend talking to it over the real wire protocol.
 
 ``robot.model`` is the controller model either way (its ``commands`` log is what the arm was
@@ -27,6 +27,7 @@ import numpy as np
 from cell.hardware import build_driver
 from drivers.robot import DriverConfig
 from drivers.robot.j519_sim import J519Simulator
+from drivers.robot.limits import RobotLimits
 
 from .errors import JobCancelled
 from .stages import StageContext
@@ -138,17 +139,17 @@ class J519SimRobot(DriverRobot):
     """``stream_motion`` driver talking UDP to an in-process J519 controller simulator."""
 
     @classmethod
-    def start(cls, sim_cfg, dcfg: DriverConfig) -> "J519SimRobot":
+    def start(cls, sim_cfg, dcfg: DriverConfig, limits: RobotLimits) -> "J519SimRobot":
         """On ``dcfg`` (``config/driver.yaml``) with the cycle, port and lost-status threshold
-        of the simulated cell ``sim_cfg``."""
+        of the simulated cell ``sim_cfg`` and the robot's ``limits`` (:func:`cell.hardware.robot_limits`)."""
         cycle_ms = sim_cfg.dt * 1000.0
         sim = J519Simulator(dcfg.j519_sim, host="127.0.0.1", port=0, cycle_ms=cycle_ms).start()
         host, port = sim.address
         dcfg = dataclasses.replace(
-            dcfg, backend="stream_motion", cycle_ms=cycle_ms,
+            dcfg, backend="stream_motion", cycle_s=sim_cfg.dt,
             stream_motion=dataclasses.replace(dcfg.stream_motion, host=host, port=port,
                                               lost_cycles=sim_cfg.lost_cycles))
-        driver = build_driver(dcfg)
+        driver = build_driver(dcfg, limits)
         try:
             driver.connect()
         except BaseException:
@@ -163,15 +164,15 @@ class SimDriverRobot(DriverRobot):
     """The ``sim`` backend: the J519 driver talking to an in-process controller model."""
 
     @classmethod
-    def start(cls, sim_cfg, dcfg: DriverConfig) -> "SimDriverRobot":
+    def start(cls, sim_cfg, dcfg: DriverConfig, limits: RobotLimits) -> "SimDriverRobot":
         """On ``dcfg`` (``config/driver.yaml``) with the cycle, time scale and lost-status
-        threshold of the simulated cell ``sim_cfg``."""
+        threshold of the simulated cell ``sim_cfg`` and the robot's ``limits``."""
         cycle_ms = sim_cfg.dt * 1000.0
         dcfg = dataclasses.replace(
-            dcfg, backend="sim", cycle_ms=cycle_ms,
+            dcfg, backend="sim", cycle_s=sim_cfg.dt,
             sim=dataclasses.replace(dcfg.sim, realtime=sim_cfg.time_scale >= 1.0,
                                     lost_cycles=sim_cfg.lost_cycles),
             j519_sim=dataclasses.replace(dcfg.j519_sim, cycle_ms=cycle_ms))
-        driver = build_driver(dcfg)
+        driver = build_driver(dcfg, limits)
         driver.connect()
         return cls(driver, model=driver.controller)

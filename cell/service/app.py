@@ -18,13 +18,14 @@ from typing import Callable
 
 import zenoh
 
-from cell.config import CONFIG_DIR
+from cell.configs import Configs, load_files
 from cell.errors import ConfigError
 from cell.hardware import load_camera_config, load_driver_config
-from cell.pipeline.pipeline import StageParts, build_hardware_cell, load_stage_parts
+from cell.pipeline.pipeline import StageParts, build_hardware_cell, stage_parts
 from cell.pipeline.robot import J519SimRobot, SimDriverRobot
 from cell.pipeline.sim import SimCell
 from cell.pipeline.stages import CellStages
+from drivers.robot.limits import RobotLimits
 
 from .api import ApiHandler, Outbox, ZenohApi
 from .auth import InsecureEndpoint, RequestGuard, endpoint_host, is_loopback_host
@@ -44,26 +45,27 @@ def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
         return f"tcp/{host}:{s.getsockname()[1]}"
 
 
-def build_stages(cfg: CellConfig, sim: bool, config_dir: str | Path = CONFIG_DIR,
-                 distractors=()) -> CellStages:
-    """The composition root of the cell's stages: the configuration is loaded here, once, with
-    explicit paths (``config_dir`` / file name, and the files ``cfg`` names), and handed to the
-    cell. ``sim``: the built-in simulated cell, its robot from ``sim.robot`` (``distractors``:
-    other objects on its table, see :class:`~cell.pipeline.sim.SimCell`); otherwise the
-    hardware cell of ``cfg.hardware`` (camera, robot driver, object meshes)."""
-    parts = load_stage_parts(config_dir)
+def build_stages(cfg: CellConfig, sim: bool, configs: Configs | None = None, distractors=()) -> CellStages:
+    """The composition root of the cell's stages: the configuration set is loaded here, once
+    (``configs``, default :func:`cell.configs.load_files` of the files ``cfg.files`` names), and
+    handed to the cell as :class:`~cell.pipeline.pipeline.StageParts`. ``sim``: the built-in
+    simulated cell, its robot from ``sim.robot`` (``distractors``: other objects on its table,
+    see :class:`~cell.pipeline.sim.SimCell`); otherwise the hardware cell of ``cfg.hardware``
+    (camera, robot driver, object meshes)."""
+    configs = configs if configs is not None else load_files(cfg)
+    parts = stage_parts(configs)
     if not sim:
         return build_hardware_cell(cfg.hardware, localise=cfg.localise, grasp=cfg.grasp, parts=parts)
-    return build_sim_cell(cfg, parts, sim_robot(cfg, Path(config_dir) / "driver.yaml"), distractors)
+    return build_sim_cell(cfg, parts, sim_robot(cfg, parts.robot_limits), distractors)
 
 
-def sim_robot(cfg: CellConfig, driver_yaml: str | Path):
-    """The simulated cell's robot of ``sim.robot`` on the driver configuration ``driver_yaml``."""
-    dcfg = load_driver_config(str(driver_yaml))
+def sim_robot(cfg: CellConfig, limits: RobotLimits):
+    """The simulated cell's robot of ``sim.robot`` on the driver configuration ``sim.driver``."""
+    dcfg = load_driver_config(cfg.sim.driver)
     if cfg.sim.robot == "stream_motion":
-        return J519SimRobot.start(cfg.sim, dcfg)
+        return J519SimRobot.start(cfg.sim, dcfg, limits)
     if cfg.sim.robot == "sim":
-        return SimDriverRobot.start(cfg.sim, dcfg)
+        return SimDriverRobot.start(cfg.sim, dcfg, limits)
     raise ConfigError(f"sim.robot must be sim or stream_motion, not {cfg.sim.robot!r}")
 
 

@@ -4,13 +4,20 @@ cell loads the YAML into them (``cell.hardware.load_camera_config``)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
 
 import numpy as np
 
 from drivers.errors import ConfigError
 from drivers.transforms import check_transform
 
+from .base import Intrinsics
+
 BACKENDS = ("realsense", "files", "sim")
+
+#: A path field: the loader resolves a relative name against the YAML file that names it
+#: (``cell.config.ConfigPath``; drivers/ depends on nothing in cell, so the marker is repeated).
+Path_ = Annotated[str, "path"]
 
 
 @dataclass(frozen=True)
@@ -18,7 +25,7 @@ class RealSenseConfig:
     """pyrealsense2 backend: a live device, or playback of a recording when ``playback`` is set."""
 
     serial: str  # empty: first device found
-    playback: str  # recording to play instead of a live device (.bag / .db3)
+    playback: Path_  # recording to play instead of a live device (.bag / .db3)
     width: int
     height: int
     fps: int
@@ -31,10 +38,10 @@ class RealSenseConfig:
 class FilesConfig:
     """A folder of aligned depth + colour files and one intrinsics JSON."""
 
-    directory: str
+    directory: Path_
     depth_pattern: str
     color_pattern: str
-    intrinsics: str
+    intrinsics: str  # file name inside ``directory``
     loop: bool
 
 
@@ -61,13 +68,7 @@ class DepthNoiseConfig:
 class SimCameraConfig:
     """Ray-cast RGB-D renders of meshes on a table (the base frame's z = 0 plane)."""
 
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    depth_scale: float
+    intrinsics: Intrinsics
     table_size_m: float
     noise: DepthNoiseConfig
     seed: int

@@ -138,7 +138,7 @@ class RobotDriver(abc.ABC):
     config : DriverConfig
     robot_limits : RobotLimits
         The robot's joint limits and the motion area's trajectory check and joint-move planner,
-        handed in by whoever builds the driver (``cell.hardware.robot_limits()``).
+        handed in by whoever builds the driver (``cell.hardware.robot_limits(configs)``).
     """
 
     backend = "abstract"

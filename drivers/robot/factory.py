@@ -15,7 +15,7 @@ def make_driver(config: DriverConfig, robot_limits: RobotLimits, transport=None,
     """Build the driver for ``config.backend`` (``sim`` | ``stream_motion`` | ``rmi``).
 
     ``robot_limits`` are the robot's joint limits and the motion area's trajectory check and
-    planner (the cell builds them: ``cell.hardware.robot_limits()``). ``transport`` is handed to
+    planner (the cell builds them: ``cell.hardware.robot_limits(configs)``). ``transport`` is handed to
     the backend (a datagram socket for ``stream_motion``, a connected TCP socket for ``rmi``);
     ``None`` opens one from ``host``/``port`` at connect.
     """

@@ -127,7 +127,7 @@ class RmiDriver(RobotDriver):
     def __init__(self, config: DriverConfig, transport=None, *, robot_limits: RobotLimits):
         super().__init__(config, robot_limits)
         self.rc = config.rmi
-        self.j23_factor = self.rc.j23_factor
+        self.j23_factor = config.j23_factor
         self._dial = transport or (lambda h, p: _dial(h, p, self.rc.timeout_s))
         self.conn: RmiConnection | None = None
         self.version: tuple[int, int] | None = None

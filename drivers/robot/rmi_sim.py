@@ -227,7 +227,8 @@ class RmiSimulator:
 def add_arguments(p) -> None:
     p.add_argument("--host", default=None, help="bind address (default: config rmi_sim.host)")
     p.add_argument("--port", type=int, default=None, help="TCP port (default: config, 16001)")
-    p.add_argument("--config", default="driver.yaml", help="driver config file")
+    p.add_argument("--config", default=None,
+                   help="driver config file (default: the caller's, files.driver of config/cell.yaml for `cell`)")
 
 
 def run(args, config: DriverConfig) -> int:
