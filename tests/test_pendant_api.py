@@ -24,6 +24,8 @@ SIDE = [0.0, MUG["radius"], 0.6 * MUG["height"]]
 
 from cell.service.client import CellClient
 from pendant_helpers import OPERATORS, Operator, count_rows, http, start_cell
+from cell.config import CELL_YAML
+from cell.configs import load_all
 
 
 @pytest.fixture()
@@ -270,22 +272,30 @@ def _free_port() -> int:
 
 
 def test_cell_serve_starts_the_pendant(tmp_path):
-    """`cell pendant-user add` then `cell serve --sim --pendant-port P`, run in a fresh directory
-    (the password file is pendant.yaml's relative `login.users_file` there): the page needs a
-    login, the operator added by the CLI logs in and reads the state, on loopback."""
+    """`cell pendant-user add` then `cell serve --sim --pendant-port P`, with a cell.yaml in a fresh
+    directory naming its own pendant.yaml, whose relative `login.users_file` resolves there (paths
+    are relative to the file naming them): the page needs a login, the operator added by the CLI
+    logs in and reads the state, on loopback."""
     import os
 
-    from cell.pendant.config import load_pendant_config
+    import yaml
 
     repo = Path(__file__).resolve().parents[1]
     env = {**os.environ, "PYTHONPATH": str(repo)}
-    add = subprocess.run([sys.executable, "-m", "cell.cli", "pendant-user", "add", "carol", "--password-stdin"],
+    pendant_yaml, cell_yaml = tmp_path / "pendant.yaml", tmp_path / "cell.yaml"
+    pendant_yaml.write_text(yaml.safe_dump({"extends": str(CELL_YAML.parent / "pendant.yaml"),
+                                            "login": {"users_file": "pendant-users"}}))
+    cell_yaml.write_text(yaml.safe_dump({"extends": str(CELL_YAML), "files": {"pendant": "pendant.yaml"}}))
+    add = subprocess.run([sys.executable, "-m", "cell.cli", "pendant-user", "add", "carol", "--password-stdin",
+                          "--config", str(pendant_yaml)],
                          input="carol-pass-3\n", capture_output=True, text=True, cwd=tmp_path, env=env, timeout=60)
     assert add.returncode == 0, add.stderr
-    users_file = tmp_path / load_pendant_config().login.users_file
+    users_file = Path(load_all(cell_yaml).pendant.login.users_file)
+    assert users_file == tmp_path / "pendant-users"
     assert users_file.is_file() and f"'carol' added in" in add.stdout
     zport, hport = _free_port(), _free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "cell.cli", "serve", "--sim", "--listen", f"tcp/127.0.0.1:{zport}",
+    proc = subprocess.Popen([sys.executable, "-m", "cell.cli", "serve", "--sim", "--config", str(cell_yaml),
+                             "--listen", f"tcp/127.0.0.1:{zport}",
                              "--db", str(tmp_path / "cell.db"), "--pendant-port", str(hport)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path, env=env)
     url = f"http://127.0.0.1:{hport}/"

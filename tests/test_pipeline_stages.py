@@ -14,7 +14,8 @@ import pytest
 from cell.errors import ConfigError
 from cell.pipeline.stages import JOB_PIPELINE, MOTION_STAGES, STAGE_NAMES, STAGES
 from cell.service import executor, statemachine
-from cell.service.config import load_cell_config
+from cell.config import CELL_YAML
+from cell.configs import load_all
 from cell.service.schemas import SCHEMA_DIR, Schemas, state_enums
 from cell.service.store import Store
 from pendant_helpers import OPERATORS, Operator, start_cell
@@ -68,7 +69,7 @@ def test_schemas_state_enums_are_the_state_machine_states(tmp_path):
 
 
 def test_store_takes_pipeline_stages_only(tmp_path):
-    st = Store(tmp_path / "cell.db", load_cell_config().store)
+    st = Store(tmp_path / "cell.db", load_all(CELL_YAML).cell.store)
     try:
         _, created = st.submit_job("j1", "builtin_mug", "demo-builtin_mug",
                                    {"object": "builtin_mug", "demo": "demo-builtin_mug"})

@@ -15,7 +15,8 @@ from cell.service.schemas import default_schemas
 from cell.service.app import free_tcp_endpoint
 from cell.service.auth import RequestGuard
 from cell.service.client import CellClient
-from cell.service.config import load_cell_config
+from cell.config import CELL_YAML
+from cell.configs import load_all
 from cell.service.zconf import service_zenoh_config
 
 SLOW_S = 3.0
@@ -46,7 +47,7 @@ class _SlowHandler:
 
 
 def _serve(handler, halts):
-    cfg = load_cell_config()
+    cfg = load_all(CELL_YAML).cell
     listen = free_tcp_endpoint()
     session = zenoh.open(service_zenoh_config(cfg.cell_id, cfg.bus, cfg.auth, listen))
     api = ZenohApi(session, cfg.cell_id, handler, RequestGuard(cfg.auth), workers=cfg.bus.api_workers,

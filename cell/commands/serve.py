@@ -9,16 +9,19 @@ import signal
 import threading
 from typing import Callable
 
-from cell.pendant.config import load_pendant_config
+from cell.config import CELL_YAML
+from cell.configs import load_all
+from cell.pendant.config import PendantSettings, load_pendant_config
 from cell.pendant.routes import PendantRoutes
 from cell.pendant.runner import start_for_service
 from cell.service.app import CellService, build_stages, check_exposure
 from cell.service.config import CellConfig
 
 
-def pendant_routes(handler, stages) -> PendantRoutes:
-    """The service's handler plus the pendant's camera/* and objects/* keys (docs/pendant.md)."""
-    return PendantRoutes(handler, stages, load_pendant_config("pendant.yaml"))
+def pendant_routes(handler, stages, settings: PendantSettings | None = None) -> PendantRoutes:
+    """The service's handler plus the pendant's camera/* and objects/* keys (docs/pendant.md);
+    ``settings`` default: the pendant file of the repository's ``config/cell.yaml``."""
+    return PendantRoutes(handler, stages, settings if settings is not None else load_all(CELL_YAML).pendant)
 
 
 def pendant_bind_host(cfg: CellConfig, pendant_port: int | None) -> str | None:
@@ -26,7 +29,7 @@ def pendant_bind_host(cfg: CellConfig, pendant_port: int | None) -> str | None:
     port = cfg.pendant.port if pendant_port is None else int(pendant_port)
     if port == 0:
         return None
-    return load_pendant_config("pendant.yaml").host
+    return load_pendant_config(cfg.files.pendant).host
 
 
 def serve(cfg: CellConfig, sim: bool, listen: str | None = None, db: str | None = None,
@@ -44,7 +47,8 @@ def serve(cfg: CellConfig, sim: bool, listen: str | None = None, db: str | None 
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     with CellService(cfg, build_stages(cfg, sim), listen, db, insecure=insecure,
-                     pendant_host=pendant_host, routes=pendant_routes) as svc:
+                     pendant_host=pendant_host,
+                     routes=lambda h, st: pendant_routes(h, st, load_pendant_config(cfg.files.pendant))) as svc:
         ex = svc.executor
         if svc.exposed:
             out(f"WARNING: --insecure: authentication is off and the cell is reachable beyond loopback "

@@ -28,10 +28,8 @@ import numpy as np
 
 from cell.errors import CellError
 from cell.perception.errors import PartNotFound, PoseNotConfirmed
-from cell.perception.localise import (Localisation, depth_agreement, load_localisation_config, localise,
-                                      prepare_model)
-from cell.perception.scene_match import (load_clutter_localisation_config, localise_in_clutter,
-                                         prepare_clutter_model)
+from cell.perception.localise import Localisation, depth_agreement, localise, prepare_model
+from cell.perception.scene_match import localise_in_clutter, prepare_clutter_model
 from drivers.camera.base import deproject_depth
 
 
@@ -109,16 +107,18 @@ class PartLocaliser:
     ----------
     model : cell.model.object.ObjectModel
     cfg : FastPathConfig
-    loc_cfg : cell.perception.localise.LocalisationConfig, optional
-        The perception area's settings (``config/perception.yaml``) for the fallback and for the
-        depth range and pixel stride.
+    loc_cfg : cell.perception.localise.LocalisationConfig
+        The perception area's settings (``config/perception.yaml`` ``localisation``) for the
+        fallback and for the depth range and pixel stride.
+    clutter_cfg : cell.perception.scene_match.ClutterLocalisationConfig
+        ``config/perception.yaml`` ``clutter``: the clutter fallback.
     """
 
-    def __init__(self, model, cfg: FastPathConfig, loc_cfg=None, clutter_cfg=None):
+    def __init__(self, model, cfg: FastPathConfig, loc_cfg, clutter_cfg):
         self.cfg = cfg
-        self.loc_cfg = loc_cfg or load_localisation_config()
+        self.loc_cfg = loc_cfg
         self.template = prepare_model(model, self.loc_cfg)
-        self.clutter_template = prepare_clutter_model(model, clutter_cfg or load_clutter_localisation_config())
+        self.clutter_template = prepare_clutter_model(model, clutter_cfg)
         pts = np.asarray(model.points, float)
         lo, hi = pts.min(axis=0), pts.max(axis=0)
         self.centre = (lo + hi) / 2  # object frame

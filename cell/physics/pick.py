@@ -14,12 +14,13 @@ trajectory in physics (:class:`cell.physics.sim.PickSimulator`) on the true pose
 from __future__ import annotations
 
 import time
+
 import numpy as np
 
+from cell.configs import Configs
 from cell.errors import CellError
 from cell.transforms import make_transform, rotation_from_rotvec
 
-from .config import PhysicsConfig, load_physics_config
 from .model import build_cell_model, part_spec
 from .sim import HeldResult, PickSimulator
 
@@ -52,23 +53,23 @@ class ServicePlanner:
         Table top in the base frame [m].
     q_home : array-like, shape (6,)
         The arm's joints at the start of every job [rad].
+    configs : cell.configs.Configs
+        The cell's configuration: the control cycle, the localiser and grasp-stage settings
+        (``configs.cell``) and the stages' parts (:func:`cell.pipeline.pipeline.stage_parts`).
     """
 
-    def __init__(self, model, table_z: float, q_home):
-        from cell.config import CONFIG_DIR
-        from cell.pipeline.pipeline import PipelineCell, load_stage_parts
-        from cell.service.config import load_cell_config
-
-        ccfg = load_cell_config()
+    def __init__(self, model, table_z: float, q_home, configs):
+        from cell.pipeline.pipeline import PipelineCell, stage_parts
 
         class _Cell(PipelineCell):
             def skill(self, rec):
                 # a prebuilt Skill (painted region of an operator demo) passes through
                 return rec["_skill"] if "_skill" in rec else super().skill(rec)
 
+        ccfg = configs.cell
         nominal = make_transform(np.eye(3), [0.0, 0.0, table_z])
         self.cell = _Cell(None, _Home(q_home), [model], np.eye(4), table_z, {model.name: nominal},
-                          ccfg.sim.dt, ccfg.localise, ccfg.grasp, load_stage_parts(CONFIG_DIR))
+                          ccfg.sim.dt, ccfg.localise, ccfg.grasp, stage_parts(configs))
         self.model = model
         self.gripper = self.cell.gripper
         # (PickSimulator, PathCheckConfig): plan the trajectory with the arm-path check
@@ -288,16 +289,14 @@ class PhysicsPicker:
     model : cell.model.object.ObjectModel
         The planner's model of the same mesh.
     table_z : float
-    cfg : PhysicsConfig, optional
+    configs : cell.configs.Configs
+        The cell's configuration (physics, motion home joints, the cell's stage settings).
     """
 
-    def __init__(self, name: str, mesh, model, table_z: float, cfg: PhysicsConfig | None = None,
-                 arm_check: bool = False):
-        from cell.motion.trajectory import load_motion_config
-
-        self.cfg = cfg or load_physics_config()
-        self.q_home = np.asarray(load_motion_config().home_joints, float)
-        self.planner = ServicePlanner(model, table_z, self.q_home)
+    def __init__(self, name: str, mesh, model, table_z: float, configs: Configs, arm_check: bool = False):
+        self.cfg = configs.physics
+        self.q_home = np.asarray(configs.motion.home_joints, float)
+        self.planner = ServicePlanner(model, table_z, self.q_home, configs)
         self.gripper = self.planner.gripper
         self.spec = part_spec(name, mesh, self.cfg)
         self.sim = PickSimulator(build_cell_model(self.cfg, self.gripper, table_z, self.spec), self.cfg, self.gripper)

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from cell.config import ConfigPath
+
 
 @dataclass(frozen=True)
 class SimConfig:
@@ -15,6 +17,10 @@ class SimConfig:
     the table normal [rad]); each new part lands within ``part_jitter`` (±x, ±y [m], ±yaw [rad],
     uniform) of it. The table frame of the sim camera (``config/camera.yaml`` ``camera2base``)
     has its origin at the nominal position on the table top, ``table_z`` in the base frame.
+
+    ``table_z`` and ``part_pose`` (``workspace``), ``camera`` and ``driver`` (``files``) and ``dt``
+    (``driver.yaml`` ``cycle_s``) are not keys of ``sim``: :func:`cell.configs.load_all` passes
+    them in from their owners.
     """
 
     object: str
@@ -22,8 +28,9 @@ class SimConfig:
     table_z: float
     part_pose: tuple[float, float, float]
     part_jitter: tuple[float, float, float]
-    camera: str  # sim camera intrinsics, noise and pose (its ``sim`` section)
-    dt: float
+    camera: ConfigPath  # sim camera intrinsics, noise and pose (its ``sim`` section)
+    driver: ConfigPath  # driver.yaml: the driver settings of the execute stage
+    dt: float  # the control cycle [s]
     time_scale: float  # 1 = the controller runs in real time; < 1: as fast as the CPU allows
     robot: str  # robot backend for the execute stage: "sim" or "stream_motion"
     # The simulated controller runs in this process and shares the GIL with the pipeline, so a
@@ -41,12 +48,13 @@ class HardwareConfig:
     on z = 0 of its frame.
 
     ``table_z`` is the table top in the robot base frame [m]; ``part_pose`` the nominal placement
-    of a part on it (x, y [m] base frame, yaw [rad]), from which ICP re-localises first.
+    of a part on it (x, y [m] base frame, yaw [rad]), from which ICP re-localises first. Those
+    two (``workspace``) and ``camera``, ``driver`` (``files``) are passed in by the loader.
     """
 
-    camera: str
-    driver: str
-    objects_dir: str
+    camera: ConfigPath
+    driver: ConfigPath
+    objects_dir: ConfigPath
     objects: tuple[str, ...]
     table_z: float
     part_pose: tuple[float, float, float]

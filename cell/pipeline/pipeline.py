@@ -45,23 +45,25 @@ from pathlib import Path
 
 import numpy as np
 
-from cell.collision.config import CollisionConfig, load_collision_config
+from cell.collision.config import CollisionConfig
 from cell.collision.minkowski import Floor
 from cell.collision.planner import CollisionScene, plan_collision_free
-from cell.config import load_dataclass
 from cell.errors import ConfigError, InvalidDemonstration, PlanningFailed
-from cell.grasp.isf import PlannerConfig, approach_error_deg, load_planner_config, plan_lfd
+from cell.grasp.isf import PlannerConfig, approach_error_deg, plan_lfd
 from cell.grasp.skill import Skill, SkillLibrary, fit_hand_plane, validate_landmarks
-from cell.hardware import build_driver, load_camera_config, load_driver_config
-from cell.model.gripper import ParallelGripper, load_gripper
+from cell.hardware import build_driver, load_camera_config, load_driver_config, robot_limits
+from cell.model.gripper import ParallelGripper
 from cell.model.object import ObjectModel, ObjectSamplingConfig
 from cell.motion.kinematics import Kinematics
-from cell.motion.trajectory import (MotionConfig, check_trajectory, joint_limits_from, load_motion_config,
+from cell.motion.trajectory import (MotionConfig, check_trajectory, joint_limits_from, 
                                     plan_grasp_motion)
+from cell.perception.localise import LocalisationConfig
 from cell.perception.part_localiser import FastPathConfig, PartLocaliser
+from cell.perception.scene_match import ClutterLocalisationConfig
 from cell.perception.teach import hand_mask
 from cell.transforms import invert_transform, make_transform, rotation_from_rotvec, transform_points
 from drivers.camera import open_camera
+from drivers.robot.limits import RobotLimits
 from drivers.robot.types import GripperEvent, JointTrajectory
 
 from .config import GraspStageConfig
@@ -77,11 +79,13 @@ REPO = Path(__file__).resolve().parents[2]  # hardware.objects_dir is relative t
 
 @dataclass(frozen=True)
 class StageParts:
-    """What the stages compute with, loaded once by the composition root and handed to the cell.
+    """What the stages compute with, taken once by the composition root from the cell's
+    :class:`~cell.configs.Configs` and handed to the cell.
 
     ``planner`` is LfD-ISF's configuration, ``kin`` the arm's kinematics, ``motion`` the
     trajectory planner's, ``collision`` the collision loop's, ``sampling`` how object meshes are
-    sampled into models.
+    sampled into models, ``localisation``/``clutter_localisation`` the localiser's registration
+    settings, ``robot_limits`` what a robot driver of the cell is handed.
     """
 
     gripper: ParallelGripper
@@ -90,16 +94,25 @@ class StageParts:
     motion: MotionConfig
     collision: CollisionConfig
     sampling: ObjectSamplingConfig
+    localisation: LocalisationConfig
+    clutter_localisation: ClutterLocalisationConfig
+    robot_limits: RobotLimits
 
 
-def load_stage_parts(config_dir: str | Path) -> StageParts:
-    """:class:`StageParts` from the files of ``config_dir``: ``gripper.yaml``, ``planner.yaml``
-    (with its ``object_sampling``), ``robot.yaml``, ``motion.yaml`` and ``collision.yaml``."""
-    d = Path(config_dir)
-    return StageParts(gripper=load_gripper(d / "gripper.yaml"), planner=load_planner_config(d / "planner.yaml"),
-                      kin=Kinematics.from_config(d / "robot.yaml"), motion=load_motion_config(d / "motion.yaml"),
-                      collision=load_collision_config(d / "collision.yaml"),
-                      sampling=load_dataclass(ObjectSamplingConfig, d / "planner.yaml", "object_sampling"))
+def stage_parts(configs) -> StageParts:
+    """:class:`StageParts` of a loaded cell configuration (:class:`cell.configs.Configs`)."""
+    return StageParts(gripper=configs.gripper, planner=configs.planner, kin=Kinematics(configs.robot),
+                      motion=configs.motion, collision=configs.collision,
+                      sampling=configs.planner.object_sampling, localisation=configs.localisation,
+                      clutter_localisation=configs.clutter_localisation,
+                      robot_limits=robot_limits(configs))
+
+
+def load_stage_parts(cell_yaml: str | Path) -> StageParts:
+    """:class:`StageParts` of the cell configuration ``cell_yaml`` (:func:`cell.configs.load_all`)."""
+    from cell.configs import load_all
+
+    return stage_parts(load_all(cell_yaml))
 
 
 @dataclass
@@ -161,7 +174,7 @@ class PipelineCell:
         self.parts: dict[str, CellPart] = {}
         for m in models:
             # sphere decomposition of the part (cached on disk by the collision area) + the gripper
-            self.parts[m.name] = CellPart(m, PartLocaliser(m, localise),
+            self.parts[m.name] = CellPart(m, PartLocaliser(m, localise, parts.localisation, parts.clutter_localisation),
                                           CollisionScene(m, self.gripper, parts.collision),
                                           np.asarray(nominal_object2base[m.name], float))
         first = self.parts[models[0].name]
@@ -488,7 +501,7 @@ def build_hardware_cell(hw, localise: FastPathConfig, grasp: GraspStageConfig, p
     camera = open_camera(cam_cfg).start()
     robot = None
     try:
-        driver = build_driver(dcfg)
+        driver = build_driver(dcfg, parts.robot_limits)
         driver.connect()
         robot = DriverRobot(driver)
         return PipelineCell(camera, robot, models, cam_cfg.camera2base_matrix, hw.table_z,

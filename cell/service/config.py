@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from pathlib import Path
 
-from cell.config import load_dataclass
+from cell.config import ConfigPath
 from cell.pipeline.config import GraspStageConfig, HardwareConfig, SimConfig
 
 from cell.perception.part_localiser import FastPathConfig
@@ -35,9 +34,9 @@ class AuthConfig:
     """
 
     enabled: bool
-    dictionary_file: str
+    dictionary_file: ConfigPath
     user: str
-    password_file: str
+    password_file: ConfigPath
     command_principals: tuple[str, ...]
     read_principals: tuple[str, ...]
     pendant_principal: str
@@ -96,12 +95,43 @@ class StoreConfig:
 
 
 @dataclass(frozen=True)
+class FilesConfig:
+    """``cell.yaml`` ``files``: the other config files of the cell (relative to ``cell.yaml``)."""
+
+    gripper: ConfigPath
+    planner: ConfigPath
+    robot: ConfigPath
+    motion: ConfigPath
+    collision: ConfigPath
+    driver: ConfigPath
+    camera: ConfigPath
+    perception: ConfigPath
+    physics: ConfigPath
+    pendant: ConfigPath
+    clutter: ConfigPath
+    splits: ConfigPath
+
+
+@dataclass(frozen=True)
+class WorkspaceConfig:
+    """The table top in the robot base frame and the nominal part placement on it."""
+
+    table_z: float  # [m]
+    part_pose: tuple[float, float, float]  # x, y [m] (base frame), yaw [rad]
+
+
+@dataclass(frozen=True)
 class CellConfig:
-    """``config/cell.yaml``: every section and key is required (the values live in the YAML)."""
+    """``config/cell.yaml``: every section and key is required (the values live in the YAML).
+
+    Load it with :func:`cell.configs.load_all` (which passes in the facts other files own).
+    """
 
     cell_id: str
+    files: FilesConfig
+    workspace: WorkspaceConfig
     bus: BusConfig
-    db: str
+    db: ConfigPath
     pendant: PendantConfig
     auth: AuthConfig
     jobs: JobsConfig
@@ -111,11 +141,6 @@ class CellConfig:
     hardware: HardwareConfig
     localise: FastPathConfig
     grasp: GraspStageConfig
-
-
-def load_cell_config(path: str | Path = "cell.yaml") -> CellConfig:
-    """Load ``config/cell.yaml`` (or another file) into :class:`CellConfig`."""
-    return load_dataclass(CellConfig, path)
 
 
 def with_overrides(cfg: CellConfig, **kw) -> CellConfig:
