@@ -39,7 +39,8 @@ def start_cell(tmp_path, time_scale: float = 0.1, **over):
     """(service, pendant server) on free loopback ports; close pendant first, then service."""
     svc = start_service(make_config(tmp_path, time_scale=time_scale))
     try:
-        srv = PendantServer(svc.endpoint, svc.cfg.cell_id, port=0, settings=pendant_settings(tmp_path, **over)).start()
+        srv = PendantServer(svc.endpoint, svc.cfg.cell_id, port=0, settings=pendant_settings(tmp_path, **over),
+                            gripper=load_all(CELL_YAML).gripper).start()
     except BaseException:
         svc.close()
         raise

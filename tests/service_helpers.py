@@ -31,7 +31,7 @@ def start_service(cfg: CellConfig, ready: bool = True, principal: str = "anonymo
     ``principal`` takes remote control, resets and starts it (idle, auto-start armed), as the
     MES does."""
     # the pendant's camera and model keys too, as `cell serve` runs it
-    svc = CellService(cfg, build_stages(cfg, sim=True), free_tcp_endpoint(), routes=pendant_routes).start()
+    svc = CellService(cfg, build_stages(cfg, sim=True), free_tcp_endpoint(), routes=repo_pendant_routes).start()
     if ready:
         make_ready(svc, principal)
     return svc
@@ -70,3 +70,8 @@ class Recorder:
                 if left <= 0:
                     raise AssertionError(f"not seen within {timeout} s; got {self.items[-5:]}")
                 self._cv.wait(left)
+
+
+def repo_pendant_routes(handler, stages):
+    """``pendant_routes`` with the pendant file of the repository's ``config/cell.yaml``."""
+    return pendant_routes(handler, stages, load_all(CELL_YAML).pendant)

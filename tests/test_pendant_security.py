@@ -28,6 +28,7 @@ from cell.config import CELL_YAML
 from cell.configs import load_all
 
 REPO = Path(__file__).resolve().parents[1]
+GRIPPER = load_all(CELL_YAML).gripper  # the repository cell's gripper, for drawing grasps
 
 
 class RecordingApi(ZenohApi):
@@ -74,7 +75,7 @@ def cell(tmp_path_factory):
     svc.api = rec
     rec.open()
     try:
-        srv = PendantServer(svc.endpoint, svc.cfg.cell_id, port=0, settings=pendant_settings(tmp)).start()
+        srv = PendantServer(svc.endpoint, svc.cfg.cell_id, port=0, settings=pendant_settings(tmp), gripper=GRIPPER).start()
     except BaseException:
         svc.close()
         raise
@@ -464,12 +465,12 @@ def test_no_non_loopback_bind_with_the_login_off_unless_insecure(tmp_path, caplo
     assert not is_loopback("0.0.0.0") and not is_loopback("192.168.1.20")
     for host in ("0.0.0.0", "::", "192.168.1.20"):
         with pytest.raises(InsecureBind) as e:
-            PendantServer("tcp/127.0.0.1:1", host=host, settings=off)
+            PendantServer("tcp/127.0.0.1:1", host=host, settings=off, gripper=GRIPPER)
         assert e.value.code == "insecure_bind" and "--insecure" in e.value.message
     check_bind("127.0.0.1", off, insecure=False)  # loopback: allowed
     check_bind("0.0.0.0", load_all(CELL_YAML).pendant, insecure=False)  # login on: allowed
     with caplog.at_level("WARNING", logger="cell.pendant"):
-        PendantServer("tcp/127.0.0.1:1", host="0.0.0.0", settings=off, insecure=True)
+        PendantServer("tcp/127.0.0.1:1", host="0.0.0.0", settings=off, gripper=GRIPPER, insecure=True)
     assert "INSECURE" in caplog.text
 
 
@@ -477,7 +478,7 @@ def test_login_off_on_loopback_still_checks_csrf_and_origin(tmp_path):
     svc = start_service(make_config(tmp_path))
     try:
         off = pendant_settings(tmp_path, login_enabled=False)
-        with PendantServer(svc.endpoint, svc.cfg.cell_id, port=0, settings=off) as srv:
+        with PendantServer(svc.endpoint, svc.cfg.cell_id, port=0, settings=off, gripper=GRIPPER) as srv:
             op = Operator(srv.url)
             assert op.get("")[0] == 200  # an anonymous session, no login page
             st, sess = op.get("api/session")

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from cell.commands.serve import pendant_routes
+from service_helpers import repo_pendant_routes
 from cell.service.app import CellService, build_stages, free_tcp_endpoint
 from cell.service.errors import ServiceUnavailable
 from cell.service.zconf import acl_config, client_zenoh_config, command_keys, write_credentials
@@ -72,7 +72,7 @@ def cell(request, tmp_path_factory):
             auth=dataclasses.replace(cfg.auth, password_file=str(tmp / "creds" / "cell.password"),
                                      dictionary_file=str(dict_file)),
             sim=dataclasses.replace(cfg.sim, time_scale=0.1))
-        svc = CellService(cfg, build_stages(cfg, sim=True), endpoint, routes=pendant_routes).start()
+        svc = CellService(cfg, build_stages(cfg, sim=True), endpoint, routes=repo_pendant_routes).start()
         make_ready(svc, "pendant")  # boots stopped; the pendant takes control, resets and starts
     yield Cell(svc, pw, endpoint, request.param)
     svc.close()

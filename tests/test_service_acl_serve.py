@@ -16,7 +16,8 @@ from pathlib import Path
 
 import pytest
 
-from cell.commands.serve import pendant_bind_host, pendant_routes
+from cell.commands.serve import pendant_bind_host
+from service_helpers import repo_pendant_routes
 from cell.service.app import CellService, build_stages, check_exposure
 from cell.service.auth import InsecureEndpoint, endpoint_host, is_loopback_host
 from service_helpers import connect, make_config
@@ -85,7 +86,7 @@ def test_insecure_start_warns_every_time(tmp_path, caplog):
     for run in range(2):
         caplog.clear()
         with caplog.at_level(logging.WARNING, logger="cell.service"):
-            svc = CellService(cfg, build_stages(cfg, sim=True), f"tcp/0.0.0.0:{port}", insecure=True, routes=pendant_routes).start()
+            svc = CellService(cfg, build_stages(cfg, sim=True), f"tcp/0.0.0.0:{port}", insecure=True, routes=repo_pendant_routes).start()
         try:
             warnings = [r for r in caplog.records if "INSECURE" in r.getMessage()]
             assert len(warnings) == 1, (run, caplog.records)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from cell.commands.serve import pendant_routes
+from service_helpers import repo_pendant_routes
 from cell.service.app import CellService, build_stages, free_tcp_endpoint
 from cell.service.zconf import write_credentials
 from service_helpers import connect
@@ -32,7 +32,7 @@ def test_router_acl_from_docker_config(tmp_path):
                                                        dictionary_file=str(tmp_path / "credentials.txt")),
                               sim=dataclasses.replace(cfg.sim, time_scale=0.1))
     # client mode: `endpoint` is only where the test clients connect (the router)
-    svc = CellService(cfg, build_stages(cfg, sim=True), endpoint, routes=pendant_routes).start()
+    svc = CellService(cfg, build_stages(cfg, sim=True), endpoint, routes=repo_pendant_routes).start()
     svc.executor.take_control_and_start("mes")  # boots stopped (issue 12): the MES resets and starts
     try:
         with connect(svc, "mes", pw["mes"]) as mes:

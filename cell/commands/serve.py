@@ -9,8 +9,6 @@ import signal
 import threading
 from typing import Callable
 
-from cell.config import CELL_YAML
-from cell.configs import load_all
 from cell.pendant.config import PendantSettings, load_pendant_config
 from cell.pendant.routes import PendantRoutes
 from cell.pendant.runner import start_for_service
@@ -18,10 +16,10 @@ from cell.service.app import CellService, build_stages, check_exposure
 from cell.service.config import CellConfig
 
 
-def pendant_routes(handler, stages, settings: PendantSettings | None = None) -> PendantRoutes:
-    """The service's handler plus the pendant's camera/* and objects/* keys (docs/pendant.md);
-    ``settings`` default: the pendant file of the repository's ``config/cell.yaml``."""
-    return PendantRoutes(handler, stages, settings if settings is not None else load_all(CELL_YAML).pendant)
+def pendant_routes(handler, stages, settings: PendantSettings) -> PendantRoutes:
+    """The service's handler plus the pendant's camera/* and objects/* keys (docs/pendant.md),
+    with the pendant file the cell's config names (``files.pendant``), loaded by the caller."""
+    return PendantRoutes(handler, stages, settings)
 
 
 def pendant_bind_host(cfg: CellConfig, pendant_port: int | None) -> str | None:

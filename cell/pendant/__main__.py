@@ -25,11 +25,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--insecure", action="store_true",
                    help="allow a non-loopback --host with the pendant's login turned off (logged as a warning)")
     a = p.parse_args(argv)
-    cfg = load_all(a.config).cell
+    configs = load_all(a.config)
+    cfg = configs.cell
     pw = Path(a.password_file).read_text(encoding="utf-8").strip() if a.password_file else None
     srv = PendantServer(a.connect or cfg.bus.listen, cfg.cell_id, cfg.pendant.port if a.port is None else a.port,
                         a.host, a.user, pw, settings=load_pendant_config(a.pendant_config or cfg.files.pendant),
-                        insecure=a.insecure).start()
+                        gripper=configs.gripper, insecure=a.insecure).start()
     print(f"pendant: {srv.url} (Zenoh client of {srv.connect})", flush=True)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -17,8 +17,6 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from cell.config import CELL_YAML
-from cell.configs import load_all
 from cell.errors import CellError
 from cell.model.gripper import ParallelGripper, load_gripper
 from cell.service.client import CellClient
@@ -67,12 +65,12 @@ class PendantServer:
         Bind address (default ``pendant.yaml`` ``host``, loopback).
     user, password : str, optional
         Zenoh principal (``pendant``) when the service runs with auth.
-    settings : PendantSettings, optional
-        Default: the pendant file of ``config/cell.yaml`` (``files.pendant``).
+    settings : PendantSettings
+        The pendant file the cell's config names (``files.pendant``), loaded by the caller.
+    gripper : ParallelGripper
+        The cell's gripper (``files.gripper``), for drawing grasps.
     insecure : bool
         Allow a non-loopback ``host`` with the login off (``cell serve --insecure``).
-    gripper : ParallelGripper, optional
-        The cell's gripper, for drawing grasps; default: ``files.gripper`` of ``config/cell.yaml``.
 
     Raises
     ------
@@ -81,11 +79,10 @@ class PendantServer:
     """
 
     def __init__(self, connect: str, cell_id: str = "cell1", port: int = 8080, host: str | None = None,
-                 user: str | None = None, password: str | None = None,
-                 settings: PendantSettings | None = None, insecure: bool = False,
-                 gripper: ParallelGripper | None = None):
-        self.settings = settings or load_all(CELL_YAML).pendant
-        self.gripper = gripper or load_all(CELL_YAML).gripper
+                 user: str | None = None, password: str | None = None, *,
+                 settings: PendantSettings, gripper: ParallelGripper, insecure: bool = False):
+        self.settings = settings
+        self.gripper = gripper
         self.connect = connect
         self.cell_id = cell_id
         self.host = host or self.settings.host
