@@ -6,6 +6,7 @@ token on every POST)."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from http.cookiejar import CookieJar
 import json
@@ -45,6 +46,17 @@ def start_cell(tmp_path, time_scale: float = 0.1, **over):
         svc.close()
         raise
     return svc, srv
+
+
+@contextlib.contextmanager
+def running_cell(tmp_path, time_scale: float = 0.1, **over):
+    """:func:`start_cell` as a context: the pendant is closed first, then the service."""
+    svc, srv = start_cell(tmp_path, time_scale, **over)
+    try:
+        yield svc, srv
+    finally:
+        srv.close()
+        svc.close()
 
 
 def _decode(raw: bytes, ctype: str):

@@ -23,17 +23,15 @@ from cell.builtin import MUG
 SIDE = [0.0, MUG["radius"], 0.6 * MUG["height"]]
 
 from cell.service.client import CellClient
-from pendant_helpers import OPERATORS, Operator, count_rows, http, start_cell
+from pendant_helpers import OPERATORS, Operator, count_rows, http, running_cell
 from cell.config import CELL_YAML
 from cell.configs import load_all
 
 
 @pytest.fixture()
 def cell(tmp_path):
-    svc, srv = start_cell(tmp_path)
-    yield svc, srv
-    srv.close()
-    svc.close()
+    with running_cell(tmp_path) as c:
+        yield c
 
 
 @pytest.fixture()

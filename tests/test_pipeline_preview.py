@@ -11,7 +11,7 @@ import pytest
 from cell.builtin import MUG
 from cell.service.errors import RemoteError
 from cell.service.zconf import key_class, write_credentials
-from pendant_helpers import OPERATORS, Operator, start_cell
+from pendant_helpers import OPERATORS, Operator, running_cell
 from service_helpers import connect, make_config, start_service
 
 SIDE = [0.0, MUG["radius"], 0.6 * MUG["height"]]  # the mug's outer wall, a quarter turn from the handle
@@ -23,10 +23,8 @@ def _g2o(grasp: dict) -> np.ndarray:
 
 @pytest.fixture()
 def cell(tmp_path):
-    svc, srv = start_cell(tmp_path)
-    yield svc, srv
-    srv.close()
-    svc.close()
+    with running_cell(tmp_path) as c:
+        yield c
 
 
 def test_pendant_preview_is_the_executed_plan(cell):

@@ -18,7 +18,7 @@ from cell.config import CELL_YAML
 from cell.configs import load_all
 from cell.service.schemas import SCHEMA_DIR, Schemas, state_enums
 from cell.service.store import Store
-from pendant_helpers import OPERATORS, Operator, start_cell
+from pendant_helpers import OPERATORS, Operator, running_cell
 
 
 def test_state_machine_walks_the_stages_in_order():
@@ -86,10 +86,8 @@ def test_store_takes_pipeline_stages_only(tmp_path):
 
 @pytest.fixture()
 def cell(tmp_path):
-    svc, srv = start_cell(tmp_path)
-    yield svc, srv
-    srv.close()
-    svc.close()
+    with running_cell(tmp_path) as c:
+        yield c
 
 
 def test_pendant_serves_the_stage_list_and_its_page_reads_it(cell):

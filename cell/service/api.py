@@ -37,6 +37,8 @@ _ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 # Keys whose answer takes seconds (the planner runs): answered on the API's planning lane, one
 # at a time with at most one waiting (else ``busy``), so they never take the pool's threads.
 SLOW_KEYS = ("preview",)
+# The stop path's keys and the halt each asks for (answered on the API's stop lane).
+STOP_KEYS = {"cmd/stop": "stop", "cmd/abort": "abort"}
 
 
 class Outbox:
@@ -103,7 +105,7 @@ class ApiHandler:
         """``"stop"`` or ``"abort"`` when the query is a well-formed ``cmd/stop`` or ``cmd/abort``
         (the same parsing and schema as :meth:`handle`), else None; never raises. Checked
         before the halt, so that a malformed request stops nothing and is refused by name."""
-        how = {"cmd/stop": "stop", "cmd/abort": "abort"}.get(suffix)
+        how = STOP_KEYS.get(suffix)
         if how is None:
             return None
         try:
@@ -246,7 +248,7 @@ class ZenohApi:
                 log.error("halt on %s failed: %s", key, traceback.format_exc(limit=3))
         # stop and abort (malformed ones too: answered by name) never queue behind other queries
         serve = self._serve
-        if suffix in ("cmd/stop", "cmd/abort"):
+        if suffix in STOP_KEYS:
             lane = self._stop_lane
         elif suffix in SLOW_KEYS:
             if not self._planning_slots.acquire(blocking=False):

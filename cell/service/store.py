@@ -181,7 +181,6 @@ class Store:
     def _exec(self, sql: str, args: tuple = ()) -> list[tuple]:
         """One statement; a write (anything but SELECT/PRAGMA) is checked and rolled back on error."""
         write = not sql.lstrip().upper().startswith(("SELECT", "PRAGMA"))
-        gen = self.generation
         try:
             with self._lock:
                 gen = self.generation
@@ -194,7 +193,6 @@ class Store:
 
     def _txn(self, fn):
         """``fn(db)`` inside BEGIN IMMEDIATE ... COMMIT (rolled back on any error)."""
-        gen = self.generation
         try:
             with self._lock:
                 gen = self.generation
