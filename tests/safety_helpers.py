@@ -121,6 +121,9 @@ class QuickStages:
     def at_rest(self) -> bool:
         return self.arm.at_rest
 
+    def recover(self) -> None:
+        pass  # the quick arm keeps no session
+
     def robot_health(self) -> dict:
         return {"at_rest": self.arm.at_rest, "setpoints": self.arm.setpoints}
 

@@ -30,6 +30,18 @@ def test_faults_bench_runs_quick_scenarios(tmp_path):
     assert rc == (0 if all(s["ok"] for s in data["scenarios"]) else 1)
 
 
+def test_cell_recovers_from_a_silent_controller_on_reset(tmp_path):
+    # The controller goes silent mid-execute: fault (controller_lost). Once it answers again,
+    # the operator's reset must re-arm the driver (a silent J519 controller keeps no session):
+    # without that every later job failed with controller_lost at its first joint read.
+    out = tmp_path / "faults.json"
+    main(["bench", "faults", "--only", "driver_late_statuses", "--json", str(out)])
+    (late,) = json.loads(out.read_text())["scenarios"]
+    assert late["error"] == "controller_lost" and late["unexpected"] == 0
+    assert late["extra"]["next_job_after_reset"] == "succeeded", late["note"]
+    assert late["ok"]
+
+
 def test_faults_registry_covers_issue_12():
     names = set(faults.SCENARIOS)
     for state in ("idle_queued", "held", "stopped", "aborted", "fault", "execute"):

@@ -940,7 +940,22 @@ def scenario_late_statuses(rig: Rig) -> Outcome:
     o.records_lost = records_lost(before, db_rows(rig.db))
     st = rig.settle_state()
     o.extra = {"published": None if got is None else got[1].get("state")}
-    return _finish(o, st, ("fault",))
+    o = _finish(o, st, ("fault",))
+    # the controller is back: the operator resets (fault -> stopped -> idle) and starts, and
+    # the next job must run
+    for _ in range(3):
+        if rig.settle_state().get("state") == "idle":
+            break
+        rig.client.command("reset")
+    rig.client.command("start")
+    obj = rig.cfg.sim.object
+    res = rig.client.run_job(obj, f"demo-{obj}", timeout=rig.args.job_timeout_s)
+    o.extra["next_job_after_reset"] = res.get("status")
+    if res.get("status") != "succeeded":
+        o.ok = False
+        o.note = (o.note + "; " if o.note else "") + (
+            f"job after reset {res.get('status')}: {res.get('error')}")
+    return o
 
 
 def scenario_camera_failure(rig: Rig) -> Outcome:

@@ -17,9 +17,11 @@ Reported (targets in brackets):
 - ``limit_violations`` (0): vel/acc/jerk/stroke alarms of the controller model;
 - ``lost_rows`` (0): accepted jobs missing from the SQLite file or never final, or events lost;
 - ``deadlocks`` (0): a query over its deadline, or a job not final within ``--job-timeout-s``;
-- ``memory_growth_mb`` (<= 20): RSS of the process holding the service, after the warm-up jobs
-  to the end (the bench's client shares the process; its own state is a few counters; the
-  simulated controller's command log, a test instrument, is emptied after every job).
+- ``memory_growth_mb`` (<= 20): RSS of the process holding the service, sampled after every
+  job past the warm-up: median of the last ``--memory-window`` samples minus the median of the
+  first (:func:`memory_growth`). The bench's client shares the process; its own state is a few
+  counters; the simulated controller's command log, a test instrument, is emptied after every
+  job. ``--memory-report`` says whether a growth is Python objects or native memory.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ import json
 import queue
 import random
 import sqlite3
+import statistics
 import tempfile
 import threading
 import time
@@ -53,8 +56,18 @@ def add_arguments(p) -> None:
                    help="render the sim camera at 1/k of its configured size, intrinsics scaled "
                         "alike (the 1280x720 ray-cast dominates a job's wall time; 1: as configured)")
     p.add_argument("--warmup", type=int, default=20, help="jobs before the memory baseline")
+    p.add_argument("--memory-window", type=int, default=20,
+                   help="memory growth = median RSS after the last this many jobs minus the "
+                        "median after the first this many past the warm-up")
     p.add_argument("--job-timeout-s", type=float, default=60.0)
     p.add_argument("--query-timeout", type=float, default=10.0)
+    p.add_argument("--memory-report", action="store_true",
+                   help="diagnosis: print the growth of live Python objects per type and of "
+                        "Python's allocated blocks from the memory baseline to the end")
+    p.add_argument("--trace-memory", type=int, default=0, metavar="FRAMES",
+                   help="with --memory-report: also trace Python allocations (tracemalloc, "
+                        "FRAMES deep; slows the service several-fold)")
+    p.add_argument("--db", help="keep the service's SQLite file here (default: a temporary one)")
     p.add_argument("--json", help="write the numbers to this JSON file")
 
 
@@ -209,6 +222,104 @@ class Soak:
         self.query("abort", self.c.command, "abort")
 
 
+class MemoryTracer:
+    """Diagnosis of memory growth: Python allocations traced from the baseline on, and the
+    count of live objects per type (what grows is either here, or native memory)."""
+
+    def __init__(self, frames: int):
+        import sys
+        import tracemalloc
+
+        self.frames = frames
+        if frames:
+            tracemalloc.start(frames)
+            self.snapshot = tracemalloc.take_snapshot()
+        self.counts = self._counts()
+        self.blocks = sys.getallocatedblocks()
+
+    def after_job(self, i: int, soak: "Soak") -> None:
+        """Print a job after which the RSS rose by more than 2 MB, with the live thread count."""
+        rss = rss_mb()
+        last = getattr(self, "_rss", rss)
+        self._rss = rss
+        if rss - last > 2.0:
+            names = sorted(t.name for t in threading.enumerate())
+            print(f"  job {i}: RSS {last:.0f} -> {rss:.0f} MB, {len(names)} threads, "
+                  f"{_native_threads()} native; statuses {soak.status}, commands {soak.commands}",
+                  flush=True)
+
+    @staticmethod
+    def _counts() -> dict[str, int]:
+        import collections
+        import gc
+
+        return collections.Counter(type(o).__qualname__ for o in gc.get_objects())
+
+    def progress(self) -> str:
+        import sys
+        import tracemalloc
+
+        out = f"Python blocks {sys.getallocatedblocks() - self.blocks:+d}"
+        if self.frames:
+            cur, peak = tracemalloc.get_traced_memory()
+            out += f", traced {cur / 2**20:.1f} MB (peak {peak / 2**20:.1f})"
+        return out
+
+    def report(self, top: int = 15) -> None:
+        import tracemalloc
+
+        print(f"memory: {self.progress()}")
+        counts = self._counts()
+        grown = sorted(((counts[k] - self.counts.get(k, 0), k) for k in counts), reverse=True)
+        print("memory: live objects grown since the baseline: "
+              + ", ".join(f"{k} {d:+d}" for d, k in grown[:top] if d > 0))
+        if not self.frames:
+            return
+        snap = tracemalloc.take_snapshot().filter_traces(
+            [tracemalloc.Filter(False, tracemalloc.__file__)])
+        print("memory: Python allocations grown since the baseline (tracemalloc):")
+        for st in snap.compare_to(self.snapshot, "traceback")[:top]:
+            print(f"  {st.size_diff / 2**20:+.2f} MB in {st.count_diff:+d} blocks")
+            for line in st.traceback.format()[-6:]:
+                print("     " + line)
+        tracemalloc.stop()
+
+
+def memory_growth(rss: list[float], window: int, rss0: float | None,
+                  rss1: float | None) -> dict:
+    """Memory growth from the RSS sampled after each job past the warm-up.
+
+    A single sample is a poor baseline: the RSS seen just after a job swings by ~20-30 MB with
+    whether that job's last buffers were freed yet. The growth is therefore the median of the
+    last ``window`` samples minus the median of the first ``window``; with fewer than
+    ``2 * window`` samples, the end minus the start (both after a ``gc.collect``).
+
+    Parameters
+    ----------
+    rss : list of float
+        RSS after each job past the warm-up, in job order [MB].
+    window : int
+        Jobs per median window.
+    rss0, rss1 : float or None
+        RSS after the warm-up and at the end, both after ``gc.collect`` [MB].
+    """
+    out = {"rss_mb": {"after_warmup": rss0, "end": rss1,
+                      "max": round(max(rss), 1) if rss else None}}
+    if len(rss) >= 2 * window > 0:
+        first, last = statistics.median(rss[:window]), statistics.median(rss[-window:])
+        out["memory_growth_mb"] = round(last - first, 1)
+        out["rss_mb"].update(first_window_median=round(first, 1), last_window_median=round(last, 1),
+                             window=window)
+    else:
+        out["memory_growth_mb"] = None if rss0 is None or rss1 is None else round(rss1 - rss0, 1)
+    return out
+
+
+def _native_threads() -> int:
+    """Threads of this process, Python's and native (Rust, OpenMP, TBB) alike."""
+    return len(list(Path("/proc/self/task").iterdir()))
+
+
 def _db_check(db: Path, accepted: list[str]) -> dict:
     con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=10.0)
     try:
@@ -230,7 +341,9 @@ def run(args) -> int:
     cfg = load_all(args.config).cell
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="cell-soak-") as tmp:
-        db = Path(tmp) / "soak.db"
+        db = Path(args.db) if args.db else Path(tmp) / "soak.db"
+        if db.exists():
+            raise SystemExit(f"--db {db}: the file exists; the soak starts from a new database")
         camera = cfg.sim.camera
         if args.camera_downscale > 1:
             camera = downscaled_camera(camera, args.camera_downscale, Path(tmp))
@@ -253,6 +366,8 @@ def run(args) -> int:
                 soak = Soak(args, svc, c)
                 soak.accepted.append(f"soak-{args.seed}-probe")
                 rss0 = None
+                rss_after_job: list[float] = []  # after each job past the warm-up [MB]
+                tracer = None
                 thread_dead = 0
                 setpoints = 0
                 for i in range(args.jobs):
@@ -261,7 +376,12 @@ def run(args) -> int:
 
                         gc.collect()
                         rss0 = rss_mb()
+                        tracer = MemoryTracer(args.trace_memory) if args.memory_report else None
                     soak.one(i)
+                    if rss0 is not None:
+                        rss_after_job.append(rss_mb())
+                    if tracer:
+                        tracer.after_job(i, soak)
                     # The simulated controller's command log is a test instrument (~0.6 MB per
                     # job here), not part of the service: the setpoints are counted, then it is
                     # emptied so the RSS figure is the service's.
@@ -278,12 +398,16 @@ def run(args) -> int:
                         print(f"  {i + 1}/{args.jobs} jobs, {time.perf_counter() - t_start:.0f} s, "
                               f"RSS {rss_mb():.0f} MB, state {st.get('state')}, {soak.status}"
                               + (f", detail {st.get('detail')}, refused {soak.refused}"
-                                 if st.get("state") == "fault" else ""), flush=True)
+                                 if st.get("state") == "fault" else "")
+                              + (f", {tracer.progress()}" if rss0 is not None and tracer else ""),
+                              flush=True)
                 soak.to_idle()
                 import gc
 
                 gc.collect()
                 rss1 = rss_mb()
+                if rss0 is not None and tracer:
+                    tracer.report()
         finally:
             svc.close()
         check = _db_check(db, soak.accepted)
@@ -303,8 +427,7 @@ def run(args) -> int:
         "lost_detail": {"missing": check["missing"][:10], "not_final": check["not_final"][:10]},
         "deadlocks": len(soak.deadlocks), "deadlock_detail": soak.deadlocks[:10],
         "unanswered_queries": soak.no_answer,
-        "memory_growth_mb": None if rss0 is None else round(rss1 - rss0, 1),
-        "rss_mb": {"after_warmup": rss0, "end": rss1},
+        **memory_growth(rss_after_job, args.memory_window, rss0, rss1),
         "setpoints": model.stats.commands, "setpoints_logged": setpoints,
     }
     out["pass"] = (out["crashes"] == 0 and out["limit_violations"] == 0 and out["lost_rows"] == 0

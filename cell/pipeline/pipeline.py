@@ -444,6 +444,11 @@ class PipelineCell:
         fn = getattr(self.robot, "at_rest", None)
         return True if fn is None else bool(fn())
 
+    def recover(self) -> None:
+        fn = getattr(self.robot, "recover", None)
+        if fn is not None:
+            fn()
+
     def robot_health(self) -> dict:
         fn = getattr(self.robot, "health", None)
         return {"at_rest": self.at_rest(), "setpoints": None} if fn is None else fn()

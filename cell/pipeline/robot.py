@@ -112,6 +112,14 @@ class DriverRobot:
         drv = self.driver
         return not getattr(drv, "_motion_active", False) and drv.state.value != "streaming"
 
+    def recover(self) -> None:
+        """A stopped or faulted driver opens a new session (J519: Stop, then Start); a
+        controller that went silent keeps no session, so without this the next job's first
+        joint read fails with ``controller_lost``. Moves nothing."""
+        drv = self.driver
+        if drv.state.value in ("stopped", "faulted"):
+            drv.reset()
+
     def health(self) -> dict:
         """Driver state, at rest, and (simulated controllers) the setpoints it received."""
         commands = getattr(self.model, "commands", None)

@@ -230,6 +230,11 @@ class CellStages(Protocol):
     def at_rest(self) -> bool:
         """True when the driver streams nothing and reports no motion."""
 
+    def recover(self) -> None:
+        """Re-arm the robot after a stop, abort or fault (``reset``'s clearing): a driver that
+        is stopped or faulted opens a new session. Moves nothing. Raises the driver's error
+        (e.g. ``controller_lost``) while the controller does not answer."""
+
     def robot_health(self) -> dict:
         """``{"setpoints": int, "at_rest": bool, ...}`` as the driver side counts them."""
 

@@ -54,6 +54,7 @@ class JobsConfig:
     max_queue: int
     max_payload_bytes: int
     progress_min_interval_s: float
+    release_heap_after_job: bool
 
 
 @dataclass(frozen=True)

@@ -35,6 +35,7 @@ lock of level 1 by rule 1.
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import queue
 import threading
@@ -140,6 +141,37 @@ class _Progress:
         self.percent = 100.0
         self._publish(f"jobs/{self.job}/progress",
                       {"job": self.job, "stage": "done", "percent": 100.0, "message": message, "t": time.time()})
+
+
+def _find_malloc_trim() -> Callable[[int], int] | None:
+    try:
+        return ctypes.CDLL(None).malloc_trim  # glibc; absent on musl and macOS
+    except (OSError, AttributeError):
+        return None
+
+
+_MALLOC_TRIM = _find_malloc_trim()
+
+
+def release_free_heap() -> bool:
+    """Give the heap memory that is free back to the operating system (glibc ``malloc_trim``).
+
+    A job allocates tens of MB of short-lived native buffers (depth frames, point clouds,
+    k-d trees, trajectories) from several threads. glibc keeps what they free in its arenas, so
+    without this the service's resident size climbs by ~45 MB over the first ~50 jobs and stays
+    there, although no Python object or native buffer is leaked (measured with
+    ``cell bench soak --memory-report``). Called by the executor thread after a job is final,
+    when the arm is at rest; a no-op where the C library has no ``malloc_trim``.
+
+    Returns
+    -------
+    bool
+        Whether ``malloc_trim`` was available and called.
+    """
+    if _MALLOC_TRIM is None:
+        return False
+    _MALLOC_TRIM(0)
+    return True
 
 
 class _Journal:
@@ -787,6 +819,9 @@ class JobExecutor:
                     self._queue_dirty = True
                     self._cond.notify_all()
                 self._settle()
+            run = None  # the job's frames, clouds and plans are garbage from here on
+            if self.cfg.release_heap_after_job:
+                release_free_heap()
 
     def _monitor(self) -> None:
         period = self.ccfg.monitor_period_s
@@ -838,11 +873,17 @@ class JobExecutor:
                 self._publish_ordered(f"jobs/{res['job']}/result", res)
                 self.event("job", res["message"], res["job"], status="interrupted", error="interrupted")
             self._storage_error = None
+            self.stages.recover()  # the driver re-armed, or its error keeps the cell in fault
             with self._cond:
                 if self.sm.state == "clearing":
                     self.sm.fire("next", detail={"cleared": True})
         except StorageError:
             pass  # on_error faulted the cell again
+        except DriverError as e:
+            log.warning("clearing: the robot did not re-arm: %s", e)
+            with self._cond:
+                if self.sm.state == "clearing":
+                    self.sm.fire("fault", detail={"error": e.code, "message": str(e)})
         except Exception as e:
             log.error("clearing failed: %s", traceback.format_exc(limit=3))
             with self._cond:

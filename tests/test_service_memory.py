@@ -1,0 +1,57 @@
+"""The service gives freed heap back after a job, and the soak bench's memory figure is robust
+to the swing of a single sample (issue 12: memory growth <= 20 MB over a 500-job soak)."""
+
+import platform
+import threading
+
+import pytest
+
+from cell.bench.soak import memory_growth, rss_mb
+from cell.service.executor import release_free_heap
+
+
+def _glibc() -> bool:
+    return platform.system() == "Linux" and platform.libc_ver()[0] == "glibc"
+
+
+@pytest.mark.skipif(not _glibc(), reason="malloc_trim is glibc's")
+def test_release_free_heap_returns_memory_a_worker_thread_freed():
+    # A worker thread allocates 50 MB in blocks below glibc's mmap threshold and frees all but
+    # the last one: the freed pages stay in that thread's arena (the resident size does not
+    # drop) until the heap is trimmed.
+    keep = []
+
+    def job():
+        blocks = [bytearray(64 * 1024) for _ in range(800)]
+        keep.append(blocks[-1])  # pins the top of the heap, as a live object does
+
+    t = threading.Thread(target=job)
+    t.start()
+    t.join()
+    before = rss_mb()
+    assert release_free_heap() is True
+    after = rss_mb()
+    assert before - after > 30.0, (before, after)
+    assert len(keep) == 1
+
+
+def test_release_free_heap_is_a_no_op_without_malloc_trim(monkeypatch):
+    from cell.service import executor
+
+    monkeypatch.setattr(executor, "_MALLOC_TRIM", None)
+    assert executor.release_free_heap() is False
+
+
+def test_memory_growth_uses_window_medians_not_one_sample():
+    # a flat service whose per-job sample swings by 25 MB (a job's last buffers freed or not)
+    flat = [480.0 + (25.0 if i % 3 == 0 else 0.0) for i in range(100)]
+    out = memory_growth(flat, 20, rss0=505.0, rss1=480.0)
+    assert out["memory_growth_mb"] == 0.0  # the single-sample difference would say -25
+    assert out["rss_mb"]["max"] == 505.0
+    # a real leak of 0.5 MB per job shows in full: 80 jobs between the window centres
+    leak = [400.0 + 0.5 * i for i in range(100)]
+    assert memory_growth(leak, 20, 400.0, 449.5)["memory_growth_mb"] == pytest.approx(40.0)
+    # too few samples for two windows: end minus start
+    assert memory_growth(leak[:30], 20, 400.0, 414.5)["memory_growth_mb"] == 14.5
+    assert memory_growth([], 20, None, None)["memory_growth_mb"] is None
+
