@@ -25,6 +25,7 @@ bus:
   listen: tcp/127.0.0.1:7447    # `cell serve --listen ENDPOINT` overrides
   connect: []                   # routers to connect to (client mode), e.g. [tcp/zenohd:7447]
   multicast_scouting: false     # no multicast on a cell network: endpoints are configured
+  shared_memory: false          # Zenoh's shared-memory transport: off. The API's messages are small JSON (<= jobs.max_payload_bytes) and its clients are mostly on other hosts; each session's 16 MB pool became resident page by page (~32 MB of a soak's memory growth)
   api_workers: 4                # query workers; stop/abort are answered on Zenoh's own callback thread, never queued behind them
 db: ../out/cell.db              # SQLite (WAL) for demos, jobs and events
 pendant:

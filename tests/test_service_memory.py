@@ -55,3 +55,21 @@ def test_memory_growth_uses_window_medians_not_one_sample():
     assert memory_growth(leak[:30], 20, 400.0, 414.5)["memory_growth_mb"] == 14.5
     assert memory_growth([], 20, None, None)["memory_growth_mb"] is None
 
+
+
+def test_zenoh_sessions_have_no_shared_memory_pool():
+    # Each session's 16 MB /dev/shm pool became resident page by page: the soak's +32 MB.
+    import json
+
+    from cell.config import CELL_YAML
+    from cell.configs import load_all
+    from cell.service.zconf import client_zenoh_config, service_zenoh_config
+
+    cfg = load_all(CELL_YAML).cell
+    assert cfg.bus.shared_memory is False
+    svc = service_zenoh_config(cfg.cell_id, cfg.bus, cfg.auth, listen="tcp/127.0.0.1:0")
+    assert json.loads(svc.get_json("transport/shared_memory/enabled")) is False
+    cli = client_zenoh_config("tcp/127.0.0.1:7447")
+    assert json.loads(cli.get_json("transport/shared_memory/enabled")) is False
+    on = client_zenoh_config("tcp/127.0.0.1:7447", shared_memory=True)
+    assert json.loads(on.get_json("transport/shared_memory/enabled")) is True

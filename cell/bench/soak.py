@@ -236,12 +236,43 @@ class MemoryTracer:
             self.snapshot = tracemalloc.take_snapshot()
         self.counts = self._counts()
         self.blocks = sys.getallocatedblocks()
+        self.modules = set(sys.modules)
+        self.maps = _smaps_rss()
+        self.job = -1
+        self.compiles: list[tuple[int, str]] = []  # (job, function) of every JIT compile
+        try:
+            from numba.core import event
+
+            tracer = self
+
+            class _Compiles(event.Listener):
+                def on_start(self, ev):
+                    tracer.compiles.append((tracer.job, str(ev.data.get("dispatcher", ev.data))[:120]))
+
+                def on_end(self, ev):
+                    pass
+
+            event.register("numba:compile", _Compiles())
+        except ImportError:
+            pass
 
     def after_job(self, i: int, soak: "Soak") -> None:
         """Print a job after which the RSS rose by more than 2 MB, with the live thread count."""
+        import sys
+
+        self.job = i + 1
         rss = rss_mb()
         last = getattr(self, "_rss", rss)
         self._rss = rss
+        new = sorted(set(sys.modules) - self.modules)
+        if new:
+            print(f"  job {i}: first imports {new[:12]}{' ...' if len(new) > 12 else ''}", flush=True)
+            self.modules |= set(new)
+        comms = _native_thread_names()
+        before = getattr(self, "_comms", comms)
+        self._comms = comms
+        if comms != before:
+            print(f"  job {i}: native threads {sorted(before)} -> {sorted(comms)}", flush=True)
         if rss - last > 2.0:
             names = sorted(t.name for t in threading.enumerate())
             print(f"  job {i}: RSS {last:.0f} -> {rss:.0f} MB, {len(names)} threads, "
@@ -269,6 +300,13 @@ class MemoryTracer:
         import tracemalloc
 
         print(f"memory: {self.progress()}")
+        maps = _smaps_rss()
+        grown = sorted(((rss - self.maps.get(k, (0, 0))[1], k, size) for k, (size, rss) in maps.items()),
+                       reverse=True)[:8]
+        print("memory: mappings grown since the baseline (Rss): " + "; ".join(
+            f"{k} ({size / 1024:.0f} MB) {d / 1024:+.1f} MB" for d, k, size in grown if d > 512))
+        print(f"memory: JIT compiles after the baseline: {len(self.compiles)}"
+              + "".join(f"\n  job {j}: {f}" for j, f in self.compiles[:20]))
         counts = self._counts()
         grown = sorted(((counts[k] - self.counts.get(k, 0), k) for k in counts), reverse=True)
         print("memory: live objects grown since the baseline: "
@@ -312,6 +350,31 @@ def memory_growth(rss: list[float], window: int, rss0: float | None,
                              window=window)
     else:
         out["memory_growth_mb"] = None if rss0 is None or rss1 is None else round(rss1 - rss0, 1)
+    return out
+
+
+def _smaps_rss() -> dict[str, tuple[int, int]]:
+    """``/proc/self/smaps``: mapping (address range + path) -> (size, Rss) [kB]."""
+    out, key, size = {}, None, 0
+    for line in Path("/proc/self/smaps").read_text().splitlines():
+        head = line.split()
+        if head and "-" in head[0] and not head[0].endswith(":"):
+            key = head[0] + (" " + head[5] if len(head) > 5 else " [anon]")
+        elif head and head[0] == "Size:":
+            size = int(head[1])
+        elif head and head[0] == "Rss:" and key is not None:
+            out[key] = (size, int(head[1]))
+    return out
+
+
+def _native_thread_names() -> list[str]:
+    """Names (``comm``) of this process's native threads."""
+    out = []
+    for t in Path("/proc/self/task").iterdir():
+        try:
+            out.append((t / "comm").read_text().strip())
+        except OSError:
+            pass
     return out
 
 

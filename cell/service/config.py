@@ -18,6 +18,7 @@ class BusConfig:
     listen: str
     connect: tuple[str, ...]
     multicast_scouting: bool
+    shared_memory: bool  # Zenoh's shared-memory transport (a 16 MB pool per session)
     api_workers: int  # threads answering queries other than cmd/stop and cmd/abort
 
 

@@ -157,11 +157,11 @@ def release_free_heap() -> bool:
     """Give the heap memory that is free back to the operating system (glibc ``malloc_trim``).
 
     A job allocates tens of MB of short-lived native buffers (depth frames, point clouds,
-    k-d trees, trajectories) from several threads. glibc keeps what they free in its arenas, so
-    without this the service's resident size climbs by ~45 MB over the first ~50 jobs and stays
-    there, although no Python object or native buffer is leaked (measured with
-    ``cell bench soak --memory-report``). Called by the executor thread after a job is final,
-    when the arm is at rest; a no-op where the C library has no ``malloc_trim``.
+    k-d trees, trajectories) from several threads, and glibc keeps what they free in its arenas.
+    Measured with ``cell bench soak --memory-report`` (100 jobs): the resident size between jobs
+    is ~28 MB lower with this than without (437 against 465 MB); neither grows over the jobs.
+    Called by the executor thread after a job is final, when the arm is at rest; a no-op where
+    the C library has no ``malloc_trim``.
 
     Returns
     -------

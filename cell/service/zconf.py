@@ -121,10 +121,11 @@ def acl_config(cell_id: str, auth: AuthConfig, service_principal: str | None = N
             "policies": policies}
 
 
-def _base(mode: str, multicast: bool):
+def _base(mode: str, multicast: bool, shared_memory: bool):
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast))
+    conf.insert_json5("transport/shared_memory/enabled", json.dumps(shared_memory))
     return conf
 
 
@@ -137,7 +138,7 @@ def _read_password(path: str) -> str:
 
 def service_zenoh_config(cell_id: str, bus: BusConfig, auth: AuthConfig, listen: str | None = None):
     """The service's session: a listening peer (default) or a client of a zenohd router."""
-    conf = _base(bus.mode, bus.multicast_scouting)
+    conf = _base(bus.mode, bus.multicast_scouting, bus.shared_memory)
     if bus.mode == "peer":
         conf.insert_json5("listen/endpoints", json.dumps([listen or bus.listen]))
         # peers found by gossip would connect to each other directly; nothing to gain here
@@ -163,9 +164,11 @@ def service_zenoh_config(cell_id: str, bus: BusConfig, auth: AuthConfig, listen:
 
 
 def client_zenoh_config(connect: str, user: str | None = None, password: str | None = None,
-                        mode: str = "client"):
-    """A MES/pendant/CLI session connecting to the service (or to the router)."""
-    conf = _base(mode, False)
+                        mode: str = "client", shared_memory: bool = False):
+    """A MES/pendant/CLI session connecting to the service (or to the router). Shared memory
+    is off unless asked for, as in the service's ``bus.shared_memory``: the API's messages are
+    small, and each session's pool (16 MB) would otherwise become resident."""
+    conf = _base(mode, False, shared_memory)
     conf.insert_json5("connect/endpoints", json.dumps([connect]))
     if mode == "peer":
         conf.insert_json5("scouting/gossip/enabled", "false")
