@@ -278,50 +278,85 @@ def refine(obj: ObjectModel, gripper: ParallelGripper, gripper2object_init: np.n
         escape into a shallow hole, so the fit does not pull the pads back onto its floor).
     """
     t0 = time.perf_counter()
-    lcfg = cfg.lfd
     pose = check_transform(gripper2object_init, "gripper2object_init").copy()
     if not np.isfinite(opening_init):
         raise InvalidDemonstration("initial opening is not finite")
-    d_lo, d_hi = gripper.opening_range(internal)
-    tree = object_tree(obj)
-    if target_indices is None and skill is not None:
-        target_indices = skill.contact_indices
-    mask = np.zeros(len(tree.points), np.bool_)
-    if target_indices is not None:
-        mask[tree.inv[np.asarray(target_indices, dtype=np.int64)]] = True
-    layout = _layout(gripper, internal)
-    # ω weighs a rotation residual against point residuals in metres: m pad samples with a
-    # lever arm of one pad length give the two comparable weight at ω = 1.
-    m_pad = len(layout.grid)
-    lever2 = gripper.config.pad.length ** 2
-    damping = lcfg.damping * m_pad * np.array([lever2] * 3 + [1.0] * 3)
-    use_app = skill is not None and use_approach
-    use_anchor = skill is not None and lcfg.anchor_weight > 0
-    fp = np.empty(kernel.N_FLOAT)
-    fp[kernel.F_NORMAL_WEIGHT] = lcfg.normal_weight
-    fp[kernel.F_MAX_STEP_M], fp[kernel.F_MAX_STEP_RAD] = lcfg.max_step_m, lcfg.max_step_rad
-    fp[kernel.F_DELTA_ERR] = lcfg.delta_err
-    fp[kernel.F_MATCH_RADIUS], fp[kernel.F_OPPOSING_COS] = lcfg.match_radius, lcfg.opposing_cos
-    fp[kernel.F_OMEGA] = lcfg.omega * m_pad * lever2
-    fp[kernel.F_LAMBDA] = cfg.metric.lambda_mm
-    fp[kernel.F_ANCHOR_W2] = lcfg.anchor_weight * m_pad
-    fp[kernel.F_LOCK_W2] = 1e3 * m_pad  # stiff: the depth is a constraint, not a preference
-    fp[kernel.F_CONTACT_TOL] = cfg.isf.contact_tol
-    fp[kernel.F_D_LO], fp[kernel.F_D_HI] = d_lo, d_hi
-    fp[kernel.F_D0] = float(np.clip(opening_init, d_lo, d_hi))
-    ip = np.empty(kernel.N_INT, np.int64)
-    ip[kernel.I_MAX_ITER], ip[kernel.I_PATIENCE] = lcfg.max_iterations, lcfg.patience
-    ip[kernel.I_POLISH], ip[kernel.I_NEIGHBOURS] = lcfg.polish, lcfg.match_neighbours
-    ip[kernel.I_HAS_MASK] = target_indices is not None
-    ip[kernel.I_USE_APPROACH], ip[kernel.I_USE_ANCHOR], ip[kernel.I_USE_LOCK] = use_app, use_anchor, lock_depth
-    n_app = np.asarray(skill.approach, np.float64) if use_app else _ZERO3
-    anchor = np.asarray(skill.grasp_point, np.float64) if use_anchor else _ZERO3
-    origin = pose[:3, 3].copy()
-    pose, d, (e_p, e_n, e_tot), share, history, total_it, converged = kernel.refine_loop(*tree.arrays(), mask,
-        layout.grid, layout.normals, layout.side, layout.finger, layout.v, pose, damping, n_app, anchor, origin, fp, ip)
-    return GraspResult(pose, float(d), float(e_p), float(e_n), float(e_tot), int(total_it), time.perf_counter() - t0,
-                       method, internal=internal, converged=bool(converged), contact_share=(float(share[0]), float(share[1])),
-                       history=history.tolist())
+    fit = _Fit(obj, gripper, cfg, skill, internal, target_indices, use_approach, lock_depth)
+    return fit.run(pose, opening_init, method, t0)
+
+
+class _Fit:
+    """Everything :func:`refine` hands the compiled loop that does not depend on the start: the
+    object's tree, the phase-1 target mask in tree order, the pad layout, the damping and the
+    parameter vectors. A planner that tries several starts on one call (LfD-ISF's turned
+    starts, ISF's guided samples) builds it once per call and runs it per start: the same
+    numbers reach the kernel, without re-deriving them for every start."""
+
+    def __init__(self, obj: ObjectModel, gripper: ParallelGripper, cfg: PlannerConfig, skill: Skill | None,
+                 internal: bool, target_indices: np.ndarray | None, use_approach: bool, lock_depth: bool):
+        lcfg = cfg.lfd
+        self.internal = internal
+        self.d_lo, self.d_hi = gripper.opening_range(internal)
+        tree = object_tree(obj)
+        self.tree_arrays = tree.arrays()
+        if target_indices is None and skill is not None:
+            target_indices = skill.contact_indices
+        if target_indices is not None:
+            self.mask = _tree_mask(tree.inv, np.asarray(target_indices, dtype=np.int64))
+        else:
+            self.mask = np.zeros(len(tree.points), np.bool_)
+        self.layout = layout = _layout(gripper, internal)
+        # ω weighs a rotation residual against point residuals in metres: m pad samples with a
+        # lever arm of one pad length give the two comparable weight at ω = 1.
+        m_pad = len(layout.grid)
+        lever2 = gripper.config.pad.length ** 2
+        self.damping = lcfg.damping * m_pad * np.array([lever2] * 3 + [1.0] * 3)
+        use_app = skill is not None and use_approach
+        use_anchor = skill is not None and lcfg.anchor_weight > 0
+        self.fp = fp = np.empty(kernel.N_FLOAT)
+        fp[kernel.F_NORMAL_WEIGHT] = lcfg.normal_weight
+        fp[kernel.F_MAX_STEP_M], fp[kernel.F_MAX_STEP_RAD] = lcfg.max_step_m, lcfg.max_step_rad
+        fp[kernel.F_DELTA_ERR] = lcfg.delta_err
+        fp[kernel.F_MATCH_RADIUS], fp[kernel.F_OPPOSING_COS] = lcfg.match_radius, lcfg.opposing_cos
+        fp[kernel.F_OMEGA] = lcfg.omega * m_pad * lever2
+        fp[kernel.F_LAMBDA] = cfg.metric.lambda_mm
+        fp[kernel.F_ANCHOR_W2] = lcfg.anchor_weight * m_pad
+        fp[kernel.F_LOCK_W2] = 1e3 * m_pad  # stiff: the depth is a constraint, not a preference
+        fp[kernel.F_CONTACT_TOL] = cfg.isf.contact_tol
+        fp[kernel.F_D_LO], fp[kernel.F_D_HI] = self.d_lo, self.d_hi
+        self.ip = ip = np.empty(kernel.N_INT, np.int64)
+        ip[kernel.I_MAX_ITER], ip[kernel.I_PATIENCE] = lcfg.max_iterations, lcfg.patience
+        ip[kernel.I_POLISH], ip[kernel.I_NEIGHBOURS] = lcfg.polish, lcfg.match_neighbours
+        ip[kernel.I_HAS_MASK] = target_indices is not None
+        ip[kernel.I_USE_APPROACH], ip[kernel.I_USE_ANCHOR], ip[kernel.I_USE_LOCK] = use_app, use_anchor, lock_depth
+        self.n_app = np.asarray(skill.approach, np.float64) if use_app else _ZERO3
+        self.anchor = np.asarray(skill.grasp_point, np.float64) if use_anchor else _ZERO3
+
+    def run(self, pose: np.ndarray, opening_init: float, method: str, t0: float | None = None) -> GraspResult:
+        """Algorithm 1 from ``pose`` (4, 4), a valid rigid transform the caller owns, and
+        ``opening_init`` [m] (finite; clipped to the stroke)."""
+        if t0 is None:
+            t0 = time.perf_counter()
+        layout, fp = self.layout, self.fp
+        # min/max: the same value as np.clip for a finite float, without its call cost
+        fp[kernel.F_D0] = min(max(float(opening_init), self.d_lo), self.d_hi)
+        origin = pose[:3, 3].copy()
+        pose, d, (e_p, e_n, e_tot), share, history, total_it, converged = kernel.refine_loop(
+            *self.tree_arrays, self.mask, layout.grid, layout.normals, layout.side, layout.finger, layout.v, pose,
+            self.damping, self.n_app, self.anchor, origin, fp, self.ip)
+        return GraspResult(pose, float(d), float(e_p), float(e_n), float(e_tot), int(total_it),
+                           time.perf_counter() - t0, method, internal=self.internal, converged=bool(converged),
+                           contact_share=(float(share[0]), float(share[1])), history=history.tolist())
+
+
+@njit(cache=True, nogil=True)
+def _tree_mask(inv, idx):
+    """Boolean mask (N,) in tree order that is True at the object indices ``idx`` (``inv`` maps
+    object order to tree order)."""
+    out = np.zeros(inv.shape[0], np.bool_)
+    for i in idx:
+        out[inv[i]] = True
+    return out
 
 
 _ZERO3 = np.zeros(3)
@@ -352,6 +387,8 @@ def _straddles(points, normals, idx, pose, width, length, sx, sz, opposing_cos, 
     # the pad face as its sx × sz cells, in the jaw's x and z; finger 1 sits on +y and looks
     # along -y: it needs surface on +y whose normal has +y
     hit = np.zeros((2, sx * sz), np.bool_)
+    count = np.zeros(2, np.int64)
+    need = min_share * sx * sz
     for i in idx:
         dx, dy, dz = points[i, 0] - pose[0, 3], points[i, 1] - pose[1, 3], points[i, 2] - pose[2, 3]
         lx = dx * pose[0, 0] + dy * pose[1, 0] + dz * pose[2, 0]
@@ -362,14 +399,18 @@ def _straddles(points, normals, idx, pose, width, length, sx, sz, opposing_cos, 
         if cx < 0 or cx >= sx or cz < 0 or cz >= sz:
             continue
         ny = normals[i, 0] * pose[0, 1] + normals[i, 1] * pose[1, 1] + normals[i, 2] * pose[2, 1]
+        side = -1
         if ly > 0.0 and ny > -opposing_cos:
-            hit[0, cx * sz + cz] = True
+            side = 0
         elif ly < 0.0 and ny < opposing_cos:
-            hit[1, cx * sz + cz] = True
-    for side in range(2):
-        if hit[side].sum() < min_share * sx * sz:
-            return False
-    return True
+            side = 1
+        if side >= 0 and not hit[side, cx * sz + cz]:
+            hit[side, cx * sz + cz] = True
+            count[side] += 1
+            # both pads covered enough: the rest of the region cannot change the answer
+            if count[0] >= need and count[1] >= need:
+                return True
+    return count[0] >= need and count[1] >= need
 
 
 def region_share(obj: ObjectModel, gripper: ParallelGripper, gripper2object: np.ndarray, opening: float,
@@ -472,16 +513,13 @@ def plan_lfd(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, cfg: Plan
     rcfg = cfg.lfd_resample
     init = initial_pose_from_skill(obj, skill)
     opening0 = initial_opening(obj, gripper, skill, init, cfg)
-    target = skill.contact_indices if use_region else np.arange(len(obj.points))
-    mask = np.zeros(len(obj.points), bool)
-    mask[skill.contact_indices] = True
-
-    def run(pose, opening):
-        return refine(obj, gripper, pose, opening, cfg, skill=skill, internal=skill.internal,
-                      target_indices=target, use_approach=use_approach, method="lfd")
+    # one set-up for every start of this call (the region, the tree mask, the parameters)
+    fit = _Fit(obj, gripper, cfg, skill, skill.internal,
+               skill.contact_indices if use_region else np.arange(len(obj.points)), use_approach, False)
+    min_share = cfg.isf.min_contact_share
 
     def in_contact(r):
-        return min(r.contact_share) >= cfg.isf.min_contact_share
+        return min(r.contact_share) >= min_share
 
     def accepted(r):
         return r.converged and in_contact(r) and r.E_total_mm <= rcfg.accept_E_total_mm
@@ -489,24 +527,31 @@ def plan_lfd(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, cfg: Plan
     def offset(r):
         return float(np.linalg.norm(r.gripper2object[:3, 3] - skill.grasp_point))
 
+    region_mask = None
+
     def on_region(r):
         # each pad touches the demonstrated contact region, not only some other face nearby
-        return min(region_share(obj, gripper, r.gripper2object, r.opening, mask, cfg.isf.contact_tol,
-                                skill.internal)) >= cfg.isf.min_contact_share
+        nonlocal region_mask
+        if region_mask is None:
+            region_mask = np.zeros(len(obj.points), bool)
+            region_mask[skill.contact_indices] = True
+        return min(region_share(obj, gripper, r.gripper2object, r.opening, region_mask, cfg.isf.contact_tol,
+                                skill.internal)) >= min_share
 
-    best = run(init, opening0)
+    best = fit.run(init, opening0, "lfd")
     first = best
     tried, total_it = 1, best.iterations
     if not accepted(best) and not skill.internal:
         max_app = max(rcfg.max_approach_deg, approach_error_deg(first, skill))
         max_off = max(rcfg.max_offset_m, offset(first))
+        no_aperture = replace(skill, aperture=None)
         for spin in np.radians(rcfg.spins_deg):
             start = init.copy()
             start[:3, :3] = rotation_from_rotvec(init[:3, 2] * spin) @ init[:3, :3]
             if not _region_straddles(obj.points, obj.normals, skill.contact_indices, start, gripper,
-                                     cfg.lfd.opposing_cos, cfg.isf.min_contact_share):
+                                     cfg.lfd.opposing_cos, min_share):
                 continue  # no region on one side of this jaw: its fit cannot count, skip it
-            r = run(start, initial_opening(obj, gripper, replace(skill, aperture=None), start, cfg))
+            r = fit.run(start, initial_opening(obj, gripper, no_aperture, start, cfg), "lfd")
             tried, total_it = tried + 1, total_it + r.iterations
             if not (in_contact(r) and approach_error_deg(r, skill) <= max_app and offset(r) <= max_off
                     and on_region(r)):
@@ -583,9 +628,11 @@ def plan_isf(obj: ObjectModel, gripper: ParallelGripper, cfg: PlannerConfig,
     best_key = None
     total_iter = 0
     tried = 0
+    # one set-up for every start of this call, as for LfD-ISF (plan_lfd)
+    fit = _Fit(obj, gripper, cfg, None, False, None, True, False)
     for pose in isf_initial_poses(obj, gripper, cfg, order_seed)[: icfg.max_restarts]:
         tried += 1
-        r = refine(obj, gripper, pose, gripper.d_max, cfg, skill=None, method="isf")
+        r = fit.run(pose, gripper.d_max, "isf")
         total_iter += r.iterations
         in_contact = min(r.contact_share) >= icfg.min_contact_share
         in_stroke = gripper.d_min + 1e-6 < r.opening < gripper.d_max - 1e-6
@@ -612,3 +659,4 @@ def approach_error_deg(result: GraspResult, skill: Skill) -> float:
 kernel.warm_up()
 _offset_range(np.zeros((1, 3)), np.zeros(1, np.int64), np.zeros(3), np.ones(3))
 _straddles(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1, np.int64), np.eye(4), 0.02, 0.02, 2, 2, 0.0, 0.5)
+_tree_mask(np.zeros(2, np.int64), np.zeros(1, np.int64))

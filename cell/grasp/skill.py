@@ -26,6 +26,7 @@ the gripper frame (``y`` closing axis, ``z`` approach).
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -42,6 +43,8 @@ MIDDLE = (9, 10, 11, 12)
 PINKY_MCP = 17
 THUMB_TIP, INDEX_TIP, MIDDLE_TIP = 4, 8, 12
 FINGERS = {"index": INDEX, "middle": MIDDLE}
+# the joints each plane is fitted through (thumb then finger), as index arrays
+_PLANE_JOINTS = {f: np.array(THUMB + chain, dtype=np.int64) for f, chain in FINGERS.items()}
 
 # A plane cannot be fitted when thumb and finger roots coincide or the joints are collinear.
 _MIN_ROOT_GAP = 1e-3  # m
@@ -235,43 +238,103 @@ def fit_hand_plane(landmarks, handedness: str, finger: str = "index") -> HandPla
     -------
     HandPlane
     """
-    lm = validate_landmarks(landmarks)
+    return _fit_plane(validate_landmarks(landmarks), handedness, finger)
+
+
+def _fit_plane(lm: np.ndarray, handedness: str, finger: str) -> HandPlane:
+    """:func:`fit_hand_plane` on landmarks (21, 3) [m] already checked by
+    :func:`validate_landmarks` (a skill extraction validates them once, not once per plane).
+    The arithmetic runs compiled (:func:`_plane_kernel`, the same operations in the same order
+    as numpy's: this runs on every demonstration, inside the timed plan)."""
     side = str(handedness).lower()
     if side not in ("left", "right"):
         raise InvalidDemonstration(f"handedness must be 'left' or 'right', got {handedness!r}")
     if finger not in FINGERS:
         raise InvalidDemonstration(f"unknown finger {finger!r}")
-    chain = FINGERS[finger]
-    thumb_root, finger_root = lm[THUMB[0]], lm[chain[0]]
-    gap = finger_root - thumb_root
-    if np.linalg.norm(gap) < _MIN_ROOT_GAP:
-        raise InvalidDemonstration("thumb and finger roots coincide: no hand plane")
-    y = gap / np.linalg.norm(gap)
-    joints = lm[list(THUMB) + list(chain)]
-    centred = joints - joints.mean(axis=0)
-    _, s, vt = np.linalg.svd(centred, full_matrices=False)
-    if s[1] < _MIN_PLANE_SPREAD:
-        raise InvalidDemonstration("thumb and finger joints are collinear: no hand plane")
-    x = vt[2] - (vt[2] @ y) * y
-    if np.linalg.norm(x) < 1e-9:
-        raise InvalidDemonstration("plane normal parallel to the root line")
-    x /= np.linalg.norm(x)
-    distal = lm[INDEX[0]] - lm[WRIST]
-    if np.linalg.norm(distal) < _MIN_ROOT_GAP:
-        raise InvalidDemonstration("wrist and index root coincide: cannot orient the hand plane")
-    z = _cross3(x, y)
-    if z @ distal < 0:
-        x, z = -x, -z  # (-x) × y = -(x × y)
     t = np.eye(4)
-    t[:3, 0], t[:3, 1], t[:3, 2] = x, y, z
-    t[:3, 3] = (thumb_root + finger_root) / 2
+    code = _plane_kernel(np.ascontiguousarray(lm, dtype=np.float64), _PLANE_JOINTS[finger], t)
+    if code:
+        raise InvalidDemonstration(_PLANE_ERRORS[code])
     return HandPlane(hand2object=t, finger=finger)
+
+
+_PLANE_ERRORS = {1: "thumb and finger roots coincide: no hand plane",
+                 2: "thumb and finger joints are collinear: no hand plane",
+                 3: "plane normal parallel to the root line",
+                 4: "wrist and index root coincide: cannot orient the hand plane"}
+
+
+@njit(cache=True, nogil=True)
+def _plane_kernel(lm, joints_idx, t):
+    """The hand plane of the joints ``lm[joints_idx]`` (thumb 1-4, then the finger's four; the
+    roots are the first of each) into ``t`` (4, 4), by the rule in the module docstring.
+    Returns 0, or the :data:`_PLANE_ERRORS` code of a degenerate hand."""
+    thumb_root = lm[joints_idx[0]]
+    finger_root = lm[joints_idx[4]]
+    gap = finger_root - thumb_root
+    # np.dot (BLAS, as numpy's norm and @ use) rather than a hand-written sum: the same bits
+    gap_n = np.sqrt(np.dot(gap, gap))
+    if gap_n < _MIN_ROOT_GAP:
+        return 1
+    y = gap / gap_n
+    n = joints_idx.shape[0]
+    joints = np.empty((n, 3))
+    for j in range(n):
+        joints[j] = lm[joints_idx[j]]
+    # the mean as numpy's reduction along axis 0 takes it: rows added in order, then / n
+    mean = joints[0].copy()
+    for j in range(1, n):
+        mean += joints[j]
+    mean /= n
+    centred = joints - mean
+    _, sv, vt = np.linalg.svd(centred, full_matrices=False)
+    if sv[1] < _MIN_PLANE_SPREAD:
+        return 2
+    v = vt[2].copy()
+    x = v - np.dot(v, y) * y
+    x_n = np.sqrt(np.dot(x, x))
+    if x_n < 1e-9:
+        return 3
+    x /= x_n
+    distal = lm[INDEX[0]] - lm[WRIST]
+    if np.sqrt(np.dot(distal, distal)) < _MIN_ROOT_GAP:
+        return 4
+    z = np.empty(3)
+    z[0] = x[1] * y[2] - x[2] * y[1]
+    z[1] = x[2] * y[0] - x[0] * y[2]
+    z[2] = x[0] * y[1] - x[1] * y[0]
+    if np.dot(z, distal) < 0:
+        x, z = -x, -z  # (-x) × y = -(x × y)
+    for r in range(3):
+        t[r, 0], t[r, 1], t[r, 2] = x[r], y[r], z[r]
+        t[r, 3] = (thumb_root[r] + finger_root[r]) / 2
+    return 0
 
 
 def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``a × b`` of two 3-vectors (np.cross validates and moves axes: ~40 µs a call, here on
     every demonstration)."""
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+@njit(cache=True, inline="always")
+def _plane_limit(a, b, c, d1):
+    """Eq. 1's bound ``d1 |(A, B, C)|``: ``|n·p + D| <= d1 |n|`` is ``|n·p + D| / |n| <= d1``
+    without the division."""
+    return d1 * np.sqrt(a * a + b * b + c * c)
+
+
+@njit(cache=True, inline="always")
+def _near_plane(x, y, z, a, b, c, e, lim):
+    """Eq. 1 for the point (x, y, z)."""
+    return abs(a * x + b * y + c * z + e) <= lim
+
+
+@njit(cache=True, inline="always")
+def _near_origin(x, y, z, ox, oy, oz, lim2):
+    """Eq. 2 for the point (x, y, z) (``lim2`` = d2²)."""
+    dx, dy, dz = x - ox, y - oy, z - oz
+    return dx * dx + dy * dy + dz * dz <= lim2
 
 
 @njit(cache=True, nogil=True)
@@ -291,12 +354,10 @@ def plane_distance_mask(points: np.ndarray, coefficients: np.ndarray, d1: float)
     ndarray of bool, shape (N,)
     """
     a, b, c, e = coefficients[0], coefficients[1], coefficients[2], coefficients[3]
-    # |n·p + D| / |n| <= d1, compared without the division (one pass, compiled: this runs on
-    # every object sample for every demonstration)
-    lim = d1 * np.sqrt(a * a + b * b + c * c)
+    lim = _plane_limit(a, b, c, d1)
     out = np.empty(points.shape[0], np.bool_)
     for i in range(points.shape[0]):
-        out[i] = abs(a * points[i, 0] + b * points[i, 1] + c * points[i, 2] + e) <= lim
+        out[i] = _near_plane(points[i, 0], points[i, 1], points[i, 2], a, b, c, e, lim)
     return out
 
 
@@ -315,12 +376,31 @@ def origin_distance_mask(points: np.ndarray, origin: np.ndarray, d2: float) -> n
     -------
     ndarray of bool, shape (N,)
     """
+    ox, oy, oz = origin[0], origin[1], origin[2]
     out = np.empty(points.shape[0], np.bool_)
-    lim = d2 * d2
+    lim2 = d2 * d2
     for i in range(points.shape[0]):
-        dx, dy, dz = points[i, 0] - origin[0], points[i, 1] - origin[1], points[i, 2] - origin[2]
-        out[i] = dx * dx + dy * dy + dz * dz <= lim
+        out[i] = _near_origin(points[i, 0], points[i, 1], points[i, 2], ox, oy, oz, lim2)
     return out
+
+
+@njit(cache=True, nogil=True)
+def _region_mask(points, coefficients, d1, origin, d2):
+    """Eq. 1 and Eq. 2 in one pass (the tests of :func:`plane_distance_mask` and
+    :func:`origin_distance_mask`): the mask (N,) of samples passing both, and how many pass
+    Eq. 1. Branch-free, so that it vectorises as the two masks do."""
+    a, b, c, e = coefficients[0], coefficients[1], coefficients[2], coefficients[3]
+    ox, oy, oz = origin[0], origin[1], origin[2]
+    lim = _plane_limit(a, b, c, d1)
+    lim2 = d2 * d2
+    out = np.empty(points.shape[0], np.bool_)
+    n1 = 0
+    for i in range(points.shape[0]):
+        x, y, z = points[i, 0], points[i, 1], points[i, 2]
+        p1 = _near_plane(x, y, z, a, b, c, e, lim)
+        out[i] = p1 & _near_origin(x, y, z, ox, oy, oz, lim2)
+        n1 += np.int64(p1)
+    return out, n1
 
 
 def contact_region(obj: ObjectModel, plane: HandPlane, d1: float, d2: float) -> np.ndarray:
@@ -338,15 +418,15 @@ def contact_region(obj: ObjectModel, plane: HandPlane, d1: float, d2: float) -> 
     EmptyContactRegion
         Points lie near the plane, but none within ``d2`` of its origin.
     """
-    step1 = plane_distance_mask(obj.points, plane.coefficients, float(d1))
-    if not step1.any():
+    # one compiled pass over the samples (Eq. 1 and 2 as the two masks test them): this runs
+    # on every demonstration, inside the timed plan
+    both, n1 = _region_mask(obj.points, plane.coefficients, float(d1), np.ascontiguousarray(plane.origin), float(d2))
+    idx = np.flatnonzero(both)
+    if n1 == 0:
         raise HandPlaneMissesObject(f"the hand plane passes more than {d1 * 1e3:.0f} mm from every point of '{obj.name}'")
-    # Eq. 2 over every sample and the two masks combined: the same set as Eq. 2 on Eq. 1's
-    # candidates, without gathering them (one compiled pass is cheaper than the copy)
-    both = step1 & origin_distance_mask(obj.points, np.ascontiguousarray(plane.origin), float(d2))
-    if not both.any():
+    if len(idx) == 0:
         raise EmptyContactRegion(f"no point of '{obj.name}' near the hand plane lies within {d2 * 1e3:.0f} mm of the hand")
-    return np.flatnonzero(both)
+    return idx
 
 
 def skill_from_hand(obj: ObjectModel, landmarks, handedness: str, d1: float, d2: float,
@@ -365,9 +445,9 @@ def skill_from_hand(obj: ObjectModel, landmarks, handedness: str, d1: float, d2:
         Also fit the thumb-middle plane (paper Fig. 2), stored in ``extra_planes``.
     """
     lm = validate_landmarks(landmarks)
-    plane = fit_hand_plane(lm, handedness, "index")
+    plane = _fit_plane(lm, handedness, "index")
     idx = contact_region(obj, plane, d1, d2)
-    extra = {"thumb_middle": fit_hand_plane(lm, handedness, "middle")} if three_finger else {}
+    extra = {"thumb_middle": _fit_plane(lm, handedness, "middle")} if three_finger else {}
     return Skill(approach=plane.approach.copy(), contact_indices=idx,
                  grasp_point=(lm[THUMB_TIP] + lm[INDEX_TIP]) / 2, kind="hand", hand_plane=plane,
                  extra_planes=extra, closing_axis=plane.hand2object[:3, 1].copy(),
@@ -475,6 +555,8 @@ def _warm_up() -> None:
     pts = np.zeros((2, 3))
     plane_distance_mask(pts, np.array([0.0, 0.0, 1.0, 0.0]), 0.01)
     origin_distance_mask(pts, np.zeros(3), 0.01)
+    _region_mask(pts, np.array([0.0, 0.0, 1.0, 0.0]), 0.01, np.zeros(3), 0.01)
+    _plane_kernel(np.zeros((21, 3)), _PLANE_JOINTS["index"], np.eye(4))
 
 
 _warm_up()
