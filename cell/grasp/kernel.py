@@ -202,6 +202,47 @@ def knn(pts, lo, hi, start, end, left, right, queries, k, out_d, out_i):
             out_i[m, j] = oi[j]
 
 
+@njit(cache=True, nogil=True)
+def knn1_warm(pts, lo, hi, start, end, left, right, queries, prev, out_d, out_i):
+    """Exact nearest sample of each query point (M, 3), as :func:`knn` with ``k = 1``, searched
+    with the distance to ``prev[m, 0]`` (a sample near the query: the same pad sample's nearest
+    one iteration earlier) as the starting bound, so that the descent prunes most of the tree at
+    once. A sample strictly nearer than ``prev`` always replaces it, so the answer is the nearest
+    sample (with the same tie rule as :func:`knn` unless two samples are exactly equidistant)."""
+    stack = np.empty(128, np.int64)
+    sd = np.empty(128)
+    for m in range(queries.shape[0]):
+        x, y, z = queries[m, 0], queries[m, 1], queries[m, 2]
+        best = prev[m, 0]
+        dx, dy, dz = pts[best, 0] - x, pts[best, 1] - y, pts[best, 2] - z
+        bd = dx * dx + dy * dy + dz * dz
+        stack[0] = 0
+        sd[0] = _box_d2(lo, hi, 0, x, y, z)
+        sp = 1
+        while sp > 0:
+            sp -= 1
+            node = stack[sp]
+            if sd[sp] >= bd:
+                continue
+            if left[node] < 0:
+                for j in range(start[node], end[node]):
+                    dx, dy, dz = pts[j, 0] - x, pts[j, 1] - y, pts[j, 2] - z
+                    dd = dx * dx + dy * dy + dz * dz
+                    if dd < bd:
+                        bd = dd
+                        best = j
+            else:
+                a, b = left[node], right[node]
+                da, db = _box_d2(lo, hi, a, x, y, z), _box_d2(lo, hi, b, x, y, z)
+                if da <= db:
+                    stack[sp], sd[sp], stack[sp + 1], sd[sp + 1] = b, db, a, da
+                else:
+                    stack[sp], sd[sp], stack[sp + 1], sd[sp + 1] = a, da, b, db
+                sp += 2
+        out_d[m, 0] = math.sqrt(bd)
+        out_i[m, 0] = best
+
+
 def query(tree: KnnTree, points: np.ndarray, k: int = 1):
     """Exact nearest samples of ``points`` (M, 3) [m]: distances (M, k) [m] and indices (M, k)
     into the object's original ``points``."""
@@ -430,9 +471,10 @@ def refine_loop(tp, tn, lo, hi, start, end, left, right, mask, grid, pnorm, side
             d += finger_displacement(hk[:K], kk[:K], d, d_lo, d_hi)
             # -- line 7: err <- E(R*, t*, δd*) by Eq. 3 over all pad samples
             _pads(grid, pnorm, side, v, pose, d, p, n_p)
-            # polish matches and the metric use the nearest sample only (column 0)
-            # the metric and the next match need the nearest sample only (see the match)
-            knn(tp, lo, hi, start, end, left, right, p, 1, dist, idx)
+            # the metric and the next match need the nearest sample only (see the match); the
+            # pads moved by one trust-region step at most, so last iteration's nearest samples
+            # bound the search
+            knn1_warm(tp, lo, hi, start, end, left, right, p, idx, dist, idx)
             err = _metric(tp, tn, p, n_p, idx, lam, q, n_q)[2]
             history[nh] = err
             nh += 1
