@@ -16,6 +16,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 from scipy.spatial import cKDTree
 
 from .config import EscapeConfig
@@ -249,25 +250,20 @@ class _UnionIndex:
 
     A 3-D nearest-centre query gives a ball that contains the point for most occupied points
     (``r_nn - |t - c_nn| > 0``, also a lower bound of the depth used to drop whole cells); only
-    the remaining points go through the exact 4-D power-distance query (see
-    :func:`cell.collision.spheres.power_inside`), which is slow where many balls overlap."""
+    the remaining points (about a hundred per escape) get the exact test, a compiled scan of the
+    balls (:func:`_inside_any`, ``|t - c|² < r²``, the power-distance test of
+    :func:`cell.collision.spheres.power_inside` written out). Building a 4-D power-distance tree
+    for those few points cost more than the scan (docs/collision.md, "Speed")."""
 
     def __init__(self, union: SphereSet):
         self.union = union
         self.tree3 = cKDTree(union.centers, balanced_tree=False, compact_nodes=False)
-        self._tree4 = None
-
-    def _power(self):
-        if self._tree4 is None:
-            u = self.union
-            big = float(u.radii.max()) * 1.0001 + 1e-9
-            lifted = np.column_stack([u.centers, np.sqrt(np.maximum(big**2 - u.radii**2, 0.0))])
-            self._tree4 = (cKDTree(lifted, balanced_tree=False, compact_nodes=False), big)
-        return self._tree4
+        self._c = np.ascontiguousarray(union.centers, dtype=np.float64)
+        self._r2 = np.ascontiguousarray(union.radii, dtype=np.float64) ** 2
 
     def query(self, pts: np.ndarray, k: int = 1, exact: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """(inside (K,) bool; depth (K,) [m]: a lower bound of how deep the point lies in one
-        ball, <= 0 when no ball was certified). ``exact=False`` skips the power query: ``inside``
+        ball, <= 0 when no ball was certified). ``exact=False`` skips the exact test: ``inside``
         is then only the certified part (a point reported outside may be inside)."""
         u = self.union
         kk = min(k, len(u))
@@ -278,10 +274,23 @@ class _UnionIndex:
         inside = depth > 0
         rest = np.flatnonzero(~inside)
         if exact and len(rest):
-            tree, big = self._power()
-            d4, _ = tree.query(np.column_stack([pts[rest], np.zeros(len(rest))]), k=1)
-            inside[rest] = d4**2 < big**2
+            inside[rest] = _inside_any(self._c, self._r2, np.ascontiguousarray(pts[rest], dtype=np.float64))
         return inside, depth
+
+
+@njit(cache=True, nogil=True)
+def _inside_any(centers, r2, pts):
+    """For each point (K, 3) [m]: whether it lies strictly inside one of the balls (centres
+    (N, 3), squared radii (N,)): ``|p - c|² < r²`` for some ball. Exact, no cut-off."""
+    out = np.zeros(pts.shape[0], np.bool_)
+    for m in range(pts.shape[0]):
+        x, y, z = pts[m, 0], pts[m, 1], pts[m, 2]
+        for i in range(centers.shape[0]):
+            dx, dy, dz = centers[i, 0] - x, centers[i, 1] - y, centers[i, 2] - z
+            if dx * dx + dy * dy + dz * dz < r2[i]:
+                out[m] = True
+                break
+    return out
 
 
 _OFF27 = np.stack(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij"), axis=-1).reshape(-1, 3)
@@ -461,3 +470,7 @@ def escape_vector(obj: SphereSet | ObjectSphereIndex, grip: SphereSet, cfg: Esca
         if radius * 2 > cfg.grid_radius:
             step *= 2
         radius *= 2
+
+
+# Compile (or load from numba's on-disk cache) at import / service start, never inside a job.
+_inside_any(np.zeros((1, 3)), np.ones(1), np.zeros((1, 3)))
