@@ -114,7 +114,23 @@ class ApiHandler:
             return None
         return how
 
+    def state_text(self, payload: bytes | None) -> tuple[bool, str]:
+        """The ``state`` query's reply as ``(ok, JSON text)``, never raises, takes no lock: the
+        request is checked as :meth:`handle` checks it and the state is the state machine's
+        published snapshot (:meth:`StateMachine.snapshot_json`). :class:`ZenohApi` answers it
+        on Zenoh's callback thread, without a hand-off to the pool."""
+        try:
+            self._body(payload, "command_request", {})
+        except CellError as e:
+            return False, json.dumps(e.to_dict() if _jsonable(e.detail) else {"error": e.code, "message": e.message})
+        except Exception as e:  # a bug must become an error reply, not a dead callback thread
+            log.error("internal error on state: %s", traceback.format_exc())
+            return False, json.dumps({"error": "internal_error", "message": f"{type(e).__name__}: {str(e)[:200]}"})
+        return True, self.ex.sm.snapshot_json()
+
     def _body(self, payload: bytes | None, schema: str, empty=None):
+        if empty == {} and not payload and self.schemas.empty_object_valid.get(schema):
+            return empty  # an absent body is {}, which this schema accepts (Schemas, at start)
         obj = parse_json(payload, self.max_payload, empty)
         return self.schemas.validate(schema, obj)
 
@@ -246,6 +262,11 @@ class ZenohApi:
                 self._halt(how)  # the driver stops now; the transition and the reply follow
             except Exception:
                 log.error("halt on %s failed: %s", key, traceback.format_exc(limit=3))
+        if suffix == "state":
+            # the hot read: no lock, no hand-off (ApiHandler.state_text), answered right here
+            ok, text = self.handler.state_text(payload)
+            self._answer_text(query, key, ok, text)
+            return
         # stop and abort (malformed ones too: answered by name) never queue behind other queries
         serve = self._serve
         if suffix in STOP_KEYS:
@@ -274,8 +295,13 @@ class ZenohApi:
             self._planning_slots.release()
 
     def _answer(self, query, key: str, ok: bool, body) -> None:
+        self._answer_text(query, key, ok, None, body)
+
+    def _answer_text(self, query, key: str, ok: bool, text: str | None, body=None) -> None:
+        """Reply ``text`` (or ``body`` as JSON when ``text`` is None)."""
         with query:  # always dropped, even if replying fails: the querier never waits it out
-            text = json.dumps(body)
+            if text is None:
+                text = json.dumps(body)
             try:
                 if ok:
                     query.reply(query.key_expr, text, encoding=self._json)

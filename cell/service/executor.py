@@ -239,7 +239,7 @@ class JobExecutor:
         detail = {"reason": "restarted", "previous": prev["state"] if prev else None,
                   "held": self._restore_held, "recovered_interrupted": [r["job"] for r in interrupted]}
         self.sm = sm or StateMachine("stopped", detail)
-        self.sm.extra["control"] = dict(self.control)
+        self.sm.set_extra("control", dict(self.control))
         self.sm.add_listener(self._on_transition)
         self._cond = threading.Condition(self.sm.lock)
         store.on_error = self._storage_failed
@@ -539,7 +539,7 @@ class JobExecutor:
             if previous.get("owner") != principal:
                 self._armed = False  # a new owner starts motion only by its own start
             self.control = {"mode": mode, "owner": principal, "since": time.time()}
-            self.sm.extra["control"] = dict(self.control)
+            self.sm.set_extra("control", dict(self.control))
             self._last_heartbeat = time.monotonic()  # the pendant's watchdog starts now
             snap = self.sm.snapshot()
             self._save_state()

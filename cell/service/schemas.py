@@ -41,6 +41,9 @@ class Schemas:
             cls = jsonschema.validators.validator_for(s)
             cls.check_schema(s)
             self._validators[name.removesuffix(".json")] = cls(s, registry=registry)
+        # an absent request body stands for the empty object: whether {} matches each schema
+        # is a constant, worked out once (the state query's request is checked on every call)
+        self.empty_object_valid = {name: self._validators[name].is_valid({}) for name in self._validators}
 
     def validate(self, name: str, obj: Any) -> Any:
         """Raise :class:`InvalidPayload` naming the first error if ``obj`` does not match."""

@@ -21,8 +21,10 @@ rest) are the executor's (:mod:`cell.service.executor`).
 
 from __future__ import annotations
 
+import json
 import threading
 import time
+from functools import lru_cache
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -87,7 +89,13 @@ def _targets(trigger: str, state: str) -> tuple[str, ...] | None:
 def allowed_commands(state: str, held: bool | None = None) -> list[str]:
     """Commands the table accepts in ``state`` (ignoring the executor's guards). ``held`` is
     accepted for compatibility and ignored: hold is a state now."""
-    return [c for c in COMMANDS if _targets(c, state) is not None]
+    return list(_allowed(state))
+
+
+@lru_cache(maxsize=None)
+def _allowed(state: str) -> tuple[str, ...]:
+    # a pure function of the (constant) table: worked out once per state, not per state query
+    return tuple(c for c in COMMANDS if _targets(c, state) is not None)
 
 
 class StateMachine:
@@ -102,8 +110,10 @@ class StateMachine:
         self.job: str | None = None
         self.since = time.time()
         self.detail: dict = dict(detail or {})
-        self.extra: dict = {}  # merged into the snapshot (the executor's control mode)
+        self.extra: dict = {}  # merged into the snapshot (the executor's control mode): set_extra
         self._listeners: list[Callable[[Transition], None]] = []
+        self._snapshot_text = ""
+        self._refresh()
 
     def add_listener(self, fn: Callable[[Transition], None]) -> None:
         self._listeners.append(fn)
@@ -119,9 +129,31 @@ class StateMachine:
     def snapshot(self) -> dict:
         """The ``state`` payload: state, job, since, detail, held, allowed commands."""
         with self._lock:
-            return {"state": self.state, "job": self.job, "since": self.since,
-                    "detail": dict(self.detail), "held": self.held,
-                    "allowed": allowed_commands(self.state), **self.extra}
+            return self._snapshot()
+
+    def _snapshot(self) -> dict:
+        return {"state": self.state, "job": self.job, "since": self.since,
+                "detail": dict(self.detail), "held": self.held,
+                "allowed": allowed_commands(self.state), **self.extra}
+
+    def snapshot_json(self) -> str:
+        """:meth:`snapshot` as JSON text, without taking the lock: the text is rebuilt under the
+        lock on every change (:meth:`fire`, :meth:`set_extra`) and swapped in as one reference,
+        so a reader sees the state before or after a transition, never a mix. The state query
+        is answered from it on Zenoh's callback thread, which must never wait for a lock."""
+        return self._snapshot_text
+
+    def set_extra(self, key: str, value) -> None:
+        """Set ``extra[key]`` (merged into the snapshot) and refresh the published snapshot."""
+        with self._lock:
+            self.extra[key] = value
+            self._refresh()
+
+    def _refresh(self) -> None:
+        """Rebuild :meth:`snapshot_json` (under the lock)."""
+        # default=str: a detail value JSON cannot hold is published as its text rather than
+        # failing the transition that set it
+        self._snapshot_text = json.dumps(self._snapshot(), default=str)
 
     def check(self, trigger: str, to: str | None = None) -> str:
         """Target state of ``trigger`` now, or raise the named refusal."""
@@ -163,6 +195,7 @@ class StateMachine:
                 self.job = None
             self.since = time.time()
             self.detail = dict(detail or {})
+            self._refresh()
             tr = Transition(trigger, source, target, self.job, self.since, dict(self.detail), principal)
             for fn in self._listeners:
                 fn(tr)
