@@ -50,12 +50,17 @@ PATH = "path"
 ConfigPath = Annotated[str, PATH]
 
 
+_SAFE_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
 def read_yaml(path: str | Path) -> dict:
     """Read one YAML mapping from ``path`` (relative to the current directory), as written."""
     p = Path(path)
     try:
         with open(p, encoding="utf-8") as f:
-            data = yaml.safe_load(f)
+            # libyaml's parser when present (the same safe constructor, ~10x faster: a service
+            # start reads some twenty files)
+            data = yaml.load(f, Loader=_SAFE_LOADER)
     except FileNotFoundError as e:
         raise ConfigError(f"config file not found: {p}") from e
     except yaml.YAMLError as e:

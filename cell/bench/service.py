@@ -4,15 +4,23 @@
 - compute per job (localise + plan + escape + trajectory) from the job results of N jobs
   submitted through the API on the simulated cell running the real pipeline (sim camera render
   booked separately as ``capture_ms``; the sim controller runs as fast as the CPU allows with
-  ``--time-scale`` < 1). Each job is a new part from the feeder (``sim.part_jitter``).
-Targets: state query p50 <= 1 ms; compute median <= 150 ms.
+  ``--time-scale`` < 1). Each job is a new part from the feeder (``sim.part_jitter``),
+- cold start: ``cell serve --sim`` launched as a new process, timed to its liveliness token and
+  to the first state query answered (``--cold-starts`` runs, median),
+- warm-up: the modules first imported and the numba kernels first compiled while the jobs ran
+  (both must be empty: the service imports and compiles at start, never inside a job).
+Targets (issue 14): state query p50 <= 0.3 ms; compute median <= 40 ms; cold start <= 3 s.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import signal
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -28,6 +36,8 @@ def add_arguments(p) -> None:
                    help="sim controller clock: >= 1 real time, < 1 as fast as the CPU allows")
     p.add_argument("--global-frames", type=int, default=5,
                    help="frames localised by the global registration alone (the fallback's cost)")
+    p.add_argument("--cold-starts", type=int, default=3,
+                   help="times to launch `cell serve --sim` for the cold-start figure (0 = skip)")
     p.add_argument("--json", help="write the numbers to this JSON file")
 
 
@@ -40,6 +50,7 @@ def run(args) -> int:
     from cell.service.app import CellService, build_stages, free_tcp_endpoint
     from cell.service.client import CellClient
 
+    load_before = os.getloadavg()
     cfg = load_all(args.config).cell
     with tempfile.TemporaryDirectory() as tmp:
         cfg = dataclasses.replace(cfg, db=str(Path(tmp) / "bench.db"),
@@ -55,9 +66,14 @@ def run(args) -> int:
                 t0 = time.perf_counter()
                 c.state()
                 rtt.append(1000 * (time.perf_counter() - t0))
+            modules0, compiled0 = set(sys.modules), compiled_signatures()
             results = [c.run_job(cfg.sim.object, f"demo-{cfg.sim.object}", timeout=120)
                        for _ in range(args.jobs)]
+            compiled1 = compiled_signatures()
+            late_imports = sorted(set(sys.modules) - modules0)
+            late_compiles = sorted(k for k, n in compiled1.items() if n > compiled0.get(k, 0))
             fallback = _global_only(svc.stages, args.global_frames)
+    cold = [cold_start(args.config, cfg.cell_id) for _ in range(args.cold_starts)]
     ok = [r for r in results if r["status"] == "succeeded"]
     keys = ("localise_ms", "plan_ms", "escape_ms", "trajectory_ms", "compute_ms", "capture_ms")
     stage = {k: statistics.median(r["timings"].get(k, 0.0) for r in ok) for k in keys} if ok else {}
@@ -77,24 +93,40 @@ def run(args) -> int:
                                "failed": [{k: r.get(k) for k in ("job", "status", "error", "message")}
                                           for r in results if r["status"] != "succeeded"]},
         "global_fallback_ms": fallback,
+        "cold_start_s": {"alive_median": statistics.median(x["alive_s"] for x in cold) if cold else None,
+                         "first_state_median": statistics.median(x["first_state_s"] for x in cold) if cold else None,
+                         "runs": cold},
+        "first_used_in_a_job": {"imports": late_imports, "numba_compiles": late_compiles},
+        "load_average_before": list(load_before),
         "pipeline": "real: PartLocaliser (ICP fast path, FPFH+RANSAC fallback), LfD-ISF, collision loop "
                     "(Fig. 1), plan_grasp_motion + check_trajectory, J519 sim driver",
-        "targets": {"state_query_p50_ms": 1.0, "compute_median_ms": 150.0},
+        "targets": {"state_query_p50_ms": 0.3, "compute_median_ms": 40.0, "cold_start_s": 3.0},
+        "load_average_after": list(os.getloadavg()),
     }
-    out["pass"] = bool(ok) and out["state_query_ms"]["p50"] <= 1.0 and stage["compute_ms"] <= 150.0
+    cold_ok = not cold or out["cold_start_s"]["first_state_median"] <= 3.0
+    out["pass"] = bool(ok) and out["state_query_ms"]["p50"] <= 0.3 and stage["compute_ms"] <= 40.0 and cold_ok \
+        and not late_imports and not late_compiles
     q = out["state_query_ms"]
     print(f"state query over Zenoh loopback: p50 {q['p50']:.3f} ms, p90 {q['p90']:.3f} ms, "
-          f"p99 {q['p99']:.3f} ms (n={q['n']}; target p50 <= 1 ms)")
+          f"p99 {q['p99']:.3f} ms (n={q['n']}; target p50 <= 0.3 ms)")
     if ok:
         c = out["compute_per_job_ms"]
         print(f"compute per job (localise+plan+escape+trajectory): median {stage['compute_ms']:.1f} ms, "
               f"p90 {c['p90']:.1f}, max {c['max']:.1f} [medians: localise {stage['localise_ms']:.1f}, "
               f"plan {stage['plan_ms']:.1f}, escape {stage['escape_ms']:.1f}, trajectory {stage['trajectory_ms']:.1f}] "
-              f"over {len(ok)}/{len(results)} jobs (target <= 150 ms)")
+              f"over {len(ok)}/{len(results)} jobs (target <= 40 ms)")
         print(f"localisation: {methods}; camera capture (sim render, not compute) median {stage['capture_ms']:.0f} ms")
     if fallback["n"]:
         print(f"global registration fallback alone (FPFH+RANSAC+ICP + ICP confirmation): median "
               f"{fallback['median']:.0f} ms over {fallback['n']} frames, {fallback['failed']} failed by name")
+    if cold:
+        cs = out["cold_start_s"]
+        print(f"cold start (`cell serve --sim`, new process): liveliness token after {cs['alive_median']:.2f} s, "
+              f"first state answered after {cs['first_state_median']:.2f} s (median of {len(cold)}; target <= 3 s)")
+    print(f"first imported during the jobs: {late_imports or 'nothing'}; numba kernels first compiled during "
+          f"the jobs: {late_compiles or 'none'}")
+    print("load average (1/5/15 min) before " + "/".join(f"{x:.2f}" for x in load_before)
+          + ", after " + "/".join(f"{x:.2f}" for x in out["load_average_after"]))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(out, indent=2))
@@ -118,3 +150,48 @@ def _global_only(stages, n: int) -> dict:
         ms.append(1000 * (time.perf_counter() - t0))
     return {"median": statistics.median(ms) if ms else None, "max": max(ms) if ms else None, "n": n,
             "failed": failed}
+
+
+def compiled_signatures() -> dict[str, int]:
+    """Compiled signatures of every numba kernel in the loaded ``cell`` and ``drivers`` modules
+    (``module.name`` -> count): a count that grows during a job is a compile inside the job."""
+    from numba.core.registry import CPUDispatcher
+
+    out = {}
+    for name, mod in list(sys.modules.items()):
+        if mod is None or not (name.startswith("cell.") or name.startswith("drivers.")):
+            continue
+        for attr, obj in list(vars(mod).items()):
+            if isinstance(obj, CPUDispatcher) and getattr(obj, "__module__", name) == name:
+                out[f"{name}.{attr}"] = len(obj.signatures)
+    return out
+
+
+def cold_start(config: str, cell_id: str, timeout_s: float = 120.0) -> dict:
+    """Launch ``cell serve --sim`` as a new process (own SQLite file in a temporary folder, a free
+    loopback port, the pendant off) and time, from the launch, the liveliness token
+    ``cell/<id>/alive`` and the first answered state query [s]. The process is then stopped
+    with SIGTERM (its own clean shutdown)."""
+    from cell.service.app import free_tcp_endpoint
+    from cell.service.client import CellClient
+
+    endpoint = free_tcp_endpoint()
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [sys.executable, "-m", "cell.cli", "serve", "--sim", "--config", str(config), "--listen", endpoint,
+               "--db", str(Path(tmp) / "cold.db"), "--pendant-port", "0"]
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            with CellClient(endpoint, cell_id, retry_s=timeout_s) as c:
+                c.wait_alive(timeout_s)
+                alive = time.perf_counter() - t0
+                c.state()
+                first = time.perf_counter() - t0
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(10)
+    return {"alive_s": alive, "first_state_s": first}
