@@ -231,13 +231,15 @@ def surface_fitting_error(obj: ObjectModel, gripper: ParallelGripper, gripper2ob
 # ----------------------------------------------------------------------------------------
 
 
-def prepare_object(obj: ObjectModel, cfg: PlannerConfig) -> None:
+def prepare_object(obj: ObjectModel, cfg: PlannerConfig, clusters: bool = True) -> None:
     """Per-object work of every planner, done once per object and outside any timed region:
     the nearest-sample index of the fused loop (:func:`cell.grasp.kernel.object_tree`), the
     object's KD-trees (:meth:`ObjectModel.query`: metric, region share, painting) and ISF's
-    guided-sampling clusters (:func:`isf_clusters`)."""
+    guided-sampling clusters (:func:`isf_clusters`; ``clusters=False`` skips them, for a cell
+    that plans LfD-ISF only)."""
     object_tree(obj)
-    isf_clusters(obj, cfg)
+    if clusters:
+        isf_clusters(obj, cfg)
     obj.kdtree
     obj.query(obj.points[:1])
 
@@ -660,3 +662,5 @@ kernel.warm_up()
 _offset_range(np.zeros((1, 3)), np.zeros(1, np.int64), np.zeros(3), np.ones(3))
 _straddles(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1, np.int64), np.eye(4), 0.02, 0.02, 2, 2, 0.0, 0.5)
 _tree_mask(np.zeros(2, np.int64), np.zeros(1, np.int64))
+# the Table 1 metric called from Python (fitting_error_at: the collision loop, the benches)
+fitting_error_terms(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), 10.0)

@@ -49,7 +49,7 @@ from cell.collision.config import CollisionConfig
 from cell.collision.minkowski import Floor
 from cell.collision.planner import CollisionScene, plan_collision_free
 from cell.errors import ConfigError, InvalidDemonstration, PlanningFailed
-from cell.grasp.isf import PlannerConfig, approach_error_deg, plan_lfd
+from cell.grasp.isf import PlannerConfig, approach_error_deg, plan_lfd, prepare_object
 from cell.grasp.skill import Skill, SkillLibrary, fit_hand_plane, validate_landmarks
 from cell.hardware import build_driver, load_camera_config, load_driver_config, robot_limits
 from cell.model.gripper import ParallelGripper
@@ -177,6 +177,11 @@ class PipelineCell:
             self.parts[m.name] = CellPart(m, PartLocaliser(m, localise, parts.localisation, parts.clutter_localisation),
                                           CollisionScene(m, self.gripper, parts.collision),
                                           np.asarray(nominal_object2base[m.name], float))
+        # Per-object work and first imports at start, never inside a job: the planner's trees
+        # (cell.grasp.isf.prepare_object) and the trajectory stage's solver.
+        for part in self.parts.values():
+            prepare_object(part.model, self.planner_cfg, clusters=False)
+        import ruckig  # noqa: F401
         first = self.parts[models[0].name]
         # the part the pendant shows (stages.model); the only one on the simulated cell
         self.model, self.localiser, self.collision = first.model, first.localiser, first.collision
