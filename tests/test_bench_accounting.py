@@ -112,3 +112,24 @@ def test_ablation_summary_line_reports_the_counts():
            "method3": ablation._method_summary([{"success": True, "optimal": False, "region_fallback": True}] * 2)}
     line = ablation._summary(rec, (1, 3))
     assert "M1  3/20 ( 3 opt)" in line and "M3  2/20 ( 0 opt, 2 off-region)" in line
+
+
+def test_exact_membership_scan_matches_the_definition():
+    """The escape search's exact test of uncertified lattice points (``_inside_any``) is
+    ``|p - c| < r`` for some ball: checked against numpy on random balls, including points
+    placed on ball surfaces (strictly inside only) and far outside."""
+    import numpy as np
+
+    from cell.collision.minkowski import _inside_any
+
+    rng = np.random.default_rng(0)
+    c = rng.uniform(-0.02, 0.02, (3000, 3))
+    r = rng.uniform(0.0005, 0.004, 3000)
+    p = np.vstack([rng.uniform(-0.03, 0.03, (2000, 3)),
+                   c[:50] + np.array([1.0, 0.0, 0.0]) * r[:50, None],  # on a surface
+                   c[50:100] + 0.999 * np.array([0.0, 0.0, 1.0]) * r[50:100, None],  # just inside
+                   rng.uniform(0.2, 0.3, (20, 3))])
+    want = (((p[:, None, :] - c[None]) ** 2).sum(axis=2) < r[None] ** 2).any(axis=1)
+    got = _inside_any(c, r ** 2, p)
+    assert np.array_equal(got, want)
+    assert got[2050:2100].all() and not got[-20:].any()

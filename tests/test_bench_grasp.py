@@ -236,3 +236,127 @@ def test_bench_grasp_records_on_real_demos(shared_data, tmp_path):
     assert summary["splits"]["test"]["isf_lfd_median_time_ratio"] == pytest.approx(isf_t[1] / lfd_t[1])
     assert set(summary["setup_s"]["per_object"]) == {x["object"] for x in recs}
     assert len(summary["load_average_before"]) == 3 and len(summary["load_average_after"]) == 3
+
+
+# ---- per-object work stays per object, for both methods -------------------------------------
+
+
+def test_prepared_object_needs_no_per_object_work_inside_either_plan(shared_data, monkeypatch):
+    """After prepare_object, neither planner may rebuild per-object state inside its call (ISF's
+    k-means/SVD, the loop's tree): the constructors are made to fail, so recomputing them would
+    raise. Each call sets the loop up once for all its starts (one _Fit per call, both methods)."""
+    import cell.grasp.isf as isf
+    import cell.grasp.kernel as kernel
+
+    cfg = load_all(CELL_YAML).planner
+    demo = [d for d in load_demos(shared_data / "demos" / "dexycb") if d.object == "025_mug"][0]
+    obj = load_object(shared_data / "objects" / "ycb" / "025_mug.ply", cfg.object_sampling)
+    prepare_object(obj, cfg)
+
+    def forbidden(*a, **k):
+        raise AssertionError("per-object work inside a timed plan")
+
+    monkeypatch.setattr(isf, "kmeans2", forbidden)
+    monkeypatch.setattr(kernel, "build_tree", forbidden)
+    fits = []
+    real_fit = isf._Fit
+
+    class CountingFit(real_fit):
+        def __init__(self, *a, **k):
+            fits.append(1)
+            super().__init__(*a, **k)
+
+    monkeypatch.setattr(isf, "_Fit", CountingFit)
+    r_isf = isf.plan_isf(obj, GRIPPER, cfg, order_seed=3)
+    assert len(fits) == 1 and r_isf.restarts >= 1
+    r_lfd = isf.plan_lfd(obj, GRIPPER, demo.skill(obj, GRIPPER.d1, GRIPPER.d2), cfg)
+    assert len(fits) == 2 and np.isfinite(r_lfd.E_total_mm)
+
+
+def test_one_set_up_per_call_gives_the_same_fit_as_one_per_start(shared_data):
+    """The set-up shared by a call's starts (_Fit) must hand the loop what refine() builds for a
+    single start: the same start through both paths gives the same grasp, to the bit."""
+    import cell.grasp.isf as isf
+
+    cfg = load_all(CELL_YAML).planner
+    demo = [d for d in load_demos(shared_data / "demos" / "dexycb") if d.object == "006_mustard_bottle"][0]
+    obj = load_object(shared_data / "objects" / "ycb" / "006_mustard_bottle.ply", cfg.object_sampling)
+    prepare_object(obj, cfg)
+    skill = demo.skill(obj, GRIPPER.d1, GRIPPER.d2)
+    fit = isf._Fit(obj, GRIPPER, cfg, skill, False, skill.contact_indices, True, False)
+    init = isf.initial_pose_from_skill(obj, skill)
+    for spin in (0.0, 0.7):
+        start = init.copy()
+        start[:3, :3] = isf.rotation_from_rotvec(init[:3, 2] * spin) @ init[:3, :3]
+        a = fit.run(start, 0.05, "lfd")
+        b = isf.refine(obj, GRIPPER, start, 0.05, cfg, skill=skill)
+        assert np.array_equal(a.gripper2object, b.gripper2object) and a.E_total_mm == b.E_total_mm
+        assert a.iterations == b.iterations and a.history == b.history
+
+
+# ---- the compiled per-call pieces give numpy's numbers --------------------------------------
+
+
+def _numpy_hand_plane(lm, chain):
+    """The hand plane as the numpy formula of docs/grasp.md (the reference the kernel must match)."""
+    thumb_root, finger_root = lm[1], lm[chain[0]]
+    gap = finger_root - thumb_root
+    y = gap / np.linalg.norm(gap)
+    joints = lm[[1, 2, 3, 4] + list(chain)]
+    _, _, vt = np.linalg.svd(joints - joints.mean(axis=0), full_matrices=False)
+    x = vt[2] - (vt[2] @ y) * y
+    x /= np.linalg.norm(x)
+    z = np.cross(x, y)
+    if z @ (lm[5] - lm[0]) < 0:
+        x, z = -x, -z
+    t = np.eye(4)
+    t[:3, 0], t[:3, 1], t[:3, 2], t[:3, 3] = x, y, z, (thumb_root + finger_root) / 2
+    return t
+
+
+def test_compiled_hand_plane_and_region_match_numpy_on_every_real_demo(shared_data):
+    """The compiled hand plane equals the numpy formula on every DexYCB demo and its mirror, to
+    the last bit (rotation; translation is the same arithmetic), and the one-pass contact region
+    equals Eq. 1 ∧ Eq. 2 from the two masks."""
+    from cell.grasp.skill import contact_region, fit_hand_plane, origin_distance_mask, plane_distance_mask
+
+    demos = load_demos(shared_data / "demos" / "dexycb")
+    mirror = np.diag([-1.0, 1.0, 1.0])
+    for d in demos:
+        for lm, hand in ((d.landmarks, "left"), (d.landmarks @ mirror, "right")):
+            for finger, chain in (("index", (5, 6, 7, 8)), ("middle", (9, 10, 11, 12))):
+                got = fit_hand_plane(lm, hand, finger).hand2object
+                want = _numpy_hand_plane(lm, chain)
+                assert np.array_equal(got[:3, :3], want[:3, :3]), d.name
+                assert np.allclose(got[:3, 3], want[:3, 3], rtol=0, atol=1e-15)
+    cfg = load_all(CELL_YAML).planner
+    obj = load_object(shared_data / "objects" / "ycb" / "025_mug.ply", cfg.object_sampling)
+    for d in [d for d in demos if d.object == "025_mug"]:
+        plane = fit_hand_plane(d.landmarks, d.handedness)
+        want = np.flatnonzero(plane_distance_mask(obj.points, plane.coefficients, GRIPPER.d1)
+                              & origin_distance_mask(obj.points, plane.origin.copy(), GRIPPER.d2))
+        assert np.array_equal(contact_region(obj, plane, GRIPPER.d1, GRIPPER.d2), want)
+
+
+def test_warm_started_nearest_sample_is_the_exact_nearest(shared_data):
+    """The loop's query seeded with a stale neighbour (knn1_warm) must still return the exact
+    nearest sample: checked against scipy's tree for points near and far from the surface, with
+    seeds that are deliberately bad (a random sample)."""
+    from scipy.spatial import cKDTree
+
+    import cell.grasp.kernel as kernel
+
+    cfg = load_all(CELL_YAML).planner
+    obj = load_object(shared_data / "objects" / "ycb" / "025_mug.ply", cfg.object_sampling)
+    tree = kernel.object_tree(obj)
+    rng = np.random.default_rng(1)
+    q = obj.points[rng.integers(0, len(obj.points), 400)] + rng.normal(size=(400, 3)) * np.repeat(
+        [0.0005, 0.004, 0.03, 0.1], 100)[:, None]
+    prev = rng.integers(0, len(tree.points), (400, 1))
+    d = np.empty((400, 1))
+    i = np.empty((400, 1), np.int64)
+    a = tree.arrays()
+    kernel.knn1_warm(a[0], *a[2:], np.ascontiguousarray(q), prev, d, i)
+    want_d, want_i = cKDTree(obj.points).query(q)
+    assert np.allclose(d[:, 0], want_d, rtol=0, atol=1e-15)
+    assert np.array_equal(tree.perm[i[:, 0]], want_i)

@@ -185,13 +185,13 @@ def cold_start(config: str, cell_id: str, timeout_s: float = 120.0) -> dict:
             with CellClient(endpoint, cell_id, retry_s=timeout_s) as c:
                 c.wait_alive(timeout_s)
                 alive = time.perf_counter() - t0
-                c.state()
+                state = c.state()
                 first = time.perf_counter() - t0
         finally:
             proc.send_signal(signal.SIGTERM)
             try:
-                proc.wait(30)
+                code = proc.wait(30)
             except subprocess.TimeoutExpired:
                 proc.kill()
-                proc.wait(10)
-    return {"alive_s": alive, "first_state_s": first}
+                code = proc.wait(10)
+    return {"alive_s": alive, "first_state_s": first, "state": state, "exit_code": code}

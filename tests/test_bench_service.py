@@ -1,0 +1,116 @@
+"""``cell bench service``: its accounting (issue 14) and the state query's hot path.
+
+The bench's cold start is a real ``cell serve --sim`` process on a loopback port; the
+compile/import accounting is checked with a kernel that is compiled on purpose, so an
+implementation that misses a compile fails. The state query answered on Zenoh's callback thread
+(``ApiHandler.state_text``) must say what the handler says, before and after transitions."""
+
+from __future__ import annotations
+
+import json
+import sys
+import types
+
+import pytest
+from numba import njit
+
+from cell.bench.service import cold_start, compiled_signatures
+from cell.config import CELL_YAML
+from cell.service.statemachine import JOB_PIPELINE, StateMachine
+
+
+def test_compiled_signatures_sees_a_compile(monkeypatch):
+    """A kernel compiled for a new type shows as a grown count (what the bench reports as a
+    compile inside a job); one already compiled does not."""
+    mod = types.ModuleType("cell._bench_probe")
+
+    @njit
+    def probe(x):
+        return x + 1
+
+    probe.__module__ = mod.__name__
+    mod.probe = probe
+    monkeypatch.setitem(sys.modules, mod.__name__, mod)
+    before = compiled_signatures()
+    assert before.get("cell._bench_probe.probe") == 0
+    probe(1)
+    once = compiled_signatures()
+    assert once["cell._bench_probe.probe"] == 1
+    probe(2)
+    assert compiled_signatures()["cell._bench_probe.probe"] == 1  # same types: no new compile
+    probe(2.5)
+    assert compiled_signatures()["cell._bench_probe.probe"] == 2
+
+
+def test_cold_start_times_a_new_serve_process_to_its_first_state():
+    """From the launch: the liveliness token, then a state answer from the new process (it boots
+    stopped, 'restarted'); the process is shut down cleanly by the bench."""
+    out = cold_start(str(CELL_YAML), "cell1", timeout_s=120.0)
+    assert 0.0 < out["alive_s"] <= out["first_state_s"] < 120.0
+    assert out["state"]["state"] == "stopped" and out["state"]["detail"]["reason"] == "restarted"
+    assert out["exit_code"] == 0
+
+
+class _Ex:
+    def __init__(self, sm):
+        self.sm = sm
+
+
+def test_state_text_is_the_handlers_state_before_and_after_changes():
+    from cell.service.api import ApiHandler
+
+    sm = StateMachine("stopped", {"reason": "restarted"})
+    h = ApiHandler(_Ex(sm), 1 << 16)
+
+    def both():
+        ok, text = h.state_text(None)
+        ok2, body = h.handle("state", None)
+        assert ok and ok2
+        assert json.loads(text) == json.loads(json.dumps(body))
+        return json.loads(text)
+
+    assert both()["state"] == "stopped"
+    sm.fire("reset", to="idle")
+    assert both()["state"] == "idle"
+    sm.fire("start", to=JOB_PIPELINE[0], job="j1")
+    snap = both()
+    assert snap["job"] == "j1" and snap["state"] != "idle" and snap["allowed"] == sm.snapshot()["allowed"]
+    sm.set_extra("control", {"mode": "local", "owner": "op"})
+    assert both()["control"] == {"mode": "local", "owner": "op"}
+    # a malformed request is refused by name, as the handler refuses it
+    ok, text = h.state_text(b"{not json")
+    ok2, body = h.handle("state", b"{not json")
+    assert not ok and not ok2 and json.loads(text)["error"] == body["error"] == "invalid_payload"
+    # a body that is present is still checked against the schema
+    ok, text = h.state_text(b'{"unexpected": 1}')
+    ok2, body = h.handle("state", b'{"unexpected": 1}')
+    assert ok == ok2 and (ok or json.loads(text)["error"] == body["error"])
+
+
+def test_state_text_never_waits_for_the_state_machine_lock():
+    """The callback thread's read takes no lock: it answers while another thread holds it."""
+    import threading
+
+    from cell.service.api import ApiHandler
+
+    sm = StateMachine("idle")
+    h = ApiHandler(_Ex(sm), 1 << 16)
+    held, done = threading.Event(), threading.Event()
+
+    def hold():
+        with sm.lock:
+            held.set()
+            done.wait(5.0)
+
+    t = threading.Thread(target=hold)
+    t.start()
+    try:
+        assert held.wait(5.0)
+        answered = []
+        reader = threading.Thread(target=lambda: answered.append(h.state_text(None)))
+        reader.start()
+        reader.join(1.0)
+        assert answered and answered[0][0] and json.loads(answered[0][1])["state"] == "idle"
+    finally:
+        done.set()
+        t.join()
