@@ -260,6 +260,7 @@ class _UnionIndex:
         self.tree3 = cKDTree(union.centers, balanced_tree=False, compact_nodes=False)
         self._c = np.ascontiguousarray(union.centers, dtype=np.float64)
         self._r2 = np.ascontiguousarray(union.radii, dtype=np.float64) ** 2
+        self._rmax = float(union.radii.max())
 
     def query(self, pts: np.ndarray, k: int = 1, exact: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """(inside (K,) bool; depth (K,) [m]: a lower bound of how deep the point lies in one
@@ -274,8 +275,33 @@ class _UnionIndex:
         inside = depth > 0
         rest = np.flatnonzero(~inside)
         if exact and len(rest):
-            inside[rest] = _inside_any(self._c, self._r2, np.ascontiguousarray(pts[rest], dtype=np.float64))
+            inside[rest] = self._inside(np.ascontiguousarray(pts[rest], dtype=np.float64))
         return inside, depth
+
+    def _inside(self, pts: np.ndarray) -> np.ndarray:
+        """Exact membership of ``pts`` (K, 3): a ball holds a point only if its centre lies within
+        the largest radius of it, so only those (point, ball) pairs (one sparse tree-against-tree
+        query) get :func:`_inside_any`'s test."""
+        pairs = cKDTree(pts).sparse_distance_matrix(self.tree3, self._rmax, output_type="ndarray")
+        if len(pairs) == 0:
+            return np.zeros(len(pts), bool)
+        return _inside_pairs(self._c, self._r2, pts, pairs["i"].astype(np.int64), pairs["j"].astype(np.int64))
+
+
+@njit(cache=True, nogil=True)
+def _inside_pairs(centers, r2, pts, qi, bj):
+    """:func:`_inside_any` over candidate pairs: point ``qi[k]`` against ball ``bj[k]`` only
+    (every ball that can hold a point appears among its pairs)."""
+    out = np.zeros(pts.shape[0], np.bool_)
+    for k in range(qi.shape[0]):
+        m = qi[k]
+        if out[m]:
+            continue
+        i = bj[k]
+        dx, dy, dz = centers[i, 0] - pts[m, 0], centers[i, 1] - pts[m, 1], centers[i, 2] - pts[m, 2]
+        if dx * dx + dy * dy + dz * dz < r2[i]:
+            out[m] = True
+    return out
 
 
 @njit(cache=True, nogil=True)
@@ -474,3 +500,4 @@ def escape_vector(obj: SphereSet | ObjectSphereIndex, grip: SphereSet, cfg: Esca
 
 # Compile (or load from numba's on-disk cache) at import / service start, never inside a job.
 _inside_any(np.zeros((1, 3)), np.ones(1), np.zeros((1, 3)))
+_inside_pairs(np.zeros((1, 3)), np.ones(1), np.zeros((1, 3)), np.zeros(1, np.int64), np.zeros(1, np.int64))
