@@ -133,3 +133,16 @@ def test_exact_membership_scan_matches_the_definition():
     got = _inside_any(c, r ** 2, p)
     assert np.array_equal(got, want)
     assert got[2050:2100].all() and not got[-20:].any()
+
+
+def test_escape_cpu_median_is_over_the_non_zero_escapes_only():
+    """The CPU-time median pairs each call's CPU time with its own length: zero escapes (cheap)
+    are left out, as for the wall-time median."""
+    g = _g(True, True, True, times=(0.001, 0.03, 0.002), lengths=(0.0, 0.004, 0.0))
+    g["escape_cpu_times_s"] = [0.0009, 0.02, 0.0015]
+    g2 = _g(True, True, True, times=(0.05,), lengths=(0.01,))
+    g2["escape_cpu_times_s"] = [0.04]
+    s = escape.escape_time_stats([g, g2])
+    assert s["escape_nonzero_cpu_times_s"] == [0.02, 0.04]
+    assert s["escape_nonzero_cpu_time_median_s"] == pytest.approx(0.03)
+    assert escape.summarise([{"object": "a", **s}])["escape_nonzero_cpu_time_median_s"] == pytest.approx(0.03)

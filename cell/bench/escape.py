@@ -179,16 +179,21 @@ def escape_time_stats(grasps: list[dict]) -> dict:
     """Escape timing over the grasp records of one mode: the median over all escape calls and,
     separately, over the non-zero escapes (the gripper overlapped and had to move; a call that
     finds the pose already free is cheap and would dilute the median)."""
-    times, nonzero = [], []
+    times, nonzero, cpu_nonzero = [], [], []
     for g in grasps:
-        for t, length in zip(g.get("escape_times_s", []), g.get("escape_lengths_m", [])):
+        lengths = g.get("escape_lengths_m", [])
+        cpu = g.get("escape_cpu_times_s", [None] * len(lengths))
+        for t, length, c in zip(g.get("escape_times_s", []), lengths, cpu):
             times.append(t)
             if length > 0.0:
                 nonzero.append(t)
+                if c is not None:
+                    cpu_nonzero.append(c)
     return {"escape_calls": len(times), "escape_time_median_s": float(np.median(times)) if times else None,
             "escape_nonzero_calls": len(nonzero),
             "escape_nonzero_time_median_s": float(np.median(nonzero)) if nonzero else None,
-            "escape_times_s": times, "escape_nonzero_times_s": nonzero}
+            "escape_nonzero_cpu_time_median_s": float(np.median(cpu_nonzero)) if cpu_nonzero else None,
+            "escape_times_s": times, "escape_nonzero_times_s": nonzero, "escape_nonzero_cpu_times_s": cpu_nonzero}
 
 
 def summarise(records: list[dict]) -> dict:
@@ -200,6 +205,8 @@ def summarise(records: list[dict]) -> dict:
            "escape_calls": len(all_t), "escape_time_median_s": float(np.median(all_t)) if all_t else None,
            "escape_nonzero_calls": len(nz), "escape_nonzero_time_median_s": float(np.median(nz)) if nz else None,
            "setup_s": float(sum(r.get("setup_s", 0.0) for r in ran))}
+    nz_cpu = [t for r in ran for t in r.get("escape_nonzero_cpu_times_s", [])]
+    out["escape_nonzero_cpu_time_median_s"] = float(np.median(nz_cpu)) if nz_cpu else None
     for kind in ("real", "parametric"):
         k_nz = [t for r in ran if r.get("kind") == kind for t in r["escape_nonzero_times_s"]]
         out[f"{kind}_escape_nonzero_time_median_s"] = float(np.median(k_nz)) if k_nz else None
@@ -229,7 +236,8 @@ def run(args) -> int:
           f"{summary['escape_nonzero_calls']} non-zero escapes {_ms(summary['escape_nonzero_time_median_s'])} ms "
           f"(real parts {_ms(summary['real_escape_nonzero_time_median_s'])} ms over {summary['real_escape_nonzero_calls']}, "
           f"parametric {_ms(summary['parametric_escape_nonzero_time_median_s'])} ms over "
-          f"{summary['parametric_escape_nonzero_calls']})")
+          f"{summary['parametric_escape_nonzero_calls']}); CPU time median over the non-zero escapes "
+          f"{_ms(summary['escape_nonzero_cpu_time_median_s'])} ms")
     print(f"per-object setup (sphere decomposition, trees; outside the escape timing): {summary['setup_s']:.2f} s; "
           "splits: none (random starts around each hole, no demonstrations)")
     for r in records:

@@ -209,6 +209,7 @@ class EscapeResult:
     n_points : int
         Grid points evaluated (Eq. 12).
     time_s : float
+        Wall time of the call [s]; ``cpu_time_s`` its process CPU time.
     signed_distance : float
         Eq. 12 value at the chosen grid point [m] (>= 0: not occupied).
     """
@@ -222,6 +223,7 @@ class EscapeResult:
     signed_distance: float = float("inf")
     full_pairs: int = 0
     detail: dict = field(default_factory=dict)
+    cpu_time_s: float = 0.0  # process CPU time of the call [s] (steadier than time_s on a shared machine)
 
     @property
     def length(self) -> float:
@@ -436,7 +438,7 @@ def escape_vector(obj: SphereSet | ObjectSphereIndex, grip: SphereSet, cfg: Esca
     EscapeNotFound
         Nothing free within ``cfg.max_radius``.
     """
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     if grip is None or len(grip) == 0:
         raise EmptySphereSet("gripper sphere set is empty")
     osph = obj.spheres if isinstance(obj, ObjectSphereIndex) else obj
@@ -461,7 +463,8 @@ def escape_vector(obj: SphereSet | ObjectSphereIndex, grip: SphereSet, cfg: Esca
     colliding_obj = union0 is not None
     n0 = 0 if union0 is None else len(union0)
     if not colliding_obj and lift <= 0:
-        return EscapeResult(np.zeros(3), False, cfg.grid_step, n0, 0, time.perf_counter() - t0, full_pairs=full)
+        return EscapeResult(np.zeros(3), False, cfg.grid_step, n0, 0, time.perf_counter() - t0, full_pairs=full,
+                            cpu_time_s=time.process_time() - c0)
     lb = max(penetration_lower_bound(union0) if union0 is not None else 0.0, max(lift, 0.0))
     radius = max(1.5 * lb, lb + 8 * step)
     n_points = 0
@@ -486,6 +489,7 @@ def escape_vector(obj: SphereSet | ObjectSphereIndex, grip: SphereSet, cfg: Esca
             sd = float(grid_signed_distance(t[None], union, cfg.chunk)[0]) if union is not None else float("inf")
             return EscapeResult(t, True, step, 0 if union is None else len(union), n_points,
                                 time.perf_counter() - t0, signed_distance=sd, full_pairs=full,
+                                cpu_time_s=time.process_time() - c0,
                                 detail={"overlapping_pairs": n0, "lower_bound_m": lb, "search_radius_m": radius})
         if radius * 2 > cfg.max_radius + 1e-12:
             raise EscapeNotFound(f"no collision-free translation within {cfg.max_radius:.3f} m",

@@ -141,6 +141,7 @@ class SafeGrasp:
             "iterations": int(self.iterations),
             "escape_lengths_m": [e.length for e in self.escapes],
             "escape_times_s": [e.time_s for e in self.escapes],
+            "escape_cpu_times_s": [e.cpu_time_s for e in self.escapes],
             "object_clearance_m": None if not np.isfinite(self.check.object_clearance) else float(self.check.object_clearance),
             "resampled_starts": int(self.resampled),
             "resample_spin_deg": float(self.resample_spin_deg),
