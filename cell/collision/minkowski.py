@@ -16,6 +16,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 from scipy.spatial import cKDTree
 
 from .config import EscapeConfig
@@ -208,6 +209,7 @@ class EscapeResult:
     n_points : int
         Grid points evaluated (Eq. 12).
     time_s : float
+        Wall time of the call [s]; ``cpu_time_s`` its process CPU time.
     signed_distance : float
         Eq. 12 value at the chosen grid point [m] (>= 0: not occupied).
     """
@@ -221,6 +223,7 @@ class EscapeResult:
     signed_distance: float = float("inf")
     full_pairs: int = 0
     detail: dict = field(default_factory=dict)
+    cpu_time_s: float = 0.0  # process CPU time of the call [s] (steadier than time_s on a shared machine)
 
     @property
     def length(self) -> float:
@@ -249,25 +252,21 @@ class _UnionIndex:
 
     A 3-D nearest-centre query gives a ball that contains the point for most occupied points
     (``r_nn - |t - c_nn| > 0``, also a lower bound of the depth used to drop whole cells); only
-    the remaining points go through the exact 4-D power-distance query (see
-    :func:`cell.collision.spheres.power_inside`), which is slow where many balls overlap."""
+    the remaining points (about a hundred per escape) get the exact test, a compiled scan of the
+    balls (:func:`_inside_any`, ``|t - c|² < r²``, the power-distance test of
+    :func:`cell.collision.spheres.power_inside` written out). Building a 4-D power-distance tree
+    for those few points cost more than the scan (docs/collision.md, "Speed")."""
 
     def __init__(self, union: SphereSet):
         self.union = union
         self.tree3 = cKDTree(union.centers, balanced_tree=False, compact_nodes=False)
-        self._tree4 = None
-
-    def _power(self):
-        if self._tree4 is None:
-            u = self.union
-            big = float(u.radii.max()) * 1.0001 + 1e-9
-            lifted = np.column_stack([u.centers, np.sqrt(np.maximum(big**2 - u.radii**2, 0.0))])
-            self._tree4 = (cKDTree(lifted, balanced_tree=False, compact_nodes=False), big)
-        return self._tree4
+        self._c = np.ascontiguousarray(union.centers, dtype=np.float64)
+        self._r2 = np.ascontiguousarray(union.radii, dtype=np.float64) ** 2
+        self._rmax = float(union.radii.max())
 
     def query(self, pts: np.ndarray, k: int = 1, exact: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """(inside (K,) bool; depth (K,) [m]: a lower bound of how deep the point lies in one
-        ball, <= 0 when no ball was certified). ``exact=False`` skips the power query: ``inside``
+        ball, <= 0 when no ball was certified). ``exact=False`` skips the exact test: ``inside``
         is then only the certified part (a point reported outside may be inside)."""
         u = self.union
         kk = min(k, len(u))
@@ -278,10 +277,48 @@ class _UnionIndex:
         inside = depth > 0
         rest = np.flatnonzero(~inside)
         if exact and len(rest):
-            tree, big = self._power()
-            d4, _ = tree.query(np.column_stack([pts[rest], np.zeros(len(rest))]), k=1)
-            inside[rest] = d4**2 < big**2
+            inside[rest] = self._inside(np.ascontiguousarray(pts[rest], dtype=np.float64))
         return inside, depth
+
+    def _inside(self, pts: np.ndarray) -> np.ndarray:
+        """Exact membership of ``pts`` (K, 3): a ball holds a point only if its centre lies within
+        the largest radius of it, so only those (point, ball) pairs (one sparse tree-against-tree
+        query) get :func:`_inside_any`'s test."""
+        pairs = cKDTree(pts).sparse_distance_matrix(self.tree3, self._rmax, output_type="ndarray")
+        if len(pairs) == 0:
+            return np.zeros(len(pts), bool)
+        return _inside_pairs(self._c, self._r2, pts, pairs["i"].astype(np.int64), pairs["j"].astype(np.int64))
+
+
+@njit(cache=True, nogil=True)
+def _inside_pairs(centers, r2, pts, qi, bj):
+    """:func:`_inside_any` over candidate pairs: point ``qi[k]`` against ball ``bj[k]`` only
+    (every ball that can hold a point appears among its pairs)."""
+    out = np.zeros(pts.shape[0], np.bool_)
+    for k in range(qi.shape[0]):
+        m = qi[k]
+        if out[m]:
+            continue
+        i = bj[k]
+        dx, dy, dz = centers[i, 0] - pts[m, 0], centers[i, 1] - pts[m, 1], centers[i, 2] - pts[m, 2]
+        if dx * dx + dy * dy + dz * dz < r2[i]:
+            out[m] = True
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _inside_any(centers, r2, pts):
+    """For each point (K, 3) [m]: whether it lies strictly inside one of the balls (centres
+    (N, 3), squared radii (N,)): ``|p - c|² < r²`` for some ball. Exact, no cut-off."""
+    out = np.zeros(pts.shape[0], np.bool_)
+    for m in range(pts.shape[0]):
+        x, y, z = pts[m, 0], pts[m, 1], pts[m, 2]
+        for i in range(centers.shape[0]):
+            dx, dy, dz = centers[i, 0] - x, centers[i, 1] - y, centers[i, 2] - z
+            if dx * dx + dy * dy + dz * dz < r2[i]:
+                out[m] = True
+                break
+    return out
 
 
 _OFF27 = np.stack(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij"), axis=-1).reshape(-1, 3)
@@ -401,7 +438,7 @@ def escape_vector(obj: SphereSet | ObjectSphereIndex, grip: SphereSet, cfg: Esca
     EscapeNotFound
         Nothing free within ``cfg.max_radius``.
     """
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     if grip is None or len(grip) == 0:
         raise EmptySphereSet("gripper sphere set is empty")
     osph = obj.spheres if isinstance(obj, ObjectSphereIndex) else obj
@@ -426,7 +463,8 @@ def escape_vector(obj: SphereSet | ObjectSphereIndex, grip: SphereSet, cfg: Esca
     colliding_obj = union0 is not None
     n0 = 0 if union0 is None else len(union0)
     if not colliding_obj and lift <= 0:
-        return EscapeResult(np.zeros(3), False, cfg.grid_step, n0, 0, time.perf_counter() - t0, full_pairs=full)
+        return EscapeResult(np.zeros(3), False, cfg.grid_step, n0, 0, time.perf_counter() - t0, full_pairs=full,
+                            cpu_time_s=time.process_time() - c0)
     lb = max(penetration_lower_bound(union0) if union0 is not None else 0.0, max(lift, 0.0))
     radius = max(1.5 * lb, lb + 8 * step)
     n_points = 0
@@ -451,6 +489,7 @@ def escape_vector(obj: SphereSet | ObjectSphereIndex, grip: SphereSet, cfg: Esca
             sd = float(grid_signed_distance(t[None], union, cfg.chunk)[0]) if union is not None else float("inf")
             return EscapeResult(t, True, step, 0 if union is None else len(union), n_points,
                                 time.perf_counter() - t0, signed_distance=sd, full_pairs=full,
+                                cpu_time_s=time.process_time() - c0,
                                 detail={"overlapping_pairs": n0, "lower_bound_m": lb, "search_radius_m": radius})
         if radius * 2 > cfg.max_radius + 1e-12:
             raise EscapeNotFound(f"no collision-free translation within {cfg.max_radius:.3f} m",
@@ -461,3 +500,8 @@ def escape_vector(obj: SphereSet | ObjectSphereIndex, grip: SphereSet, cfg: Esca
         if radius * 2 > cfg.grid_radius:
             step *= 2
         radius *= 2
+
+
+# Compile (or load from numba's on-disk cache) at import / service start, never inside a job.
+_inside_any(np.zeros((1, 3)), np.ones(1), np.zeros((1, 3)))
+_inside_pairs(np.zeros((1, 3)), np.ones(1), np.zeros((1, 3)), np.zeros(1, np.int64), np.zeros(1, np.int64))
