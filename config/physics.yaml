@@ -22,6 +22,14 @@ gripper:
   finger_kp: 2000.0            # [N/m] finger position servo; the grip target lies past the stroke end so the force saturates
   close_overtravel: 0.05       # [m] grip target beyond the closed stroke end (external) / open end (internal)
   finger_damping: 250.0        # [N s/m] slide-joint damping: closing speed ~ grip_force / damping = 0.16 m/s
+  # [kg] reflected moving mass of each finger's drive on its slide: the piston, rod and
+  # rack-and-pinion of the pneumatic gripper (an estimate; the finger itself is finger_mass).
+  # It also keeps the step numerically sound: the slide damping x timestep / (finger_mass +
+  # armature) must stay below ~2, or the implicitly integrated damping and the contact solver
+  # disagree and a squeezed part chatters. With 0.0 (damping x step / mass = 6.3) the pads lost
+  # contact with a pinched 514 g sugar box in 38 % of the steps (a 38 ms in-out cycle of the
+  # fingers) and the box slid out during the rotation; with 0.2 (1.8): no contact lost, slip < 1 mm.
+  finger_armature: 0.2
   finger_mass: 0.08            # [kg] each finger with its pad
   palm_mass: 0.5               # [kg] gripper body + flange adapter
   # [m] the open command sets the pad faces this much wider than the planned opening (clipped to
@@ -30,9 +38,26 @@ gripper:
   # tip on the table; this keeps 3 mm per side against the 2 mm localisation error.
   open_margin: 0.006
   pad_thickness: 0.003         # [m] pad slab on each finger face; the finger body behind it is recessed by this (the contact face is the pad)
-  pad_friction: [1.0, 0.0005, 0.0001]    # sliding, torsional [m], rolling [m]: urethane pad on plastic/cardboard/metal;
-                                         # torsional = a point contact's own patch (a pad patch resists turning through its several contact points)
+  # Pad contact: each pad slab is pad_grid x pad_grid tiles. MuJoCo gives one contact point per
+  # convex pair: a single slab carried the whole grip at one corner (the part's face is never
+  # exactly parallel to the pad: mesh frames, 2 deg of pose noise) and a pinched part pivoted about
+  # it (a sugar box pinched flat 30 mm off its centre turned 70 deg). Tiles spread the contact
+  # points over the pad as the pad's real pressure patch does.
+  pad_grid: 3
+  # sliding, torsional [m], rolling [m]: urethane pad on plastic/cardboard/metal, mu = 1.0.
+  # Torsional = the friction torque of one tile's own patch about its centre, mu N x 0.383 s for a
+  # uniformly pressed square of side s (s = 6.7 mm tiles: 2.6 mm). Bounds: with all tiles pressed
+  # evenly the model's torque (tile lever arms + the tiles' own patches) exceeds the whole pad's
+  # 0.383 x 20 mm by up to ~1.3x; a tile touched over a sliver still gets its whole patch's 2.6 mm.
+  # Measured with 3x3 tiles: point torsion (0.5 mm) let a 603 g mustard bottle pinched 36 mm from
+  # its centre of mass (0.21 N m) turn 88 deg in the pads; 2.6 mm: 5 deg.
+  pad_friction: [1.0, 0.0026, 0.0001]
   finger_friction: [0.3, 0.0005, 0.0001]  # aluminium finger body
+  # Pad compliance (urethane): the contact impedance starts at 0.9 (the default geoms' 0.99) so
+  # a 40 N grip presses the pad ~0.4-0.5 mm in and a pad a degree or two off a face touches with
+  # more than its corner tile; the default contacts gave 0.02 mm.
+  pad_solref: [0.004, 1.0]     # pad contact time constant [s] and damping ratio
+  pad_solimp: [0.9, 0.95, 0.001, 0.5, 2.0]  # pad contact impedance (dmin, dmax, width [m], midpoint, power)
   contact_dim: 4               # 4 = sliding + torsional friction (a pinch resists turning about the closing axis)
 table:
   size: [1.4, 1.4, 0.05]       # [m] full x, y, z of the table slab
@@ -88,7 +113,11 @@ solver:
   iterations: 50
   tolerance: 1.0e-8
   noslip_iterations: 0
-  impratio: 10.0               # stiffer friction cone: less creep of a held part
+  # friction-to-normal impedance ratio (not the friction coefficient): MuJoCo's friction is soft,
+  # a held part creeps under a steady load at a speed set by this. Measured (2x2 tiles, point torsion):
+  # a sugar box pinched 60 mm off its centre of mass turned 15 deg in the grip over the lift and turn at 10, 7 deg at 30, 3 deg at 100
+  # (the pads hold ~0.6 N m statically at mu = 1, 40 N). MuJoCo recommends large values for grasping.
+  impratio: 100.0
   solref: [0.004, 1.0]         # contact time constant [s] (>= 2 timesteps) and damping ratio
   solimp: [0.99, 0.995, 0.001, 0.5, 2.0]  # impedance: high dmax keeps grip penetration sub-mm
   gravity: [0.0, 0.0, -9.81]

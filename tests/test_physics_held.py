@@ -145,12 +145,13 @@ def test_pinch_grazing_a_mug_rim_slips():
     q0 = np.asarray(mc.home_joints, float)
     spec = _mug_spec(cfg)
     at = make_transform(np.eye(3), [0.45, 0.0, TABLE_Z])
-    # closing across the mug's diameter from above, the pads catching only the top 12 mm of the
+    # closing across the mug's diameter from above, the pads catching only the top 1.5 mm of the
     # wall (of their 20 mm): force-closed in the planner's two-contact terms. Measured over the
-    # overlap (300 g mug): 4-8 mm the mug drops, 10-16 mm it turns and slides in the pads
-    # (slipped, 13-50 mm).
+    # overlap (300 g mug, tiled compliant pads): 1-1.5 mm the mug goes up with the gripper and
+    # slides out of the pads in the turn (dropped_on_rotate), 2 mm it turns and slides ~10 mm,
+    # 2.5 mm and more it is held (< 10 mm).
     tcp = make_transform(np.column_stack([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]]),
-                         [at[0, 3], 0.0, TABLE_Z + MUG["height"] + g.config.pad.length / 2 - 0.012])
+                         [at[0, 3], 0.0, TABLE_Z + MUG["height"] + g.config.pad.length / 2 - 0.0015])
     traj = plan_grasp_motion(tcp, q0, g.gripper2flange, kin=Kinematics(load_all(CELL_YAML).robot), config=mc)
     sims = {}
     for name, c in (("on", cfg), ("off", dataclasses.replace(cfg, solver=dataclasses.replace(cfg.solver, disable=("contact",))))):
@@ -158,9 +159,10 @@ def test_pinch_grazing_a_mug_rim_slips():
         sim.place(at, traj.positions[0], g.d_max / 2)
         sims[name] = sim.run_pick(traj, 2 * MUG["radius"])
     r = sims["on"]
-    assert r.reason == "slipped", r.to_dict()
-    assert r.held and r.held_after_lift and (r.slip_m > 0.010 or r.slip_deg > 10.0)
-    assert sims["off"].reason != "slipped"
+    # it was lifted (held after the lift), then the turn moved it out of the pads
+    assert r.reason in ("slipped", "dropped_on_rotate"), r.to_dict()
+    assert r.held_after_lift and not r.success and (r.slip_m > 0.010 or r.slip_deg > 10.0)
+    assert not sims["off"].held_after_lift
 
 
 def test_physics_robot_runs_a_job_in_two_parts_and_reports_held(box_picker, box_plan):

@@ -31,11 +31,15 @@ class GripperPhysicsConfig:
     finger_kp: float
     close_overtravel: float
     finger_damping: float
+    finger_armature: float
     finger_mass: float
     palm_mass: float
     open_margin: float
     pad_thickness: float
     pad_friction: tuple[float, float, float]
+    pad_grid: int
+    pad_solref: tuple[float, float]
+    pad_solimp: tuple[float, float, float, float, float]
     finger_friction: tuple[float, float, float]
     contact_dim: int
 

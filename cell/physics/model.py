@@ -244,17 +244,26 @@ def build_xml(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None
             # give ill-defined contact normals).
             out.append(f'<body name="{name}"{grav}>')
             out.append(f'<joint name="{name}" type="slide" axis="0 {sgn} 0" range="{gripper.d_min / 2} {gripper.d_max / 2}" '
-                       f'damping="{g.finger_damping}"/>')
+                       f'damping="{g.finger_damping}" armature="{g.finger_armature}"/>')
             body_t = th - 2 * pt
             if body_t <= 0:
                 raise ConfigError("physics.gripper.pad_thickness must be below half the finger thickness")
             out.append(f'<geom name="robot/{name}" type="box" size="{gc.finger.width / 2} {body_t / 2} {gc.finger.length / 2}" '
                        f'pos="0 {sgn * (pt + body_t / 2)} {fz}" mass="{g.finger_mass * 0.8}" '
                        f'friction="{_f(g.finger_friction)}" condim="{g.contact_dim}" priority="1" {robot_col}/>')
+            # each pad slab is a pad_grid x pad_grid tiling of boxes: one convex pair gives one
+            # contact point, so a single slab carried the whole grip at one corner and a pinched
+            # part pivoted about it; the tiles spread the contacts over the pad's patch
+            n = g.pad_grid
+            tw, tl = gc.pad.width / n, gc.pad.length / n
+            pad_contact = (f'friction="{_f(g.pad_friction)}" condim="{g.contact_dim}" priority="1" '
+                           f'solref="{_f(g.pad_solref)}" solimp="{_f(g.pad_solimp)}"')
             for side, y in (("in", pt / 2), ("out", th - pt / 2)):
-                out.append(f'<geom name="robot/{name}_pad_{side}" type="box" size="{gc.pad.width / 2} {pt / 2} {gc.pad.length / 2}" '
-                           f'pos="0 {sgn * y} 0" mass="{g.finger_mass * 0.1}" friction="{_f(g.pad_friction)}" '
-                           f'condim="{g.contact_dim}" priority="1" {robot_col}/>')
+                for ix in range(n):
+                    for iz in range(n):
+                        px, pz = -gc.pad.width / 2 + (ix + 0.5) * tw, -gc.pad.length / 2 + (iz + 0.5) * tl
+                        out.append(f'<geom name="robot/{name}_pad_{side}_{ix}{iz}" type="box" size="{tw / 2} {pt / 2} {tl / 2}" '
+                                   f'pos="{px} {sgn * y} {pz}" mass="{g.finger_mass * 0.1 / n ** 2}" {pad_contact} {robot_col}/>')
             out.append("</body>")
         out.append("</body>")
 
