@@ -56,7 +56,11 @@ def test_rotation_through_the_table_is_refused_before_motion(bar):
         with pytest.raises(ArmPathCollision) as e:
             checked_grasp_motion(planner, picker.sim, loc, _grasp(g2o), pc.stride, pc.part_table_tolerance)
         assert e.value.code == "arm_path_collision"
-        assert len(e.value.detail["candidates"]) == 2
+        # every plannable arm branch x sense was checked (here two wrist branches), each hit named
+        cands = e.value.detail["candidates"]
+        assert len({(tuple(c["branch"]), c["rotation"]) for c in cands}) == len(cands) >= 2
+        assert {c["rotation"] for c in cands} <= {"+y", "-y"}
+        assert all(c["segment"] == "rotate" and "table" in c["pair"] for c in cands)
     finally:
         planner.cell.motion_cfg = mc
     # and the sweep is real: executed in physics, the bar hits the table and turns in the gripper
@@ -73,8 +77,8 @@ def test_rotation_about_the_bar_axis_is_chosen_and_holds(bar):
     loc = planner.localisation(at)
     traj, hits = checked_grasp_motion(planner, picker.sim, loc, _grasp(g2o), pc.stride, pc.part_table_tolerance)
     assert first_collision(picker.sim, traj, at, g2o, BAR[1], pc.stride, pc.part_table_tolerance) is None
-    # every rejected candidate was a collision or unplannable, and it reported where
-    assert all("pair" in h or "error" in h for h in hits)
+    # every rejected candidate was a collision, and it reported where
+    assert all("pair" in h and "segment" in h for h in hits)
     picker.sim.place(at, traj.positions[0], picker.gripper.d_max / 2)
     r = picker.sim.run_pick(traj, BAR[1])
     assert r.success, r.to_dict()

@@ -66,10 +66,10 @@ def add_arguments(p) -> None:
     p.add_argument("--only", default=None, help="comma-separated object names")
     p.add_argument("--max-objects", type=int, default=0, help="at most this many objects (0 = all)")
     p.add_argument("--max-demos", type=int, default=0, help="at most this many demos per object (0 = all)")
-    p.add_argument("--arm-check", action="store_true",
-                   help="plan the trajectory with the arm-path collision check (cell.physics.pathcheck): "
-                        "rotation senses that sweep the arm or the held part through the table are dropped, "
-                        "all colliding = plan_refused:arm_path_collision")
+    p.add_argument("--no-arm-check", dest="arm_check", action="store_false",
+                   help="plan the trajectory without the arm-path collision check (cell.physics.pathcheck; on by "
+                        "default: arm branches x rotation senses that sweep the arm, the open fingers or the held part "
+                        "through the table are dropped, all colliding = plan_refused:arm_path_collision)")
     p.add_argument("--seed", type=int, default=0)
 
 

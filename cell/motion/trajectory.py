@@ -553,7 +553,7 @@ def _rank_rotations(kin: Kinematics, q_start: np.ndarray, rotations: list, tool:
 def plan_grasp_motion(grasp_tcp2base: np.ndarray, q_start, tcp2flange: np.ndarray, *, kin: Kinematics,
                       config: MotionConfig, limits: JointLimits | None = None,
                       dt: float | None = None, speed_override: float | None = None,
-                      return_joints=None) -> JointTrajectory:  # fmt: skip
+                      return_joints=None, accept=None) -> JointTrajectory:  # fmt: skip
     """Plan the whole grasp: start -> pre-grasp -> approach -> close -> lift -> 90 deg turn -> return.
 
     Segments (named in ``JointTrajectory.segments``):
@@ -587,6 +587,11 @@ def plan_grasp_motion(grasp_tcp2base: np.ndarray, q_start, tcp2flange: np.ndarra
     dt, speed_override : float, optional
         Override ``config.dt`` (0.008 / 0.004 s) and ``config.speed_override``.
     return_joints : array-like, shape (6,), optional
+    accept : callable, optional
+        ``accept(traj) -> None | dict``: a check of each whole candidate trajectory (e.g. the
+        arm-path collision check, :mod:`cell.physics.pathcheck`); a dict rejects it with that
+        description and the next rotation sense, then the next arm branch, is tried. All
+        rejected: ``CartesianPathInfeasible`` with the descriptions in ``rejected``.
 
     Returns
     -------
@@ -644,30 +649,16 @@ def plan_grasp_motion(grasp_tcp2base: np.ndarray, q_start, tcp2flange: np.ndarra
         rotations.append((cand, t))
 
     cart = cfg.cartesian
-    reasons = []
-    for q_pre in pre_solutions:
-        try:
-            approach = plan_cartesian_segment(kin, q_pre, grasp, tool, limits, cart, dt, s, "approach")
-            lift_seg = plan_cartesian_segment(kin, approach.positions[-1], lift, tool, limits, cart, dt, s, "lift")
-            rot_seg, last = None, None
-            for cand, goal in _rank_rotations(kin, lift_seg.positions[-1], rotations, tool, limits):
-                try:
-                    rot_seg = plan_cartesian_segment(kin, lift_seg.positions[-1], goal, tool, limits, cart, dt, s, "rotate")
-                    break
-                except CartesianPathInfeasible as e:
-                    last = CartesianPathInfeasible(f"rotation {cand}: {e.message}", **e.detail)
-            if rot_seg is None:
-                raise last or CartesianPathInfeasible("no horizontal rotation axis through the TCP")
-        except CartesianPathInfeasible as e:
-            reasons.append(f"branch {kin.branch(q_pre)}: {e.message}")
-            continue
+    reasons, rejected = [], []
+    events0 = [GripperEvent(0, "open")] if g.gripper_open_at_start else []
+
+    def whole(q_pre, approach, lift_seg, rot_seg):
         to_pre = plan_joint_move(q0, q_pre, limits, dt, s, "to_pregrasp")
         hold = _hold(approach.positions[-1], dt, g.gripper_close_dwell, "grasp")
         back = plan_joint_move(rot_seg.positions[-1], q_ret, limits, dt, s, "return")
         parts = [to_pre, approach, hold, lift_seg, rot_seg, back]
         close_at = sum(len(p.positions) - 1 for p in parts[:2])
-        events = [GripperEvent(0, "open")] if g.gripper_open_at_start else []
-        events.append(GripperEvent(close_at, "close"))
+        events = events0 + [GripperEvent(close_at, "close")]
         traj = concatenate(parts)
         if g.release_at_place and g.return_to == "place" and return_joints is None:
             events.append(GripperEvent(len(traj.positions) - 1, "open"))
@@ -675,6 +666,33 @@ def plan_grasp_motion(grasp_tcp2base: np.ndarray, q_start, tcp2flange: np.ndarra
                                accelerations=traj.accelerations, segments=traj.segments, gripper_events=events)  # fmt: skip
         check_trajectory(traj, limits, cfg.check_tolerance)
         return traj
+
+    for q_pre in pre_solutions:
+        try:
+            approach = plan_cartesian_segment(kin, q_pre, grasp, tool, limits, cart, dt, s, "approach")
+            lift_seg = plan_cartesian_segment(kin, approach.positions[-1], lift, tool, limits, cart, dt, s, "lift")
+            planned, last = False, None
+            for cand, goal in _rank_rotations(kin, lift_seg.positions[-1], rotations, tool, limits):
+                try:
+                    rot_seg = plan_cartesian_segment(kin, lift_seg.positions[-1], goal, tool, limits, cart, dt, s, "rotate")
+                except CartesianPathInfeasible as e:
+                    last = CartesianPathInfeasible(f"rotation {cand}: {e.message}", **e.detail)
+                    continue
+                planned = True
+                traj = whole(q_pre, approach, lift_seg, rot_seg)
+                hit = None if accept is None else accept(traj)
+                if hit is None:
+                    return traj
+                rejected.append({"branch": list(kin.branch(q_pre)), "rotation": cand, **hit})
+            if not planned:
+                raise last or CartesianPathInfeasible("no horizontal rotation axis through the TCP")
+        except CartesianPathInfeasible as e:
+            reasons.append(f"branch {kin.branch(q_pre)}: {e.message}")
+            continue
+    if rejected:
+        raise CartesianPathInfeasible(
+            f"every planned trajectory was rejected ({len(rejected)} branch x rotation candidates)",
+            reasons=reasons, rejected=rejected)
     raise CartesianPathInfeasible(
         "no arm configuration follows approach, lift and rotation: " + "; ".join(reasons), reasons=reasons
     )

@@ -3,21 +3,21 @@
 Kinematic, before any motion: at every ``path_check.stride``-th sample the model is posed (arm
 joints, fingers, the part) and MuJoCo's collision detection lists the contacts:
 
-- before the close the part is where it was localised; a robot geom (arm link, palm, flange,
-  finger) on the table, or an arm link / the palm / the flange on the part, is a collision
-  (the fingers may touch the part: that is the grasp);
+- before the close the part is where it was localised and the fingers are open as the physics
+  gripper opens them (the planned opening + ``gripper.open_margin``); a robot geom (arm link,
+  palm, flange, finger) on the table, or an arm link / the palm / the flange on the part, is a
+  collision (the fingers may touch the part: that is the grasp);
 - from the close on the part rides with the gripper at the planned ``gripper2object``; any robot
   geom on the table, or the held part more than ``path_check.part_table_tolerance`` into the
   table, is a collision (the part starts on the table, so touching it is not).
 
-:func:`checked_grasp_motion` plans ``plan_grasp_motion`` once per post-rotation candidate and
-returns the first collision-free trajectory, else refuses the job by name
-(:class:`ArmPathCollision`) before anything moves.
+:func:`checked_grasp_motion` runs ``plan_grasp_motion`` with this check as its ``accept``: every
+arm branch (pre-grasp IK solution, nearest first) x post-rotation sense is planned until one is
+collision-free; none = the job is refused by name (:class:`ArmPathCollision`) before anything
+moves.
 """
 
 from __future__ import annotations
-
-import dataclasses
 
 import numpy as np
 
@@ -34,7 +34,7 @@ class ArmPathCollision(PhysicsError):
 
 
 def first_collision(sim, traj, object2base: np.ndarray, gripper2object: np.ndarray, opening: float,
-                    stride: int, part_table_tolerance: float) -> dict | None:
+                    stride: int, part_table_tolerance: float, internal: bool = False) -> dict | None:
     """The first colliding sample of ``traj`` on ``sim``'s model (kinematic poses only), or None.
 
     Parameters
@@ -48,6 +48,8 @@ def first_collision(sim, traj, object2base: np.ndarray, gripper2object: np.ndarr
         The planned grasp.
     opening : float
         Planned opening [m].
+    internal : bool
+        Internal grasp (the fingers open against a bore).
     stride : int
         Check every ``stride``-th sample (and the last).
 
@@ -61,7 +63,8 @@ def first_collision(sim, traj, object2base: np.ndarray, gripper2object: np.ndarr
     close = min((e.index for e in traj.gripper_events if e.action == "close"), default=len(traj.positions))
     g = sim.gripper
     lo, hi = g.d_min / 2, g.d_max / 2
-    half = float(np.clip(opening / 2, lo, hi))
+    # open as the physics gripper opens before the close; at the planned opening once closed
+    open_half, closed_half = sim.open_half(opening, internal), float(np.clip(opening / 2, lo, hi))
     robot = sim._robot
     arm_or_palm = sim._arm_or_palm
     table, part = sim._table, sim._part
@@ -76,8 +79,8 @@ def first_collision(sim, traj, object2base: np.ndarray, gripper2object: np.ndarr
     for k in idx:
         d.qpos[:] = m.qpos0
         d.qpos[c.arm_qpos] = traj.positions[k]
-        d.qpos[c.finger_qpos] = half
         held = k >= close
+        d.qpos[c.finger_qpos] = closed_half if held else open_half
         if held:
             # the part's pose follows the TCP: forward kinematics first, then place the part
             mj.mj_kinematics(m, d)
@@ -111,8 +114,9 @@ def first_collision(sim, traj, object2base: np.ndarray, gripper2object: np.ndarr
 
 
 def checked_grasp_motion(planner, sim, loc, grasp, stride: int, part_table_tolerance: float):
-    """The service's trajectory stage, once per post-rotation candidate, keeping the first
-    trajectory :func:`first_collision` clears.
+    """The service's trajectory stage (``plan_grasp_motion`` + ``check_trajectory`` at the cell's
+    speed) with :func:`first_collision` as the motion planner's ``accept``: the first arm branch x
+    rotation sense whose whole trajectory is clear wins.
 
     Parameters
     ----------
@@ -121,33 +125,43 @@ def checked_grasp_motion(planner, sim, loc, grasp, stride: int, part_table_toler
     loc : Localisation
     grasp : Grasp
 
+    Returns
+    -------
+    (JointTrajectory, list of dict)
+        The trajectory and the rejected candidates before it (``branch``, ``rotation``, the hit).
+
     Raises
     ------
     ArmPathCollision
-        Every candidate collides (the job is refused before any motion).
+        Every plannable candidate collides (the job is refused before any motion).
+    CartesianPathInfeasible, UnreachablePose
+        The motion stage's own refusals (nothing plannable at all).
     """
+    from cell.motion.errors import CartesianPathInfeasible
+    from cell.motion.trajectory import check_trajectory, plan_grasp_motion
+
     cell = planner.cell
-    base_cfg = cell.motion_cfg
-    hits = []
+    internal = bool(grasp.core[1].internal) if grasp.core and grasp.core[1] is not None else False
+    rejected: list = []
+
+    def accept(traj):
+        hit = first_collision(sim, traj, loc.object2base, grasp.gripper2object, grasp.width, stride,
+                              part_table_tolerance, internal)
+        if hit is not None:
+            rejected.append(hit)
+        return hit
+
+    speed = float(np.clip(cell.motion_cfg.speed_override, 1e-3, 1.0))
     try:
-        for cand in base_cfg.grasp.post_rotation_candidates:
-            cell.motion_cfg = dataclasses.replace(
-                base_cfg, grasp=dataclasses.replace(base_cfg.grasp, post_rotation_candidates=(cand,)))
-            try:
-                traj = cell.trajectory(loc, grasp, planner.context())
-            except Exception as e:  # this rotation sense cannot be planned: try the next one
-                hits.append({"rotation": cand, "error": getattr(e, "code", type(e).__name__)})
-                continue
-            hit = first_collision(sim, traj, loc.object2base, grasp.gripper2object, grasp.width, stride,
-                                  part_table_tolerance)
-            if hit is None:
-                return traj, hits
-            hits.append({"rotation": cand, **hit})
-    finally:
-        cell.motion_cfg = base_cfg
-    if all("error" in h for h in hits):
-        # nothing plannable at all: the motion stage's own refusal
-        return cell.trajectory(loc, grasp, planner.context()), hits
-    raise ArmPathCollision("every post-rotation candidate collides: "
-                           + "; ".join(f"{h['rotation']}: {h.get('pair', h.get('error'))} in {h.get('segment', '-')}"
-                                       for h in hits), candidates=hits)
+        traj = plan_grasp_motion(loc.object2base @ grasp.gripper2object, cell.robot.joints(),
+                                 cell.gripper.gripper2flange, kin=cell.kin, config=cell.motion_cfg,
+                                 limits=cell.limits, dt=cell.dt, speed_override=speed, accept=accept)
+    except CartesianPathInfeasible as e:
+        cands = e.detail.get("rejected") or []
+        if not cands:
+            raise
+        raise ArmPathCollision("every planned trajectory collides: "
+                               + "; ".join(f"branch {h['branch']} rotation {h['rotation']}: {h['pair']} in {h['segment']}"
+                                           for h in cands), candidates=cands) from e
+    check_trajectory(traj, cell.limits, cell.motion_cfg.check_tolerance)
+    return traj, rejected

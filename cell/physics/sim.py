@@ -267,6 +267,16 @@ class PickSimulator:
                                                                  b if a in self._table else a)
         return out
 
+    def open_half(self, opening: float, internal: bool = False) -> float:
+        """Finger joint value [m] of the ``open`` command for a planned ``opening`` [m]: the pad
+        faces ``gripper.open_margin`` wider than planned (external), or that much narrower against
+        a bore (internal: the pad is the finger's outer face), clipped to the stroke."""
+        gc, thick = self.cfg.gripper, self.gripper.config.finger.thickness
+        lo, hi = self.gripper.d_min / 2, self.gripper.d_max / 2
+        if internal:
+            return float(np.clip(opening / 2 - thick - gc.open_margin / 2, lo, hi))
+        return float(np.clip(opening / 2 + gc.open_margin / 2, lo, hi))
+
     # --- a pick -----------------------------------------------------------------------------
     def run_pick(self, traj, opening: float, internal: bool = False) -> HeldResult:
         """Execute ``traj`` (a planned grasp motion, :func:`cell.motion.trajectory.plan_grasp_motion`)
@@ -294,15 +304,9 @@ class PickSimulator:
         close_k = min((i for i, a in events.items() if a == "close"), default=None)
         if close_k is None:
             raise PhysicsError("trajectory has no close event")
-        thick = self.gripper.config.finger.thickness
         lo, hi = self.gripper.d_min / 2, self.gripper.d_max / 2
-        if internal:
-            # the pad is the finger's outer face: joint value = opening / 2 - thickness
-            open_half = float(np.clip(opening / 2 - thick - gc.open_margin / 2, lo, hi))
-            close_target = hi + gc.close_overtravel
-        else:
-            open_half = float(np.clip(opening / 2 + gc.open_margin / 2, lo, hi))
-            close_target = lo - gc.close_overtravel
+        open_half = self.open_half(opening, internal)
+        close_target = hi + gc.close_overtravel if internal else lo - gc.close_overtravel
         pos, vel = np.asarray(traj.positions), np.asarray(traj.velocities)
         nsub = max(1, int(round(traj.dt / m.opt.timestep)))
         h = m.opt.timestep
