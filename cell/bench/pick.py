@@ -206,11 +206,13 @@ def run(args) -> int:
                     fb = bool(grasp.extra.get("region_fallback", False)) if grasp is not None else False
                     if m == "m3" and reason is None and fb:
                         reason = "off_region"
+                    cpu = held.cpu_time_s if held is not None else 0.0
                     samples.append({**base, "method": m, "success": reason is None, "reason": reason,
                                     "region_fallback": fb, "held": None if held is None else held.to_dict(),
                                     "grasp": None if grasp is None else
                                     {"gripper2object": np.asarray(grasp.gripper2object).tolist(), "width": grasp.width},
-                                    "plan_s": round(plan_s, 3), "physics_s": round(phys_s, 3)})
+                                    "plan_s": round(plan_s, 3), "physics_s": round(phys_s, 3),
+                                    "physics_cpu_s": round(cpu, 3)})
                 done = [s for s in samples if s["object"] == name and s["demo"] == demo.name and s["placement"] == k]
                 print(f"{name:24s} {demo.name:34s} #{k:<2d} " + "  ".join(
                     f"{s['method']}:{'ok' if s['success'] else s['reason']}" for s in done), flush=True)
@@ -234,10 +236,12 @@ def run(args) -> int:
     if errors:
         print(f"demos refused: {len(errors)}: " + ", ".join(f"{e['object']}/{e['demo']} ({e['reason']})" for e in errors))
     phys = [s["physics_s"] for s in samples if s["physics_s"] > 0]
+    phys_cpu = [s["physics_cpu_s"] for s in samples if s["physics_s"] > 0]
     plan = [s["plan_s"] for s in samples]
     simt = [s["held"]["sim_time_s"] for s in samples if s["held"]]
     if phys:
-        print(f"physics wall time per executed sample: median {np.median(phys):.2f} s, max {np.max(phys):.2f} s "
+        print(f"physics per executed sample: wall median {np.median(phys):.2f} s, max {np.max(phys):.2f} s; "
+              f"CPU (this process) median {np.median(phys_cpu):.2f} s, max {np.max(phys_cpu):.2f} s "
               f"(simulated {np.median(simt):.1f} s: {np.median(simt) / np.median(phys):.1f}x real time); "
               f"planning median {np.median(plan):.2f} s; total {time.perf_counter() - t_all:.0f} s")
     summary = {m: {"samples": sum(s["method"] == m for s in samples),

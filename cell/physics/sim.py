@@ -82,7 +82,8 @@ class HeldResult:
     joint_limit_exceeded : bool
     tracking_error_rad : float
         Largest joint tracking error seen [rad].
-    sim_time_s, wall_time_s : float
+    sim_time_s, wall_time_s, cpu_time_s : float
+        Simulated time, wall time and this process's CPU time of the run [s].
     events : list of (time [s], text)
     """
 
@@ -101,6 +102,7 @@ class HeldResult:
     tracking_error_rad: float
     sim_time_s: float
     wall_time_s: float
+    cpu_time_s: float
     events: list = field(default_factory=list)
 
     def to_dict(self) -> dict:
@@ -115,7 +117,7 @@ class HeldResult:
                 "penetration_mm": num(self.penetration_m * 1000.0),
                 "joint_limit_exceeded": self.joint_limit_exceeded,
                 "tracking_error_deg": num(np.degrees(self.tracking_error_rad)),
-                "sim_time_s": self.sim_time_s, "wall_time_s": self.wall_time_s,
+                "sim_time_s": self.sim_time_s, "wall_time_s": self.wall_time_s, "cpu_time_s": self.cpu_time_s,
                 "events": [[round(t, 3), e] for t, e in self.events]}
 
 
@@ -291,7 +293,7 @@ class PickSimulator:
         internal : bool
             Internal grasp: the fingers open against the part's bore instead of closing on it.
         """
-        t_wall = time.perf_counter()
+        t_wall, t_cpu = time.perf_counter(), time.process_time()
         m, d, c, ev, gc = self.model, self.data, self.cell, self.cfg.evaluate, self.cfg.gripper
         seg = {name: (a, b) for name, a, b in traj.segments}
         missing = [s for s in POST_SEGMENTS_RUN if s not in seg]
@@ -422,4 +424,5 @@ class PickSimulator:
                           slip_m=slip_m, slip_deg=slip_deg, knock_m=knock_m, knock_deg=knock_deg,
                           contacts=contacts, penetration_m=depth, penetration=bool(depth > ev.penetration_m),
                           joint_limit_exceeded=bool(jl), tracking_error_rad=track, sim_time_s=float(d.time),
-                          wall_time_s=time.perf_counter() - t_wall, events=log)
+                          wall_time_s=time.perf_counter() - t_wall, cpu_time_s=time.process_time() - t_cpu,
+                          events=log)
