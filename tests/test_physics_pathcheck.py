@@ -82,3 +82,48 @@ def test_rotation_about_the_bar_axis_is_chosen_and_holds(bar):
     picker.sim.place(at, traj.positions[0], picker.gripper.d_max / 2)
     r = picker.sim.run_pick(traj, BAR[1])
     assert r.success, r.to_dict()
+
+
+def test_open_fingers_on_the_table_are_found_before_the_close():
+    """A grasp tilted 50 deg about the gripper x, its TCP 27 mm above the table: at the planned
+    opening the lower finger's outer face clears the table by ~1.4 mm, opened as the gripper
+    opens it (+ open_margin / 2 per side) it is ~0.9 mm into it. The check poses the open fingers;
+    with the margin taken away it finds nothing before the close. In physics the open finger
+    presses on the table (arm_collision)."""
+    import trimesh
+
+    from cell.model.object import ObjectModel
+    from cell.motion.kinematics import Kinematics
+    from cell.motion.trajectory import plan_grasp_motion
+    from cell.physics.model import build_cell_model
+    from cell.physics.pathcheck import first_collision
+    from cell.physics.pick import PhysicsPicker
+    from cell.physics.sim import PickSimulator
+    from cell.transforms import rotation_from_rotvec
+
+    cfg = load_all(CELL_YAML)
+    size = (0.060, 0.030, 0.030)
+    mesh = trimesh.creation.box(size)
+    mesh.apply_translation([0.0, 0.0, size[2] / 2])
+    model = ObjectModel.from_trimesh(mesh, "block", cfg.planner.object_sampling)
+    picker = PhysicsPicker("block", mesh, model, TABLE_Z, cfg)
+    at = make_transform(np.eye(3), [0.45, 0.0, TABLE_Z])
+    down = np.column_stack([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])
+    r = rotation_from_rotvec([np.radians(50.0), 0.0, 0.0]) @ down
+    g2b = make_transform(r, [0.45, 0.0, TABLE_Z + 0.027])
+    g2o = np.linalg.inv(at) @ g2b
+    traj = plan_grasp_motion(g2b, np.asarray(cfg.motion.home_joints, float), picker.gripper.gripper2flange,
+                             kin=Kinematics(cfg.robot), config=cfg.motion)
+    close = next(e.index for e in traj.gripper_events if e.action == "close")
+    pc = picker.cfg.path_check
+    hit = first_collision(picker.sim, traj, at, g2o, size[1], 1, pc.part_table_tolerance)
+    assert hit is not None and hit["index"] <= close and "table" in hit["pair"], hit
+    assert any(n.startswith("robot/finger") for n in hit["pair"] if n)
+    ph = picker.cfg
+    shut = dataclasses.replace(ph, gripper=dataclasses.replace(ph.gripper, open_margin=0.0))
+    sim0 = PickSimulator(build_cell_model(shut, picker.gripper, TABLE_Z, picker.spec), shut, picker.gripper)
+    hit0 = first_collision(sim0, traj, at, g2o, size[1], 1, pc.part_table_tolerance)
+    assert hit0 is None or hit0["index"] > close, hit0
+    picker.sim.place(at, traj.positions[0], picker.gripper.d_max / 2)
+    res = picker.sim.run_pick(traj, size[1])
+    assert res.reason == "arm_collision" and res.contacts["robot_table_before_close"], res.to_dict()
