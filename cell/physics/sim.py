@@ -82,7 +82,8 @@ class HeldResult:
     joint_limit_exceeded : bool
     tracking_error_rad : float
         Largest joint tracking error seen [rad].
-    sim_time_s, wall_time_s : float
+    sim_time_s, wall_time_s, cpu_time_s : float
+        Simulated time, wall time and this process's CPU time of the run [s].
     events : list of (time [s], text)
     """
 
@@ -101,6 +102,7 @@ class HeldResult:
     tracking_error_rad: float
     sim_time_s: float
     wall_time_s: float
+    cpu_time_s: float
     events: list = field(default_factory=list)
 
     def to_dict(self) -> dict:
@@ -115,7 +117,7 @@ class HeldResult:
                 "penetration_mm": num(self.penetration_m * 1000.0),
                 "joint_limit_exceeded": self.joint_limit_exceeded,
                 "tracking_error_deg": num(np.degrees(self.tracking_error_rad)),
-                "sim_time_s": self.sim_time_s, "wall_time_s": self.wall_time_s,
+                "sim_time_s": self.sim_time_s, "wall_time_s": self.wall_time_s, "cpu_time_s": self.cpu_time_s,
                 "events": [[round(t, 3), e] for t, e in self.events]}
 
 
@@ -267,6 +269,16 @@ class PickSimulator:
                                                                  b if a in self._table else a)
         return out
 
+    def open_half(self, opening: float, internal: bool = False) -> float:
+        """Finger joint value [m] of the ``open`` command for a planned ``opening`` [m]: the pad
+        faces ``gripper.open_margin`` wider than planned (external), or that much narrower against
+        a bore (internal: the pad is the finger's outer face), clipped to the stroke."""
+        gc, thick = self.cfg.gripper, self.gripper.config.finger.thickness
+        lo, hi = self.gripper.d_min / 2, self.gripper.d_max / 2
+        if internal:
+            return float(np.clip(opening / 2 - thick - gc.open_margin / 2, lo, hi))
+        return float(np.clip(opening / 2 + gc.open_margin / 2, lo, hi))
+
     # --- a pick -----------------------------------------------------------------------------
     def run_pick(self, traj, opening: float, internal: bool = False) -> HeldResult:
         """Execute ``traj`` (a planned grasp motion, :func:`cell.motion.trajectory.plan_grasp_motion`)
@@ -281,7 +293,7 @@ class PickSimulator:
         internal : bool
             Internal grasp: the fingers open against the part's bore instead of closing on it.
         """
-        t_wall = time.perf_counter()
+        t_wall, t_cpu = time.perf_counter(), time.process_time()
         m, d, c, ev, gc = self.model, self.data, self.cell, self.cfg.evaluate, self.cfg.gripper
         seg = {name: (a, b) for name, a, b in traj.segments}
         missing = [s for s in POST_SEGMENTS_RUN if s not in seg]
@@ -294,15 +306,9 @@ class PickSimulator:
         close_k = min((i for i, a in events.items() if a == "close"), default=None)
         if close_k is None:
             raise PhysicsError("trajectory has no close event")
-        thick = self.gripper.config.finger.thickness
         lo, hi = self.gripper.d_min / 2, self.gripper.d_max / 2
-        if internal:
-            # the pad is the finger's outer face: joint value = opening / 2 - thickness
-            open_half = float(np.clip(opening / 2 - thick - gc.open_margin / 2, lo, hi))
-            close_target = hi + gc.close_overtravel
-        else:
-            open_half = float(np.clip(opening / 2 + gc.open_margin / 2, lo, hi))
-            close_target = lo - gc.close_overtravel
+        open_half = self.open_half(opening, internal)
+        close_target = hi + gc.close_overtravel if internal else lo - gc.close_overtravel
         pos, vel = np.asarray(traj.positions), np.asarray(traj.velocities)
         nsub = max(1, int(round(traj.dt / m.opt.timestep)))
         h = m.opt.timestep
@@ -418,4 +424,5 @@ class PickSimulator:
                           slip_m=slip_m, slip_deg=slip_deg, knock_m=knock_m, knock_deg=knock_deg,
                           contacts=contacts, penetration_m=depth, penetration=bool(depth > ev.penetration_m),
                           joint_limit_exceeded=bool(jl), tracking_error_rad=track, sim_time_s=float(d.time),
-                          wall_time_s=time.perf_counter() - t_wall, events=log)
+                          wall_time_s=time.perf_counter() - t_wall, cpu_time_s=time.process_time() - t_cpu,
+                          events=log)
