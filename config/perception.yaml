@@ -104,9 +104,14 @@ clutter:                     # localisation among other objects (cell/perception
     cluster_centre_diameters: 0.08
     cluster_angle_rad: 0.35
     max_hypotheses: 30
+    align_points: 100          # every vote aligned by projective point-to-plane ICP, radii in steps ([] = off;
+    align_distances_steps: []  # [3, 2, 1] measured: more right on the tuning scenes, but wrong on the real frame)
+    align_damping: 0.05
     seed: 0
   verify:
     prescore_points: 200
+    prescore_mode: ratio       # 'share' measured with the alignment (see docs/perception.md)
+    prescore_violation_weight: 2.0
     max_rays: 800
     tau_m: 0.006
     tau_per_z2: 0.010          # tau(0.8 m) = 12.4 mm: the z^2 stereo noise plus a few mm bias
@@ -130,9 +135,9 @@ clutter:                     # localisation among other objects (cell/perception
     ambiguous_margin: 0.03
     distinct_diameters: 0.10
     instance_centre_diameters: 0.30
-    min_confidence: 0.60       # tuning scenes: 85 % of the refined candidates above it are right (0.8: 94 %)
-    # fitted by `cell bench perception --clutter --calibrate` on seeds 1000-1011 (251 refined candidates, 69 right);
-    # the occluded and unknown shares are held at 0 (with visible + occluded + unknown + violated = 1 they made
-    # a pose over a depth hole look good)
+    min_confidence: 0.60       # tuning scenes, best candidate per part: 22 of 54 right, 0 wrong (0.6: 23 / 6 wrong)
+    # fitted by `cell bench perception --clutter --calibrate` on seeds 1000-1011 (251 refined candidates, 94 right);
+    # the unknown share is held at 0 (a pose over a depth hole looked good with it: 3 wrong at 0.7 on the tuning
+    # scenes, poses 1-2 d off at confidence 1.0); the occluded share is kept (a pose hiding behind a neighbour)
     confidence_weights: [-19.290, 2.786, 3.884, 0.0, -9.437, 0.0, 14.635]
     add_points: 500

@@ -124,3 +124,49 @@ def test_cli_all_instances_of_a_bin(cfgs, tmp_path, shared_data):
         assert min(e) < 0.1 * tpl.diameter
         hits.add(int(np.argmin(e)))
     assert len(data["instances"]) == len(hits) >= 2
+
+
+def test_batch_alignment_of_hypotheses_converges_on_a_rendered_box():
+    """align_hypotheses (projective point-to-plane ICP of many votes at once): perturbed poses of
+    a box seen on three faces come back to the truth; a pose with no depth under it stays put."""
+    import open3d as o3d
+    from scipy.spatial.transform import Rotation
+
+    from drivers.camera.base import Intrinsics
+    from cell.perception.scene_match import _angle, align_hypotheses
+
+    box = o3d.geometry.TriangleMesh.create_box(0.10, 0.06, 0.04)
+    box.translate(-box.get_center())
+    gt = np.eye(4)
+    gt[:3, :3] = Rotation.from_rotvec([0.5, 0.6, 0.2]).as_matrix()
+    gt[:3, 3] = [0.01, -0.01, 0.6]
+    intr = Intrinsics(width=640, height=480, fx=615.0, fy=615.0, cx=320.0, cy=240.0, depth_scale=1000.0)
+    rc = o3d.t.geometry.RaycastingScene()
+    m = o3d.t.geometry.TriangleMesh.from_legacy(box)
+    m.transform(gt)
+    rc.add_triangles(m)
+    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
+        o3d.core.Tensor([[615.0, 0, 320.0], [0, 615.0, 240.0], [0, 0, 1]]), o3d.core.Tensor(np.eye(4)), 640, 480)
+    hit = rc.cast_rays(rays)["t_hit"].numpy()
+    dirs = rays.numpy()[..., 3:]
+    depth = np.where(np.isfinite(hit), hit * dirs[..., 2], 0.0)
+    pcd = box.sample_points_uniformly(2000)
+    pcd.estimate_normals()
+    pts = np.asarray(pcd.points)
+    nrm = np.asarray(pcd.normals)
+    nrm *= np.sign(np.einsum("ij,ij->i", nrm, pts))[:, None]  # outward for a centred box
+    rng = np.random.default_rng(0)
+    starts = []
+    for _ in range(8):
+        p = gt.copy()
+        p[:3, :3] = Rotation.from_rotvec(rng.normal(size=3) * 0.06).as_matrix() @ p[:3, :3]
+        p[:3, 3] += rng.normal(size=3) * 0.004
+        starts.append(p)
+    far = gt.copy()
+    far[:3, 3] += [0.5, 0.0, 0.0]  # off the box: no depth under it
+    starts = np.array(starts + [far])
+    out = align_hypotheses(starts, pts[:150], nrm[:150], np.zeros(3), depth, intr, [0.02] * 3 + [0.01] * 5, 0.05)
+    for a, b in zip(starts[:-1], out[:-1]):
+        assert np.linalg.norm(b[:3, 3] - gt[:3, 3]) < 0.25 * np.linalg.norm(a[:3, 3] - gt[:3, 3]) + 5e-4
+        assert _angle(b[:3, :3], gt[:3, :3]) < 0.25 * _angle(a[:3, :3], gt[:3, :3]) + 0.005
+    assert np.allclose(out[-1], far)

@@ -74,6 +74,9 @@ class CandidateConfig:
     cluster_centre_diameters: float
     cluster_angle_rad: float
     max_hypotheses: int          # best-voted pose clusters that go to verification
+    align_points: int            # model points of the batch ICP of every vote ...
+    align_distances_steps: tuple[float, ...]  # ... its correspondence radii, in sampling steps
+    align_damping: float         # ... and its Levenberg-Marquardt damping (share of the diagonal)
     seed: int
 
 
@@ -82,6 +85,8 @@ class VerifyConfig:
     """Render-and-compare."""
 
     prescore_points: int         # model points of the quick check of every hypothesis
+    prescore_mode: str           # 'ratio' or 'share' (see _prescore)
+    prescore_violation_weight: float  # 'share': (fit - this x violate) / facing points
     max_rays: int                # stride of the render grid chosen to cast at most this many rays
     tau_m: float                 # fit tolerance tau(z) = tau_m + tau_per_z2 * z**2 [m]
     tau_per_z2: float            # [1/m]
@@ -440,8 +445,12 @@ def localise_in_clutter(frame, model, cfg: ClutterLocalisationConfig | None = No
     if not votes:
         raise PartNotFound(f"'{tpl.name}': no point-pair votes in the scene", candidates=0)
     poses = np.stack([v[1] for v in votes])
-    # quick check of every hypothesis at once (sparse model points against the depth image),
-    # then pose clustering of the best: the votes rank a big flat neighbour's face too high
+    # optionally every vote aligned by a few projective ICP steps at once (the vote is off by its
+    # quantisation); then a quick check of every hypothesis (sparse model points against the
+    # depth image) and pose clustering of the best: the votes rank a big flat neighbour's face too high
+    if cc.align_distances_steps:
+        poses = align_hypotheses(poses, tpl.pre_points[:cc.align_points], tpl.pre_normals[:cc.align_points], tpl.centre,
+                                 depth, intr, [k * tpl.step for k in cc.align_distances_steps], cc.align_damping)
     pre = _prescore(tpl, poses, depth, intr, vc, dc)
     hyps = []
     for i in np.argsort(-pre):
@@ -454,6 +463,8 @@ def localise_in_clutter(frame, model, cfg: ClutterLocalisationConfig | None = No
         if len(hyps) >= cc.max_hypotheses:
             break
     hyps = [h for _, h in hyps]
+    if debug is not None:
+        debug["votes"], debug["prescore"], debug["hyps"] = poses, pre, hyps
     stage["candidates"] = time.perf_counter() - t
 
     # --- verification by rendering ------------------------------------------------------------
@@ -483,6 +494,8 @@ def localise_in_clutter(frame, model, cfg: ClutterLocalisationConfig | None = No
         if det is not None:
             coarse.append(det)
     coarse.sort(key=lambda d: -d.confidence)
+    if debug is not None:
+        debug["scored"], debug["coarse"] = scored, coarse
     starts = [d.object2camera for d in coarse[:rf.refine_top * (3 if all_instances else 1)]] + list(extra_starts)
     dets = []
     for o2c in starts:
@@ -538,8 +551,11 @@ def _score(tpl, o2c, depth, intr, vc: VerifyConfig, plane, exclude_mask) -> dict
 
 def _prescore(tpl, poses: np.ndarray, depth: np.ndarray, intr, vc: VerifyConfig, dc: DecisionConfig) -> np.ndarray:
     """Visible-surface score (H,) of every hypothesis ``poses`` (H, 4, 4) from the template's
-    sparse camera-facing points (no render): fit / (fit + violate), scaled down when fewer than
-    ``min_visible_fraction`` of the facing points fit."""
+    sparse camera-facing points (no render). ``prescore_mode`` ``ratio``: fit / (fit + violate),
+    scaled down when fewer than ``min_visible_fraction`` of the facing points fit; ``share``:
+    (fit - w violate) / facing points. A ratio ranks a pose that hides behind a neighbour (its
+    points occluded, counting neither way) as high as the truth: on the tuning scenes the share
+    put the truth in the best 10 of the aligned votes for 50 % of the parts against 35 %."""
     r, t = poses[:, :3, :3], poses[:, :3, 3]
     x = np.einsum("hij,kj->hki", r, tpl.pre_points) + t[:, None, :]
     n = np.einsum("hij,kj->hki", r, tpl.pre_normals)
@@ -555,6 +571,8 @@ def _prescore(tpl, poses: np.ndarray, depth: np.ndarray, intr, vc: VerifyConfig,
     fit = (known & (np.abs(d - z) <= tau)).sum(axis=1)
     violate = (known & (d - z > tau)).sum(axis=1)
     nf = np.maximum(facing.sum(axis=1), 1)
+    if vc.prescore_mode == "share":
+        return (fit - vc.prescore_violation_weight * violate) / nf
     ratio = fit / np.maximum(fit + violate, 1)
     return ratio * np.minimum(1.0, fit / nf / dc.min_visible_fraction)
 
@@ -658,3 +676,78 @@ def _support_plane(pts: np.ndarray, f: SceneFeatureConfig):
     if d < 0:
         n, d = -n, -d
     return n, d
+
+
+def _rodrigues(w: np.ndarray) -> np.ndarray:
+    """Rotation matrices (H, 3, 3) of the rotation vectors ``w`` (H, 3) [rad]."""
+    th = np.linalg.norm(w, axis=1)
+    k = w / np.maximum(th, 1e-12)[:, None]
+    kx = np.zeros((len(w), 3, 3))
+    kx[:, 0, 1], kx[:, 0, 2], kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    kx[:, 1, 0], kx[:, 2, 0], kx[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
+    s, c = np.sin(th)[:, None, None], np.cos(th)[:, None, None]
+    return np.eye(3) + s * kx + (1 - c) * kx @ kx
+
+
+def align_hypotheses(poses: np.ndarray, model_pts: np.ndarray, model_nrm: np.ndarray, centre: np.ndarray,
+                     depth: np.ndarray, intr, distances, damping: float) -> np.ndarray:
+    """A few projective point-to-plane ICP steps for every hypothesis at once.
+
+    Each camera-facing model point is paired with the observed point on its own pixel (the
+    depth image is the correspondence search), kept when the two are within the step's radius
+    along the ray: a model point behind an occluder (observed much nearer) or over a hole takes
+    no part, so an occluder does not pull the part towards the camera.
+
+    Parameters
+    ----------
+    poses : ndarray, shape (H, 4, 4)
+        object2camera hypotheses (the votes, off by the vote quantisation).
+    model_pts, model_nrm : ndarray, shape (K, 3)
+        Sparse model points and unit normals (object frame).
+    centre : ndarray, shape (3,)
+        The model's centre (object frame) [m]: rotations are linearised about it, which keeps
+        rotation and translation apart in the normal equations.
+    depth : ndarray, shape (H_img, W_img)
+        Observed depth [m], 0 = none; ``intr`` its intrinsics.
+    distances : sequence of float
+        Correspondence radius [m] of each step (one linearised solve per step).
+    damping : float
+        Levenberg-Marquardt damping, a share of the diagonal of the normal equations: a face
+        seen alone leaves directions unconstrained, where an undamped solve jumps away.
+
+    Returns
+    -------
+    ndarray, shape (H, 4, 4)
+        The aligned poses; a hypothesis with fewer than 6 correspondences is left where it is.
+    """
+    poses = poses.copy()
+    h = len(poses)
+    for dist in distances:
+        r, t = poses[:, :3, :3], poses[:, :3, 3]
+        x = np.einsum("hij,kj->hki", r, model_pts) + t[:, None, :]
+        n = np.einsum("hij,kj->hki", r, model_nrm)
+        z = x[..., 2]
+        zs = np.where(z > 1e-3, z, 1.0)
+        u = np.round(intr.fx * x[..., 0] / zs + intr.cx).astype(np.int64)
+        v = np.round(intr.fy * x[..., 1] / zs + intr.cy).astype(np.int64)
+        ok = (np.einsum("hki,hki->hk", n, -x) > 0) & (z > 1e-3) & (u >= 0) & (u < intr.width) \
+            & (v >= 0) & (v < intr.height)
+        d = np.where(ok, depth[np.clip(v, 0, intr.height - 1), np.clip(u, 0, intr.width - 1)], 0.0)
+        ok &= (d > 0) & (np.abs(d - z) <= dist)
+        q = np.stack([(u - intr.cx) * d / intr.fx, (v - intr.cy) * d / intr.fy, d], axis=-1)
+        w = ok.astype(float)
+        c = np.einsum("hij,j->hi", r, centre) + t
+        res = np.einsum("hki,hki->hk", x - q, n) * w
+        jac = np.concatenate([np.cross(x - c[:, None, :], n), n], axis=2) * w[..., None]
+        a = np.einsum("hki,hkj->hij", jac, jac)
+        diag = np.einsum("hii->hi", a)
+        a += (damping * diag + 1e-12)[:, :, None] * np.eye(6)
+        b = -np.einsum("hki,hk->hi", jac, res)
+        enough = ok.sum(axis=1) >= 6
+        step = np.zeros((h, 6))
+        step[enough] = np.linalg.solve(a[enough], b[enough][..., None])[..., 0]
+        dr = _rodrigues(step[:, :3])
+        # x' = dr (x - c) + c + dt
+        poses[:, :3, :3] = dr @ r
+        poses[:, :3, 3] = np.einsum("hij,hj->hi", dr, t - c) + c + step[:, 3:]
+    return poses
