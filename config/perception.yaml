@@ -135,9 +135,9 @@ clutter:                     # localisation among other objects (cell/perception
     ambiguous_margin: 0.03
     distinct_diameters: 0.10
     instance_centre_diameters: 0.30
-    min_confidence: 0.60       # tuning scenes, best candidate per part: 22 of 54 right, 0 wrong (0.6: 23 / 6 wrong)
-    # fitted by `cell bench perception --clutter --calibrate` on seeds 1000-1011 (251 refined candidates, 94 right);
-    # the unknown share is held at 0 (a pose over a depth hole looked good with it: 3 wrong at 0.7 on the tuning
-    # scenes, poses 1-2 d off at confidence 1.0); the occluded share is kept (a pose hiding behind a neighbour)
+    min_confidence: 0.60       # tuning scenes: 85 % of the refined candidates above it are right (0.8: 94 %)
+    # fitted by `cell bench perception --clutter --calibrate` on seeds 1000-1011 (251 refined candidates, 69 right);
+    # the occluded and unknown shares are held at 0 (with visible + occluded + unknown + violated = 1 they made
+    # a pose over a depth hole look good)
     confidence_weights: [-19.290, 2.786, 3.884, 0.0, -9.437, 0.0, 14.635]
     add_points: 500

@@ -167,9 +167,8 @@ def _calibrate(ccfg, lcfg) -> int:
     refinement started at the true pose, so that every part has positives), label = ADD(-S) <
     add_threshold x d; prints the weights for ``clutter.decision.confidence_weights``."""
     x, y = harvest(ccfg, lcfg, range(*ccfg.bench.tune_seeds))
-    x[:, 5] = 0.0  # the unknown share held out: with it a pose over a depth hole looked good (poses
-    # 1-2 d off at confidence 1.0 on the tuning scenes); the occluded share stays (a pose hiding
-    # behind a neighbour, its points occluded, has no violations and a perfect fit ratio)
+    x[:, [3, 5]] = 0.0  # occluded and unknown shares held out: with visible + occluded + unknown +
+    # violated = 1 they let a pose over a depth hole look good
     w = fit_logistic(x, y)
     p = 1 / (1 + np.exp(-x @ w))
     print("confidence_weights:", "[" + ", ".join(f"{v:.3f}" for v in w) + "]")
