@@ -104,9 +104,14 @@ clutter:                     # localisation among other objects (cell/perception
     cluster_centre_diameters: 0.08
     cluster_angle_rad: 0.35
     max_hypotheses: 30
+    align_points: 100          # every vote aligned by projective point-to-plane ICP, radii in steps ([] = off;
+    align_distances_steps: []  # [3, 2, 1] measured: more right on the tuning scenes, but wrong on the real frame)
+    align_damping: 0.05
     seed: 0
   verify:
     prescore_points: 200
+    prescore_mode: ratio       # 'share' measured with the alignment (see docs/perception.md)
+    prescore_violation_weight: 2.0
     max_rays: 800
     tau_m: 0.006
     tau_per_z2: 0.010          # tau(0.8 m) = 12.4 mm: the z^2 stereo noise plus a few mm bias
