@@ -155,6 +155,14 @@ def _tree_one(pts, lo, hi, start, end, left, right, x, y, z, k, d2b, oi, stack, 
     for j in range(k):
         d2b[j] = np.inf
         oi[j] = -1
+    _tree_descend(pts, lo, hi, start, end, left, right, x, y, z, k, d2b, oi, stack, sd)
+
+
+@njit(cache=True, nogil=True)
+def _tree_descend(pts, lo, hi, start, end, left, right, x, y, z, k, d2b, oi, stack, sd):
+    """The tree search of :func:`_tree_one` from the bound already in ``d2b``/``oi`` (k,): a
+    sample strictly nearer than ``d2b[k - 1]`` is inserted in order, so seeding the bound with a
+    known nearby sample (a warm start) prunes the descent and still gives the exact answer."""
     stack[0] = 0
     sd[0] = _box_d2(lo, hi, 0, x, y, z)
     sp = 1
@@ -211,36 +219,17 @@ def knn1_warm(pts, lo, hi, start, end, left, right, queries, prev, out_d, out_i)
     sample (with the same tie rule as :func:`knn` unless two samples are exactly equidistant)."""
     stack = np.empty(128, np.int64)
     sd = np.empty(128)
+    d2b = np.empty(1)
+    oi = np.empty(1, np.int64)
     for m in range(queries.shape[0]):
         x, y, z = queries[m, 0], queries[m, 1], queries[m, 2]
         best = prev[m, 0]
         dx, dy, dz = pts[best, 0] - x, pts[best, 1] - y, pts[best, 2] - z
-        bd = dx * dx + dy * dy + dz * dz
-        stack[0] = 0
-        sd[0] = _box_d2(lo, hi, 0, x, y, z)
-        sp = 1
-        while sp > 0:
-            sp -= 1
-            node = stack[sp]
-            if sd[sp] >= bd:
-                continue
-            if left[node] < 0:
-                for j in range(start[node], end[node]):
-                    dx, dy, dz = pts[j, 0] - x, pts[j, 1] - y, pts[j, 2] - z
-                    dd = dx * dx + dy * dy + dz * dz
-                    if dd < bd:
-                        bd = dd
-                        best = j
-            else:
-                a, b = left[node], right[node]
-                da, db = _box_d2(lo, hi, a, x, y, z), _box_d2(lo, hi, b, x, y, z)
-                if da <= db:
-                    stack[sp], sd[sp], stack[sp + 1], sd[sp + 1] = b, db, a, da
-                else:
-                    stack[sp], sd[sp], stack[sp + 1], sd[sp + 1] = a, da, b, db
-                sp += 2
-        out_d[m, 0] = math.sqrt(bd)
-        out_i[m, 0] = best
+        d2b[0] = dx * dx + dy * dy + dz * dz
+        oi[0] = best
+        _tree_descend(pts, lo, hi, start, end, left, right, x, y, z, 1, d2b, oi, stack, sd)
+        out_d[m, 0] = math.sqrt(d2b[0])
+        out_i[m, 0] = oi[0]
 
 
 def query(tree: KnnTree, points: np.ndarray, k: int = 1):
