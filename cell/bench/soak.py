@@ -238,6 +238,8 @@ class MemoryTracer:
         self.blocks = sys.getallocatedblocks()
         self.modules = set(sys.modules)
         self.maps = _smaps_rss()
+        self.rss = rss_mb()  # after the last job seen [MB]
+        self.threads = _native_thread_names()
         self.job = -1
         self.compiles: list[tuple[int, str]] = []  # (job, function) of every JIT compile
         try:
@@ -257,27 +259,23 @@ class MemoryTracer:
             pass
 
     def after_job(self, i: int, soak: "Soak") -> None:
-        """Print a job after which the RSS rose by more than 2 MB, with the live thread count."""
+        """Print what job ``i`` changed: first imports, native threads started or ended, and an
+        RSS rise of more than 2 MB (with the thread counts and the soak's tallies)."""
         import sys
 
         self.job = i + 1
-        rss = rss_mb()
-        last = getattr(self, "_rss", rss)
-        self._rss = rss
+        last, self.rss = self.rss, rss_mb()
         new = sorted(set(sys.modules) - self.modules)
         if new:
             print(f"  job {i}: first imports {new[:12]}{' ...' if len(new) > 12 else ''}", flush=True)
             self.modules |= set(new)
-        comms = _native_thread_names()
-        before = getattr(self, "_comms", comms)
-        self._comms = comms
-        if comms != before:
-            print(f"  job {i}: native threads {sorted(before)} -> {sorted(comms)}", flush=True)
-        if rss - last > 2.0:
-            names = sorted(t.name for t in threading.enumerate())
-            print(f"  job {i}: RSS {last:.0f} -> {rss:.0f} MB, {len(names)} threads, "
-                  f"{_native_threads()} native; statuses {soak.status}, commands {soak.commands}",
-                  flush=True)
+        before, self.threads = self.threads, _native_thread_names()
+        if sorted(self.threads) != sorted(before):
+            print(f"  job {i}: native threads {sorted(before)} -> {sorted(self.threads)}", flush=True)
+        if self.rss - last > 2.0:
+            print(f"  job {i}: RSS {last:.0f} -> {self.rss:.0f} MB, {threading.active_count()} "
+                  f"threads, {len(self.threads)} native; statuses {soak.status}, "
+                  f"commands {soak.commands}", flush=True)
 
     @staticmethod
     def _counts() -> dict[str, int]:
@@ -368,7 +366,7 @@ def _smaps_rss() -> dict[str, tuple[int, int]]:
 
 
 def _native_thread_names() -> list[str]:
-    """Names (``comm``) of this process's native threads."""
+    """Names (``comm``) of this process's threads, Python's and native (Rust, OpenMP) alike."""
     out = []
     for t in Path("/proc/self/task").iterdir():
         try:
@@ -376,11 +374,6 @@ def _native_thread_names() -> list[str]:
         except OSError:
             pass
     return out
-
-
-def _native_threads() -> int:
-    """Threads of this process, Python's and native (Rust, OpenMP, TBB) alike."""
-    return len(list(Path("/proc/self/task").iterdir()))
 
 
 def _db_check(db: Path, accepted: list[str]) -> dict:
@@ -462,14 +455,14 @@ def run(args) -> int:
                               f"RSS {rss_mb():.0f} MB, state {st.get('state')}, {soak.status}"
                               + (f", detail {st.get('detail')}, refused {soak.refused}"
                                  if st.get("state") == "fault" else "")
-                              + (f", {tracer.progress()}" if rss0 is not None and tracer else ""),
+                              + (f", {tracer.progress()}" if tracer else ""),
                               flush=True)
                 soak.to_idle()
                 import gc
 
                 gc.collect()
                 rss1 = rss_mb()
-                if rss0 is not None and tracer:
+                if tracer:
                     tracer.report()
         finally:
             svc.close()

@@ -55,8 +55,7 @@ class DriverRobot:
 
     def run(self, traj, ctx: StageContext) -> dict:
         drv = self.driver
-        if drv.state.value in ("stopped", "faulted"):
-            drv.reset()
+        self.recover()
         with self._halt_lock:
             self._aborted = False
         ctx.control.on_halt(self.stop_motion)
