@@ -63,6 +63,9 @@ sim:                            # the built-in simulated cell (cell run-sim, cel
   part_jitter: [0.01, 0.01, 0.1]  # each new part lands within +-x, +-y [m], +-yaw [rad] of workspace.part_pose (uniform)
   time_scale: 1.0               # 1 = the sim controller runs in real time; <1 = as fast as the CPU allows (tests)
   robot: sim                    # execute-stage driver: sim (in-process J519 controller) | stream_motion (UDP J519 simulator)
+  arm: physics                  # the arm behind the simulated controller: physics (MuJoCo cell: arm, gripper, part; docs/physics.md) | replay (the commanded joints are the arm's, no part physics: fast tests)
+  drop: upright                 # physics: each new part falls onto the table from the feeder's orientation (upright) | from a random one (random) and comes to rest
+  drop_tilt_deg: 5.0            # upright drops start tilted by up to this about a random horizontal axis [deg]
   lost_cycles: 25               # in-process sim controller shares the GIL: cycles without status before "lost" (hardware: driver.yaml)
 hardware:                       # the hardware cell (cell serve without --sim)
   objects_dir: ../data/objects  # folder of part meshes (.ply/.obj/.stl, metres, standing on z = 0)

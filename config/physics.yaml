@@ -126,8 +126,8 @@ solver:
 settle:
   drop_height: 0.02            # [m] lowest point of the randomly turned part above the table at release
   max_time: 4.0                # [s] simulated time allowed to come to rest
-  rest_speed: 0.002            # [m/s] and [rad/s]: at rest below this ...
-  rest_time: 0.3               # [s] ... for this long
+  rest_speed: 0.002            # [m/s] and [rad/s]: at rest when the pose moved less than this on average ...
+  rest_time: 0.3               # [s] ... over a window this long
   attempts: 4                  # random orientations tried before the part counts as never at rest
   place_time: 0.1              # [s] settling after a rest pose is put at a placement (contacts established)
 evaluate:

@@ -15,11 +15,13 @@ from cell.config import CELL_YAML
 from cell.configs import load_all
 
 
-def make_config(tmp_path: Path, time_scale: float = 0.1, robot: str = "sim", **auth) -> CellConfig:
-    """config/cell.yaml with a tmp db, a fast sim clock and optional auth overrides."""
+def make_config(tmp_path: Path, time_scale: float = 0.1, robot: str = "sim", arm: str = "replay",
+                **auth) -> CellConfig:
+    """config/cell.yaml with a tmp db, a fast sim clock, the arm behind the simulated controller
+    (``replay`` for speed unless a test needs the physics) and optional auth overrides."""
     cfg = load_all(CELL_YAML).cell
     cfg = dataclasses.replace(cfg, db=str(tmp_path / "cell.db"),
-                              sim=dataclasses.replace(cfg.sim, time_scale=time_scale, robot=robot),
+                              sim=dataclasses.replace(cfg.sim, time_scale=time_scale, robot=robot, arm=arm),
                               jobs=dataclasses.replace(cfg.jobs, progress_min_interval_s=0.0))
     if auth:
         cfg = dataclasses.replace(cfg, auth=dataclasses.replace(cfg.auth, **auth))

@@ -334,3 +334,17 @@ def test_plain_result_says_when_the_grasp_left_the_taught_region():
     assert "picked 25 mm off the taught contact region" in off and "Re-teach" in off
     failed = plain_result({"job": "j3", "status": "failed", "error": "collision_unresolved", "message": "x"})
     assert failed.startswith("Job j3 failed: ") and "off the taught" not in failed
+
+
+def test_plain_result_says_whether_the_part_was_held():
+    """The physics arm's ``held`` block in the operator's words; ``part_dropped`` and
+    ``arm_path_collision`` say what to do next."""
+    from cell.pendant.server import plain_message, plain_result
+
+    ok = plain_result({"job": "j1", "status": "succeeded", "grasp": {"width": 0.05},
+                       "held": {"held": True, "within_slip_limits": True, "slip_mm": 0.64, "slip_deg": 0.4}})
+    assert ok.endswith("The part stayed in the gripper through the turn (slip 0.6 mm, 0.4°).")
+    dropped = plain_result({"job": "j2", "status": "failed", "error": "part_dropped",
+                            "message": "the part was not held through the post-grasp rotation: on the table"})
+    assert "did not keep hold of the part" in dropped and "on the table" in dropped
+    assert "Nothing moved" in plain_message("arm_path_collision", "branch 0 rotation +x: link_5/table")

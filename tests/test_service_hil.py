@@ -1,6 +1,7 @@
 """Hardware-in-the-loop simulation: a MES client on real Zenoh (loopback, no multicast) drives the
 service; the execute stage streams through the robot area's stream_motion driver to the J519 UDP
-controller simulator (or the in-process sim robot); abort stops the arm within 2 cycles."""
+controller simulator with the physics cell as its arm (or the in-process sim robot on the replay
+arm); abort stops the arm within 2 cycles."""
 
 import time
 
@@ -14,7 +15,10 @@ SEQUENCE = ["localise", "plan", "escape", "trajectory", "execute", "post_rotate"
 
 @pytest.fixture(params=["stream_motion", "sim"])
 def hil_cell(request, tmp_path):
-    svc = start_service(make_config(tmp_path, time_scale=1.0, robot=request.param))
+    # over UDP the physics cell plays the arm behind the controller simulator (as `cell serve
+    # --sim` runs); the in-process controller keeps the replay arm
+    arm = "physics" if request.param == "stream_motion" else "replay"
+    svc = start_service(make_config(tmp_path, time_scale=1.0, robot=request.param, arm=arm))
     mes = connect(svc, None, None)
     yield request.param, svc, mes
     mes.close()
@@ -51,6 +55,9 @@ def test_mes_job_state_sequence(hil_cell):
     model = svc.stages.robot.model
     assert model.stats.commands > 200 and not model.stats.alarms
     assert res["stages"]["execute"]["backend"] == backend
+    if backend == "stream_motion":  # the physics arm tracked the streamed setpoints and held the part
+        assert res["held"]["within_slip_limits"], res["held"]
+        assert svc.stages.robot.servo.cycles >= model.stats.commands - 5
 
 
 def test_abort_during_execute_stops_within_two_cycles(hil_cell):

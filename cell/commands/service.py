@@ -62,6 +62,7 @@ def add_parser(sub) -> None:
     p.add_argument("--object", choices=sorted(PARTS), help="built-in part on the sim table (default sim.object)")
     p.add_argument("--demo", help="stored demo id (default the built-in demo)")
     p.add_argument("--robot", choices=["sim", "stream_motion"], help="override sim.robot")
+    p.add_argument("--arm", choices=["physics", "replay"], help="override sim.arm")
     p.add_argument("--insecure", action="store_true",
                    help="allow a --listen beyond loopback without --secure (warning at start)")
     p.set_defaults(func=_run_sim)
@@ -137,6 +138,8 @@ def _run_sim(args) -> int:
     cfg = _config(args)
     if args.robot:
         cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, robot=args.robot))
+    if args.arm:
+        cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, arm=args.arm))
     if args.object:  # the simulated cell holds one part: put that one on the table
         cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, object=args.object))
     return run_sim(cfg, args.listen, args.db, args.secure, args.object, args.demo,

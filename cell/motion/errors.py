@@ -40,6 +40,14 @@ class CartesianPathInfeasible(MotionError):
     code = "cartesian_path_infeasible"
 
 
+class ArmPathCollision(MotionError):
+    """Every planned trajectory (each arm branch x post-rotation sense) sweeps the arm, the
+    gripper or the held part through the table, a cell obstacle or the part: the job is refused
+    before any motion. ``candidates``: each candidate's branch, rotation, segment and geom pair."""
+
+    code = "arm_path_collision"
+
+
 class TrajectoryGenerationFailed(MotionError):
     """Ruckig returned an error result for a segment."""
 

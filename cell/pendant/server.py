@@ -77,6 +77,10 @@ def plain_result(r: dict) -> str:
                 "collision-free there). Re-teach if it must be picked there.")
     else:
         out += "."
+    held = r.get("held")
+    if held and held.get("slip_mm") is not None:
+        out += (f" The part stayed in the gripper through the turn (slip {held['slip_mm']:.1f} mm, "
+                f"{held['slip_deg']:.1f}°).")
     return out
 
 
@@ -117,6 +121,12 @@ def plain_message(code: str, message: str = "", detail: dict | None = None) -> s
         return f"The cell does not know this object: {message}."
     if code in ("invalid_payload", "payload_too_large", "invalid_key"):
         return f"The cell refused the request: {message}."
+    if code == "part_dropped":
+        return (f"The robot did not keep hold of the part: {message}. Check where the part is and "
+                "clear it before the next job; if it happens again, re-teach the grasp.")
+    if code == "arm_path_collision":
+        return (f"No collision-free path for the arm: {message}. Nothing moved. Move the part "
+                "or clear the obstacle, then run the job again.")
     if code in ("stage_fault", "internal_error", "executor_error"):
         return f"The cell reported a fault: {message}. Abort, then reset the cell."
     return message or code.replace("_", " ")

@@ -21,16 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from cell.motion.errors import ArmPathCollision  # noqa: F401  (raised here; defined with the motion refusals)
 from cell.transforms import invert_transform
-
-from .sim import PhysicsError
-
-
-class ArmPathCollision(PhysicsError):
-    """Every planned trajectory sweeps the arm, the gripper or the held part through the table
-    or the part."""
-
-    code = "arm_path_collision"
 
 
 def first_collision(sim, traj, object2base: np.ndarray, gripper2object: np.ndarray, opening: float,
@@ -65,9 +57,15 @@ def first_collision(sim, traj, object2base: np.ndarray, gripper2object: np.ndarr
     lo, hi = g.d_min / 2, g.d_max / 2
     # open as the physics gripper opens before the close; at the planned opening once closed
     open_half, closed_half = sim.open_half(opening, internal), float(np.clip(opening / 2, lo, hi))
-    robot = sim._robot
-    arm_or_palm = sim._arm_or_palm
-    table, part = sim._table, sim._part
+    # geom id -> group, as lookup tables: the contact list is tested with array masks per pose
+    # (a Python loop over the contacts was 60 % of this check's time)
+    def member(ids):
+        out = np.zeros(m.ngeom, dtype=bool)
+        out[list(ids)] = True
+        return out
+
+    robot, arm_or_palm = member(sim._robot), member(sim._arm_or_palm)
+    table, part = member(sim._table), member(sim._part)
     object2gripper = invert_transform(gripper2object)
     seg_of = np.empty(len(traj.positions), dtype=object)
     for name, a, b in traj.segments:
@@ -76,6 +74,7 @@ def first_collision(sim, traj, object2base: np.ndarray, gripper2object: np.ndarr
     if idx[-1] != len(traj.positions) - 1:
         idx.append(len(traj.positions) - 1)
     q = np.zeros(4)
+    tcp2base = np.eye(4)
     for k in idx:
         d.qpos[:] = m.qpos0
         d.qpos[c.arm_qpos] = traj.positions[k]
@@ -85,7 +84,6 @@ def first_collision(sim, traj, object2base: np.ndarray, gripper2object: np.ndarr
             # the part's pose follows the TCP: forward kinematics first, then place the part
             mj.mj_kinematics(m, d)
             s = c.tcp_site
-            tcp2base = np.eye(4)
             tcp2base[:3, :3] = d.site_xmat[s].reshape(3, 3)
             tcp2base[:3, 3] = d.site_xpos[s]
             o2b = tcp2base @ object2gripper
@@ -96,20 +94,23 @@ def first_collision(sim, traj, object2base: np.ndarray, gripper2object: np.ndarr
         d.qpos[a:a + 3], d.qpos[a + 3:a + 7] = o2b[:3, 3], q
         mj.mj_kinematics(m, d)
         mj.mj_collision(m, d)
-        for i in range(d.ncon):
-            g1, g2, dist = int(d.contact.geom1[i]), int(d.contact.geom2[i]), float(d.contact.dist[i])
-            pair = {g1, g2}
-            hit = False
-            if pair & table and pair & robot:
-                hit = dist < 0.0
-            elif pair & table and pair & part:
-                hit = held and dist < -part_table_tolerance
-            elif pair & part and pair & arm_or_palm:
-                hit = dist < 0.0
-            if hit:
-                names = [mj.mj_id2name(m, mj.mjtObj.mjOBJ_GEOM, x) for x in (g1, g2)]
-                return {"index": int(k), "segment": seg_of[k], "time_s": k * traj.dt, "pair": names,
-                        "depth_mm": -1000.0 * dist}
+        if d.ncon == 0:
+            continue
+        g1, g2 = d.contact.geom1[:d.ncon], d.contact.geom2[:d.ncon]
+        dist = d.contact.dist[:d.ncon]
+        t_any, p_any = table[g1] | table[g2], part[g1] | part[g2]
+        r_any, ap_any = robot[g1] | robot[g2], arm_or_palm[g1] | arm_or_palm[g2]
+        robot_table = t_any & r_any
+        part_table = t_any & p_any & ~r_any
+        part_arm = p_any & ap_any & ~t_any
+        hit = (robot_table & (dist < 0.0)) | (part_arm & (dist < 0.0))
+        if held:
+            hit |= part_table & (dist < -part_table_tolerance)
+        if hit.any():
+            i = int(np.flatnonzero(hit)[0])
+            names = [mj.mj_id2name(m, mj.mjtObj.mjOBJ_GEOM, int(x)) for x in (g1[i], g2[i])]
+            return {"index": int(k), "segment": seg_of[k], "time_s": k * traj.dt, "pair": names,
+                    "depth_mm": -1000.0 * float(dist[i])}
     return None
 
 

@@ -9,20 +9,29 @@ The pipeline streams a job in two parts (``cell.pipeline.pipeline``: ``to_pregra
 The part of a job that contains ``rotate`` reports the ``held`` block at the end of the rotation
 (``HeldResult.to_dict()`` keys, slip measured from the end of the close dwell).
 
-Selecting it (``config/cell.yaml`` ``sim.robot: physics``) and making the feeder present settled
-parts (:meth:`PhysicsRobot.settle_part`) are changes of ``cell/service`` (see docs/physics.md).
+The simulated cell runs the physics behind its J519 controller instead (``config/cell.yaml``
+``sim.arm: physics``): :class:`PhysicsDriverRobot` is the ``sim`` / ``stream_motion`` driver
+robot of :mod:`cell.pipeline.robot` whose controller model's servo (:class:`PhysicsServo`) is
+the physics cell. Every setpoint still goes through the J519 driver and the controller model
+(their checks, stop, abort, e-stop); the physics arm tracks what the controller consumed, cycle
+by cycle, and the gripper follows the controller's digital outputs. :class:`PhysicsRobot` runs a
+trajectory on the physics directly (no driver), for tests of the physics alone.
 """
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
 
+from cell.pipeline.robot import J519SimRobot, SimDriverRobot
 from cell.transforms import invert_transform
+from drivers.robot.wire import wire_to_urdf
 
 from .config import PhysicsConfig
 from .model import build_cell_model, part_spec
+from .pathcheck import first_collision
 from .sim import PickSimulator, _rot_angle_deg
 
 
@@ -131,20 +140,193 @@ class PhysicsRobot:
         return rep
 
     def _held(self) -> dict:
-        s, ev = self.sim, self.sim.cfg.evaluate
-        cf = s._contacts()
-        held = bool(cf["f1"] and cf["f2"] and not cf["part_table"])
-        out = {"held": held, "fingers_on_part": [bool(cf["f1"]), bool(cf["f2"])],
-               "part_on_table": bool(cf["part_table"]), "penetration_mm": 1000.0 * cf["depth"],
-               "penetration": bool(cf["depth"] > ev.penetration_m), "slip_mm": None, "slip_deg": None}
-        if self._grip2tcp is not None:
-            now = invert_transform(s.tcp2base()) @ s.object2base()
-            delta = invert_transform(self._grip2tcp) @ now
-            out["slip_mm"] = float(1000.0 * np.linalg.norm(now[:3, 3] - self._grip2tcp[:3, 3]))
-            out["slip_deg"] = _rot_angle_deg(delta[:3, :3])
-        out["within_slip_limits"] = bool(held and out["slip_mm"] is not None and out["slip_mm"] <= 1000 * ev.slip_max_m
-                                         and out["slip_deg"] <= ev.slip_max_deg)
-        return out
+        return held_report(self.sim, self._grip2tcp)
 
     def close(self) -> None:
         """Nothing to release (no sockets, no threads)."""
+
+
+def held_report(sim: PickSimulator, grip2tcp) -> dict:
+    """The job result's ``held`` block now: both fingers on the part and the part off the table,
+    its slip relative to the TCP since ``grip2tcp`` (object pose in the TCP frame (4, 4) at the
+    end of the close dwell; None: never gripped) [mm], [deg], penetration, and whether the slip is
+    within ``evaluate.slip_max_m`` / ``slip_max_deg``."""
+    ev = sim.cfg.evaluate
+    cf = sim._contacts()
+    held = bool(cf["f1"] and cf["f2"] and not cf["part_table"])
+    out = {"held": held, "fingers_on_part": [bool(cf["f1"]), bool(cf["f2"])],
+           "part_on_table": bool(cf["part_table"]), "penetration_mm": 1000.0 * cf["depth"],
+           "penetration": bool(cf["depth"] > ev.penetration_m), "slip_mm": None, "slip_deg": None}
+    if grip2tcp is not None:
+        now = invert_transform(sim.tcp2base()) @ sim.object2base()
+        delta = invert_transform(grip2tcp) @ now
+        out["slip_mm"] = float(1000.0 * np.linalg.norm(now[:3, 3] - grip2tcp[:3, 3]))
+        out["slip_deg"] = _rot_angle_deg(delta[:3, :3])
+    out["within_slip_limits"] = bool(held and out["slip_mm"] is not None and out["slip_mm"] <= 1000 * ev.slip_max_m
+                                     and out["slip_deg"] <= ev.slip_max_deg)
+    return out
+
+
+class PhysicsServo:
+    """The arm behind the simulated J519 controller (``ControllerModel.servo``): the physics cell.
+
+    Once per controller cycle of a started session :meth:`follow` gets the commanded joints and
+    steps the physics one cycle toward them (position and velocity setpoints interpolated over the
+    cycle's physics steps, as a servo between two interpolator points); the gripper follows the
+    controller's digital outputs. ``marks`` (:meth:`begin`) run when the n-th command of a stream
+    has been tracked, in the controller's thread, with the physics lock held.
+
+    Parameters
+    ----------
+    sim : PickSimulator
+    cycle_s : float
+        The controller cycle [s].
+    j23_factor : float
+        FANUC J2/J3 coupling of the wire convention (``driver.yaml``).
+    do_open, do_close : int
+        The gripper's digital outputs (``driver.yaml`` ``gripper``).
+    """
+
+    def __init__(self, sim: PickSimulator, cycle_s: float, j23_factor: float, do_open: int, do_close: int):
+        self.sim = sim
+        self.cycle_s = float(cycle_s)
+        self.j23_factor = float(j23_factor)
+        self.do_open, self.do_close = int(do_open), int(do_close)
+        # the physics state is touched by the controller's thread (follow) and the feeder's
+        # (settle_part): one lock, never held across anything but MuJoCo calls
+        self.lock = threading.Lock()
+        self.nsub = max(1, int(round(cycle_s / sim.model.opt.timestep)))
+        self.count = 0
+        self.cycles = 0
+        self._marks: dict = {}
+        self._q_prev: np.ndarray | None = None
+
+    def begin(self, marks: dict) -> None:
+        """A new stream: command counting from 0, ``marks`` {command count: callable()}."""
+        with self.lock:
+            self.count = 0
+            self._marks = dict(marks)
+            self._q_prev = None
+
+    def follow(self, joints_deg, do_bits: dict, new_command: bool) -> None:
+        s, m, d, c = self.sim, self.sim.model, self.sim.data, self.sim.cell
+        q = wire_to_urdf(np.asarray(joints_deg, float), self.j23_factor)
+        with self.lock:
+            if do_bits.get(self.do_close):
+                d.ctrl[c.finger_act] = s.gripper.d_min / 2 - s.cfg.gripper.close_overtravel
+            elif do_bits.get(self.do_open):
+                d.ctrl[c.finger_act] = s.gripper.d_max / 2  # the pneumatic gripper opens to its stroke end
+            q_prev = q if self._q_prev is None else self._q_prev
+            vel = (q - q_prev) / self.cycle_s
+            for j in range(self.nsub):
+                a = (j + 1) / self.nsub
+                d.ctrl[c.arm_pos_act] = q_prev + a * (q - q_prev)
+                d.ctrl[c.arm_vel_act] = vel
+                s.mj.mj_step(m, d)
+            self._q_prev = q
+            self.cycles += 1
+            if new_command:
+                self.count += 1
+                mark = self._marks.pop(self.count, None)
+                if mark is not None:
+                    mark()
+
+
+class _PhysicsArm:
+    """The physics cell behind a simulated J519 driver robot (mixed into its class)."""
+
+    backend_arm = "physics"
+
+    def _attach_physics(self, sim: PickSimulator, dcfg, cycle_s: float) -> None:
+        self.sim = sim
+        self.servo = PhysicsServo(sim, cycle_s, dcfg.j23_factor, dcfg.gripper.do_open, dcfg.gripper.do_close)
+        self._half = sim.gripper.d_max / 2
+        sim.reset(self.joints(), self._half)
+        self._grip2tcp = None
+        self._held_now = None
+        self.model.servo = self.servo
+
+    @staticmethod
+    def _physics(sim_cfg, cfg: PhysicsConfig, gripper, mesh, name: str, table_z: float) -> PickSimulator:
+        return PickSimulator(build_cell_model(cfg, gripper, table_z, part_spec(name, mesh, cfg)), cfg, gripper)
+
+    # --- the feeder's side ----------------------------------------------------------------
+    def settle_part(self, rng: np.random.Generator, xy, rotation=None) -> np.ndarray:
+        """A new part dropped at ``xy`` [m] (base) from ``rotation`` (3, 3; None: random) comes
+        to rest on the table; the arm stays where it is, the gripper opens. Returns object2base."""
+        with self.servo.lock:
+            q = np.asarray(self.sim.data.qpos[self.sim.cell.arm_qpos], float).copy()
+            pose = self.sim.settle(rng, xy, q, rotation)
+            self.sim.place(pose, q, self._half)
+            return self.sim.object2base()
+
+    def part_pose(self) -> np.ndarray:
+        """The part's pose in physics, object2base (4, 4) [m]."""
+        with self.servo.lock:
+            return self.sim.object2base()
+
+    # --- the robot port -------------------------------------------------------------------
+    def run(self, traj, ctx) -> dict:
+        """The driver streams ``traj``; the physics tracks it. The part of a job that holds the
+        ``rotate`` segment reports ``held`` at the rotation's end (slip since the close dwell's end)."""
+        seg = {name: (a, b) for name, a, b in traj.segments}
+        marks = {}
+        if "grasp" in seg:
+            marks[seg["grasp"][1] - 1] = self._mark_grasp
+        self._held_now = None
+        if "rotate" in seg:
+            marks[seg["rotate"][1] - 1] = self._mark_held
+        self.servo.begin(marks)
+        rep = super().run(traj, ctx)
+        rep["arm"] = self.backend_arm
+        if self._held_now is not None:
+            rep["held"] = self._held_now
+        return rep
+
+    def path_collision(self, traj, object2base: np.ndarray, gripper2object: np.ndarray, opening: float,
+                       internal: bool = False) -> dict | None:
+        """The arm-path check of ``traj`` on this cell's model (kinematic, on a scratch state:
+        the running physics is not touched): the first colliding sample, or None
+        (:func:`cell.physics.pathcheck.first_collision`, ``path_check`` settings)."""
+        pc = self.sim.cfg.path_check
+        return first_collision(self.sim, traj, object2base, gripper2object, opening, pc.stride,
+                               pc.part_table_tolerance, internal)
+
+    def _mark_grasp(self) -> None:
+        self._grip2tcp = invert_transform(self.sim.tcp2base()) @ self.sim.object2base()
+
+    def _mark_held(self) -> None:
+        self._held_now = held_report(self.sim, self._grip2tcp)
+
+    def health(self) -> dict:
+        return {**super().health(), "arm": self.backend_arm, "physics_cycles": self.servo.cycles}
+
+
+class PhysicsDriverRobot(_PhysicsArm, SimDriverRobot):
+    """The ``sim`` driver robot (in-process J519 controller) with the physics cell as its arm."""
+
+    @classmethod
+    def start(cls, sim_cfg, dcfg, limits, *, physics: PhysicsConfig, gripper, mesh, name: str,
+              table_z: float) -> "PhysicsDriverRobot":
+        """``SimDriverRobot.start`` plus the physics cell of the part ``mesh`` (object frame,
+        ``name`` for its published mass) on the table at ``table_z`` [m] (base)."""
+        sim = cls._physics(sim_cfg, physics, gripper, mesh, name, table_z)
+        robot = super().start(sim_cfg, dcfg, limits)
+        robot._attach_physics(sim, dcfg, sim_cfg.dt)
+        return robot
+
+
+class PhysicsJ519Robot(_PhysicsArm, J519SimRobot):
+    """The ``stream_motion`` driver robot (UDP J519 simulator) with the physics cell as its arm."""
+
+    @classmethod
+    def start(cls, sim_cfg, dcfg, limits, *, physics: PhysicsConfig, gripper, mesh, name: str,
+              table_z: float) -> "PhysicsJ519Robot":
+        sim = cls._physics(sim_cfg, physics, gripper, mesh, name, table_z)
+        robot = super().start(sim_cfg, dcfg, limits)
+        try:
+            robot._attach_physics(sim, dcfg, sim_cfg.dt)
+        except BaseException:
+            robot.close()
+            raise
+        return robot

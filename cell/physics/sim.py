@@ -189,9 +189,11 @@ class PickSimulator:
         return max(1, int(round(seconds / self.model.opt.timestep)))
 
     # --- settling ---------------------------------------------------------------------------
-    def settle(self, rng: np.random.Generator, xy, q_arm: np.ndarray) -> np.ndarray:
+    def settle(self, rng: np.random.Generator, xy, q_arm: np.ndarray, rotation=None) -> np.ndarray:
         """Drop the part from a random orientation above ``xy`` (base frame [m]) with the arm
         parked at ``q_arm`` and let it come to rest. Returns the rest pose object2base (4, 4).
+        ``rotation`` (3, 3): drop it from this orientation instead (a feeder that presents the
+        part the right way up); a drop that does not come to rest is retried from random ones.
 
         Raises
         ------
@@ -199,19 +201,27 @@ class PickSimulator:
             No rest within ``settle.max_time`` from ``settle.attempts`` orientations.
         """
         s = self.cfg.settle
-        for _ in range(s.attempts):
+        for attempt in range(s.attempts):
             self.reset(q_arm, self.gripper.d_max / 2)
-            r = random_rotation(rng)
+            r = np.asarray(rotation, float) if (rotation is not None and attempt == 0) else random_rotation(rng)
             verts = np.concatenate([v for v, _ in self.cell.part.hulls])
             low = float(np.min((verts @ r.T)[:, 2]))
             self.set_part(make_transform(r, [xy[0], xy[1], self.cell.table_z - low + s.drop_height]))
-            still, n_rest = 0, self._steps(s.rest_time)
-            for _ in range(self._steps(s.max_time)):
+            # At rest = the pose moved less than rest_speed x rest_time over a rest_time window.
+            # Not the instantaneous speed: a part on several contact hulls keeps micro-jitter
+            # (measured: an upright mug on 18 CoACD pieces spikes to 6 mrad/s every ~0.2 s while
+            # its pose turns 0.02 mrad in 1.2 s), so a speed test never sees it at rest.
+            n_rest = self._steps(s.rest_time)
+            ref = self.object2base()
+            for i in range(1, self._steps(s.max_time) + 1):
                 self.mj.mj_step(self.model, self.data)
-                lin, ang = self._part_speed()
-                still = still + 1 if (lin < s.rest_speed and ang < s.rest_speed) else 0
-                if still >= n_rest:
-                    pose = self.object2base()
+                if i % n_rest:
+                    continue
+                pose = self.object2base()
+                moved = float(np.linalg.norm(pose[:3, 3] - ref[:3, 3]))
+                turned = np.radians(_rot_angle_deg(ref[:3, :3].T @ pose[:3, :3]))
+                ref = pose
+                if moved < s.rest_speed * s.rest_time and turned < s.rest_speed * s.rest_time:
                     if self._on_table():  # at rest on the table, not on the floor beside it
                         self.rest_object2base = pose
                         return pose

@@ -33,6 +33,9 @@ class SimConfig:
     dt: float  # the control cycle [s]
     time_scale: float  # 1 = the controller runs in real time; < 1: as fast as the CPU allows
     robot: str  # robot backend for the execute stage: "sim" or "stream_motion"
+    arm: str  # the arm behind the simulated controller: "physics" (MuJoCo cell) or "replay"
+    drop: str  # physics: a new part is dropped "upright" (the feeder's orientation) or from a "random" one
+    drop_tilt_deg: float  # upright drops: tilted by up to this about a random horizontal axis [deg]
     # The simulated controller runs in this process and shares the GIL with the pipeline, so a
     # few cycles without a status mean a busy interpreter, not a lost controller; a real
     # controller keeps driver.yaml's threshold.

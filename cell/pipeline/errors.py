@@ -31,3 +31,11 @@ class GraspNotForceClosure(StageError):
     (``grasp.require_force_closure``): the job fails, the cell stays idle."""
 
     code = "grasp_not_force_closure"
+
+
+class PartDropped(StageError):
+    """The physics cell's part was not held through the post-grasp motion (not in both fingers,
+    on the table, or slipped beyond ``evaluate.slip_max_m`` / ``slip_max_deg``): the job fails,
+    its result carries the ``held`` block."""
+
+    code = "part_dropped"

@@ -54,6 +54,7 @@ from cell.grasp.skill import Skill, SkillLibrary, fit_hand_plane, validate_landm
 from cell.hardware import build_driver, load_camera_config, load_driver_config, robot_limits
 from cell.model.gripper import ParallelGripper
 from cell.model.object import ObjectModel, ObjectSamplingConfig
+from cell.motion.errors import ArmPathCollision, CartesianPathInfeasible
 from cell.motion.kinematics import Kinematics
 from cell.motion.trajectory import (MotionConfig, check_trajectory, joint_limits_from, 
                                     plan_grasp_motion)
@@ -201,6 +202,12 @@ class PipelineCell:
     def _before_capture(self) -> None:
         """Called before a frame is taken for localisation or teaching."""
 
+    def _feed(self, ctx: StageContext) -> None:
+        """:meth:`_before_capture`, booked as device time (the feeder is hardware)."""
+        t0 = time.perf_counter()
+        self._before_capture()
+        ctx.add_device_time(time.perf_counter() - t0)
+
     def _after_lift(self) -> None:
         """Called once the part was lifted off the table."""
 
@@ -251,7 +258,7 @@ class PipelineCell:
     def localise(self, object_id: str, ctx: StageContext) -> Localisation:
         """A camera frame; ICP from the last / expected pose, global registration fallback."""
         part = self._part_of(object_id)
-        self._before_capture()
+        self._feed(ctx)
         frame = self.capture(ctx)
         ctx.progress(0.2, "frame captured")
         ctx.check()
@@ -280,7 +287,7 @@ class PipelineCell:
             fit_hand_plane(lm_cam, handedness)  # a degenerate hand fails before any capture
             if np.any(lm_cam[:, 2] <= 0.05):
                 raise InvalidDemonstration("hand landmarks must lie in front of the camera (z > 0.05 m)")
-            self._before_capture()
+            self._feed(ctx)
             frame = self.capture(ctx, lm_cam)
             mask = hand_mask(lm_cam, frame.depth, frame.intrinsics)  # the hand's own depth points
             pose = self._find(frame, ctx, part, exclude_mask=mask)
@@ -361,10 +368,21 @@ class PipelineCell:
         q0 = self.robot.joints()
         tcp2base = loc.object2base @ grasp.gripper2object
         wire = getattr(self.robot, "wire_violation", None)
+        accept, rejected = self._path_accept(loc, grasp)
         for attempt in range(6):
-            traj = plan_grasp_motion(tcp2base, q0, self.gripper.gripper2flange, kin=self.kin,
-                                     config=self.motion_cfg, limits=self.limits, dt=self.dt,
-                                     speed_override=speed)
+            rejected.clear()
+            try:
+                traj = plan_grasp_motion(tcp2base, q0, self.gripper.gripper2flange, kin=self.kin,
+                                         config=self.motion_cfg, limits=self.limits, dt=self.dt,
+                                         speed_override=speed, accept=accept)
+            except CartesianPathInfeasible as e:
+                hits = e.detail.get("rejected") or []
+                if not hits:
+                    raise
+                raise ArmPathCollision(
+                    "every planned trajectory collides: " + "; ".join(
+                        f"branch {h['branch']} rotation {h['rotation']}: {h['pair']} in {h['segment']}"
+                        for h in hits), candidates=hits) from e
             check_trajectory(traj, self.limits, self.motion_cfg.check_tolerance)
             # the whole chain from the arm's current joints, as the controller will see it
             violation = None if wire is None else wire(traj)
@@ -377,9 +395,29 @@ class PipelineCell:
         self.last_trajectory = traj
         self._traj_info = {"samples": len(traj.positions), "duration_s": traj.duration, "dt": traj.dt,
                            "speed_override": speed, "segments": [s[0] for s in traj.segments],
-                           "check_trajectory": "passed", "wire_check": "passed" if wire is not None else "n/a"}
+                           "check_trajectory": "passed", "wire_check": "passed" if wire is not None else "n/a",
+                           "path_check": "n/a" if accept is None else {"passed": True, "rejected": list(rejected)}}
         ctx.progress(1.0, f"{len(traj.positions)} samples, {traj.duration:.2f} s, checked")
         return traj
+
+    def _path_accept(self, loc: Localisation, grasp: Grasp):
+        """The arm-path check of a robot that has a collision model of the cell
+        (``robot.path_collision``: the physics arm), as the motion planner's ``accept`` (every
+        arm branch x rotation sense until one whole trajectory is clear), and the list the
+        rejected candidates collect in; ``(None, [])`` without one."""
+        check = getattr(self.robot, "path_collision", None)
+        rejected: list = []
+        if check is None:
+            return None, rejected
+        internal = bool(grasp.core.skill.internal) if grasp.core and grasp.core.skill is not None else False
+
+        def accept(traj):
+            hit = check(traj, loc.object2base, grasp.gripper2object, grasp.width, internal)
+            if hit is not None:
+                rejected.append(hit)
+            return hit
+
+        return accept, rejected
 
     def execute(self, traj, ctx: StageContext) -> dict:
         """Stream approach, grasp and lift; rotate and return wait for ``post_rotate``."""

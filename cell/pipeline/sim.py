@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cell.errors import ConfigError
 from cell.builtin import MUG, make_box_part_mesh, make_mug_mesh, synthetic_hand
 from cell.model.object import ObjectModel
 from cell.perception.part_localiser import FastPathConfig
@@ -144,11 +145,23 @@ class SimCell(PipelineCell):
 
     # --- the simulated feeder and camera ---------------------------------------------------
     def _present_part(self) -> None:
-        """A new part lands near the feeder's nominal pose."""
+        """A new part lands near the feeder's nominal pose. On a physics arm (``sim.arm:
+        physics``) it falls onto the table there and the camera sees it where it came to rest."""
         jx, jy, jyaw = self.cfg.part_jitter
         d = self._rng.uniform(-1.0, 1.0, 3) * np.array([jx, jy, jyaw])
-        object2table = make_transform(rotation_from_rotvec([0.0, 0.0, self.cfg.part_pose[2] + d[2]]),
-                                      [d[0], d[1], 0.0])
+        yaw = rotation_from_rotvec([0.0, 0.0, self.cfg.part_pose[2] + d[2]])
+        object2table = make_transform(yaw, [d[0], d[1], 0.0])
+        settle = getattr(self.robot, "settle_part", None)
+        if settle is not None:
+            rotation = None
+            if self.cfg.drop == "upright":
+                axis = np.array([*self._rng.normal(size=2), 0.0])
+                tilt = np.radians(self.cfg.drop_tilt_deg) * self._rng.uniform()
+                rotation = rotation_from_rotvec(tilt * axis / max(np.linalg.norm(axis), 1e-12)) @ yaw
+            elif self.cfg.drop != "random":
+                raise ConfigError(f"sim.drop must be upright or random, not {self.cfg.drop!r}")
+            xy = (self.table2base @ object2table)[:2, 3]
+            object2table = invert_transform(self.table2base) @ settle(self._rng, xy, rotation)
         self._camera.scene.objects[0].object2base = object2table
         self.scene = CellScene(self.model.name, self.table2base @ object2table, self.camera2base)
 

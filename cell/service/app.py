@@ -56,17 +56,31 @@ def build_stages(cfg: CellConfig, sim: bool, configs: Configs | None = None, dis
     parts = stage_parts(configs)
     if not sim:
         return build_hardware_cell(cfg.hardware, localise=cfg.localise, grasp=cfg.grasp, parts=parts)
-    return build_sim_cell(cfg, parts, sim_robot(cfg, parts.robot_limits), distractors)
+    return build_sim_cell(cfg, parts, sim_robot(cfg, parts.robot_limits, configs), distractors)
 
 
-def sim_robot(cfg: CellConfig, limits: RobotLimits):
-    """The simulated cell's robot of ``sim.robot`` on the driver configuration ``sim.driver``."""
+def sim_robot(cfg: CellConfig, limits: RobotLimits, configs: Configs | None = None):
+    """The simulated cell's robot of ``sim.robot`` (the J519 transport: ``sim`` in-process,
+    ``stream_motion`` over UDP to the controller simulator) on the driver configuration
+    ``sim.driver``, with the arm of ``sim.arm`` behind the controller: ``physics`` (the MuJoCo
+    cell of ``files.physics`` with the part of ``sim.object``) or ``replay`` (the commanded
+    joints are the arm's; no part physics)."""
     dcfg = load_driver_config(cfg.sim.driver)
-    if cfg.sim.robot == "stream_motion":
-        return J519SimRobot.start(cfg.sim, dcfg, limits)
-    if cfg.sim.robot == "sim":
-        return SimDriverRobot.start(cfg.sim, dcfg, limits)
-    raise ConfigError(f"sim.robot must be sim or stream_motion, not {cfg.sim.robot!r}")
+    if cfg.sim.robot not in ("sim", "stream_motion"):
+        raise ConfigError(f"sim.robot must be sim or stream_motion, not {cfg.sim.robot!r}")
+    if cfg.sim.arm == "replay":
+        cls = J519SimRobot if cfg.sim.robot == "stream_motion" else SimDriverRobot
+        return cls.start(cfg.sim, dcfg, limits)
+    if cfg.sim.arm != "physics":
+        raise ConfigError(f"sim.arm must be physics or replay, not {cfg.sim.arm!r}")
+    # MuJoCo and CoACD load only for a physics cell
+    from cell.physics.robot import PhysicsDriverRobot, PhysicsJ519Robot
+    from cell.pipeline.sim import part_mesh
+
+    configs = configs if configs is not None else load_files(cfg)
+    cls = PhysicsJ519Robot if cfg.sim.robot == "stream_motion" else PhysicsDriverRobot
+    return cls.start(cfg.sim, dcfg, limits, physics=configs.physics, gripper=configs.gripper,
+                     mesh=part_mesh(cfg.sim.object), name=cfg.sim.object, table_z=cfg.sim.table_z)
 
 
 def build_sim_cell(cfg: CellConfig, parts: StageParts, robot, distractors=()) -> SimCell:
@@ -263,6 +277,13 @@ def run_sim(cfg: CellConfig, listen: str | None = None, db: str | None = None, s
                     + (f", OFF the taught region by {1000 * g['off_region_m']:.0f} mm (region fallback)"
                        if g.get("region_fallback") and g.get("off_region_m") is not None else "")
                     + (f"; pads at {pads} mm (object frame)" if pads else ""))
+            held = res.get("held")
+            if held:
+                slip = ("" if held.get("slip_mm") is None else
+                        f", slip {held['slip_mm']:.1f} mm / {held['slip_deg']:.1f} deg")
+                out(f"[result] held (physics): {'yes' if held['within_slip_limits'] else 'NO'}"
+                    f" (both fingers on the part: {all(held['fingers_on_part'])}, part on the table:"
+                    f" {held['part_on_table']}{slip}, penetration {held['penetration_mm']:.1f} mm)")
             if tm:
                 out(f"[result] compute {tm.get('compute_ms', 0):.1f} ms = localise {tm.get('localise_ms', 0):.1f}"
                     f" + plan {tm.get('plan_ms', 0):.1f} + escape {tm.get('escape_ms', 0):.1f}"

@@ -49,6 +49,7 @@ from typing import Any, Callable
 import numpy as np
 
 from cell.errors import CellError
+from cell.pipeline.errors import PartDropped
 from cell.pipeline.stages import (JOB_PIPELINE, MOTION_STAGES, STAGE_NAMES, STAGES, CellStages, JobControl,
                                   StageContext)
 from drivers.robot.errors import DriverError
@@ -989,6 +990,9 @@ class JobExecutor:
         result = {"job": job, "status": status, "grasp": grasp_json,
                   "timings": {k: round(v, 3) for k, v in timings.items()},
                   "error": error, "message": message, "stages": info}
+        held = info.get("post_rotate", {}).get("held")
+        if held is not None:
+            result["held"] = held
         percent = 100.0 if status == "succeeded" else (prog.percent if prog else 0.0)
         try:
             self.store.update_job(job, status=status, stage=current if current != "start" else None,
@@ -1031,9 +1035,18 @@ class JobExecutor:
 
     def _run_post_rotate(self, job: str, js: "_JobStages", ctx: StageContext) -> None:
         if js.options.get("post_rotate", True):
-            js.info["post_rotate"] = self.stages.post_rotate(js.loc, js.grasp, ctx)
+            rep = js.info["post_rotate"] = self.stages.post_rotate(js.loc, js.grasp, ctx)
         else:
             js.info["post_rotate"] = {"skipped": True}
+            return
+        held = rep.get("held")  # a physics arm reports whether the part stayed in the gripper
+        if held is not None and not held.get("within_slip_limits"):
+            where = ("on the table" if held.get("part_on_table") else
+                     "out of the gripper" if not held.get("held") else "slipped in the gripper")
+            slip = "" if held.get("slip_mm") is None else (
+                f" (slip {held['slip_mm']:.1f} mm, {held['slip_deg']:.1f} deg)")
+            raise PartDropped(f"the part was not held through the post-grasp rotation: {where}{slip}",
+                              held=held)
 
     @property
     def _stage_runners(self) -> dict[str, Callable[[str, "_JobStages", StageContext], None]]:

@@ -22,10 +22,14 @@ Behaviour (what a client sees):
   announced with the simulator-only :class:`~drivers.robot.j519.AlarmNotice`.
 * :meth:`trigger_estop` drops SYSRDY and ready (the session survives, as measured on a CRX);
   after :meth:`release_estop` a new session (Stop, Start) is needed.
+* ``servo`` (optional) is the arm behind the controller: every cycle of a started session it
+  gets the commanded joints and digital outputs (the physics cell tracks them, position
+  controlled). A servo that raises is alarm SIM-003, never a silent stop.
 """
 
 from __future__ import annotations
 
+import logging
 import threading
 from collections import deque
 from dataclasses import dataclass, field
@@ -35,6 +39,8 @@ import numpy as np
 from . import j519
 from .config import J519SimConfig
 from .wire import AxisLimits, first_violation
+
+log = logging.getLogger("drivers.robot.controller_model")
 
 ALARM_TEXT = {
     "MOTN-603": "Receiving interval over",
@@ -46,6 +52,7 @@ ALARM_TEXT = {
     "SIM-001": "Command sequence number error",
     "SIM-002": "Cartesian data style not supported by the simulator",
     "HOST-380": "Unknown packet type",
+    "SIM-003": "Servo model failure (the simulated arm behind the controller)",
 }
 
 
@@ -108,6 +115,10 @@ class ControllerModel:
         self._now = 0.0
         self._alarm_countdown = 0
         self.commands: list[CommandRecord] = []
+        # The arm behind the controller (e.g. the physics cell): ``servo.follow(joints_deg,
+        # do_bits, new_command)`` once per cycle of a started session, with the commanded joints
+        # (wire convention [deg]) and the digital outputs. None: the commanded joints are the arm's.
+        self.servo = None
         self.stop_times: list[float] = []  # receive time of every Stop packet [s], model clock
         self.stats = ModelStats()
 
@@ -202,6 +213,12 @@ class ControllerModel:
                     self.stats.underrun_ticks += 1
                     if s.underruns > self.cfg.late_cycles:
                         out += self._fault("MOTN-603")
+            if self.servo is not None and s.started and self._session is s:
+                try:
+                    self.servo.follow(self.joints, self.do_bits, s.cmd_this_tick)
+                except Exception as e:  # the arm model failed: a controller alarm, never silent
+                    log.error("servo model failed: %s: %s", type(e).__name__, e)
+                    out += self._fault("SIM-003")
             if self.alarm is not None:
                 self._alarm_countdown -= 1
                 if self._alarm_countdown <= 0:
