@@ -70,6 +70,7 @@ sim:                            # the built-in simulated cell (cell run-sim, cel
 hardware:                       # the hardware cell (cell serve without --sim)
   objects_dir: ../data/objects  # folder of part meshes (.ply/.obj/.stl, metres, standing on z = 0)
   objects: []                   # object ids (= mesh file stems) to load; empty = every mesh in the folder
+  path_check: true              # arm-path check of every planned trajectory (arm links, gripper, held part vs table and cell obstacles) on a kinematic model of files.physics; refused by name (arm_path_collision) before any motion
 localise:                       # re-localising the known part: ICP from the expected pose, global registration fallback
   enabled: true                 # false: always FPFH+RANSAC+ICP (config/perception.yaml)
   crop_margin_m: 0.02           # crop = bounding sphere of the part at the guess + this [m]

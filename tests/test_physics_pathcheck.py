@@ -127,3 +127,39 @@ def test_open_fingers_on_the_table_are_found_before_the_close():
     picker.sim.place(at, traj.positions[0], picker.gripper.d_max / 2)
     res = picker.sim.run_pick(traj, size[1])
     assert res.reason == "arm_collision" and res.contacts["robot_table_before_close"], res.to_dict()
+
+
+def test_the_service_trajectory_stage_refuses_or_replans_a_sweep_through_the_table(bar):
+    """The service's own trajectory stage (``PipelineCell.trajectory``) with the cell's arm-path
+    check (:class:`CellPathChecker`, as the hardware cell builds it): rotations about the closing
+    axis only are refused by name before any motion; with every rotation sense one about the
+    bar's axis is chosen (any rejected candidates before it are recorded)."""
+    from cell.motion.errors import ArmPathCollision
+    from cell.physics.pathcheck import CellPathChecker, first_collision
+    from cell.physics.pick import _ctx
+
+    picker, at, g2o = bar
+    cfg, pc = load_all(CELL_YAML), picker.cfg.path_check
+    cell = picker.planner.cell
+    loc = picker.planner.localisation(at)
+    assert cell.path_check is None  # the planner's cell has no check of its own
+    import trimesh
+
+    mesh = trimesh.creation.box(BAR)
+    mesh.apply_translation([0.0, 0.0, BAR[2] / 2])
+    cell.path_check = CellPathChecker(cfg.physics, cfg.gripper, TABLE_Z, {loc.object_id: mesh})
+    mc = cell.motion_cfg
+    try:
+        cell.motion_cfg = dataclasses.replace(mc, grasp=dataclasses.replace(mc.grasp, post_rotation_candidates=("+y", "-y")))
+        with pytest.raises(ArmPathCollision) as e:
+            cell.trajectory(loc, _grasp(g2o), _ctx())
+        assert e.value.code == "arm_path_collision" and len(e.value.detail["candidates"]) >= 2
+        cell.motion_cfg = mc
+        traj = cell.trajectory(loc, _grasp(g2o), _ctx())
+        info = cell._traj_info["path_check"]
+        assert info["passed"] is True
+        assert all("table" in " ".join(h["pair"]) for h in info["rejected"])
+        assert first_collision(picker.sim, traj, at, g2o, BAR[1], pc.stride, pc.part_table_tolerance) is None
+    finally:
+        cell.motion_cfg = mc
+        cell.path_check = None

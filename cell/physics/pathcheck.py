@@ -166,3 +166,34 @@ def checked_grasp_motion(planner, sim, loc, grasp, stride: int, part_table_toler
                                            for h in cands), candidates=cands) from e
     check_trajectory(traj, cell.limits, cell.motion_cfg.check_tolerance)
     return traj, rejected
+
+
+class CellPathChecker:
+    """The arm-path check of a cell without a physics arm (the hardware cell): one kinematic
+    model of the cell (arm, gripper, table, cell obstacles) per part, built at start-up (CoACD
+    pieces cached), used by the trajectory stage as ``PipelineCell.path_check``.
+
+    Parameters
+    ----------
+    cfg : PhysicsConfig
+        ``files.physics`` (URDF, gripper model, ``path_check`` settings).
+    gripper : cell.model.gripper.ParallelGripper
+    table_z : float
+        Table top in the robot base frame [m].
+    meshes : dict of str -> trimesh.Trimesh
+        The cell's parts (object frame [m]).
+    """
+
+    def __init__(self, cfg, gripper, table_z: float, meshes: dict):
+        from .model import build_cell_model, part_spec
+        from .sim import PickSimulator
+
+        self.cfg = cfg
+        self._sims = {name: PickSimulator(build_cell_model(cfg, gripper, table_z, part_spec(name, mesh, cfg)), cfg, gripper)
+                      for name, mesh in meshes.items()}
+
+    def __call__(self, object_id: str, traj, object2base: np.ndarray, gripper2object: np.ndarray,
+                 opening: float, internal: bool = False) -> dict | None:
+        pc = self.cfg.path_check
+        return first_collision(self._sims[object_id], traj, object2base, gripper2object, opening,
+                               pc.stride, pc.part_table_tolerance, internal)

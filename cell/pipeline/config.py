@@ -59,6 +59,7 @@ class HardwareConfig:
     driver: ConfigPath
     objects_dir: ConfigPath
     objects: tuple[str, ...]
+    path_check: bool  # check every planned trajectory on a kinematic cell model (config/physics.yaml)
     table_z: float
     part_pose: tuple[float, float, float]
 

@@ -197,6 +197,9 @@ class PipelineCell:
         self.last_trajectory = None  # the last planned JointTrajectory (checked)
         self._traj_info: dict = {}
         self.robot = robot
+        # the arm-path check of the trajectory stage: path_check(object_id, traj, object2base,
+        # gripper2object, opening, internal) -> first collision or None; set by the cell's builder
+        self.path_check = None
 
     # --- hardware hooks (the simulated cell overrides them) --------------------------------
     def _before_capture(self) -> None:
@@ -401,18 +404,18 @@ class PipelineCell:
         return traj
 
     def _path_accept(self, loc: Localisation, grasp: Grasp):
-        """The arm-path check of a robot that has a collision model of the cell
-        (``robot.path_collision``: the physics arm), as the motion planner's ``accept`` (every
-        arm branch x rotation sense until one whole trajectory is clear), and the list the
-        rejected candidates collect in; ``(None, [])`` without one."""
-        check = getattr(self.robot, "path_collision", None)
+        """The cell's arm-path check (``path_check``: the physics arm's model on the simulated
+        cell, :class:`cell.physics.pathcheck.CellPathChecker` on the hardware cell), as the
+        motion planner's ``accept`` (every arm branch x rotation sense until one whole trajectory
+        is clear), and the list the rejected candidates collect in; ``(None, [])`` without one."""
+        check = self.path_check
         rejected: list = []
         if check is None:
             return None, rejected
         internal = bool(grasp.core.skill.internal) if grasp.core and grasp.core.skill is not None else False
 
         def accept(traj):
-            hit = check(traj, loc.object2base, grasp.gripper2object, grasp.width, internal)
+            hit = check(loc.object_id, traj, loc.object2base, grasp.gripper2object, grasp.width, internal)
             if hit is not None:
                 rejected.append(hit)
             return hit

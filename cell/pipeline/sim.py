@@ -137,6 +137,9 @@ class SimCell(PipelineCell):
                                           for i, (m, t) in enumerate(distractors)])).start()
         super().__init__(sim_camera, robot, [model], camera2base, config.table_z,
                          {object_id: self.table2base @ nominal2table}, config.dt, localise, grasp, parts)
+        collide = getattr(robot, "path_collision", None)
+        if collide is not None:  # the physics arm checks on its own cell model
+            self.path_check = lambda object_id, *args: collide(*args)
         self._rng = np.random.default_rng(config.seed)
         self._noise_rng = np.random.default_rng((config.seed, 1))
         self.scene: CellScene | None = None

@@ -55,7 +55,17 @@ def build_stages(cfg: CellConfig, sim: bool, configs: Configs | None = None, dis
     configs = configs if configs is not None else load_files(cfg)
     parts = stage_parts(configs)
     if not sim:
-        return build_hardware_cell(cfg.hardware, localise=cfg.localise, grasp=cfg.grasp, parts=parts)
+        cell = build_hardware_cell(cfg.hardware, localise=cfg.localise, grasp=cfg.grasp, parts=parts)
+        if cfg.hardware.path_check:
+            try:
+                from cell.physics.pathcheck import CellPathChecker  # MuJoCo loads only for it
+
+                cell.path_check = CellPathChecker(configs.physics, configs.gripper, cfg.hardware.table_z,
+                                                  {name: p.model.mesh for name, p in cell.parts.items()})
+            except BaseException:
+                cell.close()
+                raise
+        return cell
     return build_sim_cell(cfg, parts, sim_robot(cfg, parts.robot_limits, configs), distractors)
 
 
