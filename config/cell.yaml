@@ -87,3 +87,4 @@ localise:                       # re-localising the known part: ICP from the exp
   fallback: global              # when the fast path fails: global (single-part FPFH+RANSAC+ICP) or clutter (issue 16, not yet safe: docs/perception.md)
 grasp:
   require_force_closure: true   # a collision-free grasp without force closure fails the job
+  reach_yaws_deg: [0, 45, 90, 135, 180, 225, 270, 315]  # several instances in view: the most visible one a straight-down TCP over its top reaches (IK) at one of these yaws

@@ -69,3 +69,4 @@ class GraspStageConfig:
     """Acceptance of a planned grasp by the service."""
 
     require_force_closure: bool  # a collision-free grasp without force closure fails the job
+    reach_yaws_deg: tuple[float, ...]  # an instance in clutter is reachable if a straight-down TCP over it has IK at one of these yaws [deg]

@@ -54,7 +54,7 @@ from cell.grasp.skill import Skill, SkillLibrary, fit_hand_plane, validate_landm
 from cell.hardware import build_driver, load_camera_config, load_driver_config, robot_limits
 from cell.model.gripper import ParallelGripper
 from cell.model.object import ObjectModel, ObjectSamplingConfig
-from cell.motion.errors import ArmPathCollision, CartesianPathInfeasible
+from cell.motion.errors import ArmPathCollision, CartesianPathInfeasible, UnreachablePose
 from cell.motion.kinematics import Kinematics
 from cell.motion.trajectory import (MotionConfig, check_trajectory, joint_limits_from, 
                                     plan_grasp_motion)
@@ -235,11 +235,30 @@ class PipelineCell:
     def _expected_object2camera(self, part: CellPart) -> np.ndarray:
         return invert_transform(self.camera2base) @ part.nominal_object2base
 
+    def _reachable(self, part: CellPart, object2camera: np.ndarray) -> bool:
+        """Whether the arm can reach over an instance of ``part`` at ``object2camera`` (4, 4):
+        a TCP pointing straight down at the top of the part above its centre has an IK solution
+        within the joint limits for one of ``grasp.reach_yaws_deg``. Among several instances in
+        clutter the localiser takes the most visible reachable one."""
+        object2base = self.camera2base @ np.asarray(object2camera, float)
+        pts = transform_points(object2base, part.model.points)
+        top = np.array([*pts[:, :2].mean(axis=0), pts[:, 2].max()])
+        for yaw in np.radians(self.grasp_cfg.reach_yaws_deg):
+            c, s = np.cos(yaw), np.sin(yaw)
+            down = np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])  # z down, x at yaw
+            try:
+                self.kin.ik_tcp(make_transform(down, top), self.gripper.gripper2flange)
+                return True
+            except UnreachablePose:
+                continue
+        return False
+
     def _find(self, frame, ctx: StageContext, part: CellPart | None = None, exclude_mask=None):
         part = part or self.parts[self.model.name]
         with self._lock:
             pose = part.localiser.localise(frame, [part.last_object2camera, self._expected_object2camera(part)],
-                                           self._table_in_camera(), exclude_mask)
+                                           self._table_in_camera(), exclude_mask,
+                                           reachable=lambda o2c: self._reachable(part, o2c))
             part.last_object2camera = pose.object2camera
         ctx.progress(1.0, f"{pose.method} registration: fitness {pose.fitness:.3f}, "
                           f"RMSE {pose.rmse_m * 1000:.2f} mm")
