@@ -25,6 +25,39 @@ from cell.motion.errors import ArmPathCollision  # noqa: F401  (raised here; def
 from cell.transforms import invert_transform
 
 
+def _check_models(sim):
+    """Two copies of ``sim``'s model whose collision filters (contype / conaffinity) keep only
+    the pairs the check judges, with a scratch ``MjData`` each, built once per model:
+
+    - before the close: robot geoms with the table (and any other environment geom), arm links
+      / palm / flange with the part; the fingers may touch the part (that is the grasp) and the
+      part rests on the table, so neither pair is generated;
+    - from the close: as before, plus the held part with the table; the fingers hold the part.
+
+    So on a clear pose MuJoCo generates no contact at all, and the per-pose work is two
+    forward-kinematics passes and a broad phase.
+    """
+    if sim.path_models is None:
+        import copy
+
+        from .model import ENV, PART, ROBOT
+
+        finger_bit = 8  # a bit of its own for the fingers in the copies
+        fingers = sorted(sim._f1 | sim._f2)
+        env = [i for i in range(sim.model.ngeom) if sim.model.geom_contype[i] & ENV]
+        parts = sorted(sim._part)
+        out = []
+        for held in (False, True):
+            mm = copy.copy(sim.model)
+            mm.geom_contype[fingers] = finger_bit
+            mm.geom_conaffinity[fingers] = ENV
+            mm.geom_conaffinity[parts] = (ENV | ROBOT) if held else ROBOT
+            mm.geom_conaffinity[env] = (PART | ROBOT) if held else ROBOT
+            out.append((mm, sim.mj.MjData(mm)))
+        sim.path_models = tuple(out)
+    return sim.path_models
+
+
 def first_collision(sim, traj, object2base: np.ndarray, gripper2object: np.ndarray, opening: float,
                     stride: int, part_table_tolerance: float, internal: bool = False) -> dict | None:
     """The first colliding sample of ``traj`` on ``sim``'s model (kinematic poses only), or None.
@@ -32,7 +65,8 @@ def first_collision(sim, traj, object2base: np.ndarray, gripper2object: np.ndarr
     Parameters
     ----------
     sim : cell.physics.sim.PickSimulator
-        Its model is used with a scratch ``MjData`` (the simulation state is not touched).
+        Its model is used through filtered copies with scratch ``MjData`` (:func:`_check_models`;
+        the simulation state is not touched).
     traj : JointTrajectory
     object2base : ndarray (4, 4)
         The localised part pose [m].
@@ -51,7 +85,7 @@ def first_collision(sim, traj, object2base: np.ndarray, gripper2object: np.ndarr
         ``{"index", "segment", "time_s", "pair": [geom, geom], "depth_mm"}``.
     """
     mj, m, c = sim.mj, sim.model, sim.cell
-    d = mj.MjData(m)
+    (m_pre, d_pre), (m_post, d_post) = _check_models(sim)
     close = min((e.index for e in traj.gripper_events if e.action == "close"), default=len(traj.positions))
     g = sim.gripper
     lo, hi = g.d_min / 2, g.d_max / 2
@@ -76,13 +110,14 @@ def first_collision(sim, traj, object2base: np.ndarray, gripper2object: np.ndarr
     q = np.zeros(4)
     tcp2base = np.eye(4)
     for k in idx:
+        held = k >= close
+        mm, d = (m_post, d_post) if held else (m_pre, d_pre)
         d.qpos[:] = m.qpos0
         d.qpos[c.arm_qpos] = traj.positions[k]
-        held = k >= close
         d.qpos[c.finger_qpos] = closed_half if held else open_half
         if held:
             # the part's pose follows the TCP: forward kinematics first, then place the part
-            mj.mj_kinematics(m, d)
+            mj.mj_kinematics(mm, d)
             s = c.tcp_site
             tcp2base[:3, :3] = d.site_xmat[s].reshape(3, 3)
             tcp2base[:3, 3] = d.site_xpos[s]
@@ -92,9 +127,9 @@ def first_collision(sim, traj, object2base: np.ndarray, gripper2object: np.ndarr
         a = c.part_qpos
         mj.mju_mat2Quat(q, np.ascontiguousarray(o2b[:3, :3]).ravel())
         d.qpos[a:a + 3], d.qpos[a + 3:a + 7] = o2b[:3, 3], q
-        mj.mj_kinematics(m, d)
-        mj.mj_collision(m, d)
-        if d.ncon == 0:
+        mj.mj_kinematics(mm, d)
+        mj.mj_collision(mm, d)
+        if d.ncon == 0:  # the usual case: the filtered models list only candidate collisions
             continue
         g1, g2 = d.contact.geom1[:d.ncon], d.contact.geom2[:d.ncon]
         dist = d.contact.dist[:d.ncon]

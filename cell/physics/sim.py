@@ -149,6 +149,7 @@ class PickSimulator:
         self._arm_or_palm = g["gripper"] | g["arm"]
         self._table = g["table"]
         self.rest_object2base: np.ndarray | None = None
+        self.path_models = None  # the arm-path check's filtered model copies (cell.physics.pathcheck)
 
     # --- state ------------------------------------------------------------------------------
     def reset(self, q_arm: np.ndarray, half_opening: float) -> None:
