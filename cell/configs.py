@@ -21,27 +21,34 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from drivers.camera.config import CameraConfig
-from drivers.hands.config import HandsConfig
 from drivers.robot.config import DriverConfig
 
-from .hardware import load_camera_config, load_driver_config, load_hands_config
-
-from .collision.config import CollisionConfig, load_collision_config
 from .config import from_dict, read_config, read_yaml
 from .errors import ConfigError
-from .grasp.demos import SplitConfig, load_split_config
-from .grasp.isf import PlannerConfig, load_planner_config
-from .model.gripper import ParallelGripper, load_gripper
-from .motion.kinematics import RobotConfig, load_robot_config
-from .motion.trajectory import JointLimits, MotionConfig, joint_limits_from, load_motion_config
-from .pendant.config import PendantSettings, load_pendant_config
-from .perception.clutter import ClutterConfig, load_clutter_config
-from .perception.localise import LocalisationConfig, load_localisation_config
-from .perception.scene_match import ClutterLocalisationConfig, load_clutter_localisation_config
-from .physics.config import PhysicsConfig, load_physics_config
+from .hardware import load_driver_config
 from .service.config import CellConfig, FilesConfig
+
+if TYPE_CHECKING:  # the subsystems' loaders import them when the whole set is loaded (_load_files)
+    from drivers.camera.config import CameraConfig
+    from drivers.hands.config import HandsConfig
+
+    from .collision.config import CollisionConfig
+    from .grasp.demos import SplitConfig
+    from .grasp.isf import PlannerConfig
+    from .model.gripper import ParallelGripper
+    from .motion.kinematics import RobotConfig
+    from .motion.trajectory import JointLimits, MotionConfig
+    from .pendant.config import PendantSettings
+    from .perception.clutter import ClutterConfig
+    from .perception.localise import LocalisationConfig
+    from .perception.scene_match import ClutterLocalisationConfig
+    from .physics.config import PhysicsConfig
+
+# Only the service's own file (cell.yaml and the driver cycle) is loaded with the light imports
+# above: `cell serve` answers on the bus before the subsystems (numba kernels, scipy, open3d) are
+# imported (docs/service.md, "Start-up"). The rest load in _load_files.
 
 
 @dataclass(frozen=True)
@@ -84,6 +91,8 @@ class Configs:
     @property
     def joint_limits(self) -> JointLimits:
         """The hard joint limits: positions and velocities of ``robot``, acc/jerk of ``motion``."""
+        from .motion.trajectory import joint_limits_from
+
         return joint_limits_from(self.robot, self.motion)
 
 
@@ -157,6 +166,25 @@ def load_all(cell_yaml: str | Path) -> Configs:
     return configs
 
 
+def load_cell(cell_yaml: str | Path) -> CellConfig:
+    """The service's own configuration: ``cell_yaml`` with the driver's control cycle, without
+    the other files it names (those are :func:`load_all`'s, and import the subsystems that own
+    them). ``cell serve`` opens its bus with this, then loads the whole set in its start-up
+    worker; the clients of the service (``cell state``, ``cell cmd``) need no more.
+
+    Raises
+    ------
+    ConfigError
+        ``cell_yaml`` or its driver file is missing or invalid.
+    """
+    key = Path(cell_yaml).absolute()
+    data, origins = read_config(key)
+    if not isinstance(data.get("files"), dict):
+        raise ConfigError(f"{cell_yaml}: missing section 'files'")
+    files = from_dict(FilesConfig, data["files"], "files", origins)
+    return load_cell_config(key, load_driver_config(files.driver))
+
+
 def _extends_chain(path: Path) -> list[Path]:
     out = [path]
     while True:
@@ -195,6 +223,19 @@ def load_files(cell: CellConfig) -> Configs:
 
 
 def _load_files(files: FilesConfig, cell: CellConfig, driver: DriverConfig) -> Configs:
+    from .collision.config import load_collision_config
+    from .grasp.demos import load_split_config
+    from .grasp.isf import load_planner_config
+    from .hardware import load_camera_config, load_hands_config
+    from .model.gripper import load_gripper
+    from .motion.kinematics import load_robot_config
+    from .motion.trajectory import load_motion_config
+    from .pendant.config import load_pendant_config
+    from .perception.clutter import load_clutter_config
+    from .perception.localise import load_localisation_config
+    from .perception.scene_match import load_clutter_localisation_config
+    from .physics.config import load_physics_config
+
     return Configs(
         cell=cell,
         gripper=load_gripper(files.gripper),

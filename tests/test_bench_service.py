@@ -44,10 +44,13 @@ def test_compiled_signatures_sees_a_compile(monkeypatch):
 
 def test_cold_start_times_a_new_serve_process_to_its_first_state():
     """From the launch: the liveliness token, then a state answer from the new process (it boots
-    stopped, 'restarted'); the process is shut down cleanly by the bench."""
+    stopped, 'restarted'), then its stages ready (the state's startup says so); the process is
+    shut down cleanly by the bench."""
     out = cold_start(str(CELL_YAML), "cell1", timeout_s=120.0)
-    assert 0.0 < out["alive_s"] <= out["first_state_s"] < 120.0
+    assert 0.0 < out["alive_s"] <= out["first_state_s"] <= out["ready_s"] < 120.0
     assert out["state"]["state"] == "stopped" and out["state"]["detail"]["reason"] == "restarted"
+    assert out["state"]["startup"]["state"] in ("starting", "ready")
+    assert out["ready_state"]["startup"]["state"] == "ready" and out["ready_state"]["state"] == "stopped"
     assert out["exit_code"] == 0
 
 

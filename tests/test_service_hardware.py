@@ -104,6 +104,7 @@ def test_hardware_cell_files_camera_stream_motion_job(tmp_path, j519):
     try:
         with CellClient(listen, "cell1", timeout=10.0, retry_s=60.0) as mes:
             mes.wait_alive(timeout=60.0)
+            mes.wait_ready(60.0)  # the bus serves first; reset/start wait for the stages (issue 14)
             assert mes.state()["state"] == "stopped"  # every boot: stopped until reset + start (issue 12)
             assert mes.command("reset")["state"] == "idle"
             taught = mes.teach(BOX_DEMO)

@@ -79,6 +79,7 @@ def test_kill_9_and_restart(tmp_path):
     try:
         with CellClient(listen, "cell1", retry_s=30) as mes:
             mes.wait_alive(30)
+            mes.wait_ready(60)  # the bus serves first; reset/start wait for the stages (issue 14)
             assert mes.state()["state"] == "stopped" and mes.command("reset")["state"] == "idle"
             taught = mes.teach({"kind": "contact", "object": "builtin_mug", "id": "kept",
                                 "contact": {"center": [0, 0, 0.08], "radius": 0.045}, "approach": [0, 0, -1],
@@ -97,6 +98,7 @@ def test_kill_9_and_restart(tmp_path):
     try:
         with CellClient(listen, "cell1", retry_s=30) as mes:
             mes.wait_alive(30)
+            mes.wait_ready(60)  # the bus serves first; reset/start wait for the stages (issue 14)
             ids = {d["id"] for d in mes.demos()}
             assert {"kept", "demo-builtin_mug"} <= ids
             assert mes.demo("kept")["skill"] == taught["skill"]

@@ -114,12 +114,14 @@ def test_no_motion_after_any_restart(tmp_path, sig):
         for n, target in enumerate(["idle_queued", "held", "stopped", "aborted", "fault", "execute"]):
             with CellClient(listen, "cell1", retry_s=60) as c:
                 c.wait_alive(60)
+                c.wait_ready(60)  # the bus serves first; reset/start wait for the stages (issue 14)
                 _reach(c, target, db, n, queued_all)
             proc.send_signal(sig)
             proc.wait(30)
             proc = _serve(cfg_path, listen, db)
             with CellClient(listen, "cell1", retry_s=60) as c:
                 c.wait_alive(60)
+                c.wait_ready(60)  # the bus serves first; reset/start wait for the stages (issue 14)
                 time.sleep(OBSERVE_S)
                 st = c.state()
                 h = c.query("health")

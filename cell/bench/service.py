@@ -6,9 +6,12 @@
   booked separately as ``capture_ms``; the sim controller runs as fast as the CPU allows with
   ``--time-scale`` < 1). Each job is a new part from the feeder (``sim.part_jitter``),
 - cold start: ``cell serve --sim`` launched as a new process, timed to its liveliness token and
-  to the first state query answered (``--cold-starts`` runs, median),
+  to the first state query answered (``--cold-starts`` runs, median), and, reported beside it,
+  to its stages ready (the state's ``startup`` says ``ready``: a job could start),
 - warm-up: the modules first imported and the numba kernels first compiled while the jobs ran
-  (both must be empty: the service imports and compiles at start, never inside a job).
+  (both must be empty: the service imports and compiles at start, never inside a job). The
+  in-process service starts as ``cell serve`` does (the stages built by its start-up worker
+  after the bus serves), and the jobs run once it is ready.
 Targets (issue 14): state query p50 <= 0.3 ms; compute median <= 40 ms; cold start <= 3 s.
 """
 
@@ -55,9 +58,11 @@ def run(args) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         cfg = dataclasses.replace(cfg, db=str(Path(tmp) / "bench.db"),
                                   sim=dataclasses.replace(cfg.sim, time_scale=args.time_scale))
-        with CellService(cfg, build_stages(cfg, sim=True), free_tcp_endpoint()) as svc, \
+        with CellService(cfg, build=lambda: build_stages(cfg, sim=True), listen=free_tcp_endpoint()) as svc, \
                 CellClient(svc.endpoint, cfg.cell_id) as c:
             c.wait_alive()
+            if not svc.wait_ready(READY_TIMEOUT_S):  # a failed start-up raises its own error
+                raise TimeoutError(f"the service's stages were not ready within {READY_TIMEOUT_S} s")
             svc.executor.take_control_and_start("anonymous")  # the cell boots stopped (docs/safety.md)
             for _ in range(100):  # warm-up
                 c.state()
@@ -95,6 +100,7 @@ def run(args) -> int:
         "global_fallback_ms": fallback,
         "cold_start_s": {"alive_median": statistics.median(x["alive_s"] for x in cold) if cold else None,
                          "first_state_median": statistics.median(x["first_state_s"] for x in cold) if cold else None,
+                         "ready_median": statistics.median(x["ready_s"] for x in cold) if cold else None,
                          "runs": cold},
         "first_used_in_a_job": {"imports": late_imports, "numba_compiles": late_compiles},
         "load_average_before": list(load_before),
@@ -122,7 +128,8 @@ def run(args) -> int:
     if cold:
         cs = out["cold_start_s"]
         print(f"cold start (`cell serve --sim`, new process): liveliness token after {cs['alive_median']:.2f} s, "
-              f"first state answered after {cs['first_state_median']:.2f} s (median of {len(cold)}; target <= 3 s)")
+              f"first state answered after {cs['first_state_median']:.2f} s (median of {len(cold)}; target <= 3 s); "
+              f"stages ready (a job could start) after {cs['ready_median']:.2f} s")
     print(f"first imported during the jobs: {late_imports or 'nothing'}; numba kernels first compiled during "
           f"the jobs: {late_compiles or 'none'}")
     print("load average (1/5/15 min) before " + "/".join(f"{x:.2f}" for x in load_before)
@@ -167,11 +174,17 @@ def compiled_signatures() -> dict[str, int]:
     return out
 
 
+READY_TIMEOUT_S = 300.0  # the bench's patience for a start-up worker on a loaded machine [s]
+READY_POLL_S = 0.05  # state queries while waiting for the stages to be ready [s]
+
+
 def cold_start(config: str, cell_id: str, timeout_s: float = 120.0) -> dict:
     """Launch ``cell serve --sim`` as a new process (own SQLite file in a temporary folder, a free
     loopback port, the pendant off) and time, from the launch, the liveliness token
-    ``cell/<id>/alive`` and the first answered state query [s]. The process is then stopped
-    with SIGTERM (its own clean shutdown)."""
+    ``cell/<id>/alive``, the first answered state query and the stages ready (the state's
+    ``startup`` leaves ``starting``) [s]. The first state is kept as answered (``state``), the
+    last one too (``ready_state``). The process is then stopped with SIGTERM (its own clean
+    shutdown)."""
     from cell.service.app import free_tcp_endpoint
     from cell.service.client import CellClient
 
@@ -187,6 +200,11 @@ def cold_start(config: str, cell_id: str, timeout_s: float = 120.0) -> dict:
                 alive = time.perf_counter() - t0
                 state = c.state()
                 first = time.perf_counter() - t0
+                last = state
+                while last["startup"]["state"] == "starting" and time.perf_counter() - t0 < timeout_s:
+                    time.sleep(READY_POLL_S)
+                    last = c.state()
+                ready = time.perf_counter() - t0
         finally:
             proc.send_signal(signal.SIGTERM)
             try:
@@ -194,4 +212,5 @@ def cold_start(config: str, cell_id: str, timeout_s: float = 120.0) -> dict:
             except subprocess.TimeoutExpired:
                 proc.kill()
                 code = proc.wait(10)
-    return {"alive_s": alive, "first_state_s": first, "state": state, "exit_code": code}
+    return {"alive_s": alive, "first_state_s": first, "ready_s": ready, "state": state, "ready_state": last,
+            "exit_code": code}

@@ -6,11 +6,13 @@ from __future__ import annotations
 import json
 import sys
 from cell.config import CELL_YAML
-from cell.configs import load_all
+from cell.configs import load_cell
 
 
 def _config(args):
-    return load_all(args.config).cell
+    # cell.yaml alone: the clients need no more, and `cell serve` loads the rest of the set in
+    # its start-up worker, after the bus serves (docs/service.md, "Start-up")
+    return load_cell(args.config)
 
 
 def _client_args(p) -> None:
@@ -57,9 +59,7 @@ def add_parser(sub) -> None:
     p.add_argument("--db", help="SQLite file (default: a temporary one)")
     p.add_argument("--secure", action="store_true",
                    help="generate throw-away credentials and run with user/password auth + ACL")
-    from cell.pipeline.sim import PARTS
-
-    p.add_argument("--object", choices=sorted(PARTS), help="built-in part on the sim table (default sim.object)")
+    p.add_argument("--object", type=_sim_part, help="built-in part on the sim table (default sim.object)")
     p.add_argument("--demo", help="stored demo id (default the built-in demo)")
     p.add_argument("--robot", choices=["sim", "stream_motion"], help="override sim.robot")
     p.add_argument("--insecure", action="store_true",
@@ -114,6 +114,19 @@ def add_parser(sub) -> None:
     _client_args(s)
     s.add_argument("job")
     s.set_defaults(func=lambda a: (_print(_with(a, lambda c: c.cancel(a.job))), 0)[1])
+
+
+def _sim_part(name: str) -> str:
+    """``--object``: a built-in part of the simulated cell (:data:`cell.pipeline.sim.PARTS`),
+    checked when the option is given, so that building the parser (every ``cell`` command,
+    ``cell serve`` too) imports no stage code."""
+    import argparse
+
+    from cell.pipeline.sim import PARTS
+
+    if name not in PARTS:
+        raise argparse.ArgumentTypeError(f"invalid choice: {name!r} (choose from {', '.join(sorted(PARTS))})")
+    return name
 
 
 def _with(args, fn):

@@ -5,11 +5,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ..errors import DegenerateMesh, MeshLoadError
+
+if TYPE_CHECKING:  # scipy loads with the first tree: the service's shell imports this module's config
+    from scipy.spatial import cKDTree
 
 
 @dataclass(frozen=True)
@@ -60,6 +63,8 @@ class ObjectModel:
 
     @cached_property
     def kdtree(self) -> cKDTree:
+        from scipy.spatial import cKDTree
+
         return cKDTree(self.points)
 
     @cached_property

@@ -14,16 +14,28 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Callable, NamedTuple, Protocol
+from typing import TYPE_CHECKING, Callable, NamedTuple, Protocol
 
 import numpy as np
 
-from cell.grasp.isf import GraspResult
-from cell.grasp.skill import Skill
-from drivers.robot.types import JointTrajectory
-from cell.perception.localise import Localisation  # the one pose result (re-exported here)
-
 from .errors import JobCancelled
+
+if TYPE_CHECKING:  # annotations only: the service's shell imports this module before the planner
+    from cell.grasp.isf import GraspResult
+    from cell.grasp.skill import Skill
+    from cell.perception.localise import Localisation
+    from drivers.robot.types import JointTrajectory
+
+
+def __getattr__(name: str):
+    """``Localisation``, the one pose result, re-exported here; imported on first use so that
+    the state machine and the service's shell, which import this module for :data:`STAGES`,
+    load no planner or perception code (docs/service.md, "Start-up")."""
+    if name == "Localisation":
+        from cell.perception.localise import Localisation
+
+        return Localisation
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 @dataclass(frozen=True)

@@ -1,22 +1,21 @@
-"""Assembly of the service (store + stages + executor + Zenoh API), the composition root of the
-stages (:func:`build_stages`) and ``cell run-sim`` (one job end to end on the simulated cell,
-submitted through the real Zenoh API as a MES would). ``cell serve`` (the service with the
-pendant next to it) is composed in :mod:`cell.commands.serve`: the shell does not import the
+"""The composition root of the stages (:func:`build_stages`) and ``cell run-sim`` (one job end to
+end on the simulated cell, submitted through the real Zenoh API as a MES would). The service's
+shell (store + executor + Zenoh API + the start-up worker, :class:`CellService`) is
+:mod:`cell.service.shell`, re-exported here; it imports none of this module's stage code, so
+``cell serve`` answers on the bus before the stages are built. ``cell serve`` (the service with
+the pendant next to it) is composed in :mod:`cell.commands.serve`: the shell does not import the
 pendant."""
 
 from __future__ import annotations
 
 import dataclasses
 import logging
-import socket
 import sys
 import tempfile
 import threading
 import time
 from pathlib import Path
 from typing import Callable
-
-import zenoh
 
 from cell.configs import Configs, load_files
 from cell.errors import ConfigError
@@ -27,22 +26,14 @@ from cell.pipeline.sim import SimCell
 from cell.pipeline.stages import CellStages
 from drivers.robot.limits import RobotLimits
 
-from .api import ApiHandler, Outbox, ZenohApi
-from .auth import InsecureEndpoint, RequestGuard, endpoint_host, is_loopback_host
 from .client import CellClient
 from .config import CellConfig
-from .executor import JobExecutor
-from .store import Store
-from .zconf import service_zenoh_config, write_credentials
+# the shell (store, bus, API, executor, start-up worker) lives in .shell, which imports none of
+# the stages' code; re-exported here, where the callers of build_stages find it
+from .shell import CellService, check_exposure, exposed_endpoints, free_tcp_endpoint  # noqa: F401
+from .zconf import write_credentials
 
 log = logging.getLogger("cell.service")
-
-
-def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
-    """``tcp/<host>:<port>`` on a port free right now (tests, run-sim)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return f"tcp/{host}:{s.getsockname()[1]}"
 
 
 def build_stages(cfg: CellConfig, sim: bool, configs: Configs | None = None, distractors=()) -> CellStages:
@@ -77,128 +68,6 @@ def build_sim_cell(cfg: CellConfig, parts: StageParts, robot, distractors=()) ->
     except BaseException:
         robot.close()
         raise
-
-
-def exposed_endpoints(cfg: CellConfig, listen: str | None, pendant_host: str | None = None) -> list[str]:
-    """The service's network doors that reach beyond loopback: the bus endpoint it listens on
-    (peer mode) or the routers it connects to (client mode), and the pendant's bind host
-    (``None``: no pendant)."""
-    out = []
-    if cfg.bus.mode == "peer":
-        endpoints = [listen or cfg.bus.listen, *cfg.bus.connect]
-    else:
-        endpoints = list(cfg.bus.connect)
-    for ep in endpoints:
-        if not is_loopback_host(endpoint_host(ep)):
-            out.append(f"bus {ep}")
-    if pendant_host is not None and not is_loopback_host(pendant_host):
-        out.append(f"pendant http://{pendant_host}")
-    return out
-
-
-def check_exposure(cfg: CellConfig, listen: str | None, pendant_host: str | None = None,
-                   insecure: bool = False, warn: bool = True) -> list[str]:
-    """No open doors by default: with ``auth.enabled`` false, refuse any door beyond loopback
-    (:class:`InsecureEndpoint`) unless ``insecure``; then log a warning (every start)."""
-    if cfg.auth.enabled:
-        return []
-    doors = exposed_endpoints(cfg, listen, pendant_host)
-    if doors and not insecure:
-        raise InsecureEndpoint(
-            f"authentication is off (auth.enabled: false) and the service would be reachable beyond "
-            f"loopback: {', '.join(doors)}. Turn auth on, listen on loopback, or pass --insecure",
-            doors=doors)
-    if doors and warn:
-        log.warning("INSECURE: authentication is off and the cell is reachable beyond loopback (%s): "
-                    "anyone on that network can command the robot", ", ".join(doors))
-    return doors
-
-
-class CellService:
-    """The running service. ``start()`` opens everything; ``close()`` releases it in order.
-
-    ``insecure``: allow listening beyond loopback with auth off (:func:`check_exposure`, a
-    warning at every start); ``pendant_host``: the pendant's bind host, checked the same way.
-    ``routes``: ``routes(handler, stages)`` wraps the API handler with further keys (the
-    pendant's camera and model keys, :class:`cell.pendant.routes.PendantRoutes`).
-    """
-
-    def __init__(self, cfg: CellConfig, stages: CellStages, listen: str | None = None,
-                 db: str | Path | None = None, insecure: bool = False,
-                 pendant_host: str | None = None, routes: Callable | None = None):
-        self.cfg = cfg
-        self.routes = routes
-        self.stages = stages
-        self.listen = listen or cfg.bus.listen
-        self.insecure = insecure
-        self.pendant_host = pendant_host
-        self.exposed: list[str] = []
-        self.db_path = Path(db or cfg.db)
-        self.session = None
-        self.outbox: Outbox | None = None
-        self.executor: JobExecutor | None = None
-        self.api: ZenohApi | None = None
-        self.store: Store | None = None
-        self._closed = False
-
-    @property
-    def endpoint(self) -> str:
-        return self.listen
-
-    def start(self) -> "CellService":
-        """Open everything; on any failure release what was opened (and the stages), then raise."""
-        try:
-            return self._start()
-        except BaseException:
-            self.close()
-            raise
-
-    def _start(self) -> "CellService":
-        # before anything opens: a refused start leaves nothing listening
-        self.exposed = check_exposure(self.cfg, self.listen, self.pendant_host, self.insecure)
-        guard = RequestGuard(self.cfg.auth)
-        self.store = Store(self.db_path, self.cfg.store)
-        self.session = zenoh.open(service_zenoh_config(self.cfg.cell_id, self.cfg.bus, self.cfg.auth,
-                                                       self.listen))
-        self.outbox = Outbox(self.session, f"cell/{self.cfg.cell_id}")
-        self.executor = JobExecutor(self.stages, self.store, self.outbox.publish, self.cfg.jobs,
-                                    control=self.cfg.control)
-        for demo in getattr(self.stages, "builtin_demos", lambda: [])():
-            self.executor.ensure_demo(demo)
-        handler = ApiHandler(self.executor, self.cfg.jobs.max_payload_bytes)
-        if self.routes is not None:
-            handler = self.routes(handler, self.stages)
-        self.api = ZenohApi(self.session, self.cfg.cell_id, handler, guard,
-                            workers=self.cfg.bus.api_workers, halt=self.executor.halt,
-                            max_payload=self.cfg.jobs.max_payload_bytes)
-        self.api.open()
-        self.executor.start()
-        self.outbox.publish("state", self.executor.sm.snapshot())
-        return self
-
-    def close(self) -> None:
-        """Release in order; idempotent (a failed ``start`` has already closed)."""
-        if self._closed:
-            return
-        self._closed = True
-        if self.executor is not None:
-            self.executor.close()
-        if self.api is not None:
-            self.api.close()
-        if self.outbox is not None:
-            self.outbox.flush(1.0)
-            self.outbox.close()
-        if self.session is not None:
-            self.session.close()
-        if self.store is not None:
-            self.store.close()
-        self.stages.close()
-
-    def __enter__(self) -> "CellService":
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 def run_sim(cfg: CellConfig, listen: str | None = None, db: str | None = None, secure: bool = False,

@@ -15,6 +15,8 @@ from .auth import RequestSigner
 from .errors import RemoteError, ServiceUnavailable
 from .zconf import client_zenoh_config
 
+READY_POLL_S = 0.05  # state queries while waiting for a starting service's stages [s]
+
 
 class CellClient:
     """Connects to the service (or its router) and speaks ``cell/<cell_id>/...``.
@@ -76,6 +78,30 @@ class CellClient:
                 return
             time.sleep(0.05)
         raise ServiceUnavailable(f"no cell '{self.prefix}' alive within {timeout} s")
+
+    def wait_ready(self, timeout: float = 60.0) -> dict:
+        """Block until the service's stages are ready (its state's ``startup`` leaves
+        ``starting``; the bus serves earlier, see docs/service.md "Start-up"); returns that state.
+
+        Raises
+        ------
+        RemoteError
+            ``startup_failed``: the service's start-up failed (the state names its code).
+        ServiceUnavailable
+            Still starting after ``timeout`` [s].
+        """
+        deadline = time.monotonic() + timeout
+        while True:
+            st = self.state()
+            startup = st["startup"]
+            if startup["state"] == "ready":
+                return st
+            if startup["state"] == "failed":
+                raise RemoteError("startup_failed", f"the cell's start-up failed: {startup.get('error')}: "
+                                  f"{startup.get('message')}", error=startup.get("error"))
+            if time.monotonic() >= deadline:
+                raise ServiceUnavailable(f"cell '{self.prefix}' still starting after {timeout} s")
+            time.sleep(READY_POLL_S)
 
     def query_raw(self, suffix: str, payload: bytes | str | None = None,
                   timeout: float | None = None, operator: str | None = None) -> list[tuple[bool, Any]]:

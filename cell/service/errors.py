@@ -133,3 +133,18 @@ class StorageError(ServiceError):
     deleted file): the arm stops and the cell goes to ``fault`` with this code."""
 
     code = "storage_error"
+
+
+class Starting(CommandRefused):
+    """A command that needs the cell's stages (``reset``, ``start``, a job submission, a teach
+    or preview, the pendant's camera and model keys) while the start-up worker is still
+    building them (the bus, the state and stop/abort are served from the first moment)."""
+
+    code = "starting"
+
+
+class StartupFailed(CommandRefused):
+    """The same, after the start-up worker failed: the stages will not come up in this
+    process (the cell is in ``fault`` with the failure's own code); restart the service."""
+
+    code = "startup_failed"

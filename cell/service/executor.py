@@ -55,8 +55,8 @@ from drivers.robot.errors import DriverError
 
 from .config import ControlConfig, JobsConfig
 from .errors import (Busy, DemoExists, InvalidControlMode, InvalidPayload, InvalidState, JobCancelled,
-                     JobFinished, NoJobQueued, NotInControl, QueueFull, RobotMoving, StageFault, StorageError,
-                     UnknownCommand, UnknownObject)
+                     JobFinished, NoJobQueued, NotInControl, QueueFull, RobotMoving, StageFault, Starting,
+                     StartupFailed, StorageError, UnknownCommand, UnknownObject)
 from .statemachine import COMMANDS, HOLD_STATES, JOB_STATES, MOTION_STATES, StateMachine, Transition
 from .store import FINAL_STATUSES, Store
 
@@ -251,10 +251,15 @@ class JobExecutor:
         ``config/cell.yaml`` ``jobs``.
     control : ControlConfig
         ``config/cell.yaml`` ``control``.
+    starting : bool
+        The stages are still being built (the service's start-up worker,
+        :class:`cell.service.shell.CellService`): ``reset``, ``start``, submissions, teach and
+        preview are refused by name (``starting``) until :meth:`stages_ready`, and the state
+        says ``startup: {"state": "starting"}``; stop and abort are served as always.
     """
 
     def __init__(self, stages: CellStages, store: Store, publish: Publish, config: JobsConfig,
-                 sm: StateMachine | None = None, *, control: ControlConfig):
+                 sm: StateMachine | None = None, *, control: ControlConfig, starting: bool = False):
         self.stages = stages
         self.store = store
         self.cfg = config
@@ -272,6 +277,9 @@ class JobExecutor:
                   "held": self._restore_held, "recovered_interrupted": [r["job"] for r in interrupted]}
         self.sm = sm or StateMachine("stopped", detail)
         self.sm.set_extra("control", dict(self.control))
+        # start-up: "starting" until the stages are built, then "ready" (or "failed", with the code)
+        self.startup: dict = {"state": "starting" if starting else "ready"}
+        self.sm.set_extra("startup", dict(self.startup))
         self.sm.add_listener(self._on_transition)
         self._cond = threading.Condition(self.sm.lock)
         store.on_error = self._storage_failed
@@ -301,6 +309,35 @@ class JobExecutor:
         self._journal.start()
         self._spawn("executor")
         self._spawn("monitor")
+
+    def stages_ready(self, elapsed_s: float) -> None:
+        """The start-up worker built the stages (``elapsed_s`` after the service opened):
+        commands that need them are served from now on; the state is published again."""
+        with self._cond:
+            self.startup = {"state": "ready", "elapsed_s": round(float(elapsed_s), 3)}
+            self.sm.set_extra("startup", dict(self.startup))
+            snap = self.sm.snapshot()
+        self.event("startup", f"stages ready after {elapsed_s:.2f} s", elapsed_s=round(float(elapsed_s), 3))
+        self._publish_ordered("state", {**snap, "trigger": "ready", "previous": snap["state"]})
+
+    def startup_failed(self, code: str, message: str) -> None:
+        """The start-up worker failed with ``code``: the stages will not come up in this
+        process. Commands that need them are refused (``startup_failed``) and the cell faults
+        with ``code`` (from any state a fault may enter; the event is recorded in any case)."""
+        with self._cond:
+            self.startup = {"state": "failed", "error": code, "message": message[:300]}
+            self.sm.set_extra("startup", dict(self.startup))
+        self._fault(None, code, f"start-up failed: {message}")
+
+    def _require_ready(self, what: str) -> None:
+        """Refuse ``what`` by name while the stages are not built (see ``starting``)."""
+        st = self.startup  # one attribute read: the worker swaps the dict, never edits it
+        if st["state"] == "starting":
+            raise Starting(f"'{what}' refused: the cell is still starting (its stages are being built); "
+                           "retry when the state's startup says ready", command=what)
+        if st["state"] == "failed":
+            raise StartupFailed(f"'{what}' refused: the cell's start-up failed ({st['error']}: {st['message']}); "
+                                "restart the service", command=what, error=st["error"])
 
     def _spawn(self, name: str) -> None:
         target = {"executor": self._loop, "monitor": self._monitor}[name]
@@ -480,6 +517,8 @@ class JobExecutor:
             raise UnknownCommand(f"unknown command '{name}' (commands: {', '.join(COMMANDS)})")
         if name in ("stop", "abort"):
             self._halt(name)
+        elif name in ("reset", "start", "unhold"):
+            self._require_ready(name)
         if name == "start":
             return self._start_command(principal)
         if name == "reset" and self._storage_error is not None:
@@ -612,7 +651,7 @@ class JobExecutor:
         return {"workers": workers,
                 "storage": {"ok": self._storage_error is None, "error": self._storage_error},
                 "state": self.sm.state, "job": self.sm.job, "control": dict(self.control),
-                "auto_start_armed": self._armed,
+                "startup": dict(self.startup), "auto_start_armed": self._armed,
                 # the job the executor thread still winds down (reset is refused until it is None)
                 "running": getattr(self._running, "job", None),
                 "pendant": {"last_heartbeat_s": round(now - self._last_heartbeat, 3),
@@ -621,6 +660,7 @@ class JobExecutor:
 
     def submit(self, request: dict, principal: str = "anonymous") -> dict:
         """Accept a validated ``job_submit`` request; returns the ``job_accept`` reply."""
+        self._require_ready("jobs/submit")
         obj = request["object"]
         if obj not in self.stages.objects():
             raise UnknownObject(f"object '{obj}' is not known to this cell (known: {self.stages.objects()})",
@@ -694,6 +734,7 @@ class JobExecutor:
         InvalidPayload
             ``object2base`` is not a rigid transform.
         """
+        self._require_ready("preview")
         o2b = request.get("object2base")
         if o2b is not None:
             o2b = np.asarray(o2b, float).reshape(4, 4)
@@ -711,6 +752,7 @@ class JobExecutor:
 
     def teach(self, demo: dict, principal: str = "anonymous") -> dict:
         """Teach request (validated ``teach_request``): idle -> teach -> idle; returns the reply."""
+        self._require_ready("teach")
         demo_id = demo.get("id") or f"demo-{uuid.uuid4().hex[:10]}"
         if self.store.has_demo(demo_id):
             old = self.store.get_demo(demo_id)
