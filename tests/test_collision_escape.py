@@ -204,3 +204,27 @@ def test_floor_only_collision_escapes_straight_up(cfg):
     assert e.colliding
     assert e.vector[2] == pytest.approx(0.003, abs=cfg.grid_step * 1.01)
     assert np.hypot(e.vector[0], e.vector[1]) <= cfg.grid_step * 1.01
+
+
+def test_exact_clearance_is_the_all_pairs_minimum():
+    """The compiled scan (spheres ordered by x, pruned by reach) returns what the full |A|x|B|
+    pair list gives, to the bit: the deepest overlap ``|c_A - c_B| - (r_A + r_B + margin)``, or
+    +inf when no pair overlaps (touching-only and far-apart sets included)."""
+    from cell.collision.minkowski import ObjectSphereIndex, exact_clearance
+    from cell.collision.spheres import SphereSet
+
+    rng = np.random.default_rng(7)
+    seen = {"overlap": 0, "free": 0}
+    for _ in range(200):
+        n, m = int(rng.integers(5, 300)), int(rng.integers(1, 80))
+        a = SphereSet(rng.uniform(-0.05, 0.05, (n, 3)), rng.uniform(0.001, 0.012, n))
+        b = SphereSet(rng.uniform(-0.05, 0.05, (m, 3)) + rng.uniform(-0.1, 0.1, 3), rng.uniform(0.001, 0.008, m))
+        idx = ObjectSphereIndex(a)
+        for margin in (0.0, 0.003):
+            d = np.linalg.norm(a.centers[:, None, :] - b.centers[None, :, :], axis=2)
+            lim = (a.radii[:, None] + b.radii[None, :]) + margin
+            hit = d < lim
+            want = float((d - lim)[hit].min()) if hit.any() else float("inf")
+            assert exact_clearance(idx, b, margin) == want
+            seen["overlap" if hit.any() else "free"] += 1
+    assert seen["overlap"] > 50 and seen["free"] > 50  # both outcomes were exercised

@@ -59,6 +59,12 @@ class ObjectSphereIndex:
                 self.groups.append((idx, cKDTree(spheres.centers[idx]), float(r[idx].max())))
         self.lo = (spheres.centers - r[:, None]).min(axis=0)
         self.hi = (spheres.centers + r[:, None]).max(axis=0)
+        # the spheres ordered by x, for the compiled clearance scan (exact_clearance)
+        order = np.argsort(spheres.centers[:, 0], kind="stable")
+        self.xs_centers = np.ascontiguousarray(spheres.centers[order], dtype=np.float64)
+        self.xs_radii = np.ascontiguousarray(r[order], dtype=np.float64)
+        self.xs = np.ascontiguousarray(self.xs_centers[:, 0])
+        self.rmax = float(r.max())
 
 
 def _close_pairs(index: ObjectSphereIndex, grip: SphereSet, slack: float) -> tuple[np.ndarray, np.ndarray]:
@@ -238,13 +244,47 @@ def penetration_lower_bound(union: SphereSet) -> float:
 
 
 def exact_clearance(obj: ObjectSphereIndex, grip: SphereSet, margin: float = 0.0) -> float:
-    """Eq. 12 at ``t = 0`` on the pruned pairs of Eq. 10-11: the smallest
-    ``|c_Bj - c_Ai| - r_Ai - r_Bj - margin`` over pairs that overlap, or +inf when none does [m]."""
-    union = minkowski_difference(obj, grip, search_radius=0.0, margin=margin)
-    if union is None:
+    """Eq. 12 at ``t = 0`` on the pairs of Eq. 10-11: the smallest
+    ``|c_Ai - c_Bj| - (r_Ai + r_Bj + margin)`` over pairs that overlap, or +inf when none does [m].
+
+    One compiled scan (:func:`_min_pair_gap`) over the object's spheres ordered by x: for each
+    gripper sphere only those within ``r_Bj + max r_A + margin`` in x are tested. The same pairs
+    and the same arithmetic as the union of :func:`minkowski_difference` at ``search_radius=0``
+    (the escape stage's jaw bisection calls this some ten times per job: the union's trees
+    cost 3-4 ms a call, docs/collision.md "Speed")."""
+    if len(grip) == 0:
         return float("inf")
-    d = float((np.linalg.norm(union.centers, axis=1) - union.radii).min())
+    d = _min_pair_gap(obj.xs, obj.xs_centers, obj.xs_radii, obj.rmax,
+                      np.ascontiguousarray(grip.centers, dtype=np.float64),
+                      np.ascontiguousarray(grip.radii, dtype=np.float64), float(margin))
     return d if d < 0 else float("inf")
+
+
+@njit(cache=True, nogil=True)
+def _min_pair_gap(xs, centers, radii, rmax, gc, gr, margin):
+    """min over pairs with ``|c_i - g_j| < (r_i + s_j) + margin`` of ``|c_i - g_j| - ((r_i + s_j) +
+    margin)`` (+inf if none): object spheres ``centers`` (N, 3) / ``radii`` (N,) sorted by x
+    (``xs`` their x, ``rmax`` the largest radius), gripper spheres ``gc`` (M, 3) / ``gr`` (M,) [m]."""
+    best = np.inf
+    n = xs.shape[0]
+    for j in range(gc.shape[0]):
+        gx, gy, gz, sj = gc[j, 0], gc[j, 1], gc[j, 2], gr[j]
+        reach = sj + rmax + margin
+        i = np.searchsorted(xs, gx - reach)
+        hi = gx + reach
+        while i < n and xs[i] <= hi:
+            dy, dz = centers[i, 1] - gy, centers[i, 2] - gz
+            if abs(dy) <= reach and abs(dz) <= reach:
+                dx = centers[i, 0] - gx
+                d2 = dx * dx + dy * dy + dz * dz
+                lim = (radii[i] + sj) + margin
+                # the square test only skips pairs surely apart; the kept ones get the exact one
+                if d2 <= 1.000001 * lim * lim:
+                    dist = np.sqrt(d2)
+                    if dist < lim and dist - lim < best:
+                        best = dist - lim
+            i += 1
+    return best
 
 
 class _UnionIndex:
@@ -505,3 +545,4 @@ def escape_vector(obj: SphereSet | ObjectSphereIndex, grip: SphereSet, cfg: Esca
 # Compile (or load from numba's on-disk cache) at import / service start, never inside a job.
 _inside_any(np.zeros((1, 3)), np.ones(1), np.zeros((1, 3)))
 _inside_pairs(np.zeros((1, 3)), np.ones(1), np.zeros((1, 3)), np.zeros(1, np.int64), np.zeros(1, np.int64))
+_min_pair_gap(np.zeros(1), np.zeros((1, 3)), np.ones(1), 1.0, np.zeros((1, 3)), np.ones(1), 0.0)
