@@ -14,7 +14,6 @@ from pathlib import Path
 
 from cell.config import load_dataclass, read_config
 from cell.errors import ConfigError
-from cell.motion.trajectory import check_trajectory, plan_joint_move
 from drivers.camera.config import CameraConfig
 from drivers.hands.config import HandsConfig
 from drivers.robot.base import RobotDriver
@@ -58,6 +57,9 @@ def robot_limits(configs) -> RobotLimits:
     module: ``robot.yaml`` positions and velocities, ``motion.yaml`` accelerations and jerks),
     the default speed override (``motion.yaml``), the planner's trajectory check and its
     joint-move planner."""
+    # the motion planner (numba IK kernel) loads with the stages, not with the config loaders
+    from cell.motion.trajectory import check_trajectory, plan_joint_move
+
     return RobotLimits(joints=configs.joint_limits, speed_override=configs.motion.speed_override,
                        check_trajectory=check_trajectory, plan_joint_move=plan_joint_move)
 

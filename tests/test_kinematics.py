@@ -330,3 +330,36 @@ def test_fanuc_j2_j3_coupling_round_trip():
     nine = np.arange(9.0)
     np.testing.assert_allclose(urdf_to_fanuc(nine, 1.0), [0, 1, 1, 3, 4, 5, 6, 7, 8])
     assert urdf_to_fanuc(q, 1.0) is not q and q[0, 2] != f[0, 2]  # input not modified in place
+
+
+def test_ik_path_kernel_follows_chained_ik_nearest(kin):
+    """The compiled ``ik_path`` is the closed form of ``ik_nearest`` chained sample by sample:
+    the same joints (to 1e-12 rad: numba's hypot rounds differently from CPython's) and the same
+    first failing sample, on random straight-line paths, some starting at the wrist singularity."""
+    rng = np.random.default_rng(1)
+    solved = failed = 0
+    for trial in range(200):
+        q0 = rng.uniform(kin.lower * 0.8, kin.upper * 0.8)
+        if trial % 10 == 0:
+            q0[4] = 0.0  # q5 = 0: the singular case keeps q4 from the reference
+        seq = np.repeat(kin.flange2base(q0)[None], 40, axis=0)
+        seq[:, :3, 3] += np.outer(np.linspace(0.0, 1.0, 40), rng.normal(0.0, 0.1, 3))
+        br = kin.branch(q0)[:2]
+        want, ref, stop = [], tuple(q0), None
+        for i, m in enumerate(seq):
+            try:
+                ref = kin.ik_nearest(m, ref, br)
+            except UnreachablePose:
+                stop = i
+                break
+            want.append(ref)
+        if stop is None:
+            got = kin.ik_path(seq, q0, br)
+            assert got.shape == (40, 6) and np.abs(got - np.array(want)).max() < 1e-12
+            solved += 1
+        else:
+            with pytest.raises(UnreachablePose) as e:
+                kin.ik_path(seq, q0, br)
+            assert e.value.detail["index"] == stop
+            failed += 1
+    assert solved > 50 and failed > 20  # both outcomes were exercised

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 from cell.config import load_dataclass
 from cell.errors import ConfigError
@@ -629,24 +630,23 @@ class Kinematics:
         if branch is None:
             branch = self.branch(ref)[:2]
         br = (branch[0], branch[1])
-        out = []
-        for i, m in enumerate(seq.tolist()):
-            best, best_d = None, math.inf
-            r0, r1, r2, r3, r4, r5 = ref
-            for s in self._solutions(m, ref, False, br):
-                d0, d1, d2, d3, d4, d5 = s[0] - r0, s[1] - r1, s[2] - r2, s[3] - r3, s[4] - r4, s[5] - r5
-                d = d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3 + d4 * d4 + d5 * d5
-                if d < best_d:
-                    best, best_d = s, d
-            if best is None:
-                raise UnreachablePose(
-                    f"path sample {i}/{len(seq)} has no IK solution on branch {br} within the joint "
-                    f"limits (flange at ({m[0][3]:.4f}, {m[1][3]:.4f}, {m[2][3]:.4f}) m)",
-                    index=i, position=[m[0][3], m[1][3], m[2][3]],
-                )
-            out.append(best)
-            ref = best
-        return np.array(out).reshape(-1, 6)
+        # One compiled pass (_ik_path_kernel): the closed form of _solutions on one branch,
+        # each sample nearest the previous one, as ik_nearest chained sample by sample (same
+        # arithmetic, test_kinematics); the Python loop cost ~30 us a sample, ~25 ms a job.
+        (i0, g0), (i1, g1), (i2, g2) = self._uf_perm
+        out = np.empty((len(seq), 6))
+        bad = _ik_path_kernel(np.ascontiguousarray(seq), np.array(ref), np.array([i0, i1, i2], np.int64),
+                              np.array([g0, g1, g2]), np.array([self._d6, self._a1, self._c2, self._k,
+                                                                self._gamma, self._zs]),
+                              np.array(self._lo), np.array(self._hi), int(br[0]), int(br[1]), out)
+        if bad >= 0:
+            m = seq[bad]
+            raise UnreachablePose(
+                f"path sample {bad}/{len(seq)} has no IK solution on branch {br} within the joint "
+                f"limits (flange at ({m[0, 3]:.4f}, {m[1, 3]:.4f}, {m[2, 3]:.4f}) m)",
+                index=int(bad), position=[float(m[0, 3]), float(m[1, 3]), float(m[2, 3])],
+            )
+        return out
 
     def within_limits(self, q, tol: float = LIMIT_EPS) -> bool:
         """True if joints ``q`` (6,) or (N, 6) [rad] are inside the position limits."""
@@ -729,3 +729,146 @@ def _pose_list(t, name: str) -> list:
 def _check_pose(t, name: str) -> np.ndarray:
     _pose_list(t, name)
     return np.asarray(t, dtype=float)
+
+
+@njit(cache=True, nogil=True)
+def _wrap_nearest(x, lo, hi, ref):
+    """:func:`_nearest_in` for the kernel: the x + 2*pi*k in [lo, hi] nearest ``ref``
+    (clamped), or NaN when none lies within LIMIT_EPS."""
+    y = x + TWO_PI * np.rint((ref - x) / TWO_PI)
+    if y < lo - LIMIT_EPS:
+        y += TWO_PI
+    elif y > hi + LIMIT_EPS:
+        y -= TWO_PI
+    if y < lo - LIMIT_EPS or y > hi + LIMIT_EPS:
+        return np.nan
+    return lo if y < lo else hi if y > hi else y
+
+
+@njit(cache=True, nogil=True)
+def _wrap_once(x, lo, hi):
+    """One 2*pi shift into [lo, hi] (ranges < 2 pi wide), clamped; NaN when outside."""
+    if x < lo - LIMIT_EPS:
+        x += TWO_PI
+    elif x > hi + LIMIT_EPS:
+        x -= TWO_PI
+    if x < lo - LIMIT_EPS or x > hi + LIMIT_EPS:
+        return np.nan
+    return lo if x < lo else hi if x > hi else x
+
+
+@njit(cache=True, nogil=True)
+def _ik_path_kernel(seq, ref0, perm_i, perm_g, geo, lo, hi, shoulder, elbow, out):
+    """:meth:`Kinematics.ik_path` on branch (``shoulder``, ``elbow``): for each flange pose of
+    ``seq`` (K, 4, 4) the solution of :meth:`Kinematics._solutions` (``all_turns`` False) nearest
+    the previous sample's joints (first: ``ref0`` (6,)), written to ``out`` (K, 6) [rad].
+    ``perm_i``/``perm_g``: the urdf-flange column permutation and signs; ``geo``: d6, a1, c2, k,
+    gamma, zs [m, rad]; ``lo``/``hi`` (6,): joint limits. Returns -1, or the index of the first
+    sample without a solution."""
+    d6, a1, c2, k, gamma, zs = geo[0], geo[1], geo[2], geo[3], geo[4], geo[5]
+    i0, i1, i2 = perm_i[0], perm_i[1], perm_i[2]
+    g0, g1, g2 = perm_g[0], perm_g[1], perm_g[2]
+    pi = math.pi
+    eps = LIMIT_EPS
+    ref = ref0.copy()
+    sol = np.empty(6)
+    for n in range(seq.shape[0]):
+        m = seq[n]
+        r00, r01, r02, px = g0 * m[0, i0], g1 * m[0, i1], g2 * m[0, i2], m[0, 3]
+        r10, r11, r12, py = g0 * m[1, i0], g1 * m[1, i1], g2 * m[1, i2], m[1, 3]
+        r20, r21, r22, pz = g0 * m[2, i0], g1 * m[2, i1], g2 * m[2, i2], m[2, 3]
+        wx, wy, wz = px - d6 * r00, py - d6 * r10, pz - d6 * r20
+        rho = math.hypot(wx, wy)
+        r0, r3, r5 = ref[0], ref[3], ref[5]
+        t1 = r0 if rho < SHOULDER_SINGULAR_EPS else math.atan2(wy, wx)
+        if shoulder == 0:
+            q1, rr = t1, rho
+        else:
+            q1, rr = (t1 - pi if t1 > 0.0 else t1 + pi), -rho
+        v = wz - zs
+        denom = 2.0 * c2 * k
+        base = c2 * c2 + k * k
+        best_d = np.inf
+        found = False
+        u = rr - a1
+        s = (u * u + v * v - base) / denom
+        ok = True
+        if s > 1.0:
+            if s > 1.0 + 1e-12:
+                ok = False
+            s = 1.0
+        elif s < -1.0:
+            if s < -1.0 - 1e-12:
+                ok = False
+            s = -1.0
+        q1n = _wrap_nearest(q1, lo[0], hi[0], r0) if ok else np.nan
+        if ok and not np.isnan(q1n):
+            c1, s1 = math.cos(q1), math.sin(q1)
+            n00, n01, n02 = c1 * r00 + s1 * r10, c1 * r01 + s1 * r11, c1 * r02 + s1 * r12
+            n10, n11, n12 = c1 * r10 - s1 * r00, c1 * r11 - s1 * r01, c1 * r12 - s1 * r02
+            b1 = math.asin(s)
+            atuv = math.atan2(u, v)
+            beta = b1 if elbow == 0 else pi - b1
+            q2 = atuv - math.atan2(k * math.cos(beta), c2 + k * math.sin(beta))
+            q3 = beta - gamma
+            phi = q2 - q3
+            q2 = _wrap_once(q2, lo[1], hi[1])
+            q3 = _wrap_once(q3, lo[2], hi[2])
+            if not (np.isnan(q2) or np.isnan(q3)):
+                cp, sp = math.cos(phi), math.sin(phi)
+                m00 = cp * n00 - sp * r20
+                m01 = cp * n01 - sp * r21
+                m02 = cp * n02 - sp * r22
+                m20 = sp * n00 + cp * r20
+                sb = math.hypot(m01, m02)
+                nw = 1
+                if sb < WRIST_SINGULAR_EPS:
+                    a = -r3
+                    ca, sa = math.cos(a), math.sin(a)
+                    m21 = sp * n01 + cp * r21
+                    m22 = sp * n02 + cp * r22
+                    c = math.atan2(-(ca * n12 + sa * m22), ca * n11 + sa * m21)
+                    b = math.atan2(-(ca * m20 - sa * n10), m00)
+                    w4a, w5a, w6a = -a, -b, -c
+                    w4b, w5b, w6b = 0.0, 0.0, 0.0
+                else:
+                    b = math.atan2(sb, m00)
+                    a = math.atan2(n10, -m20)
+                    c = math.atan2(m01, m02)
+                    w4a, w5a, w6a = -a, -b, -c
+                    w4b = (pi - a) if a > 0.0 else (-pi - a)
+                    w5b = b
+                    w6b = (pi - c) if c > 0.0 else (-pi - c)
+                    nw = 2
+                for w in range(nw):
+                    if w == 0:
+                        q4, q5, q6 = w4a, w5a, w6a
+                    else:
+                        q4, q5, q6 = w4b, w5b, w6b
+                    if q5 < lo[4] - eps or q5 > hi[4] + eps:
+                        continue
+                    q5 = lo[4] if q5 < lo[4] else hi[4] if q5 > hi[4] else q5
+                    q4 = _wrap_nearest(q4, lo[3], hi[3], r3)
+                    if np.isnan(q4):
+                        continue
+                    q6 = _wrap_nearest(q6, lo[5], hi[5], r5)
+                    if np.isnan(q6):
+                        continue
+                    e0, e1, e2 = q1n - ref[0], q2 - ref[1], q3 - ref[2]
+                    e3, e4, e5 = q4 - ref[3], q5 - ref[4], q6 - ref[5]
+                    d = e0 * e0 + e1 * e1 + e2 * e2 + e3 * e3 + e4 * e4 + e5 * e5
+                    if d < best_d:
+                        best_d = d
+                        sol[0], sol[1], sol[2], sol[3], sol[4], sol[5] = q1n, q2, q3, q4, q5, q6
+                        found = True
+        if not found:
+            return n
+        for j in range(6):
+            out[n, j] = sol[j]
+            ref[j] = sol[j]
+    return -1
+
+
+# Compile (or load from numba's on-disk cache) at import / service start, never inside a job.
+_ik_path_kernel(np.eye(4)[None], np.zeros(6), np.arange(3, dtype=np.int64), np.ones(3), np.ones(6),
+                -np.ones(6), np.ones(6), 0, 0, np.empty((1, 6)))
