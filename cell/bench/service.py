@@ -101,6 +101,8 @@ def run(args) -> int:
         "cold_start_s": {"alive_median": statistics.median(x["alive_s"] for x in cold) if cold else None,
                          "first_state_median": statistics.median(x["first_state_s"] for x in cold) if cold else None,
                          "ready_median": statistics.median(x["ready_s"] for x in cold) if cold else None,
+                         "slowest_state_while_starting_max": max(x["slowest_state_while_starting_s"] for x in cold)
+                         if cold else None,
                          "runs": cold},
         "first_used_in_a_job": {"imports": late_imports, "numba_compiles": late_compiles},
         "load_average_before": list(load_before),
@@ -129,7 +131,8 @@ def run(args) -> int:
         cs = out["cold_start_s"]
         print(f"cold start (`cell serve --sim`, new process): liveliness token after {cs['alive_median']:.2f} s, "
               f"first state answered after {cs['first_state_median']:.2f} s (median of {len(cold)}; target <= 3 s); "
-              f"stages ready (a job could start) after {cs['ready_median']:.2f} s")
+              f"stages ready (a job could start) after {cs['ready_median']:.2f} s; slowest state answer while "
+              f"starting {cs['slowest_state_while_starting_max']:.2f} s")
     print(f"first imported during the jobs: {late_imports or 'nothing'}; numba kernels first compiled during "
           f"the jobs: {late_compiles or 'none'}")
     print("load average (1/5/15 min) before " + "/".join(f"{x:.2f}" for x in load_before)
@@ -187,6 +190,7 @@ def cold_start(config: str, cell_id: str, timeout_s: float = 120.0) -> dict:
     shutdown)."""
     from cell.service.app import free_tcp_endpoint
     from cell.service.client import CellClient
+    from cell.service.errors import ServiceUnavailable
 
     endpoint = free_tcp_endpoint()
     with tempfile.TemporaryDirectory() as tmp:
@@ -200,10 +204,15 @@ def cold_start(config: str, cell_id: str, timeout_s: float = 120.0) -> dict:
                 alive = time.perf_counter() - t0
                 state = c.state()
                 first = time.perf_counter() - t0
-                last = state
+                last, slowest = state, first - alive
                 while last["startup"]["state"] == "starting" and time.perf_counter() - t0 < timeout_s:
                     time.sleep(READY_POLL_S)
-                    last = c.state()
+                    tq = time.perf_counter()
+                    try:
+                        last = c.state()
+                    except ServiceUnavailable:  # no reply within the query timeout: counted, asked again
+                        pass
+                    slowest = max(slowest, time.perf_counter() - tq)
                 ready = time.perf_counter() - t0
         finally:
             proc.send_signal(signal.SIGTERM)
@@ -213,4 +222,4 @@ def cold_start(config: str, cell_id: str, timeout_s: float = 120.0) -> dict:
                 proc.kill()
                 code = proc.wait(10)
     return {"alive_s": alive, "first_state_s": first, "ready_s": ready, "state": state, "ready_state": last,
-            "exit_code": code}
+            "slowest_state_while_starting_s": slowest, "exit_code": code}

@@ -83,16 +83,26 @@ class CellClient:
         """Block until the service's stages are ready (its state's ``startup`` leaves
         ``starting``; the bus serves earlier, see docs/service.md "Start-up"); returns that state.
 
+        A state query that gets no reply within the query timeout is asked again until
+        ``timeout``: while the start-up worker imports open3d, whose C++ module initialisation
+        holds Python's GIL for seconds on a loaded machine, the service's callback thread cannot
+        answer (docs/service.md, "Start-up").
+
         Raises
         ------
         RemoteError
             ``startup_failed``: the service's start-up failed (the state names its code).
         ServiceUnavailable
-            Still starting after ``timeout`` [s].
+            Still starting (or not answering) after ``timeout`` [s].
         """
         deadline = time.monotonic() + timeout
         while True:
-            st = self.state()
+            try:
+                st = self.state()
+            except ServiceUnavailable:
+                if time.monotonic() >= deadline:
+                    raise
+                continue
             startup = st["startup"]
             if startup["state"] == "ready":
                 return st
