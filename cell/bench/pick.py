@@ -40,6 +40,7 @@ closure required) and the same trajectory stage, and is judged by the same physi
 from __future__ import annotations
 
 import json
+import os
 import time
 from collections import Counter, defaultdict
 from pathlib import Path
@@ -120,6 +121,10 @@ def _table(rows: list[dict], methods: list[str], key: str) -> list[str]:
     return lines
 
 
+def _load(avg) -> str:
+    return " ".join(f"{x:.2f}" for x in avg)
+
+
 def run(args) -> int:
     import trimesh
 
@@ -153,6 +158,7 @@ def run(args) -> int:
     noise_m, noise_rad = args.pose_noise_mm / 1000.0, np.radians(args.pose_noise_deg)
     samples, skipped, errors = [], [], []
     t_all = time.perf_counter()
+    load_before = os.getloadavg()
     for name in names:
         t0 = time.perf_counter()
         mesh = trimesh.load(objects / f"{name}.ply", force="mesh")
@@ -200,9 +206,10 @@ def run(args) -> int:
                     if m in ("lfd", "m3"):
                         if lfd is None:
                             lfd = picker.pick(true, planned, rec)
-                        reason, held, grasp, plan_s, phys_s = lfd
+                        out = lfd
                     else:
-                        reason, held, grasp, plan_s, phys_s = picker.pick_method(m, true, planned, skill)
+                        out = picker.pick_method(m, true, planned, skill)
+                    reason, held, grasp = out.reason, out.held, out.grasp
                     fb = bool(grasp.extra.get("region_fallback", False)) if grasp is not None else False
                     if m == "m3" and reason is None and fb:
                         reason = "off_region"
@@ -211,7 +218,8 @@ def run(args) -> int:
                                     "region_fallback": fb, "held": None if held is None else held.to_dict(),
                                     "grasp": None if grasp is None else
                                     {"gripper2object": np.asarray(grasp.gripper2object).tolist(), "width": grasp.width},
-                                    "plan_s": round(plan_s, 3), "physics_s": round(phys_s, 3),
+                                    "plan_s": round(out.plan_s, 3), "plan_cpu_s": round(out.plan_cpu_s, 3),
+                                    "physics_s": round(out.physics_s, 3),
                                     "physics_cpu_s": round(cpu, 3)})
                 done = [s for s in samples if s["object"] == name and s["demo"] == demo.name and s["placement"] == k]
                 print(f"{name:24s} {demo.name:34s} #{k:<2d} " + "  ".join(
@@ -238,17 +246,23 @@ def run(args) -> int:
     phys = [s["physics_s"] for s in samples if s["physics_s"] > 0]
     phys_cpu = [s["physics_cpu_s"] for s in samples if s["physics_s"] > 0]
     plan = [s["plan_s"] for s in samples]
+    plan_cpu = [s["plan_cpu_s"] for s in samples]
     simt = [s["held"]["sim_time_s"] for s in samples if s["held"]]
     if phys:
         print(f"physics per executed sample: wall median {np.median(phys):.2f} s, max {np.max(phys):.2f} s; "
               f"CPU (this process) median {np.median(phys_cpu):.2f} s, max {np.max(phys_cpu):.2f} s "
-              f"(simulated {np.median(simt):.1f} s: {np.median(simt) / np.median(phys):.1f}x real time); "
-              f"planning median {np.median(plan):.2f} s; total {time.perf_counter() - t_all:.0f} s")
+              f"(simulated {np.median(simt):.1f} s: {np.median(simt) / np.median(phys):.1f}x real time)")
+    if plan:
+        print(f"planning per (sample, method): wall median {np.median(plan):.2f} s, CPU median "
+              f"{np.median(plan_cpu):.2f} s, CPU total {np.sum(plan_cpu):.0f} s")
+    load_after = os.getloadavg()
+    print(f"total {time.perf_counter() - t_all:.0f} s; load average before {_load(load_before)}, after {_load(load_after)}")
     summary = {m: {"samples": sum(s["method"] == m for s in samples),
                    "success": sum(s["success"] for s in samples if s["method"] == m),
                    "reasons": dict(Counter(s["reason"] for s in samples if s["method"] == m and not s["success"]))}
                for m in methods}
     out = {"args": {k: v for k, v in vars(args).items() if k != "func"}, "summary": summary,
+           "load_average_before": list(load_before), "load_average_after": list(load_after),
            "skipped": skipped, "demos_refused": errors, "samples": samples}
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(out, indent=1))

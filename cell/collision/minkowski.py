@@ -262,7 +262,7 @@ class _UnionIndex:
         self.tree3 = cKDTree(union.centers, balanced_tree=False, compact_nodes=False)
         self._c = np.ascontiguousarray(union.centers, dtype=np.float64)
         self._r2 = np.ascontiguousarray(union.radii, dtype=np.float64) ** 2
-        self._rmax = float(union.radii.max())
+        self._classes = None  # radius classes for the exact test, built on its first use
 
     def query(self, pts: np.ndarray, k: int = 1, exact: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """(inside (K,) bool; depth (K,) [m]: a lower bound of how deep the point lies in one
@@ -280,14 +280,37 @@ class _UnionIndex:
             inside[rest] = self._inside(np.ascontiguousarray(pts[rest], dtype=np.float64))
         return inside, depth
 
+    def _radius_classes(self) -> list:
+        """The balls split into radius classes ``[r_min 2^k, r_min 2^(k+1))``, each with its own
+        KD-tree and largest radius: (ball indices, tree, r_max) per class."""
+        if self._classes is None:
+            r = self.union.radii
+            cls = np.floor(np.log2(r / r.min())).astype(np.int64)
+            self._classes = []
+            for k in np.unique(cls):
+                idx = np.flatnonzero(cls == k)
+                self._classes.append((idx, cKDTree(self.union.centers[idx], balanced_tree=False,
+                                                   compact_nodes=False), float(r[idx].max())))
+        return self._classes
+
     def _inside(self, pts: np.ndarray) -> np.ndarray:
         """Exact membership of ``pts`` (K, 3): a ball holds a point only if its centre lies within
-        the largest radius of it, so only those (point, ball) pairs (one sparse tree-against-tree
-        query) get :func:`_inside_any`'s test."""
-        pairs = cKDTree(pts).sparse_distance_matrix(self.tree3, self._rmax, output_type="ndarray")
-        if len(pairs) == 0:
-            return np.zeros(len(pts), bool)
-        return _inside_pairs(self._c, self._r2, pts, pairs["i"].astype(np.int64), pairs["j"].astype(np.int64))
+        the ball's radius of it, so only the (point, ball) pairs closer than the largest radius
+        of the ball's radius class (one sparse tree-against-tree query per class, classes a
+        factor 2 in radius wide) get :func:`_inside_any`'s test. One query at the union's largest
+        radius instead listed, on a YCB box with 50 mm interior spheres, ~10^3 times more pairs
+        than balls that can hold the point (1.5 s per call against 6 ms; docs/physics.md)."""
+        out = np.zeros(len(pts), bool)
+        for idx, tree, rmax in self._radius_classes():
+            rest = np.flatnonzero(~out)
+            if len(rest) == 0:
+                break
+            sub = np.ascontiguousarray(pts[rest])
+            pairs = cKDTree(sub).sparse_distance_matrix(tree, rmax, output_type="ndarray")
+            if len(pairs):
+                out[rest] |= _inside_pairs(self._c, self._r2, sub, pairs["i"].astype(np.int64),
+                                           idx[pairs["j"]].astype(np.int64))
+        return out
 
 
 @njit(cache=True, nogil=True)

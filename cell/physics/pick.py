@@ -14,6 +14,7 @@ trajectory in physics (:class:`cell.physics.sim.PickSimulator`) on the true pose
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -272,6 +273,32 @@ class ServicePlanner:
         return grasp, self._trajectory(loc, grasp)
 
 
+@dataclass
+class PickOutcome:
+    """One planned and executed pick.
+
+    Attributes
+    ----------
+    reason : str or None
+        Failure reason (``cell.physics.sim``, ``unreachable``, ``plan_refused:<code>``); None =
+        success.
+    held : HeldResult or None
+        The physics evaluation (None: planning refused, nothing ran).
+    grasp : Grasp or None
+    plan_s, plan_cpu_s : float
+        Planning wall time and this process's CPU time [s].
+    physics_s : float
+        Physics wall time [s] (``held.cpu_time_s`` its CPU time).
+    """
+
+    reason: str | None
+    held: HeldResult | None
+    grasp: object
+    plan_s: float
+    plan_cpu_s: float
+    physics_s: float
+
+
 def failure_code(e: Exception) -> str:
     """A planning error as a bench reason: ``unreachable`` or ``plan_refused:<code>``."""
     code = getattr(e, "code", type(e).__name__)
@@ -323,32 +350,25 @@ class PhysicsPicker:
         internal = bool(grasp.core[1].internal) if grasp.core and grasp.core[1] is not None else False
         return self.sim.run_pick(traj, grasp.width, internal=internal)
 
-    def pick_method(self, method: str, object2base_true: np.ndarray, object2base_planned: np.ndarray, skill):
+    def pick_method(self, method: str, object2base_true: np.ndarray, object2base_planned: np.ndarray,
+                    skill) -> PickOutcome:
         """:meth:`ServicePlanner.plan_method` on the planned pose, executed on the truth."""
-        t0 = time.perf_counter()
-        try:
-            grasp, traj = self.planner.plan_method(method, object2base_planned, skill, self.cfg.bench.max_approach_deg)
-        except CellError as e:
-            return failure_code(e), None, None, time.perf_counter() - t0, 0.0
-        t1 = time.perf_counter()
-        held = self.execute(object2base_true, grasp, traj)
-        return held.reason, held, grasp, t1 - t0, time.perf_counter() - t1
+        return self._run(lambda: self.planner.plan_method(method, object2base_planned, skill,
+                                                          self.cfg.bench.max_approach_deg), object2base_true)
 
-    def pick(self, object2base_true: np.ndarray, object2base_planned: np.ndarray, skill_record: dict | None):
-        """Plan on ``object2base_planned`` (``skill_record`` None = ISF), execute on the truth.
+    def pick(self, object2base_true: np.ndarray, object2base_planned: np.ndarray,
+             skill_record: dict | None) -> PickOutcome:
+        """Plan on ``object2base_planned`` (``skill_record`` None = ISF), execute on the truth."""
+        if skill_record is None:
+            return self._run(lambda: self.planner.plan_isf(object2base_planned), object2base_true)
+        return self._run(lambda: self.planner.plan(object2base_planned, skill_record), object2base_true)
 
-        Returns
-        -------
-        (reason or None, HeldResult or None, grasp or None, plan_s, physics_s)
-        """
-        t0 = time.perf_counter()
+    def _run(self, plan, object2base_true: np.ndarray) -> PickOutcome:
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
-            if skill_record is None:
-                grasp, traj = self.planner.plan_isf(object2base_planned)
-            else:
-                grasp, traj = self.planner.plan(object2base_planned, skill_record)
+            grasp, traj = plan()
         except CellError as e:
-            return failure_code(e), None, None, time.perf_counter() - t0, 0.0
-        t1 = time.perf_counter()
+            return PickOutcome(failure_code(e), None, None, time.perf_counter() - t0, time.process_time() - c0, 0.0)
+        t1, c1 = time.perf_counter(), time.process_time()
         held = self.execute(object2base_true, grasp, traj)
-        return held.reason, held, grasp, t1 - t0, time.perf_counter() - t1
+        return PickOutcome(held.reason, held, grasp, t1 - t0, c1 - c0, time.perf_counter() - t1)
