@@ -106,6 +106,13 @@ decomposition:
   mcts_max_depth: 2
   max_faces: 2000              # meshes are decimated (open3d quadric) to at most this many faces before CoACD
   seed: 0
+  # Per part family (name prefix; the longest match applies). T-LESS: the electrical parts' small
+  # features made threshold 0.1 cut obj_02 into 159 pieces in 549 s (151 pieces, 94 s at 1000
+  # faces); measured on obj_02 at 1000 faces: 0.3 -> 5 pieces, 4 s, hull volume 1.38x the mesh's;
+  # 0.2 -> 15 pieces, 7.5 s, 1.34x; 0.15 -> 23, 18 s, 1.32x; 0.05 -> 372, 136 s, 1.17x
+  # (the single convex hull: 1.62x). All 15 T-LESS meshes at 0.2: docs/physics.md.
+  overrides:
+    tless_: {threshold: 0.2, max_faces: 1000}
 solver:
   timestep: 0.002              # [s] physics step (4 per 8 ms controller cycle); 0.001 halves penetration and slip, at twice the cost
   integrator: implicitfast
@@ -143,6 +150,12 @@ evaluate:
 path_check:                    # arm-path collision check of a planned trajectory (cell.physics.pathcheck)
   stride: 3                    # check every this many controller samples (24 ms at 8 ms)
   part_table_tolerance: 0.005  # [m] a held part this far into the table is a collision (it starts resting on it, the localised pose is off by the pose noise)
+# Fixed boxes in the cell besides the table (fixtures, a tray, a fence post), robot base frame:
+# in the physics model (a robot geom pressing on one = arm_collision) and in the arm-path check
+# (a robot geom or the held part in one = a collision). The real cell's layout is not known to
+# this project: none configured. Example:
+#   - {name: fixture, center: [0.45, 0.25, -0.28], size: [0.10, 0.10, 0.10], rpy: [0.0, 0.0, 0.0]}
+obstacles: []
 bench:                         # cell bench pick
   region_x: [0.36, 0.52]       # [m] placements: uniform x in the base frame ...
   region_y: [-0.12, 0.12]      # [m] ... and y

@@ -36,6 +36,10 @@ FACTS = {
 # Key names that hold different facts in different places: {name: (places, reason)}.
 # A new place for one of these names fails until it is added here with its reason.
 REPEATS: dict[str, tuple[set[str], str]] = {
+    "max_faces": ({"physics.yaml:decomposition.max_faces", "physics.yaml:decomposition.overrides.tless_.max_faces"},
+                  "the CoACD face budget of every part, and the T-LESS family's own"),
+    "threshold": ({"physics.yaml:decomposition.threshold", "physics.yaml:decomposition.overrides.tless_.threshold"},
+                  "the CoACD concavity threshold of every part, and the T-LESS family's own"),
     "seed": ({"camera.yaml:sim.seed", "cell.yaml:sim.seed", "collision.yaml:decomposition.seed",
               "perception.yaml:localisation.global_registration.seed", "perception.yaml:clutter.candidates.seed",
               "physics.yaml:decomposition.seed", "planner.yaml:object_sampling.seed", "planner.yaml:isf.seed"},

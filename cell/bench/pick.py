@@ -53,8 +53,13 @@ KNOWN = ("lfd", "m3", "m1", "m2", "isf")
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--objects", required=True, help="folder of part meshes (object name = file stem)")
-    p.add_argument("--demos", required=True, help="folder of demonstration JSON files (DexYCB or operator demos)")
+    p.add_argument("--objects", default=None, help="folder of part meshes (object name = file stem)")
+    p.add_argument("--demos", default=None, help="folder of demonstration JSON files (DexYCB or operator demos)")
+    p.add_argument("--internal", action="store_true",
+                   help="also the internal-grasp parts: the four parametric ones (cell.collision.parametric) and "
+                        "those of --internal-objects, each with its hole as the demonstration")
+    p.add_argument("--internal-objects", default=None,
+                   help="folder with meshes + manifest.json (internal_grasp entries), e.g. ../shared/data/objects/industrial")
     p.add_argument("--json", required=True, help="per-sample records and the summary are written here")
     p.add_argument("--methods", default="lfd,m3,m1,m2,isf", help=f"comma-separated, of {','.join(KNOWN)}")
     p.add_argument("--placements", type=int, default=20, help="placements per demonstration")
@@ -71,6 +76,8 @@ def add_arguments(p) -> None:
                    help="plan the trajectory without the arm-path collision check (cell.physics.pathcheck; on by "
                         "default: arm branches x rotation senses that sweep the arm, the open fingers or the held part "
                         "through the table are dropped, all colliding = plan_refused:arm_path_collision)")
+    p.add_argument("--no-obstacles", action="store_true",
+                   help="leave the cell obstacles of physics.yaml (obstacles) out of the model and the path check")
     p.add_argument("--seed", type=int, default=0)
 
 
@@ -125,109 +132,195 @@ def _load(avg) -> str:
     return " ".join(f"{x:.2f}" for x in avg)
 
 
-def run(args) -> int:
+def _cases(args, configs, errors: list) -> list[dict]:
+    """The parts of the run and their demonstrations: ``{"name", "mesh", "model", "kind",
+    "demos": [(demo name, Skill, skill record)]}``. YCB / T-LESS: the demos of ``--demos`` on the
+    meshes of ``--objects``; ``--internal``: the parametric internal-grasp parts and the real ones
+    of ``--internal-objects``, each with one demonstration, its hole (the bore wall as the
+    contact region, the approach into the mouth, an internal grasp), as ``cell bench ablation``
+    and ``cell bench escape`` define it."""
     import trimesh
 
     from cell.errors import CellError
     from cell.model.object import load_object
+
+    gripper = configs.gripper
+    only = set(args.only.split(",")) if args.only else None
+    out = []
+    if args.objects and args.demos:
+        objects = Path(args.objects)
+        by_obj = _demos_by_object(objects, Path(args.demos))
+        names = [n for n in sorted(by_obj) if only is None or n in only]
+        if args.max_objects:
+            names = names[: args.max_objects]
+        for name in names:
+            mesh = trimesh.load(objects / f"{name}.ply", force="mesh")
+            model = load_object(objects / f"{name}.ply", configs.planner.object_sampling, name=name)
+            ds = by_obj[name][: args.max_demos] if args.max_demos else by_obj[name]
+            demos = []
+            for demo in ds:
+                try:
+                    skill = demo.skill(model, gripper.d1, gripper.d2)
+                except CellError as e:
+                    errors.append({"object": name, "demo": demo.name, "reason": f"demo_refused:{e.code}"})
+                    continue
+                demos.append((demo.name, skill, _skill_record(demo, skill)))
+            out.append({"name": name, "mesh": mesh, "model": model, "kind": "external", "demos": demos})
+    if args.internal:
+        from cell.grasp.skill import Skill
+
+        from .escape import hole_frame, hole_region, internal_objects
+
+        t = gripper.config.finger
+        o_min = gripper.d_min + 2 * t.thickness
+        for name, model, hole, kind in internal_objects(args.internal_objects, True):
+            if only is not None and name not in only:
+                continue
+            a, mouth, diam, usable = hole_frame(model, hole)
+            if np.hypot(o_min, t.width) >= diam:
+                errors.append({"object": name, "demo": "hole", "reason": "demo_refused:hole_too_small"})
+                continue
+            if kind == "parametric":
+                from cell.collision.parametric import PARTS
+
+                mesh = PARTS[name][0]()
+            else:
+                mesh = trimesh.load(_internal_file(args.internal_objects, name), force="mesh")
+            skill = Skill.from_region(model, hole_region(model, a, mouth, diam, usable), -a, internal=True)
+            out.append({"name": name, "mesh": mesh, "model": model, "kind": f"internal ({kind})",
+                        "demos": [("hole", skill, {"object": name, "kind": "contact", "_skill": skill})]})
+    return out
+
+
+def _internal_file(folder: str, name: str) -> Path:
+    d = Path(folder)
+    man = json.loads((d / "manifest.json").read_text())
+    return d / next(o["file"] for o in man["objects"] if o["name"] == name)
+
+
+def _pose_error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    """Translation [mm] and rotation [deg] between two poses (4, 4)."""
+    d = np.linalg.solve(a, b)
+    ang = np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
+    return float(1000.0 * np.linalg.norm(a[:3, 3] - b[:3, 3])), float(ang)
+
+
+def run(args) -> int:
+    import zlib
+
+    from cell.errors import CellError
     from cell.physics.pick import PhysicsPicker
     from cell.physics.sim import PartNotAtRest
+    from cell.transforms import make_transform
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     bad = [m for m in methods if m not in KNOWN]
     if bad:
         print(f"unknown methods {bad} (known: {', '.join(KNOWN)})")
         return 2
-    if args.perception:
-        print("--perception (rendered RGB-D frames through the localiser) is not implemented yet")
+    if not ((args.objects and args.demos) or args.internal):
+        print("give --objects and --demos, or --internal (or both)")
         return 2
-    cfg = load_all(CELL_YAML).physics
+    configs = load_all(CELL_YAML)
+    cfg = configs.physics
     b = cfg.bench
-    objects, demos = Path(args.objects), Path(args.demos)
-    by_obj = _demos_by_object(objects, demos)
-    names = sorted(by_obj)
-    if args.only:
-        names = [n for n in names if n in args.only.split(",")]
-    if args.max_objects:
-        names = names[: args.max_objects]
-    if not names:
-        print(f"no demonstrations in {demos} for meshes in {objects}")
-        return 2
-    table_z = load_all(CELL_YAML).cell.workspace.table_z  # the cell's table (was a repeated -0.33)
-    rng = np.random.default_rng(args.seed)
-    noise_m, noise_rad = args.pose_noise_mm / 1000.0, np.radians(args.pose_noise_deg)
     samples, skipped, errors = [], [], []
+    cases = _cases(args, configs, errors)
+    if not cases:
+        print(f"no parts with demonstrations (objects {args.objects}, demos {args.demos}, internal {args.internal})")
+        return 2
+    table_z = configs.cell.workspace.table_z
+    # the camera looks at the middle of the placement region (the feeder's table frame)
+    table2base = make_transform(np.eye(3), [float(np.mean(b.region_x)), float(np.mean(b.region_y)), table_z])
+    noise_m, noise_rad = args.pose_noise_mm / 1000.0, np.radians(args.pose_noise_deg)
     t_all = time.perf_counter()
     load_before = os.getloadavg()
-    for name in names:
+    for case in cases:
+        name, mesh, model, ds = case["name"], case["mesh"], case["model"], case["demos"]
         t0 = time.perf_counter()
-        mesh = trimesh.load(objects / f"{name}.ply", force="mesh")
-        model = load_object(objects / f"{name}.ply", load_all(CELL_YAML).planner.object_sampling, name=name)
-        picker = PhysicsPicker(name, mesh, model, table_z, load_all(CELL_YAML), arm_check=args.arm_check)
-        g = picker.gripper
-        ds = by_obj[name][: args.max_demos] if args.max_demos else by_obj[name]
-        skills = {}
-        for demo in ds:
-            try:
-                skills[demo.name] = demo.skill(model, g.d1, g.d2)
-            except CellError as e:
-                errors.append({"object": name, "demo": demo.name, "reason": f"demo_refused:{e.code}"})
-        ds = [d for d in ds if d.name in skills]
+        # one stream per part: a part's samples do not depend on which other parts run
+        rng = np.random.default_rng([args.seed, zlib.crc32(name.encode())])
+        picker = PhysicsPicker(name, mesh, model, table_z, configs, arm_check=args.arm_check,
+                               obstacles=not args.no_obstacles)
+        if args.perception:
+            picker.planner.use_camera(configs.camera, table2base, mesh)
         if args.samples:
             draws = [(ds[i % len(ds)], i // len(ds)) for i in range(10 * args.samples)] if ds else []
         else:
             draws = [(d, k) for d in ds for k in range(args.placements)]
         executed = 0
-        for demo, k in draws:
+        for (demo_name, skill, rec), k in draws:
             if args.samples and executed >= args.samples:
                 break
-            skill = skills[demo.name]
-            rec = _skill_record(demo, skill)
-            if True:
-                xy = [rng.uniform(*b.region_x), rng.uniform(*b.region_y)]
+            xy = [rng.uniform(*b.region_x), rng.uniform(*b.region_y)]
+            try:
+                rest = picker.stable_pose(rng, xy)
+            except PartNotAtRest as e:
+                skipped.append({"object": name, "demo": demo_name, "placement": k, "reason": e.code})
+                continue
+            true = picker.placed(rest, rng.uniform(-np.pi, np.pi), xy)
+            approach_base = true[:3, :3] @ skill.approach
+            off_down = float(np.degrees(np.arccos(np.clip(-approach_base[2], -1.0, 1.0))))
+            if off_down > b.max_approach_deg:
+                skipped.append({"object": name, "demo": demo_name, "placement": k,
+                                "approach_off_down_deg": round(off_down, 1)})
+                continue
+            executed += 1
+            # drawn with and without --perception, so both runs see the same placements
+            noisy = _noisy(true, rng, noise_m, noise_rad)
+            base = {"object": name, "kind": case["kind"], "demo": demo_name, "placement": k,
+                    "approach_off_down_deg": round(off_down, 1), "object2base_true": true.tolist()}
+            refused = None
+            if args.perception:
                 try:
-                    rest = picker.stable_pose(rng, xy)
-                except PartNotAtRest as e:
-                    skipped.append({"object": name, "demo": demo.name, "placement": k, "reason": e.code})
+                    loc = picker.planner.localise(true)
+                    planned = loc.object2base
+                    base["localisation"] = {"method": loc.method, "fitness": float(loc.fitness),
+                                            "rmse_mm": 1000.0 * float(loc.rmse_m), "time_s": float(loc.time_s)}
+                except CellError as e:
+                    refused, planned = f"not_localised:{e.code}", None
+            else:
+                planned = noisy
+            if planned is not None:
+                base["object2base_planned"] = planned.tolist()
+                base["pose_error_mm"], base["pose_error_deg"] = (round(v, 2) for v in _pose_error(true, planned))
+            lfd = None
+            for m in methods:
+                if refused is not None:
+                    samples.append({**base, "method": m, "success": False, "reason": refused, "region_fallback": False,
+                                    "held": None, "grasp": None, "plan_s": 0.0, "plan_cpu_s": 0.0,
+                                    "physics_s": 0.0, "physics_cpu_s": 0.0})
                     continue
-                true = picker.placed(rest, rng.uniform(-np.pi, np.pi), xy)
-                approach_base = true[:3, :3] @ skill.approach
-                off_down = float(np.degrees(np.arccos(np.clip(-approach_base[2], -1.0, 1.0))))
-                if off_down > b.max_approach_deg:
-                    skipped.append({"object": name, "demo": demo.name, "placement": k,
-                                    "approach_off_down_deg": round(off_down, 1)})
-                    continue
-                executed += 1
-                planned = _noisy(true, rng, noise_m, noise_rad)
-                base = {"object": name, "demo": demo.name, "placement": k, "approach_off_down_deg": round(off_down, 1),
-                        "object2base_true": true.tolist(), "object2base_planned": planned.tolist()}
-                lfd = None
-                for m in methods:
-                    if m in ("lfd", "m3"):
-                        if lfd is None:
-                            lfd = picker.pick(true, planned, rec)
-                        out = lfd
-                    else:
-                        out = picker.pick_method(m, true, planned, skill)
-                    reason, held, grasp = out.reason, out.held, out.grasp
-                    fb = bool(grasp.extra.get("region_fallback", False)) if grasp is not None else False
-                    if m == "m3" and reason is None and fb:
-                        reason = "off_region"
-                    cpu = held.cpu_time_s if held is not None else 0.0
-                    samples.append({**base, "method": m, "success": reason is None, "reason": reason,
-                                    "region_fallback": fb, "held": None if held is None else held.to_dict(),
-                                    "grasp": None if grasp is None else
-                                    {"gripper2object": np.asarray(grasp.gripper2object).tolist(), "width": grasp.width},
-                                    "plan_s": round(out.plan_s, 3), "plan_cpu_s": round(out.plan_cpu_s, 3),
-                                    "physics_s": round(out.physics_s, 3),
-                                    "physics_cpu_s": round(cpu, 3)})
-                done = [s for s in samples if s["object"] == name and s["demo"] == demo.name and s["placement"] == k]
-                print(f"{name:24s} {demo.name:34s} #{k:<2d} " + "  ".join(
-                    f"{s['method']}:{'ok' if s['success'] else s['reason']}" for s in done), flush=True)
+                if m in ("lfd", "m3"):
+                    if lfd is None:
+                        lfd = picker.pick(true, planned, rec)
+                    out = lfd
+                else:
+                    out = picker.pick_method(m, true, planned, skill)
+                reason, held, grasp = out.reason, out.held, out.grasp
+                fb = bool(grasp.extra.get("region_fallback", False)) if grasp is not None else False
+                if m == "m3" and reason is None and fb:
+                    reason = "off_region"
+                cpu = held.cpu_time_s if held is not None else 0.0
+                samples.append({**base, "method": m, "success": reason is None, "reason": reason,
+                                "region_fallback": fb, "held": None if held is None else held.to_dict(),
+                                "grasp": None if grasp is None else
+                                {"gripper2object": np.asarray(grasp.gripper2object).tolist(), "width": grasp.width},
+                                "plan_s": round(out.plan_s, 3), "plan_cpu_s": round(out.plan_cpu_s, 3),
+                                "physics_s": round(out.physics_s, 3),
+                                "physics_cpu_s": round(cpu, 3)})
+            done = [s for s in samples if s["object"] == name and s["demo"] == demo_name and s["placement"] == k]
+            err = f" [{base['pose_error_mm']:.1f} mm {base['pose_error_deg']:.1f} deg]" if "pose_error_mm" in base else ""
+            print(f"{name:24s} {demo_name:34s} #{k:<2d}{err} " + "  ".join(
+                f"{s['method']}:{'ok' if s['success'] else s['reason']}" for s in done), flush=True)
         print(f"{name}: {time.perf_counter() - t0:.0f} s", flush=True)
     print()
     for line in _table(samples, methods, "object"):
         print(line)
+    if len({s["kind"] for s in samples}) > 1:
+        print()
+        for line in _table(samples, methods, "kind"):
+            print(line)
     print()
     print("failure reasons per method:")
     for m in methods:

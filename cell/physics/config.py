@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -52,11 +53,29 @@ class TablePhysicsConfig:
 
 
 @dataclass(frozen=True)
+class ObstacleConfig:
+    """A fixed box in the cell besides the table (a fixture, a fence post, a tray), base frame."""
+
+    name: str
+    center: tuple[float, float, float]  # [m] box centre in the robot base frame
+    size: tuple[float, float, float]    # [m] full extents along the box's own x, y, z
+    rpy: tuple[float, float, float]     # [rad] box orientation in base (URDF roll-pitch-yaw)
+
+
+@dataclass(frozen=True)
 class PartPhysicsConfig:
     friction: tuple[float, float, float]
     contact_dim: int
     density: float
     masses: dict[str, float]
+
+
+@dataclass(frozen=True)
+class DecompositionOverride:
+    """Settings of :class:`DecompositionConfig` that differ for a family of parts."""
+
+    threshold: float
+    max_faces: int
 
 
 @dataclass(frozen=True)
@@ -75,6 +94,17 @@ class DecompositionConfig:
     mcts_max_depth: int
     max_faces: int
     seed: int
+    # part-name prefix -> settings for that family (the longest matching prefix applies)
+    overrides: dict[str, DecompositionOverride]
+
+    def for_part(self, name: str) -> "DecompositionConfig":
+        """The settings for part ``name``: these, with the override of the longest prefix of
+        ``name`` in ``overrides`` applied (``overrides`` emptied: the result is what runs)."""
+        hits = [k for k in self.overrides if name.startswith(k)]
+        if not hits:
+            return dataclasses.replace(self, overrides={})
+        o = self.overrides[max(hits, key=len)]
+        return dataclasses.replace(self, threshold=o.threshold, max_faces=o.max_faces, overrides={})
 
 
 @dataclass(frozen=True)
@@ -145,6 +175,7 @@ class PhysicsConfig:
     evaluate: EvaluateConfig
     path_check: PathCheckConfig
     bench: BenchConfig
+    obstacles: list[ObstacleConfig]  # in the physics model and the arm-path check
 
     def __post_init__(self):
         s = self.solver
@@ -154,6 +185,8 @@ class PhysicsConfig:
             raise ConfigError("physics.gripper.grip_force must be > 0")
         if self.gripper.contact_dim not in (1, 3, 4, 6):
             raise ConfigError("physics.gripper.contact_dim must be 1, 3, 4 or 6")
+        if any(min(o.size) <= 0 for o in self.obstacles) or len({o.name for o in self.obstacles}) != len(self.obstacles):
+            raise ConfigError("physics.obstacles: every box needs a unique name and positive sizes")
         if self.part.density <= 0 or any(m <= 0 for m in self.part.masses.values()):
             raise ConfigError("physics.part: density and masses must be > 0")
 

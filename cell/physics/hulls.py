@@ -44,7 +44,10 @@ def _key(mesh, cfg: DecompositionConfig) -> str:
     h = hashlib.sha256()
     h.update(np.ascontiguousarray(mesh.vertices, dtype=np.float64).tobytes())
     h.update(np.ascontiguousarray(mesh.faces, dtype=np.int64).tobytes())
-    h.update(json.dumps(asdict(cfg) | {"cache_dir": None}, sort_keys=True).encode())
+    # the settings that shape the pieces (not the cache place, not the per-family table: a
+    # family's override is applied before, by DecompositionConfig.for_part)
+    settings = {k: v for k, v in asdict(cfg).items() if k != "overrides"} | {"cache_dir": None}
+    h.update(json.dumps(settings, sort_keys=True).encode())
     return h.hexdigest()[:24]
 
 

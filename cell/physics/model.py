@@ -7,7 +7,8 @@
   ``flange``) at ``gripper2flange``: flange disc, palm box, two fingers on prismatic joints (the
   fingers mirrored by an equality constraint, as the SMC gripper's rack-and-pinion does), a pad on
   both faces of each finger, each finger pushed by a force-limited actuator;
-- the table slab, its top at the cell's ``table_z``;
+- the table slab, its top at the cell's ``table_z``, and the cell obstacles (``physics.obstacles``:
+  fixed boxes in the base frame);
 - the part as its convex pieces (:mod:`cell.physics.hulls`) on a free joint, with its published
   mass or the stated density.
 
@@ -148,7 +149,7 @@ def part_spec(name: str, mesh, cfg: PhysicsConfig) -> PartSpec:
     ``part.density`` x the pieces' volume."""
     from .hulls import decompose
 
-    h = decompose(mesh, cfg.decomposition)
+    h = decompose(mesh, cfg.decomposition.for_part(name))
     m = cfg.mass_of(name)
     if m is not None:
         return PartSpec(name, h.hulls, float(m), h.volume, "published")
@@ -156,7 +157,8 @@ def part_spec(name: str, mesh, cfg: PhysicsConfig) -> PartSpec:
     return PartSpec(name, h.hulls, float(cfg.part.density * vol), h.volume, "density")
 
 
-def build_xml(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None = None) -> str:
+def build_xml(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None = None,
+              obstacles=()) -> str:
     """The MJCF text of the cell.
 
     Parameters
@@ -167,6 +169,8 @@ def build_xml(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None
         Table top in the robot base frame [m].
     part : PartSpec, optional
         The part on a free joint (placed later through its qpos); None: no part.
+    obstacles : sequence of ObstacleConfig
+        Fixed boxes (base frame) colliding with the robot and the part like the table.
     """
     urdf = read_urdf(resolve(cfg.robot.urdf))
     s, g, rc = cfg.solver, cfg.gripper, cfg.robot
@@ -194,6 +198,10 @@ def build_xml(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None
     out.append(f'<geom name="table" type="box" size="{tx / 2} {ty / 2} {tz / 2}" '
                f'pos="{cx} {cy} {table_z - tz / 2}" friction="{_f(cfg.table.friction)}" '
                f'contype="{ENV}" conaffinity="{PART | ROBOT}"/>')
+    for o in obstacles:
+        out.append(f'<geom name="obstacle/{o.name}" type="box" size="{_f(np.asarray(o.size) / 2)}" '
+                   f'pos="{_f(o.center)}" quat="{_f(_quat(rpy_matrix(o.rpy)))}" friction="{_f(cfg.table.friction)}" '
+                   f'contype="{ENV}" conaffinity="{PART | ROBOT}"/>')
 
     # world = base: base_link sits at base2base_link^-1
     to_base = [j for j in urdf.joints if j.kind == "fixed" and j.parent == "base_link" and j.child == "base"]
@@ -288,21 +296,24 @@ def build_xml(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None
     return "\n".join(out)
 
 
-def build_cell_model(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None = None) -> CellModel:
+def build_cell_model(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None = None,
+                     obstacles=()) -> CellModel:
     """Compile the cell (see :func:`build_xml`) and index its joints, actuators and geoms."""
     import mujoco
 
-    xml = build_xml(cfg, gripper, table_z, part)
+    xml = build_xml(cfg, gripper, table_z, part, obstacles)
     m = mujoco.MjModel.from_xml_string(xml)
     jid = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n) for n in ARM_JOINTS]
     fid = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n) for n in FINGERS]
     act = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, n)  # noqa: E731
-    roles: dict[str, set] = {"table": set(), "part": set(), "finger1": set(), "finger2": set(),
+    roles: dict[str, set] = {"table": set(), "obstacle": set(), "part": set(), "finger1": set(), "finger2": set(),
                              "gripper": set(), "arm": set()}
     for i in range(m.ngeom):
         n = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, i) or ""
         if n == "table":
             roles["table"].add(i)
+        elif n.startswith("obstacle/"):
+            roles["obstacle"].add(i)
         elif n.startswith("part/"):
             roles["part"].add(i)
         elif n.startswith("robot/finger1"):

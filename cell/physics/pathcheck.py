@@ -5,11 +5,13 @@ joints, fingers, the part) and MuJoCo's collision detection lists the contacts:
 
 - before the close the part is where it was localised and the fingers are open as the physics
   gripper opens them (the planned opening + ``gripper.open_margin``); a robot geom (arm link,
-  palm, flange, finger) on the table, or an arm link / the palm / the flange on the part, is a
-  collision (the fingers may touch the part: that is the grasp);
+  palm, flange, finger) on the table or a cell obstacle (``physics.obstacles``), or an arm link /
+  the palm / the flange on the part, is a collision (the fingers may touch the part: that is the
+  grasp);
 - from the close on the part rides with the gripper at the planned ``gripper2object``; any robot
-  geom on the table, or the held part more than ``path_check.part_table_tolerance`` into the
-  table, is a collision (the part starts on the table, so touching it is not).
+  geom on the table or an obstacle, the held part in an obstacle, or the held part more than
+  ``path_check.part_table_tolerance`` into the table, is a collision (the part starts on the
+  table, so touching it is not).
 
 :func:`checked_grasp_motion` runs ``plan_grasp_motion`` with this check as its ``accept``: every
 arm branch (pre-grasp IK solution, nearest first) x post-rotation sense is planned until one is
@@ -67,7 +69,8 @@ def first_collision(sim, traj, object2base: np.ndarray, gripper2object: np.ndarr
     open_half, closed_half = sim.open_half(opening, internal), float(np.clip(opening / 2, lo, hi))
     robot = sim._robot
     arm_or_palm = sim._arm_or_palm
-    table, part = sim._table, sim._part
+    table, part, obstacle = sim._table, sim._part, sim.cell.geoms["obstacle"]
+    env = table | obstacle
     object2gripper = invert_transform(gripper2object)
     seg_of = np.empty(len(traj.positions), dtype=object)
     for name, a, b in traj.segments:
@@ -100,10 +103,12 @@ def first_collision(sim, traj, object2base: np.ndarray, gripper2object: np.ndarr
             g1, g2, dist = int(d.contact.geom1[i]), int(d.contact.geom2[i]), float(d.contact.dist[i])
             pair = {g1, g2}
             hit = False
-            if pair & table and pair & robot:
+            if pair & env and pair & robot:
                 hit = dist < 0.0
             elif pair & table and pair & part:
                 hit = held and dist < -part_table_tolerance
+            elif pair & obstacle and pair & part:
+                hit = held and dist < 0.0  # the part rests on the table, never in an obstacle
             elif pair & part and pair & arm_or_palm:
                 hit = dist < 0.0
             if hit:

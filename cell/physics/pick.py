@@ -20,7 +20,7 @@ import numpy as np
 
 from cell.configs import Configs
 from cell.errors import CellError
-from cell.transforms import make_transform, rotation_from_rotvec
+from cell.transforms import invert_transform, make_transform, rotation_from_rotvec
 
 from .model import build_cell_model, part_spec
 from .sim import HeldResult, PickSimulator
@@ -76,6 +76,49 @@ class ServicePlanner:
         # (PickSimulator, PathCheckConfig): plan the trajectory with the arm-path check
         # (cell.physics.pathcheck); None: the service's trajectory stage as it is
         self.path_check = None
+        self.table2base: np.ndarray | None = None  # set by use_camera
+
+    def use_camera(self, camera_cfg, table2base: np.ndarray, mesh) -> None:
+        """Localise through the service's localise stage on frames of the sim camera
+        (``drivers.camera.sim``, its depth-noise model on) instead of being handed the pose.
+
+        Parameters
+        ----------
+        camera_cfg : drivers.camera.config.CameraConfig
+            ``config/camera.yaml``: its ``sim`` section and ``camera2base`` (= camera -> table
+            frame, as the simulated cell reads it).
+        table2base : ndarray (4, 4)
+            The table frame (its top, z up) in the robot base [m]: where the camera looks. Also
+            the part's expected pose (upright, yaw 0), the localiser's second guess after the
+            previous part's pose, as in the service.
+        mesh : trimesh.Trimesh
+            The part as rendered (object frame [m]).
+        """
+        from drivers.camera.sim import SimCamera, SimObject, SimScene
+
+        c = self.cell
+        camera2table = camera_cfg.camera2base_matrix
+        self.table2base = np.asarray(table2base, float)
+        c.camera2base = self.table2base @ camera2table
+        c._camera = SimCamera(camera_cfg.sim, camera2table, SimScene([SimObject(mesh, np.eye(4), name=self.model.name)])).start()
+        c.parts[self.model.name].nominal_object2base = self.table2base.copy()
+
+    def localise(self, object2base_true: np.ndarray):
+        """The part placed at ``object2base_true`` (4, 4) [m], rendered by the sim camera (fresh
+        depth noise) and found by the pipeline's localise stage (the part localiser: ICP from the
+        last / expected pose, the global registration fallback). Returns its ``Localisation``
+        (``object2base`` in the base frame). Needs :meth:`use_camera`.
+
+        Raises
+        ------
+        cell.perception.errors.LocalisationFailed
+            The localiser found no acceptable pose (the job would be refused).
+        """
+        if self.table2base is None:
+            raise RuntimeError("ServicePlanner.localise needs use_camera first")
+        c = self.cell
+        c._camera.scene.objects[0].object2base = invert_transform(self.table2base) @ np.asarray(object2base_true, float)
+        return c.localise(self.model.name, _ctx())
 
     @staticmethod
     def context():
@@ -151,16 +194,23 @@ class ServicePlanner:
         from cell.errors import PlanningFailed
         from cell.grasp.isf import refine
 
+        from cell.grasp.isf import initial_opening
+
         g, icfg = self.gripper, cfg.isf
+        internal = bool(skill is not None and skill.internal)
         best, best_key = None, None
         for pose in starts[: icfg.max_restarts]:
-            r = refine(self.model, g, pose, g.d_max, cfg, skill=skill, target_indices=target,
+            # an internal grasp starts closed inside the region (as plan_lfd starts it), an
+            # external one wide open
+            opening = initial_opening(self.model, g, skill, pose, cfg) if internal else g.d_max
+            r = refine(self.model, g, pose, opening, cfg, skill=skill, internal=internal, target_indices=target,
                        use_approach=use_approach, method=method)
             in_contact = min(r.contact_share) >= icfg.min_contact_share
             key = (not in_contact, r.E_total_mm)
             if best is None or key < best_key:
                 best, best_key = r, key
-            if r.converged and in_contact and g.d_min + 1e-6 < r.opening < g.d_max - 1e-6 \
+            lo, hi = g.opening_range(internal)
+            if r.converged and in_contact and lo + 1e-6 < r.opening < hi - 1e-6 \
                     and r.E_total_mm <= icfg.accept_E_total_mm:
                 break
         if best is None:
@@ -182,7 +232,8 @@ class ServicePlanner:
         scene.floor = Floor(object2base[:3, :3].T @ np.array([0.0, 0.0, 1.0]), c.table_z - float(object2base[2, 3]),
                             scene.cfg.floor.clearance)
         kw = {} if target is None else {"target_indices": target}
-        safe = plan_collision_free(scene, cfg, res.gripper2object, res.opening, internal=False, skill=skill,
+        internal = bool(skill is not None and skill.internal)
+        safe = plan_collision_free(scene, cfg, res.gripper2object, res.opening, internal=internal, skill=skill,
                                    use_approach=use_approach, method=method, **kw)
         fc = safe.force_closure
         if c.grasp_cfg.require_force_closure and not fc.force_closure:
@@ -318,15 +369,22 @@ class PhysicsPicker:
     table_z : float
     configs : cell.configs.Configs
         The cell's configuration (physics, motion home joints, the cell's stage settings).
+    arm_check : bool
+        Plan the trajectory with the arm-path check (:mod:`cell.physics.pathcheck`).
+    obstacles : bool
+        Put ``physics.obstacles`` into the model.
     """
 
-    def __init__(self, name: str, mesh, model, table_z: float, configs: Configs, arm_check: bool = False):
+    def __init__(self, name: str, mesh, model, table_z: float, configs: Configs, arm_check: bool = False,
+                 obstacles: bool = True):
         self.cfg = configs.physics
         self.q_home = np.asarray(configs.motion.home_joints, float)
         self.planner = ServicePlanner(model, table_z, self.q_home, configs)
         self.gripper = self.planner.gripper
         self.spec = part_spec(name, mesh, self.cfg)
-        self.sim = PickSimulator(build_cell_model(self.cfg, self.gripper, table_z, self.spec), self.cfg, self.gripper)
+        # the cell obstacles of physics.yaml in the model (and so in the arm-path check)
+        self.sim = PickSimulator(build_cell_model(self.cfg, self.gripper, table_z, self.spec,
+                                                  self.cfg.obstacles if obstacles else ()), self.cfg, self.gripper)
         self.table_z = float(table_z)
         if arm_check:
             self.planner.path_check = (self.sim, self.cfg.path_check)

@@ -9,7 +9,7 @@ actuators' target: ``open`` = the planned opening + ``gripper.open_margin``, ``c
 stroke end, so the finger force saturates at ``gripper.grip_force``.
 
 Failure reasons (first one in time wins; see :func:`PickSimulator.run_pick`):
-``arm_collision`` (a robot geom pressed on the table), ``knocked_before_close`` (the part moved
+``arm_collision`` (a robot geom pressed on the table or a cell obstacle), ``knocked_before_close`` (the part moved
 before the close), ``dropped_on_lift``, ``dropped_on_rotate``, ``joint_limit`` (the measured joints
 left the URDF limits), ``slipped`` (held but moved in the gripper beyond the slip limits).
 """
@@ -148,6 +148,8 @@ class PickSimulator:
         self._robot = g["finger1"] | g["finger2"] | g["gripper"] | g["arm"]
         self._arm_or_palm = g["gripper"] | g["arm"]
         self._table = g["table"]
+        # what the robot must not press on: the table and the cell obstacles
+        self._env = g["table"] | g["obstacle"]
         self.rest_object2base: np.ndarray | None = None
 
     # --- state ------------------------------------------------------------------------------
@@ -261,12 +263,14 @@ class PickSimulator:
                     out["part_table"] = True
                 elif o in self._arm_or_palm:
                     out["arm_part"] = True
-            elif (a in self._table and b in self._robot) or (b in self._table and a in self._robot):
+            elif (a in self._env and b in self._robot) or (b in self._env and a in self._robot):
                 self.mj.mj_contactForce(self.model, d, i, f6)
                 if abs(float(f6[0])) > out["robot_table_n"]:
                     out["robot_table_n"] = abs(float(f6[0]))
                     out["robot_table_geom"] = self.mj.mj_id2name(self.model, self.mj.mjtObj.mjOBJ_GEOM,
-                                                                 b if a in self._table else a)
+                                                                 b if a in self._env else a)
+                    out["robot_env_geom"] = self.mj.mj_id2name(self.model, self.mj.mjtObj.mjOBJ_GEOM,
+                                                               a if a in self._env else b)
         return out
 
     def open_half(self, opening: float, internal: bool = False) -> float:
@@ -379,7 +383,8 @@ class PickSimulator:
             before_close = k + 1 <= close_k
             if cf["robot_table_n"] > ev.table_contact_force:
                 if not flags["robot_table"]:
-                    log.append(((k + 1) * traj.dt, f"{cf.get('robot_table_geom')} on the table ({cf['robot_table_n']:.1f} N)"))
+                    log.append(((k + 1) * traj.dt, f"{cf.get('robot_table_geom')} on {cf.get('robot_env_geom')} "
+                                                   f"({cf['robot_table_n']:.1f} N)"))
                 flags["robot_table"] = True
                 flags["robot_table_before_close" if before_close else "robot_table_after_close"] = True
             if before_close and cf["arm_part"]:
