@@ -198,11 +198,17 @@ def _internal_file(folder: str, name: str) -> Path:
     return d / next(o["file"] for o in man["objects"] if o["name"] == name)
 
 
-def _pose_error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
-    """Translation [mm] and rotation [deg] between two poses (4, 4)."""
+def _pose_error(a: np.ndarray, b: np.ndarray, points: np.ndarray) -> tuple[float, float, float]:
+    """Translation [mm] and rotation [deg] between two poses (4, 4), and ADD-S [mm]: the mean
+    distance of the model ``points`` (N, 3) at ``b`` to the nearest of them at ``a`` (a symmetric
+    part's equivalent poses, e.g. a box upside down, are no error for the gripper)."""
+    from scipy.spatial import cKDTree
+
     d = np.linalg.solve(a, b)
     ang = np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
-    return float(1000.0 * np.linalg.norm(a[:3, 3] - b[:3, 3])), float(ang)
+    pa, pb = points @ a[:3, :3].T + a[:3, 3], points @ b[:3, :3].T + b[:3, 3]
+    adds = float(cKDTree(pa).query(pb)[0].mean())
+    return float(1000.0 * np.linalg.norm(a[:3, 3] - b[:3, 3])), float(ang), 1000.0 * adds
 
 
 def run(args) -> int:
@@ -283,7 +289,8 @@ def run(args) -> int:
                 planned = noisy
             if planned is not None:
                 base["object2base_planned"] = planned.tolist()
-                base["pose_error_mm"], base["pose_error_deg"] = (round(v, 2) for v in _pose_error(true, planned))
+                base["pose_error_mm"], base["pose_error_deg"], base["pose_error_adds_mm"] = (
+                    round(v, 2) for v in _pose_error(true, planned, model.points))
             lfd = None
             for m in methods:
                 if refused is not None:
@@ -310,7 +317,8 @@ def run(args) -> int:
                                 "physics_s": round(out.physics_s, 3),
                                 "physics_cpu_s": round(cpu, 3)})
             done = [s for s in samples if s["object"] == name and s["demo"] == demo_name and s["placement"] == k]
-            err = f" [{base['pose_error_mm']:.1f} mm {base['pose_error_deg']:.1f} deg]" if "pose_error_mm" in base else ""
+            err = (f" [{base['pose_error_mm']:.1f} mm {base['pose_error_deg']:.1f} deg, ADD-S "
+                   f"{base['pose_error_adds_mm']:.1f} mm]" if "pose_error_mm" in base else "")
             print(f"{name:24s} {demo_name:34s} #{k:<2d}{err} " + "  ".join(
                 f"{s['method']}:{'ok' if s['success'] else s['reason']}" for s in done), flush=True)
         print(f"{name}: {time.perf_counter() - t0:.0f} s", flush=True)
@@ -348,6 +356,13 @@ def run(args) -> int:
     if plan:
         print(f"planning per (sample, method): wall median {np.median(plan):.2f} s, CPU median "
               f"{np.median(plan_cpu):.2f} s, CPU total {np.sum(plan_cpu):.0f} s")
+    per_sample = {(s["object"], s["demo"], s["placement"]): s for s in samples}.values()
+    adds = [s["pose_error_adds_mm"] for s in per_sample if "pose_error_adds_mm" in s]
+    if adds:
+        nl = sum(1 for s in per_sample if str(s["reason"]).startswith("not_localised"))
+        print(f"planning pose vs truth ({'rendered frame + localiser' if args.perception else 'pose noise'}): "
+              f"ADD-S median {np.median(adds):.2f} mm, max {np.max(adds):.2f} mm over {len(adds)} samples"
+              + (f"; not localised: {nl}" if args.perception else ""))
     load_after = os.getloadavg()
     print(f"total {time.perf_counter() - t_all:.0f} s; load average before {_load(load_before)}, after {_load(load_after)}")
     summary = {m: {"samples": sum(s["method"] == m for s in samples),
