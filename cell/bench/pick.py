@@ -315,7 +315,7 @@ def run(args) -> int:
                                 {"gripper2object": np.asarray(grasp.gripper2object).tolist(), "width": grasp.width},
                                 "plan_s": round(out.plan_s, 3), "plan_cpu_s": round(out.plan_cpu_s, 3),
                                 "physics_s": round(out.physics_s, 3),
-                                "physics_cpu_s": round(cpu, 3)})
+                                "physics_cpu_s": round(cpu, 3), "refusal": out.refusal})
             done = [s for s in samples if s["object"] == name and s["demo"] == demo_name and s["placement"] == k]
             err = (f" [{base['pose_error_mm']:.1f} mm {base['pose_error_deg']:.1f} deg, ADD-S "
                    f"{base['pose_error_adds_mm']:.1f} mm]" if "pose_error_mm" in base else "")

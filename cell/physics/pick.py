@@ -340,6 +340,8 @@ class PickOutcome:
         Planning wall time and this process's CPU time [s].
     physics_s : float
         Physics wall time [s] (``held.cpu_time_s`` its CPU time).
+    refusal : str
+        The planning error's message when planning refused ("" otherwise).
     """
 
     reason: str | None
@@ -348,6 +350,7 @@ class PickOutcome:
     plan_s: float
     plan_cpu_s: float
     physics_s: float
+    refusal: str = ""
 
 
 def failure_code(e: Exception) -> str:
@@ -426,7 +429,8 @@ class PhysicsPicker:
         try:
             grasp, traj = plan()
         except CellError as e:
-            return PickOutcome(failure_code(e), None, None, time.perf_counter() - t0, time.process_time() - c0, 0.0)
+            return PickOutcome(failure_code(e), None, None, time.perf_counter() - t0, time.process_time() - c0, 0.0,
+                               refusal=str(e)[:400])
         t1, c1 = time.perf_counter(), time.process_time()
         held = self.execute(object2base_true, grasp, traj)
         return PickOutcome(held.reason, held, grasp, t1 - t0, c1 - c0, time.perf_counter() - t1)
