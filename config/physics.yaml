@@ -147,6 +147,11 @@ evaluate:
   penetration_m: 0.003         # a contact deeper than this is flagged as penetration [m]
   joint_limit_slack: 0.01      # [rad] measured joints beyond the URDF limits by more than this fail the sample
   table_contact_force: 1.0     # [N] a robot-table contact above this is a hit (arm_collision)
+  # [m/s] a part moving faster than this was not moved by the pick (the TCP moves < 1 m/s) but by
+  # a failed constraint solve: the sample is physics_unstable, not a knock or a drop. Seen once:
+  # the parametric gear (24 hulls, 96 table contacts) resting untouched on the table got 103 m/s
+  # in one step; more solver iterations, no warm start or a 1 ms step did not remove it.
+  unstable_speed: 5.0
 path_check:                    # arm-path collision check of a planned trajectory (cell.physics.pathcheck)
   stride: 3                    # check every this many controller samples (24 ms at 8 ms)
   part_table_tolerance: 0.005  # [m] a held part this far into the table is a collision (it starts resting on it, the localised pose is off by the pose noise)

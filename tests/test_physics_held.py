@@ -187,3 +187,21 @@ def test_physics_robot_runs_a_job_in_two_parts_and_reports_held(box_picker, box_
     held = reports["on"]["held"]
     assert held["held"] and held["within_slip_limits"], held
     assert not reports["off"]["held"]["held"]
+
+
+def test_a_part_flung_faster_than_the_cell_moves_it_is_physics_unstable(box_picker, box_plan):
+    """The detector of a failed solve: with ``evaluate.unstable_speed`` below the speed the lift
+    gives the held box, the same (otherwise held) pick is ``physics_unstable``; at the configured
+    5 m/s it is held (test above)."""
+    import dataclasses
+
+    from cell.physics.model import build_cell_model
+    from cell.physics.sim import PickSimulator
+
+    grasp, traj = box_plan
+    ph = box_picker.cfg
+    slow = dataclasses.replace(ph, evaluate=dataclasses.replace(ph.evaluate, unstable_speed=0.02))
+    sim = PickSimulator(build_cell_model(slow, box_picker.gripper, TABLE_Z, box_picker.spec), slow, box_picker.gripper)
+    r = _run(sim, BOX_AT, traj, grasp.width)
+    assert r.reason == "physics_unstable", r.to_dict()
+    assert ph.evaluate.unstable_speed > 1.0

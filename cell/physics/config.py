@@ -144,6 +144,7 @@ class EvaluateConfig:
     penetration_m: float
     joint_limit_slack: float
     table_contact_force: float
+    unstable_speed: float  # [m/s] the part faster than this = the simulation failed (physics_unstable)
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,9 @@ stroke end, so the finger force saturates at ``gripper.grip_force``.
 Failure reasons (first one in time wins; see :func:`PickSimulator.run_pick`):
 ``arm_collision`` (a robot geom pressed on the table or a cell obstacle), ``knocked_before_close`` (the part moved
 before the close), ``dropped_on_lift``, ``dropped_on_rotate``, ``joint_limit`` (the measured joints
-left the URDF limits), ``slipped`` (held but moved in the gripper beyond the slip limits).
+left the URDF limits), ``slipped`` (held but moved in the gripper beyond the slip limits), and
+``physics_unstable`` (the part moved faster than ``evaluate.unstable_speed``: the simulation, not
+the pick, failed).
 """
 
 from __future__ import annotations
@@ -339,6 +341,8 @@ class PickSimulator:
             return (cycle[0] - last_touch["f1"] < window and cycle[0] - last_touch["f2"] < window
                     and not cf["part_table"])
 
+        vmax = [0.0]
+
         def step_cycle(k_from, k_to):
             nonlocal depth, track, jl
             q0, q1 = pos[k_from], pos[k_to]
@@ -350,6 +354,7 @@ class PickSimulator:
                 d.ctrl[c.arm_pos_act] = q0 + a * (q1 - q0)
                 d.ctrl[c.arm_vel_act] = v0 + a * (v1 - v0)
                 self.mj.mj_step(m, d)
+            vmax[0] = max(vmax[0], self._part_speed()[0])
             q = d.qpos[c.arm_qpos]
             track = max(track, float(np.max(np.abs(q - q1))))
             if np.any(q < c.joint_lower - slack) or np.any(q > c.joint_upper + slack):
@@ -405,8 +410,12 @@ class PickSimulator:
         slip_m, slip_deg = slip_now()
         log.append((end_k * traj.dt + ev.hold_time, f"after rotate + hold: held {held}, slip {1000 * slip_m:.1f} mm "
                                                     f"{slip_deg:.1f} deg"))
-        # precedence follows time: before the close, then lift, rotation, whole-run checks
-        if flags["robot_table_before_close"]:
+        # precedence follows time: before the close, then lift, rotation, whole-run checks; a
+        # failed solve (the part flung faster than anything in the cell moves it) voids them all
+        if vmax[0] > ev.unstable_speed:
+            reason = "physics_unstable"
+            log.append((float(d.time), f"part speed {vmax[0]:.1f} m/s > {ev.unstable_speed} m/s: the solve failed"))
+        elif flags["robot_table_before_close"]:
             reason = "arm_collision"
         elif knock_m > ev.knock_m or knock_deg > ev.knock_deg:
             reason = "knocked_before_close"
