@@ -10,11 +10,17 @@ random position of ``bench.region_x/y`` (``config/physics.yaml``). Per placement
    counted by name (a top-mounted gripper cannot take it);
 2. the service's planning (:class:`cell.physics.pick.ServicePlanner` = the pipeline's plan,
    escape, trajectory stages) runs on the localised pose: the true pose with
-   ``--pose-noise-mm`` / ``--pose-noise-deg`` of error (a random direction / axis, that magnitude);
+   ``--pose-noise-mm`` / ``--pose-noise-deg`` of error (a random direction / axis, that magnitude),
+   or with ``--perception`` the pipeline's localise stage on a sim-camera frame of the placed part
+   (:meth:`cell.physics.pick.ServicePlanner.localise`; refused = ``not_localised:<code>``);
 3. the whole job runs in physics: approach, close, 10 cm lift, the 90 deg turn, a 2 s hold;
 4. success = held, slip <= 10 mm and <= 10 deg, no robot-table hit, no knock before the close,
    no joint limit; failures carry a reason code (``cell.physics.sim``, plus ``unreachable`` and
    ``plan_refused:<code>`` from planning).
+
+Parts: the meshes of ``--objects`` with the demos of ``--demos`` (DexYCB hand demos, T-LESS
+operator demos), and with ``--internal`` the internal-grasp parts (parametric, plus the real ones
+of ``--internal-objects``), each demonstrated by its hole (:func:`_cases`).
 
 Methods (``--methods``), Table 3 made honest; every method gets the same placements, the same
 noisy pose, the same table knowledge (starts and grasps must approach within
