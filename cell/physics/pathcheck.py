@@ -5,11 +5,13 @@ joints, fingers, the part) and MuJoCo's collision detection lists the contacts:
 
 - before the close the part is where it was localised and the fingers are open as the physics
   gripper opens them (the planned opening + ``gripper.open_margin``); a robot geom (arm link,
-  palm, flange, finger) on the table, or an arm link / the palm / the flange on the part, is a
-  collision (the fingers may touch the part: that is the grasp);
+  palm, flange, finger) on the table or a cell obstacle (``physics.obstacles``), or an arm link /
+  the palm / the flange on the part, is a collision (the fingers may touch the part: that is the
+  grasp);
 - from the close on the part rides with the gripper at the planned ``gripper2object``; any robot
-  geom on the table, or the held part more than ``path_check.part_table_tolerance`` into the
-  table, is a collision (the part starts on the table, so touching it is not).
+  geom on the table or an obstacle, the held part in an obstacle, or the held part more than
+  ``path_check.part_table_tolerance`` into the table, is a collision (the part starts on the
+  table, so touching it is not).
 
 :func:`checked_grasp_motion` runs ``plan_grasp_motion`` with this check as its ``accept``: every
 arm branch (pre-grasp IK solution, nearest first) x post-rotation sense is planned until one is
@@ -99,7 +101,8 @@ def first_collision(sim, traj, object2base: np.ndarray, gripper2object: np.ndarr
         return out
 
     robot, arm_or_palm = member(sim._robot), member(sim._arm_or_palm)
-    table, part = member(sim._table), member(sim._part)
+    table, part, obstacle = member(sim._table), member(sim._part), member(sim.cell.geoms["obstacle"])
+    env = table | obstacle
     object2gripper = invert_transform(gripper2object)
     seg_of = np.empty(len(traj.positions), dtype=object)
     for name, a, b in traj.segments:
@@ -133,14 +136,15 @@ def first_collision(sim, traj, object2base: np.ndarray, gripper2object: np.ndarr
             continue
         g1, g2 = d.contact.geom1[:d.ncon], d.contact.geom2[:d.ncon]
         dist = d.contact.dist[:d.ncon]
-        t_any, p_any = table[g1] | table[g2], part[g1] | part[g2]
-        r_any, ap_any = robot[g1] | robot[g2], arm_or_palm[g1] | arm_or_palm[g2]
-        robot_table = t_any & r_any
+        e_any, t_any, o_any = env[g1] | env[g2], table[g1] | table[g2], obstacle[g1] | obstacle[g2]
+        p_any, r_any, ap_any = part[g1] | part[g2], robot[g1] | robot[g2], arm_or_palm[g1] | arm_or_palm[g2]
+        robot_env = e_any & r_any
         part_table = t_any & p_any & ~r_any
-        part_arm = p_any & ap_any & ~t_any
-        hit = (robot_table & (dist < 0.0)) | (part_arm & (dist < 0.0))
-        if held:
-            hit |= part_table & (dist < -part_table_tolerance)
+        part_obstacle = o_any & p_any & ~r_any & ~t_any
+        part_arm = p_any & ap_any & ~e_any
+        hit = (robot_env & (dist < 0.0)) | (part_arm & (dist < 0.0))
+        if held:  # the part rests on the table (never in an obstacle) until it is lifted
+            hit |= (part_table & (dist < -part_table_tolerance)) | (part_obstacle & (dist < 0.0))
         if hit.any():
             i = int(np.flatnonzero(hit)[0])
             names = [mj.mj_id2name(m, mj.mjtObj.mjOBJ_GEOM, int(x)) for x in (g1[i], g2[i])]
@@ -224,7 +228,8 @@ class CellPathChecker:
         from .sim import PickSimulator
 
         self.cfg = cfg
-        self._sims = {name: PickSimulator(build_cell_model(cfg, gripper, table_z, part_spec(name, mesh, cfg)), cfg, gripper)
+        self._sims = {name: PickSimulator(build_cell_model(cfg, gripper, table_z, part_spec(name, mesh, cfg),
+                                                            cfg.obstacles), cfg, gripper)
                       for name, mesh in meshes.items()}
 
     def __call__(self, object_id: str, traj, object2base: np.ndarray, gripper2object: np.ndarray,

@@ -248,7 +248,9 @@ class _PhysicsArm:
 
     @staticmethod
     def _physics(sim_cfg, cfg: PhysicsConfig, gripper, mesh, name: str, table_z: float) -> PickSimulator:
-        return PickSimulator(build_cell_model(cfg, gripper, table_z, part_spec(name, mesh, cfg)), cfg, gripper)
+        # the cell obstacles of physics.yaml are in the cell (and so in the arm-path check)
+        return PickSimulator(build_cell_model(cfg, gripper, table_z, part_spec(name, mesh, cfg), cfg.obstacles),
+                             cfg, gripper)
 
     # --- the feeder's side ----------------------------------------------------------------
     def settle_part(self, rng: np.random.Generator, xy, rotation=None) -> np.ndarray:

@@ -9,9 +9,11 @@ actuators' target: ``open`` = the planned opening + ``gripper.open_margin``, ``c
 stroke end, so the finger force saturates at ``gripper.grip_force``.
 
 Failure reasons (first one in time wins; see :func:`PickSimulator.run_pick`):
-``arm_collision`` (a robot geom pressed on the table), ``knocked_before_close`` (the part moved
+``arm_collision`` (a robot geom pressed on the table or a cell obstacle), ``knocked_before_close`` (the part moved
 before the close), ``dropped_on_lift``, ``dropped_on_rotate``, ``joint_limit`` (the measured joints
-left the URDF limits), ``slipped`` (held but moved in the gripper beyond the slip limits).
+left the URDF limits), ``slipped`` (held but moved in the gripper beyond the slip limits), and
+``physics_unstable`` (the part moved faster than ``evaluate.unstable_speed``: the simulation, not
+the pick, failed).
 """
 
 from __future__ import annotations
@@ -148,6 +150,8 @@ class PickSimulator:
         self._robot = g["finger1"] | g["finger2"] | g["gripper"] | g["arm"]
         self._arm_or_palm = g["gripper"] | g["arm"]
         self._table = g["table"]
+        # what the robot must not press on: the table and the cell obstacles
+        self._env = g["table"] | g["obstacle"]
         self.rest_object2base: np.ndarray | None = None
         self.path_models = None  # the arm-path check's filtered model copies (cell.physics.pathcheck)
 
@@ -272,12 +276,14 @@ class PickSimulator:
                     out["part_table"] = True
                 elif o in self._arm_or_palm:
                     out["arm_part"] = True
-            elif (a in self._table and b in self._robot) or (b in self._table and a in self._robot):
+            elif (a in self._env and b in self._robot) or (b in self._env and a in self._robot):
                 self.mj.mj_contactForce(self.model, d, i, f6)
                 if abs(float(f6[0])) > out["robot_table_n"]:
                     out["robot_table_n"] = abs(float(f6[0]))
                     out["robot_table_geom"] = self.mj.mj_id2name(self.model, self.mj.mjtObj.mjOBJ_GEOM,
-                                                                 b if a in self._table else a)
+                                                                 b if a in self._env else a)
+                    out["robot_env_geom"] = self.mj.mj_id2name(self.model, self.mj.mjtObj.mjOBJ_GEOM,
+                                                               a if a in self._env else b)
         return out
 
     def open_half(self, opening: float, internal: bool = False) -> float:
@@ -346,6 +352,8 @@ class PickSimulator:
             return (cycle[0] - last_touch["f1"] < window and cycle[0] - last_touch["f2"] < window
                     and not cf["part_table"])
 
+        vmax = [0.0]
+
         def step_cycle(k_from, k_to):
             nonlocal depth, track, jl
             q0, q1 = pos[k_from], pos[k_to]
@@ -357,6 +365,7 @@ class PickSimulator:
                 d.ctrl[c.arm_pos_act] = q0 + a * (q1 - q0)
                 d.ctrl[c.arm_vel_act] = v0 + a * (v1 - v0)
                 self.mj.mj_step(m, d)
+            vmax[0] = max(vmax[0], self._part_speed()[0])
             q = d.qpos[c.arm_qpos]
             track = max(track, float(np.max(np.abs(q - q1))))
             if np.any(q < c.joint_lower - slack) or np.any(q > c.joint_upper + slack):
@@ -390,7 +399,8 @@ class PickSimulator:
             before_close = k + 1 <= close_k
             if cf["robot_table_n"] > ev.table_contact_force:
                 if not flags["robot_table"]:
-                    log.append(((k + 1) * traj.dt, f"{cf.get('robot_table_geom')} on the table ({cf['robot_table_n']:.1f} N)"))
+                    log.append(((k + 1) * traj.dt, f"{cf.get('robot_table_geom')} on {cf.get('robot_env_geom')} "
+                                                   f"({cf['robot_table_n']:.1f} N)"))
                 flags["robot_table"] = True
                 flags["robot_table_before_close" if before_close else "robot_table_after_close"] = True
             if before_close and cf["arm_part"]:
@@ -411,8 +421,12 @@ class PickSimulator:
         slip_m, slip_deg = slip_now()
         log.append((end_k * traj.dt + ev.hold_time, f"after rotate + hold: held {held}, slip {1000 * slip_m:.1f} mm "
                                                     f"{slip_deg:.1f} deg"))
-        # precedence follows time: before the close, then lift, rotation, whole-run checks
-        if flags["robot_table_before_close"]:
+        # precedence follows time: before the close, then lift, rotation, whole-run checks; a
+        # failed solve (the part flung faster than anything in the cell moves it) voids them all
+        if vmax[0] > ev.unstable_speed:
+            reason = "physics_unstable"
+            log.append((float(d.time), f"part speed {vmax[0]:.1f} m/s > {ev.unstable_speed} m/s: the solve failed"))
+        elif flags["robot_table_before_close"]:
             reason = "arm_collision"
         elif knock_m > ev.knock_m or knock_deg > ev.knock_deg:
             reason = "knocked_before_close"
