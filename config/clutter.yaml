@@ -53,3 +53,5 @@ bench:
   max_targets_per_scene: 8        # objects of each scene asked for (the most visible first)
   min_visible_fraction: 0.05      # objects less visible than this are not asked for
   add_threshold: 0.10             # BOP: correct when ADD(-S) < 0.1 x diameter
+  mode: part                      # part: one by one (the service's case); scene: the asked parts of a scene together (each pixel explained
+                                  # by one accepted pose, localise_scene; measured worse on the tuning seeds, docs/perception.md)

@@ -103,15 +103,20 @@ clutter:                     # localisation among other objects (cell/perception
     min_scene_points: 30
     cluster_centre_diameters: 0.08
     cluster_angle_rad: 0.35
-    max_hypotheses: 30
+    max_hypotheses: 60
     align_points: 100          # every vote aligned by projective point-to-plane ICP, radii in steps ([] = off;
     align_distances_steps: []  # [3, 2, 1] measured: more right on the tuning scenes, but wrong on the real frame)
     align_damping: 0.05
     seed: 0
   verify:
     prescore_points: 200
-    prescore_mode: ratio       # 'share' measured with the alignment (see docs/perception.md)
+    prescore_mode: soft        # 'ratio', 'share' or 'soft' (docs/perception.md: truth in the best 16 clusters 44 % -> 65 %)
     prescore_violation_weight: 2.0
+    soft_sigma_m: 0.002        # soft fit weight exp(-e^2 / 2 sigma^2), sigma = 2 mm + 0.006 z^2 (5.8 mm at 0.8 m)
+    soft_sigma_per_z2: 0.006
+    table_penetration_m: 0.010 # model points 1 cm below the support plane are inside the table
+    table_penetration_share: 0.02
+    table_penetration_weight: 5.0
     max_rays: 800
     tau_m: 0.006
     tau_per_z2: 0.010          # tau(0.8 m) = 12.4 mm: the z^2 stereo noise plus a few mm bias
@@ -119,7 +124,7 @@ clutter:                     # localisation among other objects (cell/perception
     ring_weight: 0.5
     min_model_pixels: 150
   refine:
-    coarse_top: 10
+    coarse_top: 16
     refine_top: 3
     duplicate_centre_diameters: 0.10
     select_tau_m: 0.015
@@ -132,12 +137,13 @@ clutter:                     # localisation among other objects (cell/perception
   decision:
     min_score: 0.70
     min_visible_fraction: 0.15
-    ambiguous_margin: 0.03
+    ambiguous_margin: 0.10
     distinct_diameters: 0.10
     instance_centre_diameters: 0.30
-    min_confidence: 0.60       # tuning scenes: 85 % of the refined candidates above it are right (0.8: 94 %)
-    # fitted by `cell bench perception --clutter --calibrate` on seeds 1000-1011 (251 refined candidates, 69 right);
-    # the occluded and unknown shares are held at 0 (with visible + occluded + unknown + violated = 1 they made
-    # a pose over a depth hole look good)
-    confidence_weights: [-19.290, 2.786, 3.884, 0.0, -9.437, 0.0, 14.635]
+    min_confidence: 0.80       # tuning scenes, decision level, 2-fold CV over seeds: 0 wrong, 20 right of 53 (0.7: 2 wrong / 21)
+    # fitted by `cell bench perception --clutter --calibrate` on seeds 1000-1011 (refined candidates of every asked
+    # part plus a refinement from its true pose, and an absent part); the unknown share is held at 0 (it lets a
+    # pose over a depth hole win)
+    confidence_weights: [-24.495, 14.672, -1.863, -2.718, -19.905, 0.0, 14.067]
+    twin_tolerance_m: 0.004    # near-symmetric twins (within ~the sensor sigma at 0.8 m) of each answer are checked
     add_points: 500

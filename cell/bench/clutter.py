@@ -28,6 +28,8 @@ def add_clutter_arguments(p) -> None:
     p.add_argument("--seeds", default=None, help="FIRST:LAST scene seeds (default bench.report_seeds of config/clutter.yaml)")
     p.add_argument("--calibrate", action="store_true",
                    help="fit the confidence weights on bench.tune_seeds and print them (for config/perception.yaml)")
+    p.add_argument("--mode", choices=["scene", "part"], default=None,
+                   help="scene: the asked parts of a scene localised together; part: one by one (default bench.mode)")
 
 
 class _Part:
@@ -71,7 +73,7 @@ def run_clutter(args) -> int:
 
     from ..perception.clutter import generate_scene
     from ..perception.errors import PerceptionError
-    from ..perception.scene_match import localise_in_clutter
+    from ..perception.scene_match import localise_in_clutter, localise_scene
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     ccfg = load_all(CELL_YAML).clutter
@@ -85,14 +87,29 @@ def run_clutter(args) -> int:
     parts: dict[str, _Part] = {}
     records = []
     load = os.getloadavg()[0]
+    mode = args.mode or bench.mode
     for seed in range(first, last):
         scene = generate_scene(seed, ccfg)
-        for o in _targets(scene, bench):
-            part = parts.get(o.name) or parts.setdefault(o.name, _Part(o.name, lcfg))
+        targets = _targets(scene, bench)
+        for o in targets:
+            if o.name not in parts:
+                parts[o.name] = _Part(o.name, lcfg)
+        if mode == "scene":
+            # every asked part of the scene in one call; its time is shared equally among them
+            t, c = time.perf_counter(), time.process_time()
+            answers = localise_scene(scene.frame, {o.name: parts[o.name].tpl for o in targets}, lcfg)
+            dt, dc = (time.perf_counter() - t) / len(targets), (time.process_time() - c) / len(targets)
+        for o in targets:
+            part = parts[o.name]
             rec = {"seed": seed, "object": o.name, "occlusion": o.occlusion, "objects_in_scene": len(scene.objects)}
             t, c = time.perf_counter(), time.process_time()
             try:
-                res = localise_in_clutter(scene.frame, part.tpl, lcfg)
+                if mode == "scene":
+                    res = answers[o.name]
+                    if isinstance(res, PerceptionError):
+                        raise res
+                else:
+                    res = localise_in_clutter(scene.frame, part.tpl, lcfg)
                 err = part.error(res.object2camera, o.object2camera)
                 ok = err < bench.add_threshold * part.tpl.diameter
                 from ..perception.symmetry import pose_error
@@ -104,13 +121,16 @@ def run_clutter(args) -> int:
                            candidates=res.candidates, margin=res.margin)
             except PerceptionError as e:
                 rec.update(status=e.code, message=e.message)
-            rec.update(time_s=time.perf_counter() - t, cpu_s=time.process_time() - c)
+            if mode == "scene":
+                rec.update(time_s=dt, cpu_s=dc)
+            else:
+                rec.update(time_s=time.perf_counter() - t, cpu_s=time.process_time() - c)
             records.append(rec)
             print(f"  seed {seed} {o.name:28s} occ {o.occlusion:4.2f}: {rec['status']}"
                   + (f" ADD {rec['add_d']:.3f} d, conf {rec['confidence']:.2f}" if "add_d" in rec else "")
                   + f"  {rec['time_s'] * 1000:.0f} ms", flush=True)
     summary = summarise(records, bench)
-    print(f"clutter: seeds {first}:{last} ({last - first} scenes, {len(records)} localisations), "
+    print(f"clutter ({mode} mode): seeds {first}:{last} ({last - first} scenes, {len(records)} localisations), "
           f"load average at start {load:.1f} on {os.cpu_count()} cores")
     print(f"  {'occlusion':>10s} {'n':>4s} {'recall':>7s} {'wrong':>5s} {'refused':>7s} {'med mm':>7s} {'med deg':>7s} "
           f"{'med ms':>7s} {'cpu ms':>7s}")
@@ -167,8 +187,8 @@ def _calibrate(ccfg, lcfg) -> int:
     refinement started at the true pose, so that every part has positives), label = ADD(-S) <
     add_threshold x d; prints the weights for ``clutter.decision.confidence_weights``."""
     x, y = harvest(ccfg, lcfg, range(*ccfg.bench.tune_seeds))
-    x[:, [3, 5]] = 0.0  # occluded and unknown shares held out: with visible + occluded + unknown +
-    # violated = 1 they let a pose over a depth hole look good
+    x[:, 5] = 0.0  # the unknown share held out: the sensor drops the part's own edges, so it
+    # predicts a right pose in the samples, but at the decision it lets a pose over a depth hole win
     w = fit_logistic(x, y)
     p = 1 / (1 + np.exp(-x @ w))
     print("confidence_weights:", "[" + ", ".join(f"{v:.3f}" for v in w) + "]")

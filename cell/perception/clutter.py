@@ -74,6 +74,7 @@ class ClutterBenchConfig:
     max_targets_per_scene: int
     min_visible_fraction: float
     add_threshold: float
+    mode: str                      # 'scene': the asked parts of a scene at once (localise_scene); 'part': one by one
 
 
 @dataclass(frozen=True)

@@ -86,7 +86,12 @@ class VerifyConfig:
 
     prescore_points: int         # model points of the quick check of every hypothesis
     prescore_mode: str           # 'ratio' or 'share' (see _prescore)
-    prescore_violation_weight: float  # 'share': (fit - this x violate) / facing points
+    prescore_violation_weight: float  # 'share' / 'soft': (fit - this x violate) / facing points
+    soft_sigma_m: float          # 'soft': fit = sum of exp(-e^2 / 2 sigma^2), sigma = this + ...
+    soft_sigma_per_z2: float     # ... this x z^2 [1/m] (the stereo noise grows with z^2)
+    table_penetration_m: float   # a model point this far below the support plane is inside the table ...
+    table_penetration_share: float  # ... and a pose with more than this share of them is impossible
+    table_penetration_weight: float  # the quick check subtracts this x the share below the table
     max_rays: int                # stride of the render grid chosen to cast at most this many rays
     tau_m: float                 # fit tolerance tau(z) = tau_m + tau_per_z2 * z**2 [m]
     tau_per_z2: float            # [1/m]
@@ -117,6 +122,7 @@ class DecisionConfig:
     distinct_diameters: float    # poses whose ADD-S differs by more than this x d are different
     instance_centre_diameters: float  # --all: instances' centres at least this x d apart
     min_confidence: float
+    twin_tolerance_m: float      # turns mapping the surface onto itself within this mean distance are near-twins
     confidence_weights: tuple[float, ...]  # logistic on (1, fit ratio, visible, occluded, outline, unknown, ICP fitness)
     add_points: int              # model points used for ADD-S between candidates
 
@@ -270,9 +276,23 @@ class ClutterTemplate:
         self.icp_points, self.icp_normals = np.asarray(icp.points), np.asarray(icp.normals)
         pick = np.random.default_rng(1).permutation(len(self.icp_points))[:cfg.verify.prescore_points]
         self.pre_points, self.pre_normals = self.icp_points[pick], self.icp_normals[pick]
+        self.below_points = self.icp_points[pick]  # every side, for the table check
         pick = np.random.default_rng(0).permutation(len(pts))[:cfg.decision.add_points]
         self.add_points = pts[pick]
         self.add_tree = cKDTree(self.add_points)
+        from .symmetry import discrete_symmetries
+
+        # the part's discrete symmetries: two poses that differ by one are the same answer; two
+        # that differ otherwise are different even when their surfaces nearly coincide (a box
+        # turned 180° about an axis where its print, not its shape, differs)
+        self.symmetries = discrete_symmetries(model)
+        self.continuous = len(self.symmetries) >= 6
+        # near-symmetric twins: turns that map the surface onto itself within the sensor's noise but
+        # are not symmetries (a box whose print, or a few mm of shape, differ); each answer is checked
+        # against its twins, so the decision sees them and refuses as ambiguous
+        self.near_twins = [] if self.continuous else [
+            t for t in discrete_symmetries(model, tolerance_m=cfg.decision.twin_tolerance_m)
+            if not any(np.allclose(t, e, atol=1e-6) for e in self.symmetries)]
 
 
 def prepare_clutter_model(model, cfg: ClutterLocalisationConfig) -> ClutterTemplate:
@@ -315,13 +335,18 @@ def render_depth(tpl: ClutterTemplate, object2camera: np.ndarray, intr, max_rays
 
 
 def visible_surface_score(depth: np.ndarray, box, rendered: np.ndarray, cfg: VerifyConfig,
-                          plane=None, exclude_mask: np.ndarray | None = None) -> dict:
+                          plane=None, exclude_mask: np.ndarray | None = None,
+                          explained: np.ndarray | None = None) -> dict:
     """Compare a render (:func:`render_depth`) with the observed ``depth`` (H, W) [m].
 
     Returns a dict: ``fit``, ``violate``, ``occluded``, ``unknown`` (pixel counts at the render
     stride), ``model_px`` (full-resolution model pixels), ``continuation`` (share of the outline
     ring where the observed surface continues at the model's depth, table excluded), ``score``
     and ``visible_fraction`` (see :class:`Detection`).
+
+    ``explained`` (H, W) bool marks the pixels an accepted pose of another part already explains
+    (:func:`localise_scene`): a model pixel that would fit there claims that part's surface and
+    counts as a violation, and the outline ring does not continue onto it.
     """
     from scipy import ndimage
 
@@ -338,8 +363,15 @@ def visible_surface_score(depth: np.ndarray, box, rendered: np.ndarray, cfg: Ver
     tau = cfg.tau_m + cfg.tau_per_z2 * z * z
     known = d > 0
     e = d - z
-    fit = int((known & (np.abs(e) <= tau)).sum())
-    violate = int((known & (e > tau)).sum())
+    fits = known & (np.abs(e) <= tau)
+    stolen = np.zeros_like(fits)
+    ex = None
+    if explained is not None:
+        ex = explained[v0:v0 + h * s:s, u0:u0 + w * s:s][:obs.shape[0], :obs.shape[1]]
+        stolen = fits & ex[m]
+        fits &= ~stolen
+    fit = int(fits.sum())
+    violate = int((known & (e > tau)).sum()) + int(stolen.sum())
     occluded = int((known & (e < -tau)).sum())
     unknown = int((~known).sum())
     # outline ring: pixels next to the silhouette, with the model depth of their nearest
@@ -349,6 +381,8 @@ def visible_surface_score(depth: np.ndarray, box, rendered: np.ndarray, cfg: Ver
     ring = (grown > 0) & ~m & (rendered == 0)
     ro, rz = obs[ring], grown[ring]
     ok = ro > 0
+    if ex is not None:
+        ok &= ~ex[ring]
     if plane is not None and ok.any():
         vv, uu = np.nonzero(ring)
         off_table = np.ones(len(ro), bool)
@@ -398,99 +432,137 @@ def localise_in_clutter(frame, model, cfg: ClutterLocalisationConfig | None = No
     PoseAmbiguous
         A different pose scores within ``ambiguous_margin`` of the best (not with ``all_instances``).
     """
-    import open3d as o3d
-
     t0 = time.perf_counter()
     cfg = cfg or (model.cfg if isinstance(model, ClutterTemplate) else None)
     if cfg is None:
         raise TypeError("localise_in_clutter: pass cfg (perception.yaml clutter) or a prepared ClutterTemplate")
     tpl = model if isinstance(model, ClutterTemplate) and model.cfg == cfg else ClutterTemplate(model, cfg)
-    f, cc, vc, rf, dc = cfg.features, cfg.candidates, cfg.verify, cfg.refine, cfg.decision
-    intr = frame.intrinsics
-    depth = np.asarray(frame.depth, float)
-    if exclude_mask is not None and exclude_mask.shape != depth.shape:
-        raise InvalidPerceptionInput("exclude_mask must have the depth image's shape")
     stage: dict[str, float] = {}
+    sv = _SceneView(frame, cfg, exclude_mask, table_in_camera, stage)
+    poses = sv.votes(tpl, stage)
+    dets = _detections(tpl, poses, sv, None, all_instances, extra_starts, debug, stage)
+    return _decide(tpl, dets, len(poses), cfg.decision, all_instances, time.perf_counter() - t0, stage)
 
-    from drivers.camera.base import deproject_depth
 
-    keep = None if exclude_mask is None else ~exclude_mask
-    pts, _ = deproject_depth(depth, intr, stride=f.pixel_stride, z_min=f.z_min_m, z_max=f.z_max_m, mask=keep)
-    if len(pts) < cc.min_scene_points:
-        raise PartNotFound(f"only {len(pts)} valid depth points in the frame", candidates=0)
-    plane = _support_plane(pts, f) if table_in_camera is None else tuple(table_in_camera)
-    if plane is not None:
-        pts = pts[pts @ plane[0] + plane[1] > f.keep_above_m]
-        plane = (plane[0], plane[1], f.keep_above_m, intr)
-    stage["deproject"] = time.perf_counter() - t0
+class _SceneView:
+    """One frame prepared for localisation: the depth image, the scene cloud above the support
+    plane, and per part step its voxel-sampled cloud with normals (shared by the parts of a
+    :func:`localise_scene` call)."""
 
-    # --- scene cloud at the PPF step, normals towards the camera ------------------------------
+    def __init__(self, frame, cfg: ClutterLocalisationConfig, exclude_mask, table_in_camera, stage: dict):
+        from drivers.camera.base import deproject_depth
+
+        t0 = time.perf_counter()
+        f = cfg.features
+        self.cfg = cfg
+        self.intr = frame.intrinsics
+        self.depth = np.asarray(frame.depth, float)
+        if exclude_mask is not None and exclude_mask.shape != self.depth.shape:
+            raise InvalidPerceptionInput("exclude_mask must have the depth image's shape")
+        self.exclude_mask = exclude_mask
+        keep = None if exclude_mask is None else ~exclude_mask
+        pts, _ = deproject_depth(self.depth, self.intr, stride=f.pixel_stride, z_min=f.z_min_m, z_max=f.z_max_m,
+                                 mask=keep)
+        if len(pts) < cfg.candidates.min_scene_points:
+            raise PartNotFound(f"only {len(pts)} valid depth points in the frame", candidates=0)
+        plane = _support_plane(pts, f) if table_in_camera is None else tuple(table_in_camera)
+        if plane is not None:
+            pts = pts[pts @ plane[0] + plane[1] > f.keep_above_m]
+            plane = (plane[0], plane[1], f.keep_above_m, self.intr)
+        self.pts, self.plane = pts, plane
+        self._clouds: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+        stage["deproject"] = time.perf_counter() - t0
+
+    def cloud(self, step: float, stage: dict):
+        """Scene points (N, 3) and camera-facing unit normals (N, 3) voxel-sampled at ``step``."""
+        import open3d as o3d
+
+        if step not in self._clouds:
+            t = time.perf_counter()
+            f, cc = self.cfg.features, self.cfg.candidates
+            scene = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.pts)).voxel_down_sample(step)
+            if len(scene.points) < cc.min_scene_points:
+                raise PartNotFound(f"only {len(scene.points)} scene points above the support plane", candidates=0)
+            scene.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=f.normal_radius_steps * step, max_nn=30))
+            scene.orient_normals_towards_camera_location(np.zeros(3))
+            self._clouds[step] = (np.asarray(scene.points), np.asarray(scene.normals))
+            stage["features"] = stage.get("features", 0.0) + time.perf_counter() - t
+        return self._clouds[step]
+
+    def votes(self, tpl: "ClutterTemplate", stage: dict) -> np.ndarray:
+        """Pose hypotheses (H, 4, 4) object2camera of ``tpl``: point-pair-feature votes over the
+        whole scene (optionally aligned by :func:`align_hypotheses`)."""
+        from .ppf import vote
+
+        spts, snrm = self.cloud(tpl.step, stage)
+        t = time.perf_counter()
+        cc = self.cfg.candidates
+        rng = np.random.default_rng(cc.seed)
+        refs = rng.permutation(len(spts))[:max(1, len(spts) // cc.reference_stride)]
+        votes = vote(tpl.ppf, spts, snrm, np.sort(refs), cc.alpha_bins, cc.peaks_per_reference)
+        if not votes:
+            raise PartNotFound(f"'{tpl.name}': no point-pair votes in the scene", candidates=0)
+        poses = np.stack([v[1] for v in votes])
+        # optionally every vote aligned by a few projective ICP steps at once (the vote is off by its quantisation)
+        if cc.align_distances_steps:
+            poses = align_hypotheses(poses, tpl.pre_points[:cc.align_points], tpl.pre_normals[:cc.align_points],
+                                     tpl.centre, self.depth, self.intr,
+                                     [k * tpl.step for k in cc.align_distances_steps], cc.align_damping)
+        stage["candidates"] = stage.get("candidates", 0.0) + time.perf_counter() - t
+        return poses
+
+
+def _detections(tpl, poses: np.ndarray, sv: _SceneView, explained, all_instances: bool, extra_starts,
+                debug: dict | None, stage: dict) -> list:
+    """Refined detections of ``tpl`` (best confidence first) from its hypotheses ``poses``: the
+    quick check of every hypothesis, pose clustering, the rendered check of the best, one ICP
+    pass on the best distinct candidates, the fine passes on the best of those."""
+    cfg = sv.cfg
+    cc, vc, rf, dc = cfg.candidates, cfg.verify, cfg.refine, cfg.decision
+    depth, intr, plane, exclude_mask = sv.depth, sv.intr, sv.plane, sv.exclude_mask
     t = time.perf_counter()
-    scene = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(tpl.step)
-    if len(scene.points) < cc.min_scene_points:
-        raise PartNotFound(f"only {len(scene.points)} scene points above the support plane", candidates=0)
-    scene.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=f.normal_radius_steps * tpl.step, max_nn=30))
-    scene.orient_normals_towards_camera_location(np.zeros(3))
-    spts, snrm = np.asarray(scene.points), np.asarray(scene.normals)
-    stage["features"] = time.perf_counter() - t
-
-    # --- candidates: point-pair-feature votes over the whole scene ----------------------------
-    t = time.perf_counter()
-    from .ppf import vote
-
-    rng = np.random.default_rng(cc.seed)
-    refs = rng.permutation(len(spts))[:max(1, len(spts) // cc.reference_stride)]
-    votes = vote(tpl.ppf, spts, snrm, np.sort(refs), cc.alpha_bins, cc.peaks_per_reference)
-    n_cand = len(votes)
-    if not votes:
-        raise PartNotFound(f"'{tpl.name}': no point-pair votes in the scene", candidates=0)
-    poses = np.stack([v[1] for v in votes])
-    # optionally every vote aligned by a few projective ICP steps at once (the vote is off by its
-    # quantisation); then a quick check of every hypothesis (sparse model points against the
-    # depth image) and pose clustering of the best: the votes rank a big flat neighbour's face too high
-    if cc.align_distances_steps:
-        poses = align_hypotheses(poses, tpl.pre_points[:cc.align_points], tpl.pre_normals[:cc.align_points], tpl.centre,
-                                 depth, intr, [k * tpl.step for k in cc.align_distances_steps], cc.align_damping)
-    pre = _prescore(tpl, poses, depth, intr, vc, dc)
-    hyps = []
+    # a quick check of every hypothesis (sparse model points against the depth image) and pose
+    # clustering of the best: the votes rank a big flat neighbour's face too high
+    pre = _prescore(tpl, poses, depth, intr, vc, dc, explained, plane)
+    centres = poses[:, :3, :3] @ tpl.centre + poses[:, :3, 3]
+    hyps: list[int] = []
     for i in np.argsort(-pre):
-        o2c = poses[i]
-        c = o2c[:3, :3] @ tpl.centre + o2c[:3, 3]
-        if any(np.linalg.norm(c - hc) < cc.cluster_centre_diameters * tpl.diameter
-               and _angle(o2c[:3, :3], h[:3, :3]) < cc.cluster_angle_rad for hc, h in hyps):
+        if any(np.linalg.norm(centres[i] - centres[j]) < cc.cluster_centre_diameters * tpl.diameter
+               and _angle(poses[i][:3, :3], poses[j][:3, :3]) < cc.cluster_angle_rad for j in hyps):
             continue
-        hyps.append((c, o2c))
+        hyps.append(int(i))
         if len(hyps) >= cc.max_hypotheses:
             break
-    hyps = [h for _, h in hyps]
+    hyp_poses = [poses[i] for i in hyps]
     if debug is not None:
-        debug["votes"], debug["prescore"], debug["hyps"] = poses, pre, hyps
-    stage["candidates"] = time.perf_counter() - t
+        debug["votes"], debug["prescore"], debug["hyps"] = poses, pre, hyp_poses
+    stage["prescore"] = stage.get("prescore", 0.0) + time.perf_counter() - t
 
     # --- verification by rendering ------------------------------------------------------------
     t = time.perf_counter()
     scored = []
-    for o2c in hyps:
-        sc = _score(tpl, o2c, depth, intr, vc, plane, exclude_mask)
+    for o2c in hyp_poses:
+        sc = _score(tpl, o2c, depth, intr, vc, plane, exclude_mask, explained)
         if sc is not None:
             scored.append((_confidence(sc, dc), o2c, sc))
     scored.sort(key=lambda x: -x[0])
-    stage["verify"] = time.perf_counter() - t
+    stage["verify"] = stage.get("verify", 0.0) + time.perf_counter() - t
 
     # --- ICP refinement of the best distinct candidates ----------------------------------------
     t = time.perf_counter()
+    # duplicates: within ``duplicate_centre_diameters`` x d by ADD modulo the part's symmetries, so
+    # a near-symmetric box's flipped twin at the same centre stays a separate candidate
     chosen = []
     for _, o2c, _ in scored:
-        c = o2c[:3, :3] @ tpl.centre + o2c[:3, 3]
-        if all(np.linalg.norm(c - q) > rf.duplicate_centre_diameters * tpl.diameter for q, _ in chosen):
-            chosen.append((c, o2c))
+        if all(_pose_distance(tpl, o2c, q) > rf.duplicate_centre_diameters * tpl.diameter for q in chosen):
+            chosen.append(o2c)
         if len(chosen) >= rf.coarse_top * (2 if all_instances else 1):
             break
     # one coarse ICP pass on the best few, ranked again, then the fine passes on the best: the
     # unrefined poses are off by the vote quantisation, which hides the truth in the ranking
     coarse = []
-    for o2c in [c[1] for c in chosen]:
-        det = _refine(tpl, o2c, depth, intr, cfg, plane, exclude_mask, rf.distances_m[:1])
+    for o2c in chosen:
+        det = _refine(tpl, o2c, depth, intr, cfg, plane, exclude_mask, rf.distances_m[:1], explained)
         if det is not None:
             coarse.append(det)
     coarse.sort(key=lambda d: -d.confidence)
@@ -499,17 +571,33 @@ def localise_in_clutter(frame, model, cfg: ClutterLocalisationConfig | None = No
     starts = [d.object2camera for d in coarse[:rf.refine_top * (3 if all_instances else 1)]] + list(extra_starts)
     dets = []
     for o2c in starts:
-        det = _refine(tpl, o2c, depth, intr, cfg, plane, exclude_mask, rf.distances_m[1:] or rf.distances_m)
+        det = _refine(tpl, o2c, depth, intr, cfg, plane, exclude_mask, rf.distances_m[1:] or rf.distances_m, explained)
         if det is not None:
             dets.append(det)
     dets.sort(key=lambda d: -d.confidence)
+    if dets and tpl.near_twins:
+        # the best answer's near-symmetric twins, refined and scored, so that the decision compares
+        # the answer with the poses depth alone can hardly tell from it
+        for twin in tpl.near_twins:
+            det = _refine(tpl, dets[0].object2camera @ twin, depth, intr, cfg, plane, exclude_mask,
+                          rf.distances_m[1:] or rf.distances_m, explained)
+            if det is not None:
+                dets.append(det)
+        dets.sort(key=lambda d: -d.confidence)
     if debug is not None:
         debug["detections"] = dets
-    stage["refine"] = time.perf_counter() - t
+    stage["refine"] = stage.get("refine", 0.0) + time.perf_counter() - t
+    return dets
 
-    good = [d for d in dets if d.confidence >= dc.min_confidence and d.score >= dc.min_score
-            and d.visible_fraction >= dc.min_visible_fraction]
-    elapsed = time.perf_counter() - t0
+
+def _passes(d: Detection, dc: DecisionConfig) -> bool:
+    return d.confidence >= dc.min_confidence and d.score >= dc.min_score and d.visible_fraction >= dc.min_visible_fraction
+
+
+def _decide(tpl, dets: list, n_cand: int, dc: DecisionConfig, all_instances: bool, elapsed: float,
+            stage: dict) -> SceneLocalisation:
+    """The answer from the refined detections: the best above the thresholds, or a named refusal."""
+    good = [d for d in dets if _passes(d, dc)]
     if not good:
         b = dets[0] if dets else None
         raise PartNotFound(
@@ -519,7 +607,7 @@ def localise_in_clutter(frame, model, cfg: ClutterLocalisationConfig | None = No
                if b else "nothing"),
             candidates=n_cand, score=b.score if b else 0.0, visible_fraction=b.visible_fraction if b else 0.0)
     best = good[0]
-    others = [d for d in dets[1:] if d is not best and _add_s(tpl, best.object2camera, d.object2camera)
+    others = [d for d in dets if d is not best and _pose_distance(tpl, best.object2camera, d.object2camera)
               > dc.distinct_diameters * tpl.diameter]
     margin = best.confidence - others[0].confidence if others else 1.0
     instances = [best]
@@ -538,50 +626,181 @@ def localise_in_clutter(frame, model, cfg: ClutterLocalisationConfig | None = No
     return SceneLocalisation(best, instances, n_cand, float(margin), elapsed, stage)
 
 
-def _score(tpl, o2c, depth, intr, vc: VerifyConfig, plane, exclude_mask) -> dict | None:
+def localise_scene(frame, models: dict, cfg: ClutterLocalisationConfig,
+                   exclude_mask: np.ndarray | None = None,
+                   table_in_camera: tuple[np.ndarray, float] | None = None) -> dict:
+    """Localise several known parts of one frame at once, each observed pixel explained by at
+    most one accepted pose.
+
+    Every part's detections are computed; the most confident passing answer of any part is
+    accepted and the pixels its pose explains (observed depth within ``tau(z)`` of its render)
+    are marked; a pose of another part that would fit on marked pixels claims the accepted part's
+    surface, and they count as violations (:func:`visible_surface_score`). The parts whose
+    candidates touch the marked pixels are then checked again, and the next most confident answer
+    is accepted, until none passes. This is what separates a part laid onto a neighbour's faces
+    from the part itself: alone, each explains the same pixels.
+
+    Parameters
+    ----------
+    frame : drivers.camera.base.RGBDFrame
+    models : dict
+        name -> ClutterTemplate (prepared with ``cfg``) of the parts asked for (BOP's protocol:
+        which parts are in view is given, not where).
+    cfg : ClutterLocalisationConfig
+
+    Returns
+    -------
+    dict
+        name -> :class:`SceneLocalisation`, or the :class:`~cell.perception.errors.PerceptionError`
+        (``not_found`` / ``ambiguous``) that refuses it. ``time_s`` of each is the call's time
+        divided by the number of parts.
+    """
+    from .errors import PerceptionError
+
+    t0 = time.perf_counter()
+    stage: dict[str, float] = {}
+    sv = _SceneView(frame, cfg, exclude_mask, table_in_camera, stage)
+    dc = cfg.decision
+    poses, dets, out = {}, {}, {}
+    for name, tpl in models.items():
+        try:
+            poses[name] = sv.votes(tpl, stage)
+        except PerceptionError as e:
+            out[name] = e
+            continue
+        dets[name] = _detections(tpl, poses[name], sv, None, False, (), None, stage)
+    explained = np.zeros(sv.depth.shape, bool)
+    while dets:
+        ranked = sorted(((d[0].confidence if d and _passes(d[0], dc) else -1.0, n) for n, d in dets.items()),
+                        reverse=True)
+        conf, name = ranked[0]
+        tpl = models[name]
+        try:
+            res = _decide(tpl, dets.pop(name), len(poses[name]), dc, False, 0.0, stage)
+        except PerceptionError as e:
+            out[name] = e
+            if conf < 0:  # nothing passes any more: the rest is refused as well
+                for n, d in dets.items():
+                    try:
+                        _decide(models[n], d, len(poses[n]), dc, False, 0.0, stage)
+                    except PerceptionError as e2:
+                        out[n] = e2
+                break
+            continue
+        out[name] = res
+        mask = _explained_pixels(tpl, res.object2camera, sv.depth, sv.intr, cfg.verify)
+        explained |= mask
+        # the parts whose detections lean on the newly explained pixels are checked again
+        for n in list(dets):
+            if any(_overlaps(models[n], d.object2camera, mask, sv.intr) for d in dets[n][:cfg.refine.refine_top]):
+                dets[n] = _detections(models[n], poses[n], sv, explained, False, (), None, stage)
+    elapsed = (time.perf_counter() - t0) / max(1, len(models))
+    for r in out.values():
+        if isinstance(r, SceneLocalisation):
+            r.time_s, r.stage_s = elapsed, stage
+    return out
+
+
+def _explained_pixels(tpl, o2c, depth, intr, vc: VerifyConfig) -> np.ndarray:
+    """Full-resolution (H, W) bool mask of the pixels the pose explains: rendered, and observed
+    within ``tau(z)`` of the render."""
+    box, rendered = render_depth(tpl, o2c, intr, 10 ** 9)
+    mask = np.zeros(depth.shape, bool)
+    if rendered is None:
+        return mask
+    u0, v0, _ = box
+    h, w = rendered.shape
+    obs = depth[v0:v0 + h, u0:u0 + w]
+    rendered = rendered[:obs.shape[0], :obs.shape[1]]
+    tau = vc.tau_m + vc.tau_per_z2 * rendered * rendered
+    mask[v0:v0 + obs.shape[0], u0:u0 + obs.shape[1]] = (rendered > 0) & (obs > 0) & (np.abs(obs - rendered) <= tau)
+    return mask
+
+
+def _overlaps(tpl, o2c, mask: np.ndarray, intr) -> bool:
+    """Whether the image box of the part at ``o2c`` holds any pixel of ``mask``."""
+    c = o2c[:3, :3] @ tpl.centre + o2c[:3, 3]
+    if c[2] <= tpl.radius + 1e-3:
+        return False
+    hu, hv = intr.fx * tpl.radius / (c[2] - tpl.radius), intr.fy * tpl.radius / (c[2] - tpl.radius)
+    uc, vc = intr.fx * c[0] / c[2] + intr.cx, intr.fy * c[1] / c[2] + intr.cy
+    u0, u1 = int(max(0, np.floor(uc - hu))), int(min(intr.width, np.ceil(uc + hu) + 1))
+    v0, v1 = int(max(0, np.floor(vc - hv))), int(min(intr.height, np.ceil(vc + hv) + 1))
+    return u1 > u0 and v1 > v0 and bool(mask[v0:v1, u0:u1].any())
+
+
+def _score(tpl, o2c, depth, intr, vc: VerifyConfig, plane, exclude_mask, explained=None) -> dict | None:
     box, rendered = render_depth(tpl, o2c, intr, vc.max_rays)
     if rendered is None:
         return None
-    sc = visible_surface_score(depth, box, rendered, vc, plane, exclude_mask)
+    sc = visible_surface_score(depth, box, rendered, vc, plane, exclude_mask, explained)
     if sc["model_px"] < vc.min_model_pixels:
         return None
     sc["box"], sc["rendered"] = box, rendered
     return sc
 
 
-def _prescore(tpl, poses: np.ndarray, depth: np.ndarray, intr, vc: VerifyConfig, dc: DecisionConfig) -> np.ndarray:
+def _below_table(tpl, poses: np.ndarray, plane, vc: VerifyConfig) -> np.ndarray:
+    """Share (H,) of the model's points (all sides) more than ``table_penetration_m`` below the
+    support plane at each pose (H, 4, 4): a part cannot be inside the table (0 without a plane)."""
+    if plane is None:
+        return np.zeros(len(poses))
+    x = tpl.below_points @ poses[:, :3, :3].transpose(0, 2, 1) + poses[:, None, :3, 3]
+    return ((x @ plane[0] + plane[1]) < -vc.table_penetration_m).mean(axis=1)
+
+
+def _prescore(tpl, poses: np.ndarray, depth: np.ndarray, intr, vc: VerifyConfig, dc: DecisionConfig,
+              explained: np.ndarray | None = None, plane=None) -> np.ndarray:
     """Visible-surface score (H,) of every hypothesis ``poses`` (H, 4, 4) from the template's
     sparse camera-facing points (no render). ``prescore_mode`` ``ratio``: fit / (fit + violate),
     scaled down when fewer than ``min_visible_fraction`` of the facing points fit; ``share``:
     (fit - w violate) / facing points. A ratio ranks a pose that hides behind a neighbour (its
     points occluded, counting neither way) as high as the truth: on the tuning scenes the share
-    put the truth in the best 10 of the aligned votes for 50 % of the parts against 35 %."""
+    put the truth in the best 10 of the aligned votes for 50 % of the parts against 35 %.
+    ``soft``: as ``share`` with each fit weighted by a Gaussian of its depth error over the
+    sensor's sigma(z) (a vote is off by its quantisation; a sharper fit ranks it higher).
+    A point that would fit on a pixel ``explained`` by another part's accepted pose violates;
+    the share of the model inside the table is subtracted (``table_penetration_weight``): on the
+    tuning scenes that put the truth among the best 16 pose clusters for 61 % of the parts
+    against 44 %, and no true pose is below the table."""
     r, t = poses[:, :3, :3], poses[:, :3, 3]
-    x = np.einsum("hij,kj->hki", r, tpl.pre_points) + t[:, None, :]
-    n = np.einsum("hij,kj->hki", r, tpl.pre_normals)
+    rt = r.transpose(0, 2, 1)
+    x = tpl.pre_points @ rt + t[:, None, :]   # (H, K, 3); matmul, several times faster than einsum here
+    n = tpl.pre_normals @ rt
     z = x[..., 2]
-    facing = (np.einsum("hki,hki->hk", n, -x) > 0) & (z > 1e-3)
+    facing = ((n * x).sum(axis=-1) < 0) & (z > 1e-3)
     zs = np.where(z > 1e-3, z, 1.0)
     u = np.round(intr.fx * x[..., 0] / zs + intr.cx).astype(np.int64)
     v = np.round(intr.fy * x[..., 1] / zs + intr.cy).astype(np.int64)
     inside = facing & (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)
-    d = np.where(inside, depth[np.clip(v, 0, intr.height - 1), np.clip(u, 0, intr.width - 1)], 0.0)
+    uc, vcl = np.clip(u, 0, intr.width - 1), np.clip(v, 0, intr.height - 1)
+    d = np.where(inside, depth[vcl, uc], 0.0)
     tau = vc.tau_m + vc.tau_per_z2 * z * z
     known = inside & (d > 0)
-    fit = (known & (np.abs(d - z) <= tau)).sum(axis=1)
-    violate = (known & (d - z > tau)).sum(axis=1)
+    fits = known & (np.abs(d - z) <= tau)
+    violates = known & (d - z > tau)
+    if explained is not None:
+        stolen = fits & explained[vcl, uc]
+        fits &= ~stolen
+        violates |= stolen
+    fit, violate = fits.sum(axis=1), violates.sum(axis=1)
     nf = np.maximum(facing.sum(axis=1), 1)
+    pen = vc.table_penetration_weight * _below_table(tpl, poses, plane, vc)
+    if vc.prescore_mode == "soft":
+        sigma = vc.soft_sigma_m + vc.soft_sigma_per_z2 * z * z
+        soft = np.where(fits, np.exp(-0.5 * ((d - z) / sigma) ** 2), 0.0).sum(axis=1)
+        return (soft - vc.prescore_violation_weight * violate) / nf - pen
     if vc.prescore_mode == "share":
-        return (fit - vc.prescore_violation_weight * violate) / nf
+        return (fit - vc.prescore_violation_weight * violate) / nf - pen
     ratio = fit / np.maximum(fit + violate, 1)
-    return ratio * np.minimum(1.0, fit / nf / dc.min_visible_fraction)
+    return ratio * np.minimum(1.0, fit / nf / dc.min_visible_fraction) - pen
 
 
 def _refine(tpl, o2c, depth, intr, cfg: ClutterLocalisationConfig, plane, exclude_mask,
-            distances) -> Detection | None:
+            distances, explained=None) -> Detection | None:
     """Point-to-plane ICP of the scene pixels the render attributes to the part (observed depth
-    within ``select_tau_m`` of the model's) against its camera-facing side, re-selected after
-    each pass; then the final score."""
+    within ``select_tau_m`` of the model's, not explained by another part) against its
+    camera-facing side, re-selected after each pass; then the final score."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
@@ -597,8 +816,9 @@ def _refine(tpl, o2c, depth, intr, cfg: ClutterLocalisationConfig, plane, exclud
         obs = depth[v0:v0 + h * s:s, u0:u0 + w * s:s][:h, :w].astype(float)
         rendered = rendered[:obs.shape[0], :obs.shape[1]]
         sel = (rendered > 0) & (obs > 0) & (np.abs(obs - rendered) <= max(rf.select_tau_m, dist))
-        if exclude_mask is not None:
-            sel &= ~exclude_mask[v0:v0 + h * s:s, u0:u0 + w * s:s][:obs.shape[0], :obs.shape[1]]
+        for mask in (exclude_mask, explained):
+            if mask is not None:
+                sel &= ~mask[v0:v0 + h * s:s, u0:u0 + w * s:s][:obs.shape[0], :obs.shape[1]]
         vv, uu = np.nonzero(sel)
         z = obs[sel]
         if len(z) < rf.min_points:
@@ -620,7 +840,9 @@ def _refine(tpl, o2c, depth, intr, cfg: ClutterLocalisationConfig, plane, exclud
     zc = float((o2c[:3, :3] @ tpl.centre + o2c[:3, 3])[2])
     fit = reg.evaluate_registration(src, tgt, rf.fitness_tau_m + rf.fitness_tau_per_z2 * zc * zc,
                                     np.linalg.inv(o2c))
-    sc = _score(tpl, o2c, depth, intr, cfg.verify, plane, exclude_mask)
+    if _below_table(tpl, o2c[None], plane, cfg.verify)[0] > cfg.verify.table_penetration_share:
+        return None  # inside the table: not a pose a part can have
+    sc = _score(tpl, o2c, depth, intr, cfg.verify, plane, exclude_mask, explained)
     if sc is None:
         return None
     return Detection(o2c, sc["score"], sc["visible_fraction"], _confidence(sc, cfg.decision, float(fit.fitness)), sc["fit"], sc["violate"], sc["occluded"],
@@ -647,6 +869,19 @@ def _confidence(sc: dict, dc: DecisionConfig, icp_fitness: float = 0.0) -> float
     (``cell bench perception --clutter --calibrate``)."""
     x = float(np.dot(dc.confidence_weights, confidence_features(sc, icp_fitness)))
     return float(1.0 / (1.0 + np.exp(-x)))
+
+
+def _pose_distance(tpl, a: np.ndarray, b: np.ndarray) -> float:
+    """ADD [m] between two poses of the part modulo its discrete symmetries (ADD-S for a part
+    with a continuous symmetry): how far apart two answers are for the robot."""
+    if tpl.continuous:
+        return _add_s(tpl, a, b)
+    pa = tpl.add_points @ a[:3, :3].T + a[:3, 3]
+    best = np.inf
+    for sym in tpl.symmetries:
+        g = b @ sym
+        best = min(best, float(np.linalg.norm(pa - (tpl.add_points @ g[:3, :3].T + g[:3, 3]), axis=1).mean()))
+    return best
 
 
 def _add_s(tpl, a: np.ndarray, b: np.ndarray) -> float:

@@ -1,0 +1,125 @@
+"""Scene-level clutter localisation (cell/perception/scene_match.py ``localise_scene``): each
+observed pixel explained by at most one accepted pose; answers of one part that differ by more
+than its symmetries are different answers."""
+
+import numpy as np
+import pytest
+
+from cell.config import CELL_YAML
+from cell.configs import load_all
+
+
+@pytest.fixture(scope="module")
+def cfgs(shared_data):
+    return load_all(CELL_YAML).clutter, load_all(CELL_YAML).clutter_localisation
+
+
+def _part(name, cfg):
+    from cell.model.object import load_object
+    from cell.perception.clutter import objects_root
+    from cell.perception.scene_match import prepare_clutter_model
+
+    return prepare_clutter_model(load_object(objects_root() / f"{name}.ply", load_all(CELL_YAML).planner.object_sampling), cfg)
+
+
+def test_explained_pixels_count_as_violations(cfgs):
+    """A pose scored on pixels another accepted pose explains loses them: its fitting pixels
+    there become free-space violations, so it cannot win by laying itself onto a neighbour."""
+    from cell.perception.clutter import generate_scene
+    from cell.perception.scene_match import _explained_pixels, render_depth, visible_surface_score
+
+    ccfg, lcfg = cfgs
+    scene = generate_scene(3, ccfg, ["ycb/004_sugar_box", "tless/tless_obj_05", "ycb/035_power_drill"])
+    o = max(scene.objects, key=lambda x: x.visible_fraction)
+    tpl = _part(o.name, lcfg)
+    depth = np.asarray(scene.frame.depth, float)
+    intr = scene.frame.intrinsics
+    box, rendered = render_depth(tpl, o.object2camera, intr, lcfg.verify.max_rays)
+    free = visible_surface_score(depth, box, rendered, lcfg.verify)
+    mask = _explained_pixels(tpl, o.object2camera, depth, intr, lcfg.verify)
+    # the true pose explains most of the part's observed pixels, none elsewhere
+    k = scene.objects.index(o) + 1
+    assert (mask & (scene.labels == k)).sum() > 0.8 * mask.sum() > 0
+    taken = visible_surface_score(depth, box, rendered, lcfg.verify, explained=mask)
+    assert free["fit"] > 50 and taken["fit"] < 0.1 * free["fit"]
+    assert taken["violate"] >= free["violate"] + 0.9 * free["fit"]
+    assert taken["score"] < 0.2 < free["score"]
+
+
+def test_pose_distance_is_modulo_the_parts_symmetries(cfgs):
+    """T-LESS 05 has a 2-fold symmetry (found numerically): its turned twin is the same answer.
+    The drill has none: a 180° turn about its vertical axis is a different answer."""
+    from cell.perception.scene_match import _pose_distance
+
+    _, lcfg = cfgs
+    for name, same in (("tless/tless_obj_05", True), ("ycb/035_power_drill", False)):
+        tpl = _part(name, lcfg)
+        pose = np.eye(4)
+        pose[:3, 3] = [0.0, 0.0, 0.7]
+        assert _pose_distance(tpl, pose, pose) < 1e-9
+        if same:
+            assert len(tpl.symmetries) >= 2
+            twin = pose @ tpl.symmetries[1]
+            assert _pose_distance(tpl, pose, twin) < 1e-6
+        else:
+            assert len(tpl.symmetries) == 1
+            turn = np.eye(4)
+            turn[:3, :3] = np.diag([-1.0, -1.0, 1.0])
+            c = tpl.centre
+            turn[:3, 3] = c - turn[:3, :3] @ c
+            assert _pose_distance(tpl, pose, pose @ turn) > 0.1 * tpl.diameter
+
+
+def test_localise_scene_answers_each_part_or_refuses(cfgs):
+    """Three parts asked in one call: each answer is within 0.1 d (ADD modulo symmetries) or a
+    named refusal, never a wrong pose; at least one is found (the near-cuboid sugar box is
+    `ambiguous` with its 180° twin), and no two accepted poses share their pixels."""
+    from cell.perception.clutter import generate_scene
+    from cell.perception.errors import PerceptionError
+    from cell.perception.scene_match import SceneLocalisation, _explained_pixels, _pose_distance, localise_scene
+
+    ccfg, lcfg = cfgs
+    scene = generate_scene(3, ccfg, ["ycb/004_sugar_box", "tless/tless_obj_05", "ycb/035_power_drill"])
+    tpls = {o.name: _part(o.name, lcfg) for o in scene.objects}
+    out = localise_scene(scene.frame, tpls, lcfg)
+    assert set(out) == set(tpls)
+    masks = []
+    for o in scene.objects:
+        r = out[o.name]
+        if isinstance(r, PerceptionError):
+            assert r.code in ("not_found", "ambiguous")
+            continue
+        assert isinstance(r, SceneLocalisation)
+        tpl = tpls[o.name]
+        assert _pose_distance(tpl, r.object2camera, o.object2camera) < 0.1 * tpl.diameter, o.name
+        assert r.best.confidence >= lcfg.decision.min_confidence and r.time_s > 0
+        masks.append(_explained_pixels(tpl, r.object2camera, np.asarray(scene.frame.depth, float),
+                                       scene.frame.intrinsics, lcfg.verify))
+    assert len(masks) >= 1
+    for i in range(len(masks)):
+        for j in range(i + 1, len(masks)):
+            assert (masks[i] & masks[j]).sum() < 0.05 * min(masks[i].sum(), masks[j].sum())
+
+
+def test_a_pose_inside_the_table_is_penalised_and_dropped(cfgs):
+    """The true pose of a part on the table has no point inside it; the same pose pushed 3 cm into
+    the table has many, and the quick check ranks it lower by the table term."""
+    from cell.perception.clutter import generate_scene
+    from cell.perception.scene_match import _SceneView, _below_table, _prescore
+
+    ccfg, lcfg = cfgs
+    scene = generate_scene(3, ccfg, ["ycb/004_sugar_box", "tless/tless_obj_05", "ycb/035_power_drill"])
+    o = max(scene.objects, key=lambda x: x.visible_fraction)
+    tpl = _part(o.name, lcfg)
+    sv = _SceneView(scene.frame, lcfg, None, None, {})
+    assert sv.plane is not None
+    sunk = o.object2camera.copy()
+    sunk[:3, 3] -= 0.03 * sv.plane[0]  # the plane normal points up, towards the camera
+    poses = np.stack([o.object2camera, sunk])
+    below = _below_table(tpl, poses, sv.plane, lcfg.verify)
+    assert below[0] <= lcfg.verify.table_penetration_share < below[1]
+    with_table = _prescore(tpl, poses, sv.depth, sv.intr, lcfg.verify, lcfg.decision, None, sv.plane)
+    without = _prescore(tpl, poses, sv.depth, sv.intr, lcfg.verify, lcfg.decision, None, None)
+    assert np.isclose(without[0] - with_table[0], lcfg.verify.table_penetration_weight * below[0])
+    assert np.isclose(without[1] - with_table[1], lcfg.verify.table_penetration_weight * below[1])
+    assert with_table[0] > with_table[1]
