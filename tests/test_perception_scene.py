@@ -3,23 +3,8 @@ observed pixel explained by at most one accepted pose; answers of one part that 
 than its symmetries are different answers."""
 
 import numpy as np
-import pytest
 
-from cell.config import CELL_YAML
-from cell.configs import load_all
-
-
-@pytest.fixture(scope="module")
-def cfgs(shared_data):
-    return load_all(CELL_YAML).clutter, load_all(CELL_YAML).clutter_localisation
-
-
-def _part(name, cfg):
-    from cell.model.object import load_object
-    from cell.perception.clutter import objects_root
-    from cell.perception.scene_match import prepare_clutter_model
-
-    return prepare_clutter_model(load_object(objects_root() / f"{name}.ply", load_all(CELL_YAML).planner.object_sampling), cfg)
+from clutter_helpers import cfgs, clutter_part as _part  # noqa: F401  (cfgs is a fixture)
 
 
 def test_explained_pixels_count_as_violations(cfgs):

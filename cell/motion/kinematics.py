@@ -735,14 +735,7 @@ def _check_pose(t, name: str) -> np.ndarray:
 def _wrap_nearest(x, lo, hi, ref):
     """:func:`_nearest_in` for the kernel: the x + 2*pi*k in [lo, hi] nearest ``ref``
     (clamped), or NaN when none lies within LIMIT_EPS."""
-    y = x + TWO_PI * np.rint((ref - x) / TWO_PI)
-    if y < lo - LIMIT_EPS:
-        y += TWO_PI
-    elif y > hi + LIMIT_EPS:
-        y -= TWO_PI
-    if y < lo - LIMIT_EPS or y > hi + LIMIT_EPS:
-        return np.nan
-    return lo if y < lo else hi if y > hi else y
+    return _wrap_once(x + TWO_PI * np.rint((ref - x) / TWO_PI), lo, hi)
 
 
 @njit(cache=True, nogil=True)

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cell.motion.errors import ArmPathCollision  # noqa: F401  (raised here; defined with the motion refusals)
+from cell.motion.errors import ArmPathCollision  # noqa: F401  (the stage raises it; re-exported for the bench)
 from cell.transforms import invert_transform
 
 
@@ -154,9 +154,9 @@ def first_collision(sim, traj, object2base: np.ndarray, gripper2object: np.ndarr
 
 
 def checked_grasp_motion(planner, sim, loc, grasp, stride: int, part_table_tolerance: float):
-    """The service's trajectory stage (``plan_grasp_motion`` + ``check_trajectory`` at the cell's
-    speed) with :func:`first_collision` as the motion planner's ``accept``: the first arm branch x
-    rotation sense whose whole trajectory is clear wins.
+    """The service's trajectory stage (:meth:`PipelineCell.trajectory`) with :func:`first_collision`
+    on ``sim``'s model as the cell's ``path_check``: the first arm branch x rotation sense whose
+    whole trajectory is clear wins.
 
     Parameters
     ----------
@@ -177,35 +177,21 @@ def checked_grasp_motion(planner, sim, loc, grasp, stride: int, part_table_toler
     CartesianPathInfeasible, UnreachablePose
         The motion stage's own refusals (nothing plannable at all).
     """
-    from cell.motion.errors import CartesianPathInfeasible
-    from cell.motion.trajectory import check_trajectory, plan_grasp_motion
+    from cell.pipeline.pipeline import _quiet_context
 
     cell = planner.cell
-    internal = bool(grasp.core[1].internal) if grasp.core and grasp.core[1] is not None else False
-    rejected: list = []
 
-    def accept(traj):
-        hit = first_collision(sim, traj, loc.object2base, grasp.gripper2object, grasp.width, stride,
-                              part_table_tolerance, internal)
-        if hit is not None:
-            rejected.append(hit)
-        return hit
+    def check(object_id, traj, object2base, gripper2object, opening, internal):
+        return first_collision(sim, traj, object2base, gripper2object, opening, stride,
+                               part_table_tolerance, internal)
 
-    speed = float(np.clip(cell.motion_cfg.speed_override, 1e-3, 1.0))
+    # the service's own trajectory stage, with this simulator's model as the cell's check
+    saved, cell.path_check = cell.path_check, check
     try:
-        traj = plan_grasp_motion(loc.object2base @ grasp.gripper2object, cell.robot.joints(),
-                                 cell.gripper.gripper2flange, kin=cell.kin, config=cell.motion_cfg,
-                                 limits=cell.limits, dt=cell.dt, speed_override=speed, accept=accept)
-    except CartesianPathInfeasible as e:
-        cands = e.detail.get("rejected") or []
-        if not cands:
-            raise
-        raise ArmPathCollision("every planned trajectory collides: "
-                               + "; ".join(f"branch {h['branch']} rotation {h['rotation']}: {h['pair']} in {h['segment']}"
-                                           for h in cands), candidates=cands) from e
-    check_trajectory(traj, cell.limits, cell.motion_cfg.check_tolerance)
-    return traj, rejected
-
+        traj = cell.trajectory(loc, grasp, _quiet_context("pick"))
+    finally:
+        cell.path_check = saved
+    return traj, list(cell._traj_info["path_check"]["rejected"])
 
 class CellPathChecker:
     """The arm-path check of a cell without a physics arm (the hardware cell): one kinematic

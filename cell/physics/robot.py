@@ -247,7 +247,7 @@ class _PhysicsArm:
         self.model.servo = self.servo
 
     @staticmethod
-    def _physics(sim_cfg, cfg: PhysicsConfig, gripper, mesh, name: str, table_z: float) -> PickSimulator:
+    def _physics(cfg: PhysicsConfig, gripper, mesh, name: str, table_z: float) -> PickSimulator:
         # the cell obstacles of physics.yaml are in the cell (and so in the arm-path check)
         return PickSimulator(build_cell_model(cfg, gripper, table_z, part_spec(name, mesh, cfg), cfg.obstacles),
                              cfg, gripper)
@@ -312,7 +312,7 @@ class PhysicsDriverRobot(_PhysicsArm, SimDriverRobot):
               table_z: float) -> "PhysicsDriverRobot":
         """``SimDriverRobot.start`` plus the physics cell of the part ``mesh`` (object frame,
         ``name`` for its published mass) on the table at ``table_z`` [m] (base)."""
-        sim = cls._physics(sim_cfg, physics, gripper, mesh, name, table_z)
+        sim = cls._physics(physics, gripper, mesh, name, table_z)
         robot = super().start(sim_cfg, dcfg, limits)
         robot._attach_physics(sim, dcfg, sim_cfg.dt)
         return robot
@@ -324,7 +324,7 @@ class PhysicsJ519Robot(_PhysicsArm, J519SimRobot):
     @classmethod
     def start(cls, sim_cfg, dcfg, limits, *, physics: PhysicsConfig, gripper, mesh, name: str,
               table_z: float) -> "PhysicsJ519Robot":
-        sim = cls._physics(sim_cfg, physics, gripper, mesh, name, table_z)
+        sim = cls._physics(physics, gripper, mesh, name, table_z)
         robot = super().start(sim_cfg, dcfg, limits)
         try:
             robot._attach_physics(sim, dcfg, sim_cfg.dt)
