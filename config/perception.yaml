@@ -104,6 +104,8 @@ clutter:                     # localisation among other objects (cell/perception
     cluster_centre_diameters: 0.08
     cluster_angle_rad: 0.35
     max_hypotheses: 60
+    region_diameters: 0.5      # at most region_hypotheses clusters with centres within 0.5 d of a region's first:
+    region_hypotheses: 12      # a big neighbour's faces took all 60 slots before the real mustard's truth (rank 128)
     align_points: 100          # every vote aligned by projective point-to-plane ICP, radii in steps ([] = off;
     align_distances_steps: []  # [3, 2, 1] measured: more right on the tuning scenes, but wrong on the real frame)
     align_damping: 0.05
@@ -114,7 +116,8 @@ clutter:                     # localisation among other objects (cell/perception
     prescore_violation_weight: 2.0
     soft_sigma_m: 0.002        # soft fit weight exp(-e^2 / 2 sigma^2), sigma = 2 mm + 0.006 z^2 (5.8 mm at 0.8 m)
     soft_sigma_per_z2: 0.006
-    table_penetration_m: 0.010 # model points 1 cm below the support plane are inside the table
+    table_penetration_m: 0.006 # model points more than tau(z) = 6 mm + 0.010 z^2 below the support plane are inside
+    table_penetration_per_z2: 0.010  # the table (it was 1 cm flat: the real cracker box at 1.03 m reaches 13.5 mm below the fitted plane)
     table_penetration_share: 0.02
     table_penetration_weight: 5.0
     max_rays: 800
@@ -122,6 +125,7 @@ clutter:                     # localisation among other objects (cell/perception
     tau_per_z2: 0.010          # tau(0.8 m) = 12.4 mm: the z^2 stereo noise plus a few mm bias
     ring_px: 4
     ring_weight: 0.5
+    ring_needs_fit: true       # the outline ring counts only next to a fitting model pixel (an occluder in front is not continuation)
     min_model_pixels: 150
   refine:
     coarse_top: 16
@@ -140,10 +144,13 @@ clutter:                     # localisation among other objects (cell/perception
     ambiguous_margin: 0.10
     distinct_diameters: 0.10
     instance_centre_diameters: 0.30
-    min_confidence: 0.80       # tuning scenes, decision level, 2-fold CV over seeds: 0 wrong, 20 right of 53 (0.7: 2 wrong / 21)
-    # fitted by `cell bench perception --clutter --calibrate` on seeds 1000-1011 (refined candidates of every asked
+    min_confidence: 0.75       # session 9, refitted weights, tuning seeds at the decision (--diagnose): 29 right / 0 wrong below 50 % (0.72: 30 / 1; 0.80: 26 / 0)
+    # refitted in session 9 (outline ring next to fitting pixels only) by `cell bench perception --clutter --calibrate` on seeds 1000-1011 (refined candidates of every asked
     # part plus a refinement from its true pose, and an absent part); the unknown share is held at 0 (it lets a
     # pose over a depth hole win)
-    confidence_weights: [-24.495, 14.672, -1.863, -2.718, -19.905, 0.0, 14.067]
+    confidence_weights: [-11.769, 6.551, 0.764, -2.744, -12.920, 0.0, 7.432]
     twin_tolerance_m: 0.004    # near-symmetric twins (within ~the sensor sigma at 0.8 m) of each answer are checked
+    equivalent_tolerance_m: 0.002      # twins within 2 mm mean distance whose 98 % of turned points land within 10 mm
+    equivalent_max_deviation_m: 0.010  # of the surface are one answer, not ambiguity: the equivalents the plan stage
+    equivalent_quantile: 0.98          # swaps the pose for (config/cell.yaml grasp.symmetric; a test keeps them equal)
     add_points: 500

@@ -57,11 +57,12 @@ def test_cracker_box_is_never_answered_wrongly(ycbv):
         assert e.detail["candidates"] > 0
 
 
-@pytest.mark.xfail(strict=True, reason="issue 16 target not met (session 3): 0.5 % of the true box's points lie "
-                   "up to 13.5 mm below the fitted table plane, and the refined true pose fails the table check (2 % of "
-                   "the points 1 cm inside); the answer is not_found (with a 2 cm check: ambiguous, the truth at "
-                   "confidence 0.77 against the drill's box at 0.84, below the 0.8 of --all)")
 def test_cracker_box_within_a_tenth_of_its_diameter(ycbv):
+    """Among the ``--all`` instances (at most two: the frame's second box of nearly the same size,
+    the drill's, is the other), one is the cracker box within 0.1 d. Session 9: found (it was
+    refused: the true box's hidden bottom lies up to 13.5 mm below the fitted table plane at 1.03 m,
+    which the flat 1 cm table check called inside the table, and the mustard bottle in front of it
+    counted as outline continuation)."""
     from cell.perception.scene_match import _add_s, localise_in_clutter
 
     tpl, frame, gt = _cracker(ycbv)
@@ -71,12 +72,12 @@ def test_cracker_box_within_a_tenth_of_its_diameter(ycbv):
     assert len(r.instances) <= 2
 
 
-@pytest.mark.xfail(strict=True, reason="issue 16 target not met: the true pose is among the mustard's PPF votes "
-                   "(0.007 d) but not ranked into the verified candidates; it is refused as not_found")
 def test_mustard_within_a_tenth_of_its_diameter_against_its_point_set(ycbv, shared_data):
     """The mustard's reference is a 2620-point YCB-Video point set in its own frame; our mesh
     (../shared/data/objects/ycb) may sit in another frame, so ADD-S is taken surface to
-    surface: each reference point at the true pose to the nearest model point at ours."""
+    surface: each reference point at the true pose to the nearest model point at ours. Session 9:
+    found as the single answer (its true pose was voted but ranked out by the cracker box's many
+    clusters; the quick check's region cap lets it into the rendered check)."""
     from scipy.spatial import cKDTree
 
     from cell.model.object import load_object
@@ -85,7 +86,7 @@ def test_mustard_within_a_tenth_of_its_diameter_against_its_point_set(ycbv, shar
     d, frame, gt = ycbv
     model = load_object(shared_data / "objects" / "ycb" / "006_mustard_bottle.ply", load_all(CELL_YAML).planner.object_sampling)
     tpl = prepare_clutter_model(model, load_all(CELL_YAML).clutter_localisation)
-    r = localise_in_clutter(frame, tpl)  # today: PartNotFound
+    r = localise_in_clutter(frame, tpl)
     ref = np.loadtxt(d / "models_points_posecnn" / "006_mustard_bottle.points.xyz")
     g = gt["006_mustard_bottle"]
     ref_cam = ref @ g[:3, :3].T + g[:3, 3]

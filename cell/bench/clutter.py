@@ -50,15 +50,18 @@ class _Part:
         self.continuous = len(self.syms) >= 6
         self.points = self.tpl.add_points
 
-    def error(self, est: np.ndarray, gt: np.ndarray) -> float:
-        """ADD(-S) [m] of ``est`` against ``gt`` (object2camera (4, 4))."""
+    def error(self, est: np.ndarray, gt: np.ndarray, strict: bool = False) -> float:
+        """ADD(-S) [m] of ``est`` against ``gt`` (object2camera (4, 4)) modulo the part's
+        equivalents (the turns the plan stage treats as the same part, ``decision.equivalent_*``),
+        or with ``strict`` modulo its exact symmetries only (0.5 mm: a near-cuboid box's 180° twin
+        is then a wrong pose)."""
         from ..perception.scene_match import _add_s
 
         if self.continuous:
             return _add_s(self.tpl, est, gt)
         pe = self.points @ est[:3, :3].T + est[:3, 3]
         best = np.inf
-        for s in self.syms:
+        for s in (self.syms if strict else self.tpl.equivalents):
             g = gt @ s
             pg = self.points @ g[:3, :3].T + g[:3, 3]
             best = min(best, float(np.linalg.norm(pe - pg, axis=1).mean()))
@@ -117,10 +120,12 @@ def run_clutter(args) -> int:
                     res = localise_in_clutter(scene.frame, part.tpl, lcfg)
                 err = part.error(res.object2camera, o.object2camera)
                 ok = err < bench.add_threshold * part.tpl.diameter
+                strict = part.error(res.object2camera, o.object2camera, strict=True)
                 from ..perception.symmetry import pose_error
 
-                te, re = pose_error(res.object2camera, o.object2camera, part.syms, part.tpl.centre)
+                te, re = pose_error(res.object2camera, o.object2camera, part.tpl.equivalents, part.tpl.centre)
                 rec.update(status="correct" if ok else "wrong", add_m=err, add_d=err / part.tpl.diameter,
+                           strict_correct=bool(strict < bench.add_threshold * part.tpl.diameter),
                            trans_mm=te * 1000, rot_deg=float(np.degrees(re)) if not part.continuous else float("nan"),
                            score=res.score, visible_fraction=res.visible_fraction, confidence=res.best.confidence,
                            candidates=res.candidates, margin=res.margin)
@@ -137,12 +142,16 @@ def run_clutter(args) -> int:
     summary = summarise(records, bench)
     print(f"clutter ({mode} mode): seeds {first}:{last} ({last - first} scenes, {len(records)} localisations), "
           f"load average at start {load:.1f} on {os.cpu_count()} cores")
-    print(f"  {'occlusion':>10s} {'n':>4s} {'recall':>7s} {'wrong':>5s} {'refused':>7s} {'med mm':>7s} {'med deg':>7s} "
-          f"{'med ms':>7s} {'cpu ms':>7s}")
+    print("  recall / wrong modulo the part's equivalents (the plan stage's symmetric twins); 'strict': modulo its exact "
+          "symmetries only")
+    print(f"  {'occlusion':>10s} {'n':>4s} {'recall':>7s} {'strict':>7s} {'wrong':>5s} {'refused':>7s} {'med mm':>7s} "
+          f"{'med deg':>7s} {'med ms':>7s} {'cpu ms':>7s}")
     for b in summary["bins"]:
-        print(f"  {b['bin']:>10s} {b['n']:4d} {b['recall']:7.1%} {b['wrong']:5d} {b['refused']:7d} "
+        print(f"  {b['bin']:>10s} {b['n']:4d} {b['recall']:7.1%} {b['strict_recall']:7.1%} {b['wrong']:5d} {b['refused']:7d} "
               f"{b['median_trans_mm']:7.2f} {b['median_rot_deg']:7.2f} {b['median_time_ms']:7.0f} {b['median_cpu_ms']:7.0f}")
-    t = summary["total"]
+    t, tg = summary["total"], summary["targets"]
+    print(f"  strict: recall < 50 % occl. {tg['strict_recall_lt50']:.1%}, 50-70 % {tg['strict_recall_50_70']:.1%}, "
+          f"wrong {t['strict_wrong']} of {t['answers']} answers ({t['strict_wrong_share']:.1%})")
     print(f"  all: recall {t['recall']:.1%}, wrong {t['wrong']} of {t['answers']} answers ({t['wrong_share']:.1%}), "
           f"median {t['median_time_ms']:.0f} ms wall / {t['median_cpu_ms']:.0f} ms CPU per localisation")
     tg = summary["targets"]
@@ -167,7 +176,9 @@ def summarise(records: list[dict], bench) -> dict:
             v = [r[key] for r in sel if key in r and np.isfinite(r[key])]
             return float(np.median(v)) if v else float("nan")
 
+        strict = sum(bool(r.get("strict_correct")) for r in rs)
         return {"bin": label, "n": len(rs), "correct": len(ok), "wrong": len(wrong),
+                "strict_correct": strict, "strict_recall": strict / len(rs) if rs else float("nan"),
                 "refused": len(rs) - len(ok) - len(wrong), "recall": len(ok) / len(rs) if rs else float("nan"),
                 "median_trans_mm": med("trans_mm", ok), "median_rot_deg": med("rot_deg", ok),
                 "median_time_ms": 1000 * med("time_s", rs), "median_cpu_ms": 1000 * med("cpu_s", rs)}
@@ -177,14 +188,21 @@ def summarise(records: list[dict], bench) -> dict:
         bins.append(stats(rs, f"{lo * 100:.0f}-{hi * 100:.0f}%"))
     total = stats(records, "all")
     answers = total["correct"] + total["wrong"]
-    total.update(answers=answers, wrong_share=total["wrong"] / answers if answers else 0.0)
+    total.update(answers=answers, wrong_share=total["wrong"] / answers if answers else 0.0,
+                 strict_wrong=answers - total["strict_correct"],
+                 strict_wrong_share=(answers - total["strict_correct"]) / answers if answers else 0.0)
     lt50 = [r for r in records if r["occlusion"] < 0.5]
     mid = [r for r in records if 0.5 <= r["occlusion"] < 0.7]
 
     def rec(rs):
         return sum(r["status"] == "correct" for r in rs) / len(rs) if rs else float("nan")
 
-    return {"bins": bins, "total": total, "targets": {"recall_lt50": rec(lt50), "recall_50_70": rec(mid)}}
+    def strict(rs):
+        return sum(bool(r.get("strict_correct")) for r in rs) / len(rs) if rs else float("nan")
+
+    return {"bins": bins, "total": total, "targets": {"recall_lt50": rec(lt50), "recall_50_70": rec(mid),
+                                                      "strict_recall_lt50": strict(lt50),
+                                                      "strict_recall_50_70": strict(mid)}}
 
 
 def miss_bucket(status: str, errors: list[float], threshold: float) -> str:
@@ -245,7 +263,8 @@ def _diagnose(ccfg, lcfg, args) -> int:
             counts[k]["a_voted"] += int(voted)
             print(f"  seed {seed} {o.name:28s} occ {o.occlusion:4.2f}: {status:9s} -> {bucket}"
                   + (" (a vote within 0.2 d existed)" if voted else "")
-                  + (f", best-ranked at {errs[0]:.2f} d" if errs else ""), flush=True)
+                  + (f", best-ranked at {errs[0]:.2f} d, confidence {dbg['detections'][0].confidence:.2f}" if errs else ""),
+                  flush=True)
     print(f"diagnosis: seeds {first}:{last}, {len(wall)} localisations, median {1000 * np.median(wall):.0f} ms wall / "
           f"{1000 * np.median(cpu):.0f} ms CPU (debug kept), load average at start {load:.1f} on {os.cpu_count()} cores")
     print(f"  {'occlusion':>10s} {'correct':>7s} {'wrong':>5s} {'(a)':>4s} {'(a) voted':>9s} {'(b)':>4s} {'(c)':>4s}")

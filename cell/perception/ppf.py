@@ -109,15 +109,33 @@ def vote(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, ref_idx:
         acc = np.bincount(cell, minlength=len(refs) * km * alpha_bins).reshape(len(refs), km * alpha_bins)
         top = np.argpartition(-acc, peaks - 1, axis=1)[:, :peaks] if peaks < acc.shape[1] else \
             np.tile(np.arange(acc.shape[1]), (len(refs), 1))
-        for row, cols in enumerate(top):
-            r = refs[row]
-            for col in cols:
-                v = acc[row, col]
-                if v <= 0:
-                    continue
-                m_i, a_bin = divmod(int(col), alpha_bins)
-                alpha = (a_bin + 0.5) / alpha_bins * 2 * np.pi - np.pi
-                out.append((float(v), _pose(model, m_i, scene_pts[ref_idx[r]], rot_s[r], alpha)))
+        rows = np.repeat(np.arange(len(refs)), top.shape[1])
+        cols = top.ravel()
+        v = acc[rows, cols]
+        ok = v > 0
+        rows, cols, v = rows[ok], cols[ok], v[ok]
+        if len(v) == 0:
+            continue
+        m_i, a_bin = np.divmod(cols, alpha_bins)
+        alpha = (a_bin + 0.5) / alpha_bins * 2 * np.pi - np.pi
+        r = refs[rows]
+        poses = _poses(model, m_i, scene_pts[ref_idx[r]], rot_s[r], alpha)
+        out.extend(zip(v.astype(float).tolist(), poses))
+    return out
+
+
+def _poses(model: PPFModel, m_i: np.ndarray, s_r: np.ndarray, rot_s: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """:func:`_pose` for N votes at once: model points ``m_i`` (N,), scene reference points
+    ``s_r`` (N, 3), their rotations ``rot_s`` (N, 3, 3) and angles ``alpha`` (N,); (N, 4, 4)."""
+    ca, sa = np.cos(alpha), np.sin(alpha)
+    rx = np.zeros((len(alpha), 3, 3))
+    rx[:, 0, 0] = 1.0
+    rx[:, 1, 1], rx[:, 1, 2], rx[:, 2, 1], rx[:, 2, 2] = ca, -sa, sa, ca
+    r = rot_s.transpose(0, 2, 1) @ rx @ model.rot[m_i]
+    out = np.zeros((len(alpha), 4, 4))
+    out[:, :3, :3] = r
+    out[:, :3, 3] = s_r - (r @ model.points[m_i][:, :, None])[:, :, 0]
+    out[:, 3, 3] = 1.0
     return out
 
 

@@ -73,7 +73,9 @@ class CandidateConfig:
     min_scene_points: int
     cluster_centre_diameters: float
     cluster_angle_rad: float
-    max_hypotheses: int          # best-voted pose clusters that go to verification
+    max_hypotheses: int          # best-voted pose clusters that go to verification ...
+    region_diameters: float      # ... at most region_hypotheses of them with centres within this x d
+    region_hypotheses: int       # of a region's first (one neighbour's faces cannot take every slot)
     align_points: int            # model points of the batch ICP of every vote ...
     align_distances_steps: tuple[float, ...]  # ... its correspondence radii, in sampling steps
     align_damping: float         # ... and its Levenberg-Marquardt damping (share of the diagonal)
@@ -89,7 +91,8 @@ class VerifyConfig:
     prescore_violation_weight: float  # 'share' / 'soft': (fit - this x violate) / facing points
     soft_sigma_m: float          # 'soft': fit = sum of exp(-e^2 / 2 sigma^2), sigma = this + ...
     soft_sigma_per_z2: float     # ... this x z^2 [1/m] (the stereo noise grows with z^2)
-    table_penetration_m: float   # a model point this far below the support plane is inside the table ...
+    table_penetration_m: float   # a model point more than this + table_penetration_per_z2 * z**2 below the
+    table_penetration_per_z2: float  # support plane is inside the table (the plane is fitted to the same noisy depth) ...
     table_penetration_share: float  # ... and a pose with more than this share of them is impossible
     table_penetration_weight: float  # the quick check subtracts this x the share below the table
     max_rays: int                # stride of the render grid chosen to cast at most this many rays
@@ -97,6 +100,7 @@ class VerifyConfig:
     tau_per_z2: float            # [1/m]
     ring_px: int                 # outline ring width [px at full resolution]
     ring_weight: float           # score = fit / (fit + violate) - ring_weight * continuation
+    ring_needs_fit: bool         # the outline continues only next to a model pixel that fits (not across an occluder)
     min_model_pixels: int        # a render this small (px at full res) is no evidence
 
 
@@ -123,6 +127,9 @@ class DecisionConfig:
     instance_centre_diameters: float  # --all: instances' centres at least this x d apart
     min_confidence: float
     twin_tolerance_m: float      # turns mapping the surface onto itself within this mean distance are near-twins
+    equivalent_tolerance_m: float  # turns within this mean distance ...
+    equivalent_max_deviation_m: float  # ... whose equivalent_quantile of the turned points lies within this of the
+    equivalent_quantile: float   # surface are the same answer (the plan stage's grasp.symmetric equivalents)
     confidence_weights: tuple[float, ...]  # logistic on (1, fit ratio, visible, occluded, outline, unknown, ICP fitness)
     add_points: int              # model points used for ADD-S between candidates
 
@@ -287,6 +294,13 @@ class ClutterTemplate:
         # turned 180° about an axis where its print, not its shape, differs)
         self.symmetries = discrete_symmetries(model)
         self.continuous = len(self.symmetries) >= 6
+        from .symmetry import equivalent_turns
+
+        # the turns that are the same part for the robot (the plan stage's symmetric equivalents): two
+        # answers that differ by one of them are one answer, not an ambiguity
+        dc = cfg.decision
+        self.equivalents = self.symmetries if self.continuous else equivalent_turns(
+            model, dc.equivalent_tolerance_m, dc.equivalent_max_deviation_m, dc.equivalent_quantile)
         # near-symmetric twins: turns that map the surface onto itself within the sensor's noise but
         # are not symmetries (a box whose print, or a few mm of shape, differ); each answer is checked
         # against its twins, so the decision sees them and refuses as ambiguous
@@ -391,6 +405,13 @@ def visible_surface_score(depth: np.ndarray, box, rendered: np.ndarray, cfg: Ver
     ring = (grown > 0) & ~m & (rendered == 0)
     ro, rz = obs[ring], grown[ring]
     ok = ro > 0
+    if cfg.ring_needs_fit:
+        # only where the observed surface crosses the outline: next to a model pixel that fits.
+        # Beside a model pixel hidden by an occluder in front, the ring lies on the occluder (the
+        # real frame's mustard bottle in front of the cracker box: continuation 0.16 at the truth)
+        fitmap = np.zeros_like(m)
+        fitmap[m] = fits | stolen
+        ok &= ndimage.binary_dilation(fitmap, structure=np.ones((2 * k + 1, 2 * k + 1), bool))[ring]
     if ex is not None:
         ok &= ~ex[ring]
     if plane is not None and ok.any():
@@ -534,15 +555,7 @@ def _detections(tpl, poses: np.ndarray, sv: _SceneView, explained, all_instances
     # a quick check of every hypothesis (sparse model points against the depth image) and pose
     # clustering of the best: the votes rank a big flat neighbour's face too high
     pre = _prescore(tpl, poses, depth, intr, vc, dc, explained, plane)
-    centres = poses[:, :3, :3] @ tpl.centre + poses[:, :3, 3]
-    hyps: list[int] = []
-    for i in np.argsort(-pre):
-        if any(np.linalg.norm(centres[i] - centres[j]) < cc.cluster_centre_diameters * tpl.diameter
-               and _angle(poses[i][:3, :3], poses[j][:3, :3]) < cc.cluster_angle_rad for j in hyps):
-            continue
-        hyps.append(int(i))
-        if len(hyps) >= cc.max_hypotheses:
-            break
+    hyps = cluster_hypotheses(poses, pre, tpl.centre, tpl.diameter, cc)
     hyp_poses = [poses[i] for i in hyps]
     if debug is not None:
         debug["votes"], debug["prescore"], debug["hyps"] = poses, pre, hyp_poses
@@ -600,6 +613,58 @@ def _detections(tpl, poses: np.ndarray, sv: _SceneView, explained, all_instances
     return dets
 
 
+def cluster_hypotheses(poses: np.ndarray, pre: np.ndarray, centre: np.ndarray, diameter: float,
+                       cc: CandidateConfig) -> list[int]:
+    """Indices of the hypotheses kept for the rendered check, best quick check ``pre`` (H,) first:
+    one per pose cluster (centre within ``cluster_centre_diameters`` x d and rotation within
+    ``cluster_angle_rad`` of a kept one), at most ``max_hypotheses``, and at most
+    ``region_hypotheses`` whose centres lie within ``region_diameters`` x d of each other's first:
+    a big neighbour's faces give many distinct wrong clusters in one place, which took every slot
+    before the truth's (the real YCB-V mustard: the truth at quick-check rank 128, the best 60
+    clusters all on the cracker box 1.8 d away).
+
+    Parameters
+    ----------
+    poses : ndarray, shape (H, 4, 4)
+        object2camera hypotheses.
+    centre : ndarray, shape (3,)
+        The part's box centre in its frame [m].
+    """
+    centres = poses[:, :3, :3] @ centre + poses[:, :3, 3]
+    rot = poses[:, :3, :3]
+    kept: list[int] = []
+    regions: list[int] = []      # index of each region's first hypothesis
+    per_region: list[int] = []
+    near = cc.cluster_centre_diameters * diameter
+    cos_max = np.cos(cc.cluster_angle_rad)
+    for i in np.argsort(-pre):
+        if kept:
+            k = np.asarray(kept)
+            close = np.linalg.norm(centres[k] - centres[i], axis=1) < near
+            if close.any():
+                # rotation angle < a  <=>  (trace(Ri^T Rj) - 1) / 2 > cos a
+                tr = np.einsum("kab,ab->k", rot[k[close]], rot[i])
+                if ((tr - 1) / 2 > cos_max).any():
+                    continue
+        r = -1
+        if regions:
+            dist = np.linalg.norm(centres[np.asarray(regions)] - centres[i], axis=1)
+            j = int(np.argmin(dist))
+            if dist[j] < cc.region_diameters * diameter:
+                r = j
+        if r >= 0 and per_region[r] >= cc.region_hypotheses:
+            continue
+        if r < 0:
+            regions.append(int(i))
+            per_region.append(0)
+            r = len(regions) - 1
+        per_region[r] += 1
+        kept.append(int(i))
+        if len(kept) >= cc.max_hypotheses:
+            break
+    return kept
+
+
 def _passes(d: Detection, dc: DecisionConfig) -> bool:
     return d.confidence >= dc.min_confidence and d.score >= dc.min_score and d.visible_fraction >= dc.min_visible_fraction
 
@@ -617,7 +682,10 @@ def _decide(tpl, dets: list, n_cand: int, dc: DecisionConfig, all_instances: boo
                if b else "nothing"),
             candidates=n_cand, score=b.score if b else 0.0, visible_fraction=b.visible_fraction if b else 0.0)
     best = good[0]
-    others = [d for d in dets if d is not best and _pose_distance(tpl, best.object2camera, d.object2camera)
+    # a pose that differs from the best only by an equivalent turn (a near-cuboid box's 180° twin,
+    # the same part for the plan stage) is the same answer, not a rival
+    others = [d for d in dets if d is not best
+              and _pose_distance(tpl, best.object2camera, d.object2camera, tpl.equivalents)
               > dc.distinct_diameters * tpl.diameter]
     margin = best.confidence - others[0].confidence if others else 1.0
     instances = [best]
@@ -751,12 +819,16 @@ def _score(tpl, o2c, depth, intr, vc: VerifyConfig, plane, exclude_mask, explain
 
 
 def _below_table(tpl, poses: np.ndarray, plane, vc: VerifyConfig) -> np.ndarray:
-    """Share (H,) of the model's points (all sides) more than ``table_penetration_m`` below the
-    support plane at each pose (H, 4, 4): a part cannot be inside the table (0 without a plane)."""
+    """Share (H,) of the model's points (all sides) more than ``table_penetration_m +
+    table_penetration_per_z2 z²`` below the support plane at each pose (H, 4, 4), z the point's
+    depth: a part cannot be inside the table (0 without a plane). The tolerance grows like the
+    sensor's error because the plane is fitted to the same depth: on the real YCB-V frame (1.03 m)
+    the true cracker box's hidden bottom lies up to 13.5 mm below the fitted plane."""
     if plane is None:
         return np.zeros(len(poses))
     x = tpl.below_points @ poses[:, :3, :3].transpose(0, 2, 1) + poses[:, None, :3, 3]
-    return ((x @ plane[0] + plane[1]) < -vc.table_penetration_m).mean(axis=1)
+    tol = vc.table_penetration_m + vc.table_penetration_per_z2 * x[..., 2] ** 2
+    return ((x @ plane[0] + plane[1]) < -tol).mean(axis=1)
 
 
 def _prescore(tpl, poses: np.ndarray, depth: np.ndarray, intr, vc: VerifyConfig, dc: DecisionConfig,
@@ -881,17 +953,15 @@ def _confidence(sc: dict, dc: DecisionConfig, icp_fitness: float = 0.0) -> float
     return float(1.0 / (1.0 + np.exp(-x)))
 
 
-def _pose_distance(tpl, a: np.ndarray, b: np.ndarray) -> float:
-    """ADD [m] between two poses of the part modulo its discrete symmetries (ADD-S for a part
-    with a continuous symmetry): how far apart two answers are for the robot."""
+def _pose_distance(tpl, a: np.ndarray, b: np.ndarray, turns: list | None = None) -> float:
+    """ADD [m] between two poses of the part modulo its discrete symmetries, or modulo ``turns``
+    (4, 4) when given (ADD-S for a part with a continuous symmetry): how far apart two answers are."""
     if tpl.continuous:
         return _add_s(tpl, a, b)
     pa = tpl.add_points @ a[:3, :3].T + a[:3, 3]
-    best = np.inf
-    for sym in tpl.symmetries:
-        g = b @ sym
-        best = min(best, float(np.linalg.norm(pa - (tpl.add_points @ g[:3, :3].T + g[:3, 3]), axis=1).mean()))
-    return best
+    g = b @ np.asarray(tpl.symmetries if turns is None else turns)        # (S, 4, 4), all turns at once
+    pb = tpl.add_points @ g[:, :3, :3].transpose(0, 2, 1) + g[:, None, :3, 3]
+    return float(np.linalg.norm(pb - pa, axis=2).mean(axis=1).min())
 
 
 def _add_s(tpl, a: np.ndarray, b: np.ndarray) -> float:

@@ -86,3 +86,19 @@ def pose_error(est_object2camera: np.ndarray, gt_object2camera: np.ndarray, symm
         if best is None or ang < best[1]:
             best = (te, ang)
     return best
+
+
+def equivalent_turns(model, tolerance_m: float, max_deviation_m: float, quantile: float) -> list[np.ndarray]:
+    """The turns (4, 4) that give the same part for the robot, identity first: those of
+    :func:`discrete_symmetries` within ``tolerance_m`` (mean distance) whose ``quantile`` of the
+    model's points, turned, lies within ``max_deviation_m`` of the surface. With the values of
+    ``config/cell.yaml`` ``grasp.symmetric`` these are the equivalents the plan stage may swap a
+    localised pose for (:func:`cell.grasp.variants.planning_symmetries`): a near-cuboid box and its
+    180° twin (pudding box: 0.6 mm mean, 4.1 mm at the 98 % quantile), never a mug with its handle
+    turned away."""
+    out = []
+    for s in discrete_symmetries(model, tolerance_m=tolerance_m):
+        d = model.kdtree.query(np.asarray(model.points) @ s[:3, :3].T + s[:3, 3])[0]
+        if float(np.quantile(d, quantile)) <= max_deviation_m:
+            out.append(s)
+    return out

@@ -1,0 +1,170 @@
+"""Clutter localisation, issue 16 session 9: equivalent twins are one answer, the outline ring
+does not continue across an occluder in front, the table check's tolerance grows with z²."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import yaml
+
+from clutter_helpers import cfgs, clutter_part as _part  # noqa: F401  (cfgs is a fixture)
+
+
+def _turn(axis, deg, centre):
+    from scipy.spatial.transform import Rotation
+
+    t = np.eye(4)
+    t[:3, :3] = Rotation.from_rotvec(np.radians(deg) * np.asarray(axis, float)).as_matrix()
+    t[:3, 3] = centre - t[:3, :3] @ centre
+    return t
+
+
+def test_equivalents_are_the_plan_stage_symmetries(cfgs):
+    """The localiser's equivalent turns are those the plan stage swaps a pose for (same settings
+    in config/perception.yaml and config/cell.yaml grasp.symmetric, same turns): for the pudding
+    box its 180° twins (not exact symmetries), for the mug the identity only (its handle)."""
+    from cell.config import CELL_YAML
+    from cell.configs import load_all
+    from cell.grasp.variant_config import SymmetricPlanConfig
+    from cell.grasp.variants import planning_symmetries
+    from cell.model.object import load_object
+    from cell.perception.clutter import objects_root
+
+    dc = cfgs[1].decision
+    sym = SymmetricPlanConfig(**yaml.safe_load(CELL_YAML.read_text())["grasp"]["symmetric"])
+    assert (dc.equivalent_tolerance_m, dc.equivalent_max_deviation_m, dc.equivalent_quantile) == (
+        sym.tolerance_m, sym.max_deviation_m, sym.deviation_quantile)
+    for name, n_min, n_max in [("ycb/008_pudding_box", 2, 8), ("ycb/025_mug", 1, 1)]:
+        tpl = _part(name, cfgs[1])
+        model = load_object(objects_root() / f"{name}.ply", load_all(CELL_YAML).planner.object_sampling)
+        plan = planning_symmetries(model, sym)
+        assert n_min <= len(tpl.equivalents) <= n_max, name
+        assert len(tpl.equivalents) == len(plan)
+        assert all(np.allclose(a, b) for a, b in zip(tpl.equivalents, plan))
+    pudding = _part("ycb/008_pudding_box", cfgs[1])
+    assert len(pudding.symmetries) == 1 < len(pudding.equivalents)  # near twins, not symmetries
+
+
+def _det(o2c, conf):
+    from cell.perception.scene_match import Detection
+
+    return Detection(o2c, score=0.95, visible_fraction=0.6, confidence=conf)
+
+
+def test_an_equivalent_twin_is_one_answer_a_different_pose_is_ambiguous(cfgs):
+    from cell.perception.errors import PoseAmbiguous
+    from cell.perception.scene_match import _decide, _pose_distance
+
+    tpl = _part("ycb/008_pudding_box", cfgs[1])
+    dc = cfgs[1].decision
+    best = np.eye(4)
+    best[:3, 3] = [0.02, -0.01, 0.7]
+    twin = best @ tpl.equivalents[1]
+    # the twin is a different pose by the exact symmetries (the session-8 test) ...
+    assert _pose_distance(tpl, best, twin) > dc.distinct_diameters * tpl.diameter
+    r = _decide(tpl, [_det(best, 0.93), _det(twin, 0.92)], 100, dc, False, 0.1, {})
+    assert np.allclose(r.object2camera, best) and r.margin == 1.0
+    # ... a pose turned 90° about the box's long axis is no equivalent: ambiguous
+    other = best @ _turn([0, 0, 1], 90, tpl.centre)
+    assert _pose_distance(tpl, best, other, tpl.equivalents) > dc.distinct_diameters * tpl.diameter
+    with pytest.raises(PoseAmbiguous) as e:
+        _decide(tpl, [_det(best, 0.93), _det(other, 0.92)], 100, dc, False, 0.1, {})
+    assert e.value.detail["margin"] == pytest.approx(0.01)
+    # with the exact symmetries as the equivalents (session 8) the twin was ambiguous
+    tpl.equivalents, saved = tpl.symmetries, tpl.equivalents
+    try:
+        with pytest.raises(PoseAmbiguous):
+            _decide(tpl, [_det(best, 0.93), _det(twin, 0.92)], 100, dc, False, 0.1, {})
+    finally:
+        tpl.equivalents = saved
+
+
+def test_outline_does_not_continue_across_an_occluder_in_front(cfgs):
+    """A flat 'part' render 0.7 m away; on the right a curved occluder 20 mm in front hides the
+    part's right end and, curving back, goes on beyond it within tau of the part's depth (like the
+    real frame's mustard bottle before the cracker box): without ``ring_needs_fit`` its pixels
+    there count as continuation, with it they do not. A surface that goes on from fitting pixels (the part pasted into a larger
+    face) still counts."""
+    from cell.perception.scene_match import visible_surface_score
+
+    vc = cfgs[1].verify
+    assert vc.ring_needs_fit
+    h, w = 60, 80
+    rendered = np.zeros((h, w))
+    rendered[20:40, 20:60] = 0.70
+    depth = np.full((h, w), 0.90)          # background far behind
+    depth[20:40, 20:60] = 0.70             # the part, seen
+    depth[10:50, 50:60] = 0.680            # occluder 20 mm in front of the part's right end ...
+    depth[10:50, 60:75] = 0.695            # ... and beyond the outline within tau of its depth
+    on = visible_surface_score(depth, (0, 0, 1), rendered, vc)
+    off = visible_surface_score(depth, (0, 0, 1), rendered, dataclasses.replace(vc, ring_needs_fit=False))
+    assert off["continuation"] > 0.1 and on["continuation"] == 0.0
+    assert on["occluded"] > 0 and on["fit"] > 0
+    pasted = np.full((h, w), 0.70)          # the part's face continues everywhere around it
+    assert visible_surface_score(pasted, (0, 0, 1), rendered, vc)["continuation"] > 0.9
+
+
+def test_table_tolerance_grows_with_depth(cfgs):
+    """A part's lowest points 12 mm below the support plane: inside the table at 0.3 m (tau 6.9 mm),
+    not at 1.03 m (tau 16.6 mm, the real YCB-V cracker box's hidden bottom at its true pose)."""
+    from drivers.camera.base import Intrinsics
+    from cell.perception.scene_match import _below_table
+
+    tpl = _part("ycb/004_sugar_box", cfgs[1])
+    vc = cfgs[1].verify
+    intr = Intrinsics(width=640, height=480, fx=615.0, fy=615.0, cx=320.0, cy=240.0, depth_scale=1000.0)
+    shares = []
+    for z in (0.3, 1.03):
+        pose = np.eye(4)
+        pose[:3, 3] = [0.0, 0.0, z] - tpl.centre
+        pts = tpl.below_points + pose[:3, 3]
+        # plane y = (lowest point) - 12 mm with its normal -y (towards the camera): distance -y + offset
+        plane = (np.array([0.0, -1.0, 0.0]), float(pts[:, 1].max()) - 0.012, cfgs[1].features.keep_above_m, intr)
+        shares.append(_below_table(tpl, pose[None], plane, vc)[0])
+    assert shares[0] > vc.table_penetration_share and shares[1] == 0.0
+
+
+def test_batched_vote_poses_equal_the_single_pose_formula():
+    from cell.perception.ppf import PPFModel, _pose, _poses, _to_x_axis
+
+    rng = np.random.default_rng(3)
+    pts = rng.normal(size=(40, 3)) * 0.03
+    nrm = rng.normal(size=(40, 3))
+    nrm /= np.linalg.norm(nrm, axis=1)[:, None]
+    m = PPFModel(pts, nrm, 0.008, 30, 0.12)
+    s_n = rng.normal(size=(7, 3))
+    s_n /= np.linalg.norm(s_n, axis=1)[:, None]
+    rot_s, s_r = _to_x_axis(s_n), rng.normal(size=(7, 3))
+    m_i, alpha = rng.integers(0, 40, 7), rng.uniform(-np.pi, np.pi, 7)
+    batch = _poses(m, m_i, s_r, rot_s, alpha)
+    for k in range(7):
+        assert np.allclose(batch[k], _pose(m, int(m_i[k]), s_r[k], rot_s[k], float(alpha[k])), atol=1e-12)
+
+
+def test_clustering_caps_the_hypotheses_of_one_region(cfgs):
+    """Many distinct pose clusters on one neighbour (best quick check) and the truth's elsewhere
+    (ranked below them): the region cap lets the truth's cluster in; without it (cap = max) the
+    neighbour's clusters take every slot."""
+    from scipy.spatial.transform import Rotation
+
+    from cell.perception.scene_match import cluster_hypotheses
+
+    cc = cfgs[1].candidates
+    d, centre = 0.2, np.zeros(3)
+    poses = []
+    for k in range(3 * cc.max_hypotheses):       # distinct clusters (rotations 30 deg apart) at one place
+        p = np.eye(4)
+        p[:3, :3] = Rotation.from_rotvec([0, 0, np.radians(30) * (k // 3)]).as_matrix() @ \
+            Rotation.from_rotvec([np.radians(30) * (k % 3), 0, 0]).as_matrix()
+        p[:3, 3] = [0.01 * np.cos(k), 0.01 * np.sin(k), 0.8]
+        poses.append(p)
+    truth = np.eye(4)
+    truth[:3, 3] = [0.3, 0.0, 0.8]
+    poses.append(truth)
+    poses = np.array(poses)
+    pre = np.linspace(1.0, 0.5, len(poses))        # the truth ranked last
+    kept = cluster_hypotheses(poses, pre, centre, d, cc)
+    assert len(poses) - 1 in kept and len(kept) <= cc.max_hypotheses
+    assert sum(k < len(poses) - 1 for k in kept) <= cc.region_hypotheses
+    flat = cluster_hypotheses(poses, pre, centre, d, dataclasses.replace(cc, region_hypotheses=cc.max_hypotheses))
+    assert len(poses) - 1 not in flat and len(flat) == cc.max_hypotheses
