@@ -111,6 +111,7 @@ class RefineConfig:
     duplicate_centre_diameters: float  # candidates whose centres are this close are one
     select_tau_m: float                # scene pixels within this of the render feed ICP
     distances_m: tuple[float, ...]
+    twin_distances_m: tuple[float, ...]  # the passes of each near-twin of the answer
     iterations: int
     voxel_m: float
     min_points: int
@@ -602,8 +603,10 @@ def _detections(tpl, poses: np.ndarray, sv: _SceneView, explained, all_instances
         # the best answer's near-symmetric twins, refined and scored, so that the decision compares
         # the answer with the poses depth alone can hardly tell from it
         for twin in tpl.near_twins:
+            # a twin maps the answer's surface onto itself within twin_tolerance_m, so it starts
+            # near the surface: the fine passes only (each costs an ICP and a render per twin)
             det = _refine(tpl, dets[0].object2camera @ twin, depth, intr, cfg, plane, exclude_mask,
-                          rf.distances_m[1:] or rf.distances_m, explained)
+                          rf.twin_distances_m, explained)
             if det is not None:
                 dets.append(det)
         dets.sort(key=lambda d: -d.confidence)
