@@ -133,7 +133,7 @@ clutter:                     # localisation among other objects (cell/perception
     duplicate_centre_diameters: 0.10
     select_tau_m: 0.015
     distances_m: [0.015, 0.006, 0.003]
-    twin_distances_m: [0.006]   # each near-twin of the answer: one pass (it starts within twin_tolerance_m of the surface)
+    twin_distances_m: [0.006, 0.003]  # each near-twin of the answer: the fine passes (one pass at 6 mm: no CPU saved on the report run, docs/perception.md)
     iterations: 10
     voxel_m: 0.004
     min_points: 30
