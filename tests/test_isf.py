@@ -224,3 +224,39 @@ def test_compiled_loop_pulls_offset_pads_back_flush(box):
     assert abs(res.gripper2object[0, 3]) < 2e-4
     assert res.opening == pytest.approx(BOX[0], abs=2e-4)
     assert res.E_total_mm < 0.1 and res.history[0] > res.E_total_mm
+
+
+def test_pad_band_gives_every_turned_start_the_same_straddle_answer(shared_data):
+    """plan_lfd tests its turned starts on the region points within half a pad length of the
+    origin along the approach (_pad_band) instead of the whole region: on real DexYCB demos and
+    every configured turn the answer must be the one on the whole region, while the band drops
+    most of the region (else it would prove nothing), and both answers occur."""
+    from cell.config import CELL_YAML
+    from cell.configs import load_all
+    from cell.grasp.isf import _pad_band, _region_straddles, initial_pose_from_skill
+    from cell.model.object import load_object
+
+    allc = load_all(CELL_YAML)
+    cfg, gripper = allc.planner, allc.gripper
+    demos = [d for d in load_demos(shared_data / "demos" / "dexycb")
+             if d.object in ("025_mug", "009_gelatin_box", "037_scissors")]
+    objs = {name: load_object(shared_data / "objects" / "ycb" / f"{name}.ply", cfg.object_sampling)
+            for name in {d.object for d in demos}}
+    answers, kept = [], []
+    for d in demos:
+        obj = objs[d.object]
+        skill = d.skill(obj, gripper.d1, gripper.d2)
+        init = initial_pose_from_skill(obj, skill)
+        band = _pad_band(obj.points, skill.contact_indices, init, gripper)
+        kept.append(len(band) / len(skill.contact_indices))
+        assert set(band.tolist()) <= set(skill.contact_indices.tolist())
+        for spin in np.radians([0.0, *cfg.lfd_resample.spins_deg]):
+            start = init.copy()
+            start[:3, :3] = rotation_from_rotvec(init[:3, 2] * spin) @ init[:3, :3]
+            full = _region_straddles(obj.points, obj.normals, skill.contact_indices, start, gripper,
+                                     cfg.lfd.opposing_cos, cfg.isf.min_contact_share)
+            assert _region_straddles(obj.points, obj.normals, band, start, gripper, cfg.lfd.opposing_cos,
+                                     cfg.isf.min_contact_share) == full, (d.name, spin)
+            answers.append(full)
+    assert any(answers) and not all(answers)
+    assert np.median(kept) < 0.6

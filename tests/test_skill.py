@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from cell.builtin import make_box_part_mesh, synthetic_hand
-from cell.errors import (DegenerateMesh, EmptyContactRegion, HandPlaneMissesObject, InvalidDemonstration,
+from cell.errors import (DegenerateMesh, EmptyContactRegion, HandPlaneMissesObject, InvalidDemonstration, LandmarksOutOfRange,
                          MeshLoadError)
 from cell.grasp.demos import load_demos
 from cell.grasp.skill import (Skill, contact_region, fit_hand_plane, origin_distance_mask, plane_distance_mask,
@@ -196,3 +196,27 @@ def test_sign_convention_on_real_dexycb_demos(shared_data):
         ok_right += hr.approach @ (mirror @ target - hr.origin) > 0
     assert ok_left == len(demos)
     assert ok_right == len(demos)
+
+
+@pytest.mark.parametrize("row, value, error, match", [
+    (3, np.nan, InvalidDemonstration, r"landmarks \[3\] are NaN"),
+    (20, np.inf, InvalidDemonstration, r"landmarks \[20\] are NaN"),
+    (0, -np.inf, InvalidDemonstration, r"landmarks \[0\] are NaN"),
+    (7, 1e308, LandmarksOutOfRange, "more than a float"),
+])
+def test_compiled_landmark_check_refuses_what_the_python_checks_refuse(row, value, error, match):
+    """A float (21, 3) array takes the compiled check (validate_landmarks' fast path); whatever
+    it cannot pass must still reach the named errors of the full checks, not come back as
+    landmarks. The span case: one joint at +1e308 and one at -1e308 overflow the span."""
+    from cell.grasp.skill import validate_landmarks
+
+    lm = np.ascontiguousarray(planar_hand(), dtype=np.float64)
+    assert validate_landmarks(lm) is lm  # valid: the same array back, no copy
+    bad = lm.copy()
+    bad[row, 1] = value
+    if value == 1e308:
+        bad[0, 1] = -1e308
+    with pytest.raises(error, match=match):
+        validate_landmarks(bad)
+    with pytest.raises(error, match=match):
+        fit_hand_plane(bad, "left")

@@ -27,7 +27,7 @@ from . import kernel
 from .equations import (approach_penalty_rows, finger_displacement, fitting_error_terms,  # noqa: F401 (re-exported)
                         linearised_rotation, solve_pose_step, surface_normal_equations)
 from .kernel import object_tree
-from .skill import Skill
+from .skill import Skill, sample_columns
 
 # ----------------------------------------------------------------------------------------
 # configuration and result records
@@ -238,6 +238,7 @@ def prepare_object(obj: ObjectModel, cfg: PlannerConfig, clusters: bool = True) 
     guided-sampling clusters (:func:`isf_clusters`; ``clusters=False`` skips them, for a cell
     that plans LfD-ISF only)."""
     object_tree(obj)
+    sample_columns(obj)
     if clusters:
         isf_clusters(obj, cfg)
     obj.kdtree
@@ -382,6 +383,33 @@ def _region_straddles(points: np.ndarray, normals: np.ndarray, idx: np.ndarray, 
     return bool(_straddles(points, normals, idx, np.ascontiguousarray(gripper2object, dtype=np.float64),
                            float(pad.width), float(pad.length), int(pad.samples_x), int(pad.samples_z),
                            float(opposing_cos), float(min_share)))
+
+
+# How far past the pad's half length a region point is kept by :func:`_pad_band` [m]: far more
+# than the rounding between a start's approach and its turned copies' (~1e-16 of the lever).
+_BAND_SLACK = 1e-6
+
+
+def _pad_band(points: np.ndarray, idx: np.ndarray, gripper2object: np.ndarray, gripper: ParallelGripper) -> np.ndarray:
+    """The region points ``points[idx]`` (in ``idx``'s order) within half a pad length (plus
+    :data:`_BAND_SLACK`) of the jaw origin along its approach (gripper z): the only ones that
+    :func:`_region_straddles` can place under a pad cell at this pose or at any pose turned
+    about its approach with the same origin, so the test gives the same answer on them."""
+    half = 0.5 * float(gripper.config.pad.length) + _BAND_SLACK
+    return _band(points, idx, np.ascontiguousarray(gripper2object[:3, 3]), np.ascontiguousarray(gripper2object[:3, 2]),
+                 half)
+
+
+@njit(cache=True, nogil=True)
+def _band(points, idx, origin, axis, half):
+    out = np.empty(idx.shape[0], np.int64)
+    k = 0
+    for i in idx:
+        s = ((points[i, 0] - origin[0]) * axis[0] + (points[i, 1] - origin[1]) * axis[1]
+             + (points[i, 2] - origin[2]) * axis[2])
+        out[k] = i
+        k += np.int64(abs(s) <= half)
+    return out[:k]
 
 
 @njit(cache=True, nogil=True)
@@ -547,10 +575,13 @@ def plan_lfd(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, cfg: Plan
         max_app = max(rcfg.max_approach_deg, approach_error_deg(first, skill))
         max_off = max(rcfg.max_offset_m, offset(first))
         no_aperture = replace(skill, aperture=None)
+        # every turned start keeps the origin and the approach: only region points within the
+        # pad's length of the origin along the approach can fall under a pad cell of any of them
+        band = _pad_band(obj.points, skill.contact_indices, init, gripper)
         for spin in np.radians(rcfg.spins_deg):
             start = init.copy()
             start[:3, :3] = rotation_from_rotvec(init[:3, 2] * spin) @ init[:3, :3]
-            if not _region_straddles(obj.points, obj.normals, skill.contact_indices, start, gripper,
+            if not _region_straddles(obj.points, obj.normals, band, start, gripper,
                                      cfg.lfd.opposing_cos, min_share):
                 continue  # no region on one side of this jaw: its fit cannot count, skip it
             r = fit.run(start, initial_opening(obj, gripper, no_aperture, start, cfg), "lfd")
@@ -662,5 +693,6 @@ kernel.warm_up()
 _offset_range(np.zeros((1, 3)), np.zeros(1, np.int64), np.zeros(3), np.ones(3))
 _straddles(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1, np.int64), np.eye(4), 0.02, 0.02, 2, 2, 0.0, 0.5)
 _tree_mask(np.zeros(2, np.int64), np.zeros(1, np.int64))
+_band(np.zeros((1, 3)), np.zeros(1, np.int64), np.zeros(3), np.ones(3), 0.01)
 # the Table 1 metric called from Python (fitting_error_at: the collision loop, the benches)
 fitting_error_terms(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), 10.0)

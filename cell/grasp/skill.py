@@ -207,6 +207,12 @@ def check_closing_axis(approach: np.ndarray, closing_axis: np.ndarray) -> None:
 
 def validate_landmarks(landmarks) -> np.ndarray:
     """Check 21 finite 3-D landmarks; returns them as an (21, 3) float array [m]."""
+    # a float array of the right shape (what a demonstration file or the camera gives) is
+    # checked in one compiled pass: this runs on every demonstration, inside the timed plan;
+    # anything else, or anything it refuses, takes the checks below (and their messages)
+    if type(landmarks) is np.ndarray and landmarks.dtype == np.float64 and landmarks.shape == (21, 3) \
+            and _landmarks_ok(landmarks):
+        return landmarks
     try:
         lm = np.asarray(landmarks, dtype=float)
     except (TypeError, ValueError) as e:
@@ -221,6 +227,22 @@ def validate_landmarks(landmarks) -> np.ndarray:
     if not np.isfinite(spread):
         raise LandmarksOutOfRange("hand landmarks span more than a float can hold (norm overflow)")
     return lm
+
+
+@njit(cache=True, nogil=True)
+def _landmarks_ok(lm):
+    """:func:`validate_landmarks`'s tests on a float array (21, 3): every coordinate finite and
+    the span's squared norm finite (``np.dot``, as ``np.linalg.norm`` sums it)."""
+    span = np.empty(3)
+    for c in range(3):
+        lo, hi = lm[0, c], lm[0, c]
+        for j in range(lm.shape[0]):
+            x = lm[j, c]
+            if not np.isfinite(x):
+                return False
+            lo, hi = min(lo, x), max(hi, x)
+        span[c] = hi - lo
+    return bool(np.isfinite(np.sqrt(np.dot(span, span))))
 
 
 def fit_hand_plane(landmarks, handedness: str, finger: str = "index") -> HandPlane:
@@ -385,22 +407,40 @@ def origin_distance_mask(points: np.ndarray, origin: np.ndarray, d2: float) -> n
 
 
 @njit(cache=True, nogil=True)
-def _region_mask(points, coefficients, d1, origin, d2):
-    """Eq. 1 and Eq. 2 in one pass (the tests of :func:`plane_distance_mask` and
-    :func:`origin_distance_mask`): the mask (N,) of samples passing both, and how many pass
-    Eq. 1. Branch-free, so that it vectorises as the two masks do."""
-    a, b, c, e = coefficients[0], coefficients[1], coefficients[2], coefficients[3]
+def _region_indices(x, y, z, normal, origin, d1, d2):
+    """Eq. 1 and Eq. 2 over the samples given as coordinate columns ``x``, ``y``, ``z`` (N,) [m]
+    (:func:`sample_columns`), with the plane of unit ``normal`` (3,) through ``origin`` (3,)
+    (:attr:`HandPlane.coefficients`, ``D = −n·o`` by ``np.dot`` as there): the indices (K,),
+    ascending, of the samples passing both (the tests of :func:`plane_distance_mask` and
+    :func:`origin_distance_mask`), and how many pass Eq. 1. Branch-free: every sample's index
+    is written and the count advances only when it passes, so the loop vectorises."""
+    a, b, c = normal[0], normal[1], normal[2]
+    e = -np.dot(normal, origin)
     ox, oy, oz = origin[0], origin[1], origin[2]
     lim = _plane_limit(a, b, c, d1)
     lim2 = d2 * d2
-    out = np.empty(points.shape[0], np.bool_)
+    n = x.shape[0]
+    out = np.empty(n, np.int64)
+    k = 0
     n1 = 0
-    for i in range(points.shape[0]):
-        x, y, z = points[i, 0], points[i, 1], points[i, 2]
-        p1 = _near_plane(x, y, z, a, b, c, e, lim)
-        out[i] = p1 & _near_origin(x, y, z, ox, oy, oz, lim2)
+    for i in range(n):
+        xi, yi, zi = x[i], y[i], z[i]
+        p1 = _near_plane(xi, yi, zi, a, b, c, e, lim)
+        out[k] = i
+        k += np.int64(p1 & _near_origin(xi, yi, zi, ox, oy, oz, lim2))
         n1 += np.int64(p1)
-    return out, n1
+    return out[:k], n1
+
+
+def sample_columns(obj: ObjectModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The object's sample coordinates as three contiguous columns (N,) [m], kept on the object:
+    per-object work (built by :func:`cell.grasp.isf.prepare_object`), so that Eq. 1-2's pass
+    over the samples reads them in the order it uses them."""
+    cols = obj.__dict__.get("_sample_columns")
+    if cols is None or cols[0].shape[0] != len(obj.points):
+        pts = np.asarray(obj.points, dtype=np.float64)
+        cols = obj.__dict__["_sample_columns"] = tuple(np.ascontiguousarray(pts[:, c]) for c in range(3))
+    return cols
 
 
 def contact_region(obj: ObjectModel, plane: HandPlane, d1: float, d2: float) -> np.ndarray:
@@ -418,10 +458,12 @@ def contact_region(obj: ObjectModel, plane: HandPlane, d1: float, d2: float) -> 
     EmptyContactRegion
         Points lie near the plane, but none within ``d2`` of its origin.
     """
-    # one compiled pass over the samples (Eq. 1 and 2 as the two masks test them): this runs
-    # on every demonstration, inside the timed plan
-    both, n1 = _region_mask(obj.points, plane.coefficients, float(d1), np.ascontiguousarray(plane.origin), float(d2))
-    idx = np.flatnonzero(both)
+    # one compiled pass over the samples (Eq. 1 and 2 as the two masks test them) that writes
+    # the indices itself: this runs on every demonstration, inside the timed plan
+    x, y, z = sample_columns(obj)
+    t = plane.hand2object
+    idx, n1 = _region_indices(x, y, z, np.ascontiguousarray(t[:3, 0]), np.ascontiguousarray(t[:3, 3]),
+                              float(d1), float(d2))
     if n1 == 0:
         raise HandPlaneMissesObject(f"the hand plane passes more than {d1 * 1e3:.0f} mm from every point of '{obj.name}'")
     if len(idx) == 0:
@@ -555,7 +597,8 @@ def _warm_up() -> None:
     pts = np.zeros((2, 3))
     plane_distance_mask(pts, np.array([0.0, 0.0, 1.0, 0.0]), 0.01)
     origin_distance_mask(pts, np.zeros(3), 0.01)
-    _region_mask(pts, np.array([0.0, 0.0, 1.0, 0.0]), 0.01, np.zeros(3), 0.01)
+    _region_indices(np.zeros(2), np.zeros(2), np.zeros(2), np.array([0.0, 0.0, 1.0]), np.zeros(3), 0.01, 0.01)
+    _landmarks_ok(np.zeros((21, 3)))
     _plane_kernel(np.zeros((21, 3)), _PLANE_JOINTS["index"], np.eye(4))
 
 
