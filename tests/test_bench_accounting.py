@@ -147,3 +147,20 @@ def test_escape_cpu_median_is_over_the_non_zero_escapes_only():
     assert s["escape_nonzero_cpu_times_s"] == [0.02, 0.04]
     assert s["escape_nonzero_cpu_time_median_s"] == pytest.approx(0.03)
     assert escape.summarise([{"object": "a", **s}])["escape_nonzero_cpu_time_median_s"] == pytest.approx(0.03)
+
+
+def test_escape_cpu_medians_per_kind_pool_only_that_kind():
+    """The per-kind CPU medians (real parts / parametric parts) pool the non-zero escapes' CPU
+    times of that kind's objects only; a kind without CPU times reports None."""
+    def rec(name, kind, cpu):
+        g = _g(True, True, True, times=tuple(2 * c for c in cpu) + (0.0001,), lengths=(0.01,) * len(cpu) + (0.0,))
+        g["escape_cpu_times_s"] = list(cpu) + [0.00005]
+        return {"object": name, "kind": kind, **escape.escape_time_stats([g])}
+
+    s = escape.summarise([rec("a", "real", [0.004, 0.030]), rec("b", "real", [0.010]),
+                          rec("c", "parametric", [0.001, 0.002, 0.050])])
+    assert s["real_escape_nonzero_cpu_time_median_s"] == pytest.approx(0.010)
+    assert s["parametric_escape_nonzero_cpu_time_median_s"] == pytest.approx(0.002)
+    assert s["escape_nonzero_cpu_time_median_s"] == pytest.approx(0.007)
+    s = escape.summarise([rec("a", "real", [0.004])])
+    assert s["parametric_escape_nonzero_cpu_time_median_s"] is None

@@ -280,3 +280,90 @@ def test_exact_clearance_is_the_all_pairs_minimum():
             assert exact_clearance(idx, b, margin) == want
             seen["overlap" if hit.any() else "free"] += 1
     assert seen["overlap"] > 50 and seen["free"] > 50  # both outcomes were exercised
+
+
+_OFF27 = np.stack(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij"), axis=-1).reshape(-1, 3)
+
+
+def _numpy_lattice_search(union, lb, radius, step, floor, lift, union_cell):
+    """The coarse-to-fine search as it ran in numpy before it was compiled (session 8), kept here
+    as the reference the compiled one (_lattice_kernel) must equal to the bit."""
+    from cell.collision.minkowski import _UnionIndex
+
+    levels = max(0, int(np.floor(np.log2(max(radius / step / 4.0, 1.0)))))
+    n = int(np.ceil(radius / (step * 2**levels)))
+    ax = np.arange(-n, n + 1)
+    ijk = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), axis=-1).reshape(-1, 3)
+    uidx = _UnionIndex(union, union_cell) if union is not None else None
+    normal = None if floor is None else np.asarray(floor.normal, float)
+    best, best_t, n_points = np.inf, None, 0
+    for level in range(levels, -1, -1):
+        s_l = step * 2**level
+        hd = s_l * np.sqrt(3) / 2 if level else 0.0
+        ts = ijk * s_l
+        nt = np.sqrt(np.einsum("ij,ij->i", ts, ts))
+        keep = (nt - hd < best) & (nt - hd <= radius + 1e-12) & (nt + hd >= lb - 1e-12)
+        if normal is not None:
+            keep &= ts @ normal + hd >= lift
+        ijk, ts, nt = ijk[keep], ts[keep], nt[keep]
+        if len(ts) == 0:
+            break
+        n_points += len(ts)
+        if uidx is None:
+            inside, depth = np.zeros(len(ts), bool), np.full(len(ts), -np.inf)
+        else:
+            inside, depth = uidx.query(ts, stop=hd)
+        free = ~inside & (nt <= radius + 1e-12) & (nt >= lb - 1e-12)
+        if normal is not None:
+            free &= ts @ normal >= lift
+        if free.any():
+            f = np.flatnonzero(free)
+            k = f[np.argmin(nt[f])]
+            if nt[k] < best:
+                best, best_t = float(nt[k]), ts[k].copy()
+        if level == 0:
+            break
+        surv = ijk[~(depth >= hd)]
+        if len(surv) == 0:
+            break
+        ch = surv * 2
+        lo = ch.min(axis=0) - 1
+        mask = np.zeros(tuple(ch.max(axis=0) - lo + 2), bool)
+        for o in _OFF27:
+            q = ch - lo + o
+            mask[q[:, 0], q[:, 1], q[:, 2]] = True
+        ijk = np.argwhere(mask) + lo
+    return best_t, n_points
+
+
+def test_compiled_lattice_search_is_the_numpy_search_to_the_bit(cfg):
+    """The compiled coarse-to-fine search (all levels in one call) returns the numpy search's
+    lattice point exactly, ties included (a lattice has many points of equal norm: which one wins
+    depends on the norms' last bits and the points' order), and evaluates the same number of
+    points: on random ball clusters around the origin, one to three levels, with no floor, an
+    axis-aligned one and a tilted one, and with nothing to avoid."""
+    from cell.collision.minkowski import _lattice_search
+
+    rng = np.random.default_rng(11)
+    checked = found = 0
+    for trial in range(40):
+        nb = int(rng.integers(20, 400))
+        u = SphereSet(rng.normal(scale=0.006, size=(nb, 3)), rng.uniform(0.001, 0.008, nb))
+        lb = float(max((u.radii - np.linalg.norm(u.centers, axis=1)).max(), 0.0))
+        radius = max(1.5 * lb, lb + 8 * cfg.grid_step) * (1.0, 1.6, 3.0)[trial % 3]
+        floors = [(None, -np.inf), (Floor(np.array([0.0, 0.0, 1.0]), -0.01), float(rng.uniform(-0.02, 0.004))),
+                  (Floor(np.array([0.3, -0.2, 0.93]) / np.linalg.norm([0.3, -0.2, 0.93]), 0.0),
+                   float(rng.uniform(-0.01, 0.003)))]
+        for floor, lift in floors:
+            got = _lattice_search(u, lb, radius, cfg.grid_step, floor, lift, cfg.union_cell)
+            want = _numpy_lattice_search(u, lb, radius, cfg.grid_step, floor, lift, cfg.union_cell)
+            assert got[1] == want[1], (trial, floor)
+            assert (got[0] is None) == (want[0] is None)
+            if want[0] is not None:
+                assert np.array_equal(got[0], want[0]), (trial, got[0], want[0])
+                found += 1
+            checked += 1
+    assert found > 0.5 * checked
+    t, n = _lattice_search(None, 0.002, 0.01, cfg.grid_step, None, -np.inf, cfg.union_cell)
+    assert (t, n)[1] == _numpy_lattice_search(None, 0.002, 0.01, cfg.grid_step, None, -np.inf, cfg.union_cell)[1]
+    assert np.linalg.norm(t) == pytest.approx(0.002, abs=1e-12)

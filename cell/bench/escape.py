@@ -211,6 +211,8 @@ def summarise(records: list[dict]) -> dict:
         k_nz = [t for r in ran if r.get("kind") == kind for t in r["escape_nonzero_times_s"]]
         out[f"{kind}_escape_nonzero_time_median_s"] = float(np.median(k_nz)) if k_nz else None
         out[f"{kind}_escape_nonzero_calls"] = len(k_nz)
+        k_cpu = [t for r in ran if r.get("kind") == kind for t in r.get("escape_nonzero_cpu_times_s", [])]
+        out[f"{kind}_escape_nonzero_cpu_time_median_s"] = float(np.median(k_cpu)) if k_cpu else None
     return out
 
 
@@ -237,7 +239,9 @@ def run(args) -> int:
           f"(real parts {_ms(summary['real_escape_nonzero_time_median_s'])} ms over {summary['real_escape_nonzero_calls']}, "
           f"parametric {_ms(summary['parametric_escape_nonzero_time_median_s'])} ms over "
           f"{summary['parametric_escape_nonzero_calls']}); CPU time median over the non-zero escapes "
-          f"{_ms(summary['escape_nonzero_cpu_time_median_s'])} ms")
+          f"{_ms(summary['escape_nonzero_cpu_time_median_s'])} ms (real parts "
+          f"{_ms(summary['real_escape_nonzero_cpu_time_median_s'])}, parametric "
+          f"{_ms(summary['parametric_escape_nonzero_cpu_time_median_s'])})")
     print(f"per-object setup (sphere decomposition, trees; outside the escape timing): {summary['setup_s']:.2f} s; "
           "splits: none (random starts around each hole, no demonstrations)")
     for r in records:

@@ -73,7 +73,8 @@ class ObjectSphereIndex:
                 rr = np.ascontiguousarray(r[idx], dtype=np.float64)
                 rmax = float(rr.max())
                 lo, dims, h, start, cs, rs = _grid_build(c, rr, max(rmax, min_cell), 8 * len(rr) + 4096)
-                self.grids.append((lo, dims, h, start, cs, rs, rmax))
+                cells, slab = _occupied_cells(start, dims)
+                self.grids.append((lo, dims, h, start, cs, rs, rmax, cells, slab))
         self.lo = (spheres.centers - r[:, None]).min(axis=0)
         self.hi = (spheres.centers + r[:, None]).max(axis=0)
         # the spheres ordered by x, for the compiled clearance scan (exact_clearance)
@@ -125,8 +126,9 @@ def _pruned_union(index: ObjectSphereIndex, grip: SphereSet, search_radius: floa
         cap = index._cap
         oc, orad, oj, onorm = np.empty((cap, 3)), np.empty(cap), np.empty(cap, np.int64), np.empty(cap)
         n = 0
-        for lo, dims, h, start, cs, rs, rmax in index.grids:
-            n = _pair_union(gc, gr, lo, dims, h, start, cs, rs, rmax, slack, float(margin), oc, orad, oj, onorm, n)
+        for lo, dims, h, start, cs, rs, rmax, cells, slab in index.grids:
+            n = _pair_union(gc, gr, lo, dims, h, start, cs, rs, rmax, cells, slab, slack, float(margin), oc, orad, oj,
+                            onorm, n)
         if n <= cap:
             break
         index._cap = 1 << int(np.ceil(np.log2(n)))  # overflowed: count known, rerun with room
@@ -151,44 +153,74 @@ def _cell_range(px, py, pz, reach, lo, dims, h):
 
 
 @njit(cache=True, nogil=True)
-def _pair_union(gc, gr, lo, dims, h, start, cs, rs, rmax, slack, margin, out_c, out_r, out_j, out_n, n):
+def _occupied_cells(start, dims):
+    """The non-empty cells of a :func:`_grid_build` grid, ascending (K, 4: ix, iy, iz, cell), and
+    where each x-slab's run of them begins (``dims[0] + 1``,): the cells of slab ``ix`` are rows
+    ``slab[ix]:slab[ix + 1]``. Per-object work (:class:`ObjectSphereIndex`)."""
+    ncell = dims[0] * dims[1] * dims[2]
+    count = 0
+    for k in range(ncell):
+        count += start[k + 1] > start[k]
+    cells = np.empty((count, 4), np.int64)
+    slab = np.zeros(dims[0] + 1, np.int64)
+    q = 0
+    for k in range(ncell):
+        if start[k + 1] > start[k]:
+            ix = k // (dims[1] * dims[2])
+            cells[q, 0], cells[q, 1], cells[q, 2], cells[q, 3] = ix, (k // dims[2]) % dims[1], k % dims[2], k
+            slab[ix + 1] += 1
+            q += 1
+    for ix in range(dims[0]):
+        slab[ix + 1] += slab[ix]
+    return cells, slab
+
+
+@njit(cache=True, nogil=True)
+def _pair_union(gc, gr, lo, dims, h, start, cs, rs, rmax, cells, slab, slack, margin, out_c, out_r, out_j, out_n, n):
     """Eq. 11 for every pair of gripper sphere ``(gc[j], gr[j])`` and object sphere of one grid
     (centres ``cs``, radii ``rs`` in grid order, see :func:`_grid_build`) with
     ``|c_A - c_B| < r_A + r_B + slack``: appends ``c_A - c_B``, ``(r_A + r_B) + margin``, ``j`` and
     ``|c_A - c_B|`` to the outputs from entry ``n`` on; returns the new count (it may exceed the buffers: then
-    only the count is right, and the caller reruns with larger ones)."""
+    only the count is right, and the caller reruns with larger ones).
+
+    Only the grid's occupied cells are visited (``cells``, ``slab``: :func:`_occupied_cells`): those
+    of the x-slabs in reach, ascending, i.e. in the order of the ``ix, iy, iz`` loops over the
+    cell range, with the same box test; an object's sphere grid is mostly empty cells."""
     cap = out_r.shape[0]
     for j in range(gc.shape[0]):
         px, py, pz, sj = gc[j, 0], gc[j, 1], gc[j, 2], gr[j]
         reach = sj + slack + rmax
         reach2 = reach * reach
         x0, x1, y0, y1, z0, z1 = _cell_range(px, py, pz, reach, lo, dims, h)
-        for ix in range(x0, x1 + 1):
-            bx = lo[0] + ix * h
+        if x0 > x1 or y0 > y1 or z0 > z1:
+            continue
+        for q in range(slab[x0], slab[x1 + 1]):
+            iy, iz = cells[q, 1], cells[q, 2]
+            if iy < y0 or iy > y1 or iz < z0 or iz > z1:
+                continue
+            bx = lo[0] + cells[q, 0] * h
             gx = max(bx - px, px - (bx + h), 0.0)
-            for iy in range(y0, y1 + 1):
-                by = lo[1] + iy * h
-                gy = max(by - py, py - (by + h), 0.0)
-                gxy = gx * gx + gy * gy
-                if gxy >= reach2:
-                    continue
-                for iz in range(z0, z1 + 1):
-                    bz = lo[2] + iz * h
-                    gz = max(bz - pz, pz - (bz + h), 0.0)
-                    if gxy + gz * gz >= reach2:
-                        continue
-                    k = (ix * dims[1] + iy) * dims[2] + iz
-                    for b in range(start[k], start[k + 1]):
-                        dx, dy, dz = cs[b, 0] - px, cs[b, 1] - py, cs[b, 2] - pz
-                        lim = rs[b] + sj + slack
-                        d2 = dx * dx + dy * dy + dz * dz
-                        if d2 < lim * lim:
-                            if n < cap:
-                                out_c[n, 0], out_c[n, 1], out_c[n, 2] = dx, dy, dz
-                                out_r[n] = (rs[b] + sj) + margin
-                                out_j[n] = j
-                                out_n[n] = np.sqrt(d2)
-                            n += 1
+            by = lo[1] + iy * h
+            gy = max(by - py, py - (by + h), 0.0)
+            gxy = gx * gx + gy * gy
+            if gxy >= reach2:
+                continue
+            bz = lo[2] + iz * h
+            gz = max(bz - pz, pz - (bz + h), 0.0)
+            if gxy + gz * gz >= reach2:
+                continue
+            k = cells[q, 3]
+            for b in range(start[k], start[k + 1]):
+                dx, dy, dz = cs[b, 0] - px, cs[b, 1] - py, cs[b, 2] - pz
+                lim = rs[b] + sj + slack
+                d2 = dx * dx + dy * dy + dz * dz
+                if d2 < lim * lim:
+                    if n < cap:
+                        out_c[n, 0], out_c[n, 1], out_c[n, 2] = dx, dy, dz
+                        out_r[n] = (rs[b] + sj) + margin
+                        out_j[n] = j
+                        out_n[n] = np.sqrt(d2)
+                    n += 1
     return n
 
 
@@ -392,7 +424,21 @@ class _UnionIndex:
         for c, rr in classes:
             rmax = float(rr.max())
             lo, dims, h, start, cs, rs = _grid_build(c, rr, cell * rmax, 8 * len(rr) + 4096)
-            self.grids.append((lo, dims, h, start, cs, rs, rmax))
+            self.grids.append((lo, dims, h, start, cs, rs, rmax, _near_first(int(np.ceil(rmax / h)) + 1)))
+
+    def packed(self) -> tuple:
+        """The radius classes' grids as flat arrays for :func:`_lattice_kernel`: per class its
+        origin ``lo`` (G, 3), ``dims`` (G, 3), cell ``h`` (G,), ``rmax`` (G,); the classes' cell
+        starts (each its own ``ncell + 1`` entries), balls and scan orders concatenated, with
+        offsets (``cell_off``, ``ball_off``, ``order_off``, (G + 1,))."""
+        g = self.grids
+        cell_off = np.cumsum([0] + [len(x[3]) for x in g])
+        ball_off = np.cumsum([0] + [len(x[5]) for x in g])
+        order_off = np.cumsum([0] + [len(x[7]) for x in g])
+        return (np.array([x[0] for x in g]), np.array([x[1] for x in g], dtype=np.int64), np.array([x[2] for x in g]),
+                np.concatenate([x[3] for x in g]), cell_off,
+                np.concatenate([x[4] for x in g]), np.concatenate([x[5] for x in g]), ball_off,
+                np.array([x[6] for x in g]), np.concatenate([x[7] for x in g]), order_off)
 
     def query(self, pts: np.ndarray, stop: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """(inside (K,) bool, exact: ``|t - c|² < r²`` for some ball; depth (K,) [m]: the largest
@@ -401,9 +447,25 @@ class _UnionIndex:
         pts = np.ascontiguousarray(pts, dtype=np.float64)
         inside = np.zeros(len(pts), np.bool_)
         depth = np.full(len(pts), -np.inf)
-        for lo, dims, h, start, c, r, rmax in self.grids:
-            _grid_depth(pts, inside, depth, float(stop), lo, dims, h, start, c, r, rmax)
+        for lo, dims, h, start, c, r, rmax, order in self.grids:
+            _grid_depth(pts, inside, depth, float(stop), lo, dims, h, start, c, r, rmax, order)
         return inside, depth
+
+
+_NEAR_FIRST: dict[int, np.ndarray] = {}
+
+
+def _near_first(m: int) -> np.ndarray:
+    """Cell offsets (K, 3) of the cube ``[-m, m]³`` ordered by the least distance a point of the
+    centre cell can have to the offset cell (in cells; ties in ``meshgrid`` order): a scan in this
+    order meets the balls centred next to the point first, where a point inside the union usually
+    finds the ball that holds it (kept per ``m``)."""
+    if m not in _NEAR_FIRST:
+        ax = np.arange(-m, m + 1)
+        o = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), axis=-1).reshape(-1, 3)
+        gap = np.maximum(np.abs(o) - 1, 0)
+        _NEAR_FIRST[m] = np.ascontiguousarray(o[np.argsort((gap * gap).sum(axis=1), kind="stable")], dtype=np.int64)
+    return _NEAR_FIRST[m]
 
 
 @njit(cache=True, nogil=True)
@@ -453,10 +515,17 @@ def _grid_build(c, r, h, max_cells):
 
 
 @njit(cache=True, nogil=True)
-def _grid_depth(pts, inside, depth, stop, lo, dims, h, start, c, r, rmax):
+def _grid_depth(pts, inside, depth, stop, lo, dims, h, start, c, r, rmax, order):
     """For each point of ``pts`` (K, 3) [m] whose ``depth`` is below ``stop``: scan the balls (centres
     ``c``, radii ``r``, in grid order) whose cell lies within ``rmax`` of it; set ``inside`` where
-    ``|t - c|² < r²`` and raise ``depth`` to ``r - |t - c|``. In place."""
+    ``|t - c|² < r²`` and raise ``depth`` to ``r - |t - c|``. In place.
+
+    The cells are visited in the order of ``order`` (offsets (K, 3) from the point's cell,
+    :func:`_near_first`, covering every cell within ``rmax``), nearest first: a point inside the
+    union usually meets a ball that holds it (or certifies it, ``depth >= stop``) in the first
+    cells, and stops there. Which cells and balls are tested is the set of the plain
+    ``x0..x1 × y0..y1 × z0..z1`` scan, so ``inside`` and whether ``depth >= stop`` do not depend
+    on the order."""
     rmax2 = rmax * rmax
     for m in range(pts.shape[0]):
         if depth[m] >= stop:
@@ -465,45 +534,42 @@ def _grid_depth(pts, inside, depth, stop, lo, dims, h, start, c, r, rmax):
         best = depth[m]
         ins = inside[m]
         x0, x1, y0, y1, z0, z1 = _cell_range(px, py, pz, rmax, lo, dims, h)
-        done = False
-        for ix in range(x0, x1 + 1):
+        cx = int(np.floor((px - lo[0]) / h))
+        cy = int(np.floor((py - lo[1]) / h))
+        cz = int(np.floor((pz - lo[2]) / h))
+        for o in range(order.shape[0]):
+            ix, iy, iz = cx + order[o, 0], cy + order[o, 1], cz + order[o, 2]
+            if ix < x0 or ix > x1 or iy < y0 or iy > y1 or iz < z0 or iz > z1:
+                continue
             bx = lo[0] + ix * h
             gx = max(bx - px, px - (bx + h), 0.0)
-            for iy in range(y0, y1 + 1):
-                by = lo[1] + iy * h
-                gy = max(by - py, py - (by + h), 0.0)
-                gxy = gx * gx + gy * gy
-                if gxy >= rmax2:
-                    continue
-                for iz in range(z0, z1 + 1):
-                    bz = lo[2] + iz * h
-                    gz = max(bz - pz, pz - (bz + h), 0.0)
-                    if gxy + gz * gz >= rmax2:
-                        continue
-                    k = (ix * dims[1] + iy) * dims[2] + iz
-                    for b in range(start[k], start[k + 1]):
-                        dx, dy, dz = c[b, 0] - px, c[b, 1] - py, c[b, 2] - pz
-                        d2 = dx * dx + dy * dy + dz * dz
-                        rb = r[b]
-                        if d2 < rb * rb:
-                            ins = True
-                            dd = rb - np.sqrt(d2)
-                            if dd > best:
-                                best = dd
-                                if best >= stop:
-                                    done = True
-                                    break
-                    if done:
-                        break
-                if done:
-                    break
+            by = lo[1] + iy * h
+            gy = max(by - py, py - (by + h), 0.0)
+            gxy = gx * gx + gy * gy
+            if gxy >= rmax2:
+                continue
+            bz = lo[2] + iz * h
+            gz = max(bz - pz, pz - (bz + h), 0.0)
+            if gxy + gz * gz >= rmax2:
+                continue
+            k = (ix * dims[1] + iy) * dims[2] + iz
+            done = False
+            for b in range(start[k], start[k + 1]):
+                dx, dy, dz = c[b, 0] - px, c[b, 1] - py, c[b, 2] - pz
+                d2 = dx * dx + dy * dy + dz * dz
+                rb = r[b]
+                if d2 < rb * rb:
+                    ins = True
+                    dd = rb - np.sqrt(d2)
+                    if dd > best:
+                        best = dd
+                        if best >= stop:
+                            done = True
+                            break
             if done:
                 break
         inside[m] = ins
         depth[m] = best
-
-
-_OFF27 = np.stack(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij"), axis=-1).reshape(-1, 3)
 
 
 def _lattice_search(union: SphereSet | None, lb: float, radius: float, step: float, floor: Floor | None,
@@ -518,6 +584,7 @@ def _lattice_search(union: SphereSet | None, lb: float, radius: float, step: flo
     split into the 27 finer lattice points around ``2c``. Every point's membership is exact (the
     sign of Eq. 12), and coarse points are fine points, so a free one bounds the answer from
     above; the nearest free point of the finest level (or a coarser one as near) is returned.
+    All levels run in one compiled call (:func:`_lattice_kernel`).
 
     ``union_cell`` : the union grid's cell per largest radius (``escape.union_cell``).
 
@@ -530,55 +597,139 @@ def _lattice_search(union: SphereSet | None, lb: float, radius: float, step: flo
     """
     levels = max(0, int(np.floor(np.log2(max(radius / step / 4.0, 1.0)))))
     n = int(np.ceil(radius / (step * 2**levels)))
-    ax = np.arange(-n, n + 1)
-    ijk = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), axis=-1).reshape(-1, 3)
-    if union is not None:
-        uidx = _UnionIndex(union, union_cell)
-    normal = None if floor is None else np.asarray(floor.normal, float)
-    best, best_t, n_points = np.inf, None, 0
+    grids = _UnionIndex(union, union_cell).packed() if union is not None else _NO_GRIDS
+    normal = _ZERO3 if floor is None else np.ascontiguousarray(floor.normal, dtype=np.float64)
+    t, n_points, found = _lattice_kernel(*grids, union is not None, float(lb), float(radius), float(step), levels, n,
+                                         normal, floor is not None, float(lift))
+    return (t if found else None), int(n_points)
+
+
+_ZERO3 = np.zeros(3)
+# the packed grids of an empty union (no class; the types of _UnionIndex.packed)
+_NO_GRIDS = (np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0), np.zeros(1, np.int64), np.zeros(1, np.int64),
+             np.zeros((0, 3)), np.zeros(0), np.zeros(1, np.int64), np.zeros(0), np.zeros((0, 3), np.int64),
+             np.zeros(1, np.int64))
+
+
+@njit(cache=True, nogil=True)
+def _lattice_kernel(lo, dims, h, start, cell_off, c, r, ball_off, rmax, order, order_off, has_union, lb, radius, step,
+                    levels, n, normal, has_floor, lift):
+    """The levels of :func:`_lattice_search`, compiled, with the numpy version's arithmetic: the
+    lattice points of a level in lexicographic ``ijk`` order (``meshgrid``'s at the top, then the
+    27 children of each surviving cube on a dense mask, as ``np.argwhere`` lists them), norms as
+    ``einsum("ij,ij->i")`` summed them there (its order depends on the array's memory layout),
+    the first of the nearest free points of a level, a finer one only when strictly nearer. The union's radius classes are packed
+    (:meth:`_UnionIndex.packed`). Returns (t (3,), points evaluated, found)."""
+    side = 2 * n + 1
+    m = side * side * side
+    ijk = np.empty((m, 3), np.int64)
+    q = 0
+    for i in range(-n, n + 1):
+        for j in range(-n, n + 1):
+            for k in range(-n, n + 1):
+                ijk[q, 0], ijk[q, 1], ijk[q, 2] = i, j, k
+                q += 1
+    best = np.inf
+    best_t = np.zeros(3)
+    found = False
+    n_points = 0
+    sqrt3 = np.sqrt(3.0)
     for level in range(levels, -1, -1):
-        s_l = step * 2**level
-        hd = s_l * np.sqrt(3) / 2 if level else 0.0
-        ts = ijk * s_l
-        nt = np.sqrt(np.einsum("ij,ij->i", ts, ts))
-        keep = (nt - hd < best) & (nt - hd <= radius + 1e-12) & (nt + hd >= lb - 1e-12)
-        if normal is not None:
-            keep &= ts @ normal + hd >= lift
-        ijk, ts, nt = ijk[keep], ts[keep], nt[keep]
-        if len(ts) == 0:
+        s_l = step * 2.0**level
+        hd = s_l * sqrt3 / 2 if level else 0.0
+        # keep: points whose cube can hold a free point nearer than the best in the shell
+        cnt = ijk.shape[0]
+        kept = np.empty((cnt, 3), np.int64)
+        ts = np.empty((cnt, 3))
+        nt = np.empty(cnt)
+        fl = np.empty(cnt)
+        q = 0
+        for p in range(cnt):
+            x, y, z = ijk[p, 0] * s_l, ijk[p, 1] * s_l, ijk[p, 2] * s_l
+            # einsum's order: (x² + z²) + y² over the top level's C-ordered points, (x² + y²) + z²
+            # over the children (np.argwhere gives them F-ordered); the same bits decide the ties
+            nn = np.sqrt((x * x + z * z) + y * y) if level == levels else np.sqrt((x * x + y * y) + z * z)
+            if not (nn - hd < best and nn - hd <= radius + 1e-12 and nn + hd >= lb - 1e-12):
+                continue
+            f = 0.0
+            if has_floor:
+                f = (x * normal[0] + y * normal[1]) + z * normal[2]
+                if not f + hd >= lift:
+                    continue
+            kept[q, 0], kept[q, 1], kept[q, 2] = ijk[p, 0], ijk[p, 1], ijk[p, 2]
+            ts[q, 0], ts[q, 1], ts[q, 2] = x, y, z
+            nt[q] = nn
+            fl[q] = f
+            q += 1
+        if q == 0:
             break
-        n_points += len(ts)
-        if union is None:
-            inside = np.zeros(len(ts), bool)
-            depth = np.full(len(ts), -np.inf)
-        else:
-            # Exact membership at every level (a free coarse point bounds the answer); a point's
-            # scan stops once its cube is certified wholly inside one ball (depth >= hd).
-            inside, depth = uidx.query(ts, stop=hd)
-        free = ~inside & (nt <= radius + 1e-12) & (nt >= lb - 1e-12)
-        if normal is not None:
-            free &= ts @ normal >= lift
-        if free.any():
-            f = np.flatnonzero(free)
-            k = f[np.argmin(nt[f])]
-            if nt[k] < best:
-                best, best_t = float(nt[k]), ts[k].copy()
+        kept, ts, nt, fl = kept[:q], ts[:q], nt[:q], fl[:q]
+        n_points += q
+        inside = np.zeros(q, np.bool_)
+        depth = np.full(q, -np.inf)
+        if has_union:
+            # exact membership at every level (a free coarse point bounds the answer); a point's
+            # scan stops once its cube is certified wholly inside one ball (depth >= hd)
+            for g in range(h.shape[0]):
+                _grid_depth(ts, inside, depth, hd, lo[g], dims[g], h[g], start[cell_off[g]:cell_off[g + 1]],
+                            c[ball_off[g]:ball_off[g + 1]], r[ball_off[g]:ball_off[g + 1]], rmax[g],
+                            order[order_off[g]:order_off[g + 1]])
+        kbest = -1
+        for p in range(q):
+            if inside[p] or not (nt[p] <= radius + 1e-12 and nt[p] >= lb - 1e-12):
+                continue
+            if has_floor and not fl[p] >= lift:
+                continue
+            if kbest < 0 or nt[p] < nt[kbest]:
+                kbest = p
+        if kbest >= 0 and nt[kbest] < best:
+            best = nt[kbest]
+            best_t[0], best_t[1], best_t[2] = ts[kbest, 0], ts[kbest, 1], ts[kbest, 2]
+            found = True
         if level == 0:
             break
-        surv = ijk[~(depth >= hd)]
-        if len(surv) == 0:
+        # children of the cubes not certified inside, on a dense mask
+        ns = 0
+        mn = np.empty(3, np.int64)
+        mx = np.empty(3, np.int64)
+        for p in range(q):
+            if depth[p] >= hd:
+                continue
+            for a in range(3):
+                v = 2 * kept[p, a]
+                if ns == 0 or v < mn[a]:
+                    mn[a] = v
+                if ns == 0 or v > mx[a]:
+                    mx[a] = v
+            ns += 1
+        if ns == 0:
             break
-        # Children on a dense mask (cheaper than np.unique over 27 copies).
-        ch = surv * 2
-        lo = ch.min(axis=0) - 1
-        shape = ch.max(axis=0) - lo + 2
-        mask = np.zeros(tuple(shape), bool)
-        base = ch - lo
-        for o in _OFF27:
-            q = base + o
-            mask[q[:, 0], q[:, 1], q[:, 2]] = True
-        ijk = np.argwhere(mask) + lo
-    return best_t, n_points
+        for a in range(3):
+            mn[a] -= 1
+        sx, sy, sz = mx[0] - mn[0] + 2, mx[1] - mn[1] + 2, mx[2] - mn[2] + 2
+        mask = np.zeros((sx, sy, sz), np.bool_)
+        for p in range(q):
+            if depth[p] >= hd:
+                continue
+            bx, by, bz = 2 * kept[p, 0] - mn[0], 2 * kept[p, 1] - mn[1], 2 * kept[p, 2] - mn[2]
+            for ox in range(-1, 2):
+                for oy in range(-1, 2):
+                    for oz in range(-1, 2):
+                        mask[bx + ox, by + oy, bz + oz] = True
+        cnt = 0
+        for ix in range(sx):
+            for iy in range(sy):
+                for iz in range(sz):
+                    cnt += mask[ix, iy, iz]
+        ijk = np.empty((cnt, 3), np.int64)
+        q = 0
+        for ix in range(sx):
+            for iy in range(sy):
+                for iz in range(sz):
+                    if mask[ix, iy, iz]:
+                        ijk[q, 0], ijk[q, 1], ijk[q, 2] = ix + mn[0], iy + mn[1], iz + mn[2]
+                        q += 1
+    return best_t, n_points, found
 
 
 def escape_vector(obj: SphereSet | ObjectSphereIndex, grip: SphereSet, cfg: EscapeConfig,
@@ -683,4 +834,7 @@ _eq12_min(np.zeros((1, 3)), np.zeros((1, 3)), np.ones(1))
 minkowski_difference(ObjectSphereIndex(SphereSet(np.zeros((1, 3)), np.ones(1)), 1.0),
                      SphereSet(np.zeros((1, 3)), np.ones(1)), 0.0)
 _UnionIndex(SphereSet(np.zeros((2, 3)), np.array([1.0, 3.0])), 0.5).query(np.zeros((1, 3)), stop=0.5)
+_lattice_search(SphereSet(np.zeros((2, 3)), np.array([0.002, 0.006])), 0.006, 0.012, 0.001,
+                Floor(np.array([0.0, 0.0, 1.0]), -0.1), -0.05, 0.5)
+_lattice_search(None, 0.0, 0.004, 0.001, None, -np.inf, 0.5)
 _min_pair_gap(np.zeros(1), np.zeros((1, 3)), np.ones(1), 1.0, np.zeros((1, 3)), np.ones(1), 0.0)
