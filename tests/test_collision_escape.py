@@ -367,3 +367,27 @@ def test_compiled_lattice_search_is_the_numpy_search_to_the_bit(cfg):
     t, n = _lattice_search(None, 0.002, 0.01, cfg.grid_step, None, -np.inf, cfg.union_cell)
     assert (t, n)[1] == _numpy_lattice_search(None, 0.002, 0.01, cfg.grid_step, None, -np.inf, cfg.union_cell)[1]
     assert np.linalg.norm(t) == pytest.approx(0.002, abs=1e-12)
+
+
+def test_search_scan_at_its_own_radius_keeps_the_wide_scans_pairs_in_order():
+    """escape_vector scans the pairs at its search radius (+1 nm) instead of at 16 grid steps and
+    filters them with ``|c| - r < R``: the kept balls must be those the wide scan kept under the
+    same filter, in the same order (the lattice search's ties depend on it), and the overlap scan
+    must find every ball holding t = 0."""
+    from cell.collision.minkowski import _REACH_EPS, _pruned_union
+
+    rng = np.random.default_rng(5)
+    for trial in range(20):
+        obj = ObjectSphereIndex(SphereSet(rng.normal(scale=0.02, size=(600, 3)), rng.uniform(0.0015, 0.006, 600)),
+                                0.006)
+        grip = SphereSet(rng.normal(scale=0.015, size=(200, 3)), rng.uniform(0.001, 0.004, 200))
+        wide, wn = _pruned_union(obj, grip, 0.016, 0.0005)
+        radius = float(rng.uniform(0.004, 0.016))
+        own, on = _pruned_union(obj, grip, radius + _REACH_EPS, 0.0005)
+        kw, ko = wn - wide.radii < radius, on - own.radii < radius
+        assert ko.sum() > 0
+        assert np.array_equal(wide.centers[kw], own.centers[ko]) and np.array_equal(wide.radii[kw], own.radii[ko])
+        over, ovn = _pruned_union(obj, grip, _REACH_EPS, 0.0005)
+        hw = wn < wide.radii
+        ho = ovn < over.radii
+        assert np.array_equal(wide.centers[hw], over.centers[ho])

@@ -779,10 +779,10 @@ def escape_vector(obj: SphereSet | ObjectSphereIndex, grip: SphereSet, cfg: Esca
     lift = floor.required_lift(grip) if floor is not None else -np.inf
     full = len(osph) * len(grip)
     step = cfg.grid_step
-    # One pair query serves the collision test, the lower bound and (usually) the first search
-    # radius: pairs within reach of |t| <= r_guess.
+    # The collision test and the lower bound need only the pairs that overlap at t = 0: a scan of
+    # that reach alone (the search's own scan follows once its radius is known).
     r_guess = 16 * step
-    big, nb = _pruned_union(obj, grip, r_guess, m)
+    big, nb = _pruned_union(obj, grip, _REACH_EPS, m)
     # the balls holding t = 0 (the overlapping pairs) and Eq. 12's lower bound over them
     # (penetration_lower_bound, from the norms the scan returned)
     n0, lb_obj = 0, 0.0
@@ -801,8 +801,10 @@ def escape_vector(obj: SphereSet | ObjectSphereIndex, grip: SphereSet, cfg: Esca
         if lb > cfg.max_radius:
             raise EscapeNotFound(f"no collision-free translation within {cfg.max_radius:.3f} m", lower_bound=lb)
         if radius <= r_guess:
-            union, nc = big, nb
-            sel = None if big is None else nb - big.radii < radius
+            # the pairs a scan reaching r_guess kept under this filter, in the same order: the
+            # filter decides, the scan's reach only has to cover it
+            union, nc = _pruned_union(obj, grip, radius + _REACH_EPS, m)
+            sel = None if union is None else nc - union.radii < radius
         else:
             union, nc = _pruned_union(obj, grip, radius, m)
             sel = None
@@ -827,6 +829,11 @@ def escape_vector(obj: SphereSet | ObjectSphereIndex, grip: SphereSet, cfg: Esca
         if radius * 2 > cfg.grid_radius:
             step *= 2
         radius *= 2
+
+
+# [m] added to a pair scan's reach so that its squared test covers every pair a later filter on
+# the rounded distances keeps (rounding is ~1e-18 m here).
+_REACH_EPS = 1e-9
 
 
 # Compile (or load from numba's on-disk cache) at import / service start, never inside a job.
