@@ -269,8 +269,10 @@ def test_prepared_object_needs_no_per_object_work_inside_either_plan(shared_data
     monkeypatch.setattr(isf, "_Fit", CountingFit)
     r_isf = isf.plan_isf(obj, GRIPPER, cfg, order_seed=3)
     assert len(fits) == 1 and r_isf.restarts >= 1
+    cols = obj.__dict__["_sample_columns"]  # Eq. 1-2's coordinate columns: built by prepare_object
     r_lfd = isf.plan_lfd(obj, GRIPPER, demo.skill(obj, GRIPPER.d1, GRIPPER.d2), cfg)
     assert len(fits) == 2 and np.isfinite(r_lfd.E_total_mm)
+    assert obj.__dict__["_sample_columns"] is cols
 
 
 def test_one_set_up_per_call_gives_the_same_fit_as_one_per_start(shared_data):
