@@ -155,6 +155,7 @@ evaluate:
 path_check:                    # arm-path collision check of a planned trajectory (cell.physics.pathcheck)
   stride: 3                    # check every this many controller samples (24 ms at 8 ms)
   part_table_tolerance: 0.005  # [m] a held part this far into the table is a collision (it starts resting on it, the localised pose is off by the pose noise)
+  screen_clearance_m: 0.001    # [m] screen every checked pose at once by bounding boxes (arm kinematics in one pass, a lower bound per judged pair); MuJoCo collides only the poses whose bounds are not this far past their threshold (same first collision as without; null = off)
 # Fixed boxes in the cell besides the table (fixtures, a tray, a fence post), robot base frame:
 # in the physics model (a robot geom pressing on one = arm_collision) and in the arm-path check
 # (a robot geom or the held part in one = a collision). The real cell's layout is not known to

@@ -243,3 +243,145 @@ def test_first_collision_poses_what_the_plain_rules_pose(bar):
                 assert (got["index"], got["pair"]) == want
             seen["hit" if got else "clear"] += 1
     assert seen["hit"] >= 4 and seen["clear"] >= 2, seen
+
+
+def _bar_trajectories(picker, at, seed: int, n: int):
+    """Planned pinches of the bar perturbed in tilt and height (some sweep the fingers, the
+    wrist or the bar through the table, some are clear): ``(trajectory, gripper2object)``."""
+    from cell.motion.kinematics import Kinematics
+    from cell.motion.trajectory import plan_grasp_motion
+    from cell.transforms import rotation_from_rotvec
+
+    cfg = load_all(CELL_YAML)
+    kin = Kinematics(cfg.robot)
+    down = np.column_stack([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])
+    rng = np.random.default_rng(seed)
+    out = []
+    while len(out) < n:
+        g2b = make_transform(rotation_from_rotvec(rng.normal(size=3) * 0.5) @ down,
+                             [0.45 + rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02), TABLE_Z + rng.uniform(0.005, 0.04)])
+        try:
+            traj = plan_grasp_motion(g2b, np.asarray(cfg.motion.home_joints, float), picker.gripper.gripper2flange,
+                                     kin=kin, config=cfg.motion)
+        except Exception:  # unreachable or off-branch perturbations: nothing to check
+            continue
+        out.append((traj, np.linalg.inv(at) @ g2b))
+    return out
+
+
+def _spiked(traj, k: int, dq: np.ndarray):
+    """``traj`` with sample ``k`` alone moved by ``dq`` (one pose pushed into the table or the
+    bar between clear neighbours)."""
+    import dataclasses as dc
+
+    pos = np.array(traj.positions, float, copy=True)
+    pos[k] += dq
+    return dc.replace(traj, positions=pos)
+
+
+def test_screened_check_flags_every_collision_of_the_per_sample_check(bar):
+    """The batch screening (``path_check.screen_clearance_m``) gives the unscreened check's
+    answer (same first colliding sample, pair, segment and depth) on perturbed pinches of the
+    bar, and on trajectories with one sample alone pushed into the table or the bar. A screening
+    that called a colliding pose clear (a bound above the true distance, a pair left out) returns
+    None or a later sample on these."""
+    from cell.physics.pathcheck import first_collision
+
+    picker, at, _ = bar
+    pc = picker.cfg.path_check
+    assert pc.screen_clearance_m is not None
+    rng = np.random.default_rng(11)
+    seen = {"hit": 0, "clear": 0, "spike_hit": 0, "held_hit": 0}
+    for traj, g2o in _bar_trajectories(picker, at, 7, 10):
+        cases = [(traj, False)]
+        close = min(e.index for e in traj.gripper_events if e.action == "close")
+        for _ in range(5):
+            k = int(rng.integers(1, len(traj.positions) - 1))
+            dq = np.zeros(6)
+            dq[int(rng.integers(1, 3))] = rng.choice([-1.0, 1.0]) * rng.uniform(0.2, 0.6)  # J2 or J3: down into the table
+            cases.append((_spiked(traj, k, dq), True))
+        for t, spike in cases:
+            for stride in (1, pc.stride):
+                want = first_collision(picker.sim, t, at, g2o, BAR[1], stride, pc.part_table_tolerance)
+                got = first_collision(picker.sim, t, at, g2o, BAR[1], stride, pc.part_table_tolerance, False,
+                                      pc.screen_clearance_m)
+                assert (got is None) == (want is None), (got, want)
+                if got is not None:
+                    assert (got["index"], got["pair"], got["segment"]) == (want["index"], want["pair"], want["segment"])
+                    assert got["depth_mm"] == pytest.approx(want["depth_mm"])
+                    seen["spike_hit"] += spike
+                    seen["held_hit"] += got["index"] >= close
+                seen["hit" if got else "clear"] += 1
+    assert seen["hit"] >= 10 and seen["clear"] >= 4 and seen["spike_hit"] >= 4 and seen["held_hit"] >= 2, seen
+    # and the screening did skip poses (else the comparison above would be vacuous)
+    calls = {"n": 0}
+    real = picker.sim.mj
+
+    class Counting:
+        def __getattr__(self, name):
+            return getattr(real, name)
+
+        def mj_collision(self, mm, d):
+            calls["n"] += 1
+            real.mj_collision(mm, d)
+
+    picker.sim.mj = Counting()
+    try:
+        first_collision(picker.sim, traj, at, g2o, BAR[1], 1, pc.part_table_tolerance)
+        full, calls["n"] = calls["n"], 0
+        first_collision(picker.sim, traj, at, g2o, BAR[1], 1, pc.part_table_tolerance, False, pc.screen_clearance_m)
+        assert calls["n"] < 0.8 * full, (calls["n"], full)
+    finally:
+        picker.sim.mj = real
+
+
+def test_screening_bounds_are_below_the_true_distances(bar):
+    """``box_gap`` on the geoms' bounding boxes, posed by the screening's own batch kinematics,
+    never exceeds MuJoCo's distance between the geoms (robot geom vs table, palm / links vs the
+    part) over random arm configurations; and the batch kinematics poses every geom where
+    ``mj_kinematics`` does."""
+    from cell.physics.pathcheck import _check_models, _screen_model, _screened_clear, box_gap, first_collision
+
+    picker, at, g2o = bar
+    sim = picker.sim
+    mj, m, c = sim.mj, sim.model, sim.cell
+    sc = _screen_model(sim)
+    assert sc is not None
+    (mm, d), _ = _check_models(sim)
+    rng = np.random.default_rng(3)
+    lo, hi = m.jnt_range[:6, 0], m.jnt_range[:6, 1]
+    parts = sorted(sim._part)
+    checked = 0
+    for _ in range(60):
+        q = rng.uniform(lo, hi) * 0.6
+        d.qpos[:] = m.qpos0
+        d.qpos[c.arm_qpos] = q
+        d.qpos[c.finger_qpos] = 0.02
+        d.qpos[c.part_qpos:c.part_qpos + 3], d.qpos[c.part_qpos + 3:c.part_qpos + 7] = at[:3, 3], [1, 0, 0, 0]
+        mj.mj_kinematics(mm, d)
+        for g in sorted(sim._robot):
+            b, ctr, r, h = sc["local"][g]
+            wr = d.xmat[b].reshape(3, 3)
+            wc = d.xpos[b] + wr @ ctr
+            assert np.allclose(wr @ r, d.geom_xmat[g].reshape(3, 3), atol=1e-9)
+            for other in [0] + (parts if g in sim._arm_or_palm else []):
+                ob, octr, orr, oh = sc["local"][other]
+                owr = d.xmat[ob].reshape(3, 3)
+                bound = box_gap(wc, wr @ r, h, d.xpos[ob] + owr @ octr, owr @ orr, oh)
+                true = mj.mj_geomDistance(mm, d, g, other, 10.0, None)
+                assert bound <= true + 1e-9, (g, other, bound, true)
+                checked += 1
+    assert checked > 1000
+    # the batch pass: every pose it calls clear is clear in MuJoCo's exact check (each pose
+    # checked alone), and it does call most of a pinch's poses clear
+    pc = picker.cfg.path_check
+    for traj, g2o in _bar_trajectories(picker, at, 2, 3):
+        close = min(e.index for e in traj.gripper_events if e.action == "close")
+        held = np.arange(len(traj.positions)) >= close
+        ok = _screened_clear(sim, np.asarray(traj.positions), held, sim.open_half(BAR[1]), BAR[1] / 2, at,
+                             np.linalg.inv(g2o), pc.part_table_tolerance, pc.screen_clearance_m)
+        assert ok.mean() > 0.5, ok.mean()
+        for k in np.flatnonzero(ok)[::7]:
+            one = dataclasses.replace(traj, positions=np.asarray(traj.positions)[k:k + 1], segments=[("x", 0, 1)],
+                                      gripper_events=[type(traj.gripper_events[0])(0, "close")] if held[k] else [])
+            assert first_collision(sim, one, at, g2o, BAR[1], 1, pc.part_table_tolerance) is None, k

@@ -151,6 +151,7 @@ class EvaluateConfig:
 class PathCheckConfig:
     stride: int
     part_table_tolerance: float
+    screen_clearance_m: float | None  # [m] batch box screening before MuJoCo (cell.physics.pathcheck.first_collision); None: off
 
 
 @dataclass(frozen=True)

@@ -13,6 +13,11 @@ joints, fingers, the part) and MuJoCo's collision detection lists the contacts:
   ``path_check.part_table_tolerance`` into the table, is a collision (the part starts on the
   table, so touching it is not).
 
+The checked samples are first screened all at once (``path_check.screen_clearance_m``): the
+arm's kinematics for every pose in one vectorised pass and, per judged pair, a lower bound on its
+distance from the geoms' bounding boxes; MuJoCo collides only the poses not proven clear, so the
+answer is the per-sample check's (:func:`first_collision`).
+
 :func:`checked_grasp_motion` runs ``plan_grasp_motion`` with this check as its ``accept``: every
 arm branch (pre-grasp IK solution, nearest first) x post-rotation sense is planned until one is
 collision-free; none = the job is refused by name (:class:`ArmPathCollision`) before anything
@@ -22,6 +27,7 @@ moves.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from cell.motion.errors import ArmPathCollision  # noqa: F401  (the stage raises it; re-exported for the bench)
 from cell.transforms import invert_transform
@@ -68,9 +74,411 @@ def _as_slice(idx: np.ndarray):
     return idx
 
 
+def _screen_model(sim):
+    """What the batch screening of :func:`first_collision` needs of ``sim``'s model, built once:
+    the bodies from the world down (each with its one joint, if any), every geom's bounding box
+    in its body (MuJoCo's ``geom_aabb``: it holds the geom, a mesh's convex hull included), the
+    TCP site, the static environment geoms' boxes in the world, and the part's box in its own
+    frame (the union of its geoms' boxes). None when the model has something the screening does
+    not bound (a plane in the environment, a body with more than one joint on the arm side)."""
+    if getattr(sim, "path_screen", None) is None:
+        mj, m, c = sim.mj, sim.model, sim.cell
+
+        def mat(quat):
+            out = np.zeros(9)
+            mj.mju_quat2Mat(out, np.asarray(quat, float))
+            return out.reshape(3, 3)
+
+        part_body = int(m.geom_bodyid[sorted(sim._part)[0]])
+        bodies = []
+        ok = True
+        for b in range(1, m.nbody):
+            if b == part_body:
+                continue
+            joints = list(range(m.body_jntadr[b], m.body_jntadr[b] + m.body_jntnum[b]))
+            if len(joints) > 1 or any(int(m.jnt_type[j]) not in (int(mj.mjtJoint.mjJNT_HINGE), int(mj.mjtJoint.mjJNT_SLIDE))
+                                      for j in joints):
+                ok = False
+            j = joints[0] if joints else None
+            bodies.append((b, int(m.body_parentid[b]), m.body_pos[b].copy(), mat(m.body_quat[b]),
+                           None if j is None else (int(m.jnt_type[j]), m.jnt_axis[j].copy(), m.jnt_pos[j].copy(),
+                                                   int(m.jnt_qposadr[j]))))
+        env = [g for g in range(m.ngeom) if g in sim._table or g in set(sim.cell.geoms["obstacle"])]
+        if any(int(m.geom_type[g]) == int(mj.mjtGeom.mjGEOM_PLANE) for g in env) or any(m.geom_bodyid[g] != 0 for g in env):
+            ok = False
+        local = []  # per geom: body, centre of its box in the body frame, axes, half sizes
+        for g in range(m.ngeom):
+            r = mat(m.geom_quat[g])
+            local.append((int(m.geom_bodyid[g]), m.geom_pos[g] + r @ m.geom_aabb[g, :3], r, m.geom_aabb[g, 3:].copy()))
+        corners = []
+        for g in sorted(sim._part):
+            _, ctr, r, h = local[g]
+            sgn = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], float)
+            corners.append(ctr + (sgn * h) @ r.T)
+        corners = np.concatenate(corners)
+        lo, hi = corners.min(axis=0), corners.max(axis=0)
+        kernel = None
+        if ok:
+            chain = {b: i for i, (b, *_rest) in enumerate(bodies)}
+            arm_cols = {int(a_): i for i, a_ in enumerate(np.atleast_1d(c.arm_qpos))}
+            fingers = set(int(x) for x in np.atleast_1d(c.finger_qpos))
+            jtype, jcol, axis, anchor = [], [], [], []
+            for b, parent, bpos, brot, joint in bodies:
+                if joint is None:
+                    jtype.append(0), jcol.append(0), axis.append(np.zeros(3)), anchor.append(np.zeros(3))
+                    continue
+                jt, ax, an, adr = joint
+                if jt == int(mj.mjtJoint.mjJNT_HINGE) and adr in arm_cols:
+                    jtype.append(1), jcol.append(arm_cols[adr])
+                elif jt == int(mj.mjtJoint.mjJNT_SLIDE) and adr in fingers:
+                    jtype.append(2), jcol.append(0)
+                else:
+                    ok = False
+                    break
+                axis.append(ax), anchor.append(an)
+        if ok:
+            robot = sorted(sim._robot)
+            root = {g: _rigid_root(sim, int(m.geom_bodyid[g])) for g in robot}
+            site_root = _rigid_root(sim, int(m.site_bodyid[c.tcp_site]))
+            # the rigid geoms' boxes in the TCP frame, from one posing of the model (fixed offsets)
+            d0 = mj.MjData(m)
+            mj.mj_kinematics(m, d0)
+            s_r, s_p = d0.site_xmat[c.tcp_site].reshape(3, 3), d0.site_xpos[c.tcp_site]
+            rigid = [g for g in robot if g in sim._arm_or_palm and root[g] == site_root]
+            rigid_local = []
+            for g in rigid:
+                b = int(m.geom_bodyid[g])
+                br, bp = d0.xmat[b].reshape(3, 3), d0.xpos[b]
+                wc, wr_ = bp + br @ local[g][1], br @ local[g][2]
+                rigid_local.append((s_r.T @ (wc - s_p), np.ascontiguousarray(s_r.T @ wr_), local[g][3]))
+            f64 = lambda x: np.ascontiguousarray(np.asarray(x, float))
+            # per body with moving geoms: one box around all of them (body frame, axis-aligned)
+            sgn = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], float)
+            u_bodies = sorted({int(m.geom_bodyid[g]) for g in robot if root[g] != 0})
+            u_boxes = []
+            for b in u_bodies:
+                pts = np.concatenate([local[g][1] + (sgn * local[g][3]) @ local[g][2].T
+                                      for g in robot if int(m.geom_bodyid[g]) == b])
+                u_boxes.append(((pts.min(axis=0) + pts.max(axis=0)) / 2, (pts.max(axis=0) - pts.min(axis=0)) / 2))
+            u_of = {b: i for i, b in enumerate(u_bodies)}
+            kernel = {
+                "bodies": (np.array([chain.get(p_, -1) for _b, p_, *_r in bodies], np.int64),
+                           f64([x[2] for x in bodies]), f64([x[3] for x in bodies]), np.array(jtype, np.int64),
+                           np.array(jcol, np.int64), f64(axis), f64(anchor)),
+                "geoms": (np.array([chain[int(m.geom_bodyid[g])] for g in robot], np.int64),
+                          f64([local[g][1] for g in robot]), f64([local[g][2] for g in robot]),
+                          f64([local[g][3] for g in robot]), np.array([root[g] != 0 for g in robot], np.bool_),
+                          np.array([u_of.get(int(m.geom_bodyid[g]), 0) for g in robot], np.int64),
+                          np.array([chain[b] for b in u_bodies], np.int64), f64([x[0] for x in u_boxes]),
+                          f64(np.broadcast_to(np.eye(3), (len(u_boxes), 3, 3))), f64([x[1] for x in u_boxes])),
+                # vs the part: 1 always, 2 before the close only (fixed to the TCP: bounded once), 0 never
+                "part_test": np.array([0 if g not in sim._arm_or_palm else 2 if g in rigid else 1 for g in robot],
+                                      np.int64),
+                "site": (chain[int(m.site_bodyid[c.tcp_site])], f64(m.site_pos[c.tcp_site]), f64(mat(m.site_quat[c.tcp_site]))),
+                "rigid": rigid, "rigid_local": rigid_local,
+            }
+        sim.path_screen = None if not ok else {
+            "kernel": kernel,
+            "bodies": bodies, "local": local, "env": env,
+            "env_box": [(m.geom_pos[g] + mat(m.geom_quat[g]) @ m.geom_aabb[g, :3], mat(m.geom_quat[g]),
+                         m.geom_aabb[g, 3:].copy()) for g in env],
+            "site": (int(m.site_bodyid[c.tcp_site]), m.site_pos[c.tcp_site].copy(), mat(m.site_quat[c.tcp_site])),
+            "part_box": ((lo + hi) / 2, (hi - lo) / 2),
+        }
+        if sim.path_screen is not None:
+            env_box = sim.path_screen["env_box"]
+            kernel["env"] = (np.ascontiguousarray([e[0] for e in env_box], float).reshape(-1, 3),
+                             np.ascontiguousarray([e[1] for e in env_box], float).reshape(-1, 3, 3),
+                             np.ascontiguousarray([e[2] for e in env_box], float).reshape(-1, 3))
+            kernel["part"] = (np.ascontiguousarray((lo + hi) / 2), np.ascontiguousarray((hi - lo) / 2))
+    return sim.path_screen
+
+
+def _rigid_root(sim, body: int) -> int:
+    """The nearest body at or above ``body`` that has a joint (its pose is ``body``'s up to a
+    fixed offset)."""
+    m = sim.model
+    while body != 0 and m.body_jntnum[body] == 0:
+        body = int(m.body_parentid[body])
+    return body
+
+
+def _axis_rotations(axis: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Rotations (S, 3, 3) by the angles ``q`` (S,) [rad] about the unit ``axis`` (Rodrigues)."""
+    k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    s, c = np.sin(q)[:, None, None], np.cos(q)[:, None, None]
+    return np.eye(3) + s * k + (1.0 - c) * (k @ k)
+
+
+def box_gap(ca, ra, ha, cb, rb, hb) -> np.ndarray:
+    """A lower bound on the distance between oriented boxes A and B [m] (<= 0: they may touch):
+    the largest gap between their projections on one of the six face normals (for any unit
+    axis, the projections' gap is at most the distance between the boxes).
+
+    Parameters
+    ----------
+    ca, cb : ndarray (..., 3)
+        Box centres [m] (broadcast against each other).
+    ra, rb : ndarray (..., 3, 3)
+        Box axes as columns.
+    ha, hb : ndarray (..., 3)
+        Half sizes [m].
+    """
+    t = (np.asarray(cb) - np.asarray(ca))[..., None]
+    ra_t, rb_t = np.swapaxes(ra, -1, -2), np.swapaxes(rb, -1, -2)
+    cab = np.abs(ra_t @ rb)  # |A_i . B_k|
+    on_a = np.abs((ra_t @ t)[..., 0]) - ha - (cab @ np.asarray(hb)[..., None])[..., 0]
+    on_b = np.abs((rb_t @ t)[..., 0]) - hb - (np.swapaxes(cab, -1, -2) @ np.asarray(ha)[..., None])[..., 0]
+    return np.maximum(on_a.max(axis=-1), on_b.max(axis=-1))
+
+
+# geom group bits of _first_judged_hit
+_ENV, _TABLE, _OBSTACLE, _PART, _ROBOT, _ARM_OR_PALM = 1, 2, 4, 8, 16, 32
+
+
+@njit(cache=True, nogil=True)
+def _first_judged_hit(g1, g2, dist, flags, held, part_table_tolerance) -> int:
+    """The first contact (index, -1 for none) that the check's rules count as a collision: a
+    robot geom in the environment or an arm link / the palm / the flange in the part (distance
+    < 0), and once held the part in an obstacle (< 0) or more than ``part_table_tolerance`` into
+    the table. ``flags``: per geom, the group bits ``_ENV`` .. ``_ARM_OR_PALM``."""
+    for i in range(dist.shape[0]):
+        f = flags[g1[i]] | flags[g2[i]]
+        e, t, o = (f & _ENV) != 0, (f & _TABLE) != 0, (f & _OBSTACLE) != 0
+        p, r, ap = (f & _PART) != 0, (f & _ROBOT) != 0, (f & _ARM_OR_PALM) != 0
+        if (e and r) or (p and ap and not e):
+            thr = 0.0
+        elif held and o and p and not r and not t:
+            thr = 0.0
+        elif held and t and p and not r:
+            thr = -part_table_tolerance
+        else:
+            continue
+        if dist[i] < thr:
+            return i
+    return -1
+
+
+@njit(cache=True, nogil=True)
+def _box_gap(ca, ra, ha, cb, rb, hb, cab) -> float:
+    """:func:`box_gap` of one pair of boxes (centres (3,), axes (3, 3) as columns, half sizes
+    (3,)); ``cab`` (3, 3) is scratch."""
+    t0, t1, t2 = cb[0] - ca[0], cb[1] - ca[1], cb[2] - ca[2]
+    best = -np.inf
+    for i in range(3):
+        for k in range(3):
+            cab[i, k] = abs(ra[0, i] * rb[0, k] + ra[1, i] * rb[1, k] + ra[2, i] * rb[2, k])
+    for i in range(3):
+        g = abs(t0 * ra[0, i] + t1 * ra[1, i] + t2 * ra[2, i]) - ha[i] - (cab[i, 0] * hb[0] + cab[i, 1] * hb[1] + cab[i, 2] * hb[2])
+        best = max(best, g)
+    for k in range(3):
+        g = abs(t0 * rb[0, k] + t1 * rb[1, k] + t2 * rb[2, k]) - hb[k] - (cab[0, k] * ha[0] + cab[1, k] * ha[1] + cab[2, k] * ha[2])
+        best = max(best, g)
+    return best
+
+
+@njit(cache=True, nogil=True)
+def _screen_kernel(q, held, open_half, closed_half, b_parent, b_pos, b_rot, b_jtype, b_jcol, b_axis, b_anchor,
+                   g_body, g_ctr, g_rot, g_half, g_moving, g_union, u_body, u_ctr, u_rot, u_half, g_part_test,
+                   e_ctr, e_rot, e_half, e_held_thr,
+                   site_body, site_pos, site_rot, o2b, o2g, part_ctr, part_half, clearance):
+    """:func:`_screened_clear`'s pass over every pose: forward kinematics on the model's bodies
+    (joint types 0 fixed, 1 arm hinge of column ``b_jcol``, 2 finger slide), each geom's box in
+    the world and the judged pairs' bounds. Returns (S,) bool."""
+    n, nb, ng, ne, nu = q.shape[0], b_parent.shape[0], g_body.shape[0], e_ctr.shape[0], u_body.shape[0]
+    ok = np.ones(n, dtype=np.bool_)
+    u_ok = np.ones(nu, dtype=np.bool_)
+    wr = np.empty((nb, 3, 3))
+    wp = np.empty((nb, 3))
+    jr = np.empty((3, 3))
+    gc, gr = np.empty(3), np.empty((3, 3))
+    pr, pp = np.empty((3, 3)), np.empty(3)
+    ra, jra, nr = np.empty(3), np.empty(3), np.empty((3, 3))
+    tp, tr, pc, cab = np.empty(3), np.empty((3, 3)), np.empty(3), np.empty((3, 3))
+    for s in range(n):
+        for b in range(nb):
+            par = b_parent[b]
+            if par < 0:
+                for i in range(3):
+                    wp[b, i] = b_pos[b, i]
+                    for j in range(3):
+                        wr[b, i, j] = b_rot[b, i, j]
+            else:
+                for i in range(3):
+                    wp[b, i] = wp[par, i] + wr[par, i, 0] * b_pos[b, 0] + wr[par, i, 1] * b_pos[b, 1] + wr[par, i, 2] * b_pos[b, 2]
+                    for j in range(3):
+                        wr[b, i, j] = wr[par, i, 0] * b_rot[b, 0, j] + wr[par, i, 1] * b_rot[b, 1, j] + wr[par, i, 2] * b_rot[b, 2, j]
+            jt = b_jtype[b]
+            if jt == 1:
+                ax = b_axis[b]
+                th = q[s, b_jcol[b]]
+                sn, cs = np.sin(th), np.cos(th)
+                # Rodrigues: I + sin K + (1 - cos) K^2
+                kx, ky, kz = ax[0], ax[1], ax[2]
+                jr[0, 0] = cs + kx * kx * (1 - cs)
+                jr[0, 1] = kx * ky * (1 - cs) - kz * sn
+                jr[0, 2] = kx * kz * (1 - cs) + ky * sn
+                jr[1, 0] = ky * kx * (1 - cs) + kz * sn
+                jr[1, 1] = cs + ky * ky * (1 - cs)
+                jr[1, 2] = ky * kz * (1 - cs) - kx * sn
+                jr[2, 0] = kz * kx * (1 - cs) - ky * sn
+                jr[2, 1] = kz * ky * (1 - cs) + kx * sn
+                jr[2, 2] = cs + kz * kz * (1 - cs)
+                an = b_anchor[b]
+                # position: p + R a - R jr a ; rotation: R jr
+                for i in range(3):
+                    jra[i] = jr[i, 0] * an[0] + jr[i, 1] * an[1] + jr[i, 2] * an[2]
+                for i in range(3):
+                    ra[i] = wr[b, i, 0] * (an[0] - jra[0]) + wr[b, i, 1] * (an[1] - jra[1]) + wr[b, i, 2] * (an[2] - jra[2])
+                for i in range(3):
+                    for j in range(3):
+                        nr[i, j] = wr[b, i, 0] * jr[0, j] + wr[b, i, 1] * jr[1, j] + wr[b, i, 2] * jr[2, j]
+                for i in range(3):
+                    wp[b, i] += ra[i]
+                    for j in range(3):
+                        wr[b, i, j] = nr[i, j]
+            elif jt == 2:
+                d = closed_half if held[s] else open_half
+                ax = b_axis[b]
+                for i in range(3):
+                    wp[b, i] += (wr[b, i, 0] * ax[0] + wr[b, i, 1] * ax[1] + wr[b, i, 2] * ax[2]) * d
+        # the part's box: localised before the close, with the TCP after it
+        if held[s]:
+            sb = site_body
+            for i in range(3):
+                tp[i] = wp[sb, i] + wr[sb, i, 0] * site_pos[0] + wr[sb, i, 1] * site_pos[1] + wr[sb, i, 2] * site_pos[2]
+                for j in range(3):
+                    tr[i, j] = wr[sb, i, 0] * site_rot[0, j] + wr[sb, i, 1] * site_rot[1, j] + wr[sb, i, 2] * site_rot[2, j]
+            for i in range(3):
+                pp[i] = tp[i] + tr[i, 0] * o2g[0, 3] + tr[i, 1] * o2g[1, 3] + tr[i, 2] * o2g[2, 3]
+                for j in range(3):
+                    pr[i, j] = tr[i, 0] * o2g[0, j] + tr[i, 1] * o2g[1, j] + tr[i, 2] * o2g[2, j]
+        else:
+            for i in range(3):
+                pp[i] = o2b[i, 3]
+                for j in range(3):
+                    pr[i, j] = o2b[i, j]
+        for i in range(3):
+            pc[i] = pp[i] + pr[i, 0] * part_ctr[0] + pr[i, 1] * part_ctr[1] + pr[i, 2] * part_ctr[2]
+        clear = True
+        # the environment against each body's box around all its geoms first; a body whose box
+        # is not clear is tested geom by geom
+        for u in range(nu):
+            b = u_body[u]
+            for i in range(3):
+                gc[i] = wp[b, i] + wr[b, i, 0] * u_ctr[u, 0] + wr[b, i, 1] * u_ctr[u, 1] + wr[b, i, 2] * u_ctr[u, 2]
+                for j in range(3):
+                    gr[i, j] = wr[b, i, 0] * u_rot[u, 0, j] + wr[b, i, 1] * u_rot[u, 1, j] + wr[b, i, 2] * u_rot[u, 2, j]
+            u_ok[u] = True
+            for e in range(ne):
+                if _box_gap(gc, gr, u_half[u], e_ctr[e], e_rot[e], e_half[e], cab) <= clearance:
+                    u_ok[u] = False
+                    break
+        for g in range(ng):
+            env_test = g_moving[g] and not u_ok[g_union[g]]
+            part_test = g_part_test[g] == 1 or (g_part_test[g] == 2 and not held[s])
+            if not (env_test or part_test):
+                continue
+            b = g_body[g]
+            for i in range(3):
+                gc[i] = wp[b, i] + wr[b, i, 0] * g_ctr[g, 0] + wr[b, i, 1] * g_ctr[g, 1] + wr[b, i, 2] * g_ctr[g, 2]
+                for j in range(3):
+                    gr[i, j] = wr[b, i, 0] * g_rot[g, 0, j] + wr[b, i, 1] * g_rot[g, 1, j] + wr[b, i, 2] * g_rot[g, 2, j]
+            if env_test:
+                for e in range(ne):
+                    if _box_gap(gc, gr, g_half[g], e_ctr[e], e_rot[e], e_half[e], cab) <= clearance:
+                        clear = False
+                        break
+            if clear and part_test:
+                if _box_gap(gc, gr, g_half[g], pc, pr, part_half, cab) <= clearance:
+                    clear = False
+            if not clear:
+                break
+        if clear and held[s]:
+            for e in range(ne):
+                if _box_gap(pc, pr, part_half, e_ctr[e], e_rot[e], e_half[e], cab) <= e_held_thr[e] + clearance:
+                    clear = False
+                    break
+        ok[s] = clear
+    return ok
+
+
+def _screened_clear(sim, positions: np.ndarray, held: np.ndarray, open_half: float, closed_half: float,
+                    object2base: np.ndarray, object2gripper: np.ndarray, part_table_tolerance: float,
+                    clearance: float):
+    """Which poses are provably free of every judged collision (S,) bool, from bounding boxes:
+    the arm's forward kinematics for all poses at once on the model's own bodies and joints,
+    each geom's box in the world, and per judged pair a lower bound on its distance
+    (:func:`box_gap`): robot geom vs environment, arm link / palm / flange vs the part, the held
+    part vs the environment. A pose whose every bound exceeds its pair's threshold (0, or
+    ``-part_table_tolerance`` for the held part on the table) by ``clearance`` cannot collide; the
+    others are checked by MuJoCo as they are. None: the model cannot be screened.
+
+    Pairs that keep their distance are bounded once instead: a geom welded to the world (the
+    base) is never paired with the environment by MuJoCo; once held, the part keeps its place
+    against the palm and flange, bounded per part geom at the first held pose (if that bound
+    does not clear them, no held pose is screened clear)."""
+    sc = _screen_model(sim)
+    if sc is None:
+        return None
+    k = sc["kernel"]
+    held = np.ascontiguousarray(held, dtype=np.bool_)
+    o2b = np.ascontiguousarray(object2base, float)
+    o2g = np.ascontiguousarray(object2gripper, float)
+    e_thr = np.array([-part_table_tolerance if g in sim._table else 0.0 for g in sc["env"]])
+    ok = _screen_kernel(np.ascontiguousarray(positions, float), held, float(open_half), float(closed_half),
+                        *k["bodies"], *k["geoms"], k["part_test"], *k["env"], e_thr, *k["site"], o2b, o2g,
+                        *k["part"], float(clearance))
+    rigid = k["rigid"]
+    if held.any() and len(rigid):
+        # the palm and flange against each of the part's geoms, held (a fixed relative pose)
+        local = sc["local"]
+        sb, spos, srot = sc["site"]
+        g_of = k["rigid_local"]
+        o2tcp = o2g
+        worst, cab = np.inf, np.empty((3, 3))
+        for g in sorted(sim._part):
+            _, c_, r_, h_ = local[g]
+            pc_ = o2tcp[:3, :3] @ c_ + o2tcp[:3, 3]  # part geom box in the TCP frame
+            pr_ = o2tcp[:3, :3] @ r_
+            for (rc, rr, rh) in g_of:  # rigid robot geom boxes in the TCP frame
+                worst = min(worst, float(_box_gap(rc, rr, rh, pc_, np.ascontiguousarray(pr_), h_, cab)))
+        if not worst > clearance:
+            ok &= ~held
+    return ok
+
+
+def prepare(sim) -> None:
+    """The check's per-model work, done at start-up rather than in the first job: the filtered
+    model copies (:func:`_check_models`) and the screening's model (:func:`_screen_model`)."""
+    _check_models(sim)
+    _screen_model(sim)
+
+
+def _warm_up() -> None:
+    """Compile (or load from numba's on-disk cache) the check's kernels with the argument types
+    the check passes, at import: no job compiles."""
+    f, i, b = np.zeros((1, 3)), np.zeros(1, np.int64), np.zeros(1, np.bool_)
+    r = np.zeros((1, 3, 3))
+    _screen_kernel(np.zeros((1, 6)), b, 0.0, 0.0, i - 1, f, r, i, i, f, f,
+                   i, f, r, f, b, i, i, f, r, f, i, f, r, f, np.zeros(1), 0, np.zeros(3), np.eye(3),
+                   np.eye(4), np.eye(4), np.zeros(3), np.zeros(3), 0.0)
+    contacts = np.zeros((1, 2), np.int32)[:, 0]  # MuJoCo's contact fields are strided views
+    _first_judged_hit(contacts, contacts, np.zeros((1, 2))[:, 0], np.zeros(1, np.int64), True, 0.0)
+    _box_gap(np.zeros(3), np.eye(3), np.ones(3), np.ones(3), np.eye(3), np.ones(3), np.zeros((3, 3)))
+
+
 def first_collision(sim, traj, object2base: np.ndarray, gripper2object: np.ndarray, opening: float,
-                    stride: int, part_table_tolerance: float, internal: bool = False) -> dict | None:
+                    stride: int, part_table_tolerance: float, internal: bool = False,
+                    screen_clearance: float | None = None) -> dict | None:
     """The first colliding sample of ``traj`` on ``sim``'s model (kinematic poses only), or None.
+
+    The checked samples are every ``stride``-th one (and the last). With ``screen_clearance``
+    they are first screened all at once (:func:`_screened_clear`: the arm's kinematics for
+    every pose in one pass, a lower bound on each judged pair's distance from the geoms'
+    bounding boxes); MuJoCo collides only the poses the screening cannot prove clear. A pose it
+    proves clear has no judged pair nearer than its threshold, so the answer (first colliding
+    sample and pair) is the one without screening.
 
     Parameters
     ----------
@@ -88,6 +496,9 @@ def first_collision(sim, traj, object2base: np.ndarray, gripper2object: np.ndarr
         Internal grasp (the fingers open against a bore).
     stride : int
         Check every ``stride``-th sample (and the last).
+    screen_clearance : float or None
+        A pose is screened clear when every bound exceeds its threshold by this [m]; None: no
+        screening (every checked pose collided by MuJoCo).
 
     Returns
     -------
@@ -111,10 +522,13 @@ def first_collision(sim, traj, object2base: np.ndarray, gripper2object: np.ndarr
     robot, arm_or_palm = member(sim._robot), member(sim._arm_or_palm)
     table, part, obstacle = member(sim._table), member(sim._part), member(sim.cell.geoms["obstacle"])
     env = table | obstacle
+    flags = (env * _ENV + table * _TABLE + obstacle * _OBSTACLE + part * _PART + robot * _ROBOT
+             + arm_or_palm * _ARM_OR_PALM).astype(np.int64)
     object2gripper = invert_transform(gripper2object)
-    seg_of = np.empty(len(traj.positions), dtype=object)
-    for name, a, b in traj.segments:
-        seg_of[a:b] = name
+
+    def segment_of(k: int):
+        return next((name for name, a_, b_ in traj.segments if a_ <= k < b_), None)
+
     idx = list(range(0, len(traj.positions), max(1, stride)))
     if idx[-1] != len(traj.positions) - 1:
         idx.append(len(traj.positions) - 1)
@@ -136,8 +550,8 @@ def first_collision(sim, traj, object2base: np.ndarray, gripper2object: np.ndarr
     s_ = c.tcp_site
     tcp_quat, part_pos, part_quat = np.zeros(4), np.zeros(3), np.zeros(4)
     positions = traj.positions
-    for k in idx:
-        held = k >= close
+
+    def collide(k: int, held: bool):
         mm, d = (m_post, d_post) if held else (m_pre, d_pre)
         d.qpos[arm] = positions[k]
         if held:
@@ -148,24 +562,33 @@ def first_collision(sim, traj, object2base: np.ndarray, gripper2object: np.ndarr
             d.qpos[a:a + 3], d.qpos[a + 3:a + 7] = part_pos, part_quat
         mj.mj_kinematics(mm, d)
         mj.mj_collision(mm, d)
+        return d
+
+    def first_hit(k: int, held: bool):
+        d = collide(k, held)
         if d.ncon == 0:  # the usual case: the filtered models list only candidate collisions
-            continue
+            return None
         g1, g2 = d.contact.geom1[:d.ncon], d.contact.geom2[:d.ncon]
         dist = d.contact.dist[:d.ncon]
-        e_any, t_any, o_any = env[g1] | env[g2], table[g1] | table[g2], obstacle[g1] | obstacle[g2]
-        p_any, r_any, ap_any = part[g1] | part[g2], robot[g1] | robot[g2], arm_or_palm[g1] | arm_or_palm[g2]
-        robot_env = e_any & r_any
-        part_table = t_any & p_any & ~r_any
-        part_obstacle = o_any & p_any & ~r_any & ~t_any
-        part_arm = p_any & ap_any & ~e_any
-        hit = (robot_env & (dist < 0.0)) | (part_arm & (dist < 0.0))
-        if held:  # the part rests on the table (never in an obstacle) until it is lifted
-            hit |= (part_table & (dist < -part_table_tolerance)) | (part_obstacle & (dist < 0.0))
-        if hit.any():
-            i = int(np.flatnonzero(hit)[0])
+        i = int(_first_judged_hit(g1, g2, dist, flags, held, part_table_tolerance))
+        if i >= 0:
             names = [mj.mj_id2name(m, mj.mjtObj.mjOBJ_GEOM, int(x)) for x in (g1[i], g2[i])]
-            return {"index": int(k), "segment": seg_of[k], "time_s": k * traj.dt, "pair": names,
+            return {"index": int(k), "segment": segment_of(k), "time_s": k * traj.dt, "pair": names,
                     "depth_mm": -1000.0 * float(dist[i])}
+        return None
+
+    clear = None
+    if screen_clearance is not None:
+        held_of = np.asarray(idx) >= close
+        clear = _screened_clear(sim, np.asarray(positions, float)[idx], held_of, open_half, closed_half,
+                                np.asarray(object2base, float), object2gripper, part_table_tolerance,
+                                float(screen_clearance))
+    for i, k in enumerate(idx):
+        if clear is not None and clear[i]:
+            continue
+        hit = first_hit(k, k >= close)
+        if hit is not None:
+            return hit
     return None
 
 
@@ -199,7 +622,7 @@ def checked_grasp_motion(planner, sim, loc, grasp, stride: int, part_table_toler
 
     def check(object_id, traj, object2base, gripper2object, opening, internal):
         return first_collision(sim, traj, object2base, gripper2object, opening, stride,
-                               part_table_tolerance, internal)
+                               part_table_tolerance, internal, sim.cfg.path_check.screen_clearance_m)
 
     # the service's own trajectory stage, with this simulator's model as the cell's check
     saved, cell.path_check = cell.path_check, check
@@ -233,9 +656,14 @@ class CellPathChecker:
         self._sims = {name: PickSimulator(build_cell_model(cfg, gripper, table_z, part_spec(name, mesh, cfg),
                                                             cfg.obstacles), cfg, gripper)
                       for name, mesh in meshes.items()}
+        for sim in self._sims.values():
+            prepare(sim)
 
     def __call__(self, object_id: str, traj, object2base: np.ndarray, gripper2object: np.ndarray,
                  opening: float, internal: bool = False) -> dict | None:
         pc = self.cfg.path_check
         return first_collision(self._sims[object_id], traj, object2base, gripper2object, opening,
-                               pc.stride, pc.part_table_tolerance, internal)
+                               pc.stride, pc.part_table_tolerance, internal, pc.screen_clearance_m)
+
+
+_warm_up()

@@ -32,6 +32,7 @@ from drivers.robot.wire import wire_to_urdf
 from .config import PhysicsConfig
 from .model import build_cell_model, part_spec
 from .pathcheck import first_collision
+from .pathcheck import prepare as prepare_path_check
 from .sim import PickSimulator, _rot_angle_deg
 
 
@@ -249,8 +250,10 @@ class _PhysicsArm:
     @staticmethod
     def _physics(cfg: PhysicsConfig, gripper, mesh, name: str, table_z: float) -> PickSimulator:
         # the cell obstacles of physics.yaml are in the cell (and so in the arm-path check)
-        return PickSimulator(build_cell_model(cfg, gripper, table_z, part_spec(name, mesh, cfg), cfg.obstacles),
-                             cfg, gripper)
+        sim = PickSimulator(build_cell_model(cfg, gripper, table_z, part_spec(name, mesh, cfg), cfg.obstacles),
+                            cfg, gripper)
+        prepare_path_check(sim)  # the arm-path check's model copies, at start rather than in the first job
+        return sim
 
     # --- the feeder's side ----------------------------------------------------------------
     def settle_part(self, rng: np.random.Generator, xy, rotation=None) -> np.ndarray:
@@ -292,7 +295,7 @@ class _PhysicsArm:
         (:func:`cell.physics.pathcheck.first_collision`, ``path_check`` settings)."""
         pc = self.sim.cfg.path_check
         return first_collision(self.sim, traj, object2base, gripper2object, opening, pc.stride,
-                               pc.part_table_tolerance, internal)
+                               pc.part_table_tolerance, internal, pc.screen_clearance_m)
 
     def _mark_grasp(self) -> None:
         self._grip2tcp = invert_transform(self.sim.tcp2base()) @ self.sim.object2base()
