@@ -24,6 +24,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from cell.errors import CellError
 from cell.perception.errors import PartNotFound, PoseNotConfirmed
@@ -411,23 +412,21 @@ class PartLocaliser:
         # same pixels, so a crop taken from a wider one's points is the crop itself
         u0, v0 = u0 - u0 % s, v0 - v0 % s
         # Only the pixels whose depth lies within the sphere's depth range are deprojected (the
-        # rest of the box is table or background): the points of deprojecting the whole box and
-        # testing each. The depth range is padded by
-        # the radius's 1 % so that float32 rounding cannot drop a point the sphere test keeps.
-        d = frame.depth[v0:v1:s, u0:u1:s]
-        pad = 1.01 * r
-        ok = (d >= ctr[2] - pad) & (d <= ctr[2] + pad) & (d > self.loc_cfg.z_min_m) & (d < self.loc_cfg.z_max_m)
-        if exclude_mask is not None:
-            ok &= ~exclude_mask[v0:v1:s, u0:u1:s]
-        vv, uu = np.nonzero(ok)
-        z = d[vv, uu].astype(float)
-        pts = np.column_stack([(u0 + uu * s - intr.cx) * z / intr.fx, (v0 + vv * s - intr.cy) * z / intr.fy, z])
-        dv = pts - ctr
-        sel = np.einsum("ij,ij->i", dv, dv) <= r * r
+        # rest of the box is table or background), in one compiled pass over the box
+        # (_box_points): the points of deprojecting the whole box and testing each. The depth
+        # range is padded by the radius's 1 % so that float32 rounding cannot drop a point the
+        # sphere test keeps.
         if table_in_camera is not None:
-            n, off = table_in_camera
-            sel &= pts @ n + off > self.cfg.keep_above_m
-        pts = pts[sel]
+            n, off, keep = np.asarray(table_in_camera[0], float), float(table_in_camera[1]), self.cfg.keep_above_m
+        else:
+            n, off, keep = np.zeros(3), 0.0, -np.inf
+        mask = _NO_MASK if exclude_mask is None else np.ascontiguousarray(exclude_mask, np.bool_)
+        pts = _box_points(np.ascontiguousarray(frame.depth, np.float32), mask, exclude_mask is not None, u0, u1, v0, v1, s,
+                          float(intr.fx), float(intr.fy), float(intr.cx), float(intr.cy),
+                          np.asarray(ctr, float), float(r), 1.01 * float(r),
+                          # the depth limits compared in float32, as numpy compares them with the
+                          # float32 depth image
+                          np.float32(self.loc_cfg.z_min_m), np.float32(self.loc_cfg.z_max_m), n, off, float(keep))
         if len(pts) < self.cfg.min_points:
             raise _NoPoints(f"{len(pts)} depth points near the expected pose")
         return pts
@@ -439,5 +438,49 @@ def _close(a: np.ndarray, b: np.ndarray, tol_m: float = 1e-3, tol_rad: float = 1
     return float(np.linalg.norm(d[:3, 3])) < tol_m and float(np.abs(d[:3, :3] - np.eye(3)).max()) < tol_rad
 
 
+_NO_MASK = np.zeros((1, 1), np.bool_)  # _box_points' mask argument when there is none
+
+
+@njit(cache=True, nogil=True)
+def _box_points(depth, mask, use_mask, u0, u1, v0, v1, s, fx, fy, cx, cy, ctr, r, pad, z_min, z_max,
+                n, off, keep_above):
+    """Depth points (N, 3) [m] of every ``s``-th pixel of the box ``[v0:v1, u0:u1]`` whose depth
+    is within ``pad`` of ``ctr``'s and within ``(z_min, z_max)`` (float32, as the image), not
+    masked, within ``r`` of ``ctr`` and more than ``keep_above`` above the plane ``n . x + off``;
+    in row-major pixel order (:meth:`PartLocaliser._sphere_points`)."""
+    rows = (v1 - v0 + s - 1) // s
+    cols = (u1 - u0 + s - 1) // s
+    out = np.empty((rows * cols, 3))
+    k = 0
+    lo, hi = ctr[2] - pad, ctr[2] + pad
+    rr = r * r
+    for i in range(rows):
+        v = v0 + i * s
+        for j in range(cols):
+            u = u0 + j * s
+            d = depth[v, u]
+            if not (d >= lo and d <= hi and d > z_min and d < z_max):
+                continue
+            if use_mask and mask[v, u]:
+                continue
+            z = float(d)
+            x = (u - cx) * z / fx
+            y = (v - cy) * z / fy
+            dx, dy, dz = x - ctr[0], y - ctr[1], z - ctr[2]
+            if dx * dx + dy * dy + dz * dz > rr:
+                continue
+            if not (x * n[0] + y * n[1] + z * n[2] + off > keep_above):
+                continue
+            out[k, 0], out[k, 1], out[k, 2] = x, y, z
+            k += 1
+    return out[:k].copy()
+
+
 class _NoPoints(Exception):
     """Internal: the fast path has nothing to fit (the global registration decides)."""
+
+
+# Compile (or load from numba's on-disk cache) the crop's kernel now, at import / service start,
+# so that no localisation job pays for it.
+_box_points(np.zeros((2, 2), np.float32), _NO_MASK, False, 0, 2, 0, 2, 1, 1.0, 1.0, 0.0, 0.0, np.zeros(3), 1.0, 1.0,
+            np.float32(0.1), np.float32(2.0), np.zeros(3), 0.0, 0.0)
