@@ -24,7 +24,6 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 from cell.errors import CellError
 from cell.perception.errors import PartNotFound, PoseNotConfirmed
@@ -124,6 +123,7 @@ class PartLocaliser:
         self.centre = (lo + hi) / 2  # object frame
         self.radius = float(np.linalg.norm(hi - lo) / 2)
         self._model_points = np.asarray(self.template.icp_coarse.points)
+        _compile_kernels()
         self._model_normals = np.asarray(self.template.icp_coarse.normals)
 
     # --- the two paths -------------------------------------------------------------------
@@ -421,6 +421,7 @@ class PartLocaliser:
         else:
             n, off, keep = np.zeros(3), 0.0, -np.inf
         mask = _NO_MASK if exclude_mask is None else np.ascontiguousarray(exclude_mask, np.bool_)
+        _compile_kernels()  # a no-op once a localiser was built
         pts = _box_points(np.ascontiguousarray(frame.depth, np.float32), mask, exclude_mask is not None, u0, u1, v0, v1, s,
                           float(intr.fx), float(intr.fy), float(intr.cx), float(intr.cy),
                           np.asarray(ctr, float), float(r), 1.01 * float(r),
@@ -441,8 +442,7 @@ def _close(a: np.ndarray, b: np.ndarray, tol_m: float = 1e-3, tol_rad: float = 1
 _NO_MASK = np.zeros((1, 1), np.bool_)  # _box_points' mask argument when there is none
 
 
-@njit(cache=True, nogil=True)
-def _box_points(depth, mask, use_mask, u0, u1, v0, v1, s, fx, fy, cx, cy, ctr, r, pad, z_min, z_max,
+def _box_points_py(depth, mask, use_mask, u0, u1, v0, v1, s, fx, fy, cx, cy, ctr, r, pad, z_min, z_max,
                 n, off, keep_above):
     """Depth points (N, 3) [m] of every ``s``-th pixel of the box ``[v0:v1, u0:u1]`` whose depth
     is within ``pad`` of ``ctr``'s and within ``(z_min, z_max)`` (float32, as the image), not
@@ -476,11 +476,23 @@ def _box_points(depth, mask, use_mask, u0, u1, v0, v1, s, fx, fy, cx, cy, ctr, r
     return out[:k].copy()
 
 
+_box_points = None  # _box_points_py compiled (numba) by _compile_kernels, at the first localiser's start
+
+
+def _compile_kernels() -> None:
+    """Compile (or load from numba's on-disk cache) the crop's kernel, once, when a localiser is
+    built (the service's start-up), never in a job; not at import, so that the service's
+    configuration (which imports this module for :class:`FastPathConfig`) loads no numba
+    before the bus serves."""
+    global _box_points
+    if _box_points is None:
+        from numba import njit
+
+        kernel = njit(cache=True, nogil=True)(_box_points_py)
+        kernel(np.zeros((2, 2), np.float32), _NO_MASK, False, 0, 2, 0, 2, 1, 1.0, 1.0, 0.0, 0.0, np.zeros(3), 1.0,
+               1.0, np.float32(0.1), np.float32(2.0), np.zeros(3), 0.0, 0.0)
+        _box_points = kernel
+
+
 class _NoPoints(Exception):
     """Internal: the fast path has nothing to fit (the global registration decides)."""
-
-
-# Compile (or load from numba's on-disk cache) the crop's kernel now, at import / service start,
-# so that no localisation job pays for it.
-_box_points(np.zeros((2, 2), np.float32), _NO_MASK, False, 0, 2, 0, 2, 1, 1.0, 1.0, 0.0, 0.0, np.zeros(3), 1.0, 1.0,
-            np.float32(0.1), np.float32(2.0), np.zeros(3), 0.0, 0.0)
