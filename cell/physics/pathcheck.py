@@ -463,8 +463,8 @@ def _warm_up() -> None:
     _screen_kernel(np.zeros((1, 6)), b, 0.0, 0.0, i - 1, f, r, i, i, f, f,
                    i, f, r, f, b, i, i, f, r, f, i, f, r, f, np.zeros(1), 0, np.zeros(3), np.eye(3),
                    np.eye(4), np.eye(4), np.zeros(3), np.zeros(3), 0.0)
-    contacts = np.zeros((1, 2), np.int32)[:, 0]  # MuJoCo's contact fields are strided views
-    _first_judged_hit(contacts, contacts, np.zeros((1, 2))[:, 0], np.zeros(1, np.int64), True, 0.0)
+    contacts = np.zeros(2, np.int32)  # MuJoCo's contact geom ids (copied contiguous)
+    _first_judged_hit(contacts, contacts, np.zeros(2), np.zeros(1, np.int64), True, 0.0)
     _box_gap(np.zeros(3), np.eye(3), np.ones(3), np.ones(3), np.eye(3), np.ones(3), np.zeros((3, 3)))
 
 
@@ -568,9 +568,11 @@ def first_collision(sim, traj, object2base: np.ndarray, gripper2object: np.ndarr
         d = collide(k, held)
         if d.ncon == 0:  # the usual case: the filtered models list only candidate collisions
             return None
-        g1, g2 = d.contact.geom1[:d.ncon], d.contact.geom2[:d.ncon]
-        dist = d.contact.dist[:d.ncon]
-        i = int(_first_judged_hit(g1, g2, dist, flags, held, part_table_tolerance))
+        # contiguous copies: MuJoCo's contact fields are strided views (and one contact is
+        # contiguous), one layout for the compiled rule whatever the count
+        g1, g2 = np.ascontiguousarray(d.contact.geom1[:d.ncon]), np.ascontiguousarray(d.contact.geom2[:d.ncon])
+        dist = np.ascontiguousarray(d.contact.dist[:d.ncon])
+        i = int(_first_judged_hit(g1, g2, dist, flags, bool(held), float(part_table_tolerance)))
         if i >= 0:
             names = [mj.mj_id2name(m, mj.mjtObj.mjOBJ_GEOM, int(x)) for x in (g1[i], g2[i])]
             return {"index": int(k), "segment": segment_of(k), "time_s": k * traj.dt, "pair": names,
