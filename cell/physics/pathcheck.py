@@ -203,13 +203,6 @@ def _rigid_root(sim, body: int) -> int:
     return body
 
 
-def _axis_rotations(axis: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Rotations (S, 3, 3) by the angles ``q`` (S,) [rad] about the unit ``axis`` (Rodrigues)."""
-    k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
-    s, c = np.sin(q)[:, None, None], np.cos(q)[:, None, None]
-    return np.eye(3) + s * k + (1.0 - c) * (k @ k)
-
-
 def box_gap(ca, ra, ha, cb, rb, hb) -> np.ndarray:
     """A lower bound on the distance between oriented boxes A and B [m] (<= 0: they may touch):
     the largest gap between their projections on one of the six face normals (for any unit
