@@ -31,6 +31,9 @@ from .model import CellModel
 
 POST_SEGMENTS_RUN = ("to_pregrasp", "approach", "grasp", "lift", "rotate")
 
+# geom role bits (PickSimulator._role)
+_PART, _F1, _F2, _TABLE, _ARM_PALM, _ENV, _ROBOT = 1, 2, 4, 8, 16, 32, 64
+
 
 class PhysicsError(CellError):
     """The physics cell could not run the request."""
@@ -152,6 +155,12 @@ class PickSimulator:
         self._table = g["table"]
         # what the robot must not press on: the table and the cell obstacles
         self._env = g["table"] | g["obstacle"]
+        # per geom id, its role as a bit set, so a step's contacts are classified in one numpy
+        # pass (the Python loop over the contacts cost as much CPU as the physics step itself)
+        self._role = np.zeros(self.model.ngeom, np.int16)
+        for bit, ids in ((_PART, self._part), (_F1, self._f1), (_F2, self._f2), (_TABLE, self._table),
+                         (_ARM_PALM, self._arm_or_palm), (_ENV, self._env), (_ROBOT, self._robot)):
+            self._role[list(ids)] |= bit
         self.rest_object2base: np.ndarray | None = None
         self.path_models = None  # the arm-path check's filtered model copies (cell.physics.pathcheck)
 
@@ -260,30 +269,30 @@ class PickSimulator:
         if n == 0:
             return out
         con = d.contact
-        g1, g2, dist = con.geom1[:n], con.geom2[:n], con.dist[:n]
-        out["depth"] = float(max(0.0, -float(np.min(dist))))
-        f6 = np.zeros(6)
-        for i in range(n):
-            a, b = int(g1[i]), int(g2[i])
-            pa, pb = a in self._part, b in self._part
-            if pa or pb:
-                o = b if pa else a
-                if o in self._f1:
-                    out["f1"] = True
-                elif o in self._f2:
-                    out["f2"] = True
-                elif o in self._table:
-                    out["part_table"] = True
-                elif o in self._arm_or_palm:
-                    out["arm_part"] = True
-            elif (a in self._env and b in self._robot) or (b in self._env and a in self._robot):
-                self.mj.mj_contactForce(self.model, d, i, f6)
+        g1, g2 = con.geom1[:n], con.geom2[:n]
+        out["depth"] = float(max(0.0, -float(np.min(con.dist[:n]))))
+        r1, r2 = self._role[g1], self._role[g2]
+        # a part contact: the other geom's role (the part never touches itself)
+        other = np.where(r1 & _PART, r2, np.where(r2 & _PART, r1, 0))
+        if other.any():
+            out["f1"] = bool(np.any(other & _F1))
+            out["f2"] = bool(np.any(other & _F2))
+            out["part_table"] = bool(np.any(other & _TABLE))
+            out["arm_part"] = bool(np.any(other & _ARM_PALM))
+        hit = ((r1 | r2) & _PART) == 0
+        hit &= ((r1 & _ENV) != 0) & ((r2 & _ROBOT) != 0) | ((r2 & _ENV) != 0) & ((r1 & _ROBOT) != 0)
+        if hit.any():
+            f6 = np.zeros(6)
+            for i in np.flatnonzero(hit):
+                a, b = int(g1[i]), int(g2[i])
+                self.mj.mj_contactForce(self.model, d, int(i), f6)
                 if abs(float(f6[0])) > out["robot_table_n"]:
                     out["robot_table_n"] = abs(float(f6[0]))
+                    env_a = bool(self._role[a] & _ENV)
                     out["robot_table_geom"] = self.mj.mj_id2name(self.model, self.mj.mjtObj.mjOBJ_GEOM,
-                                                                 b if a in self._env else a)
+                                                                 b if env_a else a)
                     out["robot_env_geom"] = self.mj.mj_id2name(self.model, self.mj.mjtObj.mjOBJ_GEOM,
-                                                               a if a in self._env else b)
+                                                               a if env_a else b)
         return out
 
     def open_half(self, opening: float, internal: bool = False) -> float:
@@ -353,23 +362,36 @@ class PickSimulator:
                     and not cf["part_table"])
 
         vmax = [0.0]
+        # the arm's position and velocity actuators as one slice of ctrl when they are contiguous
+        # (one assignment per physics step instead of two fancy-indexed ones)
+        arm_act = np.concatenate([c.arm_pos_act, c.arm_vel_act])
+        if np.array_equal(arm_act, np.arange(arm_act[0], arm_act[0] + len(arm_act))):
+            arm_act = slice(int(arm_act[0]), int(arm_act[0]) + len(arm_act))
+        frac = (np.arange(nsub) / nsub)[:, None]
+        n_hold = int(round(ev.hold_time / traj.dt))
+        # measured joints and their setpoint per cycle, checked after the run
+        q_seen = np.empty((end_k + n_hold, len(c.arm_qpos)))
+        q_set = np.empty_like(q_seen)
+        pd = c.part_dof
 
         def step_cycle(k_from, k_to):
-            nonlocal depth, track, jl
+            nonlocal depth
             q0, q1 = pos[k_from], pos[k_to]
             v0, v1 = vel[k_from], vel[k_to]
-            for j in range(nsub):
+            if k_from == k_to:
+                d.ctrl[arm_act] = np.concatenate([q0, v0])
+                self.mj.mj_step(m, d, nsub)
+            else:
                 # the setpoint at the start of each physics step: the implicit servo reaches it
                 # at the step's end, so the arm is where the trajectory is at every cycle
-                a = j / nsub
-                d.ctrl[c.arm_pos_act] = q0 + a * (q1 - q0)
-                d.ctrl[c.arm_vel_act] = v0 + a * (v1 - v0)
-                self.mj.mj_step(m, d)
-            vmax[0] = max(vmax[0], self._part_speed()[0])
-            q = d.qpos[c.arm_qpos]
-            track = max(track, float(np.max(np.abs(q - q1))))
-            if np.any(q < c.joint_lower - slack) or np.any(q > c.joint_upper + slack):
-                jl = True
+                sp = np.hstack([q0 + frac * (q1 - q0), v0 + frac * (v1 - v0)])
+                for j in range(nsub):
+                    d.ctrl[arm_act] = sp[j]
+                    self.mj.mj_step(m, d)
+            v = d.qvel[pd:pd + 3]
+            vmax[0] = max(vmax[0], float(np.sqrt(v @ v)))
+            q_seen[cycle[0]] = d.qpos[c.arm_qpos]
+            q_set[cycle[0]] = q1
             cf = self._contacts()
             depth = max(depth, cf["depth"])
             cycle[0] += 1
@@ -412,13 +434,15 @@ class PickSimulator:
                 log.append(((k + 1) * traj.dt, f"lifted: held {held_lift}, slip {1000 * slip_now()[0]:.1f} mm"))
         log.append((end_k * traj.dt, "rotated: slip {:.1f} mm {:.1f} deg".format(1000 * slip_now()[0], slip_now()[1])))
         # hold at the last rotate setpoint
-        n_hold = int(round(ev.hold_time / traj.dt))
         for _ in range(n_hold):
             cf = step_cycle(end_k, end_k)
             if cf["robot_table_n"] > ev.table_contact_force:
                 flags["robot_table"] = flags["robot_table_after_close"] = True
         held = held_now(cf)
         slip_m, slip_deg = slip_now()
+        qs, qt = q_seen[:cycle[0]], q_set[:cycle[0]]
+        track = float(np.max(np.abs(qs - qt))) if len(qs) else 0.0
+        jl = bool(np.any(qs < c.joint_lower - slack) or np.any(qs > c.joint_upper + slack))
         log.append((end_k * traj.dt + ev.hold_time, f"after rotate + hold: held {held}, slip {1000 * slip_m:.1f} mm "
                                                     f"{slip_deg:.1f} deg"))
         # precedence follows time: before the close, then lift, rotation, whole-run checks; a
