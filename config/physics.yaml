@@ -106,13 +106,27 @@ decomposition:
   mcts_max_depth: 2
   max_faces: 2000              # meshes are decimated (open3d quadric) to at most this many faces before CoACD
   seed: 0
+  # Faithfulness (cell.physics.hulls.decompose): the pieces' union may reach at most
+  # max_outward_m outside the mesh (the outward_quantile of outward_samples points on the
+  # pieces; the quantile ignores single scan spikes), else CoACD runs again at threshold x
+  # refine_factor, at most max_refinements times. 2 mm: below the 3 mm per side the open fingers
+  # leave beyond the planned pads (gripper.open_margin / 2). Measured: the mustard bottle as one
+  # piece at 0.1 reached 7.8 mm out (p99) and the open fingers pushed it on the way down (3/5
+  # tune picks knocked, also planned on the true pose); at 0.03: 10 pieces, 1.5 mm, 4 s.
+  max_outward_m: 0.002
+  outward_quantile: 0.99
+  outward_samples: 20000
+  refine_factor: 0.5
+  max_refinements: 3
   # Per part family (name prefix; the longest match applies). T-LESS: the electrical parts' small
   # features made threshold 0.1 cut obj_02 into 159 pieces in 549 s (151 pieces, 94 s at 1000
   # faces); measured on obj_02 at 1000 faces: 0.3 -> 5 pieces, 4 s, hull volume 1.38x the mesh's;
   # 0.2 -> 15 pieces, 7.5 s, 1.34x; 0.15 -> 23, 18 s, 1.32x; 0.05 -> 372, 136 s, 1.17x
   # (the single convex hull: 1.62x). All 15 T-LESS meshes at 0.2: docs/physics.md.
   overrides:
-    tless_: {threshold: 0.2, max_faces: 1000}
+    # T-LESS: not refined this session (p99 2.4-5.9 mm out on obj_02/04/05/06/10/19 at 0.2; 0.1 cut
+    # obj_02 into 151 pieces in 94 s, a slower physics step); no T-LESS pick failed by a knock
+    tless_: {threshold: 0.2, max_faces: 1000, max_refinements: 0}
 solver:
   timestep: 0.002              # [s] physics step (4 per 8 ms controller cycle); 0.001 halves penetration and slip, at twice the cost
   integrator: implicitfast

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
+
 from cell.config import CELL_YAML
 from cell.configs import load_all
 
@@ -16,8 +18,8 @@ def test_family_override_applies_by_prefix_and_keeps_other_keys():
     from cell.physics.hulls import _key
 
     base = load_all(CELL_YAML).physics.decomposition
-    cfg = dataclasses.replace(base, overrides={"tless_": DecompositionOverride(0.3, 500),
-                                               "tless_obj_1": DecompositionOverride(0.25, 700)})
+    cfg = dataclasses.replace(base, overrides={"tless_": DecompositionOverride(0.3, 500, 0),
+                                               "tless_obj_1": DecompositionOverride(0.25, 700, 1)})
     t = cfg.for_part("tless_obj_02")
     assert (t.threshold, t.max_faces) == (0.3, 500) and t.overrides == {}
     longest = cfg.for_part("tless_obj_13")
@@ -28,3 +30,55 @@ def test_family_override_applies_by_prefix_and_keeps_other_keys():
     # the override table is not part of the cache key: a part it does not touch keeps its pieces
     assert _key(mesh, y) == _key(mesh, base) == _key(mesh, cfg)
     assert _key(mesh, t) != _key(mesh, base)
+
+
+def _u_channel():
+    """A U-shaped channel, 80 mm wide (x), 60 mm long (y), 40 mm high (z), 10 mm walls and floor:
+    its convex hull fills the 60 mm x 30 mm slot, whose floor lies 30 mm below the hull's top."""
+    import trimesh
+
+    prof = np.array([(-0.04, 0.0), (0.04, 0.0), (0.04, 0.04), (0.03, 0.04), (0.03, 0.01), (-0.03, 0.01),
+                     (-0.03, 0.04), (-0.04, 0.04)])
+    n = len(prof)
+    v = np.array([(x, y, z) for y in (-0.03, 0.03) for x, z in prof])
+    cap = [(0, 1, 4), (0, 4, 5), (1, 2, 3), (1, 3, 4), (0, 5, 6), (0, 6, 7)]
+    f = [c[::-1] for c in cap] + [(a + n, b + n, c + n) for a, b, c in cap]
+    for i in range(n):
+        j = (i + 1) % n
+        f += [(i, j, j + n), (i, j + n, i + n)]
+    u = trimesh.Trimesh(v, np.array(f), process=True)
+    trimesh.repair.fix_normals(u)
+    return u
+
+
+def test_outward_deviation_measures_how_far_the_pieces_reach_outside_the_part():
+    import trimesh
+
+    from cell.physics.hulls import outward_deviation
+
+    box = trimesh.creation.box((0.08, 0.06, 0.04))
+    assert outward_deviation(box, [(box.vertices, box.faces)], 0.99, 5000) < 1e-4
+    u = _u_channel()
+    assert u.is_watertight
+    hull = u.convex_hull
+    # the hull's top face spans the slot: its points there lie up to 30 mm above the slot floor
+    dev = outward_deviation(u, [(hull.vertices, hull.faces)], 0.99, 5000)
+    assert 0.015 < dev <= 0.0301
+    assert np.isnan(outward_deviation(trimesh.Trimesh(box.vertices, box.faces[:-1], process=False),
+                                      [(box.vertices, box.faces)], 0.99, 1000))
+
+
+def test_decompose_refines_until_the_pieces_are_within_max_outward():
+    from cell.physics.hulls import decompose
+
+    u = _u_channel()
+    base = load_all(CELL_YAML).physics.decomposition
+    # coarse start: CoACD at 1.0 keeps the U as (nearly) its hull; no refinement allowed -> fat
+    coarse = dataclasses.replace(base, cache_dir="", threshold=1.0, convex_ratio=0.0, max_refinements=0)
+    fat = decompose(u, coarse)
+    assert fat.outward_m > base.max_outward_m and fat.threshold == 1.0
+    fine = decompose(u, dataclasses.replace(coarse, max_refinements=6))
+    assert fine.outward_m <= base.max_outward_m
+    assert fine.threshold < 1.0 and len(fine.hulls) >= 2
+    # the slot is open again: the pieces' volume is close to the U's, not to its hull's
+    assert fine.volume < 1.15 * u.volume < u.convex_hull.volume

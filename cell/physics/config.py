@@ -76,6 +76,7 @@ class DecompositionOverride:
 
     threshold: float
     max_faces: int
+    max_refinements: int
 
 
 @dataclass(frozen=True)
@@ -94,6 +95,14 @@ class DecompositionConfig:
     mcts_max_depth: int
     max_faces: int
     seed: int
+    # faithfulness: the pieces' surface may lie at most max_outward_m outside the mesh (the
+    # outward_quantile of outward_samples points on the pieces); else CoACD runs again with its
+    # threshold x refine_factor, at most max_refinements times (cell.physics.hulls.decompose)
+    max_outward_m: float
+    outward_quantile: float
+    outward_samples: int
+    refine_factor: float
+    max_refinements: int
     # part-name prefix -> settings for that family (the longest matching prefix applies)
     overrides: dict[str, DecompositionOverride]
 
@@ -104,7 +113,8 @@ class DecompositionConfig:
         if not hits:
             return dataclasses.replace(self, overrides={})
         o = self.overrides[max(hits, key=len)]
-        return dataclasses.replace(self, threshold=o.threshold, max_faces=o.max_faces, overrides={})
+        return dataclasses.replace(self, threshold=o.threshold, max_faces=o.max_faces,
+                                   max_refinements=o.max_refinements, overrides={})
 
 
 @dataclass(frozen=True)

@@ -5,6 +5,15 @@ handed to it as the union of convex pieces. A nearly convex part (mesh volume at
 ``decomposition.convex_ratio`` of its hull's) is one hull and skips CoACD. The pieces of a mesh
 are cached under ``decomposition.cache_dir`` keyed by the mesh's vertex/face bytes and the
 decomposition settings, so a part is decomposed once per machine.
+
+The pieces must be the part: MuJoCo's part is their union, and a union fatter than the mesh puts
+surfaces where the real part has none. Measured (issue 13, session 9): the YCB mustard bottle as
+one CoACD piece at threshold 0.1 lies up to 8.7 mm outside its mesh (99th percentile 7.8 mm); the
+open fingers, 3 mm per side wider than the planned pads, touched that phantom surface 6.5-7.5 mm
+from the real one on the way down and pushed the bottle (3 of 5 tune picks
+``knocked_before_close``, also with the true pose). So :func:`decompose` measures how far the
+pieces reach outside the mesh (:func:`outward_deviation`) and refines CoACD's threshold until it
+is within ``decomposition.max_outward_m``.
 """
 
 from __future__ import annotations
@@ -32,12 +41,19 @@ class PartHulls:
         The mesh's own volume [m^3] (nan if it is not watertight).
     method : str
         "hull" (one convex hull) or "coacd".
+    threshold : float
+        CoACD threshold of these pieces (after refinement; the configured one for "hull").
+    outward_m : float
+        The ``outward_quantile`` distance of the pieces' surface outside the mesh [m] (nan: the
+        mesh is not watertight, inside and outside are not defined).
     """
 
     hulls: list
     volume: float
     mesh_volume: float
     method: str
+    threshold: float = float("nan")
+    outward_m: float = float("nan")
 
 
 def _key(mesh, cfg: DecompositionConfig) -> str:
@@ -46,13 +62,59 @@ def _key(mesh, cfg: DecompositionConfig) -> str:
     h.update(np.ascontiguousarray(mesh.faces, dtype=np.int64).tobytes())
     # the settings that shape the pieces (not the cache place, not the per-family table: a
     # family's override is applied before, by DecompositionConfig.for_part)
-    settings = {k: v for k, v in asdict(cfg).items() if k != "overrides"} | {"cache_dir": None}
+    # (nor the refinement rule: each CoACD run is cached by the settings it ran with)
+    skip = ("overrides", "max_outward_m", "outward_quantile", "outward_samples", "refine_factor", "max_refinements")
+    settings = {k: v for k, v in asdict(cfg).items() if k not in skip} | {"cache_dir": None}
     h.update(json.dumps(settings, sort_keys=True).encode())
     return h.hexdigest()[:24]
 
 
+def outward_deviation(mesh, hulls: list, quantile: float, samples: int) -> float:
+    """How far the union of ``hulls`` reaches outside ``mesh`` [m]: the ``quantile`` of the
+    signed distances (positive outside, clipped at 0) to the mesh of ``samples`` points spread
+    over the pieces' surfaces by area (seeded). A point on a piece's face inside the mesh (a cut
+    between two pieces) counts 0. nan when the mesh is not watertight.
+    """
+    import open3d as o3d
+    import trimesh
+
+    if not mesh.is_watertight:
+        return float("nan")
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(np.asarray(mesh.vertices, float)),
+        o3d.utility.Vector3iVector(np.asarray(mesh.faces, np.int32)))))
+    union = trimesh.util.concatenate([trimesh.Trimesh(v, f, process=False) for v, f in hulls])
+    pts, _ = trimesh.sample.sample_surface(union, samples, seed=0)
+    sd = scene.compute_signed_distance(o3d.core.Tensor(np.asarray(pts, np.float32))).numpy()
+    return float(np.quantile(np.clip(sd, 0.0, None), quantile))
+
+
 def decompose(mesh, cfg: DecompositionConfig) -> PartHulls:
-    """Convex pieces of ``mesh`` (trimesh, object frame [m]), from the cache when present.
+    """Convex pieces of ``mesh`` (trimesh, object frame [m]) within ``cfg.max_outward_m`` of it.
+
+    :func:`decompose_once` at ``cfg.threshold``; while the pieces reach farther than
+    ``max_outward_m`` outside the mesh (:func:`outward_deviation`), again with the threshold x
+    ``refine_factor`` (CoACD forced: a single hull cannot be refined), at most
+    ``max_refinements`` times; the last result is returned (its ``outward_m`` says how far it
+    is). Each run is cached.
+    """
+    import dataclasses
+
+    run = cfg
+    for i in range(cfg.max_refinements + 1):
+        h = decompose_once(mesh, run)
+        dev = outward_deviation(mesh, h.hulls, cfg.outward_quantile, cfg.outward_samples)
+        h = dataclasses.replace(h, threshold=run.threshold, outward_m=dev)
+        if not dev > cfg.max_outward_m or i == cfg.max_refinements:
+            return h
+        run = dataclasses.replace(run, threshold=run.threshold * cfg.refine_factor, convex_ratio=float("inf"))
+    return h
+
+
+def decompose_once(mesh, cfg: DecompositionConfig) -> PartHulls:
+    """Convex pieces of ``mesh`` (trimesh, object frame [m]) at ``cfg``'s settings, from the
+    cache when present.
 
     Parameters
     ----------
