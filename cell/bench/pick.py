@@ -330,6 +330,8 @@ def run(args) -> int:
             print(f"{name:24s} {demo_name:34s} #{k:<2d}{err} " + "  ".join(
                 f"{s['method']}:{'ok' if s['success'] else s['reason']}" for s in done), flush=True)
         print(f"{name}: {time.perf_counter() - t0:.0f} s", flush=True)
+        # written after every part: a long run stopped midway keeps the parts it finished
+        _write(args, methods, samples, skipped, errors, load_before, os.getloadavg(), partial=True)
     print()
     for line in _table(samples, methods, "object"):
         print(line)
@@ -373,13 +375,21 @@ def run(args) -> int:
               + (f"; not localised: {nl}" if args.perception else ""))
     load_after = os.getloadavg()
     print(f"total {time.perf_counter() - t_all:.0f} s; load average before {_load(load_before)}, after {_load(load_after)}")
+    _write(args, methods, samples, skipped, errors, load_before, load_after, partial=False)
+    return 0
+
+
+def _write(args, methods, samples, skipped, errors, load_before, load_after, partial: bool) -> None:
+    """The run's JSON (``--json``): per-method summary, load averages, skipped pairs, refused
+    demos and every sample; ``partial`` true while parts are still to come."""
     summary = {m: {"samples": sum(s["method"] == m for s in samples),
                    "success": sum(s["success"] for s in samples if s["method"] == m),
                    "reasons": dict(Counter(s["reason"] for s in samples if s["method"] == m and not s["success"]))}
                for m in methods}
-    out = {"args": {k: v for k, v in vars(args).items() if k != "func"}, "summary": summary,
+    out = {"args": {k: v for k, v in vars(args).items() if k != "func"}, "partial": partial, "summary": summary,
            "load_average_before": list(load_before), "load_average_after": list(load_after),
            "skipped": skipped, "demos_refused": errors, "samples": samples}
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps(out, indent=1))
-    return 0
+    tmp = Path(str(args.json) + ".tmp")
+    tmp.write_text(json.dumps(out, indent=1))
+    tmp.replace(args.json)
