@@ -102,20 +102,15 @@ def transformed_skill(obj: ObjectModel, skill: Skill, t: np.ndarray, remap_regio
 
 
 def planning_symmetries(obj: ObjectModel, cfg: SymmetricPlanConfig) -> list[np.ndarray]:
-    """The part's symmetries the plan stage may swap the localised pose for (identity first):
-    :func:`cell.perception.symmetry.discrete_symmetries` within ``cfg.tolerance_m`` (mean
+    """The part's symmetries the plan stage may swap the localised pose for (identity first), by
+    :func:`cell.perception.symmetry.equivalent_turns`: the discrete symmetries within ``cfg.tolerance_m`` (mean
     distance), kept only when the ``cfg.deviation_quantile`` quantile of the model's points,
     turned, lies within ``cfg.max_deviation_m`` of the model's points: a small feature such as a
     mug's handle must come back where it was, or the collision loop would plan around a handle
     that is not there."""
-    from ..perception.symmetry import discrete_symmetries
+    from ..perception.symmetry import equivalent_turns
 
-    out = []
-    for s in discrete_symmetries(obj, tolerance_m=cfg.tolerance_m):
-        d = obj.kdtree.query(obj.points @ s[:3, :3].T + s[:3, 3])[0]
-        if float(np.quantile(d, cfg.deviation_quantile)) <= cfg.max_deviation_m:
-            out.append(s)
-    return out
+    return equivalent_turns(obj, cfg.tolerance_m, cfg.max_deviation_m, cfg.deviation_quantile)
 
 
 def plan_variant(obj: ObjectModel, skill: Skill, down: np.ndarray, tilt: ApproachTiltConfig,
