@@ -152,6 +152,20 @@ def _cell_range(px, py, pz, reach, lo, dims, h):
     return x0, x1, y0, y1, z0, z1
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _cell_gap2(px, py, pz, ix, iy, iz, lo, h):
+    """Squared distance [m²] from the point (px, py, pz) to grid cell (ix, iy, iz) of size ``h``
+    with corner ``lo`` (3,): 0 inside the cell. A ball of radius ρ in the cell can reach the point
+    only when this is below ρ², so the scans skip whole cells by it."""
+    bx = lo[0] + ix * h
+    gx = max(bx - px, px - (bx + h), 0.0)
+    by = lo[1] + iy * h
+    gy = max(by - py, py - (by + h), 0.0)
+    bz = lo[2] + iz * h
+    gz = max(bz - pz, pz - (bz + h), 0.0)
+    return gx * gx + gy * gy + gz * gz
+
+
 @njit(cache=True, nogil=True)
 def _occupied_cells(start, dims):
     """The non-empty cells of a :func:`_grid_build` grid, ascending (K, 4: ix, iy, iz, cell), and
@@ -198,16 +212,7 @@ def _pair_union(gc, gr, lo, dims, h, start, cs, rs, rmax, cells, slab, slack, ma
             iy, iz = cells[q, 1], cells[q, 2]
             if iy < y0 or iy > y1 or iz < z0 or iz > z1:
                 continue
-            bx = lo[0] + cells[q, 0] * h
-            gx = max(bx - px, px - (bx + h), 0.0)
-            by = lo[1] + iy * h
-            gy = max(by - py, py - (by + h), 0.0)
-            gxy = gx * gx + gy * gy
-            if gxy >= reach2:
-                continue
-            bz = lo[2] + iz * h
-            gz = max(bz - pz, pz - (bz + h), 0.0)
-            if gxy + gz * gz >= reach2:
+            if _cell_gap2(px, py, pz, cells[q, 0], iy, iz, lo, h) >= reach2:
                 continue
             k = cells[q, 3]
             for b in range(start[k], start[k + 1]):
@@ -541,16 +546,7 @@ def _grid_depth(pts, inside, depth, stop, lo, dims, h, start, c, r, rmax, order)
             ix, iy, iz = cx + order[o, 0], cy + order[o, 1], cz + order[o, 2]
             if ix < x0 or ix > x1 or iy < y0 or iy > y1 or iz < z0 or iz > z1:
                 continue
-            bx = lo[0] + ix * h
-            gx = max(bx - px, px - (bx + h), 0.0)
-            by = lo[1] + iy * h
-            gy = max(by - py, py - (by + h), 0.0)
-            gxy = gx * gx + gy * gy
-            if gxy >= rmax2:
-                continue
-            bz = lo[2] + iz * h
-            gz = max(bz - pz, pz - (bz + h), 0.0)
-            if gxy + gz * gz >= rmax2:
+            if _cell_gap2(px, py, pz, ix, iy, iz, lo, h) >= rmax2:
                 continue
             k = (ix * dims[1] + iy) * dims[2] + iz
             done = False
