@@ -82,3 +82,26 @@ def test_decompose_refines_until_the_pieces_are_within_max_outward():
     assert fine.threshold < 1.0 and len(fine.hulls) >= 2
     # the slot is open again: the pieces' volume is close to the U's, not to its hull's
     assert fine.volume < 1.15 * u.volume < u.convex_hull.volume
+
+
+def test_the_outward_deviation_is_cached_beside_the_pieces(tmp_path):
+    """A second start-up reads the measured deviation back instead of re-measuring it; the value
+    is the one measured, and a different sampling is measured anew."""
+    from cell.physics import hulls
+
+    u = _u_channel()
+    base = load_all(CELL_YAML).physics.decomposition
+    cfg = dataclasses.replace(base, cache_dir=str(tmp_path), threshold=1.0, convex_ratio=0.0, max_refinements=0)
+    first = hulls.decompose(u, cfg)
+    stored = sorted(p.name for p in tmp_path.glob("*.outward-*.json"))
+    assert len(stored) == 1 and not list(tmp_path.glob("*.tmp*"))
+    calls = []
+    real = hulls.outward_deviation
+    try:
+        hulls.outward_deviation = lambda *a: calls.append(a) or real(*a)
+        again = hulls.decompose(u, cfg)
+        assert calls == [] and again.outward_m == first.outward_m
+        other = hulls.decompose(u, dataclasses.replace(cfg, outward_samples=cfg.outward_samples // 2))
+        assert len(calls) == 1 and abs(other.outward_m - first.outward_m) < 0.003
+    finally:
+        hulls.outward_deviation = real

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -430,7 +431,7 @@ def decompose_mesh(mesh, cfg: DecompositionConfig, name: str = "mesh",
     if cache_dir is not None:
         d = Path(cache_dir)
         d.mkdir(parents=True, exist_ok=True)
-        tmp = d / f"{key}.tmp.npz"
+        tmp = d / f"{key}.{os.getpid()}.tmp.npz"  # one per process: two may decompose a part at once
         np.savez(tmp, centers=spheres.centers, radii=spheres.radii, report=json.dumps(rep.to_dict()))
         tmp.replace(d / f"{key}.npz")
     return spheres, rep

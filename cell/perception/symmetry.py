@@ -9,6 +9,8 @@ on their symmetry axes) and about the principal axes through the centroid.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ..transforms import rotation_from_rotvec
@@ -59,14 +61,21 @@ def _rotation_excess(model, samples: int, seed: int) -> list[tuple[np.ndarray, f
     bbox_centre = mesh.bounds.mean(axis=0)
     found = []
     for centre, a in [(bbox_centre, e) for e in np.eye(3)] + [(centroid, e) for e in pca]:
+        # the 2-, 3-, 4- and 6-fold turns repeat angles (180 deg four times, 120 deg twice): each
+        # distinct turn k/n in lowest terms is scanned once and listed at every place it occurs
+        scanned: dict[tuple[int, int], tuple[np.ndarray, float]] = {}
         for n in (2, 3, 4, 6):
             for k in range(1, n):
-                r = rotation_from_rotvec(a * 2 * np.pi * k / n)
-                q = (pts - centre) @ r.T + centre
-                t = np.eye(4)
-                t[:3, :3] = r
-                t[:3, 3] = centre - r @ centre
-                found.append((t, float(tree.query(q)[0].mean()) - base))
+                g = math.gcd(k, n)
+                turn = (k // g, n // g)
+                if turn not in scanned:
+                    r = rotation_from_rotvec(a * 2 * np.pi * turn[0] / turn[1])
+                    q = (pts - centre) @ r.T + centre
+                    t = np.eye(4)
+                    t[:3, :3] = r
+                    t[:3, 3] = centre - r @ centre
+                    scanned[turn] = (t, float(tree.query(q)[0].mean()) - base)
+                found.append(scanned[turn])
     if len(_EXCESS_CACHE) >= _EXCESS_CACHE_SIZE:
         _EXCESS_CACHE.pop(next(iter(_EXCESS_CACHE)))
     _EXCESS_CACHE[key] = found

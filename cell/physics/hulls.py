@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -104,12 +105,30 @@ def decompose(mesh, cfg: DecompositionConfig) -> PartHulls:
     run = cfg
     for i in range(cfg.max_refinements + 1):
         h = decompose_once(mesh, run)
-        dev = outward_deviation(mesh, h.hulls, cfg.outward_quantile, cfg.outward_samples)
+        dev = _cached_deviation(mesh, h, run, cfg.outward_quantile, cfg.outward_samples)
         h = dataclasses.replace(h, threshold=run.threshold, outward_m=dev)
         if not dev > cfg.max_outward_m or i == cfg.max_refinements:
             return h
         run = dataclasses.replace(run, threshold=run.threshold * cfg.refine_factor, convex_ratio=float("inf"))
     return h
+
+
+def _cached_deviation(mesh, hulls: PartHulls, cfg: DecompositionConfig, quantile: float, samples: int) -> float:
+    """:func:`outward_deviation` of the pieces :func:`decompose_once` gave for ``cfg``, kept beside
+    them in the cache (the pieces are a function of the cache key, and the sampling is seeded, so
+    the deviation is too: a cell's start-up does not re-measure a part it measured before)."""
+    cache = resolve(cfg.cache_dir) if cfg.cache_dir else None
+    if cache is None:
+        return outward_deviation(mesh, hulls.hulls, quantile, samples)
+    f = cache / f"{_key(mesh, cfg)}.outward-q{quantile!r}-n{int(samples)}.json"
+    if f.is_file():
+        return float(json.loads(f.read_text())["outward_m"])
+    dev = outward_deviation(mesh, hulls.hulls, quantile, samples)
+    cache.mkdir(parents=True, exist_ok=True)
+    tmp = f.with_name(f"{f.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps({"outward_m": dev}))  # nan is written as NaN and read back as nan
+    tmp.replace(f)
+    return dev
 
 
 def decompose_once(mesh, cfg: DecompositionConfig) -> PartHulls:
@@ -171,7 +190,7 @@ def decompose_once(mesh, cfg: DecompositionConfig) -> PartHulls:
         arrays = {"n": len(pieces), "volume": volume, "mesh_volume": mesh_volume, "method": method}
         for i, (v, fc) in enumerate(pieces):
             arrays[f"v{i}"], arrays[f"f{i}"] = v, fc
-        tmp = f.with_suffix(".tmp.npz")
+        tmp = f.with_name(f"{key}.{os.getpid()}.tmp.npz")  # one per process: two may decompose a part at once
         np.savez(tmp, **arrays)
         tmp.replace(f)
     return out
