@@ -145,3 +145,27 @@ def _status(store, jid):
         return store.get_job(jid).status
     except CellError:
         return None
+
+
+def test_a_worker_is_supervised_only_once_it_runs(tmp_path, monkeypatch):
+    """Supervision reads the worker table without a lock: a worker listed before its thread
+    runs looks dead to the other worker (seen on a loaded machine: worker_lost at start-up).
+    Here the executor's check runs exactly in that window, at every thread start."""
+    jobs, control, store_cfg = cell_sections(initial_owner="mes", call_timeout_s=2.0)
+    store = DelayStore(tmp_path / "cell.db", store_cfg, 0.0, seed=1)
+    ex = JobExecutor(QuickStages(motion_s=0.05, compute_s=0.02), store, lambda k, p: None, jobs, control=control)
+    real_start = threading.Thread.start
+
+    def start_after_a_check(t):
+        ex._check_workers("test")  # as the running workers do: every worker but the caller
+        real_start(t)
+    monkeypatch.setattr(threading.Thread, "start", start_after_a_check)
+    try:
+        ex.start()
+        monkeypatch.setattr(threading.Thread, "start", real_start)
+        time.sleep(0.2)
+        assert ex.sm.state == "stopped" and ex.sm.detail.get("error") != "worker_lost", ex.sm.detail
+        assert all(w["alive"] for w in ex.health()["workers"].values())
+    finally:
+        monkeypatch.setattr(threading.Thread, "start", real_start)
+        ex.close()

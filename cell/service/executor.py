@@ -194,8 +194,9 @@ class _Journal:
         self.beat = time.monotonic()
 
     def start(self) -> None:
-        self.thread = threading.Thread(target=self._run, name="cell-journal", daemon=True)
-        self.thread.start()
+        t = threading.Thread(target=self._run, name="cell-journal", daemon=True)
+        t.start()  # then published: supervision must never see it registered and not yet running
+        self.thread = t
 
     def put(self, records: list[tuple], publishes: list[tuple[str, dict]], done=None) -> None:
         self.q.put((records, publishes, done))
@@ -344,9 +345,12 @@ class JobExecutor:
         target = {"executor": self._loop, "monitor": self._monitor}[name]
         self._beats[name] = time.monotonic()
         t = threading.Thread(target=target, name=f"cell-{name}", daemon=True)
-        self._threads[name] = t
         self._lost_reported.discard(name)
+        # registered only once it runs: the other worker's supervision (_check_workers) reads
+        # _threads without a lock, and a registered thread not yet started is not alive -- on a
+        # loaded machine the executor saw the monitor in that window and faulted worker_lost
         t.start()
+        self._threads[name] = t
 
     def close(self, timeout: float = 5.0) -> None:
         with self._cond:
