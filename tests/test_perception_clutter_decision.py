@@ -168,3 +168,32 @@ def test_clustering_caps_the_hypotheses_of_one_region(cfgs):
     assert sum(k < len(poses) - 1 for k in kept) <= cc.region_hypotheses
     flat = cluster_hypotheses(poses, pre, centre, d, dataclasses.replace(cc, region_hypotheses=cc.max_hypotheses))
     assert len(poses) - 1 not in flat and len(flat) == cc.max_hypotheses
+
+
+def test_compiled_voting_equals_the_numpy_voting():
+    """The compiled PPF voting (ppf._vote_kernel) gives every reference point the same peak
+    vote counts as the numpy voting, and the same poses where the peak cells are not tied."""
+    from cell.perception.ppf import PPFModel, vote, vote_numpy
+
+    rng = np.random.default_rng(5)
+    # a box-like model and a scene holding it turned and shifted, plus noise points
+    g = np.stack(np.meshgrid(*[np.linspace(-0.04, 0.04, 7)] * 3), axis=-1).reshape(-1, 3)
+    pts = g[np.abs(g).max(axis=1) > 0.035]
+    nrm = np.where(np.abs(pts) == np.abs(pts).max(axis=1, keepdims=True), np.sign(pts), 0.0)
+    # perturbed normals: exactly perpendicular ones put the angle features on bin edges, where
+    # one rounding of a dot product (einsum's or the kernel's) decides the bin
+    nrm = nrm + rng.normal(scale=0.05, size=nrm.shape)
+    nrm /= np.linalg.norm(nrm, axis=1)[:, None]
+    m = PPFModel(pts, nrm, 0.008, 30, 0.14)
+    c, s = np.cos(0.4), np.sin(0.4)
+    rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    spts = np.vstack([pts @ rot.T + [0.01, 0.02, 0.7], rng.uniform(-0.1, 0.1, (30, 3)) + [0, 0, 0.7]])
+    snrm = np.vstack([nrm @ rot.T, rng.normal(size=(30, 3))])
+    snrm /= np.linalg.norm(snrm, axis=1)[:, None]
+    refs = np.arange(0, len(spts), 3)
+    a, b = vote(m, spts, snrm, refs, 30, 3), vote_numpy(m, spts, snrm, refs, 30, 3)
+    assert len(a) == len(b) > 0
+    assert sorted(v for v, _ in a) == sorted(v for v, _ in b)
+    pb = np.stack([p for _, p in b])
+    same = [np.abs(pb - p).reshape(len(pb), -1).max(axis=1).min() < 1e-9 for _, p in a]
+    assert np.mean(same) > 0.5

@@ -11,6 +11,7 @@ texture-less part in clutter (where FPFH matches are 1-10 % right) still collect
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 
 def _to_x_axis(n: np.ndarray) -> np.ndarray:
@@ -72,10 +73,118 @@ class PPFModel:
 
 
 def vote(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, ref_idx: np.ndarray,
-         alpha_bins: int, peaks: int, chunk: int = 64) -> list[tuple[float, np.ndarray]]:
+         alpha_bins: int, peaks: int) -> list[tuple[float, np.ndarray]]:
     """Hypotheses ``(votes, object2camera (4, 4))``: the ``peaks`` best accumulator cells of each
     scene reference point ``scene_pts[ref_idx]``, paired with the scene points within the
-    model's diameter."""
+    model's diameter (the compiled :func:`_vote_kernel`; :func:`vote_numpy` is the same voting in
+    numpy, kept as its reference)."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(scene_pts)
+    nbrs = tree.query_ball_point(scene_pts[ref_idx], model.max_dist)
+    ptr = np.zeros(len(ref_idx) + 1, np.int64)
+    ptr[1:] = np.cumsum([len(n) for n in nbrs])
+    flat = np.concatenate([np.asarray(n, np.int64) for n in nbrs]) if len(nbrs) else np.zeros(0, np.int64)
+    rot_s = _to_x_axis(scene_nrm[ref_idx])
+    rows, m_i, a_bin, v = _vote_kernel(np.ascontiguousarray(scene_pts, np.float64),
+                                       np.ascontiguousarray(scene_nrm, np.float64), np.asarray(ref_idx, np.int64),
+                                       ptr, flat, rot_s, model.start, model.count, model.ref, model.alpha,
+                                       len(model.points), model.step, model.angle_bins, alpha_bins, peaks)
+    if len(v) == 0:
+        return []
+    alpha = (a_bin + 0.5) / alpha_bins * 2 * np.pi - np.pi
+    poses = _poses(model, m_i, scene_pts[ref_idx[rows]], rot_s[rows], alpha)
+    return list(zip(v.astype(float).tolist(), poses))
+
+
+@njit(cache=True, nogil=True)
+def _vote_kernel(pts, nrm, ref_idx, ptr, flat, rot_s, m_start, m_count, m_ref, m_alpha, km, step, angle_bins,
+                 alpha_bins, peaks):
+    """Per reference point, one accumulator over (model point, alpha bin) filled by the pairs with
+    its neighbours ``flat[ptr[r]:ptr[r + 1]]`` and its ``peaks`` best non-empty cells, best first
+    (ties: the lower cell). Returns the reference row, model point, alpha bin and votes of each
+    peak. The same arithmetic as :func:`pair_features` / :func:`_alpha` and the numpy voting,
+    without its (votes,)-sized temporaries."""
+    n_ref = len(ref_idx)
+    n_cells = km * alpha_bins
+    acc = np.zeros(n_cells, np.int32)
+    out_r = np.empty(n_ref * peaks, np.int64)
+    out_m = np.empty(n_ref * peaks, np.int64)
+    out_a = np.empty(n_ref * peaks, np.int64)
+    out_v = np.empty(n_ref * peaks, np.int64)
+    n_out = 0
+    q = angle_bins / np.pi
+    n_keys = len(m_count)
+    two_pi = 2 * np.pi
+    touched = np.empty(n_cells, np.int64)
+    best_c = np.empty(peaks, np.int64)
+    best_v = np.empty(peaks, np.int64)
+    for r in range(n_ref):
+        i = ref_idx[r]
+        n_touched = 0
+        for k in range(ptr[r], ptr[r + 1]):
+            j = flat[k]
+            if j == i:
+                continue
+            d0, d1, d2 = pts[j, 0] - pts[i, 0], pts[j, 1] - pts[i, 1], pts[j, 2] - pts[i, 2]
+            dist = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            inv = 1.0 / max(dist, 1e-12)
+            u0, u1, u2 = d0 * inv, d1 * inv, d2 * inv
+            c2 = min(1.0, max(-1.0, nrm[i, 0] * u0 + nrm[i, 1] * u1 + nrm[i, 2] * u2))
+            c3 = min(1.0, max(-1.0, nrm[j, 0] * u0 + nrm[j, 1] * u1 + nrm[j, 2] * u2))
+            c4 = min(1.0, max(-1.0, nrm[i, 0] * nrm[j, 0] + nrm[i, 1] * nrm[j, 1] + nrm[i, 2] * nrm[j, 2]))
+            f1 = np.int64(np.floor(dist / step))
+            f2 = min(np.int64(np.arccos(c2) * q), angle_bins - 1)
+            f3 = min(np.int64(np.arccos(c3) * q), angle_bins - 1)
+            f4 = min(np.int64(np.arccos(c4) * q), angle_bins - 1)
+            key = min(((f1 * angle_bins + f2) * angle_bins + f3) * angle_bins + f4, n_keys - 1)
+            cnt = m_count[key]
+            if cnt == 0:
+                continue
+            vy = rot_s[r, 1, 0] * d0 + rot_s[r, 1, 1] * d1 + rot_s[r, 1, 2] * d2
+            vz = rot_s[r, 2, 0] * d0 + rot_s[r, 2, 1] * d1 + rot_s[r, 2, 2] * d2
+            a_s = np.arctan2(vz, vy)
+            s0 = m_start[key]
+            for mi in range(s0, s0 + cnt):
+                x = a_s - m_alpha[mi] + np.pi
+                x = x - two_pi * np.floor(x / two_pi)
+                ab = np.int64(x / two_pi * alpha_bins) % alpha_bins
+                c = m_ref[mi] * alpha_bins + ab
+                if acc[c] == 0:
+                    touched[n_touched] = c
+                    n_touched += 1
+                acc[c] += 1
+        # the best cells of this reference, then the accumulator cleared where it was touched
+        nb = 0
+        for t in range(n_touched):
+            c = touched[t]
+            val = np.int64(acc[c])
+            if nb < peaks:
+                p = nb
+                nb += 1
+            elif val > best_v[nb - 1] or (val == best_v[nb - 1] and c < best_c[nb - 1]):
+                p = nb - 1
+            else:
+                continue
+            while p > 0 and (best_v[p - 1] < val or (best_v[p - 1] == val and best_c[p - 1] > c)):
+                best_v[p], best_c[p] = best_v[p - 1], best_c[p - 1]
+                p -= 1
+            best_v[p], best_c[p] = val, c
+        for t in range(n_touched):
+            acc[touched[t]] = 0
+        for p in range(nb):
+            out_r[n_out] = r
+            out_m[n_out] = best_c[p] // alpha_bins
+            out_a[n_out] = best_c[p] % alpha_bins
+            out_v[n_out] = best_v[p]
+            n_out += 1
+    return out_r[:n_out], out_m[:n_out], out_a[:n_out], out_v[:n_out]
+
+
+def vote_numpy(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, ref_idx: np.ndarray,
+               alpha_bins: int, peaks: int, chunk: int = 64) -> list[tuple[float, np.ndarray]]:
+    """:func:`vote` in numpy (the reference of the compiled kernel; several times slower: its
+    temporaries have one entry per matched model pair)."""
     from scipy.spatial import cKDTree
 
     tree = cKDTree(scene_pts)

@@ -349,14 +349,30 @@ def render_depth(tpl: ClutterTemplate, object2camera: np.ndarray, intr, max_rays
     if u1 - u0 < 2 or v1 - v0 < 2:
         return (0, 0, 1), None
     s = max(1, int(np.ceil(np.sqrt((u1 - u0) * (v1 - v0) / max_rays))))
-    vv, uu = np.mgrid[v0:v1:s, u0:u1:s].astype(np.float32)
-    d = np.stack([(uu - intr.cx) / intr.fx, (vv - intr.cy) / intr.fy, np.ones_like(uu)], axis=-1)
+    d = _ray_grid(intr)[v0:v1:s, u0:u1:s]
     rot, t = object2camera[:3, :3], object2camera[:3, 3]
     d_obj = d @ rot  # R^T d for each ray: directions in the object frame (length kept)
     o_obj = np.broadcast_to(-(rot.T @ t), d_obj.shape)
     rays = np.concatenate([o_obj, d_obj], axis=-1).astype(np.float32)
     th = tpl.rc.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
     return (u0, v0, s), np.where(np.isfinite(th), th, 0.0)
+
+
+_RAY_GRIDS: dict = {}
+
+
+def _ray_grid(intr) -> np.ndarray:
+    """Camera-frame ray directions (H, W, 3) float32 ``((u - cx) / fx, (v - cy) / fy, 1)`` of
+    every pixel, built once per intrinsics (the renders slice it instead of building their grid)."""
+    key = (intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy)
+    g = _RAY_GRIDS.get(key)
+    if g is None:
+        vv, uu = np.mgrid[0:intr.height, 0:intr.width].astype(np.float32)
+        g = np.stack([(uu - intr.cx) / intr.fx, (vv - intr.cy) / intr.fy, np.ones_like(uu)], axis=-1)
+        if len(_RAY_GRIDS) > 8:
+            _RAY_GRIDS.clear()
+        _RAY_GRIDS[key] = g
+    return g
 
 
 def visible_surface_score(depth: np.ndarray, box, rendered: np.ndarray, cfg: VerifyConfig,
