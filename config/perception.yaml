@@ -128,12 +128,13 @@ clutter:                     # localisation among other objects (cell/perception
     ring_needs_fit: true       # the outline ring counts only next to a fitting model pixel (an occluder in front is not continuation)
     min_model_pixels: 150
   refine:
-    coarse_top: 16
+    coarse_top: 12
     refine_top: 3
     duplicate_centre_diameters: 0.10
     select_tau_m: 0.015
     distances_m: [0.015, 0.006, 0.003]
     twin_distances_m: [0.006, 0.003]  # each near-twin of the answer: the fine passes (one pass at 6 mm: no CPU saved on the report run, docs/perception.md)
+    twin_screen_margin: 0.30   # a twin whose unrefined render (at the answer's ICP fitness) is this far below the answer is not refined
     iterations: 10
     voxel_m: 0.004
     min_points: 30

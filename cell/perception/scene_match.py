@@ -36,6 +36,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 from ..config import load_dataclass
 from .errors import InvalidPerceptionInput, PartNotFound, PoseAmbiguous
@@ -111,7 +112,8 @@ class RefineConfig:
     duplicate_centre_diameters: float  # candidates whose centres are this close are one
     select_tau_m: float                # scene pixels within this of the render feed ICP
     distances_m: tuple[float, ...]
-    twin_distances_m: tuple[float, ...]  # the passes of each near-twin of the answer
+    twin_distances_m: tuple[float, ...]  # the passes of each near-twin of the answer ...
+    twin_screen_margin: float          # ... refined when its unrefined confidence is within this of the answer's
     iterations: int
     voxel_m: float
     min_points: int
@@ -318,6 +320,13 @@ class ClutterTemplate:
             if all(_pose_distance(self, t, k) > cfg.refine.duplicate_centre_diameters * self.diameter
                    for k in self.near_twins):
                 self.near_twins.append(t)
+        # the twins that are an equivalent of the answer (the same part for the plan stage, never a
+        # rival in the decision) are not refined, except the one next to the identity (a second ICP
+        # start at the answer): their refinement cannot change the answer modulo the equivalents
+        eye = np.eye(4)
+        self.rival_twins = [t for t in self.near_twins
+                            if _pose_distance(self, eye, t) <= cfg.refine.duplicate_centre_diameters * self.diameter
+                            or _pose_distance(self, eye, t, self.equivalents) > dc.distinct_diameters * self.diameter]
 
 
 def prepare_clutter_model(model, cfg: ClutterLocalisationConfig) -> ClutterTemplate:
@@ -389,8 +398,6 @@ def visible_surface_score(depth: np.ndarray, box, rendered: np.ndarray, cfg: Ver
     (:func:`localise_scene`): a model pixel that would fit there claims that part's surface and
     counts as a violation, and the outline ring does not continue onto it.
     """
-    from scipy import ndimage
-
     u0, v0, s = box
     h, w = rendered.shape
     obs = depth[v0:v0 + h * s:s, u0:u0 + w * s:s].astype(float)
@@ -418,7 +425,7 @@ def visible_surface_score(depth: np.ndarray, box, rendered: np.ndarray, cfg: Ver
     # outline ring: pixels next to the silhouette, with the model depth of their nearest
     # silhouette pixel (grey dilation of the render), where the observed depth is not table.
     k = max(1, int(round(cfg.ring_px / s)))
-    grown = ndimage.grey_dilation(rendered, size=(2 * k + 1, 2 * k + 1))
+    grown = _square_max(rendered, k)
     ring = (grown > 0) & ~m & (rendered == 0)
     ro, rz = obs[ring], grown[ring]
     ok = ro > 0
@@ -428,7 +435,7 @@ def visible_surface_score(depth: np.ndarray, box, rendered: np.ndarray, cfg: Ver
         # real frame's mustard bottle in front of the cracker box: continuation 0.16 at the truth)
         fitmap = np.zeros_like(m)
         fitmap[m] = fits | stolen
-        ok &= ndimage.binary_dilation(fitmap, structure=np.ones((2 * k + 1, 2 * k + 1), bool))[ring]
+        ok &= _square_max(fitmap, k)[ring]
     if ex is not None:
         ok &= ~ex[ring]
     if plane is not None and ok.any():
@@ -444,6 +451,22 @@ def visible_surface_score(depth: np.ndarray, box, rendered: np.ndarray, cfg: Ver
     return {"fit": fit, "violate": violate, "occluded": occluded, "unknown": unknown,
             "model_px": n_model * s * s, "continuation": cont, "score": float(score),
             "visible_fraction": fit / n_model if n_model else 0.0}
+
+
+def _square_max(a: np.ndarray, k: int) -> np.ndarray:
+    """Maximum of ``a`` (h, w), non-negative or bool, over the (2k+1) x (2k+1) square around each
+    pixel, the square cut at the border: scipy's ``grey_dilation`` (mode ``reflect``) /
+    ``binary_dilation`` (border 0) with a flat square, as two passes of shifted maxima (the
+    renders are small and scipy's per-call set-up cost more than the filter)."""
+    out = a.copy()
+    for i in range(1, k + 1):
+        np.maximum(out[i:], a[:-i], out=out[i:])
+        np.maximum(out[:-i], a[i:], out=out[:-i])
+    rows = out.copy()
+    for i in range(1, k + 1):
+        np.maximum(out[:, i:], rows[:, :-i], out=out[:, i:])
+        np.maximum(out[:, :-i], rows[:, i:], out=out[:, :-i])
+    return out
 
 
 def _plane_distance(plane, z, u, v) -> np.ndarray:
@@ -618,11 +641,17 @@ def _detections(tpl, poses: np.ndarray, sv: _SceneView, explained, all_instances
     if dets and tpl.near_twins:
         # the best answer's near-symmetric twins, refined and scored, so that the decision compares
         # the answer with the poses depth alone can hardly tell from it
-        for twin in tpl.near_twins:
+        best = dets[0]
+        for twin in tpl.rival_twins:
             # a twin maps the answer's surface onto itself within twin_tolerance_m, so it starts
-            # near the surface: the fine passes only (each costs an ICP and a render per twin)
-            det = _refine(tpl, dets[0].object2camera @ twin, depth, intr, cfg, plane, exclude_mask,
-                          rf.twin_distances_m, explained)
+            # near the surface: the fine passes only (each costs an ICP and a render per twin), and
+            # only for a twin whose unrefined render, at the answer's ICP fitness, is within
+            # twin_screen_margin of the answer's confidence (two fine passes move it a few mm)
+            o2c = best.object2camera @ twin
+            sc = _score(tpl, o2c, depth, intr, vc, plane, exclude_mask, explained)
+            if sc is None or _confidence(sc, dc, best.fitness) < best.confidence - rf.twin_screen_margin:
+                continue
+            det = _refine(tpl, o2c, depth, intr, cfg, plane, exclude_mask, rf.twin_distances_m, explained)
             if det is not None:
                 dets.append(det)
         dets.sort(key=lambda d: -d.confidence)
@@ -650,38 +679,59 @@ def cluster_hypotheses(poses: np.ndarray, pre: np.ndarray, centre: np.ndarray, d
         The part's box centre in its frame [m].
     """
     centres = poses[:, :3, :3] @ centre + poses[:, :3, 3]
-    rot = poses[:, :3, :3]
-    kept: list[int] = []
-    regions: list[int] = []      # index of each region's first hypothesis
-    per_region: list[int] = []
-    near = cc.cluster_centre_diameters * diameter
-    cos_max = np.cos(cc.cluster_angle_rad)
-    for i in np.argsort(-pre):
-        if kept:
-            k = np.asarray(kept)
-            close = np.linalg.norm(centres[k] - centres[i], axis=1) < near
-            if close.any():
-                # rotation angle < a  <=>  (trace(Ri^T Rj) - 1) / 2 > cos a
-                tr = np.einsum("kab,ab->k", rot[k[close]], rot[i])
-                if ((tr - 1) / 2 > cos_max).any():
-                    continue
+    order = np.argsort(-pre, kind="stable")
+    kept = _cluster_kernel(order, np.ascontiguousarray(centres), np.ascontiguousarray(poses[:, :3, :3]),
+                           cc.cluster_centre_diameters * diameter, float(np.cos(cc.cluster_angle_rad)),
+                           cc.region_diameters * diameter, cc.region_hypotheses, cc.max_hypotheses)
+    return [int(i) for i in kept]
+
+
+@njit(cache=True, nogil=True)
+def _cluster_kernel(order, centres, rot, near, cos_max, region_d, region_cap, max_kept):
+    """The greedy loop of :func:`cluster_hypotheses` over ``order`` (best first), compiled."""
+    kept = np.empty(max_kept, np.int64)
+    regions = np.empty(max_kept, np.int64)
+    per_region = np.zeros(max_kept, np.int64)
+    n_kept = 0
+    n_reg = 0
+    for i in order:
+        dup = False
+        for q in range(n_kept):
+            k = kept[q]
+            d0, d1, d2 = centres[k, 0] - centres[i, 0], centres[k, 1] - centres[i, 1], centres[k, 2] - centres[i, 2]
+            if np.sqrt(d0 * d0 + d1 * d1 + d2 * d2) < near:
+                # rotation angle < a  <=>  (trace(Rk^T Ri) - 1) / 2 > cos a
+                tr = 0.0
+                for x in range(3):
+                    for y in range(3):
+                        tr += rot[k, x, y] * rot[i, x, y]
+                if (tr - 1) / 2 > cos_max:
+                    dup = True
+                    break
+        if dup:
+            continue
         r = -1
-        if regions:
-            dist = np.linalg.norm(centres[np.asarray(regions)] - centres[i], axis=1)
-            j = int(np.argmin(dist))
-            if dist[j] < cc.region_diameters * diameter:
-                r = j
-        if r >= 0 and per_region[r] >= cc.region_hypotheses:
+        best = np.inf
+        for q in range(n_reg):
+            g = regions[q]
+            d0, d1, d2 = centres[g, 0] - centres[i, 0], centres[g, 1] - centres[i, 1], centres[g, 2] - centres[i, 2]
+            dist = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            if dist < best:
+                best, r = dist, q
+        if r >= 0 and not best < region_d:
+            r = -1
+        if r >= 0 and per_region[r] >= region_cap:
             continue
         if r < 0:
-            regions.append(int(i))
-            per_region.append(0)
-            r = len(regions) - 1
+            regions[n_reg] = i
+            r = n_reg
+            n_reg += 1
         per_region[r] += 1
-        kept.append(int(i))
-        if len(kept) >= cc.max_hypotheses:
+        kept[n_kept] = i
+        n_kept += 1
+        if n_kept >= max_kept:
             break
-    return kept
+    return kept[:n_kept]
 
 
 def _passes(d: Detection, dc: DecisionConfig) -> bool:
@@ -701,9 +751,15 @@ def _decide(tpl, dets: list, n_cand: int, dc: DecisionConfig, all_instances: boo
                if b else "nothing"),
             candidates=n_cand, score=b.score if b else 0.0, visible_fraction=b.visible_fraction if b else 0.0)
     best = good[0]
-    # a pose that differs from the best only by an equivalent turn (a near-cuboid box's 180° twin,
-    # the same part for the plan stage) is the same answer, not a rival
+    # a rival is another pose of the same object: its centre within instance_centre_diameters x d
+    # of the best's (farther, it is another instance, or another object that the part's shape also
+    # explains — the real frame's drill box beside the cracker box — and the best of the two is the
+    # answer), and not an equivalent turn of the best (a near-cuboid box's 180° twin, the same part
+    # for the plan stage)
+    cb = best.object2camera[:3, :3] @ tpl.centre + best.object2camera[:3, 3]
     others = [d for d in dets if d is not best
+              and np.linalg.norm(d.object2camera[:3, :3] @ tpl.centre + d.object2camera[:3, 3] - cb)
+              < dc.instance_centre_diameters * tpl.diameter
               and _pose_distance(tpl, best.object2camera, d.object2camera, tpl.equivalents)
               > dc.distinct_diameters * tpl.diameter]
     margin = best.confidence - others[0].confidence if others else 1.0
