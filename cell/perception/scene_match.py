@@ -129,6 +129,7 @@ class DecisionConfig:
     distinct_diameters: float    # poses whose ADD-S differs by more than this x d are different
     instance_centre_diameters: float  # --all: instances' centres at least this x d apart
     min_confidence: float
+    max_unknown_share: float     # an answer with more of its rendered pixels without depth is refused
     twin_tolerance_m: float      # turns mapping the surface onto itself within this mean distance are near-twins
     equivalent_tolerance_m: float  # turns within this mean distance ...
     equivalent_max_deviation_m: float  # ... whose equivalent_quantile of the turned points lies within this of the
@@ -735,7 +736,13 @@ def _cluster_kernel(order, centres, rot, near, cos_max, region_d, region_cap, ma
 
 
 def _passes(d: Detection, dc: DecisionConfig) -> bool:
-    return d.confidence >= dc.min_confidence and d.score >= dc.min_score and d.visible_fraction >= dc.min_visible_fraction
+    """Whether a refined detection may be an answer: confident, a good visible-surface score,
+    enough of it seen, and at most ``max_unknown_share`` of its rendered pixels without depth (on
+    the tuning seeds the answers laid over a depth hole, supported by a few dozen fitting pixels
+    with most of the part unobserved, were wrong as often as right)."""
+    n = max(1, d.fit + d.violate + d.occluded + d.unknown)
+    return (d.confidence >= dc.min_confidence and d.score >= dc.min_score
+            and d.visible_fraction >= dc.min_visible_fraction and d.unknown / n <= dc.max_unknown_share)
 
 
 def _decide(tpl, dets: list, n_cand: int, dc: DecisionConfig, all_instances: bool, elapsed: float,
