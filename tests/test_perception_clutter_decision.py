@@ -197,3 +197,43 @@ def test_compiled_voting_equals_the_numpy_voting():
     pb = np.stack([p for _, p in b])
     same = [np.abs(pb - p).reshape(len(pb), -1).max(axis=1).min() < 1e-9 for _, p in a]
     assert np.mean(same) > 0.5
+
+
+def test_a_rival_is_another_pose_at_the_same_place(cfgs):
+    """Session 10: a pose of the part ~1 d away within the margin is another instance (or another
+    object of the same shape, the real frame's drill box beside the cracker box), not an
+    ambiguity: the more confident is the answer. The same pose turned 90° at the same place stays
+    `ambiguous`."""
+    from cell.perception.errors import PoseAmbiguous
+    from cell.perception.scene_match import _decide
+
+    tpl = _part("ycb/008_pudding_box", cfgs[1])
+    dc = cfgs[1].decision
+    best = np.eye(4)
+    best[:3, 3] = [0.02, -0.01, 0.7]
+    far = best.copy()
+    far[:3, 3] += [tpl.diameter, 0.0, 0.0]
+    assert 1.0 > dc.instance_centre_diameters
+    r = _decide(tpl, [_det(best, 0.93), _det(far, 0.92)], 100, dc, False, 0.1, {})
+    assert np.allclose(r.object2camera, best) and r.margin == 1.0
+    turned = best @ _turn([0, 0, 1], 90, tpl.centre)
+    with pytest.raises(PoseAmbiguous):
+        _decide(tpl, [_det(best, 0.93), _det(far, 0.92), _det(turned, 0.90)], 100, dc, False, 0.1, {})
+
+
+def test_an_answer_over_a_depth_hole_is_refused(cfgs):
+    """Session 10: a confident detection whose render is mostly without depth (unknown share
+    above max_unknown_share) is not an answer; with the same confidence and depth on its pixels it is."""
+    from cell.perception.errors import PartNotFound
+    from cell.perception.scene_match import Detection, _decide
+
+    tpl = _part("ycb/008_pudding_box", cfgs[1])
+    dc = cfgs[1].decision
+    o2c = np.eye(4)
+    o2c[:3, 3] = [0.0, 0.0, 0.7]
+    unk = int(np.ceil(100 * dc.max_unknown_share / (1 - dc.max_unknown_share))) + 5
+    hole = Detection(o2c, score=1.0, visible_fraction=0.3, confidence=0.95, fit=100, unknown=unk)
+    with pytest.raises(PartNotFound):
+        _decide(tpl, [hole], 100, dc, False, 0.1, {})
+    seen = Detection(o2c, score=1.0, visible_fraction=0.3, confidence=0.95, fit=100, occluded=unk)
+    assert np.allclose(_decide(tpl, [seen], 100, dc, False, 0.1, {}).object2camera, o2c)

@@ -40,21 +40,18 @@ def _cracker(ycbv):
     return tpl, frame, gt["003_cracker_box"]
 
 
-def test_cracker_box_is_never_answered_wrongly(ycbv):
-    """The frame holds a second box of nearly the cracker box's size (the drill's, top left), which
-    depth alone does not tell apart: the single answer may be refused (`ambiguous` with the margin,
-    or `not_found`), never a wrong pose."""
-    from cell.perception.errors import PartNotFound, PoseAmbiguous
+def test_cracker_box_single_answer_within_a_tenth_of_its_diameter(ycbv):
+    """The frame holds a second box of nearly the cracker box's size (the drill's, top left, about
+    1 d away), which depth alone does not tell apart from it. Until session 9 the single answer was
+    `ambiguous` against it; since session 10 a rival must be another pose at the same place (an
+    alternative pose of the same object), so the more confident of the two boxes is the answer:
+    the cracker box within 0.1 d, with a margin against its own alternative poses."""
     from cell.perception.scene_match import _add_s, localise_in_clutter
 
     tpl, frame, gt = _cracker(ycbv)
-    try:
-        r = localise_in_clutter(frame, tpl)
-        assert _add_s(tpl, r.object2camera, gt) < 0.1 * tpl.diameter
-    except PoseAmbiguous as e:
-        assert e.detail["margin"] < tpl.cfg.decision.ambiguous_margin
-    except PartNotFound as e:
-        assert e.detail["candidates"] > 0
+    r = localise_in_clutter(frame, tpl)
+    assert _add_s(tpl, r.object2camera, gt) < 0.1 * tpl.diameter
+    assert r.margin >= tpl.cfg.decision.ambiguous_margin
 
 
 def test_cracker_box_within_a_tenth_of_its_diameter(ycbv):
