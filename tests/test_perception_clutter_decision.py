@@ -237,3 +237,12 @@ def test_an_answer_over_a_depth_hole_is_refused(cfgs):
         _decide(tpl, [hole], 100, dc, False, 0.1, {})
     seen = Detection(o2c, score=1.0, visible_fraction=0.3, confidence=0.95, fit=100, occluded=unk)
     assert np.allclose(_decide(tpl, [seen], 100, dc, False, 0.1, {}).object2camera, o2c)
+
+
+def test_the_compiled_kernels_are_loaded_with_the_template(cfgs):
+    """Building a part's template loads the voting and clustering kernels (the service builds its
+    templates at start, so no job pays numba's compile or cache load)."""
+    from cell.perception import ppf, scene_match
+
+    _part("ycb/008_pudding_box", cfgs[1])
+    assert ppf._vote_kernel.signatures and scene_match._cluster_kernel.signatures

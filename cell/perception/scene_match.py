@@ -316,6 +316,7 @@ class ClutterTemplate:
         # refinement per distinct twin instead of several; T-LESS 19: 30 twins, 20 distinct). One
         # twin next to the identity is kept too: its refinement is a second ICP start at the
         # answer, which found the right pose of T-LESS 12 (seed 1000) when the first settled 0.016 d off.
+        _warm_kernels(self)
         self.near_twins = []
         for t in twins:
             if all(_pose_distance(self, t, k) > cfg.refine.duplicate_centre_diameters * self.diameter
@@ -328,6 +329,16 @@ class ClutterTemplate:
         self.rival_twins = [t for t in self.near_twins
                             if _pose_distance(self, eye, t) <= cfg.refine.duplicate_centre_diameters * self.diameter
                             or _pose_distance(self, eye, t, self.equivalents) > dc.distinct_diameters * self.diameter]
+
+
+def _warm_kernels(tpl) -> None:
+    """Load (or compile) the numba kernels of the voting and the pose clustering now, when the
+    template is built (at service start), not in the first localisation (~0.15 s from the cache)."""
+    from .ppf import vote
+
+    p = tpl.ppf.points[:2]
+    vote(tpl.ppf, p, tpl.ppf.normals[:2], np.arange(1), tpl.cfg.candidates.alpha_bins, 1)
+    cluster_hypotheses(np.eye(4)[None], np.zeros(1), tpl.centre, tpl.diameter, tpl.cfg.candidates)
 
 
 def prepare_clutter_model(model, cfg: ClutterLocalisationConfig) -> ClutterTemplate:
