@@ -128,7 +128,7 @@ clutter:                     # localisation among other objects (cell/perception
     ring_needs_fit: true       # the outline ring counts only next to a fitting model pixel (an occluder in front is not continuation)
     min_model_pixels: 150
   refine:
-    coarse_top: 12
+    coarse_top: 12             # session 10 (was 16): on the tuning seeds the first right candidate after the coarse pass was at rank <= 4
     refine_top: 3
     duplicate_centre_diameters: 0.10
     select_tau_m: 0.015
@@ -145,7 +145,7 @@ clutter:                     # localisation among other objects (cell/perception
     min_visible_fraction: 0.15
     ambiguous_margin: 0.10
     distinct_diameters: 0.10
-    instance_centre_diameters: 0.30
+    instance_centre_diameters: 0.30  # --all: distinct instances; and a rival for `ambiguous` must lie within this of the best (session 10)
     min_confidence: 0.75       # session 9, refitted weights, tuning seeds at the decision (--diagnose): 29 right / 0 wrong below 50 % (0.72: 30 / 1; 0.80: 26 / 0)
     max_unknown_share: 0.60    # session 10: answers over a depth hole (most of the render without depth) were wrong as often as right (tuning seeds 1000-1047)
     # refitted in session 9 (outline ring next to fitting pixels only) by `cell bench perception --clutter --calibrate` on seeds 1000-1011 (refined candidates of every asked
