@@ -246,3 +246,28 @@ def test_the_compiled_kernels_are_loaded_with_the_template(cfgs):
 
     _part("ycb/008_pudding_box", cfgs[1])
     assert ppf._vote_kernel.signatures and scene_match._cluster_kernel.signatures
+
+
+def test_the_diagnosis_replays_the_decision_at_each_operating_point(cfgs):
+    """`--diagnose` replays `_decide` on stored detections: a right answer at confidence 0.8 with
+    65 % of its render without depth and a wrong one at 0.9 count as 1 / 1 at (0.75, no gate),
+    0 / 1 at (0.85, no gate) and 0 / 1 at (0.75, gate 0.6)."""
+    from types import SimpleNamespace
+
+    from cell.bench.clutter import replay_decision
+    from cell.perception.scene_match import Detection, _pose_distance
+
+    tpl = _part("ycb/008_pudding_box", cfgs[1])
+    part = SimpleNamespace(tpl=tpl, error=lambda a, b: _pose_distance(tpl, a, b, tpl.equivalents))
+    gt_a, gt_b = np.eye(4), np.eye(4)
+    gt_a[:3, 3], gt_b[:3, 3] = [0.0, 0.0, 0.7], [0.2, 0.0, 0.7]
+    wrong = gt_b.copy()
+    wrong[:3, 3] += [0.1, 0.0, 0.0]
+    right = Detection(gt_a.copy(), score=1.0, visible_fraction=0.3, confidence=0.8, fit=35, unknown=65)
+    bad = Detection(wrong, score=1.0, visible_fraction=0.6, confidence=0.9, fit=100)
+    asks = [(part, SimpleNamespace(object2camera=gt_a, occlusion=0.2), [right]),
+            (part, SimpleNamespace(object2camera=gt_b, occlusion=0.6), [bad])]
+    dc = cfgs[1].decision
+    assert replay_decision(asks, dc, 0.75, 1.0, 0.1) == (1, 1, 1)
+    assert replay_decision(asks, dc, 0.85, 1.0, 0.1) == (0, 1, 0)
+    assert replay_decision(asks, dc, 0.75, 0.6, 0.1) == (0, 1, 0)

@@ -238,6 +238,7 @@ def _diagnose(ccfg, lcfg, args) -> int:
     load = os.getloadavg()[0]
     wall: list[float] = []
     cpu: list[float] = []
+    asks: list = []
     for seed in range(first, last):
         scene = generate_scene(seed, ccfg)
         for o in _targets(scene, bench):
@@ -261,6 +262,7 @@ def _diagnose(ccfg, lcfg, args) -> int:
                      if lo <= o.occlusion < hi or (hi == edges[-1] and o.occlusion == hi))
             counts[k][bucket] += 1
             counts[k]["a_voted"] += int(voted)
+            asks.append((part, o, dbg.get("detections", [])))
             print(f"  seed {seed} {o.name:28s} occ {o.occlusion:4.2f}: {status:9s} -> {bucket}"
                   + (" (a vote within 0.2 d existed)" if voted else "")
                   + (f", best-ranked at {errs[0]:.2f} d, confidence {dbg['detections'][0].confidence:.2f}" if errs else ""),
@@ -271,7 +273,39 @@ def _diagnose(ccfg, lcfg, args) -> int:
     for (lo, hi), c in zip(zip(edges[:-1], edges[1:]), counts):
         print(f"  {f'{lo * 100:.0f}-{hi * 100:.0f}%':>10s} {c['correct']:7d} {c['wrong']:5d} {c['a']:4d} {c['a_voted']:9d} "
               f"{c['b']:4d} {c['c']:4d}")
+    print("  the decision replayed on the same refined detections (right / wrong answers; right below 50 % occlusion):")
+    for mu in bench.sweep_max_unknown_shares:
+        cells = []
+        for mc in bench.sweep_min_confidences:
+            right, wrong, lt50 = replay_decision(asks, lcfg.decision, mc, mu, bench.add_threshold)
+            cells.append(f"{mc:.2f}: {right:3d} / {wrong:2d} ({lt50:3d})")
+        print(f"    max_unknown_share {mu:.2f}  min_confidence " + "   ".join(cells))
     return 0
+
+
+def replay_decision(asks: list, dc, min_confidence: float, max_unknown_share: float,
+                    threshold: float) -> tuple[int, int, int]:
+    """Right and wrong answers, and right answers below 50 % occlusion, of :func:`_decide` run
+    again on each ask's refined detections (``asks``: (part, scene object, detections)) with the
+    operating point ``min_confidence`` / ``max_unknown_share`` (the rest of ``dc`` as it is)."""
+    import dataclasses
+
+    from ..perception.errors import PerceptionError
+    from ..perception.scene_match import _decide
+
+    d2 = dataclasses.replace(dc, min_confidence=min_confidence, max_unknown_share=max_unknown_share)
+    right = wrong = lt50 = 0
+    for part, o, dets in asks:
+        try:
+            res = _decide(part.tpl, dets, 0, d2, False, 0.0, {})
+        except PerceptionError:
+            continue
+        if part.error(res.object2camera, o.object2camera) < threshold * part.tpl.diameter:
+            right += 1
+            lt50 += int(o.occlusion < 0.5)
+        else:
+            wrong += 1
+    return right, wrong, lt50
 
 
 def _calibrate(ccfg, lcfg) -> int:

@@ -75,6 +75,8 @@ class ClutterBenchConfig:
     min_visible_fraction: float
     add_threshold: float
     mode: str                      # 'scene': the asked parts of a scene at once (localise_scene); 'part': one by one
+    sweep_min_confidences: tuple[float, ...]     # --diagnose replays the decision at each of these ...
+    sweep_max_unknown_shares: tuple[float, ...]  # ... x each of these (the operating point's choice)
 
 
 @dataclass(frozen=True)
