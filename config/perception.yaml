@@ -146,7 +146,7 @@ clutter:                     # localisation among other objects (cell/perception
     ambiguous_margin: 0.10
     distinct_diameters: 0.10
     instance_centre_diameters: 0.30  # --all: distinct instances; and a rival for `ambiguous` must lie within this of the best (session 10)
-    min_confidence: 0.75       # session 9, refitted weights, tuning seeds at the decision (--diagnose): 29 right / 0 wrong below 50 % (0.72: 30 / 1; 0.80: 26 / 0)
+    min_confidence: 0.80       # session 10: `--diagnose --seeds 1000:1048` (217 asks, gate 0.6): 0.75 -> 116 right / 2 wrong, 0.80 -> 108 / 0 (session 9: 0.75)
     max_unknown_share: 0.60    # session 10: answers over a depth hole (most of the render without depth) were wrong as often as right (tuning seeds 1000-1047)
     # refitted in session 9 (outline ring next to fitting pixels only) by `cell bench perception --clutter --calibrate` on seeds 1000-1011 (refined candidates of every asked
     # part plus a refinement from its true pose, and an absent part); the unknown share is held at 0 (it lets a
