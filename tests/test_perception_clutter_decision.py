@@ -168,3 +168,106 @@ def test_clustering_caps_the_hypotheses_of_one_region(cfgs):
     assert sum(k < len(poses) - 1 for k in kept) <= cc.region_hypotheses
     flat = cluster_hypotheses(poses, pre, centre, d, dataclasses.replace(cc, region_hypotheses=cc.max_hypotheses))
     assert len(poses) - 1 not in flat and len(flat) == cc.max_hypotheses
+
+
+def test_compiled_voting_equals_the_numpy_voting():
+    """The compiled PPF voting (ppf._vote_kernel) gives every reference point the same peak
+    vote counts as the numpy voting, and the same poses where the peak cells are not tied."""
+    from cell.perception.ppf import PPFModel, vote, vote_numpy
+
+    rng = np.random.default_rng(5)
+    # a box-like model and a scene holding it turned and shifted, plus noise points
+    g = np.stack(np.meshgrid(*[np.linspace(-0.04, 0.04, 7)] * 3), axis=-1).reshape(-1, 3)
+    pts = g[np.abs(g).max(axis=1) > 0.035]
+    nrm = np.where(np.abs(pts) == np.abs(pts).max(axis=1, keepdims=True), np.sign(pts), 0.0)
+    # perturbed normals: exactly perpendicular ones put the angle features on bin edges, where
+    # one rounding of a dot product (einsum's or the kernel's) decides the bin
+    nrm = nrm + rng.normal(scale=0.05, size=nrm.shape)
+    nrm /= np.linalg.norm(nrm, axis=1)[:, None]
+    m = PPFModel(pts, nrm, 0.008, 30, 0.14)
+    c, s = np.cos(0.4), np.sin(0.4)
+    rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    spts = np.vstack([pts @ rot.T + [0.01, 0.02, 0.7], rng.uniform(-0.1, 0.1, (30, 3)) + [0, 0, 0.7]])
+    snrm = np.vstack([nrm @ rot.T, rng.normal(size=(30, 3))])
+    snrm /= np.linalg.norm(snrm, axis=1)[:, None]
+    refs = np.arange(0, len(spts), 3)
+    a, b = vote(m, spts, snrm, refs, 30, 3), vote_numpy(m, spts, snrm, refs, 30, 3)
+    assert len(a) == len(b) > 0
+    assert sorted(v for v, _ in a) == sorted(v for v, _ in b)
+    pb = np.stack([p for _, p in b])
+    same = [np.abs(pb - p).reshape(len(pb), -1).max(axis=1).min() < 1e-9 for _, p in a]
+    assert np.mean(same) > 0.5
+
+
+def test_a_rival_is_another_pose_at_the_same_place(cfgs):
+    """Session 10: a pose of the part ~1 d away within the margin is another instance (or another
+    object of the same shape, the real frame's drill box beside the cracker box), not an
+    ambiguity: the more confident is the answer. The same pose turned 90° at the same place stays
+    `ambiguous`."""
+    from cell.perception.errors import PoseAmbiguous
+    from cell.perception.scene_match import _decide
+
+    tpl = _part("ycb/008_pudding_box", cfgs[1])
+    dc = cfgs[1].decision
+    best = np.eye(4)
+    best[:3, 3] = [0.02, -0.01, 0.7]
+    far = best.copy()
+    far[:3, 3] += [tpl.diameter, 0.0, 0.0]
+    assert 1.0 > dc.instance_centre_diameters
+    r = _decide(tpl, [_det(best, 0.93), _det(far, 0.92)], 100, dc, False, 0.1, {})
+    assert np.allclose(r.object2camera, best) and r.margin == 1.0
+    turned = best @ _turn([0, 0, 1], 90, tpl.centre)
+    with pytest.raises(PoseAmbiguous):
+        _decide(tpl, [_det(best, 0.93), _det(far, 0.92), _det(turned, 0.90)], 100, dc, False, 0.1, {})
+
+
+def test_an_answer_over_a_depth_hole_is_refused(cfgs):
+    """Session 10: a confident detection whose render is mostly without depth (unknown share
+    above max_unknown_share) is not an answer; with the same confidence and depth on its pixels it is."""
+    from cell.perception.errors import PartNotFound
+    from cell.perception.scene_match import Detection, _decide
+
+    tpl = _part("ycb/008_pudding_box", cfgs[1])
+    dc = cfgs[1].decision
+    o2c = np.eye(4)
+    o2c[:3, 3] = [0.0, 0.0, 0.7]
+    unk = int(np.ceil(100 * dc.max_unknown_share / (1 - dc.max_unknown_share))) + 5
+    hole = Detection(o2c, score=1.0, visible_fraction=0.3, confidence=0.95, fit=100, unknown=unk)
+    with pytest.raises(PartNotFound):
+        _decide(tpl, [hole], 100, dc, False, 0.1, {})
+    seen = Detection(o2c, score=1.0, visible_fraction=0.3, confidence=0.95, fit=100, occluded=unk)
+    assert np.allclose(_decide(tpl, [seen], 100, dc, False, 0.1, {}).object2camera, o2c)
+
+
+def test_the_compiled_kernels_are_loaded_with_the_template(cfgs):
+    """Building a part's template loads the voting and clustering kernels (the service builds its
+    templates at start, so no job pays numba's compile or cache load)."""
+    from cell.perception import ppf, scene_match
+
+    _part("ycb/008_pudding_box", cfgs[1])
+    assert ppf._vote_kernel.signatures and scene_match._cluster_kernel.signatures
+
+
+def test_the_diagnosis_replays_the_decision_at_each_operating_point(cfgs):
+    """`--diagnose` replays `_decide` on stored detections: a right answer at confidence 0.8 with
+    65 % of its render without depth and a wrong one at 0.9 count as 1 / 1 at (0.75, no gate),
+    0 / 1 at (0.85, no gate) and 0 / 1 at (0.75, gate 0.6)."""
+    from types import SimpleNamespace
+
+    from cell.bench.clutter import replay_decision
+    from cell.perception.scene_match import Detection, _pose_distance
+
+    tpl = _part("ycb/008_pudding_box", cfgs[1])
+    part = SimpleNamespace(tpl=tpl, error=lambda a, b: _pose_distance(tpl, a, b, tpl.equivalents))
+    gt_a, gt_b = np.eye(4), np.eye(4)
+    gt_a[:3, 3], gt_b[:3, 3] = [0.0, 0.0, 0.7], [0.2, 0.0, 0.7]
+    wrong = gt_b.copy()
+    wrong[:3, 3] += [0.1, 0.0, 0.0]
+    right = Detection(gt_a.copy(), score=1.0, visible_fraction=0.3, confidence=0.8, fit=35, unknown=65)
+    bad = Detection(wrong, score=1.0, visible_fraction=0.6, confidence=0.9, fit=100)
+    asks = [(part, SimpleNamespace(object2camera=gt_a, occlusion=0.2), [right]),
+            (part, SimpleNamespace(object2camera=gt_b, occlusion=0.6), [bad])]
+    dc = cfgs[1].decision
+    assert replay_decision(asks, dc, 0.75, 1.0, 0.1) == (1, 1, 1)
+    assert replay_decision(asks, dc, 0.85, 1.0, 0.1) == (0, 1, 0)
+    assert replay_decision(asks, dc, 0.75, 0.6, 0.1) == (0, 1, 0)
