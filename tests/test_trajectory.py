@@ -303,3 +303,36 @@ def test_vectorised_ruckig_sampling_is_ruckigs_own_at_time():
         pos, vel, acc = _sample_trajectory(tr, times, 6)
         want = np.array([np.concatenate(tr.at_time(float(t))) for t in times])
         assert np.array_equal(np.hstack([pos, vel, acc]), want), trial
+
+
+def test_a_slowed_candidate_loses_to_a_faster_one(kin, cfg, tool):
+    """A grasp whose first-ranked arm branch x rotation sense is slowed near the wrist
+    singularity (its whole trajectory 122.5 s under the old first-plannable rule) gets the
+    shortest plannable candidate instead: no single-sense plan is shorter, and one of them is
+    over 50 s (found by a random search over 600 poses, ``out/s10/rotab.py``; 7 of 522 changed,
+    all shorter). An ``accept`` that rejects the fastest gets the next fastest, never the slow one."""
+    from cell.transforms import rotation_from_rotvec
+
+    t = np.eye(4)
+    t[:3, :3] = rotation_from_rotvec([1.80164, 0.823313, 2.099856])
+    t[:3, 3] = [0.544501, 0.159843, -0.268839]
+    q0 = np.array(cfg.home_joints)
+    chosen = plan_grasp_motion(t, q0, tool, kin=kin, config=cfg)
+    single = []
+    for cand in cfg.grasp.post_rotation_candidates:
+        one = dataclasses.replace(cfg, grasp=dataclasses.replace(cfg.grasp, post_rotation_candidates=(cand,)))
+        try:
+            single.append(plan_grasp_motion(t, q0, tool, kin=kin, config=one).duration)
+        except CartesianPathInfeasible:
+            continue
+    assert len(single) >= 2 and max(single) > 50.0
+    assert chosen.duration <= min(single) + 1e-9 and chosen.duration < 20.0
+    seen = []
+
+    def reject_first(traj):
+        seen.append(traj.duration)
+        return {"pair": "test"} if len(seen) == 1 else None
+
+    second = plan_grasp_motion(t, q0, tool, kin=kin, config=cfg, accept=reject_first)
+    assert seen[0] == pytest.approx(chosen.duration)
+    assert chosen.duration <= second.duration < 100.0

@@ -84,6 +84,10 @@ def add_arguments(p) -> None:
                         "through the table are dropped, all colliding = plan_refused:arm_path_collision)")
     p.add_argument("--no-obstacles", action="store_true",
                    help="leave the cell obstacles of physics.yaml (obstacles) out of the model and the path check")
+    p.add_argument("--execute-refused", action="store_true",
+                   help="diagnostic: a grasp the force-closure test refuses is still counted as refused, and is also "
+                        "run in physics; each such sample gets a 'refused_executed' record (its physics verdict) and "
+                        "the run prints how many of them would have been held")
     p.add_argument("--seed", type=int, default=0)
 
 
@@ -256,6 +260,8 @@ def run(args) -> int:
                                obstacles=not args.no_obstacles)
         if args.perception:
             picker.planner.use_camera(configs.camera, table2base, mesh)
+        if args.execute_refused:
+            picker.execute_refused(True)
         if args.samples:
             draws = [(ds[i % len(ds)], i // len(ds)) for i in range(10 * args.samples)] if ds else []
         else:
@@ -323,7 +329,8 @@ def run(args) -> int:
                                  "demo_variant": grasp.extra.get("demo_variant")},
                                 "plan_s": round(out.plan_s, 3), "plan_cpu_s": round(out.plan_cpu_s, 3),
                                 "physics_s": round(out.physics_s, 3),
-                                "physics_cpu_s": round(cpu, 3), "refusal": out.refusal})
+                                "physics_cpu_s": round(cpu, 3), "refusal": out.refusal,
+                                **({"refused_executed": out.refused} if out.refused is not None else {})})
             done = [s for s in samples if s["object"] == name and s["demo"] == demo_name and s["placement"] == k]
             err = (f" [{base['pose_error_mm']:.1f} mm {base['pose_error_deg']:.1f} deg, ADD-S "
                    f"{base['pose_error_adds_mm']:.1f} mm]" if "pose_error_mm" in base else "")
@@ -344,6 +351,14 @@ def run(args) -> int:
     for m in methods:
         c = Counter(s["reason"] for s in samples if s["method"] == m and not s["success"])
         print(f"  {m:6s} " + (", ".join(f"{k} {v}" for k, v in c.most_common()) or "none"))
+    diag = [s for s in samples if "refused_executed" in s]
+    if args.execute_refused:
+        print("force-closure refusals run in physics anyway (diagnostic, not counted):")
+        for m in methods:
+            ds = [s["refused_executed"] for s in diag if s["method"] == m]
+            if ds:
+                c = Counter(d["reason"] or "held" for d in ds)
+                print(f"  {m:6s} {len(ds)} refused: " + ", ".join(f"{k} {v}" for k, v in c.most_common()))
     far = [s for s in skipped if "reason" not in s]
     print(f"skipped (mapped approach > {b.max_approach_deg:.0f} deg from straight down): {len(far)}: "
           + ", ".join(f"{s['object']}/{s['demo']}#{s['placement']}" for s in far[:50])

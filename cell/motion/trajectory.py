@@ -430,7 +430,8 @@ def _segment_poses(geom, u: np.ndarray) -> np.ndarray:
 
 def plan_cartesian_segment(kin: Kinematics, q_start, goal_tcp2base: np.ndarray, tcp2flange: np.ndarray,
                            limits: JointLimits, cartesian: CartesianLimits, dt: float,
-                           speed_override: float = 1.0, name: str = "line") -> JointTrajectory:  # fmt: skip
+                           speed_override: float = 1.0, name: str = "line",
+                           info: dict | None = None) -> JointTrajectory:  # fmt: skip
     """Straight-line TCP motion from ``FK(q_start)`` to ``goal_tcp2base``, rest to rest.
 
     The TCP position moves along the segment and the orientation turns about one fixed axis
@@ -451,6 +452,9 @@ def plan_cartesian_segment(kin: Kinematics, q_start, goal_tcp2base: np.ndarray, 
         Tool.
     limits, cartesian, dt, speed_override, name
         Joint limits (hard), Cartesian limits, cycle [s], override, segment name.
+    info : dict, optional
+        Filled with ``scale``: the time scaling the segment was planned at (1.0 = the Cartesian
+        limits themselves; below 1 it was slowed down near a singularity or a joint limit).
 
     Returns
     -------
@@ -507,6 +511,8 @@ def plan_cartesian_segment(kin: Kinematics, q_start, goal_tcp2base: np.ndarray, 
         q[0] = q0
         ratios = limit_ratios(q, dt, limits)
         if all(r <= 1.0 for r in ratios.values()):
+            if info is not None:
+                info["scale"] = scale
             v, a = _fd_derivatives(q, dt)
             return JointTrajectory(dt=dt, positions=q, velocities=v, accelerations=a, segments=[(name, 0, len(q))])
         m = c.slowdown_margin
@@ -617,8 +623,12 @@ def plan_grasp_motion(grasp_tcp2base: np.ndarray, q_start, tcp2flange: np.ndarra
     - ``return``: joint move to ``return_joints`` (default: ``q_start``, or ``grasp.place_joints``
       with ``return_to: place``).
 
-    The pre-grasp IK solutions are tried nearest ``q_start`` first; the first whose approach,
-    lift and rotation can all be followed on its arm branch wins.
+    The pre-grasp IK solutions are tried nearest ``q_start`` first, and on each branch the
+    rotation candidates in their rank; the first whole trajectory whose Cartesian segments
+    (approach, lift, rotate) run at the Cartesian limits unslowed and that ``accept`` passes wins.
+    A candidate slowed down near a singularity (a wrist-limited approach, lift or turn can take a
+    minute) is kept aside, and the remaining branches and senses are planned too; then the
+    shortest accepted trajectory of all wins (an unslowed one included).
 
     Parameters
     ----------
@@ -713,28 +723,55 @@ def plan_grasp_motion(grasp_tcp2base: np.ndarray, q_start, tcp2flange: np.ndarra
         check_trajectory(traj, limits, cfg.check_tolerance)
         return traj
 
+    slowed = []  # (duration, order, trajectory, branch, rotation): planned, slowed, not yet checked
+
+    def check(traj, q_pre, cand):
+        hit = None if accept is None else accept(traj)
+        if hit is not None:
+            rejected.append({"branch": list(kin.branch(q_pre)), "rotation": cand, **hit})
+        return hit is None
+
+    def fastest_slowed(bound: float):
+        """The shortest slowed candidate under ``bound`` [s] that ``accept`` passes (checked
+        shortest first), or None; the checked ones are used up."""
+        slowed.sort(key=lambda c: c[:2])
+        while slowed and slowed[0][0] < bound:
+            _, _, traj, q_pre, cand = slowed.pop(0)
+            if check(traj, q_pre, cand):
+                return traj
+        return None
+
     for q_pre in pre_solutions:
         try:
-            approach = plan_cartesian_segment(kin, q_pre, grasp, tool, limits, cart, dt, s, "approach")
-            lift_seg = plan_cartesian_segment(kin, approach.positions[-1], lift, tool, limits, cart, dt, s, "lift")
+            info_a, info_l = {}, {}
+            approach = plan_cartesian_segment(kin, q_pre, grasp, tool, limits, cart, dt, s, "approach", info_a)
+            lift_seg = plan_cartesian_segment(kin, approach.positions[-1], lift, tool, limits, cart, dt, s, "lift",
+                                              info_l)
             planned, last = False, None
             for cand, goal in _rank_rotations(kin, lift_seg.positions[-1], rotations, tool, limits):
+                info_r = {}
                 try:
-                    rot_seg = plan_cartesian_segment(kin, lift_seg.positions[-1], goal, tool, limits, cart, dt, s, "rotate")
+                    rot_seg = plan_cartesian_segment(kin, lift_seg.positions[-1], goal, tool, limits, cart, dt, s,
+                                                     "rotate", info_r)
                 except CartesianPathInfeasible as e:
                     last = CartesianPathInfeasible(f"rotation {cand}: {e.message}", **e.detail)
                     continue
                 planned = True
                 traj = whole(q_pre, approach, lift_seg, rot_seg)
-                hit = None if accept is None else accept(traj)
-                if hit is None:
-                    return traj
-                rejected.append({"branch": list(kin.branch(q_pre)), "rotation": cand, **hit})
+                if min(info_a["scale"], info_l["scale"], info_r["scale"]) < 1.0:
+                    slowed.append((traj.duration, len(slowed), traj, q_pre, cand))
+                    continue
+                if check(traj, q_pre, cand):
+                    # an earlier slowed candidate may still be shorter (a shorter joint move)
+                    return fastest_slowed(traj.duration) or traj
             if not planned:
                 raise last or CartesianPathInfeasible("no horizontal rotation axis through the TCP")
         except CartesianPathInfeasible as e:
             reasons.append(f"branch {kin.branch(q_pre)}: {e.message}")
             continue
+    best = fastest_slowed(math.inf)
+    if best is not None:
+        return best
     if rejected:
         raise CartesianPathInfeasible(
             f"every planned trajectory was rejected ({len(rejected)} branch x rotation candidates)",

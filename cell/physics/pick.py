@@ -28,6 +28,17 @@ from .sim import HeldResult, PickSimulator
 UNREACHABLE_CODES = ("unreachable_pose", "cartesian_path_infeasible")
 
 
+class RefusedGrasp(CellError):
+    """A grasp the force-closure test refuses, with what the diagnostic mode planned for it
+    (``grasp``, ``trajectory`` or ``trajectory_error``): the same code as the service's refusal."""
+
+    code = "grasp_not_force_closure"
+
+    def __init__(self, message: str, grasp=None, trajectory=None, trajectory_error=None, **detail):
+        super().__init__(message, **detail)
+        self.grasp, self.trajectory, self.trajectory_error = grasp, trajectory, trajectory_error
+
+
 class _Home:
     """The execute-stage robot port as far as planning needs it: the arm's current joints."""
 
@@ -77,6 +88,35 @@ class ServicePlanner:
         # (cell.physics.pathcheck); None: the service's trajectory stage as it is
         self.path_check = None
         self.table2base: np.ndarray | None = None  # set by use_camera
+        # diagnostic (cell bench pick --execute-refused): a grasp the force-closure test refuses
+        # is still refused, but its trajectory is planned and handed out with the refusal
+        # (RefusedGrasp) so the bench can run it in physics; the headline verdicts are unchanged
+        self.diagnose_refused = False
+
+    def execute_refused(self, on: bool) -> None:
+        """Diagnostic mode (:attr:`diagnose_refused`): the stages plan on past the force-closure
+        test (``grasp.require_force_closure`` off inside), and :meth:`plan` / :meth:`plan_method`
+        raise :class:`RefusedGrasp` (a ``grasp_not_force_closure`` refusal) carrying the refused
+        grasp and its trajectory."""
+        import dataclasses
+
+        self.diagnose_refused = bool(on)
+        self._require_fc = getattr(self, "_require_fc", self.cell.grasp_cfg.require_force_closure)
+        self.cell.grasp_cfg = dataclasses.replace(self.cell.grasp_cfg,
+                                                  require_force_closure=self._require_fc and not on)
+
+    def _refuse_or_move(self, loc, grasp, fc_ok: bool, fc_reason: str):
+        """The trajectory of ``grasp``; in the diagnostic mode a grasp out of force closure is
+        refused as the service refuses it, with its trajectory (or the trajectory's own refusal)
+        attached."""
+        if not self.diagnose_refused or fc_ok or not self._require_fc:
+            return self._trajectory(loc, grasp)
+        try:
+            traj, err = self._trajectory(loc, grasp), None
+        except CellError as e:
+            traj, err = None, e
+        raise RefusedGrasp(f"the collision-free grasp is not in force closure ({fc_reason})", grasp=grasp,
+                           trajectory=traj, trajectory_error=err, reason=fc_reason)
 
     def use_camera(self, camera_cfg, table2base: np.ndarray, mesh) -> None:
         """Localise through the service's localise stage on frames of the sim camera
@@ -146,7 +186,9 @@ class ServicePlanner:
         loc = self.localisation(object2base)
         grasp = self.cell.plan(loc, skill_record, ctx)
         grasp = self.cell.escape(loc, grasp, ctx)
-        return grasp, self._trajectory(loc, grasp)
+        fc = grasp.extra.get("force_closure_detail", {})
+        return grasp, self._refuse_or_move(loc, grasp, bool(grasp.extra.get("force_closure", True)),
+                                           str(fc.get("reason", "")))
 
     # --- Table 3's methods (cell bench pick --methods isf,m1,m2) ------------------------------
     def _down_in_object(self, object2base: np.ndarray) -> np.ndarray:
@@ -244,8 +286,11 @@ class ServicePlanner:
                                        reason=fc.reason)
         r = safe.grasp
         grasp = Grasp(r.gripper2object, r.opening, 1.0,
-                      extra={"method": method, "region_fallback": bool(safe.region_fallback)}, core=GraspCore(r, skill))
-        return grasp, self._trajectory(loc, grasp)
+                      extra={"method": method, "region_fallback": bool(safe.region_fallback),
+                             "force_closure": bool(fc.force_closure),
+                             "force_closure_detail": {"reason": fc.reason, "contacts": list(fc.contacts)}},
+                      core=GraspCore(r, skill))
+        return grasp, self._refuse_or_move(loc, grasp, bool(fc.force_closure), fc.reason)
 
     def plan_method(self, method: str, object2base: np.ndarray, skill, max_approach_deg: float):
         """Table 3's honest methods on the localised pose (module docstring of cell.bench.pick):
@@ -373,9 +418,12 @@ class ServicePlanner:
             raise GraspNotForceClosure(f"the collision-free grasp is not in force closure ({fc.reason})",
                                        reason=fc.reason)
         r = safe.grasp
-        grasp = Grasp(r.gripper2object, r.opening, 1.0, extra={"method": "isf", "region_fallback": False},
+        grasp = Grasp(r.gripper2object, r.opening, 1.0, extra={"method": "isf", "region_fallback": False,
+                                                               "force_closure": bool(fc.force_closure),
+                                                               "force_closure_detail": {"reason": fc.reason,
+                                                                                        "contacts": list(fc.contacts)}},
                       core=GraspCore(r, None))
-        return grasp, self._trajectory(loc, grasp)
+        return grasp, self._refuse_or_move(loc, grasp, bool(fc.force_closure), fc.reason)
 
 
 @dataclass
@@ -396,6 +444,12 @@ class PickOutcome:
         Physics wall time [s] (``held.cpu_time_s`` its CPU time).
     refusal : str
         The planning error's message when planning refused ("" otherwise).
+    refused : dict or None
+        Diagnostic mode only (``ServicePlanner.execute_refused``): a force-closure refusal's grasp
+        run in physics anyway: ``{"reason"`` (its physics verdict, None = it would have been
+        held; ``unreachable`` / ``plan_refused:<code>`` when its trajectory was refused),
+        ``"held"`` (the HeldResult's dict or None), ``"grasp"``, ``"contacts"`` (pad samples in
+        contact per finger, the test's count)``}``. The headline ``reason`` stays the refusal.
     """
 
     reason: str | None
@@ -405,6 +459,7 @@ class PickOutcome:
     plan_cpu_s: float
     physics_s: float
     refusal: str = ""
+    refused: dict | None = None
 
 
 def failure_code(e: Exception) -> str:
@@ -478,10 +533,31 @@ class PhysicsPicker:
             return self._run(lambda: self.planner.plan_isf(object2base_planned), object2base_true)
         return self._run(lambda: self.planner.plan(object2base_planned, skill_record), object2base_true)
 
+    def execute_refused(self, on: bool = True) -> None:
+        """Diagnostic mode: force-closure refusals stay refusals, and their grasps are also run
+        in physics (:attr:`PickOutcome.refused`)."""
+        self.planner.execute_refused(on)
+
+    def _run_refused(self, e: "RefusedGrasp", object2base_true: np.ndarray) -> dict:
+        g = e.grasp
+        out = {"grasp": {"gripper2object": np.asarray(g.gripper2object).tolist(), "width": g.width,
+                         "region_fallback": bool(g.extra.get("region_fallback", False))},
+               "contacts": (g.extra.get("force_closure_detail") or {}).get("contacts"), "held": None}
+        if e.trajectory is None:
+            out["reason"] = failure_code(e.trajectory_error)
+            return out
+        held = self.execute(object2base_true, g, e.trajectory)
+        out["reason"], out["held"] = held.reason, held.to_dict()
+        return out
+
     def _run(self, plan, object2base_true: np.ndarray) -> PickOutcome:
         t0, c0 = time.perf_counter(), time.process_time()
         try:
             grasp, traj = plan()
+        except RefusedGrasp as e:
+            plan_s, plan_cpu = time.perf_counter() - t0, time.process_time() - c0
+            return PickOutcome(failure_code(e), None, None, plan_s, plan_cpu, 0.0, refusal=str(e)[:400],
+                               refused=self._run_refused(e, object2base_true))
         except CellError as e:
             return PickOutcome(failure_code(e), None, None, time.perf_counter() - t0, time.process_time() - c0, 0.0,
                                refusal=str(e)[:400])
