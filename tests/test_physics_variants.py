@@ -283,3 +283,97 @@ def test_the_ablated_methods_run_through_the_arm_path_check(picker):
         assert out.reason is None, (method, out.reason, out.refusal)
         assert isinstance(out.grasp.core, GraspCore)
         assert planner.cell._traj_info["path_check"]["passed"] is True
+
+
+def _steep_axis_demo(elev_deg: float) -> dict:
+    """The built-in box demo with the hand frame rolled ``elev_deg`` about the box's x: the
+    closing axis ``elev_deg`` above the table, the approach as far off straight down (a turn about
+    the closing axis cannot bring it down)."""
+    r = rotation_from_rotvec([np.radians(elev_deg), 0.0, 0.0])
+    return {"kind": "contact", "object": "builtin_box", "id": f"steep-axis-{elev_deg:g}",
+            "contact": {"center": [0.0, 0.0, 0.06], "radius": 0.03},
+            "approach": (r @ DOWN).tolist(), "closing_axis": (r @ np.array([0.0, 1.0, 0.0])).tolist()}
+
+
+def test_a_steep_closing_axis_is_levelled_toward_the_table(configs, box):
+    """A closing axis 50 deg above the table is turned to ``level_threshold_deg`` about the grasp
+    point (the approach turns with it, into the cone); the grasp point and the contact region are
+    the demonstrated ones; ``level_threshold_deg: null`` leaves it steep."""
+    from cell.grasp.variants import demo_frame, plan_variant
+
+    _, model = box
+    g = configs.cell.grasp
+    t = g.approach_tilt
+    off = dataclasses.replace(g.symmetric, enabled=False)
+    sk = _skill(model, _steep_axis_demo(50.0))
+    out, info = plan_variant(model, sk, DOWN, t, off, None)
+    y = demo_frame(model, out)[:, 1]
+    elev = 90.0 - _deg(y, -DOWN)
+    assert abs(abs(elev) - t.level_threshold_deg) < 1e-6, info
+    assert abs(info["level_deg"] - (50.0 - t.level_threshold_deg)) < 1e-6
+    assert _deg(out.approach, DOWN) <= t.threshold_deg + 1e-6
+    assert np.allclose(out.grasp_point, sk.grasp_point)
+    assert np.array_equal(out.contact_indices, sk.contact_indices)
+    plain, info0 = plan_variant(model, sk, DOWN, dataclasses.replace(t, level_threshold_deg=None), off, None)
+    assert "level_deg" not in info0
+    assert abs(90.0 - _deg(demo_frame(model, plain)[:, 1], -DOWN) - 50.0) < 1e-6
+    # an axis within the threshold is not touched
+    mild, info1 = plan_variant(model, _skill(model, _steep_axis_demo(15.0)), DOWN, t, off, None)
+    assert "level_deg" not in info1
+
+
+# tune seed 7, 009_gelatin_box, DexYCB subject-01_20200709_144608, placement 0 (cell bench pick
+# --seed 7 --samples 10 --pose-noise-mm 2 --pose-noise-deg 2): the true rest pose and the noisy
+# planning pose; the demo's closing axis lies ~45 deg above the table on it
+GELATIN_TRUE = [[0.994463, 0.101223, 0.02824, 0.401385], [0.101188, -0.994864, 0.00268, -0.049916],
+                [0.028366, 0.000193, -0.999598, -0.31939], [0.0, 0.0, 0.0, 1.0]]
+GELATIN_PLANNED = [[0.994566, 0.087678, 0.056131, 0.402473], [0.088586, -0.995971, -0.0139, -0.049255],
+                   [0.054686, 0.018797, -0.998327, -0.317848], [0.0, 0.0, 0.0, 1.0]]
+
+
+def _pose(rows) -> np.ndarray:
+    t = np.array(rows, float)
+    u, _, vt = np.linalg.svd(t[:3, :3])
+    t[:3, :3] = u @ vt  # the rounded rotation made orthonormal again
+    return t
+
+
+def test_steep_closing_axis_refused_and_dropped_unlevelled_held_levelled(configs, shared_data):
+    """A real tune-seed refusal (the gelatin box, a DexYCB demo whose closing axis stays ~45 deg
+    above the table on this rest pose): unlevelled, the planner refuses it
+    (``grasp_not_force_closure``, one pad touching nothing) and, run in physics anyway
+    (``execute_refused``), it is dropped on the lift: the refusal is right. Levelled
+    (``level_threshold_deg``), it is planned on the demonstrated region and held."""
+    import trimesh
+
+    from cell.bench.pick import _skill_record
+    from cell.grasp.demos import load_demo
+    from cell.model.object import load_object
+    from cell.physics.pick import PhysicsPicker
+
+    name = "009_gelatin_box"
+    path = shared_data / "objects" / "ycb" / f"{name}.ply"
+    mesh = trimesh.load(path, force="mesh")
+    model = load_object(path, configs.planner.object_sampling, name=name)
+    demo = load_demo(shared_data / "demos" / "dexycb" / "subject-01_20200709_144608.json")
+    rec = _skill_record(demo, demo.skill(model, configs.gripper.d1, configs.gripper.d2))
+    pk = PhysicsPicker(name, mesh, model, TABLE_Z, configs, arm_check=True)
+    true, planned = _pose(GELATIN_TRUE), _pose(GELATIN_PLANNED)
+    cell = pk.planner.cell
+    g = cell.grasp_cfg
+    cell.grasp_cfg = dataclasses.replace(g, approach_tilt=dataclasses.replace(g.approach_tilt, level_threshold_deg=None))
+    pk.execute_refused(True)
+    try:
+        before = pk.pick(true, planned, rec)
+    finally:
+        pk.execute_refused(False)
+        cell.grasp_cfg = g
+    assert cell.grasp_cfg.require_force_closure
+    assert before.reason == "plan_refused:grasp_not_force_closure", (before.reason, before.refusal)
+    assert min(before.refused["contacts"]) < configs.collision.force_closure.min_contacts
+    assert before.refused["reason"] in ("dropped_on_lift", "dropped_on_rotate", "slipped"), before.refused["reason"]
+    after = pk.pick(true, planned, rec)
+    assert after.reason is None, (after.reason, after.refusal, after.held and after.held.to_dict())
+    assert after.grasp.extra["demo_variant"]["level_deg"] > 0.0
+    assert not after.grasp.extra["region_fallback"]
+    assert after.held.held and after.held.slip_m <= 0.010

@@ -15,6 +15,8 @@ class ApproachTiltConfig:
     threshold_deg: float  # a mapped approach farther than this from straight down is tilted to it [deg]
     max_deg: float  # the largest tilt about the demonstrated closing axis [deg]
     min_tilt_gain_deg: float  # no tilt unless it brings the approach at least this much nearer straight down [deg]
+    level_threshold_deg: float | None  # after the tilt, a closing axis steeper than this above the table plane is turned toward it [deg]; None = off
+    level_max_deg: float  # ... by at most this (then the tilt again, about the levelled closing axis) [deg]
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,13 @@ keeping what the human showed:
   turned about Y, through the grasp point, toward straight down: the pads stay on the same contact
   region, the closing axis is kept, only the approach changes. The tilt is the smallest that
   brings the approach within ``threshold_deg`` of straight down, at most ``max_deg``.
+- **Level the closing axis** (session 10). A closing axis that stays steep above the table after
+  the tilt (no turn about it brings it down) puts one pad under the part: on the tune seed every
+  such grasp the force-closure test refused was also dropped in physics when run anyway (10 of
+  10, one pad touching nothing). The hand frame is turned about the grasp point, about the
+  horizontal axis normal to the closing axis, until the axis is within ``level_threshold_deg`` of
+  the table plane (at most ``level_max_deg``), then tilted again; the fit still matches the pads
+  to the demonstrated region.
 
 Internal grasps (fingers into a bore) are never tilted: their approach is the bore's axis.
 """
@@ -71,6 +78,25 @@ def tilt_angle(frame: np.ndarray, down: np.ndarray, threshold_rad: float, max_ra
     before = float(np.arccos(np.clip(float(z @ down), -1.0, 1.0)))
     after = float(np.arccos(np.clip(np.cos(phi - t) * s, -1.0, 1.0)))
     return t if before - after >= min_gain_rad else 0.0
+
+
+def level_rotvec(frame: np.ndarray, down: np.ndarray, threshold_rad: float, max_rad: float) -> np.ndarray:
+    """The rotation vector (3,) [rad] that levels the frame's Y (closing axis) toward the plane
+    normal to ``down`` (3,): the smallest turn, about the horizontal axis normal to Y, that brings
+    Y within ``threshold_rad`` of that plane, clipped to ``max_rad``; zero when Y is already
+    within it. The turn moves the approach with it (the tilt is then applied again)."""
+    y = frame[:, 1]
+    up = -np.asarray(down, float) / np.linalg.norm(down)
+    elev = float(np.arcsin(np.clip(float(y @ up), -1.0, 1.0)))
+    if abs(elev) <= threshold_rad:
+        return np.zeros(3)
+    k = np.cross(y, up)
+    n = float(np.linalg.norm(k))
+    if n < 1e-9:
+        return np.zeros(3)  # a vertical closing axis: no direction to level it in is preferred
+    # turning about k by -a lowers Y's elevation by a (k = Y x up is horizontal and normal to Y)
+    a = min(abs(elev) - threshold_rad, max_rad)
+    return -np.sign(elev) * a * k / n
 
 
 def _rigid(rot: np.ndarray, about: np.ndarray) -> np.ndarray:
@@ -164,5 +190,20 @@ def plan_variant(obj: ObjectModel, skill: Skill, down: np.ndarray, tilt: Approac
             rot = rotation_from_rotvec(frame[:, 1] * t)
             best = transformed_skill(obj, best, _rigid(rot, best.grasp_point), remap_region=False)
             info["tilt_deg"] = float(np.degrees(t))
+            frame = rot @ frame
+        if tilt.level_threshold_deg is not None:
+            # a closing axis steep above the table (no tilt about it helps): one pad would have to
+            # go under the part; turn it toward level about the grasp point, then tilt again
+            rv = level_rotvec(frame, down, np.radians(tilt.level_threshold_deg), np.radians(tilt.level_max_deg))
+            if np.linalg.norm(rv) > 1e-9:
+                rot = rotation_from_rotvec(rv)
+                best = transformed_skill(obj, best, _rigid(rot, best.grasp_point), remap_region=False)
+                frame = rot @ frame
+                info["level_deg"] = float(np.degrees(np.linalg.norm(rv)))
+                t2 = tilt_angle(frame, down, thr, tmax, gain)
+                if abs(t2) > 1e-6:
+                    rot = rotation_from_rotvec(frame[:, 1] * t2)
+                    best = transformed_skill(obj, best, _rigid(rot, best.grasp_point), remap_region=False)
+                    info["tilt2_deg"] = float(np.degrees(t2))
     info["planned_off_down_deg"] = off_down_deg(best.approach, down)
     return best, info
