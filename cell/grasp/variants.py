@@ -17,9 +17,9 @@ keeping what the human showed:
   region, the closing axis is kept, only the approach changes. The tilt is the smallest that
   brings the approach within ``threshold_deg`` of straight down, at most ``max_deg``.
 - **Level the closing axis** (session 10). A closing axis that stays steep above the table after
-  the tilt (no turn about it brings it down) puts one pad under the part: on the tune seed every
-  such grasp the force-closure test refused was also dropped in physics when run anyway (10 of
-  10, one pad touching nothing). The hand frame is turned about the grasp point, about the
+  the tilt (no turn about it brings it down) puts one pad under the part: on the tune seed none
+  of the 14 grasps the force-closure test refused was held when run in physics anyway (each had
+  a pad touching nothing; ``cell bench pick --execute-refused``). The hand frame is turned about the grasp point, about the
   horizontal axis normal to the closing axis, until the axis is within ``level_threshold_deg`` of
   the table plane (at most ``level_max_deg``), then tilted again; the fit still matches the pads
   to the demonstrated region.
