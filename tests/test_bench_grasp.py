@@ -362,3 +362,54 @@ def test_warm_started_nearest_sample_is_the_exact_nearest(shared_data):
     want_d, want_i = cKDTree(obj.points).query(q)
     assert np.allclose(d[:, 0], want_d, rtol=0, atol=1e-15)
     assert np.array_equal(tree.perm[i[:, 0]], want_i)
+
+
+def test_neighbour_list_shortcut_is_exact_where_it_is_taken(shared_data):
+    """The warm query's shortcut (a query within half the neighbour-list radius of its seed is
+    answered from the seed's list, ``kernel.knn1_warm``) and the phase-1 k-nearest from the list
+    (``kernel._knn_from_list``) must give scipy's answer. Queries sit 0-4 mm off the surface with
+    seeds 0-3 mm from the query's true nearest, as in the loop, so that most take the shortcut
+    (asserted) and some lie near its limit; a bound of R instead of R/2 (or R - r) gives wrong
+    neighbours on these."""
+    from scipy.spatial import cKDTree
+
+    import cell.grasp.kernel as kernel
+
+    cfg = load_all(CELL_YAML).planner
+    obj = load_object(shared_data / "objects" / "ycb" / "025_mug.ply", cfg.object_sampling)
+    tree = kernel.object_tree(obj)
+    rng = np.random.default_rng(2)
+    n = 3000
+    at = rng.integers(0, len(obj.points), n)
+    q = np.ascontiguousarray(obj.points[at] + obj.normals[at] * rng.uniform(0.0, 0.004, n)[:, None]
+                             + rng.normal(size=(n, 3)) * 0.0007)
+    ref = cKDTree(tree.points)
+    # seeds: the nearest sample of a point up to 3 mm from the query
+    _, seed = ref.query(q + rng.normal(size=(n, 3)) * rng.uniform(0.0, 0.0017, n)[:, None])
+    prev = np.ascontiguousarray(seed.reshape(-1, 1), dtype=np.int64)
+    d = np.empty((n, 1))
+    i = np.empty((n, 1), np.int64)
+    a = tree.arrays()
+    kernel.knn1_warm(a[0], *a[2:], q, prev, d, i)
+    want_d, want_i = ref.query(q, 4)
+    assert np.allclose(d[:, 0], want_d[:, 0], rtol=0, atol=1e-15)
+    assert np.array_equal(i[:, 0], want_i[:, 0])
+    seed_d2 = np.sum((tree.points[seed] - q) ** 2, axis=1)
+    shortcut = 4.0 * seed_d2 <= tree.nb_r[seed] ** 2
+    assert 0.3 < shortcut.mean() < 1.0  # both paths are exercised
+    # the k = 4 list answer, wherever it claims exactness
+    d2k = np.empty(4)
+    ik = np.empty(4, np.int64)
+    claimed = 0
+    for m in range(n):
+        j, r = int(want_i[m, 0]), float(want_d[m, 0])
+        if kernel._knn_from_list(tree.points, tree.nb, tree.nb_r, j, r, q[m, 0], q[m, 1], q[m, 2], 4, d2k, ik):
+            claimed += 1
+            assert np.array_equal(ik, want_i[m]), m
+            assert np.allclose(np.sqrt(d2k), want_d[m], rtol=0, atol=1e-15)
+    assert claimed > n // 3
+    # every list holds the sample's nearest other samples, and nothing outside is nearer than R
+    dd, ii = ref.query(tree.points[:200], kernel.NEIGHBOURS + 1)
+    for j in range(200):
+        assert set(tree.nb[j]) == set(ii[j]) - {j}
+        assert tree.nb_r[j] <= dd[j, -1]

@@ -45,6 +45,11 @@ class KnnTree(NamedTuple):
         Bounding boxes of the nodes [m].
     start, end, left, right : ndarray of int, shape (nodes,)
         Slice of each node; children (-1 for leaves).
+    nb : ndarray of int32, shape (N, NEIGHBOURS)
+        The ``NEIGHBOURS`` nearest other samples of each sample (tree order).
+    nb_r : ndarray, shape (N,)
+        Distance R [m] from sample ``j`` to the farthest of ``nb[j]``, shrunk by 1e-9 (relative):
+        every sample outside the list is at least R from ``j`` (see :func:`knn1_warm`).
     """
 
     points: np.ndarray
@@ -57,10 +62,13 @@ class KnnTree(NamedTuple):
     end: np.ndarray
     left: np.ndarray
     right: np.ndarray
+    nb: np.ndarray
+    nb_r: np.ndarray
 
     def arrays(self) -> tuple:
         """The arrays the kernels take, in their order."""
-        return (self.points, self.normals, self.lo, self.hi, self.start, self.end, self.left, self.right)
+        return (self.points, self.normals, self.lo, self.hi, self.start, self.end, self.left, self.right, self.nb,
+                self.nb_r)
 
 
 @njit(cache=True, nogil=True)
@@ -116,13 +124,45 @@ def _build(points, leaf):
 
 
 def build_tree(points: np.ndarray, normals: np.ndarray) -> KnnTree:
-    """k-d tree over ``points`` (N, 3) [m] with their ``normals`` (N, 3)."""
+    """k-d tree over ``points`` (N, 3) [m] with their ``normals`` (N, 3), and each sample's
+    :data:`NEIGHBOURS` nearest other samples (the warm query's shortcut, :func:`knn1_warm`)."""
     pts = np.ascontiguousarray(points, dtype=np.float64)
     perm, lo, hi, start, end, left, right = _build(pts, _LEAF)
     inv = np.empty_like(perm)
     inv[perm] = np.arange(len(perm))
-    return KnnTree(np.ascontiguousarray(pts[perm]), np.ascontiguousarray(normals[perm], dtype=np.float64),
-                   perm, inv, lo, hi, start, end, left, right)
+    tp = np.ascontiguousarray(pts[perm])
+    k = min(NEIGHBOURS, len(tp) - 1)
+    nb = np.zeros((len(tp), max(k, 0)), np.int32)
+    nb_r = np.full(len(tp), -1.0)  # no shortcut unless a list exists
+    if k > 0:
+        nb_d = np.empty((len(tp), k + 1))
+        nb_i = np.empty((len(tp), k + 1), np.int64)
+        knn(tp, lo, hi, start, end, left, right, nb, nb_r, tp, k + 1, nb_d, nb_i)
+        _neighbour_lists(nb_d, nb_i, nb, nb_r)
+    return KnnTree(tp, np.ascontiguousarray(normals[perm], dtype=np.float64),
+                   perm, inv, lo, hi, start, end, left, right, nb, nb_r)
+
+
+# Nearest other samples kept per sample (per-object memory: 4 bytes each, 7.7 MB at the
+# 60 000-sample cap). With the ~2 mm sampling the 32nd is 5-6 mm away, so the shortcut of
+# knn1_warm covers pad samples up to ~2.5-3 mm from their nearest sample: pads in contact.
+NEIGHBOURS = 32
+
+
+@njit(cache=True, nogil=True)
+def _neighbour_lists(nb_d, nb_i, nb, nb_r):
+    """From each sample's k + 1 nearest samples (itself among them, ascending) keep the k
+    others in ``nb`` and set ``nb_r`` to the (k + 1)-th distance R shrunk by 1e-9 (relative, so
+    that rounding cannot make the bound claim more): every sample outside the list is at least
+    R from the sample."""
+    n, k1 = nb_i.shape
+    for j in range(n):
+        c = 0
+        for t in range(k1):
+            if nb_i[j, t] != j and c < k1 - 1:
+                nb[j, c] = nb_i[j, t]
+                c += 1
+        nb_r[j] = nb_d[j, k1 - 1] * (1.0 - 1e-9)
 
 
 def object_tree(obj) -> KnnTree:
@@ -195,7 +235,7 @@ def _tree_descend(pts, lo, hi, start, end, left, right, x, y, z, k, d2b, oi, sta
 
 
 @njit(cache=True, nogil=True)
-def knn(pts, lo, hi, start, end, left, right, queries, k, out_d, out_i):
+def knn(pts, lo, hi, start, end, left, right, nb, nb_r, queries, k, out_d, out_i):
     """Exact ``k`` nearest samples of each query point (M, 3): distances ``out_d`` (M, k) [m],
     ascending, and tree-order indices ``out_i`` (M, k). No distance cut-off."""
     stack = np.empty(128, np.int64)
@@ -211,12 +251,45 @@ def knn(pts, lo, hi, start, end, left, right, queries, k, out_d, out_i):
 
 
 @njit(cache=True, nogil=True)
-def knn1_warm(pts, lo, hi, start, end, left, right, queries, prev, out_d, out_i):
+def _knn_from_list(pts, nb, nb_r, j, r, x, y, z, k, d2b, oi):
+    """The ``k`` nearest samples of (x, y, z) into ``d2b`` (k,) [m²] ascending and ``oi``, taken
+    from sample ``j`` (its nearest, at distance ``r`` [m]) and ``j``'s neighbour list, if that
+    is provably exact: every sample outside the list is at least ``nb_r[j] − r`` away, so the
+    answer holds when the k-th distance found is no more than that. Returns False otherwise
+    (then ``d2b``/``oi`` are scratch)."""
+    for t in range(k):
+        d2b[t] = np.inf
+        oi[t] = -1
+    d2b[0], oi[0] = r * r, j
+    for t in range(nb.shape[1]):
+        c = nb[j, t]
+        dx, dy, dz = pts[c, 0] - x, pts[c, 1] - y, pts[c, 2] - z
+        dd = dx * dx + dy * dy + dz * dz
+        if dd < d2b[k - 1]:
+            s = k - 1
+            while s > 0 and d2b[s - 1] > dd:
+                d2b[s] = d2b[s - 1]
+                oi[s] = oi[s - 1]
+                s -= 1
+            d2b[s] = dd
+            oi[s] = c
+    lim = nb_r[j] - r
+    return lim > 0.0 and d2b[k - 1] <= lim * lim
+
+
+@njit(cache=True, nogil=True)
+def knn1_warm(pts, lo, hi, start, end, left, right, nb, nb_r, queries, prev, out_d, out_i):
     """Exact nearest sample of each query point (M, 3), as :func:`knn` with ``k = 1``, searched
-    with the distance to ``prev[m, 0]`` (a sample near the query: the same pad sample's nearest
-    one iteration earlier) as the starting bound, so that the descent prunes most of the tree at
-    once. A sample strictly nearer than ``prev`` always replaces it, so the answer is the nearest
-    sample (with the same tie rule as :func:`knn` unless two samples are exactly equidistant)."""
+    from ``prev[m, 0]`` (a sample near the query: the same pad sample's nearest one iteration
+    earlier).
+
+    Shortcut: if the query lies within half the radius R of ``prev``'s neighbour list
+    (``nb_r``, r ≤ R/2), every sample outside the list is at least ``R − r ≥ r`` away (triangle
+    inequality, r the distance to ``prev``), so the nearest is ``prev`` or a list member: those
+    ``NEIGHBOURS`` distances decide. Otherwise the tree is searched with the distance to
+    ``prev`` as the starting bound, so that the descent prunes most of the tree at once. Either
+    way a sample strictly nearer than ``prev`` replaces it, so the answer is the nearest sample
+    (with the same tie rule as :func:`knn` unless two samples are exactly equidistant)."""
     stack = np.empty(128, np.int64)
     sd = np.empty(128)
     d2b = np.empty(1)
@@ -225,7 +298,19 @@ def knn1_warm(pts, lo, hi, start, end, left, right, queries, prev, out_d, out_i)
         x, y, z = queries[m, 0], queries[m, 1], queries[m, 2]
         best = prev[m, 0]
         dx, dy, dz = pts[best, 0] - x, pts[best, 1] - y, pts[best, 2] - z
-        d2b[0] = dx * dx + dy * dy + dz * dz
+        d2 = dx * dx + dy * dy + dz * dz
+        if 4.0 * d2 <= nb_r[best] * nb_r[best]:
+            bi = best
+            for t in range(nb.shape[1]):
+                j = nb[best, t]
+                dx, dy, dz = pts[j, 0] - x, pts[j, 1] - y, pts[j, 2] - z
+                dd = dx * dx + dy * dy + dz * dz
+                if dd < d2:
+                    d2, bi = dd, j
+            out_d[m, 0] = math.sqrt(d2)
+            out_i[m, 0] = bi
+            continue
+        d2b[0] = d2
         oi[0] = best
         _tree_descend(pts, lo, hi, start, end, left, right, x, y, z, 1, d2b, oi, stack, sd)
         out_d[m, 0] = math.sqrt(d2b[0])
@@ -320,14 +405,14 @@ def _clip_norm(x, a, limit):
 
 
 @njit(cache=True, nogil=True)
-def refine_loop(tp, tn, lo, hi, start, end, left, right, mask, grid, pnorm, side, finger, v, pose0,
+def refine_loop(tp, tn, lo, hi, start, end, left, right, nb, nb_r, mask, grid, pnorm, side, finger, v, pose0,
                 damping, n_app, anchor, origin, fp, ip):
     """Algorithm 1 from one start, both phases, in one compiled call (see
     :func:`cell.grasp.isf.refine` for the method; this is its loop, unchanged).
 
     Parameters
     ----------
-    tp, tn, lo, hi, start, end, left, right
+    tp, tn, lo, hi, start, end, left, right, nb, nb_r
         The object's :class:`KnnTree` (:meth:`KnnTree.arrays`, tree order).
     mask : ndarray of bool, shape (N,)
         Phase-1 targets in tree order (used when ``ip[I_HAS_MASK]``).
@@ -373,7 +458,7 @@ def refine_loop(tp, tn, lo, hi, start, end, left, right, mask, grid, pnorm, side
     sd = np.empty(128)
 
     _pads(grid, pnorm, side, v, pose, d, p, n_p)
-    knn(tp, lo, hi, start, end, left, right, p, 1, dist, idx)
+    knn(tp, lo, hi, start, end, left, right, nb, nb_r, p, 1, dist, idx)
     best_err = _metric(tp, tn, p, n_p, idx, lam, q, n_q)[2]
     best_pose, best_d, best_dist, best_idx, best_p, best_np = pose.copy(), d, dist.copy(), idx.copy(), p.copy(), n_p.copy()
     history[0] = best_err
@@ -403,8 +488,11 @@ def refine_loop(tp, tn, lo, hi, start, end, left, right, mask, grid, pnorm, side
                             tn[c, 0] * n_p[i, 0] + tn[c, 1] * n_p[i, 1] + tn[c, 2] * n_p[i, 2] < opp:
                         sel = c
                     elif k > 1:
-                        _tree_one(tp, lo, hi, start, end, left, right, p[i, 0], p[i, 1], p[i, 2], k, d2k, ik,
-                                  stack, sd)
+                        # the k nearest: from the nearest sample's neighbour list when that is
+                        # provably exact, else by the tree
+                        if not _knn_from_list(tp, nb, nb_r, c, dist[i, 0], p[i, 0], p[i, 1], p[i, 2], k, d2k, ik):
+                            _tree_one(tp, lo, hi, start, end, left, right, p[i, 0], p[i, 1], p[i, 2], k, d2k,
+                                      ik, stack, sd)
                         for j in range(1, k):
                             c = ik[j]
                             if d2k[j] > radius * radius or (ip[I_HAS_MASK] and not mask[c]):
@@ -463,7 +551,7 @@ def refine_loop(tp, tn, lo, hi, start, end, left, right, mask, grid, pnorm, side
             # the metric and the next match need the nearest sample only (see the match); the
             # pads moved by one trust-region step at most, so last iteration's nearest samples
             # bound the search
-            knn1_warm(tp, lo, hi, start, end, left, right, p, idx, dist, idx)
+            knn1_warm(tp, lo, hi, start, end, left, right, nb, nb_r, p, idx, dist, idx)
             err = _metric(tp, tn, p, n_p, idx, lam, q, n_q)[2]
             history[nh] = err
             nh += 1
