@@ -115,6 +115,10 @@ class GraspResult:
         Error change fell below Δerr within the iteration budget.
     contact_share : tuple of float
         Share of each finger's pad samples within ``contact_tol`` of the surface.
+    target_share : tuple of float, optional
+        The same share counting only samples whose nearest surface sample lies in the fit's
+        phase-1 target set (the contact region for LfD-ISF; :func:`region_share` at the result,
+        from the loop's own last match); None when the fit had no target set.
     """
 
     gripper2object: np.ndarray
@@ -130,6 +134,7 @@ class GraspResult:
     converged: bool = True
     contact_share: tuple[float, float] = (0.0, 0.0)
     history: list = field(default_factory=list)
+    target_share: tuple[float, float] | None = None
 
     def pads(self, gripper: ParallelGripper) -> list[dict]:
         """The two pad centres in the object frame with their face normals (m, unit)."""
@@ -344,12 +349,13 @@ class _Fit:
         # min/max: the same value as np.clip for a finite float, without its call cost
         fp[kernel.F_D0] = min(max(float(opening_init), self.d_lo), self.d_hi)
         origin = pose[:3, 3].copy()
-        pose, d, (e_p, e_n, e_tot), share, history, total_it, converged = kernel.refine_loop(
+        pose, d, (e_p, e_n, e_tot), share, tshare, history, total_it, converged = kernel.refine_loop(
             *self.tree_arrays, self.mask, layout.grid, layout.normals, layout.side, layout.finger, layout.v, pose,
             self.damping, self.n_app, self.anchor, origin, fp, self.ip)
         return GraspResult(pose, float(d), float(e_p), float(e_n), float(e_tot), int(total_it),
                            time.perf_counter() - t0, method, internal=self.internal, converged=bool(converged),
-                           contact_share=(float(share[0]), float(share[1])), history=history.tolist())
+                           contact_share=(float(share[0]), float(share[1])), history=history.tolist(),
+                           target_share=(float(tshare[0]), float(tshare[1])) if self.ip[kernel.I_HAS_MASK] else None)
 
 
 @njit(cache=True, nogil=True)
@@ -510,7 +516,8 @@ def initial_opening(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, gr
         _, hi = _offset_range(obj.points, skill.contact_indices, gripper2object[:3, 3].copy(), gripper2object[:3, 1].copy())
         width = 2.0 * hi + 2.0 * c
     lo, hi = gripper.opening_range(skill.internal)
-    return float(np.clip(width, lo, hi))
+    # min/max: np.clip's value for a float, without its call cost (a turned start pays it)
+    return float(min(max(width, lo), hi))
 
 
 @njit(cache=True, nogil=True)
@@ -562,6 +569,9 @@ def plan_lfd(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, cfg: Plan
     def on_region(r):
         # each pad touches the demonstrated contact region, not only some other face nearby
         nonlocal region_mask
+        if use_region and r.target_share is not None:
+            # the fit's targets are the region: the loop counted it on its last match
+            return min(r.target_share) >= min_share
         if region_mask is None:
             region_mask = np.zeros(len(obj.points), bool)
             region_mask[skill.contact_indices] = True

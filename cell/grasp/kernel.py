@@ -425,7 +425,10 @@ def refine_loop(tp, tn, lo, hi, start, end, left, right, nb, nb_r, mask, grid, p
     Returns
     -------
     pose (4, 4), opening [m], (E_p_mm, E_n, E_total_mm), (share finger 1, share finger 2),
-    history (H,) of E_total [mm], iterations, converged
+    (target share finger 1, finger 2), history (H,) of E_total [mm], iterations, converged
+        A share is the fraction of the finger's pad samples within ``contact_tol`` of their
+        nearest sample; the target share counts only those whose nearest sample is in
+        ``mask`` (0 without a mask).
     """
     m = grid.shape[0]
     k = ip[I_NEIGHBOURS]
@@ -570,18 +573,25 @@ def refine_loop(tp, tn, lo, hi, start, end, left, right, nb, nb_r, mask, grid, p
     e = _metric(tp, tn, best_p, best_np, best_idx, lam, q, n_q)
     n1 = 0
     c1 = 0
+    t1 = 0
     n2 = 0
     c2 = 0
+    t2 = 0
+    has_mask = ip[I_HAS_MASK] != 0
     for i in range(m):
         near = best_dist[i, 0] <= fp[F_CONTACT_TOL]
+        on_target = near and has_mask and mask[best_idx[i, 0]]
         if finger[i] == 1:
             n1 += 1
             c1 += near
+            t1 += on_target
         else:
             n2 += 1
             c2 += near
+            t2 += on_target
     share = (c1 / max(n1, 1), c2 / max(n2, 1))
-    return best_pose, best_d, e, share, history[:nh].copy(), total_it, converged
+    target_share = (t1 / max(n1, 1), t2 / max(n2, 1))
+    return best_pose, best_d, e, share, target_share, history[:nh].copy(), total_it, converged
 
 
 def warm_up() -> None:
