@@ -317,6 +317,44 @@ def knn1_warm(pts, lo, hi, start, end, left, right, nb, nb_r, queries, prev, out
         out_i[m, 0] = oi[0]
 
 
+@njit(cache=True, nogil=True)
+def knn1_chain(pts, lo, hi, start, end, left, right, nb, nb_r, queries, out_d, out_i):
+    """Exact nearest sample of each query point (M, 3), as :func:`knn` with ``k = 1``, for
+    queries in an order where each lies near the one before (a pad's sample grid, row by row):
+    the first is searched cold, every later one as :func:`knn1_warm` from its predecessor's
+    nearest sample (any seed gives the exact answer; a near one prunes the search)."""
+    stack = np.empty(128, np.int64)
+    sd = np.empty(128)
+    d2b = np.empty(1)
+    oi = np.empty(1, np.int64)
+    for m in range(queries.shape[0]):
+        x, y, z = queries[m, 0], queries[m, 1], queries[m, 2]
+        if m == 0:
+            _tree_one(pts, lo, hi, start, end, left, right, x, y, z, 1, d2b, oi, stack, sd)
+            out_d[m, 0] = math.sqrt(d2b[0])
+            out_i[m, 0] = oi[0]
+            continue
+        best = out_i[m - 1, 0]
+        dx, dy, dz = pts[best, 0] - x, pts[best, 1] - y, pts[best, 2] - z
+        d2 = dx * dx + dy * dy + dz * dz
+        if 4.0 * d2 <= nb_r[best] * nb_r[best]:
+            bi = best
+            for t in range(nb.shape[1]):
+                j = nb[best, t]
+                dx, dy, dz = pts[j, 0] - x, pts[j, 1] - y, pts[j, 2] - z
+                dd = dx * dx + dy * dy + dz * dz
+                if dd < d2:
+                    d2, bi = dd, j
+            out_d[m, 0] = math.sqrt(d2)
+            out_i[m, 0] = bi
+            continue
+        d2b[0] = d2
+        oi[0] = best
+        _tree_descend(pts, lo, hi, start, end, left, right, x, y, z, 1, d2b, oi, stack, sd)
+        out_d[m, 0] = math.sqrt(d2b[0])
+        out_i[m, 0] = oi[0]
+
+
 def query(tree: KnnTree, points: np.ndarray, k: int = 1):
     """Exact nearest samples of ``points`` (M, 3) [m]: distances (M, k) [m] and indices (M, k)
     into the object's original ``points``."""
@@ -461,7 +499,7 @@ def refine_loop(tp, tn, lo, hi, start, end, left, right, nb, nb_r, mask, grid, p
     sd = np.empty(128)
 
     _pads(grid, pnorm, side, v, pose, d, p, n_p)
-    knn(tp, lo, hi, start, end, left, right, nb, nb_r, p, 1, dist, idx)
+    knn1_chain(tp, lo, hi, start, end, left, right, nb, nb_r, p, dist, idx)
     best_err = _metric(tp, tn, p, n_p, idx, lam, q, n_q)[2]
     best_pose, best_d, best_dist, best_idx, best_p, best_np = pose.copy(), d, dist.copy(), idx.copy(), p.copy(), n_p.copy()
     history[0] = best_err
