@@ -413,3 +413,39 @@ def test_neighbour_list_shortcut_is_exact_where_it_is_taken(shared_data):
     for j in range(200):
         assert set(tree.nb[j]) == set(ii[j]) - {j}
         assert tree.nb_r[j] <= dd[j, -1]
+
+
+def test_loop_counted_region_share_is_the_python_region_share(shared_data):
+    """plan_lfd's on-region test reads the share the loop counted on its last match
+    (GraspResult.target_share); it must be region_share's at the result, start by start, on
+    real demos and turned starts, and it must depend on the region: a count that ignored the
+    region (the contact share) differs on some of these runs."""
+    import cell.grasp.isf as isf
+
+    cfg = load_all(CELL_YAML).planner
+    demos = load_demos(shared_data / "demos" / "dexycb")
+    objects = {}
+    runs = differs = 0
+    for demo in demos[::9]:
+        if demo.object not in objects:
+            obj = load_object(shared_data / "objects" / "ycb" / f"{demo.object}.ply", cfg.object_sampling)
+            prepare_object(obj, cfg)
+            objects[demo.object] = obj
+        obj = objects[demo.object]
+        skill = demo.skill(obj, GRIPPER.d1, GRIPPER.d2)
+        region = np.zeros(len(obj.points), bool)
+        region[skill.contact_indices] = True
+        fit = isf._Fit(obj, GRIPPER, cfg, skill, False, skill.contact_indices, True, False)
+        init = isf.initial_pose_from_skill(obj, skill)
+        for spin in (0.0, 1.2, 2.4):
+            start = init.copy()
+            start[:3, :3] = isf.rotation_from_rotvec(init[:3, 2] * spin) @ init[:3, :3]
+            r = fit.run(start, 0.05, "lfd")
+            want = isf.region_share(obj, GRIPPER, r.gripper2object, r.opening, region, cfg.isf.contact_tol)
+            assert r.target_share == want, (demo.name, spin)
+            runs += 1
+            differs += r.target_share != r.contact_share
+    assert runs >= 60 and differs > 0
+    # no target set (ISF): no target share
+    isf_fit = isf._Fit(obj, GRIPPER, cfg, None, False, None, True, False)
+    assert isf_fit.run(init, 0.05, "isf").target_share is None
