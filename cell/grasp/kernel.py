@@ -25,9 +25,12 @@ from numba import njit
 from .equations import (approach_penalty_rows, finger_displacement, fitting_error_terms, rotation_from_rotvec,
                         solve_pose_step, surface_normal_equations)
 
-# Leaf size of the k-NN tree: small leaves keep the distance tests per query few (the planner
-# asks for 4 neighbours of 50 points per iteration).
-_LEAF = 8
+# Leaf size of the k-NN tree. Queries near the surface are answered from the neighbour lists
+# (knn1_warm); the tree serves the pad samples far from it, whose search ball covers many
+# samples: there fewer, larger leaves (brute force over contiguous samples) beat a deeper
+# descent. Chosen by a same-process A/B on the tune split (docs/grasp.md, fifth round): LfD CPU
+# against 8: 16 → 0.95, 32 → 0.90, 64 → 0.92.
+_LEAF = 32
 
 
 class KnnTree(NamedTuple):
