@@ -362,3 +362,90 @@ def test_warm_started_nearest_sample_is_the_exact_nearest(shared_data):
     want_d, want_i = cKDTree(obj.points).query(q)
     assert np.allclose(d[:, 0], want_d, rtol=0, atol=1e-15)
     assert np.array_equal(tree.perm[i[:, 0]], want_i)
+
+
+def test_neighbour_list_shortcut_is_exact_where_it_is_taken(shared_data):
+    """The warm query's shortcut (a query within half the neighbour-list radius of its seed is
+    answered from the seed's list, ``kernel.knn1_warm``) and the phase-1 k-nearest from the list
+    (``kernel._knn_from_list``) must give scipy's answer. Queries sit 0-4 mm off the surface with
+    seeds 0-3 mm from the query's true nearest, as in the loop, so that most take the shortcut
+    (asserted) and some lie near its limit; a bound of R instead of R/2 (or R - r) gives wrong
+    neighbours on these."""
+    from scipy.spatial import cKDTree
+
+    import cell.grasp.kernel as kernel
+
+    cfg = load_all(CELL_YAML).planner
+    obj = load_object(shared_data / "objects" / "ycb" / "025_mug.ply", cfg.object_sampling)
+    tree = kernel.object_tree(obj)
+    rng = np.random.default_rng(2)
+    n = 3000
+    at = rng.integers(0, len(obj.points), n)
+    q = np.ascontiguousarray(obj.points[at] + obj.normals[at] * rng.uniform(0.0, 0.004, n)[:, None]
+                             + rng.normal(size=(n, 3)) * 0.0007)
+    ref = cKDTree(tree.points)
+    # seeds: the nearest sample of a point up to 3 mm from the query
+    _, seed = ref.query(q + rng.normal(size=(n, 3)) * rng.uniform(0.0, 0.0017, n)[:, None])
+    prev = np.ascontiguousarray(seed.reshape(-1, 1), dtype=np.int64)
+    d = np.empty((n, 1))
+    i = np.empty((n, 1), np.int64)
+    a = tree.arrays()
+    kernel.knn1_warm(a[0], *a[2:], q, prev, d, i)
+    want_d, want_i = ref.query(q, 4)
+    assert np.allclose(d[:, 0], want_d[:, 0], rtol=0, atol=1e-15)
+    assert np.array_equal(i[:, 0], want_i[:, 0])
+    seed_d2 = np.sum((tree.points[seed] - q) ** 2, axis=1)
+    shortcut = 4.0 * seed_d2 <= tree.nb_r[seed] ** 2
+    assert 0.3 < shortcut.mean() < 1.0  # both paths are exercised
+    # the k = 4 list answer, wherever it claims exactness
+    d2k = np.empty(4)
+    ik = np.empty(4, np.int64)
+    claimed = 0
+    for m in range(n):
+        j, r = int(want_i[m, 0]), float(want_d[m, 0])
+        if kernel._knn_from_list(tree.points, tree.nb, tree.nb_r, j, r, q[m, 0], q[m, 1], q[m, 2], 4, d2k, ik):
+            claimed += 1
+            assert np.array_equal(ik, want_i[m]), m
+            assert np.allclose(np.sqrt(d2k), want_d[m], rtol=0, atol=1e-15)
+    assert claimed > n // 3
+    # every list holds the sample's nearest other samples, and nothing outside is nearer than R
+    dd, ii = ref.query(tree.points[:200], kernel.NEIGHBOURS + 1)
+    for j in range(200):
+        assert set(tree.nb[j]) == set(ii[j]) - {j}
+        assert tree.nb_r[j] <= dd[j, -1]
+
+
+def test_loop_counted_region_share_is_the_python_region_share(shared_data):
+    """plan_lfd's on-region test reads the share the loop counted on its last match
+    (GraspResult.target_share); it must be region_share's at the result, start by start, on
+    real demos and turned starts, and it must depend on the region: a count that ignored the
+    region (the contact share) differs on some of these runs."""
+    import cell.grasp.isf as isf
+
+    cfg = load_all(CELL_YAML).planner
+    demos = load_demos(shared_data / "demos" / "dexycb")
+    objects = {}
+    runs = differs = 0
+    for demo in demos[::9]:
+        if demo.object not in objects:
+            obj = load_object(shared_data / "objects" / "ycb" / f"{demo.object}.ply", cfg.object_sampling)
+            prepare_object(obj, cfg)
+            objects[demo.object] = obj
+        obj = objects[demo.object]
+        skill = demo.skill(obj, GRIPPER.d1, GRIPPER.d2)
+        region = np.zeros(len(obj.points), bool)
+        region[skill.contact_indices] = True
+        fit = isf._Fit(obj, GRIPPER, cfg, skill, False, skill.contact_indices, True, False)
+        init = isf.initial_pose_from_skill(obj, skill)
+        for spin in (0.0, 1.2, 2.4):
+            start = init.copy()
+            start[:3, :3] = isf.rotation_from_rotvec(init[:3, 2] * spin) @ init[:3, :3]
+            r = fit.run(start, 0.05, "lfd")
+            want = isf.region_share(obj, GRIPPER, r.gripper2object, r.opening, region, cfg.isf.contact_tol)
+            assert r.target_share == want, (demo.name, spin)
+            runs += 1
+            differs += r.target_share != r.contact_share
+    assert runs >= 60 and differs > 0
+    # no target set (ISF): no target share
+    isf_fit = isf._Fit(obj, GRIPPER, cfg, None, False, None, True, False)
+    assert isf_fit.run(init, 0.05, "isf").target_share is None
