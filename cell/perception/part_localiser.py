@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cell.errors import CellError
+from cell.perception import fast_icp
 from cell.perception.errors import PartNotFound, PoseNotConfirmed
 from cell.perception.localise import Localisation, depth_agreement, localise, prepare_model
 from cell.perception.scene_match import localise_in_clutter, prepare_clutter_model
@@ -122,9 +123,13 @@ class PartLocaliser:
         lo, hi = pts.min(axis=0), pts.max(axis=0)
         self.centre = (lo + hi) / 2  # object frame
         self.radius = float(np.linalg.norm(hi - lo) / 2)
-        self._model_points = np.asarray(self.template.icp_coarse.points)
+        self._model_points = np.ascontiguousarray(self.template.icp_coarse.points, float)
         _compile_kernels()
-        self._model_normals = np.asarray(self.template.icp_coarse.normals)
+        self._model_normals = np.ascontiguousarray(self.template.icp_coarse.normals, float)
+        # The fast path's ICP target, bucketed once: cells of the model cloud's own voxel hold
+        # about one point each, and the grid reaches the widest correspondence distance
+        self._grid = fast_icp.model_grid(self._model_points, self._model_normals,
+                                         self.loc_cfg.icp.coarse_voxel_m, max(cfg.distances_m))
 
     # --- the two paths -------------------------------------------------------------------
     def localise(self, frame, guesses, table_in_camera: tuple[np.ndarray, float] | None,
@@ -308,9 +313,6 @@ class PartLocaliser:
         away, where the visible outer wall matches the hidden inner one (seen on the built-in
         mug: 6 mm / 6-8 deg off with fitness 0.99 from a guess 1-2 cm away).
         """
-        import open3d as o3d
-
-        reg = o3d.pipelines.registration
         c = self.cfg
         stage = {}
         t = time.perf_counter()
@@ -341,34 +343,24 @@ class PartLocaliser:
                 pts = self._crop(frame, np.linalg.inv(camera2object), table_in_camera, exclude_mask, pool)
                 src = None
             if src is None:
-                src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(c.voxel_m)
-                if len(src.points) < c.min_points:
-                    raise _NoPoints(f"{len(src.points)} scene points near the expected pose")
-            fit = reg.registration_icp(src, self._facing(camera2object), dist, camera2object,
-                                       reg.TransformationEstimationPointToPlane(),
-                                       reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6,
-                                                                  max_iteration=c.iterations))
-            camera2object = np.asarray(fit.transformation)
+                src = fast_icp.voxel_down(pts, c.voxel_m)
+                if len(src) < c.min_points:
+                    raise _NoPoints(f"{len(src)} scene points near the expected pose")
+            # point-to-plane ICP onto the model points facing the camera at the pose so far
+            # (open3d's registration_icp, compiled: cell.perception.fast_icp)
+            facing = fast_icp.facing(self._grid.points, self._grid.normals, camera2object[:3, 3])
+            camera2object, fitness, rmse, _ = fast_icp.icp(src, camera2object, self._grid, facing, dist,
+                                                           c.iterations, 1e-6, 1e-6)
         stage["icp"] = 1000 * (time.perf_counter() - t)
-        return PartPose(np.linalg.inv(camera2object), float(fit.fitness), float(fit.inlier_rmse),
-                        len(src.points), "fast", None, stage)
+        return PartPose(np.linalg.inv(camera2object), float(fitness), float(rmse), len(src), "fast", None, stage)
 
     def _facing_mask(self, camera2object: np.ndarray) -> np.ndarray:
-        cam = camera2object[:3, 3]  # camera centre in the object frame
-        return np.einsum("ij,ij->i", self._model_normals, cam - self._model_points) > 0
+        """Model points (N,) whose normal faces the camera centre (``camera2object``'s translation)."""
+        return fast_icp.facing(self._model_points, self._model_normals, camera2object[:3, 3])
 
     def _facing_points(self, camera2object: np.ndarray) -> np.ndarray:
         """Camera-facing model points (K, 3), object frame."""
         return self._model_points[self._facing_mask(camera2object)]
-
-    def _facing(self, camera2object: np.ndarray):
-        """The model's coarse ICP cloud restricted to points facing the camera (object frame)."""
-        import open3d as o3d
-
-        keep = self._facing_mask(camera2object)
-        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self._model_points[keep]))
-        cloud.normals = o3d.utility.Vector3dVector(self._model_normals[keep])
-        return cloud
 
     def _pool(self, frame, object2camera: np.ndarray, table_in_camera, exclude_mask):
         """The crop of :meth:`_crop` one ``crop_margin_m`` wider: ``(points (N, 3), centre (3,),
@@ -387,8 +379,7 @@ class PartLocaliser:
         ctr = object2camera[:3, :3] @ self.centre + object2camera[:3, 3]
         r = self.radius + self.cfg.crop_margin_m
         if pool is not None and np.linalg.norm(ctr - pool[1]) + r <= pool[2]:
-            d = pool[0] - ctr
-            pts = pool[0][np.einsum("ij,ij->i", d, d) <= r * r]
+            pts = fast_icp.within(pool[0], ctr, r)
             if len(pts) < self.cfg.min_points:
                 raise _NoPoints(f"{len(pts)} depth points near the expected pose")
             return pts
@@ -485,6 +476,7 @@ def _compile_kernels() -> None:
     configuration (which imports this module for :class:`FastPathConfig`) loads no numba
     before the bus serves."""
     global _box_points
+    fast_icp.compile_kernels()
     if _box_points is None:
         from numba import njit
 

@@ -1,0 +1,134 @@
+"""The localise stage's compiled fast path (``cell.perception.fast_icp``) computes what open3d's
+``voxel_down_sample`` and point-to-plane ``registration_icp`` computed before:
+
+- the voxel down-sampling gives the same points (in another order);
+- the grid's nearest neighbour is the exact one (brute force), for any cell size;
+- the whole fast-path refinement (crop, centre passes, three ICP passes, re-crop) gives the pose
+  of the same refinement on open3d to well under a micrometre, the same fitness and point count,
+  on rendered frames of the built-in mug from guesses a few mm / degrees off.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from cell.builtin import make_mug_mesh
+from cell.config import CELL_YAML
+from cell.configs import load_all
+from cell.model.object import ObjectModel
+from cell.perception import fast_icp
+from cell.perception.part_localiser import PartLocaliser
+from cell.transforms import make_transform, rotation_from_rotvec
+from drivers.camera.sim import SimCamera, SimObject, SimScene
+
+
+@pytest.fixture(scope="module")
+def setup():
+    configs = load_all(CELL_YAML)
+    cfg = configs.cell
+    model = ObjectModel.from_trimesh(make_mug_mesh(), "builtin_mug", configs.planner.object_sampling,
+                                     source="cell.builtin")
+    loc = PartLocaliser(model, cfg.localise, configs.localisation, configs.clutter_localisation)
+    return configs, model, loc
+
+
+def _sorted_rows(a):
+    a = np.asarray(a)
+    return a[np.lexsort(a.T[::-1])]
+
+
+def test_voxel_down_gives_open3ds_points():
+    rng = np.random.default_rng(0)
+    for n, voxel in ((1, 0.004), (50, 0.004), (3000, 0.004), (3000, 0.0013)):
+        pts = rng.uniform(-0.05, 0.05, (n, 3)) + [0.0, 0.0, 0.6]
+        ref = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(voxel).points)
+        got = fast_icp.voxel_down(pts, voxel)
+        assert got.shape == ref.shape
+        np.testing.assert_array_equal(_sorted_rows(got), _sorted_rows(ref))
+
+
+@pytest.mark.parametrize("cell_m", [0.0015, 0.003, 0.007])
+def test_grid_nearest_is_the_exact_nearest_within_the_distance(setup, cell_m):
+    _, _, loc = setup
+    pts, nrm = loc._model_points, loc._model_normals
+    reach = 0.02
+    grid = fast_icp.model_grid(pts, nrm, cell_m, reach)
+    np.testing.assert_array_equal(grid.points, pts[grid.source_index])
+    rng = np.random.default_rng(1)
+    # queries near the surface, far from it, and outside the grid; a random subset of targets
+    q = np.concatenate([pts[rng.integers(0, len(pts), 300)] + rng.normal(0, 0.003, (300, 3)),
+                        rng.uniform(pts.min(0) - 0.03, pts.max(0) + 0.03, (300, 3))])
+    mask = rng.uniform(size=len(pts)) < 0.5
+    for r in (0.004, 0.02):
+        idx = np.empty(len(q), np.int64)
+        fast_icp._correspond(q, grid.points, mask[grid.source_index], grid.lo, grid.cell_m, grid.dims, grid.start,
+                             r * r, idx)
+        d2 = ((q[:, None, :] - pts[None, mask, :]) ** 2).sum(-1)
+        best = d2.min(axis=1)
+        want = np.where(best < r * r, np.flatnonzero(mask)[d2.argmin(axis=1)], -1)
+        got = np.where(idx >= 0, grid.source_index[np.maximum(idx, 0)], -1)
+        np.testing.assert_array_equal(got, want)
+        assert (want >= 0).sum() > 50 and (want < 0).sum() > 50  # both kinds of query occur
+
+
+def _open3d_refine(loc, frame, guess, table):
+    """The fast path's refinement as it ran on open3d (before the compiled kernels)."""
+    reg = o3d.pipelines.registration
+    c = loc.cfg
+    pool = loc._pool(frame, guess, table, None)
+    o2c = np.asarray(guess, float)
+    pts = loc._crop(frame, o2c, table, None, pool)
+    for _ in range(c.centre_passes):
+        facing = loc._facing_points(np.linalg.inv(o2c))
+        shift = pts.mean(axis=0) - (facing @ o2c[:3, :3].T + o2c[:3, 3]).mean(axis=0)
+        shift -= (shift @ table[0]) * table[0]
+        o2c = o2c.copy()
+        o2c[:3, 3] += shift
+        pts = loc._crop(frame, o2c, table, None, pool)
+    c2o, src = np.linalg.inv(o2c), None
+    for i, dist in enumerate(c.distances_m):
+        if i == len(c.distances_m) - 1 and i > 0:
+            pts, src = loc._crop(frame, np.linalg.inv(c2o), table, None, pool), None
+        if src is None:
+            src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(c.voxel_m)
+        keep = loc._facing_mask(c2o)
+        tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(loc._model_points[keep]))
+        tgt.normals = o3d.utility.Vector3dVector(loc._model_normals[keep])
+        fit = reg.registration_icp(src, tgt, dist, c2o, reg.TransformationEstimationPointToPlane(),
+                                   reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6,
+                                                              max_iteration=c.iterations))
+        c2o = np.asarray(fit.transformation)
+    return np.linalg.inv(c2o), fit.fitness, fit.inlier_rmse, len(src.points)
+
+
+def test_fast_path_refinement_matches_open3d_on_rendered_frames(setup):
+    configs, model, loc = setup
+    cam_cfg = load_all(CELL_YAML).camera
+    rng = np.random.default_rng(2)
+    table_n = None
+    cases = 0
+    for k in range(4):
+        yaw = rng.uniform(-np.pi, np.pi)
+        object2base = make_transform(rotation_from_rotvec([0.0, 0.0, yaw]), [*rng.uniform(-0.03, 0.03, 2), 0.0])
+        cam = SimCamera(cam_cfg.sim, cam_cfg.camera2base_matrix, SimScene([SimObject(model.mesh, object2base)]))
+        frame = cam.render(cam.scene, rng).frame
+        truth = cam.object2camera(cam.scene.objects[0])
+        base2camera = np.linalg.inv(cam_cfg.camera2base_matrix)
+        table_n = base2camera[:3, 2]
+        table = (table_n, -float(table_n @ base2camera[:3, 3]))
+        for off_mm, off_deg in ((0.0, 0.0), (6.0, 4.0), (15.0, 8.0)):
+            d = rng.normal(size=3)
+            guess = make_transform(rotation_from_rotvec([0.0, 0.0, np.radians(off_deg)]), 0.001 * off_mm * d / np.linalg.norm(d))
+            guess = truth @ guess
+            ref_pose, ref_fit, ref_rmse, ref_n = _open3d_refine(loc, frame, guess, table)
+            got = loc.refine(frame, guess, table)
+            delta = np.linalg.inv(ref_pose) @ got.object2camera
+            assert np.linalg.norm(delta[:3, 3]) < 1e-6  # m
+            assert np.abs(delta[:3, :3] - np.eye(3)).max() < 1e-5  # rad
+            assert got.n_points == ref_n
+            assert got.fitness == pytest.approx(ref_fit, abs=1e-9)
+            assert got.rmse_m == pytest.approx(ref_rmse, abs=1e-8)
+            cases += 1
+    assert cases == 12
