@@ -176,6 +176,14 @@ def _screen_model(sim):
                                       np.int64),
                 "site": (chain[int(m.site_bodyid[c.tcp_site])], f64(m.site_pos[c.tcp_site]), f64(mat(m.site_quat[c.tcp_site]))),
                 "rigid": rigid, "rigid_local": rigid_local,
+                # the same boxes stacked for _rigid_worst: the rigid robot geoms in the TCP frame,
+                # the part's geoms in the part frame
+                "rigid_boxes": (f64([x[0] for x in rigid_local]).reshape(-1, 3),
+                                f64([x[1] for x in rigid_local]).reshape(-1, 3, 3),
+                                f64([x[2] for x in rigid_local]).reshape(-1, 3)),
+                "part_boxes": (f64([local[g][1] for g in sorted(sim._part)]).reshape(-1, 3),
+                               f64([local[g][2] for g in sorted(sim._part)]).reshape(-1, 3, 3),
+                               f64([local[g][3] for g in sorted(sim._part)]).reshape(-1, 3)),
             }
         sim.path_screen = None if not ok else {
             "kernel": kernel,
@@ -422,23 +430,28 @@ def _screened_clear(sim, positions: np.ndarray, held: np.ndarray, open_half: flo
     ok = _screen_kernel(np.ascontiguousarray(positions, float), held, float(open_half), float(closed_half),
                         *k["bodies"], *k["geoms"], k["part_test"], *k["env"], e_thr, *k["site"], o2b, o2g,
                         *k["part"], float(clearance))
-    rigid = k["rigid"]
-    if held.any() and len(rigid):
+    if held.any() and len(k["rigid"]):
         # the palm and flange against each of the part's geoms, held (a fixed relative pose)
-        local = sc["local"]
-        sb, spos, srot = sc["site"]
-        g_of = k["rigid_local"]
-        o2tcp = o2g
-        worst, cab = np.inf, np.empty((3, 3))
-        for g in sorted(sim._part):
-            _, c_, r_, h_ = local[g]
-            pc_ = o2tcp[:3, :3] @ c_ + o2tcp[:3, 3]  # part geom box in the TCP frame
-            pr_ = o2tcp[:3, :3] @ r_
-            for (rc, rr, rh) in g_of:  # rigid robot geom boxes in the TCP frame
-                worst = min(worst, float(_box_gap(rc, rr, rh, pc_, np.ascontiguousarray(pr_), h_, cab)))
+        worst = _rigid_worst(o2g, *k["part_boxes"], *k["rigid_boxes"])
         if not worst > clearance:
             ok &= ~held
     return ok
+
+
+@njit(cache=True, nogil=True)
+def _rigid_worst(o2tcp, p_ctr, p_rot, p_half, r_ctr, r_rot, r_half) -> float:
+    """The smallest :func:`_box_gap` between the part's geom boxes (``p_*``, part frame), placed
+    in the TCP frame by ``o2tcp`` (4, 4), and the rigid robot geom boxes (``r_*``, TCP frame)."""
+    worst = np.inf
+    pc, pr, cab = np.empty(3), np.empty((3, 3)), np.empty((3, 3))
+    for g in range(p_ctr.shape[0]):
+        for i in range(3):
+            pc[i] = o2tcp[i, 0] * p_ctr[g, 0] + o2tcp[i, 1] * p_ctr[g, 1] + o2tcp[i, 2] * p_ctr[g, 2] + o2tcp[i, 3]
+            for j in range(3):
+                pr[i, j] = o2tcp[i, 0] * p_rot[g, 0, j] + o2tcp[i, 1] * p_rot[g, 1, j] + o2tcp[i, 2] * p_rot[g, 2, j]
+        for r in range(r_ctr.shape[0]):
+            worst = min(worst, _box_gap(r_ctr[r], r_rot[r], r_half[r], pc, pr, p_half[g], cab))
+    return worst
 
 
 def prepare(sim) -> None:
@@ -459,6 +472,7 @@ def _warm_up() -> None:
     contacts = np.zeros(2, np.int32)  # MuJoCo's contact geom ids (copied contiguous)
     _first_judged_hit(contacts, contacts, np.zeros(2), np.zeros(1, np.int64), True, 0.0)
     _box_gap(np.zeros(3), np.eye(3), np.ones(3), np.ones(3), np.eye(3), np.ones(3), np.zeros((3, 3)))
+    _rigid_worst(np.eye(4), f, r, f, f, r, f)
 
 
 def first_collision(sim, traj, object2base: np.ndarray, gripper2object: np.ndarray, opening: float,
