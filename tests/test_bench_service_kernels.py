@@ -42,3 +42,38 @@ def test_rigid_bound_is_the_per_pair_loops_smallest_gap(bar_sim):
                 want = min(want, float(box_gap(rc, rr, rh, o2tcp[:3, :3] @ c_ + o2tcp[:3, 3], o2tcp[:3, :3] @ r_, h_)))
         got = _rigid_worst(o2tcp, *k["part_boxes"], *k["rigid_boxes"])
         assert got == pytest.approx(want, abs=1e-12)
+
+
+def test_swept_index_keeps_the_fingers_answer_at_every_opening():
+    """The jaw bisection's predicate on the object spheres the fingers can reach over a span of
+    openings (``_fingers_free(..., span=...)``) answers as the full index does, at every opening
+    of the span and outside it, for external and internal grasps; and it scans fewer spheres."""
+    from cell.builtin import make_mug_mesh
+    from cell.collision.planner import CollisionScene, _fingers_free, _swept_index
+    from cell.model.object import ObjectModel
+
+    configs = load_all(CELL_YAML)
+    model = ObjectModel.from_trimesh(make_mug_mesh(), "builtin_mug", configs.planner.object_sampling,
+                                     source="cell.builtin")
+    scene = CollisionScene(model, configs.gripper, configs.collision)
+    rng = np.random.default_rng(5)
+    pts, nrm = model.points, model.normals
+    changes = smaller = 0
+    for k in range(40):
+        internal = k % 4 == 3
+        i = rng.integers(len(pts))
+        # gripper z against the surface normal, closing axis (y) tangent-ish, near the surface
+        z = -nrm[i] + rng.normal(0, 0.3, 3)
+        z /= np.linalg.norm(z)
+        y = np.cross(z, rng.normal(size=3))
+        y /= np.linalg.norm(y)
+        g2o = make_transform(np.column_stack([np.cross(y, z), y, z]), pts[i] + rng.normal(0, 0.01, 3))
+        lo_lim, hi_lim = scene.gripper.opening_range(internal)
+        a, b = np.sort(rng.uniform(lo_lim, hi_lim, 2))
+        full = _fingers_free(scene, g2o, internal)
+        swept = _fingers_free(scene, g2o, internal, span=(b, a))
+        answers = [full(o) for o in np.linspace(lo_lim, hi_lim, 25)] + [full(a), full(b)]
+        assert [swept(o) for o in np.linspace(lo_lim, hi_lim, 25)] + [swept(a), swept(b)] == answers
+        changes += len(set(answers)) > 1
+        smaller += len(_swept_index(scene, g2o, internal, ("finger1", "finger2"), (a, b)).xs) < len(scene.index.xs)
+    assert changes >= 5 and smaller >= 30  # contact changes along the span; the subset is smaller

@@ -15,6 +15,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -164,10 +165,10 @@ def contact_opening(scene: CollisionScene, gripper2object: np.ndarray, opening: 
     """
     lo_lim, hi_lim = scene.gripper.opening_range(internal)
     sign = -1.0 if internal else 1.0   # direction that moves the pads away from the walls
-    fingers_free = _fingers_free(scene, gripper2object, internal)
+    far = float(np.clip(opening + sign * search, lo_lim, hi_lim))
+    fingers_free = _fingers_free(scene, gripper2object, internal, span=(opening, far))
     if fingers_free(opening):
         return opening
-    far = float(np.clip(opening + sign * search, lo_lim, hi_lim))
     if not fingers_free(far):
         return None
     return _bisect_first_contact(fingers_free, far, opening, tol)
@@ -179,19 +180,52 @@ def open_to_contact(scene: CollisionScene, gripper2object: np.ndarray, free_open
     close for external) until they first touch; None when they reach the stroke end untouched."""
     lo, hi = scene.gripper.opening_range(internal)
     end = hi if internal else lo
-    fingers_free = _fingers_free(scene, gripper2object, internal)
+    fingers_free = _fingers_free(scene, gripper2object, internal, span=(free_opening, end))
     if not fingers_free(free_opening) or fingers_free(end):
         return None
     return _bisect_first_contact(fingers_free, free_opening, end, tol)
 
 
 def _fingers_free(scene: CollisionScene, gripper2object: np.ndarray, internal: bool,
-                  parts: tuple[str, ...] = ("finger1", "finger2")):
-    """Predicate: at this opening the fingers ``parts`` clear the object's spheres."""
+                  parts: tuple[str, ...] = ("finger1", "finger2"), span: tuple[float, float] | None = None):
+    """Predicate: at this opening the fingers ``parts`` clear the object's spheres.
+
+    ``span``: the openings [m] the caller will ask about (either order). The fingers only slide
+    along the closing axis, so between two openings their spheres stay inside the box around
+    both ends' centres: object spheres farther than any sphere pair's reach from that box can
+    touch no finger at any opening of the span, and the predicate scans only the others (the
+    same answer; the jaw bisection asks some ten times per escape stage)."""
+    index = scene.index if span is None else _swept_index(scene, gripper2object, internal, parts, span)
+    lo, hi = (-np.inf, np.inf) if span is None else (min(span), max(span))
+
     def free(o: float) -> bool:
         sp = scene.gripper_model.at(o, internal, parts=parts).transformed(gripper2object)
-        return exact_clearance(scene.index, sp, 0.0) == float("inf")
+        return exact_clearance(index if lo <= o <= hi else scene.index, sp, 0.0) == float("inf")
     return free
+
+
+class _SweptIndex(NamedTuple):
+    """The x-ordered object spheres that :func:`exact_clearance` scans, a subset of an index's."""
+
+    xs: np.ndarray
+    xs_centers: np.ndarray
+    xs_radii: np.ndarray
+    rmax: float
+
+
+def _swept_index(scene: CollisionScene, gripper2object: np.ndarray, internal: bool, parts, span) -> _SweptIndex:
+    """The object spheres (in x order) that can touch the fingers ``parts`` at some opening of
+    ``span``: centres within the largest pair reach of the box around the finger spheres'
+    centres at both ends of the span (a sphere's centre moves on a straight line between them)."""
+    ends = [scene.gripper_model.at(o, internal, parts=parts).transformed(gripper2object) for o in span]
+    c = np.concatenate([e.centers for e in ends])
+    full = scene.index
+    reach = (float(max(e.radii.max() for e in ends)) + full.rmax) * (1.0 + 1e-6) + 1e-9
+    lo, hi = c.min(axis=0) - reach, c.max(axis=0) + reach
+    x = full.xs_centers
+    keep = np.flatnonzero(((x >= lo) & (x <= hi)).all(axis=1))  # ascending: the x order stays
+    return _SweptIndex(np.ascontiguousarray(full.xs[keep]), np.ascontiguousarray(x[keep]),
+                       np.ascontiguousarray(full.xs_radii[keep]), full.rmax)
 
 
 def _bisect_first_contact(fingers_free, free: float, colliding: float, tol: float) -> float:
@@ -222,7 +256,7 @@ def centre_jaw(scene: CollisionScene, gripper2object: np.ndarray, opening: float
     lo, hi = g.d_min, g.d_max
     half = []
     for name in ("finger1", "finger2"):
-        free = _fingers_free(scene, gripper2object, False, parts=(name,))
+        free = _fingers_free(scene, gripper2object, False, parts=(name,), span=(lo, hi))
         if not free(hi):
             return None
         a = hi
