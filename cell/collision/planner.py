@@ -191,10 +191,11 @@ def _fingers_free(scene: CollisionScene, gripper2object: np.ndarray, internal: b
     """Predicate: at this opening the fingers ``parts`` clear the object's spheres.
 
     ``span``: the openings [m] the caller will ask about (either order). The fingers only slide
-    along the closing axis, so between two openings their spheres stay inside the box around
-    both ends' centres: object spheres farther than any sphere pair's reach from that box can
-    touch no finger at any opening of the span, and the predicate scans only the others (the
-    same answer; the jaw bisection asks some ten times per escape stage)."""
+    along the closing axis, so between two openings each finger's spheres stay inside the box
+    (gripper frame) around both ends' centres: object spheres farther than any sphere pair's
+    reach from every finger's box touch no finger at any opening of the span, and the predicate
+    scans only the others (the same answer; the jaw bisection asks some ten times per escape
+    stage, and the part between the fingers is most of what the full scan visits)."""
     index = scene.index if span is None else _swept_index(scene, gripper2object, internal, parts, span)
     lo, hi = (-np.inf, np.inf) if span is None else (min(span), max(span))
 
@@ -214,18 +215,23 @@ class _SweptIndex(NamedTuple):
 
 
 def _swept_index(scene: CollisionScene, gripper2object: np.ndarray, internal: bool, parts, span) -> _SweptIndex:
-    """The object spheres (in x order) that can touch the fingers ``parts`` at some opening of
-    ``span``: centres within the largest pair reach of the box around the finger spheres'
-    centres at both ends of the span (a sphere's centre moves on a straight line between them)."""
-    ends = [scene.gripper_model.at(o, internal, parts=parts).transformed(gripper2object) for o in span]
-    c = np.concatenate([e.centers for e in ends])
+    """The object spheres (in x order) that can touch one of the fingers ``parts`` at some
+    opening of ``span``: in the gripper frame, centres within the largest pair reach of a
+    finger's box around its spheres' centres at both ends of the span (a finger slides along
+    the closing axis, so each sphere's centre moves on a straight line between them)."""
     full = scene.index
-    reach = (float(max(e.radii.max() for e in ends)) + full.rmax) * (1.0 + 1e-6) + 1e-9
-    lo, hi = c.min(axis=0) - reach, c.max(axis=0) + reach
-    x = full.xs_centers
-    keep = np.flatnonzero(((x >= lo) & (x <= hi)).all(axis=1))  # ascending: the x order stays
-    return _SweptIndex(np.ascontiguousarray(full.xs[keep]), np.ascontiguousarray(x[keep]),
-                       np.ascontiguousarray(full.xs_radii[keep]), full.rmax)
+    # the object's sphere centres in the gripper frame (x order kept)
+    rot, t = gripper2object[:3, :3], gripper2object[:3, 3]
+    x = (full.xs_centers - t) @ rot
+    keep = np.zeros(len(x), dtype=bool)
+    for part in parts:
+        ends = [scene.gripper_model.at(o, internal, parts=(part,)) for o in span]
+        c = np.concatenate([e.centers for e in ends])
+        reach = (float(max(e.radii.max() for e in ends)) + full.rmax) * (1.0 + 1e-6) + 1e-9
+        keep |= ((x >= c.min(axis=0) - reach) & (x <= c.max(axis=0) + reach)).all(axis=1)
+    i = np.flatnonzero(keep)  # ascending: the x order stays
+    return _SweptIndex(np.ascontiguousarray(full.xs[i]), np.ascontiguousarray(full.xs_centers[i]),
+                       np.ascontiguousarray(full.xs_radii[i]), full.rmax)
 
 
 def _bisect_first_contact(fingers_free, free: float, colliding: float, tol: float) -> float:
