@@ -117,3 +117,49 @@ def test_state_text_never_waits_for_the_state_machine_lock():
     finally:
         done.set()
         t.join()
+
+
+def test_state_queries_and_bare_gets_are_timed_in_the_same_run(tmp_path):
+    """The bench times n state queries and n bare gets, interleaved, over real Zenoh sessions;
+    the client's state query goes through one declared querier and answers what the service's
+    state is, before and after a change (the reply bytes are re-encoded per snapshot)."""
+    import dataclasses
+
+    from cell.bench.service import _state_and_bare_queries
+    from cell.configs import load_all
+    from cell.service.app import CellService, free_tcp_endpoint
+    from cell.service.client import CellClient
+
+    cfg = load_all(CELL_YAML).cell
+    cfg = dataclasses.replace(cfg, db=str(tmp_path / "b.db"))
+
+    def no_stages():
+        raise RuntimeError("no stages in this test")
+
+    with CellService(cfg, build=no_stages, listen=free_tcp_endpoint()) as svc, \
+            CellClient(svc.endpoint, cfg.cell_id) as c:
+        c.wait_alive()
+        first = c.state()
+        assert first["startup"]["state"] in ("starting", "failed")
+        rtt, bare = _state_and_bare_queries(c, cfg, 230)
+        assert len(rtt) == len(bare) == 230
+        assert all(x > 0 for x in rtt + bare)
+        assert list(c._queriers) == ["state"]
+        svc.executor.sm.set_extra("bench_marker", 1)
+        assert c.state()["bench_marker"] == 1
+        # the querier path and a plain get answer the same
+        assert c.query_raw("state") == [(True, c.state())]
+
+
+def test_state_payload_is_encoded_once_per_snapshot():
+    from cell.service.api import ZenohApi
+
+    api = ZenohApi.__new__(ZenohApi)
+    api._state_bytes = None
+    sm = StateMachine("idle")
+    a = api._state_payload(sm.snapshot_json())
+    assert api._state_payload(sm.snapshot_json()) is a
+    assert json.loads(a.to_bytes()) == sm.snapshot()
+    sm.set_extra("x", 2)
+    b = api._state_payload(sm.snapshot_json())
+    assert b is not a and json.loads(b.to_bytes())["x"] == 2

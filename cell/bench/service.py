@@ -1,6 +1,8 @@
 """``cell bench service``: the service's latency and per-job compute on the simulated cell.
 
-- state query round trip over real Zenoh on loopback (client session -> service session),
+- state query round trip over real Zenoh on loopback (client session -> service session), and
+  beside it, interleaved in the same run, a bare Zenoh get on loopback (a second session opened
+  as the service's replying a prebuilt payload of the state's size: the floor of a state query),
 - compute per job (localise + plan + escape + trajectory) from the job results of N jobs
   submitted through the API on the simulated cell running the real pipeline (sim camera render
   booked separately as ``capture_ms``; the sim controller runs as fast as the CPU allows with
@@ -64,13 +66,7 @@ def run(args) -> int:
             if not svc.wait_ready(READY_TIMEOUT_S):  # a failed start-up raises its own error
                 raise TimeoutError(f"the service's stages were not ready within {READY_TIMEOUT_S} s")
             svc.executor.take_control_and_start("anonymous")  # the cell boots stopped (docs/safety.md)
-            for _ in range(100):  # warm-up
-                c.state()
-            rtt = []
-            for _ in range(args.queries):
-                t0 = time.perf_counter()
-                c.state()
-                rtt.append(1000 * (time.perf_counter() - t0))
+            rtt, bare = _state_and_bare_queries(c, cfg, args.queries)
             modules0, compiled0 = set(sys.modules), compiled_signatures()
             results = [c.run_job(cfg.sim.object, f"demo-{cfg.sim.object}", timeout=120)
                        for _ in range(args.jobs)]
@@ -91,6 +87,8 @@ def run(args) -> int:
     out = {
         "state_query_ms": {"p50": statistics.median(rtt), "p90": _pct(rtt, 0.9), "p99": _pct(rtt, 0.99),
                            "n": len(rtt)},
+        "bare_get_ms": {"p50": statistics.median(bare), "p90": _pct(bare, 0.9), "p99": _pct(bare, 0.99),
+                        "n": len(bare)},
         "compute_per_job_ms": {"median": stage.get("compute_ms"), "stages_median": stage,
                                "p90": _pct(compute, 0.9) if compute else None,
                                "max": compute[-1] if compute else None,
@@ -115,9 +113,12 @@ def run(args) -> int:
     cold_ok = not cold or out["cold_start_s"]["first_state_median"] <= 3.0
     out["pass"] = bool(ok) and out["state_query_ms"]["p50"] <= 0.3 and stage["compute_ms"] <= 40.0 and cold_ok \
         and not late_imports and not late_compiles
-    q = out["state_query_ms"]
+    q, b = out["state_query_ms"], out["bare_get_ms"]
     print(f"state query over Zenoh loopback: p50 {q['p50']:.3f} ms, p90 {q['p90']:.3f} ms, "
           f"p99 {q['p99']:.3f} ms (n={q['n']}; target p50 <= 0.3 ms)")
+    print(f"  bare Zenoh get in the same run (same sessions' settings, a prebuilt reply of the state's size, "
+          f"interleaved): p50 {b['p50']:.3f} ms, p90 {b['p90']:.3f} ms, p99 {b['p99']:.3f} ms; "
+          f"state / bare p50 {q['p50'] / b['p50']:.2f}")
     if ok:
         c = out["compute_per_job_ms"]
         print(f"compute per job (localise+plan+escape+trajectory): median {stage['compute_ms']:.1f} ms, "
@@ -145,6 +146,69 @@ def run(args) -> int:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(out, indent=2))
     return 0 if out["pass"] else 1
+
+
+QUERY_BLOCK = 100  # state queries and bare gets alternate in blocks of this many (same load for both)
+
+
+def _state_and_bare_queries(client, cfg, n: int) -> tuple[list[float], list[float]]:
+    """``n`` state queries (``client.state()``) and ``n`` bare Zenoh gets, interleaved in blocks,
+    each round trip [ms]. The bare get is what a state query costs at least: a queryable on a
+    second session opened as the service's (``service_zenoh_config``) replies a prebuilt
+    payload of the state's size at once, queried from a session opened as ``CellClient`` opens
+    its own (``client_zenoh_config``) through a declared querier, the one reply taken as it
+    arrives (as ``CellClient.query`` does, minus its JSON decoding)."""
+    import zenoh
+
+    from cell.service.app import free_tcp_endpoint
+    from cell.service.zconf import client_zenoh_config, service_zenoh_config
+
+    payload = zenoh.ZBytes(json.dumps(client.state()).encode("utf-8"))
+    enc = zenoh.Encoding.APPLICATION_JSON
+
+    def reply(q):
+        with q:
+            q.reply(q.key_expr, payload, encoding=enc)
+
+    endpoint = free_tcp_endpoint()
+    server = zenoh.open(service_zenoh_config(f"{cfg.cell_id}-bare", cfg.bus, dataclasses.replace(cfg.auth, enabled=False),
+                                             endpoint))
+    rtt: list[float] = []
+    bare: list[float] = []
+    try:
+        queryable = server.declare_queryable("bench/bare", reply, complete=True)
+        querier_session = zenoh.open(client_zenoh_config(endpoint))
+        try:
+            querier = querier_session.declare_querier("bench/bare", consolidation=zenoh.ConsolidationMode.NONE,
+                                                      timeout=client.timeout)
+
+            def get():
+                for r in querier.get():
+                    r.ok.payload.to_bytes()
+                    break
+
+            deadline = time.monotonic() + READY_TIMEOUT_S
+            while not querier.matching_status and time.monotonic() < deadline:
+                time.sleep(READY_POLL_S)
+            for _ in range(QUERY_BLOCK):  # warm-up
+                client.state()
+                get()
+            while len(rtt) < n:
+                for _ in range(min(QUERY_BLOCK, n - len(rtt))):
+                    t0 = time.perf_counter()
+                    client.state()
+                    rtt.append(1000 * (time.perf_counter() - t0))
+                for _ in range(min(QUERY_BLOCK, n - len(bare))):
+                    t0 = time.perf_counter()
+                    get()
+                    bare.append(1000 * (time.perf_counter() - t0))
+            querier.undeclare()
+        finally:
+            querier_session.close()
+        queryable.undeclare()
+    finally:
+        server.close()
+    return rtt, bare
 
 
 def _global_only(stages, n: int) -> dict:

@@ -220,6 +220,7 @@ class ZenohApi:
         self._stop_lane = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cell-api-stop")
         self._planning_lane = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cell-api-planning")
         self._planning_slots = threading.BoundedSemaphore(2)  # one answered, one waiting
+        self._state_bytes = None  # (snapshot text, its reply payload): _state_payload
 
     def open(self) -> None:
         self._queryable = self.session.declare_queryable(f"{self.prefix}/**", self._on_query,
@@ -258,9 +259,9 @@ class ZenohApi:
             return
         if suffix == "state":
             # the hot read (not a halt key): no lock, no hand-off (ApiHandler.state_text),
-            # answered right here
+            # answered right here, from the payload bytes of the snapshot text (_state_payload)
             ok, text = self.handler.state_text(payload)
-            self._answer_text(query, key, ok, text)
+            self._answer_text(query, key, ok, self._state_payload(text) if ok else text)
             return
         how = self.handler.halt_kind(suffix, payload)
         if how is not None:
@@ -295,11 +296,22 @@ class ZenohApi:
         finally:
             self._planning_slots.release()
 
+    def _state_payload(self, text: str):
+        """The reply payload (``zenoh.ZBytes``) of the state snapshot ``text``, encoded once per
+        snapshot rather than per query: the state machine swaps in a new text object on every
+        change (:meth:`StateMachine.snapshot_json`), so the text's identity says whether the
+        bytes held are its own. One (text, bytes) pair is kept, swapped as one reference."""
+        held = self._state_bytes
+        if held is None or held[0] is not text:
+            held = (text, zenoh.ZBytes(text.encode("utf-8")))
+            self._state_bytes = held
+        return held[1]
+
     def _answer(self, query, key: str, ok: bool, body) -> None:
         self._answer_text(query, key, ok, None, body)
 
-    def _answer_text(self, query, key: str, ok: bool, text: str | None, body=None) -> None:
-        """Reply ``text`` (or ``body`` as JSON when ``text`` is None)."""
+    def _answer_text(self, query, key: str, ok: bool, text, body=None) -> None:
+        """Reply ``text`` (str or ``zenoh.ZBytes``; or ``body`` as JSON when ``text`` is None)."""
         with query:  # always dropped, even if replying fails: the querier never waits it out
             if text is None:
                 text = json.dumps(body)

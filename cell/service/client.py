@@ -16,6 +16,9 @@ from .errors import RemoteError, ServiceUnavailable
 from .zconf import client_zenoh_config
 
 _NO_CONSOLIDATION = zenoh.ConsolidationMode.NONE  # CellClient.query: the one reply as it arrives
+# Keys a client asks again and again (a MES polls the state, the pendant beats): queried through
+# a querier declared once per key rather than ``session.get``, which declares one per query
+_REPEATED_KEYS = ("state", "health", "pendant/heartbeat")
 
 READY_POLL_S = 0.05  # state queries while waiting for a starting service's stages [s]
 
@@ -54,8 +57,16 @@ class CellClient:
                     raise ServiceUnavailable(f"cannot open a Zenoh session to {connect}: {e}") from None
                 time.sleep(0.2)
         self._subs: list = []
+        self._queriers: dict = {}
+        self._querier_lock = threading.Lock()
 
     def close(self) -> None:
+        for q in self._queriers.values():
+            try:
+                q.undeclare()
+            except Exception:
+                pass
+        self._queriers.clear()
         for s in self._subs:
             try:
                 s.undeclare()
@@ -157,8 +168,19 @@ class CellClient:
         first = None
         # no consolidation: Zenoh's default (latest per key) holds every reply back until the
         # final; there is one reply, so nothing to consolidate
-        for r in self.session.get(key, timeout=timeout or self.timeout, consolidation=_NO_CONSOLIDATION,
-                                  **self._query_kw(key, data, operator)):
+        kw = self._query_kw(key, data, operator)
+        if suffix in _REPEATED_KEYS and (timeout is None or timeout == self.timeout):
+            querier = self._queriers.get(suffix)
+            if querier is None:
+                with self._querier_lock:  # one querier per key when threads share the client
+                    querier = self._queriers.get(suffix)
+                    if querier is None:
+                        querier = self._queriers[suffix] = self.session.declare_querier(
+                            key, consolidation=_NO_CONSOLIDATION, timeout=self.timeout)
+            replies = querier.get(**kw)
+        else:
+            replies = self.session.get(key, timeout=timeout or self.timeout, consolidation=_NO_CONSOLIDATION, **kw)
+        for r in replies:
             sample = r.ok
             first = (True, sample.payload.to_bytes()) if sample is not None else (False, r.err.payload.to_bytes())
             break
