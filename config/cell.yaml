@@ -94,6 +94,7 @@ grasp:
     min_tilt_gain_deg: 5.0      # ... and only when that brings it at least this much nearer down (a near-vertical closing axis: a turn about it swings the approach sideways)
     level_threshold_deg: 20.0   # then a closing axis more than this above the table plane is turned toward it (one pad would go under the part: such grasps were refused or dropped, docs/physics.md session 10); null = off
     level_max_deg: 45.0         # ... by at most this, about the grasp point; then the tilt again about the levelled axis
+    level_max_elevation_deg: 80.0  # ... but not an axis steeper than this: near vertical the levelling direction is undefined (the built-in mug's side pinch, axis ~88 deg up, turned the other way for a 0.02 deg change of the localised pose)
   symmetric:                    # plan the demo on the symmetric equivalent of the localised pose whose approach is nearest down
     enabled: true
     tolerance_m: 0.002          # equivalents: turns mapping the surface onto itself within this mean distance (4 mm admits 60 deg turns of a 60x45x80 mm box; 2 mm: its 180 deg turns only)

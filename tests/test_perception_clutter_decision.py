@@ -242,10 +242,10 @@ def test_an_answer_over_a_depth_hole_is_refused(cfgs):
 def test_the_compiled_kernels_are_loaded_with_the_template(cfgs):
     """Building a part's template loads the voting and clustering kernels (the service builds its
     templates at start, so no job pays numba's compile or cache load)."""
-    from cell.perception import ppf, scene_match
+    from cell.perception import ppf
 
     _part("ycb/008_pudding_box", cfgs[1])
-    assert ppf._vote_kernel.signatures and scene_match._cluster_kernel.signatures
+    assert ppf._vote_kernel.signatures and ppf.cluster_kernel.signatures
 
 
 def test_the_diagnosis_replays_the_decision_at_each_operating_point(cfgs):

@@ -377,3 +377,27 @@ def test_steep_closing_axis_refused_and_dropped_unlevelled_held_levelled(configs
     assert after.grasp.extra["demo_variant"]["level_deg"] > 0.0
     assert not after.grasp.extra["region_fallback"]
     assert after.held.held and after.held.slip_m <= 0.010
+
+
+def test_a_near_vertical_closing_axis_is_not_levelled():
+    """Near vertical the levelling turn's axis (closing axis x up) is undefined: the built-in mug's
+    side pinch (axis ~88 deg up) was turned one way for the pendant's localisation and the other
+    way for the job's, 0.02 deg apart. Above ``level_max_elevation_deg`` nothing is turned; below
+    it, two frames 0.02 deg apart give turns 0.02 deg apart."""
+    from cell.grasp.variants import level_rotvec
+
+    g = load_all(CELL_YAML).cell.grasp.approach_tilt
+    thr, mx, vert = (np.radians(v) for v in (g.level_threshold_deg, g.level_max_deg, g.level_max_elevation_deg))
+
+    def frame(elev_deg, swing_deg):
+        e, s = np.radians(elev_deg), np.radians(swing_deg)
+        y = np.array([np.cos(e) * np.cos(s), np.cos(e) * np.sin(s), np.sin(e)])
+        z = np.cross(y, [0.0, 0.0, 1.0]) if abs(elev_deg) < 89.99 else np.array([1.0, 0.0, 0.0])
+        z /= np.linalg.norm(z)
+        return np.column_stack([np.cross(y, z), y, z])
+
+    for elev in (g.level_max_elevation_deg + 1.0, 88.0, 89.99):
+        assert np.allclose(level_rotvec(frame(elev, 0.0), DOWN, thr, mx, vert), 0.0)
+    a = level_rotvec(frame(60.0, 0.0), DOWN, thr, mx, vert)
+    b = level_rotvec(frame(60.0, 0.02), DOWN, thr, mx, vert)
+    assert np.linalg.norm(a) > np.radians(30) and np.degrees(np.linalg.norm(a - b)) < 0.05

@@ -17,6 +17,7 @@ class ApproachTiltConfig:
     min_tilt_gain_deg: float  # no tilt unless it brings the approach at least this much nearer straight down [deg]
     level_threshold_deg: float | None  # after the tilt, a closing axis steeper than this above the table plane is turned toward it [deg]; None = off
     level_max_deg: float  # ... by at most this (then the tilt again, about the levelled closing axis) [deg]
+    level_max_elevation_deg: float  # a closing axis steeper than this is not levelled: the direction to level it in is undefined near vertical [deg]
 
 
 @dataclass(frozen=True)

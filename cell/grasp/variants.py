@@ -80,20 +80,21 @@ def tilt_angle(frame: np.ndarray, down: np.ndarray, threshold_rad: float, max_ra
     return t if before - after >= min_gain_rad else 0.0
 
 
-def level_rotvec(frame: np.ndarray, down: np.ndarray, threshold_rad: float, max_rad: float) -> np.ndarray:
+def level_rotvec(frame: np.ndarray, down: np.ndarray, threshold_rad: float, max_rad: float,
+                 max_elevation_rad: float) -> np.ndarray:
     """The rotation vector (3,) [rad] that levels the frame's Y (closing axis) toward the plane
     normal to ``down`` (3,): the smallest turn, about the horizontal axis normal to Y, that brings
     Y within ``threshold_rad`` of that plane, clipped to ``max_rad``; zero when Y is already
-    within it. The turn moves the approach with it (the tilt is then applied again)."""
+    within it, or steeper than ``max_elevation_rad`` (near vertical the turn's axis Y x up is
+    undefined: a tiny change of the localised pose would swing it, and the grasp with it). The
+    turn moves the approach with it (the tilt is then applied again)."""
     y = frame[:, 1]
     up = -np.asarray(down, float) / np.linalg.norm(down)
     elev = float(np.arcsin(np.clip(float(y @ up), -1.0, 1.0)))
-    if abs(elev) <= threshold_rad:
+    if abs(elev) <= threshold_rad or abs(elev) > max_elevation_rad:
         return np.zeros(3)
     k = np.cross(y, up)
     n = float(np.linalg.norm(k))
-    if n < 1e-9:
-        return np.zeros(3)  # a vertical closing axis: no direction to level it in is preferred
     # turning about k by -a lowers Y's elevation by a (k = Y x up is horizontal and normal to Y)
     a = min(abs(elev) - threshold_rad, max_rad)
     return -np.sign(elev) * a * k / n
@@ -194,7 +195,8 @@ def plan_variant(obj: ObjectModel, skill: Skill, down: np.ndarray, tilt: Approac
         if tilt.level_threshold_deg is not None:
             # a closing axis steep above the table (no tilt about it helps): one pad would have to
             # go under the part; turn it toward level about the grasp point, then tilt again
-            rv = level_rotvec(frame, down, np.radians(tilt.level_threshold_deg), np.radians(tilt.level_max_deg))
+            rv = level_rotvec(frame, down, np.radians(tilt.level_threshold_deg), np.radians(tilt.level_max_deg),
+                              np.radians(tilt.level_max_elevation_deg))
             if np.linalg.norm(rv) > 1e-9:
                 rot = rotation_from_rotvec(rv)
                 best = transformed_skill(obj, best, _rigid(rot, best.grasp_point), remap_region=False)

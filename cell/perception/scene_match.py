@@ -36,7 +36,6 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-from numba import njit
 
 from ..config import load_dataclass
 from .errors import InvalidPerceptionInput, PartNotFound, PoseAmbiguous
@@ -692,58 +691,12 @@ def cluster_hypotheses(poses: np.ndarray, pre: np.ndarray, centre: np.ndarray, d
     """
     centres = poses[:, :3, :3] @ centre + poses[:, :3, 3]
     order = np.argsort(-pre, kind="stable")
-    kept = _cluster_kernel(order, np.ascontiguousarray(centres), np.ascontiguousarray(poses[:, :3, :3]),
-                           cc.cluster_centre_diameters * diameter, float(np.cos(cc.cluster_angle_rad)),
-                           cc.region_diameters * diameter, cc.region_hypotheses, cc.max_hypotheses)
+    from .ppf import cluster_kernel  # numba: imported with the clutter kernels, not by the service's config
+
+    kept = cluster_kernel(order, np.ascontiguousarray(centres), np.ascontiguousarray(poses[:, :3, :3]),
+                          cc.cluster_centre_diameters * diameter, float(np.cos(cc.cluster_angle_rad)),
+                          cc.region_diameters * diameter, cc.region_hypotheses, cc.max_hypotheses)
     return [int(i) for i in kept]
-
-
-@njit(cache=True, nogil=True)
-def _cluster_kernel(order, centres, rot, near, cos_max, region_d, region_cap, max_kept):
-    """The greedy loop of :func:`cluster_hypotheses` over ``order`` (best first), compiled."""
-    kept = np.empty(max_kept, np.int64)
-    regions = np.empty(max_kept, np.int64)
-    per_region = np.zeros(max_kept, np.int64)
-    n_kept = 0
-    n_reg = 0
-    for i in order:
-        dup = False
-        for q in range(n_kept):
-            k = kept[q]
-            d0, d1, d2 = centres[k, 0] - centres[i, 0], centres[k, 1] - centres[i, 1], centres[k, 2] - centres[i, 2]
-            if np.sqrt(d0 * d0 + d1 * d1 + d2 * d2) < near:
-                # rotation angle < a  <=>  (trace(Rk^T Ri) - 1) / 2 > cos a
-                tr = 0.0
-                for x in range(3):
-                    for y in range(3):
-                        tr += rot[k, x, y] * rot[i, x, y]
-                if (tr - 1) / 2 > cos_max:
-                    dup = True
-                    break
-        if dup:
-            continue
-        r = -1
-        best = np.inf
-        for q in range(n_reg):
-            g = regions[q]
-            d0, d1, d2 = centres[g, 0] - centres[i, 0], centres[g, 1] - centres[i, 1], centres[g, 2] - centres[i, 2]
-            dist = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-            if dist < best:
-                best, r = dist, q
-        if r >= 0 and not best < region_d:
-            r = -1
-        if r >= 0 and per_region[r] >= region_cap:
-            continue
-        if r < 0:
-            regions[n_reg] = i
-            r = n_reg
-            n_reg += 1
-        per_region[r] += 1
-        kept[n_kept] = i
-        n_kept += 1
-        if n_kept >= max_kept:
-            break
-    return kept[:n_kept]
 
 
 def _passes(d: Detection, dc: DecisionConfig) -> bool:

@@ -400,7 +400,8 @@ class ServicePlanner:
 
         frame = tilted(frame)
         if tilt.level_threshold_deg is not None:
-            rv = level_rotvec(frame, down, np.radians(tilt.level_threshold_deg), np.radians(tilt.level_max_deg))
+            rv = level_rotvec(frame, down, np.radians(tilt.level_threshold_deg), np.radians(tilt.level_max_deg),
+                              np.radians(tilt.level_max_elevation_deg))
             if np.linalg.norm(rv) > 1e-9:
                 frame = tilted(rotation_from_rotvec(rv) @ frame)
         return frame
