@@ -100,6 +100,35 @@ def level_rotvec(frame: np.ndarray, down: np.ndarray, threshold_rad: float, max_
     return -np.sign(elev) * a * k / n
 
 
+def tilt_level_turns(frame: np.ndarray, down: np.ndarray, tilt: ApproachTiltConfig) -> list[tuple[str, float, np.ndarray]]:
+    """Method 3's turns of a demo frame (3, 3; columns X, Y closing axis, Z approach) whose straight
+    down is the unit ``down`` (3,): the tilt about Y (:func:`tilt_angle`), then, with
+    ``tilt.level_threshold_deg`` set and the closing axis still steep, its levelling
+    (:func:`level_rotvec`) and the tilt again. In order, each as (``demo_variant`` key, angle
+    [deg], rotation (3, 3)); zero turns are left out. The plan stage applies them to the skill
+    about its grasp point, Method 2's sampled starts to their frames."""
+    thr, tmax, gain = np.radians(tilt.threshold_deg), np.radians(tilt.max_deg), np.radians(tilt.min_tilt_gain_deg)
+    turns = []
+    t = tilt_angle(frame, down, thr, tmax, gain)
+    if abs(t) > 1e-6:
+        rot = rotation_from_rotvec(frame[:, 1] * t)
+        turns.append(("tilt_deg", float(np.degrees(t)), rot))
+        frame = rot @ frame
+    if tilt.level_threshold_deg is not None:
+        # a closing axis steep above the table (no tilt about it helps): one pad would have to
+        # go under the part; turn it toward level, then tilt again
+        rv = level_rotvec(frame, down, np.radians(tilt.level_threshold_deg), np.radians(tilt.level_max_deg),
+                          np.radians(tilt.level_max_elevation_deg))
+        if np.linalg.norm(rv) > 1e-9:
+            rot = rotation_from_rotvec(rv)
+            turns.append(("level_deg", float(np.degrees(np.linalg.norm(rv))), rot))
+            frame = rot @ frame
+            t2 = tilt_angle(frame, down, thr, tmax, gain)
+            if abs(t2) > 1e-6:
+                turns.append(("tilt2_deg", float(np.degrees(t2)), rotation_from_rotvec(frame[:, 1] * t2)))
+    return turns
+
+
 def _rigid(rot: np.ndarray, about: np.ndarray) -> np.ndarray:
     t = np.eye(4)
     t[:3, :3] = rot
@@ -186,26 +215,8 @@ def plan_variant(obj: ObjectModel, skill: Skill, down: np.ndarray, tilt: Approac
             frame = symmetries[k_best][:3, :3] @ frame
     info = {"symmetry": k_best, "approach_off_down_deg": off_down_deg(best.approach, down), "tilt_deg": 0.0}
     if tilting:
-        t = tilt_angle(frame, down, thr, tmax, gain)
-        if abs(t) > 1e-6:
-            rot = rotation_from_rotvec(frame[:, 1] * t)
+        for key, angle_deg, rot in tilt_level_turns(frame, down, tilt):
             best = transformed_skill(obj, best, _rigid(rot, best.grasp_point), remap_region=False)
-            info["tilt_deg"] = float(np.degrees(t))
-            frame = rot @ frame
-        if tilt.level_threshold_deg is not None:
-            # a closing axis steep above the table (no tilt about it helps): one pad would have to
-            # go under the part; turn it toward level about the grasp point, then tilt again
-            rv = level_rotvec(frame, down, np.radians(tilt.level_threshold_deg), np.radians(tilt.level_max_deg),
-                              np.radians(tilt.level_max_elevation_deg))
-            if np.linalg.norm(rv) > 1e-9:
-                rot = rotation_from_rotvec(rv)
-                best = transformed_skill(obj, best, _rigid(rot, best.grasp_point), remap_region=False)
-                frame = rot @ frame
-                info["level_deg"] = float(np.degrees(np.linalg.norm(rv)))
-                t2 = tilt_angle(frame, down, thr, tmax, gain)
-                if abs(t2) > 1e-6:
-                    rot = rotation_from_rotvec(frame[:, 1] * t2)
-                    best = transformed_skill(obj, best, _rigid(rot, best.grasp_point), remap_region=False)
-                    info["tilt2_deg"] = float(np.degrees(t2))
+            info[key] = angle_deg
     info["planned_off_down_deg"] = off_down_deg(best.approach, down)
     return best, info

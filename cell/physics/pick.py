@@ -384,26 +384,15 @@ class ServicePlanner:
     def _m2_tilted(self, frame: np.ndarray, down: np.ndarray) -> np.ndarray:
         """A Method 2 start's frame (3, 3; columns X, Y closing axis, Z approach) tilted toward
         ``down`` about its Y by Method 3's rule (``grasp.approach_tilt``), then its closing axis
-        levelled and tilted again by the same rule as Method 3's (``level_threshold_deg``,
-        :func:`cell.grasp.variants.level_rotvec`)."""
-        from cell.grasp.variants import level_rotvec, tilt_angle
-        from cell.transforms import rotation_from_rotvec
+        levelled and tilted again by the same rule as Method 3's
+        (:func:`cell.grasp.variants.tilt_level_turns`)."""
+        from cell.grasp.variants import tilt_level_turns
 
         tilt = self.cell.grasp_cfg.approach_tilt
         if not tilt.enabled:
             return frame
-
-        def tilted(f):
-            t = tilt_angle(f, down, np.radians(tilt.threshold_deg), np.radians(tilt.max_deg),
-                           np.radians(tilt.min_tilt_gain_deg))
-            return rotation_from_rotvec(f[:, 1] * t) @ f if abs(t) > 1e-9 else f
-
-        frame = tilted(frame)
-        if tilt.level_threshold_deg is not None:
-            rv = level_rotvec(frame, down, np.radians(tilt.level_threshold_deg), np.radians(tilt.level_max_deg),
-                              np.radians(tilt.level_max_elevation_deg))
-            if np.linalg.norm(rv) > 1e-9:
-                frame = tilted(rotation_from_rotvec(rv) @ frame)
+        for _, _, rot in tilt_level_turns(frame, down, tilt):
+            frame = rot @ frame
         return frame
 
     def plan_isf(self, object2base: np.ndarray):
