@@ -78,6 +78,9 @@ def test_submit_progress_result_and_idempotency(cell):
         assert result["timings"][k] > 0
     for k in ("plan", "escape", "trajectory"):  # the job thread's CPU time: within the stage's wall time
         assert 0 < result["timings"][f"{k}_cpu_ms"] <= result["timings"][f"{k}_ms"] + 1.0
+    # progress and result are two key expressions: Zenoh orders samples per key expression, not
+    # across them, so the last progress sample may arrive just after the result
+    prog.wait_for(lambda p: p["percent"] == 100.0, timeout=5.0)
     pct = [p["percent"] for p in prog.items]
     for p in prog.items:
         schemas.validate("job_progress", p)
