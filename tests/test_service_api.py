@@ -164,6 +164,7 @@ def test_teach_demos_and_inline_demo_job(cell):
     c.subscribe("state", states)
     out = c.run_job("builtin_mug", demo, timeout=30)
     assert out["status"] == "succeeded", out
+    states.wait_for(lambda s: s["state"] == "idle", timeout=5.0)  # another key than the result
     seq = [s["state"] for s in states.items]
     assert seq[:2] == ["teach", "localise"] and seq[-1] == "idle"
     # the taught hand skill runs too (a pinch across the body from above)
