@@ -260,3 +260,65 @@ def test_pad_band_gives_every_turned_start_the_same_straddle_answer(shared_data)
             answers.append(full)
     assert any(answers) and not all(answers)
     assert np.median(kept) < 0.6
+
+
+def _dexycb(shared_data, name):
+    from cell.model.object import load_object
+
+    demo = next(d for d in load_demos(shared_data / "demos" / "dexycb") if d.name == name)
+    obj = load_object(shared_data / "objects" / "ycb" / f"{demo.object}.ply", CFG.object_sampling)
+    return obj, demo.skill(obj, GRIPPER.d1, GRIPPER.d2)
+
+
+def _restart_counts(r, skill, first, rcfg):
+    """The plan_lfd gates of a restart: both pads in contact and on the region, approach and
+    place kept (or no worse than the first run's)."""
+    share = CFG.isf.min_contact_share
+    return (min(r.contact_share) >= share and min(r.target_share) >= share
+            and approach_error_deg(r, skill) <= max(rcfg.max_approach_deg, approach_error_deg(first, skill))
+            and np.linalg.norm(r.gripper2object[:3, 3] - skill.grasp_point)
+            <= max(rcfg.max_offset_m, np.linalg.norm(first.gripper2object[:3, 3] - skill.grasp_point)))
+
+
+def test_lfd_first_restart_that_counts_ends_the_search(shared_data):
+    """stop_at_first_valid: on a real mug demonstration (tune split) whose first fit leaves a pad
+    off the rim, the first turned start that lands on the region, approach and place ends the
+    search (2 runs), and it is the grasp the exhaustive search picks too (docs/grasp.md, sixth
+    round: the same grasps on all 131 tune demos)."""
+    obj, skill = _dexycb(shared_data, "subject-01_20200709_151110")
+    rcfg = CFG.lfd_resample
+    exhaustive = replace(CFG, lfd_resample=replace(rcfg, stop_at_first_valid=False, max_turned_starts=99))
+    first = plan_lfd(obj, GRIPPER, skill, replace(CFG, lfd_resample=replace(rcfg, max_turned_starts=0)))
+    assert first.restarts == 1 and min(first.contact_share) < CFG.isf.min_contact_share
+    full = plan_lfd(obj, GRIPPER, skill, exhaustive)
+    new = plan_lfd(obj, GRIPPER, skill, CFG)
+    assert full.restarts > 3
+    assert new.restarts == 2
+    assert _restart_counts(new, skill, first, rcfg)
+    assert new.E_total_mm > rcfg.accept_E_total_mm  # it counts without being "accepted"
+    np.testing.assert_array_equal(new.gripper2object, full.gripper2object)
+    assert new.E_total_mm == full.E_total_mm
+
+
+def test_lfd_turned_start_budget_counts_fitted_starts_only(shared_data):
+    """max_turned_starts caps the turned starts that are fitted; those the straddle test skips
+    are not counted. On a real gelatin-box demonstration (tune split) no restart counts, so the
+    search runs to its budget: 1 + min(budget, straddling starts) runs. Its configured 45° turn
+    does not straddle the region, so a budget that counted every configured turn would fit one
+    start fewer."""
+    from cell.grasp.isf import _pad_band, _region_straddles, initial_pose_from_skill
+
+    obj, skill = _dexycb(shared_data, "subject-01_20200709_144735")
+    rcfg = CFG.lfd_resample
+    init = initial_pose_from_skill(obj, skill)
+    band = _pad_band(obj.points, skill.contact_indices, init, GRIPPER)
+    straddling = []
+    for spin in rcfg.spins_deg:
+        start = init.copy()
+        start[:3, :3] = rotation_from_rotvec(init[:3, 2] * np.radians(spin)) @ init[:3, :3]
+        straddling.append(_region_straddles(obj.points, obj.normals, band, start, GRIPPER, CFG.lfd.opposing_cos,
+                                            CFG.isf.min_contact_share))
+    assert not all(straddling[:4]) and sum(straddling) > 4  # the case this test needs
+    for budget in range(0, len(rcfg.spins_deg) + 1):
+        cfg = replace(CFG, lfd_resample=replace(rcfg, max_turned_starts=budget))
+        assert plan_lfd(obj, GRIPPER, skill, cfg).restarts == 1 + min(budget, sum(straddling)), budget
