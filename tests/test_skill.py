@@ -220,3 +220,39 @@ def test_compiled_landmark_check_refuses_what_the_python_checks_refuse(row, valu
         validate_landmarks(bad)
     with pytest.raises(error, match=match):
         fit_hand_plane(bad, "left")
+
+
+def test_hand_skill_in_one_compiled_call_is_the_pieces_bit_for_bit(shared_data):
+    """skill_from_hand computes the plane, Eq. 1-2, the grasp point and the aperture in one
+    compiled call: on real DexYCB demonstrations (every 3rd, as recorded and mirrored) it gives
+    exactly what fit_hand_plane, contact_region and numpy give."""
+    from cell.model.object import load_object
+
+    g = load_all(CELL_YAML).gripper
+    objs = {}
+    mirror = np.diag([-1.0, 1.0, 1.0])
+    demos = load_demos(shared_data / "demos" / "dexycb")[::3]
+    for d in demos:
+        if d.object not in objs:
+            objs[d.object] = load_object(shared_data / "objects" / "ycb" / f"{d.object}.ply",
+                                         load_all(CELL_YAML).planner.object_sampling)
+        o = objs[d.object]
+        for hand, lm in (("left", d.landmarks), ("right", d.landmarks @ mirror)):
+            s = skill_from_hand(o, lm, hand, g.d1, g.d2)
+            plane = fit_hand_plane(lm, hand)
+            np.testing.assert_array_equal(s.hand_plane.hand2object, plane.hand2object)
+            np.testing.assert_array_equal(s.contact_indices, contact_region(o, plane, g.d1, g.d2))
+            np.testing.assert_array_equal(s.grasp_point, (lm[4] + lm[8]) / 2)
+            assert s.aperture == float(np.linalg.norm(lm[4] - lm[8]))
+            np.testing.assert_array_equal(s.approach, plane.approach)
+            np.testing.assert_array_equal(s.closing_axis, plane.hand2object[:3, 1])
+
+
+@pytest.mark.parametrize("bad, hand, match", [
+    (lambda lm: np.tile(lm[:1], (21, 1)), "left", "coincide"),
+    (lambda lm: lm, "both", "handedness"),
+])
+def test_skill_from_hand_refuses_a_degenerate_hand_by_name(bad, hand, match):
+    obj = ObjectModel.from_trimesh(make_box_part_mesh(), "box", SAMPLING)
+    with pytest.raises(InvalidDemonstration, match=match):
+        skill_from_hand(obj, bad(planar_hand()), hand, d1=0.03, d2=0.15)

@@ -487,13 +487,54 @@ def skill_from_hand(obj: ObjectModel, landmarks, handedness: str, d1: float, d2:
         Also fit the thumb-middle plane (paper Fig. 2), stored in ``extra_planes``.
     """
     lm = validate_landmarks(landmarks)
-    plane = _fit_plane(lm, handedness, "index")
-    idx = contact_region(obj, plane, d1, d2)
+    if str(handedness).lower() not in ("left", "right"):
+        raise InvalidDemonstration(f"handedness must be 'left' or 'right', got {handedness!r}")
+    # the hand plane, Eq. 1-2, the grasp point and the aperture in one compiled call (the same
+    # operations as _fit_plane, contact_region and numpy's norm): this runs on every
+    # demonstration, inside the timed plan
+    t = _EYE4.copy()
+    grasp_point = np.empty(3)
+    code, idx, n1, aperture = _hand_skill_kernel(lm, _PLANE_JOINTS["index"], *sample_columns(obj), float(d1),
+                                                 float(d2), t, grasp_point)
+    if code:
+        raise InvalidDemonstration(_PLANE_ERRORS[code])
+    if n1 == 0:
+        raise HandPlaneMissesObject(f"the hand plane passes more than {d1 * 1e3:.0f} mm from every point of '{obj.name}'")
+    if len(idx) == 0:
+        raise EmptyContactRegion(f"no point of '{obj.name}' near the hand plane lies within {d2 * 1e3:.0f} mm of the hand")
+    plane = HandPlane(hand2object=t, finger="index")
     extra = {"thumb_middle": _fit_plane(lm, handedness, "middle")} if three_finger else {}
-    return Skill(approach=plane.approach.copy(), contact_indices=idx,
-                 grasp_point=(lm[THUMB_TIP] + lm[INDEX_TIP]) / 2, kind="hand", hand_plane=plane,
-                 extra_planes=extra, closing_axis=plane.hand2object[:3, 1].copy(),
-                 aperture=float(np.linalg.norm(lm[THUMB_TIP] - lm[INDEX_TIP])))
+    return Skill(approach=t[:3, 2].copy(), contact_indices=idx, grasp_point=grasp_point, kind="hand",
+                 hand_plane=plane, extra_planes=extra, closing_axis=t[:3, 1].copy(), aperture=aperture)
+
+
+_EYE4 = np.eye(4)
+
+
+@njit(cache=True, nogil=True)
+def _hand_skill_kernel(lm, joints_idx, x, y, z, d1, d2, t, grasp_point):
+    """:func:`skill_from_hand`'s arithmetic: the hand plane into ``t`` (4, 4)
+    (:func:`_plane_kernel`), the contact region (:func:`_region_indices` on the plane's normal
+    and origin), the thumb/index-tip midpoint into ``grasp_point`` (3,) [m] and the tip distance
+    [m] (``sqrt(v·v)`` by ``np.dot``, as ``np.linalg.norm`` takes it).
+
+    Returns
+    -------
+    code : int
+        0, or the :data:`_PLANE_ERRORS` code of a degenerate hand (nothing else computed).
+    idx : ndarray of int, shape (K,)
+    n1 : int
+        Samples passing Eq. 1.
+    aperture : float
+    """
+    code = _plane_kernel(lm, joints_idx, t)
+    if code:
+        return code, np.empty(0, np.int64), 0, 0.0
+    idx, n1 = _region_indices(x, y, z, np.ascontiguousarray(t[:3, 0]), np.ascontiguousarray(t[:3, 3]), d1, d2)
+    for c in range(3):
+        grasp_point[c] = (lm[THUMB_TIP, c] + lm[INDEX_TIP, c]) / 2
+    v = lm[THUMB_TIP] - lm[INDEX_TIP]
+    return code, idx, n1, np.sqrt(np.dot(v, v))
 
 
 # --- the stored skill record (schema ``skill``): written once when a demo is taught ---------------
@@ -600,6 +641,8 @@ def _warm_up() -> None:
     _region_indices(np.zeros(2), np.zeros(2), np.zeros(2), np.array([0.0, 0.0, 1.0]), np.zeros(3), 0.01, 0.01)
     _landmarks_ok(np.zeros((21, 3)))
     _plane_kernel(np.zeros((21, 3)), _PLANE_JOINTS["index"], np.eye(4))
+    _hand_skill_kernel(np.zeros((21, 3)), _PLANE_JOINTS["index"], np.zeros(2), np.zeros(2), np.zeros(2), 0.01, 0.01,
+                       np.eye(4), np.zeros(3))
 
 
 _warm_up()
