@@ -296,6 +296,39 @@ def test_one_set_up_per_call_gives_the_same_fit_as_one_per_start(shared_data):
         assert a.iterations == b.iterations and a.history == b.history
 
 
+
+def test_loop_parameters_kept_per_config_are_that_configs():
+    """_Fit keeps the loop's parameter vectors per (config, kind of fit) on the gripper instead of
+    filling them on every call: each config must still get its own numbers (also after older
+    entries were dropped), every fit its own float vector (each run writes its start opening into
+    it), and an ISF fit (no skill, no mask) not an LfD fit's flags."""
+    from dataclasses import replace
+
+    import cell.grasp.isf as isf
+    from cell.builtin import make_box_part_mesh
+    from cell.grasp import kernel
+    from cell.grasp.skill import Skill
+    from cell.model.object import ObjectModel
+
+    base = load_all(CELL_YAML).planner
+    box = ObjectModel.from_trimesh(make_box_part_mesh((0.06, 0.045, 0.08)), "box", base.object_sampling)
+    isf.prepare_object(box, base, clusters=False)
+    idx = np.flatnonzero(box.points[:, 2] > 0.05)
+    skill = Skill.from_region(box, idx, [0.0, 0.0, -1.0], closing_axis=[1.0, 0.0, 0.0])
+    cfgs = [replace(base, lfd=replace(base.lfd, max_step_m=0.001 * (i + 1), max_iterations=10 + i)) for i in range(40)]
+    for c in cfgs + cfgs[:3]:
+        fit = isf._Fit(box, GRIPPER, c, skill, False, skill.contact_indices, True, False)
+        assert fit.fp[kernel.F_MAX_STEP_M] == c.lfd.max_step_m and fit.ip[kernel.I_MAX_ITER] == c.lfd.max_iterations
+        assert fit.ip[kernel.I_HAS_MASK] and fit.ip[kernel.I_USE_APPROACH] and fit.ip[kernel.I_USE_ANCHOR]
+    a = isf._Fit(box, GRIPPER, base, skill, False, skill.contact_indices, True, False)
+    b = isf._Fit(box, GRIPPER, base, skill, False, skill.contact_indices, True, False)
+    assert a.fp is not b.fp
+    a.run(isf.initial_pose_from_skill(box, skill), 0.07, "lfd")
+    assert a.fp[kernel.F_D0] == 0.07 and b.fp[kernel.F_D0] != 0.07
+    plain = isf._Fit(box, GRIPPER, base, None, False, None, True, False)
+    assert not plain.ip[kernel.I_HAS_MASK] and not plain.ip[kernel.I_USE_APPROACH] and not plain.ip[kernel.I_USE_ANCHOR]
+    assert not plain.mask.any()
+
 # ---- the compiled per-call pieces give numpy's numbers --------------------------------------
 
 

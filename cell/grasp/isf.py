@@ -315,30 +315,12 @@ class _Fit:
             self.mask = _tree_mask(tree.inv, np.asarray(target_indices, dtype=np.int64))
         else:
             self.mask = np.zeros(len(tree.points), np.bool_)
-        self.layout = layout = _layout(gripper, internal)
-        # ω weighs a rotation residual against point residuals in metres: m pad samples with a
-        # lever arm of one pad length give the two comparable weight at ω = 1.
-        m_pad = len(layout.grid)
-        lever2 = gripper.config.pad.length ** 2
-        self.damping = lcfg.damping * m_pad * np.array([lever2] * 3 + [1.0] * 3)
+        self.layout = _layout(gripper, internal)
         use_app = skill is not None and use_approach
         use_anchor = skill is not None and lcfg.anchor_weight > 0
-        self.fp = fp = np.empty(kernel.N_FLOAT)
-        fp[kernel.F_NORMAL_WEIGHT] = lcfg.normal_weight
-        fp[kernel.F_MAX_STEP_M], fp[kernel.F_MAX_STEP_RAD] = lcfg.max_step_m, lcfg.max_step_rad
-        fp[kernel.F_DELTA_ERR] = lcfg.delta_err
-        fp[kernel.F_MATCH_RADIUS], fp[kernel.F_OPPOSING_COS] = lcfg.match_radius, lcfg.opposing_cos
-        fp[kernel.F_OMEGA] = lcfg.omega * m_pad * lever2
-        fp[kernel.F_LAMBDA] = cfg.metric.lambda_mm
-        fp[kernel.F_ANCHOR_W2] = lcfg.anchor_weight * m_pad
-        fp[kernel.F_LOCK_W2] = 1e3 * m_pad  # stiff: the depth is a constraint, not a preference
-        fp[kernel.F_CONTACT_TOL] = cfg.isf.contact_tol
-        fp[kernel.F_D_LO], fp[kernel.F_D_HI] = self.d_lo, self.d_hi
-        self.ip = ip = np.empty(kernel.N_INT, np.int64)
-        ip[kernel.I_MAX_ITER], ip[kernel.I_PATIENCE] = lcfg.max_iterations, lcfg.patience
-        ip[kernel.I_POLISH], ip[kernel.I_NEIGHBOURS] = lcfg.polish, lcfg.match_neighbours
-        ip[kernel.I_HAS_MASK] = target_indices is not None
-        ip[kernel.I_USE_APPROACH], ip[kernel.I_USE_ANCHOR], ip[kernel.I_USE_LOCK] = use_app, use_anchor, lock_depth
+        self.damping, fp, self.ip = _fit_params(gripper, cfg, internal, use_app, use_anchor,
+                                                target_indices is not None, lock_depth)
+        self.fp = fp.copy()  # run() writes the start opening into it
         self.n_app = np.asarray(skill.approach, np.float64) if use_app else _ZERO3
         self.anchor = np.asarray(skill.grasp_point, np.float64) if use_anchor else _ZERO3
 
@@ -358,6 +340,53 @@ class _Fit:
                            time.perf_counter() - t0, method, internal=self.internal, converged=bool(converged),
                            contact_share=(float(share[0]), float(share[1])), history=history.tolist(),
                            target_share=(float(tshare[0]), float(tshare[1])) if self.ip[kernel.I_HAS_MASK] else None)
+
+
+# The parameter vectors of one (planner config, gripper, kind of fit): the same for every call of
+# a planner, so built once and kept on the gripper (like its pad layout) instead of filled slot by
+# slot on every call of both planners; bounded, and keyed by the config object itself (held, so
+# its id cannot be reused while cached).
+_FIT_PARAMS_KEPT = 16
+
+
+def _fit_params(gripper: ParallelGripper, cfg: PlannerConfig, internal: bool, use_app: bool, use_anchor: bool,
+                has_mask: bool, lock_depth: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Damping (6,), float parameters (``kernel.N_FLOAT``,) and int parameters
+    (``kernel.N_INT``,) of the compiled loop for this fit (:class:`_Fit`). The float vector is
+    shared: copy it before writing a start's opening."""
+    cache = gripper.__dict__.setdefault("_fit_params", {})
+    key = (id(cfg), internal, use_app, use_anchor, has_mask, lock_depth)
+    hit = cache.get(key)
+    if hit is not None and hit[0] is cfg:
+        return hit[1], hit[2], hit[3]
+    lcfg = cfg.lfd
+    d_lo, d_hi = gripper.opening_range(internal)
+    # ω weighs a rotation residual against point residuals in metres: m pad samples with a
+    # lever arm of one pad length give the two comparable weight at ω = 1.
+    m_pad = len(_layout(gripper, internal).grid)
+    lever2 = gripper.config.pad.length ** 2
+    damping = lcfg.damping * m_pad * np.array([lever2] * 3 + [1.0] * 3)
+    fp = np.empty(kernel.N_FLOAT)
+    fp[kernel.F_NORMAL_WEIGHT] = lcfg.normal_weight
+    fp[kernel.F_MAX_STEP_M], fp[kernel.F_MAX_STEP_RAD] = lcfg.max_step_m, lcfg.max_step_rad
+    fp[kernel.F_DELTA_ERR] = lcfg.delta_err
+    fp[kernel.F_MATCH_RADIUS], fp[kernel.F_OPPOSING_COS] = lcfg.match_radius, lcfg.opposing_cos
+    fp[kernel.F_OMEGA] = lcfg.omega * m_pad * lever2
+    fp[kernel.F_LAMBDA] = cfg.metric.lambda_mm
+    fp[kernel.F_ANCHOR_W2] = lcfg.anchor_weight * m_pad
+    fp[kernel.F_LOCK_W2] = 1e3 * m_pad  # stiff: the depth is a constraint, not a preference
+    fp[kernel.F_CONTACT_TOL] = cfg.isf.contact_tol
+    fp[kernel.F_D_LO], fp[kernel.F_D_HI] = d_lo, d_hi
+    fp[kernel.F_D0] = np.nan  # written by every run
+    ip = np.empty(kernel.N_INT, np.int64)
+    ip[kernel.I_MAX_ITER], ip[kernel.I_PATIENCE] = lcfg.max_iterations, lcfg.patience
+    ip[kernel.I_POLISH], ip[kernel.I_NEIGHBOURS] = lcfg.polish, lcfg.match_neighbours
+    ip[kernel.I_HAS_MASK] = has_mask
+    ip[kernel.I_USE_APPROACH], ip[kernel.I_USE_ANCHOR], ip[kernel.I_USE_LOCK] = use_app, use_anchor, lock_depth
+    if len(cache) >= _FIT_PARAMS_KEPT:
+        cache.pop(next(iter(cache)))
+    cache[key] = (cfg, damping, fp, ip)
+    return damping, fp, ip
 
 
 @njit(cache=True, nogil=True)
@@ -476,11 +505,11 @@ def initial_pose_from_skill(obj: ObjectModel, skill: Skill) -> np.ndarray:
     """
     z = skill.approach
     if skill.hand_plane is not None:
-        rot = skill.hand_plane.hand2object[:3, :3].copy()
-        # the grasp point (between the fingertips) projected onto the hand plane
-        x = rot[:, 0]
-        g = skill.grasp_point
-        t = g - x * float((g - skill.hand_plane.origin) @ x)
+        # the grasp point (between the fingertips) projected onto the hand plane, in one
+        # compiled call (this runs on every demonstration, inside the timed plan)
+        pose = _EYE4.copy()
+        _hand_start(skill.hand_plane.hand2object, np.ascontiguousarray(skill.grasp_point, dtype=np.float64), pose)
+        return pose
     else:
         if skill.closing_axis is not None:
             y = skill.closing_axis - (skill.closing_axis @ z) * z
@@ -500,6 +529,26 @@ def initial_pose_from_skill(obj: ObjectModel, skill: Skill) -> np.ndarray:
     pose = np.eye(4)
     pose[:3, :3], pose[:3, 3] = rot, t
     return pose
+
+
+_EYE4 = np.eye(4)
+
+
+@njit(cache=True, nogil=True)
+def _hand_start(hand2object, grasp_point, pose):
+    """The start of :func:`initial_pose_from_skill` for a hand demonstration into ``pose``
+    (4, 4, identity on entry): the hand plane's rotation, and the grasp point ``g`` moved along
+    the plane normal ``x`` onto the plane, ``g − x ((g − o)·x)`` (``np.dot``, as numpy's ``@``
+    takes it)."""
+    x = np.ascontiguousarray(hand2object[:3, 0])
+    dg = np.empty(3)
+    for r in range(3):
+        dg[r] = grasp_point[r] - hand2object[r, 3]
+    s = np.dot(dg, x)
+    for r in range(3):
+        for c in range(3):
+            pose[r, c] = hand2object[r, c]
+        pose[r, 3] = grasp_point[r] - x[r] * s
 
 
 def initial_opening(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, gripper2object: np.ndarray,
@@ -713,5 +762,6 @@ _offset_range(np.zeros((1, 3)), np.zeros(1, np.int64), np.zeros(3), np.ones(3))
 _straddles(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1, np.int64), np.eye(4), 0.02, 0.02, 2, 2, 0.0, 0.5)
 _tree_mask(np.zeros(2, np.int64), np.zeros(1, np.int64))
 _band(np.zeros((1, 3)), np.zeros(1, np.int64), np.zeros(3), np.ones(3), 0.01)
+_hand_start(np.eye(4), np.zeros(3), np.eye(4))
 # the Table 1 metric called from Python (fitting_error_at: the collision loop, the benches)
 fitting_error_terms(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), 10.0)
