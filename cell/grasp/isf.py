@@ -345,7 +345,7 @@ class _Fit:
 # The parameter vectors of one (planner config, gripper, kind of fit): the same for every call of
 # a planner, so built once and kept on the gripper (like its pad layout) instead of filled slot by
 # slot on every call of both planners; bounded, and keyed by the config object itself (held, so
-# its id cannot be reused while cached).
+# its id cannot be reused while cached). The arrays kept are read only; _Fit copies the float one.
 _FIT_PARAMS_KEPT = 16
 
 
@@ -384,7 +384,7 @@ def _fit_params(gripper: ParallelGripper, cfg: PlannerConfig, internal: bool, us
     ip[kernel.I_HAS_MASK] = has_mask
     ip[kernel.I_USE_APPROACH], ip[kernel.I_USE_ANCHOR], ip[kernel.I_USE_LOCK] = use_app, use_anchor, lock_depth
     if len(cache) >= _FIT_PARAMS_KEPT:
-        cache.pop(next(iter(cache)))
+        cache.clear()  # one atomic step (planners may run in several threads); rebuilt in µs
     cache[key] = (cfg, damping, fp, ip)
     return damping, fp, ip
 
