@@ -26,8 +26,6 @@ lfd_resample:             # LfD-ISF out of a local optimum (cell.grasp.isf.plan_
   spins_deg: [90.0, 45.0, 135.0, 30.0, 60.0, 120.0, 150.0]  # restarts: start turned about the approach
   max_approach_deg: 5.0   # a restart may not turn the approach farther from the demonstration ...
   max_offset_m: 0.025     # ... nor move the pad midpoint farther from the grasp point (or than run 1)
-  max_turned_starts: 4    # turned starts fitted at most (straddle-skipped ones do not count; tune split)
-  stop_at_first_valid: true  # the first restart that counts (region, approach, place) ends the search
 isf:
   clusters: 12            # k-means clusters of the object cloud for guided sampling
   max_restarts: 72        # budget of initial poses

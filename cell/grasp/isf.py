@@ -75,8 +75,6 @@ class LfdResampleConfig:
     spins_deg: tuple[float, ...]
     max_approach_deg: float
     max_offset_m: float
-    max_turned_starts: int
-    stop_at_first_valid: bool
 
 
 @dataclass(frozen=True)
@@ -595,9 +593,7 @@ def plan_lfd(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, cfg: Plan
     ``isf.min_contact_share`` of each pad's samples on it: the region is what the human showed
     too), its approach stays within ``max_approach_deg`` of the demonstration (or no farther than
     the first run's) and its pad midpoint within ``max_offset_m`` of the demonstrated grasp point
-    (likewise); the lowest E_total wins. At most ``max_turned_starts`` turned starts are fitted
-    (those the straddle test skips do not count); the first restart that counts ends the search
-    when ``stop_at_first_valid``, else the first accepted one does.
+    (likewise); the lowest E_total wins, and the first accepted restart ends the search.
     """
     t0 = time.perf_counter()
     rcfg = cfg.lfd_resample
@@ -642,8 +638,6 @@ def plan_lfd(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, cfg: Plan
         # pad's length of the origin along the approach can fall under a pad cell of any of them
         band = _pad_band(obj.points, skill.contact_indices, init, gripper)
         for spin in np.radians(rcfg.spins_deg):
-            if tried > rcfg.max_turned_starts:
-                break  # the budget counts fitted starts only, not the ones the straddle test skips
             start = init.copy()
             start[:3, :3] = rotation_from_rotvec(init[:3, 2] * spin) @ init[:3, :3]
             if not _region_straddles(obj.points, obj.normals, band, start, gripper,
@@ -656,10 +650,7 @@ def plan_lfd(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, cfg: Plan
                 continue
             if not in_contact(best) or r.E_total_mm < best.E_total_mm:
                 best = r
-            # a restart on the demonstrated region, approach and place is what the search looks
-            # for: the first one ends it (stop_at_first_valid; later turns did not do better on
-            # the tune split, docs/grasp.md "Sixth round"), else only an accepted one does
-            if rcfg.stop_at_first_valid or accepted(r):
+            if accepted(r):
                 break
     best.iterations, best.restarts = total_it, tried
     best.time_s = time.perf_counter() - t0
