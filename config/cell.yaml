@@ -95,6 +95,15 @@ grasp:
     level_threshold_deg: 20.0   # then a closing axis more than this above the table plane is turned toward it (one pad would go under the part: such grasps were refused or dropped, docs/physics.md session 10); null = off
     level_max_deg: 45.0         # ... by at most this, about the grasp point; then the tilt again about the levelled axis
     level_max_elevation_deg: 80.0  # ... but not an axis steeper than this: near vertical the levelling direction is undefined (the built-in mug's side pinch, axis ~88 deg up, turned the other way for a 0.02 deg change of the localised pose)
+    face_align:                 # then the closing axis squared to the two faces it meets (docs/physics.md session 11: demos 20-30 deg off a box's faces slipped)
+      enabled: true
+      max_deg: 30.0             # ... only for a turn up to this (larger: not the pinch the human showed)
+      min_deg: 1.0              # ... and of at least this (smaller: the pads would not feel it)
+      radius_m: 0.010           # the faces: part points within this of the closing axis's line through the grasp point (the pad's half width)
+      facing_deg: 40.0          # ... whose normals face the pad (within this of the closing axis, each side its way; 60 took in the next face of a box, 50-60 deg off, and missed a face 23 deg off)
+      cluster_deg: 15.0         # ... the face on each side: normals within this of their mean, re-taken twice (rounded edges, label creases)
+      min_face_share: 0.65      # ... a face when this share of the side's facing normals is in it (tune seed: box sides 0.73-0.98; the mustard bottle's curved side 0.57, squared it lost its grip)
+      max_opposition_deg: 20.0  # ... whose mean normals are antiparallel within this (else no pair of faces: nothing to square to)
   symmetric:                    # plan the demo on the symmetric equivalent of the localised pose whose approach is nearest down
     enabled: true
     tolerance_m: 0.002          # equivalents: turns mapping the surface onto itself within this mean distance (4 mm admits 60 deg turns of a 60x45x80 mm box; 2 mm: its 180 deg turns only)

@@ -230,12 +230,13 @@ def test_method_2_gets_the_same_mapping_to_the_part_as_it_lies(picker, box):
     z = np.asarray(steep["approach"], float)
     y = np.array([0.0, 1.0, 0.0])
     frame = np.column_stack([np.cross(y, z), y, z])
-    tilted = planner._m2_tilted(frame, down)
+    mid = planner.model.mesh.bounds.mean(axis=0)
+    tilted = planner._m2_tilted(frame, down, mid)
     assert _deg(tilted[:, 2], down) <= tcfg.threshold_deg + 1e-6
     assert np.allclose(tilted[:, 1], y)  # turned about its closing axis
     try:
         cell.grasp_cfg = dataclasses.replace(g, approach_tilt=dataclasses.replace(tcfg, enabled=False))
-        assert np.allclose(planner._m2_tilted(frame, down), frame)
+        assert np.allclose(planner._m2_tilted(frame, down, mid), frame)
     finally:
         cell.grasp_cfg = g
     # the twin: the demonstrated straight-down approach seen from the flipped pose points up
@@ -298,12 +299,13 @@ def _steep_axis_demo(elev_deg: float) -> dict:
 def test_a_steep_closing_axis_is_levelled_toward_the_table(configs, box):
     """A closing axis 50 deg above the table is turned to ``level_threshold_deg`` about the grasp
     point (the approach turns with it, into the cone); the grasp point and the contact region are
-    the demonstrated ones; ``level_threshold_deg: null`` leaves it steep."""
+    the demonstrated ones; ``level_threshold_deg: null`` leaves it steep. (The face alignment,
+    which would then square the levelled axis to the box's faces, is off here: its own test.)"""
     from cell.grasp.variants import demo_frame, plan_variant
 
     _, model = box
     g = configs.cell.grasp
-    t = g.approach_tilt
+    t = dataclasses.replace(g.approach_tilt, face_align=dataclasses.replace(g.approach_tilt.face_align, enabled=False))
     off = dataclasses.replace(g.symmetric, enabled=False)
     sk = _skill(model, _steep_axis_demo(50.0))
     out, info = plan_variant(model, sk, DOWN, t, off, None)
@@ -401,3 +403,101 @@ def test_a_near_vertical_closing_axis_is_not_levelled():
     a = level_rotvec(frame(60.0, 0.0), DOWN, thr, mx, vert)
     b = level_rotvec(frame(60.0, 0.02), DOWN, thr, mx, vert)
     assert np.linalg.norm(a) > np.radians(30) and np.degrees(np.linalg.norm(a - b)) < 0.05
+
+
+def _off_face_demo(angle_deg: float) -> dict:
+    """The built-in box demo (region across the 45 mm faces near the top, closing along y, from
+    straight down) with its whole hand frame turned ``angle_deg`` about x: the closing axis meets
+    the faces ``angle_deg`` off their normal, as a human hand's thumb-index plane does."""
+    r = rotation_from_rotvec([np.radians(angle_deg), 0.0, 0.0])
+    return {"kind": "contact", "object": "builtin_box", "id": f"off-face-{angle_deg:g}",
+            "contact": {"center": [0.0, 0.0, 0.06], "radius": 0.03},
+            "approach": (r @ DOWN).tolist(), "closing_axis": (r @ np.array([0.0, 1.0, 0.0])).tolist()}
+
+
+def test_a_pinch_off_the_faces_is_squared_to_them(configs, box):
+    """A closing axis 18 deg off the box's face normal (the approach 18 deg off square with it) is
+    turned onto the normal about the grasp point (``align_deg`` ~18), the demonstrated grasp point
+    and region kept; one 40 deg off (beyond ``face_align.max_deg``) and the switch off are left
+    as demonstrated; a wedge's two faces are not a pair (no axis)."""
+    import trimesh
+
+    from cell.grasp.variants import demo_frame, face_axis, plan_variant
+    from cell.model.object import ObjectModel
+
+    _, model = box
+    g = configs.cell.grasp
+    t = g.approach_tilt
+    off = dataclasses.replace(g.symmetric, enabled=False)
+    sk = _skill(model, _off_face_demo(18.0))
+    assert abs(_deg(demo_frame(model, sk)[:, 1], np.array([0.0, 1.0, 0.0])) - 18.0) < 1e-6
+    out, info = plan_variant(model, sk, DOWN, t, off, None)
+    y = demo_frame(model, out)[:, 1]
+    assert abs(info["align_deg"] - 18.0) < 1.0, info
+    assert _deg(y, np.array([0.0, 1.0, 0.0])) < 1.0  # across the faces
+    assert abs(float(out.approach @ y)) < 1e-9
+    assert _deg(out.approach, DOWN) < 1.0  # squared, the approach is straight down again
+    assert np.allclose(out.grasp_point, sk.grasp_point)
+    assert np.array_equal(out.contact_indices, sk.contact_indices)
+    # beyond max_deg (40 deg about the approach: nothing levels or tilts it): not the pinch the
+    # human showed, left alone
+    far = _skill(model, {**_off_face_demo(0.0), "closing_axis": [np.sin(np.radians(40.0)), np.cos(np.radians(40.0)), 0.0]})
+    _, info40 = plan_variant(model, far, DOWN, t, off, None)
+    assert "align_deg" not in info40
+    plain, info0 = plan_variant(model, sk, DOWN, dataclasses.replace(
+        t, face_align=dataclasses.replace(t.face_align, enabled=False)), off, None)
+    assert "align_deg" not in info0 and plain is sk
+    # a wedge (faces 50 deg from antiparallel) is no pair of faces
+    h = np.tan(np.radians(25.0)) * 0.08
+    verts = np.array([[x, y, z] for x in (-0.03, 0.03) for y, z in ((-h, 0.0), (h, 0.0), (0.0, 0.08))])
+    wedge = trimesh.convex.convex_hull(verts)
+    wm = ObjectModel.from_trimesh(wedge, "wedge", configs.planner.object_sampling)
+    assert face_axis(wm, np.array([0.0, 0.0, 0.03]), np.array([0.0, 1.0, 0.0]), t.face_align) is None
+    assert face_axis(model, np.array([0.0, 0.0, 0.06]), np.array([0.0, 1.0, 0.0]), t.face_align) is not None
+
+
+# tune seed 7, 004_sugar_box, DexYCB subject-05_20200908_144034, placement 0 (cell bench pick
+# --seed 7 --samples 10 --pose-noise-mm 2 --pose-noise-deg 2): the box on its side; the demo's
+# closing axis meets the 92 mm faces ~20 deg off their normal after the tilt and levelling
+SUGAR_TRUE = [[0.032268, 0.513659, -0.857388, 0.460254], [0.01645, 0.857445, 0.514312, -0.050887],
+              [0.999344, -0.0307, 0.019218, -0.309011], [0.0, 0.0, 0.0, 1.0]]
+SUGAR_PLANNED = [[0.023482, 0.511361, -0.859045, 0.458583], [-0.01712, 0.859362, 0.511082, -0.049926],
+                 [0.999578, 0.002706, 0.028934, -0.309544], [0.0, 0.0, 0.0, 1.0]]
+
+
+def test_a_pinch_off_the_faces_drops_the_box_and_squared_is_held(configs, shared_data):
+    """A real tune-seed loss (the sugar box, a DexYCB demo whose closing axis the fit leaves ~20 deg
+    off the faces it pinches: the pads meet them with an edge): without the face alignment it is
+    planned and dropped in physics; squared to the faces (``face_align``) it is planned on the
+    demonstrated region and held through lift, rotation and hold."""
+    import trimesh
+
+    from cell.bench.pick import _skill_record
+    from cell.grasp.demos import load_demo
+    from cell.model.object import load_object
+    from cell.physics.pick import PhysicsPicker
+
+    name = "004_sugar_box"
+    path = shared_data / "objects" / "ycb" / f"{name}.ply"
+    mesh = trimesh.load(path, force="mesh")
+    model = load_object(path, configs.planner.object_sampling, name=name)
+    demo = load_demo(shared_data / "demos" / "dexycb" / "subject-05_20200908_144034.json")
+    rec = _skill_record(demo, demo.skill(model, configs.gripper.d1, configs.gripper.d2))
+    pk = PhysicsPicker(name, mesh, model, TABLE_Z, configs, arm_check=True)
+    true, planned = _pose(SUGAR_TRUE), _pose(SUGAR_PLANNED)
+    cell = pk.planner.cell
+    g = cell.grasp_cfg
+    t = g.approach_tilt
+    cell.grasp_cfg = dataclasses.replace(g, approach_tilt=dataclasses.replace(
+        t, face_align=dataclasses.replace(t.face_align, enabled=False)))
+    try:
+        before = pk.pick(true, planned, rec)
+    finally:
+        cell.grasp_cfg = g
+    assert before.reason in ("dropped_on_lift", "dropped_on_rotate", "slipped"), (before.reason, before.refusal)
+    assert "align_deg" not in before.grasp.extra["demo_variant"]
+    after = pk.pick(true, planned, rec)
+    assert after.reason is None, (after.reason, after.refusal, after.held and after.held.to_dict())
+    assert after.grasp.extra["demo_variant"]["align_deg"] > 10.0
+    assert not after.grasp.extra["region_fallback"]
+    assert after.held.held and after.held.slip_m <= 0.010

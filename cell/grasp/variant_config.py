@@ -8,6 +8,21 @@ from dataclasses import dataclass
 
 
 @dataclass(frozen=True)
+class FaceAlignConfig:
+    """``config/cell.yaml`` ``grasp.approach_tilt.face_align``: square the demonstrated closing
+    axis to the two faces it pinches (:func:`cell.grasp.variants.face_align_rotvec`)."""
+
+    enabled: bool  # turn the closing axis onto the axis across the two faces it meets
+    max_deg: float  # ... when that turn is at most this [deg] (a larger one is another grasp)
+    min_deg: float  # ... and at least this [deg] (a smaller one changes nothing the pads feel)
+    radius_m: float  # the faces: the part's points within this of the closing axis's line through the grasp point [m]
+    facing_deg: float  # ... whose outward normal is within this of the closing axis, each side its way [deg]
+    cluster_deg: float  # the face on each side: the normals within this of their (re-taken) mean [deg]
+    min_face_share: float  # ... a face only when at least this share of the side's facing normals are in it (flat, not curved)
+    max_opposition_deg: float  # the two faces' mean normals must be antiparallel within this [deg]
+
+
+@dataclass(frozen=True)
 class ApproachTiltConfig:
     """``config/cell.yaml`` ``grasp.approach_tilt``."""
 
@@ -18,6 +33,7 @@ class ApproachTiltConfig:
     level_threshold_deg: float | None  # after the tilt, a closing axis steeper than this above the table plane is turned toward it [deg]; None = off
     level_max_deg: float  # ... by at most this (then the tilt again, about the levelled closing axis) [deg]
     level_max_elevation_deg: float  # a closing axis steeper than this is not levelled: the direction to level it in is undefined near vertical [deg]
+    face_align: FaceAlignConfig  # then the closing axis squared to the faces it pinches (then the tilt again)
 
 
 @dataclass(frozen=True)

@@ -23,6 +23,13 @@ keeping what the human showed:
   horizontal axis normal to the closing axis, until the axis is within ``level_threshold_deg`` of
   the table plane (at most ``level_max_deg``), then tilted again; the fit still matches the pads
   to the demonstrated region.
+- **Square the pinch to the faces** (session 11). A human hand's thumb-index plane meets a box's
+  faces 20-30 deg off square (DexYCB demos, the tune seed); the fit keeps the demonstrated
+  approach (its penalty), so the closing axis, normal to it, stays 15-20 deg off the faces' normal
+  and the pads touch them with an edge: the box turned in the grip (``slipped``). When the
+  closing axis's line through the grasp point meets two faces whose normals are antiparallel,
+  the hand frame is turned about the grasp point by the smallest turn that puts the closing axis
+  across them (at most ``face_align.max_deg``), then tilted again about it.
 
 Internal grasps (fingers into a bore) are never tilted: their approach is the bore's axis.
 """
@@ -36,7 +43,7 @@ import numpy as np
 from ..model.object import ObjectModel
 from ..transforms import rotation_from_rotvec
 from .skill import HandPlane, Skill
-from .variant_config import ApproachTiltConfig, SymmetricPlanConfig
+from .variant_config import ApproachTiltConfig, FaceAlignConfig, SymmetricPlanConfig
 
 
 def demo_frame(obj: ObjectModel, skill: Skill) -> np.ndarray:
@@ -129,6 +136,84 @@ def tilt_level_turns(frame: np.ndarray, down: np.ndarray, tilt: ApproachTiltConf
     return turns
 
 
+def face_axis(obj: ObjectModel, point: np.ndarray, y: np.ndarray, cfg: FaceAlignConfig) -> np.ndarray | None:
+    """The axis (3,) across the two faces that a closing axis ``y`` (3, unit) through ``point``
+    (3,) [m] meets (object frame). On each side of ``point``: the model's points within
+    ``cfg.radius_m`` of the line whose outward normal faces that way (within
+    ``cfg.facing_deg`` of ``±y``), and the face among them: their mean normal, re-taken twice over
+    the normals within ``cfg.cluster_deg`` of it (a scanned box's rounded edges and a label's
+    creases do not pull it); a side is a face when at least ``cfg.min_face_share`` of its facing
+    normals lie within ``cfg.cluster_deg`` of that normal. The axis is ``(n+ - n-)`` normalised,
+    pointing along ``y``. None when a side has no face or the two faces are not antiparallel
+    within ``cfg.max_opposition_deg`` (a curved side, a wedge: no pair of faces to square the
+    pinch to)."""
+    p = obj.points - point
+    t = p @ y
+    near = np.linalg.norm(p - np.outer(t, y), axis=1) <= cfg.radius_m
+    cos_face, cos_cluster = np.cos(np.radians(cfg.facing_deg)), np.cos(np.radians(cfg.cluster_deg))
+    normals = []
+    for sgn in (1.0, -1.0):
+        nrm = obj.normals[near & (sgn * t > 0.0)]
+        nrm = nrm[nrm @ (sgn * y) >= cos_face]
+        if not len(nrm):
+            return None
+        n = nrm.mean(axis=0)
+        for _ in range(2):
+            n /= np.linalg.norm(n)
+            keep = nrm[nrm @ n >= cos_cluster]
+            if not len(keep):
+                return None
+            n = keep.mean(axis=0)
+        n /= np.linalg.norm(n)
+        if np.count_nonzero(nrm @ n >= cos_cluster) < cfg.min_face_share * len(nrm):
+            return None  # no flat face: a bottle's curved shoulder
+        normals.append(n)
+    n_pos, n_neg = normals
+    if float(n_pos @ n_neg) > -np.cos(np.radians(cfg.max_opposition_deg)):
+        return None
+    a = n_pos - n_neg
+    a /= np.linalg.norm(a)
+    return a if float(a @ y) >= 0.0 else -a
+
+
+def face_align_rotvec(obj: ObjectModel, point: np.ndarray, frame: np.ndarray, cfg: FaceAlignConfig) -> np.ndarray:
+    """The rotation vector (3,) [rad] of the smallest turn that takes the frame's Y (closing axis;
+    ``frame`` (3, 3) columns X, Y, Z in the object frame) onto :func:`face_axis` through ``point``
+    (3,) [m]; zero when there is no such axis, ``cfg`` is off, or the turn is outside
+    [``cfg.min_deg``, ``cfg.max_deg``]. The approach turns with it."""
+    if not cfg.enabled:
+        return np.zeros(3)
+    y = frame[:, 1]
+    a = face_axis(obj, point, y, cfg)
+    if a is None:
+        return np.zeros(3)
+    k = np.cross(y, a)
+    s = float(np.linalg.norm(k))
+    ang = float(np.arctan2(s, float(y @ a)))
+    if s < 1e-9 or not np.radians(cfg.min_deg) <= ang <= np.radians(cfg.max_deg):
+        return np.zeros(3)
+    return ang * k / s
+
+
+def align_tilt_turns(obj: ObjectModel, point: np.ndarray, frame: np.ndarray, down: np.ndarray,
+                     tilt: ApproachTiltConfig) -> list[tuple[str, float, np.ndarray]]:
+    """After :func:`tilt_level_turns`: the closing axis of ``frame`` (3, 3) squared to the faces
+    it pinches through ``point`` (3,) [m] (:func:`face_align_rotvec`), then the tilt about the
+    squared axis again (it keeps the axis). Same form as :func:`tilt_level_turns`: (key, angle
+    [deg], rotation (3, 3)) in order, zero turns left out."""
+    rv = face_align_rotvec(obj, point, frame, tilt.face_align)
+    if np.linalg.norm(rv) < 1e-9:
+        return []
+    rot = rotation_from_rotvec(rv)
+    turns = [("align_deg", float(np.degrees(np.linalg.norm(rv))), rot)]
+    frame = rot @ frame
+    t = tilt_angle(frame, down, np.radians(tilt.threshold_deg), np.radians(tilt.max_deg),
+                   np.radians(tilt.min_tilt_gain_deg))
+    if abs(t) > 1e-6:
+        turns.append(("tilt3_deg", float(np.degrees(t)), rotation_from_rotvec(frame[:, 1] * t)))
+    return turns
+
+
 def _rigid(rot: np.ndarray, about: np.ndarray) -> np.ndarray:
     t = np.eye(4)
     t[:3, :3] = rot
@@ -188,7 +273,9 @@ def plan_variant(obj: ObjectModel, skill: Skill, down: np.ndarray, tilt: Approac
     (Skill, dict)
         The skill to plan and what was done: ``symmetry`` (index into ``symmetries``, 0 = as
         localised), ``approach_off_down_deg`` (mapped, before the tilt), ``tilt_deg`` (signed),
-        ``planned_off_down_deg`` (after the tilt).
+        and when they were applied ``level_deg``, ``tilt2_deg`` (:func:`tilt_level_turns`),
+        ``align_deg``, ``tilt3_deg`` (:func:`align_tilt_turns`); ``planned_off_down_deg`` (after
+        all of them).
     """
     down = np.asarray(down, float) / np.linalg.norm(down)
     thr, tmax, gain = np.radians(tilt.threshold_deg), np.radians(tilt.max_deg), np.radians(tilt.min_tilt_gain_deg)
@@ -216,6 +303,9 @@ def plan_variant(obj: ObjectModel, skill: Skill, down: np.ndarray, tilt: Approac
     info = {"symmetry": k_best, "approach_off_down_deg": off_down_deg(best.approach, down), "tilt_deg": 0.0}
     if tilting:
         for key, angle_deg, rot in tilt_level_turns(frame, down, tilt):
+            best = transformed_skill(obj, best, _rigid(rot, best.grasp_point), remap_region=False)
+            info[key] = angle_deg
+        for key, angle_deg, rot in align_tilt_turns(obj, best.grasp_point, demo_frame(obj, best), down, tilt):
             best = transformed_skill(obj, best, _rigid(rot, best.grasp_point), remap_region=False)
             info[key] = angle_deg
     info["planned_off_down_deg"] = off_down_deg(best.approach, down)

@@ -359,7 +359,7 @@ class ServicePlanner:
                     continue
                 y /= np.linalg.norm(y)
                 pose = np.eye(4)
-                pose[:3, :3] = self._m2_tilted(np.column_stack([np.cross(y, z), y, z]), down)
+                pose[:3, :3] = self._m2_tilted(np.column_stack([np.cross(y, z), y, z]), down, c)
                 pose[:3, 3] = c
                 starts.append(pose)
                 skills.append(dataclasses.replace(only, approach=pose[:3, 2].copy()))
@@ -381,17 +381,20 @@ class ServicePlanner:
         k = int(np.argmin(offs))
         return syms[k][:3, :3] @ approach if offs[k] <= offs[0] - sym_cfg.min_twin_gain_deg else approach
 
-    def _m2_tilted(self, frame: np.ndarray, down: np.ndarray) -> np.ndarray:
-        """A Method 2 start's frame (3, 3; columns X, Y closing axis, Z approach) tilted toward
-        ``down`` about its Y by Method 3's rule (``grasp.approach_tilt``), then its closing axis
-        levelled and tilted again by the same rule as Method 3's
-        (:func:`cell.grasp.variants.tilt_level_turns`)."""
-        from cell.grasp.variants import tilt_level_turns
+    def _m2_tilted(self, frame: np.ndarray, down: np.ndarray, centre: np.ndarray) -> np.ndarray:
+        """A Method 2 start's frame (3, 3; columns X, Y closing axis, Z approach) at ``centre`` (3,)
+        [m] tilted toward ``down`` about its Y by Method 3's rule (``grasp.approach_tilt``), its
+        closing axis levelled and tilted again (:func:`cell.grasp.variants.tilt_level_turns`), then
+        squared to the faces it pinches through ``centre`` and tilted again
+        (:func:`cell.grasp.variants.align_tilt_turns`): the same rule as Method 3's."""
+        from cell.grasp.variants import align_tilt_turns, tilt_level_turns
 
         tilt = self.cell.grasp_cfg.approach_tilt
         if not tilt.enabled:
             return frame
         for _, _, rot in tilt_level_turns(frame, down, tilt):
+            frame = rot @ frame
+        for _, _, rot in align_tilt_turns(self.model, centre, frame, down, tilt):
             frame = rot @ frame
         return frame
 
