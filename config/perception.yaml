@@ -148,6 +148,8 @@ clutter:                     # localisation among other objects (cell/perception
     instance_centre_diameters: 0.30  # --all: distinct instances; and a rival for `ambiguous` must lie within this of the best (session 10)
     min_confidence: 0.80       # session 10: `--diagnose --seeds 1000:1048` (217 asks, gate 0.6): 0.75 -> 116 right / 2 wrong, 0.80 -> 108 / 0 (session 9: 0.75)
     max_unknown_share: 0.60    # session 10: answers over a depth hole (most of the render without depth) were wrong as often as right (tuning seeds 1000-1047)
+    max_ring_unknown_share: 0.50  # session 11: ... refused only when the hole goes on past the outline (more of the ring without depth): a dark part's own hole ends there
+    distant_rivals: true       # session 11: a pose at another place within the margin that fails only min_confidence makes the answer ambiguous
     # refitted in session 9 (outline ring next to fitting pixels only) by `cell bench perception --clutter --calibrate` on seeds 1000-1011 (refined candidates of every asked
     # part plus a refinement from its true pose, and an absent part); the unknown share is held at 0 (it lets a
     # pose over a depth hole win)

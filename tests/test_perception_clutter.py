@@ -179,6 +179,28 @@ def test_miss_buckets_of_the_diagnosis():
     assert miss_bucket("not_found", [], 0.1) == "a"
 
 
+def test_miss_stages_of_the_diagnosis():
+    """`--diagnose`'s finer split: the first stage of the pipeline without a pose within 0.1 d is
+    where the truth was lost; a refused right best answer is split by the refusal."""
+    from cell.bench.clutter import STAGES, miss_stage
+
+    ok, far = [0.02], [0.5]
+    full = {"votes": [0.5, 0.05], "hyps": ok, "chosen": ok, "coarse": far + ok, "starts": ok, "detections": far + ok}
+    assert miss_stage("correct", full, 0.1) == "correct"
+    assert miss_stage("not_found", full, 0.1) == "outranked after refinement"
+    assert miss_stage("not_found", dict(full, detections=ok), 0.1) == "refused: not_found"
+    assert miss_stage("ambiguous", dict(full, detections=ok), 0.1) == "refused: ambiguous"
+    assert miss_stage("not_found", dict(full, detections=far), 0.1) == "lost by the fine ICP"
+    assert miss_stage("not_found", dict(full, detections=far, starts=far), 0.1) == "below the fine cut"
+    lost = dict(full, detections=far, starts=far, coarse=far)
+    assert miss_stage("not_found", lost, 0.1) == "lost by the coarse ICP"
+    assert miss_stage("not_found", dict(lost, chosen=far), 0.1) == "below the coarse cut"
+    assert miss_stage("not_found", dict(lost, chosen=far, hyps=far), 0.1) == "lost in quick check / clustering"
+    assert miss_stage("not_found", dict(lost, chosen=far, hyps=far, votes=[0.15]), 0.1) == "only votes within 0.2 d"
+    assert miss_stage("not_found", dict(lost, chosen=far, hyps=far, votes=far), 0.1) == "no vote within 0.2 d"
+    assert len(set(STAGES)) == len(STAGES) == 12
+
+
 def test_near_twins_are_distinct_answers(cfgs):
     """Each near-symmetric twin kept by the template is a different answer for the robot from
     every other kept twin (duplicates would only cost refinements), and none is a symmetry; the

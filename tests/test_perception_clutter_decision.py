@@ -239,6 +239,69 @@ def test_an_answer_over_a_depth_hole_is_refused(cfgs):
     assert np.allclose(_decide(tpl, [seen], 100, dc, False, 0.1, {}).object2camera, o2c)
 
 
+def test_a_dark_parts_own_hole_is_answered(cfgs):
+    """Session 11: the depth-hole gate refuses a render mostly without depth only when the hole
+    goes on past its outline (most of the ring without depth too); a hole that ends at the
+    outline, with depth around it, is a dark part's own and the detection is an answer."""
+    from cell.perception.errors import PartNotFound
+    from cell.perception.scene_match import Detection, _decide
+
+    tpl = _part("ycb/008_pudding_box", cfgs[1])
+    dc = cfgs[1].decision
+    assert 0.0 < dc.max_ring_unknown_share < 1.0
+    o2c = np.eye(4)
+    o2c[:3, 3] = [0.0, 0.0, 0.7]
+    unk = int(np.ceil(100 * dc.max_unknown_share / (1 - dc.max_unknown_share))) + 5
+    args = dict(score=1.0, visible_fraction=0.3, confidence=0.95, fit=100, unknown=unk)
+    own = Detection(o2c, ring_unknown=dc.max_ring_unknown_share - 0.05, **args)
+    assert np.allclose(_decide(tpl, [own], 100, dc, False, 0.1, {}).object2camera, o2c)
+    wider = Detection(o2c, ring_unknown=dc.max_ring_unknown_share + 0.05, **args)
+    with pytest.raises(PartNotFound):
+        _decide(tpl, [wider], 100, dc, False, 0.1, {})
+
+
+def test_the_ring_unknown_share_is_measured_outside_the_outline(cfgs):
+    """`visible_surface_score` reports the share of the outline ring without depth: 0 with depth
+    all around the render, 1 when the hole around it is wider than the part."""
+    from cell.perception.scene_match import visible_surface_score
+
+    vc = cfgs[1].verify
+    rendered = np.zeros((20, 20))
+    rendered[6:14, 6:14] = 0.7
+    depth = np.full((20, 20), 0.9)
+    depth[6:14, 6:14] = 0.0  # the part's own pixels without depth
+    assert visible_surface_score(depth, (0, 0, 1), rendered, vc)["ring_unknown"] == 0.0
+    depth[2:18, 2:18] = 0.0  # the hole goes on past the outline
+    assert visible_surface_score(depth, (0, 0, 1), rendered, vc)["ring_unknown"] == 1.0
+
+
+def test_a_rival_elsewhere_refused_only_by_its_confidence_is_ambiguous(cfgs):
+    """Session 11 (`distant_rivals`): a pose at another place within the margin that would pass
+    but for its confidence makes the answer `ambiguous` (the truth at 0.78 beside a wrong pose on
+    a neighbour at 0.85); one that passes is another instance, and one over a depth hole that
+    goes on past its outline is no evidence."""
+    from cell.perception.errors import PoseAmbiguous
+    from cell.perception.scene_match import Detection, _decide
+
+    tpl = _part("ycb/008_pudding_box", cfgs[1])
+    dc = cfgs[1].decision
+    assert dc.distant_rivals
+    best = np.eye(4)
+    best[:3, 3] = [0.02, -0.01, 0.7]
+    far = best.copy()
+    far[:3, 3] += [tpl.diameter, 0.0, 0.0]
+    answer = Detection(best, score=0.97, visible_fraction=0.8, confidence=dc.min_confidence + 0.05, fit=150)
+    below = Detection(far, score=0.95, visible_fraction=0.6, confidence=dc.min_confidence - 0.02, fit=90)
+    with pytest.raises(PoseAmbiguous):
+        _decide(tpl, [answer, below], 100, dc, False, 0.1, {})
+    unk = int(np.ceil(90 * dc.max_unknown_share / (1 - dc.max_unknown_share))) + 5
+    hole = Detection(far, score=0.95, visible_fraction=0.3, confidence=dc.min_confidence - 0.02, fit=90,
+                     unknown=unk, ring_unknown=1.0)
+    assert np.allclose(_decide(tpl, [answer, hole], 100, dc, False, 0.1, {}).object2camera, best)
+    off = dataclasses.replace(dc, distant_rivals=False)
+    assert np.allclose(_decide(tpl, [answer, below], 100, off, False, 0.1, {}).object2camera, best)
+
+
 def test_the_compiled_kernels_are_loaded_with_the_template(cfgs):
     """Building a part's template loads the voting and clustering kernels (the service builds its
     templates at start, so no job pays numba's compile or cache load)."""

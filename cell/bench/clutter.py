@@ -219,6 +219,51 @@ def miss_bucket(status: str, errors: list[float], threshold: float) -> str:
     return "b" if any(e < threshold for e in errors) else "a"
 
 
+STAGES = ("correct", "wrong", "refused: not_found", "refused: ambiguous", "outranked after refinement",
+          "lost by the fine ICP", "below the fine cut", "lost by the coarse ICP", "below the coarse cut",
+          "lost in quick check / clustering", "only votes within 0.2 d", "no vote within 0.2 d")
+
+
+def miss_stage(status: str, right: dict, threshold: float) -> str:
+    """The stage where a part's answer was lost (a finer split of :func:`miss_bucket`), from the
+    call's outcome ``status`` and, per stage of :func:`~cell.perception.scene_match._detections`,
+    the errors [in diameters] of its poses: ``right`` maps ``votes``, ``hyps`` (after the quick
+    check and clustering), ``chosen`` (the distinct verified candidates given a coarse ICP pass),
+    ``coarse`` (after it, best first), ``starts`` (those given the fine passes) and
+    ``detections`` (the refined answers, best first) to error arrays. The first stage without a
+    pose within ``threshold`` is where the truth was lost."""
+    def has(k, t=threshold):
+        return bool(np.any(np.asarray(right.get(k, ())) < t))
+
+    if status in ("correct", "wrong"):
+        return status
+    det = np.asarray(right.get("detections", ()))
+    if len(det) and det[0] < threshold:
+        return "refused: ambiguous" if status == "ambiguous" else "refused: not_found"
+    for key, stage in (("detections", "outranked after refinement"), ("starts", "lost by the fine ICP"),
+                       ("coarse", "below the fine cut"), ("chosen", "lost by the coarse ICP"),
+                       ("hyps", "below the coarse cut"), ("votes", "lost in quick check / clustering")):
+        if has(key):
+            return stage
+    return "only votes within 0.2 d" if has("votes", 2 * threshold) else "no vote within 0.2 d"
+
+
+def _errors(part, poses, gt: np.ndarray) -> np.ndarray:
+    """ADD(-S) [in diameters] of each of ``poses`` (N, 4, 4) against ``gt`` modulo the part's
+    equivalents, as :meth:`_Part.error` (batched: the votes are hundreds to thousands)."""
+    from ..perception.scene_match import _add_s
+
+    poses = np.asarray(poses, float).reshape(-1, 4, 4)
+    if part.continuous:
+        return np.array([_add_s(part.tpl, p, gt) for p in poses]) / part.tpl.diameter
+    pe = part.points @ poses[:, :3, :3].transpose(0, 2, 1) + poses[:, None, :3, 3]
+    best = np.full(len(poses), np.inf)
+    for s in part.tpl.equivalents:
+        g = gt @ s
+        best = np.minimum(best, np.linalg.norm(pe - (part.points @ g[:3, :3].T + g[:3, 3]), axis=2).mean(axis=1))
+    return best / part.tpl.diameter
+
+
 def _diagnose(ccfg, lcfg, args) -> int:
     """Every asked part of the scenes (default ``bench.tune_seeds``) localised with the
     intermediate results kept; per occlusion bin the counts of :func:`miss_bucket`, and for the
@@ -235,6 +280,7 @@ def _diagnose(ccfg, lcfg, args) -> int:
     parts: dict[str, _Part] = {}
     edges = list(bench.occlusion_bins)
     counts = [dict.fromkeys(("correct", "wrong", "a", "a_voted", "b", "c"), 0) for _ in edges[:-1]]
+    stages = [dict.fromkeys(STAGES, 0) for _ in edges[:-1]]
     load = os.getloadavg()[0]
     wall: list[float] = []
     cpu: list[float] = []
@@ -256,12 +302,17 @@ def _diagnose(ccfg, lcfg, args) -> int:
             d = part.tpl.diameter
             errs = [part.error(x.object2camera, o.object2camera) / d for x in dbg.get("detections", [])]
             bucket = miss_bucket(status, errs, bench.add_threshold)
-            voted = bucket == "a" and any(part.error(v, o.object2camera) / d < 2 * bench.add_threshold
-                                          for v in dbg.get("votes", []))
+            per = {"votes": dbg.get("votes", np.zeros((0, 4, 4))), "hyps": dbg.get("hyps", []),
+                   "chosen": dbg.get("chosen", []), "coarse": [x.object2camera for x in dbg.get("coarse", [])],
+                   "starts": dbg.get("starts", [])}
+            right = {key: _errors(part, v, o.object2camera) if len(v) else np.zeros(0) for key, v in per.items()}
+            right["detections"] = np.asarray(errs)
+            voted = bucket == "a" and bool(np.any(right["votes"] < 2 * bench.add_threshold))
             k = next(i for i, (lo, hi) in enumerate(zip(edges[:-1], edges[1:]))
                      if lo <= o.occlusion < hi or (hi == edges[-1] and o.occlusion == hi))
             counts[k][bucket] += 1
             counts[k]["a_voted"] += int(voted)
+            stages[k][miss_stage(status, right, bench.add_threshold)] += 1
             asks.append((part, o, dbg.get("detections", [])))
             print(f"  seed {seed} {o.name:28s} occ {o.occlusion:4.2f}: {status:9s} -> {bucket}"
                   + (" (a vote within 0.2 d existed)" if voted else "")
@@ -273,6 +324,13 @@ def _diagnose(ccfg, lcfg, args) -> int:
     for (lo, hi), c in zip(zip(edges[:-1], edges[1:]), counts):
         print(f"  {f'{lo * 100:.0f}-{hi * 100:.0f}%':>10s} {c['correct']:7d} {c['wrong']:5d} {c['a']:4d} {c['a_voted']:9d} "
               f"{c['b']:4d} {c['c']:4d}")
+    print("  where the truth was lost, by stage (the first stage without a pose within 0.1 d):")
+    print(f"  {'':34s}" + "".join(f"{f'{lo * 100:.0f}-{hi * 100:.0f}%':>8s}" for lo, hi in zip(edges[:-1], edges[1:]))
+          + f"{'< 50 %':>8s}")
+    for st in STAGES:
+        row = [c[st] for c in stages]
+        below = sum(c[st] for c, hi in zip(stages, edges[1:]) if hi <= 0.5)
+        print(f"  {st:34s}" + "".join(f"{v:8d}" for v in row) + f"{below:8d}")
     print("  the decision replayed on the same refined detections (right / wrong answers; right below 50 % occlusion):")
     for mu in bench.sweep_max_unknown_shares:
         cells = []

@@ -128,7 +128,9 @@ class DecisionConfig:
     distinct_diameters: float    # poses whose ADD-S differs by more than this x d are different
     instance_centre_diameters: float  # --all: instances' centres at least this x d apart
     min_confidence: float
-    max_unknown_share: float     # an answer with more of its rendered pixels without depth is refused
+    max_unknown_share: float     # an answer with more of its rendered pixels without depth ...
+    max_ring_unknown_share: float  # ... is refused when more than this share of its outline ring has no depth either
+    distant_rivals: bool         # a pose at another place within the margin that fails only min_confidence is a rival
     twin_tolerance_m: float      # turns mapping the surface onto itself within this mean distance are near-twins
     equivalent_tolerance_m: float  # turns within this mean distance ...
     equivalent_max_deviation_m: float  # ... whose equivalent_quantile of the turned points lies within this of the
@@ -172,6 +174,9 @@ class Detection:
         Rendered pixel counts (at the render stride).
     continuation : float
         Share of outline pixels where the same surface continues.
+    ring_unknown : float
+        Share of outline-ring pixels without depth (1 when there is no ring): a depth hole under
+        the render that goes on past the outline is not the part's own hole.
     fitness, rmse_m : float
         Of the last ICP pass (share of selected scene points within its distance; their RMSE).
     n_points : int
@@ -187,6 +192,7 @@ class Detection:
     occluded: int = 0
     unknown: int = 0
     continuation: float = 0.0
+    ring_unknown: float = 1.0
     fitness: float = 0.0
     rmse_m: float = 0.0
     n_points: int = 0
@@ -457,10 +463,11 @@ def visible_surface_score(depth: np.ndarray, box, rendered: np.ndarray, cfg: Ver
     tau_r = cfg.tau_m + cfg.tau_per_z2 * rz * rz
     n_ring = int(ring.sum())
     cont = float((ok & (np.abs(ro - rz) <= tau_r)).sum() / n_ring) if n_ring else 0.0
+    ring_unknown = float((ro <= 0).sum() / n_ring) if n_ring else 1.0
     n_model = int(m.sum())
     score = fit / (fit + violate) - cfg.ring_weight * cont if fit + violate else 0.0
     return {"fit": fit, "violate": violate, "occluded": occluded, "unknown": unknown,
-            "model_px": n_model * s * s, "continuation": cont, "score": float(score),
+            "model_px": n_model * s * s, "continuation": cont, "ring_unknown": ring_unknown, "score": float(score),
             "visible_fraction": fit / n_model if n_model else 0.0}
 
 
@@ -640,9 +647,9 @@ def _detections(tpl, poses: np.ndarray, sv: _SceneView, explained, all_instances
         if det is not None:
             coarse.append(det)
     coarse.sort(key=lambda d: -d.confidence)
-    if debug is not None:
-        debug["scored"], debug["coarse"] = scored, coarse
     starts = [d.object2camera for d in coarse[:rf.refine_top * (3 if all_instances else 1)]] + list(extra_starts)
+    if debug is not None:
+        debug["scored"], debug["chosen"], debug["coarse"], debug["starts"] = scored, chosen, coarse, starts
     dets = []
     for o2c in starts:
         det = _refine(tpl, o2c, depth, intr, cfg, plane, exclude_mask, rf.distances_m[1:] or rf.distances_m, explained)
@@ -699,14 +706,20 @@ def cluster_hypotheses(poses: np.ndarray, pre: np.ndarray, centre: np.ndarray, d
     return [int(i) for i in kept]
 
 
-def _passes(d: Detection, dc: DecisionConfig) -> bool:
-    """Whether a refined detection may be an answer: confident, a good visible-surface score,
-    enough of it seen, and at most ``max_unknown_share`` of its rendered pixels without depth (on
-    the tuning seeds the answers laid over a depth hole, supported by a few dozen fitting pixels
-    with most of the part unobserved, were wrong as often as right)."""
+def _passes(d: Detection, dc: DecisionConfig, min_confidence: float | None = None) -> bool:
+    """Whether a refined detection may be an answer: confident (``min_confidence``, by default
+    the config's), a good visible-surface score, enough of it seen, and not laid over a depth
+    hole that is not its own: more than ``max_unknown_share`` of its rendered pixels without depth
+    *and* more than ``max_ring_unknown_share`` of its outline ring without depth either. A dark
+    part (the sensor loses its depth) leaves a hole of its own shape, with depth again where the
+    table or a neighbour shows around its outline; a pose laid over a larger hole (another dark
+    part, a shadow) has the hole going on past its outline. On the tuning seeds 1000-1047 the right
+    answers refused by the unknown share alone (session 10's gate) had 2-52 % of their ring without
+    depth, the wrong ones over holes 54-85 % (docs/perception.md, session 11)."""
     n = max(1, d.fit + d.violate + d.occluded + d.unknown)
-    return (d.confidence >= dc.min_confidence and d.score >= dc.min_score
-            and d.visible_fraction >= dc.min_visible_fraction and d.unknown / n <= dc.max_unknown_share)
+    hole = d.unknown / n > dc.max_unknown_share and d.ring_unknown > dc.max_ring_unknown_share
+    return (d.confidence >= (dc.min_confidence if min_confidence is None else min_confidence)
+            and d.score >= dc.min_score and d.visible_fraction >= dc.min_visible_fraction and not hole)
 
 
 def _decide(tpl, dets: list, n_cand: int, dc: DecisionConfig, all_instances: bool, elapsed: float,
@@ -722,17 +735,27 @@ def _decide(tpl, dets: list, n_cand: int, dc: DecisionConfig, all_instances: boo
                if b else "nothing"),
             candidates=n_cand, score=b.score if b else 0.0, visible_fraction=b.visible_fraction if b else 0.0)
     best = good[0]
-    # a rival is another pose of the same object: its centre within instance_centre_diameters x d
-    # of the best's (farther, it is another instance, or another object that the part's shape also
-    # explains — the real frame's drill box beside the cracker box — and the best of the two is the
-    # answer), and not an equivalent turn of the best (a near-cuboid box's 180° twin, the same part
-    # for the plan stage)
+    # a rival is a different pose (not an equivalent turn of the best: a near-cuboid box's 180°
+    # twin is the same part for the plan stage) either at the same place (centre within
+    # instance_centre_diameters x d: another pose of the same object), or, with distant_rivals, at
+    # another place when it fails the answer's thresholds by its confidence alone: a pose elsewhere
+    # that passes is another instance (or another object the part's shape explains as well — the
+    # real frame's drill box beside the cracker box) and the more confident is the answer, one
+    # refused by the depth-hole, score or visibility tests is no evidence, but one as well supported
+    # as the answer and just below min_confidence says the part may as well be there (session 10
+    # returned a pudding box on the sugar box next to it at 0.85 while the truth scored 0.78)
     cb = best.object2camera[:3, :3] @ tpl.centre + best.object2camera[:3, 3]
-    others = [d for d in dets if d is not best
-              and np.linalg.norm(d.object2camera[:3, :3] @ tpl.centre + d.object2camera[:3, 3] - cb)
-              < dc.instance_centre_diameters * tpl.diameter
-              and _pose_distance(tpl, best.object2camera, d.object2camera, tpl.equivalents)
-              > dc.distinct_diameters * tpl.diameter]
+
+    def rival(d: Detection) -> bool:
+        if d is best or _pose_distance(tpl, best.object2camera, d.object2camera, tpl.equivalents) \
+                <= dc.distinct_diameters * tpl.diameter:
+            return False
+        c = d.object2camera[:3, :3] @ tpl.centre + d.object2camera[:3, 3]
+        if np.linalg.norm(c - cb) < dc.instance_centre_diameters * tpl.diameter:
+            return True
+        return dc.distant_rivals and not _passes(d, dc) and _passes(d, dc, min_confidence=0.0)
+
+    others = [d for d in dets if rival(d)]
     margin = best.confidence - others[0].confidence if others else 1.0
     instances = [best]
     if all_instances:
@@ -974,7 +997,7 @@ def _refine(tpl, o2c, depth, intr, cfg: ClutterLocalisationConfig, plane, exclud
     if sc is None:
         return None
     return Detection(o2c, sc["score"], sc["visible_fraction"], _confidence(sc, cfg.decision, float(fit.fitness)), sc["fit"], sc["violate"], sc["occluded"],
-                     sc["unknown"], sc["continuation"], float(fit.fitness), float(fit.inlier_rmse), n_src)
+                     sc["unknown"], sc["continuation"], sc["ring_unknown"], float(fit.fitness), float(fit.inlier_rmse), n_src)
 
 
 def _angle(a: np.ndarray, b: np.ndarray) -> float:
