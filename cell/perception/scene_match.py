@@ -25,8 +25,11 @@ Pipeline (every number from ``config/perception.yaml``, section ``clutter``; doc
 5. Decision: the best refined pose is returned with a calibrated confidence (a logistic of the
    verification's numbers, fitted on tuning scenes), or refused: :class:`PartNotFound`
    (``not_found``) when nothing reaches ``min_confidence`` / ``min_score``, :class:`PoseAmbiguous` (``ambiguous``)
-   when a *different* pose (ADD-S apart by more than ``distinct_diameters``; symmetric twins are
-   not different) is within ``ambiguous_margin`` in confidence.
+   when a *different* pose (ADD apart by more than ``distinct_diameters`` modulo the equivalents)
+   is within ``ambiguous_margin`` in confidence: one at the same place, or one elsewhere that
+   fails the answer's tests by its confidence alone (``distant_rivals``); a passing pose
+   elsewhere is another instance. An answer laid over a depth hole that goes on past its
+   outline is refused (``max_unknown_share``, ``max_ring_unknown_share``).
 """
 
 from __future__ import annotations
