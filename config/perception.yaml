@@ -116,6 +116,7 @@ clutter:                     # localisation among other objects (cell/perception
     prescore_violation_weight: 2.0
     soft_sigma_m: 0.002        # soft fit weight exp(-e^2 / 2 sigma^2), sigma = 2 mm + 0.006 z^2 (5.8 mm at 0.8 m)
     soft_sigma_per_z2: 0.006
+    prescore_depth_shift: 0.0  # session 11b: 2.0 (the soft fit about each vote's median depth error within 2 tau) measured, not kept (docs/perception.md)
     table_penetration_m: 0.006 # model points more than tau(z) = 6 mm + 0.010 z^2 below the support plane are inside
     table_penetration_per_z2: 0.010  # the table (it was 1 cm flat: the real cracker box at 1.03 m reaches 13.5 mm below the fitted plane)
     table_penetration_share: 0.02

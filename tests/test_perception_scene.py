@@ -108,3 +108,39 @@ def test_a_pose_inside_the_table_is_penalised_and_dropped(cfgs):
     assert np.isclose(without[0] - with_table[0], lcfg.verify.table_penetration_weight * below[0])
     assert np.isclose(without[1] - with_table[1], lcfg.verify.table_penetration_weight * below[1])
     assert with_table[0] > with_table[1]
+
+
+def test_depth_offset_is_the_lower_median_of_the_near_errors():
+    """``_depth_offset``: per row the lower median of the errors marked near, 0 for a row without."""
+    from cell.perception.scene_match import _depth_offset
+
+    e = np.array([[0.004, 0.001, 0.009, 0.5], [0.003, 0.002, -0.001, 0.0], [1.0, 2.0, 3.0, 4.0]])
+    near = np.array([[True, True, True, False], [True, True, True, True], [False] * 4])
+    assert np.allclose(_depth_offset(e, near), [0.004, 0.0, 0.0])
+
+
+def test_the_depth_shift_option_forgives_a_vote_off_along_the_ray(cfgs):
+    """With ``prescore_depth_shift`` the soft quick check takes each hypothesis's depth errors
+    about their median: the true pose moved 8 mm along the ray scores about as the truth does,
+    and clearly higher than it does without the option; 0 leaves the quick check as it was."""
+    import dataclasses
+
+    from cell.perception.clutter import generate_scene
+    from cell.perception.scene_match import _SceneView, _prescore
+
+    ccfg, lcfg = cfgs
+    scene = generate_scene(3, ccfg, ["ycb/004_sugar_box", "tless/tless_obj_05", "ycb/035_power_drill"])
+    o = max(scene.objects, key=lambda x: x.visible_fraction)
+    tpl = _part(o.name, lcfg)
+    sv = _SceneView(scene.frame, lcfg, None, None, {})
+    moved = o.object2camera.copy()
+    ray = moved[:3, 3] / np.linalg.norm(moved[:3, 3])
+    moved[:3, 3] += 0.008 * ray
+    poses = np.stack([o.object2camera, moved])
+    off = dataclasses.replace(lcfg.verify, prescore_mode="soft", prescore_depth_shift=0.0)
+    on = dataclasses.replace(off, prescore_depth_shift=2.0)
+    plain = _prescore(tpl, poses, sv.depth, sv.intr, off, lcfg.decision, None, sv.plane)
+    shifted = _prescore(tpl, poses, sv.depth, sv.intr, on, lcfg.decision, None, sv.plane)
+    assert plain[1] < plain[0] - 0.1
+    assert shifted[1] > plain[1] + 0.1
+    assert abs(shifted[1] - shifted[0]) < 0.1

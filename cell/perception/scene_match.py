@@ -94,6 +94,8 @@ class VerifyConfig:
     prescore_violation_weight: float  # 'share' / 'soft': (fit - this x violate) / facing points
     soft_sigma_m: float          # 'soft': fit = sum of exp(-e^2 / 2 sigma^2), sigma = this + ...
     soft_sigma_per_z2: float     # ... this x z^2 [1/m] (the stereo noise grows with z^2)
+    prescore_depth_shift: float  # 'soft': each hypothesis's depth error taken about its median over the points
+                                 # within this x tau(z) (the vote's offset along the ray; 0 = off)
     table_penetration_m: float   # a model point more than this + table_penetration_per_z2 * z**2 below the
     table_penetration_per_z2: float  # support plane is inside the table (the plane is fitted to the same noisy depth) ...
     table_penetration_share: float  # ... and a pose with more than this share of them is impossible
@@ -931,8 +933,11 @@ def _prescore(tpl, poses: np.ndarray, depth: np.ndarray, intr, vc: VerifyConfig,
     d = np.where(inside, depth[vcl, uc], 0.0)
     tau = vc.tau_m + vc.tau_per_z2 * z * z
     known = inside & (d > 0)
-    fits = known & (np.abs(d - z) <= tau)
-    violates = known & (d - z > tau)
+    e = d - z
+    if vc.prescore_mode == "soft" and vc.prescore_depth_shift > 0:
+        e = e - _depth_offset(e, known & (np.abs(e) <= vc.prescore_depth_shift * tau))[:, None]
+    fits = known & (np.abs(e) <= tau)
+    violates = known & (e > tau)
     if explained is not None:
         stolen = fits & explained[vcl, uc]
         fits &= ~stolen
@@ -942,12 +947,23 @@ def _prescore(tpl, poses: np.ndarray, depth: np.ndarray, intr, vc: VerifyConfig,
     pen = vc.table_penetration_weight * _below_table(tpl, poses, plane, vc)
     if vc.prescore_mode == "soft":
         sigma = vc.soft_sigma_m + vc.soft_sigma_per_z2 * z * z
-        soft = np.where(fits, np.exp(-0.5 * ((d - z) / sigma) ** 2), 0.0).sum(axis=1)
+        soft = np.where(fits, np.exp(-0.5 * (e / sigma) ** 2), 0.0).sum(axis=1)
         return (soft - vc.prescore_violation_weight * violate) / nf - pen
     if vc.prescore_mode == "share":
         return (fit - vc.prescore_violation_weight * violate) / nf - pen
     ratio = fit / np.maximum(fit + violate, 1)
     return ratio * np.minimum(1.0, fit / nf / dc.min_visible_fraction) - pen
+
+
+def _depth_offset(e: np.ndarray, near: np.ndarray) -> np.ndarray:
+    """Lower median (H,) of each row of the depth errors ``e`` (H, K) [m] over its points ``near``
+    (H, K) (0 for a row without any): a vote is off along the ray by its quantisation and the
+    sensor by its bias, and a right vote a few mm too deep or too shallow got a low soft fit
+    while a wrong one lying flat on a neighbour's face did not."""
+    cnt = near.sum(axis=1)
+    srt = np.sort(np.where(near, e, np.inf), axis=1)
+    mid = srt[np.arange(len(e)), np.maximum(cnt - 1, 0) // 2]
+    return np.where(cnt > 0, mid, 0.0)
 
 
 def _refine(tpl, o2c, depth, intr, cfg: ClutterLocalisationConfig, plane, exclude_mask,
