@@ -116,6 +116,7 @@ clutter:                     # localisation among other objects (cell/perception
     prescore_violation_weight: 2.0
     soft_sigma_m: 0.002        # soft fit weight exp(-e^2 / 2 sigma^2), sigma = 2 mm + 0.006 z^2 (5.8 mm at 0.8 m)
     soft_sigma_per_z2: 0.006
+    prescore_depth_shift: 0.0  # session 11b: 2.0 (the soft fit about each vote's median depth error within 2 tau) measured, not kept (docs/perception.md)
     table_penetration_m: 0.006 # model points more than tau(z) = 6 mm + 0.010 z^2 below the support plane are inside
     table_penetration_per_z2: 0.010  # the table (it was 1 cm flat: the real cracker box at 1.03 m reaches 13.5 mm below the fitted plane)
     table_penetration_share: 0.02
@@ -148,6 +149,8 @@ clutter:                     # localisation among other objects (cell/perception
     instance_centre_diameters: 0.30  # --all: distinct instances; and a rival for `ambiguous` must lie within this of the best (session 10)
     min_confidence: 0.80       # session 10: `--diagnose --seeds 1000:1048` (217 asks, gate 0.6): 0.75 -> 116 right / 2 wrong, 0.80 -> 108 / 0 (session 9: 0.75)
     max_unknown_share: 0.60    # session 10: answers over a depth hole (most of the render without depth) were wrong as often as right (tuning seeds 1000-1047)
+    max_ring_unknown_share: 0.50  # session 11: ... refused only when the hole goes on past the outline (more of the ring without depth): a dark part's own hole ends there
+    distant_rivals: true       # session 11: a pose at another place within the margin that fails only min_confidence makes the answer ambiguous
     # refitted in session 9 (outline ring next to fitting pixels only) by `cell bench perception --clutter --calibrate` on seeds 1000-1011 (refined candidates of every asked
     # part plus a refinement from its true pose, and an absent part); the unknown share is held at 0 (it lets a
     # pose over a depth hole win)

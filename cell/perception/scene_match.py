@@ -25,8 +25,11 @@ Pipeline (every number from ``config/perception.yaml``, section ``clutter``; doc
 5. Decision: the best refined pose is returned with a calibrated confidence (a logistic of the
    verification's numbers, fitted on tuning scenes), or refused: :class:`PartNotFound`
    (``not_found``) when nothing reaches ``min_confidence`` / ``min_score``, :class:`PoseAmbiguous` (``ambiguous``)
-   when a *different* pose (ADD-S apart by more than ``distinct_diameters``; symmetric twins are
-   not different) is within ``ambiguous_margin`` in confidence.
+   when a *different* pose (ADD apart by more than ``distinct_diameters`` modulo the equivalents)
+   is within ``ambiguous_margin`` in confidence: one at the same place, or one elsewhere that
+   fails the answer's tests by its confidence alone (``distant_rivals``); a passing pose
+   elsewhere is another instance. An answer laid over a depth hole that goes on past its
+   outline is refused (``max_unknown_share``, ``max_ring_unknown_share``).
 """
 
 from __future__ import annotations
@@ -91,6 +94,8 @@ class VerifyConfig:
     prescore_violation_weight: float  # 'share' / 'soft': (fit - this x violate) / facing points
     soft_sigma_m: float          # 'soft': fit = sum of exp(-e^2 / 2 sigma^2), sigma = this + ...
     soft_sigma_per_z2: float     # ... this x z^2 [1/m] (the stereo noise grows with z^2)
+    prescore_depth_shift: float  # 'soft': each hypothesis's depth error taken about its median over the points
+                                 # within this x tau(z) (the vote's offset along the ray; 0 = off)
     table_penetration_m: float   # a model point more than this + table_penetration_per_z2 * z**2 below the
     table_penetration_per_z2: float  # support plane is inside the table (the plane is fitted to the same noisy depth) ...
     table_penetration_share: float  # ... and a pose with more than this share of them is impossible
@@ -128,7 +133,9 @@ class DecisionConfig:
     distinct_diameters: float    # poses whose ADD-S differs by more than this x d are different
     instance_centre_diameters: float  # --all: instances' centres at least this x d apart
     min_confidence: float
-    max_unknown_share: float     # an answer with more of its rendered pixels without depth is refused
+    max_unknown_share: float     # an answer with more of its rendered pixels without depth ...
+    max_ring_unknown_share: float  # ... is refused when more than this share of its outline ring has no depth either
+    distant_rivals: bool         # a pose at another place within the margin that fails only min_confidence is a rival
     twin_tolerance_m: float      # turns mapping the surface onto itself within this mean distance are near-twins
     equivalent_tolerance_m: float  # turns within this mean distance ...
     equivalent_max_deviation_m: float  # ... whose equivalent_quantile of the turned points lies within this of the
@@ -172,6 +179,9 @@ class Detection:
         Rendered pixel counts (at the render stride).
     continuation : float
         Share of outline pixels where the same surface continues.
+    ring_unknown : float
+        Share of outline-ring pixels without depth (1 when there is no ring): a depth hole under
+        the render that goes on past the outline is not the part's own hole.
     fitness, rmse_m : float
         Of the last ICP pass (share of selected scene points within its distance; their RMSE).
     n_points : int
@@ -187,6 +197,7 @@ class Detection:
     occluded: int = 0
     unknown: int = 0
     continuation: float = 0.0
+    ring_unknown: float = 1.0
     fitness: float = 0.0
     rmse_m: float = 0.0
     n_points: int = 0
@@ -457,10 +468,11 @@ def visible_surface_score(depth: np.ndarray, box, rendered: np.ndarray, cfg: Ver
     tau_r = cfg.tau_m + cfg.tau_per_z2 * rz * rz
     n_ring = int(ring.sum())
     cont = float((ok & (np.abs(ro - rz) <= tau_r)).sum() / n_ring) if n_ring else 0.0
+    ring_unknown = float((ro <= 0).sum() / n_ring) if n_ring else 1.0
     n_model = int(m.sum())
     score = fit / (fit + violate) - cfg.ring_weight * cont if fit + violate else 0.0
     return {"fit": fit, "violate": violate, "occluded": occluded, "unknown": unknown,
-            "model_px": n_model * s * s, "continuation": cont, "score": float(score),
+            "model_px": n_model * s * s, "continuation": cont, "ring_unknown": ring_unknown, "score": float(score),
             "visible_fraction": fit / n_model if n_model else 0.0}
 
 
@@ -640,9 +652,9 @@ def _detections(tpl, poses: np.ndarray, sv: _SceneView, explained, all_instances
         if det is not None:
             coarse.append(det)
     coarse.sort(key=lambda d: -d.confidence)
-    if debug is not None:
-        debug["scored"], debug["coarse"] = scored, coarse
     starts = [d.object2camera for d in coarse[:rf.refine_top * (3 if all_instances else 1)]] + list(extra_starts)
+    if debug is not None:
+        debug["scored"], debug["chosen"], debug["coarse"], debug["starts"] = scored, chosen, coarse, starts
     dets = []
     for o2c in starts:
         det = _refine(tpl, o2c, depth, intr, cfg, plane, exclude_mask, rf.distances_m[1:] or rf.distances_m, explained)
@@ -699,14 +711,20 @@ def cluster_hypotheses(poses: np.ndarray, pre: np.ndarray, centre: np.ndarray, d
     return [int(i) for i in kept]
 
 
-def _passes(d: Detection, dc: DecisionConfig) -> bool:
-    """Whether a refined detection may be an answer: confident, a good visible-surface score,
-    enough of it seen, and at most ``max_unknown_share`` of its rendered pixels without depth (on
-    the tuning seeds the answers laid over a depth hole, supported by a few dozen fitting pixels
-    with most of the part unobserved, were wrong as often as right)."""
+def _passes(d: Detection, dc: DecisionConfig, min_confidence: float | None = None) -> bool:
+    """Whether a refined detection may be an answer: confident (``min_confidence``, by default
+    the config's), a good visible-surface score, enough of it seen, and not laid over a depth
+    hole that is not its own: more than ``max_unknown_share`` of its rendered pixels without depth
+    *and* more than ``max_ring_unknown_share`` of its outline ring without depth either. A dark
+    part (the sensor loses its depth) leaves a hole of its own shape, with depth again where the
+    table or a neighbour shows around its outline; a pose laid over a larger hole (another dark
+    part, a shadow) has the hole going on past its outline. On the tuning seeds 1000-1047 the right
+    answers refused by the unknown share alone (session 10's gate) had 2-52 % of their ring without
+    depth, the wrong ones over holes 54-85 % (docs/perception.md, session 11)."""
     n = max(1, d.fit + d.violate + d.occluded + d.unknown)
-    return (d.confidence >= dc.min_confidence and d.score >= dc.min_score
-            and d.visible_fraction >= dc.min_visible_fraction and d.unknown / n <= dc.max_unknown_share)
+    hole = d.unknown / n > dc.max_unknown_share and d.ring_unknown > dc.max_ring_unknown_share
+    return (d.confidence >= (dc.min_confidence if min_confidence is None else min_confidence)
+            and d.score >= dc.min_score and d.visible_fraction >= dc.min_visible_fraction and not hole)
 
 
 def _decide(tpl, dets: list, n_cand: int, dc: DecisionConfig, all_instances: bool, elapsed: float,
@@ -722,17 +740,27 @@ def _decide(tpl, dets: list, n_cand: int, dc: DecisionConfig, all_instances: boo
                if b else "nothing"),
             candidates=n_cand, score=b.score if b else 0.0, visible_fraction=b.visible_fraction if b else 0.0)
     best = good[0]
-    # a rival is another pose of the same object: its centre within instance_centre_diameters x d
-    # of the best's (farther, it is another instance, or another object that the part's shape also
-    # explains — the real frame's drill box beside the cracker box — and the best of the two is the
-    # answer), and not an equivalent turn of the best (a near-cuboid box's 180° twin, the same part
-    # for the plan stage)
+    # a rival is a different pose (not an equivalent turn of the best: a near-cuboid box's 180°
+    # twin is the same part for the plan stage) either at the same place (centre within
+    # instance_centre_diameters x d: another pose of the same object), or, with distant_rivals, at
+    # another place when it fails the answer's thresholds by its confidence alone: a pose elsewhere
+    # that passes is another instance (or another object the part's shape explains as well — the
+    # real frame's drill box beside the cracker box) and the more confident is the answer, one
+    # refused by the depth-hole, score or visibility tests is no evidence, but one as well supported
+    # as the answer and just below min_confidence says the part may as well be there (session 10
+    # returned a pudding box on the sugar box next to it at 0.85 while the truth scored 0.78)
     cb = best.object2camera[:3, :3] @ tpl.centre + best.object2camera[:3, 3]
-    others = [d for d in dets if d is not best
-              and np.linalg.norm(d.object2camera[:3, :3] @ tpl.centre + d.object2camera[:3, 3] - cb)
-              < dc.instance_centre_diameters * tpl.diameter
-              and _pose_distance(tpl, best.object2camera, d.object2camera, tpl.equivalents)
-              > dc.distinct_diameters * tpl.diameter]
+
+    def rival(d: Detection) -> bool:
+        if d is best or _pose_distance(tpl, best.object2camera, d.object2camera, tpl.equivalents) \
+                <= dc.distinct_diameters * tpl.diameter:
+            return False
+        c = d.object2camera[:3, :3] @ tpl.centre + d.object2camera[:3, 3]
+        if np.linalg.norm(c - cb) < dc.instance_centre_diameters * tpl.diameter:
+            return True
+        return dc.distant_rivals and not _passes(d, dc) and _passes(d, dc, min_confidence=0.0)
+
+    others = [d for d in dets if rival(d)]
     margin = best.confidence - others[0].confidence if others else 1.0
     instances = [best]
     if all_instances:
@@ -905,8 +933,11 @@ def _prescore(tpl, poses: np.ndarray, depth: np.ndarray, intr, vc: VerifyConfig,
     d = np.where(inside, depth[vcl, uc], 0.0)
     tau = vc.tau_m + vc.tau_per_z2 * z * z
     known = inside & (d > 0)
-    fits = known & (np.abs(d - z) <= tau)
-    violates = known & (d - z > tau)
+    e = d - z
+    if vc.prescore_mode == "soft" and vc.prescore_depth_shift > 0:
+        e = e - _depth_offset(e, known & (np.abs(e) <= vc.prescore_depth_shift * tau))[:, None]
+    fits = known & (np.abs(e) <= tau)
+    violates = known & (e > tau)
     if explained is not None:
         stolen = fits & explained[vcl, uc]
         fits &= ~stolen
@@ -916,12 +947,23 @@ def _prescore(tpl, poses: np.ndarray, depth: np.ndarray, intr, vc: VerifyConfig,
     pen = vc.table_penetration_weight * _below_table(tpl, poses, plane, vc)
     if vc.prescore_mode == "soft":
         sigma = vc.soft_sigma_m + vc.soft_sigma_per_z2 * z * z
-        soft = np.where(fits, np.exp(-0.5 * ((d - z) / sigma) ** 2), 0.0).sum(axis=1)
+        soft = np.where(fits, np.exp(-0.5 * (e / sigma) ** 2), 0.0).sum(axis=1)
         return (soft - vc.prescore_violation_weight * violate) / nf - pen
     if vc.prescore_mode == "share":
         return (fit - vc.prescore_violation_weight * violate) / nf - pen
     ratio = fit / np.maximum(fit + violate, 1)
     return ratio * np.minimum(1.0, fit / nf / dc.min_visible_fraction) - pen
+
+
+def _depth_offset(e: np.ndarray, near: np.ndarray) -> np.ndarray:
+    """Lower median (H,) of each row of the depth errors ``e`` (H, K) [m] over its points ``near``
+    (H, K) (0 for a row without any): a vote is off along the ray by its quantisation and the
+    sensor by its bias, and a right vote a few mm too deep or too shallow got a low soft fit
+    while a wrong one lying flat on a neighbour's face did not."""
+    cnt = near.sum(axis=1)
+    srt = np.sort(np.where(near, e, np.inf), axis=1)
+    mid = srt[np.arange(len(e)), np.maximum(cnt - 1, 0) // 2]
+    return np.where(cnt > 0, mid, 0.0)
 
 
 def _refine(tpl, o2c, depth, intr, cfg: ClutterLocalisationConfig, plane, exclude_mask,
@@ -974,7 +1016,7 @@ def _refine(tpl, o2c, depth, intr, cfg: ClutterLocalisationConfig, plane, exclud
     if sc is None:
         return None
     return Detection(o2c, sc["score"], sc["visible_fraction"], _confidence(sc, cfg.decision, float(fit.fitness)), sc["fit"], sc["violate"], sc["occluded"],
-                     sc["unknown"], sc["continuation"], float(fit.fitness), float(fit.inlier_rmse), n_src)
+                     sc["unknown"], sc["continuation"], sc["ring_unknown"], float(fit.fitness), float(fit.inlier_rmse), n_src)
 
 
 def _angle(a: np.ndarray, b: np.ndarray) -> float:
