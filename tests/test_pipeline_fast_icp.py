@@ -73,6 +73,64 @@ def test_grid_nearest_is_the_exact_nearest_within_the_distance(setup, cell_m):
         assert (want >= 0).sum() > 50 and (want < 0).sum() > 50  # both kinds of query occur
 
 
+@pytest.mark.parametrize("cell_m", [0.0015, 0.003, 0.007])
+def test_hinted_correspondences_are_the_exact_ones_whatever_the_hints(setup, cell_m):
+    """The ICP's search from candidates (its last correspondences, each cell's nearest point)
+    returns exactly the full search's correspondences (and count and squared sum) for any hints:
+    none, the right ones, random masked and unmasked points."""
+    _, _, loc = setup
+    pts, nrm = loc._model_points, loc._model_normals
+    grid = fast_icp.model_grid(pts, nrm, cell_m, 0.02)
+    # every cell's nearest point is the nearest to its centre (ties aside, to rounding)
+    rng = np.random.default_rng(3)
+    cells = rng.integers(0, len(grid.cell_nearest), 500)
+    ijk = np.stack(np.unravel_index(cells, tuple(grid.dims)), axis=1)
+    centres = grid.lo + (ijk + 0.5) * grid.cell_m
+    d_all = np.sqrt(((centres[:, None, :] - grid.points[None]) ** 2).sum(-1))
+    np.testing.assert_allclose(d_all[np.arange(len(cells)), grid.cell_nearest[cells]], d_all.min(axis=1), atol=1e-12)
+    q = np.concatenate([pts[rng.integers(0, len(pts), 300)] + rng.normal(0, 0.003, (300, 3)),
+                        rng.uniform(pts.min(0) - 0.03, pts.max(0) + 0.03, (300, 3))])
+    mask = (rng.uniform(size=len(pts)) < 0.5)[grid.source_index]
+    for r in (0.004, 0.02):
+        want = np.empty(len(q), np.int64)
+        n_want, e_want = fast_icp._correspond(q, grid.points, mask, grid.lo, grid.cell_m, grid.dims, grid.start,
+                                              r * r, want)
+        hints = [np.full(len(q), -1, np.int64), want.copy(), rng.integers(-1, len(pts), len(q)),
+                 np.where(rng.uniform(size=len(q)) < 0.5, want, rng.integers(0, len(pts), len(q)))]
+        for hint in hints:
+            idx = hint.copy()
+            n_got, e_got = fast_icp._correspond_hinted(q, grid.points, mask, grid.lo, grid.cell_m, grid.dims,
+                                                       grid.start, r * r, idx, grid.cell_nearest)
+            np.testing.assert_array_equal(idx, want)
+            assert n_got == n_want and e_got == pytest.approx(e_want, rel=1e-12)
+        assert (want >= 0).sum() > 50 and (want < 0).sum() > 50
+
+
+def test_icp_result_does_not_depend_on_the_hint(setup):
+    """``fast_icp.icp`` with a hint (the correspondences of an ICP just before) gives the pose,
+    fitness and RMSE it gives without one, bit for bit; the hint comes back as its last
+    correspondences; a malformed hint is refused."""
+    _, _, loc = setup
+    grid = loc._grid
+    rng = np.random.default_rng(4)
+    src = loc._model_points[rng.choice(len(loc._model_points), 800, replace=False)] + rng.normal(0, 0.0005, (800, 3))
+    init = make_transform(rotation_from_rotvec([0.02, -0.01, 0.03]), [0.004, -0.003, 0.002])
+    mask = fast_icp.facing(grid.points, grid.normals, np.array([0.0, 0.3, 0.5]))
+    a = fast_icp.icp(src, init, grid, mask, 0.02, 10, 1e-6, 1e-6)
+    hint = np.full(len(src), -1, np.int64)
+    b = fast_icp.icp(src, init, grid, mask, 0.02, 10, 1e-6, 1e-6, hint)
+    c = fast_icp.icp(src, b[0], grid, mask, 0.008, 10, 1e-6, 1e-6)
+    d = fast_icp.icp(src, b[0], grid, mask, 0.008, 10, 1e-6, 1e-6, hint)
+    for x, y in ((a, b), (c, d)):
+        np.testing.assert_array_equal(x[0], y[0])
+        assert x[1:] == y[1:]
+    assert (hint >= 0).mean() > 0.9
+    with pytest.raises(ValueError):
+        fast_icp.icp(src, init, grid, mask, 0.02, 10, 1e-6, 1e-6, np.full(len(src), len(grid.points), np.int64))
+    with pytest.raises(ValueError):
+        fast_icp.icp(src, init, grid, mask, 0.02, 10, 1e-6, 1e-6, np.full(3, -1, np.int64))
+
+
 def _open3d_refine(loc, frame, guess, table):
     """The fast path's refinement as it ran on open3d (before the compiled kernels)."""
     reg = o3d.pipelines.registration

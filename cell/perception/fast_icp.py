@@ -45,7 +45,9 @@ class ModelGrid:
     ``points`` and ``normals`` are stored cell by cell (row-major over ``dims``, the last axis
     fastest): the points of cell ``c`` are ``points[start[c]:start[c + 1]]``, so a run of cells
     along the last axis is one contiguous slice. ``source_index`` (N,) maps them back to the
-    rows of the points given; ``lo`` (3,) is the grid's corner [m]."""
+    rows of the points given; ``lo`` (3,) is the grid's corner [m]. ``cell_nearest`` (cells,)
+    is the point (a row of ``points``) nearest each cell's centre: a query's first candidate
+    when it has no earlier correspondence (:func:`_correspond_hinted_py`)."""
 
     points: np.ndarray
     normals: np.ndarray
@@ -55,6 +57,7 @@ class ModelGrid:
     reach_m: float
     dims: np.ndarray
     start: np.ndarray
+    cell_nearest: np.ndarray
 
 
 def model_grid(points: np.ndarray, normals: np.ndarray, cell_m: float, reach_m: float) -> ModelGrid:
@@ -67,8 +70,16 @@ def model_grid(points: np.ndarray, normals: np.ndarray, cell_m: float, reach_m: 
     cell = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
     order = np.argsort(cell, kind="stable").astype(np.int64)
     start = np.searchsorted(cell[order], np.arange(int(np.prod(dims)) + 1)).astype(np.int64)
+    from scipy.spatial import cKDTree
+
+    # every cell centre's nearest point (row-major cells, as ``start``), as a row of the sorted points
+    axes = [lo[a] + (np.arange(dims[a]) + 0.5) * cell_m for a in range(3)]
+    centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    rank = np.empty(len(order), np.int64)
+    rank[order] = np.arange(len(order))
+    nearest = rank[cKDTree(pts).query(centres)[1]] if len(pts) else np.full(len(centres), -1, np.int64)
     return ModelGrid(np.ascontiguousarray(pts[order]), np.ascontiguousarray(np.asarray(normals, float)[order]),
-                     order, lo, float(cell_m), float(reach_m), dims, start)
+                     order, lo, float(cell_m), float(reach_m), dims, start, np.ascontiguousarray(nearest, np.int64))
 
 
 def _voxel_down_py(points, voxel):
@@ -207,6 +218,66 @@ def _nearest_py(px, py, pz, tpts, mask, lo, h, dims, start, r2max):
     return -1, np.inf
 
 
+def _correspond_hinted_py(src, tpts, mask, lo, h, dims, start, r2max, idx, cnear):
+    """:func:`_correspond_py` given candidates: ``idx`` (M,) holds each source point's last
+    correspondence on entry (-1: none), ``cnear`` the model point nearest each cell's centre
+    (:class:`ModelGrid`). The nearest ``mask``-ed point is no farther than a ``mask``-ed
+    candidate, so when the nearer candidate is within the correspondence distance only the cells
+    meeting the box of its distance around the query are scanned, in the same cell and point
+    order as :func:`_nearest_py`'s blocks (so the same point wins a tie); otherwise
+    :func:`_nearest_py`. The same correspondences, found faster: in an ICP step the pose moves
+    little and the last correspondence bounds the search to a cell or a few instead of the 27
+    of the smallest block, and a first query far off the surface would otherwise grow its block
+    up to the correspondence distance. (Written out in one loop: a call per point cost ~40 %.)"""
+    count = 0
+    err2 = 0.0
+    d0, d1, d2 = dims[0], dims[1], dims[2]
+    for i in range(src.shape[0]):
+        px, py, pz = src[i, 0], src[i, 1], src[i, 2]
+        fx, fy, fz = (px - lo[0]) / h, (py - lo[1]) / h, (pz - lo[2]) / h
+        ci, cj, ck = np.int64(np.floor(fx)), np.int64(np.floor(fy)), np.int64(np.floor(fz))
+        if ci < 0 or cj < 0 or ck < 0 or ci >= d0 or cj >= d1 or ck >= d2:
+            idx[i] = -1  # beyond the grid's reach: no model point within r2max
+            continue
+        bound = np.inf
+        c = idx[i]
+        if c >= 0 and mask[c]:
+            dx, dy, dz = tpts[c, 0] - px, tpts[c, 1] - py, tpts[c, 2] - pz
+            bound = dx * dx + dy * dy + dz * dz
+        c = cnear[(ci * d1 + cj) * d2 + ck]
+        if c >= 0 and mask[c]:
+            dx, dy, dz = tpts[c, 0] - px, tpts[c, 1] - py, tpts[c, 2] - pz
+            bound = min(bound, dx * dx + dy * dy + dz * dz)
+        if not bound < r2max:
+            t, best = _nearest(px, py, pz, tpts, mask, lo, h, dims, start, r2max)
+        else:
+            # the box's half side in cells: the candidate's distance, padded against the
+            # rounding of the square root
+            rh = (np.sqrt(bound) * (1.0 + 1e-9) + 1e-12) / h
+            i0, i1 = max(np.int64(np.floor(fx - rh)), 0), min(np.int64(np.floor(fx + rh)), d0 - 1)
+            j0, j1 = max(np.int64(np.floor(fy - rh)), 0), min(np.int64(np.floor(fy + rh)), d1 - 1)
+            k0, k1 = max(np.int64(np.floor(fz - rh)), 0), min(np.int64(np.floor(fz + rh)), d2 - 1)
+            best = np.inf
+            t = -1
+            for a in range(i0, i1 + 1):
+                for b in range(j0, j1 + 1):
+                    row = (a * d1 + b) * d2
+                    for q in range(start[row + k0], start[row + k1 + 1]):  # one run of cells along z
+                        if mask[q]:
+                            ex, ey, ez = tpts[q, 0] - px, tpts[q, 1] - py, tpts[q, 2] - pz
+                            e2 = ex * ex + ey * ey + ez * ez
+                            if e2 < best:
+                                best = e2
+                                t = q
+            if not best < r2max:
+                t, best = -1, np.inf
+        idx[i] = t
+        if t >= 0:
+            count += 1
+            err2 += best
+    return count, err2
+
+
 def _correspond_py(src, tpts, mask, lo, h, dims, start, r2max, idx):
     """Nearest target of every source point (``idx``: its index or -1); returns
     ``(count, sum of squared distances)``."""
@@ -255,9 +326,13 @@ def _solve6_py(a, b):
     return x
 
 
-def _icp_py(source, init, tpts, tnrm, mask, lo, h, dims, start, max_distance, max_iteration,
-            relative_fitness, relative_rmse):
+def _icp_py(source, init, tpts, tnrm, mask, lo, h, dims, start, cnear, max_distance, max_iteration,
+            relative_fitness, relative_rmse, idx):
     """Point-to-plane ICP of ``source`` (M, 3) onto the ``mask``-ed target points (module doc).
+
+    ``idx`` (M,): each source point's candidate target on entry (-1: none), its last
+    correspondence on return (:func:`_correspond_hinted_py`; the candidates change how fast the
+    correspondences are found, never which).
 
     Returns ``(transformation (4, 4), fitness, inlier_rmse [m], steps)``: ``transformation``
     maps source to target, starting from ``init`` (4, 4)."""
@@ -268,8 +343,7 @@ def _icp_py(source, init, tpts, tnrm, mask, lo, h, dims, start, max_distance, ma
         for a in range(3):
             pcd[i, a] = T[a, 0] * source[i, 0] + T[a, 1] * source[i, 1] + T[a, 2] * source[i, 2] + T[a, 3]
     r2max = max_distance * max_distance
-    idx = np.empty(m, np.int64)
-    count, err2 = _correspond(pcd, tpts, mask, lo, h, dims, start, r2max, idx)
+    count, err2 = _correspond_hinted(pcd, tpts, mask, lo, h, dims, start, r2max, idx, cnear)
     fitness = count / m if m > 0 else 0.0
     rmse = np.sqrt(err2 / count) if count > 0 else 0.0
     steps = 0
@@ -311,7 +385,7 @@ def _icp_py(source, init, tpts, tnrm, mask, lo, h, dims, start, max_distance, ma
                 pcd[i, a] = U[a, 0] * px + U[a, 1] * py + U[a, 2] * pz + U[a, 3]
         steps += 1
         prev_fitness, prev_rmse = fitness, rmse
-        count, err2 = _correspond(pcd, tpts, mask, lo, h, dims, start, r2max, idx)
+        count, err2 = _correspond_hinted(pcd, tpts, mask, lo, h, dims, start, r2max, idx, cnear)
         fitness = count / m if m > 0 else 0.0
         rmse = np.sqrt(err2 / count) if count > 0 else 0.0
         if abs(prev_fitness - fitness) < relative_fitness and abs(prev_rmse - rmse) < relative_rmse:
@@ -347,9 +421,14 @@ def facing(points: np.ndarray, normals: np.ndarray, camera: np.ndarray) -> np.nd
 
 
 def icp(source: np.ndarray, init: np.ndarray, grid: ModelGrid, mask: np.ndarray, max_distance: float,
-        max_iteration: int, relative_fitness: float, relative_rmse: float):
+        max_iteration: int, relative_fitness: float, relative_rmse: float, hint: np.ndarray | None = None):
     """Point-to-plane ICP of ``source`` (M, 3) [m] onto the grid's points where ``mask`` (N,)
     holds, from ``init`` (4, 4) (source -> target frame).
+
+    ``hint``: optional int64 (M,) array of candidate grid targets per source point (-1: none),
+    e.g. the correspondences of an ICP of the same source just before; it is overwritten with
+    this ICP's last correspondences. It only speeds up the exact nearest-neighbour search: the
+    result is the same with any hint or none.
 
     Returns
     -------
@@ -364,9 +443,17 @@ def icp(source: np.ndarray, init: np.ndarray, grid: ModelGrid, mask: np.ndarray,
     if max_distance > grid.reach_m:
         raise ValueError(f"correspondence distance {max_distance} m beyond the grid's reach {grid.reach_m} m")
     compile_kernels()
-    return _icp(np.ascontiguousarray(source, float), np.ascontiguousarray(init, float), grid.points,
+    source = np.ascontiguousarray(source, float)
+    if hint is None:
+        hint = np.full(len(source), -1, np.int64)
+    elif hint.dtype != np.int64 or hint.shape != (len(source),) or not hint.flags.c_contiguous:
+        raise ValueError(f"hint must be a contiguous int64 array of shape ({len(source)},)")
+    elif len(hint) and (hint.min() < -1 or hint.max() >= len(grid.points)):
+        raise ValueError("hint holds an index outside the grid's points")
+    return _icp(source, np.ascontiguousarray(init, float), grid.points,
                 grid.normals, np.ascontiguousarray(mask, np.bool_), grid.lo, grid.cell_m, grid.dims, grid.start,
-                float(max_distance), int(max_iteration), float(relative_fitness), float(relative_rmse))
+                grid.cell_nearest, float(max_distance), int(max_iteration), float(relative_fitness),
+                float(relative_rmse), hint)
 
 
 def compile_kernels() -> None:
@@ -380,7 +467,7 @@ def compile_kernels() -> None:
         opts = dict(cache=True, nogil=True)
         # the compiled helpers take the plain functions' names, which the ICP kernel calls
         g = globals()
-        for name in ("_nearest", "_correspond", "_solve6"):
+        for name in ("_nearest", "_correspond", "_correspond_hinted", "_solve6"):
             g[name] = njit(**opts)(g[name + "_py"])
         vd = njit(**opts)(_voxel_down_py)
         vd(np.zeros((2, 3)), 1.0)
@@ -391,10 +478,11 @@ def compile_kernels() -> None:
         kern = njit(**opts)(_icp_py)
         grid = model_grid(np.eye(3), np.eye(3), 1.0, 1.0)
         kern(np.eye(3), np.eye(4), grid.points, grid.normals, np.ones(3, np.bool_), grid.lo, grid.cell_m, grid.dims,
-             grid.start, 1.0, 1, 1e-6, 1e-6)
+             grid.start, grid.cell_nearest, 1.0, 1, 1e-6, 1e-6, np.full(3, -1, np.int64))
         _voxel_down, _within, _facing, _icp = vd, wi, fa, kern
 
 
 _nearest = _nearest_py  # compiled in place by compile_kernels
 _correspond = _correspond_py
+_correspond_hinted = _correspond_hinted_py
 _solve6 = _solve6_py

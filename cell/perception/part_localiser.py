@@ -334,23 +334,27 @@ class PartLocaliser:
             pts = self._crop(frame, object2camera, table_in_camera, exclude_mask, pool)
         stage["crop"] = 1000 * (time.perf_counter() - t)
         camera2object = np.linalg.inv(object2camera)
-        fit, src = None, None
+        fit, src, hint = None, None, None
         t = time.perf_counter()
         for i, dist in enumerate(c.distances_m):
             if i == len(c.distances_m) - 1 and i > 0:
                 # Re-centre the crop on the refined pose: if the part had moved, the first crop
-                # held only part of it.
-                pts = self._crop(frame, np.linalg.inv(camera2object), table_in_camera, exclude_mask, pool)
-                src = None
+                # held only part of it (the same points again: the same scene cloud, kept)
+                re = self._crop(frame, np.linalg.inv(camera2object), table_in_camera, exclude_mask, pool)
+                if not np.array_equal(re, pts):
+                    pts, src = re, None
             if src is None:
                 src = fast_icp.voxel_down(pts, c.voxel_m)
                 if len(src) < c.min_points:
                     raise _NoPoints(f"{len(src)} scene points near the expected pose")
+                hint = np.full(len(src), -1, np.int64)
             # point-to-plane ICP onto the model points facing the camera at the pose so far
-            # (open3d's registration_icp, compiled: cell.perception.fast_icp)
+            # (open3d's registration_icp, compiled: cell.perception.fast_icp); the last pass's
+            # correspondences of the same scene points are the search's candidates (``hint``:
+            # the same correspondences, found in fewer grid cells)
             facing = fast_icp.facing(self._grid.points, self._grid.normals, camera2object[:3, 3])
             camera2object, fitness, rmse, _ = fast_icp.icp(src, camera2object, self._grid, facing, dist,
-                                                           c.iterations, 1e-6, 1e-6)
+                                                           c.iterations, 1e-6, 1e-6, hint)
         stage["icp"] = 1000 * (time.perf_counter() - t)
         return PartPose(np.linalg.inv(camera2object), float(fitness), float(rmse), len(src), "fast", None, stage)
 
