@@ -336,3 +336,61 @@ def test_a_slowed_candidate_loses_to_a_faster_one(kin, cfg, tool):
     second = plan_grasp_motion(t, q0, tool, kin=kin, config=cfg, accept=reject_first)
     assert seen[0] == pytest.approx(chosen.duration)
     assert chosen.duration <= second.duration < 100.0
+
+
+def _numpy_scan(p, dt, limits, tol):
+    """The checker's finite-difference test as numpy computed it before the compiled pass:
+    (ratios per kind, first violation (kind, row, joint, value) of the lowest failing kind)."""
+    pad = np.concatenate([np.repeat(p[:1], 3, 0), p, np.repeat(p[-1:], 3, 0)])
+    v = np.diff(pad, axis=0) / dt
+    a = np.diff(v, axis=0) / dt
+    j = np.diff(a, axis=0) / dt
+    ratios, first = [], None
+    for k, (kind, d) in enumerate(zip(("velocity", "acceleration", "jerk"), (v, a, j))):
+        lim = np.asarray(getattr(limits, kind))
+        ratios.append(float((np.abs(d) / lim).max(initial=0.0)))
+        over = np.abs(d) > lim * (1.0 + tol)
+        if first is None and over.any():
+            r, c = np.argwhere(over)[0]
+            first = (k, int(r), int(c), float(d[r, c]))
+    return ratios, first
+
+
+def test_compiled_difference_scan_is_numpys(grasp_traj, limits):
+    """The checker's compiled pass (``_scan_differences``) gives numpy's ratios and numpy's first
+    violation, value for value, on a planned trajectory, on copies with spikes, steps and slow
+    ramps pushed into random joints, and on a read-only array."""
+    from cell.motion.trajectory import _limit_table, _scan_differences
+
+    rng = np.random.default_rng(5)
+    cases = [grasp_traj.positions, grasp_traj.positions[:1], grasp_traj.positions[:4]]
+    for _ in range(40):
+        p = grasp_traj.positions.copy()
+        k, jnt = rng.integers(0, len(p)), rng.integers(0, 6)
+        kind = rng.integers(0, 3)
+        if kind == 0:
+            p[k, jnt] += rng.normal(0, 1e-3)  # spike
+        elif kind == 1:
+            p[k:, jnt] += rng.normal(0, 0.1)  # step (a velocity violation when > ~0.06 rad)
+        else:
+            p[k:, jnt] += np.arange(len(p) - k) * rng.normal(0, 5e-4)  # ramp
+        cases.append(p)
+    ro = grasp_traj.positions.copy()
+    ro.flags.writeable = False
+    cases.append(ro)
+    seen = set()
+    for p in cases:
+        for tol in (0.0, 1e-6, 0.5):
+            want_r, want_first = _numpy_scan(np.asarray(p), grasp_traj.dt, limits, tol)
+            got_r = limit_ratios(p, grasp_traj.dt, limits)
+            assert list(got_r.values()) == want_r
+            ratios = np.zeros(3)
+            pc = np.ascontiguousarray(p) if np.asarray(p).flags.writeable else np.array(p)
+            got = _scan_differences(pc, grasp_traj.dt, _limit_table(limits), tol, ratios)
+            assert list(ratios) == want_r
+            if want_first is None:
+                assert got[0] == -1
+            else:
+                assert tuple(got) == want_first
+                seen.add(want_first[0])
+    assert seen == {0, 1, 2}  # every kind was the first violation somewhere

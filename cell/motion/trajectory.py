@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from numba import njit  # already loaded by .kinematics (its IK kernels compile at import)
 
 from cell.config import load_dataclass
 from cell.errors import ConfigError
@@ -153,14 +154,68 @@ def _differences(positions: np.ndarray, dt: float) -> list[np.ndarray]:
     return [v, a, j]
 
 
+@njit(cache=True, nogil=True)
+def _scan_differences(p, dt, lim, tol, ratios):
+    """:func:`_differences` of ``p`` (N, 6) and their check in one compiled pass: ``ratios`` (3,)
+    gets max |d| / ``lim[k]`` per kind k (velocity, acceleration, jerk; ``lim`` (3, 6)), and the
+    first sample over ``lim[k] * (1 + tol)`` of the lowest kind that has one is returned as
+    ``(kind, row, joint, value)`` (kind -1: none). The differences are numpy's (``np.diff`` of
+    the padded rows, divided by ``dt``: the same operations, the same values), the first in the
+    order of ``np.argwhere``."""
+    n = p.shape[0]
+    if n == 0:
+        ratios[:] = 0.0
+        return -1, -1, -1, 0.0
+    m = n + 2 * _PAD
+    pad = np.empty((m, 6))
+    for i in range(m):
+        r = min(max(i - _PAD, 0), n - 1)
+        for j in range(6):
+            pad[i, j] = p[r, j]
+    v = (pad[1:] - pad[:-1]) / dt
+    a = (v[1:] - v[:-1]) / dt
+    jk = (a[1:] - a[:-1]) / dt
+    first_kind, first_row, first_joint, first_value = -1, -1, -1, 0.0
+    for kind in range(3):
+        d = v if kind == 0 else a if kind == 1 else jk
+        worst = 0.0
+        for i in range(d.shape[0]):
+            for j in range(6):
+                x = abs(d[i, j])
+                worst = max(worst, x / lim[kind, j])
+                if first_kind < 0 and x > lim[kind, j] * (1.0 + tol):
+                    first_kind, first_row, first_joint, first_value = kind, i, j, d[i, j]
+        ratios[kind] = worst
+    return first_kind, first_row, first_joint, first_value
+
+
+def _rows(positions) -> np.ndarray:
+    """``positions`` as the writable C-contiguous float64 (N, 6) array the kernels were compiled
+    for (a read-only array would be another numba type: a compile inside a job)."""
+    p = np.ascontiguousarray(positions, float)
+    return p if p.flags.writeable else p.copy()
+
+
+def _limit_table(limits: JointLimits) -> np.ndarray:
+    """Velocity, acceleration and jerk limits (3, 6) in the order of ``_KINDS`` (not to be written; the
+    last limits' table is kept: a planner checks many trajectories against the same limits)."""
+    global _LIMIT_TABLE
+    held = _LIMIT_TABLE  # one (limits, table) pair, swapped as one reference
+    if held[0] is not limits:
+        table = np.array([getattr(limits, kind) for kind, _, _, _ in _KINDS], float)
+        held = _LIMIT_TABLE = (limits, table)
+    return held[1]
+
+
+_LIMIT_TABLE: tuple = (None, None)  # (limits object, its table): _limit_table
+
+
 def limit_ratios(positions: np.ndarray, dt: float, limits: JointLimits) -> dict[str, float]:
     """Max |derivative| / limit over all joints and samples, per kind (velocity, acceleration,
     jerk) by finite differences on rest-padded samples ``positions`` (N, 6) [rad]."""
-    out = {}
-    for (kind, _, _, _), d in zip(_KINDS, _differences(np.asarray(positions, float), dt)):
-        lim = np.asarray(getattr(limits, kind))
-        out[kind] = float((np.abs(d) / lim).max(initial=0.0))
-    return out
+    ratios = np.zeros(3)
+    _scan_differences(_rows(positions), float(dt), _limit_table(limits), 0.0, ratios)
+    return {kind: float(r) for (kind, _, _, _), r in zip(_KINDS, ratios)}
 
 
 def check_trajectory(traj: JointTrajectory, limits: JointLimits, tolerance: float = 1e-6) -> None:
@@ -212,14 +267,13 @@ def check_trajectory(traj: JointTrajectory, limits: JointLimits, tolerance: floa
         lim = lo[j] if p[k, j] < lo[j] else hi[j]
         fail("position", k, j, p[k, j], lim, "rad", k * dt)
     # Lowest derivative first: a position spike shows as velocity, acceleration and jerk
-    # violations, and the velocity one names the cause.
-    for (kind, _, unit, offset), d in zip(_KINDS, _differences(p, dt)):
-        lim = np.asarray(getattr(limits, kind))
-        over = np.abs(d) > lim * (1.0 + tolerance)
-        if over.any():
-            i, j = np.argwhere(over)[0]
-            t = min(max((i + offset) * dt, 0.0), (n - 1) * dt)
-            fail(kind, int(round(t / dt)), j, d[i, j], lim[j], unit, t)
+    # violations, and the velocity one names the cause (one compiled pass, _scan_differences).
+    lim = _limit_table(limits)
+    k_, i, j, value = _scan_differences(_rows(p), dt, lim, float(tolerance), np.zeros(3))
+    if k_ >= 0:
+        kind, _, unit, offset = _KINDS[k_]
+        t = min(max((i + offset) * dt, 0.0), (n - 1) * dt)
+        fail(kind, int(round(t / dt)), j, value, lim[k_, j], unit, t)
     for name, a, b in traj.segments:
         if not (0 <= a <= b <= n):
             raise InvalidJoints(f"segment {name!r} [{a}, {b}) outside the {n} samples")
@@ -780,6 +834,14 @@ def plan_grasp_motion(grasp_tcp2base: np.ndarray, q_start, tcp2flange: np.ndarra
         "no arm configuration follows approach, lift and rotation: " + "; ".join(reasons), reasons=reasons
     )
 
+
+def _warm_up() -> None:
+    """Compile (or load from numba's on-disk cache) the kernels with the argument types the
+    module passes, at import: no job compiles."""
+    _scan_differences(np.zeros((2, 6)), 0.008, np.ones((3, 6)), 0.0, np.zeros(3))
+
+
+_warm_up()
 
 __all__ = [
     "CartesianLimits",
