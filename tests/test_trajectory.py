@@ -280,27 +280,29 @@ def test_joint_limits_match_config(kin, cfg):
 def test_vectorised_ruckig_sampling_is_ruckigs_own_at_time():
     """``_sample_trajectory`` (one vectorised pass over Ruckig's phase profiles) gives the very
     values of Ruckig's ``at_time`` per sample, to the bit, on random rest-to-rest moves (long
-    ones, tiny ones where some phases vanish, and one DOF at rest), including times past the
-    duration (left to ``at_time``)."""
+    ones, tiny ones where some phases vanish, and one DOF at rest; six DOF and one), including
+    times past the duration (left to ``at_time``)."""
     from ruckig import DurationDiscretization, InputParameter, Ruckig, Trajectory
 
     from cell.motion.trajectory import _sample_trajectory
 
     rng = np.random.default_rng(3)
-    for trial in range(60):
-        otg, inp = Ruckig(6, 0.008), InputParameter(6)
-        p0 = rng.uniform(-2, 2, 6)
-        p1 = p0 + (rng.uniform(-1e-3, 1e-3, 6) if trial % 3 == 0 else rng.uniform(-2, 2, 6))
-        p1[trial % 6] = p0[trial % 6]
+    for trial in range(90):
+        n = 1 if trial >= 60 else 6  # the Cartesian segments' path parameter is one DOF
+        otg, inp = Ruckig(n, 0.008), InputParameter(n)
+        p0 = rng.uniform(-2, 2, n)
+        p1 = p0 + (rng.uniform(-1e-3, 1e-3, n) if trial % 3 == 0 else rng.uniform(-2, 2, n))
+        if n == 6:
+            p1[trial % 6] = p0[trial % 6]
         inp.current_position, inp.target_position = list(p0), list(p1)
-        inp.current_velocity = inp.current_acceleration = inp.target_velocity = inp.target_acceleration = [0.0] * 6
-        inp.max_velocity, inp.max_acceleration = list(rng.uniform(0.5, 3, 6)), list(rng.uniform(1, 10, 6))
-        inp.max_jerk = list(rng.uniform(5, 100, 6))
+        inp.current_velocity = inp.current_acceleration = inp.target_velocity = inp.target_acceleration = [0.0] * n
+        inp.max_velocity, inp.max_acceleration = list(rng.uniform(0.5, 3, n)), list(rng.uniform(1, 10, n))
+        inp.max_jerk = list(rng.uniform(5, 100, n))
         inp.duration_discretization = DurationDiscretization.Discrete
-        tr = Trajectory(6)
+        tr = Trajectory(n)
         otg.calculate(inp, tr)
         times = np.arange(int(round(tr.duration / 0.008)) + 3) * 0.008
-        pos, vel, acc = _sample_trajectory(tr, times, 6)
+        pos, vel, acc = _sample_trajectory(tr, times, n)
         want = np.array([np.concatenate(tr.at_time(float(t))) for t in times])
         assert np.array_equal(np.hstack([pos, vel, acc]), want), trial
 

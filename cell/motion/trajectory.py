@@ -326,19 +326,20 @@ def _ruckig_samples(p0, p1, vmax, amax, jmax, dt: float, what: str):
     return pos, vel, acc
 
 
-# below this many samples the per-sample at_time calls are cheaper than reading Ruckig's profiles
-# out (~0.5 ms of property access for 6 DOF; measured crossover ~80 samples)
-_VECTOR_MIN_SAMPLES = 96
+# below this many samples the per-sample at_time calls (~2-6 us each) are cheaper than reading
+# Ruckig's profiles out (~3-13 us for 1-6 DOF, ruckig 0.19) and the compiled evaluation
+_VECTOR_MIN_SAMPLES = 8
 
 
 def _sample_trajectory(traj, times: np.ndarray, dofs: int):
     """A Ruckig ``Trajectory`` sampled at ``times`` (K,) [s]: (positions, velocities,
     accelerations), each (K, dofs).
 
-    Ruckig's ``at_time`` for one section without brake or acceleration pre-phases, vectorised:
-    the phase of each time is the upper bound in the cumulative phase durations, and the state
-    is the same cubic ``p + t (v + t (a/2 + t j/6))`` from the phase start (bit-identical to the
-    per-sample calls it replaces, ~1 µs of Python each, 1000 per trajectory; tested). Anything
+    Ruckig's ``at_time`` for one section without brake or acceleration pre-phases, in one
+    compiled pass (:func:`_eval_profiles`): the phase of each time is the upper bound in the
+    cumulative phase durations, and the state is the same cubic ``p + t (v + t (a/2 + t j/6))``
+    from the phase start (bit-identical to the per-sample calls it replaces, 1000 per
+    trajectory; tested). Anything
     else (short moves, several sections, pre-phases, times at or past the end) goes through
     ``at_time``.
     """
@@ -362,18 +363,33 @@ def _sample_trajectory(traj, times: np.ndarray, dofs: int):
         v_ = np.array([list(pr.v[:7]) + [pr.vf] for pr in prof], float)
         a_ = np.array([list(pr.a[:7]) + [pr.af] for pr in prof], float)
         j_ = np.array([list(pr.j[:7]) + [0.0] for pr in prof], float)
-        start = np.concatenate([np.zeros((dofs, 1)), t_sum], axis=1)  # (dofs, 8)
-        tt = times[~late]
-        i = (t_sum[None, :, :] <= tt[:, None, None]).sum(axis=2)  # upper bound, (K, dofs)
-        dof = np.arange(dofs)[None, :]
-        t = tt[:, None] - start[dof, i]
-        p0, v0, a0, j = p_[dof, i], v_[dof, i], a_[dof, i], j_[dof, i]
-        pos[~late] = p0 + t * (v0 + t * (a0 / 2 + t * j / 6))
-        vel[~late] = v0 + t * (a0 + t * j / 2)
-        acc[~late] = a0 + t * j
+        _eval_profiles(np.ascontiguousarray(times, float), late, t_sum, p_, v_, a_, j_, pos, vel, acc)
     for m in np.flatnonzero(late):
         pos[m], vel[m], acc[m] = traj.at_time(float(times[m]))
     return pos, vel, acc
+
+
+@njit(cache=True, nogil=True)
+def _eval_profiles(times, late, t_sum, p_, v_, a_, j_, pos, vel, acc):
+    """:func:`_sample_trajectory`'s states at ``times`` (K,) where not ``late`` (K,), written to
+    ``pos``/``vel``/``acc`` (K, dofs): per degree of freedom the phase is the upper bound of the
+    time in the cumulative phase durations ``t_sum`` (dofs, 7), and the state the cubic from
+    that phase's start (``p_``/``v_``/``a_``/``j_`` (dofs, 8), the last column the profile's end
+    state), in numpy's (and Ruckig's) order of operations."""
+    dofs = t_sum.shape[0]
+    for m in range(times.shape[0]):
+        if late[m]:
+            continue
+        tt = times[m]
+        for d in range(dofs):
+            i = 0
+            while i < 7 and t_sum[d, i] <= tt:
+                i += 1
+            t = tt - (t_sum[d, i - 1] if i > 0 else 0.0)
+            p0, v0, a0, j = p_[d, i], v_[d, i], a_[d, i], j_[d, i]
+            pos[m, d] = p0 + t * (v0 + t * (a0 / 2 + t * j / 6))
+            vel[m, d] = v0 + t * (a0 + t * j / 2)
+            acc[m, d] = a0 + t * j
 
 
 def _check_in_limits(q: np.ndarray, limits: JointLimits, what: str) -> None:
@@ -839,6 +855,10 @@ def _warm_up() -> None:
     """Compile (or load from numba's on-disk cache) the kernels with the argument types the
     module passes, at import: no job compiles."""
     _scan_differences(np.zeros((2, 6)), 0.008, np.ones((3, 6)), 0.0, np.zeros(3))
+    for dofs in (1, 6):  # the Cartesian segments' path parameter and the joint moves
+        z = np.zeros((2, dofs))
+        _eval_profiles(np.zeros(2), np.zeros(2, np.bool_), np.ones((dofs, 7)), np.zeros((dofs, 8)),
+                       np.zeros((dofs, 8)), np.zeros((dofs, 8)), np.zeros((dofs, 8)), z, z.copy(), z.copy())
 
 
 _warm_up()
