@@ -426,6 +426,17 @@ def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np
     g = scene.gripper
     # The jaw's most retracted shape (closed for internal grasps, fully open for external).
     o_retract = g.opening_range(internal)[0] if internal else g.d_max
+    fc_seen: dict = {}
+
+    def closure(pose: np.ndarray, opening: float, inner: bool):
+        """``force_closure`` of one jaw shape, computed once per call of the loop: the jaw's
+        centring, ``good`` and the final record ask about the same grasp (a pure function of
+        the pose, the opening and the side; ~1 ms each on the service's mug)."""
+        key = (pose.tobytes(), float(opening), bool(inner))
+        fc = fc_seen.get(key)
+        if fc is None:
+            fc = fc_seen[key] = force_closure(obj, gripper, pose, opening, inner, cfg.force_closure)
+        return fc
 
     def jaw_to_contact(r):
         """The fit's pose with the jaw stopped where the fingers first touch."""
@@ -439,12 +450,11 @@ def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np
             o = open_to_contact(scene, r.gripper2object, o_retract, internal)
         if o is not None and o != r.opening:
             r = _as_result(r, r.gripper2object, o, obj, gripper, plan_cfg, internal, converged=r.converged)
-        if not internal and cfg.loop.centre_jaw and not force_closure(
-                obj, gripper, r.gripper2object, r.opening, False, cfg.force_closure).force_closure:
+        if not internal and cfg.loop.centre_jaw and not closure(r.gripper2object, r.opening, False).force_closure:
             cj = centre_jaw(scene, r.gripper2object, r.opening)
             if cj is not None:
                 c = _as_result(r, cj[0], cj[1], obj, gripper, plan_cfg, False, converged=r.converged)
-                if force_closure(obj, gripper, c.gripper2object, c.opening, False, cfg.force_closure).force_closure:
+                if closure(c.gripper2object, c.opening, False).force_closure:
                     r = c
         return r
 
@@ -460,7 +470,7 @@ def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np
     def good(r, c) -> bool:
         if c.colliding:
             return False
-        return force_closure(obj, gripper, r.gripper2object, r.opening, internal, cfg.force_closure).force_closure
+        return closure(r.gripper2object, r.opening, internal).force_closure
 
     def fig1(pose_init, opening0, first: bool, kw: dict):
         """One pass of the loop from ``pose_init``: (result, check, rounds, escapes, last escaped
@@ -628,7 +638,7 @@ def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np
         if alt.ok and d_off <= fb.max_off_region_m:
             best, fallback, off_region = alt, True, d_off
     res, chk, optimal, reason, spin = best.res, best.chk, best.optimal, best.reason, best.spin
-    fc = force_closure(obj, gripper, res.gripper2object, res.opening, internal, cfg.force_closure)
+    fc = closure(res.gripper2object, res.opening, internal)
     # Optimal = a converged fit with both pads in contact (not only an escaped pose).
     optimal = bool(optimal and res.converged and min(fc.contacts) >= cfg.force_closure.min_contacts)
     if not optimal and reason == "ok":
