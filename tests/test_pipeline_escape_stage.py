@@ -48,3 +48,32 @@ def test_force_closure_is_computed_once_per_jaw_shape(monkeypatch):
     want = force_closure(bar, configs.gripper, safe.grasp.gripper2object, safe.grasp.opening, False,
                          ccfg.force_closure)
     assert safe.force_closure == want
+
+
+def test_fingers_at_are_the_fingers_of_at():
+    """``GripperSpheres.fingers_at`` (the jaw bisection's per-opening spheres) gives the centres
+    and radii of ``GripperSpheres.at`` for the same parts, to the bit, for either side and either
+    finger, and refuses a non-finger part and a non-finite opening."""
+    import pytest
+
+    from cell.collision.planner import CollisionScene
+    from cell.errors import CellError
+
+    configs = load_all(CELL_YAML)
+    sampling = replace(configs.planner.object_sampling, spacing=0.004, max_points=4000, seed=0)
+    obj = ObjectModel.from_trimesh(trimesh.creation.box((0.03, 0.05, 0.03)), "box", sampling)
+    ccfg = replace(configs.collision, decomposition=replace(configs.collision.decomposition, cache_dir="",
+                                                            coverage_samples=2000))
+    gm = CollisionScene(obj, configs.gripper, ccfg).gripper_model
+    for internal in (False, True):
+        for parts in (("finger1", "finger2"), ("finger1",), ("finger2",)):
+            at = gm.fingers_at(internal, parts)
+            for o in (0.0, 0.0123456789, 0.05, 0.14):
+                want = gm.at(o, internal, parts=parts)
+                c, r = at(o)
+                np.testing.assert_array_equal(c, want.centers)
+                np.testing.assert_array_equal(r, want.radii)
+    with pytest.raises(ValueError):
+        gm.fingers_at(False, ("finger1", "palm"))
+    with pytest.raises(CellError):
+        gm.fingers_at(False)(float("nan"))

@@ -198,9 +198,15 @@ def _fingers_free(scene: CollisionScene, gripper2object: np.ndarray, internal: b
     stage, and the part between the fingers is most of what the full scan visits)."""
     index = scene.index if span is None else _swept_index(scene, gripper2object, internal, parts, span)
     lo, hi = (-np.inf, np.inf) if span is None else (min(span), max(span))
+    # the pose checked once, the fingers' spheres at each opening as GripperSpheres.at builds
+    # them, moved as SphereSet.transformed moves them: the same centres, value for value
+    pose = check_pose(gripper2object, "gripper2object")
+    rot_t, shift = pose[:3, :3].T, pose[:3, 3]
+    fingers = scene.gripper_model.fingers_at(internal, parts)
 
     def free(o: float) -> bool:
-        sp = scene.gripper_model.at(o, internal, parts=parts).transformed(gripper2object)
+        c, r = fingers(o)
+        sp = SphereSet.trusted(c @ rot_t + shift, r)
         return exact_clearance(index if lo <= o <= hi else scene.index, sp, 0.0) == float("inf")
     return free
 

@@ -660,3 +660,29 @@ class GripperSpheres:
             # the decomposition's valid spheres at a finite opening: no re-check per pose
             out.append(SphereSet.trusted(c, r, np.full(len(r), GRIPPER_PARTS[name])))
         return SphereSet.concatenate(out)
+
+    def fingers_at(self, internal: bool, parts=("finger1", "finger2")):
+        """``opening -> (centres (N, 3), radii (N,))`` of the fingers ``parts`` (gripper frame):
+        the centres and radii of :meth:`at` with these parts, value for value, without its
+        labels and per-call set-up (the jaw bisection asks some ten openings of one pose)."""
+        fc, fr = self._finger.centers, self._finger.radii
+        body = -1.0 if internal else 1.0
+        x, y, z = fc[:, 0], body * fc[:, 1], fc[:, 2] + self._finger_z
+        signs = [1.0 if name == "finger1" else -1.0 for name in parts]
+        if not signs or any(name not in ("finger1", "finger2") for name in parts):
+            raise ValueError(f"fingers_at takes finger parts only, got {parts}")
+        n = len(fr)
+        radii = np.concatenate([fr] * len(signs))
+        base = np.empty((n * len(signs), 3))
+        for k in range(len(signs)):
+            base[k * n:(k + 1) * n, 0] = x
+            base[k * n:(k + 1) * n, 2] = z
+
+        def centres(opening: float):
+            if not np.isfinite(opening):
+                raise InvalidSphereSet("opening must be finite")
+            c = base.copy()
+            for k, sgn in enumerate(signs):
+                c[k * n:(k + 1) * n, 1] = sgn * (opening / 2 + y)
+            return c, radii
+        return centres
