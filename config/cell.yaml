@@ -97,8 +97,8 @@ grasp:
     level_max_elevation_deg: 80.0  # ... but not an axis steeper than this: near vertical the levelling direction is undefined (the built-in mug's side pinch, axis ~88 deg up, turned the other way for a 0.02 deg change of the localised pose)
     face_align:                 # then the closing axis squared to the two faces it meets (docs/physics.md session 11: demos 20-30 deg off a box's faces slipped)
       enabled: true
-      max_deg: 30.0             # ... only for a turn up to this (larger: not the pinch the human showed)
-      min_deg: 1.0              # ... and of at least this (smaller: the pads would not feel it)
+      max_turn_deg: 30.0        # ... only for a turn up to this (larger: not the pinch the human showed)
+      min_turn_deg: 1.0         # ... and of at least this (smaller: the pads would not feel it)
       radius_m: 0.010           # the faces: part points within this of the closing axis's line through the grasp point (the pad's half width)
       facing_deg: 40.0          # ... whose normals face the pad (within this of the closing axis, each side its way; 60 took in the next face of a box, 50-60 deg off, and missed a face 23 deg off)
       cluster_deg: 15.0         # ... the face on each side: normals within this of their mean, re-taken twice (rounded edges, label creases)

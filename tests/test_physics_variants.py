@@ -418,7 +418,7 @@ def _off_face_demo(angle_deg: float) -> dict:
 def test_a_pinch_off_the_faces_is_squared_to_them(configs, box):
     """A closing axis 18 deg off the box's face normal (the approach 18 deg off square with it) is
     turned onto the normal about the grasp point (``align_deg`` ~18), the demonstrated grasp point
-    and region kept; one 40 deg off (beyond ``face_align.max_deg``) and the switch off are left
+    and region kept; one 40 deg off (beyond ``face_align.max_turn_deg``) and the switch off are left
     as demonstrated; a wedge's two faces are not a pair (no axis)."""
     import trimesh
 

@@ -13,8 +13,8 @@ class FaceAlignConfig:
     axis to the two faces it pinches (:func:`cell.grasp.variants.face_align_rotvec`)."""
 
     enabled: bool  # turn the closing axis onto the axis across the two faces it meets
-    max_deg: float  # ... when that turn is at most this [deg] (a larger one is another grasp)
-    min_deg: float  # ... and at least this [deg] (a smaller one changes nothing the pads feel)
+    max_turn_deg: float  # ... when that turn is at most this [deg] (a larger one is another grasp)
+    min_turn_deg: float  # ... and at least this [deg] (a smaller one changes nothing the pads feel)
     radius_m: float  # the faces: the part's points within this of the closing axis's line through the grasp point [m]
     facing_deg: float  # ... whose outward normal is within this of the closing axis, each side its way [deg]
     cluster_deg: float  # the face on each side: the normals within this of their (re-taken) mean [deg]

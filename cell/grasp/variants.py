@@ -29,7 +29,7 @@ keeping what the human showed:
   and the pads touch them with an edge: the box turned in the grip (``slipped``). When the
   closing axis's line through the grasp point meets two faces whose normals are antiparallel,
   the hand frame is turned about the grasp point by the smallest turn that puts the closing axis
-  across them (at most ``face_align.max_deg``), then tilted again about it.
+  across them (at most ``face_align.max_turn_deg``), then tilted again about it.
 
 Internal grasps (fingers into a bore) are never tilted: their approach is the bore's axis.
 """
@@ -180,7 +180,7 @@ def face_align_rotvec(obj: ObjectModel, point: np.ndarray, frame: np.ndarray, cf
     """The rotation vector (3,) [rad] of the smallest turn that takes the frame's Y (closing axis;
     ``frame`` (3, 3) columns X, Y, Z in the object frame) onto :func:`face_axis` through ``point``
     (3,) [m]; zero when there is no such axis, ``cfg`` is off, or the turn is outside
-    [``cfg.min_deg``, ``cfg.max_deg``]. The approach turns with it."""
+    [``cfg.min_turn_deg``, ``cfg.max_turn_deg``]. The approach turns with it."""
     if not cfg.enabled:
         return np.zeros(3)
     y = frame[:, 1]
@@ -190,7 +190,7 @@ def face_align_rotvec(obj: ObjectModel, point: np.ndarray, frame: np.ndarray, cf
     k = np.cross(y, a)
     s = float(np.linalg.norm(k))
     ang = float(np.arctan2(s, float(y @ a)))
-    if s < 1e-9 or not np.radians(cfg.min_deg) <= ang <= np.radians(cfg.max_deg):
+    if s < 1e-9 or not np.radians(cfg.min_turn_deg) <= ang <= np.radians(cfg.max_turn_deg):
         return np.zeros(3)
     return ang * k / s
 
