@@ -618,11 +618,14 @@ class Kinematics:
         UnreachablePose
             A sample has no solution on the branch inside the limits (``detail['index']``).
         """
-        seq = np.asarray(flange2base_seq, dtype=float)
-        if seq.ndim != 3 or seq.shape[1:] != (4, 4) or not np.all(np.isfinite(seq)):
+        seq = np.ascontiguousarray(flange2base_seq, dtype=float)
+        if seq.ndim != 3 or seq.shape[1:] != (4, 4):
             raise InvalidPose(f"flange2base_seq must be a finite (K, 4, 4) array, got shape {seq.shape}")
-        r = seq[:, :3, :3]
-        if np.abs(r @ r.transpose(0, 2, 1) - np.eye(3)).max(initial=0.0) > POSE_TOL:
+        # one compiled pass (the numpy isfinite + stacked R R^T cost ~100 us on a segment's poses)
+        err = _rigid_error(seq)
+        if not math.isfinite(err):
+            raise InvalidPose(f"flange2base_seq must be a finite (K, 4, 4) array, got shape {seq.shape}")
+        if err > POSE_TOL:
             raise InvalidPose("flange2base_seq holds a non-rigid transform")
         ref = _ref_tuple(q_start)
         if ref is None:
@@ -635,7 +638,7 @@ class Kinematics:
         # arithmetic, test_kinematics); the Python loop cost ~30 us a sample, ~25 ms a job.
         (i0, g0), (i1, g1), (i2, g2) = self._uf_perm
         out = np.empty((len(seq), 6))
-        bad = _ik_path_kernel(np.ascontiguousarray(seq), np.array(ref), np.array([i0, i1, i2], np.int64),
+        bad = _ik_path_kernel(seq, np.array(ref), np.array([i0, i1, i2], np.int64),
                               np.array([g0, g1, g2]), np.array([self._d6, self._a1, self._c2, self._k,
                                                                 self._gamma, self._zs]),
                               np.array(self._lo), np.array(self._hi), int(br[0]), int(br[1]), out)
@@ -729,6 +732,25 @@ def _pose_list(t, name: str) -> list:
 def _check_pose(t, name: str) -> np.ndarray:
     _pose_list(t, name)
     return np.asarray(t, dtype=float)
+
+
+@njit(cache=True, nogil=True)
+def _rigid_error(seq):
+    """Max |R R^T - I| over the rotation blocks of ``seq`` (K, 4, 4) (0.0 for K = 0), or inf
+    when any of its entries is NaN or inf: :meth:`Kinematics.ik_path`'s input check."""
+    err = 0.0
+    for n in range(seq.shape[0]):
+        for i in range(4):
+            for j in range(4):
+                if not np.isfinite(seq[n, i, j]):
+                    return np.inf
+        for i in range(3):
+            for j in range(3):
+                d = seq[n, i, 0] * seq[n, j, 0] + seq[n, i, 1] * seq[n, j, 1] + seq[n, i, 2] * seq[n, j, 2]
+                e = abs(d - 1.0) if i == j else abs(d)
+                if e > err:
+                    err = e
+    return err
 
 
 @njit(cache=True, nogil=True)
@@ -863,5 +885,6 @@ def _ik_path_kernel(seq, ref0, perm_i, perm_g, geo, lo, hi, shoulder, elbow, out
 
 
 # Compile (or load from numba's on-disk cache) at import / service start, never inside a job.
+_rigid_error(np.eye(4)[None])
 _ik_path_kernel(np.eye(4)[None], np.zeros(6), np.arange(3, dtype=np.int64), np.ones(3), np.ones(6),
                 -np.ones(6), np.ones(6), 0, 0, np.empty((1, 6)))

@@ -541,8 +541,17 @@ def plan_cartesian_segment(kin: Kinematics, q_start, goal_tcp2base: np.ndarray, 
     _check_in_limits(q0, limits, f"{name} start")
     goal = _check_pose(goal_tcp2base, "goal_tcp2base")
     tool = _check_pose(tcp2flange, "tcp2flange")
-    flange2tcp = np.linalg.inv(tool)
     geom = _segment_geometry(kin.tcp2base(q0, tool), goal)
+    return _segment_along(kin, q0, geom, tool, limits, cartesian, dt, speed_override, name, info)
+
+
+def _segment_along(kin: Kinematics, q0: np.ndarray, geom, tool: np.ndarray, limits: JointLimits,
+                   cartesian: CartesianLimits, dt: float, speed_override: float, name: str,
+                   info: dict | None) -> JointTrajectory:  # fmt: skip
+    """:func:`plan_cartesian_segment` from checked start joints ``q0`` (6,) [rad] and the
+    segment's ``_segment_geometry(tcp2base(q0), goal)`` ``geom``, for a caller that has computed
+    it already (the rotation ranking: the same FK and geometry, computed once)."""
+    flange2tcp = np.linalg.inv(tool)
     _, _, length, _, _, angle = geom
     if length < MIN_LENGTH and angle < MIN_ANGLE:
         z = np.zeros((1, 6))
@@ -655,6 +664,9 @@ def _rank_rotations(kin: Kinematics, q_start: np.ndarray, rotations: list, tool:
     joint motion they need: each is sampled coarsely with IK; unreachable ones are dropped and
     the rest sorted by the peak joint speed per unit path parameter relative to v_max (the
     slow-down a fine plan would need), then by total joint travel.
+
+    Returns ``(candidate, goal, geometry)`` triples, best first (the geometry from
+    ``q_start``'s FK, for the segment's plan).
     """
     flange2tcp = np.linalg.inv(tool)
     start = kin.tcp2base(q_start, tool)
@@ -662,14 +674,15 @@ def _rank_rotations(kin: Kinematics, q_start: np.ndarray, rotations: list, tool:
     vmax = np.asarray(limits.velocity)
     ranked = []
     for order, (cand, goal) in enumerate(rotations):
+        geom = _segment_geometry(start, goal)
         try:
-            q = kin.ik_path(_segment_poses(_segment_geometry(start, goal), u) @ flange2tcp, q_start)
+            q = kin.ik_path(_segment_poses(geom, u) @ flange2tcp, q_start)
         except UnreachablePose:
             continue
         dq = np.abs(np.diff(q, axis=0)) / vmax
-        ranked.append((round(float(dq.max()) * (samples - 1), 3), float(dq.sum()), order, cand, goal))
+        ranked.append((round(float(dq.max()) * (samples - 1), 3), float(dq.sum()), order, cand, goal, geom))
     ranked.sort(key=lambda r: r[:3])
-    return [(r[3], r[4]) for r in ranked]
+    return [(r[3], r[4], r[5]) for r in ranked]
 
 
 def plan_grasp_motion(grasp_tcp2base: np.ndarray, q_start, tcp2flange: np.ndarray, *, kin: Kinematics,
@@ -818,11 +831,12 @@ def plan_grasp_motion(grasp_tcp2base: np.ndarray, q_start, tcp2flange: np.ndarra
             lift_seg = plan_cartesian_segment(kin, approach.positions[-1], lift, tool, limits, cart, dt, s, "lift",
                                               info_l)
             planned, last = False, None
-            for cand, goal in _rank_rotations(kin, lift_seg.positions[-1], rotations, tool, limits):
+            q_lift = lift_seg.positions[-1]
+            _check_in_limits(q_lift, limits, "rotate start")
+            for cand, _, geom in _rank_rotations(kin, q_lift, rotations, tool, limits):
                 info_r = {}
                 try:
-                    rot_seg = plan_cartesian_segment(kin, lift_seg.positions[-1], goal, tool, limits, cart, dt, s,
-                                                     "rotate", info_r)
+                    rot_seg = _segment_along(kin, q_lift, geom, tool, limits, cart, dt, s, "rotate", info_r)
                 except CartesianPathInfeasible as e:
                     last = CartesianPathInfeasible(f"rotation {cand}: {e.message}", **e.detail)
                     continue
