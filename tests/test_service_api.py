@@ -289,3 +289,26 @@ def test_query_returns_on_the_reply_without_waiting_for_the_final():
             release.set()
             c.close()
             qa.undeclare()
+
+
+def test_client_reply_decoder_gives_json_loads_values():
+    """The client's reply decoder (orjson, falling back on Python's JSON) returns what
+    ``json.loads`` returns, including the NaN/Infinity the service's ``json.dumps`` may write
+    and integers over 64 bits, which orjson alone refuses; undecodable bytes stay a ValueError
+    (the client then keeps the text)."""
+    from cell.service.client import _loads
+
+    body = {"state": "idle", "queue": [{"job_id": "j-1", "prio": 3}], "x": 0.1 + 0.2, "ok": True,
+            "none": None, "unicode": "µm ±", "nested": {"a": [1.5e-300, -0.0, 12345678901234]}}
+    for raw in (json.dumps(body).encode(), json.dumps({"margin": float("nan"), "far": float("inf")}).encode(),
+                json.dumps({"big": 2**70, "neg": -(2**63) - 1, "u64": 2**64 - 1, "i64": -(2**63)}).encode(),
+                b'{"f": 0.1234567890123456789012, "e": 1e400, "s": "1234567890123456789012"}',
+                b'{"dup": 1, "dup": 2, "z": -0, "w": 1E2, "lone": "\\ud800"}'):
+        got, ref = _loads(raw), json.loads(raw)
+        assert json.dumps(got, sort_keys=True) == json.dumps(ref, sort_keys=True)
+        assert type(got) is type(ref)
+        assert [type(v) for v in got.values()] == [type(v) for v in ref.values()]
+    assert _loads(b'{"big": 1180591620717411303424}')["big"] == 2**70
+    assert _loads(b"[-9223372036854775809]") == [-(2**63) - 1]
+    with pytest.raises(ValueError):
+        _loads(b"not json {")

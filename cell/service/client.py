@@ -9,6 +9,7 @@ import time
 import uuid
 from typing import Any, Callable
 
+import orjson
 import zenoh
 
 from .auth import RequestSigner
@@ -21,6 +22,28 @@ _NO_CONSOLIDATION = zenoh.ConsolidationMode.NONE  # CellClient.query: the one re
 _REPEATED_KEYS = ("state", "health", "pendant/heartbeat")
 
 READY_POLL_S = 0.05  # state queries while waiting for a starting service's stages [s]
+
+
+# orjson reads an integer outside int64/uint64 as a float, silently: a reply with a run of 19
+# digits or more (every integer that can fall outside has |x| >= 1e18) is left to json.loads.
+# The run is found by mapping digits to "0" and the rest to " " (bytes.translate, < 1 us on the
+# state reply; a regular expression took ~6 us, half of what orjson saves)
+_DIGITS_TO_ZERO = bytes(48 if 48 <= i <= 57 else 32 for i in range(256))
+_LONG_RUN = b"0" * 19
+
+
+def _loads(raw: bytes) -> Any:
+    """A reply's JSON: orjson's decoder (the state reply decodes in ~1/4 of ``json.loads``'s
+    time; docs/service.md), and ``json.loads`` for what orjson refuses or reads otherwise but
+    Python's JSON accepts (``NaN``/``Infinity``, which the service's ``json.dumps`` may write;
+    integers beyond 64 bits): the values ``json.loads`` gives. Raises ``ValueError`` when
+    neither decodes it."""
+    if _LONG_RUN in raw.translate(_DIGITS_TO_ZERO):
+        return json.loads(raw)
+    try:
+        return orjson.loads(raw)
+    except orjson.JSONDecodeError:
+        return json.loads(raw)
 
 
 class CellClient:
@@ -150,7 +173,7 @@ class CellClient:
             ok = r.ok is not None
             raw = (r.ok if ok else r.err).payload.to_bytes()
             try:
-                body = json.loads(raw)
+                body = _loads(raw)
             except ValueError:
                 body = raw.decode("utf-8", "replace")
             out.append((ok, body))
@@ -188,7 +211,7 @@ class CellClient:
             raise ServiceUnavailable(f"no reply on {self.prefix}/{suffix} (service down or access denied)")
         ok, raw = first
         try:
-            data = json.loads(raw)
+            data = _loads(raw)
         except ValueError:
             data = raw.decode("utf-8", "replace")
         if not ok:
@@ -201,7 +224,7 @@ class CellClient:
         """Subscribe to ``cell/<id>/<suffix>``; ``callback`` gets the decoded JSON."""
         def on_sample(sample):
             try:
-                callback(json.loads(sample.payload.to_bytes()))
+                callback(_loads(sample.payload.to_bytes()))
             except ValueError:
                 pass
         sub = self.session.declare_subscriber(f"{self.prefix}/{suffix}", on_sample)
