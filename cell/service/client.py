@@ -33,8 +33,8 @@ _LONG_RUN = b"0" * 19
 
 
 def _loads(raw: bytes) -> Any:
-    """A reply's JSON: orjson's decoder (the state reply decodes in ~1/4 of ``json.loads``'s
-    time; docs/service.md), and ``json.loads`` for what orjson refuses or reads otherwise but
+    """A reply's JSON: orjson's decoder (the state reply, long-number check included, in
+    under half of ``json.loads``'s time; docs/service.md), and ``json.loads`` for what orjson refuses or reads otherwise but
     Python's JSON accepts (``NaN``/``Infinity``, which the service's ``json.dumps`` may write;
     integers beyond 64 bits): the values ``json.loads`` gives. Raises ``ValueError`` when
     neither decodes it."""
