@@ -34,10 +34,10 @@ _LONG_RUN = b"0" * 19
 
 def _loads(raw: bytes) -> Any:
     """A reply's JSON: orjson's decoder (the state reply, long-number check included, in
-    under half of ``json.loads``'s time; docs/service.md), and ``json.loads`` for what orjson refuses or reads otherwise but
-    Python's JSON accepts (``NaN``/``Infinity``, which the service's ``json.dumps`` may write;
-    integers beyond 64 bits): the values ``json.loads`` gives. Raises ``ValueError`` when
-    neither decodes it."""
+    under half of ``json.loads``'s time; docs/service.md), and ``json.loads`` for what orjson
+    refuses or reads otherwise but Python's JSON accepts (``NaN``/``Infinity``, which the
+    service's ``json.dumps`` may write; integers beyond 64 bits): the values ``json.loads``
+    gives. Raises ``ValueError`` when neither decodes it."""
     if _LONG_RUN in raw.translate(_DIGITS_TO_ZERO):
         return json.loads(raw)
     try:
