@@ -501,3 +501,28 @@ def test_a_pinch_off_the_faces_drops_the_box_and_squared_is_held(configs, shared
     assert after.grasp.extra["demo_variant"]["align_deg"] > 10.0
     assert not after.grasp.extra["region_fallback"]
     assert after.held.held and after.held.slip_m <= 0.010
+
+
+def test_line_sides_kernel_gives_the_numpy_neighbourhood(configs, box):
+    """The compiled pass behind :func:`face_axis` picks the same samples, side by side, as the
+    plain definition (distance to the line <= radius; sign of the coordinate along it) on 300
+    random lines through the box."""
+    from cell.grasp.skill import sample_columns
+    from cell.grasp.variants import _line_sides
+
+    _, model = box
+    r = configs.cell.grasp.approach_tilt.face_align.radius_m
+    rng = np.random.default_rng(5)
+    hits = 0
+    for _ in range(300):
+        point = model.points[rng.integers(len(model.points))] * 0.5 + model.points.mean(axis=0) * 0.5
+        y = rng.normal(size=3)
+        y /= np.linalg.norm(y)
+        p = model.points - point
+        t = p @ y
+        near = np.linalg.norm(p - np.outer(t, y), axis=1) <= r
+        pos, neg = _line_sides(*sample_columns(model), point, y, r)
+        assert np.array_equal(pos, np.flatnonzero(near & (t > 0)))
+        assert np.array_equal(neg, np.flatnonzero(near & (t < 0)))
+        hits += len(pos) > 0 and len(neg) > 0
+    assert hits > 100  # the lines do pass through the part

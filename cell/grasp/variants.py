@@ -39,10 +39,11 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+from numba import njit
 
 from ..model.object import ObjectModel
 from ..transforms import rotation_from_rotvec
-from .skill import HandPlane, Skill
+from .skill import HandPlane, Skill, sample_columns
 from .variant_config import ApproachTiltConfig, FaceAlignConfig, SymmetricPlanConfig
 
 
@@ -147,13 +148,12 @@ def face_axis(obj: ObjectModel, point: np.ndarray, y: np.ndarray, cfg: FaceAlign
     pointing along ``y``. None when a side has no face or the two faces are not antiparallel
     within ``cfg.max_opposition_deg`` (a curved side, a wedge: no pair of faces to square the
     pinch to)."""
-    p = obj.points - point
-    t = p @ y
-    near = np.linalg.norm(p - np.outer(t, y), axis=1) <= cfg.radius_m
+    pos, neg = _line_sides(*sample_columns(obj), np.ascontiguousarray(point, dtype=np.float64),
+                           np.ascontiguousarray(y, dtype=np.float64), float(cfg.radius_m))
     cos_face, cos_cluster = np.cos(np.radians(cfg.facing_deg)), np.cos(np.radians(cfg.cluster_deg))
     normals = []
-    for sgn in (1.0, -1.0):
-        nrm = obj.normals[near & (sgn * t > 0.0)]
+    for sgn, side in ((1.0, pos), (-1.0, neg)):
+        nrm = obj.normals[side]
         nrm = nrm[nrm @ (sgn * y) >= cos_face]
         if not len(nrm):
             return None
@@ -174,6 +174,40 @@ def face_axis(obj: ObjectModel, point: np.ndarray, y: np.ndarray, cfg: FaceAlign
     a = n_pos - n_neg
     a /= np.linalg.norm(a)
     return a if float(a @ y) >= 0.0 else -a
+
+
+@njit(cache=True, nogil=True)
+def _line_sides(x, y, z, point, axis, radius):
+    """The samples (columns ``x``, ``y``, ``z`` (N,) [m]) within ``radius`` [m] of the line
+    through ``point`` (3,) along the unit ``axis`` (3,), split by the side of ``point`` they lie
+    on: (indices with a positive, indices with a negative coordinate along ``axis``), each
+    ascending. One pass: this runs in every Method 3 plan, inside the timed job."""
+    n = x.shape[0]
+    pos = np.empty(n, np.int64)
+    neg = np.empty(n, np.int64)
+    n_pos = n_neg = 0
+    r2 = radius * radius
+    for i in range(n):
+        dx, dy, dz = x[i] - point[0], y[i] - point[1], z[i] - point[2]
+        t = dx * axis[0] + dy * axis[1] + dz * axis[2]
+        ex, ey, ez = dx - t * axis[0], dy - t * axis[1], dz - t * axis[2]
+        if ex * ex + ey * ey + ez * ez <= r2:
+            if t > 0.0:
+                pos[n_pos] = i
+                n_pos += 1
+            elif t < 0.0:
+                neg[n_neg] = i
+                n_neg += 1
+    return pos[:n_pos].copy(), neg[:n_neg].copy()
+
+
+def _warm_up() -> None:
+    """Compile (or load from numba's on-disk cache) at import: no job compiles."""
+    c = np.zeros(2)
+    _line_sides(c, c, c, np.zeros(3), np.array([0.0, 1.0, 0.0]), 0.01)
+
+
+_warm_up()
 
 
 def face_align_rotvec(obj: ObjectModel, point: np.ndarray, frame: np.ndarray, cfg: FaceAlignConfig) -> np.ndarray:
