@@ -340,12 +340,9 @@ def _pose(rows) -> np.ndarray:
     return t
 
 
-def test_steep_closing_axis_refused_and_dropped_unlevelled_held_levelled(configs, shared_data):
-    """A real tune-seed refusal (the gelatin box, a DexYCB demo whose closing axis stays ~45 deg
-    above the table on this rest pose): unlevelled, the planner refuses it
-    (``grasp_not_force_closure``, one pad touching nothing) and, run in physics anyway
-    (``execute_refused``), it is dropped on the lift: the refusal is right. Levelled
-    (``level_threshold_deg``), it is planned on the demonstrated region and held."""
+def _real_picker(configs, shared_data, name: str, demo_name: str):
+    """The physics picker of the real YCB part ``name`` (arm-path check on) and the skill record
+    of the real DexYCB demo ``demo_name`` on it, as `cell bench pick` builds them."""
     import trimesh
 
     from cell.bench.pick import _skill_record
@@ -353,13 +350,21 @@ def test_steep_closing_axis_refused_and_dropped_unlevelled_held_levelled(configs
     from cell.model.object import load_object
     from cell.physics.pick import PhysicsPicker
 
-    name = "009_gelatin_box"
     path = shared_data / "objects" / "ycb" / f"{name}.ply"
     mesh = trimesh.load(path, force="mesh")
     model = load_object(path, configs.planner.object_sampling, name=name)
-    demo = load_demo(shared_data / "demos" / "dexycb" / "subject-01_20200709_144608.json")
+    demo = load_demo(shared_data / "demos" / "dexycb" / f"{demo_name}.json")
     rec = _skill_record(demo, demo.skill(model, configs.gripper.d1, configs.gripper.d2))
-    pk = PhysicsPicker(name, mesh, model, TABLE_Z, configs, arm_check=True)
+    return PhysicsPicker(name, mesh, model, TABLE_Z, configs, arm_check=True), rec
+
+
+def test_steep_closing_axis_refused_and_dropped_unlevelled_held_levelled(configs, shared_data):
+    """A real tune-seed refusal (the gelatin box, a DexYCB demo whose closing axis stays ~45 deg
+    above the table on this rest pose): unlevelled, the planner refuses it
+    (``grasp_not_force_closure``, one pad touching nothing) and, run in physics anyway
+    (``execute_refused``), it is dropped on the lift: the refusal is right. Levelled
+    (``level_threshold_deg``), it is planned on the demonstrated region and held."""
+    pk, rec = _real_picker(configs, shared_data, "009_gelatin_box", "subject-01_20200709_144608")
     true, planned = _pose(GELATIN_TRUE), _pose(GELATIN_PLANNED)
     cell = pk.planner.cell
     g = cell.grasp_cfg
@@ -470,20 +475,7 @@ def test_a_pinch_off_the_faces_drops_the_box_and_squared_is_held(configs, shared
     off the faces it pinches: the pads meet them with an edge): without the face alignment it is
     planned and dropped in physics; squared to the faces (``face_align``) it is planned on the
     demonstrated region and held through lift, rotation and hold."""
-    import trimesh
-
-    from cell.bench.pick import _skill_record
-    from cell.grasp.demos import load_demo
-    from cell.model.object import load_object
-    from cell.physics.pick import PhysicsPicker
-
-    name = "004_sugar_box"
-    path = shared_data / "objects" / "ycb" / f"{name}.ply"
-    mesh = trimesh.load(path, force="mesh")
-    model = load_object(path, configs.planner.object_sampling, name=name)
-    demo = load_demo(shared_data / "demos" / "dexycb" / "subject-05_20200908_144034.json")
-    rec = _skill_record(demo, demo.skill(model, configs.gripper.d1, configs.gripper.d2))
-    pk = PhysicsPicker(name, mesh, model, TABLE_Z, configs, arm_check=True)
+    pk, rec = _real_picker(configs, shared_data, "004_sugar_box", "subject-05_20200908_144034")
     true, planned = _pose(SUGAR_TRUE), _pose(SUGAR_PLANNED)
     cell = pk.planner.cell
     g = cell.grasp_cfg

@@ -115,12 +115,8 @@ def tilt_level_turns(frame: np.ndarray, down: np.ndarray, tilt: ApproachTiltConf
     (:func:`level_rotvec`) and the tilt again. In order, each as (``demo_variant`` key, angle
     [deg], rotation (3, 3)); zero turns are left out. The plan stage applies them to the skill
     about its grasp point, Method 2's sampled starts to their frames."""
-    thr, tmax, gain = np.radians(tilt.threshold_deg), np.radians(tilt.max_deg), np.radians(tilt.min_tilt_gain_deg)
-    turns = []
-    t = tilt_angle(frame, down, thr, tmax, gain)
-    if abs(t) > 1e-6:
-        rot = rotation_from_rotvec(frame[:, 1] * t)
-        turns.append(("tilt_deg", float(np.degrees(t)), rot))
+    turns = _tilt_turn("tilt_deg", frame, down, tilt)
+    for _, _, rot in turns:
         frame = rot @ frame
     if tilt.level_threshold_deg is not None:
         # a closing axis steep above the table (no tilt about it helps): one pad would have to
@@ -130,11 +126,17 @@ def tilt_level_turns(frame: np.ndarray, down: np.ndarray, tilt: ApproachTiltConf
         if np.linalg.norm(rv) > 1e-9:
             rot = rotation_from_rotvec(rv)
             turns.append(("level_deg", float(np.degrees(np.linalg.norm(rv))), rot))
-            frame = rot @ frame
-            t2 = tilt_angle(frame, down, thr, tmax, gain)
-            if abs(t2) > 1e-6:
-                turns.append(("tilt2_deg", float(np.degrees(t2)), rotation_from_rotvec(frame[:, 1] * t2)))
+            turns += _tilt_turn("tilt2_deg", rot @ frame, down, tilt)
     return turns
+
+
+def _tilt_turn(key: str, frame: np.ndarray, down: np.ndarray, tilt: ApproachTiltConfig) -> list[tuple[str, float, np.ndarray]]:
+    """The tilt of ``frame`` (3, 3) about its closing axis toward ``down`` (:func:`tilt_angle` with
+    ``tilt``'s settings) as a turn list of :func:`tilt_level_turns`'s form under ``key``: one
+    (key, angle [deg], rotation (3, 3)), or none when there is no tilt."""
+    t = tilt_angle(frame, down, np.radians(tilt.threshold_deg), np.radians(tilt.max_deg),
+                   np.radians(tilt.min_tilt_gain_deg))
+    return [(key, float(np.degrees(t)), rotation_from_rotvec(frame[:, 1] * t))] if abs(t) > 1e-6 else []
 
 
 def face_axis(obj: ObjectModel, point: np.ndarray, y: np.ndarray, cfg: FaceAlignConfig) -> np.ndarray | None:
@@ -239,13 +241,7 @@ def align_tilt_turns(obj: ObjectModel, point: np.ndarray, frame: np.ndarray, dow
     if np.linalg.norm(rv) < 1e-9:
         return []
     rot = rotation_from_rotvec(rv)
-    turns = [("align_deg", float(np.degrees(np.linalg.norm(rv))), rot)]
-    frame = rot @ frame
-    t = tilt_angle(frame, down, np.radians(tilt.threshold_deg), np.radians(tilt.max_deg),
-                   np.radians(tilt.min_tilt_gain_deg))
-    if abs(t) > 1e-6:
-        turns.append(("tilt3_deg", float(np.degrees(t)), rotation_from_rotvec(frame[:, 1] * t)))
-    return turns
+    return [("align_deg", float(np.degrees(np.linalg.norm(rv))), rot)] + _tilt_turn("tilt3_deg", rot @ frame, down, tilt)
 
 
 def _rigid(rot: np.ndarray, about: np.ndarray) -> np.ndarray:

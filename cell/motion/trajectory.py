@@ -140,28 +140,19 @@ _KINDS = (
 _PAD = 3  # rest samples prepended/appended: the robot is at rest before and after
 
 
-def _differences(positions: np.ndarray, dt: float) -> list[np.ndarray]:
-    """Velocity, acceleration, jerk by finite differences of rest-padded samples.
-
-    With 3 copies of the first/last sample on each side, the k-th difference row i is centred
-    at sample ``i + offset`` of the unpadded trajectory (offsets in ``_KINDS``). Differences of a
-    jerk-limited profile are averages of the true derivative, so they never exceed its bound.
-    """
-    p = np.concatenate([np.repeat(positions[:1], _PAD, 0), positions, np.repeat(positions[-1:], _PAD, 0)])
-    v = np.diff(p, axis=0) / dt
-    a = np.diff(v, axis=0) / dt
-    j = np.diff(a, axis=0) / dt
-    return [v, a, j]
-
-
 @njit(cache=True, nogil=True)
 def _scan_differences(p, dt, lim, tol, ratios):
-    """:func:`_differences` of ``p`` (N, 6) and their check in one compiled pass: ``ratios`` (3,)
-    gets max |d| / ``lim[k]`` per kind k (velocity, acceleration, jerk; ``lim`` (3, 6)), and the
-    first sample over ``lim[k] * (1 + tol)`` of the lowest kind that has one is returned as
-    ``(kind, row, joint, value)`` (kind -1: none). The differences are numpy's (``np.diff`` of
-    the padded rows, divided by ``dt``: the same operations, the same values), the first in the
-    order of ``np.argwhere``."""
+    """Velocity, acceleration and jerk of ``p`` (N, 6) [rad] by finite differences of the
+    rest-padded samples, and their check, in one compiled pass: ``ratios`` (3,) gets max |d| /
+    ``lim[k]`` per kind k (velocity, acceleration, jerk; ``lim`` (3, 6)), and the first sample
+    over ``lim[k] * (1 + tol)`` of the lowest kind that has one is returned as
+    ``(kind, row, joint, value)`` (kind -1: none).
+
+    With ``_PAD`` copies of the first/last sample on each side, the k-th difference row i is
+    centred at sample ``i + offset`` of the unpadded trajectory (offsets in ``_KINDS``).
+    Differences of a jerk-limited profile are averages of the true derivative, so they never
+    exceed its bound. The values are numpy's (``np.diff`` of the padded rows, divided by ``dt``:
+    the same operations), the first violation in the order of ``np.argwhere``."""
     n = p.shape[0]
     if n == 0:
         ratios[:] = 0.0
@@ -197,17 +188,8 @@ def _rows(positions) -> np.ndarray:
 
 
 def _limit_table(limits: JointLimits) -> np.ndarray:
-    """Velocity, acceleration and jerk limits (3, 6) in the order of ``_KINDS`` (not to be written; the
-    last limits' table is kept: a planner checks many trajectories against the same limits)."""
-    global _LIMIT_TABLE
-    held = _LIMIT_TABLE  # one (limits, table) pair, swapped as one reference
-    if held[0] is not limits:
-        table = np.array([getattr(limits, kind) for kind, _, _, _ in _KINDS], float)
-        held = _LIMIT_TABLE = (limits, table)
-    return held[1]
-
-
-_LIMIT_TABLE: tuple = (None, None)  # (limits object, its table): _limit_table
+    """Velocity, acceleration and jerk limits (3, 6) in the order of ``_KINDS``."""
+    return np.array([getattr(limits, kind) for kind, _, _, _ in _KINDS], float)
 
 
 def limit_ratios(positions: np.ndarray, dt: float, limits: JointLimits) -> dict[str, float]:
