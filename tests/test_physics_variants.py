@@ -50,6 +50,12 @@ def box(configs):
     return mesh, ObjectModel.from_trimesh(mesh, "builtin_box", configs.planner.object_sampling)
 
 
+def _turns_only(tilt):
+    """``grasp.approach_tilt`` without the grasp point's slide toward the centre of mass
+    (``mass_shift``, its own test): the tests of the turns pin the grasp point they keep."""
+    return dataclasses.replace(tilt, mass_shift=dataclasses.replace(tilt.mass_shift, enabled=False))
+
+
 def _skill(model, demo):
     from cell.grasp.skill import Skill, region_indices
 
@@ -65,7 +71,7 @@ def test_steep_demo_is_tilted_into_the_cone_about_its_closing_axis(configs, box)
     off = dataclasses.replace(g.symmetric, enabled=False)
     for angle in (40.0, 65.0, 89.0):
         sk = _skill(model, _steep_demo(angle))
-        out, info = plan_variant(model, sk, DOWN, g.approach_tilt, off, None)
+        out, info = plan_variant(model, sk, DOWN, _turns_only(g.approach_tilt), off, None)
         f0, f1 = demo_frame(model, sk), demo_frame(model, out)
         # the smallest tilt into the threshold cone, never more than max_deg
         want = min(angle - g.approach_tilt.threshold_deg, g.approach_tilt.max_deg)
@@ -87,7 +93,7 @@ def test_no_tilt_inside_the_cone_for_a_vertical_closing_axis_or_an_internal_gras
     g = configs.cell.grasp
     off = dataclasses.replace(g.symmetric, enabled=False)
     sk = _skill(model, _steep_demo(20.0))
-    out, info = plan_variant(model, sk, DOWN, g.approach_tilt, off, None)
+    out, info = plan_variant(model, sk, DOWN, _turns_only(g.approach_tilt), off, None)
     assert info["tilt_deg"] == 0.0 and out is sk
     # closing axis vertical in the base: no turn about it brings the approach down
     side_down = np.array([0.0, -1.0, 0.0])  # the box lies so that its y (the closing axis) is down
@@ -305,7 +311,8 @@ def test_a_steep_closing_axis_is_levelled_toward_the_table(configs, box):
 
     _, model = box
     g = configs.cell.grasp
-    t = dataclasses.replace(g.approach_tilt, face_align=dataclasses.replace(g.approach_tilt.face_align, enabled=False))
+    t = dataclasses.replace(_turns_only(g.approach_tilt),
+                            face_align=dataclasses.replace(g.approach_tilt.face_align, enabled=False))
     off = dataclasses.replace(g.symmetric, enabled=False)
     sk = _skill(model, _steep_axis_demo(50.0))
     out, info = plan_variant(model, sk, DOWN, t, off, None)
@@ -423,8 +430,9 @@ def _off_face_demo(angle_deg: float) -> dict:
 def test_a_pinch_off_the_faces_is_squared_to_them(configs, box):
     """A closing axis 18 deg off the box's face normal (the approach 18 deg off square with it) is
     turned onto the normal about the grasp point (``align_deg`` ~18), the demonstrated grasp point
-    and region kept; one 40 deg off (beyond ``face_align.max_turn_deg``) and the switch off are left
-    as demonstrated; a wedge's two faces are not a pair (no axis)."""
+    and region kept; one 40 deg off is squared too (inside ``face_align.max_turn_deg``), but left as
+    demonstrated beyond a 35 deg cap, and with the switch off; a wedge's two faces are not a pair
+    (no axis)."""
     import trimesh
 
     from cell.grasp.variants import demo_frame, face_axis, plan_variant
@@ -432,7 +440,7 @@ def test_a_pinch_off_the_faces_is_squared_to_them(configs, box):
 
     _, model = box
     g = configs.cell.grasp
-    t = g.approach_tilt
+    t = _turns_only(g.approach_tilt)
     off = dataclasses.replace(g.symmetric, enabled=False)
     sk = _skill(model, _off_face_demo(18.0))
     assert abs(_deg(demo_frame(model, sk)[:, 1], np.array([0.0, 1.0, 0.0])) - 18.0) < 1e-6
@@ -444,11 +452,16 @@ def test_a_pinch_off_the_faces_is_squared_to_them(configs, box):
     assert _deg(out.approach, DOWN) < 1.0  # squared, the approach is straight down again
     assert np.allclose(out.grasp_point, sk.grasp_point)
     assert np.array_equal(out.contact_indices, sk.contact_indices)
-    # beyond max_deg (40 deg about the approach: nothing levels or tilts it): not the pinch the
-    # human showed, left alone
+    # 40 deg about the approach (nothing levels or tilts it): inside the configured cap it is
+    # squared by 40 deg; beyond a cap of 35 deg it is not the pinch the human showed, left alone
     far = _skill(model, {**_off_face_demo(0.0), "closing_axis": [np.sin(np.radians(40.0)), np.cos(np.radians(40.0)), 0.0]})
-    _, info40 = plan_variant(model, far, DOWN, t, off, None)
-    assert "align_deg" not in info40
+    assert t.face_align.max_turn_deg > 40.0
+    out40, info40 = plan_variant(model, far, DOWN, t, off, None)
+    assert abs(info40["align_deg"] - 40.0) < 1.0, info40
+    assert _deg(demo_frame(model, out40)[:, 1], np.array([0.0, 1.0, 0.0])) < 1.0
+    t35 = dataclasses.replace(t, face_align=dataclasses.replace(t.face_align, max_turn_deg=35.0))
+    _, info35 = plan_variant(model, far, DOWN, t35, off, None)
+    assert "align_deg" not in info35
     plain, info0 = plan_variant(model, sk, DOWN, dataclasses.replace(
         t, face_align=dataclasses.replace(t.face_align, enabled=False)), off, None)
     assert "align_deg" not in info0 and plain is sk
@@ -493,6 +506,88 @@ def test_a_pinch_off_the_faces_drops_the_box_and_squared_is_held(configs, shared
     assert after.grasp.extra["demo_variant"]["align_deg"] > 10.0
     assert not after.grasp.extra["region_fallback"]
     assert after.held.held and after.held.slip_m <= 0.010
+
+
+# tune seed 7, 004_sugar_box, DexYCB subject-03_20200820_140116, placement 1 (cell bench pick
+# --seed 7 --samples 20 --pose-noise-mm 2 --pose-noise-deg 2): the box on its side; after the
+# levelling (45 deg) the closing axis meets the 45 mm faces ~44 deg off their normal
+SUGAR45_TRUE = [[0.692654, -0.041738, 0.720062, 0.49184], [-0.717761, 0.058471, 0.69383, -0.013151],
+                [-0.071062, -0.997416, 0.010543, -0.285533], [0.0, 0.0, 0.0, 1.0]]
+SUGAR45_PLANNED = [[0.672283, -0.040297, 0.739196, 0.491878], [-0.735216, 0.080414, 0.673046, -0.013551],
+                   [-0.086563, -0.995947, 0.024434, -0.287492], [0.0, 0.0, 0.0, 1.0]]
+
+
+def test_a_pinch_44_deg_off_the_faces_slips_under_a_30_deg_cap_and_is_held_squared(configs, shared_data):
+    """A real tune-seed loss beyond session 11's 30 deg squaring cap (the sugar box, a DexYCB demo
+    whose levelled closing axis is ~44 deg off the faces it pinches): with the cap at 30 deg and
+    the 40 deg facing cone it is not squared and the box turns out of the grip (``slipped``);
+    with the configured cap and cone (``face_align.max_turn_deg`` / ``facing_deg``) it is squared
+    by ~44 deg on the demonstrated region and held through lift, rotation and hold."""
+    pk, rec = _real_picker(configs, shared_data, "004_sugar_box", "subject-03_20200820_140116")
+    true, planned = _pose(SUGAR45_TRUE), _pose(SUGAR45_PLANNED)
+    cell = pk.planner.cell
+    g = cell.grasp_cfg
+    t = g.approach_tilt
+    assert t.face_align.max_turn_deg > 44.0 and t.face_align.facing_deg > 44.0
+    cell.grasp_cfg = dataclasses.replace(g, approach_tilt=dataclasses.replace(
+        t, face_align=dataclasses.replace(t.face_align, max_turn_deg=30.0, facing_deg=40.0)))
+    try:
+        before = pk.pick(true, planned, rec)
+    finally:
+        cell.grasp_cfg = g
+    assert before.reason in ("dropped_on_lift", "dropped_on_rotate", "slipped"), (before.reason, before.refusal)
+    assert "align_deg" not in before.grasp.extra["demo_variant"]
+    after = pk.pick(true, planned, rec)
+    assert after.reason is None, (after.reason, after.refusal, after.held and after.held.to_dict())
+    assert 40.0 < after.grasp.extra["demo_variant"]["align_deg"] <= t.face_align.max_turn_deg
+    assert not after.grasp.extra["region_fallback"]
+    assert after.held.held and after.held.slip_m <= 0.010
+
+
+def test_the_grasp_point_slides_toward_the_centre_of_mass_on_the_region(configs, box):
+    """A pinch whose region lies off the box's middle along the pads' width (x) is slid along x
+    toward the centre of mass (``mass_shift``): nearer it, never past it, no more than
+    ``max_shift_m``, the pad centre kept ``region_margin_m`` inside the region's extent along x;
+    the closing axis, the approach, the grasp point's other coordinates and the region unchanged.
+    A region that does not reach toward the centre (the margin leaves no room) and the switch off
+    leave the grasp point where it was."""
+    from cell.grasp.variants import demo_frame, mass_centre, plan_variant
+
+    _, model = box
+    g = configs.cell.grasp
+    t = g.approach_tilt
+    ms = t.mass_shift
+    off = dataclasses.replace(g.symmetric, enabled=False)
+    com = mass_centre(model)
+    assert np.allclose(com[:2], 0.0, atol=1e-3)  # the built-in box is centred in x, y
+    demo = {**_off_face_demo(0.0), "contact": {"center": [0.025, 0.0, 0.06], "radius": 0.03}}
+    sk = _skill(model, demo)
+    x = demo_frame(model, sk)[:, 0]
+    assert abs(abs(x[0]) - 1.0) < 1e-9  # the pads' width is the box's x
+    d0 = float((com - sk.grasp_point) @ x)
+    assert abs(d0) > 0.01
+    out, info = plan_variant(model, sk, DOWN, t, off, None)
+    step = out.grasp_point - sk.grasp_point
+    assert np.allclose(step - (step @ x) * x, 0.0, atol=1e-12)  # along x only
+    s = float(step @ x)
+    assert s * d0 > 0 and abs(s) <= abs(d0) + 1e-12 and abs(s) <= ms.max_shift_m + 1e-12
+    assert abs(info["mass_shift_mm"] - 1000.0 * abs(s)) < 1e-9
+    e = (model.points[sk.contact_indices] - out.grasp_point) @ x
+    assert e.min() <= -ms.region_margin_m + 1e-9 and e.max() >= ms.region_margin_m - 1e-9
+    # here the region, not the centre of mass, stops the slide: the pad centre at the margin
+    assert abs(min(abs(d0), ms.max_shift_m) - abs(s)) > 1e-3
+    assert min(abs(e.min()), e.max()) == pytest.approx(ms.region_margin_m, abs=1e-9)
+    assert np.allclose(demo_frame(model, out), demo_frame(model, sk))
+    assert np.array_equal(out.contact_indices, sk.contact_indices)
+    # a small region at the box's end: the margin leaves no room to slide toward the middle
+    edge = _skill(model, {**demo, "contact": {"center": [0.03, 0.0, 0.06], "radius": 0.008}})
+    e_edge = (model.points[edge.contact_indices] - edge.grasp_point) @ x
+    assert float(np.ptp(e_edge)) < 2 * ms.region_margin_m  # the end face only
+    out_e, info_e = plan_variant(model, edge, DOWN, t, off, None)
+    assert "mass_shift_mm" not in info_e and np.allclose(out_e.grasp_point, edge.grasp_point)
+    plain, info0 = plan_variant(model, sk, DOWN, dataclasses.replace(
+        t, mass_shift=dataclasses.replace(ms, enabled=False)), off, None)
+    assert "mass_shift_mm" not in info0 and np.allclose(plain.grasp_point, sk.grasp_point)
 
 
 def test_line_sides_kernel_gives_the_numpy_neighbourhood(configs, box):

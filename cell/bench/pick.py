@@ -88,6 +88,10 @@ def add_arguments(p) -> None:
                    help="diagnostic: a grasp the force-closure test refuses is still counted as refused, and is also "
                         "run in physics; each such sample gets a 'refused_executed' record (its physics verdict) and "
                         "the run prints how many of them would have been held")
+    p.add_argument("--keys", default=None,
+                   help="diagnostic: run the methods only on these samples, comma-separated OBJECT/DEMO#PLACEMENT (as "
+                        "the run prints them); every other draw is still made (placement, pose noise), so the chosen "
+                        "samples are exactly those of the full run with the same --seed and --samples")
     p.add_argument("--seed", type=int, default=0)
 
 
@@ -123,6 +127,21 @@ def _skill_record(demo, skill) -> dict:
         return {"object": demo.object, "kind": "hand", "landmarks_object": np.asarray(demo.landmarks).tolist(),
                 "handedness": demo.handedness}
     return {"object": demo.object, "kind": "contact", "_skill": skill}
+
+
+def _keys(text: str | None) -> set[tuple[str, str, int]] | None:
+    """``--keys``: the (object, demo, placement) samples named as ``OBJECT/DEMO#K``, comma-separated;
+    None when not given. A malformed key is a :class:`ValueError` naming it."""
+    if not text:
+        return None
+    out = set()
+    for item in text.split(","):
+        obj, sep, rest = item.strip().partition("/")
+        demo, sep2, k = rest.partition("#")
+        if not (sep and sep2 and obj and demo and k.isdigit()):
+            raise ValueError(f"--keys: {item!r} is not OBJECT/DEMO#PLACEMENT")
+        out.add((obj, demo, int(k)))
+    return out
 
 
 def _table(rows: list[dict], methods: list[str], key: str) -> list[str]:
@@ -249,6 +268,7 @@ def run(args) -> int:
     # the camera looks at the middle of the placement region (the feeder's table frame)
     table2base = make_transform(np.eye(3), [float(np.mean(b.region_x)), float(np.mean(b.region_y)), table_z])
     noise_m, noise_rad = args.pose_noise_mm / 1000.0, np.radians(args.pose_noise_deg)
+    keys = _keys(args.keys)
     t_all = time.perf_counter()
     load_before = os.getloadavg()
     for case in cases:
@@ -286,6 +306,8 @@ def run(args) -> int:
             executed += 1
             # drawn with and without --perception, so both runs see the same placements
             noisy = _noisy(true, rng, noise_m, noise_rad)
+            if keys is not None and (name, demo_name, k) not in keys:
+                continue
             base = {"object": name, "kind": case["kind"], "demo": demo_name, "placement": k,
                     "approach_off_down_deg": round(off_down, 1), "object2base_true": true.tolist()}
             refused = None

@@ -23,6 +23,17 @@ class FaceAlignConfig:
 
 
 @dataclass(frozen=True)
+class MassShiftConfig:
+    """``config/cell.yaml`` ``grasp.approach_tilt.mass_shift``: slide the demonstrated grasp point,
+    along the pads' width, toward the part's centre of mass (:func:`cell.grasp.variants.mass_shift`)."""
+
+    enabled: bool  # slide the grasp point across the pads' width toward the centre of mass
+    max_shift_m: float  # ... by at most this [m]
+    min_offset_m: float  # ... only when the grasp point is at least this far from it along the pad width [m] (nearer, the pads' friction patch holds gravity's torque)
+    region_margin_m: float  # ... keeping the pad centre this far inside the demonstrated region's extent along the pad width [m]
+
+
+@dataclass(frozen=True)
 class ApproachTiltConfig:
     """``config/cell.yaml`` ``grasp.approach_tilt``."""
 
@@ -34,6 +45,7 @@ class ApproachTiltConfig:
     level_max_deg: float  # ... by at most this (then the tilt again, about the levelled closing axis) [deg]
     level_max_elevation_deg: float  # a closing axis steeper than this is not levelled: the direction to level it in is undefined near vertical [deg]
     face_align: FaceAlignConfig  # then the closing axis squared to the faces it pinches (then the tilt again)
+    mass_shift: MassShiftConfig  # then the grasp point slid across the pads' width toward the centre of mass
 
 
 @dataclass(frozen=True)

@@ -29,7 +29,15 @@ keeping what the human showed:
   and the pads touch them with an edge: the box turned in the grip (``slipped``). When the
   closing axis's line through the grasp point meets two faces whose normals are antiparallel,
   the hand frame is turned about the grasp point by the smallest turn that puts the closing axis
-  across them (at most ``face_align.max_turn_deg``), then tilted again about it.
+  across them (at most ``face_align.max_turn_deg``), then tilted again about it. Session 12: the
+  cap was 30 deg with a 40 deg facing cone; the sugar box's demos whose pinch is 31-45 deg off its
+  faces slipped or were refused unsquared (tune seed 7), so both are 45 / 50 deg now.
+- **Slide the grasp point toward the centre of mass** (session 12). Once the part hangs after the
+  rotation, gravity's torque about the closing axis grows with the grasp point's offset from the
+  centre of mass along the pads' width, and only the pads' friction patch resists it: the mustard
+  bottle's curved sides, pinched 25-50 mm off it, turned out of the grip (tune seed 7). The grasp
+  point is slid along the pads' width toward the centre of mass, at most
+  ``mass_shift.max_shift_m`` and only as far as the demonstrated region reaches.
 
 Internal grasps (fingers into a bore) are never tilted: their approach is the bore's axis.
 """
@@ -44,7 +52,7 @@ from numba import njit
 from ..model.object import ObjectModel
 from ..transforms import rotation_from_rotvec
 from .skill import HandPlane, Skill, sample_columns
-from .variant_config import ApproachTiltConfig, FaceAlignConfig, SymmetricPlanConfig
+from .variant_config import ApproachTiltConfig, FaceAlignConfig, MassShiftConfig, SymmetricPlanConfig
 
 
 def demo_frame(obj: ObjectModel, skill: Skill) -> np.ndarray:
@@ -244,6 +252,42 @@ def align_tilt_turns(obj: ObjectModel, point: np.ndarray, frame: np.ndarray, dow
     return [("align_deg", float(np.degrees(np.linalg.norm(rv))), rot)] + _tilt_turn("tilt3_deg", rot @ frame, down, tilt)
 
 
+def mass_centre(obj: ObjectModel) -> np.ndarray:
+    """The part's centre of mass (3,) [m, object frame] at uniform density: the mesh's volume
+    centroid when the mesh is watertight, else the mean of the surface samples."""
+    mesh = obj.mesh
+    if mesh is not None and getattr(mesh, "is_watertight", False):
+        return np.asarray(mesh.center_mass, float)
+    return obj.points.mean(axis=0)
+
+
+def mass_shift(obj: ObjectModel, skill: Skill, frame: np.ndarray, cfg: MassShiftConfig) -> np.ndarray:
+    """The translation (3,) [m, object frame] that slides ``skill``'s grasp point along the pads'
+    width (``frame`` (3, 3): its X, normal to the closing axis Y and the approach Z) toward the
+    part's centre of mass (:func:`mass_centre`): gravity's torque about the closing axis, which
+    only the pads' friction patch resists once the part hangs after the rotation, grows with that
+    offset (a curved part's pads touch along a line: little torsional grip). At most
+    ``cfg.max_shift_m``, never away from the centre of mass, and only as far as the demonstrated
+    region reaches along X (the pad centre ``cfg.region_margin_m`` inside its extent): the pads
+    stay on the region. Zero when off, when the region does not reach toward the centre, or when
+    the grasp point is nearer the centre than ``cfg.min_offset_m`` along X (the pads' friction
+    patch holds that torque)."""
+    if not cfg.enabled:
+        return np.zeros(3)
+    x = frame[:, 0]
+    p = skill.grasp_point
+    d = float((mass_centre(obj) - p) @ x)
+    e = (obj.points[skill.contact_indices] - p) @ x
+    if not len(e):
+        return np.zeros(3)
+    lo, hi = float(e.min()) + cfg.region_margin_m, float(e.max()) - cfg.region_margin_m
+    s = float(np.clip(d, -cfg.max_shift_m, cfg.max_shift_m))
+    s = min(max(s, lo), hi) if lo <= hi else 0.0
+    if s * d <= 0.0 or abs(d) < cfg.min_offset_m:
+        return np.zeros(3)
+    return s * x
+
+
 def _rigid(rot: np.ndarray, about: np.ndarray) -> np.ndarray:
     t = np.eye(4)
     t[:3, :3] = rot
@@ -304,7 +348,8 @@ def plan_variant(obj: ObjectModel, skill: Skill, down: np.ndarray, tilt: Approac
         The skill to plan and what was done: ``symmetry`` (index into ``symmetries``, 0 = as
         localised), ``approach_off_down_deg`` (mapped, before the tilt), ``tilt_deg`` (signed),
         and when they were applied ``level_deg``, ``tilt2_deg`` (:func:`tilt_level_turns`),
-        ``align_deg``, ``tilt3_deg`` (:func:`align_tilt_turns`); ``planned_off_down_deg`` (after
+        ``align_deg``, ``tilt3_deg`` (:func:`align_tilt_turns`), ``mass_shift_mm`` (the grasp
+        point slid toward the centre of mass, :func:`mass_shift`); ``planned_off_down_deg`` (after
         all of them).
     """
     down = np.asarray(down, float) / np.linalg.norm(down)
@@ -338,5 +383,11 @@ def plan_variant(obj: ObjectModel, skill: Skill, down: np.ndarray, tilt: Approac
         for key, angle_deg, rot in align_tilt_turns(obj, best.grasp_point, demo_frame(obj, best), down, tilt):
             best = transformed_skill(obj, best, _rigid(rot, best.grasp_point), remap_region=False)
             info[key] = angle_deg
+        shift = mass_shift(obj, best, demo_frame(obj, best), tilt.mass_shift)
+        if np.any(shift):
+            t = np.eye(4)
+            t[:3, 3] = shift
+            best = transformed_skill(obj, best, t, remap_region=False)
+            info["mass_shift_mm"] = 1000.0 * float(np.linalg.norm(shift))
     info["planned_off_down_deg"] = off_down_deg(best.approach, down)
     return best, info
