@@ -590,6 +590,41 @@ def test_the_grasp_point_slides_toward_the_centre_of_mass_on_the_region(configs,
     assert "mass_shift_mm" not in info0 and np.allclose(plain.grasp_point, sk.grasp_point)
 
 
+# tune seed 7, 009_gelatin_box, DexYCB subject-03_20200820_141522, placement 3 (cell bench pick
+# --seed 7 --samples 20 --pose-noise-mm 2 --pose-noise-deg 2): the grasp point lies >= 20 mm off
+# the centre of mass along the pads' width; slid 25 mm toward it, the grasp has a pad off the part
+GELATIN_SLID_TRUE = [[-0.865391, -0.501053, 0.006585, 0.397029], [0.500981, -0.865399, -0.010121, -0.017008],
+                     [0.01077, -0.00546, 0.999927, -0.311631], [0.0, 0.0, 0.0, 1.0]]
+GELATIN_SLID_PLANNED = [[-0.868426, -0.494543, 0.035538, 0.396733], [0.495091, -0.868803, 0.00815, -0.018514],
+                        [0.026845, 0.024672, 0.999335, -0.312913], [0.0, 0.0, 0.0, 1.0]]
+
+
+def test_a_slid_grasp_the_escape_refuses_falls_back_to_the_demonstrated_point_and_is_held(configs, shared_data):
+    """A real tune-seed sample where the grasp point slid toward the centre of mass
+    (``mass_shift``) cannot be planned: the escape stage refuses the slid grasp
+    (``grasp_not_force_closure``). The plan stage also fitted the demo at its demonstrated grasp
+    point (``GraspCore.unslid``), and escape takes that one instead (``mass_shift_dropped``): it is
+    planned on the region and held in physics."""
+    from cell.pipeline.errors import GraspNotForceClosure
+    from cell.physics.pick import _ctx
+
+    pk, rec = _real_picker(configs, shared_data, "009_gelatin_box", "subject-03_20200820_141522")
+    true, planned = _pose(GELATIN_SLID_TRUE), _pose(GELATIN_SLID_PLANNED)
+    cell = pk.planner.cell
+    loc = pk.planner.localisation(planned)
+    slid = cell.plan(loc, rec, _ctx())
+    assert slid.extra["demo_variant"]["mass_shift_mm"] >= 20.0
+    assert slid.core.unslid is not None and "mass_shift_mm" not in slid.core.unslid.extra["demo_variant"]
+    with pytest.raises(GraspNotForceClosure):
+        cell._escape(loc, slid, _ctx())
+    out = pk.pick(true, planned, rec)
+    assert out.reason is None, (out.reason, out.refusal, out.held and out.held.to_dict())
+    v = out.grasp.extra["demo_variant"]
+    assert v["mass_shift_dropped"] == "grasp_not_force_closure" and "mass_shift_mm" not in v
+    assert not out.grasp.extra["region_fallback"]
+    assert out.held.held and out.held.slip_m <= 0.010
+
+
 def test_line_sides_kernel_gives_the_numpy_neighbourhood(configs, box):
     """The compiled pass behind :func:`face_axis` picks the same samples, side by side, as the
     plain definition (distance to the line <= radius; sign of the coordinate along it) on 300

@@ -129,6 +129,13 @@ class CellPart:
     last_object2camera: np.ndarray | None = field(default=None)
 
 
+def _dropped_shift(grasp: Grasp, why: str) -> Grasp:
+    """``grasp`` (planned at the demonstrated grasp point) marked as taken instead of the one slid
+    toward the centre of mass, and ``why`` (``demo_variant.mass_shift_dropped``)."""
+    grasp.extra["demo_variant"] = {**grasp.extra.get("demo_variant", {}), "mass_shift_dropped": why}
+    return grasp
+
+
 class PipelineCell:
     """The real pipeline on a camera and a robot (:class:`~cell.pipeline.stages.CellStages`).
 
@@ -344,8 +351,16 @@ class PipelineCell:
         # tilted toward the table normal about its closing axis (cell.grasp.variants)
         down = loc.object2base[:3, :3].T @ np.array([0.0, 0.0, -1.0])
         sym = self._symmetries(model)
-        tilted, variant = plan_variant(model, sk, down, self.grasp_cfg.approach_tilt, self.grasp_cfg.symmetric, sym)
-        return self._fit(model, tilted, variant, ctx)
+        tilt = self.grasp_cfg.approach_tilt
+        tilted, variant = plan_variant(model, sk, down, tilt, self.grasp_cfg.symmetric, sym)
+        grasp = self._fit(model, tilted, variant, ctx)
+        if "mass_shift_mm" in variant:
+            # the demo at its demonstrated grasp point too: escape takes it when the slid grasp
+            # cannot be planned on the region (docs/physics.md session 12)
+            flat = dataclasses.replace(tilt, mass_shift=dataclasses.replace(tilt.mass_shift, enabled=False))
+            sk0, v0 = plan_variant(model, sk, down, flat, self.grasp_cfg.symmetric, sym)
+            grasp.core = grasp.core._replace(unslid=self._fit(model, sk0, v0, ctx))
+        return grasp
 
     def _fit(self, model: ObjectModel, sk: Skill, variant: dict, ctx: StageContext) -> Grasp:
         res = plan_lfd(model, self.gripper, sk, self.planner_cfg)
@@ -372,7 +387,31 @@ class PipelineCell:
 
     def escape(self, loc: Localisation, grasp: Grasp, ctx: StageContext) -> Grasp:
         """The collision area's plan -> check -> escape -> re-plan loop (paper Fig. 1) against the
-        part and the table plane, then its force-closure test."""
+        part and the table plane, then its force-closure test. A grasp the plan stage slid toward
+        the centre of mass (``GraspCore.unslid``) that this refuses, or that only a region
+        fallback could place, is replaced by the demo at its demonstrated grasp point when that
+        one passes on the region (``demo_variant.mass_shift_dropped`` says why)."""
+        alt = grasp.core.unslid if grasp.core is not None else None
+        try:
+            out = self._escape(loc, grasp, ctx)
+        except GraspNotForceClosure as e:
+            if alt is None:
+                raise
+            return _dropped_shift(self._escape(loc, alt, ctx), e.code)
+        # (with grasp.require_force_closure off, as `cell bench pick --execute-refused` runs it,
+        # a refused grasp comes back flagged instead of raised: the same fallback)
+        refused = not out.extra.get("force_closure", True)
+        if alt is not None and (refused or out.extra.get("region_fallback")):
+            try:
+                a = self._escape(loc, alt, ctx)
+            except GraspNotForceClosure:
+                return out
+            if a.extra.get("force_closure", True) and not a.extra.get("region_fallback"):
+                return _dropped_shift(a, GraspNotForceClosure.code if refused else "region_fallback")
+        return out
+
+    def _escape(self, loc: Localisation, grasp: Grasp, ctx: StageContext) -> Grasp:
+        """:meth:`escape` for one planned grasp."""
         res, sk = grasp.core.result, grasp.core.skill
         scene = self._part_of(loc.object_id).collision
         o2b = loc.object2base

@@ -77,10 +77,14 @@ def stages_json() -> list[dict]:
 
 class GraspCore(NamedTuple):
     """What plan hands escape with a grasp: the grasp core's result and the skill it fitted
-    (``skill`` None for a grasp not planned from a demonstration)."""
+    (``skill`` None for a grasp not planned from a demonstration); ``unslid`` the same demo
+    planned at its demonstrated grasp point when the plan stage slid it toward the centre of
+    mass (``grasp.approach_tilt.mass_shift``): escape falls back to it when the slid grasp is
+    refused or leaves the region."""
 
     result: GraspResult
     skill: Skill | None
+    unslid: "Grasp | None" = None
 
 
 @dataclass
