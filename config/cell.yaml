@@ -97,10 +97,10 @@ grasp:
     level_max_elevation_deg: 80.0  # ... but not an axis steeper than this: near vertical the levelling direction is undefined (the built-in mug's side pinch, axis ~88 deg up, turned the other way for a 0.02 deg change of the localised pose)
     face_align:                 # then the closing axis squared to the two faces it meets (docs/physics.md session 11: demos 20-30 deg off a box's faces slipped)
       enabled: true
-      max_turn_deg: 45.0        # ... only for a turn up to this (larger: not the pinch the human showed)
+      max_turn_deg: 45.0        # ... only for a turn up to this (larger: not the pinch the human showed; 30 until session 12: the sugar box's 31-45 deg pinches slipped unsquared, tune seed 7)
       min_turn_deg: 1.0         # ... and of at least this (smaller: the pads would not feel it)
       radius_m: 0.010           # the faces: part points within this of the closing axis's line through the grasp point (the pad's half width)
-      facing_deg: 50.0          # ... whose normals face the pad (within this of the closing axis, each side its way; 60 took in the next face of a box, 50-60 deg off, and missed a face 23 deg off)
+      facing_deg: 50.0          # ... whose normals face the pad (within this of the closing axis, each side its way; >= the largest turn, or a face 40-45 deg off is not seen; 60 took in the next face of a box, 50-60 deg off)
       cluster_deg: 15.0         # ... the face on each side: normals within this of their mean, re-taken twice (rounded edges, label creases)
       min_face_share: 0.65      # ... a face when this share of the side's facing normals is in it (tune seed: box sides 0.73-0.98; the mustard bottle's curved side 0.57, squared it lost its grip)
       max_opposition_deg: 20.0  # ... whose mean normals are antiparallel within this (else no pair of faces: nothing to square to)
