@@ -128,6 +128,12 @@ clutter:                     # localisation among other objects (cell/perception
     ring_weight: 0.5
     ring_needs_fit: true       # the outline ring counts only next to a fitting model pixel (an occluder in front is not continuation)
     min_model_pixels: 150
+  appearance:                # session 12: normals and colour beside depth in the verification (docs/perception.md)
+    normal_stencil_px: 3       # observed normals by central differences 3 px either side ...
+    normal_max_jump_m: 0.02    # ... not across a depth jump larger than this
+    edge_span_px: 2            # a colour edge: the RGB 2 px either side (along u or v) ...
+    edge_min_contrast: 40.0    # ... differs by at least this (L1 of the three channels)
+    chroma_continue_max: 0.03  # a ring pixel within this chroma (L1 of RGB / sum) of the part's pixels beside it continues in colour
   refine:
     coarse_top: 12             # session 10 (was 16): on the tuning seeds the first right candidate after the coarse pass was at rank <= 4
     refine_top: 3
@@ -154,7 +160,7 @@ clutter:                     # localisation among other objects (cell/perception
     # refitted in session 9 (outline ring next to fitting pixels only) by `cell bench perception --clutter --calibrate` on seeds 1000-1011 (refined candidates of every asked
     # part plus a refinement from its true pose, and an absent part); the unknown share is held at 0 (it lets a
     # pose over a depth hole win)
-    confidence_weights: [-11.769, 6.551, 0.764, -2.744, -12.920, 0.0, 7.432]
+    confidence_weights: [-11.769, 6.551, 0.764, -2.744, -12.920, 0.0, 7.432, 0.0, 0.0, 0.0]
     twin_tolerance_m: 0.004    # near-symmetric twins (within ~the sensor sigma at 0.8 m) of each answer are checked
     equivalent_tolerance_m: 0.002      # twins within 2 mm mean distance whose 98 % of turned points land within 10 mm
     equivalent_max_deviation_m: 0.010  # of the surface are one answer, not ambiguity: the equivalents the plan stage

@@ -409,7 +409,9 @@ def harvest(ccfg, lcfg, seeds) -> tuple[np.ndarray, np.ndarray]:
                 pass
             for d in dbg.get("detections", []):
                 sc = {"fit": d.fit, "violate": d.violate, "occluded": d.occluded, "unknown": d.unknown,
-                      "continuation": d.continuation, "visible_fraction": d.visible_fraction}
+                      "continuation": d.continuation, "visible_fraction": d.visible_fraction,
+                      "normal_agreement": d.normal_agreement, "outline_edge": d.outline_edge,
+                      "colour_continuation": d.colour_continuation}
                 x.append(confidence_features(sc, d.fitness))
                 y.append(gt is not None and part.error(d.object2camera, gt) < bench.add_threshold * part.tpl.diameter)
         print(f"  seed {seed}: {len(y)} samples, {int(np.sum(y))} positive", flush=True)

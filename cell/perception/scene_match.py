@@ -110,6 +110,22 @@ class VerifyConfig:
 
 
 @dataclass(frozen=True)
+class AppearanceConfig:
+    """The verification's appearance terms beside depth (session 12): surface normals and colour.
+
+    The observed normals are taken from the depth image by central differences ``normal_stencil_px``
+    pixels either side (none across a jump over ``normal_max_jump_m``); a pixel is on a colour edge
+    where the RGB ``edge_span_px`` either side (along u or v) differs by ``edge_min_contrast`` (L1);
+    the chroma is RGB / (R + G + B), which a change of lighting intensity leaves alone."""
+
+    normal_stencil_px: int
+    normal_max_jump_m: float
+    edge_span_px: int
+    edge_min_contrast: float     # RGB L1 difference across the edge
+    chroma_continue_max: float   # a ring pixel whose chroma is within this (L1) of the part's nearby pixels continues in colour
+
+
+@dataclass(frozen=True)
 class RefineConfig:
     coarse_top: int                    # candidates given one ICP pass (the first distance) ...
     refine_top: int                    # ... of which this many get the other passes
@@ -140,7 +156,7 @@ class DecisionConfig:
     equivalent_tolerance_m: float  # turns within this mean distance ...
     equivalent_max_deviation_m: float  # ... whose equivalent_quantile of the turned points lies within this of the
     equivalent_quantile: float   # surface are the same answer (the plan stage's grasp.symmetric equivalents)
-    confidence_weights: tuple[float, ...]  # logistic on (1, fit ratio, visible, occluded, outline, unknown, ICP fitness)
+    confidence_weights: tuple[float, ...]  # logistic on confidence_features (N_CONFIDENCE_FEATURES)
     add_points: int              # model points used for ADD-S between candidates
 
 
@@ -149,8 +165,14 @@ class ClutterLocalisationConfig:
     features: SceneFeatureConfig
     candidates: CandidateConfig
     verify: VerifyConfig
+    appearance: AppearanceConfig
     refine: RefineConfig
     decision: DecisionConfig
+
+    def __post_init__(self):
+        if len(self.decision.confidence_weights) != N_CONFIDENCE_FEATURES:
+            raise ValueError(f"clutter.decision.confidence_weights has {len(self.decision.confidence_weights)} "
+                             f"weights; the confidence has {N_CONFIDENCE_FEATURES} features (confidence_features)")
 
 
 def load_clutter_localisation_config(path: str | Path) -> ClutterLocalisationConfig:
@@ -182,6 +204,14 @@ class Detection:
     ring_unknown : float
         Share of outline-ring pixels without depth (1 when there is no ring): a depth hole under
         the render that goes on past the outline is not the part's own hole.
+    normal_agreement : float
+        Mean |cos| between the rendered and the observed surface normals over the fitting pixels
+        (0.5 when none has an observed normal).
+    outline_edge : float
+        Share of the fitting outline pixels on a colour edge of the image (0.5 when none fits).
+    colour_continuation : float
+        Share of outline-ring pixels where the surface goes on at the model's depth *and* in the
+        colour of the part's pixels beside it (a part pasted into a larger part's face).
     fitness, rmse_m : float
         Of the last ICP pass (share of selected scene points within its distance; their RMSE).
     n_points : int
@@ -198,6 +228,9 @@ class Detection:
     unknown: int = 0
     continuation: float = 0.0
     ring_unknown: float = 1.0
+    normal_agreement: float = 0.5
+    outline_edge: float = 0.5
+    colour_continuation: float = 0.0
     fitness: float = 0.0
     rmse_m: float = 0.0
     n_points: int = 0
@@ -356,8 +389,11 @@ def prepare_clutter_model(model, cfg: ClutterLocalisationConfig) -> ClutterTempl
 
 
 # --- rendering and the visible-surface score ------------------------------------------------
-def render_depth(tpl: ClutterTemplate, object2camera: np.ndarray, intr, max_rays: int):
+def render_depth(tpl: ClutterTemplate, object2camera: np.ndarray, intr, max_rays: int, normals: bool = False):
     """Ray-cast the model at ``object2camera`` over its image box.
+
+    With ``normals`` a third value is returned: the model's unit surface normals (h, w, 3) in the
+    camera frame on the same grid (as ray-cast, either orientation).
 
     Returns
     -------
@@ -371,22 +407,27 @@ def render_depth(tpl: ClutterTemplate, object2camera: np.ndarray, intr, max_rays
 
     c = object2camera[:3, :3] @ tpl.centre + object2camera[:3, 3]
     r = tpl.radius
+    none = ((0, 0, 1), None, None) if normals else ((0, 0, 1), None)
     if c[2] <= r + 1e-3:
-        return (0, 0, 1), None
+        return none
     hu, hv = intr.fx * r / (c[2] - r), intr.fy * r / (c[2] - r)
     uc, vc = intr.fx * c[0] / c[2] + intr.cx, intr.fy * c[1] / c[2] + intr.cy
     u0, u1 = int(max(0, np.floor(uc - hu))), int(min(intr.width, np.ceil(uc + hu) + 1))
     v0, v1 = int(max(0, np.floor(vc - hv))), int(min(intr.height, np.ceil(vc + hv) + 1))
     if u1 - u0 < 2 or v1 - v0 < 2:
-        return (0, 0, 1), None
+        return none
     s = max(1, int(np.ceil(np.sqrt((u1 - u0) * (v1 - v0) / max_rays))))
     d = _ray_grid(intr)[v0:v1:s, u0:u1:s]
     rot, t = object2camera[:3, :3], object2camera[:3, 3]
     d_obj = d @ rot  # R^T d for each ray: directions in the object frame (length kept)
     o_obj = np.broadcast_to(-(rot.T @ t), d_obj.shape)
     rays = np.concatenate([o_obj, d_obj], axis=-1).astype(np.float32)
-    th = tpl.rc.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-    return (u0, v0, s), np.where(np.isfinite(th), th, 0.0)
+    hit = tpl.rc.cast_rays(o3d.core.Tensor(rays))
+    th = hit["t_hit"].numpy()
+    depth = np.where(np.isfinite(th), th, 0.0)
+    if normals:
+        return (u0, v0, s), depth, hit["primitive_normals"].numpy() @ rot.T.astype(np.float32)
+    return (u0, v0, s), depth
 
 
 _RAY_GRIDS: dict = {}
@@ -408,7 +449,8 @@ def _ray_grid(intr) -> np.ndarray:
 
 def visible_surface_score(depth: np.ndarray, box, rendered: np.ndarray, cfg: VerifyConfig,
                           plane=None, exclude_mask: np.ndarray | None = None,
-                          explained: np.ndarray | None = None) -> dict:
+                          explained: np.ndarray | None = None, appearance: Appearance | None = None,
+                          model_normals: np.ndarray | None = None, ac: AppearanceConfig | None = None) -> dict:
     """Compare a render (:func:`render_depth`) with the observed ``depth`` (H, W) [m].
 
     Returns a dict: ``fit``, ``violate``, ``occluded``, ``unknown`` (pixel counts at the render
@@ -419,6 +461,10 @@ def visible_surface_score(depth: np.ndarray, box, rendered: np.ndarray, cfg: Ver
     ``explained`` (H, W) bool marks the pixels an accepted pose of another part already explains
     (:func:`localise_scene`): a model pixel that would fit there claims that part's surface and
     counts as a violation, and the outline ring does not continue onto it.
+
+    With ``appearance`` (:func:`appearance_maps`), the render's ``model_normals`` (h, w, 3) and
+    ``ac``, the result also has the appearance terms ``normal_agreement``, ``outline_edge`` and
+    ``colour_continuation`` (:class:`Detection`); without, their neutral values.
     """
     u0, v0, s = box
     h, w = rendered.shape
@@ -467,13 +513,117 @@ def visible_surface_score(depth: np.ndarray, box, rendered: np.ndarray, cfg: Ver
         ok &= off_table
     tau_r = cfg.tau_m + cfg.tau_per_z2 * rz * rz
     n_ring = int(ring.sum())
-    cont = float((ok & (np.abs(ro - rz) <= tau_r)).sum() / n_ring) if n_ring else 0.0
+    continues = ok & (np.abs(ro - rz) <= tau_r)
+    cont = float(continues.sum() / n_ring) if n_ring else 0.0
     ring_unknown = float((ro <= 0).sum() / n_ring) if n_ring else 1.0
     n_model = int(m.sum())
     score = fit / (fit + violate) - cfg.ring_weight * cont if fit + violate else 0.0
-    return {"fit": fit, "violate": violate, "occluded": occluded, "unknown": unknown,
-            "model_px": n_model * s * s, "continuation": cont, "ring_unknown": ring_unknown, "score": float(score),
-            "visible_fraction": fit / n_model if n_model else 0.0}
+    out = {"fit": fit, "violate": violate, "occluded": occluded, "unknown": unknown,
+           "model_px": n_model * s * s, "continuation": cont, "ring_unknown": ring_unknown, "score": float(score),
+           "visible_fraction": fit / n_model if n_model else 0.0,
+           "normal_agreement": 0.5, "outline_edge": 0.5, "colour_continuation": 0.0}
+    if appearance is not None and model_normals is not None:
+        fitmap = np.zeros_like(m)
+        fitmap[m] = fits
+        out.update(_appearance_terms(appearance, box, m.shape, m, fitmap, model_normals[:m.shape[0], :m.shape[1]],
+                                     ring, continues, k, ac))
+    return out
+
+
+@dataclass
+class Appearance:
+    """What the appearance terms of the verification read from a frame (:func:`appearance_maps`).
+    The normals, the colour edges and the chroma are taken at the render's pixels only (full-image
+    maps cost 30-150 ms per frame, more than the terms).
+
+    Attributes
+    ----------
+    depth : ndarray, shape (H, W)
+        Observed depth [m] (0 without).
+    rays : ndarray, shape (H, W, 3), float32
+        ``((u - cx) / fx, (v - cy) / fy, 1)`` of each pixel (a point is ``rays * depth``).
+    color : ndarray, shape (H, W, 3), uint8
+        RGB, aligned to the depth.
+    """
+
+    depth: np.ndarray
+    rays: np.ndarray
+    color: np.ndarray
+
+
+def appearance_maps(frame) -> Appearance:
+    """The maps of ``frame`` (an RGBDFrame) the appearance terms read (no copies)."""
+    return Appearance(np.asarray(frame.depth), _ray_grid(frame.intrinsics), np.asarray(frame.color))
+
+
+def _observed_normals(app: Appearance, vv: np.ndarray, uu: np.ndarray, ac: AppearanceConfig):
+    """Unit normals (N, 3) of the observed surface at pixels (vv, uu) (N,) by central differences
+    ``normal_stencil_px`` either side, and where they could be taken (N,) bool: depth on the whole
+    stencil and no step over ``normal_max_jump_m`` (not across an edge)."""
+    k = ac.normal_stencil_px
+    hh, ww = app.depth.shape
+    ok = (vv >= k) & (vv < hh - k) & (uu >= k) & (uu < ww - k)
+    v, u = np.clip(vv, k, hh - k - 1), np.clip(uu, k, ww - k - 1)
+
+    def point(a, b):
+        z = app.depth[a, b]
+        return app.rays[a, b] * z[:, None], z
+
+    (px, zx), (mx, zmx) = point(v, u + k), point(v, u - k)
+    (py, zy), (my, zmy) = point(v + k, u), point(v - k, u)
+    dx, dy = px - mx, py - my
+    ok &= (zx > 0) & (zmx > 0) & (zy > 0) & (zmy > 0)
+    ok &= (np.abs(dx[:, 2]) < ac.normal_max_jump_m) & (np.abs(dy[:, 2]) < ac.normal_max_jump_m)
+    n = np.cross(dx, dy)
+    norm = np.linalg.norm(n, axis=-1)
+    ok &= norm > 0
+    return n / np.maximum(norm, 1e-12)[:, None], ok
+
+
+def _on_colour_edge(app: Appearance, vv: np.ndarray, uu: np.ndarray, ac: AppearanceConfig) -> np.ndarray:
+    """Whether each pixel (vv, uu) (N,) lies on a colour edge: the RGB on the two sides,
+    ``edge_span_px`` away along u or along v, differs by at least ``edge_min_contrast`` (L1)."""
+    k = ac.edge_span_px
+    hh, ww = app.depth.shape
+    v, u = np.clip(vv, k, hh - k - 1), np.clip(uu, k, ww - k - 1)
+    c = app.color
+    du = np.abs(c[v, u + k].astype(np.int32) - c[v, u - k]).sum(axis=-1)
+    dv = np.abs(c[v + k, u].astype(np.int32) - c[v - k, u]).sum(axis=-1)
+    return np.maximum(du, dv) >= ac.edge_min_contrast
+
+
+def _appearance_terms(app: Appearance, box, shape, m: np.ndarray, fitmap: np.ndarray, model_normals: np.ndarray,
+                      ring: np.ndarray, cont: np.ndarray, k: int, ac: AppearanceConfig) -> dict:
+    """The appearance terms of one render (see :class:`Detection`): ``normal_agreement``,
+    ``outline_edge`` and ``colour_continuation``. ``m``, ``fitmap`` (h, w) are the model and the
+    fitting pixels of the render grid ``box``, ``ring`` its outline ring, ``cont`` (ring pixels,)
+    where the depth continues there, ``k`` the ring width in grid steps."""
+    u0, v0, s = box
+    h, w = shape
+    vv, uu = np.nonzero(fitmap)
+    n, ok = _observed_normals(app, v0 + vv * s, u0 + uu * s, ac)
+    normal = float(np.abs((n[ok] * model_normals[vv[ok], uu[ok]]).sum(axis=-1)).mean()) if ok.any() else 0.5
+    # outline: the model pixels next to a non-model one, where the model fits
+    vv, uu = np.nonzero(m & _square_max(~m, 1) & fitmap)
+    edge = float(_on_colour_edge(app, v0 + vv * s, u0 + uu * s, ac).mean()) if len(vv) else 0.5
+    colour = 0.0
+    n_ring = int(ring.sum())
+    if n_ring and cont.any():
+        rgb = app.color[v0:v0 + h * s:s, u0:u0 + w * s:s][:h, :w].astype(np.float32)
+        chroma = rgb / np.maximum(rgb.sum(axis=-1, keepdims=True), 1.0)   # RGB / (R + G + B)
+        # the mean chroma of the fitting pixels within the ring width of each ring pixel
+        near = _box_sum(chroma * fitmap[..., None], k)[ring] \
+            / np.maximum(_box_sum(fitmap.astype(np.float32), k)[ring], 1e-9)[:, None]
+        same = np.abs(chroma[ring] - near).sum(axis=-1) <= ac.chroma_continue_max
+        colour = float((cont & same).sum() / n_ring)
+    return {"normal_agreement": normal, "outline_edge": edge, "colour_continuation": colour}
+
+
+def _box_sum(a: np.ndarray, k: int) -> np.ndarray:
+    """Sum of ``a`` (h, w[, c]) over the (2k+1) x (2k+1) square around each pixel, cut at the border."""
+    c = np.pad(a, [(k + 1, k), (k + 1, k)] + [(0, 0)] * (a.ndim - 2)).cumsum(axis=0).cumsum(axis=1)
+    n = 2 * k + 1
+    return c[n:, n:] - c[:-n, n:] - c[n:, :-n] + c[:-n, :-n]
 
 
 def _square_max(a: np.ndarray, k: int) -> np.ndarray:
@@ -564,6 +714,9 @@ class _SceneView:
             pts = pts[pts @ plane[0] + plane[1] > f.keep_above_m]
             plane = (plane[0], plane[1], f.keep_above_m, self.intr)
         self.pts, self.plane = pts, plane
+        # the appearance terms need the colour aligned to the depth (a frame without colour has none)
+        self.app = (appearance_maps(frame), cfg.appearance) \
+            if np.asarray(frame.color).ndim == 3 else None
         self._clouds: dict[float, tuple[np.ndarray, np.ndarray]] = {}
         stage["deproject"] = time.perf_counter() - t0
 
@@ -614,6 +767,7 @@ def _detections(tpl, poses: np.ndarray, sv: _SceneView, explained, all_instances
     cfg = sv.cfg
     cc, vc, rf, dc = cfg.candidates, cfg.verify, cfg.refine, cfg.decision
     depth, intr, plane, exclude_mask = sv.depth, sv.intr, sv.plane, sv.exclude_mask
+    app = sv.app
     t = time.perf_counter()
     # a quick check of every hypothesis (sparse model points against the depth image) and pose
     # clustering of the best: the votes rank a big flat neighbour's face too high
@@ -628,7 +782,7 @@ def _detections(tpl, poses: np.ndarray, sv: _SceneView, explained, all_instances
     t = time.perf_counter()
     scored = []
     for o2c in hyp_poses:
-        sc = _score(tpl, o2c, depth, intr, vc, plane, exclude_mask, explained)
+        sc = _score(tpl, o2c, depth, intr, vc, plane, exclude_mask, explained, app)
         if sc is not None:
             scored.append((_confidence(sc, dc), o2c, sc))
     scored.sort(key=lambda x: -x[0])
@@ -648,7 +802,7 @@ def _detections(tpl, poses: np.ndarray, sv: _SceneView, explained, all_instances
     # unrefined poses are off by the vote quantisation, which hides the truth in the ranking
     coarse = []
     for o2c in chosen:
-        det = _refine(tpl, o2c, depth, intr, cfg, plane, exclude_mask, rf.distances_m[:1], explained)
+        det = _refine(tpl, o2c, depth, intr, cfg, plane, exclude_mask, rf.distances_m[:1], explained, app)
         if det is not None:
             coarse.append(det)
     coarse.sort(key=lambda d: -d.confidence)
@@ -657,7 +811,7 @@ def _detections(tpl, poses: np.ndarray, sv: _SceneView, explained, all_instances
         debug["scored"], debug["chosen"], debug["coarse"], debug["starts"] = scored, chosen, coarse, starts
     dets = []
     for o2c in starts:
-        det = _refine(tpl, o2c, depth, intr, cfg, plane, exclude_mask, rf.distances_m[1:] or rf.distances_m, explained)
+        det = _refine(tpl, o2c, depth, intr, cfg, plane, exclude_mask, rf.distances_m[1:] or rf.distances_m, explained, app)
         if det is not None:
             dets.append(det)
     dets.sort(key=lambda d: -d.confidence)
@@ -671,10 +825,10 @@ def _detections(tpl, poses: np.ndarray, sv: _SceneView, explained, all_instances
             # only for a twin whose unrefined render, at the answer's ICP fitness, is within
             # twin_screen_margin of the answer's confidence (two fine passes move it a few mm)
             o2c = best.object2camera @ twin
-            sc = _score(tpl, o2c, depth, intr, vc, plane, exclude_mask, explained)
+            sc = _score(tpl, o2c, depth, intr, vc, plane, exclude_mask, explained, app)
             if sc is None or _confidence(sc, dc, best.fitness) < best.confidence - rf.twin_screen_margin:
                 continue
-            det = _refine(tpl, o2c, depth, intr, cfg, plane, exclude_mask, rf.twin_distances_m, explained)
+            det = _refine(tpl, o2c, depth, intr, cfg, plane, exclude_mask, rf.twin_distances_m, explained, app)
             if det is not None:
                 dets.append(det)
         dets.sort(key=lambda d: -d.confidence)
@@ -881,11 +1035,18 @@ def _overlaps(tpl, o2c, mask: np.ndarray, intr) -> bool:
     return u1 > u0 and v1 > v0 and bool(mask[v0:v1, u0:u1].any())
 
 
-def _score(tpl, o2c, depth, intr, vc: VerifyConfig, plane, exclude_mask, explained=None) -> dict | None:
-    box, rendered = render_depth(tpl, o2c, intr, vc.max_rays)
+def _score(tpl, o2c, depth, intr, vc: VerifyConfig, plane, exclude_mask, explained=None, app=None) -> dict | None:
+    """The rendered check of one pose (:func:`visible_surface_score`); ``app`` = (Appearance,
+    AppearanceConfig) adds the appearance terms."""
+    if app is None:
+        box, rendered = render_depth(tpl, o2c, intr, vc.max_rays)
+        normals = None
+    else:
+        box, rendered, normals = render_depth(tpl, o2c, intr, vc.max_rays, normals=True)
     if rendered is None:
         return None
-    sc = visible_surface_score(depth, box, rendered, vc, plane, exclude_mask, explained)
+    sc = visible_surface_score(depth, box, rendered, vc, plane, exclude_mask, explained,
+                               *((app[0], normals, app[1]) if app is not None else ()))
     if sc["model_px"] < vc.min_model_pixels:
         return None
     sc["box"], sc["rendered"] = box, rendered
@@ -967,7 +1128,7 @@ def _depth_offset(e: np.ndarray, near: np.ndarray) -> np.ndarray:
 
 
 def _refine(tpl, o2c, depth, intr, cfg: ClutterLocalisationConfig, plane, exclude_mask,
-            distances, explained=None) -> Detection | None:
+            distances, explained=None, app=None) -> Detection | None:
     """Point-to-plane ICP of the scene pixels the render attributes to the part (observed depth
     within ``select_tau_m`` of the model's, not explained by another part) against its
     camera-facing side, re-selected after each pass; then the final score."""
@@ -1012,11 +1173,13 @@ def _refine(tpl, o2c, depth, intr, cfg: ClutterLocalisationConfig, plane, exclud
                                     np.linalg.inv(o2c))
     if _below_table(tpl, o2c[None], plane, cfg.verify)[0] > cfg.verify.table_penetration_share:
         return None  # inside the table: not a pose a part can have
-    sc = _score(tpl, o2c, depth, intr, cfg.verify, plane, exclude_mask, explained)
+    sc = _score(tpl, o2c, depth, intr, cfg.verify, plane, exclude_mask, explained, app)
     if sc is None:
         return None
-    return Detection(o2c, sc["score"], sc["visible_fraction"], _confidence(sc, cfg.decision, float(fit.fitness)), sc["fit"], sc["violate"], sc["occluded"],
-                     sc["unknown"], sc["continuation"], sc["ring_unknown"], float(fit.fitness), float(fit.inlier_rmse), n_src)
+    return Detection(o2c, sc["score"], sc["visible_fraction"], _confidence(sc, cfg.decision, float(fit.fitness)),
+                     sc["fit"], sc["violate"], sc["occluded"], sc["unknown"], sc["continuation"], sc["ring_unknown"],
+                     sc["normal_agreement"], sc["outline_edge"], sc["colour_continuation"],
+                     float(fit.fitness), float(fit.inlier_rmse), n_src)
 
 
 def _angle(a: np.ndarray, b: np.ndarray) -> float:
@@ -1024,14 +1187,19 @@ def _angle(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1.0, 1.0)))
 
 
+N_CONFIDENCE_FEATURES = 10
+
+
 def confidence_features(sc: dict, icp_fitness: float = 0.0) -> np.ndarray:
-    """The calibration's inputs (7,) from a :func:`visible_surface_score` result: 1, fit /
-    (fit + violate), visible fraction, occluded / model pixels, outline continuation,
-    unknown / model pixels, and the fine ICP's fitness (0 before refinement: a constant shift,
-    so the ranking of unrefined candidates does not depend on it)."""
+    """The calibration's inputs (N_CONFIDENCE_FEATURES,) from a :func:`visible_surface_score`
+    result: 1, fit / (fit + violate), visible fraction, occluded / model pixels, outline
+    continuation, unknown / model pixels, the fine ICP's fitness (0 before refinement: a constant
+    shift, so the ranking of unrefined candidates does not depend on it), and the appearance
+    terms (session 12): normal agreement, outline on colour edges, outline continuing in colour."""
     n = max(1, sc["fit"] + sc["violate"] + sc["occluded"] + sc["unknown"])
     return np.array([1.0, sc["fit"] / max(1, sc["fit"] + sc["violate"]), sc["visible_fraction"],
-                     sc["occluded"] / n, sc["continuation"], sc["unknown"] / n, icp_fitness])
+                     sc["occluded"] / n, sc["continuation"], sc["unknown"] / n, icp_fitness,
+                     sc["normal_agreement"], sc["outline_edge"], sc["colour_continuation"]])
 
 
 def _confidence(sc: dict, dc: DecisionConfig, icp_fitness: float = 0.0) -> float:
