@@ -128,12 +128,8 @@ clutter:                     # localisation among other objects (cell/perception
     ring_weight: 0.5
     ring_needs_fit: true       # the outline ring counts only next to a fitting model pixel (an occluder in front is not continuation)
     min_model_pixels: 150
-  appearance:                # session 12: normals and colour beside depth in the verification (docs/perception.md)
-    normal_stencil_px: 3       # observed normals by central differences 3 px either side ...
-    normal_max_jump_m: 0.02    # ... not across a depth jump larger than this
-    edge_span_px: 2            # a colour edge: the RGB 2 px either side (along u or v) ...
-    edge_min_contrast: 40.0    # ... differs by at least this (L1 of the three channels)
-    chroma_continue_max: 0.03  # a ring pixel within this chroma (L1 of RGB / sum) of the part's pixels beside it continues in colour
+  appearance:                # session 12: the outline ring continuing in the part's colour (docs/perception.md)
+    chroma_continue_max: 0.03  # a ring pixel within this chroma (L1 of RGB / sum) of the part's fitting pixels beside it continues in colour
   refine:
     coarse_top: 12             # session 10 (was 16): on the tuning seeds the first right candidate after the coarse pass was at rank <= 4
     refine_top: 3
@@ -153,14 +149,16 @@ clutter:                     # localisation among other objects (cell/perception
     ambiguous_margin: 0.10
     distinct_diameters: 0.10
     instance_centre_diameters: 0.30  # --all: distinct instances; and a rival for `ambiguous` must lie within this of the best (session 10)
-    min_confidence: 0.80       # session 10: `--diagnose --seeds 1000:1048` (217 asks, gate 0.6): 0.75 -> 116 right / 2 wrong, 0.80 -> 108 / 0 (session 9: 0.75)
+    min_confidence: 0.60       # session 12 (with the colour term): `--diagnose`-style replay on 1000-1047, 2-fold CV: 0.60 -> 117 right / 0 wrong of 217 (0.80 with session 11's weights: 114 / 0)
     max_unknown_share: 0.60    # session 10: answers over a depth hole (most of the render without depth) were wrong as often as right (tuning seeds 1000-1047)
     max_ring_unknown_share: 0.50  # session 11: ... refused only when the hole goes on past the outline (more of the ring without depth): a dark part's own hole ends there
     distant_rivals: true       # session 11: a pose at another place within the margin that fails only min_confidence makes the answer ambiguous
-    # refitted in session 9 (outline ring next to fitting pixels only) by `cell bench perception --clutter --calibrate` on seeds 1000-1011 (refined candidates of every asked
-    # part plus a refinement from its true pose, and an absent part); the unknown share is held at 0 (it lets a
-    # pose over a depth hole win)
-    confidence_weights: [-11.769, 6.551, 0.764, -2.744, -12.920, 0.0, 7.432, 0.0, 0.0, 0.0]
+    # (1, fit ratio, visible, occluded, outline continuation, unknown, ICP fitness, outline continuing in colour):
+    # the first seven fitted in session 9 by `cell bench perception --clutter --calibrate` on seeds 1000-1011
+    # (refined candidates of every asked part plus a refinement from its true pose, and an absent part; the
+    # unknown share held at 0: it lets a pose over a depth hole win); session 12: the bias and the colour term
+    # fitted with those fixed (`--calibrate-colour`, the refined candidates of seeds 1000-1047)
+    confidence_weights: [-12.709, 6.551, 0.764, -2.744, -12.920, 0.0, 7.432, -7.198]
     twin_tolerance_m: 0.004    # near-symmetric twins (within ~the sensor sigma at 0.8 m) of each answer are checked
     equivalent_tolerance_m: 0.002      # twins within 2 mm mean distance whose 98 % of turned points land within 10 mm
     equivalent_max_deviation_m: 0.010  # of the surface are one answer, not ambiguity: the equivalents the plan stage

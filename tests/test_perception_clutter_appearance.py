@@ -1,6 +1,6 @@
-"""Clutter localisation, issue 16 session 12: the verification's appearance terms beside depth —
-the observed surface normals against the render's, the outline on a colour edge, and an outline
-ring that goes on in the part's colour — on synthetic images whose answers are known."""
+"""Clutter localisation, issue 16 session 12: the verification's colour term beside depth — an
+outline ring that goes on at the part's depth and in its colour — on synthetic images whose
+answers are known."""
 
 import dataclasses
 
@@ -20,33 +20,6 @@ class _Frame:
         self.depth, self.color, self.intrinsics = depth, color, intr
 
 
-def _plane_depth(intr, normal, point):
-    """Depth (H, W) [m] of the plane through ``point`` with ``normal`` seen by the pinhole ``intr``."""
-    vv, uu = np.mgrid[0:intr.height, 0:intr.width].astype(float)
-    rays = np.stack([(uu - intr.cx) / intr.fx, (vv - intr.cy) / intr.fy, np.ones_like(uu)], axis=-1)
-    return (np.asarray(normal) @ np.asarray(point)) / (rays @ np.asarray(normal))
-
-
-def test_observed_normals_are_the_planes_and_not_taken_across_a_jump(cfgs):
-    """On a plane tilted 30° about the camera's x axis the normals from the depth image are the
-    plane's (within 0.5°); beside a 5 cm depth step, and where the stencil has no depth, none is
-    taken."""
-    from cell.perception.scene_match import _observed_normals, appearance_maps
-
-    ac = cfgs[1].appearance
-    intr = _Intr(120, 100)
-    n_true = np.array([0.0, np.sin(np.radians(30)), -np.cos(np.radians(30))])
-    depth = _plane_depth(intr, n_true, [0, 0, 0.7]).astype(np.float32)
-    depth[:, 90:] += 0.05                 # a step
-    depth[70:, :20] = 0.0                 # a hole
-    app = appearance_maps(_Frame(depth, np.zeros((100, 120, 3), np.uint8), intr))
-    vv, uu = np.array([50, 50, 50, 85]), np.array([40, 60, 90, 10])
-    n, ok = _observed_normals(app, vv, uu, ac)
-    assert ok.tolist() == [True, True, False, False]
-    cos = np.abs(n[ok] @ n_true)
-    assert cos.min() > np.cos(np.radians(0.5))
-
-
 def _scene(fill_colour, part_colour=(200, 40, 40), ring_depth=0.70):
     """A 20 x 40 px flat 'part' render at 0.7 m, the observed surface at the part's depth around it
     (ring_depth) in ``fill_colour``, the part's pixels in ``part_colour``."""
@@ -59,37 +32,43 @@ def _scene(fill_colour, part_colour=(200, 40, 40), ring_depth=0.70):
     color = np.zeros((h, w, 3), np.uint8)
     color[:] = fill_colour
     color[20:40, 20:60] = part_colour
-    normals = np.zeros((h, w, 3), np.float32)
-    normals[..., 2] = -1.0                 # the render faces the camera, as the observed plane
-    return depth, color, rendered, normals, intr
+    return depth, color, rendered, intr
 
 
 def test_outline_continuing_in_the_parts_colour_is_told_from_a_neighbour_of_another_colour(cfgs):
     """The depth goes on past the outline all round in both cases (continuation > 0.9). When the
     surface beyond it has the part's colour (a pose pasted into a larger face) the colour
-    continuation is as high and the outline lies on no colour edge; when it is another colour (a
-    neighbour flush with the part), the colour continuation is 0 and the outline is on an edge."""
+    continuation is as high; when it is another colour (a neighbour flush with the part), it is 0."""
     from cell.perception.scene_match import appearance_maps, visible_surface_score
 
     _, lc = cfgs
     out = {}
     for case, fill in (("same", (200, 40, 40)), ("other", (40, 60, 200))):
-        depth, color, rendered, normals, intr = _scene(fill)
-        app = appearance_maps(_Frame(depth, color, intr))
-        out[case] = visible_surface_score(depth, (0, 0, 1), rendered, lc.verify, appearance=app,
-                                          model_normals=normals, ac=lc.appearance)
+        depth, color, rendered, intr = _scene(fill)
+        out[case] = visible_surface_score(depth, (0, 0, 1), rendered, lc.verify,
+                                          appearance=appearance_maps(_Frame(depth, color, intr)), ac=lc.appearance)
     assert out["same"]["continuation"] > 0.9 and out["other"]["continuation"] > 0.9
     assert out["same"]["colour_continuation"] > 0.9
     assert out["other"]["colour_continuation"] == 0.0
-    assert out["same"]["outline_edge"] == 0.0
-    assert out["other"]["outline_edge"] == 1.0
-    # the render's normals along the observed plane's: full agreement; turned 60°, |cos| = 0.5
-    assert out["same"]["normal_agreement"] == pytest.approx(1.0, abs=1e-3)
-    depth, color, rendered, normals, intr = _scene((40, 60, 200))
-    normals[..., 1], normals[..., 2] = np.sin(np.radians(60)), -np.cos(np.radians(60))
-    turned = visible_surface_score(depth, (0, 0, 1), rendered, lc.verify, appearance=appearance_maps(
-        _Frame(depth, color, intr)), model_normals=normals, ac=lc.appearance)
-    assert turned["normal_agreement"] == pytest.approx(0.5, abs=1e-3)
+    # the depth does not go on (background far behind): no colour continuation whatever the colour
+    depth, color, rendered, intr = _scene((200, 40, 40), ring_depth=0.9)
+    far = visible_surface_score(depth, (0, 0, 1), rendered, lc.verify,
+                                appearance=appearance_maps(_Frame(depth, color, intr)), ac=lc.appearance)
+    assert far["continuation"] == 0.0 and far["colour_continuation"] == 0.0
+
+
+def test_the_part_colour_is_taken_beside_each_ring_pixel(cfgs):
+    """A two-coloured part (a print: left half red, right half blue) inside a surface that goes
+    on in red: the ring beside the red half continues in colour, beside the blue half it does not
+    (against the part's mean colour both halves would be a mismatch)."""
+    from cell.perception.scene_match import appearance_maps, visible_surface_score
+
+    _, lc = cfgs
+    depth, color, rendered, intr = _scene((200, 40, 40))
+    color[20:40, 40:60] = (40, 60, 200)
+    sc = visible_surface_score(depth, (0, 0, 1), rendered, lc.verify,
+                               appearance=appearance_maps(_Frame(depth, color, intr)), ac=lc.appearance)
+    assert 0.3 < sc["colour_continuation"] < 0.7 and sc["continuation"] > 0.9
 
 
 def test_a_lighting_change_is_not_a_colour_change(cfgs):
@@ -98,18 +77,28 @@ def test_a_lighting_change_is_not_a_colour_change(cfgs):
     from cell.perception.scene_match import appearance_maps, visible_surface_score
 
     _, lc = cfgs
-    depth, color, rendered, normals, intr = _scene((100, 20, 20))
-    sc = visible_surface_score(depth, (0, 0, 1), rendered, lc.verify, appearance=appearance_maps(
-        _Frame(depth, color, intr)), model_normals=normals, ac=lc.appearance)
+    depth, color, rendered, intr = _scene((100, 20, 20))
+    sc = visible_surface_score(depth, (0, 0, 1), rendered, lc.verify,
+                               appearance=appearance_maps(_Frame(depth, color, intr)), ac=lc.appearance)
     assert sc["colour_continuation"] > 0.9
 
 
-def test_without_appearance_the_terms_are_neutral(cfgs):
+def test_without_colour_the_term_is_zero(cfgs):
     from cell.perception.scene_match import visible_surface_score
 
-    depth, _, rendered, _, _ = _scene((40, 60, 200))
+    depth, _, rendered, _ = _scene((200, 40, 40))
     sc = visible_surface_score(depth, (0, 0, 1), rendered, cfgs[1].verify)
-    assert (sc["normal_agreement"], sc["outline_edge"], sc["colour_continuation"]) == (0.5, 0.5, 0.0)
+    assert sc["continuation"] > 0.9 and sc["colour_continuation"] == 0.0
+
+
+def test_the_colour_term_lowers_the_confidence(cfgs):
+    """The calibrated weight of the colour term is negative: the same render, its outline going
+    on in the part's colour, is less likely the part than with a neighbour of another colour there."""
+    from cell.perception.scene_match import _confidence
+
+    dc = cfgs[1].decision
+    sc = {"fit": 300, "violate": 5, "occluded": 20, "unknown": 10, "continuation": 0.2, "visible_fraction": 0.8}
+    assert _confidence(dict(sc, colour_continuation=0.2), dc, 0.95) < _confidence(dict(sc, colour_continuation=0.0), dc, 0.95)
 
 
 def test_the_confidence_weights_must_match_the_features(cfgs):
@@ -118,26 +107,25 @@ def test_the_confidence_weights_must_match_the_features(cfgs):
 
     lc = cfgs[1]
     assert len(lc.decision.confidence_weights) == N_CONFIDENCE_FEATURES
-    short = dataclasses.replace(lc.decision, confidence_weights=tuple(lc.decision.confidence_weights[:7]))
+    short = dataclasses.replace(lc.decision, confidence_weights=tuple(lc.decision.confidence_weights[:-1]))
     with pytest.raises(ValueError, match="confidence_weights"):
         ClutterLocalisationConfig(lc.features, lc.candidates, lc.verify, lc.appearance, lc.refine, short)
 
 
-def test_the_rendered_normals_are_the_models_in_the_camera_frame(cfgs):
-    """A box part rendered straight on (its +z face towards the camera, turned 90° about the
-    view axis): the ray-cast normals of the face are along the camera's z axis."""
-    from clutter_helpers import clutter_part
-    from cell.perception.scene_match import render_depth
+def test_the_colour_calibration_fits_beside_fixed_weights():
+    """`--calibrate-colour`'s fit: with the rest of the logit given as a fixed offset, the bias
+    and the new term's weight of a known logistic are recovered from its samples (and without the
+    offset they come out different: the offset is used)."""
+    from cell.bench.clutter import fit_logistic
 
-    lc = cfgs[1]
-    tpl = clutter_part("ycb/036_wood_block", lc)
-    intr = _Intr(640, 480, 615.0)
-    o2c = np.eye(4)
-    o2c[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]
-    o2c[:3, 3] = -o2c[:3, :3] @ tpl.centre + [0, 0, 0.7]
-    # camera looks along +z; the object's -z face (turned: still -z) faces the camera
-    box, depth, normals = render_depth(tpl, o2c, intr, 2000, normals=True)
-    hit = depth > 0
-    assert hit.sum() > 100
-    centre = normals[hit][np.argsort(depth[hit])[: hit.sum() // 4]]   # the nearest quarter: the face
-    assert np.median(np.abs(centre[:, 2])) > 0.99
+    rng = np.random.default_rng(3)
+    n = 20000
+    base, colour = rng.normal(size=n), rng.uniform(0, 0.3, n)
+    offset = 2.0 * base
+    p = 1 / (1 + np.exp(-(offset - 1.0 - 7.0 * colour)))
+    y = (rng.uniform(size=n) < p).astype(float)
+    x = np.column_stack([np.ones(n), colour])
+    w = fit_logistic(x, y, l2=1e-6, offset=offset)
+    assert w == pytest.approx([-1.0, -7.0], abs=0.6)
+    w_no = fit_logistic(x, y, l2=1e-6)
+    assert abs(w_no[1] - (-7.0)) > abs(w[1] - (-7.0))

@@ -28,6 +28,9 @@ def add_clutter_arguments(p) -> None:
     p.add_argument("--seeds", default=None, help="FIRST:LAST scene seeds (default bench.report_seeds of config/clutter.yaml)")
     p.add_argument("--calibrate", action="store_true",
                    help="fit the confidence weights on bench.tune_seeds and print them (for config/perception.yaml)")
+    p.add_argument("--calibrate-colour", action="store_true",
+                   help="fit the bias and the colour term's weight with the other confidence weights fixed, on the "
+                        "refined candidates of --seeds (default bench.tune_seeds); prints the weights")
     p.add_argument("--diagnose", action="store_true",
                    help="per miss, where the right pose was lost: (a) never generated, (b) ranked below a wrong one, "
                         "(c) found but refused (default seeds: bench.tune_seeds)")
@@ -87,6 +90,9 @@ def run_clutter(args) -> int:
     bench = ccfg.bench
     if args.calibrate:
         return _calibrate(ccfg, lcfg)
+    if getattr(args, "calibrate_colour", False):
+        seeds = range(*((int(x) for x in args.seeds.split(":")) if args.seeds else bench.tune_seeds))
+        return _calibrate_colour(ccfg, lcfg, seeds)
     if getattr(args, "diagnose", False):
         return _diagnose(ccfg, lcfg, args)
     first, last = (int(x) for x in args.seeds.split(":")) if args.seeds else bench.report_seeds
@@ -383,10 +389,30 @@ def _calibrate(ccfg, lcfg) -> int:
     return 0
 
 
-def harvest(ccfg, lcfg, seeds) -> tuple[np.ndarray, np.ndarray]:
-    """Calibration samples of the scenes ``seeds``: features (N, 7) and labels (N,) of every
-    refined candidate of every visible part (one refinement starting at the true pose), and of
-    one part that is not in the scene (all negatives)."""
+COLOUR_FEATURE = 7  # confidence_features: the outline continuing in the part's colour
+
+
+def _calibrate_colour(ccfg, lcfg, seeds) -> int:
+    """Session 12: the bias and the colour term's weight fitted on the refined candidates of the
+    scenes ``seeds`` as the localiser produced them (no refinement from the true pose), with the
+    other weights of ``clutter.decision.confidence_weights`` fixed as an offset: they were fitted
+    with the true-pose refinements, which a refit without them lost (fewer right answers at 0
+    wrong on the tuning seeds, docs/perception.md); prints the weights."""
+    x, y = harvest(ccfg, lcfg, seeds, true_starts=False)
+    x[:, 5] = 0.0
+    w0 = np.array(lcfg.decision.confidence_weights, float)
+    free = [0, COLOUR_FEATURE]
+    w0[free] = 0.0
+    w = w0.copy()
+    w[free] = fit_logistic(x[:, free], y, offset=x @ w0)
+    print("confidence_weights:", "[" + ", ".join(f"{v:.3f}" for v in w) + "]")
+    return 0
+
+
+def harvest(ccfg, lcfg, seeds, true_starts: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Calibration samples of the scenes ``seeds``: features (N, F) and labels (N,) of every
+    refined candidate of every visible part (with ``true_starts`` one refinement starting at the
+    true pose), and of one part that is not in the scene (all negatives)."""
     from ..perception.clutter import generate_scene
     from ..perception.errors import PerceptionError
     from ..perception.scene_match import confidence_features, localise_in_clutter
@@ -404,13 +430,13 @@ def harvest(ccfg, lcfg, seeds) -> tuple[np.ndarray, np.ndarray]:
             part = parts.get(name) or parts.setdefault(name, _Part(name, lcfg))
             dbg: dict = {}
             try:
-                localise_in_clutter(scene.frame, part.tpl, lcfg, extra_starts=[] if gt is None else [gt], debug=dbg)
+                localise_in_clutter(scene.frame, part.tpl, lcfg, extra_starts=[gt] if gt is not None and true_starts else [],
+                                    debug=dbg)
             except PerceptionError:
                 pass
             for d in dbg.get("detections", []):
                 sc = {"fit": d.fit, "violate": d.violate, "occluded": d.occluded, "unknown": d.unknown,
                       "continuation": d.continuation, "visible_fraction": d.visible_fraction,
-                      "normal_agreement": d.normal_agreement, "outline_edge": d.outline_edge,
                       "colour_continuation": d.colour_continuation}
                 x.append(confidence_features(sc, d.fitness))
                 y.append(gt is not None and part.error(d.object2camera, gt) < bench.add_threshold * part.tpl.diameter)
@@ -418,14 +444,17 @@ def harvest(ccfg, lcfg, seeds) -> tuple[np.ndarray, np.ndarray]:
     return np.array(x), np.array(y, float)
 
 
-def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1e-2, iterations: int = 50) -> np.ndarray:
-    """Weights (F,) of ``P(y=1 | x) = 1 / (1 + exp(-x @ w))`` by Newton's method with an L2 penalty
-    (the first column is the bias, not penalised)."""
+def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1e-2, iterations: int = 50,
+                 offset: np.ndarray | None = None) -> np.ndarray:
+    """Weights (F,) of ``P(y=1 | x) = 1 / (1 + exp(-(offset + x @ w)))`` by Newton's method with an
+    L2 penalty (the first column is the bias, not penalised; ``offset`` (N,) a fixed part of the
+    logit, 0 by default)."""
+    off = np.zeros(len(x)) if offset is None else np.asarray(offset, float)
     w = np.zeros(x.shape[1])
     reg = np.full(x.shape[1], l2)
     reg[0] = 0.0
     for _ in range(iterations):
-        p = 1 / (1 + np.exp(-x @ w))
+        p = 1 / (1 + np.exp(-(off + x @ w)))
         g = x.T @ (p - y) + reg * w
         h = (x * (p * (1 - p))[:, None]).T @ x + np.diag(reg) + 1e-9 * np.eye(x.shape[1])
         step = np.linalg.solve(h, g)

@@ -111,18 +111,13 @@ class VerifyConfig:
 
 @dataclass(frozen=True)
 class AppearanceConfig:
-    """The verification's appearance terms beside depth (session 12): surface normals and colour.
+    """The verification's colour term beside depth (session 12): an outline ring that goes on at
+    the part's depth *and in its colour* is the part's surface going on past the pose's outline
+    (a pose pasted into a larger face of the same object); one that goes on in another colour is
+    a neighbour flush with the part. Colour is compared as chroma, RGB / (R + G + B), which a
+    change of the lighting's intensity leaves alone."""
 
-    The observed normals are taken from the depth image by central differences ``normal_stencil_px``
-    pixels either side (none across a jump over ``normal_max_jump_m``); a pixel is on a colour edge
-    where the RGB ``edge_span_px`` either side (along u or v) differs by ``edge_min_contrast`` (L1);
-    the chroma is RGB / (R + G + B), which a change of lighting intensity leaves alone."""
-
-    normal_stencil_px: int
-    normal_max_jump_m: float
-    edge_span_px: int
-    edge_min_contrast: float     # RGB L1 difference across the edge
-    chroma_continue_max: float   # a ring pixel whose chroma is within this (L1) of the part's nearby pixels continues in colour
+    chroma_continue_max: float   # a ring pixel within this chroma (L1) of the part's pixels beside it continues in colour
 
 
 @dataclass(frozen=True)
@@ -204,11 +199,6 @@ class Detection:
     ring_unknown : float
         Share of outline-ring pixels without depth (1 when there is no ring): a depth hole under
         the render that goes on past the outline is not the part's own hole.
-    normal_agreement : float
-        Mean |cos| between the rendered and the observed surface normals over the fitting pixels
-        (0.5 when none has an observed normal).
-    outline_edge : float
-        Share of the fitting outline pixels on a colour edge of the image (0.5 when none fits).
     colour_continuation : float
         Share of outline-ring pixels where the surface goes on at the model's depth *and* in the
         colour of the part's pixels beside it (a part pasted into a larger part's face).
@@ -228,8 +218,6 @@ class Detection:
     unknown: int = 0
     continuation: float = 0.0
     ring_unknown: float = 1.0
-    normal_agreement: float = 0.5
-    outline_edge: float = 0.5
     colour_continuation: float = 0.0
     fitness: float = 0.0
     rmse_m: float = 0.0
@@ -389,11 +377,8 @@ def prepare_clutter_model(model, cfg: ClutterLocalisationConfig) -> ClutterTempl
 
 
 # --- rendering and the visible-surface score ------------------------------------------------
-def render_depth(tpl: ClutterTemplate, object2camera: np.ndarray, intr, max_rays: int, normals: bool = False):
+def render_depth(tpl: ClutterTemplate, object2camera: np.ndarray, intr, max_rays: int):
     """Ray-cast the model at ``object2camera`` over its image box.
-
-    With ``normals`` a third value is returned: the model's unit surface normals (h, w, 3) in the
-    camera frame on the same grid (as ray-cast, either orientation).
 
     Returns
     -------
@@ -407,27 +392,22 @@ def render_depth(tpl: ClutterTemplate, object2camera: np.ndarray, intr, max_rays
 
     c = object2camera[:3, :3] @ tpl.centre + object2camera[:3, 3]
     r = tpl.radius
-    none = ((0, 0, 1), None, None) if normals else ((0, 0, 1), None)
     if c[2] <= r + 1e-3:
-        return none
+        return (0, 0, 1), None
     hu, hv = intr.fx * r / (c[2] - r), intr.fy * r / (c[2] - r)
     uc, vc = intr.fx * c[0] / c[2] + intr.cx, intr.fy * c[1] / c[2] + intr.cy
     u0, u1 = int(max(0, np.floor(uc - hu))), int(min(intr.width, np.ceil(uc + hu) + 1))
     v0, v1 = int(max(0, np.floor(vc - hv))), int(min(intr.height, np.ceil(vc + hv) + 1))
     if u1 - u0 < 2 or v1 - v0 < 2:
-        return none
+        return (0, 0, 1), None
     s = max(1, int(np.ceil(np.sqrt((u1 - u0) * (v1 - v0) / max_rays))))
     d = _ray_grid(intr)[v0:v1:s, u0:u1:s]
     rot, t = object2camera[:3, :3], object2camera[:3, 3]
     d_obj = d @ rot  # R^T d for each ray: directions in the object frame (length kept)
     o_obj = np.broadcast_to(-(rot.T @ t), d_obj.shape)
     rays = np.concatenate([o_obj, d_obj], axis=-1).astype(np.float32)
-    hit = tpl.rc.cast_rays(o3d.core.Tensor(rays))
-    th = hit["t_hit"].numpy()
-    depth = np.where(np.isfinite(th), th, 0.0)
-    if normals:
-        return (u0, v0, s), depth, hit["primitive_normals"].numpy() @ rot.T.astype(np.float32)
-    return (u0, v0, s), depth
+    th = tpl.rc.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    return (u0, v0, s), np.where(np.isfinite(th), th, 0.0)
 
 
 _RAY_GRIDS: dict = {}
@@ -450,7 +430,7 @@ def _ray_grid(intr) -> np.ndarray:
 def visible_surface_score(depth: np.ndarray, box, rendered: np.ndarray, cfg: VerifyConfig,
                           plane=None, exclude_mask: np.ndarray | None = None,
                           explained: np.ndarray | None = None, appearance: Appearance | None = None,
-                          model_normals: np.ndarray | None = None, ac: AppearanceConfig | None = None) -> dict:
+                          ac: AppearanceConfig | None = None) -> dict:
     """Compare a render (:func:`render_depth`) with the observed ``depth`` (H, W) [m].
 
     Returns a dict: ``fit``, ``violate``, ``occluded``, ``unknown`` (pixel counts at the render
@@ -462,9 +442,8 @@ def visible_surface_score(depth: np.ndarray, box, rendered: np.ndarray, cfg: Ver
     (:func:`localise_scene`): a model pixel that would fit there claims that part's surface and
     counts as a violation, and the outline ring does not continue onto it.
 
-    With ``appearance`` (:func:`appearance_maps`), the render's ``model_normals`` (h, w, 3) and
-    ``ac``, the result also has the appearance terms ``normal_agreement``, ``outline_edge`` and
-    ``colour_continuation`` (:class:`Detection`); without, their neutral values.
+    With ``appearance`` (:func:`appearance_maps`) and ``ac`` the result's ``colour_continuation``
+    is measured (:func:`colour_continuation`); without, it is 0.
     """
     u0, v0, s = box
     h, w = rendered.shape
@@ -521,109 +500,62 @@ def visible_surface_score(depth: np.ndarray, box, rendered: np.ndarray, cfg: Ver
     out = {"fit": fit, "violate": violate, "occluded": occluded, "unknown": unknown,
            "model_px": n_model * s * s, "continuation": cont, "ring_unknown": ring_unknown, "score": float(score),
            "visible_fraction": fit / n_model if n_model else 0.0,
-           "normal_agreement": 0.5, "outline_edge": 0.5, "colour_continuation": 0.0}
-    if appearance is not None and model_normals is not None:
+           "colour_continuation": 0.0}
+    if appearance is not None:
         fitmap = np.zeros_like(m)
         fitmap[m] = fits
-        out.update(_appearance_terms(appearance, box, m.shape, m, fitmap, model_normals[:m.shape[0], :m.shape[1]],
-                                     ring, continues, k, ac))
+        out["colour_continuation"] = colour_continuation(appearance, box, fitmap, ring, continues, k, ac)
     return out
 
 
 @dataclass
 class Appearance:
-    """What the appearance terms of the verification read from a frame (:func:`appearance_maps`).
-    The normals, the colour edges and the chroma are taken at the render's pixels only (full-image
-    maps cost 30-150 ms per frame, more than the terms).
+    """What the colour term of the verification reads from a frame (:func:`appearance_maps`);
+    the chroma is taken at the few ring pixels that need it (a full-image map cost ~30 ms a frame).
 
     Attributes
     ----------
-    depth : ndarray, shape (H, W)
-        Observed depth [m] (0 without).
-    rays : ndarray, shape (H, W, 3), float32
-        ``((u - cx) / fx, (v - cy) / fy, 1)`` of each pixel (a point is ``rays * depth``).
     color : ndarray, shape (H, W, 3), uint8
         RGB, aligned to the depth.
     """
 
-    depth: np.ndarray
-    rays: np.ndarray
     color: np.ndarray
 
 
 def appearance_maps(frame) -> Appearance:
-    """The maps of ``frame`` (an RGBDFrame) the appearance terms read (no copies)."""
-    return Appearance(np.asarray(frame.depth), _ray_grid(frame.intrinsics), np.asarray(frame.color))
+    """The maps of ``frame`` (an RGBDFrame) the colour term reads (no copies)."""
+    return Appearance(np.asarray(frame.color))
 
 
-def _observed_normals(app: Appearance, vv: np.ndarray, uu: np.ndarray, ac: AppearanceConfig):
-    """Unit normals (N, 3) of the observed surface at pixels (vv, uu) (N,) by central differences
-    ``normal_stencil_px`` either side, and where they could be taken (N,) bool: depth on the whole
-    stencil and no step over ``normal_max_jump_m`` (not across an edge)."""
-    k = ac.normal_stencil_px
-    hh, ww = app.depth.shape
-    ok = (vv >= k) & (vv < hh - k) & (uu >= k) & (uu < ww - k)
-    v, u = np.clip(vv, k, hh - k - 1), np.clip(uu, k, ww - k - 1)
-
-    def point(a, b):
-        z = app.depth[a, b]
-        return app.rays[a, b] * z[:, None], z
-
-    (px, zx), (mx, zmx) = point(v, u + k), point(v, u - k)
-    (py, zy), (my, zmy) = point(v + k, u), point(v - k, u)
-    dx, dy = px - mx, py - my
-    ok &= (zx > 0) & (zmx > 0) & (zy > 0) & (zmy > 0)
-    ok &= (np.abs(dx[:, 2]) < ac.normal_max_jump_m) & (np.abs(dy[:, 2]) < ac.normal_max_jump_m)
-    n = np.cross(dx, dy)
-    norm = np.linalg.norm(n, axis=-1)
-    ok &= norm > 0
-    return n / np.maximum(norm, 1e-12)[:, None], ok
+def _chroma(rgb: np.ndarray) -> np.ndarray:
+    """RGB / (R + G + B) of ``rgb`` (..., 3): the colour without the lighting's intensity."""
+    rgb = rgb.astype(np.float32)
+    return rgb / np.maximum(rgb.sum(axis=-1, keepdims=True), 1.0)
 
 
-def _on_colour_edge(app: Appearance, vv: np.ndarray, uu: np.ndarray, ac: AppearanceConfig) -> np.ndarray:
-    """Whether each pixel (vv, uu) (N,) lies on a colour edge: the RGB on the two sides,
-    ``edge_span_px`` away along u or along v, differs by at least ``edge_min_contrast`` (L1)."""
-    k = ac.edge_span_px
-    hh, ww = app.depth.shape
-    v, u = np.clip(vv, k, hh - k - 1), np.clip(uu, k, ww - k - 1)
-    c = app.color
-    du = np.abs(c[v, u + k].astype(np.int32) - c[v, u - k]).sum(axis=-1)
-    dv = np.abs(c[v + k, u].astype(np.int32) - c[v - k, u]).sum(axis=-1)
-    return np.maximum(du, dv) >= ac.edge_min_contrast
-
-
-def _appearance_terms(app: Appearance, box, shape, m: np.ndarray, fitmap: np.ndarray, model_normals: np.ndarray,
-                      ring: np.ndarray, cont: np.ndarray, k: int, ac: AppearanceConfig) -> dict:
-    """The appearance terms of one render (see :class:`Detection`): ``normal_agreement``,
-    ``outline_edge`` and ``colour_continuation``. ``m``, ``fitmap`` (h, w) are the model and the
-    fitting pixels of the render grid ``box``, ``ring`` its outline ring, ``cont`` (ring pixels,)
-    where the depth continues there, ``k`` the ring width in grid steps."""
-    u0, v0, s = box
-    h, w = shape
-    vv, uu = np.nonzero(fitmap)
-    n, ok = _observed_normals(app, v0 + vv * s, u0 + uu * s, ac)
-    normal = float(np.abs((n[ok] * model_normals[vv[ok], uu[ok]]).sum(axis=-1)).mean()) if ok.any() else 0.5
-    # outline: the model pixels next to a non-model one, where the model fits
-    vv, uu = np.nonzero(m & _square_max(~m, 1) & fitmap)
-    edge = float(_on_colour_edge(app, v0 + vv * s, u0 + uu * s, ac).mean()) if len(vv) else 0.5
-    colour = 0.0
+def colour_continuation(app: Appearance, box, fitmap: np.ndarray, ring: np.ndarray, cont: np.ndarray, k: int,
+                        ac: AppearanceConfig) -> float:
+    """Share of the outline ring where the surface goes on at the model's depth and in the
+    part's colour (:class:`Detection`). ``fitmap`` (h, w) marks the fitting model pixels of the
+    render grid ``box`` = (u0, v0, stride), ``ring`` (h, w) its outline ring, ``cont`` (ring
+    pixels,) where the depth goes on there, ``k`` the ring width in grid steps. Each such ring
+    pixel is compared with the mean chroma of the fitting pixels within ``k`` of it (the part's
+    colour there: a print changes along the outline)."""
     n_ring = int(ring.sum())
-    if n_ring and cont.any():
-        rgb = app.color[v0:v0 + h * s:s, u0:u0 + w * s:s][:h, :w].astype(np.float32)
-        chroma = rgb / np.maximum(rgb.sum(axis=-1, keepdims=True), 1.0)   # RGB / (R + G + B)
-        # the mean chroma of the fitting pixels within the ring width of each ring pixel
-        near = _box_sum(chroma * fitmap[..., None], k)[ring] \
-            / np.maximum(_box_sum(fitmap.astype(np.float32), k)[ring], 1e-9)[:, None]
-        same = np.abs(chroma[ring] - near).sum(axis=-1) <= ac.chroma_continue_max
-        colour = float((cont & same).sum() / n_ring)
-    return {"normal_agreement": normal, "outline_edge": edge, "colour_continuation": colour}
-
-
-def _box_sum(a: np.ndarray, k: int) -> np.ndarray:
-    """Sum of ``a`` (h, w[, c]) over the (2k+1) x (2k+1) square around each pixel, cut at the border."""
-    c = np.pad(a, [(k + 1, k), (k + 1, k)] + [(0, 0)] * (a.ndim - 2)).cumsum(axis=0).cumsum(axis=1)
-    n = 2 * k + 1
-    return c[n:, n:] - c[:-n, n:] - c[n:, :-n] + c[:-n, :-n]
+    if not n_ring or not cont.any():
+        return 0.0
+    u0, v0, s = box
+    h, w = fitmap.shape
+    rv, ru = np.nonzero(ring)
+    rv, ru = rv[cont], ru[cont]
+    o = np.arange(-k, k + 1)
+    nv = np.clip(rv[:, None, None] + o[None, :, None], 0, h - 1)
+    nu = np.clip(ru[:, None, None] + o[None, None, :], 0, w - 1)
+    near = fitmap[nv, nu]                                           # (N, 2k+1, 2k+1)
+    part = (_chroma(app.color[v0 + nv * s, u0 + nu * s]) * near[..., None]).sum(axis=(1, 2)) \
+        / np.maximum(near.sum(axis=(1, 2)), 1)[:, None]
+    here = _chroma(app.color[v0 + rv * s, u0 + ru * s])
+    return float((np.abs(here - part).sum(axis=-1) <= ac.chroma_continue_max).sum() / n_ring)
 
 
 def _square_max(a: np.ndarray, k: int) -> np.ndarray:
@@ -714,7 +646,7 @@ class _SceneView:
             pts = pts[pts @ plane[0] + plane[1] > f.keep_above_m]
             plane = (plane[0], plane[1], f.keep_above_m, self.intr)
         self.pts, self.plane = pts, plane
-        # the appearance terms need the colour aligned to the depth (a frame without colour has none)
+        # the colour term needs the colour aligned to the depth (a frame without colour has none)
         self.app = (appearance_maps(frame), cfg.appearance) \
             if np.asarray(frame.color).ndim == 3 else None
         self._clouds: dict[float, tuple[np.ndarray, np.ndarray]] = {}
@@ -782,7 +714,9 @@ def _detections(tpl, poses: np.ndarray, sv: _SceneView, explained, all_instances
     t = time.perf_counter()
     scored = []
     for o2c in hyp_poses:
-        sc = _score(tpl, o2c, depth, intr, vc, plane, exclude_mask, explained, app)
+        # without the colour term (0 for all: the same ranking as by depth alone); it is taken
+        # from the coarse ICP pass on, where the candidates are few
+        sc = _score(tpl, o2c, depth, intr, vc, plane, exclude_mask, explained)
         if sc is not None:
             scored.append((_confidence(sc, dc), o2c, sc))
     scored.sort(key=lambda x: -x[0])
@@ -1037,16 +971,11 @@ def _overlaps(tpl, o2c, mask: np.ndarray, intr) -> bool:
 
 def _score(tpl, o2c, depth, intr, vc: VerifyConfig, plane, exclude_mask, explained=None, app=None) -> dict | None:
     """The rendered check of one pose (:func:`visible_surface_score`); ``app`` = (Appearance,
-    AppearanceConfig) adds the appearance terms."""
-    if app is None:
-        box, rendered = render_depth(tpl, o2c, intr, vc.max_rays)
-        normals = None
-    else:
-        box, rendered, normals = render_depth(tpl, o2c, intr, vc.max_rays, normals=True)
+    AppearanceConfig) adds the colour term."""
+    box, rendered = render_depth(tpl, o2c, intr, vc.max_rays)
     if rendered is None:
         return None
-    sc = visible_surface_score(depth, box, rendered, vc, plane, exclude_mask, explained,
-                               *((app[0], normals, app[1]) if app is not None else ()))
+    sc = visible_surface_score(depth, box, rendered, vc, plane, exclude_mask, explained, *(app or ()))
     if sc["model_px"] < vc.min_model_pixels:
         return None
     sc["box"], sc["rendered"] = box, rendered
@@ -1178,7 +1107,7 @@ def _refine(tpl, o2c, depth, intr, cfg: ClutterLocalisationConfig, plane, exclud
         return None
     return Detection(o2c, sc["score"], sc["visible_fraction"], _confidence(sc, cfg.decision, float(fit.fitness)),
                      sc["fit"], sc["violate"], sc["occluded"], sc["unknown"], sc["continuation"], sc["ring_unknown"],
-                     sc["normal_agreement"], sc["outline_edge"], sc["colour_continuation"],
+                     sc["colour_continuation"],
                      float(fit.fitness), float(fit.inlier_rmse), n_src)
 
 
@@ -1187,19 +1116,19 @@ def _angle(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1.0, 1.0)))
 
 
-N_CONFIDENCE_FEATURES = 10
+N_CONFIDENCE_FEATURES = 8
 
 
 def confidence_features(sc: dict, icp_fitness: float = 0.0) -> np.ndarray:
     """The calibration's inputs (N_CONFIDENCE_FEATURES,) from a :func:`visible_surface_score`
     result: 1, fit / (fit + violate), visible fraction, occluded / model pixels, outline
     continuation, unknown / model pixels, the fine ICP's fitness (0 before refinement: a constant
-    shift, so the ranking of unrefined candidates does not depend on it), and the appearance
-    terms (session 12): normal agreement, outline on colour edges, outline continuing in colour."""
+    shift, so the ranking of unrefined candidates does not depend on it), and the outline
+    continuing in the part's colour (session 12, :func:`colour_continuation`)."""
     n = max(1, sc["fit"] + sc["violate"] + sc["occluded"] + sc["unknown"])
     return np.array([1.0, sc["fit"] / max(1, sc["fit"] + sc["violate"]), sc["visible_fraction"],
                      sc["occluded"] / n, sc["continuation"], sc["unknown"] / n, icp_fitness,
-                     sc["normal_agreement"], sc["outline_edge"], sc["colour_continuation"]])
+                     sc["colour_continuation"]])
 
 
 def _confidence(sc: dict, dc: DecisionConfig, icp_fitness: float = 0.0) -> float:
