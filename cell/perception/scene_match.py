@@ -17,7 +17,9 @@ Pipeline (every number from ``config/perception.yaml``, section ``clutter``; doc
    the part would be), one observed nearer is *occluded* and counts neither way, one without
    depth is unknown. Pixels just outside the rendered silhouette where the same surface goes on
    (not the table) count against the pose: a small part placed inside a larger one's face fits
-   everywhere but its outline.
+   everywhere but its outline. From the coarse ICP pass on, the outline that goes on in the
+   part's colour too is counted apart (:func:`colour_continuation`): the part's own surface going
+   on, where a neighbour flush with a right pose has another colour.
 4. The best ``coarse_top`` candidates get one ICP pass and are ranked again, the best
    ``refine_top`` of them (near-duplicates suppressed) are refined by
    point-to-plane ICP on the scene pixels that the render says belong to the part, against the
