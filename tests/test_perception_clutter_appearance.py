@@ -129,3 +129,17 @@ def test_the_colour_calibration_fits_beside_fixed_weights():
     assert w == pytest.approx([-1.0, -7.0], abs=0.6)
     w_no = fit_logistic(x, y, l2=1e-6)
     assert abs(w_no[1] - (-7.0)) > abs(w[1] - (-7.0))
+
+
+def test_the_logistic_fit_does_not_run_away_on_few_separable_samples():
+    """Twelve samples that a threshold separates (one seed's worth): the halved Newton steps keep
+    the weights finite and the fit still orders the samples by their label."""
+    from cell.bench.clutter import fit_logistic
+
+    f = np.array([0.0, 0.02, 0.05, 0.1, 0.12, 0.15, 0.3, 0.32, 0.4, 0.45, 0.5, 0.6])
+    y = (f < 0.2).astype(float)
+    x = np.column_stack([np.ones(len(f)), f])
+    w = fit_logistic(x, y, offset=np.full(len(f), 3.0))
+    assert np.all(np.isfinite(w)) and np.abs(w).max() < 1e4
+    p = 1 / (1 + np.exp(-(3.0 + x @ w)))
+    assert p[y == 1].min() > p[y == 0].max()

@@ -448,17 +448,30 @@ def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1e-2, iterations: int
                  offset: np.ndarray | None = None) -> np.ndarray:
     """Weights (F,) of ``P(y=1 | x) = 1 / (1 + exp(-(offset + x @ w)))`` by Newton's method with an
     L2 penalty (the first column is the bias, not penalised; ``offset`` (N,) a fixed part of the
-    logit, 0 by default)."""
+    logit, 0 by default). Each step is halved until the penalised loss does not grow: on few or
+    separable samples a full Newton step runs away."""
     off = np.zeros(len(x)) if offset is None else np.asarray(offset, float)
     w = np.zeros(x.shape[1])
     reg = np.full(x.shape[1], l2)
     reg[0] = 0.0
+
+    def loss(w):
+        z = off + x @ w
+        # -log-likelihood, stable for large |z|: log(1 + e^z) - y z
+        return float(np.sum(np.logaddexp(0.0, z) - y * z) + 0.5 * np.sum(reg * w * w))
+
+    cur = loss(w)
     for _ in range(iterations):
-        p = 1 / (1 + np.exp(-(off + x @ w)))
+        p = 1 / (1 + np.exp(-np.clip(off + x @ w, -500, 500)))
         g = x.T @ (p - y) + reg * w
         h = (x * (p * (1 - p))[:, None]).T @ x + np.diag(reg) + 1e-9 * np.eye(x.shape[1])
         step = np.linalg.solve(h, g)
-        w -= step
-        if np.abs(step).max() < 1e-8:
+        t = 1.0
+        while t > 1e-6 and loss(w - t * step) > cur:
+            t /= 2
+        w = w - t * step
+        new = loss(w)
+        if abs(cur - new) < 1e-10 or np.abs(t * step).max() < 1e-8:
             break
+        cur = new
     return w
