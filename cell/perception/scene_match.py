@@ -17,7 +17,9 @@ Pipeline (every number from ``config/perception.yaml``, section ``clutter``; doc
    the part would be), one observed nearer is *occluded* and counts neither way, one without
    depth is unknown. Pixels just outside the rendered silhouette where the same surface goes on
    (not the table) count against the pose: a small part placed inside a larger one's face fits
-   everywhere but its outline.
+   everywhere but its outline. From the coarse ICP pass on, the outline that goes on in the
+   part's colour too is counted apart (:func:`colour_continuation`): the part's own surface going
+   on, where a neighbour flush with a right pose has another colour.
 4. The best ``coarse_top`` candidates get one ICP pass and are ranked again, the best
    ``refine_top`` of them (near-duplicates suppressed) are refined by
    point-to-plane ICP on the scene pixels that the render says belong to the part, against the
@@ -110,6 +112,17 @@ class VerifyConfig:
 
 
 @dataclass(frozen=True)
+class AppearanceConfig:
+    """The verification's colour term beside depth (session 12): an outline ring that goes on at
+    the part's depth *and in its colour* is the part's surface going on past the pose's outline
+    (a pose pasted into a larger face of the same object); one that goes on in another colour is
+    a neighbour flush with the part. Colour is compared as chroma, RGB / (R + G + B), which a
+    change of the lighting's intensity leaves alone."""
+
+    chroma_continue_max: float   # a ring pixel within this chroma (L1) of the part's pixels beside it continues in colour
+
+
+@dataclass(frozen=True)
 class RefineConfig:
     coarse_top: int                    # candidates given one ICP pass (the first distance) ...
     refine_top: int                    # ... of which this many get the other passes
@@ -140,7 +153,7 @@ class DecisionConfig:
     equivalent_tolerance_m: float  # turns within this mean distance ...
     equivalent_max_deviation_m: float  # ... whose equivalent_quantile of the turned points lies within this of the
     equivalent_quantile: float   # surface are the same answer (the plan stage's grasp.symmetric equivalents)
-    confidence_weights: tuple[float, ...]  # logistic on (1, fit ratio, visible, occluded, outline, unknown, ICP fitness)
+    confidence_weights: tuple[float, ...]  # logistic on confidence_features (N_CONFIDENCE_FEATURES)
     add_points: int              # model points used for ADD-S between candidates
 
 
@@ -149,8 +162,14 @@ class ClutterLocalisationConfig:
     features: SceneFeatureConfig
     candidates: CandidateConfig
     verify: VerifyConfig
+    appearance: AppearanceConfig
     refine: RefineConfig
     decision: DecisionConfig
+
+    def __post_init__(self):
+        if len(self.decision.confidence_weights) != N_CONFIDENCE_FEATURES:
+            raise ValueError(f"clutter.decision.confidence_weights has {len(self.decision.confidence_weights)} "
+                             f"weights; the confidence has {N_CONFIDENCE_FEATURES} features (confidence_features)")
 
 
 def load_clutter_localisation_config(path: str | Path) -> ClutterLocalisationConfig:
@@ -182,6 +201,9 @@ class Detection:
     ring_unknown : float
         Share of outline-ring pixels without depth (1 when there is no ring): a depth hole under
         the render that goes on past the outline is not the part's own hole.
+    colour_continuation : float
+        Share of outline-ring pixels where the surface goes on at the model's depth *and* in the
+        colour of the part's pixels beside it (a part pasted into a larger part's face).
     fitness, rmse_m : float
         Of the last ICP pass (share of selected scene points within its distance; their RMSE).
     n_points : int
@@ -198,6 +220,7 @@ class Detection:
     unknown: int = 0
     continuation: float = 0.0
     ring_unknown: float = 1.0
+    colour_continuation: float = 0.0
     fitness: float = 0.0
     rmse_m: float = 0.0
     n_points: int = 0
@@ -408,7 +431,8 @@ def _ray_grid(intr) -> np.ndarray:
 
 def visible_surface_score(depth: np.ndarray, box, rendered: np.ndarray, cfg: VerifyConfig,
                           plane=None, exclude_mask: np.ndarray | None = None,
-                          explained: np.ndarray | None = None) -> dict:
+                          explained: np.ndarray | None = None, appearance: Appearance | None = None,
+                          ac: AppearanceConfig | None = None) -> dict:
     """Compare a render (:func:`render_depth`) with the observed ``depth`` (H, W) [m].
 
     Returns a dict: ``fit``, ``violate``, ``occluded``, ``unknown`` (pixel counts at the render
@@ -419,6 +443,9 @@ def visible_surface_score(depth: np.ndarray, box, rendered: np.ndarray, cfg: Ver
     ``explained`` (H, W) bool marks the pixels an accepted pose of another part already explains
     (:func:`localise_scene`): a model pixel that would fit there claims that part's surface and
     counts as a violation, and the outline ring does not continue onto it.
+
+    With ``appearance`` (:func:`appearance_maps`) and ``ac`` the result's ``colour_continuation``
+    is measured (:func:`colour_continuation`); without, it is 0.
     """
     u0, v0, s = box
     h, w = rendered.shape
@@ -467,13 +494,70 @@ def visible_surface_score(depth: np.ndarray, box, rendered: np.ndarray, cfg: Ver
         ok &= off_table
     tau_r = cfg.tau_m + cfg.tau_per_z2 * rz * rz
     n_ring = int(ring.sum())
-    cont = float((ok & (np.abs(ro - rz) <= tau_r)).sum() / n_ring) if n_ring else 0.0
+    continues = ok & (np.abs(ro - rz) <= tau_r)
+    cont = float(continues.sum() / n_ring) if n_ring else 0.0
     ring_unknown = float((ro <= 0).sum() / n_ring) if n_ring else 1.0
     n_model = int(m.sum())
     score = fit / (fit + violate) - cfg.ring_weight * cont if fit + violate else 0.0
-    return {"fit": fit, "violate": violate, "occluded": occluded, "unknown": unknown,
-            "model_px": n_model * s * s, "continuation": cont, "ring_unknown": ring_unknown, "score": float(score),
-            "visible_fraction": fit / n_model if n_model else 0.0}
+    out = {"fit": fit, "violate": violate, "occluded": occluded, "unknown": unknown,
+           "model_px": n_model * s * s, "continuation": cont, "ring_unknown": ring_unknown, "score": float(score),
+           "visible_fraction": fit / n_model if n_model else 0.0,
+           "colour_continuation": 0.0}
+    if appearance is not None:
+        fitmap = np.zeros_like(m)
+        fitmap[m] = fits
+        out["colour_continuation"] = colour_continuation(appearance, box, fitmap, ring, continues, k, ac)
+    return out
+
+
+@dataclass
+class Appearance:
+    """What the colour term of the verification reads from a frame (:func:`appearance_maps`);
+    the chroma is taken at the few ring pixels that need it (a full-image map cost ~30 ms a frame).
+
+    Attributes
+    ----------
+    color : ndarray, shape (H, W, 3), uint8
+        RGB, aligned to the depth.
+    """
+
+    color: np.ndarray
+
+
+def appearance_maps(frame) -> Appearance:
+    """The maps of ``frame`` (an RGBDFrame) the colour term reads (no copies)."""
+    return Appearance(np.asarray(frame.color))
+
+
+def _chroma(rgb: np.ndarray) -> np.ndarray:
+    """RGB / (R + G + B) of ``rgb`` (..., 3): the colour without the lighting's intensity."""
+    rgb = rgb.astype(np.float32)
+    return rgb / np.maximum(rgb.sum(axis=-1, keepdims=True), 1.0)
+
+
+def colour_continuation(app: Appearance, box, fitmap: np.ndarray, ring: np.ndarray, cont: np.ndarray, k: int,
+                        ac: AppearanceConfig) -> float:
+    """Share of the outline ring where the surface goes on at the model's depth and in the
+    part's colour (:class:`Detection`). ``fitmap`` (h, w) marks the fitting model pixels of the
+    render grid ``box`` = (u0, v0, stride), ``ring`` (h, w) its outline ring, ``cont`` (ring
+    pixels,) where the depth goes on there, ``k`` the ring width in grid steps. Each such ring
+    pixel is compared with the mean chroma of the fitting pixels within ``k`` of it (the part's
+    colour there: a print changes along the outline)."""
+    n_ring = int(ring.sum())
+    if not n_ring or not cont.any():
+        return 0.0
+    u0, v0, s = box
+    h, w = fitmap.shape
+    rv, ru = np.nonzero(ring)
+    rv, ru = rv[cont], ru[cont]
+    o = np.arange(-k, k + 1)
+    nv = np.clip(rv[:, None, None] + o[None, :, None], 0, h - 1)
+    nu = np.clip(ru[:, None, None] + o[None, None, :], 0, w - 1)
+    near = fitmap[nv, nu]                                           # (N, 2k+1, 2k+1)
+    part = (_chroma(app.color[v0 + nv * s, u0 + nu * s]) * near[..., None]).sum(axis=(1, 2)) \
+        / np.maximum(near.sum(axis=(1, 2)), 1)[:, None]
+    here = _chroma(app.color[v0 + rv * s, u0 + ru * s])
+    return float((np.abs(here - part).sum(axis=-1) <= ac.chroma_continue_max).sum() / n_ring)
 
 
 def _square_max(a: np.ndarray, k: int) -> np.ndarray:
@@ -564,6 +648,9 @@ class _SceneView:
             pts = pts[pts @ plane[0] + plane[1] > f.keep_above_m]
             plane = (plane[0], plane[1], f.keep_above_m, self.intr)
         self.pts, self.plane = pts, plane
+        # the colour term needs the colour aligned to the depth (a frame without colour has none)
+        self.app = (appearance_maps(frame), cfg.appearance) \
+            if np.asarray(frame.color).ndim == 3 else None
         self._clouds: dict[float, tuple[np.ndarray, np.ndarray]] = {}
         stage["deproject"] = time.perf_counter() - t0
 
@@ -614,6 +701,7 @@ def _detections(tpl, poses: np.ndarray, sv: _SceneView, explained, all_instances
     cfg = sv.cfg
     cc, vc, rf, dc = cfg.candidates, cfg.verify, cfg.refine, cfg.decision
     depth, intr, plane, exclude_mask = sv.depth, sv.intr, sv.plane, sv.exclude_mask
+    app = sv.app
     t = time.perf_counter()
     # a quick check of every hypothesis (sparse model points against the depth image) and pose
     # clustering of the best: the votes rank a big flat neighbour's face too high
@@ -628,6 +716,8 @@ def _detections(tpl, poses: np.ndarray, sv: _SceneView, explained, all_instances
     t = time.perf_counter()
     scored = []
     for o2c in hyp_poses:
+        # without the colour term (0 for all: the same ranking as by depth alone); it is taken
+        # from the coarse ICP pass on, where the candidates are few
         sc = _score(tpl, o2c, depth, intr, vc, plane, exclude_mask, explained)
         if sc is not None:
             scored.append((_confidence(sc, dc), o2c, sc))
@@ -648,7 +738,7 @@ def _detections(tpl, poses: np.ndarray, sv: _SceneView, explained, all_instances
     # unrefined poses are off by the vote quantisation, which hides the truth in the ranking
     coarse = []
     for o2c in chosen:
-        det = _refine(tpl, o2c, depth, intr, cfg, plane, exclude_mask, rf.distances_m[:1], explained)
+        det = _refine(tpl, o2c, depth, intr, cfg, plane, exclude_mask, rf.distances_m[:1], explained, app)
         if det is not None:
             coarse.append(det)
     coarse.sort(key=lambda d: -d.confidence)
@@ -657,7 +747,7 @@ def _detections(tpl, poses: np.ndarray, sv: _SceneView, explained, all_instances
         debug["scored"], debug["chosen"], debug["coarse"], debug["starts"] = scored, chosen, coarse, starts
     dets = []
     for o2c in starts:
-        det = _refine(tpl, o2c, depth, intr, cfg, plane, exclude_mask, rf.distances_m[1:] or rf.distances_m, explained)
+        det = _refine(tpl, o2c, depth, intr, cfg, plane, exclude_mask, rf.distances_m[1:] or rf.distances_m, explained, app)
         if det is not None:
             dets.append(det)
     dets.sort(key=lambda d: -d.confidence)
@@ -671,10 +761,10 @@ def _detections(tpl, poses: np.ndarray, sv: _SceneView, explained, all_instances
             # only for a twin whose unrefined render, at the answer's ICP fitness, is within
             # twin_screen_margin of the answer's confidence (two fine passes move it a few mm)
             o2c = best.object2camera @ twin
-            sc = _score(tpl, o2c, depth, intr, vc, plane, exclude_mask, explained)
+            sc = _score(tpl, o2c, depth, intr, vc, plane, exclude_mask, explained, app)
             if sc is None or _confidence(sc, dc, best.fitness) < best.confidence - rf.twin_screen_margin:
                 continue
-            det = _refine(tpl, o2c, depth, intr, cfg, plane, exclude_mask, rf.twin_distances_m, explained)
+            det = _refine(tpl, o2c, depth, intr, cfg, plane, exclude_mask, rf.twin_distances_m, explained, app)
             if det is not None:
                 dets.append(det)
         dets.sort(key=lambda d: -d.confidence)
@@ -881,11 +971,13 @@ def _overlaps(tpl, o2c, mask: np.ndarray, intr) -> bool:
     return u1 > u0 and v1 > v0 and bool(mask[v0:v1, u0:u1].any())
 
 
-def _score(tpl, o2c, depth, intr, vc: VerifyConfig, plane, exclude_mask, explained=None) -> dict | None:
+def _score(tpl, o2c, depth, intr, vc: VerifyConfig, plane, exclude_mask, explained=None, app=None) -> dict | None:
+    """The rendered check of one pose (:func:`visible_surface_score`); ``app`` = (Appearance,
+    AppearanceConfig) adds the colour term."""
     box, rendered = render_depth(tpl, o2c, intr, vc.max_rays)
     if rendered is None:
         return None
-    sc = visible_surface_score(depth, box, rendered, vc, plane, exclude_mask, explained)
+    sc = visible_surface_score(depth, box, rendered, vc, plane, exclude_mask, explained, *(app or ()))
     if sc["model_px"] < vc.min_model_pixels:
         return None
     sc["box"], sc["rendered"] = box, rendered
@@ -967,7 +1059,7 @@ def _depth_offset(e: np.ndarray, near: np.ndarray) -> np.ndarray:
 
 
 def _refine(tpl, o2c, depth, intr, cfg: ClutterLocalisationConfig, plane, exclude_mask,
-            distances, explained=None) -> Detection | None:
+            distances, explained=None, app=None) -> Detection | None:
     """Point-to-plane ICP of the scene pixels the render attributes to the part (observed depth
     within ``select_tau_m`` of the model's, not explained by another part) against its
     camera-facing side, re-selected after each pass; then the final score."""
@@ -1012,11 +1104,13 @@ def _refine(tpl, o2c, depth, intr, cfg: ClutterLocalisationConfig, plane, exclud
                                     np.linalg.inv(o2c))
     if _below_table(tpl, o2c[None], plane, cfg.verify)[0] > cfg.verify.table_penetration_share:
         return None  # inside the table: not a pose a part can have
-    sc = _score(tpl, o2c, depth, intr, cfg.verify, plane, exclude_mask, explained)
+    sc = _score(tpl, o2c, depth, intr, cfg.verify, plane, exclude_mask, explained, app)
     if sc is None:
         return None
-    return Detection(o2c, sc["score"], sc["visible_fraction"], _confidence(sc, cfg.decision, float(fit.fitness)), sc["fit"], sc["violate"], sc["occluded"],
-                     sc["unknown"], sc["continuation"], sc["ring_unknown"], float(fit.fitness), float(fit.inlier_rmse), n_src)
+    return Detection(o2c, sc["score"], sc["visible_fraction"], _confidence(sc, cfg.decision, float(fit.fitness)),
+                     sc["fit"], sc["violate"], sc["occluded"], sc["unknown"], sc["continuation"], sc["ring_unknown"],
+                     sc["colour_continuation"],
+                     float(fit.fitness), float(fit.inlier_rmse), n_src)
 
 
 def _angle(a: np.ndarray, b: np.ndarray) -> float:
@@ -1024,14 +1118,19 @@ def _angle(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1.0, 1.0)))
 
 
+N_CONFIDENCE_FEATURES = 8
+
+
 def confidence_features(sc: dict, icp_fitness: float = 0.0) -> np.ndarray:
-    """The calibration's inputs (7,) from a :func:`visible_surface_score` result: 1, fit /
-    (fit + violate), visible fraction, occluded / model pixels, outline continuation,
-    unknown / model pixels, and the fine ICP's fitness (0 before refinement: a constant shift,
-    so the ranking of unrefined candidates does not depend on it)."""
+    """The calibration's inputs (N_CONFIDENCE_FEATURES,) from a :func:`visible_surface_score`
+    result: 1, fit / (fit + violate), visible fraction, occluded / model pixels, outline
+    continuation, unknown / model pixels, the fine ICP's fitness (0 before refinement: a constant
+    shift, so the ranking of unrefined candidates does not depend on it), and the outline
+    continuing in the part's colour (session 12, :func:`colour_continuation`)."""
     n = max(1, sc["fit"] + sc["violate"] + sc["occluded"] + sc["unknown"])
     return np.array([1.0, sc["fit"] / max(1, sc["fit"] + sc["violate"]), sc["visible_fraction"],
-                     sc["occluded"] / n, sc["continuation"], sc["unknown"] / n, icp_fitness])
+                     sc["occluded"] / n, sc["continuation"], sc["unknown"] / n, icp_fitness,
+                     sc["colour_continuation"]])
 
 
 def _confidence(sc: dict, dc: DecisionConfig, icp_fitness: float = 0.0) -> float:
