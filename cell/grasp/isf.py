@@ -11,7 +11,7 @@ Units: metres and radians inside; errors are reported in mm as in Table 1.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +24,7 @@ from ..model.gripper import ParallelGripper
 from ..model.object import ObjectModel, ObjectSamplingConfig
 from ..transforms import check_transform, rotation_from_rotvec, angle_between
 from . import kernel
+from .equations import rotation_from_rotvec as rotation_from_rotvec_nb
 from .equations import (approach_penalty_rows, finger_displacement, fitting_error_terms,  # noqa: F401 (re-exported)
                         linearised_rotation, solve_pose_step, surface_normal_equations)
 from .kernel import object_tree
@@ -633,17 +634,12 @@ def plan_lfd(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, cfg: Plan
     if not accepted(best) and not skill.internal:
         max_app = max(rcfg.max_approach_deg, approach_error_deg(first, skill))
         max_off = max(rcfg.max_offset_m, offset(first))
-        no_aperture = replace(skill, aperture=None)
-        # every turned start keeps the origin and the approach: only region points within the
-        # pad's length of the origin along the approach can fall under a pad cell of any of them
-        band = _pad_band(obj.points, skill.contact_indices, init, gripper)
-        for spin in np.radians(rcfg.spins_deg):
-            start = init.copy()
-            start[:3, :3] = rotation_from_rotvec(init[:3, 2] * spin) @ init[:3, :3]
-            if not _region_straddles(obj.points, obj.normals, band, start, gripper,
-                                     cfg.lfd.opposing_cos, min_share):
+        # the turned starts, their straddle tests and their openings in one compiled call
+        starts, fits_region, openings = _turned_starts(obj, gripper, skill, init, rcfg.spins_deg, cfg)
+        for s in range(len(starts)):
+            if not fits_region[s]:
                 continue  # no region on one side of this jaw: its fit cannot count, skip it
-            r = fit.run(start, initial_opening(obj, gripper, no_aperture, start, cfg), "lfd")
+            r = fit.run(starts[s], float(openings[s]), "lfd")
             tried, total_it = tried + 1, total_it + r.iterations
             if not (in_contact(r) and approach_error_deg(r, skill) <= max_app and offset(r) <= max_off
                     and on_region(r)):
@@ -655,6 +651,55 @@ def plan_lfd(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, cfg: Plan
     best.iterations, best.restarts = total_it, tried
     best.time_s = time.perf_counter() - t0
     return best
+
+
+def _turned_starts(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, init: np.ndarray, spins_deg,
+                   cfg: PlannerConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """LfD-ISF's turned starts (:func:`plan_lfd`) in one compiled call (:func:`_turns`): ``init``
+    (4, 4) turned about its approach by each of ``spins_deg`` [deg], whether the contact region
+    straddles each (:func:`_region_straddles` on :func:`_pad_band`'s points) and, where it does,
+    the start opening :func:`initial_opening` gives it without the demonstrated aperture.
+
+    Returns
+    -------
+    starts : ndarray, shape (S, 4, 4)
+    straddles : ndarray of bool, shape (S,)
+    openings : ndarray, shape (S,) [m]
+        Meaningful where ``straddles``.
+    """
+    pad = gripper.config.pad
+    d_lo, d_hi = gripper.opening_range(skill.internal)
+    return _turns(obj.points, obj.normals, np.asarray(skill.contact_indices, dtype=np.int64),
+                  np.ascontiguousarray(init, dtype=np.float64), np.radians(np.asarray(spins_deg, dtype=np.float64)),
+                  0.5 * float(pad.length) + _BAND_SLACK, float(pad.width), float(pad.length), int(pad.samples_x),
+                  int(pad.samples_z), float(cfg.lfd.opposing_cos), float(cfg.isf.min_contact_share),
+                  float(cfg.lfd.open_clearance), float(d_lo), float(d_hi))
+
+
+@njit(cache=True, nogil=True)
+def _turns(points, normals, idx, init, spins, half, width, length, sx, sz, opposing_cos, min_share, clearance,
+           d_lo, d_hi):
+    """:func:`_turned_starts`' arithmetic, the same operations as the Python it replaces: the
+    turn ``rotation_from_rotvec(z · spin) @ R`` (Rodrigues, then ``np.dot`` as numpy's ``@``),
+    :func:`_band` and :func:`_straddles`, and :func:`initial_opening`'s region width
+    ``2 max|(p − o)·y| + 2 clearance`` clipped to ``[d_lo, d_hi]``."""
+    origin = np.ascontiguousarray(init[:3, 3])
+    axis = np.ascontiguousarray(init[:3, 2])
+    rot0 = np.ascontiguousarray(init[:3, :3])
+    band = _band(points, idx, origin, axis, half)
+    n = spins.shape[0]
+    starts = np.empty((n, 4, 4))
+    ok = np.zeros(n, np.bool_)
+    openings = np.zeros(n)
+    for s in range(n):
+        start = init.copy()
+        start[:3, :3] = np.dot(rotation_from_rotvec_nb(axis * spins[s]), rot0)
+        starts[s] = start
+        if _straddles(points, normals, band, start, width, length, sx, sz, opposing_cos, min_share):
+            ok[s] = True
+            _, hi = _offset_range(points, idx, origin, np.ascontiguousarray(start[:3, 1]))
+            openings[s] = min(max(2.0 * hi + 2.0 * clearance, d_lo), d_hi)
+    return starts, ok, openings
 
 
 def isf_clusters(obj: ObjectModel, cfg: PlannerConfig) -> list[np.ndarray]:
@@ -754,5 +799,7 @@ _straddles(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1, np.int64), np.eye(4),
 _tree_mask(np.zeros(2, np.int64), np.zeros(1, np.int64))
 _band(np.zeros((1, 3)), np.zeros(1, np.int64), np.zeros(3), np.ones(3), 0.01)
 _hand_start(np.eye(4), np.zeros(3), np.eye(4))
+_turns(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1, np.int64), np.eye(4), np.zeros(1), 0.01, 0.02, 0.02, 2, 2, 0.0,
+       0.5, 0.008, 0.004, 0.14)
 # the Table 1 metric called from Python (fitting_error_at: the collision loop, the benches)
 fitting_error_terms(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), 10.0)
