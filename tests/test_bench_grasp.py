@@ -482,3 +482,90 @@ def test_loop_counted_region_share_is_the_python_region_share(shared_data):
     # no target set (ISF): no target share
     isf_fit = isf._Fit(obj, GRIPPER, cfg, None, False, None, True, False)
     assert isf_fit.run(init, 0.05, "isf").target_share is None
+
+
+def _python_turned_search(obj, gripper, skill, cfg):
+    """plan_lfd's turned-start search written out in Python with the documented rules
+    (docs/grasp.md, "Resampling"): each start turned about the demonstrated approach, skipped
+    unless the region straddles it, fitted from the region's width; a fit counts with both pads in
+    contact and on the region, its approach and place kept; the lowest E_total wins; an accepted
+    fit ends the search."""
+    from dataclasses import replace
+
+    from cell.grasp.isf import (_Fit, _pad_band, _region_straddles, approach_error_deg, initial_opening,
+                                initial_pose_from_skill)
+    from cell.transforms import rotation_from_rotvec
+
+    rcfg, share = cfg.lfd_resample, cfg.isf.min_contact_share
+    init = initial_pose_from_skill(obj, skill)
+    fit = _Fit(obj, gripper, cfg, skill, skill.internal, skill.contact_indices, True, False)
+    best = fit.run(init, initial_opening(obj, gripper, skill, init, cfg), "lfd")
+    first, tried, total = best, 1, best.iterations
+
+    def accepted(r):
+        return r.converged and min(r.contact_share) >= share and r.E_total_mm <= rcfg.accept_E_total_mm
+
+    def offset(r):
+        return float(np.linalg.norm(r.gripper2object[:3, 3] - skill.grasp_point))
+
+    if not accepted(best):
+        max_app = max(rcfg.max_approach_deg, approach_error_deg(first, skill))
+        max_off = max(rcfg.max_offset_m, offset(first))
+        band = _pad_band(obj.points, skill.contact_indices, init, gripper)
+        for spin in np.radians(rcfg.spins_deg):
+            start = init.copy()
+            start[:3, :3] = rotation_from_rotvec(init[:3, 2] * spin) @ init[:3, :3]
+            if not _region_straddles(obj.points, obj.normals, band, start, gripper, cfg.lfd.opposing_cos, share):
+                continue
+            r = fit.run(start, initial_opening(obj, gripper, replace(skill, aperture=None), start, cfg), "lfd")
+            tried, total = tried + 1, total + r.iterations
+            if not (min(r.contact_share) >= share and approach_error_deg(r, skill) <= max_app
+                    and offset(r) <= max_off and min(r.target_share) >= share):
+                continue
+            if min(best.contact_share) < share or r.E_total_mm < best.E_total_mm:
+                best = r
+            if accepted(r):
+                break
+    return best, tried, total
+
+
+def test_compiled_turned_start_search_is_the_python_rule_bit_for_bit(shared_data):
+    """plan_lfd runs its turned starts compiled (``_turns``, ``_turned_search``): on every gelatin
+    box demo as recorded and tilted toward object -z (Method 3's variant), the same grasp to the
+    bit, the same number of fits and iterations as the rule written out in Python — including
+    calls where a turned start wins, where an accepted one ends the search early and where four
+    or more turned starts are fitted."""
+    import dataclasses
+
+    from cell.grasp.isf import plan_lfd
+    from cell.grasp.variants import plan_variant
+
+    configs = load_all(CELL_YAML)
+    cfg, gripper, g = configs.planner, configs.gripper, configs.cell.grasp
+    no_sym = dataclasses.replace(g.symmetric, enabled=False)
+    obj = load_object(shared_data / "objects" / "ycb" / "009_gelatin_box.ply", cfg.object_sampling)
+    prepare_object(obj, cfg, clusters=False)
+    demos = [d for d in load_demos(shared_data / "demos" / "dexycb") if d.object == "009_gelatin_box"]
+    seen = {"turned_won": 0, "ended_early": 0, "long_search": 0}
+    for demo in demos:
+        sk = demo.skill(obj, gripper.d1, gripper.d2)
+        for skill in (sk, plan_variant(obj, sk, np.array([0.0, 0.0, -1.0]), g.approach_tilt, no_sym, None)[0]):
+            want, tried, total = _python_turned_search(obj, gripper, skill, cfg)
+            got = plan_lfd(obj, gripper, skill, cfg)
+            assert np.array_equal(got.gripper2object, want.gripper2object), demo.name
+            assert (got.opening, got.E_total_mm, got.history, got.contact_share, got.target_share) == \
+                (want.opening, want.E_total_mm, want.history, want.contact_share, want.target_share), demo.name
+            assert (got.restarts, got.iterations) == (tried, total), demo.name
+            seen["turned_won"] += want.history != _python_turned_search_first(obj, gripper, skill, cfg)
+            seen["ended_early"] += tried > 1 and want.E_total_mm <= cfg.lfd_resample.accept_E_total_mm
+            seen["long_search"] += tried >= 5
+    # the demos exercise every branch of the search
+    assert all(v > 0 for v in seen.values()), seen
+
+
+def _python_turned_search_first(obj, gripper, skill, cfg):
+    from cell.grasp.isf import _Fit, initial_opening, initial_pose_from_skill
+
+    init = initial_pose_from_skill(obj, skill)
+    fit = _Fit(obj, gripper, cfg, skill, skill.internal, skill.contact_indices, True, False)
+    return fit.run(init, initial_opening(obj, gripper, skill, init, cfg), "lfd").history

@@ -27,7 +27,8 @@ from . import kernel
 from .equations import rotation_from_rotvec as rotation_from_rotvec_nb
 from .equations import (approach_penalty_rows, finger_displacement, fitting_error_terms,  # noqa: F401 (re-exported)
                         linearised_rotation, solve_pose_step, surface_normal_equations)
-from .kernel import object_tree
+from .kernel import F_D0, F_D_HI, F_D_LO, object_tree
+from .kernel import refine_loop as refine_loop_kernel
 from .skill import Skill, sample_columns
 
 # ----------------------------------------------------------------------------------------
@@ -332,9 +333,13 @@ class _Fit:
         # min/max: the same value as np.clip for a finite float, without its call cost
         fp[kernel.F_D0] = min(max(float(opening_init), self.d_lo), self.d_hi)
         origin = pose[:3, 3].copy()
-        pose, d, (e_p, e_n, e_tot), share, tshare, history, total_it, converged = kernel.refine_loop(
+        return self.result(kernel.refine_loop(
             *self.tree_arrays, self.mask, layout.grid, layout.normals, layout.side, layout.finger, layout.v, pose,
-            self.damping, self.n_app, self.anchor, origin, fp, self.ip)
+            self.damping, self.n_app, self.anchor, origin, fp, self.ip), method, t0)
+
+    def result(self, out: tuple, method: str, t0: float) -> GraspResult:
+        """The :class:`GraspResult` of one :func:`cell.grasp.kernel.refine_loop` return ``out``."""
+        pose, d, (e_p, e_n, e_tot), share, tshare, history, total_it, converged = out
         return GraspResult(pose, float(d), float(e_p), float(e_n), float(e_tot), int(total_it),
                            time.perf_counter() - t0, method, internal=self.internal, converged=bool(converged),
                            contact_share=(float(share[0]), float(share[1])), history=history.tolist(),
@@ -636,6 +641,19 @@ def plan_lfd(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, cfg: Plan
         max_off = max(rcfg.max_offset_m, offset(first))
         # the turned starts, their straddle tests and their openings in one compiled call
         starts, fits_region, openings = _turned_starts(obj, gripper, skill, init, rcfg.spins_deg, cfg)
+        if use_region:
+            # the fit's targets are the region, so the loop's own target share is the on-region
+            # test: the whole search (fits, tests, choice) runs compiled, as the loop below
+            layout = fit.layout
+            found, out, n_runs, n_it = _turned_search(
+                *fit.tree_arrays, fit.mask, layout.grid, layout.normals, layout.side, layout.finger, layout.v,
+                fit.damping, fit.n_app, fit.anchor, fit.fp, fit.ip, starts, fits_region, openings,
+                np.ascontiguousarray(skill.approach, np.float64), np.ascontiguousarray(skill.grasp_point, np.float64),
+                np.array([min_share, max_app, max_off, rcfg.accept_E_total_mm, best.E_total_mm]), in_contact(best))
+            if found:
+                best = fit.result(out, "lfd", t0)
+            tried, total_it = tried + n_runs, total_it + n_it
+            starts = starts[:0]  # searched
         for s in range(len(starts)):
             if not fits_region[s]:
                 continue  # no region on one side of this jaw: its fit cannot count, skip it
@@ -700,6 +718,65 @@ def _turns(points, normals, idx, init, spins, half, width, length, sx, sz, oppos
             _, hi = _offset_range(points, idx, origin, np.ascontiguousarray(start[:3, 1]))
             openings[s] = min(max(2.0 * hi + 2.0 * clearance, d_lo), d_hi)
     return starts, ok, openings
+
+
+@njit(cache=True, nogil=True)
+def _turned_search(tp, tn, lo, hi, start, end, left, right, nb, nb_r, mask, grid, pnorm, side, finger, v, damping,
+                   n_app, anchor, fp, ip, starts, straddles, openings, approach, grasp_point, limits, best_in_contact):
+    """:func:`plan_lfd`'s search over its turned starts, compiled, with the rules of its Python
+    loop (used when the fit's targets are the contact region): each start that ``straddles`` is
+    fitted (:func:`cell.grasp.kernel.refine_loop`, the opening clipped as :meth:`_Fit.run` does);
+    a fit counts when both pads are in contact (``min share >= limits[0]``), its approach is
+    within ``limits[1]`` deg of ``approach`` (:func:`approach_error_deg`'s arithmetic: ``np.dot``
+    as numpy's dot and norm take it), its origin within ``limits[2]`` m of ``grasp_point`` and
+    both pads on the region (the loop's target share); the lowest E_total wins against the
+    first run's ``limits[4]`` (any counting fit wins if the first run was not
+    ``best_in_contact``), and an accepted fit (converged, E_total <= ``limits[3]``) ends it.
+
+    Returns
+    -------
+    found : bool
+        A turned start won.
+    out : tuple
+        Its ``refine_loop`` return (meaningless unless ``found``).
+    runs, iterations : int
+        Fits made and their iterations summed.
+    """
+    min_share, max_app, max_off, accept_e = limits[0], limits[1], limits[2], limits[3]
+    best_e = limits[4]
+    fp = fp.copy()
+    # the winner's refine_loop return, piece by piece (typed placeholders until one wins)
+    w_pose, w_d, w_e, w_share, w_tshare = np.empty((4, 4)), 0.0, (0.0, 0.0, 0.0), (0.0, 0.0), (0.0, 0.0)
+    w_hist, w_it, w_conv = np.empty(0), 0, False
+    found = False
+    runs = 0
+    iterations = 0
+    for s in range(starts.shape[0]):
+        if not straddles[s]:
+            continue
+        pose0 = starts[s]
+        fp[F_D0] = min(max(openings[s], fp[F_D_LO]), fp[F_D_HI])
+        r = refine_loop_kernel(tp, tn, lo, hi, start, end, left, right, nb, nb_r, mask, grid, pnorm, side, finger,
+                               v, pose0, damping, n_app, anchor, pose0[:3, 3].copy(), fp, ip)
+        runs += 1
+        iterations += r[6]
+        share, tshare = r[3], r[4]
+        if min(share[0], share[1]) < min_share:
+            continue
+        z = np.ascontiguousarray(r[0][:3, 2])
+        c = np.dot(z, approach) / (np.sqrt(np.dot(z, z)) * np.sqrt(np.dot(approach, approach)))
+        if np.degrees(np.arccos(min(max(c, -1.0), 1.0))) > max_app:
+            continue
+        off = r[0][:3, 3] - grasp_point
+        if np.sqrt(np.dot(off, off)) > max_off or min(tshare[0], tshare[1]) < min_share:
+            continue
+        e_tot = r[2][2]
+        if not best_in_contact or e_tot < best_e:
+            w_pose, w_d, w_e, w_share, w_tshare, w_hist, w_it, w_conv = r
+            found, best_e, best_in_contact = True, e_tot, True
+        if r[7] and e_tot <= accept_e:
+            break
+    return found, (w_pose, w_d, w_e, w_share, w_tshare, w_hist, w_it, w_conv), runs, iterations
 
 
 def isf_clusters(obj: ObjectModel, cfg: PlannerConfig) -> list[np.ndarray]:
@@ -799,6 +876,17 @@ _straddles(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1, np.int64), np.eye(4),
 _tree_mask(np.zeros(2, np.int64), np.zeros(1, np.int64))
 _band(np.zeros((1, 3)), np.zeros(1, np.int64), np.zeros(3), np.ones(3), 0.01)
 _hand_start(np.eye(4), np.zeros(3), np.eye(4))
+_warm_tree = kernel.build_tree(np.random.default_rng(0).normal(size=(64, 3)) * 0.02, np.tile([0.0, 0.0, 1.0], (64, 1)))
+_warm_ip = np.zeros(kernel.N_INT, np.int64)
+_warm_ip[kernel.I_MAX_ITER], _warm_ip[kernel.I_PATIENCE], _warm_ip[kernel.I_NEIGHBOURS] = 1, 1, 1
+_warm_fp = np.zeros(kernel.N_FLOAT)
+_warm_fp[kernel.F_MATCH_RADIUS], _warm_fp[kernel.F_D_HI] = 0.04, 0.1
+_turned_search(*_warm_tree.arrays(), np.ones(64, np.bool_), np.array([[0.0, 0.01, 0.0], [0.0, -0.01, 0.0]]),
+               np.array([[0.0, -1.0, 0.0], [0.0, 1.0, 0.0]]), np.array([0.5, -0.5]), np.array([1, 2]),
+               np.array([0.0, 1.0, 0.0]), np.ones(6), np.array([0.0, 0.0, 1.0]), np.zeros(3), _warm_fp, _warm_ip,
+               np.eye(4)[None].copy(), np.ones(1, np.bool_), np.full(1, 0.05), np.array([0.0, 0.0, 1.0]), np.zeros(3),
+               np.array([0.5, 5.0, 0.025, 4.0, 10.0]), False)
+del _warm_tree, _warm_ip, _warm_fp
 _turns(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1, np.int64), np.eye(4), np.zeros(1), 0.01, 0.02, 0.02, 2, 2, 0.0,
        0.5, 0.008, 0.004, 0.14)
 # the Table 1 metric called from Python (fitting_error_at: the collision loop, the benches)
