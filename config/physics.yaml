@@ -60,6 +60,7 @@ gripper:
   pad_solimp: [0.9, 0.95, 0.001, 0.5, 2.0]  # pad contact impedance (dmin, dmax, width [m], midpoint, power)
   contact_dim: 4               # 4 = sliding + torsional friction (a pinch resists turning about the closing axis)
 table:
+  shape: box                   # box: the slab; plane: its top face as a half-space
   size: [1.4, 1.4, 0.05]       # [m] full x, y, z of the table slab
   center_xy: [0.4, 0.0]        # [m] in the robot base frame; its top is the cell's table_z
   friction: [0.5, 0.0005, 0.0001]
@@ -144,6 +145,7 @@ solver:
   gravity: [0.0, 0.0, -9.81]
   max_hull_vertices: 64        # MuJoCo collides each mesh as its convex hull, capped at this many vertices (speed)
   disable: []                  # MuJoCo disable flags by name, e.g. [contact] (tests prove the outcome needs the contact dynamics)
+  enable: []                   # MuJoCo enable flags by name
 settle:
   drop_height: 0.02            # [m] lowest point of the randomly turned part above the table at release
   max_time: 4.0                # [s] simulated time allowed to come to rest
@@ -180,3 +182,8 @@ bench:                         # cell bench pick
   region_x: [0.36, 0.52]       # [m] placements: uniform x in the base frame ...
   region_y: [-0.12, 0.12]      # [m] ... and y
   max_approach_deg: 75.0       # a demo approach mapped farther than this from straight down is skipped (top-mounted gripper)
+  # --samples N: at most this x N draws per object. 10 (before session 12) stopped the internal
+  # parts short of 20: in session 10's seed-3 run the water pipe stood on its demonstrated mouth
+  # in 2 of 50 drops (on its side otherwise), the jar in 5 of 46. A part that reaches N sooner
+  # stops where it did (the same random stream), so the YCB / T-LESS draws are unchanged.
+  max_draws_per_sample: 40

@@ -71,7 +71,7 @@ def add_arguments(p) -> None:
     p.add_argument("--placements", type=int, default=20, help="placements per demonstration")
     p.add_argument("--samples", type=int, default=0,
                    help="instead: this many executed (demo, placement) samples per object, demos cycled, "
-                        "skipped pairs drawn again (at most 10x as many draws)")
+                        "skipped pairs drawn again (at most bench.max_draws_per_sample x as many draws)")
     p.add_argument("--pose-noise-mm", type=float, default=2.0, help="localisation error: translation [mm]")
     p.add_argument("--pose-noise-deg", type=float, default=2.0, help="localisation error: rotation [deg]")
     p.add_argument("--perception", action="store_true", help="plan on a rendered RGB-D frame through the localiser")
@@ -263,7 +263,8 @@ def run(args) -> int:
         if args.execute_refused:
             picker.execute_refused(True)
         if args.samples:
-            draws = [(ds[i % len(ds)], i // len(ds)) for i in range(10 * args.samples)] if ds else []
+            draws = ([(ds[i % len(ds)], i // len(ds)) for i in range(b.max_draws_per_sample * args.samples)]
+                     if ds else [])
         else:
             draws = [(d, k) for d in ds for k in range(args.placements)]
         executed = 0

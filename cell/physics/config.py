@@ -47,6 +47,7 @@ class GripperPhysicsConfig:
 
 @dataclass(frozen=True)
 class TablePhysicsConfig:
+    shape: str  # "box" (the slab) or "plane" (its top face as a half-space: cheaper part-table contacts)
     size: tuple[float, float, float]
     center_xy: tuple[float, float]
     friction: tuple[float, float, float]
@@ -131,6 +132,7 @@ class SolverConfig:
     gravity: tuple[float, float, float]
     max_hull_vertices: int
     disable: tuple[str, ...]
+    enable: tuple[str, ...]
 
 
 @dataclass(frozen=True)
@@ -171,6 +173,10 @@ class BenchConfig:
     region_x: tuple[float, float]
     region_y: tuple[float, float]
     max_approach_deg: float
+    # --samples N draws at most this x N (demo, placement) pairs per object (skipped pairs are
+    # drawn again): a part that rarely lies with its demonstrated approach from above (a pipe
+    # on its side) needs many draws for N executed samples
+    max_draws_per_sample: int
 
 
 @dataclass(frozen=True)
@@ -193,6 +199,8 @@ class PhysicsConfig:
         s = self.solver
         if s.timestep <= 0 or s.solref[0] < 2 * s.timestep:
             raise ConfigError("physics.solver: timestep must be > 0 and solref[0] >= 2 timesteps")
+        if self.table.shape not in ("box", "plane"):
+            raise ConfigError("physics.table.shape must be 'box' or 'plane'")
         if self.gripper.grip_force <= 0:
             raise ConfigError("physics.gripper.grip_force must be > 0")
         if self.gripper.contact_dim not in (1, 3, 4, 6):

@@ -181,8 +181,9 @@ def build_xml(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None
            f'<option timestep="{s.timestep}" integrator="{s.integrator}" cone="{s.cone}" '
            f'iterations="{s.iterations}" tolerance="{s.tolerance}" noslip_iterations="{s.noslip_iterations}" '
            f'impratio="{s.impratio}" gravity="{_f(s.gravity)}">']
-    if s.disable:
-        out.append("<flag " + " ".join(f'{name}="disable"' for name in s.disable) + "/>")
+    if s.disable or s.enable:
+        out.append("<flag " + " ".join([f'{name}="disable"' for name in s.disable]
+                                       + [f'{name}="enable"' for name in s.enable]) + "/>")
     out += ["</option>",
             f'<default><geom solref="{_f(s.solref)}" solimp="{_f(s.solimp)}" condim="3"/></default>',
             "<asset>"]
@@ -195,9 +196,17 @@ def build_xml(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None
     out.append("<worldbody>")
     tx, ty, tz = cfg.table.size
     cx, cy = cfg.table.center_xy
-    out.append(f'<geom name="table" type="box" size="{tx / 2} {ty / 2} {tz / 2}" '
-               f'pos="{cx} {cy} {table_z - tz / 2}" friction="{_f(cfg.table.friction)}" '
-               f'contype="{ENV}" conaffinity="{PART | ROBOT}"/>')
+    if cfg.table.shape == "plane":
+        # the slab's top face as a half-space (the part rests far inside its extent): a
+        # plane-convex contact is MuJoCo's cheapest, the slab's box-mesh pairs were most of the
+        # narrow phase while a many-piece part rested on it
+        out.append(f'<geom name="table" type="plane" size="{tx / 2} {ty / 2} {tz / 2}" '
+                   f'pos="{cx} {cy} {table_z}" friction="{_f(cfg.table.friction)}" '
+                   f'contype="{ENV}" conaffinity="{PART | ROBOT}"/>')
+    else:
+        out.append(f'<geom name="table" type="box" size="{tx / 2} {ty / 2} {tz / 2}" '
+                   f'pos="{cx} {cy} {table_z - tz / 2}" friction="{_f(cfg.table.friction)}" '
+                   f'contype="{ENV}" conaffinity="{PART | ROBOT}"/>')
     for o in obstacles:
         out.append(f'<geom name="obstacle/{o.name}" type="box" size="{_f(np.asarray(o.size) / 2)}" '
                    f'pos="{_f(o.center)}" quat="{_f(_quat(rpy_matrix(o.rpy)))}" friction="{_f(cfg.table.friction)}" '

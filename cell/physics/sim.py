@@ -33,6 +33,9 @@ POST_SEGMENTS_RUN = ("to_pregrasp", "approach", "grasp", "lift", "rotate")
 
 # geom role bits (PickSimulator._role)
 _PART, _F1, _F2, _TABLE, _ARM_PALM, _ENV, _ROBOT = 1, 2, 4, 8, 16, 32, 64
+# what a contact of a geom pair flags (PickSimulator._pair): part-finger 1 / 2, part-table,
+# part-arm/palm, a robot geom on the table or an obstacle
+_PAIR_F1, _PAIR_F2, _PAIR_PART_TABLE, _PAIR_ARM_PART, _PAIR_HIT = 1, 2, 4, 8, 16
 
 
 class PhysicsError(CellError):
@@ -161,6 +164,16 @@ class PickSimulator:
         for bit, ids in ((_PART, self._part), (_F1, self._f1), (_F2, self._f2), (_TABLE, self._table),
                          (_ARM_PALM, self._arm_or_palm), (_ENV, self._env), (_ROBOT, self._robot)):
             self._role[list(ids)] |= bit
+        # per geom pair, what a contact between them flags (_PAIR_* bits), so a step's contacts
+        # are classified by one table look-up and one reduction (a dozen numpy calls on a
+        # handful of contacts had cost a quarter of the physics step's own CPU)
+        r1, r2 = self._role[:, None], self._role[None, :]
+        other = np.where(r1 & _PART, r2, np.where(r2 & _PART, r1, 0))
+        hit = (((r1 | r2) & _PART) == 0) & ((((r1 & _ENV) != 0) & ((r2 & _ROBOT) != 0))
+                                            | (((r2 & _ENV) != 0) & ((r1 & _ROBOT) != 0)))
+        self._pair = (np.where(other & _F1, _PAIR_F1, 0) | np.where(other & _F2, _PAIR_F2, 0)
+                      | np.where(other & _TABLE, _PAIR_PART_TABLE, 0) | np.where(other & _ARM_PALM, _PAIR_ARM_PART, 0)
+                      | np.where(hit, _PAIR_HIT, 0)).astype(np.int8)
         self.rest_object2base: np.ndarray | None = None
         self.path_models = None  # the arm-path check's filtered model copies (cell.physics.pathcheck)
 
@@ -269,22 +282,18 @@ class PickSimulator:
         if n == 0:
             return out
         con = d.contact
-        g1, g2 = con.geom1[:n], con.geom2[:n]
-        out["depth"] = float(max(0.0, -float(np.min(con.dist[:n]))))
-        r1, r2 = self._role[g1], self._role[g2]
-        # a part contact: the other geom's role (the part never touches itself)
-        other = np.where(r1 & _PART, r2, np.where(r2 & _PART, r1, 0))
-        if other.any():
-            out["f1"] = bool(np.any(other & _F1))
-            out["f2"] = bool(np.any(other & _F2))
-            out["part_table"] = bool(np.any(other & _TABLE))
-            out["arm_part"] = bool(np.any(other & _ARM_PALM))
-        hit = ((r1 | r2) & _PART) == 0
-        hit &= ((r1 & _ENV) != 0) & ((r2 & _ROBOT) != 0) | ((r2 & _ENV) != 0) & ((r1 & _ROBOT) != 0)
-        if hit.any():
+        g = con.geom
+        out["depth"] = max(0.0, -float(con.dist.min()))
+        fl = self._pair[g[:, 0], g[:, 1]]
+        any_fl = int(np.bitwise_or.reduce(fl))
+        out["f1"] = bool(any_fl & _PAIR_F1)
+        out["f2"] = bool(any_fl & _PAIR_F2)
+        out["part_table"] = bool(any_fl & _PAIR_PART_TABLE)
+        out["arm_part"] = bool(any_fl & _PAIR_ARM_PART)
+        if any_fl & _PAIR_HIT:
             f6 = np.zeros(6)
-            for i in np.flatnonzero(hit):
-                a, b = int(g1[i]), int(g2[i])
+            for i in np.flatnonzero(fl & _PAIR_HIT):
+                a, b = int(g[i, 0]), int(g[i, 1])
                 self.mj.mj_contactForce(self.model, d, int(i), f6)
                 if abs(float(f6[0])) > out["robot_table_n"]:
                     out["robot_table_n"] = abs(float(f6[0]))
@@ -374,17 +383,20 @@ class PickSimulator:
         q_set = np.empty_like(q_seen)
         pd = c.part_dof
 
+        # the setpoint at the start of each physics step, every cycle's at once: the implicit
+        # servo reaches it at the step's end, so the arm is where the trajectory is at every cycle
+        q0s, v0s = pos[:end_k, None, :], vel[:end_k, None, :]
+        sps = np.concatenate([q0s + frac[None] * (pos[1:end_k + 1, None, :] - q0s),
+                              v0s + frac[None] * (vel[1:end_k + 1, None, :] - v0s)], axis=2)
+
         def step_cycle(k_from, k_to):
             nonlocal depth
-            q0, q1 = pos[k_from], pos[k_to]
-            v0, v1 = vel[k_from], vel[k_to]
+            q1 = pos[k_to]
             if k_from == k_to:
-                d.ctrl[arm_act] = np.concatenate([q0, v0])
+                d.ctrl[arm_act] = np.concatenate([pos[k_from], vel[k_from]])
                 self.mj.mj_step(m, d, nsub)
             else:
-                # the setpoint at the start of each physics step: the implicit servo reaches it
-                # at the step's end, so the arm is where the trajectory is at every cycle
-                sp = np.hstack([q0 + frac * (q1 - q0), v0 + frac * (v1 - v0)])
+                sp = sps[k_from]
                 for j in range(nsub):
                     d.ctrl[arm_act] = sp[j]
                     self.mj.mj_step(m, d)
