@@ -60,7 +60,13 @@ gripper:
   pad_solimp: [0.9, 0.95, 0.001, 0.5, 2.0]  # pad contact impedance (dmin, dmax, width [m], midpoint, power)
   contact_dim: 4               # 4 = sliding + torsional friction (a pinch resists turning about the closing axis)
 table:
-  shape: box                   # box: the slab; plane: its top face as a half-space
+  # plane: the slab's top face as a half-space (MuJoCo's plane-convex contacts). box: the slab. Session 12:
+  # the box-mesh collider (multi-point, MuJoCo 4.1) once gave a resting 13-piece jig plate a
+  # contact 684 mm deep with a sideways normal and flung it at 105 m/s (session 10's jig
+  # physics_unstable, reproduced); on the plane that pick is held. 46 recorded picks replayed:
+  # YCB and T-LESS 21 of 21 verdicts the same, the water valve's near-threshold knocks 2 of 24
+  # changed (below); physics CPU about half (docs/physics.md, session 12).
+  shape: plane
   size: [1.4, 1.4, 0.05]       # [m] full x, y, z of the table slab
   center_xy: [0.4, 0.0]        # [m] in the robot base frame; its top is the cell's table_z
   friction: [0.5, 0.0005, 0.0001]

@@ -104,12 +104,11 @@ def _screen_model(sim):
                            None if j is None else (int(m.jnt_type[j]), m.jnt_axis[j].copy(), m.jnt_pos[j].copy(),
                                                    int(m.jnt_qposadr[j]))))
         env = [g for g in range(m.ngeom) if g in sim._table or g in set(sim.cell.geoms["obstacle"])]
-        if any(int(m.geom_type[g]) == int(mj.mjtGeom.mjGEOM_PLANE) for g in env) or any(m.geom_bodyid[g] != 0 for g in env):
+        if any(m.geom_bodyid[g] != 0 for g in env):
             ok = False
         local = []  # per geom: body, centre of its box in the body frame, axes, half sizes
         for g in range(m.ngeom):
-            r = mat(m.geom_quat[g])
-            local.append((int(m.geom_bodyid[g]), m.geom_pos[g] + r @ m.geom_aabb[g, :3], r, m.geom_aabb[g, 3:].copy()))
+            local.append((int(m.geom_bodyid[g]), *_env_box(mj, m, g, mat)))
         corners = []
         for g in sorted(sim._part):
             _, ctr, r, h = local[g]
@@ -188,8 +187,7 @@ def _screen_model(sim):
         sim.path_screen = None if not ok else {
             "kernel": kernel,
             "bodies": bodies, "local": local, "env": env,
-            "env_box": [(m.geom_pos[g] + mat(m.geom_quat[g]) @ m.geom_aabb[g, :3], mat(m.geom_quat[g]),
-                         m.geom_aabb[g, 3:].copy()) for g in env],
+            "env_box": [_env_box(mj, m, g, mat) for g in env],
             "site": (int(m.site_bodyid[c.tcp_site]), m.site_pos[c.tcp_site].copy(), mat(m.site_quat[c.tcp_site])),
             "part_box": ((lo + hi) / 2, (hi - lo) / 2),
         }
@@ -235,6 +233,22 @@ def box_gap(ca, ra, ha, cb, rb, hb) -> np.ndarray:
 
 # geom group bits of _first_judged_hit
 _ENV, _TABLE, _OBSTACLE, _PART, _ROBOT, _ARM_OR_PALM = 1, 2, 4, 8, 16, 32
+
+
+# [m] a plane (the table's top as a half-space, physics.table.shape: plane) is screened as a box
+# this far below and beside its origin: a box bound against it is then the plane distance for
+# every geom within the arm's reach (MuJoCo's own AABB of a plane, 1e10 m, is no use as a box)
+_PLANE_BOX_HALF_M = 10.0
+
+
+def _env_box(mj, m, g: int, mat) -> tuple:
+    """A geom's screening box in its body's frame: (centre (3,), axes (3, 3), half sizes (3,))
+    (the environment geoms' body is the world)."""
+    r = mat(m.geom_quat[g])
+    if int(m.geom_type[g]) == int(mj.mjtGeom.mjGEOM_PLANE):
+        h = _PLANE_BOX_HALF_M
+        return m.geom_pos[g] + r @ np.array([0.0, 0.0, -h]), r, np.full(3, h)
+    return m.geom_pos[g] + r @ m.geom_aabb[g, :3], r, m.geom_aabb[g, 3:].copy()
 
 
 @njit(cache=True, nogil=True)
