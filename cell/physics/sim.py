@@ -306,12 +306,17 @@ class PickSimulator:
 
     def open_half(self, opening: float, internal: bool = False) -> float:
         """Finger joint value [m] of the ``open`` command for a planned ``opening`` [m]: the pad
-        faces ``gripper.open_margin`` wider than planned (external), or that much narrower against
-        a bore (internal: the pad is the finger's outer face), clipped to the stroke."""
-        gc, thick = self.cfg.gripper, self.gripper.config.finger.thickness
+        faces ``gripper.open_margin`` wider than planned (external); against a bore (internal: the
+        pad is the finger's outer face) the fingers' outer corners ``gripper.internal_entry_clearance``
+        inside the planned wall; clipped to the stroke."""
+        gc, f = self.cfg.gripper, self.gripper.config.finger
         lo, hi = self.gripper.d_min / 2, self.gripper.d_max / 2
         if internal:
-            return float(np.clip(opening / 2 - thick - gc.open_margin / 2, lo, hi))
+            # the fingers' outer corners (outer face at q + thickness, half the finger width
+            # aside) stay gripper.internal_entry_clearance inside the planned wall (opening / 2)
+            r = opening / 2 - gc.internal_entry_clearance
+            q = np.sqrt(max(r * r - (f.width / 2) ** 2, 0.0)) - f.thickness
+            return float(np.clip(q, lo, hi))
         return float(np.clip(opening / 2 + gc.open_margin / 2, lo, hi))
 
     # --- a pick -----------------------------------------------------------------------------
