@@ -37,6 +37,13 @@ gripper:
   # planned opening only: 0.02 made tilted grasps (approach 25 deg off vertical) press a finger
   # tip on the table; this keeps 3 mm per side against the 2 mm localisation error.
   open_margin: 0.006
+  # [m] internal grasps: the open command puts the fingers' outer corners (the outer face, half
+  # the finger width aside) this far inside the planned bore wall (clipped to the closed stroke
+  # end). Session 12: 0.003 off the wall at the face centre (open_margin / 2) left the corners
+  # ~3 mm off it, and with 2 mm / 2 deg of pose noise plus the CoACD pieces' chords (1.2 mm
+  # inside the gear's 40 mm bore) a corner caught the gear's rim; 3 mm + 2 mm of localisation
+  # error. The grip then spreads the fingers to the wall.
+  internal_entry_clearance: 0.005
   pad_thickness: 0.003         # [m] pad slab on each finger face; the finger body behind it is recessed by this (the contact face is the pad)
   # Pad contact: each pad slab is pad_grid x pad_grid tiles. MuJoCo gives one contact point per
   # convex pair: a single slab carried the whole grip at one corner (the part's face is never
@@ -60,6 +67,13 @@ gripper:
   pad_solimp: [0.9, 0.95, 0.001, 0.5, 2.0]  # pad contact impedance (dmin, dmax, width [m], midpoint, power)
   contact_dim: 4               # 4 = sliding + torsional friction (a pinch resists turning about the closing axis)
 table:
+  # plane: the slab's top face as a half-space (MuJoCo's plane-convex contacts). box: the slab. Session 12:
+  # the box-mesh collider (multi-point, MuJoCo 4.1) once gave a resting 13-piece jig plate a
+  # contact 684 mm deep with a sideways normal and flung it at 105 m/s (session 10's jig
+  # physics_unstable, reproduced); on the plane that pick is held. 46 recorded picks replayed:
+  # YCB and T-LESS 21 of 21 verdicts the same, the water valve's near-threshold knocks 2 of 24
+  # changed (below); physics CPU about half (docs/physics.md, session 12).
+  shape: plane
   size: [1.4, 1.4, 0.05]       # [m] full x, y, z of the table slab
   center_xy: [0.4, 0.0]        # [m] in the robot base frame; its top is the cell's table_z
   friction: [0.5, 0.0005, 0.0001]
@@ -144,6 +158,7 @@ solver:
   gravity: [0.0, 0.0, -9.81]
   max_hull_vertices: 64        # MuJoCo collides each mesh as its convex hull, capped at this many vertices (speed)
   disable: []                  # MuJoCo disable flags by name, e.g. [contact] (tests prove the outcome needs the contact dynamics)
+  enable: []                   # MuJoCo enable flags by name
 settle:
   drop_height: 0.02            # [m] lowest point of the randomly turned part above the table at release
   max_time: 4.0                # [s] simulated time allowed to come to rest
@@ -180,3 +195,8 @@ bench:                         # cell bench pick
   region_x: [0.36, 0.52]       # [m] placements: uniform x in the base frame ...
   region_y: [-0.12, 0.12]      # [m] ... and y
   max_approach_deg: 75.0       # a demo approach mapped farther than this from straight down is skipped (top-mounted gripper)
+  # --samples N: at most this x N draws per object. 10 (before session 12) stopped the internal
+  # parts short of 20: in session 10's seed-3 run the water pipe stood on its demonstrated mouth
+  # in 2 of 50 drops (on its side otherwise), the jar in 5 of 46. A part that reaches N sooner
+  # stops where it did (the same random stream), so the YCB / T-LESS draws are unchanged.
+  max_draws_per_sample: 40
