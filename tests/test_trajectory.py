@@ -396,3 +396,32 @@ def test_compiled_difference_scan_is_numpys(grasp_traj, limits):
                 assert tuple(got) == want_first
                 seen.add(want_first[0])
     assert seen == {0, 1, 2}  # every kind was the first violation somewhere
+
+
+def test_compiled_segment_poses_are_numpys(kin, tool):
+    """The Cartesian segments' flange poses in one compiled pass (``_segment_flange_poses``) are
+    ``_segment_poses(geom, u) @ flange2tcp`` (numpy's Rodrigues, ``r0 @ R`` and ``p0 + u dp``),
+    pose for pose, on 600 random segments (turning and not) and path parameters; and the
+    single-row FK (``Kinematics.flange2base``, compiled) is the batch FK's row."""
+    from cell.motion.trajectory import _segment_flange_poses, _segment_geometry, _segment_poses
+
+    rng = np.random.default_rng(11)
+    f2t = np.linalg.inv(tool)
+    turned = 0
+    for n in range(600):
+        q0, q1 = (rng.uniform(kin.lower, kin.upper) for _ in range(2))
+        start, goal = kin.tcp2base(q0, tool), kin.tcp2base(q1, tool)
+        if n % 4 == 0:
+            goal[:3, :3] = start[:3, :3]  # a straight line, no turn
+        geom = _segment_geometry(start, goal)
+        turned += geom[5] > 1e-9
+        u = np.sort(rng.uniform(size=int(rng.integers(1, 30))))
+        want = _segment_poses(geom, u) @ f2t
+        # the same BLAS products on this machine give the same bits; another BLAS build may
+        # round a last digit differently
+        np.testing.assert_allclose(_segment_flange_poses(geom, u, f2t), want, rtol=0, atol=1e-14)
+    assert 300 < turned < 600
+    q = rng.uniform(kin.lower, kin.upper, size=(500, 6))
+    batch = kin.flange2base_batch(q)
+    for i in range(len(q)):
+        np.testing.assert_allclose(kin.flange2base(q[i]), batch[i], rtol=0, atol=1e-14)

@@ -151,7 +151,7 @@ class Kinematics:
     __slots__ = (
         "robot", "lower", "upper", "max_velocity", "opw",
         "_lo", "_hi", "_a1", "_zs", "_c2", "_lx", "_lz", "_k", "_gamma", "_d6", "_zb",
-        "_flange2uf", "_uf_perm",
+        "_flange2uf", "_uf_perm", "_fk_geo", "_flange2uf_rw",
     )  # fmt: skip
 
     def __init__(self, robot: RobotConfig):
@@ -192,11 +192,13 @@ class Kinematics:
         self._k = math.hypot(self._lx, self._lz)
         self._gamma = math.atan2(self._lz, self._lx)
         self._d6 = float(j[5].origin_xyz[0])
+        self._fk_geo = np.array([self._a1, self._c2, self._lx, self._lz, self._zs, self._d6])
         t = np.eye(4)
         t[:3, :3] = _rpy_matrix(robot.flange_in_urdf_flange_rpy)
         t[:3, :3] = np.round(t[:3, :3], 15)  # cos(pi/2) = 6e-17 noise would break the exact permutation
         t.flags.writeable = False
         self._flange2uf = t
+        self._flange2uf_rw = t.copy()  # the compiled FK's argument (a read-only array is another numba type)
         # urdf_flange = flange @ inv(flange2urdf_flange): column j of R_uf is sign_j * column p_j
         # of R_flange. The IK uses that signed permutation (it is one for every 90-degree rpy).
         c = t[:3, :3].T
@@ -304,11 +306,17 @@ class Kinematics:
         return self.urdf_flange2base_batch(q) @ self._flange2uf
 
     def flange2base(self, q) -> np.ndarray:
-        """Flange pose, ``flange2base`` shape (4, 4), for joints ``q`` shape (6,) [rad]."""
+        """Flange pose, ``flange2base`` shape (4, 4), for joints ``q`` shape (6,) [rad].
+
+        One compiled pass (:func:`_flange_pose_kernel`): :meth:`flange2base_batch`'s arithmetic
+        on one row, bit for bit (the batch's numpy on a single row cost ~150 us, three times a
+        trajectory stage)."""
         q = _as_joints(q)
         if q.ndim != 1:
             raise InvalidJoints(f"q must have shape (6,), got {q.shape}; use flange2base_batch")
-        return self.flange2base_batch(q[None])[0]
+        out = np.empty((4, 4))
+        _flange_pose_kernel(np.ascontiguousarray(q), self._fk_geo, self._flange2uf_rw, out)
+        return out
 
     def flange2base_link(self, q) -> np.ndarray:
         """Flange pose in ``base_link`` (URDF root), shape (4, 4)."""
@@ -735,6 +743,50 @@ def _check_pose(t, name: str) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True)
+def _flange_pose_kernel(q, geo, flange2uf, out):
+    """``flange2base`` (4, 4) of joints ``q`` (6,) into ``out``: :meth:`Kinematics.urdf_flange2base_batch`
+    then ``@ flange2uf`` on one row, the same operations in the same order (``geo``: a1, c2,
+    lx, lz, zs, d6 [m]); the two matrix products through ``np.dot`` (the BLAS numpy's ``@``
+    calls, so the same bits)."""
+    a1, c2, lx, lz, zs, d6 = geo[0], geo[1], geo[2], geo[3], geo[4], geo[5]
+    c1, s1 = np.cos(q[0]), np.sin(q[0])
+    phi = q[1] - q[2]
+    cp, sp = np.cos(phi), np.sin(phi)
+    ca, sa = np.cos(-q[3]), np.sin(-q[3])
+    cb, sb = np.cos(-q[4]), np.sin(-q[4])
+    cc, sc = np.cos(-q[5]), np.sin(-q[5])
+    w = np.empty((3, 3))
+    w[0, 0] = cb
+    w[0, 1] = sb * sc
+    w[0, 2] = sb * cc
+    w[1, 0] = sa * sb
+    w[1, 1] = ca * cc - sa * cb * sc
+    w[1, 2] = -ca * sc - sa * cb * cc
+    w[2, 0] = -ca * sb
+    w[2, 1] = sa * cc + ca * cb * sc
+    w[2, 2] = -sa * sc + ca * cb * cc
+    r03 = np.zeros((3, 3))
+    r03[0, 0] = c1 * cp
+    r03[0, 1] = -s1
+    r03[0, 2] = c1 * sp
+    r03[1, 0] = s1 * cp
+    r03[1, 1] = c1
+    r03[1, 2] = s1 * sp
+    r03[2, 0] = -sp
+    r03[2, 2] = cp
+    rot = np.dot(r03, w)
+    r = a1 + c2 * np.sin(q[1]) + lx * cp + lz * sp
+    z = zs + c2 * np.cos(q[1]) - lx * sp + lz * cp
+    uf = np.zeros((4, 4))
+    uf[:3, :3] = rot
+    uf[0, 3] = r * c1 + d6 * rot[0, 0]
+    uf[1, 3] = r * s1 + d6 * rot[1, 0]
+    uf[2, 3] = z + d6 * rot[2, 0]
+    uf[3, 3] = 1.0
+    out[:, :] = np.dot(uf, flange2uf)
+
+
+@njit(cache=True, nogil=True)
 def _rigid_error(seq):
     """Max |R R^T - I| over the rotation blocks of ``seq`` (K, 4, 4) (0.0 for K = 0), or inf
     when any of its entries is NaN or inf: :meth:`Kinematics.ik_path`'s input check."""
@@ -888,3 +940,4 @@ def _ik_path_kernel(seq, ref0, perm_i, perm_g, geo, lo, hi, shoulder, elbow, out
 _rigid_error(np.eye(4)[None])
 _ik_path_kernel(np.eye(4)[None], np.zeros(6), np.arange(3, dtype=np.int64), np.ones(3), np.ones(6),
                 -np.ones(6), np.ones(6), 0, 0, np.empty((1, 6)))
+_flange_pose_kernel(np.zeros(6), np.ones(6), np.eye(4), np.empty((4, 4)))

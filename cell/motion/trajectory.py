@@ -21,6 +21,7 @@ jerk x s^3, so a move at s = 0.5 follows the same path in twice the time.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -374,8 +375,17 @@ def _eval_profiles(times, late, t_sum, p_, v_, a_, j_, pos, vel, acc):
             acc[m, d] = a0 + t * j
 
 
+@functools.lru_cache(maxsize=16)
+def _position_limits(limits: JointLimits) -> tuple[np.ndarray, np.ndarray]:
+    """``limits``' lower and upper positions as arrays (6,), built once per limits object (the
+    planner checks ~10 joint vectors a trajectory against the same limits)."""
+    lo, hi = np.asarray(limits.lower, float), np.asarray(limits.upper, float)
+    lo.flags.writeable = hi.flags.writeable = False
+    return lo, hi
+
+
 def _check_in_limits(q: np.ndarray, limits: JointLimits, what: str) -> None:
-    lo, hi = np.asarray(limits.lower), np.asarray(limits.upper)
+    lo, hi = _position_limits(limits)
     bad = np.flatnonzero((q < lo - POSITION_SLACK) | (q > hi + POSITION_SLACK))
     if bad.size:
         j = int(bad[0])
@@ -480,6 +490,47 @@ def _segment_poses(geom, u: np.ndarray) -> np.ndarray:
     return tcp
 
 
+@njit(cache=True, nogil=True)
+def _flange_poses_kernel(p0, dp, r0, axis, angle, rotate, u, flange2tcp, out):
+    """:func:`_segment_poses` at ``u`` (K,), each pose then ``@ flange2tcp`` (4, 4), into ``out``
+    (K, 4, 4): the same operations in the same order (Rodrigues ``I + sin K + (1 - cos) K^2``,
+    ``r0 @ R``, ``p0 + u dp``), the matrix products through ``np.dot`` (the BLAS numpy's ``@``
+    calls, so the same bits; ``tests/test_trajectory.py``)."""
+    kx = np.zeros((3, 3))
+    kx[0, 1], kx[0, 2] = -axis[2], axis[1]
+    kx[1, 0], kx[1, 2] = axis[2], -axis[0]
+    kx[2, 0], kx[2, 1] = -axis[1], axis[0]
+    kk = np.dot(kx, kx)
+    rot = np.empty((3, 3))
+    tcp = np.zeros((4, 4))
+    tcp[3, 3] = 1.0
+    for k in range(u.shape[0]):
+        if rotate:
+            a = u[k] * angle
+            sn, cs = np.sin(a), np.cos(a)
+            for i in range(3):
+                for j in range(3):
+                    rot[i, j] = ((1.0 if i == j else 0.0) + sn * kx[i, j]) + (1.0 - cs) * kk[i, j]
+            tcp[:3, :3] = np.dot(r0, rot)
+        else:
+            tcp[:3, :3] = r0
+        for i in range(3):
+            tcp[i, 3] = p0[i] + u[k] * dp[i]
+        out[k] = np.dot(tcp, flange2tcp)
+
+
+def _segment_flange_poses(geom, u: np.ndarray, flange2tcp: np.ndarray) -> np.ndarray:
+    """Flange poses (K, 4, 4) at path parameters u (K,): ``_segment_poses(geom, u) @ flange2tcp``
+    in one compiled pass (:func:`_flange_poses_kernel`)."""
+    p0, dp, _, r0, axis, angle = geom
+    out = np.empty((len(u), 4, 4))
+    _flange_poses_kernel(np.ascontiguousarray(p0, float), np.ascontiguousarray(dp, float),
+                         np.ascontiguousarray(r0, float), np.ascontiguousarray(axis, float), float(angle),
+                         bool(angle >= MIN_ANGLE), np.ascontiguousarray(u, float),
+                         np.ascontiguousarray(flange2tcp, float), out)
+    return out
+
+
 def plan_cartesian_segment(kin: Kinematics, q_start, goal_tcp2base: np.ndarray, tcp2flange: np.ndarray,
                            limits: JointLimits, cartesian: CartesianLimits, dt: float,
                            speed_override: float = 1.0, name: str = "line",
@@ -560,9 +611,8 @@ def _segment_along(kin: Kinematics, q0: np.ndarray, geom, tool: np.ndarray, limi
             u, _, _ = _ruckig_samples([0.0], [1.0], [base_v * scale], [base_a * scale**2], [base_j * scale**3], dt, name)
         except TrajectoryGenerationFailed as e:
             raise CartesianPathInfeasible(f"segment {name!r}: {e.message}", segment=name) from e
-        tcp = _segment_poses(geom, u[:, 0])
         try:
-            q = kin.ik_path(tcp @ flange2tcp, q0, branch)
+            q = kin.ik_path(_segment_flange_poses(geom, u[:, 0], flange2tcp), q0, branch)
         except UnreachablePose as e:
             raise CartesianPathInfeasible(
                 f"segment {name!r}: {e.message}", segment=name, **{k: v for k, v in e.detail.items()}
@@ -658,7 +708,7 @@ def _rank_rotations(kin: Kinematics, q_start: np.ndarray, rotations: list, tool:
     for order, (cand, goal) in enumerate(rotations):
         geom = _segment_geometry(start, goal)
         try:
-            q = kin.ik_path(_segment_poses(geom, u) @ flange2tcp, q_start)
+            q = kin.ik_path(_segment_flange_poses(geom, u, flange2tcp), q_start)
         except UnreachablePose:
             continue
         dq = np.abs(np.diff(q, axis=0)) / vmax
@@ -851,6 +901,8 @@ def _warm_up() -> None:
     """Compile (or load from numba's on-disk cache) the kernels with the argument types the
     module passes, at import: no job compiles."""
     _scan_differences(np.zeros((2, 6)), 0.008, np.ones((3, 6)), 0.0, np.zeros(3))
+    _flange_poses_kernel(np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3), 0.0, False, np.zeros(2), np.eye(4),
+                         np.empty((2, 4, 4)))
     for dofs in (1, 6):  # the Cartesian segments' path parameter and the joint moves
         z = np.zeros((2, dofs))
         _eval_profiles(np.zeros(2), np.zeros(2, np.bool_), np.ones((dofs, 7)), np.zeros((dofs, 8)),

@@ -289,6 +289,13 @@ def _screen_kernel(q, held, open_half, closed_half, b_parent, b_pos, b_rot, b_jt
     n, nb, ng, ne, nu = q.shape[0], b_parent.shape[0], g_body.shape[0], e_ctr.shape[0], u_body.shape[0]
     ok = np.ones(n, dtype=np.bool_)
     u_ok = np.ones(nu, dtype=np.bool_)
+    # per body box: 1 a geom of it is judged against the part at every pose, 2 before the close only
+    u_part = np.zeros(nu, dtype=np.int64)
+    for g in range(ng):
+        if g_moving[g] and g_part_test[g] > 0:
+            u = g_union[g]
+            u_part[u] = 1 if (g_part_test[g] == 1 or u_part[u] == 1) else 2
+    u_part_ok = np.zeros(nu, dtype=np.bool_)
     wr = np.empty((nb, 3, 3))
     wp = np.empty((nb, 3))
     jr = np.empty((3, 3))
@@ -375,9 +382,17 @@ def _screen_kernel(q, held, open_half, closed_half, b_parent, b_pos, b_rot, b_jt
                 if _box_gap(gc, gr, u_half[u], e_ctr[e], e_rot[e], e_half[e], cab) <= clearance:
                     u_ok[u] = False
                     break
+            # and against the part, when one of its geoms is judged against it at this pose: a
+            # body box clear of the part's box bounds every geom box inside it (one bound
+            # instead of one per geom)
+            u_part_ok[u] = False
+            if u_part[u] == 1 or (u_part[u] == 2 and not held[s]):
+                u_part_ok[u] = _box_gap(gc, gr, u_half[u], pc, pr, part_half, cab) > clearance
         for g in range(ng):
             env_test = g_moving[g] and not u_ok[g_union[g]]
             part_test = g_part_test[g] == 1 or (g_part_test[g] == 2 and not held[s])
+            if part_test and g_moving[g] and u_part_ok[g_union[g]]:
+                part_test = False
             if not (env_test or part_test):
                 continue
             b = g_body[g]
