@@ -425,3 +425,35 @@ def test_compiled_segment_poses_are_numpys(kin, tool):
     batch = kin.flange2base_batch(q)
     for i in range(len(q)):
         np.testing.assert_allclose(kin.flange2base(q[i]), batch[i], rtol=0, atol=1e-14)
+
+
+def test_compiled_segment_geometry_is_numpys():
+    """``_segment_geometry`` (compiled) gives its numpy definition's start, offset, length, start
+    rotation, axis and angle on 2 000 random segments: no turn, a turn of almost pi (the rotation
+    log's axis-from-(R + I) case), a turn below its 1e-12 rad cut-off, and random turns."""
+    from scipy.spatial.transform import Rotation
+
+    from cell.motion.trajectory import _segment_geometry, _segment_geometry_py
+
+    rng = np.random.default_rng(4)
+    near_pi = 0
+    for n in range(2000):
+        s = np.eye(4)
+        s[:3, :3], s[:3, 3] = Rotation.random(random_state=n).as_matrix(), rng.normal(size=3)
+        g = np.eye(4)
+        g[:3, 3] = rng.normal(size=3)
+        kind = n % 4
+        if kind == 0:
+            g[:3, :3] = s[:3, :3]
+        elif kind == 1:
+            ax = rng.normal(size=3)
+            g[:3, :3] = s[:3, :3] @ Rotation.from_rotvec(ax / np.linalg.norm(ax) * (np.pi - rng.uniform(0, 2e-6))).as_matrix()
+        elif kind == 2:
+            g[:3, :3] = s[:3, :3] @ Rotation.from_rotvec(rng.normal(size=3) * 1e-13).as_matrix()
+        else:
+            g[:3, :3] = Rotation.random(random_state=10**6 + n).as_matrix()
+        got, want = _segment_geometry(s, g), _segment_geometry_py(s, g)
+        near_pi += want[5] > np.pi - 1e-6
+        for x, y in zip(got, want):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=0, atol=1e-14)
+    assert near_pi > 100

@@ -470,7 +470,55 @@ def _fd_derivatives(q: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _segment_geometry(start: np.ndarray, goal: np.ndarray):
-    """(p0, dp, length, r0, axis, angle) of the straight-line/one-axis-rotation segment."""
+    """(p0, dp, length, r0, axis, angle) of the straight-line/one-axis-rotation segment: one
+    compiled pass (:func:`_geometry_kernel`, :func:`_segment_geometry_py`'s operations)."""
+    p0, dp, r0, axis = np.empty(3), np.empty(3), np.empty((3, 3)), np.empty(3)
+    length, angle = _geometry_kernel(np.ascontiguousarray(start, float), np.ascontiguousarray(goal, float),
+                                     float(MIN_ANGLE), p0, dp, r0, axis)
+    return p0, dp, length, r0, axis, angle
+
+
+@njit(cache=True, nogil=True)
+def _geometry_kernel(start, goal, min_angle, p0, dp, r0, axis):
+    """:func:`_segment_geometry_py` into ``p0``, ``dp``, ``r0``, ``axis``; returns (length,
+    angle). The same operations in the same order, the products and norms through ``np.dot``
+    (the BLAS numpy calls: the same bits, ``tests/test_trajectory.py``), ``_rotation_log``'s
+    three cases included."""
+    for i in range(3):
+        p0[i] = start[i, 3]
+        dp[i] = goal[i, 3] - start[i, 3]
+        for j in range(3):
+            r0[i, j] = start[i, j]
+    length = np.sqrt(np.dot(dp, dp))
+    r = np.dot(np.ascontiguousarray(r0.T), np.ascontiguousarray(goal[:3, :3]))
+    w = np.empty(3)
+    w[0], w[1], w[2] = 0.5 * (r[2, 1] - r[1, 2]), 0.5 * (r[0, 2] - r[2, 0]), 0.5 * (r[1, 0] - r[0, 1])
+    sin_t = np.sqrt(np.dot(w, w))
+    cos_t = max(-1.0, min(1.0, (np.trace(r) - 1.0) / 2.0))
+    theta = math.atan2(sin_t, cos_t)
+    if theta < 1e-12:
+        rv = w
+    elif math.pi - theta > 1e-6:
+        rv = w * (theta / sin_t)
+    else:
+        b = 0.5 * (r + np.eye(3))
+        k = 0
+        for m in range(1, 3):
+            if b[m, m] > b[k, k]:
+                k = m
+        a = b[:, k] / math.sqrt(max(b[k, k], 1e-300))
+        a = a / np.sqrt(np.dot(a, a))
+        if np.dot(a, w) < 0.0:
+            a = -a
+        rv = a * theta
+    angle = np.sqrt(np.dot(rv, rv))
+    for i in range(3):
+        axis[i] = rv[i] / angle if angle >= min_angle else 0.0
+    return length, angle
+
+
+def _segment_geometry_py(start: np.ndarray, goal: np.ndarray):
+    """:func:`_segment_geometry` in numpy (its definition, kept for the test)."""
     p0, r0 = start[:3, 3], start[:3, :3]
     dp = goal[:3, 3] - p0
     length = float(np.linalg.norm(dp))
@@ -903,6 +951,7 @@ def _warm_up() -> None:
     _scan_differences(np.zeros((2, 6)), 0.008, np.ones((3, 6)), 0.0, np.zeros(3))
     _flange_poses_kernel(np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3), 0.0, False, np.zeros(2), np.eye(4),
                          np.empty((2, 4, 4)))
+    _geometry_kernel(np.eye(4), np.eye(4), 1e-9, np.empty(3), np.empty(3), np.empty((3, 3)), np.empty(3))
     for dofs in (1, 6):  # the Cartesian segments' path parameter and the joint moves
         z = np.zeros((2, dofs))
         _eval_profiles(np.zeros(2), np.zeros(2, np.bool_), np.ones((dofs, 7)), np.zeros((dofs, 8)),
