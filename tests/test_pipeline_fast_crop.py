@@ -87,3 +87,37 @@ def test_depth_limits_compare_as_float32():
     assert len(want) == 0
     with pytest.raises(_NoPoints):
         PartLocaliser._sphere_points(loc, frame, np.array([0.0, 0.0, 0.59]), 0.05, None, None)
+
+
+def test_compiled_centre_shift_is_numpys():
+    """The centroid pre-alignment's shift in one compiled pass (``_centre_shift``) is refine's
+    numpy expression, ``pts.mean(0) - (facing @ R.T + t).mean(0)`` over the model points facing
+    the camera, on random model clouds, poses and crops (and NaN with no facing point, as
+    numpy's mean of nothing)."""
+    import warnings
+
+    from scipy.spatial.transform import Rotation
+
+    from cell.perception import part_localiser as pl
+
+    pl._compile_kernels()
+    rng = np.random.default_rng(8)
+    for n in range(200):
+        pts_m = rng.normal(size=(int(rng.integers(50, 4000)), 3)) * 0.04
+        nrm = rng.normal(size=pts_m.shape)
+        nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+        o2c = np.eye(4)
+        o2c[:3, :3], o2c[:3, 3] = Rotation.random(random_state=n).as_matrix(), [0.0, 0.0, 0.6] + rng.normal(size=3) * 0.05
+        crop = rng.normal(size=(int(rng.integers(150, 9000)), 3)) * 0.03 + o2c[:3, 3]
+        cam = np.linalg.inv(o2c)[:3, 3]
+        facing = pts_m[(nrm * (cam - pts_m)).sum(axis=1) > 0]
+        want = crop.mean(axis=0) - (facing @ o2c[:3, :3].T + o2c[:3, 3]).mean(axis=0)
+        got = pl._centre_shift(pts_m, nrm, np.ascontiguousarray(cam), np.ascontiguousarray(o2c[:3, :3].T),
+                               np.ascontiguousarray(o2c[:3, 3]), crop)
+        # numpy's @ and the kernel's np.dot call the same BLAS: the same bits on one machine
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-15)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        got = pl._centre_shift(np.zeros((3, 3)), np.tile([0.0, 0.0, -1.0], (3, 1)), np.array([0.0, 0.0, 1.0]),
+                               np.eye(3), np.zeros(3), np.ones((4, 3)))
+    assert np.isnan(got).all()

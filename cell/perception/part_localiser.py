@@ -325,8 +325,12 @@ class PartLocaliser:
             # Centroid pre-alignment: shift the guess (within the support plane) so the centroid
             # of the model's camera-facing points meets the crop's. From 1-2 cm off, ICP alone
             # can settle with a round part turned about its axis; from a few mm it does not.
-            facing = self._facing_points(np.linalg.inv(object2camera))
-            shift = pts.mean(axis=0) - (facing @ object2camera[:3, :3].T + object2camera[:3, 3]).mean(axis=0)
+            # (one compiled pass, _centre_shift: the mean of the facing model points placed at
+            # the guess, the products through np.dot as numpy's @, the same bits)
+            shift = _centre_shift(self._model_points, self._model_normals,
+                                  np.ascontiguousarray(np.linalg.inv(object2camera)[:3, 3]),
+                                  np.ascontiguousarray(object2camera[:3, :3].T), np.ascontiguousarray(object2camera[:3, 3]),
+                                  np.ascontiguousarray(pts, float))
             if table_in_camera is not None:
                 shift -= (shift @ table_in_camera[0]) * table_in_camera[0]
             object2camera = object2camera.copy()
@@ -471,7 +475,44 @@ def _box_points_py(depth, mask, use_mask, u0, u1, v0, v1, s, fx, fy, cx, cy, ctr
     return out[:k].copy()
 
 
+def _centre_shift_py(model_points, model_normals, camera_in_object, rot_t, trans, pts):
+    """The centroid pre-alignment's shift (3,) [m]: ``pts.mean(axis=0)`` minus the mean of the
+    model points (N, 3) whose normals face ``camera_in_object`` (3,), placed in the camera frame
+    as ``facing @ rot_t + trans`` (``rot_t`` = the guess's rotation transposed, (3, 3)), in
+    :meth:`PartLocaliser.refine`'s numpy operations and order (row-by-row means, the product
+    through ``np.dot``: numpy's ``@`` calls the same BLAS)."""
+    n = model_points.shape[0]
+    keep = np.empty(n, np.bool_)
+    k = 0
+    for i in range(n):
+        keep[i] = (model_normals[i, 0] * (camera_in_object[0] - model_points[i, 0])
+                   + model_normals[i, 1] * (camera_in_object[1] - model_points[i, 1])
+                   + model_normals[i, 2] * (camera_in_object[2] - model_points[i, 2])) > 0
+        if keep[i]:
+            k += 1
+    facing = np.empty((k, 3))
+    m = 0
+    for i in range(n):
+        if keep[i]:
+            facing[m, 0], facing[m, 1], facing[m, 2] = model_points[i, 0], model_points[i, 1], model_points[i, 2]
+            m += 1
+    placed = np.dot(facing, rot_t)
+    model_mean = np.zeros(3)
+    for i in range(k):
+        for a in range(3):
+            model_mean[a] += placed[i, a] + trans[a]
+    crop_mean = np.zeros(3)
+    for i in range(pts.shape[0]):
+        for a in range(3):
+            crop_mean[a] += pts[i, a]
+    out = np.empty(3)
+    for a in range(3):
+        out[a] = crop_mean[a] / pts.shape[0] - model_mean[a] / k
+    return out
+
+
 _box_points = None  # _box_points_py compiled (numba) by _compile_kernels, at the first localiser's start
+_centre_shift = None  # _centre_shift_py compiled likewise
 
 
 def _compile_kernels() -> None:
@@ -479,10 +520,14 @@ def _compile_kernels() -> None:
     built (the service's start-up), never in a job; not at import, so that the service's
     configuration (which imports this module for :class:`FastPathConfig`) loads no numba
     before the bus serves."""
-    global _box_points
+    global _box_points, _centre_shift
     fast_icp.compile_kernels()
     if _box_points is None:
         from numba import njit
+
+        shift = njit(cache=True, nogil=True, error_model="numpy")(_centre_shift_py)  # 0/0 is NaN, as numpy's mean of none
+        shift(np.zeros((2, 3)), np.ones((2, 3)), np.ones(3), np.eye(3), np.zeros(3), np.zeros((2, 3)))
+        _centre_shift = shift
 
         kernel = njit(cache=True, nogil=True)(_box_points_py)
         kernel(np.zeros((2, 2), np.float32), _NO_MASK, False, 0, 2, 0, 2, 1, 1.0, 1.0, 0.0, 0.0, np.zeros(3), 1.0,
