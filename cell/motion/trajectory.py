@@ -542,29 +542,40 @@ def _segment_poses(geom, u: np.ndarray) -> np.ndarray:
 def _flange_poses_kernel(p0, dp, r0, axis, angle, rotate, u, flange2tcp, out):
     """:func:`_segment_poses` at ``u`` (K,), each pose then ``@ flange2tcp`` (4, 4), into ``out``
     (K, 4, 4): the same operations in the same order (Rodrigues ``I + sin K + (1 - cos) K^2``,
-    ``r0 @ R``, ``p0 + u dp``), the matrix products through ``np.dot`` (the BLAS numpy's ``@``
-    calls, so the same bits; ``tests/test_trajectory.py``)."""
-    kx = np.zeros((3, 3))
-    kx[0, 1], kx[0, 2] = -axis[2], axis[1]
-    kx[1, 0], kx[1, 2] = axis[2], -axis[0]
-    kx[2, 0], kx[2, 1] = -axis[1], axis[0]
-    kk = np.dot(kx, kx)
-    rot = np.empty((3, 3))
-    tcp = np.zeros((4, 4))
-    tcp[3, 3] = 1.0
-    for k in range(u.shape[0]):
-        if rotate:
+    ``r0 @ R``, ``p0 + u dp``). The two products are one ``np.dot`` each over all the poses
+    side by side (``r0 @ [R_1 ... R_K]``, then the stacked poses ``@ flange2tcp``): the BLAS
+    numpy's ``@`` calls, each output entry the same 3- or 4-term sum, so the same bits
+    (``tests/test_trajectory.py``), without a call per pose."""
+    n = u.shape[0]
+    tcp = np.zeros((4 * n, 4))
+    if rotate:
+        kx = np.zeros((3, 3))
+        kx[0, 1], kx[0, 2] = -axis[2], axis[1]
+        kx[1, 0], kx[1, 2] = axis[2], -axis[0]
+        kx[2, 0], kx[2, 1] = -axis[1], axis[0]
+        kk = np.dot(kx, kx)
+        rots = np.empty((3, 3 * n))
+        for k in range(n):
             a = u[k] * angle
             sn, cs = np.sin(a), np.cos(a)
             for i in range(3):
                 for j in range(3):
-                    rot[i, j] = ((1.0 if i == j else 0.0) + sn * kx[i, j]) + (1.0 - cs) * kk[i, j]
-            tcp[:3, :3] = np.dot(r0, rot)
-        else:
-            tcp[:3, :3] = r0
+                    rots[i, 3 * k + j] = ((1.0 if i == j else 0.0) + sn * kx[i, j]) + (1.0 - cs) * kk[i, j]
+        turned = np.dot(r0, rots)
+        for k in range(n):
+            for i in range(3):
+                for j in range(3):
+                    tcp[4 * k + i, j] = turned[i, 3 * k + j]
+    else:
+        for k in range(n):
+            for i in range(3):
+                for j in range(3):
+                    tcp[4 * k + i, j] = r0[i, j]
+    for k in range(n):
         for i in range(3):
-            tcp[i, 3] = p0[i] + u[k] * dp[i]
-        out[k] = np.dot(tcp, flange2tcp)
+            tcp[4 * k + i, 3] = p0[i] + u[k] * dp[i]
+        tcp[4 * k + 3, 3] = 1.0
+    out[:, :, :] = np.dot(tcp, flange2tcp).reshape(n, 4, 4)
 
 
 def _segment_flange_poses(geom, u: np.ndarray, flange2tcp: np.ndarray) -> np.ndarray:
