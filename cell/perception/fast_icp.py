@@ -232,6 +232,7 @@ def _correspond_hinted_py(src, tpts, mask, lo, h, dims, start, r2max, idx, cnear
     count = 0
     err2 = 0.0
     d0, d1, d2 = dims[0], dims[1], dims[2]
+    h2 = h * h
     for i in range(src.shape[0]):
         px, py, pz = src[i, 0], src[i, 1], src[i, 2]
         fx, fy, fz = (px - lo[0]) / h, (py - lo[1]) / h, (pz - lo[2]) / h
@@ -244,10 +245,14 @@ def _correspond_hinted_py(src, tpts, mask, lo, h, dims, start, r2max, idx, cnear
         if c >= 0 and mask[c]:
             dx, dy, dz = tpts[c, 0] - px, tpts[c, 1] - py, tpts[c, 2] - pz
             bound = dx * dx + dy * dy + dz * dz
-        c = cnear[(ci * d1 + cj) * d2 + ck]
-        if c >= 0 and mask[c]:
-            dx, dy, dz = tpts[c, 0] - px, tpts[c, 1] - py, tpts[c, 2] - pz
-            bound = min(bound, dx * dx + dy * dy + dz * dz)
+        if not bound <= h2:
+            # no last correspondence within a cell side: the cell's own nearest point may bound
+            # the box tighter (a last one this near already keeps it to a few cells; skipping
+            # the lookup saves a read of the large cnear table per point)
+            c = cnear[(ci * d1 + cj) * d2 + ck]
+            if c >= 0 and mask[c]:
+                dx, dy, dz = tpts[c, 0] - px, tpts[c, 1] - py, tpts[c, 2] - pz
+                bound = min(bound, dx * dx + dy * dy + dz * dz)
         if not bound < r2max:
             t, best = _nearest(px, py, pz, tpts, mask, lo, h, dims, start, r2max)
         else:
