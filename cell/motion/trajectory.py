@@ -21,6 +21,7 @@ jerk x s^3, so a move at s = 0.5 follows the same path in twice the time.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -374,8 +375,17 @@ def _eval_profiles(times, late, t_sum, p_, v_, a_, j_, pos, vel, acc):
             acc[m, d] = a0 + t * j
 
 
+@functools.lru_cache(maxsize=16)
+def _position_limits(limits: JointLimits) -> tuple[np.ndarray, np.ndarray]:
+    """``limits``' lower and upper positions as arrays (6,), built once per limits object (the
+    planner checks ~10 joint vectors a trajectory against the same limits)."""
+    lo, hi = np.asarray(limits.lower, float), np.asarray(limits.upper, float)
+    lo.flags.writeable = hi.flags.writeable = False
+    return lo, hi
+
+
 def _check_in_limits(q: np.ndarray, limits: JointLimits, what: str) -> None:
-    lo, hi = np.asarray(limits.lower), np.asarray(limits.upper)
+    lo, hi = _position_limits(limits)
     bad = np.flatnonzero((q < lo - POSITION_SLACK) | (q > hi + POSITION_SLACK))
     if bad.size:
         j = int(bad[0])
@@ -460,7 +470,55 @@ def _fd_derivatives(q: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _segment_geometry(start: np.ndarray, goal: np.ndarray):
-    """(p0, dp, length, r0, axis, angle) of the straight-line/one-axis-rotation segment."""
+    """(p0, dp, length, r0, axis, angle) of the straight-line/one-axis-rotation segment: one
+    compiled pass (:func:`_geometry_kernel`, :func:`_segment_geometry_py`'s operations)."""
+    p0, dp, r0, axis = np.empty(3), np.empty(3), np.empty((3, 3)), np.empty(3)
+    length, angle = _geometry_kernel(np.ascontiguousarray(start, float), np.ascontiguousarray(goal, float),
+                                     float(MIN_ANGLE), p0, dp, r0, axis)
+    return p0, dp, length, r0, axis, angle
+
+
+@njit(cache=True, nogil=True)
+def _geometry_kernel(start, goal, min_angle, p0, dp, r0, axis):
+    """:func:`_segment_geometry_py` into ``p0``, ``dp``, ``r0``, ``axis``; returns (length,
+    angle). The same operations in the same order, the products and norms through ``np.dot``
+    (the BLAS numpy calls: the same bits, ``tests/test_trajectory.py``), ``_rotation_log``'s
+    three cases included."""
+    for i in range(3):
+        p0[i] = start[i, 3]
+        dp[i] = goal[i, 3] - start[i, 3]
+        for j in range(3):
+            r0[i, j] = start[i, j]
+    length = np.sqrt(np.dot(dp, dp))
+    r = np.dot(np.ascontiguousarray(r0.T), np.ascontiguousarray(goal[:3, :3]))
+    w = np.empty(3)
+    w[0], w[1], w[2] = 0.5 * (r[2, 1] - r[1, 2]), 0.5 * (r[0, 2] - r[2, 0]), 0.5 * (r[1, 0] - r[0, 1])
+    sin_t = np.sqrt(np.dot(w, w))
+    cos_t = max(-1.0, min(1.0, (np.trace(r) - 1.0) / 2.0))
+    theta = math.atan2(sin_t, cos_t)
+    if theta < 1e-12:
+        rv = w
+    elif math.pi - theta > 1e-6:
+        rv = w * (theta / sin_t)
+    else:
+        b = 0.5 * (r + np.eye(3))
+        k = 0
+        for m in range(1, 3):
+            if b[m, m] > b[k, k]:
+                k = m
+        a = b[:, k] / math.sqrt(max(b[k, k], 1e-300))
+        a = a / np.sqrt(np.dot(a, a))
+        if np.dot(a, w) < 0.0:
+            a = -a
+        rv = a * theta
+    angle = np.sqrt(np.dot(rv, rv))
+    for i in range(3):
+        axis[i] = rv[i] / angle if angle >= min_angle else 0.0
+    return length, angle
+
+
+def _segment_geometry_py(start: np.ndarray, goal: np.ndarray):
+    """:func:`_segment_geometry` in numpy (its definition, kept for the test)."""
     p0, r0 = start[:3, 3], start[:3, :3]
     dp = goal[:3, 3] - p0
     length = float(np.linalg.norm(dp))
@@ -478,6 +536,58 @@ def _segment_poses(geom, u: np.ndarray) -> np.ndarray:
     tcp[:, :3, 3] = p0 + u[:, None] * dp
     tcp[:, 3, 3] = 1.0
     return tcp
+
+
+@njit(cache=True, nogil=True)
+def _flange_poses_kernel(p0, dp, r0, axis, angle, rotate, u, flange2tcp, out):
+    """:func:`_segment_poses` at ``u`` (K,), each pose then ``@ flange2tcp`` (4, 4), into ``out``
+    (K, 4, 4): the same operations in the same order (Rodrigues ``I + sin K + (1 - cos) K^2``,
+    ``r0 @ R``, ``p0 + u dp``). The two products are one ``np.dot`` each over all the poses
+    side by side (``r0 @ [R_1 ... R_K]``, then the stacked poses ``@ flange2tcp``): the BLAS
+    numpy's ``@`` calls, each output entry the same 3- or 4-term sum, so the same bits
+    (``tests/test_trajectory.py``), without a call per pose."""
+    n = u.shape[0]
+    tcp = np.zeros((4 * n, 4))
+    if rotate:
+        kx = np.zeros((3, 3))
+        kx[0, 1], kx[0, 2] = -axis[2], axis[1]
+        kx[1, 0], kx[1, 2] = axis[2], -axis[0]
+        kx[2, 0], kx[2, 1] = -axis[1], axis[0]
+        kk = np.dot(kx, kx)
+        rots = np.empty((3, 3 * n))
+        for k in range(n):
+            a = u[k] * angle
+            sn, cs = np.sin(a), np.cos(a)
+            for i in range(3):
+                for j in range(3):
+                    rots[i, 3 * k + j] = ((1.0 if i == j else 0.0) + sn * kx[i, j]) + (1.0 - cs) * kk[i, j]
+        turned = np.dot(r0, rots)
+        for k in range(n):
+            for i in range(3):
+                for j in range(3):
+                    tcp[4 * k + i, j] = turned[i, 3 * k + j]
+    else:
+        for k in range(n):
+            for i in range(3):
+                for j in range(3):
+                    tcp[4 * k + i, j] = r0[i, j]
+    for k in range(n):
+        for i in range(3):
+            tcp[4 * k + i, 3] = p0[i] + u[k] * dp[i]
+        tcp[4 * k + 3, 3] = 1.0
+    out[:, :, :] = np.dot(tcp, flange2tcp).reshape(n, 4, 4)
+
+
+def _segment_flange_poses(geom, u: np.ndarray, flange2tcp: np.ndarray) -> np.ndarray:
+    """Flange poses (K, 4, 4) at path parameters u (K,): ``_segment_poses(geom, u) @ flange2tcp``
+    in one compiled pass (:func:`_flange_poses_kernel`)."""
+    p0, dp, _, r0, axis, angle = geom
+    out = np.empty((len(u), 4, 4))
+    _flange_poses_kernel(np.ascontiguousarray(p0, float), np.ascontiguousarray(dp, float),
+                         np.ascontiguousarray(r0, float), np.ascontiguousarray(axis, float), float(angle),
+                         bool(angle >= MIN_ANGLE), np.ascontiguousarray(u, float),
+                         np.ascontiguousarray(flange2tcp, float), out)
+    return out
 
 
 def plan_cartesian_segment(kin: Kinematics, q_start, goal_tcp2base: np.ndarray, tcp2flange: np.ndarray,
@@ -560,9 +670,8 @@ def _segment_along(kin: Kinematics, q0: np.ndarray, geom, tool: np.ndarray, limi
             u, _, _ = _ruckig_samples([0.0], [1.0], [base_v * scale], [base_a * scale**2], [base_j * scale**3], dt, name)
         except TrajectoryGenerationFailed as e:
             raise CartesianPathInfeasible(f"segment {name!r}: {e.message}", segment=name) from e
-        tcp = _segment_poses(geom, u[:, 0])
         try:
-            q = kin.ik_path(tcp @ flange2tcp, q0, branch)
+            q = kin.ik_path(_segment_flange_poses(geom, u[:, 0], flange2tcp), q0, branch)
         except UnreachablePose as e:
             raise CartesianPathInfeasible(
                 f"segment {name!r}: {e.message}", segment=name, **{k: v for k, v in e.detail.items()}
@@ -658,7 +767,7 @@ def _rank_rotations(kin: Kinematics, q_start: np.ndarray, rotations: list, tool:
     for order, (cand, goal) in enumerate(rotations):
         geom = _segment_geometry(start, goal)
         try:
-            q = kin.ik_path(_segment_poses(geom, u) @ flange2tcp, q_start)
+            q = kin.ik_path(_segment_flange_poses(geom, u, flange2tcp), q_start)
         except UnreachablePose:
             continue
         dq = np.abs(np.diff(q, axis=0)) / vmax
@@ -851,6 +960,9 @@ def _warm_up() -> None:
     """Compile (or load from numba's on-disk cache) the kernels with the argument types the
     module passes, at import: no job compiles."""
     _scan_differences(np.zeros((2, 6)), 0.008, np.ones((3, 6)), 0.0, np.zeros(3))
+    _flange_poses_kernel(np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3), 0.0, False, np.zeros(2), np.eye(4),
+                         np.empty((2, 4, 4)))
+    _geometry_kernel(np.eye(4), np.eye(4), 1e-9, np.empty(3), np.empty(3), np.empty((3, 3)), np.empty(3))
     for dofs in (1, 6):  # the Cartesian segments' path parameter and the joint moves
         z = np.zeros((2, dofs))
         _eval_profiles(np.zeros(2), np.zeros(2, np.bool_), np.ones((dofs, 7)), np.zeros((dofs, 8)),
