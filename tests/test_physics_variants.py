@@ -9,6 +9,7 @@ refused or fails, with it on it is planned and held.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 
 import numpy as np
@@ -347,6 +348,17 @@ def _pose(rows) -> np.ndarray:
     return t
 
 
+@contextlib.contextmanager
+def _approach_tilt(cell, tilt):
+    """``cell``'s plan stage with ``grasp.approach_tilt`` replaced by ``tilt`` inside the block."""
+    g = cell.grasp_cfg
+    cell.grasp_cfg = dataclasses.replace(g, approach_tilt=tilt)
+    try:
+        yield
+    finally:
+        cell.grasp_cfg = g
+
+
 def _real_picker(configs, shared_data, name: str, demo_name: str):
     """The physics picker of the real YCB part ``name`` (arm-path check on) and the skill record
     of the real DexYCB demo ``demo_name`` on it, as `cell bench pick` builds them."""
@@ -374,14 +386,12 @@ def test_steep_closing_axis_refused_and_dropped_unlevelled_held_levelled(configs
     pk, rec = _real_picker(configs, shared_data, "009_gelatin_box", "subject-01_20200709_144608")
     true, planned = _pose(GELATIN_TRUE), _pose(GELATIN_PLANNED)
     cell = pk.planner.cell
-    g = cell.grasp_cfg
-    cell.grasp_cfg = dataclasses.replace(g, approach_tilt=dataclasses.replace(g.approach_tilt, level_threshold_deg=None))
     pk.execute_refused(True)
     try:
-        before = pk.pick(true, planned, rec)
+        with _approach_tilt(cell, dataclasses.replace(cell.grasp_cfg.approach_tilt, level_threshold_deg=None)):
+            before = pk.pick(true, planned, rec)
     finally:
         pk.execute_refused(False)
-        cell.grasp_cfg = g
     assert cell.grasp_cfg.require_force_closure
     assert before.reason == "plan_refused:grasp_not_force_closure", (before.reason, before.refusal)
     assert min(before.refused["contacts"]) < configs.collision.force_closure.min_contacts
@@ -491,14 +501,9 @@ def test_a_pinch_off_the_faces_drops_the_box_and_squared_is_held(configs, shared
     pk, rec = _real_picker(configs, shared_data, "004_sugar_box", "subject-05_20200908_144034")
     true, planned = _pose(SUGAR_TRUE), _pose(SUGAR_PLANNED)
     cell = pk.planner.cell
-    g = cell.grasp_cfg
-    t = g.approach_tilt
-    cell.grasp_cfg = dataclasses.replace(g, approach_tilt=dataclasses.replace(
-        t, face_align=dataclasses.replace(t.face_align, enabled=False)))
-    try:
+    t = cell.grasp_cfg.approach_tilt
+    with _approach_tilt(cell, dataclasses.replace(t, face_align=dataclasses.replace(t.face_align, enabled=False))):
         before = pk.pick(true, planned, rec)
-    finally:
-        cell.grasp_cfg = g
     assert before.reason in ("dropped_on_lift", "dropped_on_rotate", "slipped"), (before.reason, before.refusal)
     assert "align_deg" not in before.grasp.extra["demo_variant"]
     after = pk.pick(true, planned, rec)
@@ -526,15 +531,11 @@ def test_a_pinch_44_deg_off_the_faces_slips_under_a_30_deg_cap_and_is_held_squar
     pk, rec = _real_picker(configs, shared_data, "004_sugar_box", "subject-03_20200820_140116")
     true, planned = _pose(SUGAR45_TRUE), _pose(SUGAR45_PLANNED)
     cell = pk.planner.cell
-    g = cell.grasp_cfg
-    t = g.approach_tilt
+    t = cell.grasp_cfg.approach_tilt
     assert t.face_align.max_turn_deg > 44.0 and t.face_align.facing_deg > 44.0
-    cell.grasp_cfg = dataclasses.replace(g, approach_tilt=dataclasses.replace(
-        t, face_align=dataclasses.replace(t.face_align, max_turn_deg=30.0, facing_deg=40.0)))
-    try:
+    capped = dataclasses.replace(t.face_align, max_turn_deg=30.0, facing_deg=40.0)
+    with _approach_tilt(cell, dataclasses.replace(t, face_align=capped)):
         before = pk.pick(true, planned, rec)
-    finally:
-        cell.grasp_cfg = g
     assert before.reason in ("dropped_on_lift", "dropped_on_rotate", "slipped"), (before.reason, before.refusal)
     assert "align_deg" not in before.grasp.extra["demo_variant"]
     after = pk.pick(true, planned, rec)

@@ -98,6 +98,7 @@ def test_compiled_centre_shift_is_numpys():
 
     from scipy.spatial.transform import Rotation
 
+    from cell.perception import fast_icp
     from cell.perception import part_localiser as pl
 
     pl._compile_kernels()
@@ -112,12 +113,13 @@ def test_compiled_centre_shift_is_numpys():
         cam = np.linalg.inv(o2c)[:3, 3]
         facing = pts_m[(nrm * (cam - pts_m)).sum(axis=1) > 0]
         want = crop.mean(axis=0) - (facing @ o2c[:3, :3].T + o2c[:3, 3]).mean(axis=0)
-        got = pl._centre_shift(pts_m, nrm, np.ascontiguousarray(cam), np.ascontiguousarray(o2c[:3, :3].T),
+        got = pl._centre_shift(pts_m, fast_icp.facing(pts_m, nrm, cam), np.ascontiguousarray(o2c[:3, :3].T),
                                np.ascontiguousarray(o2c[:3, 3]), crop)
         # numpy's @ and the kernel's np.dot call the same BLAS: the same bits on one machine
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-15)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        got = pl._centre_shift(np.zeros((3, 3)), np.tile([0.0, 0.0, -1.0], (3, 1)), np.array([0.0, 0.0, 1.0]),
+        got = pl._centre_shift(np.zeros((3, 3)), fast_icp.facing(np.zeros((3, 3)), np.tile([0.0, 0.0, -1.0], (3, 1)),
+                                                                  np.array([0.0, 0.0, 1.0])),
                                np.eye(3), np.zeros(3), np.ones((4, 3)))
     assert np.isnan(got).all()

@@ -325,10 +325,10 @@ class PartLocaliser:
             # Centroid pre-alignment: shift the guess (within the support plane) so the centroid
             # of the model's camera-facing points meets the crop's. From 1-2 cm off, ICP alone
             # can settle with a round part turned about its axis; from a few mm it does not.
-            # (one compiled pass, _centre_shift: the mean of the facing model points placed at
-            # the guess, the products through np.dot as numpy's @, the same bits)
-            shift = _centre_shift(self._model_points, self._model_normals,
-                                  np.ascontiguousarray(np.linalg.inv(object2camera)[:3, 3]),
+            # (the facing mask is the ICP's own, fast_icp.facing; then one compiled pass,
+            # _centre_shift: the mean of those points placed at the guess, the products through
+            # np.dot as numpy's @, the same bits)
+            shift = _centre_shift(self._model_points, self._facing_mask(np.linalg.inv(object2camera)),
                                   np.ascontiguousarray(object2camera[:3, :3].T), np.ascontiguousarray(object2camera[:3, 3]),
                                   np.ascontiguousarray(pts, float))
             if table_in_camera is not None:
@@ -475,19 +475,16 @@ def _box_points_py(depth, mask, use_mask, u0, u1, v0, v1, s, fx, fy, cx, cy, ctr
     return out[:k].copy()
 
 
-def _centre_shift_py(model_points, model_normals, camera_in_object, rot_t, trans, pts):
+def _centre_shift_py(model_points, keep, rot_t, trans, pts):
     """The centroid pre-alignment's shift (3,) [m]: ``pts.mean(axis=0)`` minus the mean of the
-    model points (N, 3) whose normals face ``camera_in_object`` (3,), placed in the camera frame
-    as ``facing @ rot_t + trans`` (``rot_t`` = the guess's rotation transposed, (3, 3)), in
+    model points (N, 3) where ``keep`` (N,) holds (those facing the camera,
+    :func:`cell.perception.fast_icp.facing`), placed in the camera frame as
+    ``facing @ rot_t + trans`` (``rot_t`` = the guess's rotation transposed, (3, 3)), in
     :meth:`PartLocaliser.refine`'s numpy operations and order (row-by-row means, the product
     through ``np.dot``: numpy's ``@`` calls the same BLAS)."""
     n = model_points.shape[0]
-    keep = np.empty(n, np.bool_)
     k = 0
     for i in range(n):
-        keep[i] = (model_normals[i, 0] * (camera_in_object[0] - model_points[i, 0])
-                   + model_normals[i, 1] * (camera_in_object[1] - model_points[i, 1])
-                   + model_normals[i, 2] * (camera_in_object[2] - model_points[i, 2])) > 0
         if keep[i]:
             k += 1
     facing = np.empty((k, 3))
@@ -526,7 +523,7 @@ def _compile_kernels() -> None:
         from numba import njit
 
         shift = njit(cache=True, nogil=True, error_model="numpy")(_centre_shift_py)  # 0/0 is NaN, as numpy's mean of none
-        shift(np.zeros((2, 3)), np.ones((2, 3)), np.ones(3), np.eye(3), np.zeros(3), np.zeros((2, 3)))
+        shift(np.zeros((2, 3)), np.ones(2, np.bool_), np.eye(3), np.zeros(3), np.zeros((2, 3)))
         _centre_shift = shift
 
         kernel = njit(cache=True, nogil=True)(_box_points_py)
