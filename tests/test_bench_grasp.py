@@ -7,6 +7,7 @@ computed from that split's records only.
 """
 
 import json
+import re
 import subprocess
 import sys
 import time
@@ -17,6 +18,7 @@ import pytest
 
 from cell.bench.grasp import BenchMethod, lfd_method, lower_bound_mean, run_timed, summarise
 from cell.grasp.demos import SplitConfig, load_demos, select_split, split_of
+from cell.errors import CellError, InvalidDemonstration
 from cell.grasp.isf import GraspResult, prepare_object, surface_fitting_error
 from cell.model.object import load_object
 from cell.config import CELL_YAML
@@ -109,9 +111,13 @@ def test_setup_is_timed_apart_and_never_inside_a_method():
     assert [r["split"] for r in recs] == ["tune", "test", "test"]
 
 
-def test_lfd_timing_includes_skill_extraction(shared_data):
-    """LfD's timed call must contain Eq. 1-2: a demonstration whose skill extraction sleeps shows
-    it in time_s."""
+@pytest.mark.parametrize("kind", ["hand", "region"])
+def test_lfd_timing_includes_skill_extraction(shared_data, monkeypatch, kind):
+    """LfD's timed call must contain Eq. 1-2: a skill extraction that sleeps shows in time_s. A
+    hand demonstration's skill is extracted inside ``plan_lfd_hand``'s compiled call, so that
+    call is made to sleep; a region demonstration's is ``demo.skill``."""
+    import cell.grasp.isf as isf
+
     cfg = load_all(CELL_YAML).planner
     real = [d for d in load_demos(shared_data / "demos" / "dexycb") if d.object == "025_mug"][0]
     obj = load_object(shared_data / "objects" / "ycb" / "025_mug.ply", load_all(CELL_YAML).planner.object_sampling)
@@ -119,17 +125,26 @@ def test_lfd_timing_includes_skill_extraction(shared_data):
     slow = 0.08
 
     class SlowSkillDemo:
-        name, object, kind, landmarks = real.name, real.object, real.kind, real.landmarks
+        name, object, landmarks, handedness = real.name, real.object, real.landmarks, real.handedness
 
         def skill(self, o, d1, d2):
             time.sleep(slow)
             return real.skill(o, d1, d2)
 
+    SlowSkillDemo.kind = kind
+    if kind == "hand":
+        kernel = isf._lfd_hand_kernel
+
+        def slow_kernel(*a):
+            time.sleep(slow)
+            return kernel(*a)
+
+        monkeypatch.setattr(isf, "_lfd_hand_kernel", slow_kernel)
     recs, fails, _ = run_timed([SlowSkillDemo()], lambda n: obj, lambda o: None, [lfd_method(GRIPPER, cfg)],
                                SPLITS, GRIPPER)
     assert not fails
     assert recs[0]["time_s"] >= slow
-    assert recs[0]["approach_error_deg"] is not None and "pad_mid_to_tips_mm" in recs[0]
+    assert recs[0]["approach_error_deg"] is not None and ("pad_mid_to_tips_mm" in recs[0]) == (kind == "hand")
 
 
 # ---- counting ------------------------------------------------------------------------------
@@ -569,3 +584,79 @@ def _python_turned_search_first(obj, gripper, skill, cfg):
     init = initial_pose_from_skill(obj, skill)
     fit = _Fit(obj, gripper, cfg, skill, skill.internal, skill.contact_indices, True, False)
     return fit.run(init, initial_opening(obj, gripper, skill, init, cfg), "lfd").history
+
+
+def test_hand_plan_in_one_compiled_call_is_the_two_calls_bit_for_bit(shared_data, monkeypatch):
+    """``plan_lfd_hand`` (the bench's LfD call for a hand demonstration: skill extraction and the
+    first run in one compiled call) must give what ``skill_from_hand`` then ``plan_lfd`` give:
+    every field of the Skill and of the grasp, on every demo of objects whose calls include
+    first runs accepted and turned-start searches, recorded and mirrored (the other hand); inputs
+    the kernel is not compiled for take the two calls and keep their named errors; no per-object
+    work and no compile inside the call."""
+    import dataclasses
+
+    import cell.grasp.isf as isf
+    import cell.grasp.kernel as kernel
+    from cell.grasp.skill import Skill, skill_from_hand
+
+    cfg = load_all(CELL_YAML).planner
+    demos = load_demos(shared_data / "demos" / "dexycb")
+    seen = {"accepted": 0, "searched": 0}
+    objs = {}
+    for name in ("009_gelatin_box", "037_scissors", "025_mug"):
+        obj = objs[name] = load_object(shared_data / "objects" / "ycb" / f"{name}.ply", cfg.object_sampling)
+        prepare_object(obj, cfg)
+
+    def forbidden(*a, **k):
+        raise AssertionError("per-object work inside a timed plan")
+
+    monkeypatch.setattr(isf, "kmeans2", forbidden)
+    monkeypatch.setattr(kernel, "build_tree", forbidden)
+    signatures = len(isf._lfd_hand_kernel.signatures)
+    for demo in (d for d in demos if d.object in objs):
+        obj = objs[demo.object]
+        other = "right" if demo.handedness == "left" else "left"
+        for lm, hand in ((demo.landmarks, demo.handedness), (demo.landmarks * np.array([-1.0, 1.0, 1.0]), other)):
+            want_skill = skill_from_hand(obj, lm, hand, GRIPPER.d1, GRIPPER.d2)
+            want = isf.plan_lfd(obj, GRIPPER, want_skill, cfg)
+            got, got_skill = isf.plan_lfd_hand(obj, GRIPPER, lm, hand, cfg)
+            assert type(got_skill) is Skill
+            for f in dataclasses.fields(Skill):
+                a, b = getattr(got_skill, f.name), getattr(want_skill, f.name)
+                if f.name == "hand_plane":
+                    assert np.array_equal(a.hand2object, b.hand2object) and a.finger == b.finger, demo.name
+                elif isinstance(b, np.ndarray):
+                    assert a.dtype == b.dtype and np.array_equal(a, b), (demo.name, f.name)
+                else:
+                    assert a == b, (demo.name, f.name)
+            for f in dataclasses.fields(GraspResult):
+                if f.name == "time_s":
+                    continue
+                a, b = getattr(got, f.name), getattr(want, f.name)
+                assert (np.array_equal(a, b) if isinstance(b, np.ndarray) else a == b), (demo.name, f.name)
+            seen["accepted" if want.restarts == 1 else "searched"] += 1
+    assert all(v > 0 for v in seen.values()), seen
+    assert len(isf._lfd_hand_kernel.signatures) == signatures  # compiled at import, never in a call
+
+    obj = objs["025_mug"]
+    demo = next(d for d in demos if d.object == "025_mug")
+    # a list is not the kernel's type: the two calls plan it, the same grasp
+    got, _ = isf.plan_lfd_hand(obj, GRIPPER, demo.landmarks.tolist(), demo.handedness, cfg)
+    want, _ = isf.plan_lfd_hand(obj, GRIPPER, demo.landmarks, demo.handedness, cfg)
+    assert np.array_equal(got.gripper2object, want.gripper2object) and got.E_total_mm == want.E_total_mm
+    # failures the compiled checks catch get the two calls' named errors
+    bad = demo.landmarks.copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(InvalidDemonstration, match="NaN or infinite"):
+        isf.plan_lfd_hand(obj, GRIPPER, bad, demo.handedness, cfg)
+    flat = demo.landmarks.copy()
+    flat[:] = flat[0]
+    with pytest.raises(InvalidDemonstration, match="roots coincide"):
+        isf.plan_lfd_hand(obj, GRIPPER, flat, demo.handedness, cfg)
+    far = demo.landmarks + np.array([5.0, 0.0, 0.0])
+    with pytest.raises(CellError) as e_two:
+        skill_from_hand(obj, far, demo.handedness, GRIPPER.d1, GRIPPER.d2)
+    with pytest.raises(type(e_two.value), match=re.escape(str(e_two.value))):
+        isf.plan_lfd_hand(obj, GRIPPER, far, demo.handedness, cfg)
+    with pytest.raises(InvalidDemonstration, match="handedness"):
+        isf.plan_lfd_hand(obj, GRIPPER, demo.landmarks, "both", cfg)

@@ -61,9 +61,13 @@ class BenchMethod:
 
 
 def lfd_method(gripper, cfg) -> BenchMethod:
-    from ..grasp.isf import plan_lfd
+    from ..grasp.isf import plan_lfd, plan_lfd_hand
 
     def plan(obj, demo, index):
+        if demo.kind == "hand":
+            # the skill extraction (Eq. 1-2) and the plan in one call: the same skill and grasp
+            # as the two calls below, with the first run compiled through (docs/grasp.md)
+            return plan_lfd_hand(obj, gripper, demo.landmarks, demo.handedness, cfg)
         skill = demo.skill(obj, gripper.d1, gripper.d2)  # Eq. 1-2: per call, timed
         return plan_lfd(obj, gripper, skill, cfg), skill
 

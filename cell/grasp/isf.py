@@ -29,7 +29,10 @@ from .equations import (approach_penalty_rows, finger_displacement, fitting_erro
                         linearised_rotation, solve_pose_step, surface_normal_equations)
 from .kernel import F_D0, F_D_HI, F_D_LO, object_tree
 from .kernel import refine_loop as refine_loop_kernel
-from .skill import Skill, sample_columns
+from .skill import (_PLANE_JOINTS, Skill, _hand_skill_kernel, _hand_skill_record, _landmarks_ok, sample_columns,
+                    skill_from_hand)
+
+_INDEX_JOINTS = _PLANE_JOINTS["index"]
 
 # ----------------------------------------------------------------------------------------
 # configuration and result records
@@ -303,7 +306,9 @@ class _Fit:
     numbers reach the kernel, without re-deriving them for every start."""
 
     def __init__(self, obj: ObjectModel, gripper: ParallelGripper, cfg: PlannerConfig, skill: Skill | None,
-                 internal: bool, target_indices: np.ndarray | None, use_approach: bool, lock_depth: bool):
+                 internal: bool, target_indices: np.ndarray | None, use_approach: bool, lock_depth: bool,
+                 mask: np.ndarray | None = None):
+        # mask: the tree-order mask of ``target_indices`` when the caller has it already
         lcfg = cfg.lfd
         self.internal = internal
         self.d_lo, self.d_hi = gripper.opening_range(internal)
@@ -311,7 +316,9 @@ class _Fit:
         self.tree_arrays = tree.arrays()
         if target_indices is None and skill is not None:
             target_indices = skill.contact_indices
-        if target_indices is not None:
+        if target_indices is not None and mask is not None:
+            self.mask = mask
+        elif target_indices is not None:
             self.mask = _tree_mask(tree.inv, np.asarray(target_indices, dtype=np.int64))
         else:
             self.mask = np.zeros(len(tree.points), np.bool_)
@@ -339,11 +346,17 @@ class _Fit:
 
     def result(self, out: tuple, method: str, t0: float) -> GraspResult:
         """The :class:`GraspResult` of one :func:`cell.grasp.kernel.refine_loop` return ``out``."""
-        pose, d, (e_p, e_n, e_tot), share, tshare, history, total_it, converged = out
-        return GraspResult(pose, float(d), float(e_p), float(e_n), float(e_tot), int(total_it),
-                           time.perf_counter() - t0, method, internal=self.internal, converged=bool(converged),
-                           contact_share=(float(share[0]), float(share[1])), history=history.tolist(),
-                           target_share=(float(tshare[0]), float(tshare[1])) if self.ip[kernel.I_HAS_MASK] else None)
+        return _loop_result(out, method, t0, self.internal, bool(self.ip[kernel.I_HAS_MASK]))
+
+
+def _loop_result(out: tuple, method: str, t0: float, internal: bool, has_mask: bool) -> GraspResult:
+    """The :class:`GraspResult` of one :func:`cell.grasp.kernel.refine_loop` return ``out``
+    (``has_mask``: the fit had a target set, so the target share is kept)."""
+    pose, d, (e_p, e_n, e_tot), share, tshare, history, total_it, converged = out
+    return GraspResult(pose, float(d), float(e_p), float(e_n), float(e_tot), int(total_it),
+                       time.perf_counter() - t0, method, internal=internal, converged=bool(converged),
+                       contact_share=(float(share[0]), float(share[1])), history=history.tolist(),
+                       target_share=(float(tshare[0]), float(tshare[1])) if has_mask else None)
 
 
 # The parameter vectors of one (planner config, gripper, kind of fit): the same for every call of
@@ -602,13 +615,29 @@ def plan_lfd(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, cfg: Plan
     (likewise); the lowest E_total wins, and the first accepted restart ends the search.
     """
     t0 = time.perf_counter()
-    rcfg = cfg.lfd_resample
     init = initial_pose_from_skill(obj, skill)
     opening0 = initial_opening(obj, gripper, skill, init, cfg)
     # one set-up for every start of this call (the region, the tree mask, the parameters)
     fit = _Fit(obj, gripper, cfg, skill, skill.internal,
                skill.contact_indices if use_region else np.arange(len(obj.points)), use_approach, False)
+    return _lfd_search(obj, gripper, skill, cfg, fit, init, fit.run(init, opening0, "lfd"), use_region, t0)
+
+
+def _lfd_search(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, cfg: PlannerConfig, fit,
+                init: np.ndarray, best: GraspResult, use_region: bool, t0: float) -> GraspResult:
+    """:func:`plan_lfd` after its first run ``best`` from ``init``: the turned starts when that run
+    is not accepted, then the call's totals. ``fit`` is the call's :class:`_Fit`, or (only with
+    ``use_region`` and the approach on) the region's tree-order mask, from which it is built when
+    a turned start needs it."""
+    rcfg = cfg.lfd_resample
     min_share = cfg.isf.min_contact_share
+    if best.converged and min(best.contact_share) >= min_share and best.E_total_mm <= rcfg.accept_E_total_mm:
+        # accepted at once (the rule of accepted() below): the median call ends here
+        best.restarts = 1
+        best.time_s = time.perf_counter() - t0
+        return best
+    if not isinstance(fit, _Fit):
+        fit = _Fit(obj, gripper, cfg, skill, skill.internal, skill.contact_indices, True, False, mask=fit)
 
     def in_contact(r):
         return min(r.contact_share) >= min_share
@@ -633,7 +662,6 @@ def plan_lfd(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, cfg: Plan
         return min(region_share(obj, gripper, r.gripper2object, r.opening, region_mask, cfg.isf.contact_tol,
                                 skill.internal)) >= min_share
 
-    best = fit.run(init, opening0, "lfd")
     first = best
     tried, total_it = 1, best.iterations
     if not accepted(best) and not skill.internal:
@@ -669,6 +697,124 @@ def plan_lfd(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, cfg: Plan
     best.iterations, best.restarts = total_it, tried
     best.time_s = time.perf_counter() - t0
     return best
+
+
+_HANDS = ("left", "right")
+_F8 = np.dtype(np.float64)
+
+
+def plan_lfd_hand(obj: ObjectModel, gripper: ParallelGripper, landmarks, handedness: str,
+                  cfg: PlannerConfig) -> tuple[GraspResult, Skill]:
+    """The skill of one hand demonstration and its LfD-ISF grasp: ``skill_from_hand(obj,
+    landmarks, handedness, gripper.d1, gripper.d2)`` (Eq. 1-2) then :func:`plan_lfd`, the same
+    skill and the same grasp to the bit, with everything up to the end of the first run in one
+    compiled call (:func:`_lfd_hand_kernel`: the landmark checks, the hand plane, Eq. 1-2, the
+    start pose and opening, the tree-order region mask, the loop and the acceptance test). This
+    runs on every demonstration, inside the timed plan: on the median call the first run is
+    accepted, and the Python around the compiled call is the records only (Python run right
+    after another method's compiled work costs ~10-40 µs a few lines, its code and data out of
+    cache; docs/grasp.md). Anything the compiled checks do not pass (other input types, a
+    degenerate hand, an empty region) takes the two calls, and so gets their named errors.
+
+    Returns
+    -------
+    (GraspResult, Skill)
+    """
+    t0 = time.perf_counter()
+    args = obj.__dict__.get("_lfd_hand_args")
+    if args is None or args[0] is not gripper or args[1] is not cfg:
+        args = _lfd_hand_args(obj, gripper, cfg)
+    # the one layout the kernel is compiled for (a float64 array's dtype is numpy's singleton)
+    if type(landmarks) is np.ndarray and handedness in _HANDS and landmarks.dtype is _F8 \
+            and landmarks.shape == (21, 3) and (flags := landmarks.flags).c_contiguous and flags.writeable:
+        code, idx, mask, aperture, hand2object, approach, closing, grasp_point, pose, accepted, out = \
+            _lfd_hand_kernel(landmarks, *args[2])
+        if not code:
+            skill = _hand_skill_record(hand2object, idx, grasp_point, approach, closing, aperture)
+            best = _loop_result(out, "lfd", t0, False, True)
+            if accepted:  # _lfd_search's first test, taken in the kernel
+                return best, skill
+            return _lfd_search(obj, gripper, skill, cfg, mask, pose, best, True, t0), skill
+    skill = skill_from_hand(obj, landmarks, handedness, gripper.d1, gripper.d2)  # raises the named error
+    return plan_lfd(obj, gripper, skill, cfg), skill
+
+
+def _lfd_hand_args(obj: ObjectModel, gripper: ParallelGripper, cfg: PlannerConfig) -> tuple:
+    """``(gripper, cfg, arguments)``: what :func:`plan_lfd_hand` hands its kernel after the
+    landmarks — references to the object's tree and sample columns (per-object, built by
+    :func:`prepare_object`) and to the gripper's pad layout and loop parameters
+    (:func:`_fit_params`) — kept on the object for the last (gripper, config) it planned with."""
+    lcfg = cfg.lfd
+    tree = object_tree(obj)
+    layout = _layout(gripper, False)
+    damping, fp, ip = _fit_params(gripper, cfg, False, True, lcfg.anchor_weight > 0, True, False)
+    d_lo, d_hi = gripper.opening_range(False)
+    limits = np.array([float(gripper.d1), float(gripper.d2), float(lcfg.open_clearance), float(d_lo), float(d_hi),
+                       float(cfg.isf.min_contact_share), float(cfg.lfd_resample.accept_E_total_mm)])
+    args = (gripper, cfg, (_INDEX_JOINTS, *sample_columns(obj), tree.inv, *tree.arrays(), layout.grid, layout.normals,
+                           layout.side, layout.finger, layout.v, damping, fp, ip, limits))
+    obj.__dict__["_lfd_hand_args"] = args
+    return args
+
+
+@njit(cache=True, nogil=True)
+def _lfd_hand_kernel(lm, joints_idx, x, y, z, inv, tp, tn, lo, hi, start, end, left, right, nb, nb_r, grid, pnorm,
+                     side, finger, v, damping, fp, ip, limits):
+    """:func:`plan_lfd_hand` up to the end of the first run, the operations of the calls it
+    replaces in their order: :func:`cell.grasp.skill.validate_landmarks`'s compiled test
+    (``_landmarks_ok``), ``_hand_skill_kernel`` (the hand plane, Eq. 1-2 on the sample columns
+    ``x``, ``y``, ``z``, the grasp point, the aperture), :func:`_hand_start`,
+    :func:`initial_opening` for an aperture (``aperture + 2 clearance`` clipped to the stroke),
+    :func:`_tree_mask`, :meth:`_Fit.run`'s :func:`cell.grasp.kernel.refine_loop` (``fp``
+    copied, the opening clipped into it) and :func:`_lfd_search`'s acceptance test.
+    ``limits``: d1, d2 [m] (Eq. 1-2), ``lfd.open_clearance`` [m], the stroke ``d_lo``, ``d_hi``
+    [m], ``isf.min_contact_share``, ``lfd_resample.accept_E_total_mm``.
+
+    Returns
+    -------
+    code : int
+        0, or non-zero when a check failed (nothing after it computed): the caller re-runs the
+        Python path for its named error.
+    idx : ndarray of int, shape (K,)
+        The contact region (object order, ascending).
+    mask : ndarray of bool, shape (N,)
+        The region in tree order.
+    aperture : float [m]
+    hand2object : ndarray, shape (4, 4)
+    approach, closing_axis : ndarray, shape (3,)
+        Copies of the hand plane's z and y columns (the Skill's own arrays).
+    grasp_point : ndarray, shape (3,) [m]
+    pose : ndarray, shape (4, 4)
+        The start.
+    accepted : bool
+        The first run is accepted (converged, both pads in contact, E_total at most the bound).
+    out : tuple
+        The ``refine_loop`` return (typed placeholders unless ``code`` is 0).
+    """
+    none = (np.empty((4, 4)), 0.0, (0.0, 0.0, 0.0), (0.0, 0.0), (0.0, 0.0), np.empty(0), 0, False)
+    hand2object = np.eye(4)
+    grasp_point = np.zeros(3)
+    pose = np.eye(4)
+    if not _landmarks_ok(lm):
+        return (1, np.empty(0, np.int64), np.zeros(0, np.bool_), 0.0, hand2object, np.empty(3), np.empty(3),
+                grasp_point, pose, False, none)
+    code, idx, n1, aperture = _hand_skill_kernel(lm, joints_idx, x, y, z, limits[0], limits[1], hand2object,
+                                                 grasp_point)
+    if code != 0 or n1 == 0 or idx.shape[0] == 0:
+        return (2, idx, np.zeros(0, np.bool_), 0.0, hand2object, np.empty(3), np.empty(3), grasp_point, pose, False,
+                none)
+    approach = np.ascontiguousarray(hand2object[:3, 2])
+    closing = np.ascontiguousarray(hand2object[:3, 1])
+    _hand_start(hand2object, grasp_point, pose)
+    opening = min(max(aperture + 2.0 * limits[2], limits[3]), limits[4])
+    fpc = fp.copy()
+    fpc[F_D0] = min(max(opening, fpc[F_D_LO]), fpc[F_D_HI])
+    mask = _tree_mask(inv, idx)
+    out = refine_loop_kernel(tp, tn, lo, hi, start, end, left, right, nb, nb_r, mask, grid, pnorm, side, finger, v,
+                             pose, damping, approach.copy(), grasp_point.copy(), pose[:3, 3].copy(), fpc, ip)
+    share = out[3]
+    accepted = out[7] and min(share[0], share[1]) >= limits[5] and out[2][2] <= limits[6]
+    return 0, idx, mask, aperture, hand2object, approach, closing, grasp_point, pose, accepted, out
 
 
 def _turned_starts(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, init: np.ndarray, spins_deg,
@@ -889,5 +1035,17 @@ _turned_search(*_warm_tree.arrays(), np.ones(64, np.bool_), np.array([[0.0, 0.01
 del _warm_tree, _warm_ip, _warm_fp
 _turns(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1, np.int64), np.eye(4), np.zeros(1), 0.01, 0.02, 0.02, 2, 2, 0.0,
        0.5, 0.008, 0.004, 0.14)
+_warm_tree = kernel.build_tree(np.random.default_rng(0).normal(size=(64, 3)) * 0.02, np.tile([0.0, 0.0, 1.0], (64, 1)))
+_warm_ip = np.zeros(kernel.N_INT, np.int64)
+_warm_ip[kernel.I_MAX_ITER], _warm_ip[kernel.I_PATIENCE], _warm_ip[kernel.I_NEIGHBOURS] = 1, 1, 1
+_warm_fp = np.zeros(kernel.N_FLOAT)
+_warm_fp[kernel.F_MATCH_RADIUS], _warm_fp[kernel.F_D_HI] = 0.04, 0.1
+_warm_lm = np.random.default_rng(1).normal(size=(21, 3)) * 0.03
+_lfd_hand_kernel(_warm_lm, _INDEX_JOINTS, *(np.ascontiguousarray(_warm_tree.points[:, c]) for c in range(3)),
+                 _warm_tree.inv, *_warm_tree.arrays(), np.array([[0.0, 0.01, 0.0], [0.0, -0.01, 0.0]]),
+                 np.array([[0.0, -1.0, 0.0], [0.0, 1.0, 0.0]]), np.array([0.5, -0.5]), np.array([1, 2]),
+                 np.array([0.0, 1.0, 0.0]), np.ones(6), _warm_fp, _warm_ip,
+                 np.array([1.0, 1.0, 0.008, 0.004, 0.14, 0.5, 4.0]))
+del _warm_tree, _warm_ip, _warm_fp, _warm_lm
 # the Table 1 metric called from Python (fitting_error_at: the collision loop, the benches)
 fitting_error_terms(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), 10.0)

@@ -516,6 +516,22 @@ def skill_from_hand(obj: ObjectModel, landmarks, handedness: str, d1: float, d2:
                  hand_plane=plane, extra_planes=extra, closing_axis=t[:3, 1].copy(), aperture=aperture)
 
 
+
+def _hand_skill_record(hand2object: np.ndarray, idx: np.ndarray, grasp_point: np.ndarray, approach: np.ndarray,
+                       closing_axis: np.ndarray, aperture: float) -> Skill:
+    """The :class:`Skill` (and its :class:`HandPlane`) that :func:`skill_from_hand` returns for
+    these arrays, every field the same, filled in one step each instead of through the frozen
+    dataclasses' per-field ``__init__`` (this runs on every demonstration, inside the timed
+    plan, right after another method's compiled work, where each Python step is a cache miss)."""
+    plane = object.__new__(HandPlane)
+    plane.__dict__.update(hand2object=hand2object, finger="index")
+    skill = object.__new__(Skill)
+    skill.__dict__.update(approach=approach, contact_indices=idx, grasp_point=grasp_point, kind="hand",
+                          hand_plane=plane, extra_planes={}, closing_axis=closing_axis, internal=False,
+                          aperture=aperture)
+    return skill
+
+
 _EYE4 = np.eye(4)
 
 
