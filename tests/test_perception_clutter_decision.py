@@ -330,7 +330,7 @@ def test_the_diagnosis_replays_the_decision_at_each_operating_point(cfgs):
     bad = Detection(wrong, score=1.0, visible_fraction=0.6, confidence=0.9, fit=100)
     asks = [(part, SimpleNamespace(object2camera=gt_a, occlusion=0.2), [right]),
             (part, SimpleNamespace(object2camera=gt_b, occlusion=0.6), [bad])]
-    dc = dataclasses.replace(cfgs[1].decision, lone_rival_ratio=1.0)  # min_confidence alone (session 13's lone rule off)
+    dc = dataclasses.replace(cfgs[1].decision, lone_rival_ratio=1.0)  # min_confidence alone (session 13's lone rule, off as shipped)
     assert replay_decision(asks, dc, 0.75, 1.0, 0.1) == (1, 1, 1)
     assert replay_decision(asks, dc, 0.85, 1.0, 0.1) == (0, 1, 0)
     assert replay_decision(asks, dc, 0.75, 0.6, 0.1) == (0, 1, 0)
@@ -346,8 +346,9 @@ def test_a_lone_answer_below_min_confidence_passes(cfgs):
     from cell.perception.scene_match import Detection, _decide
 
     tpl = _part("ycb/008_pudding_box", cfgs[1])
-    dc = cfgs[1].decision
-    assert dc.lone_min_confidence < dc.min_confidence and dc.lone_rival_ratio < 1.0
+    shipped = cfgs[1].decision
+    assert shipped.lone_min_confidence < shipped.min_confidence
+    dc = dataclasses.replace(shipped, lone_rival_ratio=0.3)  # measured, shipped off (1.0)
     best = np.eye(4)
     best[:3, 3] = [0.02, -0.01, 0.7]
     far = best.copy()
@@ -364,6 +365,9 @@ def test_a_lone_answer_below_min_confidence_passes(cfgs):
         _decide(tpl, [answer, strong], 100, dc, False, 0.1, {})
     with pytest.raises(PartNotFound):
         _decide(tpl, [answer, weak], 100, dataclasses.replace(dc, lone_rival_ratio=1.0), False, 0.1, {})
+    if shipped.lone_rival_ratio >= 1.0:
+        with pytest.raises(PartNotFound):
+            _decide(tpl, [answer, weak], 100, shipped, False, 0.1, {})
     low = dataclasses.replace(answer, confidence=dc.lone_min_confidence - 0.01)
     with pytest.raises(PartNotFound):
         _decide(tpl, [low], 100, dc, False, 0.1, {})
