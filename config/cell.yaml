@@ -109,6 +109,11 @@ grasp:
       max_shift_m: 0.025        # ... by at most this
       min_offset_m: 0.020       # ... only when the grasp point is this far or more from it along the pad width (tune seed: nearer, the picks held; slid, some left the region)
       region_margin_m: 0.010    # ... the pad centre kept this far inside the demonstrated region's extent along the pad width (the pad's half width)
+    upright:                    # when escape refuses the demo as mapped, or places it only by the region fallback: the same demo with its approach tilted near straight down and its closing axis levelled (docs/physics.md session 13: a potted-meat pinch 32 deg off down, axis 20 deg up, left a pad in the air at every placement)
+      enabled: true
+      down_within_deg: 5.0      # ... its tilt: the approach within this of straight down (capped by max_deg as the first candidate's)
+      level_within_deg: 5.0     # ... its levelling: the closing axis within this of the table plane (capped by level_max_deg)
+      min_change_deg: 2.0       # ... only when that changes the approach or the closing axis by at least this (else it is the same grasp)
   symmetric:                    # plan the demo on the symmetric equivalent of the localised pose whose approach is nearest down
     enabled: true
     tolerance_m: 0.002          # equivalents: turns mapping the surface onto itself within this mean distance (4 mm admits 60 deg turns of a 60x45x80 mm box; 2 mm: its 180 deg turns only)

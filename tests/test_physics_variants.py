@@ -57,6 +57,12 @@ def _turns_only(tilt):
     return dataclasses.replace(tilt, mass_shift=dataclasses.replace(tilt.mass_shift, enabled=False))
 
 
+def _first_only(tilt):
+    """``grasp.approach_tilt`` without the upright second candidate (``upright``, its own test):
+    the tests of one turn compare the first candidate with and without it."""
+    return dataclasses.replace(tilt, upright=dataclasses.replace(tilt.upright, enabled=False))
+
+
 def _skill(model, demo):
     from cell.grasp.skill import Skill, region_indices
 
@@ -388,7 +394,7 @@ def test_steep_closing_axis_refused_and_dropped_unlevelled_held_levelled(configs
     cell = pk.planner.cell
     pk.execute_refused(True)
     try:
-        with _approach_tilt(cell, dataclasses.replace(cell.grasp_cfg.approach_tilt, level_threshold_deg=None)):
+        with _approach_tilt(cell, dataclasses.replace(_first_only(cell.grasp_cfg.approach_tilt), level_threshold_deg=None)):
             before = pk.pick(true, planned, rec)
     finally:
         pk.execute_refused(False)
@@ -502,7 +508,7 @@ def test_a_pinch_off_the_faces_drops_the_box_and_squared_is_held(configs, shared
     true, planned = _pose(SUGAR_TRUE), _pose(SUGAR_PLANNED)
     cell = pk.planner.cell
     t = cell.grasp_cfg.approach_tilt
-    with _approach_tilt(cell, dataclasses.replace(t, face_align=dataclasses.replace(t.face_align, enabled=False))):
+    with _approach_tilt(cell, dataclasses.replace(_first_only(t), face_align=dataclasses.replace(t.face_align, enabled=False))):
         before = pk.pick(true, planned, rec)
     assert before.reason in ("dropped_on_lift", "dropped_on_rotate", "slipped"), (before.reason, before.refusal)
     assert "align_deg" not in before.grasp.extra["demo_variant"]
@@ -534,7 +540,7 @@ def test_a_pinch_44_deg_off_the_faces_slips_under_a_30_deg_cap_and_is_held_squar
     t = cell.grasp_cfg.approach_tilt
     assert t.face_align.max_turn_deg > 44.0 and t.face_align.facing_deg > 44.0
     capped = dataclasses.replace(t.face_align, max_turn_deg=30.0, facing_deg=40.0)
-    with _approach_tilt(cell, dataclasses.replace(t, face_align=capped)):
+    with _approach_tilt(cell, dataclasses.replace(_first_only(t), face_align=capped)):
         before = pk.pick(true, planned, rec)
     assert before.reason in ("dropped_on_lift", "dropped_on_rotate", "slipped"), (before.reason, before.refusal)
     assert "align_deg" not in before.grasp.extra["demo_variant"]
@@ -649,3 +655,77 @@ def test_line_sides_kernel_gives_the_numpy_neighbourhood(configs, box):
         assert np.array_equal(neg, np.flatnonzero(near & (t < 0)))
         hits += len(pos) > 0 and len(neg) > 0
     assert hits > 100  # the lines do pass through the part
+
+
+# tune seed 7, 010_potted_meat_can, DexYCB subject-02_20200813_152431, placement 0 (cell bench pick
+# --seed 7 --samples 20 --pose-noise-mm 2 --pose-noise-deg 2): the demo as mapped approaches 32 deg
+# off straight down with its closing axis 20 deg above the table; refused at every placement
+MEAT_TRUE = [[0.761777, 0.054815, 0.645516, 0.498451], [-0.645976, -0.011255, 0.763275, 0.004951],
+             [0.049104, -0.998433, 0.026835, -0.302991], [0.0, 0.0, 0.0, 1.0]]
+MEAT_PLANNED = [[0.757692, 0.02098, 0.652275, 0.498902], [-0.652266, -0.008212, 0.757946, 0.006884],
+                [0.021259, -0.999746, 0.007462, -0.302748], [0.0, 0.0, 0.0, 1.0]]
+
+
+def test_a_refused_demo_is_taken_upright_and_held(configs, shared_data):
+    """A real tune-seed refusal: the demo as mapped (approach ~32 deg off straight down, closing
+    axis ~20 deg up) leaves the escape stage only grasps with a pad touching nothing
+    (``grasp_not_force_closure``), and with the upright candidate switched off the job is
+    refused. The plan stage's upright candidate (``grasp.approach_tilt.upright``: the same demo,
+    grasp point and region, its approach tilted near straight down and its closing axis
+    levelled) is taken instead (``demo_variant.upright``), on the region, and held in physics."""
+    from cell.pipeline.errors import GraspNotForceClosure
+    from cell.physics.pick import _ctx
+
+    pk, rec = _real_picker(configs, shared_data, "010_potted_meat_can", "subject-02_20200813_152431")
+    true, planned = _pose(MEAT_TRUE), _pose(MEAT_PLANNED)
+    cell = pk.planner.cell
+    tilt = cell.grasp_cfg.approach_tilt
+    assert tilt.upright.enabled
+    loc = pk.planner.localisation(planned)
+    first = cell.plan(loc, rec, _ctx())
+    assert first.extra["demo_variant"]["planned_off_down_deg"] > 25.0
+    assert first.core.upright is not None
+    with pytest.raises(GraspNotForceClosure):
+        cell._escape(loc, first, _ctx())
+    with _approach_tilt(cell, _first_only(tilt)):
+        off = pk.pick(true, planned, rec)
+    assert off.reason == "plan_refused:grasp_not_force_closure", off.reason
+    out = pk.pick(true, planned, rec)
+    assert out.reason is None, (out.reason, out.refusal, out.held and out.held.to_dict())
+    v = out.grasp.extra["demo_variant"]
+    assert v["upright"] == "grasp_not_force_closure"
+    assert v["planned_off_down_deg"] <= tilt.upright.down_within_deg + 1e-6
+    assert not out.grasp.extra["region_fallback"]
+    assert out.held.held and out.held.slip_m <= 0.010
+
+
+def test_the_upright_candidate_turns_toward_down_and_level_keeping_point_and_region(configs, box):
+    """:func:`upright_tilt`: the same turns with the tilt aiming within ``upright.down_within_deg``
+    of straight down and the closing axis levelled within ``upright.level_within_deg``; the
+    grasp point and the contact region stay the demonstrated ones, the caps stay the first
+    candidate's. A demo already within those bounds gives the same frame (no second candidate)."""
+    from cell.grasp.variants import demo_frame, frame_change_deg, plan_variant, upright_tilt
+
+    _, model = box
+    g = configs.cell.grasp
+    t = _turns_only(g.approach_tilt)
+    u = upright_tilt(t)
+    assert u.max_deg == t.max_deg and u.level_max_deg == t.level_max_deg
+    off = dataclasses.replace(g.symmetric, enabled=False)
+    up = -DOWN
+    # a demo 28 deg off down, inside the first candidate's 30 deg cone: the first keeps it
+    sk = _skill(model, _steep_demo(28.0))
+    first, i1 = plan_variant(model, sk, DOWN, t, off, None)
+    second, i2 = plan_variant(model, sk, DOWN, u, off, None)
+    f1, f2 = demo_frame(model, first), demo_frame(model, second)
+    assert _deg(f1[:, 2], DOWN) > 25.0
+    assert _deg(f2[:, 2], DOWN) <= u.threshold_deg + 1e-6 < _deg(f1[:, 2], DOWN)
+    elev = lambda f: abs(90.0 - _deg(f[:, 1], up))
+    assert elev(f2) <= u.level_threshold_deg + 1e-6
+    assert np.allclose(second.grasp_point, sk.grasp_point) and np.array_equal(second.contact_indices, sk.contact_indices)
+    assert frame_change_deg(model, first, second) >= g.approach_tilt.upright.min_change_deg
+    # straight down already, closing axis level: the upright candidate is the same grasp
+    flat = _skill(model, _steep_demo(0.0))
+    a, _ = plan_variant(model, flat, DOWN, t, off, None)
+    b, _ = plan_variant(model, flat, DOWN, u, off, None)
+    assert frame_change_deg(model, a, b) < 1e-6

@@ -34,6 +34,18 @@ class MassShiftConfig:
 
 
 @dataclass(frozen=True)
+class UprightConfig:
+    """``config/cell.yaml`` ``grasp.approach_tilt.upright``: the demo's second candidate, its approach
+    tilted as near straight down and its closing axis as near level as the tilt and levelling
+    caps allow (escape takes it when the first candidate is refused or leaves the region)."""
+
+    enabled: bool  # plan the upright candidate when the demo as mapped cannot be placed on the region
+    down_within_deg: float  # its tilt brings the approach within this of straight down [deg] (the first candidate: threshold_deg)
+    level_within_deg: float  # its levelling brings the closing axis within this of the table plane [deg]
+    min_change_deg: float  # planned only when its approach or closing axis differs from the first candidate's by at least this [deg]
+
+
+@dataclass(frozen=True)
 class ApproachTiltConfig:
     """``config/cell.yaml`` ``grasp.approach_tilt``."""
 
@@ -46,6 +58,7 @@ class ApproachTiltConfig:
     level_max_elevation_deg: float  # a closing axis steeper than this is not levelled: the direction to level it in is undefined near vertical [deg]
     face_align: FaceAlignConfig  # then the closing axis squared to the faces it pinches (then the tilt again)
     mass_shift: MassShiftConfig  # then the grasp point slid across the pads' width toward the centre of mass
+    upright: UprightConfig  # the second candidate when the first cannot be placed on the region
 
 
 @dataclass(frozen=True)

@@ -32,6 +32,11 @@ keeping what the human showed:
   across them (at most ``face_align.max_turn_deg``), then tilted again about it. Session 12: the
   cap was 30 deg with a 40 deg facing cone; the sugar box's demos whose pinch is 31-45 deg off its
   faces slipped or were refused unsquared (tune seed 7), so both are 45 / 50 deg now.
+- **The upright candidate** (session 13). When the demo as mapped cannot be placed on its region
+  (the escape refuses it, or places it only by the region fallback), the same demo is planned
+  again with the tilt aiming at straight down and the closing axis levelled
+  (``upright.down_within_deg`` / ``level_within_deg``, the same caps): the same grasp point and
+  region, the pads taken from above (:func:`upright_tilt`).
 - **Slide the grasp point toward the centre of mass** (session 12). Once the part hangs after the
   rotation, gravity's torque about the closing axis grows with the grasp point's offset from the
   centre of mass along the pads' width, and only the pads' friction patch resists it: the mustard
@@ -286,6 +291,26 @@ def mass_shift(obj: ObjectModel, skill: Skill, frame: np.ndarray, cfg: MassShift
     if s * d <= 0.0 or abs(d) < cfg.min_offset_m:
         return np.zeros(3)
     return s * x
+
+
+def upright_tilt(tilt: ApproachTiltConfig) -> ApproachTiltConfig:
+    """The settings of the demo's upright candidate (``tilt.upright``): the same turns as
+    ``tilt`` (tilt, levelling, squaring, the slide), with the tilt aiming within
+    ``upright.down_within_deg`` of straight down and the levelling within
+    ``upright.level_within_deg`` of the table plane; the caps (``max_deg``, ``level_max_deg``,
+    ``level_max_elevation_deg``) are the first candidate's. Session 13: a DexYCB pinch kept 30 deg
+    off down with its closing axis 20 deg above the table put the lower pad near the table at
+    every placement, and the escape could only leave it with a pad in the air; the same pads
+    taken from straight above held."""
+    u = tilt.upright
+    return replace(tilt, threshold_deg=u.down_within_deg, level_threshold_deg=u.level_within_deg)
+
+
+def frame_change_deg(obj: ObjectModel, a: Skill, b: Skill) -> float:
+    """The larger of the angles [deg] between the approaches and between the closing axes of two
+    planned skills' demo frames (:func:`demo_frame`): how different a grasp the two ask for."""
+    fa, fb = demo_frame(obj, a), demo_frame(obj, b)
+    return max(off_down_deg(fa[:, 2], fb[:, 2]), off_down_deg(fa[:, 1], fb[:, 1]))
 
 
 def _rigid(rot: np.ndarray, about: np.ndarray) -> np.ndarray:

@@ -310,6 +310,7 @@ class ServicePlanner:
         import dataclasses
 
         from cell.grasp.skill import Skill
+        from cell.pipeline.errors import GraspNotForceClosure
 
         cfg = self.cell.planner_cfg
         pts = self.model.points
@@ -328,14 +329,33 @@ class ServicePlanner:
             cfg2 = dataclasses.replace(cfg, lfd=dataclasses.replace(cfg.lfd, anchor_weight=0.0))
             starts, skills = self.m2_starts(skill, object2base)
             res, sk = self._best_of(starts, None, every, True, cfg2, "lfd", skills=skills)
-            return self._escape_and_move(object2base, res, sk, every, True, cfg2, "lfd")
+            try:
+                return self._escape_and_move(object2base, res, sk, every, True, cfg2, "lfd")
+            except (GraspNotForceClosure, RefusedGrasp) as e:
+                # Method 3's upright candidate, by the same rule (grasp.approach_tilt.upright):
+                # the starts tilted near straight down, closing axes levelled; Method 2 has no
+                # region, so only a refusal calls it
+                tilt = self.cell.grasp_cfg.approach_tilt
+                if not (tilt.enabled and tilt.upright.enabled):
+                    raise
+                first = e
+            from cell.grasp.variants import upright_tilt
+
+            starts, skills = self.m2_starts(skill, object2base, upright_tilt(tilt))
+            res, sk = self._best_of(starts, None, every, True, cfg2, "lfd", skills=skills)
+            try:
+                return self._escape_and_move(object2base, res, sk, every, True, cfg2, "lfd")
+            except (GraspNotForceClosure, RefusedGrasp):
+                raise first from None
         raise ValueError(f"unknown method {method!r}")
 
-    def m2_starts(self, skill, object2base: np.ndarray) -> tuple[list, list]:
+    def m2_starts(self, skill, object2base: np.ndarray, tilt=None) -> tuple[list, list]:
         """Method 2's starts (4, 4 each) and the skill of each (approach only: the start's own
         approach, the whole part as its region, no anchor): the part's k-means centres, the
         demonstrated approach mapped to the part as it lies (:meth:`_m2_approach`), the closing
-        axis along each principal direction across it, each start tilted (:meth:`_m2_tilted`)."""
+        axis along each principal direction across it, each start tilted (:meth:`_m2_tilted`;
+        ``tilt``: those settings instead of ``grasp.approach_tilt``, e.g. the upright
+        candidate's)."""
         import dataclasses
 
         from scipy.cluster.vq import kmeans2
@@ -359,7 +379,7 @@ class ServicePlanner:
                     continue
                 y /= np.linalg.norm(y)
                 pose = np.eye(4)
-                pose[:3, :3] = self._m2_tilted(np.column_stack([np.cross(y, z), y, z]), down, c)
+                pose[:3, :3] = self._m2_tilted(np.column_stack([np.cross(y, z), y, z]), down, c, tilt)
                 pose[:3, 3] = c
                 starts.append(pose)
                 skills.append(dataclasses.replace(only, approach=pose[:3, 2].copy()))
@@ -381,7 +401,7 @@ class ServicePlanner:
         k = int(np.argmin(offs))
         return syms[k][:3, :3] @ approach if offs[k] <= offs[0] - sym_cfg.min_twin_gain_deg else approach
 
-    def _m2_tilted(self, frame: np.ndarray, down: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    def _m2_tilted(self, frame: np.ndarray, down: np.ndarray, centre: np.ndarray, tilt=None) -> np.ndarray:
         """A Method 2 start's frame (3, 3; columns X, Y closing axis, Z approach) at ``centre`` (3,)
         [m] tilted toward ``down`` about its Y by Method 3's rule (``grasp.approach_tilt``), its
         closing axis levelled and tilted again (:func:`cell.grasp.variants.tilt_level_turns`), then
@@ -389,7 +409,7 @@ class ServicePlanner:
         (:func:`cell.grasp.variants.align_tilt_turns`): the same rule as Method 3's."""
         from cell.grasp.variants import align_tilt_turns, tilt_level_turns
 
-        tilt = self.cell.grasp_cfg.approach_tilt
+        tilt = self.cell.grasp_cfg.approach_tilt if tilt is None else tilt
         if not tilt.enabled:
             return frame
         for _, _, rot in tilt_level_turns(frame, down, tilt):

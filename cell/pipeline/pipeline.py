@@ -51,7 +51,7 @@ from cell.collision.planner import CollisionScene, plan_collision_free
 from cell.errors import ConfigError, InvalidDemonstration, PlanningFailed
 from cell.grasp.isf import PlannerConfig, approach_error_deg, plan_lfd, prepare_object
 from cell.grasp.skill import Skill, SkillLibrary, fit_hand_plane, validate_landmarks
-from cell.grasp.variants import plan_variant, planning_symmetries
+from cell.grasp.variants import frame_change_deg, plan_variant, planning_symmetries, upright_tilt
 from cell.hardware import build_driver, load_camera_config, load_driver_config, robot_limits
 from cell.model.gripper import ParallelGripper
 from cell.model.object import ObjectModel, ObjectSamplingConfig
@@ -133,6 +133,13 @@ def _dropped_shift(grasp: Grasp, why: str) -> Grasp:
     """``grasp`` (planned at the demonstrated grasp point) marked as taken instead of the one slid
     toward the centre of mass, and ``why`` (``demo_variant.mass_shift_dropped``)."""
     grasp.extra["demo_variant"] = {**grasp.extra.get("demo_variant", {}), "mass_shift_dropped": why}
+    return grasp
+
+
+def _taken_upright(grasp: Grasp, why: str) -> Grasp:
+    """``grasp`` (the demo's upright candidate) marked as taken instead of the demo as mapped,
+    and ``why`` (``demo_variant.upright``: the first candidate's refusal or ``region_fallback``)."""
+    grasp.extra["demo_variant"] = {**grasp.extra.get("demo_variant", {}), "upright": why}
     return grasp
 
 
@@ -360,6 +367,12 @@ class PipelineCell:
             flat = dataclasses.replace(tilt, mass_shift=dataclasses.replace(tilt.mass_shift, enabled=False))
             sk0, v0 = plan_variant(model, sk, down, flat, self.grasp_cfg.symmetric, sym)
             grasp.core = grasp.core._replace(unslid=self._fit(model, sk0, v0, ctx))
+        if tilt.enabled and tilt.upright.enabled and not sk.internal:
+            # the same demo from straight above, its closing axis level: fitted only when escape
+            # cannot place the grasp above on the region (docs/physics.md session 13)
+            sk1, v1 = plan_variant(model, sk, down, upright_tilt(tilt), self.grasp_cfg.symmetric, sym)
+            if frame_change_deg(model, tilted, sk1) >= tilt.upright.min_change_deg:
+                grasp.core = grasp.core._replace(upright=lambda c: self._fit(model, sk1, v1, c))
         return grasp
 
     def _fit(self, model: ObjectModel, sk: Skill, variant: dict, ctx: StageContext) -> Grasp:
@@ -387,28 +400,51 @@ class PipelineCell:
 
     def escape(self, loc: Localisation, grasp: Grasp, ctx: StageContext) -> Grasp:
         """The collision area's plan -> check -> escape -> re-plan loop (paper Fig. 1) against the
-        part and the table plane, then its force-closure test. A grasp the plan stage slid toward
-        the centre of mass (``GraspCore.unslid``) that this refuses, or that only a region
-        fallback could place, is replaced by the demo at its demonstrated grasp point when that
-        one passes on the region (``demo_variant.mass_shift_dropped`` says why)."""
-        alt = grasp.core.unslid if grasp.core is not None else None
+        part and the table plane, then its force-closure test. When this refuses the planned
+        grasp, or only a region fallback could place it, the plan stage's other candidates from
+        the same demonstration are tried in turn: the demo at its demonstrated grasp point when
+        the plan stage slid it toward the centre of mass (``GraspCore.unslid``;
+        ``demo_variant.mass_shift_dropped`` says why), then the demo from straight above
+        (``GraspCore.upright``; ``demo_variant.upright`` says why). The first placed on the
+        region wins; when none is, the first candidate's outcome stands (its refusal, or its
+        region-fallback grasp)."""
+        core = grasp.core
+        later = [] if core is None else [c for c in (
+            (core.unslid, _dropped_shift) if core.unslid is not None else None,
+            (core.upright, _taken_upright) if core.upright is not None else None) if c is not None]
         try:
-            out = self._escape(loc, grasp, ctx)
+            first, error = self._escape(loc, grasp, ctx), None
         except GraspNotForceClosure as e:
-            if alt is None:
+            if not later:
                 raise
-            return _dropped_shift(self._escape(loc, alt, ctx), e.code)
+            first, error = None, e
         # (with grasp.require_force_closure off, as `cell bench pick --execute-refused` runs it,
-        # a refused grasp comes back flagged instead of raised: the same fallback)
-        refused = not out.extra.get("force_closure", True)
-        if alt is not None and (refused or out.extra.get("region_fallback")):
+        # a refused grasp comes back flagged instead of raised: the same candidates follow)
+        def on_region(g: Grasp) -> bool:
+            return g.extra.get("force_closure", True) and not g.extra.get("region_fallback")
+
+        if first is not None and on_region(first):
+            return first
+        why = error.code if first is None else (GraspNotForceClosure.code if not first.extra.get("force_closure", True)
+                                                 else "region_fallback")
+        placed = []  # later candidates placed only by a region fallback, in order
+        for cand, mark in later:
             try:
-                a = self._escape(loc, alt, ctx)
-            except GraspNotForceClosure:
-                return out
-            if a.extra.get("force_closure", True) and not a.extra.get("region_fallback"):
-                return _dropped_shift(a, GraspNotForceClosure.code if refused else "region_fallback")
-        return out
+                out = self._escape(loc, cand(ctx) if callable(cand) else cand, ctx)
+            except (GraspNotForceClosure, PlanningFailed):
+                continue
+            if on_region(out):
+                return mark(out, why)
+            if out.extra.get("force_closure", True):
+                placed.append((out, mark))
+        if first is not None and first.extra.get("force_closure", True):
+            return first
+        if placed:
+            out, mark = placed[0]
+            return mark(out, why)
+        if first is not None:
+            return first
+        raise error
 
     def _escape(self, loc: Localisation, grasp: Grasp, ctx: StageContext) -> Grasp:
         """:meth:`escape` for one planned grasp."""
