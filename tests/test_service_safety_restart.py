@@ -14,6 +14,7 @@ import sqlite3
 import stat
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -99,8 +100,52 @@ def _reach(c: CellClient, target: str, db: Path, n: int, queued: list[str]) -> N
     queued.append(job)
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL], ids=["SIGTERM", "kill-9"])
-def test_no_motion_after_any_restart(tmp_path, sig):
+SIGNALS = {"SIGTERM": signal.SIGTERM, "kill-9": signal.SIGKILL}
+READY_S = 120.0  # a start-up's deadline: both runs build their stages at the same time (~10 s idle)
+RUN_TIMEOUT_S = 900.0  # one run's seven start-ups, ~100 s on an idle 2-core machine
+
+
+@pytest.fixture(scope="module")
+def restart_runs(tmp_path_factory):
+    """Both signals' runs (:func:`_restart_run`), started at once in two threads: each run is
+    its own ``cell serve`` process on its own database and endpoint (Zenoh without scouting: the
+    clients reach only their own cell), so nothing is shared, and the CI machine's second core
+    builds the other run's stages while one run waits for its process. Yields {id: thread}; a
+    thread's ``error`` is what its run raised (an assertion of the run), ``None`` if it passed."""
+    runs = {}
+    for name, sig in SIGNALS.items():
+        t = threading.Thread(target=_capture, args=(tmp_path_factory.mktemp(f"restart-{name}"), sig),
+                             name=f"restart-{name}", daemon=True)
+        t.error = None
+        runs[name] = t
+    for t in runs.values():
+        t.start()
+    yield runs
+    for t in runs.values():
+        t.join(RUN_TIMEOUT_S)
+
+
+def _capture(tmp_path: Path, sig) -> None:
+    try:
+        _restart_run(tmp_path, sig)
+    except BaseException as e:  # re-raised by the test of this signal, with its traceback
+        threading.current_thread().error = e
+
+
+@pytest.mark.parametrize("name", list(SIGNALS))
+def test_no_motion_after_any_restart(restart_runs, name):
+    """The run of :func:`_restart_run` for one signal (both run at the same time, see
+    ``restart_runs``): its assertions are raised here."""
+    t = restart_runs[name]
+    t.join(RUN_TIMEOUT_S)
+    assert not t.is_alive(), f"the {name} run did not end within {RUN_TIMEOUT_S} s"
+    if t.error is not None:
+        raise t.error
+
+
+def _restart_run(tmp_path: Path, sig) -> None:
+    """Six times: drive the cell into a state, end the process by ``sig``, restart it on the same
+    database and check that nothing moves until a command is given."""
     # the repository's cell.yaml with two keys replaced (cell.config: extends)
     cfg = {"extends": str(REPO / "config" / "cell.yaml"), "sim": {"time_scale": 1.0}, "control": {}}
     cfg["control"]["initial_owner"] = "anonymous"  # auth off: the test's client owns the control
@@ -114,14 +159,14 @@ def test_no_motion_after_any_restart(tmp_path, sig):
         for n, target in enumerate(["idle_queued", "held", "stopped", "aborted", "fault", "execute"]):
             with CellClient(listen, "cell1", retry_s=60) as c:
                 c.wait_alive(60)
-                c.wait_ready(60)  # the bus serves first; reset/start wait for the stages (issue 14)
+                c.wait_ready(READY_S)  # the bus serves first; reset/start wait for the stages (issue 14)
                 _reach(c, target, db, n, queued_all)
             proc.send_signal(sig)
             proc.wait(30)
             proc = _serve(cfg_path, listen, db)
             with CellClient(listen, "cell1", retry_s=60) as c:
                 c.wait_alive(60)
-                c.wait_ready(60)  # the bus serves first; reset/start wait for the stages (issue 14)
+                c.wait_ready(READY_S)  # the bus serves first; reset/start wait for the stages (issue 14)
                 time.sleep(OBSERVE_S)
                 st = c.state()
                 h = c.query("health")
