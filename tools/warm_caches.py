@@ -33,8 +33,10 @@ if str(REPO) not in sys.path:  # the spawned workers import this file too
 # "module" or "module:function" (called once after the import). The two groups share no module
 # that compiles kernels (cell.grasp.isf imports skill, kernel and equations; the motion, collision,
 # physics and perception modules import no planner module). CPU seconds on a fresh clone
-# (2026-12-17, loaded machine): isf + skill 78, variants 1 | kinematics 19, trajectory 13,
-# minkowski 17, pathcheck 13, fast_icp about 50.
+# (2026-12-17, load 8-11): one process importing them in turn: isf + skill 78, variants 1,
+# kinematics 19, trajectory 13, minkowski 17, pathcheck 13, then the stage build 70 (216 s in
+# all); this script: group 1 91 | group 2 87, then the stages 65 (CoACD hulls, localiser
+# kernels); afterwards a fresh process imports everything and builds the stages in 9.5 s.
 GROUPS = (
     ("cell.grasp.isf", "cell.grasp.variants"),
     ("cell.motion.kinematics", "cell.motion.trajectory", "cell.collision.minkowski", "cell.physics.pathcheck",
