@@ -35,8 +35,8 @@ apt_part() {
 }
 
 # --- .venv: the project with its test extra ----------------------------------------------------
-# The venv's own pip (Python 3.11: 23.x) installs everything here (PEP 660 editable installs need
-# pip >= 21.3), so it is not upgraded first.
+# Each venv's pip is upgraded first: the venv's own (Python 3.11: 23.2) resolves and installs the
+# same set, but prints a warning for every package the machine's local index locations lack.
 main_part() {
   if [ ! -x .venv/bin/python ]; then
     "$PY" -m venv .venv
@@ -47,6 +47,7 @@ main_part() {
   .venv/bin/python -m compileall -q cell drivers tests tools >/dev/null
   local stamp=.venv/.installed
   if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] || [ tools/setup.sh -nt "$stamp" ]; then
+    .venv/bin/python -m pip install -q --upgrade pip
     .venv/bin/python -m pip install -q -e '.[test]'
     # numba's kernels, the built-in part's sphere/CoACD caches: compiled now on both cores
     # instead of by the first test or `cell serve` on one (tools/warm_caches.py; never fails)
@@ -67,6 +68,7 @@ hands_part() {
   fi
   local stamp=.venv-hands/.installed
   if [ ! -f "$stamp" ] || [ tools/setup.sh -nt "$stamp" ]; then
+    .venv-hands/bin/python -m pip install -q --upgrade pip
     .venv-hands/bin/python -m pip install -q "${HANDS_REQ[@]}"
     .venv-hands/bin/python -c "import mediapipe, numpy; assert mediapipe.__version__ == '0.10.21'; assert int(numpy.__version__.split('.')[0]) < 2"
     touch "$stamp"
