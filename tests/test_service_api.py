@@ -218,7 +218,8 @@ def test_bench_service_smoke(tmp_path):
     from cell.cli import main
 
     out = tmp_path / "b.json"
-    rc = main(["bench", "service", "--queries", "200", "--jobs", "2", "--global-frames", "1", "--json", str(out)])
+    rc = main(["bench", "service", "--queries", "200", "--jobs", "2", "--global-frames", "1", "--cold-starts", "1",
+               "--json", str(out)])  # one cold start: the path runs; its timing is tests/test_bench_service.py's
     data = json.loads(out.read_text())
     assert data["compute_per_job_ms"]["succeeded"] == 2
     assert data["state_query_ms"]["p50"] < 5.0
