@@ -368,11 +368,16 @@ class PipelineCell:
             sk0, v0 = plan_variant(model, sk, down, flat, self.grasp_cfg.symmetric, sym)
             grasp.core = grasp.core._replace(unslid=self._fit(model, sk0, v0, ctx))
         if tilt.enabled and tilt.upright.enabled and not sk.internal:
-            # the same demo from straight above, its closing axis level: fitted only when escape
-            # cannot place the grasp above on the region (docs/physics.md session 13)
-            sk1, v1 = plan_variant(model, sk, down, upright_tilt(tilt), self.grasp_cfg.symmetric, sym)
-            if frame_change_deg(model, tilted, sk1) >= tilt.upright.min_change_deg:
-                grasp.core = grasp.core._replace(upright=lambda c: self._fit(model, sk1, v1, c))
+            # the same demo from straight above, its closing axis level: mapped and fitted only
+            # when escape cannot place the grasp above on the region (docs/physics.md session 13),
+            # so a job whose first grasp is placed pays nothing for it
+            def upright(c: StageContext) -> Grasp | None:
+                sk1, v1 = plan_variant(model, sk, down, upright_tilt(tilt), self.grasp_cfg.symmetric, sym)
+                if frame_change_deg(model, tilted, sk1) < tilt.upright.min_change_deg:
+                    return None  # the same grasp as the one planned
+                return self._fit(model, sk1, v1, c)
+
+            grasp.core = grasp.core._replace(upright=upright)
         return grasp
 
     def _fit(self, model: ObjectModel, sk: Skill, variant: dict, ctx: StageContext) -> Grasp:
@@ -430,7 +435,10 @@ class PipelineCell:
         placed = []  # later candidates placed only by a region fallback, in order
         for cand, mark in later:
             try:
-                out = self._escape(loc, cand(ctx) if callable(cand) else cand, ctx)
+                g = cand(ctx) if callable(cand) else cand
+                if g is None:  # the upright candidate is the grasp already tried
+                    continue
+                out = self._escape(loc, g, ctx)
             except (GraspNotForceClosure, PlanningFailed):
                 continue
             if on_region(out):

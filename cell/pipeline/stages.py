@@ -81,14 +81,14 @@ class GraspCore(NamedTuple):
     planned at its demonstrated grasp point when the plan stage slid it toward the centre of
     mass (``grasp.approach_tilt.mass_shift``): escape falls back to it when the slid grasp is
     refused or leaves the region; ``upright`` plans the same demo with its approach near straight
-    down and its closing axis levelled (``grasp.approach_tilt.upright``; None when that is the same
-    grasp), called with escape's context only when the candidates before it are refused or leave
-    the region."""
+    down and its closing axis levelled (``grasp.approach_tilt.upright``), mapped and fitted with
+    escape's context only when the candidates before it are refused or leave the region; it returns
+    None when that is the same grasp as the one planned."""
 
     result: GraspResult
     skill: Skill | None
     unslid: "Grasp | None" = None
-    upright: "Callable[[StageContext], Grasp] | None" = None
+    upright: "Callable[[StageContext], Grasp | None] | None" = None
 
 
 @dataclass
