@@ -153,8 +153,6 @@ clutter:                     # localisation among other objects (cell/perception
     max_unknown_share: 0.60    # session 10: answers over a depth hole (most of the render without depth) were wrong as often as right (tuning seeds 1000-1047)
     max_ring_unknown_share: 0.50  # session 11: ... refused only when the hole goes on past the outline (more of the ring without depth): a dark part's own hole ends there
     distant_rivals: true       # session 11: a pose at another place within the margin that fails only min_confidence makes the answer ambiguous
-    lone_min_confidence: 0.50  # session 13: below min_confidence, an answer passes when every different pose (anywhere)
-    lone_rival_ratio: 1.0      # has at most this x its confidence (1.0 = off: measured, not kept; docs/perception.md)
     # (1, fit ratio, visible, occluded, outline continuation, unknown, ICP fitness, outline continuing in colour):
     # the first seven fitted in session 9 by `cell bench perception --clutter --calibrate` on seeds 1000-1011
     # (refined candidates of every asked part plus a refinement from its true pose, and an absent part; the

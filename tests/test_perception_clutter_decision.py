@@ -330,44 +330,7 @@ def test_the_diagnosis_replays_the_decision_at_each_operating_point(cfgs):
     bad = Detection(wrong, score=1.0, visible_fraction=0.6, confidence=0.9, fit=100)
     asks = [(part, SimpleNamespace(object2camera=gt_a, occlusion=0.2), [right]),
             (part, SimpleNamespace(object2camera=gt_b, occlusion=0.6), [bad])]
-    dc = dataclasses.replace(cfgs[1].decision, lone_rival_ratio=1.0)  # min_confidence alone (session 13's lone rule, off as shipped)
+    dc = cfgs[1].decision
     assert replay_decision(asks, dc, 0.75, 1.0, 0.1) == (1, 1, 1)
     assert replay_decision(asks, dc, 0.85, 1.0, 0.1) == (0, 1, 0)
     assert replay_decision(asks, dc, 0.75, 0.6, 0.1) == (0, 1, 0)
-
-
-def test_a_lone_answer_below_min_confidence_passes(cfgs):
-    """Session 13 (`lone_min_confidence`, `lone_rival_ratio`): a detection below `min_confidence`
-    but above `lone_min_confidence` is the answer when every different pose of the call, at any
-    place and whether it passes or not, has at most `lone_rival_ratio` x its confidence; a rival
-    above that (at another place, itself refused) keeps it `not_found`, as does a ratio of 1
-    (off) or a confidence below `lone_min_confidence`. An equivalent twin is not a rival."""
-    from cell.perception.errors import PartNotFound
-    from cell.perception.scene_match import Detection, _decide
-
-    tpl = _part("ycb/008_pudding_box", cfgs[1])
-    shipped = cfgs[1].decision
-    assert shipped.lone_min_confidence < shipped.min_confidence
-    dc = dataclasses.replace(shipped, lone_rival_ratio=0.3)  # measured, shipped off (1.0)
-    best = np.eye(4)
-    best[:3, 3] = [0.02, -0.01, 0.7]
-    far = best.copy()
-    far[:3, 3] += [2 * tpl.diameter, 0.0, 0.0]
-    conf = (dc.lone_min_confidence + dc.min_confidence) / 2
-    answer = Detection(best, score=0.97, visible_fraction=0.8, confidence=conf, fit=150)
-    weak = Detection(far, score=0.9, visible_fraction=0.5, confidence=0.9 * dc.lone_rival_ratio * conf, fit=90)
-    strong = Detection(far, score=0.5, visible_fraction=0.5, confidence=1.1 * dc.lone_rival_ratio * conf, fit=90)
-    twin = Detection(best @ tpl.equivalents[-1], score=0.97, visible_fraction=0.8, confidence=conf - 0.01, fit=150)
-    assert len(tpl.equivalents) > 1
-    res = _decide(tpl, [answer, twin, weak], 100, dc, False, 0.1, {})
-    assert np.allclose(res.object2camera, best) and res.best.confidence < dc.min_confidence
-    with pytest.raises(PartNotFound):
-        _decide(tpl, [answer, strong], 100, dc, False, 0.1, {})
-    with pytest.raises(PartNotFound):
-        _decide(tpl, [answer, weak], 100, dataclasses.replace(dc, lone_rival_ratio=1.0), False, 0.1, {})
-    if shipped.lone_rival_ratio >= 1.0:
-        with pytest.raises(PartNotFound):
-            _decide(tpl, [answer, weak], 100, shipped, False, 0.1, {})
-    low = dataclasses.replace(answer, confidence=dc.lone_min_confidence - 0.01)
-    with pytest.raises(PartNotFound):
-        _decide(tpl, [low], 100, dc, False, 0.1, {})

@@ -149,8 +149,6 @@ class DecisionConfig:
     max_unknown_share: float     # an answer with more of its rendered pixels without depth ...
     max_ring_unknown_share: float  # ... is refused when more than this share of its outline ring has no depth either
     distant_rivals: bool         # a pose at another place within the margin that fails only min_confidence is a rival
-    lone_min_confidence: float   # an answer below min_confidence but at least this confident passes when every
-    lone_rival_ratio: float      # different pose, anywhere, has at most this x its confidence (session 13; 1.0 = off)
     twin_tolerance_m: float      # turns mapping the surface onto itself within this mean distance are near-twins
     equivalent_tolerance_m: float  # turns within this mean distance ...
     equivalent_max_deviation_m: float  # ... whose equivalent_quantile of the turned points lies within this of the
@@ -819,34 +817,10 @@ def _passes(d: Detection, dc: DecisionConfig, min_confidence: float | None = Non
             and d.score >= dc.min_score and d.visible_fraction >= dc.min_visible_fraction and not hole)
 
 
-def _lone_answer(tpl, dets: list, dc: DecisionConfig) -> list:
-    """``[answer]`` when the most confident detection that passes every test at
-    ``lone_min_confidence`` (not at ``min_confidence``) stands alone: every *different* pose of the
-    call (ADD modulo the equivalents > ``distinct_diameters`` x d, at any place, passing or not)
-    has at most ``lone_rival_ratio`` x its confidence; else ``[]``. Session 13: on the tuning seeds
-    most right poses refused by their confidence alone had no rival within half their confidence
-    (a neighbour flush with an unoccluded box costs its outline term), while the wrong best poses
-    at 0.45-0.6 had a rival near them (docs/perception.md)."""
-    if dc.lone_rival_ratio >= 1.0:
-        return []
-    low = [d for d in dets if _passes(d, dc, min_confidence=dc.lone_min_confidence)]
-    if not low:
-        return []
-    b = low[0]
-    lim = dc.lone_rival_ratio * b.confidence
-    for d in dets:
-        if d is not b and d.confidence > lim and _pose_distance(tpl, b.object2camera, d.object2camera,
-                                                                tpl.equivalents) > dc.distinct_diameters * tpl.diameter:
-            return []
-    return [b]
-
-
 def _decide(tpl, dets: list, n_cand: int, dc: DecisionConfig, all_instances: bool, elapsed: float,
             stage: dict) -> SceneLocalisation:
     """The answer from the refined detections: the best above the thresholds, or a named refusal."""
     good = [d for d in dets if _passes(d, dc)]
-    if not good:
-        good = _lone_answer(tpl, dets, dc)
     if not good:
         b = dets[0] if dets else None
         raise PartNotFound(
