@@ -631,19 +631,19 @@ def _lfd_search(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, cfg: P
     a turned start needs it."""
     rcfg = cfg.lfd_resample
     min_share = cfg.isf.min_contact_share
-    if best.converged and min(best.contact_share) >= min_share and best.E_total_mm <= rcfg.accept_E_total_mm:
-        # accepted at once (the rule of accepted() below): the median call ends here
-        best.restarts = 1
-        best.time_s = time.perf_counter() - t0
-        return best
-    if not isinstance(fit, _Fit):
-        fit = _Fit(obj, gripper, cfg, skill, skill.internal, skill.contact_indices, True, False, mask=fit)
 
     def in_contact(r):
         return min(r.contact_share) >= min_share
 
     def accepted(r):
         return r.converged and in_contact(r) and r.E_total_mm <= rcfg.accept_E_total_mm
+
+    if accepted(best):  # accepted at once: the median call ends here
+        best.restarts = 1
+        best.time_s = time.perf_counter() - t0
+        return best
+    if not isinstance(fit, _Fit):
+        fit = _Fit(obj, gripper, cfg, skill, skill.internal, skill.contact_indices, True, False, mask=fit)
 
     def offset(r):
         return float(np.linalg.norm(r.gripper2object[:3, 3] - skill.grasp_point))
@@ -1032,14 +1032,8 @@ _turned_search(*_warm_tree.arrays(), np.ones(64, np.bool_), np.array([[0.0, 0.01
                np.array([0.0, 1.0, 0.0]), np.ones(6), np.array([0.0, 0.0, 1.0]), np.zeros(3), _warm_fp, _warm_ip,
                np.eye(4)[None].copy(), np.ones(1, np.bool_), np.full(1, 0.05), np.array([0.0, 0.0, 1.0]), np.zeros(3),
                np.array([0.5, 5.0, 0.025, 4.0, 10.0]), False)
-del _warm_tree, _warm_ip, _warm_fp
 _turns(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1, np.int64), np.eye(4), np.zeros(1), 0.01, 0.02, 0.02, 2, 2, 0.0,
        0.5, 0.008, 0.004, 0.14)
-_warm_tree = kernel.build_tree(np.random.default_rng(0).normal(size=(64, 3)) * 0.02, np.tile([0.0, 0.0, 1.0], (64, 1)))
-_warm_ip = np.zeros(kernel.N_INT, np.int64)
-_warm_ip[kernel.I_MAX_ITER], _warm_ip[kernel.I_PATIENCE], _warm_ip[kernel.I_NEIGHBOURS] = 1, 1, 1
-_warm_fp = np.zeros(kernel.N_FLOAT)
-_warm_fp[kernel.F_MATCH_RADIUS], _warm_fp[kernel.F_D_HI] = 0.04, 0.1
 _warm_lm = np.random.default_rng(1).normal(size=(21, 3)) * 0.03
 _lfd_hand_kernel(_warm_lm, _INDEX_JOINTS, *(np.ascontiguousarray(_warm_tree.points[:, c]) for c in range(3)),
                  _warm_tree.inv, *_warm_tree.arrays(), np.array([[0.0, 0.01, 0.0], [0.0, -0.01, 0.0]]),

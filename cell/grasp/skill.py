@@ -516,7 +516,6 @@ def skill_from_hand(obj: ObjectModel, landmarks, handedness: str, d1: float, d2:
                  hand_plane=plane, extra_planes=extra, closing_axis=t[:3, 1].copy(), aperture=aperture)
 
 
-
 def _hand_skill_record(hand2object: np.ndarray, idx: np.ndarray, grasp_point: np.ndarray, approach: np.ndarray,
                        closing_axis: np.ndarray, aperture: float) -> Skill:
     """The :class:`Skill` (and its :class:`HandPlane`) that :func:`skill_from_hand` returns for

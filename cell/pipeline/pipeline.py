@@ -414,9 +414,11 @@ class PipelineCell:
         region wins; when none is, the first candidate's outcome stands (its refusal, or its
         region-fallback grasp)."""
         core = grasp.core
-        later = [] if core is None else [c for c in (
-            (core.unslid, _dropped_shift) if core.unslid is not None else None,
-            (core.upright, _taken_upright) if core.upright is not None else None) if c is not None]
+        later = []  # (candidate, how a taken one is marked), in order
+        if core is not None and core.unslid is not None:
+            later.append((core.unslid, _dropped_shift))
+        if core is not None and core.upright is not None:
+            later.append((core.upright, _taken_upright))
         try:
             first, error = self._escape(loc, grasp, ctx), None
         except GraspNotForceClosure as e:
