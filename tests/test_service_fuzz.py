@@ -14,6 +14,9 @@ from cell.service.schemas import default_schemas, parse_json
 from service_helpers import connect, make_config, start_service
 
 PER_KEY = int(__import__("os").environ.get("FUZZ_PER_KEY", 10_000))
+# queries sent before their replies are collected: 256 keeps the service's queue busy (1000 per
+# key: 2840 queries/s against 2490 with 32, the same replies)
+IN_FLIGHT = 256
 
 # key suffix -> (schema of its payload, a valid payload to mutate)
 TARGETS = {
@@ -107,8 +110,8 @@ def test_fuzz_every_query_key(cell):
     t0 = time.perf_counter()
     for key, payloads in corpus.items():
         querier = c.session.declare_querier(f"cell/cell1/{key}", timeout=10.0)
-        for i in range(0, len(payloads), 32):  # 32 queries in flight, then collect their replies
-            pending = [querier.get(payload=p) for p in payloads[i:i + 32]]
+        for i in range(0, len(payloads), IN_FLIGHT):  # a window of queries in flight, then their replies
+            pending = [querier.get(payload=p) for p in payloads[i:i + IN_FLIGHT]]
             for h in pending:
                 got = list(h)
                 replies[key][2] += len(got) != 1

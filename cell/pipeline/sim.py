@@ -14,6 +14,7 @@ localisation compute.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,10 +38,18 @@ PARTS = {"builtin_mug": make_mug_mesh, "builtin_box": make_box_part_mesh}
 
 
 def part_mesh(object_id: str):
-    """The trimesh of a built-in part, or :class:`UnknownObject`."""
+    """The trimesh of a built-in part (a copy of its own: the caller may transform it), or
+    :class:`UnknownObject`."""
     if object_id not in PARTS:
         raise UnknownObject(f"the simulated cell has no part '{object_id}' (known: {sorted(PARTS)})",
                             object=object_id)
+    return _built_part(object_id).copy()
+
+
+@functools.lru_cache(maxsize=None)
+def _built_part(object_id: str):
+    # the physics arm and the cell's stages each ask for the part at start-up: built once per
+    # process (the mug's booleans-free concatenation still costs ~0.3 s of CPU)
     return PARTS[object_id]()
 
 
