@@ -153,6 +153,9 @@ clutter:                     # localisation among other objects (cell/perception
     max_unknown_share: 0.60    # session 10: answers over a depth hole (most of the render without depth) were wrong as often as right (tuning seeds 1000-1047)
     max_ring_unknown_share: 0.50  # session 11: ... refused only when the hole goes on past the outline (more of the ring without depth): a dark part's own hole ends there
     distant_rivals: true       # session 11: a pose at another place within the margin that fails only min_confidence makes the answer ambiguous
+    refute_rays: 12800         # session 14: a same-place rival within the margin is rendered with the answer on one grid (0 = off) ...
+    refute_violation_share: 0.40      # ... and is no rival when this share (and >= verify.min_model_pixels) of its pixels where the two differ violates free space
+    refute_own_violation_share: 0.10  # while at most this share of the answer's does (docs/perception.md, "Session 14")
     # (1, fit ratio, visible, occluded, outline continuation, unknown, ICP fitness, outline continuing in colour):
     # the first seven fitted in session 9 by `cell bench perception --clutter --calibrate` on seeds 1000-1011
     # (refined candidates of every asked part plus a refinement from its true pose, and an absent part; the

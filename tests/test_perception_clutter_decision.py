@@ -334,3 +334,44 @@ def test_the_diagnosis_replays_the_decision_at_each_operating_point(cfgs):
     assert replay_decision(asks, dc, 0.75, 1.0, 0.1) == (1, 1, 1)
     assert replay_decision(asks, dc, 0.85, 1.0, 0.1) == (0, 1, 0)
     assert replay_decision(asks, dc, 0.75, 0.6, 0.1) == (0, 1, 0)
+
+
+def test_a_rival_the_depth_refutes_where_it_differs_is_no_ambiguity(cfgs):
+    """Session 14 (`refute_*`): a rival at the answer's place within the margin is rendered with
+    the answer on one grid; where only the rival puts the part and the camera sees the table
+    behind it (free space violated) the rival is refuted and the answer returned. When that
+    region is hidden behind an occluder in front, the depth cannot tell the two apart: still
+    `ambiguous`."""
+    from drivers.camera.base import Intrinsics
+    from cell.perception.errors import PoseAmbiguous
+    from cell.perception.scene_match import (_decide, _render_grid, discriminating_evidence,
+                                             rival_refuted)
+
+    tpl = _part("ycb/036_wood_block", cfgs[1])
+    dc, vc = cfgs[1].decision, cfgs[1].verify
+    intr = Intrinsics(width=640, height=480, fx=615.0, fy=615.0, cx=320.0, cy=240.0)
+    best = np.eye(4)
+    best[:3, 3] = -tpl.centre + [0.0, 0.0, 0.7]
+    rival = best.copy()
+    rival[:3, 3] += best[:3, :3] @ np.array([0.25 * tpl.diameter, 0.0, 0.0])  # slid sideways, same place
+    depth = np.full((intr.height, intr.width), 0.9)              # the table 20 cm behind the part
+    part = _render_grid(tpl, best, intr, 0, intr.width, 0, intr.height, 1)
+    depth[part > 0] = part[part > 0]
+    ev = discriminating_evidence(tpl, best, rival, depth, intr, vc, dc.refute_rays)
+    assert ev["a"]["violate"] == 0 and ev["b"]["violate"] >= dc.refute_violation_share * ev["b"]["px"] > 0
+    assert rival_refuted(ev, vc.min_model_pixels, dc)
+    assert not rival_refuted(discriminating_evidence(tpl, rival, best, depth, intr, vc, dc.refute_rays),
+                             vc.min_model_pixels, dc)  # the other way round the answer violates
+
+    def evidence(d):
+        return lambda a, b: (discriminating_evidence(tpl, a, b, d, intr, vc, dc.refute_rays), vc.min_model_pixels)
+
+    dets = [_det(best, 0.93), _det(rival, 0.90)]
+    with pytest.raises(PoseAmbiguous):
+        _decide(tpl, dets, 100, dc, False, 0.1, {})             # without the evidence: ambiguous
+    assert np.allclose(_decide(tpl, dets, 100, dc, False, 0.1, {}, evidence(depth)).object2camera, best)
+    hidden = depth.copy()
+    only_rival = (_render_grid(tpl, rival, intr, 0, intr.width, 0, intr.height, 1) > 0) & (part == 0)
+    hidden[only_rival] = 0.5                                      # an occluder in front of the rival's extra part
+    with pytest.raises(PoseAmbiguous):
+        _decide(tpl, dets, 100, dc, False, 0.1, {}, evidence(hidden))

@@ -278,7 +278,7 @@ def _diagnose(ccfg, lcfg, args) -> int:
 
     from ..perception.clutter import generate_scene
     from ..perception.errors import PerceptionError
-    from ..perception.scene_match import localise_in_clutter
+    from ..perception.scene_match import _SceneView, localise_in_clutter
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     bench = ccfg.bench
@@ -293,6 +293,7 @@ def _diagnose(ccfg, lcfg, args) -> int:
     asks: list = []
     for seed in range(first, last):
         scene = generate_scene(seed, ccfg)
+        view = _SceneView(scene.frame, lcfg, None, None, {})
         for o in _targets(scene, bench):
             part = parts.get(o.name) or parts.setdefault(o.name, _Part(o.name, lcfg))
             dbg: dict = {}
@@ -319,7 +320,8 @@ def _diagnose(ccfg, lcfg, args) -> int:
             counts[k][bucket] += 1
             counts[k]["a_voted"] += int(voted)
             stages[k][miss_stage(status, right, bench.add_threshold)] += 1
-            asks.append((part, o, dbg.get("detections", [])))
+            # the decision's depth test of a rival (refute_*) reads the frame: kept with the ask for the replay
+            asks.append((part, o, dbg.get("detections", []), view.evidence(part.tpl)))
             print(f"  seed {seed} {o.name:28s} occ {o.occlusion:4.2f}: {status:9s} -> {bucket}"
                   + (" (a vote within 0.2 d existed)" if voted else "")
                   + (f", best-ranked at {errs[0]:.2f} d, confidence {dbg['detections'][0].confidence:.2f}" if errs else ""),
@@ -351,7 +353,9 @@ def replay_decision(asks: list, dc, min_confidence: float, max_unknown_share: fl
                     threshold: float) -> tuple[int, int, int]:
     """Right and wrong answers, and right answers below 50 % occlusion, of :func:`_decide` run
     again on each ask's refined detections (``asks``: (part, scene object, detections)) with the
-    operating point ``min_confidence`` / ``max_unknown_share`` (the rest of ``dc`` as it is)."""
+    operating point ``min_confidence`` / ``max_unknown_share`` (the rest of ``dc`` as it is). An
+    ask may carry a fourth item, the ``evidence`` of :func:`_decide` on its frame (the rival's
+    depth test, :meth:`~cell.perception.scene_match._SceneView.evidence`)."""
     import dataclasses
 
     from ..perception.errors import PerceptionError
@@ -359,9 +363,9 @@ def replay_decision(asks: list, dc, min_confidence: float, max_unknown_share: fl
 
     d2 = dataclasses.replace(dc, min_confidence=min_confidence, max_unknown_share=max_unknown_share)
     right = wrong = lt50 = 0
-    for part, o, dets in asks:
+    for part, o, dets, *evidence in asks:
         try:
-            res = _decide(part.tpl, dets, 0, d2, False, 0.0, {})
+            res = _decide(part.tpl, dets, 0, d2, False, 0.0, {}, *evidence)
         except PerceptionError:
             continue
         if part.error(res.object2camera, o.object2camera) < threshold * part.tpl.diameter:

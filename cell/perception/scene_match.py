@@ -149,6 +149,9 @@ class DecisionConfig:
     max_unknown_share: float     # an answer with more of its rendered pixels without depth ...
     max_ring_unknown_share: float  # ... is refused when more than this share of its outline ring has no depth either
     distant_rivals: bool         # a pose at another place within the margin that fails only min_confidence is a rival
+    refute_rays: int             # a same-place rival within the margin: both rendered on one grid of at most this many rays ...
+    refute_violation_share: float  # ... and refuted when at least this share of its render where the two differ (with depth)
+    refute_own_violation_share: float  # violates free space while at most this share of the answer's does (0 rays = off)
     twin_tolerance_m: float      # turns mapping the surface onto itself within this mean distance are near-twins
     equivalent_tolerance_m: float  # turns within this mean distance ...
     equivalent_max_deviation_m: float  # ... whose equivalent_quantile of the turned points lies within this of the
@@ -619,7 +622,8 @@ def localise_in_clutter(frame, model, cfg: ClutterLocalisationConfig | None = No
     sv = _SceneView(frame, cfg, exclude_mask, table_in_camera, stage)
     poses = sv.votes(tpl, stage)
     dets = _detections(tpl, poses, sv, None, all_instances, extra_starts, debug, stage)
-    return _decide(tpl, dets, len(poses), cfg.decision, all_instances, time.perf_counter() - t0, stage)
+    return _decide(tpl, dets, len(poses), cfg.decision, all_instances, time.perf_counter() - t0, stage,
+                   sv.evidence(tpl))
 
 
 class _SceneView:
@@ -669,6 +673,15 @@ class _SceneView:
             self._clouds[step] = (np.asarray(scene.points), np.asarray(scene.normals))
             stage["features"] = stage.get("features", 0.0) + time.perf_counter() - t
         return self._clouds[step]
+
+    def evidence(self, tpl: "ClutterTemplate", explained: np.ndarray | None = None):
+        """``evidence(a2c, b2c)`` of :func:`_decide` for ``tpl`` on this frame (None when
+        ``decision.refute_rays`` is 0: off)."""
+        if self.cfg.decision.refute_rays <= 0:
+            return None
+        vc = self.cfg.verify
+        return lambda a, b: (discriminating_evidence(tpl, a, b, self.depth, self.intr, vc, self.cfg.decision.refute_rays,
+                                                     self.exclude_mask, explained), vc.min_model_pixels)
 
     def votes(self, tpl: "ClutterTemplate", stage: dict) -> np.ndarray:
         """Pose hypotheses (H, 4, 4) object2camera of ``tpl``: point-pair-feature votes over the
@@ -818,8 +831,13 @@ def _passes(d: Detection, dc: DecisionConfig, min_confidence: float | None = Non
 
 
 def _decide(tpl, dets: list, n_cand: int, dc: DecisionConfig, all_instances: bool, elapsed: float,
-            stage: dict) -> SceneLocalisation:
-    """The answer from the refined detections: the best above the thresholds, or a named refusal."""
+            stage: dict, evidence=None) -> SceneLocalisation:
+    """The answer from the refined detections: the best above the thresholds, or a named refusal.
+
+    ``evidence(a2c, b2c) -> (ev, min_pixels)`` (:func:`discriminating_evidence` on the call's
+    frame, :meth:`_SceneView.evidence`; None = off) lets a same-place rival within the margin be
+    refuted by the depth where the two poses differ (:func:`rival_refuted`) instead of making the
+    answer ``ambiguous``."""
     good = [d for d in dets if _passes(d, dc)]
     if not good:
         b = dets[0] if dets else None
@@ -850,7 +868,15 @@ def _decide(tpl, dets: list, n_cand: int, dc: DecisionConfig, all_instances: boo
             return True
         return dc.distant_rivals and not _passes(d, dc) and _passes(d, dc, min_confidence=0.0)
 
-    others = [d for d in dets if rival(d)]
+    def refuted(d: Detection) -> bool:
+        # only a rival at the answer's place that would make it ambiguous is put to the test
+        if evidence is None or all_instances or best.confidence - d.confidence >= dc.ambiguous_margin:
+            return False
+        c = d.object2camera[:3, :3] @ tpl.centre + d.object2camera[:3, 3]
+        return np.linalg.norm(c - cb) < dc.instance_centre_diameters * tpl.diameter \
+            and rival_refuted(*evidence(best.object2camera, d.object2camera), dc=dc)
+
+    others = [d for d in dets if rival(d) and not refuted(d)]
     margin = best.confidence - others[0].confidence if others else 1.0
     instances = [best]
     if all_instances:
@@ -866,6 +892,91 @@ def _decide(tpl, dets: list, n_cand: int, dc: DecisionConfig, all_instances: boo
             f"(margin {margin:.3f} < {dc.ambiguous_margin})", margin=float(margin), candidates=n_cand,
             score=best.score, confidence=best.confidence, second_confidence=others[0].confidence)
     return SceneLocalisation(best, instances, n_cand, float(margin), elapsed, stage)
+
+
+def _image_box(tpl, o2c: np.ndarray, intr):
+    """Pixel box ``(u0, u1, v0, v1)`` of the part's bounding sphere at ``o2c`` (None when behind
+    the camera or outside the image), as :func:`render_depth` takes it."""
+    c = o2c[:3, :3] @ tpl.centre + o2c[:3, 3]
+    r = tpl.radius
+    if c[2] <= r + 1e-3:
+        return None
+    hu, hv = intr.fx * r / (c[2] - r), intr.fy * r / (c[2] - r)
+    uc, vc = intr.fx * c[0] / c[2] + intr.cx, intr.fy * c[1] / c[2] + intr.cy
+    u0, u1 = int(max(0, np.floor(uc - hu))), int(min(intr.width, np.ceil(uc + hu) + 1))
+    v0, v1 = int(max(0, np.floor(vc - hv))), int(min(intr.height, np.ceil(vc + hv) + 1))
+    return (u0, u1, v0, v1) if u1 - u0 >= 2 and v1 - v0 >= 2 else None
+
+
+def _render_grid(tpl, o2c: np.ndarray, intr, u0: int, u1: int, v0: int, v1: int, s: int) -> np.ndarray:
+    """Model depth [m] (h, w) at ``o2c`` on the pixel grid ``[v0:v1:s, u0:u1:s]`` (0 = no hit)."""
+    import open3d as o3d
+
+    d = _ray_grid(intr)[v0:v1:s, u0:u1:s]
+    rot, t = o2c[:3, :3], o2c[:3, 3]
+    d_obj = d @ rot
+    o_obj = np.broadcast_to(-(rot.T @ t), d_obj.shape)
+    rays = np.concatenate([o_obj, d_obj], axis=-1).astype(np.float32)
+    th = tpl.rc.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    return np.where(np.isfinite(th), th, 0.0)
+
+
+def discriminating_evidence(tpl, a2c: np.ndarray, b2c: np.ndarray, depth: np.ndarray, intr, vc: VerifyConfig,
+                            max_rays: int, exclude_mask: np.ndarray | None = None,
+                            explained: np.ndarray | None = None) -> dict:
+    """What the observed depth says about two poses of one part *where they differ*.
+
+    Both poses are rendered on one pixel grid over the union of their image boxes (at most
+    ``max_rays`` rays each). A pixel discriminates when exactly one of them covers it, or both do
+    at depths more than ``tau(z)`` apart; elsewhere the two say the same and the data cannot tell
+    them apart. Over the discriminating pixels with an observed depth (not ``exclude_mask``ed, not
+    ``explained`` by another part), each pose's pixels are classed as in
+    :func:`visible_surface_score`: fit, free-space violation, occluded.
+
+    Returns
+    -------
+    dict
+        ``a`` and ``b``: each a dict of ``px`` (its discriminating pixels with depth), ``fit``,
+        ``violate``, ``occluded``; ``n`` the discriminating pixels (all in full-resolution pixels).
+    """
+    ba, bb = _image_box(tpl, a2c, intr), _image_box(tpl, b2c, intr)
+    empty = {"px": 0, "fit": 0, "violate": 0, "occluded": 0}
+    if ba is None or bb is None:
+        return {"a": dict(empty), "b": dict(empty), "n": 0}
+    u0, u1, v0, v1 = min(ba[0], bb[0]), max(ba[1], bb[1]), min(ba[2], bb[2]), max(ba[3], bb[3])
+    s = max(1, int(np.ceil(np.sqrt((u1 - u0) * (v1 - v0) / max_rays))))
+    ra, rb = _render_grid(tpl, a2c, intr, u0, u1, v0, v1, s), _render_grid(tpl, b2c, intr, u0, u1, v0, v1, s)
+    obs = depth[v0:v1:s, u0:u1:s]
+    z = np.maximum(ra, rb)
+    tau = vc.tau_m + vc.tau_per_z2 * z * z
+    diff = ((ra > 0) != (rb > 0)) | ((ra > 0) & (rb > 0) & (np.abs(ra - rb) > tau))
+    known = obs > 0
+    for mask in (exclude_mask, explained):
+        if mask is not None:
+            known &= ~mask[v0:v1:s, u0:u1:s]
+    a = s * s  # full-resolution pixels per grid pixel
+    out = {"n": int(diff.sum()) * a}
+    for key, r in (("a", ra), ("b", rb)):
+        m = diff & known & (r > 0)
+        e = obs - r
+        out[key] = {"px": int(m.sum()) * a, "fit": int((m & (np.abs(e) <= tau)).sum()) * a,
+                    "violate": int((m & (e > tau)).sum()) * a, "occluded": int((m & (e < -tau)).sum()) * a}
+    return out
+
+
+def rival_refuted(ev: dict, min_pixels: int, dc: DecisionConfig) -> bool:
+    """Whether the depth refutes a rival ``b`` of the answer ``a`` (``ev``: :func:`discriminating_evidence`):
+    at least ``refute_violation_share`` of the rival's discriminating pixels violate free space
+    (the camera sees through where the rival alone puts the part), they are at least
+    ``min_pixels`` (full resolution: the sensor's dropout and flying pixels along an outline are
+    no evidence; ``verify.min_model_pixels``, the smallest render taken as evidence at all), and
+    at most ``refute_own_violation_share`` of the answer's discriminating pixels violate. Fits are
+    not counted: where only one pose covers a pixel that fits, the surface may as well be a
+    neighbour flush with the part; a violation is evidence against a pose whatever else is in the
+    scene (BOP's VSD)."""
+    a, b = ev["a"], ev["b"]
+    return b["px"] > 0 and b["violate"] >= max(min_pixels, dc.refute_violation_share * b["px"]) \
+        and a["violate"] <= dc.refute_own_violation_share * max(1, a["px"])
 
 
 def localise_scene(frame, models: dict, cfg: ClutterLocalisationConfig,
@@ -918,7 +1029,7 @@ def localise_scene(frame, models: dict, cfg: ClutterLocalisationConfig,
         conf, name = ranked[0]
         tpl = models[name]
         try:
-            res = _decide(tpl, dets.pop(name), len(poses[name]), dc, False, 0.0, stage)
+            res = _decide(tpl, dets.pop(name), len(poses[name]), dc, False, 0.0, stage, sv.evidence(tpl, explained))
         except PerceptionError as e:
             out[name] = e
             if conf < 0:  # nothing passes any more: the rest is refused as well
