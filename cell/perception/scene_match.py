@@ -30,8 +30,10 @@ Pipeline (every number from ``config/perception.yaml``, section ``clutter``; doc
    when a *different* pose (ADD apart by more than ``distinct_diameters`` modulo the equivalents)
    is within ``ambiguous_margin`` in confidence: one at the same place, or one elsewhere that
    fails the answer's tests by its confidence alone (``distant_rivals``); a passing pose
-   elsewhere is another instance. An answer laid over a depth hole that goes on past its
-   outline is refused (``max_unknown_share``, ``max_ring_unknown_share``).
+   elsewhere is another instance. A same-place rival is no rival when the depth refutes it where
+   the two poses differ (:func:`discriminating_evidence`, :func:`rival_refuted`: free space
+   violated where the rival alone puts the part). An answer laid over a depth hole that goes on
+   past its outline is refused (``max_unknown_share``, ``max_ring_unknown_share``).
 """
 
 from __future__ import annotations
