@@ -395,26 +395,12 @@ def render_depth(tpl: ClutterTemplate, object2camera: np.ndarray, intr, max_rays
         Model depth [m] on that grid (``depth[i, j]`` is pixel ``(u0 + j*stride, v0 + i*stride)``),
         0 where the model is not hit. ``None`` when the part is behind the camera or outside.
     """
-    import open3d as o3d
-
-    c = object2camera[:3, :3] @ tpl.centre + object2camera[:3, 3]
-    r = tpl.radius
-    if c[2] <= r + 1e-3:
+    box = _image_box(tpl, object2camera, intr)
+    if box is None:
         return (0, 0, 1), None
-    hu, hv = intr.fx * r / (c[2] - r), intr.fy * r / (c[2] - r)
-    uc, vc = intr.fx * c[0] / c[2] + intr.cx, intr.fy * c[1] / c[2] + intr.cy
-    u0, u1 = int(max(0, np.floor(uc - hu))), int(min(intr.width, np.ceil(uc + hu) + 1))
-    v0, v1 = int(max(0, np.floor(vc - hv))), int(min(intr.height, np.ceil(vc + hv) + 1))
-    if u1 - u0 < 2 or v1 - v0 < 2:
-        return (0, 0, 1), None
+    u0, u1, v0, v1 = box
     s = max(1, int(np.ceil(np.sqrt((u1 - u0) * (v1 - v0) / max_rays))))
-    d = _ray_grid(intr)[v0:v1:s, u0:u1:s]
-    rot, t = object2camera[:3, :3], object2camera[:3, 3]
-    d_obj = d @ rot  # R^T d for each ray: directions in the object frame (length kept)
-    o_obj = np.broadcast_to(-(rot.T @ t), d_obj.shape)
-    rays = np.concatenate([o_obj, d_obj], axis=-1).astype(np.float32)
-    th = tpl.rc.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-    return (u0, v0, s), np.where(np.isfinite(th), th, 0.0)
+    return (u0, v0, s), _render_grid(tpl, object2camera, intr, u0, u1, v0, v1, s)
 
 
 _RAY_GRIDS: dict = {}
@@ -916,7 +902,7 @@ def _render_grid(tpl, o2c: np.ndarray, intr, u0: int, u1: int, v0: int, v1: int,
 
     d = _ray_grid(intr)[v0:v1:s, u0:u1:s]
     rot, t = o2c[:3, :3], o2c[:3, 3]
-    d_obj = d @ rot
+    d_obj = d @ rot  # R^T d for each ray: directions in the object frame (length kept)
     o_obj = np.broadcast_to(-(rot.T @ t), d_obj.shape)
     rays = np.concatenate([o_obj, d_obj], axis=-1).astype(np.float32)
     th = tpl.rc.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
