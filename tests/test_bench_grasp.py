@@ -365,10 +365,11 @@ def _numpy_hand_plane(lm, chain):
 
 
 def test_compiled_hand_plane_and_region_match_numpy_on_every_real_demo(shared_data):
-    """The compiled hand plane equals the numpy formula on every DexYCB demo and its mirror, to
-    the last bit (rotation; translation is the same arithmetic), and the one-pass contact region
-    equals Eq. 1 ∧ Eq. 2 from the two masks."""
-    from cell.grasp.skill import contact_region, fit_hand_plane, origin_distance_mask, plane_distance_mask
+    """The compiled hand plane equals the numpy formula (LAPACK's SVD) on every DexYCB demo and
+    its mirror to rounding (its own Jacobi SVD: 7e-15 at most on these 892 planes, so 1e-13
+    here), and on the mug's demos the contact region from it is the very region numpy's plane
+    gives (Eq. 1 ∧ Eq. 2 from the two masks), as is the one-pass region of the compiled plane."""
+    from cell.grasp.skill import HandPlane, contact_region, fit_hand_plane, origin_distance_mask, plane_distance_mask
 
     demos = load_demos(shared_data / "demos" / "dexycb")
     mirror = np.diag([-1.0, 1.0, 1.0])
@@ -377,15 +378,42 @@ def test_compiled_hand_plane_and_region_match_numpy_on_every_real_demo(shared_da
             for finger, chain in (("index", (5, 6, 7, 8)), ("middle", (9, 10, 11, 12))):
                 got = fit_hand_plane(lm, hand, finger).hand2object
                 want = _numpy_hand_plane(lm, chain)
-                assert np.array_equal(got[:3, :3], want[:3, :3]), d.name
+                assert np.allclose(got[:3, :3], want[:3, :3], rtol=0, atol=1e-13), d.name
                 assert np.allclose(got[:3, 3], want[:3, 3], rtol=0, atol=1e-15)
     cfg = load_all(CELL_YAML).planner
     obj = load_object(shared_data / "objects" / "ycb" / "025_mug.ply", cfg.object_sampling)
     for d in [d for d in demos if d.object == "025_mug"]:
         plane = fit_hand_plane(d.landmarks, d.handedness)
-        want = np.flatnonzero(plane_distance_mask(obj.points, plane.coefficients, GRIPPER.d1)
-                              & origin_distance_mask(obj.points, plane.origin.copy(), GRIPPER.d2))
-        assert np.array_equal(contact_region(obj, plane, GRIPPER.d1, GRIPPER.d2), want)
+        numpy_plane = HandPlane(hand2object=_numpy_hand_plane(d.landmarks, (5, 6, 7, 8)), finger="index")
+        for p in (plane, numpy_plane):
+            want = np.flatnonzero(plane_distance_mask(obj.points, p.coefficients, GRIPPER.d1)
+                                  & origin_distance_mask(obj.points, p.origin.copy(), GRIPPER.d2))
+            assert np.array_equal(contact_region(obj, plane, GRIPPER.d1, GRIPPER.d2), want)
+
+
+def test_jacobi_plane_normal_is_the_smallest_singular_vector():
+    """``_plane_normal`` (the hand plane's SVD, written out) against numpy's SVD: the normal is
+    the right singular vector of the smallest singular value (up to sign) and the returned
+    spread the middle singular value, on random point sets of 8 (the hand's joints) with
+    spreads from isotropic to nearly flat and nearly collinear, in any column order. Taking the
+    largest or the middle vector, or the wrong singular value, fails it."""
+    from cell.grasp.skill import _plane_normal
+
+    rng = np.random.default_rng(5)
+    for trial in range(300):
+        scale = np.array([0.05, 0.02, 10.0 ** rng.uniform(-6, -1.5)])[rng.permutation(3)]
+        rot = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        a = (rng.normal(size=(8, 3)) * scale) @ rot.T
+        a -= a.mean(axis=0)
+        _, sv, vt = np.linalg.svd(a, full_matrices=False)
+        normal = np.empty(3)
+        mid = _plane_normal(a, normal)
+        assert abs(abs(normal @ vt[2]) - 1.0) < 1e-12, trial
+        assert np.linalg.norm(normal) == pytest.approx(1.0, abs=1e-14)
+        assert mid == pytest.approx(sv[1], rel=1e-12, abs=1e-16)
+    # collinear joints: no plane (the kernel's "collinear" error reads this spread)
+    line = np.outer(np.linspace(-1, 1, 8), [0.01, 0.02, 0.03])
+    assert _plane_normal(line, np.empty(3)) < 1e-12
 
 
 def test_warm_started_nearest_sample_is_the_exact_nearest(shared_data):
@@ -660,3 +688,51 @@ def test_hand_plan_in_one_compiled_call_is_the_two_calls_bit_for_bit(shared_data
         isf.plan_lfd_hand(obj, GRIPPER, far, demo.handedness, cfg)
     with pytest.raises(InvalidDemonstration, match="handedness"):
         isf.plan_lfd_hand(obj, GRIPPER, demo.landmarks, "both", cfg)
+
+
+def test_phase_two_takes_phase_one_tail_only_where_it_is_phase_one_bit_for_bit(shared_data):
+    """The loop's phase 2 starts from phase 1's best iterate and takes phase 1's later iterates
+    instead of recomputing them while phase 1's match there was phase 2's (kernel
+    ``I_REUSE_TAIL``). On real LfD-ISF first runs and ISF starts the fit must be the same to the
+    bit with and without it (pose, opening, metric, iterations, history, shares); the set must
+    hold runs where phase 2 did repeat phase 1's tail and runs where it did not, so that taking
+    the tail without the match test, or never, is told apart from the rule."""
+    import cell.grasp.isf as isf
+    import cell.grasp.kernel as kernel
+
+    cfg = load_all(CELL_YAML).planner
+    names = ("009_gelatin_box", "025_mug")
+    demos = [d for d in load_demos(shared_data / "demos" / "dexycb") if d.object in names]
+    taken = differs = 0
+    for name in names:
+        obj = load_object(shared_data / "objects" / "ycb" / f"{name}.ply", cfg.object_sampling)
+        prepare_object(obj, cfg)
+        starts = [(None, p, GRIPPER.d_max) for p in isf.isf_initial_poses(obj, GRIPPER, cfg)[:12]]
+        for d in [d for d in demos if d.object == name]:
+            skill = d.skill(obj, GRIPPER.d1, GRIPPER.d2)
+            init = isf.initial_pose_from_skill(obj, skill)
+            starts.append((skill, init, isf.initial_opening(obj, GRIPPER, skill, init, cfg)))
+        for skill, pose, opening in starts:
+            fit = isf._Fit(obj, GRIPPER, cfg, skill, False, None, True, False)
+            fit.ip = fit.ip.copy()  # the kept vector is shared with every other fit
+            runs = {}
+            for reuse, polish in ((1, 1), (0, 1), (0, 0)):
+                fit.ip[kernel.I_REUSE_TAIL], fit.ip[kernel.I_POLISH] = reuse, polish
+                runs[reuse, polish] = fit.run(pose.copy(), opening, "lfd" if skill else "isf")
+            a, b, one = runs[1, 1], runs[0, 1], runs[0, 0]
+            assert np.array_equal(a.gripper2object, b.gripper2object)
+            assert (a.opening, a.E_p_mm, a.E_n, a.E_total_mm, a.iterations, a.converged) == \
+                (b.opening, b.E_p_mm, b.E_n, b.E_total_mm, b.iterations, b.converged)
+            assert a.history == b.history and a.contact_share == b.contact_share
+            assert a.target_share == b.target_share
+            # phase 1 alone (no polish) is phase 1 of the full run: its iterates after the best
+            h1, best, at = one.history, one.history[0], 0
+            for j in range(1, len(h1)):
+                if h1[j] < best - cfg.lfd.delta_err:
+                    best, at = h1[j], j
+            tail, phase2 = h1[at + 1:], a.history[len(h1):]
+            if tail and phase2[:1] == tail[:1]:
+                taken += 1
+            elif tail and phase2:
+                differs += 1
+    assert taken >= 5 and differs >= 5, (taken, differs)

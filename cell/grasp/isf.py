@@ -397,6 +397,7 @@ def _fit_params(gripper: ParallelGripper, cfg: PlannerConfig, internal: bool, us
     fp[kernel.F_D0] = np.nan  # written by every run
     ip = np.empty(kernel.N_INT, np.int64)
     ip[kernel.I_MAX_ITER], ip[kernel.I_PATIENCE] = lcfg.max_iterations, lcfg.patience
+    ip[kernel.I_REUSE_TAIL] = 1  # exact (refine_loop); 0 only to test that it is
     ip[kernel.I_POLISH], ip[kernel.I_NEIGHBOURS] = lcfg.polish, lcfg.match_neighbours
     ip[kernel.I_HAS_MASK] = has_mask
     ip[kernel.I_USE_APPROACH], ip[kernel.I_USE_ANCHOR], ip[kernel.I_USE_LOCK] = use_app, use_anchor, lock_depth

@@ -378,8 +378,9 @@ def query(tree: KnnTree, points: np.ndarray, k: int = 1):
 F_NORMAL_WEIGHT, F_MAX_STEP_M, F_MAX_STEP_RAD, F_DELTA_ERR, F_MATCH_RADIUS, F_OPPOSING_COS, \
     F_OMEGA, F_LAMBDA, F_ANCHOR_W2, F_LOCK_W2, F_CONTACT_TOL, F_D_LO, F_D_HI, F_D0 = range(14)
 N_FLOAT = 14
-I_MAX_ITER, I_PATIENCE, I_POLISH, I_NEIGHBOURS, I_HAS_MASK, I_USE_APPROACH, I_USE_ANCHOR, I_USE_LOCK = range(8)
-N_INT = 8
+I_MAX_ITER, I_PATIENCE, I_POLISH, I_NEIGHBOURS, I_HAS_MASK, I_USE_APPROACH, I_USE_ANCHOR, I_USE_LOCK, \
+    I_REUSE_TAIL = range(9)
+N_INT = 9
 
 
 @njit(cache=True, nogil=True)
@@ -510,13 +511,57 @@ def refine_loop(tp, tn, lo, hi, start, end, left, right, nb, nb_r, mask, grid, p
     total_it = 0
     converged = False
     n_phases = 2 if ip[I_POLISH] else 1
+    # Phase 1's iterates after its best one (its "tail", at most patience of them), kept for
+    # phase 2, which restarts from that best iterate: where phase 1's match at an iterate was
+    # the one phase 2 makes (every pad sample within the radius matched to its nearest sample,
+    # which is a target facing it), phase 2's iteration from it is phase 1's, operation for
+    # operation, so its result is taken instead of recomputed (exact: the same bits).
+    reuse = n_phases == 2 and ip[I_REUSE_TAIL] != 0
+    n_tail_max = patience if reuse else 0
+    t_pose = np.empty((n_tail_max, 4, 4))
+    t_d = np.empty(n_tail_max)
+    t_dist = np.empty((n_tail_max, m, k))
+    t_idx = np.empty((n_tail_max, m, k), np.int64)
+    t_p = np.empty((n_tail_max, m, 3))
+    t_np = np.empty((n_tail_max, m, 3))
+    t_err = np.empty(n_tail_max)
+    t_same = np.zeros(n_tail_max, np.bool_)  # phase 1's match at tail iterate j was phase 2's
+    best_same = False  # ... and at the best iterate
+    n_tail = 0
     for phase in range(n_phases):
         polish = phase == 1
         since_best = 0
-        for _ in range(max_it):
+        budget = max_it
+        if polish and best_same:
+            # phase 2's first iterations are phase 1's tail while its matches were phase 2's
+            done = False
+            for j in range(n_tail):
+                if budget == 0:
+                    break
+                total_it += 1
+                budget -= 1
+                pose[:, :] = t_pose[j]
+                d = t_d[j]
+                dist[:, :] = t_dist[j]
+                idx[:, :] = t_idx[j]
+                p[:, :] = t_p[j]
+                n_p[:, :] = t_np[j]
+                history[nh] = t_err[j]
+                nh += 1
+                since_best += 1  # a tail iterate did not improve on the (unchanged) best
+                if since_best >= patience:
+                    converged = True
+                    done = True
+                    break
+                if not t_same[j]:
+                    break
+            if done:
+                budget = 0
+        for _ in range(budget):
             total_it += 1
             # -- correspondences (see cell.grasp.isf._match for the rule)
             K = 0
+            same = True  # this match is the one phase 2 would make
             for i in range(m):
                 sel = -1
                 ok_n = True
@@ -531,7 +576,9 @@ def refine_loop(tp, tn, lo, hi, start, end, left, right, nb, nb_r, mask, grid, p
                     if (not ip[I_HAS_MASK] or mask[c]) and \
                             tn[c, 0] * n_p[i, 0] + tn[c, 1] * n_p[i, 1] + tn[c, 2] * n_p[i, 2] < opp:
                         sel = c
-                    elif k > 1:
+                    else:
+                        same = False
+                    if sel < 0 and k > 1:
                         # the k nearest: from the nearest sample's neighbour list when that is
                         # provably exact, else by the tree
                         if not _knn_from_list(tp, nb, nb_r, c, dist[i, 0], p[i, 0], p[i, 1], p[i, 2], k, d2k, ik):
@@ -554,6 +601,11 @@ def refine_loop(tp, tn, lo, hi, start, end, left, right, nb, nb_r, mask, grid, p
                 sm[K] = side[i]
                 okm[K] = ok_n
                 K += 1
+            if reuse and not polish:
+                if n_tail == 0:
+                    best_same = same
+                else:
+                    t_same[n_tail - 1] = same
             if K < 3:
                 break
             # -- Algorithm 1 line 5: pose step (Eq. 8) with the opening fixed
@@ -604,7 +656,18 @@ def refine_loop(tp, tn, lo, hi, start, end, left, right, nb, nb_r, mask, grid, p
                 best_err, since_best = err, 0
                 best_pose, best_d = pose.copy(), d
                 best_dist, best_idx, best_p, best_np = dist.copy(), idx.copy(), p.copy(), n_p.copy()
+                n_tail = 0
             else:
+                if reuse and not polish and n_tail < n_tail_max:
+                    t_pose[n_tail] = pose
+                    t_d[n_tail] = d
+                    t_dist[n_tail] = dist
+                    t_idx[n_tail] = idx
+                    t_p[n_tail] = p
+                    t_np[n_tail] = n_p
+                    t_err[n_tail] = err
+                    t_same[n_tail] = False
+                    n_tail += 1
                 since_best += 1
                 if since_best >= patience:
                     converged = True

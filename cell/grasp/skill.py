@@ -286,50 +286,115 @@ _PLANE_ERRORS = {1: "thumb and finger roots coincide: no hand plane",
                  4: "wrist and index root coincide: cannot orient the hand plane"}
 
 
+# One-sided Jacobi: a sweep turns each pair of columns orthogonal; the joints' 3 columns converge
+# in 3-5 sweeps. The bound on the sweeps only stops a pathological input.
+_JACOBI_SWEEPS = 30
+_JACOBI_EPS = 1e-15  # columns count as orthogonal when |a·b| <= this · |a| |b|
+
+
+@njit(cache=True, nogil=True)
+def _plane_normal(a, normal):
+    """The least-squares plane of the centred points ``a`` (n, 3): its unit normal into
+    ``normal`` (3,) — the right singular vector of ``a`` of the smallest singular value — and the
+    middle singular value [m] as the return value (the plane's second spread).
+
+    One-sided (Hestenes) Jacobi SVD, written out: ``a`` is turned column pair by column pair
+    until its columns are orthogonal; the turns, accumulated, are ``V``, and the columns' norms
+    the singular values. This replaced ``np.linalg.svd`` (LAPACK ``gesdd``): the same plane to
+    rounding (within 7e-15 on every DexYCB hand; docs/grasp.md, ninth round), while LAPACK's call cost ~20 µs warm and ~80-100 µs more
+    when its code is out of cache, which it is on every demonstration (the loop of another
+    method ran just before, in the benchmark and in the cell)."""
+    n = a.shape[0]
+    u = a.copy()
+    w = np.eye(3)
+    for _ in range(_JACOBI_SWEEPS):
+        turned = False
+        for pq in range(3):
+            i = 0 if pq < 2 else 1
+            j = 1 if pq == 0 else 2
+            alpha = 0.0
+            beta = 0.0
+            gamma = 0.0
+            for r in range(n):
+                alpha += u[r, i] * u[r, i]
+                beta += u[r, j] * u[r, j]
+                gamma += u[r, i] * u[r, j]
+            if abs(gamma) <= _JACOBI_EPS * np.sqrt(alpha * beta):
+                continue
+            turned = True
+            zeta = (beta - alpha) / (2.0 * gamma)
+            tan = (1.0 if zeta >= 0.0 else -1.0) / (abs(zeta) + np.sqrt(1.0 + zeta * zeta))
+            cos = 1.0 / np.sqrt(1.0 + tan * tan)
+            sin = cos * tan
+            for r in range(n):
+                ui, uj = u[r, i], u[r, j]
+                u[r, i], u[r, j] = cos * ui - sin * uj, sin * ui + cos * uj
+            for r in range(3):
+                wi, wj = w[r, i], w[r, j]
+                w[r, i], w[r, j] = cos * wi - sin * wj, sin * wi + cos * wj
+        if not turned:
+            break
+    sv = np.zeros(3)
+    for c in range(3):
+        for r in range(n):
+            sv[c] += u[r, c] * u[r, c]
+        sv[c] = np.sqrt(sv[c])
+    lo, hi = 0, 0
+    for c in range(1, 3):
+        if sv[c] < sv[lo]:
+            lo = c
+        if sv[c] > sv[hi]:
+            hi = c
+    mid = 3 - lo - hi if lo != hi else (lo + 1) % 3
+    for r in range(3):
+        normal[r] = w[r, lo]
+    return sv[mid]
+
+
 @njit(cache=True, nogil=True)
 def _plane_kernel(lm, joints_idx, t):
     """The hand plane of the joints ``lm[joints_idx]`` (thumb 1-4, then the finger's four; the
     roots are the first of each) into ``t`` (4, 4), by the rule in the module docstring.
-    Returns 0, or the :data:`_PLANE_ERRORS` code of a degenerate hand."""
-    thumb_root = lm[joints_idx[0]]
-    finger_root = lm[joints_idx[4]]
-    gap = finger_root - thumb_root
-    # np.dot (BLAS, as numpy's norm and @ use) rather than a hand-written sum: the same bits
-    gap_n = np.sqrt(np.dot(gap, gap))
+    Returns 0, or the :data:`_PLANE_ERRORS` code of a degenerate hand.
+
+    Scalar arithmetic throughout (no BLAS call, two small arrays): this runs on every
+    demonstration inside the timed plan, where each library call's code is out of cache."""
+    r0, r1 = joints_idx[0], joints_idx[4]
+    g0, g1, g2 = lm[r1, 0] - lm[r0, 0], lm[r1, 1] - lm[r0, 1], lm[r1, 2] - lm[r0, 2]
+    gap_n = np.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
     if gap_n < _MIN_ROOT_GAP:
         return 1
-    y = gap / gap_n
+    y0, y1, y2 = g0 / gap_n, g1 / gap_n, g2 / gap_n
     n = joints_idx.shape[0]
-    joints = np.empty((n, 3))
-    for j in range(n):
-        joints[j] = lm[joints_idx[j]]
-    # the mean as numpy's reduction along axis 0 takes it: rows added in order, then / n
-    mean = joints[0].copy()
-    for j in range(1, n):
-        mean += joints[j]
-    mean /= n
-    centred = joints - mean
-    _, sv, vt = np.linalg.svd(centred, full_matrices=False)
-    if sv[1] < _MIN_PLANE_SPREAD:
+    centred = np.empty((n, 3))
+    for c in range(3):
+        mean = 0.0
+        for j in range(n):
+            mean += lm[joints_idx[j], c]
+        mean /= n
+        for j in range(n):
+            centred[j, c] = lm[joints_idx[j], c] - mean
+    v = np.empty(3)
+    if _plane_normal(centred, v) < _MIN_PLANE_SPREAD:
         return 2
-    v = vt[2].copy()
-    x = v - np.dot(v, y) * y
-    x_n = np.sqrt(np.dot(x, x))
+    vy = v[0] * y0 + v[1] * y1 + v[2] * y2
+    x0, x1, x2 = v[0] - vy * y0, v[1] - vy * y1, v[2] - vy * y2
+    x_n = np.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
     if x_n < 1e-9:
         return 3
-    x /= x_n
-    distal = lm[INDEX[0]] - lm[WRIST]
-    if np.sqrt(np.dot(distal, distal)) < _MIN_ROOT_GAP:
+    x0, x1, x2 = x0 / x_n, x1 / x_n, x2 / x_n
+    w = INDEX[0]
+    e0, e1, e2 = lm[w, 0] - lm[WRIST, 0], lm[w, 1] - lm[WRIST, 1], lm[w, 2] - lm[WRIST, 2]
+    if np.sqrt(e0 * e0 + e1 * e1 + e2 * e2) < _MIN_ROOT_GAP:
         return 4
-    z = np.empty(3)
-    z[0] = x[1] * y[2] - x[2] * y[1]
-    z[1] = x[2] * y[0] - x[0] * y[2]
-    z[2] = x[0] * y[1] - x[1] * y[0]
-    if np.dot(z, distal) < 0:
-        x, z = -x, -z  # (-x) × y = -(x × y)
+    z0, z1, z2 = x1 * y2 - x2 * y1, x2 * y0 - x0 * y2, x0 * y1 - x1 * y0
+    if z0 * e0 + z1 * e1 + z2 * e2 < 0:
+        x0, x1, x2, z0, z1, z2 = -x0, -x1, -x2, -z0, -z1, -z2  # (-x) × y = -(x × y)
+    t[0, 0], t[0, 1], t[0, 2] = x0, y0, z0
+    t[1, 0], t[1, 1], t[1, 2] = x1, y1, z1
+    t[2, 0], t[2, 1], t[2, 2] = x2, y2, z2
     for r in range(3):
-        t[r, 0], t[r, 1], t[r, 2] = x[r], y[r], z[r]
-        t[r, 3] = (thumb_root[r] + finger_root[r]) / 2
+        t[r, 3] = (lm[r0, r] + lm[r1, r]) / 2
     return 0
 
 
