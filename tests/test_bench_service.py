@@ -149,6 +149,11 @@ def test_state_queries_and_bare_gets_are_timed_in_the_same_run(tmp_path):
         assert c.state()["bench_marker"] == 1
         # the querier path and a plain get answer the same
         assert c.query_raw("state") == [(True, c.state())]
+        # the callback's state path checks the body as the handler does: refused by name
+        [(ok, body)] = c.query_raw("state", "{not json")
+        assert not ok and body["error"] == "invalid_payload"
+        ok, text = svc.api.handler.state_text(b'{"unexpected": 1}')
+        assert c.query_raw("state", '{"unexpected": 1}') == [(ok, json.loads(text))]
 
 
 def test_state_payload_is_encoded_once_per_snapshot():

@@ -218,3 +218,25 @@ def test_off_region_distance_is_the_farther_pad_centres_nearest_region_point():
         assert off_region_distance(obj, None, grasp, region) == pytest.approx(want, abs=1e-15)
     on = SimpleNamespace(pads=lambda g: [{"center": obj.points[region[0]]}, {"center": obj.points[region[-1]]}])
     assert off_region_distance(obj, None, on, region) == 0.0
+
+
+def test_off_region_distance_scan_is_numpys_to_the_bit():
+    """The compiled region scan gives the numpy formula's value exactly (the same squared
+    distances; the root of the smallest), on random regions and on the index forms the planner
+    passes (int64, int32 and a plain list); an empty region still raises as numpy's min does."""
+    from types import SimpleNamespace
+
+    from cell.collision.planner import off_region_distance
+
+    rng = np.random.default_rng(5)
+    obj = SimpleNamespace(points=rng.uniform(-0.05, 0.05, (3000, 3)))
+    for i in range(200):
+        region = rng.choice(3000, size=int(rng.integers(1, 600)), replace=False)
+        centres = rng.uniform(-0.06, 0.06, (2, 3))
+        grasp = SimpleNamespace(pads=lambda g, c=centres: [{"center": c[0]}, {"center": c[1]}])
+        diff = obj.points[region][None, :, :] - centres[:, None, :]
+        want = float(np.sqrt(np.einsum("ijk,ijk->ij", diff, diff)).min(axis=1).max())
+        form = (region, region.astype(np.int32), list(region))[i % 3]
+        assert off_region_distance(obj, None, grasp, form) == want
+    with pytest.raises(ValueError):
+        off_region_distance(obj, None, grasp, np.array([], np.int64))

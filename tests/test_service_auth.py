@@ -54,6 +54,22 @@ def test_only_command_principals_start_jobs(secure_cell):
         svc.store.get_job("v1")
 
 
+def test_the_state_query_checks_the_request_proof(secure_cell):
+    """The state query, answered on the callback thread's own path, is checked like every query:
+    no proof, a forged proof: refused by name; the signed query: answered."""
+    svc, pw = secure_cell
+    with connect(svc, "viewer", pw["viewer"]) as viewer:
+        key = f"{viewer.prefix}/state"
+        forged = json.dumps({"v": 1, "user": "viewer", "ts_ms": int(time.time() * 1000), "nonce": "0" * 32,
+                             "sig": "0" * 64})
+        for att, code in ((None, "auth_required"), (forged, "auth_invalid")):
+            kw = {} if att is None else {"attachment": att}
+            replies = list(viewer.session.get(key, timeout=5.0, **kw))
+            assert len(replies) == 1 and replies[0].ok is None, code
+            assert json.loads(replies[0].err.payload.to_bytes())["error"] == code
+        assert viewer.state()["state"] == "idle"
+
+
 # --- the authenticated principal (signed request proofs, cell/service/auth.py) ---------------
 def _transitions(svc, trigger):
     return [e["payload"] for e in svc.store.events() if e["kind"] == "transition"

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
+from numba import njit
 
 from .config import CollisionConfig
 from .errors import CollisionUnresolved, EscapeNotFound
@@ -373,12 +374,44 @@ def off_region_distance(obj, gripper, grasp, region: np.ndarray) -> float:
     region : ndarray of int, shape (K,)
         Object point indices of the contact region.
     """
-    pts = obj.points[np.asarray(region)]
+    region = np.asarray(region)
     centres = np.array([pd["center"] for pd in grasp.pads(gripper)], float)
+    if (not len(region) or region.dtype.kind not in "iu" or region.min() < 0
+            or region.max() >= len(obj.points)):
+        pts = obj.points[region]  # the general case (an empty region raises as numpy's min does)
+        diff = pts[None, :, :] - centres[:, None, :]
+        return float(np.sqrt(np.einsum("ijk,ijk->ij", diff, diff)).min(axis=1).max())
     # two query points: a direct scan of the region (O(K)) instead of a KD-tree built per call
-    # (the tree's build was ~8 ms of the service's escape stage on the mug)
-    diff = pts[None, :, :] - centres[:, None, :]
-    return float(np.sqrt(np.einsum("ijk,ijk->ij", diff, diff)).min(axis=1).max())
+    # (the tree's build was ~8 ms of the service's escape stage on the mug), in one compiled
+    # pass over the region's rows (numpy's squared distances to the bit; sqrt is monotonic, so
+    # the root of the smallest is the smallest root)
+    pts = np.ascontiguousarray(obj.points, float)
+    return float(np.sqrt(_nearest_sq(pts, np.ascontiguousarray(region, np.int64), centres)).max())
+
+
+@njit(cache=True, nogil=True)
+def _nearest_sq(points, rows, centres):
+    """Per centre (C, 3) the smallest squared distance (C,) to ``points[rows]`` (K rows of (N, 3)),
+    each summed as numpy's ``einsum("ijk,ijk->ij")`` sums it, ``(x² + z²) + y²`` (numpy 2's
+    three-term loop; tests/test_collision_resample.py pins it to the bit); NaN if one is."""
+    out = np.empty(centres.shape[0])
+    for i in range(centres.shape[0]):
+        cx, cy, cz = centres[i, 0], centres[i, 1], centres[i, 2]
+        best = np.inf
+        for r in range(rows.shape[0]):
+            k = rows[r]
+            dx, dy, dz = points[k, 0] - cx, points[k, 1] - cy, points[k, 2] - cz
+            d2 = (dx * dx + dz * dz) + dy * dy  # the order numpy's einsum sums the three in
+            if d2 < best:
+                best = d2
+            elif d2 != d2:
+                best = d2
+                break
+        out[i] = best
+    return out
+
+
+_nearest_sq(np.zeros((1, 3)), np.zeros(1, np.int64), np.zeros((2, 3)))  # compiled at import, never in a job
 
 
 def _as_result(grasp, pose: np.ndarray, opening: float, obj, gripper, plan_cfg, internal: bool,

@@ -221,6 +221,7 @@ class ZenohApi:
         self._planning_lane = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cell-api-planning")
         self._planning_slots = threading.BoundedSemaphore(2)  # one answered, one waiting
         self._state_bytes = None  # (snapshot text, its reply payload): _state_payload
+        self._state_key = f"{self.prefix}/state"  # the hot read: _answer_state
 
     def open(self) -> None:
         self._queryable = self.session.declare_queryable(f"{self.prefix}/**", self._on_query,
@@ -231,8 +232,12 @@ class ZenohApi:
     def _on_query(self, query) -> None:
         """Zenoh's callback thread: verify, then route to a lane; never blocks on the cell, and
         every query is answered (an exception here would leave the querier waiting it out)."""
-        key = str(query.key_expr)
+        ke = query.key_expr  # read once: each read builds a new KeyExpr object (~3 us)
+        key = str(ke)
         try:
+            if key == self._state_key:
+                self._answer_state(query, ke, key)
+                return
             self._route(query, key)
         except Exception as e:
             log.error("routing %s failed: %s", key, traceback.format_exc())
@@ -241,6 +246,37 @@ class ZenohApi:
                              {"error": "internal_error", "message": f"{type(e).__name__}: {str(e)[:200]}"})
             except Exception:  # already answered and dropped before the failure
                 pass
+
+    def _answer_state(self, query, ke, key: str) -> None:
+        """The ``state`` query (the hot read: a MES polls it), answered right here on the callback
+        thread: no lock, no hand-off, no dispatch by key. The request is checked as every query
+        is (the guard: a refusal is its error reply; then the handler's own check of the body,
+        :meth:`ApiHandler.state_text`) and the reply is the payload bytes of the state machine's
+        snapshot text (:meth:`_state_payload`), sent to the query's own key expression read once
+        (``ke``)."""
+        p = query.payload
+        payload = None if p is None else p.to_bytes()
+        att = query.attachment
+        try:
+            self.guard.check(key, "state", payload, None if att is None else att.to_bytes())
+        except CellError as e:
+            log.warning("refused %s: %s: %s", key, e.code, e.message)
+            self._answer(query, key, False, e.to_dict())
+            return
+        except Exception as e:  # a bug in the check is a refusal, never an admitted request
+            log.error("request check on %s failed: %s", key, traceback.format_exc())
+            self._answer(query, key, False,
+                         {"error": "internal_error", "message": f"{type(e).__name__}: {str(e)[:200]}"})
+            return
+        ok, text = self.handler.state_text(payload)
+        if not ok:
+            self._answer_text(query, key, False, text)
+            return
+        with query:  # always dropped, even if replying fails: the querier never waits it out
+            try:
+                query.reply(ke, self._state_payload(text), encoding=self._json)
+            except Exception:
+                log.warning("reply on %s failed: %s", key, traceback.format_exc(limit=1))
 
     def _route(self, query, key: str) -> None:
         suffix = key[len(self.prefix) + 1:] if key.startswith(self.prefix + "/") else key
@@ -256,12 +292,6 @@ class ZenohApi:
             log.error("request check on %s failed: %s", key, traceback.format_exc())
             self._answer(query, key, False,
                          {"error": "internal_error", "message": f"{type(e).__name__}: {str(e)[:200]}"})
-            return
-        if suffix == "state":
-            # the hot read (not a halt key): no lock, no hand-off (ApiHandler.state_text),
-            # answered right here, from the payload bytes of the snapshot text (_state_payload)
-            ok, text = self.handler.state_text(payload)
-            self._answer_text(query, key, ok, self._state_payload(text) if ok else text)
             return
         how = self.handler.halt_kind(suffix, payload)
         if how is not None:
