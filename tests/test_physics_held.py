@@ -82,6 +82,15 @@ def test_planned_box_pinch_is_held(box_picker, box_plan):
     assert not r.contacts["robot_table"] and not r.penetration
     # the part really went up with the gripper: 10 cm lift, then the turn about the TCP
     assert box_picker.sim.object2base()[2, 3] > BOX_AT[2, 3] + 0.08
+    # the per-phase cost covers the whole run, phase by phase in time order
+    t = r.timing
+    assert list(t) == ["to_pregrasp", "approach", "grasp", "lift", "rotate", "hold"]
+    assert t["hold"]["sim_s"] == pytest.approx(box_picker.cfg.evaluate.hold_time)
+    dt = box_picker.sim.model.opt.timestep
+    # the simulated time counts place()'s settle.place_time before the run too
+    run_s = r.sim_time_s - box_picker.cfg.settle.place_time
+    assert sum(p["steps"] for p in t.values()) * dt == pytest.approx(run_s, abs=1e-6)
+    assert all(p["cpu_s"] > 0.0 for p in t.values())
     off = _run(_no_contact(box_picker), BOX_AT, traj, grasp.width)
     assert not off.success and not off.held
 

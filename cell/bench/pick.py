@@ -245,7 +245,6 @@ def run(args) -> int:
 
     from cell.errors import CellError
     from cell.physics.pick import PhysicsPicker
-    from cell.physics.sim import PartNotAtRest
     from cell.transforms import make_transform
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
@@ -259,7 +258,7 @@ def run(args) -> int:
     configs = load_all(CELL_YAML)
     cfg = configs.physics
     b = cfg.bench
-    samples, skipped, errors = [], [], []
+    samples, skipped, errors, parts = [], [], [], []
     cases = _cases(args, configs, errors)
     if not cases:
         print(f"no parts with demonstrations (objects {args.objects}, demos {args.demos}, internal {args.internal})")
@@ -288,14 +287,21 @@ def run(args) -> int:
         else:
             draws = [(d, k) for d in ds for k in range(args.placements)]
         executed = 0
+        # the part's set-up (once per part: hulls, MuJoCo model, simulator) and its settling draws
+        part = {"object": name, "build_s": picker.build_s, "hulls": len(picker.spec.hulls),
+                "ngeom": int(picker.sim.model.ngeom), "settle": {"draws": 0, "wall_s": 0.0, "cpu_s": 0.0}}
+        parts.append(part)
         for (demo_name, skill, rec), k in draws:
             if args.samples and executed >= args.samples:
                 break
             xy = [rng.uniform(*b.region_x), rng.uniform(*b.region_y)]
-            try:
-                rest = picker.stable_pose(rng, xy)
-            except PartNotAtRest as e:
-                skipped.append({"object": name, "demo": demo_name, "placement": k, "reason": e.code})
+            rest, settle_s, err = picker.stable_pose_timed(rng, xy)
+            st = part["settle"]
+            st["draws"] += 1
+            st["wall_s"] = round(st["wall_s"] + settle_s["wall_s"], 4)
+            st["cpu_s"] = round(st["cpu_s"] + settle_s["cpu_s"], 4)
+            if err is not None:
+                skipped.append({"object": name, "demo": demo_name, "placement": k, "reason": err.code})
                 continue
             true = picker.placed(rest, rng.uniform(-np.pi, np.pi), xy)
             approach_base = true[:3, :3] @ skill.approach
@@ -310,7 +316,8 @@ def run(args) -> int:
             if keys is not None and (name, demo_name, k) not in keys:
                 continue
             base = {"object": name, "kind": case["kind"], "demo": demo_name, "placement": k,
-                    "approach_off_down_deg": round(off_down, 1), "object2base_true": true.tolist()}
+                    "approach_off_down_deg": round(off_down, 1), "object2base_true": true.tolist(),
+                    "settle": settle_s}
             refused = None
             if args.perception:
                 try:
@@ -353,15 +360,20 @@ def run(args) -> int:
                                 "plan_s": round(out.plan_s, 3), "plan_cpu_s": round(out.plan_cpu_s, 3),
                                 "physics_s": round(out.physics_s, 3),
                                 "physics_cpu_s": round(cpu, 3), "refusal": out.refusal,
+                                # per stage (plan, escape, trajectory with the arm-path check,
+                                # place); the physics run's phases are held.timing
+                                "timing": out.timing,
                                 **({"refused_executed": out.refused} if out.refused is not None else {})})
             done = [s for s in samples if s["object"] == name and s["demo"] == demo_name and s["placement"] == k]
             err = (f" [{base['pose_error_mm']:.1f} mm {base['pose_error_deg']:.1f} deg, ADD-S "
                    f"{base['pose_error_adds_mm']:.1f} mm]" if "pose_error_mm" in base else "")
             print(f"{name:24s} {demo_name:34s} #{k:<2d}{err} " + "  ".join(
                 f"{s['method']}:{'ok' if s['success'] else s['reason']}" for s in done), flush=True)
-        print(f"{name}: {time.perf_counter() - t0:.0f} s", flush=True)
+        part["wall_s"] = round(time.perf_counter() - t0, 3)
+        print(f"{name}: {time.perf_counter() - t0:.0f} s (set-up {sum(v['wall_s'] for v in picker.build_s.values()):.2f} s, "
+              f"{part['settle']['draws']} settling draws {part['settle']['cpu_s']:.1f} s CPU)", flush=True)
         # written after every part: a long run stopped midway keeps the parts it finished
-        _write(args, methods, samples, skipped, errors, load_before, os.getloadavg(), partial=True)
+        _write(args, methods, samples, skipped, errors, load_before, os.getloadavg(), partial=True, parts=parts)
     print()
     for line in _table(samples, methods, "object"):
         print(line)
@@ -400,7 +412,10 @@ def run(args) -> int:
     if phys:
         print(f"physics per executed sample: wall median {np.median(phys):.2f} s, max {np.max(phys):.2f} s; "
               f"CPU (this process) median {np.median(phys_cpu):.2f} s, max {np.max(phys_cpu):.2f} s "
-              f"(simulated {np.median(simt):.1f} s: {np.median(simt) / np.median(phys):.1f}x real time)")
+              f"(simulated {np.median(simt):.1f} s: {np.median(simt) / np.median(phys):.1f}x real time); "
+              f"over 2 s: wall {sum(x > 2.0 for x in phys)}, CPU {sum(x > 2.0 for x in phys_cpu)} of {len(phys)}")
+        for line in _phase_lines([s for s in samples if s["physics_s"] > 0]):
+            print(line)
     if plan:
         print(f"planning per (sample, method): wall median {np.median(plan):.2f} s, CPU median "
               f"{np.median(plan_cpu):.2f} s, CPU total {np.sum(plan_cpu):.0f} s")
@@ -413,20 +428,39 @@ def run(args) -> int:
               + (f"; not localised: {nl}" if args.perception else ""))
     load_after = os.getloadavg()
     print(f"total {time.perf_counter() - t_all:.0f} s; load average before {_load(load_before)}, after {_load(load_after)}")
-    _write(args, methods, samples, skipped, errors, load_before, load_after, partial=False)
+    _write(args, methods, samples, skipped, errors, load_before, load_after, partial=False, parts=parts)
     return 0
 
 
-def _write(args, methods, samples, skipped, errors, load_before, load_after, partial: bool) -> None:
+def _phase_lines(executed: list[dict]) -> list[str]:
+    """Where an executed sample's physics time goes: per phase of the run (``held.timing``) the
+    median and largest CPU time [s] and the median CPU per physics step [ms]."""
+    if not executed or not executed[0]["held"].get("timing"):
+        return []
+    names = list(executed[0]["held"]["timing"])
+    cells = []
+    for n in names:
+        ts = [s["held"]["timing"][n] for s in executed if n in s["held"]["timing"]]
+        cpu = [t["cpu_s"] for t in ts]
+        per_step = [1000.0 * t["cpu_s"] / t["steps"] for t in ts if t["steps"]]
+        cells.append(f"{n} {np.median(cpu):.2f}/{np.max(cpu):.2f} s ({np.median(per_step):.3f} ms/step)")
+    place = [s["timing"]["place"]["cpu_s"] for s in executed if s.get("timing") and "place" in s["timing"]]
+    if place:
+        cells.append(f"place {np.median(place):.3f}/{np.max(place):.3f} s")
+    return ["physics CPU per phase, median/max: " + ", ".join(cells)]
+
+
+def _write(args, methods, samples, skipped, errors, load_before, load_after, partial: bool, parts=()) -> None:
     """The run's JSON (``--json``): per-method summary, load averages, skipped pairs, refused
-    demos and every sample; ``partial`` true while parts are still to come."""
+    demos, the parts' set-up and settling cost (``parts``) and every sample; ``partial`` true
+    while parts are still to come."""
     summary = {m: {"samples": sum(s["method"] == m for s in samples),
                    "success": sum(s["success"] for s in samples if s["method"] == m),
                    "reasons": dict(Counter(s["reason"] for s in samples if s["method"] == m and not s["success"]))}
                for m in methods}
     out = {"args": {k: v for k, v in vars(args).items() if k != "func"}, "partial": partial, "summary": summary,
            "load_average_before": list(load_before), "load_average_after": list(load_after),
-           "skipped": skipped, "demos_refused": errors, "samples": samples}
+           "skipped": skipped, "demos_refused": errors, "parts": list(parts), "samples": samples}
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(str(args.json) + ".tmp")
     tmp.write_text(json.dumps(out, indent=1))

@@ -55,6 +55,35 @@ def _ctx():
     return StageContext("bench", lambda f, m: None)
 
 
+class StageClock:
+    """Wall and this thread's CPU time per named stage, summed over the calls since
+    :meth:`reset` (``cell bench pick``'s per-sample ``timing``)."""
+
+    def __init__(self):
+        self.times: dict = {}
+
+    def reset(self) -> None:
+        self.times = {}
+
+    def add(self, name: str, wall_s: float, cpu_s: float) -> None:
+        t = self.times.setdefault(name, {"wall_s": 0.0, "cpu_s": 0.0, "calls": 0})
+        t["wall_s"] += wall_s
+        t["cpu_s"] += cpu_s
+        t["calls"] += 1
+
+    def timed(self, name: str, fn, *args, **kwargs):
+        """``fn(*args, **kwargs)``, its time booked under ``name`` (also when it raises)."""
+        w, c = time.perf_counter(), time.thread_time()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            self.add(name, time.perf_counter() - w, time.thread_time() - c)
+
+    def rounded(self) -> dict:
+        return {k: {"wall_s": round(v["wall_s"], 4), "cpu_s": round(v["cpu_s"], 4), "calls": v["calls"]}
+                for k, v in self.times.items()}
+
+
 class ServicePlanner:
     """The service's plan / escape / trajectory stages for one part (no camera, no robot).
 
@@ -92,6 +121,8 @@ class ServicePlanner:
         # is still refused, but its trajectory is planned and handed out with the refusal
         # (RefusedGrasp) so the bench can run it in physics; the headline verdicts are unchanged
         self.diagnose_refused = False
+        # time per stage (plan, escape, trajectory = the motion plan with the arm-path check)
+        self.clock = StageClock()
 
     def execute_refused(self, on: bool) -> None:
         """Diagnostic mode (:attr:`diagnose_refused`): the stages plan on past the force-closure
@@ -168,11 +199,12 @@ class ServicePlanner:
 
     def _trajectory(self, loc, grasp):
         if self.path_check is None:
-            return self.cell.trajectory(loc, grasp, _ctx())
+            return self.clock.timed("trajectory", self.cell.trajectory, loc, grasp, _ctx())
         from .pathcheck import checked_grasp_motion
 
         sim, pc = self.path_check
-        traj, _ = checked_grasp_motion(self, sim, loc, grasp, pc.stride, pc.part_table_tolerance)
+        traj, _ = self.clock.timed("trajectory", checked_grasp_motion, self, sim, loc, grasp, pc.stride,
+                                   pc.part_table_tolerance)
         return traj
 
     def localisation(self, object2base: np.ndarray):
@@ -184,8 +216,8 @@ class ServicePlanner:
         """plan -> escape -> trajectory as the service runs them. Returns (Grasp, trajectory)."""
         ctx = _ctx()
         loc = self.localisation(object2base)
-        grasp = self.cell.plan(loc, skill_record, ctx)
-        grasp = self.cell.escape(loc, grasp, ctx)
+        grasp = self.clock.timed("plan", self.cell.plan, loc, skill_record, ctx)
+        grasp = self.clock.timed("escape", self.cell.escape, loc, grasp, ctx)
         fc = grasp.extra.get("force_closure_detail", {})
         return grasp, self._refuse_or_move(loc, grasp, bool(grasp.extra.get("force_closure", True)),
                                            str(fc.get("reason", "")))
@@ -278,8 +310,8 @@ class ServicePlanner:
                             scene.cfg.floor.clearance)
         kw = {} if target is None else {"target_indices": target}
         internal = bool(skill is not None and skill.internal)
-        safe = plan_collision_free(scene, cfg, res.gripper2object, res.opening, internal=internal, skill=skill,
-                                   use_approach=use_approach, method=method, **kw)
+        safe = self.clock.timed("escape", plan_collision_free, scene, cfg, res.gripper2object, res.opening,
+                                internal=internal, skill=skill, use_approach=use_approach, method=method, **kw)
         fc = safe.force_closure
         if c.grasp_cfg.require_force_closure and not fc.force_closure:
             raise GraspNotForceClosure(f"the collision-free grasp is not in force closure ({fc.reason})",
@@ -434,9 +466,9 @@ class ServicePlanner:
         o2b = loc.object2base
         scene.floor = Floor(o2b[:3, :3].T @ np.array([0.0, 0.0, 1.0]), c.table_z - float(o2b[2, 3]),
                             scene.cfg.floor.clearance)
-        res = plan_isf(self.model, self.gripper, c.planner_cfg)
-        safe = plan_collision_free(scene, c.planner_cfg, res.gripper2object, res.opening, internal=False,
-                                   skill=None, use_approach=False, method="isf")
+        res = self.clock.timed("plan", plan_isf, self.model, self.gripper, c.planner_cfg)
+        safe = self.clock.timed("escape", plan_collision_free, scene, c.planner_cfg, res.gripper2object, res.opening,
+                                internal=False, skill=None, use_approach=False, method="isf")
         fc = safe.force_closure
         if c.grasp_cfg.require_force_closure and not fc.force_closure:
             raise GraspNotForceClosure(f"the collision-free grasp is not in force closure ({fc.reason})",
@@ -468,6 +500,12 @@ class PickOutcome:
         Physics wall time [s] (``held.cpu_time_s`` its CPU time).
     refusal : str
         The planning error's message when planning refused ("" otherwise).
+    timing : dict or None
+        Where the sample's time went: the planning stages (``plan``, ``escape``: Method 3's
+        LfD-ISF and collision loop; ``trajectory``: the motion plan with the arm-path check;
+        each ``{"wall_s", "cpu_s", "calls"}``, this thread's CPU) and ``place`` (putting the part
+        at its rest pose and settling its contacts, ``settle.place_time``); the physics run's
+        own phases are ``held.timing``.
     refused : dict or None
         Diagnostic mode only (``ServicePlanner.execute_refused``): a force-closure refusal's grasp
         run in physics anyway: ``{"reason"`` (its physics verdict, None = it would have been
@@ -484,6 +522,7 @@ class PickOutcome:
     physics_s: float
     refusal: str = ""
     refused: dict | None = None
+    timing: dict | None = None
 
 
 def failure_code(e: Exception) -> str:
@@ -517,10 +556,14 @@ class PhysicsPicker:
         self.q_home = np.asarray(configs.motion.home_joints, float)
         self.planner = ServicePlanner(model, table_z, self.q_home, configs)
         self.gripper = self.planner.gripper
-        self.spec = part_spec(name, mesh, self.cfg)
+        # the per-part set-up, once per part (build_s: wall and this thread's CPU [s])
+        clock = StageClock()
+        self.spec = clock.timed("hulls", part_spec, name, mesh, self.cfg)
         # the cell obstacles of physics.yaml in the model (and so in the arm-path check)
-        self.sim = PickSimulator(build_cell_model(self.cfg, self.gripper, table_z, self.spec,
-                                                  self.cfg.obstacles if obstacles else ()), self.cfg, self.gripper)
+        cell = clock.timed("model", build_cell_model, self.cfg, self.gripper, table_z, self.spec,
+                           self.cfg.obstacles if obstacles else ())
+        self.sim = clock.timed("simulator", PickSimulator, cell, self.cfg, self.gripper)
+        self.build_s = clock.rounded()
         self.table_z = float(table_z)
         if arm_check:
             self.planner.path_check = (self.sim, self.cfg.path_check)
@@ -528,6 +571,18 @@ class PhysicsPicker:
     def stable_pose(self, rng: np.random.Generator, xy) -> np.ndarray:
         """A rest pose of the part from a random orientation (settled in physics)."""
         return self.sim.settle(rng, xy, self.q_home)
+
+    def stable_pose_timed(self, rng: np.random.Generator, xy) -> tuple[np.ndarray | None, dict, Exception | None]:
+        """:meth:`stable_pose` with its time (``{"wall_s", "cpu_s"}``, this thread's CPU):
+        ``(pose, time, None)``, or ``(None, time, PartNotAtRest)`` when it never came to rest."""
+        from .sim import PartNotAtRest
+
+        w, c = time.perf_counter(), time.thread_time()
+        try:
+            pose, err = self.stable_pose(rng, xy), None
+        except PartNotAtRest as e:
+            pose, err = None, e
+        return pose, {"wall_s": round(time.perf_counter() - w, 4), "cpu_s": round(time.thread_time() - c, 4)}, err
 
     @staticmethod
     def placed(rest_object2base: np.ndarray, yaw: float, xy) -> np.ndarray:
@@ -540,7 +595,7 @@ class PhysicsPicker:
 
     def execute(self, object2base_true: np.ndarray, grasp, traj) -> HeldResult:
         """Place the part at its true rest pose and run the trajectory in physics."""
-        self.sim.place(object2base_true, traj.positions[0], self.gripper.d_max / 2)
+        self.planner.clock.timed("place", self.sim.place, object2base_true, traj.positions[0], self.gripper.d_max / 2)
         internal = bool(grasp.core.skill.internal) if grasp.core and grasp.core.skill is not None else False
         return self.sim.run_pick(traj, grasp.width, internal=internal)
 
@@ -575,16 +630,20 @@ class PhysicsPicker:
         return out
 
     def _run(self, plan, object2base_true: np.ndarray) -> PickOutcome:
+        clock = self.planner.clock
+        clock.reset()
         t0, c0 = time.perf_counter(), time.process_time()
         try:
             grasp, traj = plan()
         except RefusedGrasp as e:
             plan_s, plan_cpu = time.perf_counter() - t0, time.process_time() - c0
+            refused = self._run_refused(e, object2base_true)
             return PickOutcome(failure_code(e), None, None, plan_s, plan_cpu, 0.0, refusal=str(e)[:400],
-                               refused=self._run_refused(e, object2base_true))
+                               refused=refused, timing=clock.rounded())
         except CellError as e:
             return PickOutcome(failure_code(e), None, None, time.perf_counter() - t0, time.process_time() - c0, 0.0,
-                               refusal=str(e)[:400])
+                               refusal=str(e)[:400], timing=clock.rounded())
         t1, c1 = time.perf_counter(), time.process_time()
         held = self.execute(object2base_true, grasp, traj)
-        return PickOutcome(held.reason, held, grasp, t1 - t0, c1 - c0, time.perf_counter() - t1)
+        return PickOutcome(held.reason, held, grasp, t1 - t0, c1 - c0, time.perf_counter() - t1,
+                           timing=clock.rounded())

@@ -93,6 +93,11 @@ class HeldResult:
     sim_time_s, wall_time_s, cpu_time_s : float
         Simulated time, wall time and this process's CPU time of the run [s].
     events : list of (time [s], text)
+    timing : dict
+        Where the run's time went, per phase (the trajectory's segments ``to_pregrasp``,
+        ``approach``, ``grasp`` (with the close dwell), ``lift``, ``rotate``, then ``hold``):
+        ``{phase: {"sim_s", "steps", "wall_s", "cpu_s"}}`` (simulated time, physics steps, wall
+        and this thread's CPU time [s]).
     """
 
     success: bool
@@ -112,6 +117,7 @@ class HeldResult:
     wall_time_s: float
     cpu_time_s: float
     events: list = field(default_factory=list)
+    timing: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         """JSON-ready (mm and deg for slip, as in reports)."""
@@ -126,7 +132,8 @@ class HeldResult:
                 "joint_limit_exceeded": self.joint_limit_exceeded,
                 "tracking_error_deg": num(np.degrees(self.tracking_error_rad)),
                 "sim_time_s": self.sim_time_s, "wall_time_s": self.wall_time_s, "cpu_time_s": self.cpu_time_s,
-                "events": [[round(t, 3), e] for t, e in self.events]}
+                "events": [[round(t, 3), e] for t, e in self.events],
+                "timing": {k: dict(v) for k, v in self.timing.items()}}
 
 
 class PickSimulator:
@@ -424,8 +431,23 @@ class PickSimulator:
             delta = invert_transform(grip2tcp) @ now
             return float(np.linalg.norm(now[:3, 3] - grip2tcp[:3, 3])), _rot_angle_deg(delta[:3, :3])
 
+        # per-phase cost (HeldResult.timing): the clocks read at each segment's first cycle
+        timing: dict = {}
+        starts = {a: name for name, (a, b) in seg.items() if name in POST_SEGMENTS_RUN}
+        mark = [None, 0, 0.0, 0.0]  # phase, its first cycle, wall, thread CPU at its start
+
+        def phase(name):
+            w, cp = time.perf_counter(), time.thread_time()
+            if mark[0] is not None:
+                n = cycle[0] - mark[1]
+                timing[mark[0]] = {"sim_s": round(n * traj.dt, 4), "steps": n * nsub,
+                                   "wall_s": round(w - mark[2], 4), "cpu_s": round(cp - mark[3], 4)}
+            mark[:] = [name, cycle[0], w, cp]
+
         cf = self._contacts()
         for k in range(0, end_k):
+            if k in starts:
+                phase(starts[k])
             act = events.get(k)
             if act == "open":
                 d.ctrl[c.finger_act] = open_half
@@ -451,10 +473,12 @@ class PickSimulator:
                 log.append(((k + 1) * traj.dt, f"lifted: held {held_lift}, slip {1000 * slip_now()[0]:.1f} mm"))
         log.append((end_k * traj.dt, "rotated: slip {:.1f} mm {:.1f} deg".format(1000 * slip_now()[0], slip_now()[1])))
         # hold at the last rotate setpoint
+        phase("hold")
         for _ in range(n_hold):
             cf = step_cycle(end_k, end_k)
             if cf["robot_table_n"] > ev.table_contact_force:
                 flags["robot_table"] = flags["robot_table_after_close"] = True
+        phase(None)
         held = held_now(cf)
         slip_m, slip_deg = slip_now()
         qs, qt = q_seen[:cycle[0]], q_set[:cycle[0]]
@@ -491,4 +515,4 @@ class PickSimulator:
                           contacts=contacts, penetration_m=depth, penetration=bool(depth > ev.penetration_m),
                           joint_limit_exceeded=bool(jl), tracking_error_rad=track, sim_time_s=float(d.time),
                           wall_time_s=time.perf_counter() - t_wall, cpu_time_s=time.process_time() - t_cpu,
-                          events=log)
+                          events=log, timing=timing)
