@@ -501,8 +501,9 @@ class PickOutcome:
     refusal : str
         The planning error's message when planning refused ("" otherwise).
     timing : dict or None
-        Where the sample's time went: the planning stages (``plan``, ``escape``: Method 3's
-        LfD-ISF and collision loop; ``trajectory``: the motion plan with the arm-path check;
+        Where the sample's time went: the planning stages (``plan``: Method 3's plan stage or
+        ISF's ``plan_isf``, Methods 1 and 2's refinement is in ``plan_s`` only; ``escape``: the
+        collision loop; ``trajectory``: the motion plan with the arm-path check;
         each ``{"wall_s", "cpu_s", "calls"}``, this thread's CPU) and ``place`` (putting the part
         at its rest pose and settling its contacts, ``settle.place_time``); the physics run's
         own phases are ``held.timing``.
