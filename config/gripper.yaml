@@ -15,6 +15,16 @@ finger:
   length: 0.100         # palm face to fingertip along z (paper: finger length 10 cm)
   thickness: 0.010      # along y, behind the pad face
   width: 0.020          # along x
+  # [m] the outer face (the internal-grip face: the pad of an internal grasp) is a cylinder of this
+  # radius about the finger's centre line, its apex at the full thickness; null = flat (ID jaws
+  # radiused to the bores they grip). Session 13: the flat faces' corners (31.2 mm across the
+  # closed pair) cleared the water valve's 34 mm bore by 1.4 mm per side and caught its rim under
+  # 2 mm / 2 deg of pose error (tune seed: 5 of 12 held). R 12 mm (the closed pair one 24 mm
+  # cylinder): valve 20/20 and pipe 20/20 on the tune seed, but in the 79 mm ring-housing bore the
+  # pad's edges lay 4.1 mm off the wall (contact tolerance 3 mm): refused, too few contacts.
+  # R 15 mm: the closed pair needs 25.8 mm, 4.1 mm per side in the valve; the pad's edges 2.5 mm
+  # off a 79 mm bore. Side walls 6.2 mm at the finger's edges (docs/physics.md, session 13).
+  outer_radius: 0.015
 palm:
   size: [0.050, 0.160, 0.050]   # x, y, z box below the fingers
 flange:

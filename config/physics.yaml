@@ -37,13 +37,11 @@ gripper:
   # planned opening only: 0.02 made tilted grasps (approach 25 deg off vertical) press a finger
   # tip on the table; this keeps 3 mm per side against the 2 mm localisation error.
   open_margin: 0.006
-  # [m] internal grasps: the open command puts the fingers' outer corners (the outer face, half
-  # the finger width aside) this far inside the planned bore wall (clipped to the closed stroke
-  # end). Session 12: 0.003 off the wall at the face centre (open_margin / 2) left the corners
-  # ~3 mm off it, and with 2 mm / 2 deg of pose noise plus the CoACD pieces' chords (1.2 mm
-  # inside the gear's 40 mm bore) a corner caught the gear's rim; 3 mm + 2 mm of localisation
-  # error. The grip then spreads the fingers to the wall.
-  internal_entry_clearance: 0.005
+  # Internal grasps enter with the fingers at the closed stroke end, whatever the bore, and the
+  # grip spreads them to the wall (PickSimulator.open_half; session 13). Session 12 opened them
+  # part way, the outer corners 5 mm inside the planned wall: with the rounded outer faces the
+  # apex then sat 2 mm farther out than the flat face had and met CoACD pieces that fill the
+  # ring housing's cavity under its 6 mm lip (tune seed: 5 of 20 knocked, 0 entering closed).
   pad_thickness: 0.003         # [m] pad slab on each finger face; the finger body behind it is recessed by this (the contact face is the pad)
   # Pad contact: each pad slab is pad_grid x pad_grid tiles. MuJoCo gives one contact point per
   # convex pair: a single slab carried the whole grip at one corner (the part's face is never

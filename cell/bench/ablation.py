@@ -199,7 +199,7 @@ def internal_records(args, gripper, plan_cfg, ccfg, rng, reach_cos, log=print) -
             continue
         t0 = time.perf_counter()
         a, mouth, diam, usable = hole_frame(obj, hole)
-        if np.hypot(o_min, t.width) >= diam:
+        if gripper.entry_diameter >= diam:  # the closed finger pair's cross-section across the bore
             continue
         skill = Skill.from_region(obj, hole_region(obj, a, mouth, diam, usable), -a, internal=True)
         scene = CollisionScene(obj, gripper, ccfg, floor_under(obj, a, ccfg.floor.clearance))

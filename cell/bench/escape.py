@@ -112,10 +112,10 @@ def run_object(name, obj, hole, gripper, plan_cfg, ccfg, samples, seed, log=prin
 
     a, mouth, diam, usable = hole_frame(obj, hole)
     t = gripper.config.finger
-    closed = float(np.hypot(gripper.d_min + 2 * t.thickness, t.width))
+    closed = gripper.entry_diameter  # the closed finger pair's cross-section across the bore
     rec = {"object": name, "samples": samples, "hole_diameter_m": diam, "usable_depth_m": usable}
     if closed >= diam:
-        rec.update(skipped=f"hole_too_small: closed finger pair diagonal {closed*1e3:.1f} mm >= hole {diam*1e3:.1f} mm")
+        rec.update(skipped=f"hole_too_small: closed finger pair {closed*1e3:.1f} mm across >= hole {diam*1e3:.1f} mm")
         log(f"{name}: skipped ({rec['skipped']})")
         return rec
     idx = hole_region(obj, a, mouth, diam, usable)

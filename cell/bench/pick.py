@@ -200,13 +200,13 @@ def _cases(args, configs, errors: list) -> list[dict]:
 
         from .escape import hole_frame, hole_region, internal_objects
 
-        t = gripper.config.finger
-        o_min = gripper.d_min + 2 * t.thickness
         for name, model, hole, kind in internal_objects(args.internal_objects, True):
             if only is not None and name not in only:
                 continue
             a, mouth, diam, usable = hole_frame(model, hole)
-            if np.hypot(o_min, t.width) >= diam:
+            # the closed finger pair's cross-section must fit the bore (its farthest point,
+            # the flat outer faces' corners or the rounded faces' arc: gripper.entry_diameter)
+            if gripper.entry_diameter >= diam:
                 errors.append({"object": name, "demo": "hole", "reason": "demo_refused:hole_too_small"})
                 continue
             if kind == "parametric":

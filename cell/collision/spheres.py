@@ -595,6 +595,37 @@ def decompose_cylinder(radius: float, length: float, protrusion: float, voxel: f
     return SphereSet(pts[keep] + np.asarray(center, float), radii[keep])
 
 
+def decompose_section(inside_depth, bbox_lo, bbox_hi, length: float, protrusion: float, voxel: float,
+                      center=(0.0, 0.0, 0.0)) -> SphereSet:
+    """Spheres covering a prism along z: a convex cross-section given by ``inside_depth``
+    (``(N, 2) -> (N,)``, the distance of in-plane points to the section's boundary, negative
+    outside) within ``bbox_lo`` .. ``bbox_hi`` (2,), of full ``length`` along z [m]; radius =
+    depth + protrusion, as :func:`decompose_box` (which it equals for a rectangle)."""
+    lo = np.array([bbox_lo[0], bbox_lo[1], -length / 2])
+    hi = np.array([bbox_hi[0], bbox_hi[1], length / 2])
+    h = min(voxel, float((hi - lo).min()) / 2)
+    pts = _grid_in(lo, hi, h)
+    d_in = inside_depth(pts[:, :2])
+    keep = d_in > 0
+    pts = pts[keep]
+    depth = np.minimum(d_in[keep], length / 2 - np.abs(pts[:, 2]))
+    radii = depth + protrusion
+    sel = greedy_cover(pts, radii, shrink=0.0)
+    return SphereSet(pts[sel] + np.asarray(center, float), radii[sel])
+
+
+def _polygon_depth(poly: np.ndarray):
+    """``(N, 2) -> (N,)`` distance inside a convex counter-clockwise polygon (K, 2) to its edges
+    (negative outside)."""
+    a = poly
+    e = np.roll(poly, -1, axis=0) - a
+    n = np.column_stack([-e[:, 1], e[:, 0]]) / np.linalg.norm(e, axis=1)[:, None]  # inward normals
+
+    def depth(p):
+        return np.min(np.einsum("nkj,kj->nk", p[:, None, :] - a[None], n), axis=1)
+    return depth
+
+
 GRIPPER_PARTS = {"finger1": 0, "finger2": 1, "palm": 2, "flange": 3}
 
 
@@ -632,6 +663,28 @@ class GripperSpheres:
             raise InvalidSphereSet("finger thickness is smaller than the pad set-back")
         # Finger in a frame whose y = 0 is the pad face, finger body on +y.
         self._finger = decompose_box(fsize, protrusion, voxel, center=(0.0, pad_setback + fsize[1] / 2, 0.0))
+        # the internal grasp's finger (y = 0 its outer face's apex, the body on +y): the same box
+        # for a flat outer face; for a rounded one (gripper finger.outer_radius) both sets follow
+        # the finger's cross-section, each cut back by pad_setback from its own pad face
+        self._finger_in = self._finger
+        r = gripper.config.finger.outer_radius
+        if r is not None:
+            t = gripper.config.finger.thickness
+            sec = gripper.finger_section()
+            ext = sec.copy()
+            ext[:2, 1] = pad_setback  # the flat inner pad face cut back
+            lo, hi = ext.min(axis=0), ext.max(axis=0)
+            self._finger = decompose_section(_polygon_depth(ext), lo, hi, f.size[2], protrusion, voxel)
+            poly = _polygon_depth(sec)
+            arc_c = np.array([0.0, t - r])
+
+            def inner(p):  # inside the section and pad_setback inside the outer arc
+                return np.minimum(poly(p), (r - pad_setback) - np.linalg.norm(p - arc_c, axis=1))
+            lo, hi = sec.min(axis=0), sec.max(axis=0)
+            fin = decompose_section(inner, lo, hi, f.size[2], protrusion, voxel)
+            # finger coordinates (y from the inner face) -> from the outer apex inward
+            self._finger_in = SphereSet(np.column_stack([fin.centers[:, 0], t - fin.centers[:, 1], fin.centers[:, 2]]),
+                                        fin.radii)
         self._finger_z = f.center[2]
         palm = boxes["palm"]
         self._palm = decompose_box(palm.size, bp, 2 * voxel, center=palm.center)
@@ -646,7 +699,8 @@ class GripperSpheres:
         """
         if not np.isfinite(opening):
             raise InvalidSphereSet("opening must be finite")
-        fc, fr = self._finger.centers, self._finger.radii
+        fs = self._finger_in if internal else self._finger
+        fc, fr = fs.centers, fs.radii
         out = []
         for name in parts:
             if name in ("finger1", "finger2"):
@@ -665,7 +719,8 @@ class GripperSpheres:
         """``opening -> (centres (N, 3), radii (N,))`` of the fingers ``parts`` (gripper frame):
         the centres and radii of :meth:`at` with these parts, value for value, without its
         labels and per-call set-up (the jaw bisection asks some ten openings of one pose)."""
-        fc, fr = self._finger.centers, self._finger.radii
+        fs = self._finger_in if internal else self._finger
+        fc, fr = fs.centers, fs.radii
         body = -1.0 if internal else 1.0
         x, y, z = fc[:, 0], body * fc[:, 1], fc[:, 2] + self._finger_z
         signs = [1.0 if name == "finger1" else -1.0 for name in parts]

@@ -37,6 +37,9 @@ class FingerConfig:
     length: float
     thickness: float
     width: float
+    # radius [m] of the outer face (the internal-grip face) about the finger's centre line, its
+    # apex at ``thickness``; None = a flat outer face (see ParallelGripper.finger_section)
+    outer_radius: float | None
 
 
 @dataclass(frozen=True)
@@ -89,6 +92,11 @@ class ParallelGripper:
         if abs(np.linalg.norm(v) - 1.0) > 1e-9 or abs(v[1] - 1.0) > 1e-9:
             # The frame definition above fixes the closing axis to +y; the field documents it.
             raise ConfigError("closing_axis must be the gripper y axis [0, 1, 0]")
+        r = c.finger.outer_radius
+        if r is not None and not r >= c.finger.width / 2:
+            raise ConfigError("gripper finger.outer_radius must be at least half the finger width (or null)")
+        if r is not None and r - np.sqrt(r * r - (c.finger.width / 2) ** 2) >= c.finger.thickness:
+            raise ConfigError("gripper finger.outer_radius leaves no finger side wall (the arc cuts the inner face)")
         self.config = c
         self.closing_axis = v
 
@@ -119,6 +127,40 @@ class ParallelGripper:
             return self.d_min + t2, self.d_max + t2
         return self.d_min, self.d_max
 
+    # --- finger cross-section (the outer, internal-grip face) ----------------------------
+    def outer_setback(self, x) -> np.ndarray:
+        """How far the finger's outer face lies behind its apex at ``x`` [m] across the finger
+        (gripper x): 0 for a flat outer face, ``R - sqrt(R^2 - x^2)`` for one of radius
+        ``finger.outer_radius`` = R."""
+        r = self.config.finger.outer_radius
+        x = np.asarray(x, float)
+        if r is None:
+            return np.zeros_like(x)
+        return r - np.sqrt(np.maximum(r * r - x * x, 0.0))
+
+    def finger_section(self, n_arc: int = 24) -> np.ndarray:
+        """One finger's cross-section (x across the finger, y from its inner pad face out) as a
+        convex polygon (K, 2) [m], counter-clockwise: the flat inner face at y = 0 over the finger
+        width, the side walls, and the outer face at y = thickness - :meth:`outer_setback` (an arc
+        of ``finger.outer_radius`` sampled at ``n_arc`` + 1 points, or the flat face)."""
+        f = self.config.finger
+        w2, t = f.width / 2, f.thickness
+        xs = np.linspace(w2, -w2, (n_arc if f.outer_radius is not None else 1) + 1)
+        outer = np.column_stack([xs, t - self.outer_setback(xs)])
+        return np.vstack([[[-w2, 0.0], [w2, 0.0]], outer])
+
+    def internal_reach(self, half_opening: float) -> float:
+        """The farthest point of the finger pair's cross-section from the gripper axis [m] with
+        the inner pad faces ``half_opening`` [m] off the centre plane (the bore radius the pair
+        needs there)."""
+        sec = self.finger_section()
+        return float(np.max(np.hypot(sec[:, 0], half_opening + sec[:, 1])))
+
+    @property
+    def entry_diameter(self) -> float:
+        """The smallest bore diameter [m] the closed finger pair (stroke end ``d_min``) enters."""
+        return 2.0 * self.internal_reach(self.d_min / 2)
+
     # --- pad samples --------------------------------------------------------------------
     @cached_property
     def pad_grid(self) -> np.ndarray:
@@ -143,6 +185,10 @@ class ParallelGripper:
             Outward pad-face normals (finger 1: -y, finger 2: +y).
         finger : ndarray, shape (2M,)
             Finger index j in {1, 2}.
+
+        For an internal grasp the pad is the outer face: with ``finger.outer_radius`` its samples
+        lie on the arc (set back from the face's apex at ``opening / 2`` by
+        :meth:`outer_setback`) with the arc's normals.
         """
         g = self.pad_grid
         m = len(g)
@@ -150,6 +196,15 @@ class ParallelGripper:
         nrm = np.concatenate([np.tile([0.0, -1.0, 0.0], (m, 1)), np.tile([0.0, 1.0, 0.0], (m, 1))])
         if internal:
             nrm = -nrm
+            r = self.config.finger.outer_radius
+            if r is not None:
+                x = g[:, 0]
+                back = self.outer_setback(x)
+                ny = np.sqrt(np.maximum(r * r - x * x, 0.0)) / r
+                pts[:m, 1] -= back
+                pts[m:, 1] += back
+                nrm[:m] = np.column_stack([x / r, ny, np.zeros(m)])
+                nrm[m:] = np.column_stack([x / r, -ny, np.zeros(m)])
         finger = np.concatenate([np.ones(m, int), np.full(m, 2)])
         return pts, nrm, finger
 

@@ -36,7 +36,6 @@ class GripperPhysicsConfig:
     finger_mass: float
     palm_mass: float
     open_margin: float
-    internal_entry_clearance: float  # [m] internal grasps: the open fingers' outer corners this far inside the planned wall
     pad_thickness: float
     pad_friction: tuple[float, float, float]
     pad_grid: int

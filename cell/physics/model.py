@@ -265,9 +265,18 @@ def build_xml(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None
             body_t = th - 2 * pt
             if body_t <= 0:
                 raise ConfigError("physics.gripper.pad_thickness must be below half the finger thickness")
-            out.append(f'<geom name="robot/{name}" type="box" size="{gc.finger.width / 2} {body_t / 2} {gc.finger.length / 2}" '
-                       f'pos="0 {sgn * (pt + body_t / 2)} {fz}" mass="{g.finger_mass * 0.8}" '
-                       f'friction="{_f(g.finger_friction)}" condim="{g.contact_dim}" priority="1" {robot_col}/>')
+            rounded = gc.finger.outer_radius is not None
+            body_geom = (f'mass="{g.finger_mass * 0.8}" friction="{_f(g.finger_friction)}" condim="{g.contact_dim}" '
+                         f'priority="1" {robot_col}')
+            if rounded:
+                # the finger body behind both pads: its cross-section (gripper.finger_section)
+                # recessed by pad_thickness on the flat inner face and under the outer arc
+                sec = _recessed_section(gripper, pt)
+                out_assets.append(_prism_mesh(f"{name}_body", sec, sgn, fz - gc.finger.length / 2, fz + gc.finger.length / 2))
+                out.append(f'<geom name="robot/{name}" type="mesh" mesh="{name}_body" {body_geom}/>')
+            else:
+                out.append(f'<geom name="robot/{name}" type="box" size="{gc.finger.width / 2} {body_t / 2} {gc.finger.length / 2}" '
+                           f'pos="0 {sgn * (pt + body_t / 2)} {fz}" {body_geom}/>')
             # each pad slab is a pad_grid x pad_grid tiling of boxes: one convex pair gives one
             # contact point, so a single slab carried the whole grip at one corner and a pinched
             # part pivoted about it; the tiles spread the contacts over the pad's patch
@@ -279,12 +288,26 @@ def build_xml(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None
                 for ix in range(n):
                     for iz in range(n):
                         px, pz = -gc.pad.width / 2 + (ix + 0.5) * tw, -gc.pad.length / 2 + (iz + 0.5) * tl
-                        out.append(f'<geom name="robot/{name}_pad_{side}_{ix}{iz}" type="box" size="{tw / 2} {pt / 2} {tl / 2}" '
-                                   f'pos="{px} {sgn * y} {pz}" mass="{g.finger_mass * 0.1 / n ** 2}" {pad_contact} {robot_col}/>')
+                        tile = f'name="robot/{name}_pad_{side}_{ix}{iz}"'
+                        mass = f'mass="{g.finger_mass * 0.1 / n ** 2}"'
+                        if side == "out" and rounded:
+                            # the outer pad follows the outer face's arc: each tile the pad band
+                            # (pad_thickness under the arc) over its share of the width
+                            x0 = -gc.pad.width / 2 + ix * tw
+                            mesh = f"{name}_pad_out_{ix}{iz}"
+                            out_assets.append(_arc_tile_mesh(mesh, gripper, pt, x0, x0 + tw, sgn, pz - tl / 2, pz + tl / 2))
+                            out.append(f'<geom {tile} type="mesh" mesh="{mesh}" {mass} {pad_contact} {robot_col}/>')
+                            continue
+                        out.append(f'<geom {tile} type="box" size="{tw / 2} {pt / 2} {tl / 2}" '
+                                   f'pos="{px} {sgn * y} {pz}" {mass} {pad_contact} {robot_col}/>')
             out.append("</body>")
         out.append("</body>")
 
+    out_assets: list[str] = []  # the rounded fingers' meshes (gripper_body), put into <asset>
     body("base_link", base_link2world, 0)
+    if out_assets:
+        k = out.index("</asset>")
+        out[k:k] = out_assets
     if part is not None:
         rho = part.mass / part.volume
         out.append(f'<body name="part" pos="0 0 {table_z + 0.5}"><freejoint name="part"/>')
@@ -303,6 +326,46 @@ def build_xml(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None
     out.append("</actuator>")
     out.append("</mujoco>")
     return "\n".join(out)
+
+
+def _recessed_section(gripper, pt: float, n_arc: int = 24) -> np.ndarray:
+    """The finger body's cross-section (K, 2) [m] (x, y from the inner pad face out) behind a
+    pad of thickness ``pt`` on both faces: y >= pt, |x| <= width / 2, and ``pt`` inside the outer
+    arc (``finger.outer_radius`` about its centre at y = thickness - radius)."""
+    f = gripper.config.finger
+    w2, t, r = f.width / 2, f.thickness, f.outer_radius
+    cy, rho = t - r, r - pt
+    phi_side = math.asin(min(1.0, w2 / rho))
+    phi_in = math.acos(max(-1.0, min(1.0, (pt - cy) / rho)))
+    phi0 = min(phi_side, phi_in)
+    phis = np.linspace(phi0, -phi0, n_arc + 1)
+    arc = np.column_stack([rho * np.sin(phis), cy + rho * np.cos(phis)])
+    pts = [arc]
+    if phi_side < phi_in:  # the arc meets the side walls above the inner pad: walls down to it
+        pts = [[[w2, pt]], arc, [[-w2, pt]]]
+    else:
+        pts = [arc]
+    return np.vstack([np.asarray(p, float).reshape(-1, 2) for p in pts])
+
+
+def _prism_mesh(name: str, section: np.ndarray, sgn: float, z0: float, z1: float) -> str:
+    """An MJCF ``<mesh>`` of ``section`` (K, 2) (x, y across / out of finger ``sgn``) extruded
+    from ``z0`` to ``z1`` [m] (MuJoCo collides its convex hull)."""
+    v = np.concatenate([np.column_stack([section[:, 0], sgn * section[:, 1], np.full(len(section), z)])
+                        for z in (z0, z1)])
+    return f'<mesh name="{name}" vertex="{_f(v)}"/>'
+
+
+def _arc_tile_mesh(name: str, gripper, pt: float, x0: float, x1: float, sgn: float, z0: float, z1: float,
+                   n: int = 4) -> str:
+    """One outer pad tile of a rounded finger: the band between the outer arc and ``pt`` under it
+    over ``x0`` .. ``x1`` of the outer face, from ``z0`` to ``z1`` [m], as an MJCF ``<mesh>``."""
+    f = gripper.config.finger
+    r = f.outer_radius
+    cy = f.thickness - r
+    phis = np.arcsin(np.clip(np.linspace(x0, x1, n) / r, -1.0, 1.0))
+    ring = np.concatenate([np.column_stack([rho * np.sin(phis), cy + rho * np.cos(phis)]) for rho in (r, r - pt)])
+    return _prism_mesh(name, ring, sgn, z0, z1)
 
 
 def build_cell_model(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None = None,

@@ -306,17 +306,14 @@ class PickSimulator:
 
     def open_half(self, opening: float, internal: bool = False) -> float:
         """Finger joint value [m] of the ``open`` command for a planned ``opening`` [m]: the pad
-        faces ``gripper.open_margin`` wider than planned (external); against a bore (internal: the
-        pad is the finger's outer face) the fingers' outer corners ``gripper.internal_entry_clearance``
-        inside the planned wall; clipped to the stroke."""
-        gc, f = self.cfg.gripper, self.gripper.config.finger
+        faces ``gripper.open_margin`` wider than planned (external), clipped to the stroke; for an
+        internal grasp (the pad is the finger's outer face) the closed stroke end, whatever the
+        bore: the fingers enter as narrow as they go and the grip spreads them to the wall, as a
+        pneumatic gripper grips a bore (session 13)."""
+        gc = self.cfg.gripper
         lo, hi = self.gripper.d_min / 2, self.gripper.d_max / 2
         if internal:
-            # the fingers' outer corners (outer face at q + thickness, half the finger width
-            # aside) stay gripper.internal_entry_clearance inside the planned wall (opening / 2)
-            r = opening / 2 - gc.internal_entry_clearance
-            q = np.sqrt(max(r * r - (f.width / 2) ** 2, 0.0)) - f.thickness
-            return float(np.clip(q, lo, hi))
+            return float(lo)
         return float(np.clip(opening / 2 + gc.open_margin / 2, lo, hi))
 
     # --- a pick -----------------------------------------------------------------------------

@@ -1,0 +1,144 @@
+"""The fingers' rounded outer faces (``gripper.yaml`` ``finger.outer_radius``, session 13): the
+closed pair's cross-section, the internal pads on the arc, the planner's collision spheres and
+the physics model's finger geoms all follow the same profile; a flat outer face keeps the box."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from cell.config import CELL_YAML
+from cell.configs import load_all
+from cell.model.gripper import ParallelGripper
+
+TABLE_Z = -0.33
+
+
+@pytest.fixture(scope="module")
+def configs():
+    return load_all(CELL_YAML)
+
+
+def _flat(g: ParallelGripper) -> ParallelGripper:
+    c = g.config
+    return ParallelGripper(dataclasses.replace(c, finger=dataclasses.replace(c.finger, outer_radius=None)))
+
+
+def test_the_closed_pair_is_round_and_narrower_than_the_flat_one(configs):
+    g = configs.gripper
+    f = g.config.finger
+    assert f.outer_radius is not None
+    flat = _flat(g)
+    # flat: the outer corners (24 mm across the faces, 20 mm wide) need a 31.2 mm bore
+    assert flat.entry_diameter == pytest.approx(np.hypot(g.d_min + 2 * f.thickness, f.width), abs=1e-9)
+    # rounded: every point of the outer face on the arc about its centre, the apex at the
+    # thickness; closed, the pair's farthest points are the arc's ends at the finger's edges
+    sec = g.finger_section()
+    outer = sec[2:]
+    centre = np.array([0.0, f.thickness - f.outer_radius])
+    assert np.allclose(np.linalg.norm(outer - centre, axis=1), f.outer_radius, atol=1e-9)
+    assert outer[:, 1].max() == pytest.approx(f.thickness)
+    edge_y = f.thickness - (f.outer_radius - np.sqrt(f.outer_radius ** 2 - (f.width / 2) ** 2))
+    assert g.entry_diameter == pytest.approx(2 * np.hypot(f.width / 2, g.d_min / 2 + edge_y), abs=1e-9)
+    assert g.entry_diameter < flat.entry_diameter - 0.005
+    # opened wide, the apex is the farthest point (the arc turns away from the bore wall)
+    assert g.internal_reach(0.03) == pytest.approx(0.03 + f.thickness, abs=1e-9)
+    # the section is convex (counter-clockwise turns only) and keeps side walls
+    e = np.roll(sec, -1, axis=0) - sec
+    cross = e[:, 0] * np.roll(e, -1, axis=0)[:, 1] - e[:, 1] * np.roll(e, -1, axis=0)[:, 0]
+    assert np.all(cross >= -1e-12)
+    assert outer[:, 1].min() > 0.004
+
+
+def test_internal_pads_lie_on_the_arc_external_pads_are_flat(configs):
+    g = configs.gripper
+    f = g.config.finger
+    flat = _flat(g)
+    opening = 0.034
+    p, n, j = g.pad_points(opening, internal=True)
+    c1 = np.array([0.0, opening / 2 - f.outer_radius, 0.0])  # finger 1's arc centre
+    m = j == 1
+    assert np.allclose(np.linalg.norm((p[m] - c1)[:, :2], axis=1), f.outer_radius, atol=1e-9)
+    assert np.allclose(n[m, :2], (p[m] - c1)[:, :2] / f.outer_radius, atol=1e-9)  # the arc's outward normals
+    assert p[m, 1].max() == pytest.approx(opening / 2)  # the apex at the planned opening
+    # external pads (the flat inner faces) are the flat gripper's, point for point
+    for a, b in zip(g.pad_points(0.05), flat.pad_points(0.05)):
+        assert np.array_equal(a, b)
+
+
+def test_the_planner_spheres_follow_the_rounded_finger(configs):
+    from cell.collision.spheres import GripperSpheres
+
+    g = configs.gripper
+    f = g.config.finger
+    prot, setback = 0.0015, 0.002
+    gs, gf = GripperSpheres(g, prot, 0.002, setback), GripperSpheres(_flat(g), prot, 0.002, setback)
+    for opening, internal in ((0.034, True), (0.05, False)):
+        s = gs.at(opening, internal, parts=("finger1",))
+        # finger 1's arc centre: external, the inner face at opening / 2; internal, the apex there
+        q = opening / 2 - (f.thickness if internal else 0.0)
+        c = np.array([0.0, q + f.thickness - f.outer_radius])
+        far = np.linalg.norm(s.centers[:, :2] - c, axis=1) + s.radii
+        # no sphere reaches past the arc by more than the protrusion (internal: nor past the arc
+        # less the pad set-back), the box's corners are gone
+        assert far.max() <= f.outer_radius - (setback if internal else 0.0) + prot + 1e-9
+        flat = gf.at(opening, internal, parts=("finger1",))
+        far_flat = np.linalg.norm(flat.centers[:, :2] - c, axis=1) + flat.radii
+        assert far_flat.max() > f.outer_radius + prot + 0.0008
+        # and it still covers the finger: points of the section (cut back at the pad) are inside
+        # as much as the box cover's points are inside the box (a greedy cover of grid spheres
+        # leaves slivers at the surface: the flat finger's own cover takes 95-99 % of its box)
+        rng = np.random.default_rng(0)
+        pts = np.column_stack([rng.uniform(-f.width / 2, f.width / 2, 20000), rng.uniform(0, f.thickness, 20000)])
+        inside = pts[:, 1] >= (0.0 if internal else setback)
+        inside &= pts[:, 1] <= f.thickness - g.outer_setback(pts[:, 0]) - (setback if internal else 0.0)
+        pts = pts[inside]
+        for z in (s.centers[:, 2].mean(), s.centers[:, 2].min() + 0.003):
+            probe = np.column_stack([pts[:, 0], q + pts[:, 1], np.full(len(pts), z)])
+            assert s.contains(probe).mean() >= 0.9
+    # a flat outer face keeps the box cover exactly, for both grasp kinds
+    from cell.collision.spheres import decompose_box
+
+    box = decompose_box([f.width, f.thickness - setback, f.length], prot, 0.002,
+                        center=(0.0, setback + (f.thickness - setback) / 2, 0.0))
+    for internal in (False, True):
+        s = gf.at(0.03, internal, parts=("finger1",))
+        body = -1.0 if internal else 1.0
+        assert np.allclose(s.centers[:, [0, 1]], np.column_stack([box.centers[:, 0], 0.015 + body * box.centers[:, 1]]))
+        assert np.array_equal(s.radii, box.radii)
+
+
+def test_the_physics_fingers_have_the_same_profile(configs):
+    import mujoco
+
+    from cell.builtin import make_box_part_mesh
+    from cell.physics.model import build_cell_model, part_spec
+    from cell.physics.sim import PickSimulator
+
+    cfg = configs.physics
+    reach = {}
+    for name, g in (("round", configs.gripper), ("flat", _flat(configs.gripper))):
+        sim = PickSimulator(build_cell_model(cfg, g, TABLE_Z, part_spec("builtin_box", make_box_part_mesh(), cfg)),
+                            cfg, g)
+        m, d = sim.model, sim.data
+        sim.reset(np.zeros(6), g.d_min / 2)
+        site = sim.cell.tcp_site
+        r, o = d.site_xmat[site].reshape(3, 3), d.site_xpos[site]
+        far = 0.0
+        for i in sorted(sim.cell.geoms["finger1"]):
+            if m.geom_type[i] == mujoco.mjtGeom.mjGEOM_MESH:
+                mid = m.geom_dataid[i]
+                a, n = m.mesh_vertadr[mid], m.mesh_vertnum[mid]
+                v = m.mesh_vert[a:a + n] @ d.geom_xmat[i].reshape(3, 3).T + d.geom_xpos[i]
+            else:
+                h = m.geom_size[i]
+                corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * h
+                v = corners @ d.geom_xmat[i].reshape(3, 3).T + d.geom_xpos[i]
+            local = (v - o) @ r  # gripper frame
+            far = max(far, float(np.hypot(local[:, 0], local[:, 1]).max()))
+        reach[name] = far
+    f = configs.gripper.config.finger
+    assert reach["round"] == pytest.approx(configs.gripper.entry_diameter / 2, abs=2e-4)
+    assert reach["flat"] == pytest.approx(np.hypot(configs.gripper.d_min / 2 + f.thickness, f.width / 2), abs=2e-4)
