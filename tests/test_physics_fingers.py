@@ -1,6 +1,7 @@
 """The fingers' rounded outer faces (``gripper.yaml`` ``finger.outer_radius``, session 13): the
-closed pair's cross-section, the internal pads on the arc, the planner's collision spheres and
-the physics model's finger geoms all follow the same profile; a flat outer face keeps the box."""
+closed pair's cross-section, the planner's collision spheres and the physics model's finger
+geoms all follow the same profile (the pad samples stay on the pad plane); a flat outer face
+keeps the box."""
 
 from __future__ import annotations
 
@@ -52,20 +53,21 @@ def test_the_closed_pair_is_round_and_narrower_than_the_flat_one(configs):
     assert outer[:, 1].min() > 0.004
 
 
-def test_internal_pads_lie_on_the_arc_external_pads_are_flat(configs):
+def test_the_pad_samples_stay_on_the_pad_plane(configs):
+    """The planner's pad samples (fit, force closure) are the flat gripper's for both grasp
+    kinds: on the plane through the rounded face's apex (on the arc they refused every tray
+    sample); the rounded face lies behind that plane by outer_setback, at most at the edges."""
     g = configs.gripper
     f = g.config.finger
     flat = _flat(g)
-    opening = 0.034
-    p, n, j = g.pad_points(opening, internal=True)
-    c1 = np.array([0.0, opening / 2 - f.outer_radius, 0.0])  # finger 1's arc centre
-    m = j == 1
-    assert np.allclose(np.linalg.norm((p[m] - c1)[:, :2], axis=1), f.outer_radius, atol=1e-9)
-    assert np.allclose(n[m, :2], (p[m] - c1)[:, :2] / f.outer_radius, atol=1e-9)  # the arc's outward normals
-    assert p[m, 1].max() == pytest.approx(opening / 2)  # the apex at the planned opening
-    # external pads (the flat inner faces) are the flat gripper's, point for point
-    for a, b in zip(g.pad_points(0.05), flat.pad_points(0.05)):
-        assert np.array_equal(a, b)
+    for internal in (False, True):
+        for a, b in zip(g.pad_points(0.034, internal), flat.pad_points(0.034, internal)):
+            assert np.array_equal(a, b)
+    p, _, j = g.pad_points(0.034, True)
+    assert np.allclose(p[j == 1, 1], 0.017)
+    back = g.outer_setback(p[j == 1, 0])
+    assert back.max() == pytest.approx(f.outer_radius - np.sqrt(f.outer_radius ** 2 - (f.width / 2) ** 2))
+    assert back.min() == 0.0
 
 
 def test_the_planner_spheres_follow_the_rounded_finger(configs):

@@ -186,9 +186,11 @@ class ParallelGripper:
         finger : ndarray, shape (2M,)
             Finger index j in {1, 2}.
 
-        For an internal grasp the pad is the outer face: with ``finger.outer_radius`` its samples
-        lie on the arc (set back from the face's apex at ``opening / 2`` by
-        :meth:`outer_setback`) with the arc's normals.
+        The samples lie on the pad-face plane at ``opening / 2`` for both grasp kinds: with a
+        rounded outer face (``finger.outer_radius``) that is the plane through the arc's apex,
+        the pad's edges up to :meth:`outer_setback` behind it. Session 13: samples on the arc
+        made the fit and the force-closure test refuse every sample of the tray's 38 mm pocket
+        (too few contacts; 0/20 on the tune seed, 20/20 with the plane).
         """
         g = self.pad_grid
         m = len(g)
@@ -196,15 +198,6 @@ class ParallelGripper:
         nrm = np.concatenate([np.tile([0.0, -1.0, 0.0], (m, 1)), np.tile([0.0, 1.0, 0.0], (m, 1))])
         if internal:
             nrm = -nrm
-            r = self.config.finger.outer_radius
-            if r is not None:
-                x = g[:, 0]
-                back = self.outer_setback(x)
-                ny = np.sqrt(np.maximum(r * r - x * x, 0.0)) / r
-                pts[:m, 1] -= back
-                pts[m:, 1] += back
-                nrm[:m] = np.column_stack([x / r, ny, np.zeros(m)])
-                nrm[m:] = np.column_stack([x / r, -ny, np.zeros(m)])
         finger = np.concatenate([np.ones(m, int), np.full(m, 2)])
         return pts, nrm, finger
 
