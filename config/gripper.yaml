@@ -23,7 +23,9 @@ finger:
   # cylinder): valve 20/20 and pipe 20/20 on the tune seed, but in the 79 mm ring-housing bore the
   # pad's edges lay 4.1 mm off the wall (contact tolerance 3 mm): refused, too few contacts.
   # R 15 mm: the closed pair needs 25.8 mm, 4.1 mm per side in the valve; the pad's edges 2.5 mm
-  # off a 79 mm bore. Side walls 6.2 mm at the finger's edges (docs/physics.md, session 13).
+  # off a 79 mm bore (valve 20/20, ring housing 20/20 entering closed). R 20: valve 17/20. Side
+  # walls 6.2 mm at the finger's edges. The planner's pad samples stay on the pad plane
+  # (ParallelGripper.pad_points). Report seed 3: docs/physics.md, session 13.
   outer_radius: 0.015
 palm:
   size: [0.050, 0.160, 0.050]   # x, y, z box below the fingers
