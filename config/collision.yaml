@@ -49,5 +49,11 @@ force_closure:
   mu: 0.5                  # Coulomb friction coefficient pad/object
   contact_tol: 0.003       # pad sample within this of the surface is a contact [m]
   min_contacts: 3          # per finger
+  # A pad sample is a contact only where the nearest surface faces the pad: its outward normal
+  # within surface_facing_deg of the pad's inward direction (a rim's end face beside a bore's mouth is
+  # parallel to the push and bears nothing; averaged in, it tilted the pulley's contact normals
+  # 18 / 32 deg while the grasp held in physics). surface_facing_scope: all | internal | none.
+  surface_facing_deg: 60.0
+  surface_facing_scope: internal
 internal:
   depth: 0.010             # pad centre this far inside the mouth of the hole, along its axis [m]

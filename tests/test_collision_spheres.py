@@ -11,6 +11,7 @@ import trimesh
 
 from cell.collision import NoVolume, decompose_mesh, force_closure
 from cell.collision.spheres import GripperSpheres, decompose_box
+from cell.model.gripper import ParallelGripper
 from cell.model.object import ObjectModel
 from cell.config import CELL_YAML
 from cell.configs import load_all
@@ -95,7 +96,8 @@ def test_force_closure_on_a_ball():
 
 def test_loop_gives_collision_free_internal_grasp():
     """Fig. 1 loop on the parametric pipe: a random start near the mouth ends collision-free and
-    in force closure; without the loop the least-squares fit leaves the pad edges in the wall."""
+    in force closure; without the loop the least-squares fit leaves a flat pad's edges in the
+    wall (the rounded outer faces clear it)."""
     from cell.bench.escape import hole_frame, hole_region, random_pose
     from cell.collision.parametric import PARTS
     from cell.collision.planner import CollisionScene, floor_under, plan_collision_free
@@ -114,8 +116,14 @@ def test_loop_gives_collision_free_internal_grasp():
     sg = plan_collision_free(scene, pc, pose, 0.030, internal=True, skill=skill)
     assert sg.collision_free and sg.force_closure.force_closure
     assert scene.check(sg.grasp.gripper2object, sg.grasp.opening, True).object_clearance == np.inf
-    raw = plan_collision_free(scene, pc, pose, 0.030, internal=True, avoid=False, skill=skill)
+    # flat outer faces (finger.outer_radius null): the least-squares fit leaves the pad's corners
+    # in the bore wall; the rounded faces of config/gripper.yaml (session 13) clear it there
+    flat = ParallelGripper(replace(g.config, finger=replace(g.config.finger, outer_radius=None)))
+    flat_scene = CollisionScene(obj, flat, ccfg, floor_under(obj, a, 0.001))
+    raw = plan_collision_free(flat_scene, pc, pose, 0.030, internal=True, avoid=False, skill=skill)
     assert not raw.collision_free and raw.check.object_clearance < 0
+    raw = plan_collision_free(scene, pc, pose, 0.030, internal=True, avoid=False, skill=skill)
+    assert raw.collision_free
 
 
 def test_loop_on_jig_keeps_tip_above_floor():

@@ -70,46 +70,47 @@ def test_the_pad_samples_stay_on_the_pad_plane(configs):
     assert back.min() == 0.0
 
 
-def test_the_planner_spheres_follow_the_rounded_finger(configs):
-    from cell.collision.spheres import GripperSpheres
+def test_the_planner_spheres_follow_the_rounded_finger_inside_and_the_box_outside(configs):
+    """Internal grasps: the finger's spheres follow the rounded outer face. External grasps keep
+    the flat finger's box cover exactly (it contains the rounded finger), so an external plan is
+    the flat gripper's, bit for bit (session 14)."""
+    from cell.collision.spheres import GripperSpheres, decompose_box
 
     g = configs.gripper
     f = g.config.finger
     prot, setback = 0.0015, 0.002
     gs, gf = GripperSpheres(g, prot, 0.002, setback), GripperSpheres(_flat(g), prot, 0.002, setback)
-    for opening, internal in ((0.034, True), (0.05, False)):
-        s = gs.at(opening, internal, parts=("finger1",))
-        # finger 1's arc centre: external, the inner face at opening / 2; internal, the apex there
-        q = opening / 2 - (f.thickness if internal else 0.0)
-        c = np.array([0.0, q + f.thickness - f.outer_radius])
-        far = np.linalg.norm(s.centers[:, :2] - c, axis=1) + s.radii
-        # no sphere reaches past the arc by more than the protrusion (internal: nor past the arc
-        # less the pad set-back), the box's corners are gone
-        assert far.max() <= f.outer_radius - (setback if internal else 0.0) + prot + 1e-9
-        flat = gf.at(opening, internal, parts=("finger1",))
-        far_flat = np.linalg.norm(flat.centers[:, :2] - c, axis=1) + flat.radii
-        assert far_flat.max() > f.outer_radius + prot + 0.0008
-        # and it still covers the finger: points of the section (cut back at the pad) are inside
-        # as much as the box cover's points are inside the box (a greedy cover of grid spheres
-        # leaves slivers at the surface: the flat finger's own cover takes 95-99 % of its box)
-        rng = np.random.default_rng(0)
-        pts = np.column_stack([rng.uniform(-f.width / 2, f.width / 2, 20000), rng.uniform(0, f.thickness, 20000)])
-        inside = pts[:, 1] >= (0.0 if internal else setback)
-        inside &= pts[:, 1] <= f.thickness - g.outer_setback(pts[:, 0]) - (setback if internal else 0.0)
-        pts = pts[inside]
-        for z in (s.centers[:, 2].mean(), s.centers[:, 2].min() + 0.003):
-            probe = np.column_stack([pts[:, 0], q + pts[:, 1], np.full(len(pts), z)])
-            assert s.contains(probe).mean() >= 0.9
-    # a flat outer face keeps the box cover exactly, for both grasp kinds
-    from cell.collision.spheres import decompose_box
-
+    opening = 0.034
+    s = gs.at(opening, True, parts=("finger1",))
+    # finger 1's arc centre (internal: the apex at opening / 2)
+    q = opening / 2 - f.thickness
+    c = np.array([0.0, q + f.thickness - f.outer_radius])
+    far = np.linalg.norm(s.centers[:, :2] - c, axis=1) + s.radii
+    # no sphere reaches past the arc less the pad set-back by more than the protrusion: the
+    # box's corners are gone; the flat finger's cover reaches past it
+    assert far.max() <= f.outer_radius - setback + prot + 1e-9
+    flat = gf.at(opening, True, parts=("finger1",))
+    far_flat = np.linalg.norm(flat.centers[:, :2] - c, axis=1) + flat.radii
+    assert far_flat.max() > f.outer_radius + prot + 0.0008
+    # and it still covers the finger: points of the section (cut back under the arc) are inside
+    # as much as the box cover's points are inside the box (a greedy cover of grid spheres
+    # leaves slivers at the surface: the flat finger's own cover takes 95-99 % of its box)
+    rng = np.random.default_rng(0)
+    pts = np.column_stack([rng.uniform(-f.width / 2, f.width / 2, 20000), rng.uniform(0, f.thickness, 20000)])
+    pts = pts[pts[:, 1] <= f.thickness - g.outer_setback(pts[:, 0]) - setback]
+    for z in (s.centers[:, 2].mean(), s.centers[:, 2].min() + 0.003):
+        probe = np.column_stack([pts[:, 0], q + pts[:, 1], np.full(len(pts), z)])
+        assert s.contains(probe).mean() >= 0.9
+    # external grasps, and both kinds with a flat outer face: the box cover, value for value
     box = decompose_box([f.width, f.thickness - setback, f.length], prot, 0.002,
                         center=(0.0, setback + (f.thickness - setback) / 2, 0.0))
-    for internal in (False, True):
-        s = gf.at(0.03, internal, parts=("finger1",))
+    for gset, internal in ((gs, False), (gf, False), (gf, True)):
+        s = gset.at(0.03, internal, parts=("finger1",))
         body = -1.0 if internal else 1.0
         assert np.allclose(s.centers[:, [0, 1]], np.column_stack([box.centers[:, 0], 0.015 + body * box.centers[:, 1]]))
         assert np.array_equal(s.radii, box.radii)
+    ext, ext_flat = gs.at(0.05, False), gf.at(0.05, False)
+    assert np.array_equal(ext.centers, ext_flat.centers) and np.array_equal(ext.radii, ext_flat.radii)
 
 
 def test_the_physics_fingers_have_the_same_profile(configs):
@@ -144,3 +145,56 @@ def test_the_physics_fingers_have_the_same_profile(configs):
     f = configs.gripper.config.finger
     assert reach["round"] == pytest.approx(configs.gripper.entry_diameter / 2, abs=2e-4)
     assert reach["flat"] == pytest.approx(np.hypot(configs.gripper.d_min / 2 + f.thickness, f.width / 2), abs=2e-4)
+
+
+def test_force_closure_counts_only_surface_that_faces_the_pad(configs):
+    """collision force_closure.surface_facing_deg / surface_facing_scope: a pad sample near a surface parallel to
+    the pad's push (or facing away from it) is no contact; external grasps keep every sample
+    within contact_tol when the scope is internal."""
+    import dataclasses
+
+    from cell.collision.quality import facing_contacts
+
+    fc = configs.collision.force_closure
+    assert fc.surface_facing_scope == "internal"
+    pad = np.tile([0.0, 1.0, 0.0], (4, 1))  # outward pad normals (finger 1 of an internal grasp)
+    ang = np.radians([0.0, fc.surface_facing_deg - 1.0, fc.surface_facing_deg + 1.0, 90.0])
+    surf = np.column_stack([np.zeros(4), -np.cos(ang), np.sin(ang)])  # rotated away from facing the pad
+    assert facing_contacts(surf, pad, fc, True).tolist() == [True, True, False, False]
+    assert facing_contacts(surf, pad, fc, False).all()
+    every = dataclasses.replace(fc, surface_facing_scope="all")
+    assert facing_contacts(surf, pad, every, False).tolist() == [True, True, False, False]
+    assert facing_contacts(surf, pad, dataclasses.replace(fc, surface_facing_scope="none"), True).all()
+    from cell.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="surface_facing_scope"):
+        dataclasses.replace(fc, surface_facing_scope="some")
+
+
+def test_the_pulley_bore_grasp_is_in_force_closure(configs, shared_data):
+    """The pulley (itodd_obj_08, 51 mm bore 11 mm deep): the planned bore grasp hangs its pads
+    past the mouth, next to the rim's end face, and (off the bore's axis by its fit) its pad
+    plane past the wall at the pad's edges. Counted as contacts, those samples tilted the contact
+    normals 18 / 32 deg (refused; the grasp held in physics at every tune-seed placement); only
+    the surface facing the pads counts now."""
+    import dataclasses
+    from types import SimpleNamespace
+
+    from cell.bench.pick import _cases
+    from cell.collision.quality import force_closure
+    from cell.physics.pick import ServicePlanner
+
+    args = SimpleNamespace(internal=True, internal_objects=str(shared_data / "objects" / "industrial"),
+                           objects=None, only="itodd_obj_08")
+    case = next(c for c in _cases(args, configs, []) if c["name"] == "itodd_obj_08")
+    sp = ServicePlanner(case["model"], configs.cell.workspace.table_z, configs.motion.home_joints, configs)
+    ctx, loc = sp.context(), sp.localisation(np.eye(4))
+    grasp = sp.cell.escape(loc, sp.cell.plan(loc, case["demos"][0][2], ctx), ctx)
+    assert grasp.extra["force_closure"] is True
+    pose, fc = np.asarray(grasp.gripper2object), configs.collision.force_closure
+    now = force_closure(case["model"], configs.gripper, pose, grasp.width, True, fc)
+    assert now.force_closure and max(now.angles) < np.radians(10.0)
+    before = force_closure(case["model"], configs.gripper, pose, grasp.width, True,
+                           dataclasses.replace(fc, surface_facing_scope="none"))
+    assert before.reason == "outside_friction_cone" and max(before.angles) > np.radians(30.0)
+    assert min(before.contacts) > min(now.contacts)

@@ -73,6 +73,16 @@ class ForceClosureConfig:
     mu: float
     contact_tol: float
     min_contacts: int
+    surface_facing_deg: float  # a pad sample's contact counts only where the surface faces the pad within this
+    surface_facing_scope: str  # "all", "internal" or "none": which grasps use the facing rule
+
+    def __post_init__(self):
+        from ..errors import ConfigError
+
+        if self.surface_facing_scope not in ("all", "internal", "none"):
+            raise ConfigError(f"collision force_closure.surface_facing_scope must be all, internal or none, not {self.surface_facing_scope!r}")
+        if not 0.0 < self.surface_facing_deg < 90.0:
+            raise ConfigError("collision force_closure.surface_facing_deg must lie in (0, 90) degrees")
 
 
 @dataclass(frozen=True)

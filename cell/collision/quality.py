@@ -33,12 +33,29 @@ class ForceClosure:
         return d
 
 
+def facing_contacts(surface_normals: np.ndarray, pad_normals: np.ndarray, cfg: ForceClosureConfig,
+                    internal: bool) -> np.ndarray:
+    """Which pad samples can press on the surface point nearest them: the surface's outward
+    normal (N, 3) within ``cfg.surface_facing_deg`` of the sample's pad normal (N, 3, outward from the
+    pad) reversed. A surface parallel to the pad's push (a rim's end face beside a bore's mouth,
+    a box's top beside the pinched side) or facing away from it (the far side of a thin wall,
+    nearest to a sample past the wall) bears no pad force; averaged in, its normal tilted the
+    contact normal (session 14: the pulley's bore grasp, held in physics, refused at 18 / 32 deg).
+    ``cfg.surface_facing_scope``: "all" grasps, "internal" only, or "none" (every sample within
+    ``contact_tol``). Returns a bool mask (N,)."""
+    if cfg.surface_facing_scope == "none" or (cfg.surface_facing_scope == "internal" and not internal):
+        return np.ones(len(surface_normals), dtype=bool)
+    return np.einsum("ij,ij->i", surface_normals, pad_normals) <= -np.cos(np.radians(cfg.surface_facing_deg))
+
+
 def force_closure(obj, gripper, gripper2object: np.ndarray, opening: float, internal: bool,
                   cfg: ForceClosureConfig) -> ForceClosure:
     """Antipodal force-closure test of the planned grasp.
 
     Each finger's contact is the mean of its pad samples that lie within ``contact_tol`` of the
-    object surface, with the mean outward object normal there.
+    object surface where that surface faces the pad (its outward normal within ``surface_facing_deg``
+    of the pad's inward direction, :func:`facing_contacts`), with the mean outward object normal
+    there.
 
     Parameters
     ----------
@@ -51,12 +68,13 @@ def force_closure(obj, gripper, gripper2object: np.ndarray, opening: float, inte
     cfg : ForceClosureConfig
     """
     cone = float(np.arctan(cfg.mu))
-    p, _, finger = gripper.pad_points(opening, internal)
+    p, pn, finger = gripper.pad_points(opening, internal)
     pw = p @ gripper2object[:3, :3].T + gripper2object[:3, 3]
     d, idx = obj.kdtree.query(pw)
+    near = (d <= cfg.contact_tol) & facing_contacts(obj.normals[idx], pn @ gripper2object[:3, :3].T, cfg, internal)
     cps, cns, counts = [], [], []
     for j in (1, 2):
-        sel = (finger == j) & (d <= cfg.contact_tol)
+        sel = (finger == j) & near
         counts.append(int(sel.sum()))
         if sel.any():
             cps.append(obj.points[idx[sel]].mean(axis=0))

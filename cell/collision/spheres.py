@@ -664,17 +664,15 @@ class GripperSpheres:
         # Finger in a frame whose y = 0 is the pad face, finger body on +y.
         self._finger = decompose_box(fsize, protrusion, voxel, center=(0.0, pad_setback + fsize[1] / 2, 0.0))
         # the internal grasp's finger (y = 0 its outer face's apex, the body on +y): the same box
-        # for a flat outer face; for a rounded one (gripper finger.outer_radius) both sets follow
-        # the finger's cross-section, each cut back by pad_setback from its own pad face
+        # for a flat outer face; for a rounded one (gripper finger.outer_radius) the spheres follow
+        # the finger's cross-section, cut back by pad_setback under the outer arc. The external
+        # grasp keeps the box cover (session 14): it contains the rounded finger (conservative at
+        # the back corners only), and external plans stay those of the flat finger, bit for bit
         self._finger_in = self._finger
         r = gripper.config.finger.outer_radius
         if r is not None:
             t = gripper.config.finger.thickness
             sec = gripper.finger_section()
-            ext = sec.copy()
-            ext[:2, 1] = pad_setback  # the flat inner pad face cut back
-            lo, hi = ext.min(axis=0), ext.max(axis=0)
-            self._finger = decompose_section(_polygon_depth(ext), lo, hi, f.size[2], protrusion, voxel)
             poly = _polygon_depth(sec)
             arc_c = np.array([0.0, t - r])
 

@@ -269,11 +269,17 @@ def build_xml(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None
             body_geom = (f'mass="{g.finger_mass * 0.8}" friction="{_f(g.finger_friction)}" condim="{g.contact_dim}" '
                          f'priority="1" {robot_col}')
             if rounded:
-                # the finger body behind both pads: its cross-section (gripper.finger_section)
-                # recessed by pad_thickness on the flat inner face and under the outer arc
-                sec = _recessed_section(gripper, pt)
-                out_assets.append(_prism_mesh(f"{name}_body", sec, sgn, fz - gc.finger.length / 2, fz + gc.finger.length / 2))
-                out.append(f'<geom name="robot/{name}" type="mesh" mesh="{name}_body" {body_geom}/>')
+                # the finger body behind both pads, a box (session 14: box-hull pairs cost less
+                # than mesh-hull ones): across the full width from the inner pad's back up to
+                # half a pad thickness under the outer arc's ends at the finger's edges
+                # (gripper.outer_setback): inside the rounded profile, and in a bore narrower
+                # than the arc (which it touches with the arc's ends) the outer pad's edge tiles
+                # touch first, not the aluminium body
+                y1 = th - float(gripper.outer_setback(gc.finger.width / 2)) - pt / 2
+                if y1 <= pt:
+                    raise ConfigError("gripper finger.outer_radius leaves no finger body behind the inner pad")
+                out.append(f'<geom name="robot/{name}" type="box" size="{gc.finger.width / 2} {(y1 - pt) / 2} {gc.finger.length / 2}" '
+                           f'pos="0 {sgn * (pt + y1) / 2} {fz}" {body_geom}/>')
             else:
                 out.append(f'<geom name="robot/{name}" type="box" size="{gc.finger.width / 2} {body_t / 2} {gc.finger.length / 2}" '
                            f'pos="0 {sgn * (pt + body_t / 2)} {fz}" {body_geom}/>')
@@ -291,23 +297,22 @@ def build_xml(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None
                         tile = f'name="robot/{name}_pad_{side}_{ix}{iz}"'
                         mass = f'mass="{g.finger_mass * 0.1 / n ** 2}"'
                         if side == "out" and rounded:
-                            # the outer pad follows the outer face's arc: each tile the pad band
-                            # (pad_thickness under the arc) over its share of the width
-                            x0 = -gc.pad.width / 2 + ix * tw
-                            mesh = f"{name}_pad_out_{ix}{iz}"
-                            out_assets.append(_arc_tile_mesh(mesh, gripper, pt, x0, x0 + tw, sgn, pz - tl / 2, pz + tl / 2))
-                            out.append(f'<geom {tile} type="mesh" mesh="{mesh}" {mass} {pad_contact} {robot_col}/>')
+                            # the outer pad follows the outer face's arc: each tile a box of
+                            # pad_thickness whose outer face is the arc's chord over the tile's
+                            # share of the width (never outside the arc; at most
+                            # R (1 - cos(half the chord's angle)) inside it, 0.5 mm at R 15 mm
+                            # with 3 tiles)
+                            c, ang = _chord_tile(gripper, pt, -gc.pad.width / 2 + ix * tw, tw)
+                            quat = _f([math.cos(sgn * ang / 2), 0.0, 0.0, math.sin(sgn * ang / 2)])
+                            out.append(f'<geom {tile} type="box" size="{tw / 2 / math.cos(ang)} {pt / 2} {tl / 2}" '
+                                       f'pos="{c[0]} {sgn * c[1]} {pz}" quat="{quat}" {mass} {pad_contact} {robot_col}/>')
                             continue
                         out.append(f'<geom {tile} type="box" size="{tw / 2} {pt / 2} {tl / 2}" '
                                    f'pos="{px} {sgn * y} {pz}" {mass} {pad_contact} {robot_col}/>')
             out.append("</body>")
         out.append("</body>")
 
-    out_assets: list[str] = []  # the rounded fingers' meshes (gripper_body), put into <asset>
     body("base_link", base_link2world, 0)
-    if out_assets:
-        k = out.index("</asset>")
-        out[k:k] = out_assets
     if part is not None:
         rho = part.mass / part.volume
         out.append(f'<body name="part" pos="0 0 {table_z + 0.5}"><freejoint name="part"/>')
@@ -328,44 +333,19 @@ def build_xml(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None
     return "\n".join(out)
 
 
-def _recessed_section(gripper, pt: float, n_arc: int = 24) -> np.ndarray:
-    """The finger body's cross-section (K, 2) [m] (x, y from the inner pad face out) behind a
-    pad of thickness ``pt`` on both faces: y >= pt, |x| <= width / 2, and ``pt`` inside the outer
-    arc (``finger.outer_radius`` about its centre at y = thickness - radius)."""
-    f = gripper.config.finger
-    w2, t, r = f.width / 2, f.thickness, f.outer_radius
-    cy, rho = t - r, r - pt
-    phi_side = math.asin(min(1.0, w2 / rho))
-    phi_in = math.acos(max(-1.0, min(1.0, (pt - cy) / rho)))
-    phi0 = min(phi_side, phi_in)
-    phis = np.linspace(phi0, -phi0, n_arc + 1)
-    arc = np.column_stack([rho * np.sin(phis), cy + rho * np.cos(phis)])
-    pts = [arc]
-    if phi_side < phi_in:  # the arc meets the side walls above the inner pad: walls down to it
-        pts = [[[w2, pt]], arc, [[-w2, pt]]]
-    else:
-        pts = [arc]
-    return np.vstack([np.asarray(p, float).reshape(-1, 2) for p in pts])
-
-
-def _prism_mesh(name: str, section: np.ndarray, sgn: float, z0: float, z1: float) -> str:
-    """An MJCF ``<mesh>`` of ``section`` (K, 2) (x, y across / out of finger ``sgn``) extruded
-    from ``z0`` to ``z1`` [m] (MuJoCo collides its convex hull)."""
-    v = np.concatenate([np.column_stack([section[:, 0], sgn * section[:, 1], np.full(len(section), z)])
-                        for z in (z0, z1)])
-    return f'<mesh name="{name}" vertex="{_f(v)}"/>'
-
-
-def _arc_tile_mesh(name: str, gripper, pt: float, x0: float, x1: float, sgn: float, z0: float, z1: float,
-                   n: int = 4) -> str:
-    """One outer pad tile of a rounded finger: the band between the outer arc and ``pt`` under it
-    over ``x0`` .. ``x1`` of the outer face, from ``z0`` to ``z1`` [m], as an MJCF ``<mesh>``."""
+def _chord_tile(gripper, pt: float, x0: float, width: float) -> tuple[np.ndarray, float]:
+    """One outer pad tile of a rounded finger as a box: its centre (x, y from the inner pad face
+    out; (2,) [m]) and its turn about the finger's z [rad] (0 = the flat face), for the tile over
+    ``x0`` .. ``x0 + width`` of the outer face. The box's outer face is the chord of the outer arc
+    (``finger.outer_radius`` about its centre at y = thickness - radius) between those x, its
+    depth ``pt`` under it; the box's half-width along the chord is ``width / 2 / cos(turn)``."""
     f = gripper.config.finger
     r = f.outer_radius
     cy = f.thickness - r
-    phis = np.arcsin(np.clip(np.linspace(x0, x1, n) / r, -1.0, 1.0))
-    ring = np.concatenate([np.column_stack([rho * np.sin(phis), cy + rho * np.cos(phis)]) for rho in (r, r - pt)])
-    return _prism_mesh(name, ring, sgn, z0, z1)
+    a, b = (np.array([x, cy + math.sqrt(r * r - x * x)]) for x in (x0, x0 + width))
+    ang = math.atan2(b[1] - a[1], b[0] - a[0])
+    inward = np.array([math.sin(ang), -math.cos(ang)])  # the chord's normal towards the arc's centre
+    return (a + b) / 2 + inward * pt / 2, ang
 
 
 def build_cell_model(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None = None,
