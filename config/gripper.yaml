@@ -25,7 +25,8 @@ finger:
   # R 15 mm: the closed pair needs 25.8 mm, 4.1 mm per side in the valve; the pad's edges 2.5 mm
   # off a 79 mm bore (valve 20/20, ring housing 20/20 entering closed). R 20: valve 17/20. Side
   # walls 6.2 mm at the finger's edges. The planner's pad samples stay on the pad plane
-  # (ParallelGripper.pad_points). Report seed 3: docs/physics.md, session 13.
+  # (ParallelGripper.pad_points). Report seed 3: docs/physics.md, sessions 13-14 (the 8 internal
+  # parts of session 12 158/160 with the force-closure facing rule; YCB, T-LESS as main).
   outer_radius: 0.015
 palm:
   size: [0.050, 0.160, 0.050]   # x, y, z box below the fingers
