@@ -265,9 +265,24 @@ def build_xml(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None
             body_t = th - 2 * pt
             if body_t <= 0:
                 raise ConfigError("physics.gripper.pad_thickness must be below half the finger thickness")
-            out.append(f'<geom name="robot/{name}" type="box" size="{gc.finger.width / 2} {body_t / 2} {gc.finger.length / 2}" '
-                       f'pos="0 {sgn * (pt + body_t / 2)} {fz}" mass="{g.finger_mass * 0.8}" '
-                       f'friction="{_f(g.finger_friction)}" condim="{g.contact_dim}" priority="1" {robot_col}/>')
+            rounded = gc.finger.outer_radius is not None
+            body_geom = (f'mass="{g.finger_mass * 0.8}" friction="{_f(g.finger_friction)}" condim="{g.contact_dim}" '
+                         f'priority="1" {robot_col}')
+            if rounded:
+                # the finger body behind both pads, a box (session 14: box-hull pairs cost less
+                # than mesh-hull ones): across the full width from the inner pad's back up to
+                # half a pad thickness under the outer arc's ends at the finger's edges
+                # (gripper.outer_setback): inside the rounded profile, and in a bore narrower
+                # than the arc (which it touches with the arc's ends) the outer pad's edge tiles
+                # touch first, not the aluminium body
+                y1 = th - float(gripper.outer_setback(gc.finger.width / 2)) - pt / 2
+                if y1 <= pt:
+                    raise ConfigError("gripper finger.outer_radius leaves no finger body behind the inner pad")
+                out.append(f'<geom name="robot/{name}" type="box" size="{gc.finger.width / 2} {(y1 - pt) / 2} {gc.finger.length / 2}" '
+                           f'pos="0 {sgn * (pt + y1) / 2} {fz}" {body_geom}/>')
+            else:
+                out.append(f'<geom name="robot/{name}" type="box" size="{gc.finger.width / 2} {body_t / 2} {gc.finger.length / 2}" '
+                           f'pos="0 {sgn * (pt + body_t / 2)} {fz}" {body_geom}/>')
             # each pad slab is a pad_grid x pad_grid tiling of boxes: one convex pair gives one
             # contact point, so a single slab carried the whole grip at one corner and a pinched
             # part pivoted about it; the tiles spread the contacts over the pad's patch
@@ -279,8 +294,21 @@ def build_xml(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None
                 for ix in range(n):
                     for iz in range(n):
                         px, pz = -gc.pad.width / 2 + (ix + 0.5) * tw, -gc.pad.length / 2 + (iz + 0.5) * tl
-                        out.append(f'<geom name="robot/{name}_pad_{side}_{ix}{iz}" type="box" size="{tw / 2} {pt / 2} {tl / 2}" '
-                                   f'pos="{px} {sgn * y} {pz}" mass="{g.finger_mass * 0.1 / n ** 2}" {pad_contact} {robot_col}/>')
+                        tile = f'name="robot/{name}_pad_{side}_{ix}{iz}"'
+                        mass = f'mass="{g.finger_mass * 0.1 / n ** 2}"'
+                        if side == "out" and rounded:
+                            # the outer pad follows the outer face's arc: each tile a box of
+                            # pad_thickness whose outer face is the arc's chord over the tile's
+                            # share of the width (never outside the arc; at most
+                            # R (1 - cos(half the chord's angle)) inside it, 0.5 mm at R 15 mm
+                            # with 3 tiles)
+                            c, ang = _chord_tile(gripper, pt, -gc.pad.width / 2 + ix * tw, tw)
+                            quat = _f([math.cos(sgn * ang / 2), 0.0, 0.0, math.sin(sgn * ang / 2)])
+                            out.append(f'<geom {tile} type="box" size="{tw / 2 / math.cos(ang)} {pt / 2} {tl / 2}" '
+                                       f'pos="{c[0]} {sgn * c[1]} {pz}" quat="{quat}" {mass} {pad_contact} {robot_col}/>')
+                            continue
+                        out.append(f'<geom {tile} type="box" size="{tw / 2} {pt / 2} {tl / 2}" '
+                                   f'pos="{px} {sgn * y} {pz}" {mass} {pad_contact} {robot_col}/>')
             out.append("</body>")
         out.append("</body>")
 
@@ -303,6 +331,21 @@ def build_xml(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None
     out.append("</actuator>")
     out.append("</mujoco>")
     return "\n".join(out)
+
+
+def _chord_tile(gripper, pt: float, x0: float, width: float) -> tuple[np.ndarray, float]:
+    """One outer pad tile of a rounded finger as a box: its centre (x, y from the inner pad face
+    out; (2,) [m]) and its turn about the finger's z [rad] (0 = the flat face), for the tile over
+    ``x0`` .. ``x0 + width`` of the outer face. The box's outer face is the chord of the outer arc
+    (``finger.outer_radius`` about its centre at y = thickness - radius) between those x, its
+    depth ``pt`` under it; the box's half-width along the chord is ``width / 2 / cos(turn)``."""
+    f = gripper.config.finger
+    r = f.outer_radius
+    cy = f.thickness - r
+    a, b = (np.array([x, cy + math.sqrt(r * r - x * x)]) for x in (x0, x0 + width))
+    ang = math.atan2(b[1] - a[1], b[0] - a[0])
+    inward = np.array([math.sin(ang), -math.cos(ang)])  # the chord's normal towards the arc's centre
+    return (a + b) / 2 + inward * pt / 2, ang
 
 
 def build_cell_model(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None = None,
