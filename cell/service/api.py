@@ -32,6 +32,7 @@ from .schemas import Schemas, default_schemas, parse_json
 from .statemachine import COMMANDS
 
 log = logging.getLogger("cell.service")
+_REFUSED = object()  # _checked: the request was refused and answered
 
 _ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 # Keys whose answer takes seconds (the planner runs): answered on the API's planning lane, one
@@ -257,16 +258,7 @@ class ZenohApi:
         p = query.payload
         payload = None if p is None else p.to_bytes()
         att = query.attachment
-        try:
-            self.guard.check(key, "state", payload, None if att is None else att.to_bytes())
-        except CellError as e:
-            log.warning("refused %s: %s: %s", key, e.code, e.message)
-            self._answer(query, key, False, e.to_dict())
-            return
-        except Exception as e:  # a bug in the check is a refusal, never an admitted request
-            log.error("request check on %s failed: %s", key, traceback.format_exc())
-            self._answer(query, key, False,
-                         {"error": "internal_error", "message": f"{type(e).__name__}: {str(e)[:200]}"})
+        if self._checked(query, key, "state", payload, att) is _REFUSED:
             return
         ok, text = self.handler.state_text(payload)
         if not ok:
@@ -278,20 +270,26 @@ class ZenohApi:
             except Exception:
                 log.warning("reply on %s failed: %s", key, traceback.format_exc(limit=1))
 
-    def _route(self, query, key: str) -> None:
-        suffix = key[len(self.prefix) + 1:] if key.startswith(self.prefix + "/") else key
-        payload = None if query.payload is None else query.payload.to_bytes()
-        att = query.attachment
+    def _checked(self, query, key: str, suffix: str, payload, att):
+        """The guard's check of one request: its caller, or :data:`_REFUSED` once the refusal has
+        been sent as the query's error reply."""
         try:
-            caller = self.guard.check(key, suffix, payload, None if att is None else att.to_bytes())
+            return self.guard.check(key, suffix, payload, None if att is None else att.to_bytes())
         except CellError as e:
             log.warning("refused %s: %s: %s", key, e.code, e.message)
             self._answer(query, key, False, e.to_dict())
-            return
         except Exception as e:  # a bug in the check is a refusal, never an admitted request
             log.error("request check on %s failed: %s", key, traceback.format_exc())
             self._answer(query, key, False,
                          {"error": "internal_error", "message": f"{type(e).__name__}: {str(e)[:200]}"})
+        return _REFUSED
+
+    def _route(self, query, key: str) -> None:
+        suffix = key[len(self.prefix) + 1:] if key.startswith(self.prefix + "/") else key
+        payload = None if query.payload is None else query.payload.to_bytes()
+        att = query.attachment
+        caller = self._checked(query, key, suffix, payload, att)
+        if caller is _REFUSED:
             return
         how = self.handler.halt_kind(suffix, payload)
         if how is not None:
