@@ -139,6 +139,21 @@ decomposition:
     # T-LESS: not refined this session (p99 2.4-5.9 mm out on obj_02/04/05/06/10/19 at 0.2; 0.1 cut
     # obj_02 into 151 pieces in 94 s, a slower physics step); no T-LESS pick failed by a knock
     tless_: {threshold: 0.2, max_faces: 1000, max_refinements: 0}
+# Bores cut out of the part's convex pieces (cell.physics.hulls.carve_bores; session 15): CoACD
+# cuts a ring about a bore into a few sectors with chords for inner faces, so the model's bore
+# was narrower than the mesh's: 27.0 mm itodd_obj_27 by 2.7 mm per side, the 30.2 mm abc_obj_03
+# by 1.6 (0.6 mm left per side at the closed finger pair's corners, 2.2 on the true part), the
+# 34 mm water valve by 1.6. For a part whose hole is known (cell bench pick's internal parts:
+# the manifest's or the parametric hole), the empty cylinder measured on the mesh is cut out of
+# the pieces reaching into it, as sectors cut at their chords.
+bore_carve:
+  enabled: true
+  carve_sag_m: 0.0002          # [m] the sectors' chords lie at most this far inside the carved circle
+  carve_radius_margin_m: 0.00005  # [m] carved radius = the mesh's smallest distance from the axis in the span, less this
+  carve_end_margin_m: 0.0005   # [m] the span ends this far above the hole's usable depth (the seat / floor below it stays)
+  carve_min_sectors: 8
+  carve_min_piece_m3: 1.0e-10  # [m^3] cut pieces smaller than this are dropped (0.1 mm^3)
+  carve_surface_samples: 100000  # mesh surface points (with its vertices) for the empty radius
 solver:
   timestep: 0.002              # [s] physics step (4 per 8 ms controller cycle); 0.001 halves penetration and slip, at twice the cost
   integrator: implicitfast
@@ -198,3 +213,11 @@ bench:                         # cell bench pick
   # in 2 of 50 drops (on its side otherwise), the jar in 5 of 46. A part that reaches N sooner
   # stops where it did (the same random stream), so the YCB / T-LESS draws are unchanged.
   max_draws_per_sample: 40
+  # [m] internal-grasp parts: the closed finger pair (gripper entry_diameter, 25.84 mm with the
+  # R 15 fingers) must clear the bore by at least this per side, the translation error of the
+  # localisation the targets are stated at (2 mm / 2 deg), else the part is not benched
+  # (demo_refused:hole_too_tight). A rigid closed pair with less clearance strikes the rim when the
+  # bore is off by the error: Monte Carlo of the bench's draw (session 15, docs/physics.md) on the
+  # exact bores: itodd_obj_27 (0.57 mm per side) clears in 2.6 % of the 2 mm / 2 deg draws,
+  # abc_obj_28 (0.12 mm) in 0 %, abc_obj_03 (2.16 mm) in 89 %, the water valve (4.1 mm) in 100 %.
+  internal_entry_clearance_m: 0.002

@@ -105,3 +105,71 @@ def test_the_outward_deviation_is_cached_beside_the_pieces(tmp_path):
         assert len(calls) == 1 and abs(other.outward_m - first.outward_m) < 0.003
     finally:
         hulls.outward_deviation = real
+
+
+def _ring_sectors(r_in: float, r_out: float, height: float, n: int):
+    """A ring about z (bore radius ``r_in``) as ``n`` convex sector pieces whose inner faces are
+    chords (as CoACD cuts a ring), and the ring's own mesh."""
+    import trimesh
+
+    pieces = []
+    for k in range(n):
+        th = np.linspace(2 * np.pi * k / n, 2 * np.pi * (k + 1) / n, 6)
+        pts = [(r * np.cos(t), r * np.sin(t), z) for r in (r_in, r_out) for t in th for z in (0.0, height)]
+        h = trimesh.Trimesh(np.array(pts)).convex_hull
+        pieces.append((np.asarray(h.vertices), np.asarray(h.faces)))
+    ring = trimesh.creation.annulus(r_min=r_in, r_max=r_out, height=height, sections=128)
+    ring.apply_translation([0.0, 0.0, height / 2])
+    return pieces, ring
+
+
+def _radius_in_span(pieces, lo: float, hi: float) -> float:
+    import trimesh
+
+    pts = np.concatenate([trimesh.sample.sample_surface(trimesh.Trimesh(v, f, process=False), 4000, seed=1)[0]
+                          for v, f in pieces])
+    m = (pts[:, 2] > lo) & (pts[:, 2] < hi)
+    return float(np.hypot(pts[m, 0], pts[m, 1]).min())
+
+
+def _in_convex(piece, pts: np.ndarray, tol: float) -> np.ndarray:
+    """Which of ``pts`` lie inside the convex ``piece`` (vertices, faces) or within ``tol`` of it."""
+    import trimesh
+
+    t = trimesh.Trimesh(*piece, process=False)
+    n = t.face_normals
+    d = np.einsum("ij,ij->i", n, t.vertices[t.faces[:, 0]])
+    return (pts @ n.T - d <= tol).all(axis=1)
+
+
+def test_carved_bore_is_the_mesh_bore_within_the_sag_and_nothing_of_the_part_is_cut():
+    """Five sector pieces narrow a 27 mm bore to 2 x 10.9 mm (their chords, as CoACD cut
+    itodd_obj_27's); carved over the hole's span, the model's bore is the mesh's within the sag,
+    the carved pieces lie inside the original ones, and the ring's material is all still covered."""
+    import trimesh
+
+    from cell.physics.hulls import Bore, bore_radius, carve_bores
+
+    r_in, r_out, hgt = 0.0135, 0.0275, 0.019
+    pieces, ring = _ring_sectors(r_in, r_out, hgt, 5)
+    assert _radius_in_span(pieces, 0.001, hgt - 0.001) < r_in - 0.0025  # the chords: 2.6 mm in
+    bore = Bore(np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, hgt]), hgt)
+    r = bore_radius(ring, bore, 20000)
+    assert abs(r - r_in) < 2e-4  # the annulus' polygon: within its own sag of 13.5 mm
+    sag = 2e-4
+    carved = carve_bores(pieces, [r - 5e-5], [bore], sag, 8, 1e-10)
+    got = _radius_in_span(carved, 0.0005, hgt - 0.0005)
+    assert r - 5e-5 - sag - 1e-5 <= got <= r + 1e-4
+    # nothing outside the original pieces: every carved vertex lies in one of them
+    for v, _ in carved:
+        assert np.any([_in_convex(o, v, 1e-7) for o in pieces], axis=0).all()
+    # the ring's material the pieces covered is still covered: its surface points inside an
+    # original piece (the sectors' outer faces are chords too) lie in (or on) a carved piece
+    pts, _ = trimesh.sample.sample_surface(ring, 3000, seed=2)
+    pts = pts[np.any([_in_convex(o, pts, 0.0) for o in pieces], axis=0)]
+    assert len(pts) > 1000
+    assert np.any([_in_convex(h, pts, 1e-6) for h in carved], axis=0).all()
+    # the pieces that reach into no bore are kept as they were
+    same = carve_bores(pieces, [0.5 * r], [bore], sag, 8, 1e-10)
+    assert len(same) == len(pieces) and all(np.allclose(np.sort(a[0], axis=0), np.sort(b[0], axis=0))
+                                            for a, b in zip(same, pieces))

@@ -197,6 +197,7 @@ def _cases(args, configs, errors: list) -> list[dict]:
             out.append({"name": name, "mesh": mesh, "model": model, "kind": "external", "demos": demos})
     if args.internal:
         from cell.grasp.skill import Skill
+        from cell.physics.hulls import Bore
 
         from .escape import hole_frame, hole_region, internal_objects
 
@@ -209,6 +210,14 @@ def _cases(args, configs, errors: list) -> list[dict]:
             if gripper.entry_diameter >= diam:
                 errors.append({"object": name, "demo": "hole", "reason": "demo_refused:hole_too_small"})
                 continue
+            # ... with bench.internal_entry_clearance_m to spare per side: a bore the closed pair
+            # clears by less than the pose error the bench plans with cannot be entered without
+            # striking its rim (session 15: itodd_obj_27 0.57 mm, abc_obj_28 0.12 mm per side)
+            side = (diam - gripper.entry_diameter) / 2
+            if side < configs.physics.bench.internal_entry_clearance_m:
+                errors.append({"object": name, "demo": "hole", "reason": "demo_refused:hole_too_tight",
+                               "clearance_per_side_mm": round(1000.0 * side, 2)})
+                continue
             if kind == "parametric":
                 from cell.collision.parametric import PARTS
 
@@ -216,7 +225,9 @@ def _cases(args, configs, errors: list) -> list[dict]:
             else:
                 mesh = trimesh.load(_internal_file(args.internal_objects, name), force="mesh")
             skill = Skill.from_region(model, hole_region(model, a, mouth, diam, usable), -a, internal=True)
+            # the hole is cut out of the physics model's convex pieces (physics.yaml bore_carve)
             out.append({"name": name, "mesh": mesh, "model": model, "kind": f"internal ({kind})",
+                        "bores": (Bore(a, mouth, usable),),
                         "demos": [("hole", skill, {"object": name, "kind": "contact", "_skill": skill})]})
     return out
 
@@ -276,7 +287,7 @@ def run(args) -> int:
         # one stream per part: a part's samples do not depend on which other parts run
         rng = np.random.default_rng([args.seed, zlib.crc32(name.encode())])
         picker = PhysicsPicker(name, mesh, model, table_z, configs, arm_check=args.arm_check,
-                               obstacles=not args.no_obstacles)
+                               obstacles=not args.no_obstacles, bores=case.get("bores", ()))
         if args.perception:
             picker.planner.use_camera(configs.camera, table2base, mesh)
         if args.execute_refused:

@@ -160,6 +160,19 @@ class EvaluateConfig:
 
 
 @dataclass(frozen=True)
+class BoreCarveConfig:
+    """Known bores cut out of the part's convex pieces (:func:`cell.physics.hulls.carve_bores`)."""
+
+    enabled: bool
+    carve_sag_m: float
+    carve_radius_margin_m: float
+    carve_end_margin_m: float
+    carve_min_sectors: int
+    carve_min_piece_m3: float
+    carve_surface_samples: int
+
+
+@dataclass(frozen=True)
 class PathCheckConfig:
     stride: int
     part_table_tolerance: float
@@ -177,6 +190,9 @@ class BenchConfig:
     # drawn again): a part that rarely lies with its demonstrated approach from above (a pipe
     # on its side) needs many draws for N executed samples
     max_draws_per_sample: int
+    # [m] an internal-grasp part is benched only when the closed finger pair clears its bore by
+    # at least this per side (else demo_refused:hole_too_tight)
+    internal_entry_clearance_m: float
 
 
 @dataclass(frozen=True)
@@ -188,6 +204,7 @@ class PhysicsConfig:
     table: TablePhysicsConfig
     part: PartPhysicsConfig
     decomposition: DecompositionConfig
+    bore_carve: BoreCarveConfig
     solver: SolverConfig
     settle: SettleConfig
     evaluate: EvaluateConfig

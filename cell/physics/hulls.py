@@ -194,3 +194,146 @@ def decompose_once(mesh, cfg: DecompositionConfig) -> PartHulls:
         np.savez(tmp, **arrays)
         tmp.replace(f)
     return out
+
+
+# --- bores carved out of the pieces (session 15) ------------------------------------------------
+@dataclass(frozen=True)
+class Bore:
+    """A hole of the part, object frame [m]: ``axis`` (3,) unit, pointing out of the mouth;
+    ``mouth`` (3,) the mouth's centre on the axis; ``depth`` how far below the mouth the hole's
+    wall is carved. The carved radius is measured on the mesh (:func:`bore_radius`)."""
+
+    axis: np.ndarray
+    mouth: np.ndarray
+    depth: float
+
+
+def bore_radius(mesh, bore: Bore, samples: int) -> float:
+    """The radius [m] of the empty cylinder about ``bore``'s axis from its mouth to ``depth``
+    below it: the smallest distance from the axis of the mesh's vertices and ``samples`` surface
+    points (seeded) in that span. Nothing of the mesh lies inside it."""
+    import trimesh
+
+    pts, _ = trimesh.sample.sample_surface(mesh, samples, seed=0)
+    pts = np.vstack([np.asarray(mesh.vertices, float), np.asarray(pts, float)])
+    a = np.asarray(bore.axis, float) / np.linalg.norm(bore.axis)
+    rel = pts - np.asarray(bore.mouth, float)
+    s = rel @ a
+    span = (s <= 0.0) & (s >= -bore.depth)
+    if not span.any():
+        return float("inf")
+    return float(np.linalg.norm(rel[span] - np.outer(s[span], a), axis=1).min())
+
+
+def _clip(points: np.ndarray, n: np.ndarray, d: float, eps: float = 1e-9) -> np.ndarray:
+    """The vertices of the convex polytope conv(``points``) cut by the half-space n·p >= d: the
+    points on the kept side and every segment between a kept and a dropped point met with the
+    plane (a superset of the cut polytope's vertices, all inside it), reduced to their convex
+    hull's vertices; none when the cut leaves no volume."""
+    s = points @ n - d
+    keep, drop = s >= -eps, s < -eps
+    if not drop.any():
+        return points
+    if not keep.any():
+        return points[:0]
+    from scipy.spatial import ConvexHull, QhullError
+
+    pk, pd, sk, sd = points[keep], points[drop], s[keep], s[drop]
+    t = sk[:, None] / (sk[:, None] - sd[None, :])
+    cut = pk[:, None, :] + t[..., None] * (pd[None, :, :] - pk[:, None, :])
+    pts = np.vstack([pk, cut.reshape(-1, 3)])
+    try:  # the cut polytope's vertices only (the next cut pairs them again)
+        return pts[ConvexHull(pts).vertices]
+    except (QhullError, ValueError):  # flat or empty: no volume left
+        return points[:0]
+
+
+def _piece(points: np.ndarray, min_volume: float):
+    """(vertices, faces) of conv(``points``), or None when it is flat or smaller than
+    ``min_volume`` [m^3]."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    if len(points) < 4:
+        return None
+    try:
+        h = ConvexHull(points)
+    except QhullError:
+        return None
+    if h.volume < min_volume:
+        return None
+    import trimesh
+
+    t = trimesh.Trimesh(points[h.vertices], process=False).convex_hull  # outward-wound faces
+    return np.asarray(t.vertices, float), np.asarray(t.faces, int)
+
+
+def carve_bores(hulls: list, radii: list[float], bores: list[Bore], sag: float, min_sectors: int,
+                min_volume: float) -> list:
+    """The convex ``hulls`` with each bore's empty cylinder (radius ``radii[i]``, from the mouth
+    to ``depth`` below it) cut out of the pieces that reach into it.
+
+    CoACD cuts a ring about a bore into a few sectors whose inner faces are chords: session 12
+    measured the water valve's 34 mm bore 1.6 mm narrower per side in the model, session 15
+    ``itodd_obj_27``'s 27 mm bore 2.7 mm, ``abc_obj_28``'s 26.1 mm 4 mm (narrower than the
+    closed finger pair: it could not enter the model's bore at all) and ``abc_obj_03``'s 30.2 mm
+    1.6 mm (0.6 mm per side left at the closed pair's corners, where the true part leaves 2.2).
+    A piece that reaches inside the cylinder's inscribed N-gon prism is split at the span's ends
+    along the axis; its middle is split into the N sectors about the axis, and each sector is cut
+    at its chord of the cylinder. Everything removed lies inside the N-gon, so inside the
+    cylinder, where the mesh has nothing: the pieces stay outside nothing of the part, and the
+    bore in the model is at most ``sag`` narrower than the mesh's (N = the least number of
+    sectors, >= ``min_sectors``, whose chords lie within ``sag`` of the circle)."""
+    out = [np.asarray(v, float) for v, _ in hulls]
+    for bore, r in zip(bores, radii):
+        if not np.isfinite(r) or r <= sag:
+            continue
+        a = np.asarray(bore.axis, float) / np.linalg.norm(bore.axis)
+        c = np.asarray(bore.mouth, float)
+        e1 = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(a, e1)
+        n = max(int(min_sectors), int(np.ceil(np.pi / np.arccos(1.0 - sag / r))))
+        th = 2.0 * np.pi * np.arange(n + 1) / n
+        u = np.cos(th)[:, None] * e1 + np.sin(th)[:, None] * e2  # sector edges (n + 1, 3)
+        mid = 0.5 * (th[:-1] + th[1:])
+        m = np.cos(mid)[:, None] * e1 + np.sin(mid)[:, None] * e2  # sector middles (n, 3)
+        chord = r * np.cos(np.pi / n)
+        nxt = []
+        for v in out:
+            mid_pts = _clip(v, a, c @ a - bore.depth)
+            mid_pts = _clip(mid_pts, -a, -(c @ a))
+            if len(mid_pts) == 0:
+                nxt.append(v)
+                continue
+            # per sector k (between the half-planes through the axis at th[k] and th[k + 1]):
+            # the piece's middle there, and whether it reaches inside the sector's chord
+            walls = [(np.cross(a, u[k]), -np.cross(a, u[k + 1])) for k in range(n)]
+            cut = []
+            for k, (lo, hi) in enumerate(walls):
+                w = _clip(_clip(mid_pts, lo, float(lo @ c)), hi, float(hi @ c))
+                cut.append(len(w) > 0 and ((w - c) @ m[k]).min() < chord - 1e-9)
+            if not any(cut):
+                nxt.append(v)
+                continue
+            sectors = []
+            k = 0
+            while k < n:
+                if cut[k]:
+                    lo, hi = walls[k]
+                    w = _clip(_clip(mid_pts, lo, float(lo @ c)), hi, float(hi @ c))
+                    sectors.append(_clip(w, m[k], float(m[k] @ c) + chord))
+                    k += 1
+                    continue
+                # a run of sectors the piece does not reach into: one piece (under 180 deg)
+                j = k
+                while j + 1 < n and not cut[j + 1] and j + 1 - k < n // 2 - 1:
+                    j += 1
+                lo, hi = walls[k][0], walls[j][1]
+                sectors.append(_clip(_clip(mid_pts, lo, float(lo @ c)), hi, float(hi @ c)))
+                k = j + 1
+            below = _clip(v, -a, -(c @ a - bore.depth))
+            above = _clip(v, a, c @ a)
+            nxt += [p for p in [below, above] + sectors if len(p)]
+        out = nxt
+    pieces = [_piece(p, min_volume) for p in out]
+    return [p for p in pieces if p is not None]

@@ -144,17 +144,30 @@ class CellModel:
     part: PartSpec | None = None
 
 
-def part_spec(name: str, mesh, cfg: PhysicsConfig) -> PartSpec:
+def part_spec(name: str, mesh, cfg: PhysicsConfig, bores=()) -> PartSpec:
     """The part's convex pieces (CoACD, cached) and its mass: published if known, else
-    ``part.density`` x the pieces' volume."""
-    from .hulls import decompose
+    ``part.density`` x the mesh's volume (the pieces' when it is not watertight). ``bores``
+    (:class:`cell.physics.hulls.Bore`): holes of the part cut out of the pieces
+    (``bore_carve``; the empty cylinder measured on the mesh, :func:`cell.physics.hulls.carve_bores`)."""
+    import dataclasses
+
+    import trimesh
+
+    from .hulls import bore_radius, carve_bores, decompose
 
     h = decompose(mesh, cfg.decomposition.for_part(name))
+    hulls, volume = h.hulls, h.volume
+    bc = cfg.bore_carve
+    if bores and bc.enabled:
+        spans = [dataclasses.replace(b, depth=b.depth - bc.carve_end_margin_m) for b in bores]
+        radii = [bore_radius(mesh, b, bc.carve_surface_samples) - bc.carve_radius_margin_m for b in spans]
+        hulls = carve_bores(hulls, radii, spans, bc.carve_sag_m, bc.carve_min_sectors, bc.carve_min_piece_m3)
+        volume = float(sum(trimesh.Trimesh(v, f, process=False).volume for v, f in hulls))
     m = cfg.mass_of(name)
     if m is not None:
-        return PartSpec(name, h.hulls, float(m), h.volume, "published")
-    vol = h.mesh_volume if np.isfinite(h.mesh_volume) else h.volume
-    return PartSpec(name, h.hulls, float(cfg.part.density * vol), h.volume, "density")
+        return PartSpec(name, hulls, float(m), volume, "published")
+    vol = h.mesh_volume if np.isfinite(h.mesh_volume) else volume
+    return PartSpec(name, hulls, float(cfg.part.density * vol), volume, "density")
 
 
 def build_xml(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None = None,

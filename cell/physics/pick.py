@@ -549,17 +549,19 @@ class PhysicsPicker:
         Plan the trajectory with the arm-path check (:mod:`cell.physics.pathcheck`).
     obstacles : bool
         Put ``physics.obstacles`` into the model.
+    bores : sequence of cell.physics.hulls.Bore
+        The part's known holes, cut out of its convex pieces (:func:`cell.physics.model.part_spec`).
     """
 
     def __init__(self, name: str, mesh, model, table_z: float, configs: Configs, arm_check: bool = False,
-                 obstacles: bool = True):
+                 obstacles: bool = True, bores=()):
         self.cfg = configs.physics
         self.q_home = np.asarray(configs.motion.home_joints, float)
         self.planner = ServicePlanner(model, table_z, self.q_home, configs)
         self.gripper = self.planner.gripper
         # the per-part set-up, once per part (build_s: wall and this thread's CPU [s])
         clock = StageClock()
-        self.spec = clock.timed("hulls", part_spec, name, mesh, self.cfg)
+        self.spec = clock.timed("hulls", part_spec, name, mesh, self.cfg, tuple(bores))
         # the cell obstacles of physics.yaml in the model (and so in the arm-path check)
         cell = clock.timed("model", build_cell_model, self.cfg, self.gripper, table_z, self.spec,
                            self.cfg.obstacles if obstacles else ())
