@@ -120,4 +120,7 @@ grasp:
     min_twin_gain_deg: 5.0      # ... and only when its mapped approach is this much nearer straight down (the search finds some turns twice, 1-2 deg apart)
     max_deviation_m: 0.010      # ... and only when 98 % of the model's points, turned, land within this of the model (the built-in mug's handle: 15-21 mm off, refused; box/can flips 2-5 mm, kept)
     deviation_quantile: 0.98
+  internal_entry:               # an internal grasp (a demonstrated bore) gripped just past the whole pad, not at the region's centroid (docs/physics.md session 15: abc_obj_03's 57 mm pocket was gripped 29 mm in, the fingertips struck the wall under the 2 deg tilt error)
+    enabled: true
+    pad_margin_m: 0.002         # the pad centre pad.length / 2 + this below the region's mouth (when the centroid is deeper)
   reach_yaws_deg: [0, 45, 90, 135, 180, 225, 270, 315]  # several instances in view: the most visible one a straight-down TCP over its top reaches (IK) at one of these yaws

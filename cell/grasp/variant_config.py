@@ -70,3 +70,12 @@ class SymmetricPlanConfig:
     min_twin_gain_deg: float  # an equivalent replaces the localised pose only when its approach is this much nearer down [deg]
     max_deviation_m: float  # ... and only when this quantile of the model's points lands this close to the surface [m]
     deviation_quantile: float  # (a mean criterion alone lets a mug's handle turn away: 2 % of points, 15-21 mm off)
+
+
+@dataclass(frozen=True)
+class InternalEntryConfig:
+    """``config/cell.yaml`` ``grasp.internal_entry``: an internal grasp's grasp point raised toward
+    the mouth of the demonstrated bore (:func:`cell.grasp.variants.internal_entry`)."""
+
+    enabled: bool
+    pad_margin_m: float  # the pad's far end this far inside the region's mouth, beyond the whole pad

@@ -416,3 +416,27 @@ def plan_variant(obj: ObjectModel, skill: Skill, down: np.ndarray, tilt: Approac
             info["mass_shift_mm"] = 1000.0 * float(np.linalg.norm(shift))
     info["planned_off_down_deg"] = off_down_deg(best.approach, down)
     return best, info
+
+
+def internal_entry(obj: ObjectModel, skill: Skill, pad_length: float, cfg) -> tuple[Skill, float]:
+    """An internal grasp's skill with its grasp point raised along the approach until the pad's
+    centre lies ``pad_length / 2 + cfg.pad_margin_m`` below the mouth of the demonstrated region
+    (its shallowest point along the approach), when it is deeper than that; and the raise [m].
+
+    The region's centroid is the grasp point of a demonstrated bore wall, half its depth in: the
+    30.2 mm pocket of ``abc_obj_03`` (57 mm deep) was gripped 29 mm in, the fingertips 39 mm in,
+    so the 2 deg tilt error added 1.4 mm at the tips to the ~2 mm error at the mouth, against
+    2.2 mm of clearance per side at the closed pair's corners: the tips struck the wall and tipped
+    the part (tune seed 7: 9 of 20 knocked, every one with >= 1.8 mm error at the mouth). A bore's
+    wall bears the pads alike at any depth once the whole pad is in; shallower, the fingers need
+    less clearance for the same pose error (docs/physics.md, session 15)."""
+    if not (cfg.enabled and skill.internal):
+        return skill, 0.0
+    a = np.asarray(skill.approach, float)
+    s = obj.points[skill.contact_indices] @ a
+    depth = float(np.asarray(skill.grasp_point) @ a - s.min())
+    target = pad_length / 2 + cfg.pad_margin_m
+    if depth <= target:
+        return skill, 0.0
+    raise_m = depth - target
+    return replace(skill, grasp_point=np.asarray(skill.grasp_point, float) - a * raise_m), raise_m

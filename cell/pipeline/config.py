@@ -6,7 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from cell.config import ConfigPath
-from cell.grasp.variant_config import ApproachTiltConfig, SymmetricPlanConfig
+from cell.grasp.variant_config import ApproachTiltConfig, InternalEntryConfig, SymmetricPlanConfig
 
 
 @dataclass(frozen=True)
@@ -72,4 +72,5 @@ class GraspStageConfig:
     require_force_closure: bool  # a collision-free grasp without force closure fails the job
     approach_tilt: ApproachTiltConfig  # a steep mapped demo approach tilted toward the table normal (cell.grasp.variants)
     symmetric: SymmetricPlanConfig  # the demo planned on the localised pose's best symmetric equivalent
+    internal_entry: InternalEntryConfig  # an internal grasp's grasp point raised toward the bore's mouth (cell.grasp.variants)
     reach_yaws_deg: tuple[float, ...]  # an instance in clutter is reachable if a straight-down TCP over it has IK at one of these yaws [deg]

@@ -51,7 +51,7 @@ from cell.collision.planner import CollisionScene, plan_collision_free
 from cell.errors import ConfigError, InvalidDemonstration, PlanningFailed
 from cell.grasp.isf import PlannerConfig, approach_error_deg, plan_lfd, prepare_object
 from cell.grasp.skill import Skill, SkillLibrary, fit_hand_plane, validate_landmarks
-from cell.grasp.variants import frame_change_deg, plan_variant, planning_symmetries, upright_tilt
+from cell.grasp.variants import frame_change_deg, internal_entry, plan_variant, planning_symmetries, upright_tilt
 from cell.hardware import build_driver, load_camera_config, load_driver_config, robot_limits
 from cell.model.gripper import ParallelGripper
 from cell.model.object import ObjectModel, ObjectSamplingConfig
@@ -360,6 +360,9 @@ class PipelineCell:
         sym = self._symmetries(model)
         tilt = self.grasp_cfg.approach_tilt
         tilted, variant = plan_variant(model, sk, down, tilt, self.grasp_cfg.symmetric, sym)
+        tilted, raised = internal_entry(model, tilted, self.gripper.config.pad.length, self.grasp_cfg.internal_entry)
+        if raised:
+            variant["internal_raise_mm"] = 1000.0 * raised
         grasp = self._fit(model, tilted, variant, ctx)
         if "mass_shift_mm" in variant:
             # the demo at its demonstrated grasp point too: escape takes it when the slid grasp
