@@ -149,6 +149,13 @@ def test_state_queries_and_bare_gets_are_timed_in_the_same_run(tmp_path):
         assert c.state()["bench_marker"] == 1
         # the querier path and a plain get answer the same
         assert c.query_raw("state") == [(True, c.state())]
+        # auth off: a state query with neither attachment nor body is admitted without per-query
+        # checks (a constant, worked out at start); one with an attachment (an operator named)
+        # goes through the guard and the handler, and both answer the same state
+        assert svc.api._state_open
+        assert c.query_raw("state", operator="op1") == [(True, c.state())] == [(True, c.query("state"))]
+        svc.executor.sm.set_extra("bench_marker", 2)
+        assert c.state()["bench_marker"] == 2 and c.query_raw("state", operator="op1")[0][1]["bench_marker"] == 2
         # the callback's state path checks the body as the handler does: refused by name
         [(ok, body)] = c.query_raw("state", "{not json")
         assert not ok and body["error"] == "invalid_payload"

@@ -35,6 +35,10 @@ class _SlowHandler:
         self.answered: list[str] = []
         self._lock = threading.Lock()
 
+    @staticmethod
+    def snapshot_json():
+        return '{"state": "stopped"}'
+
     def handle(self, suffix, payload, principal):
         if suffix == "demos":
             time.sleep(SLOW_S)

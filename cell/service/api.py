@@ -91,6 +91,9 @@ class ApiHandler:
         self.ex = executor
         self.max_payload = max_payload
         self.schemas = schemas or default_schemas()
+        # the state machine's published snapshot text (lock-free), as :meth:`state_text` answers
+        # it; ZenohApi replies it to a state query that needs no check (ZenohApi._state_open)
+        self.snapshot_json = executor.sm.snapshot_json
 
     def handle(self, suffix: str, payload: bytes | None,
                principal: str = ANONYMOUS.principal) -> tuple[bool, object]:
@@ -127,7 +130,7 @@ class ApiHandler:
         except Exception as e:  # a bug must become an error reply, not a dead callback thread
             log.error("internal error on state: %s", traceback.format_exc())
             return False, json.dumps({"error": "internal_error", "message": f"{type(e).__name__}: {str(e)[:200]}"})
-        return True, self.ex.sm.snapshot_json()
+        return True, self.snapshot_json()
 
     def _body(self, payload: bytes | None, schema: str, empty=None):
         if empty == {} and not payload and self.schemas.empty_object_valid.get(schema):
@@ -223,6 +226,14 @@ class ZenohApi:
         self._planning_slots = threading.BoundedSemaphore(2)  # one answered, one waiting
         self._state_bytes = None  # (snapshot text, its reply payload): _state_payload
         self._state_key = f"{self.prefix}/state"  # the hot read: _answer_state
+        # A state query with neither attachment nor body, with auth off: the guard's answer is
+        # a constant (anonymous: RequestGuard.check of no attachment) and so is the body's check
+        # (an absent body is {}, which the state request's schema accepts: ApiHandler.state_text).
+        # Both are worked out once, here, and such a query is answered at once (_on_query);
+        # with auth on, every state query's proof is verified as before (_answer_state).
+        self._state_open = (not guard.enabled and guard.check(self._state_key, "state", None, None) is ANONYMOUS
+                            and handler.schemas.empty_object_valid.get("command_request", False))
+        self._snapshot_json = handler.snapshot_json
 
     def open(self) -> None:
         self._queryable = self.session.declare_queryable(f"{self.prefix}/**", self._on_query,
@@ -237,7 +248,15 @@ class ZenohApi:
         key = str(ke)
         try:
             if key == self._state_key:
-                self._answer_state(query, ke, key)
+                if self._state_open and query.attachment is None and query.payload is None:
+                    # admitted and valid (see __init__): the held reply bytes of the snapshot
+                    with query:  # always dropped: the querier never waits it out
+                        try:
+                            query.reply(ke, self._state_payload(self._snapshot_json()), encoding=self._json)
+                        except Exception:
+                            log.warning("reply on %s failed: %s", key, traceback.format_exc(limit=1))
+                else:
+                    self._answer_state(query, ke, key)
                 return
             self._route(query, key)
         except Exception as e:

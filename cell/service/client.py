@@ -82,6 +82,7 @@ class CellClient:
         self._subs: list = []
         self._queriers: dict = {}
         self._querier_lock = threading.Lock()
+        self._state_querier = None  # _queriers["state"] once declared: state()'s own path
 
     def close(self) -> None:
         for q in self._queriers.values():
@@ -90,6 +91,7 @@ class CellClient:
             except Exception:
                 pass
         self._queriers.clear()
+        self._state_querier = None
         for s in self._subs:
             try:
                 s.undeclare()
@@ -200,6 +202,8 @@ class CellClient:
                     if querier is None:
                         querier = self._queriers[suffix] = self.session.declare_querier(
                             key, consolidation=_NO_CONSOLIDATION, timeout=self.timeout)
+                        if suffix == "state":
+                            self._state_querier = querier
             replies = querier.get(**kw)
         else:
             replies = self.session.get(key, timeout=timeout or self.timeout, consolidation=_NO_CONSOLIDATION, **kw)
@@ -209,7 +213,12 @@ class CellClient:
             break
         if first is None:
             raise ServiceUnavailable(f"no reply on {self.prefix}/{suffix} (service down or access denied)")
-        ok, raw = first
+        return self._value(*first)
+
+    @staticmethod
+    def _value(ok: bool, raw: bytes) -> Any:
+        """:meth:`query`'s result of its one reply: the decoded JSON (the text if it is none), or
+        :class:`RemoteError` for an error reply."""
         try:
             data = _loads(raw)
         except ValueError:
@@ -235,7 +244,18 @@ class CellClient:
     # ``operator``: the pendant's logged-in operator, recorded as ``pendant:<operator>`` (the
     # service refuses it from any other principal); ignored with auth off.
     def state(self) -> dict:
-        return self.query("state")
+        """``cell/<id>/state``: :meth:`query` ``("state")``, the same reply and errors. A MES polls
+        it, so once the state querier is declared (by the first call), a client without request
+        proofs (auth off) asks it directly, skipping the generic query's key and proof handling."""
+        querier = self._state_querier
+        if querier is None or self._signer is not None:
+            return self.query("state")
+        for r in querier.get():
+            sample = r.ok
+            if sample is not None:
+                return self._value(True, sample.payload.to_bytes())
+            return self._value(False, r.err.payload.to_bytes())
+        raise ServiceUnavailable(f"no reply on {self.prefix}/state (service down or access denied)")
 
     def health(self) -> dict:
         """Workers and storage of the service (``cell/<id>/health``, any authorised reader)."""
