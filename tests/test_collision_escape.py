@@ -282,6 +282,41 @@ def test_exact_clearance_is_the_all_pairs_minimum():
     assert seen["overlap"] > 50 and seen["free"] > 50  # both outcomes were exercised
 
 
+def test_clearance_grid_scan_is_the_x_slab_scan_to_the_bit():
+    """exact_clearance's grid scan (the cells within each gripper sphere's reach) and the x-ordered
+    slab scan it replaced meet the same pairs with the same arithmetic: the same minimum to the
+    bit, on random sets (spheres on a cell boundary and far-apart sets included), and on the
+    swept subset the jaw bisection scans (its own grid)."""
+    from cell.collision.minkowski import (ObjectSphereIndex, _min_pair_gap, _min_pair_gap_grid,
+                                          clearance_grid)
+    from cell.collision.spheres import SphereSet
+
+    rng = np.random.default_rng(11)
+    cell = load_all(CELL_YAML).collision.escape.object_cell
+    overlaps = 0
+    for trial in range(300):
+        n, m = int(rng.integers(1, 400)), int(rng.integers(1, 60))
+        c = rng.uniform(-0.05, 0.05, (n, 3))
+        if trial % 3 == 0:  # centres on exact multiples of the cell from the grid's origin
+            c = np.round(c / cell) * cell
+        a = SphereSet(c, rng.uniform(0.0005, 0.012, n))
+        b = SphereSet(rng.uniform(-0.05, 0.05, (m, 3)) + rng.uniform(-0.08, 0.08, 3), rng.uniform(0.001, 0.008, m))
+        idx = ObjectSphereIndex(a, cell)
+        sub = np.flatnonzero(rng.random(n) < 0.5)
+        for margin in (0.0, 0.003):
+            want = _min_pair_gap(idx.xs, idx.xs_centers, idx.xs_radii, idx.rmax, b.centers, b.radii, margin)
+            got = _min_pair_gap_grid(*idx.all_grid, idx.rmax, b.centers, b.radii, margin)
+            assert got == want
+            overlaps += want < 0
+            if len(sub):
+                xs_c, xs_r = idx.xs_centers[sub], idx.xs_radii[sub]
+                want = _min_pair_gap(np.ascontiguousarray(xs_c[:, 0]), xs_c, xs_r, idx.rmax, b.centers, b.radii, margin)
+                got = _min_pair_gap_grid(*clearance_grid(xs_c, xs_r, idx.grid_cell), idx.rmax, b.centers, b.radii,
+                                         margin)
+                assert got == want
+    assert 100 < overlaps < 1100  # both outcomes exercised
+
+
 _OFF27 = np.stack(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij"), axis=-1).reshape(-1, 3)
 
 

@@ -83,7 +83,19 @@ class ObjectSphereIndex:
         self.xs_radii = np.ascontiguousarray(r[order], dtype=np.float64)
         self.xs = np.ascontiguousarray(self.xs_centers[:, 0])
         self.rmax = float(r.max())
+        # and counting-sorted into one uniform grid (cell as the radius classes' grids, at least
+        # the largest radius): the clearance scan visits the cells within a gripper sphere's reach
+        # instead of the whole x-slab (exact_clearance, _min_pair_gap_grid)
+        self.grid_cell = max(self.rmax, min_cell)
+        self.all_grid = clearance_grid(self.xs_centers, self.xs_radii, self.grid_cell)
         self._cap = 1 << 14  # pair buffer size, grown to the largest union seen
+
+
+def clearance_grid(centers: np.ndarray, radii: np.ndarray, cell: float) -> tuple:
+    """Spheres (centres (N, 3), radii (N,) [m]) counting-sorted into a uniform grid of cell
+    ``cell`` [m] (:func:`_grid_build`) for :func:`exact_clearance`'s scan."""
+    return _grid_build(np.ascontiguousarray(centers, dtype=np.float64), np.ascontiguousarray(radii, dtype=np.float64),
+                       float(cell), 8 * len(radii) + 4096)
 
 
 def minkowski_difference(obj: ObjectSphereIndex, grip: SphereSet, search_radius: float,
@@ -370,10 +382,57 @@ def exact_clearance(obj: ObjectSphereIndex, grip: SphereSet, margin: float = 0.0
     cost 3-4 ms a call, docs/collision.md "Speed")."""
     if len(grip) == 0:
         return float("inf")
-    d = _min_pair_gap(obj.xs, obj.xs_centers, obj.xs_radii, obj.rmax,
-                      np.ascontiguousarray(grip.centers, dtype=np.float64),
-                      np.ascontiguousarray(grip.radii, dtype=np.float64), float(margin))
+    if len(obj.xs) == 0:
+        return float("inf")
+    lo, dims, h, start, cs, rs = obj.all_grid
+    d = _min_pair_gap_grid(lo, dims, h, start, cs, rs, obj.rmax,
+                           np.ascontiguousarray(grip.centers, dtype=np.float64),
+                           np.ascontiguousarray(grip.radii, dtype=np.float64), float(margin))
     return d if d < 0 else float("inf")
+
+
+@njit(cache=True, nogil=True)
+def _min_pair_gap_grid(lo, dims, h, start, cs, rs, rmax, gc, gr, margin):
+    """:func:`_min_pair_gap` on the object's spheres counting-sorted into a uniform grid
+    (:func:`_grid_build`: origin ``lo``, ``dims`` cells of side ``h``, cell k's spheres
+    ``start[k]:start[k + 1]`` of ``cs`` / ``rs``): for each gripper sphere only the cells that
+    can hold a centre within its reach in x, y and z are visited (the box padded by
+    ``_REACH_EPS``, far above rounding, so no such centre is missed), and each sphere met is
+    put to :func:`_min_pair_gap`'s own tests in its order (the x window, then y and z, the
+    squared and the exact test). The same pairs, the same arithmetic, so the same minimum to
+    the bit; fewer spheres read (an x-slab spans the whole part in y and z)."""
+    best = np.inf
+    pad = _REACH_EPS
+    for j in range(gc.shape[0]):
+        gx, gy, gz, sj = gc[j, 0], gc[j, 1], gc[j, 2], gr[j]
+        reach = sj + rmax + margin
+        xlo = gx - reach
+        hi = gx + reach
+        ix0 = max(int(np.floor((xlo - pad - lo[0]) / h)), 0)
+        ix1 = min(int(np.floor((hi + pad - lo[0]) / h)), dims[0] - 1)
+        iy0 = max(int(np.floor((gy - reach - pad - lo[1]) / h)), 0)
+        iy1 = min(int(np.floor((gy + reach + pad - lo[1]) / h)), dims[1] - 1)
+        iz0 = max(int(np.floor((gz - reach - pad - lo[2]) / h)), 0)
+        iz1 = min(int(np.floor((gz + reach + pad - lo[2]) / h)), dims[2] - 1)
+        if iz0 > iz1:
+            continue
+        for ix in range(ix0, ix1 + 1):
+            for iy in range(iy0, iy1 + 1):
+                row = (ix * dims[1] + iy) * dims[2]
+                for i in range(start[row + iz0], start[row + iz1 + 1]):
+                    cx = cs[i, 0]
+                    if cx < xlo or cx > hi:
+                        continue
+                    dy, dz = cs[i, 1] - gy, cs[i, 2] - gz
+                    if abs(dy) <= reach and abs(dz) <= reach:
+                        dx = cx - gx
+                        d2 = dx * dx + dy * dy + dz * dz
+                        lim = (rs[i] + sj) + margin
+                        if d2 <= 1.000001 * lim * lim:
+                            dist = np.sqrt(d2)
+                            if dist < lim and dist - lim < best:
+                                best = dist - lim
+    return best
 
 
 @njit(cache=True, nogil=True)
@@ -841,3 +900,4 @@ _lattice_search(SphereSet(np.zeros((2, 3)), np.array([0.002, 0.006])), 0.006, 0.
                 Floor(np.array([0.0, 0.0, 1.0]), -0.1), -0.05, 0.5)
 _lattice_search(None, 0.0, 0.004, 0.001, None, -np.inf, 0.5)
 _min_pair_gap(np.zeros(1), np.zeros((1, 3)), np.ones(1), 1.0, np.zeros((1, 3)), np.ones(1), 0.0)
+exact_clearance(ObjectSphereIndex(SphereSet(np.zeros((1, 3)), np.ones(1)), 1.0), SphereSet(np.zeros((1, 3)), np.ones(1)))

@@ -22,7 +22,7 @@ from numba import njit
 
 from .config import CollisionConfig
 from .errors import CollisionUnresolved, EscapeNotFound
-from .minkowski import EscapeResult, Floor, ObjectSphereIndex, escape_vector, exact_clearance
+from .minkowski import EscapeResult, Floor, ObjectSphereIndex, clearance_grid, escape_vector, exact_clearance
 from .quality import ForceClosure, force_closure
 from .spheres import DecompositionReport, GripperSpheres, SphereSet, check_pose, decompose_object
 
@@ -219,6 +219,7 @@ class _SweptIndex(NamedTuple):
     xs_centers: np.ndarray
     xs_radii: np.ndarray
     rmax: float
+    all_grid: tuple  # the same spheres in a uniform grid (minkowski.clearance_grid)
 
 
 def _swept_index(scene: CollisionScene, gripper2object: np.ndarray, internal: bool, parts, span) -> _SweptIndex:
@@ -237,8 +238,9 @@ def _swept_index(scene: CollisionScene, gripper2object: np.ndarray, internal: bo
         reach = (float(max(e.radii.max() for e in ends)) + full.rmax) * (1.0 + 1e-6) + 1e-9
         keep |= ((x >= c.min(axis=0) - reach) & (x <= c.max(axis=0) + reach)).all(axis=1)
     i = np.flatnonzero(keep)  # ascending: the x order stays
-    return _SweptIndex(np.ascontiguousarray(full.xs[i]), np.ascontiguousarray(full.xs_centers[i]),
-                       np.ascontiguousarray(full.xs_radii[i]), full.rmax)
+    centers, radii = np.ascontiguousarray(full.xs_centers[i]), np.ascontiguousarray(full.xs_radii[i])
+    grid = clearance_grid(centers, radii, full.grid_cell) if len(i) else ()
+    return _SweptIndex(np.ascontiguousarray(full.xs[i]), centers, radii, full.rmax, grid)
 
 
 def _bisect_first_contact(fingers_free, free: float, colliding: float, tol: float) -> float:
