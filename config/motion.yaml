@@ -21,6 +21,13 @@ cartesian:                # straight-line TCP segments at speed_override = 1
   max_angular_jerk: 60.0        # [rad/s^3]
   retries: 6                    # slow-downs tried when the joints would exceed their limits
   slowdown_margin: 0.9          # target fraction of the binding joint limit after a slow-down
+  # A segment slowed below this fraction of its Cartesian speed (a wrist crossing near q5 = 0)
+  # is also planned as three pieces on the same line, only the middle one slowed: where the
+  # joints outran their velocity limit at full speed, split_pad of the segment either side.
+  # The shorter plan wins (session 15: a 10 cm lift crossing the wrist took 23.9 s slowed whole).
+  split_below: 0.5
+  split_pad: 0.05
+  split_depth: 2                # the pieces split again, at most this deep
 grasp:
   pregrasp_distance: 0.10       # back-off along -approach (TCP -z) before the straight approach [m]
   lift_distance: 0.10           # straight lift along base +z after closing [m]

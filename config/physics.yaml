@@ -57,6 +57,10 @@ gripper:
   # Measured with 3x3 tiles: point torsion (0.5 mm) let a 603 g mustard bottle pinched 36 mm from
   # its centre of mass (0.21 N m) turn 88 deg in the pads; 2.6 mm: 5 deg.
   pad_friction: [1.0, 0.0026, 0.0001]
+  # The outer pad (the finger's outer face: internal grasps, fingers spread in a bore) has its own
+  # grid and friction (the same rule: torsional = mu N x 0.383 x its tile side).
+  outer_pad_grid: 3
+  outer_pad_friction: [1.0, 0.0026, 0.0001]
   finger_friction: [0.3, 0.0005, 0.0001]  # aluminium finger body
   # Pad compliance (urethane): the contact impedance starts at 0.9 (the default geoms' 0.99) so
   # a 40 N grip presses the pad ~0.4-0.5 mm in and a pad a degree or two off a face touches with

@@ -242,19 +242,21 @@ def test_joint_move_rest_to_rest_and_override(limits):
 def test_cartesian_segment_slows_down_near_singularity(kin, limits, cfg, tool):
     """A 0.35 m line with fixed orientation passing the wrist singularity (q5 = -0.01) needs fast
     J4/J6 motion: the segment is time-scaled until the joints fit and still passes the checker."""
-    def line(q5):
+    def line(q5, cart=cfg.cartesian):
         q0 = np.array([-0.25, 0.3, 0.2, 0.0, q5, 0.0])
         goal = kin.tcp2base(q0, tool)
         goal[1, 3] = -goal[1, 3]
-        return plan_cartesian_segment(kin, q0, goal, tool, limits, cfg.cartesian, 0.008, 1.0, "line")
+        return plan_cartesian_segment(kin, q0, goal, tool, limits, cart, 0.008, 1.0, "line")
 
-    easy, hard = line(-0.3), line(-0.01)
-    for t in (easy, hard):
+    # slowed as a whole (no split) and split around the crossing (cartesian.split_*)
+    easy, whole, hard = line(-0.3), line(-0.01, dataclasses.replace(cfg.cartesian, split_depth=0)), line(-0.01)
+    for t in (easy, whole, hard):
         check_trajectory(t, limits)
         tcp = kin.tcp2base_batch(t.positions, tool)
         assert _line_deviation(tcp[:, :3, 3]) < 1e-4
-    assert hard.duration > 2.5 * easy.duration  # slowed down, not clipped
-    assert max(limit_ratios(hard.positions, hard.dt, limits).values()) <= 1.0
+        assert max(limit_ratios(t.positions, t.dt, limits).values()) <= 1.0
+    assert whole.duration > 2.5 * easy.duration  # slowed down, not clipped
+    assert easy.duration < hard.duration <= whole.duration  # the split slows only the crossing
 
 
 def test_cartesian_segment_off_branch_is_named_error(kin, limits, cfg, tool):
@@ -319,7 +321,11 @@ def test_a_slowed_candidate_loses_to_a_faster_one(kin, cfg, tool):
     t[:3, :3] = rotation_from_rotvec([1.80164, 0.823313, 2.099856])
     t[:3, 3] = [0.544501, 0.159843, -0.268839]
     q0 = np.array(cfg.home_joints)
+    split = plan_grasp_motion(t, q0, tool, kin=kin, config=cfg)
+    # the ranking rule as measured then: segments slowed as a whole (no split, session 15)
+    cfg = dataclasses.replace(cfg, cartesian=dataclasses.replace(cfg.cartesian, split_depth=0))
     chosen = plan_grasp_motion(t, q0, tool, kin=kin, config=cfg)
+    assert split.duration <= chosen.duration + 1e-9
     single = []
     for cand in cfg.grasp.post_rotation_candidates:
         one = dataclasses.replace(cfg, grasp=dataclasses.replace(cfg.grasp, post_rotation_candidates=(cand,)))
@@ -457,3 +463,31 @@ def test_compiled_segment_geometry_is_numpys():
         for x, y in zip(got, want):
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=0, atol=1e-14)
     assert near_pi > 100
+
+
+def test_a_wrist_crossing_is_slowed_only_where_the_wrist_turns(kin, limits, cfg):
+    """Session 15's slowest pick: a 10 cm lift from a grasp at q5 = -0.16 whose straight line
+    crosses the wrist singularity (J4 and J6 turn by ~3 rad within millimetres). Slowed as a whole
+    it took 23.9 s; split into pieces with only the crossing slowed it is much shorter, the same
+    straight line within the limits, and at rest at every cut."""
+    tool = load_all(CELL_YAML).gripper.gripper2flange  # the project's gripper (the pick's tool)
+    q0 = np.array([0.113066, 0.700038, -0.686357, 3.108364, -0.155803, -0.783637])
+    goal = kin.tcp2base(q0, tool)
+    goal[2, 3] += 0.10
+    whole = dataclasses.replace(cfg.cartesian, split_depth=0)
+    info_u, info_s = {}, {}
+    uniform = plan_cartesian_segment(kin, q0, goal, tool, limits, whole, 0.008, cfg.speed_override, "lift", info_u)
+    split = plan_cartesian_segment(kin, q0, goal, tool, limits, cfg.cartesian, 0.008, cfg.speed_override, "lift", info_s)
+    assert info_u["scale"] < cfg.cartesian.split_below and uniform.duration > 20.0
+    assert split.duration < 0.35 * uniform.duration, (split.duration, uniform.duration)
+    assert info_s["scale"] < 1.0  # still a slowed candidate for plan_grasp_motion's ranking
+    check_trajectory(split, limits)
+    assert max(limit_ratios(split.positions, split.dt, limits).values()) <= 1.0
+    tcp = kin.tcp2base_batch(split.positions, tool)
+    assert _line_deviation(tcp[:, :3, 3]) < 1e-4
+    assert np.allclose(tcp[-1], goal, atol=1e-6)
+    assert np.abs(split.positions[-1, 3] - q0[3]) > 2.5  # the wrist does turn across
+    # the cuts: interior samples at rest (rest-to-rest pieces)
+    rest = np.flatnonzero(np.abs(split.velocities[1:-1]).max(axis=1) < 1e-9)
+    assert len(rest) >= 2
+    assert split.segments == [("lift", 0, len(split.positions))]

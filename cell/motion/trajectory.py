@@ -66,6 +66,9 @@ class CartesianLimits:
     max_angular_jerk: float
     retries: int
     slowdown_margin: float
+    split_below: float
+    split_pad: float
+    split_depth: int
 
 
 @dataclass(frozen=True)
@@ -639,17 +642,75 @@ def plan_cartesian_segment(kin: Kinematics, q_start, goal_tcp2base: np.ndarray, 
 
 def _segment_along(kin: Kinematics, q0: np.ndarray, geom, tool: np.ndarray, limits: JointLimits,
                    cartesian: CartesianLimits, dt: float, speed_override: float, name: str,
-                   info: dict | None) -> JointTrajectory:  # fmt: skip
+                   info: dict | None, split: int | None = None) -> JointTrajectory:  # fmt: skip
     """:func:`plan_cartesian_segment` from checked start joints ``q0`` (6,) [rad] and the
     segment's ``_segment_geometry(tcp2base(q0), goal)`` ``geom``, for a caller that has computed
-    it already (the rotation ranking: the same FK and geometry, computed once)."""
-    flange2tcp = np.linalg.inv(tool)
+    it already (the rotation ranking: the same FK and geometry, computed once).
+
+    A segment slowed below ``cartesian.split_below`` x its Cartesian speed (a wrist crossing
+    near q5 = 0 turns J4 and J6 by up to 180 deg within a few millimetres of the line) is also
+    planned in three rest-to-rest pieces on the same line, only the middle one (where the joints
+    outran their limits at full speed, ``cartesian.split_pad`` of the segment either side) slowed
+    (:func:`_split_segment`); the shorter of the two is returned. Session 15: a 10 cm lift
+    crossing the wrist singularity took 23.9 s uniformly slowed (49 s of a pick's physics)."""
+    own = {}
+    traj = _segment_uniform(kin, q0, geom, tool, limits, cartesian, dt, speed_override, name, own)
+    depth = cartesian.split_depth if split is None else split
+    if depth > 0 and own["scale"] < cartesian.split_below:
+        pieces = _split_segment(kin, q0, geom, tool, limits, cartesian, dt, speed_override, name, own["q_full"],
+                                depth - 1)
+        if pieces is not None and len(pieces[0].positions) < len(traj.positions):
+            traj, own["scale"] = pieces
+    if info is not None:
+        info["scale"] = own["scale"]
+    return traj
+
+
+def _split_segment(kin: Kinematics, q0: np.ndarray, geom, tool: np.ndarray, limits: JointLimits,
+                   cartesian: CartesianLimits, dt: float, speed_override: float, name: str,
+                   q_full: np.ndarray, depth: int):  # fmt: skip
+    """The segment ``geom`` from ``q0`` as three rest-to-rest straight pieces of the same line,
+    cut around the samples where the joints outran their velocity limit (by more than
+    ``cartesian.slowdown_margin``) at the unslowed speed (``q_full``, (K, 6) [rad] at k * dt),
+    widened by ``cartesian.split_pad`` of the segment either side; each piece is planned (and
+    slowed) on its own. Returns (trajectory, lowest piece scale), or None when the fast samples
+    span the whole segment or a piece cannot be planned."""
+    vel = np.abs(np.diff(q_full, axis=0)) / dt / np.asarray(limits.velocity)
+    fast = np.flatnonzero(vel.max(axis=1) > cartesian.slowdown_margin)
+    if len(fast) == 0:
+        return None
+    # the samples' path parameters of the unslowed profile: u is monotonic, so the IK path's
+    # sample k sits at the k-th u of that profile
+    u_full = _segment_u_profile(geom, cartesian, dt, speed_override, 1.0, name)
+    lo = max(0.0, float(u_full[fast[0]]) - cartesian.split_pad)
+    hi = min(1.0, float(u_full[min(fast[-1] + 1, len(u_full) - 1)]) + cartesian.split_pad)
+    if lo <= 0.0 and hi >= 1.0:
+        return None
+    cuts = [u for u in (lo, hi) if 0.0 < u < 1.0]
+    ends = _segment_poses(geom, np.array(cuts + [1.0]))
+    parts, q, scale = [], q0, 1.0
+    try:
+        for end in ends:
+            start = kin.tcp2base(q, tool)
+            info = {}
+            part = _segment_along(kin, q, _segment_geometry(start, end), tool, limits, cartesian, dt,
+                                  speed_override, name, info, depth)
+            parts.append(part)
+            scale = min(scale, info["scale"])
+            q = part.positions[-1]
+    except CartesianPathInfeasible:
+        return None
+    whole = concatenate(parts)
+    return JointTrajectory(dt=dt, positions=whole.positions, velocities=whole.velocities,
+                           accelerations=whole.accelerations, segments=[(name, 0, len(whole.positions))]), scale
+
+
+def _segment_u_profile(geom, cartesian: CartesianLimits, dt: float, speed_override: float, scale: float,
+                       name: str) -> np.ndarray:
+    """The path parameter u (K,) of a segment's rest-to-rest Ruckig profile at ``scale`` x its
+    Cartesian limits (x the override's powers), sampled at k * dt."""
     _, _, length, _, _, angle = geom
-    if length < MIN_LENGTH and angle < MIN_ANGLE:
-        z = np.zeros((1, 6))
-        return JointTrajectory(dt=dt, positions=q0[None].copy(), velocities=z, accelerations=z.copy(), segments=[(name, 0, 1)])
-    s = check_speed_override(speed_override)
-    c = cartesian
+    s, c = check_speed_override(speed_override), cartesian
 
     def u_limit(lin: float, ang: float) -> float:
         cands = []
@@ -662,16 +723,32 @@ def _segment_along(kin: Kinematics, q0: np.ndarray, geom, tool: np.ndarray, limi
     base_v = u_limit(c.max_speed, c.max_angular_speed) * s
     base_a = u_limit(c.max_acceleration, c.max_angular_acceleration) * s * s
     base_j = u_limit(c.max_jerk, c.max_angular_jerk) * s**3
+    try:
+        u, _, _ = _ruckig_samples([0.0], [1.0], [base_v * scale], [base_a * scale**2], [base_j * scale**3], dt, name)
+    except TrajectoryGenerationFailed as e:
+        raise CartesianPathInfeasible(f"segment {name!r}: {e.message}", segment=name) from e
+    return u[:, 0]
+
+
+def _segment_uniform(kin: Kinematics, q0: np.ndarray, geom, tool: np.ndarray, limits: JointLimits,
+                     cartesian: CartesianLimits, dt: float, speed_override: float, name: str,
+                     info: dict) -> JointTrajectory:  # fmt: skip
+    """The segment with one time scaling over its whole length (the scale in ``info["scale"]``,
+    the unslowed attempt's joints in ``info["q_full"]``)."""
+    flange2tcp = np.linalg.inv(tool)
+    _, _, length, _, _, angle = geom
+    if length < MIN_LENGTH and angle < MIN_ANGLE:
+        z = np.zeros((1, 6))
+        info["scale"], info["q_full"] = 1.0, q0[None].copy()
+        return JointTrajectory(dt=dt, positions=q0[None].copy(), velocities=z, accelerations=z.copy(), segments=[(name, 0, 1)])
+    c = cartesian
     branch = kin.branch(q0)[:2]
     scale = 1.0
     ratios = {}
     for _attempt in range(c.retries + 1):
+        u = _segment_u_profile(geom, c, dt, speed_override, scale, name)
         try:
-            u, _, _ = _ruckig_samples([0.0], [1.0], [base_v * scale], [base_a * scale**2], [base_j * scale**3], dt, name)
-        except TrajectoryGenerationFailed as e:
-            raise CartesianPathInfeasible(f"segment {name!r}: {e.message}", segment=name) from e
-        try:
-            q = kin.ik_path(_segment_flange_poses(geom, u[:, 0], flange2tcp), q0, branch)
+            q = kin.ik_path(_segment_flange_poses(geom, u, flange2tcp), q0, branch)
         except UnreachablePose as e:
             raise CartesianPathInfeasible(
                 f"segment {name!r}: {e.message}", segment=name, **{k: v for k, v in e.detail.items()}
@@ -679,10 +756,11 @@ def _segment_along(kin: Kinematics, q0: np.ndarray, geom, tool: np.ndarray, limi
         if np.abs(q[0] - q0).max() > 1e-6:
             raise CartesianPathInfeasible(f"segment {name!r}: IK does not continue from q_start (singular start)", segment=name)
         q[0] = q0
+        if _attempt == 0:
+            info["q_full"] = q
         ratios = limit_ratios(q, dt, limits)
         if all(r <= 1.0 for r in ratios.values()):
-            if info is not None:
-                info["scale"] = scale
+            info["scale"] = scale
             v, a = _fd_derivatives(q, dt)
             return JointTrajectory(dt=dt, positions=q, velocities=v, accelerations=a, segments=[(name, 0, len(q))])
         m = c.slowdown_margin

@@ -37,8 +37,10 @@ class GripperPhysicsConfig:
     palm_mass: float
     open_margin: float
     pad_thickness: float
-    pad_friction: tuple[float, float, float]
-    pad_grid: int
+    pad_friction: tuple[float, float, float]    # the inner (external-grasp) pad tiles
+    pad_grid: int                               # inner pad: pad_grid x pad_grid tiles
+    outer_pad_friction: tuple[float, float, float]  # the outer (internal-grasp) pad tiles
+    outer_pad_grid: int                         # outer pad: outer_pad_grid x outer_pad_grid tiles
     pad_solref: tuple[float, float]
     pad_solimp: tuple[float, float, float, float, float]
     finger_friction: tuple[float, float, float]

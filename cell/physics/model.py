@@ -286,11 +286,13 @@ def build_xml(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None
             # each pad slab is a pad_grid x pad_grid tiling of boxes: one convex pair gives one
             # contact point, so a single slab carried the whole grip at one corner and a pinched
             # part pivoted about it; the tiles spread the contacts over the pad's patch
-            n = g.pad_grid
-            tw, tl = gc.pad.width / n, gc.pad.length / n
-            pad_contact = (f'friction="{_f(g.pad_friction)}" condim="{g.contact_dim}" priority="1" '
-                           f'solref="{_f(g.pad_solref)}" solimp="{_f(g.pad_solimp)}"')
-            for side, y in (("in", pt / 2), ("out", th - pt / 2)):
+            # (the inner, external-grasp, pad and the outer, internal-grasp, pad each their own
+            # grid and friction: the torsional friction is one tile's own patch)
+            for side, y, n, fr in (("in", pt / 2, g.pad_grid, g.pad_friction),
+                                   ("out", th - pt / 2, g.outer_pad_grid, g.outer_pad_friction)):
+                tw, tl = gc.pad.width / n, gc.pad.length / n
+                pad_contact = (f'friction="{_f(fr)}" condim="{g.contact_dim}" priority="1" '
+                               f'solref="{_f(g.pad_solref)}" solimp="{_f(g.pad_solimp)}"')
                 for ix in range(n):
                     for iz in range(n):
                         px, pz = -gc.pad.width / 2 + (ix + 0.5) * tw, -gc.pad.length / 2 + (iz + 0.5) * tl
