@@ -48,24 +48,20 @@ gripper:
   # (the part's face is never exactly parallel to the pad: mesh frames, 2 deg of pose noise) and a
   # pinched part pivoted about it (a sugar box pinched flat 30 mm off its centre turned 70 deg).
   # Tiles spread the contact points over the pad as the pad's real pressure patch does.
-  # The inner pad (external grasps): 2 x 2 tiles (session 15; 3 x 3 before). MuJoCo's multi-point
-  # convex contacts (multiccd) give each tile up to 4 points on every CoACD piece it presses, so
-  # the held steps cost in proportion to tiles x pieces (tless_obj_10: 80-130 contacts, ~1 ms per
-  # step with 3 x 3). Replayed on the tune seed's recorded picks (T-LESS 60, YCB 120): see
-  # docs/physics.md, session 15; multiccd off instead dropped a held part (session 14).
-  pad_grid: 2
+  # The inner pad (external grasps). Session 15 tried 2 x 2 (physics CPU -33 % on the dearest
+  # T-LESS picks, tune-seed verdicts all the same with 2.7 mm torsion) and did not keep it: on the
+  # report seed two YCB holds near the 10 deg slip limit went over it (docs/physics.md, session 15).
+  pad_grid: 3
   # sliding, torsional [m], rolling [m]: urethane pad on plastic/cardboard/metal, mu = 1.0.
-  # Torsional: the whole pad's friction torque, all tiles pressed evenly (their lever arms + each
-  # tile's own torsion), is the 3 x 3 tiling's: 3 x 3 tiles with their own patch's mu N x 0.383 s
-  # (s = 6.7 mm: 2.6 mm) gave 9.8 mm x mu N for the pad (the square pad itself: 0.383 x 20 mm =
-  # 7.7 mm); 2 x 2 tiles sit 7.1 mm off the centre, so 2.7 mm each. One 10 mm tile's own patch
-  # (3.9 mm) made the pad 1.43x the square's and held 3 of the 4 tune-seed mustard slips (a looser
-  # model, not a better grip); 2.7 mm slips them as before. Measured with 3x3 tiles: point torsion
-  # (0.5 mm) let a 603 g mustard bottle pinched 36 mm from its centre of mass (0.21 N m) turn
-  # 88 deg in the pads; 2.6 mm: 5 deg.
-  pad_friction: [1.0, 0.0027, 0.0001]
+  # Torsional = the friction torque of one tile's own patch about its centre, mu N x 0.383 s for a
+  # uniformly pressed square of side s (s = 6.7 mm tiles: 2.6 mm). Bounds: with all tiles pressed
+  # evenly the model's torque (tile lever arms + the tiles' own patches) exceeds the whole pad's
+  # 0.383 x 20 mm by up to ~1.3x; a tile touched over a sliver still gets its whole patch's 2.6 mm.
+  # Measured with 3x3 tiles: point torsion (0.5 mm) let a 603 g mustard bottle pinched 36 mm from
+  # its centre of mass (0.21 N m) turn 88 deg in the pads; 2.6 mm: 5 deg.
+  pad_friction: [1.0, 0.0026, 0.0001]
   # The outer pad (the finger's outer face: internal grasps, fingers spread in a bore) has its own
-  # grid and friction, 3 x 3 as tuned in sessions 13-14 (not re-verified with 2 x 2).
+  # grid and friction (the same rule), tuned with 3 x 3 in sessions 13-14.
   outer_pad_grid: 3
   outer_pad_friction: [1.0, 0.0026, 0.0001]
   finger_friction: [0.3, 0.0005, 0.0001]  # aluminium finger body
