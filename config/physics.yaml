@@ -43,11 +43,14 @@ gripper:
   # apex then sat 2 mm farther out than the flat face had and met CoACD pieces that fill the
   # ring housing's cavity under its 6 mm lip (tune seed: 5 of 20 knocked, 0 entering closed).
   pad_thickness: 0.003         # [m] pad slab on each finger face; the finger body behind it is recessed by this (the contact face is the pad)
-  # Pad contact: each pad slab is pad_grid x pad_grid tiles. MuJoCo gives one contact point per
-  # convex pair: a single slab carried the whole grip at one corner (the part's face is never
-  # exactly parallel to the pad: mesh frames, 2 deg of pose noise) and a pinched part pivoted about
-  # it (a sugar box pinched flat 30 mm off its centre turned 70 deg). Tiles spread the contact
-  # points over the pad as the pad's real pressure patch does.
+  # Pad contact: each pad slab is a grid of tiles. MuJoCo gives one contact point per convex
+  # pair unless the faces are nearly parallel: a single slab carried the whole grip at one corner
+  # (the part's face is never exactly parallel to the pad: mesh frames, 2 deg of pose noise) and a
+  # pinched part pivoted about it (a sugar box pinched flat 30 mm off its centre turned 70 deg).
+  # Tiles spread the contact points over the pad as the pad's real pressure patch does.
+  # The inner pad (external grasps). Session 15 tried 2 x 2 (physics CPU -33 % on the dearest
+  # T-LESS picks, tune-seed verdicts all the same with 2.7 mm torsion) and did not keep it: on the
+  # report seed two YCB holds near the 10 deg slip limit went over it (docs/physics.md, session 15).
   pad_grid: 3
   # sliding, torsional [m], rolling [m]: urethane pad on plastic/cardboard/metal, mu = 1.0.
   # Torsional = the friction torque of one tile's own patch about its centre, mu N x 0.383 s for a
@@ -57,6 +60,10 @@ gripper:
   # Measured with 3x3 tiles: point torsion (0.5 mm) let a 603 g mustard bottle pinched 36 mm from
   # its centre of mass (0.21 N m) turn 88 deg in the pads; 2.6 mm: 5 deg.
   pad_friction: [1.0, 0.0026, 0.0001]
+  # The outer pad (the finger's outer face: internal grasps, fingers spread in a bore) has its own
+  # grid and friction (the same rule), tuned with 3 x 3 in sessions 13-14.
+  outer_pad_grid: 3
+  outer_pad_friction: [1.0, 0.0026, 0.0001]
   finger_friction: [0.3, 0.0005, 0.0001]  # aluminium finger body
   # Pad compliance (urethane): the contact impedance starts at 0.9 (the default geoms' 0.99) so
   # a 40 N grip presses the pad ~0.4-0.5 mm in and a pad a degree or two off a face touches with
