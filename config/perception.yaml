@@ -51,6 +51,17 @@ localisation:
     agreement_tolerance_m: 0.006
     agreement_bin_px: 8      # self-occlusion z-buffer bins
     agreement_points: 1500   # model points checked
+  axis_turns:                # a part revolute about an axis except for a feature (a mug's handle): after ICP,
+    enabled: true            # re-fit from the pose turned by each of turns_deg, keep the best fitness x agreement
+    turns_deg: [30, 60, 90, 120, 150, 180, 210, 240, 270, 300, 330]
+    fit_turns_deg: [90, 180, 270]  # the axis is fitted (direction + point) with these turns
+    inlier_m: 0.002          # a turned model point this near the surface is on the revolute body
+    min_share: 0.60          # searched when >= 60 % of the model is revolute about the axis (mug 0.87) ...
+    max_share: 0.97          # ... and < 97 % within 3 x inlier_m (a can: 1.00, not searched; mug 0.955)
+    samples: 400             # model points of the axis fit (once per part, at start-up)
+    iterations: 120          # simplex steps per start
+    refine_starts: 6         # all 6 starts: the mug's body axis is not the nearest by the unrefined cost
+    min_gain: 0.01           # a turn replaces the fit only when fitness x agreement gains this
 hands:
   tracker:
     python: ../.venv-hands/bin/python   # made by tools/setup.sh: mediapipe==0.10.21 + numpy<2

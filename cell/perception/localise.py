@@ -99,6 +99,54 @@ class AcceptConfig:
 
 
 @dataclass(frozen=True)
+class AxisTurnConfig:
+    """``localisation.axis_turns``: the turn search about a near-revolute axis (a mug's body).
+
+    A part rotationally symmetric about an axis except for a feature (a handle) fits the visible
+    body equally well at any turn about that axis; ICP from a guess turned away from the truth
+    stays there with a high fitness. After a fit, the part localiser
+    (:class:`cell.perception.part_localiser.PartLocaliser`) re-runs its ICP from the pose turned
+    by each of ``turns_deg`` about the axis and keeps the turn whose fit, fitness x depth
+    agreement, is best (the feature's visible points and the free space around it decide).
+
+    Attributes
+    ----------
+    enabled : bool
+    turns_deg : list of float
+        Turns tried about the axis [deg].
+    fit_turns_deg : list of float
+        Turns the axis is fitted with (:func:`cell.perception.symmetry.near_revolute_axis`) [deg].
+    inlier_m : float
+        A turned model point within this of the surface is on the revolute body [m].
+    min_share : float
+        The axis is searched when at least this share of the model is revolute about it (worst
+        of ``turns_deg``) ...
+    max_share : float
+        ... and less than this share lies within ``3 * inlier_m`` (a feature stands off: a can,
+        fully revolute, is not searched: its turns cannot be told apart).
+    samples : int
+        Model points of the axis fit.
+    iterations : int
+        Simplex steps per start of the axis fit.
+    refine_starts : int
+        Starts of the axis fit refined (of the 3 frame axes + 3 principal axes).
+    min_gain : float
+        A turn replaces the fit only when its fitness x agreement is higher by this.
+    """
+
+    enabled: bool
+    turns_deg: list[float]
+    fit_turns_deg: list[float]
+    inlier_m: float
+    min_share: float
+    max_share: float
+    samples: int
+    iterations: int
+    refine_starts: int
+    min_gain: float
+
+
+@dataclass(frozen=True)
 class LocalisationConfig:
     z_min_m: float
     z_max_m: float
@@ -108,6 +156,7 @@ class LocalisationConfig:
     global_registration: GlobalRegistrationConfig
     icp: IcpConfig
     accept: AcceptConfig
+    axis_turns: AxisTurnConfig
 
 
 def load_localisation_config(path: str | Path) -> LocalisationConfig:

@@ -30,6 +30,7 @@ from cell.perception import fast_icp
 from cell.perception.errors import PartNotFound, PoseNotConfirmed
 from cell.perception.localise import Localisation, depth_agreement, localise, prepare_model
 from cell.perception.scene_match import localise_in_clutter, prepare_clutter_model
+from cell.perception.symmetry import near_revolute_axis
 
 
 @dataclass(frozen=True)
@@ -130,6 +131,12 @@ class PartLocaliser:
         # about one point each, and the grid reaches the widest correspondence distance
         self._grid = fast_icp.model_grid(self._model_points, self._model_normals,
                                          self.loc_cfg.icp.coarse_voxel_m, max(cfg.distances_m))
+        # A part revolute about an axis but for a feature (a mug and its handle): the turns
+        # (K, 4, 4) about that axis, tried after every fit (:meth:`_turned`); None otherwise
+        at = self.loc_cfg.axis_turns
+        self.axis_turns = (near_revolute_axis(model, at.turns_deg, at.fit_turns_deg, at.inlier_m, at.min_share,
+                                              at.max_share, at.samples, at.iterations, at.refine_starts)
+                           if at.enabled else None)
 
     # --- the two paths -------------------------------------------------------------------
     def localise(self, frame, guesses, table_in_camera: tuple[np.ndarray, float] | None,
@@ -169,7 +176,9 @@ class PartLocaliser:
             except _NoPoints as e:
                 rejected.append({"reason": str(e)})
                 continue
-            if self._accept(res, frame, exclude_mask):
+            ok = self._accept(res, frame, exclude_mask)
+            res, ok = self._turned(res, ok, frame, table_in_camera, exclude_mask)
+            if ok:
                 res.fast = {"attempts": len(tried), "rejected": rejected}
                 res.stage_ms["total"] = 1000 * (time.perf_counter() - t0)
                 return res
@@ -200,6 +209,7 @@ class PartLocaliser:
             try:
                 pol = self.refine(frame, g.object2camera, table_in_camera, exclude_mask)
                 ok = self._accept(pol, frame, exclude_mask)
+                pol, ok = self._turned(pol, ok, frame, table_in_camera, exclude_mask)
             except _NoPoints as e:
                 pol, ok = None, False
                 rejected.append({"reason": f"global pose: {e}"})
@@ -278,6 +288,38 @@ class PartLocaliser:
                     global_fit=out.fast["global_fit"])
         stage["total"] = 1000 * (time.perf_counter() - t0)
         return out
+
+    def _turned(self, res: Localisation, ok: bool, frame, table_in_camera, exclude_mask) -> tuple[Localisation, bool]:
+        """The fit ``res`` (``ok``: it passed :meth:`_accept`) or, for a part with a near-revolute
+        axis (``localisation.axis_turns``), the fast-path fit from ``res`` turned about that axis
+        that passes :meth:`_accept` with the highest fitness x depth agreement, when that beats
+        ``res``'s by ``min_gain`` (a rejected ``res`` scores 0). The body fits every turn alike;
+        the feature's visible points (fitness) and the free space where a wrong turn puts it
+        (agreement) decide. Returns ``(fit, accepted)``."""
+        if self.axis_turns is None:
+            return res, ok
+        t = time.perf_counter()
+        best, best_score = res, (res.fitness * res.agreement if ok else 0.0)
+        gain = self.loc_cfg.axis_turns.min_gain
+        tried = 0
+        for turn in self.axis_turns:
+            try:
+                r = self.refine(frame, res.object2camera @ turn, table_in_camera, exclude_mask)
+            except _NoPoints:
+                continue
+            tried += 1
+            if not self._accept(r, frame, exclude_mask):
+                continue
+            score = r.fitness * r.agreement
+            if score > best_score + (gain if best is res else 0.0):
+                best, best_score = r, score
+        stage = dict(res.stage_ms)
+        if best is not res:
+            stage.update({f"turned_{k}": v for k, v in best.stage_ms.items()})
+            ok = True
+        stage["turns"] = 1000 * (time.perf_counter() - t)
+        best.stage_ms = stage
+        return best, ok
 
     def _crop_share(self, frame, object2camera, table_in_camera, exclude_mask) -> float:
         """Share of the crop's points (around ``object2camera``) within ``alone_distance_m`` of

@@ -111,3 +111,108 @@ def equivalent_turns(model, tolerance_m: float, max_deviation_m: float, quantile
         if float(np.quantile(d, quantile)) <= max_deviation_m:
             out.append(s)
     return out
+
+
+def near_revolute_axis(model, turns_deg, fit_turns_deg, inlier_m: float, min_share: float, max_share: float,
+                       samples: int, iterations: int, refine_starts: int,
+                       seed: int = 0) -> np.ndarray | None:
+    """The axis about which ``model`` is rotationally symmetric except for a feature (a mug's
+    body without its handle), as the turns (4, 4) of the object frame about it by ``turns_deg``;
+    None when the part has no such axis.
+
+    The axis (a direction and a point) is fitted, from each of the object frame's axes through
+    the bounding-box centre and the principal axes through the centroid, by Nelder-Mead on the
+    share of the model's points that, turned by every one of ``turns_deg``, lie within
+    ``inlier_m`` of the surface (the worst turn counts). A feature off the axis (the handle)
+    moves the centroid and the principal axes off the body's axis, hence the fit. The axis is
+    kept when its worst-turn share is at least ``min_share`` (most of the surface is revolute)
+    and the worst-turn share within ``3 * inlier_m`` is below ``max_share`` (a feature stands off
+    the body: not a fully revolute part, a can, whose turns cannot be told apart and are not
+    searched). The fit uses ``samples`` model points, the turns ``fit_turns_deg`` and at most
+    ``iterations`` simplex steps on each of the ``refine_starts`` starts nearest a revolute axis
+    (mean clipped distance of the turned points); the result is kept per model.
+    """
+    import hashlib
+
+    from scipy.optimize import minimize
+
+    pts_all = np.asarray(model.points, float)
+    h = hashlib.sha1(np.ascontiguousarray(pts_all).tobytes())
+    key = ("revolute", h.hexdigest(), tuple(float(t) for t in turns_deg), tuple(float(t) for t in fit_turns_deg),
+           float(inlier_m), float(min_share), float(max_share), int(samples), int(iterations), int(refine_starts), int(seed))
+    if key in _EXCESS_CACHE:
+        return _EXCESS_CACHE[key]
+    rng = np.random.default_rng(seed)
+    pts = pts_all[rng.permutation(len(pts_all))[:samples]]
+    angles = np.radians(np.asarray(turns_deg, float))
+    fit_angles = np.radians(np.asarray(fit_turns_deg, float))
+    centroid = pts.mean(axis=0)
+    _, _, pca = np.linalg.svd(pts - centroid, full_matrices=False)
+    box = (pts_all.min(axis=0) + pts_all.max(axis=0)) / 2
+
+    def frame_of(a):
+        a = a / np.linalg.norm(a)
+        u = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        u /= np.linalg.norm(u)
+        return u, np.cross(a, u)
+
+    def axis_of(x, c0, a0, u, v):
+        a = a0 + x[0] * u + x[1] * v
+        return c0 + x[2] * u + x[3] * v, a / np.linalg.norm(a)
+
+    def dist(q):
+        return np.asarray(model.query(q)[0], float)
+
+    def share(c, a, band):
+        worst = 1.0
+        for ang in angles:
+            r = rotation_from_rotvec(a * ang)
+            worst = min(worst, float((dist((pts - c) @ r.T + c) <= band).mean()))
+        return worst
+
+    def cost_of(c0, a0, u, v):
+        # a smooth objective for the simplex: the mean distance of the turned points, clipped at
+        # a few inlier bands (the feature's points do not pull the axis)
+        def cost(x):
+            c, a = axis_of(x, c0, a0, u, v)
+            tot = 0.0
+            for ang in fit_angles:
+                r = rotation_from_rotvec(a * ang)
+                tot += float(np.minimum(dist((pts - c) @ r.T + c), 3 * inlier_m).mean())
+            return tot
+        return cost
+
+    starts = []
+    for c0, a0 in [(box, e) for e in np.eye(3)] + [(centroid, e) for e in pca]:
+        u, v = frame_of(a0)
+        cost = cost_of(c0, a0, u, v)
+        starts.append((cost(np.zeros(4)), c0, a0, u, v, cost))
+    # only the starts nearest a revolute axis are refined
+    starts.sort(key=lambda t: t[0])
+    best = (-1.0, None, None)
+    for _, c0, a0, u, v, cost in starts[:refine_starts]:
+        # the simplex: tilts of the direction by ~0.1 rad, shifts of the point by 5 mm
+        simplex = np.vstack([np.zeros(4), np.diag([0.1, 0.1, 0.005, 0.005])])
+        x = minimize(cost, np.zeros(4), method="Nelder-Mead",
+                     options={"initial_simplex": simplex, "xatol": 1e-4, "fatol": 1e-6, "maxiter": iterations}).x
+        c, a = axis_of(x, c0, a0, u, v)
+        s = share(c, a, inlier_m)
+        if s > best[0]:
+            best = (s, c, a)
+    s, c, a = best
+    wide = share(c, a, 3 * inlier_m)
+    out = None
+    if s >= min_share and wide < max_share:
+        out = []
+        for ang in angles:
+            r = rotation_from_rotvec(a * ang)
+            t = np.eye(4)
+            t[:3, :3] = r
+            t[:3, 3] = c - r @ c
+            out.append(t)
+        out = np.asarray(out)
+    if len(_EXCESS_CACHE) >= _EXCESS_CACHE_SIZE:
+        _EXCESS_CACHE.pop(next(iter(_EXCESS_CACHE)))
+    _EXCESS_CACHE[key] = out
+    _EXCESS_CACHE[key + ("share",)] = (s, wide)
+    return out

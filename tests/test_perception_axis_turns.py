@@ -1,0 +1,115 @@
+"""The part localiser's turn search about a near-revolute axis (``localisation.axis_turns``):
+a mug's body fits any turn about its axis, so ICP from a guess turned away from the truth stays
+there with a high fitness and the handle is planned where it is not. After the fit the localiser
+re-fits from the pose turned about the axis the model has (fitted once per part,
+:func:`cell.perception.symmetry.near_revolute_axis`) and keeps the best fitness x agreement.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from cell.builtin import MUG, make_box_part_mesh, make_mug_mesh
+from cell.config import CELL_YAML
+from cell.errors import CellError
+from cell.configs import load_all
+from cell.model.object import ObjectModel
+from cell.perception.part_localiser import PartLocaliser
+from cell.transforms import make_transform, rotation_from_rotvec
+from drivers.camera.sim import SimCamera, SimObject, SimScene
+
+
+@pytest.fixture(scope="module")
+def mug():
+    configs = load_all(CELL_YAML)
+    model = ObjectModel.from_trimesh(make_mug_mesh(), "builtin_mug", configs.planner.object_sampling,
+                                     source="cell.builtin")
+    return configs, model
+
+
+def _localiser(configs, model, enabled: bool) -> PartLocaliser:
+    lc = configs.localisation
+    lc = dataclasses.replace(lc, axis_turns=dataclasses.replace(lc.axis_turns, enabled=enabled))
+    return PartLocaliser(model, configs.cell.localise, lc, configs.clutter_localisation)
+
+
+def _turn_deg(a: np.ndarray, b: np.ndarray) -> float:
+    d = np.linalg.inv(a)[:3, :3] @ b[:3, :3]
+    return float(np.degrees(np.arccos(np.clip((np.trace(d) - 1) / 2, -1.0, 1.0))))
+
+
+def _scenes(configs, model, n: int, seed: int):
+    """``n`` rendered frames of the mug upright at random yaw (handle visible or not) with
+    ``(frame, truth object2camera, table plane in the camera)``."""
+    cam_cfg = configs.camera
+    rng = np.random.default_rng(seed)
+    base2camera = np.linalg.inv(cam_cfg.camera2base_matrix)
+    table_n = base2camera[:3, 2]
+    table = (table_n, -float(table_n @ base2camera[:3, 3]))
+    out = []
+    for _ in range(n):
+        yaw = rng.uniform(-np.pi, np.pi)
+        object2base = make_transform(rotation_from_rotvec([0.0, 0.0, yaw]), [*rng.uniform(-0.03, 0.03, 2), 0.0])
+        cam = SimCamera(cam_cfg.sim, cam_cfg.camera2base_matrix, SimScene([SimObject(model.mesh, object2base)]))
+        out.append((cam.render(cam.scene, rng).frame, cam.object2camera(cam.scene.objects[0]), table))
+    return out
+
+
+def _handle_seen(frame, model, truth, min_points: int = 30, tol_m: float = 0.003) -> bool:
+    """At least ``min_points`` of the handle's model points (off the body's radius,
+    ``cell.builtin.MUG``) are seen by the camera at the true pose (the depth image there)."""
+    pts = np.asarray(model.points)
+    handle = pts[np.hypot(pts[:, 0], pts[:, 1]) > MUG["radius"] + 0.003]
+    p = handle @ truth[:3, :3].T + truth[:3, 3]
+    k = frame.intrinsics
+    u = np.round(k.fx * p[:, 0] / p[:, 2] + k.cx).astype(int)
+    v = np.round(k.fy * p[:, 1] / p[:, 2] + k.cy).astype(int)
+    ok = (u >= 0) & (u < k.width) & (v >= 0) & (v < k.height)
+    d = frame.depth[v[ok], u[ok]]
+    return int((np.abs(d - p[ok, 2]) < tol_m).sum()) >= min_points
+
+
+def test_mug_has_a_near_revolute_axis_and_a_box_none(mug):
+    configs, model = mug
+    loc = _localiser(configs, model, True)
+    assert loc.axis_turns is not None and len(loc.axis_turns) == len(configs.localisation.axis_turns.turns_deg)
+    # the turns are about the mug's own axis (z through the body's centre, cell.builtin)
+    for t, deg in zip(loc.axis_turns, configs.localisation.axis_turns.turns_deg):
+        axis = rotation_axis = np.array([t[2, 1] - t[1, 2], t[0, 2] - t[2, 0], t[1, 0] - t[0, 1]])
+        if np.linalg.norm(axis) > 1e-6:
+            assert abs(rotation_axis[2]) / np.linalg.norm(rotation_axis) > 0.99
+        assert _turn_deg(np.eye(4), t) == pytest.approx(min(deg, 360 - deg), abs=0.5)
+        # the axis passes through the body's centre (x = y = 0): a point on it stays put
+        assert np.linalg.norm(t[:2, :3] @ [0.0, 0.0, 0.05] + t[:2, 3] - [0.0, 0.0]) < 0.003
+    box = ObjectModel.from_trimesh(make_box_part_mesh(), "builtin_box", configs.planner.object_sampling,
+                                   source="cell.builtin")
+    assert _localiser(configs, box, True).axis_turns is None
+
+
+@pytest.mark.parametrize("turn_deg", [120.0, -150.0])
+def test_mug_found_with_its_handle_from_a_turned_guess(mug, turn_deg):
+    """From a guess turned about the axis (the previous mug's yaw), the handle comes back to
+    within 10 deg on every frame where it is seen; without the search the localiser refuses
+    some of them (or returns them turned)."""
+    configs, model = mug
+    on, off = _localiser(configs, model, True), _localiser(configs, model, False)
+    turn = make_transform(rotation_from_rotvec([0.0, 0.0, np.radians(turn_deg)]), np.zeros(3))
+    errs_on, errs_off = [], []
+    seen = 0
+    for frame, truth, table in _scenes(configs, model, 8, seed=5):
+        if not _handle_seen(frame, model, truth):
+            continue  # the handle behind the body: every turn that keeps it hidden is as good
+        seen += 1
+        guess = truth @ turn
+        errs_on.append(_turn_deg(truth, on.localise(frame, [guess], table).object2camera))
+        try:
+            errs_off.append(_turn_deg(truth, off.localise(frame, [guess], table).object2camera))
+        except CellError:  # refused (LocalisationFailed, PoseNotConfirmed)
+            errs_off.append(None)
+    assert seen >= 3
+    assert max(errs_on) < 10.0, errs_on
+    # without the search the same frames are refused or found turned (the case exists)
+    assert any(e is None or e > 30.0 for e in errs_off), errs_off
