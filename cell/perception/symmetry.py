@@ -161,7 +161,9 @@ def near_revolute_axis(model, turns_deg, fit_turns_deg, inlier_m: float, min_sha
         return c0 + x[2] * u + x[3] * v, a / np.linalg.norm(a)
 
     def dist(q):
-        return np.asarray(model.query(q)[0], float)
+        # only distances up to 3 inlier bands matter (the cost clips there, the shares count
+        # within it): farther ones come back inf, the same results at a cheaper search
+        return np.asarray(model.query(q, distance_upper_bound=3 * inlier_m)[0], float)
 
     def share(c, a, band):
         worst = 1.0
