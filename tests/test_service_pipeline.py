@@ -105,9 +105,10 @@ def _pose_error(a2b: np.ndarray, b2b: np.ndarray) -> tuple[float, float]:
 
 
 def test_fast_path_rejects_a_moved_part_and_falls_back(cell):
-    """A part turned half a turn from both the last pose and the feeder's nominal one: both
-    fast-path fits are rejected by the thresholds and the global registration (FPFH + RANSAC +
-    ICP) localises it; the next part near it is found by the fast path from that last pose."""
+    """A part turned half a turn from both the last pose and the feeder's nominal one: the
+    fast path's turn search about the mug's axis finds it; without that search both fast-path
+    fits are rejected by the thresholds and the global registration (FPFH + RANSAC + ICP)
+    localises it; the next part near it is found by the fast path from that last pose."""
     from cell.pipeline.stages import StageContext
 
     svc, c = cell
@@ -118,6 +119,17 @@ def test_fast_path_rejects_a_moved_part_and_falls_back(cell):
 
     ctx = StageContext("fb", lambda f, m: None)
     _place(st, 0.0, 0.0, 3.1)
+    part = st.parts["builtin_mug"]
+    last, turns = part.last_object2camera, part.localiser.axis_turns
+    # Half a turn about the mug's axis: the turn search (localisation.axis_turns) finds it on
+    # the fast path itself, from the last pose turned about the body's axis
+    assert turns is not None
+    loc = st.localise("builtin_mug", ctx)
+    assert loc.method == "fast" and "turns" in loc.detail["stage_ms"], loc.detail
+    dt, dr = _pose_error(loc.object2base, st.scene.object2base)
+    assert dt < 0.002 and dr < 1.0, (dt, dr)
+    # Without the search both fast-path fits are rejected and the global registration decides
+    part.last_object2camera, part.localiser.axis_turns = last, None
     try:
         loc = st.localise("builtin_mug", ctx)
     except PerceptionError as e:
@@ -128,6 +140,8 @@ def test_fast_path_rejects_a_moved_part_and_falls_back(cell):
         assert e.detail["fast_attempts"] == 2 and len(e.detail["fast_rejected"]) == 2, e.detail
         assert all(r.get("fitness", 0.0) < 0.97 or r.get("agreement", 1.0) < 0.9 for r in e.detail["fast_rejected"])
         return
+    finally:
+        part.localiser.axis_turns = turns
     assert loc.method == "global", loc.detail
     assert loc.detail["fast_attempts"] == 2 and len(loc.detail["fast_rejected"]) == 2
     assert all(r.get("fitness", 0.0) < 0.97 or r.get("agreement", 1.0) < 0.9 for r in loc.detail["fast_rejected"])
