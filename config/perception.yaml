@@ -53,15 +53,21 @@ localisation:
     agreement_points: 1500   # model points checked
   axis_turns:                # a part revolute about an axis except for a feature (a mug's handle): after ICP,
     enabled: true            # re-fit from the pose turned by each of turns_deg, keep the best fitness x agreement
-    turns_deg: [30, 60, 90, 120, 150, 180, 210, 240, 270, 300, 330]
+    turns_deg: [10, 20, 30, 40, 50, 60, 70, 80, 90, 100, 110, 120, 130, 140, 150, 160, 170, 180, 190, 200, 210, 220, 230, 240, 250, 260, 270, 280, 290, 300, 310, 320, 330, 340, 350]
     fit_turns_deg: [90, 180, 270]  # the axis is fitted (direction + point) with these turns
     inlier_m: 0.002          # a turned model point this near the surface is on the revolute body
     min_share: 0.60          # searched when >= 60 % of the model is revolute about the axis (mug 0.87) ...
     max_share: 0.97          # ... and < 97 % within 3 x inlier_m (a can: 1.00, not searched; mug 0.955)
-    samples: 400             # model points of the axis fit (once per part, at start-up)
+    samples: 400             # model points of the axis fit (once per part, then cached on disk)
     iterations: 120          # simplex steps per start
     refine_starts: 6         # all 6 starts: the mug's body axis is not the nearest by the unrefined cost
     min_gain: 0.01           # a turn replaces the fit only when fitness x agreement gains this
+    search_below_fitness: 0.99    # an accepted fit with fitness >= this ...
+    search_below_agreement: 0.98  # ... and depth agreement >= this is kept as it is (no turn tried)
+    refine_best: 2           # turns re-fitted by ICP: the best by fitness x agreement at the unmoved turned pose
+    screen_distance_m: 0.006 # ... that fitness: the share of the fit's scene points within this of the turned model
+    screen_points: 400       # ... on this many scene points and agreement check points (even subsamples)
+    cache_dir: ../.cache/revolute  # the axis fit, one file per model ("" disables the cache)
 hands:
   tracker:
     python: ../.venv-hands/bin/python   # made by tools/setup.sh: mediapipe==0.10.21 + numpy<2

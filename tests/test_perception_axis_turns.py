@@ -1,8 +1,9 @@
 """The part localiser's turn search about a near-revolute axis (``localisation.axis_turns``):
 a mug's body fits any turn about its axis, so ICP from a guess turned away from the truth stays
-there with a high fitness and the handle is planned where it is not. After the fit the localiser
-re-fits from the pose turned about the axis the model has (fitted once per part,
-:func:`cell.perception.symmetry.near_revolute_axis`) and keeps the best fitness x agreement.
+there with a high fitness and the handle is planned where it is not. After a fit that is not
+convincing the localiser scores the pose turned about the axis the model has (fitted once per
+part and cached on disk, :func:`cell.perception.symmetry.near_revolute_axis`) without moving it,
+re-fits the best few turns and keeps the best fitness x agreement; a convincing fit pays nothing.
 """
 
 from __future__ import annotations
@@ -113,3 +114,56 @@ def test_mug_found_with_its_handle_from_a_turned_guess(mug, turn_deg):
     assert max(errs_on) < 10.0, errs_on
     # without the search the same frames are refused or found turned (the case exists)
     assert any(e is None or e > 30.0 for e in errs_off), errs_off
+
+
+def test_right_first_fit_skips_the_search_and_a_turned_one_refines_few(mug, monkeypatch):
+    """A fit from the true pose passes the gate (fitness and agreement above
+    ``search_below_*``): no turn is scored or re-fitted. From a half-turned guess with the handle
+    seen, the turns are screened unmoved and at most ``refine_best`` of them get an ICP."""
+    configs, model = mug
+    loc = _localiser(configs, model, True)
+    at = configs.localisation.axis_turns
+    calls = []
+    real = loc.refine
+    monkeypatch.setattr(loc, "refine", lambda *a, **k: calls.append(1) or real(*a, **k))
+    n_seen = 0
+    for frame, truth, table in _scenes(configs, model, 6, seed=8):
+        if not _handle_seen(frame, model, truth):
+            continue
+        n_seen += 1
+        right = loc.localise(frame, [truth], table)
+        assert "turns" not in right.stage_ms and right.method == "fast", right.stage_ms
+        assert right.fitness >= at.search_below_fitness and right.agreement >= at.search_below_agreement
+        calls.clear()
+        turned = loc.localise(frame, [truth @ make_transform(rotation_from_rotvec([0.0, 0.0, np.pi]), np.zeros(3))], table)
+        assert "turns" in turned.stage_ms
+        assert 1 <= len(calls) <= at.refine_best, len(calls)
+        assert _turn_deg(truth, turned.object2camera) < 10.0
+    assert n_seen >= 2
+
+
+def test_axis_fit_is_cached_on_disk_per_model(mug, tmp_path, monkeypatch):
+    """The axis fit (seconds of CPU) is written once per model under ``cache_dir`` and read back
+    by a fresh process (here: the in-memory cache emptied, the fit itself made to fail): the same
+    turns. Another model gets its own file."""
+    from cell.perception import symmetry
+
+    configs, model = mug
+    at = configs.localisation.axis_turns
+    args = (at.turns_deg, at.fit_turns_deg, at.inlier_m, at.min_share, at.max_share, at.samples, at.iterations,
+            at.refine_starts)
+    monkeypatch.setattr(symmetry, "_EXCESS_CACHE", {})
+    first = symmetry.near_revolute_axis(model, *args, cache_dir=tmp_path)
+    files = sorted(tmp_path.glob("*.npz"))
+    assert first is not None and len(files) == 1
+    monkeypatch.setattr(symmetry, "_EXCESS_CACHE", {})
+
+    def no_fit(*a, **k):
+        raise AssertionError("the axis was fitted again")
+
+    monkeypatch.setattr(symmetry, "_fit_revolute_axis", no_fit)
+    again = symmetry.near_revolute_axis(model, *args, cache_dir=tmp_path)
+    np.testing.assert_array_equal(again, first)
+    # a changed parameter is another entry (the fit runs, here: fails)
+    with pytest.raises(AssertionError, match="fitted again"):
+        symmetry.near_revolute_axis(model, *args[:-1], args[-1] - 1, cache_dir=tmp_path)

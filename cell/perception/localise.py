@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import load_dataclass
+from ..config import ConfigPath, load_dataclass
 from ..model.object import ObjectModel
 from ..transforms import invert_transform
 from .errors import InvalidPerceptionInput, LocalisationFailed, ObjectNotFound
@@ -104,10 +104,13 @@ class AxisTurnConfig:
 
     A part rotationally symmetric about an axis except for a feature (a handle) fits the visible
     body equally well at any turn about that axis; ICP from a guess turned away from the truth
-    stays there with a high fitness. After a fit, the part localiser
-    (:class:`cell.perception.part_localiser.PartLocaliser`) re-runs its ICP from the pose turned
-    by each of ``turns_deg`` about the axis and keeps the turn whose fit, fitness x depth
-    agreement, is best (the feature's visible points and the free space around it decide).
+    stays there with a high fitness. After a fit that is not convincing (rejected, or fitness
+    below ``search_below_fitness`` or depth agreement below ``search_below_agreement``), the
+    part localiser (:class:`cell.perception.part_localiser.PartLocaliser`) scores the pose
+    turned by each of ``turns_deg`` about the axis without moving it (fitness of the fit's own
+    scene points x depth agreement), re-runs its ICP from the ``refine_best`` best turns and
+    keeps the fit whose fitness x agreement is best (the feature's visible points and the free
+    space around it decide).
 
     Attributes
     ----------
@@ -132,6 +135,18 @@ class AxisTurnConfig:
         Starts of the axis fit refined (of the 3 frame axes + 3 principal axes).
     min_gain : float
         A turn replaces the fit only when its fitness x agreement is higher by this.
+    search_below_fitness : float
+        An accepted fit with at least this fast-path fitness ...
+    search_below_agreement : float
+        ... and at least this depth agreement is kept as it is (no turn is tried).
+    refine_best : int
+        Turns re-fitted by ICP, the best by their unmoved score.
+    screen_distance_m : float
+        Correspondence distance of the unmoved score's fitness [m].
+    screen_points : int
+        Scene points and depth-agreement check points of the unmoved score (even subsamples).
+    cache_dir : str
+        The axis fit's on-disk cache, one file per model ("" disables it).
     """
 
     enabled: bool
@@ -144,6 +159,17 @@ class AxisTurnConfig:
     iterations: int
     refine_starts: int
     min_gain: float
+    search_below_fitness: float
+    search_below_agreement: float
+    refine_best: int
+    screen_distance_m: float
+    screen_points: int
+    cache_dir: ConfigPath
+
+    @property
+    def cache_path(self) -> Path | None:
+        """Absolute cache directory, or None when caching is off."""
+        return Path(self.cache_dir) if self.cache_dir else None
 
 
 @dataclass(frozen=True)

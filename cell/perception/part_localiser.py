@@ -134,9 +134,12 @@ class PartLocaliser:
         # A part revolute about an axis but for a feature (a mug and its handle): the turns
         # (K, 4, 4) about that axis, tried after every fit (:meth:`_turned`); None otherwise
         at = self.loc_cfg.axis_turns
+        # (the fit, ~3 s CPU, is cached on disk per model: a service start reads it)
         self.axis_turns = (near_revolute_axis(model, at.turns_deg, at.fit_turns_deg, at.inlier_m, at.min_share,
-                                              at.max_share, at.samples, at.iterations, at.refine_starts)
+                                              at.max_share, at.samples, at.iterations, at.refine_starts,
+                                              cache_dir=at.cache_path)
                            if at.enabled else None)
+        self._screen_checks = None  # the turn screen's check points (_turn_scores), taken at first use
 
     # --- the two paths -------------------------------------------------------------------
     def localise(self, frame, guesses, table_in_camera: tuple[np.ndarray, float] | None,
@@ -172,12 +175,12 @@ class PartLocaliser:
                 continue
             tried.append(np.asarray(guess, float))
             try:
-                res = self.refine(frame, guess, table_in_camera, exclude_mask)
+                res, src = self._refine(frame, guess, table_in_camera, exclude_mask)
             except _NoPoints as e:
                 rejected.append({"reason": str(e)})
                 continue
             ok = self._accept(res, frame, exclude_mask)
-            res, ok = self._turned(res, ok, frame, table_in_camera, exclude_mask)
+            res, ok = self._turned(res, ok, src, frame, table_in_camera, exclude_mask)
             if ok:
                 res.fast = {"attempts": len(tried), "rejected": rejected}
                 res.stage_ms["total"] = 1000 * (time.perf_counter() - t0)
@@ -207,9 +210,9 @@ class PartLocaliser:
             # deg about the axis; a correct pose passes this check with fitness ~1.
             t2 = time.perf_counter()
             try:
-                pol = self.refine(frame, g.object2camera, table_in_camera, exclude_mask)
+                pol, src = self._refine(frame, g.object2camera, table_in_camera, exclude_mask)
                 ok = self._accept(pol, frame, exclude_mask)
-                pol, ok = self._turned(pol, ok, frame, table_in_camera, exclude_mask)
+                pol, ok = self._turned(pol, ok, src, frame, table_in_camera, exclude_mask)
             except _NoPoints as e:
                 pol, ok = None, False
                 rejected.append({"reason": f"global pose: {e}"})
@@ -289,29 +292,40 @@ class PartLocaliser:
         stage["total"] = 1000 * (time.perf_counter() - t0)
         return out
 
-    def _turned(self, res: Localisation, ok: bool, frame, table_in_camera, exclude_mask) -> tuple[Localisation, bool]:
-        """The fit ``res`` (``ok``: it passed :meth:`_accept`) or, for a part with a near-revolute
-        axis (``localisation.axis_turns``), the fast-path fit from ``res`` turned about that axis
-        that passes :meth:`_accept` with the highest fitness x depth agreement, when that beats
-        ``res``'s by ``min_gain`` (a rejected ``res`` scores 0). The body fits every turn alike;
-        the feature's visible points (fitness) and the free space where a wrong turn puts it
-        (agreement) decide. Returns ``(fit, accepted)``."""
+    def _turned(self, res: Localisation, ok: bool, src: np.ndarray, frame, table_in_camera,
+                exclude_mask) -> tuple[Localisation, bool]:
+        """The fit ``res`` (``ok``: it passed :meth:`_accept`; ``src``: its scene points, the
+        last ICP pass's) or, for a part with a near-revolute axis (``localisation.axis_turns``),
+        a fit from ``res`` turned about that axis, when ``res`` is not convincing.
+
+        A fit that passed with fitness >= ``search_below_fitness`` and agreement >=
+        ``search_below_agreement`` stands as it is (a right fit of the mug pays nothing). Else
+        every turn of ``res`` about the axis is scored where it lies (:meth:`_turn_scores`:
+        fitness of ``src`` against the model facing the camera x depth agreement, no ICP), the
+        ``refine_best`` best are re-fitted by the fast path's ICP, and the one that passes
+        :meth:`_accept` with the highest fitness x agreement replaces ``res`` when it beats it
+        by ``min_gain`` (a rejected ``res`` scores 0, so a turn can also rescue a refusal). The
+        body fits every turn alike; the feature's visible points (fitness) and the free space
+        where a wrong turn puts it (agreement) decide. Returns ``(fit, accepted)``."""
+        at = self.loc_cfg.axis_turns
         if self.axis_turns is None:
             return res, ok
+        if ok and res.fitness >= at.search_below_fitness and res.agreement >= at.search_below_agreement:
+            return res, ok
         t = time.perf_counter()
+        screen = self._turn_scores(res.object2camera, src, frame, exclude_mask)
         best, best_score = res, (res.fitness * res.agreement if ok else 0.0)
-        gain = self.loc_cfg.axis_turns.min_gain
-        tried = 0
-        for turn in self.axis_turns:
+        # only turns that score above the fit itself, scored alike, are worth an ICP
+        better = [k for k in np.argsort(-screen[1:], kind="stable")[:at.refine_best] if screen[1 + k] > screen[0]]
+        for k in better:
             try:
-                r = self.refine(frame, res.object2camera @ turn, table_in_camera, exclude_mask)
+                r = self.refine(frame, res.object2camera @ self.axis_turns[k], table_in_camera, exclude_mask)
             except _NoPoints:
                 continue
-            tried += 1
             if not self._accept(r, frame, exclude_mask):
                 continue
             score = r.fitness * r.agreement
-            if score > best_score + (gain if best is res else 0.0):
+            if score > best_score + (at.min_gain if best is res else 0.0):
                 best, best_score = r, score
         stage = dict(res.stage_ms)
         if best is not res:
@@ -320,6 +334,30 @@ class PartLocaliser:
         stage["turns"] = 1000 * (time.perf_counter() - t)
         best.stage_ms = stage
         return best, ok
+
+    def _turn_scores(self, object2camera: np.ndarray, src: np.ndarray, frame, exclude_mask) -> np.ndarray:
+        """Fitness x depth agreement (K + 1,) of the pose ``object2camera`` itself (first) and
+        turned by each of the K axis turns, unmoved: the share of the scene points ``src``
+        (M, 3; an even subsample of at most ``screen_points``) within ``screen_distance_m`` of
+        the model points facing the camera (the ICP's own correspondence search, no step taken)
+        times :func:`depth_agreement` on an even subsample of its check points (as many)."""
+        at = self.loc_cfg.axis_turns
+        src = np.ascontiguousarray(src[::max(1, -(-len(src) // at.screen_points))])
+        if self._screen_checks is None:
+            tpl = self.template
+            step = max(1, -(-len(tpl.check_points) // at.screen_points))
+            self._screen_checks = _Checks(tpl.check_points[::step], tpl.check_normals[::step])
+        out = np.zeros(len(self.axis_turns) + 1)
+        for k, turn in enumerate([np.eye(4), *self.axis_turns]):
+            pose = object2camera @ turn
+            camera2object = np.linalg.inv(pose)
+            facing = fast_icp.facing(self._grid.points, self._grid.normals, camera2object[:3, 3])
+            _, fitness, _, _ = fast_icp.icp(src, camera2object, self._grid, facing, at.screen_distance_m, 0, 1e-6, 1e-6)
+            if fitness <= 0.0:
+                continue
+            out[k] = fitness * depth_agreement(frame.depth, frame.intrinsics, self._screen_checks, pose,
+                                               self.loc_cfg.accept, exclude_mask)
+        return out
 
     def _crop_share(self, frame, object2camera, table_in_camera, exclude_mask) -> float:
         """Share of the crop's points (around ``object2camera``) within ``alone_distance_m`` of
@@ -348,7 +386,12 @@ class PartLocaliser:
     def refine(self, frame, guess: np.ndarray, table_in_camera=None, exclude_mask=None) -> Localisation:
         """The fast path: crop around the guess, coarse-to-fine point-to-plane ICP against the
         model's camera-facing side, re-cropped around the refined pose before the last pass;
-        returns the fit (not yet accepted).
+        returns the fit (not yet accepted). See :meth:`_refine`."""
+        return self._refine(frame, guess, table_in_camera, exclude_mask)[0]
+
+    def _refine(self, frame, guess: np.ndarray, table_in_camera=None,
+                exclude_mask=None) -> tuple[Localisation, np.ndarray]:
+        """:meth:`refine`'s fit and the scene points (M, 3) of its last ICP pass [m].
 
         Only model points whose normal faces the camera at the current pose are matched: a
         thin-walled part (a mug) otherwise has a second ICP minimum about one wall thickness
@@ -402,7 +445,7 @@ class PartLocaliser:
             camera2object, fitness, rmse, _ = fast_icp.icp(src, camera2object, self._grid, facing, dist,
                                                            c.iterations, 1e-6, 1e-6, hint)
         stage["icp"] = 1000 * (time.perf_counter() - t)
-        return PartPose(np.linalg.inv(camera2object), float(fitness), float(rmse), len(src), "fast", None, stage)
+        return PartPose(np.linalg.inv(camera2object), float(fitness), float(rmse), len(src), "fast", None, stage), src
 
     def _facing_mask(self, camera2object: np.ndarray) -> np.ndarray:
         """Model points (N,) whose normal faces the camera centre (``camera2object``'s translation)."""
@@ -572,6 +615,15 @@ def _compile_kernels() -> None:
         kernel(np.zeros((2, 2), np.float32), _NO_MASK, False, 0, 2, 0, 2, 1, 1.0, 1.0, 0.0, 0.0, np.zeros(3), 1.0,
                1.0, np.float32(0.1), np.float32(2.0), np.zeros(3), 0.0, 0.0)
         _box_points = kernel
+
+
+@dataclass(frozen=True)
+class _Checks:
+    """A subsample of a template's depth-agreement check points, as :func:`depth_agreement`
+    reads them (object frame: points (N, 3) [m], unit normals (N, 3))."""
+
+    check_points: np.ndarray
+    check_normals: np.ndarray
 
 
 class _NoPoints(Exception):

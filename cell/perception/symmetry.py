@@ -10,6 +10,8 @@ on their symmetry axes) and about the principal axes through the centroid.
 from __future__ import annotations
 
 import math
+import os
+from pathlib import Path
 
 import numpy as np
 
@@ -31,6 +33,7 @@ def discrete_symmetries(model, tolerance_m: float = 0.0005, samples: int = 3000,
 
 _EXCESS_CACHE: dict[tuple, list[tuple[np.ndarray, float]]] = {}
 _EXCESS_CACHE_SIZE = 64  # parts of a cell; each entry is a few kB
+_REVOLUTE_CACHE_VERSION = 1  # bump when near_revolute_axis's fit changes, so old cache files are ignored
 
 
 def _rotation_excess(model, samples: int, seed: int) -> list[tuple[np.ndarray, float]]:
@@ -114,8 +117,8 @@ def equivalent_turns(model, tolerance_m: float, max_deviation_m: float, quantile
 
 
 def near_revolute_axis(model, turns_deg, fit_turns_deg, inlier_m: float, min_share: float, max_share: float,
-                       samples: int, iterations: int, refine_starts: int,
-                       seed: int = 0) -> np.ndarray | None:
+                       samples: int, iterations: int, refine_starts: int, seed: int = 0,
+                       cache_dir: Path | None = None) -> np.ndarray | None:
     """The axis about which ``model`` is rotationally symmetric except for a feature (a mug's
     body without its handle), as the turns (4, 4) of the object frame about it by ``turns_deg``;
     None when the part has no such axis.
@@ -130,18 +133,62 @@ def near_revolute_axis(model, turns_deg, fit_turns_deg, inlier_m: float, min_sha
     the body: not a fully revolute part, a can, whose turns cannot be told apart and are not
     searched). The fit uses ``samples`` model points, the turns ``fit_turns_deg`` and at most
     ``iterations`` simplex steps on each of the ``refine_starts`` starts nearest a revolute axis
-    (mean clipped distance of the turned points); the result is kept per model.
+    (mean clipped distance of the turned points); the result is kept per model in memory and,
+    with ``cache_dir``, on disk as ``<cache_dir>/<sha1 of the model's points, mesh and every
+    parameter>.npz`` (the fit costs ~3 s CPU: a service start finds it there, as the collision
+    area's spheres and the physics' hulls).
     """
     import hashlib
-
-    from scipy.optimize import minimize
+    import json
 
     pts_all = np.asarray(model.points, float)
     h = hashlib.sha1(np.ascontiguousarray(pts_all).tobytes())
-    key = ("revolute", h.hexdigest(), tuple(float(t) for t in turns_deg), tuple(float(t) for t in fit_turns_deg),
-           float(inlier_m), float(min_share), float(max_share), int(samples), int(iterations), int(refine_starts), int(seed))
+    mesh = getattr(model, "mesh", None)
+    if mesh is not None:
+        h.update(np.ascontiguousarray(mesh.vertices, np.float64).tobytes())
+        h.update(np.ascontiguousarray(mesh.faces, np.int64).tobytes())
+    params = {"v": _REVOLUTE_CACHE_VERSION, "turns": [float(t) for t in turns_deg],
+              "fit_turns": [float(t) for t in fit_turns_deg], "inlier": float(inlier_m), "min": float(min_share),
+              "max": float(max_share), "samples": int(samples), "iterations": int(iterations),
+              "starts": int(refine_starts), "seed": int(seed)}
+    h.update(json.dumps(params, sort_keys=True).encode())
+    key = ("revolute", h.hexdigest())
     if key in _EXCESS_CACHE:
         return _EXCESS_CACHE[key]
+    f = None if cache_dir is None else Path(cache_dir) / f"revolute-{h.hexdigest()}.npz"
+    if f is not None and f.is_file():
+        try:
+            z = np.load(f, allow_pickle=False)
+            out = np.asarray(z["turns"], float) if bool(z["found"]) else None
+            _remember(key, out, tuple(float(v) for v in z["shares"]))
+            return out
+        except Exception:  # a truncated or foreign file: fit again and overwrite it
+            pass
+    out, shares = _fit_revolute_axis(model, pts_all, turns_deg, fit_turns_deg, inlier_m, min_share, max_share,
+                                     samples, iterations, refine_starts, seed)
+    _remember(key, out, shares)
+    if f is not None:
+        f.parent.mkdir(parents=True, exist_ok=True)
+        tmp = f.parent / f"{f.stem}.{os.getpid()}.tmp.npz"  # one per process: two services may start at once
+        np.savez(tmp, found=out is not None, turns=np.zeros((0, 4, 4)) if out is None else out,
+                 shares=np.asarray(shares, float))
+        tmp.replace(f)
+    return out
+
+
+def _remember(key: tuple, out, shares: tuple[float, float]) -> None:
+    if len(_EXCESS_CACHE) >= _EXCESS_CACHE_SIZE:
+        _EXCESS_CACHE.pop(next(iter(_EXCESS_CACHE)))
+    _EXCESS_CACHE[key] = out
+    _EXCESS_CACHE[key + ("share",)] = shares
+
+
+def _fit_revolute_axis(model, pts_all, turns_deg, fit_turns_deg, inlier_m, min_share, max_share, samples,
+                       iterations, refine_starts, seed) -> tuple[np.ndarray | None, tuple[float, float]]:
+    """:func:`near_revolute_axis`'s fit, uncached: ``(turns (K, 4, 4) or None, (share within
+    inlier_m, share within 3 inlier_m))``."""
+    from scipy.optimize import minimize
+
     rng = np.random.default_rng(seed)
     pts = pts_all[rng.permutation(len(pts_all))[:samples]]
     angles = np.radians(np.asarray(turns_deg, float))
@@ -213,8 +260,4 @@ def near_revolute_axis(model, turns_deg, fit_turns_deg, inlier_m: float, min_sha
             t[:3, 3] = c - r @ c
             out.append(t)
         out = np.asarray(out)
-    if len(_EXCESS_CACHE) >= _EXCESS_CACHE_SIZE:
-        _EXCESS_CACHE.pop(next(iter(_EXCESS_CACHE)))
-    _EXCESS_CACHE[key] = out
-    _EXCESS_CACHE[key + ("share",)] = (s, wide)
-    return out
+    return out, (float(s), float(wide))
