@@ -59,11 +59,12 @@ localisation:
     min_share: 0.60          # searched when >= 60 % of the model is revolute about the axis (mug 0.87) ...
     max_share: 0.97          # ... and < 97 % within 3 x inlier_m (a can: 1.00, not searched; mug 0.955)
     samples: 400             # model points of the axis fit (once per part, then cached on disk)
-    iterations: 120          # simplex steps per start
+    fit_iterations: 120      # simplex steps per start of the axis fit
     refine_starts: 6         # all 6 starts: the mug's body axis is not the nearest by the unrefined cost
     min_gain: 0.01           # a turn replaces the fit only when fitness x agreement gains this
-    search_below_fitness: 0.99    # an accepted fit with fitness >= this ...
-    search_below_agreement: 0.98  # ... and depth agreement >= this is kept as it is (no turn tried)
+    search_below_fitness: 0.99    # an accepted fit with fitness >= this ... (pick seed 7: right >= 0.997, wrong turns 0.97-0.99 or low agreement)
+    search_below_agreement: 0.95  # ... and depth agreement >= this is kept as it is (seed 7: right >= 0.969, wrong turns <= 0.921)
+    search_min_fitness: 0.80      # a fit below this is off the body, not searched (seed 7: turned on the body 0.90-0.94, off 0.29-0.72)
     refine_best: 2           # turns re-fitted by ICP: the best by fitness x agreement at the unmoved turned pose
     screen_distance_m: 0.006 # ... that fitness: the share of the fit's scene points within this of the turned model
     screen_points: 400       # ... on this many scene points and agreement check points (even subsamples)

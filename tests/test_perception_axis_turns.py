@@ -150,7 +150,7 @@ def test_axis_fit_is_cached_on_disk_per_model(mug, tmp_path, monkeypatch):
 
     configs, model = mug
     at = configs.localisation.axis_turns
-    args = (at.turns_deg, at.fit_turns_deg, at.inlier_m, at.min_share, at.max_share, at.samples, at.iterations,
+    args = (at.turns_deg, at.fit_turns_deg, at.inlier_m, at.min_share, at.max_share, at.samples, at.fit_iterations,
             at.refine_starts)
     monkeypatch.setattr(symmetry, "_EXCESS_CACHE", {})
     first = symmetry.near_revolute_axis(model, *args, cache_dir=tmp_path)

@@ -129,7 +129,7 @@ class AxisTurnConfig:
         fully revolute, is not searched: its turns cannot be told apart).
     samples : int
         Model points of the axis fit.
-    iterations : int
+    fit_iterations : int
         Simplex steps per start of the axis fit.
     refine_starts : int
         Starts of the axis fit refined (of the 3 frame axes + 3 principal axes).
@@ -139,6 +139,9 @@ class AxisTurnConfig:
         An accepted fit with at least this fast-path fitness ...
     search_below_agreement : float
         ... and at least this depth agreement is kept as it is (no turn is tried).
+    search_min_fitness : float
+        A fit below this fast-path fitness is not on the part's body: no turn is tried (the
+        global fallback decides).
     refine_best : int
         Turns re-fitted by ICP, the best by their unmoved score.
     screen_distance_m : float
@@ -156,11 +159,12 @@ class AxisTurnConfig:
     min_share: float
     max_share: float
     samples: int
-    iterations: int
+    fit_iterations: int
     refine_starts: int
     min_gain: float
     search_below_fitness: float
     search_below_agreement: float
+    search_min_fitness: float
     refine_best: int
     screen_distance_m: float
     screen_points: int

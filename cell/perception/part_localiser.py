@@ -136,7 +136,7 @@ class PartLocaliser:
         at = self.loc_cfg.axis_turns
         # (the fit, ~3 s CPU, is cached on disk per model: a service start reads it)
         self.axis_turns = (near_revolute_axis(model, at.turns_deg, at.fit_turns_deg, at.inlier_m, at.min_share,
-                                              at.max_share, at.samples, at.iterations, at.refine_starts,
+                                              at.max_share, at.samples, at.fit_iterations, at.refine_starts,
                                               cache_dir=at.cache_path)
                            if at.enabled else None)
         self._screen_checks = None  # the turn screen's check points (_turn_scores), taken at first use
@@ -299,7 +299,8 @@ class PartLocaliser:
         a fit from ``res`` turned about that axis, when ``res`` is not convincing.
 
         A fit that passed with fitness >= ``search_below_fitness`` and agreement >=
-        ``search_below_agreement`` stands as it is (a right fit of the mug pays nothing). Else
+        ``search_below_agreement`` stands as it is (a right fit of the mug pays nothing), and so
+        does one with fitness below ``search_min_fitness`` (far from the part). Else
         every turn of ``res`` about the axis is scored where it lies (:meth:`_turn_scores`:
         fitness of ``src`` against the model facing the camera x depth agreement, no ICP), the
         ``refine_best`` best are re-fitted by the fast path's ICP, and the one that passes
@@ -312,6 +313,8 @@ class PartLocaliser:
             return res, ok
         if ok and res.fitness >= at.search_below_fitness and res.agreement >= at.search_below_agreement:
             return res, ok
+        if res.fitness < at.search_min_fitness:
+            return res, ok  # not on the part's body: its turns about the axis are no better guesses
         t = time.perf_counter()
         screen = self._turn_scores(res.object2camera, src, frame, exclude_mask)
         best, best_score = res, (res.fitness * res.agreement if ok else 0.0)
