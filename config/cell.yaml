@@ -84,6 +84,7 @@ localise:                       # re-localising the known part: ICP from the exp
   min_points: 150               # ... over at least this many crop points; else global registration
   alone_share: 0.90             # clutter fallback: a crop this much the part's own (within alone_distance_m) ...
   alone_distance_m: 0.006       # ... must pass the checks above, else pose_not_confirmed
+  rescue_global: true           # a global pose its own check rejects is refined by the fast path (+ turn search) and taken if it passes the fast path's check
   fallback: global              # when the fast path fails: global (single-part FPFH+RANSAC+ICP) or clutter (issue 16, not yet safe: docs/perception.md)
 grasp:
   require_force_closure: true   # a collision-free grasp without force closure fails the job

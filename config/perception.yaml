@@ -65,7 +65,7 @@ localisation:
     search_below_fitness: 0.99    # an accepted fit with fitness >= this ... (pick seed 7: right >= 0.997, wrong turns 0.97-0.99 or low agreement)
     search_below_agreement: 0.95  # ... and depth agreement >= this is kept as it is (seed 7: right >= 0.969, wrong turns <= 0.921)
     search_min_fitness: 0.80      # a fit below this is off the body, not searched (seed 7: turned on the body 0.90-0.94, off 0.29-0.72)
-    refine_best: 2           # turns re-fitted by ICP: the best by fitness x agreement at the unmoved turned pose
+    refine_best: 3           # turns re-fitted by ICP: the best by fitness x agreement at the unmoved turned pose (2: a near tie of the screen on a built-in mug frame, test_perception_axis_turns, kept a turn 53 deg off)
     screen_distance_m: 0.006 # ... that fitness: the share of the fit's scene points within this of the turned model
     screen_points: 400       # ... on this many scene points and agreement check points (even subsamples)
     cache_dir: ../.cache/revolute  # the axis fit, one file per model ("" disables the cache)

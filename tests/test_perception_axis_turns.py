@@ -31,10 +31,11 @@ def mug():
     return configs, model
 
 
-def _localiser(configs, model, enabled: bool) -> PartLocaliser:
+def _localiser(configs, model, enabled: bool, rescue: bool = True) -> PartLocaliser:
     lc = configs.localisation
     lc = dataclasses.replace(lc, axis_turns=dataclasses.replace(lc.axis_turns, enabled=enabled))
-    return PartLocaliser(model, configs.cell.localise, lc, configs.clutter_localisation)
+    fast = dataclasses.replace(configs.cell.localise, rescue_global=rescue)
+    return PartLocaliser(model, fast, lc, configs.clutter_localisation)
 
 
 def _turn_deg(a: np.ndarray, b: np.ndarray) -> float:
@@ -96,7 +97,8 @@ def test_mug_found_with_its_handle_from_a_turned_guess(mug, turn_deg):
     within 10 deg on every frame where it is seen; without the search the localiser refuses
     some of them (or returns them turned)."""
     configs, model = mug
-    on, off = _localiser(configs, model, True), _localiser(configs, model, False)
+    # off: neither the search nor the rescue of a rejected global pose (which uses the fast path)
+    on, off = _localiser(configs, model, True), _localiser(configs, model, False, rescue=False)
     turn = make_transform(rotation_from_rotvec([0.0, 0.0, np.radians(turn_deg)]), np.zeros(3))
     errs_on, errs_off = [], []
     seen = 0
@@ -167,3 +169,40 @@ def test_axis_fit_is_cached_on_disk_per_model(mug, tmp_path, monkeypatch):
     # a changed parameter is another entry (the fit runs, here: fails)
     with pytest.raises(AssertionError, match="fitted again"):
         symmetry.near_revolute_axis(model, *args[:-1], args[-1] - 1, cache_dir=tmp_path)
+
+
+def test_rejected_global_pose_is_rescued_by_the_fast_path_and_the_turn_search(mug, monkeypatch):
+    """When the global registration's own check rejects its best pose (here: the registration
+    stubbed to reject the true pose turned 120 deg about the axis, as on lying YCB mugs), the
+    part localiser refines that pose with the fast path and its turn search and returns it when
+    it passes the fast path's check (``localise.rescue_global``); with the rescue off the named
+    error is raised, without the pose in its detail."""
+    from cell.perception import part_localiser as pl
+    from cell.perception.errors import LocalisationFailed
+
+    configs, model = mug
+    loc = _localiser(configs, model, True)
+    turn = make_transform(rotation_from_rotvec([0.0, 0.0, np.radians(120.0)]), np.zeros(3))
+    far = make_transform(np.eye(3), [0.0, 0.0, 0.3])  # a guess far off the part: the fast path fails
+    done = 0
+    for frame, truth, table in _scenes(configs, model, 6, seed=9):
+        if not _handle_seen(frame, model, truth):
+            continue
+
+        def rejected(*a, _pose=truth @ turn, **k):
+            raise LocalisationFailed("stub: best fit rejected", fitness=0.9, rmse_m=0.0015, n_points=500,
+                                     agreement=0.8, best_object2camera=_pose.tolist())
+
+        monkeypatch.setattr(pl, "localise", rejected)
+        res = loc.localise(frame, [truth @ far], table)
+        assert res.method == "global" and res.fast["rescued"], res.fast
+        assert _turn_deg(truth, res.object2camera) < 10.0
+        off = PartLocaliser(model, dataclasses.replace(configs.cell.localise, rescue_global=False),
+                            loc.loc_cfg, configs.clutter_localisation)
+        with pytest.raises(LocalisationFailed, match="stub") as e:
+            off.localise(frame, [truth @ far], table)
+        assert "best_object2camera" not in e.value.detail and e.value.detail["fast_attempts"] == 1
+        done += 1
+        if done == 2:
+            break
+    assert done == 2

@@ -412,7 +412,7 @@ def localise(frame, model, cfg: LocalisationConfig | None = None,
             f"'{tpl.name}': best fit has fitness {fitness:.2f} (min {a.min_fitness}), RMSE "
             f"{rmse * 1000:.2f} mm (max {a.max_rmse_m * 1000:.2f}), depth agreement {agreement:.2f} "
             f"(min {a.min_agreement}) over {n} points",
-            fitness=fitness, rmse_m=rmse, n_points=n, agreement=agreement)
+            fitness=fitness, rmse_m=rmse, n_points=n, agreement=agreement, best_object2camera=object2camera.tolist())
     return Localisation(object2camera=object2camera, fitness=float(fitness), rmse_m=float(rmse), time_s=elapsed,
                         n_points=int(n), agreement=float(agreement),
                         stage_ms={k: 1000.0 * v for k, v in stage.items()})

@@ -65,6 +65,10 @@ class FastPathConfig:
         A clutter pose whose crop has at least this share of its points within
         ``alone_distance_m`` of the model is "alone" and must pass the fast path's check.
     alone_distance_m : float
+    rescue_global : bool
+        When the global registration's own acceptance rejects its best pose, refine that pose
+        with the fast path (and its turn search) and take it when it passes the fast path's
+        acceptance (the check that confirms an accepted global pose).
     fallback : str
         When every fast attempt fails: ``"global"`` (the single-part FPFH + RANSAC + ICP,
         confirmed by the fast path's check; the default) or ``"clutter"`` (issue 16's clutter
@@ -83,6 +87,7 @@ class FastPathConfig:
     min_points: int
     alone_share: float
     alone_distance_m: float
+    rescue_global: bool
     fallback: str
 
 
@@ -198,6 +203,12 @@ class PartLocaliser:
         try:
             g = localise(frame, self.template, self.loc_cfg, exclude_mask=exclude_mask)
         except CellError as e:
+            best = e.detail.pop("best_object2camera", None)
+            if best is not None and self.cfg.enabled and self.cfg.rescue_global:
+                out = self._rescued(frame, np.asarray(best, float), e.detail, table_in_camera, exclude_mask, t0, t1,
+                                    tried, rejected)
+                if out is not None:
+                    return out
             # the perception area's named error, with what the fast path saw before it
             e.detail.update(fast_attempts=len(tried), fast_rejected=rejected)
             raise
@@ -230,6 +241,29 @@ class PartLocaliser:
             out = PartPose(pol.object2camera, pol.fitness, pol.rmse_m, pol.n_points, "global", out.fast, stage,
                            pol.agreement)
             out.fast["global_fit"] = {"fitness": g.fitness, "rmse_m": g.rmse_m, "agreement": float(g.agreement)}
+        stage["total"] = 1000 * (time.perf_counter() - t0)
+        return out
+
+    def _rescued(self, frame, object2camera, global_fit: dict, table_in_camera, exclude_mask, t0, t1, tried,
+                 rejected) -> Localisation | None:
+        """The global registration's best pose that its own acceptance rejected, refined by the
+        fast path's camera-facing ICP and its turn search (:meth:`_turned`) and returned when it
+        passes the fast path's acceptance, the same check that confirms an accepted global pose
+        (``localise.rescue_global``); None otherwise."""
+        t2 = time.perf_counter()
+        try:
+            pol, src = self._refine(frame, object2camera, table_in_camera, exclude_mask)
+        except _NoPoints:
+            return None
+        ok = self._accept(pol, frame, exclude_mask)
+        pol, ok = self._turned(pol, ok, src, frame, table_in_camera, exclude_mask)
+        if not ok:
+            return None
+        stage = {"fast": 1000 * (t1 - t0), "global": 1000 * (t2 - t1), "confirm": 1000 * (time.perf_counter() - t2)}
+        fit = {k: float(global_fit[k]) for k in ("fitness", "rmse_m", "agreement") if k in global_fit}
+        out = PartPose(pol.object2camera, pol.fitness, pol.rmse_m, pol.n_points, "global",
+                       {"attempts": len(tried), "rejected": rejected, "global_fit": fit, "rescued": True}, stage,
+                       pol.agreement)
         stage["total"] = 1000 * (time.perf_counter() - t0)
         return out
 
