@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import load_dataclass
+from ..config import ConfigPath, load_dataclass
 from ..model.object import ObjectModel
 from ..transforms import invert_transform
 from .errors import InvalidPerceptionInput, LocalisationFailed, ObjectNotFound
@@ -99,6 +99,84 @@ class AcceptConfig:
 
 
 @dataclass(frozen=True)
+class AxisTurnConfig:
+    """``localisation.axis_turns``: the turn search about a near-revolute axis (a mug's body).
+
+    A part rotationally symmetric about an axis except for a feature (a handle) fits the visible
+    body equally well at any turn about that axis; ICP from a guess turned away from the truth
+    stays there with a high fitness. After a fit that is not convincing (rejected, or fitness
+    below ``search_below_fitness`` or depth agreement below ``search_below_agreement``), the
+    part localiser (:class:`cell.perception.part_localiser.PartLocaliser`) scores the pose
+    turned by each of ``turns_deg`` about the axis without moving it (fitness of the fit's own
+    scene points x depth agreement), re-runs its ICP from the ``refine_best`` best turns and
+    keeps the fit whose fitness x agreement is best (the feature's visible points and the free
+    space around it decide).
+
+    Attributes
+    ----------
+    enabled : bool
+    turns_deg : list of float
+        Turns tried about the axis [deg].
+    fit_turns_deg : list of float
+        Turns the axis is fitted with (:func:`cell.perception.symmetry.near_revolute_axis`) [deg].
+    inlier_m : float
+        A turned model point within this of the surface is on the revolute body [m].
+    min_share : float
+        The axis is searched when at least this share of the model is revolute about it (worst
+        of ``turns_deg``) ...
+    max_share : float
+        ... and less than this share lies within ``3 * inlier_m`` (a feature stands off: a can,
+        fully revolute, is not searched: its turns cannot be told apart).
+    samples : int
+        Model points of the axis fit.
+    fit_iterations : int
+        Simplex steps per start of the axis fit.
+    refine_starts : int
+        Starts of the axis fit refined (of the 3 frame axes + 3 principal axes).
+    min_gain : float
+        A turn replaces the fit only when its fitness x agreement is higher by this.
+    search_below_fitness : float
+        An accepted fit with at least this fast-path fitness ...
+    search_below_agreement : float
+        ... and at least this depth agreement is kept as it is (no turn is tried).
+    search_min_fitness : float
+        A fit below this fast-path fitness is not on the part's body: no turn is tried (the
+        global fallback decides).
+    refine_best : int
+        Turns re-fitted by ICP, the best by their unmoved score.
+    screen_distance_m : float
+        Correspondence distance of the unmoved score's fitness [m].
+    screen_points : int
+        Scene points and depth-agreement check points of the unmoved score (even subsamples).
+    cache_dir : str
+        The axis fit's on-disk cache, one file per model ("" disables it).
+    """
+
+    enabled: bool
+    turns_deg: list[float]
+    fit_turns_deg: list[float]
+    inlier_m: float
+    min_share: float
+    max_share: float
+    samples: int
+    fit_iterations: int
+    refine_starts: int
+    min_gain: float
+    search_below_fitness: float
+    search_below_agreement: float
+    search_min_fitness: float
+    refine_best: int
+    screen_distance_m: float
+    screen_points: int
+    cache_dir: ConfigPath
+
+    @property
+    def cache_path(self) -> Path | None:
+        """Absolute cache directory, or None when caching is off."""
+        return Path(self.cache_dir) if self.cache_dir else None
+
+
+@dataclass(frozen=True)
 class LocalisationConfig:
     z_min_m: float
     z_max_m: float
@@ -108,6 +186,7 @@ class LocalisationConfig:
     global_registration: GlobalRegistrationConfig
     icp: IcpConfig
     accept: AcceptConfig
+    axis_turns: AxisTurnConfig
 
 
 def load_localisation_config(path: str | Path) -> LocalisationConfig:
@@ -333,7 +412,7 @@ def localise(frame, model, cfg: LocalisationConfig | None = None,
             f"'{tpl.name}': best fit has fitness {fitness:.2f} (min {a.min_fitness}), RMSE "
             f"{rmse * 1000:.2f} mm (max {a.max_rmse_m * 1000:.2f}), depth agreement {agreement:.2f} "
             f"(min {a.min_agreement}) over {n} points",
-            fitness=fitness, rmse_m=rmse, n_points=n, agreement=agreement)
+            fitness=fitness, rmse_m=rmse, n_points=n, agreement=agreement, best_object2camera=object2camera.tolist())
     return Localisation(object2camera=object2camera, fitness=float(fitness), rmse_m=float(rmse), time_s=elapsed,
                         n_points=int(n), agreement=float(agreement),
                         stage_ms={k: 1000.0 * v for k, v in stage.items()})

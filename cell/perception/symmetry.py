@@ -10,6 +10,8 @@ on their symmetry axes) and about the principal axes through the centroid.
 from __future__ import annotations
 
 import math
+import os
+from pathlib import Path
 
 import numpy as np
 
@@ -31,6 +33,7 @@ def discrete_symmetries(model, tolerance_m: float = 0.0005, samples: int = 3000,
 
 _EXCESS_CACHE: dict[tuple, list[tuple[np.ndarray, float]]] = {}
 _EXCESS_CACHE_SIZE = 64  # parts of a cell; each entry is a few kB
+_REVOLUTE_CACHE_VERSION = 1  # bump when near_revolute_axis's fit changes, so old cache files are ignored
 
 
 def _rotation_excess(model, samples: int, seed: int) -> list[tuple[np.ndarray, float]]:
@@ -111,3 +114,150 @@ def equivalent_turns(model, tolerance_m: float, max_deviation_m: float, quantile
         if float(np.quantile(d, quantile)) <= max_deviation_m:
             out.append(s)
     return out
+
+
+def near_revolute_axis(model, turns_deg, fit_turns_deg, inlier_m: float, min_share: float, max_share: float,
+                       samples: int, iterations: int, refine_starts: int, seed: int = 0,
+                       cache_dir: Path | None = None) -> np.ndarray | None:
+    """The axis about which ``model`` is rotationally symmetric except for a feature (a mug's
+    body without its handle), as the turns (4, 4) of the object frame about it by ``turns_deg``;
+    None when the part has no such axis.
+
+    The axis (a direction and a point) is fitted, from each of the object frame's axes through
+    the bounding-box centre and the principal axes through the centroid, by Nelder-Mead on the
+    share of the model's points that, turned by every one of ``turns_deg``, lie within
+    ``inlier_m`` of the surface (the worst turn counts). A feature off the axis (the handle)
+    moves the centroid and the principal axes off the body's axis, hence the fit. The axis is
+    kept when its worst-turn share is at least ``min_share`` (most of the surface is revolute)
+    and the worst-turn share within ``3 * inlier_m`` is below ``max_share`` (a feature stands off
+    the body: not a fully revolute part, a can, whose turns cannot be told apart and are not
+    searched). The fit uses ``samples`` model points, the turns ``fit_turns_deg`` and at most
+    ``iterations`` simplex steps on each of the ``refine_starts`` starts nearest a revolute axis
+    (mean clipped distance of the turned points); the result is kept per model in memory and,
+    with ``cache_dir``, on disk as ``<cache_dir>/<sha1 of the model's points, mesh and every
+    parameter>.npz`` (the fit costs ~3 s CPU: a service start finds it there, as the collision
+    area's spheres and the physics' hulls).
+    """
+    import hashlib
+    import json
+
+    pts_all = np.asarray(model.points, float)
+    h = hashlib.sha1(np.ascontiguousarray(pts_all).tobytes())
+    mesh = getattr(model, "mesh", None)
+    if mesh is not None:
+        h.update(np.ascontiguousarray(mesh.vertices, np.float64).tobytes())
+        h.update(np.ascontiguousarray(mesh.faces, np.int64).tobytes())
+    params = {"v": _REVOLUTE_CACHE_VERSION, "turns": [float(t) for t in turns_deg],
+              "fit_turns": [float(t) for t in fit_turns_deg], "inlier": float(inlier_m), "min": float(min_share),
+              "max": float(max_share), "samples": int(samples), "iterations": int(iterations),
+              "starts": int(refine_starts), "seed": int(seed)}
+    h.update(json.dumps(params, sort_keys=True).encode())
+    key = ("revolute", h.hexdigest())
+    if key in _EXCESS_CACHE:
+        return _EXCESS_CACHE[key]
+    f = None if cache_dir is None else Path(cache_dir) / f"revolute-{h.hexdigest()}.npz"
+    if f is not None and f.is_file():
+        try:
+            z = np.load(f, allow_pickle=False)
+            out = np.asarray(z["turns"], float) if bool(z["found"]) else None
+            _remember(key, out, tuple(float(v) for v in z["shares"]))
+            return out
+        except Exception:  # a truncated or foreign file: fit again and overwrite it
+            pass
+    out, shares = _fit_revolute_axis(model, pts_all, turns_deg, fit_turns_deg, inlier_m, min_share, max_share,
+                                     samples, iterations, refine_starts, seed)
+    _remember(key, out, shares)
+    if f is not None:
+        f.parent.mkdir(parents=True, exist_ok=True)
+        tmp = f.parent / f"{f.stem}.{os.getpid()}.tmp.npz"  # one per process: two services may start at once
+        np.savez(tmp, found=out is not None, turns=np.zeros((0, 4, 4)) if out is None else out,
+                 shares=np.asarray(shares, float))
+        tmp.replace(f)
+    return out
+
+
+def _remember(key: tuple, out, shares: tuple[float, float]) -> None:
+    if len(_EXCESS_CACHE) >= _EXCESS_CACHE_SIZE:
+        _EXCESS_CACHE.pop(next(iter(_EXCESS_CACHE)))
+    _EXCESS_CACHE[key] = out
+    _EXCESS_CACHE[key + ("share",)] = shares
+
+
+def _fit_revolute_axis(model, pts_all, turns_deg, fit_turns_deg, inlier_m, min_share, max_share, samples,
+                       iterations, refine_starts, seed) -> tuple[np.ndarray | None, tuple[float, float]]:
+    """:func:`near_revolute_axis`'s fit, uncached: ``(turns (K, 4, 4) or None, (share within
+    inlier_m, share within 3 inlier_m))``."""
+    from scipy.optimize import minimize
+
+    rng = np.random.default_rng(seed)
+    pts = pts_all[rng.permutation(len(pts_all))[:samples]]
+    angles = np.radians(np.asarray(turns_deg, float))
+    fit_angles = np.radians(np.asarray(fit_turns_deg, float))
+    centroid = pts.mean(axis=0)
+    _, _, pca = np.linalg.svd(pts - centroid, full_matrices=False)
+    box = (pts_all.min(axis=0) + pts_all.max(axis=0)) / 2
+
+    def frame_of(a):
+        a = a / np.linalg.norm(a)
+        u = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        u /= np.linalg.norm(u)
+        return u, np.cross(a, u)
+
+    def axis_of(x, c0, a0, u, v):
+        a = a0 + x[0] * u + x[1] * v
+        return c0 + x[2] * u + x[3] * v, a / np.linalg.norm(a)
+
+    def dist(q):
+        # only distances up to 3 inlier bands matter (the cost clips there, the shares count
+        # within it): farther ones come back inf, the same results at a cheaper search
+        return np.asarray(model.query(q, distance_upper_bound=3 * inlier_m)[0], float)
+
+    def share(c, a, band):
+        worst = 1.0
+        for ang in angles:
+            r = rotation_from_rotvec(a * ang)
+            worst = min(worst, float((dist((pts - c) @ r.T + c) <= band).mean()))
+        return worst
+
+    def cost_of(c0, a0, u, v):
+        # a smooth objective for the simplex: the mean distance of the turned points, clipped at
+        # a few inlier bands (the feature's points do not pull the axis)
+        def cost(x):
+            c, a = axis_of(x, c0, a0, u, v)
+            tot = 0.0
+            for ang in fit_angles:
+                r = rotation_from_rotvec(a * ang)
+                tot += float(np.minimum(dist((pts - c) @ r.T + c), 3 * inlier_m).mean())
+            return tot
+        return cost
+
+    starts = []
+    for c0, a0 in [(box, e) for e in np.eye(3)] + [(centroid, e) for e in pca]:
+        u, v = frame_of(a0)
+        cost = cost_of(c0, a0, u, v)
+        starts.append((cost(np.zeros(4)), c0, a0, u, v, cost))
+    # only the starts nearest a revolute axis are refined
+    starts.sort(key=lambda t: t[0])
+    best = (-1.0, None, None)
+    for _, c0, a0, u, v, cost in starts[:refine_starts]:
+        # the simplex: tilts of the direction by ~0.1 rad, shifts of the point by 5 mm
+        simplex = np.vstack([np.zeros(4), np.diag([0.1, 0.1, 0.005, 0.005])])
+        x = minimize(cost, np.zeros(4), method="Nelder-Mead",
+                     options={"initial_simplex": simplex, "xatol": 1e-4, "fatol": 1e-6, "maxiter": iterations}).x
+        c, a = axis_of(x, c0, a0, u, v)
+        s = share(c, a, inlier_m)
+        if s > best[0]:
+            best = (s, c, a)
+    s, c, a = best
+    wide = share(c, a, 3 * inlier_m)
+    out = None
+    if s >= min_share and wide < max_share:
+        out = []
+        for ang in angles:
+            r = rotation_from_rotvec(a * ang)
+            t = np.eye(4)
+            t[:3, :3] = r
+            t[:3, 3] = c - r @ c
+            out.append(t)
+        out = np.asarray(out)
+    return out, (float(s), float(wide))
