@@ -149,7 +149,8 @@ clutter:                     # localisation among other objects (cell/perception
     ambiguous_margin: 0.10
     distinct_diameters: 0.10
     instance_centre_diameters: 0.30  # --all: distinct instances; and a rival for `ambiguous` must lie within this of the best (session 10)
-    min_confidence: 0.60       # session 12 (with the colour term): `--diagnose`-style replay on 1000-1047, 2-fold CV: 0.60 -> 117 right / 0 wrong of 217 (0.80 with session 11's weights: 114 / 0)
+    min_confidence: 0.65       # session 15, on the recalibrated scale below (tuning replay, all 48 seeds: 0.55 -> 138 right / 2 wrong,
+                               # 0.60 -> 135 / 0, 0.65 -> 131 / 0; 2-fold 0.60 -> 134 / 0); 0.60 in sessions 12-14
     max_unknown_share: 0.60    # session 10: answers over a depth hole (most of the render without depth) were wrong as often as right (tuning seeds 1000-1047)
     max_ring_unknown_share: 0.50  # session 11: ... refused only when the hole goes on past the outline (more of the ring without depth): a dark part's own hole ends there
     distant_rivals: true       # session 11: a pose at another place within the margin that fails only min_confidence makes the answer ambiguous
@@ -162,6 +163,13 @@ clutter:                     # localisation among other objects (cell/perception
     # unknown share held at 0: it lets a pose over a depth hole win); session 12: the bias and the colour term
     # fitted with those fixed (`--calibrate-colour`, the refined candidates of seeds 1000-1047)
     confidence_weights: [-12.709, 6.551, 0.764, -2.744, -12.920, 0.0, 7.432, -7.198]
+    # session 15: each refined detection rendered again (<= answer_rays) and its confidence recalibrated on
+    # (1, logit of the confidence above, median depth residual about its median in sigma(z), outline ring behind
+    # the part (a depth edge), outline ring in front, tight fit within answer_tight_sigmas): fitted on the refined
+    # detections of tuning seeds 1000-1047 (docs/perception.md, "Session 15"; 2-fold replay 124 -> 134 right, 0 wrong)
+    answer_rays: 3200
+    answer_tight_sigmas: 1.5
+    answer_weights: [-1.028, 0.848, -2.130, 1.856, -1.611, 1.736]
     twin_tolerance_m: 0.004    # near-symmetric twins (within ~the sensor sigma at 0.8 m) of each answer are checked
     equivalent_tolerance_m: 0.002      # twins within 2 mm mean distance whose 98 % of turned points land within 10 mm
     equivalent_max_deviation_m: 0.010  # of the surface are one answer, not ambiguity: the equivalents the plan stage

@@ -159,6 +159,9 @@ class DecisionConfig:
     equivalent_max_deviation_m: float  # ... whose equivalent_quantile of the turned points lies within this of the
     equivalent_quantile: float   # surface are the same answer (the plan stage's grasp.symmetric equivalents)
     confidence_weights: tuple[float, ...]  # logistic on confidence_features (N_CONFIDENCE_FEATURES)
+    answer_rays: int             # session 15: each refined detection rendered again with at most this many rays (0 = off) ...
+    answer_tight_sigmas: float   # ... its depth residuals about their median within this many sigma(z) are a tight fit ...
+    answer_weights: tuple[float, ...]  # ... and its confidence recalibrated on the answer features (N_ANSWER_FEATURES)
     add_points: int              # model points used for ADD-S between candidates
 
 
@@ -172,6 +175,9 @@ class ClutterLocalisationConfig:
     decision: DecisionConfig
 
     def __post_init__(self):
+        if len(self.decision.answer_weights) != N_ANSWER_FEATURES:
+            raise ValueError(f"clutter.decision.answer_weights has {len(self.decision.answer_weights)} "
+                             f"weights; the answer calibration has {N_ANSWER_FEATURES} features (answer_features)")
         if len(self.decision.confidence_weights) != N_CONFIDENCE_FEATURES:
             raise ValueError(f"clutter.decision.confidence_weights has {len(self.decision.confidence_weights)} "
                              f"weights; the confidence has {N_CONFIDENCE_FEATURES} features (confidence_features)")
@@ -213,6 +219,8 @@ class Detection:
         Of the last ICP pass (share of selected scene points within its distance; their RMSE).
     n_points : int
         Scene points fed to ICP.
+    residual, outline_edge, outline_front, tight_fit : float
+        The answer features (:func:`answer_features`, session 15; 0 when ``answer_rays`` is 0).
     """
 
     object2camera: np.ndarray
@@ -229,6 +237,10 @@ class Detection:
     fitness: float = 0.0
     rmse_m: float = 0.0
     n_points: int = 0
+    residual: float = 0.0
+    outline_edge: float = 0.0
+    outline_front: float = 0.0
+    tight_fit: float = 0.0
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -769,6 +781,10 @@ def _detections(tpl, poses: np.ndarray, sv: _SceneView, explained, all_instances
             if det is not None:
                 dets.append(det)
         dets.sort(key=lambda d: -d.confidence)
+    if dc.answer_rays > 0 and dets:
+        # the refined detections' confidence recalibrated on a finer render (answer_features)
+        dets = [_recalibrated(tpl, d, depth, intr, cfg, exclude_mask) for d in dets]
+        dets.sort(key=lambda d: -d.confidence)
     if debug is not None:
         debug["detections"] = dets
     stage["refine"] = stage.get("refine", 0.0) + time.perf_counter() - t
@@ -1237,6 +1253,88 @@ def _confidence(sc: dict, dc: DecisionConfig, icp_fitness: float = 0.0) -> float
     (``cell bench perception --clutter --calibrate``)."""
     x = float(np.dot(dc.confidence_weights, confidence_features(sc, icp_fitness)))
     return float(1.0 / (1.0 + np.exp(-x)))
+
+
+N_ANSWER_FEATURES = 6
+
+
+def answer_features(tpl, o2c: np.ndarray, depth: np.ndarray, intr, cfg: ClutterLocalisationConfig,
+                    exclude_mask: np.ndarray | None = None) -> dict:
+    """Evidence about one refined pose that the coarse verification (<= ``verify.max_rays`` rays,
+    a tolerance ``tau(z)`` wide enough for the sensor's bias) does not see (session 15).
+
+    The model is rendered with at most ``decision.answer_rays`` rays. Over its pixels whose
+    observed depth fits within ``tau(z)``, the depth errors are taken about their median (the
+    sensor's bias and what ICP left of it) in units of the sensor's ``sigma(z) = soft_sigma_m +
+    soft_sigma_per_z2 z^2``:
+
+    - ``residual``: their median; a right pose leaves the sensor noise, a pose laid across a
+      neighbour's faces leaves the shape's mismatch;
+    - ``tight_fit``: of the rendered pixels with depth that are not occluded (observed not in front
+      by more than ``tau``), the share within ``answer_tight_sigmas`` sigma of that median;
+    - ``outline_edge``: of the outline ring (``verify.ring_px``) next to fitting pixels, the share
+      where the observed depth lies *behind* the model by more than ``tau`` (a depth edge at the
+      outline: the table or the background seen past the part) — positive evidence for the
+      outline, where the continuation term is negative evidence;
+    - ``outline_front``: the share of that ring where the observed depth lies in front of the
+      model by more than ``tau`` (the outline runs under another surface).
+
+    Returns a dict with those four values (``residual`` 9 and the shares 0 when fewer than 10
+    pixels fit)."""
+    vc, dc = cfg.verify, cfg.decision
+    box, r = render_depth(tpl, o2c, intr, dc.answer_rays)
+    out = {"residual": 9.0, "tight_fit": 0.0, "outline_edge": 0.0, "outline_front": 0.0}
+    if r is None:
+        return out
+    u0, v0, s = box
+    h, w = r.shape
+    obs = np.asarray(depth[v0:v0 + h * s:s, u0:u0 + w * s:s], float)[:h, :w]
+    r = r[:obs.shape[0], :obs.shape[1]]
+    m = r > 0
+    if exclude_mask is not None:
+        m &= ~exclude_mask[v0:v0 + h * s:s, u0:u0 + w * s:s][:obs.shape[0], :obs.shape[1]]
+    z, d = r[m], obs[m]
+    tau = vc.tau_m + vc.tau_per_z2 * z * z
+    sig = vc.soft_sigma_m + vc.soft_sigma_per_z2 * z * z
+    known = d > 0
+    e = d - z
+    fits = known & (np.abs(e) <= tau)
+    if fits.sum() < 10:
+        return out
+    off = float(np.median(e[fits]))
+    out["residual"] = float(np.median(np.abs(e[fits] - off) / sig[fits]))
+    seen = known & (e >= -tau)
+    out["tight_fit"] = float((seen & (np.abs(e - off) <= dc.answer_tight_sigmas * sig)).sum() / max(1, seen.sum()))
+    k = max(1, int(round(vc.ring_px / s)))
+    grown = _square_max(r, k)
+    ring = (grown > 0) & (r == 0)
+    fitmap = np.zeros_like(m)
+    fitmap[m] = fits
+    near = _square_max(fitmap, k)[ring]
+    ro, rz = obs[ring], grown[ring]
+    tau_r = vc.tau_m + vc.tau_per_z2 * rz * rz
+    n = max(1, int(near.sum()))
+    out["outline_edge"] = float((near & (ro > rz + tau_r)).sum() / n)
+    out["outline_front"] = float((near & (ro > 0) & (ro < rz - tau_r)).sum() / n)
+    return out
+
+
+def answer_confidence(confidence: float, f: dict, dc: DecisionConfig) -> float:
+    """P(pose right) recalibrated (session 15): a logistic of (1, the logit of the first-stage
+    ``confidence`` (:func:`_confidence`), ``residual``, ``outline_edge``, ``outline_front``,
+    ``tight_fit``) (:func:`answer_features`), ``decision.answer_weights`` fitted on the refined
+    detections of the tuning seeds 1000-1047 (docs/perception.md, "Session 15")."""
+    c = min(max(confidence, 1e-9), 1 - 1e-9)
+    x = np.array([1.0, np.log(c / (1 - c)), f["residual"], f["outline_edge"], f["outline_front"], f["tight_fit"]])
+    return float(1.0 / (1.0 + np.exp(-float(np.dot(dc.answer_weights, x)))))
+
+
+def _recalibrated(tpl, d: Detection, depth, intr, cfg: ClutterLocalisationConfig, exclude_mask) -> Detection:
+    """``d`` with its answer features and the recalibrated confidence (:func:`answer_confidence`)."""
+    from dataclasses import replace
+
+    f = answer_features(tpl, d.object2camera, depth, intr, cfg, exclude_mask)
+    return replace(d, confidence=answer_confidence(d.confidence, f, cfg.decision), **f)
 
 
 def _pose_distance(tpl, a: np.ndarray, b: np.ndarray, turns: list | None = None) -> float:

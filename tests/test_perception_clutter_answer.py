@@ -1,0 +1,95 @@
+"""Clutter localisation, issue 16 session 15: the refined detections' confidence recalibrated on
+a finer render (`answer_features`, `answer_confidence`, `decision.answer_*`)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from clutter_helpers import cfgs, clutter_part as _part  # noqa: F401  (cfgs is a fixture)
+
+
+def _scene(tpl, z=0.7):
+    """The part at ``z`` in front of a table 20 cm behind it, its depth as rendered (no noise)."""
+    from drivers.camera.base import Intrinsics
+    from cell.perception.scene_match import _render_grid
+
+    intr = Intrinsics(width=640, height=480, fx=615.0, fy=615.0, cx=320.0, cy=240.0)
+    pose = np.eye(4)
+    pose[:3, 3] = -tpl.centre + [0.0, 0.0, z]
+    depth = np.full((intr.height, intr.width), z + 0.2)
+    part = _render_grid(tpl, pose, intr, 0, intr.width, 0, intr.height, 1)
+    depth[part > 0] = part[part > 0]
+    return intr, pose, depth, part
+
+
+def test_a_right_pose_has_a_tight_fit_and_its_outline_on_a_depth_edge(cfgs):
+    """At its true pose over a table 20 cm behind, the part fits to the sensor noise (residual
+    about 0, every seen pixel tight) and its outline ring shows the table behind it (a depth edge);
+    with a constant 3 mm sensor bias the residual, taken about its median, stays the same. The
+    same part with a flush neighbour at its depth all round has its outline on no depth edge."""
+    from cell.perception.scene_match import answer_features
+
+    tpl = _part("ycb/004_sugar_box", cfgs[1])
+    intr, pose, depth, part = _scene(tpl)
+    f = answer_features(tpl, pose, depth, intr, cfgs[1])
+    assert f["residual"] < 0.05 and f["tight_fit"] > 0.99
+    assert f["outline_edge"] > 0.9 and f["outline_front"] == 0.0
+    biased = answer_features(tpl, pose, depth + 0.003 * (depth > 0), intr, cfgs[1])
+    assert biased["residual"] < 0.05 and biased["tight_fit"] > 0.99
+    flush = depth.copy()
+    flush[part == 0] = float(np.median(part[part > 0]))
+    assert answer_features(tpl, pose, flush, intr, cfgs[1])["outline_edge"] < 0.2
+
+
+def test_a_pose_across_another_surface_leaves_a_residual(cfgs):
+    """The part's pose turned 20° about the view ray's normal, laid on a flat surface where the
+    part's front face is: most of it still fits within tau(z), but the depth errors about their
+    median are well above the sensor noise, and fewer pixels fit tightly."""
+    from scipy.spatial.transform import Rotation
+
+    from cell.perception.scene_match import answer_features
+
+    tpl = _part("ycb/004_sugar_box", cfgs[1])
+    intr, pose, depth, part = _scene(tpl)
+    right = answer_features(tpl, pose, depth, intr, cfgs[1])
+    tilted = pose.copy()
+    c = pose[:3, :3] @ tpl.centre + pose[:3, 3]
+    r = Rotation.from_rotvec(np.radians(20) * np.array([1.0, 0.0, 0.0])).as_matrix()
+    tilted[:3, :3] = r @ pose[:3, :3]
+    tilted[:3, 3] = c - tilted[:3, :3] @ tpl.centre
+    wrong = answer_features(tpl, tilted, depth, intr, cfgs[1])
+    assert wrong["residual"] > right["residual"] + 0.3
+    assert wrong["tight_fit"] < right["tight_fit"] - 0.1
+
+
+def test_the_recalibrated_confidence_follows_the_answer_features(cfgs):
+    """The recalibration is monotone in the first-stage confidence, rises with the outline on a
+    depth edge and the tight fit, falls with the residual and the outline under another surface
+    (the signs of the fitted weights), and is what a refined detection carries."""
+    from cell.perception.scene_match import Detection, _recalibrated, answer_confidence
+
+    dc = cfgs[1].decision
+    f = {"residual": 0.4, "outline_edge": 0.5, "outline_front": 0.05, "tight_fit": 0.95}
+    c = answer_confidence(0.6, f, dc)
+    assert answer_confidence(0.7, f, dc) > c > answer_confidence(0.5, f, dc)
+    assert answer_confidence(0.6, {**f, "outline_edge": 0.8}, dc) > c
+    assert answer_confidence(0.6, {**f, "tight_fit": 1.0}, dc) > c
+    assert answer_confidence(0.6, {**f, "residual": 0.6}, dc) < c
+    assert answer_confidence(0.6, {**f, "outline_front": 0.3}, dc) < c
+    tpl = _part("ycb/004_sugar_box", cfgs[1])
+    intr, pose, depth, _ = _scene(tpl)
+    d = _recalibrated(tpl, Detection(pose, score=0.97, visible_fraction=0.9, confidence=0.6), depth, intr,
+                      cfgs[1], None)
+    assert d.outline_edge > 0.9 and d.confidence > 0.6
+    assert d.confidence == pytest.approx(answer_confidence(0.6, {k: getattr(d, k) for k in f}, dc))
+
+
+def test_the_answer_weights_must_match_the_features(cfgs):
+    from cell.perception.scene_match import N_ANSWER_FEATURES, ClutterLocalisationConfig
+
+    lc = cfgs[1]
+    assert len(lc.decision.answer_weights) == N_ANSWER_FEATURES
+    short = dataclasses.replace(lc.decision, answer_weights=tuple(lc.decision.answer_weights[:-1]))
+    with pytest.raises(ValueError, match="answer_weights"):
+        ClutterLocalisationConfig(lc.features, lc.candidates, lc.verify, lc.appearance, lc.refine, short)
