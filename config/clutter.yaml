@@ -55,5 +55,5 @@ bench:
   add_threshold: 0.10             # BOP: correct when ADD(-S) < 0.1 x diameter
   mode: part                      # part: one by one (the service's case); scene: the asked parts of a scene together (each pixel explained
                                   # by one accepted pose, localise_scene; measured worse on the tuning seeds, docs/perception.md)
-  sweep_min_confidences: [0.70, 0.75, 0.80, 0.85]   # --diagnose: the decision replayed on the refined detections at
+  sweep_min_confidences: [0.55, 0.60, 0.65, 0.70, 0.80]   # --diagnose: the decision replayed on the refined detections at
   sweep_max_unknown_shares: [1.0, 0.7, 0.6, 0.5]    # each pair (how config/perception.yaml's operating point was chosen)

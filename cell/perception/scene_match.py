@@ -39,7 +39,7 @@ Pipeline (every number from ``config/perception.yaml``, section ``clutter``; doc
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -204,7 +204,8 @@ class Detection:
         Rendered model pixels confirmed by the depth (fit) / all rendered model pixels: 1 for an
         unoccluded part with full depth, lower when hidden or without depth.
     confidence : float
-        Calibrated probability that the pose is right (ADD(-S) < 0.1 d), from score and visibility.
+        Calibrated probability that the pose is right (ADD(-S) < 0.1 d), from score and visibility;
+        for a refined detection recalibrated on its answer features (:func:`answer_confidence`).
     fit, violate, occluded, unknown : int
         Rendered pixel counts (at the render stride).
     continuation : float
@@ -1331,8 +1332,6 @@ def answer_confidence(confidence: float, f: dict, dc: DecisionConfig) -> float:
 
 def _recalibrated(tpl, d: Detection, depth, intr, cfg: ClutterLocalisationConfig, exclude_mask) -> Detection:
     """``d`` with its answer features and the recalibrated confidence (:func:`answer_confidence`)."""
-    from dataclasses import replace
-
     f = answer_features(tpl, d.object2camera, depth, intr, cfg, exclude_mask)
     return replace(d, confidence=answer_confidence(d.confidence, f, cfg.decision), **f)
 
