@@ -93,3 +93,41 @@ def test_the_answer_weights_must_match_the_features(cfgs):
     short = dataclasses.replace(lc.decision, answer_weights=tuple(lc.decision.answer_weights[:-1]))
     with pytest.raises(ValueError, match="answer_weights"):
         ClutterLocalisationConfig(lc.features, lc.candidates, lc.verify, lc.appearance, lc.refine, short)
+
+
+def test_calibrate_answer_recovers_weights_that_separate_right_from_wrong():
+    """`--calibrate-answer`'s fit (`fit_answer_weights`, `with_answer_weights`) on synthetic asks:
+    the first-stage logit does not tell the right detection from the wrong one (both drawn alike),
+    the answer features do (a right pose: a low residual, its outline on a depth edge, not under a
+    surface, a tight fit). The fit gives each feature the sign that separates them, and re-ranked
+    by the fitted weights the right detection comes first in nearly every ask."""
+    from cell.bench.clutter import fit_answer_weights, with_answer_weights
+    from cell.perception.scene_match import N_ANSWER_FEATURES, Detection, answer_design
+
+    rng = np.random.default_rng(5)
+    asks = []
+    for i in range(150):
+        dets, rows, y = [], [], []
+        for right in (False, True):  # the wrong one first: the first stage ranks it as high
+            f = {"residual": rng.normal(0.35 if right else 0.55, 0.07),
+                 "outline_edge": rng.uniform(0.3, 0.8) if right else rng.uniform(0.0, 0.45),
+                 "outline_front": rng.uniform(0.0, 0.08) if right else rng.uniform(0.03, 0.35),
+                 "tight_fit": rng.uniform(0.85, 1.0) if right else rng.uniform(0.65, 0.93)}
+            c = float(rng.uniform(0.3, 0.7))
+            dets.append(Detection(np.eye(4), score=0.9, visible_fraction=0.8, confidence=c))
+            rows.append(answer_design(c, f))
+            y.append(float(right))
+        asks.append((None, 1000 + i, None, None, dets, np.array(y), np.array(rows)))
+    w = fit_answer_weights(asks)
+    assert w.shape == (N_ANSWER_FEATURES,) and np.all(np.isfinite(w))
+    assert w[2] < 0 and w[3] > 0 and w[4] < 0 and w[5] > 0   # residual, edge, front, tight fit
+    def right_first(weights):
+        """Share of the asks whose detection ranked first by ``weights`` is the right one."""
+        ranked = with_answer_weights(asks, weights)
+        return np.mean([np.isclose(r[2][0].confidence, 1 / (1 + np.exp(-a[6][1] @ weights)))
+                        for r, a in zip(ranked, asks)])
+
+    assert right_first(w) > 0.9
+    alone = np.zeros(N_ANSWER_FEATURES)
+    alone[1] = 1.0  # the first stage alone ranks them no better than chance
+    assert right_first(alone) < 0.7

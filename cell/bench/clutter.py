@@ -1,6 +1,7 @@
 """``cell bench perception --clutter``: localisation of known parts among others, on seeded
 cluttered scenes (:mod:`cell.perception.clutter`) with the sensor model, and on request the
-calibration of the confidence on the *tuning* seeds (``--calibrate``).
+calibration of the confidence on the *tuning* seeds (``--calibrate``, ``--calibrate-colour``,
+``--calibrate-answer``).
 
 Per scene, every object at least ``bench.min_visible_fraction`` visible is asked for (up to
 ``max_targets_per_scene``, the most visible first); the others stay as clutter. An answer is
@@ -31,6 +32,10 @@ def add_clutter_arguments(p) -> None:
     p.add_argument("--calibrate-colour", action="store_true",
                    help="fit the bias and the colour term's weight with the other confidence weights fixed, on the "
                         "refined candidates of --seeds (default bench.tune_seeds); prints the weights")
+    p.add_argument("--calibrate-answer", action="store_true",
+                   help="fit decision.answer_weights (the refined detections' second confidence stage) on the refined "
+                        "detections of --seeds (default bench.tune_seeds; tuning seeds only); prints the weights and "
+                        "the decision replayed at bench.sweep_min_confidences")
     p.add_argument("--diagnose", action="store_true",
                    help="per miss, where the right pose was lost: (a) never generated, (b) ranked below a wrong one, "
                         "(c) found but refused (default seeds: bench.tune_seeds)")
@@ -93,6 +98,14 @@ def run_clutter(args) -> int:
     if getattr(args, "calibrate_colour", False):
         seeds = range(*((int(x) for x in args.seeds.split(":")) if args.seeds else bench.tune_seeds))
         return _calibrate_colour(ccfg, lcfg, seeds)
+    if getattr(args, "calibrate_answer", False):
+        seeds = range(*((int(x) for x in args.seeds.split(":")) if args.seeds else bench.tune_seeds))
+        if seeds.start < bench.tune_seeds[0]:
+            # the report split (0:20, bench.report_seeds) lies below the tuning seeds: never fitted on
+            print(f"error: --calibrate-answer fits on tuning seeds only ({bench.tune_seeds[0]} and up); "
+                  f"seeds {seeds.start}:{seeds.stop} include the report split (0:20, bench.report_seeds)")
+            return 2
+        return _calibrate_answer(ccfg, lcfg, seeds)
     if getattr(args, "diagnose", False):
         return _diagnose(ccfg, lcfg, args)
     first, last = (int(x) for x in args.seeds.split(":")) if args.seeds else bench.report_seeds
@@ -411,6 +424,106 @@ def _calibrate_colour(ccfg, lcfg, seeds) -> int:
     w[free] = fit_logistic(x[:, free], y, offset=x @ w0)
     print("confidence_weights:", "[" + ", ".join(f"{v:.3f}" for v in w) + "]")
     return 0
+
+
+ANSWER_L2 = 1.0  # L2 penalty of the answer stage's fit (session 15's choice, docs/perception.md "Session 15")
+
+
+def _calibrate_answer(ccfg, lcfg, seeds) -> int:
+    """Session 15: ``decision.answer_weights`` fitted on every refined detection (the ones that
+    reach the decision, twins included) of every asked part of the scenes ``seeds``, label =
+    ADD(-S) < add_threshold x d; prints the weights, and the decision replayed on the same
+    detections (right / wrong answers, right below 50 % occlusion in brackets) at every
+    ``bench.sweep_min_confidences``: the first stage alone, the weights of the config, the fit
+    2-fold (fitted on the even seeds, replayed on the odd, and back) and the fit in-sample."""
+    asks = harvest_answers(ccfg, lcfg, seeds)
+    w = fit_answer_weights(asks)
+    n = sum(len(a[4]) for a in asks)
+    print(f"calibrate-answer: seeds {seeds.start}:{seeds.stop}, {len(asks)} asks, {n} refined detections, "
+          f"{int(sum(a[5].sum() for a in asks))} right (L2 {ANSWER_L2})")
+    print("answer_weights:", "[" + ", ".join(f"{v:.3f}" for v in w) + "]")
+    folds = [[a for a in asks if a[1] % 2 == k] for k in (0, 1)]
+    fold_w = [fit_answer_weights(f) if any(len(a[4]) for a in f) else None for f in folds]
+    for k, fw in enumerate(fold_w):
+        if fw is not None:
+            print(f"  fitted on the {('even', 'odd')[k]} seeds:", "[" + ", ".join(f"{v:.3f}" for v in fw) + "]")
+    first_stage = np.zeros(len(w))
+    first_stage[1] = 1.0  # the logit of the first-stage confidence alone
+    bench, dc = ccfg.bench, lcfg.decision
+    print("  the decision replayed (right / wrong (right below 50 %)) at min_confidence")
+    rows = [("first stage alone", [(asks, first_stage)]),
+            ("config's weights", [(asks, np.array(dc.answer_weights, float))]),
+            ("2-fold", [(folds[1 - k], fw) for k, fw in enumerate(fold_w) if fw is not None]),
+            ("in-sample", [(asks, np.round(w, 3))])]
+    for name, parts in rows:
+        cells = []
+        for mc in bench.sweep_min_confidences:
+            tot = np.zeros(3, int)
+            for sub, ww in parts:
+                tot += replay_decision(with_answer_weights(sub, ww), dc, mc, dc.max_unknown_share, bench.add_threshold)
+            cells.append(f"{mc:.2f}: {tot[0]:3d} / {tot[1]:2d} ({tot[2]:3d})")
+        print(f"    {name:18s} " + "   ".join(cells))
+    return 0
+
+
+def harvest_answers(ccfg, lcfg, seeds) -> list:
+    """Per asked part of the scenes ``seeds``: (part, seed, scene object, evidence of the frame,
+    its refined detections, their labels (D,), their :func:`answer_design` rows (D, F)); the
+    first-stage confidence recomputed from each detection's counts (:func:`_confidence`, as
+    ``_refine`` computes it before the recalibration)."""
+    from ..perception.clutter import generate_scene
+    from ..perception.errors import PerceptionError
+    from ..perception.scene_match import _confidence, _SceneView, answer_design, localise_in_clutter
+
+    bench, dc = ccfg.bench, lcfg.decision
+    parts: dict[str, _Part] = {}
+    asks = []
+    for seed in seeds:
+        scene = generate_scene(seed, ccfg)
+        view = _SceneView(scene.frame, lcfg, None, None, {})
+        for o in _targets(scene, bench):
+            part = parts.get(o.name) or parts.setdefault(o.name, _Part(o.name, lcfg))
+            dbg: dict = {}
+            try:
+                localise_in_clutter(scene.frame, part.tpl, lcfg, debug=dbg)
+            except PerceptionError:
+                pass
+            dets = dbg.get("detections", [])
+            rows = []
+            for d in dets:
+                sc = {"fit": d.fit, "violate": d.violate, "occluded": d.occluded, "unknown": d.unknown,
+                      "continuation": d.continuation, "visible_fraction": d.visible_fraction,
+                      "colour_continuation": d.colour_continuation}
+                f = {"residual": d.residual, "outline_edge": d.outline_edge, "outline_front": d.outline_front,
+                     "tight_fit": d.tight_fit}
+                rows.append(answer_design(_confidence(sc, dc, d.fitness), f))
+            y = np.array([part.error(d.object2camera, o.object2camera) < bench.add_threshold * part.tpl.diameter
+                          for d in dets], float)
+            asks.append((part, seed, o, view.evidence(part.tpl), dets, y, np.array(rows).reshape(len(dets), -1)))
+        print(f"  seed {seed}: {len(asks)} asks, {sum(len(a[4]) for a in asks)} refined detections", flush=True)
+    return asks
+
+
+def fit_answer_weights(asks: list, l2: float = ANSWER_L2) -> np.ndarray:
+    """``decision.answer_weights`` (N_ANSWER_FEATURES,): :func:`fit_logistic` on the refined
+    detections of ``asks`` (:func:`harvest_answers`)."""
+    x = np.vstack([a[6] for a in asks if len(a[4])])
+    y = np.concatenate([a[5] for a in asks if len(a[4])])
+    return fit_logistic(x, y, l2=l2)
+
+
+def with_answer_weights(asks: list, w: np.ndarray) -> list:
+    """``asks`` as :func:`replay_decision` takes them, (part, scene object, detections, evidence),
+    each detection's confidence that of the answer weights ``w``, the detections ranked by it."""
+    import dataclasses
+
+    out = []
+    for part, _, o, evidence, dets, _, x in asks:
+        p = 1 / (1 + np.exp(-(x @ w))) if len(dets) else []
+        ranked = sorted((dataclasses.replace(d, confidence=float(c)) for d, c in zip(dets, p)),
+                        key=lambda d: -d.confidence)
+        out.append((part, o, ranked, evidence))
+    return out
 
 
 def harvest(ccfg, lcfg, seeds, true_starts: bool = True) -> tuple[np.ndarray, np.ndarray]:

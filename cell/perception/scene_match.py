@@ -1325,9 +1325,17 @@ def answer_confidence(confidence: float, f: dict, dc: DecisionConfig) -> float:
     ``confidence`` (:func:`_confidence`), ``residual``, ``outline_edge``, ``outline_front``,
     ``tight_fit``) (:func:`answer_features`), ``decision.answer_weights`` fitted on the refined
     detections of the tuning seeds 1000-1047 (docs/perception.md, "Session 15")."""
-    c = min(max(confidence, 1e-9), 1 - 1e-9)
-    x = np.array([1.0, np.log(c / (1 - c)), f["residual"], f["outline_edge"], f["outline_front"], f["tight_fit"]])
+    x = answer_design(confidence, f)
     return float(1.0 / (1.0 + np.exp(-float(np.dot(dc.answer_weights, x)))))
+
+
+def answer_design(confidence: float, f: dict) -> np.ndarray:
+    """The inputs (N_ANSWER_FEATURES,) of :func:`answer_confidence`: 1, the logit of the
+    first-stage ``confidence``, and ``residual``, ``outline_edge``, ``outline_front``, ``tight_fit``
+    of ``f`` (:func:`answer_features`; ``cell bench perception --clutter --calibrate-answer`` fits
+    their weights)."""
+    c = min(max(confidence, 1e-9), 1 - 1e-9)
+    return np.array([1.0, np.log(c / (1 - c)), f["residual"], f["outline_edge"], f["outline_front"], f["tight_fit"]])
 
 
 def _recalibrated(tpl, d: Detection, depth, intr, cfg: ClutterLocalisationConfig, exclude_mask) -> Detection:
