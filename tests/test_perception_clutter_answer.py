@@ -118,7 +118,10 @@ def test_calibrate_answer_recovers_weights_that_separate_right_from_wrong():
             rows.append(answer_design(c, f))
             y.append(float(right))
         asks.append((None, 1000 + i, None, None, dets, np.array(y), np.array(rows)))
+    # an ask without refined detections (found nothing) takes no part
+    asks.append((None, 999, None, None, [], np.zeros(0), np.zeros((0, N_ANSWER_FEATURES))))
     w = fit_answer_weights(asks)
+    asks.pop()
     assert w.shape == (N_ANSWER_FEATURES,) and np.all(np.isfinite(w))
     assert w[2] < 0 and w[3] > 0 and w[4] < 0 and w[5] > 0   # residual, edge, front, tight fit
     def right_first(weights):

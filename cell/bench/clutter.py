@@ -473,7 +473,7 @@ def harvest_answers(ccfg, lcfg, seeds) -> list:
     ``_refine`` computes it before the recalibration)."""
     from ..perception.clutter import generate_scene
     from ..perception.errors import PerceptionError
-    from ..perception.scene_match import _confidence, _SceneView, answer_design, localise_in_clutter
+    from ..perception.scene_match import N_ANSWER_FEATURES, _confidence, _SceneView, answer_design, localise_in_clutter
 
     bench, dc = ccfg.bench, lcfg.decision
     parts: dict[str, _Part] = {}
@@ -499,7 +499,7 @@ def harvest_answers(ccfg, lcfg, seeds) -> list:
                 rows.append(answer_design(_confidence(sc, dc, d.fitness), f))
             y = np.array([part.error(d.object2camera, o.object2camera) < bench.add_threshold * part.tpl.diameter
                           for d in dets], float)
-            asks.append((part, seed, o, view.evidence(part.tpl), dets, y, np.array(rows).reshape(len(dets), -1)))
+            asks.append((part, seed, o, view.evidence(part.tpl), dets, y, np.array(rows).reshape(len(dets), N_ANSWER_FEATURES)))
         print(f"  seed {seed}: {len(asks)} asks, {sum(len(a[4]) for a in asks)} refined detections", flush=True)
     return asks
 
