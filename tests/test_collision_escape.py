@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+from numba import njit
 import pytest
 
 from cell.collision import (EmptySphereSet, InvalidPose, ObjectSphereIndex, SphereSet, decompose_box, escape_vector,
@@ -282,13 +283,40 @@ def test_exact_clearance_is_the_all_pairs_minimum():
     assert seen["overlap"] > 50 and seen["free"] > 50  # both outcomes were exercised
 
 
+@njit(nogil=True)
+def _min_pair_gap(xs, centers, radii, rmax, gc, gr, margin):
+    """The x-ordered slab scan ``exact_clearance`` used before the grid, kept here as the
+    reference: min over pairs with ``|c_i - g_j| < (r_i + s_j) + margin`` of ``|c_i - g_j| -
+    ((r_i + s_j) + margin)`` (+inf if none): object spheres ``centers`` (N, 3) / ``radii`` (N,) sorted by x
+    (``xs`` their x, ``rmax`` the largest radius), gripper spheres ``gc`` (M, 3) / ``gr`` (M,) [m]."""
+    best = np.inf
+    n = xs.shape[0]
+    for j in range(gc.shape[0]):
+        gx, gy, gz, sj = gc[j, 0], gc[j, 1], gc[j, 2], gr[j]
+        reach = sj + rmax + margin
+        i = np.searchsorted(xs, gx - reach)
+        hi = gx + reach
+        while i < n and xs[i] <= hi:
+            dy, dz = centers[i, 1] - gy, centers[i, 2] - gz
+            if abs(dy) <= reach and abs(dz) <= reach:
+                dx = centers[i, 0] - gx
+                d2 = dx * dx + dy * dy + dz * dz
+                lim = (radii[i] + sj) + margin
+                # the square test only skips pairs surely apart; the kept ones get the exact one
+                if d2 <= 1.000001 * lim * lim:
+                    dist = np.sqrt(d2)
+                    if dist < lim and dist - lim < best:
+                        best = dist - lim
+            i += 1
+    return best
+
+
 def test_clearance_grid_scan_is_the_x_slab_scan_to_the_bit():
     """exact_clearance's grid scan (the cells within each gripper sphere's reach) and the x-ordered
     slab scan it replaced meet the same pairs with the same arithmetic: the same minimum to the
     bit, on random sets (spheres on a cell boundary and far-apart sets included), and on the
     swept subset the jaw bisection scans (its own grid)."""
-    from cell.collision.minkowski import (ObjectSphereIndex, _min_pair_gap, _min_pair_gap_grid,
-                                          clearance_grid)
+    from cell.collision.minkowski import ObjectSphereIndex, _min_pair_gap_grid, clearance_grid
     from cell.collision.spheres import SphereSet
 
     rng = np.random.default_rng(11)

@@ -375,8 +375,8 @@ def exact_clearance(obj: ObjectSphereIndex, grip: SphereSet, margin: float = 0.0
     """Eq. 12 at ``t = 0`` on the pairs of Eq. 10-11: the smallest
     ``|c_Ai - c_Bj| - (r_Ai + r_Bj + margin)`` over pairs that overlap, or +inf when none does [m].
 
-    One compiled scan (:func:`_min_pair_gap`) over the object's spheres ordered by x: for each
-    gripper sphere only those within ``r_Bj + max r_A + margin`` in x are tested. The same pairs
+    One compiled scan (:func:`_min_pair_gap_grid`) over the object's spheres in a uniform grid:
+    for each gripper sphere only the cells within ``r_Bj + max r_A + margin`` are read. The same pairs
     and the same arithmetic as the union of :func:`minkowski_difference` at ``search_radius=0``
     (the escape stage's jaw bisection calls this some ten times per job: the union's trees
     cost 3-4 ms a call, docs/collision.md "Speed")."""
@@ -393,13 +393,16 @@ def exact_clearance(obj: ObjectSphereIndex, grip: SphereSet, margin: float = 0.0
 
 @njit(cache=True, nogil=True)
 def _min_pair_gap_grid(lo, dims, h, start, cs, rs, rmax, gc, gr, margin):
-    """:func:`_min_pair_gap` on the object's spheres counting-sorted into a uniform grid
+    """min over pairs with ``|c_i - g_j| < (r_i + s_j) + margin`` of ``|c_i - g_j| - ((r_i + s_j) +
+    margin)`` (+inf if none), gripper spheres ``gc`` (M, 3) / ``gr`` (M,) [m], on the object's
+    spheres counting-sorted into a uniform grid
     (:func:`_grid_build`: origin ``lo``, ``dims`` cells of side ``h``, cell k's spheres
     ``start[k]:start[k + 1]`` of ``cs`` / ``rs``): for each gripper sphere only the cells that
     can hold a centre within its reach in x, y and z are visited (the box padded by
     ``_REACH_EPS``, far above rounding, so no such centre is missed), and each sphere met is
-    put to :func:`_min_pair_gap`'s own tests in its order (the x window, then y and z, the
-    squared and the exact test). The same pairs, the same arithmetic, so the same minimum to
+    put to the tests of the x-slab scan it replaced, in its order (the x window, then y and z,
+    the squared and the exact test; the slab scan is the reference in
+    tests/test_collision_escape.py). The same pairs, the same arithmetic, so the same minimum to
     the bit; fewer spheres read (an x-slab spans the whole part in y and z)."""
     best = np.inf
     pad = _REACH_EPS
@@ -432,33 +435,6 @@ def _min_pair_gap_grid(lo, dims, h, start, cs, rs, rmax, gc, gr, margin):
                             dist = np.sqrt(d2)
                             if dist < lim and dist - lim < best:
                                 best = dist - lim
-    return best
-
-
-@njit(cache=True, nogil=True)
-def _min_pair_gap(xs, centers, radii, rmax, gc, gr, margin):
-    """min over pairs with ``|c_i - g_j| < (r_i + s_j) + margin`` of ``|c_i - g_j| - ((r_i + s_j) +
-    margin)`` (+inf if none): object spheres ``centers`` (N, 3) / ``radii`` (N,) sorted by x
-    (``xs`` their x, ``rmax`` the largest radius), gripper spheres ``gc`` (M, 3) / ``gr`` (M,) [m]."""
-    best = np.inf
-    n = xs.shape[0]
-    for j in range(gc.shape[0]):
-        gx, gy, gz, sj = gc[j, 0], gc[j, 1], gc[j, 2], gr[j]
-        reach = sj + rmax + margin
-        i = np.searchsorted(xs, gx - reach)
-        hi = gx + reach
-        while i < n and xs[i] <= hi:
-            dy, dz = centers[i, 1] - gy, centers[i, 2] - gz
-            if abs(dy) <= reach and abs(dz) <= reach:
-                dx = centers[i, 0] - gx
-                d2 = dx * dx + dy * dy + dz * dz
-                lim = (radii[i] + sj) + margin
-                # the square test only skips pairs surely apart; the kept ones get the exact one
-                if d2 <= 1.000001 * lim * lim:
-                    dist = np.sqrt(d2)
-                    if dist < lim and dist - lim < best:
-                        best = dist - lim
-            i += 1
     return best
 
 
@@ -899,5 +875,4 @@ _UnionIndex(SphereSet(np.zeros((2, 3)), np.array([1.0, 3.0])), 0.5).query(np.zer
 _lattice_search(SphereSet(np.zeros((2, 3)), np.array([0.002, 0.006])), 0.006, 0.012, 0.001,
                 Floor(np.array([0.0, 0.0, 1.0]), -0.1), -0.05, 0.5)
 _lattice_search(None, 0.0, 0.004, 0.001, None, -np.inf, 0.5)
-_min_pair_gap(np.zeros(1), np.zeros((1, 3)), np.ones(1), 1.0, np.zeros((1, 3)), np.ones(1), 0.0)
 exact_clearance(ObjectSphereIndex(SphereSet(np.zeros((1, 3)), np.ones(1)), 1.0), SphereSet(np.zeros((1, 3)), np.ones(1)))
