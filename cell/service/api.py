@@ -250,11 +250,7 @@ class ZenohApi:
             if key == self._state_key:
                 if self._state_open and query.attachment is None and query.payload is None:
                     # admitted and valid (see __init__): the held reply bytes of the snapshot
-                    with query:  # always dropped: the querier never waits it out
-                        try:
-                            query.reply(ke, self._state_payload(self._snapshot_json()), encoding=self._json)
-                        except Exception:
-                            log.warning("reply on %s failed: %s", key, traceback.format_exc(limit=1))
+                    self._reply_state(query, ke, key, self._snapshot_json())
                 else:
                     self._answer_state(query, ke, key)
                 return
@@ -283,7 +279,12 @@ class ZenohApi:
         if not ok:
             self._answer_text(query, key, False, text)
             return
-        with query:  # always dropped, even if replying fails: the querier never waits it out
+        self._reply_state(query, ke, key, text)
+
+    def _reply_state(self, query, ke, key: str, text: str) -> None:
+        """Reply ``text``'s payload bytes (:meth:`_state_payload`) to ``ke`` and drop the query,
+        even if replying fails: the querier never waits it out."""
+        with query:
             try:
                 query.reply(ke, self._state_payload(text), encoding=self._json)
             except Exception:
