@@ -43,15 +43,10 @@ def _rotation_excess(model, samples: int, seed: int) -> list[tuple[np.ndarray, f
     tolerance, and a part's template asks twice (symmetries, then near twins), so it is kept per
     (mesh, surface samples, ``samples``, ``seed``): a second template of the same part is free.
     """
-    import hashlib
-
     import trimesh
 
     mesh = model.mesh
-    h = hashlib.sha1()
-    for a in (mesh.vertices, mesh.faces, model.points):
-        h.update(np.ascontiguousarray(a).tobytes())
-    key = (h.hexdigest(), int(samples), int(seed))
+    key = (_model_digest(model).hexdigest(), int(samples), int(seed))
     hit = _EXCESS_CACHE.get(key)
     if hit is not None:
         return hit
@@ -138,15 +133,10 @@ def near_revolute_axis(model, turns_deg, fit_turns_deg, inlier_m: float, min_sha
     parameter>.npz`` (the fit costs ~3 s CPU: a service start finds it there, as the collision
     area's spheres and the physics' hulls).
     """
-    import hashlib
     import json
 
     pts_all = np.asarray(model.points, float)
-    h = hashlib.sha1(np.ascontiguousarray(pts_all).tobytes())
-    mesh = getattr(model, "mesh", None)
-    if mesh is not None:
-        h.update(np.ascontiguousarray(mesh.vertices, np.float64).tobytes())
-        h.update(np.ascontiguousarray(mesh.faces, np.int64).tobytes())
+    h = _model_digest(model)
     params = {"v": _REVOLUTE_CACHE_VERSION, "turns": [float(t) for t in turns_deg],
               "fit_turns": [float(t) for t in fit_turns_deg], "inlier": float(inlier_m), "min": float(min_share),
               "max": float(max_share), "samples": int(samples), "iterations": int(iterations),
@@ -174,6 +164,19 @@ def near_revolute_axis(model, turns_deg, fit_turns_deg, inlier_m: float, min_sha
                  shares=np.asarray(shares, float))
         tmp.replace(f)
     return out
+
+
+def _model_digest(model):
+    """sha1 of a model's points and, when it has one, its mesh (vertices, faces): the key of the
+    per-model results kept in memory and on disk."""
+    import hashlib
+
+    h = hashlib.sha1(np.ascontiguousarray(model.points, np.float64).tobytes())
+    mesh = getattr(model, "mesh", None)
+    if mesh is not None:
+        h.update(np.ascontiguousarray(mesh.vertices, np.float64).tobytes())
+        h.update(np.ascontiguousarray(mesh.faces, np.int64).tobytes())
+    return h
 
 
 def _remember(key: tuple, out, shares: tuple[float, float]) -> None:
