@@ -34,7 +34,7 @@ def sim():
 
 @pytest.fixture
 def fast_sim():
-    with J519Simulator(tolerant_sim_config(), host="127.0.0.1", port=0, clock_scale=FAST) as s:
+    with J519Simulator(tolerant_sim_config(FAST), host="127.0.0.1", port=0, clock_scale=FAST) as s:
         yield s
 
 
