@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from cell.bench.grasp import BenchMethod, lfd_method, lower_bound_mean, run_timed, summarise
+from cell.bench.grasp import BenchMethod, lfd_method, lower_bound_mean, object_setup, run_timed, summarise
 from cell.grasp.demos import SplitConfig, load_demos, select_split, split_of
 from cell.errors import CellError, InvalidDemonstration
 from cell.grasp.isf import GraspResult, prepare_object, surface_fitting_error
@@ -109,6 +109,30 @@ def test_setup_is_timed_apart_and_never_inside_a_method():
     for r in recs:
         assert plan_sleep <= r["time_s"] < plan_sleep + 0.1, "setup leaked into the timed region"
     assert [r["split"] for r in recs] == ["tune", "test", "test"]
+
+
+def test_cpu_clock_is_read_outside_the_wall_window(monkeypatch):
+    """``time_s`` is the plan alone: the CPU-clock reads (a system call, ~5 µs here, the same
+    for every method) are made to take 50 ms and must not show in it, while ``cpu_time_s``
+    still covers the plan."""
+    plan_sleep, clock_sleep = 0.005, 0.05
+    real_clock, real_sleep = time.process_time, time.sleep
+
+    def slow_clock():
+        real_sleep(clock_sleep)
+        return real_clock()
+
+    def plan(obj, demo, index):
+        real_sleep(plan_sleep)
+        sum(range(20000))  # some CPU time inside the plan
+        return _result(1.0), None
+
+    monkeypatch.setattr(time, "process_time", slow_clock)
+    recs, fails, _ = run_timed([FakeDemo("subject-01_a", "cup")], lambda name: name, lambda obj: None,
+                               [BenchMethod("m", plan)], SPLITS, GRIPPER)
+    assert not fails
+    assert plan_sleep <= recs[0]["time_s"] < clock_sleep, "a CPU-clock read inside the wall-clock window"
+    assert recs[0]["cpu_time_s"] > 0
 
 
 @pytest.mark.parametrize("kind", ["hand", "region"])
@@ -288,6 +312,43 @@ def test_prepared_object_needs_no_per_object_work_inside_either_plan(shared_data
     r_lfd = isf.plan_lfd(obj, GRIPPER, demo.skill(obj, GRIPPER.d1, GRIPPER.d2), cfg)
     assert len(fits) == 2 and np.isfinite(r_lfd.E_total_mm)
     assert obj.__dict__["_sample_columns"] is cols
+
+
+def test_bench_setup_leaves_no_per_object_set_up_to_the_first_plan_of_either_method(shared_data, monkeypatch):
+    """The bench's per-object setup (object_setup) must also build what the first plan on an
+    object would otherwise build inside its timing: plan_lfd_hand's compiled-call arguments
+    (their builder is made to fail afterwards) and ISF's target-free phase-1 mask (the same
+    array in every ISF call on the object, not a fresh one per call)."""
+    import cell.grasp.isf as isf
+
+    cfg = load_all(CELL_YAML).planner
+    demo = [d for d in load_demos(shared_data / "demos" / "dexycb") if d.object == "025_mug"][0]
+    obj = load_object(shared_data / "objects" / "ycb" / "025_mug.ply", cfg.object_sampling)
+    object_setup(cfg, GRIPPER)(obj)
+    want, want_skill = isf.plan_lfd_hand(obj, GRIPPER, demo.landmarks, demo.handedness, cfg)
+
+    def forbidden(*a, **k):
+        raise AssertionError("per-object set-up inside a timed plan")
+
+    fresh = load_object(shared_data / "objects" / "ycb" / "025_mug.ply", cfg.object_sampling)
+    object_setup(cfg, GRIPPER)(fresh)
+    monkeypatch.setattr(isf, "_lfd_hand_args", forbidden)
+    got, skill = isf.plan_lfd_hand(fresh, GRIPPER, demo.landmarks, demo.handedness, cfg)
+    assert np.array_equal(got.gripper2object, want.gripper2object) and got.E_total_mm == want.E_total_mm
+    assert np.array_equal(skill.contact_indices, want_skill.contact_indices)
+    masks = []
+    real_fit = isf._Fit
+
+    class RecordingFit(real_fit):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            masks.append(self.mask)
+
+    monkeypatch.setattr(isf, "_Fit", RecordingFit)
+    a = isf.plan_isf(fresh, GRIPPER, cfg, order_seed=3)
+    b = isf.plan_isf(fresh, GRIPPER, cfg, order_seed=4)
+    assert len(masks) == 2 and masks[0] is masks[1] and masks[0].shape == (len(fresh.points),)
+    assert not masks[0].any() and np.isfinite(a.E_total_mm) and np.isfinite(b.E_total_mm)
 
 
 def test_one_set_up_per_call_gives_the_same_fit_as_one_per_start(shared_data):

@@ -85,6 +85,15 @@ def isf_method(gripper, cfg) -> BenchMethod:
     return BenchMethod("isf", plan)
 
 
+def object_setup(cfg, gripper) -> Callable:
+    """The bench's per-object work (:func:`run_timed`'s ``setup``): every planner's
+    (:func:`cell.grasp.isf.prepare_object`), with the gripper, so that the first LfD plan on an
+    object does not build its compiled call's arguments inside its timing."""
+    from ..grasp.isf import prepare_object
+
+    return lambda obj: prepare_object(obj, cfg, gripper=gripper)
+
+
 def run_timed(demos, load, setup, methods, split_cfg, gripper, on_result=None):
     """Time every method on every demonstration.
 
@@ -124,9 +133,13 @@ def run_timed(demos, load, setup, methods, split_cfg, gripper, on_result=None):
         split = split_of(demo.name, split_cfg)
         for m in methods:
             try:
-                t0, c0 = time.perf_counter(), time.process_time()
+                # the CPU clock is read outside the wall-clock window (it is a system call, not a
+                # vDSO read like perf_counter): inside, it would add the same few µs to both methods
+                c0 = time.process_time()
+                t0 = time.perf_counter()
                 res, skill = m.plan(obj, demo, i)
-                elapsed, cpu = time.perf_counter() - t0, time.process_time() - c0
+                elapsed = time.perf_counter() - t0
+                cpu = time.process_time() - c0
             except CellError as e:
                 failures.append({"demo": demo.name, "method": m.name, "split": split, "error": e.code,
                                  "message": e.message})
@@ -167,7 +180,6 @@ def _record(demo, method, split, res, skill, elapsed, cpu, gripper) -> dict:
 
 def run(args) -> int:
     from ..grasp.demos import load_demos, select_split
-    from ..grasp.isf import prepare_object
     from ..grasp.render import render_grasp
     from ..model.object import load_object
 
@@ -194,7 +206,7 @@ def run(args) -> int:
 
     t_start = time.perf_counter()
     records, failures, setup_s = run_timed(demos, lambda name: load_object(meshes[name], load_all(CELL_YAML).planner.object_sampling),
-                                           lambda obj: prepare_object(obj, cfg), methods, split_cfg,
+                                           object_setup(cfg, gripper), methods, split_cfg,
                                            gripper, picture if args.png_dir else None)
     summary = summarise(records, failures)
     summary["setup_s"] = {"total": float(sum(setup_s.values())), "per_object": setup_s}

@@ -241,18 +241,35 @@ def surface_fitting_error(obj: ObjectModel, gripper: ParallelGripper, gripper2ob
 # ----------------------------------------------------------------------------------------
 
 
-def prepare_object(obj: ObjectModel, cfg: PlannerConfig, clusters: bool = True) -> None:
+def prepare_object(obj: ObjectModel, cfg: PlannerConfig, clusters: bool = True,
+                   gripper: ParallelGripper | None = None) -> None:
     """Per-object work of every planner, done once per object and outside any timed region:
     the nearest-sample index of the fused loop (:func:`cell.grasp.kernel.object_tree`), the
-    object's KD-trees (:meth:`ObjectModel.query`: metric, region share, painting) and ISF's
-    guided-sampling clusters (:func:`isf_clusters`; ``clusters=False`` skips them, for a cell
-    that plans LfD-ISF only)."""
+    phase-1 mask of a fit without targets (:func:`_no_targets`: ISF's), the object's KD-trees
+    (:meth:`ObjectModel.query`: metric, region share, painting) and ISF's guided-sampling
+    clusters (:func:`isf_clusters`; ``clusters=False`` skips them, for a cell that plans LfD-ISF
+    only). With ``gripper``, also the references :func:`plan_lfd_hand` hands its compiled call
+    for this (gripper, config) (:func:`_lfd_hand_args`); without it the first hand plan on the
+    object builds them, inside its call (~25-80 µs right after another method's call)."""
     object_tree(obj)
     sample_columns(obj)
+    _no_targets(obj)
     if clusters:
         isf_clusters(obj, cfg)
+    if gripper is not None:
+        _lfd_hand_args(obj, gripper, cfg)
     obj.kdtree
     obj.query(obj.points[:1])
+
+
+def _no_targets(obj: ObjectModel) -> np.ndarray:
+    """The phase-1 mask (N,) of a fit without a target set (ISF): all False, the same for every
+    call on ``obj``, so kept on it (per-object work, :func:`prepare_object`). The loop only reads
+    it."""
+    m = obj.__dict__.get("_no_targets")
+    if m is None or m.shape[0] != len(obj.points):
+        m = obj.__dict__["_no_targets"] = np.zeros(len(obj.points), np.bool_)
+    return m
 
 
 def refine(obj: ObjectModel, gripper: ParallelGripper, gripper2object_init: np.ndarray,
@@ -321,7 +338,7 @@ class _Fit:
         elif target_indices is not None:
             self.mask = _tree_mask(tree.inv, np.asarray(target_indices, dtype=np.int64))
         else:
-            self.mask = np.zeros(len(tree.points), np.bool_)
+            self.mask = _no_targets(obj)
         self.layout = _layout(gripper, internal)
         use_app = skill is not None and use_approach
         use_anchor = skill is not None and lcfg.anchor_weight > 0
