@@ -80,11 +80,16 @@ def vote(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, ref_idx:
     numpy, kept as its reference)."""
     from scipy.spatial import cKDTree
 
+    import itertools
+
     tree = cKDTree(scene_pts)
-    nbrs = tree.query_ball_point(scene_pts[ref_idx], model.max_dist)
+    # unsorted neighbour lists, flattened without one array per list: the kernel's votes do not
+    # depend on the order of a reference's neighbours (its accumulator counts do not, and its peaks
+    # are the best cells by (votes, lower cell), a total order), so the hypotheses are the same
+    nbrs = tree.query_ball_point(scene_pts[ref_idx], model.max_dist, return_sorted=False)
     ptr = np.zeros(len(ref_idx) + 1, np.int64)
-    ptr[1:] = np.cumsum([len(n) for n in nbrs])
-    flat = np.concatenate([np.asarray(n, np.int64) for n in nbrs]) if len(nbrs) else np.zeros(0, np.int64)
+    np.cumsum(np.fromiter(map(len, nbrs), np.int64, len(nbrs)), out=ptr[1:])
+    flat = np.fromiter(itertools.chain.from_iterable(nbrs), np.int64, int(ptr[-1]))
     rot_s = _to_x_axis(scene_nrm[ref_idx])
     rows, m_i, a_bin, v = _vote_kernel(np.ascontiguousarray(scene_pts, np.float64),
                                        np.ascontiguousarray(scene_nrm, np.float64), np.asarray(ref_idx, np.int64),

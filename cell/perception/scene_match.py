@@ -339,6 +339,7 @@ class ClutterTemplate:
         pick = np.random.default_rng(1).permutation(len(self.icp_points))[:cfg.verify.prescore_points]
         self.pre_points, self.pre_normals = self.icp_points[pick], self.icp_normals[pick]
         self.below_points = self.icp_points[pick]  # every side, for the table check
+        self.below_is_pre = bool(np.array_equal(self.below_points, self.pre_points))
         pick = np.random.default_rng(0).permutation(len(pts))[:cfg.decision.add_points]
         self.add_points = pts[pick]
         self.add_tree = cKDTree(self.add_points)
@@ -348,6 +349,7 @@ class ClutterTemplate:
         # that differ otherwise are different even when their surfaces nearly coincide (a box
         # turned 180° about an axis where its print, not its shape, differs)
         self.symmetries = discrete_symmetries(model)
+        self.symmetries_array = np.asarray(self.symmetries)  # (S, 4, 4): the pose distances' turns, built once
         self.continuous = len(self.symmetries) >= 6
         from .symmetry import equivalent_turns
 
@@ -387,8 +389,13 @@ def _warm_kernels(tpl) -> None:
     template is built (at service start), not in the first localisation (~0.15 s from the cache)."""
     from .ppf import vote
 
+    from .surface_kernel import surface_pass
+
     p = tpl.ppf.points[:2]
     vote(tpl.ppf, p, tpl.ppf.normals[:2], np.arange(1), tpl.cfg.candidates.alpha_bins, 1)
+    r = np.zeros((3, 3))
+    surface_pass(r, r, np.zeros((0, 0), np.bool_), np.zeros((0, 0), np.bool_), 0.0, 0.0, 1, True)
+    surface_pass(r, r, np.zeros((3, 3), np.bool_), np.zeros((3, 3), np.bool_), 0.0, 0.0, 1, False)
     cluster_hypotheses(np.eye(4)[None], np.zeros(1), tpl.centre, tpl.diameter, tpl.cfg.candidates)
 
 
@@ -420,13 +427,16 @@ _RAY_GRIDS: dict = {}
 
 
 def _ray_grid(intr) -> np.ndarray:
-    """Camera-frame ray directions (H, W, 3) float32 ``((u - cx) / fx, (v - cy) / fy, 1)`` of
-    every pixel, built once per intrinsics (the renders slice it instead of building their grid)."""
+    """Camera-frame ray directions (H, W, 3) ``((u - cx) / fx, (v - cy) / fy, 1)`` of every pixel,
+    built once per intrinsics (the renders slice it instead of building their grid): the float32
+    values held as float64, so a render's ``rays @ rot`` needs no per-call conversion (the float32
+    values are exact in float64: the same products as the float32 grid promoted per call)."""
     key = (intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy)
     g = _RAY_GRIDS.get(key)
     if g is None:
         vv, uu = np.mgrid[0:intr.height, 0:intr.width].astype(np.float32)
         g = np.stack([(uu - intr.cx) / intr.fx, (vv - intr.cy) / intr.fy, np.ones_like(uu)], axis=-1)
+        g = g.astype(np.float64)
         if len(_RAY_GRIDS) > 8:
             _RAY_GRIDS.clear()
         _RAY_GRIDS[key] = g
@@ -451,65 +461,47 @@ def visible_surface_score(depth: np.ndarray, box, rendered: np.ndarray, cfg: Ver
     With ``appearance`` (:func:`appearance_maps`) and ``ac`` the result's ``colour_continuation``
     is measured (:func:`colour_continuation`); without, it is 0.
     """
+    from .surface_kernel import surface_pass
+
     u0, v0, s = box
     h, w = rendered.shape
-    obs = depth[v0:v0 + h * s:s, u0:u0 + w * s:s].astype(float)
+    obs = np.asarray(depth[v0:v0 + h * s:s, u0:u0 + w * s:s], float)
     obs = obs[:h, :w]
-    rendered = rendered[:obs.shape[0], :obs.shape[1]]
-    m = rendered > 0
-    if exclude_mask is not None:
-        m &= ~exclude_mask[v0:v0 + h * s:s, u0:u0 + w * s:s][:obs.shape[0], :obs.shape[1]]
-    z = rendered[m]
-    d = obs[m]
-    tau = cfg.tau_m + cfg.tau_per_z2 * z * z
-    known = d > 0
-    e = d - z
-    fits = known & (np.abs(e) <= tau)
-    stolen = np.zeros_like(fits)
-    ex = None
-    if explained is not None:
-        ex = explained[v0:v0 + h * s:s, u0:u0 + w * s:s][:obs.shape[0], :obs.shape[1]]
-        stolen = fits & ex[m]
-        fits &= ~stolen
-    fit = int(fits.sum())
-    violate = int((known & (e > tau)).sum()) + int(stolen.sum())
-    occluded = int((known & (e < -tau)).sum())
-    unknown = int((~known).sum())
-    # outline ring: pixels next to the silhouette, with the model depth of their nearest
-    # silhouette pixel (grey dilation of the render), where the observed depth is not table.
+    h, w = obs.shape
+    rendered = np.ascontiguousarray(rendered[:h, :w])
+    none = np.zeros((0, 0), np.bool_)
+    excl = none if exclude_mask is None else np.ascontiguousarray(exclude_mask[v0:v0 + h * s:s, u0:u0 + w * s:s][:h, :w])
+    ex = none if explained is None else np.ascontiguousarray(explained[v0:v0 + h * s:s, u0:u0 + w * s:s][:h, :w])
+    # the pixel pass compiled (surface_kernel.surface_pass): per model pixel with the observed D and
+    # the rendered R, |D - R| <= tau(R) fits (a fit on a pixel explained by another part is stolen:
+    # a violation), D > R + tau violates, D < R - tau is occluded, no depth is unknown; the outline
+    # ring: pixels next to the silhouette with the model depth of their nearest silhouette pixel
+    # (the render's square maximum), where the observed depth is not table.
     k = max(1, int(round(cfg.ring_px / s)))
-    grown = _square_max(rendered, k)
-    ring = (grown > 0) & ~m & (rendered == 0)
+    counts, grown, ring, ring_ok, fitmap = surface_pass(np.ascontiguousarray(obs), rendered, excl, ex, cfg.tau_m,
+                                                        cfg.tau_per_z2, k, cfg.ring_needs_fit)
+    fit, violate, occluded, unknown, n_model = (int(c) for c in counts)
+    # ring_needs_fit: only where the observed surface crosses the outline, next to a model pixel
+    # that fits. Beside a model pixel hidden by an occluder in front, the ring lies on the occluder
+    # (the real frame's mustard bottle in front of the cracker box: continuation 0.16 at the truth)
     ro, rz = obs[ring], grown[ring]
-    ok = ro > 0
-    if cfg.ring_needs_fit:
-        # only where the observed surface crosses the outline: next to a model pixel that fits.
-        # Beside a model pixel hidden by an occluder in front, the ring lies on the occluder (the
-        # real frame's mustard bottle in front of the cracker box: continuation 0.16 at the truth)
-        fitmap = np.zeros_like(m)
-        fitmap[m] = fits | stolen
-        ok &= _square_max(fitmap, k)[ring]
-    if ex is not None:
-        ok &= ~ex[ring]
+    ok = ring_ok[ring]
     if plane is not None and ok.any():
         vv, uu = np.nonzero(ring)
         off_table = np.ones(len(ro), bool)
         off_table[ok] = _plane_distance(plane, ro[ok], u0 + uu[ok] * s, v0 + vv[ok] * s) > plane[2]
         ok &= off_table
     tau_r = cfg.tau_m + cfg.tau_per_z2 * rz * rz
-    n_ring = int(ring.sum())
+    n_ring = len(ro)
     continues = ok & (np.abs(ro - rz) <= tau_r)
-    cont = float(continues.sum() / n_ring) if n_ring else 0.0
-    ring_unknown = float((ro <= 0).sum() / n_ring) if n_ring else 1.0
-    n_model = int(m.sum())
+    cont = float(np.count_nonzero(continues) / n_ring) if n_ring else 0.0
+    ring_unknown = float(np.count_nonzero(ro <= 0) / n_ring) if n_ring else 1.0
     score = fit / (fit + violate) - cfg.ring_weight * cont if fit + violate else 0.0
     out = {"fit": fit, "violate": violate, "occluded": occluded, "unknown": unknown,
            "model_px": n_model * s * s, "continuation": cont, "ring_unknown": ring_unknown, "score": float(score),
            "visible_fraction": fit / n_model if n_model else 0.0,
            "colour_continuation": 0.0}
     if appearance is not None:
-        fitmap = np.zeros_like(m)
-        fitmap[m] = fits
         out["colour_continuation"] = colour_continuation(appearance, box, fitmap, ring, continues, k, ac)
     return out
 
@@ -742,10 +734,19 @@ def _detections(tpl, poses: np.ndarray, sv: _SceneView, explained, all_instances
     t = time.perf_counter()
     # duplicates: within ``duplicate_centre_diameters`` x d by ADD modulo the part's symmetries, so
     # a near-symmetric box's flipped twin at the same centre stays a separate candidate
-    chosen = []
+    chosen, chosen_turned = [], []
+    lim = rf.duplicate_centre_diameters * tpl.diameter
     for _, o2c, _ in scored:
-        if all(_pose_distance(tpl, o2c, q) > rf.duplicate_centre_diameters * tpl.diameter for q in chosen):
+        if tpl.continuous:
+            distinct = all(_pose_distance(tpl, o2c, q) > lim for q in chosen)
+        else:
+            # _pose_distance(o2c, q) for every kept q, each pose's points moved once (not once per pair)
+            pa = _add_points_at(tpl, o2c)
+            distinct = all(_add_between(pa, pb) > lim for pb in chosen_turned)
+        if distinct:
             chosen.append(o2c)
+            if not tpl.continuous:
+                chosen_turned.append(_add_points_turned(tpl, o2c, tpl.symmetries_array))
         if len(chosen) >= rf.coarse_top * (2 if all_instances else 1):
             break
     # one coarse ICP pass on the best few, ranked again, then the fine passes on the best: the
@@ -918,11 +919,14 @@ def _render_grid(tpl, o2c: np.ndarray, intr, u0: int, u1: int, v0: int, v1: int,
     import open3d as o3d
 
     d = _ray_grid(intr)[v0:v1:s, u0:u1:s]
+    h, w = d.shape[:2]
     rot, t = o2c[:3, :3], o2c[:3, 3]
-    d_obj = d @ rot  # R^T d for each ray: directions in the object frame (length kept)
-    o_obj = np.broadcast_to(-(rot.T @ t), d_obj.shape)
-    rays = np.concatenate([o_obj, d_obj], axis=-1).astype(np.float32)
-    th = tpl.rc.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    # the rays written straight into one float32 buffer (the float64 products rounded once, as
+    # the concatenation's astype did): origin R^T (-t), directions R^T d in the object frame
+    rays = np.empty((h * w, 6), np.float32)
+    rays[:, :3] = -(rot.T @ t)
+    rays[:, 3:] = d.reshape(h * w, 3) @ rot
+    th = tpl.rc.cast_rays(o3d.core.Tensor.from_numpy(rays))["t_hit"].numpy().reshape(h, w)
     return np.where(np.isfinite(th), th, 0.0)
 
 
@@ -1100,15 +1104,18 @@ def _score(tpl, o2c, depth, intr, vc: VerifyConfig, plane, exclude_mask, explain
     return sc
 
 
-def _below_table(tpl, poses: np.ndarray, plane, vc: VerifyConfig) -> np.ndarray:
+def _below_table(tpl, poses: np.ndarray, plane, vc: VerifyConfig, x: np.ndarray | None = None) -> np.ndarray:
     """Share (H,) of the model's points (all sides) more than ``table_penetration_m +
     table_penetration_per_z2 z²`` below the support plane at each pose (H, 4, 4), z the point's
     depth: a part cannot be inside the table (0 without a plane). The tolerance grows like the
     sensor's error because the plane is fitted to the same depth: on the real YCB-V frame (1.03 m)
-    the true cracker box's hidden bottom lies up to 13.5 mm below the fitted plane."""
+    the true cracker box's hidden bottom lies up to 13.5 mm below the fitted plane. ``x`` (H, P, 3):
+    ``below_points`` at the poses when the caller has them (the quick check moves the same points
+    by the same matmul)."""
     if plane is None:
         return np.zeros(len(poses))
-    x = tpl.below_points @ poses[:, :3, :3].transpose(0, 2, 1) + poses[:, None, :3, 3]
+    if x is None:
+        x = tpl.below_points @ poses[:, :3, :3].transpose(0, 2, 1) + poses[:, None, :3, 3]
     tol = vc.table_penetration_m + vc.table_penetration_per_z2 * x[..., 2] ** 2
     return ((x @ plane[0] + plane[1]) < -tol).mean(axis=1)
 
@@ -1152,7 +1159,8 @@ def _prescore(tpl, poses: np.ndarray, depth: np.ndarray, intr, vc: VerifyConfig,
         violates |= stolen
     fit, violate = fits.sum(axis=1), violates.sum(axis=1)
     nf = np.maximum(facing.sum(axis=1), 1)
-    pen = vc.table_penetration_weight * _below_table(tpl, poses, plane, vc)
+    # below_points are pre_points (the same pick of the ICP cloud): the table check takes x as it is
+    pen = vc.table_penetration_weight * _below_table(tpl, poses, plane, vc, x if tpl.below_is_pre else None)
     if vc.prescore_mode == "soft":
         sigma = vc.soft_sigma_m + vc.soft_sigma_per_z2 * z * z
         soft = np.where(fits, np.exp(-0.5 * (e / sigma) ** 2), 0.0).sum(axis=1)
@@ -1349,9 +1357,23 @@ def _pose_distance(tpl, a: np.ndarray, b: np.ndarray, turns: list | None = None)
     (4, 4) when given (ADD-S for a part with a continuous symmetry): how far apart two answers are."""
     if tpl.continuous:
         return _add_s(tpl, a, b)
-    pa = tpl.add_points @ a[:3, :3].T + a[:3, 3]
-    g = b @ np.asarray(tpl.symmetries if turns is None else turns)        # (S, 4, 4), all turns at once
-    pb = tpl.add_points @ g[:, :3, :3].transpose(0, 2, 1) + g[:, None, :3, 3]
+    g = tpl.symmetries_array if turns is None else np.asarray(turns)
+    return _add_between(_add_points_at(tpl, a), _add_points_turned(tpl, b, g))
+
+
+def _add_points_at(tpl, a: np.ndarray) -> np.ndarray:
+    """The template's ADD points (P, 3) at pose ``a`` (4, 4)."""
+    return tpl.add_points @ a[:3, :3].T + a[:3, 3]
+
+
+def _add_points_turned(tpl, b: np.ndarray, turns: np.ndarray) -> np.ndarray:
+    """The ADD points (S, P, 3) at ``b @ turn`` for each of ``turns`` (S, 4, 4), all turns at once."""
+    g = b @ turns
+    return tpl.add_points @ g[:, :3, :3].transpose(0, 2, 1) + g[:, None, :3, 3]
+
+
+def _add_between(pa: np.ndarray, pb: np.ndarray) -> float:
+    """ADD [m] of the points ``pa`` (P, 3) to the nearest (by mean distance) of the sets ``pb`` (S, P, 3)."""
     return float(np.linalg.norm(pb - pa, axis=2).mean(axis=1).min())
 
 
