@@ -284,3 +284,28 @@ def test_quick_check_reuses_its_moved_points_for_the_table_term(cfgs):
     flat = dataclasses.replace(vc, table_penetration_weight=0.0)
     assert np.array_equal(_prescore(tpl, poses, depth, intr, vc, dc, None, plane),
                           _prescore(tpl, poses, depth, intr, flat, dc, None, plane) - vc.table_penetration_weight * pen)
+
+
+def test_surface_pass_takes_tau_in_the_render_precision(cfgs):
+    """A float32 render's tau(z) is computed in float32 (as numpy did with the config's Python
+    floats): pixels whose depth error lies between the float32 and the float64 tau(z) are
+    classed as the numpy check classes them (float64 tau would class them otherwise)."""
+    from cell.perception.scene_match import visible_surface_score
+
+    vc = dataclasses.replace(cfgs[1].verify, ring_needs_fit=False)
+    rng = np.random.default_rng(8)
+    z = rng.uniform(0.4, 1.4, (40, 40)).astype(np.float32)
+    tau32 = (vc.tau_m + vc.tau_per_z2 * z * z).astype(np.float64)
+    z64 = z.astype(np.float64)
+    tau64 = vc.tau_m + vc.tau_per_z2 * z64 * z64
+    between = tau32 != tau64
+    assert between.mean() > 0.5
+    obs = z64 + (tau32 + tau64) / 2           # between the two: a fit under one, a violation under the other
+    depth = np.zeros((480, 640))
+    depth[100:140, 200:240] = obs
+    rendered = np.zeros((44, 44), np.float32)
+    rendered[2:42, 2:42] = z
+    a = visible_surface_score(depth, (198, 98, 1), rendered, vc)
+    b = _vss_reference(depth, (198, 98, 1), rendered, vc)
+    assert a == b
+    assert a["fit"] + a["violate"] == 1600 and 0 < a["fit"] < 1600

@@ -393,9 +393,8 @@ def _warm_kernels(tpl) -> None:
 
     p = tpl.ppf.points[:2]
     vote(tpl.ppf, p, tpl.ppf.normals[:2], np.arange(1), tpl.cfg.candidates.alpha_bins, 1)
-    r = np.zeros((3, 3))
-    surface_pass(r, r, np.zeros((0, 0), np.bool_), np.zeros((0, 0), np.bool_), 0.0, 0.0, 1, True)
-    surface_pass(r, r, np.zeros((3, 3), np.bool_), np.zeros((3, 3), np.bool_), 0.0, 0.0, 1, False)
+    r = np.zeros((3, 3), np.float32)  # the ray caster's depth
+    surface_pass(np.zeros((3, 3)), r, np.zeros((0, 0), np.bool_), np.zeros((0, 0), np.bool_), r[0, 0], r[0, 0], 1, True)
     cluster_hypotheses(np.eye(4)[None], np.zeros(1), tpl.centre, tpl.diameter, tpl.cfg.candidates)
 
 
@@ -478,8 +477,11 @@ def visible_surface_score(depth: np.ndarray, box, rendered: np.ndarray, cfg: Ver
     # ring: pixels next to the silhouette with the model depth of their nearest silhouette pixel
     # (the render's square maximum), where the observed depth is not table.
     k = max(1, int(round(cfg.ring_px / s)))
-    counts, grown, ring, ring_ok, fitmap = surface_pass(np.ascontiguousarray(obs), rendered, excl, ex, cfg.tau_m,
-                                                        cfg.tau_per_z2, k, cfg.ring_needs_fit)
+    # tau(R) in the render's precision (float32 from the ray caster), as numpy computed
+    # tau_m + tau_per_z2 * z * z with z float32 (the Python floats are weak scalars: NEP 50)
+    real = rendered.dtype.type
+    counts, grown, ring, ring_ok, fitmap = surface_pass(np.ascontiguousarray(obs), rendered, excl, ex, real(cfg.tau_m),
+                                                        real(cfg.tau_per_z2), k, cfg.ring_needs_fit)
     fit, violate, occluded, unknown, n_model = (int(c) for c in counts)
     # ring_needs_fit: only where the observed surface crosses the outline, next to a model pixel
     # that fits. Beside a model pixel hidden by an occluder in front, the ring lies on the occluder

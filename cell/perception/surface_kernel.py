@@ -40,7 +40,9 @@ def surface_pass(obs, rendered, excl, ex, tau_m, tau_per_z2, k, ring_needs_fit):
     """Counts and maps of a render ``rendered`` (h, w) [m] (0 = no hit) against the observed depth
     ``obs`` (h, w) [m] (0 = none) on the same grid; ``excl`` / ``ex`` (h, w) bool: excluded pixels /
     pixels explained by another part, or shape (0, 0) for none. ``k``: the outline ring's width
-    in grid steps.
+    in grid steps. ``tau_m`` and ``tau_per_z2`` in the render's dtype: ``tau(z)`` is computed in
+    the render's precision (float32 renders: float32, as numpy does with Python-float factors),
+    the depth errors ``D - R`` in float64.
 
     Returns
     -------
