@@ -77,3 +77,37 @@ def test_swept_index_keeps_the_fingers_answer_at_every_opening():
         changes += len(set(answers)) > 1
         smaller += len(_swept_index(scene, g2o, internal, ("finger1", "finger2"), (a, b)).xs) < len(scene.index.xs)
     assert changes >= 5 and smaller >= 30  # contact changes along the span; the subset is smaller
+
+
+def test_model_queries_run_on_one_thread_in_every_calling_thread():
+    """The model's KD-tree (pykdtree, OpenMP) is built in one thread (the service's start-up
+    worker) and queried in another (the executor): OpenMP's thread count is per thread, so the
+    querying thread must be held to one too, else each query runs a parallel region whose worker
+    spins beside the executor. The answers are those of the tree queried from its own thread."""
+    import os
+    import threading
+
+    from cell.builtin import make_mug_mesh
+    from cell.model.object import ObjectModel
+
+    if (os.cpu_count() or 1) < 2 or os.environ.get("OMP_NUM_THREADS") == "1":
+        pytest.skip("OpenMP's default is one thread here: nothing to hold")
+    model = ObjectModel.from_trimesh(make_mug_mesh(), "builtin_mug", load_all(CELL_YAML).planner.object_sampling,
+                                     source="cell.builtin")
+    rng = np.random.default_rng(6)
+    q = rng.uniform(-0.06, 0.06, (200, 3))
+    want = model.query(q)  # builds the tree in this thread
+    seen = {}
+
+    def other():
+        tree = model._fast_tree
+        seen["before"] = tree.threads()  # a new thread starts at OpenMP's default
+        seen["answer"] = model.query(q)
+        seen["after"] = tree.threads()
+
+    t = threading.Thread(target=other)
+    t.start()
+    t.join()
+    assert seen["before"] >= 2
+    assert seen["after"] == 1
+    assert np.array_equal(seen["answer"][0], want[0]) and np.array_equal(seen["answer"][1], want[1])

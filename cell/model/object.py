@@ -174,18 +174,48 @@ def _corner_normals(mesh, cos_crease: float) -> np.ndarray:
     return out
 
 
-def _pykdtree(points: np.ndarray):
-    """A pykdtree over ``points``, its private OpenMP runtime held to one thread: the planner's
-    queries are tens of points, where spawning threads costs more than it saves."""
-    from pykdtree.kdtree import KDTree
-    from threadpoolctl import ThreadpoolController
+def _pykdtree(points: np.ndarray) -> "_SerialTree":
+    """A pykdtree over ``points`` whose queries run on the calling thread alone (:class:`_SerialTree`)."""
+    return _SerialTree(points)
 
-    ctl = ThreadpoolController()
-    mine = [lib for lib in ctl.lib_controllers if "pykdtree" in lib.filepath]
-    for lib in mine:
-        if lib.num_threads != 1:
+
+class _SerialTree:
+    """A pykdtree whose private OpenMP runtime runs every query on one thread: the planner's
+    queries are tens of points, where a second thread costs more than it saves.
+
+    OpenMP's thread count (``nthreads-var``) is per calling thread: ``omp_set_num_threads`` in
+    the thread that built the tree (the service's start-up worker) leaves every other thread
+    at the default, and the executor's queries then ran a parallel region of two threads whose
+    worker spun in the barrier after each one (~3 ms of CPU per escape stage beside the
+    executor's ~9, competing with it for the two cores; waited for when descheduled). So each
+    thread sets it to 1 the first time it queries this tree. The result is the same: each
+    query point's search is independent of how the points are shared out."""
+
+    def __init__(self, points: np.ndarray):
+        import threading
+
+        from pykdtree.kdtree import KDTree
+        from threadpoolctl import ThreadpoolController
+
+        self._libs = [lib for lib in ThreadpoolController().lib_controllers if "pykdtree" in lib.filepath]
+        self._serial = threading.local()  # .done: this thread's OpenMP thread count is 1
+        self._tree = KDTree(np.ascontiguousarray(points, dtype=np.float64))
+
+    def query(self, points: np.ndarray, k: int = 1, distance_upper_bound: float = np.inf):
+        """``pykdtree.kdtree.KDTree.query`` on the calling thread alone."""
+        if not getattr(self._serial, "done", False):
+            self.serialise_this_thread()
+        return self._tree.query(points, k=k, distance_upper_bound=distance_upper_bound)
+
+    def serialise_this_thread(self) -> None:
+        """Set pykdtree's OpenMP thread count to 1 for the calling thread."""
+        for lib in self._libs:
             lib.set_num_threads(1)
-    return KDTree(np.ascontiguousarray(points, dtype=np.float64))
+        self._serial.done = True
+
+    def threads(self) -> int:
+        """The OpenMP thread count a query from the calling thread would use (1 once it queried)."""
+        return max((lib.num_threads for lib in self._libs), default=1)
 
 
 def _sample_surface(mesh, count: int, rng: np.random.Generator):
