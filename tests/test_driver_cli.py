@@ -7,6 +7,8 @@ from pathlib import Path
 
 import pytest
 
+from driver_helpers import TOLERANT_CYCLES
+
 REPO = Path(__file__).resolve().parents[1]
 CELL = [sys.executable, "-m", "cell.cli"]
 
@@ -14,7 +16,8 @@ CELL = [sys.executable, "-m", "cell.cli"]
 @pytest.fixture(scope="module")
 def controller():
     """`cell sim-controller --port 0` on a free port (read back from its first line)."""
-    p = subprocess.Popen(CELL + ["sim-controller", "--host", "127.0.0.1", "--port", "0"],
+    p = subprocess.Popen(CELL + ["sim-controller", "--host", "127.0.0.1", "--port", "0",
+                                 "--late-cycles", str(TOLERANT_CYCLES)],
                          cwd=REPO, stdout=subprocess.PIPE, text=True)
     line = p.stdout.readline()
     assert "listening on udp://" in line, line
@@ -25,8 +28,9 @@ def controller():
 
 
 # Both processes share a 2-core CI box with the rest of the suite: moves that do not test loss
-# detection allow 25 cycles without status.
-TOLERANT = ("--lost-cycles", "25")
+# detection allow TOLERANT_WALL_S without a status (the move) or a command (the simulator, whose
+# default MOTN-603 after 5 cycles = 40 ms would fail a move process paused that long).
+TOLERANT = ("--lost-cycles", str(TOLERANT_CYCLES))
 
 
 def run(*args):

@@ -14,14 +14,15 @@ from drivers.robot.errors import ControllerLost
 from drivers.robot.j519_sim import J519Simulator
 from drivers.robot.sim import SimDriver
 
-from driver_helpers import TOLERANT_CYCLES, move_traj, tolerant_sim_config, udp_driver
+from driver_helpers import (move_traj, silent_after_commands, time_of_loss, tolerant_cycles,
+                            tolerant_sim_config, udp_driver)
 from cell.config import CELL_YAML
 from cell.configs import load_all
 
 
 def realtime_sim(scale: float) -> SimDriver:
     cfg = override(load_all(CELL_YAML).driver, sim={"realtime": True, "clock_scale": scale,
-                                              "lost_cycles": TOLERANT_CYCLES})
+                                              "lost_cycles": tolerant_cycles(scale)})
     d = SimDriver(cfg, robot_limits=robot_limits(load_all(CELL_YAML)))
     d.connect()
     return d
@@ -64,20 +65,20 @@ def test_sim_backend_at_4x_runs_the_same_cycles_in_a_quarter_of_the_time():
 
 def test_lost_controller_timeout_counts_cycles_on_the_scaled_clock():
     """A silent UDP simulator at scale 4: ControllerLost after lost_cycles cycles of the
-    controller's clock, i.e. about a quarter of the real-time wall timeout."""
-    with J519Simulator(tolerant_sim_config(), host="127.0.0.1", port=0, clock_scale=4.0) as sim:
+    controller's clock, i.e. about a quarter of the real-time wall timeout. Timed from the last
+    status the simulator sent to the raise in the driver's own thread."""
+    with J519Simulator(tolerant_sim_config(4.0), host="127.0.0.1", port=0, clock_scale=4.0) as sim:
         d = udp_driver(sim, stream_motion={"clock_scale": 4.0, "lost_cycles": 50})
         d.connect()
+        silence, lost = silent_after_commands(sim, 5), time_of_loss(d)
         h = d.start(move_traj(d, [60, 0, 0, 0, 0, 0], speed=0.3))
-        time.sleep(0.05)
-        sim.silent = True
-        t0 = time.perf_counter()
         with pytest.raises(ControllerLost, match="50 cycles"):
             h.wait(5.0)
-        wall = time.perf_counter() - t0
+        wall = lost["t"] - silence["t_last_status"]
         assert d.state == DriverState.FAULTED
         # 50 cycles = 400 ms at real time; at 4x: 100 ms (+ scheduling slack)
-        assert 0.08 < wall < 0.3
+        assert 0.1 - 1e-3 <= wall < 0.3, f"ControllerLost {1000 * wall:.1f} ms after the last status"
+        sim.__dict__.pop("_send")  # the simulator talks again
         sim.silent = False
         d.disconnect()
 

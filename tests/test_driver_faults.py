@@ -17,7 +17,7 @@ from drivers.robot.errors import (ControllerFault, ControllerLost, EStopped,
 from drivers.robot.j519_sim import J519Simulator
 from drivers.robot.moves import move_to
 
-from driver_helpers import move_traj, tolerant_sim_config, udp_driver
+from driver_helpers import move_traj, silent_after_commands, time_of_loss, tolerant_sim_config, udp_driver
 from cell.config import CELL_YAML
 from cell.configs import load_all
 
@@ -59,18 +59,19 @@ def test_stream_motion_move_over_udp(sim):
 
 def test_lost_controller_detected_within_three_cycles(sim):
     """A controller that goes silent mid-stream ends the motion with ControllerLost after
-    3 cycles without status (plus scheduling slack)."""
+    3 cycles without status (plus scheduling slack). Timed from the last status the simulator
+    sent to the raise in the driver's own thread (neither the test thread's wake-up nor its
+    sleep counts); the silence starts after 5 commands, so a paused interpreter has only those
+    cycles to look like a loss before the real one."""
     d = udp_driver(sim, stream_motion={"lost_cycles": 3})
     assert d.lost_cycles == 3 == load_all(CELL_YAML).driver.stream_motion.lost_cycles
     d.connect()
+    silence, lost = silent_after_commands(sim, 5), time_of_loss(d)
     h = d.start(move_traj(d, [90, 0, 0, 0, 0, 0], speed=0.3))
-    time.sleep(0.15)
-    t0 = time.perf_counter()
-    sim.silent = True
     with pytest.raises(ControllerLost, match="no status"):
         h.wait(2.0)
-    dt = time.perf_counter() - t0
-    assert 2 * CYCLE < dt < 0.25
+    dt = lost["t"] - silence["t_last_status"]
+    assert 3 * CYCLE - 1e-3 <= dt < 0.25, f"ControllerLost {1000 * dt:.1f} ms after the last status"
     assert d.state == DriverState.FAULTED and d.status().error_code == "controller_lost"
 
 
@@ -207,7 +208,7 @@ def test_abort_stops_the_stream_within_two_cycles(sim):
     n_before = len(sim.model.commands)
     t_abort = time.perf_counter()
     d.abort()
-    r = h.wait(2.0)
+    r = h.wait(5.0)  # the stream ends on the silence after Stop: TOLERANT_WALL_S
     assert r.outcome == "aborted" and d.state == DriverState.STOPPED
     after = [c for c in sim.model.commands if c.t > t_abort]
     assert n_before > 10 and len(after) <= 2
@@ -239,7 +240,7 @@ def test_abort_right_after_start_sends_nothing(sim):
     n0 = len(sim.model.commands)
     h = d.start(move_traj(d, [30, 0, 0, 0, 0, 0]))
     d.abort(timeout=0)
-    r = h.wait(2.0)
+    r = h.wait(5.0)  # the stream may end on the silence after Stop: TOLERANT_WALL_S
     assert r.outcome == "aborted" and r.commands_sent <= 2
     assert len(sim.model.commands) - n0 <= 2
     d.disconnect()
