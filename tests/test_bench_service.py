@@ -14,7 +14,7 @@ import types
 import pytest
 from numba import njit
 
-from cell.bench.service import cold_start, compiled_signatures
+from cell.bench.service import compiled_signatures
 from cell.config import CELL_YAML
 from cell.service.statemachine import JOB_PIPELINE, StateMachine
 
@@ -42,16 +42,29 @@ def test_compiled_signatures_sees_a_compile(monkeypatch):
     assert compiled_signatures()["cell._bench_probe.probe"] == 2
 
 
-def test_cold_start_times_a_new_serve_process_to_its_first_state():
-    """From the launch: the liveliness token, then a state answer from the new process (it boots
-    stopped, 'restarted'), then its stages ready (the state's startup says so); the process is
-    shut down cleanly by the bench."""
-    out = cold_start(str(CELL_YAML), "cell1", timeout_s=120.0)
-    assert 0.0 < out["alive_s"] <= out["first_state_s"] <= out["ready_s"] < 120.0
-    assert out["state"]["state"] == "stopped" and out["state"]["detail"]["reason"] == "restarted"
-    assert out["state"]["startup"]["state"] in ("starting", "ready")
-    assert out["ready_state"]["startup"]["state"] == "ready" and out["ready_state"]["state"] == "stopped"
-    assert out["exit_code"] == 0
+def test_bench_service_smoke_and_its_cold_start(tmp_path):
+    """`cell bench service` runs and writes its JSON (small N; the numbers are in
+    docs/service.md), and its one cold start is timed from the launch: the liveliness token, then
+    a state answer from the new process (it boots stopped, 'restarted'), then its stages ready
+    (the state's startup says so); the process is shut down cleanly by the bench. (One
+    ``cell serve`` launch for both: the cold start used to be launched a second time by a test of
+    its own.)"""
+    from cell.cli import main
+
+    out = tmp_path / "b.json"
+    rc = main(["bench", "service", "--queries", "200", "--jobs", "2", "--global-frames", "1", "--cold-starts", "1",
+               "--json", str(out)])
+    data = json.loads(out.read_text())
+    assert data["compute_per_job_ms"]["succeeded"] == 2
+    assert data["state_query_ms"]["p50"] < 5.0
+    assert rc in (0, 1)
+    (run,) = data["cold_start_s"]["runs"]
+    assert 0.0 < run["alive_s"] <= run["first_state_s"] <= run["ready_s"] < 120.0
+    assert data["cold_start_s"]["first_state_median"] == run["first_state_s"]
+    assert run["state"]["state"] == "stopped" and run["state"]["detail"]["reason"] == "restarted"
+    assert run["state"]["startup"]["state"] in ("starting", "ready")
+    assert run["ready_state"]["startup"]["state"] == "ready" and run["ready_state"]["state"] == "stopped"
+    assert run["exit_code"] == 0
 
 
 class _Ex:

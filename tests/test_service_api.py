@@ -213,19 +213,6 @@ def test_hold_keeps_jobs_queued_and_cancel_queued(cell):
     assert c.job("q1")["status"] == "cancelled"
 
 
-def test_bench_service_smoke(tmp_path):
-    """`cell bench service` runs and writes its JSON (small N; the numbers are in docs/service.md)."""
-    from cell.cli import main
-
-    out = tmp_path / "b.json"
-    rc = main(["bench", "service", "--queries", "200", "--jobs", "2", "--global-frames", "1", "--cold-starts", "1",
-               "--json", str(out)])  # one cold start: the path runs; its timing is tests/test_bench_service.py's
-    data = json.loads(out.read_text())
-    assert data["compute_per_job_ms"]["succeeded"] == 2
-    assert data["state_query_ms"]["p50"] < 5.0
-    assert rc in (0, 1)
-
-
 def test_health_control_and_heartbeat_keys(cell):
     """The keys added by issue 12 are routed: health (schema health.json), control (payload
     schema control_request.json, bad modes refused by name) and pendant/heartbeat; with auth
