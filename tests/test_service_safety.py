@@ -297,11 +297,16 @@ def test_control_mode_owner_starts_anyone_stops(cell):
 @pytest.mark.parametrize("cell", [{"pendant_timeout_s": 0.5}], indirect=True)
 def test_pendant_loss_stops_the_moving_arm(cell):
     """Local control, the pendant's heartbeats stop while the arm moves -> stop, reason
-    pendant_lost (published, principal watchdog)."""
+    pendant_lost (published, principal watchdog), pendant_timeout_s after the last heartbeat the
+    executor received (timed from that heartbeat to the stop transition, in the watchdog's
+    thread: the test thread's wake-ups do not count)."""
     svc, c = cell
     ex, model = svc.executor, svc.stages.robot.model
     events = Recorder()
     c.subscribe("events", events)
+    t_stopping = []
+    ex.sm.add_listener(lambda tr: t_stopping.append(time.monotonic())
+                       if tr.target == "stopping" and tr.principal == "watchdog" else None)
     ex.set_control("local", "pendant:alice")
     ex.command("start", "pendant:alice")
     beating = threading.Event()
@@ -316,9 +321,10 @@ def test_pendant_loss_stops_the_moving_arm(cell):
     time.sleep(0.8)  # heartbeats still come: the arm keeps moving
     assert ex.sm.state == "execute"
     beating.clear()
-    t_lost = time.monotonic()
     _wait(lambda: ex.sm.state in ("stopping", "stopped"), 3, "stop after pendant loss")
-    assert time.monotonic() - t_lost < 0.5 + 0.2
+    assert t_stopping, "the stop was not the watchdog's"
+    dt = t_stopping[0] - ex._last_heartbeat
+    assert 0.5 <= dt < 0.5 + 0.2, f"stopped {dt:.3f} s after the last heartbeat"
     assert ex.sm.detail.get("reason") == "pendant_lost" or ex.sm.state == "stopped"
     _wait(lambda: ex.sm.state == "stopped", 5)
     ev = events.wait_for(lambda e: e.get("code") == "pendant_lost")
