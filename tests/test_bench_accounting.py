@@ -71,7 +71,9 @@ def test_escape_run_keeps_setup_out_of_the_escape_times(monkeypatch):
     from cell.model.object import ObjectModel
 
     real_init = planner.CollisionScene.__init__
-    slow = 0.3
+    # one scene for the part: 1 s of set-up against escapes of ~15-30 ms (load 8), so a paused
+    # interpreter does not make an escape look like it holds the set-up
+    slow = 1.0
 
     def slow_init(self, *a, **k):
         time.sleep(slow)

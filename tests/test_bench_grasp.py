@@ -89,7 +89,9 @@ def _result(e_total: float, t: float = 0.0) -> GraspResult:
 
 
 def test_setup_is_timed_apart_and_never_inside_a_method():
-    setup_sleep, plan_sleep = 0.15, 0.01
+    # a set-up inside the timed region would put a plan at >= setup_sleep + plan_sleep: the bound
+    # below is setup_sleep, which leaves a plan 0.29 s of scheduling slack on a loaded CI box
+    setup_sleep, plan_sleep = 0.3, 0.01
     calls = []
 
     def setup(obj):
@@ -107,7 +109,7 @@ def test_setup_is_timed_apart_and_never_inside_a_method():
     assert calls == ["obj:cup", "obj:box"]
     assert set(setup_s) == {"cup", "box"} and all(s >= setup_sleep for s in setup_s.values())
     for r in recs:
-        assert plan_sleep <= r["time_s"] < plan_sleep + 0.1, "setup leaked into the timed region"
+        assert plan_sleep <= r["time_s"] < setup_sleep, "setup leaked into the timed region"
     assert [r["split"] for r in recs] == ["tune", "test", "test"]
 
 
