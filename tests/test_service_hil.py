@@ -25,19 +25,22 @@ def hil_cell(request, tmp_path):
     svc.close()
 
 
+# "Moving before the abort" is counted in controller cycles, not wall time: on a loaded machine
+# the simulator's cycle (the physics arm behind UDP) stretches (17 setpoints in 0.4 s at load
+# 8.4), and 0.1 s of wall time held only 3-4 of them although the arm moved at every one.
+BEFORE_CYCLES = 12  # ~0.1 s of the controller's 8 ms cycle
+WELL_INTO_CYCLES = 50  # ~0.4 s of motion: well into the approach
+
+
 def _moving_commands_after(backend, svc, t: float) -> tuple[int, int]:
-    """(setpoints that still moved the arm after perf_counter time t, moving setpoints in the
-    0.1 s before t)."""
+    """(setpoints that still moved the arm after perf_counter time t, moving setpoints among the
+    BEFORE_CYCLES setpoints before t)."""
     # both backends run the robot area's controller model (in-process or behind UDP); its command
     # log holds every setpoint the arm received, stamped with perf_counter in real-time mode
     recs = [(c.t, np.array(c.positions[:6])) for c in svc.stages.robot.model.commands]
-    moved = before = 0
-    for (t0, q0), (t1, q1) in zip(recs, recs[1:]):
-        step = int(np.abs(q1 - q0).max() > 1e-6)
-        if t1 > t:
-            moved += step
-        elif t1 > t - 0.1:
-            before += step
+    steps = [(t1, int(np.abs(q1 - q0).max() > 1e-6)) for (t0, q0), (t1, q1) in zip(recs, recs[1:])]
+    moved = sum(step for t1, step in steps if t1 > t)
+    before = sum([step for t1, step in steps if t1 <= t][-BEFORE_CYCLES:])
     return moved, before
 
 
@@ -66,9 +69,13 @@ def test_abort_during_execute_stops_within_two_cycles(hil_cell):
     mes.subscribe("state", states)
     res = Recorder()
     mes.subscribe("jobs/hil-2/result", res)
+    model = svc.stages.robot.model
+    n0 = len(model.commands)
     mes.submit("builtin_mug", "demo-builtin_mug", job="hil-2")
     states.wait_for(lambda s: s["state"] == "execute", timeout=30)
-    time.sleep(0.4)  # well into the approach motion
+    deadline = time.monotonic() + 30  # well into the approach motion, in the controller's cycles
+    while len(model.commands) < n0 + WELL_INTO_CYCLES and time.monotonic() < deadline:
+        time.sleep(0.002)
     t_sent = time.perf_counter()
     reply = mes.command("abort", reason="test")
     assert reply["state"] == "aborted"
@@ -76,7 +83,7 @@ def test_abort_during_execute_stops_within_two_cycles(hil_cell):
     assert out["status"] == "aborted"
     time.sleep(0.1)
     moved, before = _moving_commands_after(backend, svc, t_sent)
-    print(f"{backend}: {moved} moving setpoints after the abort, {before} in the 0.1 s before")
+    print(f"{backend}: {moved} moving setpoints after the abort, {before} of the {BEFORE_CYCLES} before")
     assert before >= 8, "the arm was not moving when the abort was sent"
     assert moved <= 2, f"{backend}: the arm moved for {moved} cycles after the abort"
     q1 = svc.stages.robot.joints()
