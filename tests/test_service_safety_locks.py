@@ -10,6 +10,8 @@ import random
 import threading
 import time
 
+import pytest
+
 from cell.errors import CellError
 from cell.service.executor import JobExecutor
 from cell.service.statemachine import COMMANDS, JOB_STATES, STATES
@@ -165,6 +167,52 @@ def test_a_worker_is_supervised_only_once_it_runs(tmp_path, monkeypatch):
         monkeypatch.setattr(threading.Thread, "start", real_start)
         time.sleep(0.2)
         assert ex.sm.state == "stopped" and ex.sm.detail.get("error") != "worker_lost", ex.sm.detail
+        assert all(w["alive"] for w in ex.health()["workers"].values())
+    finally:
+        monkeypatch.setattr(threading.Thread, "start", real_start)
+        ex.close()
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # the thread is killed on purpose
+def test_a_restarted_worker_is_not_reported_lost_again_while_it_starts(tmp_path, monkeypatch):
+    """Clearing after worker_lost restarts the lost worker in the caller's thread while the
+    monitor keeps supervising. While the new thread is being started, the dead one is still
+    the registered worker: the monitor's check in that window must not fault worker_lost a
+    second time (seen on a loaded machine: test_service_safety's lost-worker test stayed in
+    fault after reset, 'worker thread executor is lost' logged twice). Here the monitor's check
+    runs exactly in that window."""
+    jobs, control, store_cfg = cell_sections(initial_owner="mes", call_timeout_s=2.0)
+    store = DelayStore(tmp_path / "cell.db", store_cfg, 0.0, seed=1)
+    ex = JobExecutor(QuickStages(motion_s=0.05, compute_s=0.02), store, lambda k, p: None, jobs, control=control)
+    stages = ex.stages
+
+    class Lost(BaseException):
+        pass
+
+    def dying(*a, **kw):
+        raise Lost("the worker thread dies here")
+    real_start = threading.Thread.start
+    try:
+        ex.start()
+        ex.take_control_and_start("mes")
+        stages.localise = dying  # the next job's localise kills the executor's worker thread
+        ex.submit({"object": "part", "demo": {"kind": "contact", "object": "part"}, "job": "dies"}, "mes")
+        deadline = time.monotonic() + 10
+        while ex.sm.state != "fault" and time.monotonic() < deadline:
+            time.sleep(0.005)
+        assert ex.sm.state == "fault" and ex.sm.detail["error"] == "worker_lost", ex.sm.detail
+        del stages.localise
+        faults = []
+        ex.sm.add_listener(lambda tr: faults.append(tr.detail) if tr.target == "fault" else None)
+
+        def start_after_a_check(t):
+            ex._check_workers("monitor")  # the monitor's tick while the new worker starts
+            real_start(t)
+        monkeypatch.setattr(threading.Thread, "start", start_after_a_check)
+        ex.command("reset", "mes")
+        monkeypatch.setattr(threading.Thread, "start", real_start)
+        assert faults == [], faults
+        assert ex.sm.state == "stopped", ex.sm.detail
         assert all(w["alive"] for w in ex.health()["workers"].values())
     finally:
         monkeypatch.setattr(threading.Thread, "start", real_start)

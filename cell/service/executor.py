@@ -345,12 +345,15 @@ class JobExecutor:
         target = {"executor": self._loop, "monitor": self._monitor}[name]
         self._beats[name] = time.monotonic()
         t = threading.Thread(target=target, name=f"cell-{name}", daemon=True)
-        self._lost_reported.discard(name)
         # registered only once it runs: the other worker's supervision (_check_workers) reads
         # _threads without a lock, and a registered thread not yet started is not alive -- on a
         # loaded machine the executor saw the monitor in that window and faulted worker_lost
         t.start()
         self._threads[name] = t
+        # and reported lost again only from then on: while a restart (clearing) starts the new
+        # thread, the dead one is still registered, and the monitor's check in that window
+        # faulted worker_lost a second time (the cell stayed in fault after reset, under load)
+        self._lost_reported.discard(name)
 
     def close(self, timeout: float = 5.0) -> None:
         with self._cond:
