@@ -25,6 +25,7 @@ from cell.service.app import free_tcp_endpoint
 from cell.service.client import CellClient
 from cell.config import CELL_YAML
 from cell.configs import load_all
+from driver_helpers import TOLERANT_CYCLES, tolerant_sim_config
 
 CELL = str(Path(sys.executable).parent / "cell")
 PART = "box_part"
@@ -64,9 +65,12 @@ def _write_config(tmp: Path, frames: Path, sim_port: int, render: bool = True) -
     (tmp / "camera.yaml").write_text(yaml.safe_dump(camera))
     # The controller simulator ticks in this test process while the service and its pipeline
     # run in another, on a shared 2-core box: a status the simulator sends late is the rig's
-    # starvation, not the driver's, so the driver tolerates 12 cycles here (3 on a real cell).
+    # starvation, not the driver's, so the driver tolerates TOLERANT_WALL_S here (3 cycles on a
+    # real cell; 12 cycles = 96 ms is shorter than the > 200 ms pauses seen at load 7-8, see
+    # tests/driver_helpers.py), as the simulator tolerates the serve process's late commands
+    # (fixture j519).
     driver = {"extends": str(CONFIG_DIR / "driver.yaml"), "backend": "stream_motion",
-              "stream_motion": {"host": "127.0.0.1", "port": sim_port, "lost_cycles": 12}}
+              "stream_motion": {"host": "127.0.0.1", "port": sim_port, "lost_cycles": TOLERANT_CYCLES}}
     (tmp / "driver.yaml").write_text(yaml.safe_dump(driver))
     objects = tmp / "objects"
     objects.mkdir()
@@ -87,7 +91,9 @@ def _write_config(tmp: Path, frames: Path, sim_port: int, render: bool = True) -
 def j519():
     from drivers.robot.j519_sim import J519Simulator
 
-    sim = J519Simulator(load_all(CELL_YAML).driver.j519_sim, host="127.0.0.1", port=0, cycle_ms=8.0).start()
+    # MOTN-603 after TOLERANT_WALL_S without a command, not after the configured 5 cycles (40 ms):
+    # the commands come from the `cell serve` process, which a loaded CI box pauses longer
+    sim = J519Simulator(tolerant_sim_config(), host="127.0.0.1", port=0, cycle_ms=8.0).start()
     yield sim
     sim.close()
 
