@@ -44,19 +44,28 @@ def test_scaled_clock_towards_a_real_controller_is_refused():
 
 def test_sim_backend_at_4x_runs_the_same_cycles_in_a_quarter_of_the_time():
     """The same move on the in-process controller at scale 1 and 4: the same commands, status
-    intervals averaging 8 ms on the controller clock either way, and ~4x less wall time."""
+    intervals averaging 8 ms on the controller clock either way, and ~4x less wall time. The
+    scale-4 wall time is the fastest of 3 runs of the move (there, back, there): a paused
+    interpreter only lengthens a run, and a single ~0.12 s run had only ~0.1 s of margin
+    against half of the ~0.43 s real-time one (measured at load 6; pauses > 0.2 s were seen at
+    load 7-8)."""
     walls, cmds = {}, {}
-    for scale in (1.0, 4.0):
+    for scale, runs in ((1.0, 1), (4.0, 3)):
         d = realtime_sim(scale)
-        traj = move_traj(d, [20, 0, 0, 0, 0, 0])
-        t0 = time.perf_counter()
-        r = d.execute(traj)
-        walls[scale] = time.perf_counter() - t0
-        assert r.outcome == "completed"  # (late statuses: wall jitter is magnified by the scale)
-        # Intervals are on the controller clock: never shorter in sum than one cycle per status
-        # (in wall seconds they would be 4x shorter). A loaded CPU can only make them longer.
-        assert np.sum(r.status_intervals_s) >= 0.65 * 0.008 * len(r.status_intervals_s)
-        cmds[scale] = np.array([c.positions[:6] for c in d.controller.commands])
+        for i in range(runs):
+            n0 = len(d.controller.commands)
+            traj = move_traj(d, [20 if i % 2 == 0 else -20, 0, 0, 0, 0, 0])
+            t0 = time.perf_counter()
+            r = d.execute(traj)
+            wall = time.perf_counter() - t0
+            walls[scale] = min(walls.get(scale, wall), wall)
+            assert r.outcome == "completed"  # (late statuses: wall jitter is magnified by the scale)
+            # Intervals are on the controller clock: never shorter in sum than one cycle per
+            # status (in wall seconds they would be 4x shorter). A loaded CPU can only make them
+            # longer.
+            assert np.sum(r.status_intervals_s) >= 0.65 * 0.008 * len(r.status_intervals_s)
+            if i == 0:
+                cmds[scale] = np.array([c.positions[:6] for c in d.controller.commands[n0:]])
         assert d.controller.stats.alarms == []
         d.disconnect()
     np.testing.assert_array_equal(cmds[1.0], cmds[4.0])
