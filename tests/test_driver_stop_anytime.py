@@ -256,16 +256,21 @@ def test_abort_at_the_first_status_sends_stop_and_nothing_else(sim):
 def test_clock_scale_keeps_cycle_logic(fast_sim):
     """At clock_scale 2 the controller's cycle is 4 ms of wall time; the driver measures the
     status intervals on the controller's clock: median 8 ms, none late; the move is identical
-    in commands to the same move at real time."""
+    in commands to the same move at real time. The wall time is the fastest of 3 runs (there,
+    back, there): a paused interpreter only lengthens a run (one run: ~0.20 s against the
+    0.35 s bound at load 6, less margin than the > 0.2 s pauses seen at load 7-8)."""
     d = udp_driver(fast_sim, stream_motion={"clock_scale": FAST})
     d.connect()
     try:
-        traj = move_traj(d, [15, 5, 0, 0, 0, 0])
-        t0 = time.perf_counter()
-        r = d.execute(traj)
-        wall = time.perf_counter() - t0
-        assert r.outcome == "completed" and r.commands_sent == len(traj.positions) - 1
-        assert np.median(r.status_intervals_s) == pytest.approx(0.008, abs=1e-3)
+        wall = None
+        for i in range(3):
+            sign = 1 if i % 2 == 0 else -1
+            traj = move_traj(d, [sign * 15, sign * 5, 0, 0, 0, 0])
+            t0 = time.perf_counter()
+            r = d.execute(traj)
+            wall = min(wall or np.inf, time.perf_counter() - t0)
+            assert r.outcome == "completed" and r.commands_sent == len(traj.positions) - 1
+            assert np.median(r.status_intervals_s) == pytest.approx(0.008, abs=1e-3)
         # streaming + settle take the trajectory's duration on the controller's clock
         assert wall < traj.duration  # faster than real time (FAST = 2)
         assert fast_sim.model.stats.alarms == []
