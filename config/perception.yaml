@@ -69,6 +69,9 @@ localisation:
     screen_distance_m: 0.006 # ... that fitness: the share of the fit's scene points within this of the turned model
     screen_points: 400       # ... on this many scene points and agreement check points (even subsamples)
     cache_dir: ../.cache/revolute  # the axis fit, one file per model ("" disables the cache)
+  flip_search:               # a fit the part localiser rejects, on the part's body: retried from its 6 flipped twins (ModelTemplate.flips) by the fast path's ICP
+    enabled: true            # ... the best that passes the fast path's acceptance (fitness x agreement) replaces it
+    min_fitness: 0.90        # ... only for a rejected fit with at least this fitness (pick seed 7: potted meat's confirmed near-twin 0.949, a flip of it 0.998; the other rejected fast fits there 0.29-0.85, each followed by an accepted fit)
 hands:
   tracker:
     python: ../.venv-hands/bin/python   # made by tools/setup.sh: mediapipe==0.10.21 + numpy<2

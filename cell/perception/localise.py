@@ -177,6 +177,33 @@ class AxisTurnConfig:
 
 
 @dataclass(frozen=True)
+class FlipSearchConfig:
+    """``localisation.flip_search``: a rejected fit on the part's body, retried from its flipped
+    twins (the template's 180° turns about the object axes through the box centre and the
+    principal axes through the centroid, :class:`ModelTemplate` ``flips``).
+
+    ICP from a guess (the fast path's, or the global registration's pose it confirms) can settle
+    in a near-twin of the part's pose, a few mm off the surface in places: fitness 0.90-0.96, below
+    the fast path's acceptance, while a flipped twin of that pose fits with fitness ~1 (pick bench
+    tune seed 7, ``010_potted_meat_can``: the global pose accepted at fitness 0.933, its fast-path
+    confirmation 0.949, refused; two of its six flips refined to 0.998 / 0.1 mm of the truth). The
+    part localiser (:class:`cell.perception.part_localiser.PartLocaliser`) refines each flip of such
+    a fit by the fast path's ICP and keeps the one that passes the fast path's acceptance with the
+    highest fitness x depth agreement.
+
+    Attributes
+    ----------
+    enabled : bool
+    min_fitness : float
+        Only a rejected fit with at least this fast-path fitness is retried (it lies on the
+        part's body; a fit far off it is left to the global fallback).
+    """
+
+    enabled: bool
+    min_fitness: float
+
+
+@dataclass(frozen=True)
 class LocalisationConfig:
     z_min_m: float
     z_max_m: float
@@ -187,6 +214,7 @@ class LocalisationConfig:
     icp: IcpConfig
     accept: AcceptConfig
     axis_turns: AxisTurnConfig
+    flip_search: FlipSearchConfig
 
 
 def load_localisation_config(path: str | Path) -> LocalisationConfig:

@@ -186,6 +186,7 @@ class PartLocaliser:
                 continue
             ok = self._accept(res, frame, exclude_mask)
             res, ok = self._turned(res, ok, src, frame, table_in_camera, exclude_mask)
+            res, ok = self._flipped(res, ok, frame, table_in_camera, exclude_mask)
             if ok:
                 res.fast = {"attempts": len(tried), "rejected": rejected}
                 res.stage_ms["total"] = 1000 * (time.perf_counter() - t0)
@@ -224,6 +225,7 @@ class PartLocaliser:
                 pol, src = self._refine(frame, g.object2camera, table_in_camera, exclude_mask)
                 ok = self._accept(pol, frame, exclude_mask)
                 pol, ok = self._turned(pol, ok, src, frame, table_in_camera, exclude_mask)
+                pol, ok = self._flipped(pol, ok, frame, table_in_camera, exclude_mask)
             except _NoPoints as e:
                 pol, ok = None, False
                 rejected.append({"reason": f"global pose: {e}"})
@@ -257,6 +259,7 @@ class PartLocaliser:
             return None
         ok = self._accept(pol, frame, exclude_mask)
         pol, ok = self._turned(pol, ok, src, frame, table_in_camera, exclude_mask)
+        pol, ok = self._flipped(pol, ok, frame, table_in_camera, exclude_mask)
         if not ok:
             return None
         stage = {"fast": 1000 * (t1 - t0), "global": 1000 * (t2 - t1), "confirm": 1000 * (time.perf_counter() - t2)}
@@ -369,6 +372,38 @@ class PartLocaliser:
             stage.update({f"turned_{k}": v for k, v in best.stage_ms.items()})
             ok = True
         stage["turns"] = 1000 * (time.perf_counter() - t)
+        best.stage_ms = stage
+        return best, ok
+
+    def _flipped(self, res: Localisation, ok: bool, frame, table_in_camera, exclude_mask) -> tuple[Localisation, bool]:
+        """The fit ``res`` (``ok``: it passed :meth:`_accept`, possibly after :meth:`_turned`) or,
+        when it was rejected on the part's body (fitness >= ``flip_search.min_fitness``), the
+        best of its flipped twins (the template's ``flips``: 180° about the object axes through
+        the box centre and the principal axes through the centroid) refined by the fast path's
+        ICP that passes :meth:`_accept`, by fitness x agreement (``localisation.flip_search``).
+        ICP from a guess, or the global registration's pose, can settle in a near-twin of the
+        pose a few mm off the surface in places; a flip of it fits. An accepted fit pays
+        nothing. Returns ``(fit, accepted)``."""
+        fs = self.loc_cfg.flip_search
+        if ok or not fs.enabled or not res.fitness >= fs.min_fitness:
+            return res, ok
+        t = time.perf_counter()
+        best, best_score = res, -1.0
+        for f in self.template.flips:
+            try:
+                r = self.refine(frame, res.object2camera @ f, table_in_camera, exclude_mask)
+            except _NoPoints:
+                continue
+            if not self._accept(r, frame, exclude_mask):
+                continue
+            score = r.fitness * r.agreement
+            if score > best_score:
+                best, best_score = r, score
+        stage = dict(res.stage_ms)
+        if best is not res:
+            stage.update({f"flipped_{k}": v for k, v in best.stage_ms.items()})
+            ok = True
+        stage["flips"] = 1000 * (time.perf_counter() - t)
         best.stage_ms = stage
         return best, ok
 
