@@ -132,6 +132,38 @@ def test_startup_failure_is_a_visible_fault(tmp_path, error, raised, code):
         svc.close()
 
 
+def test_the_stages_heap_is_frozen_when_ready_and_given_back_at_close(tmp_path):
+    """Ready means the start-up's heap is out of the collector's reach (gc.freeze): the stages'
+    own objects are in no generation, a full collection does not walk them, and close() gives
+    them back (gc.unfreeze)."""
+    import gc
+
+    from cell.service.app import build_stages
+
+    cfg = make_config(tmp_path)
+    built = {}
+
+    def build():
+        built["stages"] = build_stages(cfg, sim=True)
+        return built["stages"]
+
+    gc.unfreeze()
+    assert gc.get_freeze_count() == 0
+    svc = CellService(cfg, None, free_tcp_endpoint(), build=build).start()
+    try:
+        assert svc.wait_ready(WAIT_S)
+        frozen = gc.get_freeze_count()
+        assert frozen > 10_000  # the stages alone are ~280 k tracked objects
+        marker = built["stages"].__dict__
+        assert not any(o is marker for o in gc.get_objects())
+        with CellClient(svc.endpoint, cfg.cell_id, timeout=10.0) as c:
+            assert c.state()["startup"]["state"] == "ready"
+    finally:
+        svc.close()
+    assert gc.get_freeze_count() == 0
+    assert any(o is marker for o in gc.get_objects())
+
+
 def test_the_shell_imports_no_stage_code():
     """What ``cell serve`` runs before its bus serves (the CLI's parser, its own cell.yaml, the
     shell) imports neither the heavy libraries nor the planner: the cold start depends on it."""

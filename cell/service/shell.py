@@ -17,6 +17,7 @@ they are ready before the bus opens, as before.
 
 from __future__ import annotations
 
+import gc
 import logging
 import socket
 import threading
@@ -42,6 +43,19 @@ log = logging.getLogger("cell.service")
 #: The code of a start-up failure that is not one of the cell's named errors (a bug, an
 #: unexpected exception of a library): the fault's ``error``.
 STARTUP_FAILED = StartupFailed.code
+
+
+def freeze_startup_heap() -> None:
+    """Collect once, then move every object alive into the collector's permanent generation
+    (:func:`gc.freeze`); :meth:`CellService.close` gives them back (:func:`gc.unfreeze`).
+
+    The stages' heap (open3d, trimesh, numba, the part models: ~280 k objects the collector
+    tracks) is built once and lives as long as the service. Left in reach, every full collection
+    walks it: 230 ms of CPU here (session 16), every ~6 jobs on the executor, inside a job's
+    compute. Frozen, a full collection walks only what jobs allocate (< 0.1 ms measured). The
+    collection first frees the start-up's garbage, so none of it is kept for good."""
+    gc.collect()
+    gc.freeze()
 
 
 def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
@@ -183,6 +197,7 @@ class CellService:
         self.startup_error: CellError | None = None  # the start-up worker's failure
         self._startup: threading.Thread | None = None
         self._done = threading.Event()  # the start-up worker ended (ready or failed)
+        self._froze = False  # the start-up worker froze the heap (freeze_startup_heap)
         self._lock = threading.Lock()  # the worker's hand-over of the stages against close()
         self._closed = False
 
@@ -255,6 +270,8 @@ class CellService:
                     return
                 self._slot.fill(stages)
             self._ensure_demos(stages)
+            freeze_startup_heap()
+            self._froze = True
             self.executor.stages_ready(time.perf_counter() - t0)
             log.info("cell %s: stages ready after %.2f s", self.cfg.cell_id, time.perf_counter() - t0)
         except BaseException as e:  # noqa: BLE001 (the worker's failure must reach the cell, whatever it is)
@@ -312,6 +329,8 @@ class CellService:
             self._stages.close()
         elif self._slot is not None:
             self._slot.close()
+        if self._froze:  # the stages are released: their objects are the collector's again
+            gc.unfreeze()
 
     def __enter__(self) -> "CellService":
         return self.start()
