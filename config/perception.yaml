@@ -192,4 +192,7 @@ clutter:                     # localisation among other objects (cell/perception
     equivalent_tolerance_m: 0.002      # twins within 2 mm mean distance whose 98 % of turned points land within 10 mm
     equivalent_max_deviation_m: 0.010  # of the surface are one answer, not ambiguity: the equivalents the plan stage
     equivalent_quantile: 0.98          # swaps the pose for (config/cell.yaml grasp.symmetric; a test keeps them equal)
+    equivalent_refine_start_m: 0.005   # session 16: a scanned turn within 5 mm mean distance is refined by point-to-point ICP onto
+    equivalent_refine_iterations: 20   # the model (20 steps) and then kept when it passes as above: the wood block's end-over-end
+                                       # turn about an axis ~17 mm off its box centre (1.3-1.9 mm; the scanned ones 3.1 / 4.4 mm)
     add_points: 500

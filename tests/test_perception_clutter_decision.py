@@ -22,7 +22,10 @@ def _turn(axis, deg, centre):
 def test_equivalents_are_the_plan_stage_symmetries(cfgs):
     """The localiser's equivalent turns are those the plan stage swaps a pose for (same settings
     in config/perception.yaml and config/cell.yaml grasp.symmetric, same turns): for the pudding
-    box its 180° twins (not exact symmetries), for the mug the identity only (its handle)."""
+    box its 180° twins (not exact symmetries), for the mug the identity only (its handle). Since
+    session 16 the localiser's list may go on with refined turns the plan stage's scan misses
+    (the wood block, test_the_wood_blocks_end_over_end_turn_is_one_answer); its first turns are
+    the plan stage's, and for these two parts there are no others."""
     from cell.config import CELL_YAML
     from cell.configs import load_all
     from cell.grasp.variant_config import SymmetricPlanConfig
@@ -375,3 +378,43 @@ def test_a_rival_the_depth_refutes_where_it_differs_is_no_ambiguity(cfgs):
     hidden[only_rival] = 0.5                                      # an occluder in front of the rival's extra part
     with pytest.raises(PoseAmbiguous):
         _decide(tpl, dets, 100, dc, False, 0.1, {}, evidence(hidden))
+
+
+def test_the_wood_blocks_end_over_end_turn_is_one_answer(cfgs):
+    """Session 16 (tuning seeds 1009, 1011, 1019, 1027, 1036: `ambiguous`): the YCB wood block
+    turned end over end about an axis a little off the scanned ones maps onto itself within
+    ~1.5 mm; refined (``decision.equivalent_refine_*``) it is an equivalent, so the two poses are
+    one answer. Without the refinement the plan stage's list lacks it and the two are ambiguous."""
+    from cell.config import CELL_YAML
+    from cell.configs import load_all
+    from cell.grasp.variant_config import SymmetricPlanConfig
+    from cell.grasp.variants import planning_symmetries
+    from cell.model.object import load_object
+    from cell.perception.clutter import objects_root
+    from cell.perception.errors import PoseAmbiguous
+    from cell.perception.scene_match import _decide, _pose_distance
+
+    name = "ycb/036_wood_block"
+    tpl = _part(name, cfgs[1])
+    dc = cfgs[1].decision
+    model = load_object(objects_root() / f"{name}.ply", load_all(CELL_YAML).planner.object_sampling)
+    plan = planning_symmetries(model, SymmetricPlanConfig(**yaml.safe_load(CELL_YAML.read_text())["grasp"]["symmetric"]))
+    assert all(np.allclose(a, b) for a, b in zip(tpl.equivalents, plan))
+    added = tpl.equivalents[len(plan):]
+    pts = np.asarray(model.points)
+    long_axis = np.eye(3)[int(np.argmax(np.ptp(pts, axis=0)))]
+    flips = [t for t in added if float(long_axis @ t[:3, :3] @ long_axis) < -0.95]
+    assert flips
+    best = np.eye(4)
+    best[:3, 3] = [0.02, -0.01, 0.75]
+    flipped = best @ flips[0]
+    # a different pose modulo the plan stage's turns, one answer modulo the refined ones
+    assert _pose_distance(tpl, best, flipped, plan) > dc.distinct_diameters * tpl.diameter
+    r = _decide(tpl, [_det(best, 0.90), _det(flipped, 0.89)], 100, dc, False, 0.1, {})
+    assert np.allclose(r.object2camera, best) and r.margin == 1.0
+    tpl.equivalents, saved = plan, tpl.equivalents
+    try:
+        with pytest.raises(PoseAmbiguous):
+            _decide(tpl, [_det(best, 0.90), _det(flipped, 0.89)], 100, dc, False, 0.1, {})
+    finally:
+        tpl.equivalents = saved

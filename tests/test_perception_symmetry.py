@@ -35,3 +35,34 @@ def test_symmetries_are_kept_per_part_and_not_shared():
     # the tolerance filters the kept scan: a loose one admits more turns, never fewer
     loose = symmetry.discrete_symmetries(mug, tolerance_m=0.01)
     assert len(loose) > len(mug_syms) and len(symmetry._EXCESS_CACHE) == 2
+
+
+
+def test_refined_equivalents_find_the_turn_off_the_scanned_axes(monkeypatch):
+    """Session 16: a scanned turn within equivalent_refine_start_m of a near-symmetry is refined
+    by ICP onto the model and kept when it then passes as an equivalent. The scan is replaced by
+    one turn 5° off the bar's end-over-end half turn (as the scan misses the YCB wood block's by
+    an axis a little off the scanned ones): the scanned list rejects it, the refined one keeps
+    the half turn it converges to, and with 0 iterations the list is the scanned one."""
+    import trimesh
+    from scipy.spatial.transform import Rotation
+
+    bar = _model(trimesh.creation.box(extents=[0.06, 0.08, 0.16]), "bar")
+    off = np.eye(4)
+    off[:3, :3] = (Rotation.from_euler("y", 5, degrees=True) * Rotation.from_euler("x", 180, degrees=True)).as_matrix()
+    pts = np.asarray(bar.points)
+    excess = float(bar.kdtree.query(pts @ off[:3, :3].T)[0].mean()) - float(bar.kdtree.query(pts)[0].mean())
+    monkeypatch.setattr(symmetry, "_rotation_excess", lambda model, samples, seed: [(off, excess)])
+    args = (0.002, 0.010, 0.98)
+    assert 0.002 <= excess < 0.005  # the turn as scanned is no equivalent, but within the refinement's start
+    scanned = symmetry.equivalent_turns(bar, *args)
+    assert len(scanned) == 1  # the identity alone
+    assert len(symmetry.refined_equivalent_turns(bar, *args, 0.005, 0, 0.018)) == 1
+    refined = symmetry.refined_equivalent_turns(bar, *args, 0.005, 20, 0.018)
+    assert len(refined) == 2 and np.array_equal(refined[0], scanned[0])
+    # the exact half turn about x, found from 5° off
+    assert np.allclose(refined[1][:3, :3], np.diag([1.0, -1.0, -1.0]), atol=5e-3)  # within 0.3°
+    assert np.linalg.norm(refined[1][:3, 3]) < 1e-3
+    # a turn only 4 mm from the model is not refined (outside the start tolerance)
+    monkeypatch.setattr(symmetry, "_rotation_excess", lambda model, samples, seed: [(off, 0.006)])
+    assert len(symmetry.refined_equivalent_turns(bar, *args, 0.005, 20, 0.018)) == 1

@@ -158,6 +158,8 @@ class DecisionConfig:
     equivalent_tolerance_m: float  # turns within this mean distance ...
     equivalent_max_deviation_m: float  # ... whose equivalent_quantile of the turned points lies within this of the
     equivalent_quantile: float   # surface are the same answer (the plan stage's grasp.symmetric equivalents)
+    equivalent_refine_start_m: float  # session 16: scanned turns with a mean-distance excess below this are refined
+    equivalent_refine_iterations: int  # by this many ICP steps and kept when they then pass as equivalents (0 = off)
     confidence_weights: tuple[float, ...]  # logistic on confidence_features (N_CONFIDENCE_FEATURES)
     answer_rays: int             # session 15: each refined detection rendered again with at most this many rays (0 = off) ...
     answer_tight_sigmas: float   # ... its depth residuals about their median within this many sigma(z) are a tight fit ...
@@ -349,13 +351,15 @@ class ClutterTemplate:
         # turned 180° about an axis where its print, not its shape, differs)
         self.symmetries = discrete_symmetries(model)
         self.continuous = len(self.symmetries) >= 6
-        from .symmetry import equivalent_turns
+        from .symmetry import refined_equivalent_turns
 
-        # the turns that are the same part for the robot (the plan stage's symmetric equivalents): two
-        # answers that differ by one of them are one answer, not an ambiguity
+        # the turns that are the same part for the robot (the plan stage's symmetric equivalents, and
+        # since session 16 the near-symmetries about an axis off the scanned ones, refined by ICP: the
+        # wood block end over end): two answers that differ by one of them are one answer, not an ambiguity
         dc = cfg.decision
-        self.equivalents = self.symmetries if self.continuous else equivalent_turns(
-            model, dc.equivalent_tolerance_m, dc.equivalent_max_deviation_m, dc.equivalent_quantile)
+        self.equivalents = self.symmetries if self.continuous else refined_equivalent_turns(
+            model, dc.equivalent_tolerance_m, dc.equivalent_max_deviation_m, dc.equivalent_quantile,
+            dc.equivalent_refine_start_m, dc.equivalent_refine_iterations, dc.distinct_diameters * self.diameter)
         # near-symmetric twins: turns that map the surface onto itself within the sensor's noise but
         # are not symmetries (a box whose print, or a few mm of shape, differ); each answer is checked
         # against its twins, so the decision sees them and refuses as ambiguous

@@ -111,6 +111,68 @@ def equivalent_turns(model, tolerance_m: float, max_deviation_m: float, quantile
     return out
 
 
+def refined_equivalent_turns(model, tolerance_m: float, max_deviation_m: float, quantile: float,
+                             start_tolerance_m: float, iterations: int, distinct_m: float,
+                             samples: int = 3000, seed: int = 0) -> list[np.ndarray]:
+    """:func:`equivalent_turns` and, after them, the equivalents the axis scan misses because the
+    part's near-symmetry turns about an axis a little off the scanned ones (session 16).
+
+    The scan of :func:`discrete_symmetries` turns about the frame's axes through the bounding-box
+    centre and about the principal axes through the centroid, by exact angles. A scanned part's
+    near-symmetry may lie about another axis: the YCB wood block turned end over end maps onto
+    itself within 1.3-1.9 mm mean distance (98 % of its points within 2.4-4.1 mm) about an axis
+    ~17 mm off its box centre, while the scanned 180° turns miss by 3.1 and 4.4 mm. Each scanned
+    turn whose mean-distance excess is at least ``tolerance_m`` but below ``start_tolerance_m`` is
+    therefore refined by ``iterations`` steps of point-to-point ICP of the turned surface samples
+    onto the model's points (the turn as the start), and kept when it then meets the same tests as
+    :func:`equivalent_turns` (excess below ``tolerance_m``, ``quantile`` of the model's points,
+    turned, within ``max_deviation_m`` of the surface) and lies more than ``distinct_m`` (mean
+    distance of the turned model points) from every turn already kept, the identity included.
+    So the result begins with :func:`equivalent_turns`' list, unchanged; ``iterations`` 0 gives
+    that list alone."""
+    import trimesh
+
+    out = equivalent_turns(model, tolerance_m, max_deviation_m, quantile)
+    if iterations <= 0:
+        return out
+    rng = np.random.default_rng(seed)
+    pts = np.asarray(trimesh.sample.sample_surface(model.mesh, samples, seed=int(rng.integers(1 << 31)))[0])
+    tree = model.kdtree
+    ref = np.asarray(model.points, float)
+    base = float(tree.query(pts)[0].mean())
+    for t0, excess in _rotation_excess(model, samples, seed):
+        if not tolerance_m <= excess < start_tolerance_m:
+            continue
+        t = _self_icp(t0, pts, ref, tree, iterations)
+        q = pts @ t[:3, :3].T + t[:3, 3]
+        if float(tree.query(q)[0].mean()) - base >= tolerance_m:
+            continue
+        d = tree.query(ref @ t[:3, :3].T + t[:3, 3])[0]
+        if float(np.quantile(d, quantile)) > max_deviation_m:
+            continue
+        turned = ref @ t[:3, :3].T + t[:3, 3]
+        if all(float(np.linalg.norm(turned - (ref @ k[:3, :3].T + k[:3, 3]), axis=1).mean()) > distinct_m for k in out):
+            out.append(t)
+    return out
+
+
+def _self_icp(t0: np.ndarray, pts: np.ndarray, ref: np.ndarray, tree, iterations: int) -> np.ndarray:
+    """``t0`` (4, 4) refined by point-to-point ICP of ``pts`` turned by it onto the points
+    ``ref`` (their ``tree``): each step the nearest neighbours, then the best rigid fit (Kabsch)."""
+    t = np.array(t0, float)
+    for _ in range(iterations):
+        nn = ref[tree.query(pts @ t[:3, :3].T + t[:3, 3])[1]]
+        cp, cn = pts.mean(axis=0), nn.mean(axis=0)
+        u, _, vt = np.linalg.svd((pts - cp).T @ (nn - cn))
+        r = vt.T @ u.T
+        if np.linalg.det(r) < 0:
+            vt[-1] *= -1
+            r = vt.T @ u.T
+        t = np.eye(4)
+        t[:3, :3], t[:3, 3] = r, cn - r @ cp
+    return t
+
+
 def near_revolute_axis(model, turns_deg, fit_turns_deg, inlier_m: float, min_share: float, max_share: float,
                        samples: int, iterations: int, refine_starts: int, seed: int = 0,
                        cache_dir: Path | None = None) -> np.ndarray | None:
