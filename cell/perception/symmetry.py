@@ -113,7 +113,7 @@ def equivalent_turns(model, tolerance_m: float, max_deviation_m: float, quantile
 
 def refined_equivalent_turns(model, tolerance_m: float, max_deviation_m: float, quantile: float,
                              start_tolerance_m: float, iterations: int, distinct_m: float,
-                             samples: int = 3000, seed: int = 0) -> list[np.ndarray]:
+                             samples: int = 3000, seed: int = 0, icp_samples: int = 1000) -> list[np.ndarray]:
     """:func:`equivalent_turns` and, after them, the equivalents the axis scan misses because the
     part's near-symmetry turns about an axis a little off the scanned ones (session 16).
 
@@ -123,8 +123,9 @@ def refined_equivalent_turns(model, tolerance_m: float, max_deviation_m: float, 
     itself within 1.3-1.9 mm mean distance (98 % of its points within 2.4-4.1 mm) about an axis
     ~17 mm off its box centre, while the scanned 180° turns miss by 3.1 and 4.4 mm. Each scanned
     turn whose mean-distance excess is at least ``tolerance_m`` but below ``start_tolerance_m`` is
-    therefore refined by ``iterations`` steps of point-to-point ICP of the turned surface samples
-    onto the model's points (the turn as the start), and kept when it then meets the same tests as
+    therefore refined by at most ``iterations`` steps of point-to-point ICP of ``icp_samples`` of
+    the turned surface samples onto the model's points (the turn as the start; it stops when a step
+    moves the turn by less than 1 µm), and kept when it then meets the same tests as
     :func:`equivalent_turns` (excess below ``tolerance_m``, ``quantile`` of the model's points,
     turned, within ``max_deviation_m`` of the surface) and lies more than ``distinct_m`` (mean
     distance of the turned model points) from every turn already kept, the identity included.
@@ -140,10 +141,13 @@ def refined_equivalent_turns(model, tolerance_m: float, max_deviation_m: float, 
     tree = model.kdtree
     ref = np.asarray(model.points, float)
     base = float(tree.query(pts)[0].mean())
+    seen: set[int] = set()
     for t0, excess in _rotation_excess(model, samples, seed):
-        if not tolerance_m <= excess < start_tolerance_m:
+        # the scan lists a turn at every place it occurs (180° four times): each is refined once
+        if not tolerance_m <= excess < start_tolerance_m or id(t0) in seen:
             continue
-        t = _self_icp(t0, pts, ref, tree, iterations)
+        seen.add(id(t0))
+        t = _self_icp(t0, pts[:icp_samples], ref, tree, iterations)
         q = pts @ t[:3, :3].T + t[:3, 3]
         if float(tree.query(q)[0].mean()) - base >= tolerance_m:
             continue
@@ -168,8 +172,12 @@ def _self_icp(t0: np.ndarray, pts: np.ndarray, ref: np.ndarray, tree, iterations
         if np.linalg.det(r) < 0:
             vt[-1] *= -1
             r = vt.T @ u.T
-        t = np.eye(4)
-        t[:3, :3], t[:3, 3] = r, cn - r @ cp
+        step = np.eye(4)
+        step[:3, :3], step[:3, 3] = r, cn - r @ cp
+        moved = float(np.abs(step - t).max())
+        t = step
+        if moved < 1e-6:
+            break
     return t
 
 
