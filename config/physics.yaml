@@ -62,7 +62,13 @@ gripper:
   pad_friction: [1.0, 0.0026, 0.0001]
   # The outer pad (the finger's outer face: internal grasps, fingers spread in a bore) has its own
   # grid and friction (the same rule), tuned with 3 x 3 in sessions 13-14.
-  outer_pad_grid: 3
+  outer_pad_grid: 3            # columns across the width: the chords of the rounded outer face (0.5 mm inside the R 15 arc)
+  # Rows along the finger's length (session 16). 3 x 2 tiles of 6.7 x 10 mm: the pad's torsion bound
+  # (all tiles evenly pressed: mean tile lever arm 7.2 mm + one tile's 2.6 mm) is the 3 x 3 pad's
+  # (7.1 + 2.6 mm), so outer_pad_friction stays; the bore wall is carved into ~20 sectors per
+  # stacked CoACD piece (bore_carve) and each tile touches several: the (tile, piece) pairs set
+  # the physics CPU of an internal hold (abc_obj_03: 49 pairs, 98 contacts per held step).
+  outer_pad_rows: 3
   outer_pad_friction: [1.0, 0.0026, 0.0001]
   finger_friction: [0.3, 0.0005, 0.0001]  # aluminium finger body
   # Pad compliance (urethane): the contact impedance starts at 0.9 (the default geoms' 0.99) so

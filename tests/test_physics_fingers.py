@@ -198,3 +198,43 @@ def test_the_pulley_bore_grasp_is_in_force_closure(configs, shared_data):
                            dataclasses.replace(fc, surface_facing_scope="none"))
     assert before.reason == "outside_friction_cone" and max(before.angles) > np.radians(30.0)
     assert min(before.contacts) > min(now.contacts)
+
+
+def test_outer_pad_rows_tile_the_same_outer_face_in_fewer_rows(configs):
+    """physics.gripper.outer_pad_rows (session 16): the outer (internal-grasp) pad is
+    outer_pad_grid columns x outer_pad_rows rows of tiles over the same face; the inner pad and the
+    columns (the chords of the rounded face) stay as they are."""
+    import mujoco
+
+    from cell.physics.model import build_cell_model
+
+    cfg = configs.physics
+    faces = {}
+    for rows in (cfg.gripper.outer_pad_rows, 2):
+        c = dataclasses.replace(cfg, gripper=dataclasses.replace(cfg.gripper, outer_pad_rows=rows))
+        m = build_cell_model(c, configs.gripper, TABLE_Z).model
+        tiles = {}
+        for side in ("in", "out"):
+            ids = [i for i in range(m.ngeom)
+                   if (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, i) or "").startswith(f"robot/finger1_pad_{side}_")]
+            # tile extents in the finger body frame: across the width (x) and along the length (z)
+            x = sorted({round(float(m.geom_pos[i][0]), 6) for i in ids})
+            z = [float(m.geom_pos[i][2]) for i in ids]
+            hz = [float(m.geom_size[i][2]) for i in ids]
+            tiles[side] = (len(ids), len(x), min(a - h for a, h in zip(z, hz)), max(a + h for a, h in zip(z, hz)),
+                           float(m.body_mass[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "finger1")]))
+        faces[rows] = tiles
+    base, two = faces[cfg.gripper.outer_pad_rows], faces[2]
+    assert two["in"] == pytest.approx(base["in"], abs=1e-12)  # the inner pad as configured
+    n_cols = cfg.gripper.outer_pad_grid
+    assert two["out"][:2] == (2 * n_cols, n_cols)       # 2 rows of the same columns
+    assert base["out"][:2] == (cfg.gripper.outer_pad_rows * n_cols, n_cols)
+    assert two["out"][2:] == pytest.approx(base["out"][2:], abs=1e-9)  # same length span, same finger mass
+
+
+def test_the_pad_grids_must_be_at_least_one(configs):
+    from cell.errors import ConfigError
+
+    cfg = configs.physics
+    with pytest.raises(ConfigError):
+        dataclasses.replace(cfg, gripper=dataclasses.replace(cfg.gripper, outer_pad_rows=0))

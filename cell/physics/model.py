@@ -301,16 +301,18 @@ def build_xml(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None
             # part pivoted about it; the tiles spread the contacts over the pad's patch
             # (the inner, external-grasp, pad and the outer, internal-grasp, pad each their own
             # grid and friction: the torsional friction is one tile's own patch)
-            for side, y, n, fr in (("in", pt / 2, g.pad_grid, g.pad_friction),
-                                   ("out", th - pt / 2, g.outer_pad_grid, g.outer_pad_friction)):
-                tw, tl = gc.pad.width / n, gc.pad.length / n
+            # (the outer pad: outer_pad_grid columns across the width, the chords of the rounded
+            # face, in outer_pad_rows rows along the length; session 16)
+            for side, y, n, rows, fr in (("in", pt / 2, g.pad_grid, g.pad_grid, g.pad_friction),
+                                         ("out", th - pt / 2, g.outer_pad_grid, g.outer_pad_rows, g.outer_pad_friction)):
+                tw, tl = gc.pad.width / n, gc.pad.length / rows
                 pad_contact = (f'friction="{_f(fr)}" condim="{g.contact_dim}" priority="1" '
                                f'solref="{_f(g.pad_solref)}" solimp="{_f(g.pad_solimp)}"')
                 for ix in range(n):
-                    for iz in range(n):
+                    for iz in range(rows):
                         px, pz = -gc.pad.width / 2 + (ix + 0.5) * tw, -gc.pad.length / 2 + (iz + 0.5) * tl
                         tile = f'name="robot/{name}_pad_{side}_{ix}{iz}"'
-                        mass = f'mass="{g.finger_mass * 0.1 / n ** 2}"'
+                        mass = f'mass="{g.finger_mass * 0.1 / (n * rows)}"'
                         if side == "out" and rounded:
                             # the outer pad follows the outer face's arc: each tile a box of
                             # pad_thickness whose outer face is the arc's chord over the tile's
