@@ -185,6 +185,12 @@ solver:
   max_hull_vertices: 64        # MuJoCo collides each mesh as its convex hull, capped at this many vertices (speed)
   disable: []                  # MuJoCo disable flags by name, e.g. [contact] (tests prove the outcome needs the contact dynamics)
   enable: []                   # MuJoCo enable flags by name
+  # MuJoCo's island sleeping from place through the pick, never while settling (PickSimulator._sleep):
+  # the untouched part at rest is not solved until a finger touches it. Session 16, replayed: the
+  # pulley itodd_obj_08 (356 pieces, 130-179 table contacts) pre-grasp CPU 1.13 -> 0.11 s; tune-seed
+  # verdicts in docs/physics.md. Off until a report run has it (it changes the contacts' history).
+  pick_sleep: false
+  sleep_tolerance: 0.001       # [m/s, rad/s] MuJoCo's sleep_tolerance (its default)
 settle:
   drop_height: 0.02            # [m] lowest point of the randomly turned part above the table at release
   max_time: 4.0                # [s] simulated time allowed to come to rest

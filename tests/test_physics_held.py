@@ -214,3 +214,32 @@ def test_a_part_flung_faster_than_the_cell_moves_it_is_physics_unstable(box_pick
     r = _run(sim, BOX_AT, traj, grasp.width)
     assert r.reason == "physics_unstable", r.to_dict()
     assert ph.evaluate.unstable_speed > 1.0
+
+
+def test_pick_sleep_lets_the_untouched_part_sleep_in_place_never_in_settle(box_picker):
+    """solver.pick_sleep (session 16): from place() on, the part resting untouched sleeps (MuJoCo
+    island sleeping); settle() turns sleeping off, so rest poses come from the part's own motion."""
+    import dataclasses
+
+    import mujoco
+
+    sim = box_picker.sim
+    cfg0 = sim.cfg
+    body = sim.cell.part_body
+    q = np.asarray(box_picker.q_home, float)
+    try:
+        sim.cfg = dataclasses.replace(cfg0, solver=dataclasses.replace(cfg0.solver, pick_sleep=True))
+        pose = sim.settle(np.random.default_rng(0), (0.45, 0.0), q)
+        assert not sim.model.opt.enableflags & int(mujoco.mjtEnableBit.mjENBL_SLEEP)
+        sim.place(pose, q, sim.gripper.d_max / 2)
+        for _ in range(200):
+            mujoco.mj_step(sim.model, sim.data)
+        assert sim.data.body_awake[body] == int(mujoco.mjtSleepState.mjS_ASLEEP)
+        sim.cfg = cfg0  # off: the same placement stays awake
+        sim.place(pose, q, sim.gripper.d_max / 2)
+        for _ in range(200):
+            mujoco.mj_step(sim.model, sim.data)
+        assert sim.data.body_awake[body] == int(mujoco.mjtSleepState.mjS_AWAKE)
+    finally:
+        sim.cfg = cfg0
+        sim._sleep(False)

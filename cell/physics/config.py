@@ -136,6 +136,10 @@ class SolverConfig:
     max_hull_vertices: int
     disable: tuple[str, ...]
     enable: tuple[str, ...]
+    # MuJoCo's island sleeping during place and a pick (never while settling): the part at rest,
+    # untouched, sleeps (no table contacts solved) until a robot geom touches it (session 16)
+    pick_sleep: bool = False
+    sleep_tolerance: float = 0.001  # [m/s, rad/s] MuJoCo's opt.sleep_tolerance (its default)
 
 
 @dataclass(frozen=True)

@@ -235,6 +235,7 @@ class PickSimulator:
             No rest within ``settle.max_time`` from ``settle.attempts`` orientations.
         """
         s = self.cfg.settle
+        self._sleep(False)  # a rest pose is found by the part's own motion, never by sleeping
         for attempt in range(s.attempts):
             self.reset(q_arm, self.gripper.d_max / 2)
             r = np.asarray(rotation, float) if (rotation is not None and attempt == 0) else random_rotation(rng)
@@ -272,11 +273,24 @@ class PickSimulator:
         """Arm at ``q_arm``, the part at a rest pose ``object2base``, ``settle.place_time`` of
         settling so the contacts with the table are established. Returns the part's pose after it."""
         self.reset(q_arm, half_opening)
+        self._sleep(self.cfg.solver.pick_sleep)
         self.set_part(object2base)
         for _ in range(self._steps(self.cfg.settle.place_time)):
             self.mj.mj_step(self.model, self.data)
         self.rest_object2base = self.object2base()
         return self.rest_object2base
+
+    def _sleep(self, on: bool) -> None:
+        """MuJoCo's island sleeping on or off (``solver.pick_sleep``: on from :meth:`place` through
+        the pick; :meth:`settle` turns it off). A part at rest that nothing touches sleeps: its
+        table contacts are not solved (``itodd_obj_08``, 356 pieces: ~1 ms per step before the
+        grasp, session 16) until a robot geom touches it and wakes it."""
+        bit = int(self.mj.mjtEnableBit.mjENBL_SLEEP)
+        if on:
+            self.model.opt.enableflags |= bit
+            self.model.opt.sleep_tolerance = self.cfg.solver.sleep_tolerance
+        else:
+            self.model.opt.enableflags &= ~bit
 
     # --- contacts ---------------------------------------------------------------------------
     def _contacts(self) -> dict:
