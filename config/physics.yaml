@@ -68,7 +68,9 @@ gripper:
   # (7.1 + 2.6 mm), so outer_pad_friction stays; the bore wall is carved into ~20 sectors per
   # stacked CoACD piece (bore_carve) and each tile touches several: the (tile, piece) pairs set
   # the physics CPU of an internal hold (abc_obj_03: 49 pairs, 98 contacts per held step).
-  outer_pad_rows: 3
+  # Tune seed 7 (replayed, docs/physics.md session 16): 3 x 2 with pick_sleep kept every verdict of
+  # abc_obj_03 (20), itodd_obj_08 (8) and YCB (120); internal CPU -17 % / -41 %.
+  outer_pad_rows: 2
   outer_pad_friction: [1.0, 0.0026, 0.0001]
   finger_friction: [0.3, 0.0005, 0.0001]  # aluminium finger body
   # Pad compliance (urethane): the contact impedance starts at 0.9 (the default geoms' 0.99) so
@@ -188,8 +190,9 @@ solver:
   # MuJoCo's island sleeping from place through the pick, never while settling (PickSimulator._sleep):
   # the untouched part at rest is not solved until a finger touches it. Session 16, replayed: the
   # pulley itodd_obj_08 (356 pieces, 130-179 table contacts) pre-grasp CPU 1.13 -> 0.11 s; tune-seed
-  # verdicts in docs/physics.md. Off until a report run has it (it changes the contacts' history).
-  pick_sleep: false
+  # verdicts in docs/physics.md (T-LESS 60: the same, slips equal to 4 decimals; YCB 120 and the
+  # internal tune picks: the same verdicts).
+  pick_sleep: true
   sleep_tolerance: 0.001       # [m/s, rad/s] MuJoCo's sleep_tolerance (its default)
 settle:
   drop_height: 0.02            # [m] lowest point of the randomly turned part above the table at release

@@ -210,7 +210,7 @@ def test_outer_pad_rows_tile_the_same_outer_face_in_fewer_rows(configs):
 
     cfg = configs.physics
     faces = {}
-    for rows in (cfg.gripper.outer_pad_rows, 2):
+    for rows in (3, 2):
         c = dataclasses.replace(cfg, gripper=dataclasses.replace(cfg.gripper, outer_pad_rows=rows))
         m = build_cell_model(c, configs.gripper, TABLE_Z).model
         tiles = {}
@@ -224,11 +224,11 @@ def test_outer_pad_rows_tile_the_same_outer_face_in_fewer_rows(configs):
             tiles[side] = (len(ids), len(x), min(a - h for a, h in zip(z, hz)), max(a + h for a, h in zip(z, hz)),
                            float(m.body_mass[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "finger1")]))
         faces[rows] = tiles
-    base, two = faces[cfg.gripper.outer_pad_rows], faces[2]
+    base, two = faces[3], faces[2]
     assert two["in"] == pytest.approx(base["in"], abs=1e-12)  # the inner pad as configured
     n_cols = cfg.gripper.outer_pad_grid
     assert two["out"][:2] == (2 * n_cols, n_cols)       # 2 rows of the same columns
-    assert base["out"][:2] == (cfg.gripper.outer_pad_rows * n_cols, n_cols)
+    assert base["out"][:2] == (3 * n_cols, n_cols)
     assert two["out"][2:] == pytest.approx(base["out"][2:], abs=1e-9)  # same length span, same finger mass
 
 

@@ -235,7 +235,8 @@ def test_pick_sleep_lets_the_untouched_part_sleep_in_place_never_in_settle(box_p
         for _ in range(200):
             mujoco.mj_step(sim.model, sim.data)
         assert sim.data.body_awake[body] == int(mujoco.mjtSleepState.mjS_ASLEEP)
-        sim.cfg = cfg0  # off: the same placement stays awake
+        sim.cfg = dataclasses.replace(cfg0, solver=dataclasses.replace(cfg0.solver, pick_sleep=False))
+        # off: the same placement stays awake
         sim.place(pose, q, sim.gripper.d_max / 2)
         for _ in range(200):
             mujoco.mj_step(sim.model, sim.data)
