@@ -114,8 +114,10 @@ REPEATS: dict[str, tuple[set[str], str]] = {
     "min_points": ({"cell.yaml:localise.min_points", "perception.yaml:localisation.cluster.min_points",
                     "perception.yaml:localisation.accept.min_points", "perception.yaml:clutter.refine.min_points"},
                    "four acceptance rules"),
-    "min_fitness": ({"cell.yaml:localise.min_fitness", "perception.yaml:localisation.accept.min_fitness"},
-                    "the fast path's acceptance and the global registration's"),
+    "min_fitness": ({"cell.yaml:localise.min_fitness", "perception.yaml:localisation.accept.min_fitness",
+                     "perception.yaml:localisation.flip_search.min_fitness"},
+                    "the fast path's acceptance, the global registration's, and the flip search's entry "
+                    "(a rejected fit on the part's body, below acceptance)"),
     "max_rmse_m": ({"cell.yaml:localise.max_rmse_m", "perception.yaml:localisation.accept.max_rmse_m"},
                    "the fast path's acceptance and the global registration's"),
     "min_visible_fraction": ({"clutter.yaml:bench.min_visible_fraction", "perception.yaml:clutter.decision.min_visible_fraction"},
