@@ -191,8 +191,10 @@ solver:
   # the untouched part at rest is not solved until a finger touches it. Session 16, replayed: the
   # pulley itodd_obj_08 (356 pieces, 130-179 table contacts) pre-grasp CPU 1.13 -> 0.11 s; tune-seed
   # verdicts in docs/physics.md (T-LESS 60: the same, slips equal to 4 decimals; YCB 120 and the
-  # internal tune picks: the same verdicts).
-  pick_sleep: true
+  # internal tune picks: the same verdicts). Off: on report seed 3 a finger entering the bore
+  # knocked the sleeping abc_obj_03 3.71 mm where the awake part moves 0.55 mm on the same
+  # trajectory (replayed both ways): sleeping is not equivalent while the fingers touch the part.
+  pick_sleep: false
   sleep_tolerance: 0.001       # [m/s, rad/s] MuJoCo's sleep_tolerance (its default)
 settle:
   drop_height: 0.02            # [m] lowest point of the randomly turned part above the table at release
