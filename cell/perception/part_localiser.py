@@ -354,24 +354,37 @@ class PartLocaliser:
             return res, ok  # not on the part's body: its turns about the axis are no better guesses
         t = time.perf_counter()
         screen = self._turn_scores(res.object2camera, src, frame, exclude_mask)
-        best, best_score = res, (res.fitness * res.agreement if ok else 0.0)
+        base_score = res.fitness * res.agreement if ok else 0.0
         # only turns that score above the fit itself, scored alike, are worth an ICP
         better = [k for k in np.argsort(-screen[1:], kind="stable")[:at.refine_best] if screen[1 + k] > screen[0]]
-        for k in better:
+        starts = [res.object2camera @ self.axis_turns[k] for k in better]
+        return self._best_refit(res, ok, starts, base_score, at.min_gain, "turned", "turns", t,
+                                frame, table_in_camera, exclude_mask)
+
+    def _best_refit(self, res: Localisation, ok: bool, starts, base_score: float, min_gain: float,
+                    prefix: str, stage_key: str, t: float, frame, table_in_camera,
+                    exclude_mask) -> tuple[Localisation, bool]:
+        """The fast path's ICP from each start (4, 4) object2camera [m]: the fit that passes
+        :meth:`_accept` with the highest fitness x agreement replaces ``res`` when it beats
+        ``base_score`` by ``min_gain`` (later ones need only beat the best so far). Its stages
+        are kept under ``prefix_``, and the search's time since ``t`` [s] under ``stage_key``.
+        Returns ``(fit, accepted)``."""
+        best, best_score = res, base_score
+        for start in starts:
             try:
-                r = self.refine(frame, res.object2camera @ self.axis_turns[k], table_in_camera, exclude_mask)
+                r = self.refine(frame, start, table_in_camera, exclude_mask)
             except _NoPoints:
                 continue
             if not self._accept(r, frame, exclude_mask):
                 continue
             score = r.fitness * r.agreement
-            if score > best_score + (at.min_gain if best is res else 0.0):
+            if score > best_score + (min_gain if best is res else 0.0):
                 best, best_score = r, score
         stage = dict(res.stage_ms)
         if best is not res:
-            stage.update({f"turned_{k}": v for k, v in best.stage_ms.items()})
+            stage.update({f"{prefix}_{k}": v for k, v in best.stage_ms.items()})
             ok = True
-        stage["turns"] = 1000 * (time.perf_counter() - t)
+        stage[stage_key] = 1000 * (time.perf_counter() - t)
         best.stage_ms = stage
         return best, ok
 
@@ -388,24 +401,9 @@ class PartLocaliser:
         if ok or not fs.enabled or not res.fitness >= fs.min_fitness:
             return res, ok
         t = time.perf_counter()
-        best, best_score = res, -1.0
-        for f in self.template.flips:
-            try:
-                r = self.refine(frame, res.object2camera @ f, table_in_camera, exclude_mask)
-            except _NoPoints:
-                continue
-            if not self._accept(r, frame, exclude_mask):
-                continue
-            score = r.fitness * r.agreement
-            if score > best_score:
-                best, best_score = r, score
-        stage = dict(res.stage_ms)
-        if best is not res:
-            stage.update({f"flipped_{k}": v for k, v in best.stage_ms.items()})
-            ok = True
-        stage["flips"] = 1000 * (time.perf_counter() - t)
-        best.stage_ms = stage
-        return best, ok
+        starts = [res.object2camera @ f for f in self.template.flips]
+        return self._best_refit(res, ok, starts, -1.0, 0.0, "flipped", "flips", t,
+                                frame, table_in_camera, exclude_mask)
 
     def _turn_scores(self, object2camera: np.ndarray, src: np.ndarray, frame, exclude_mask) -> np.ndarray:
         """Fitness x depth agreement (K + 1,) of the pose ``object2camera`` itself (first) and
