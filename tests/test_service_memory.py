@@ -73,3 +73,46 @@ def test_zenoh_sessions_have_no_shared_memory_pool():
     assert json.loads(cli.get_json("transport/shared_memory/enabled")) is False
     on = client_zenoh_config("tcp/127.0.0.1:7447", shared_memory=True)
     assert json.loads(on.get_json("transport/shared_memory/enabled")) is True
+
+
+def test_back_to_back_jobs_keep_their_heap_and_an_idle_cell_gives_it_back(tmp_path, monkeypatch):
+    # A trim right after each job gave the pages back only for the next job to fault them in
+    # again (on the sim cell ~7 k page faults, ~0.2 s of system CPU a job, some of them in the
+    # compute stages). Queued jobs now run on the held heap; it is given back once the cell has
+    # idled for jobs.release_heap_idle_s, by the executor thread with no job running.
+    import dataclasses
+    import sys
+    import time
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from safety_helpers import QuickStages, cell_sections
+
+    from cell.service import executor
+    from cell.service.store import Store
+
+    jobs, control, store_cfg = cell_sections(initial_owner="mes")
+    jobs = dataclasses.replace(jobs, release_heap_after_job=True, release_heap_idle_s=2.0)
+    ex = executor.JobExecutor(QuickStages(motion_s=0.02, compute_s=0.01), Store(tmp_path / "cell.db", store_cfg),
+                              lambda k, p: None, jobs, control=control)
+    trims = []  # (thread, the job running then)
+    monkeypatch.setattr(executor, "release_free_heap",
+                        lambda: trims.append((threading.current_thread().name, ex._running)) or True)
+    ex.start()
+    try:
+        ex.take_control_and_start("mes")
+        ids = ("a", "b", "c")
+        for j in ids:
+            ex.submit({"object": "part", "demo": {"kind": "contact", "object": "part"}, "job": j}, "mes")
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and any(ex.job_status(j)["status"] != "succeeded" for j in ids):
+            time.sleep(0.01)
+        assert [ex.job_status(j)["status"] for j in ids] == ["succeeded"] * 3
+        assert trims == []  # nothing given back between the queued jobs (nor yet after the last)
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and not trims:
+            time.sleep(0.05)
+        time.sleep(0.2)
+        assert trims == [("cell-executor", None)]  # once, idle, by the executor
+    finally:
+        ex.close()

@@ -56,6 +56,7 @@ class JobsConfig:
     max_payload_bytes: int
     progress_min_interval_s: float
     release_heap_after_job: bool
+    release_heap_idle_s: float
 
 
 @dataclass(frozen=True)

@@ -842,6 +842,7 @@ class JobExecutor:
     # --- the worker -------------------------------------------------------------------------
     def _loop(self) -> None:
         tick = self.ccfg.monitor_period_s
+        freed_at = None  # monotonic end of the last job whose freed heap is still held
         while True:
             self._beats["executor"] = time.monotonic()
             self._check_workers("executor")
@@ -851,9 +852,17 @@ class JobExecutor:
                 want = (self.cfg.auto_start and self._armed and self._queue_dirty
                         and self.sm.state == "idle" and self._running is None)
                 run = self._running
-                if run is None and not want:
+                idle = run is None and not want
+                if idle:
                     self._cond.wait(tick)
-                    continue
+            if idle:
+                # Idle since a job for release_heap_idle_s (no lock held, no job running, the arm
+                # at rest): give its freed heap back now. Right after each job instead, a job
+                # following at once faulted every page in again (docs/service.md "Memory").
+                if freed_at is not None and time.monotonic() - freed_at >= self.cfg.release_heap_idle_s:
+                    freed_at = None
+                    release_free_heap()
+                continue
             if run is None:
                 try:
                     run = self._try_start(self.control.get("owner") or SERVICE, explicit=False)
@@ -871,7 +880,7 @@ class JobExecutor:
                 self._settle()
             run = None  # the job's frames, clouds and plans are garbage from here on
             if self.cfg.release_heap_after_job:
-                release_free_heap()
+                freed_at = time.monotonic()  # given back once the cell idles (above)
 
     def _monitor(self) -> None:
         period = self.ccfg.monitor_period_s
