@@ -45,7 +45,7 @@ jobs:
   max_payload_bytes: 1048576    # larger query payloads are refused (payload_too_large)
   progress_min_interval_s: 0.1  # at most one progress message per job per interval (except stage changes)
   release_heap_after_job: true  # return the freed heap to the OS after a job (glibc malloc_trim; docs/service.md "Memory") ...
-  release_heap_idle_s: 0.5      # ... once no job has started for this long [s]: back-to-back jobs keep their pages (a trim after each job made the next one fault them in again: ~7 k page faults, ~0.2 s of system CPU a sim-cell job)
+  release_heap_idle_s: 0.5      # ... once no job has started for this long [s]: back-to-back jobs keep their pages (a trim after each job made the next one fault them in again: ~7 k page faults a sim-cell job)
 control:                        # one point of control (docs/safety.md)
   initial_mode: remote          # local (pendant) | remote (MES); a new database only, then the persisted mode
   initial_owner: anonymous      # in control on a new database ("" = nobody); anonymous = any client while auth is off, nobody with auth on
