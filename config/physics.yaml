@@ -187,15 +187,20 @@ solver:
   max_hull_vertices: 64        # MuJoCo collides each mesh as its convex hull, capped at this many vertices (speed)
   disable: []                  # MuJoCo disable flags by name, e.g. [contact] (tests prove the outcome needs the contact dynamics)
   enable: []                   # MuJoCo enable flags by name
-  # MuJoCo's island sleeping from place through the pick, never while settling (PickSimulator._sleep):
-  # the untouched part at rest is not solved until a finger touches it. Session 16, replayed: the
-  # pulley itodd_obj_08 (356 pieces, 130-179 table contacts) pre-grasp CPU 1.13 -> 0.11 s; tune-seed
-  # verdicts in docs/physics.md (T-LESS 60: the same, slips equal to 4 decimals; YCB 120 and the
-  # internal tune picks: the same verdicts). Off: on report seed 3 a finger entering the bore
-  # knocked the sleeping abc_obj_03 3.71 mm where the awake part moves 0.55 mm on the same
-  # trajectory (replayed both ways): sleeping is not equivalent while the fingers touch the part.
-  pick_sleep: false
+  # MuJoCo's island sleeping from place until the wake guard, never while settling (PickSimulator._sleep):
+  # the untouched part at rest is not solved (its table contacts: the pulley itodd_obj_08, 356
+  # pieces, 130-179 contacts, ~1 ms per pre-grasp step). Session 16 let it sleep until a finger touched
+  # it: on report seed 3 a finger entering the bore knocked the sleeping abc_obj_03 3.71 mm where
+  # the awake part moves 0.55 mm on the same trajectory. Session 17's wake guard: it sleeps only
+  # while no robot body can come near, then sleeping is off for the rest of the pick (docs/physics.md).
+  pick_sleep: true
   sleep_tolerance: 0.001       # [m/s, rad/s] MuJoCo's sleep_tolerance (its default)
+  # [m] the wake guard (session 17, PickSimulator._robot_near_part), checked every controller cycle:
+  # the part may sleep on only while every robot body's bounding box is farther from every piece's
+  # than this plus twice the body's travel in the last cycle (a body cannot double its speed in
+  # 8 ms); else, and at the close at the latest, the part is woken and sleeping is off for the rest
+  # of the pick, so every contact with it is solved awake.
+  sleep_wake_distance_m: 0.02
 settle:
   drop_height: 0.02            # [m] lowest point of the randomly turned part above the table at release
   max_time: 4.0                # [s] simulated time allowed to come to rest

@@ -59,7 +59,7 @@ def _no_contact(picker):
 
 
 def _run(sim, object2base, traj, opening):
-    sim.place(object2base, traj.positions[0], sim.gripper.d_max / 2)
+    sim.place(object2base, traj.positions[0], sim.gripper.d_max / 2, sleep=sim.cfg.solver.pick_sleep)
     return sim.run_pick(traj, opening)
 
 
@@ -217,8 +217,9 @@ def test_a_part_flung_faster_than_the_cell_moves_it_is_physics_unstable(box_pick
 
 
 def test_pick_sleep_lets_the_untouched_part_sleep_in_place_never_in_settle(box_picker):
-    """solver.pick_sleep (session 16): from place() on, the part resting untouched sleeps (MuJoCo
-    island sleeping); settle() turns sleeping off, so rest poses come from the part's own motion."""
+    """solver.pick_sleep (session 16): from place(sleep=True) on, the part resting untouched sleeps
+    (MuJoCo island sleeping); settle() turns sleeping off, so rest poses come from the part's own
+    motion, and place() without ``sleep`` leaves it off."""
     import dataclasses
 
     import mujoco
@@ -231,12 +232,12 @@ def test_pick_sleep_lets_the_untouched_part_sleep_in_place_never_in_settle(box_p
         sim.cfg = dataclasses.replace(cfg0, solver=dataclasses.replace(cfg0.solver, pick_sleep=True))
         pose = sim.settle(np.random.default_rng(0), (0.45, 0.0), q)
         assert not sim.model.opt.enableflags & int(mujoco.mjtEnableBit.mjENBL_SLEEP)
-        sim.place(pose, q, sim.gripper.d_max / 2)
+        sim.place(pose, q, sim.gripper.d_max / 2, sleep=True)
         for _ in range(200):
             mujoco.mj_step(sim.model, sim.data)
         assert sim.data.body_awake[body] == int(mujoco.mjtSleepState.mjS_ASLEEP)
-        sim.cfg = dataclasses.replace(cfg0, solver=dataclasses.replace(cfg0.solver, pick_sleep=False))
-        # off: the same placement stays awake
+        # off (the default of place: anything but run_pick, e.g. the physics robot backend, which
+        # has no wake guard): the same placement stays awake
         sim.place(pose, q, sim.gripper.d_max / 2)
         for _ in range(200):
             mujoco.mj_step(sim.model, sim.data)
@@ -244,3 +245,82 @@ def test_pick_sleep_lets_the_untouched_part_sleep_in_place_never_in_settle(box_p
     finally:
         sim.cfg = cfg0
         sim._sleep(False)
+
+
+class _StepSpy:
+    """The mujoco module as the simulator sees it (``PickSimulator.mj``), but every ``mj_step``
+    also records, until the first robot-part contact: whether the part slept in that step and the
+    true distance [m] from the robot geoms to the part pieces (``mj_geomDistance``, capped at
+    ``cap``; pairs whose bounding spheres are farther apart than ``cap`` count as ``cap``)."""
+
+    def __init__(self, mj, sim, cap: float):
+        self._mj, self._sim, self._cap = mj, sim, cap
+        g = sim.cell.geoms
+        robot = np.array(sorted(g["finger1"] | g["finger2"] | g["gripper"] | g["arm"]))
+        part = np.array(sorted(g["part"]))
+        self._pairs = np.array([(a, b) for a in robot for b in part])
+        self._robot = set(robot.tolist())
+        self._part = set(part.tolist())
+        self.rows: list = []  # (asleep, distance) per step
+        self.touched = False
+
+    def __getattr__(self, name):
+        return getattr(self._mj, name)
+
+    def _distance(self, m, d) -> float:
+        a, b = self._pairs[:, 0], self._pairs[:, 1]
+        spheres = np.linalg.norm(d.geom_xpos[a] - d.geom_xpos[b], axis=1) - m.geom_rbound[a] - m.geom_rbound[b]
+        near = self._pairs[spheres < self._cap]
+        return min([self._cap] + [self._mj.mj_geomDistance(m, d, int(i), int(j), self._cap, None) for i, j in near])
+
+    def mj_step(self, m, d, nstep=1):
+        for _ in range(nstep):
+            self._mj.mj_step(m, d)
+            if self.touched:
+                continue
+            asleep = d.body_awake[self._sim.cell.part_body] == int(self._mj.mjtSleepState.mjS_ASLEEP)
+            self.rows.append((bool(asleep), float(self._distance(m, d))))
+            g = d.contact.geom[:d.ncon]
+            self.touched = any((int(i) in self._robot and int(j) in self._part) or
+                               (int(j) in self._robot and int(i) in self._part) for i, j in g)
+
+
+def test_pick_sleep_wake_guard_keeps_every_robot_part_contact_awake(box_picker, box_plan):
+    """solver.pick_sleep with the wake guard (session 17): in a pick the resting part sleeps (the
+    guard is not vacuous: most of the steps before the fingers come near), but never in a step
+    where a robot geom is within half of ``sleep_wake_distance_m`` of it (the true distance), and it
+    is awake when a finger first touches it; the verdict and slip are the awake pick's. Without the
+    guard (the part sleeps until a contact or the close wakes it) the same check fails."""
+    grasp, traj = box_plan
+    sim = box_picker.sim
+    cfg0 = sim.cfg
+    wake_m = cfg0.solver.sleep_wake_distance_m
+    assert wake_m > 0.0
+
+    def run(sleep: bool, guarded: bool = True):
+        sim.cfg = dataclasses.replace(cfg0, solver=dataclasses.replace(cfg0.solver, pick_sleep=sleep))
+        spy = _StepSpy(sim.mj, sim, wake_m)
+        sim.mj = spy
+        if not guarded:  # the mechanism removed: nothing but a contact (or the close) wakes the part
+            sim._robot_near_part = lambda distance, last=None: (False, None)
+        try:
+            return _run(sim, BOX_AT, traj, grasp.width), spy.rows
+        finally:
+            sim.mj = spy._mj
+            sim.__dict__.pop("_robot_near_part", None)
+
+    try:
+        awake, _ = run(False)
+        held, rows = run(True)
+        _, unguarded = run(True, guarded=False)
+    finally:
+        sim.cfg = cfg0
+        sim._sleep(False)
+    asleep_at = [dist for asleep, dist in rows if asleep]
+    assert len(asleep_at) > 100, "the part never slept: the guard would prove nothing"
+    assert min(asleep_at) >= wake_m / 2, min(asleep_at)
+    assert not rows[-1][0], "the part must be awake at its first contact with a robot geom"
+    assert any(asleep and dist < wake_m / 2 for asleep, dist in unguarded), "the check cannot fail"
+    assert held.reason == awake.reason is None
+    assert abs(held.slip_m - awake.slip_m) < 2e-4 and abs(held.knock_m - awake.knock_m) < 2e-4
+    assert any("part woken" in e for _, e in held.events)

@@ -137,9 +137,12 @@ class SolverConfig:
     disable: tuple[str, ...]
     enable: tuple[str, ...]
     # MuJoCo's island sleeping during place and a pick (never while settling): the part at rest,
-    # untouched, sleeps (no table contacts solved) until a robot geom touches it (session 16)
-    pick_sleep: bool = False
-    sleep_tolerance: float = 0.001  # [m/s, rad/s] MuJoCo's opt.sleep_tolerance (its default)
+    # untouched, may sleep (no table contacts solved) only while every robot geom is farther than
+    # sleep_wake_distance_m from it; then sleeping is switched off for the rest of the pick, so
+    # every contact with the part is solved awake (sessions 16-17, PickSimulator._wake_guard)
+    pick_sleep: bool
+    sleep_tolerance: float  # [m/s, rad/s] MuJoCo's opt.sleep_tolerance
+    sleep_wake_distance_m: float  # [m] bounding-box distance robot geom - part piece that wakes the part
 
 
 @dataclass(frozen=True)

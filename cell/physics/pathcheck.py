@@ -57,6 +57,8 @@ def _check_models(sim):
         out = []
         for held in (False, True):
             mm = copy.copy(sim.model)
+            # kinematics and collision only, every body awake (the sim may have sleeping on)
+            mm.opt.enableflags &= ~int(sim.mj.mjtEnableBit.mjENBL_SLEEP)
             mm.geom_contype[fingers] = finger_bit
             mm.geom_conaffinity[fingers] = ENV
             mm.geom_conaffinity[parts] = (ENV | ROBOT) if held else ROBOT

@@ -598,7 +598,8 @@ class PhysicsPicker:
 
     def execute(self, object2base_true: np.ndarray, grasp, traj) -> HeldResult:
         """Place the part at its true rest pose and run the trajectory in physics."""
-        self.planner.clock.timed("place", self.sim.place, object2base_true, traj.positions[0], self.gripper.d_max / 2)
+        self.planner.clock.timed("place", self.sim.place, object2base_true, traj.positions[0], self.gripper.d_max / 2,
+                                 sleep=self.cfg.solver.pick_sleep)
         internal = bool(grasp.core.skill.internal) if grasp.core and grasp.core.skill is not None else False
         return self.sim.run_pick(traj, grasp.width, internal=internal)
 

@@ -181,6 +181,15 @@ class PickSimulator:
         self._pair = (np.where(other & _F1, _PAIR_F1, 0) | np.where(other & _F2, _PAIR_F2, 0)
                       | np.where(other & _TABLE, _PAIR_PART_TABLE, 0) | np.where(other & _ARM_PALM, _PAIR_ARM_PART, 0)
                       | np.where(hit, _PAIR_HIT, 0)).astype(np.int8)
+        # the wake guard of a sleeping part (_robot_near_part): bounding boxes in the body frames,
+        # fixed: one per robot body around its geoms, one per part piece and one around the part
+        self._robot_bodies, self._robot_box = self._body_boxes(self._robot, merge=True)
+        # squared farthest distance of a body's box from the body origin [m^2]
+        self._robot_reach2 = ((np.abs(self._robot_box[:, :3]) + self._robot_box[:, 3:]) ** 2).sum(axis=1)
+        _, self._piece_box = self._body_boxes(self._part, merge=False)
+        lo = (self._piece_box[:, :3] - self._piece_box[:, 3:]).min(axis=0)
+        hi = (self._piece_box[:, :3] + self._piece_box[:, 3:]).max(axis=0)
+        self._part_box = np.concatenate([(lo + hi) / 2, (hi - lo) / 2])
         self.rest_object2base: np.ndarray | None = None
         self.path_models = None  # the arm-path check's filtered model copies (cell.physics.pathcheck)
 
@@ -269,11 +278,15 @@ class PickSimulator:
         self.mj.mj_forward(self.model, self.data)
         return bool(self._contacts()["part_table"])
 
-    def place(self, object2base: np.ndarray, q_arm: np.ndarray, half_opening: float) -> np.ndarray:
+    def place(self, object2base: np.ndarray, q_arm: np.ndarray, half_opening: float,
+              sleep: bool = False) -> np.ndarray:
         """Arm at ``q_arm``, the part at a rest pose ``object2base``, ``settle.place_time`` of
-        settling so the contacts with the table are established. Returns the part's pose after it."""
+        settling so the contacts with the table are established. Returns the part's pose after it.
+        ``sleep``: MuJoCo's sleeping on from here (``solver.pick_sleep``; only for a
+        :meth:`run_pick` next, whose wake guard switches it off before a robot body comes near;
+        off for anything else that steps the model, e.g. the physics robot backend)."""
         self.reset(q_arm, half_opening)
-        self._sleep(self.cfg.solver.pick_sleep)
+        self._sleep(sleep)
         self.set_part(object2base)
         for _ in range(self._steps(self.cfg.settle.place_time)):
             self.mj.mj_step(self.model, self.data)
@@ -281,16 +294,80 @@ class PickSimulator:
         return self.rest_object2base
 
     def _sleep(self, on: bool) -> None:
-        """MuJoCo's island sleeping on or off (``solver.pick_sleep``: on from :meth:`place` through
-        the pick; :meth:`settle` turns it off). A part at rest that nothing touches sleeps: its
-        table contacts are not solved (``itodd_obj_08``, 356 pieces: ~1 ms per step before the
-        grasp, session 16) until a robot geom touches it and wakes it."""
+        """MuJoCo's island sleeping on or off (``solver.pick_sleep``: on from :meth:`place` until
+        :meth:`run_pick`'s wake guard switches it off; :meth:`settle` turns it off). A part at rest
+        that nothing touches sleeps: its table contacts are not solved (``itodd_obj_08``, 356
+        pieces: ~1 ms per step before the grasp, session 16). Switched off, MuJoCo wakes every
+        sleeping tree at the start of the next step (``mj_wake``)."""
         bit = int(self.mj.mjtEnableBit.mjENBL_SLEEP)
         if on:
             self.model.opt.enableflags |= bit
             self.model.opt.sleep_tolerance = self.cfg.solver.sleep_tolerance
         else:
             self.model.opt.enableflags &= ~bit
+
+    def _sleeping_allowed(self) -> bool:
+        return bool(self.model.opt.enableflags & int(self.mj.mjtEnableBit.mjENBL_SLEEP))
+
+    def _body_boxes(self, geoms, merge: bool) -> tuple[np.ndarray, np.ndarray]:
+        """Boxes in their bodies' frames around ``geoms`` (MuJoCo's geom-frame boxes,
+        ``geom_aabb``, turned into the body frame): ``(body ids (B,), boxes (B, 6) = centre, half
+        size [m])``, one per body (``merge``) or one per geom."""
+        m = self.model
+        corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+        per_body: dict = {}
+        for g in sorted(geoms):
+            r = np.zeros(9)
+            self.mj.mju_quat2Mat(r, m.geom_quat[g])
+            box = m.geom_aabb[g]
+            pts = (box[:3] + corners * box[3:]) @ r.reshape(3, 3).T + m.geom_pos[g]
+            key = int(m.geom_bodyid[g]) if merge else g
+            per_body.setdefault(key, []).append(pts)
+        bodies, boxes = [], []
+        for key, pts in per_body.items():
+            pts = np.concatenate(pts)
+            lo, hi = pts.min(axis=0), pts.max(axis=0)
+            bodies.append(key)
+            boxes.append(np.concatenate([(lo + hi) / 2, (hi - lo) / 2]))
+        return np.array(bodies, int), np.array(boxes)
+
+    def _robot_near_part(self, distance: float, last=None) -> tuple[bool, tuple]:
+        """Whether a robot body (arm link, palm, finger with its pad tiles) may reach a part piece
+        before the next check: its bounding box (world-aligned, around the body-frame box of its
+        geoms; a lower bound of the true distance) is within ``distance`` [m] plus twice the most
+        the box can have moved since the check ``last`` (origin shift + rotation change x the
+        box's farthest point from the origin) of a piece's box. Returns ``(near, this check's
+        state)``. The wake guard of a sleeping part (:meth:`run_pick`), run once per controller
+        cycle: a body cannot cover more than twice the last cycle's travel in the next one (its
+        joints would have to double their speed within 8 ms), and ``distance`` is the clearance
+        left on top (the arm starts the trajectory at rest: no travel before the first check)."""
+        d, b, sel, box = self.data, self.cell.part_body, self._robot_bodies, self._robot_box
+        x = d.xpos[sel]
+        rot = d.xmat[sel].reshape(-1, 3, 3)
+        state = (x, rot)
+        reach = distance
+        if last is not None:
+            # |shift + dR p| <= |shift| + ||dR||_F |p|, and (a + b)^2 <= 2 a^2 + 2 b^2
+            dx, dr = x - last[0], rot - last[1]
+            reach = distance + 2.0 * np.sqrt(2.0 * ((dx * dx).sum(axis=1)
+                                                    + (dr * dr).sum(axis=(1, 2)) * self._robot_reach2))
+        rc = x + (rot @ box[:, :3, None])[..., 0]
+        rh = (np.abs(rot) @ box[:, 3:, None])[..., 0]
+        pr = d.xmat[b].reshape(3, 3)
+        pa = np.abs(pr)
+
+        def gap2(c1, h1, c2, h2):
+            g = np.maximum(0.0, np.abs(c1 - c2) - (h1 + h2))
+            return (g * g).sum(axis=-1)
+
+        # the whole part's box first: a body that far from it is that far from every piece
+        close = gap2(rc, rh, d.xpos[b] + pr @ self._part_box[:3], pa @ self._part_box[3:]) < reach * reach
+        if not close.any():
+            return False, state
+        pc = d.xpos[b] + self._piece_box[:, :3] @ pr.T
+        ph = self._piece_box[:, 3:] @ pa.T
+        r = np.broadcast_to(reach, close.shape)[close]
+        return bool((gap2(rc[close][:, None], rh[close][:, None], pc[None], ph[None]) < (r * r)[:, None]).any()), state
 
     # --- contacts ---------------------------------------------------------------------------
     def _contacts(self) -> dict:
@@ -375,6 +452,27 @@ class PickSimulator:
         d.ctrl[c.finger_act] = open_half
         d.qpos[c.finger_qpos] = open_half
         self.mj.mj_forward(m, d)
+        # The wake guard (solver.pick_sleep): the resting part may sleep only while every robot
+        # body is farther from it than sleep_wake_distance_m plus twice its travel in the last
+        # cycle, checked every controller cycle (_robot_near_part). Then, or at the
+        # close at the latest, sleeping is off for the rest of the pick: every contact with the
+        # part is solved awake (session 16: a finger entering the bore of a *sleeping* part
+        # knocked it 3.71 mm where the awake part moved 0.55 mm on the same trajectory).
+        wake_m = self.cfg.solver.sleep_wake_distance_m
+        guard = [self._sleeping_allowed(), None]  # on, the last check's state
+
+        def wake(why):
+            self._sleep(False)
+            guard[0] = False
+            log.append((float(d.time), f"part woken ({why}); sleeping off for the rest of the pick"))
+
+        def check():
+            near, guard[1] = self._robot_near_part(wake_m, guard[1])
+            if near:
+                wake(f"a robot body within {1000 * wake_m:.0f} mm + twice its last cycle's travel")
+
+        if guard[0]:
+            check()
         flags = {"robot_table": False, "robot_table_before_close": False, "robot_table_after_close": False,
                  "arm_part_before_close": False}
         depth, track, jl = 0.0, 0.0, False
@@ -423,6 +521,8 @@ class PickSimulator:
                 for j in range(nsub):
                     d.ctrl[arm_act] = sp[j]
                     self.mj.mj_step(m, d)
+                if guard[0]:
+                    check()
             v = d.qvel[pd:pd + 3]
             vmax[0] = max(vmax[0], float(np.sqrt(v @ v)))
             q_seen[cycle[0]] = d.qpos[c.arm_qpos]
@@ -463,6 +563,8 @@ class PickSimulator:
             if act == "open":
                 d.ctrl[c.finger_act] = open_half
             elif act == "close":
+                if guard[0]:
+                    wake("the close")
                 d.ctrl[c.finger_act] = close_target
                 p = invert_transform(rest) @ self.object2base()
                 knock_m, knock_deg = float(np.linalg.norm(p[:3, 3])), _rot_angle_deg(p[:3, :3])
@@ -483,6 +585,8 @@ class PickSimulator:
                 held_lift = held_now(cf)
                 log.append(((k + 1) * traj.dt, f"lifted: held {held_lift}, slip {1000 * slip_now()[0]:.1f} mm"))
         log.append((end_k * traj.dt, "rotated: slip {:.1f} mm {:.1f} deg".format(1000 * slip_now()[0], slip_now()[1])))
+        if guard[0]:  # no close before the hold (not planned so): never hold a sleeping part
+            wake("the hold")
         # hold at the last rotate setpoint
         phase("hold")
         for _ in range(n_hold):
