@@ -192,8 +192,11 @@ solver:
   # pieces, 130-179 contacts, ~1 ms per pre-grasp step). Session 16 let it sleep until a finger touched
   # it: on report seed 3 a finger entering the bore knocked the sleeping abc_obj_03 3.71 mm where
   # the awake part moves 0.55 mm on the same trajectory. Session 17's wake guard: it sleeps only
-  # while no robot body can come near, then sleeping is off for the rest of the pick (docs/physics.md).
-  pick_sleep: true
+  # while no robot body can come near, then sleeping is off for the rest of the pick. Still off: on
+  # report seed 3 the guarded pick knocked the same part 3.70 mm; the awake part creeps 0.5 mm
+  # between 1.0 and 1.5 s (after place, before any finger is near), and sleeping froze it before
+  # the creep (docs/physics.md, session 17). Not equivalent for a part not yet at rest.
+  pick_sleep: false
   sleep_tolerance: 0.001       # [m/s, rad/s] MuJoCo's sleep_tolerance (its default)
   # [m] the wake guard (session 17, PickSimulator._robot_near_part), checked every controller cycle:
   # the part may sleep on only while every robot body's bounding box is farther from every piece's
