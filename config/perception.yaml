@@ -110,6 +110,7 @@ clutter:                     # localisation among other objects (cell/perception
     plane_distance_m: 0.006
     plane_iterations: 300
     plane_min_share: 0.25      # a plane with fewer of the points is not a table (then nothing is removed)
+    plane_seed: 0              # session 17: our own seeded RANSAC (open3d's segment_plane drew per thread: not reproducible)
     keep_above_m: 0.006
     normal_radius_steps: 2.0   # scene normals over this many sampling steps
   candidates:                # point-pair-feature voting (cell/perception/ppf.py)

@@ -60,6 +60,7 @@ class SceneFeatureConfig:
     plane_distance_m: float
     plane_iterations: int
     plane_min_share: float
+    plane_seed: int              # the support plane's RANSAC samples (fit_support_plane: the same plane every run)
     keep_above_m: float
     normal_radius_steps: float
 
@@ -338,6 +339,15 @@ class ClutterTemplate:
         icp = full.voxel_down_sample(cfg.refine.voxel_m)
         icp.normalize_normals()
         self.icp_points, self.icp_normals = np.asarray(icp.points), np.asarray(icp.normals)
+        from . import fast_icp
+
+        # the refinement's ICP target bucketed once (cells of the ICP voxel, as the localise
+        # stage's fast path), reaching the widest correspondence distance and the reported
+        # fitness's tolerance at the far end of the depth range
+        rf = cfg.refine
+        reach = max(max(rf.distances_m), max(rf.twin_distances_m, default=0.0),
+                    rf.fitness_tau_m + rf.fitness_tau_per_z2 * f.z_max_m ** 2)
+        self.icp_grid = fast_icp.model_grid(self.icp_points, self.icp_normals, rf.voxel_m, reach)
         pick = np.random.default_rng(1).permutation(len(self.icp_points))[:cfg.verify.prescore_points]
         self.pre_points, self.pre_normals = self.icp_points[pick], self.icp_normals[pick]
         self.below_points = self.icp_points[pick]  # every side, for the table check
@@ -400,6 +410,9 @@ def _warm_kernels(tpl) -> None:
     r = np.zeros((3, 3), np.float32)  # the ray caster's depth
     surface_pass(np.zeros((3, 3)), r, np.zeros((0, 0), np.bool_), np.zeros((0, 0), np.bool_), r[0, 0], r[0, 0], 1, True)
     cluster_hypotheses(np.eye(4)[None], np.zeros(1), tpl.centre, tpl.diameter, tpl.cfg.candidates)
+    from . import fast_icp
+
+    fast_icp.compile_kernels()  # the refinement's voxel sampling and ICP
 
 
 def prepare_clutter_model(model, cfg: ClutterLocalisationConfig) -> ClutterTemplate:
@@ -1192,13 +1205,17 @@ def _refine(tpl, o2c, depth, intr, cfg: ClutterLocalisationConfig, plane, exclud
             distances, explained=None, app=None) -> Detection | None:
     """Point-to-plane ICP of the scene pixels the render attributes to the part (observed depth
     within ``select_tau_m`` of the model's, not explained by another part) against its
-    camera-facing side, re-selected after each pass; then the final score."""
-    import open3d as o3d
+    camera-facing side, re-selected after each pass; then the final score.
 
-    reg = o3d.pipelines.registration
+    The voxel sampling and the ICP are the compiled single-threaded ones of the localise stage's
+    fast path (:mod:`cell.perception.fast_icp`: open3d's ``voxel_down_sample`` and point-to-plane
+    ``registration_icp`` to rounding), since session 17: open3d summed its normal equations over
+    two threads in a varying order, so a refinement was not the same from run to run."""
+    from . import fast_icp
+
     rf = cfg.refine
-    fit = None
     n_src = 0
+    grid = tpl.icp_grid
     for dist in distances:
         box, rendered = render_depth(tpl, o2c, intr, cfg.verify.max_rays * 4)
         if rendered is None:
@@ -1216,31 +1233,26 @@ def _refine(tpl, o2c, depth, intr, cfg: ClutterLocalisationConfig, plane, exclud
         if len(z) < rf.min_points:
             return None
         p = np.column_stack([(u0 + uu * s - intr.cx) * z / intr.fx, (v0 + vv * s - intr.cy) * z / intr.fy, z])
-        src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p)).voxel_down_sample(rf.voxel_m)
-        n_src = len(src.points)
+        src = fast_icp.voxel_down(p, rf.voxel_m)
+        n_src = len(src)
         c2o = np.linalg.inv(o2c)
-        cam = c2o[:3, 3]
-        facing = np.einsum("ij,ij->i", tpl.icp_normals, cam - tpl.icp_points) > 0
-        tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tpl.icp_points[facing]))
-        tgt.normals = o3d.utility.Vector3dVector(tpl.icp_normals[facing])
-        fit = reg.registration_icp(src, tgt, dist, c2o, reg.TransformationEstimationPointToPlane(),
-                                   reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6,
-                                                              max_iteration=rf.iterations))
-        o2c = np.linalg.inv(np.asarray(fit.transformation))
+        facing = fast_icp.facing(grid.points, grid.normals, c2o[:3, 3])
+        c2o, _, _, _ = fast_icp.icp(src, c2o, grid, facing, dist, rf.iterations, 1e-6, 1e-6)
+        o2c = np.linalg.inv(c2o)
     # the fitness reported and calibrated on is taken at a tolerance that grows with z² like the
     # sensor noise, so a right pose far away is not penalised for the noise of its depth
     zc = float((o2c[:3, :3] @ tpl.centre + o2c[:3, 3])[2])
-    fit = reg.evaluate_registration(src, tgt, rf.fitness_tau_m + rf.fitness_tau_per_z2 * zc * zc,
-                                    np.linalg.inv(o2c))
+    _, fitness, rmse, _ = fast_icp.icp(src, np.linalg.inv(o2c), grid, facing,
+                                       min(rf.fitness_tau_m + rf.fitness_tau_per_z2 * zc * zc, grid.reach_m), 0, 1e-6, 1e-6)
     if _below_table(tpl, o2c[None], plane, cfg.verify)[0] > cfg.verify.table_penetration_share:
         return None  # inside the table: not a pose a part can have
     sc = _score(tpl, o2c, depth, intr, cfg.verify, plane, exclude_mask, explained, app)
     if sc is None:
         return None
-    return Detection(o2c, sc["score"], sc["visible_fraction"], _confidence(sc, cfg.decision, float(fit.fitness)),
+    return Detection(o2c, sc["score"], sc["visible_fraction"], _confidence(sc, cfg.decision, float(fitness)),
                      sc["fit"], sc["violate"], sc["occluded"], sc["unknown"], sc["continuation"], sc["ring_unknown"],
                      sc["colour_continuation"],
-                     float(fit.fitness), float(fit.inlier_rmse), n_src)
+                     float(fitness), float(rmse), n_src)
 
 
 def _angle(a: np.ndarray, b: np.ndarray) -> float:
@@ -1394,19 +1406,60 @@ def _add_s(tpl, a: np.ndarray, b: np.ndarray) -> float:
 
 def _support_plane(pts: np.ndarray, f: SceneFeatureConfig):
     """The dominant plane (normal (3,) towards the camera, offset) when it holds at least
-    ``plane_min_share`` of the points, else None (no table in view)."""
-    import open3d as o3d
-
+    ``plane_min_share`` of the points, else None (no table in view): :func:`fit_support_plane`
+    on every ``len(pts) // plane_max_points``-th point."""
     step = max(1, len(pts) // f.plane_max_points)
-    sample = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[::step]))
-    o3d.utility.random.seed(0)
-    _, inl = sample.segment_plane(f.plane_distance_m, 3, f.plane_iterations)
-    if len(inl) < f.plane_min_share * len(sample.points):
+    return fit_support_plane(pts[::step], f.plane_distance_m, f.plane_iterations, f.plane_min_share, f.plane_seed)
+
+
+def fit_support_plane(pts: np.ndarray, distance_m: float, iterations: int, min_share: float, seed: int):
+    """RANSAC plane of the points ``pts`` (N, 3) [m], the same from run to run (session 17).
+
+    ``iterations`` planes through 3 points drawn by ``numpy.random.default_rng(seed)``; the one
+    with the most points within ``distance_m`` wins (the first of equals), its inliers are fitted
+    by least squares (SVD), and the points within ``distance_m`` of that plane fitted once more.
+    open3d's ``segment_plane`` did this before, but with two threads it drew its samples per
+    thread: called six times on one frame it gave different planes despite
+    ``open3d.utility.random.seed(0)``, and the whole localisation changed with them (the scene
+    cloud above the plane, the votes, the answers: ±3-4 answers of 108 between two runs).
+
+    Returns
+    -------
+    (normal (3,), offset) or None
+        ``normal · p + offset`` is the signed distance [m], positive towards the camera (the
+        origin); None when fewer than ``min_share`` of the points lie within ``distance_m`` of
+        the best sampled plane.
+    """
+    pts = np.asarray(pts, float)
+    n_pts = len(pts)
+    if n_pts < 3:
         return None
-    q = np.asarray(sample.points)[inl]
-    c = q.mean(axis=0)
-    n = np.linalg.svd(q - c, full_matrices=False)[2][2]
-    d = -float(n @ c)
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, n_pts, size=(iterations, 3))
+    a, b, c = pts[idx[:, 0]], pts[idx[:, 1]], pts[idx[:, 2]]
+    nrm = np.cross(b - a, c - a)
+    norm = np.linalg.norm(nrm, axis=1)
+    ok = norm > 1e-12  # three collinear (or repeated) points span no plane
+    nrm = nrm[ok] / norm[ok, None]
+    off = -(nrm * a[ok]).sum(axis=1)
+    if not len(nrm):
+        return None
+    from .surface_kernel import plane_inlier_counts
+
+    pts = np.ascontiguousarray(pts)
+    counts = plane_inlier_counts(pts, np.ascontiguousarray(nrm), np.ascontiguousarray(off), float(distance_m))
+    best = int(np.argmax(counts))  # the first of equals
+    if counts[best] < min_share * n_pts:
+        return None
+    inl = np.abs(pts @ nrm[best] + off[best]) < distance_m
+    for _ in range(2):  # least squares on the inliers, then on the inliers of that plane
+        q = pts[inl]
+        ctr = q.mean(axis=0)
+        n = np.linalg.svd(q - ctr, full_matrices=False)[2][2]
+        d = -float(n @ ctr)
+        inl = np.abs(pts @ n + d) < distance_m
+        if inl.sum() < 3:
+            break
     if d < 0:
         n, d = -n, -d
     return n, d

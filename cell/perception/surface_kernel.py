@@ -102,3 +102,22 @@ def surface_pass(obs, rendered, excl, ex, tau_m, tau_per_z2, k, ring_needs_fit):
                 ring_ok[i, j] = obs[i, j] > 0 and (not ring_needs_fit or near[i, j]) and not (has_ex and ex[i, j])
     counts = np.array([fit, violate, occluded, unknown, n_model], np.int64)
     return counts, grown, ring, ring_ok, fits
+
+
+@njit(cache=True, nogil=True)
+def plane_inlier_counts(pts, nrm, off, dist):
+    """Per plane ``k`` (``nrm`` (K, 3) unit normals, ``off`` (K,)), the number of the points
+    ``pts`` (N, 3) with ``|nrm[k] · p + off[k]| < dist``: the support plane's RANSAC score
+    (:func:`cell.perception.scene_match.fit_support_plane`), one pass per plane without the
+    (K, N) temporaries of the numpy expression (2 ms at 300 planes and 6000 points)."""
+    k_n = nrm.shape[0]
+    out = np.zeros(k_n, np.int64)
+    # the coordinates as three contiguous arrays and a branch-free count: the inner loop vectorises
+    x, y, z = pts[:, 0].copy(), pts[:, 1].copy(), pts[:, 2].copy()
+    for k in range(k_n):
+        a, b, c, d = nrm[k, 0], nrm[k, 1], nrm[k, 2], off[k]
+        cnt = 0
+        for i in range(x.shape[0]):
+            cnt += abs(a * x[i] + b * y[i] + c * z[i] + d) < dist
+        out[k] = cnt
+    return out
