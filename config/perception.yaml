@@ -171,8 +171,8 @@ clutter:                     # localisation among other objects (cell/perception
     ambiguous_margin: 0.10
     distinct_diameters: 0.10
     instance_centre_diameters: 0.30  # --all: distinct instances; and a rival for `ambiguous` must lie within this of the best (session 10)
-    min_confidence: 0.65       # session 15, on the recalibrated scale below (tuning replay, all 48 seeds: 0.55 -> 138 right / 2 wrong,
-                               # 0.60 -> 135 / 0, 0.65 -> 131 / 0; 2-fold 0.60 -> 134 / 0); 0.60 in sessions 12-14
+    min_confidence: 0.62       # session 17 (reproducible code, tuning seeds 1000-1023 replayed: 0.55 -> 71 / 3, 0.60 -> 69 / 0,
+                               # 0.62 -> 68 / 0, 0.65 -> 67 / 0; the highest wrong at 0.591); 0.65 in sessions 15-16, 0.60 in 12-14
     max_unknown_share: 0.60    # session 10: answers over a depth hole (most of the render without depth) were wrong as often as right (tuning seeds 1000-1047)
     max_ring_unknown_share: 0.50  # session 11: ... refused only when the hole goes on past the outline (more of the ring without depth): a dark part's own hole ends there
     distant_rivals: true       # session 11: a pose at another place within the margin that fails only min_confidence makes the answer ambiguous

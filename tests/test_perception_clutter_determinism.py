@@ -99,3 +99,36 @@ def test_a_localisation_in_clutter_is_the_same_every_run(cfgs):
     from cell.perception.scene_match import _pose_distance
 
     assert _pose_distance(tpl, ra.object2camera, o.object2camera, tpl.equivalents) < 0.1 * tpl.diameter
+
+
+def _ask(seed, name, cfgs):
+    from cell.bench.clutter import _targets
+    from cell.perception.clutter import generate_scene
+
+    scene = generate_scene(seed, cfgs[0])
+    o = next(t for t in _targets(scene, cfgs[0].bench) if t.name == name)
+    return scene, o, _part(name, cfgs[1])
+
+
+def test_the_operating_point_answers_a_right_pose_just_above_it_and_refuses_a_wrong_one_below(cfgs):
+    """Session 17's min_confidence (0.62, chosen on the tuning seeds 1000-1023 replayed with this
+    reproducible code): T-LESS 19 of tuning seed 1001, 60 % hidden, is found at 0.02 d with
+    confidence 0.63 (refused under session 15-16's 0.65), and T-LESS 19 of seed 1007, whose best
+    refined pose is 0.4 d off at 0.59, is still refused (``not_found``)."""
+    import pytest
+
+    from cell.perception.errors import PartNotFound
+    from cell.perception.scene_match import _pose_distance, localise_in_clutter
+
+    dc = cfgs[1].decision
+    scene, o, tpl = _ask(1001, "tless/tless_obj_19", cfgs)
+    res = localise_in_clutter(scene.frame, tpl, cfgs[1])
+    assert _pose_distance(tpl, res.object2camera, o.object2camera, tpl.equivalents) < 0.1 * tpl.diameter
+    assert dc.min_confidence <= res.best.confidence < 0.65
+    scene, o, tpl = _ask(1007, "tless/tless_obj_19", cfgs)
+    dbg: dict = {}
+    with pytest.raises(PartNotFound, match="not found"):
+        localise_in_clutter(scene.frame, tpl, cfgs[1], debug=dbg)
+    best = dbg["detections"][0]
+    assert _pose_distance(tpl, best.object2camera, o.object2camera, tpl.equivalents) > 0.1 * tpl.diameter
+    assert 0.55 <= best.confidence < dc.min_confidence
