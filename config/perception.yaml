@@ -131,6 +131,15 @@ clutter:                     # localisation among other objects (cell/perception
     align_distances_steps: []  # [3, 2, 1] measured: more right on the tuning scenes, but wrong on the real frame)
     align_damping: 0.05
     seed: 0
+    # session 17: a second candidate source, PPF voting within the scene's Euclidean segments
+    # (ppf.vote_segments; docs/perception.md "Localisation in clutter", step 2b)
+    segment_link_steps: 0.0        # off (session 17: +1-2 right ICP starts of 91, no answer gained, +11-25 % CPU); 1.5 measured: points closer than this x the step are one segment ...
+    segment_concave_rad: 0.35      # ... unless their normals meet in a concave crease sharper than 20 deg (parts touching)
+    segment_max_diameters: 1.25    # a segment at most this x d across (the part alone or the visible part of it, a few stray points) ...
+    segment_min_points: 8          # ... holding at least this many points votes on its own:
+    segment_references: 12         # up to 12 of its points (evenly spread) are references, paired within the segment only
+    segment_hypotheses: 2          # its best 2 pose clusters (quick check) are verified beside the 60
+    segment_starts: 2              # and the best verified candidates of (at most 2) segments get a coarse ICP pass beside the 12
   verify:
     prescore_points: 200
     prescore_mode: soft        # 'ratio', 'share' or 'soft' (docs/perception.md: truth in the best 16 clusters 44 % -> 65 %)

@@ -310,3 +310,60 @@ def cluster_kernel(order, centres, rot, near, cos_max, region_d, region_cap, max
         if n_kept >= max_kept:
             break
     return kept[:n_kept]
+
+
+def scene_segments(scene_pts: np.ndarray, scene_nrm: np.ndarray, link: float, concave_rad: float) -> np.ndarray:
+    """Label (N,) of each scene point's segment: points closer than ``link`` [m] are one segment
+    (connected components), unless their surfaces meet in a concave crease sharper than
+    ``concave_rad`` (normals (N, 3) towards the camera): parts lie convex side out, so where two
+    touch, the seam between them is concave (locally convex connected patches, Stein et al. 2014).
+    With the support plane removed, a part standing apart or against a neighbour, or the visible
+    part of one hidden behind a nearer neighbour (a depth gap at its outline), is a segment of its own."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    n = len(scene_pts)
+    pairs = cKDTree(scene_pts).query_pairs(link, output_type="ndarray")
+    i, j = pairs[:, 0], pairs[:, 1]
+    ni, nj = scene_nrm[i], scene_nrm[j]
+    # convex (or flat) where the normals open away from each other along the joining vector
+    convex = np.einsum("ij,ij->i", ni - nj, scene_pts[j] - scene_pts[i]) <= 0
+    keep = convex | (np.einsum("ij,ij->i", ni, nj) >= np.cos(concave_rad))
+    g = coo_matrix((np.ones(int(keep.sum()), np.int8), (i[keep], j[keep])), shape=(n, n))
+    return connected_components(g, directed=False)[1]
+
+
+def vote_segments(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, segments: list,
+                  max_refs: int, alpha_bins: int, peaks: int) -> tuple[list[tuple[float, np.ndarray]], np.ndarray]:
+    """:func:`vote` within segments: up to ``max_refs`` points of each segment (index arrays of
+    ``segments``), evenly spread over its point list, are references, each paired with the points
+    *of its own segment* within the model's diameter only. A small visible region of a part gets
+    references of its own (the whole scene's voting gives it one point in ``reference_stride``), and
+    its accumulators are not filled by the pairs with its neighbours' points. Returns the
+    hypotheses and the segment (its position in ``segments``) of each."""
+    refs, ptr, flat, seg_of = [], [0], [], []
+    for k, members in enumerate(segments):
+        members = np.asarray(members, np.int64)
+        p = scene_pts[members]
+        pick = np.unique(np.round(np.linspace(0, len(members) - 1, min(len(members), max_refs))).astype(np.int64))
+        near = np.linalg.norm(p[pick, None, :] - p[None, :, :], axis=2) <= model.max_dist
+        for r in range(len(pick)):
+            refs.append(members[pick[r]])
+            flat.append(members[near[r]])
+            ptr.append(ptr[-1] + int(near[r].sum()))
+            seg_of.append(k)
+    if not refs:
+        return [], np.zeros(0, np.int64)
+    ref_idx = np.asarray(refs, np.int64)
+    rot_s = _to_x_axis(scene_nrm[ref_idx])
+    rows, m_i, a_bin, v = _vote_kernel(np.ascontiguousarray(scene_pts, np.float64),
+                                       np.ascontiguousarray(scene_nrm, np.float64), ref_idx,
+                                       np.asarray(ptr, np.int64), np.concatenate(flat), rot_s, model.start,
+                                       model.count, model.ref, model.alpha, len(model.points), model.step,
+                                       model.angle_bins, alpha_bins, peaks)
+    if len(v) == 0:
+        return [], np.zeros(0, np.int64)
+    alpha = (a_bin + 0.5) / alpha_bins * 2 * np.pi - np.pi
+    poses = _poses(model, m_i, scene_pts[ref_idx[rows]], rot_s[rows], alpha)
+    return list(zip(v.astype(float).tolist(), poses)), np.asarray(seg_of, np.int64)[rows]

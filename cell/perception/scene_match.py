@@ -87,6 +87,14 @@ class CandidateConfig:
     align_distances_steps: tuple[float, ...]  # ... its correspondence radii, in sampling steps
     align_damping: float         # ... and its Levenberg-Marquardt damping (share of the diagonal)
     seed: int
+    # session 17: a second candidate source, PPF votes within scene segments (ppf.vote_segments)
+    segment_link_steps: float    # scene points closer than this x the sampling step are one segment (0 = off) ...
+    segment_concave_rad: float   # ... unless they meet in a concave crease sharper than this (two parts touching)
+    segment_max_diameters: float  # segments whose box diagonal is at most this x d (the part alone, or part of it) ...
+    segment_min_points: int      # ... and that hold at least this many points get references of their own:
+    segment_references: int      # up to this many of their points (evenly spread), paired within the segment only
+    segment_hypotheses: int      # each such segment's best pose clusters (quick check) added to the rendered check
+    segment_starts: int          # at most this many more coarse ICP passes: each segment's best verified candidate left out
 
 
 @dataclass(frozen=True)
@@ -619,8 +627,8 @@ def localise_in_clutter(frame, model, cfg: ClutterLocalisationConfig | None = No
     tpl = model if isinstance(model, ClutterTemplate) and model.cfg == cfg else ClutterTemplate(model, cfg)
     stage: dict[str, float] = {}
     sv = _SceneView(frame, cfg, exclude_mask, table_in_camera, stage)
-    poses = sv.votes(tpl, stage)
-    dets = _detections(tpl, poses, sv, None, all_instances, extra_starts, debug, stage)
+    poses, groups = sv.hypotheses(tpl, stage)
+    dets = _detections(tpl, poses, sv, None, all_instances, extra_starts, debug, stage, groups)
     return _decide(tpl, dets, len(poses), cfg.decision, all_instances, time.perf_counter() - t0, stage,
                    sv.evidence(tpl))
 
@@ -655,6 +663,7 @@ class _SceneView:
         self.app = (appearance_maps(frame), cfg.appearance) \
             if np.asarray(frame.color).ndim == 3 else None
         self._clouds: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+        self._segments: dict[float, np.ndarray] = {}
         stage["deproject"] = time.perf_counter() - t0
 
     def cloud(self, step: float, stage: dict):
@@ -672,6 +681,47 @@ class _SceneView:
             self._clouds[step] = (np.asarray(scene.points), np.asarray(scene.normals))
             stage["features"] = stage.get("features", 0.0) + time.perf_counter() - t
         return self._clouds[step]
+
+    def segments(self, step: float, stage: dict) -> np.ndarray:
+        """Segment label (N,) of each scene point of :meth:`cloud` at ``step`` (:func:`ppf.scene_segments`)."""
+        from .ppf import scene_segments
+
+        if step not in self._segments:
+            spts = self.cloud(step, stage)[0]
+            t = time.perf_counter()
+            cc = self.cfg.candidates
+            self._segments[step] = scene_segments(spts, self.cloud(step, stage)[1], cc.segment_link_steps * step,
+                                                  cc.segment_concave_rad)
+            stage["segments"] = stage.get("segments", 0.0) + time.perf_counter() - t
+        return self._segments[step]
+
+    def hypotheses(self, tpl: "ClutterTemplate", stage: dict) -> tuple[np.ndarray, np.ndarray]:
+        """Pose hypotheses (H, 4, 4) of ``tpl`` and the source of each (H,): -1 for the votes over
+        the whole scene (:meth:`votes`), k >= 0 for those of the k-th small segment
+        (``candidates.segment_*``, :func:`ppf.vote_segments`; none when ``segment_link_steps`` is 0)."""
+        from .ppf import vote_segments
+
+        poses = self.votes(tpl, stage)
+        groups = np.full(len(poses), -1, np.int64)
+        cc = self.cfg.candidates
+        if cc.segment_link_steps <= 0:
+            return poses, groups
+        labels = self.segments(tpl.step, stage)
+        t = time.perf_counter()
+        spts, snrm = self.cloud(tpl.step, stage)
+        counts = np.bincount(labels)
+        small = []
+        for k in np.nonzero(counts >= cc.segment_min_points)[0]:
+            members = np.nonzero(labels == k)[0]
+            if np.linalg.norm(np.ptp(spts[members], axis=0)) <= cc.segment_max_diameters * tpl.diameter:
+                small.append(members)
+        seg_votes, seg_of = vote_segments(tpl.ppf, spts, snrm, small, cc.segment_references, cc.alpha_bins,
+                                          cc.peaks_per_reference)
+        if seg_votes:
+            poses = np.concatenate([poses, np.stack([v[1] for v in seg_votes])])
+            groups = np.concatenate([groups, seg_of])
+        stage["candidates"] = stage.get("candidates", 0.0) + time.perf_counter() - t
+        return poses, groups
 
     def evidence(self, tpl: "ClutterTemplate", explained: np.ndarray | None = None):
         """``evidence(a2c, b2c)`` of :func:`_decide` for ``tpl`` on this frame (None when
@@ -706,10 +756,15 @@ class _SceneView:
 
 
 def _detections(tpl, poses: np.ndarray, sv: _SceneView, explained, all_instances: bool, extra_starts,
-                debug: dict | None, stage: dict) -> list:
+                debug: dict | None, stage: dict, groups: np.ndarray | None = None) -> list:
     """Refined detections of ``tpl`` (best confidence first) from its hypotheses ``poses``: the
     quick check of every hypothesis, pose clustering, the rendered check of the best, one ICP
-    pass on the best distinct candidates, the fine passes on the best of those."""
+    pass on the best distinct candidates, the fine passes on the best of those. ``groups`` (H,):
+    the source of each hypothesis (:meth:`_SceneView.hypotheses`; -1 the whole scene's votes, k a
+    small segment's): the segments' votes only add candidates — each segment's best clusters are
+    verified (``segment_hypotheses``) and the best verified candidate of up to ``segment_starts``
+    segments gets a coarse ICP pass beside the ``coarse_top`` — so the whole scene's clusters and
+    coarse cut are those without them."""
     cfg = sv.cfg
     cc, vc, rf, dc = cfg.candidates, cfg.verify, cfg.refine, cfg.decision
     depth, intr, plane, exclude_mask = sv.depth, sv.intr, sv.plane, sv.exclude_mask
@@ -718,8 +773,18 @@ def _detections(tpl, poses: np.ndarray, sv: _SceneView, explained, all_instances
     # a quick check of every hypothesis (sparse model points against the depth image) and pose
     # clustering of the best: the votes rank a big flat neighbour's face too high
     pre = _prescore(tpl, poses, depth, intr, vc, dc, explained, plane)
-    hyps = cluster_hypotheses(poses, pre, tpl.centre, tpl.diameter, cc)
+    if groups is None or not (groups >= 0).any():
+        hyps = cluster_hypotheses(poses, pre, tpl.centre, tpl.diameter, cc)
+    else:
+        # the segments' votes only add candidates: the whole scene's clusters and the coarse cut
+        # among them are what they are without them (on the tuning seeds, segment votes in the
+        # common pool took a right pose's slots: the bleach cleanser of seed 1014)
+        glob = np.nonzero(groups < 0)[0]
+        hyps = [int(glob[i]) for i in cluster_hypotheses(poses[glob], pre[glob], tpl.centre, tpl.diameter, cc)]
+        if cc.segment_hypotheses > 0:
+            hyps += segment_clusters(poses, pre, groups, hyps, tpl.centre, tpl.diameter, cc)
     hyp_poses = [poses[i] for i in hyps]
+    hyp_groups = [-1 if groups is None else int(groups[i]) for i in hyps]
     if debug is not None:
         debug["votes"], debug["prescore"], debug["hyps"] = poses, pre, hyp_poses
     stage["prescore"] = stage.get("prescore", 0.0) + time.perf_counter() - t
@@ -727,11 +792,12 @@ def _detections(tpl, poses: np.ndarray, sv: _SceneView, explained, all_instances
     # --- verification by rendering ------------------------------------------------------------
     t = time.perf_counter()
     scored = []
-    for o2c in hyp_poses:
+    for o2c, g in zip(hyp_poses, hyp_groups):
         # without the colour term (0 for all: the same ranking as by depth alone); it is taken
         # from the coarse ICP pass on, where the candidates are few
         sc = _score(tpl, o2c, depth, intr, vc, plane, exclude_mask, explained)
         if sc is not None:
+            sc["group"] = g
             scored.append((_confidence(sc, dc), o2c, sc))
     scored.sort(key=lambda x: -x[0])
     stage["verify"] = stage.get("verify", 0.0) + time.perf_counter() - t
@@ -742,19 +808,38 @@ def _detections(tpl, poses: np.ndarray, sv: _SceneView, explained, all_instances
     # a near-symmetric box's flipped twin at the same centre stays a separate candidate
     chosen, chosen_turned = [], []
     lim = rf.duplicate_centre_diameters * tpl.diameter
-    for _, o2c, _ in scored:
+
+    def distinct(o2c) -> bool:
         if tpl.continuous:
-            distinct = all(_pose_distance(tpl, o2c, q) > lim for q in chosen)
-        else:
-            # _pose_distance(o2c, q) for every kept q, each pose's points moved once (not once per pair)
-            pa = _add_points_at(tpl, o2c)
-            distinct = all(_add_between(pa, pb) > lim for pb in chosen_turned)
-        if distinct:
-            chosen.append(o2c)
-            if not tpl.continuous:
-                chosen_turned.append(_add_points_turned(tpl, o2c, tpl.symmetries_array))
-        if len(chosen) >= rf.coarse_top * (2 if all_instances else 1):
-            break
+            return all(_pose_distance(tpl, o2c, q) > lim for q in chosen)
+        # _pose_distance(o2c, q) for every kept q, each pose's points moved once (not once per pair)
+        pa = _add_points_at(tpl, o2c)
+        return all(_add_between(pa, pb) > lim for pb in chosen_turned)
+
+    def choose(o2c) -> None:
+        chosen.append(o2c)
+        if not tpl.continuous:
+            chosen_turned.append(_add_points_turned(tpl, o2c, tpl.symmetries_array))
+
+    for _, o2c, sc in scored:
+        if sc["group"] < 0 and distinct(o2c):
+            choose(o2c)
+            if len(chosen) >= rf.coarse_top * (2 if all_instances else 1):
+                break
+    if cc.segment_starts > 0:
+        # the best verified candidate of each small segment the ranking left out, best first, up
+        # to segment_starts more coarse ICP passes
+        done, extra = set(), 0
+        for _, o2c, sc in scored:
+            g = sc["group"]
+            if g < 0 or g in done:
+                continue
+            done.add(g)
+            if distinct(o2c):
+                choose(o2c)
+                extra += 1
+                if extra >= cc.segment_starts:
+                    break
     # one coarse ICP pass on the best few, ranked again, then the fine passes on the best: the
     # unrefined poses are off by the vote quantisation, which hides the truth in the ranking
     coarse = []
@@ -824,6 +909,37 @@ def cluster_hypotheses(poses: np.ndarray, pre: np.ndarray, centre: np.ndarray, d
                           cc.cluster_centre_diameters * diameter, float(np.cos(cc.cluster_angle_rad)),
                           cc.region_diameters * diameter, cc.region_hypotheses, cc.max_hypotheses)
     return [int(i) for i in kept]
+
+
+def segment_clusters(poses: np.ndarray, pre: np.ndarray, groups: np.ndarray, kept: list, centre: np.ndarray,
+                     diameter: float, cc: CandidateConfig) -> list[int]:
+    """Indices of the hypotheses added to ``kept`` (:func:`cluster_hypotheses`) for the small
+    segments: of each segment's hypotheses (``groups`` (H,) >= 0) its ``segment_hypotheses`` best
+    pose clusters by the quick check ``pre`` (H,), those not in a cluster of ``kept`` or of an
+    added one. A part hidden but for a small region gets few of the whole scene's references, and
+    its right votes rank below hundreds of poses on its neighbours' faces."""
+    from .ppf import cluster_kernel
+
+    centres = poses[:, :3, :3] @ centre + poses[:, :3, 3]
+    near, cos_max = cc.cluster_centre_diameters * diameter, float(np.cos(cc.cluster_angle_rad))
+    have = list(kept)
+    added = []
+    for g in np.unique(groups[groups >= 0]):
+        idx = np.nonzero(groups == g)[0]
+        order = idx[np.argsort(-pre[idx], kind="stable")]
+        best = cluster_kernel(order, np.ascontiguousarray(centres), np.ascontiguousarray(poses[:, :3, :3]), near,
+                              cos_max, np.inf, cc.segment_hypotheses, cc.segment_hypotheses)
+        for i in best:
+            i = int(i)
+            if have:
+                h = np.asarray(have)
+                close = np.linalg.norm(centres[h] - centres[i], axis=1) < near
+                same = close & ((np.einsum("kxy,xy->k", poses[h, :3, :3], poses[i, :3, :3]) - 1) / 2 > cos_max)
+                if same.any():
+                    continue
+            have.append(i)
+            added.append(i)
+    return added
 
 
 def _passes(d: Detection, dc: DecisionConfig, min_confidence: float | None = None) -> bool:
@@ -1032,11 +1148,11 @@ def localise_scene(frame, models: dict, cfg: ClutterLocalisationConfig,
     poses, dets, out = {}, {}, {}
     for name, tpl in models.items():
         try:
-            poses[name] = sv.votes(tpl, stage)
+            poses[name] = sv.hypotheses(tpl, stage)
         except PerceptionError as e:
             out[name] = e
             continue
-        dets[name] = _detections(tpl, poses[name], sv, None, False, (), None, stage)
+        dets[name] = _detections(tpl, poses[name][0], sv, None, False, (), None, stage, poses[name][1])
     explained = np.zeros(sv.depth.shape, bool)
     while dets:
         ranked = sorted(((d[0].confidence if d and _passes(d[0], dc) else -1.0, n) for n, d in dets.items()),
@@ -1044,13 +1160,13 @@ def localise_scene(frame, models: dict, cfg: ClutterLocalisationConfig,
         conf, name = ranked[0]
         tpl = models[name]
         try:
-            res = _decide(tpl, dets.pop(name), len(poses[name]), dc, False, 0.0, stage, sv.evidence(tpl, explained))
+            res = _decide(tpl, dets.pop(name), len(poses[name][0]), dc, False, 0.0, stage, sv.evidence(tpl, explained))
         except PerceptionError as e:
             out[name] = e
             if conf < 0:  # nothing passes any more: the rest is refused as well
                 for n, d in dets.items():
                     try:
-                        _decide(models[n], d, len(poses[n]), dc, False, 0.0, stage)
+                        _decide(models[n], d, len(poses[n][0]), dc, False, 0.0, stage)
                     except PerceptionError as e2:
                         out[n] = e2
                 break
@@ -1061,7 +1177,7 @@ def localise_scene(frame, models: dict, cfg: ClutterLocalisationConfig,
         # the parts whose detections lean on the newly explained pixels are checked again
         for n in list(dets):
             if any(_overlaps(models[n], d.object2camera, mask, sv.intr) for d in dets[n][:cfg.refine.refine_top]):
-                dets[n] = _detections(models[n], poses[n], sv, explained, False, (), None, stage)
+                dets[n] = _detections(models[n], poses[n][0], sv, explained, False, (), None, stage, poses[n][1])
     elapsed = (time.perf_counter() - t0) / max(1, len(models))
     for r in out.values():
         if isinstance(r, SceneLocalisation):
