@@ -103,7 +103,11 @@ grasp:
       radius_m: 0.010           # the faces: part points within this of the closing axis's line through the grasp point (the pad's half width)
       facing_deg: 50.0          # ... whose normals face the pad (within this of the closing axis, each side its way; >= the largest turn, or a face 40-45 deg off is not seen; 60 took in the next face of a box, 50-60 deg off)
       cluster_deg: 15.0         # ... the face on each side: normals within this of their mean, re-taken twice (rounded edges, label creases)
-      min_face_share: 0.65      # ... a face when this share of the side's facing normals is in it (tune seed: box sides 0.73-0.98; the mustard bottle's curved side 0.57, squared it lost its grip)
+      share_none: 0.55          # ... not squared when the smaller side's (weighted) share of facing normals in its face is this or less (tune seed: box sides 0.73-0.98; the mustard bottle's curved side 0.57, squared it lost its grip; until session 16 a hard count threshold 0.65)
+      share_full: 0.75          # ... fully squared from this share up; between the two in proportion (a smoothstep), so a pose 0.1 deg away cannot flip the grasp (docs/physics.md session 17)
+      min_face_samples: 3.0     # ... and fully only when each face weighs this many samples (planner object_sampling 2 mm spacing)
+      soft_radius_m: 0.002      # a sample beyond radius_m fades from full weight to 0 over this band (one sample spacing of planner object_sampling: a sample entering the line's neighbourhood enters at weight 0)
+      soft_deg: 6.0             # ... and one beyond facing_deg over this band; its membership of the face fades from cluster_deg over this band
       max_opposition_deg: 20.0  # ... whose mean normals are antiparallel within this (else no pair of faces: nothing to square to)
     mass_shift:                 # then the grasp point slid along the pads' width toward the part's centre of mass (docs/physics.md session 12: mustard pinches 35-50 mm off it turned out of the grip)
       enabled: true
@@ -121,6 +125,9 @@ grasp:
     min_twin_gain_deg: 5.0      # ... and only when its mapped approach is this much nearer straight down (the search finds some turns twice, 1-2 deg apart)
     max_deviation_m: 0.010      # ... and only when 98 % of the model's points, turned, land within this of the model (the built-in mug's handle: 15-21 mm off, refused; box/can flips 2-5 mm, kept)
     deviation_quantile: 0.98
+    reach_fallback: true        # the arm cannot reach the demo planned on the chosen equivalent (IK of the grasp, pre-grasp and lift poses): the nearest equivalent it reaches, as near straight down within min_twin_gain_deg (docs/physics.md session 17: a soup can localised turned 131 deg about its axis was unreachable)
+    revolute_test_turns_deg: [25.0, 70.0, 115.0, 160.0]  # a part is fully revolute (a can) when these turns about one axis are equivalents too (angles no 2/3/4/6-fold scan lists)
+    revolute_step_deg: 15.0     # ... then its turns about that axis, this far apart, are equivalents for the reach fallback (its turn cannot be seen, so the plan chooses it)
   internal_entry:               # an internal grasp (a demonstrated bore) gripped just past the whole pad, not at the region's centroid (docs/physics.md session 15: abc_obj_03's 57 mm pocket was gripped 29 mm in, the fingertips struck the wall under the 2 deg tilt error)
     enabled: true
     pad_margin_m: 0.002         # the pad centre pad.length / 2 + this below the region's mouth (when the centroid is deeper)

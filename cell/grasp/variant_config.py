@@ -18,7 +18,11 @@ class FaceAlignConfig:
     radius_m: float  # the faces: the part's points within this of the closing axis's line through the grasp point [m]
     facing_deg: float  # ... whose outward normal is within this of the closing axis, each side its way [deg]
     cluster_deg: float  # the face on each side: the normals within this of their (re-taken) mean [deg]
-    min_face_share: float  # ... a face only when at least this share of the side's facing normals are in it (flat, not curved)
+    share_none: float  # ... not squared at all when the smaller side's share of facing normals in its face is this or less (curved, not flat)
+    share_full: float  # ... squared fully from this share up (between the two: the turn in proportion, a smoothstep)
+    min_face_samples: float  # ... and fully only when each face weighs this many samples (a few faint samples at the edges count as little)
+    soft_radius_m: float  # a sample beyond radius_m fades from full weight to 0 over this band [m]
+    soft_deg: float  # ... and one beyond facing_deg over this band; its membership of the face fades from cluster_deg over this band [deg]
     max_opposition_deg: float  # the two faces' mean normals must be antiparallel within this [deg]
 
 
@@ -70,6 +74,9 @@ class SymmetricPlanConfig:
     min_twin_gain_deg: float  # an equivalent replaces the localised pose only when its approach is this much nearer down [deg]
     max_deviation_m: float  # ... and only when this quantile of the model's points lands this close to the surface [m]
     deviation_quantile: float  # (a mean criterion alone lets a mug's handle turn away: 2 % of points, 15-21 mm off)
+    reach_fallback: bool  # when the arm cannot reach the demo as planned on the chosen equivalent, plan the nearest equivalent it reaches
+    revolute_test_turns_deg: tuple[float, ...]  # a part is fully revolute about an axis when each of these turns is an equivalent (the tests above) [deg]
+    revolute_step_deg: float  # ... and its turns about that axis, sampled this far apart, are equivalents too (for the reach fallback) [deg]
 
 
 @dataclass(frozen=True)

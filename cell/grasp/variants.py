@@ -68,6 +68,14 @@ def demo_frame(obj: ObjectModel, skill: Skill) -> np.ndarray:
     return initial_pose_from_skill(obj, skill)[:3, :3]
 
 
+def demo_pose(obj: ObjectModel, skill: Skill) -> np.ndarray:
+    """The demonstrated hand pose (4, 4) in the object frame: :func:`demo_frame` at the grasp point
+    (where the fit starts, :func:`cell.grasp.isf.initial_pose_from_skill`)."""
+    from .isf import initial_pose_from_skill
+
+    return initial_pose_from_skill(obj, skill)
+
+
 def off_down_deg(approach: np.ndarray, down: np.ndarray) -> float:
     """Angle [deg] between an approach (3,) and straight down (3,), both unit, same frame."""
     return float(np.degrees(np.arccos(np.clip(float(approach @ down), -1.0, 1.0))))
@@ -154,41 +162,88 @@ def _tilt_turn(key: str, frame: np.ndarray, down: np.ndarray, tilt: ApproachTilt
 
 def face_axis(obj: ObjectModel, point: np.ndarray, y: np.ndarray, cfg: FaceAlignConfig) -> np.ndarray | None:
     """The axis (3,) across the two faces that a closing axis ``y`` (3, unit) through ``point``
-    (3,) [m] meets (object frame). On each side of ``point``: the model's points within
-    ``cfg.radius_m`` of the line whose outward normal faces that way (within
-    ``cfg.facing_deg`` of ``±y``), and the face among them: their mean normal, re-taken twice over
-    the normals within ``cfg.cluster_deg`` of it (a scanned box's rounded edges and a label's
-    creases do not pull it); a side is a face when at least ``cfg.min_face_share`` of its facing
-    normals lie within ``cfg.cluster_deg`` of that normal. The axis is ``(n+ - n-)`` normalised,
-    pointing along ``y``. None when a side has no face or the two faces are not antiparallel
-    within ``cfg.max_opposition_deg`` (a curved side, a wedge: no pair of faces to square the
-    pinch to)."""
-    pos, neg = _line_sides(*sample_columns(obj), np.ascontiguousarray(point, dtype=np.float64),
-                           np.ascontiguousarray(y, dtype=np.float64), float(cfg.radius_m))
-    cos_face, cos_cluster = np.cos(np.radians(cfg.facing_deg)), np.cos(np.radians(cfg.cluster_deg))
-    normals = []
+    (3,) [m] meets (object frame), or None: :func:`face_pair`'s axis when its weight is above 0."""
+    a, w = face_pair(obj, point, y, cfg)
+    return a if w > 0.0 else None
+
+
+def _ramp(x, lo: float, hi: float):
+    """0 at or below ``lo``, 1 at or above ``hi``, a smoothstep (C1) between: the soft edge of every
+    test of :func:`face_pair` (a sample, or the decision, fades in instead of switching)."""
+    t = np.clip((np.asarray(x, float) - lo) / (hi - lo), 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+def face_pair(obj: ObjectModel, point: np.ndarray, y: np.ndarray, cfg: FaceAlignConfig,
+              detail: dict | None = None) -> tuple[np.ndarray | None, float]:
+    """The axis (3,) across the two faces that a closing axis ``y`` (3, unit) through ``point``
+    (3,) [m] meets (object frame), and how fully to square the pinch to it (a weight in [0, 1]).
+
+    On each side of ``point``: the model's points within ``cfg.radius_m`` of the line whose
+    outward normal faces that way (within ``cfg.facing_deg`` of ``±y``), and the face among them:
+    their mean normal; the side's face share is the share of its facing normals within
+    ``cfg.cluster_deg`` of that normal (a box's side: most; a bottle's curved side: fewer).
+
+    Every test is soft (session 17): a sample has full weight inside the bounds and fades to 0
+    over ``cfg.soft_radius_m`` beyond the radius and ``cfg.soft_deg`` beyond the facing cone, its
+    membership of the face over ``cfg.soft_deg`` beyond ``cfg.cluster_deg``; the weight of the
+    pair rises (a smoothstep) from 0 at a face share of ``cfg.share_none`` to 1 at
+    ``cfg.share_full`` (the smaller side's share counts), times the rise of the smaller face's
+    weight (its samples, weighted) from 0 to ``cfg.min_face_samples`` and the fall of the faces'
+    opposition from ``cfg.max_opposition_deg`` to ``cfg.max_opposition_deg + cfg.soft_deg``. Until
+    session 16 a side was a face when a count of the samples inside hard bounds reached
+    ``min_face_share`` 0.65, and the mean was re-taken twice over its members: the count moved by
+    one sample of ~14 for a pose 0.06 deg away (the sugar box, DexYCB 150150 on tune seed 7: 9/13
+    = 0.692 at the truth, squared and held; 9/14 = 0.643 at the perception pose, not squared,
+    slipped 54 mm). Now the share, the axis and the weight move with the pose, not by steps. The
+    axis is ``(n+ - n-)`` normalised, pointing along ``y``; (None, 0) when a side has no facing
+    normal. ``detail``, when given, receives each side's ``shares`` and face ``sizes`` (weighted
+    samples) and the faces' ``opposition_deg``."""
+    y = np.ascontiguousarray(y, dtype=np.float64)
+    point = np.ascontiguousarray(point, dtype=np.float64)
+    r, soft_r, soft = float(cfg.radius_m), float(cfg.soft_radius_m), float(cfg.soft_deg)
+    # full weight inside the bounds, a soft tail beyond each: radius_m + soft_radius_m, facing_deg + soft_deg
+    pos, neg = _line_sides(*sample_columns(obj), point, y, r + soft_r)
+    cos_face = np.cos(np.radians(cfg.facing_deg + soft))
+    normals, shares, sizes = [], [], []
     for sgn, side in ((1.0, pos), (-1.0, neg)):
         nrm = obj.normals[side]
-        nrm = nrm[nrm @ (sgn * y) >= cos_face]
-        if not len(nrm):
-            return None
-        n = nrm.mean(axis=0)
-        for _ in range(2):
-            n /= np.linalg.norm(n)
-            keep = nrm[nrm @ n >= cos_cluster]
-            if not len(keep):
-                return None
-            n = keep.mean(axis=0)
+        facing = nrm @ (sgn * y)
+        keep = facing > cos_face
+        if not np.any(keep):
+            return None, 0.0
+        nrm = nrm[keep]
+        rel = obj.points[side[keep]] - point
+        dist = np.linalg.norm(rel - np.outer(rel @ y, y), axis=1)
+        ang = np.degrees(np.arccos(np.clip(facing[keep], -1.0, 1.0)))
+        w = _ramp(r + soft_r - dist, 0.0, soft_r) * _ramp(cfg.facing_deg + soft - ang, 0.0, soft)
+        total = float(w.sum())
+        if total <= 0.0:
+            return None, 0.0
+        # the face: the weighted mean of the facing normals, its share the weight of those within
+        # cluster_deg of it (softly). Not re-taken over its own members: a re-take feeds back (the
+        # mean moves toward the samples it keeps), and near a rounded edge it swung the face by
+        # ~1.5 deg for 0.1 deg of pose; the soft facing cone already gives the rim's normals
+        # little weight
+        n = w @ nrm
         n /= np.linalg.norm(n)
-        if np.count_nonzero(nrm @ n >= cos_cluster) < cfg.min_face_share * len(nrm):
-            return None  # no flat face: a bottle's curved shoulder
+        member = w * (1.0 - _ramp(np.degrees(np.arccos(np.clip(nrm @ n, -1.0, 1.0))),
+                                  cfg.cluster_deg, cfg.cluster_deg + soft))
         normals.append(n)
+        shares.append(float(member.sum()) / total)
+        sizes.append(float(member.sum()))
     n_pos, n_neg = normals
-    if float(n_pos @ n_neg) > -np.cos(np.radians(cfg.max_opposition_deg)):
-        return None
+    if detail is not None:
+        detail.update(shares=shares, sizes=sizes,
+                      opposition_deg=float(np.degrees(np.arccos(np.clip(-float(n_pos @ n_neg), -1.0, 1.0)))))
+    opp = float(np.degrees(np.arccos(np.clip(-float(n_pos @ n_neg), -1.0, 1.0))))
+    if opp >= cfg.max_opposition_deg + soft:
+        return None, 0.0
     a = n_pos - n_neg
     a /= np.linalg.norm(a)
-    return a if float(a @ y) >= 0.0 else -a
+    weight = float(_ramp(min(shares), cfg.share_none, cfg.share_full) * _ramp(min(sizes), 0.0, cfg.min_face_samples)
+                   * _ramp(cfg.max_opposition_deg + soft - opp, 0.0, soft))
+    return (a if float(a @ y) >= 0.0 else -a), weight
 
 
 @njit(cache=True, nogil=True)
@@ -233,15 +288,21 @@ def face_align_rotvec(obj: ObjectModel, point: np.ndarray, frame: np.ndarray, cf
     if not cfg.enabled:
         return np.zeros(3)
     y = frame[:, 1]
-    a = face_axis(obj, point, y, cfg)
-    if a is None:
+    a, weight = face_pair(obj, point, y, cfg)
+    if a is None or weight <= 0.0:
         return np.zeros(3)
     k = np.cross(y, a)
     s = float(np.linalg.norm(k))
     ang = float(np.arctan2(s, float(y @ a)))
-    if s < 1e-9 or not np.radians(cfg.min_turn_deg) <= ang <= np.radians(cfg.max_turn_deg):
+    if s < 1e-9 or ang < np.radians(cfg.min_turn_deg):
         return np.zeros(3)
-    return ang * k / s
+    # a pair of faces that is only partly one (its share between share_none and share_full) is
+    # squared only partly, and a turn beyond max_turn_deg fades out over soft_deg: the grasp moves
+    # as little as the pose does
+    weight *= float(_ramp(cfg.max_turn_deg + cfg.soft_deg - np.degrees(ang), 0.0, cfg.soft_deg))
+    if weight <= 0.0:
+        return np.zeros(3)
+    return weight * ang * k / s
 
 
 def align_tilt_turns(obj: ObjectModel, point: np.ndarray, frame: np.ndarray, down: np.ndarray,
@@ -353,8 +414,19 @@ def planning_symmetries(obj: ObjectModel, cfg: SymmetricPlanConfig) -> list[np.n
     return equivalent_turns(obj, cfg.tolerance_m, cfg.max_deviation_m, cfg.deviation_quantile)
 
 
+def planning_turns(obj: ObjectModel, cfg: SymmetricPlanConfig) -> list[np.ndarray]:
+    """A fully revolute part's turns about its axis, ``cfg.revolute_step_deg`` apart, nearest first
+    (:func:`cell.perception.symmetry.revolute_turns` with the tests of :func:`planning_symmetries`
+    at ``cfg.revolute_test_turns_deg``); [] for any other part."""
+    from ..perception.symmetry import revolute_turns
+
+    return revolute_turns(obj, cfg.tolerance_m, cfg.max_deviation_m, cfg.deviation_quantile,
+                          cfg.revolute_test_turns_deg, cfg.revolute_step_deg)
+
+
 def plan_variant(obj: ObjectModel, skill: Skill, down: np.ndarray, tilt: ApproachTiltConfig,
-                 sym: SymmetricPlanConfig, symmetries: list[np.ndarray] | None) -> tuple[Skill, dict]:
+                 sym: SymmetricPlanConfig, symmetries: list[np.ndarray] | None, reach=None,
+                 turns: list[np.ndarray] | None = None) -> tuple[Skill, dict]:
     """The demonstration as planned on a part whose straight down (base -z) is ``down`` (3,) in the
     object frame (module docstring): the symmetric equivalent whose approach, after its tilt, is
     closest to straight down (ties within ``sym.min_twin_gain_deg``: the localised pose itself), then
@@ -366,6 +438,16 @@ def plan_variant(obj: ObjectModel, skill: Skill, down: np.ndarray, tilt: Approac
         The part's symmetries (object frame -> object frame, identity first), e.g.
         :func:`cell.perception.symmetry.discrete_symmetries`; None or ``sym.enabled`` false: the
         localised pose only.
+    reach : callable, optional
+        ``reach(skill) -> bool``: whether the arm reaches the planned skill's grasp (its demo
+        frame at its grasp point). With ``sym.reach_fallback``, when it does not, the nearest other
+        equivalent (by its turn from the chosen one: the other ``symmetries``, and the chosen one
+        turned by each of ``turns``) whose planned approach is as near straight down (within
+        ``sym.min_twin_gain_deg``) and that the arm reaches is planned instead (session 17); none:
+        the chosen one stays (the trajectory stage refuses it by name).
+    turns : list of ndarray (4, 4), optional
+        A fully revolute part's turns about its axis (:func:`cell.perception.symmetry.revolute_turns`):
+        its turn is not observable, so any of them is the demo as well.
 
     Returns
     -------
@@ -375,7 +457,8 @@ def plan_variant(obj: ObjectModel, skill: Skill, down: np.ndarray, tilt: Approac
         and when they were applied ``level_deg``, ``tilt2_deg`` (:func:`tilt_level_turns`),
         ``align_deg``, ``tilt3_deg`` (:func:`align_tilt_turns`), ``mass_shift_mm`` (the grasp
         point slid toward the centre of mass, :func:`mass_shift`); ``planned_off_down_deg`` (after
-        all of them).
+        all of them); with the reach fallback taken, ``reach_fallback`` (the turn [deg] from the
+        equivalent first chosen) and, for a revolute turn, ``revolute_turn_deg``.
     """
     down = np.asarray(down, float) / np.linalg.norm(down)
     thr, tmax, gain = np.radians(tilt.threshold_deg), np.radians(tilt.max_deg), np.radians(tilt.min_tilt_gain_deg)
@@ -387,8 +470,9 @@ def plan_variant(obj: ObjectModel, skill: Skill, down: np.ndarray, tilt: Approac
         t = tilt_angle(f, down, thr, tmax, gain) if tilting else 0.0
         return off_down_deg(rotation_from_rotvec(f[:, 1] * t) @ f[:, 2], down)
 
-    best, k_best = skill, 0
-    if sym.enabled and symmetries and not skill.internal:
+    k_best = 0
+    equivalent = sym.enabled and bool(symmetries) and not skill.internal
+    if equivalent:
         # judged after the tilt: a turn of a can about its axis brings both the approach and the
         # closing axis round, so the equivalent whose tilted approach is nearest down wins
         offs = [planned_off(s[:3, :3] @ frame) for s in symmetries]
@@ -397,10 +481,52 @@ def plan_variant(obj: ObjectModel, skill: Skill, down: np.ndarray, tilt: Approac
         # some turns twice, about an exact axis and about a principal axis a degree or two off
         if offs[k_best] > offs[0] - sym.min_twin_gain_deg:
             k_best = 0
-        if k_best:
-            best = transformed_skill(obj, skill, symmetries[k_best], remap_region=True)
-            frame = symmetries[k_best][:3, :3] @ frame
-    info = {"symmetry": k_best, "approach_off_down_deg": off_down_deg(best.approach, down), "tilt_deg": 0.0}
+    best, info = _planned_on(obj, skill, symmetries[k_best] if k_best else None, frame, down, tilt, tilting)
+    info["symmetry"] = k_best
+    if not (equivalent and sym.reach_fallback and reach is not None) or reach(best):
+        return best, info
+    # the arm cannot reach the grasp on the equivalent chosen: the nearest other one it reaches
+    # (a revolute part's turn about its axis cannot be seen, so the localised one is no better)
+    chosen = symmetries[k_best]
+    cands = [(_turn_deg(s @ np.linalg.inv(chosen)), j, s, None) for j, s in enumerate(symmetries) if j != k_best]
+    cands += [(_turn_deg(t), k_best, t @ chosen, _turn_deg(t) * np.sign(_axis_sign(t))) for t in (turns or [])]
+    limit = info["planned_off_down_deg"] + sym.min_twin_gain_deg
+    for ang, j, s, rev in sorted(cands, key=lambda c: c[0]):
+        if planned_off(s[:3, :3] @ frame) > limit:
+            continue  # judged before planning it: the tilted approach alone is farther from down
+        cand, cinfo = _planned_on(obj, skill, s, frame, down, tilt, tilting)
+        if cinfo["planned_off_down_deg"] > limit or not reach(cand):
+            continue
+        cinfo["symmetry"] = j
+        cinfo["reach_fallback"] = ang
+        if rev is not None:
+            cinfo["revolute_turn_deg"] = float(rev)
+        return cand, cinfo
+    return best, info
+
+
+def _turn_deg(t: np.ndarray) -> float:
+    """The angle [deg] of the rotation part of ``t`` (4, 4)."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(t[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def _axis_sign(t: np.ndarray) -> float:
+    """+1 or -1: the sense of the rotation of ``t`` (4, 4) about its axis, taken so that the axis's
+    largest component is positive (a signed label for a revolute turn)."""
+    r = t[:3, :3]
+    v = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    return float(np.sign(v[int(np.argmax(np.abs(v)))]) or 1.0)
+
+
+def _planned_on(obj: ObjectModel, skill: Skill, s: np.ndarray | None, frame: np.ndarray, down: np.ndarray,
+                tilt: ApproachTiltConfig, tilting: bool) -> tuple[Skill, dict]:
+    """The demo (its demo frame ``frame`` (3, 3)) on the equivalent ``s`` (4, 4; None = as
+    localised), then Method 3's turns (tilt, levelling, squaring) and the slide toward the centre
+    of mass: :func:`plan_variant`'s skill and record (without ``symmetry``)."""
+    best = skill if s is None else transformed_skill(obj, skill, s, remap_region=True)
+    if s is not None:
+        frame = s[:3, :3] @ frame
+    info = {"approach_off_down_deg": off_down_deg(best.approach, down), "tilt_deg": 0.0}
     if tilting:
         for key, angle_deg, rot in tilt_level_turns(frame, down, tilt):
             best = transformed_skill(obj, best, _rigid(rot, best.grasp_point), remap_region=False)

@@ -111,6 +111,64 @@ def equivalent_turns(model, tolerance_m: float, max_deviation_m: float, quantile
     return out
 
 
+def revolute_turns(model, tolerance_m: float, max_deviation_m: float, quantile: float, test_turns_deg,
+                   step_deg: float, samples: int = 3000, seed: int = 0) -> list[np.ndarray]:
+    """A fully revolute part's continuous symmetry, sampled: the turns (4, 4) about its axis by every
+    multiple of ``step_deg`` (identity left out, nearest first: +step, -step, +2 step, ...), or []
+    when the part has no such axis (session 17).
+
+    The axis is one of those :func:`discrete_symmetries` scans (the object frame's axes through the
+    bounding-box centre, the principal axes through the centroid) about which every turn of
+    ``test_turns_deg`` (angles no 2-, 3-, 4- or 6-fold scan lists, e.g. 25 deg) meets
+    :func:`equivalent_turns`' tests: the turned surface samples' mean distance to the surface
+    exceeds the unturned one's by less than ``tolerance_m``, and ``quantile`` of the model's
+    points, turned, lie within ``max_deviation_m`` of it. A can passes; a mug (its handle), a box
+    and a hexagonal nut (their turns are discrete) do not. Of several axes that pass (a sphere),
+    the one with the smallest worst excess. Its turn about the axis cannot be seen by a camera nor
+    felt by the gripper, so the plan stage may choose it
+    (:func:`cell.grasp.variants.plan_variant`'s reach fallback)."""
+    import trimesh
+
+    rng = np.random.default_rng(seed)
+    pts = np.asarray(trimesh.sample.sample_surface(model.mesh, samples, seed=int(rng.integers(1 << 31)))[0])
+    tree = model.kdtree
+    ref = np.asarray(model.points, float)
+    base = float(tree.query(pts)[0].mean())
+    centroid = pts.mean(axis=0)
+    _, _, pca = np.linalg.svd(pts - centroid, full_matrices=False)
+    box = model.mesh.bounds.mean(axis=0)
+
+    def turn(c, a, deg):
+        r = rotation_from_rotvec(a * np.radians(deg))
+        t = np.eye(4)
+        t[:3, :3], t[:3, 3] = r, c - r @ c
+        return t
+
+    best = None
+    for c, a in [(box, e) for e in np.eye(3)] + [(centroid, e) for e in pca]:
+        worst = 0.0
+        for deg in test_turns_deg:
+            t = turn(c, a, float(deg))
+            excess = float(tree.query(pts @ t[:3, :3].T + t[:3, 3])[0].mean()) - base
+            dev = float(np.quantile(tree.query(ref @ t[:3, :3].T + t[:3, 3])[0], quantile))
+            if excess >= tolerance_m or dev > max_deviation_m:
+                worst = None
+                break
+            worst = max(worst, excess)
+        if worst is not None and (best is None or worst < best[0]):
+            best = (worst, c, a)
+    if best is None:
+        return []
+    _, c, a = best
+    n = int(round(360.0 / step_deg))
+    out = []
+    for k in range(1, n // 2 + 1):
+        out.append(turn(c, a, k * step_deg))
+        if 2 * k != n:
+            out.append(turn(c, a, -k * step_deg))
+    return out
+
+
 def refined_equivalent_turns(model, tolerance_m: float, max_deviation_m: float, quantile: float,
                              start_tolerance_m: float, iterations: int, distinct_m: float,
                              samples: int = 3000, seed: int = 0, icp_samples: int = 1000) -> list[np.ndarray]:

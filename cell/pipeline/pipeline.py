@@ -51,7 +51,8 @@ from cell.collision.planner import CollisionScene, plan_collision_free
 from cell.errors import ConfigError, InvalidDemonstration, PlanningFailed
 from cell.grasp.isf import PlannerConfig, approach_error_deg, plan_lfd, prepare_object
 from cell.grasp.skill import Skill, SkillLibrary, fit_hand_plane, validate_landmarks
-from cell.grasp.variants import frame_change_deg, internal_entry, plan_variant, planning_symmetries, upright_tilt
+from cell.grasp.variants import (demo_pose, frame_change_deg, internal_entry, plan_variant, planning_symmetries,
+                                 planning_turns, upright_tilt)
 from cell.hardware import build_driver, load_camera_config, load_driver_config, robot_limits
 from cell.model.gripper import ParallelGripper
 from cell.model.object import ObjectModel, ObjectSamplingConfig
@@ -195,10 +196,11 @@ class PipelineCell:
                                           np.asarray(nominal_object2base[m.name], float))
         # Per-object work and first imports at start, never inside a job: the planner's trees
         # (cell.grasp.isf.prepare_object) and the trajectory stage's solver.
-        self._symmetry_cache: dict[str, list | None] = {}
+        self._symmetry_cache: dict = {}  # name -> equivalents; ("turns", name) -> revolute turns
         for part in self.parts.values():
             prepare_object(part.model, self.planner_cfg, clusters=False)
             self._symmetries(part.model)  # the plan stage's symmetric equivalents (a surface scan per part)
+            self._turns(part.model)  # ... and a revolute part's turns about its axis (another scan)
         import ruckig  # noqa: F401
         first = self.parts[models[0].name]
         # the part the pendant shows (stages.model); the only one on the simulated cell
@@ -359,7 +361,9 @@ class PipelineCell:
         down = loc.object2base[:3, :3].T @ np.array([0.0, 0.0, -1.0])
         sym = self._symmetries(model)
         tilt = self.grasp_cfg.approach_tilt
-        tilted, variant = plan_variant(model, sk, down, tilt, self.grasp_cfg.symmetric, sym)
+        # the reach fallback (grasp.symmetric.reach_fallback): the arm reaches the planned demo?
+        reach, turns = (lambda s: self._reaches(loc.object2base, model, s)), self._turns(model)
+        tilted, variant = plan_variant(model, sk, down, tilt, self.grasp_cfg.symmetric, sym, reach, turns)
         tilted, raised = internal_entry(model, tilted, self.gripper.config.pad.length, self.grasp_cfg.internal_entry)
         if raised:
             variant["internal_raise_mm"] = 1000.0 * raised
@@ -368,14 +372,14 @@ class PipelineCell:
             # the demo at its demonstrated grasp point too: escape takes it when the slid grasp
             # cannot be planned on the region (docs/physics.md session 12)
             flat = dataclasses.replace(tilt, mass_shift=dataclasses.replace(tilt.mass_shift, enabled=False))
-            sk0, v0 = plan_variant(model, sk, down, flat, self.grasp_cfg.symmetric, sym)
+            sk0, v0 = plan_variant(model, sk, down, flat, self.grasp_cfg.symmetric, sym, reach, turns)
             grasp.core = grasp.core._replace(unslid=self._fit(model, sk0, v0, ctx))
         if tilt.enabled and tilt.upright.enabled and not sk.internal:
             # the same demo from straight above, its closing axis level: mapped and fitted only
             # when escape cannot place the grasp above on the region (docs/physics.md session 13),
             # so a job whose first grasp is placed pays nothing for it
             def upright(c: StageContext) -> Grasp | None:
-                sk1, v1 = plan_variant(model, sk, down, upright_tilt(tilt), self.grasp_cfg.symmetric, sym)
+                sk1, v1 = plan_variant(model, sk, down, upright_tilt(tilt), self.grasp_cfg.symmetric, sym, reach, turns)
                 if frame_change_deg(model, tilted, sk1) < tilt.upright.min_change_deg:
                     return None  # the same grasp as the one planned
                 return self._fit(model, sk1, v1, c)
@@ -405,6 +409,37 @@ class PipelineCell:
         if model.name not in cache:
             cache[model.name] = planning_symmetries(model, cfg)
         return cache[model.name]
+
+    def _turns(self, model: ObjectModel) -> list | None:
+        """A fully revolute part's turns about its axis the plan stage may plan on
+        (``cell.grasp.variants.planning_turns``), found once per part at start; None when the part
+        has none or the reach fallback is off."""
+        cfg = self.grasp_cfg.symmetric
+        if not (cfg.enabled and cfg.reach_fallback):
+            return None
+        cache = self._symmetry_cache
+        key = ("turns", model.name)
+        if key not in cache:
+            cache[key] = planning_turns(model, cfg) or None
+        return cache[key]
+
+    def _reaches(self, object2base: np.ndarray, model: ObjectModel, skill: Skill) -> bool:
+        """Whether the arm reaches the demo ``skill`` as planned on the part at ``object2base``
+        (4, 4): the TCP at its demo frame and grasp point (``cell.grasp.variants.demo_pose``, where
+        the fit starts), backed off by ``grasp.pregrasp_distance`` along the approach, and lifted
+        by ``grasp.lift_distance``, each has an IK solution within the joint limits (the first
+        checks of ``plan_grasp_motion``)."""
+        tcp = np.asarray(object2base, float) @ demo_pose(model, skill)
+        g = self.motion_cfg.grasp
+        pre, lift = tcp.copy(), tcp.copy()
+        pre[:3, 3] -= g.pregrasp_distance * tcp[:3, 2]
+        lift[2, 3] += g.lift_distance
+        try:
+            for pose in (tcp, pre, lift):
+                self.kin.ik_tcp(pose, self.gripper.gripper2flange)
+        except UnreachablePose:
+            return False
+        return True
 
     def escape(self, loc: Localisation, grasp: Grasp, ctx: StageContext) -> Grasp:
         """The collision area's plan -> check -> escape -> re-plan loop (paper Fig. 1) against the
