@@ -108,7 +108,7 @@ grasp:
       min_face_samples: 3.0     # ... and fully only when each face weighs this many samples (planner object_sampling 2 mm spacing)
       soft_radius_m: 0.002      # a sample beyond radius_m fades from full weight to 0 over this band (one sample spacing of planner object_sampling: a sample entering the line's neighbourhood enters at weight 0)
       soft_deg: 6.0             # ... and one beyond facing_deg over this band; its membership of the face fades from cluster_deg over this band
-      max_opposition_deg: 20.0  # ... whose mean normals are antiparallel within this (else no pair of faces: nothing to square to)
+      max_opposition_deg: 20.0  # ... whose mean normals are antiparallel within this, fading out over soft_deg beyond it (else no pair of faces: nothing to square to)
     mass_shift:                 # then the grasp point slid along the pads' width toward the part's centre of mass (docs/physics.md session 12: mustard pinches 35-50 mm off it turned out of the grip)
       enabled: true
       max_shift_m: 0.025        # ... by at most this

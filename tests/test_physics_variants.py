@@ -446,7 +446,7 @@ def _off_face_demo(angle_deg: float) -> dict:
 def test_a_pinch_off_the_faces_is_squared_to_them(configs, box):
     """A closing axis 18 deg off the box's face normal (the approach 18 deg off square with it) is
     turned onto the normal about the grasp point (``align_deg`` ~18), the demonstrated grasp point
-    and region kept; one 40 deg off is squared too (inside ``face_align.max_turn_deg``), but left as
+    and region kept; one 40 deg off is squared most of the way (inside ``face_align.max_turn_deg``), but left as
     demonstrated beyond a 35 deg cap, and with the switch off; a wedge's two faces are not a pair
     (no axis)."""
     import trimesh
@@ -473,8 +473,11 @@ def test_a_pinch_off_the_faces_is_squared_to_them(configs, box):
     far = _skill(model, {**_off_face_demo(0.0), "closing_axis": [np.sin(np.radians(40.0)), np.cos(np.radians(40.0)), 0.0]})
     assert t.face_align.max_turn_deg > 40.0
     out40, info40 = plan_variant(model, far, DOWN, t, off, None)
-    assert abs(info40["align_deg"] - 40.0) < 1.0, info40
-    assert _deg(demo_frame(model, out40)[:, 1], np.array([0.0, 1.0, 0.0])) < 1.0
+    # most of the way (session 17): at 40 deg the box's next face, 50 deg off the closing axis,
+    # lies in the facing cone's soft tail (face_align.soft_deg) and weighs a little against the
+    # face share, so the squaring stops ~5 deg short
+    assert 34.0 < info40["align_deg"] <= 40.0, info40
+    assert _deg(demo_frame(model, out40)[:, 1], np.array([0.0, 1.0, 0.0])) < 40.0 - info40["align_deg"] + 1.0
     t35 = dataclasses.replace(t, face_align=dataclasses.replace(t.face_align, max_turn_deg=35.0))
     _, info35 = plan_variant(model, far, DOWN, t35, off, None)
     assert "align_deg" not in info35

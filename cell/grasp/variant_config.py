@@ -23,7 +23,7 @@ class FaceAlignConfig:
     min_face_samples: float  # ... and fully only when each face weighs this many samples (a few faint samples at the edges count as little)
     soft_radius_m: float  # a sample beyond radius_m fades from full weight to 0 over this band [m]
     soft_deg: float  # ... and one beyond facing_deg over this band; its membership of the face fades from cluster_deg over this band [deg]
-    max_opposition_deg: float  # the two faces' mean normals must be antiparallel within this [deg]
+    max_opposition_deg: float  # the two faces' mean normals must be antiparallel within this [deg] (fading out over soft_deg beyond)
 
 
 @dataclass(frozen=True)

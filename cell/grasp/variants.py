@@ -284,7 +284,8 @@ def face_align_rotvec(obj: ObjectModel, point: np.ndarray, frame: np.ndarray, cf
     """The rotation vector (3,) [rad] of the smallest turn that takes the frame's Y (closing axis;
     ``frame`` (3, 3) columns X, Y, Z in the object frame) onto :func:`face_axis` through ``point``
     (3,) [m]; zero when there is no such axis, ``cfg`` is off, or the turn is outside
-    [``cfg.min_turn_deg``, ``cfg.max_turn_deg``]. The approach turns with it."""
+    [``cfg.min_turn_deg``, ``cfg.max_turn_deg``]; a pair of faces of weight below 1
+    (:func:`face_pair`) turns it that share of the way. The approach turns with it."""
     if not cfg.enabled:
         return np.zeros(3)
     y = frame[:, 1]
@@ -294,14 +295,12 @@ def face_align_rotvec(obj: ObjectModel, point: np.ndarray, frame: np.ndarray, cf
     k = np.cross(y, a)
     s = float(np.linalg.norm(k))
     ang = float(np.arctan2(s, float(y @ a)))
-    if s < 1e-9 or ang < np.radians(cfg.min_turn_deg):
+    # (the turn's bounds stay hard: the turn moves one for one with the pose, so they flip only
+    # for a pinch within a pose error of them, not on one surface sample)
+    if s < 1e-9 or not np.radians(cfg.min_turn_deg) <= ang <= np.radians(cfg.max_turn_deg):
         return np.zeros(3)
     # a pair of faces that is only partly one (its share between share_none and share_full) is
-    # squared only partly, and a turn beyond max_turn_deg fades out over soft_deg: the grasp moves
-    # as little as the pose does
-    weight *= float(_ramp(cfg.max_turn_deg + cfg.soft_deg - np.degrees(ang), 0.0, cfg.soft_deg))
-    if weight <= 0.0:
-        return np.zeros(3)
+    # squared only partly: the grasp moves as little as the share when the pose moves a little
     return weight * ang * k / s
 
 
@@ -492,8 +491,6 @@ def plan_variant(obj: ObjectModel, skill: Skill, down: np.ndarray, tilt: Approac
     cands += [(_turn_deg(t), k_best, t @ chosen, _turn_deg(t) * np.sign(_axis_sign(t))) for t in (turns or [])]
     limit = info["planned_off_down_deg"] + sym.min_twin_gain_deg
     for ang, j, s, rev in sorted(cands, key=lambda c: c[0]):
-        if planned_off(s[:3, :3] @ frame) > limit:
-            continue  # judged before planning it: the tilted approach alone is farther from down
         cand, cinfo = _planned_on(obj, skill, s, frame, down, tilt, tilting)
         if cinfo["planned_off_down_deg"] > limit or not reach(cand):
             continue
