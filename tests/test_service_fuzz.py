@@ -63,9 +63,20 @@ def _mutate(valid, rng):
     return obj
 
 
+def _must_refuse(schemas, schema: str, p: bytes) -> bool:
+    """Whether the service must refuse ``p`` on a key of ``schema`` (not JSON the schema accepts)."""
+    try:
+        return not schemas.is_valid(schema, parse_json(p, 1 << 20))
+    except Exception:
+        return True
+
+
 def _payloads(schema: str, valid, rng, n: int) -> list[bytes]:
     schemas = default_schemas()
     out: list[bytes] = []
+    # the filter's answer per distinct payload: the same payloads come again (about 53 000 of the
+    # 170 000 are distinct), and each answer is a pure function of the payload
+    refused: dict[bytes, bool] = {}
     text = json.dumps(valid).encode()
     while len(out) < n:
         kind = rng.randrange(7)
@@ -81,12 +92,11 @@ def _payloads(schema: str, valid, rng, n: int) -> list[bytes]:
             p = b"\xff\xfe" + text  # invalid UTF-8
         else:
             p = json.dumps(_mutate(valid, rng)).encode()
-        try:  # keep only payloads the service must refuse
-            if schemas.is_valid(schema, parse_json(p, 1 << 20)):
-                continue
-        except Exception:
-            pass
-        out.append(p)
+        must = refused.get(p)
+        if must is None:
+            must = refused[p] = _must_refuse(schemas, schema, p)
+        if must:  # keep only payloads the service must refuse
+            out.append(p)
     return out
 
 

@@ -57,10 +57,11 @@ def _spy(drv, name, log):
 
 
 def test_abort_reaches_the_driver_while_the_database_is_locked(cell, tmp_path):
-    """Defect 2: BEGIN IMMEDIATE held by a second connection for 10 s during execute (a hold's
-    transition is blocked writing behind it); abort -> the driver's abort within 2 cycles of
-    the command's arrival, at most 2 more setpoints. Storage then fails (locked beyond
-    busy_timeout); after the lock is gone, reset recovers."""
+    """Defect 2: BEGIN IMMEDIATE held by a second connection during execute (a hold's
+    transition is blocked writing behind it) until every check under the lock is done (at most
+    30 s); abort -> the driver's abort within 2 cycles of the command's arrival, at most 2 more
+    setpoints. Storage then fails (locked beyond busy_timeout); after the lock is gone, reset
+    recovers."""
     svc, c = cell
     ex, model = svc.executor, svc.stages.robot.model
     calls = []
@@ -69,9 +70,10 @@ def test_abort_reaches_the_driver_while_the_database_is_locked(cell, tmp_path):
     other = sqlite3.connect(svc.db_path, isolation_level=None, check_same_thread=False)
     other.execute("BEGIN IMMEDIATE")
     released = threading.Event()
+    checked = threading.Event()  # the checks under the lock are done (a fixed 10 s wait before)
 
     def release():
-        time.sleep(10.0)
+        checked.wait(30.0)
         other.execute("ROLLBACK")
         released.set()
     threading.Thread(target=release, daemon=True).start()
@@ -91,6 +93,7 @@ def test_abort_reaches_the_driver_while_the_database_is_locked(cell, tmp_path):
         assert e.value.code == "storage_error"
         assert ex.sm.state == "aborted"  # ... and the cell stays where it was, arm at rest
     finally:
+        checked.set()
         released.wait(15)
     assert c.command("reset")["state"] == "stopped"
     assert ex.health()["storage"] == {"ok": True, "error": None}
