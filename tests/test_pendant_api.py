@@ -284,7 +284,7 @@ def test_cell_serve_starts_the_pendant(tmp_path):
     pendant_yaml.write_text(yaml.safe_dump({"extends": str(CELL_YAML.parent / "pendant.yaml"),
                                             "login": {"users_file": "pendant-users"}}))
     # the replay arm behind the simulated controller: no job runs here, and the physics arm's MuJoCo
-    # cell would cost the start-up ~3 s CPU
+    # cell and part drop would cost the start-up ~2 s CPU
     cell_yaml.write_text(yaml.safe_dump({"extends": str(CELL_YAML), "files": {"pendant": "pendant.yaml"},
                                          "sim": {"arm": "replay"}}))
     add = subprocess.run([sys.executable, "-m", "cell.cli", "pendant-user", "add", "carol", "--password-stdin",

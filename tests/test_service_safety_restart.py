@@ -28,8 +28,8 @@ REPO = Path(__file__).resolve().parents[1]
 OBSERVE_S = 2.0  # after a boot: watch this long for motion nobody commanded (auto-start polls every 10 ms)
 # The arm behind the simulated controller: replay (the commanded joints are the arm's). What is
 # asserted - setpoints counted on the controller model the driver streams to, states, queued
-# jobs - does not depend on the arm behind it, and the physics arm's MuJoCo cell, part drop and
-# hulls cost ~3 s CPU at each of the fourteen start-ups (session 17, CI time).
+# jobs - does not depend on the arm behind it, and the physics arm's MuJoCo cell and part drop
+# cost each of the fourteen start-ups CPU (session 17: this file 176 -> 151 s user CPU, load 7-11).
 ARM = "replay"
 
 
