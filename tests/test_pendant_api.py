@@ -283,10 +283,7 @@ def test_cell_serve_starts_the_pendant(tmp_path):
     pendant_yaml, cell_yaml = tmp_path / "pendant.yaml", tmp_path / "cell.yaml"
     pendant_yaml.write_text(yaml.safe_dump({"extends": str(CELL_YAML.parent / "pendant.yaml"),
                                             "login": {"users_file": "pendant-users"}}))
-    # the replay arm behind the simulated controller: no job runs here, and the physics arm's MuJoCo
-    # cell and part drop would cost the start-up ~2 s CPU
-    cell_yaml.write_text(yaml.safe_dump({"extends": str(CELL_YAML), "files": {"pendant": "pendant.yaml"},
-                                         "sim": {"arm": "replay"}}))
+    cell_yaml.write_text(yaml.safe_dump({"extends": str(CELL_YAML), "files": {"pendant": "pendant.yaml"}}))
     add = subprocess.run([sys.executable, "-m", "cell.cli", "pendant-user", "add", "carol", "--password-stdin",
                           "--config", str(pendant_yaml)],
                          input="carol-pass-3\n", capture_output=True, text=True, cwd=tmp_path, env=env, timeout=60)

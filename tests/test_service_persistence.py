@@ -68,11 +68,8 @@ def _serve(cfg_path: Path, listen: str, db: Path) -> subprocess.Popen:
 
 
 def test_kill_9_and_restart(tmp_path):
-    # the repository's cell.yaml with three keys replaced (cell.config: extends); the replay arm
-    # behind the simulated controller (nothing here depends on the physics arm, whose MuJoCo cell
-    # and part drop cost each of the two start-ups ~2 s CPU and each job its simulation)
-    cfg = {"extends": str(REPO / "config" / "cell.yaml"), "sim": {"time_scale": 1.0, "arm": "replay"},
-           "control": {}}
+    # the repository's cell.yaml with two keys replaced (cell.config: extends)
+    cfg = {"extends": str(REPO / "config" / "cell.yaml"), "sim": {"time_scale": 1.0}, "control": {}}
     cfg["control"]["initial_owner"] = "anonymous"  # auth off: the test's client may start motion
     cfg_path = tmp_path / "cell.yaml"
     cfg_path.write_text(yaml.safe_dump(cfg))

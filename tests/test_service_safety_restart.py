@@ -26,11 +26,6 @@ from cell.service.client import CellClient
 
 REPO = Path(__file__).resolve().parents[1]
 OBSERVE_S = 2.0  # after a boot: watch this long for motion nobody commanded (auto-start polls every 10 ms)
-# The arm behind the simulated controller: replay (the commanded joints are the arm's). What is
-# asserted - setpoints counted on the controller model the driver streams to, states, queued
-# jobs - does not depend on the arm behind it, and the physics arm's MuJoCo cell and part drop
-# cost each of the fourteen start-ups CPU (session 17: this file 176 -> 151 s user CPU, load 7-11).
-ARM = "replay"
 
 
 def _serve(cfg_path: Path, listen: str, db: Path) -> subprocess.Popen:
@@ -151,8 +146,8 @@ def test_no_motion_after_any_restart(restart_runs, name):
 def _restart_run(tmp_path: Path, sig) -> None:
     """Six times: drive the cell into a state, end the process by ``sig``, restart it on the same
     database and check that nothing moves until a command is given."""
-    # the repository's cell.yaml with three keys replaced (cell.config: extends)
-    cfg = {"extends": str(REPO / "config" / "cell.yaml"), "sim": {"time_scale": 1.0, "arm": ARM}, "control": {}}
+    # the repository's cell.yaml with two keys replaced (cell.config: extends)
+    cfg = {"extends": str(REPO / "config" / "cell.yaml"), "sim": {"time_scale": 1.0}, "control": {}}
     cfg["control"]["initial_owner"] = "anonymous"  # auth off: the test's client owns the control
     cfg_path = tmp_path / "cell.yaml"
     cfg_path.write_text(yaml.safe_dump(cfg))
