@@ -36,6 +36,32 @@ _EXCESS_CACHE_SIZE = 64  # parts of a cell; each entry is a few kB
 _REVOLUTE_CACHE_VERSION = 1  # bump when near_revolute_axis's fit changes, so old cache files are ignored
 
 
+def _turn_about(centre: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
+    """The turn (4, 4) by the rotation vector ``rotvec`` (3,) [rad] about an axis through
+    ``centre`` (3,) [m]."""
+    r = rotation_from_rotvec(rotvec)
+    t = np.eye(4)
+    t[:3, :3] = r
+    t[:3, 3] = centre - r @ centre
+    return t
+
+
+def _scan_axes(model, samples: int, seed: int):
+    """What the symmetry scans share: ``samples`` surface samples (N, 3) [m] drawn from ``seed``,
+    their mean distance to the model's surface samples [m], and the candidate axes as
+    ``(centre (3,), unit axis (3,))``: the object frame's axes through the bounding-box centre,
+    then the principal axes through the samples' centroid."""
+    import trimesh
+
+    rng = np.random.default_rng(seed)
+    pts = np.asarray(trimesh.sample.sample_surface(model.mesh, samples, seed=int(rng.integers(1 << 31)))[0])
+    base = float(model.kdtree.query(pts)[0].mean())
+    centroid = pts.mean(axis=0)
+    _, _, pca = np.linalg.svd(pts - centroid, full_matrices=False)
+    bbox_centre = model.mesh.bounds.mean(axis=0)
+    return pts, base, [(bbox_centre, e) for e in np.eye(3)] + [(centroid, e) for e in pca]
+
+
 def _rotation_excess(model, samples: int, seed: int) -> list[tuple[np.ndarray, float]]:
     """Every candidate turn (4, 4) with its mean-distance excess [m], in search order.
 
@@ -43,22 +69,14 @@ def _rotation_excess(model, samples: int, seed: int) -> list[tuple[np.ndarray, f
     tolerance, and a part's template asks twice (symmetries, then near twins), so it is kept per
     (mesh, surface samples, ``samples``, ``seed``): a second template of the same part is free.
     """
-    import trimesh
-
-    mesh = model.mesh
     key = (_model_digest(model).hexdigest(), int(samples), int(seed))
     hit = _EXCESS_CACHE.get(key)
     if hit is not None:
         return hit
-    rng = np.random.default_rng(seed)
-    pts = np.asarray(trimesh.sample.sample_surface(mesh, samples, seed=int(rng.integers(1 << 31)))[0])
+    pts, base, axes = _scan_axes(model, samples, seed)
     tree = model.kdtree
-    base = float(tree.query(pts)[0].mean())
-    centroid = pts.mean(axis=0)
-    _, _, pca = np.linalg.svd(pts - centroid, full_matrices=False)
-    bbox_centre = mesh.bounds.mean(axis=0)
     found = []
-    for centre, a in [(bbox_centre, e) for e in np.eye(3)] + [(centroid, e) for e in pca]:
+    for centre, a in axes:
         # the 2-, 3-, 4- and 6-fold turns repeat angles (180 deg four times, 120 deg twice): each
         # distinct turn k/n in lowest terms is scanned once and listed at every place it occurs
         scanned: dict[tuple[int, int], tuple[np.ndarray, float]] = {}
@@ -67,11 +85,8 @@ def _rotation_excess(model, samples: int, seed: int) -> list[tuple[np.ndarray, f
                 g = math.gcd(k, n)
                 turn = (k // g, n // g)
                 if turn not in scanned:
-                    r = rotation_from_rotvec(a * 2 * np.pi * turn[0] / turn[1])
-                    q = (pts - centre) @ r.T + centre
-                    t = np.eye(4)
-                    t[:3, :3] = r
-                    t[:3, 3] = centre - r @ centre
+                    t = _turn_about(centre, a * 2 * np.pi * turn[0] / turn[1])
+                    q = (pts - centre) @ t[:3, :3].T + centre
                     scanned[turn] = (t, float(tree.query(q)[0].mean()) - base)
                 found.append(scanned[turn])
     if len(_EXCESS_CACHE) >= _EXCESS_CACHE_SIZE:
@@ -127,25 +142,15 @@ def revolute_turns(model, tolerance_m: float, max_deviation_m: float, quantile: 
     the one with the smallest worst excess. Its turn about the axis cannot be seen by a camera nor
     felt by the gripper, so the plan stage may choose it
     (:func:`cell.grasp.variants.plan_variant`'s reach fallback)."""
-    import trimesh
-
-    rng = np.random.default_rng(seed)
-    pts = np.asarray(trimesh.sample.sample_surface(model.mesh, samples, seed=int(rng.integers(1 << 31)))[0])
+    pts, base, axes = _scan_axes(model, samples, seed)
     tree = model.kdtree
     ref = np.asarray(model.points, float)
-    base = float(tree.query(pts)[0].mean())
-    centroid = pts.mean(axis=0)
-    _, _, pca = np.linalg.svd(pts - centroid, full_matrices=False)
-    box = model.mesh.bounds.mean(axis=0)
 
     def turn(c, a, deg):
-        r = rotation_from_rotvec(a * np.radians(deg))
-        t = np.eye(4)
-        t[:3, :3], t[:3, 3] = r, c - r @ c
-        return t
+        return _turn_about(c, a * np.radians(deg))
 
     best = None
-    for c, a in [(box, e) for e in np.eye(3)] + [(centroid, e) for e in pca]:
+    for c, a in axes:
         worst = 0.0
         for deg in test_turns_deg:
             t = turn(c, a, float(deg))
