@@ -407,17 +407,18 @@ class ClutterTemplate:
 
 
 def _warm_kernels(tpl) -> None:
-    """Load (or compile) the numba kernels of the voting and the pose clustering now, when the
-    template is built (at service start), not in the first localisation (~0.15 s from the cache)."""
+    """Load (or compile) the numba kernels of the voting, the support plane and the pose clustering
+    now, when the template is built (at service start), not in the first localisation (~0.15 s from the cache)."""
     from .ppf import vote
 
-    from .surface_kernel import surface_pass
+    from .surface_kernel import plane_inlier_counts, surface_pass
 
     p = tpl.ppf.points[:2]
     vote(tpl.ppf, p, tpl.ppf.normals[:2], np.arange(1), tpl.cfg.candidates.alpha_bins, 1)
     r = np.zeros((3, 3), np.float32)  # the ray caster's depth
     surface_pass(np.zeros((3, 3)), r, np.zeros((0, 0), np.bool_), np.zeros((0, 0), np.bool_), r[0, 0], r[0, 0], 1, True)
     cluster_hypotheses(np.eye(4)[None], np.zeros(1), tpl.centre, tpl.diameter, tpl.cfg.candidates)
+    plane_inlier_counts(np.zeros((3, 3)), np.zeros((1, 3)), np.zeros(1), 0.01)  # the support plane's count
     from . import fast_icp
 
     fast_icp.compile_kernels()  # the refinement's voxel sampling and ICP
