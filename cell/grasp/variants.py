@@ -62,10 +62,8 @@ from .variant_config import ApproachTiltConfig, FaceAlignConfig, MassShiftConfig
 
 def demo_frame(obj: ObjectModel, skill: Skill) -> np.ndarray:
     """The demonstrated hand frame (3, 3) in the object frame: columns X, Y (closing axis), Z
-    (approach), as LfD-ISF starts from it (:func:`cell.grasp.isf.initial_pose_from_skill`)."""
-    from .isf import initial_pose_from_skill
-
-    return initial_pose_from_skill(obj, skill)[:3, :3]
+    (approach), as LfD-ISF starts from it: the rotation of :func:`demo_pose`."""
+    return demo_pose(obj, skill)[:3, :3]
 
 
 def demo_pose(obj: ObjectModel, skill: Skill) -> np.ndarray:
