@@ -27,6 +27,8 @@ bus:
   multicast_scouting: false     # no multicast on a cell network: endpoints are configured
   shared_memory: false          # Zenoh's shared-memory transport: off. The API's messages are small JSON (<= jobs.max_payload_bytes) and its clients are mostly on other hosts; each session's 16 MB pool became resident page by page (~32 MB of a soak's memory growth)
   api_workers: 4                # query workers; stop/abort are answered on Zenoh's own callback thread, never queued behind them
+  state_listen: ""              # a second endpoint answering only `state`, on Zenoh's lowlatency transport (peer mode; "" = none; e.g. tcp/127.0.0.1:7448; CellService(state_listen=) overrides). A client that asks there with lowlatency on too (CellClient state_connect=) saves the transport's queue hand-offs: bare get 0.31 -> 0.26 ms on loopback (docs/service.md "The state endpoint"). Not on the main endpoint: lowlatency cannot fragment, and a message over ~49 KB (camera/image, objects/*/model, a teach request up to jobs.max_payload_bytes) closed the link without an error
+  state_max_reply_bytes: 32768  # the state endpoint's largest reply (the snapshot); a larger one is refused by name (state_too_large), never sent (measured limit of the lowlatency link: ~49 100 bytes of payload)
 db: ../out/cell.db              # SQLite (WAL) for demos, jobs and events
 pendant:
   port: 8080                    # reserved for the pendant web UI (later)

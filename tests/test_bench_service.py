@@ -182,9 +182,10 @@ def test_state_payload_is_encoded_once_per_snapshot():
     api = ZenohApi.__new__(ZenohApi)
     api._state_bytes = None
     sm = StateMachine("idle")
-    a = api._state_payload(sm.snapshot_json())
-    assert api._state_payload(sm.snapshot_json()) is a
+    a = api._state_payload(sm.snapshot_json())[1]
+    assert api._state_payload(sm.snapshot_json())[1] is a
     assert json.loads(a.to_bytes()) == sm.snapshot()
+    assert api._state_payload(sm.snapshot_json())[2] == len(a.to_bytes())
     sm.set_extra("x", 2)
-    b = api._state_payload(sm.snapshot_json())
+    b = api._state_payload(sm.snapshot_json())[1]
     assert b is not a and json.loads(b.to_bytes())["x"] == 2

@@ -60,13 +60,18 @@ def run(args) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         cfg = dataclasses.replace(cfg, db=str(Path(tmp) / "bench.db"),
                                   sim=dataclasses.replace(cfg.sim, time_scale=args.time_scale))
-        with CellService(cfg, build=lambda: build_stages(cfg, sim=True), listen=free_tcp_endpoint()) as svc, \
-                CellClient(svc.endpoint, cfg.cell_id) as c:
+        # the state endpoint (bus.state_listen) on a free port too, whatever the config says
+        with CellService(cfg, build=lambda: build_stages(cfg, sim=True), listen=free_tcp_endpoint(),
+                         state_listen=free_tcp_endpoint()) as svc, \
+                CellClient(svc.endpoint, cfg.cell_id) as c, \
+                CellClient(svc.endpoint, cfg.cell_id, state_connect=svc.state_listen) as ce:
             c.wait_alive()
+            ce.wait_alive()
             if not svc.wait_ready(READY_TIMEOUT_S):  # a failed start-up raises its own error
                 raise TimeoutError(f"the service's stages were not ready within {READY_TIMEOUT_S} s")
             svc.executor.take_control_and_start("anonymous")  # the cell boots stopped (docs/safety.md)
-            rtt, bare = _state_and_bare_queries(c, cfg, args.queries)
+            series = _state_queries(c, ce, cfg, args.queries)
+            rtt, bare = series["state"], series["bare"]
             modules0, compiled0 = set(sys.modules), compiled_signatures()
             results = [c.run_job(cfg.sim.object, f"demo-{cfg.sim.object}", timeout=120)
                        for _ in range(args.jobs)]
@@ -89,6 +94,10 @@ def run(args) -> int:
                            "n": len(rtt)},
         "bare_get_ms": {"p50": statistics.median(bare), "p90": _pct(bare, 0.9), "p99": _pct(bare, 0.99),
                         "n": len(bare)},
+        # the state endpoint (lowlatency transport, docs/service.md "The state endpoint") and its
+        # bare get (the same transport settings), interleaved with the two above
+        "state_endpoint_query_ms": _summary(series["endpoint"]),
+        "bare_get_lowlatency_ms": _summary(series["bare_lowlatency"]),
         "compute_per_job_ms": {"median": stage.get("compute_ms"), "stages_median": stage,
                                "p90": _pct(compute, 0.9) if compute else None,
                                "max": compute[-1] if compute else None,
@@ -119,6 +128,11 @@ def run(args) -> int:
     print(f"  bare Zenoh get in the same run (same sessions' settings, a prebuilt reply of the state's size, "
           f"interleaved): p50 {b['p50']:.3f} ms, p90 {b['p90']:.3f} ms, p99 {b['p99']:.3f} ms; "
           f"state / bare p50 {q['p50'] / b['p50']:.2f}")
+    e, bl = out["state_endpoint_query_ms"], out["bare_get_lowlatency_ms"]
+    print(f"state query on the state endpoint (bus.state_listen, lowlatency transport, interleaved): p50 "
+          f"{e['p50']:.3f} ms, p90 {e['p90']:.3f} ms, p99 {e['p99']:.3f} ms; its bare get (lowlatency) p50 "
+          f"{bl['p50']:.3f} ms; endpoint / main state p50 {e['p50'] / q['p50']:.2f}, endpoint / its bare get "
+          f"{e['p50'] / bl['p50']:.2f}")
     if ok:
         c = out["compute_per_job_ms"]
         print(f"compute per job (localise+plan+escape+trajectory): median {stage['compute_ms']:.1f} ms, "
@@ -149,6 +163,96 @@ def run(args) -> int:
 
 
 QUERY_BLOCK = 100  # state queries and bare gets alternate in blocks of this many (same load for both)
+
+
+def _summary(xs: list[float]) -> dict:
+    return {"p50": statistics.median(xs), "p90": _pct(xs, 0.9), "p99": _pct(xs, 0.99), "n": len(xs)}
+
+
+def _bare_pair(server_conf, client_conf, timeout: float):
+    """A queryable replying ``payload`` at once on a session of ``server_conf``, and a querier of
+    it on a session of ``client_conf`` once it sees the queryable: ``(get, close)``."""
+    import zenoh
+
+    sessions, ents = [], []
+
+    def close():
+        for e in reversed(ents):
+            e.undeclare()
+        for ses in reversed(sessions):
+            ses.close()
+
+    try:
+        server = zenoh.open(server_conf)
+        sessions.append(server)
+        payload, enc = {}, zenoh.Encoding.APPLICATION_JSON
+
+        def reply(q):
+            with q:
+                q.reply(q.key_expr, payload["bytes"], encoding=enc)
+
+        ents.append(server.declare_queryable("bench/bare", reply, complete=True))
+        querier_session = zenoh.open(client_conf)
+        sessions.append(querier_session)
+        querier = querier_session.declare_querier("bench/bare", consolidation=zenoh.ConsolidationMode.NONE,
+                                                  timeout=timeout)
+        ents.append(querier)
+        deadline = time.monotonic() + READY_TIMEOUT_S
+        while not querier.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(READY_POLL_S)
+    except BaseException:
+        close()
+        raise
+
+    def get():
+        for r in querier.get():
+            r.ok.payload.to_bytes()
+            break
+
+    return get, close, payload
+
+
+def _state_queries(client, endpoint_client, cfg, n: int) -> dict[str, list[float]]:
+    """Round trips [ms], ``n`` of each, interleaved in blocks of :data:`QUERY_BLOCK`:
+
+    - ``state``: ``client.state()`` on the service's main endpoint;
+    - ``bare``: the bench's bare get with the main endpoint's settings (:func:`_state_and_bare_queries`);
+    - ``endpoint``: ``endpoint_client.state()`` on the state endpoint (lowlatency transport);
+    - ``bare_lowlatency``: the bare get with the state endpoint's settings
+      (``state_zenoh_config`` and ``client_zenoh_config(lowlatency=True)``), the floor there."""
+    import zenoh
+
+    from cell.service.app import free_tcp_endpoint
+    from cell.service.zconf import client_zenoh_config, service_zenoh_config, state_zenoh_config
+
+    raw = json.dumps(client.state()).encode("utf-8")
+    no_auth = dataclasses.replace(cfg.auth, enabled=False)
+    ep, ep_ll = free_tcp_endpoint(), free_tcp_endpoint()
+    bare, close_bare, p1 = _bare_pair(service_zenoh_config(f"{cfg.cell_id}-bare", cfg.bus, no_auth, ep),
+                                      client_zenoh_config(ep), client.timeout)
+    try:
+        bare_ll, close_ll, p2 = _bare_pair(state_zenoh_config(f"{cfg.cell_id}-bare", cfg.bus, no_auth, ep_ll),
+                                           client_zenoh_config(ep_ll, lowlatency=True), client.timeout)
+        try:
+            p1["bytes"] = p2["bytes"] = zenoh.ZBytes(raw)  # a prebuilt reply of the state's size
+            calls = {"state": client.state, "bare": bare, "endpoint": endpoint_client.state,
+                     "bare_lowlatency": bare_ll}
+            out: dict[str, list[float]] = {k: [] for k in calls}
+            for f in calls.values():  # warm-up
+                for _ in range(QUERY_BLOCK):
+                    f()
+            while len(out["state"]) < n:
+                for name, f in calls.items():
+                    xs = out[name]
+                    for _ in range(min(QUERY_BLOCK, n - len(xs))):
+                        t0 = time.perf_counter()
+                        f()
+                        xs.append(1000 * (time.perf_counter() - t0))
+        finally:
+            close_ll()
+    finally:
+        close_bare()
+    return out
 
 
 def _state_and_bare_queries(client, cfg, n: int) -> tuple[list[float], list[float]]:

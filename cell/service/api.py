@@ -26,7 +26,7 @@ import zenoh
 from cell.errors import CellError
 
 from .auth import ANONYMOUS, RequestGuard
-from .errors import Busy, InvalidKey, UnknownCommand
+from .errors import Busy, InvalidKey, StateTooLarge, UnknownCommand, WrongEndpoint
 from .executor import JobExecutor
 from .schemas import Schemas, default_schemas, parse_json
 from .statemachine import COMMANDS
@@ -224,7 +224,7 @@ class ZenohApi:
         self._stop_lane = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cell-api-stop")
         self._planning_lane = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cell-api-planning")
         self._planning_slots = threading.BoundedSemaphore(2)  # one answered, one waiting
-        self._state_bytes = None  # (snapshot text, its reply payload): _state_payload
+        self._state_bytes = None  # (snapshot text, its reply payload, its length): _state_payload
         self._state_key = f"{self.prefix}/state"  # the hot read: _answer_state
         # A state query with neither attachment nor body, with auth off: the guard's answer is
         # a constant (anonymous: RequestGuard.check of no attachment) and so is the body's check
@@ -234,12 +234,47 @@ class ZenohApi:
         self._state_open = (not guard.enabled and guard.check(self._state_key, "state", None, None) is ANONYMOUS
                             and handler.schemas.empty_object_valid.get("command_request", False))
         self._snapshot_json = handler.snapshot_json
+        self._json = zenoh.Encoding.APPLICATION_JSON
+        self._state_queryable = None  # the state endpoint's (open_state_endpoint)
+        self._state_max_bytes = 0
 
     def open(self) -> None:
         self._queryable = self.session.declare_queryable(f"{self.prefix}/**", self._on_query,
                                                          complete=True)
         self._token = self.session.liveliness().declare_token(f"{self.prefix}/alive")
-        self._json = zenoh.Encoding.APPLICATION_JSON
+
+    def open_state_endpoint(self, session, max_reply_bytes: int) -> None:
+        """Answer ``state`` on a second session, the state endpoint (``bus.state_listen``, on the
+        lowlatency transport: ``cell.service.zconf.state_zenoh_config``), exactly as on the main
+        one: the same admission, the guard's checks of every request proof, the same held reply
+        bytes. Its one queryable covers ``cell/<id>/**`` so that any other key gets one named
+        error (``wrong_endpoint``) rather than no reply; a snapshot larger than
+        ``max_reply_bytes`` is refused (``state_too_large``), never sent: the lowlatency
+        transport closes the link on a message it cannot fit in one batch."""
+        self._state_max_bytes = max_reply_bytes
+        self._state_queryable = session.declare_queryable(f"{self.prefix}/**", self._on_state_endpoint,
+                                                          complete=True)
+
+    def _on_state_endpoint(self, query) -> None:
+        """The state endpoint's callback: :meth:`_on_query`'s state path, bounded replies."""
+        ke = query.key_expr
+        key = str(ke)
+        try:
+            if key != self._state_key:
+                self._answer(query, key, False, WrongEndpoint(
+                    f"the state endpoint answers {self._state_key} only: ask {key} on the cell's main "
+                    f"endpoint").to_dict())
+            elif self._state_open and query.attachment is None and query.payload is None:
+                self._reply_state(query, ke, key, self._snapshot_json(), self._state_max_bytes)
+            else:
+                self._answer_state(query, ke, key, self._state_max_bytes)
+        except Exception as e:
+            log.error("state endpoint: %s failed: %s", key, traceback.format_exc())
+            try:
+                self._answer(query, key, False,
+                             {"error": "internal_error", "message": f"{type(e).__name__}: {str(e)[:200]}"})
+            except Exception:  # already answered and dropped before the failure
+                pass
 
     def _on_query(self, query) -> None:
         """Zenoh's callback thread: verify, then route to a lane; never blocks on the cell, and
@@ -263,7 +298,7 @@ class ZenohApi:
             except Exception:  # already answered and dropped before the failure
                 pass
 
-    def _answer_state(self, query, ke, key: str) -> None:
+    def _answer_state(self, query, ke, key: str, max_bytes: int | None = None) -> None:
         """The ``state`` query (the hot read: a MES polls it), answered right here on the callback
         thread: no lock, no hand-off, no dispatch by key. The request is checked as every query
         is (the guard: a refusal is its error reply; then the handler's own check of the body,
@@ -279,14 +314,24 @@ class ZenohApi:
         if not ok:
             self._answer_text(query, key, False, text)
             return
-        self._reply_state(query, ke, key, text)
+        self._reply_state(query, ke, key, text, max_bytes)
 
-    def _reply_state(self, query, ke, key: str, text: str) -> None:
+    def _reply_state(self, query, ke, key: str, text: str, max_bytes: int | None = None) -> None:
         """Reply ``text``'s payload bytes (:meth:`_state_payload`) to ``ke`` and drop the query,
-        even if replying fails: the querier never waits it out."""
+        even if replying fails: the querier never waits it out. ``max_bytes`` (the state
+        endpoint): a longer payload is refused by name instead (:class:`StateTooLarge`)."""
+        held = self._state_payload(text)
+        if max_bytes is not None and held[2] > max_bytes:
+            log.error("state endpoint: a snapshot of %d bytes exceeds bus.state_max_reply_bytes %d",
+                      held[2], max_bytes)
+            self._answer(query, key, False, StateTooLarge(
+                f"the state snapshot ({held[2]} bytes) exceeds the state endpoint's {max_bytes} bytes "
+                f"(bus.state_max_reply_bytes): ask the cell's main endpoint", size=held[2],
+                limit=max_bytes).to_dict())
+            return
         with query:
             try:
-                query.reply(ke, self._state_payload(text), encoding=self._json)
+                query.reply(ke, held[1], encoding=self._json)
             except Exception:
                 log.warning("reply on %s failed: %s", key, traceback.format_exc(limit=1))
 
@@ -344,16 +389,18 @@ class ZenohApi:
         finally:
             self._planning_slots.release()
 
-    def _state_payload(self, text: str):
-        """The reply payload (``zenoh.ZBytes``) of the state snapshot ``text``, encoded once per
-        snapshot rather than per query: the state machine swaps in a new text object on every
-        change (:meth:`StateMachine.snapshot_json`), so the text's identity says whether the
-        bytes held are its own. One (text, bytes) pair is kept, swapped as one reference."""
+    def _state_payload(self, text: str) -> tuple:
+        """``(text, payload, its length in bytes)``: the reply payload (``zenoh.ZBytes``) of the
+        state snapshot ``text``, encoded once per snapshot rather than per query: the state
+        machine swaps in a new text object on every change (:meth:`StateMachine.snapshot_json`),
+        so the text's identity says whether the bytes held are its own. One triple is kept,
+        swapped as one reference."""
         held = self._state_bytes
         if held is None or held[0] is not text:
-            held = (text, zenoh.ZBytes(text.encode("utf-8")))
+            raw = text.encode("utf-8")
+            held = (text, zenoh.ZBytes(raw), len(raw))
             self._state_bytes = held
-        return held[1]
+        return held
 
     def _answer(self, query, key: str, ok: bool, body) -> None:
         self._answer_text(query, key, ok, None, body)
@@ -375,7 +422,7 @@ class ZenohApi:
         self._pool.shutdown(wait=True, cancel_futures=False)
         self._stop_lane.shutdown(wait=True)
         self._planning_lane.shutdown(wait=True)
-        for ent in (self._token, self._queryable):
+        for ent in (self._token, self._queryable, self._state_queryable):
             if ent is not None:
                 try:
                     ent.undeclare()

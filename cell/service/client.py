@@ -62,27 +62,48 @@ class CellClient:
         Per-query timeout [s].
     retry_s : float
         Keep trying to open the session for this long [s] (the service may still be starting).
+    state_connect : str, optional
+        The service's state endpoint (its ``bus.state_listen``): :meth:`state` then asks there,
+        through a second session on Zenoh's lowlatency transport (docs/service.md "The state
+        endpoint"); everything else goes to ``connect``. Opened at once, retried for ``retry_s``
+        as the main session: a service without that endpoint is ``service_unavailable``.
     """
 
     def __init__(self, connect: str, cell_id: str = "cell1", user: str | None = None,
                  password: str | None = None, timeout: float = 5.0, mode: str = "client",
-                 retry_s: float = 0.0):
+                 retry_s: float = 0.0, state_connect: str | None = None):
         self.prefix = f"cell/{cell_id}"
         self.timeout = timeout
         self._signer = RequestSigner(user, password) if user and password is not None else None
         deadline = time.monotonic() + retry_s
-        while True:  # a client session fails at once if nothing listens yet: retry for retry_s
-            try:
-                self.session = zenoh.open(client_zenoh_config(connect, user, password, mode))
-                break
-            except zenoh.ZError as e:
-                if time.monotonic() >= deadline:
-                    raise ServiceUnavailable(f"cannot open a Zenoh session to {connect}: {e}") from None
-                time.sleep(0.2)
+        self.session = self._open(client_zenoh_config(connect, user, password, mode), connect, deadline)
         self._subs: list = []
         self._queriers: dict = {}
         self._querier_lock = threading.Lock()
         self._state_querier = None  # _queriers["state"] once declared: state()'s own path
+        # the state endpoint's session and its state querier (declared at once: state() then
+        # never takes the generic path)
+        self.state_session = None
+        self._endpoint_querier = None
+        if state_connect:
+            try:
+                self.state_session = self._open(client_zenoh_config(state_connect, user, password, mode,
+                                                                    lowlatency=True), state_connect, deadline)
+            except BaseException:
+                self.session.close()
+                raise
+            self._endpoint_querier = self.state_session.declare_querier(
+                f"{self.prefix}/state", consolidation=_NO_CONSOLIDATION, timeout=self.timeout)
+
+    @staticmethod
+    def _open(conf, connect: str, deadline: float):
+        while True:  # a client session fails at once if nothing listens yet: retry until deadline
+            try:
+                return zenoh.open(conf)
+            except zenoh.ZError as e:
+                if time.monotonic() >= deadline:
+                    raise ServiceUnavailable(f"cannot open a Zenoh session to {connect}: {e}") from None
+                time.sleep(0.2)
 
     def close(self) -> None:
         for q in self._queriers.values():
@@ -98,6 +119,15 @@ class CellClient:
             except Exception:
                 pass
         self._subs.clear()
+        if self._endpoint_querier is not None:
+            try:
+                self._endpoint_querier.undeclare()
+            except Exception:
+                pass
+            self._endpoint_querier = None
+        if self.state_session is not None:
+            self.state_session.close()
+            self.state_session = None
         self.session.close()
 
     def __enter__(self) -> "CellClient":
@@ -113,9 +143,17 @@ class CellClient:
         while time.monotonic() < deadline:
             replies = list(self.session.liveliness().get(f"{self.prefix}/alive", timeout=0.5))
             if any(r.ok is not None for r in replies):
-                return
+                break
             time.sleep(0.05)
-        raise ServiceUnavailable(f"no cell '{self.prefix}' alive within {timeout} s")
+        else:
+            raise ServiceUnavailable(f"no cell '{self.prefix}' alive within {timeout} s")
+        # the state endpoint's queryable, as this client's querier sees it (a query sent before
+        # its declaration arrives is dropped on this side, unanswered)
+        while self._endpoint_querier is not None and not self._endpoint_querier.matching_status.matching:
+            if time.monotonic() >= deadline:
+                raise ServiceUnavailable(f"no state endpoint of cell '{self.prefix}' within {timeout} s")
+            time.sleep(0.01)
+        return
 
     def wait_ready(self, timeout: float = 60.0) -> dict:
         """Block until the service's stages are ready (its state's ``startup`` leaves
@@ -246,11 +284,19 @@ class CellClient:
     def state(self) -> dict:
         """``cell/<id>/state``: :meth:`query` ``("state")``, the same reply and errors. A MES polls
         it, so once the state querier is declared (by the first call), a client without request
-        proofs (auth off) asks it directly, skipping the generic query's key and proof handling."""
-        querier = self._state_querier
-        if querier is None or self._signer is not None:
-            return self.query("state")
-        for r in querier.get():
+        proofs (auth off) asks it directly, skipping the generic query's key and proof handling.
+        With a state endpoint (``state_connect``) it asks there, with the request proof when this
+        client signs (auth on)."""
+        querier = self._endpoint_querier
+        if querier is not None:
+            kw = {} if self._signer is None else self._query_kw(f"{self.prefix}/state", None, None)
+            replies = querier.get(**kw)
+        else:
+            querier = self._state_querier
+            if querier is None or self._signer is not None:
+                return self.query("state")
+            replies = querier.get()
+        for r in replies:
             sample = r.ok
             if sample is not None:
                 return self._value(True, sample.payload.to_bytes())

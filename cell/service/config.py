@@ -20,6 +20,12 @@ class BusConfig:
     multicast_scouting: bool
     shared_memory: bool  # Zenoh's shared-memory transport (a 16 MB pool per session)
     api_workers: int  # threads answering queries other than cmd/stop and cmd/abort
+    # a second endpoint answering only ``state``, on Zenoh's lowlatency transport ("" = none;
+    # peer mode only; docs/service.md "The state endpoint"); its replies are at most
+    # ``state_max_reply_bytes`` (the lowlatency transport cannot fragment: a larger message
+    # closes the link), a larger snapshot is refused by name (``state_too_large``)
+    state_listen: str
+    state_max_reply_bytes: int
 
 
 @dataclass(frozen=True)

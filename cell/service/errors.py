@@ -148,3 +148,17 @@ class StartupFailed(CommandRefused):
     process (the cell is in ``fault`` with the failure's own code); restart the service."""
 
     code = "startup_failed"
+
+
+class StateTooLarge(ServiceError):
+    """The state endpoint's snapshot is larger than ``bus.state_max_reply_bytes``: refused rather
+    than sent (the endpoint's lowlatency transport cannot fragment; docs/service.md "The state
+    endpoint"). The main endpoint answers the same query."""
+
+    code = "state_too_large"
+
+
+class WrongEndpoint(ServiceError):
+    """A query other than ``state`` on the state endpoint (it answers ``state`` only)."""
+
+    code = "wrong_endpoint"

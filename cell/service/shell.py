@@ -36,7 +36,7 @@ from .config import CellConfig
 from .errors import Starting, StartupFailed
 from .executor import JobExecutor
 from .store import Store
-from .zconf import service_zenoh_config
+from .zconf import service_zenoh_config, state_zenoh_config
 
 log = logging.getLogger("cell.service")
 
@@ -65,15 +65,18 @@ def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
         return f"tcp/{host}:{s.getsockname()[1]}"
 
 
-def exposed_endpoints(cfg: CellConfig, listen: str | None, pendant_host: str | None = None) -> list[str]:
+def exposed_endpoints(cfg: CellConfig, listen: str | None, pendant_host: str | None = None,
+                      state_listen: str | None = None) -> list[str]:
     """The service's network doors that reach beyond loopback: the bus endpoint it listens on
-    (peer mode) or the routers it connects to (client mode), and the pendant's bind host
-    (``None``: no pendant)."""
+    (peer mode) and its state endpoint (``state_listen`` or ``bus.state_listen``), or the routers
+    it connects to (client mode), and the pendant's bind host (``None``: no pendant)."""
     out = []
     if cfg.bus.mode == "peer":
         endpoints = [listen or cfg.bus.listen, *cfg.bus.connect]
     else:
         endpoints = list(cfg.bus.connect)
+    if state_listen or cfg.bus.state_listen:
+        endpoints.append(state_listen or cfg.bus.state_listen)
     for ep in endpoints:
         if not is_loopback_host(endpoint_host(ep)):
             out.append(f"bus {ep}")
@@ -83,12 +86,12 @@ def exposed_endpoints(cfg: CellConfig, listen: str | None, pendant_host: str | N
 
 
 def check_exposure(cfg: CellConfig, listen: str | None, pendant_host: str | None = None,
-                   insecure: bool = False, warn: bool = True) -> list[str]:
+                   insecure: bool = False, warn: bool = True, state_listen: str | None = None) -> list[str]:
     """No open doors by default: with ``auth.enabled`` false, refuse any door beyond loopback
     (:class:`InsecureEndpoint`) unless ``insecure``; then log a warning (every start)."""
     if cfg.auth.enabled:
         return []
-    doors = exposed_endpoints(cfg, listen, pendant_host)
+    doors = exposed_endpoints(cfg, listen, pendant_host, state_listen)
     if doors and not insecure:
         raise InsecureEndpoint(
             f"authentication is off (auth.enabled: false) and the service would be reachable beyond "
@@ -176,7 +179,7 @@ class CellService:
     def __init__(self, cfg: CellConfig, stages=None, listen: str | None = None,
                  db: str | Path | None = None, insecure: bool = False,
                  pendant_host: str | None = None, routes: Callable | None = None,
-                 build: Callable[[], object] | None = None):
+                 build: Callable[[], object] | None = None, state_listen: str | None = None):
         if (stages is None) == (build is None):
             raise ValueError("CellService takes either built stages or a build callable, not both or neither")
         self.cfg = cfg
@@ -185,6 +188,9 @@ class CellService:
         self._slot = StagesSlot() if build is not None else None
         self._stages = stages
         self.listen = listen or cfg.bus.listen
+        # the state endpoint (docs/service.md "The state endpoint"): "" = none
+        self.state_listen = state_listen or cfg.bus.state_listen
+        self.state_session = None
         self.insecure = insecure
         self.pendant_host = pendant_host
         self.exposed: list[str] = []
@@ -225,7 +231,10 @@ class CellService:
 
     def _start(self) -> "CellService":
         # before anything opens: a refused start leaves nothing listening
-        self.exposed = check_exposure(self.cfg, self.listen, self.pendant_host, self.insecure)
+        self.exposed = check_exposure(self.cfg, self.listen, self.pendant_host, self.insecure,
+                                      state_listen=self.state_listen)
+        state_conf = (state_zenoh_config(self.cfg.cell_id, self.cfg.bus, self.cfg.auth, self.state_listen)
+                      if self.state_listen else None)  # a config error refuses the start before anything opens
         guard = RequestGuard(self.cfg.auth)
         self.store = Store(self.db_path, self.cfg.store)
         self.session = zenoh.open(service_zenoh_config(self.cfg.cell_id, self.cfg.bus, self.cfg.auth,
@@ -243,6 +252,9 @@ class CellService:
                             workers=self.cfg.bus.api_workers, halt=self.executor.halt,
                             max_payload=self.cfg.jobs.max_payload_bytes)
         self.api.open()
+        if state_conf is not None:
+            self.state_session = zenoh.open(state_conf)
+            self.api.open_state_endpoint(self.state_session, self.cfg.bus.state_max_reply_bytes)
         self.executor.start()
         self.outbox.publish("state", self.executor.sm.snapshot())
         if deferred:
@@ -321,6 +333,8 @@ class CellService:
         if self.outbox is not None:
             self.outbox.flush(1.0)
             self.outbox.close()
+        if self.state_session is not None:
+            self.state_session.close()
         if self.session is not None:
             self.session.close()
         if self.store is not None:

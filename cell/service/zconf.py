@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import secrets
+from dataclasses import replace
 from pathlib import Path
 
 import zenoh
@@ -129,6 +130,17 @@ def _base(mode: str, multicast: bool, shared_memory: bool):
     return conf
 
 
+def _lowlatency(conf) -> None:
+    """Zenoh's lowlatency unicast transport (eclipse-zenoh 1.x): a message is written to the link
+    by the thread that sends it, with no transmission queue and no hand-off to Zenoh's tx task
+    (which needs QoS off: one priority). It negotiates down: a session without it, at the other
+    end, gets the default transport and works as before. It does not fragment: a message that
+    does not fit one batch (measured: ~49 100 bytes of payload, eclipse-zenoh 1.10.2) closes the
+    link, so only the state endpoint, whose replies are bounded, uses it."""
+    conf.insert_json5("transport/unicast/lowlatency", "true")
+    conf.insert_json5("transport/unicast/qos/enabled", "false")
+
+
 def _read_password(path: str) -> str:
     try:
         return Path(path).read_text(encoding="utf-8").strip()
@@ -163,12 +175,29 @@ def service_zenoh_config(cell_id: str, bus: BusConfig, auth: AuthConfig, listen:
     return conf
 
 
+def state_zenoh_config(cell_id: str, bus: BusConfig, auth: AuthConfig, listen: str):
+    """The service's state endpoint (``bus.state_listen``): a second listening peer, with the
+    main session's authentication and access control, on the lowlatency transport
+    (:func:`_lowlatency`). It connects to nothing. Peer mode only (a client of a router has no
+    endpoint of its own)."""
+    if bus.mode != "peer":
+        raise ConfigError(f"bus.state_listen needs bus.mode peer (the service listens itself), not {bus.mode!r}")
+    if not listen:
+        raise ConfigError("the state endpoint needs an endpoint to listen on (bus.state_listen)")
+    conf = service_zenoh_config(cell_id, replace(bus, connect=()), auth, listen)
+    _lowlatency(conf)
+    return conf
+
+
 def client_zenoh_config(connect: str, user: str | None = None, password: str | None = None,
-                        mode: str = "client", shared_memory: bool = False):
+                        mode: str = "client", shared_memory: bool = False, lowlatency: bool = False):
     """A MES/pendant/CLI session connecting to the service (or to the router). Shared memory
     is off unless asked for, as in the service's ``bus.shared_memory``: the API's messages are
-    small, and each session's pool (16 MB) would otherwise become resident."""
+    small, and each session's pool (16 MB) would otherwise become resident. ``lowlatency``: the
+    lowlatency transport (:func:`_lowlatency`), for the state endpoint only."""
     conf = _base(mode, False, shared_memory)
+    if lowlatency:
+        _lowlatency(conf)
     conf.insert_json5("connect/endpoints", json.dumps([connect]))
     if mode == "peer":
         conf.insert_json5("scouting/gossip/enabled", "false")
