@@ -52,6 +52,13 @@ gripper:
   # T-LESS picks, tune-seed verdicts all the same with 2.7 mm torsion) and did not keep it: on the
   # report seed two YCB holds near the 10 deg slip limit went over it (docs/physics.md, session 15).
   pad_grid: 3
+  # Rows of the inner pad along the finger's length (session 18): pad_grid columns x pad_rows rows,
+  # each tile pad.length / pad_rows long; 3 = the square 3 x 3 pad (the MJCF is main's byte for
+  # byte). 3 x 2 keeps the torsion bound of the 3 x 3 pad (mean tile lever arm 7.2 mm + one tile's
+  # 2.6 mm, the rule of outer_pad_rows), so pad_friction stays. Measured on recorded tune-seed picks
+  # (docs/physics.md, session 18): physics CPU -4 to -12 % on T-LESS, -6 % on YCB, every verdict
+  # the same, but held turns moved by up to 2.2 deg (gelatin box 3.3 -> 5.5 deg): not switched on.
+  pad_rows: 3
   # sliding, torsional [m], rolling [m]: urethane pad on plastic/cardboard/metal, mu = 1.0.
   # Torsional = the friction torque of one tile's own patch about its centre, mu N x 0.383 s for a
   # uniformly pressed square of side s (s = 6.7 mm tiles: 2.6 mm). Bounds: with all tiles pressed

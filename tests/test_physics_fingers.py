@@ -232,9 +232,53 @@ def test_outer_pad_rows_tile_the_same_outer_face_in_fewer_rows(configs):
     assert two["out"][2:] == pytest.approx(base["out"][2:], abs=1e-9)  # same length span, same finger mass
 
 
+def test_pad_rows_tile_the_same_inner_face_in_fewer_rows(configs):
+    """physics.gripper.pad_rows (session 18): the inner (external-grasp) pad is pad_grid columns
+    x pad_rows rows of tiles over the same 20 x 20 mm face, each tile pad.length / rows long, the
+    tiles' mass summing to the same share of the finger; the outer pad stays as configured."""
+    import mujoco
+
+    from cell.physics.model import build_cell_model
+
+    cfg = configs.physics
+    pad = configs.gripper.config.pad
+    faces = {}
+    for rows in (3, 2):
+        c = dataclasses.replace(cfg, gripper=dataclasses.replace(cfg.gripper, pad_grid=3, pad_rows=rows))
+        m = build_cell_model(c, configs.gripper, TABLE_Z).model
+        tiles = {}
+        for side in ("in", "out"):
+            ids = [i for i in range(m.ngeom)
+                   if (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, i) or "").startswith(f"robot/finger1_pad_{side}_")]
+            x = [float(m.geom_pos[i][0]) for i in ids]
+            hx = [float(m.geom_size[i][0]) for i in ids]
+            z = [float(m.geom_pos[i][2]) for i in ids]
+            hz = [float(m.geom_size[i][2]) for i in ids]
+            tiles[side] = {"n": len(ids), "cols": len({round(a, 6) for a in x}), "rows": len({round(a, 6) for a in z}),
+                           "span": (min(a - h for a, h in zip(x, hx)), max(a + h for a, h in zip(x, hx)),
+                                    min(a - h for a, h in zip(z, hz)), max(a + h for a, h in zip(z, hz))),
+                           "lengths": sorted({round(2 * h, 9) for h in hz}),
+                           "mass": sum(float(m.geom_size[i][0] * m.geom_size[i][1] * m.geom_size[i][2]) for i in ids),
+                           "finger": float(m.body_mass[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "finger1")])}
+        faces[rows] = tiles
+    three, two = faces[3], faces[2]
+    assert (three["in"]["n"], three["in"]["cols"], three["in"]["rows"]) == (9, 3, 3)
+    assert (two["in"]["n"], two["in"]["cols"], two["in"]["rows"]) == (6, 3, 2)
+    assert two["in"]["lengths"] == pytest.approx([pad.length / 2])
+    assert two["in"]["span"] == pytest.approx(three["in"]["span"], abs=1e-9)  # the same face covered
+    assert two["in"]["span"] == pytest.approx((-pad.width / 2, pad.width / 2, -pad.length / 2, pad.length / 2), abs=1e-9)
+    assert two["in"]["mass"] == pytest.approx(three["in"]["mass"], rel=1e-9)  # the same slab volume
+    assert two["in"]["finger"] == pytest.approx(three["in"]["finger"], rel=1e-9)
+    out2, out3 = dict(two["out"]), dict(three["out"])
+    assert out2.pop("finger") == pytest.approx(out3.pop("finger"), rel=1e-9)
+    assert out2 == out3  # the outer pad as configured
+
+
 def test_the_pad_grids_must_be_at_least_one(configs):
     from cell.errors import ConfigError
 
     cfg = configs.physics
     with pytest.raises(ConfigError):
         dataclasses.replace(cfg, gripper=dataclasses.replace(cfg.gripper, outer_pad_rows=0))
+    with pytest.raises(ConfigError, match="pad_rows"):
+        dataclasses.replace(cfg, gripper=dataclasses.replace(cfg.gripper, pad_rows=0))

@@ -32,7 +32,7 @@ def _previous_model(cfg):
     """The physics config with the gripper model as it was before the fix."""
     ph = cfg.physics
     pf = ph.gripper.pad_friction
-    g = dataclasses.replace(ph.gripper, pad_grid=1, pad_friction=(pf[0], 0.0005, pf[2]), finger_armature=0.0,
+    g = dataclasses.replace(ph.gripper, pad_grid=1, pad_rows=1, pad_friction=(pf[0], 0.0005, pf[2]), finger_armature=0.0,
                             pad_solimp=tuple(ph.solver.solimp), pad_solref=tuple(ph.solver.solref))
     return dataclasses.replace(ph, gripper=g, solver=dataclasses.replace(ph.solver, impratio=10.0))
 

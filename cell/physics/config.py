@@ -38,7 +38,8 @@ class GripperPhysicsConfig:
     open_margin: float
     pad_thickness: float
     pad_friction: tuple[float, float, float]    # the inner (external-grasp) pad tiles
-    pad_grid: int                               # inner pad: pad_grid x pad_grid tiles
+    pad_grid: int                               # inner pad: pad_grid tiles across the width ...
+    pad_rows: int                               # ... in this many rows along the finger's length
     outer_pad_friction: tuple[float, float, float]  # the outer (internal-grasp) pad tiles
     outer_pad_grid: int                         # outer pad: outer_pad_grid tiles across the width (chords of the rounded face)
     outer_pad_rows: int                         # ... in this many rows along the finger's length
@@ -230,8 +231,8 @@ class PhysicsConfig:
             raise ConfigError("physics.table.shape must be 'box' or 'plane'")
         if self.gripper.grip_force <= 0:
             raise ConfigError("physics.gripper.grip_force must be > 0")
-        if min(self.gripper.pad_grid, self.gripper.outer_pad_grid, self.gripper.outer_pad_rows) < 1:
-            raise ConfigError("physics.gripper: pad_grid, outer_pad_grid and outer_pad_rows must be >= 1")
+        if min(self.gripper.pad_grid, self.gripper.pad_rows, self.gripper.outer_pad_grid, self.gripper.outer_pad_rows) < 1:
+            raise ConfigError("physics.gripper: pad_grid, pad_rows, outer_pad_grid and outer_pad_rows must be >= 1")
         if self.gripper.contact_dim not in (1, 3, 4, 6):
             raise ConfigError("physics.gripper.contact_dim must be 1, 3, 4 or 6")
         if any(min(o.size) <= 0 for o in self.obstacles) or len({o.name for o in self.obstacles}) != len(self.obstacles):

@@ -296,14 +296,15 @@ def build_xml(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None
             else:
                 out.append(f'<geom name="robot/{name}" type="box" size="{gc.finger.width / 2} {body_t / 2} {gc.finger.length / 2}" '
                            f'pos="0 {sgn * (pt + body_t / 2)} {fz}" {body_geom}/>')
-            # each pad slab is a pad_grid x pad_grid tiling of boxes: one convex pair gives one
+            # each pad slab is a tiling of boxes (the inner pad pad_grid across the width x
+            # pad_rows along the length, session 18): one convex pair gives one
             # contact point, so a single slab carried the whole grip at one corner and a pinched
             # part pivoted about it; the tiles spread the contacts over the pad's patch
             # (the inner, external-grasp, pad and the outer, internal-grasp, pad each their own
             # grid and friction: the torsional friction is one tile's own patch)
             # (the outer pad: outer_pad_grid columns across the width, the chords of the rounded
             # face, in outer_pad_rows rows along the length; session 16)
-            for side, y, n, rows, fr in (("in", pt / 2, g.pad_grid, g.pad_grid, g.pad_friction),
+            for side, y, n, rows, fr in (("in", pt / 2, g.pad_grid, g.pad_rows, g.pad_friction),
                                          ("out", th - pt / 2, g.outer_pad_grid, g.outer_pad_rows, g.outer_pad_friction)):
                 tw, tl = gc.pad.width / n, gc.pad.length / rows
                 pad_contact = (f'friction="{_f(fr)}" condim="{g.contact_dim}" priority="1" '
