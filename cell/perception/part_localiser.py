@@ -28,7 +28,7 @@ import numpy as np
 from cell.errors import CellError
 from cell.perception import fast_icp
 from cell.perception.errors import PartNotFound, PoseNotConfirmed
-from cell.perception.localise import Localisation, depth_agreement, localise, prepare_model
+from cell.perception.localise import Localisation, localise, prepare_model
 from cell.perception.scene_match import localise_in_clutter, prepare_clutter_model
 from cell.perception.symmetry import near_revolute_axis
 
@@ -425,8 +425,7 @@ class PartLocaliser:
             _, fitness, _, _ = fast_icp.icp(src, camera2object, self._grid, facing, at.screen_distance_m, 0, 1e-6, 1e-6)
             if fitness <= 0.0:
                 continue
-            out[k] = fitness * depth_agreement(frame.depth, frame.intrinsics, self._screen_checks, pose,
-                                               self.loc_cfg.accept, exclude_mask)
+            out[k] = fitness * agreement(frame, self._screen_checks, pose, self.loc_cfg.accept, exclude_mask)
         return out
 
     def _crop_share(self, frame, object2camera, table_in_camera, exclude_mask) -> float:
@@ -448,8 +447,7 @@ class PartLocaliser:
         if not (r.n_points >= c.min_points and r.fitness >= c.min_fitness and r.rmse_m <= c.max_rmse_m):
             return False
         t = time.perf_counter()
-        r.agreement = depth_agreement(frame.depth, frame.intrinsics, self.template, r.object2camera,
-                                      self.loc_cfg.accept, exclude_mask)
+        r.agreement = agreement(frame, self.template, r.object2camera, self.loc_cfg.accept, exclude_mask)
         r.stage_ms["agreement"] = 1000 * (time.perf_counter() - t)
         return r.agreement >= self.loc_cfg.accept.min_agreement
 
@@ -663,7 +661,86 @@ def _centre_shift_py(model_points, keep, rot_t, trans, pts):
     return out
 
 
+def _agreement_py(pts, nrm, depth, mask, use_mask, fx, fy, cx, cy, width, height, bin_px, tol):
+    """:func:`cell.perception.localise.depth_agreement` after its two products, in one pass:
+    ``pts`` / ``nrm`` (K, 3) are the check points and normals placed in the camera frame by
+    numpy exactly as it places them; then its rules, operation for operation: points facing the
+    camera (``n . -p > 0``, the three products summed in order as numpy's ``einsum`` sums them)
+    in front of it, projected and rounded to pixels (half to even, ``np.round``), those inside
+    the image; per ``bin_px`` bin of pixels the nearest depth (its sorted groups' first z is
+    their minimum) and the points within ``tol`` of it visible; of those, the share of the
+    checkable ones (valid depth, not masked, nothing in front) whose depth agrees within
+    ``tol``. 0 when no point is checkable."""
+    k = pts.shape[0]
+    u = np.empty(k, np.int64)
+    v = np.empty(k, np.int64)
+    z = np.empty(k)
+    m = 0
+    for i in range(k):
+        px, py, pz = pts[i, 0], pts[i, 1], pts[i, 2]
+        s = 0.0
+        s += nrm[i, 0] * -px
+        s += nrm[i, 1] * -py
+        s += nrm[i, 2] * -pz
+        if not (s > 0 and pz > 1e-3):
+            continue
+        uu = np.int64(np.rint(fx * px / pz + cx))
+        vv = np.int64(np.rint(fy * py / pz + cy))
+        if uu >= 0 and uu < width and vv >= 0 and vv < height:
+            u[m], v[m], z[m] = uu, vv, pz
+            m += 1
+    if m == 0:
+        return 0.0
+    # the nearest depth per bin, over the bins the points fall in
+    b0, b1, c0, c1 = v[0] // bin_px, v[0] // bin_px, u[0] // bin_px, u[0] // bin_px
+    for i in range(1, m):
+        bv, bu = v[i] // bin_px, u[i] // bin_px
+        b0, b1, c0, c1 = min(b0, bv), max(b1, bv), min(c0, bu), max(c1, bu)
+    nc = c1 - c0 + 1
+    zmin = np.full((b1 - b0 + 1) * nc, np.inf)
+    for i in range(m):
+        j = (v[i] // bin_px - b0) * nc + (u[i] // bin_px - c0)
+        if z[i] < zmin[j]:
+            zmin[j] = z[i]
+    agree, checkable = 0, 0
+    for i in range(m):
+        zi = z[i]
+        if not zi <= zmin[(v[i] // bin_px - b0) * nc + (u[i] // bin_px - c0)] + tol:
+            continue
+        d = np.float64(depth[v[i], u[i]])
+        if not d > 0:
+            continue
+        if use_mask and mask[v[i], u[i]]:
+            continue
+        if d < zi - tol:  # something in front of the object: no evidence
+            continue
+        checkable += 1
+        if abs(d - zi) <= tol:
+            agree += 1
+    if checkable == 0:
+        return 0.0
+    return agree / checkable
+
+
+def agreement(frame, checks, object2camera: np.ndarray, cfg, exclude_mask: np.ndarray | None = None) -> float:
+    """:func:`cell.perception.localise.depth_agreement` of ``checks`` (a ``ModelTemplate`` or
+    :class:`_Checks`: ``check_points`` / ``check_normals`` (K, 3), object frame) at
+    ``object2camera`` (4, 4) in ``frame``, its value to the bit: the same products in numpy,
+    the rest one compiled pass (:func:`_agreement_py`; ~0.6 -> ~0.1 ms on the mug's 1500 check
+    points). ``cfg``: the ``AcceptConfig``."""
+    pts = checks.check_points @ object2camera[:3, :3].T + object2camera[:3, 3]
+    nrm = checks.check_normals @ object2camera[:3, :3].T
+    intr = frame.intrinsics
+    mask = _NO_MASK if exclude_mask is None else np.ascontiguousarray(exclude_mask, np.bool_)
+    _compile_kernels()  # a no-op once a localiser was built
+    return float(_agreement(np.ascontiguousarray(pts), np.ascontiguousarray(nrm),
+                            np.ascontiguousarray(frame.depth, np.float32), mask, exclude_mask is not None,
+                            float(intr.fx), float(intr.fy), float(intr.cx), float(intr.cy), int(intr.width),
+                            int(intr.height), int(cfg.agreement_bin_px), float(cfg.agreement_tolerance_m)))
+
+
 _box_points = None  # _box_points_py compiled (numba) by _compile_kernels, at the first localiser's start
+_agreement = None  # _agreement_py compiled likewise
 _centre_shift = None  # _centre_shift_py compiled likewise
 
 
@@ -672,10 +749,15 @@ def _compile_kernels() -> None:
     built (the service's start-up), never in a job; not at import, so that the service's
     configuration (which imports this module for :class:`FastPathConfig`) loads no numba
     before the bus serves."""
-    global _box_points, _centre_shift
+    global _box_points, _centre_shift, _agreement
     fast_icp.compile_kernels()
     if _box_points is None:
         from numba import njit
+
+        agree = njit(cache=True, nogil=True)(_agreement_py)
+        agree(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((2, 2), np.float32), _NO_MASK, False, 1.0, 1.0, 0.0, 0.0,
+              2, 2, 8, 0.006)
+        _agreement = agree
 
         shift = njit(cache=True, nogil=True, error_model="numpy")(_centre_shift_py)  # 0/0 is NaN, as numpy's mean of none
         shift(np.zeros((2, 3)), np.ones(2, np.bool_), np.eye(3), np.zeros(3), np.zeros((2, 3)))
