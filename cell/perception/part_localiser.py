@@ -756,7 +756,7 @@ def _compile_kernels() -> None:
 
         agree = njit(cache=True, nogil=True)(_agreement_py)
         agree(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((2, 2), np.float32), _NO_MASK, False, 1.0, 1.0, 0.0, 0.0,
-              2, 2, 8, 0.006)
+              2, 2, 1, 0.0)  # argument types only
         _agreement = agree
 
         shift = njit(cache=True, nogil=True, error_model="numpy")(_centre_shift_py)  # 0/0 is NaN, as numpy's mean of none
