@@ -6,11 +6,13 @@ not show in the timed figure, a skill extraction that sleeps must, per-split num
 computed from that split's records only.
 """
 
+import gc
 import json
 import re
 import subprocess
 import sys
 import time
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -135,6 +137,66 @@ def test_cpu_clock_is_read_outside_the_wall_window(monkeypatch):
     assert not fails
     assert plan_sleep <= recs[0]["time_s"] < clock_sleep, "a CPU-clock read inside the wall-clock window"
     assert recs[0]["cpu_time_s"] > 0
+
+
+class _Tracked:
+    """A container the cyclic collector tracks (an instance with a ``__dict__``)."""
+
+
+def _in_reach(o) -> bool:
+    """Whether ``o`` is in one of the collector's three generations (not frozen)."""
+    return any(x is o for g in range(3) for x in gc.get_objects(g))
+
+
+def test_every_timed_call_starts_with_the_heap_before_it_frozen():
+    """A collection inside a timed call walks only what that call allocated (as in the service,
+    whose start-up heap is frozen): the object, the previous calls' allocations and the records are
+    frozen before each call, and the young generation is empty, so a call that allocates fewer
+    containers than the generation-0 threshold triggers no collection at all, even right after a
+    call that left almost a threshold's worth alive; a cycle a call left as garbage is collected,
+not frozen for good. Run without the freeze, the second call
+    below crosses the threshold and collects inside its timing, and the checks of reach fail."""
+    threshold = gc.get_threshold()[0]
+    kept, seen, collections, cycles = [], [], [], []
+    state = {"in": False}
+
+    def on_gc(phase, info):
+        if phase == "start" and state["in"]:
+            collections.append(info["generation"])
+
+    def plan(obj, demo, index):
+        state["in"] = True
+        try:
+            seen.append((gc.get_count()[0], _in_reach(obj), any(_in_reach(k) for k in kept[-3:]),
+                         [c() is None for c in cycles]))
+            garbage = _Tracked()
+            garbage.me = garbage  # a cycle, garbage when this call returns
+            cycles.append(weakref.ref(garbage))
+            del garbage
+            # the first call leaves most of a threshold alive; the second allocates the rest and more
+            n = threshold - threshold // 10 if index == 0 else threshold // 5
+            kept.extend(_Tracked() for _ in range(n))
+            return _result(1.0), None
+        finally:
+            state["in"] = False
+
+    frozen_before = gc.get_freeze_count()
+    gc.callbacks.append(on_gc)
+    try:
+        recs, fails, _ = run_timed([FakeDemo("subject-01_a", "cup"), FakeDemo("subject-04_b", "cup")],
+                                   lambda name: _Tracked(), lambda obj: None, [BenchMethod("m", plan)], SPLITS,
+                                   GRIPPER)
+    finally:
+        gc.callbacks.remove(on_gc)
+    assert not fails and len(recs) == 2
+    for young, obj_in_reach, kept_in_reach, freed in seen:
+        assert all(freed), "garbage of an earlier call was frozen instead of collected"
+        assert young <= threshold // 20, "the young generation was not empty at the start of a timed call"
+        assert not obj_in_reach, "the object was not frozen before the timed call"
+        assert not kept_in_reach, "an earlier call's allocations were not frozen"
+    assert collections == [], f"a collection ran inside a timed call (generations {collections})"
+    if frozen_before == 0:
+        assert gc.get_freeze_count() == 0, "the heap was not given back after the run"
 
 
 @pytest.mark.parametrize("kind", ["hand", "region"])

@@ -9,6 +9,7 @@ pads' midpoint lies from the demonstrator's thumb/index tips. ``--json`` gets on
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import time
@@ -118,10 +119,35 @@ def run_timed(demos, load, setup, methods, split_cfg, gripper, on_result=None):
     failures : list of dict
     setup_s : dict
         Object name -> seconds of its setup.
+
+    Notes
+    -----
+    Every timed call starts as a service job does (:func:`cell.service.shell.freeze_startup_heap`):
+    what is alive before it (the libraries, the objects, the records so far) is collected once and
+    frozen out of the cyclic collector's reach, untimed and outside ``setup_s``. A collection inside
+    a call then walks only what that call allocated, the same for every method. Without it the
+    generation counts carry over from the previous call and its records, and a collection lands
+    inside some calls (4 of 223 LfD calls, up to 9 ms under load; a full one would walk the
+    libraries' heap, 0.47 s here; docs/grasp.md). No result changes: the collector frees memory,
+    it computes nothing. The heap is given back (:func:`gc.unfreeze`) at the end when nothing was
+    frozen before the call.
     """
     from ..grasp.demos import split_of
 
     objects, setup_s, records, failures = {}, {}, [], []
+    frozen_before = gc.get_freeze_count()
+    try:
+        _time_all(demos, load, setup, methods, split_cfg, gripper, on_result, objects, setup_s, records, failures,
+                  split_of)
+    finally:
+        if frozen_before == 0:
+            gc.unfreeze()
+    return records, failures, setup_s
+
+
+def _time_all(demos, load, setup, methods, split_cfg, gripper, on_result, objects, setup_s, records, failures,
+              split_of) -> None:
+    """:func:`run_timed`'s loop (the heap handling around it is the caller's)."""
     for i, demo in enumerate(demos):
         if demo.object not in objects:
             obj = load(demo.object)
@@ -132,6 +158,8 @@ def run_timed(demos, load, setup, methods, split_cfg, gripper, on_result=None):
         obj = objects[demo.object]
         split = split_of(demo.name, split_cfg)
         for m in methods:
+            gc.collect()  # untimed: the garbage of what ran before, then the heap out of reach
+            gc.freeze()
             try:
                 # the CPU clock is read outside the wall-clock window (it is a system call, not a
                 # vDSO read like perf_counter): inside, it would add the same few µs to both methods
@@ -147,7 +175,6 @@ def run_timed(demos, load, setup, methods, split_cfg, gripper, on_result=None):
             records.append(_record(demo, m.name, split, res, skill, elapsed, cpu, gripper))
             if on_result is not None:
                 on_result(demo, obj, m.name, res, skill)
-    return records, failures, setup_s
 
 
 def _record(demo, method, split, res, skill, elapsed, cpu, gripper) -> dict:
