@@ -131,6 +131,8 @@ clutter:                     # localisation among other objects (cell/perception
     align_points: 100          # every vote aligned by projective point-to-plane ICP, radii in steps ([] = off;
     align_distances_steps: []  # [3, 2, 1] measured: more right on the tuning scenes, but wrong on the real frame)
     align_damping: 0.05
+    cluster_align_steps: []    # session 18: the clusters kept for the rendered check aligned first (radii in steps; [] = off) ...
+    cluster_align_keep_better: false  # ... an aligned cluster kept only where its quick check beats the voted one's
     seed: 0
     # session 17: a second candidate source, PPF voting within the scene's Euclidean segments
     # (ppf.vote_segments; docs/perception.md "Localisation in clutter", step 2b)

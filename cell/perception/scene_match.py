@@ -87,6 +87,9 @@ class CandidateConfig:
     align_points: int            # model points of the batch ICP of every vote ...
     align_distances_steps: tuple[float, ...]  # ... its correspondence radii, in sampling steps
     align_damping: float         # ... and its Levenberg-Marquardt damping (share of the diagonal)
+    cluster_align_steps: tuple[float, ...]  # session 18: the clusters kept for the rendered check (not every vote)
+                                 # aligned first by projective ICP at these radii in sampling steps (() = off) ...
+    cluster_align_keep_better: bool  # ... each aligned pose kept only where its quick check beats the unaligned one's
     seed: int
     # session 17: a second candidate source, PPF votes within scene segments (ppf.vote_segments)
     segment_link_steps: float    # scene points closer than this x the sampling step are one segment (0 = off) ...
@@ -798,6 +801,20 @@ def _detections(tpl, poses: np.ndarray, sv: _SceneView, explained, all_instances
         if cc.segment_hypotheses > 0:
             hyps += segment_clusters(poses, pre, groups, hyps, tpl.centre, tpl.diameter, cc)
     hyp_poses = [poses[i] for i in hyps]
+    if cc.cluster_align_steps and hyp_poses:
+        # the kept clusters (tens, not the hundreds of votes) aligned by a few projective ICP steps
+        # before they are rendered: a right vote is off by the vote quantisation (6.5 % d, 12 deg)
+        # and ranked as low as the poses on the neighbours' faces until it is moved onto its surface
+        unaligned = np.stack(hyp_poses)
+        aligned = align_hypotheses(unaligned, tpl.pre_points[:cc.align_points], tpl.pre_normals[:cc.align_points],
+                                   tpl.centre, depth, intr, [k * tpl.step for k in cc.cluster_align_steps],
+                                   cc.align_damping)
+        if cc.cluster_align_keep_better:
+            # an alignment that slid onto a neighbour or an occluder scores worse in the quick check
+            # (200 points per pose, no render): there the cluster stays as it was voted
+            better = _prescore(tpl, aligned, depth, intr, vc, dc, explained, plane) > pre[np.asarray(hyps)]
+            aligned = np.where(better[:, None, None], aligned, unaligned)
+        hyp_poses = list(aligned)
     hyp_groups = [-1 if groups is None else int(groups[i]) for i in hyps]
     if debug is not None:
         debug["votes"], debug["prescore"], debug["hyps"] = poses, pre, hyp_poses
