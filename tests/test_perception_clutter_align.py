@@ -8,8 +8,9 @@ import numpy as np
 from clutter_helpers import cfgs  # noqa: F401  (a fixture)
 
 
-def _with_align(lcfg, steps):
-    return dataclasses.replace(lcfg, candidates=dataclasses.replace(lcfg.candidates, cluster_align_steps=tuple(steps)))
+def _with_align(lcfg, steps, keep_better=True):
+    return dataclasses.replace(lcfg, candidates=dataclasses.replace(lcfg.candidates, cluster_align_steps=tuple(steps),
+                                                                    cluster_align_keep_better=keep_better))
 
 
 def test_an_unaligned_right_cluster_ranks_below_the_coarse_cut_and_an_aligned_one_above(cfgs):
@@ -48,8 +49,9 @@ def test_an_unaligned_right_cluster_ranks_below_the_coarse_cut_and_an_aligned_on
 
     e = right(_with_align(lcfg, ()))
     assert (e["hyps"] < 0.1).any() and not (e["chosen"] < 0.1).any()
-    e = right(_with_align(lcfg, (2.0, 1.0)))
-    assert (e["chosen"] < 0.1).any()
+    for keep_better in (False, True):
+        e = right(_with_align(lcfg, (2.0, 1.0), keep_better))
+        assert (e["chosen"] < 0.1).any()
 
 
 def test_alignment_moves_a_quantised_pose_onto_the_observed_surface(cfgs):
