@@ -201,6 +201,11 @@ clutter:                     # localisation among other objects (cell/perception
     answer_rays: 3200
     answer_tight_sigmas: 1.5
     answer_weights: [-1.028, 0.848, -2.130, 1.856, -1.611, 1.736]
+    # session 18, localise_exclusive (`cell bench perception --clutter --mode exclusive`): the parts in view each
+    # localised alone, then an answer with more than this share of its explained pixels already explained by a more
+    # confident answer of another part is refused (tuning seeds 1000-1047: the right answers share <= 6 %, the wrong
+    # ones that a neighbour's answer explains 62 % and 99 %; docs/perception.md, "Session 18"). 1.0 = off
+    claimed_share_max: 0.30
     twin_tolerance_m: 0.004    # near-symmetric twins (within ~the sensor sigma at 0.8 m) of each answer are checked
     equivalent_tolerance_m: 0.002      # twins within 2 mm mean distance whose 98 % of turned points land within 10 mm
     equivalent_max_deviation_m: 0.010  # of the surface are one answer, not ambiguity: the equivalents the plan stage

@@ -2,6 +2,8 @@
 observed pixel explained by at most one accepted pose; answers of one part that differ by more
 than its symmetries are different answers."""
 
+import dataclasses
+
 import numpy as np
 
 from clutter_helpers import cfgs, clutter_part as _part  # noqa: F401  (cfgs is a fixture)
@@ -144,3 +146,33 @@ def test_the_depth_shift_option_forgives_a_vote_off_along_the_ray(cfgs):
     assert plain[1] < plain[0] - 0.1
     assert shifted[1] > plain[1] + 0.1
     assert abs(shifted[1] - shifted[0]) < 0.1
+
+
+def test_exclusive_refuses_an_answer_on_a_neighbours_surface(cfgs):
+    """Session 18 (``localise_exclusive``, ``decision.claimed_share_max``). Tuning seed 1016: the
+    potted meat can is 88 % hidden, and alone its best pose lies on the pudding box beside it
+    (wrong, at a confidence of ~0.58: answered at a min_confidence of 0.55). With both parts in
+    view, the pudding box's right answer is more confident and explains the can's pixels, so the
+    can is refused by name; with the check off (1.0) the wrong pose is returned. The pudding box
+    keeps its answer either way."""
+    from cell.perception.clutter import generate_scene
+    from cell.perception.errors import PartNotFound
+    from cell.perception.scene_match import SceneLocalisation, _pose_distance, localise_exclusive
+
+    ccfg, lcfg = cfgs
+    scene = generate_scene(1016, ccfg)
+    by_name = {o.name: o for o in scene.objects}
+    box, can = "ycb/008_pudding_box", "ycb/010_potted_meat_can"
+    assert by_name[can].occlusion > 0.8
+    low = dataclasses.replace(lcfg, decision=dataclasses.replace(lcfg.decision, min_confidence=0.55))
+    tpls = {n: _part(n, low) for n in (box, can)}
+    on = localise_exclusive(scene.frame, tpls, low)
+    off = localise_exclusive(scene.frame, tpls, dataclasses.replace(
+        low, decision=dataclasses.replace(low.decision, claimed_share_max=1.0)))
+    for out in (on, off):
+        assert isinstance(out[box], SceneLocalisation)
+        assert _pose_distance(tpls[box], out[box].object2camera, by_name[box].object2camera) < 0.1 * tpls[box].diameter
+    assert isinstance(off[can], SceneLocalisation)
+    assert _pose_distance(tpls[can], off[can].object2camera, by_name[can].object2camera) > 0.1 * tpls[can].diameter
+    assert off[can].best.confidence < off[box].best.confidence
+    assert isinstance(on[can], PartNotFound) and "008_pudding_box" in on[can].message

@@ -39,8 +39,9 @@ def add_clutter_arguments(p) -> None:
     p.add_argument("--diagnose", action="store_true",
                    help="per miss, where the right pose was lost: (a) never generated, (b) ranked below a wrong one, "
                         "(c) found but refused (default seeds: bench.tune_seeds)")
-    p.add_argument("--mode", choices=["scene", "part"], default=None,
-                   help="scene: the asked parts of a scene localised together; part: one by one (default bench.mode)")
+    p.add_argument("--mode", choices=["scene", "part", "exclusive"], default=None,
+                   help="scene: the asked parts of a scene localised together; part: one by one (default bench.mode); "
+                        "exclusive: one by one, then no two answers claiming the same pixels (localise_exclusive)")
 
 
 class _Part:
@@ -87,7 +88,7 @@ def run_clutter(args) -> int:
 
     from ..perception.clutter import generate_scene
     from ..perception.errors import PerceptionError
-    from ..perception.scene_match import localise_in_clutter, localise_scene
+    from ..perception.scene_match import localise_exclusive, localise_in_clutter, localise_scene
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     ccfg = load_all(CELL_YAML).clutter
@@ -121,17 +122,18 @@ def run_clutter(args) -> int:
         for o in targets:
             if o.name not in parts:
                 parts[o.name] = _Part(o.name, lcfg)
-        if mode == "scene":
+        if mode in ("scene", "exclusive"):
             # every asked part of the scene in one call; its time is shared equally among them
             t, c = time.perf_counter(), time.process_time()
-            answers = localise_scene(scene.frame, {o.name: parts[o.name].tpl for o in targets}, lcfg)
+            joint = localise_scene if mode == "scene" else localise_exclusive
+            answers = joint(scene.frame, {o.name: parts[o.name].tpl for o in targets}, lcfg)
             dt, dc = (time.perf_counter() - t) / len(targets), (time.process_time() - c) / len(targets)
         for o in targets:
             part = parts[o.name]
             rec = {"seed": seed, "object": o.name, "occlusion": o.occlusion, "objects_in_scene": len(scene.objects)}
             t, c = time.perf_counter(), time.process_time()
             try:
-                if mode == "scene":
+                if mode in ("scene", "exclusive"):
                     res = answers[o.name]
                     if isinstance(res, PerceptionError):
                         raise res
@@ -150,7 +152,7 @@ def run_clutter(args) -> int:
                            candidates=res.candidates, margin=res.margin)
             except PerceptionError as e:
                 rec.update(status=e.code, message=e.message)
-            if mode == "scene":
+            if mode in ("scene", "exclusive"):
                 rec.update(time_s=dt, cpu_s=dc)
             else:
                 rec.update(time_s=time.perf_counter() - t, cpu_s=time.process_time() - c)

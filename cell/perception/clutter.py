@@ -74,7 +74,8 @@ class ClutterBenchConfig:
     max_targets_per_scene: int
     min_visible_fraction: float
     add_threshold: float
-    mode: str                      # 'scene': the asked parts of a scene at once (localise_scene); 'part': one by one
+    mode: str                      # 'scene': the asked parts of a scene at once (localise_scene); 'part': one by one;
+                                   # 'exclusive': one by one, then no two answers claiming the same pixels (localise_exclusive)
     sweep_min_confidences: tuple[float, ...]     # --diagnose replays the decision at each of these ...
     sweep_max_unknown_shares: tuple[float, ...]  # ... x each of these (the operating point's choice)
 

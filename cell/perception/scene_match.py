@@ -173,6 +173,8 @@ class DecisionConfig:
     answer_rays: int             # session 15: each refined detection rendered again with at most this many rays (0 = off) ...
     answer_tight_sigmas: float   # ... its depth residuals about their median within this many sigma(z) are a tight fit ...
     answer_weights: tuple[float, ...]  # ... and its confidence recalibrated on the answer features (N_ANSWER_FEATURES)
+    claimed_share_max: float     # session 18, localise_exclusive: an answer with more than this share of its fitting pixels
+                                 # explained by a more confident accepted answer of another part is refused (1.0 = off)
     add_points: int              # model points used for ADD-S between candidates
 
 
@@ -1192,6 +1194,82 @@ def localise_scene(frame, models: dict, cfg: ClutterLocalisationConfig,
         for n in list(dets):
             if any(_overlaps(models[n], d.object2camera, mask, sv.intr) for d in dets[n][:cfg.refine.refine_top]):
                 dets[n] = _detections(models[n], poses[n][0], sv, explained, False, (), None, stage, poses[n][1])
+    elapsed = (time.perf_counter() - t0) / max(1, len(models))
+    for r in out.values():
+        if isinstance(r, SceneLocalisation):
+            r.time_s, r.stage_s = elapsed, stage
+    return out
+
+
+def localise_exclusive(frame, models: dict, cfg: ClutterLocalisationConfig,
+                       exclude_mask: np.ndarray | None = None,
+                       table_in_camera: tuple[np.ndarray, float] | None = None) -> dict:
+    """Localise several known parts of one frame, each alone as :func:`localise_in_clutter` does,
+    then let no two answers claim the same surface (session 18).
+
+    Each part gets the answer (or the refusal) it gets alone. The answers are then taken most
+    confident first; the pixels each accepted answer explains (observed depth within ``tau(z)`` of
+    its render, :func:`_explained_pixels`) are claimed, and an answer with more than
+    ``decision.claimed_share_max`` of its own explained pixels already claimed by a more confident
+    answer of another part is refused (:class:`PartNotFound`): its evidence is that part's
+    surface. Depth alone cannot tell a part 88 % hidden behind a neighbour from the neighbour's
+    face its shape also fits (tuning seed 1016: the potted meat can answered at 0.58 on the pudding
+    box, 99 % of its fitting pixels those of the pudding box's right answer at 0.88); the
+    neighbour's own model can. Unlike :func:`localise_scene` (which re-detects the other parts
+    with the claimed pixels as violations, measured worse), no part's detections change, so an
+    answer is only ever withdrawn, never moved.
+
+    Parameters
+    ----------
+    frame : drivers.camera.base.RGBDFrame
+    models : dict
+        name -> ClutterTemplate (prepared with ``cfg``) of the parts in view (BOP's protocol:
+        which parts are in view is given, not where).
+    cfg : ClutterLocalisationConfig
+
+    Returns
+    -------
+    dict
+        name -> :class:`SceneLocalisation`, or the :class:`~cell.perception.errors.PerceptionError`
+        (``not_found`` / ``ambiguous``) that refuses it. ``time_s`` of each is the call's time
+        divided by the number of parts.
+    """
+    from .errors import PerceptionError
+
+    t0 = time.perf_counter()
+    stage: dict[str, float] = {}
+    sv = _SceneView(frame, cfg, exclude_mask, table_in_camera, stage)
+    dc = cfg.decision
+    out: dict = {}
+    answers = []
+    for name, tpl in models.items():
+        t = time.perf_counter()
+        try:
+            poses, groups = sv.hypotheses(tpl, stage)
+            dets = _detections(tpl, poses, sv, None, False, (), None, stage, groups)
+            answers.append((name, _decide(tpl, dets, len(poses), dc, False, time.perf_counter() - t, stage,
+                                          sv.evidence(tpl))))
+        except PerceptionError as e:
+            out[name] = e
+    claimed = np.zeros(sv.depth.shape, bool)
+    owner = np.full(sv.depth.shape, -1, np.int64)
+    accepted: list[str] = []
+    for name, res in sorted(answers, key=lambda a: -a[1].best.confidence):
+        mask = _explained_pixels(models[name], res.object2camera, sv.depth, sv.intr, cfg.verify)
+        taken = mask & claimed
+        share = float(taken.sum() / max(1, mask.sum()))
+        if share > dc.claimed_share_max:
+            by = accepted[int(np.bincount(owner[taken]).argmax())]
+            out[name] = PartNotFound(
+                f"'{models[name].name}' not found: {share:.0%} of the pixels its best pose explains (confidence "
+                f"{res.best.confidence:.2f}) are explained by the more confident answer of '{models[by].name}' "
+                f"(max {dc.claimed_share_max:.0%})", candidates=res.candidates, score=res.score,
+                visible_fraction=res.visible_fraction)
+            continue
+        out[name] = res
+        owner[mask & ~claimed] = len(accepted)
+        claimed |= mask
+        accepted.append(name)
     elapsed = (time.perf_counter() - t0) / max(1, len(models))
     for r in out.values():
         if isinstance(r, SceneLocalisation):
