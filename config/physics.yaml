@@ -187,16 +187,17 @@ solver:
   max_hull_vertices: 64        # MuJoCo collides each mesh as its convex hull, capped at this many vertices (speed)
   disable: []                  # MuJoCo disable flags by name, e.g. [contact] (tests prove the outcome needs the contact dynamics)
   enable: []                   # MuJoCo enable flags by name
-  # MuJoCo's island sleeping from place until the wake guard, never while settling (PickSimulator._sleep):
+  # MuJoCo's island sleeping from the end of place until the wake guard, never while settling (PickSimulator._sleep):
   # the untouched part at rest is not solved (its table contacts: the pulley itodd_obj_08, 356
   # pieces, 130-179 contacts, ~1 ms per pre-grasp step). Session 16 let it sleep until a finger touched
   # it: on report seed 3 a finger entering the bore knocked the sleeping abc_obj_03 3.71 mm where
   # the awake part moves 0.55 mm on the same trajectory. Session 17's wake guard: it sleeps only
-  # while no robot body can come near, then sleeping is off for the rest of the pick. Still off: on
+  # while no robot body can come near, then sleeping is off for the rest of the pick. Session 17 left it off: on
   # report seed 3 the guarded pick knocked the same part 3.70 mm; the awake part creeps 0.5 mm
   # between 1.0 and 1.5 s (after place, before any finger is near), and sleeping froze it before
   # the creep (docs/physics.md, session 17). Not equivalent for a part not yet at rest.
-  pick_sleep: false
+  # Session 18: on, behind the gate of place (PickSimulator._sleep_gate, the two keys below).
+  pick_sleep: true
   sleep_tolerance: 0.001       # [m/s, rad/s] MuJoCo's sleep_tolerance (its default)
   # [m] the wake guard (session 17, PickSimulator._robot_near_part), checked every controller cycle:
   # the part may sleep on only while every robot body's bounding box is farther from every piece's
@@ -204,6 +205,19 @@ solver:
   # 8 ms); else, and at the close at the latest, the part is woken and sleeping is off for the rest
   # of the pick, so every contact with it is solved awake.
   sleep_wake_distance_m: 0.02
+  # The gate of place (session 18, PickSimulator._sleep_gate): the placed part may sleep only if
+  # (1) it rests on at least this many table contacts: only there does sleeping pay (the pulley
+  # itodd_obj_08 lying on its face: 97-179 on the tune seed; every other benched part <= 28, whose
+  # resting solve costs about what the wake guard does; the parts under it stay main's, step for
+  # step) ...
+  sleep_min_table_contacts: 50
+  # [m] ... and (2) its centre of mass lies at least this far inside the convex hull of those
+  # contacts (along gravity): statically supported, not balanced on an edge, a rim or one point by
+  # soft rolling friction. Such a part can creep with nothing near: abc_obj_03 #47 (seed 3) rests
+  # on one contact and crept 0.55 mm 1.0-1.5 s after placement (docs/physics.md, sessions 17-18).
+  # A displacement threshold does not tell that creep (~0.005 mm per 0.1 s before it) from the
+  # pulley's contact jitter at rest (up to 0.034 mm per 0.1 s on the tune seed).
+  sleep_support_margin_m: 0.002
 settle:
   drop_height: 0.02            # [m] lowest point of the randomly turned part above the table at release
   max_time: 4.0                # [s] simulated time allowed to come to rest

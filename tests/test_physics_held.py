@@ -229,7 +229,9 @@ def test_pick_sleep_lets_the_untouched_part_sleep_in_place_never_in_settle(box_p
     body = sim.cell.part_body
     q = np.asarray(box_picker.q_home, float)
     try:
-        sim.cfg = dataclasses.replace(cfg0, solver=dataclasses.replace(cfg0.solver, pick_sleep=True))
+        # the gate of place opened (session 18; the box rests on 4 table contacts): MuJoCo's sleeping itself
+        sim.cfg = dataclasses.replace(cfg0, solver=dataclasses.replace(cfg0.solver, pick_sleep=True,
+                                                                       sleep_min_table_contacts=0))
         pose = sim.settle(np.random.default_rng(0), (0.45, 0.0), q)
         assert not sim.model.opt.enableflags & int(mujoco.mjtEnableBit.mjENBL_SLEEP)
         sim.place(pose, q, sim.gripper.d_max / 2, sleep=True)
@@ -298,7 +300,9 @@ def test_pick_sleep_wake_guard_keeps_every_robot_part_contact_awake(box_picker, 
     assert wake_m > 0.0
 
     def run(sleep: bool, guarded: bool = True):
-        sim.cfg = dataclasses.replace(cfg0, solver=dataclasses.replace(cfg0.solver, pick_sleep=sleep))
+        # the gate of place opened (session 18; the box rests on 4 table contacts): the guard itself
+        sim.cfg = dataclasses.replace(cfg0, solver=dataclasses.replace(cfg0.solver, pick_sleep=sleep,
+                                                                       sleep_min_table_contacts=0))
         spy = _StepSpy(sim.mj, sim, wake_m)
         sim.mj = spy
         if not guarded:  # the mechanism removed: nothing but a contact (or the close) wakes the part
@@ -324,3 +328,102 @@ def test_pick_sleep_wake_guard_keeps_every_robot_part_contact_awake(box_picker, 
     assert held.reason == awake.reason is None
     assert abs(held.slip_m - awake.slip_m) < 2e-4 and abs(held.knock_m - awake.knock_m) < 2e-4
     assert any("part woken" in e for _, e in held.events)
+
+
+def _plate_spec(n=5, side=0.012, height=0.008, mass=0.05, feet=0.0):
+    """A flat plate of n x n box pieces (side x side x height [m] each), lying on z = 0; with
+    ``feet`` > 0 it stands 2 mm up on three 1 mm cube-ish feet, ``feet`` [m] from its centre."""
+    import trimesh
+
+    from cell.physics.model import PartSpec
+
+    hulls = []
+    up = 0.002 if feet else 0.0
+    for i in range(n):
+        for j in range(n):
+            b = trimesh.creation.box(extents=(side, side, height))
+            b.apply_translation([(i - (n - 1) / 2) * side, (j - (n - 1) / 2) * side, up + height / 2])
+            hulls.append((np.asarray(b.vertices), np.asarray(b.faces)))
+    for k in range(3 if feet else 0):
+        a = np.radians(90.0 + 120.0 * k)
+        b = trimesh.creation.box(extents=(0.001, 0.001, up))
+        b.apply_translation([feet * np.cos(a), feet * np.sin(a), up / 2])
+        hulls.append((np.asarray(b.vertices), np.asarray(b.faces)))
+    return PartSpec("plate", hulls, mass, n * n * side * side * height, "test scene")
+
+
+def test_support_margin_is_the_distance_inside_the_contacts_hull():
+    from cell.physics.sim import support_margin
+
+    sq = np.array([[0.0, 0.0], [0.04, 0.0], [0.04, 0.02], [0.0, 0.02], [0.01, 0.01]])
+    assert support_margin(sq, np.array([0.01, 0.01])) == pytest.approx(0.01)
+    assert support_margin(sq, np.array([0.03, 0.015])) == pytest.approx(0.005)
+    assert support_margin(sq, np.array([0.05, 0.01])) == pytest.approx(-0.01)
+    line = np.array([[0.0, 0.0], [0.01, 0.0], [0.03, 0.0]])  # an edge: no area
+    assert support_margin(line, np.array([0.01, 0.0])) == float("-inf")
+    assert support_margin(sq[:2], np.array([0.01, 0.0])) == float("-inf")
+
+
+def test_pick_sleep_gate_sleeps_only_a_part_dear_at_rest_and_on_its_support_polygon(box_picker):
+    """The gate of place (session 18, solver.sleep_min_table_contacts, sleep_support_margin_m): a
+    many-piece plate lying flat (100 table contacts, its centre of mass 30 mm inside them) sleeps;
+    the box standing on 4 contacts stays awake for the whole pick, as with pick_sleep off (sleeping
+    pays nothing there), though MuJoCo would let it sleep (the gate opened, it does); the plate
+    standing on three feet 1.5 mm from its centre of mass (balanced on a ~1 mm support margin)
+    stays awake even with the contact count gate opened. Without either condition one of these
+    fails."""
+    import mujoco
+
+    from cell.physics.model import build_cell_model
+    from cell.physics.sim import PickSimulator
+
+    configs = load_all(CELL_YAML)
+    cfg0, g = configs.physics, configs.gripper
+    assert cfg0.solver.sleep_min_table_contacts > 4 and cfg0.solver.sleep_support_margin_m > 0.0
+    on = dataclasses.replace(cfg0, solver=dataclasses.replace(cfg0.solver, pick_sleep=True))
+    q = np.asarray(configs.motion.home_joints, float)
+    asleep = int(mujoco.mjtSleepState.mjS_ASLEEP)
+
+    def placed(sim, pose, steps=200):
+        sim.place(pose, q, g.d_max / 2, sleep=True)
+        gate = dict(sim.sleep_gate)
+        for _ in range(steps):
+            mujoco.mj_step(sim.model, sim.data)
+        return gate, int(sim.data.body_awake[sim.cell.part_body]) == asleep
+
+    spec = _plate_spec()
+    flat = make_transform(np.eye(3), [0.45, 0.0, TABLE_Z])
+    plate = PickSimulator(build_cell_model(on, g, TABLE_Z, spec), on, g)
+    gate, slept = placed(plate, flat)
+    assert gate["allowed"] and gate["table_contacts"] >= on.solver.sleep_min_table_contacts, gate
+    assert gate["support_margin_m"] == pytest.approx(0.030, abs=0.002)
+    assert slept
+
+    # the same plate balanced on three feet 1.5 mm from its centre (at rest, but on a support
+    # polygon ~1 mm around its centre of mass), the count gate opened: the margin alone refuses it
+    edge = dataclasses.replace(on, solver=dataclasses.replace(on.solver, sleep_min_table_contacts=1))
+    plate2 = PickSimulator(build_cell_model(edge, g, TABLE_Z, _plate_spec(feet=0.0015)), edge, g)
+    gate, slept = placed(plate2, flat)
+    assert gate["table_contacts"] >= 3 and not gate["allowed"], gate
+    assert 0.0 < gate["support_margin_m"] < on.solver.sleep_support_margin_m, gate
+    assert not plate2._sleeping_allowed() and not slept
+    # ... and lets it sleep with a margin below its own (the check is not vacuous)
+    loose = dataclasses.replace(edge, solver=dataclasses.replace(edge.solver, sleep_support_margin_m=gate["support_margin_m"] / 2))
+    plate2.cfg = loose
+    gate2, slept = placed(plate2, flat)
+    assert gate2["allowed"] and slept, gate2
+
+    # the box on 4 contacts: refused by the count, so its pick is the pick with sleeping off
+    sim = box_picker.sim
+    keep = sim.cfg
+    try:
+        sim.cfg = on
+        gate, slept = placed(sim, BOX_AT)
+        assert gate["table_contacts"] < on.solver.sleep_min_table_contacts and not gate["allowed"], gate
+        assert not slept and not sim._sleeping_allowed()
+        sim.cfg = dataclasses.replace(on, solver=dataclasses.replace(on.solver, sleep_min_table_contacts=0))
+        gate, slept = placed(sim, BOX_AT)
+        assert gate["allowed"] and slept, "MuJoCo would let the box sleep: the gate is what keeps it awake"
+    finally:
+        sim.cfg = keep
+        sim._sleep(False)

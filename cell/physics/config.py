@@ -143,6 +143,10 @@ class SolverConfig:
     pick_sleep: bool
     sleep_tolerance: float  # [m/s, rad/s] MuJoCo's opt.sleep_tolerance
     sleep_wake_distance_m: float  # [m] bounding-box distance robot geom - part piece that wakes the part
+    # the gate of place (session 18, PickSimulator._sleep_gate): the part sleeps only if it rests on
+    # at least this many table contacts (where sleeping pays) ...
+    sleep_min_table_contacts: int
+    sleep_support_margin_m: float  # [m] ... with its centre of mass this far inside their convex hull
 
 
 @dataclass(frozen=True)

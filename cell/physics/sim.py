@@ -54,6 +54,22 @@ def _rot_angle_deg(r: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))
 
 
+def support_margin(points: np.ndarray, centre: np.ndarray) -> float:
+    """How far ``centre`` (2,) lies inside the convex hull of ``points`` (N, 2) [m]: the smallest
+    distance to the hull's edges, negative outside, -inf when the points span no area (fewer
+    than 3, or on one line)."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    if len(points) < 3:
+        return float("-inf")
+    try:
+        h = ConvexHull(points)
+    except (QhullError, ValueError):
+        return float("-inf")
+    # scipy's facet equations: unit outward normal n and offset c, n . x + c <= 0 inside
+    return float(np.min(-(h.equations[:, :2] @ centre + h.equations[:, 2])))
+
+
 def random_rotation(rng: np.random.Generator) -> np.ndarray:
     """A uniformly random rotation (3, 3) (unit quaternion from a 4-D Gaussian)."""
     q = rng.normal(size=4)
@@ -191,6 +207,7 @@ class PickSimulator:
         hi = (self._piece_box[:, :3] + self._piece_box[:, 3:]).max(axis=0)
         self._part_box = np.concatenate([(lo + hi) / 2, (hi - lo) / 2])
         self.rest_object2base: np.ndarray | None = None
+        self.sleep_gate: dict | None = None  # place's _sleep_gate answer, logged by the next run_pick
         self.path_models = None  # the arm-path check's filtered model copies (cell.physics.pathcheck)
 
     # --- state ------------------------------------------------------------------------------
@@ -282,16 +299,55 @@ class PickSimulator:
               sleep: bool = False) -> np.ndarray:
         """Arm at ``q_arm``, the part at a rest pose ``object2base``, ``settle.place_time`` of
         settling so the contacts with the table are established. Returns the part's pose after it.
-        ``sleep``: MuJoCo's sleeping on from here (``solver.pick_sleep``; only for a
-        :meth:`run_pick` next, whose wake guard switches it off before a robot body comes near;
-        off for anything else that steps the model, e.g. the physics robot backend)."""
+        ``sleep``: MuJoCo's sleeping on from here if the placed part passes :meth:`_sleep_gate`
+        (``solver.pick_sleep``; only for a :meth:`run_pick` next, whose wake guard switches it off
+        before a robot body comes near; off for anything else that steps the model, e.g. the
+        physics robot backend). The settling itself is always awake."""
         self.reset(q_arm, half_opening)
-        self._sleep(sleep)
+        self._sleep(False)
         self.set_part(object2base)
         for _ in range(self._steps(self.cfg.settle.place_time)):
             self.mj.mj_step(self.model, self.data)
+        # sleeping only for a part that rests on its support polygon and is dear to solve at rest
+        # (_sleep_gate); awake otherwise, as main, for the whole pick
+        self.sleep_gate = self._sleep_gate() if sleep else None
+        if self.sleep_gate is not None and self.sleep_gate["allowed"]:
+            self._sleep(True)
         self.rest_object2base = self.object2base()
         return self.rest_object2base
+
+    def _sleep_gate(self) -> dict:
+        """Whether the part just placed may sleep (``solver.pick_sleep``; session 18). Both must hold:
+
+        - **dear at rest**: at least ``solver.sleep_min_table_contacts`` part-table contacts. Only
+          then does sleeping pay: the pulley ``itodd_obj_08`` lying on its face (356 pieces) rests
+          on 97-179 contacts at ~1 ms per step; every other benched part on <= 28, where the solve
+          of the resting part costs about what the wake guard does;
+        - **statically supported**: its centre of mass, projected along gravity, lies at least
+          ``solver.sleep_support_margin_m`` inside the convex hull of those contacts. A part on
+          fewer points (an edge, a rim, one point held by rolling friction) is balanced by soft
+          friction and can creep with nothing near: the placed ``abc_obj_03`` #47 (seed 3) rests
+          on one contact and moved 0.55 mm / 0.5 deg 1.0-1.5 s after placement, and a part frozen
+          before that creep is not the part a finger meets (session 17).
+
+        Returns ``{"table_contacts", "support_margin_m"`` (None when not computed, -inf when the
+        contacts span no area)``, "allowed"}``."""
+        s, d = self.cfg.solver, self.data
+        g = d.contact.geom[:d.ncon]
+        on = np.flatnonzero(self._pair[g[:, 0], g[:, 1]] & _PAIR_PART_TABLE) if d.ncon else np.zeros(0, int)
+        out = {"table_contacts": int(len(on)), "support_margin_m": None, "allowed": False}
+        if len(on) < s.sleep_min_table_contacts:
+            return out
+        down = np.asarray(self.model.opt.gravity, float)
+        down = down / np.linalg.norm(down)
+        e1 = np.cross(down, [1.0, 0.0, 0.0] if abs(down[0]) < 0.9 else [0.0, 1.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        plane = np.stack([e1, np.cross(down, e1)], axis=1)  # (3, 2): the plane normal to gravity
+        pts = np.asarray(d.contact.pos[:d.ncon], float)[on] @ plane
+        margin = support_margin(pts, np.asarray(d.xipos[self.cell.part_body], float) @ plane)
+        out["support_margin_m"] = margin
+        out["allowed"] = bool(margin >= s.sleep_support_margin_m)
+        return out
 
     def _sleep(self, on: bool) -> None:
         """MuJoCo's island sleeping on or off (``solver.pick_sleep``: on from :meth:`place` until
@@ -460,6 +516,13 @@ class PickSimulator:
         # knocked it 3.71 mm where the awake part moved 0.55 mm on the same trajectory).
         wake_m = self.cfg.solver.sleep_wake_distance_m
         guard = [self._sleeping_allowed(), None]  # on, the last check's state
+        gate = self.sleep_gate
+        if gate is not None:
+            sm = gate["support_margin_m"]
+            log.append((float(d.time), "sleep gate: {} table contacts, support margin {}: {}".format(
+                gate["table_contacts"], "-" if sm is None else f"{1000 * sm:.1f} mm",
+                "asleep until the wake guard" if gate["allowed"] else "awake")))
+            self.sleep_gate = None
 
         def wake(why):
             self._sleep(False)
