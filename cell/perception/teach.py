@@ -85,9 +85,16 @@ def hand_mask(landmarks_camera: np.ndarray, depth: np.ndarray, intrinsics, radiu
         return mask
     near = np.zeros(len(pts), bool)
     for a, b in BONES:
+        # only the points in the bone's box grown by the radius can be within it: the distance
+        # is computed for those (the same arithmetic per point, on a few % of the box's points)
+        lo, hi = np.minimum(lm[a], lm[b]) - radius_m, np.maximum(lm[a], lm[b]) + radius_m
+        box = np.flatnonzero(np.all((pts >= lo) & (pts <= hi), axis=1))
+        if len(box) == 0:
+            continue
+        q = pts[box]
         ab = lm[b] - lm[a]
-        t = np.clip(((pts - lm[a]) @ ab) / max(float(ab @ ab), 1e-12), 0.0, 1.0)
-        near |= np.linalg.norm(pts - (lm[a] + t[:, None] * ab), axis=1) <= radius_m
+        t = np.clip(((q - lm[a]) @ ab) / max(float(ab @ ab), 1e-12), 0.0, 1.0)
+        near[box[np.linalg.norm(q - (lm[a] + t[:, None] * ab), axis=1) <= radius_m]] = True
     mask[px[near, 1], px[near, 0]] = True
     return mask
 

@@ -75,6 +75,7 @@ class SimCamera(Camera):
         self.scene = scene
         self._rng = np.random.default_rng(cfg.seed)
         self._index = 0
+        self._grid: _RayGrid | None = None  # the pixel rays, built on the first render
 
     @property
     def intrinsics(self) -> Intrinsics:
@@ -100,11 +101,9 @@ class SimCamera(Camera):
             ids.append(_add(rc, np.asarray(obj.mesh.vertices), np.asarray(obj.mesh.faces),
                             base2camera @ np.asarray(obj.object2base, float)))
             colors.append(np.array(obj.color, float))
-        h, w = intr.height, intr.width
-        vv, uu = np.mgrid[0:h, 0:w].astype(np.float32)
-        dirs = np.stack([(uu - intr.cx) / intr.fx, (vv - intr.cy) / intr.fy, np.ones_like(uu)], axis=-1)
-        rays = np.concatenate([np.zeros_like(dirs), dirs], axis=-1).astype(np.float32)
-        ans = rc.cast_rays(o3d.core.Tensor(rays))
+        grid = self._grid if self._grid is not None and self._grid.intrinsics == intr else _RayGrid.of(intr)
+        self._grid = grid
+        ans = rc.cast_rays(grid.rays)
         # Directions have unit z, so the ray parameter is the depth along the optical axis.
         t = ans["t_hit"].numpy()
         gid = ans["geometry_ids"].numpy().astype(np.int64)
@@ -114,11 +113,8 @@ class SimCamera(Camera):
         lut[ids] = np.arange(len(ids))
         labels = np.where(hit, lut[np.where(hit, gid, len(lut) - 1)], -1)
         nrm = ans["primitive_normals"].numpy()
-        view = dirs / np.linalg.norm(dirs, axis=-1, keepdims=True)
-        shade = np.clip(np.abs(np.sum(nrm * view, axis=-1)), 0.0, 1.0)
-        palette = np.stack(colors)
-        albedo = np.where(hit[..., None], palette[np.clip(labels, 0, None)], 0.0)
-        color = np.clip(albedo * (0.35 + 0.65 * shade[..., None]), 0, 255).astype(np.uint8)
+        shade = np.clip(np.abs(np.sum(nrm * grid.view, axis=-1)), 0.0, 1.0)
+        color = _shaded(labels, shade, colors)
         depth = apply_depth_noise(depth_true, self.cfg.noise, self.cfg.intrinsics.depth_scale,
                                   rng if rng is not None else self._rng) if noise else depth_true.copy()
         frame = RGBDFrame(color=color, depth=depth, intrinsics=intr, timestamp_s=self._index / 30.0,
@@ -128,6 +124,50 @@ class SimCamera(Camera):
     def object2camera(self, obj: SimObject) -> np.ndarray:
         """Ground-truth pose (4, 4) of a scene object in the camera frame."""
         return invert_transform(self.camera2base) @ np.asarray(obj.object2base, float)
+
+
+@dataclass(frozen=True)
+class _RayGrid:
+    """The camera's pixel rays, the same for every render of one set of intrinsics: built once
+    per camera instead of per frame (~0.1 s of a 1280x720 render's ~0.8 s CPU).
+
+    Attributes
+    ----------
+    intrinsics : Intrinsics
+    rays : open3d.core.Tensor, shape (H, W, 6), float32
+        Origin (the camera centre, 0) and direction of each pixel's ray, unit z.
+    view : ndarray, shape (H, W, 3), float32
+        The unit viewing direction of each pixel.
+    """
+
+    intrinsics: Intrinsics
+    rays: object
+    view: np.ndarray
+
+    @staticmethod
+    def of(intr: Intrinsics) -> "_RayGrid":
+        import open3d as o3d
+
+        vv, uu = np.mgrid[0:intr.height, 0:intr.width].astype(np.float32)
+        dirs = np.stack([(uu - intr.cx) / intr.fx, (vv - intr.cy) / intr.fy, np.ones_like(uu)], axis=-1)
+        rays = np.concatenate([np.zeros_like(dirs), dirs], axis=-1).astype(np.float32)
+        view = dirs / np.linalg.norm(dirs, axis=-1, keepdims=True)
+        view.flags.writeable = False
+        return _RayGrid(intr, o3d.core.Tensor(rays), view)
+
+
+def _shaded(labels: np.ndarray, shade: np.ndarray, colors: list) -> np.ndarray:
+    """The colour image (H, W, 3) uint8: each label's albedo (``colors[label]``, RGB) times
+    ``0.35 + 0.65 * shade``, black where nothing was hit (``labels == -1``). Computed label by
+    label on its own pixels (the same arithmetic per pixel as on the whole image, ~3x less work:
+    most pixels are the table)."""
+    color = np.zeros((*labels.shape, 3), np.uint8)
+    for k, rgb in enumerate(colors):
+        m = labels == k
+        if m.any():
+            lit = np.asarray(rgb, float) * (0.35 + 0.65 * shade[m][:, None])
+            color[m] = np.clip(lit, 0, 255).astype(np.uint8)
+    return color
 
 
 def apply_depth_noise(depth: np.ndarray, cfg: DepthNoiseConfig, depth_scale: float,
