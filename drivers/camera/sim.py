@@ -178,11 +178,17 @@ def apply_depth_noise(depth: np.ndarray, cfg: DepthNoiseConfig, depth_scale: flo
     sigma = z**2 * cfg.subpixel_rms_px / (cfg.depth_focal_px * cfg.baseline_m)
     noisy = z + rng.standard_normal(z.shape) * sigma
     noisy = np.round(noisy * depth_scale) / depth_scale
-    zp = np.pad(np.where(valid, z, np.inf), 1, mode="edge")
+    # a depth edge between two neighbours marks both pixels: each pair's |difference| is taken
+    # once (it is the same number seen from either side; an image border has no neighbour)
+    zi = np.where(valid, z, np.inf)
     jump = np.zeros(z.shape, bool)
-    for dv, du in ((0, 1), (2, 1), (1, 0), (1, 2)):
-        nb = zp[dv:dv + z.shape[0], du:du + z.shape[1]]
-        jump |= np.abs(nb - z) > cfg.edge_jump_m
+    with np.errstate(invalid="ignore"):  # inf - inf between two invalid pixels: no edge
+        across = np.abs(zi[:, 1:] - zi[:, :-1]) > cfg.edge_jump_m
+        jump[:, 1:] |= across
+        jump[:, :-1] |= across
+        down = np.abs(zi[1:, :] - zi[:-1, :]) > cfg.edge_jump_m
+        jump[1:, :] |= down
+        jump[:-1, :] |= down
     drop = (jump & (rng.random(z.shape) < cfg.edge_dropout_prob)) | (rng.random(z.shape) < cfg.random_dropout)
     keep = valid & ~drop & (noisy >= cfg.min_z_m) & (noisy <= cfg.max_z_m)
     return np.where(keep, noisy, 0.0).astype(np.float32)
