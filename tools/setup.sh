@@ -35,8 +35,19 @@ apt_part() {
 }
 
 # --- .venv: the project with its test extra ----------------------------------------------------
-# Each venv's pip is upgraded first: the venv's own (Python 3.11: 23.2) resolves and installs the
-# same set, but prints a warning for every package the machine's local index locations lack.
+# Each venv installs with uv (pip-installed into the venv first, from the same index): it
+# downloads, unpacks and byte-compiles in parallel where pip does one package after the other.
+# Session 18, a scratch clone, each tool with its own empty cache, same hour at load 7-13: the
+# main venv 702 -> 496 s wall (110 -> 91 s CPU), MediaPipe's 598 -> 244 s (83 -> 52 s CPU); the
+# same packages resolve (pip freeze identical but for uv itself). --compile-bytecode: every
+# installed module is byte-compiled now, as pip does, so no test process compiles one.
+UV_FLAGS=(--quiet --compile-bytecode)
+uv_install() {  # uv_install VENV ARGS...: uv into VENV (by pip), then ARGS into VENV (by uv)
+  local venv=$1; shift
+  [ -x "$venv/bin/uv" ] || "$venv/bin/python" -m pip install -q uv
+  "$venv/bin/uv" pip install "${UV_FLAGS[@]}" --python "$venv/bin/python" "$@"
+}
+
 main_part() {
   if [ ! -x .venv/bin/python ]; then
     "$PY" -m venv .venv
@@ -47,8 +58,7 @@ main_part() {
   .venv/bin/python -m compileall -q cell drivers tests tools >/dev/null
   local stamp=.venv/.installed
   if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] || [ tools/setup.sh -nt "$stamp" ]; then
-    .venv/bin/python -m pip install -q --upgrade pip
-    .venv/bin/python -m pip install -q -e '.[test]'
+    uv_install .venv -e '.[test]'
     # numba's kernels, the built-in part's sphere/CoACD caches: compiled now on both cores
     # instead of by the first test or `cell serve` on one (tools/warm_caches.py; never fails)
     .venv/bin/python tools/warm_caches.py
@@ -68,8 +78,7 @@ hands_part() {
   fi
   local stamp=.venv-hands/.installed
   if [ ! -f "$stamp" ] || [ tools/setup.sh -nt "$stamp" ]; then
-    .venv-hands/bin/python -m pip install -q --upgrade pip
-    .venv-hands/bin/python -m pip install -q "${HANDS_REQ[@]}"
+    uv_install .venv-hands "${HANDS_REQ[@]}"
     .venv-hands/bin/python -c "import mediapipe, numpy; assert mediapipe.__version__ == '0.10.21'; assert int(numpy.__version__.split('.')[0]) < 2"
     touch "$stamp"
   fi
