@@ -5,7 +5,7 @@ import dataclasses
 
 import numpy as np
 
-from clutter_helpers import cfgs  # noqa: F401  (a fixture)
+from clutter_helpers import candidates_until_chosen, cfgs  # noqa: F401  (cfgs: a fixture)
 
 
 def _with_align(lcfg, steps, keep_better=True):
@@ -18,8 +18,7 @@ def test_an_unaligned_right_cluster_ranks_below_the_coarse_cut_and_an_aligned_on
     clusters, but unaligned (off by the vote quantisation) its render ranks 21st and no right pose
     gets a coarse ICP pass; aligned by two projective ICP steps it is among the 12 that do. (The
     stages before the ICP are deterministic.)"""
-    from cell.bench.clutter import _errors, _Part, _targets
-    from cell.perception import scene_match as sm
+    from cell.bench.clutter import _Part, _targets
     from cell.perception.clutter import generate_scene
 
     ccfg, lcfg = cfgs
@@ -28,24 +27,8 @@ def test_an_unaligned_right_cluster_ranks_below_the_coarse_cut_and_an_aligned_on
     assert o.occlusion < 0.1
     part = _Part(o.name, lcfg)
 
-    class Stop(Exception):
-        pass
-
-    class Debug(dict):
-        def __setitem__(self, k, v):
-            super().__setitem__(k, v)
-            if k == "chosen":
-                raise Stop
-
     def right(cfg):
-        sv = sm._SceneView(scene.frame, cfg, None, None, {})
-        poses, groups = sv.hypotheses(part.tpl, {})
-        dbg = Debug()
-        try:
-            sm._detections(part.tpl, poses, sv, None, False, (), dbg, {}, groups)
-        except Stop:
-            pass
-        return {k: _errors(part, dbg[k], o.object2camera) for k in ("hyps", "chosen")}
+        return candidates_until_chosen(scene, part, cfg, o.object2camera)[1]
 
     e = right(_with_align(lcfg, ()))
     assert (e["hyps"] < 0.1).any() and not (e["chosen"] < 0.1).any()

@@ -6,7 +6,7 @@ import dataclasses
 
 import numpy as np
 
-from clutter_helpers import cfgs  # noqa: F401  (a fixture)
+from clutter_helpers import candidates_until_chosen, cfgs  # noqa: F401  (cfgs: a fixture)
 
 
 def _box_cloud(rng, half=0.04, n=7):
@@ -126,8 +126,7 @@ def test_a_partly_hidden_part_gets_a_right_start_from_its_segment(cfgs):
     right pose, but it ranks below hundreds of poses on the neighbours' faces and no right pose
     reaches the rendered check; its segment's own votes put one among the candidates given an
     ICP pass. (The stages before the ICP are deterministic.)"""
-    from cell.bench.clutter import _errors, _Part, _targets
-    from cell.perception import scene_match as sm
+    from cell.bench.clutter import _Part, _targets
     from cell.perception.clutter import generate_scene
 
     ccfg, lcfg = cfgs
@@ -137,24 +136,8 @@ def test_a_partly_hidden_part_gets_a_right_start_from_its_segment(cfgs):
     part = _Part(o.name, lcfg)
     on = dataclasses.replace(lcfg, candidates=dataclasses.replace(lcfg.candidates, segment_link_steps=1.5))
 
-    class Stop(Exception):
-        pass
-
-    class Debug(dict):
-        def __setitem__(self, k, v):
-            super().__setitem__(k, v)
-            if k == "chosen":
-                raise Stop
-
     def right(cfg):
-        sv = sm._SceneView(scene.frame, cfg, None, None, {})
-        poses, groups = sv.hypotheses(part.tpl, {})
-        dbg = Debug()
-        try:
-            sm._detections(part.tpl, poses, sv, None, False, (), dbg, {}, groups)
-        except Stop:
-            pass
-        return groups, {k: _errors(part, dbg[k], o.object2camera) for k in ("votes", "hyps", "chosen")}
+        return candidates_until_chosen(scene, part, cfg, o.object2camera, ("votes", "hyps", "chosen"))
 
     off = dataclasses.replace(lcfg, candidates=dataclasses.replace(lcfg.candidates, segment_link_steps=0.0))
     groups, e = right(off)

@@ -103,7 +103,7 @@ class ApiHandler:
             return False, e.to_dict() if _jsonable(e.detail) else {"error": e.code, "message": e.message}
         except Exception as e:  # a bug must become an error reply, not a dead callback thread
             log.error("internal error on %s: %s", suffix, traceback.format_exc())
-            return False, {"error": "internal_error", "message": f"{type(e).__name__}: {str(e)[:200]}"}
+            return False, _internal_error(e)
 
     def halt_kind(self, suffix: str, payload: bytes | None) -> str | None:
         """``"stop"`` or ``"abort"`` when the query is a well-formed ``cmd/stop`` or ``cmd/abort``
@@ -129,7 +129,7 @@ class ApiHandler:
             return False, json.dumps(e.to_dict() if _jsonable(e.detail) else {"error": e.code, "message": e.message})
         except Exception as e:  # a bug must become an error reply, not a dead callback thread
             log.error("internal error on state: %s", traceback.format_exc())
-            return False, json.dumps({"error": "internal_error", "message": f"{type(e).__name__}: {str(e)[:200]}"})
+            return False, json.dumps(_internal_error(e))
         return True, self.snapshot_json()
 
     def _body(self, payload: bytes | None, schema: str, empty=None):
@@ -188,6 +188,12 @@ class ApiHandler:
                         raise InvalidKey(f"job '{job}' has no result yet (status {st['status']})")
                     return st["result"]
         raise InvalidKey(f"no such key: cell/<id>/{suffix}")
+
+
+def _internal_error(e: Exception) -> dict:
+    """The reply body of a bug caught at a boundary (``internal_error``): its type and the first
+    200 characters of its message, never the traceback (that goes to the log)."""
+    return {"error": "internal_error", "message": f"{type(e).__name__}: {str(e)[:200]}"}
 
 
 def _jsonable(obj) -> bool:
@@ -269,12 +275,7 @@ class ZenohApi:
             else:
                 self._answer_state(query, ke, key, self._state_max_bytes)
         except Exception as e:
-            log.error("state endpoint: %s failed: %s", key, traceback.format_exc())
-            try:
-                self._answer(query, key, False,
-                             {"error": "internal_error", "message": f"{type(e).__name__}: {str(e)[:200]}"})
-            except Exception:  # already answered and dropped before the failure
-                pass
+            self._answer_internal(query, key, e, "state endpoint: %s failed: %s")
 
     def _on_query(self, query) -> None:
         """Zenoh's callback thread: verify, then route to a lane; never blocks on the cell, and
@@ -291,12 +292,17 @@ class ZenohApi:
                 return
             self._route(query, key)
         except Exception as e:
-            log.error("routing %s failed: %s", key, traceback.format_exc())
-            try:
-                self._answer(query, key, False,
-                             {"error": "internal_error", "message": f"{type(e).__name__}: {str(e)[:200]}"})
-            except Exception:  # already answered and dropped before the failure
-                pass
+            self._answer_internal(query, key, e, "routing %s failed: %s")
+
+    def _answer_internal(self, query, key: str, e: Exception, what: str) -> None:
+        """A callback's last resort: log ``what`` (``key``, the traceback) and answer
+        ``internal_error``, so that the querier never waits it out; a query already answered and
+        dropped before the failure is left as it is."""
+        log.error(what, key, traceback.format_exc())
+        try:
+            self._answer(query, key, False, _internal_error(e))
+        except Exception:  # already answered and dropped before the failure
+            pass
 
     def _answer_state(self, query, ke, key: str, max_bytes: int | None = None) -> None:
         """The ``state`` query (the hot read: a MES polls it), answered right here on the callback
@@ -345,8 +351,7 @@ class ZenohApi:
             self._answer(query, key, False, e.to_dict())
         except Exception as e:  # a bug in the check is a refusal, never an admitted request
             log.error("request check on %s failed: %s", key, traceback.format_exc())
-            self._answer(query, key, False,
-                         {"error": "internal_error", "message": f"{type(e).__name__}: {str(e)[:200]}"})
+            self._answer(query, key, False, _internal_error(e))
         return _REFUSED
 
     def _route(self, query, key: str) -> None:
