@@ -138,7 +138,7 @@ def test_state_queries_and_bare_gets_are_timed_in_the_same_run(tmp_path):
     state is, before and after a change (the reply bytes are re-encoded per snapshot)."""
     import dataclasses
 
-    from cell.bench.service import _state_and_bare_queries
+    from cell.bench.service import _state_queries
     from cell.configs import load_all
     from cell.service.app import CellService, free_tcp_endpoint
     from cell.service.client import CellClient
@@ -154,7 +154,9 @@ def test_state_queries_and_bare_gets_are_timed_in_the_same_run(tmp_path):
         c.wait_alive()
         first = c.state()
         assert first["startup"]["state"] in ("starting", "failed")
-        rtt, bare = _state_and_bare_queries(c, cfg, 230)
+        series = _state_queries(c, None, cfg, 230)
+        rtt, bare = series["state"], series["bare"]
+        assert set(series) == {"state", "bare"}  # no state endpoint asked for
         assert len(rtt) == len(bare) == 230
         assert all(x > 0 for x in rtt + bare)
         assert list(c._queriers) == ["state"]

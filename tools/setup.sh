@@ -39,7 +39,8 @@ apt_part() {
 # downloads, unpacks and byte-compiles in parallel where pip does one package after the other.
 # Session 18, a scratch clone, each tool with its own empty cache, same hour at load 7-13: the
 # main venv 702 -> 496 s wall (110 -> 91 s CPU), MediaPipe's 598 -> 244 s (83 -> 52 s CPU); the
-# same packages resolve (pip freeze identical but for uv itself). --compile-bytecode: every
+# same packages resolve (pip freeze identical but for uv itself; uv reads none of pip's own
+# configuration, so it takes them from PyPI, not this machine's local wheel folders). --compile-bytecode: every
 # installed module is byte-compiled now, as pip does, so no test process compiles one.
 UV_FLAGS=(--quiet --compile-bytecode)
 uv_install() {  # uv_install VENV ARGS...: uv into VENV (by pip), then ARGS into VENV (by uv)

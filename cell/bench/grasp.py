@@ -9,6 +9,7 @@ pads' midpoint lies from the demonstrator's thumb/index tips. ``--json`` gets on
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import json
 import os
@@ -135,46 +136,47 @@ def run_timed(demos, load, setup, methods, split_cfg, gripper, on_result=None):
     from ..grasp.demos import split_of
 
     objects, setup_s, records, failures = {}, {}, [], []
-    frozen_before = gc.get_freeze_count()
-    try:
-        _time_all(demos, load, setup, methods, split_cfg, gripper, on_result, objects, setup_s, records, failures,
-                  split_of)
-    finally:
-        if frozen_before == 0:
-            gc.unfreeze()
+    with _heap_given_back():
+        for i, demo in enumerate(demos):
+            if demo.object not in objects:
+                obj = load(demo.object)
+                t0 = time.perf_counter()
+                setup(obj)
+                setup_s[demo.object] = time.perf_counter() - t0
+                objects[demo.object] = obj
+            obj = objects[demo.object]
+            split = split_of(demo.name, split_cfg)
+            for m in methods:
+                gc.collect()  # untimed: the garbage of what ran before, then the heap out of reach
+                gc.freeze()
+                try:
+                    # the CPU clock is read outside the wall-clock window (it is a system call, not a
+                    # vDSO read like perf_counter): inside, it would add the same few µs to both methods
+                    c0 = time.process_time()
+                    t0 = time.perf_counter()
+                    res, skill = m.plan(obj, demo, i)
+                    elapsed = time.perf_counter() - t0
+                    cpu = time.process_time() - c0
+                except CellError as e:
+                    failures.append({"demo": demo.name, "method": m.name, "split": split, "error": e.code,
+                                     "message": e.message})
+                    continue
+                records.append(_record(demo, m.name, split, res, skill, elapsed, cpu, gripper))
+                if on_result is not None:
+                    on_result(demo, obj, m.name, res, skill)
     return records, failures, setup_s
 
 
-def _time_all(demos, load, setup, methods, split_cfg, gripper, on_result, objects, setup_s, records, failures,
-              split_of) -> None:
-    """:func:`run_timed`'s loop (the heap handling around it is the caller's)."""
-    for i, demo in enumerate(demos):
-        if demo.object not in objects:
-            obj = load(demo.object)
-            t0 = time.perf_counter()
-            setup(obj)
-            setup_s[demo.object] = time.perf_counter() - t0
-            objects[demo.object] = obj
-        obj = objects[demo.object]
-        split = split_of(demo.name, split_cfg)
-        for m in methods:
-            gc.collect()  # untimed: the garbage of what ran before, then the heap out of reach
-            gc.freeze()
-            try:
-                # the CPU clock is read outside the wall-clock window (it is a system call, not a
-                # vDSO read like perf_counter): inside, it would add the same few µs to both methods
-                c0 = time.process_time()
-                t0 = time.perf_counter()
-                res, skill = m.plan(obj, demo, i)
-                elapsed = time.perf_counter() - t0
-                cpu = time.process_time() - c0
-            except CellError as e:
-                failures.append({"demo": demo.name, "method": m.name, "split": split, "error": e.code,
-                                 "message": e.message})
-                continue
-            records.append(_record(demo, m.name, split, res, skill, elapsed, cpu, gripper))
-            if on_result is not None:
-                on_result(demo, obj, m.name, res, skill)
+@contextlib.contextmanager
+def _heap_given_back():
+    """Around :func:`run_timed`'s calls: the heap its calls froze (:func:`gc.freeze`) is given back
+    (:func:`gc.unfreeze`) at the end, unless something was frozen before it (then that owner's)."""
+    frozen_before = gc.get_freeze_count()
+    try:
+        yield
+    finally:
+        if frozen_before == 0:
+            gc.unfreeze()
 
 
 def _record(demo, method, split, res, skill, elapsed, cpu, gripper) -> dict:

@@ -90,10 +90,8 @@ def run(args) -> int:
         methods[m] = methods.get(m, 0) + 1
     compute = sorted(r["timings"]["compute_ms"] for r in ok)
     out = {
-        "state_query_ms": {"p50": statistics.median(rtt), "p90": _pct(rtt, 0.9), "p99": _pct(rtt, 0.99),
-                           "n": len(rtt)},
-        "bare_get_ms": {"p50": statistics.median(bare), "p90": _pct(bare, 0.9), "p99": _pct(bare, 0.99),
-                        "n": len(bare)},
+        "state_query_ms": _summary(rtt),
+        "bare_get_ms": _summary(bare),
         # the state endpoint (lowlatency transport, docs/service.md "The state endpoint") and its
         # bare get (the same transport settings), interleaved with the two above
         "state_endpoint_query_ms": _summary(series["endpoint"]),
@@ -170,8 +168,9 @@ def _summary(xs: list[float]) -> dict:
 
 
 def _bare_pair(server_conf, client_conf, timeout: float):
-    """A queryable replying ``payload`` at once on a session of ``server_conf``, and a querier of
-    it on a session of ``client_conf`` once it sees the queryable: ``(get, close)``."""
+    """A queryable replying at once on a session of ``server_conf``, and a querier of it on a
+    session of ``client_conf`` once it sees the queryable: ``(get, close, payload)``, where the
+    caller puts the reply's ``zenoh.ZBytes`` in ``payload["bytes"]`` before the first get."""
     import zenoh
 
     sessions, ents = [], []
@@ -216,9 +215,14 @@ def _state_queries(client, endpoint_client, cfg, n: int) -> dict[str, list[float
     """Round trips [ms], ``n`` of each, interleaved in blocks of :data:`QUERY_BLOCK`:
 
     - ``state``: ``client.state()`` on the service's main endpoint;
-    - ``bare``: the bench's bare get with the main endpoint's settings (:func:`_state_and_bare_queries`);
-    - ``endpoint``: ``endpoint_client.state()`` on the state endpoint (lowlatency transport);
-    - ``bare_lowlatency``: the bare get with the state endpoint's settings
+    - ``bare``: what a state query costs at least: a queryable on a second session opened as the
+      service's (``service_zenoh_config``) replies a prebuilt payload of the state's size at once,
+      queried from a session opened as ``CellClient`` opens its own (``client_zenoh_config``)
+      through a declared querier, the one reply taken as it arrives (as ``CellClient.query``
+      does, minus its JSON decoding);
+    - with ``endpoint_client`` (else these two are left out): ``endpoint``:
+      ``endpoint_client.state()`` on the state endpoint (lowlatency transport), and
+      ``bare_lowlatency``: the bare get with the state endpoint's settings
       (``state_zenoh_config`` and ``client_zenoh_config(lowlatency=True)``), the floor there."""
     import zenoh
 
@@ -227,16 +231,20 @@ def _state_queries(client, endpoint_client, cfg, n: int) -> dict[str, list[float
 
     raw = json.dumps(client.state()).encode("utf-8")
     no_auth = dataclasses.replace(cfg.auth, enabled=False)
-    ep, ep_ll = free_tcp_endpoint(), free_tcp_endpoint()
+    ep = free_tcp_endpoint()
     bare, close_bare, p1 = _bare_pair(service_zenoh_config(f"{cfg.cell_id}-bare", cfg.bus, no_auth, ep),
                                       client_zenoh_config(ep), client.timeout)
     try:
-        bare_ll, close_ll, p2 = _bare_pair(state_zenoh_config(f"{cfg.cell_id}-bare", cfg.bus, no_auth, ep_ll),
-                                           client_zenoh_config(ep_ll, lowlatency=True), client.timeout)
+        close_ll = None
+        calls = {"state": client.state, "bare": bare}
+        p1["bytes"] = zenoh.ZBytes(raw)  # a prebuilt reply of the state's size
+        if endpoint_client is not None:
+            ep_ll = free_tcp_endpoint()
+            bare_ll, close_ll, p2 = _bare_pair(state_zenoh_config(f"{cfg.cell_id}-bare", cfg.bus, no_auth, ep_ll),
+                                               client_zenoh_config(ep_ll, lowlatency=True), client.timeout)
+            p2["bytes"] = p1["bytes"]
+            calls.update(endpoint=endpoint_client.state, bare_lowlatency=bare_ll)
         try:
-            p1["bytes"] = p2["bytes"] = zenoh.ZBytes(raw)  # a prebuilt reply of the state's size
-            calls = {"state": client.state, "bare": bare, "endpoint": endpoint_client.state,
-                     "bare_lowlatency": bare_ll}
             out: dict[str, list[float]] = {k: [] for k in calls}
             for f in calls.values():  # warm-up
                 for _ in range(QUERY_BLOCK):
@@ -249,70 +257,11 @@ def _state_queries(client, endpoint_client, cfg, n: int) -> dict[str, list[float
                         f()
                         xs.append(1000 * (time.perf_counter() - t0))
         finally:
-            close_ll()
+            if close_ll is not None:
+                close_ll()
     finally:
         close_bare()
     return out
-
-
-def _state_and_bare_queries(client, cfg, n: int) -> tuple[list[float], list[float]]:
-    """``n`` state queries (``client.state()``) and ``n`` bare Zenoh gets, interleaved in blocks,
-    each round trip [ms]. The bare get is what a state query costs at least: a queryable on a
-    second session opened as the service's (``service_zenoh_config``) replies a prebuilt
-    payload of the state's size at once, queried from a session opened as ``CellClient`` opens
-    its own (``client_zenoh_config``) through a declared querier, the one reply taken as it
-    arrives (as ``CellClient.query`` does, minus its JSON decoding)."""
-    import zenoh
-
-    from cell.service.app import free_tcp_endpoint
-    from cell.service.zconf import client_zenoh_config, service_zenoh_config
-
-    payload = zenoh.ZBytes(json.dumps(client.state()).encode("utf-8"))
-    enc = zenoh.Encoding.APPLICATION_JSON
-
-    def reply(q):
-        with q:
-            q.reply(q.key_expr, payload, encoding=enc)
-
-    endpoint = free_tcp_endpoint()
-    server = zenoh.open(service_zenoh_config(f"{cfg.cell_id}-bare", cfg.bus, dataclasses.replace(cfg.auth, enabled=False),
-                                             endpoint))
-    rtt: list[float] = []
-    bare: list[float] = []
-    try:
-        queryable = server.declare_queryable("bench/bare", reply, complete=True)
-        querier_session = zenoh.open(client_zenoh_config(endpoint))
-        try:
-            querier = querier_session.declare_querier("bench/bare", consolidation=zenoh.ConsolidationMode.NONE,
-                                                      timeout=client.timeout)
-
-            def get():
-                for r in querier.get():
-                    r.ok.payload.to_bytes()
-                    break
-
-            deadline = time.monotonic() + READY_TIMEOUT_S
-            while not querier.matching_status and time.monotonic() < deadline:
-                time.sleep(READY_POLL_S)
-            for _ in range(QUERY_BLOCK):  # warm-up
-                client.state()
-                get()
-            while len(rtt) < n:
-                for _ in range(min(QUERY_BLOCK, n - len(rtt))):
-                    t0 = time.perf_counter()
-                    client.state()
-                    rtt.append(1000 * (time.perf_counter() - t0))
-                for _ in range(min(QUERY_BLOCK, n - len(bare))):
-                    t0 = time.perf_counter()
-                    get()
-                    bare.append(1000 * (time.perf_counter() - t0))
-            querier.undeclare()
-        finally:
-            querier_session.close()
-        queryable.undeclare()
-    finally:
-        server.close()
-    return rtt, bare
 
 
 def _global_only(stages, n: int) -> dict:

@@ -646,10 +646,17 @@ def localise_in_clutter(frame, model, cfg: ClutterLocalisationConfig | None = No
     tpl = model if isinstance(model, ClutterTemplate) and model.cfg == cfg else ClutterTemplate(model, cfg)
     stage: dict[str, float] = {}
     sv = _SceneView(frame, cfg, exclude_mask, table_in_camera, stage)
+    return _localise_on(sv, tpl, cfg.decision, t0, stage, all_instances, extra_starts, debug)
+
+
+def _localise_on(sv: "_SceneView", tpl, dc: DecisionConfig, t0: float, stage: dict, all_instances: bool = False,
+                 extra_starts=(), debug: dict | None = None) -> SceneLocalisation:
+    """One part ``tpl`` in the scene view ``sv``: its candidates, their detections, the decision
+    (:func:`localise_in_clutter`'s steps after the scene cloud; ``t0`` the call's start for its
+    ``time_s``). Raises the decision's :class:`~cell.perception.errors.PerceptionError`."""
     poses, groups = sv.hypotheses(tpl, stage)
     dets = _detections(tpl, poses, sv, None, all_instances, extra_starts, debug, stage, groups)
-    return _decide(tpl, dets, len(poses), cfg.decision, all_instances, time.perf_counter() - t0, stage,
-                   sv.evidence(tpl))
+    return _decide(tpl, dets, len(poses), dc, all_instances, time.perf_counter() - t0, stage, sv.evidence(tpl))
 
 
 class _SceneView:
@@ -1260,12 +1267,8 @@ def localise_exclusive(frame, models: dict, cfg: ClutterLocalisationConfig,
     out: dict = {}
     answers = []
     for name, tpl in models.items():
-        t = time.perf_counter()
         try:
-            poses, groups = sv.hypotheses(tpl, stage)
-            dets = _detections(tpl, poses, sv, None, False, (), None, stage, groups)
-            answers.append((name, _decide(tpl, dets, len(poses), dc, False, time.perf_counter() - t, stage,
-                                          sv.evidence(tpl))))
+            answers.append((name, _localise_on(sv, tpl, dc, time.perf_counter(), stage)))
         except PerceptionError as e:
             out[name] = e
     claimed = np.zeros(sv.depth.shape, bool)
