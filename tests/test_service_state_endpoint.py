@@ -9,6 +9,7 @@ with auth on, every request proof is checked there as on the main endpoint."""
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import time
@@ -22,7 +23,7 @@ from cell.errors import ConfigError
 from cell.service.app import CellService, free_tcp_endpoint
 from cell.service.auth import InsecureEndpoint
 from cell.service.client import CellClient
-from cell.service.errors import RemoteError
+from cell.service.errors import RemoteError, ServiceUnavailable
 from cell.service.zconf import client_zenoh_config, state_zenoh_config, write_credentials
 
 
@@ -192,3 +193,98 @@ def test_the_bench_times_both_endpoints_and_both_bare_gets_interleaved(tmp_path)
         assert set(series) == {"state", "bare", "endpoint", "bare_lowlatency"}
         assert all(len(xs) == n and min(xs) > 0 for xs in series.values())
         assert ce.state() == c.state()
+
+
+_MUTATIONS = (
+    lambda st: st.__setitem__("state", "idle"),
+    lambda st: st.update(state="idle"),
+    lambda st: st.pop("state"),
+    lambda st: st.setdefault("new", 1),
+    lambda st: st.__delitem__("state"),
+    lambda st: st.clear(),
+    lambda st: st.__init__({"state": "idle"}),
+    lambda st: st.__ior__({"state": "idle"}),
+    lambda st: st["allowed"].append("start"),
+    lambda st: st["allowed"].__setitem__(slice(None), []),
+    lambda st: st["allowed"].__iadd__(["start"]),
+    lambda st: st["allowed"].sort(),
+    lambda st: st["control"].__setitem__("mode", "local"),
+    lambda st: st["startup"].update(state="ready"),
+)
+
+
+@pytest.mark.parametrize("on_endpoint", [True, False], ids=["state endpoint", "main endpoint"])
+def test_an_unchanged_state_is_one_read_only_value_and_a_changed_one_is_never_answered_stale(tmp_path, on_endpoint):
+    """``CellClient.state`` answers a reply equal to its previous one with the same read-only
+    value (no decoding), and decodes every other reply: after each change of the service's state
+    the client has the new state, equal to what a default-config MES decodes itself; the value a
+    caller holds can be changed by no caller; the client still asks the service every time."""
+    cfg = _cfg(tmp_path)
+    svc = _service(cfg).start()
+    try:
+        with CellClient(svc.endpoint, cfg.cell_id, timeout=1.0,
+                        state_connect=svc.state_listen if on_endpoint else None) as c:
+            c.wait_alive()
+            s = _default_session(svc.endpoint)
+            try:
+                def raw_state():
+                    [(ok, body)] = _wait_answered(s, f"cell/{cfg.cell_id}/state")
+                    assert ok
+                    return body
+
+                first = c.state()
+                again = c.state()
+                assert again is first  # the same reply bytes: the held value
+                assert first == raw_state() and json.loads(json.dumps(first)) == raw_state()
+                assert isinstance(first, dict) and isinstance(first["allowed"], list)
+                before = json.dumps(first)
+                for mutate in _MUTATIONS:
+                    with pytest.raises(TypeError, match="read-only"):
+                        mutate(first)
+                assert json.dumps(first) == before and c.state() is first
+                mine = copy.deepcopy(first)  # a plain mutable copy for a caller that wants one
+                mine["allowed"].append("start")
+                mine["state"] = "idle"
+                assert type(mine) is dict and c.state() == first and json.dumps(first) == before
+                # every change is decoded: never the held value of an earlier reply
+                seen = [first]
+                for probe in (1, 2, 1, "x" * 300, None):
+                    svc.executor.sm.set_extra("probe", probe)
+                    st = c.state()
+                    assert st["probe"] == probe and st == raw_state()
+                    assert all(st is not old for old in seen)
+                    seen.append(st)
+                    assert c.state() is st
+                assert "probe" not in first and json.dumps(first) == before
+            finally:
+                s.close()
+            svc.close()
+            with pytest.raises(ServiceUnavailable):  # asked every time: no answer from the held value
+                c.state()
+    finally:
+        svc.close()
+
+
+def test_a_signing_client_sends_a_verified_proof_with_every_state_query_while_the_value_is_held(tmp_path):
+    """Auth on: the held value saves the decoding only; each ``state()`` is a query with its own
+    request proof, checked by the service's guard (on both endpoints)."""
+    pw = write_credentials(tmp_path / "creds", ["mes"])
+    cfg = _cfg(tmp_path, enabled=True, dictionary_file=str(tmp_path / "creds" / "credentials.txt"))
+    with _service(cfg) as svc:
+        guard, calls = svc.api.guard, []
+        check = guard.check
+
+        def counted(*args):
+            calls.append(args[0])
+            return check(*args)
+
+        guard.check = counted
+        for state_connect in (svc.state_listen, None):
+            with CellClient(svc.endpoint, cfg.cell_id, "mes", pw["mes"], state_connect=state_connect) as c:
+                c.wait_alive()
+                first = c.state()
+                del calls[:]
+                assert all(c.state() is first for _ in range(5))
+                assert calls == [f"cell/{cfg.cell_id}/state"] * 5
+                svc.executor.sm.set_extra("probe", state_connect)
+                assert c.state()["probe"] == state_connect

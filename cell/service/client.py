@@ -46,6 +46,74 @@ def _loads(raw: bytes) -> Any:
         return json.loads(raw)
 
 
+def _read_only(self, *args, **kwargs):
+    raise TypeError("a state reply is read-only: the client hands the same object to every caller "
+                    "while the state is unchanged; copy.deepcopy() gives a mutable copy")
+
+
+class FrozenDict(dict):
+    """A JSON object that refuses changes through its methods: :meth:`CellClient.state`'s reply,
+    shared by every call that gets the same reply bytes. It is a ``dict`` for everything that
+    reads (``==``, ``json.dumps``, ``isinstance``, jsonschema); ``copy()`` is a plain shallow
+    copy and ``copy.deepcopy`` a plain mutable tree (:func:`thaw`)."""
+
+    __slots__ = ()
+    __init__ = __setitem__ = __delitem__ = __ior__ = _read_only
+    clear = pop = popitem = setdefault = update = _read_only
+
+    def __deepcopy__(self, memo) -> dict:
+        return thaw(self)
+
+    def __reduce_ex__(self, protocol):
+        return thaw, (dict(self),)
+
+
+class FrozenList(list):
+    """A JSON array that refuses changes through its methods (see :class:`FrozenDict`)."""
+
+    __slots__ = ()
+    __init__ = __setitem__ = __delitem__ = __iadd__ = __imul__ = _read_only
+    append = extend = insert = pop = remove = clear = sort = reverse = _read_only
+
+    def __deepcopy__(self, memo) -> list:
+        return thaw(self)
+
+    def __reduce_ex__(self, protocol):
+        return thaw, (list(self),)
+
+
+def freeze(value: Any) -> Any:
+    """Decoded JSON as :class:`FrozenDict` / :class:`FrozenList` (scalars are immutable already):
+    each container copied in C, only the nested containers visited in Python."""
+    t = type(value)
+    if t is dict:
+        out = dict.__new__(FrozenDict)
+        dict.update(out, value)
+        for k, v in value.items():
+            tv = type(v)
+            if tv is dict or tv is list:
+                dict.__setitem__(out, k, freeze(v))
+        return out
+    if t is list:
+        out = list.__new__(FrozenList)
+        list.extend(out, value)
+        for i, v in enumerate(value):
+            tv = type(v)
+            if tv is dict or tv is list:
+                list.__setitem__(out, i, freeze(v))
+        return out
+    return value
+
+
+def thaw(value: Any) -> Any:
+    """A plain mutable copy of (frozen) decoded JSON."""
+    if isinstance(value, dict):
+        return {k: thaw(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [thaw(v) for v in value]
+    return value
+
+
 class CellClient:
     """Connects to the service (or its router) and speaks ``cell/<cell_id>/...``.
 
@@ -81,6 +149,9 @@ class CellClient:
         self._queriers: dict = {}
         self._querier_lock = threading.Lock()
         self._state_querier = None  # _queriers["state"] once declared: state()'s own path
+        # state()'s last reply: (its payload bytes, its frozen value), swapped as one reference;
+        # an equal reply is answered with the same read-only value, without decoding it again
+        self._state_held: tuple[bytes, Any] | None = None
         # the state endpoint's session and its state querier (declared at once: state() then
         # never takes the generic path)
         self.state_session = None
@@ -226,9 +297,13 @@ class CellClient:
         The service answers every query with exactly one reply (one dispatcher queryable,
         ``cell.service.api``), so this asks for it unconsolidated and returns on it, without
         waiting for the query's final message (which follows once the service drops the query)."""
+        return self._value(*self._ask(suffix, body, timeout, operator))
+
+    def _ask(self, suffix: str, body: Any = None, timeout: float | None = None,
+             operator: str | None = None) -> tuple[bool, bytes]:
+        """:meth:`query`'s one reply, undecoded: ``(ok, payload bytes)``."""
         key = f"{self.prefix}/{suffix}"
         data = None if body is None else json.dumps(body).encode("utf-8")
-        first = None
         # no consolidation: Zenoh's default (latest per key) holds every reply back until the
         # final; there is one reply, so nothing to consolidate
         kw = self._query_kw(key, data, operator)
@@ -247,11 +322,8 @@ class CellClient:
             replies = self.session.get(key, timeout=timeout or self.timeout, consolidation=_NO_CONSOLIDATION, **kw)
         for r in replies:
             sample = r.ok
-            first = (True, sample.payload.to_bytes()) if sample is not None else (False, r.err.payload.to_bytes())
-            break
-        if first is None:
-            raise ServiceUnavailable(f"no reply on {self.prefix}/{suffix} (service down or access denied)")
-        return self._value(*first)
+            return (True, sample.payload.to_bytes()) if sample is not None else (False, r.err.payload.to_bytes())
+        raise ServiceUnavailable(f"no reply on {self.prefix}/{suffix} (service down or access denied)")
 
     @staticmethod
     def _value(ok: bool, raw: bytes) -> Any:
@@ -282,26 +354,46 @@ class CellClient:
     # ``operator``: the pendant's logged-in operator, recorded as ``pendant:<operator>`` (the
     # service refuses it from any other principal); ignored with auth off.
     def state(self) -> dict:
-        """``cell/<id>/state``: :meth:`query` ``("state")``, the same reply and errors. A MES polls
-        it, so once the state querier is declared (by the first call), a client without request
-        proofs (auth off) asks it directly, skipping the generic query's key and proof handling.
-        With a state endpoint (``state_connect``) it asks there, with the request proof when this
-        client signs (auth on)."""
+        """``cell/<id>/state``: the same reply and errors as :meth:`query` ``("state")``, as a
+        read-only value (:class:`FrozenDict`, nested objects and arrays frozen too): a reply
+        equal, byte for byte, to this client's previous one is answered with the same object,
+        without decoding it again (a MES polls an unchanged state; the decoding after the reply
+        was most of the query's margin over a bare Zenoh get: docs/service.md, session 19). Any
+        other reply is decoded. ``copy.deepcopy`` of it is a plain mutable copy.
+
+        Once the state querier is declared (by the first call), a client without request proofs
+        (auth off) asks it directly, skipping the generic query's key and proof handling. With a
+        state endpoint (``state_connect``) it asks there, with the request proof when this client
+        signs (auth on)."""
         querier = self._endpoint_querier
         if querier is not None:
-            kw = {} if self._signer is None else self._query_kw(f"{self.prefix}/state", None, None)
-            replies = querier.get(**kw)
+            replies = querier.get() if self._signer is None else querier.get(
+                **self._query_kw(f"{self.prefix}/state", None, None))
         else:
             querier = self._state_querier
             if querier is None or self._signer is not None:
-                return self.query("state")
+                return self._state_value(*self._ask("state"))
             replies = querier.get()
         for r in replies:
             sample = r.ok
-            if sample is not None:
-                return self._value(True, sample.payload.to_bytes())
-            return self._value(False, r.err.payload.to_bytes())
+            if sample is None:
+                return self._value(False, r.err.payload.to_bytes())
+            raw = sample.payload.to_bytes()
+            held = self._state_held
+            if held is not None and held[0] == raw:
+                return held[1]
+            return self._state_value(True, raw)
         raise ServiceUnavailable(f"no reply on {self.prefix}/state (service down or access denied)")
+
+    def _state_value(self, ok: bool, raw: bytes) -> Any:
+        """:meth:`state`'s value of one reply: the held one for the same bytes, else decoded
+        (:meth:`_value`: an error reply raises), frozen and held."""
+        held = self._state_held
+        if ok and held is not None and held[0] == raw:
+            return held[1]
+        value = freeze(self._value(ok, raw))
+        self._state_held = (raw, value)
+        return value
 
     def health(self) -> dict:
         """Workers and storage of the service (``cell/<id>/health``, any authorised reader)."""
