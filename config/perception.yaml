@@ -184,6 +184,7 @@ clutter:                     # localisation among other objects (cell/perception
     instance_centre_diameters: 0.30  # --all: distinct instances; and a rival for `ambiguous` must lie within this of the best (session 10)
     min_confidence: 0.62       # session 17 (reproducible code, tuning seeds 1000-1023 replayed: 0.55 -> 71 / 3, 0.60 -> 69 / 0,
                                # 0.62 -> 68 / 0, 0.65 -> 67 / 0; the highest wrong at 0.591); 0.65 in sessions 15-16, 0.60 in 12-14
+                               # (session 19: with outline_crease_deg 25 the tuning replay gave 0.62 -> 140 / 1, 0.65 -> 140 / 0 right < 50 % / wrong)
     max_unknown_share: 0.60    # session 10: answers over a depth hole (most of the render without depth) were wrong as often as right (tuning seeds 1000-1047)
     max_ring_unknown_share: 0.50  # session 11: ... refused only when the hole goes on past the outline (more of the ring without depth): a dark part's own hole ends there
     distant_rivals: true       # session 11: a pose at another place within the margin that fails only min_confidence makes the answer ambiguous
@@ -203,6 +204,15 @@ clutter:                     # localisation among other objects (cell/perception
     answer_rays: 3200
     answer_tight_sigmas: 1.5
     answer_weights: [-1.028, 0.848, -2.130, 1.856, -1.611, 1.736]
+    # session 19: at the answer the outline continuation (of the first-stage confidence under answer_weights) counts only
+    # where the observed surface goes on without bending by outline_crease_deg or more from the normal of the part's fitting
+    # pixels beside it (a neighbour flush with the part meets it at a crease; a pose pasted into a larger face does not).
+    # Normals: the depth box-filtered over outline_crease_box_px, differenced over +- outline_crease_baseline_px. 0 = off.
+    # Shipped off: tuning seeds 1000-1047 replayed at 25 deg / min_confidence 0.65: 135 -> 140 right < 50 %, 0 wrong; the report
+    # seeds 0:20 run once: 77.4 -> 79.6 % but wrong 2 -> 4 of 80 (docs/perception.md, "Session 19 (clut2)")
+    outline_crease_deg: 0.0
+    outline_crease_box_px: 5
+    outline_crease_baseline_px: 3
     # session 18, localise_exclusive (`cell bench perception --clutter --mode exclusive`): the parts in view each
     # localised alone, then an answer with more than this share of its explained pixels already explained by a more
     # confident answer of another part is refused (tuning seeds 1000-1047: the right answers share <= 6 %, the wrong

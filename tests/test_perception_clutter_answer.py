@@ -134,3 +134,90 @@ def test_calibrate_answer_recovers_weights_that_separate_right_from_wrong():
     alone = np.zeros(N_ANSWER_FEATURES)
     alone[1] = 1.0  # the first stage alone ranks them no better than chance
     assert right_first(alone) < 0.7
+
+
+def _with_crease(lc, deg=25.0):
+    """``lc`` with the session-19 crease test on at ``deg`` (shipped off: ``outline_crease_deg`` 0)."""
+    return dataclasses.replace(lc, decision=dataclasses.replace(lc.decision, outline_crease_deg=deg))
+
+
+def _face_scene(tpl):
+    """The cracker box 0.7 m away, its large face towards the camera (93 % of its render), and the
+    plane of that face (fitted to its rendered points): ``(intr, pose, part render, plane depth)``."""
+    from scipy.spatial.transform import Rotation
+
+    from drivers.camera.base import Intrinsics
+    from cell.perception.scene_match import _render_grid
+
+    intr = Intrinsics(width=640, height=480, fx=615.0, fy=615.0, cx=320.0, cy=240.0)
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_rotvec([np.pi / 2, 0.0, 0.0]).as_matrix()
+    pose[:3, 3] = -pose[:3, :3] @ tpl.centre + [0.0, 0.0, 0.7]
+    part = _render_grid(tpl, pose, intr, 0, intr.width, 0, intr.height, 1)
+    vv, uu = np.mgrid[0:intr.height, 0:intr.width]
+    ray = np.stack([(uu - intr.cx) / intr.fx, (vv - intr.cy) / intr.fy, np.ones(uu.shape)], axis=-1)
+    face = (part > 0) & (part < part[part > 0].min() + 0.003)
+    pts = ray[face] * part[face][:, None]
+    c = pts.mean(axis=0)
+    n = np.linalg.svd(pts - c)[2][2]
+    return intr, pose, part, (n @ c) / (ray @ n)
+
+
+def _surrounded(part, plane, intr, slope):
+    """Depth (H, W): the part's render, and around it a surface that starts on the plane of its
+    face at its outline and recedes from that plane at ``slope`` (depth per lateral distance): 0
+    continues the part's face (a pose pasted into a larger face), 1.7 / 3 bend away by 60° / 72°
+    (a neighbour flush against the part at a crease)."""
+    from scipy.ndimage import distance_transform_edt
+
+    dist = distance_transform_edt(part == 0) * float(np.median(part[part > 0])) / intr.fx
+    depth = plane + slope * dist
+    depth[part > 0] = part[part > 0]
+    return depth
+
+
+def test_unbent_tells_a_flush_neighbour_from_a_larger_face(cfgs):
+    """Session 19: the surface around the part goes on at its depth in each scene (no depth edge at
+    the outline), so the outline continuation cannot tell them apart; where it keeps the part's
+    face's normal (a larger face the pose is pasted into) most of it is `unbent`, where it bends at
+    a crease (a neighbour flush with the part) little is, the less the sharper the crease. (Not 1
+    for the face: the ring's normals are taken over a few pixels that reach the box's bevelled
+    edges.) With `outline_crease_deg` 0 the feature is off (1)."""
+    from cell.perception.scene_match import answer_features
+
+    lc = _with_crease(cfgs[1])
+    tpl = _part("ycb/003_cracker_box", lc)
+    intr, pose, part, plane = _face_scene(tpl)
+    f = {sl: answer_features(tpl, pose, _surrounded(part, plane, intr, sl), intr, lc) for sl in (0.0, 1.7, 3.0)}
+    assert all(x["outline_edge"] < 0.35 for x in f.values())
+    assert f[0.0]["unbent"] > 0.6
+    assert f[1.7]["unbent"] < f[0.0]["unbent"] - 0.25
+    assert f[3.0]["unbent"] < 0.3
+    off = _with_crease(lc, 0.0)
+    assert answer_features(tpl, pose, _surrounded(part, plane, intr, 3.0), intr, off)["unbent"] == 1.0
+
+
+def test_the_answer_discounts_only_a_continuation_that_bends(cfgs):
+    """The first-stage confidence at the answer (`answer_first_stage`): unchanged when the whole
+    continuation is unbent, its logit raised by the continuation weights times the bent part
+    otherwise; and a refined detection beside a creased neighbour is recalibrated from it."""
+    from cell.perception.scene_match import Detection, _recalibrated, answer_confidence, answer_first_stage
+
+    lc = _with_crease(cfgs[1])
+    w = lc.decision.confidence_weights
+    d = Detection(np.eye(4), score=0.9, visible_fraction=0.8, continuation=0.2, colour_continuation=0.05)
+    assert answer_first_stage(0.4, dataclasses.replace(d, unbent=1.0), lc.decision) == 0.4
+    half = answer_first_stage(0.4, dataclasses.replace(d, unbent=0.5), lc.decision)
+    logit = lambda c: np.log(c / (1 - c))
+    assert logit(half) - logit(0.4) == pytest.approx(-w[4] * 0.1, rel=1e-9)   # colour 0.05 <= 0.1: unchanged
+    none = answer_first_stage(0.4, dataclasses.replace(d, unbent=0.0), lc.decision)
+    assert logit(none) - logit(0.4) == pytest.approx(-w[4] * 0.2 - w[7] * 0.05, rel=1e-9)
+    tpl = _part("ycb/003_cracker_box", lc)
+    intr, pose, part, plane = _face_scene(tpl)
+    depth = _surrounded(part, plane, intr, 3.0)
+    det = Detection(pose, score=0.8, visible_fraction=0.9, confidence=0.5, continuation=0.3)
+    r = _recalibrated(tpl, det, depth, intr, lc, None)
+    f = {k: getattr(r, k) for k in ("residual", "outline_edge", "outline_front", "tight_fit")}
+    assert r.unbent < 0.3
+    assert r.confidence == pytest.approx(answer_confidence(answer_first_stage(0.5, r, lc.decision), f, lc.decision))
+    assert r.confidence > answer_confidence(0.5, f, lc.decision)

@@ -472,10 +472,12 @@ def harvest_answers(ccfg, lcfg, seeds) -> list:
     """Per asked part of the scenes ``seeds``: (part, seed, scene object, evidence of the frame,
     its refined detections, their labels (D,), their :func:`answer_design` rows (D, F)); the
     first-stage confidence recomputed from each detection's counts (:func:`_confidence`, as
-    ``_refine`` computes it before the recalibration)."""
+    ``_refine`` computes it before the recalibration), its outline continuation scaled by the
+    detection's ``unbent`` as the recalibration takes it (:func:`answer_first_stage`)."""
     from ..perception.clutter import generate_scene
     from ..perception.errors import PerceptionError
-    from ..perception.scene_match import N_ANSWER_FEATURES, _confidence, _SceneView, answer_design, localise_in_clutter
+    from ..perception.scene_match import (N_ANSWER_FEATURES, _confidence, _SceneView, answer_design, answer_first_stage,
+                                         localise_in_clutter)
 
     bench, dc = ccfg.bench, lcfg.decision
     parts: dict[str, _Part] = {}
@@ -493,12 +495,12 @@ def harvest_answers(ccfg, lcfg, seeds) -> list:
             dets = dbg.get("detections", [])
             rows = []
             for d in dets:
+                f = {"residual": d.residual, "outline_edge": d.outline_edge, "outline_front": d.outline_front,
+                     "tight_fit": d.tight_fit}
                 sc = {"fit": d.fit, "violate": d.violate, "occluded": d.occluded, "unknown": d.unknown,
                       "continuation": d.continuation, "visible_fraction": d.visible_fraction,
                       "colour_continuation": d.colour_continuation}
-                f = {"residual": d.residual, "outline_edge": d.outline_edge, "outline_front": d.outline_front,
-                     "tight_fit": d.tight_fit}
-                rows.append(answer_design(_confidence(sc, dc, d.fitness), f))
+                rows.append(answer_design(answer_first_stage(_confidence(sc, dc, d.fitness), d, dc), f))
             y = np.array([part.error(d.object2camera, o.object2camera) < bench.add_threshold * part.tpl.diameter
                           for d in dets], float)
             asks.append((part, seed, o, view.evidence(part.tpl), dets, y, np.array(rows).reshape(len(dets), N_ANSWER_FEATURES)))

@@ -176,6 +176,10 @@ class DecisionConfig:
     answer_rays: int             # session 15: each refined detection rendered again with at most this many rays (0 = off) ...
     answer_tight_sigmas: float   # ... its depth residuals about their median within this many sigma(z) are a tight fit ...
     answer_weights: tuple[float, ...]  # ... and its confidence recalibrated on the answer features (N_ANSWER_FEATURES)
+    outline_crease_deg: float            # session 19: at the answer stage the outline continuation counts only where the observed
+                                 # surface keeps the normal of the part's fitting pixels beside it (bent by < this; 0 = off)
+    outline_crease_box_px: int           # the observed normals: the depth box-filtered over this many pixels ...
+    outline_crease_baseline_px: int      # ... and differenced over +- this many pixels
     claimed_share_max: float     # session 18, localise_exclusive: an answer with more than this share of its fitting pixels
                                  # explained by a more confident accepted answer of another part is refused (1.0 = off)
     add_points: int              # model points used for ADD-S between candidates
@@ -238,6 +242,11 @@ class Detection:
         Scene points fed to ICP.
     residual, outline_edge, outline_front, tight_fit : float
         The answer features (:func:`answer_features`, session 15; 0 when ``answer_rays`` is 0).
+    unbent : float
+        Of the outline ring where the surface goes on at the model's depth (at the answer's render),
+        the share where it also keeps the normal of the part's fitting pixels beside it (session 19;
+        1 when it goes on nowhere or ``outline_crease_deg`` is 0): a neighbour flush with the part meets it
+        at a crease, a pose pasted into a larger face does not.
     """
 
     object2camera: np.ndarray
@@ -258,6 +267,7 @@ class Detection:
     outline_edge: float = 0.0
     outline_front: float = 0.0
     tight_fit: float = 0.0
+    unbent: float = 1.0
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -916,7 +926,7 @@ def _detections(tpl, poses: np.ndarray, sv: _SceneView, explained, all_instances
         dets.sort(key=lambda d: -d.confidence)
     if dc.answer_rays > 0 and dets:
         # the refined detections' confidence recalibrated on a finer render (answer_features)
-        dets = [_recalibrated(tpl, d, depth, intr, cfg, exclude_mask) for d in dets]
+        dets = [_recalibrated(tpl, d, depth, intr, cfg, exclude_mask, plane) for d in dets]
         dets.sort(key=lambda d: -d.confidence)
     if debug is not None:
         debug["detections"] = dets
@@ -1501,7 +1511,7 @@ N_ANSWER_FEATURES = 6
 
 
 def answer_features(tpl, o2c: np.ndarray, depth: np.ndarray, intr, cfg: ClutterLocalisationConfig,
-                    exclude_mask: np.ndarray | None = None) -> dict:
+                    exclude_mask: np.ndarray | None = None, plane=None) -> dict:
     """Evidence about one refined pose that the coarse verification (<= ``verify.max_rays`` rays,
     a tolerance ``tau(z)`` wide enough for the sensor's bias) does not see (session 15).
 
@@ -1519,13 +1529,19 @@ def answer_features(tpl, o2c: np.ndarray, depth: np.ndarray, intr, cfg: ClutterL
       outline: the table or the background seen past the part) — positive evidence for the
       outline, where the continuation term is negative evidence;
     - ``outline_front``: the share of that ring where the observed depth lies in front of the
-      model by more than ``tau`` (the outline runs under another surface).
+      model by more than ``tau`` (the outline runs under another surface);
+    - ``unbent`` (session 19, with ``decision.outline_crease_deg`` > 0): of that ring where the observed
+      surface goes on at the model's depth within ``tau`` (off the support ``plane`` when given, as
+      the verification's continuation), the share where the observed normal is within
+      ``outline_crease_deg`` of the mean observed normal of the fitting pixels beside it
+      (:func:`observed_normals`; 1 where it goes on nowhere). It scales the outline continuation
+      of the first-stage confidence at the answer (:func:`answer_first_stage`).
 
-    Returns a dict with those four values (``residual`` 9 and the shares 0 when fewer than 10
-    pixels fit)."""
+    Returns a dict with those five values (``residual`` 9, the shares 0 and ``unbent`` 1 when
+    fewer than 10 pixels fit)."""
     vc, dc = cfg.verify, cfg.decision
     box, r = render_depth(tpl, o2c, intr, dc.answer_rays)
-    out = {"residual": 9.0, "tight_fit": 0.0, "outline_edge": 0.0, "outline_front": 0.0}
+    out = {"residual": 9.0, "tight_fit": 0.0, "outline_edge": 0.0, "outline_front": 0.0, "unbent": 1.0}
     if r is None:
         return out
     u0, v0, s = box
@@ -1558,7 +1574,76 @@ def answer_features(tpl, o2c: np.ndarray, depth: np.ndarray, intr, cfg: ClutterL
     n = max(1, int(near.sum()))
     out["outline_edge"] = float((near & (ro > rz + tau_r)).sum() / n)
     out["outline_front"] = float((near & (ro > 0) & (ro < rz - tau_r)).sum() / n)
+    if dc.outline_crease_deg > 0:
+        goes_on = near & (ro > 0) & (np.abs(ro - rz) <= tau_r)
+        if plane is not None and goes_on.any():
+            vv, uu = np.nonzero(ring)
+            i = np.flatnonzero(goes_on)
+            goes_on[i] = _plane_distance(plane, ro[i], u0 + uu[i] * s, v0 + vv[i] * s) > plane[2]
+        if goes_on.any():
+            out["unbent"] = _unbent_share(depth, intr, box, fitmap, ring, goes_on, k, dc)
     return out
+
+
+def observed_normals(depth: np.ndarray, intr, u: np.ndarray, v: np.ndarray, box_px: int,
+                     baseline_px: int) -> np.ndarray:
+    """Unit normals (N, 3) of the observed surface at the pixels ``(u, v)`` (N,), facing the camera:
+    the depth averaged over a ``box_px`` square (pixels without depth left out) at the four pixels
+    +- ``baseline_px`` along each image axis, deprojected, and the cross product of the two
+    differences; 0 where one of the four squares has less than 60 % of its pixels with depth or
+    lies off the image. Taken only where needed (a few hundred pixels per answer)."""
+    H, W = depth.shape
+    r = box_px // 2
+    dy, dx = np.mgrid[-r:r + 1, -r:r + 1]
+    dy, dx = dy.ravel(), dx.ravel()
+    d = baseline_px
+    pts, ok = [], np.ones(len(u), bool)
+    for ou, ov in ((d, 0), (-d, 0), (0, d), (0, -d)):
+        uu, vv = u + ou, v + ov
+        inside = (uu - r >= 0) & (uu + r < W) & (vv - r >= 0) & (vv + r < H)
+        z = depth[np.clip(vv[:, None] + dy, 0, H - 1), np.clip(uu[:, None] + dx, 0, W - 1)]
+        known = z > 0
+        n = known.sum(axis=1)
+        ok &= inside & (n >= 0.6 * len(dy))
+        zm = np.where(known, z, 0.0).sum(axis=1) / np.maximum(n, 1)
+        pts.append(np.column_stack([(uu - intr.cx) * zm / intr.fx, (vv - intr.cy) * zm / intr.fy, zm]))
+    nrm = np.cross(pts[0] - pts[1], pts[2] - pts[3])
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+    nrm[nrm[:, 2] > 0] *= -1.0
+    nrm[~ok] = 0.0
+    return nrm
+
+
+def _unbent_share(depth, intr, box, fitmap: np.ndarray, ring: np.ndarray, goes_on: np.ndarray, k: int,
+                  dc: DecisionConfig) -> float:
+    """Of the ring pixels where the surface goes on (``goes_on``, over ``ring``'s pixels of the
+    render grid ``box = (u0, v0, s)``), the share whose observed normal (:func:`observed_normals`)
+    lies within ``outline_crease_deg`` of the mean observed normal of the fitting pixels (``fitmap``) within
+    ``k`` grid steps; a pixel without a normal (too little depth around it) counts as bent (no
+    evidence for one surface)."""
+    u0, v0, s = box
+    vv, uu = np.nonzero(ring)
+    i = np.flatnonzero(goes_on)
+    gv, gu = vv[i], uu[i]
+    at = np.zeros(fitmap.shape, bool)
+    at[gv, gu] = True
+    beside = fitmap & _square_max(at, k)
+    fv, fu = np.nonzero(beside)
+    nrm = observed_normals(depth, intr, u0 + np.concatenate([gu, fu]) * s, v0 + np.concatenate([gv, fv]) * s,
+                           dc.outline_crease_box_px, dc.outline_crease_baseline_px)
+    a, nf = nrm[:len(gv)], nrm[len(gv):]
+    # the sum of the fitting pixels' normals within k grid steps of each ring pixel (a square box sum)
+    grid = np.zeros(fitmap.shape + (3,))
+    grid[fv, fu] = nf
+    c = np.cumsum(np.cumsum(np.pad(grid, ((1, 0), (1, 0), (0, 0))), axis=0), axis=1)
+    h, w = fitmap.shape
+    a0, a1 = np.clip(gv - k, 0, h), np.clip(gv + k + 1, 0, h)
+    b0, b1 = np.clip(gu - k, 0, w), np.clip(gu + k + 1, 0, w)
+    b = c[a1, b1] - c[a0, b1] - c[a1, b0] + c[a0, b0]
+    nb = np.linalg.norm(b, axis=1)
+    cos = np.sum(a * b, axis=1) / np.maximum(nb, 1e-12)
+    flat = (nb > 1e-6) & (np.linalg.norm(a, axis=1) > 0.5) & (cos >= np.cos(np.radians(dc.outline_crease_deg)))
+    return float(flat.sum() / len(i))
 
 
 def answer_confidence(confidence: float, f: dict, dc: DecisionConfig) -> float:
@@ -1579,10 +1664,29 @@ def answer_design(confidence: float, f: dict) -> np.ndarray:
     return np.array([1.0, np.log(c / (1 - c)), f["residual"], f["outline_edge"], f["outline_front"], f["tight_fit"]])
 
 
-def _recalibrated(tpl, d: Detection, depth, intr, cfg: ClutterLocalisationConfig, exclude_mask) -> Detection:
-    """``d`` with its answer features and the recalibrated confidence (:func:`answer_confidence`)."""
-    f = answer_features(tpl, d.object2camera, depth, intr, cfg, exclude_mask)
-    return replace(d, confidence=answer_confidence(d.confidence, f, cfg.decision), **f)
+def _recalibrated(tpl, d: Detection, depth, intr, cfg: ClutterLocalisationConfig, exclude_mask,
+                  plane=None) -> Detection:
+    """``d`` with its answer features and the recalibrated confidence (:func:`answer_confidence` of
+    :func:`answer_first_stage`; ``d.confidence`` is ``_refine``'s first-stage one)."""
+    f = answer_features(tpl, d.object2camera, depth, intr, cfg, exclude_mask, plane)
+    d = replace(d, **f)
+    return replace(d, confidence=answer_confidence(answer_first_stage(d.confidence, d, cfg.decision), f, cfg.decision))
+
+
+def answer_first_stage(confidence: float, d: Detection, dc: DecisionConfig) -> float:
+    """The first-stage ``confidence`` (:func:`_confidence` of ``d``'s counts) with the outline
+    continuation (and the part of it in the part's colour) scaled by ``d.unbent`` (session 19): at
+    the answer only the outline where the observed surface goes on *without a crease* is evidence
+    of a pose pasted into a larger face; where it bends, a neighbour is flush with the part. The
+    logit moves by the continuation weights times the change; with ``unbent`` 1 (``outline_crease_deg``
+    0) it is ``confidence`` itself."""
+    w = dc.confidence_weights
+    cont = d.continuation * d.unbent
+    shift = w[4] * (cont - d.continuation) + w[7] * (min(d.colour_continuation, cont) - d.colour_continuation)
+    if shift == 0.0:
+        return confidence
+    c = min(max(confidence, 1e-12), 1 - 1e-12)
+    return float(1.0 / (1.0 + np.exp(-(np.log(c / (1 - c)) + shift))))
 
 
 def _pose_distance(tpl, a: np.ndarray, b: np.ndarray, turns: list | None = None) -> float:
