@@ -385,3 +385,103 @@ def test_screening_bounds_are_below_the_true_distances(bar):
             one = dataclasses.replace(traj, positions=np.asarray(traj.positions)[k:k + 1], segments=[("x", 0, 1)],
                                       gripper_events=[type(traj.gripper_events[0])(0, "close")] if held[k] else [])
             assert first_collision(sim, one, at, g2o, BAR[1], 1, pc.part_table_tolerance) is None, k
+
+
+def test_motion_bound_clears_a_pose_only_when_it_is_clear_by_its_margin(bar):
+    """The screen's motion bound (a pose the arm has not moved far enough from the last pose
+    screened clear to close any pair's proven slack is clear without being posed) clears no pose
+    that is not: on planned bar pinches (some sweep the fingers, the wrist or the bar through the
+    table), checked at every pose and at every 6th (the arm moves 6x as far between checked
+    poses), every pose it clears unposed has each robot geom at least the screen's clearance from
+    the table and, before the close, each arm link / the palm / the flange that far from the bar
+    (MuJoCo's distance), and MuJoCo's own check of that pose alone finds no collision; the
+    bound's answer is the plain screen's on every pose the plain screen clears; and it does skip
+    poses (most of them on these pinches)."""
+    from cell.physics.pathcheck import _check_models, _screen_model, _screened_clear, first_collision
+
+    picker, at, _ = bar
+    sim = picker.sim
+    mj, m, c = sim.mj, sim.model, sim.cell
+    pc = picker.cfg.path_check
+    clearance = pc.screen_clearance_m
+    (mm, d), _ = _check_models(sim)
+    parts, table = sorted(sim._part), sorted(sim._table)
+    # the robot geoms that move with the arm (MuJoCo never pairs the base, welded to the world,
+    # with the table)
+    moving = [g for g, mv in zip(sorted(sim._robot), _screen_model(sim)["kernel"]["geoms"][4]) if mv]
+    skipped_all = posed_all = 0
+    for traj, g2o in _bar_trajectories(picker, at, 2, 3):
+        close = min(e.index for e in traj.gripper_events if e.action == "close")
+        o2g = np.linalg.inv(g2o)
+        for step in (1, 6):
+            idx = np.arange(0, len(traj.positions), step)
+            q = np.asarray(traj.positions)[idx]
+            held = idx >= close
+            args = (sim, q, held, sim.open_half(BAR[1]), BAR[1] / 2, at, o2g, pc.part_table_tolerance, clearance)
+            stats = {}
+            ok = _screened_clear(*args, motion_bound=True, stats=stats)
+            plain = _screened_clear(*args, motion_bound=False)
+            posed = stats["screened_mask"]
+            # where a pose is posed the answer is the plain screen's; a pose cleared unposed follows a clear one
+            assert np.array_equal(ok[posed], plain[posed])
+            skipped = np.flatnonzero(ok & ~posed)
+            skipped_all += len(skipped)
+            posed_all += int(posed.sum())
+            for k in skipped:
+                d.qpos[:] = m.qpos0
+                d.qpos[c.arm_qpos] = q[k]
+                d.qpos[c.finger_qpos] = BAR[1] / 2 if held[k] else sim.open_half(BAR[1])
+                d.qpos[c.part_qpos:c.part_qpos + 3], d.qpos[c.part_qpos + 3:c.part_qpos + 7] = at[:3, 3], [1, 0, 0, 0]
+                mj.mj_kinematics(mm, d)
+                for g in moving:
+                    others = table + (parts if g in sim._arm_or_palm and not held[k] else [])
+                    for other in others:
+                        dist = mj.mj_geomDistance(mm, d, g, other, 10.0, None)
+                        assert dist >= clearance - 1e-6, (step, int(k), g, other, dist)
+                one = dataclasses.replace(traj, positions=q[k:k + 1], segments=[("x", 0, 1)],
+                                          gripper_events=[type(traj.gripper_events[0])(0, "close")] if held[k] else [])
+                assert first_collision(sim, one, at, g2o, BAR[1], 1, pc.part_table_tolerance) is None, (step, int(k))
+    assert skipped_all > posed_all, (skipped_all, posed_all)
+
+
+def test_motion_bound_does_not_skip_a_move_into_the_table(bar):
+    """Two checked poses, the first clear above the bar, the second the same arm turned down at
+    the shoulder until MuJoCo finds a robot geom in the table: the motion bound must not clear
+    the second from the first, however small the turn that brings the collision (each of a
+    series of turns, finer and finer, is screened as MuJoCo's own check of it alone says)."""
+    from cell.physics.pathcheck import _screened_clear, first_collision
+
+    picker, at, _ = bar
+    sim = picker.sim
+    pc = picker.cfg.path_check
+    traj, g2o = _bar_trajectories(picker, at, 2, 1)[0]
+    close = min(e.index for e in traj.gripper_events if e.action == "close")
+    q_pre = np.asarray(traj.positions)[close // 2]  # on the way down, open, not holding
+    o2g = np.linalg.inv(g2o)
+
+    def collides(q):
+        one = dataclasses.replace(traj, positions=q[None], segments=[("x", 0, 1)], gripper_events=[])
+        return first_collision(sim, one, at, g2o, BAR[1], 1, pc.part_table_tolerance) is not None
+
+    assert not collides(q_pre)
+    # turn joint 2 (the shoulder) forward until the arm is in the table
+    hit = None
+    for dq in np.linspace(0.0, 1.2, 241)[1:]:
+        q = q_pre.copy()
+        q[1] += dq
+        if collides(q):
+            hit = dq
+            break
+    assert hit is not None
+    tested = 0
+    for dq in hit + np.array([0.0, 0.002, 0.02, 0.1]):
+        q = q_pre.copy()
+        q[1] += dq
+        if not collides(q):
+            continue
+        pair = np.stack([q_pre, q])
+        ok = _screened_clear(sim, pair, np.zeros(2, bool), sim.open_half(BAR[1]), BAR[1] / 2, at, o2g,
+                             pc.part_table_tolerance, pc.screen_clearance_m, motion_bound=True)
+        assert ok[0] and not ok[1], (dq, ok)
+        tested += 1
+    assert tested >= 2

@@ -339,30 +339,50 @@ def _sample_trajectory(traj, times: np.ndarray, dofs: int):
         sections = traj.profiles
     if sections is None:
         pass
-    elif len(sections) != 1 or any(pr.brake.duration > 0 or pr.accel.duration > 0 for pr in sections[0]):
+    elif len(sections) != 1:
         late[:] = True
     elif not late.all():
-        prof = sections[0]
-        t_sum = np.cumsum(np.array([pr.t for pr in prof], float), axis=1)  # (dofs, 7)
-        # per phase start state, and past the profile's end (but before the duration) its end state
-        p_ = np.array([list(pr.p[:7]) + [pr.pf] for pr in prof], float)  # (dofs, 8)
-        v_ = np.array([list(pr.v[:7]) + [pr.vf] for pr in prof], float)
-        a_ = np.array([list(pr.a[:7]) + [pr.af] for pr in prof], float)
-        j_ = np.array([list(pr.j[:7]) + [0.0] for pr in prof], float)
-        _eval_profiles(np.ascontiguousarray(times, float), late, t_sum, p_, v_, a_, j_, pos, vel, acc)
+        # Ruckig's profiles read out in one pass into one flat list, one array built from it (a
+        # nested list per field cost ~4x as much; an attribute read is a copy out of Ruckig):
+        # per DOF its 7 phase durations, then the phase start states p, v, a (7 each, then the
+        # profile's end state) and jerks (7, then 0)
+        flat = []
+        for pr in sections[0]:
+            if pr.brake.duration > 0 or pr.accel.duration > 0:
+                late[:] = True
+                break
+            flat += pr.t
+            flat += pr.p[:7]
+            flat.append(pr.pf)
+            flat += pr.v[:7]
+            flat.append(pr.vf)
+            flat += pr.a[:7]
+            flat.append(pr.af)
+            flat += pr.j[:7]
+            flat.append(0.0)
+        else:
+            _eval_profiles(np.ascontiguousarray(times, float), late, np.array(flat, float).reshape(dofs, 39),
+                           pos, vel, acc)
     for m in np.flatnonzero(late):
         pos[m], vel[m], acc[m] = traj.at_time(float(times[m]))
     return pos, vel, acc
 
 
 @njit(cache=True, nogil=True)
-def _eval_profiles(times, late, t_sum, p_, v_, a_, j_, pos, vel, acc):
+def _eval_profiles(times, late, prof, pos, vel, acc):
     """:func:`_sample_trajectory`'s states at ``times`` (K,) where not ``late`` (K,), written to
-    ``pos``/``vel``/``acc`` (K, dofs): per degree of freedom the phase is the upper bound of the
-    time in the cumulative phase durations ``t_sum`` (dofs, 7), and the state the cubic from
-    that phase's start (``p_``/``v_``/``a_``/``j_`` (dofs, 8), the last column the profile's end
-    state), in numpy's (and Ruckig's) order of operations."""
-    dofs = t_sum.shape[0]
+    ``pos``/``vel``/``acc`` (K, dofs), from ``prof`` (dofs, 39): per degree of freedom its 7 phase
+    durations, then the phase start states p, v, a (8 each: 7 phases, then the profile's end
+    state) and jerks (8, the last 0). The phase of a time is the upper bound of the time in the
+    cumulative phase durations (summed in order, as ``np.cumsum``), and the state the cubic
+    from that phase's start, in numpy's (and Ruckig's) order of operations."""
+    dofs = prof.shape[0]
+    t_sum = np.empty((dofs, 7))
+    for d in range(dofs):
+        acc_t = 0.0
+        for i in range(7):
+            acc_t += prof[d, i]
+            t_sum[d, i] = acc_t
     for m in range(times.shape[0]):
         if late[m]:
             continue
@@ -372,7 +392,7 @@ def _eval_profiles(times, late, t_sum, p_, v_, a_, j_, pos, vel, acc):
             while i < 7 and t_sum[d, i] <= tt:
                 i += 1
             t = tt - (t_sum[d, i - 1] if i > 0 else 0.0)
-            p0, v0, a0, j = p_[d, i], v_[d, i], a_[d, i], j_[d, i]
+            p0, v0, a0, j = prof[d, 7 + i], prof[d, 15 + i], prof[d, 23 + i], prof[d, 31 + i]
             pos[m, d] = p0 + t * (v0 + t * (a0 / 2 + t * j / 6))
             vel[m, d] = v0 + t * (a0 + t * j / 2)
             acc[m, d] = a0 + t * j
@@ -1043,8 +1063,7 @@ def _warm_up() -> None:
     _geometry_kernel(np.eye(4), np.eye(4), 1e-9, np.empty(3), np.empty(3), np.empty((3, 3)), np.empty(3))
     for dofs in (1, 6):  # the Cartesian segments' path parameter and the joint moves
         z = np.zeros((2, dofs))
-        _eval_profiles(np.zeros(2), np.zeros(2, np.bool_), np.ones((dofs, 7)), np.zeros((dofs, 8)),
-                       np.zeros((dofs, 8)), np.zeros((dofs, 8)), np.zeros((dofs, 8)), z, z.copy(), z.copy())
+        _eval_profiles(np.zeros(2), np.zeros(2, np.bool_), np.ones((dofs, 39)), z, z.copy(), z.copy())
 
 
 _warm_up()

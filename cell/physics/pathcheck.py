@@ -294,15 +294,37 @@ def _box_gap(ca, ra, ha, cb, rb, hb, cab) -> float:
     return best
 
 
+# [m] what the motion bound of :func:`_screen_kernel` keeps below a proven slack, far above the
+# rounding of its sums (~1e-16 m at the arm's metre scale)
+_BOUND_EPS_M = 1e-9
+
+
 @njit(cache=True, nogil=True)
 def _screen_kernel(q, held, open_half, closed_half, b_parent, b_pos, b_rot, b_jtype, b_jcol, b_axis, b_anchor,
                    g_body, g_ctr, g_rot, g_half, g_moving, g_union, u_body, u_ctr, u_rot, u_half, g_part_test,
                    e_ctr, e_rot, e_half, e_held_thr,
-                   site_body, site_pos, site_rot, o2b, o2g, part_ctr, part_half, clearance):
+                   site_body, site_pos, site_rot, o2b, o2g, part_ctr, part_half, clearance, motion_bound, screened):
     """:func:`_screened_clear`'s pass over every pose: forward kinematics on the model's bodies
     (joint types 0 fixed, 1 arm hinge of column ``b_jcol``, 2 finger slide), each geom's box in
-    the world and the judged pairs' bounds. Returns (S,) bool."""
+    the world and the judged pairs' bounds. Returns (S,) bool; ``screened`` (S,) is set True
+    where a pose's boxes were posed and bounded (False: proven clear by the motion bound).
+
+    The motion bound (``motion_bound``): once a pose is screened clear, every judged pair has a
+    proven slack there (its bound minus its threshold minus ``clearance``, > 0), per moving body
+    box (the least over the proofs its box or geoms took part in) and for the held part. A later
+    pose with the same held state is clear when no box can have moved by its slack: taking the
+    arm from the screened pose ``q0`` to ``q`` one joint at a time from the base out, joint i
+    turns the points below it about its axis by ``|q_i - q0_i|``, and a point at distance ``r``
+    from a point of the axis moves by at most ``r |q_i - q0_i|``; that distance is the screened
+    pose's own, since the joints above i (already moved) keep it and the joints below i are
+    still at ``q0``. So a box (centre ``c``, half sizes ``h``) moves by at most ``sum_i |q_i -
+    q0_i| (|c - a_i| + |h|)`` over the hinges ``i`` at or above its body (``a_i`` their anchors at
+    the screened pose); the environment does not move, the part only when held (then a pair of
+    a body and the part may close by both motions). The fingers' opening is fixed per held
+    state. A pose cleared so has every judged pair's distance above its threshold plus
+    ``clearance``, as a screened one has."""
     n, nb, ng, ne, nu = q.shape[0], b_parent.shape[0], g_body.shape[0], e_ctr.shape[0], u_body.shape[0]
+    nq = q.shape[1]
     ok = np.ones(n, dtype=np.bool_)
     u_ok = np.ones(nu, dtype=np.bool_)
     # per body box: 1 a geom of it is judged against the part at every pose, 2 before the close only
@@ -312,6 +334,38 @@ def _screen_kernel(q, held, open_half, closed_half, b_parent, b_pos, b_rot, b_jt
             u = g_union[g]
             u_part[u] = 1 if (g_part_test[g] == 1 or u_part[u] == 1) else 2
     u_part_ok = np.zeros(nu, dtype=np.bool_)
+    # the motion bound's tables: the body of each arm hinge, which hinges move each body box and
+    # the TCP (the held part), and the screened pose's per-box lever arms and slacks
+    j_body = np.full(nq, -1, np.int64)
+    for b in range(nb):
+        if b_jtype[b] == 1:
+            j_body[b_jcol[b]] = b
+    u_anc = np.zeros((nu, nq), dtype=np.bool_)
+    for u in range(nu):
+        b = u_body[u]
+        while b >= 0:
+            if b_jtype[b] == 1:
+                u_anc[u, b_jcol[b]] = True
+            b = b_parent[b]
+    p_anc = np.zeros(nq, dtype=np.bool_)
+    b = site_body
+    while b >= 0:
+        if b_jtype[b] == 1:
+            p_anc[b_jcol[b]] = True
+        b = b_parent[b]
+    u_rad = np.empty(nu)
+    for u in range(nu):
+        u_rad[u] = np.sqrt(u_half[u, 0] ** 2 + u_half[u, 1] ** 2 + u_half[u, 2] ** 2)
+    p_rad = np.sqrt(part_half[0] ** 2 + part_half[1] ** 2 + part_half[2] ** 2)
+    lever = np.zeros((nu, nq))
+    p_lever = np.zeros(nq)
+    slack = np.empty(nu)  # the reference pose's, and this pose's (kept only when it is clear)
+    cur = np.empty(nu)
+    u_gc = np.empty((nu, 3))
+    ref = -1  # the last pose screened clear (its tables above), none yet
+    ref_held = False
+    p_slack = np.inf
+    p_cur = np.inf
     wr = np.empty((nb, 3, 3))
     wp = np.empty((nb, 3))
     jr = np.empty((3, 3))
@@ -320,6 +374,24 @@ def _screen_kernel(q, held, open_half, closed_half, b_parent, b_pos, b_rot, b_jt
     ra, jra, nr = np.empty(3), np.empty(3), np.empty((3, 3))
     tp, tr, pc, cab = np.empty(3), np.empty((3, 3)), np.empty(3), np.empty((3, 3))
     for s in range(n):
+        if motion_bound and ref >= 0 and held[s] == ref_held:
+            d_p = 0.0
+            if held[s]:
+                for i in range(nq):
+                    d_p += abs(q[s, i] - q[ref, i]) * p_lever[i]
+            moved_clear = d_p < p_slack - _BOUND_EPS_M
+            for u in range(nu):
+                if not moved_clear:
+                    break
+                d_u = 0.0
+                for i in range(nq):
+                    d_u += abs(q[s, i] - q[ref, i]) * lever[u, i]
+                moved_clear = d_u + d_p < slack[u] - _BOUND_EPS_M
+            if moved_clear:
+                screened[s] = False
+                ok[s] = True
+                continue
+        screened[s] = True
         for b in range(nb):
             par = b_parent[b]
             if par < 0:
@@ -385,25 +457,39 @@ def _screen_kernel(q, held, open_half, closed_half, b_parent, b_pos, b_rot, b_jt
         for i in range(3):
             pc[i] = pp[i] + pr[i, 0] * part_ctr[0] + pr[i, 1] * part_ctr[1] + pr[i, 2] * part_ctr[2]
         clear = True
+        # slacks of this pose's proofs: per body box, and for the held part (against the
+        # environment and the geoms welded to the world)
+        for u in range(nu):
+            cur[u] = np.inf
+        p_cur = np.inf
         # the environment against each body's box around all its geoms first; a body whose box
         # is not clear is tested geom by geom
         for u in range(nu):
             b = u_body[u]
             for i in range(3):
                 gc[i] = wp[b, i] + wr[b, i, 0] * u_ctr[u, 0] + wr[b, i, 1] * u_ctr[u, 1] + wr[b, i, 2] * u_ctr[u, 2]
+                u_gc[u, i] = gc[i]
                 for j in range(3):
                     gr[i, j] = wr[b, i, 0] * u_rot[u, 0, j] + wr[b, i, 1] * u_rot[u, 1, j] + wr[b, i, 2] * u_rot[u, 2, j]
             u_ok[u] = True
+            su = np.inf
             for e in range(ne):
-                if _box_gap(gc, gr, u_half[u], e_ctr[e], e_rot[e], e_half[e], cab) <= clearance:
+                gap = _box_gap(gc, gr, u_half[u], e_ctr[e], e_rot[e], e_half[e], cab)
+                if gap <= clearance:
                     u_ok[u] = False
                     break
+                su = min(su, gap - clearance)
+            if u_ok[u]:
+                cur[u] = su
             # and against the part, when one of its geoms is judged against it at this pose: a
             # body box clear of the part's box bounds every geom box inside it (one bound
             # instead of one per geom)
             u_part_ok[u] = False
             if u_part[u] == 1 or (u_part[u] == 2 and not held[s]):
-                u_part_ok[u] = _box_gap(gc, gr, u_half[u], pc, pr, part_half, cab) > clearance
+                gap = _box_gap(gc, gr, u_half[u], pc, pr, part_half, cab)
+                u_part_ok[u] = gap > clearance
+                if u_part_ok[u]:
+                    cur[u] = min(cur[u], gap - clearance)
         for g in range(ng):
             env_test = g_moving[g] and not u_ok[g_union[g]]
             part_test = g_part_test[g] == 1 or (g_part_test[g] == 2 and not held[s])
@@ -418,26 +504,62 @@ def _screen_kernel(q, held, open_half, closed_half, b_parent, b_pos, b_rot, b_jt
                     gr[i, j] = wr[b, i, 0] * g_rot[g, 0, j] + wr[b, i, 1] * g_rot[g, 1, j] + wr[b, i, 2] * g_rot[g, 2, j]
             if env_test:
                 for e in range(ne):
-                    if _box_gap(gc, gr, g_half[g], e_ctr[e], e_rot[e], e_half[e], cab) <= clearance:
+                    gap = _box_gap(gc, gr, g_half[g], e_ctr[e], e_rot[e], e_half[e], cab)
+                    if gap <= clearance:
                         clear = False
                         break
+                    cur[g_union[g]] = min(cur[g_union[g]], gap - clearance)
             if clear and part_test:
-                if _box_gap(gc, gr, g_half[g], pc, pr, part_half, cab) <= clearance:
+                gap = _box_gap(gc, gr, g_half[g], pc, pr, part_half, cab)
+                if gap <= clearance:
                     clear = False
+                elif g_moving[g]:
+                    cur[g_union[g]] = min(cur[g_union[g]], gap - clearance)
+                elif held[s]:
+                    p_cur = min(p_cur, gap - clearance)  # welded to the world: only the part moves
             if not clear:
                 break
         if clear and held[s]:
             for e in range(ne):
-                if _box_gap(pc, pr, part_half, e_ctr[e], e_rot[e], e_half[e], cab) <= e_held_thr[e] + clearance:
+                gap = _box_gap(pc, pr, part_half, e_ctr[e], e_rot[e], e_half[e], cab)
+                if gap <= e_held_thr[e] + clearance:
                     clear = False
                     break
+                p_cur = min(p_cur, gap - e_held_thr[e] - clearance)
         ok[s] = clear
+        if clear and motion_bound:
+            # this pose is the reference of the motion bound: its hinges' anchors and the lever
+            # arms of the body boxes (and of the held part) about them
+            for i in range(nq):
+                jb = j_body[i]
+                if jb < 0:  # a column no hinge reads moves nothing
+                    for u in range(nu):
+                        lever[u, i] = 0.0
+                    p_lever[i] = 0.0
+                    continue
+                an = b_anchor[jb]
+                for k in range(3):
+                    ra[k] = wp[jb, k] + wr[jb, k, 0] * an[0] + wr[jb, k, 1] * an[1] + wr[jb, k, 2] * an[2]
+                for u in range(nu):
+                    if u_anc[u, i]:
+                        lever[u, i] = np.sqrt((u_gc[u, 0] - ra[0]) ** 2 + (u_gc[u, 1] - ra[1]) ** 2
+                                              + (u_gc[u, 2] - ra[2]) ** 2) + u_rad[u]
+                    else:
+                        lever[u, i] = 0.0
+                if held[s] and p_anc[i]:
+                    p_lever[i] = np.sqrt((pc[0] - ra[0]) ** 2 + (pc[1] - ra[1]) ** 2 + (pc[2] - ra[2]) ** 2) + p_rad
+                else:
+                    p_lever[i] = 0.0
+            ref, ref_held = s, held[s]
+            for u in range(nu):
+                slack[u] = cur[u]
+            p_slack = p_cur
     return ok
 
 
 def _screened_clear(sim, positions: np.ndarray, held: np.ndarray, open_half: float, closed_half: float,
                     object2base: np.ndarray, object2gripper: np.ndarray, part_table_tolerance: float,
-                    clearance: float):
+                    clearance: float, motion_bound: bool = True, stats: dict | None = None):
     """Which poses are provably free of every judged collision (S,) bool, from bounding boxes:
     the arm's forward kinematics for all poses at once on the model's own bodies and joints,
     each geom's box in the world, and per judged pair a lower bound on its distance
@@ -449,7 +571,10 @@ def _screened_clear(sim, positions: np.ndarray, held: np.ndarray, open_half: flo
     Pairs that keep their distance are bounded once instead: a geom welded to the world (the
     base) is never paired with the environment by MuJoCo; once held, the part keeps its place
     against the palm and flange, bounded per part geom at the first held pose (if that bound
-    does not clear them, no held pose is screened clear)."""
+    does not clear them, no held pose is screened clear). ``motion_bound``: a pose the arm has
+    not moved far enough from the last pose screened clear to close any pair's proven slack is
+    clear without being posed (:func:`_screen_kernel`); ``stats``, when given, receives how many
+    poses were posed and bounded (``screened``) and which (``screened_mask`` (S,) bool)."""
     sc = _screen_model(sim)
     if sc is None:
         return None
@@ -458,9 +583,13 @@ def _screened_clear(sim, positions: np.ndarray, held: np.ndarray, open_half: flo
     o2b = np.ascontiguousarray(object2base, float)
     o2g = np.ascontiguousarray(object2gripper, float)
     e_thr = np.array([-part_table_tolerance if g in sim._table else 0.0 for g in sc["env"]])
-    ok = _screen_kernel(np.ascontiguousarray(positions, float), held, float(open_half), float(closed_half),
+    q = np.ascontiguousarray(positions, float)
+    screened = np.ones(len(q), dtype=np.bool_)
+    ok = _screen_kernel(q, held, float(open_half), float(closed_half),
                         *k["bodies"], *k["geoms"], k["part_test"], *k["env"], e_thr, *k["site"], o2b, o2g,
-                        *k["part"], float(clearance))
+                        *k["part"], float(clearance), bool(motion_bound), screened)
+    if stats is not None:
+        stats["screened"], stats["screened_mask"] = int(screened.sum()), screened
     if held.any() and len(k["rigid"]):
         # the palm and flange against each of the part's geoms, held (a fixed relative pose)
         worst = _rigid_worst(o2g, *k["part_boxes"], *k["rigid_boxes"])
@@ -499,7 +628,7 @@ def _warm_up() -> None:
     r = np.zeros((1, 3, 3))
     _screen_kernel(np.zeros((1, 6)), b, 0.0, 0.0, i - 1, f, r, i, i, f, f,
                    i, f, r, f, b, i, i, f, r, f, i, f, r, f, np.zeros(1), 0, np.zeros(3), np.eye(3),
-                   np.eye(4), np.eye(4), np.zeros(3), np.zeros(3), 0.0)
+                   np.eye(4), np.eye(4), np.zeros(3), np.zeros(3), 0.0, True, np.ones(1, np.bool_))
     contacts = np.zeros(2, np.int32)  # MuJoCo's contact geom ids (copied contiguous)
     _first_judged_hit(contacts, contacts, np.zeros(2), np.zeros(1, np.int64), True, 0.0)
     _box_gap(np.zeros(3), np.eye(3), np.ones(3), np.ones(3), np.eye(3), np.ones(3), np.zeros((3, 3)))
