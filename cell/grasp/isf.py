@@ -28,6 +28,7 @@ from .equations import rotation_from_rotvec as rotation_from_rotvec_nb
 from .equations import (approach_penalty_rows, finger_displacement, fitting_error_terms,  # noqa: F401 (re-exported)
                         linearised_rotation, solve_pose_step, surface_normal_equations)
 from .kernel import F_D0, F_D_HI, F_D_LO, object_tree
+from .scalar import cross3
 from .kernel import refine_loop as refine_loop_kernel
 from .skill import (_PLANE_JOINTS, Skill, _hand_skill_kernel, _hand_skill_record, _landmarks_ok, sample_columns,
                     skill_from_hand)
@@ -558,7 +559,7 @@ def initial_pose_from_skill(obj: ObjectModel, skill: Skill) -> np.ndarray:
         if np.linalg.norm(y) < 1e-9:
             raise InvalidDemonstration("cannot infer a closing axis perpendicular to the approach")
         y /= np.linalg.norm(y)
-        x = np.cross(y, z)
+        x = cross3(y, z)
         rot = np.column_stack([x, y, z])
         t = skill.grasp_point.copy()
     pose = np.eye(4)

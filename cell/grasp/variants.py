@@ -56,6 +56,7 @@ from numba import njit
 
 from ..model.object import ObjectModel
 from ..transforms import rotation_from_rotvec
+from .scalar import clip1, clip_unit, cross3
 from .skill import HandPlane, Skill, sample_columns
 from .variant_config import ApproachTiltConfig, FaceAlignConfig, MassShiftConfig, SymmetricPlanConfig
 
@@ -76,7 +77,7 @@ def demo_pose(obj: ObjectModel, skill: Skill) -> np.ndarray:
 
 def off_down_deg(approach: np.ndarray, down: np.ndarray) -> float:
     """Angle [deg] between an approach (3,) and straight down (3,), both unit, same frame."""
-    return float(np.degrees(np.arccos(np.clip(float(approach @ down), -1.0, 1.0))))
+    return float(np.degrees(np.arccos(clip1(float(approach @ down), -1.0, 1.0))))
 
 
 def tilt_angle(frame: np.ndarray, down: np.ndarray, threshold_rad: float, max_rad: float,
@@ -98,12 +99,12 @@ def tilt_angle(frame: np.ndarray, down: np.ndarray, threshold_rad: float, max_ra
     if s < 1e-9:
         return 0.0  # the closing axis is vertical: no turn about it brings Z down
     dp /= s
-    phi = float(np.arctan2(float(np.cross(z, dp) @ y), float(z @ dp)))
+    phi = float(np.arctan2(float(cross3(z, dp) @ y), float(z @ dp)))
     c = np.cos(threshold_rad) / s
     rest = float(np.arccos(c)) if c <= 1.0 else 0.0
-    t = float(np.clip(np.sign(phi) * max(0.0, abs(phi) - rest), -max_rad, max_rad))
-    before = float(np.arccos(np.clip(float(z @ down), -1.0, 1.0)))
-    after = float(np.arccos(np.clip(np.cos(phi - t) * s, -1.0, 1.0)))
+    t = clip1(np.sign(phi) * max(0.0, abs(phi) - rest), -max_rad, max_rad)
+    before = float(np.arccos(clip1(float(z @ down), -1.0, 1.0)))
+    after = float(np.arccos(clip1(np.cos(phi - t) * s, -1.0, 1.0)))
     return t if before - after >= min_gain_rad else 0.0
 
 
@@ -117,10 +118,10 @@ def level_rotvec(frame: np.ndarray, down: np.ndarray, threshold_rad: float, max_
     turn moves the approach with it (the tilt is then applied again)."""
     y = frame[:, 1]
     up = -np.asarray(down, float) / np.linalg.norm(down)
-    elev = float(np.arcsin(np.clip(float(y @ up), -1.0, 1.0)))
+    elev = float(np.arcsin(clip1(float(y @ up), -1.0, 1.0)))
     if abs(elev) <= threshold_rad or abs(elev) > max_elevation_rad:
         return np.zeros(3)
-    k = np.cross(y, up)
+    k = cross3(y, up)
     n = float(np.linalg.norm(k))
     # turning about k by -a lowers Y's elevation by a (k = Y x up is horizontal and normal to Y)
     a = min(abs(elev) - threshold_rad, max_rad)
@@ -168,7 +169,10 @@ def face_axis(obj: ObjectModel, point: np.ndarray, y: np.ndarray, cfg: FaceAlign
 def _ramp(x, lo: float, hi: float):
     """0 at or below ``lo``, 1 at or above ``hi``, a smoothstep (C1) between: the soft edge of every
     test of :func:`face_pair` (a sample, or the decision, fades in instead of switching)."""
-    t = np.clip((np.asarray(x, float) - lo) / (hi - lo), 0.0, 1.0)
+    # np.minimum / np.maximum instead of np.clip (its Python-level dispatch, ~10 us a call, 11
+    # calls a squaring): the same values but for the sign of a zero clipped at 0, which
+    # t * t * (3 - 2 t) turns into +0 either way
+    t = np.minimum(np.maximum((np.asarray(x, float) - lo) / (hi - lo), 0.0), 1.0)
     return t * t * (3.0 - 2.0 * t)
 
 
@@ -213,7 +217,7 @@ def face_pair(obj: ObjectModel, point: np.ndarray, y: np.ndarray, cfg: FaceAlign
         nrm = nrm[keep]
         rel = obj.points[side[keep]] - point
         dist = np.linalg.norm(rel - np.outer(rel @ y, y), axis=1)
-        ang = np.degrees(np.arccos(np.clip(facing[keep], -1.0, 1.0)))
+        ang = np.degrees(np.arccos(clip_unit(facing[keep])))
         w = _ramp(r + soft_r - dist, 0.0, soft_r) * _ramp(cfg.facing_deg + soft - ang, 0.0, soft)
         total = float(w.sum())
         if total <= 0.0:
@@ -225,16 +229,15 @@ def face_pair(obj: ObjectModel, point: np.ndarray, y: np.ndarray, cfg: FaceAlign
         # little weight
         n = w @ nrm
         n /= np.linalg.norm(n)
-        member = w * (1.0 - _ramp(np.degrees(np.arccos(np.clip(nrm @ n, -1.0, 1.0))),
+        member = w * (1.0 - _ramp(np.degrees(np.arccos(clip_unit(nrm @ n))),
                                   cfg.cluster_deg, cfg.cluster_deg + soft))
         normals.append(n)
         shares.append(float(member.sum()) / total)
         sizes.append(float(member.sum()))
     n_pos, n_neg = normals
+    opp = float(np.degrees(np.arccos(clip1(-float(n_pos @ n_neg), -1.0, 1.0))))
     if detail is not None:
-        detail.update(shares=shares, sizes=sizes,
-                      opposition_deg=float(np.degrees(np.arccos(np.clip(-float(n_pos @ n_neg), -1.0, 1.0)))))
-    opp = float(np.degrees(np.arccos(np.clip(-float(n_pos @ n_neg), -1.0, 1.0))))
+        detail.update(shares=shares, sizes=sizes, opposition_deg=opp)
     if opp >= cfg.max_opposition_deg + soft:
         return None, 0.0
     a = n_pos - n_neg
@@ -290,7 +293,7 @@ def face_align_rotvec(obj: ObjectModel, point: np.ndarray, frame: np.ndarray, cf
     a, weight = face_pair(obj, point, y, cfg)
     if a is None or weight <= 0.0:
         return np.zeros(3)
-    k = np.cross(y, a)
+    k = cross3(y, a)
     s = float(np.linalg.norm(k))
     ang = float(np.arctan2(s, float(y @ a)))
     # (the turn's bounds stay hard: the turn moves one for one with the pose, so they flip only
@@ -340,11 +343,12 @@ def mass_shift(obj: ObjectModel, skill: Skill, frame: np.ndarray, cfg: MassShift
     x = frame[:, 0]
     p = skill.grasp_point
     d = float((mass_centre(obj) - p) @ x)
-    e = (obj.points[skill.contact_indices] - p) @ x
+    # np.take: the same rows as fancy indexing, ~5x faster on a region of thousands of points
+    e = (np.take(obj.points, skill.contact_indices, axis=0) - p) @ x
     if not len(e):
         return np.zeros(3)
     lo, hi = float(e.min()) + cfg.region_margin_m, float(e.max()) - cfg.region_margin_m
-    s = float(np.clip(d, -cfg.max_shift_m, cfg.max_shift_m))
+    s = clip1(d, -cfg.max_shift_m, cfg.max_shift_m)
     s = min(max(s, lo), hi) if lo <= hi else 0.0
     if s * d <= 0.0 or abs(d) < cfg.min_offset_m:
         return np.zeros(3)
@@ -502,7 +506,7 @@ def plan_variant(obj: ObjectModel, skill: Skill, down: np.ndarray, tilt: Approac
 
 def _turn_deg(t: np.ndarray) -> float:
     """The angle [deg] of the rotation part of ``t`` (4, 4)."""
-    return float(np.degrees(np.arccos(np.clip((np.trace(t[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))))
+    return float(np.degrees(np.arccos(clip1((np.trace(t[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))))
 
 
 def _axis_sign(t: np.ndarray) -> float:
