@@ -143,6 +143,7 @@ clutter:                     # localisation among other objects (cell/perception
     segment_references: 12         # up to 12 of its points (evenly spread) are references, paired within the segment only
     segment_hypotheses: 2          # its best 2 pose clusters (quick check) are verified beside the 60
     segment_starts: 2              # and the best verified candidates of (at most 2) segments get a coarse ICP pass beside the 12
+    quick_check_starts: 0          # session 19: the quick check's best clusters (its order) left out of the coarse cut get a coarse ICP pass beside the 12 (0 = off)
   verify:
     prescore_points: 200
     prescore_mode: soft        # 'ratio', 'share' or 'soft' (docs/perception.md: truth in the best 16 clusters 44 % -> 65 %)

@@ -99,6 +99,9 @@ class CandidateConfig:
     segment_references: int      # up to this many of their points (evenly spread), paired within the segment only
     segment_hypotheses: int      # each such segment's best pose clusters (quick check) added to the rendered check
     segment_starts: int          # at most this many more coarse ICP passes: each segment's best verified candidate left out
+    # session 19: the quick check's own best clusters, whatever their unrefined render's rank
+    quick_check_starts: int      # this many more coarse ICP passes: the best pose clusters of the quick check (its order)
+                                 # that the rendered check's ranking left out of the coarse cut (0 = off)
 
 
 @dataclass(frozen=True)
@@ -866,6 +869,20 @@ def _detections(tpl, poses: np.ndarray, sv: _SceneView, explained, all_instances
             choose(o2c)
             if len(chosen) >= rf.coarse_top * (2 if all_instances else 1):
                 break
+    if cc.quick_check_starts > 0:
+        # the quick check's best pose clusters that the rendered check ranked below the coarse cut:
+        # unrefined, every candidate's confidence is ~0 (the vote is off by its quantisation, its
+        # outline ring lies on its own surface), so that ranking hides a right cluster the quick
+        # check put first (tuning seeds 1000-1047: the right cluster at quick-check rank <= 3 but
+        # rendered rank 21-32 for 4 asks below 50 % occlusion; docs/perception.md "Session 19")
+        verified = {id(o2c) for _, o2c, sc in scored if sc["group"] < 0}
+        extra = 0
+        for o2c in hyp_poses:
+            if extra >= cc.quick_check_starts:
+                break
+            if id(o2c) in verified and distinct(o2c):
+                choose(o2c)
+                extra += 1
     if cc.segment_starts > 0:
         # the best verified candidate of each small segment the ranking left out, best first, up
         # to segment_starts more coarse ICP passes
