@@ -176,6 +176,19 @@ bore_carve:
   carve_min_sectors: 8
   carve_min_piece_m3: 1.0e-10  # [m^3] cut pieces smaller than this are dropped (0.1 mm^3)
   carve_surface_samples: 100000  # mesh surface points (with its vertices) for the empty radius
+  # Session 19: the CoACD pieces stacked along a bore each give a chord-faced sector at the same
+  # angle (coplanar chord faces), so a pad tile met several pieces per sector (abc_obj_03: 15-17
+  # pieces under the pads). Each chord-cut sector is split this far behind its chord into a wall
+  # slab and the rest, and the stacked slabs of a sector are merged where their union is convex
+  # (the same part, the same wall; a groove or a step between two pieces keeps them apart).
+  # null: off (the pieces of session 15).
+  merge_slab_m: null
+  # [m] a merged slab may reach at most this much farther outside the mesh than the farther of
+  # its two slabs (abc_obj_03: each slab already reaches 0.13-0.55 mm outside, its chord where the
+  # bore is off its axis; their merges reach exactly as far): a groove, chamfer or step between
+  # the two is bridged by more and they stay apart
+  merge_max_outward_m: 0.00005
+  merge_samples: 2000          # surface points of a merged slab (with its vertices) checked against the mesh
 solver:
   timestep: 0.002              # [s] physics step (4 per 8 ms controller cycle); 0.001 halves penetration and slip, at twice the cost
   integrator: implicitfast

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 
 from cell.config import CELL_YAML
 from cell.configs import load_all
@@ -173,3 +174,139 @@ def test_carved_bore_is_the_mesh_bore_within_the_sag_and_nothing_of_the_part_is_
     same = carve_bores(pieces, [0.5 * r], [bore], sag, 8, 1e-10)
     assert len(same) == len(pieces) and all(np.allclose(np.sort(a[0], axis=0), np.sort(b[0], axis=0))
                                             for a, b in zip(same, pieces))
+
+
+def _stacked_ring(r_in: float, r_out: float, layers, groove: float, n: int):
+    """A ring about z (bore radius ``r_in``) cut into ``n`` sector pieces per layer (inner faces
+    chords, as CoACD cuts a ring) in the stacked ``layers`` ((z0, z1) each), and its mesh; with
+    ``groove`` > 0 the wall between the first two layers is a groove ``groove`` deep (its pieces
+    in 48 sectors: they do not reach the bore)."""
+    import trimesh
+
+    def sectors(r0, z0, z1, k):
+        out = []
+        for j in range(k):
+            th = np.linspace(2 * np.pi * j / k, 2 * np.pi * (j + 1) / k, 4)
+            pts = [(r * np.cos(t), r * np.sin(t), z) for r in (r0, r_out) for t in th for z in (z0, z1)]
+            h = trimesh.Trimesh(np.array(pts)).convex_hull
+            out.append((np.asarray(h.vertices), np.asarray(h.faces)))
+        return out
+
+    pieces = [p for z0, z1 in layers for p in sectors(r_in, z0, z1, n)]
+    (a0, a1), (b0, b1) = layers[0], layers[1]
+    prof = [(r_in, a0), (r_out, a0), (r_out, layers[-1][1]), (r_in, layers[-1][1])]
+    if groove > 0:
+        pieces += sectors(r_in + groove, a1, b0, 48)
+        prof += [(r_in, b0), (r_in + groove, b0), (r_in + groove, a1), (r_in, a1)]
+    mesh = trimesh.creation.revolve(np.array(prof + [prof[0]]), sections=256)
+    return pieces, mesh
+
+
+def _wall_pieces(pieces, n: int, chord: float):
+    """Per bore sector (n about +z, as carve_bores lays them: edges at 2 pi k / n from +y toward
+    -x): how many pieces have a face on its chord plane (the bore wall the pads meet there)."""
+    mid = 2 * np.pi * (np.arange(n) + 0.5) / n
+    m = np.c_[-np.sin(mid), np.cos(mid), np.zeros(n)]
+    return [sum(1 for v, _ in pieces if (np.abs(v @ mk - chord) < 1e-7).sum() >= 3
+                and (v @ mk >= chord - 1e-7).all()) for mk in m]
+
+
+@pytest.fixture(scope="module")
+def stacked():
+    """Three stacked layers of five sector pieces around a 27 mm bore, carved plain and with the
+    wall slabs merged (2 mm slabs, reaching at most 0.05 mm farther outside the mesh than theirs)."""
+    from cell.physics.hulls import Bore, bore_radius, carve_bores, signed_distance
+
+    r_in, r_out, sag, slab, tol = 0.0135, 0.0275, 2e-4, 0.002, 5e-5
+    full, mesh = _stacked_ring(r_in, r_out, [(0.0, 0.012), (0.012, 0.022), (0.022, 0.03)], 0.0, 5)
+    bore = Bore(np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, 0.03]), 0.03)
+    r = bore_radius(mesh, bore, 20000) - 5e-5
+    n = max(8, int(np.ceil(np.pi / np.arccos(1.0 - sag / r))))
+    sdf = signed_distance(mesh)
+    plain = carve_bores(full, [r], [bore], sag, 8, 1e-10)
+    merged = carve_bores(full, [r], [bore], sag, 8, 1e-10, slab, tol, sdf)
+    return full, mesh, bore, r, n, r * np.cos(np.pi / n), sag, slab, tol, sdf, plain, merged
+
+
+def test_stacked_bore_sectors_merge_into_one_wall_piece_per_sector_but_not_across_a_groove(stacked):
+    """Three stacked layers of five sector pieces around a 27 mm bore (the stacked CoACD pieces
+    of abc_obj_03's 30 mm bore): carved, the wall of every sector is one piece per layer; with
+    the wall slabs merged (bore_carve.merge_slab_m) one piece per sector, the part the same
+    material (nothing farther outside the mesh than the plain carve's chords, the mesh's material
+    all still covered) and the bore still within the sag. With a 1 mm groove between the first two
+    layers the merge does not bridge it: the groove stays empty in the model."""
+    import trimesh
+
+    from cell.physics.hulls import Bore, bore_radius, carve_bores, signed_distance
+
+    full, mesh, bore, r, n, chord, sag, slab, tol, sdf, plain, merged = stacked
+    assert min(_wall_pieces(plain, n, chord)) >= 3  # a piece per layer at least
+    assert _wall_pieces(merged, n, chord) == [1] * n
+    got = _radius_in_span(merged, 0.0005, 0.0295)
+    assert r - sag - 1e-5 <= got <= r + 1e-4
+    # the same part: no piece farther outside the mesh than the plain carve's (the chords, within
+    # the sag and the radius margin of the bore) plus the bound, the mesh's material covered
+    def reach(ps):
+        out = []
+        for v, f in ps:
+            pts, _ = trimesh.sample.sample_surface(trimesh.Trimesh(v, f, process=False), 500, seed=3)
+            out.append(sdf(np.vstack([v, pts])).max())
+        return max(out)
+    assert reach(merged) <= reach(plain) + tol + 1e-6 and reach(plain) <= sag + 5e-5 + 1e-5
+    pts, _ = trimesh.sample.sample_surface(mesh, 3000, seed=2)
+    pts = pts[np.any([_in_convex(o, pts, 0.0) for o in full], axis=0)]  # the pieces' own part of it
+    assert len(pts) > 1000
+    assert np.any([_in_convex(h, pts, 1e-6) for h in merged], axis=0).all()
+    vol = lambda ps: sum(trimesh.Trimesh(v, f, process=False).volume for v, f in ps)
+    assert abs(vol(merged) - vol(plain)) < 0.01 * vol(plain)
+
+    # a 1 mm groove between the first two layers (12-14 mm up): never bridged
+    grooved, gmesh = _stacked_ring(0.0135, 0.0275, [(0.0, 0.012), (0.014, 0.022), (0.022, 0.03)], 0.001, 5)
+    rg = bore_radius(gmesh, bore, 20000) - 5e-5
+    merged = carve_bores(grooved, [rg], [bore], sag, 8, 1e-10, slab, tol, signed_distance(gmesh))
+    th = np.linspace(0, 2 * np.pi, 400, endpoint=False)
+    rr = rg + 0.0005  # in the groove: behind the bore wall, in front of the groove's floor
+    groove = np.c_[rr * np.cos(th), rr * np.sin(th), np.full_like(th, 0.013)]
+    assert not np.any([_in_convex(h, groove, 0.0) for h in merged], axis=0).any()
+    wall = _wall_pieces(merged, n, rg * np.cos(np.pi / n))
+    assert min(wall) >= 2 and max(wall) <= 2  # one below the groove, one above it (the upper two layers merged)
+
+
+def _wall_touches(pieces, n: int, chord: float, disable=()):
+    """The ring's pieces (static) and an outer-pad tile (6.7 x 20 x 3 mm on a free body) pressed
+    0.2 mm into the bore wall across three sectors and two layers; MuJoCo's contacts after one
+    forward pass: (contacts, distinct pieces touched)."""
+    import mujoco
+
+    mid = np.pi / n  # the middle of sector 0 (carve_bores: from +y toward -x)
+    m0 = np.array([-np.sin(mid), np.cos(mid), 0.0])
+    t0 = np.cross([0.0, 0.0, 1.0], m0)
+    c = (chord + 0.0002 - 0.0015) * m0 + np.array([0.0, 0.0, 0.012])
+    rot = np.c_[t0, [0.0, 0.0, 1.0], m0]  # box x: tangential, y: along the bore, z: toward the wall
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, rot.flatten())
+    fmt = lambda a: " ".join(f"{x:.9g}" for x in np.ravel(a))
+    xml = ['<mujoco><option gravity="0 0 0">' + "".join(f'<flag {d}="disable"/>' for d in disable) + '</option><asset>']
+    xml += [f'<mesh name="p{i}" vertex="{fmt(v)}"/>' for i, (v, _) in enumerate(pieces)]
+    xml += ["</asset><worldbody>"] + [f'<geom name="p{i}" type="mesh" mesh="p{i}"/>' for i in range(len(pieces))]
+    xml += [f'<body name="tile" pos="{fmt(c)}" quat="{fmt(quat)}"><freejoint/>'
+            '<geom name="tile" type="box" size="0.00335 0.01 0.0015"/></body></worldbody></mujoco>']
+    m = mujoco.MjModel.from_xml_string("".join(xml))
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    tile = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "tile")
+    g = d.contact.geom[: d.ncon]
+    touched = {int(a if b == tile else b) for a, b in g if tile in (a, b)}
+    return d.ncon, len(touched)
+
+
+def test_a_pad_tile_on_the_merged_bore_wall_meets_one_piece_per_sector(stacked):
+    """In MuJoCo, a tile pressed into the stacked ring's bore wall across two layers and three
+    sectors touches a piece per layer and sector on the plain carve (>= 6), one per sector on the
+    merged one (3); with the contacts switched off it touches nothing."""
+    full, mesh, bore, r, n, chord, *_, plain, merged = stacked
+    ncon_p, plain_touched = _wall_touches(plain, n, chord)
+    ncon_m, merged_touched = _wall_touches(merged, n, chord)
+    assert plain_touched >= 6
+    assert merged_touched == 3 and ncon_m < ncon_p
+    assert _wall_touches(merged, n, chord, disable=("contact",)) == (0, 0)

@@ -185,6 +185,11 @@ class BoreCarveConfig:
     carve_min_sectors: int
     carve_min_piece_m3: float
     carve_surface_samples: int
+    # [m] session 19: the stacked chord-cut sectors of one angle split this far behind the chord
+    # into wall slabs, merged where their union is convex (None: off; carve_bores)
+    merge_slab_m: float | None
+    merge_max_outward_m: float  # [m] a merged slab may reach at most this farther outside the mesh than its slabs
+    merge_samples: int  # surface points of a merged slab checked against the mesh
 
 
 @dataclass(frozen=True)

@@ -76,19 +76,28 @@ def outward_deviation(mesh, hulls: list, quantile: float, samples: int) -> float
     over the pieces' surfaces by area (seeded). A point on a piece's face inside the mesh (a cut
     between two pieces) counts 0. nan when the mesh is not watertight.
     """
-    import open3d as o3d
     import trimesh
 
-    if not mesh.is_watertight:
+    sdf = signed_distance(mesh)
+    if sdf is None:
         return float("nan")
+    union = trimesh.util.concatenate([trimesh.Trimesh(v, f, process=False) for v, f in hulls])
+    pts, _ = trimesh.sample.sample_surface(union, samples, seed=0)
+    return float(np.quantile(np.clip(sdf(pts), 0.0, None), quantile))
+
+
+def signed_distance(mesh):
+    """points (K, 3) -> their signed distances to ``mesh`` [m] (positive outside; open3d), or None
+    when the mesh is not watertight (inside and outside are not defined)."""
+    import open3d as o3d
+
+    if not mesh.is_watertight:
+        return None
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(o3d.geometry.TriangleMesh(
         o3d.utility.Vector3dVector(np.asarray(mesh.vertices, float)),
         o3d.utility.Vector3iVector(np.asarray(mesh.faces, np.int32)))))
-    union = trimesh.util.concatenate([trimesh.Trimesh(v, f, process=False) for v, f in hulls])
-    pts, _ = trimesh.sample.sample_surface(union, samples, seed=0)
-    sd = scene.compute_signed_distance(o3d.core.Tensor(np.asarray(pts, np.float32))).numpy()
-    return float(np.quantile(np.clip(sd, 0.0, None), quantile))
+    return lambda pts: scene.compute_signed_distance(o3d.core.Tensor(np.asarray(pts, np.float32))).numpy()
 
 
 def decompose(mesh, cfg: DecompositionConfig) -> PartHulls:
@@ -268,7 +277,8 @@ def _piece(points: np.ndarray, min_volume: float):
 
 
 def carve_bores(hulls: list, radii: list[float], bores: list[Bore], sag: float, min_sectors: int,
-                min_volume: float) -> list:
+                min_volume: float, merge_slab_m: float | None = None, merge_max_outward_m: float = 0.0,
+                outward=None, merge_samples: int = 2000) -> list:
     """The convex ``hulls`` with each bore's empty cylinder (radius ``radii[i]``, from the mouth
     to ``depth`` below it) cut out of the pieces that reach into it.
 
@@ -282,7 +292,24 @@ def carve_bores(hulls: list, radii: list[float], bores: list[Bore], sag: float, 
     at its chord of the cylinder. Everything removed lies inside the N-gon, so inside the
     cylinder, where the mesh has nothing: the pieces stay outside nothing of the part, and the
     bore in the model is at most ``sag`` narrower than the mesh's (N = the least number of
-    sectors, >= ``min_sectors``, whose chords lie within ``sag`` of the circle)."""
+    sectors, >= ``min_sectors``, whose chords lie within ``sag`` of the circle).
+
+    ``merge_slab_m`` (None: off; session 19): the CoACD pieces stacked along the bore give one
+    chord-faced sector each at the same angle, their chord faces coplanar, so a pad on the wall
+    meets several pieces per sector. Each chord-cut sector is split at ``merge_slab_m`` behind its
+    chord into a wall slab and the rest (:func:`_merge_wall_slabs`), and the stacked slabs of one
+    sector are merged where the merged piece (their convex hull) reaches at most
+    ``merge_max_outward_m`` farther outside the mesh than the farther of the two slabs does
+    (``outward``: points -> signed distance to the mesh, positive outside; ``merge_samples``
+    surface points of the hull and its vertices; None: no merge). The merged
+    slab lies between its sector's chord plane and ``merge_slab_m`` behind it, never inside the
+    chord: the bore stays within the carve's ``sag`` of the mesh's. The slabs' own chord faces
+    cover only patches of a sector's face (the wall between them lies up to ``sag`` behind the
+    chord; on abc_obj_03 each slab already reaches 0.13-0.55 mm outside the mesh, the chord of a
+    bore 0.1-0.3 mm off its axis); a merge fills those patches to the chord and reaches no
+    farther outside than its slabs (the same chord plane). Where the wall has a groove (or a
+    chamfer, a step) between two pieces the hull would bridge it, reaching that much farther
+    outside: the two stay apart."""
     out = [np.asarray(v, float) for v, _ in hulls]
     for bore, r in zip(bores, radii):
         if not np.isfinite(r) or r <= sag:
@@ -299,6 +326,7 @@ def carve_bores(hulls: list, radii: list[float], bores: list[Bore], sag: float, 
         m = np.cos(mid)[:, None] * e1 + np.sin(mid)[:, None] * e2  # sector middles (n, 3)
         chord = r * np.cos(np.pi / n)
         nxt = []
+        walled = [[] for _ in range(n)]  # per sector: the chord-cut sectors of every piece
         for v in out:
             mid_pts = _clip(v, a, c @ a - bore.depth)
             mid_pts = _clip(mid_pts, -a, -(c @ a))
@@ -321,7 +349,8 @@ def carve_bores(hulls: list, radii: list[float], bores: list[Bore], sag: float, 
                 if cut[k]:
                     lo, hi = walls[k]
                     w = _clip(_clip(mid_pts, lo, float(lo @ c)), hi, float(hi @ c))
-                    sectors.append(_clip(w, m[k], float(m[k] @ c) + chord))
+                    w = _clip(w, m[k], float(m[k] @ c) + chord)
+                    (walled[k] if merge_slab_m is not None else sectors).append(w)
                     k += 1
                     continue
                 # a run of sectors the piece does not reach into: one piece (under 180 deg)
@@ -334,6 +363,60 @@ def carve_bores(hulls: list, radii: list[float], bores: list[Bore], sag: float, 
             below = _clip(v, -a, -(c @ a - bore.depth))
             above = _clip(v, a, c @ a)
             nxt += [p for p in [below, above] + sectors if len(p)]
+        if merge_slab_m is not None:
+            for k in range(n):
+                nxt += _merge_wall_slabs(walled[k], m[k], float(m[k] @ c) + chord, a, merge_slab_m,
+                                         lambda q: _reach_outside(q, outward, merge_samples), merge_max_outward_m)
         out = nxt
     pieces = [_piece(p, min_volume) for p in out]
     return [p for p in pieces if p is not None]
+
+
+def _reach_outside(points: np.ndarray, outward, samples: int) -> float:
+    """How far conv(``points``) reaches outside the mesh [m]: the largest of ``outward`` (points ->
+    signed distances, positive outside) over the hull's vertices and ``samples`` points spread
+    over its surface by area (seeded); inf without ``outward`` (no mesh to check against)."""
+    import trimesh
+
+    if outward is None:
+        return float("inf")
+    t = trimesh.Trimesh(points, process=False).convex_hull
+    pts, _ = trimesh.sample.sample_surface(t, samples, seed=0)
+    return float(np.max(outward(np.vstack([np.asarray(t.vertices), np.asarray(pts)]))))
+
+
+def _merge_wall_slabs(walls: list, normal: np.ndarray, chord: float, axis: np.ndarray, slab: float,
+                      reach, added: float) -> list:
+    """One bore sector's chord-cut pieces (vertex arrays; ``normal`` . p >= ``chord`` on each, the
+    chord plane their face toward the axis), each split at ``chord + slab`` into the wall slab and
+    the rest behind it; the slabs, ordered along ``axis``, merged into their neighbour's convex
+    hull while that hull reaches (``reach``: vertices -> distance outside the mesh) at most
+    ``added`` farther outside the mesh than the farther of the two. Returns the merged slabs and
+    the rests."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    slabs, rests = [], []
+    for w in walls:
+        s = _clip(w, -normal, -(chord + slab))
+        r = _clip(w, normal, chord + slab)
+        if len(s):
+            slabs.append(s)
+        if len(r):
+            rests.append(r)
+    slabs.sort(key=lambda s: float((s @ axis).min()))
+    merged, reaches = [], []
+    for s in slabs:
+        rs = reach(s)
+        if merged and np.isfinite(rs):
+            both = np.vstack([merged[-1], s])
+            try:
+                both = both[ConvexHull(both).vertices]
+            except QhullError:
+                both = None
+            rb = reach(both) if both is not None else float("inf")
+            if rb <= max(reaches[-1], rs) + added:
+                merged[-1], reaches[-1] = both, rb
+                continue
+        merged.append(s)
+        reaches.append(rs)
+    return merged + rests

@@ -153,7 +153,7 @@ def part_spec(name: str, mesh, cfg: PhysicsConfig, bores=()) -> PartSpec:
 
     import trimesh
 
-    from .hulls import bore_radius, carve_bores, decompose
+    from .hulls import bore_radius, carve_bores, decompose, signed_distance
 
     h = decompose(mesh, cfg.decomposition.for_part(name))
     hulls, volume = h.hulls, h.volume
@@ -161,7 +161,9 @@ def part_spec(name: str, mesh, cfg: PhysicsConfig, bores=()) -> PartSpec:
     if bores and bc.enabled:
         spans = [dataclasses.replace(b, depth=b.depth - bc.carve_end_margin_m) for b in bores]
         radii = [bore_radius(mesh, b, bc.carve_surface_samples) - bc.carve_radius_margin_m for b in spans]
-        hulls = carve_bores(hulls, radii, spans, bc.carve_sag_m, bc.carve_min_sectors, bc.carve_min_piece_m3)
+        outward = signed_distance(mesh) if bc.merge_slab_m is not None else None
+        hulls = carve_bores(hulls, radii, spans, bc.carve_sag_m, bc.carve_min_sectors, bc.carve_min_piece_m3,
+                            bc.merge_slab_m, bc.merge_max_outward_m, outward, bc.merge_samples)
         volume = float(sum(trimesh.Trimesh(v, f, process=False).volume for v, f in hulls))
     m = cfg.mass_of(name)
     if m is not None:
