@@ -77,8 +77,13 @@ gripper:
   # the physics CPU of an internal hold (abc_obj_03: 49 pairs, 98 contacts per held step).
   # Tune seed 7 (replayed, docs/physics.md session 16): 3 x 2 with pick_sleep kept every verdict of
   # abc_obj_03 (20), itodd_obj_08 (8) and YCB (120); internal CPU -17 % / -41 %.
-  outer_pad_rows: 2
-  outer_pad_friction: [1.0, 0.0026, 0.0001]
+  # Session 19: 3 x 1 (one 6.7 x 20 mm tile per chord of the rounded face). Its torsion: all three
+  # tiles evenly pressed, the mean tile lever arm 4.4 mm + one tile's own patch (mu N x 0.383 rule
+  # over the 6.7 x 20 mm tile: 5.4 mm) = 9.8 mm x mu N, the 3 x 3 and 3 x 2 pads' bound, so the
+  # torsional coefficient is 5.4 mm. Tune seed 7 replayed (docs/physics.md, session 19):
+  # abc_obj_03 20 and itodd_obj_08 6 picks the same verdicts, physics CPU -16 % / -18 %.
+  outer_pad_rows: 1
+  outer_pad_friction: [1.0, 0.0054, 0.0001]
   finger_friction: [0.3, 0.0005, 0.0001]  # aluminium finger body
   # Pad compliance (urethane): the contact impedance starts at 0.9 (the default geoms' 0.99) so
   # a 40 N grip presses the pad ~0.4-0.5 mm in and a pad a degree or two off a face touches with
@@ -179,9 +184,12 @@ bore_carve:
   # Session 19: the CoACD pieces stacked along a bore each give a chord-faced sector at the same
   # angle (coplanar chord faces), so a pad tile met several pieces per sector (abc_obj_03: 15-17
   # pieces under the pads). Each chord-cut sector is split this far behind its chord into a wall
-  # slab and the rest, and the stacked slabs of a sector are merged where their union is convex
-  # (the same part, the same wall; a groove or a step between two pieces keeps them apart).
-  # null: off (the pieces of session 15).
+  # slab and the rest, and the stacked slabs of a sector are merged where their hull reaches no
+  # farther outside the mesh than the slabs do (merge_max_outward_m; a groove or a step between
+  # two pieces keeps them apart). null: off (the pieces of session
+  # 15). Measured with 0.002 (docs/physics.md, session 19): abc_obj_03's wall pieces 76 -> 23,
+  # physics CPU -14 % on its 20 tune picks, but one held tune pick knocked (#33, 0.28 -> 3.85 deg):
+  # the merged wall is the chord plane where the plain carve left patches up to 0.55 mm behind it.
   merge_slab_m: null
   # [m] a merged slab may reach at most this much farther outside the mesh than the farther of
   # its two slabs (abc_obj_03: each slab already reaches 0.13-0.55 mm outside, its chord where the
