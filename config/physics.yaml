@@ -81,7 +81,7 @@ gripper:
   # tiles evenly pressed, the mean tile lever arm 4.4 mm + one tile's own patch (mu N x 0.383 rule
   # over the 6.7 x 20 mm tile: 5.4 mm) = 9.8 mm x mu N, the 3 x 3 and 3 x 2 pads' bound, so the
   # torsional coefficient is 5.4 mm. Tune seed 7 replayed (docs/physics.md, session 19):
-  # abc_obj_03 20 and itodd_obj_08 6 picks the same verdicts, physics CPU -16 % / -18 %.
+  # abc_obj_03 20, itodd_obj_08 20, gear / jig / pipe 29 picks the same verdicts, physics CPU -13 to -28 %.
   outer_pad_rows: 1
   outer_pad_friction: [1.0, 0.0054, 0.0001]
   finger_friction: [0.3, 0.0005, 0.0001]  # aluminium finger body
