@@ -180,8 +180,24 @@ solver:
   timestep: 0.002              # [s] physics step (4 per 8 ms controller cycle); 0.001 halves penetration and slip, at twice the cost
   integrator: implicitfast
   cone: elliptic
+  # Newton solver: at most this many iterations per step, stopping at this relative improvement.
+  # Session 19 (MuJoCo's timers, the dearest T-LESS holds): a held step takes 1-7 iterations
+  # warm-started (mean 2.9-3.7, p90 4-5; >= 10 in 0.05 % of the steps), so the cap is never the
+  # limit (10: slip within 0.1 mm, no gain); 1e-7 / 1e-6 moved held turns by up to 1.2 / 2.0 deg
+  # with no CPU gain (docs/physics.md, session 19).
   iterations: 50
   tolerance: 1.0e-8
+  # Newton's exact line search: at most ls_iterations evaluations, to ls_tolerance (MuJoCo's
+  # defaults, the values main compiled with). A held step evaluates ~15 in all (~5 per iteration);
+  # session 18: 5 lost 4 of 4 holds, 0.1 kept them and gained nothing.
+  ls_iterations: 50
+  ls_tolerance: 0.01
+  # MuJoCo's native convex collision (GJK / EPA, on by default in 4.1; off, libccd: the narrow
+  # phase +75 %) of every mesh / box pair: at most ccd_iterations, to ccd_tolerance [m] (MuJoCo's
+  # defaults). Session 19: 20 iterations or 1e-4 m gave the same holds bit for bit (no pair gets
+  # there), 10 within 0.03 mm, 5 lost multi-point contacts (41 -> 24 on a held tless_obj_05).
+  ccd_iterations: 35
+  ccd_tolerance: 1.0e-6
   noslip_iterations: 0
   # friction-to-normal impedance ratio (not the friction coefficient): MuJoCo's friction is soft,
   # a held part creeps under a steady load at a speed set by this. Measured (2x2 tiles, point torsion):

@@ -129,6 +129,12 @@ class SolverConfig:
     cone: str
     iterations: int
     tolerance: float
+    # Newton's line search and the convex collision (GJK / EPA) of MuJoCo's native CCD (session
+    # 19): stated at MuJoCo's defaults, the values main compiled with
+    ls_iterations: int
+    ls_tolerance: float
+    ccd_iterations: int
+    ccd_tolerance: float
     noslip_iterations: int
     impratio: float
     solref: tuple[float, float]
@@ -231,6 +237,9 @@ class PhysicsConfig:
         s = self.solver
         if s.timestep <= 0 or s.solref[0] < 2 * s.timestep:
             raise ConfigError("physics.solver: timestep must be > 0 and solref[0] >= 2 timesteps")
+        if min(s.iterations, s.ls_iterations, s.ccd_iterations) < 1 or min(s.tolerance, s.ls_tolerance, s.ccd_tolerance) <= 0:
+            raise ConfigError("physics.solver: iterations, ls_iterations and ccd_iterations must be >= 1, "
+                              "tolerance, ls_tolerance and ccd_tolerance > 0")
         if self.table.shape not in ("box", "plane"):
             raise ConfigError("physics.table.shape must be 'box' or 'plane'")
         if self.gripper.grip_force <= 0:

@@ -192,7 +192,9 @@ def build_xml(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None
     out = ['<mujoco model="physics_cell">',
            '<compiler angle="radian" autolimits="true" inertiafromgeom="true"/>',
            f'<option timestep="{s.timestep}" integrator="{s.integrator}" cone="{s.cone}" '
-           f'iterations="{s.iterations}" tolerance="{s.tolerance}" noslip_iterations="{s.noslip_iterations}" '
+           f'iterations="{s.iterations}" tolerance="{s.tolerance}" ls_iterations="{s.ls_iterations}" '
+           f'ls_tolerance="{s.ls_tolerance}" ccd_iterations="{s.ccd_iterations}" ccd_tolerance="{s.ccd_tolerance}" '
+           f'noslip_iterations="{s.noslip_iterations}" '
            f'impratio="{s.impratio}" gravity="{_f(s.gravity)}">']
     if s.disable or s.enable:
         out.append("<flag " + " ".join([f'{name}="disable"' for name in s.disable]
