@@ -38,6 +38,19 @@ _PART, _F1, _F2, _TABLE, _ARM_PALM, _ENV, _ROBOT = 1, 2, 4, 8, 16, 32, 64
 _PAIR_F1, _PAIR_F2, _PAIR_PART_TABLE, _PAIR_ARM_PART, _PAIR_HIT = 1, 2, 4, 8, 16
 
 
+def _pair_flags(r1: np.ndarray, r2: np.ndarray) -> np.ndarray:
+    """What a contact between geoms of roles ``r1`` and ``r2`` (``_PART`` ... bit sets,
+    broadcast) flags: ``_PAIR_F1`` / ``_F2`` / ``_PART_TABLE`` / ``_ARM_PART`` (the part
+    against a finger, the table, the arm or palm) and ``_PAIR_HIT`` (the robot against the
+    table or an obstacle, the part not involved), as int8 bits."""
+    other = np.where(r1 & _PART, r2, np.where(r2 & _PART, r1, 0))
+    hit = (((r1 | r2) & _PART) == 0) & ((((r1 & _ENV) != 0) & ((r2 & _ROBOT) != 0))
+                                        | (((r2 & _ENV) != 0) & ((r1 & _ROBOT) != 0)))
+    return (np.where(other & _F1, _PAIR_F1, 0) | np.where(other & _F2, _PAIR_F2, 0)
+            | np.where(other & _TABLE, _PAIR_PART_TABLE, 0) | np.where(other & _ARM_PALM, _PAIR_ARM_PART, 0)
+            | np.where(hit, _PAIR_HIT, 0)).astype(np.int8)
+
+
 class PhysicsError(CellError):
     """The physics cell could not run the request."""
 
@@ -190,13 +203,7 @@ class PickSimulator:
         # per geom pair, what a contact between them flags (_PAIR_* bits), so a step's contacts
         # are classified by one table look-up and one reduction (a dozen numpy calls on a
         # handful of contacts had cost a quarter of the physics step's own CPU)
-        r1, r2 = self._role[:, None], self._role[None, :]
-        other = np.where(r1 & _PART, r2, np.where(r2 & _PART, r1, 0))
-        hit = (((r1 | r2) & _PART) == 0) & ((((r1 & _ENV) != 0) & ((r2 & _ROBOT) != 0))
-                                            | (((r2 & _ENV) != 0) & ((r1 & _ROBOT) != 0)))
-        self._pair = (np.where(other & _F1, _PAIR_F1, 0) | np.where(other & _F2, _PAIR_F2, 0)
-                      | np.where(other & _TABLE, _PAIR_PART_TABLE, 0) | np.where(other & _ARM_PALM, _PAIR_ARM_PART, 0)
-                      | np.where(hit, _PAIR_HIT, 0)).astype(np.int8)
+        self._pair = _pair_flags(self._role[:, None], self._role[None, :])
         # the wake guard of a sleeping part (_robot_near_part): bounding boxes in the body frames,
         # fixed: one per robot body around its geoms, one per part piece and one around the part
         self._robot_bodies, self._robot_box = self._body_boxes(self._robot, merge=True)
@@ -426,36 +433,47 @@ class PickSimulator:
         return bool((gap2(rc[close][:, None], rh[close][:, None], pc[None], ph[None]) < (r * r)[:, None]).any()), state
 
     # --- contacts ---------------------------------------------------------------------------
+    def _contact_bits(self) -> tuple[int, float, np.ndarray | None]:
+        """The current contacts classified: their ``_PAIR_*`` flags OR-ed, the deepest
+        penetration [m] (0 with no contact) and the per-contact flags (None with no contact).
+        The per-cycle read of :meth:`run_pick` (and of :meth:`_contacts`): one look-up in the
+        geom-pair table and two reductions."""
+        d = self.data
+        if d.ncon == 0:
+            return 0, 0.0, None
+        con = d.contact
+        g = con.geom
+        fl = self._pair[g[:, 0], g[:, 1]]
+        return int(np.bitwise_or.reduce(fl)), max(0.0, -float(con.dist.min())), fl
+
+    def _robot_env_force(self, fl: np.ndarray) -> tuple[float, str | None, str | None]:
+        """The largest normal force [N] of a robot geom on the table or an obstacle among the
+        current contacts flagged ``fl`` (:meth:`_contact_bits`) and the two geoms' names (robot,
+        environment; None with no such contact)."""
+        d, g = self.data, self.data.contact.geom
+        f6 = np.zeros(6)
+        best, robot, env = 0.0, None, None
+        for i in np.flatnonzero(fl & _PAIR_HIT):
+            a, b = int(g[i, 0]), int(g[i, 1])
+            self.mj.mj_contactForce(self.model, d, int(i), f6)
+            if abs(float(f6[0])) > best:
+                best = abs(float(f6[0]))
+                env_a = bool(self._role[a] & _ENV)
+                robot = self.mj.mj_id2name(self.model, self.mj.mjtObj.mjOBJ_GEOM, b if env_a else a)
+                env = self.mj.mj_id2name(self.model, self.mj.mjtObj.mjOBJ_GEOM, a if env_a else b)
+        return best, robot, env
+
     def _contacts(self) -> dict:
         """Flags of the current contacts: part-finger1/2, part-table, robot-table force [N],
         arm/palm-part, deepest penetration [m]."""
-        d = self.data
-        out = {"f1": False, "f2": False, "part_table": False, "robot_table_n": 0.0, "arm_part": False,
-               "depth": 0.0}
-        n = d.ncon
-        if n == 0:
-            return out
-        con = d.contact
-        g = con.geom
-        out["depth"] = max(0.0, -float(con.dist.min()))
-        fl = self._pair[g[:, 0], g[:, 1]]
-        any_fl = int(np.bitwise_or.reduce(fl))
-        out["f1"] = bool(any_fl & _PAIR_F1)
-        out["f2"] = bool(any_fl & _PAIR_F2)
-        out["part_table"] = bool(any_fl & _PAIR_PART_TABLE)
-        out["arm_part"] = bool(any_fl & _PAIR_ARM_PART)
-        if any_fl & _PAIR_HIT:
-            f6 = np.zeros(6)
-            for i in np.flatnonzero(fl & _PAIR_HIT):
-                a, b = int(g[i, 0]), int(g[i, 1])
-                self.mj.mj_contactForce(self.model, d, int(i), f6)
-                if abs(float(f6[0])) > out["robot_table_n"]:
-                    out["robot_table_n"] = abs(float(f6[0]))
-                    env_a = bool(self._role[a] & _ENV)
-                    out["robot_table_geom"] = self.mj.mj_id2name(self.model, self.mj.mjtObj.mjOBJ_GEOM,
-                                                                 b if env_a else a)
-                    out["robot_env_geom"] = self.mj.mj_id2name(self.model, self.mj.mjtObj.mjOBJ_GEOM,
-                                                               a if env_a else b)
+        bits, depth, fl = self._contact_bits()
+        out = {"f1": bool(bits & _PAIR_F1), "f2": bool(bits & _PAIR_F2), "part_table": bool(bits & _PAIR_PART_TABLE),
+               "robot_table_n": 0.0, "arm_part": bool(bits & _PAIR_ARM_PART), "depth": depth}
+        if bits & _PAIR_HIT:
+            n, robot, env = self._robot_env_force(fl)
+            out["robot_table_n"] = n
+            if robot is not None:
+                out["robot_table_geom"], out["robot_env_geom"] = robot, env
         return out
 
     def open_half(self, opening: float, internal: bool = False) -> float:
@@ -550,53 +568,80 @@ class PickSimulator:
         last_touch = {"f1": -10**9, "f2": -10**9}
         cycle = [0]
 
-        def held_now(cf):
+        def held_now(bits):
             return (cycle[0] - last_touch["f1"] < window and cycle[0] - last_touch["f2"] < window
-                    and not cf["part_table"])
+                    and not bits & _PAIR_PART_TABLE)
 
-        vmax = [0.0]
-        # the arm's position and velocity actuators as one slice of ctrl when they are contiguous
-        # (one assignment per physics step instead of two fancy-indexed ones)
+        # The loop's Python per physics step and per cycle kept to what it must do (session 19):
+        # the views of mjData's fields, the step function and the contact read bound once (the
+        # same mj_step calls with the same ctrl values in the same order: the pick bit for bit
+        # the one of the step-by-step loop, tests/test_physics_pick_lean.py)
+        step, contact_bits = self.mj.mj_step, self._contact_bits
+        # the arm's position and velocity actuators: when they fill a contiguous range of ctrl
+        # (the cell's: J1 position, J1 velocity, J2 ...), the setpoints are reordered once into
+        # ctrl's order and written per step through one view of that range (the same values
+        # into the same actuators as the fancy-indexed write, at a fraction of its cost)
         arm_act = np.concatenate([c.arm_pos_act, c.arm_vel_act])
-        if np.array_equal(arm_act, np.arange(arm_act[0], arm_act[0] + len(arm_act))):
-            arm_act = slice(int(arm_act[0]), int(arm_act[0]) + len(arm_act))
+        order = np.argsort(arm_act)
+        ctrl = d.ctrl
+        lo_act = int(arm_act[order[0]])
+        arm_ctrl = (ctrl[lo_act:lo_act + len(arm_act)]
+                    if np.array_equal(arm_act[order], np.arange(lo_act, lo_act + len(arm_act))) else None)
         frac = (np.arange(nsub) / nsub)[:, None]
         n_hold = int(round(ev.hold_time / traj.dt))
-        # measured joints and their setpoint per cycle, checked after the run
+        # measured joints and the part's linear velocity per cycle, checked after the run (with
+        # the setpoints: the trajectory's from its second point to the end of the rotation,
+        # then the last one held)
         q_seen = np.empty((end_k + n_hold, len(c.arm_qpos)))
-        q_set = np.empty_like(q_seen)
+        v_seen = np.zeros((end_k + n_hold, 3))
         pd = c.part_dof
+        aq = c.arm_qpos
+        qpos_arm = (d.qpos[int(aq[0]):int(aq[0]) + len(aq)]
+                    if np.array_equal(aq, np.arange(aq[0], aq[0] + len(aq))) else None)
+        qvel_part = d.qvel[pd:pd + 3]
 
         # the setpoint at the start of each physics step, every cycle's at once: the implicit
         # servo reaches it at the step's end, so the arm is where the trajectory is at every cycle
         q0s, v0s = pos[:end_k, None, :], vel[:end_k, None, :]
         sps = np.concatenate([q0s + frac[None] * (pos[1:end_k + 1, None, :] - q0s),
                               v0s + frac[None] * (vel[1:end_k + 1, None, :] - v0s)], axis=2)
+        if arm_ctrl is not None:
+            sps = np.ascontiguousarray(sps[:, :, order])
 
-        def step_cycle(k_from, k_to):
+        def step_cycle(k_from, k_to, still=None):
+            """One controller cycle: ``nsub`` physics steps from setpoint ``k_from`` to ``k_to``
+            (``still``: the held setpoint, position and velocity, for ``k_from == k_to``); the
+            cycle's contact flags and per-contact flags (:meth:`_contact_bits`)."""
             nonlocal depth
-            q1 = pos[k_to]
+            i = cycle[0]
             if k_from == k_to:
-                d.ctrl[arm_act] = np.concatenate([pos[k_from], vel[k_from]])
-                self.mj.mj_step(m, d, nsub)
+                if arm_ctrl is None:
+                    ctrl[arm_act] = still
+                else:
+                    arm_ctrl[:] = still
+                step(m, d, nsub)
             else:
-                sp = sps[k_from]
-                for j in range(nsub):
-                    d.ctrl[arm_act] = sp[j]
-                    self.mj.mj_step(m, d)
+                if arm_ctrl is None:
+                    for sp in sps[k_from]:
+                        ctrl[arm_act] = sp
+                        step(m, d)
+                else:
+                    for sp in sps[k_from]:
+                        arm_ctrl[:] = sp
+                        step(m, d)
                 if guard[0]:
                     check()
-            v = d.qvel[pd:pd + 3]
-            vmax[0] = max(vmax[0], float(np.sqrt(v @ v)))
-            q_seen[cycle[0]] = d.qpos[c.arm_qpos]
-            q_set[cycle[0]] = q1
-            cf = self._contacts()
-            depth = max(depth, cf["depth"])
-            cycle[0] += 1
-            for f in ("f1", "f2"):
-                if cf[f]:
-                    last_touch[f] = cycle[0]
-            return cf
+            v_seen[i] = qvel_part
+            q_seen[i] = d.qpos[aq] if qpos_arm is None else qpos_arm
+            bits, dep, fl = contact_bits()
+            if dep > depth:
+                depth = dep
+            cycle[0] = i + 1
+            if bits & _PAIR_F1:
+                last_touch["f1"] = i + 1
+            if bits & _PAIR_F2:
+                last_touch["f2"] = i + 1
+            return bits, fl
 
         def slip_now():
             if grip2tcp is None:
@@ -618,7 +663,8 @@ class PickSimulator:
                                    "wall_s": round(w - mark[2], 4), "cpu_s": round(cp - mark[3], 4)}
             mark[:] = [name, cycle[0], w, cp]
 
-        cf = self._contacts()
+        table_n = ev.table_contact_force
+        bits = self._contact_bits()[0]
         for k in range(0, end_k):
             if k in starts:
                 phase(starts[k])
@@ -632,33 +678,38 @@ class PickSimulator:
                 p = invert_transform(rest) @ self.object2base()
                 knock_m, knock_deg = float(np.linalg.norm(p[:3, 3])), _rot_angle_deg(p[:3, :3])
                 log.append((k * traj.dt, "close"))
-            cf = step_cycle(k, k + 1)
+            bits, fl = step_cycle(k, k + 1)
             before_close = k + 1 <= close_k
-            if cf["robot_table_n"] > ev.table_contact_force:
-                if not flags["robot_table"]:
-                    log.append(((k + 1) * traj.dt, f"{cf.get('robot_table_geom')} on {cf.get('robot_env_geom')} "
-                                                   f"({cf['robot_table_n']:.1f} N)"))
-                flags["robot_table"] = True
-                flags["robot_table_before_close" if before_close else "robot_table_after_close"] = True
-            if before_close and cf["arm_part"]:
+            if bits & _PAIR_HIT:
+                force, robot_geom, env_geom = self._robot_env_force(fl)
+                if force > table_n:
+                    if not flags["robot_table"]:
+                        log.append(((k + 1) * traj.dt, f"{robot_geom} on {env_geom} ({force:.1f} N)"))
+                    flags["robot_table"] = True
+                    flags["robot_table_before_close" if before_close else "robot_table_after_close"] = True
+            if before_close and bits & _PAIR_ARM_PART:
                 flags["arm_part_before_close"] = True
             if k + 1 == grasp_end:
                 grip2tcp = invert_transform(self.tcp2base()) @ self.object2base()
             if k + 1 == lift_end:
-                held_lift = held_now(cf)
+                held_lift = held_now(bits)
                 log.append(((k + 1) * traj.dt, f"lifted: held {held_lift}, slip {1000 * slip_now()[0]:.1f} mm"))
         log.append((end_k * traj.dt, "rotated: slip {:.1f} mm {:.1f} deg".format(1000 * slip_now()[0], slip_now()[1])))
         if guard[0]:  # no close before the hold (not planned so): never hold a sleeping part
             wake("the hold")
         # hold at the last rotate setpoint
         phase("hold")
+        still = np.concatenate([pos[end_k], vel[end_k]])
+        if arm_ctrl is not None:
+            still = still[order]
         for _ in range(n_hold):
-            cf = step_cycle(end_k, end_k)
-            if cf["robot_table_n"] > ev.table_contact_force:
+            bits, fl = step_cycle(end_k, end_k, still)
+            if bits & _PAIR_HIT and self._robot_env_force(fl)[0] > table_n:
                 flags["robot_table"] = flags["robot_table_after_close"] = True
         phase(None)
-        held = held_now(cf)
+        held = held_now(bits)
         slip_m, slip_deg = slip_now()
+        q_set = np.concatenate([pos[1:end_k + 1], np.repeat(pos[end_k:end_k + 1], n_hold, axis=0)])
         qs, qt = q_seen[:cycle[0]], q_set[:cycle[0]]
         track = float(np.max(np.abs(qs - qt))) if len(qs) else 0.0
         jl = bool(np.any(qs < c.joint_lower - slack) or np.any(qs > c.joint_upper + slack))
@@ -666,9 +717,11 @@ class PickSimulator:
                                                     f"{slip_deg:.1f} deg"))
         # precedence follows time: before the close, then lift, rotation, whole-run checks; a
         # failed solve (the part flung faster than anything in the cell moves it) voids them all
-        if vmax[0] > ev.unstable_speed:
+        vs = v_seen[:cycle[0]]
+        vmax = float(np.sqrt(np.max(np.einsum("ij,ij->i", vs, vs)))) if len(vs) else 0.0
+        if vmax > ev.unstable_speed:
             reason = "physics_unstable"
-            log.append((float(d.time), f"part speed {vmax[0]:.1f} m/s > {ev.unstable_speed} m/s: the solve failed"))
+            log.append((float(d.time), f"part speed {vmax:.1f} m/s > {ev.unstable_speed} m/s: the solve failed"))
         elif flags["robot_table_before_close"]:
             reason = "arm_collision"
         elif knock_m > ev.knock_m or knock_deg > ev.knock_deg:
@@ -687,7 +740,7 @@ class PickSimulator:
             reason = None
         contacts = {"robot_table": flags["robot_table"], "robot_table_before_close": flags["robot_table_before_close"],
                     "arm_part_before_close": flags["arm_part_before_close"],
-                    "fingers_on_part": [bool(cycle[0] - last_touch[f] < window) for f in ("f1", "f2")], "part_on_table": bool(cf["part_table"])}
+                    "fingers_on_part": [bool(cycle[0] - last_touch[f] < window) for f in ("f1", "f2")], "part_on_table": bool(bits & _PAIR_PART_TABLE)}
         return HeldResult(success=reason is None, reason=reason, held=bool(held), held_after_lift=bool(held_lift),
                           slip_m=slip_m, slip_deg=slip_deg, knock_m=knock_m, knock_deg=knock_deg,
                           contacts=contacts, penetration_m=depth, penetration=bool(depth > ev.penetration_m),
