@@ -1,13 +1,16 @@
-"""The pick loop's trimmed Python (session 19) runs the same physics bit for bit (issue 13).
+"""The pick loop drives the arm's servos with the trajectory's setpoints, step by step (issue 13).
 
-``PickSimulator.run_pick`` binds mjData's views and the step function once, classifies a cycle's
-contacts through the role-class tables and reads the part's speed after the run. Its result must
-be the step-by-step reference's (``tests/physics_pick_reference.py``: main's loop before the
-change, the contacts classified one at a time from the geoms' roles) to the bit: every field of
-the held result, the event log and the final mjData state (positions, velocities, the solver's
-warm start, controls). Two picks of the built-in box: the planner's pinch (held) and the grasp
-turned so one pad misses (dropped on the lift). Run without MuJoCo's contacts, the held pick
-must not be held: the verdict compared is the contact dynamics', not a pass-through.
+``PickSimulator.run_pick`` writes the arm's position and velocity actuators through one view of
+``ctrl`` in the actuators' order and hands several substeps of the hold to one ``mj_step`` call
+(session 19). What it must write is fixed by the trajectory alone: on every physics step of a
+moving cycle k, sub-step j of n, the setpoint ``p[k] + (j / n) (p[k+1] - p[k])`` (positions and
+velocities alike) on the actuators of the joints in the robot's order; then the last rotate
+setpoint held for ``evaluate.hold_time``, n steps a cycle. The test records ``ctrl`` at every
+``mj_step`` call of a real pick of the built-in box and compares it, to the bit, with that
+interpolation computed here from the trajectory. The contact classification the loop reads is
+tested against a contact-by-contact reading in ``tests/test_physics_contacts.py``; the held,
+dropped and knocked verdicts in ``tests/test_physics_held.py``. Run without MuJoCo's contacts,
+the same pick must not hold the part (the verdict is the contact dynamics', not a pass-through).
 """
 from __future__ import annotations
 
@@ -18,13 +21,10 @@ import pytest
 
 from cell.config import CELL_YAML
 from cell.configs import load_all
-from cell.motion.kinematics import Kinematics
 from cell.transforms import make_transform, rotation_from_rotvec
-from physics_pick_reference import run_pick_stepwise
 
 TABLE_Z = -0.33
 BOX_AT = make_transform(rotation_from_rotvec([0.0, 0.0, 0.3]), [0.42, 0.02, TABLE_Z])  # upright: a rest pose
-STATE = ("qpos", "qvel", "act", "ctrl", "qacc_warmstart", "time")
 
 
 @pytest.fixture(scope="module")
@@ -43,48 +43,58 @@ def box():
     return picker, grasp, traj
 
 
-def _one_pad_off(picker, grasp):
-    """The planned grasp turned 15 deg about the approach through pad 2 and slid 30 mm along the
-    box: pad 1 hangs past the box's end (as tests/test_physics_held.py)."""
-    from cell.motion.trajectory import plan_grasp_motion
+class _CtrlRecorder:
+    """The ``mujoco`` module with ``mj_step`` recording the arm's actuator values and the step
+    count of each call before stepping."""
 
-    g2b = BOX_AT @ grasp.gripper2object
-    pivot = g2b[:3, :3] @ np.array([0.0, -grasp.width / 2, 0.0]) + g2b[:3, 3]
-    turn = rotation_from_rotvec(g2b[:3, 2] * np.radians(15.0))
-    bad = g2b.copy()
-    bad[:3, :3] = turn @ g2b[:3, :3]
-    bad[:3, 3] = turn @ (g2b[:3, 3] - pivot) + pivot + 0.030 * BOX_AT[:3, 0]
-    configs = load_all(CELL_YAML)
-    return plan_grasp_motion(bad, picker.q_home, picker.gripper.gripper2flange, kin=Kinematics(configs.robot),
-                             config=configs.motion)
+    def __init__(self, mj, pos_act, vel_act):
+        self._mj, self._pos, self._vel = mj, np.asarray(pos_act), np.asarray(vel_act)
+        self.calls: list = []
 
+    def __getattr__(self, name):
+        return getattr(self._mj, name)
 
-def _pick(sim, run, traj, width):
-    sim.place(BOX_AT, traj.positions[0], sim.gripper.d_max / 2, sleep=sim.cfg.solver.pick_sleep)
-    r = run(traj, width)
-    fields = {k: v for k, v in dataclasses.asdict(r).items() if k not in ("wall_time_s", "cpu_time_s", "timing")}
-    return r, fields, {k: np.array(getattr(sim.data, k), copy=True) for k in STATE}
+    def mj_step(self, m, d, nstep=1):
+        self.calls.append((d.ctrl[self._pos].copy(), d.ctrl[self._vel].copy(), int(nstep)))
+        self._mj.mj_step(m, d, nstep)
 
 
-@pytest.mark.parametrize("case", ["planned", "one_pad_off"])
-def test_lean_pick_loop_is_the_stepwise_loop_bit_for_bit(box, case):
+def _expected_calls(traj, nsub: int, n_hold: int) -> list:
+    """The setpoints a step-by-step servo loop writes: positions and velocities interpolated
+    linearly within each moving cycle up to the end of ``rotate``, then the last one held."""
+    pos, vel = np.asarray(traj.positions), np.asarray(traj.velocities)
+    end_k = dict((name, b) for name, a, b in traj.segments)["rotate"] - 1
+    out = []
+    for k in range(end_k):
+        for j in range(nsub):
+            f = j / nsub
+            out.append((pos[k] + f * (pos[k + 1] - pos[k]), vel[k] + f * (vel[k + 1] - vel[k]), 1))
+    out += [(pos[end_k], vel[end_k], nsub)] * n_hold
+    return out
+
+
+def test_pick_loop_writes_the_trajectory_setpoints_bit_for_bit(box):
     picker, grasp, traj = box
-    if case == "one_pad_off":
-        traj = _one_pad_off(picker, grasp)
     sim = picker.sim
-    lean, lean_fields, lean_state = _pick(sim, sim.run_pick, traj, grasp.width)
-    ref, ref_fields, ref_state = _pick(sim, lambda t, w: run_pick_stepwise(sim, t, w), traj, grasp.width)
-    assert lean_fields == ref_fields
-    for k in STATE:
-        assert np.array_equal(lean_state[k], ref_state[k]), k
-    # the per-phase steps are the reference's too (their clocks differ)
-    assert [(k, v["steps"]) for k, v in lean.timing.items()] == [(k, v["steps"]) for k, v in ref.timing.items()]
-    if case == "planned":
-        assert lean.success and lean.held and picker.sim.object2base()[2, 3] > BOX_AT[2, 3] + 0.08
-        off = _no_contact(picker)
-        assert not _pick(off, off.run_pick, traj, grasp.width)[0].held
-    else:
-        assert lean.reason == "dropped_on_lift"
+    sim.place(BOX_AT, traj.positions[0], sim.gripper.d_max / 2, sleep=sim.cfg.solver.pick_sleep)
+    real = sim.mj
+    rec = _CtrlRecorder(real, sim.cell.arm_pos_act, sim.cell.arm_vel_act)
+    sim.mj = rec
+    try:
+        result = sim.run_pick(traj, grasp.width)
+    finally:
+        sim.mj = real
+    nsub = max(1, int(round(traj.dt / sim.model.opt.timestep)))
+    want = _expected_calls(traj, nsub, int(round(sim.cfg.evaluate.hold_time / traj.dt)))
+    assert len(rec.calls) == len(want)
+    for i, ((q, v, n), (q_w, v_w, n_w)) in enumerate(zip(rec.calls, want)):
+        assert n == n_w and np.array_equal(q, q_w) and np.array_equal(v, v_w), i
+    # the setpoints moved the arm (not a constant write) and the pick held the part
+    assert np.ptp(np.array([c[0] for c in rec.calls]), axis=0).max() > 0.1
+    assert result.success and result.held and sim.object2base()[2, 3] > BOX_AT[2, 3] + 0.08
+    off = _no_contact(picker)
+    off.place(BOX_AT, traj.positions[0], off.gripper.d_max / 2)
+    assert not off.run_pick(traj, grasp.width).held
 
 
 def _no_contact(picker):

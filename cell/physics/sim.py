@@ -575,7 +575,7 @@ class PickSimulator:
         # The loop's Python per physics step and per cycle kept to what it must do (session 19):
         # the views of mjData's fields, the step function and the contact read bound once (the
         # same mj_step calls with the same ctrl values in the same order: the pick bit for bit
-        # the one of the step-by-step loop, tests/test_physics_pick_lean.py)
+        # the one of a step-by-step loop; tests/test_physics_pick_lean.py checks the values written)
         step, contact_bits = self.mj.mj_step, self._contact_bits
         # the arm's position and velocity actuators: when they fill a contiguous range of ctrl
         # (the cell's: J1 position, J1 velocity, J2 ...), the setpoints are reordered once into
