@@ -104,3 +104,11 @@ def _no_contact(picker):
     cfg = picker.cfg
     off = dataclasses.replace(cfg, solver=dataclasses.replace(cfg.solver, disable=("contact",)))
     return PickSimulator(build_cell_model(off, picker.gripper, TABLE_Z, picker.spec), off, picker.gripper)
+
+
+def test_a_model_whose_arm_servos_do_not_fill_one_range_is_refused_by_name():
+    from cell.physics.sim import PhysicsError, _one_range
+
+    assert _one_range(np.array([3, 4, 5]), "x") == slice(3, 6)
+    with pytest.raises(PhysicsError, match="the arm's actuators in ctrl do not fill one range"):
+        _one_range(np.array([0, 1, 3]), "the arm's actuators in ctrl")

@@ -51,6 +51,15 @@ def _pair_flags(r1: np.ndarray, r2: np.ndarray) -> np.ndarray:
             | np.where(hit, _PAIR_HIT, 0)).astype(np.int8)
 
 
+def _one_range(ids: np.ndarray, what: str) -> slice:
+    """``ids`` (sorted indices) as the slice they fill; a :class:`PhysicsError` naming ``what``
+    when they do not fill one range."""
+    lo = int(ids[0])
+    if not np.array_equal(ids, np.arange(lo, lo + len(ids))):
+        raise PhysicsError(f"{what} do not fill one range ({ids.tolist()}): the cell model's layout changed")
+    return slice(lo, lo + len(ids))
+
+
 class PhysicsError(CellError):
     """The physics cell could not run the request."""
 
@@ -204,6 +213,13 @@ class PickSimulator:
         # are classified by one table look-up and one reduction (a dozen numpy calls on a
         # handful of contacts had cost a quarter of the physics step's own CPU)
         self._pair = _pair_flags(self._role[:, None], self._role[None, :])
+        # run_pick writes the arm's position and velocity servos through one view of ctrl and
+        # reads its joints through one view of qpos: the cell's MJCF gives each one range (ctrl:
+        # J1 position, J1 velocity, J2 ...), so the setpoints are put in ctrl's order once per pick
+        arm_act = np.concatenate([cell.arm_pos_act, cell.arm_vel_act])
+        self._arm_act_order = np.argsort(arm_act)
+        self._arm_ctrl = _one_range(arm_act[self._arm_act_order], "the arm's actuators in ctrl")
+        self._arm_qpos = _one_range(np.asarray(cell.arm_qpos), "the arm's joints in qpos")
         # the wake guard of a sleeping part (_robot_near_part): bounding boxes in the body frames,
         # fixed: one per robot body around its geoms, one per part piece and one around the part
         self._robot_bodies, self._robot_box = self._body_boxes(self._robot, merge=True)
@@ -577,16 +593,10 @@ class PickSimulator:
         # same mj_step calls with the same ctrl values in the same order: the pick bit for bit
         # the one of a step-by-step loop; tests/test_physics_pick_lean.py checks the values written)
         step, contact_bits = self.mj.mj_step, self._contact_bits
-        # the arm's position and velocity actuators: when they fill a contiguous range of ctrl
-        # (the cell's: J1 position, J1 velocity, J2 ...), the setpoints are reordered once into
-        # ctrl's order and written per step through one view of that range (the same values
-        # into the same actuators as the fancy-indexed write, at a fraction of its cost)
-        arm_act = np.concatenate([c.arm_pos_act, c.arm_vel_act])
-        order = np.argsort(arm_act)
-        ctrl = d.ctrl
-        lo_act = int(arm_act[order[0]])
-        arm_ctrl = (ctrl[lo_act:lo_act + len(arm_act)]
-                    if np.array_equal(arm_act[order], np.arange(lo_act, lo_act + len(arm_act))) else None)
+        # the arm's servos written per step through one view of ctrl, the setpoints in its order
+        # (the same values into the same actuators as a fancy-indexed write, at a fraction of its cost)
+        order = self._arm_act_order
+        arm_ctrl = d.ctrl[self._arm_ctrl]
         frac = (np.arange(nsub) / nsub)[:, None]
         n_hold = int(round(ev.hold_time / traj.dt))
         # measured joints and the part's linear velocity per cycle, checked after the run (with
@@ -595,9 +605,7 @@ class PickSimulator:
         q_seen = np.empty((end_k + n_hold, len(c.arm_qpos)))
         v_seen = np.zeros((end_k + n_hold, 3))
         pd = c.part_dof
-        aq = c.arm_qpos
-        qpos_arm = (d.qpos[int(aq[0]):int(aq[0]) + len(aq)]
-                    if np.array_equal(aq, np.arange(aq[0], aq[0] + len(aq))) else None)
+        qpos_arm = d.qpos[self._arm_qpos]
         qvel_part = d.qvel[pd:pd + 3]
 
         # the setpoint at the start of each physics step, every cycle's at once: the implicit
@@ -605,8 +613,7 @@ class PickSimulator:
         q0s, v0s = pos[:end_k, None, :], vel[:end_k, None, :]
         sps = np.concatenate([q0s + frac[None] * (pos[1:end_k + 1, None, :] - q0s),
                               v0s + frac[None] * (vel[1:end_k + 1, None, :] - v0s)], axis=2)
-        if arm_ctrl is not None:
-            sps = np.ascontiguousarray(sps[:, :, order])
+        sps = np.ascontiguousarray(sps[:, :, order])
 
         def step_cycle(k_from, k_to, still=None):
             """One controller cycle: ``nsub`` physics steps from setpoint ``k_from`` to ``k_to``
@@ -615,24 +622,16 @@ class PickSimulator:
             nonlocal depth
             i = cycle[0]
             if k_from == k_to:
-                if arm_ctrl is None:
-                    ctrl[arm_act] = still
-                else:
-                    arm_ctrl[:] = still
+                arm_ctrl[:] = still
                 step(m, d, nsub)
             else:
-                if arm_ctrl is None:
-                    for sp in sps[k_from]:
-                        ctrl[arm_act] = sp
-                        step(m, d)
-                else:
-                    for sp in sps[k_from]:
-                        arm_ctrl[:] = sp
-                        step(m, d)
+                for sp in sps[k_from]:
+                    arm_ctrl[:] = sp
+                    step(m, d)
                 if guard[0]:
                     check()
             v_seen[i] = qvel_part
-            q_seen[i] = d.qpos[aq] if qpos_arm is None else qpos_arm
+            q_seen[i] = qpos_arm
             bits, dep, fl = contact_bits()
             if dep > depth:
                 depth = dep
@@ -699,9 +698,7 @@ class PickSimulator:
             wake("the hold")
         # hold at the last rotate setpoint
         phase("hold")
-        still = np.concatenate([pos[end_k], vel[end_k]])
-        if arm_ctrl is not None:
-            still = still[order]
+        still = np.concatenate([pos[end_k], vel[end_k]])[order]
         for _ in range(n_hold):
             bits, fl = step_cycle(end_k, end_k, still)
             if bits & _PAIR_HIT and self._robot_env_force(fl)[0] > table_n:
