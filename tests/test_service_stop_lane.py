@@ -153,3 +153,47 @@ def test_real_service_abort_passes_a_submit_stuck_behind_a_locked_database(tmp_p
         other.close()
         c.close()
         svc.close()
+
+
+BIG_BYTES = 16 << 20  # a long transfer on loopback, standing in for a 1 MB request on a slower link
+
+
+class _Arrivals(_SlowHandler):
+    """Records when each query reaches the handler (``teach`` carries the large payload)."""
+
+    def __init__(self):
+        super().__init__()
+        self.at: dict[str, float] = {}
+
+    def handle(self, suffix, payload, principal):
+        self.at.setdefault(suffix, time.perf_counter())
+        return super().handle(suffix, payload, principal)
+
+
+def test_a_stop_overtakes_a_large_request_in_flight_from_the_same_client():
+    """``CellClient.command("stop"/"abort")`` goes out at Zenoh's real-time priority, express, on
+    the main session's QoS link: sent while the same client is still writing a 16 MB request, it
+    reaches the halt before that request has arrived. (At the default priority, as before, the
+    stop waited for the request's last fragment: 0 of 8 rounds first, ~5-7 ms later, load 5;
+    ``out/s20/prio.py``.)"""
+    handler, halts = _Arrivals(), []
+    cfg, listen, session, api = _serve(handler, halts)
+    big = b'{"kind": "contact", "pad": "' + b"x" * BIG_BYTES + b'"}'
+    try:
+        with CellClient(listen, cfg.cell_id, timeout=20.0) as c:
+            c.wait_alive()
+            for how in ("stop", "abort", "stop"):
+                handler.at.clear()
+                sender = threading.Thread(target=c.query_raw, args=("teach", big))
+                sender.start()
+                time.sleep(0.002)  # the request is being written
+                reply = c.command(how)
+                t_halt, got = halts[-1]
+                assert reply["command"] == how and got == how
+                sender.join(20)
+                assert not sender.is_alive()
+                assert t_halt < handler.at["teach"], (
+                    f"{how} reached the halt {1000 * (t_halt - handler.at['teach']):.1f} ms after the large request")
+    finally:
+        api.close()
+        session.close()

@@ -23,6 +23,14 @@ _REPEATED_KEYS = ("state", "health", "pendant/heartbeat")
 
 READY_POLL_S = 0.05  # state queries while waiting for a starting service's stages [s]
 
+# The halts go out ahead of everything else this client sends: Zenoh's highest user priority and
+# express (not held back to batch). Queries of one priority leave a session in order, so without
+# this a stop sent while a large request (a teach, an inline demo) is still being written waited
+# for its last fragment; with it the stop overtakes (docs/service.md "The stop's priority"). The
+# reply comes back at the query's priority. Needs QoS on the link, the main session's default.
+_HALT_SUFFIXES = ("cmd/stop", "cmd/abort")
+_HALT_QOS = {"priority": zenoh.Priority.REAL_TIME, "express": True}
+
 
 # orjson reads an integer outside int64/uint64 as a float, silently: a reply with a run of 19
 # digits or more (every integer that can fall outside has |x| >= 1e18) is left to json.loads.
@@ -280,7 +288,10 @@ class CellClient:
         key = f"{self.prefix}/{suffix}"
         data = payload.encode("utf-8") if isinstance(payload, str) else payload
         out = []
-        for r in self.session.get(key, timeout=timeout or self.timeout, **self._query_kw(key, data, operator)):
+        kw = self._query_kw(key, data, operator)
+        if suffix in _HALT_SUFFIXES:
+            kw.update(_HALT_QOS)
+        for r in self.session.get(key, timeout=timeout or self.timeout, **kw):
             ok = r.ok is not None
             raw = (r.ok if ok else r.err).payload.to_bytes()
             try:
@@ -319,6 +330,8 @@ class CellClient:
                             self._state_querier = querier
             replies = querier.get(**kw)
         else:
+            if suffix in _HALT_SUFFIXES:
+                kw.update(_HALT_QOS)
             replies = self.session.get(key, timeout=timeout or self.timeout, consolidation=_NO_CONSOLIDATION, **kw)
         for r in replies:
             sample = r.ok
