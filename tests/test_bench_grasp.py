@@ -652,6 +652,42 @@ def test_loop_counted_region_share_is_the_python_region_share(shared_data):
     assert isf_fit.run(init, 0.05, "isf").target_share is None
 
 
+def test_hand_plan_targets_are_eq12_flags_read_through_the_tree_order(shared_data):
+    """``plan_lfd_hand``'s loop takes Eq. 1-2's own flags as its phase-1 targets (object order,
+    read through the tree's ``perm``; no per-call scatter into tree order): the mask the kernel
+    returns is exactly the skill's contact region, and the share of pad samples the loop counts
+    on it is ``region_share``'s at the result. Reading the mask without ``perm`` (tree indices
+    into an object-order mask) fails it: emulated on these runs, such a read changes the counted
+    share on every one of them."""
+    import cell.grasp.isf as isf
+
+    cfg = load_all(CELL_YAML).planner
+    demos = load_demos(shared_data / "demos" / "dexycb")
+    objects = {}
+    runs = differs = 0
+    for demo in demos[::7]:
+        if demo.object not in objects:
+            obj = load_object(shared_data / "objects" / "ycb" / f"{demo.object}.ply", cfg.object_sampling)
+            prepare_object(obj, cfg, gripper=GRIPPER)
+            objects[demo.object] = obj
+        obj = objects[demo.object]
+        args = obj.__dict__["_lfd_hand_args"][2]
+        code, idx, mask, *_, out = isf._lfd_hand_kernel(demo.landmarks, *args)
+        assert code == 0 and mask.dtype == np.bool_ and mask.shape == (len(obj.points),)
+        assert np.array_equal(np.flatnonzero(mask), idx), demo.name
+        r, skill = isf.plan_lfd_hand(obj, GRIPPER, demo.landmarks, demo.handedness, cfg)
+        assert np.array_equal(skill.contact_indices, idx)
+        if r.restarts != 1:
+            continue  # a turned start's share is checked by the test above
+        region = np.zeros(len(obj.points), bool)
+        region[idx] = True
+        want = isf.region_share(obj, GRIPPER, r.gripper2object, r.opening, region, cfg.isf.contact_tol)
+        assert r.target_share == want, demo.name
+        runs += 1
+        differs += r.target_share != r.contact_share
+    assert runs >= 20 and differs > 0
+
+
 def _python_turned_search(obj, gripper, skill, cfg):
     """plan_lfd's turned-start search written out in Python with the documented rules
     (docs/grasp.md, "Resampling"): each start turned about the demonstrated approach, skipped

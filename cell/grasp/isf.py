@@ -318,7 +318,7 @@ def refine(obj: ObjectModel, gripper: ParallelGripper, gripper2object_init: np.n
 
 class _Fit:
     """Everything :func:`refine` hands the compiled loop that does not depend on the start: the
-    object's tree, the phase-1 target mask in tree order, the pad layout, the damping and the
+    object's tree, the phase-1 target mask (object order), the pad layout, the damping and the
     parameter vectors. A planner that tries several starts on one call (LfD-ISF's turned
     starts, ISF's guided samples) builds it once per call and runs it per start: the same
     numbers reach the kernel, without re-deriving them for every start."""
@@ -326,18 +326,19 @@ class _Fit:
     def __init__(self, obj: ObjectModel, gripper: ParallelGripper, cfg: PlannerConfig, skill: Skill | None,
                  internal: bool, target_indices: np.ndarray | None, use_approach: bool, lock_depth: bool,
                  mask: np.ndarray | None = None):
-        # mask: the tree-order mask of ``target_indices`` when the caller has it already
+        # mask: the (object-order) mask of ``target_indices`` when the caller has it already
         lcfg = cfg.lfd
         self.internal = internal
         self.d_lo, self.d_hi = gripper.opening_range(internal)
         tree = object_tree(obj)
         self.tree_arrays = tree.arrays()
+        self.perm = tree.perm
         if target_indices is None and skill is not None:
             target_indices = skill.contact_indices
         if target_indices is not None and mask is not None:
             self.mask = mask
         elif target_indices is not None:
-            self.mask = _tree_mask(tree.inv, np.asarray(target_indices, dtype=np.int64))
+            self.mask = _index_mask(len(obj.points), np.asarray(target_indices, dtype=np.int64))
         else:
             self.mask = _no_targets(obj)
         self.layout = _layout(gripper, internal)
@@ -359,7 +360,8 @@ class _Fit:
         fp[kernel.F_D0] = min(max(float(opening_init), self.d_lo), self.d_hi)
         origin = pose[:3, 3].copy()
         return self.result(kernel.refine_loop(
-            *self.tree_arrays, self.mask, layout.grid, layout.normals, layout.side, layout.finger, layout.v, pose,
+            *self.tree_arrays, self.mask, self.perm, layout.grid, layout.normals, layout.side, layout.finger, layout.v,
+            pose,
             self.damping, self.n_app, self.anchor, origin, fp, self.ip), method, t0)
 
     def result(self, out: tuple, method: str, t0: float) -> GraspResult:
@@ -426,12 +428,13 @@ def _fit_params(gripper: ParallelGripper, cfg: PlannerConfig, internal: bool, us
 
 
 @njit(cache=True, nogil=True)
-def _tree_mask(inv, idx):
-    """Boolean mask (N,) in tree order that is True at the object indices ``idx`` (``inv`` maps
-    object order to tree order)."""
-    out = np.zeros(inv.shape[0], np.bool_)
+def _index_mask(n, idx):
+    """Boolean mask (n,) in object order that is True at the object indices ``idx``: the loop's
+    phase-1 target mask (:func:`cell.grasp.kernel.refine_loop` reads it through the tree's
+    ``perm``)."""
+    out = np.zeros(n, np.bool_)
     for i in idx:
-        out[inv[i]] = True
+        out[i] = True
     return out
 
 
@@ -646,7 +649,7 @@ def _lfd_search(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, cfg: P
                 init: np.ndarray, best: GraspResult, use_region: bool, t0: float) -> GraspResult:
     """:func:`plan_lfd` after its first run ``best`` from ``init``: the turned starts when that run
     is not accepted, then the call's totals. ``fit`` is the call's :class:`_Fit`, or (only with
-    ``use_region`` and the approach on) the region's tree-order mask, from which it is built when
+    ``use_region`` and the approach on) the region's (object-order) mask, from which it is built when
     a turned start needs it."""
     rcfg = cfg.lfd_resample
     min_share = cfg.isf.min_contact_share
@@ -693,7 +696,7 @@ def _lfd_search(obj: ObjectModel, gripper: ParallelGripper, skill: Skill, cfg: P
             # test: the whole search (fits, tests, choice) runs compiled, as the loop below
             layout = fit.layout
             found, out, n_runs, n_it = _turned_search(
-                *fit.tree_arrays, fit.mask, layout.grid, layout.normals, layout.side, layout.finger, layout.v,
+                *fit.tree_arrays, fit.mask, fit.perm, layout.grid, layout.normals, layout.side, layout.finger, layout.v,
                 fit.damping, fit.n_app, fit.anchor, fit.fp, fit.ip, starts, fits_region, openings,
                 np.ascontiguousarray(skill.approach, np.float64), np.ascontiguousarray(skill.grasp_point, np.float64),
                 np.array([min_share, max_app, max_off, rcfg.accept_E_total_mm, best.E_total_mm]), in_contact(best))
@@ -727,8 +730,9 @@ def plan_lfd_hand(obj: ObjectModel, gripper: ParallelGripper, landmarks, handedn
     """The skill of one hand demonstration and its LfD-ISF grasp: ``skill_from_hand(obj,
     landmarks, handedness, gripper.d1, gripper.d2)`` (Eq. 1-2) then :func:`plan_lfd`, the same
     skill and the same grasp to the bit, with everything up to the end of the first run in one
-    compiled call (:func:`_lfd_hand_kernel`: the landmark checks, the hand plane, Eq. 1-2, the
-    start pose and opening, the tree-order region mask, the loop and the acceptance test). This
+    compiled call (:func:`_lfd_hand_kernel`: the landmark checks, the hand plane, Eq. 1-2 (with
+    the region's mask, the loop's phase-1 targets), the start pose and opening, the loop and the
+    acceptance test). This
     runs on every demonstration, inside the timed plan: on the median call the first run is
     accepted, and the Python around the compiled call is the records only (Python run right
     after another method's compiled work costs ~10-40 µs a few lines, its code and data out of
@@ -770,22 +774,23 @@ def _lfd_hand_args(obj: ObjectModel, gripper: ParallelGripper, cfg: PlannerConfi
     d_lo, d_hi = gripper.opening_range(False)
     limits = np.array([float(gripper.d1), float(gripper.d2), float(lcfg.open_clearance), float(d_lo), float(d_hi),
                        float(cfg.isf.min_contact_share), float(cfg.lfd_resample.accept_E_total_mm)])
-    args = (gripper, cfg, (_INDEX_JOINTS, *sample_columns(obj), tree.inv, *tree.arrays(), layout.grid, layout.normals,
+    args = (gripper, cfg, (_INDEX_JOINTS, *sample_columns(obj), tree.perm, *tree.arrays(), layout.grid, layout.normals,
                            layout.side, layout.finger, layout.v, damping, fp, ip, limits))
     obj.__dict__["_lfd_hand_args"] = args
     return args
 
 
 @njit(cache=True, nogil=True)
-def _lfd_hand_kernel(lm, joints_idx, x, y, z, inv, tp, tn, lo, hi, start, end, left, right, nb, nb_r, grid, pnorm,
+def _lfd_hand_kernel(lm, joints_idx, x, y, z, perm, tp, tn, lo, hi, start, end, left, right, nb, nb_r, grid, pnorm,
                      side, finger, v, damping, fp, ip, limits):
     """:func:`plan_lfd_hand` up to the end of the first run, the operations of the calls it
     replaces in their order: :func:`cell.grasp.skill.validate_landmarks`'s compiled test
     (``_landmarks_ok``), ``_hand_skill_kernel`` (the hand plane, Eq. 1-2 on the sample columns
-    ``x``, ``y``, ``z``, the grasp point, the aperture), :func:`_hand_start`,
-    :func:`initial_opening` for an aperture (``aperture + 2 clearance`` clipped to the stroke),
-    :func:`_tree_mask`, :meth:`_Fit.run`'s :func:`cell.grasp.kernel.refine_loop` (``fp``
-    copied, the opening clipped into it) and :func:`_lfd_search`'s acceptance test.
+    ``x``, ``y``, ``z``, the grasp point, the aperture, and the region's object-order mask that
+    :func:`_index_mask` would build), :func:`_hand_start`, :func:`initial_opening` for an aperture
+    (``aperture + 2 clearance`` clipped to the stroke), :meth:`_Fit.run`'s
+    :func:`cell.grasp.kernel.refine_loop` (``fp`` copied, the opening clipped into it; ``perm``
+    the tree's) and :func:`_lfd_search`'s acceptance test.
     ``limits``: d1, d2 [m] (Eq. 1-2), ``lfd.open_clearance`` [m], the stroke ``d_lo``, ``d_hi``
     [m], ``isf.min_contact_share``, ``lfd_resample.accept_E_total_mm``.
 
@@ -797,7 +802,7 @@ def _lfd_hand_kernel(lm, joints_idx, x, y, z, inv, tp, tn, lo, hi, start, end, l
     idx : ndarray of int, shape (K,)
         The contact region (object order, ascending).
     mask : ndarray of bool, shape (N,)
-        The region in tree order.
+        The region as a mask in object order.
     aperture : float [m]
     hand2object : ndarray, shape (4, 4)
     approach, closing_axis : ndarray, shape (3,)
@@ -817,8 +822,8 @@ def _lfd_hand_kernel(lm, joints_idx, x, y, z, inv, tp, tn, lo, hi, start, end, l
     if not _landmarks_ok(lm):
         return (1, np.empty(0, np.int64), np.zeros(0, np.bool_), 0.0, hand2object, np.empty(3), np.empty(3),
                 grasp_point, pose, False, none)
-    code, idx, n1, aperture = _hand_skill_kernel(lm, joints_idx, x, y, z, limits[0], limits[1], hand2object,
-                                                 grasp_point)
+    code, idx, n1, aperture, mask = _hand_skill_kernel(lm, joints_idx, x, y, z, limits[0], limits[1], hand2object,
+                                                       grasp_point)
     if code != 0 or n1 == 0 or idx.shape[0] == 0:
         return (2, idx, np.zeros(0, np.bool_), 0.0, hand2object, np.empty(3), np.empty(3), grasp_point, pose, False,
                 none)
@@ -828,9 +833,8 @@ def _lfd_hand_kernel(lm, joints_idx, x, y, z, inv, tp, tn, lo, hi, start, end, l
     opening = min(max(aperture + 2.0 * limits[2], limits[3]), limits[4])
     fpc = fp.copy()
     fpc[F_D0] = min(max(opening, fpc[F_D_LO]), fpc[F_D_HI])
-    mask = _tree_mask(inv, idx)
-    out = refine_loop_kernel(tp, tn, lo, hi, start, end, left, right, nb, nb_r, mask, grid, pnorm, side, finger, v,
-                             pose, damping, approach.copy(), grasp_point.copy(), pose[:3, 3].copy(), fpc, ip)
+    out = refine_loop_kernel(tp, tn, lo, hi, start, end, left, right, nb, nb_r, mask, perm, grid, pnorm, side, finger,
+                             v, pose, damping, approach.copy(), grasp_point.copy(), pose[:3, 3].copy(), fpc, ip)
     share = out[3]
     accepted = out[7] and min(share[0], share[1]) >= limits[5] and out[2][2] <= limits[6]
     return 0, idx, mask, aperture, hand2object, approach, closing, grasp_point, pose, accepted, out
@@ -886,7 +890,7 @@ def _turns(points, normals, idx, init, spins, half, width, length, sx, sz, oppos
 
 
 @njit(cache=True, nogil=True)
-def _turned_search(tp, tn, lo, hi, start, end, left, right, nb, nb_r, mask, grid, pnorm, side, finger, v, damping,
+def _turned_search(tp, tn, lo, hi, start, end, left, right, nb, nb_r, mask, perm, grid, pnorm, side, finger, v, damping,
                    n_app, anchor, fp, ip, starts, straddles, openings, approach, grasp_point, limits, best_in_contact):
     """:func:`plan_lfd`'s search over its turned starts, compiled, with the rules of its Python
     loop (used when the fit's targets are the contact region): each start that ``straddles`` is
@@ -921,8 +925,8 @@ def _turned_search(tp, tn, lo, hi, start, end, left, right, nb, nb_r, mask, grid
             continue
         pose0 = starts[s]
         fp[F_D0] = min(max(openings[s], fp[F_D_LO]), fp[F_D_HI])
-        r = refine_loop_kernel(tp, tn, lo, hi, start, end, left, right, nb, nb_r, mask, grid, pnorm, side, finger,
-                               v, pose0, damping, n_app, anchor, pose0[:3, 3].copy(), fp, ip)
+        r = refine_loop_kernel(tp, tn, lo, hi, start, end, left, right, nb, nb_r, mask, perm, grid, pnorm, side,
+                               finger, v, pose0, damping, n_app, anchor, pose0[:3, 3].copy(), fp, ip)
         runs += 1
         iterations += r[6]
         share, tshare = r[3], r[4]
@@ -1038,7 +1042,7 @@ def approach_error_deg(result: GraspResult, skill: Skill) -> float:
 kernel.warm_up()
 _offset_range(np.zeros((1, 3)), np.zeros(1, np.int64), np.zeros(3), np.ones(3))
 _straddles(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1, np.int64), np.eye(4), 0.02, 0.02, 2, 2, 0.0, 0.5)
-_tree_mask(np.zeros(2, np.int64), np.zeros(1, np.int64))
+_index_mask(2, np.zeros(1, np.int64))
 _band(np.zeros((1, 3)), np.zeros(1, np.int64), np.zeros(3), np.ones(3), 0.01)
 _hand_start(np.eye(4), np.zeros(3), np.eye(4))
 _warm_tree = kernel.build_tree(np.random.default_rng(0).normal(size=(64, 3)) * 0.02, np.tile([0.0, 0.0, 1.0], (64, 1)))
@@ -1046,7 +1050,7 @@ _warm_ip = np.zeros(kernel.N_INT, np.int64)
 _warm_ip[kernel.I_MAX_ITER], _warm_ip[kernel.I_PATIENCE], _warm_ip[kernel.I_NEIGHBOURS] = 1, 1, 1
 _warm_fp = np.zeros(kernel.N_FLOAT)
 _warm_fp[kernel.F_MATCH_RADIUS], _warm_fp[kernel.F_D_HI] = 0.04, 0.1
-_turned_search(*_warm_tree.arrays(), np.ones(64, np.bool_), np.array([[0.0, 0.01, 0.0], [0.0, -0.01, 0.0]]),
+_turned_search(*_warm_tree.arrays(), np.ones(64, np.bool_), _warm_tree.perm, np.array([[0.0, 0.01, 0.0], [0.0, -0.01, 0.0]]),
                np.array([[0.0, -1.0, 0.0], [0.0, 1.0, 0.0]]), np.array([0.5, -0.5]), np.array([1, 2]),
                np.array([0.0, 1.0, 0.0]), np.ones(6), np.array([0.0, 0.0, 1.0]), np.zeros(3), _warm_fp, _warm_ip,
                np.eye(4)[None].copy(), np.ones(1, np.bool_), np.full(1, 0.05), np.array([0.0, 0.0, 1.0]), np.zeros(3),
@@ -1055,7 +1059,7 @@ _turns(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1, np.int64), np.eye(4), np.
        0.5, 0.008, 0.004, 0.14)
 _warm_lm = np.random.default_rng(1).normal(size=(21, 3)) * 0.03
 _lfd_hand_kernel(_warm_lm, _INDEX_JOINTS, *(np.ascontiguousarray(_warm_tree.points[:, c]) for c in range(3)),
-                 _warm_tree.inv, *_warm_tree.arrays(), np.array([[0.0, 0.01, 0.0], [0.0, -0.01, 0.0]]),
+                 _warm_tree.perm, *_warm_tree.arrays(), np.array([[0.0, 0.01, 0.0], [0.0, -0.01, 0.0]]),
                  np.array([[0.0, -1.0, 0.0], [0.0, 1.0, 0.0]]), np.array([0.5, -0.5]), np.array([1, 2]),
                  np.array([0.0, 1.0, 0.0]), np.ones(6), _warm_fp, _warm_ip,
                  np.array([1.0, 1.0, 0.008, 0.004, 0.14, 0.5, 4.0]))

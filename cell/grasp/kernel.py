@@ -447,7 +447,7 @@ def _clip_norm(x, a, limit):
 
 
 @njit(cache=True, nogil=True)
-def refine_loop(tp, tn, lo, hi, start, end, left, right, nb, nb_r, mask, grid, pnorm, side, finger, v, pose0,
+def refine_loop(tp, tn, lo, hi, start, end, left, right, nb, nb_r, mask, perm, grid, pnorm, side, finger, v, pose0,
                 damping, n_app, anchor, origin, fp, ip):
     """Algorithm 1 from one start, both phases, in one compiled call (see
     :func:`cell.grasp.isf.refine` for the method; this is its loop, unchanged).
@@ -457,7 +457,11 @@ def refine_loop(tp, tn, lo, hi, start, end, left, right, nb, nb_r, mask, grid, p
     tp, tn, lo, hi, start, end, left, right, nb, nb_r
         The object's :class:`KnnTree` (:meth:`KnnTree.arrays`, tree order).
     mask : ndarray of bool, shape (N,)
-        Phase-1 targets in tree order (used when ``ip[I_HAS_MASK]``).
+        Phase-1 targets in object order (used when ``ip[I_HAS_MASK]``): sample ``c`` of the tree
+        is a target when ``mask[perm[c]]``. Object order, so that a hand demonstration's mask is
+        the flags Eq. 1-2's pass writes anyway (no scatter into tree order per call).
+    perm : ndarray of int, shape (N,)
+        :attr:`KnnTree.perm` (tree order to object order).
     grid, pnorm : ndarray, shape (M, 3); side : (M,); finger : (M,) int; v : (3,)
         :class:`cell.grasp.isf.PadLayout`.
     pose0 : ndarray, shape (4, 4)
@@ -469,8 +473,8 @@ def refine_loop(tp, tn, lo, hi, start, end, left, right, nb, nb_r, mask, grid, p
     pose (4, 4), opening [m], (E_p_mm, E_n, E_total_mm), (share finger 1, share finger 2),
     (target share finger 1, finger 2), history (H,) of E_total [mm], iterations, converged
         A share is the fraction of the finger's pad samples within ``contact_tol`` of their
-        nearest sample; the target share counts only those whose nearest sample is in
-        ``mask`` (0 without a mask).
+        nearest sample; the target share counts only those whose nearest sample is a target
+        (0 without a mask).
     """
     m = grid.shape[0]
     k = ip[I_NEIGHBOURS]
@@ -573,7 +577,7 @@ def refine_loop(tp, tn, lo, hi, start, end, left, right, nb, nb_r, mask, grid, p
                     # the nearest sample usually qualifies; only otherwise are the k nearest
                     # fetched (the same rule as scanning all k: the first that qualifies wins)
                     c = idx[i, 0]
-                    if (not ip[I_HAS_MASK] or mask[c]) and \
+                    if (not ip[I_HAS_MASK] or mask[perm[c]]) and \
                             tn[c, 0] * n_p[i, 0] + tn[c, 1] * n_p[i, 1] + tn[c, 2] * n_p[i, 2] < opp:
                         sel = c
                     else:
@@ -586,7 +590,7 @@ def refine_loop(tp, tn, lo, hi, start, end, left, right, nb, nb_r, mask, grid, p
                                       ik, stack, sd)
                         for j in range(1, k):
                             c = ik[j]
-                            if d2k[j] > radius * radius or (ip[I_HAS_MASK] and not mask[c]):
+                            if d2k[j] > radius * radius or (ip[I_HAS_MASK] and not mask[perm[c]]):
                                 continue
                             if tn[c, 0] * n_p[i, 0] + tn[c, 1] * n_p[i, 1] + tn[c, 2] * n_p[i, 2] < opp:
                                 sel = c
@@ -684,7 +688,7 @@ def refine_loop(tp, tn, lo, hi, start, end, left, right, nb, nb_r, mask, grid, p
     has_mask = ip[I_HAS_MASK] != 0
     for i in range(m):
         near = best_dist[i, 0] <= fp[F_CONTACT_TOL]
-        on_target = near and has_mask and mask[best_idx[i, 0]]
+        on_target = near and has_mask and mask[perm[best_idx[i, 0]]]
         if finger[i] == 1:
             n1 += 1
             c1 += near
@@ -713,6 +717,6 @@ def warm_up() -> None:
     fp[F_MATCH_RADIUS], fp[F_D_HI], fp[F_D0], fp[F_OPPOSING_COS] = 0.04, 0.1, 0.05, 0.0
     ip[I_MAX_ITER], ip[I_PATIENCE], ip[I_NEIGHBOURS], ip[I_POLISH] = 2, 1, 1, 1
     ip[I_USE_APPROACH] = ip[I_USE_ANCHOR] = ip[I_USE_LOCK] = ip[I_HAS_MASK] = 1
-    refine_loop(*tree.arrays(), np.ones(len(pts), np.bool_), g, -g, np.array([0.5, -0.5]), np.array([1, 2]),
+    refine_loop(*tree.arrays(), np.ones(len(pts), np.bool_), tree.perm, g, -g, np.array([0.5, -0.5]), np.array([1, 2]),
                 np.array([0.0, 1.0, 0.0]), np.eye(4), np.ones(6), np.array([0.0, 0.0, 1.0]), np.zeros(3),
                 np.zeros(3), fp, ip)

@@ -474,13 +474,25 @@ def origin_distance_mask(points: np.ndarray, origin: np.ndarray, d2: float) -> n
 @njit(cache=True, nogil=True)
 def _region_indices(x, y, z, normal, origin, d1, d2):
     """Eq. 1 and Eq. 2 over the samples given as coordinate columns ``x``, ``y``, ``z`` (N,) [m]
+    (:func:`sample_columns`), with the plane of unit ``normal`` (3,) through ``origin`` (3,): the
+    indices (K,), ascending, of the samples passing both, and how many pass Eq. 1
+    (:func:`_region_pass` without its mask)."""
+    idx, n1, _ = _region_pass(x, y, z, normal, origin, d1, d2)
+    return idx, n1
+
+
+@njit(cache=True, nogil=True)
+def _region_pass(x, y, z, normal, origin, d1, d2):
+    """Eq. 1 and Eq. 2 over the samples given as coordinate columns ``x``, ``y``, ``z`` (N,) [m]
     (:func:`sample_columns`), with the plane of unit ``normal`` (3,) through ``origin`` (3,)
     (:attr:`HandPlane.coefficients`, ``D = −n·o`` by ``np.dot`` as there): the indices (K,),
     ascending, of the samples passing both (the tests of :func:`plane_distance_mask` and
-    :func:`origin_distance_mask`), and how many pass Eq. 1. Two passes: the tests into flags
-    (independent per sample, so the loop vectorises), then a branch-free compaction (every
-    index is written, the count advances only where the flag is set); one pass doing both ran
-    ~1.8x slower (the compaction's store depends on the count, which keeps the tests scalar)."""
+    :func:`origin_distance_mask`), how many pass Eq. 1, and the region as a mask (N,) of bool in
+    object order (the flags the compaction reads: the fit's phase-1 target mask, so that no
+    second pass builds it). Two passes: the tests into flags (independent per sample, so the
+    loop vectorises), then a branch-free compaction (every index is written, the count advances
+    only where the flag is set); one pass doing both ran ~1.8x slower (the compaction's store
+    depends on the count, which keeps the tests scalar)."""
     a, b, c = normal[0], normal[1], normal[2]
     e = -np.dot(normal, origin)
     ox, oy, oz = origin[0], origin[1], origin[2]
@@ -488,7 +500,7 @@ def _region_indices(x, y, z, normal, origin, d1, d2):
     lim2 = d2 * d2
     n = x.shape[0]
     near1 = np.empty(n, np.uint8)
-    both = np.empty(n, np.uint8)
+    both = np.empty(n, np.bool_)
     for i in range(n):
         xi, yi, zi = x[i], y[i], z[i]
         p1 = _near_plane(xi, yi, zi, a, b, c, e, lim)
@@ -502,7 +514,7 @@ def _region_indices(x, y, z, normal, origin, d1, d2):
     for i in range(n):
         out[k] = i
         k += both[i]
-    return out[:k], n1
+    return out[:k], n1, both
 
 
 def sample_columns(obj: ObjectModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -567,8 +579,8 @@ def skill_from_hand(obj: ObjectModel, landmarks, handedness: str, d1: float, d2:
     # demonstration, inside the timed plan
     t = _EYE4.copy()
     grasp_point = np.empty(3)
-    code, idx, n1, aperture = _hand_skill_kernel(lm, _PLANE_JOINTS["index"], *sample_columns(obj), float(d1),
-                                                 float(d2), t, grasp_point)
+    code, idx, n1, aperture, _ = _hand_skill_kernel(lm, _PLANE_JOINTS["index"], *sample_columns(obj), float(d1),
+                                                    float(d2), t, grasp_point)
     if code:
         raise InvalidDemonstration(_PLANE_ERRORS[code])
     if n1 == 0:
@@ -614,15 +626,17 @@ def _hand_skill_kernel(lm, joints_idx, x, y, z, d1, d2, t, grasp_point):
     n1 : int
         Samples passing Eq. 1.
     aperture : float
+    region : ndarray of bool, shape (N,)
+        The region as a mask in object order (:func:`_region_pass`; empty if ``code``).
     """
     code = _plane_kernel(lm, joints_idx, t)
     if code:
-        return code, np.empty(0, np.int64), 0, 0.0
-    idx, n1 = _region_indices(x, y, z, np.ascontiguousarray(t[:3, 0]), np.ascontiguousarray(t[:3, 3]), d1, d2)
+        return code, np.empty(0, np.int64), 0, 0.0, np.zeros(0, np.bool_)
+    idx, n1, region = _region_pass(x, y, z, np.ascontiguousarray(t[:3, 0]), np.ascontiguousarray(t[:3, 3]), d1, d2)
     for c in range(3):
         grasp_point[c] = (lm[THUMB_TIP, c] + lm[INDEX_TIP, c]) / 2
     v = lm[THUMB_TIP] - lm[INDEX_TIP]
-    return code, idx, n1, np.sqrt(np.dot(v, v))
+    return code, idx, n1, np.sqrt(np.dot(v, v)), region
 
 
 # --- the stored skill record (schema ``skill``): written once when a demo is taught ---------------
@@ -727,6 +741,7 @@ def _warm_up() -> None:
     plane_distance_mask(pts, np.array([0.0, 0.0, 1.0, 0.0]), 0.01)
     origin_distance_mask(pts, np.zeros(3), 0.01)
     _region_indices(np.zeros(2), np.zeros(2), np.zeros(2), np.array([0.0, 0.0, 1.0]), np.zeros(3), 0.01, 0.01)
+    _region_pass(np.zeros(2), np.zeros(2), np.zeros(2), np.array([0.0, 0.0, 1.0]), np.zeros(3), 0.01, 0.01)
     _landmarks_ok(np.zeros((21, 3)))
     _plane_kernel(np.zeros((21, 3)), _PLANE_JOINTS["index"], np.eye(4))
     _hand_skill_kernel(np.zeros((21, 3)), _PLANE_JOINTS["index"], np.zeros(2), np.zeros(2), np.zeros(2), 0.01, 0.01,
