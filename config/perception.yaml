@@ -151,6 +151,14 @@ clutter:                     # localisation among other objects (cell/perception
     soft_sigma_m: 0.002        # soft fit weight exp(-e^2 / 2 sigma^2), sigma = 2 mm + 0.006 z^2 (5.8 mm at 0.8 m)
     soft_sigma_per_z2: 0.006
     prescore_depth_shift: 0.0  # session 11b: 2.0 (the soft fit about each vote's median depth error within 2 tau) measured, not kept (docs/perception.md)
+    # session 20: the quick check counts only what the rendered check could see (docs/perception.md step 3c; 0 = off).
+    # Measured on tuning seeds 1000-1019 at views 600, dark 45, grazing 1.25, floor 0.25, 4 px: same recall, 1 wrong of 60: off
+    prescore_views: 0          # view directions of the check points' self-visibility table (ray-cast once per part)
+    prescore_view_tol_m: 0.003 # self-hidden when the mesh lies more than this in front of the point (the points are voxel averages)
+    prescore_dark_value: 0     # a check point without depth on a pixel darker than this (max RGB) is unknown, not missed
+    prescore_grazing_rad: 0.0  # and so is one seen beyond this angle from its normal
+    prescore_min_counted: 0.0  # the denominator is at least this share of the visible check points
+    prescore_violation_px: 0   # a check point violates only when the camera sees past it at every pixel within this many px
     table_penetration_m: 0.006 # model points more than tau(z) = 6 mm + 0.010 z^2 below the support plane are inside
     table_penetration_per_z2: 0.010  # the table (it was 1 cm flat: the real cracker box at 1.03 m reaches 13.5 mm below the fitted plane)
     table_penetration_share: 0.02

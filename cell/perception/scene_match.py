@@ -115,6 +115,14 @@ class VerifyConfig:
     soft_sigma_per_z2: float     # ... this x z^2 [1/m] (the stereo noise grows with z^2)
     prescore_depth_shift: float  # 'soft': each hypothesis's depth error taken about its median over the points
                                  # within this x tau(z) (the vote's offset along the ray; 0 = off)
+    # session 20: the quick check counts only what the rendered check could see (0 = off each)
+    prescore_views: int          # view directions of the per-view self-visibility table of the check points (set-up)
+    prescore_view_tol_m: float   # a check point is self-hidden from a view when the mesh lies more than this in front of it
+    prescore_dark_value: int     # a check point without depth on a pixel darker than this (max RGB) is unknown, not missed ...
+    prescore_grazing_rad: float  # ... and so is one seen beyond this angle from its normal (the sensor returns no depth there)
+    prescore_min_counted: float  # the quick check's denominator is at least this share of the visible check points
+    prescore_violation_px: int   # a check point violates free space only when every pixel within this many px is
+                                 # farther than tau behind it (a vote off by its quantisation pokes past its outline; 0 = the pixel)
     table_penetration_m: float   # a model point more than this + table_penetration_per_z2 * z**2 below the
     table_penetration_per_z2: float  # support plane is inside the table (the plane is fitted to the same noisy depth) ...
     table_penetration_share: float  # ... and a pose with more than this share of them is impossible
@@ -378,6 +386,10 @@ class ClutterTemplate:
         self.pre_points, self.pre_normals = self.icp_points[pick], self.icp_normals[pick]
         self.below_points = self.icp_points[pick]  # every side, for the table check
         self.below_is_pre = bool(np.array_equal(self.below_points, self.pre_points))
+        # which check points the part itself hides, per view direction (session 20): the facing test
+        # alone counts a point behind the part's own nearer faces as visible, and its depth then
+        # lies in front of it ("occluded"), so a right pose of a concave part scored low
+        self.pre_views, self.pre_visible = pre_visibility(self, cfg.verify.prescore_views, cfg.verify.prescore_view_tol_m)
         pick = np.random.default_rng(0).permutation(len(pts))[:cfg.decision.add_points]
         self.add_points = pts[pick]
         self.add_tree = cKDTree(self.add_points)
@@ -422,6 +434,38 @@ class ClutterTemplate:
         self.rival_twins = [t for t in self.near_twins
                             if _pose_distance(self, eye, t) <= cfg.refine.duplicate_centre_diameters * self.diameter
                             or _pose_distance(self, eye, t, self.equivalents) > dc.distinct_diameters * self.diameter]
+
+
+def fibonacci_directions(n: int) -> np.ndarray:
+    """``n`` unit vectors (n, 3) spread evenly over the sphere (the golden-angle spiral)."""
+    k = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * k / n
+    r = np.sqrt(np.maximum(0.0, 1.0 - z * z))
+    phi = np.pi * (3.0 - np.sqrt(5.0)) * k
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+def pre_visibility(tpl, n_views: int, tol_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Self-visibility of the quick check's points: view directions ``views`` (V, 3), unit, in the
+    object frame, pointing from the part towards the camera, and ``visible`` (V, K) bool: check
+    point k is not hidden by the part's own mesh (an orthographic ray from the camera side meets
+    the mesh no more than ``tol_m`` in front of it; the check points are voxel averages, up to
+    half a voxel off the surface) and faces the view. Ray-cast once per part at set-up
+    (V x K rays). ``n_views`` 0: (0, 3) and (0, K), the table is off."""
+    import open3d as o3d
+
+    k = len(tpl.pre_points)
+    if n_views <= 0:
+        return np.zeros((0, 3)), np.zeros((0, k), bool)
+    views = fibonacci_directions(n_views)
+    far = 2.0 * tpl.radius + 1.0
+    p = tpl.pre_points[None, :, :]
+    origins = p + far * views[:, None, :]
+    dirs = np.broadcast_to(-views[:, None, :], origins.shape)
+    rays = np.concatenate([origins, dirs], axis=-1).reshape(-1, 6).astype(np.float32)
+    hit = tpl.rc.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().reshape(n_views, k)
+    facing = (tpl.pre_normals[None, :, :] * views[:, None, :]).sum(-1) > 0
+    return views, facing & (hit >= far - tol_m)
 
 
 def _warm_kernels(tpl) -> None:
@@ -701,6 +745,12 @@ class _SceneView:
         # the colour term needs the colour aligned to the depth (a frame without colour has none)
         self.app = (appearance_maps(frame), cfg.appearance) \
             if np.asarray(frame.color).ndim == 3 else None
+        # the quick check's dark pixels (session 20): no depth there is no evidence against a pose
+        dv = cfg.verify.prescore_dark_value
+        self.dark = np.asarray(frame.color).max(axis=-1) < dv \
+            if dv > 0 and np.asarray(frame.color).ndim == 3 else None
+        vp = cfg.verify.prescore_violation_px
+        self.nearest = nearest_depth(self.depth, vp) if vp > 0 else None
         self._clouds: dict[float, tuple[np.ndarray, np.ndarray]] = {}
         self._segments: dict[float, np.ndarray] = {}
         stage["deproject"] = time.perf_counter() - t0
@@ -811,7 +861,7 @@ def _detections(tpl, poses: np.ndarray, sv: _SceneView, explained, all_instances
     t = time.perf_counter()
     # a quick check of every hypothesis (sparse model points against the depth image) and pose
     # clustering of the best: the votes rank a big flat neighbour's face too high
-    pre = _prescore(tpl, poses, depth, intr, vc, dc, explained, plane)
+    pre = _prescore(tpl, poses, depth, intr, vc, dc, explained, plane, sv.dark, sv.nearest)
     if groups is None or not (groups >= 0).any():
         hyps = cluster_hypotheses(poses, pre, tpl.centre, tpl.diameter, cc)
     else:
@@ -834,7 +884,7 @@ def _detections(tpl, poses: np.ndarray, sv: _SceneView, explained, all_instances
         if cc.cluster_align_keep_better:
             # an alignment that slid onto a neighbour or an occluder scores worse in the quick check
             # (200 points per pose, no render): there the cluster stays as it was voted
-            better = _prescore(tpl, aligned, depth, intr, vc, dc, explained, plane) > pre[np.asarray(hyps)]
+            better = _prescore(tpl, aligned, depth, intr, vc, dc, explained, plane, sv.dark, sv.nearest) > pre[np.asarray(hyps)]
             aligned = np.where(better[:, None, None], aligned, unaligned)
         hyp_poses = list(aligned)
     hyp_groups = [-1 if groups is None else int(groups[i]) for i in hyps]
@@ -1382,7 +1432,8 @@ def _below_table(tpl, poses: np.ndarray, plane, vc: VerifyConfig, x: np.ndarray 
 
 
 def _prescore(tpl, poses: np.ndarray, depth: np.ndarray, intr, vc: VerifyConfig, dc: DecisionConfig,
-              explained: np.ndarray | None = None, plane=None) -> np.ndarray:
+              explained: np.ndarray | None = None, plane=None, dark: np.ndarray | None = None,
+              nearest: np.ndarray | None = None) -> np.ndarray:
     """Visible-surface score (H,) of every hypothesis ``poses`` (H, 4, 4) from the template's
     sparse camera-facing points (no render). ``prescore_mode`` ``ratio``: fit / (fit + violate),
     scaled down when fewer than ``min_visible_fraction`` of the facing points fit; ``share``:
@@ -1394,13 +1445,28 @@ def _prescore(tpl, poses: np.ndarray, depth: np.ndarray, intr, vc: VerifyConfig,
     A point that would fit on a pixel ``explained`` by another part's accepted pose violates;
     the share of the model inside the table is subtracted (``table_penetration_weight``): on the
     tuning scenes that put the truth among the best 16 pose clusters for 61 % of the parts
-    against 44 %, and no true pose is below the table."""
+    against 44 %, and no true pose is below the table.
+
+    Session 20 (each off at 0): with the template's self-visibility table (``prescore_views``) a
+    check point the part's own nearer faces hide from the camera is not a facing point; a facing
+    point inside the image without depth is *unknown* — not counted in the denominator — where the
+    colour image ``dark`` (H, W) bool says the surface there is dark (``prescore_dark_value``) or
+    the point is seen beyond ``prescore_grazing_rad`` from its normal: the sensor returns no depth
+    there for the right pose too, and the rendered check does not count such pixels against it
+    either. The denominator stays at least ``prescore_min_counted`` of the facing points (a pose
+    laid over a hole is not a perfect fit). ``nearest`` (H, W): :func:`nearest_depth` of the depth
+    image at ``prescore_violation_px`` (None: the pixel itself)."""
     r, t = poses[:, :3, :3], poses[:, :3, 3]
     rt = r.transpose(0, 2, 1)
     x = tpl.pre_points @ rt + t[:, None, :]   # (H, K, 3); matmul, several times faster than einsum here
     n = tpl.pre_normals @ rt
     z = x[..., 2]
-    facing = ((n * x).sum(axis=-1) < 0) & (z > 1e-3)
+    nx = (n * x).sum(axis=-1)
+    facing = (nx < 0) & (z > 1e-3)
+    if len(tpl.pre_views):
+        # the view from the part's centre to the camera, in the object frame: -R^T t - centre
+        w = -np.einsum("hji,hj->hi", r, t) - tpl.centre
+        facing &= tpl.pre_visible[np.argmax(w @ tpl.pre_views.T, axis=1)]
     zs = np.where(z > 1e-3, z, 1.0)
     u = np.round(intr.fx * x[..., 0] / zs + intr.cx).astype(np.int64)
     v = np.round(intr.fy * x[..., 1] / zs + intr.cy).astype(np.int64)
@@ -1414,12 +1480,25 @@ def _prescore(tpl, poses: np.ndarray, depth: np.ndarray, intr, vc: VerifyConfig,
         e = e - _depth_offset(e, known & (np.abs(e) <= vc.prescore_depth_shift * tau))[:, None]
     fits = known & (np.abs(e) <= tau)
     violates = known & (e > tau)
+    if nearest is not None:
+        # the nearest depth within prescore_violation_px (nearest_depth): the camera sees through
+        # the point only if it sees past it all around
+        violates &= nearest[vcl, uc] - z > tau
     if explained is not None:
         stolen = fits & explained[vcl, uc]
         fits &= ~stolen
         violates |= stolen
     fit, violate = fits.sum(axis=1), violates.sum(axis=1)
     nf = np.maximum(facing.sum(axis=1), 1)
+    if vc.prescore_dark_value > 0 or vc.prescore_grazing_rad > 0:
+        unknown = inside & (d <= 0)
+        excused = np.zeros_like(unknown)
+        if vc.prescore_dark_value > 0 and dark is not None:
+            excused |= dark[vcl, uc]
+        if vc.prescore_grazing_rad > 0:
+            # cos of the angle between the point's normal and its ray back to the camera
+            excused |= -nx < np.cos(vc.prescore_grazing_rad) * np.linalg.norm(x, axis=-1)
+        nf = np.maximum(nf - (unknown & excused).sum(axis=1), np.maximum(vc.prescore_min_counted * nf, 1))
     # below_points are pre_points (the same pick of the ICP cloud): the table check takes x as it is
     pen = vc.table_penetration_weight * _below_table(tpl, poses, plane, vc, x if tpl.below_is_pre else None)
     if vc.prescore_mode == "soft":
@@ -1430,6 +1509,14 @@ def _prescore(tpl, poses: np.ndarray, depth: np.ndarray, intr, vc: VerifyConfig,
         return (fit - vc.prescore_violation_weight * violate) / nf - pen
     ratio = fit / np.maximum(fit + violate, 1)
     return ratio * np.minimum(1.0, fit / nf / dc.min_visible_fraction) - pen
+
+
+def nearest_depth(depth: np.ndarray, radius_px: int) -> np.ndarray:
+    """The nearest valid depth (H, W) [m] within a (2 radius + 1)² square of each pixel of
+    ``depth`` (H, W) [m, 0 = none]; inf where the square has none."""
+    from scipy.ndimage import minimum_filter
+
+    return minimum_filter(np.where(depth > 0, depth, np.inf), size=2 * radius_px + 1, mode="nearest")
 
 
 def _depth_offset(e: np.ndarray, near: np.ndarray) -> np.ndarray:
