@@ -262,6 +262,21 @@ solver:
   # A displacement threshold does not tell that creep (~0.005 mm per 0.1 s before it) from the
   # pulley's contact jitter at rest (up to 0.034 mm per 0.1 s on the tune seed).
   sleep_support_margin_m: 0.002
+  # MuJoCo's multi-point convex contacts (multiccd, on in 4.1) in the held phases of an external
+  # grasp, from the close on (session 20, PickSimulator.run_pick; false: one contact point per
+  # (pad tile, part piece) pair there). Why the dearest T-LESS picks cost 2-3x the median: the
+  # pads press fully on a flat face that CoACD cut into several coplanar pieces (tless_obj_10 /
+  # _19, narrow pinches: 12-17 of 18 tiles on 6-8 pieces), and each piece under a tile gives its
+  # own 3-4 points: 120-136 pad contacts per hold step where a median pick has 20-30. Tune seed 7
+  # replayed (docs/physics.md, session 20): false kept all 60 T-LESS verdicts (CPU -22 %, the
+  # dearest -27 to -55 %, none over 2 s) but on YCB turned held parts more (19 of 115 holds by
+  # > 1 deg, none less) and slipped one (025_mug #107, 5.5 -> 10.6 deg): the corner points carry
+  # torsion the tiles' torsion rule (pad_friction) leaves out. Raising the tile torsion to the
+  # multi-point tile's own (5.4 mm) held the four mustard slips of the tune seed. So true (main's
+  # physics) until a torsion between the two is tuned on seed 7 and reported.
+  # Before the close, internal grasps (the outer pad in carved bores) and the settling always keep
+  # the model's own setting; the table is a plane, whose contacts multiccd never changes.
+  external_grip_multiccd: true
 settle:
   drop_height: 0.02            # [m] lowest point of the randomly turned part above the table at release
   max_time: 4.0                # [s] simulated time allowed to come to rest

@@ -154,6 +154,11 @@ class SolverConfig:
     # at least this many table contacts (where sleeping pays) ...
     sleep_min_table_contacts: int
     sleep_support_margin_m: float  # [m] ... with its centre of mass this far inside their convex hull
+    # MuJoCo's multi-point convex contacts (multiccd) in the held phases of an external grasp, from
+    # the close on (session 20, PickSimulator.run_pick): False = one contact point per (pad tile,
+    # part piece) pair there, as the tiles' torsion rule assumes; before the close, in internal
+    # grasps and everywhere else the model's own setting
+    external_grip_multiccd: bool
 
 
 @dataclass(frozen=True)

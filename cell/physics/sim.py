@@ -229,6 +229,10 @@ class PickSimulator:
         lo = (self._piece_box[:, :3] - self._piece_box[:, 3:]).min(axis=0)
         hi = (self._piece_box[:, :3] + self._piece_box[:, 3:]).max(axis=0)
         self._part_box = np.concatenate([(lo + hi) / 2, (hi - lo) / 2])
+        # the compiled disable flags (solver.disable), restored by place and run_pick: run_pick
+        # turns multiccd off from an external grasp's close on (solver.external_grip_multiccd)
+        self._disable0 = int(self.model.opt.disableflags)
+        self._multiccd_bit = int(mujoco.mjtDisableBit.mjDSBL_MULTICCD)
         self.rest_object2base: np.ndarray | None = None
         self.sleep_gate: dict | None = None  # place's _sleep_gate answer, logged by the next run_pick
         self.path_models = None  # the arm-path check's filtered model copies (cell.physics.pathcheck)
@@ -326,6 +330,7 @@ class PickSimulator:
         (``solver.pick_sleep``; only for a :meth:`run_pick` next, whose wake guard switches it off
         before a robot body comes near; off for anything else that steps the model, e.g. the
         physics robot backend). The settling itself is always awake."""
+        self.model.opt.disableflags = self._disable0
         self.reset(q_arm, half_opening)
         self._sleep(False)
         self.set_part(object2base)
@@ -535,6 +540,9 @@ class PickSimulator:
         open_half = self.open_half(opening, internal)
         close_target = hi + gc.close_overtravel if internal else lo - gc.close_overtravel
         pos, vel = np.asarray(traj.positions), np.asarray(traj.velocities)
+        m.opt.disableflags = self._disable0
+        # one contact point per convex pair from an external grasp's close on (session 20)
+        grip_one_point = not internal and not self.cfg.solver.external_grip_multiccd
         nsub = max(1, int(round(traj.dt / m.opt.timestep)))
         h = m.opt.timestep
         log: list = []
@@ -674,6 +682,9 @@ class PickSimulator:
                 if guard[0]:
                     wake("the close")
                 d.ctrl[c.finger_act] = close_target
+                if grip_one_point:
+                    m.opt.disableflags = self._disable0 | self._multiccd_bit
+                    log.append((k * traj.dt, "one contact point per convex pair from the close (multiccd off)"))
                 p = invert_transform(rest) @ self.object2base()
                 knock_m, knock_deg = float(np.linalg.norm(p[:3, 3])), _rot_angle_deg(p[:3, :3])
                 log.append((k * traj.dt, "close"))
@@ -704,6 +715,7 @@ class PickSimulator:
             if bits & _PAIR_HIT and self._robot_env_force(fl)[0] > table_n:
                 flags["robot_table"] = flags["robot_table_after_close"] = True
         phase(None)
+        m.opt.disableflags = self._disable0
         held = held_now(bits)
         slip_m, slip_deg = slip_now()
         q_set = np.concatenate([pos[1:end_k + 1], np.repeat(pos[end_k:end_k + 1], n_hold, axis=0)])
