@@ -90,8 +90,11 @@ def test_hinted_correspondences_are_the_exact_ones_whatever_the_hints(setup, cel
     np.testing.assert_allclose(d_all[np.arange(len(cells)), grid.cell_nearest[cells]], d_all.min(axis=1), atol=1e-12)
     q = np.concatenate([pts[rng.integers(0, len(pts), 300)] + rng.normal(0, 0.003, (300, 3)),
                         rng.uniform(pts.min(0) - 0.03, pts.max(0) + 0.03, (300, 3))])
-    mask = (rng.uniform(size=len(pts)) < 0.5)[grid.source_index]
-    for r in (0.004, 0.02):
+    # a random mask, and the camera-facing masks the ICP uses (where cell_opposite is read)
+    masks = [(rng.uniform(size=len(pts)) < 0.5)[grid.source_index],
+             fast_icp.facing(grid.points, grid.normals, np.array([0.05, -0.3, 0.45])),
+             fast_icp.facing(grid.points, grid.normals, np.array([-0.4, 0.1, 0.2]))]
+    for mask, r in ((m, r) for m in masks for r in (0.004, 0.02)):
         want = np.empty(len(q), np.int64)
         n_want, e_want = fast_icp._correspond(q, grid.points, mask, grid.lo, grid.cell_m, grid.dims, grid.start,
                                               r * r, want)
@@ -100,10 +103,43 @@ def test_hinted_correspondences_are_the_exact_ones_whatever_the_hints(setup, cel
         for hint in hints:
             idx = hint.copy()
             n_got, e_got = fast_icp._correspond_hinted(q, grid.points, mask, grid.lo, grid.cell_m, grid.dims,
-                                                       grid.start, r * r, idx, grid.cell_nearest)
+                                                       grid.start, r * r, idx, grid.cell_nearest,
+                                                       grid.cell_opposite)
             np.testing.assert_array_equal(idx, want)
             assert n_got == n_want and e_got == pytest.approx(e_want, rel=1e-12)
         assert (want >= 0).sum() > 50 and (want < 0).sum() > 50
+
+
+@pytest.mark.parametrize("cell_m, share", [(0.0015, 0.25), (0.003, 0.7)])
+def test_cell_opposite_is_the_nearest_opposite_normal_point_in_reach(setup, cell_m, share):
+    """Each cell's ``cell_opposite`` is, by brute force, the point nearest its centre among the
+    points within ``OPPOSITE_CELLS`` cells whose normal points against the normal of the cell's
+    nearest point (-1 when there is none); at the localiser's 3 mm cells it exists for most
+    cells within ~2 mm of the mug's thin wall (the other wall is in reach), at 1.5 mm for
+    fewer (the reach is 2 cells). Which candidate the search gets never changes its result
+    (the test above)."""
+    _, _, loc = setup
+    grid = fast_icp.model_grid(loc._model_points, loc._model_normals, cell_m, 0.02)
+    R = fast_icp.OPPOSITE_CELLS
+    rng = np.random.default_rng(5)
+    near = grid.points[rng.integers(0, len(grid.points), 300)] + rng.normal(0, 0.002, (300, 3))
+    ijk = np.clip(np.floor((near - grid.lo) / cell_m).astype(np.int64), 0, grid.dims - 1)
+    cells = np.ravel_multi_index(ijk.T, tuple(grid.dims))
+    pcell = np.minimum(np.floor((grid.points - grid.lo) / cell_m).astype(np.int64), grid.dims - 1)
+    found = 0
+    for c, cijk in zip(cells, ijk):
+        centre = grid.lo + (cijk + 0.5) * cell_m
+        n0 = grid.normals[grid.cell_nearest[c]]
+        ok = (np.abs(pcell - cijk).max(axis=1) <= R) & (grid.normals @ n0 < 0)
+        if not ok.any():
+            assert grid.cell_opposite[c] == -1
+            continue
+        d2 = ((grid.points - centre) ** 2).sum(axis=1)
+        want = np.flatnonzero(ok)[np.argmin(d2[ok])]
+        got = grid.cell_opposite[c]
+        assert got >= 0 and ok[got] and d2[got] == d2[want]
+        found += 1
+    assert found > share * len(cells)
 
 
 def test_icp_result_does_not_depend_on_the_hint(setup):

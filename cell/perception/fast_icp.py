@@ -47,7 +47,11 @@ class ModelGrid:
     along the last axis is one contiguous slice. ``source_index`` (N,) maps them back to the
     rows of the points given; ``lo`` (3,) is the grid's corner [m]. ``cell_nearest`` (cells,)
     is the point (a row of ``points``) nearest each cell's centre: a query's first candidate
-    when it has no earlier correspondence (:func:`_correspond_hinted_py`)."""
+    when it has no earlier correspondence (:func:`_correspond_hinted_py`). ``cell_opposite``
+    (cells,) is the point nearest the cell's centre among those whose normal points against
+    the normal of ``cell_nearest`` (negative dot product), within ``OPPOSITE_CELLS`` cells of
+    the point's own cell, -1 where there is none: the candidate when ``cell_nearest`` is not
+    among the matched points (:func:`_cell_opposite_py`)."""
 
     points: np.ndarray
     normals: np.ndarray
@@ -58,6 +62,13 @@ class ModelGrid:
     dims: np.ndarray
     start: np.ndarray
     cell_nearest: np.ndarray
+    cell_opposite: np.ndarray
+
+
+# How far (in cells) from a model point its cell_opposite entries reach. Not a tunable: any value
+# gives the same correspondences (a candidate only bounds the exact search); 2 cells give a
+# candidate to ~97 % of the first pass's queries on the mug at ~30 ms per part at start-up.
+OPPOSITE_CELLS = 2
 
 
 def model_grid(points: np.ndarray, normals: np.ndarray, cell_m: float, reach_m: float) -> ModelGrid:
@@ -78,8 +89,46 @@ def model_grid(points: np.ndarray, normals: np.ndarray, cell_m: float, reach_m: 
     rank = np.empty(len(order), np.int64)
     rank[order] = np.arange(len(order))
     nearest = rank[cKDTree(pts).query(centres)[1]] if len(pts) else np.full(len(centres), -1, np.int64)
-    return ModelGrid(np.ascontiguousarray(pts[order]), np.ascontiguousarray(np.asarray(normals, float)[order]),
-                     order, lo, float(cell_m), float(reach_m), dims, start, np.ascontiguousarray(nearest, np.int64))
+    spts = np.ascontiguousarray(pts[order])
+    snrm = np.ascontiguousarray(np.asarray(normals, float)[order])
+    nearest = np.ascontiguousarray(nearest, np.int64)
+    opposite = _opposite_kernel()(spts, snrm, lo, float(cell_m), dims, nearest, OPPOSITE_CELLS)
+    return ModelGrid(spts, snrm, order, lo, float(cell_m), float(reach_m), dims, start, nearest, opposite)
+
+
+def _cell_opposite_py(points, normals, lo, h, dims, cnear, reach_cells):
+    """:attr:`ModelGrid.cell_opposite`: for every cell, the point of ``points`` (N, 3) nearest
+    its centre among those within ``reach_cells`` cells of the point's own cell whose normal
+    (``normals`` (N, 3)) has a negative dot product with the normal of the cell's nearest point
+    ``cnear`` (cells,); -1 where there is none.
+
+    Why: on a thin wall (the mug's) a scene point near the outer, camera-facing wall often has
+    a cell whose nearest model point lies on the inner wall, which faces away and is not
+    matched; with no candidate its search grows block by block (~60 % of the first pass's
+    first queries). The other wall's point is a matched candidate there."""
+    n = dims[0] * dims[1] * dims[2]
+    best = np.full(n, np.inf)
+    out = np.full(n, -1, np.int32)  # half the cache footprint of int64: read at random in a search
+    for p in range(points.shape[0]):
+        ci = min(np.int64(np.floor((points[p, 0] - lo[0]) / h)), dims[0] - 1)
+        cj = min(np.int64(np.floor((points[p, 1] - lo[1]) / h)), dims[1] - 1)
+        ck = min(np.int64(np.floor((points[p, 2] - lo[2]) / h)), dims[2] - 1)
+        for i in range(max(ci - reach_cells, 0), min(ci + reach_cells, dims[0] - 1) + 1):
+            for j in range(max(cj - reach_cells, 0), min(cj + reach_cells, dims[1] - 1) + 1):
+                for k in range(max(ck - reach_cells, 0), min(ck + reach_cells, dims[2] - 1) + 1):
+                    c = (i * dims[1] + j) * dims[2] + k
+                    q = cnear[c]
+                    if q < 0 or (normals[p, 0] * normals[q, 0] + normals[p, 1] * normals[q, 1]
+                                 + normals[p, 2] * normals[q, 2]) >= 0:
+                        continue
+                    dx = points[p, 0] - (lo[0] + (i + 0.5) * h)
+                    dy = points[p, 1] - (lo[1] + (j + 0.5) * h)
+                    dz = points[p, 2] - (lo[2] + (k + 0.5) * h)
+                    d2 = dx * dx + dy * dy + dz * dz
+                    if d2 < best[c]:
+                        best[c] = d2
+                        out[c] = np.int32(p)
+    return out
 
 
 def _voxel_down_py(points, voxel):
@@ -218,10 +267,22 @@ def _nearest_py(px, py, pz, tpts, mask, lo, h, dims, start, r2max):
     return -1, np.inf
 
 
-def _correspond_hinted_py(src, tpts, mask, lo, h, dims, start, r2max, idx, cnear):
+def _opposite_kernel():
+    """:func:`_cell_opposite_py` compiled (numba's on-disk cache), once, by the first
+    :func:`model_grid`: a part's grid is built when its localiser is, never in a job."""
+    global _cell_opposite
+    if _cell_opposite is _cell_opposite_py:
+        from numba import njit
+
+        _cell_opposite = njit(cache=True, nogil=True)(_cell_opposite_py)
+    return _cell_opposite
+
+
+def _correspond_hinted_py(src, tpts, mask, lo, h, dims, start, r2max, idx, cnear, copp):
     """:func:`_correspond_py` given candidates: ``idx`` (M,) holds each source point's last
     correspondence on entry (-1: none), ``cnear`` the model point nearest each cell's centre
-    (:class:`ModelGrid`). The nearest ``mask``-ed point is no farther than a ``mask``-ed
+    and ``copp`` the nearest one with an opposite normal (:class:`ModelGrid`; read only when
+    ``cnear``'s point is not ``mask``-ed). The nearest ``mask``-ed point is no farther than a ``mask``-ed
     candidate, so when the nearer candidate is within the correspondence distance only the cells
     meeting the box of its distance around the query are scanned, in the same cell and point
     order as :func:`_nearest_py`'s blocks (so the same point wins a tie); otherwise
@@ -249,7 +310,10 @@ def _correspond_hinted_py(src, tpts, mask, lo, h, dims, start, r2max, idx, cnear
             # no last correspondence within a cell side: the cell's own nearest point may bound
             # the box tighter (a last one this near already keeps it to a few cells; skipping
             # the lookup saves a read of the large cnear table per point)
-            c = cnear[(ci * d1 + cj) * d2 + ck]
+            cell = (ci * d1 + cj) * d2 + ck
+            c = cnear[cell]
+            if c >= 0 and not mask[c]:
+                c = np.int64(copp[cell])  # the other wall's point, when the nearest one faces away
             if c >= 0 and mask[c]:
                 dx, dy, dz = tpts[c, 0] - px, tpts[c, 1] - py, tpts[c, 2] - pz
                 bound = min(bound, dx * dx + dy * dy + dz * dz)
@@ -331,7 +395,7 @@ def _solve6_py(a, b):
     return x
 
 
-def _icp_py(source, init, tpts, tnrm, mask, lo, h, dims, start, cnear, max_distance, max_iteration,
+def _icp_py(source, init, tpts, tnrm, mask, lo, h, dims, start, cnear, copp, max_distance, max_iteration,
             relative_fitness, relative_rmse, idx):
     """Point-to-plane ICP of ``source`` (M, 3) onto the ``mask``-ed target points (module doc).
 
@@ -348,7 +412,7 @@ def _icp_py(source, init, tpts, tnrm, mask, lo, h, dims, start, cnear, max_dista
         for a in range(3):
             pcd[i, a] = T[a, 0] * source[i, 0] + T[a, 1] * source[i, 1] + T[a, 2] * source[i, 2] + T[a, 3]
     r2max = max_distance * max_distance
-    count, err2 = _correspond_hinted(pcd, tpts, mask, lo, h, dims, start, r2max, idx, cnear)
+    count, err2 = _correspond_hinted(pcd, tpts, mask, lo, h, dims, start, r2max, idx, cnear, copp)
     fitness = count / m if m > 0 else 0.0
     rmse = np.sqrt(err2 / count) if count > 0 else 0.0
     steps = 0
@@ -390,7 +454,7 @@ def _icp_py(source, init, tpts, tnrm, mask, lo, h, dims, start, cnear, max_dista
                 pcd[i, a] = U[a, 0] * px + U[a, 1] * py + U[a, 2] * pz + U[a, 3]
         steps += 1
         prev_fitness, prev_rmse = fitness, rmse
-        count, err2 = _correspond_hinted(pcd, tpts, mask, lo, h, dims, start, r2max, idx, cnear)
+        count, err2 = _correspond_hinted(pcd, tpts, mask, lo, h, dims, start, r2max, idx, cnear, copp)
         fitness = count / m if m > 0 else 0.0
         rmse = np.sqrt(err2 / count) if count > 0 else 0.0
         if abs(prev_fitness - fitness) < relative_fitness and abs(prev_rmse - rmse) < relative_rmse:
@@ -457,7 +521,7 @@ def icp(source: np.ndarray, init: np.ndarray, grid: ModelGrid, mask: np.ndarray,
         raise ValueError("hint holds an index outside the grid's points")
     return _icp(source, np.ascontiguousarray(init, float), grid.points,
                 grid.normals, np.ascontiguousarray(mask, np.bool_), grid.lo, grid.cell_m, grid.dims, grid.start,
-                grid.cell_nearest, float(max_distance), int(max_iteration), float(relative_fitness),
+                grid.cell_nearest, grid.cell_opposite, float(max_distance), int(max_iteration), float(relative_fitness),
                 float(relative_rmse), hint)
 
 
@@ -483,7 +547,7 @@ def compile_kernels() -> None:
         kern = njit(**opts)(_icp_py)
         grid = model_grid(np.eye(3), np.eye(3), 1.0, 1.0)
         kern(np.eye(3), np.eye(4), grid.points, grid.normals, np.ones(3, np.bool_), grid.lo, grid.cell_m, grid.dims,
-             grid.start, grid.cell_nearest, 1.0, 1, 1e-6, 1e-6, np.full(3, -1, np.int64))
+             grid.start, grid.cell_nearest, grid.cell_opposite, 1.0, 1, 1e-6, 1e-6, np.full(3, -1, np.int64))
         _voxel_down, _within, _facing, _icp = vd, wi, fa, kern
 
 
@@ -491,3 +555,4 @@ _nearest = _nearest_py  # compiled in place by compile_kernels
 _correspond = _correspond_py
 _correspond_hinted = _correspond_hinted_py
 _solve6 = _solve6_py
+_cell_opposite = _cell_opposite_py
