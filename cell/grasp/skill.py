@@ -30,6 +30,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+import orjson
 from numba import njit
 
 from ..errors import (ClosingAxisParallel, DirectionNotFinite, EmptyContactRegion,
@@ -690,11 +691,25 @@ class SkillLibrary:
 
     def __init__(self, d1: float, d2: float):
         self.d1, self.d2 = float(d1), float(d2)
-        self._skills: dict[str, Skill] = {}
+        self._skills: dict[bytes, Skill] = {}
 
     @staticmethod
-    def _key(record: dict) -> str:
-        return json.dumps(record, sort_keys=True)
+    def _key(record: dict) -> bytes:
+        """The record's canonical text, the library's key: orjson with sorted keys (numpy
+        floats written as floats, as ``json.dumps`` writes them), ~30 us for the 2.2 kB hand
+        record against ~0.2-0.9 ms for ``json.dumps(record, sort_keys=True)`` (measured in the
+        plan stage, issue 14). orjson writes NaN as ``null`` and refuses integers beyond 64 bits
+        and non-string keys: a record whose text holds a ``null``, or that orjson refuses, is
+        keyed by ``json.dumps(record, sort_keys=True)`` instead (after a ``\x00``, which no
+        JSON text starts with), so two records get the same key exactly when they did before.
+        Teaching and planning key a record alike, whichever way."""
+        try:
+            key = orjson.dumps(record, option=orjson.OPT_SORT_KEYS | orjson.OPT_SERIALIZE_NUMPY)
+        except TypeError:
+            key = None
+        if key is None or b"null" in key:
+            key = b"\x00" + json.dumps(record, sort_keys=True).encode()
+        return key
 
     def teach_hand(self, obj: ObjectModel, landmarks_object, handedness: str,
                    localisation: dict) -> tuple[Skill, dict]:
