@@ -49,6 +49,23 @@ def test_voxel_down_gives_open3ds_points():
         np.testing.assert_array_equal(_sorted_rows(got), _sorted_rows(ref))
 
 
+def test_within_keeps_numpys_rows_in_order():
+    """``within`` (one pass, the kept rows cut from a buffer) returns the rows numpy's rule keeps
+    (squared distance, summed x, y, z, at most r²), in order, C-contiguous; points on the
+    sphere itself are kept."""
+    rng = np.random.default_rng(6)
+    ctr = np.array([0.01, -0.02, 0.6])
+    pts = ctr + rng.uniform(-0.1, 0.1, (5000, 3))
+    on = ctr + np.array([[0.05, 0.0, 0.0], [0.0, -0.05, 0.0]])  # exactly r away, in float
+    pts = np.concatenate([pts, on, pts[:3]])
+    for r in (0.0, 0.05, 0.08, 1.0):
+        got = fast_icp.within(pts, ctr, r)
+        want = pts[((pts - ctr) ** 2).sum(axis=1) <= r * r]
+        np.testing.assert_array_equal(got, want)
+        assert got.flags.c_contiguous and got.shape == want.shape
+    assert len(fast_icp.within(pts, ctr, 0.05)) > 100
+
+
 @pytest.mark.parametrize("cell_m", [0.0015, 0.003, 0.007])
 def test_grid_nearest_is_the_exact_nearest_within_the_distance(setup, cell_m):
     _, _, loc = setup

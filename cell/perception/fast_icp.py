@@ -185,22 +185,16 @@ def _voxel_down_py(points, voxel):
 def _within_py(points, ctr, r2):
     """The rows of ``points`` (N, 3) within squared distance ``r2`` of ``ctr`` (3,), in order."""
     n = points.shape[0]
-    keep = np.empty(n, np.bool_)
-    m = 0
+    out = np.empty((n, 3))  # one pass: the kept rows written as they are found, then cut
+    k = 0
     for i in range(n):
         dx = points[i, 0] - ctr[0]
         dy = points[i, 1] - ctr[1]
         dz = points[i, 2] - ctr[2]
-        keep[i] = dx * dx + dy * dy + dz * dz <= r2
-        if keep[i]:
-            m += 1
-    out = np.empty((m, 3))
-    k = 0
-    for i in range(n):
-        if keep[i]:
+        if dx * dx + dy * dy + dz * dz <= r2:
             out[k, 0], out[k, 1], out[k, 2] = points[i, 0], points[i, 1], points[i, 2]
             k += 1
-    return out
+    return out[:k]  # the first k rows: C-contiguous
 
 
 def _facing_py(points, normals, cam):
