@@ -606,9 +606,33 @@ def _box_points_py(depth, mask, use_mask, u0, u1, v0, v1, s, fx, fy, cx, cy, ctr
     k = 0
     lo, hi = ctr[2] - pad, ctr[2] + pad
     rr = r * r
+    # Per row, only the pixels whose ray can meet the sphere of radius ``pad`` (> r by 1 %) are
+    # visited: a pixel's point lies on its ray (x / z = (u - cx) / fx, y / z = (v - cy) / fy), so a
+    # ray that passes farther than ``pad`` from ``ctr`` holds no point the r-test keeps (the
+    # box is the silhouette at the nearest depth: ~40 % of it lies outside the sphere's). The
+    # ray (a, b, 1) meets it where (c . d)^2 >= (|c|^2 - pad^2) |d|^2, a quadratic in a; its
+    # roots, widened by a stride, bound the columns. Skipped pixels fail the test below anyway:
+    # the same points in the same order.
+    cc = ctr[0] * ctr[0] + ctr[1] * ctr[1] + ctr[2] * ctr[2] - pad * pad
     for i in range(rows):
         v = v0 + i * s
-        for j in range(cols):
+        b = (v - cy) / fy
+        kb = ctr[1] * b + ctr[2]
+        qa = ctr[0] * ctr[0] - cc
+        qb = 2.0 * ctr[0] * kb
+        qc = kb * kb - cc * (b * b + 1.0)
+        j0, j1 = 0, cols - 1
+        if cc > 0.0 and qa < 0.0:
+            disc = qb * qb - 4.0 * qa * qc
+            if disc < 0.0:
+                continue  # the row's rays all pass the sphere by
+            sq = np.sqrt(disc)
+            a_lo = (-qb + sq) / (2.0 * qa)  # qa < 0: the smaller root
+            a_hi = (-qb - sq) / (2.0 * qa)
+            jl = np.int64(np.floor((cx + fx * a_lo - u0) / s)) - 1
+            jh = np.int64(np.ceil((cx + fx * a_hi - u0) / s)) + 1
+            j0, j1 = max(j0, jl), min(j1, jh)
+        for j in range(j0, j1 + 1):
             u = u0 + j * s
             d = depth[v, u]
             if not (d >= lo and d <= hi and d > z_min and d < z_max):
