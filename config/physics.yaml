@@ -197,6 +197,24 @@ bore_carve:
   # the two is bridged by more and they stay apart
   merge_max_outward_m: 0.00005
   merge_samples: 2000          # surface points of a merged slab (with its vertices) checked against the mesh
+  # Session 20: the exact wall prisms. Per bore sector one convex prism from the mesh's own wall
+  # (its face carve_radius_margin_m in front of the mesh's nearest point in the sector) this deep
+  # behind it stands in, for the robot's contacts only, for the sector's stacked chord-cut pieces
+  # in front of its back face (those keep every table contact; the settling, the mass and the
+  # inertia are the plain carve's). Made only where the mesh is solid behind: no point of a
+  # lattice (wall_grid_m) over the prism farther than wall_max_outward_m outside the mesh (the
+  # face lies within the sector's sag of the wall; a groove, slot or step fails; over the longest
+  # solid run of the span: a chamfer at the mouth keeps the plain pieces). The wall itself is a box
+  # (MuJoCo's box-box collider) with the prism's face. The robot meets it from the close on
+  # (PickSimulator.held_wall): the entry, and every verdict up to the close, is the plain carve's.
+  # Tune seed 7 replayed (docs/physics.md, session 20): abc_obj_03 20, itodd_obj_08 20, gear / jig
+  # / pipe 29 picks, every verdict and knock the same, held slip within 0.52 mm / 0.91 deg; physics
+  # CPU abc_obj_03 -18 % (median -27 %), itodd_obj_08 -11 %, gear / jig / pipe -22 %. Report seed 3
+  # with 0.002: all 180 verdicts the same, but same-hour the jar (abc_obj_2127) +107 % and the tray
+  # (abc_obj_6454) +51 % physics CPU (not traced): null (off) until that is understood.
+  wall_prism_m: null
+  wall_max_outward_m: 0.0003   # [m] the carve's sag (0.2 mm) + its radius margin (0.05 mm) + 0.05 mm (a bore off its axis bulges more)
+  wall_grid_m: 0.0003          # [m]
 solver:
   timestep: 0.002              # [s] physics step (4 per 8 ms controller cycle); 0.001 halves penetration and slip, at twice the cost
   integrator: implicitfast

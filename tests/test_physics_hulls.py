@@ -310,3 +310,139 @@ def test_a_pad_tile_on_the_merged_bore_wall_meets_one_piece_per_sector(stacked):
     assert plain_touched >= 6
     assert merged_touched == 3 and ncon_m < ncon_p
     assert _wall_touches(merged, n, chord, disable=("contact",)) == (0, 0)
+
+
+def _box_corners(box):
+    ctr, axes, half = box
+    sgn = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], float)
+    return ctr + (sgn * half) @ axes.T
+
+
+def _in_box(box, pts, tol: float):
+    ctr, axes, half = box
+    return (np.abs((pts - ctr) @ axes) <= half + tol).all(axis=1)
+
+
+def _split(stacked, grooved=None):
+    """The stacked ring (or the grooved one) carved with the wall prisms (2 mm, 0.3 mm bound)."""
+    from cell.physics.hulls import Bore, WallPrism, bore_radius, carve_bores, carve_bores_split, signed_distance, surface_points
+
+    full, mesh, bore, r, n, chord, sag, *_ = stacked
+    if grooved is not None:
+        full, mesh = grooved
+        r = bore_radius(mesh, bore, 20000) - 5e-5
+    sdf = signed_distance(mesh)
+    prism = WallPrism(0.002, 3e-4, 3e-4, 5e-5, surface_points(mesh, 20000), sdf)
+    return (full, mesh, r, sdf, carve_bores(full, [r], [bore], sag, 8, 1e-10),
+            carve_bores_split(full, [r], [bore], sag, 8, 1e-10, prism=prism))
+
+
+def test_wall_prisms_stand_in_for_the_stacked_wall_pieces_for_the_robot_only(stacked):
+    """bore_carve.wall_prism_m (session 20): on the stacked ring (three layers of five sector
+    pieces), every sector's wall pieces are tagged table-only and one box per sector stands in for
+    them for the robot, its face within the sag of the mesh's wall and nothing of it farther
+    outside the mesh than the 0.3 mm bound; the table side is the plain carve's, piece for piece;
+    the robot's side covers the ring's material; a pad tile pressed into the wall across three
+    sectors and two layers meets three pieces (the plain carve: >= 6)."""
+    import trimesh
+
+    _, _, bore, _, n, chord, sag, *_ = stacked
+    full, mesh, r, sdf, plain, tagged = _split(stacked)
+    table_side = [p for p, t in tagged if t in ("both", "table")]
+    assert len(table_side) == len(plain) and all(np.array_equal(a[0], b[0]) for a, b in zip(table_side, plain))
+    boxes = [p for p, t in tagged if t == "robot_box"]
+    assert len(boxes) == n
+    assert sum(t == "table" for _, t in tagged) == sum(_wall_pieces(plain, n, chord))
+    for ctr, axes, half in boxes:
+        face = float(ctr[:2] @ axes[:2, 0]) - half[0]  # the front face's distance from the axis
+        assert chord - 1e-6 <= face <= r + 1e-4
+        grid = np.stack(np.meshgrid(*[np.linspace(-1, 1, 7)] * 3, indexing="ij"), -1).reshape(-1, 3)
+        assert sdf(ctr + (grid * half) @ axes.T).max() <= 3e-4 + 1e-6
+    robot = [p for p, t in tagged if t in ("both", "robot")]
+    pts, _ = trimesh.sample.sample_surface(mesh, 3000, seed=2)
+    pts = pts[np.any([_in_convex(o, pts, 0.0) for o in full], axis=0)]
+    assert len(pts) > 1000
+    cover = np.any([_in_convex(h, pts, 1e-6) for h in robot] + [_in_box(b, pts, 1e-6) for b in boxes], axis=0)
+    # all of it but the slivers between neighbouring boxes behind their faces (the box is the
+    # prism less them: a V of no width at the wall, <= 2 mm x tan(pi / n) wide at the back,
+    # which a pad on the wall cannot enter without pressing into both boxes)
+    ang = np.arctan2(pts[:, 1], pts[:, 0]) - np.pi / 2  # sector edges at 2 pi k / n from +y
+    edge = np.abs((ang + np.pi / n) % (2 * np.pi / n) - np.pi / n)  # angle to the nearest sector edge
+    rad = np.linalg.norm(pts[:, :2], axis=1)
+    sliver = (rad * np.sin(edge) <= 0.002 * np.tan(np.pi / n) + 1e-6) & (rad <= r / np.cos(np.pi / n) + 0.002 + 1e-4)
+    assert cover[~sliver].all() and cover.mean() > 0.95
+    as_mesh = [(_box_corners(b), None) for b in boxes]
+    assert _wall_touches(plain, n, chord)[1] >= 6
+    assert _wall_touches(robot + as_mesh, n, chord)[1] == 3
+
+
+def test_wall_prisms_leave_a_groove_open(stacked):
+    """With a 1 mm groove between the first two layers the prisms span only the longest solid run
+    of the wall (above the groove): no box and no robot piece covers the groove, and the plain
+    pieces below it stay the robot's."""
+    grooved = _stacked_ring(0.0135, 0.0275, [(0.0, 0.012), (0.014, 0.022), (0.022, 0.03)], 0.001, 5)
+    full, mesh, r, sdf, plain, tagged = _split(stacked, grooved)
+    boxes = [p for p, t in tagged if t == "robot_box"]
+    robot = [p for p, t in tagged if t in ("both", "robot")]
+    assert len(boxes) == stacked[4]
+    th = np.linspace(0, 2 * np.pi, 400, endpoint=False)
+    rr = r + 0.0005
+    groove = np.c_[rr * np.cos(th), rr * np.sin(th), np.full_like(th, 0.013)]
+    assert not np.any([_in_convex(h, groove, 0.0) for h in robot] + [_in_box(b, groove, 0.0) for b in boxes], axis=0).any()
+    for ctr, axes, half in boxes:
+        assert ctr[2] - half[2] >= 0.014 - 3e-4  # above the groove
+    low = np.c_[(r + 0.0005) * np.cos(th), (r + 0.0005) * np.sin(th), np.full_like(th, 0.006)]
+    assert np.any([_in_convex(h, low, 1e-6) for h in robot], axis=0).all()  # the lower layer: the plain pieces
+
+
+def test_held_wall_switches_the_robot_to_the_wall_boxes_at_the_close_only(stacked):
+    """In the physics cell (the stacked ring as the part): the wall boxes carry no mass (the
+    part's mass and inertia are the plain carve's, bit for bit) and are off for everything until
+    PickSimulator.held_wall(True) (run_pick's close); a pad tile pressed into the wall touches the
+    table-only pieces before and only the box after; reset switches it back."""
+    import mujoco
+
+    from cell.physics.model import PartSpec, build_cell_model
+    from cell.physics.sim import PickSimulator
+
+    configs = load_all(CELL_YAML)
+    cfg, table_z = configs.physics, configs.cell.workspace.table_z
+    full, mesh, r, sdf, plain, tagged = _split(stacked)
+    side = [(p, t) for p, t in tagged if t in ("both", "table")]
+    spec = PartSpec("ring", [p for p, _ in side], 0.05, 1e-5, "stated",
+                    tuple(i for i, (_, t) in enumerate(side) if t == "table"),
+                    [p for p, t in tagged if t == "robot"], [p for p, t in tagged if t == "robot_box"])
+    base = build_cell_model(cfg, configs.gripper, table_z, PartSpec("ring", plain, 0.05, 1e-5, "stated")).model
+    cell = build_cell_model(cfg, configs.gripper, table_z, spec)
+    m = cell.model
+    b = cell.part_body
+    for f in ("body_mass", "body_inertia", "body_ipos", "body_iquat"):
+        assert np.array_equal(getattr(base, f)[b], getattr(m, f)[b])
+    part = sorted(cell.geoms["part"] - cell.geoms["part_robot_only"])
+    assert np.array_equal(m.geom_contype[part], base.geom_contype[part]) and np.array_equal(m.geom_conaffinity[part], base.geom_conaffinity[part])
+    sim = PickSimulator(cell, cfg, configs.gripper)
+    sim.reset(np.zeros(6), sim.gripper.d_min / 2)
+    d = sim.data
+    tile = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "robot/finger1_pad_out_10")
+    box0 = min(cell.geoms["part_robot_only"] & {i for i in range(m.ngeom) if m.geom_type[i] == mujoco.mjtGeom.mjGEOM_BOX})
+    ctr, axes, half = spec.robot_boxes[0]
+    xm = d.geom_xmat[tile].reshape(3, 3)
+    n_out, tz = xm[:, 1], xm[:, 2]
+    target = np.c_[n_out, np.cross(tz, n_out), tz]
+    rot = target @ axes.T
+    face_world = d.geom_xpos[tile] + m.geom_size[tile][1] * n_out - 0.0003 * n_out
+    from cell.transforms import make_transform
+    sim.set_part(make_transform(rot, face_world - rot @ (ctr - half[0] * axes[:, 0])))
+
+    def partners():
+        mujoco.mj_forward(m, d)
+        return {int(a if bb == tile else bb) for a, bb in d.contact.geom[: d.ncon] if tile in (a, bb)}
+
+    table_only = set(cell.geoms["part_table_only"])
+    before = partners()
+    assert before and before <= table_only
+    sim.held_wall(True)
+    after = partners()
+    assert box0 in after and not (after & table_only)
+    sim.reset(np.zeros(6), sim.gripper.d_min / 2)
+    assert not m.geom_conaffinity[sorted(cell.geoms["part_robot_only"])].any()

@@ -196,6 +196,11 @@ class BoreCarveConfig:
     merge_slab_m: float | None
     merge_max_outward_m: float  # [m] a merged slab may reach at most this farther outside the mesh than its slabs
     merge_samples: int  # surface points of a merged slab checked against the mesh
+    # [m] session 20: per bore sector one wall prism this deep from the mesh's own wall, the
+    # robot's contacts only, where the mesh is solid behind (None: off; carve_bores_split)
+    wall_prism_m: float | None
+    wall_max_outward_m: float  # [m] no point of a wall prism may lie farther than this outside the mesh
+    wall_grid_m: float  # [m] the lattice spacing over a prism's volume checked against the mesh
 
 
 @dataclass(frozen=True)

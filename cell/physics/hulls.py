@@ -217,14 +217,19 @@ class Bore:
     depth: float
 
 
+def surface_points(mesh, samples: int) -> np.ndarray:
+    """The mesh's vertices and ``samples`` points on its surface (seeded), (K, 3) [m]."""
+    import trimesh
+
+    pts, _ = trimesh.sample.sample_surface(mesh, samples, seed=0)
+    return np.vstack([np.asarray(mesh.vertices, float), np.asarray(pts, float)])
+
+
 def bore_radius(mesh, bore: Bore, samples: int) -> float:
     """The radius [m] of the empty cylinder about ``bore``'s axis from its mouth to ``depth``
     below it: the smallest distance from the axis of the mesh's vertices and ``samples`` surface
     points (seeded) in that span. Nothing of the mesh lies inside it."""
-    import trimesh
-
-    pts, _ = trimesh.sample.sample_surface(mesh, samples, seed=0)
-    pts = np.vstack([np.asarray(mesh.vertices, float), np.asarray(pts, float)])
+    pts = surface_points(mesh, samples)
     a = np.asarray(bore.axis, float) / np.linalg.norm(bore.axis)
     rel = pts - np.asarray(bore.mouth, float)
     s = rel @ a
@@ -310,7 +315,58 @@ def carve_bores(hulls: list, radii: list[float], bores: list[Bore], sag: float, 
     farther outside than its slabs (the same chord plane). Where the wall has a groove (or a
     chamfer, a step) between two pieces the hull would bridge it, reaching that much farther
     outside: the two stay apart."""
-    out = [np.asarray(v, float) for v, _ in hulls]
+    return [p for p, _ in carve_bores_split(hulls, radii, bores, sag, min_sectors, min_volume, merge_slab_m,
+                                            merge_max_outward_m, outward, merge_samples)]
+
+
+@dataclass(frozen=True)
+class WallPrism:
+    """The exact wall prisms of :func:`carve_bores_split` (session 20), all lengths [m]: per bore
+    sector one convex prism ``thickness`` deep, its face ``margin`` in front of the mesh's nearest
+    wall point in the sector (``points``: the mesh's vertices and surface points, (K, 3)), kept
+    only where every point of a ``grid``-spaced lattice over its volume lies at most
+    ``max_outward`` outside the mesh (``outward``: points -> signed distance, positive outside)."""
+
+    thickness: float
+    max_outward: float
+    grid: float
+    margin: float
+    points: np.ndarray
+    outward: object
+
+
+def carve_bores_split(hulls: list, radii: list[float], bores: list[Bore], sag: float, min_sectors: int,
+                      min_volume: float, merge_slab_m: float | None = None, merge_max_outward_m: float = 0.0,
+                      outward=None, merge_samples: int = 2000, prism: WallPrism | None = None) -> list:
+    """:func:`carve_bores` with each piece tagged by what it collides with: ``[((vertices,
+    faces), tag)]``, tag ``"both"`` (the table and the robot), ``"table"`` or ``"robot"``.
+    Without ``prism`` every tag is ``"both"`` and the pieces are :func:`carve_bores`'.
+
+    ``prism`` (:class:`WallPrism`; session 20): the CoACD pieces stacked along a bore give one
+    chord-cut sector each at the same angle, so a pad tile on the wall meets several pieces per
+    sector (abc_obj_03: 16-23 pieces at the pads, 24-32 touching (tile, piece) pairs per held
+    step). Per sector, one convex prism (the sector's wedge over the carved span, from a face
+    ``prism.margin`` in front of the mesh's nearest wall point in the sector to
+    ``prism.thickness`` behind that face) stands in **for the robot's contacts** for the
+    sector's chord-cut pieces in front of its back face: those pieces are tagged ``"table"``,
+    each of those pieces clipped behind the back face (and above and below the prism) ``"robot"``,
+    and the wall itself ``"robot_box"``: a box ``(centre (3,), axes (3, 3) as columns, half
+    sizes (3,))`` with the prism's front face, ``prism.thickness`` deep (inside the prism). The table's
+    contacts, and with them the settling, and the mass and inertia (the robot-only pieces carry
+    none, :func:`cell.physics.model.build_xml`) stay the plain carve's. The prism is made only
+    where the mesh is solid behind it: every point of a lattice over its volume lies at most
+    ``prism.max_outward`` outside the mesh. Its face is a plane across the sector, within the
+    sector's sag of the wall, so a groove, slot, cross hole or step in the wall deeper than that
+    fails the test and the sector keeps its plain pieces for both (as with a non-watertight mesh:
+    no ``outward``). What the fingers meet in the sector is then the mesh's wall to within the
+    sag, where the plain pieces' faces lie anywhere from the carve's chord to the CoACD facets
+    behind it. Pieces are returned ``"both"`` / ``"table"`` in the plain carve's order (the same
+    arrays), then the ``"robot"`` ones, then the ``"robot_box"`` ones. The prism spans the
+    longest run of the carved span over which it is solid behind (a chamfer at the mouth stays
+    the plain pieces')."""
+    out = [(np.asarray(v, float), "both") for v, _ in hulls]
+    robot: list = []
+    boxes: list = []
     for bore, r in zip(bores, radii):
         if not np.isfinite(r) or r <= sag:
             continue
@@ -325,32 +381,36 @@ def carve_bores(hulls: list, radii: list[float], bores: list[Bore], sag: float, 
         mid = 0.5 * (th[:-1] + th[1:])
         m = np.cos(mid)[:, None] * e1 + np.sin(mid)[:, None] * e2  # sector middles (n, 3)
         chord = r * np.cos(np.pi / n)
+        walls = [(np.cross(a, u[k]), -np.cross(a, u[k + 1])) for k in range(n)]
         nxt = []
-        walled = [[] for _ in range(n)]  # per sector: the chord-cut sectors of every piece
-        for v in out:
+        walled = [[] for _ in range(n)]  # per sector: the chord-cut sectors of every piece (merge)
+        wall_of = [[] for _ in range(n)]  # per sector: indices into nxt of its chord-cut pieces (prism)
+        for v, tag in out:
             mid_pts = _clip(v, a, c @ a - bore.depth)
             mid_pts = _clip(mid_pts, -a, -(c @ a))
             if len(mid_pts) == 0:
-                nxt.append(v)
+                nxt.append((v, tag))
                 continue
             # per sector k (between the half-planes through the axis at th[k] and th[k + 1]):
             # the piece's middle there, and whether it reaches inside the sector's chord
-            walls = [(np.cross(a, u[k]), -np.cross(a, u[k + 1])) for k in range(n)]
             cut = []
             for k, (lo, hi) in enumerate(walls):
                 w = _clip(_clip(mid_pts, lo, float(lo @ c)), hi, float(hi @ c))
                 cut.append(len(w) > 0 and ((w - c) @ m[k]).min() < chord - 1e-9)
             if not any(cut):
-                nxt.append(v)
+                nxt.append((v, tag))
                 continue
-            sectors = []
+            sectors = []  # (vertices, sector or None)
             k = 0
             while k < n:
                 if cut[k]:
                     lo, hi = walls[k]
                     w = _clip(_clip(mid_pts, lo, float(lo @ c)), hi, float(hi @ c))
                     w = _clip(w, m[k], float(m[k] @ c) + chord)
-                    (walled[k] if merge_slab_m is not None else sectors).append(w)
+                    if merge_slab_m is not None:
+                        walled[k].append(w)
+                    else:
+                        sectors.append((w, k))
                     k += 1
                     continue
                 # a run of sectors the piece does not reach into: one piece (under 180 deg)
@@ -358,18 +418,110 @@ def carve_bores(hulls: list, radii: list[float], bores: list[Bore], sag: float, 
                 while j + 1 < n and not cut[j + 1] and j + 1 - k < n // 2 - 1:
                     j += 1
                 lo, hi = walls[k][0], walls[j][1]
-                sectors.append(_clip(_clip(mid_pts, lo, float(lo @ c)), hi, float(hi @ c)))
+                sectors.append((_clip(_clip(mid_pts, lo, float(lo @ c)), hi, float(hi @ c)), None))
                 k = j + 1
             below = _clip(v, -a, -(c @ a - bore.depth))
             above = _clip(v, a, c @ a)
-            nxt += [p for p in [below, above] + sectors if len(p)]
+            for p, sk in [(below, None), (above, None)] + sectors:
+                if len(p):
+                    if sk is not None and tag == "both":
+                        wall_of[sk].append(len(nxt))
+                    nxt.append((p, tag))
         if merge_slab_m is not None:
             for k in range(n):
-                nxt += _merge_wall_slabs(walled[k], m[k], float(m[k] @ c) + chord, a, merge_slab_m,
-                                         lambda q: _reach_outside(q, outward, merge_samples), merge_max_outward_m)
+                nxt += [(p, "both") for p in _merge_wall_slabs(
+                    walled[k], m[k], float(m[k] @ c) + chord, a, merge_slab_m,
+                    lambda q: _reach_outside(q, outward, merge_samples), merge_max_outward_m)]
+        if prism is not None and prism.outward is not None:
+            for k in range(n):
+                if not wall_of[k]:
+                    continue
+                face = _wall_face(prism.points, c, a, m[k], walls[k], bore.depth, chord) - prism.margin
+                box = _wedge_prism(c, a, u[k], u[k + 1], m[k], bore.depth, face, face + prism.thickness)
+                # the prism over the longest run of the span where it is solid behind (a chamfer
+                # at the mouth, a groove: the plain pieces there)
+                run = _solid_run(_prism_reach(box, prism.outward, prism.grid) <= prism.max_outward)
+                if run is None:
+                    continue  # nowhere solid behind: the plain pieces stay for both
+                top, bot = -bore.depth * run[0], -bore.depth * run[1]  # along a from the mouth (<= 0)
+                # the wall itself as a box (MuJoCo's box-box collider, not a mesh pair): the
+                # prism's front face, prism.thickness deep; inside the prism (the wedge widens
+                # behind the face)
+                half_w = face * np.tan(np.pi / n)
+                boxes.append((c + 0.5 * (top + bot) * a + (face + 0.5 * prism.thickness) * m[k],
+                              np.column_stack([m[k], np.cross(a, m[k]), a]),
+                              np.array([0.5 * prism.thickness, half_w, 0.5 * (top - bot)])))
+                back = float(m[k] @ c) + face + prism.thickness
+                for i in wall_of[k]:
+                    p, _ = nxt[i]
+                    nxt[i] = (p, "table")
+                    # the robot's side of p: above and below the prism as it is, behind the prism's back face
+                    inside = _clip(_clip(p, -a, -(c @ a + top)), a, c @ a + bot)
+                    robot += [q for q in (_clip(p, a, c @ a + top), _clip(p, -a, -(c @ a + bot)), _clip(inside, m[k], back))
+                              if len(q)]
         out = nxt
-    pieces = [_piece(p, min_volume) for p in out]
-    return [p for p in pieces if p is not None]
+    tagged = [(_piece(p, min_volume), tag) for p, tag in out] + [(_piece(p, min_volume), "robot") for p in robot]
+    return [(p, tag) for p, tag in tagged if p is not None] + [(b, "robot_box") for b in boxes]
+
+
+def _wall_face(points: np.ndarray, c: np.ndarray, a: np.ndarray, m: np.ndarray, wall: tuple, depth: float,
+               chord: float) -> float:
+    """The distance from the axis along the sector's middle ``m`` of the nearest of ``points`` in
+    the sector (between the half-planes ``wall``, from the mouth ``c`` to ``depth`` below it
+    along ``a``): the mesh's own wall there; at least ``chord``."""
+    rel = points - c
+    s = rel @ a
+    lo, hi = wall
+    sel = (s <= 0.0) & (s >= -depth) & (rel @ lo >= 0.0) & (rel @ hi >= 0.0)
+    if not sel.any():
+        return float(chord)
+    return float(max(chord, (rel[sel] @ m).min()))
+
+
+def _wedge_prism(c: np.ndarray, a: np.ndarray, u0: np.ndarray, u1: np.ndarray, m: np.ndarray, depth: float,
+                 d0: float, d1: float) -> np.ndarray:
+    """The 8 vertices (8, 3) of the convex prism between the half-planes through the axis (``c``,
+    ``a``) along ``u0`` and ``u1``, from the mouth to ``depth`` below it, and between the planes
+    at ``d0`` and ``d1`` from the axis along the sector's middle ``m``."""
+    out = []
+    for s in (0.0, -depth):
+        for uu in (u0, u1):
+            cos = float(uu @ m)
+            for d in (d0, d1):
+                out.append(c + s * a + (d / cos) * uu)
+    return np.array(out)
+
+
+def _solid_run(ok: np.ndarray) -> tuple[float, float] | None:
+    """The longest run of consecutive True in ``ok`` (L,) (L >= 2 lattice layers evenly spaced
+    from 0 to 1) as its ends (t0, t1) in 0 .. 1, or None when no run spans two layers."""
+    best, start = None, None
+    for i, v in enumerate(list(ok) + [False]):
+        if v and start is None:
+            start = i
+        elif not v and start is not None:
+            if i - 1 > start and (best is None or i - 1 - start > best[1] - best[0]):
+                best = (start, i - 1)
+            start = None
+    if best is None:
+        return None
+    return best[0] / (len(ok) - 1), best[1] / (len(ok) - 1)
+
+
+def _prism_reach(box: np.ndarray, outward, grid: float) -> np.ndarray:
+    """How far the convex prism ``box`` (its 8 vertices, :func:`_wedge_prism`'s order) reaches
+    outside the mesh [m] per layer along its axis, mouth first (L,): the largest of ``outward``
+    over each layer of a lattice of at most ``grid`` spacing through its volume, its faces and
+    vertices included (trilinear in the prism's vertices)."""
+    v = box.reshape(2, 2, 2, 3)  # axial, edge, depth
+    ext = [np.linalg.norm(v[1, 0, 0] - v[0, 0, 0]), np.linalg.norm(v[0, 1, 0] - v[0, 0, 0]),
+           np.linalg.norm(v[0, 0, 1] - v[0, 0, 0])]
+    ts = [np.linspace(0.0, 1.0, max(2, int(np.ceil(e / grid)) + 1)) for e in ext]
+    i, j, k = np.meshgrid(*ts, indexing="ij")
+    i, j, k = i.ravel()[:, None], j.ravel()[:, None], k.ravel()[:, None]
+    pts = ((1 - i) * ((1 - j) * ((1 - k) * v[0, 0, 0] + k * v[0, 0, 1]) + j * ((1 - k) * v[0, 1, 0] + k * v[0, 1, 1]))
+           + i * ((1 - j) * ((1 - k) * v[1, 0, 0] + k * v[1, 0, 1]) + j * ((1 - k) * v[1, 1, 0] + k * v[1, 1, 1])))
+    return np.asarray(outward(pts), float).reshape(len(ts[0]), -1).max(axis=1)
 
 
 def _reach_outside(points: np.ndarray, outward, samples: int) -> float:

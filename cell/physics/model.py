@@ -33,6 +33,8 @@ from .config import PhysicsConfig, resolve
 
 # contype / conaffinity bits: a pair collides when one's type meets the other's affinity
 ENV, PART, ROBOT = 1, 2, 4
+# the part's pieces that collide with the table only / the robot only (bore wall prisms, session 20)
+PART_TABLE_ONLY, PART_ROBOT_ONLY = 16, 32
 ARM_JOINTS = ("joint_1", "joint_2", "joint_3", "joint_4", "joint_5", "joint_6")
 FINGERS = ("finger1", "finger2")
 
@@ -115,10 +117,15 @@ class PartSpec:
     """The part in the model: name, convex pieces (object frame [m]) and mass [kg]."""
 
     name: str
-    hulls: list  # list of (vertices (V, 3), faces (F, 3))
+    hulls: list  # list of (vertices (V, 3), faces (F, 3)): the pieces the table (and settling) meets
     mass: float
     volume: float
     mass_source: str  # "published" | "density"
+    # session 20 (bore_carve.wall_prism_m): indices into hulls the robot does not collide with,
+    # and the pieces only the robot collides with (no mass): the bore's wall prisms
+    table_only: tuple = ()
+    robot_only: list = field(default_factory=list)
+    robot_boxes: list = field(default_factory=list)  # (centre (3,), axes (3, 3) columns, half sizes (3,)) [m]
 
 
 @dataclass
@@ -153,23 +160,32 @@ def part_spec(name: str, mesh, cfg: PhysicsConfig, bores=()) -> PartSpec:
 
     import trimesh
 
-    from .hulls import bore_radius, carve_bores, decompose, signed_distance
+    from .hulls import WallPrism, bore_radius, carve_bores_split, decompose, signed_distance, surface_points
 
     h = decompose(mesh, cfg.decomposition.for_part(name))
     hulls, volume = h.hulls, h.volume
+    table_only, robot_only, robot_boxes = (), [], []
     bc = cfg.bore_carve
     if bores and bc.enabled:
         spans = [dataclasses.replace(b, depth=b.depth - bc.carve_end_margin_m) for b in bores]
         radii = [bore_radius(mesh, b, bc.carve_surface_samples) - bc.carve_radius_margin_m for b in spans]
-        outward = signed_distance(mesh) if bc.merge_slab_m is not None else None
-        hulls = carve_bores(hulls, radii, spans, bc.carve_sag_m, bc.carve_min_sectors, bc.carve_min_piece_m3,
-                            bc.merge_slab_m, bc.merge_max_outward_m, outward, bc.merge_samples)
+        outward = signed_distance(mesh) if (bc.merge_slab_m is not None or bc.wall_prism_m is not None) else None
+        prism = None
+        if bc.wall_prism_m is not None and bc.merge_slab_m is None:
+            prism = WallPrism(bc.wall_prism_m, bc.wall_max_outward_m, bc.wall_grid_m, bc.carve_radius_margin_m,
+                              surface_points(mesh, bc.carve_surface_samples), outward)
+        tagged = carve_bores_split(hulls, radii, spans, bc.carve_sag_m, bc.carve_min_sectors, bc.carve_min_piece_m3,
+                                   bc.merge_slab_m, bc.merge_max_outward_m, outward, bc.merge_samples, prism)
+        hulls = [p for p, tag in tagged if tag in ("both", "table")]
+        table_only = tuple(i for i, (_, tag) in enumerate(t for t in tagged if t[1] in ("both", "table")) if tag == "table")
+        robot_only = [p for p, tag in tagged if tag == "robot"]
+        robot_boxes = [p for p, tag in tagged if tag == "robot_box"]
         volume = float(sum(trimesh.Trimesh(v, f, process=False).volume for v, f in hulls))
     m = cfg.mass_of(name)
     if m is not None:
-        return PartSpec(name, hulls, float(m), volume, "published")
+        return PartSpec(name, hulls, float(m), volume, "published", table_only, robot_only, robot_boxes)
     vol = h.mesh_volume if np.isfinite(h.mesh_volume) else volume
-    return PartSpec(name, hulls, float(cfg.part.density * vol), volume, "density")
+    return PartSpec(name, hulls, float(cfg.part.density * vol), volume, "density", table_only, robot_only, robot_boxes)
 
 
 def build_xml(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None = None,
@@ -209,6 +225,8 @@ def build_xml(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None
     if part is not None:
         for i, (v, _) in enumerate(part.hulls):
             out.append(f'<mesh name="part_{i}" vertex="{_f(v)}" inertia="convex" maxhullvert="{s.max_hull_vertices}"/>')
+        for i, (v, _) in enumerate(part.robot_only):
+            out.append(f'<mesh name="part_r{i}" vertex="{_f(v)}" inertia="convex" maxhullvert="{s.max_hull_vertices}"/>')
     out.append("</asset>")
     out.append("<worldbody>")
     tx, ty, tz = cfg.table.size
@@ -341,6 +359,20 @@ def build_xml(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec | None
         for i in range(len(part.hulls)):
             out.append(f'<geom name="part/{i}" type="mesh" mesh="part_{i}" density="{rho:.9g}" '
                        f'friction="{_f(cfg.part.friction)}" condim="{cfg.part.contact_dim}" contype="{PART}" conaffinity="{ENV | ROBOT}"/>')
+        # the bore's wall as the robot meets it from the close on (session 20; switched by
+        # PickSimulator.held_wall, with the hulls in part.table_only then off for the robot): no
+        # mass (the mass and inertia are the hulls', as without them), never a table contact;
+        # compiled with a contype of their own and no affinity: nothing collides with them until
+        # the switch (contype and conaffinity both 0 would leave them out of the part's collision
+        # tree for good: MuJoCo skips such visual-only geoms at compile time)
+        for i in range(len(part.robot_only)):
+            out.append(f'<geom name="part/r{i}" type="mesh" mesh="part_r{i}" density="0" '
+                       f'friction="{_f(cfg.part.friction)}" condim="{cfg.part.contact_dim}" '
+                       f'contype="{PART_ROBOT_ONLY}" conaffinity="0"/>')
+        for i, (ctr, axes, half) in enumerate(part.robot_boxes):
+            out.append(f'<geom name="part/b{i}" type="box" size="{_f(half)}" pos="{_f(ctr)}" quat="{_f(_quat(axes))}" '
+                       f'density="0" friction="{_f(cfg.part.friction)}" condim="{cfg.part.contact_dim}" '
+                       f'contype="{PART_ROBOT_ONLY}" conaffinity="0"/>')
         out.append("</body>")
     out.append("</worldbody>")
     out.append('<equality><joint joint1="finger1" joint2="finger2" polycoef="0 1 0 0 0"/></equality>')
@@ -381,7 +413,7 @@ def build_cell_model(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec
     fid = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n) for n in FINGERS]
     act = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, n)  # noqa: E731
     roles: dict[str, set] = {"table": set(), "obstacle": set(), "part": set(), "finger1": set(), "finger2": set(),
-                             "gripper": set(), "arm": set()}
+                             "gripper": set(), "arm": set(), "part_robot_only": set(), "part_table_only": set()}
     for i in range(m.ngeom):
         n = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, i) or ""
         if n == "table":
@@ -390,6 +422,10 @@ def build_cell_model(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec
             roles["obstacle"].add(i)
         elif n.startswith("part/"):
             roles["part"].add(i)
+            if n.startswith(("part/r", "part/b")):
+                roles["part_robot_only"].add(i)
+            elif part is not None and int(n[5:]) in set(part.table_only):
+                roles["part_table_only"].add(i)
         elif n.startswith("robot/finger1"):
             roles["finger1"].add(i)
         elif n.startswith("robot/finger2"):

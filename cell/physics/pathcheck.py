@@ -53,7 +53,10 @@ def _check_models(sim):
         finger_bit = 8  # a bit of its own for the fingers in the copies
         fingers = sorted(sim._f1 | sim._f2)
         env = [i for i in range(sim.model.ngeom) if sim.model.geom_contype[i] & ENV]
-        parts = sorted(sim._part)
+        # the bore's wall prisms (session 20) stand in for table-side pieces the check keeps:
+        # left out, the check meets the part's pieces exactly as without them
+        robot_only = sorted(sim.cell.geoms.get("part_robot_only", ()))
+        parts = sorted(set(sim._part) - set(robot_only))
         out = []
         for held in (False, True):
             mm = copy.copy(sim.model)
@@ -63,6 +66,8 @@ def _check_models(sim):
             mm.geom_conaffinity[fingers] = ENV
             mm.geom_conaffinity[parts] = (ENV | ROBOT) if held else ROBOT
             mm.geom_conaffinity[env] = (PART | ROBOT) if held else ROBOT
+            mm.geom_contype[robot_only] = 0
+            mm.geom_conaffinity[robot_only] = 0
             out.append((mm, sim.mj.MjData(mm)))
         sim.path_models = tuple(out)
     return sim.path_models
@@ -111,8 +116,10 @@ def _screen_model(sim):
         local = []  # per geom: body, centre of its box in the body frame, axes, half sizes
         for g in range(m.ngeom):
             local.append((int(m.geom_bodyid[g]), *_env_box(mj, m, g, mat)))
+        # the part as the check meets it (the bore's robot-only wall prisms left out, _check_models)
+        part_geoms = sorted(set(sim._part) - set(sim.cell.geoms.get("part_robot_only", ())))
         corners = []
-        for g in sorted(sim._part):
+        for g in part_geoms:
             _, ctr, r, h = local[g]
             sgn = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], float)
             corners.append(ctr + (sgn * h) @ r.T)
@@ -182,9 +189,9 @@ def _screen_model(sim):
                 "rigid_boxes": (f64([x[0] for x in rigid_local]).reshape(-1, 3),
                                 f64([x[1] for x in rigid_local]).reshape(-1, 3, 3),
                                 f64([x[2] for x in rigid_local]).reshape(-1, 3)),
-                "part_boxes": (f64([local[g][1] for g in sorted(sim._part)]).reshape(-1, 3),
-                               f64([local[g][2] for g in sorted(sim._part)]).reshape(-1, 3, 3),
-                               f64([local[g][3] for g in sorted(sim._part)]).reshape(-1, 3)),
+                "part_boxes": (f64([local[g][1] for g in part_geoms]).reshape(-1, 3),
+                               f64([local[g][2] for g in part_geoms]).reshape(-1, 3, 3),
+                               f64([local[g][3] for g in part_geoms]).reshape(-1, 3)),
             }
         sim.path_screen = None if not ok else {
             "kernel": kernel,

@@ -225,7 +225,11 @@ class PickSimulator:
         self._robot_bodies, self._robot_box = self._body_boxes(self._robot, merge=True)
         # squared farthest distance of a body's box from the body origin [m^2]
         self._robot_reach2 = ((np.abs(self._robot_box[:, :3]) + self._robot_box[:, 3:]) ** 2).sum(axis=1)
-        _, self._piece_box = self._body_boxes(self._part, merge=False)
+        # the bore's wall for the held phases (session 20, held_wall): off until the close, so not
+        # in the guard's boxes (the guard wakes the part at the close at the latest)
+        self._wall_table = np.array(sorted(g.get("part_table_only", ())), int)
+        self._wall_robot = np.array(sorted(g.get("part_robot_only", ())), int)
+        _, self._piece_box = self._body_boxes(self._part - set(self._wall_robot.tolist()), merge=False)
         lo = (self._piece_box[:, :3] - self._piece_box[:, 3:]).min(axis=0)
         hi = (self._piece_box[:, :3] + self._piece_box[:, 3:]).max(axis=0)
         self._part_box = np.concatenate([(lo + hi) / 2, (hi - lo) / 2])
@@ -237,6 +241,7 @@ class PickSimulator:
     def reset(self, q_arm: np.ndarray, half_opening: float) -> None:
         """Arm at ``q_arm`` [rad] at rest, fingers at ``half_opening`` [m], servos holding there."""
         m, d, c = self.model, self.data, self.cell
+        self.held_wall(False)
         self.mj.mj_resetData(m, d)
         d.qpos[c.arm_qpos] = q_arm
         d.qpos[c.finger_qpos] = half_opening
@@ -244,6 +249,24 @@ class PickSimulator:
         d.ctrl[c.arm_vel_act] = 0.0
         d.ctrl[c.finger_act] = half_opening
         self.mj.mj_forward(m, d)
+
+    def held_wall(self, on: bool) -> None:
+        """The bore's wall as the robot meets it (``bore_carve.wall_prism_m``, session 20): on,
+        the robot collides with the wall prisms (``part/r*``) instead of the stacked pieces they
+        stand in for, which keep their table contacts; off (the compiled model, every
+        :meth:`reset`), the robot meets the pieces, exactly as without the prisms. :meth:`run_pick`
+        switches it on at the close: the entry into the bore, and with it every verdict up to the
+        close (the knock), is the plain carve's; the grip, lift, rotation and hold are on the
+        prisms. No-op for a part without them."""
+        if not len(self._wall_robot):
+            return
+        from .model import ENV, PART, PART_ROBOT_ONLY, PART_TABLE_ONLY, ROBOT
+
+        m = self.model
+        m.geom_contype[self._wall_table] = PART_TABLE_ONLY if on else PART
+        m.geom_conaffinity[self._wall_table] = ENV if on else ENV | ROBOT
+        m.geom_contype[self._wall_robot] = PART_ROBOT_ONLY
+        m.geom_conaffinity[self._wall_robot] = ROBOT if on else 0
 
     def object2base(self) -> np.ndarray:
         """The part's pose now (4, 4) [m]."""
@@ -674,6 +697,7 @@ class PickSimulator:
                 if guard[0]:
                     wake("the close")
                 d.ctrl[c.finger_act] = close_target
+                self.held_wall(True)
                 p = invert_transform(rest) @ self.object2base()
                 knock_m, knock_deg = float(np.linalg.norm(p[:3, 3])), _rot_angle_deg(p[:3, :3])
                 log.append((k * traj.dt, "close"))
