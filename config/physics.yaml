@@ -211,10 +211,13 @@ bore_carve:
   # / pipe 29 picks, every verdict and knock the same, held slip within 0.52 mm / 0.91 deg; physics
   # CPU abc_obj_03 -18 % (median -27 %), itodd_obj_08 -11 %, gear / jig / pipe -22 %. Report seed 3
   # with 0.002: all 180 verdicts the same, but same-hour the jar (abc_obj_2127) +107 % and the tray
-  # (abc_obj_6454) +51 % physics CPU (not traced): null (off) until that is understood.
+  # (abc_obj_6454) +51 % physics CPU; tune seed 7 (5 samples, same hour): abc_obj_03 -29 %, the jar
+  # +62 % (as a mesh, wall_box false: +70 %), tray and ring housing +-4 % (not traced): null (off)
+  # until the jar is understood.
   wall_prism_m: null
   wall_max_outward_m: 0.0003   # [m] the carve's sag (0.2 mm) + its radius margin (0.05 mm) + 0.05 mm (a bore off its axis bulges more)
   wall_grid_m: 0.0003          # [m]
+  wall_box: true               # the wall a box with the prism's face (box-box collider); false: the prism as a convex mesh
 solver:
   timestep: 0.002              # [s] physics step (4 per 8 ms controller cycle); 0.001 halves penetration and slip, at twice the cost
   integrator: implicitfast

@@ -333,6 +333,7 @@ class WallPrism:
     margin: float
     points: np.ndarray
     outward: object
+    box: bool = True  # the wall a box with the prism's face (else the prism itself, "robot")
 
 
 def carve_bores_split(hulls: list, radii: list[float], bores: list[Bore], sag: float, min_sectors: int,
@@ -448,9 +449,12 @@ def carve_bores_split(hulls: list, radii: list[float], bores: list[Bore], sag: f
                 # prism's front face, prism.thickness deep; inside the prism (the wedge widens
                 # behind the face)
                 half_w = face * np.tan(np.pi / n)
-                boxes.append((c + 0.5 * (top + bot) * a + (face + 0.5 * prism.thickness) * m[k],
-                              np.column_stack([m[k], np.cross(a, m[k]), a]),
-                              np.array([0.5 * prism.thickness, half_w, 0.5 * (top - bot)])))
+                if prism.box:
+                    boxes.append((c + 0.5 * (top + bot) * a + (face + 0.5 * prism.thickness) * m[k],
+                                  np.column_stack([m[k], np.cross(a, m[k]), a]),
+                                  np.array([0.5 * prism.thickness, half_w, 0.5 * (top - bot)])))
+                else:
+                    robot.append(_wedge_prism(c + top * a, a, u[k], u[k + 1], m[k], top - bot, face, face + prism.thickness))
                 back = float(m[k] @ c) + face + prism.thickness
                 for i in wall_of[k]:
                     p, _ = nxt[i]
