@@ -212,11 +212,17 @@ bore_carve:
   # CPU abc_obj_03 -18 % (median -27 %), itodd_obj_08 -11 %, gear / jig / pipe -22 %. Report seed 3
   # with 0.002: all 180 verdicts the same, but same-hour the jar (abc_obj_2127) +107 % and the tray
   # (abc_obj_6454) +51 % physics CPU; tune seed 7 (5 samples, same hour): abc_obj_03 -29 %, the jar
-  # +62 % (as a mesh, wall_box false: +70 %), tray and ring housing +-4 % (not traced): null (off)
-  # until the jar is understood.
-  wall_prism_m: null
+  # +62 % (as a mesh, wall_box false: +70 %): its wall is solid over short runs only, so the
+  # stacked pieces were split, not replaced. With wall_min_run_m (below): tune seed 7 abc_obj_03
+  # -29 %, the jar -1 %, every verdict the same; report seed 3: 179/180, all 180 verdicts as main,
+  # abc_obj_03 wall median 1.67 s (main 2.28 s), 10 of 180 over 2 s (main 20).
+  wall_prism_m: 0.002
   wall_max_outward_m: 0.0003   # [m] the carve's sag (0.2 mm) + its radius margin (0.05 mm) + 0.05 mm (a bore off its axis bulges more)
   wall_grid_m: 0.0003          # [m]
+  # [m] a sector gets its prism only where the solid run is at least this long (the pad's
+  # length): a shorter one only splits the stacked pieces for the robot (abc_obj_2127: runs of
+  # 1-11 % of the span, the wall tapered; its held phases got 1.6x dearer without this)
+  wall_min_run_m: 0.02
   wall_box: true               # the wall a box with the prism's face (box-box collider); false: the prism as a convex mesh
 solver:
   timestep: 0.002              # [s] physics step (4 per 8 ms controller cycle); 0.001 halves penetration and slip, at twice the cost

@@ -393,6 +393,14 @@ def test_wall_prisms_leave_a_groove_open(stacked):
         assert ctr[2] - half[2] >= 0.014 - 3e-4  # above the groove
     low = np.c_[(r + 0.0005) * np.cos(th), (r + 0.0005) * np.sin(th), np.full_like(th, 0.006)]
     assert np.any([_in_convex(h, low, 1e-6) for h in robot], axis=0).all()  # the lower layer: the plain pieces
+    # bore_carve.wall_min_run_m: the solid run above the groove is 16 mm; asked for 20 mm (the
+    # pad's length) no sector gets a prism, and every piece is the plain carve's for both
+    from cell.physics.hulls import Bore, WallPrism, carve_bores_split, surface_points
+
+    prism = WallPrism(0.002, 3e-4, 3e-4, 5e-5, surface_points(mesh, 20000), sdf, True, 0.02)
+    bore = Bore(np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, 0.03]), 0.03)
+    none = carve_bores_split(full, [r], [bore], stacked[6], 8, 1e-10, prism=prism)
+    assert all(t == "both" for _, t in none) and len(none) == len(plain)
 
 
 def test_held_wall_switches_the_robot_to_the_wall_boxes_at_the_close_only(stacked):

@@ -201,6 +201,7 @@ class BoreCarveConfig:
     wall_prism_m: float | None
     wall_max_outward_m: float  # [m] no point of a wall prism may lie farther than this outside the mesh
     wall_grid_m: float  # [m] the lattice spacing over a prism's volume checked against the mesh
+    wall_min_run_m: float  # [m] a prism is made only where its solid run along the bore is at least this long
     wall_box: bool  # the wall as a MuJoCo box with the prism's face (else the prism as a convex mesh)
 
 

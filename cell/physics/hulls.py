@@ -334,6 +334,7 @@ class WallPrism:
     points: np.ndarray
     outward: object
     box: bool = True  # the wall a box with the prism's face (else the prism itself, "robot")
+    min_run: float = 0.0  # [m] the shortest solid run along the bore a prism is made for
 
 
 def carve_bores_split(hulls: list, radii: list[float], bores: list[Bore], sag: float, min_sectors: int,
@@ -442,8 +443,8 @@ def carve_bores_split(hulls: list, radii: list[float], bores: list[Bore], sag: f
                 # the prism over the longest run of the span where it is solid behind (a chamfer
                 # at the mouth, a groove: the plain pieces there)
                 run = _solid_run(_prism_reach(box, prism.outward, prism.grid) <= prism.max_outward)
-                if run is None:
-                    continue  # nowhere solid behind: the plain pieces stay for both
+                if run is None or (run[1] - run[0]) * bore.depth < prism.min_run:
+                    continue  # not solid behind over a pad's length: the plain pieces stay for both
                 top, bot = -bore.depth * run[0], -bore.depth * run[1]  # along a from the mouth (<= 0)
                 # the wall itself as a box (MuJoCo's box-box collider, not a mesh pair): the
                 # prism's front face, prism.thickness deep; inside the prism (the wedge widens
