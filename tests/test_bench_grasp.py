@@ -616,6 +616,18 @@ def test_neighbour_list_shortcut_is_exact_where_it_is_taken(shared_data):
         assert tree.nb_r[j] <= dd[j, -1]
 
 
+def _demos_on_their_objects(shared_data, cfg, every, **prepare):
+    """Every ``every``-th DexYCB demo with its YCB object, each object loaded and prepared
+    (``prepare_object(obj, cfg, **prepare)``) once."""
+    objects = {}
+    for demo in load_demos(shared_data / "demos" / "dexycb")[::every]:
+        if demo.object not in objects:
+            obj = load_object(shared_data / "objects" / "ycb" / f"{demo.object}.ply", cfg.object_sampling)
+            prepare_object(obj, cfg, **prepare)
+            objects[demo.object] = obj
+        yield demo, objects[demo.object]
+
+
 def test_loop_counted_region_share_is_the_python_region_share(shared_data):
     """plan_lfd's on-region test reads the share the loop counted on its last match
     (GraspResult.target_share); it must be region_share's at the result, start by start, on
@@ -624,15 +636,8 @@ def test_loop_counted_region_share_is_the_python_region_share(shared_data):
     import cell.grasp.isf as isf
 
     cfg = load_all(CELL_YAML).planner
-    demos = load_demos(shared_data / "demos" / "dexycb")
-    objects = {}
     runs = differs = 0
-    for demo in demos[::9]:
-        if demo.object not in objects:
-            obj = load_object(shared_data / "objects" / "ycb" / f"{demo.object}.ply", cfg.object_sampling)
-            prepare_object(obj, cfg)
-            objects[demo.object] = obj
-        obj = objects[demo.object]
+    for demo, obj in _demos_on_their_objects(shared_data, cfg, 9):
         skill = demo.skill(obj, GRIPPER.d1, GRIPPER.d2)
         region = np.zeros(len(obj.points), bool)
         region[skill.contact_indices] = True
@@ -662,15 +667,8 @@ def test_hand_plan_targets_are_eq12_flags_read_through_the_tree_order(shared_dat
     import cell.grasp.isf as isf
 
     cfg = load_all(CELL_YAML).planner
-    demos = load_demos(shared_data / "demos" / "dexycb")
-    objects = {}
     runs = differs = 0
-    for demo in demos[::7]:
-        if demo.object not in objects:
-            obj = load_object(shared_data / "objects" / "ycb" / f"{demo.object}.ply", cfg.object_sampling)
-            prepare_object(obj, cfg, gripper=GRIPPER)
-            objects[demo.object] = obj
-        obj = objects[demo.object]
+    for demo, obj in _demos_on_their_objects(shared_data, cfg, 7, gripper=GRIPPER):
         args = obj.__dict__["_lfd_hand_args"][2]
         code, idx, mask, *_, out = isf._lfd_hand_kernel(demo.landmarks, *args)
         assert code == 0 and mask.dtype == np.bool_ and mask.shape == (len(obj.points),)

@@ -19,26 +19,12 @@ import pytest
 
 from cell.config import CELL_YAML
 from cell.configs import load_all
-from cell.transforms import make_transform, rotation_from_rotvec
-
-TABLE_Z = -0.33
-BOX_AT = make_transform(rotation_from_rotvec([0.0, 0.0, 0.3]), [0.42, 0.02, TABLE_Z])  # upright: a rest pose
+from physics_helpers import BOX_AT, TABLE_Z, plan_builtin_box
 
 
 @pytest.fixture(scope="module")
 def box():
-    from cell.builtin import make_box_part_mesh
-    from cell.model.object import ObjectModel
-    from cell.physics.pick import PhysicsPicker, _ctx
-    from cell.pipeline.sim import builtin_demo
-
-    mesh = make_box_part_mesh()
-    configs = load_all(CELL_YAML)
-    picker = PhysicsPicker("builtin_box", mesh, ObjectModel.from_trimesh(mesh, "builtin_box", configs.planner.object_sampling),
-                           TABLE_Z, configs)
-    rec = picker.planner.cell.teach(builtin_demo("builtin_box", np.eye(4)), _ctx())
-    grasp, traj = picker.planner.plan(BOX_AT, rec)
-    return picker, grasp, traj, configs
+    return plan_builtin_box()
 
 
 class _Recorder:
