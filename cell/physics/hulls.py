@@ -225,11 +225,12 @@ def surface_points(mesh, samples: int) -> np.ndarray:
     return np.vstack([np.asarray(mesh.vertices, float), np.asarray(pts, float)])
 
 
-def bore_radius(mesh, bore: Bore, samples: int) -> float:
+def bore_radius(mesh, bore: Bore, samples: int, points: np.ndarray | None = None) -> float:
     """The radius [m] of the empty cylinder about ``bore``'s axis from its mouth to ``depth``
     below it: the smallest distance from the axis of the mesh's vertices and ``samples`` surface
-    points (seeded) in that span. Nothing of the mesh lies inside it."""
-    pts = surface_points(mesh, samples)
+    points (seeded) in that span. Nothing of the mesh lies inside it. ``points``: those points,
+    :func:`surface_points` ``(mesh, samples)``, when the caller has them already."""
+    pts = surface_points(mesh, samples) if points is None else points
     a = np.asarray(bore.axis, float) / np.linalg.norm(bore.axis)
     rel = pts - np.asarray(bore.mouth, float)
     s = rel @ a

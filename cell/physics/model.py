@@ -168,17 +168,18 @@ def part_spec(name: str, mesh, cfg: PhysicsConfig, bores=()) -> PartSpec:
     bc = cfg.bore_carve
     if bores and bc.enabled:
         spans = [dataclasses.replace(b, depth=b.depth - bc.carve_end_margin_m) for b in bores]
-        radii = [bore_radius(mesh, b, bc.carve_surface_samples) - bc.carve_radius_margin_m for b in spans]
+        surface = surface_points(mesh, bc.carve_surface_samples)  # one sampling for every bore and the prisms
+        radii = [bore_radius(mesh, b, bc.carve_surface_samples, surface) - bc.carve_radius_margin_m for b in spans]
         outward = signed_distance(mesh) if (bc.merge_slab_m is not None or bc.wall_prism_m is not None) else None
         prism = None
         if bc.wall_prism_m is not None and bc.merge_slab_m is None:
             prism = WallPrism(bc.wall_prism_m, bc.wall_max_outward_m, bc.wall_grid_m, bc.carve_radius_margin_m,
-                              surface_points(mesh, bc.carve_surface_samples), outward, bc.wall_box,
-                              bc.wall_min_run_m)
+                              surface, outward, bc.wall_box, bc.wall_min_run_m)
         tagged = carve_bores_split(hulls, radii, spans, bc.carve_sag_m, bc.carve_min_sectors, bc.carve_min_piece_m3,
                                    bc.merge_slab_m, bc.merge_max_outward_m, outward, bc.merge_samples, prism)
-        hulls = [p for p, tag in tagged if tag in ("both", "table")]
-        table_only = tuple(i for i, (_, tag) in enumerate(t for t in tagged if t[1] in ("both", "table")) if tag == "table")
+        kept = [(p, tag) for p, tag in tagged if tag in ("both", "table")]
+        hulls = [p for p, _ in kept]
+        table_only = tuple(i for i, (_, tag) in enumerate(kept) if tag == "table")
         robot_only = [p for p, tag in tagged if tag == "robot"]
         robot_boxes = [p for p, tag in tagged if tag == "robot_box"]
         volume = float(sum(trimesh.Trimesh(v, f, process=False).volume for v, f in hulls))
@@ -415,6 +416,7 @@ def build_cell_model(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec
     act = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, n)  # noqa: E731
     roles: dict[str, set] = {"table": set(), "obstacle": set(), "part": set(), "finger1": set(), "finger2": set(),
                              "gripper": set(), "arm": set(), "part_robot_only": set(), "part_table_only": set()}
+    table_only = set(part.table_only) if part is not None else set()
     for i in range(m.ngeom):
         n = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, i) or ""
         if n == "table":
@@ -425,7 +427,7 @@ def build_cell_model(cfg: PhysicsConfig, gripper, table_z: float, part: PartSpec
             roles["part"].add(i)
             if n.startswith(("part/r", "part/b")):
                 roles["part_robot_only"].add(i)
-            elif part is not None and int(n[5:]) in set(part.table_only):
+            elif int(n[5:]) in table_only:
                 roles["part_table_only"].add(i)
         elif n.startswith("robot/finger1"):
             roles["finger1"].add(i)

@@ -739,7 +739,9 @@ class PickSimulator:
             if bits & _PAIR_HIT and self._robot_env_force(fl)[0] > table_n:
                 flags["robot_table"] = flags["robot_table_after_close"] = True
         phase(None)
+        # the model as compiled again (its flags, the bore's wall as the robot meets it before a close)
         m.opt.disableflags = self._disable0
+        self.held_wall(False)
         held = held_now(bits)
         slip_m, slip_deg = slip_now()
         q_set = np.concatenate([pos[1:end_k + 1], np.repeat(pos[end_k:end_k + 1], n_hold, axis=0)])
