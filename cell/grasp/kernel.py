@@ -280,6 +280,30 @@ def _knn_from_list(pts, nb, nb_r, j, r, x, y, z, k, d2b, oi):
     return lim > 0.0 and d2b[k - 1] <= lim * lim
 
 
+@njit(cache=True, inline="always")
+def _nearest_from(pts, lo, hi, start, end, left, right, nb, nb_r, seed, x, y, z, d2b, oi, stack, sd):
+    """Exact nearest sample of (x, y, z), searched from sample ``seed``: its squared distance
+    [m²] into ``d2b[0]`` and its index into ``oi[0]``. Within half the seed's list radius the
+    nearest is the seed or one of its listed neighbours (every other sample is farther by the
+    triangle inequality); otherwise the tree is descended with the seed's distance as bound."""
+    dx, dy, dz = pts[seed, 0] - x, pts[seed, 1] - y, pts[seed, 2] - z
+    d2 = dx * dx + dy * dy + dz * dz
+    if 4.0 * d2 <= nb_r[seed] * nb_r[seed]:
+        bi = seed
+        for t in range(nb.shape[1]):
+            j = nb[seed, t]
+            dx, dy, dz = pts[j, 0] - x, pts[j, 1] - y, pts[j, 2] - z
+            dd = dx * dx + dy * dy + dz * dz
+            if dd < d2:
+                d2, bi = dd, j
+        d2b[0] = d2
+        oi[0] = bi
+        return
+    d2b[0] = d2
+    oi[0] = seed
+    _tree_descend(pts, lo, hi, start, end, left, right, x, y, z, 1, d2b, oi, stack, sd)
+
+
 @njit(cache=True, nogil=True)
 def knn1_warm(pts, lo, hi, start, end, left, right, nb, nb_r, queries, prev, out_d, out_i):
     """Exact nearest sample of each query point (M, 3), as :func:`knn` with ``k = 1``, searched
@@ -298,24 +322,8 @@ def knn1_warm(pts, lo, hi, start, end, left, right, nb, nb_r, queries, prev, out
     d2b = np.empty(1)
     oi = np.empty(1, np.int64)
     for m in range(queries.shape[0]):
-        x, y, z = queries[m, 0], queries[m, 1], queries[m, 2]
-        best = prev[m, 0]
-        dx, dy, dz = pts[best, 0] - x, pts[best, 1] - y, pts[best, 2] - z
-        d2 = dx * dx + dy * dy + dz * dz
-        if 4.0 * d2 <= nb_r[best] * nb_r[best]:
-            bi = best
-            for t in range(nb.shape[1]):
-                j = nb[best, t]
-                dx, dy, dz = pts[j, 0] - x, pts[j, 1] - y, pts[j, 2] - z
-                dd = dx * dx + dy * dy + dz * dz
-                if dd < d2:
-                    d2, bi = dd, j
-            out_d[m, 0] = math.sqrt(d2)
-            out_i[m, 0] = bi
-            continue
-        d2b[0] = d2
-        oi[0] = best
-        _tree_descend(pts, lo, hi, start, end, left, right, x, y, z, 1, d2b, oi, stack, sd)
+        _nearest_from(pts, lo, hi, start, end, left, right, nb, nb_r, prev[m, 0],
+                      queries[m, 0], queries[m, 1], queries[m, 2], d2b, oi, stack, sd)
         out_d[m, 0] = math.sqrt(d2b[0])
         out_i[m, 0] = oi[0]
 
@@ -334,26 +342,9 @@ def knn1_chain(pts, lo, hi, start, end, left, right, nb, nb_r, queries, out_d, o
         x, y, z = queries[m, 0], queries[m, 1], queries[m, 2]
         if m == 0:
             _tree_one(pts, lo, hi, start, end, left, right, x, y, z, 1, d2b, oi, stack, sd)
-            out_d[m, 0] = math.sqrt(d2b[0])
-            out_i[m, 0] = oi[0]
-            continue
-        best = out_i[m - 1, 0]
-        dx, dy, dz = pts[best, 0] - x, pts[best, 1] - y, pts[best, 2] - z
-        d2 = dx * dx + dy * dy + dz * dz
-        if 4.0 * d2 <= nb_r[best] * nb_r[best]:
-            bi = best
-            for t in range(nb.shape[1]):
-                j = nb[best, t]
-                dx, dy, dz = pts[j, 0] - x, pts[j, 1] - y, pts[j, 2] - z
-                dd = dx * dx + dy * dy + dz * dz
-                if dd < d2:
-                    d2, bi = dd, j
-            out_d[m, 0] = math.sqrt(d2)
-            out_i[m, 0] = bi
-            continue
-        d2b[0] = d2
-        oi[0] = best
-        _tree_descend(pts, lo, hi, start, end, left, right, x, y, z, 1, d2b, oi, stack, sd)
+        else:
+            _nearest_from(pts, lo, hi, start, end, left, right, nb, nb_r, out_i[m - 1, 0], x, y, z, d2b, oi,
+                          stack, sd)
         out_d[m, 0] = math.sqrt(d2b[0])
         out_i[m, 0] = oi[0]
 
