@@ -57,3 +57,11 @@ force_closure:
   surface_facing_scope: internal
 internal:
   depth: 0.010             # pad centre this far inside the mouth of the hole, along its axis [m]
+  # Refuse an internal grasp whose bore (circle fitted to the demonstrated wall region, across the
+  # approach) is narrower than the closed finger pair's spheres (12.75 mm radial reach with the
+  # default gripper) plus the object spheres' protrusion (1.5 mm) plus entry_clearance per side,
+  # i.e. 28.5 mm: the collision model cannot hold the closed pair inside such a bore anywhere, so
+  # every escape leaves it and the loop ends on an escaped pose (abc_obj_28 26.1 mm: 0/20, 5.5
+  # escapes of ~28 mm a sample; itodd_obj_27 27.0 mm). Error bore_too_tight (docs/collision.md, session 21).
+  refuse_tight_bore: true
+  entry_clearance: 0.0     # [m] per side beyond the model's own need (the physics pick bench gates at 2 mm: physics.yaml)

@@ -166,3 +166,29 @@ def test_escape_cpu_medians_per_kind_pool_only_that_kind():
     assert s["escape_nonzero_cpu_time_median_s"] == pytest.approx(0.007)
     s = escape.summarise([rec("a", "real", [0.004])])
     assert s["parametric_escape_nonzero_cpu_time_median_s"] is None
+
+
+def test_escape_summary_reports_all_parts_and_the_admitted_parts_apart():
+    """A part the planner's bore gate refuses (``refused`` in its record, its samples run with the
+    gate off) is named in ``refused``, counted in the all-parts medians and left out of the
+    ``admitted_*`` ones; a skipped part is in neither."""
+    def rec(name, kind, times, lengths, refused=None):
+        r = {"object": name, "kind": kind, "setup_s": 0.5}
+        if refused:
+            r["refused"] = refused
+        r.update(escape.escape_time_stats([_g(True, True, True, times, lengths)]))
+        return r
+
+    records = [rec("a", "real", [0.002, 0.003], [0.01, 0.01]),
+               rec("tight", "real", [0.040, 0.050, 0.060], [0.03, 0.03, 0.03], refused="bore_too_tight: ..."),
+               rec("p", "parametric", [0.001, 0.004], [0.0, 0.002]),
+               {"object": "tiny", "skipped": "hole_too_small"}]
+    s = escape.summarise(records)
+    assert s["objects"] == 3 and s["admitted_objects"] == 2
+    assert s["refused"] == ["tight"] and s["skipped"] == ["tiny"]
+    assert s["escape_nonzero_calls"] == 6 and s["admitted_escape_nonzero_calls"] == 3
+    assert s["real_escape_nonzero_time_median_s"] == pytest.approx(0.040)
+    assert s["admitted_real_escape_nonzero_time_median_s"] == pytest.approx(0.0025)
+    assert s["admitted_escape_nonzero_time_median_s"] == pytest.approx(0.003)
+    assert s["admitted_parametric_escape_nonzero_time_median_s"] == pytest.approx(0.004)
+    assert s["setup_s"] == pytest.approx(1.5)

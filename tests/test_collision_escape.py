@@ -454,3 +454,70 @@ def test_search_scan_at_its_own_radius_keeps_the_wide_scans_pairs_in_order():
         hw = wn < wide.radii
         ho = ovn < over.radii
         assert np.array_equal(wide.centers[hw], over.centers[ho])
+
+
+def test_certify_scan_gives_the_depth_scans_answers(cfg):
+    """The lattice kernel's scan (``_grid_certify``: once a point is inside it looks only for a
+    certificate, and it stops at the first offset whose cell cannot be in reach) must give the
+    full depth scan's two answers on every point: inside, and ``depth >= stop``. Random unions
+    with several radius classes, points on and just inside ball surfaces, and points placed so
+    that ``r - |t - c|`` sits right at the stop (certificates at the boundary)."""
+    from cell.collision.minkowski import _UnionIndex, _grid_certify
+
+    rng = np.random.default_rng(21)
+    for trial in range(6):
+        nb = int(rng.integers(200, 1500))
+        r = rng.uniform(0.001, 0.008, nb)
+        r[: nb // 50] *= 4.0  # a second / third radius class
+        u = SphereSet(rng.normal(scale=0.01, size=(nb, 3)), r)
+        index = _UnionIndex(u, cfg.union_cell)
+        for stop in (0.0, 0.0009, 0.0017, 0.0035, 0.0069):
+            d = rng.normal(size=(nb, 3))
+            d /= np.linalg.norm(d, axis=1)[:, None]
+            pts = np.vstack([rng.normal(scale=0.015, size=(2000, 3)),
+                             u.centers + d * u.radii[:, None],               # on a surface
+                             u.centers + 0.999 * d * u.radii[:, None],       # just inside
+                             u.centers + d * np.maximum(u.radii - stop, 0.0)[:, None],  # r - |t - c| = stop
+                             rng.uniform(0.2, 0.3, (20, 3))])
+            inside, depth = index.query(pts, stop=np.inf)
+            ins = np.zeros(len(pts), np.bool_)
+            cert = np.zeros(len(pts), np.bool_)
+            for lo, dims, h, start, c, rr, rmax, order in index.grids:
+                _grid_certify(np.ascontiguousarray(pts), ins, cert, float(stop), lo, dims, h, start, c, rr, rmax, order)
+            assert np.array_equal(ins, inside), (trial, stop)
+            assert np.array_equal(cert, depth >= stop), (trial, stop)
+            if stop > 0:
+                assert 0 < cert.sum() < ins.sum()  # both outcomes among the inside points
+
+
+def test_fused_search_union_is_the_subset_and_its_grids(cfg):
+    """escape_vector filters and grids the search's union in one compiled pass
+    (``_search_union``); it must keep the balls ``union.subset(|c| + r >= a & |c| - r < b)``
+    keeps, in order, and the lattice search on its grids must return the point and the point
+    count of the search on that subset (``_UnionIndex``'s grids)."""
+    from cell.collision.minkowski import _lattice_search, _lattice_search_packed, _search_union
+
+    rng = np.random.default_rng(8)
+    for trial in range(30):
+        nb = int(rng.integers(50, 600))
+        r = rng.uniform(0.001, 0.008, nb) * (1.0 if trial % 2 else rng.choice([1.0, 3.0], nb))
+        u = SphereSet(rng.normal(scale=0.006, size=(nb, 3)), r)
+        nc = np.linalg.norm(u.centers, axis=1)
+        lb = float(max((u.radii - nc).max(), 0.0))
+        radius = max(1.5 * lb, lb + 8 * cfg.grid_step) * (1.0, 2.0)[trial % 2]
+        below = radius if trial % 3 else np.inf
+        keep = (nc + u.radii >= lb - cfg.grid_step) & (nc - u.radii < below)
+        want = u.subset(keep)
+        got = _search_union(u, nc, lb - cfg.grid_step, below, cfg.union_cell)
+        if want is None:
+            assert got is None
+            continue
+        assert np.array_equal(got[0], want.centers) and np.array_equal(got[1], want.radii)
+        floor = (None, Floor(np.array([0.0, 0.0, 1.0]), -0.01))[trial % 2]
+        lift = -np.inf if floor is None else float(rng.uniform(-0.02, 0.003))
+        a = _lattice_search(want, lb, radius, cfg.grid_step, floor, lift, cfg.union_cell)
+        b = _lattice_search_packed(got[2], lb, radius, cfg.grid_step, floor, lift)
+        assert a[1] == b[1]
+        assert (a[0] is None) == (b[0] is None)
+        if a[0] is not None:
+            assert np.array_equal(a[0], b[0])

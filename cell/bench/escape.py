@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -105,8 +106,8 @@ def internal_objects(objects_dir: str | None, parametric: bool):
 
 
 def run_object(name, obj, hole, gripper, plan_cfg, ccfg, samples, seed, log=print) -> dict:
-    from ..collision.errors import CollisionError
-    from ..collision.planner import CollisionScene, floor_under, plan_collision_free
+    from ..collision.errors import BoreTooTight, CollisionError
+    from ..collision.planner import CollisionScene, bore_entry, floor_under, plan_collision_free
     from ..grasp.isf import prepare_object
     from ..grasp.skill import Skill
 
@@ -129,6 +130,22 @@ def run_object(name, obj, hole, gripper, plan_cfg, ccfg, samples, seed, log=prin
     scene = CollisionScene(obj, gripper, ccfg, floor)
     rec["decomposition"] = scene.report.to_dict()
     rec["setup_s"] = time.perf_counter() - t0
+    # The planner's own bore gate (collision.yaml internal.refuse_tight_bore, BoreTooTight): a part
+    # it refuses is reported as refused, by name, with the planner's error; its samples are still
+    # run with the gate off so that the escape timing over all parts stays measurable
+    # (summarise: all parts and the admitted parts, apart).
+    entry = bore_entry(scene, idx, -a)
+    rec["bore_entry"] = entry.record()
+    if ccfg.internal.refuse_tight_bore and not entry.ok:
+        pose0 = random_pose(np.random.default_rng(seed), a, mouth, diam, min(ccfg.internal.depth, usable),
+                            np.radians(15), 0.25 * diam)
+        try:
+            plan_collision_free(scene, plan_cfg, pose0, gripper.opening_range(True)[0], internal=True, avoid=True,
+                                strict=False, skill=skill)
+            rec["refused"] = None  # the gate said no but the planner did not refuse: a bug, shown as such
+        except BoreTooTight as e:
+            rec["refused"] = f"{e.code}: {e.message}"
+        scene.cfg = replace(ccfg, internal=replace(ccfg.internal, refuse_tight_bore=False))
     rng = np.random.default_rng(seed)
     depth = min(ccfg.internal.depth, usable)
     o_min = gripper.d_min + 2 * t.thickness
@@ -151,6 +168,8 @@ def run_object(name, obj, hole, gripper, plan_cfg, ccfg, samples, seed, log=prin
         rec[mode] = count_outcomes(grasps)
         if avoid:
             rec.update(escape_time_stats(grasps))
+    if "refused" in rec:
+        log(f"{name}: refused by the planner ({rec['refused']}); with the gate off:")
     log(f"{name}: with {rec['with_avoidance']['success']}/{samples}  without {rec['without_avoidance']['success']}/{samples}"
         f"  escape median {_ms(rec['escape_time_median_s'])} ms over {rec['escape_calls']} calls, "
         f"{_ms(rec['escape_nonzero_time_median_s'])} ms over the {rec['escape_nonzero_calls']} non-zero escapes")
@@ -196,15 +215,13 @@ def escape_time_stats(grasps: list[dict]) -> dict:
             "escape_times_s": times, "escape_nonzero_times_s": nonzero, "escape_nonzero_cpu_times_s": cpu_nonzero}
 
 
-def summarise(records: list[dict]) -> dict:
-    """Aggregate escape numbers over the objects that ran (one run)."""
-    ran = [r for r in records if "skipped" not in r]
+def _timing(ran: list[dict], prefix: str = "") -> dict:
+    """Escape medians pooled over the records ``ran`` (all calls, the non-zero escapes, their CPU
+    time, and per kind), keys prefixed with ``prefix``."""
     all_t = [t for r in ran for t in r["escape_times_s"]]
     nz = [t for r in ran for t in r["escape_nonzero_times_s"]]
-    out = {"objects": len(ran), "skipped": [r["object"] for r in records if "skipped" in r],
-           "escape_calls": len(all_t), "escape_time_median_s": float(np.median(all_t)) if all_t else None,
-           "escape_nonzero_calls": len(nz), "escape_nonzero_time_median_s": float(np.median(nz)) if nz else None,
-           "setup_s": float(sum(r.get("setup_s", 0.0) for r in ran))}
+    out = {"escape_calls": len(all_t), "escape_time_median_s": float(np.median(all_t)) if all_t else None,
+           "escape_nonzero_calls": len(nz), "escape_nonzero_time_median_s": float(np.median(nz)) if nz else None}
     nz_cpu = [t for r in ran for t in r.get("escape_nonzero_cpu_times_s", [])]
     out["escape_nonzero_cpu_time_median_s"] = float(np.median(nz_cpu)) if nz_cpu else None
     for kind in ("real", "parametric"):
@@ -213,6 +230,20 @@ def summarise(records: list[dict]) -> dict:
         out[f"{kind}_escape_nonzero_calls"] = len(k_nz)
         k_cpu = [t for r in ran if r.get("kind") == kind for t in r.get("escape_nonzero_cpu_times_s", [])]
         out[f"{kind}_escape_nonzero_cpu_time_median_s"] = float(np.median(k_cpu)) if k_cpu else None
+    return {prefix + k: v for k, v in out.items()}
+
+
+def summarise(records: list[dict]) -> dict:
+    """Aggregate escape numbers over the objects that ran (one run): over all of them (the parts
+    the planner's bore gate refuses run with the gate off, ``refused`` in their record) and, as
+    ``admitted_*``, over the parts the planner admits."""
+    ran = [r for r in records if "skipped" not in r]
+    admitted = [r for r in ran if "refused" not in r]
+    out = {"objects": len(ran), "skipped": [r["object"] for r in records if "skipped" in r],
+           "refused": [r["object"] for r in ran if "refused" in r], "admitted_objects": len(admitted),
+           "setup_s": float(sum(r.get("setup_s", 0.0) for r in ran))}
+    out.update(_timing(ran))
+    out.update(_timing(admitted, "admitted_"))
     return out
 
 
@@ -233,19 +264,29 @@ def run(args) -> int:
         records.append(rec)
     summary = summarise(records)
     summary["load_average_before"], summary["load_average_after"] = list(load_before), list(os.getloadavg())
-    print(f"escape: {summary['objects']} internal-grasp objects; median escape time "
-          f"{_ms(summary['escape_time_median_s'])} ms over {summary['escape_calls']} calls; over the "
-          f"{summary['escape_nonzero_calls']} non-zero escapes {_ms(summary['escape_nonzero_time_median_s'])} ms "
-          f"(real parts {_ms(summary['real_escape_nonzero_time_median_s'])} ms over {summary['real_escape_nonzero_calls']}, "
-          f"parametric {_ms(summary['parametric_escape_nonzero_time_median_s'])} ms over "
-          f"{summary['parametric_escape_nonzero_calls']}); CPU time median over the non-zero escapes "
-          f"{_ms(summary['escape_nonzero_cpu_time_median_s'])} ms (real parts "
-          f"{_ms(summary['real_escape_nonzero_cpu_time_median_s'])}, parametric "
-          f"{_ms(summary['parametric_escape_nonzero_cpu_time_median_s'])})")
+    for p, what in (("", f"escape: all {summary['objects']} internal-grasp objects"
+                         + (f" (the {len(summary['refused'])} refused run with the bore gate off)" if summary["refused"] else "")),
+                    ("admitted_", f"escape: the {summary['admitted_objects']} objects the planner admits"
+                     + (f" (refused: {', '.join(summary['refused'])})" if summary["refused"] else ""))):
+        print(f"{what}; median escape time "
+              f"{_ms(summary[p + 'escape_time_median_s'])} ms over {summary[p + 'escape_calls']} calls; over the "
+              f"{summary[p + 'escape_nonzero_calls']} non-zero escapes {_ms(summary[p + 'escape_nonzero_time_median_s'])} ms "
+              f"(real parts {_ms(summary[p + 'real_escape_nonzero_time_median_s'])} ms over "
+              f"{summary[p + 'real_escape_nonzero_calls']}, parametric {_ms(summary[p + 'parametric_escape_nonzero_time_median_s'])} ms over "
+              f"{summary[p + 'parametric_escape_nonzero_calls']}); CPU time median over the non-zero escapes "
+              f"{_ms(summary[p + 'escape_nonzero_cpu_time_median_s'])} ms (real parts "
+              f"{_ms(summary[p + 'real_escape_nonzero_cpu_time_median_s'])}, parametric "
+              f"{_ms(summary[p + 'parametric_escape_nonzero_cpu_time_median_s'])})")
     print(f"per-object setup (sphere decomposition, trees; outside the escape timing): {summary['setup_s']:.2f} s; "
           "splits: none (random starts around each hole, no demonstrations)")
     for r in records:
-        if "skipped" not in r:
+        if "skipped" in r:
+            print(f"  {r['object']:22s} skipped: {r['skipped']}")
+        elif "refused" in r:
+            print(f"  {r['object']:22s} REFUSED by the planner: {r['refused']}; with the gate off: "
+                  f"with {r['with_avoidance']['success']:2d}/{r['samples']}  without {r['without_avoidance']['success']:2d}/{r['samples']}, "
+                  f"{r['escape_nonzero_calls']} non-zero escapes")
+        else:
             print(f"  {r['object']:22s} with {r['with_avoidance']['success']:2d}/{r['samples']}  "
                   f"without {r['without_avoidance']['success']:2d}/{r['samples']}")
     print("load average (1/5/15 min) before " + "/".join(f"{x:.2f}" for x in summary["load_average_before"])

@@ -88,9 +88,16 @@ class ForceClosureConfig:
 @dataclass(frozen=True)
 class InternalConfig:
     """Internal grasps fit with the planner's own parameters (``config/planner.yaml`` ``lfd``);
-    only the start depth is theirs."""
+    the start depth and the bore gate are theirs.
+
+    ``refuse_tight_bore``: refuse (:class:`~cell.collision.errors.BoreTooTight`) an internal grasp
+    whose bore — the circle fitted to the demonstrated wall region across the approach — is
+    narrower than the closed finger pair's spheres plus the object spheres' protrusion plus
+    ``entry_clearance`` [m] per side (:func:`cell.collision.planner.bore_entry`)."""
 
     depth: float
+    refuse_tight_bore: bool
+    entry_clearance: float
 
 
 @dataclass(frozen=True)

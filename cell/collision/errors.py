@@ -51,3 +51,13 @@ class HoleTooSmall(CollisionError):
     """The closed finger pair does not fit into the hole of an internal grasp."""
 
     code = "hole_too_small"
+
+
+class BoreTooTight(CollisionError):
+    """An internal grasp's bore (circle fitted to the demonstrated wall region across the
+    approach) is narrower than the closed finger pair's spheres plus the object spheres'
+    protrusion (plus ``internal.entry_clearance`` per side): the collision model cannot hold the
+    closed pair inside it anywhere, so every escape leaves the bore (docs/collision.md, session
+    21). Refused before the loop (``internal.refuse_tight_bore``)."""
+
+    code = "bore_too_tight"

@@ -603,6 +603,74 @@ def _grid_depth(pts, inside, depth, stop, lo, dims, h, start, c, r, rmax, order)
         depth[m] = best
 
 
+@njit(cache=True, nogil=True)
+def _grid_certify(pts, inside, cert, stop, lo, dims, h, start, c, r, rmax, order):
+    """What :func:`_lattice_kernel` asks of :func:`_grid_depth`, with less scanning: for each point
+    of ``pts`` (K, 3) [m] not yet ``cert``: set ``inside`` where ``|t - c|² < r²`` for a ball of
+    this class, and ``cert`` where ``r - |t - c| >= stop`` [m] for one (the point's cube is wholly
+    inside it). In place; the same arithmetic as :func:`_grid_depth`, so the same two answers.
+
+    Two cuts, each skipping only balls that cannot change an answer:
+    * once the point is inside, the scan only looks for a certificate, and a ball of radius
+      ``r <= rmax`` certifies only if its centre is within ``rmax - stop`` (cells and balls
+      farther by more than ``_REACH_EPS`` are passed over: ``r - |t - c|`` is then below
+      ``stop`` by far more than rounding);
+    * the offsets of ``order`` (:func:`_near_first`) ascend by a lower bound of the cell's
+      distance, ``Σ max(|o| - 1, 0)² h²``: once that exceeds the reach (padded by
+      ``_REACH_EPS``) no later cell can hold a ball in reach, and the scan ends (before, it
+      range-tested every offset of the cube)."""
+    rmax2 = rmax * rmax
+    pad = _REACH_EPS
+    for m in range(pts.shape[0]):
+        if cert[m]:
+            continue
+        px, py, pz = pts[m, 0], pts[m, 1], pts[m, 2]
+        ins = inside[m]
+        reach = rmax if not ins else rmax - stop
+        if reach + pad < 0.0:
+            continue  # inside already, and no ball of this class is large enough to certify
+        reach2 = rmax2 if not ins else reach * reach
+        x0, x1, y0, y1, z0, z1 = _cell_range(px, py, pz, rmax, lo, dims, h)
+        cx = int(np.floor((px - lo[0]) / h))
+        cy = int(np.floor((py - lo[1]) / h))
+        cz = int(np.floor((pz - lo[2]) / h))
+        done = False
+        for o in range(order.shape[0]):
+            ox, oy, oz = order[o, 0], order[o, 1], order[o, 2]
+            gx, gy, gz = max(abs(ox) - 1, 0), max(abs(oy) - 1, 0), max(abs(oz) - 1, 0)
+            lbd = np.sqrt(float(gx * gx + gy * gy + gz * gz)) * h
+            if lbd > reach + pad:
+                break
+            ix, iy, iz = cx + ox, cy + oy, cz + oz
+            if ix < x0 or ix > x1 or iy < y0 or iy > y1 or iz < z0 or iz > z1:
+                continue
+            g2 = _cell_gap2(px, py, pz, ix, iy, iz, lo, h)
+            if g2 >= rmax2:
+                continue
+            if ins and np.sqrt(g2) > reach + pad:
+                continue
+            k = (ix * dims[1] + iy) * dims[2] + iz
+            for b in range(start[k], start[k + 1]):
+                dx, dy, dz = c[b, 0] - px, c[b, 1] - py, c[b, 2] - pz
+                d2 = dx * dx + dy * dy + dz * dz
+                rb = r[b]
+                if d2 < rb * rb:
+                    if not ins:
+                        ins = True
+                        reach = rmax - stop
+                        reach2 = reach * reach
+                        if reach + pad < 0.0:
+                            done = True
+                            break
+                    if rb - np.sqrt(d2) >= stop:
+                        cert[m] = True
+                        done = True
+                        break
+            if done:
+                break
+        inside[m] = ins
+
+
 def _lattice_search(union: SphereSet | None, lb: float, radius: float, step: float, floor: Floor | None,
                     lift: float, union_cell: float) -> tuple[np.ndarray | None, int]:
     """Nearest lattice point (step ``step``) with ``lb <= |t| <= radius`` outside every ball of
@@ -632,6 +700,131 @@ def _lattice_search(union: SphereSet | None, lb: float, radius: float, step: flo
     normal = _ZERO3 if floor is None else np.ascontiguousarray(floor.normal, dtype=np.float64)
     t, n_points, found = _lattice_kernel(*grids, union is not None, float(lb), float(radius), float(step), levels, n,
                                          normal, floor is not None, float(lift))
+    return (t if found else None), int(n_points)
+
+
+def _search_union(union: SphereSet, norms: np.ndarray, keep_from: float, below: float, union_cell: float):
+    """The escape search's union, filtered and gridded in one compiled pass (:func:`_pack_union`):
+    the balls of ``union`` (centre norms ``norms`` (K,) [m]) with ``|c| + r >= keep_from`` and
+    ``|c| - r < below`` [m], in their order, and their radius classes' grids packed as
+    :meth:`_UnionIndex.packed` packs them (the scan orders from :func:`_near_first`).
+
+    The same balls as ``union.subset(...)`` of those filters, and grids that answer every
+    membership and certificate query as :class:`_UnionIndex`'s do (any partition into classes
+    whose grids reach their largest radius does: the answers are per ball, not per grid); it
+    skips the subset's copies, the classes' boolean gathers and the concatenation of ``packed``.
+
+    Returns (centres (M, 3), radii (M,), packed grids) or None when no ball is kept."""
+    kc, kr, nk, lo, dims, h, start, cell_off, cs, rs, ball_off, rmax = _pack_union(
+        union.centers, union.radii, norms, float(keep_from), float(below), float(union_cell))
+    if nk == 0:
+        return None
+    orders = [_near_first(int(np.ceil(rmax[g] / h[g])) + 1) for g in range(len(h))]
+    order_off = np.cumsum([0] + [len(o) for o in orders])
+    return kc, kr, (lo, dims, h, start, cell_off, cs, rs, ball_off, rmax, np.concatenate(orders), order_off)
+
+
+@njit(cache=True, nogil=True)
+def _pack_union(c, r, nrm, keep_from, below, cell):
+    """Compiled body of :func:`_search_union`: keep ball i when ``nrm[i] + r[i] >= keep_from`` and
+    ``nrm[i] - r[i] < below`` (the arithmetic of the numpy filters), split the kept balls into
+    radius classes as :class:`_UnionIndex` does (one class when ``r_max < 2 r_min``, else
+    ``floor(log2(r / r_min))``), and counting-sort each class into its grid (:func:`_grid_build`,
+    cell ``cell`` × the class's largest radius). Returns the kept centres and radii (in order),
+    their count, and the classes' grids concatenated (lo (G, 3), dims (G, 3), h (G,), starts,
+    cell offsets, centres, radii, ball offsets, rmax (G,))."""
+    n = r.shape[0]
+    keep = np.empty(n, np.bool_)
+    nk = 0
+    for i in range(n):
+        k = nrm[i] + r[i] >= keep_from and nrm[i] - r[i] < below
+        keep[i] = k
+        nk += k
+    kc = np.empty((nk, 3))
+    kr = np.empty(nk)
+    q = 0
+    for i in range(n):
+        if keep[i]:
+            kc[q, 0], kc[q, 1], kc[q, 2] = c[i, 0], c[i, 1], c[i, 2]
+            kr[q] = r[i]
+            q += 1
+    if nk == 0:
+        return (kc, kr, 0, np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0), np.zeros(1, np.int64),
+                np.zeros(1, np.int64), np.zeros((0, 3)), np.zeros(0), np.zeros(1, np.int64), np.zeros(0))
+    r_min, r_max = kr[0], kr[0]
+    for i in range(nk):
+        r_min = min(r_min, kr[i])
+        r_max = max(r_max, kr[i])
+    cls = np.zeros(nk, np.int64)
+    if not r_max < 2 * r_min:
+        for i in range(nk):
+            cls[i] = int(np.floor(np.log2(kr[i] / r_min)))
+    ncls = 0
+    for i in range(nk):
+        ncls = max(ncls, cls[i] + 1)
+    count = np.zeros(ncls, np.int64)
+    for i in range(nk):
+        count[cls[i]] += 1
+    g_n = 0
+    for k in range(ncls):
+        g_n += count[k] > 0
+    lo = np.empty((g_n, 3))
+    dims = np.empty((g_n, 3), np.int64)
+    h = np.empty(g_n)
+    rmax = np.empty(g_n)
+    ball_off = np.zeros(g_n + 1, np.int64)
+    cs = np.empty((nk, 3))
+    rs = np.empty(nk)
+    starts = []
+    g = 0
+    for k in range(ncls):
+        if count[k] == 0:
+            continue
+        m = count[k]
+        cc = np.empty((m, 3))
+        rr = np.empty(m)
+        q = 0
+        for i in range(nk):
+            if cls[i] == k:
+                cc[q, 0], cc[q, 1], cc[q, 2] = kc[i, 0], kc[i, 1], kc[i, 2]
+                rr[q] = kr[i]
+                q += 1
+        rm = rr[0]
+        for i in range(m):
+            rm = max(rm, rr[i])
+        glo, gdims, gh, gstart, gcs, grs = _grid_build(cc, rr, cell * rm, 8 * m + 4096)
+        b0 = ball_off[g]
+        for i in range(m):
+            cs[b0 + i, 0], cs[b0 + i, 1], cs[b0 + i, 2] = gcs[i, 0], gcs[i, 1], gcs[i, 2]
+            rs[b0 + i] = grs[i]
+        ball_off[g + 1] = b0 + m
+        for a in range(3):
+            lo[g, a] = glo[a]
+            dims[g, a] = gdims[a]
+        h[g] = gh
+        rmax[g] = rm
+        starts.append(gstart)
+        g += 1
+    cell_off = np.zeros(g_n + 1, np.int64)
+    for k in range(g_n):
+        cell_off[k + 1] = cell_off[k] + starts[k].shape[0]
+    start = np.empty(cell_off[g_n], np.int64)
+    for k in range(g_n):
+        st = starts[k]
+        for i in range(st.shape[0]):
+            start[cell_off[k] + i] = st[i]
+    return kc, kr, nk, lo, dims, h, start, cell_off, cs, rs, ball_off, rmax
+
+
+def _lattice_search_packed(grids: tuple | None, lb: float, radius: float, step: float, floor: Floor | None,
+                           lift: float) -> tuple[np.ndarray | None, int]:
+    """:func:`_lattice_search` on a union already gridded (:func:`_search_union`'s packed grids;
+    None: nothing to avoid)."""
+    levels = max(0, int(np.floor(np.log2(max(radius / step / 4.0, 1.0)))))
+    n = int(np.ceil(radius / (step * 2**levels)))
+    normal = _ZERO3 if floor is None else np.ascontiguousarray(floor.normal, dtype=np.float64)
+    t, n_points, found = _lattice_kernel(*(grids if grids is not None else _NO_GRIDS), grids is not None, float(lb),
+                                         float(radius), float(step), levels, n, normal, floor is not None, float(lift))
     return (t if found else None), int(n_points)
 
 
@@ -697,14 +890,14 @@ def _lattice_kernel(lo, dims, h, start, cell_off, c, r, ball_off, rmax, order, o
         kept, ts, nt, fl = kept[:q], ts[:q], nt[:q], fl[:q]
         n_points += q
         inside = np.zeros(q, np.bool_)
-        depth = np.full(q, -np.inf)
+        cert = np.zeros(q, np.bool_)
         if has_union:
             # exact membership at every level (a free coarse point bounds the answer); a point's
-            # scan stops once its cube is certified wholly inside one ball (depth >= hd)
+            # scan stops once its cube is certified wholly inside one ball (r - |t - c| >= hd)
             for g in range(h.shape[0]):
-                _grid_depth(ts, inside, depth, hd, lo[g], dims[g], h[g], start[cell_off[g]:cell_off[g + 1]],
-                            c[ball_off[g]:ball_off[g + 1]], r[ball_off[g]:ball_off[g + 1]], rmax[g],
-                            order[order_off[g]:order_off[g + 1]])
+                _grid_certify(ts, inside, cert, hd, lo[g], dims[g], h[g], start[cell_off[g]:cell_off[g + 1]],
+                              c[ball_off[g]:ball_off[g + 1]], r[ball_off[g]:ball_off[g + 1]], rmax[g],
+                              order[order_off[g]:order_off[g + 1]])
         kbest = -1
         for p in range(q):
             if inside[p] or not (nt[p] <= radius + 1e-12 and nt[p] >= lb - 1e-12):
@@ -724,7 +917,7 @@ def _lattice_kernel(lo, dims, h, start, cell_off, c, r, ball_off, rmax, order, o
         mn = np.empty(3, np.int64)
         mx = np.empty(3, np.int64)
         for p in range(q):
-            if depth[p] >= hd:
+            if cert[p]:
                 continue
             for a in range(3):
                 v = 2 * kept[p, a]
@@ -740,7 +933,7 @@ def _lattice_kernel(lo, dims, h, start, cell_off, c, r, ball_off, rmax, order, o
         sx, sy, sz = mx[0] - mn[0] + 2, mx[1] - mn[1] + 2, mx[2] - mn[2] + 2
         mask = np.zeros((sx, sy, sz), np.bool_)
         for p in range(q):
-            if depth[p] >= hd:
+            if cert[p]:
                 continue
             bx, by, bz = 2 * kept[p, 0] - mn[0], 2 * kept[p, 1] - mn[1], 2 * kept[p, 2] - mn[2]
             for ox in range(-1, 2):
@@ -835,19 +1028,19 @@ def escape_vector(obj: SphereSet | ObjectSphereIndex, grip: SphereSet, cfg: Esca
             # the pairs a scan reaching r_guess kept under this filter, in the same order: the
             # filter decides, the scan's reach only has to cover it
             union, nc = _pruned_union(obj, grip, radius + _REACH_EPS, m)
-            sel = None if union is None else nc - union.radii < radius
+            below = radius
         else:
             union, nc = _pruned_union(obj, grip, radius, m)
-            sel = None
-        if union is not None:
-            # Balls wholly inside the lower-bound sphere cannot touch the searched shell.
-            keep = nc + union.radii >= lb - step
-            union = union.subset(keep if sel is None else keep & sel)
-        t, npts = _lattice_search(union, lb, radius, step, floor, lift, cfg.union_cell)
+            below = np.inf
+        # Balls wholly inside the lower-bound sphere cannot touch the searched shell: kept are
+        # |c| + r >= lb - step (and |c| - r < R after the r_guess scan), filtered and gridded in
+        # one compiled pass (_search_union)
+        packed = None if union is None else _search_union(union, nc, lb - step, below, cfg.union_cell)
+        t, npts = _lattice_search_packed(None if packed is None else packed[2], lb, radius, step, floor, lift)
         n_points += npts
         if t is not None:
-            sd = float(grid_signed_distance(t[None], union, cfg.chunk)[0]) if union is not None else float("inf")
-            return EscapeResult(t, True, step, 0 if union is None else len(union), n_points,
+            sd = float(_eq12_min(t[None], packed[0], packed[1])[0]) if packed is not None else float("inf")
+            return EscapeResult(t, True, step, 0 if packed is None else len(packed[1]), n_points,
                                 time.perf_counter() - t0, signed_distance=sd, full_pairs=full,
                                 cpu_time_s=time.process_time() - c0,
                                 detail={"overlapping_pairs": n0, "lower_bound_m": lb, "search_radius_m": radius})

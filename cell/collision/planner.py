@@ -21,7 +21,7 @@ import numpy as np
 from numba import njit
 
 from .config import CollisionConfig
-from .errors import CollisionUnresolved, EscapeNotFound
+from .errors import BoreTooTight, CollisionUnresolved, EscapeNotFound
 from .minkowski import EscapeResult, Floor, ObjectSphereIndex, clearance_grid, escape_vector, exact_clearance
 from .quality import ForceClosure, force_closure
 from .spheres import DecompositionReport, GripperSpheres, SphereSet, check_pose, decompose_object
@@ -63,6 +63,17 @@ class CollisionScene:
         self.gripper_model = GripperSpheres(gripper, protrusion=dc.protrusion, voxel=max(dc.voxel, 0.002),
                                             pad_setback=setback, body_protrusion=2.5 * dc.protrusion)
         self.floor = floor
+
+    @property
+    def closed_pair_reach(self) -> float:
+        """[m] the farthest any finger sphere of the closed pair (internal stroke end) reaches from
+        the gripper's z axis: the radius of the smallest bore, in the sphere model, the closed
+        pair fits without touching a wall whose own spheres did not protrude."""
+        if not hasattr(self, "_closed_reach"):
+            lo = self.gripper.opening_range(True)[0]
+            f = self.gripper_model.at(lo, True, parts=("finger1", "finger2"))
+            self._closed_reach = float((np.hypot(f.centers[:, 0], f.centers[:, 1]) + f.radii).max())
+        return self._closed_reach
 
     def gripper_spheres(self, gripper2object: np.ndarray, opening: float, internal: bool) -> SphereSet:
         """The whole gripper's spheres in the object frame."""
@@ -427,6 +438,62 @@ def _as_result(grasp, pose: np.ndarray, opening: float, obj, gripper, plan_cfg, 
     return replace(grasp, gripper2object=pose, opening=opening, E_p_mm=ep, E_n=en, E_total_mm=et, converged=converged)
 
 
+@dataclass(frozen=True)
+class BoreEntry:
+    """Whether the closed finger pair's spheres fit an internal grasp's bore (:func:`bore_entry`).
+
+    ``diameter_m``: circle fitted to the wall region across the approach; ``needed_m``: the
+    closed pair's sphere reach plus the object spheres' protrusion, times two (the model's own
+    entry diameter); ``clearance_per_side_m`` = (diameter - needed) / 2; ``ok``: clearance at
+    least ``internal.entry_clearance``; ``fit_rms_m``: RMS radial residual of the fit."""
+
+    diameter_m: float
+    needed_m: float
+    clearance_per_side_m: float
+    ok: bool
+    fit_rms_m: float
+
+    def record(self) -> dict:
+        return {"bore_diameter_mm": 1e3 * self.diameter_m, "needed_mm": 1e3 * self.needed_m,
+                "clearance_per_side_mm": 1e3 * self.clearance_per_side_m, "ok": bool(self.ok),
+                "fit_rms_mm": 1e3 * self.fit_rms_m}
+
+
+def fit_bore(points: np.ndarray, approach: np.ndarray) -> tuple[float, float]:
+    """Diameter [m] of the circle fitted (algebraic least squares, Kåsa) to ``points`` (K, 3)
+    [m] projected on the plane normal to ``approach`` (3,), and the fit's RMS radial residual
+    [m]. The axis is taken along the approach (the demonstration's); the centre is fitted, so a
+    region on part of the wall (an arc) gives the bore too."""
+    a = np.asarray(approach, float)
+    a = a / np.linalg.norm(a)
+    tmp = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(a, tmp)
+    u /= np.linalg.norm(u)
+    v = np.cross(a, u)
+    p = np.asarray(points, float)
+    p = p - p.mean(axis=0)  # conditioning: the fit in coordinates about the region's centroid
+    x, y = p @ u, p @ v
+    m = np.column_stack([2.0 * x, 2.0 * y, np.ones(len(x))])
+    (cx, cy, c), *_ = np.linalg.lstsq(m, x * x + y * y, rcond=None)
+    r = float(np.sqrt(max(c + cx * cx + cy * cy, 0.0)))
+    res = np.hypot(x - cx, y - cy) - r
+    return 2.0 * r, float(np.sqrt(np.mean(res * res)))
+
+
+def bore_entry(scene: CollisionScene, region: np.ndarray, approach: np.ndarray) -> BoreEntry:
+    """The bore gate of an internal grasp: the wall region ``region`` (indices into the object's
+    points) fitted with a circle across ``approach`` (:func:`fit_bore`) against the diameter the
+    closed finger pair needs in the collision model, ``2 (closed_pair_reach + protrusion)``: the
+    object's spheres stick out of the wall by up to ``decomposition.protrusion``, so a narrower
+    bore has no pose inside it where the closed pair's spheres are free, and every escape of the
+    loop leaves the bore (abc_obj_28, 26.1 mm: 110 escapes of 23-28 mm in 20 samples, none
+    successful; docs/collision.md, session 21)."""
+    d, rms = fit_bore(scene.obj.points[np.asarray(region)], approach)
+    needed = 2.0 * (scene.closed_pair_reach + scene.cfg.decomposition.protrusion)
+    side = 0.5 * (d - needed)
+    return BoreEntry(d, needed, side, bool(side >= scene.cfg.internal.entry_clearance), rms)
+
+
 def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np.ndarray, opening_init: float,
                         internal: bool = False, avoid: bool = True, strict: bool = True, check=None,
                         **refine_kw) -> SafeGrasp:
@@ -458,12 +525,26 @@ def plan_collision_free(scene: CollisionScene, plan_cfg, gripper2object_init: np
     ------
     CollisionUnresolved
         ``strict`` and the loop ended colliding (reason: iterations exhausted / no escape).
+    BoreTooTight
+        Internal grasp with avoidance, ``internal.refuse_tight_bore`` on, and the closed finger
+        pair's spheres do not fit the bore fitted to the match set (:func:`bore_entry`); raised
+        before any planning, ``strict`` or not (it is a refusal of the request, not a result).
     """
     from ..grasp.isf import refine
 
     t0 = time.perf_counter()
     obj, gripper, cfg = scene.obj, scene.gripper, scene.cfg
     check_pose(gripper2object_init, "gripper2object_init")
+    sk0 = refine_kw.get("skill")
+    if internal and avoid and cfg.internal.refuse_tight_bore and sk0 is not None:
+        wall = _match_set(refine_kw)
+        if wall is not None and len(wall) >= 3:
+            be = bore_entry(scene, wall, sk0.approach)
+            if not be.ok:
+                raise BoreTooTight(
+                    f"bore {be.diameter_m * 1e3:.2f} mm: the closed finger pair needs {be.needed_m * 1e3:.2f} mm in "
+                    f"the collision model ({be.clearance_per_side_m * 1e3:+.2f} mm per side, "
+                    f"internal.entry_clearance {cfg.internal.entry_clearance * 1e3:.2f} mm)", **be.record())
     g = scene.gripper
     # The jaw's most retracted shape (closed for internal grasps, fully open for external).
     o_retract = g.opening_range(internal)[0] if internal else g.d_max
