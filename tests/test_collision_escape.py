@@ -493,8 +493,8 @@ def test_certify_scan_gives_the_depth_scans_answers(cfg):
 def test_fused_search_union_is_the_subset_and_its_grids(cfg):
     """escape_vector filters and grids the search's union in one compiled pass
     (``_search_union``); it must keep the balls ``union.subset(|c| + r >= a & |c| - r < b)``
-    keeps, in order, and the lattice search on its grids must return the point and the point
-    count of the search on that subset (``_UnionIndex``'s grids)."""
+    keeps (in grid order: compared as sets of rows), and the lattice search on its grids must
+    return the point and the point count of the search on that subset (``_UnionIndex``'s grids)."""
     from cell.collision.minkowski import _lattice_search, _lattice_search_packed, _search_union
 
     rng = np.random.default_rng(8)
@@ -512,7 +512,8 @@ def test_fused_search_union_is_the_subset_and_its_grids(cfg):
         if want is None:
             assert got is None
             continue
-        assert np.array_equal(got[0], want.centers) and np.array_equal(got[1], want.radii)
+        rows = lambda c, r: np.column_stack([c, r])[np.lexsort(np.column_stack([c, r]).T[::-1])]
+        assert np.array_equal(rows(got[0], got[1]), rows(want.centers, want.radii))
         floor = (None, Floor(np.array([0.0, 0.0, 1.0]), -0.01))[trial % 2]
         lift = -np.inf if floor is None else float(rng.uniform(-0.02, 0.003))
         a = _lattice_search(want, lb, radius, cfg.grid_step, floor, lift, cfg.union_cell)

@@ -706,7 +706,7 @@ def _lattice_search(union: SphereSet | None, lb: float, radius: float, step: flo
 def _search_union(union: SphereSet, norms: np.ndarray, keep_from: float, below: float, union_cell: float):
     """The escape search's union, filtered and gridded in one compiled pass (:func:`_pack_union`):
     the balls of ``union`` (centre norms ``norms`` (K,) [m]) with ``|c| + r >= keep_from`` and
-    ``|c| - r < below`` [m], in their order, and their radius classes' grids packed as
+    ``|c| - r < below`` [m], and their radius classes' grids packed as
     :meth:`_UnionIndex.packed` packs them (the scan orders from :func:`_near_first`).
 
     The same balls as ``union.subset(...)`` of those filters, and grids that answer every
@@ -714,14 +714,16 @@ def _search_union(union: SphereSet, norms: np.ndarray, keep_from: float, below: 
     whose grids reach their largest radius does: the answers are per ball, not per grid); it
     skips the subset's copies, the classes' boolean gathers and the concatenation of ``packed``.
 
-    Returns (centres (M, 3), radii (M,), packed grids) or None when no ball is kept."""
-    kc, kr, nk, lo, dims, h, start, cell_off, cs, rs, ball_off, rmax = _pack_union(
+    Returns (centres (M, 3), radii (M,), packed grids) or None when no ball is kept; the centres
+    and radii are the grids' (the kept balls in grid order, not input order: Eq. 12's minimum over
+    them, the reported signed distance, does not depend on the order)."""
+    nk, lo, dims, h, start, cell_off, cs, rs, ball_off, rmax = _pack_union(
         union.centers, union.radii, norms, float(keep_from), float(below), float(union_cell))
     if nk == 0:
         return None
     orders = [_near_first(int(np.ceil(rmax[g] / h[g])) + 1) for g in range(len(h))]
     order_off = np.cumsum([0] + [len(o) for o in orders])
-    return kc, kr, (lo, dims, h, start, cell_off, cs, rs, ball_off, rmax, np.concatenate(orders), order_off)
+    return cs, rs, (lo, dims, h, start, cell_off, cs, rs, ball_off, rmax, np.concatenate(orders), order_off)
 
 
 @njit(cache=True, nogil=True)
@@ -729,91 +731,104 @@ def _pack_union(c, r, nrm, keep_from, below, cell):
     """Compiled body of :func:`_search_union`: keep ball i when ``nrm[i] + r[i] >= keep_from`` and
     ``nrm[i] - r[i] < below`` (the arithmetic of the numpy filters), split the kept balls into
     radius classes as :class:`_UnionIndex` does (one class when ``r_max < 2 r_min``, else
-    ``floor(log2(r / r_min))``), and counting-sort each class into its grid (:func:`_grid_build`,
-    cell ``cell`` × the class's largest radius). Returns the kept centres and radii (in order),
-    their count, and the classes' grids concatenated (lo (G, 3), dims (G, 3), h (G,), starts,
-    cell offsets, centres, radii, ball offsets, rmax (G,))."""
+    ``floor(log2(r / r_min))``), and counting-sort each class into its grid straight from the
+    input (the cell and grid of :func:`_grid_build`: cell ``cell`` × the class's largest radius,
+    coarsened by 1.25 until at most ``8 n + 4096`` cells; within a cell the input order).
+    Returns the kept count and the classes' grids concatenated (lo (G, 3), dims (G, 3), h (G,),
+    starts, cell offsets, centres, radii, ball offsets, rmax (G,))."""
     n = r.shape[0]
     keep = np.empty(n, np.bool_)
     nk = 0
+    r_min, r_max = np.inf, -np.inf
     for i in range(n):
         k = nrm[i] + r[i] >= keep_from and nrm[i] - r[i] < below
         keep[i] = k
-        nk += k
-    kc = np.empty((nk, 3))
-    kr = np.empty(nk)
-    q = 0
+        if k:
+            nk += 1
+            r_min = min(r_min, r[i])
+            r_max = max(r_max, r[i])
+    if nk == 0:
+        return (0, np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0), np.zeros(1, np.int64),
+                np.zeros(1, np.int64), np.zeros((0, 3)), np.zeros(0), np.zeros(1, np.int64), np.zeros(0))
+    one = r_max < 2 * r_min
+    cls = np.zeros(n, np.int64)
+    ncls = 1
+    if not one:
+        for i in range(n):
+            if keep[i]:
+                k = int(np.floor(np.log2(r[i] / r_min)))
+                cls[i] = k
+                ncls = max(ncls, k + 1)
+    cnt = np.zeros(ncls, np.int64)
+    blo = np.full((ncls, 3), np.inf)
+    bhi = np.full((ncls, 3), -np.inf)
+    brm = np.zeros(ncls)
     for i in range(n):
         if keep[i]:
-            kc[q, 0], kc[q, 1], kc[q, 2] = c[i, 0], c[i, 1], c[i, 2]
-            kr[q] = r[i]
-            q += 1
-    if nk == 0:
-        return (kc, kr, 0, np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0), np.zeros(1, np.int64),
-                np.zeros(1, np.int64), np.zeros((0, 3)), np.zeros(0), np.zeros(1, np.int64), np.zeros(0))
-    r_min, r_max = kr[0], kr[0]
-    for i in range(nk):
-        r_min = min(r_min, kr[i])
-        r_max = max(r_max, kr[i])
-    cls = np.zeros(nk, np.int64)
-    if not r_max < 2 * r_min:
-        for i in range(nk):
-            cls[i] = int(np.floor(np.log2(kr[i] / r_min)))
-    ncls = 0
-    for i in range(nk):
-        ncls = max(ncls, cls[i] + 1)
-    count = np.zeros(ncls, np.int64)
-    for i in range(nk):
-        count[cls[i]] += 1
+            k = cls[i]
+            cnt[k] += 1
+            brm[k] = max(brm[k], r[i])
+            for a in range(3):
+                blo[k, a] = min(blo[k, a], c[i, a])
+                bhi[k, a] = max(bhi[k, a], c[i, a])
     g_n = 0
+    gid = np.full(ncls, -1, np.int64)
     for k in range(ncls):
-        g_n += count[k] > 0
+        if cnt[k] > 0:
+            gid[k] = g_n
+            g_n += 1
     lo = np.empty((g_n, 3))
     dims = np.empty((g_n, 3), np.int64)
     h = np.empty(g_n)
     rmax = np.empty(g_n)
     ball_off = np.zeros(g_n + 1, np.int64)
+    cell_off = np.zeros(g_n + 1, np.int64)
+    for k in range(ncls):
+        g = gid[k]
+        if g < 0:
+            continue
+        hh = cell * brm[k]
+        while True:
+            for a in range(3):
+                dims[g, a] = int((bhi[k, a] - blo[k, a]) / hh) + 1
+            if dims[g, 0] * dims[g, 1] * dims[g, 2] <= 8 * cnt[k] + 4096:
+                break
+            hh *= 1.25
+        h[g] = hh
+        rmax[g] = brm[k]
+        for a in range(3):
+            lo[g, a] = blo[k, a]
+        ball_off[g + 1] = ball_off[g] + cnt[k]
+        cell_off[g + 1] = cell_off[g] + dims[g, 0] * dims[g, 1] * dims[g, 2] + 1
+    start = np.zeros(cell_off[g_n], np.int64)
+    key = np.empty(n, np.int64)
+    for i in range(n):
+        if keep[i]:
+            g = gid[cls[i]]
+            hh = h[g]
+            ix = min(int((c[i, 0] - lo[g, 0]) / hh), dims[g, 0] - 1)
+            iy = min(int((c[i, 1] - lo[g, 1]) / hh), dims[g, 1] - 1)
+            iz = min(int((c[i, 2] - lo[g, 2]) / hh), dims[g, 2] - 1)
+            kk = (ix * dims[g, 1] + iy) * dims[g, 2] + iz
+            key[i] = kk
+            start[cell_off[g] + kk + 1] += 1
+    for g in range(g_n):
+        for kk in range(cell_off[g], cell_off[g + 1] - 1):
+            start[kk + 1] += start[kk]
+    pos = np.empty(cell_off[g_n], np.int64)
+    for kk in range(cell_off[g_n]):
+        pos[kk] = start[kk]
     cs = np.empty((nk, 3))
     rs = np.empty(nk)
-    starts = []
-    g = 0
-    for k in range(ncls):
-        if count[k] == 0:
-            continue
-        m = count[k]
-        cc = np.empty((m, 3))
-        rr = np.empty(m)
-        q = 0
-        for i in range(nk):
-            if cls[i] == k:
-                cc[q, 0], cc[q, 1], cc[q, 2] = kc[i, 0], kc[i, 1], kc[i, 2]
-                rr[q] = kr[i]
-                q += 1
-        rm = rr[0]
-        for i in range(m):
-            rm = max(rm, rr[i])
-        glo, gdims, gh, gstart, gcs, grs = _grid_build(cc, rr, cell * rm, 8 * m + 4096)
-        b0 = ball_off[g]
-        for i in range(m):
-            cs[b0 + i, 0], cs[b0 + i, 1], cs[b0 + i, 2] = gcs[i, 0], gcs[i, 1], gcs[i, 2]
-            rs[b0 + i] = grs[i]
-        ball_off[g + 1] = b0 + m
-        for a in range(3):
-            lo[g, a] = glo[a]
-            dims[g, a] = gdims[a]
-        h[g] = gh
-        rmax[g] = rm
-        starts.append(gstart)
-        g += 1
-    cell_off = np.zeros(g_n + 1, np.int64)
-    for k in range(g_n):
-        cell_off[k + 1] = cell_off[k] + starts[k].shape[0]
-    start = np.empty(cell_off[g_n], np.int64)
-    for k in range(g_n):
-        st = starts[k]
-        for i in range(st.shape[0]):
-            start[cell_off[k] + i] = st[i]
-    return kc, kr, nk, lo, dims, h, start, cell_off, cs, rs, ball_off, rmax
+    for i in range(n):
+        if keep[i]:
+            g = gid[cls[i]]
+            kk = cell_off[g] + key[i]
+            q = ball_off[g] + pos[kk]
+            cs[q, 0], cs[q, 1], cs[q, 2] = c[i, 0], c[i, 1], c[i, 2]
+            rs[q] = r[i]
+            pos[kk] += 1
+    return nk, lo, dims, h, start, cell_off, cs, rs, ball_off, rmax
 
 
 def _lattice_search_packed(grids: tuple | None, lb: float, radius: float, step: float, floor: Floor | None,
@@ -1039,7 +1054,8 @@ def escape_vector(obj: SphereSet | ObjectSphereIndex, grip: SphereSet, cfg: Esca
         t, npts = _lattice_search_packed(None if packed is None else packed[2], lb, radius, step, floor, lift)
         n_points += npts
         if t is not None:
-            sd = float(_eq12_min(t[None], packed[0], packed[1])[0]) if packed is not None else float("inf")
+            sd = (float(grid_signed_distance(t[None], SphereSet.trusted(packed[0], packed[1]), cfg.chunk)[0])
+                  if packed is not None else float("inf"))
             return EscapeResult(t, True, step, 0 if packed is None else len(packed[1]), n_points,
                                 time.perf_counter() - t0, signed_distance=sd, full_pairs=full,
                                 cpu_time_s=time.process_time() - c0,
