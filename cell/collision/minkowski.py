@@ -1084,4 +1084,8 @@ _UnionIndex(SphereSet(np.zeros((2, 3)), np.array([1.0, 3.0])), 0.5).query(np.zer
 _lattice_search(SphereSet(np.zeros((2, 3)), np.array([0.002, 0.006])), 0.006, 0.012, 0.001,
                 Floor(np.array([0.0, 0.0, 1.0]), -0.1), -0.05, 0.5)
 _lattice_search(None, 0.0, 0.004, 0.001, None, -np.inf, 0.5)
+_warm = _search_union(SphereSet(np.zeros((2, 3)), np.array([0.002, 0.006])), np.zeros(2), 0.0, np.inf, 0.5)
+_lattice_search_packed(_warm[2], 0.006, 0.012, 0.001, None, -np.inf)
+_search_union(SphereSet(np.zeros((1, 3)), np.array([0.002])), np.zeros(1), 1.0, np.inf, 0.5)  # nothing kept
+del _warm
 exact_clearance(ObjectSphereIndex(SphereSet(np.zeros((1, 3)), np.ones(1)), 1.0), SphereSet(np.zeros((1, 3)), np.ones(1)))
