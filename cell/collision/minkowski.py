@@ -603,6 +603,74 @@ def _grid_depth(pts, inside, depth, stop, lo, dims, h, start, c, r, rmax, order)
         depth[m] = best
 
 
+@njit(cache=True, nogil=True)
+def _grid_certify(pts, inside, cert, stop, lo, dims, h, start, c, r, rmax, order):
+    """What :func:`_lattice_kernel` asks of :func:`_grid_depth`, with less scanning: for each point
+    of ``pts`` (K, 3) [m] not yet ``cert``: set ``inside`` where ``|t - c|² < r²`` for a ball of
+    this class, and ``cert`` where ``r - |t - c| >= stop`` [m] for one (the point's cube is wholly
+    inside it). In place; the same arithmetic as :func:`_grid_depth`, so the same two answers.
+
+    Two cuts, each skipping only balls that cannot change an answer:
+    * once the point is inside, the scan only looks for a certificate, and a ball of radius
+      ``r <= rmax`` certifies only if its centre is within ``rmax - stop`` (cells and balls
+      farther by more than ``_REACH_EPS`` are passed over: ``r - |t - c|`` is then below
+      ``stop`` by far more than rounding);
+    * the offsets of ``order`` (:func:`_near_first`) ascend by a lower bound of the cell's
+      distance, ``Σ max(|o| - 1, 0)² h²``: once that exceeds the reach (padded by
+      ``_REACH_EPS``) no later cell can hold a ball in reach, and the scan ends (before, it
+      range-tested every offset of the cube)."""
+    rmax2 = rmax * rmax
+    pad = _REACH_EPS
+    for m in range(pts.shape[0]):
+        if cert[m]:
+            continue
+        px, py, pz = pts[m, 0], pts[m, 1], pts[m, 2]
+        ins = inside[m]
+        reach = rmax if not ins else rmax - stop
+        if reach + pad < 0.0:
+            continue  # inside already, and no ball of this class is large enough to certify
+        reach2 = rmax2 if not ins else reach * reach
+        x0, x1, y0, y1, z0, z1 = _cell_range(px, py, pz, rmax, lo, dims, h)
+        cx = int(np.floor((px - lo[0]) / h))
+        cy = int(np.floor((py - lo[1]) / h))
+        cz = int(np.floor((pz - lo[2]) / h))
+        done = False
+        for o in range(order.shape[0]):
+            ox, oy, oz = order[o, 0], order[o, 1], order[o, 2]
+            gx, gy, gz = max(abs(ox) - 1, 0), max(abs(oy) - 1, 0), max(abs(oz) - 1, 0)
+            lbd = np.sqrt(float(gx * gx + gy * gy + gz * gz)) * h
+            if lbd > reach + pad:
+                break
+            ix, iy, iz = cx + ox, cy + oy, cz + oz
+            if ix < x0 or ix > x1 or iy < y0 or iy > y1 or iz < z0 or iz > z1:
+                continue
+            g2 = _cell_gap2(px, py, pz, ix, iy, iz, lo, h)
+            if g2 >= rmax2:
+                continue
+            if ins and np.sqrt(g2) > reach + pad:
+                continue
+            k = (ix * dims[1] + iy) * dims[2] + iz
+            for b in range(start[k], start[k + 1]):
+                dx, dy, dz = c[b, 0] - px, c[b, 1] - py, c[b, 2] - pz
+                d2 = dx * dx + dy * dy + dz * dz
+                rb = r[b]
+                if d2 < rb * rb:
+                    if not ins:
+                        ins = True
+                        reach = rmax - stop
+                        reach2 = reach * reach
+                        if reach + pad < 0.0:
+                            done = True
+                            break
+                    if rb - np.sqrt(d2) >= stop:
+                        cert[m] = True
+                        done = True
+                        break
+            if done:
+                break
+        inside[m] = ins
+
+
 def _lattice_search(union: SphereSet | None, lb: float, radius: float, step: float, floor: Floor | None,
                     lift: float, union_cell: float) -> tuple[np.ndarray | None, int]:
     """Nearest lattice point (step ``step``) with ``lb <= |t| <= radius`` outside every ball of
@@ -632,6 +700,146 @@ def _lattice_search(union: SphereSet | None, lb: float, radius: float, step: flo
     normal = _ZERO3 if floor is None else np.ascontiguousarray(floor.normal, dtype=np.float64)
     t, n_points, found = _lattice_kernel(*grids, union is not None, float(lb), float(radius), float(step), levels, n,
                                          normal, floor is not None, float(lift))
+    return (t if found else None), int(n_points)
+
+
+def _search_union(union: SphereSet, norms: np.ndarray, keep_from: float, below: float, union_cell: float):
+    """The escape search's union, filtered and gridded in one compiled pass (:func:`_pack_union`):
+    the balls of ``union`` (centre norms ``norms`` (K,) [m]) with ``|c| + r >= keep_from`` and
+    ``|c| - r < below`` [m], and their radius classes' grids packed as
+    :meth:`_UnionIndex.packed` packs them (the scan orders from :func:`_near_first`).
+
+    The same balls as ``union.subset(...)`` of those filters, and grids that answer every
+    membership and certificate query as :class:`_UnionIndex`'s do (any partition into classes
+    whose grids reach their largest radius does: the answers are per ball, not per grid); it
+    skips the subset's copies, the classes' boolean gathers and the concatenation of ``packed``.
+
+    Returns (centres (M, 3), radii (M,), packed grids) or None when no ball is kept; the centres
+    and radii are the grids' (the kept balls in grid order, not input order: Eq. 12's minimum over
+    them, the reported signed distance, does not depend on the order)."""
+    nk, lo, dims, h, start, cell_off, cs, rs, ball_off, rmax = _pack_union(
+        union.centers, union.radii, norms, float(keep_from), float(below), float(union_cell))
+    if nk == 0:
+        return None
+    orders = [_near_first(int(np.ceil(rmax[g] / h[g])) + 1) for g in range(len(h))]
+    order_off = np.cumsum([0] + [len(o) for o in orders])
+    return cs, rs, (lo, dims, h, start, cell_off, cs, rs, ball_off, rmax, np.concatenate(orders), order_off)
+
+
+@njit(cache=True, nogil=True)
+def _pack_union(c, r, nrm, keep_from, below, cell):
+    """Compiled body of :func:`_search_union`: keep ball i when ``nrm[i] + r[i] >= keep_from`` and
+    ``nrm[i] - r[i] < below`` (the arithmetic of the numpy filters), split the kept balls into
+    radius classes as :class:`_UnionIndex` does (one class when ``r_max < 2 r_min``, else
+    ``floor(log2(r / r_min))``), and counting-sort each class into its grid straight from the
+    input (the cell and grid of :func:`_grid_build`: cell ``cell`` × the class's largest radius,
+    coarsened by 1.25 until at most ``8 n + 4096`` cells; within a cell the input order).
+    Returns the kept count and the classes' grids concatenated (lo (G, 3), dims (G, 3), h (G,),
+    starts, cell offsets, centres, radii, ball offsets, rmax (G,))."""
+    n = r.shape[0]
+    keep = np.empty(n, np.bool_)
+    nk = 0
+    r_min, r_max = np.inf, -np.inf
+    for i in range(n):
+        k = nrm[i] + r[i] >= keep_from and nrm[i] - r[i] < below
+        keep[i] = k
+        if k:
+            nk += 1
+            r_min = min(r_min, r[i])
+            r_max = max(r_max, r[i])
+    if nk == 0:
+        return (0, np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0), np.zeros(1, np.int64),
+                np.zeros(1, np.int64), np.zeros((0, 3)), np.zeros(0), np.zeros(1, np.int64), np.zeros(0))
+    one = r_max < 2 * r_min
+    cls = np.zeros(n, np.int64)
+    ncls = 1
+    if not one:
+        for i in range(n):
+            if keep[i]:
+                k = int(np.floor(np.log2(r[i] / r_min)))
+                cls[i] = k
+                ncls = max(ncls, k + 1)
+    cnt = np.zeros(ncls, np.int64)
+    blo = np.full((ncls, 3), np.inf)
+    bhi = np.full((ncls, 3), -np.inf)
+    brm = np.zeros(ncls)
+    for i in range(n):
+        if keep[i]:
+            k = cls[i]
+            cnt[k] += 1
+            brm[k] = max(brm[k], r[i])
+            for a in range(3):
+                blo[k, a] = min(blo[k, a], c[i, a])
+                bhi[k, a] = max(bhi[k, a], c[i, a])
+    g_n = 0
+    gid = np.full(ncls, -1, np.int64)
+    for k in range(ncls):
+        if cnt[k] > 0:
+            gid[k] = g_n
+            g_n += 1
+    lo = np.empty((g_n, 3))
+    dims = np.empty((g_n, 3), np.int64)
+    h = np.empty(g_n)
+    rmax = np.empty(g_n)
+    ball_off = np.zeros(g_n + 1, np.int64)
+    cell_off = np.zeros(g_n + 1, np.int64)
+    for k in range(ncls):
+        g = gid[k]
+        if g < 0:
+            continue
+        hh = cell * brm[k]
+        while True:
+            for a in range(3):
+                dims[g, a] = int((bhi[k, a] - blo[k, a]) / hh) + 1
+            if dims[g, 0] * dims[g, 1] * dims[g, 2] <= 8 * cnt[k] + 4096:
+                break
+            hh *= 1.25
+        h[g] = hh
+        rmax[g] = brm[k]
+        for a in range(3):
+            lo[g, a] = blo[k, a]
+        ball_off[g + 1] = ball_off[g] + cnt[k]
+        cell_off[g + 1] = cell_off[g] + dims[g, 0] * dims[g, 1] * dims[g, 2] + 1
+    start = np.zeros(cell_off[g_n], np.int64)
+    key = np.empty(n, np.int64)
+    for i in range(n):
+        if keep[i]:
+            g = gid[cls[i]]
+            hh = h[g]
+            ix = min(int((c[i, 0] - lo[g, 0]) / hh), dims[g, 0] - 1)
+            iy = min(int((c[i, 1] - lo[g, 1]) / hh), dims[g, 1] - 1)
+            iz = min(int((c[i, 2] - lo[g, 2]) / hh), dims[g, 2] - 1)
+            kk = (ix * dims[g, 1] + iy) * dims[g, 2] + iz
+            key[i] = kk
+            start[cell_off[g] + kk + 1] += 1
+    for g in range(g_n):
+        for kk in range(cell_off[g], cell_off[g + 1] - 1):
+            start[kk + 1] += start[kk]
+    pos = np.empty(cell_off[g_n], np.int64)
+    for kk in range(cell_off[g_n]):
+        pos[kk] = start[kk]
+    cs = np.empty((nk, 3))
+    rs = np.empty(nk)
+    for i in range(n):
+        if keep[i]:
+            g = gid[cls[i]]
+            kk = cell_off[g] + key[i]
+            q = ball_off[g] + pos[kk]
+            cs[q, 0], cs[q, 1], cs[q, 2] = c[i, 0], c[i, 1], c[i, 2]
+            rs[q] = r[i]
+            pos[kk] += 1
+    return nk, lo, dims, h, start, cell_off, cs, rs, ball_off, rmax
+
+
+def _lattice_search_packed(grids: tuple | None, lb: float, radius: float, step: float, floor: Floor | None,
+                           lift: float) -> tuple[np.ndarray | None, int]:
+    """:func:`_lattice_search` on a union already gridded (:func:`_search_union`'s packed grids;
+    None: nothing to avoid)."""
+    levels = max(0, int(np.floor(np.log2(max(radius / step / 4.0, 1.0)))))
+    n = int(np.ceil(radius / (step * 2**levels)))
+    normal = _ZERO3 if floor is None else np.ascontiguousarray(floor.normal, dtype=np.float64)
+    t, n_points, found = _lattice_kernel(*(grids if grids is not None else _NO_GRIDS), grids is not None, float(lb),
+                                         float(radius), float(step), levels, n, normal, floor is not None, float(lift))
     return (t if found else None), int(n_points)
 
 
@@ -697,14 +905,14 @@ def _lattice_kernel(lo, dims, h, start, cell_off, c, r, ball_off, rmax, order, o
         kept, ts, nt, fl = kept[:q], ts[:q], nt[:q], fl[:q]
         n_points += q
         inside = np.zeros(q, np.bool_)
-        depth = np.full(q, -np.inf)
+        cert = np.zeros(q, np.bool_)
         if has_union:
             # exact membership at every level (a free coarse point bounds the answer); a point's
-            # scan stops once its cube is certified wholly inside one ball (depth >= hd)
+            # scan stops once its cube is certified wholly inside one ball (r - |t - c| >= hd)
             for g in range(h.shape[0]):
-                _grid_depth(ts, inside, depth, hd, lo[g], dims[g], h[g], start[cell_off[g]:cell_off[g + 1]],
-                            c[ball_off[g]:ball_off[g + 1]], r[ball_off[g]:ball_off[g + 1]], rmax[g],
-                            order[order_off[g]:order_off[g + 1]])
+                _grid_certify(ts, inside, cert, hd, lo[g], dims[g], h[g], start[cell_off[g]:cell_off[g + 1]],
+                              c[ball_off[g]:ball_off[g + 1]], r[ball_off[g]:ball_off[g + 1]], rmax[g],
+                              order[order_off[g]:order_off[g + 1]])
         kbest = -1
         for p in range(q):
             if inside[p] or not (nt[p] <= radius + 1e-12 and nt[p] >= lb - 1e-12):
@@ -724,7 +932,7 @@ def _lattice_kernel(lo, dims, h, start, cell_off, c, r, ball_off, rmax, order, o
         mn = np.empty(3, np.int64)
         mx = np.empty(3, np.int64)
         for p in range(q):
-            if depth[p] >= hd:
+            if cert[p]:
                 continue
             for a in range(3):
                 v = 2 * kept[p, a]
@@ -740,7 +948,7 @@ def _lattice_kernel(lo, dims, h, start, cell_off, c, r, ball_off, rmax, order, o
         sx, sy, sz = mx[0] - mn[0] + 2, mx[1] - mn[1] + 2, mx[2] - mn[2] + 2
         mask = np.zeros((sx, sy, sz), np.bool_)
         for p in range(q):
-            if depth[p] >= hd:
+            if cert[p]:
                 continue
             bx, by, bz = 2 * kept[p, 0] - mn[0], 2 * kept[p, 1] - mn[1], 2 * kept[p, 2] - mn[2]
             for ox in range(-1, 2):
@@ -835,19 +1043,20 @@ def escape_vector(obj: SphereSet | ObjectSphereIndex, grip: SphereSet, cfg: Esca
             # the pairs a scan reaching r_guess kept under this filter, in the same order: the
             # filter decides, the scan's reach only has to cover it
             union, nc = _pruned_union(obj, grip, radius + _REACH_EPS, m)
-            sel = None if union is None else nc - union.radii < radius
+            below = radius
         else:
             union, nc = _pruned_union(obj, grip, radius, m)
-            sel = None
-        if union is not None:
-            # Balls wholly inside the lower-bound sphere cannot touch the searched shell.
-            keep = nc + union.radii >= lb - step
-            union = union.subset(keep if sel is None else keep & sel)
-        t, npts = _lattice_search(union, lb, radius, step, floor, lift, cfg.union_cell)
+            below = np.inf
+        # Balls wholly inside the lower-bound sphere cannot touch the searched shell: kept are
+        # |c| + r >= lb - step (and |c| - r < R after the r_guess scan), filtered and gridded in
+        # one compiled pass (_search_union)
+        packed = None if union is None else _search_union(union, nc, lb - step, below, cfg.union_cell)
+        t, npts = _lattice_search_packed(None if packed is None else packed[2], lb, radius, step, floor, lift)
         n_points += npts
         if t is not None:
-            sd = float(grid_signed_distance(t[None], union, cfg.chunk)[0]) if union is not None else float("inf")
-            return EscapeResult(t, True, step, 0 if union is None else len(union), n_points,
+            sd = (float(grid_signed_distance(t[None], SphereSet.trusted(packed[0], packed[1]), cfg.chunk)[0])
+                  if packed is not None else float("inf"))
+            return EscapeResult(t, True, step, 0 if packed is None else len(packed[1]), n_points,
                                 time.perf_counter() - t0, signed_distance=sd, full_pairs=full,
                                 cpu_time_s=time.process_time() - c0,
                                 detail={"overlapping_pairs": n0, "lower_bound_m": lb, "search_radius_m": radius})
@@ -875,4 +1084,8 @@ _UnionIndex(SphereSet(np.zeros((2, 3)), np.array([1.0, 3.0])), 0.5).query(np.zer
 _lattice_search(SphereSet(np.zeros((2, 3)), np.array([0.002, 0.006])), 0.006, 0.012, 0.001,
                 Floor(np.array([0.0, 0.0, 1.0]), -0.1), -0.05, 0.5)
 _lattice_search(None, 0.0, 0.004, 0.001, None, -np.inf, 0.5)
+_warm = _search_union(SphereSet(np.zeros((2, 3)), np.array([0.002, 0.006])), np.zeros(2), 0.0, np.inf, 0.5)
+_lattice_search_packed(_warm[2], 0.006, 0.012, 0.001, None, -np.inf)
+_search_union(SphereSet(np.zeros((1, 3)), np.array([0.002])), np.zeros(1), 1.0, np.inf, 0.5)  # nothing kept
+del _warm
 exact_clearance(ObjectSphereIndex(SphereSet(np.zeros((1, 3)), np.ones(1)), 1.0), SphereSet(np.zeros((1, 3)), np.ones(1)))
