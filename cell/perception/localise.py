@@ -54,7 +54,15 @@ class ClusterConfig:
 @dataclass(frozen=True)
 class GlobalRegistrationConfig:
     """Sizes scale with the object: ``voxel = clip(voxel_per_diameter * diameter, voxel_min_m,
-    voxel_max_m)``; radii and the correspondence distance are multiples of that voxel."""
+    voxel_max_m)``; radii and the correspondence distance are multiples of that voxel.
+
+    ``flip_hypotheses``: after the coarse ICP, the pose's flipped twins (180° turns, see
+    :class:`ModelTemplate` ``flips``) are each scored after a short ICP; ``quarter_turns`` adds the
+    ±90° turns about the same six axes (``ModelTemplate.quarter_turns``): a box-like part seen on
+    two or three faces registers as often a quarter turn off as a half turn (session 21).
+    The quarter turns are tried only when the best of the pose and its flips scores below
+    ``accept.early_fitness * accept.early_agreement``.
+    """
 
     voxel_per_diameter: float
     voxel_min_m: float
@@ -70,6 +78,7 @@ class GlobalRegistrationConfig:
     edge_length_ratio: float
     attempts: int
     flip_hypotheses: bool
+    quarter_turns: bool
     seed: int
 
 
@@ -356,6 +365,19 @@ class ModelTemplate:
             f[:3, :3] = r
             f[:3, 3] = c - r @ c
             self.flips.append(f)
+        # ±90° turns about the same axes: on a box-like part (T-LESS 08/11/12) the FPFH + RANSAC
+        # pose and its coarse ICP land a quarter turn off with fitness 1.0 (the visible faces fit
+        # the turned model's faces) and only the depth agreement tells them apart; no 180° flip
+        # of such a pose is the truth.
+        self.quarter_turns = []
+        for c, a in [(box_centre, e) for e in np.eye(3)] + [(centroid, e) for e in pca]:
+            for sign in (1.0, -1.0):
+                k = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+                r = np.outer(a, a) + sign * k  # Rodrigues at 90°: a a^T + sin * [a]x (cos = 0)
+                f = np.eye(4)
+                f[:3, :3] = r
+                f[:3, 3] = c - r @ c
+                self.quarter_turns.append(f)
         self.icp_coarse = full.voxel_down_sample(cfg.icp.coarse_voxel_m)
         self.icp_coarse.normalize_normals()
         self.icp_fine = full.voxel_down_sample(cfg.icp.fine_voxel_m)
@@ -600,11 +622,20 @@ def _register(cluster, tpl: ModelTemplate, cfg: LocalisationConfig, stage: dict,
                                     reg.TransformationEstimationPointToPlane(),
                                     reg.ICPConvergenceCriteria(max_iteration=iterations))
 
+    def fine_fit(start):
+        r2 = reg.registration_icp(fine, tpl.icp_fine, icp.fine_distance_m, start,
+                                  reg.TransformationEstimationPointToPlane(),
+                                  reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7,
+                                                             max_iteration=icp.fine_iterations))
+        return (np.asarray(r2.transformation), float(r2.fitness), float(r2.inlier_rmse), len(fine.points),
+                agreement(r2.transformation))
+
     max_corr = g.max_correspondence_voxels * v
     checkers = [reg.CorrespondenceCheckerBasedOnEdgeLength(g.edge_length_ratio),
                 reg.CorrespondenceCheckerBasedOnDistance(max_corr)]
-    best = None
+    best, best_turned = None, False
     for attempt in range(g.attempts):
+        turned = False
         t = time.perf_counter()
         o3d.utility.random.seed(g.seed + attempt)
         hyp = reg.registration_ransac_based_on_feature_matching(
@@ -618,23 +649,49 @@ def _register(cluster, tpl: ModelTemplate, cfg: LocalisationConfig, stage: dict,
         if g.flip_hypotheses:
             # The flipped twins of this pose (a model flip composed with camera2object), each
             # scored after a short ICP by fitness x depth agreement; only the winner is refined.
-            for f in tpl.flips:
-                rf = icp_coarse(f @ r1.transformation, icp.flip_iterations)
-                sf = rf.fitness * agreement(rf.transformation)
-                if sf > score + 1e-3:
-                    start, score = rf.transformation, sf
-        r2 = reg.registration_icp(fine, tpl.icp_fine, icp.fine_distance_m, start,
-                                  reg.TransformationEstimationPointToPlane(),
-                                  reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7,
-                                                             max_iteration=icp.fine_iterations))
-        res = (np.asarray(r2.transformation), float(r2.fitness), float(r2.inlier_rmse), len(fine.points),
-               agreement(r2.transformation))
+            start, score = _best_twin(r1.transformation, start, score, tpl.flips, icp_coarse, agreement,
+                                      icp.flip_iterations)
+            # The quarter turns only when neither the pose nor a flip would end the search (a
+            # pose that passes the early acceptance is not a quarter turn off: its depth agrees).
+            a = cfg.accept
+            if g.quarter_turns and score < a.early_fitness * a.early_agreement:
+                turn, _ = _best_twin(r1.transformation, start, score, tpl.quarter_turns, icp_coarse,
+                                     agreement, icp.flip_iterations)
+                turned = turn is not start
+        res = fine_fit(start)
+        if turned:
+            # The quarter turn is one more hypothesis, not a replacement: the 8-iteration score
+            # can rank a turn above a near-right pose that the fine ICP would have fixed (a
+            # pre-acceptance run, seed 1, T-LESS 11 pose 0), so both are refined and the better
+            # fine fit is kept. A kept turn does not end the search early: it comes from a pose
+            # in a wrong basin and can be a near-twin of the truth (seed 0, the sugar box turned
+            # 178° at fitness 0.989 / agreement 0.987, where the next attempt found the truth at
+            # 0.998 / 0.999); the remaining attempts run and the best fit is kept.
+            res_turn = fine_fit(turn)
+            turned = _better(res_turn, res)
+            if turned:
+                res = res_turn
         stage["icp"] = stage.get("icp", 0.0) + time.perf_counter() - t
         if best is None or _better(res, best):
-            best = res
-        if _accepted(best, cfg.accept, early=True):
+            best, best_turned = res, turned
+        if _accepted(best, cfg.accept, early=True) and not best_turned:
             break
     return best
+
+
+def _best_twin(camera2object, start, score: float, turns, icp_coarse, agreement, iterations: int):
+    """The best of ``start`` (scored ``score``) and the twins ``f @ camera2object`` of ``turns``
+    (model-frame turns (4, 4)), each after ``icp_coarse(pose, iterations)`` and scored by fitness x
+    depth agreement; a twin replaces the best only when it scores higher by 1e-3.
+
+    Returns ``(camera2object (4, 4), score)``.
+    """
+    for f in turns:
+        rf = icp_coarse(f @ camera2object, iterations)
+        sf = rf.fitness * agreement(rf.transformation)
+        if sf > score + 1e-3:
+            start, score = rf.transformation, sf
+    return start, score
 
 
 def _accepted(res, a: AcceptConfig, early: bool = False) -> bool:
