@@ -31,8 +31,9 @@ localisation:
     edge_length_ratio: 0.8     # 0.9 rejected the right triplets on flat T-LESS faces (5 -> 2 failures of 45)
     attempts: 3                # re-seeded RANSAC runs while no fit passes the early acceptance
     flip_hypotheses: true      # also try ICP from the 6 flipped twins of the pose
-    quarter_turns: true        # ... and, when neither that pose nor a flip scores early_fitness x early_agreement, from its 12
-                               # quarter turns (+-90 deg about the same axes; session 21: T-LESS 08 / 12 registered 90 deg off)
+    quarter_turns: true        # ... and, when neither that pose nor a flip scores early_fitness x early_agreement, its 12 quarter
+                               # turns (+-90 deg about the same axes): the best refined beside the flip winner, the better fine fit
+                               # kept, a kept turn not ending the attempts early (session 21: T-LESS 08/11/12 registered 90 deg off)
     seed: 0
   icp:                       # point-to-plane on the model's exact normals
     coarse_voxel_m: 0.003

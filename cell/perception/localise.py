@@ -61,7 +61,9 @@ class GlobalRegistrationConfig:
     ±90° turns about the same six axes (``ModelTemplate.quarter_turns``): a box-like part seen on
     two or three faces registers as often a quarter turn off as a half turn (session 21).
     The quarter turns are tried only when the best of the pose and its flips scores below
-    ``accept.early_fitness * accept.early_agreement``.
+    ``accept.early_fitness * accept.early_agreement``; the best turn is refined by the fine ICP
+    beside the flips' winner, the better fine fit is kept, and a kept turn does not end the
+    RANSAC attempts early.
     """
 
     voxel_per_diameter: float
