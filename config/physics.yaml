@@ -224,6 +224,24 @@ bore_carve:
   # 1-11 % of the span, the wall tapered; its held phases got 1.6x dearer without this)
   wall_min_run_m: 0.02
   wall_box: true               # the wall a box with the prism's face (box-box collider); false: the prism as a convex mesh
+# Session 21: flat faces of the mesh that CoACD cut into several coplanar pieces (T-LESS at
+# threshold 0.2: tless_obj_10's two pinch faces 5-6 pieces each). A pad tile pressed on such a
+# face met every piece under it, and MuJoCo's multi-point contacts gave it up to 4 points from
+# each (session 20: 120-136 pad contacts per held step, the physics CPU tails). Every piece of
+# such a face is cut slab_m behind it into a face slab and the rest; the slabs are merged into
+# their convex hull wherever the hull adds nothing outside the mesh to them (a groove, step or
+# gap between two faces keeps them apart) and stays within solver.max_hull_vertices. The robot
+# meets the merged slabs and the rests from the close on (PickSimulator.held_wall, as the bore's
+# wall prisms): the approach, the knock check, the settling, the mass and the inertia are the
+# pieces'. Parts with carved bores keep their pieces (their held phases are on the bore's wall).
+face_slab:
+  slab_m: 0.002                # [m] (null: off); deeper than the pads press in (~0.5 mm at 40 N)
+  min_face_area_m2: 2.0e-5     # [m^2] 20 mm^2 (a pad tile is 6.7 x 6.7 mm = 45 mm^2)
+  on_surface_m: 0.0001         # [m] a facet's centroid this close to the mesh's surface lies on a face of the mesh
+  coplanar_deg: 0.5            # [deg]
+  coplanar_offset_m: 0.0001    # [m]
+  max_outward_m: 0.00005       # [m] a merged slab's points farther outside the mesh must lie within a slab it joins
+  samples: 2000
 solver:
   timestep: 0.002              # [s] physics step (4 per 8 ms controller cycle); 0.001 halves penetration and slip, at twice the cost
   integrator: implicitfast

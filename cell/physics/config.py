@@ -211,6 +211,20 @@ class BoreCarveConfig:
 
 
 @dataclass(frozen=True)
+class FaceSlabConfig:
+    """Flat faces of the mesh that CoACD split into coplanar pieces, met by the robot as one
+    merged slab per face from the close on (:func:`cell.physics.hulls.face_slabs`; session 21)."""
+
+    slab_m: float | None  # [m] the slab's depth behind the face (None: off, the robot meets the pieces)
+    min_face_area_m2: float  # [m^2] a piece's facet smaller than this is not a face to merge
+    on_surface_m: float  # [m] a facet's centroid within this of the mesh's surface lies on it
+    coplanar_deg: float  # [deg] facets' normals within this are one plane ...
+    coplanar_offset_m: float  # [m] ... and their offsets within this
+    max_outward_m: float  # [m] a merged slab's points farther outside the mesh must lie in its slabs
+    samples: int  # surface points of a merged slab checked against the mesh
+
+
+@dataclass(frozen=True)
 class PathCheckConfig:
     stride: int
     part_table_tolerance: float
@@ -243,6 +257,7 @@ class PhysicsConfig:
     part: PartPhysicsConfig
     decomposition: DecompositionConfig
     bore_carve: BoreCarveConfig
+    face_slab: FaceSlabConfig
     solver: SolverConfig
     settle: SettleConfig
     evaluate: EvaluateConfig
@@ -267,6 +282,10 @@ class PhysicsConfig:
             raise ConfigError("physics.gripper.contact_dim must be 1, 3, 4 or 6")
         if any(min(o.size) <= 0 for o in self.obstacles) or len({o.name for o in self.obstacles}) != len(self.obstacles):
             raise ConfigError("physics.obstacles: every box needs a unique name and positive sizes")
+        fs = self.face_slab
+        if fs.slab_m is not None and (fs.slab_m <= 0 or fs.samples < 1 or min(fs.coplanar_deg, fs.coplanar_offset_m,
+                                                                             fs.on_surface_m, fs.max_outward_m) < 0):
+            raise ConfigError("physics.face_slab: slab_m must be > 0 (or null), samples >= 1, the tolerances >= 0")
         if self.part.density <= 0 or any(m <= 0 for m in self.part.masses.values()):
             raise ConfigError("physics.part: density and masses must be > 0")
 

@@ -578,3 +578,144 @@ def _merge_wall_slabs(walls: list, normal: np.ndarray, chord: float, axis: np.nd
         merged.append(s)
         reaches.append(rs)
     return merged + rests
+
+
+# --- flat faces split into coplanar pieces (session 21) -------------------------------------------
+def _facets(v: np.ndarray, f: np.ndarray) -> list:
+    """The flat faces of a convex piece: (unit outward normal (3,), offset n·p [m], area [m^2],
+    centroid (3,)) per facet (coplanar triangles joined; a lone triangle is a facet of its own)."""
+    import trimesh
+
+    t = trimesh.Trimesh(v, f, process=False)
+    joined = [np.asarray(fa, int) for fa in t.facets]
+    used = set(np.concatenate(joined).tolist()) if joined else set()
+    out = []
+    for fa in joined + [np.array([k]) for k in range(len(f)) if k not in used]:
+        a = t.area_faces[fa]
+        n = t.face_normals[fa[0]]
+        c = (t.triangles_center[fa] * a[:, None]).sum(axis=0) / a.sum()
+        out.append((n, float(n @ c), float(a.sum()), c))
+    return out
+
+
+def _merge_adds_nothing(members: list, merged: np.ndarray, n: np.ndarray, d: float, reach: float, outward,
+                        samples: int, tol: float) -> bool:
+    """Whether conv(``merged``), the merge of the face slabs ``members`` (convex point sets) of the
+    face n·p = d, puts no new surface outside the mesh (``outward``: points -> signed distance,
+    positive outside): of its vertices and ``samples`` surface points (seeded), every one on the
+    face (within 1 µm of the plane) farther than ``tol`` outside the mesh lies within ``tol`` of a
+    member (a groove, slot or step between two faces is not bridged), and no point lies farther
+    outside than the farthest member reaches (``reach``) plus ``tol`` (the slabs' sides keep the
+    pieces' own reach, CoACD's: T-LESS pieces lie up to 2-6 mm outside the mesh)."""
+    import trimesh
+    from scipy.spatial import ConvexHull
+
+    t = trimesh.Trimesh(merged, process=False).convex_hull
+    pts, _ = trimesh.sample.sample_surface(t, samples, seed=0)
+    pts = np.vstack([np.asarray(t.vertices), np.asarray(pts)])
+    out = np.asarray(outward(pts), float)
+    if out.max() > reach + tol:
+        return False
+    q = pts[(out > tol) & (pts @ n >= d - 1e-6)]
+    if not len(q):
+        return True
+    inside = np.zeros(len(q), bool)
+    for p in members:
+        eq = ConvexHull(p).equations  # outward unit normals: n·x + e <= 0 inside
+        inside |= (q @ eq[:, :3].T + eq[:, 3] <= tol).all(axis=1)
+    return bool(inside.all())
+
+
+def face_slabs(hulls: list, outward, slab_m: float, min_face_area_m2: float, on_surface_m: float,
+               coplanar_deg: float, coplanar_offset_m: float, max_outward_m: float, max_vertices: int,
+               samples: int, min_volume: float) -> tuple[tuple, list]:
+    """The robot's pieces where CoACD cut one flat face of the mesh into several coplanar pieces.
+
+    A pad tile pressed on such a face meets every piece under it, and MuJoCo's multi-point convex
+    contacts give it up to 4 points from each: 8-12 points for one tile across a seam where one
+    piece would give 4 (session 20: T-LESS ``op2`` pinches 120-136 pad contacts per held step, the
+    physics CPU tails). Here the flat faces of the pieces (facets of at least ``min_face_area_m2``
+    whose centroid lies within ``on_surface_m`` of the mesh's surface) are grouped into planes
+    (normals within ``coplanar_deg``, offsets within ``coplanar_offset_m``), the largest plane
+    first. Every piece of a plane is cut ``slab_m`` behind it into a face slab and the rest (a
+    piece on two split faces is cut for both), and the slabs are merged greedily into
+    their convex hulls wherever the hull puts no new surface outside the mesh
+    (:func:`_merge_adds_nothing` with ``max_outward_m``: a groove, step or gap between two faces
+    keeps them apart) and has at most ``max_vertices`` vertices (MuJoCo's hull cap). The robot then
+    meets one slab per merged face and the pieces' rests behind it: the same surface, the seams
+    gone from the face.
+
+    Parameters
+    ----------
+    hulls : list of (vertices (V, 3), faces (F, 3))
+        The part's convex pieces, object frame [m].
+    outward : callable
+        points (K, 3) -> signed distance to the mesh [m], positive outside.
+
+    Returns
+    -------
+    table_only : tuple of int
+        Indices into ``hulls`` of the pieces the robot stops meeting (their slabs were merged);
+        they keep every table contact, the mass and the inertia.
+    robot_only : list of (vertices, faces)
+        What the robot meets instead: the merged slabs and the rests of those pieces.
+    """
+    cos = np.cos(np.radians(coplanar_deg))
+    faces = []  # (piece, normal, offset, area)
+    for i, (v, f) in enumerate(hulls):
+        fs = [x for x in _facets(np.asarray(v, float), np.asarray(f, int)) if x[2] >= min_face_area_m2]
+        if fs:
+            on = np.abs(np.asarray(outward(np.array([x[3] for x in fs])), float)) <= on_surface_m
+            faces += [(i, n, d, a) for (n, d, a, _), ok in zip(fs, on) if ok]
+    planes = []  # [normal, offset, {piece: area}]
+    for i, n, d, a in faces:
+        for p in planes:
+            if n @ p[0] >= cos and abs(d - p[1]) <= coplanar_offset_m:
+                p[2][i] = p[2].get(i, 0.0) + a
+                break
+        else:
+            planes.append([n, d, {i: a}])
+    planes = sorted((p for p in planes if len(p[2]) > 1), key=lambda p: -sum(p[2].values()))
+    # per piece what the robot meets of it besides merged slabs: the piece, less each slab cut off
+    # it for a merged face (a corner piece with two split faces is cut for both, larger first)
+    core = {}
+    merged_slabs = []
+    for n, d, area in planes:
+        slabs, rests = {}, {}
+        for i in sorted(area, key=lambda i: -area[i]):
+            pts = core.get(i, np.asarray(hulls[i][0], float))
+            s = _clip(pts, n, d - slab_m)
+            if len(s) and _piece(s, min_volume) is not None:
+                slabs[i] = s
+                rests[i] = _clip(pts, -n, -(d - slab_m))
+        reaches = {i: _reach_outside(slabs[i], outward, samples) for i in slabs}
+        groups = [[i] for i in slabs]
+        changed = True
+        while changed:
+            changed = False
+            for a in range(len(groups)):
+                for b in range(a + 1, len(groups)):
+                    both = groups[a] + groups[b]
+                    pts = np.vstack([slabs[i] for i in both])
+                    hull = _piece(pts, 0.0)
+                    if hull is None or len(hull[0]) > max_vertices:
+                        continue
+                    reach = max(reaches[i] for i in both)
+                    if _merge_adds_nothing([slabs[i] for i in both], pts, n, d, reach, outward, samples,
+                                           max_outward_m):
+                        groups[a] = both
+                        del groups[b]
+                        changed = True
+                        break
+                if changed:
+                    break
+        for g in groups:
+            if len(g) < 2:
+                continue  # a slab merged with nothing stays in its piece
+            merged_slabs.append(_piece(np.vstack([slabs[i] for i in g]), 0.0))
+            for i in g:
+                core[i] = rests[i]
+    table_only = tuple(sorted(core))
+    robot_only = merged_slabs + [p for p in (_piece(core[i], min_volume) if len(core[i]) else None
+                                             for i in table_only) if p is not None]
+    return tuple(sorted(table_only)), robot_only

@@ -160,7 +160,7 @@ def part_spec(name: str, mesh, cfg: PhysicsConfig, bores=()) -> PartSpec:
 
     import trimesh
 
-    from .hulls import WallPrism, bore_radius, carve_bores_split, decompose, signed_distance, surface_points
+    from .hulls import WallPrism, bore_radius, carve_bores_split, decompose, face_slabs, signed_distance, surface_points
 
     h = decompose(mesh, cfg.decomposition.for_part(name))
     hulls, volume = h.hulls, h.volume
@@ -183,6 +183,14 @@ def part_spec(name: str, mesh, cfg: PhysicsConfig, bores=()) -> PartSpec:
         robot_only = [p for p, tag in tagged if tag == "robot"]
         robot_boxes = [p for p, tag in tagged if tag == "robot_box"]
         volume = float(sum(trimesh.Trimesh(v, f, process=False).volume for v, f in hulls))
+    elif cfg.face_slab.slab_m is not None and len(hulls) > 1:
+        # session 21: the flat faces split into coplanar pieces as one slab each for the robot
+        # (from the close on; the pieces keep the table, the mass and the inertia)
+        fs, sdf = cfg.face_slab, signed_distance(mesh)
+        if sdf is not None:
+            table_only, robot_only = face_slabs(hulls, sdf, fs.slab_m, fs.min_face_area_m2, fs.on_surface_m,
+                                                fs.coplanar_deg, fs.coplanar_offset_m, fs.max_outward_m,
+                                                cfg.solver.max_hull_vertices, fs.samples, bc.carve_min_piece_m3)
     m = cfg.mass_of(name)
     if m is not None:
         return PartSpec(name, hulls, float(m), volume, "published", table_only, robot_only, robot_boxes)

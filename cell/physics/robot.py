@@ -118,8 +118,10 @@ class PhysicsRobot:
             act = events.get(k)
             if act == "open":
                 d.ctrl[c.finger_act] = hi  # the pneumatic gripper opens to its stroke end
+                s.held_wall(False)
             elif act == "close":
                 d.ctrl[c.finger_act] = lo - cfg.gripper.close_overtravel
+                s.held_wall(True)  # the robot's pieces from the close on, as PickSimulator.run_pick
             for j in range(nsub):
                 a = j / nsub
                 d.ctrl[c.arm_pos_act] = pos[k] + a * (pos[k + 1] - pos[k])
@@ -215,8 +217,10 @@ class PhysicsServo:
         with self.lock:
             if do_bits.get(self.do_close):
                 d.ctrl[c.finger_act] = s.gripper.d_min / 2 - s.cfg.gripper.close_overtravel
+                s.held_wall(True)  # the robot's pieces from the close on, as PickSimulator.run_pick
             elif do_bits.get(self.do_open):
                 d.ctrl[c.finger_act] = s.gripper.d_max / 2  # the pneumatic gripper opens to its stroke end
+                s.held_wall(False)
             q_prev = q if self._q_prev is None else self._q_prev
             vel = (q - q_prev) / self.cycle_s
             for j in range(self.nsub):
