@@ -65,6 +65,7 @@ def test_a_box_cut_in_two_meets_the_robot_as_one_slab_per_side_face():
     # the robot's pieces are the part: inside the box and filling it
     assert all((v >= lo - 1e-9).all() and (v <= hi + 1e-9).all() for v, _ in robot)
     assert _volume(robot) == pytest.approx(mesh.volume, rel=1e-6)
+    assert all(len(v) <= cfg.solver.max_hull_vertices for v, _ in robot)
     # each of the 4 side faces (split at the cut) is one slab spanning the whole height; the top
     # and the bottom, one piece each, are not cut
     full = [v for v, _ in robot if np.ptp(v[:, 2]) > 0.08 - 1e-9]

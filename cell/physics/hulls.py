@@ -583,7 +583,8 @@ def _merge_wall_slabs(walls: list, normal: np.ndarray, chord: float, axis: np.nd
 # --- flat faces split into coplanar pieces (session 21) -------------------------------------------
 def _facets(v: np.ndarray, f: np.ndarray) -> list:
     """The flat faces of a convex piece: (unit outward normal (3,), offset n·p [m], area [m^2],
-    centroid (3,)) per facet (coplanar triangles joined; a lone triangle is a facet of its own)."""
+    points (K, 3): the centroid then the corners) per facet (coplanar triangles joined; a lone
+    triangle is a facet of its own)."""
     import trimesh
 
     t = trimesh.Trimesh(v, f, process=False)
@@ -594,7 +595,8 @@ def _facets(v: np.ndarray, f: np.ndarray) -> list:
         a = t.area_faces[fa]
         n = t.face_normals[fa[0]]
         c = (t.triangles_center[fa] * a[:, None]).sum(axis=0) / a.sum()
-        out.append((n, float(n @ c), float(a.sum()), c))
+        corners = t.vertices[np.unique(t.faces[fa])]
+        out.append((n, float(n @ c), float(a.sum()), np.vstack([c, corners])))
     return out
 
 
@@ -635,13 +637,14 @@ def face_slabs(hulls: list, outward, slab_m: float, min_face_area_m2: float, on_
     contacts give it up to 4 points from each: 8-12 points for one tile across a seam where one
     piece would give 4 (session 20: T-LESS ``op2`` pinches 120-136 pad contacts per held step, the
     physics CPU tails). Here the flat faces of the pieces (facets of at least ``min_face_area_m2``
-    whose centroid lies within ``on_surface_m`` of the mesh's surface) are grouped into planes
+    whose centroid and corners lie within ``on_surface_m`` of the mesh's surface) are grouped into planes
     (normals within ``coplanar_deg``, offsets within ``coplanar_offset_m``), the largest plane
     first. Every piece of a plane is cut ``slab_m`` behind it into a face slab and the rest (a
     piece on two split faces is cut for both), and the slabs are merged greedily into
     their convex hulls wherever the hull puts no new surface outside the mesh
     (:func:`_merge_adds_nothing` with ``max_outward_m``: a groove, step or gap between two faces
-    keeps them apart) and has at most ``max_vertices`` vertices (MuJoCo's hull cap). The robot then
+    keeps them apart) and it and the rests behind it have at most ``max_vertices`` vertices
+    (MuJoCo's hull cap: above it MuJoCo would collide a smaller polytope). The robot then
     meets one slab per merged face and the pieces' rests behind it: the same surface, the seams
     gone from the face.
 
@@ -664,9 +667,11 @@ def face_slabs(hulls: list, outward, slab_m: float, min_face_area_m2: float, on_
     faces = []  # (piece, normal, offset, area)
     for i, (v, f) in enumerate(hulls):
         fs = [x for x in _facets(np.asarray(v, float), np.asarray(f, int)) if x[2] >= min_face_area_m2]
-        if fs:
-            on = np.abs(np.asarray(outward(np.array([x[3] for x in fs])), float)) <= on_surface_m
-            faces += [(i, n, d, a) for (n, d, a, _), ok in zip(fs, on) if ok]
+        for n, d, a, pts in fs:
+            # a face of the mesh: the facet's centroid and every corner on the mesh's surface (a
+            # chord facet across a curved surface, e.g. a bottle's, touches it at most in places)
+            if np.abs(np.asarray(outward(pts), float)).max() <= on_surface_m:
+                faces.append((i, n, d, a))
     planes = []  # [normal, offset, {piece: area}]
     for i, n, d, a in faces:
         for p in planes:
@@ -698,7 +703,10 @@ def face_slabs(hulls: list, outward, slab_m: float, min_face_area_m2: float, on_
                     both = groups[a] + groups[b]
                     pts = np.vstack([slabs[i] for i in both])
                     hull = _piece(pts, 0.0)
-                    if hull is None or len(hull[0]) > max_vertices:
+                    # MuJoCo collides a mesh as the hull of at most max_vertices of its vertices:
+                    # a merged slab or a rest above the cap would lose part of the surface there
+                    # (a scanned mustard bottle's cut rests reached 79-174 vertices)
+                    if hull is None or len(hull[0]) > max_vertices or any(len(rests[i]) > max_vertices for i in both):
                         continue
                     reach = max(reaches[i] for i in both)
                     if _merge_adds_nothing([slabs[i] for i in both], pts, n, d, reach, outward, samples,
