@@ -232,15 +232,19 @@ bore_carve:
 # their convex hull wherever the hull adds nothing outside the mesh to them (a groove, step or
 # gap between two faces keeps them apart) and stays within solver.max_hull_vertices. The robot
 # meets the merged slabs and the rests from the close on (PickSimulator.held_wall, as the bore's
-# wall prisms): the approach, the knock check, the settling, the mass and the inertia are the
-# pieces'. Parts with carved bores keep their pieces (their held phases are on the bore's wall).
+# wall prisms; the service's PhysicsRobot / PhysicsServo switch at the close and open too): the
+# approach, the knock check, the settling, the mass and the inertia are the pieces'. A face is a
+# facet whose centroid and corners lie on the mesh; a merge must keep every rest within the hull
+# cap. Parts with carved bores keep their pieces (their held phases are on the bore's wall).
+# Tune seed 7 replayed (docs/physics.md, session 21): T-LESS 60 and YCB 120 verdicts the same,
+# held turns within 0.9 deg; tless_obj_19 op2 pad contacts 136 -> 98, physics CPU -11 %; on.
 face_slab:
   slab_m: 0.002                # [m] (null: off); deeper than the pads press in (~0.5 mm at 40 N)
   min_face_area_m2: 2.0e-5     # [m^2] 20 mm^2 (a pad tile is 6.7 x 6.7 mm = 45 mm^2)
   on_surface_m: 0.0001         # [m] a facet's centroid this close to the mesh's surface lies on a face of the mesh
   coplanar_deg: 0.5            # [deg]
   coplanar_offset_m: 0.0001    # [m]
-  max_outward_m: 0.00005       # [m] a merged slab's points farther outside the mesh must lie within a slab it joins
+  max_outward_m: 0.00005       # [m] a merged slab's face points farther outside the mesh must lie within a slab it joins; no point farther out than its slabs + this
   samples: 2000
 solver:
   timestep: 0.002              # [s] physics step (4 per 8 ms controller cycle); 0.001 halves penetration and slip, at twice the cost

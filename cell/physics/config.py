@@ -220,7 +220,7 @@ class FaceSlabConfig:
     on_surface_m: float  # [m] a facet's centroid within this of the mesh's surface lies on it
     coplanar_deg: float  # [deg] facets' normals within this are one plane ...
     coplanar_offset_m: float  # [m] ... and their offsets within this
-    max_outward_m: float  # [m] a merged slab's points farther outside the mesh must lie in its slabs
+    max_outward_m: float  # [m] a merged slab's face points farther outside the mesh must lie in its slabs; none farther out than its slabs + this
     samples: int  # surface points of a merged slab checked against the mesh
 
 
