@@ -216,7 +216,14 @@ bore_carve:
   # stacked pieces were split, not replaced. With wall_min_run_m (below): tune seed 7 abc_obj_03
   # -29 %, the jar -1 %, every verdict the same; report seed 3: 179/180, all 180 verdicts as main,
   # abc_obj_03 wall median 1.67 s (main 2.28 s), 10 of 180 over 2 s (main 20).
-  wall_prism_m: 0.002
+  # Session 21 (phys2): 0.002 -> 0.001. abc_obj_03's wall is 1.2-2.5 mm thick over its top 0.6 mm
+  # (an outer chamfer), so a 2 mm prism failed the solid test there and the boxes began 0.6 mm
+  # below the mouth; a pad reaching the mouth (tune pick #56, the dearest) met the plain pieces'
+  # chord faces there too: 17 more (tile, piece) pairs, twice the contacts per held step. 1 mm
+  # (the pads press at most ~0.55 mm in; the pieces behind the box stay the robot's) runs the
+  # boxes from the mouth. Tune seed 7 replayed (docs/physics.md, session 21): every verdict and knock
+  # the same; that pick's physics CPU 0.71 -> 0.39 s.
+  wall_prism_m: 0.001
   wall_max_outward_m: 0.0003   # [m] the carve's sag (0.2 mm) + its radius margin (0.05 mm) + 0.05 mm (a bore off its axis bulges more)
   wall_grid_m: 0.0003          # [m]
   # [m] a sector gets its prism only where the solid run is at least this long (the pad's
@@ -224,6 +231,12 @@ bore_carve:
   # 1-11 % of the span, the wall tapered; its held phases got 1.6x dearer without this)
   wall_min_run_m: 0.02
   wall_box: true               # the wall a box with the prism's face (box-box collider); false: the prism as a convex mesh
+  # Session 21 (phys2): a run over the whole carved span makes a prism even when shorter than
+  # wall_min_run_m: itodd_obj_08's bore is carved over 10.5 mm only (the pulley's hub below), solid
+  # over all of it in 23 of 26 sectors, and got no prism; with it 23 boxes, its pads meet 8 boxes
+  # + 10 pieces instead of 20 pieces (held contacts 50 -> 34). Tune seed 7 replayed: every verdict
+  # and knock the same, itodd_obj_08 held phases -17 % CPU.
+  wall_whole_span: true
 solver:
   timestep: 0.002              # [s] physics step (4 per 8 ms controller cycle); 0.001 halves penetration and slip, at twice the cost
   integrator: implicitfast

@@ -454,3 +454,87 @@ def test_held_wall_switches_the_robot_to_the_wall_boxes_at_the_close_only(stacke
     assert box0 in after and not (after & table_only)
     sim.reset(np.zeros(6), sim.gripper.d_min / 2)
     assert not m.geom_conaffinity[sorted(cell.geoms["part_robot_only"])].any()
+
+
+def test_a_wall_solid_over_the_whole_span_gets_its_prisms_even_when_shorter_than_a_pad(stacked):
+    """bore_carve.wall_whole_span (session 21): a bore carved over 10 mm (shallower than the 20 mm
+    wall_min_run_m, as itodd_obj_08's 10.5 mm) gets no prism by the minimum run alone; with
+    wall_whole_span every sector gets one box over the whole span and its wall pieces are
+    table-only. A run that is not the whole span (the grooved ring's 16 mm above the groove, of
+    30 mm) still gets none: the groove is never bridged."""
+    from cell.physics.hulls import Bore, WallPrism, bore_radius, carve_bores_split, signed_distance, surface_points
+
+    n = stacked[4]
+    full, mesh = _stacked_ring(0.0135, 0.0275, [(0.0, 0.004), (0.004, 0.01)], 0.0, 5)
+    bore = Bore(np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, 0.01]), 0.01)
+    r = bore_radius(mesh, bore, 20000) - 5e-5
+    sdf = signed_distance(mesh)
+    pts = surface_points(mesh, 20000)
+
+    def split(whole):
+        prism = WallPrism(0.002, 3e-4, 3e-4, 5e-5, pts, sdf, True, 0.02, whole)
+        return carve_bores_split(full, [r], [bore], stacked[6], 8, 1e-10, prism=prism)
+
+    assert all(t == "both" for _, t in split(False))
+    tagged = split(True)
+    boxes = [p for p, t in tagged if t == "robot_box"]
+    assert len(boxes) == n and any(t == "table" for _, t in tagged)
+    for ctr, axes, half in boxes:
+        assert abs(ctr[2] + half[2] - 0.01) < 1e-9 and abs(ctr[2] - half[2]) < 1e-9  # mouth to the span's end
+    grooved, gmesh = _stacked_ring(0.0135, 0.0275, [(0.0, 0.012), (0.014, 0.022), (0.022, 0.03)], 0.001, 5)
+    gr = bore_radius(gmesh, stacked[2], 20000) - 5e-5
+    prism = WallPrism(0.002, 3e-4, 3e-4, 5e-5, surface_points(gmesh, 20000), signed_distance(gmesh), True, 0.02, True)
+    assert all(t == "both" for _, t in carve_bores_split(grooved, [gr], [stacked[2]], stacked[6], 8, 1e-10, prism=prism))
+
+
+def test_a_thinner_wall_box_reaches_the_mouth_where_the_wall_thins_there():
+    """bore_carve.wall_prism_m 2 -> 1 mm (session 21): a ring whose wall is 1.5 mm thick over its
+    top 1 mm (abc_obj_03's outer chamfer at the mouth) is solid 2 mm behind the bore's wall only
+    below that, so with 2 mm prisms the boxes stop short of the mouth and the plain pieces' chord
+    faces stay the robot's there (what a pad reaching the mouth then also meets: 17 (tile,
+    piece) pairs more per held step on abc_obj_03 tune pick #56); with 1 mm prisms the boxes run
+    from the mouth and nothing of the robot's side is in front of their faces."""
+    import trimesh
+
+    from cell.physics.hulls import Bore, WallPrism, bore_radius, carve_bores_split, signed_distance, surface_points
+
+    r_in, n_pieces = 0.0135, 5  # a round bore: the box faces lie on the chords, where the plain pieces' do
+
+    def sectors(r0, r1, z0, z1):
+        out = []
+        for j in range(n_pieces):
+            th = np.linspace(2 * np.pi * j / n_pieces, 2 * np.pi * (j + 1) / n_pieces, 4)
+            pts = [(r * np.cos(t), r * np.sin(t), z) for r in (r0, r1) for t in th for z in (z0, z1)]
+            h = trimesh.Trimesh(np.array(pts)).convex_hull
+            out.append((np.asarray(h.vertices), np.asarray(h.faces)))
+        return out
+
+    full = sectors(r_in, 0.0275, 0.0, 0.029) + sectors(r_in, 0.015, 0.029, 0.03)
+    prof = [(r_in, 0.0), (0.0275, 0.0), (0.0275, 0.029), (0.015, 0.029), (0.015, 0.03), (r_in, 0.03), (r_in, 0.0)]
+    mesh = trimesh.creation.revolve(np.array(prof), sections=256)
+    bore = Bore(np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, 0.03]), 0.03)
+    r = bore_radius(mesh, bore, 20000) - 5e-5
+    sdf, pts = signed_distance(mesh), surface_points(mesh, 20000)
+    n = max(8, int(np.ceil(np.pi / np.arccos(1.0 - 2e-4 / r))))
+    chord = r * np.cos(np.pi / n)
+    mid = 2 * np.pi * (np.arange(n) + 0.5) / n
+    # on each sector's middle, 0.05 mm behind the chord, in the top 1 mm: the wall the pads meet
+    probe = np.c_[-(chord + 5e-5) * np.sin(mid), (chord + 5e-5) * np.cos(mid), np.full(n, 0.0295)]
+
+    def split(depth):
+        prism = WallPrism(depth, 3e-4, 3e-4, 5e-5, pts, sdf, True, 0.02)
+        tagged = carve_bores_split(full, [r], [bore], 2e-4, 8, 1e-10, prism=prism)
+        boxes = [p for p, t in tagged if t == "robot_box"]
+        robot = [p for p, t in tagged if t in ("both", "robot")]
+        hit = np.any([_in_convex(h, probe, 1e-7) for h in robot], axis=0)  # a piece's, not a box's
+        return boxes, hit
+
+    boxes, hit = split(0.002)
+    assert len(boxes) == n and all(ctr[2] + half[2] <= 0.029 + 3e-4 for ctr, _, half in boxes)  # within a lattice step
+    # the plain pieces in front of the wall, the robot's at the mouth (on nearly every sector's
+    # middle: where a piece's own facet lies behind its chord the probe is in front of it)
+    assert hit.sum() >= n - 2
+    boxes, hit = split(0.001)
+    assert len(boxes) == n and all(abs(ctr[2] + half[2] - 0.03) < 1e-9 for ctr, _, half in boxes)
+    assert not hit.any()  # only the boxes there
+    assert np.any([_in_box(b, probe, 1e-7) for b in boxes], axis=0).all()

@@ -208,6 +208,9 @@ class BoreCarveConfig:
     wall_grid_m: float  # [m] the lattice spacing over a prism's volume checked against the mesh
     wall_min_run_m: float  # [m] a prism is made only where its solid run along the bore is at least this long
     wall_box: bool  # the wall as a MuJoCo box with the prism's face (else the prism as a convex mesh)
+    # session 21: a solid run over the whole carved span makes a prism even when shorter than
+    # wall_min_run_m (a bore shallower than the pad)
+    wall_whole_span: bool
 
 
 @dataclass(frozen=True)

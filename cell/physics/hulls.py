@@ -336,6 +336,9 @@ class WallPrism:
     outward: object
     box: bool = True  # the wall a box with the prism's face (else the prism itself, "robot")
     min_run: float = 0.0  # [m] the shortest solid run along the bore a prism is made for
+    # session 21: a run over the whole carved span is made even when shorter than min_run (a
+    # bore shallower than the pad: the prism is all of the wall the carve cut)
+    whole_span: bool = False
 
 
 def carve_bores_split(hulls: list, radii: list[float], bores: list[Bore], sag: float, min_sectors: int,
@@ -444,7 +447,8 @@ def carve_bores_split(hulls: list, radii: list[float], bores: list[Bore], sag: f
                 # the prism over the longest run of the span where it is solid behind (a chamfer
                 # at the mouth, a groove: the plain pieces there)
                 run = _solid_run(_prism_reach(box, prism.outward, prism.grid) <= prism.max_outward)
-                if run is None or (run[1] - run[0]) * bore.depth < prism.min_run:
+                whole = run is not None and prism.whole_span and run == (0.0, 1.0)
+                if run is None or ((run[1] - run[0]) * bore.depth < prism.min_run and not whole):
                     continue  # not solid behind over a pad's length: the plain pieces stay for both
                 top, bot = -bore.depth * run[0], -bore.depth * run[1]  # along a from the mouth (<= 0)
                 # the wall itself as a box (MuJoCo's box-box collider, not a mesh pair): the

@@ -174,7 +174,7 @@ def part_spec(name: str, mesh, cfg: PhysicsConfig, bores=()) -> PartSpec:
         prism = None
         if bc.wall_prism_m is not None and bc.merge_slab_m is None:
             prism = WallPrism(bc.wall_prism_m, bc.wall_max_outward_m, bc.wall_grid_m, bc.carve_radius_margin_m,
-                              surface, outward, bc.wall_box, bc.wall_min_run_m)
+                              surface, outward, bc.wall_box, bc.wall_min_run_m, bc.wall_whole_span)
         tagged = carve_bores_split(hulls, radii, spans, bc.carve_sag_m, bc.carve_min_sectors, bc.carve_min_piece_m3,
                                    bc.merge_slab_m, bc.merge_max_outward_m, outward, bc.merge_samples, prism)
         kept = [(p, tag) for p, tag in tagged if tag in ("both", "table")]
