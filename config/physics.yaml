@@ -216,7 +216,7 @@ bore_carve:
   # stacked pieces were split, not replaced. With wall_min_run_m (below): tune seed 7 abc_obj_03
   # -29 %, the jar -1 %, every verdict the same; report seed 3: 179/180, all 180 verdicts as main,
   # abc_obj_03 wall median 1.67 s (main 2.28 s), 10 of 180 over 2 s (main 20).
-  # Session 21 (phys2): 0.002 -> 0.001. abc_obj_03's wall is 1.2-2.5 mm thick over its top 0.6 mm
+  # Session 21 (phys2): 0.002 -> 0.001. abc_obj_03's wall is ~1.0-1.5 mm thick over its top 0.6 mm
   # (an outer chamfer), so a 2 mm prism failed the solid test there and the boxes began 0.6 mm
   # below the mouth; a pad reaching the mouth (tune pick #56, the dearest) met the plain pieces'
   # chord faces there too: 17 more (tile, piece) pairs, twice the contacts per held step. 1 mm
