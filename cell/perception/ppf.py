@@ -73,11 +73,16 @@ class PPFModel:
 
 
 def vote(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, ref_idx: np.ndarray,
-         alpha_bins: int, peaks: int) -> list[tuple[float, np.ndarray]]:
+         alpha_bins: int, peaks: int, partner_labels: np.ndarray | None = None) -> list[tuple[float, np.ndarray]]:
     """Hypotheses ``(votes, object2camera (4, 4))``: the ``peaks`` best accumulator cells of each
     scene reference point ``scene_pts[ref_idx]``, paired with the scene points within the
     model's diameter (the compiled :func:`_vote_kernel`; :func:`vote_numpy` is the same voting in
-    numpy, kept as its reference)."""
+    numpy, kept as its reference).
+
+    ``partner_labels`` (N,) int (session 21): a reference with a label >= 0 pairs only with the
+    points of the same label (its scene segment, :func:`scene_segments`), one with -1 with all
+    (a segment too small to hold a part's visible surface). A part's few visible points are then
+    not outvoted in their accumulators by the pairs with a larger neighbour's surface."""
     from scipy.spatial import cKDTree
 
     import itertools
@@ -90,6 +95,13 @@ def vote(model: PPFModel, scene_pts: np.ndarray, scene_nrm: np.ndarray, ref_idx:
     ptr = np.zeros(len(ref_idx) + 1, np.int64)
     np.cumsum(np.fromiter(map(len, nbrs), np.int64, len(nbrs)), out=ptr[1:])
     flat = np.fromiter(itertools.chain.from_iterable(nbrs), np.int64, int(ptr[-1]))
+    if partner_labels is not None:
+        lab = np.asarray(partner_labels, np.int64)
+        row = np.repeat(np.arange(len(ref_idx)), np.diff(ptr))
+        own = lab[np.asarray(ref_idx, np.int64)][row]
+        keep = (own < 0) | (lab[flat] == own)
+        flat = flat[keep]
+        np.cumsum(np.bincount(row[keep], minlength=len(ref_idx)), out=ptr[1:])
     rot_s = _to_x_axis(scene_nrm[ref_idx])
     rows, m_i, a_bin, v = _vote_kernel(np.ascontiguousarray(scene_pts, np.float64),
                                        np.ascontiguousarray(scene_nrm, np.float64), np.asarray(ref_idx, np.int64),
@@ -312,13 +324,20 @@ def cluster_kernel(order, centres, rot, near, cos_max, region_d, region_cap, max
     return kept[:n_kept]
 
 
-def scene_segments(scene_pts: np.ndarray, scene_nrm: np.ndarray, link: float, concave_rad: float) -> np.ndarray:
+def scene_segments(scene_pts: np.ndarray, scene_nrm: np.ndarray, link: float, concave_rad: float,
+                   colours: np.ndarray | None = None, chroma_max: float = 0.0, dark_value: float = 0.0) -> np.ndarray:
     """Label (N,) of each scene point's segment: points closer than ``link`` [m] are one segment
     (connected components), unless their surfaces meet in a concave crease sharper than
     ``concave_rad`` (normals (N, 3) towards the camera): parts lie convex side out, so where two
     touch, the seam between them is concave (locally convex connected patches, Stein et al. 2014).
     With the support plane removed, a part standing apart or against a neighbour, or the visible
-    part of one hidden behind a nearer neighbour (a depth gap at its outline), is a segment of its own."""
+    part of one hidden behind a nearer neighbour (a depth gap at its outline), is a segment of its own.
+
+    With ``colours`` (N, 3) RGB of each point's pixel and ``chroma_max`` > 0 (session 21) a link is
+    also cut where the colour changes: the two chromas (RGB / (R + G + B), unchanged by the
+    shading) differ by more than ``chroma_max`` (L1), or one point is dark (max RGB below
+    ``dark_value``: its chroma is quantisation noise) and the other is not. Two parts packed with
+    flush, coplanar faces meet without a depth gap or a concave crease, but rarely in one colour."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
@@ -330,6 +349,12 @@ def scene_segments(scene_pts: np.ndarray, scene_nrm: np.ndarray, link: float, co
     # convex (or flat) where the normals open away from each other along the joining vector
     convex = np.einsum("ij,ij->i", ni - nj, scene_pts[j] - scene_pts[i]) <= 0
     keep = convex | (np.einsum("ij,ij->i", ni, nj) >= np.cos(concave_rad))
+    if colours is not None and chroma_max > 0:
+        c = np.asarray(colours, np.float64)
+        dark = c.max(axis=1) < dark_value
+        chroma = c / np.maximum(c.sum(axis=1, keepdims=True), 1.0)
+        same = np.abs(chroma[i] - chroma[j]).sum(axis=1) <= chroma_max
+        keep &= np.where(dark[i] | dark[j], dark[i] == dark[j], same)
     g = coo_matrix((np.ones(int(keep.sum()), np.int8), (i[keep], j[keep])), shape=(n, n))
     return connected_components(g, directed=False)[1]
 

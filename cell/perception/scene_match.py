@@ -99,6 +99,12 @@ class CandidateConfig:
     segment_references: int      # up to this many of their points (evenly spread), paired within the segment only
     segment_hypotheses: int      # each such segment's best pose clusters (quick check) added to the rendered check
     segment_starts: int          # at most this many more coarse ICP passes: each segment's best verified candidate left out
+    # session 21: the segments also cut where the colour changes (ppf.scene_segments; 0 = off)
+    segment_chroma_max: float    # a link is cut where the two points' chromas differ by more than this (L1) ...
+    segment_dark_value: float    # ... or where one is darker than this (max RGB: no chroma) and the other is not
+    segment_restrict_votes: bool  # the whole scene's references pair only within their segment (ppf.vote partner_labels;
+                                 # needs segment_link_steps > 0) ...
+    segment_restrict_min_points: int  # ... when it holds at least this many points (else with all, as without)
     # session 19: the quick check's own best clusters, whatever their unrefined render's rank
     quick_check_starts: int      # this many more coarse ICP passes: the best pose clusters of the quick check (its order)
                                  # that the rendered check's ranking left out of the coarse cut (0 = off)
@@ -779,10 +785,23 @@ class _SceneView:
             spts = self.cloud(step, stage)[0]
             t = time.perf_counter()
             cc = self.cfg.candidates
+            colours = self.point_colours(spts) if cc.segment_chroma_max > 0 else None
             self._segments[step] = scene_segments(spts, self.cloud(step, stage)[1], cc.segment_link_steps * step,
-                                                  cc.segment_concave_rad)
+                                                  cc.segment_concave_rad, colours, cc.segment_chroma_max,
+                                                  cc.segment_dark_value)
             stage["segments"] = stage.get("segments", 0.0) + time.perf_counter() - t
         return self._segments[step]
+
+    def point_colours(self, pts: np.ndarray) -> np.ndarray | None:
+        """RGB (N, 3) of the pixel each camera-frame point ``pts`` (N, 3) [m] projects to (the
+        voxel averages lie on their surface within a step); None for a frame without colour."""
+        if self.app is None:
+            return None
+        rgb = self.app[0].color
+        z = np.maximum(pts[:, 2], 1e-6)
+        u = np.clip(np.rint(pts[:, 0] / z * self.intr.fx + self.intr.cx).astype(np.int64), 0, rgb.shape[1] - 1)
+        v = np.clip(np.rint(pts[:, 1] / z * self.intr.fy + self.intr.cy).astype(np.int64), 0, rgb.shape[0] - 1)
+        return rgb[v, u]
 
     def hypotheses(self, tpl: "ClutterTemplate", stage: dict) -> tuple[np.ndarray, np.ndarray]:
         """Pose hypotheses (H, 4, 4) of ``tpl`` and the source of each (H,): -1 for the votes over
@@ -793,7 +812,7 @@ class _SceneView:
         poses = self.votes(tpl, stage)
         groups = np.full(len(poses), -1, np.int64)
         cc = self.cfg.candidates
-        if cc.segment_link_steps <= 0:
+        if cc.segment_link_steps <= 0 or cc.segment_references <= 0:
             return poses, groups
         labels = self.segments(tpl.step, stage)
         t = time.perf_counter()
@@ -831,7 +850,14 @@ class _SceneView:
         cc = self.cfg.candidates
         rng = np.random.default_rng(cc.seed)
         refs = rng.permutation(len(spts))[:max(1, len(spts) // cc.reference_stride)]
-        votes = vote(tpl.ppf, spts, snrm, np.sort(refs), cc.alpha_bins, cc.peaks_per_reference)
+        labels = None
+        if cc.segment_restrict_votes and cc.segment_link_steps > 0:
+            # session 21: each reference pairs within its own segment (one of at least
+            # segment_restrict_min_points; in a smaller one with all): a partly hidden part's
+            # accumulators are not filled by the pairs with its neighbours' surfaces
+            seg = self.segments(tpl.step, stage)
+            labels = np.where(np.bincount(seg)[seg] >= cc.segment_restrict_min_points, seg, -1)
+        votes = vote(tpl.ppf, spts, snrm, np.sort(refs), cc.alpha_bins, cc.peaks_per_reference, labels)
         if not votes:
             raise PartNotFound(f"'{tpl.name}': no point-pair votes in the scene", candidates=0)
         poses = np.stack([v[1] for v in votes])
