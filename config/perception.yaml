@@ -143,9 +143,11 @@ clutter:                     # localisation among other objects (cell/perception
     segment_references: 12         # up to 12 of its points (evenly spread) are references, paired within the segment only
     segment_hypotheses: 2          # its best 2 pose clusters (quick check) are verified beside the 60
     segment_starts: 2              # and the best verified candidates of (at most 2) segments get a coarse ICP pass beside the 12
+    # session 21 (docs/perception.md step 2c): with segment_link_steps 1.5 and chroma 0.03 the tuning seeds gave 135 -> 137 right
+    # < 50 %, 0 wrong, the report seeds 72 -> 73 of 93, 2 wrong either way, at x1.15-1.17 CPU (over the 0.5 s target): off
     segment_chroma_max: 0.0        # session 21: segments also cut where the chroma (RGB / sum, L1) changes by more than this (0 = off) ...
     segment_dark_value: 45         # ... or where one point is darker than this (max RGB: its chroma is noise) and the other is not
-    segment_restrict_votes: false  # session 21: the whole scene's references pair only within their own segment ...
+    segment_restrict_votes: false  # session 21: the whole scene's references pair only within their own segment (tuning: 135 -> 134, +5 / -6: off) ...
     segment_restrict_min_points: 20  # ... when it holds at least this many points (a smaller one pairs with all)
     quick_check_starts: 0          # session 19: the quick check's best clusters (its order) left out of the coarse cut get a coarse ICP pass beside the 12 (0 = off)
   verify:
