@@ -36,6 +36,12 @@ FACTS = {
 # Key names that hold different facts in different places: {name: (places, reason)}.
 # A new place for one of these names fails until it is added here with its reason.
 REPEATS: dict[str, tuple[set[str], str]] = {
+    "max_outward_m": ({"physics.yaml:decomposition.max_outward_m", "physics.yaml:face_slab.max_outward_m"},
+                      "how far CoACD's pieces may lie outside the mesh (2 mm), and how much farther out a merged "
+                      "face slab may reach than the slabs it joins (0.05 mm)"),
+    "samples": ({"perception.yaml:localisation.axis_turns.samples", "physics.yaml:face_slab.samples"},
+                "model points of the revolute-axis fit, and surface points of a merged face slab checked against "
+                "the mesh"),
     "max_faces": ({"physics.yaml:decomposition.max_faces", "physics.yaml:decomposition.overrides.tless_.max_faces"},
                   "the CoACD face budget of every part, and the T-LESS family's own"),
     "threshold": ({"physics.yaml:decomposition.threshold", "physics.yaml:decomposition.overrides.tless_.threshold"},
