@@ -227,6 +227,13 @@ clutter:                     # localisation among other objects (cell/perception
     # confident answer of another part is refused (tuning seeds 1000-1047: the right answers share <= 6 %, the wrong
     # ones that a neighbour's answer explains 62 % and 99 %; docs/perception.md, "Session 18"). 1.0 = off
     claimed_share_max: 0.30
+    # session 21, localise_with_catalogue (`cell bench perception --clutter --mode catalogue`): the part-mode answer refused
+    # when another part of the cell's catalogue (clutter.yaml scene.objects in the bench), localised on the answer's explained
+    # pixels only, explains more than claimed_share_max of them with a passing, more confident pose. Its search per other
+    # part: this many PPF references on those pixels, this many pose clusters rendered, this many coarse ICP passes, 1 fine
+    catalogue_references: 40
+    catalogue_hypotheses: 20
+    catalogue_coarse_top: 4
     twin_tolerance_m: 0.004    # near-symmetric twins (within ~the sensor sigma at 0.8 m) of each answer are checked
     equivalent_tolerance_m: 0.002      # twins within 2 mm mean distance whose 98 % of turned points land within 10 mm
     equivalent_max_deviation_m: 0.010  # of the surface are one answer, not ambiguity: the equivalents the plan stage
@@ -234,4 +241,7 @@ clutter:                     # localisation among other objects (cell/perception
     equivalent_refine_start_m: 0.005   # session 16: a scanned turn within 5 mm mean distance is refined by point-to-point ICP onto
     equivalent_refine_iterations: 20   # the model (20 steps) and then kept when it passes as above: the wood block's end-over-end
                                        # turn about an axis ~17 mm off its box centre (1.3-1.9 mm; the scanned ones 3.1 / 4.4 mm)
+    equivalent_orbits: true            # session 21: a detection is no rival of the answer only when the two poses' equivalents reach
+                                       # the same poses (the relation is not transitive: foam brick of tuning seed 1094 was returned one
+                                       # equivalent from a right detection, two from the truth); false = sessions 9-20
     add_points: 500

@@ -418,3 +418,48 @@ def test_the_wood_blocks_end_over_end_turn_is_one_answer(cfgs):
             _decide(tpl, [_det(best, 0.90), _det(flipped, 0.89)], 100, dc, False, 0.1, {})
     finally:
         tpl.equivalents = saved
+
+
+def test_an_answer_one_equivalent_from_a_rival_whose_truth_is_two_away_is_ambiguous(cfgs):
+    """Session 21 (tuning seed 1094, the foam brick returned 0.34 d off at 0.855 while a right
+    detection had 0.853): "ADD modulo the equivalents" is not transitive. The answer differed
+    from the right detection by one equivalent (a turn about the long axis) and the right one
+    from the truth by another (the refined end-over-end turn), whose composition is no
+    equivalent, so the answer was no rival's and the bench counted it wrong. With
+    ``equivalent_orbits`` two detections are one answer only when their equivalents reach the
+    same poses: here they do not, the right one is a rival, and the answer is ``ambiguous``.
+    Closed sets of equivalents (the wood block's, the pudding box's) keep their twins one answer."""
+    from cell.perception.errors import PoseAmbiguous
+    from cell.perception.scene_match import _decide, _pose_distance, same_answer
+
+    tpl = _part("ycb/061_foam_brick", cfgs[1])
+    on = dataclasses.replace(cfgs[1].decision, equivalent_orbits=True)
+    off = dataclasses.replace(on, equivalent_orbits=False)
+    lim = on.distinct_diameters * tpl.diameter
+    eq = tpl.equivalents
+    # two equivalents whose composition is no equivalent (12 of the foam brick's 25 products)
+    pairs = [(a, b) for a in eq for b in eq if _pose_distance(tpl, np.eye(4), a @ b, eq) > lim]
+    assert pairs
+    e1, e2 = pairs[0]
+    truth = np.eye(4)
+    truth[:3, 3] = [0.03, 0.01, 0.72]
+    right = truth @ e1          # right modulo the equivalents ...
+    answer = right @ e2         # ... and the answer one equivalent from it, two from the truth
+    assert _pose_distance(tpl, right, truth, eq) <= lim < _pose_distance(tpl, answer, truth, eq)
+    assert _pose_distance(tpl, answer, right, eq) <= lim
+    dets = [_det(answer, 0.855), _det(right, 0.853)]
+    # sessions 9-20: the right detection is the same answer, the wrong one is returned
+    r = _decide(tpl, dets, 100, off, False, 0.1, {})
+    assert np.allclose(r.object2camera, answer) and r.margin == 1.0
+    # the orbits compared: a rival within the margin
+    assert not same_answer(tpl, answer, right, on)
+    with pytest.raises(PoseAmbiguous) as e:
+        _decide(tpl, dets, 100, on, False, 0.1, {})
+    assert e.value.detail["margin"] == pytest.approx(0.002)
+    # a closed set: every wood block / pudding box equivalent is still one answer with the orbits
+    for name in ("ycb/036_wood_block", "ycb/008_pudding_box"):
+        t = _part(name, cfgs[1])
+        for q in t.equivalents:
+            assert same_answer(t, truth, truth @ q, on), name
+        r = _decide(t, [_det(truth, 0.90), _det(truth @ t.equivalents[-1], 0.89)], 100, on, False, 0.1, {})
+        assert np.allclose(r.object2camera, truth) and r.margin == 1.0

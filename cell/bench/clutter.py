@@ -39,9 +39,11 @@ def add_clutter_arguments(p) -> None:
     p.add_argument("--diagnose", action="store_true",
                    help="per miss, where the right pose was lost: (a) never generated, (b) ranked below a wrong one, "
                         "(c) found but refused (default seeds: bench.tune_seeds)")
-    p.add_argument("--mode", choices=["scene", "part", "exclusive"], default=None,
+    p.add_argument("--mode", choices=["scene", "part", "exclusive", "catalogue"], default=None,
                    help="scene: the asked parts of a scene localised together; part: one by one (default bench.mode); "
-                        "exclusive: one by one, then no two answers claiming the same pixels (localise_exclusive)")
+                        "exclusive: one by one, then no two answers claiming the same pixels (localise_exclusive); "
+                        "catalogue: one by one, each answer refutable by the other parts of the catalogue (scene.objects) "
+                        "localised on its pixels (localise_with_catalogue)")
 
 
 class _Part:
@@ -88,7 +90,7 @@ def run_clutter(args) -> int:
 
     from ..perception.clutter import generate_scene
     from ..perception.errors import PerceptionError
-    from ..perception.scene_match import localise_exclusive, localise_in_clutter, localise_scene
+    from ..perception.scene_match import localise_exclusive, localise_in_clutter, localise_scene, localise_with_catalogue
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     ccfg = load_all(CELL_YAML).clutter
@@ -116,6 +118,11 @@ def run_clutter(args) -> int:
     records = []
     load = os.getloadavg()[0]
     mode = args.mode or bench.mode
+    catalogue = {}
+    if mode == "catalogue":
+        for name in ccfg.scene.objects:
+            parts[name] = _Part(name, lcfg)
+            catalogue[parts[name].tpl.name] = parts[name].tpl
     for seed in range(first, last):
         scene = generate_scene(seed, ccfg)
         targets = _targets(scene, bench)
@@ -137,6 +144,10 @@ def run_clutter(args) -> int:
                     res = answers[o.name]
                     if isinstance(res, PerceptionError):
                         raise res
+                elif mode == "catalogue":
+                    # the part alone, its answer refutable by every other part the cell knows (config's
+                    # scene.objects: the part catalogue, not the parts in view); templates built once, outside timing
+                    res = localise_with_catalogue(scene.frame, part.tpl, catalogue, lcfg)
                 else:
                     res = localise_in_clutter(scene.frame, part.tpl, lcfg)
                 err = part.error(res.object2camera, o.object2camera)

@@ -38,6 +38,7 @@ Pipeline (every number from ``config/perception.yaml``, section ``clutter``; doc
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -183,6 +184,9 @@ class DecisionConfig:
     equivalent_quantile: float   # surface are the same answer (the plan stage's grasp.symmetric equivalents)
     equivalent_refine_start_m: float  # session 16: scanned turns with a mean-distance excess below this are refined
     equivalent_refine_iterations: int  # by this many ICP steps and kept when they then pass as equivalents (0 = off)
+    equivalent_orbits: bool      # session 21: two poses are one answer only when each one's equivalents reach the other's
+                                 # (the relation "ADD modulo the equivalents" is not transitive: the foam brick's turns compose
+                                 # to a pose 3.5-3.9 mm off the surface); False = one equivalent apart suffices (sessions 9-20)
     confidence_weights: tuple[float, ...]  # logistic on confidence_features (N_CONFIDENCE_FEATURES)
     answer_rays: int             # session 15: each refined detection rendered again with at most this many rays (0 = off) ...
     answer_tight_sigmas: float   # ... its depth residuals about their median within this many sigma(z) are a tight fit ...
@@ -193,6 +197,11 @@ class DecisionConfig:
     outline_crease_baseline_px: int      # ... and differenced over +- this many pixels
     claimed_share_max: float     # session 18, localise_exclusive: an answer with more than this share of its fitting pixels
                                  # explained by a more confident accepted answer of another part is refused (1.0 = off)
+    # session 21, localise_with_catalogue: the answer refuted by the cell's other known parts, each localised
+    # on the answer's own pixels only (a reduced search: few references, few clusters, one fine pass)
+    catalogue_references: int    # PPF reference points of each other part, spread over the answer's explained pixels
+    catalogue_hypotheses: int    # its best pose clusters rendered (the quick check's order) ...
+    catalogue_coarse_top: int    # ... the best of which get the coarse ICP pass, the best one the fine passes
     add_points: int              # model points used for ADD-S between candidates
 
 
@@ -1105,8 +1114,7 @@ def _decide(tpl, dets: list, n_cand: int, dc: DecisionConfig, all_instances: boo
     cb = best.object2camera[:3, :3] @ tpl.centre + best.object2camera[:3, 3]
 
     def rival(d: Detection) -> bool:
-        if d is best or _pose_distance(tpl, best.object2camera, d.object2camera, tpl.equivalents) \
-                <= dc.distinct_diameters * tpl.diameter:
+        if d is best or same_answer(tpl, best.object2camera, d.object2camera, dc):
             return False
         c = d.object2camera[:3, :3] @ tpl.centre + d.object2camera[:3, 3]
         if np.linalg.norm(c - cb) < dc.instance_centre_diameters * tpl.diameter:
@@ -1372,6 +1380,107 @@ def localise_exclusive(frame, models: dict, cfg: ClutterLocalisationConfig,
         if isinstance(r, SceneLocalisation):
             r.time_s, r.stage_s = elapsed, stage
     return out
+
+
+def localise_with_catalogue(frame, model, catalogue: dict, cfg: ClutterLocalisationConfig,
+                            exclude_mask: np.ndarray | None = None,
+                            table_in_camera: tuple[np.ndarray, float] | None = None) -> SceneLocalisation:
+    """:func:`localise_in_clutter` of one part, whose answer the cell's *other known parts* may
+    then refute (session 21). Part mode knows only the asked part's model, and a part's shape laid
+    on a neighbour's face explains that face as well as the neighbour does (the report's two wrong
+    answers; ``--mode exclusive`` refutes them with the models of the parts in view). The cell
+    knows its catalogue (every part it may be asked for), though not which of them are in view:
+    each other catalogue part is localised on the answer's own pixels only
+    (:func:`catalogue_refutation`), and the answer is refused when one of them explains more than
+    ``claimed_share_max`` of them with a passing, more confident pose — the rule of
+    :func:`localise_exclusive`, with the catalogue in place of the parts in view.
+
+    Parameters
+    ----------
+    frame, model, cfg, exclude_mask, table_in_camera
+        As :func:`localise_in_clutter` (``model`` a prepared :class:`ClutterTemplate`).
+    catalogue : dict
+        name -> ClutterTemplate (prepared with ``cfg``) of the parts the cell knows; the asked
+        part's own entry (same ``name``) is skipped.
+
+    Raises
+    ------
+    PartNotFound, PoseAmbiguous
+        As :func:`localise_in_clutter`; ``PartNotFound`` also when a catalogue part refutes the answer.
+    """
+    t0 = time.perf_counter()
+    tpl = model
+    stage: dict[str, float] = {}
+    sv = _SceneView(frame, cfg, exclude_mask, table_in_camera, stage)
+    res = _localise_on(sv, tpl, cfg.decision, t0, stage)
+    t = time.perf_counter()
+    by = catalogue_refutation(sv, tpl, res.best, catalogue, cfg, stage)
+    stage["catalogue"] = time.perf_counter() - t
+    if by is not None:
+        name, share, conf = by
+        raise PartNotFound(
+            f"'{tpl.name}' not found: {share:.0%} of the pixels its best pose explains (confidence "
+            f"{res.best.confidence:.2f}) are explained by a pose of the catalogue's '{name}' at confidence {conf:.2f} "
+            f"(max {cfg.decision.claimed_share_max:.0%})", candidates=res.candidates, score=res.score,
+            visible_fraction=res.visible_fraction)
+    res.time_s = time.perf_counter() - t0
+    return res
+
+
+def catalogue_refutation(sv: "_SceneView", tpl, best: Detection, catalogue: dict, cfg: ClutterLocalisationConfig,
+                         stage: dict | None = None) -> tuple[str, float, float] | None:
+    """Whether another part of ``catalogue`` explains the answer ``best`` of ``tpl`` better:
+    ``(name, share, confidence)`` of the first that does, else None.
+
+    The pixels the answer explains (:func:`_explained_pixels`) are the only place searched: each
+    other part's PPF references are up to ``decision.catalogue_references`` scene points (at its
+    own step) on those pixels, evenly spread, paired with the whole scene within its diameter;
+    its hypotheses go through the localiser's own steps (:func:`_detections`: quick check, the
+    best ``catalogue_hypotheses`` clusters rendered, ``catalogue_coarse_top`` coarse ICP passes,
+    one fine start, its twins, the answer recalibration) and are scored against the whole frame.
+    A part refutes the answer when its best detection passes the answer's tests (:func:`_passes`),
+    is more confident, and explains more than ``claimed_share_max`` of the answer's explained
+    pixels."""
+    from .ppf import vote
+
+    dc, cc, rf = cfg.decision, cfg.candidates, cfg.refine
+    own = _explained_pixels(tpl, best.object2camera, sv.depth, sv.intr, cfg.verify)
+    n_own = int(own.sum())
+    if n_own == 0 or dc.catalogue_references <= 0:
+        return None
+    light = replace(cfg, candidates=replace(cc, max_hypotheses=dc.catalogue_hypotheses, quick_check_starts=0,
+                                            segment_link_steps=0.0, cluster_align_steps=()),
+                    refine=replace(rf, coarse_top=dc.catalogue_coarse_top, refine_top=1))
+    view = copy.copy(sv)
+    view.cfg = light
+    intr = sv.intr
+    scratch: dict = {} if stage is None else stage
+    for name, q in catalogue.items():
+        if name == tpl.name or q is tpl:
+            continue
+        spts, snrm = sv.cloud(q.step, scratch)
+        z = np.maximum(spts[:, 2], 1e-6)
+        u = np.round(intr.fx * spts[:, 0] / z + intr.cx).astype(np.int64)
+        v = np.round(intr.fy * spts[:, 1] / z + intr.cy).astype(np.int64)
+        inside = (u >= 0) & (u < own.shape[1]) & (v >= 0) & (v < own.shape[0])
+        on = np.nonzero(inside)[0]
+        on = on[own[v[on], u[on]]]
+        if len(on) < 3:
+            continue
+        refs = on[np.unique(np.linspace(0, len(on) - 1, min(len(on), dc.catalogue_references)).astype(np.int64))]
+        votes = vote(q.ppf, spts, snrm, refs, cc.alpha_bins, cc.peaks_per_reference)
+        if not votes:
+            continue
+        dets = _detections(q, np.stack([p for _, p in votes]), view, None, False, (), None, scratch)
+        if not dets:
+            continue
+        d = dets[0]
+        if not (_passes(d, dc) and d.confidence > best.confidence):
+            continue
+        share = float((_explained_pixels(q, d.object2camera, sv.depth, intr, cfg.verify) & own).sum() / n_own)
+        if share > dc.claimed_share_max:
+            return q.name, share, float(d.confidence)
+    return None
 
 
 def _explained_pixels(tpl, o2c, depth, intr, vc: VerifyConfig) -> np.ndarray:
@@ -1791,6 +1900,29 @@ def answer_first_stage(confidence: float, d: Detection, dc: DecisionConfig) -> f
         return confidence
     c = min(max(confidence, 1e-12), 1 - 1e-12)
     return float(1.0 / (1.0 + np.exp(-(np.log(c / (1 - c)) + shift))))
+
+
+def same_answer(tpl, a: np.ndarray, b: np.ndarray, dc: DecisionConfig) -> bool:
+    """Whether poses ``a`` and ``b`` (object2camera (4, 4)) of the part are one answer for the
+    decision (so ``b`` is no rival of ``a``): ADD modulo the part's equivalents within
+    ``distinct_diameters`` x d, and with ``equivalent_orbits`` also the same *set* of poses reached
+    through the equivalents — every ``a @ e`` within that distance of some ``b @ e'`` and back
+    (the Hausdorff distance of the two orbits, each member's distance modulo nothing but the exact
+    turn). The equivalents are found by a tolerance (2 mm mean, 10 mm at the 98 % quantile), so the
+    relation is not transitive: the foam brick's 92.8° turn about its long axis and its refined
+    end-over-end turn are equivalents each, their composition lies 3.5-3.9 mm (mean) off the
+    surface and is none (tuning seed 1094: the answer one equivalent from a right detection was
+    two from the truth). With the orbits compared, two poses are one answer only when whatever
+    equivalent the truth is of one, it is one of the other too (up to the tolerance)."""
+    lim = dc.distinct_diameters * tpl.diameter
+    if tpl.continuous or not dc.equivalent_orbits:
+        return _pose_distance(tpl, a, b, tpl.equivalents) <= lim
+    if _pose_distance(tpl, a, b, tpl.equivalents) > lim:
+        return False
+    e = np.asarray(tpl.equivalents)
+    pa, pb = _add_points_turned(tpl, a, e), _add_points_turned(tpl, b, e)  # (S, P, 3) each
+    d = np.linalg.norm(pa[:, None] - pb[None, :], axis=3).mean(axis=2)    # (S, S) ADD [m]
+    return bool(d.min(axis=1).max() <= lim and d.min(axis=0).max() <= lim)
 
 
 def _pose_distance(tpl, a: np.ndarray, b: np.ndarray, turns: list | None = None) -> float:
