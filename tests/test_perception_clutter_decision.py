@@ -420,46 +420,58 @@ def test_the_wood_blocks_end_over_end_turn_is_one_answer(cfgs):
         tpl.equivalents = saved
 
 
-def test_an_answer_one_equivalent_from_a_rival_whose_truth_is_two_away_is_ambiguous(cfgs):
+def test_the_foam_bricks_equivalents_compose_and_an_open_set_is_compared_by_orbits(cfgs):
     """Session 21 (tuning seed 1094, the foam brick returned 0.34 d off at 0.855 while a right
-    detection had 0.853): "ADD modulo the equivalents" is not transitive. The answer differed
+    detection had 0.853): "ADD modulo the equivalents" was not transitive. The answer differed
     from the right detection by one equivalent (a turn about the long axis) and the right one
-    from the truth by another (the refined end-over-end turn), whose composition is no
-    equivalent, so the answer was no rival's and the bench counted it wrong. With
-    ``equivalent_orbits`` two detections are one answer only when their equivalents reach the
-    same poses: here they do not, the right one is a rival, and the answer is ``ambiguous``.
-    Closed sets of equivalents (the wood block's, the pudding box's) keep their twins one answer."""
+    from the truth by another (the refined end-over-end turn); their product was in no list, so
+    the answer was no rival's and the bench counted it wrong. (i) With
+    ``equivalent_compose_rounds`` the list is closed under composition: the product, refined, passes
+    the same surface tests and is an equivalent, so the answer is the truth's equivalent. (ii) With
+    ``equivalent_orbits`` a set that is still open (here: main's list) cannot return a pose whose
+    equivalents miss the truth's: the right detection is a rival and the answer is ``ambiguous``.
+    Closed sets (the wood block's, the pudding box's) keep their twins one answer."""
     from cell.perception.errors import PoseAmbiguous
     from cell.perception.scene_match import _decide, _pose_distance, same_answer
 
-    tpl = _part("ycb/061_foam_brick", cfgs[1])
-    on = dataclasses.replace(cfgs[1].decision, equivalent_orbits=True)
-    off = dataclasses.replace(on, equivalent_orbits=False)
-    lim = on.distinct_diameters * tpl.diameter
-    eq = tpl.equivalents
-    # two equivalents whose composition is no equivalent (12 of the foam brick's 25 products)
-    pairs = [(a, b) for a in eq for b in eq if _pose_distance(tpl, np.eye(4), a @ b, eq) > lim]
+    dc = cfgs[1].decision
+    assert dc.equivalent_compose_rounds > 0 and dc.equivalent_orbits
+    old_dc = dataclasses.replace(dc, equivalent_compose_rounds=0, equivalent_orbits=False)
+    old = _part("ycb/061_foam_brick", dataclasses.replace(cfgs[1], decision=old_dc))  # sessions 16-20
+    lim = dc.distinct_diameters * old.diameter
+    eq = old.equivalents
+    # two equivalents whose product is no equivalent (12 of the 25 products of main's list)
+    pairs = [(a, b) for a in eq for b in eq if _pose_distance(old, np.eye(4), a @ b, eq) > lim]
     assert pairs
     e1, e2 = pairs[0]
     truth = np.eye(4)
     truth[:3, 3] = [0.03, 0.01, 0.72]
     right = truth @ e1          # right modulo the equivalents ...
     answer = right @ e2         # ... and the answer one equivalent from it, two from the truth
-    assert _pose_distance(tpl, right, truth, eq) <= lim < _pose_distance(tpl, answer, truth, eq)
-    assert _pose_distance(tpl, answer, right, eq) <= lim
+    assert _pose_distance(old, right, truth, eq) <= lim < _pose_distance(old, answer, truth, eq)
+    assert _pose_distance(old, answer, right, eq) <= lim
     dets = [_det(answer, 0.855), _det(right, 0.853)]
     # sessions 9-20: the right detection is the same answer, the wrong one is returned
-    r = _decide(tpl, dets, 100, off, False, 0.1, {})
+    r = _decide(old, dets, 100, old_dc, False, 0.1, {})
     assert np.allclose(r.object2camera, answer) and r.margin == 1.0
-    # the orbits compared: a rival within the margin
-    assert not same_answer(tpl, answer, right, on)
+    # (ii) the open set compared by orbits: a rival within the margin
+    on = dataclasses.replace(old_dc, equivalent_orbits=True)
+    assert not same_answer(old, answer, right, on)
     with pytest.raises(PoseAmbiguous) as e:
-        _decide(tpl, dets, 100, on, False, 0.1, {})
+        _decide(old, dets, 100, on, False, 0.1, {})
     assert e.value.detail["margin"] == pytest.approx(0.002)
-    # a closed set: every wood block / pudding box equivalent is still one answer with the orbits
+    # (i) the closed list: more turns, its products all equivalents, the answer the truth's equivalent
+    new = _part("ycb/061_foam_brick", cfgs[1])
+    closed = new.equivalents
+    assert len(closed) > len(eq) and all(np.allclose(a, b) for a, b in zip(closed, eq))
+    assert all(_pose_distance(new, np.eye(4), a @ b, closed) <= lim for a in closed for b in closed)
+    assert _pose_distance(new, answer, truth, closed) <= lim
+    r = _decide(new, dets, 100, dc, False, 0.1, {})
+    assert np.allclose(r.object2camera, answer) and r.margin == 1.0
+    # a closed set: every wood block / pudding box equivalent is one answer with the orbits
     for name in ("ycb/036_wood_block", "ycb/008_pudding_box"):
         t = _part(name, cfgs[1])
         for q in t.equivalents:
-            assert same_answer(t, truth, truth @ q, on), name
-        r = _decide(t, [_det(truth, 0.90), _det(truth @ t.equivalents[-1], 0.89)], 100, on, False, 0.1, {})
+            assert same_answer(t, truth, truth @ q, dc), name
+        r = _decide(t, [_det(truth, 0.90), _det(truth @ t.equivalents[-1], 0.89)], 100, dc, False, 0.1, {})
         assert np.allclose(r.object2camera, truth) and r.margin == 1.0

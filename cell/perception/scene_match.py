@@ -184,6 +184,8 @@ class DecisionConfig:
     equivalent_quantile: float   # surface are the same answer (the plan stage's grasp.symmetric equivalents)
     equivalent_refine_start_m: float  # session 16: scanned turns with a mean-distance excess below this are refined
     equivalent_refine_iterations: int  # by this many ICP steps and kept when they then pass as equivalents (0 = off)
+    equivalent_compose_rounds: int  # session 21: the equivalents closed under composition (each product refined and tested
+                                 # as the refined ones), at most this many rounds (0 = off)
     equivalent_orbits: bool      # session 21: two poses are one answer only when each one's equivalents reach the other's
                                  # (the relation "ADD modulo the equivalents" is not transitive: the foam brick's turns compose
                                  # to a pose 3.5-3.9 mm off the surface); False = one equivalent apart suffices (sessions 9-20)
@@ -418,7 +420,8 @@ class ClutterTemplate:
         dc = cfg.decision
         self.equivalents = self.symmetries if self.continuous else refined_equivalent_turns(
             model, dc.equivalent_tolerance_m, dc.equivalent_max_deviation_m, dc.equivalent_quantile,
-            dc.equivalent_refine_start_m, dc.equivalent_refine_iterations, dc.distinct_diameters * self.diameter)
+            dc.equivalent_refine_start_m, dc.equivalent_refine_iterations, dc.distinct_diameters * self.diameter,
+            compose_rounds=dc.equivalent_compose_rounds)
         # near-symmetric twins: turns that map the surface onto itself within the sensor's noise but
         # are not symmetries (a box whose print, or a few mm of shape, differ); each answer is checked
         # against its twins, so the decision sees them and refuses as ambiguous

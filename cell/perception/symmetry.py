@@ -176,7 +176,8 @@ def revolute_turns(model, tolerance_m: float, max_deviation_m: float, quantile: 
 
 def refined_equivalent_turns(model, tolerance_m: float, max_deviation_m: float, quantile: float,
                              start_tolerance_m: float, iterations: int, distinct_m: float,
-                             samples: int = 3000, seed: int = 0, icp_samples: int = 1000) -> list[np.ndarray]:
+                             samples: int = 3000, seed: int = 0, icp_samples: int = 1000,
+                             compose_rounds: int = 0) -> list[np.ndarray]:
     """:func:`equivalent_turns` and, after them, the equivalents the axis scan misses because the
     part's near-symmetry turns about an axis a little off the scanned ones (session 16).
 
@@ -193,7 +194,17 @@ def refined_equivalent_turns(model, tolerance_m: float, max_deviation_m: float, 
     turned, within ``max_deviation_m`` of the surface) and lies more than ``distinct_m`` (mean
     distance of the turned model points) from every turn already kept, the identity included.
     So the result begins with :func:`equivalent_turns`' list, unchanged; ``iterations`` 0 gives
-    that list alone."""
+    that list alone.
+
+    ``compose_rounds`` > 0 (session 21): the list is then closed under composition, up to that
+    many rounds: each product ``a @ b`` of two kept turns that lies more than ``distinct_m`` from
+    every kept turn is refined the same way and kept when it meets the same tests. The tests are
+    tolerances, so the scanned and refined turns need not form a group: the foam brick's 92.8° turn
+    about its long axis and its refined end-over-end turn are equivalents, their product, refined,
+    passes the same tests (0.7 mm excess, 9.1-9.8 mm at the 98 % quantile) but was not in the list,
+    and "the same answer modulo the equivalents" was not transitive (tuning seed 1094: an answer
+    one equivalent from a right detection, two from the truth, counted wrong). Appended after the
+    others, so the list still begins with the plan stage's."""
     import trimesh
 
     out = equivalent_turns(model, tolerance_m, max_deviation_m, quantile)
@@ -220,6 +231,26 @@ def refined_equivalent_turns(model, tolerance_m: float, max_deviation_m: float, 
         turned = ref @ t[:3, :3].T + t[:3, 3]
         if all(float(np.linalg.norm(turned - (ref @ k[:3, :3].T + k[:3, 3]), axis=1).mean()) > distinct_m for k in out):
             out.append(t)
+    for _ in range(compose_rounds):
+        added = 0
+        for a in list(out):
+            for b in list(out):
+                p = a @ b
+                if any(float(np.linalg.norm(ref @ (p[:3, :3] - k[:3, :3]).T + (p[:3, 3] - k[:3, 3]), axis=1).mean())
+                       <= distinct_m for k in out):
+                    continue
+                t = _self_icp(p, pts[:icp_samples], ref, tree, iterations)
+                q = pts @ t[:3, :3].T + t[:3, 3]
+                if float(tree.query(q)[0].mean()) - base >= tolerance_m:
+                    continue
+                if float(np.quantile(tree.query(ref @ t[:3, :3].T + t[:3, 3])[0], quantile)) > max_deviation_m:
+                    continue
+                if all(float(np.linalg.norm(ref @ (t[:3, :3] - k[:3, :3]).T + (t[:3, 3] - k[:3, 3]), axis=1).mean())
+                       > distinct_m for k in out):
+                    out.append(t)
+                    added += 1
+        if not added:
+            break
     return out
 
 
