@@ -241,9 +241,10 @@ clutter:                     # localisation among other objects (cell/perception
     equivalent_refine_start_m: 0.005   # session 16: a scanned turn within 5 mm mean distance is refined by point-to-point ICP onto
     equivalent_refine_iterations: 20   # the model (20 steps) and then kept when it passes as above: the wood block's end-over-end
                                        # turn about an axis ~17 mm off its box centre (1.3-1.9 mm; the scanned ones 3.1 / 4.4 mm)
-    equivalent_compose_rounds: 2       # session 21: the equivalents closed under composition (each product of two refined by ICP and kept
-                                       # when it passes the same tests; foam brick 5 -> , T-LESS 05 11 -> ); 0 = sessions 16-20
-    equivalent_orbits: true            # session 21: a detection is no rival of the answer only when the two poses' equivalents reach
-                                       # the same poses (the relation is not transitive: foam brick of tuning seed 1094 was returned one
-                                       # equivalent from a right detection, two from the truth); false = sessions 9-20
+    equivalent_compose_rounds: 2       # session 21: the equivalents closed under composition (each product of two refined by ICP, kept when
+                                       # it passes the same tests; foam brick 5 -> 8 and T-LESS 05 11 -> 13, both then closed; T-LESS 11 12 -> 17
+                                       # and 08 14 -> 15 still open: products fail the tests); 0 = sessions 16-20
+    equivalent_orbits: false           # session 21: a detection is no rival of the answer only when the two poses' equivalents reach the
+                                       # same poses (for a set still open). Off: with the closure it acts only on T-LESS 11 / 08, whose right
+                                       # answers it would refuse as ambiguous (main's list: T-LESS 05 of 1000, 1002, 1025); true = on
     add_points: 500

@@ -435,7 +435,7 @@ def test_the_foam_bricks_equivalents_compose_and_an_open_set_is_compared_by_orbi
     from cell.perception.scene_match import _decide, _pose_distance, same_answer
 
     dc = cfgs[1].decision
-    assert dc.equivalent_compose_rounds > 0 and dc.equivalent_orbits
+    assert dc.equivalent_compose_rounds > 0
     old_dc = dataclasses.replace(dc, equivalent_compose_rounds=0, equivalent_orbits=False)
     old = _part("ycb/061_foam_brick", dataclasses.replace(cfgs[1], decision=old_dc))  # sessions 16-20
     lim = dc.distinct_diameters * old.diameter
@@ -469,9 +469,10 @@ def test_the_foam_bricks_equivalents_compose_and_an_open_set_is_compared_by_orbi
     r = _decide(new, dets, 100, dc, False, 0.1, {})
     assert np.allclose(r.object2camera, answer) and r.margin == 1.0
     # a closed set: every wood block / pudding box equivalent is one answer with the orbits
+    dco = dataclasses.replace(dc, equivalent_orbits=True)
     for name in ("ycb/036_wood_block", "ycb/008_pudding_box"):
         t = _part(name, cfgs[1])
         for q in t.equivalents:
-            assert same_answer(t, truth, truth @ q, dc), name
-        r = _decide(t, [_det(truth, 0.90), _det(truth @ t.equivalents[-1], 0.89)], 100, dc, False, 0.1, {})
+            assert same_answer(t, truth, truth @ q, dco), name
+        r = _decide(t, [_det(truth, 0.90), _det(truth @ t.equivalents[-1], 0.89)], 100, dco, False, 0.1, {})
         assert np.allclose(r.object2camera, truth) and r.margin == 1.0
