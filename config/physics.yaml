@@ -311,6 +311,21 @@ settle:
   rest_time: 0.3               # [s] ... over a window this long
   attempts: 4                  # random orientations tried before the part counts as never at rest
   place_time: 0.1              # [s] settling after a rest pose is put at a placement (contacts established)
+  # Session 21 (PickSimulator._rest_stable, docs/physics.md): a rest found above is accepted only
+  # if it is stable. param_water_pipe #45 (internal, seed 11) came to rest on one table contact
+  # (balanced on its rim by soft friction), was placed there and fell over 0.9 s later with nothing
+  # near, charged to the planner as knocked_before_close. Stable at once: the centre of mass
+  # (along gravity) at least stable_support_margin_m inside the convex hull of the table contacts.
+  # Else (an edge, a rim, a line or one point: a cylinder on its side, a ball, a part balanced)
+  # the part is released at that pose at rest as place does and run awake for stable_time; it must
+  # move less than stable_max_m and turn less than stable_max_deg (a third of evaluate.knock_*),
+  # else the rest is rejected and the part settles on from where it went (no random number drawn,
+  # so every accepted rest and the draws after it are main's, bit for bit).
+  stable_check: true
+  stable_support_margin_m: 0.002
+  stable_time: 1.5
+  stable_max_m: 0.001
+  stable_max_deg: 1.0
 evaluate:
   hold_time: 2.0               # [s] hold after the 90 deg rotation
   slip_max_m: 0.010            # success: slip relative to the gripper at most this ...

@@ -109,6 +109,13 @@ def _demos_by_object(objects: Path, demos: Path) -> dict[str, list]:
     return dict(out)
 
 
+def _off_down(object2base: np.ndarray, skill) -> float:
+    """How far [deg] the demonstration's approach, with the part at ``object2base`` (4, 4), is
+    from straight down."""
+    approach_base = object2base[:3, :3] @ skill.approach
+    return float(np.degrees(np.arccos(np.clip(-approach_base[2], -1.0, 1.0))))
+
+
 def _noisy(pose: np.ndarray, rng, noise_m: float, noise_rad: float) -> np.ndarray:
     """``pose`` with a translation error of ``noise_m`` [m] in a random direction and a rotation
     error of ``noise_rad`` [rad] about a random axis through its origin."""
@@ -251,6 +258,45 @@ def _pose_error(a: np.ndarray, b: np.ndarray, points: np.ndarray) -> tuple[float
     return float(1000.0 * np.linalg.norm(a[:3, 3] - b[:3, 3])), float(ang), 1000.0 * adds
 
 
+def draw_placement(picker, rng: np.random.Generator, skill, b, noise_m: float, noise_rad: float):
+    """One draw of the bench from the part's stream ``rng``: a placement ``xy`` in the region
+    (``b``: ``BenchConfig``), the part settled there (:meth:`PhysicsPicker.stable_pose_timed`), a
+    random yaw, and when the demonstration's approach is within ``b.max_approach_deg`` of straight
+    down, the localisation error (``noise_m`` [m], ``noise_rad`` [rad]). Returns ``(rest,
+    settle_s, err, true, off_down_deg, noisy)``: ``err`` the PartNotAtRest (rest, true, noisy
+    None), ``noisy`` None when the approach is too far off (the draw is skipped).
+
+    When settle turned an unstable rest down (``settle.stable_check``, session 21), ``rng`` is
+    drawn from as the draw of that rest would have drawn from it (its yaw; its noise if it would
+    have run), and this draw's own noise, where that one drew none, comes from a side stream
+    (:func:`cell.physics.sim.side_stream`): common random numbers, so every other draw of the
+    part is the one it had without the check, bit for bit."""
+    from cell.physics.sim import side_stream
+
+    xy = [rng.uniform(*b.region_x), rng.uniform(*b.region_y)]
+    rest, settle_s, err = picker.stable_pose_timed(rng, xy)
+    rejected = picker.sim.rests_rejected if settle_s.get("rests_rejected") else []
+    was = None
+    if rejected or err is None:
+        yaw = rng.uniform(-np.pi, np.pi)
+    if rejected:  # the placement the rejected rest would have had, and whether it would have run
+        was = picker.placed(rejected[0]["pose"], yaw, xy)
+        was = was if _off_down(was, skill) <= b.max_approach_deg else None
+    if err is not None:
+        if was is not None:
+            _noisy(was, rng, noise_m, noise_rad)
+        return None, settle_s, err, None, None, None
+    true = picker.placed(rest, yaw, xy)
+    off_down = _off_down(true, skill)
+    if off_down > b.max_approach_deg:
+        if was is not None:
+            _noisy(was, rng, noise_m, noise_rad)
+        return rest, settle_s, None, true, off_down, None
+    # drawn with and without --perception, so both runs see the same placements
+    noisy = _noisy(true, rng if (was is not None or not rejected) else side_stream(rng), noise_m, noise_rad)
+    return rest, settle_s, None, true, off_down, noisy
+
+
 def run(args) -> int:
     import zlib
 
@@ -305,25 +351,22 @@ def run(args) -> int:
         for (demo_name, skill, rec), k in draws:
             if args.samples and executed >= args.samples:
                 break
-            xy = [rng.uniform(*b.region_x), rng.uniform(*b.region_y)]
-            rest, settle_s, err = picker.stable_pose_timed(rng, xy)
+            d = draw_placement(picker, rng, skill, b, noise_m, noise_rad)
+            rest, settle_s, err, true, off_down, noisy = d
             st = part["settle"]
             st["draws"] += 1
             st["wall_s"] = round(st["wall_s"] + settle_s["wall_s"], 4)
             st["cpu_s"] = round(st["cpu_s"] + settle_s["cpu_s"], 4)
+            if settle_s.get("rests_rejected"):  # unstable rests turned down (settle.stable_check)
+                st["rests_rejected"] = st.get("rests_rejected", 0) + settle_s["rests_rejected"]
             if err is not None:
                 skipped.append({"object": name, "demo": demo_name, "placement": k, "reason": err.code})
                 continue
-            true = picker.placed(rest, rng.uniform(-np.pi, np.pi), xy)
-            approach_base = true[:3, :3] @ skill.approach
-            off_down = float(np.degrees(np.arccos(np.clip(-approach_base[2], -1.0, 1.0))))
-            if off_down > b.max_approach_deg:
+            if noisy is None:
                 skipped.append({"object": name, "demo": demo_name, "placement": k,
                                 "approach_off_down_deg": round(off_down, 1)})
                 continue
             executed += 1
-            # drawn with and without --perception, so both runs see the same placements
-            noisy = _noisy(true, rng, noise_m, noise_rad)
             if keys is not None and (name, demo_name, k) not in keys:
                 continue
             base = {"object": name, "kind": case["kind"], "demo": demo_name, "placement": k,

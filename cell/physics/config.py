@@ -169,6 +169,13 @@ class SettleConfig:
     rest_time: float
     attempts: int
     place_time: float
+    # session 21 (PickSimulator._rest_stable): a rest is accepted only when it is stable; an
+    # unstable one (balanced on an edge, a rim or one point) settles on (no random draw)
+    stable_check: bool
+    stable_support_margin_m: float  # [m] centre of mass this far inside the table contacts' hull: stable at once
+    stable_time: float  # [s] else: released there at rest (as place does) for this long ...
+    stable_max_m: float  # [m] ... and it must move less than this ...
+    stable_max_deg: float  # [deg] ... and turn less than this
 
 
 @dataclass(frozen=True)

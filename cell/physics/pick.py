@@ -576,7 +576,8 @@ class PhysicsPicker:
         return self.sim.settle(rng, xy, self.q_home)
 
     def stable_pose_timed(self, rng: np.random.Generator, xy) -> tuple[np.ndarray | None, dict, Exception | None]:
-        """:meth:`stable_pose` with its time (``{"wall_s", "cpu_s"}``, this thread's CPU):
+        """:meth:`stable_pose` with its time (``{"wall_s", "cpu_s"}``, this thread's CPU; with
+        ``"rests_rejected"``: how many unstable rests settle turned down, when any):
         ``(pose, time, None)``, or ``(None, time, PartNotAtRest)`` when it never came to rest."""
         from .sim import PartNotAtRest
 
@@ -585,7 +586,10 @@ class PhysicsPicker:
             pose, err = self.stable_pose(rng, xy), None
         except PartNotAtRest as e:
             pose, err = None, e
-        return pose, {"wall_s": round(time.perf_counter() - w, 4), "cpu_s": round(time.thread_time() - c, 4)}, err
+        out = {"wall_s": round(time.perf_counter() - w, 4), "cpu_s": round(time.thread_time() - c, 4)}
+        if self.sim.rests_rejected:
+            out["rests_rejected"] = len(self.sim.rests_rejected)
+        return pose, out, err
 
     @staticmethod
     def placed(rest_object2base: np.ndarray, yaw: float, xy) -> np.ndarray:

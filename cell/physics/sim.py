@@ -92,6 +92,18 @@ def support_margin(points: np.ndarray, centre: np.ndarray) -> float:
     return float(np.min(-(h.equations[:, :2] @ centre + h.equations[:, 2])))
 
 
+def side_stream(rng: np.random.Generator) -> np.random.Generator:
+    """A stream of its own for the draws that replace rejected ones, taken from ``rng`` without
+    drawing from it (``rng`` goes on exactly as if nothing was taken: common random numbers, so a
+    changed draw changes no other). The bit generator's jump where it has one (PCG64, numpy's
+    default), else one seeded from its state."""
+    bg = rng.bit_generator
+    if hasattr(bg, "jumped"):
+        return np.random.Generator(bg.jumped())
+    st = repr(bg.state).encode()
+    return np.random.default_rng(np.frombuffer(st[: len(st) // 4 * 4], np.uint32))
+
+
 def random_rotation(rng: np.random.Generator) -> np.ndarray:
     """A uniformly random rotation (3, 3) (unit quaternion from a 4-D Gaussian)."""
     q = rng.normal(size=4)
@@ -238,6 +250,7 @@ class PickSimulator:
         self._disable0 = int(self.model.opt.disableflags)
         self._multiccd_bit = int(mujoco.mjtDisableBit.mjDSBL_MULTICCD)
         self.rest_object2base: np.ndarray | None = None
+        self.rests_rejected: list[dict] = []  # settle's rests that _rest_stable turned down (last call)
         self.sleep_gate: dict | None = None  # place's _sleep_gate answer, logged by the next run_pick
         self.path_models = None  # the arm-path check's filtered model copies (cell.physics.pathcheck)
 
@@ -304,6 +317,12 @@ class PickSimulator:
         parked at ``q_arm`` and let it come to rest. Returns the rest pose object2base (4, 4).
         ``rotation`` (3, 3): drop it from this orientation instead (a feeder that presents the
         part the right way up); a drop that does not come to rest is retried from random ones.
+        With ``settle.stable_check`` a rest must pass :meth:`_rest_stable`; an unstable one is
+        logged in ``rests_rejected`` (with its ``"pose"``) and the part settles on from where the
+        check left it. ``rng`` is drawn from exactly as without the check: up to the first
+        rejection it is the same stream, after it any further orientation comes from a side
+        stream (:func:`side_stream`), so the caller's next draws are the ones it had without the
+        check, and every rest that is accepted where it was before is the same, bit for bit.
 
         Raises
         ------
@@ -311,10 +330,12 @@ class PickSimulator:
             No rest within ``settle.max_time`` from ``settle.attempts`` orientations.
         """
         s = self.cfg.settle
+        self.rests_rejected = []  # _rest_stable's answers for the rests this call turned down
         self._sleep(False)  # a rest pose is found by the part's own motion, never by sleeping
+        draw = rng  # the side stream after a rejection: the draws main made stay the caller's
         for attempt in range(s.attempts):
             self.reset(q_arm, self.gripper.d_max / 2)
-            r = np.asarray(rotation, float) if (rotation is not None and attempt == 0) else random_rotation(rng)
+            r = np.asarray(rotation, float) if (rotation is not None and attempt == 0) else random_rotation(draw)
             verts = np.concatenate([v for v, _ in self.cell.part.hulls])
             low = float(np.min((verts @ r.T)[:, 2]))
             self.set_part(make_transform(r, [xy[0], xy[1], self.cell.table_z - low + s.drop_height]))
@@ -322,23 +343,93 @@ class PickSimulator:
             # Not the instantaneous speed: a part on several contact hulls keeps micro-jitter
             # (measured: an upright mug on 18 CoACD pieces spikes to 6 mrad/s every ~0.2 s while
             # its pose turns 0.02 mrad in 1.2 s), so a speed test never sees it at rest.
-            n_rest = self._steps(s.rest_time)
+            n_rest, n_max = self._steps(s.rest_time), self._steps(s.max_time)
             ref = self.object2base()
-            for i in range(1, self._steps(s.max_time) + 1):
+            i = k = 0  # steps in this attempt (the stability check's count too), in this window
+            while i < n_max:
                 self.mj.mj_step(self.model, self.data)
-                if i % n_rest:
+                i, k = i + 1, k + 1
+                if k < n_rest:
                     continue
+                k = 0
                 pose = self.object2base()
                 moved = float(np.linalg.norm(pose[:3, 3] - ref[:3, 3]))
                 turned = np.radians(_rot_angle_deg(ref[:3, :3].T @ pose[:3, :3]))
                 ref = pose
                 if moved < s.rest_speed * s.rest_time and turned < s.rest_speed * s.rest_time:
-                    if self._on_table():  # at rest on the table, not on the floor beside it
+                    if not self._on_table():  # at rest on the floor beside the table
+                        break
+                    check = self._rest_stable(pose, q_arm) if s.stable_check else None
+                    if check is None or check["stable"]:
                         self.rest_object2base = pose
                         return pose
-                    break
+                    # balanced, not at rest: it goes on from where the check released it
+                    self.rests_rejected.append({**check, "pose": pose})
+                    if draw is rng:
+                        draw = side_stream(rng)
+                    i += check["steps"]
+                    ref = self.object2base()
         raise PartNotAtRest(f"part '{self.cell.part.name}' did not come to rest on the table within "
                             f"{s.max_time} s from {s.attempts} random orientations")
+
+    def _table_support(self) -> tuple[np.ndarray, float]:
+        """The part's table contacts now (indices into ``data.contact``) and how far its centre of
+        mass, projected along gravity, lies inside their convex hull [m] (:func:`support_margin`;
+        -inf with fewer than 3 contacts or contacts on one line). Reads the last step's contacts."""
+        d = self.data
+        g = d.contact.geom[:d.ncon]
+        on = np.flatnonzero(self._pair[g[:, 0], g[:, 1]] & _PAIR_PART_TABLE) if d.ncon else np.zeros(0, int)
+        if len(on) < 3:
+            return on, float("-inf")
+        down = np.asarray(self.model.opt.gravity, float)
+        down = down / np.linalg.norm(down)
+        e1 = np.cross(down, [1.0, 0.0, 0.0] if abs(down[0]) < 0.9 else [0.0, 1.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        plane = np.stack([e1, np.cross(down, e1)], axis=1)  # (3, 2): the plane normal to gravity
+        pts = np.asarray(d.contact.pos[:d.ncon], float)[on] @ plane
+        return on, support_margin(pts, np.asarray(d.xipos[self.cell.part_body], float) @ plane)
+
+    def _rest_stable(self, pose: np.ndarray, q_arm: np.ndarray) -> dict:
+        """Whether the part, found at rest at ``pose`` (4, 4) by :meth:`settle`, rests stably
+        there (``settle.stable_*``, session 21). Settling stops when the pose moved less than
+        ``rest_speed`` over a window; a part balanced on an edge, a rim or one point (held there
+        by soft rolling friction, or at the top of a slow rock) passes that and falls over later
+        with nothing near: ``param_water_pipe`` #45 (internal, seed 11) rested on one table
+        contact, was placed there and tipped 0.9 s later, charged as knocked_before_close.
+
+        - stable at once when its centre of mass, along gravity, lies at least
+          ``stable_support_margin_m`` inside the convex hull of its table contacts (a box on a
+          face); nothing is stepped;
+        - else (an edge, a rim, a line or one point: a part balanced, but also a cylinder on its
+          side or a ball, which the hull cannot tell apart) released at ``pose`` at rest, as
+          :meth:`place` puts it, and run awake for ``stable_time``: stable if it moved less than
+          ``stable_max_m`` and turned less than ``stable_max_deg``. The run stops as soon as it
+          moved more, and the model is left there (the part in motion) for settle to go on.
+
+        Returns ``{"table_contacts", "support_margin_m", "moved_m", "turned_deg"`` (None when not
+        run)``, "steps"`` (stepped here)``, "stable"}``."""
+        s = self.cfg.settle
+        on, margin = self._table_support()
+        out = {"table_contacts": int(len(on)), "support_margin_m": margin, "moved_m": None,
+               "turned_deg": None, "steps": 0, "stable": bool(margin >= s.stable_support_margin_m)}
+        if out["stable"]:
+            return out
+        self.reset(q_arm, self.gripper.d_max / 2)
+        self.set_part(pose)
+        n, every = self._steps(s.stable_time), self._steps(0.05)
+        moved = turned = 0.0
+        for i in range(1, n + 1):
+            self.mj.mj_step(self.model, self.data)
+            if i % every and i < n:
+                continue
+            now = self.object2base()
+            moved = float(np.linalg.norm(now[:3, 3] - pose[:3, 3]))
+            turned = _rot_angle_deg(pose[:3, :3].T @ now[:3, :3])
+            if moved >= s.stable_max_m or turned >= s.stable_max_deg:
+                break
+        out.update(moved_m=moved, turned_deg=turned, steps=i,
+                   stable=bool(moved < s.stable_max_m and turned < s.stable_max_deg))
+        return out
 
     def _on_table(self) -> bool:
         """The part touches the table (not fallen past its edge)."""
@@ -383,19 +474,11 @@ class PickSimulator:
 
         Returns ``{"table_contacts", "support_margin_m"`` (None when not computed, -inf when the
         contacts span no area)``, "allowed"}``."""
-        s, d = self.cfg.solver, self.data
-        g = d.contact.geom[:d.ncon]
-        on = np.flatnonzero(self._pair[g[:, 0], g[:, 1]] & _PAIR_PART_TABLE) if d.ncon else np.zeros(0, int)
+        s = self.cfg.solver
+        on, margin = self._table_support()
         out = {"table_contacts": int(len(on)), "support_margin_m": None, "allowed": False}
         if len(on) < s.sleep_min_table_contacts:
             return out
-        down = np.asarray(self.model.opt.gravity, float)
-        down = down / np.linalg.norm(down)
-        e1 = np.cross(down, [1.0, 0.0, 0.0] if abs(down[0]) < 0.9 else [0.0, 1.0, 0.0])
-        e1 /= np.linalg.norm(e1)
-        plane = np.stack([e1, np.cross(down, e1)], axis=1)  # (3, 2): the plane normal to gravity
-        pts = np.asarray(d.contact.pos[:d.ncon], float)[on] @ plane
-        margin = support_margin(pts, np.asarray(d.xipos[self.cell.part_body], float) @ plane)
         out["support_margin_m"] = margin
         out["allowed"] = bool(margin >= s.sleep_support_margin_m)
         return out
