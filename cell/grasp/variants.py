@@ -58,7 +58,7 @@ from ..model.object import ObjectModel
 from ..transforms import rotation_from_rotvec
 from .scalar import clip1, clip_unit, cross3
 from .skill import HandPlane, Skill, sample_columns
-from .variant_config import ApproachTiltConfig, FaceAlignConfig, MassShiftConfig, SymmetricPlanConfig
+from .variant_config import ApproachTiltConfig, FaceAlignConfig, FinalLeverConfig, MassShiftConfig, SymmetricPlanConfig
 
 
 def demo_frame(obj: ObjectModel, skill: Skill) -> np.ndarray:
@@ -353,6 +353,68 @@ def mass_shift(obj: ObjectModel, skill: Skill, frame: np.ndarray, cfg: MassShift
     if s * d <= 0.0 or abs(d) < cfg.min_offset_m:
         return np.zeros(3)
     return s * x
+
+
+def final_lever_m(obj: ObjectModel, gripper2object: np.ndarray) -> float:
+    """The signed offset [m] of the centre of mass (:func:`mass_centre`) from a grasp's pad
+    midpoint (the gripper frame's origin, ``gripper2object`` (4, 4)) along the pads' width (the
+    gripper's X, normal to the closing axis Y and the approach Z): gravity's lever about the
+    closing axis once the part hangs, whichever way the post rotation turns it about Y."""
+    g = np.asarray(gripper2object, float)
+    return float((mass_centre(obj) - g[:3, 3]) @ g[:3, 0])
+
+
+def part_volume_m3(obj: ObjectModel) -> float:
+    """The part's volume [m^3]: the mesh's when watertight, else its convex hull's (an upper
+    bound: a hollow part's mass is over-estimated, so its grasp is judged stricter, never less)."""
+    mesh = obj.mesh
+    if mesh is None:
+        from scipy.spatial import ConvexHull
+
+        return float(ConvexHull(obj.points).volume)
+    if getattr(mesh, "is_watertight", False):
+        return abs(float(mesh.volume))
+    return float(mesh.convex_hull.volume)
+
+
+def lever_bound_m(obj: ObjectModel, cfg: FinalLeverConfig) -> float:
+    """The largest offset [m] of the centre of mass from the pad midpoint along the pads' width
+    whose gravity torque ``m g d`` the two pads' torsional friction holds with
+    ``cfg.safety_factor``: ``d = 2 mu F r / (safety m g)``, ``m = density x volume``
+    (:func:`part_volume_m3`); ``F`` the grip force per pad, ``r`` the friction's mean lever."""
+    mass = cfg.density_kg_m3 * part_volume_m3(obj)
+    capacity = 2.0 * cfg.mu * cfg.grip_force_n * cfg.torsion_lever_m / cfg.safety_factor
+    return capacity / max(mass * 9.81, 1e-12)
+
+
+def final_lever_shift(obj: ObjectModel, skill: Skill, gripper2object: np.ndarray,
+                      cfg: FinalLeverConfig) -> tuple[np.ndarray, float]:
+    """The translation (3,) [m, object frame] of ``skill``'s grasp point that would bring the
+    *final* grasp ``gripper2object`` (4, 4; after the fit and the escape) toward the centre of
+    mass along its pads' width, and the final grasp's lever [m] (:func:`final_lever_m`).
+
+    Gravity's torque about the closing axis, ``m g d``, is resisted only by the two pads'
+    torsional friction, ``2 mu F r`` (``r`` the patch's mean lever: ~5 mm for the line contact of a
+    curved side across a 20 mm pad); the bound is that balance with a margin for the lift and
+    rotate accelerations (:func:`lever_bound_m`, config/cell.yaml ``grasp.final_lever``). Zero when off,
+    for an internal grasp (the bore's wall bears it all round), when ``|d|`` is within the bound,
+    or when the demonstrated region does not reach toward the centre (the pad centre kept
+    ``cfg.region_margin_m`` inside its extent along X, measured from the final pad midpoint): the
+    pads stay on the region. The shift goes the whole way to the centre of mass where the region
+    reaches, so the re-planned grasp lands well inside the bound even when the fit moves it again."""
+    d = final_lever_m(obj, gripper2object)
+    if not cfg.enabled or skill.internal or abs(d) <= lever_bound_m(obj, cfg):
+        return np.zeros(3), d
+    g = np.asarray(gripper2object, float)
+    x, p = g[:3, 0], g[:3, 3]
+    e = (np.take(obj.points, skill.contact_indices, axis=0) - p) @ x
+    if not len(e):
+        return np.zeros(3), d
+    lo, hi = float(e.min()) + cfg.region_margin_m, float(e.max()) - cfg.region_margin_m
+    s = min(max(d, lo), hi) if lo <= hi else 0.0
+    if s * d <= 0.0:
+        return np.zeros(3), d
+    return s * x, d
 
 
 def upright_tilt(tilt: ApproachTiltConfig) -> ApproachTiltConfig:

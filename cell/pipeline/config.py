@@ -6,7 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from cell.config import ConfigPath
-from cell.grasp.variant_config import ApproachTiltConfig, InternalEntryConfig, SymmetricPlanConfig
+from cell.grasp.variant_config import ApproachTiltConfig, FinalLeverConfig, InternalEntryConfig, SymmetricPlanConfig
 
 
 @dataclass(frozen=True)
@@ -73,4 +73,5 @@ class GraspStageConfig:
     approach_tilt: ApproachTiltConfig  # a steep mapped demo approach tilted toward the table normal (cell.grasp.variants)
     symmetric: SymmetricPlanConfig  # the demo planned on the localised pose's best symmetric equivalent
     internal_entry: InternalEntryConfig  # an internal grasp's grasp point raised toward the bore's mouth (cell.grasp.variants)
+    final_lever: FinalLeverConfig  # the final grasp's lever about the centre of mass judged, re-planned slid toward it (cell.grasp.variants)
     reach_yaws_deg: tuple[float, ...]  # an instance in clutter is reachable if a straight-down TCP over it has IK at one of these yaws [deg]

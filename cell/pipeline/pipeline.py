@@ -51,8 +51,8 @@ from cell.collision.planner import CollisionScene, plan_collision_free
 from cell.errors import ConfigError, InvalidDemonstration, PlanningFailed
 from cell.grasp.isf import PlannerConfig, approach_error_deg, plan_lfd, prepare_object
 from cell.grasp.skill import Skill, SkillLibrary, fit_hand_plane, validate_landmarks
-from cell.grasp.variants import (demo_pose, frame_change_deg, internal_entry, plan_variant, planning_symmetries,
-                                 planning_turns, upright_tilt)
+from cell.grasp.variants import (demo_pose, final_lever_m, final_lever_shift, frame_change_deg, internal_entry, lever_bound_m,
+                                 plan_variant, planning_symmetries, planning_turns, transformed_skill, upright_tilt)
 from cell.hardware import build_driver, load_camera_config, load_driver_config, robot_limits
 from cell.model.gripper import ParallelGripper
 from cell.model.object import ObjectModel, ObjectSamplingConfig
@@ -442,6 +442,56 @@ class PipelineCell:
         return True
 
     def escape(self, loc: Localisation, grasp: Grasp, ctx: StageContext) -> Grasp:
+        """:meth:`_escape_candidates`, then the final grasp's lever about the part's centre of mass
+        judged (:meth:`_lever_checked`, ``grasp.final_lever``)."""
+        return self._lever_checked(loc, self._escape_candidates(loc, grasp, ctx), ctx)
+
+    def _lever_checked(self, loc: Localisation, out: Grasp, ctx: StageContext) -> Grasp:
+        """The final grasp ``out`` (placed by escape) when its pad midpoint lies within
+        ``grasp.final_lever.max_offset_m`` of the part's centre of mass along the pads' width;
+        otherwise the same demo re-planned (fit + escape) with its grasp point slid toward the
+        centre of mass by the final grasp's offset (as far as the region reaches,
+        :func:`cell.grasp.variants.final_lever_shift`), that shift times each of
+        ``shift_fractions`` in turn. The first re-plan placed on the region in force closure and
+        nearer the centre of mass is taken; when none is, the grasp before them stands. ``extra["final_lever"]``: the offsets [mm] and rounds.
+        The slide of ``approach_tilt.mass_shift`` is decided before the fit, at the demonstrated
+        grasp point; the fit and the escape can move the pads 20-30 mm further off
+        (docs/physics.md session 21)."""
+        cfg = self.grasp_cfg.final_lever
+        sk = out.core.skill if out.core is not None else None
+        if not cfg.enabled or sk is None or sk.internal:
+            return out
+        model = self._part_of(loc.object_id).model
+        first = final_lever_m(model, out.gripper2object)
+        rec = {"offset_mm": 1000.0 * first, "bound_mm": 1000.0 * lever_bound_m(model, cfg), "replans": 0}
+        best = out
+        shift, d = final_lever_shift(model, sk, out.gripper2object, cfg)
+        # the whole way to the centre of mass first; when the fit or the escape cannot place that
+        # on the region (a curved side's region ends nearer than the fit's pads reach), part way
+        for frac in (cfg.shift_fractions if np.any(shift) else ()):
+            t = np.eye(4)
+            t[:3, 3] = frac * shift
+            sk1 = transformed_skill(model, sk, t, remap_region=False)
+            try:
+                g = self._escape(loc, self._fit(model, sk1, {**out.extra.get("demo_variant", {})}, ctx), ctx)
+            except (GraspNotForceClosure, PlanningFailed):
+                rec.setdefault("tried", []).append([frac, "refused"])
+                continue
+            d1 = final_lever_m(model, g.gripper2object)
+            if not (g.extra.get("force_closure", True) and not g.extra.get("region_fallback")) or abs(d1) >= abs(d):
+                rec.setdefault("tried", []).append([frac, "off the region" if g.extra.get("region_fallback") else
+                                                    "no nearer" if abs(d1) >= abs(d) else "no force closure"])
+                continue
+            rec["replans"] += 1
+            rec["shift_mm"] = 1000.0 * frac * float(np.linalg.norm(shift))
+            best = g
+            break
+        rec["final_offset_mm"] = 1000.0 * final_lever_m(model, best.gripper2object)
+        best.extra["final_lever"] = rec
+        best.extra["demo_variant"] = {**best.extra.get("demo_variant", {}), "final_lever": rec}  # recorded with the grasp (bench JSON)
+        return best
+
+    def _escape_candidates(self, loc: Localisation, grasp: Grasp, ctx: StageContext) -> Grasp:
         """The collision area's plan -> check -> escape -> re-plan loop (paper Fig. 1) against the
         part and the table plane, then its force-closure test. When this refuses the planned
         grasp, or only a region fallback could place it, the plan stage's other candidates from
