@@ -136,11 +136,8 @@ grasp:
     pad_margin_m: 0.002         # the pad centre pad.length / 2 + this below the region's mouth (when the centroid is deeper)
   final_lever:                  # the FINAL grasp (after the fit and the escape) judged by its pad midpoint's offset from the centre of mass along the pads' width (docs/physics.md session 21: mass_shift decides at the demonstrated point, the fit and escape then moved mustard pads 18-35 mm off it)
     enabled: true
-    mu: 0.5                     # gravity's torque m g d (d: the offset along the pads' width) is refused over the pads' torsional friction 2 mu F r / safety_factor: mu the force-closure test's (collision.yaml)
-    grip_force_n: 40.0          # ... F per pad (the SMC finger force, physics.yaml gripper.grip_force)
-    torsion_lever_m: 0.005      # ... r the friction's mean lever about the pad centre (a curved side's line contact across the 20 mm pad: L/4)
+    torsion_lever_m: 0.005      # gravity's torque m g d (d: the offset along the pads' width) over the pads' torsional friction 2 mu F r / safety_factor (mu: collision.yaml force_closure.mu 0.5, F: physics.yaml gripper.grip_force 40 N) is re-planned; r the friction's mean lever about the pad centre (a curved side's line contact across the 20 mm pad: L/4)
     safety_factor: 2.0          # ... the lift and rotate accelerations and soft-contact creep (a 0.5 kg part: d up to 20 mm, the min_offset_m of the slide before the fit)
     density_kg_m3: 1000.0       # ... m = this x the mesh volume (the convex hull's if not watertight): filled food containers ~ water; a hollow part's hull over-estimates it (re-planned more often, never less)
-    region_margin_m: 0.010      # ... the pad centre kept this far inside the demonstrated region along the pad width (the pad's half width)
-    shift_fractions: [1.0, 0.5]  # ... the slide to the centre of mass, then half of it (the region of a curved side can end before the full slide's pads); the first re-plan placed on the region in force closure nearer the centre of mass is taken, else the grasp stands
+    shift_fractions: [1.0, 0.5]  # ... the slide to the centre of mass, then half of it (the region of a curved side can end before the full slide's pads; the pad centre kept approach_tilt.mass_shift.region_margin_m inside the region); the first re-plan placed on the region in force closure nearer the centre of mass is taken, else the grasp stands
   reach_yaws_deg: [0, 45, 90, 135, 180, 225, 270, 315]  # several instances in view: the most visible one a straight-down TCP over its top reaches (IK) at one of these yaws

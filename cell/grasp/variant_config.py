@@ -43,15 +43,15 @@ class FinalLeverConfig:
     judged by gravity's torque about the closing axis against the pads' torsional friction, and
     re-planned slid toward the centre of mass when the torque is over it (:func:`cell.grasp.variants.final_lever_shift`,
     docs/physics.md session 21). The slide of ``approach_tilt.mass_shift`` is decided at the
-    demonstrated grasp point, before the fit and the escape move the pads."""
+    demonstrated grasp point, before the fit and the escape move the pads. The friction
+    coefficient is the force-closure test's (``config/collision.yaml`` ``force_closure.mu``), the
+    grip force the finger actuators' (``config/physics.yaml`` ``gripper.grip_force``), the region
+    margin the slide's (``approach_tilt.mass_shift.region_margin_m``): one fact, one key."""
 
     enabled: bool  # check (and re-plan) the final grasp's lever about the centre of mass
-    mu: float  # pad/part friction coefficient the torsion capacity is reckoned with (the force-closure test's, config/collision.yaml)
-    grip_force_n: float  # normal force per pad [N] (the finger actuators' force limit, config/physics.yaml gripper.grip_force)
     torsion_lever_m: float  # mean lever of the pad's friction about its centre [m] (a curved side's line contact across the 20 mm pad: L / 4 = 5 mm)
     safety_factor: float  # the torsion capacity 2 mu F r divided by this (the lift and rotate accelerations, soft-contact creep)
     density_kg_m3: float  # the part's mass taken as this x its mesh volume (the convex hull's when the mesh is not watertight) [kg/m^3]
-    region_margin_m: float  # the re-planned pad centre kept this far inside the demonstrated region's extent along the pad width [m]
     shift_fractions: tuple[float, ...]  # the slide to the centre of mass times each of these in turn, until a re-plan is placed on the region nearer it
 
 

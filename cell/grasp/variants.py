@@ -377,40 +377,41 @@ def part_volume_m3(obj: ObjectModel) -> float:
     return float(mesh.convex_hull.volume)
 
 
-def lever_bound_m(obj: ObjectModel, cfg: FinalLeverConfig) -> float:
+def lever_bound_m(obj: ObjectModel, cfg: FinalLeverConfig, mu: float, grip_force_n: float) -> float:
     """The largest offset [m] of the centre of mass from the pad midpoint along the pads' width
     whose gravity torque ``m g d`` the two pads' torsional friction holds with
     ``cfg.safety_factor``: ``d = 2 mu F r / (safety m g)``, ``m = density x volume``
-    (:func:`part_volume_m3`); ``F`` the grip force per pad, ``r`` the friction's mean lever."""
+    (:func:`part_volume_m3`); ``mu`` the pad friction coefficient, ``F = grip_force_n`` the normal
+    force per pad [N], ``r = cfg.torsion_lever_m`` the friction's mean lever about the pad centre."""
     mass = cfg.density_kg_m3 * part_volume_m3(obj)
-    capacity = 2.0 * cfg.mu * cfg.grip_force_n * cfg.torsion_lever_m / cfg.safety_factor
+    capacity = 2.0 * mu * grip_force_n * cfg.torsion_lever_m / cfg.safety_factor
     return capacity / max(mass * 9.81, 1e-12)
 
 
-def final_lever_shift(obj: ObjectModel, skill: Skill, gripper2object: np.ndarray,
-                      cfg: FinalLeverConfig) -> tuple[np.ndarray, float]:
+def final_lever_shift(obj: ObjectModel, skill: Skill, gripper2object: np.ndarray, bound_m: float,
+                      region_margin_m: float) -> tuple[np.ndarray, float]:
     """The translation (3,) [m, object frame] of ``skill``'s grasp point that would bring the
     *final* grasp ``gripper2object`` (4, 4; after the fit and the escape) toward the centre of
     mass along its pads' width, and the final grasp's lever [m] (:func:`final_lever_m`).
 
     Gravity's torque about the closing axis, ``m g d``, is resisted only by the two pads'
     torsional friction, ``2 mu F r`` (``r`` the patch's mean lever: ~5 mm for the line contact of a
-    curved side across a 20 mm pad); the bound is that balance with a margin for the lift and
-    rotate accelerations (:func:`lever_bound_m`, config/cell.yaml ``grasp.final_lever``). Zero when off,
-    for an internal grasp (the bore's wall bears it all round), when ``|d|`` is within the bound,
-    or when the demonstrated region does not reach toward the centre (the pad centre kept
-    ``cfg.region_margin_m`` inside its extent along X, measured from the final pad midpoint): the
+    curved side across a 20 mm pad); ``bound_m`` is that balance with a margin for the lift and
+    rotate accelerations (:func:`lever_bound_m`, config/cell.yaml ``grasp.final_lever``). Zero for
+    an internal grasp (the bore's wall bears it all round), when ``|d| <= bound_m``, or when the
+    demonstrated region does not reach toward the centre (the pad centre kept
+    ``region_margin_m`` inside its extent along X, measured from the final pad midpoint): the
     pads stay on the region. The shift goes the whole way to the centre of mass where the region
     reaches, so the re-planned grasp lands well inside the bound even when the fit moves it again."""
     d = final_lever_m(obj, gripper2object)
-    if not cfg.enabled or skill.internal or abs(d) <= lever_bound_m(obj, cfg):
+    if skill.internal or abs(d) <= bound_m:
         return np.zeros(3), d
     g = np.asarray(gripper2object, float)
     x, p = g[:3, 0], g[:3, 3]
     e = (np.take(obj.points, skill.contact_indices, axis=0) - p) @ x
     if not len(e):
         return np.zeros(3), d
-    lo, hi = float(e.min()) + cfg.region_margin_m, float(e.max()) - cfg.region_margin_m
+    lo, hi = float(e.min()) + region_margin_m, float(e.max()) - region_margin_m
     s = min(max(d, lo), hi) if lo <= hi else 0.0
     if s * d <= 0.0:
         return np.zeros(3), d

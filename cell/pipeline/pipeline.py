@@ -18,7 +18,9 @@ Stages (the same for the simulated and the hardware cell):
   the perception area's FPFH + RANSAC + ICP as fallback);
 - plan: LfD-ISF, ``cell.grasp.isf.plan_lfd``;
 - escape: the collision area's Fig. 1 loop, ``cell.collision.planner.plan_collision_free``,
-  against the part and the table plane, with its force-closure test;
+  against the part and the table plane, with its force-closure test; then the final grasp's
+  lever about the part's centre of mass (``grasp.final_lever``: re-planned slid toward it when
+  gravity's torque is over the pads' torsional friction);
 - trajectory: ``cell.motion.trajectory.plan_grasp_motion`` + ``check_trajectory`` (and the
   driver's wire-side limit check, re-planned slower if the J2/J3 coupling exceeds it);
 - execute / post_rotate: the trajectory's ``to_pregrasp .. lift`` and ``rotate, return`` parts
@@ -100,6 +102,7 @@ class StageParts:
     localisation: LocalisationConfig
     clutter_localisation: ClutterLocalisationConfig
     robot_limits: RobotLimits
+    grip_force_n: float  # the finger actuators' force per pad [N] (physics.yaml gripper.grip_force): the final lever check's torsion capacity
 
 
 def stage_parts(configs) -> StageParts:
@@ -108,7 +111,7 @@ def stage_parts(configs) -> StageParts:
                       motion=configs.motion, collision=configs.collision,
                       sampling=configs.planner.object_sampling, localisation=configs.localisation,
                       clutter_localisation=configs.clutter_localisation,
-                      robot_limits=robot_limits(configs))
+                      robot_limits=robot_limits(configs), grip_force_n=configs.physics.gripper.grip_force)
 
 
 def load_stage_parts(cell_yaml: str | Path) -> StageParts:
@@ -180,6 +183,8 @@ class PipelineCell:
             raise ConfigError("the cell has no object models")
         self.grasp_cfg = grasp
         self.gripper = parts.gripper
+        self.grip_force_n = float(parts.grip_force_n)
+        self.force_closure_mu = float(parts.collision.force_closure.mu)
         self.planner_cfg = parts.planner
         self.kin = parts.kin
         self.motion_cfg = parts.motion
@@ -463,9 +468,11 @@ class PipelineCell:
             return out
         model = self._part_of(loc.object_id).model
         first = final_lever_m(model, out.gripper2object)
-        rec = {"offset_mm": 1000.0 * first, "bound_mm": 1000.0 * lever_bound_m(model, cfg), "replans": 0}
+        bound = lever_bound_m(model, cfg, self.force_closure_mu, self.grip_force_n)
+        rec = {"offset_mm": 1000.0 * first, "bound_mm": 1000.0 * bound, "replans": 0}
         best = out
-        shift, d = final_lever_shift(model, sk, out.gripper2object, cfg)
+        margin = self.grasp_cfg.approach_tilt.mass_shift.region_margin_m
+        shift, d = final_lever_shift(model, sk, out.gripper2object, bound, margin)
         # the whole way to the centre of mass first; when the fit or the escape cannot place that
         # on the region (a curved side's region ends nearer than the fit's pads reach), part way
         for frac in (cfg.shift_fractions if np.any(shift) else ()):
