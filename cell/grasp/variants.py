@@ -60,6 +60,8 @@ from .scalar import clip1, clip_unit, cross3
 from .skill import HandPlane, Skill, sample_columns
 from .variant_config import ApproachTiltConfig, FaceAlignConfig, FinalLeverConfig, MassShiftConfig, SymmetricPlanConfig
 
+STANDARD_GRAVITY_M_S2 = 9.81  # [m/s^2] g to three digits (the lever bound's own precision is ~10 %)
+
 
 def demo_frame(obj: ObjectModel, skill: Skill) -> np.ndarray:
     """The demonstrated hand frame (3, 3) in the object frame: columns X, Y (closing axis), Z
@@ -385,7 +387,7 @@ def lever_bound_m(obj: ObjectModel, cfg: FinalLeverConfig, mu: float, grip_force
     force per pad [N], ``r = cfg.torsion_lever_m`` the friction's mean lever about the pad centre."""
     mass = cfg.density_kg_m3 * part_volume_m3(obj)
     capacity = 2.0 * mu * grip_force_n * cfg.torsion_lever_m / cfg.safety_factor
-    return capacity / max(mass * 9.81, 1e-12)
+    return capacity / max(mass * STANDARD_GRAVITY_M_S2, 1e-12)
 
 
 def final_lever_shift(obj: ObjectModel, skill: Skill, gripper2object: np.ndarray, bound_m: float,

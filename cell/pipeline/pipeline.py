@@ -452,8 +452,9 @@ class PipelineCell:
         return self._lever_checked(loc, self._escape_candidates(loc, grasp, ctx), ctx)
 
     def _lever_checked(self, loc: Localisation, out: Grasp, ctx: StageContext) -> Grasp:
-        """The final grasp ``out`` (placed by escape) when its pad midpoint lies within
-        ``grasp.final_lever.max_offset_m`` of the part's centre of mass along the pads' width;
+        """The final grasp ``out`` (placed by escape) when its pad midpoint lies within the lever
+        bound of the part's centre of mass along the pads' width (:func:`lever_bound_m`: gravity's
+        torque against the pads' torsional friction over ``grasp.final_lever.safety_factor``);
         otherwise the same demo re-planned (fit + escape) with its grasp point slid toward the
         centre of mass by the final grasp's offset (as far as the region reaches,
         :func:`cell.grasp.variants.final_lever_shift`), that shift times each of
