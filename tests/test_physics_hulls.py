@@ -176,6 +176,20 @@ def test_carved_bore_is_the_mesh_bore_within_the_sag_and_nothing_of_the_part_is_
                                             for a, b in zip(same, pieces))
 
 
+def _sector_pieces(r0: float, r1: float, z0: float, z1: float, k: int) -> list:
+    """``k`` convex sector pieces (vertices, faces) of the ring r0..r1 [m] between z0 and z1 [m],
+    each the hull of its arc's corners (its inner face a chord, as CoACD cuts a ring)."""
+    import trimesh
+
+    out = []
+    for j in range(k):
+        th = np.linspace(2 * np.pi * j / k, 2 * np.pi * (j + 1) / k, 4)
+        pts = [(r * np.cos(t), r * np.sin(t), z) for r in (r0, r1) for t in th for z in (z0, z1)]
+        h = trimesh.Trimesh(np.array(pts)).convex_hull
+        out.append((np.asarray(h.vertices), np.asarray(h.faces)))
+    return out
+
+
 def _stacked_ring(r_in: float, r_out: float, layers, groove: float, n: int):
     """A ring about z (bore radius ``r_in``) cut into ``n`` sector pieces per layer (inner faces
     chords, as CoACD cuts a ring) in the stacked ``layers`` ((z0, z1) each), and its mesh; with
@@ -184,13 +198,7 @@ def _stacked_ring(r_in: float, r_out: float, layers, groove: float, n: int):
     import trimesh
 
     def sectors(r0, z0, z1, k):
-        out = []
-        for j in range(k):
-            th = np.linspace(2 * np.pi * j / k, 2 * np.pi * (j + 1) / k, 4)
-            pts = [(r * np.cos(t), r * np.sin(t), z) for r in (r0, r_out) for t in th for z in (z0, z1)]
-            h = trimesh.Trimesh(np.array(pts)).convex_hull
-            out.append((np.asarray(h.vertices), np.asarray(h.faces)))
-        return out
+        return _sector_pieces(r0, r_out, z0, z1, k)
 
     pieces = [p for z0, z1 in layers for p in sectors(r_in, z0, z1, n)]
     (a0, a1), (b0, b1) = layers[0], layers[1]
@@ -501,13 +509,7 @@ def test_a_thinner_wall_box_reaches_the_mouth_where_the_wall_thins_there():
     r_in, n_pieces = 0.0135, 5  # a round bore: the box faces lie on the chords, where the plain pieces' do
 
     def sectors(r0, r1, z0, z1):
-        out = []
-        for j in range(n_pieces):
-            th = np.linspace(2 * np.pi * j / n_pieces, 2 * np.pi * (j + 1) / n_pieces, 4)
-            pts = [(r * np.cos(t), r * np.sin(t), z) for r in (r0, r1) for t in th for z in (z0, z1)]
-            h = trimesh.Trimesh(np.array(pts)).convex_hull
-            out.append((np.asarray(h.vertices), np.asarray(h.faces)))
-        return out
+        return _sector_pieces(r0, r1, z0, z1, n_pieces)
 
     full = sectors(r_in, 0.0275, 0.0, 0.029) + sectors(r_in, 0.015, 0.029, 0.03)
     prof = [(r_in, 0.0), (0.0275, 0.0), (0.0275, 0.029), (0.015, 0.029), (0.015, 0.03), (r_in, 0.03), (r_in, 0.0)]
