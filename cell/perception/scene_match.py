@@ -810,10 +810,16 @@ class _SceneView:
         if self.app is None:
             return None
         rgb = self.app[0].color
+        u, v = self.pixels(pts)
+        return rgb[np.clip(v, 0, rgb.shape[0] - 1), np.clip(u, 0, rgb.shape[1] - 1)]
+
+    def pixels(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The pixel (u, v) (N,) each, int64, not clipped to the image, that each camera-frame
+        point ``pts`` (N, 3) [m] projects to (nearest pixel centre)."""
         z = np.maximum(pts[:, 2], 1e-6)
-        u = np.clip(np.rint(pts[:, 0] / z * self.intr.fx + self.intr.cx).astype(np.int64), 0, rgb.shape[1] - 1)
-        v = np.clip(np.rint(pts[:, 1] / z * self.intr.fy + self.intr.cy).astype(np.int64), 0, rgb.shape[0] - 1)
-        return rgb[v, u]
+        u = np.round(self.intr.fx * pts[:, 0] / z + self.intr.cx).astype(np.int64)
+        v = np.round(self.intr.fy * pts[:, 1] / z + self.intr.cy).astype(np.int64)
+        return u, v
 
     def hypotheses(self, tpl: "ClutterTemplate", stage: dict) -> tuple[np.ndarray, np.ndarray]:
         """Pose hypotheses (H, 4, 4) of ``tpl`` and the source of each (H,): -1 for the votes over
@@ -1488,9 +1494,7 @@ def catalogue_refutation(sv: "_SceneView", tpl, best: Detection, catalogue: dict
         if name == tpl.name or q is tpl:
             continue
         spts, snrm = sv.cloud(q.step, scratch)
-        z = np.maximum(spts[:, 2], 1e-6)
-        u = np.round(intr.fx * spts[:, 0] / z + intr.cx).astype(np.int64)
-        v = np.round(intr.fy * spts[:, 1] / z + intr.cy).astype(np.int64)
+        u, v = sv.pixels(spts)
         inside = (u >= 0) & (u < own.shape[1]) & (v >= 0) & (v < own.shape[0])
         on = np.nonzero(inside)[0]
         on = on[own[v[on], u[on]]]
