@@ -538,13 +538,19 @@ def _reach_outside(points: np.ndarray, outward, samples: int) -> float:
     """How far conv(``points``) reaches outside the mesh [m]: the largest of ``outward`` (points ->
     signed distances, positive outside) over the hull's vertices and ``samples`` points spread
     over its surface by area (seeded); inf without ``outward`` (no mesh to check against)."""
-    import trimesh
-
     if outward is None:
         return float("inf")
+    return float(np.max(outward(_hull_samples(points, samples))))
+
+
+def _hull_samples(points: np.ndarray, samples: int) -> np.ndarray:
+    """The vertices of conv(``points``) and ``samples`` points spread over its surface by area
+    (seeded), stacked (V + samples, 3) [m]."""
+    import trimesh
+
     t = trimesh.Trimesh(points, process=False).convex_hull
     pts, _ = trimesh.sample.sample_surface(t, samples, seed=0)
-    return float(np.max(outward(np.vstack([np.asarray(t.vertices), np.asarray(pts)]))))
+    return np.vstack([np.asarray(t.vertices), np.asarray(pts)])
 
 
 def _merge_wall_slabs(walls: list, normal: np.ndarray, chord: float, axis: np.ndarray, slab: float,
@@ -613,12 +619,9 @@ def _merge_adds_nothing(members: list, merged: np.ndarray, n: np.ndarray, d: flo
     member (a groove, slot or step between two faces is not bridged), and no point lies farther
     outside than the farthest member reaches (``reach``) plus ``tol`` (the slabs' sides keep the
     pieces' own reach, CoACD's: T-LESS pieces lie up to 2-6 mm outside the mesh)."""
-    import trimesh
     from scipy.spatial import ConvexHull
 
-    t = trimesh.Trimesh(merged, process=False).convex_hull
-    pts, _ = trimesh.sample.sample_surface(t, samples, seed=0)
-    pts = np.vstack([np.asarray(t.vertices), np.asarray(pts)])
+    pts = _hull_samples(merged, samples)
     out = np.asarray(outward(pts), float)
     if out.max() > reach + tol:
         return False
