@@ -28,7 +28,7 @@ import numpy as np
 
 from ..config import ConfigPath, load_dataclass
 from ..model.object import ObjectModel
-from ..transforms import invert_transform
+from ..transforms import invert_transform, make_transform, skew
 from .errors import InvalidPerceptionInput, LocalisationFailed, ObjectNotFound
 
 
@@ -334,14 +334,6 @@ class Localisation:
                 "time_s": self.time_s, "method": self.method}
 
 
-def _turn_about(rotation: np.ndarray, centre: np.ndarray) -> np.ndarray:
-    """The model-frame turn (4, 4) by ``rotation`` (3, 3) about the point ``centre`` (3,) [m]."""
-    f = np.eye(4)
-    f[:3, :3] = rotation
-    f[:3, 3] = centre - rotation @ centre
-    return f
-
-
 class ModelTemplate:
     """An object model prepared for registration (down-sampled clouds, normals, FPFH), built once
     per object and reused for every frame."""
@@ -369,14 +361,16 @@ class ModelTemplate:
         _, _, pca = np.linalg.svd(pts - centroid, full_matrices=False)
         box_centre = (pts.min(axis=0) + pts.max(axis=0)) / 2
         axes = [(box_centre, e) for e in np.eye(3)] + [(centroid, e) for e in pca]
-        self.flips = [_turn_about(2.0 * np.outer(a, a) - np.eye(3), c) for c, a in axes]
+
+        def _about(r, c):  # the model-frame turn by r (3, 3) about the point c (3,)
+            return make_transform(r, c - r @ c)
+
+        self.flips = [_about(2.0 * np.outer(a, a) - np.eye(3), c) for c, a in axes]
         # ±90° turns about the same axes: on a box-like part (T-LESS 08/11/12) the FPFH + RANSAC
         # pose and its coarse ICP land a quarter turn off with fitness 1.0 (the visible faces fit
         # the turned model's faces) and only the depth agreement tells them apart; no 180° flip
         # of such a pose is the truth. Rodrigues at 90°: a a^T + sin [a]x (cos = 0).
-        self.quarter_turns = [_turn_about(np.outer(a, a) + sign * np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]],
-                                                                          [-a[1], a[0], 0.0]]), c)
-                              for c, a in axes for sign in (1.0, -1.0)]
+        self.quarter_turns = [_about(np.outer(a, a) + sign * skew(a), c) for c, a in axes for sign in (1.0, -1.0)]
         self.icp_coarse = full.voxel_down_sample(cfg.icp.coarse_voxel_m)
         self.icp_coarse.normalize_normals()
         self.icp_fine = full.voxel_down_sample(cfg.icp.fine_voxel_m)
