@@ -31,3 +31,12 @@ def plan_builtin_box():
     rec = picker.planner.cell.teach(builtin_demo("builtin_box", np.eye(4)), _ctx())
     grasp, traj = picker.planner.plan(BOX_AT, rec)
     return picker, grasp, traj, configs
+
+
+def builtin_box(configs):
+    """The built-in box part (60 x 45 x 80 mm, watertight): its mesh and its ObjectModel."""
+    from cell.builtin import make_box_part_mesh
+    from cell.model.object import ObjectModel
+
+    mesh = make_box_part_mesh()
+    return mesh, ObjectModel.from_trimesh(mesh, "builtin_box", configs.planner.object_sampling)

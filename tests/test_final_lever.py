@@ -16,10 +16,9 @@ import pytest
 
 from cell.config import CELL_YAML
 from cell.configs import load_all
-from cell.transforms import make_transform, rotation_from_rotvec
+from cell.transforms import make_transform
 
-TABLE_Z = -0.33
-BOX_AT = make_transform(rotation_from_rotvec([0.0, 0.0, 0.3]), [0.42, 0.02, TABLE_Z])  # upright: a rest pose
+from physics_helpers import BOX_AT, TABLE_Z, builtin_box
 
 
 @pytest.fixture(scope="module")
@@ -29,11 +28,7 @@ def configs():
 
 @pytest.fixture(scope="module")
 def box(configs):
-    from cell.builtin import make_box_part_mesh
-    from cell.model.object import ObjectModel
-
-    mesh = make_box_part_mesh()  # 60 x 45 x 80 mm, watertight
-    return mesh, ObjectModel.from_trimesh(mesh, "builtin_box", configs.planner.object_sampling)
+    return builtin_box(configs)
 
 
 def _pinch_at(x_m: float) -> np.ndarray:

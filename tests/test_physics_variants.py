@@ -19,8 +19,8 @@ from cell.config import CELL_YAML
 from cell.configs import load_all
 from cell.transforms import make_transform, rotation_from_rotvec
 
-TABLE_Z = -0.33
-BOX_AT = make_transform(rotation_from_rotvec([0.0, 0.0, 0.3]), [0.42, 0.02, TABLE_Z])  # upright: a rest pose
+from physics_helpers import BOX_AT, TABLE_Z, builtin_box
+
 DOWN = np.array([0.0, 0.0, -1.0])
 
 
@@ -44,11 +44,7 @@ def configs():
 
 @pytest.fixture(scope="module")
 def box(configs):
-    from cell.builtin import make_box_part_mesh
-    from cell.model.object import ObjectModel
-
-    mesh = make_box_part_mesh()
-    return mesh, ObjectModel.from_trimesh(mesh, "builtin_box", configs.planner.object_sampling)
+    return builtin_box(configs)
 
 
 def _turns_only(tilt):
